@@ -2,8 +2,11 @@
 //!
 //! See `SPEC.md` in the shared folder for the contract each module cites.
 pub mod error;
+pub mod model;
 pub mod nn;
+pub mod output;
 pub mod rng;
+pub mod schedule;
 pub mod tensor;
 
 pub use error::{Error, Result};
