@@ -1,12 +1,16 @@
 //! dmc — controllable trajectory generation with diffusion modal coupling.
 //!
 //! See `SPEC.md` in the shared folder for the contract each module cites.
+pub mod analytic;
 pub mod error;
 pub mod model;
 pub mod nn;
 pub mod output;
+pub mod prior;
+pub mod process;
 pub mod rng;
 pub mod schedule;
+pub mod stats;
 pub mod tensor;
 
 pub use error::{Error, Result};

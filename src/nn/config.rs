@@ -159,7 +159,7 @@ impl ArchConfig {
     /// (`Linear` as `name.weight [out,in]` + `name.bias [out]`, `LayerNorm` as `.weight`/`.bias`).
     pub fn expected_tensors(&self) -> Vec<(String, Vec<usize>)> {
         let mut v: Vec<(String, Vec<usize>)> = Vec::new();
-        let mut lin = |v: &mut Vec<(String, Vec<usize>)>, name: &str, out: usize, inp: usize| {
+        let lin = |v: &mut Vec<(String, Vec<usize>)>, name: &str, out: usize, inp: usize| {
             v.push((format!("{name}.weight"), vec![out, inp]));
             v.push((format!("{name}.bias"), vec![out]));
         };

@@ -1,0 +1,32 @@
+//! Subcommands. Each parses into a library request and prints the result; errors become one
+//! line on stderr with exit code 2 (usage) or 1 (runtime).
+
+mod prior_cmd;
+mod schedule_cmd;
+
+use clap::{Parser, Subcommand};
+use dmc::Result;
+
+/// Controllable trajectory generation with diffusion modal coupling.
+#[derive(Parser, Debug)]
+#[command(name = "dmc", version, about, long_about = None, propagate_version = true)]
+pub struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Print a noise schedule's tables and a sampling subsequence (SPEC §1.1, §1.3).
+    Schedule(schedule_cmd::Args),
+    /// Build a mixture prior and print its geometry and separation report (SPEC §1.5).
+    Prior(prior_cmd::Args),
+}
+
+/// Run one parsed command line.
+pub fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Schedule(a) => schedule_cmd::run(a),
+        Command::Prior(a) => prior_cmd::run(a),
+    }
+}

@@ -1,0 +1,136 @@
+//! The modal-coupled forward and reverse processes, written once (SPEC §1.2, §1.3).
+//!
+//! Everything is derived in y-space, `y_t = (x_t - m_t(L)) / sigma_L`, where the process is plain
+//! DDPM; a reverse move from step t to an earlier subsequence point s is then affine,
+//! `x_s = a_x0 xhat_0 + a_xt x_t + a_mu mu_L + noise sigma_L z`, and [`StepCoeffs`] holds those four
+//! numbers. The CPU engine calls [`reverse_step`]; the WGSL reverse-step kernel mirrors it.
+
+use num_traits::Float;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::schedule::Schedule;
+
+/// The reverse update rule (SPEC §1.3).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum SamplerKind {
+    /// Ancestral DDPM (also over a strided subsequence).
+    Ddpm,
+    /// DDIM with `eta_ddim` in [0, 1] (0: deterministic).
+    Ddim,
+}
+
+/// One reverse move from step `t` to step `s < t` in x-space:
+/// `x_s = a_x0 xhat_0 + a_xt x_t + a_mu mu_L + noise sigma_L z`.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct StepCoeffs {
+    /// The step moved from.
+    pub t: usize,
+    /// The step moved to (0 = clean data).
+    pub s: usize,
+    /// Coefficient of the network's clean prediction.
+    pub a_x0: f64,
+    /// Coefficient of the current state.
+    pub a_xt: f64,
+    /// Coefficient of the mode mean (`(eta_s - a_xt eta_t) / eta_T`).
+    pub a_mu: f64,
+    /// Noise standard deviation in y-space; the x-space variance is `(noise sigma_L)^2`.
+    pub noise: f64,
+}
+
+impl StepCoeffs {
+    fn from_y(sched: &Schedule, t: usize, s: usize, a: f64, b: f64, c: f64) -> Self {
+        let a_mu = sched.shift_fraction(s) - b * sched.shift_fraction(t);
+        Self { t, s, a_x0: a, a_xt: b, a_mu, noise: c }
+    }
+
+    /// Ancestral DDPM from t to s: the Gaussian posterior `q(y_s | y_t, y_0)` of the strided chain,
+    /// with `abar_s` at the previous subsequence point (SPEC §1.3; Lemma 2 when s = t - 1).
+    pub fn ddpm(sched: &Schedule, t: usize, s: usize) -> Self {
+        assert!(s < t && t <= sched.train_steps());
+        let (ab_t, ab_s) = (sched.abar(t), sched.abar(s));
+        let alpha = ab_t / ab_s;
+        let a = ab_s.sqrt() * (1.0 - alpha) / (1.0 - ab_t);
+        let b = alpha.sqrt() * (1.0 - ab_s) / (1.0 - ab_t);
+        let var = (1.0 - ab_s) / (1.0 - ab_t) * (1.0 - alpha);
+        Self::from_y(sched, t, s, a, b, var.max(0.0).sqrt())
+    }
+
+    /// DDIM from t to s with `eta_ddim` in [0, 1] (Song et al. eq. 12, in y-space).
+    pub fn ddim(sched: &Schedule, t: usize, s: usize, eta_ddim: f64) -> Self {
+        assert!(s < t && t <= sched.train_steps());
+        let (ab_t, ab_s) = (sched.abar(t), sched.abar(s));
+        let sig = eta_ddim * ((1.0 - ab_s) / (1.0 - ab_t) * (1.0 - ab_t / ab_s)).max(0.0).sqrt();
+        let dir = (1.0 - ab_s - sig * sig).max(0.0).sqrt();
+        let b = dir / (1.0 - ab_t).sqrt();
+        let a = ab_s.sqrt() - b * ab_t.sqrt();
+        Self::from_y(sched, t, s, a, b, sig)
+    }
+
+    /// The x-space variance of this move for a mode of scale `sigma` (CG scales its gradient by it).
+    pub fn variance(&self, sigma: f64) -> f64 {
+        (self.noise * sigma).powi(2)
+    }
+}
+
+/// The reverse moves of a whole chain over `timesteps` (descending, 1-based), ending at t = 0.
+pub fn reverse_plan(
+    sched: &Schedule,
+    sampler: SamplerKind,
+    timesteps: &[usize],
+    eta_ddim: f64,
+) -> Result<Vec<StepCoeffs>> {
+    if !(0.0..=1.0).contains(&eta_ddim) {
+        return Err(Error::invalid(format!("eta_ddim must be in [0, 1], got {eta_ddim}")));
+    }
+    if timesteps.is_empty() || timesteps.windows(2).any(|w| w[0] <= w[1]) {
+        return Err(Error::invalid("timesteps must be non-empty and strictly descending"));
+    }
+    Ok(timesteps
+        .iter()
+        .enumerate()
+        .map(|(i, &t)| {
+            let s = timesteps.get(i + 1).copied().unwrap_or(0);
+            match sampler {
+                SamplerKind::Ddpm => StepCoeffs::ddpm(sched, t, s),
+                SamplerKind::Ddim => StepCoeffs::ddim(sched, t, s, eta_ddim),
+            }
+        })
+        .collect())
+}
+
+#[inline]
+fn cast<F: Float>(v: f64) -> F {
+    F::from(v).expect("f64 fits the float type")
+}
+
+/// Lemma 1's marginal: `x_t = sqrt(abar_t) x_0 + (eta_t/eta_T) mu + sqrt(1 - abar_t) sigma eps`.
+pub fn noise_to<F: Float>(sched: &Schedule, t: usize, x0: &[F], mu: &[F], sigma: F, eps: &[F], out: &mut [F]) {
+    let (a, m, s) = (cast::<F>(sched.abar(t).sqrt()), cast::<F>(sched.shift_fraction(t)), cast::<F>((1.0 - sched.abar(t)).sqrt()));
+    for i in 0..out.len() {
+        out[i] = a * x0[i] + m * mu[i] + s * sigma * eps[i];
+    }
+}
+
+/// One forward step (Lemma 1): `x_t = sqrt(alpha_t) x_{t-1} + sqrt(1-alpha_t) sigma eps + mu / eta_T`.
+pub fn forward_step<F: Float>(sched: &Schedule, t: usize, x_prev: &mut [F], mu: &[F], sigma: F, eps: &[F]) {
+    let (a, b, m) = (
+        cast::<F>(sched.alpha(t).sqrt()),
+        cast::<F>((1.0 - sched.alpha(t)).sqrt()),
+        cast::<F>(1.0 / sched.eta(sched.train_steps())),
+    );
+    for i in 0..x_prev.len() {
+        x_prev[i] = a * x_prev[i] + b * sigma * eps[i] + m * mu[i];
+    }
+}
+
+/// One reverse move for one trajectory of mode (mu, sigma): `x_s` into `out` from `x_t`, the
+/// network's `xhat0` and standard normals `z` (ignored when the move is noiseless).
+pub fn reverse_step<F: Float>(c: &StepCoeffs, x_t: &[F], xhat0: &[F], mu: &[F], sigma: F, z: &[F], out: &mut [F]) {
+    let (a0, at, am, an) = (cast::<F>(c.a_x0), cast::<F>(c.a_xt), cast::<F>(c.a_mu), cast::<F>(c.noise) * sigma);
+    for i in 0..out.len() {
+        let mean = a0 * xhat0[i] + at * x_t[i] + am * mu[i];
+        out[i] = if c.noise > 0.0 { mean + an * z[i] } else { mean };
+    }
+}
