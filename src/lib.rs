@@ -2,6 +2,7 @@
 //!
 //! See `SPEC.md` in the shared folder for the contract each module cites.
 pub mod analytic;
+pub mod backend;
 pub mod error;
 pub mod model;
 pub mod nn;

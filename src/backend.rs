@@ -1,0 +1,81 @@
+//! The engine abstraction the [`crate::sampler`] drives: one chunk of trajectories through the
+//! whole reverse chain (SPEC §3). The CPU engine and the GPU engine both implement [`Backend`].
+
+use crate::error::Result;
+use crate::process::StepCoeffs;
+
+/// The prior components as flat f32 tables, as the engines read them (normalised data space).
+#[derive(Clone, Debug, PartialEq)]
+pub struct PriorTable {
+    /// Number of components k.
+    pub k: usize,
+    /// Data dimension D.
+    pub dim: usize,
+    /// `mu_L`, row-major `[k, D]`.
+    pub means: Vec<f32>,
+    /// `sigma_L`, `[k]`.
+    pub sigmas: Vec<f32>,
+}
+
+/// One scene's context tokens: `ctx [M, C]` and the key padding mask `[M]` (true = real token).
+#[derive(Clone, Copy, Debug)]
+pub struct SceneRef<'a> {
+    pub tokens: usize,
+    pub features: &'a [f32],
+    pub mask: &'a [bool],
+}
+
+/// What every chunk of one request shares.
+#[derive(Clone, Copy, Debug)]
+pub struct Job<'a> {
+    /// The reverse moves, first to last (the i-th move, 1-based, draws Philox stream i).
+    pub plan: &'a [StepCoeffs],
+    /// The components trajectories start from and are shifted by (the unimodal method passes N(0, I)).
+    pub prior: &'a PriorTable,
+    /// The request's seed: Philox key `[seed_lo, seed_hi]` (SPEC §1.8).
+    pub seed: u64,
+    /// Clamp `xhat_0` to `[-v, v]` in normalised space (SPEC §1.3, off by default).
+    pub clip_x0: Option<f32>,
+}
+
+/// A run of consecutive trajectories `first_index .. first_index + rows` of one scene.
+#[derive(Clone, Copy, Debug)]
+pub struct Chunk<'a> {
+    /// Global index n of row 0 (row r is trajectory `first_index + r`).
+    pub first_index: u64,
+    /// Per row: the prior component L.
+    pub modes: &'a [u32],
+    /// Per row: the label for a conditional model (K = null label), if the model has labels.
+    pub labels: Option<&'a [u32]>,
+    /// Per row: the global condition `[rows, C]`, if the model has one.
+    pub cond: Option<&'a [f32]>,
+    /// The scene's context, if the model has context.
+    pub context: Option<SceneRef<'a>>,
+}
+
+impl Chunk<'_> {
+    /// Number of trajectories in the chunk.
+    pub fn rows(&self) -> usize {
+        self.modes.len()
+    }
+}
+
+/// Work counters a backend reports (SPEC §1.7: every run counts network passes).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Counters {
+    /// Network forward evaluations, in rows (one row through the whole network once).
+    pub forward_rows: u64,
+    /// Network backward (VJP) evaluations, in rows.
+    pub backward_rows: u64,
+}
+
+/// An engine that runs the whole reverse chain for a chunk.
+pub trait Backend: Send {
+    /// A short description for stderr and JSON reports ("cpu (2 threads)", "gpu: <adapter>").
+    fn describe(&self) -> String;
+    /// The largest chunk the engine takes at once (the sampler splits by global index).
+    fn max_rows(&self) -> usize;
+    /// Start from `x_T = mu_L + sigma_L z` (Philox stream 0) and run every move of the plan;
+    /// write the final `x_0` in normalised space to `out [rows, D]`.
+    fn run(&mut self, job: &Job, chunk: &Chunk, out: &mut [f32]) -> Result<Counters>;
+}
