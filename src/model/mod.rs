@@ -1,1 +1,113 @@
 //! Model files (SPEC §2): weights, prior and normaliser tensors, `dmc` metadata.
+//!
+//! A model is one `.safetensors` file: the denoiser's tensors (f32, f16 or bf16), the prior
+//! (`prior.means [k,D]`, `prior.sigmas [k]`, `prior.weights [k]`) and the normaliser
+//! (`normalizer.shift [D]`, `normalizer.scale [D]`) in f32, and the JSON [`ModelMeta`] under the
+//! safetensors metadata key `dmc`. Loading validates everything and names what is wrong.
+
+mod fixture;
+mod io;
+mod normalizer;
+mod validate;
+
+use serde::{Deserialize, Serialize};
+
+use crate::nn::ArchConfig;
+use crate::schedule::ScheduleKind;
+use crate::tensor::Weights;
+
+pub use fixture::random_model;
+pub use io::file_hash;
+pub use normalizer::Normalizer;
+
+/// The model file format version this crate writes and reads.
+pub const FORMAT_VERSION: u32 = 1;
+/// The safetensors metadata key that holds the [`ModelMeta`] JSON.
+pub const META_KEY: &str = "dmc";
+/// Tensor names of the prior and normaliser (SPEC §2), stored beside the weights.
+pub const PRIOR_MEANS: &str = "prior.means";
+pub const PRIOR_SIGMAS: &str = "prior.sigmas";
+pub const PRIOR_WEIGHTS: &str = "prior.weights";
+pub const NORMALIZER_SHIFT: &str = "normalizer.shift";
+pub const NORMALIZER_SCALE: &str = "normalizer.scale";
+/// Tolerance on `sum(prior.weights) == 1`.
+pub const WEIGHT_SUM_TOL: f64 = 1e-4;
+/// The normaliser kinds `ModelMeta::normalizer` may name (SPEC §1.4).
+pub const NORMALIZER_KINDS: [&str; 3] = ["identity", "standard", "minmax"];
+
+/// The schedule the model was trained with (SPEC §1.1).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ScheduleMeta {
+    pub kind: ScheduleKind,
+    pub train_steps: usize,
+}
+
+/// The JSON stored under the safetensors metadata key `dmc` (SPEC §2).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ModelMeta {
+    /// Always [`FORMAT_VERSION`] for files this crate writes.
+    pub format_version: u32,
+    pub arch: ArchConfig,
+    pub schedule: ScheduleMeta,
+    /// Prior kind and parameters (`{"kind": "simplex", "delta": ..., ...}`), a JSON object.
+    pub prior: serde_json::Value,
+    /// One name per mode, or empty.
+    #[serde(default)]
+    pub label_names: Vec<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub task: Option<String>,
+    /// Free-form training summary (data, steps, loss, ...).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub training: Option<serde_json::Value>,
+    /// `identity`, `standard` or `minmax` (SPEC §1.4).
+    pub normalizer: String,
+}
+
+/// The prior's tables in normalised space (SPEC §1.5): `k` modes of dimension `D`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PriorTensors {
+    /// `[k, D]` row-major.
+    pub means: Vec<f32>,
+    pub k: usize,
+    /// `[k]`, each > 0.
+    pub sigmas: Vec<f32>,
+    /// `[k]`, each >= 0, summing to 1.
+    pub weights: Vec<f32>,
+}
+
+impl PriorTensors {
+    /// The dimension D of each mean (0 when `k` is 0).
+    pub fn dim(&self) -> usize {
+        self.means.len().checked_div(self.k).unwrap_or(0)
+    }
+    /// The mean `mu_i` of mode `i`.
+    pub fn mean(&self, i: usize) -> &[f32] {
+        let d = self.dim();
+        &self.means[i * d..(i + 1) * d]
+    }
+}
+
+/// Storage dtype of the denoiser weights when saving (prior and normaliser are always f32).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum WeightDtype {
+    F32,
+    F16,
+}
+
+/// A complete model: metadata, denoiser weights, prior and normaliser.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ModelFile {
+    pub meta: ModelMeta,
+    /// The denoiser's tensors only (no `prior.*` / `normalizer.*`), as f32.
+    pub weights: Weights,
+    pub prior: PriorTensors,
+    pub normalizer: Normalizer,
+}
+
+/// A model read from a file, with the hash of the exact bytes (reported with every output).
+#[derive(Clone, Debug, PartialEq)]
+pub struct LoadedModel {
+    pub model: ModelFile,
+    /// `"sha256:"` followed by the lowercase hex digest of the file's bytes.
+    pub hash: String,
+}
