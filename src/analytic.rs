@@ -45,3 +45,55 @@ impl GaussianModes {
         }
     }
 }
+
+/// [`GaussianModes`]' exact denoiser behind the CPU engine's network interface, so the batched
+/// [`crate::sampler::Sampler`] can be tested without a network.
+#[derive(Clone, Debug)]
+pub struct AnalyticNet {
+    pub data: GaussianModes,
+    pub schedule: Schedule,
+    pub prior: Prior,
+}
+
+impl crate::sampler::CpuNet for AnalyticNet {
+    type Step = usize;
+    type Scene = ();
+    type Scratch = Vec<f64>;
+
+    fn dim(&self) -> usize {
+        self.prior.dim()
+    }
+    fn step(&self, t: usize) -> usize {
+        t
+    }
+    fn scene(&self, _: Option<crate::backend::SceneRef>) -> crate::Result<Option<()>> {
+        Ok(None)
+    }
+    fn check(&self, _: &crate::backend::Chunk) -> crate::Result<()> {
+        Ok(())
+    }
+    fn denoise(
+        &self,
+        x: &[f32],
+        rows: usize,
+        t: &usize,
+        _: Option<&()>,
+        _: Option<&[f32]>,
+        _: Option<&[u32]>,
+        scratch: &mut Vec<f64>,
+        out: &mut [f32],
+    ) {
+        let d = self.dim();
+        scratch.resize(2 * d, 0.0);
+        for r in 0..rows {
+            let (xi, xo) = scratch.split_at_mut(d);
+            for j in 0..d {
+                xi[j] = x[r * d + j] as f64;
+            }
+            self.data.posterior_mean(&self.schedule, &self.prior, *t, xi, xo);
+            for j in 0..d {
+                out[r * d + j] = xo[j] as f32;
+            }
+        }
+    }
+}

@@ -10,6 +10,7 @@ pub mod output;
 pub mod prior;
 pub mod process;
 pub mod rng;
+pub mod sampler;
 pub mod schedule;
 pub mod stats;
 pub mod tensor;

@@ -1,0 +1,214 @@
+//! The CPU engine as a [`Backend`]: fixed-size blocks of rows through the whole reverse chain,
+//! blocks in parallel with rayon (SPEC §3).
+//!
+//! Every block has exactly [`BLOCK_ROWS`] rows (the last one padded), so every row takes the
+//! same kernel path whatever the batch size, chunking or thread count: this is what makes a
+//! trajectory's bits depend on (seed, n) only (SPEC §1.8).
+
+use rayon::prelude::*;
+
+use crate::backend::{Backend, Chunk, Counters, Job, SceneRef};
+use crate::error::{Error, Result};
+use crate::nn::{Denoiser, Extra, SceneContext, StepTable, Workspace};
+use crate::process::reverse_step;
+use crate::rng::{fill_normals, seed_key, STREAM_PRIOR};
+
+/// Rows per block pushed through the network (and padding unit).
+pub const BLOCK_ROWS: usize = 128;
+
+/// A denoiser the CPU engine can drive: `xhat_0` for a block of normalised rows at one step.
+pub trait CpuNet: Sync {
+    /// Per-step shared state (the time table).
+    type Step: Sync;
+    /// Per-scene shared state (the encoded context).
+    type Scene: Sync;
+    /// Per-thread scratch.
+    type Scratch: Send + Default;
+    /// Data dimension D.
+    fn dim(&self) -> usize;
+    /// The per-step table of step t.
+    fn step(&self, t: usize) -> Self::Step;
+    /// Encode one scene's context (None when the chunk has none).
+    fn scene(&self, ctx: Option<SceneRef>) -> Result<Option<Self::Scene>>;
+    /// Check the per-row inputs of a chunk before any work.
+    fn check(&self, chunk: &Chunk) -> Result<()>;
+    /// `out [rows, D] = xhat_0` for `x [rows, D]`.
+    #[allow(clippy::too_many_arguments)]
+    fn denoise(
+        &self,
+        x: &[f32],
+        rows: usize,
+        step: &Self::Step,
+        scene: Option<&Self::Scene>,
+        cond: Option<&[f32]>,
+        labels: Option<&[u32]>,
+        scratch: &mut Self::Scratch,
+        out: &mut [f32],
+    );
+}
+
+impl CpuNet for Denoiser<f32> {
+    type Step = StepTable<f32>;
+    type Scene = SceneContext<f32>;
+    type Scratch = Workspace<f32>;
+
+    fn dim(&self) -> usize {
+        Denoiser::dim(self)
+    }
+    fn step(&self, t: usize) -> Self::Step {
+        self.step_table(t)
+    }
+    fn scene(&self, ctx: Option<SceneRef>) -> Result<Option<Self::Scene>> {
+        match (ctx, self.arch().ctx_dim()) {
+            (Some(s), Some(_)) => Ok(Some(self.encode_context(s.features, s.mask, s.tokens)?)),
+            (None, Some(_)) => Err(Error::invalid("this model needs scene context (--context FILE)")),
+            (Some(_), None) => Err(Error::invalid("this model takes no scene context")),
+            (None, None) => Ok(None),
+        }
+    }
+    fn check(&self, chunk: &Chunk) -> Result<()> {
+        let rows = chunk.rows();
+        // context presence is checked by `scene`
+        match (self.arch().cond_dim(), chunk.cond) {
+            (Some(_), None) => return Err(Error::invalid("this model needs a global condition (cond in --context FILE)")),
+            (None, Some(_)) => return Err(Error::invalid("this model takes no global condition")),
+            _ => {}
+        }
+        if let (Some(k), Some(l)) = (self.arch().labels(), chunk.labels) {
+            if l.len() != rows || l.iter().any(|&v| v as usize > k) {
+                return Err(Error::invalid(format!("labels must be {rows} values in 0..={k}")));
+            }
+        }
+        Ok(())
+    }
+    fn denoise(
+        &self,
+        x: &[f32],
+        rows: usize,
+        step: &Self::Step,
+        scene: Option<&Self::Scene>,
+        cond: Option<&[f32]>,
+        labels: Option<&[u32]>,
+        scratch: &mut Self::Scratch,
+        out: &mut [f32],
+    ) {
+        let extra = Extra { cond, labels, ctx: scene };
+        self.forward(x, rows, step, &extra, scratch, out);
+    }
+}
+
+/// The CPU engine over any [`CpuNet`].
+pub struct CpuBackend<N> {
+    net: N,
+    pool: Option<rayon::ThreadPool>,
+}
+
+impl<N: CpuNet> CpuBackend<N> {
+    /// An engine on `threads` threads (`None`: rayon's global pool, one thread per core).
+    pub fn new(net: N, threads: Option<usize>) -> Result<Self> {
+        let pool = match threads {
+            Some(0) => return Err(Error::invalid("--threads must be at least 1")),
+            Some(t) => Some(
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(t)
+                    .build()
+                    .map_err(|e| Error::invalid(format!("cannot start {t} threads: {e}")))?,
+            ),
+            None => None,
+        };
+        Ok(Self { net, pool })
+    }
+
+    /// The network.
+    pub fn net(&self) -> &N {
+        &self.net
+    }
+
+    fn threads(&self) -> usize {
+        self.pool.as_ref().map_or_else(rayon::current_num_threads, |p| p.current_num_threads())
+    }
+
+    fn run_inner(&self, job: &Job, chunk: &Chunk, out: &mut [f32]) -> Result<Counters> {
+        let d = self.net.dim();
+        let rows = chunk.rows();
+        if out.len() != rows * d {
+            return Err(Error::invalid(format!("output holds {} numbers, expected {rows} x {d}", out.len())));
+        }
+        if job.prior.dim != d {
+            return Err(Error::invalid(format!("prior has D = {}, the network {d}", job.prior.dim)));
+        }
+        if let Some(&bad) = chunk.modes.iter().find(|&&m| m as usize >= job.prior.k) {
+            return Err(Error::invalid(format!("mode {bad} out of range 0..{}", job.prior.k)));
+        }
+        self.net.check(chunk)?;
+        let scene = self.net.scene(chunk.context)?;
+        let steps: Vec<N::Step> = job.plan.iter().map(|c| self.net.step(c.t)).collect();
+        let key = seed_key(job.seed);
+        let cond_w = chunk.cond.map(|c| c.len() / rows.max(1)).unwrap_or(0);
+        let net = &self.net;
+        let prior = job.prior;
+        out.par_chunks_mut(BLOCK_ROWS * d).enumerate().for_each(|(b, out_blk)| {
+            let r0 = b * BLOCK_ROWS;
+            let nr = out_blk.len() / d;
+            let mut x = vec![0f32; BLOCK_ROWS * d];
+            let mut xh = vec![0f32; BLOCK_ROWS * d];
+            let mut z = vec![0f32; d];
+            let mut scratch = N::Scratch::default();
+            let cond: Option<Vec<f32>> = chunk.cond.map(|c| {
+                let mut v = vec![0f32; BLOCK_ROWS * cond_w];
+                v[..nr * cond_w].copy_from_slice(&c[r0 * cond_w..(r0 + nr) * cond_w]);
+                v
+            });
+            let labels: Option<Vec<u32>> = chunk.labels.map(|l| {
+                let mut v = vec![l[r0]; BLOCK_ROWS];
+                v[..nr].copy_from_slice(&l[r0..r0 + nr]);
+                v
+            });
+            let mode = |r: usize| chunk.modes[r0 + r] as usize;
+            let index = |r: usize| chunk.first_index + (r0 + r) as u64;
+            // x_T = mu_L + sigma_L z, stream 0
+            for r in 0..nr {
+                let l = mode(r);
+                fill_normals(key, STREAM_PRIOR, index(r), &mut z);
+                let mu = &prior.means[l * d..(l + 1) * d];
+                for j in 0..d {
+                    x[r * d + j] = mu[j] + prior.sigmas[l] * z[j];
+                }
+            }
+            let mut next = vec![0f32; d];
+            for (i, c) in job.plan.iter().enumerate() {
+                net.denoise(&x, BLOCK_ROWS, &steps[i], scene.as_ref(), cond.as_deref(), labels.as_deref(), &mut scratch, &mut xh);
+                if let Some(v) = job.clip_x0 {
+                    xh[..nr * d].iter_mut().for_each(|e| *e = e.clamp(-v, v));
+                }
+                for r in 0..nr {
+                    let l = mode(r);
+                    if c.noise > 0.0 {
+                        fill_normals(key, i as u32 + 1, index(r), &mut z);
+                    }
+                    let mu = &prior.means[l * d..(l + 1) * d];
+                    let row = r * d..(r + 1) * d;
+                    reverse_step(c, &x[row.clone()], &xh[row.clone()], mu, prior.sigmas[l], &z, &mut next);
+                    x[row].copy_from_slice(&next);
+                }
+            }
+            out_blk.copy_from_slice(&x[..nr * d]);
+        });
+        Ok(Counters { forward_rows: rows as u64 * job.plan.len() as u64, backward_rows: 0 })
+    }
+}
+
+impl<N: CpuNet + Send> Backend for CpuBackend<N> {
+    fn describe(&self) -> String {
+        format!("cpu ({} threads)", self.threads())
+    }
+    fn max_rows(&self) -> usize {
+        usize::MAX
+    }
+    fn run(&mut self, job: &Job, chunk: &Chunk, out: &mut [f32]) -> Result<Counters> {
+        match &self.pool {
+            Some(p) => p.install(|| self.run_inner(job, chunk, out)),
+            None => self.run_inner(job, chunk, out),
+        }
+    }
+}

@@ -1,0 +1,399 @@
+//! Sampling requests (SPEC §1.7) and the [`Sampler`] that runs them on a [`Backend`] chunk by
+//! chunk, streaming results to a sink so memory stays flat in N.
+//!
+//! The global trajectory index n enumerates (scene, mode, sample) in that order (for drawn
+//! mixtures each n draws its own mode); `--shard I/N` takes a contiguous slice of it. A
+//! trajectory's output depends only on (model, request, seed, n) (SPEC §1.8).
+
+pub mod cpu;
+
+use std::time::Instant;
+
+use serde::Serialize;
+
+use crate::backend::{Backend, Chunk, Counters, Job, PriorTable, SceneRef};
+use crate::error::{Error, Result};
+use crate::model::{ModelFile, Normalizer};
+use crate::prior::{stratified_quotas, Prior};
+use crate::process::{reverse_plan, SamplerKind, StepCoeffs};
+use crate::rng::seed_key;
+use crate::schedule::{Schedule, Spacing};
+
+pub use cpu::{CpuBackend, CpuNet, BLOCK_ROWS};
+
+/// How trajectories are steered to modes (SPEC §1.7).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Method {
+    /// Modal coupling: start from component L of the mixture prior (this paper).
+    Coupled,
+    /// Plain DDPM from N(0, I): no control (baseline).
+    Unimodal,
+}
+
+/// Which modes a request generates, per scene.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Modes {
+    /// `counts[L]` trajectories of mode L, in mode order (`--mode I -n N`, `--per-mode`).
+    Counts(Vec<usize>),
+    /// `n` trajectories from the mixture `weights` (default: the model's stored weights);
+    /// `stratified` gives exact quotas in mode order, else every trajectory draws its mode.
+    Mixture { n: usize, weights: Option<Vec<f64>>, stratified: bool },
+}
+
+/// Context (and global condition) for each scene; a request is repeated for every scene.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Scenes {
+    /// Number of scenes S.
+    pub count: usize,
+    /// Context tokens per scene M (0 when the model has no context).
+    pub tokens: usize,
+    /// Features per token C.
+    pub features: usize,
+    /// `ctx [S, M, C]`.
+    pub ctx: Vec<f32>,
+    /// `ctx_mask [S, M]`, true = real token.
+    pub mask: Vec<bool>,
+    /// Global condition per scene `[S, Cg]`, for models with `cond_dim`.
+    pub cond: Option<Vec<f32>>,
+}
+
+/// A sampling request (SPEC §1.7).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Request {
+    pub method: Method,
+    pub sampler: SamplerKind,
+    /// Sampling steps S (`None`: all T).
+    pub steps: Option<usize>,
+    pub spacing: Spacing,
+    pub eta_ddim: f64,
+    pub seed: u64,
+    pub modes: Modes,
+    /// Clamp of `xhat_0` in normalised space.
+    pub clip_x0: Option<f32>,
+    /// `(I, N)`: this run produces shard I of N of the global index space.
+    pub shard: Option<(usize, usize)>,
+    /// Largest number of trajectories per backend call.
+    pub batch_size: usize,
+    #[serde(skip)]
+    pub scenes: Option<Scenes>,
+}
+
+impl Request {
+    /// A request with the CLI's defaults for `modes`: DDPM over all steps, trailing spacing, seed 0.
+    pub fn new(modes: Modes) -> Self {
+        Self {
+            method: Method::Coupled,
+            sampler: SamplerKind::Ddpm,
+            steps: None,
+            spacing: Spacing::Trailing,
+            eta_ddim: 0.0,
+            seed: 0,
+            modes,
+            clip_x0: None,
+            shard: None,
+            batch_size: 8192,
+            scenes: None,
+        }
+    }
+}
+
+/// What the sampler needs to know of a model besides its network.
+#[derive(Clone, Debug)]
+pub struct ModelSpec {
+    pub dim: usize,
+    pub schedule: Schedule,
+    pub prior: PriorTable,
+    pub prior_weights: Vec<f64>,
+    pub normalizer: Normalizer,
+    pub cond_dim: Option<usize>,
+    pub ctx_dim: Option<usize>,
+}
+
+impl ModelSpec {
+    /// The spec of a loaded model file.
+    pub fn from_model(m: &ModelFile) -> Result<Self> {
+        let dim = m.meta.arch.dim();
+        Ok(Self {
+            dim,
+            schedule: Schedule::new(m.meta.schedule.kind, m.meta.schedule.train_steps)?,
+            prior: PriorTable { k: m.prior.k, dim, means: m.prior.means.clone(), sigmas: m.prior.sigmas.clone() },
+            prior_weights: m.prior.weights.iter().map(|&w| w as f64).collect(),
+            normalizer: m.normalizer.clone(),
+            cond_dim: m.meta.arch.cond_dim(),
+            ctx_dim: m.meta.arch.ctx_dim(),
+        })
+    }
+
+    /// The spec of an in-memory prior (tests, analytic models).
+    pub fn new(schedule: Schedule, prior: &Prior) -> Self {
+        let dim = prior.dim();
+        Self {
+            dim,
+            schedule,
+            prior: table_of(prior),
+            prior_weights: prior.weights.clone(),
+            normalizer: Normalizer::identity(dim),
+            cond_dim: None,
+            ctx_dim: None,
+        }
+    }
+}
+
+/// The f32 tables of a prior.
+pub fn table_of(p: &Prior) -> PriorTable {
+    PriorTable {
+        k: p.modes(),
+        dim: p.dim(),
+        means: p.means.iter().flatten().map(|&v| v as f32).collect(),
+        sigmas: p.sigmas.iter().map(|&v| v as f32).collect(),
+    }
+}
+
+/// The resolved layout of a request: sizes, the index range of this shard and mode assignment.
+#[derive(Clone, Debug)]
+pub struct Layout {
+    /// Trajectories per scene.
+    pub per_scene: u64,
+    /// Scenes (1 without context).
+    pub scenes: u64,
+    /// This shard's global index range.
+    pub start: u64,
+    pub end: u64,
+    assign: Assign,
+    key: [u32; 2],
+}
+
+#[derive(Clone, Debug)]
+enum Assign {
+    /// Cumulative counts per mode within a scene.
+    Blocks(Vec<u64>),
+    /// Each trajectory draws its mode from these weights.
+    Drawn(Vec<f64>),
+}
+
+impl Layout {
+    /// Total trajectories over all shards.
+    pub fn total(&self) -> u64 {
+        self.per_scene * self.scenes
+    }
+    /// Trajectories in this shard.
+    pub fn len(&self) -> u64 {
+        self.end - self.start
+    }
+    /// True when this shard is empty.
+    pub fn is_empty(&self) -> bool {
+        self.end == self.start
+    }
+    /// The mode of trajectory n.
+    pub fn mode_of(&self, n: u64) -> u32 {
+        match &self.assign {
+            Assign::Blocks(cum) => {
+                let j = n % self.per_scene;
+                cum.partition_point(|&c| c <= j) as u32
+            }
+            Assign::Drawn(w) => Prior::draw_mode(w, self.key, n) as u32,
+        }
+    }
+    /// The scene of trajectory n.
+    pub fn scene_of(&self, n: u64) -> u64 {
+        n / self.per_scene
+    }
+}
+
+/// Resolve a request against a model: check every parameter and lay out the index space.
+pub fn layout(spec: &ModelSpec, req: &Request) -> Result<Layout> {
+    let k = spec.prior.k;
+    let (per_scene, assign) = match &req.modes {
+        Modes::Counts(c) => {
+            if c.len() != k {
+                return Err(Error::invalid(format!("per-mode counts: {} given for {k} modes", c.len())));
+            }
+            let mut cum = Vec::with_capacity(k);
+            let mut acc = 0u64;
+            for &v in c {
+                acc += v as u64;
+                cum.push(acc);
+            }
+            (acc, Assign::Blocks(cum))
+        }
+        Modes::Mixture { n, weights, stratified } => {
+            let w = weights.clone().unwrap_or_else(|| spec.prior_weights.clone());
+            if w.len() != k {
+                return Err(Error::invalid(format!("--weights: {} given for {k} modes", w.len())));
+            }
+            if *stratified {
+                let q = stratified_quotas(*n, &w)?;
+                let cum = q.iter().scan(0u64, |a, &v| {
+                    *a += v as u64;
+                    Some(*a)
+                });
+                (*n as u64, Assign::Blocks(cum.collect()))
+            } else {
+                let s: f64 = w.iter().sum();
+                if w.iter().any(|&x| !(x >= 0.0 && x.is_finite())) || s <= 0.0 {
+                    return Err(Error::invalid("--weights must be non-negative with a positive sum"));
+                }
+                (*n as u64, Assign::Drawn(w.iter().map(|x| x / s).collect()))
+            }
+        }
+    };
+    if per_scene == 0 {
+        return Err(Error::invalid("the request asks for no trajectories (-n / --per-mode must be at least 1)"));
+    }
+    if req.batch_size == 0 {
+        return Err(Error::invalid("--batch-size must be at least 1"));
+    }
+    let scenes = match &req.scenes {
+        Some(s) => {
+            if s.count == 0 {
+                return Err(Error::invalid("the context file holds no scenes"));
+            }
+            s.count as u64
+        }
+        None => 1,
+    };
+    match (&req.scenes, spec.ctx_dim) {
+        (Some(s), Some(c)) if s.features != c && s.tokens > 0 => {
+            return Err(Error::invalid(format!("context tokens have {} features, the model expects {c}", s.features)))
+        }
+        (None, Some(_)) => return Err(Error::invalid("this model needs scene context (--context FILE)")),
+        _ => {}
+    }
+    if let Some(cd) = spec.cond_dim {
+        match req.scenes.as_ref().and_then(|s| s.cond.as_ref()) {
+            Some(c) if c.len() == scenes as usize * cd => {}
+            Some(c) => {
+                return Err(Error::invalid(format!("cond holds {} numbers, expected {scenes} scenes x {cd}", c.len())))
+            }
+            None => return Err(Error::invalid("this model needs a global condition (`cond [S, C]` in --context FILE)")),
+        }
+    }
+    let total = per_scene * scenes;
+    let (start, end) = match req.shard {
+        None => (0, total),
+        Some((i, n)) => {
+            if n == 0 || i >= n {
+                return Err(Error::invalid(format!("--shard {i}/{n}: need 0 <= I < N")));
+            }
+            let lo = (total as u128 * i as u128 / n as u128) as u64;
+            let hi = (total as u128 * (i as u128 + 1) / n as u128) as u64;
+            (lo, hi)
+        }
+    };
+    Ok(Layout { per_scene, scenes, start, end, assign, key: seed_key(req.seed) })
+}
+
+/// The reverse moves of a request.
+pub fn plan_of(spec: &ModelSpec, req: &Request) -> Result<Vec<StepCoeffs>> {
+    let t = spec.schedule.train_steps();
+    let ts = spec.schedule.timesteps(req.steps.unwrap_or(t), req.spacing)?;
+    reverse_plan(&spec.schedule, req.sampler, &ts, req.eta_ddim)
+}
+
+/// One finished chunk, in data units: rows `start .. start + modes.len()` of this shard.
+pub struct Block<'a> {
+    /// Row offset within this shard's output.
+    pub start: usize,
+    /// `[rows, D]` in data units.
+    pub samples: &'a [f32],
+    pub modes: &'a [i64],
+    pub scene: &'a [i64],
+}
+
+/// What a run did (SPEC §1.7: every run counts network passes).
+#[derive(Clone, Debug, Serialize)]
+pub struct Summary {
+    pub trajectories: u64,
+    pub counts_per_mode: Vec<u64>,
+    pub steps: usize,
+    pub forward_rows: u64,
+    pub backward_rows: u64,
+    pub seconds: f64,
+    pub trajectory_steps_per_second: f64,
+    pub backend: String,
+}
+
+/// Runs requests for one model on one backend.
+pub struct Sampler<'a> {
+    spec: &'a ModelSpec,
+    backend: &'a mut dyn Backend,
+}
+
+impl<'a> Sampler<'a> {
+    /// A sampler for `spec` on `backend`.
+    pub fn new(spec: &'a ModelSpec, backend: &'a mut dyn Backend) -> Self {
+        Self { spec, backend }
+    }
+
+    /// Run `req`, handing each finished chunk to `sink` in index order; `progress` is told how
+    /// many trajectories are done after each chunk.
+    pub fn run(
+        &mut self,
+        req: &Request,
+        sink: &mut dyn FnMut(Block) -> Result<()>,
+        progress: &mut dyn FnMut(u64),
+    ) -> Result<Summary> {
+        let t0 = Instant::now();
+        let lay = layout(self.spec, req)?;
+        let plan = plan_of(self.spec, req)?;
+        let standard;
+        let prior = match req.method {
+            Method::Coupled => &self.spec.prior,
+            Method::Unimodal => {
+                standard = table_of(&Prior::standard(self.spec.prior.k, self.spec.dim));
+                &standard
+            }
+        };
+        let job = Job { plan: &plan, prior, seed: req.seed, clip_x0: req.clip_x0 };
+        let d = self.spec.dim;
+        let step = req.batch_size.min(self.backend.max_rows()).max(1) as u64;
+        let mut counts = vec![0u64; self.spec.prior.k];
+        let mut total = Counters::default();
+        let mut n = lay.start;
+        while n < lay.end {
+            let scene = lay.scene_of(n);
+            let scene_end = (scene + 1) * lay.per_scene;
+            let hi = (n + step).min(scene_end).min(lay.end);
+            let rows = (hi - n) as usize;
+            let modes: Vec<u32> = (n..hi).map(|i| lay.mode_of(i)).collect();
+            let context = req.scenes.as_ref().filter(|s| s.tokens > 0 && self.spec.ctx_dim.is_some()).map(|s| {
+                let (m, c, si) = (s.tokens, s.features, scene as usize);
+                SceneRef { tokens: m, features: &s.ctx[si * m * c..(si + 1) * m * c], mask: &s.mask[si * m..(si + 1) * m] }
+            });
+            let cond: Option<Vec<f32>> = match (self.spec.cond_dim, req.scenes.as_ref().and_then(|s| s.cond.as_ref())) {
+                (Some(cd), Some(c)) => {
+                    let row = &c[scene as usize * cd..(scene as usize + 1) * cd];
+                    Some(row.iter().cycle().take(rows * cd).copied().collect())
+                }
+                _ => None,
+            };
+            let chunk = Chunk { first_index: n, modes: &modes, labels: None, cond: cond.as_deref(), context };
+            let mut out = vec![0f32; rows * d];
+            let c = self.backend.run(&job, &chunk, &mut out)?;
+            total.forward_rows += c.forward_rows;
+            total.backward_rows += c.backward_rows;
+            self.spec.normalizer.denormalize_rows(&mut out);
+            let modes_i: Vec<i64> = modes.iter().map(|&m| m as i64).collect();
+            for &m in &modes {
+                counts[m as usize] += 1;
+            }
+            let scenes_i = vec![scene as i64; rows];
+            sink(Block { start: (n - lay.start) as usize, samples: &out, modes: &modes_i, scene: &scenes_i })?;
+            n = hi;
+            progress(n - lay.start);
+        }
+        let seconds = t0.elapsed().as_secs_f64();
+        Ok(Summary {
+            trajectories: lay.len(),
+            counts_per_mode: counts,
+            steps: plan.len(),
+            forward_rows: total.forward_rows,
+            backward_rows: total.backward_rows,
+            seconds,
+            trajectory_steps_per_second: (lay.len() as f64 * plan.len() as f64) / seconds.max(1e-9),
+            backend: self.backend.describe(),
+        })
+    }
+}
