@@ -1,7 +1,9 @@
 //! Subcommands. Each parses into a library request and prints the result; errors become one
 //! line on stderr with exit code 2 (usage) or 1 (runtime).
 
+mod init_cmd;
 mod prior_cmd;
+mod sample_cmd;
 mod schedule_cmd;
 
 use clap::{Parser, Subcommand};
@@ -17,16 +19,22 @@ pub struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
+    /// Generate trajectories for chosen modes (SPEC §1.7, §5).
+    Sample(sample_cmd::Args),
     /// Print a noise schedule's tables and a sampling subsequence (SPEC §1.1, §1.3).
     Schedule(schedule_cmd::Args),
     /// Build a mixture prior and print its geometry and separation report (SPEC §1.5).
     Prior(prior_cmd::Args),
+    /// Write a model with seeded random weights of a given architecture (benchmarks, interop).
+    Init(init_cmd::Args),
 }
 
 /// Run one parsed command line.
 pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
+        Command::Sample(a) => sample_cmd::run(a),
         Command::Schedule(a) => schedule_cmd::run(a),
         Command::Prior(a) => prior_cmd::run(a),
+        Command::Init(a) => init_cmd::run(a),
     }
 }

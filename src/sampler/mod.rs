@@ -6,6 +6,7 @@
 //! trajectory's output depends only on (model, request, seed, n) (SPEC §1.8).
 
 pub mod cpu;
+mod scenes_io;
 
 use std::time::Instant;
 
@@ -20,6 +21,7 @@ use crate::rng::seed_key;
 use crate::schedule::{Schedule, Spacing};
 
 pub use cpu::{CpuBackend, CpuNet, BLOCK_ROWS};
+pub use scenes_io::load_scenes;
 
 /// How trajectories are steered to modes (SPEC §1.7).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize, clap::ValueEnum)]

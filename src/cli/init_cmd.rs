@@ -1,0 +1,210 @@
+use std::path::PathBuf;
+
+use clap::{Args as ClapArgs, ValueEnum};
+use dmc::model::{ModelFile, ModelMeta, Normalizer, PriorTensors, ScheduleMeta, WeightDtype, FORMAT_VERSION};
+use dmc::nn::{init_weights, ArchConfig, MlpConfig, TransformerConfig};
+use dmc::prior::{Embedding, Prior};
+use dmc::schedule::ScheduleKind;
+use dmc::{Error, Result};
+use serde_json::json;
+
+use super::prior_cmd::PriorFlags;
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum ArchKind {
+    Mlp,
+    Transformer,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum DtypeArg {
+    F32,
+    F16,
+}
+
+/// Architecture flags shared by `dmc init` and `dmc train` (SPEC §2).
+#[derive(ClapArgs, Debug, Clone)]
+pub struct ArchFlags {
+    /// Denoiser architecture.
+    #[arg(long, value_enum)]
+    pub arch: Option<ArchKind>,
+    /// Data dimension D.
+    #[arg(long)]
+    pub dim: Option<usize>,
+    /// mlp: hidden width H.
+    #[arg(long)]
+    pub hidden: Option<usize>,
+    /// mlp: residual blocks B.
+    #[arg(long)]
+    pub blocks: Option<usize>,
+    /// Hidden-layer ratio r of each MLP [default: 2 for mlp, 4 for transformer].
+    #[arg(long)]
+    pub ratio: Option<usize>,
+    /// Width E of the sinusoidal time embedding (even).
+    #[arg(long, default_value_t = 64)]
+    pub time_dim: usize,
+    /// mlp: width C of a global condition (cond_proj).
+    #[arg(long)]
+    pub cond_dim: Option<usize>,
+    /// A label embedding for K labels (conditional models, the CFG baseline); K must equal --modes.
+    #[arg(long)]
+    pub labels: Option<usize>,
+    /// transformer: tokens P (D is split into P chunks of D/P numbers).
+    #[arg(long)]
+    pub tokens: Option<usize>,
+    /// transformer: width W.
+    #[arg(long)]
+    pub width: Option<usize>,
+    /// transformer: attention heads h (divides W).
+    #[arg(long)]
+    pub heads: Option<usize>,
+    /// transformer: layers N.
+    #[arg(long)]
+    pub layers: Option<usize>,
+    /// transformer: features C of a context token (enables cross-attention).
+    #[arg(long)]
+    pub ctx_dim: Option<usize>,
+    /// transformer: context encoder layers Ne.
+    #[arg(long, default_value_t = 0)]
+    pub ctx_layers: usize,
+}
+
+fn need(v: Option<usize>, flag: &str, arch: &str) -> Result<usize> {
+    v.ok_or_else(|| Error::invalid(format!("--arch {arch} needs {flag}")))
+}
+
+impl ArchFlags {
+    /// The architecture these flags describe.
+    pub fn config(&self) -> Result<ArchConfig> {
+        let arch = match self.arch.ok_or_else(|| Error::invalid("--arch mlp|transformer is required"))? {
+            ArchKind::Mlp => ArchConfig::Mlp(MlpConfig {
+                dim: need(self.dim, "--dim", "mlp")?,
+                hidden: need(self.hidden, "--hidden", "mlp")?,
+                blocks: need(self.blocks, "--blocks", "mlp")?,
+                ratio: self.ratio.unwrap_or(2),
+                time_dim: self.time_dim,
+                cond_dim: self.cond_dim,
+                labels: self.labels,
+            }),
+            ArchKind::Transformer => {
+                if self.cond_dim.is_some() {
+                    return Err(Error::invalid("--cond-dim is an mlp option; the transformer takes --ctx-dim"));
+                }
+                ArchConfig::Transformer(TransformerConfig {
+                    dim: need(self.dim, "--dim", "transformer")?,
+                    tokens: need(self.tokens, "--tokens", "transformer")?,
+                    width: need(self.width, "--width", "transformer")?,
+                    heads: need(self.heads, "--heads", "transformer")?,
+                    layers: need(self.layers, "--layers", "transformer")?,
+                    ratio: self.ratio.unwrap_or(4),
+                    time_dim: self.time_dim,
+                    ctx_dim: self.ctx_dim,
+                    ctx_layers: self.ctx_layers,
+                    labels: self.labels,
+                })
+            }
+        };
+        arch.validate()?;
+        Ok(arch)
+    }
+}
+
+#[derive(ClapArgs, Debug)]
+pub struct Args {
+    #[command(flatten)]
+    arch: ArchFlags,
+    #[command(flatten)]
+    prior: PriorFlags,
+    /// Beta schedule.
+    #[arg(long, value_enum, default_value_t = ScheduleKind::Linear)]
+    schedule: ScheduleKind,
+    /// Training steps T of the schedule.
+    #[arg(long, default_value_t = 1000)]
+    train_steps: usize,
+    /// Seed of the weights (and of `spread`/`sphere` priors).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Weight dtype in the file.
+    #[arg(long, value_enum, default_value_t = DtypeArg::F32)]
+    dtype: DtypeArg,
+    /// Output model file (.safetensors).
+    #[arg(short, long)]
+    output: PathBuf,
+}
+
+/// The `prior` metadata object for a geometric prior.
+pub fn prior_meta(flags: &PriorFlags, dim: usize, seed: u64, prior: &Prior) -> serde_json::Value {
+    let emb = flags.embedding.unwrap_or(Embedding::default_for(flags.modes, dim));
+    json!({
+        "kind": if emb == Embedding::Sphere { "sphere" } else { "simplex" },
+        "embedding": emb,
+        "delta": flags.delta,
+        "sigma": prior.sigmas[0],
+        "sigma_rule": flags.sigma_rule,
+        "confidence": flags.confidence,
+        "seed": seed,
+    })
+}
+
+/// The model file of an architecture, a prior and a schedule, with the given weights.
+pub fn assemble(
+    arch: ArchConfig,
+    prior: &Prior,
+    prior_json: serde_json::Value,
+    schedule: ScheduleMeta,
+    weights: dmc::tensor::Weights,
+    normalizer: Normalizer,
+) -> ModelFile {
+    let k = prior.modes();
+    ModelFile {
+        meta: ModelMeta {
+            format_version: FORMAT_VERSION,
+            arch,
+            schedule,
+            prior: prior_json,
+            label_names: Vec::new(),
+            task: None,
+            training: None,
+            normalizer: if normalizer.is_identity() { "identity".into() } else { "standard".into() },
+        },
+        weights,
+        prior: PriorTensors {
+            means: prior.means.iter().flatten().map(|&v| v as f32).collect(),
+            k,
+            sigmas: prior.sigmas.iter().map(|&v| v as f32).collect(),
+            weights: prior.weights.iter().map(|&v| v as f32).collect(),
+        },
+        normalizer,
+    }
+}
+
+pub fn run(a: Args) -> Result<()> {
+    let arch = a.arch.config()?;
+    let dim = arch.dim();
+    if let Some(k) = arch.labels() {
+        if k != a.prior.modes {
+            return Err(Error::invalid(format!("--labels {k} must equal --modes {}", a.prior.modes)));
+        }
+    }
+    dmc::schedule::Schedule::new(a.schedule, a.train_steps)?;
+    let prior = Prior::build(&a.prior.spec(dim, a.seed))?;
+    let weights = init_weights(&arch, a.seed);
+    let pj = prior_meta(&a.prior, dim, a.seed, &prior);
+    let model = assemble(
+        arch,
+        &prior,
+        pj,
+        ScheduleMeta { kind: a.schedule, train_steps: a.train_steps },
+        weights,
+        Normalizer::identity(dim),
+    );
+    let dtype = match a.dtype {
+        DtypeArg::F32 => WeightDtype::F32,
+        DtypeArg::F16 => WeightDtype::F16,
+    };
+    model.save(&a.output, dtype)?;
+    let params: usize = model.weights.values().map(|t| t.len()).sum();
+    let loaded = ModelFile::load(&a.output)?;
+    eprintln!("wrote {} ({params} parameters, {})", a.output.display(), loaded.hash);
+    Ok(())
+}

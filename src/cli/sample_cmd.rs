@@ -1,0 +1,246 @@
+use std::collections::BTreeMap;
+use std::io::IsTerminal;
+use std::path::PathBuf;
+
+use clap::{Args as ClapArgs, ValueEnum};
+use dmc::backend::Backend;
+use dmc::model::{LoadedModel, ModelFile};
+use dmc::nn::Denoiser;
+use dmc::output::{OutputFormat, SampleWriter};
+use dmc::process::SamplerKind;
+use dmc::sampler::{load_scenes, CpuBackend, Method, ModelSpec, Modes, Request, Sampler};
+use dmc::schedule::Spacing;
+use dmc::{Error, Result};
+use serde_json::json;
+
+/// The embedded default model (a small toy2d mlp), so `dmc sample` runs with no arguments.
+pub const DEFAULT_MODEL: &[u8] = include_bytes!(concat!(env!("CARGO_MANIFEST_DIR"), "/assets/default-toy2d.safetensors"));
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum BackendArg {
+    /// A real GPU if there is one, else the CPU engine.
+    Auto,
+    /// The CPU engine.
+    Cpu,
+    /// A GPU adapter (any, software ones included); an error when there is none.
+    Gpu,
+}
+
+#[derive(ClapArgs, Debug)]
+pub struct Args {
+    /// Model file (.safetensors) [default: the embedded toy2d model].
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// How modes are controlled.
+    #[arg(long, value_enum, default_value_t = Method::Coupled)]
+    method: Method,
+    /// Reverse update rule.
+    #[arg(long, value_enum, default_value_t = SamplerKind::Ddpm)]
+    sampler: SamplerKind,
+    /// Sampling steps S (1..=T) [default: all T].
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Placement of the S steps in 1..=T.
+    #[arg(long, value_enum, default_value_t = Spacing::Trailing)]
+    spacing: Spacing,
+    /// DDIM's eta in [0, 1] (0: deterministic).
+    #[arg(long, default_value_t = 0.0)]
+    eta_ddim: f64,
+    /// One mode index I, or `all` for every mode [default: a mixture by the model's weights].
+    #[arg(long)]
+    mode: Option<String>,
+    /// Trajectories (per scene): of mode I with --mode I, per mode with --mode all, else of the mixture.
+    #[arg(short = 'n', long, default_value_t = 1000)]
+    n: usize,
+    /// Per-mode counts: one number for every mode, or a list `c0,c1,..` (one per mode).
+    #[arg(long, conflicts_with_all = ["mode", "weights", "stratified"])]
+    per_mode: Option<String>,
+    /// Mixture weights `w1,w2,..` (normalised) [default: the model's label frequencies].
+    #[arg(long, conflicts_with = "mode")]
+    weights: Option<String>,
+    /// Exact stratified quotas of the mixture instead of a random draw per trajectory.
+    #[arg(long, conflicts_with = "mode")]
+    stratified: bool,
+    /// Scenes: safetensors with `ctx [S,M,C]`, `ctx_mask [S,M]` (and/or `cond [S,C]`).
+    #[arg(long)]
+    context: Option<PathBuf>,
+    /// Clamp the network's xhat_0 to [-V, V] in normalised space.
+    #[arg(long)]
+    clip_x0: Option<f32>,
+    /// Seed of all noise (Philox key).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Largest number of trajectories per engine call (memory use; never changes results).
+    #[arg(long, default_value_t = 8192)]
+    batch_size: usize,
+    /// CPU threads [default: one per core].
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Engine.
+    #[arg(long, value_enum, default_value_t = BackendArg::Auto)]
+    backend: BackendArg,
+    /// This run's shard `I/N` of the global trajectory index space (concatenated shards equal one run).
+    #[arg(long)]
+    shard: Option<String>,
+    /// Output file: .safetensors (samples, modes, scene, metadata) or .npy (+ sidecars).
+    #[arg(short, long, default_value = "samples.safetensors")]
+    output: PathBuf,
+    /// Print a JSON summary on stdout.
+    #[arg(long)]
+    json: bool,
+}
+
+fn parse_list<T: std::str::FromStr>(flag: &str, s: &str) -> Result<Vec<T>> {
+    s.split(',')
+        .map(|p| p.trim().parse::<T>().map_err(|_| Error::invalid(format!("{flag}: `{p}` is not a number"))))
+        .collect()
+}
+
+fn parse_shard(s: &str) -> Result<(usize, usize)> {
+    let bad = || Error::invalid(format!("--shard `{s}`: expected I/N with 0 <= I < N"));
+    let (i, n) = s.split_once('/').ok_or_else(bad)?;
+    let (i, n) = (i.trim().parse().map_err(|_| bad())?, n.trim().parse().map_err(|_| bad())?);
+    if n == 0 || i >= n {
+        return Err(bad());
+    }
+    Ok((i, n))
+}
+
+/// Load the model named on the command line or the embedded one.
+pub fn load_model(path: Option<&PathBuf>) -> Result<(LoadedModel, String)> {
+    match path {
+        Some(p) => Ok((ModelFile::load(p)?, p.display().to_string())),
+        None => Ok((ModelFile::from_bytes(DEFAULT_MODEL)?, "<embedded toy2d>".into())),
+    }
+}
+
+/// The engine a `--backend` choice names.
+pub fn make_backend(choice: BackendArg, model: &ModelFile, threads: Option<usize>) -> Result<Box<dyn Backend>> {
+    let cpu = || -> Result<Box<dyn Backend>> {
+        Ok(Box::new(CpuBackend::new(Denoiser::<f32>::new(&model.meta.arch, &model.weights)?, threads)?))
+    };
+    match choice {
+        BackendArg::Cpu => cpu(),
+        BackendArg::Auto => {
+            let b = cpu()?;
+            eprintln!("backend: {} (auto: no GPU engine in this build)", b.describe());
+            Ok(b)
+        }
+        BackendArg::Gpu => Err(Error::Gpu("no GPU engine in this build".into())),
+    }
+}
+
+fn peak_rss_bytes() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
+pub fn run(a: Args) -> Result<()> {
+    let (loaded, model_name) = load_model(a.model.as_ref())?;
+    let model = &loaded.model;
+    let k = model.prior.k;
+    let modes = if let Some(pm) = &a.per_mode {
+        let v: Vec<usize> = parse_list("--per-mode", pm)?;
+        Modes::Counts(if v.len() == 1 { vec![v[0]; k] } else { v })
+    } else {
+        match a.mode.as_deref() {
+            Some("all") => Modes::Counts(vec![a.n; k]),
+            Some(s) => {
+                let i: usize = s.parse().map_err(|_| Error::invalid(format!("--mode `{s}`: expected a mode index or `all`")))?;
+                if i >= k {
+                    return Err(Error::invalid(format!("--mode {i} out of range: the model has {k} modes (0..{})", k - 1)));
+                }
+                let mut c = vec![0; k];
+                c[i] = a.n;
+                Modes::Counts(c)
+            }
+            None => Modes::Mixture {
+                n: a.n,
+                weights: a.weights.as_deref().map(|w| parse_list("--weights", w)).transpose()?,
+                stratified: a.stratified,
+            },
+        }
+    };
+    let mut req = Request::new(modes);
+    req.method = a.method;
+    req.sampler = a.sampler;
+    req.steps = a.steps;
+    req.spacing = a.spacing;
+    req.eta_ddim = a.eta_ddim;
+    req.seed = a.seed;
+    req.clip_x0 = a.clip_x0;
+    req.batch_size = a.batch_size;
+    req.shard = a.shard.as_deref().map(parse_shard).transpose()?;
+    req.scenes = a.context.as_ref().map(|p| load_scenes(p)).transpose()?;
+    let spec = ModelSpec::from_model(model)?;
+    // check the whole request before creating anything
+    let lay = dmc::sampler::layout(&spec, &req)?;
+    dmc::sampler::plan_of(&spec, &req)?;
+    let format = OutputFormat::from_path(&a.output)?;
+    let mut backend = make_backend(a.backend, model, a.threads)?;
+
+    let mut meta = BTreeMap::new();
+    meta.insert("dmc_version".to_string(), env!("CARGO_PKG_VERSION").to_string());
+    meta.insert("model_hash".to_string(), loaded.hash.clone());
+    meta.insert("model".to_string(), model_name.clone());
+    meta.insert("seed".to_string(), a.seed.to_string());
+    meta.insert("request".to_string(), serde_json::to_string(&req).unwrap_or_default());
+    if let Some(c) = &a.context {
+        meta.insert("context".to_string(), c.display().to_string());
+    }
+    let mut writer = SampleWriter::create(&a.output, format, lay.len() as usize, spec.dim, meta)?;
+    let bar = if std::io::stderr().is_terminal() && !a.json {
+        let b = indicatif::ProgressBar::new(lay.len());
+        b.set_style(
+            indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} trajectories [{elapsed_precise} < {eta_precise}]")
+                .unwrap(),
+        );
+        Some(b)
+    } else {
+        None
+    };
+    let summary = Sampler::new(&spec, backend.as_mut()).run(
+        &req,
+        &mut |b| writer.write_rows(b.start, b.samples, b.modes, b.scene),
+        &mut |done| {
+            if let Some(b) = &bar {
+                b.set_position(done)
+            }
+        },
+    )?;
+    writer.finish()?;
+    if let Some(b) = bar {
+        b.finish_and_clear();
+    }
+    if a.json {
+        let v = json!({
+            "output": a.output,
+            "model": model_name,
+            "model_hash": loaded.hash,
+            "trajectories": summary.trajectories,
+            "counts_per_mode": summary.counts_per_mode,
+            "steps": summary.steps,
+            "network_evaluations": { "forward_rows": summary.forward_rows, "backward_rows": summary.backward_rows },
+            "seconds": summary.seconds,
+            "trajectory_steps_per_second": summary.trajectory_steps_per_second,
+            "backend": summary.backend,
+            "shard": a.shard,
+            "peak_rss_bytes": peak_rss_bytes(),
+        });
+        println!("{v}");
+    } else {
+        eprintln!(
+            "wrote {} trajectories x {} steps to {} in {:.2} s ({:.3e} trajectory-steps/s; model {} {})",
+            summary.trajectories,
+            summary.steps,
+            a.output.display(),
+            summary.seconds,
+            summary.trajectory_steps_per_second,
+            model_name,
+            loaded.hash
+        );
+    }
+    Ok(())
+}
