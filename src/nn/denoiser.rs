@@ -57,7 +57,7 @@ pub struct Workspace<F> {
     pub(crate) hid: Vec<F>,
     /// transformer data tokens `[rows*P, W]`.
     pub(crate) tok: Vec<F>,
-    pub(crate) attn: super::layers::AttnScratch<F>,
+    pub(crate) attn: super::attention::AttnScratch<F>,
 }
 
 impl<F: Scalar> Workspace<F> {

@@ -1,4 +1,5 @@
 //! Denoiser architectures (SPEC §2) and the CPU reference engine's forward pass (SPEC §3).
+pub mod attention;
 pub mod config;
 pub mod denoiser;
 pub mod init;

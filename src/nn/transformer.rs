@@ -7,11 +7,10 @@
 use crate::error::{Error, Result};
 use crate::tensor::Weights;
 
+use super::attention::{Attention, AttnScratch, CachedKv};
 use super::config::TransformerConfig;
 use super::denoiser::{Extra, StepTable, Workspace};
-use super::layers::{
-    gelu_inplace, load_tensor, scratch, Attention, AttnScratch, CachedKv, LayerNorm, Linear, TimeEmbed,
-};
+use super::layers::{gelu_inplace, load_tensor, scratch, LayerNorm, Linear, TimeEmbed};
 use super::scalar::Scalar;
 
 /// A position-wise MLP `l2(gelu(l1(x)))` (`mlp.{l1,l2}`).

@@ -1,0 +1,365 @@
+//! Multi-head attention for short sequences (SPEC §2): self-attention of a token sequence, the
+//! masked self-attention of the context encoder, and cross-attention to a scene's cached keys.
+
+use crate::error::Result;
+use crate::tensor::Weights;
+
+use super::layers::{dot, scratch, Linear};
+use super::scalar::Scalar;
+
+/// Scratch buffers of [`Attention`], reused across calls.
+#[derive(Clone, Debug, Default)]
+pub struct AttnScratch<F> {
+    pub q: Vec<F>,
+    pub k: Vec<F>,
+    pub v: Vec<F>,
+    pub att: Vec<F>,
+    pub p: Vec<F>,
+}
+
+/// Keys and values of a fixed key sequence, projected once (cross-attention to a scene).
+#[derive(Clone, Debug)]
+pub struct CachedKv<F> {
+    /// Number of keys (only the real, unmasked ones are kept).
+    pub len: usize,
+    /// `k(x) [len, W]`.
+    pub k: Vec<F>,
+    /// `v(x) [len, W]`.
+    pub v: Vec<F>,
+}
+
+/// Multi-head attention, `q, k, v, o` Linear layers with bias, heads split evenly (SPEC §2):
+/// `o(softmax(q k^T / sqrt(W/h) + mask) v)` per head, concatenated over heads before `o`.
+///
+/// **Fully masked queries (normative choice):** a query whose keys are all masked (or that has
+/// no keys at all) gets a zero attention result, and the `o` projection is still applied, so the
+/// layer outputs exactly `o.bias` for it. Masked keys are skipped, never multiplied, so their
+/// values, even non-finite ones, cannot reach the output.
+#[derive(Clone, Debug)]
+pub struct Attention<F> {
+    pub q: Linear<F>,
+    pub k: Linear<F>,
+    pub v: Linear<F>,
+    pub o: Linear<F>,
+    pub heads: usize,
+}
+
+impl<F: Scalar> Attention<F> {
+    /// `prefix.{q,k,v,o}` from `w`, each `[width, width]`.
+    pub fn load(w: &Weights, prefix: &str, width: usize, heads: usize) -> Result<Self> {
+        let lin = |n: &str| Linear::load(w, &format!("{prefix}.{n}"), width, width);
+        Ok(Self { q: lin("q")?, k: lin("k")?, v: lin("v")?, o: lin("o")?, heads })
+    }
+
+    /// The model width W.
+    pub fn width(&self) -> usize {
+        self.o.out
+    }
+
+    /// `1 / sqrt(W / h)`.
+    pub fn scale(&self) -> F {
+        F::one() / F::from_f64((self.width() / self.heads) as f64).sqrt()
+    }
+
+    /// `seqs` independent sequences: queries from `xq [seqs*lq, W]`, keys and values from
+    /// `xkv [seqs*lk, W]` (the same slice for self-attention), `mask [seqs*lk]` (true = a real
+    /// key; `None` = all real). Writes `out [seqs*lq, W]`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward(
+        &self,
+        xq: &[F],
+        lq: usize,
+        xkv: &[F],
+        lk: usize,
+        seqs: usize,
+        mask: Option<&[bool]>,
+        s: &mut AttnScratch<F>,
+        out: &mut [F],
+    ) {
+        self.run(xq, lq, xkv, lk, seqs, mask, s, out, false)
+    }
+
+    /// As [`Attention::forward`], adding the layer output to `out` (a residual connection).
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_residual(
+        &self,
+        xq: &[F],
+        lq: usize,
+        xkv: &[F],
+        lk: usize,
+        seqs: usize,
+        mask: Option<&[bool]>,
+        s: &mut AttnScratch<F>,
+        out: &mut [F],
+    ) {
+        self.run(xq, lq, xkv, lk, seqs, mask, s, out, true)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn run(
+        &self,
+        xq: &[F],
+        lq: usize,
+        xkv: &[F],
+        lk: usize,
+        seqs: usize,
+        mask: Option<&[bool]>,
+        s: &mut AttnScratch<F>,
+        out: &mut [F],
+        residual: bool,
+    ) {
+        let w = self.width();
+        let (nq, nk) = (seqs * lq, seqs * lk);
+        if let Some(m) = mask {
+            assert_eq!(m.len(), nk, "attention mask length");
+        }
+        let q = scratch(&mut s.q, nq * w);
+        let k = scratch(&mut s.k, nk * w);
+        let v = scratch(&mut s.v, nk * w);
+        let att = scratch(&mut s.att, nq * w);
+        let p = scratch(&mut s.p, lk);
+        self.q.forward(xq, nq, q);
+        self.k.forward(xkv, nk, k);
+        self.v.forward(xkv, nk, v);
+        for b in 0..seqs {
+            attend(
+                &q[b * lq * w..(b + 1) * lq * w],
+                &k[b * lk * w..(b + 1) * lk * w],
+                &v[b * lk * w..(b + 1) * lk * w],
+                lq,
+                lk,
+                w,
+                self.heads,
+                self.scale(),
+                mask.map(|m| &m[b * lk..(b + 1) * lk]),
+                p,
+                &mut att[b * lq * w..(b + 1) * lq * w],
+            );
+        }
+        if residual {
+            self.o.forward_residual(att, nq, out);
+        } else {
+            self.o.forward(att, nq, out);
+        }
+    }
+
+    /// Project a key sequence `x [n, W]` once, keeping only the keys with `mask` true.
+    pub fn cache_kv(&self, x: &[F], n: usize, mask: &[bool]) -> CachedKv<F> {
+        let w = self.width();
+        assert_eq!(mask.len(), n, "attention mask length");
+        let real: Vec<F> =
+            (0..n).filter(|&i| mask[i]).flat_map(|i| x[i * w..(i + 1) * w].iter().copied()).collect();
+        let len = real.len() / w;
+        let mut k = vec![F::zero(); len * w];
+        let mut v = vec![F::zero(); len * w];
+        self.k.forward(&real, len, &mut k);
+        self.v.forward(&real, len, &mut v);
+        CachedKv { len, k, v }
+    }
+
+    /// Every query of `xq [nq, W]` attends to the same cached keys and values; per head two GEMMs
+    /// over all queries (scores, then scores times values). Adds the layer output to `out`
+    /// (`out += o(attention)`, a residual connection).
+    pub fn forward_cached_residual(
+        &self,
+        xq: &[F],
+        nq: usize,
+        kv: &CachedKv<F>,
+        s: &mut AttnScratch<F>,
+        out: &mut [F],
+    ) {
+        let w = self.width();
+        let (heads, dh, m) = (self.heads, w / self.heads, kv.len);
+        let q = scratch(&mut s.q, nq * w);
+        let att = scratch(&mut s.att, nq * w);
+        if m == 0 {
+            att.fill(F::zero());
+        } else {
+            let scores = scratch(&mut s.p, nq * m);
+            self.q.forward(xq, nq, q);
+            for h in 0..heads {
+                let off = h * dh;
+                F::gemm(
+                    nq,
+                    dh,
+                    m,
+                    self.scale(),
+                    &q[off..],
+                    w,
+                    1,
+                    &kv.k[off..],
+                    1,
+                    w,
+                    F::zero(),
+                    scores,
+                    m,
+                    1,
+                );
+                for row in scores.chunks_exact_mut(m) {
+                    softmax_inplace(row);
+                }
+                F::gemm(
+                    nq,
+                    m,
+                    dh,
+                    F::one(),
+                    scores,
+                    m,
+                    1,
+                    &kv.v[off..],
+                    w,
+                    1,
+                    F::zero(),
+                    &mut att[off..],
+                    w,
+                    1,
+                );
+            }
+        }
+        self.o.forward_residual(att, nq, out);
+    }
+}
+
+/// Numerically stable softmax of one row in place (`exp(s - max) / sum`).
+#[inline]
+pub(crate) fn softmax_inplace<F: Scalar>(row: &mut [F]) {
+    let mx = row.iter().copied().fold(F::neg_infinity(), F::max);
+    let mut total = F::zero();
+    for v in row.iter_mut() {
+        *v = (*v - mx).act_exp();
+        total = total + *v;
+    }
+    for v in row.iter_mut() {
+        *v = *v / total;
+    }
+}
+
+/// Attention of one sequence, all heads: `q [lq, W]`, `k, v [lk, W]`, `out [lq, W]`; masked keys
+/// are skipped, and a query with no real key gets zeros. `p` is scratch of `lk` elements.
+#[allow(clippy::too_many_arguments)]
+fn attend<F: Scalar>(
+    q: &[F],
+    k: &[F],
+    v: &[F],
+    lq: usize,
+    lk: usize,
+    w: usize,
+    heads: usize,
+    scale: F,
+    mask: Option<&[bool]>,
+    p: &mut [F],
+    out: &mut [F],
+) {
+    let dh = w / heads;
+    let real = |j: usize| mask.is_none_or(|m| m[j]);
+    let any = (0..lk).any(real);
+    for h in 0..heads {
+        let off = h * dh;
+        for i in 0..lq {
+            let oi = &mut out[i * w + off..i * w + off + dh];
+            oi.fill(F::zero());
+            if !any {
+                continue;
+            }
+            let qi = &q[i * w + off..i * w + off + dh];
+            let mut mx = F::neg_infinity();
+            for (j, pj) in p[..lk].iter_mut().enumerate() {
+                if real(j) {
+                    *pj = dot(qi, &k[j * w + off..j * w + off + dh]) * scale;
+                    mx = mx.max(*pj);
+                }
+            }
+            let mut total = F::zero();
+            for (j, pj) in p[..lk].iter_mut().enumerate() {
+                if real(j) {
+                    *pj = (*pj - mx).act_exp();
+                    total = total + *pj;
+                }
+            }
+            for (j, &pj) in p[..lk].iter().enumerate() {
+                if real(j) {
+                    let a = pj / total;
+                    for (o, &vv) in oi.iter_mut().zip(&v[j * w + off..j * w + off + dh]) {
+                        *o = *o + a * vv;
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::PhiloxStream;
+    use crate::tensor::Tensor;
+
+    fn randn(r: &mut PhiloxStream, n: usize) -> Vec<f64> {
+        (0..n).map(|_| r.normal()).collect()
+    }
+
+    fn attn_weights(w: usize, seed: u64) -> Weights {
+        let mut r = PhiloxStream::new(seed, 7);
+        let mut ws = Weights::new();
+        for n in ["q", "k", "v", "o"] {
+            let wt: Vec<f32> = (0..w * w).map(|_| (r.normal() * 0.3) as f32).collect();
+            let b: Vec<f32> = (0..w).map(|_| r.normal() as f32).collect();
+            ws.insert(format!("a.{n}.weight"), Tensor::new(vec![w, w], wt));
+            ws.insert(format!("a.{n}.bias"), Tensor::new(vec![w], b));
+        }
+        ws
+    }
+
+    #[test]
+    fn fully_masked_queries_output_o_bias_exactly() {
+        let (w, heads, lq, lk) = (6, 2, 3, 4);
+        let a = Attention::<f32>::load(&attn_weights(w, 1), "a", w, heads).unwrap();
+        let mut r = PhiloxStream::new(9, 2);
+        let xq: Vec<f32> = randn(&mut r, lq * w).iter().map(|&v| v as f32).collect();
+        let xkv: Vec<f32> = randn(&mut r, lk * w).iter().map(|&v| v as f32).collect();
+        let mut s = AttnScratch::default();
+        let mut out = vec![f32::NAN; lq * w];
+        a.forward(&xq, lq, &xkv, lk, 1, Some(&[false; 4]), &mut s, &mut out);
+        for row in out.chunks_exact(w) {
+            assert_eq!(row, &a.o.bias[..]);
+        }
+        // the cached path with no real key: residual adds exactly o.bias
+        let kv = a.cache_kv(&xkv, lk, &[false; 4]);
+        assert_eq!(kv.len, 0);
+        let mut acc = vec![0.0f32; lq * w];
+        a.forward_cached_residual(&xq, lq, &kv, &mut s, &mut acc);
+        for row in acc.chunks_exact(w) {
+            assert_eq!(row, &a.o.bias[..]);
+        }
+    }
+
+    #[test]
+    fn masked_keys_have_no_influence_and_cached_path_agrees() {
+        let (w, heads, lq, lk) = (8, 2, 3, 5);
+        let a = Attention::<f64>::load(&attn_weights(w, 2), "a", w, heads).unwrap();
+        let mut r = PhiloxStream::new(4, 2);
+        let xq = randn(&mut r, lq * w);
+        let mut xkv = randn(&mut r, lk * w);
+        let mask = [true, false, true, true, false];
+        let mut s = AttnScratch::default();
+        let mut o1 = vec![0.0; lq * w];
+        a.forward(&xq, lq, &xkv, lk, 1, Some(&mask), &mut s, &mut o1);
+        for (j, &m) in mask.iter().enumerate() {
+            if !m {
+                for v in &mut xkv[j * w..(j + 1) * w] {
+                    *v = f64::NAN;
+                }
+            }
+        }
+        let mut o2 = vec![0.0; lq * w];
+        a.forward(&xq, lq, &xkv, lk, 1, Some(&mask), &mut s, &mut o2);
+        assert_eq!(o1, o2);
+        let kv = a.cache_kv(&xkv, lk, &mask);
+        assert_eq!(kv.len, 3);
+        let mut o3 = vec![0.0; lq * w];
+        a.forward_cached_residual(&xq, lq, &kv, &mut s, &mut o3);
+        for (x, y) in o1.iter().zip(&o3) {
+            assert!((x - y).abs() < 1e-13, "{x} vs {y}");
+        }
+    }
+}
