@@ -69,7 +69,16 @@ pub struct PriorSpec {
 impl PriorSpec {
     /// A spec with the defaults of `dmc prior`: sigma 1, confidence 0.95, seed 0, uniform weights.
     pub fn new(modes: usize, dim: usize, delta: f64) -> Self {
-        Self { modes, dim, delta, embedding: None, sigma: SigmaChoice::Given(1.0), confidence: 0.95, seed: 0, weights: None }
+        Self {
+            modes,
+            dim,
+            delta,
+            embedding: None,
+            sigma: SigmaChoice::Given(1.0),
+            confidence: 0.95,
+            seed: 0,
+            weights: None,
+        }
     }
 }
 
@@ -242,7 +251,10 @@ impl Prior {
                         "embedding pad needs modes <= dim (got k = {k}, D = {d}); use helmert (k <= D+1) or sphere"
                     )));
                 }
-                simplex_vertices(k).into_iter().map(|v| (0..d).map(|j| v.get(j).copied().unwrap_or(0.0)).collect()).collect()
+                simplex_vertices(k)
+                    .into_iter()
+                    .map(|v| (0..d).map(|j| v.get(j).copied().unwrap_or(0.0)).collect())
+                    .collect()
             }
             Embedding::Helmert | Embedding::Spread => {
                 if k > d + 1 {
@@ -253,10 +265,16 @@ impl Prior {
                 }
                 let coords: Vec<Vec<f64>> = simplex_vertices(k).iter().map(|v| helmert_coords(v)).collect();
                 if emb == Embedding::Helmert {
-                    coords.into_iter().map(|c| (0..d).map(|j| c.get(j).copied().unwrap_or(0.0)).collect()).collect()
+                    coords
+                        .into_iter()
+                        .map(|c| (0..d).map(|j| c.get(j).copied().unwrap_or(0.0)).collect())
+                        .collect()
                 } else {
                     let q = random_orthonormal(d, k - 1, spec.seed);
-                    coords.iter().map(|c| (0..d).map(|r| (0..k - 1).map(|j| q[j][r] * c[j]).sum()).collect()).collect()
+                    coords
+                        .iter()
+                        .map(|c| (0..d).map(|r| (0..k - 1).map(|j| q[j][r] * c[j]).sum()).collect())
+                        .collect()
                 }
             }
             Embedding::Sphere => {
@@ -266,7 +284,8 @@ impl Prior {
                 sphere_points(k, d, spec.seed)
             }
         };
-        let means: Vec<Vec<f64>> = unit.into_iter().map(|v| v.into_iter().map(|x| delta * x).collect()).collect();
+        let means: Vec<Vec<f64>> =
+            unit.into_iter().map(|v| v.into_iter().map(|x| delta * x).collect()).collect();
         let weights = match &spec.weights {
             Some(w) => check_weights(w, k)?,
             None => vec![1.0 / k as f64; k],
@@ -300,7 +319,11 @@ impl Prior {
             return Err(Error::invalid(format!("modes must be at least 2, got {k}")));
         }
         if d == 0 || x.len() != labels.len() * d {
-            return Err(Error::data(format!("x has {} numbers, expected {} rows x {d}", x.len(), labels.len())));
+            return Err(Error::data(format!(
+                "x has {} numbers, expected {} rows x {d}",
+                x.len(),
+                labels.len()
+            )));
         }
         let mut sum = vec![vec![0.0; d]; k];
         let mut sq = vec![vec![0.0; d]; k];
@@ -316,7 +339,10 @@ impl Prior {
             }
         }
         if let Some(l) = count.iter().position(|&c| c < 2) {
-            return Err(Error::data(format!("mode {l} has {} samples; the empirical prior needs at least 2", count[l])));
+            return Err(Error::data(format!(
+                "mode {l} has {} samples; the empirical prior needs at least 2",
+                count[l]
+            )));
         }
         let n: usize = count.iter().sum();
         let mut means = Vec::with_capacity(k);
@@ -325,8 +351,10 @@ impl Prior {
             let c = count[l] as f64;
             let m: Vec<f64> = sum[l].iter().map(|s| s / c).collect();
             let var: f64 = (0..d).map(|j| (sq[l][j] / c - m[j] * m[j]).max(0.0)).sum::<f64>() / d as f64;
-            if !(var > 0.0) {
-                return Err(Error::data(format!("mode {l} has zero variance; the empirical prior needs spread")));
+            if var.is_nan() || var <= 0.0 {
+                return Err(Error::data(format!(
+                    "mode {l} has zero variance; the empirical prior needs spread"
+                )));
             }
             means.push(m);
             sigmas.push(var.sqrt());
@@ -358,7 +386,9 @@ impl Prior {
 
     /// The closest pair and its distance.
     pub fn min_distance(&self) -> (f64, usize, usize) {
-        self.pairwise().into_iter().fold((f64::INFINITY, 0, 0), |acc, (i, j, d)| if d < acc.0 { (d, i, j) } else { acc })
+        self.pairwise()
+            .into_iter()
+            .fold((f64::INFINITY, 0, 0), |acc, (i, j, d)| if d < acc.0 { (d, i, j) } else { acc })
     }
 
     /// The separation report at confidence c (SPEC §1.5).
@@ -388,10 +418,24 @@ impl Prior {
             .into_iter()
             .map(|rule| {
                 let limit = rule.radius_limit(dmin);
-                RuleVerdict { rule, radius, limit, holds: radius <= limit, max_sigma: limit / chi2_exact.sqrt() }
+                RuleVerdict {
+                    rule,
+                    radius,
+                    limit,
+                    holds: radius <= limit,
+                    max_sigma: limit / chi2_exact.sqrt(),
+                }
             })
             .collect();
-        Ok(Separation { confidence, chi2_exact, chi2_wilson_hilferty: chi2_wh, min_distance: dmin, pairs, worst_pair: worst, rules })
+        Ok(Separation {
+            confidence,
+            chi2_exact,
+            chi2_wilson_hilferty: chi2_wh,
+            min_distance: dmin,
+            pairs,
+            worst_pair: worst,
+            rules,
+        })
     }
 
     /// The mode of trajectory n in a mixture draw: the first L with `u < r_0 + .. + r_L`,
@@ -417,7 +461,9 @@ pub fn stratified_quotas(n: usize, weights: &[f64]) -> Result<Vec<usize>> {
     let mut q: Vec<usize> = exact.iter().map(|x| x.floor() as usize).collect();
     let mut left = n - q.iter().sum::<usize>();
     let mut order: Vec<usize> = (0..w.len()).collect();
-    order.sort_by(|&a, &b| (exact[b] - exact[b].floor()).total_cmp(&(exact[a] - exact[a].floor())).then(a.cmp(&b)));
+    order.sort_by(|&a, &b| {
+        (exact[b] - exact[b].floor()).total_cmp(&(exact[a] - exact[a].floor())).then(a.cmp(&b))
+    });
     for &i in order.iter().cycle() {
         if left == 0 {
             break;

@@ -106,8 +106,20 @@ fn cast<F: Float>(v: f64) -> F {
 }
 
 /// Lemma 1's marginal: `x_t = sqrt(abar_t) x_0 + (eta_t/eta_T) mu + sqrt(1 - abar_t) sigma eps`.
-pub fn noise_to<F: Float>(sched: &Schedule, t: usize, x0: &[F], mu: &[F], sigma: F, eps: &[F], out: &mut [F]) {
-    let (a, m, s) = (cast::<F>(sched.abar(t).sqrt()), cast::<F>(sched.shift_fraction(t)), cast::<F>((1.0 - sched.abar(t)).sqrt()));
+pub fn noise_to<F: Float>(
+    sched: &Schedule,
+    t: usize,
+    x0: &[F],
+    mu: &[F],
+    sigma: F,
+    eps: &[F],
+    out: &mut [F],
+) {
+    let (a, m, s) = (
+        cast::<F>(sched.abar(t).sqrt()),
+        cast::<F>(sched.shift_fraction(t)),
+        cast::<F>((1.0 - sched.abar(t)).sqrt()),
+    );
     for i in 0..out.len() {
         out[i] = a * x0[i] + m * mu[i] + s * sigma * eps[i];
     }
@@ -127,8 +139,17 @@ pub fn forward_step<F: Float>(sched: &Schedule, t: usize, x_prev: &mut [F], mu: 
 
 /// One reverse move for one trajectory of mode (mu, sigma): `x_s` into `out` from `x_t`, the
 /// network's `xhat0` and standard normals `z` (ignored when the move is noiseless).
-pub fn reverse_step<F: Float>(c: &StepCoeffs, x_t: &[F], xhat0: &[F], mu: &[F], sigma: F, z: &[F], out: &mut [F]) {
-    let (a0, at, am, an) = (cast::<F>(c.a_x0), cast::<F>(c.a_xt), cast::<F>(c.a_mu), cast::<F>(c.noise) * sigma);
+pub fn reverse_step<F: Float>(
+    c: &StepCoeffs,
+    x_t: &[F],
+    xhat0: &[F],
+    mu: &[F],
+    sigma: F,
+    z: &[F],
+    out: &mut [F],
+) {
+    let (a0, at, am, an) =
+        (cast::<F>(c.a_x0), cast::<F>(c.a_xt), cast::<F>(c.a_mu), cast::<F>(c.noise) * sigma);
     for i in 0..out.len() {
         let mean = a0 * xhat0[i] + at * x_t[i] + am * mu[i];
         out[i] = if c.noise > 0.0 { mean + an * z[i] } else { mean };

@@ -108,7 +108,10 @@ impl PhiloxStream {
     /// The next 32-bit word.
     pub fn next_u32(&mut self) -> u32 {
         if self.pos == 4 {
-            self.buf = philox4x32_10(self.key, [self.block as u32, self.tag, (self.block >> 32) as u32, 0x5eed_0000]);
+            self.buf = philox4x32_10(
+                self.key,
+                [self.block as u32, self.tag, (self.block >> 32) as u32, 0x5eed_0000],
+            );
             self.block += 1;
             self.pos = 0;
         }

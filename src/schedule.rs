@@ -136,7 +136,9 @@ impl Schedule {
         let (tf, sf) = (t_max as f64, steps as f64);
         let mut taus: Vec<usize> = match spacing {
             Spacing::Leading => (0..steps).map(|j| j * (t_max / steps) + 1).collect(),
-            Spacing::Trailing => (0..steps).map(|j| round_half_even(tf - j as f64 * tf / sf) as usize).collect(),
+            Spacing::Trailing => {
+                (0..steps).map(|j| round_half_even(tf - j as f64 * tf / sf) as usize).collect()
+            }
             Spacing::Linspace => (0..steps)
                 .map(|j| {
                     let v = if steps == 1 { 0.0 } else { (tf - 1.0) * j as f64 / (sf - 1.0) };

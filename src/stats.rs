@@ -7,16 +7,38 @@ pub fn normal_cdf(x: f64) -> f64 {
 }
 
 /// Standard normal quantile `Phi^{-1}(p)`, p in (0,1): Acklam's rational start refined by Halley steps.
+#[allow(clippy::excessive_precision)]
 pub fn normal_quantile(p: f64) -> f64 {
     assert!(p > 0.0 && p < 1.0, "normal quantile needs p in (0,1)");
-    const A: [f64; 6] = [-3.969683028665376e1, 2.209460984245205e2, -2.759285104469687e2, 1.383577518672690e2, -3.066479806614716e1, 2.506628277459239];
-    const B: [f64; 5] = [-5.447609879822406e1, 1.615858368580409e2, -1.556989798598866e2, 6.680131188771972e1, -1.328068155288572e1];
-    const C: [f64; 6] = [-7.784894002430293e-3, -3.223964580411365e-1, -2.400758277161838, -2.549732539343734, 4.374664141464968, 2.938163982698783];
+    const A: [f64; 6] = [
+        -3.969683028665376e1,
+        2.209460984245205e2,
+        -2.759285104469687e2,
+        1.383577518672690e2,
+        -3.066479806614716e1,
+        2.506628277459239,
+    ];
+    const B: [f64; 5] = [
+        -5.447609879822406e1,
+        1.615858368580409e2,
+        -1.556989798598866e2,
+        6.680131188771972e1,
+        -1.328068155288572e1,
+    ];
+    const C: [f64; 6] = [
+        -7.784894002430293e-3,
+        -3.223964580411365e-1,
+        -2.400758277161838,
+        -2.549732539343734,
+        4.374664141464968,
+        2.938163982698783,
+    ];
     const D: [f64; 4] = [7.784695709041462e-3, 3.224671290700398e-1, 2.445134137142996, 3.754408661907416];
     let pl = 0.02425;
     let mut x = if p < pl {
         let q = (-2.0 * p.ln()).sqrt();
-        (((((C[0] * q + C[1]) * q + C[2]) * q + C[3]) * q + C[4]) * q + C[5]) / ((((D[0] * q + D[1]) * q + D[2]) * q + D[3]) * q + 1.0)
+        (((((C[0] * q + C[1]) * q + C[2]) * q + C[3]) * q + C[4]) * q + C[5])
+            / ((((D[0] * q + D[1]) * q + D[2]) * q + D[3]) * q + 1.0)
     } else if p <= 1.0 - pl {
         let q = p - 0.5;
         let r = q * q;
@@ -24,7 +46,8 @@ pub fn normal_quantile(p: f64) -> f64 {
             / (((((B[0] * r + B[1]) * r + B[2]) * r + B[3]) * r + B[4]) * r + 1.0)
     } else {
         let q = (-2.0 * (1.0 - p).ln()).sqrt();
-        -(((((C[0] * q + C[1]) * q + C[2]) * q + C[3]) * q + C[4]) * q + C[5]) / ((((D[0] * q + D[1]) * q + D[2]) * q + D[3]) * q + 1.0)
+        -(((((C[0] * q + C[1]) * q + C[2]) * q + C[3]) * q + C[4]) * q + C[5])
+            / ((((D[0] * q + D[1]) * q + D[2]) * q + D[3]) * q + 1.0)
     };
     for _ in 0..2 {
         let e = normal_cdf(x) - p;
@@ -106,9 +129,13 @@ pub fn chi2_quantile(k: usize, c: f64) -> f64 {
         } else {
             hi = x;
         }
-        let pdf = ((kf / 2.0 - 1.0) * x.ln() - x / 2.0 - (kf / 2.0) * std::f64::consts::LN_2 - libm::lgamma(kf / 2.0)).exp();
+        let pdf = ((kf / 2.0 - 1.0) * x.ln()
+            - x / 2.0
+            - (kf / 2.0) * std::f64::consts::LN_2
+            - libm::lgamma(kf / 2.0))
+        .exp();
         let mut nx = x - f / pdf;
-        if !(nx > lo && nx < hi) || !nx.is_finite() {
+        if !(nx > lo && nx < hi && nx.is_finite()) {
             nx = 0.5 * (lo + hi);
         }
         if (nx - x).abs() < 1e-14 * x.max(1.0) {
@@ -157,7 +184,7 @@ mod tests {
     fn normal_functions() {
         assert!((normal_cdf(1.959963984540054) - 0.975).abs() < 1e-13);
         for p in [1e-10, 0.01, 0.3, 0.5, 0.975, 1.0 - 1e-9] {
-            assert!((normal_cdf(normal_quantile(p)) - p).abs() < 1e-12 * p.max(1e-3).min(1.0) * 10.0 + 1e-15);
+            assert!((normal_cdf(normal_quantile(p)) - p).abs() < 1e-11 * p.clamp(1e-3, 1.0) + 1e-15);
         }
     }
 }

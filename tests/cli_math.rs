@@ -4,12 +4,27 @@ use std::process::Command;
 
 fn dmc(args: &[&str]) -> (i32, String, String) {
     let o = Command::new(env!("CARGO_BIN_EXE_dmc")).args(args).output().unwrap();
-    (o.status.code().unwrap_or(-1), String::from_utf8_lossy(&o.stdout).into(), String::from_utf8_lossy(&o.stderr).into())
+    (
+        o.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&o.stdout).into(),
+        String::from_utf8_lossy(&o.stderr).into(),
+    )
 }
 
 #[test]
 fn schedule_json_has_every_table() {
-    let (code, out, _) = dmc(&["schedule", "--train-steps", "100", "--schedule", "cosine", "--steps", "10", "--spacing", "linspace", "--json"]);
+    let (code, out, _) = dmc(&[
+        "schedule",
+        "--train-steps",
+        "100",
+        "--schedule",
+        "cosine",
+        "--steps",
+        "10",
+        "--spacing",
+        "linspace",
+        "--json",
+    ]);
     assert_eq!(code, 0);
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     for k in ["betas", "alphas_cumprod", "eta", "c0", "c1", "cmu", "posterior_variance"] {
@@ -25,7 +40,8 @@ fn schedule_json_has_every_table() {
 
 #[test]
 fn prior_json_report() {
-    let (code, out, err) = dmc(&["prior", "--modes", "4", "--dim", "2", "--delta", "2", "--sigma-rule", "disjoint", "--json"]);
+    let (code, out, err) =
+        dmc(&["prior", "--modes", "4", "--dim", "2", "--delta", "2", "--sigma-rule", "disjoint", "--json"]);
     assert_eq!(code, 0, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert_eq!(v["embedding"], "sphere");

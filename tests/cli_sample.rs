@@ -8,13 +8,20 @@ use safetensors::SafeTensors;
 
 fn dmc(args: &[&str], dir: &Path) -> (i32, String, String) {
     let o = Command::new(env!("CARGO_BIN_EXE_dmc")).args(args).current_dir(dir).output().unwrap();
-    (o.status.code().unwrap_or(-1), String::from_utf8_lossy(&o.stdout).into(), String::from_utf8_lossy(&o.stderr).into())
+    (
+        o.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&o.stdout).into(),
+        String::from_utf8_lossy(&o.stderr).into(),
+    )
 }
 
 fn read_f32(bytes: &[u8], name: &str) -> (Vec<usize>, Vec<f32>) {
     let st = SafeTensors::deserialize(bytes).unwrap();
     let t = st.tensor(name).unwrap();
-    (t.shape().to_vec(), t.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+    (
+        t.shape().to_vec(),
+        t.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
+    )
 }
 
 #[test]
@@ -44,11 +51,49 @@ fn init_then_sample_shards_concatenate_and_npy() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path();
     let (code, _, err) = dmc(
-        &["init", "--arch", "transformer", "--dim", "12", "--tokens", "3", "--width", "8", "--heads", "2", "--layers", "1", "--modes", "3", "--delta", "2", "--train-steps", "50", "--seed", "3", "-o", "m.safetensors"],
+        &[
+            "init",
+            "--arch",
+            "transformer",
+            "--dim",
+            "12",
+            "--tokens",
+            "3",
+            "--width",
+            "8",
+            "--heads",
+            "2",
+            "--layers",
+            "1",
+            "--modes",
+            "3",
+            "--delta",
+            "2",
+            "--train-steps",
+            "50",
+            "--seed",
+            "3",
+            "-o",
+            "m.safetensors",
+        ],
         p,
     );
     assert_eq!(code, 0, "{err}");
-    let base = ["sample", "--model", "m.safetensors", "--mode", "all", "-n", "40", "--sampler", "ddim", "--steps", "10", "--seed", "5"];
+    let base = [
+        "sample",
+        "--model",
+        "m.safetensors",
+        "--mode",
+        "all",
+        "-n",
+        "40",
+        "--sampler",
+        "ddim",
+        "--steps",
+        "10",
+        "--seed",
+        "5",
+    ];
     let run = |extra: &[&str], out: &str| {
         let mut a: Vec<&str> = base.to_vec();
         a.extend_from_slice(extra);
@@ -61,7 +106,13 @@ fn init_then_sample_shards_concatenate_and_npy() {
     assert_eq!(full.0, vec![120, 12]);
     let mut cat = Vec::new();
     for i in 0..3 {
-        cat.extend(read_f32(&run(&["--shard", &format!("{i}/3"), "--threads", "1"], &format!("s{i}.safetensors")), "samples").1);
+        cat.extend(
+            read_f32(
+                &run(&["--shard", &format!("{i}/3"), "--threads", "1"], &format!("s{i}.safetensors")),
+                "samples",
+            )
+            .1,
+        );
     }
     assert!(cat == full.1, "shards differ from the full run");
     run(&[], "out.npy");
@@ -87,7 +138,29 @@ fn bad_requests_fail_cleanly() {
         (vec!["sample", "--model", "missing.safetensors"], 1, "missing.safetensors"),
         (vec!["sample", "--backend", "gpu", "--steps", "2"], 1, "gpu"),
         (vec!["init", "--arch", "mlp", "--dim", "2", "--modes", "3", "-o", "m.safetensors"], 2, "--hidden"),
-        (vec!["init", "--arch", "transformer", "--dim", "10", "--tokens", "3", "--width", "8", "--heads", "2", "--layers", "1", "--modes", "2", "-o", "t.safetensors"], 2, "tokens = 3 must divide"),
+        (
+            vec![
+                "init",
+                "--arch",
+                "transformer",
+                "--dim",
+                "10",
+                "--tokens",
+                "3",
+                "--width",
+                "8",
+                "--heads",
+                "2",
+                "--layers",
+                "1",
+                "--modes",
+                "2",
+                "-o",
+                "t.safetensors",
+            ],
+            2,
+            "tokens = 3 must divide",
+        ),
     ] {
         let (c, out, err) = dmc(&args, p);
         assert_eq!(c, code, "{args:?}: {err}");
@@ -104,9 +177,40 @@ fn bad_requests_fail_cleanly() {
 fn streaming_keeps_memory_flat_and_a_killed_run_leaves_no_file() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path();
-    let (code, _, err) = dmc(&["init", "--arch", "mlp", "--dim", "160", "--hidden", "8", "--blocks", "1", "--modes", "2", "-o", "tiny.safetensors"], p);
+    let (code, _, err) = dmc(
+        &[
+            "init",
+            "--arch",
+            "mlp",
+            "--dim",
+            "160",
+            "--hidden",
+            "8",
+            "--blocks",
+            "1",
+            "--modes",
+            "2",
+            "-o",
+            "tiny.safetensors",
+        ],
+        p,
+    );
     assert_eq!(code, 0, "{err}");
-    let (code, out, err) = dmc(&["sample", "--model", "tiny.safetensors", "-n", "2000000", "--steps", "1", "--json", "-o", "big.safetensors"], p);
+    let (code, out, err) = dmc(
+        &[
+            "sample",
+            "--model",
+            "tiny.safetensors",
+            "-n",
+            "2000000",
+            "--steps",
+            "1",
+            "--json",
+            "-o",
+            "big.safetensors",
+        ],
+        p,
+    );
     assert_eq!(code, 0, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     let size = std::fs::metadata(p.join("big.safetensors")).unwrap().len();
@@ -116,7 +220,17 @@ fn streaming_keeps_memory_flat_and_a_killed_run_leaves_no_file() {
     std::fs::remove_file(p.join("big.safetensors")).unwrap();
 
     let mut child = Command::new(env!("CARGO_BIN_EXE_dmc"))
-        .args(["sample", "--model", "tiny.safetensors", "-n", "3000000", "--steps", "20", "-o", "killed.safetensors"])
+        .args([
+            "sample",
+            "--model",
+            "tiny.safetensors",
+            "-n",
+            "3000000",
+            "--steps",
+            "20",
+            "-o",
+            "killed.safetensors",
+        ])
         .current_dir(p)
         .stdout(Stdio::null())
         .stderr(Stdio::null())
@@ -124,7 +238,9 @@ fn streaming_keeps_memory_flat_and_a_killed_run_leaves_no_file() {
         .unwrap();
     let t0 = std::time::Instant::now();
     loop {
-        let partial = std::fs::read_dir(p).unwrap().any(|e| e.unwrap().file_name().to_string_lossy().contains(".partial-"));
+        let partial = std::fs::read_dir(p)
+            .unwrap()
+            .any(|e| e.unwrap().file_name().to_string_lossy().contains(".partial-"));
         if partial || t0.elapsed().as_secs() > 60 {
             break;
         }

@@ -51,7 +51,15 @@ fn lemma1_forward_iteration_matches_marginal() {
 }
 
 /// The exact posterior q(x_s | x_t, x_0) by Gaussian conjugacy for the shifted process, 1-D.
-fn bayes_posterior(sched: &Schedule, t: usize, s: usize, x0: f64, xt: f64, mu: f64, sigma: f64) -> (f64, f64) {
+fn bayes_posterior(
+    sched: &Schedule,
+    t: usize,
+    s: usize,
+    x0: f64,
+    xt: f64,
+    mu: f64,
+    sigma: f64,
+) -> (f64, f64) {
     let (ab_t, ab_s) = (sched.abar(t), sched.abar(s));
     let eta_t_max = sched.eta(sched.train_steps());
     // prior x_s | x_0
@@ -118,7 +126,9 @@ fn unimodal_reduces_to_standard_ddpm_and_ddim_eta1_equals_ddpm() {
         let p = reverse_plan(&sched, SamplerKind::Ddpm, &ts, 0.0).unwrap();
         let q = reverse_plan(&sched, SamplerKind::Ddim, &ts, 1.0).unwrap();
         for (c, d) in p.iter().zip(&q) {
-            assert!(close(c.a_x0, d.a_x0, 1e-9) && close(c.a_xt, d.a_xt, 1e-9) && close(c.noise, d.noise, 1e-9));
+            assert!(
+                close(c.a_x0, d.a_x0, 1e-9) && close(c.a_xt, d.a_xt, 1e-9) && close(c.noise, d.noise, 1e-9)
+            );
         }
     }
     // DDIM with eta 0 is deterministic
@@ -215,9 +225,11 @@ fn exact_denoiser_chain_reproduces_each_mode() {
         let mut spec = PriorSpec::new(3, 2, delta);
         spec.sigma = SigmaChoice::Given(0.5);
         let prior = Prior::build(&spec).unwrap();
-        for (sampler, steps, n) in
-            [(SamplerKind::Ddpm, 1000usize, 1500u64), (SamplerKind::Ddpm, 50, 8000), (SamplerKind::Ddim, 20, 8000)]
-        {
+        for (sampler, steps, n) in [
+            (SamplerKind::Ddpm, 1000usize, 1500u64),
+            (SamplerKind::Ddpm, 50, 8000),
+            (SamplerKind::Ddim, 20, 8000),
+        ] {
             let ts = sched.timesteps(steps, Spacing::Trailing).unwrap();
             let plan = reverse_plan(&sched, sampler, &ts, 0.0).unwrap();
             for mode in 0..3 {
@@ -234,9 +246,18 @@ fn exact_denoiser_chain_reproduces_each_mode() {
                 }
                 for j in 0..2 {
                     let se = (s2 / n as f64).sqrt();
-                    assert!((m[j] - data.means[mode][j]).abs() < 5.0 * se, "{what} dim {j}: mean {} vs {}", m[j], data.means[mode][j]);
+                    assert!(
+                        (m[j] - data.means[mode][j]).abs() < 5.0 * se,
+                        "{what} dim {j}: mean {} vs {}",
+                        m[j],
+                        data.means[mode][j]
+                    );
                     let tol = 5.0 * vc * (2.0 / n as f64).sqrt();
-                    assert!((v[j] - vc).abs() < tol, "{what} dim {j}: var {} vs exact chain {vc} (data {s2})", v[j]);
+                    assert!(
+                        (v[j] - vc).abs() < tol,
+                        "{what} dim {j}: var {} vs exact chain {vc} (data {s2})",
+                        v[j]
+                    );
                 }
             }
         }

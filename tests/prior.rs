@@ -54,7 +54,12 @@ fn embedding_limits_and_defaults() {
     assert_eq!(Embedding::default_for(2, 2), Embedding::Pad);
     assert_eq!(Embedding::default_for(3, 2), Embedding::Helmert);
     assert_eq!(Embedding::default_for(4, 2), Embedding::Sphere);
-    for bad in [PriorSpec::new(1, 2, 1.0), PriorSpec::new(2, 2, 0.0), PriorSpec::new(2, 2, -1.0), PriorSpec::new(2, 0, 1.0)] {
+    for bad in [
+        PriorSpec::new(1, 2, 1.0),
+        PriorSpec::new(2, 2, 0.0),
+        PriorSpec::new(2, 2, -1.0),
+        PriorSpec::new(2, 0, 1.0),
+    ] {
         assert_eq!(Prior::build(&bad).unwrap_err().exit_code(), 2);
     }
     let mut c = PriorSpec::new(2, 2, 1.0);
@@ -78,7 +83,11 @@ fn sphere_is_the_regular_polygon_in_2d_and_spreads_in_higher_d() {
     // 6 points on S^2: the octahedron (min distance sqrt 2 on the unit sphere)
     let p = Prior::build(&spec(6, 3, 1.0, Embedding::Sphere)).unwrap();
     assert!(p.means.iter().all(|m| (norm(m) - 1.0).abs() < 1e-12));
-    assert!((p.min_distance().0 - 2f64.sqrt()).abs() < 2e-3, "octahedron min distance {}", p.min_distance().0);
+    assert!(
+        (p.min_distance().0 - 2f64.sqrt()).abs() < 2e-3,
+        "octahedron min distance {}",
+        p.min_distance().0
+    );
     // deterministic
     assert_eq!(p, Prior::build(&spec(6, 3, 1.0, Embedding::Sphere)).unwrap());
 }

@@ -9,7 +9,11 @@ use dmc::process::SamplerKind;
 use dmc::sampler::{CpuBackend, Method, ModelSpec, Modes, Request, Sampler, Scenes};
 use dmc::schedule::{Schedule, ScheduleKind};
 
-fn collect(spec: &ModelSpec, backend: &mut dyn dmc::backend::Backend, req: &Request) -> (Vec<f32>, Vec<i64>, Vec<i64>) {
+fn collect(
+    spec: &ModelSpec,
+    backend: &mut dyn dmc::backend::Backend,
+    req: &Request,
+) -> (Vec<f32>, Vec<i64>, Vec<i64>) {
     let (mut s, mut m, mut sc) = (Vec::new(), Vec::new(), Vec::new());
     let mut next = 0usize;
     Sampler::new(spec, backend)
@@ -48,7 +52,8 @@ fn analytic_gaussian_through_the_batched_sampler() {
     req.seed = 99;
     let (s, m, _) = collect(&spec, &mut backend, &req);
     for l in 0..3 {
-        let rows: Vec<&[f32]> = s.chunks(2).zip(&m).filter(|(_, &ml)| ml == l as i64).map(|(r, _)| r).collect();
+        let rows: Vec<&[f32]> =
+            s.chunks(2).zip(&m).filter(|(_, &ml)| ml == l as i64).map(|(r, _)| r).collect();
         assert_eq!(rows.len(), n);
         for j in 0..2 {
             let mean = rows.iter().map(|r| r[j] as f64).sum::<f64>() / n as f64;
@@ -56,14 +61,25 @@ fn analytic_gaussian_through_the_batched_sampler() {
             let s2 = data.stds[l].powi(2);
             assert!((mean - data.means[l][j]).abs() < 5.0 * (s2 / n as f64).sqrt(), "mode {l}: mean {mean}");
             // 1000 DDPM steps: within sampling error plus the sampler's 2% discretisation bias
-            assert!((var - s2).abs() < 5.0 * s2 * (2.0 / n as f64).sqrt() + 0.02 * s2, "mode {l}: var {var} vs {s2}");
+            assert!(
+                (var - s2).abs() < 5.0 * s2 * (2.0 / n as f64).sqrt() + 0.02 * s2,
+                "mode {l}: var {var} vs {s2}"
+            );
         }
     }
 }
 
 fn mlp_model() -> dmc::model::ModelFile {
     random_model(
-        ArchConfig::Mlp(MlpConfig { dim: 5, hidden: 16, blocks: 2, ratio: 2, time_dim: 8, cond_dim: None, labels: None }),
+        ArchConfig::Mlp(MlpConfig {
+            dim: 5,
+            hidden: 16,
+            blocks: 2,
+            ratio: 2,
+            time_dim: 8,
+            cond_dim: None,
+            labels: None,
+        }),
         3,
         42,
     )
@@ -81,7 +97,8 @@ fn same_seed_same_bits_for_any_batch_size_threads_and_shards() {
     let m = mlp_model();
     let spec = ModelSpec::from_model(&m).unwrap();
     let run = |batch: usize, threads: usize, shard: Option<(usize, usize)>| {
-        let mut b = CpuBackend::new(Denoiser::<f32>::new(&m.meta.arch, &m.weights).unwrap(), Some(threads)).unwrap();
+        let mut b =
+            CpuBackend::new(Denoiser::<f32>::new(&m.meta.arch, &m.weights).unwrap(), Some(threads)).unwrap();
         let mut req = small_request();
         req.batch_size = batch;
         req.shard = shard;
@@ -129,7 +146,9 @@ fn modes_layout_unimodal_and_context_scenes() {
     assert_ne!(collect(&spec, &mut b, &req).0, a);
     // errors
     req.modes = Modes::Counts(vec![1, 2]);
-    let mut bad = |r: &Request| Sampler::new(&spec, &mut b).run(r, &mut |_| Ok(()), &mut |_| {}).unwrap_err().to_string();
+    let mut bad = |r: &Request| {
+        Sampler::new(&spec, &mut b).run(r, &mut |_| Ok(()), &mut |_| {}).unwrap_err().to_string()
+    };
     assert!(bad(&req).contains("2 given for 3 modes"));
     req.modes = Modes::Counts(vec![1, 1, 1]);
     req.steps = Some(5000);

@@ -88,7 +88,9 @@ impl ArchFlags {
             }),
             ArchKind::Transformer => {
                 if self.cond_dim.is_some() {
-                    return Err(Error::invalid("--cond-dim is an mlp option; the transformer takes --ctx-dim"));
+                    return Err(Error::invalid(
+                        "--cond-dim is an mlp option; the transformer takes --ctx-dim",
+                    ));
                 }
                 ArchConfig::Transformer(TransformerConfig {
                     dim: need(self.dim, "--dim", "transformer")?,

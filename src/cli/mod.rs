@@ -2,6 +2,7 @@
 //! line on stderr with exit code 2 (usage) or 1 (runtime).
 
 mod init_cmd;
+mod out;
 mod prior_cmd;
 mod sample_cmd;
 mod schedule_cmd;

@@ -14,7 +14,8 @@ use dmc::{Error, Result};
 use serde_json::json;
 
 /// The embedded default model (a small toy2d mlp), so `dmc sample` runs with no arguments.
-pub const DEFAULT_MODEL: &[u8] = include_bytes!(concat!(env!("CARGO_MANIFEST_DIR"), "/assets/default-toy2d.safetensors"));
+pub const DEFAULT_MODEL: &[u8] =
+    include_bytes!(concat!(env!("CARGO_MANIFEST_DIR"), "/assets/default-toy2d.safetensors"));
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum BackendArg {
@@ -115,7 +116,11 @@ pub fn load_model(path: Option<&PathBuf>) -> Result<(LoadedModel, String)> {
 }
 
 /// The engine a `--backend` choice names.
-pub fn make_backend(choice: BackendArg, model: &ModelFile, threads: Option<usize>) -> Result<Box<dyn Backend>> {
+pub fn make_backend(
+    choice: BackendArg,
+    model: &ModelFile,
+    threads: Option<usize>,
+) -> Result<Box<dyn Backend>> {
     let cpu = || -> Result<Box<dyn Backend>> {
         Ok(Box::new(CpuBackend::new(Denoiser::<f32>::new(&model.meta.arch, &model.weights)?, threads)?))
     };
@@ -148,9 +153,14 @@ pub fn run(a: Args) -> Result<()> {
         match a.mode.as_deref() {
             Some("all") => Modes::Counts(vec![a.n; k]),
             Some(s) => {
-                let i: usize = s.parse().map_err(|_| Error::invalid(format!("--mode `{s}`: expected a mode index or `all`")))?;
+                let i: usize = s
+                    .parse()
+                    .map_err(|_| Error::invalid(format!("--mode `{s}`: expected a mode index or `all`")))?;
                 if i >= k {
-                    return Err(Error::invalid(format!("--mode {i} out of range: the model has {k} modes (0..{})", k - 1)));
+                    return Err(Error::invalid(format!(
+                        "--mode {i} out of range: the model has {k} modes (0..{})",
+                        k - 1
+                    )));
                 }
                 let mut c = vec![0; k];
                 c[i] = a.n;
@@ -194,8 +204,10 @@ pub fn run(a: Args) -> Result<()> {
     let bar = if std::io::stderr().is_terminal() && !a.json {
         let b = indicatif::ProgressBar::new(lay.len());
         b.set_style(
-            indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} trajectories [{elapsed_precise} < {eta_precise}]")
-                .unwrap(),
+            indicatif::ProgressStyle::with_template(
+                "{bar:40} {pos}/{len} trajectories [{elapsed_precise} < {eta_precise}]",
+            )
+            .unwrap(),
         );
         Some(b)
     } else {
@@ -229,7 +241,7 @@ pub fn run(a: Args) -> Result<()> {
             "shard": a.shard,
             "peak_rss_bytes": peak_rss_bytes(),
         });
-        println!("{v}");
+        super::out::line(format_args!("{v}"));
     } else {
         eprintln!(
             "wrote {} trajectories x {} steps to {} in {:.2} s ({:.3e} trajectory-steps/s; model {} {})",

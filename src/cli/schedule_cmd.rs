@@ -41,22 +41,34 @@ pub fn run(a: Args) -> Result<()> {
             "posterior_variance": col(&|t| s.posterior_variance(t)),
             "timesteps": ts,
         });
-        println!("{v}");
+        super::out::line(format_args!("{v}"));
         return Ok(());
     }
-    println!("schedule {:?}, T = {t_max}", a.schedule);
-    println!("  beta_1 = {:.6e}, beta_T = {:.6e}", s.beta(1), s.beta(t_max));
-    println!("  abar_T = {:.6e} (signal left at t = T: sqrt = {:.4e})", s.abar(t_max), s.abar(t_max).sqrt());
-    println!("  eta_T  = {:.6}", s.eta(t_max));
+    super::out::line(format_args!("schedule {:?}, T = {t_max}", a.schedule));
+    super::out::line(format_args!("  beta_1 = {:.6e}, beta_T = {:.6e}", s.beta(1), s.beta(t_max)));
+    super::out::line(format_args!(
+        "  abar_T = {:.6e} (signal left at t = T: sqrt = {:.4e})",
+        s.abar(t_max),
+        s.abar(t_max).sqrt()
+    ));
+    super::out::line(format_args!("  eta_T  = {:.6}", s.eta(t_max)));
     let shown: Vec<String> = ts.iter().take(8).map(|t| t.to_string()).collect();
     let more = if ts.len() > 8 { format!(", ... ({} in all)", ts.len()) } else { String::new() };
-    println!("  {} sampling steps ({:?}): {}{more}", ts.len(), a.spacing, shown.join(", "));
-    println!("{:>6} {:>12} {:>12} {:>12} {:>12} {:>12} {:>12}", "t", "beta", "abar", "c0", "c1", "cmu", "btilde");
+    super::out::line(format_args!(
+        "  {} sampling steps ({:?}): {}{more}",
+        ts.len(),
+        a.spacing,
+        shown.join(", ")
+    ));
+    super::out::line(format_args!(
+        "{:>6} {:>12} {:>12} {:>12} {:>12} {:>12} {:>12}",
+        "t", "beta", "abar", "c0", "c1", "cmu", "btilde"
+    ));
     let mut rows: Vec<usize> = ts.iter().take(4).chain(ts.iter().rev().take(2)).copied().collect();
     rows.sort_unstable_by(|a, b| b.cmp(a));
     rows.dedup();
     for t in rows {
-        println!(
+        super::out::line(format_args!(
             "{t:>6} {:>12.5e} {:>12.5e} {:>12.5e} {:>12.5e} {:>12.5e} {:>12.5e}",
             s.beta(t),
             s.abar(t),
@@ -64,7 +76,7 @@ pub fn run(a: Args) -> Result<()> {
             s.c1(t),
             s.cmu(t),
             s.posterior_variance(t)
-        );
+        ));
     }
     Ok(())
 }

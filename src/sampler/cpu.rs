@@ -70,7 +70,9 @@ impl CpuNet for Denoiser<f32> {
         let rows = chunk.rows();
         // context presence is checked by `scene`
         match (self.arch().cond_dim(), chunk.cond) {
-            (Some(_), None) => return Err(Error::invalid("this model needs a global condition (cond in --context FILE)")),
+            (Some(_), None) => {
+                return Err(Error::invalid("this model needs a global condition (cond in --context FILE)"))
+            }
             (None, Some(_)) => return Err(Error::invalid("this model takes no global condition")),
             _ => {}
         }
@@ -177,7 +179,16 @@ impl<N: CpuNet> CpuBackend<N> {
             }
             let mut next = vec![0f32; d];
             for (i, c) in job.plan.iter().enumerate() {
-                net.denoise(&x, BLOCK_ROWS, &steps[i], scene.as_ref(), cond.as_deref(), labels.as_deref(), &mut scratch, &mut xh);
+                net.denoise(
+                    &x,
+                    BLOCK_ROWS,
+                    &steps[i],
+                    scene.as_ref(),
+                    cond.as_deref(),
+                    labels.as_deref(),
+                    &mut scratch,
+                    &mut xh,
+                );
                 if let Some(v) = job.clip_x0 {
                     xh[..nr * d].iter_mut().for_each(|e| *e = e.clamp(-v, v));
                 }

@@ -120,7 +120,12 @@ impl ModelSpec {
         Ok(Self {
             dim,
             schedule: Schedule::new(m.meta.schedule.kind, m.meta.schedule.train_steps)?,
-            prior: PriorTable { k: m.prior.k, dim, means: m.prior.means.clone(), sigmas: m.prior.sigmas.clone() },
+            prior: PriorTable {
+                k: m.prior.k,
+                dim,
+                means: m.prior.means.clone(),
+                sigmas: m.prior.sigmas.clone(),
+            },
             prior_weights: m.prior.weights.iter().map(|&w| w as f64).collect(),
             normalizer: m.normalizer.clone(),
             cond_dim: m.meta.arch.cond_dim(),
@@ -242,7 +247,9 @@ pub fn layout(spec: &ModelSpec, req: &Request) -> Result<Layout> {
         }
     };
     if per_scene == 0 {
-        return Err(Error::invalid("the request asks for no trajectories (-n / --per-mode must be at least 1)"));
+        return Err(Error::invalid(
+            "the request asks for no trajectories (-n / --per-mode must be at least 1)",
+        ));
     }
     if req.batch_size == 0 {
         return Err(Error::invalid("--batch-size must be at least 1"));
@@ -258,7 +265,10 @@ pub fn layout(spec: &ModelSpec, req: &Request) -> Result<Layout> {
     };
     match (&req.scenes, spec.ctx_dim) {
         (Some(s), Some(c)) if s.features != c && s.tokens > 0 => {
-            return Err(Error::invalid(format!("context tokens have {} features, the model expects {c}", s.features)))
+            return Err(Error::invalid(format!(
+                "context tokens have {} features, the model expects {c}",
+                s.features
+            )))
         }
         (None, Some(_)) => return Err(Error::invalid("this model needs scene context (--context FILE)")),
         _ => {}
@@ -267,9 +277,16 @@ pub fn layout(spec: &ModelSpec, req: &Request) -> Result<Layout> {
         match req.scenes.as_ref().and_then(|s| s.cond.as_ref()) {
             Some(c) if c.len() == scenes as usize * cd => {}
             Some(c) => {
-                return Err(Error::invalid(format!("cond holds {} numbers, expected {scenes} scenes x {cd}", c.len())))
+                return Err(Error::invalid(format!(
+                    "cond holds {} numbers, expected {scenes} scenes x {cd}",
+                    c.len()
+                )))
             }
-            None => return Err(Error::invalid("this model needs a global condition (`cond [S, C]` in --context FILE)")),
+            None => {
+                return Err(Error::invalid(
+                    "this model needs a global condition (`cond [S, C]` in --context FILE)",
+                ))
+            }
         }
     }
     let total = per_scene * scenes;
@@ -360,17 +377,23 @@ impl<'a> Sampler<'a> {
             let hi = (n + step).min(scene_end).min(lay.end);
             let rows = (hi - n) as usize;
             let modes: Vec<u32> = (n..hi).map(|i| lay.mode_of(i)).collect();
-            let context = req.scenes.as_ref().filter(|s| s.tokens > 0 && self.spec.ctx_dim.is_some()).map(|s| {
-                let (m, c, si) = (s.tokens, s.features, scene as usize);
-                SceneRef { tokens: m, features: &s.ctx[si * m * c..(si + 1) * m * c], mask: &s.mask[si * m..(si + 1) * m] }
-            });
-            let cond: Option<Vec<f32>> = match (self.spec.cond_dim, req.scenes.as_ref().and_then(|s| s.cond.as_ref())) {
-                (Some(cd), Some(c)) => {
-                    let row = &c[scene as usize * cd..(scene as usize + 1) * cd];
-                    Some(row.iter().cycle().take(rows * cd).copied().collect())
-                }
-                _ => None,
-            };
+            let context =
+                req.scenes.as_ref().filter(|s| s.tokens > 0 && self.spec.ctx_dim.is_some()).map(|s| {
+                    let (m, c, si) = (s.tokens, s.features, scene as usize);
+                    SceneRef {
+                        tokens: m,
+                        features: &s.ctx[si * m * c..(si + 1) * m * c],
+                        mask: &s.mask[si * m..(si + 1) * m],
+                    }
+                });
+            let cond: Option<Vec<f32>> =
+                match (self.spec.cond_dim, req.scenes.as_ref().and_then(|s| s.cond.as_ref())) {
+                    (Some(cd), Some(c)) => {
+                        let row = &c[scene as usize * cd..(scene as usize + 1) * cd];
+                        Some(row.iter().cycle().take(rows * cd).copied().collect())
+                    }
+                    _ => None,
+                };
             let chunk = Chunk { first_index: n, modes: &modes, labels: None, cond: cond.as_deref(), context };
             let mut out = vec![0f32; rows * d];
             let c = self.backend.run(&job, &chunk, &mut out)?;
@@ -382,7 +405,12 @@ impl<'a> Sampler<'a> {
                 counts[m as usize] += 1;
             }
             let scenes_i = vec![scene as i64; rows];
-            sink(Block { start: (n - lay.start) as usize, samples: &out, modes: &modes_i, scene: &scenes_i })?;
+            sink(Block {
+                start: (n - lay.start) as usize,
+                samples: &out,
+                modes: &modes_i,
+                scene: &scenes_i,
+            })?;
             n = hi;
             progress(n - lay.start);
         }

@@ -26,7 +26,9 @@ fn as_bool(name: &str, t: &safetensors::tensor::TensorView) -> Result<Vec<bool>>
     let b = t.data();
     Ok(match t.dtype() {
         Dtype::BOOL | Dtype::U8 | Dtype::I8 => b.iter().map(|&x| x != 0).collect(),
-        Dtype::I32 | Dtype::U32 | Dtype::F32 => b.chunks_exact(4).map(|c| c.iter().any(|&x| x != 0) && c != [0, 0, 0, 0x80]).collect(),
+        Dtype::I32 | Dtype::U32 | Dtype::F32 => {
+            b.chunks_exact(4).map(|c| c.iter().any(|&x| x != 0) && c != [0, 0, 0, 0x80]).collect()
+        }
         Dtype::I64 | Dtype::U64 => b.chunks_exact(8).map(|c| c.iter().any(|&x| x != 0)).collect(),
         d => return Err(Error::data(format!("tensor `{name}` has dtype {d:?}; expected bool or integers"))),
     })
@@ -46,7 +48,12 @@ pub fn load_scenes(path: &Path) -> Result<Scenes> {
             let ctx = as_f32("ctx", &t).map_err(|e| bad(e.to_string()))?;
             let mt = st.tensor("ctx_mask").map_err(|_| bad("tensor `ctx_mask` [S, M] is missing".into()))?;
             if mt.shape() != [sh[0], sh[1]] {
-                return Err(bad(format!("tensor `ctx_mask` has shape {:?}, expected [{}, {}]", mt.shape(), sh[0], sh[1])));
+                return Err(bad(format!(
+                    "tensor `ctx_mask` has shape {:?}, expected [{}, {}]",
+                    mt.shape(),
+                    sh[0],
+                    sh[1]
+                )));
             }
             (ctx, as_bool("ctx_mask", &mt).map_err(|e| bad(e.to_string()))?, sh[0], sh[1], sh[2])
         }
