@@ -1,0 +1,2 @@
+//! Training with the modal-coupled objective (SPEC §1.4, issue #4).
+pub mod optim;

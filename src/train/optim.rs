@@ -1,0 +1,162 @@
+//! AdamW with global-norm gradient clipping, a warm-up + cosine learning rate, and EMA weights
+//! (issue #4). Parameters are named tensors, walked in name order so results never depend on
+//! map iteration or thread count.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use crate::tensor::Weights;
+
+/// Optimiser settings.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct OptimConfig {
+    /// Peak learning rate.
+    pub lr: f64,
+    /// Final learning rate of the cosine decay, as a fraction of `lr`.
+    pub min_lr_ratio: f64,
+    /// Linear warm-up steps.
+    pub warmup: usize,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+    /// Decoupled weight decay (AdamW), applied to matrices only (not biases, norms, embeddings).
+    pub weight_decay: f64,
+    /// Clip the global gradient norm to this value (0: off).
+    pub clip: f64,
+    /// EMA decay of the weights the model file stores.
+    pub ema: f64,
+}
+
+impl Default for OptimConfig {
+    fn default() -> Self {
+        Self { lr: 2e-3, min_lr_ratio: 0.05, warmup: 200, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 1e-4, clip: 1.0, ema: 0.999 }
+    }
+}
+
+/// The learning rate at step `s` (0-based) of `total`: linear warm-up, then cosine to `min_lr_ratio lr`.
+pub fn learning_rate(c: &OptimConfig, s: usize, total: usize) -> f64 {
+    if s < c.warmup {
+        return c.lr * (s + 1) as f64 / c.warmup as f64;
+    }
+    let span = total.saturating_sub(c.warmup).max(1);
+    let p = ((s - c.warmup) as f64 / span as f64).min(1.0);
+    let lo = c.lr * c.min_lr_ratio;
+    lo + 0.5 * (c.lr - lo) * (1.0 + (std::f64::consts::PI * p).cos())
+}
+
+/// Whether weight decay applies to a tensor: Linear weights only.
+fn decays(name: &str) -> bool {
+    name.ends_with(".weight") && !name.contains("ln") && !name.starts_with("label_emb")
+}
+
+/// AdamW state: first and second moments per parameter, and the step count.
+#[derive(Clone, Debug, PartialEq)]
+pub struct AdamW {
+    pub config: OptimConfig,
+    pub step: usize,
+    pub m: BTreeMap<String, Vec<f32>>,
+    pub v: BTreeMap<String, Vec<f32>>,
+}
+
+impl AdamW {
+    /// Fresh state for `params`.
+    pub fn new(config: OptimConfig, params: &Weights) -> Self {
+        let zeros: BTreeMap<String, Vec<f32>> = params.iter().map(|(k, t)| (k.clone(), vec![0.0; t.len()])).collect();
+        Self { config, step: 0, m: zeros.clone(), v: zeros }
+    }
+
+    /// The global L2 norm of `grads`.
+    pub fn grad_norm(grads: &BTreeMap<String, Vec<f32>>) -> f64 {
+        grads.values().flat_map(|g| g.iter()).map(|&x| (x as f64) * (x as f64)).sum::<f64>().sqrt()
+    }
+
+    /// One update of `params` with `grads` at learning rate `lr`; returns the gradient norm
+    /// before clipping.
+    pub fn update(&mut self, params: &mut Weights, grads: &BTreeMap<String, Vec<f32>>, lr: f64) -> f64 {
+        let c = &self.config;
+        let norm = Self::grad_norm(grads);
+        let scale = if c.clip > 0.0 && norm > c.clip { c.clip / norm } else { 1.0 };
+        self.step += 1;
+        let (b1, b2) = (c.beta1, c.beta2);
+        let bc1 = 1.0 - b1.powi(self.step as i32);
+        let bc2 = 1.0 - b2.powi(self.step as i32);
+        for (name, p) in params.iter_mut() {
+            let Some(g) = grads.get(name) else { continue };
+            let m = self.m.get_mut(name).expect("moment for every parameter");
+            let v = self.v.get_mut(name).expect("moment for every parameter");
+            let wd = if decays(name) { c.weight_decay } else { 0.0 };
+            for i in 0..p.data.len() {
+                let gi = g[i] as f64 * scale;
+                let mi = b1 * m[i] as f64 + (1.0 - b1) * gi;
+                let vi = b2 * v[i] as f64 + (1.0 - b2) * gi * gi;
+                m[i] = mi as f32;
+                v[i] = vi as f32;
+                let w = p.data[i] as f64;
+                let upd = (mi / bc1) / ((vi / bc2).sqrt() + c.eps) + wd * w;
+                p.data[i] = (w - lr * upd) as f32;
+            }
+        }
+        norm
+    }
+}
+
+/// `ema = decay ema + (1 - decay) w`, with the decay warmed up as `min(decay, (1+s)/(10+s))` so early
+/// EMA weights are not dominated by the random initialisation.
+pub fn ema_update(ema: &mut Weights, params: &Weights, decay: f64, step: usize) {
+    let d = decay.min((1.0 + step as f64) / (10.0 + step as f64));
+    for (name, e) in ema.iter_mut() {
+        let p = &params[name];
+        for (ei, &pi) in e.data.iter_mut().zip(&p.data) {
+            *ei = (d * *ei as f64 + (1.0 - d) * pi as f64) as f32;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::tensor::Tensor;
+
+    #[test]
+    fn lr_warmup_then_cosine() {
+        let c = OptimConfig { warmup: 10, ..Default::default() };
+        assert!((learning_rate(&c, 0, 100) - c.lr / 10.0).abs() < 1e-15);
+        assert!((learning_rate(&c, 9, 100) - c.lr).abs() < 1e-15);
+        assert!((learning_rate(&c, 10, 100) - c.lr).abs() < 1e-15);
+        assert!((learning_rate(&c, 100, 100) - c.lr * c.min_lr_ratio).abs() < 1e-12);
+        assert!(learning_rate(&c, 55, 100) < c.lr && learning_rate(&c, 55, 100) > c.lr * c.min_lr_ratio);
+    }
+
+    #[test]
+    fn adamw_minimises_a_quadratic_and_clips() {
+        // minimise sum (w - 3)^2
+        let mut p: Weights = BTreeMap::new();
+        p.insert("a.bias".into(), Tensor::new(vec![3], vec![0.0, 10.0, -5.0]));
+        let c = OptimConfig { lr: 0.1, warmup: 1, weight_decay: 0.0, clip: 0.0, ..Default::default() };
+        let mut opt = AdamW::new(c.clone(), &p);
+        for s in 0..2000 {
+            let g: BTreeMap<String, Vec<f32>> =
+                [("a.bias".to_string(), p["a.bias"].data.iter().map(|w| 2.0 * (w - 3.0)).collect())].into();
+            opt.update(&mut p, &g, learning_rate(&c, s, 2000));
+        }
+        assert!(p["a.bias"].data.iter().all(|w| (w - 3.0).abs() < 1e-3), "{:?}", p["a.bias"].data);
+        // the first Adam step moves each weight by about lr whatever the gradient scale
+        let mut q: Weights = BTreeMap::new();
+        q.insert("b.weight".into(), Tensor::new(vec![2], vec![0.0, 0.0]));
+        let mut opt = AdamW::new(OptimConfig { weight_decay: 0.0, clip: 1.0, ..Default::default() }, &q);
+        let g: BTreeMap<String, Vec<f32>> = [("b.weight".to_string(), vec![300.0, -400.0])].into();
+        assert!((opt.update(&mut q, &g, 0.01) - 500.0).abs() < 1e-9);
+        assert!((q["b.weight"].data[0] + 0.01).abs() < 1e-6 && (q["b.weight"].data[1] - 0.01).abs() < 1e-6);
+    }
+
+    #[test]
+    fn ema_moves_toward_params() {
+        let mut e: Weights = BTreeMap::new();
+        e.insert("x".into(), Tensor::new(vec![1], vec![0.0]));
+        let p: Weights = [("x".to_string(), Tensor::new(vec![1], vec![1.0]))].into();
+        ema_update(&mut e, &p, 0.5, 1000);
+        assert!((e["x"].data[0] - 0.5).abs() < 1e-7);
+        assert!(decays("blocks.0.l1.weight") && !decays("blocks.0.ln.weight") && !decays("label_emb.weight"));
+    }
+}
