@@ -3,7 +3,9 @@
 //! See `SPEC.md` in the shared folder for the contract each module cites.
 pub mod analytic;
 pub mod backend;
+pub mod data;
 pub mod error;
+pub mod gpu;
 pub mod model;
 pub mod nn;
 pub mod output;
@@ -13,6 +15,8 @@ pub mod rng;
 pub mod sampler;
 pub mod schedule;
 pub mod stats;
+pub mod task;
 pub mod tensor;
+pub mod train;
 
 pub use error::{Error, Result};

@@ -1,2 +1,3 @@
 //! Training with the modal-coupled objective (SPEC §1.4, issue #4).
+pub mod checkpoint;
 pub mod optim;

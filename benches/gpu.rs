@@ -1,0 +1,170 @@
+//! GPU engine throughput on three model sizes: trajectories x steps per second and achieved
+//! GFLOP/s, beside the device's own GEMM rate measured in the same run.
+//!
+//! On a software adapter (lavapipe) each config runs at a reduced batch and step count so the
+//! bench finishes in a few minutes; `DMC_BENCH_FULL=1` runs the full sizes anyway.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use criterion::{Criterion, SamplingMode, Throughput};
+use dmc::backend::{Backend, Chunk, Job, PriorTable, SceneRef};
+use dmc::gpu::kernels::{BindCache, GemmParams, Recorder};
+use dmc::gpu::{AdapterChoice, GpuBackend, GpuContext, Precision};
+use dmc::nn::{init_weights, ArchConfig, Denoiser, MlpConfig, TransformerConfig};
+use dmc::process::{reverse_plan, SamplerKind};
+use dmc::schedule::{Schedule, ScheduleKind, Spacing};
+
+struct Config {
+    name: &'static str,
+    arch: ArchConfig,
+    batch: usize,
+    steps: usize,
+    ctx_tokens: usize,
+    /// (batch, steps) on a software adapter.
+    software: (usize, usize),
+}
+
+fn configs() -> Vec<Config> {
+    let mlp = |dim, hidden, blocks| {
+        ArchConfig::Mlp(MlpConfig {
+            dim,
+            hidden,
+            blocks,
+            ratio: 2,
+            time_dim: 64,
+            cond_dim: None,
+            labels: None,
+        })
+    };
+    vec![
+        Config {
+            name: "mlp_d2_h128_b3",
+            arch: mlp(2, 128, 3),
+            batch: 16384,
+            steps: 100,
+            ctx_tokens: 0,
+            software: (256, 10),
+        },
+        Config {
+            name: "mlp_d160_h512_b4",
+            arch: mlp(160, 512, 4),
+            batch: 4096,
+            steps: 50,
+            ctx_tokens: 0,
+            software: (64, 5),
+        },
+        Config {
+            name: "transformer_d160_p20_w128",
+            arch: ArchConfig::Transformer(TransformerConfig {
+                dim: 160,
+                tokens: 20,
+                width: 128,
+                heads: 4,
+                layers: 4,
+                ratio: 4,
+                time_dim: 64,
+                ctx_dim: Some(8),
+                ctx_layers: 2,
+                labels: None,
+            }),
+            batch: 1024,
+            steps: 50,
+            ctx_tokens: 32,
+            software: (16, 3),
+        },
+    ]
+}
+
+/// The device's rate on one large GEMM (GFLOP/s), the yardstick for the model numbers.
+fn gemm_peak(ctx: &Arc<GpuContext>, n: usize) -> f64 {
+    let a = ctx.upload_f32(&vec![0.5; n * n]).unwrap();
+    let w = ctx.upload_f32(&vec![0.25; n * n + n]).unwrap();
+    let out = ctx.buffer(n * n).unwrap();
+    let mut cache = BindCache::default();
+    let mut run = |reps: usize| {
+        let mut rec = Recorder::new();
+        for _ in 0..reps {
+            rec.gemm(&a, &w, &w, &w, &out, GemmParams::linear(n, n, n, 0, (n * n) as u32));
+        }
+        rec.submit(ctx, &mut cache, None).unwrap();
+        ctx.read_f32(&out, 1).unwrap();
+    };
+    run(1);
+    let t = Instant::now();
+    run(4);
+    4.0 * 2.0 * (n * n * n) as f64 / t.elapsed().as_secs_f64() / 1e9
+}
+
+fn main() {
+    let ctx = match GpuContext::new(&AdapterChoice::Any) {
+        Ok(Some(c)) => Arc::new(c),
+        Ok(None) => return eprintln!("skipping gpu bench: no GPU adapter"),
+        Err(e) => return eprintln!("skipping gpu bench: {e}"),
+    };
+    let full = std::env::var("DMC_BENCH_FULL").is_ok_and(|v| v == "1");
+    let reduced = !(ctx.adapter.is_real_gpu || full);
+    let peak = gemm_peak(&ctx, if reduced { 256 } else { 2048 });
+    println!(
+        "adapter: {} ({}, {}); GEMM peak {peak:.1} GFLOP/s",
+        ctx.adapter.name, ctx.adapter.device_type, ctx.adapter.backend
+    );
+    if reduced {
+        println!("software adapter: reduced batch and steps (DMC_BENCH_FULL=1 for the full sizes)");
+    }
+    let mut c = Criterion::default()
+        .sample_size(10)
+        .warm_up_time(Duration::from_millis(1))
+        .measurement_time(Duration::from_secs(1))
+        .configure_from_args();
+    let sched = Schedule::new(ScheduleKind::Linear, 1000).unwrap();
+    let mut summary = Vec::new();
+    for cfg in configs() {
+        let (rows, steps) = if reduced { cfg.software } else { (cfg.batch, cfg.steps) };
+        let d = cfg.arch.dim();
+        let w = init_weights(&cfg.arch, 1);
+        let flops_row = Denoiser::<f32>::new(&cfg.arch, &w).unwrap().flops_per_row(cfg.ctx_tokens);
+        let mut gpu = GpuBackend::new(ctx.clone(), &cfg.arch, &w, Precision::F32).unwrap();
+        let ts = sched.timesteps(steps, Spacing::Trailing).unwrap();
+        let plan = reverse_plan(&sched, SamplerKind::Ddpm, &ts, 0.0).unwrap();
+        let prior = PriorTable { k: 1, dim: d, means: vec![0.0; d], sigmas: vec![1.0] };
+        let job = Job { plan: &plan, prior: &prior, seed: 7, clip_x0: None };
+        let modes = vec![0u32; rows];
+        let c_dim = cfg.arch.ctx_dim().unwrap_or(0);
+        let feats = vec![0.1f32; cfg.ctx_tokens * c_dim];
+        let mask = vec![true; cfg.ctx_tokens];
+        let chunk = Chunk {
+            first_index: 0,
+            modes: &modes,
+            labels: None,
+            cond: None,
+            context: cfg.arch.ctx_dim().map(|_| SceneRef {
+                tokens: cfg.ctx_tokens,
+                features: &feats,
+                mask: &mask,
+            }),
+        };
+        let mut out = vec![0f32; rows * d];
+        let mut g = c.benchmark_group(cfg.name);
+        g.sampling_mode(SamplingMode::Flat);
+        g.throughput(Throughput::Elements((rows * steps) as u64));
+        g.bench_function(format!("gpu_batch{rows}_steps{steps}"), |b| {
+            b.iter(|| gpu.run(&job, &chunk, &mut out).unwrap())
+        });
+        g.finish();
+        let t = Instant::now();
+        gpu.run(&job, &chunk, &mut out).unwrap();
+        let s = t.elapsed().as_secs_f64();
+        let work = (rows * steps) as f64;
+        summary.push(format!(
+            "{:<28} batch {rows:>6} x {steps:>3} steps: {:>12.0} trajectory-steps/s, {:>8.2} GFLOP/s ({:.0}% of GEMM peak)",
+            cfg.name,
+            work / s,
+            work * flops_row / s / 1e9,
+            100.0 * work * flops_row / s / 1e9 / peak
+        ));
+    }
+    for line in summary {
+        println!("{line}");
+    }
+}

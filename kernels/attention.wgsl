@@ -1,0 +1,171 @@
+// Multi-head attention for short sequences (SPEC §2): softmax(q k^T / sqrt(dh) + mask) v per head,
+// online softmax over key tiles held in workgroup memory. One workgroup per (sequence, head,
+// block of QB queries). Masked keys are never multiplied (their K and V are replaced by zeros
+// before use, so even non-finite values cannot leak); a query with no real key gets zeros.
+// Self-attention reads q, k, v as column blocks of one fused projection; cross-attention reads a
+// scene's precomputed k, v shared by every sequence (kv_seq_rows = 0). Twin: AttentionParams.
+
+struct AttentionParams {
+    seqs: u32,
+    lq: u32,
+    lk: u32,
+    heads: u32,
+    dh: u32,
+    scale: f32,
+    q_off: u32,
+    q_ld: u32,
+    k_off: u32,
+    v_off: u32,
+    kv_ld: u32,
+    // rows of the k/v buffer per sequence (0: every sequence shares the same keys)
+    kv_seq_rows: u32,
+    // 0: no mask; 1: mask[b * mask_seq_stride + j] != 0 means key j is real
+    mask_mode: u32,
+    mask_seq_stride: u32,
+    out_off: u32,
+    out_ld: u32,
+    grid_x: u32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
+}
+
+const QB: u32 = 16u;
+const KT: u32 = 16u;
+const DH_MAX: u32 = 64u;
+const ATT_WG: u32 = 64u;
+const NEG_BIG: f32 = -1e30;
+
+@group(0) @binding(0) var<storage, read> qbuf: array<f32>;
+@group(0) @binding(1) var<storage, read> kvbuf: array<f32>;
+@group(0) @binding(2) var<storage, read> mask: array<u32>;
+@group(0) @binding(3) var<storage, read_write> out: array<f32>;
+@group(0) @binding(4) var<uniform> p: AttentionParams;
+
+var<workgroup> q_s: array<f32, QB * DH_MAX>;
+var<workgroup> k_s: array<f32, KT * DH_MAX>;
+var<workgroup> v_s: array<f32, KT * DH_MAX>;
+var<workgroup> acc_s: array<f32, QB * DH_MAX>;
+var<workgroup> sc_s: array<f32, QB * KT>;
+var<workgroup> valid_s: array<u32, KT>;
+var<workgroup> m_s: array<f32, QB>;
+var<workgroup> l_s: array<f32, QB>;
+var<workgroup> alpha_s: array<f32, QB>;
+
+@compute @workgroup_size(ATT_WG)
+fn attention(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>) {
+    let qblocks = (p.lq + QB - 1u) / QB;
+    let gid = wg.y * p.grid_x + wg.x;
+    if (gid >= p.seqs * p.heads * qblocks) {
+        return; // uniform over the workgroup
+    }
+    let lid = lid3.x;
+    let qb = gid % qblocks;
+    let h = (gid / qblocks) % p.heads;
+    let b = gid / (qblocks * p.heads);
+    let dh = p.dh;
+    let hc = h * dh;
+    let q0 = qb * QB;
+
+    for (var e = lid; e < QB * dh; e = e + ATT_WG) {
+        let qi = e / dh;
+        let d = e % dh;
+        let i = q0 + qi;
+        var v = 0.0;
+        if (i < p.lq) {
+            v = qbuf[p.q_off + (b * p.lq + i) * p.q_ld + hc + d] * p.scale;
+        }
+        q_s[qi * DH_MAX + d] = v;
+        acc_s[qi * DH_MAX + d] = 0.0;
+    }
+    if (lid < QB) {
+        m_s[lid] = NEG_BIG;
+        l_s[lid] = 0.0;
+    }
+    for (var k0 = 0u; k0 < p.lk; k0 = k0 + KT) {
+        workgroupBarrier();
+        if (lid < KT) {
+            let j = k0 + lid;
+            var real = j < p.lk;
+            if (real && p.mask_mode == 1u) {
+                real = mask[b * p.mask_seq_stride + j] != 0u;
+            }
+            valid_s[lid] = select(0u, 1u, real);
+        }
+        workgroupBarrier();
+        for (var e = lid; e < KT * dh; e = e + ATT_WG) {
+            let kj = e / dh;
+            let d = e % dh;
+            var kv = 0.0;
+            var vv = 0.0;
+            if (valid_s[kj] != 0u) {
+                let row = (b * p.kv_seq_rows + k0 + kj) * p.kv_ld;
+                kv = kvbuf[row + p.k_off + hc + d];
+                vv = kvbuf[row + p.v_off + hc + d];
+            }
+            k_s[kj * DH_MAX + d] = kv;
+            v_s[kj * DH_MAX + d] = vv;
+        }
+        workgroupBarrier();
+        for (var e = lid; e < QB * KT; e = e + ATT_WG) {
+            let qi = e / KT;
+            let kj = e % KT;
+            var s = NEG_BIG;
+            if (valid_s[kj] != 0u) {
+                s = 0.0;
+                for (var d = 0u; d < dh; d = d + 1u) {
+                    s = fma(q_s[qi * DH_MAX + d], k_s[kj * DH_MAX + d], s);
+                }
+            }
+            sc_s[e] = s;
+        }
+        workgroupBarrier();
+        if (lid < QB) {
+            var tmax = NEG_BIG;
+            for (var kj = 0u; kj < KT; kj = kj + 1u) {
+                if (valid_s[kj] != 0u) {
+                    tmax = max(tmax, sc_s[lid * KT + kj]);
+                }
+            }
+            let m_old = m_s[lid];
+            let m_new = max(m_old, tmax);
+            let alpha = exp(m_old - m_new);
+            var total = 0.0;
+            for (var kj = 0u; kj < KT; kj = kj + 1u) {
+                var pj = 0.0;
+                if (valid_s[kj] != 0u) {
+                    pj = exp(sc_s[lid * KT + kj] - m_new);
+                }
+                sc_s[lid * KT + kj] = pj;
+                total = total + pj;
+            }
+            m_s[lid] = m_new;
+            l_s[lid] = l_s[lid] * alpha + total;
+            alpha_s[lid] = alpha;
+        }
+        workgroupBarrier();
+        for (var e = lid; e < QB * dh; e = e + ATT_WG) {
+            let qi = e / dh;
+            let d = e % dh;
+            var a = acc_s[qi * DH_MAX + d] * alpha_s[qi];
+            for (var kj = 0u; kj < KT; kj = kj + 1u) {
+                a = fma(sc_s[qi * KT + kj], v_s[kj * DH_MAX + d], a);
+            }
+            acc_s[qi * DH_MAX + d] = a;
+        }
+    }
+    workgroupBarrier();
+    for (var e = lid; e < QB * dh; e = e + ATT_WG) {
+        let qi = e / dh;
+        let d = e % dh;
+        let i = q0 + qi;
+        if (i < p.lq) {
+            let l = l_s[qi];
+            var v = 0.0;
+            if (l > 0.0) {
+                v = acc_s[qi * DH_MAX + d] / l;
+            }
+            out[p.out_off + (b * p.lq + i) * p.out_ld + hc + d] = v;
+        }
+    }
+}

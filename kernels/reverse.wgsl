@@ -1,0 +1,86 @@
+// The prior draw x_T = mu_L + sigma_L z (Philox stream 0) and the fused reverse move of
+// src/process.rs `reverse_step`: x_s = a_x0 xhat0 + a_xt x_t + a_mu mu_L + noise sigma_L z
+// (noise skipped when 0), with the optional xhat0 clamp (SPEC §1.3). One invocation per 4
+// consecutive elements of a row (one Philox block, q = element / 4). Twin: ReverseParams (Rust).
+#include "philox.wgsl"
+
+struct ReverseParams {
+    rows: u32,
+    dim: u32,
+    quads: u32,
+    stream: u32,
+    key: vec2<u32>,
+    n0: vec2<u32>,
+    // index of this move in the coefficient table [steps, 4] = (a_x0, a_xt, a_mu, noise)
+    step: u32,
+    use_clip: u32,
+    clip: f32,
+    // number of prior components; sigmas follow the means [k, D] in the prior buffer
+    k: u32,
+    grid_x: u32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
+}
+
+@group(0) @binding(0) var<storage, read_write> x: array<f32>;
+@group(0) @binding(1) var<storage, read> xhat: array<f32>;
+@group(0) @binding(2) var<storage, read> modes: array<u32>;
+@group(0) @binding(3) var<storage, read> prior: array<f32>;
+@group(0) @binding(4) var<storage, read> coeffs: array<f32>;
+@group(0) @binding(5) var<uniform> p: ReverseParams;
+
+@compute @workgroup_size(64)
+fn prior_draw(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let e = gid.y * p.grid_x * 64u + gid.x;
+    if (e >= p.rows * p.quads) {
+        return;
+    }
+    let r = e / p.quads;
+    let q = e % p.quads;
+    let mode = modes[r];
+    let sigma = prior[p.k * p.dim + mode];
+    let z = philox_normals4(p.key, q, p.stream, philox_index(p.n0, r));
+    for (var j = 0u; j < 4u; j = j + 1u) {
+        let c = q * 4u + j;
+        if (c < p.dim) {
+            x[r * p.dim + c] = prior[mode * p.dim + c] + sigma * z[j];
+        }
+    }
+}
+
+@compute @workgroup_size(64)
+fn reverse_step(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let e = gid.y * p.grid_x * 64u + gid.x;
+    if (e >= p.rows * p.quads) {
+        return;
+    }
+    let r = e / p.quads;
+    let q = e % p.quads;
+    let mode = modes[r];
+    let a_x0 = coeffs[p.step * 4u];
+    let a_xt = coeffs[p.step * 4u + 1u];
+    let a_mu = coeffs[p.step * 4u + 2u];
+    let noise = coeffs[p.step * 4u + 3u];
+    let an = noise * prior[p.k * p.dim + mode];
+    var z = vec4<f32>(0.0);
+    if (noise > 0.0) {
+        z = philox_normals4(p.key, q, p.stream, philox_index(p.n0, r));
+    }
+    for (var j = 0u; j < 4u; j = j + 1u) {
+        let c = q * 4u + j;
+        if (c < p.dim) {
+            let i = r * p.dim + c;
+            var xh = xhat[i];
+            if (p.use_clip != 0u) {
+                xh = clamp(xh, -p.clip, p.clip);
+            }
+            let mean = a_x0 * xh + a_xt * x[i] + a_mu * prior[mode * p.dim + c];
+            var v = mean;
+            if (noise > 0.0) {
+                v = mean + an * z[j];
+            }
+            x[i] = v;
+        }
+    }
+}

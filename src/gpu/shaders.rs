@@ -1,0 +1,160 @@
+//! The WGSL sources in `kernels/`, embedded at compile time, and a tiny preprocessor: lines
+//! `#include "file.wgsl"` splice shared helpers in (each file once), and `#ifdef NAME` /
+//! `#else` / `#endif` select variants of one source (no nesting).
+
+use serde::Serialize;
+
+/// Every `.wgsl` file of `kernels/` by name.
+const FILES: &[(&str, &str)] = &[
+    ("philox.wgsl", include_str!("../../kernels/philox.wgsl")),
+    ("philox_probe.wgsl", include_str!("../../kernels/philox_probe.wgsl")),
+    ("gemm.wgsl", include_str!("../../kernels/gemm.wgsl")),
+    ("layer_norm.wgsl", include_str!("../../kernels/layer_norm.wgsl")),
+    ("attention.wgsl", include_str!("../../kernels/attention.wgsl")),
+    ("rows.wgsl", include_str!("../../kernels/rows.wgsl")),
+    ("reverse.wgsl", include_str!("../../kernels/reverse.wgsl")),
+];
+
+/// A compute shader module of `kernels/` (one per top-level file; helpers are included).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
+pub enum Kernel {
+    /// Fused GEMM + bias + activation + residual (`gemm.wgsl`).
+    Gemm,
+    /// The same GEMM reading A and W as vec4 (`gemm.wgsl` with `VEC4`), when 4-aligned.
+    GemmVec4,
+    /// LayerNorm (`layer_norm.wgsl`).
+    LayerNorm,
+    /// Multi-head attention with online softmax and key padding masks (`attention.wgsl`).
+    Attention,
+    /// Row gathers and the time token (`rows.wgsl`).
+    Rows,
+    /// Prior draw and fused reverse step (`reverse.wgsl`).
+    Reverse,
+    /// Philox words and normals for tests (`philox_probe.wgsl`).
+    PhiloxProbe,
+}
+
+impl Kernel {
+    /// Every kernel module.
+    pub const ALL: [Kernel; 6] = [
+        Kernel::Gemm,
+        Kernel::LayerNorm,
+        Kernel::Attention,
+        Kernel::Rows,
+        Kernel::Reverse,
+        Kernel::PhiloxProbe,
+    ];
+
+    /// The top-level file of the module.
+    pub fn file(self) -> &'static str {
+        match self {
+            Kernel::Gemm | Kernel::GemmVec4 => "gemm.wgsl",
+            Kernel::LayerNorm => "layer_norm.wgsl",
+            Kernel::Attention => "attention.wgsl",
+            Kernel::Rows => "rows.wgsl",
+            Kernel::Reverse => "reverse.wgsl",
+            Kernel::PhiloxProbe => "philox_probe.wgsl",
+        }
+    }
+
+    /// The module's compute entry points.
+    pub fn entry_points(self) -> &'static [&'static str] {
+        match self {
+            Kernel::Gemm | Kernel::GemmVec4 => &["gemm"],
+            Kernel::LayerNorm => &["layer_norm"],
+            Kernel::Attention => &["attention"],
+            Kernel::Rows => &["rows"],
+            Kernel::Reverse => &["prior_draw", "reverse_step"],
+            Kernel::PhiloxProbe => &["philox_probe"],
+        }
+    }
+
+    /// Preprocessor names defined for this module.
+    pub fn defines(self) -> &'static [&'static str] {
+        match self {
+            Kernel::GemmVec4 => &["VEC4"],
+            _ => &[],
+        }
+    }
+
+    /// The full WGSL source with includes and conditionals expanded.
+    pub fn source(self) -> String {
+        preprocess(self.file(), self.defines())
+    }
+}
+
+fn raw(name: &str) -> &'static str {
+    FILES.iter().find(|(n, _)| *n == name).map(|(_, s)| *s).unwrap_or_else(|| panic!("no kernel file {name}"))
+}
+
+/// Expand `#include "file.wgsl"` lines recursively (each file at most once) and keep the
+/// `#ifdef` branches that `defines` select.
+pub fn preprocess(name: &str, defines: &[&str]) -> String {
+    let mut out = String::new();
+    let mut seen = Vec::new();
+    expand(name, defines, &mut seen, &mut out);
+    out
+}
+
+fn expand(name: &str, defines: &[&str], seen: &mut Vec<String>, out: &mut String) {
+    if seen.iter().any(|s| s == name) {
+        return;
+    }
+    seen.push(name.to_string());
+    let mut keep = true;
+    for line in raw(name).lines() {
+        let t = line.trim();
+        if let Some(d) = t.strip_prefix("#ifdef") {
+            keep = defines.contains(&d.trim());
+        } else if t == "#else" {
+            keep = !keep;
+        } else if t == "#endif" {
+            keep = true;
+        } else if !keep {
+            continue;
+        } else if let Some(rest) = t.strip_prefix("#include") {
+            expand(rest.trim().trim_matches('"'), defines, seen, out);
+        } else {
+            out.push_str(line);
+            out.push('\n');
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_kernel_validates_with_naga() {
+        for k in Kernel::ALL {
+            let src = k.source();
+            assert!(!src.contains("#include"), "{}: include left", k.file());
+            let module = naga::front::wgsl::parse_str(&src)
+                .unwrap_or_else(|e| panic!("{}: {}", k.file(), e.emit_to_string(&src)));
+            let info = naga::valid::Validator::new(
+                naga::valid::ValidationFlags::all(),
+                naga::valid::Capabilities::all(),
+            )
+            .validate(&module)
+            .unwrap_or_else(|e| panic!("{}: {}", k.file(), e.emit_to_string(&src)));
+            drop(info);
+            for ep in k.entry_points() {
+                assert!(
+                    module.entry_points.iter().any(|e| e.name == *ep),
+                    "{}: no entry point {ep}",
+                    k.file()
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn includes_expand_once() {
+        let s = preprocess("reverse.wgsl", &[]);
+        assert_eq!(s.matches("fn philox4x32_10").count(), 1);
+        let (v, plain) = (Kernel::GemmVec4.source(), Kernel::Gemm.source());
+        assert!(v.contains("array<vec4<f32>>") && !plain.contains("array<vec4<f32>>"));
+        assert!(!v.contains("#if") && !plain.contains("#else"));
+    }
+}

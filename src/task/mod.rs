@@ -1,0 +1,143 @@
+//! Built-in tasks (SPEC §4, TASKS.md): each generates a labelled data set deterministically
+//! from a seed and provides the labeller g(x), a differentiable surrogate of it for
+//! classifier guidance, metrics and a plot.
+//!
+//! Tasks with scenes (drive, maze) need more than a sample to label it: the scene's tokens,
+//! condition or task tensors. They reach the labeller as a [`RowContext`] of the data set row
+//! the sample was generated for ([`Samples::scenes`]).
+
+pub mod metrics;
+pub mod plot;
+pub mod toy2d;
+
+use std::path::Path;
+
+use crate::data::{Dataset, RowContext};
+use crate::error::{Error, Result};
+
+pub use metrics::{energy_distance, energy_distance_bounded, Metrics, ModeMetrics};
+pub use toy2d::Toy2d;
+
+/// Names accepted by [`task_by_name`].
+pub const TASK_NAMES: &[&str] = &["toy2d"];
+
+/// Generated samples to evaluate or plot, in data units.
+#[derive(Clone, Copy, Debug)]
+pub struct Samples<'a> {
+    /// `[N, D]`, row-major.
+    pub x: &'a [f32],
+    /// The mode each sample was requested as, `[N]`.
+    pub requested: &'a [u32],
+    /// For tasks with scenes: the row of the scene data set each sample belongs to, `[N]`.
+    pub scenes: Option<&'a [usize]>,
+}
+
+impl<'a> Samples<'a> {
+    /// Samples without scenes.
+    pub fn new(x: &'a [f32], requested: &'a [u32]) -> Self {
+        Self { x, requested, scenes: None }
+    }
+
+    /// Number of samples N.
+    pub fn len(&self) -> usize {
+        self.requested.len()
+    }
+
+    /// True when there are none.
+    pub fn is_empty(&self) -> bool {
+        self.requested.is_empty()
+    }
+
+    /// The context of sample i: its scene's row of `scenes_data`, or none.
+    pub fn context<'d>(&self, i: usize, scenes_data: &'d Dataset) -> RowContext<'d> {
+        match self.scenes {
+            Some(s) => scenes_data.row_context(s[i]),
+            None => RowContext::none(),
+        }
+    }
+
+    /// Check the shapes against a task: `x` is `N x dim`, modes `< k`, scene rows `< rows`.
+    pub fn check(&self, dim: usize, k: usize, rows: usize) -> Result<()> {
+        let n = self.len();
+        if self.x.len() != n * dim {
+            return Err(Error::invalid(format!(
+                "samples have {} values, expected {n} requested modes x D = {dim}",
+                self.x.len()
+            )));
+        }
+        if let Some(i) = self.requested.iter().position(|&m| m as usize >= k) {
+            return Err(Error::invalid(format!("sample {i} requests mode {} of k = {k}", self.requested[i])));
+        }
+        if let Some(s) = self.scenes {
+            if s.len() != n {
+                return Err(Error::invalid(format!("{} scene indices for {n} samples", s.len())));
+            }
+            if let Some(i) = s.iter().position(|&r| r >= rows) {
+                return Err(Error::invalid(format!("sample {i} names scene {} of {rows}", s[i])));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A built-in task (SPEC §4).
+pub trait Task: Send + Sync {
+    /// The name used on the command line (`toy2d`, `drive`, `maze`).
+    fn name(&self) -> &'static str;
+
+    /// Sample dimension D.
+    fn dim(&self) -> usize;
+
+    /// Number of modes k.
+    fn modes(&self) -> usize;
+
+    /// One name per mode, in mode order.
+    fn label_names(&self) -> Vec<String>;
+
+    /// Context tokens `(M, C)` per sample, for tasks with scenes.
+    fn context_shape(&self) -> Option<(usize, usize)> {
+        None
+    }
+
+    /// Width of the global condition per sample, for tasks that have one.
+    fn cond_dim(&self) -> Option<usize> {
+        None
+    }
+
+    /// `n` labelled rows, a pure function of `(n, seed)`; labels are `label(x)`.
+    fn generate(&self, n: usize, seed: u64) -> Result<Dataset>;
+
+    /// The deterministic labeller g(x) on one sample in data units.
+    fn label(&self, x: &[f32], ctx: RowContext<'_>) -> u32;
+
+    /// The differentiable surrogate of g for classifier guidance: `log p(target | x)` and its
+    /// gradient with respect to x (data units).
+    fn soft_log_posterior(&self, x: &[f64], target: u32, ctx: RowContext<'_>) -> (f64, Vec<f64>);
+
+    /// The task's metrics of `samples` against `held_out` (which also holds the scenes when
+    /// `samples.scenes` is set). For an uncontrolled baseline pass the labeller's own labels
+    /// as `requested`.
+    fn evaluate(&self, samples: &Samples<'_>, held_out: &Dataset) -> Result<Metrics>;
+
+    /// A PNG figure of `data` and `samples` at `path`.
+    fn plot(&self, path: &Path, data: &Dataset, samples: &Samples<'_>) -> Result<()>;
+
+    /// The labeller on every sample.
+    fn label_all(&self, samples: &Samples<'_>, scenes_data: &Dataset) -> Vec<u32> {
+        let d = self.dim();
+        samples
+            .x
+            .chunks_exact(d)
+            .enumerate()
+            .map(|(i, x)| self.label(x, samples.context(i, scenes_data)))
+            .collect()
+    }
+}
+
+/// The built-in task called `name`; an unknown name is a usage error listing the known ones.
+pub fn task_by_name(name: &str) -> Result<Box<dyn Task>> {
+    match name {
+        "toy2d" => Ok(Box::new(Toy2d::new())),
+        _ => Err(Error::invalid(format!("unknown task `{name}`; known tasks: {}", TASK_NAMES.join(", ")))),
+    }
+}

@@ -1,0 +1,103 @@
+//! Shared helpers of the GPU test suites: the adapter (or a skip), fresh random inputs and the
+//! named tolerances.
+#![allow(dead_code)]
+
+use std::sync::{Arc, OnceLock};
+
+use dmc::gpu::{AdapterChoice, GpuContext};
+use dmc::nn::ArchConfig;
+use dmc::rng::PhiloxStream;
+use dmc::tensor::{Tensor, Weights};
+
+/// f32 parity: `max|out - ref| / max|ref|`.
+pub const F32_REL_TOL: f64 = 1e-4;
+
+/// The shared device, or `None` after printing why the test is skipped. With
+/// `DMC_REQUIRE_GPU=1` a missing adapter is a failure instead.
+pub fn gpu_or_skip() -> Option<Arc<GpuContext>> {
+    static CTX: OnceLock<Result<Arc<GpuContext>, String>> = OnceLock::new();
+    let got = CTX.get_or_init(|| match GpuContext::new(&AdapterChoice::Any) {
+        Ok(Some(c)) => Ok(Arc::new(c)),
+        Ok(None) => Err("no adapter".into()),
+        Err(e) => Err(e.to_string()),
+    });
+    match got {
+        Ok(c) => Some(c.clone()),
+        Err(e) => {
+            if std::env::var("DMC_REQUIRE_GPU").is_ok_and(|v| v == "1") {
+                panic!("DMC_REQUIRE_GPU=1 but there is no usable GPU adapter: {e}");
+            }
+            eprintln!("skipping: no GPU adapter ({e})");
+            None
+        }
+    }
+}
+
+/// A fresh seed per call (printed, so a failure can be replayed with `DMC_TEST_SEED`).
+pub fn fresh_seed(test: &str) -> u64 {
+    let seed = std::env::var("DMC_TEST_SEED").ok().and_then(|s| s.parse().ok()).unwrap_or_else(|| {
+        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos() as u64
+    });
+    eprintln!("{test}: seed {seed}");
+    seed
+}
+
+/// A source of random test numbers.
+pub struct Rand(PhiloxStream);
+
+impl Rand {
+    pub fn new(seed: u64) -> Self {
+        Self(PhiloxStream::new(seed, 0x7e57))
+    }
+    pub fn normal(&mut self) -> f32 {
+        self.0.normal() as f32
+    }
+    pub fn normals(&mut self, n: usize, scale: f32) -> Vec<f32> {
+        (0..n).map(|_| self.normal() * scale).collect()
+    }
+    pub fn below(&mut self, n: u32) -> u32 {
+        (self.0.uniform() * n as f64) as u32 % n.max(1)
+    }
+    pub fn word(&mut self) -> u32 {
+        self.0.next_u32()
+    }
+}
+
+/// `max|out - ref| / max|ref|` over the whole tensor; any non-finite output gives infinity.
+pub fn rel_err(out: &[f32], reference: &[f64]) -> f64 {
+    assert_eq!(out.len(), reference.len(), "lengths differ");
+    let mut num = 0.0f64;
+    let mut den = 0.0f64;
+    for (&o, &r) in out.iter().zip(reference) {
+        if !o.is_finite() {
+            return f64::INFINITY;
+        }
+        num = num.max((o as f64 - r).abs());
+        den = den.max(r.abs());
+    }
+    if den == 0.0 {
+        num
+    } else {
+        num / den
+    }
+}
+
+/// Random weights for every tensor of `arch`: Linear as U-like normals / sqrt(fan_in), LayerNorm
+/// weights around 1 and biases around 0 (so every parameter matters).
+pub fn random_weights(arch: &ArchConfig, seed: u64) -> Weights {
+    let mut r = Rand::new(seed);
+    let mut w = Weights::new();
+    for (name, shape) in arch.expected_tensors() {
+        let n: usize = shape.iter().product();
+        let data: Vec<f32> = if shape.len() == 2 {
+            let s = 1.0 / (shape[1] as f32).sqrt();
+            r.normals(n, s)
+        } else if name.ends_with(".weight") {
+            (0..n).map(|_| 1.0 + 0.2 * r.normal()).collect()
+        } else {
+            r.normals(n, 0.2)
+        };
+        w.insert(name, Tensor::new(shape, data));
+    }
+    w
+}

@@ -1,0 +1,285 @@
+//! The GPU engine end to end against the CPU engine: one network evaluation against
+//! `nn::Denoiser<f32>`, whole reverse chains against `sampler::CpuBackend` (mlp and transformer
+//! with context, DDPM and DDIM), chunked against unchunked, adapter selection and profiling.
+
+mod gpu_common;
+
+use dmc::backend::{Backend, Chunk, Job, PriorTable, SceneRef};
+use dmc::gpu::{AdapterChoice, GpuBackend, GpuContext, Precision};
+use dmc::nn::{ArchConfig, Denoiser, Extra, MlpConfig, TransformerConfig};
+use dmc::process::{reverse_plan, SamplerKind};
+use dmc::sampler::cpu::CpuBackend;
+use dmc::schedule::{Schedule, ScheduleKind, Spacing};
+use gpu_common::{fresh_seed, gpu_or_skip, rel_err, Rand, F32_REL_TOL};
+
+fn mlp_arch() -> ArchConfig {
+    ArchConfig::Mlp(MlpConfig {
+        dim: 6,
+        hidden: 48,
+        blocks: 2,
+        ratio: 2,
+        time_dim: 16,
+        cond_dim: Some(3),
+        labels: Some(4),
+    })
+}
+
+fn tf_arch(ctx: bool) -> ArchConfig {
+    ArchConfig::Transformer(TransformerConfig {
+        dim: 12,
+        tokens: 4,
+        width: 32,
+        heads: 4,
+        layers: 2,
+        ratio: 2,
+        time_dim: 16,
+        ctx_dim: ctx.then_some(5),
+        ctx_layers: if ctx { 2 } else { 0 },
+        labels: Some(3),
+    })
+}
+
+fn f64s(v: &[f32]) -> Vec<f64> {
+    v.iter().map(|&x| x as f64).collect()
+}
+
+struct Inputs {
+    modes: Vec<u32>,
+    labels: Vec<u32>,
+    cond: Vec<f32>,
+    ctx: Vec<f32>,
+    mask: Vec<bool>,
+}
+
+fn inputs(r: &mut Rand, arch: &ArchConfig, rows: usize, m: usize, k: usize) -> Inputs {
+    let c = arch.ctx_dim().unwrap_or(0);
+    let mask: Vec<bool> = (0..m).map(|j| j % 3 != 2).collect();
+    let mut ctx = r.normals(m * c, 1.0);
+    // masked tokens carry garbage that must not matter
+    for j in (0..m).filter(|&j| !mask[j]) {
+        ctx[j * c..(j + 1) * c].iter_mut().for_each(|v| *v = f32::NAN);
+    }
+    Inputs {
+        modes: (0..rows).map(|_| r.below(k as u32)).collect(),
+        labels: (0..rows).map(|_| r.below(arch.labels().unwrap_or(0) as u32 + 1)).collect(),
+        cond: r.normals(rows * arch.cond_dim().unwrap_or(0), 1.0),
+        ctx,
+        mask,
+    }
+}
+
+fn chunk<'a>(arch: &ArchConfig, inp: &'a Inputs, first: u64) -> Chunk<'a> {
+    let c = arch.ctx_dim().unwrap_or(0);
+    Chunk {
+        first_index: first,
+        modes: &inp.modes,
+        labels: arch.labels().map(|_| &inp.labels[..]),
+        cond: arch.cond_dim().map(|_| &inp.cond[..]),
+        context: arch.ctx_dim().map(|_| SceneRef {
+            tokens: inp.mask.len(),
+            features: &inp.ctx[..inp.mask.len() * c],
+            mask: &inp.mask,
+        }),
+    }
+}
+
+#[test]
+fn network_forward_matches_cpu_denoiser() {
+    let Some(ctx) = gpu_or_skip() else { return };
+    let mut r = Rand::new(fresh_seed("forward"));
+    for (arch, m) in [
+        (mlp_arch(), 0),
+        (tf_arch(false), 0),
+        (tf_arch(true), 7),
+        (tf_arch(true), 1),
+        (tf_arch(true), 0),
+        (tf_arch(true), 100),
+    ] {
+        let w = gpu_common::random_weights(&arch, r.word() as u64);
+        let cpu = Denoiser::<f32>::new(&arch, &w).unwrap();
+        let mut gpu = GpuBackend::new(ctx.clone(), &arch, &w, Precision::F32).unwrap();
+        for rows in [1, 37, 130] {
+            let inp = inputs(&mut r, &arch, rows, m, 2);
+            let ch = chunk(&arch, &inp, 0);
+            let x = r.normals(rows * arch.dim(), 1.0);
+            let scene = arch.ctx_dim().map(|_| cpu.encode_context(&inp.ctx, &inp.mask, m).unwrap());
+            for t in [1, 431, 1000] {
+                let extra = Extra { cond: ch.cond, labels: ch.labels, ctx: scene.as_ref() };
+                let want = cpu.forward_batch(&x, rows, t, &extra);
+                let got = gpu.denoise(&x, t, &ch).unwrap();
+                let e = rel_err(&got, &f64s(&want));
+                assert!(e <= F32_REL_TOL, "{arch:?} rows {rows} m {m} t {t}: rel err {e}");
+            }
+        }
+    }
+}
+
+#[test]
+fn all_context_masked_equals_no_context_tokens() {
+    let Some(ctx) = gpu_or_skip() else { return };
+    let mut r = Rand::new(fresh_seed("all masked"));
+    let arch = tf_arch(true);
+    let w = gpu_common::random_weights(&arch, 5);
+    let mut gpu = GpuBackend::new(ctx, &arch, &w, Precision::F32).unwrap();
+    let rows = 9;
+    let mut inp = inputs(&mut r, &arch, rows, 6, 2);
+    inp.mask = vec![false; 6];
+    let x = r.normals(rows * arch.dim(), 1.0);
+    let a = gpu.denoise(&x, 250, &chunk(&arch, &inp, 0)).unwrap();
+    let mut empty = inputs(&mut r, &arch, rows, 0, 2);
+    empty.labels = inp.labels.clone();
+    let b = gpu.denoise(&x, 250, &chunk(&arch, &empty, 0)).unwrap();
+    assert_eq!(a, b, "a scene whose tokens are all masked must act as an empty scene");
+}
+
+fn plan(kind: SamplerKind, steps: usize, eta: f64) -> Vec<dmc::process::StepCoeffs> {
+    let s = Schedule::new(ScheduleKind::Linear, 1000).unwrap();
+    let ts = s.timesteps(steps, Spacing::Trailing).unwrap();
+    reverse_plan(&s, kind, &ts, eta).unwrap()
+}
+
+fn prior(r: &mut Rand, k: usize, d: usize) -> PriorTable {
+    PriorTable {
+        k,
+        dim: d,
+        means: r.normals(k * d, 2.0),
+        sigmas: (0..k).map(|i| 0.5 + i as f32 * 0.5).collect(),
+    }
+}
+
+#[test]
+fn whole_chain_matches_cpu_backend() {
+    let Some(ctx) = gpu_or_skip() else { return };
+    let mut r = Rand::new(fresh_seed("chain"));
+    let cases = [
+        (mlp_arch(), SamplerKind::Ddpm, 0.0, 0, None),
+        (mlp_arch(), SamplerKind::Ddim, 0.0, 0, Some(2.0f32)),
+        (tf_arch(true), SamplerKind::Ddpm, 0.0, 9, None),
+        (tf_arch(true), SamplerKind::Ddim, 0.5, 3, None),
+        (tf_arch(false), SamplerKind::Ddpm, 0.0, 0, None),
+    ];
+    for (arch, kind, eta, m, clip) in cases {
+        let w = gpu_common::random_weights(&arch, r.word() as u64);
+        let mut cpu = CpuBackend::new(Denoiser::<f32>::new(&arch, &w).unwrap(), Some(2)).unwrap();
+        let mut gpu = GpuBackend::new(ctx.clone(), &arch, &w, Precision::F32).unwrap();
+        let rows = 45;
+        let d = arch.dim();
+        let pr = prior(&mut r, 3, d);
+        let pl = plan(kind, 12, eta);
+        let job = Job { plan: &pl, prior: &pr, seed: r.word() as u64 | 1 << 40, clip_x0: clip };
+        let inp = inputs(&mut r, &arch, rows, m, 3);
+        let ch = chunk(&arch, &inp, 1_000_003);
+        let mut want = vec![0f32; rows * d];
+        let mut got = vec![f32::NAN; rows * d];
+        let cc = cpu.run(&job, &ch, &mut want).unwrap();
+        let gc = gpu.run(&job, &ch, &mut got).unwrap();
+        assert_eq!(cc, gc, "counters");
+        let e = rel_err(&got, &f64s(&want));
+        assert!(e <= F32_REL_TOL, "{arch:?} {kind:?}: rel err {e}");
+    }
+}
+
+#[test]
+fn chunking_does_not_change_results() {
+    let Some(ctx) = gpu_or_skip() else { return };
+    let mut r = Rand::new(fresh_seed("chunking"));
+    for arch in [mlp_arch(), tf_arch(true)] {
+        let w = gpu_common::random_weights(&arch, 11);
+        let d = arch.dim();
+        let rows = 50;
+        let pr = prior(&mut r, 2, d);
+        let pl = plan(SamplerKind::Ddpm, 6, 0.0);
+        let job = Job { plan: &pl, prior: &pr, seed: 77, clip_x0: None };
+        let inp = inputs(&mut r, &arch, rows, 5, 2);
+        let ch = chunk(&arch, &inp, 500);
+        let mut whole = vec![0f32; rows * d];
+        GpuBackend::new(ctx.clone(), &arch, &w, Precision::F32).unwrap().run(&job, &ch, &mut whole).unwrap();
+        let mut small = GpuBackend::new(ctx.clone(), &arch, &w, Precision::F32).unwrap();
+        small.set_max_rows(7);
+        assert_eq!(small.max_rows(), 7);
+        let mut parts = vec![0f32; rows * d];
+        small.run(&job, &ch, &mut parts).unwrap();
+        assert_eq!(whole, parts, "chunks of 7 differ from one chunk");
+        // and a chunk split by the caller by global index
+        let mut split = vec![0f32; rows * d];
+        for (a, b) in [(0usize, 13usize), (13, 50)] {
+            let sub = Chunk {
+                first_index: ch.first_index + a as u64,
+                modes: &ch.modes[a..b],
+                labels: ch.labels.map(|l| &l[a..b]),
+                cond: ch.cond.map(|c| &c[a * 3..b * 3]),
+                context: ch.context,
+            };
+            small.run(&job, &sub, &mut split[a * d..b * d]).unwrap();
+        }
+        assert_eq!(whole, split, "caller-side split differs");
+    }
+}
+
+#[test]
+fn profile_reports_kernels() {
+    let Some(ctx) = gpu_or_skip() else { return };
+    let arch = mlp_arch();
+    let w = gpu_common::random_weights(&arch, 3);
+    let mut gpu = GpuBackend::new(ctx.clone(), &arch, &w, Precision::F32).unwrap();
+    gpu.set_profiling(true);
+    let mut r = Rand::new(1);
+    let pr = prior(&mut r, 2, 6);
+    let pl = plan(SamplerKind::Ddpm, 4, 0.0);
+    let inp = inputs(&mut r, &arch, 8, 0, 2);
+    let mut out = vec![0f32; 8 * 6];
+    gpu.run(&Job { plan: &pl, prior: &pr, seed: 1, clip_x0: None }, &chunk(&arch, &inp, 0), &mut out)
+        .unwrap();
+    let prof = gpu.take_profile().unwrap();
+    if ctx.has_timestamps() {
+        let get = |n: &str| prof.kernels.iter().find(|k| k.0 == n).map(|k| k.1);
+        assert_eq!(get("reverse_step"), Some(4));
+        assert_eq!(get("prior_draw"), Some(1));
+        assert_eq!(get("layer_norm"), Some(4 * 3));
+        assert!(prof.kernels.iter().all(|k| k.2 >= 0.0 && k.2.is_finite()));
+    } else {
+        assert!(prof.kernels.is_empty());
+    }
+}
+
+#[test]
+fn adapter_selection_rules() {
+    let Some(ctx) = gpu_or_skip() else { return };
+    let list = dmc::gpu::list_adapters();
+    assert!(!list.is_empty());
+    let any_real = list.iter().any(|a| a.is_real_gpu);
+    match GpuContext::new(&AdapterChoice::Auto).unwrap() {
+        Some(c) => assert!(c.adapter.is_real_gpu, "auto took {:?}", c.adapter),
+        None => assert!(!any_real, "auto found no GPU among {list:?}"),
+    }
+    let part = ctx.adapter.name.chars().take(4).collect::<String>().to_uppercase();
+    let named = GpuContext::new(&AdapterChoice::Named(part)).unwrap().unwrap();
+    assert!(named.adapter.name.to_lowercase().starts_with(&ctx.adapter.name[..4].to_lowercase()));
+    let e = GpuContext::new(&AdapterChoice::Named("no-such-adapter-xyz".into())).unwrap_err().to_string();
+    assert!(e.contains("no adapter matches"), "{e}");
+    let json = serde_json::to_string(&list).unwrap();
+    assert!(json.contains("max_storage_binding"));
+}
+
+#[test]
+fn bad_inputs_are_errors_not_panics() {
+    let Some(ctx) = gpu_or_skip() else { return };
+    let arch = mlp_arch();
+    let w = gpu_common::random_weights(&arch, 3);
+    let mut gpu = GpuBackend::new(ctx.clone(), &arch, &w, Precision::F32).unwrap();
+    let mut r = Rand::new(2);
+    let pr = prior(&mut r, 2, 6);
+    let pl = plan(SamplerKind::Ddpm, 2, 0.0);
+    let mut inp = inputs(&mut r, &arch, 4, 0, 2);
+    inp.labels[1] = 9;
+    let mut out = vec![0f32; 24];
+    let job = Job { plan: &pl, prior: &pr, seed: 1, clip_x0: None };
+    assert!(gpu.run(&job, &chunk(&arch, &inp, 0), &mut out).unwrap_err().to_string().contains("label 9"));
+    inp.labels[1] = 0;
+    inp.modes[0] = 5;
+    assert!(gpu.run(&job, &chunk(&arch, &inp, 0), &mut out).is_err());
+    let mut missing = w.clone();
+    missing.remove("blocks.1.l2.bias");
+    let e = GpuBackend::new(ctx, &arch, &missing, Precision::F32).unwrap_err().to_string();
+    assert!(e.contains("blocks.1.l2.bias"), "{e}");
+}

@@ -1,0 +1,617 @@
+//! Every GPU kernel against a naive CPU reference on fresh random inputs and awkward shapes, with
+//! outputs poisoned (NaN) before each run so that unwritten elements fail.
+
+mod gpu_common;
+
+use std::sync::Arc;
+
+use dmc::gpu::kernels::{
+    AttentionParams, BindCache, GemmParams, LayerNormParams, Recorder, Resid, ReverseParams, RowsParams,
+};
+use dmc::gpu::{Act, GpuContext};
+use dmc::process::{reverse_step, StepCoeffs};
+use dmc::rng;
+use gpu_common::{fresh_seed, gpu_or_skip, rel_err, Rand, F32_REL_TOL};
+
+fn run(ctx: &Arc<GpuContext>, rec: &mut Recorder) {
+    let mut cache = BindCache::default();
+    rec.submit(ctx, &mut cache, None).expect("submit");
+}
+
+fn f64s(v: &[f32]) -> Vec<f64> {
+    v.iter().map(|&x| x as f64).collect()
+}
+
+#[test]
+fn philox_known_answers_and_normals_on_the_device() {
+    let Some(ctx) = gpu_or_skip() else { return };
+    let mut r = Rand::new(fresh_seed("philox"));
+    // the three known answers of SPEC §1.8
+    let mut probes: Vec<([u32; 2], [u32; 4])> = vec![
+        ([0, 0], [0; 4]),
+        ([!0, !0], [!0; 4]),
+        ([0xa4093822, 0x299f31d0], [0x243f6a88, 0x85a308d3, 0x13198a2e, 0x03707344]),
+    ];
+    for _ in 0..20000 {
+        probes.push(([r.word(), r.word()], [r.word() % 64, r.word() % 200, r.word(), r.word() % 3]));
+    }
+    let input: Vec<u32> =
+        probes.iter().flat_map(|(k, c)| [k[0], k[1], c[0], c[1], c[2], c[3], 0, 0]).collect();
+    let n = probes.len();
+    let inb = ctx.upload_u32(&input).unwrap();
+    let words = ctx.buffer(4 * n).unwrap();
+    let normals = ctx.buffer(4 * n).unwrap();
+    ctx.poison(&normals);
+    let mut rec = Recorder::new();
+    rec.philox_probe(&inb, &words, &normals, n, false);
+    run(&ctx, &mut rec);
+    let w = ctx.read_u32(&words, 4 * n).unwrap();
+    let z = ctx.read_f32(&normals, 4 * n).unwrap();
+    assert_eq!(&w[0..4], &[0x6627e8d5, 0xe169c58d, 0xbc57ac4c, 0x9b00dbd8]);
+    assert_eq!(&w[4..8], &[0x408f276d, 0x41c83b0e, 0xa20bc7c6, 0x6d5451fd]);
+    assert_eq!(&w[8..12], &[0xd16cfe09, 0x94fdcceb, 0x5001e420, 0x24126ea1]);
+    let mut worst = 0.0f64;
+    for (i, (k, c)) in probes.iter().enumerate() {
+        assert_eq!(&w[4 * i..4 * i + 4], &rng::philox4x32_10(*k, *c), "probe {i}");
+        let n64 = c[2] as u64 | (c[3] as u64) << 32;
+        let want = rng::normals4(*k, c[0], c[1], n64);
+        for j in 0..4 {
+            worst = worst.max((z[4 * i + j] as f64 - want[j]).abs());
+        }
+    }
+    eprintln!("philox normals: max |gpu - cpu| = {worst:.3e}");
+    assert!(worst <= 1e-6, "normals differ from rng::normals4 by {worst}");
+}
+
+#[test]
+fn normal_map_matches_cpu_on_extreme_words() {
+    let Some(ctx) = gpu_or_skip() else { return };
+    let mut r = Rand::new(fresh_seed("extreme words"));
+    // word edges of the uniform map and of the quadrant / octant reduction
+    let mut edges: Vec<u32> =
+        vec![0, 0xff, 0x100, 0x1ff, 0xffff_ffff, 0xffff_ff00, 0xfeff_ffff, 0x7fff_ffff, 0x8000_0000];
+    for m in [
+        0x1f_ffffu32,
+        0x20_0000,
+        0x3f_ffff,
+        0x40_0000,
+        0x5f_ffff,
+        0x60_0000,
+        0x7f_ffff,
+        0x80_0000,
+        0xbf_ffff,
+        0xc0_0000,
+        0xff_fffe,
+        1,
+        2,
+        3,
+    ] {
+        edges.push(m << 8);
+        edges.push((m << 8) | 0xff);
+    }
+    let mut blocks: Vec<[u32; 4]> = Vec::new();
+    for &a in &edges {
+        for &b in &edges {
+            blocks.push([a, b, b, a]);
+        }
+    }
+    for _ in 0..20000 {
+        blocks.push([r.word(), r.word(), r.word(), r.word()]);
+    }
+    let n = blocks.len();
+    let input: Vec<u32> = blocks.iter().flat_map(|w| [0, 0, w[0], w[1], w[2], w[3], 0, 0]).collect();
+    let inb = ctx.upload_u32(&input).unwrap();
+    let words = ctx.buffer(4 * n).unwrap();
+    let normals = ctx.buffer(4 * n).unwrap();
+    ctx.poison(&normals);
+    let mut rec = Recorder::new();
+    rec.philox_probe(&inb, &words, &normals, n, true);
+    run(&ctx, &mut rec);
+    let z = ctx.read_f32(&normals, 4 * n).unwrap();
+    let mut worst = (0.0f64, 0usize);
+    for (i, w) in blocks.iter().enumerate() {
+        let (a, b) = rng::box_muller(rng::uniform(w[0]), rng::uniform(w[1]));
+        let (c, d) = rng::box_muller(rng::uniform(w[2]), rng::uniform(w[3]));
+        for (j, want) in [a, b, c, d].into_iter().enumerate() {
+            let e = (z[4 * i + j] as f64 - want).abs();
+            if e > worst.0 || e.is_nan() {
+                worst = (e, i);
+            }
+        }
+    }
+    eprintln!("extreme words: max |gpu - cpu| = {:.3e}", worst.0);
+    assert!(worst.0 <= 1e-6, "normal map off by {} on words {:08x?}", worst.0, blocks[worst.1]);
+}
+
+/// Naive `act(A W^T + b) + resid` in f64.
+fn gemm_ref(a: &[f32], w: &[f32], b: &[f32], m: usize, n: usize, k: usize, act: Act) -> Vec<f64> {
+    let mut out = vec![0.0; m * n];
+    for i in 0..m {
+        for j in 0..n {
+            let mut s = b[j] as f64;
+            for l in 0..k {
+                s += a[i * k + l] as f64 * w[j * k + l] as f64;
+            }
+            out[i * n + j] = match act {
+                Act::None => s,
+                Act::Silu => s / (1.0 + (-s).exp()),
+                Act::Gelu => {
+                    0.5 * s
+                        * (1.0 + ((2.0 / std::f64::consts::PI).sqrt() * (s + 0.044715 * s * s * s)).tanh())
+                }
+            };
+        }
+    }
+    out
+}
+
+#[test]
+fn gemm_matches_naive_reference_on_awkward_shapes() {
+    let Some(ctx) = gpu_or_skip() else { return };
+    let mut r = Rand::new(fresh_seed("gemm"));
+    let shapes = [
+        (1, 1, 1),
+        (1, 2, 128),
+        (37, 2, 128),
+        (5, 7, 3),
+        (130, 67, 45),
+        (64, 64, 64),
+        (65, 65, 17),
+        (3, 1920, 33),
+        (200, 160, 512),
+        (17, 5, 1920),
+    ];
+    let tiles = [None, Some((4, 4, 8)), Some((8, 16, 16)), Some((16, 2, 32))];
+    for (si, &(m, n, k)) in shapes.iter().enumerate() {
+        for act in [Act::None, Act::Silu, Act::Gelu] {
+            for resid in [Resid::None, Resid::Accumulate, Resid::Buffer] {
+                let a = r.normals(m * k, 1.0);
+                let w = r.normals(n * k, 1.0 / (k as f32).sqrt());
+                let b = r.normals(n, 0.5);
+                let res = r.normals(m * n, 1.0);
+                let mut want = gemm_ref(&a, &w, &b, m, n, k, act);
+                if resid != Resid::None {
+                    want.iter_mut().zip(&res).for_each(|(o, &v)| *o += v as f64);
+                }
+                // weights and bias at offsets in one buffer, as the engine packs them
+                // an offset of 4 lets the vec4 variant run (when k allows), 3 forces the scalar one
+                let pad = 3 + (si + resid as usize) % 2;
+                let mut wb = vec![7.0f32; pad];
+                wb.extend_from_slice(&w);
+                wb.extend_from_slice(&b);
+                let wbuf = ctx.upload_f32(&wb).unwrap();
+                let abuf = ctx.upload_f32(&a).unwrap();
+                let rbuf = ctx.upload_f32(&res).unwrap();
+                let out = ctx.buffer(m * n).unwrap();
+                if resid == Resid::Accumulate {
+                    ctx.write_f32(&out, 0, &res);
+                } else {
+                    ctx.poison(&out);
+                }
+                let p = GemmParams::linear(m, n, k, pad as u32, (pad + n * k) as u32).act(act).resid(resid);
+                let mut rec = Recorder::new();
+                match tiles[(si + act as usize) % tiles.len()] {
+                    Some(t) => rec.gemm_tiled(&abuf, &wbuf, &wbuf, &rbuf, &out, p, t),
+                    None => rec.gemm(&abuf, &wbuf, &wbuf, &rbuf, &out, p),
+                }
+                run(&ctx, &mut rec);
+                let got = ctx.read_f32(&out, m * n).unwrap();
+                let e = rel_err(&got, &want);
+                assert!(e <= F32_REL_TOL, "gemm {m}x{n}x{k} {act:?} {resid:?}: rel err {e}");
+            }
+        }
+    }
+}
+
+#[test]
+fn gemm_row_maps_and_bias_tables() {
+    let Some(ctx) = gpu_or_skip() else { return };
+    let mut r = Rand::new(fresh_seed("gemm maps"));
+    // the transformer's token GEMMs: rows*P data tokens in, sequence rows (P+1 per row) out
+    let (rows, pn, p, w) = (3, 5, 4, 24);
+    let l = pn + 1;
+    let x = r.normals(rows * pn * p, 1.0);
+    let wt = r.normals(w * p, 0.5);
+    let table = r.normals(pn * w, 1.0);
+    let mut wb = wt.clone();
+    wb.extend_from_slice(&table);
+    let wbuf = ctx.upload_f32(&wb).unwrap();
+    let xb = ctx.upload_f32(&x).unwrap();
+    let s = ctx.buffer(rows * l * w).unwrap();
+    ctx.poison(&s);
+    let pt = GemmParams { bias_rows: pn as u32, ..GemmParams::linear(rows * pn, w, p, 0, (w * p) as u32) }
+        .map_out(pn, l, 1);
+    let mut rec = Recorder::new();
+    rec.gemm(&xb, &wbuf, &wbuf, &wbuf, &s, pt);
+    run(&ctx, &mut rec);
+    let got = ctx.read_f32(&s, rows * l * w).unwrap();
+    for rr in 0..rows {
+        assert!(got[rr * l * w..(rr * l + 1) * w].iter().all(|v| v.is_nan()), "time-token row was written");
+        for j in 0..pn {
+            let i = rr * pn + j;
+            let want = gemm_ref(&x[i * p..(i + 1) * p], &wt, &table[j * w..(j + 1) * w], 1, w, p, Act::None);
+            let e = rel_err(&got[(rr * l + 1 + j) * w..(rr * l + 2 + j) * w], &want);
+            assert!(e <= F32_REL_TOL, "row {rr} token {j}: {e}");
+        }
+    }
+    // and reading them back: A rows mapped the same way, no bias
+    let out = ctx.buffer(rows * pn * 2).unwrap();
+    ctx.poison(&out);
+    let w2 = r.normals(2 * w, 0.3);
+    let w2b = ctx.upload_f32(&w2).unwrap();
+    let mut rec = Recorder::new();
+    rec.gemm(&s, &w2b, &w2b, &w2b, &out, GemmParams::linear(rows * pn, 2, w, 0, 0).no_bias().map_a(pn, l, 1));
+    run(&ctx, &mut rec);
+    let got2 = ctx.read_f32(&out, rows * pn * 2).unwrap();
+    let mut src = Vec::new();
+    for rr in 0..rows {
+        src.extend_from_slice(&got[(rr * l + 1) * w..(rr * l + l) * w]);
+    }
+    let e = rel_err(&got2, &gemm_ref(&src, &w2, &[0.0, 0.0], rows * pn, 2, w, Act::None));
+    assert!(e <= F32_REL_TOL, "mapped A rows: {e}");
+}
+
+fn layer_norm_ref(x: &[f32], g: &[f32], s: &[f32], rows: usize, w: usize) -> Vec<f64> {
+    let mut out = vec![0.0; rows * w];
+    for r in 0..rows {
+        let row = &x[r * w..(r + 1) * w];
+        let mean = row.iter().map(|&v| v as f64).sum::<f64>() / w as f64;
+        let var = row.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / w as f64;
+        let rstd = 1.0 / (var + 1e-5).sqrt();
+        for c in 0..w {
+            out[r * w + c] = (row[c] as f64 - mean) * rstd * g[c] as f64 + s[c] as f64;
+        }
+    }
+    out
+}
+
+#[test]
+fn layer_norm_matches_reference() {
+    let Some(ctx) = gpu_or_skip() else { return };
+    let mut r = Rand::new(fresh_seed("layer norm"));
+    for (rows, w) in [(1, 1), (1, 2), (3, 7), (100, 64), (37, 160), (5, 1920), (70000, 3)] {
+        let x: Vec<f32> = r.normals(rows * w, 2.0).iter().map(|v| v + 3.0).collect();
+        let g = r.normals(w, 1.0);
+        let s = r.normals(w, 1.0);
+        let mut params = vec![0.5f32; 5];
+        params.extend_from_slice(&g);
+        let xb = ctx.upload_f32(&x).unwrap();
+        let gb = ctx.upload_f32(&params).unwrap();
+        let sb = ctx.upload_f32(&s).unwrap();
+        let y = ctx.buffer(rows * w).unwrap();
+        ctx.poison(&y);
+        let mut rec = Recorder::new();
+        rec.layer_norm(&xb, &gb, &sb, &y, LayerNormParams::new(rows, w, 5, 0));
+        run(&ctx, &mut rec);
+        let got = ctx.read_f32(&y, rows * w).unwrap();
+        let e = rel_err(&got, &layer_norm_ref(&x, &g, &s, rows, w));
+        assert!(e <= F32_REL_TOL, "layer norm {rows}x{w}: rel err {e}");
+    }
+}
+
+/// Naive attention: q `[seqs*lq, W]`, k/v `[kv_seqs*lk, W]` (kv_seqs = 1: shared), mask per key.
+#[allow(clippy::too_many_arguments)]
+fn attention_ref(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    seqs: usize,
+    lq: usize,
+    lk: usize,
+    heads: usize,
+    w: usize,
+    shared: bool,
+    mask: Option<&[bool]>,
+) -> Vec<f64> {
+    let dh = w / heads;
+    let scale = 1.0 / (dh as f64).sqrt();
+    let mut out = vec![0.0; seqs * lq * w];
+    for b in 0..seqs {
+        let kb = if shared { 0 } else { b };
+        for h in 0..heads {
+            for i in 0..lq {
+                let qi = &q[(b * lq + i) * w + h * dh..][..dh];
+                let real: Vec<usize> = (0..lk).filter(|&j| mask.is_none_or(|m| m[j])).collect();
+                if real.is_empty() {
+                    continue;
+                }
+                let s: Vec<f64> = real
+                    .iter()
+                    .map(|&j| {
+                        let kj = &k[(kb * lk + j) * w + h * dh..][..dh];
+                        qi.iter().zip(kj).map(|(&a, &c)| a as f64 * c as f64).sum::<f64>() * scale
+                    })
+                    .collect();
+                let mx = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                let e: Vec<f64> = s.iter().map(|&x| (x - mx).exp()).collect();
+                let tot: f64 = e.iter().sum();
+                for (jj, &j) in real.iter().enumerate() {
+                    for d in 0..dh {
+                        out[(b * lq + i) * w + h * dh + d] +=
+                            e[jj] / tot * v[(kb * lk + j) * w + h * dh + d] as f64;
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn attention_matches_reference_with_masks() {
+    let Some(ctx) = gpu_or_skip() else { return };
+    let mut r = Rand::new(fresh_seed("attention"));
+    // (seqs, lq, lk, heads, dh, masked) self-attention through a fused q|k|v buffer
+    for (seqs, l, heads, dh, masked) in [
+        (1, 1, 1, 2, false),
+        (3, 21, 4, 32, false),
+        (1, 100, 2, 64, true),
+        (2, 5, 3, 1, true),
+        (7, 17, 1, 16, false),
+    ] {
+        let w = heads * dh;
+        let n = seqs * l;
+        let qkv = r.normals(n * 3 * w, 1.0);
+        let mut mask: Vec<bool> = (0..l).map(|_| r.below(3) != 0).collect();
+        if masked && l == 5 {
+            mask = vec![false; l]; // every key masked: zeros
+        }
+        let split = |c: usize| -> Vec<f32> {
+            (0..n).flat_map(|i| qkv[i * 3 * w + c * w..i * 3 * w + (c + 1) * w].to_vec()).collect()
+        };
+        let (q, k, v) = (split(0), split(1), split(2));
+        // masked keys' k and v are garbage that must not leak
+        let mut qkv_dev = qkv.clone();
+        if masked {
+            for i in 0..n {
+                if !mask[i % l] {
+                    qkv_dev[i * 3 * w + w..i * 3 * w + 3 * w].iter_mut().for_each(|x| *x = f32::NAN);
+                }
+            }
+        }
+        let want = attention_ref(&q, &k, &v, seqs, l, l, heads, w, false, masked.then_some(&mask[..]));
+        let qb = ctx.upload_f32(&qkv_dev).unwrap();
+        let mb = ctx.upload_u32(&mask.iter().map(|&b| b as u32).collect::<Vec<_>>()).unwrap();
+        let out = ctx.buffer(n * w).unwrap();
+        ctx.poison(&out);
+        let p = AttentionParams {
+            seqs: seqs as u32,
+            lq: l as u32,
+            lk: l as u32,
+            heads: heads as u32,
+            dh: dh as u32,
+            scale: 1.0 / (dh as f32).sqrt(),
+            q_ld: 3 * w as u32,
+            k_off: w as u32,
+            v_off: 2 * w as u32,
+            kv_ld: 3 * w as u32,
+            kv_seq_rows: l as u32,
+            mask_mode: masked as u32,
+            out_ld: w as u32,
+            ..Default::default()
+        };
+        let mut rec = Recorder::new();
+        rec.attention(&qb, &qb, &mb, &out, p);
+        run(&ctx, &mut rec);
+        let got = ctx.read_f32(&out, n * w).unwrap();
+        if masked && mask.iter().all(|m| !m) {
+            assert!(got.iter().all(|&x| x == 0.0), "all keys masked must give zeros");
+        } else {
+            let e = rel_err(&got, &want);
+            assert!(e <= F32_REL_TOL, "self-attention seqs {seqs} l {l} heads {heads} dh {dh}: {e}");
+        }
+    }
+    // cross-attention: every query row against one shared scene of m keys (0, 1, 100 tokens)
+    for (nq, m, heads, dh) in [(40, 1, 4, 8), (33, 100, 2, 32), (5, 0, 1, 4), (64, 7, 4, 16)] {
+        let w = heads * dh;
+        let q = r.normals(nq * w, 1.0);
+        let kv = r.normals(m.max(1) * 2 * w, 1.0);
+        let mask: Vec<bool> = (0..m).map(|j| j % 3 != 1 || m == 1).collect();
+        let k: Vec<f32> = (0..m).flat_map(|j| kv[j * 2 * w..j * 2 * w + w].to_vec()).collect();
+        let v: Vec<f32> = (0..m).flat_map(|j| kv[j * 2 * w + w..(j + 1) * 2 * w].to_vec()).collect();
+        let want = attention_ref(&q, &k, &v, 1, nq, m, heads, w, true, Some(&mask));
+        let qb = ctx.upload_f32(&q).unwrap();
+        let kb = ctx.upload_f32(&kv).unwrap();
+        let mb = ctx.upload_u32(&mask.iter().map(|&b| b as u32).chain([0]).collect::<Vec<_>>()).unwrap();
+        let out = ctx.buffer(nq * w).unwrap();
+        ctx.poison(&out);
+        let p = AttentionParams {
+            seqs: 1,
+            lq: nq as u32,
+            lk: m as u32,
+            heads: heads as u32,
+            dh: dh as u32,
+            scale: 1.0 / (dh as f32).sqrt(),
+            q_ld: w as u32,
+            k_off: 0,
+            v_off: w as u32,
+            kv_ld: 2 * w as u32,
+            kv_seq_rows: 0,
+            mask_mode: 1,
+            out_ld: w as u32,
+            ..Default::default()
+        };
+        let mut rec = Recorder::new();
+        rec.attention(&qb, &kb, &mb, &out, p);
+        run(&ctx, &mut rec);
+        let got = ctx.read_f32(&out, nq * w).unwrap();
+        if m == 0 {
+            assert!(got.iter().all(|&x| x == 0.0), "no keys must give zeros");
+        } else {
+            let e = rel_err(&got, &want);
+            assert!(e <= F32_REL_TOL, "cross-attention nq {nq} m {m}: {e}");
+        }
+    }
+}
+
+#[test]
+fn rows_gathers_and_time_token() {
+    let Some(ctx) = gpu_or_skip() else { return };
+    let mut r = Rand::new(fresh_seed("rows"));
+    let (rows, w, k, l) = (9, 13, 4, 3);
+    let emb = r.normals((k + 1) * w, 1.0);
+    let table = r.normals(2 * w, 1.0);
+    let idx: Vec<u32> = (0..rows).map(|_| r.below(k as u32 + 1)).collect();
+    let mut wb = vec![1.0f32; 2];
+    wb.extend_from_slice(&emb);
+    let eb = ctx.upload_f32(&wb).unwrap();
+    let tb = ctx.upload_f32(&table).unwrap();
+    let ib = ctx.upload_u32(&idx).unwrap();
+    let out = ctx.buffer(rows * l * w).unwrap();
+    ctx.poison(&out);
+    let p = RowsParams {
+        rows: rows as u32,
+        width: w as u32,
+        use_table: 1,
+        t_off: w as u32,
+        use_emb: 1,
+        e_off: 2,
+        out_stride: l as u32,
+        ldo: w as u32,
+        ..Default::default()
+    };
+    let mut rec = Recorder::new();
+    rec.rows(&tb, &eb, &ib, &out, p);
+    // then accumulate the gather alone into row 1 of each sequence (after setting it)
+    rec.rows(&tb, &eb, &ib, &out, RowsParams { out_row_off: 1, use_emb: 0, ..p });
+    rec.rows(&tb, &eb, &ib, &out, RowsParams { out_row_off: 1, use_table: 0, accumulate: 1, ..p });
+    run(&ctx, &mut rec);
+    let got = ctx.read_f32(&out, rows * l * w).unwrap();
+    for rr in 0..rows {
+        let e = &emb[idx[rr] as usize * w..(idx[rr] as usize + 1) * w];
+        for c in 0..w {
+            let want = table[w + c] + e[c];
+            assert_eq!(got[(rr * l) * w + c], want);
+            assert_eq!(got[(rr * l + 1) * w + c], table[w + c] + e[c]);
+            assert!(got[(rr * l + 2) * w + c].is_nan(), "row 2 must stay unwritten");
+        }
+    }
+}
+
+#[test]
+fn prior_draw_and_reverse_step_match_process_reverse_step() {
+    let Some(ctx) = gpu_or_skip() else { return };
+    let mut r = Rand::new(fresh_seed("reverse step"));
+    let sched = dmc::schedule::Schedule::new(dmc::schedule::ScheduleKind::Linear, 1000).unwrap();
+    let steps = [
+        StepCoeffs::ddpm(&sched, 1000, 999),
+        StepCoeffs::ddpm(&sched, 10, 1),
+        StepCoeffs::ddpm(&sched, 1, 0),
+        StepCoeffs::ddim(&sched, 500, 400, 0.0),
+        StepCoeffs::ddim(&sched, 500, 400, 0.7),
+    ];
+    for (dim, rows, n0, clip) in [
+        (1usize, 5usize, 0u64, None),
+        (5, 33, (1u64 << 32) - 7, Some(1.5f32)),
+        (160, 70, 123_456_789_012, None),
+        (2, 1, 42, Some(0.3)),
+    ] {
+        let k = 3;
+        let seed = r.word() as u64 | (r.word() as u64) << 32;
+        let means = r.normals(k * dim, 2.0);
+        let sigmas = vec![1.0f32, 0.5, 2.5];
+        let modes: Vec<u32> = (0..rows).map(|_| r.below(k as u32)).collect();
+        let xhat = r.normals(rows * dim, 1.5);
+        let mut prior = means.clone();
+        prior.extend_from_slice(&sigmas);
+        let coeffs: Vec<f32> = steps
+            .iter()
+            .flat_map(|c| [c.a_x0 as f32, c.a_xt as f32, c.a_mu as f32, c.noise as f32])
+            .collect();
+        let key = rng::seed_key(seed);
+        // prior draw on CPU: x_T = mu + sigma z (stream 0)
+        let mut x_cpu = vec![0f32; rows * dim];
+        let mut z = vec![0f32; dim];
+        for rr in 0..rows {
+            let l = modes[rr] as usize;
+            rng::fill_normals(key, rng::STREAM_PRIOR, n0 + rr as u64, &mut z);
+            for j in 0..dim {
+                x_cpu[rr * dim + j] = means[l * dim + j] + sigmas[l] * z[j];
+            }
+        }
+        let xb = ctx.buffer(rows * dim).unwrap();
+        ctx.poison(&xb);
+        let xhb = ctx.upload_f32(&xhat).unwrap();
+        let mb = ctx.upload_u32(&modes).unwrap();
+        let pb = ctx.upload_f32(&prior).unwrap();
+        let cb = ctx.upload_f32(&coeffs).unwrap();
+        let mut rp = ReverseParams::new(rows, dim, seed, n0, k);
+        if let Some(v) = clip {
+            (rp.use_clip, rp.clip) = (1, v);
+        }
+        let mut rec = Recorder::new();
+        rec.prior_draw(&xb, &mb, &pb, rp);
+        run(&ctx, &mut rec);
+        let x0 = ctx.read_f32(&xb, rows * dim).unwrap();
+        let e = rel_err(&x0, &f64s(&x_cpu));
+        assert!(e <= 1e-5, "prior draw D {dim}: {e}");
+        let mut x_gpu = x0;
+        for (i, c) in steps.iter().enumerate() {
+            // both sides start from the same x so each move is compared on its own
+            ctx.write_f32(&xb, 0, &x_gpu);
+            let mut next_cpu = vec![0f32; rows * dim];
+            for (rr, &mode) in modes.iter().enumerate() {
+                let l = mode as usize;
+                if c.noise > 0.0 {
+                    rng::fill_normals(key, i as u32 + 1, n0 + rr as u64, &mut z);
+                }
+                let row = rr * dim..(rr + 1) * dim;
+                let mut xh: Vec<f32> = xhat[row.clone()].to_vec();
+                if let Some(v) = clip {
+                    xh.iter_mut().for_each(|e| *e = e.clamp(-v, v));
+                }
+                reverse_step(
+                    c,
+                    &x_gpu[row.clone()],
+                    &xh,
+                    &means[l * dim..(l + 1) * dim],
+                    sigmas[l],
+                    &z,
+                    &mut next_cpu[row],
+                );
+            }
+            let mut rp_i = rp;
+            rp_i.stream = i as u32 + 1;
+            rp_i.step = i as u32;
+            let mut rec = Recorder::new();
+            rec.reverse_step(&xb, &xhb, &mb, &pb, &cb, rp_i);
+            run(&ctx, &mut rec);
+            x_gpu = ctx.read_f32(&xb, rows * dim).unwrap();
+            let e = rel_err(&x_gpu, &f64s(&next_cpu));
+            assert!(e <= 1e-5, "reverse step {i} (t {} -> {}) D {dim}: rel err {e}", c.t, c.s);
+        }
+    }
+}
+
+#[test]
+#[ignore = "timing probe"]
+fn gemm_speed_probe() {
+    let Some(ctx) = gpu_or_skip() else { return };
+    let n = 256;
+    let a = ctx.upload_f32(&vec![0.5; n * n]).unwrap();
+    let w = ctx.upload_f32(&vec![0.25; n * n + n]).unwrap();
+    let out = ctx.buffer(n * n).unwrap();
+    for tile in [(16, 16, 16), (8, 8, 16), (4, 4, 16), (8, 8, 32), (16, 16, 8)] {
+        for off in [0u32, 1] {
+            let mut cache = BindCache::default();
+            let mut go = |reps: usize| {
+                let mut rec = Recorder::new();
+                for _ in 0..reps {
+                    let p = GemmParams { w_off: off, ..GemmParams::linear(n, n, n, 0, (n * n) as u32) };
+                    rec.gemm_tiled(&a, &w, &w, &w, &out, p, tile);
+                }
+                rec.submit(&ctx, &mut cache, None).unwrap();
+                ctx.read_f32(&out, 1).unwrap();
+            };
+            go(1);
+            let t = std::time::Instant::now();
+            go(4);
+            let s = t.elapsed().as_secs_f64();
+            eprintln!(
+                "tile {tile:?} vec4 {}: {:.2} GFLOP/s",
+                off == 0,
+                4.0 * 2.0 * (n * n * n) as f64 / s / 1e9
+            );
+        }
+    }
+}
