@@ -5,6 +5,7 @@ pub mod analytic;
 pub mod backend;
 pub mod data;
 pub mod error;
+pub mod eval;
 pub mod gpu;
 pub mod model;
 pub mod nn;

@@ -1,6 +1,8 @@
 //! Subcommands. Each parses into a library request and prints the result; errors become one
 //! line on stderr with exit code 2 (usage) or 1 (runtime).
 
+mod data_cmd;
+mod eval_cmd;
 mod init_cmd;
 mod out;
 mod prior_cmd;
@@ -26,6 +28,10 @@ enum Command {
     Schedule(schedule_cmd::Args),
     /// Build a mixture prior and print its geometry and separation report (SPEC §1.5).
     Prior(prior_cmd::Args),
+    /// Export a built-in task's data set (x, labels, ctx, ...) for other tools.
+    Data(data_cmd::Args),
+    /// Sample every mode of a model and score it with a task's metrics (and a plot).
+    Eval(eval_cmd::Args),
     /// Write a model with seeded random weights of a given architecture (benchmarks, interop).
     Init(init_cmd::Args),
 }
@@ -37,5 +43,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Schedule(a) => schedule_cmd::run(a),
         Command::Prior(a) => prior_cmd::run(a),
         Command::Init(a) => init_cmd::run(a),
+        Command::Data(a) => data_cmd::run(a),
+        Command::Eval(a) => eval_cmd::run(a),
     }
 }

@@ -1,0 +1,101 @@
+use std::path::PathBuf;
+
+use clap::Args as ClapArgs;
+use dmc::eval::{evaluate, EvalOptions, HELD_OUT_SEED};
+use dmc::process::SamplerKind;
+use dmc::sampler::Method;
+use dmc::schedule::Spacing;
+use dmc::task::{task_by_name, Samples};
+use dmc::Result;
+use serde_json::json;
+
+use super::sample_cmd::{load_model, make_backend, BackendArg};
+
+#[derive(ClapArgs, Debug)]
+pub struct Args {
+    /// Model file [default: the embedded toy2d model].
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Built-in task whose labeller and metrics score the samples.
+    #[arg(long)]
+    task: String,
+    /// How modes are controlled.
+    #[arg(long, value_enum, default_value_t = Method::Coupled)]
+    method: Method,
+    /// Reverse update rule.
+    #[arg(long, value_enum, default_value_t = SamplerKind::Ddpm)]
+    sampler: SamplerKind,
+    /// Sampling steps [default: all T].
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Placement of the sampling steps.
+    #[arg(long, value_enum, default_value_t = Spacing::Trailing)]
+    spacing: Spacing,
+    /// DDIM's eta.
+    #[arg(long, default_value_t = 0.0)]
+    eta_ddim: f64,
+    /// Samples per mode.
+    #[arg(long, default_value_t = 1000)]
+    per_mode: usize,
+    /// Sampling seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Size of the held-out data set generated for the energy distance.
+    #[arg(long, default_value_t = 4000)]
+    held_out: usize,
+    /// Seed of the held-out data (differs from training's default data seed 0).
+    #[arg(long, default_value_t = HELD_OUT_SEED)]
+    held_out_seed: u64,
+    /// Engine.
+    #[arg(long, value_enum, default_value_t = BackendArg::Auto)]
+    backend: BackendArg,
+    /// CPU threads [default: one per core].
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Draw held-out data and samples coloured by mode to this PNG.
+    #[arg(long)]
+    plot: Option<PathBuf>,
+    /// Print the metrics as JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(a: Args) -> Result<()> {
+    let task = task_by_name(&a.task)?;
+    let (loaded, name) = load_model(a.model.as_ref())?;
+    let mut backend = make_backend(a.backend, &loaded.model, a.threads)?;
+    let o = EvalOptions {
+        method: a.method,
+        sampler: a.sampler,
+        steps: a.steps,
+        spacing: a.spacing,
+        eta_ddim: a.eta_ddim,
+        per_mode: a.per_mode,
+        seed: a.seed,
+        held_out: a.held_out,
+        held_out_seed: a.held_out_seed,
+    };
+    let r = evaluate(&loaded.model, task.as_ref(), backend.as_mut(), &o)?;
+    if let Some(p) = &a.plot {
+        task.plot(p, &r.held_out, &Samples::new(&r.samples, &r.requested))?;
+    }
+    if a.json {
+        let v = json!({
+            "model": name,
+            "model_hash": loaded.hash,
+            "options": o,
+            "metrics": serde_json::from_str::<serde_json::Value>(&r.metrics.to_json()).unwrap_or_default(),
+            "network_evaluations": { "forward_rows": r.summary.forward_rows, "backward_rows": r.summary.backward_rows },
+            "seconds": r.summary.seconds,
+            "seconds_per_trajectory": r.summary.seconds / r.summary.trajectories.max(1) as f64,
+        });
+        super::out::line(v);
+    } else {
+        super::out::line(format_args!("model {name} ({}), {:?} {:?}, {} per mode", loaded.hash, o.method, o.sampler, o.per_mode));
+        super::out::line(&r.metrics);
+        if let Some(p) = &a.plot {
+            eprintln!("plot written to {}", p.display());
+        }
+    }
+    Ok(())
+}
