@@ -44,7 +44,7 @@ fn configs() -> Vec<Config> {
             batch: 16384,
             steps: 100,
             ctx_tokens: 0,
-            software: (256, 10),
+            software: (64, 5),
         },
         Config {
             name: "mlp_d160_h512_b4",
@@ -52,7 +52,7 @@ fn configs() -> Vec<Config> {
             batch: 4096,
             steps: 50,
             ctx_tokens: 0,
-            software: (64, 5),
+            software: (16, 3),
         },
         Config {
             name: "transformer_d160_p20_w128",
@@ -71,7 +71,7 @@ fn configs() -> Vec<Config> {
             batch: 1024,
             steps: 50,
             ctx_tokens: 32,
-            software: (16, 3),
+            software: (8, 2),
         },
     ]
 }

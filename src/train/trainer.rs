@@ -1,0 +1,198 @@
+//! The training loop (SPEC §1.4): sample a batch, noise it with the modal-coupled forward process,
+//! regress the network's `xhat_0` onto `x_0`, AdamW, EMA. Every step is a pure function of
+//! (seed, step, state), so runs are reproducible and a resumed run ends bit-identical.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use super::checkpoint::{Checkpoint, CheckpointMeta};
+use super::optim::{ema_update, learning_rate, AdamW, OptimConfig};
+use crate::data::Dataset;
+use crate::error::{Error, Result};
+use crate::nn::{Denoiser, Grads, Shards, TrainExtra};
+use crate::prior::Prior;
+use crate::process::noise_to;
+use crate::rng::PhiloxStream;
+use crate::schedule::Schedule;
+use crate::tensor::Weights;
+
+/// The training objective (SPEC §1.4).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Objective {
+    /// Data of mode L noised towards prior component L; the network never sees L.
+    Coupled,
+    /// Plain DDPM (mu = 0, sigma = 1): the unimodal baseline.
+    Unimodal,
+    /// Plain DDPM with the label as input, dropped to the null label with probability p (CFG's model).
+    Conditional,
+}
+
+/// Everything that determines a training run besides data, prior and architecture.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    pub objective: Objective,
+    /// Optimisation steps.
+    pub steps: usize,
+    /// Rows per step.
+    pub batch: usize,
+    pub optim: OptimConfig,
+    /// Label dropout of the conditional objective.
+    pub label_dropout: f64,
+    pub seed: u64,
+}
+
+/// Gradient shards per step: fixed, so results never depend on the thread count.
+const SHARDS: usize = 8;
+/// Mixed into the seed so training draws never coincide with weight-init or prior draws.
+const TRAIN_KEY: u64 = 0x7472_6169_6e00_0000;
+
+/// A finished (or checkpointed) run.
+pub struct TrainOutcome {
+    /// The EMA weights (what the model file stores).
+    pub ema: Weights,
+    /// The raw weights.
+    pub params: Weights,
+    /// Mean loss of every step.
+    pub losses: Vec<f64>,
+    /// Learning rate of every step.
+    pub lrs: Vec<f64>,
+}
+
+/// Where and how often to checkpoint.
+pub struct Checkpointing<'a> {
+    pub path: &'a Path,
+    pub every: usize,
+}
+
+/// Train `net` in place on normalised `data` (x already normalised, labels < k) with `prior`
+/// (normalised space), optionally resuming from a checkpoint. `progress(step, loss)` is called
+/// after each step.
+#[allow(clippy::too_many_arguments)]
+pub fn train(
+    net: &mut Denoiser<f32>,
+    schedule: &Schedule,
+    prior: &Prior,
+    data: &Dataset,
+    cfg: &TrainConfig,
+    resume: Option<Checkpoint>,
+    checkpoint: Option<Checkpointing>,
+    progress: &mut dyn FnMut(usize, f64),
+) -> Result<TrainOutcome> {
+    let d = net.dim();
+    let k = prior.modes();
+    if cfg.steps == 0 || cfg.batch == 0 {
+        return Err(Error::invalid("training needs --steps >= 1 and --batch-size >= 1"));
+    }
+    if !(0.0..1.0).contains(&cfg.label_dropout) {
+        return Err(Error::invalid(format!("--label-dropout must be in [0, 1), got {}", cfg.label_dropout)));
+    }
+    data.validate_for(d, k)?;
+    match (cfg.objective, net.arch().labels()) {
+        (Objective::Conditional, None) => {
+            return Err(Error::invalid("the conditional objective needs a model with --labels K"))
+        }
+        (Objective::Conditional, Some(kk)) if kk != k => {
+            return Err(Error::invalid(format!("the model has {kk} labels, the data {k} modes")))
+        }
+        (Objective::Coupled | Objective::Unimodal, Some(_)) => {
+            return Err(Error::invalid("only the conditional objective trains a model with labels"))
+        }
+        _ => {}
+    }
+    if net.arch().cond_dim().is_some() != data.cond.is_some() {
+        return Err(Error::data("the model's global condition (cond_dim) and the data's `cond` must come together"));
+    }
+    if net.arch().ctx_dim().is_some() != data.ctx.is_some() {
+        return Err(Error::data("the model's context (ctx_dim) and the data's `ctx` must come together"));
+    }
+    let config_json = serde_json::to_value(cfg).map_err(|e| Error::invalid(e.to_string()))?;
+    let (mut params, mut ema, mut adam, mut losses, start) = match resume {
+        Some(c) => {
+            if c.meta.config != config_json {
+                return Err(Error::invalid(
+                    "--resume: the checkpoint was made with a different training configuration",
+                ));
+            }
+            net.load_from(&c.params)?;
+            let s = c.meta.step;
+            (c.params, c.ema, c.adam, c.meta.losses, s)
+        }
+        None => {
+            let p = net.to_weights();
+            let adam = AdamW::new(cfg.optim.clone(), &p);
+            (p.clone(), p, adam, Vec::new(), 0)
+        }
+    };
+    let mut lrs: Vec<f64> = (0..start).map(|s| learning_rate(&cfg.optim, s, cfg.steps)).collect();
+    let (b, n) = (cfg.batch, data.len());
+    let t_max = schedule.train_steps();
+    let (cd, ctx_shape) = (data.cond.as_ref().map_or(0, |c| c.0), data.ctx.as_ref().map(|c| (c.0, c.1)));
+    let mut shards = Shards::new(net, SHARDS);
+    let mut grads = Grads::new(net);
+    let (mut x0, mut xt, mut eps) = (vec![0f32; b * d], vec![0f32; b * d], vec![0f32; d]);
+    let mut ts = vec![0usize; b];
+    let mut labels = vec![0u32; b];
+    let mut cond = vec![0f32; b * cd];
+    let (mut ctx, mut mask) = match ctx_shape {
+        Some((m, c)) => (vec![0f32; b * m * c], vec![false; b * m]),
+        None => (Vec::new(), Vec::new()),
+    };
+    let zero_mu = vec![0f32; d];
+    let means: Vec<Vec<f32>> = prior.means.iter().map(|m| m.iter().map(|&v| v as f32).collect()).collect();
+    for s in start..cfg.steps {
+        let mut g = PhiloxStream::new(cfg.seed ^ TRAIN_KEY, s as u32);
+        for r in 0..b {
+            let i = ((g.uniform() * n as f64) as usize).min(n - 1);
+            let t = 1 + ((g.uniform() * t_max as f64) as usize).min(t_max - 1);
+            let l = data.labels[i] as usize;
+            let drop = g.uniform() < cfg.label_dropout;
+            for e in eps.iter_mut() {
+                *e = g.normal() as f32;
+            }
+            let row = data.row(i);
+            x0[r * d..(r + 1) * d].copy_from_slice(row);
+            let (mu, sigma) = match cfg.objective {
+                Objective::Coupled => (&means[l][..], prior.sigmas[l] as f32),
+                _ => (&zero_mu[..], 1.0f32),
+            };
+            noise_to(schedule, t, row, mu, sigma, &eps, &mut xt[r * d..(r + 1) * d]);
+            ts[r] = t;
+            labels[r] = if drop { k as u32 } else { l as u32 };
+            if let Some((_, cv)) = &data.cond {
+                cond[r * cd..(r + 1) * cd].copy_from_slice(&cv[i * cd..(i + 1) * cd]);
+            }
+            if let (Some((m, c, cv)), Some(mv)) = (&data.ctx, &data.ctx_mask) {
+                ctx[r * m * c..(r + 1) * m * c].copy_from_slice(&cv[i * m * c..(i + 1) * m * c]);
+                mask[r * m..(r + 1) * m].copy_from_slice(&mv[i * m..(i + 1) * m]);
+            }
+        }
+        let extra = TrainExtra {
+            cond: data.cond.as_ref().map(|_| &cond[..]),
+            labels: (cfg.objective == Objective::Conditional).then_some(&labels[..]),
+            scenes: ctx_shape.map(|(m, _)| crate::nn::RowScenes { ctx: &ctx, mask: &mask, tokens: m }),
+        };
+        grads.zero();
+        let loss = net.loss_grad_sharded(&xt, &x0, b, &ts, &extra, &mut shards, &mut grads);
+        if !loss.is_finite() {
+            return Err(Error::data(format!("training diverged at step {s} (loss {loss}); lower --lr")));
+        }
+        let gmap: BTreeMap<String, Vec<f32>> = grads.to_weights().into_iter().map(|(k, t)| (k, t.data)).collect();
+        let lr = learning_rate(&cfg.optim, s, cfg.steps);
+        adam.update(&mut params, &gmap, lr);
+        net.load_from(&params)?;
+        ema_update(&mut ema, &params, cfg.optim.ema, s);
+        losses.push(loss);
+        lrs.push(lr);
+        progress(s + 1, loss);
+        if let Some(c) = &checkpoint {
+            if c.every > 0 && (s + 1) % c.every == 0 && s + 1 < cfg.steps {
+                let meta = CheckpointMeta { step: s + 1, config: config_json.clone(), losses: losses.clone() };
+                Checkpoint { meta, params: params.clone(), ema: ema.clone(), adam: adam.clone() }.save(c.path)?;
+            }
+        }
+    }
+    Ok(TrainOutcome { ema, params, losses, lrs })
+}
