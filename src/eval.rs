@@ -13,7 +13,7 @@ use crate::schedule::Spacing;
 use crate::task::{Metrics, Samples, Task};
 
 /// Seed of the held-out data `dmc eval` generates (training defaults to data seed 0).
-pub const HELD_OUT_SEED: u64 = 0x00e7_a1_5eed;
+pub const HELD_OUT_SEED: u64 = 0x00e7_a15e_ed00;
 
 /// What to sample for an evaluation.
 #[derive(Clone, Debug, Serialize)]

@@ -8,6 +8,7 @@ mod out;
 mod prior_cmd;
 mod sample_cmd;
 mod schedule_cmd;
+mod train_cmd;
 
 use clap::{Parser, Subcommand};
 use dmc::Result;
@@ -28,6 +29,8 @@ enum Command {
     Schedule(schedule_cmd::Args),
     /// Build a mixture prior and print its geometry and separation report (SPEC §1.5).
     Prior(prior_cmd::Args),
+    /// Train a denoiser with the modal-coupled (or a baseline) objective (SPEC §1.4).
+    Train(train_cmd::Args),
     /// Export a built-in task's data set (x, labels, ctx, ...) for other tools.
     Data(data_cmd::Args),
     /// Sample every mode of a model and score it with a task's metrics (and a plot).
@@ -44,6 +47,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Prior(a) => prior_cmd::run(a),
         Command::Init(a) => init_cmd::run(a),
         Command::Data(a) => data_cmd::run(a),
+        Command::Train(a) => train_cmd::run(a),
         Command::Eval(a) => eval_cmd::run(a),
     }
 }

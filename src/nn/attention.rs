@@ -76,7 +76,7 @@ impl<F: Scalar> Attention<F> {
         s: &mut AttnScratch<F>,
         out: &mut [F],
     ) {
-        self.run(xq, lq, xkv, lk, seqs, mask, s, out, false)
+        self.run(xq, lq, xkv, lk, seqs, mask, s, out, false, None)
     }
 
     /// As [`Attention::forward`], adding the layer output to `out` (a residual connection).
@@ -92,11 +92,14 @@ impl<F: Scalar> Attention<F> {
         s: &mut AttnScratch<F>,
         out: &mut [F],
     ) {
-        self.run(xq, lq, xkv, lk, seqs, mask, s, out, true)
+        self.run(xq, lq, xkv, lk, seqs, mask, s, out, true, None)
     }
 
+    /// The forward of [`Attention::forward`] (or its residual form); with `probs`, also record the
+    /// attention weights `[seqs, heads, lq, lk]` (0 for masked keys and fully masked queries) for
+    /// the backward, which then also reads `q, k, v, att` left in `s`.
     #[allow(clippy::too_many_arguments)]
-    fn run(
+    pub(crate) fn run(
         &self,
         xq: &[F],
         lq: usize,
@@ -107,6 +110,7 @@ impl<F: Scalar> Attention<F> {
         s: &mut AttnScratch<F>,
         out: &mut [F],
         residual: bool,
+        probs: Option<&mut Vec<F>>,
     ) {
         let w = self.width();
         let (nq, nk) = (seqs * lq, seqs * lk);
@@ -121,6 +125,8 @@ impl<F: Scalar> Attention<F> {
         self.q.forward(xq, nq, q);
         self.k.forward(xkv, nk, k);
         self.v.forward(xkv, nk, v);
+        let heads = self.heads;
+        let mut probs = probs.map(|pr| scratch(pr, seqs * heads * lq * lk));
         for b in 0..seqs {
             attend(
                 &q[b * lq * w..(b + 1) * lq * w],
@@ -134,6 +140,7 @@ impl<F: Scalar> Attention<F> {
                 mask.map(|m| &m[b * lk..(b + 1) * lk]),
                 p,
                 &mut att[b * lq * w..(b + 1) * lq * w],
+                probs.as_deref_mut().map(|pr| &mut pr[b * heads * lq * lk..(b + 1) * heads * lq * lk]),
             );
         }
         if residual {
@@ -168,6 +175,20 @@ impl<F: Scalar> Attention<F> {
         s: &mut AttnScratch<F>,
         out: &mut [F],
     ) {
+        self.run_cached(xq, nq, kv, s, out, None)
+    }
+
+    /// [`Attention::forward_cached_residual`]; with `probs`, also record the attention weights
+    /// `[heads, nq, kv.len]` for the backward (which also reads `q` and `att` left in `s`).
+    pub(crate) fn run_cached(
+        &self,
+        xq: &[F],
+        nq: usize,
+        kv: &CachedKv<F>,
+        s: &mut AttnScratch<F>,
+        out: &mut [F],
+        probs: Option<&mut Vec<F>>,
+    ) {
         let w = self.width();
         let (heads, dh, m) = (self.heads, w / self.heads, kv.len);
         let q = scratch(&mut s.q, nq * w);
@@ -176,6 +197,7 @@ impl<F: Scalar> Attention<F> {
             att.fill(F::zero());
         } else {
             let scores = scratch(&mut s.p, nq * m);
+            let mut probs = probs.map(|pr| scratch(pr, heads * nq * m));
             self.q.forward(xq, nq, q);
             for h in 0..heads {
                 let off = h * dh;
@@ -197,6 +219,9 @@ impl<F: Scalar> Attention<F> {
                 );
                 for row in scores.chunks_exact_mut(m) {
                     softmax_inplace(row);
+                }
+                if let Some(pr) = probs.as_deref_mut() {
+                    pr[h * nq * m..(h + 1) * nq * m].copy_from_slice(scores);
                 }
                 F::gemm(
                     nq,
@@ -235,7 +260,8 @@ pub(crate) fn softmax_inplace<F: Scalar>(row: &mut [F]) {
 }
 
 /// Attention of one sequence, all heads: `q [lq, W]`, `k, v [lk, W]`, `out [lq, W]`; masked keys
-/// are skipped, and a query with no real key gets zeros. `p` is scratch of `lk` elements.
+/// are skipped, and a query with no real key gets zeros. `p` is scratch of `lk` elements; `probs`
+/// (`[heads, lq, lk]`) records the attention weights.
 #[allow(clippy::too_many_arguments)]
 fn attend<F: Scalar>(
     q: &[F],
@@ -249,8 +275,12 @@ fn attend<F: Scalar>(
     mask: Option<&[bool]>,
     p: &mut [F],
     out: &mut [F],
+    mut probs: Option<&mut [F]>,
 ) {
     let dh = w / heads;
+    if let Some(pr) = probs.as_deref_mut() {
+        pr.fill(F::zero());
+    }
     let real = |j: usize| mask.is_none_or(|m| m[j]);
     let any = (0..lk).any(real);
     for h in 0..heads {
@@ -276,9 +306,13 @@ fn attend<F: Scalar>(
                     total = total + *pj;
                 }
             }
+            let mut rec = probs.as_deref_mut().map(|pr| &mut pr[(h * lq + i) * lk..(h * lq + i + 1) * lk]);
             for (j, &pj) in p[..lk].iter().enumerate() {
                 if real(j) {
                     let a = pj / total;
+                    if let Some(r) = rec.as_deref_mut() {
+                        r[j] = a;
+                    }
                     for (o, &vv) in oi.iter_mut().zip(&v[j * w + off..j * w + off + dh]) {
                         *o = *o + a * vv;
                     }

@@ -261,7 +261,8 @@ mod tests {
 
     #[test]
     fn validate_rejects_bad_sizes() {
-        let mut c = MlpConfig { dim: 2, hidden: 8, blocks: 1, ratio: 2, time_dim: 63, cond_dim: None, labels: None };
+        let mut c =
+            MlpConfig { dim: 2, hidden: 8, blocks: 1, ratio: 2, time_dim: 63, cond_dim: None, labels: None };
         assert!(ArchConfig::Mlp(c.clone()).validate().unwrap_err().to_string().contains("time_dim"));
         c.time_dim = 64;
         assert!(ArchConfig::Mlp(c).validate().is_ok());

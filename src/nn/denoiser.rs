@@ -68,7 +68,7 @@ impl<F: Scalar> Workspace<F> {
 }
 
 #[derive(Clone, Debug)]
-enum Net<F> {
+pub(crate) enum Net<F> {
     Mlp(Mlp<F>),
     Transformer(Transformer<F>),
 }
@@ -76,8 +76,8 @@ enum Net<F> {
 /// The denoiser network of SPEC §2 with weights converted to `F`.
 #[derive(Clone, Debug)]
 pub struct Denoiser<F> {
-    arch: ArchConfig,
-    net: Net<F>,
+    pub(crate) arch: ArchConfig,
+    pub(crate) net: Net<F>,
 }
 
 impl<F: Scalar> Denoiser<F> {
@@ -123,26 +123,7 @@ impl<F: Scalar> Denoiser<F> {
     /// Check that `extra` fits this model for a call of `rows` rows: what [`Denoiser::forward`]
     /// would otherwise panic on (missing or unexpected inputs, wrong lengths, labels above K).
     pub fn check(&self, rows: usize, extra: &Extra<F>) -> Result<()> {
-        match (self.arch.cond_dim(), extra.cond) {
-            (Some(c), Some(v)) if v.len() != rows * c => {
-                return Err(Error::data(format!("cond has {} numbers, expected {rows} x {c}", v.len())))
-            }
-            (Some(_), None) => return Err(Error::data("this model needs a global condition (cond)")),
-            (None, Some(_)) => return Err(Error::data("this model takes no global condition")),
-            _ => {}
-        }
-        match (self.arch.labels(), extra.labels) {
-            (Some(k), Some(l)) => {
-                if l.len() != rows {
-                    return Err(Error::data(format!("{} labels for {rows} rows", l.len())));
-                }
-                if let Some(&bad) = l.iter().find(|&&v| v as usize > k) {
-                    return Err(Error::data(format!("label {bad} out of range 0..={k} ({k} = null label)")));
-                }
-            }
-            (None, Some(_)) => return Err(Error::data("this model takes no labels")),
-            _ => {}
-        }
+        self.check_cond_labels(rows, extra.cond, extra.labels)?;
         match (&self.net, extra.ctx) {
             (Net::Transformer(t), Some(s)) if t.cfg.ctx_dim.is_some() && !t.owns(s) => {
                 return Err(Error::data("scene context was encoded for a different architecture"))
@@ -152,6 +133,36 @@ impl<F: Scalar> Denoiser<F> {
                 return Err(Error::data("this model needs a scene context"))
             }
             (_, Some(_)) => return Err(Error::data("this model takes no scene context")),
+            _ => {}
+        }
+        Ok(())
+    }
+
+    /// The global condition and label checks of [`Denoiser::check`].
+    pub(crate) fn check_cond_labels(
+        &self,
+        rows: usize,
+        cond: Option<&[F]>,
+        labels: Option<&[u32]>,
+    ) -> Result<()> {
+        match (self.arch.cond_dim(), cond) {
+            (Some(c), Some(v)) if v.len() != rows * c => {
+                return Err(Error::data(format!("cond has {} numbers, expected {rows} x {c}", v.len())))
+            }
+            (Some(_), None) => return Err(Error::data("this model needs a global condition (cond)")),
+            (None, Some(_)) => return Err(Error::data("this model takes no global condition")),
+            _ => {}
+        }
+        match (self.arch.labels(), labels) {
+            (Some(k), Some(l)) => {
+                if l.len() != rows {
+                    return Err(Error::data(format!("{} labels for {rows} rows", l.len())));
+                }
+                if let Some(&bad) = l.iter().find(|&&v| v as usize > k) {
+                    return Err(Error::data(format!("label {bad} out of range 0..={k} ({k} = null label)")));
+                }
+            }
+            (None, Some(_)) => return Err(Error::data("this model takes no labels")),
             _ => {}
         }
         Ok(())

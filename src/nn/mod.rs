@@ -1,17 +1,28 @@
-//! Denoiser architectures (SPEC §2) and the CPU reference engine's forward pass (SPEC §3).
+//! Denoiser architectures (SPEC §2) and the CPU reference engine (SPEC §3): the forward pass,
+//! its backward (weight gradients for training, the input VJP for guidance) and named parameters.
 pub mod attention;
+mod attention_backward;
+pub mod backward;
 pub mod config;
 pub mod denoiser;
+pub mod grad;
+#[cfg(test)]
+mod gradcheck;
 pub mod init;
 pub mod layers;
 pub mod mlp;
+mod mlp_backward;
 #[cfg(test)]
 mod reference;
 pub mod scalar;
+pub mod tape;
 pub mod transformer;
+mod transformer_backward;
 
 pub use config::{ArchConfig, MlpConfig, TransformerConfig};
 pub use denoiser::{Denoiser, Extra, StepTable, Workspace};
+pub use grad::Grads;
 pub use init::init_weights;
 pub use scalar::Scalar;
+pub use tape::{denoising_loss, RowScenes, Shards, Tape, TrainExtra};
 pub use transformer::SceneContext;

@@ -1,6 +1,7 @@
 //! Training with the modal-coupled objective (SPEC §1.4, issue #4).
 pub mod checkpoint;
 pub mod optim;
+pub mod recipe;
 pub mod trainer;
 
 pub use trainer::{train, Checkpointing, Objective, TrainConfig, TrainOutcome};

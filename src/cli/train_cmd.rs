@@ -1,0 +1,312 @@
+use std::io::IsTerminal;
+use std::path::PathBuf;
+
+use clap::{Args as ClapArgs, ValueEnum};
+use dmc::data::Dataset;
+use dmc::model::{ModelFile, Normalizer, ScheduleMeta, WeightDtype};
+use dmc::nn::{init_weights, ArchConfig, Denoiser};
+use dmc::prior::{Embedding, Prior, PriorSpec, SigmaChoice, SigmaRule};
+use dmc::schedule::{Schedule, ScheduleKind};
+use dmc::task::task_by_name;
+use dmc::train::checkpoint::Checkpoint;
+use dmc::train::optim::OptimConfig;
+use dmc::train::recipe::recipe;
+use dmc::train::{train, Checkpointing, Objective, TrainConfig};
+use dmc::{Error, Result};
+use serde_json::json;
+
+use super::init_cmd::{assemble, ArchFlags, DtypeArg};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum PriorKind {
+    /// Simplex or sphere means of radius --delta (SPEC §1.5).
+    Geometric,
+    /// Per-mode means and scales of the normalised training data ("EM").
+    Empirical,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum NormKind {
+    /// Per-dimension mean 0, std 1.
+    Standard,
+    /// Per-dimension to [-1, 1].
+    Minmax,
+    /// No normalisation.
+    Identity,
+}
+
+#[derive(ClapArgs, Debug)]
+pub struct Args {
+    /// A built-in task to generate training data from (its recipe gives every default).
+    #[arg(long, conflicts_with = "data")]
+    task: Option<String>,
+    /// User data: safetensors (`x [N,D]`, `labels [N]`, optional `ctx`, `ctx_mask`, `cond`) or a directory of .npy.
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// Training data size generated from --task [default: the recipe's].
+    #[arg(short = 'n', long)]
+    n: Option<usize>,
+    /// Seed of the generated training data.
+    #[arg(long, default_value_t = 0)]
+    data_seed: u64,
+    /// Training objective (SPEC §1.4).
+    #[arg(long, value_enum, default_value_t = Objective::Coupled)]
+    objective: Objective,
+    #[command(flatten)]
+    arch: ArchFlags,
+    /// Prior kind.
+    #[arg(long, value_enum, default_value_t = PriorKind::Geometric)]
+    prior: PriorKind,
+    /// Prior radius delta in normalised space [default: the recipe's, else 3].
+    #[arg(long)]
+    delta: Option<f64>,
+    /// Placement of the means [default: pad if k <= D, helmert if k = D+1, else sphere].
+    #[arg(long, value_enum)]
+    embedding: Option<Embedding>,
+    /// Prior scale sigma [default: the recipe's, else 1].
+    #[arg(long, conflicts_with = "sigma_rule")]
+    sigma: Option<f64>,
+    /// Choose sigma by a chi-square rule at --confidence.
+    #[arg(long, value_enum)]
+    sigma_rule: Option<SigmaRule>,
+    /// Confidence of the sigma rule.
+    #[arg(long, default_value_t = 0.95)]
+    confidence: f64,
+    /// Beta schedule.
+    #[arg(long, value_enum)]
+    schedule: Option<ScheduleKind>,
+    /// Diffusion steps T [default: the recipe's, else 1000].
+    #[arg(long)]
+    train_steps: Option<usize>,
+    /// Data normaliser fitted on the training data.
+    #[arg(long, value_enum, default_value_t = NormKind::Standard)]
+    normalizer: NormKind,
+    /// Optimisation steps [default: the recipe's, else 3000].
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Rows per optimisation step [default: the recipe's, else 512].
+    #[arg(long)]
+    batch_size: Option<usize>,
+    /// Peak learning rate.
+    #[arg(long)]
+    lr: Option<f64>,
+    /// Linear warm-up steps.
+    #[arg(long)]
+    warmup: Option<usize>,
+    /// AdamW weight decay (matrices only).
+    #[arg(long)]
+    weight_decay: Option<f64>,
+    /// Clip the global gradient norm (0: off).
+    #[arg(long)]
+    clip: Option<f64>,
+    /// EMA decay of the stored weights.
+    #[arg(long)]
+    ema: Option<f64>,
+    /// Label dropout of the conditional objective.
+    #[arg(long, default_value_t = 0.1)]
+    label_dropout: f64,
+    /// Seed of the weights and of every training draw.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Write a checkpoint every N steps (to --checkpoint).
+    #[arg(long)]
+    checkpoint_every: Option<usize>,
+    /// Checkpoint file [default: OUTPUT.ckpt].
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    /// Continue from a checkpoint written with the same configuration.
+    #[arg(long)]
+    resume: Option<PathBuf>,
+    /// CPU threads [default: one per core].
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Weight dtype of the model file.
+    #[arg(long, value_enum, default_value_t = DtypeArg::F32)]
+    dtype: DtypeArg,
+    /// Output model file; the loss curve goes beside it as OUTPUT.loss.csv.
+    #[arg(short, long)]
+    output: PathBuf,
+    /// Print a JSON summary.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(a: Args) -> Result<()> {
+    let rec = a.task.as_deref().and_then(recipe);
+    let (mut data, task_name) = match (&a.task, &a.data) {
+        (Some(t), None) => {
+            let task = task_by_name(t)?;
+            let n = a.n.or(rec.as_ref().map(|r| r.data)).unwrap_or(20_000);
+            (task.generate(n, a.data_seed)?, Some(t.clone()))
+        }
+        (None, Some(p)) => (Dataset::load(p)?, None),
+        _ => return Err(Error::invalid("give --task NAME or --data FILE")),
+    };
+    data.validate()?;
+    let arch: ArchConfig = if a.arch.arch.is_some() {
+        a.arch.config()?
+    } else {
+        let mut arch = rec.as_ref().map(|r| r.arch.clone()).ok_or_else(|| {
+            Error::invalid("--arch mlp|transformer is required (only built-in tasks have a default recipe)")
+        })?;
+        if a.objective == Objective::Conditional {
+            if let ArchConfig::Mlp(c) = &mut arch {
+                c.labels = Some(data.k);
+            } else if let ArchConfig::Transformer(c) = &mut arch {
+                c.labels = Some(data.k);
+            }
+        }
+        arch
+    };
+    let d = arch.dim();
+    data.validate_for(d, data.k)?;
+    // normalise
+    let norm = match a.normalizer {
+        NormKind::Standard => Normalizer::fit_standard(&data.x, d)?,
+        NormKind::Minmax => Normalizer::fit_minmax(&data.x, d)?,
+        NormKind::Identity => Normalizer::identity(d),
+    };
+    norm.normalize_rows(&mut data.x);
+    let k = data.k;
+    let counts = data.mode_counts();
+    let freq: Vec<f64> = counts.iter().map(|&c| c as f64 / data.len() as f64).collect();
+    let delta = a.delta.or(rec.as_ref().map(|r| r.delta)).unwrap_or(3.0);
+    let (prior, prior_json) = match a.prior {
+        PriorKind::Geometric => {
+            let mut spec = PriorSpec::new(k, d, delta);
+            spec.embedding = a.embedding;
+            spec.sigma = match a.sigma_rule {
+                Some(r) => SigmaChoice::Rule(r),
+                None => SigmaChoice::Given(a.sigma.or(rec.as_ref().map(|r| r.sigma)).unwrap_or(1.0)),
+            };
+            spec.confidence = a.confidence;
+            spec.seed = a.seed;
+            spec.weights = Some(freq.clone());
+            let p = Prior::build(&spec)?;
+            let emb = a.embedding.unwrap_or(Embedding::default_for(k, d));
+            let j = json!({"kind": if emb == Embedding::Sphere {"sphere"} else {"simplex"}, "embedding": emb,
+                "delta": delta, "sigma": p.sigmas[0], "sigma_rule": a.sigma_rule, "confidence": a.confidence, "seed": a.seed});
+            (p, j)
+        }
+        PriorKind::Empirical => {
+            let x64: Vec<f64> = data.x.iter().map(|&v| v as f64).collect();
+            let labels: Vec<usize> = data.labels.iter().map(|&l| l as usize).collect();
+            (Prior::empirical(&x64, d, &labels, k)?, json!({"kind": "empirical"}))
+        }
+    };
+    let sched_kind = a.schedule.or(rec.as_ref().map(|r| r.schedule)).unwrap_or(ScheduleKind::Linear);
+    let t_max = a.train_steps.or(rec.as_ref().map(|r| r.train_steps)).unwrap_or(1000);
+    let schedule = Schedule::new(sched_kind, t_max)?;
+    let base = rec.as_ref().map(|r| r.optim.clone()).unwrap_or_default();
+    let optim = OptimConfig {
+        lr: a.lr.unwrap_or(base.lr),
+        warmup: a.warmup.unwrap_or(base.warmup),
+        weight_decay: a.weight_decay.unwrap_or(base.weight_decay),
+        clip: a.clip.unwrap_or(base.clip),
+        ema: a.ema.unwrap_or(base.ema),
+        ..base
+    };
+    let cfg = TrainConfig {
+        objective: a.objective,
+        steps: a.steps.or(rec.as_ref().map(|r| r.steps)).unwrap_or(3000),
+        batch: a.batch_size.or(rec.as_ref().map(|r| r.batch)).unwrap_or(512),
+        optim,
+        label_dropout: a.label_dropout,
+        seed: a.seed,
+    };
+    // the unimodal and conditional objectives train against N(0, I); the stored prior says so
+    let (stored_prior, stored_json) = match a.objective {
+        Objective::Coupled => (prior.clone(), prior_json),
+        _ => {
+            let mut p = Prior::standard(k, d);
+            p.weights = freq.clone();
+            (p, json!({"kind": "standard", "objective": a.objective}))
+        }
+    };
+    let mut net = Denoiser::<f32>::new(&arch, &init_weights(&arch, a.seed))?;
+    let resume = a.resume.as_ref().map(|p| Checkpoint::load(p)).transpose()?;
+    let ckpt_path = a.checkpoint.clone().unwrap_or_else(|| a.output.with_extension("ckpt"));
+    let pool = match a.threads {
+        Some(t) => Some(
+            rayon::ThreadPoolBuilder::new().num_threads(t).build().map_err(|e| Error::invalid(e.to_string()))?,
+        ),
+        None => None,
+    };
+    let bar = if std::io::stderr().is_terminal() && !a.json {
+        let b = indicatif::ProgressBar::new(cfg.steps as u64);
+        b.set_style(
+            indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} steps, loss {msg} [{elapsed_precise} < {eta_precise}]")
+                .unwrap(),
+        );
+        Some(b)
+    } else {
+        None
+    };
+    let t0 = std::time::Instant::now();
+    let mut job = || {
+        train(
+            &mut net,
+            &schedule,
+            &prior,
+            &data,
+            &cfg,
+            resume.clone(),
+            a.checkpoint_every.map(|every| Checkpointing { path: &ckpt_path, every }),
+            &mut |s, loss| {
+                if let Some(b) = &bar {
+                    b.set_position(s as u64);
+                    b.set_message(format!("{loss:.4}"));
+                }
+            },
+        )
+    };
+    let out = match &pool {
+        Some(p) => p.install(job)?,
+        None => job()?,
+    };
+    if let Some(b) = bar {
+        b.finish_and_clear();
+    }
+    let seconds = t0.elapsed().as_secs_f64();
+    let mut model = assemble(
+        arch,
+        &stored_prior,
+        stored_json,
+        ScheduleMeta { kind: sched_kind, train_steps: t_max },
+        out.ema,
+        norm,
+    );
+    model.meta.task = task_name.clone();
+    model.meta.label_names = data.label_names.clone();
+    let tail = out.losses.len().min(100);
+    let final_loss = out.losses[out.losses.len() - tail..].iter().sum::<f64>() / tail.max(1) as f64;
+    model.meta.training = Some(json!({
+        "objective": a.objective, "config": cfg, "data": a.data.as_ref().map(|p| p.display().to_string()),
+        "task": task_name, "data_size": data.len(), "data_seed": a.data_seed, "mode_counts": counts,
+        "final_loss": final_loss, "seconds": seconds,
+    }));
+    let dtype = match a.dtype {
+        DtypeArg::F32 => WeightDtype::F32,
+        DtypeArg::F16 => WeightDtype::F16,
+    };
+    model.save(&a.output, dtype)?;
+    let mut csv = String::from("step,loss,lr\n");
+    for (i, (l, r)) in out.losses.iter().zip(&out.lrs).enumerate() {
+        csv.push_str(&format!("{},{l},{r}\n", i + 1));
+    }
+    let csv_path = a.output.with_extension("loss.csv");
+    dmc::output::write_file_atomic(&csv_path, csv.as_bytes())?;
+    let hash = ModelFile::load(&a.output)?.hash;
+    if a.json {
+        super::out::line(json!({"output": a.output, "model_hash": hash, "steps": cfg.steps, "final_loss": final_loss,
+            "seconds": seconds, "loss_csv": csv_path}));
+    } else {
+        eprintln!(
+            "trained {} steps in {seconds:.1} s (final loss {final_loss:.4}); wrote {} ({hash}) and {}",
+            cfg.steps,
+            a.output.display(),
+            csv_path.display()
+        );
+    }
+    Ok(())
+}
