@@ -9,7 +9,7 @@ use dmc::task::{task_by_name, Samples};
 use dmc::Result;
 use serde_json::json;
 
-use super::sample_cmd::{load_model, make_backend, BackendArg};
+use super::sample_cmd::{load_model, make_backend, EngineFlags};
 
 #[derive(ClapArgs, Debug)]
 pub struct Args {
@@ -46,12 +46,8 @@ pub struct Args {
     /// Seed of the held-out data (differs from training's default data seed 0).
     #[arg(long, default_value_t = HELD_OUT_SEED)]
     held_out_seed: u64,
-    /// Engine.
-    #[arg(long, value_enum, default_value_t = BackendArg::Auto)]
-    backend: BackendArg,
-    /// CPU threads [default: one per core].
-    #[arg(long)]
-    threads: Option<usize>,
+    #[command(flatten)]
+    engine: EngineFlags,
     /// Draw held-out data and samples coloured by mode to this PNG.
     #[arg(long)]
     plot: Option<PathBuf>,
@@ -63,7 +59,7 @@ pub struct Args {
 pub fn run(a: Args) -> Result<()> {
     let task = task_by_name(&a.task)?;
     let (loaded, name) = load_model(a.model.as_ref())?;
-    let mut backend = make_backend(a.backend, &loaded.model, a.threads)?;
+    let mut backend = make_backend(&a.engine, &loaded.model)?;
     let o = EvalOptions {
         method: a.method,
         sampler: a.sampler,

@@ -31,12 +31,21 @@ enum Command {
     Prior(prior_cmd::Args),
     /// Train a denoiser with the modal-coupled (or a baseline) objective (SPEC §1.4).
     Train(train_cmd::Args),
+    /// List the GPU adapters wgpu sees, with features and limits.
+    Devices(DevicesArgs),
     /// Export a built-in task's data set (x, labels, ctx, ...) for other tools.
     Data(data_cmd::Args),
     /// Sample every mode of a model and score it with a task's metrics (and a plot).
     Eval(eval_cmd::Args),
     /// Write a model with seeded random weights of a given architecture (benchmarks, interop).
     Init(init_cmd::Args),
+}
+
+#[derive(clap::Args, Debug)]
+struct DevicesArgs {
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
 }
 
 /// Run one parsed command line.
@@ -47,6 +56,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Prior(a) => prior_cmd::run(a),
         Command::Init(a) => init_cmd::run(a),
         Command::Data(a) => data_cmd::run(a),
+        Command::Devices(a) => dmc::gpu::print_devices(a.json),
         Command::Train(a) => train_cmd::run(a),
         Command::Eval(a) => eval_cmd::run(a),
     }

@@ -4,6 +4,7 @@ use std::path::PathBuf;
 
 use clap::{Args as ClapArgs, ValueEnum};
 use dmc::backend::Backend;
+use dmc::gpu::{AdapterChoice, GpuBackend, Precision, NO_ADAPTER};
 use dmc::model::{LoadedModel, ModelFile};
 use dmc::nn::Denoiser;
 use dmc::output::{OutputFormat, SampleWriter};
@@ -74,12 +75,11 @@ pub struct Args {
     /// Largest number of trajectories per engine call (memory use; never changes results).
     #[arg(long, default_value_t = 8192)]
     batch_size: usize,
-    /// CPU threads [default: one per core].
+    #[command(flatten)]
+    engine: EngineFlags,
+    /// Print per-kernel device times (GPU adapters with timestamp queries).
     #[arg(long)]
-    threads: Option<usize>,
-    /// Engine.
-    #[arg(long, value_enum, default_value_t = BackendArg::Auto)]
-    backend: BackendArg,
+    profile: bool,
     /// This run's shard `I/N` of the global trajectory index space (concatenated shards equal one run).
     #[arg(long)]
     shard: Option<String>,
@@ -115,23 +115,61 @@ pub fn load_model(path: Option<&PathBuf>) -> Result<(LoadedModel, String)> {
     }
 }
 
-/// The engine a `--backend` choice names.
-pub fn make_backend(
-    choice: BackendArg,
-    model: &ModelFile,
-    threads: Option<usize>,
-) -> Result<Box<dyn Backend>> {
+/// Engine flags shared by `dmc sample` and `dmc eval`.
+#[derive(ClapArgs, Debug, Clone)]
+pub struct EngineFlags {
+    /// Engine: `auto` takes a real GPU if there is one, else the CPU engine.
+    #[arg(long, value_enum, default_value_t = BackendArg::Auto)]
+    pub backend: BackendArg,
+    /// GPU adapter whose name contains this text (see `dmc devices`); implies a GPU backend.
+    #[arg(long)]
+    pub adapter: Option<String>,
+    /// GPU arithmetic precision.
+    #[arg(long, value_enum, default_value_t = PrecisionArg::F32)]
+    pub precision: PrecisionArg,
+    /// CPU threads [default: one per core].
+    #[arg(long)]
+    pub threads: Option<usize>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum PrecisionArg {
+    F32,
+    F16,
+}
+
+/// The engine the flags name; says on stderr which one `auto` took.
+pub fn make_backend(f: &EngineFlags, model: &ModelFile) -> Result<Box<dyn Backend>> {
     let cpu = || -> Result<Box<dyn Backend>> {
-        Ok(Box::new(CpuBackend::new(Denoiser::<f32>::new(&model.meta.arch, &model.weights)?, threads)?))
+        Ok(Box::new(CpuBackend::new(Denoiser::<f32>::new(&model.meta.arch, &model.weights)?, f.threads)?))
     };
-    match choice {
-        BackendArg::Cpu => cpu(),
-        BackendArg::Auto => {
-            let b = cpu()?;
-            eprintln!("backend: {} (auto: no GPU engine in this build)", b.describe());
-            Ok(b)
+    let precision = match f.precision {
+        PrecisionArg::F32 => Precision::F32,
+        PrecisionArg::F16 => Precision::F16,
+    };
+    let gpu = |choice: AdapterChoice| GpuBackend::open(&choice, &model.meta.arch, &model.weights, precision);
+    if let Some(name) = &f.adapter {
+        if f.backend == BackendArg::Cpu {
+            return Err(Error::invalid("--adapter names a GPU; it cannot go with --backend cpu"));
         }
-        BackendArg::Gpu => Err(Error::Gpu("no GPU engine in this build".into())),
+        let b = gpu(AdapterChoice::Named(name.clone()))?
+            .ok_or_else(|| Error::Gpu(format!("no adapter matches `{name}`")))?;
+        return Ok(Box::new(b));
+    }
+    match f.backend {
+        BackendArg::Cpu => cpu(),
+        BackendArg::Gpu => Ok(Box::new(gpu(AdapterChoice::Any)?.ok_or_else(|| Error::Gpu(NO_ADAPTER.into()))?)),
+        BackendArg::Auto => match gpu(AdapterChoice::Auto)? {
+            Some(g) => {
+                eprintln!("backend: {} (auto)", g.describe());
+                Ok(Box::new(g))
+            }
+            None => {
+                let b = cpu()?;
+                eprintln!("backend: {} (auto: no real GPU adapter)", b.describe());
+                Ok(b)
+            }
+        },
     }
 }
 
@@ -189,7 +227,8 @@ pub fn run(a: Args) -> Result<()> {
     let lay = dmc::sampler::layout(&spec, &req)?;
     dmc::sampler::plan_of(&spec, &req)?;
     let format = OutputFormat::from_path(&a.output)?;
-    let mut backend = make_backend(a.backend, model, a.threads)?;
+    let mut backend = make_backend(&a.engine, model)?;
+    backend.set_profiling(a.profile);
 
     let mut meta = BTreeMap::new();
     meta.insert("dmc_version".to_string(), env!("CARGO_PKG_VERSION").to_string());
@@ -226,6 +265,18 @@ pub fn run(a: Args) -> Result<()> {
     if let Some(b) = bar {
         b.finish_and_clear();
     }
+    let profile = backend.take_profile();
+    if a.profile && !a.json {
+        match &profile {
+            Some(p) => {
+                eprintln!("{:<28} {:>10} {:>12}", "kernel", "calls", "device ms");
+                for (k, calls, ms) in p {
+                    eprintln!("{k:<28} {calls:>10} {ms:>12.3}");
+                }
+            }
+            None => eprintln!("--profile: {} has no device timers", backend.describe()),
+        }
+    }
     if a.json {
         let v = json!({
             "output": a.output,
@@ -240,6 +291,7 @@ pub fn run(a: Args) -> Result<()> {
             "backend": summary.backend,
             "shard": a.shard,
             "peak_rss_bytes": peak_rss_bytes(),
+            "profile": profile,
         });
         super::out::line(format_args!("{v}"));
     } else {

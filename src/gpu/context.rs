@@ -73,6 +73,15 @@ fn is_real_gpu(t: wgpu::DeviceType) -> bool {
 }
 
 fn instance() -> wgpu::Instance {
+    // Mesa's window-system code prints "XDG_RUNTIME_DIR is invalid" on stderr for every adapter
+    // probe when the variable is unset (headless machines, CI); dmc never presents to a window, so
+    // point it at the temporary directory to keep errors one line.
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
+            std::env::set_var("XDG_RUNTIME_DIR", std::env::temp_dir());
+        }
+    });
     let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
     desc.backends = wgpu::Backends::from_env().unwrap_or(wgpu::Backends::PRIMARY);
     wgpu::Instance::new(desc)

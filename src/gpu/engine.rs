@@ -823,6 +823,14 @@ fn self_attention(seqs: usize, l: usize, w: usize, heads: usize, masked: bool) -
 }
 
 impl Backend for GpuBackend {
+    fn set_profiling(&mut self, on: bool) {
+        GpuBackend::set_profiling(self, on)
+    }
+
+    fn take_profile(&mut self) -> Option<Vec<(String, u64, f64)>> {
+        GpuBackend::take_profile(self).map(|p| p.kernels)
+    }
+
     fn describe(&self) -> String {
         format!("gpu: {} ({})", self.ctx.adapter.name, self.ctx.adapter.backend)
     }
