@@ -146,3 +146,37 @@ fn bad_training_data_is_named() {
         assert!(!p.join("m.safetensors").exists());
     }
 }
+
+fn eval_json(p: &Path, model: &str, method: &str) -> serde_json::Value {
+    let (code, out, err) = dmc(
+        &["eval", "--model", model, "--task", "toy2d", "--method", method, "--per-mode", "500", "--steps", "250", "--backend", "cpu", "--json"],
+        p,
+    );
+    assert_eq!(code, 0, "{err}");
+    serde_json::from_str::<serde_json::Value>(&out).unwrap()["metrics"].clone()
+}
+
+/// The toy2d recipe at a CI budget (about a quarter of the documented one; thresholds loosened
+/// honestly: the full recipe's numbers are in the README).
+#[test]
+fn toy2d_coupled_controls_every_mode_and_beats_unimodal_on_spurious_samples() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path();
+    for (obj, out) in [("coupled", "c.safetensors"), ("unimodal", "u.safetensors")] {
+        let (code, _, err) =
+            dmc(&["train", "--task", "toy2d", "--objective", obj, "--steps", "1500", "--batch-size", "256", "-o", out], p);
+        assert_eq!(code, 0, "{err}");
+    }
+    let c = eval_json(p, "c.safetensors", "coupled");
+    let u = eval_json(p, "u.safetensors", "unimodal");
+    for m in c["per_mode"].as_array().unwrap() {
+        let acc = m["accuracy"].as_f64().unwrap();
+        assert!(acc >= 0.97, "mode {}: accuracy {acc}", m["name"]);
+        assert!(m["energy_distance"].as_f64().unwrap().is_finite());
+    }
+    let (sc, su) = (c["spurious_rate"].as_f64().unwrap(), u["spurious_rate"].as_f64().unwrap());
+    eprintln!("spurious: coupled {sc}, unimodal {su}");
+    assert!(sc < su, "coupled spurious {sc} vs unimodal {su}");
+    // unimodal has no control: its accuracy is about the mode frequencies
+    assert!(u["accuracy"].as_f64().unwrap() < 0.5);
+}

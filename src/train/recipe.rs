@@ -44,7 +44,7 @@ pub fn recipe(task: &str) -> Option<Recipe> {
             data: 20_000,
             steps: 3000,
             batch: 512,
-            optim: OptimConfig { lr: 2e-3, warmup: 200, ..Default::default() },
+            optim: OptimConfig { lr: 4e-3, warmup: 200, ..Default::default() },
         }),
         _ => None,
     }
