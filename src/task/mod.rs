@@ -6,6 +6,8 @@
 //! condition or task tensors. They reach the labeller as a [`RowContext`] of the data set row
 //! the sample was generated for ([`Samples::scenes`]).
 
+pub mod drive;
+pub mod maze;
 pub mod metrics;
 pub mod plot;
 pub mod toy2d;
@@ -15,11 +17,12 @@ use std::path::Path;
 use crate::data::{Dataset, RowContext};
 use crate::error::{Error, Result};
 
+pub use drive::Drive;
 pub use metrics::{energy_distance, energy_distance_bounded, Metrics, ModeMetrics};
 pub use toy2d::Toy2d;
 
 /// Names accepted by [`task_by_name`].
-pub const TASK_NAMES: &[&str] = &["toy2d"];
+pub const TASK_NAMES: &[&str] = &["toy2d", "drive", "maze"];
 
 /// Generated samples to evaluate or plot, in data units.
 #[derive(Clone, Copy, Debug)]
@@ -138,6 +141,8 @@ pub trait Task: Send + Sync {
 pub fn task_by_name(name: &str) -> Result<Box<dyn Task>> {
     match name {
         "toy2d" => Ok(Box::new(Toy2d::new())),
+        "drive" => Ok(Box::new(Drive::new())),
+        "maze" => Ok(Box::new(maze::Maze::new(maze::DEFAULT_HORIZON))),
         _ => Err(Error::invalid(format!("unknown task `{name}`; known tasks: {}", TASK_NAMES.join(", ")))),
     }
 }

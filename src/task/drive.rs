@@ -1,0 +1,506 @@
+//! `drive` (stand-in for the Waymo experiment, paper Tables I–II; SPEC §4, TASKS.md).
+//!
+//! **Sample** (D = 160): the ego's controls for 8 s at 10 Hz, interleaved per step as
+//! `[a_0, w_0, a_1, w_1, ...]` (acceleration m/s^2, yaw rate rad/s), rolled out by the
+//! unicycle of [`dynamics`] from the origin heading +x at the row's initial speed v0.
+//!
+//! **Labels** (9 modes): steering from the total heading change (`left >= +30 deg`,
+//! `right <= -30 deg`, else `straight`), speed from `(v_80 - v_0) / 8 s` (`accelerate >= +0.5`,
+//! `decelerate <= -0.5`, else `maintain`); mode = `3 * steer + speed` with steer order
+//! (left, right, straight) and speed order (accelerate, decelerate, maintain), i.e.
+//! 0 left-accelerate, 1 left-decelerate, 2 left-maintain, 3 right-accelerate, ...,
+//! 8 straight-maintain. The labeller reads v0 from `extra["v0"]` (else from the ego token;
+//! without either it drops the `v >= 0` clamp). Surrogate for guidance: the same thresholds
+//! as sigmoids of temperature `tau` on the plain control sums (see [`dynamics::soft_class`]).
+//!
+//! **Context** `ctx [N, M = 48, C = 28]`, `ctx_mask [N, 48]`: token 0 is the ego, then the
+//! agents (up to 8), then lane segments (each lane cut into equal pieces of at most 30 m,
+//! resampled to 10 points; the segments nearest to the ego first, as many as fit). Features:
+//! - `0..20`: points `(x, y) / 50 m` (lanes: the 10 points; ego and agents: the box centre in
+//!   0..2, the rest 0);
+//! - `20, 21`: heading cos, sin (lanes: first to last point);
+//! - `22`: speed / 10 m/s (lanes 0);
+//! - `23, 24`: length, width / 5 m (lanes: the segment's length and the lane width);
+//! - `25, 26, 27`: type one-hot lane, vehicle, ego.
+//!
+//! **Extra tensors**: `v0 [N]`; `ref_xy [N, 160]` the reference positions at steps 1..=80
+//! (the rollout of `x`, rounded to f32); `scene_seed [N, 4]` the row's 64-bit scene seed in
+//! 16-bit pieces (low first): metrics and plots regenerate lanes, drivable area and agents'
+//! futures from it with [`scene::Scene::generate`] instead of storing them; `layout [N]`
+//! (0 straight, 1 intersection, 2 T-junction, 3 curve).
+//!
+//! **Metrics** (per requested mode, then averaged across modes): minADE / minFDE (m) over the
+//! samples of each (scene, requested mode) against the scene's reference, on f32 positions;
+//! collision rate (the ego box overlaps an agent's box at the same step 1..=80); off-road rate
+//! (a corner of the ego box outside the drivable area at a step 1..=80); ACC[ST], ACC[SP], ACC.
+//! The ego's box is 4.5 x 2.0 m centred on the rolled-out position.
+
+pub mod dynamics;
+pub mod geom;
+mod layout;
+pub mod scene;
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+use rayon::prelude::*;
+
+use self::dynamics::{rollout, split_mode, DIM, MODE_NAMES, STEPS};
+use self::geom::{box_corners, boxes_overlap, P2};
+use self::scene::{on_road, Layout, Scene, VEHICLE_LENGTH, VEHICLE_WIDTH};
+use super::metrics::Metrics;
+use super::plot::{mode_color, Figure, Mark, LIGHT_GREY};
+use super::{Samples, Task};
+use crate::data::{Dataset, RowContext};
+use crate::error::{Error, Result};
+use crate::rng::{philox4x32_10, seed_key};
+
+/// Context tokens per row, M.
+pub const TOKENS: usize = 48;
+/// Features per token, C.
+pub const FEATURES: usize = 28;
+/// Points per lane-segment token.
+pub const LANE_POINTS: usize = 10;
+/// Longest lane segment of one token (m).
+pub const SEGMENT_LENGTH: f64 = 30.0;
+/// Positions are divided by this (m).
+pub const POS_SCALE: f64 = 50.0;
+/// Speeds are divided by this (m/s).
+pub const SPEED_SCALE: f64 = 10.0;
+/// Sizes are divided by this (m).
+pub const SIZE_SCALE: f64 = 5.0;
+/// Feature index of heading cos (sin follows).
+pub const F_HEADING: usize = 2 * LANE_POINTS;
+/// Feature index of speed.
+pub const F_SPEED: usize = F_HEADING + 2;
+/// Feature index of length (width follows).
+pub const F_SIZE: usize = F_SPEED + 1;
+/// Feature index of the type one-hot (lane, vehicle, ego).
+pub const F_TYPE: usize = F_SIZE + 2;
+/// Number of modes.
+pub const MODES: usize = 9;
+/// Philox tag of the per-row scene seeds.
+const TAG_ROWS: u32 = 0x4452_4f57;
+
+/// The drive task; see the module documentation for its definition.
+#[derive(Clone, Copy, Debug)]
+pub struct Drive {
+    /// Surrogate temperature of the heading threshold (rad).
+    pub tau_heading: f64,
+    /// Surrogate temperature of the mean-acceleration threshold (m/s^2).
+    pub tau_accel: f64,
+}
+
+impl Default for Drive {
+    fn default() -> Self {
+        Self { tau_heading: dynamics::TAU_HEADING, tau_accel: dynamics::TAU_ACCEL }
+    }
+}
+
+/// The scene seed of row `row` of `generate(_, seed)`.
+pub fn row_seed(seed: u64, row: u64) -> u64 {
+    let w = philox4x32_10(seed_key(seed), [row as u32, TAG_ROWS, (row >> 32) as u32, 0]);
+    w[0] as u64 | (w[1] as u64) << 32
+}
+
+fn seed_to_f32(s: u64) -> [f32; 4] {
+    [0, 16, 32, 48].map(|b| ((s >> b) & 0xffff) as f32)
+}
+
+fn seed_from_f32(v: &[f32]) -> Option<u64> {
+    let mut s = 0u64;
+    for (i, &x) in v.iter().take(4).enumerate() {
+        if !(0.0..65536.0).contains(&x) || x.fract() != 0.0 {
+            return None;
+        }
+        s |= (x as u64) << (16 * i);
+    }
+    (v.len() == 4).then_some(s)
+}
+
+/// The scene of row `row` of a drive data set, regenerated from `extra["scene_seed"]`.
+pub fn scene_of(data: &Dataset, row: usize) -> Result<Scene> {
+    let v = data.row_context(row).extra("scene_seed").ok_or_else(|| {
+        Error::data("drive data needs the tensor `scene_seed` [N, 4] (from `dmc data drive`)")
+    })?;
+    let seed = seed_from_f32(v).ok_or_else(|| Error::data(format!("row {row}: bad scene_seed {v:?}")))?;
+    let scene = Scene::generate(seed);
+    // The stored reference must be the regenerated one (it would not be on a platform whose
+    // libm rounds differently enough to flip one of the generator's decisions).
+    if data.dim == DIM && scene.controls != data.row(row) {
+        return Err(Error::data(format!("row {row}: scene_seed does not regenerate this row's reference")));
+    }
+    Ok(scene)
+}
+
+/// The context tokens `[M * C]` and mask `[M]` of a scene (module docs give the layout).
+pub fn tokens(scene: &Scene) -> (Vec<f32>, Vec<bool>) {
+    let mut ctx = vec![0.0f32; TOKENS * FEATURES];
+    let mut mask = vec![false; TOKENS];
+    let mut put = |i: usize, pts: &[P2], heading: (f64, f64), speed: f64, size: (f64, f64), kind: usize| {
+        let t = &mut ctx[i * FEATURES..(i + 1) * FEATURES];
+        for (j, p) in pts.iter().enumerate().take(LANE_POINTS) {
+            t[2 * j] = (p[0] / POS_SCALE) as f32;
+            t[2 * j + 1] = (p[1] / POS_SCALE) as f32;
+        }
+        t[F_HEADING] = heading.0 as f32;
+        t[F_HEADING + 1] = heading.1 as f32;
+        t[F_SPEED] = (speed / SPEED_SCALE) as f32;
+        t[F_SIZE] = (size.0 / SIZE_SCALE) as f32;
+        t[F_SIZE + 1] = (size.1 / SIZE_SCALE) as f32;
+        t[F_TYPE + kind] = 1.0;
+        mask[i] = true;
+    };
+    put(0, &[[0.0, 0.0]], (1.0, 0.0), scene.v0, (VEHICLE_LENGTH, VEHICLE_WIDTH), 2);
+    for (i, a) in scene.agents.iter().enumerate() {
+        let (c, h) = a.states[0];
+        put(1 + i, &[c], (h.cos(), h.sin()), a.speed, (a.length, a.width), 1);
+    }
+    let mut segs: Vec<(f64, Vec<P2>, f64)> = Vec::new();
+    for lane in &scene.lanes {
+        let l = lane.length();
+        let n = (l / SEGMENT_LENGTH).ceil().max(1.0) as usize;
+        for k in 0..n {
+            let pts = lane.resample(l * k as f64 / n as f64, l * (k + 1) as f64 / n as f64, LANE_POINTS);
+            let d = pts.iter().map(|p| p[0].hypot(p[1])).fold(f64::INFINITY, f64::min);
+            segs.push((d, pts, l / n as f64));
+        }
+    }
+    segs.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let first = 1 + scene.agents.len();
+    for (i, (_, pts, len)) in segs.iter().take(TOKENS - first).enumerate() {
+        let d = geom::sub(pts[LANE_POINTS - 1], pts[0]);
+        let n = geom::norm(d).max(1e-9);
+        put(first + i, pts, (d[0] / n, d[1] / n), 0.0, (*len, scene::LANE_WIDTH), 0);
+    }
+    (ctx, mask)
+}
+
+/// Per-sample outcome for the metrics.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Outcome {
+    /// The labeller's mode.
+    pub label: u32,
+    /// Average displacement to the reference (m).
+    pub ade: f64,
+    /// Final displacement to the reference (m).
+    pub fde: f64,
+    /// The ego box overlaps an agent at some step.
+    pub collision: bool,
+    /// A corner of the ego box leaves the drivable area at some step.
+    pub offroad: bool,
+}
+
+/// The outcome of controls `x` in `scene` from `v0` against reference positions `ref_xy`
+/// (`[80 * 2]`, steps 1..=80).
+pub fn outcome(x: &[f32], v0: f64, scene: &Scene, ref_xy: &[f32]) -> Outcome {
+    let states = rollout(x, v0);
+    let (mut ade, mut fde) = (0.0, 0.0);
+    for (t, s) in states.iter().skip(1).enumerate() {
+        let d = ((s.p[0] as f32 - ref_xy[2 * t]) as f64).hypot((s.p[1] as f32 - ref_xy[2 * t + 1]) as f64);
+        ade += d / STEPS as f64;
+        fde = d;
+    }
+    let collision = states.iter().enumerate().skip(1).any(|(t, s)| {
+        let ego = box_corners(s.p, s.theta, VEHICLE_LENGTH, VEHICLE_WIDTH);
+        scene.agents.iter().any(|a| boxes_overlap(&ego, &a.corners(t)))
+    });
+    Outcome {
+        label: dynamics::label(x, Some(v0)),
+        ade,
+        fde,
+        collision,
+        offroad: !on_road(&states, &scene.area),
+    }
+}
+
+/// The reference positions `[160]` (steps 1..=80, f32) of controls from `v0`.
+pub fn reference_xy(x: &[f32], v0: f64) -> Vec<f32> {
+    rollout(x, v0).iter().skip(1).flat_map(|s| [s.p[0] as f32, s.p[1] as f32]).collect()
+}
+
+/// The controllability set (paper Table II): the rows at a junction with at least two
+/// feasible steering classes, each with its feasible modes other than its reference label
+/// (feasibility: [`Scene`]'s `feasible`, a documented heuristic on the layout and v0).
+pub fn controllability_set(data: &Dataset) -> Result<Vec<(usize, Vec<u32>)>> {
+    let rows: Vec<Option<(usize, Vec<u32>)>> = (0..data.len())
+        .into_par_iter()
+        .map(|r| -> Result<Option<(usize, Vec<u32>)>> {
+            let s = scene_of(data, r)?;
+            if !matches!(s.layout, Layout::Intersection | Layout::TJunction) {
+                return Ok(None);
+            }
+            let steers = (0..3).filter(|st| (0..3).any(|sp| s.feasible[3 * st + sp])).count();
+            let off: Vec<u32> =
+                (0..MODES as u32).filter(|&m| s.feasible[m as usize] && m != data.labels[r]).collect();
+            Ok((steers >= 2 && !off.is_empty()).then_some((r, off)))
+        })
+        .collect::<Result<_>>()?;
+    Ok(rows.into_iter().flatten().collect())
+}
+
+/// The request of a controllability evaluation: `k` samples of every off-reference mode
+/// of every listed scene, as (scene rows, requested modes).
+pub fn controllability_requests(set: &[(usize, Vec<u32>)], k: usize) -> (Vec<usize>, Vec<u32>) {
+    let mut rows = Vec::new();
+    let mut modes = Vec::new();
+    for (r, off) in set {
+        for &m in off {
+            rows.extend(std::iter::repeat_n(*r, k));
+            modes.extend(std::iter::repeat_n(m, k));
+        }
+    }
+    (rows, modes)
+}
+
+fn v0_of(ctx: &RowContext<'_>) -> Option<f64> {
+    if let Some(v) = ctx.extra("v0") {
+        return v.first().map(|&v| v as f64);
+    }
+    let c = ctx.ctx()?;
+    (c.len() >= FEATURES && c[F_TYPE + 2] == 1.0).then(|| c[F_SPEED] as f64 * SPEED_SCALE)
+}
+
+fn mean(v: impl Iterator<Item = f64>) -> Option<f64> {
+    let (s, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
+    (n > 0).then(|| s / n as f64)
+}
+
+impl Drive {
+    /// The task with the default surrogate temperatures.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    fn check_data(data: &Dataset) -> Result<()> {
+        if data.dim != DIM || data.k != MODES {
+            return Err(Error::data(format!(
+                "data has D = {}, k = {}; drive needs D = {DIM}, k = {MODES}",
+                data.dim, data.k
+            )));
+        }
+        for (name, per) in [("v0", 1usize), ("ref_xy", DIM), ("scene_seed", 4)] {
+            match data.extra.get(name) {
+                Some((shape, _)) if shape[1..].iter().product::<usize>() == per => {}
+                _ => {
+                    return Err(Error::data(format!(
+                        "drive data needs the tensor `{name}` with {per} values per row"
+                    )))
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Task for Drive {
+    fn name(&self) -> &'static str {
+        "drive"
+    }
+
+    fn dim(&self) -> usize {
+        DIM
+    }
+
+    fn modes(&self) -> usize {
+        MODES
+    }
+
+    fn label_names(&self) -> Vec<String> {
+        MODE_NAMES.iter().map(|s| s.to_string()).collect()
+    }
+
+    fn context_shape(&self) -> Option<(usize, usize)> {
+        Some((TOKENS, FEATURES))
+    }
+
+    fn generate(&self, n: usize, seed: u64) -> Result<Dataset> {
+        let rows: Vec<(u64, Scene)> = (0..n as u64)
+            .into_par_iter()
+            .map(|r| row_seed(seed, r))
+            .map(|s| (s, Scene::generate(s)))
+            .collect();
+        let mut x = Vec::with_capacity(n * DIM);
+        let (mut labels, mut ctx, mut mask) = (Vec::with_capacity(n), Vec::new(), Vec::new());
+        let (mut v0, mut refs, mut seeds, mut layout) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for (s, scene) in &rows {
+            labels.push(dynamics::label(&scene.controls, Some(scene.v0)));
+            x.extend_from_slice(&scene.controls);
+            let (c, m) = tokens(scene);
+            ctx.extend(c);
+            mask.extend(m);
+            v0.push(scene.v0 as f32);
+            refs.extend(reference_xy(&scene.controls, scene.v0));
+            seeds.extend(seed_to_f32(*s));
+            layout.push(scene.layout as u32 as f32);
+        }
+        let mut d = Dataset::new(DIM, x, labels, MODES);
+        d.label_names = self.label_names();
+        d.ctx = Some((TOKENS, FEATURES, ctx));
+        d.ctx_mask = Some(mask);
+        d.extra = BTreeMap::from([
+            ("v0".to_string(), (vec![n], v0)),
+            ("ref_xy".to_string(), (vec![n, DIM], refs)),
+            ("scene_seed".to_string(), (vec![n, 4], seeds)),
+            ("layout".to_string(), (vec![n], layout)),
+        ]);
+        Ok(d)
+    }
+
+    fn label(&self, x: &[f32], ctx: RowContext<'_>) -> u32 {
+        dynamics::label(x, v0_of(&ctx))
+    }
+
+    fn soft_log_posterior(&self, x: &[f64], target: u32, _ctx: RowContext<'_>) -> (f64, Vec<f64>) {
+        dynamics::soft_log_posterior(x, target, self.tau_heading, self.tau_accel)
+    }
+
+    fn evaluate(&self, samples: &Samples<'_>, held_out: &Dataset) -> Result<Metrics> {
+        samples.check(DIM, MODES, held_out.len())?;
+        Self::check_data(held_out)?;
+        let rows = samples.scenes.ok_or_else(|| {
+            Error::invalid("drive metrics need the scene row of every sample (Samples::scenes)")
+        })?;
+        let mut distinct: Vec<usize> = rows.to_vec();
+        distinct.sort_unstable();
+        distinct.dedup();
+        let scenes: HashMap<usize, Scene> =
+            distinct.par_iter().map(|&r| scene_of(held_out, r).map(|s| (r, s))).collect::<Result<_>>()?;
+        let out: Vec<Outcome> = samples
+            .x
+            .par_chunks_exact(DIM)
+            .zip(rows.par_iter())
+            .map(|(x, &r)| {
+                let ctx = held_out.row_context(r);
+                let v0 = ctx.extra("v0").expect("checked")[0] as f64;
+                outcome(x, v0, &scenes[&r], ctx.extra("ref_xy").expect("checked"))
+            })
+            .collect();
+        let labels: Vec<u32> = out.iter().map(|o| o.label).collect();
+        let mut m = Metrics::classify(self.name(), &self.label_names(), samples.requested, &labels, None)?;
+        // minADE / minFDE per (scene, requested mode).
+        let mut groups: BTreeMap<(u32, usize), (f64, f64)> = BTreeMap::new();
+        for ((o, &req), &r) in out.iter().zip(samples.requested).zip(rows) {
+            let g = groups.entry((req, r)).or_insert((f64::INFINITY, f64::INFINITY));
+            *g = (g.0.min(o.ade), g.1.min(o.fde));
+        }
+        for pm in m.per_mode.iter_mut().filter(|pm| pm.count > 0) {
+            let idx: Vec<usize> = (0..out.len()).filter(|&i| samples.requested[i] == pm.mode).collect();
+            let n = idx.len() as f64;
+            let (st, sp) = split_mode(pm.mode);
+            let frac = |f: &dyn Fn(&Outcome) -> bool| idx.iter().filter(|&&i| f(&out[i])).count() as f64 / n;
+            let g: Vec<(f64, f64)> = groups.range((pm.mode, 0)..(pm.mode + 1, 0)).map(|(_, v)| *v).collect();
+            let e = &mut pm.extra;
+            e.insert("acc_st".into(), frac(&|o| split_mode(o.label).0 == st));
+            e.insert("acc_sp".into(), frac(&|o| split_mode(o.label).1 == sp));
+            e.insert("min_ade".into(), mean(g.iter().map(|v| v.0)).unwrap_or(f64::NAN));
+            e.insert("min_fde".into(), mean(g.iter().map(|v| v.1)).unwrap_or(f64::NAN));
+            e.insert("collision_rate".into(), frac(&|o| o.collision));
+            e.insert("offroad_rate".into(), frac(&|o| o.offroad));
+            e.insert("groups".into(), g.len() as f64);
+        }
+        for key in ["acc_st", "acc_sp", "min_ade", "min_fde", "collision_rate", "offroad_rate"] {
+            if let Some(v) = mean(m.per_mode.iter().filter_map(|pm| pm.extra.get(key).copied())) {
+                m.extra.insert(key.to_string(), v);
+            }
+        }
+        Ok(m)
+    }
+
+    /// One scene: the first sample's (row 0 without scenes) drivable-area outline, lanes,
+    /// agents (box at step 0 and future path), reference, and the paths of the samples of
+    /// that scene coloured by requested mode.
+    fn plot(&self, path: &Path, data: &Dataset, samples: &Samples<'_>) -> Result<()> {
+        samples.check(DIM, MODES, data.len())?;
+        Self::check_data(data)?;
+        if data.is_empty() {
+            return Err(Error::invalid("drive plot needs at least one scene"));
+        }
+        let row = samples.scenes.and_then(|s| s.first().copied()).unwrap_or(0);
+        let scene = scene_of(data, row)?;
+        let ctx = data.row_context(row);
+        let v0 = ctx.extra("v0").expect("checked")[0] as f64;
+        let reference = ctx.extra("ref_xy").expect("checked");
+        let mut paths: Vec<(u32, Vec<(f64, f64)>)> = Vec::new();
+        for (i, x) in samples.x.chunks_exact(DIM).enumerate() {
+            if samples.scenes.is_none_or(|s| s[i] == row) {
+                paths.push((samples.requested[i], rollout(x, v0).iter().map(|s| (s.p[0], s.p[1])).collect()));
+            }
+        }
+        let mut pts: Vec<(f64, f64)> =
+            reference.chunks_exact(2).map(|p| (p[0] as f64, p[1] as f64)).collect();
+        pts.push((0.0, 0.0));
+        pts.extend(
+            paths
+                .iter()
+                .flat_map(|(_, p)| p.iter().copied())
+                .filter(|p| p.0.abs() < 400.0 && p.1.abs() < 400.0),
+        );
+        // Agents near the ego, so that the view shows what the ego might hit.
+        pts.extend(
+            scene
+                .agents
+                .iter()
+                .map(|a| (a.states[0].0[0], a.states[0].0[1]))
+                .filter(|p| p.0.hypot(p.1) < 60.0),
+        );
+        let (lo, hi) = geom::bounds(&pts.iter().map(|p| [p.0, p.1]).collect::<Vec<_>>());
+        let c = [(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0];
+        let half = ((hi[0] - lo[0]).max(hi[1] - lo[1]) / 2.0 + 15.0).max(30.0);
+        let mut f = Figure::new(1300, 900, (c[0] - half, c[0] + half), (c[1] - half, c[1] + half));
+        f.reserve_legend(420);
+        f.axes("x (m)", "y (m)");
+        let road_grey = [150, 150, 150];
+        for poly in &scene.area.polys {
+            let mut p: Vec<(f64, f64)> = poly.iter().map(|q| (q[0], q[1])).collect();
+            p.push(p[0]);
+            f.polyline(&p, road_grey, 1.0);
+        }
+        for lane in &scene.lanes {
+            f.polyline(&lane.pts.iter().map(|q| (q[0], q[1])).collect::<Vec<_>>(), LIGHT_GREY, 1.0);
+        }
+        for a in &scene.agents {
+            let fut: Vec<(f64, f64)> = a.states.iter().map(|(q, _)| (q[0], q[1])).collect();
+            f.polyline(&fut, [90, 90, 90], 1.0);
+            let mut b: Vec<(f64, f64)> = a.corners(0).iter().map(|q| (q[0], q[1])).collect();
+            b.push(b[0]);
+            f.polyline(&b, [0, 0, 0], 2.0);
+        }
+        let mut legend = vec![
+            ("road edge".to_string(), road_grey, Mark::Line),
+            ("lanes".to_string(), LIGHT_GREY, Mark::Line),
+            (format!("agents ({})", scene.agents.len()), [0, 0, 0], Mark::Line),
+        ];
+        for l in 0..MODES as u32 {
+            let mine: Vec<&Vec<(f64, f64)>> = paths.iter().filter(|(m, _)| *m == l).map(|(_, p)| p).collect();
+            for p in &mine {
+                f.polyline(p, mode_color(l as usize), 1.5);
+            }
+            if !mine.is_empty() {
+                legend.push((
+                    format!("{} ({})", MODE_NAMES[l as usize], mine.len()),
+                    mode_color(l as usize),
+                    Mark::Line,
+                ));
+            }
+        }
+        let r: Vec<(f64, f64)> = std::iter::once((0.0, 0.0))
+            .chain(reference.chunks_exact(2).map(|p| (p[0] as f64, p[1] as f64)))
+            .collect();
+        f.polyline(&r, [0, 0, 0], 3.0);
+        legend.push((
+            format!("reference ({})", MODE_NAMES[data.labels[row] as usize]),
+            [0, 0, 0],
+            Mark::Line,
+        ));
+        let mut ego: Vec<(f64, f64)> = box_corners([0.0, 0.0], 0.0, VEHICLE_LENGTH, VEHICLE_WIDTH)
+            .iter()
+            .map(|q| (q[0], q[1]))
+            .collect();
+        ego.push(ego[0]);
+        f.polyline(&ego, [214, 39, 40], 2.0);
+        f.legend(&legend);
+        f.title(&format!("drive: scene {row}, {:?}, v0 {v0:.1} m/s", scene.layout));
+        f.save(path)
+    }
+}

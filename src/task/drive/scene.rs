@@ -1,0 +1,386 @@
+//! Scene generator of the drive task: road layouts around the ego (ego-centric frame, the
+//! ego at the origin heading +x, right-hand traffic), other agents with lane-following
+//! futures, and the ego's reference future tracked by pure pursuit and a speed controller.
+//!
+//! Everything is a pure function of one 64-bit scene seed (one Philox stream), so metrics can
+//! regenerate a data set row's scene from the seed stored with it.
+//!
+//! Layouts (probabilities 0.3 / 0.3 / 0.2 / 0.2):
+//! - **straight** road: 1–3 lanes in the ego's direction, 0–2 oncoming; routes: follow the
+//!   lane, or a lane change to a neighbouring same-direction lane.
+//! - **intersection** (4-way) and **T-junction** (the ego on the stem, or on the through road
+//!   with one side road): one lane per direction, the junction centre 16–45 m ahead, kerb
+//!   radius 10 m at the corners; routes: straight, left, right where the arms exist, or a
+//!   stop at the stop line.
+//! - **curve**: 1–2 lanes in the ego's direction and one oncoming, bending left or right by
+//!   45–120 deg on a radius of 25–90 m starting 0–30 m ahead; route: follow the lane.
+//!
+//! The drivable area is a union of polygons (arms, junction box, kerb fillets, road bands).
+//! Agents (0–8, boxes 4.5 x 2.0 m, a fifth of them standing) drive at constant speed along
+//! their lane (straight through junctions; stopping at a lane's end); an agent is dropped when
+//! its box, inflated by 1.0 x 0.6 m, would touch the ego's reference or another agent at any
+//! step, so the reference is collision-free by construction. A reference that leaves the
+//! drivable area is redrawn.
+
+use super::dynamics::{rollout, step, Speed, State, Steer, DT, STEPS, TURN_THRESHOLD};
+use super::geom::{box_corners, boxes_overlap, sub, Area, Polyline, P2};
+use super::layout::{junction, pick, road, uni, Geometry};
+use crate::rng::PhiloxStream;
+
+/// Lane width (m).
+pub const LANE_WIDTH: f64 = 3.7;
+/// Vehicle box length (m), ego and agents.
+pub const VEHICLE_LENGTH: f64 = 4.5;
+/// Vehicle box width (m), ego and agents.
+pub const VEHICLE_WIDTH: f64 = 2.0;
+/// Most other agents per scene.
+pub const MAX_AGENTS: usize = 8;
+/// Kerb radius at junction corners (m).
+pub const KERB_RADIUS: f64 = 10.0;
+/// Speed limit of the generator (m/s).
+pub const V_MAX: f64 = 20.0;
+/// Largest lateral acceleration the feasibility rule allows in a turn (m/s^2).
+pub const A_LAT_MAX: f64 = 4.0;
+/// Philox tag of the scene stream.
+const TAG_SCENE: u32 = 0x4452_5643;
+pub(super) const HALF: f64 = LANE_WIDTH / 2.0;
+/// Half the junction box (one lane each way).
+pub(super) const JBOX: f64 = LANE_WIDTH;
+/// Length of the junction arms beyond the box (m).
+pub(super) const ARM: f64 = 170.0;
+/// Road behind the ego (m).
+pub(super) const BEHIND: f64 = 30.0;
+/// Road ahead of a curve's end or of a straight road's start (m).
+pub(super) const AHEAD: f64 = 200.0;
+/// Comfortable deceleration for speed caps (m/s^2).
+const BRAKE: f64 = 2.0;
+const ATTEMPTS: usize = 40;
+
+/// Road layout of a scene.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Layout {
+    /// Straight multi-lane road.
+    Straight = 0,
+    /// 4-way intersection.
+    Intersection = 1,
+    /// T-junction.
+    TJunction = 2,
+    /// Curved road.
+    Curve = 3,
+}
+
+/// An other agent: its box and its states at steps `0..=80`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Agent {
+    /// Box centre and heading per step, `81` entries.
+    pub states: Vec<(P2, f64)>,
+    /// Its (initial) speed, m/s.
+    pub speed: f64,
+    /// Box length (m).
+    pub length: f64,
+    /// Box width (m).
+    pub width: f64,
+}
+
+impl Agent {
+    /// Box corners at step t.
+    pub fn corners(&self, t: usize) -> [P2; 4] {
+        let (c, h) = self.states[t];
+        box_corners(c, h, self.length, self.width)
+    }
+}
+
+/// One generated scene with its reference future.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Scene {
+    /// Its layout.
+    pub layout: Layout,
+    /// Lane centre lines (including the junction connectors), in the ego frame.
+    pub lanes: Vec<Polyline>,
+    /// Drivable area.
+    pub area: Area,
+    /// Other agents.
+    pub agents: Vec<Agent>,
+    /// Ego initial speed (m/s).
+    pub v0: f64,
+    /// The route the reference tracked.
+    pub route: Polyline,
+    /// Reference controls `[a_0, w_0, ...]` (f32, as stored).
+    pub controls: Vec<f32>,
+    /// Modes the layout and v0 make feasible, a heuristic: the steering classes of the
+    /// layout's routes (a turn when 30 deg of its arc lies within the speed class's 8-s reach
+    /// and, unless decelerating, `v0 <= sqrt(A_LAT_MAX r)`; a stop route gives
+    /// straight-decelerate only) times the speed classes v0 allows (accelerate:
+    /// `v0 + 4 <= V_MAX`; decelerate: `v0 >= 4.5`).
+    pub feasible: [bool; 9],
+}
+
+/// Speed cap along a route.
+#[derive(Clone, Copy, Debug)]
+enum Cap {
+    /// At most `v` on `[s0, s1]`, braking at [`BRAKE`] before.
+    Arc { s0: f64, s1: f64, v: f64 },
+    /// Stop at `s`.
+    Stop { s: f64 },
+}
+
+impl Cap {
+    fn at(&self, s: f64) -> f64 {
+        match *self {
+            Cap::Arc { s0, s1, v } => {
+                if s < s0 {
+                    (v * v + 2.0 * BRAKE * (s0 - s)).sqrt()
+                } else if s <= s1 {
+                    v
+                } else {
+                    f64::INFINITY
+                }
+            }
+            Cap::Stop { s: stop } => (2.0 * BRAKE * (stop - s).max(0.0)).sqrt(),
+        }
+    }
+}
+
+/// The ego's speed profile: from v0 toward `goal` at `rate` from time `start`.
+#[derive(Clone, Copy, Debug)]
+struct Profile {
+    v0: f64,
+    goal: f64,
+    rate: f64,
+    start: f64,
+}
+
+impl Profile {
+    fn at(&self, t: f64) -> f64 {
+        let moved = self.rate * (t - self.start).max(0.0);
+        if self.goal >= self.v0 {
+            (self.v0 + moved).min(self.goal)
+        } else {
+            (self.v0 - moved).max(self.goal)
+        }
+    }
+}
+
+/// Pure pursuit on `route` with a proportional speed controller toward `min(profile, caps)`,
+/// with AR(1) noise on both controls.
+fn track(route: &Polyline, profile: Profile, caps: &[Cap], rng: &mut PhiloxStream) -> Vec<f32> {
+    let (k_look, k_v) = (uni(rng, 0.4, 0.7), uni(rng, 0.8, 1.5));
+    let (rho, sa, sw) = (0.95f64, uni(rng, 0.05, 0.2), uni(rng, 0.002, 0.015));
+    let q = (1.0 - rho * rho).sqrt();
+    let (mut na, mut nw) = (0.0, 0.0);
+    let mut s = State { p: [0.0, 0.0], theta: 0.0, v: profile.v0 };
+    let mut s_prev = 0.0;
+    let mut out = Vec::with_capacity(2 * STEPS);
+    for t in 0..STEPS {
+        let sc = route.project(s.p, (s_prev - 1.0f64).max(0.0), 40.0);
+        s_prev = sc;
+        let look = (3.0 + k_look * s.v).clamp(3.0, 15.0);
+        let target = route.at(sc + look).0;
+        let d = sub(target, s.p);
+        let (c, sn) = (s.theta.cos(), s.theta.sin());
+        let rel = [c * d[0] + sn * d[1], -sn * d[0] + c * d[1]];
+        let dist = rel[0].hypot(rel[1]).max(1e-6);
+        let kappa = 2.0 * rel[1] / (dist * dist);
+        na = rho * na + q * sa * rng.normal();
+        nw = rho * nw + q * sw * rng.normal();
+        let w = (kappa * s.v).clamp(-1.0, 1.0) + nw;
+        let ahead = sc + 0.5 * s.v;
+        let cap = caps.iter().map(|c| c.at(ahead)).fold(f64::INFINITY, f64::min);
+        let v_des = profile.at((t + 1) as f64 * DT).min(cap);
+        let a = (k_v * (v_des - s.v)).clamp(-4.0, 3.0) + na;
+        s = step(s, a, w);
+        out.push(a as f32);
+        out.push(w as f32);
+    }
+    out
+}
+
+/// True when every corner of the ego's box lies in `area` at steps `1..=80` of `states`.
+pub fn on_road(states: &[State], area: &Area) -> bool {
+    states
+        .iter()
+        .skip(1)
+        .all(|s| box_corners(s.p, s.theta, VEHICLE_LENGTH, VEHICLE_WIDTH).iter().all(|&c| area.contains(c)))
+}
+
+/// An agent driving at `speed` along `path` from arc length `s0`, stopping at its end.
+fn drive_agent(path: &Polyline, s0: f64, speed: f64) -> Agent {
+    let end = path.length();
+    let (mut s, mut states) = (s0, Vec::with_capacity(STEPS + 1));
+    states.push(path.at(s));
+    for _ in 0..STEPS {
+        let v = speed.min((2.0 * 3.0 * (end - s).max(0.0)).sqrt());
+        s += v * DT;
+        states.push(path.at(s));
+    }
+    Agent { states, speed, length: VEHICLE_LENGTH, width: VEHICLE_WIDTH }
+}
+
+/// The reach (m) of the ego in 8 s under a speed class, for the feasibility rule.
+fn reach(speed: Speed, v0: f64) -> f64 {
+    let t = STEPS as f64 * DT;
+    match speed {
+        Speed::Accelerate => v0 * t + 0.5 * 1.0 * t * t,
+        Speed::Maintain => v0 * t,
+        Speed::Decelerate => (v0 * t - 0.5 * 0.5 * t * t).max(0.0),
+    }
+}
+
+fn speed_ok(speed: Speed, v0: f64) -> bool {
+    match speed {
+        Speed::Accelerate => v0 + 4.0 <= V_MAX,
+        Speed::Decelerate => v0 >= 4.5,
+        Speed::Maintain => true,
+    }
+}
+
+impl Scene {
+    /// The scene of `seed` (deterministic).
+    pub fn generate(seed: u64) -> Scene {
+        let mut rng = PhiloxStream::new(seed, TAG_SCENE);
+        for _ in 0..ATTEMPTS {
+            if let Some(s) = Self::attempt(&mut rng) {
+                return s;
+            }
+        }
+        Self::fallback(&mut rng)
+    }
+
+    fn layout_geometry(rng: &mut PhiloxStream) -> (Layout, Geometry) {
+        let u = rng.uniform();
+        if u < 0.3 {
+            let same = 1 + pick(rng, 3);
+            let opposite = pick(rng, 3);
+            let ego = pick(rng, same);
+            (Layout::Straight, road(same, opposite, ego, None, rng))
+        } else if u < 0.6 {
+            (Layout::Intersection, junction([true; 4], uni(rng, 16.0, 45.0)))
+        } else if u < 0.8 {
+            let arms = match pick(rng, 3) {
+                0 => [true, true, false, true],
+                1 => [true, true, true, false],
+                _ => [true, false, true, true],
+            };
+            (Layout::TJunction, junction(arms, uni(rng, 16.0, 45.0)))
+        } else {
+            let same = 1 + pick(rng, 2);
+            let ego = pick(rng, same);
+            let sign = if rng.uniform() < 0.5 { 1.0 } else { -1.0 };
+            let curve =
+                (uni(rng, 0.0, 30.0), uni(rng, 25.0, 90.0), sign * uni(rng, 45.0, 120.0).to_radians());
+            (Layout::Curve, road(same, 1, ego, Some(curve), rng))
+        }
+    }
+
+    fn attempt(rng: &mut PhiloxStream) -> Option<Scene> {
+        let (layout, g) = Self::layout_geometry(rng);
+        // Rounded to f32 as stored, so the stored reference is exactly this rollout.
+        let v0 = uni(rng, 1.0, 15.0) as f32 as f64;
+        let total: f64 = g.routes.iter().map(|r| r.weight).sum();
+        let mut u = rng.uniform() * total;
+        let route = g.routes.iter().find(|r| {
+            u -= r.weight;
+            u < 0.0
+        });
+        let route = route.unwrap_or(&g.routes[0]).clone();
+        let goal = match pick(rng, 3) {
+            0 => (v0 + uni(rng, 3.0, 10.0)).min(V_MAX),
+            1 => (v0 - uni(rng, 3.0, 12.0)).max(0.0),
+            _ => v0 * uni(rng, 0.95, 1.05),
+        };
+        let profile = Profile { v0, goal, rate: uni(rng, 0.8, 2.5), start: uni(rng, 0.0, 2.0) };
+        let mut caps = Vec::new();
+        if let Some((s0, s1, r)) = route.arc {
+            let v = (uni(rng, 1.5, 3.0) * r).sqrt();
+            caps.push(Cap::Arc { s0: s0 + BEHIND, s1: s1 + BEHIND, v });
+        }
+        if let Some(stop) = route.stop {
+            caps.push(Cap::Stop { s: stop });
+        }
+        let controls = track(&route.line, profile, &caps, rng);
+        let states = rollout(&controls, v0);
+        if !on_road(&states, &g.area) {
+            return None;
+        }
+        let agents = Self::spawn(&g, &states, rng);
+        let feasible = Self::feasibility(&g, v0);
+        Some(Scene {
+            layout,
+            lanes: g.lanes,
+            area: g.area,
+            agents,
+            v0,
+            route: route.line,
+            controls,
+            feasible,
+        })
+    }
+
+    fn fallback(rng: &mut PhiloxStream) -> Scene {
+        let g = road(1, 1, 0, None, rng);
+        let v0 = 8.0;
+        let controls = vec![0.0f32; 2 * STEPS];
+        let feasible = Self::feasibility(&g, v0);
+        let route = g.routes[0].line.clone();
+        Scene {
+            layout: Layout::Straight,
+            lanes: g.lanes,
+            area: g.area,
+            agents: vec![],
+            v0,
+            route,
+            controls,
+            feasible,
+        }
+    }
+
+    fn spawn(g: &Geometry, ego: &[State], rng: &mut PhiloxStream) -> Vec<Agent> {
+        let n = pick(rng, MAX_AGENTS + 1);
+        let ego_boxes: Vec<[P2; 4]> =
+            ego.iter().map(|s| box_corners(s.p, s.theta, VEHICLE_LENGTH, VEHICLE_WIDTH)).collect();
+        let mut agents: Vec<Agent> = Vec::new();
+        let mut taken: Vec<Vec<[P2; 4]>> = Vec::new();
+        for _ in 0..6 * n {
+            if agents.len() >= n {
+                break;
+            }
+            let path = &g.agent_paths[pick(rng, g.agent_paths.len())];
+            let s0 = uni(rng, 0.0, (path.length() - 3.0).max(0.0));
+            let speed = if rng.uniform() < 0.2 { 0.0 } else { uni(rng, 2.0, 13.0) };
+            let a = drive_agent(path, s0, speed);
+            // Inflated by 1.0 x 0.6 m, so the reference keeps a margin.
+            let big: Vec<[P2; 4]> =
+                a.states.iter().map(|&(c, h)| box_corners(c, h, a.length + 1.0, a.width + 0.6)).collect();
+            let clash = (0..=STEPS).any(|t| {
+                boxes_overlap(&big[t], &ego_boxes[t]) || taken.iter().any(|o| boxes_overlap(&big[t], &o[t]))
+            });
+            if !clash {
+                taken.push((0..=STEPS).map(|t| a.corners(t)).collect());
+                agents.push(a);
+            }
+        }
+        agents
+    }
+
+    /// The feasible modes of a layout's routes from `v0` (see [`Scene::feasible`]).
+    fn feasibility(g: &Geometry, v0: f64) -> [bool; 9] {
+        let mut f = [false; 9];
+        for r in &g.routes {
+            for speed in super::dynamics::SPEEDS {
+                let ok = speed_ok(speed, v0)
+                    && match (r.stop, r.arc) {
+                        (Some(_), _) => speed == Speed::Decelerate,
+                        (None, Some((s0, _, radius))) if r.steer != Steer::Straight => {
+                            reach(speed, v0) >= s0 + radius * TURN_THRESHOLD
+                                && (speed == Speed::Decelerate || v0 <= (A_LAT_MAX * radius).sqrt())
+                        }
+                        _ => true,
+                    };
+                if ok {
+                    f[super::dynamics::mode_of(r.steer, speed) as usize] = true;
+                }
+            }
+        }
+        f
+    }
+}
