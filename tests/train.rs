@@ -180,3 +180,24 @@ fn toy2d_coupled_controls_every_mode_and_beats_unimodal_on_spurious_samples() {
     // unimodal has no control: its accuracy is about the mode frequencies
     assert!(u["accuracy"].as_f64().unwrap() < 0.5);
 }
+
+/// The model embedded in the binary is the trained toy2d recipe: every mode is controllable.
+#[test]
+fn embedded_default_model_is_trained() {
+    let dir = tempfile::tempdir().unwrap();
+    let (code, out, err) = dmc(
+        &["eval", "--task", "toy2d", "--per-mode", "200", "--steps", "100", "--backend", "cpu", "--json"],
+        dir.path(),
+    );
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    for m in v["metrics"]["per_mode"].as_array().unwrap() {
+        assert!(m["accuracy"].as_f64().unwrap() >= 0.98, "{m}");
+    }
+    let meta = dmc::model::ModelFile::from_bytes(&std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/assets/default-toy2d.safetensors")).unwrap())
+        .unwrap()
+        .model
+        .meta;
+    assert_eq!(meta.task.as_deref(), Some("toy2d"));
+    assert!(meta.training.is_some());
+}
