@@ -29,6 +29,8 @@ pub struct EvalOptions {
     /// Held-out data set size and seed.
     pub held_out: usize,
     pub held_out_seed: u64,
+    /// Held-out scenes sampled for tasks with context or a global condition.
+    pub scenes: usize,
 }
 
 impl Default for EvalOptions {
@@ -43,6 +45,7 @@ impl Default for EvalOptions {
             seed: 0,
             held_out: 4000,
             held_out_seed: HELD_OUT_SEED,
+            scenes: 32,
         }
     }
 }
@@ -54,7 +57,19 @@ pub struct EvalReport {
     /// `[N, D]` samples in data units and the mode each was requested as.
     pub samples: Vec<f32>,
     pub requested: Vec<u32>,
+    /// The held-out row each sample was conditioned on (tasks with scenes).
+    pub scene_rows: Option<Vec<usize>>,
     pub summary: Summary,
+}
+
+/// Held-out row `row` as a one-scene context for the sampler.
+fn scene_of(d: &Dataset, row: usize) -> crate::sampler::Scenes {
+    let (tokens, features, ctx, mask) = match (&d.ctx, &d.ctx_mask) {
+        (Some((m, c, v)), Some(mask)) => (*m, *c, v[row * m * c..(row + 1) * m * c].to_vec(), mask[row * m..(row + 1) * m].to_vec()),
+        _ => (0, 0, Vec::new(), Vec::new()),
+    };
+    let cond = d.cond.as_ref().map(|(c, v)| v[row * c..(row + 1) * c].to_vec());
+    crate::sampler::Scenes { count: 1, tokens, features, ctx, mask, cond }
 }
 
 /// Sample `per_mode` trajectories of every mode of `model` and score them on `task`.
@@ -70,24 +85,59 @@ pub fn evaluate(model: &ModelFile, task: &dyn Task, backend: &mut dyn Backend, o
             task.dim()
         )));
     }
-    let mut req = Request::new(Modes::Counts(vec![o.per_mode; k]));
-    req.method = o.method;
-    req.sampler = o.sampler;
-    req.steps = o.steps;
-    req.spacing = o.spacing;
-    req.eta_ddim = o.eta_ddim;
-    req.seed = o.seed;
-    let (mut x, mut requested) = (Vec::new(), Vec::new());
-    let summary = Sampler::new(&spec, backend).run(
-        &req,
-        &mut |b| {
-            x.extend_from_slice(b.samples);
-            requested.extend(b.modes.iter().map(|&m| m as u32));
-            Ok(())
-        },
-        &mut |_| {},
-    )?;
+    let base = |modes: Modes| {
+        let mut req = Request::new(modes);
+        req.method = o.method;
+        req.sampler = o.sampler;
+        req.steps = o.steps;
+        req.spacing = o.spacing;
+        req.eta_ddim = o.eta_ddim;
+        req.seed = o.seed;
+        req
+    };
     let held_out = task.generate(o.held_out, o.held_out_seed)?;
-    let metrics = task.evaluate(&Samples::new(&x, &requested), &held_out)?;
-    Ok(EvalReport { metrics, held_out, samples: x, requested, summary })
+    let (mut x, mut requested) = (Vec::new(), Vec::new());
+    let mut collect = |b: crate::sampler::Block| {
+        x.extend_from_slice(b.samples);
+        requested.extend(b.modes.iter().map(|&m| m as u32));
+        Ok(())
+    };
+    let with_scenes = task.context_shape().is_some() || task.cond_dim().is_some();
+    let (summary, scene_rows) = if !with_scenes {
+        let req = base(Modes::Counts(vec![o.per_mode; k]));
+        (Sampler::new(&spec, backend).run(&req, &mut collect, &mut |_| {})?, None)
+    } else {
+        // one request per held-out scene, for the modes that scene admits
+        let mut rows = Vec::new();
+        let mut total: Option<Summary> = None;
+        for row in 0..o.scenes.min(held_out.len()) {
+            let mut counts = vec![0usize; k];
+            for m in task.scene_modes(&held_out, row) {
+                counts[m as usize] = o.per_mode;
+            }
+            let n: usize = counts.iter().sum();
+            let mut req = base(Modes::Counts(counts));
+            req.scenes = Some(scene_of(&held_out, row));
+            let s = Sampler::new(&spec, backend).run(&req, &mut collect, &mut |_| {})?;
+            rows.extend(std::iter::repeat_n(row, n));
+            total = Some(match total {
+                None => s,
+                Some(mut t) => {
+                    t.trajectories += s.trajectories;
+                    t.forward_rows += s.forward_rows;
+                    t.backward_rows += s.backward_rows;
+                    t.seconds += s.seconds;
+                    for (a, b) in t.counts_per_mode.iter_mut().zip(&s.counts_per_mode) {
+                        *a += b;
+                    }
+                    t
+                }
+            });
+        }
+        let t = total.ok_or_else(|| crate::Error::invalid("the evaluation has no held-out scenes"))?;
+        (t, Some(rows))
+    };
+    let samples = Samples { x: &x, requested: &requested, scenes: scene_rows.as_deref() };
+    let metrics = task.evaluate(&samples, &held_out)?;
+    Ok(EvalReport { metrics, held_out, samples: x, requested, scene_rows, summary })
 }

@@ -6,7 +6,7 @@ use dmc::Result;
 
 #[derive(ClapArgs, Debug)]
 pub struct Args {
-    /// Built-in task (toy2d).
+    /// Built-in task (toy2d, maze, drive).
     #[arg(long)]
     task: String,
     /// Number of samples.

@@ -48,6 +48,9 @@ pub struct Args {
     held_out_seed: u64,
     #[command(flatten)]
     engine: EngineFlags,
+    /// Held-out scenes to sample (tasks with scene context or a start/goal condition).
+    #[arg(long, default_value_t = 32)]
+    scenes: usize,
     /// Draw held-out data and samples coloured by mode to this PNG.
     #[arg(long)]
     plot: Option<PathBuf>,
@@ -70,10 +73,11 @@ pub fn run(a: Args) -> Result<()> {
         seed: a.seed,
         held_out: a.held_out,
         held_out_seed: a.held_out_seed,
+        scenes: a.scenes,
     };
     let r = evaluate(&loaded.model, task.as_ref(), backend.as_mut(), &o)?;
     if let Some(p) = &a.plot {
-        task.plot(p, &r.held_out, &Samples::new(&r.samples, &r.requested))?;
+        task.plot(p, &r.held_out, &Samples { x: &r.samples, requested: &r.requested, scenes: r.scene_rows.as_deref() })?;
     }
     if a.json {
         let v = json!({

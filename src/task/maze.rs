@@ -247,6 +247,10 @@ impl Task for Maze {
         NAMES.iter().map(|s| s.to_string()).collect()
     }
 
+    fn scene_modes(&self, held_out: &Dataset, row: usize) -> Vec<u32> {
+        vec![held_out.labels[row]]
+    }
+
     fn cond_dim(&self) -> Option<usize> {
         Some(4)
     }

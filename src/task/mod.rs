@@ -108,6 +108,13 @@ pub trait Task: Send + Sync {
     }
 
     /// `n` labelled rows, a pure function of `(n, seed)`; labels are `label(x)`.
+    /// The modes worth requesting for held-out scene `row` in an evaluation (default: all); a task
+    /// whose conditioning fixes the mode (maze: the start and goal belong to one maze) narrows it.
+    fn scene_modes(&self, held_out: &Dataset, row: usize) -> Vec<u32> {
+        let _ = (held_out, row);
+        (0..self.modes() as u32).collect()
+    }
+
     fn generate(&self, n: usize, seed: u64) -> Result<Dataset>;
 
     /// The deterministic labeller g(x) on one sample in data units.
