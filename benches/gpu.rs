@@ -1,5 +1,6 @@
-//! GPU engine throughput on three model sizes: trajectories x steps per second and achieved
-//! GFLOP/s, beside the device's own GEMM rate measured in the same run.
+//! GPU engine throughput on three model sizes, in f32 and (where the adapter has `SHADER_F16`)
+//! f16: trajectories x steps per second and achieved GFLOP/s, beside the device's own GEMM rate
+//! measured in the same run.
 //!
 //! On a software adapter (lavapipe) each config runs at a reduced batch and step count so the
 //! bench finishes in a few minutes; `DMC_BENCH_FULL=1` runs the full sizes anyway.
@@ -104,6 +105,7 @@ fn main() {
     };
     let full = std::env::var("DMC_BENCH_FULL").is_ok_and(|v| v == "1");
     let reduced = !(ctx.adapter.is_real_gpu || full);
+    let has_f16 = ctx.features.contains(wgpu::Features::SHADER_F16);
     let peak = gemm_peak(&ctx, if reduced { 256 } else { 2048 });
     println!(
         "adapter: {} ({}, {}); GEMM peak {peak:.1} GFLOP/s",
@@ -124,11 +126,10 @@ fn main() {
         let d = cfg.arch.dim();
         let w = init_weights(&cfg.arch, 1);
         let flops_row = Denoiser::<f32>::new(&cfg.arch, &w).unwrap().flops_per_row(cfg.ctx_tokens);
-        let mut gpu = GpuBackend::new(ctx.clone(), &cfg.arch, &w, Precision::F32).unwrap();
         let ts = sched.timesteps(steps, Spacing::Trailing).unwrap();
         let plan = reverse_plan(&sched, SamplerKind::Ddpm, &ts, 0.0).unwrap();
         let prior = PriorTable { k: 1, dim: d, means: vec![0.0; d], sigmas: vec![1.0] };
-        let job = Job { plan: &plan, prior: &prior, seed: 7, clip_x0: None };
+        let job = Job { plan: &plan, prior: &prior, seed: 7, clip_x0: None, cfg_scale: None };
         let modes = vec![0u32; rows];
         let c_dim = cfg.arch.ctx_dim().unwrap_or(0);
         let feats = vec![0.1f32; cfg.ctx_tokens * c_dim];
@@ -148,21 +149,29 @@ fn main() {
         let mut g = c.benchmark_group(cfg.name);
         g.sampling_mode(SamplingMode::Flat);
         g.throughput(Throughput::Elements((rows * steps) as u64));
-        g.bench_function(format!("gpu_batch{rows}_steps{steps}"), |b| {
-            b.iter(|| gpu.run(&job, &chunk, &mut out).unwrap())
-        });
+        let mut lines = Vec::new();
+        for (precision, pname) in [(Precision::F32, "f32"), (Precision::F16, "f16")] {
+            if precision == Precision::F16 && !has_f16 {
+                continue;
+            }
+            let mut gpu = GpuBackend::new(ctx.clone(), &cfg.arch, &w, precision).unwrap();
+            g.bench_function(format!("gpu_{pname}_batch{rows}_steps{steps}"), |b| {
+                b.iter(|| gpu.run(&job, &chunk, &mut out).unwrap())
+            });
+            let t = Instant::now();
+            gpu.run(&job, &chunk, &mut out).unwrap();
+            let s = t.elapsed().as_secs_f64();
+            let work = (rows * steps) as f64;
+            lines.push(format!(
+                "{:<28} {pname} batch {rows:>6} x {steps:>3} steps: {:>12.0} trajectory-steps/s, {:>8.2} GFLOP/s ({:.0}% of GEMM peak)",
+                cfg.name,
+                work / s,
+                work * flops_row / s / 1e9,
+                100.0 * work * flops_row / s / 1e9 / peak
+            ));
+        }
         g.finish();
-        let t = Instant::now();
-        gpu.run(&job, &chunk, &mut out).unwrap();
-        let s = t.elapsed().as_secs_f64();
-        let work = (rows * steps) as f64;
-        summary.push(format!(
-            "{:<28} batch {rows:>6} x {steps:>3} steps: {:>12.0} trajectory-steps/s, {:>8.2} GFLOP/s ({:.0}% of GEMM peak)",
-            cfg.name,
-            work / s,
-            work * flops_row / s / 1e9,
-            100.0 * work * flops_row / s / 1e9 / peak
-        ));
+        summary.extend(lines);
     }
     for line in summary {
         println!("{line}");

@@ -36,6 +36,10 @@ pub struct Job<'a> {
     pub seed: u64,
     /// Clamp `xhat_0` to `[-v, v]` in normalised space (SPEC §1.3, off by default).
     pub clip_x0: Option<f32>,
+    /// Classifier-free guidance scale lambda (SPEC §1.7): each step evaluates the conditional and
+    /// the null-label pass as one batch of 2N rows and uses `(1 - lambda) xhat_u + lambda xhat_c`
+    /// (the chunk's labels are the conditions). `None`: a single pass.
+    pub cfg_scale: Option<f32>,
 }
 
 /// A run of consecutive trajectories `first_index .. first_index + rows` of one scene.

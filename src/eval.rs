@@ -23,6 +23,8 @@ pub struct EvalOptions {
     pub steps: Option<usize>,
     pub spacing: Spacing,
     pub eta_ddim: f64,
+    /// lambda of `--method cfg`.
+    pub guidance_scale: f64,
     /// Samples per mode.
     pub per_mode: usize,
     pub seed: u64,
@@ -41,6 +43,7 @@ impl Default for EvalOptions {
             steps: None,
             spacing: Spacing::Trailing,
             eta_ddim: 0.0,
+            guidance_scale: 1.0,
             per_mode: 1000,
             seed: 0,
             held_out: 4000,
@@ -92,6 +95,7 @@ pub fn evaluate(model: &ModelFile, task: &dyn Task, backend: &mut dyn Backend, o
         req.steps = o.steps;
         req.spacing = o.spacing;
         req.eta_ddim = o.eta_ddim;
+        req.guidance_scale = o.guidance_scale;
         req.seed = o.seed;
         req
     };

@@ -10,7 +10,7 @@ use dmc::nn::{ArchConfig, Denoiser, Extra, MlpConfig, TransformerConfig};
 use dmc::process::{reverse_plan, SamplerKind};
 use dmc::sampler::cpu::CpuBackend;
 use dmc::schedule::{Schedule, ScheduleKind, Spacing};
-use gpu_common::{fresh_seed, gpu_or_skip, rel_err, Rand, F32_REL_TOL};
+use gpu_common::{fresh_seed, gpu_or_skip, rel_err, Rand, F16_CHAIN_REL_TOL, F16_REL_TOL, F32_REL_TOL};
 
 fn mlp_arch() -> ArchConfig {
     ArchConfig::Mlp(MlpConfig {
@@ -166,7 +166,7 @@ fn whole_chain_matches_cpu_backend() {
         let d = arch.dim();
         let pr = prior(&mut r, 3, d);
         let pl = plan(kind, 12, eta);
-        let job = Job { plan: &pl, prior: &pr, seed: r.word() as u64 | 1 << 40, clip_x0: clip };
+        let job = Job { plan: &pl, prior: &pr, seed: r.word() as u64 | 1 << 40, clip_x0: clip, cfg_scale: None };
         let inp = inputs(&mut r, &arch, rows, m, 3);
         let ch = chunk(&arch, &inp, 1_000_003);
         let mut want = vec![0f32; rows * d];
@@ -180,6 +180,60 @@ fn whole_chain_matches_cpu_backend() {
 }
 
 #[test]
+fn f16_forward_and_chain_match_cpu_within_f16_tolerance() {
+    let Some(ctx) = gpu_or_skip() else { return };
+    if !gpu_common::has_f16(&ctx) {
+        return;
+    }
+    let mut r = Rand::new(fresh_seed("f16"));
+    let cases = [
+        (mlp_arch(), SamplerKind::Ddpm, 0.0, 0),
+        (tf_arch(true), SamplerKind::Ddim, 0.5, 9),
+        (tf_arch(false), SamplerKind::Ddpm, 0.0, 0),
+    ];
+    for (arch, kind, eta, m) in cases {
+        let name = match &arch {
+            ArchConfig::Mlp(_) => "mlp",
+            ArchConfig::Transformer(c) if c.ctx_dim.is_some() => "transformer+context",
+            ArchConfig::Transformer(_) => "transformer",
+        };
+        let w = gpu_common::random_weights(&arch, r.word() as u64);
+        let den = Denoiser::<f32>::new(&arch, &w).unwrap();
+        let mut g16 = GpuBackend::new(ctx.clone(), &arch, &w, Precision::F16).unwrap();
+        let mut g32 = GpuBackend::new(ctx.clone(), &arch, &w, Precision::F32).unwrap();
+        assert!(g16.describe().contains("f16"), "{}", g16.describe());
+        let (rows, d) = (37, arch.dim());
+        let inp = inputs(&mut r, &arch, rows, m, 3);
+        let ch = chunk(&arch, &inp, 1_000_003);
+        // one network evaluation
+        let x = r.normals(rows * d, 1.0);
+        let scene = arch.ctx_dim().map(|_| den.encode_context(&inp.ctx, &inp.mask, m).unwrap());
+        for t in [1, 500, 1000] {
+            let extra = Extra { cond: ch.cond, labels: ch.labels, ctx: scene.as_ref() };
+            let want = f64s(&den.forward_batch(&x, rows, t, &extra));
+            let got = g16.denoise(&x, t, &ch).unwrap();
+            let e = rel_err(&got, &want);
+            eprintln!("f16 forward {} t {t}: rel err {e:.2e}", name);
+            assert!(e <= F16_REL_TOL, "f16 forward {arch:?} t {t}: rel err {e}");
+            // and it really is the f16 path: not bit-equal to f32
+            assert_ne!(got, g32.denoise(&x, t, &ch).unwrap(), "f16 forward equals f32");
+        }
+        // a short chain against the CPU engine
+        let mut cpu = CpuBackend::new(den, Some(2)).unwrap();
+        let pr = prior(&mut r, 3, d);
+        let pl = plan(kind, 12, eta);
+        let job = Job { plan: &pl, prior: &pr, seed: r.word() as u64, clip_x0: None, cfg_scale: None };
+        let mut want = vec![0f32; rows * d];
+        let mut got = vec![f32::NAN; rows * d];
+        cpu.run(&job, &ch, &mut want).unwrap();
+        g16.run(&job, &ch, &mut got).unwrap();
+        let e = rel_err(&got, &f64s(&want));
+        eprintln!("f16 chain {} {kind:?}: rel err {e:.2e}", name);
+        assert!(e <= F16_CHAIN_REL_TOL, "f16 chain {arch:?} {kind:?}: rel err {e}");
+    }
+}
+
+#[test]
 fn chunking_does_not_change_results() {
     let Some(ctx) = gpu_or_skip() else { return };
     let mut r = Rand::new(fresh_seed("chunking"));
@@ -189,7 +243,7 @@ fn chunking_does_not_change_results() {
         let rows = 50;
         let pr = prior(&mut r, 2, d);
         let pl = plan(SamplerKind::Ddpm, 6, 0.0);
-        let job = Job { plan: &pl, prior: &pr, seed: 77, clip_x0: None };
+        let job = Job { plan: &pl, prior: &pr, seed: 77, clip_x0: None, cfg_scale: None };
         let inp = inputs(&mut r, &arch, rows, 5, 2);
         let ch = chunk(&arch, &inp, 500);
         let mut whole = vec![0f32; rows * d];
@@ -228,7 +282,7 @@ fn profile_reports_kernels() {
     let pl = plan(SamplerKind::Ddpm, 4, 0.0);
     let inp = inputs(&mut r, &arch, 8, 0, 2);
     let mut out = vec![0f32; 8 * 6];
-    gpu.run(&Job { plan: &pl, prior: &pr, seed: 1, clip_x0: None }, &chunk(&arch, &inp, 0), &mut out)
+    gpu.run(&Job { plan: &pl, prior: &pr, seed: 1, clip_x0: None, cfg_scale: None }, &chunk(&arch, &inp, 0), &mut out)
         .unwrap();
     let prof = gpu.take_profile().unwrap();
     if ctx.has_timestamps() {
@@ -273,7 +327,7 @@ fn bad_inputs_are_errors_not_panics() {
     let mut inp = inputs(&mut r, &arch, 4, 0, 2);
     inp.labels[1] = 9;
     let mut out = vec![0f32; 24];
-    let job = Job { plan: &pl, prior: &pr, seed: 1, clip_x0: None };
+    let job = Job { plan: &pl, prior: &pr, seed: 1, clip_x0: None, cfg_scale: None };
     assert!(gpu.run(&job, &chunk(&arch, &inp, 0), &mut out).unwrap_err().to_string().contains("label 9"));
     inp.labels[1] = 0;
     inp.modes[0] = 5;

@@ -22,6 +22,9 @@ pub struct Args {
     /// How modes are controlled.
     #[arg(long, value_enum, default_value_t = Method::Coupled)]
     method: Method,
+    /// Classifier-free guidance scale lambda for --method cfg.
+    #[arg(long, default_value_t = 1.0, allow_negative_numbers = true)]
+    guidance_scale: f64,
     /// Reverse update rule.
     #[arg(long, value_enum, default_value_t = SamplerKind::Ddpm)]
     sampler: SamplerKind,
@@ -69,6 +72,7 @@ pub fn run(a: Args) -> Result<()> {
         steps: a.steps,
         spacing: a.spacing,
         eta_ddim: a.eta_ddim,
+        guidance_scale: a.guidance_scale,
         per_mode: a.per_mode,
         seed: a.seed,
         held_out: a.held_out,

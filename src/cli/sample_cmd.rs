@@ -36,6 +36,9 @@ pub struct Args {
     /// How modes are controlled.
     #[arg(long, value_enum, default_value_t = Method::Coupled)]
     method: Method,
+    /// Classifier-free guidance scale lambda for --method cfg (1: the conditional model, 0: unconditional).
+    #[arg(long, default_value_t = 1.0, allow_negative_numbers = true)]
+    guidance_scale: f64,
     /// Reverse update rule.
     #[arg(long, value_enum, default_value_t = SamplerKind::Ddpm)]
     sampler: SamplerKind,
@@ -213,6 +216,7 @@ pub fn run(a: Args) -> Result<()> {
     };
     let mut req = Request::new(modes);
     req.method = a.method;
+    req.guidance_scale = a.guidance_scale;
     req.sampler = a.sampler;
     req.steps = a.steps;
     req.spacing = a.spacing;

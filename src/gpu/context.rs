@@ -178,7 +178,7 @@ impl std::fmt::Debug for GpuContext {
 /// dynamic offset follows them.
 pub(crate) fn bindings(k: Kernel) -> &'static [bool] {
     match k {
-        Kernel::Gemm | Kernel::GemmVec4 => &[false, false, false, false, true],
+        Kernel::Gemm { .. } => &[false, false, false, false, true],
         Kernel::LayerNorm => &[false, false, false, true],
         Kernel::Attention => &[false, false, false, true],
         Kernel::Rows => &[false, false, false, true],
@@ -330,7 +330,7 @@ impl GpuContext {
             })
             .clone();
         let (_, layout) = self.layout_of(&mut c, key.kernel);
-        let consts: Vec<(&str, f64)> = if matches!(key.kernel, Kernel::Gemm | Kernel::GemmVec4) {
+        let consts: Vec<(&str, f64)> = if matches!(key.kernel, Kernel::Gemm { .. }) {
             vec![("TM", key.tile.0 as f64), ("TN", key.tile.1 as f64), ("BK", key.tile.2 as f64)]
         } else {
             Vec::new()

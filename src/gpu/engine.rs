@@ -24,11 +24,14 @@ pub enum Precision {
     /// f32 weights and arithmetic.
     #[default]
     F32,
-    /// f16 weights and arithmetic with f32 accumulation (needs `SHADER_F16`; not implemented yet).
+    /// GEMM weights stored as f16 and GEMM operands rounded to f16, with f32 accumulation (needs
+    /// `SHADER_F16`). Activations, biases, LayerNorm statistics, softmax, the reverse step and
+    /// Philox stay f32.
     F16,
 }
 
-/// A Linear layer in the packed weight buffer (element offsets).
+/// A Linear layer: `w` an element offset into the GEMM weight buffer (f32 or f16 by precision),
+/// `b` into the f32 parameter buffer.
 #[derive(Clone, Copy, Debug)]
 struct Lin {
     w: u32,
@@ -46,16 +49,26 @@ struct Ln {
 
 struct Packer<'a> {
     w: &'a Weights,
+    /// Biases, LayerNorm parameters, embeddings and tables (always f32).
     data: Vec<f32>,
+    /// GEMM weight matrices (uploaded as f32 or f16).
+    mats: Vec<f32>,
+}
+
+/// Append `v` to `buf` at a 4-element boundary (so the GEMM can read weight rows as vec4).
+fn put_aligned(buf: &mut Vec<f32>, v: &[f32]) -> u32 {
+    buf.resize(buf.len().next_multiple_of(4), 0.0);
+    let off = buf.len() as u32;
+    buf.extend_from_slice(v);
+    off
 }
 
 impl Packer<'_> {
-    /// Append `v` at a 4-element boundary (so the GEMM can read weight rows as vec4).
     fn put(&mut self, v: &[f32]) -> u32 {
-        self.data.resize(self.data.len().next_multiple_of(4), 0.0);
-        let off = self.data.len() as u32;
-        self.data.extend_from_slice(v);
-        off
+        put_aligned(&mut self.data, v)
+    }
+    fn put_mat(&mut self, v: &[f32]) -> u32 {
+        put_aligned(&mut self.mats, v)
     }
     fn get(&self, name: &str, shape: &[usize]) -> Result<&[f32]> {
         let t = self
@@ -72,7 +85,8 @@ impl Packer<'_> {
         Ok(self.put(&v))
     }
     fn lin(&mut self, name: &str, out: usize, inp: usize) -> Result<Lin> {
-        let w = self.tensor(&format!("{name}.weight"), &[out, inp])?;
+        let v = self.get(&format!("{name}.weight"), &[out, inp])?.to_vec();
+        let w = self.put_mat(&v);
         let b = self.tensor(&format!("{name}.bias"), &[out])?;
         Ok(Lin { w, b, out, inp })
     }
@@ -86,7 +100,7 @@ impl Packer<'_> {
         for n in names {
             b.extend_from_slice(self.get(&format!("{n}.bias"), &[out])?);
         }
-        Ok(Lin { w: self.put(&w), b: self.put(&b), out: out * names.len(), inp })
+        Ok(Lin { w: self.put_mat(&w), b: self.put(&b), out: out * names.len(), inp })
     }
     fn ln(&mut self, name: &str, dim: usize) -> Result<Ln> {
         Ok(Ln {
@@ -168,7 +182,11 @@ pub struct GpuBackend {
     arch: ArchConfig,
     net: Net,
     time: TimeEmbed<f32>,
+    /// f32 parameters (biases, LayerNorm, embeddings).
     weights: GBuf,
+    /// GEMM weight matrices, f16 under [`Precision::F16`].
+    mats: GBuf,
+    precision: Precision,
     ws: Workspace,
     max_rows: usize,
     profile: Option<Profile>,
@@ -231,11 +249,9 @@ impl GpuBackend {
         weights: &Weights,
         precision: Precision,
     ) -> Result<Self> {
-        if precision == Precision::F16 {
-            return Err(Error::Gpu("f16 compute is not implemented yet; use f32".into()));
-        }
+        check_precision(&ctx.adapter.name, ctx.features, precision)?;
         arch.validate()?;
-        let mut pk = Packer { w: weights, data: Vec::new() };
+        let mut pk = Packer { w: weights, data: Vec::new(), mats: Vec::new() };
         let (net, time) = match arch {
             ArchConfig::Mlp(c) => {
                 let h = c.hidden;
@@ -334,6 +350,10 @@ impl GpuBackend {
             }
         };
         let weights = ctx.upload_f32(&pk.data)?;
+        let mats = match precision {
+            Precision::F32 => ctx.upload_f32(&pk.mats)?,
+            Precision::F16 => ctx.upload_f16(&pk.mats)?,
+        };
         let limit = ctx.limits.max_storage_buffer_binding_size.min(ctx.limits.max_buffer_size);
         let (per_row, seq) = match &net {
             Net::Mlp(m) => (4 * (m.cfg.ratio * m.cfg.hidden).max(m.cfg.hidden).max(m.cfg.dim), 1),
@@ -351,6 +371,8 @@ impl GpuBackend {
             net,
             time,
             weights,
+            mats,
+            precision,
             max_rows,
             profile: None,
         })
@@ -476,6 +498,7 @@ impl GpuBackend {
     /// The once-per-chunk dispatches.
     fn record_once(&mut self, rec: &mut Recorder, inp: &ChunkInputs, has_cond: bool) -> Result<()> {
         let wb = self.weights.clone();
+        let mb = self.mats.clone();
         let rows = inp.rows;
         match &self.net {
             Net::Mlp(m) => {
@@ -487,7 +510,7 @@ impl GpuBackend {
                 let base = self.ws.buf("base", rows * h)?;
                 if let (Some(cp), true) = (cond, has_cond) {
                     let c = self.ws.buf("cond", rows * cp.inp)?;
-                    rec.gemm(&c, &wb, &wb, &wb, &base, GemmParams::linear(rows, h, cp.inp, cp.w, cp.b));
+                    rec.gemm(&c, &mb, &wb, &wb, &base, GemmParams::linear(rows, h, cp.inp, cp.w, cp.b));
                 }
                 if let Some(e_off) = label_emb {
                     let lb = self.ws.buf("labels", rows)?;
@@ -517,16 +540,16 @@ impl GpuBackend {
                 let att = self.ws.buf("ctx.att", m * w)?;
                 let hid = self.ws.buf("ctx.hid", m * r * w)?;
                 let kv = self.ws.buf("ctx.kv", nl * m * 2 * w)?;
-                rec.gemm(&feats, &wb, &wb, &wb, &e, GemmParams::linear(m, w, ci.inp, ci.w, ci.b));
+                rec.gemm(&feats, &mb, &wb, &wb, &e, GemmParams::linear(m, w, ci.inp, ci.w, ci.b));
                 for l in &t.enc {
                     rec.layer_norm(&e, &wb, &wb, &en, LayerNormParams::new(m, w, l.ln1.g, l.ln1.b));
                     let q = l.attn.qkv;
-                    rec.gemm(&en, &wb, &wb, &wb, &qkv, GemmParams::linear(m, q.out, w, q.w, q.b));
+                    rec.gemm(&en, &mb, &wb, &wb, &qkv, GemmParams::linear(m, q.out, w, q.w, q.b));
                     rec.attention(&qkv, &qkv, &mask, &att, self_attention(1, m, w, heads, true));
                     let o = l.attn.o;
                     rec.gemm(
                         &att,
-                        &wb,
+                        &mb,
                         &wb,
                         &wb,
                         &e,
@@ -535,7 +558,7 @@ impl GpuBackend {
                     rec.layer_norm(&e, &wb, &wb, &en, LayerNormParams::new(m, w, l.ln2.g, l.ln2.b));
                     rec.gemm(
                         &en,
-                        &wb,
+                        &mb,
                         &wb,
                         &wb,
                         &hid,
@@ -543,7 +566,7 @@ impl GpuBackend {
                     );
                     rec.gemm(
                         &hid,
-                        &wb,
+                        &mb,
                         &wb,
                         &wb,
                         &e,
@@ -554,7 +577,7 @@ impl GpuBackend {
                     let c = l.cross.as_ref().expect("context model has cross-attention");
                     let mut p = GemmParams::linear(m, 2 * w, w, c.kv.w, c.kv.b);
                     p.out_off = (i * m * 2 * w) as u32;
-                    rec.gemm(&e, &wb, &wb, &wb, &kv, p);
+                    rec.gemm(&e, &mb, &wb, &wb, &kv, p);
                 }
             }
         }
@@ -571,6 +594,7 @@ impl GpuBackend {
         tw: usize,
     ) -> Result<()> {
         let wb = self.weights.clone();
+        let mb = self.mats.clone();
         let rows = inp.rows;
         let d = self.arch.dim();
         let x = self.ws.buf("x", rows * d)?;
@@ -589,13 +613,13 @@ impl GpuBackend {
                 if has_base {
                     p = p.resid(Resid::Buffer);
                 }
-                rec.gemm(&x, &wb, tables, &base, &hb, p);
+                rec.gemm(&x, &mb, tables, &base, &hb, p);
                 for (i, b) in m.blocks.iter().enumerate() {
                     let shift = t0 + ((1 + i) * h) as u32;
                     rec.layer_norm(&hb, &wb, tables, &ub, LayerNormParams::new(rows, h, b.ln.g, shift));
                     rec.gemm(
                         &ub,
-                        &wb,
+                        &mb,
                         &wb,
                         &wb,
                         &ab,
@@ -603,7 +627,7 @@ impl GpuBackend {
                     );
                     rec.gemm(
                         &ab,
-                        &wb,
+                        &mb,
                         &wb,
                         &wb,
                         &hb,
@@ -612,7 +636,7 @@ impl GpuBackend {
                 }
                 rec.layer_norm(&hb, &wb, &wb, &ub, LayerNormParams::new(rows, h, m.out_ln.g, m.out_ln.b));
                 let op = m.out_proj;
-                rec.gemm(&ub, &wb, &wb, &wb, &xhat, GemmParams::linear(rows, d, h, op.w, op.b));
+                rec.gemm(&ub, &mb, &wb, &wb, &xhat, GemmParams::linear(rows, d, h, op.w, op.b));
             }
             Net::Tf(t) => {
                 let (pn, w, r, heads) = (t.cfg.tokens, t.cfg.width, t.cfg.ratio, t.cfg.heads);
@@ -637,7 +661,7 @@ impl GpuBackend {
                 let pt =
                     GemmParams { bias_rows: pn as u32, ..GemmParams::linear(rows * pn, w, p, ti.w, ti.b) }
                         .map_out(pn, l, 1);
-                rec.gemm(&x, &wb, &wb, &wb, &sb, pt);
+                rec.gemm(&x, &mb, &wb, &wb, &sb, pt);
                 let tp = RowsParams {
                     rows: rows as u32,
                     width: w as u32,
@@ -653,12 +677,12 @@ impl GpuBackend {
                 for (i, ly) in t.layers.iter().enumerate() {
                     rec.layer_norm(&sb, &wb, &wb, &nb, LayerNormParams::new(nt, w, ly.ln1.g, ly.ln1.b));
                     let q = ly.attn.qkv;
-                    rec.gemm(&nb, &wb, &wb, &wb, &qkv, GemmParams::linear(nt, q.out, w, q.w, q.b));
+                    rec.gemm(&nb, &mb, &wb, &wb, &qkv, GemmParams::linear(nt, q.out, w, q.w, q.b));
                     rec.attention(&qkv, &qkv, &mask, &att, self_attention(rows, l, w, heads, false));
                     let o = ly.attn.o;
                     rec.gemm(
                         &att,
-                        &wb,
+                        &mb,
                         &wb,
                         &wb,
                         &sb,
@@ -667,7 +691,7 @@ impl GpuBackend {
                     if let Some(c) = &ly.cross {
                         let m = inp.ctx_tokens;
                         rec.layer_norm(&sb, &wb, &wb, &nb, LayerNormParams::new(nt, w, c.ln2.g, c.ln2.b));
-                        rec.gemm(&nb, &wb, &wb, &wb, &qkv, GemmParams::linear(nt, w, w, c.q.w, c.q.b));
+                        rec.gemm(&nb, &mb, &wb, &wb, &qkv, GemmParams::linear(nt, w, w, c.q.w, c.q.b));
                         let base = (i * m * 2 * w) as u32;
                         let dh = w / heads;
                         let ap = AttentionParams {
@@ -689,7 +713,7 @@ impl GpuBackend {
                         let o = c.o;
                         rec.gemm(
                             &att,
-                            &wb,
+                            &mb,
                             &wb,
                             &wb,
                             &sb,
@@ -699,7 +723,7 @@ impl GpuBackend {
                     rec.layer_norm(&sb, &wb, &wb, &nb, LayerNormParams::new(nt, w, ly.ln3.g, ly.ln3.b));
                     rec.gemm(
                         &nb,
-                        &wb,
+                        &mb,
                         &wb,
                         &wb,
                         &hid,
@@ -707,7 +731,7 @@ impl GpuBackend {
                     );
                     rec.gemm(
                         &hid,
-                        &wb,
+                        &mb,
                         &wb,
                         &wb,
                         &sb,
@@ -718,7 +742,7 @@ impl GpuBackend {
                 let to = t.tok_out;
                 rec.gemm(
                     &nb,
-                    &wb,
+                    &mb,
                     &wb,
                     &wb,
                     &xhat,
@@ -800,6 +824,16 @@ impl GpuBackend {
     }
 }
 
+/// `--precision f16` needs the adapter's `SHADER_F16`; say so by name when it is missing.
+fn check_precision(adapter: &str, features: wgpu::Features, precision: Precision) -> Result<()> {
+    if precision == Precision::F16 && !features.contains(wgpu::Features::SHADER_F16) {
+        return Err(Error::Gpu(format!(
+            "--precision f16 needs the SHADER_F16 feature, which adapter `{adapter}` lacks; use --precision f32"
+        )));
+    }
+    Ok(())
+}
+
 /// Self-attention over `seqs` sequences of `l` tokens from a fused q|k|v buffer `[seqs*l, 3W]`.
 fn self_attention(seqs: usize, l: usize, w: usize, heads: usize, masked: bool) -> AttentionParams {
     let dh = w / heads;
@@ -832,7 +866,11 @@ impl Backend for GpuBackend {
     }
 
     fn describe(&self) -> String {
-        format!("gpu: {} ({})", self.ctx.adapter.name, self.ctx.adapter.backend)
+        let prec = match self.precision {
+            Precision::F32 => "",
+            Precision::F16 => ", f16",
+        };
+        format!("gpu: {} ({}{prec})", self.ctx.adapter.name, self.ctx.adapter.backend)
     }
 
     fn max_rows(&self) -> usize {
@@ -840,6 +878,9 @@ impl Backend for GpuBackend {
     }
 
     fn run(&mut self, job: &Job, chunk: &Chunk, out: &mut [f32]) -> Result<Counters> {
+        if job.cfg_scale.is_some() {
+            return Err(Error::Gpu("classifier-free guidance is not implemented on the GPU engine yet; use --backend cpu".into()));
+        }
         let (rows, d) = (chunk.rows(), self.arch.dim());
         if out.len() < rows * d {
             return Err(Error::invalid(format!("output has {} numbers, expected {rows} x {d}", out.len())));
@@ -860,5 +901,18 @@ impl Backend for GpuBackend {
             start += n;
         }
         Ok(Counters { forward_rows: (rows * job.plan.len()) as u64, backward_rows: 0 })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn f16_without_shader_f16_is_a_clear_error() {
+        let e = check_precision("lavapipe", wgpu::Features::empty(), Precision::F16).unwrap_err().to_string();
+        assert!(e.contains("SHADER_F16") && e.contains("lavapipe") && e.contains("--precision f16"), "{e}");
+        check_precision("x", wgpu::Features::empty(), Precision::F32).unwrap();
+        check_precision("x", wgpu::Features::SHADER_F16, Precision::F16).unwrap();
     }
 }

@@ -218,13 +218,15 @@ struct ProbeParams {
 
 static NEXT_ID: AtomicU64 = AtomicU64::new(1);
 
-/// A device storage buffer of `len` 32-bit elements.
+/// A device storage buffer of `len` 32-bit words (f32 or u32 elements, or pairs of f16).
 #[derive(Clone, Debug)]
 pub struct GBuf {
     pub(crate) buf: Arc<wgpu::Buffer>,
     pub(crate) id: u64,
-    /// Number of 32-bit elements.
+    /// Number of 32-bit words.
     pub len: usize,
+    /// Whether it holds f16 elements (two per word; GEMM weights under [`crate::gpu::Precision::F16`]).
+    pub f16: bool,
 }
 
 impl GpuContext {
@@ -243,7 +245,23 @@ impl GpuContext {
             usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
-        Ok(GBuf { buf: Arc::new(buf), id: NEXT_ID.fetch_add(1, Ordering::Relaxed), len })
+        Ok(GBuf { buf: Arc::new(buf), id: NEXT_ID.fetch_add(1, Ordering::Relaxed), len, f16: false })
+    }
+
+    /// A buffer holding `data` rounded to f16 (round to nearest even; element offsets into it
+    /// count f16 elements). Needs `SHADER_F16` to be read by a kernel.
+    pub fn upload_f16(&self, data: &[f32]) -> Result<GBuf> {
+        let words: Vec<u32> = data
+            .chunks(2)
+            .map(|c| {
+                let lo = half::f16::from_f32(c[0]).to_bits() as u32;
+                let hi = c.get(1).map_or(0, |&v| half::f16::from_f32(v).to_bits() as u32);
+                lo | hi << 16
+            })
+            .collect();
+        let mut b = self.upload_u32(&words)?;
+        b.f16 = true;
+        Ok(b)
     }
 
     /// A buffer holding `data`.
@@ -386,18 +404,20 @@ pub fn grid(n: usize) -> [u32; 3] {
     [x as u32, n.div_ceil(x).max(1) as u32, 1]
 }
 
-/// GEMM tile `(TM, TN, BK)` for an output of `n` columns.
-pub fn gemm_tile(n: usize) -> (u32, u32, u32) {
-    let tn = if n <= 8 {
-        2
-    } else if n <= 16 {
-        4
-    } else if n <= 32 {
-        8
-    } else {
-        16
+/// GEMM tile `(TM, TN, BK)` for an `m x n` output: 8 x 8 invocations (64 x 64 tiles) unless the
+/// output is short or narrow, so few rows or columns of a tile are wasted. Measured on lavapipe
+/// (256^3, f32, same process): 1.1-1.2 GFLOP/s for (8, 8, 16) with the 8 x 8 register block
+/// against 0.37 for the earlier (16, 16, 16) with 4 x 4 private-array blocks.
+pub fn gemm_tile(m: usize, n: usize) -> (u32, u32, u32) {
+    let side = |len: usize| -> u32 {
+        match len {
+            0..=8 => 1,
+            9..=16 => 2,
+            17..=32 => 4,
+            _ => 8,
+        }
     };
-    (16, tn, 16)
+    (side(m), side(n), 16)
 }
 
 /// Dispatches recorded in order, then submitted together.
@@ -439,11 +459,12 @@ impl Recorder {
 
     /// `out = act(A W^T + bias) (+ residual)`; unused `bias`/`resid` may be any buffer but `out`.
     pub fn gemm(&mut self, a: &GBuf, w: &GBuf, bias: &GBuf, resid: &GBuf, out: &GBuf, p: GemmParams) {
-        self.gemm_tiled(a, w, bias, resid, out, p, gemm_tile(p.n as usize))
+        self.gemm_tiled(a, w, bias, resid, out, p, gemm_tile(p.m as usize, p.n as usize))
     }
 
-    /// [`Recorder::gemm`] with an explicit tile `(TM, TN, BK)` (BM = 4 TM, BN = 4 TN; BM*BK and
-    /// BN*BK at most 2048).
+    /// [`Recorder::gemm`] with an explicit tile `(TM, TN, BK)` (BM = 8 TM, BN = 8 TN; BM*BK and
+    /// BN*BK at most 2048). An f16 `w` ([`GBuf::f16`]) takes the f16 variant; `w_off` then counts
+    /// f16 elements.
     #[allow(clippy::too_many_arguments)]
     pub fn gemm_tiled(
         &mut self,
@@ -459,13 +480,13 @@ impl Recorder {
             return;
         }
         let (tm, tn, bk) = tile;
-        assert!(4 * tm * bk <= 2048 && 4 * tn * bk <= 2048, "gemm tile too large");
-        let gy = (p.m as usize).div_ceil(4 * tm as usize);
-        let gx = (p.n as usize).div_ceil(4 * tn as usize);
+        assert!(8 * tm * bk <= 2048 && 8 * tn * bk <= 2048, "gemm tile too large");
+        let gy = (p.m as usize).div_ceil(8 * tm as usize);
+        let gx = (p.n as usize).div_ceil(8 * tn as usize);
         assert!(gy <= 65535 && gx <= 65535, "gemm grid too large");
         // vec4 loads when every A and W row starts 16-byte aligned
         let vec4 = bk % 4 == 0 && p.k % 4 == 0 && p.lda % 4 == 0 && p.a_off % 4 == 0 && p.w_off % 4 == 0;
-        let kernel = if vec4 { Kernel::GemmVec4 } else { Kernel::Gemm };
+        let kernel = Kernel::Gemm { vec4, f16: w.f16 };
         self.push(kernel, "gemm", tile, &[a, w, bias, resid, out], &p, [gx as u32, gy as u32, 1]);
     }
 
@@ -585,6 +606,16 @@ impl Recorder {
         let params = cache.params.as_ref().expect("params buffer").0.clone();
         ctx.queue.write_buffer(&params, 0, &blob);
 
+        if let Some(op) = ops.iter().find(|op| op.key.kernel.needs_f16()) {
+            if !ctx.features.contains(wgpu::Features::SHADER_F16) {
+                return Err(Error::Gpu(format!(
+                    "{} ({}) needs the SHADER_F16 feature, which {} lacks",
+                    op.key.kernel.file(),
+                    op.key.entry,
+                    ctx.adapter.name
+                )));
+            }
+        }
         let mut groups = Vec::with_capacity(ops.len());
         let mut pipes = Vec::with_capacity(ops.len());
         for op in &ops {
@@ -698,7 +729,7 @@ impl Recorder {
 }
 
 fn op_name(op: &Op) -> &'static str {
-    if matches!(op.key.kernel, Kernel::Gemm | Kernel::GemmVec4) {
+    if matches!(op.key.kernel, Kernel::Gemm { .. }) {
         let p: GemmParams = bytemuck::pod_read_unaligned(&op.params);
         match (p.act, p.resid_mode) {
             (1, _) => "gemm+silu",

@@ -18,10 +18,9 @@ const FILES: &[(&str, &str)] = &[
 /// A compute shader module of `kernels/` (one per top-level file; helpers are included).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
 pub enum Kernel {
-    /// Fused GEMM + bias + activation + residual (`gemm.wgsl`).
-    Gemm,
-    /// The same GEMM reading A and W as vec4 (`gemm.wgsl` with `VEC4`), when 4-aligned.
-    GemmVec4,
+    /// Fused GEMM + bias + activation + residual (`gemm.wgsl`); `vec4` reads A and W four k at a
+    /// time (`VEC4`, when 4-aligned), `f16` takes f16 weights (`F16`, needs `SHADER_F16`).
+    Gemm { vec4: bool, f16: bool },
     /// LayerNorm (`layer_norm.wgsl`).
     LayerNorm,
     /// Multi-head attention with online softmax and key padding masks (`attention.wgsl`).
@@ -35,9 +34,12 @@ pub enum Kernel {
 }
 
 impl Kernel {
-    /// Every kernel module.
-    pub const ALL: [Kernel; 6] = [
-        Kernel::Gemm,
+    /// Every kernel module, every variant.
+    pub const ALL: [Kernel; 9] = [
+        Kernel::Gemm { vec4: false, f16: false },
+        Kernel::Gemm { vec4: true, f16: false },
+        Kernel::Gemm { vec4: false, f16: true },
+        Kernel::Gemm { vec4: true, f16: true },
         Kernel::LayerNorm,
         Kernel::Attention,
         Kernel::Rows,
@@ -48,7 +50,7 @@ impl Kernel {
     /// The top-level file of the module.
     pub fn file(self) -> &'static str {
         match self {
-            Kernel::Gemm | Kernel::GemmVec4 => "gemm.wgsl",
+            Kernel::Gemm { .. } => "gemm.wgsl",
             Kernel::LayerNorm => "layer_norm.wgsl",
             Kernel::Attention => "attention.wgsl",
             Kernel::Rows => "rows.wgsl",
@@ -60,7 +62,7 @@ impl Kernel {
     /// The module's compute entry points.
     pub fn entry_points(self) -> &'static [&'static str] {
         match self {
-            Kernel::Gemm | Kernel::GemmVec4 => &["gemm"],
+            Kernel::Gemm { .. } => &["gemm"],
             Kernel::LayerNorm => &["layer_norm"],
             Kernel::Attention => &["attention"],
             Kernel::Rows => &["rows"],
@@ -72,9 +74,17 @@ impl Kernel {
     /// Preprocessor names defined for this module.
     pub fn defines(self) -> &'static [&'static str] {
         match self {
-            Kernel::GemmVec4 => &["VEC4"],
+            Kernel::Gemm { vec4: false, f16: false } => &[],
+            Kernel::Gemm { vec4: true, f16: false } => &["VEC4"],
+            Kernel::Gemm { vec4: false, f16: true } => &["F16"],
+            Kernel::Gemm { vec4: true, f16: true } => &["VEC4", "F16"],
             _ => &[],
         }
+    }
+
+    /// Whether the module needs the `SHADER_F16` device feature.
+    pub fn needs_f16(self) -> bool {
+        matches!(self, Kernel::Gemm { f16: true, .. })
     }
 
     /// The full WGSL source with includes and conditionals expanded.
@@ -153,8 +163,12 @@ mod tests {
     fn includes_expand_once() {
         let s = preprocess("reverse.wgsl", &[]);
         assert_eq!(s.matches("fn philox4x32_10").count(), 1);
-        let (v, plain) = (Kernel::GemmVec4.source(), Kernel::Gemm.source());
+        let gemm = |vec4, f16| Kernel::Gemm { vec4, f16 }.source();
+        let (v, plain, h, vh) = (gemm(true, false), gemm(false, false), gemm(false, true), gemm(true, true));
         assert!(v.contains("array<vec4<f32>>") && !plain.contains("array<vec4<f32>>"));
         assert!(!v.contains("#if") && !plain.contains("#else"));
+        assert!(h.starts_with("enable f16;") && vh.starts_with("enable f16;"));
+        assert!(!plain.contains("enable f16") && plain.contains("alias Elem = f32;"));
+        assert!(vh.contains("array<vec4<Elem>>") && vh.contains("alias Elem = f16;"));
     }
 }

@@ -26,6 +26,10 @@ pub trait CpuNet: Sync {
     type Scratch: Send + Default;
     /// Data dimension D.
     fn dim(&self) -> usize;
+    /// The number of labels K of a conditional network (K is the null label), if any.
+    fn labels(&self) -> Option<usize> {
+        None
+    }
     /// The per-step table of step t.
     fn step(&self, t: usize) -> Self::Step;
     /// Encode one scene's context (None when the chunk has none).
@@ -54,6 +58,9 @@ impl CpuNet for Denoiser<f32> {
 
     fn dim(&self) -> usize {
         Denoiser::dim(self)
+    }
+    fn labels(&self) -> Option<usize> {
+        self.arch().labels()
     }
     fn step(&self, t: usize) -> Self::Step {
         self.step_table(t)
@@ -126,6 +133,10 @@ impl<N: CpuNet> CpuBackend<N> {
         &self.net
     }
 
+    fn net_labels(&self) -> Option<usize> {
+        self.net.labels()
+    }
+
     fn threads(&self) -> usize {
         self.pool.as_ref().map_or_else(rayon::current_num_threads, |p| p.current_num_threads())
     }
@@ -143,6 +154,9 @@ impl<N: CpuNet> CpuBackend<N> {
             return Err(Error::invalid(format!("mode {bad} out of range 0..{}", job.prior.k)));
         }
         self.net.check(chunk)?;
+        if job.cfg_scale.is_some() && (chunk.labels.is_none() || self.net.labels().is_none()) {
+            return Err(Error::invalid("classifier-free guidance needs a conditional model (--labels K) and labels"));
+        }
         let scene = self.net.scene(chunk.context)?;
         let steps: Vec<N::Step> = job.plan.iter().map(|c| self.net.step(c.t)).collect();
         let key = seed_key(job.seed);
@@ -178,17 +192,35 @@ impl<N: CpuNet> CpuBackend<N> {
                 }
             }
             let mut next = vec![0f32; d];
+            // classifier-free guidance: [x; x] with [labels; null] through the network at once
+            let (mut x2, mut xh2, labels2) = match job.cfg_scale {
+                Some(_) => {
+                    let l = labels.as_ref().expect("cfg needs labels (checked)");
+                    let null = self.net_labels().unwrap_or(0) as u32;
+                    let mut l2 = l.clone();
+                    l2.extend(std::iter::repeat_n(null, BLOCK_ROWS));
+                    (vec![0f32; 2 * BLOCK_ROWS * d], vec![0f32; 2 * BLOCK_ROWS * d], Some(l2))
+                }
+                None => (Vec::new(), Vec::new(), None),
+            };
+            let cond2: Option<Vec<f32>> = match (job.cfg_scale, &cond) {
+                (Some(_), Some(c)) => Some([c.as_slice(), c.as_slice()].concat()),
+                _ => None,
+            };
             for (i, c) in job.plan.iter().enumerate() {
-                net.denoise(
-                    &x,
-                    BLOCK_ROWS,
-                    &steps[i],
-                    scene.as_ref(),
-                    cond.as_deref(),
-                    labels.as_deref(),
-                    &mut scratch,
-                    &mut xh,
-                );
+                match job.cfg_scale {
+                    None => net.denoise(&x, BLOCK_ROWS, &steps[i], scene.as_ref(), cond.as_deref(), labels.as_deref(), &mut scratch, &mut xh),
+                    Some(lambda) => {
+                        let half = BLOCK_ROWS * d;
+                        x2[..half].copy_from_slice(&x);
+                        x2[half..].copy_from_slice(&x);
+                        net.denoise(&x2, 2 * BLOCK_ROWS, &steps[i], scene.as_ref(), cond2.as_deref(), labels2.as_deref(), &mut scratch, &mut xh2);
+                        let (xc, xu) = xh2.split_at(half);
+                        for j in 0..half {
+                            xh[j] = (1.0 - lambda) * xu[j] + lambda * xc[j];
+                        }
+                    }
+                }
                 if let Some(v) = job.clip_x0 {
                     xh[..nr * d].iter_mut().for_each(|e| *e = e.clamp(-v, v));
                 }
@@ -205,7 +237,8 @@ impl<N: CpuNet> CpuBackend<N> {
             }
             out_blk.copy_from_slice(&x[..nr * d]);
         });
-        Ok(Counters { forward_rows: rows as u64 * job.plan.len() as u64, backward_rows: 0 })
+        let passes = if job.cfg_scale.is_some() { 2 } else { 1 };
+        Ok(Counters { forward_rows: passes * rows as u64 * job.plan.len() as u64, backward_rows: 0 })
     }
 }
 

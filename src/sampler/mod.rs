@@ -29,8 +29,12 @@ pub use scenes_io::load_scenes;
 pub enum Method {
     /// Modal coupling: start from component L of the mixture prior (this paper).
     Coupled,
-    /// Plain DDPM from N(0, I): no control (baseline).
+    /// Plain DDPM from N(0, I): no control (baseline); a conditional model gets the null label.
     Unimodal,
+    /// A conditional model given the requested mode as its label, from N(0, I), one pass.
+    Conditional,
+    /// Classifier-free guidance on a conditional model with scale `--guidance-scale` (SPEC §1.7).
+    Cfg,
 }
 
 /// Which modes a request generates, per scene.
@@ -78,6 +82,8 @@ pub struct Request {
     pub shard: Option<(usize, usize)>,
     /// Largest number of trajectories per backend call.
     pub batch_size: usize,
+    /// Guidance scale: lambda for `cfg`.
+    pub guidance_scale: f64,
     #[serde(skip)]
     pub scenes: Option<Scenes>,
 }
@@ -96,6 +102,7 @@ impl Request {
             clip_x0: None,
             shard: None,
             batch_size: 8192,
+            guidance_scale: 1.0,
             scenes: None,
         }
     }
@@ -111,6 +118,8 @@ pub struct ModelSpec {
     pub normalizer: Normalizer,
     pub cond_dim: Option<usize>,
     pub ctx_dim: Option<usize>,
+    /// Labels K of a conditional model.
+    pub labels: Option<usize>,
 }
 
 impl ModelSpec {
@@ -130,6 +139,7 @@ impl ModelSpec {
             normalizer: m.normalizer.clone(),
             cond_dim: m.meta.arch.cond_dim(),
             ctx_dim: m.meta.arch.ctx_dim(),
+            labels: m.meta.arch.labels(),
         })
     }
 
@@ -144,6 +154,7 @@ impl ModelSpec {
             normalizer: Normalizer::identity(dim),
             cond_dim: None,
             ctx_dim: None,
+            labels: None,
         }
     }
 }
@@ -358,14 +369,25 @@ impl<'a> Sampler<'a> {
         let lay = layout(self.spec, req)?;
         let plan = plan_of(self.spec, req)?;
         let standard;
+        if matches!(req.method, Method::Conditional | Method::Cfg) && self.spec.labels.is_none() {
+            return Err(Error::invalid(format!(
+                "--method {:?} needs a conditional model (trained with --objective conditional)",
+                req.method
+            ).to_lowercase()));
+        }
+        if req.method == Method::Cfg && !req.guidance_scale.is_finite() {
+            return Err(Error::invalid("--guidance-scale must be finite"));
+        }
         let prior = match req.method {
             Method::Coupled => &self.spec.prior,
-            Method::Unimodal => {
+            Method::Unimodal | Method::Conditional | Method::Cfg => {
                 standard = table_of(&Prior::standard(self.spec.prior.k, self.spec.dim));
                 &standard
             }
         };
-        let job = Job { plan: &plan, prior, seed: req.seed, clip_x0: req.clip_x0 };
+        let cfg_scale = (req.method == Method::Cfg).then_some(req.guidance_scale as f32);
+        let job = Job { plan: &plan, prior, seed: req.seed, clip_x0: req.clip_x0, cfg_scale };
+        let labelled = matches!(req.method, Method::Conditional | Method::Cfg);
         let d = self.spec.dim;
         let step = req.batch_size.min(self.backend.max_rows()).max(1) as u64;
         let mut counts = vec![0u64; self.spec.prior.k];
@@ -394,7 +416,13 @@ impl<'a> Sampler<'a> {
                     }
                     _ => None,
                 };
-            let chunk = Chunk { first_index: n, modes: &modes, labels: None, cond: cond.as_deref(), context };
+            let chunk = Chunk {
+                first_index: n,
+                modes: &modes,
+                labels: labelled.then_some(&modes[..]),
+                cond: cond.as_deref(),
+                context,
+            };
             let mut out = vec![0f32; rows * d];
             let c = self.backend.run(&job, &chunk, &mut out)?;
             total.forward_rows += c.forward_rows;

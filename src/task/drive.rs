@@ -29,11 +29,18 @@
 //! futures from it with [`scene::Scene::generate`] instead of storing them; `layout [N]`
 //! (0 straight, 1 intersection, 2 T-junction, 3 curve).
 //!
-//! **Metrics** (per requested mode, then averaged across modes): minADE / minFDE (m) over the
-//! samples of each (scene, requested mode) against the scene's reference, on f32 positions;
-//! collision rate (the ego box overlaps an agent's box at the same step 1..=80); off-road rate
-//! (a corner of the ego box outside the drivable area at a step 1..=80); ACC[ST], ACC[SP], ACC.
-//! The ego's box is 4.5 x 2.0 m centred on the rolled-out position.
+//! **Metrics** (per requested mode, then averaged across the requested modes): minADE /
+//! minFDE (m) over the samples of each (scene, requested mode) against the scene's reference,
+//! on f32 positions; collision rate (the ego box overlaps an agent's box at the same step,
+//! steps 1..=80); off-road rate (a corner of the ego box outside the drivable area at a step
+//! 1..=80); ACC\[ST\], ACC\[SP\] and ACC. Keys of `ModeMetrics::extra` and `Metrics::extra`:
+//! `min_ade`, `min_fde`, `collision_rate`, `offroad_rate`, `acc_st`, `acc_sp` (per mode also
+//! `groups`, the number of (scene, mode) groups); ACC is `accuracy`. The ego's box is
+//! 4.5 x 2.0 m centred on the rolled-out position.
+//!
+//! **Controllability set** (Table II): [`controllability_set`] lists the junction scenes with
+//! at least two feasible steering classes and their feasible off-reference modes;
+//! [`controllability_requests`] expands it to K samples per (scene, mode).
 
 pub mod dynamics;
 pub mod geom;
@@ -442,7 +449,7 @@ impl Task for Drive {
                 .agents
                 .iter()
                 .map(|a| (a.states[0].0[0], a.states[0].0[1]))
-                .filter(|p| p.0.hypot(p.1) < 60.0),
+                .filter(|p| p.0.hypot(p.1) < scene::NEAR),
         );
         let (lo, hi) = geom::bounds(&pts.iter().map(|p| [p.0, p.1]).collect::<Vec<_>>());
         let c = [(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0];
@@ -488,11 +495,7 @@ impl Task for Drive {
             .chain(reference.chunks_exact(2).map(|p| (p[0] as f64, p[1] as f64)))
             .collect();
         f.polyline(&r, [0, 0, 0], 3.0);
-        legend.push((
-            format!("reference ({})", MODE_NAMES[data.labels[row] as usize]),
-            [0, 0, 0],
-            Mark::Line,
-        ));
+        legend.push(("reference".to_string(), [0, 0, 0], Mark::Line));
         let mut ego: Vec<(f64, f64)> = box_corners([0.0, 0.0], 0.0, VEHICLE_LENGTH, VEHICLE_WIDTH)
             .iter()
             .map(|q| (q[0], q[1]))
@@ -500,7 +503,8 @@ impl Task for Drive {
         ego.push(ego[0]);
         f.polyline(&ego, [214, 39, 40], 2.0);
         f.legend(&legend);
-        f.title(&format!("drive: scene {row}, {:?}, v0 {v0:.1} m/s", scene.layout));
+        let name = MODE_NAMES[data.labels[row] as usize];
+        f.title(&format!("drive scene {row}: {:?}, v0 {v0:.1} m/s, ref. {name}", scene.layout));
         f.save(path)
     }
 }

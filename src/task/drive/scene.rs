@@ -16,14 +16,14 @@
 //!   45–120 deg on a radius of 25–90 m starting 0–30 m ahead; route: follow the lane.
 //!
 //! The drivable area is a union of polygons (arms, junction box, kerb fillets, road bands).
-//! Agents (0–8, boxes 4.5 x 2.0 m, a fifth of them standing) drive at constant speed along
+//! Agents (0–8, boxes 4.5 x 2.0 m, within 80 m of the ego, a fifth of them standing) drive at constant speed along
 //! their lane (straight through junctions; stopping at a lane's end); an agent is dropped when
 //! its box, inflated by 1.0 x 0.6 m, would touch the ego's reference or another agent at any
 //! step, so the reference is collision-free by construction. A reference that leaves the
 //! drivable area is redrawn.
 
 use super::dynamics::{rollout, step, Speed, State, Steer, DT, STEPS, TURN_THRESHOLD};
-use super::geom::{box_corners, boxes_overlap, sub, Area, Polyline, P2};
+use super::geom::{box_corners, boxes_overlap, norm, sub, Area, Polyline, P2};
 use super::layout::{junction, pick, road, uni, Geometry};
 use crate::rng::PhiloxStream;
 
@@ -55,6 +55,8 @@ pub(super) const AHEAD: f64 = 200.0;
 /// Comfortable deceleration for speed caps (m/s^2).
 const BRAKE: f64 = 2.0;
 const ATTEMPTS: usize = 40;
+/// Agents start within this distance of the ego (m).
+pub const NEAR: f64 = 80.0;
 
 /// Road layout of a scene.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -340,12 +342,15 @@ impl Scene {
             ego.iter().map(|s| box_corners(s.p, s.theta, VEHICLE_LENGTH, VEHICLE_WIDTH)).collect();
         let mut agents: Vec<Agent> = Vec::new();
         let mut taken: Vec<Vec<[P2; 4]>> = Vec::new();
-        for _ in 0..6 * n {
+        for _ in 0..12 * n {
             if agents.len() >= n {
                 break;
             }
             let path = &g.agent_paths[pick(rng, g.agent_paths.len())];
             let s0 = uni(rng, 0.0, (path.length() - 3.0).max(0.0));
+            if norm(path.at(s0).0) > NEAR {
+                continue;
+            }
             let speed = if rng.uniform() < 0.2 { 0.0 } else { uni(rng, 2.0, 13.0) };
             let a = drive_agent(path, s0, speed);
             // Inflated by 1.0 x 0.6 m, so the reference keeps a margin.
