@@ -93,12 +93,18 @@ fn configs() -> Vec<Config> {
 }
 
 fn bench(c: &mut Criterion) {
+    // DMC_BENCH_QUICK=1 runs a tenth of each configuration's steps: trajectory-steps per second
+    // are per step, so only the one-off setup (time tables, context encoding) weighs more.
+    let quick = std::env::var_os("DMC_BENCH_QUICK").is_some();
     let peak = gemm_peak_gflops();
     println!("f32 GEMM peak ({} threads): {peak:.1} GFLOP/s", rayon::current_num_threads());
     let mut report = Vec::new();
     let mut group = c.benchmark_group("cpu_engine");
     group.sample_size(10).warm_up_time(Duration::from_millis(1)).measurement_time(Duration::from_secs(1));
-    for cfg in configs() {
+    for mut cfg in configs() {
+        if quick {
+            cfg.steps = (cfg.steps / 10).max(1);
+        }
         let model = random_model(cfg.arch.clone(), 9, 1);
         let spec = ModelSpec::from_model(&model).unwrap();
         let net = Denoiser::<f32>::new(&model.meta.arch, &model.weights).unwrap();

@@ -7,6 +7,10 @@ fn main() {
     for t in [1usize, 10, 50, 200] {
         let xs: Vec<f32> = vec![0.9, 0.9, 1.1, 0.9, 0.9, 1.1, 1.1, 1.1, 0.5, 0.5, 1.5, 1.5];
         let out = net.forward_batch(&xs, 6, t, &Extra::default());
-        println!("t={t}: in {:?}\n      out {:?}", xs, out.iter().map(|v| (v * 1000.0).round() / 1000.0).collect::<Vec<_>>());
+        println!(
+            "t={t}: in {:?}\n      out {:?}",
+            xs,
+            out.iter().map(|v| (v * 1000.0).round() / 1000.0).collect::<Vec<_>>()
+        );
     }
 }

@@ -68,7 +68,9 @@ pub struct EvalReport {
 /// Held-out row `row` as a one-scene context for the sampler.
 fn scene_of(d: &Dataset, row: usize) -> crate::sampler::Scenes {
     let (tokens, features, ctx, mask) = match (&d.ctx, &d.ctx_mask) {
-        (Some((m, c, v)), Some(mask)) => (*m, *c, v[row * m * c..(row + 1) * m * c].to_vec(), mask[row * m..(row + 1) * m].to_vec()),
+        (Some((m, c, v)), Some(mask)) => {
+            (*m, *c, v[row * m * c..(row + 1) * m * c].to_vec(), mask[row * m..(row + 1) * m].to_vec())
+        }
         _ => (0, 0, Vec::new(), Vec::new()),
     };
     let cond = d.cond.as_ref().map(|(c, v)| v[row * c..(row + 1) * c].to_vec());
@@ -76,7 +78,12 @@ fn scene_of(d: &Dataset, row: usize) -> crate::sampler::Scenes {
 }
 
 /// Sample `per_mode` trajectories of every mode of `model` and score them on `task`.
-pub fn evaluate(model: &ModelFile, task: &dyn Task, backend: &mut dyn Backend, o: &EvalOptions) -> Result<EvalReport> {
+pub fn evaluate(
+    model: &ModelFile,
+    task: &dyn Task,
+    backend: &mut dyn Backend,
+    o: &EvalOptions,
+) -> Result<EvalReport> {
     let spec = ModelSpec::from_model(model)?;
     let k = spec.prior.k;
     if k != task.modes() || spec.dim != task.dim() {

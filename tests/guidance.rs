@@ -28,7 +28,15 @@ fn run(m: &dmc::model::ModelFile, method: Method, scale: f64) -> (Vec<f32>, u64)
 }
 
 fn conditional_model() -> dmc::model::ModelFile {
-    let arch = ArchConfig::Mlp(MlpConfig { dim: 3, hidden: 16, blocks: 2, ratio: 2, time_dim: 8, cond_dim: None, labels: Some(3) });
+    let arch = ArchConfig::Mlp(MlpConfig {
+        dim: 3,
+        hidden: 16,
+        blocks: 2,
+        ratio: 2,
+        time_dim: 8,
+        cond_dim: None,
+        labels: Some(3),
+    });
     random_model(arch, 3, 9)
 }
 
@@ -51,7 +59,15 @@ fn cfg_scale_one_is_the_conditional_model_and_zero_the_unconditional_bitwise() {
 
 #[test]
 fn cfg_needs_a_conditional_model() {
-    let arch = ArchConfig::Mlp(MlpConfig { dim: 3, hidden: 8, blocks: 1, ratio: 2, time_dim: 8, cond_dim: None, labels: None });
+    let arch = ArchConfig::Mlp(MlpConfig {
+        dim: 3,
+        hidden: 8,
+        blocks: 1,
+        ratio: 2,
+        time_dim: 8,
+        cond_dim: None,
+        labels: None,
+    });
     let m = random_model(arch, 3, 1);
     let spec = ModelSpec::from_model(&m).unwrap();
     let mut b = CpuBackend::new(Denoiser::<f32>::new(&m.meta.arch, &m.weights).unwrap(), None).unwrap();

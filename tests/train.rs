@@ -16,11 +16,23 @@ use dmc::train::{train, Checkpointing, Objective, TrainConfig};
 
 fn dmc(args: &[&str], dir: &Path) -> (i32, String, String) {
     let o = Command::new(env!("CARGO_BIN_EXE_dmc")).args(args).current_dir(dir).output().unwrap();
-    (o.status.code().unwrap_or(-1), String::from_utf8_lossy(&o.stdout).into(), String::from_utf8_lossy(&o.stderr).into())
+    (
+        o.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&o.stdout).into(),
+        String::from_utf8_lossy(&o.stderr).into(),
+    )
 }
 
 fn setup() -> (ArchConfig, Schedule, Prior, Dataset) {
-    let arch = ArchConfig::Mlp(MlpConfig { dim: 2, hidden: 16, blocks: 2, ratio: 2, time_dim: 8, cond_dim: None, labels: None });
+    let arch = ArchConfig::Mlp(MlpConfig {
+        dim: 2,
+        hidden: 16,
+        blocks: 2,
+        ratio: 2,
+        time_dim: 8,
+        cond_dim: None,
+        labels: None,
+    });
     let mut data = task_by_name("toy2d").unwrap().generate(2000, 3).unwrap();
     let norm = Normalizer::fit_standard(&data.x, 2).unwrap();
     norm.normalize_rows(&mut data.x);
@@ -44,8 +56,17 @@ fn resume_from_a_checkpoint_is_bit_identical() {
     let ck = dir.path().join("run.ckpt");
     let fresh = || Denoiser::<f32>::new(&arch, &init_weights(&arch, 5)).unwrap();
     let mut a = fresh();
-    let full = train(&mut a, &sched, &prior, &data, &cfg, None, Some(Checkpointing { path: &ck, every: 20 }), &mut |_, _| {})
-        .unwrap();
+    let full = train(
+        &mut a,
+        &sched,
+        &prior,
+        &data,
+        &cfg,
+        None,
+        Some(Checkpointing { path: &ck, every: 20 }),
+        &mut |_, _| {},
+    )
+    .unwrap();
     let c = Checkpoint::load(&ck).unwrap();
     assert_eq!(c.meta.step, 20);
     let mut b = fresh();
@@ -57,14 +78,24 @@ fn resume_from_a_checkpoint_is_bit_identical() {
     // the same run on a 1-thread pool gives the same bits (fixed gradient shards)
     let mut one = fresh();
     let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
-    let single = pool.install(|| train(&mut one, &sched, &prior, &data, &cfg, None, None, &mut |_, _| {})).unwrap();
+    let single =
+        pool.install(|| train(&mut one, &sched, &prior, &data, &cfg, None, None, &mut |_, _| {})).unwrap();
     assert!(single.ema == full.ema, "thread count changed the weights");
     // a different configuration refuses the checkpoint
     let mut cfg2 = cfg.clone();
     cfg2.batch = 32;
-    let err = train(&mut fresh(), &sched, &prior, &data, &cfg2, Some(Checkpoint::load(&ck).unwrap()), None, &mut |_, _| {})
-        .err()
-        .unwrap();
+    let err = train(
+        &mut fresh(),
+        &sched,
+        &prior,
+        &data,
+        &cfg2,
+        Some(Checkpoint::load(&ck).unwrap()),
+        None,
+        &mut |_, _| {},
+    )
+    .err()
+    .unwrap();
     assert!(err.to_string().contains("different training configuration"), "{err}");
 }
 
@@ -72,7 +103,29 @@ fn resume_from_a_checkpoint_is_bit_identical() {
 fn cli_resume_matches_an_uninterrupted_run() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path();
-    let common = ["train", "--task", "toy2d", "-n", "2000", "--arch", "mlp", "--dim", "2", "--hidden", "16", "--blocks", "1", "--steps", "24", "--batch-size", "32", "--train-steps", "50", "--seed", "4"];
+    let common = [
+        "train",
+        "--task",
+        "toy2d",
+        "-n",
+        "2000",
+        "--arch",
+        "mlp",
+        "--dim",
+        "2",
+        "--hidden",
+        "16",
+        "--blocks",
+        "1",
+        "--steps",
+        "24",
+        "--batch-size",
+        "32",
+        "--train-steps",
+        "50",
+        "--seed",
+        "4",
+    ];
     let mut a: Vec<&str> = common.to_vec();
     a.extend(["--checkpoint-every", "10", "-o", "full.safetensors"]);
     let (code, _, err) = dmc(&a, p);
@@ -149,7 +202,22 @@ fn bad_training_data_is_named() {
 
 fn eval_json(p: &Path, model: &str, method: &str) -> serde_json::Value {
     let (code, out, err) = dmc(
-        &["eval", "--model", model, "--task", "toy2d", "--method", method, "--per-mode", "500", "--steps", "250", "--backend", "cpu", "--json"],
+        &[
+            "eval",
+            "--model",
+            model,
+            "--task",
+            "toy2d",
+            "--method",
+            method,
+            "--per-mode",
+            "500",
+            "--steps",
+            "250",
+            "--backend",
+            "cpu",
+            "--json",
+        ],
         p,
     );
     assert_eq!(code, 0, "{err}");
@@ -163,8 +231,22 @@ fn toy2d_coupled_controls_every_mode_and_beats_unimodal_on_spurious_samples() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path();
     for (obj, out) in [("coupled", "c.safetensors"), ("unimodal", "u.safetensors")] {
-        let (code, _, err) =
-            dmc(&["train", "--task", "toy2d", "--objective", obj, "--steps", "1500", "--batch-size", "256", "-o", out], p);
+        let (code, _, err) = dmc(
+            &[
+                "train",
+                "--task",
+                "toy2d",
+                "--objective",
+                obj,
+                "--steps",
+                "1500",
+                "--batch-size",
+                "256",
+                "-o",
+                out,
+            ],
+            p,
+        );
         assert_eq!(code, 0, "{err}");
     }
     let c = eval_json(p, "c.safetensors", "coupled");
@@ -194,10 +276,12 @@ fn embedded_default_model_is_trained() {
     for m in v["metrics"]["per_mode"].as_array().unwrap() {
         assert!(m["accuracy"].as_f64().unwrap() >= 0.98, "{m}");
     }
-    let meta = dmc::model::ModelFile::from_bytes(&std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/assets/default-toy2d.safetensors")).unwrap())
-        .unwrap()
-        .model
-        .meta;
+    let meta = dmc::model::ModelFile::from_bytes(
+        &std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/assets/default-toy2d.safetensors")).unwrap(),
+    )
+    .unwrap()
+    .model
+    .meta;
     assert_eq!(meta.task.as_deref(), Some("toy2d"));
     assert!(meta.training.is_some());
 }

@@ -32,6 +32,12 @@ pub fn run(a: Args) -> Result<()> {
         data.save_npy_dir(&a.output)?;
     }
     let counts = data.mode_counts();
-    eprintln!("wrote {} samples of {} (D = {}) to {}; per mode {counts:?}", data.len(), a.task, data.dim, a.output.display());
+    eprintln!(
+        "wrote {} samples of {} (D = {}) to {}; per mode {counts:?}",
+        data.len(),
+        a.task,
+        data.dim,
+        a.output.display()
+    );
     Ok(())
 }

@@ -81,7 +81,11 @@ pub fn run(a: Args) -> Result<()> {
     };
     let r = evaluate(&loaded.model, task.as_ref(), backend.as_mut(), &o)?;
     if let Some(p) = &a.plot {
-        task.plot(p, &r.held_out, &Samples { x: &r.samples, requested: &r.requested, scenes: r.scene_rows.as_deref() })?;
+        task.plot(
+            p,
+            &r.held_out,
+            &Samples { x: &r.samples, requested: &r.requested, scenes: r.scene_rows.as_deref() },
+        )?;
     }
     if a.json {
         let v = json!({
@@ -95,7 +99,10 @@ pub fn run(a: Args) -> Result<()> {
         });
         super::out::line(v);
     } else {
-        super::out::line(format_args!("model {name} ({}), {:?} {:?}, {} per mode", loaded.hash, o.method, o.sampler, o.per_mode));
+        super::out::line(format_args!(
+            "model {name} ({}), {:?} {:?}, {} per mode",
+            loaded.hash, o.method, o.sampler, o.per_mode
+        ));
         super::out::line(&r.metrics);
         if let Some(p) = &a.plot {
             eprintln!("plot written to {}", p.display());

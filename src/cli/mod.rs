@@ -21,6 +21,8 @@ pub struct Cli {
     command: Command,
 }
 
+// One value per process, parsed once: the size difference between variants does not matter.
+#[allow(clippy::large_enum_variant)]
 #[derive(Subcommand, Debug)]
 enum Command {
     /// Generate trajectories for chosen modes (SPEC §1.7, §5).

@@ -161,7 +161,9 @@ pub fn make_backend(f: &EngineFlags, model: &ModelFile) -> Result<Box<dyn Backen
     }
     match f.backend {
         BackendArg::Cpu => cpu(),
-        BackendArg::Gpu => Ok(Box::new(gpu(AdapterChoice::Any)?.ok_or_else(|| Error::Gpu(NO_ADAPTER.into()))?)),
+        BackendArg::Gpu => {
+            Ok(Box::new(gpu(AdapterChoice::Any)?.ok_or_else(|| Error::Gpu(NO_ADAPTER.into()))?))
+        }
         BackendArg::Auto => match gpu(AdapterChoice::Auto)? {
             Some(g) => {
                 eprintln!("backend: {} (auto)", g.describe());

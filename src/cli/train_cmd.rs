@@ -228,15 +228,20 @@ pub fn run(a: Args) -> Result<()> {
     let ckpt_path = a.checkpoint.clone().unwrap_or_else(|| a.output.with_extension("ckpt"));
     let pool = match a.threads {
         Some(t) => Some(
-            rayon::ThreadPoolBuilder::new().num_threads(t).build().map_err(|e| Error::invalid(e.to_string()))?,
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(t)
+                .build()
+                .map_err(|e| Error::invalid(e.to_string()))?,
         ),
         None => None,
     };
     let bar = if std::io::stderr().is_terminal() && !a.json {
         let b = indicatif::ProgressBar::new(cfg.steps as u64);
         b.set_style(
-            indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} steps, loss {msg} [{elapsed_precise} < {eta_precise}]")
-                .unwrap(),
+            indicatif::ProgressStyle::with_template(
+                "{bar:40} {pos}/{len} steps, loss {msg} [{elapsed_precise} < {eta_precise}]",
+            )
+            .unwrap(),
         );
         Some(b)
     } else {
@@ -298,8 +303,10 @@ pub fn run(a: Args) -> Result<()> {
     dmc::output::write_file_atomic(&csv_path, csv.as_bytes())?;
     let hash = ModelFile::load(&a.output)?.hash;
     if a.json {
-        super::out::line(json!({"output": a.output, "model_hash": hash, "steps": cfg.steps, "final_loss": final_loss,
-            "seconds": seconds, "loss_csv": csv_path}));
+        super::out::line(
+            json!({"output": a.output, "model_hash": hash, "steps": cfg.steps, "final_loss": final_loss,
+            "seconds": seconds, "loss_csv": csv_path}),
+        );
     } else {
         eprintln!(
             "trained {} steps in {seconds:.1} s (final loss {final_loss:.4}); wrote {} ({hash}) and {}",

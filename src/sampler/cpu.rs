@@ -155,7 +155,9 @@ impl<N: CpuNet> CpuBackend<N> {
         }
         self.net.check(chunk)?;
         if job.cfg_scale.is_some() && (chunk.labels.is_none() || self.net.labels().is_none()) {
-            return Err(Error::invalid("classifier-free guidance needs a conditional model (--labels K) and labels"));
+            return Err(Error::invalid(
+                "classifier-free guidance needs a conditional model (--labels K) and labels",
+            ));
         }
         let scene = self.net.scene(chunk.context)?;
         let steps: Vec<N::Step> = job.plan.iter().map(|c| self.net.step(c.t)).collect();
@@ -209,12 +211,30 @@ impl<N: CpuNet> CpuBackend<N> {
             };
             for (i, c) in job.plan.iter().enumerate() {
                 match job.cfg_scale {
-                    None => net.denoise(&x, BLOCK_ROWS, &steps[i], scene.as_ref(), cond.as_deref(), labels.as_deref(), &mut scratch, &mut xh),
+                    None => net.denoise(
+                        &x,
+                        BLOCK_ROWS,
+                        &steps[i],
+                        scene.as_ref(),
+                        cond.as_deref(),
+                        labels.as_deref(),
+                        &mut scratch,
+                        &mut xh,
+                    ),
                     Some(lambda) => {
                         let half = BLOCK_ROWS * d;
                         x2[..half].copy_from_slice(&x);
                         x2[half..].copy_from_slice(&x);
-                        net.denoise(&x2, 2 * BLOCK_ROWS, &steps[i], scene.as_ref(), cond2.as_deref(), labels2.as_deref(), &mut scratch, &mut xh2);
+                        net.denoise(
+                            &x2,
+                            2 * BLOCK_ROWS,
+                            &steps[i],
+                            scene.as_ref(),
+                            cond2.as_deref(),
+                            labels2.as_deref(),
+                            &mut scratch,
+                            &mut xh2,
+                        );
                         let (xc, xu) = xh2.split_at(half);
                         for j in 0..half {
                             xh[j] = (1.0 - lambda) * xu[j] + lambda * xc[j];

@@ -370,10 +370,13 @@ impl<'a> Sampler<'a> {
         let plan = plan_of(self.spec, req)?;
         let standard;
         if matches!(req.method, Method::Conditional | Method::Cfg) && self.spec.labels.is_none() {
-            return Err(Error::invalid(format!(
-                "--method {:?} needs a conditional model (trained with --objective conditional)",
-                req.method
-            ).to_lowercase()));
+            return Err(Error::invalid(
+                format!(
+                    "--method {:?} needs a conditional model (trained with --objective conditional)",
+                    req.method
+                )
+                .to_lowercase(),
+            ));
         }
         if req.method == Method::Cfg && !req.guidance_scale.is_finite() {
             return Err(Error::invalid("--guidance-scale must be finite"));

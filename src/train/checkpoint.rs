@@ -69,7 +69,8 @@ impl Checkpoint {
         meta["adam_step"] = self.adam.step.into();
         meta["adam"] = serde_json::to_value(&self.adam.config).map_err(|e| Error::invalid(e.to_string()))?;
         let info = HashMap::from([(KEY.to_string(), meta.to_string())]);
-        let bytes = safetensors::serialize(views, Some(info)).map_err(|e| Error::invalid(format!("checkpoint: {e}")))?;
+        let bytes = safetensors::serialize(views, Some(info))
+            .map_err(|e| Error::invalid(format!("checkpoint: {e}")))?;
         write_file_atomic(path, &bytes)
     }
 
@@ -79,7 +80,11 @@ impl Checkpoint {
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
         let st = SafeTensors::deserialize(&bytes).map_err(|e| bad(format!("not a checkpoint ({e})")))?;
         let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
-        let raw = header.metadata().as_ref().and_then(|m| m.get(KEY)).ok_or_else(|| bad("no dmc_checkpoint metadata".into()))?;
+        let raw = header
+            .metadata()
+            .as_ref()
+            .and_then(|m| m.get(KEY))
+            .ok_or_else(|| bad("no dmc_checkpoint metadata".into()))?;
         let v: serde_json::Value = serde_json::from_str(raw).map_err(|e| bad(e.to_string()))?;
         let meta: CheckpointMeta = serde_json::from_value(v.clone()).map_err(|e| bad(e.to_string()))?;
         let adam_config = serde_json::from_value(v["adam"].clone()).map_err(|e| bad(e.to_string()))?;
@@ -89,8 +94,10 @@ impl Checkpoint {
             if t.dtype() != Dtype::F32 {
                 return Err(bad(format!("tensor `{name}` is not f32")));
             }
-            let data: Vec<f32> = t.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-            let (group, pname) = name.split_once('/').ok_or_else(|| bad(format!("unexpected tensor `{name}`")))?;
+            let data: Vec<f32> =
+                t.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+            let (group, pname) =
+                name.split_once('/').ok_or_else(|| bad(format!("unexpected tensor `{name}`")))?;
             let g = match group {
                 "param" => 0,
                 "ema" => 1,

@@ -30,7 +30,17 @@ pub struct OptimConfig {
 
 impl Default for OptimConfig {
     fn default() -> Self {
-        Self { lr: 2e-3, min_lr_ratio: 0.05, warmup: 200, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 1e-4, clip: 1.0, ema: 0.999 }
+        Self {
+            lr: 2e-3,
+            min_lr_ratio: 0.05,
+            warmup: 200,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            weight_decay: 1e-4,
+            clip: 1.0,
+            ema: 0.999,
+        }
     }
 }
 
@@ -62,7 +72,8 @@ pub struct AdamW {
 impl AdamW {
     /// Fresh state for `params`.
     pub fn new(config: OptimConfig, params: &Weights) -> Self {
-        let zeros: BTreeMap<String, Vec<f32>> = params.iter().map(|(k, t)| (k.clone(), vec![0.0; t.len()])).collect();
+        let zeros: BTreeMap<String, Vec<f32>> =
+            params.iter().map(|(k, t)| (k.clone(), vec![0.0; t.len()])).collect();
         Self { config, step: 0, m: zeros.clone(), v: zeros }
     }
 

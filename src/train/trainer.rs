@@ -103,7 +103,9 @@ pub fn train(
         _ => {}
     }
     if net.arch().cond_dim().is_some() != data.cond.is_some() {
-        return Err(Error::data("the model's global condition (cond_dim) and the data's `cond` must come together"));
+        return Err(Error::data(
+            "the model's global condition (cond_dim) and the data's `cond` must come together",
+        ));
     }
     if net.arch().ctx_dim().is_some() != data.ctx.is_some() {
         return Err(Error::data("the model's context (ctx_dim) and the data's `ctx` must come together"));
@@ -179,7 +181,8 @@ pub fn train(
         if !loss.is_finite() {
             return Err(Error::data(format!("training diverged at step {s} (loss {loss}); lower --lr")));
         }
-        let gmap: BTreeMap<String, Vec<f32>> = grads.to_weights().into_iter().map(|(k, t)| (k, t.data)).collect();
+        let gmap: BTreeMap<String, Vec<f32>> =
+            grads.to_weights().into_iter().map(|(k, t)| (k, t.data)).collect();
         let lr = learning_rate(&cfg.optim, s, cfg.steps);
         adam.update(&mut params, &gmap, lr);
         net.load_from(&params)?;
@@ -189,8 +192,10 @@ pub fn train(
         progress(s + 1, loss);
         if let Some(c) = &checkpoint {
             if c.every > 0 && (s + 1) % c.every == 0 && s + 1 < cfg.steps {
-                let meta = CheckpointMeta { step: s + 1, config: config_json.clone(), losses: losses.clone() };
-                Checkpoint { meta, params: params.clone(), ema: ema.clone(), adam: adam.clone() }.save(c.path)?;
+                let meta =
+                    CheckpointMeta { step: s + 1, config: config_json.clone(), losses: losses.clone() };
+                Checkpoint { meta, params: params.clone(), ema: ema.clone(), adam: adam.clone() }
+                    .save(c.path)?;
             }
         }
     }
