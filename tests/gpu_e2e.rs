@@ -166,7 +166,8 @@ fn whole_chain_matches_cpu_backend() {
         let d = arch.dim();
         let pr = prior(&mut r, 3, d);
         let pl = plan(kind, 12, eta);
-        let job = Job { plan: &pl, prior: &pr, seed: r.word() as u64 | 1 << 40, clip_x0: clip, cfg_scale: None };
+        let job =
+            Job { plan: &pl, prior: &pr, seed: r.word() as u64 | 1 << 40, clip_x0: clip, cfg_scale: None };
         let inp = inputs(&mut r, &arch, rows, m, 3);
         let ch = chunk(&arch, &inp, 1_000_003);
         let mut want = vec![0f32; rows * d];
@@ -282,8 +283,12 @@ fn profile_reports_kernels() {
     let pl = plan(SamplerKind::Ddpm, 4, 0.0);
     let inp = inputs(&mut r, &arch, 8, 0, 2);
     let mut out = vec![0f32; 8 * 6];
-    gpu.run(&Job { plan: &pl, prior: &pr, seed: 1, clip_x0: None, cfg_scale: None }, &chunk(&arch, &inp, 0), &mut out)
-        .unwrap();
+    gpu.run(
+        &Job { plan: &pl, prior: &pr, seed: 1, clip_x0: None, cfg_scale: None },
+        &chunk(&arch, &inp, 0),
+        &mut out,
+    )
+    .unwrap();
     let prof = gpu.take_profile().unwrap();
     if ctx.has_timestamps() {
         let get = |n: &str| prof.kernels.iter().find(|k| k.0 == n).map(|k| k.1);

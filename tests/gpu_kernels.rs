@@ -11,7 +11,7 @@ use dmc::gpu::kernels::{
 use dmc::gpu::{Act, GpuContext};
 use dmc::process::{reverse_step, StepCoeffs};
 use dmc::rng;
-use gpu_common::{fresh_seed, gpu_or_skip, rel_err, Rand, F32_REL_TOL};
+use gpu_common::{fresh_seed, gpu_or_skip, rel_err, Rand, F16_REL_TOL, F32_REL_TOL};
 
 fn run(ctx: &Arc<GpuContext>, rec: &mut Recorder) {
     let mut cache = BindCache::default();
@@ -145,10 +145,9 @@ fn gemm_ref(a: &[f32], w: &[f32], b: &[f32], m: usize, n: usize, k: usize, act: 
     out
 }
 
-#[test]
-fn gemm_matches_naive_reference_on_awkward_shapes() {
-    let Some(ctx) = gpu_or_skip() else { return };
-    let mut r = Rand::new(fresh_seed("gemm"));
+/// Every fused GEMM variant on awkward shapes against the f64 reference; with `f16` the weights
+/// are uploaded as f16 (bias in its own f32 buffer, as the engine packs them).
+fn gemm_suite(ctx: &Arc<GpuContext>, r: &mut Rand, f16: bool, tol: f64) {
     let shapes = [
         (1, 1, 1),
         (1, 2, 128),
@@ -161,7 +160,7 @@ fn gemm_matches_naive_reference_on_awkward_shapes() {
         (200, 160, 512),
         (17, 5, 1920),
     ];
-    let tiles = [None, Some((4, 4, 8)), Some((8, 16, 16)), Some((16, 2, 32))];
+    let tiles = [None, Some((4, 4, 8)), Some((8, 16, 16)), Some((8, 2, 32)), Some((2, 8, 32))];
     for (si, &(m, n, k)) in shapes.iter().enumerate() {
         for act in [Act::None, Act::Silu, Act::Gelu] {
             for resid in [Resid::None, Resid::Accumulate, Resid::Buffer] {
@@ -178,8 +177,14 @@ fn gemm_matches_naive_reference_on_awkward_shapes() {
                 let pad = 3 + (si + resid as usize) % 2;
                 let mut wb = vec![7.0f32; pad];
                 wb.extend_from_slice(&w);
-                wb.extend_from_slice(&b);
-                let wbuf = ctx.upload_f32(&wb).unwrap();
+                let (wbuf, bbuf, b_off) = if f16 {
+                    let bias: Vec<f32> = vec![7.0; pad].into_iter().chain(b.iter().copied()).collect();
+                    (ctx.upload_f16(&wb).unwrap(), ctx.upload_f32(&bias).unwrap(), pad)
+                } else {
+                    wb.extend_from_slice(&b);
+                    let buf = ctx.upload_f32(&wb).unwrap();
+                    (buf.clone(), buf, pad + n * k)
+                };
                 let abuf = ctx.upload_f32(&a).unwrap();
                 let rbuf = ctx.upload_f32(&res).unwrap();
                 let out = ctx.buffer(m * n).unwrap();
@@ -188,19 +193,37 @@ fn gemm_matches_naive_reference_on_awkward_shapes() {
                 } else {
                     ctx.poison(&out);
                 }
-                let p = GemmParams::linear(m, n, k, pad as u32, (pad + n * k) as u32).act(act).resid(resid);
+                let p = GemmParams::linear(m, n, k, pad as u32, b_off as u32).act(act).resid(resid);
                 let mut rec = Recorder::new();
-                match tiles[(si + act as usize) % tiles.len()] {
-                    Some(t) => rec.gemm_tiled(&abuf, &wbuf, &wbuf, &rbuf, &out, p, t),
-                    None => rec.gemm(&abuf, &wbuf, &wbuf, &rbuf, &out, p),
+                let tile = tiles[(si + act as usize) % tiles.len()];
+                match tile {
+                    Some(t) => rec.gemm_tiled(&abuf, &wbuf, &bbuf, &rbuf, &out, p, t),
+                    None => rec.gemm(&abuf, &wbuf, &bbuf, &rbuf, &out, p),
                 }
-                run(&ctx, &mut rec);
+                run(ctx, &mut rec);
                 let got = ctx.read_f32(&out, m * n).unwrap();
                 let e = rel_err(&got, &want);
-                assert!(e <= F32_REL_TOL, "gemm {m}x{n}x{k} {act:?} {resid:?}: rel err {e}");
+                assert!(e <= tol, "gemm f16 {f16} {m}x{n}x{k} {act:?} {resid:?} tile {tile:?}: rel err {e}");
             }
         }
     }
+}
+
+#[test]
+fn gemm_matches_naive_reference_on_awkward_shapes() {
+    let Some(ctx) = gpu_or_skip() else { return };
+    let mut r = Rand::new(fresh_seed("gemm"));
+    gemm_suite(&ctx, &mut r, false, F32_REL_TOL);
+}
+
+#[test]
+fn gemm_f16_matches_naive_reference_on_awkward_shapes() {
+    let Some(ctx) = gpu_or_skip() else { return };
+    if !gpu_common::has_f16(&ctx) {
+        return;
+    }
+    let mut r = Rand::new(fresh_seed("gemm f16"));
+    gemm_suite(&ctx, &mut r, true, F16_REL_TOL);
 }
 
 #[test]
@@ -583,35 +606,42 @@ fn prior_draw_and_reverse_step_match_process_reverse_step() {
     }
 }
 
+/// GEMM rate per tile and variant on a 256^3 product (`cargo test --test gpu_kernels
+/// gemm_speed_probe -- --ignored --nocapture`).
 #[test]
 #[ignore = "timing probe"]
 fn gemm_speed_probe() {
     let Some(ctx) = gpu_or_skip() else { return };
-    let n = 256;
+    let n: usize = std::env::var("DMC_PROBE_N").ok().and_then(|s| s.parse().ok()).unwrap_or(256);
     let a = ctx.upload_f32(&vec![0.5; n * n]).unwrap();
-    let w = ctx.upload_f32(&vec![0.25; n * n + n]).unwrap();
+    let w32 = ctx.upload_f32(&vec![0.25; n * n + n]).unwrap();
+    let has_f16 = ctx.features.contains(wgpu::Features::SHADER_F16);
+    let w16 = if has_f16 { Some(ctx.upload_f16(&vec![0.25; n * n + n]).unwrap()) } else { None };
     let out = ctx.buffer(n * n).unwrap();
-    for tile in [(16, 16, 16), (8, 8, 16), (4, 4, 16), (8, 8, 32), (16, 16, 8)] {
-        for off in [0u32, 1] {
-            let mut cache = BindCache::default();
-            let mut go = |reps: usize| {
-                let mut rec = Recorder::new();
-                for _ in 0..reps {
-                    let p = GemmParams { w_off: off, ..GemmParams::linear(n, n, n, 0, (n * n) as u32) };
-                    rec.gemm_tiled(&a, &w, &w, &w, &out, p, tile);
-                }
-                rec.submit(&ctx, &mut cache, None).unwrap();
-                ctx.read_f32(&out, 1).unwrap();
-            };
-            go(1);
-            let t = std::time::Instant::now();
-            go(4);
-            let s = t.elapsed().as_secs_f64();
-            eprintln!(
-                "tile {tile:?} vec4 {}: {:.2} GFLOP/s",
-                off == 0,
-                4.0 * 2.0 * (n * n * n) as f64 / s / 1e9
-            );
+    for tile in [(8, 8, 16), (8, 8, 32), (8, 8, 8), (4, 4, 16), (16, 16, 8), (4, 16, 16), (16, 4, 16)] {
+        for (w, name) in [(Some(&w32), "f32"), (w16.as_ref(), "f16")] {
+            let Some(w) = w else { continue };
+            for off in [0u32, 1] {
+                let mut cache = BindCache::default();
+                let mut go = |reps: usize| {
+                    let mut rec = Recorder::new();
+                    for _ in 0..reps {
+                        let p = GemmParams { w_off: off, ..GemmParams::linear(n, n, n, 0, 0) };
+                        rec.gemm_tiled(&a, w, &w32, &w32, &out, p, tile);
+                    }
+                    rec.submit(&ctx, &mut cache, None).unwrap();
+                    ctx.read_f32(&out, 1).unwrap();
+                };
+                go(1);
+                let t = std::time::Instant::now();
+                go(4);
+                let s = t.elapsed().as_secs_f64();
+                eprintln!(
+                    "tile {tile:?} {name} vec4 {}: {:.2} GFLOP/s",
+                    off == 0,
+                    4.0 * 2.0 * (n * n * n) as f64 / s / 1e9
+                );
+            }
         }
     }
 }

@@ -879,7 +879,9 @@ impl Backend for GpuBackend {
 
     fn run(&mut self, job: &Job, chunk: &Chunk, out: &mut [f32]) -> Result<Counters> {
         if job.cfg_scale.is_some() {
-            return Err(Error::Gpu("classifier-free guidance is not implemented on the GPU engine yet; use --backend cpu".into()));
+            return Err(Error::Gpu(
+                "classifier-free guidance is not implemented on the GPU engine yet; use --backend cpu".into(),
+            ));
         }
         let (rows, d) = (chunk.rows(), self.arch.dim());
         if out.len() < rows * d {

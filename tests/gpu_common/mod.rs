@@ -12,6 +12,21 @@ use dmc::tensor::{Tensor, Weights};
 /// f32 parity: `max|out - ref| / max|ref|`.
 pub const F32_REL_TOL: f64 = 1e-4;
 
+/// f16 parity of one kernel or one network evaluation (f16 operands, f32 accumulation).
+pub const F16_REL_TOL: f64 = 1e-2;
+
+/// f16 parity of whole reverse chains (12 steps): each step's f16 network error feeds the next.
+pub const F16_CHAIN_REL_TOL: f64 = 2e-2;
+
+/// Whether the device runs f16 kernels; prints why a test is skipped when not.
+pub fn has_f16(ctx: &GpuContext) -> bool {
+    let yes = ctx.features.contains(wgpu::Features::SHADER_F16);
+    if !yes {
+        eprintln!("skipping the f16 checks: {} lacks SHADER_F16", ctx.adapter.name);
+    }
+    yes
+}
+
 /// The shared device, or `None` after printing why the test is skipped. With
 /// `DMC_REQUIRE_GPU=1` a missing adapter is a failure instead.
 pub fn gpu_or_skip() -> Option<Arc<GpuContext>> {
