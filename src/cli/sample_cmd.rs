@@ -144,6 +144,9 @@ pub enum PrecisionArg {
 /// The engine the flags name; says on stderr which one `auto` took.
 pub fn make_backend(f: &EngineFlags, model: &ModelFile) -> Result<Box<dyn Backend>> {
     let cpu = || -> Result<Box<dyn Backend>> {
+        if f.precision == PrecisionArg::F16 {
+            return Err(Error::invalid("--precision f16 needs a GPU adapter; the CPU engine computes in f32"));
+        }
         Ok(Box::new(CpuBackend::new(Denoiser::<f32>::new(&model.meta.arch, &model.weights)?, f.threads)?))
     };
     let precision = match f.precision {
