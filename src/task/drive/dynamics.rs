@@ -173,11 +173,10 @@ pub fn soft_class(u: f64, t: f64, tau: f64, class: usize) -> (f64, f64) {
         0 => (log_sigmoid(z0), sigmoid(-z0) / tau),
         1 => (log_sigmoid(z1), -sigmoid(-z1) / tau),
         _ => {
-            // p_2 = sigmoid(-z0) - sigmoid(z1), written to keep precision in either tail.
-            let (s0, s1) = (sigmoid(-z0), sigmoid(z1));
-            let p = (s0 - s1).max(1e-300);
-            let dp = (-s0 * (1.0 - s0) + s1 * (1.0 - s1)) / tau;
-            (p.ln(), dp / p)
+            // p_2 = sigmoid(-z0) - sigmoid(z1) = sigmoid(-z0) sigmoid(-z1) (1 - exp(z0 + z1)),
+            // and z0 + z1 = -2 t / tau: exact in both tails.
+            let c = (-(-2.0 * t / tau).exp()).ln_1p();
+            (log_sigmoid(-z0) + log_sigmoid(-z1) + c, (sigmoid(z1) - sigmoid(z0)) / tau)
         }
     }
 }

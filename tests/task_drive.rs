@@ -1,0 +1,447 @@
+//! drive (SPEC §4, TASKS.md): the labeller at its thresholds, the guidance surrogate,
+//! generation (determinism, mode coverage, speed), the references' own metrics, hand-made
+//! metric cases, tokens, the controllability set and the plot.
+
+use std::time::Instant;
+
+use dmc::data::{Dataset, RowContext};
+use dmc::task::drive::dynamics::{
+    self, label, mode_of, rollout, soft_log_posterior, speed_of, steer_of, summary, Speed, State, Steer,
+    ACCEL_THRESHOLD, DIM, MODE_NAMES, STEPS, TAU_ACCEL, TAU_HEADING, TURN_THRESHOLD,
+};
+use dmc::task::drive::geom::{box_corners, boxes_overlap, Area, Polyline};
+use dmc::task::drive::scene::{on_road, Layout, Scene};
+use dmc::task::drive::{
+    controllability_requests, controllability_set, outcome, scene_of, tokens, Drive, FEATURES, F_SPEED,
+    F_TYPE, TOKENS,
+};
+use dmc::task::{task_by_name, Samples, Task};
+
+/// The step length, as a literal.
+const DT_TEST: f64 = 0.1;
+
+/// Constant controls: acceleration `a`, yaw rate `w` at every step.
+fn constant(a: f64, w: f64) -> Vec<f32> {
+    (0..STEPS).flat_map(|_| [a as f32, w as f32]).collect()
+}
+
+/// A yaw rate whose 8-s total is `heading` rad.
+fn yaw_for(heading: f64) -> f64 {
+    heading / 8.0
+}
+
+#[test]
+fn mode_order_is_steer_major() {
+    assert_eq!(mode_of(Steer::Left, Speed::Accelerate), 0);
+    assert_eq!(mode_of(Steer::Left, Speed::Maintain), 2);
+    assert_eq!(mode_of(Steer::Right, Speed::Decelerate), 4);
+    assert_eq!(mode_of(Steer::Straight, Speed::Maintain), 8);
+    assert_eq!(MODE_NAMES[mode_of(Steer::Right, Speed::Accelerate) as usize], "right-accelerate");
+    assert_eq!(Drive::new().label_names().len(), 9);
+}
+
+#[test]
+fn labeller_is_exact_at_and_around_the_thresholds() {
+    // The classifications themselves, exactly at the thresholds.
+    assert_eq!(steer_of(TURN_THRESHOLD), Steer::Left);
+    assert_eq!(steer_of(-TURN_THRESHOLD), Steer::Right);
+    assert_eq!(steer_of(TURN_THRESHOLD.next_down()), Steer::Straight);
+    assert_eq!(steer_of((-TURN_THRESHOLD).next_up()), Steer::Straight);
+    assert_eq!(speed_of(ACCEL_THRESHOLD), Speed::Accelerate);
+    assert_eq!(speed_of(-ACCEL_THRESHOLD), Speed::Decelerate);
+    assert_eq!(speed_of(ACCEL_THRESHOLD.next_down()), Speed::Maintain);
+    assert_eq!(speed_of((-ACCEL_THRESHOLD).next_up()), Speed::Maintain);
+    // Control sequences just either side (f32 controls resolve about 1e-7 relative).
+    let v0 = Some(5.0);
+    let d = 1e-4;
+    let cases = [
+        (0.0, TURN_THRESHOLD + d, Steer::Left, Speed::Maintain),
+        (0.0, TURN_THRESHOLD - d, Steer::Straight, Speed::Maintain),
+        (0.0, -TURN_THRESHOLD - d, Steer::Right, Speed::Maintain),
+        (0.0, -TURN_THRESHOLD + d, Steer::Straight, Speed::Maintain),
+        (ACCEL_THRESHOLD + d, 0.0, Steer::Straight, Speed::Accelerate),
+        (ACCEL_THRESHOLD - d, 0.0, Steer::Straight, Speed::Maintain),
+        (-ACCEL_THRESHOLD - d, 0.0, Steer::Straight, Speed::Decelerate),
+        (-ACCEL_THRESHOLD + d, 0.0, Steer::Straight, Speed::Maintain),
+        (1.0, std::f64::consts::FRAC_PI_2, Steer::Left, Speed::Accelerate),
+        (-0.55, -1.0, Steer::Right, Speed::Decelerate),
+    ];
+    for (a, h, st, sp) in cases {
+        let x = constant(a, yaw_for(h));
+        assert_eq!(label(&x, v0), mode_of(st, sp), "a = {a}, heading = {h}");
+        let (hh, aa) = summary(&x, v0);
+        assert!((hh - h).abs() < 1e-5 && (aa - a).abs() < 1e-5, "{hh} {aa}");
+    }
+    // The speed is the rolled-out one: braking past a stop clamps at v = 0.
+    let brake = constant(-2.0, 0.0);
+    assert_eq!(label(&brake, Some(1.0)), mode_of(Steer::Straight, Speed::Maintain));
+    assert_eq!(label(&brake, Some(20.0)), mode_of(Steer::Straight, Speed::Decelerate));
+    assert_eq!(rollout(&brake, 1.0)[STEPS].v, 0.0);
+}
+
+#[test]
+fn the_task_labeller_reads_v0_from_the_row() {
+    let t = Drive::new();
+    let brake = constant(-2.0, 0.0);
+    let mut d = Dataset::new(DIM, brake.clone(), vec![8], 9);
+    d.extra.insert("v0".into(), (vec![1], vec![1.0]));
+    assert_eq!(t.label(&brake, d.row_context(0)), mode_of(Steer::Straight, Speed::Maintain));
+    d.extra.insert("v0".into(), (vec![1], vec![20.0]));
+    assert_eq!(t.label(&brake, d.row_context(0)), mode_of(Steer::Straight, Speed::Decelerate));
+    // Without v0 the clamp is dropped.
+    assert_eq!(t.label(&brake, RowContext::none()), mode_of(Steer::Straight, Speed::Decelerate));
+}
+
+#[test]
+fn unicycle_rollout_matches_the_definition() {
+    let x = constant(1.0, 0.2);
+    let s = rollout(&x, 3.0);
+    assert_eq!(s.len(), STEPS + 1);
+    assert_eq!(s[0], State { p: [0.0, 0.0], theta: 0.0, v: 3.0 });
+    let v1 = 3.0 + 0.1;
+    let th1 = 0.02f64;
+    assert!((s[1].v - v1).abs() < 1e-12 && (s[1].theta - th1).abs() < 1e-9);
+    assert!((s[1].p[0] - v1 * th1.cos() * 0.1).abs() < 1e-9);
+    assert!((s[1].p[1] - v1 * th1.sin() * 0.1).abs() < 1e-9);
+    assert!((s[STEPS].v - 11.0).abs() < 1e-5 && (s[STEPS].theta - 1.6).abs() < 1e-5);
+}
+
+/// A small deterministic generator for test inputs (fresh per test via the seed).
+fn normals(seed: u64, n: usize) -> Vec<f64> {
+    let mut r = dmc::rng::PhiloxStream::new(seed, 7);
+    (0..n).map(|_| r.normal()).collect()
+}
+
+/// Controls whose sums land near the thresholds: heading `h`, mean acceleration `a`, noisy.
+fn near(seed: u64, h: f64, a: f64) -> Vec<f64> {
+    let z = normals(seed, DIM);
+    (0..STEPS).flat_map(|t| [a + 0.3 * z[2 * t], yaw_for(h) + 0.05 * z[2 * t + 1]]).collect()
+}
+
+#[test]
+fn surrogate_gradient_matches_finite_differences() {
+    let mut worst = 0.0f64;
+    for (i, (h, a)) in
+        [(0.5, 0.5), (-0.52, -0.48), (0.1, 0.0), (0.6, -0.6), (-0.9, 1.2)].into_iter().enumerate()
+    {
+        let x = near(100 + i as u64, h, a);
+        for target in 0..9u32 {
+            let (lp, g) = soft_log_posterior(&x, target, TAU_HEADING, TAU_ACCEL);
+            assert!(lp.is_finite() && lp <= 1e-12);
+            for j in 0..DIM {
+                let e = 1e-5;
+                let (mut xp, mut xm) = (x.clone(), x.clone());
+                xp[j] += e;
+                xm[j] -= e;
+                let fd = (soft_log_posterior(&xp, target, TAU_HEADING, TAU_ACCEL).0
+                    - soft_log_posterior(&xm, target, TAU_HEADING, TAU_ACCEL).0)
+                    / (2.0 * e);
+                let err = (fd - g[j]).abs() / (g[j].abs().max(1e-3));
+                worst = worst.max(err);
+                assert!(err < 1e-4, "target {target}, coordinate {j}: fd {fd} vs analytic {}", g[j]);
+            }
+        }
+    }
+    println!("worst relative gradient error {worst:.2e}");
+    // Far in a tail the straight class keeps its precision (no 1 - 1 cancellation).
+    let x = near(7, -3.0, 3.0);
+    let (lp, g) = soft_log_posterior(&x, mode_of(Steer::Straight, Speed::Maintain), TAU_HEADING, TAU_ACCEL);
+    let (h, a) = summary(&x, None);
+    let expect = -(-h - TURN_THRESHOLD) / TAU_HEADING - (a - ACCEL_THRESHOLD) / TAU_ACCEL;
+    assert!((lp - expect).abs() < 1e-6 * expect.abs(), "{lp} vs {expect}");
+    assert!((g[1] - DT_TEST / TAU_HEADING).abs() < 1e-9 && (g[0] + DT_TEST / 8.0 / TAU_ACCEL).abs() < 1e-9);
+}
+
+#[test]
+fn surrogate_probabilities_sum_to_one_and_decide_like_the_labeller_away_from_thresholds() {
+    let margin = 4.0;
+    let mut checked = 0;
+    for seed in 0..400u64 {
+        let z = normals(10_000 + seed, 2);
+        let x = near(seed, 1.2 * z[0], 1.2 * z[1]);
+        let (h, a) = summary(&x, None);
+        let p: Vec<f64> = (0..9).map(|m| soft_log_posterior(&x, m, TAU_HEADING, TAU_ACCEL).0.exp()).collect();
+        assert!((p.iter().sum::<f64>() - 1.0).abs() < 1e-9);
+        let far = (h.abs() - TURN_THRESHOLD).abs() > margin * TAU_HEADING
+            && (a.abs() - ACCEL_THRESHOLD).abs() > margin * TAU_ACCEL;
+        if far {
+            let arg = (0..9).max_by(|&i, &j| p[i].total_cmp(&p[j])).unwrap() as u32;
+            let xf: Vec<f32> = x.iter().map(|&v| v as f32).collect();
+            assert_eq!(arg, label(&xf, None), "h = {h}, a = {a}");
+            checked += 1;
+        }
+    }
+    assert!(checked > 200, "{checked}");
+    // And on generated references (whose speed never clamps on the way, or clamps the same).
+    let t = Drive::new();
+    let d = t.generate(500, 3).unwrap();
+    let mut agree = 0;
+    for i in 0..d.len() {
+        let x: Vec<f64> = d.row(i).iter().map(|&v| v as f64).collect();
+        let (h, a) = summary(d.row(i), Some(d.row_context(i).extra("v0").unwrap()[0] as f64));
+        if (h.abs() - TURN_THRESHOLD).abs() > margin * TAU_HEADING
+            && (a.abs() - ACCEL_THRESHOLD).abs() > margin * TAU_ACCEL
+            && label(d.row(i), None) == d.labels[i]
+        {
+            let arg = (0..9u32)
+                .max_by(|&i, &j| {
+                    t.soft_log_posterior(&x, i, RowContext::none())
+                        .0
+                        .total_cmp(&t.soft_log_posterior(&x, j, RowContext::none()).0)
+                })
+                .unwrap();
+            assert_eq!(arg, d.labels[i]);
+            agree += 1;
+        }
+    }
+    assert!(agree > 250, "{agree}");
+}
+
+#[test]
+fn generation_is_deterministic_a_prefix_and_fast() {
+    let t = task_by_name("drive").unwrap();
+    assert_eq!(t.dim(), 160);
+    assert_eq!(t.context_shape(), Some((TOKENS, FEATURES)));
+    let a = t.generate(300, 11).unwrap();
+    assert_eq!(a, t.generate(300, 11).unwrap());
+    let short = t.generate(100, 11).unwrap();
+    assert_eq!(short, a.subset(&(0..100).collect::<Vec<_>>()));
+    assert_ne!(a.x, t.generate(300, 12).unwrap().x);
+    let n = 4000;
+    let start = Instant::now();
+    let d = t.generate(n, 5).unwrap();
+    let rate = n as f64 / start.elapsed().as_secs_f64();
+    println!("generation: {rate:.0} scenes/s");
+    assert!(rate > 500.0, "{rate} scenes/s");
+    d.validate_for(160, 9).unwrap();
+}
+
+#[test]
+fn generated_data_cover_all_nine_modes() {
+    let n = 20_000;
+    let d = Drive::new().generate(n, 1).unwrap();
+    let counts = d.mode_counts();
+    println!("mode frequencies over {n} scenes:");
+    for (m, &c) in counts.iter().enumerate() {
+        println!("  {:>2} {:<20} {:>6} ({:.2}%)", m, MODE_NAMES[m], c, 100.0 * c as f64 / n as f64);
+    }
+    let layouts = &d.extra["layout"].1;
+    for l in 0..4 {
+        let c = layouts.iter().filter(|&&v| v == l as f32).count();
+        println!("  layout {l}: {c}");
+        assert!(c > 0);
+    }
+    for (m, &c) in counts.iter().enumerate() {
+        assert!(c > 0, "mode {m} ({}) never generated", MODE_NAMES[m]);
+    }
+}
+
+#[test]
+fn references_have_zero_error_and_are_on_road_and_collision_free() {
+    let t = Drive::new();
+    let d = t.generate(1500, 21).unwrap();
+    let rows: Vec<usize> = (0..d.len()).collect();
+    let s = Samples { x: &d.x, requested: &d.labels, scenes: Some(&rows) };
+    let m = t.evaluate(&s, &d).unwrap();
+    println!("{m}");
+    assert_eq!(m.extra["offroad_rate"], 0.0);
+    assert_eq!(m.extra["collision_rate"], 0.0);
+    assert_eq!(m.extra["min_ade"], 0.0);
+    assert_eq!(m.extra["min_fde"], 0.0);
+    assert_eq!(m.extra["acc_st"], 1.0);
+    assert_eq!(m.extra["acc_sp"], 1.0);
+    assert_eq!(m.accuracy, 1.0);
+    for pm in m.per_mode.iter().filter(|p| p.count > 0) {
+        assert_eq!(pm.extra["offroad_rate"], 0.0, "{}", pm.name);
+        assert_eq!(pm.extra["collision_rate"], 0.0, "{}", pm.name);
+    }
+    // Agents are there to collide with.
+    let agents: usize = (0..200).map(|r| scene_of(&d, r).unwrap().agents.len()).sum();
+    assert!(agents > 200, "{agents}");
+}
+
+#[test]
+fn min_ade_takes_the_best_of_k_and_averages_per_mode() {
+    let t = Drive::new();
+    let d = t.generate(40, 4).unwrap();
+    // Two samples for scene 0 requested as its own mode: the reference and a shifted copy.
+    let mut x = d.row(0).to_vec();
+    let mut worse = d.row(0).to_vec();
+    worse[0] += 1.0; // +0.1 m/s from step 1 on: positions drift ahead
+    x.extend(&worse);
+    let req = [d.labels[0], d.labels[0]];
+    let rows = [0usize, 0];
+    let m = t.evaluate(&Samples { x: &x, requested: &req, scenes: Some(&rows) }, &d).unwrap();
+    let pm = &m.per_mode[d.labels[0] as usize];
+    assert_eq!(pm.extra["min_ade"], 0.0);
+    assert_eq!(pm.extra["groups"], 1.0);
+    // The worse one alone has a positive ADE close to its analytic drift.
+    let v0 = d.row_context(0).extra("v0").unwrap()[0] as f64;
+    let o = outcome(&worse, v0, &scene_of(&d, 0).unwrap(), d.row_context(0).extra("ref_xy").unwrap());
+    assert!(o.ade > 0.3 && o.ade < 0.5 && (o.fde - 0.8).abs() < 0.05, "{o:?}");
+    // Without scenes the drive metrics refuse.
+    assert!(t.evaluate(&Samples::new(&x, &req), &d).is_err());
+}
+
+#[test]
+fn overlapping_boxes_collide_and_touching_ones_do_not() {
+    let a = box_corners([0.0, 0.0], 0.0, 4.5, 2.0);
+    assert!(boxes_overlap(&a, &box_corners([4.4, 0.0], 0.0, 4.5, 2.0)));
+    assert!(!boxes_overlap(&a, &box_corners([4.5, 0.0], 0.0, 4.5, 2.0)), "touching end to end");
+    assert!(!boxes_overlap(&a, &box_corners([0.0, 2.0], 0.0, 4.5, 2.0)), "touching side by side");
+    assert!(boxes_overlap(&a, &box_corners([0.0, 1.99], 0.0, 4.5, 2.0)));
+    // Rotated: a box turned 45 deg whose corner pokes 1 cm into the other's front face.
+    // Its half-extent along x is (2.25 + 1.0) cos 45 deg, reached at a corner with y = -0.88.
+    let h = 3.25 * std::f64::consts::FRAC_1_SQRT_2;
+    assert!(boxes_overlap(&a, &box_corners([2.25 + h - 0.01, 0.0], std::f64::consts::FRAC_PI_4, 4.5, 2.0)));
+    assert!(!boxes_overlap(&a, &box_corners([2.25 + h + 0.01, 0.0], std::f64::consts::FRAC_PI_4, 4.5, 2.0)));
+    // SAT finds separation along the rotated box's axis too (corners near but boxes apart).
+    assert!(!boxes_overlap(&a, &box_corners([3.9, 2.9], std::f64::consts::FRAC_PI_4, 4.5, 2.0)));
+}
+
+#[test]
+fn a_sample_driving_into_an_agent_collides() {
+    let d = Drive::new().generate(10, 8).unwrap();
+    let mut scene = scene_of(&d, 0).unwrap();
+    let ctx = d.row_context(0);
+    let (v0, reference) = (ctx.extra("v0").unwrap()[0] as f64, ctx.extra("ref_xy").unwrap());
+    assert!(!outcome(d.row(0), v0, &scene, reference).collision);
+    // An agent parked on the reference at step 40 (and only there is it touched).
+    let s = rollout(d.row(0), v0);
+    let mut parked =
+        scene.agents.first().cloned().unwrap_or_else(|| scene_of(&d, 1).unwrap().agents[0].clone());
+    parked.states = vec![(s[40].p, s[40].theta); STEPS + 1];
+    scene.agents.push(parked);
+    assert!(outcome(d.row(0), v0, &scene, reference).collision);
+}
+
+#[test]
+fn a_corner_just_outside_the_drivable_area_is_off_road() {
+    let mut area = Area::default();
+    area.push(vec![[-10.0, -2.0], [100.0, -2.0], [100.0, 2.0], [-10.0, 2.0]]);
+    let at = |y: f64| -> Vec<State> {
+        (0..=STEPS)
+            .map(|t| State { p: [t as f64 * 0.5, if t == 50 { y } else { 0.0 }], theta: 0.0, v: 5.0 })
+            .collect()
+    };
+    assert!(on_road(&at(0.0), &area));
+    assert!(on_road(&at(0.99), &area), "corner 1 cm inside");
+    assert!(!on_road(&at(1.01), &area), "corner 1 cm outside at one step");
+    // A corner outside at step 0 does not count (the sample's steps are 1..=80).
+    let mut s = at(0.0);
+    s[0].p[1] = 5.0;
+    assert!(on_road(&s, &area));
+    // Rotated: heading 30 deg at the edge lifts the front-left corner outside.
+    let mut r = at(0.0);
+    r[10] = State { p: [5.0, 0.0], theta: 30f64.to_radians(), v: 5.0 };
+    let c = box_corners([5.0, 0.0], 30f64.to_radians(), 4.5, 2.0);
+    assert_eq!(on_road(&r, &area), c.iter().all(|p| p[1].abs() < 2.0));
+}
+
+#[test]
+fn tokens_follow_the_documented_layout() {
+    let d = Drive::new().generate(200, 9).unwrap();
+    let (m, c, ctx) = d.ctx.as_ref().unwrap();
+    assert_eq!((*m, *c), (TOKENS, FEATURES));
+    let mask = d.ctx_mask.as_ref().unwrap();
+    for r in 0..d.len() {
+        let scene = scene_of(&d, r).unwrap();
+        let row = &ctx[r * m * c..(r + 1) * m * c];
+        let tok = |i: usize| &row[i * c..(i + 1) * c];
+        assert_eq!(&tok(0)[F_TYPE..F_TYPE + 3], &[0.0, 0.0, 1.0]);
+        assert!((tok(0)[F_SPEED] * 10.0 - d.row_context(r).extra("v0").unwrap()[0]).abs() < 1e-5);
+        for i in 0..scene.agents.len() {
+            assert_eq!(&tok(1 + i)[F_TYPE..F_TYPE + 3], &[0.0, 1.0, 0.0]);
+        }
+        let real = mask[r * m..(r + 1) * m].iter().filter(|&&b| b).count();
+        assert!(real > 1 + scene.agents.len(), "row {r}: lanes missing");
+        for i in 0..*m {
+            let lane = tok(i)[F_TYPE] == 1.0;
+            if i > scene.agents.len() && mask[r * m + i] {
+                assert!(lane);
+            }
+            if !mask[r * m + i] {
+                assert!(tok(i).iter().all(|&v| v == 0.0));
+            }
+        }
+        assert_eq!(tokens(&scene).0, row);
+    }
+}
+
+#[test]
+fn controllability_set_lists_feasible_off_reference_modes_at_junctions() {
+    let d = Drive::new().generate(600, 13).unwrap();
+    let set = controllability_set(&d).unwrap();
+    println!("controllability set: {} of {} scenes", set.len(), d.len());
+    assert!(set.len() > 60);
+    let mut straight_ref_with_turn = 0;
+    for (r, off) in &set {
+        let scene = scene_of(&d, *r).unwrap();
+        assert!(matches!(scene.layout, Layout::Intersection | Layout::TJunction));
+        assert!(!off.is_empty() && !off.contains(&d.labels[*r]));
+        assert!(off.iter().all(|&m| scene.feasible[m as usize]));
+        let (st, _) = dynamics::split_mode(d.labels[*r]);
+        if st == Steer::Straight && off.iter().any(|&m| dynamics::split_mode(m).0 != Steer::Straight) {
+            straight_ref_with_turn += 1;
+        }
+    }
+    assert!(straight_ref_with_turn > 10, "{straight_ref_with_turn}");
+    let (rows, modes) = controllability_requests(&set, 8);
+    let total: usize = set.iter().map(|(_, off)| off.len()).sum();
+    assert_eq!((rows.len(), modes.len()), (8 * total, 8 * total));
+    assert_eq!(rows[..8], [set[0].0; 8]);
+}
+
+#[test]
+fn scenes_regenerate_from_their_seed() {
+    let d = Drive::new().generate(50, 2).unwrap();
+    for r in 0..d.len() {
+        let s: Scene = scene_of(&d, r).unwrap();
+        assert_eq!(s.controls, d.row(r));
+        assert_eq!(s.v0 as f32, d.row_context(r).extra("v0").unwrap()[0]);
+    }
+    let mut bad = d.clone();
+    bad.extra.remove("scene_seed");
+    assert!(scene_of(&bad, 0).is_err());
+    let mut edited = d.clone();
+    edited.x[3] += 0.5;
+    assert!(scene_of(&edited, 0).is_err(), "a reference that is not the seed's is refused");
+}
+
+#[test]
+fn plot_writes_a_png() {
+    let t = Drive::new();
+    let d = t.generate(30, 6).unwrap();
+    let mut x = Vec::new();
+    let mut req = Vec::new();
+    for k in 0..9u32 {
+        let mut row = d.row(2).to_vec();
+        for c in row.chunks_exact_mut(2) {
+            c[1] += (k as f32 - 4.0) * 0.02;
+        }
+        x.extend(row);
+        req.push(k);
+    }
+    let rows = vec![2usize; 9];
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("drive.png");
+    t.plot(&p, &d, &Samples { x: &x, requested: &req, scenes: Some(&rows) }).unwrap();
+    let bytes = std::fs::read(&p).unwrap();
+    assert_eq!(&bytes[1..4], b"PNG");
+}
+
+#[test]
+fn polylines_interpolate_extrapolate_and_project() {
+    let l = Polyline::new(vec![[0.0, 0.0], [10.0, 0.0], [10.0, 0.0], [10.0, 5.0]]);
+    assert_eq!(l.pts.len(), 3, "repeated points are dropped");
+    assert_eq!(l.length(), 15.0);
+    assert_eq!(l.at(4.0), ([4.0, 0.0], 0.0));
+    assert_eq!(l.at(12.0).0, [10.0, 2.0]);
+    assert_eq!(l.at(-2.0).0, [-2.0, 0.0]);
+    assert_eq!(l.at(17.0).0, [10.0, 7.0]);
+    assert!((l.project([11.0, 3.0], 0.0, 100.0) - 13.0).abs() < 1e-12);
+    // Not behind s_min, and not beyond the window.
+    assert!((l.project([2.0, 1.0], 5.0, 100.0) - 5.0).abs() < 1e-12);
+    assert!(l.project([10.5, 4.0], 0.0, 3.0) <= 10.0 + 1e-12);
+    assert_eq!(l.resample(0.0, 15.0, 4)[1], [5.0, 0.0]);
+}
