@@ -145,7 +145,9 @@ pub enum PrecisionArg {
 pub fn make_backend(f: &EngineFlags, model: &ModelFile) -> Result<Box<dyn Backend>> {
     let cpu = || -> Result<Box<dyn Backend>> {
         if f.precision == PrecisionArg::F16 {
-            return Err(Error::invalid("--precision f16 needs a GPU adapter; the CPU engine computes in f32"));
+            return Err(Error::invalid(
+                "--precision f16 needs a GPU adapter; the CPU engine computes in f32",
+            ));
         }
         Ok(Box::new(CpuBackend::new(Denoiser::<f32>::new(&model.meta.arch, &model.weights)?, f.threads)?))
     };
