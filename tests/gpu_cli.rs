@@ -1,0 +1,171 @@
+//! Issue #5 end to end through the command line: the same `dmc sample` request on
+//! `--backend gpu` and `--backend cpu` gives the same trajectories within f32 tolerance
+//! (mlp and transformer with context; coupled and unimodal; DDPM and DDIM), and the
+//! no-adapter behaviour of `gpu` and `auto`.
+
+mod gpu_common;
+
+use std::path::Path;
+use std::process::Command;
+
+use safetensors::SafeTensors;
+
+fn dmc(args: &[&str], dir: &Path, env: &[(&str, &str)]) -> (i32, String, String) {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_dmc"));
+    c.args(args).current_dir(dir);
+    for (k, v) in env {
+        c.env(k, v);
+    }
+    let o = c.output().unwrap();
+    (
+        o.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&o.stdout).into(),
+        String::from_utf8_lossy(&o.stderr).into(),
+    )
+}
+
+fn samples(path: &Path) -> Vec<f32> {
+    let bytes = std::fs::read(path).unwrap();
+    let st = SafeTensors::deserialize(&bytes).unwrap();
+    st.tensor("samples")
+        .unwrap()
+        .data()
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect()
+}
+
+fn write_scenes(path: &Path, s: usize, m: usize, c: usize) {
+    let mut g = dmc::rng::PhiloxStream::new(17, 3);
+    let ctx: Vec<u8> = (0..s * m * c).flat_map(|_| (g.normal() as f32).to_le_bytes()).collect();
+    let mask: Vec<u8> = (0..s * m).map(|i| (i % 4 != 3) as u8).collect();
+    let views = vec![
+        ("ctx", safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![s, m, c], &ctx).unwrap()),
+        (
+            "ctx_mask",
+            safetensors::tensor::TensorView::new(safetensors::Dtype::U8, vec![s, m], &mask).unwrap(),
+        ),
+    ];
+    std::fs::write(path, safetensors::serialize(views, None).unwrap()).unwrap();
+}
+
+#[test]
+fn same_request_on_gpu_and_cpu() {
+    if gpu_common::gpu_or_skip().is_none() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path();
+    let init = |args: &[&str]| {
+        let (code, _, err) = dmc(args, p, &[]);
+        assert_eq!(code, 0, "{err}");
+    };
+    init(&[
+        "init",
+        "--arch",
+        "mlp",
+        "--dim",
+        "6",
+        "--hidden",
+        "40",
+        "--blocks",
+        "2",
+        "--modes",
+        "3",
+        "--delta",
+        "2",
+        "--sigma",
+        "0.6",
+        "--train-steps",
+        "100",
+        "-o",
+        "mlp.safetensors",
+    ]);
+    init(&[
+        "init",
+        "--arch",
+        "transformer",
+        "--dim",
+        "12",
+        "--tokens",
+        "4",
+        "--width",
+        "16",
+        "--heads",
+        "2",
+        "--layers",
+        "2",
+        "--ctx-dim",
+        "5",
+        "--ctx-layers",
+        "1",
+        "--modes",
+        "3",
+        "--delta",
+        "2",
+        "--train-steps",
+        "100",
+        "-o",
+        "tf.safetensors",
+    ]);
+    write_scenes(&p.join("scenes.safetensors"), 2, 7, 5);
+    for (model, extra) in
+        [("mlp.safetensors", vec![]), ("tf.safetensors", vec!["--context", "scenes.safetensors"])]
+    {
+        for method in ["coupled", "unimodal"] {
+            for sampler in [["--sampler", "ddpm", "--steps", "12"], ["--sampler", "ddim", "--steps", "8"]] {
+                let run = |backend: &str| {
+                    let out = format!("{backend}.safetensors");
+                    let mut a = vec![
+                        "sample",
+                        "--model",
+                        model,
+                        "--method",
+                        method,
+                        "--mode",
+                        "all",
+                        "-n",
+                        "9",
+                        "--seed",
+                        "3",
+                        "--backend",
+                        backend,
+                        "-o",
+                        &out,
+                    ];
+                    a.extend_from_slice(&sampler);
+                    a.extend_from_slice(&extra);
+                    let (code, _, err) = dmc(&a, p, &[]);
+                    assert_eq!(code, 0, "{model} {method} {sampler:?} {backend}: {err}");
+                    samples(&p.join(&out))
+                };
+                let (g, c) = (run("gpu"), run("cpu"));
+                assert_eq!(g.len(), c.len());
+                let scale = c.iter().fold(0f32, |m, v| m.max(v.abs())) as f64;
+                let err = g.iter().zip(&c).fold(0f64, |m, (a, b)| m.max((a - b).abs() as f64));
+                assert!(
+                    err / scale <= 1e-4,
+                    "{model} {method} {sampler:?}: gpu vs cpu rel error {}",
+                    err / scale
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn without_an_adapter_gpu_fails_in_one_line_and_auto_falls_back() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path();
+    // Linux has no DX12: wgpu then sees no adapter at all.
+    let no_gpu = [("WGPU_BACKEND", "dx12")];
+    let (code, out, err) =
+        dmc(&["sample", "--backend", "gpu", "-n", "4", "--steps", "3", "-o", "g.safetensors"], p, &no_gpu);
+    assert_eq!(code, 1, "{err}");
+    assert!(out.is_empty() && err.trim().lines().count() == 1 && err.contains("no GPU adapter"), "{err}");
+    assert!(!p.join("g.safetensors").exists());
+    let (code, _, err) = dmc(&["sample", "-n", "4", "--steps", "3", "-o", "a.safetensors"], p, &no_gpu);
+    assert_eq!(code, 0, "{err}");
+    assert!(err.contains("backend: cpu"), "{err}");
+    assert!(p.join("a.safetensors").exists());
+}
