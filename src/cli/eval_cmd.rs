@@ -65,6 +65,17 @@ pub struct Args {
 pub fn run(a: Args) -> Result<()> {
     let task = task_by_name(&a.task)?;
     let (loaded, name) = load_model(a.model.as_ref())?;
+    let arch = &loaded.model.meta.arch;
+    if loaded.model.prior.k != task.modes() || arch.dim() != task.dim() {
+        return Err(dmc::Error::invalid(format!(
+            "the model (k = {}, D = {}) does not fit task {} (k = {}, D = {})",
+            loaded.model.prior.k,
+            arch.dim(),
+            task.name(),
+            task.modes(),
+            task.dim()
+        )));
+    }
     let mut backend = make_backend(&a.engine, &loaded.model)?;
     let o = EvalOptions {
         method: a.method,

@@ -322,6 +322,30 @@ pub fn plan_of(spec: &ModelSpec, req: &Request) -> Result<Vec<StepCoeffs>> {
     reverse_plan(&spec.schedule, req.sampler, &ts, req.eta_ddim)
 }
 
+/// Check that the method fits the model (conditional methods need labels, a finite scale).
+pub fn check_method(spec: &ModelSpec, req: &Request) -> Result<()> {
+    if matches!(req.method, Method::Conditional | Method::Cfg) && spec.labels.is_none() {
+        return Err(Error::invalid(
+            format!(
+                "--method {:?} needs a conditional model (trained with --objective conditional)",
+                req.method
+            )
+            .to_lowercase(),
+        ));
+    }
+    if req.method == Method::Cfg && !req.guidance_scale.is_finite() {
+        return Err(Error::invalid("--guidance-scale must be finite"));
+    }
+    Ok(())
+}
+
+/// Check a whole request against a model before any work: layout, plan and method.
+pub fn validate(spec: &ModelSpec, req: &Request) -> Result<()> {
+    layout(spec, req)?;
+    plan_of(spec, req)?;
+    check_method(spec, req)
+}
+
 /// One finished chunk, in data units: rows `start .. start + modes.len()` of this shard.
 pub struct Block<'a> {
     /// Row offset within this shard's output.
@@ -369,18 +393,7 @@ impl<'a> Sampler<'a> {
         let lay = layout(self.spec, req)?;
         let plan = plan_of(self.spec, req)?;
         let standard;
-        if matches!(req.method, Method::Conditional | Method::Cfg) && self.spec.labels.is_none() {
-            return Err(Error::invalid(
-                format!(
-                    "--method {:?} needs a conditional model (trained with --objective conditional)",
-                    req.method
-                )
-                .to_lowercase(),
-            ));
-        }
-        if req.method == Method::Cfg && !req.guidance_scale.is_finite() {
-            return Err(Error::invalid("--guidance-scale must be finite"));
-        }
+        check_method(self.spec, req)?;
         let prior = match req.method {
             Method::Coupled => &self.spec.prior,
             Method::Unimodal | Method::Conditional | Method::Cfg => {
