@@ -77,6 +77,20 @@ fn scene_of(d: &Dataset, row: usize) -> crate::sampler::Scenes {
     crate::sampler::Scenes { count: 1, tokens, features, ctx, mask, cond }
 }
 
+/// Check that `model` has the task's number of modes and data dimension.
+pub fn check_fit(model: &ModelFile, task: &dyn Task) -> Result<()> {
+    let (k, d) = (model.prior.k, model.meta.arch.dim());
+    if k != task.modes() || d != task.dim() {
+        return Err(crate::Error::invalid(format!(
+            "the model (k = {k}, D = {d}) does not fit task {} (k = {}, D = {})",
+            task.name(),
+            task.modes(),
+            task.dim()
+        )));
+    }
+    Ok(())
+}
+
 /// Sample `per_mode` trajectories of every mode of `model` and score them on `task`.
 pub fn evaluate(
     model: &ModelFile,
@@ -84,17 +98,9 @@ pub fn evaluate(
     backend: &mut dyn Backend,
     o: &EvalOptions,
 ) -> Result<EvalReport> {
+    check_fit(model, task)?;
     let spec = ModelSpec::from_model(model)?;
     let k = spec.prior.k;
-    if k != task.modes() || spec.dim != task.dim() {
-        return Err(crate::Error::invalid(format!(
-            "the model (k = {k}, D = {}) does not fit task {} (k = {}, D = {})",
-            spec.dim,
-            task.name(),
-            task.modes(),
-            task.dim()
-        )));
-    }
     let base = |modes: Modes| {
         let mut req = Request::new(modes);
         req.method = o.method;

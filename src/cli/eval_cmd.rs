@@ -1,7 +1,7 @@
 use std::path::PathBuf;
 
 use clap::Args as ClapArgs;
-use dmc::eval::{evaluate, EvalOptions, HELD_OUT_SEED};
+use dmc::eval::{check_fit, evaluate, EvalOptions, HELD_OUT_SEED};
 use dmc::process::SamplerKind;
 use dmc::sampler::Method;
 use dmc::schedule::Spacing;
@@ -65,17 +65,8 @@ pub struct Args {
 pub fn run(a: Args) -> Result<()> {
     let task = task_by_name(&a.task)?;
     let (loaded, name) = load_model(a.model.as_ref())?;
-    let arch = &loaded.model.meta.arch;
-    if loaded.model.prior.k != task.modes() || arch.dim() != task.dim() {
-        return Err(dmc::Error::invalid(format!(
-            "the model (k = {}, D = {}) does not fit task {} (k = {}, D = {})",
-            loaded.model.prior.k,
-            arch.dim(),
-            task.name(),
-            task.modes(),
-            task.dim()
-        )));
-    }
+    // before opening an engine, so the error stays one line
+    check_fit(&loaded.model, task.as_ref())?;
     let mut backend = make_backend(&a.engine, &loaded.model)?;
     let o = EvalOptions {
         method: a.method,

@@ -235,8 +235,7 @@ pub fn run(a: Args) -> Result<()> {
     req.scenes = a.context.as_ref().map(|p| load_scenes(p)).transpose()?;
     let spec = ModelSpec::from_model(model)?;
     // check the whole request before creating anything
-    let lay = dmc::sampler::layout(&spec, &req)?;
-    dmc::sampler::validate(&spec, &req)?;
+    let lay = dmc::sampler::validate(&spec, &req)?;
     let format = OutputFormat::from_path(&a.output)?;
     let mut backend = make_backend(&a.engine, model)?;
     backend.set_profiling(a.profile);

@@ -339,11 +339,13 @@ pub fn check_method(spec: &ModelSpec, req: &Request) -> Result<()> {
     Ok(())
 }
 
-/// Check a whole request against a model before any work: layout, plan and method.
-pub fn validate(spec: &ModelSpec, req: &Request) -> Result<()> {
-    layout(spec, req)?;
+/// Check a whole request against a model before any work (layout, plan and method) and return
+/// its layout.
+pub fn validate(spec: &ModelSpec, req: &Request) -> Result<Layout> {
+    let lay = layout(spec, req)?;
     plan_of(spec, req)?;
-    check_method(spec, req)
+    check_method(spec, req)?;
+    Ok(lay)
 }
 
 /// One finished chunk, in data units: rows `start .. start + modes.len()` of this shard.
