@@ -14,6 +14,8 @@ enable f16;
 // With F16 (SPEC §3, needs SHADER_F16): W is stored as f16, A is rounded to f16 on its way into
 // workgroup memory, and the products (exact in f32) are accumulated in f32; bias, residual and
 // the output stay f32.
+// With WT (backward, scalar loads only) W is read transposed: out = A W with W [K, N], so a
+// Linear weight [out, in] gives dX = dY W for its input gradient.
 
 struct GemmParams {
     m: u32,
@@ -27,9 +29,11 @@ struct GemmParams {
     // 0: no bias; else bias row (i % bias_rows) of a [bias_rows, N] table
     bias_rows: u32,
     resid_off: u32,
-    // 0 none, 1 silu, 2 gelu (tanh approximation)
+    // 0 none, 1 silu, 2 gelu (tanh approximation); backward: 3 times silu'(z), 4 times gelu'(z)
+    // with z = resid[resid_off + i * ldr + j] (the pre-activation kept by the forward)
     act: u32,
-    // 0 none, 1 out += (accumulate into the existing output), 2 + resid[i * ldr + j]
+    // 0 none, 1 out += (accumulate into the existing output), 2 + resid[i * ldr + j] (not with
+    // act 3 or 4)
     resid_mode: u32,
     a_group: u32,
     a_gstride: u32,
@@ -86,6 +90,19 @@ fn activate(x: f32, act: u32) -> f32 {
     return x;
 }
 
+// d act / dz at the pre-activation z (act 3: silu', 4: gelu' of the tanh approximation); the
+// backward GEMMs multiply dY W by it, z read from the `resid` binding
+fn activate_grad(z: f32, act: u32) -> f32 {
+    if (act == 3u) {
+        let s = 1.0 / (1.0 + exp(-z));
+        return s * (1.0 + z * (1.0 - s));
+    }
+    let c = 0.7978845608028654;
+    let u = c * (z + 0.044715 * z * z * z);
+    let th = 1.0 - 2.0 / (1.0 + exp(2.0 * u)); // tanh(u), saturating without inf / inf
+    return 0.5 * (1.0 + th) + 0.5 * z * (1.0 - th * th) * c * (1.0 + 3.0 * 0.044715 * z * z);
+}
+
 #ifdef VEC4
 fn load_a(gi: u32, gk: u32) -> vec4<f32> {
     if (gi < p.m && gk < p.k) {
@@ -135,7 +152,12 @@ fn load_a(gi: u32, gk: u32) -> f32 {
 
 fn load_w(gn: u32, gk: u32) -> Elem {
     if (gn < p.n && gk < p.k) {
+#ifdef WT
+        // the transposed operand: W stored [K, N] (a Linear weight [out, in] read for dX = dY W)
+        return w[p.w_off + gk * p.n + gn];
+#else
         return w[p.w_off + gn * p.k + gk];
+#endif
     }
     return Elem();
 }
@@ -156,7 +178,11 @@ fn store4(gi: u32, c: u32, v4: vec4<f32>) {
         if (p.bias_rows > 0u) {
             v = v + bias[p.bias_off + (gi % p.bias_rows) * p.n + gj];
         }
-        v = activate(v, p.act);
+        if (p.act >= 3u) {
+            v = v * activate_grad(resid[p.resid_off + gi * p.ldr + gj], p.act);
+        } else {
+            v = activate(v, p.act);
+        }
         if (p.resid_mode == 1u) {
             v = out[orow + gj] + v;
         } else if (p.resid_mode == 2u) {

@@ -40,6 +40,9 @@ pub struct Job<'a> {
     /// the null-label pass as one batch of 2N rows and uses `(1 - lambda) xhat_u + lambda xhat_c`
     /// (the chunk's labels are the conditions). `None`: a single pass.
     pub cfg_scale: Option<f32>,
+    /// Classifier guidance (SPEC §1.7 `cg`): each guided move adds
+    /// `eta Var grad_{x_t} log p(L | xhat_0)` to the reverse mean, the row's mode as L.
+    pub guidance: Option<&'a crate::guidance::Guidance<'a>>,
 }
 
 /// A run of consecutive trajectories `first_index .. first_index + rows` of one scene.

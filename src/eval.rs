@@ -6,6 +6,7 @@ use serde::Serialize;
 use crate::backend::Backend;
 use crate::data::Dataset;
 use crate::error::Result;
+use crate::guidance::TaskSurrogate;
 use crate::model::ModelFile;
 use crate::process::SamplerKind;
 use crate::sampler::{Method, ModelSpec, Modes, Request, Sampler, Summary};
@@ -23,8 +24,11 @@ pub struct EvalOptions {
     pub steps: Option<usize>,
     pub spacing: Spacing,
     pub eta_ddim: f64,
-    /// lambda of `--method cfg`.
+    /// lambda of `--method cfg`, eta of `--method cg`.
     pub guidance_scale: f64,
+    /// `--method cg`: step window and iterations.
+    pub guidance_window: Option<(usize, usize)>,
+    pub guidance_iters: usize,
     /// Samples per mode.
     pub per_mode: usize,
     pub seed: u64,
@@ -44,6 +48,8 @@ impl Default for EvalOptions {
             spacing: Spacing::Trailing,
             eta_ddim: 0.0,
             guidance_scale: 1.0,
+            guidance_window: None,
+            guidance_iters: 1,
             per_mode: 1000,
             seed: 0,
             held_out: 4000,
@@ -91,7 +97,8 @@ pub fn check_fit(model: &ModelFile, task: &dyn Task) -> Result<()> {
     Ok(())
 }
 
-/// Sample `per_mode` trajectories of every mode of `model` and score them on `task`.
+/// Sample `per_mode` trajectories of every mode of `model` and score them on `task` (`--method cg`
+/// is guided by the task's own surrogate classifier).
 pub fn evaluate(
     model: &ModelFile,
     task: &dyn Task,
@@ -109,6 +116,8 @@ pub fn evaluate(
         req.spacing = o.spacing;
         req.eta_ddim = o.eta_ddim;
         req.guidance_scale = o.guidance_scale;
+        req.guidance_window = o.guidance_window;
+        req.guidance_iters = o.guidance_iters;
         req.seed = o.seed;
         req
     };
@@ -122,7 +131,8 @@ pub fn evaluate(
     let with_scenes = task.context_shape().is_some() || task.cond_dim().is_some();
     let (summary, scene_rows) = if !with_scenes {
         let req = base(Modes::Counts(vec![o.per_mode; k]));
-        (Sampler::new(&spec, backend).run(&req, &mut collect, &mut |_| {})?, None)
+        let surrogate = TaskSurrogate::new(task);
+        (Sampler::new(&spec, backend).with_classifier(&surrogate).run(&req, &mut collect, &mut |_| {})?, None)
     } else {
         // one request per held-out scene, for the modes that scene admits
         let mut rows = Vec::new();
@@ -135,7 +145,12 @@ pub fn evaluate(
             let n: usize = counts.iter().sum();
             let mut req = base(Modes::Counts(counts));
             req.scenes = Some(scene_of(&held_out, row));
-            let s = Sampler::new(&spec, backend).run(&req, &mut collect, &mut |_| {})?;
+            let surrogate = TaskSurrogate { task, scenes: Some(&held_out), first_scene: row };
+            let s = Sampler::new(&spec, backend).with_classifier(&surrogate).run(
+                &req,
+                &mut collect,
+                &mut |_| {},
+            )?;
             rows.extend(std::iter::repeat_n(row, n));
             total = Some(match total {
                 None => s,

@@ -7,6 +7,7 @@ pub mod data;
 pub mod error;
 pub mod eval;
 pub mod gpu;
+pub mod guidance;
 pub mod model;
 pub mod nn;
 pub mod output;

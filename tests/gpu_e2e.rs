@@ -166,8 +166,14 @@ fn whole_chain_matches_cpu_backend() {
         let d = arch.dim();
         let pr = prior(&mut r, 3, d);
         let pl = plan(kind, 12, eta);
-        let job =
-            Job { plan: &pl, prior: &pr, seed: r.word() as u64 | 1 << 40, clip_x0: clip, cfg_scale: None };
+        let job = Job {
+            plan: &pl,
+            prior: &pr,
+            seed: r.word() as u64 | 1 << 40,
+            clip_x0: clip,
+            cfg_scale: None,
+            guidance: None,
+        };
         let inp = inputs(&mut r, &arch, rows, m, 3);
         let ch = chunk(&arch, &inp, 1_000_003);
         let mut want = vec![0f32; rows * d];
@@ -223,7 +229,14 @@ fn f16_forward_and_chain_match_cpu_within_f16_tolerance() {
         let mut cpu = CpuBackend::new(den, Some(2)).unwrap();
         let pr = prior(&mut r, 3, d);
         let pl = plan(kind, 12, eta);
-        let job = Job { plan: &pl, prior: &pr, seed: r.word() as u64, clip_x0: None, cfg_scale: None };
+        let job = Job {
+            plan: &pl,
+            prior: &pr,
+            seed: r.word() as u64,
+            clip_x0: None,
+            cfg_scale: None,
+            guidance: None,
+        };
         let mut want = vec![0f32; rows * d];
         let mut got = vec![f32::NAN; rows * d];
         cpu.run(&job, &ch, &mut want).unwrap();
@@ -244,7 +257,7 @@ fn chunking_does_not_change_results() {
         let rows = 50;
         let pr = prior(&mut r, 2, d);
         let pl = plan(SamplerKind::Ddpm, 6, 0.0);
-        let job = Job { plan: &pl, prior: &pr, seed: 77, clip_x0: None, cfg_scale: None };
+        let job = Job { plan: &pl, prior: &pr, seed: 77, clip_x0: None, cfg_scale: None, guidance: None };
         let inp = inputs(&mut r, &arch, rows, 5, 2);
         let ch = chunk(&arch, &inp, 500);
         let mut whole = vec![0f32; rows * d];
@@ -284,7 +297,7 @@ fn profile_reports_kernels() {
     let inp = inputs(&mut r, &arch, 8, 0, 2);
     let mut out = vec![0f32; 8 * 6];
     gpu.run(
-        &Job { plan: &pl, prior: &pr, seed: 1, clip_x0: None, cfg_scale: None },
+        &Job { plan: &pl, prior: &pr, seed: 1, clip_x0: None, cfg_scale: None, guidance: None },
         &chunk(&arch, &inp, 0),
         &mut out,
     )
@@ -332,7 +345,7 @@ fn bad_inputs_are_errors_not_panics() {
     let mut inp = inputs(&mut r, &arch, 4, 0, 2);
     inp.labels[1] = 9;
     let mut out = vec![0f32; 24];
-    let job = Job { plan: &pl, prior: &pr, seed: 1, clip_x0: None, cfg_scale: None };
+    let job = Job { plan: &pl, prior: &pr, seed: 1, clip_x0: None, cfg_scale: None, guidance: None };
     assert!(gpu.run(&job, &chunk(&arch, &inp, 0), &mut out).unwrap_err().to_string().contains("label 9"));
     inp.labels[1] = 0;
     inp.modes[0] = 5;
@@ -341,4 +354,113 @@ fn bad_inputs_are_errors_not_panics() {
     missing.remove("blocks.1.l2.bias");
     let e = GpuBackend::new(ctx, &arch, &missing, Precision::F32).unwrap_err().to_string();
     assert!(e.contains("blocks.1.l2.bias"), "{e}");
+}
+
+#[test]
+fn cfg_chain_matches_cpu_cfg() {
+    let Some(ctx) = gpu_or_skip() else { return };
+    let mut r = Rand::new(fresh_seed("cfg chain"));
+    let cases = [
+        (mlp_arch(), SamplerKind::Ddpm, 0.0, 0, 2.5f32),
+        (mlp_arch(), SamplerKind::Ddim, 0.0, 0, -0.5),
+        (tf_arch(true), SamplerKind::Ddpm, 0.0, 7, 3.0),
+        (tf_arch(false), SamplerKind::Ddim, 0.5, 0, 1.5),
+    ];
+    for (arch, kind, eta, m, lambda) in cases {
+        let w = gpu_common::random_weights(&arch, r.word() as u64);
+        let mut cpu = CpuBackend::new(Denoiser::<f32>::new(&arch, &w).unwrap(), Some(2)).unwrap();
+        let mut gpu = GpuBackend::new(ctx.clone(), &arch, &w, Precision::F32).unwrap();
+        let (rows, d) = (45, arch.dim());
+        let pr = prior(&mut r, 3, d);
+        let pl = plan(kind, 10, eta);
+        let job = Job {
+            plan: &pl,
+            prior: &pr,
+            seed: r.word() as u64,
+            clip_x0: None,
+            cfg_scale: Some(lambda),
+            guidance: None,
+        };
+        let mut inp = inputs(&mut r, &arch, rows, m, 3);
+        // the conditions are real labels (the null label is the other pass)
+        let k = arch.labels().unwrap() as u32;
+        inp.labels.iter_mut().for_each(|l| *l %= k);
+        let ch = chunk(&arch, &inp, 77_000);
+        let mut want = vec![0f32; rows * d];
+        let mut got = vec![f32::NAN; rows * d];
+        let cc = cpu.run(&job, &ch, &mut want).unwrap();
+        let gc = gpu.run(&job, &ch, &mut got).unwrap();
+        assert_eq!(cc, gc, "counters");
+        assert_eq!(gc.forward_rows, 2 * (rows * pl.len()) as u64, "CFG counts 2N rows per step");
+        let e = rel_err(&got, &f64s(&want));
+        eprintln!("cfg {arch:?} lambda {lambda}: rel err {e:.2e}");
+        assert!(e <= F32_REL_TOL, "cfg {arch:?} {kind:?} lambda {lambda}: rel err {e}");
+        // chunked (odd chunk sizes) gives the same bits
+        let mut small = GpuBackend::new(ctx.clone(), &arch, &w, Precision::F32).unwrap();
+        small.set_max_rows(13);
+        let mut parts = vec![f32::NAN; rows * d];
+        small.run(&job, &ch, &mut parts).unwrap();
+        assert_eq!(got, parts, "cfg in chunks differs");
+    }
+}
+
+#[test]
+fn cfg_scale_one_and_zero_are_the_plain_passes() {
+    let Some(ctx) = gpu_or_skip() else { return };
+    let mut r = Rand::new(fresh_seed("cfg 0/1"));
+    for (arch, m) in [(mlp_arch(), 0), (tf_arch(true), 5)] {
+        let w = gpu_common::random_weights(&arch, r.word() as u64);
+        let mut gpu = GpuBackend::new(ctx.clone(), &arch, &w, Precision::F32).unwrap();
+        let (rows, d) = (21, arch.dim());
+        let pr = prior(&mut r, 2, d);
+        let pl = plan(SamplerKind::Ddpm, 6, 0.0);
+        let mut inp = inputs(&mut r, &arch, rows, m, 2);
+        let k = arch.labels().unwrap() as u32;
+        // the `conditional` method: label = requested mode
+        inp.labels = inp.modes.clone();
+        let ch = chunk(&arch, &inp, 3);
+        let job =
+            |cfg| Job { plan: &pl, prior: &pr, seed: 99, clip_x0: Some(3.0), cfg_scale: cfg, guidance: None };
+        let mut plain = vec![0f32; rows * d];
+        let c1 = gpu.run(&job(None), &ch, &mut plain).unwrap();
+        let mut one = vec![f32::NAN; rows * d];
+        let c2 = gpu.run(&job(Some(1.0)), &ch, &mut one).unwrap();
+        assert_eq!(plain, one, "lambda = 1 must be the conditional pass exactly");
+        assert_eq!(c2.forward_rows, 2 * c1.forward_rows);
+        let mut zero = vec![f32::NAN; rows * d];
+        gpu.run(&job(Some(0.0)), &ch, &mut zero).unwrap();
+        let mut null = inputs(&mut r, &arch, rows, m, 2);
+        null.modes = inp.modes.clone();
+        null.cond = inp.cond.clone();
+        null.ctx = inp.ctx.clone();
+        null.mask = inp.mask.clone();
+        null.labels = vec![k; rows];
+        let mut unc = vec![0f32; rows * d];
+        gpu.run(&job(None), &chunk(&arch, &null, 3), &mut unc).unwrap();
+        assert_eq!(zero, unc, "lambda = 0 must be the null-label pass exactly");
+    }
+}
+
+#[test]
+fn cfg_needs_a_conditional_model() {
+    let Some(ctx) = gpu_or_skip() else { return };
+    let arch = ArchConfig::Mlp(MlpConfig {
+        dim: 3,
+        hidden: 16,
+        blocks: 1,
+        ratio: 2,
+        time_dim: 8,
+        cond_dim: None,
+        labels: None,
+    });
+    let w = gpu_common::random_weights(&arch, 1);
+    let mut gpu = GpuBackend::new(ctx, &arch, &w, Precision::F32).unwrap();
+    let mut r = Rand::new(3);
+    let pr = prior(&mut r, 2, 3);
+    let pl = plan(SamplerKind::Ddpm, 2, 0.0);
+    let inp = inputs(&mut r, &arch, 4, 0, 2);
+    let mut out = vec![0f32; 12];
+    let job = Job { plan: &pl, prior: &pr, seed: 1, clip_x0: None, cfg_scale: Some(2.0), guidance: None };
+    let e = gpu.run(&job, &chunk(&arch, &inp, 0), &mut out).unwrap_err().to_string();
+    assert!(e.contains("conditional model"), "{e}");
 }

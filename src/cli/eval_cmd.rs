@@ -9,7 +9,7 @@ use dmc::task::{task_by_name, Samples};
 use dmc::Result;
 use serde_json::json;
 
-use super::sample_cmd::{load_model, make_backend, EngineFlags};
+use super::sample_cmd::{load_model, make_backend, EngineFlags, GuidanceFlags};
 
 #[derive(ClapArgs, Debug)]
 pub struct Args {
@@ -22,9 +22,8 @@ pub struct Args {
     /// How modes are controlled.
     #[arg(long, value_enum, default_value_t = Method::Coupled)]
     method: Method,
-    /// Classifier-free guidance scale lambda for --method cfg.
-    #[arg(long, default_value_t = 1.0, allow_negative_numbers = true)]
-    guidance_scale: f64,
+    #[command(flatten)]
+    guidance: GuidanceFlags,
     /// Reverse update rule.
     #[arg(long, value_enum, default_value_t = SamplerKind::Ddpm)]
     sampler: SamplerKind,
@@ -67,14 +66,23 @@ pub fn run(a: Args) -> Result<()> {
     let (loaded, name) = load_model(a.model.as_ref())?;
     // before opening an engine, so the error stays one line
     check_fit(&loaded.model, task.as_ref())?;
-    let mut backend = make_backend(&a.engine, &loaded.model)?;
+    if a.guidance.classifier.is_some() {
+        return Err(dmc::Error::invalid(
+            "dmc eval guides --method cg with --task's own classifier; drop --classifier",
+        ));
+    }
+    let mut req = dmc::sampler::Request::new(dmc::sampler::Modes::Counts(Vec::new()));
+    a.guidance.apply(&mut req)?;
+    let mut backend = make_backend(&a.engine, &loaded.model, a.method)?;
     let o = EvalOptions {
         method: a.method,
         sampler: a.sampler,
         steps: a.steps,
         spacing: a.spacing,
         eta_ddim: a.eta_ddim,
-        guidance_scale: a.guidance_scale,
+        guidance_scale: a.guidance.guidance_scale,
+        guidance_window: req.guidance_window,
+        guidance_iters: req.guidance_iters,
         per_mode: a.per_mode,
         seed: a.seed,
         held_out: a.held_out,
@@ -106,6 +114,14 @@ pub fn run(a: Args) -> Result<()> {
             loaded.hash, o.method, o.sampler, o.per_mode
         ));
         super::out::line(&r.metrics);
+        let n = r.summary.trajectories.max(1) as f64;
+        super::out::line(format_args!(
+            "cost: {:.1} forward + {:.1} backward network rows and {:.3} ms per trajectory ({})",
+            r.summary.forward_rows as f64 / n,
+            r.summary.backward_rows as f64 / n,
+            1e3 * r.summary.seconds / n,
+            r.summary.backend
+        ));
         if let Some(p) = &a.plot {
             eprintln!("plot written to {}", p.display());
         }

@@ -5,12 +5,14 @@ use std::path::PathBuf;
 use clap::{Args as ClapArgs, ValueEnum};
 use dmc::backend::Backend;
 use dmc::gpu::{AdapterChoice, GpuBackend, Precision, NO_ADAPTER};
+use dmc::guidance::TaskSurrogate;
 use dmc::model::{LoadedModel, ModelFile};
 use dmc::nn::Denoiser;
 use dmc::output::{OutputFormat, SampleWriter};
 use dmc::process::SamplerKind;
 use dmc::sampler::{load_scenes, CpuBackend, Method, ModelSpec, Modes, Request, Sampler};
 use dmc::schedule::Spacing;
+use dmc::task::{task_by_name, Task};
 use dmc::{Error, Result};
 use serde_json::json;
 
@@ -36,9 +38,8 @@ pub struct Args {
     /// How modes are controlled.
     #[arg(long, value_enum, default_value_t = Method::Coupled)]
     method: Method,
-    /// Classifier-free guidance scale lambda for --method cfg (1: the conditional model, 0: unconditional).
-    #[arg(long, default_value_t = 1.0, allow_negative_numbers = true)]
-    guidance_scale: f64,
+    #[command(flatten)]
+    guidance: GuidanceFlags,
     /// Reverse update rule.
     #[arg(long, value_enum, default_value_t = SamplerKind::Ddpm)]
     sampler: SamplerKind,
@@ -110,6 +111,62 @@ fn parse_shard(s: &str) -> Result<(usize, usize)> {
     Ok((i, n))
 }
 
+/// Guidance flags shared by `dmc sample` and `dmc eval` (SPEC §1.7).
+#[derive(ClapArgs, Debug, Clone)]
+pub struct GuidanceFlags {
+    /// Guidance scale: lambda for --method cfg (1: the conditional model, 0: unconditional), eta for --method cg.
+    #[arg(long, default_value_t = 1.0, allow_negative_numbers = true)]
+    pub guidance_scale: f64,
+    /// --method cg: guide only the moves from diffusion steps t in A..=B (1 <= A <= B <= T) [default: all].
+    #[arg(long, value_name = "A:B")]
+    pub guidance_window: Option<String>,
+    /// --method cg: gradient iterations per guided move (each one forward and one backward pass).
+    #[arg(long, default_value_t = 1)]
+    pub guidance_iters: usize,
+    /// --method cg: the task whose differentiable classifier guides [default: the model's task].
+    #[arg(long)]
+    pub classifier: Option<String>,
+}
+
+impl GuidanceFlags {
+    /// Copy the flags into `req`.
+    pub fn apply(&self, req: &mut Request) -> Result<()> {
+        req.guidance_scale = self.guidance_scale;
+        req.guidance_iters = self.guidance_iters;
+        req.guidance_window = self.guidance_window.as_deref().map(parse_window).transpose()?;
+        Ok(())
+    }
+
+    /// The classifier of `--method cg`: the named task's surrogate, else the model's task's.
+    pub fn classifier_task(&self, model: &ModelFile) -> Result<Box<dyn Task>> {
+        let name = self.classifier.clone().or_else(|| model.meta.task.clone()).ok_or_else(|| {
+            Error::invalid("--method cg needs a classifier: the model names no task, give --classifier TASK")
+        })?;
+        let task = task_by_name(&name)?;
+        if task.dim() != model.meta.arch.dim() || task.modes() != model.prior.k {
+            return Err(Error::invalid(format!(
+                "--classifier {name}: the task has D = {} and {} modes, the model D = {} and {} modes",
+                task.dim(),
+                task.modes(),
+                model.meta.arch.dim(),
+                model.prior.k
+            )));
+        }
+        Ok(task)
+    }
+}
+
+fn parse_window(s: &str) -> Result<(usize, usize)> {
+    let bad =
+        || Error::invalid(format!("--guidance-window `{s}`: expected A:B, diffusion steps with A <= B"));
+    let (a, b) = s.split_once(':').ok_or_else(bad)?;
+    let (a, b) = (a.trim().parse().map_err(|_| bad())?, b.trim().parse().map_err(|_| bad())?);
+    if a > b {
+        return Err(bad());
+    }
+    Ok((a, b))
+}
+
 /// Load the model named on the command line or the embedded one.
 pub fn load_model(path: Option<&PathBuf>) -> Result<(LoadedModel, String)> {
     match path {
@@ -142,7 +199,7 @@ pub enum PrecisionArg {
 }
 
 /// The engine the flags name; says on stderr which one `auto` took.
-pub fn make_backend(f: &EngineFlags, model: &ModelFile) -> Result<Box<dyn Backend>> {
+pub fn make_backend(f: &EngineFlags, model: &ModelFile, method: Method) -> Result<Box<dyn Backend>> {
     let cpu = || -> Result<Box<dyn Backend>> {
         if f.precision == PrecisionArg::F16 {
             return Err(Error::invalid(
@@ -168,6 +225,11 @@ pub fn make_backend(f: &EngineFlags, model: &ModelFile) -> Result<Box<dyn Backen
         BackendArg::Cpu => cpu(),
         BackendArg::Gpu => {
             Ok(Box::new(gpu(AdapterChoice::Any)?.ok_or_else(|| Error::Gpu(NO_ADAPTER.into()))?))
+        }
+        BackendArg::Auto if method == Method::Cg => {
+            let b = cpu()?;
+            eprintln!("backend: {} (auto: classifier guidance runs on the CPU engine)", b.describe());
+            Ok(b)
         }
         BackendArg::Auto => match gpu(AdapterChoice::Auto)? {
             Some(g) => {
@@ -223,7 +285,7 @@ pub fn run(a: Args) -> Result<()> {
     };
     let mut req = Request::new(modes);
     req.method = a.method;
-    req.guidance_scale = a.guidance_scale;
+    a.guidance.apply(&mut req)?;
     req.sampler = a.sampler;
     req.steps = a.steps;
     req.spacing = a.spacing;
@@ -237,7 +299,12 @@ pub fn run(a: Args) -> Result<()> {
     // check the whole request before creating anything
     let lay = dmc::sampler::validate(&spec, &req)?;
     let format = OutputFormat::from_path(&a.output)?;
-    let mut backend = make_backend(&a.engine, model)?;
+    let classifier_task = match a.method {
+        Method::Cg => Some(a.guidance.classifier_task(model)?),
+        _ => None,
+    };
+    let classifier = classifier_task.as_deref().map(TaskSurrogate::new);
+    let mut backend = make_backend(&a.engine, model, a.method)?;
     backend.set_profiling(a.profile);
 
     let mut meta = BTreeMap::new();
@@ -262,15 +329,16 @@ pub fn run(a: Args) -> Result<()> {
     } else {
         None
     };
-    let summary = Sampler::new(&spec, backend.as_mut()).run(
-        &req,
-        &mut |b| writer.write_rows(b.start, b.samples, b.modes, b.scene),
-        &mut |done| {
+    let mut sampler = Sampler::new(&spec, backend.as_mut());
+    if let Some(c) = &classifier {
+        sampler = sampler.with_classifier(c);
+    }
+    let summary =
+        sampler.run(&req, &mut |b| writer.write_rows(b.start, b.samples, b.modes, b.scene), &mut |done| {
             if let Some(b) = &bar {
                 b.set_position(done)
             }
-        },
-    )?;
+        })?;
     writer.finish()?;
     if let Some(b) = bar {
         b.finish_and_clear();
@@ -297,6 +365,7 @@ pub fn run(a: Args) -> Result<()> {
             "steps": summary.steps,
             "network_evaluations": { "forward_rows": summary.forward_rows, "backward_rows": summary.backward_rows },
             "seconds": summary.seconds,
+            "seconds_per_trajectory": summary.seconds / summary.trajectories.max(1) as f64,
             "trajectory_steps_per_second": summary.trajectory_steps_per_second,
             "backend": summary.backend,
             "shard": a.shard,
@@ -314,6 +383,14 @@ pub fn run(a: Args) -> Result<()> {
             summary.trajectory_steps_per_second,
             model_name,
             loaded.hash
+        );
+        eprintln!(
+            "network evaluations: {} forward rows, {} backward rows ({:.2} + {:.2} per trajectory); {:.3} ms per trajectory",
+            summary.forward_rows,
+            summary.backward_rows,
+            summary.forward_rows as f64 / summary.trajectories.max(1) as f64,
+            summary.backward_rows as f64 / summary.trajectories.max(1) as f64,
+            1e3 * summary.seconds / summary.trajectories.max(1) as f64
         );
     }
     Ok(())

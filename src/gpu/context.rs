@@ -178,12 +178,15 @@ impl std::fmt::Debug for GpuContext {
 /// dynamic offset follows them.
 pub(crate) fn bindings(k: Kernel) -> &'static [bool] {
     match k {
-        Kernel::Gemm { .. } => &[false, false, false, false, true],
+        Kernel::Gemm { .. } | Kernel::GemmT { .. } => &[false, false, false, false, true],
         Kernel::LayerNorm => &[false, false, false, true],
         Kernel::Attention => &[false, false, false, true],
         Kernel::Rows => &[false, false, false, true],
         Kernel::Reverse => &[true, false, false, false, false],
         Kernel::PhiloxProbe => &[false, true, true],
+        Kernel::Elementwise => &[false, true],
+        Kernel::LayerNormBwd => &[false, false, false, true],
+        Kernel::AttentionBwd => &[false, false, false, false, true, true],
     }
 }
 
@@ -330,7 +333,7 @@ impl GpuContext {
             })
             .clone();
         let (_, layout) = self.layout_of(&mut c, key.kernel);
-        let consts: Vec<(&str, f64)> = if matches!(key.kernel, Kernel::Gemm { .. }) {
+        let consts: Vec<(&str, f64)> = if matches!(key.kernel, Kernel::Gemm { .. } | Kernel::GemmT { .. }) {
             vec![("TM", key.tile.0 as f64), ("TN", key.tile.1 as f64), ("BK", key.tile.2 as f64)]
         } else {
             Vec::new()

@@ -786,8 +786,29 @@ impl GpuBackend {
         if let Some(&bad) = chunk.modes.iter().find(|&&m| m as usize >= pr.k) {
             return Err(Error::data(format!("mode {bad} out of range 0..{}", pr.k)));
         }
+        // classifier-free guidance (SPEC §1.7): rows [0, N) the conditional pass, [N, 2N) the
+        // null-label pass, one network evaluation of 2N rows per step
+        let null_labels: Vec<u32>;
+        let cond2: Vec<f32>;
+        let doubled;
+        let net_chunk = match job.cfg_scale {
+            None => chunk,
+            Some(_) => {
+                let (Some(k), Some(l)) = (self.arch.labels(), chunk.labels) else {
+                    return Err(Error::invalid(
+                        "classifier-free guidance needs a conditional model (--labels K) and labels",
+                    ));
+                };
+                null_labels = l.iter().copied().chain(std::iter::repeat_n(k as u32, rows)).collect();
+                cond2 = chunk.cond.map(|c| [c, c].concat()).unwrap_or_default();
+                doubled =
+                    Chunk { labels: Some(&null_labels), cond: chunk.cond.map(|_| &cond2[..]), ..*chunk };
+                &doubled
+            }
+        };
+        let net_rows = if job.cfg_scale.is_some() { 2 * rows } else { rows };
         let mut rec = Recorder::new();
-        let inp = self.prepare(&mut rec, chunk, rows)?;
+        let inp = self.prepare(&mut rec, net_chunk, net_rows)?;
         let ts: Vec<usize> = job.plan.iter().map(|s| s.t).collect();
         let (tables, tw) = self.time_tables(&ts)?;
         let modes = self.ws.buf("modes", rows)?;
@@ -803,19 +824,29 @@ impl GpuBackend {
             .collect();
         let coeff_b = self.ws.buf("coeffs", coeffs.len())?;
         self.ctx.write_f32(&coeff_b, 0, &coeffs);
-        let x = self.ws.buf("x", rows * d)?;
-        let xhat = self.ws.buf("xhat", rows * d)?;
+        let x = self.ws.buf("x", net_rows * d)?;
+        let xhat = self.ws.buf("xhat", net_rows * d)?;
         let mut rp = ReverseParams::new(rows, d, job.seed, chunk.first_index, pr.k);
         if let Some(v) = job.clip_x0 {
             (rp.use_clip, rp.clip) = (1, v);
         }
         rp.stream = crate::rng::STREAM_PRIOR;
         rec.prior_draw(&x, &modes, &prior_b, rp);
+        let n = rows * d;
+        if job.cfg_scale.is_some() {
+            rec.copy_within(&coeff_b, &x, 0, n, n);
+        }
         for i in 0..job.plan.len() {
             self.record_forward(&mut rec, &inp, i, &tables, tw)?;
+            if let Some(lambda) = job.cfg_scale {
+                rec.mix(&coeff_b, &xhat, 0, n, n, lambda);
+            }
             rp.stream = (i + 1) as u32;
             rp.step = i as u32;
             rec.reverse_step(&x, &xhat, &modes, &prior_b, &coeff_b, rp);
+            if job.cfg_scale.is_some() && i + 1 < job.plan.len() {
+                rec.copy_within(&coeff_b, &x, 0, n, n);
+            }
         }
         rec.submit(&self.ctx, &mut self.ws.cache, self.profile.as_mut())?;
         let v = self.ctx.read_f32(&x, rows * d)?;
@@ -878,18 +909,25 @@ impl Backend for GpuBackend {
     }
 
     fn run(&mut self, job: &Job, chunk: &Chunk, out: &mut [f32]) -> Result<Counters> {
-        if job.cfg_scale.is_some() {
+        if job.guidance.is_some() {
             return Err(Error::Gpu(
-                "classifier-free guidance is not implemented on the GPU engine yet; use --backend cpu".into(),
+                "classifier guidance is not implemented on the GPU engine yet; use --backend cpu".into(),
             ));
         }
+        if job.cfg_scale.is_some() && (chunk.labels.is_none() || self.arch.labels().is_none()) {
+            return Err(Error::invalid(
+                "classifier-free guidance needs a conditional model (--labels K) and labels",
+            ));
+        }
+        // guidance evaluates 2 rows per trajectory
+        let passes = if job.cfg_scale.is_some() { 2 } else { 1 };
         let (rows, d) = (chunk.rows(), self.arch.dim());
         if out.len() < rows * d {
             return Err(Error::invalid(format!("output has {} numbers, expected {rows} x {d}", out.len())));
         }
         let mut start = 0;
         while start < rows {
-            let n = (rows - start).min(self.max_rows);
+            let n = (rows - start).min((self.max_rows / passes).max(1));
             let sub = Chunk {
                 first_index: chunk.first_index + start as u64,
                 modes: &chunk.modes[start..start + n],
@@ -902,7 +940,7 @@ impl Backend for GpuBackend {
             self.run_chunk(job, &sub, &mut out[start * d..(start + n) * d])?;
             start += n;
         }
-        Ok(Counters { forward_rows: (rows * job.plan.len()) as u64, backward_rows: 0 })
+        Ok(Counters { forward_rows: (passes * rows * job.plan.len()) as u64, backward_rows: 0 })
     }
 }
 

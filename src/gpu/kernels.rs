@@ -90,6 +90,16 @@ impl GemmParams {
         self.resid_mode = r as u32;
         self
     }
+    /// Backward epilogue (with [`Recorder::gemm_t`]): multiply by `a`'s derivative at the
+    /// pre-activation `z` read from the `resid` binding at `resid_off + i * ldr + j`.
+    pub fn act_grad(mut self, a: Act) -> Self {
+        self.act = match a {
+            Act::None => 0,
+            Act::Silu => 3,
+            Act::Gelu => 4,
+        };
+        self
+    }
     pub fn no_bias(mut self) -> Self {
         self.bias_rows = 0;
         self
@@ -173,6 +183,110 @@ pub struct RowsParams {
     pub out_row_off: u32,
     pub ldo: u32,
     pub _pad: u32,
+}
+
+/// `elementwise.wgsl` EwParams.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct EwParams {
+    pub n: u32,
+    pub x_off: u32,
+    pub y_off: u32,
+    pub act: u32,
+    pub value: f32,
+    pub grid_x: u32,
+    pub _pad: [u32; 2],
+}
+
+/// `layer_norm_backward.wgsl` LnBwdParams.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct LnBwdParams {
+    pub rows: u32,
+    pub width: u32,
+    pub x_off: u32,
+    pub ldx: u32,
+    pub dy_off: u32,
+    pub ldy: u32,
+    pub dx_off: u32,
+    pub lddx: u32,
+    pub gamma_off: u32,
+    /// Nonzero: `dx += ...`.
+    pub accumulate: u32,
+    pub grid_x: u32,
+    pub _pad: u32,
+}
+
+impl LnBwdParams {
+    /// Contiguous `[rows, width]` x, dy and dx; `accumulate` adds into dx.
+    pub fn new(rows: usize, width: usize, gamma_off: u32, accumulate: bool) -> Self {
+        let w = width as u32;
+        Self {
+            rows: rows as u32,
+            width: w,
+            ldx: w,
+            ldy: w,
+            lddx: w,
+            gamma_off,
+            accumulate: accumulate as u32,
+            ..Default::default()
+        }
+    }
+}
+
+/// `attention_backward.wgsl` AttnBwdParams: the forward's [`AttentionParams`] layout plus the
+/// output gradient `dout` (`do_off`, `do_ld`), the gradients' places in `grad` and the per-query
+/// statistics `[seqs, heads, lq, 2]` at `stats_off`.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct AttnBwdParams {
+    pub seqs: u32,
+    pub lq: u32,
+    pub lk: u32,
+    pub heads: u32,
+    pub dh: u32,
+    pub scale: f32,
+    pub q_off: u32,
+    pub q_ld: u32,
+    pub k_off: u32,
+    pub v_off: u32,
+    pub kv_ld: u32,
+    pub kv_seq_rows: u32,
+    pub mask_mode: u32,
+    pub mask_seq_stride: u32,
+    pub do_off: u32,
+    pub do_ld: u32,
+    pub dq_off: u32,
+    pub dq_ld: u32,
+    pub dk_off: u32,
+    pub dv_off: u32,
+    pub dkv_ld: u32,
+    pub stats_off: u32,
+    pub grid_x: u32,
+    pub _pad: u32,
+}
+
+impl AttnBwdParams {
+    /// The forward's layout `f`; gradients still to be placed.
+    pub fn from_forward(f: &AttentionParams) -> Self {
+        Self {
+            seqs: f.seqs,
+            lq: f.lq,
+            lk: f.lk,
+            heads: f.heads,
+            dh: f.dh,
+            scale: f.scale,
+            q_off: f.q_off,
+            q_ld: f.q_ld,
+            k_off: f.k_off,
+            v_off: f.v_off,
+            kv_ld: f.kv_ld,
+            kv_seq_rows: f.kv_seq_rows,
+            mask_mode: f.mask_mode,
+            mask_seq_stride: f.mask_seq_stride,
+            ..Default::default()
+        }
+    }
 }
 
 /// `reverse.wgsl` ReverseParams (prior draw and reverse step).
@@ -490,6 +604,121 @@ impl Recorder {
         self.push(kernel, "gemm", tile, &[a, w, bias, resid, out], &p, [gx as u32, gy as u32, 1]);
     }
 
+    /// `out = A W (* act'(z)) (+ out)` with `W` a Linear weight `[p.k, p.n]` read transposed:
+    /// the input gradient `dX = dY W` of `y = x W^T + b` (bias ignored; `p.resid_mode` 0 or 1).
+    /// With [`GemmParams::act_grad`] the product is multiplied by the activation's derivative at
+    /// `z` (the forward's pre-activation). Unused `z` may be any buffer but `out`.
+    pub fn gemm_t(&mut self, a: &GBuf, w: &GBuf, z: &GBuf, out: &GBuf, p: GemmParams) {
+        if p.m == 0 || p.n == 0 {
+            return;
+        }
+        assert!(p.resid_mode != Resid::Buffer as u32, "gemm_t takes no residual buffer");
+        assert!(p.bias_rows == 0, "gemm_t takes no bias");
+        let tile = gemm_tile(p.m as usize, p.n as usize);
+        let gy = (p.m as usize).div_ceil(8 * tile.0 as usize);
+        let gx = (p.n as usize).div_ceil(8 * tile.1 as usize);
+        assert!(gy <= 65535 && gx <= 65535, "gemm grid too large");
+        let kernel = Kernel::GemmT { f16: w.f16 };
+        self.push(kernel, "gemm", tile, &[a, w, z, z, out], &p, [gx as u32, gy as u32, 1]);
+    }
+
+    fn ew(&mut self, entry: &'static str, x: &GBuf, y: &GBuf, mut p: EwParams) {
+        if p.n == 0 {
+            return;
+        }
+        let g = grid((p.n as usize).div_ceil(64));
+        p.grid_x = g[0];
+        self.push(Kernel::Elementwise, entry, (0, 0, 0), &[x, y], &p, g);
+    }
+
+    /// `y[y_off + i] = act(x[x_off + i])`, `i < n` (x and y distinct buffers).
+    pub fn act_fwd(&mut self, x: &GBuf, x_off: usize, y: &GBuf, y_off: usize, n: usize, act: Act) {
+        let p = EwParams {
+            n: n as u32,
+            x_off: x_off as u32,
+            y_off: y_off as u32,
+            act: act as u32,
+            ..Default::default()
+        };
+        self.ew("act_fwd", x, y, p);
+    }
+
+    /// `y[off .. off + n] = value`; `other` is any buffer but `y` (an unused binding).
+    pub fn fill(&mut self, other: &GBuf, y: &GBuf, off: usize, n: usize, value: f32) {
+        let p = EwParams { n: n as u32, y_off: off as u32, value, ..Default::default() };
+        self.ew("fill", other, y, p);
+    }
+
+    /// Classifier-free guidance in place: `y[c_off + i] = (1 - lambda) y[u_off + i] + lambda
+    /// y[c_off + i]`, `i < n`; `other` is any buffer but `y`.
+    pub fn mix(&mut self, other: &GBuf, y: &GBuf, c_off: usize, u_off: usize, n: usize, lambda: f32) {
+        let p = EwParams {
+            n: n as u32,
+            x_off: u_off as u32,
+            y_off: c_off as u32,
+            value: lambda,
+            ..Default::default()
+        };
+        self.ew("mix", other, y, p);
+    }
+
+    /// `y[to + i] = y[from + i]`, `i < n` (non-overlapping); `other` is any buffer but `y`.
+    pub fn copy_within(&mut self, other: &GBuf, y: &GBuf, from: usize, to: usize, n: usize) {
+        let p = EwParams { n: n as u32, x_off: from as u32, y_off: to as u32, ..Default::default() };
+        self.ew("copy_within", other, y, p);
+    }
+
+    /// LayerNorm input gradient of `p.rows` rows: `dx (+)= LN'(x)^T dy`.
+    pub fn layer_norm_bwd(&mut self, x: &GBuf, gamma: &GBuf, dy: &GBuf, dx: &GBuf, mut p: LnBwdParams) {
+        if p.rows == 0 {
+            return;
+        }
+        let g = grid(p.rows as usize);
+        p.grid_x = g[0];
+        self.push(Kernel::LayerNormBwd, "layer_norm_bwd", (0, 0, 0), &[x, gamma, dy, dx], &p, g);
+    }
+
+    /// Attention backward: dq into `grad` (and the row statistics into `stats`), then, with
+    /// `kv_grad`, dk and dv (self-attention: `p.kv_seq_rows = p.lk` and `p.seqs` sequences of
+    /// keys). `stats` holds at least `stats_off + 2 seqs heads lq` numbers.
+    #[allow(clippy::too_many_arguments)]
+    pub fn attention_bwd(
+        &mut self,
+        q: &GBuf,
+        kv: &GBuf,
+        mask: &GBuf,
+        dout: &GBuf,
+        grad: &GBuf,
+        stats: &GBuf,
+        mut p: AttnBwdParams,
+        kv_grad: bool,
+    ) {
+        let nq = (p.seqs * p.heads * p.lq) as usize;
+        if nq == 0 {
+            return;
+        }
+        let g = grid(nq.div_ceil(64));
+        p.grid_x = g[0];
+        self.push(Kernel::AttentionBwd, "attn_bwd_q", (0, 0, 0), &[q, kv, mask, dout, grad, stats], &p, g);
+        if kv_grad {
+            assert!(p.kv_seq_rows > 0, "dk and dv need per-sequence keys");
+            let nk = (p.seqs * p.heads * p.lk) as usize;
+            if nk == 0 {
+                return;
+            }
+            let g = grid(nk.div_ceil(64));
+            p.grid_x = g[0];
+            self.push(
+                Kernel::AttentionBwd,
+                "attn_bwd_kv",
+                (0, 0, 0),
+                &[q, kv, mask, dout, grad, stats],
+                &p,
+                g,
+            );
+        }
+    }
+
     /// LayerNorm of `p.rows` rows.
     pub fn layer_norm(&mut self, x: &GBuf, gamma: &GBuf, shift: &GBuf, y: &GBuf, mut p: LayerNormParams) {
         if p.rows == 0 {
@@ -729,6 +958,10 @@ impl Recorder {
 }
 
 fn op_name(op: &Op) -> &'static str {
+    if matches!(op.key.kernel, Kernel::GemmT { .. }) {
+        let p: GemmParams = bytemuck::pod_read_unaligned(&op.params);
+        return if p.act >= 3 { "gemm_t+act'" } else { "gemm_t" };
+    }
     if matches!(op.key.kernel, Kernel::Gemm { .. }) {
         let p: GemmParams = bytemuck::pod_read_unaligned(&op.params);
         match (p.act, p.resid_mode) {

@@ -1,6 +1,6 @@
 //! The WGSL sources in `kernels/`, embedded at compile time, and a tiny preprocessor: lines
 //! `#include "file.wgsl"` splice shared helpers in (each file once), and `#ifdef NAME` /
-//! `#else` / `#endif` select variants of one source (no nesting).
+//! `#else` / `#endif` select variants of one source (they nest).
 
 use serde::Serialize;
 
@@ -13,6 +13,9 @@ const FILES: &[(&str, &str)] = &[
     ("attention.wgsl", include_str!("../../kernels/attention.wgsl")),
     ("rows.wgsl", include_str!("../../kernels/rows.wgsl")),
     ("reverse.wgsl", include_str!("../../kernels/reverse.wgsl")),
+    ("elementwise.wgsl", include_str!("../../kernels/elementwise.wgsl")),
+    ("layer_norm_backward.wgsl", include_str!("../../kernels/layer_norm_backward.wgsl")),
+    ("attention_backward.wgsl", include_str!("../../kernels/attention_backward.wgsl")),
 ];
 
 /// A compute shader module of `kernels/` (one per top-level file; helpers are included).
@@ -21,6 +24,10 @@ pub enum Kernel {
     /// Fused GEMM + bias + activation + residual (`gemm.wgsl`); `vec4` reads A and W four k at a
     /// time (`VEC4`, when 4-aligned), `f16` takes f16 weights (`F16`, needs `SHADER_F16`).
     Gemm { vec4: bool, f16: bool },
+    /// The same GEMM with W read transposed (`WT`: `out = A W`, so `dX = dY W` of a Linear
+    /// weight; scalar loads), `f16` as for [`Kernel::Gemm`]. Its epilogue also multiplies by an
+    /// activation's derivative (the backward of a fused activation).
+    GemmT { f16: bool },
     /// LayerNorm (`layer_norm.wgsl`).
     LayerNorm,
     /// Multi-head attention with online softmax and key padding masks (`attention.wgsl`).
@@ -31,15 +38,26 @@ pub enum Kernel {
     Reverse,
     /// Philox words and normals for tests (`philox_probe.wgsl`).
     PhiloxProbe,
+    /// Elementwise activation, fill, guidance mix and in-buffer copy (`elementwise.wgsl`).
+    Elementwise,
+    /// LayerNorm input gradient (`layer_norm_backward.wgsl`).
+    LayerNormBwd,
+    /// Attention backward: dq, then dk and dv (`attention_backward.wgsl`).
+    AttentionBwd,
 }
 
 impl Kernel {
     /// Every kernel module, every variant.
-    pub const ALL: [Kernel; 9] = [
+    pub const ALL: [Kernel; 14] = [
         Kernel::Gemm { vec4: false, f16: false },
         Kernel::Gemm { vec4: true, f16: false },
         Kernel::Gemm { vec4: false, f16: true },
         Kernel::Gemm { vec4: true, f16: true },
+        Kernel::GemmT { f16: false },
+        Kernel::GemmT { f16: true },
+        Kernel::Elementwise,
+        Kernel::LayerNormBwd,
+        Kernel::AttentionBwd,
         Kernel::LayerNorm,
         Kernel::Attention,
         Kernel::Rows,
@@ -50,24 +68,30 @@ impl Kernel {
     /// The top-level file of the module.
     pub fn file(self) -> &'static str {
         match self {
-            Kernel::Gemm { .. } => "gemm.wgsl",
+            Kernel::Gemm { .. } | Kernel::GemmT { .. } => "gemm.wgsl",
             Kernel::LayerNorm => "layer_norm.wgsl",
             Kernel::Attention => "attention.wgsl",
             Kernel::Rows => "rows.wgsl",
             Kernel::Reverse => "reverse.wgsl",
             Kernel::PhiloxProbe => "philox_probe.wgsl",
+            Kernel::Elementwise => "elementwise.wgsl",
+            Kernel::LayerNormBwd => "layer_norm_backward.wgsl",
+            Kernel::AttentionBwd => "attention_backward.wgsl",
         }
     }
 
     /// The module's compute entry points.
     pub fn entry_points(self) -> &'static [&'static str] {
         match self {
-            Kernel::Gemm { .. } => &["gemm"],
+            Kernel::Gemm { .. } | Kernel::GemmT { .. } => &["gemm"],
             Kernel::LayerNorm => &["layer_norm"],
             Kernel::Attention => &["attention"],
             Kernel::Rows => &["rows"],
             Kernel::Reverse => &["prior_draw", "reverse_step"],
             Kernel::PhiloxProbe => &["philox_probe"],
+            Kernel::Elementwise => &["act_fwd", "fill", "mix", "copy_within"],
+            Kernel::LayerNormBwd => &["layer_norm_bwd"],
+            Kernel::AttentionBwd => &["attn_bwd_q", "attn_bwd_kv"],
         }
     }
 
@@ -78,13 +102,15 @@ impl Kernel {
             Kernel::Gemm { vec4: true, f16: false } => &["VEC4"],
             Kernel::Gemm { vec4: false, f16: true } => &["F16"],
             Kernel::Gemm { vec4: true, f16: true } => &["VEC4", "F16"],
+            Kernel::GemmT { f16: false } => &["WT"],
+            Kernel::GemmT { f16: true } => &["WT", "F16"],
             _ => &[],
         }
     }
 
     /// Whether the module needs the `SHADER_F16` device feature.
     pub fn needs_f16(self) -> bool {
-        matches!(self, Kernel::Gemm { f16: true, .. })
+        matches!(self, Kernel::Gemm { f16: true, .. } | Kernel::GemmT { f16: true })
     }
 
     /// The full WGSL source with includes and conditionals expanded.
@@ -111,15 +137,18 @@ fn expand(name: &str, defines: &[&str], seen: &mut Vec<String>, out: &mut String
         return;
     }
     seen.push(name.to_string());
-    let mut keep = true;
+    // one flag per open #ifdef: whether its current branch is selected
+    let mut open: Vec<bool> = Vec::new();
     for line in raw(name).lines() {
         let t = line.trim();
+        let keep = open.iter().all(|&b| b);
         if let Some(d) = t.strip_prefix("#ifdef") {
-            keep = defines.contains(&d.trim());
+            open.push(defines.contains(&d.trim()));
         } else if t == "#else" {
-            keep = !keep;
+            let top = open.last_mut().unwrap_or_else(|| panic!("{name}: #else without #ifdef"));
+            *top = !*top;
         } else if t == "#endif" {
-            keep = true;
+            open.pop().unwrap_or_else(|| panic!("{name}: #endif without #ifdef"));
         } else if !keep {
             continue;
         } else if let Some(rest) = t.strip_prefix("#include") {

@@ -9,7 +9,7 @@ use rayon::prelude::*;
 
 use crate::backend::{Backend, Chunk, Counters, Job, SceneRef};
 use crate::error::{Error, Result};
-use crate::nn::{Denoiser, Extra, SceneContext, StepTable, Workspace};
+use crate::nn::{Denoiser, Extra, SceneContext, StepTable, Tape, Workspace};
 use crate::process::reverse_step;
 use crate::rng::{fill_normals, seed_key, STREAM_PRIOR};
 
@@ -49,12 +49,45 @@ pub trait CpuNet: Sync {
         scratch: &mut Self::Scratch,
         out: &mut [f32],
     );
+    /// Whether [`CpuNet::denoise_vjp`] is available (classifier guidance needs it).
+    fn has_vjp(&self) -> bool {
+        false
+    }
+    /// `out = xhat_0(x)` with the same bits as [`CpuNet::denoise`], then
+    /// `d_x = (d xhat_0 / d x)^T g` for the cotangent `g = cotangent(out)` (SPEC §3: the CPU
+    /// engine's vector-Jacobian product with respect to the input).
+    #[allow(clippy::too_many_arguments)]
+    fn denoise_vjp(
+        &self,
+        x: &[f32],
+        rows: usize,
+        step: &Self::Step,
+        scene: Option<&Self::Scene>,
+        cond: Option<&[f32]>,
+        labels: Option<&[u32]>,
+        scratch: &mut Self::Scratch,
+        out: &mut [f32],
+        cotangent: &mut dyn FnMut(&[f32], &mut [f32]),
+        d_x: &mut [f32],
+    ) -> Result<()> {
+        let _ = (x, rows, step, scene, cond, labels, scratch, out, cotangent, d_x);
+        Err(Error::invalid("this network has no vector-Jacobian product (classifier guidance)"))
+    }
+}
+
+/// Per-thread scratch of a [`Denoiser`] in the CPU engine: the forward workspace and, for
+/// classifier guidance, the tape of the recorded forward.
+#[derive(Default)]
+pub struct DenoiserScratch {
+    ws: Workspace<f32>,
+    tape: Tape<f32>,
+    g: Vec<f32>,
 }
 
 impl CpuNet for Denoiser<f32> {
     type Step = StepTable<f32>;
     type Scene = SceneContext<f32>;
-    type Scratch = Workspace<f32>;
+    type Scratch = DenoiserScratch;
 
     fn dim(&self) -> usize {
         Denoiser::dim(self)
@@ -102,7 +135,32 @@ impl CpuNet for Denoiser<f32> {
         out: &mut [f32],
     ) {
         let extra = Extra { cond, labels, ctx: scene };
-        self.forward(x, rows, step, &extra, scratch, out);
+        self.forward(x, rows, step, &extra, &mut scratch.ws, out);
+    }
+    fn has_vjp(&self) -> bool {
+        true
+    }
+    fn denoise_vjp(
+        &self,
+        x: &[f32],
+        rows: usize,
+        step: &Self::Step,
+        scene: Option<&Self::Scene>,
+        cond: Option<&[f32]>,
+        labels: Option<&[u32]>,
+        scratch: &mut Self::Scratch,
+        out: &mut [f32],
+        cotangent: &mut dyn FnMut(&[f32], &mut [f32]),
+        d_x: &mut [f32],
+    ) -> Result<()> {
+        let extra = Extra { cond, labels, ctx: scene };
+        let d = Denoiser::dim(self);
+        self.forward_tape(x, rows, step, &extra, &mut scratch.tape, out);
+        scratch.g.clear();
+        scratch.g.resize(rows * d, 0.0);
+        cotangent(&out[..rows * d], &mut scratch.g);
+        self.vjp_tape(&mut scratch.tape, &scratch.g, d_x);
+        Ok(())
     }
 }
 
@@ -159,106 +217,204 @@ impl<N: CpuNet> CpuBackend<N> {
                 "classifier-free guidance needs a conditional model (--labels K) and labels",
             ));
         }
+        if job.guidance.is_some() && !self.net.has_vjp() {
+            return Err(Error::invalid("classifier guidance needs a network with a vector-Jacobian product"));
+        }
         let scene = self.net.scene(chunk.context)?;
         let steps: Vec<N::Step> = job.plan.iter().map(|c| self.net.step(c.t)).collect();
         let key = seed_key(job.seed);
         let cond_w = chunk.cond.map(|c| c.len() / rows.max(1)).unwrap_or(0);
         let net = &self.net;
         let prior = job.prior;
-        out.par_chunks_mut(BLOCK_ROWS * d).enumerate().for_each(|(b, out_blk)| {
-            let r0 = b * BLOCK_ROWS;
-            let nr = out_blk.len() / d;
-            let mut x = vec![0f32; BLOCK_ROWS * d];
-            let mut xh = vec![0f32; BLOCK_ROWS * d];
-            let mut z = vec![0f32; d];
-            let mut scratch = N::Scratch::default();
-            let cond: Option<Vec<f32>> = chunk.cond.map(|c| {
-                let mut v = vec![0f32; BLOCK_ROWS * cond_w];
-                v[..nr * cond_w].copy_from_slice(&c[r0 * cond_w..(r0 + nr) * cond_w]);
-                v
-            });
-            let labels: Option<Vec<u32>> = chunk.labels.map(|l| {
-                let mut v = vec![l[r0]; BLOCK_ROWS];
-                v[..nr].copy_from_slice(&l[r0..r0 + nr]);
-                v
-            });
-            let mode = |r: usize| chunk.modes[r0 + r] as usize;
-            let index = |r: usize| chunk.first_index + (r0 + r) as u64;
-            // x_T = mu_L + sigma_L z, stream 0
-            for r in 0..nr {
-                let l = mode(r);
-                fill_normals(key, STREAM_PRIOR, index(r), &mut z);
-                let mu = &prior.means[l * d..(l + 1) * d];
-                for j in 0..d {
-                    x[r * d + j] = mu[j] + prior.sigmas[l] * z[j];
-                }
-            }
-            let mut next = vec![0f32; d];
-            // classifier-free guidance: [x; x] with [labels; null] through the network at once
-            let (mut x2, mut xh2, labels2) = match job.cfg_scale {
-                Some(_) => {
-                    let l = labels.as_ref().expect("cfg needs labels (checked)");
-                    let null = self.net_labels().unwrap_or(0) as u32;
-                    let mut l2 = l.clone();
-                    l2.extend(std::iter::repeat_n(null, BLOCK_ROWS));
-                    (vec![0f32; 2 * BLOCK_ROWS * d], vec![0f32; 2 * BLOCK_ROWS * d], Some(l2))
-                }
-                None => (Vec::new(), Vec::new(), None),
-            };
-            let cond2: Option<Vec<f32>> = match (job.cfg_scale, &cond) {
-                (Some(_), Some(c)) => Some([c.as_slice(), c.as_slice()].concat()),
-                _ => None,
-            };
-            for (i, c) in job.plan.iter().enumerate() {
-                match job.cfg_scale {
-                    None => net.denoise(
-                        &x,
-                        BLOCK_ROWS,
-                        &steps[i],
-                        scene.as_ref(),
-                        cond.as_deref(),
-                        labels.as_deref(),
-                        &mut scratch,
-                        &mut xh,
-                    ),
-                    Some(lambda) => {
-                        let half = BLOCK_ROWS * d;
-                        x2[..half].copy_from_slice(&x);
-                        x2[half..].copy_from_slice(&x);
-                        net.denoise(
-                            &x2,
-                            2 * BLOCK_ROWS,
-                            &steps[i],
-                            scene.as_ref(),
-                            cond2.as_deref(),
-                            labels2.as_deref(),
-                            &mut scratch,
-                            &mut xh2,
-                        );
-                        let (xc, xu) = xh2.split_at(half);
-                        for j in 0..half {
-                            xh[j] = (1.0 - lambda) * xu[j] + lambda * xc[j];
-                        }
-                    }
-                }
-                if let Some(v) = job.clip_x0 {
-                    xh[..nr * d].iter_mut().for_each(|e| *e = e.clamp(-v, v));
-                }
+        let guided = out
+            .par_chunks_mut(BLOCK_ROWS * d)
+            .enumerate()
+            .map(|(b, out_blk)| {
+                let r0 = b * BLOCK_ROWS;
+                let nr = out_blk.len() / d;
+                let mut x = vec![0f32; BLOCK_ROWS * d];
+                let mut xh = vec![0f32; BLOCK_ROWS * d];
+                let mut z = vec![0f32; d];
+                let mut scratch = N::Scratch::default();
+                let cond: Option<Vec<f32>> = chunk.cond.map(|c| {
+                    let mut v = vec![0f32; BLOCK_ROWS * cond_w];
+                    v[..nr * cond_w].copy_from_slice(&c[r0 * cond_w..(r0 + nr) * cond_w]);
+                    v
+                });
+                let labels: Option<Vec<u32>> = chunk.labels.map(|l| {
+                    let mut v = vec![l[r0]; BLOCK_ROWS];
+                    v[..nr].copy_from_slice(&l[r0..r0 + nr]);
+                    v
+                });
+                let mode = |r: usize| chunk.modes[r0 + r] as usize;
+                let index = |r: usize| chunk.first_index + (r0 + r) as u64;
+                // x_T = mu_L + sigma_L z, stream 0
                 for r in 0..nr {
                     let l = mode(r);
-                    if c.noise > 0.0 {
-                        fill_normals(key, i as u32 + 1, index(r), &mut z);
-                    }
+                    fill_normals(key, STREAM_PRIOR, index(r), &mut z);
                     let mu = &prior.means[l * d..(l + 1) * d];
-                    let row = r * d..(r + 1) * d;
-                    reverse_step(c, &x[row.clone()], &xh[row.clone()], mu, prior.sigmas[l], &z, &mut next);
-                    x[row].copy_from_slice(&next);
+                    for j in 0..d {
+                        x[r * d + j] = mu[j] + prior.sigmas[l] * z[j];
+                    }
                 }
-            }
-            out_blk.copy_from_slice(&x[..nr * d]);
-        });
+                let mut next = vec![0f32; d];
+                // classifier-free guidance: [x; x] with [labels; null] through the network at once
+                let (mut x2, mut xh2, labels2) = match job.cfg_scale {
+                    Some(_) => {
+                        let l = labels.as_ref().expect("cfg needs labels (checked)");
+                        let null = self.net_labels().unwrap_or(0) as u32;
+                        let mut l2 = l.clone();
+                        l2.extend(std::iter::repeat_n(null, BLOCK_ROWS));
+                        (vec![0f32; 2 * BLOCK_ROWS * d], vec![0f32; 2 * BLOCK_ROWS * d], Some(l2))
+                    }
+                    None => (Vec::new(), Vec::new(), None),
+                };
+                let cond2: Option<Vec<f32>> = match (job.cfg_scale, &cond) {
+                    (Some(_), Some(c)) => Some([c.as_slice(), c.as_slice()].concat()),
+                    _ => None,
+                };
+                let guided_scene = job.guidance.and_then(|g| g.scene_of(chunk.first_index));
+                let mut delta: Vec<f32> =
+                    if job.guidance.is_some() { vec![0f32; BLOCK_ROWS * d] } else { Vec::new() };
+                let (mut x_in, mut dx, mut xh_it) = match job.guidance {
+                    Some(g) if g.iters > 1 => {
+                        (vec![0f32; BLOCK_ROWS * d], vec![0f32; BLOCK_ROWS * d], vec![0f32; BLOCK_ROWS * d])
+                    }
+                    Some(_) => (Vec::new(), vec![0f32; BLOCK_ROWS * d], Vec::new()),
+                    None => (Vec::new(), Vec::new(), Vec::new()),
+                };
+                let mut guided_moves = 0u64;
+                for (i, c) in job.plan.iter().enumerate() {
+                    let guide = job.guidance.filter(|g| g.guides(c.t));
+                    if let Some(g) = guide {
+                        // delta = sum over iterations of eta Var grad log p(L | f(x_t + delta))
+                        guided_moves += 1;
+                        delta.iter_mut().for_each(|v| *v = 0.0);
+                        for it in 0..g.iters {
+                            let mut cot = |xh0: &[f32], gr: &mut [f32]| {
+                                for r in 0..nr {
+                                    let row = r * d..(r + 1) * d;
+                                    g.cotangent(
+                                        &xh0[row.clone()],
+                                        chunk.modes[r0 + r],
+                                        guided_scene,
+                                        &mut gr[row],
+                                    );
+                                }
+                            };
+                            let res = if it == 0 {
+                                net.denoise_vjp(
+                                    &x,
+                                    BLOCK_ROWS,
+                                    &steps[i],
+                                    scene.as_ref(),
+                                    cond.as_deref(),
+                                    labels.as_deref(),
+                                    &mut scratch,
+                                    &mut xh,
+                                    &mut cot,
+                                    &mut dx,
+                                )
+                            } else {
+                                for j in 0..BLOCK_ROWS * d {
+                                    x_in[j] = x[j] + delta[j];
+                                }
+                                net.denoise_vjp(
+                                    &x_in,
+                                    BLOCK_ROWS,
+                                    &steps[i],
+                                    scene.as_ref(),
+                                    cond.as_deref(),
+                                    labels.as_deref(),
+                                    &mut scratch,
+                                    &mut xh_it,
+                                    &mut cot,
+                                    &mut dx,
+                                )
+                            };
+                            res.expect("checked: the network has a VJP");
+                            for r in 0..nr {
+                                let sd = c.noise * prior.sigmas[mode(r)] as f64;
+                                let w = (g.scale * sd * sd) as f32;
+                                for j in r * d..(r + 1) * d {
+                                    delta[j] += w * dx[j];
+                                }
+                            }
+                        }
+                    } else {
+                        match job.cfg_scale {
+                            None => net.denoise(
+                                &x,
+                                BLOCK_ROWS,
+                                &steps[i],
+                                scene.as_ref(),
+                                cond.as_deref(),
+                                labels.as_deref(),
+                                &mut scratch,
+                                &mut xh,
+                            ),
+                            Some(lambda) => {
+                                let half = BLOCK_ROWS * d;
+                                x2[..half].copy_from_slice(&x);
+                                x2[half..].copy_from_slice(&x);
+                                net.denoise(
+                                    &x2,
+                                    2 * BLOCK_ROWS,
+                                    &steps[i],
+                                    scene.as_ref(),
+                                    cond2.as_deref(),
+                                    labels2.as_deref(),
+                                    &mut scratch,
+                                    &mut xh2,
+                                );
+                                let (xc, xu) = xh2.split_at(half);
+                                for j in 0..half {
+                                    xh[j] = (1.0 - lambda) * xu[j] + lambda * xc[j];
+                                }
+                            }
+                        }
+                    }
+                    if let Some(v) = job.clip_x0 {
+                        xh[..nr * d].iter_mut().for_each(|e| *e = e.clamp(-v, v));
+                    }
+                    for r in 0..nr {
+                        let l = mode(r);
+                        if c.noise > 0.0 {
+                            fill_normals(key, i as u32 + 1, index(r), &mut z);
+                        }
+                        let mu = &prior.means[l * d..(l + 1) * d];
+                        let row = r * d..(r + 1) * d;
+                        reverse_step(
+                            c,
+                            &x[row.clone()],
+                            &xh[row.clone()],
+                            mu,
+                            prior.sigmas[l],
+                            &z,
+                            &mut next,
+                        );
+                        if guide.is_some() {
+                            for (v, &dv) in next.iter_mut().zip(&delta[row.clone()]) {
+                                if dv != 0.0 {
+                                    *v += dv;
+                                }
+                            }
+                        }
+                        x[row].copy_from_slice(&next);
+                    }
+                }
+                out_blk.copy_from_slice(&x[..nr * d]);
+                guided_moves
+            })
+            .collect::<Vec<u64>>();
         let passes = if job.cfg_scale.is_some() { 2 } else { 1 };
-        Ok(Counters { forward_rows: passes * rows as u64 * job.plan.len() as u64, backward_rows: 0 })
+        let moves = job.plan.len() as u64;
+        let guided = guided.first().copied().unwrap_or(0);
+        let iters = job.guidance.map_or(0, |g| g.iters as u64);
+        Ok(Counters {
+            forward_rows: rows as u64 * (passes * (moves - guided) + iters * guided),
+            backward_rows: rows as u64 * iters * guided,
+        })
     }
 }
 

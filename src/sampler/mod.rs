@@ -14,6 +14,7 @@ use serde::Serialize;
 
 use crate::backend::{Backend, Chunk, Counters, Job, PriorTable, SceneRef};
 use crate::error::{Error, Result};
+use crate::guidance::{Classifier, Guidance};
 use crate::model::{ModelFile, Normalizer};
 use crate::prior::{stratified_quotas, Prior};
 use crate::process::{reverse_plan, SamplerKind, StepCoeffs};
@@ -35,6 +36,9 @@ pub enum Method {
     Conditional,
     /// Classifier-free guidance on a conditional model with scale `--guidance-scale` (SPEC §1.7).
     Cfg,
+    /// Classifier guidance: plain DDPM from N(0, I) steered by the task's differentiable
+    /// classifier with scale `--guidance-scale` (eta) (SPEC §1.7).
+    Cg,
 }
 
 /// Which modes a request generates, per scene.
@@ -82,8 +86,12 @@ pub struct Request {
     pub shard: Option<(usize, usize)>,
     /// Largest number of trajectories per backend call.
     pub batch_size: usize,
-    /// Guidance scale: lambda for `cfg`.
+    /// Guidance scale: lambda for `cfg`, eta for `cg`.
     pub guidance_scale: f64,
+    /// `cg`: guide only the moves from steps t in `[A, B]` (`None`: every move).
+    pub guidance_window: Option<(usize, usize)>,
+    /// `cg`: gradient iterations per guided move (>= 1).
+    pub guidance_iters: usize,
     #[serde(skip)]
     pub scenes: Option<Scenes>,
 }
@@ -103,6 +111,8 @@ impl Request {
             shard: None,
             batch_size: 8192,
             guidance_scale: 1.0,
+            guidance_window: None,
+            guidance_iters: 1,
             scenes: None,
         }
     }
@@ -333,10 +343,36 @@ pub fn check_method(spec: &ModelSpec, req: &Request) -> Result<()> {
             .to_lowercase(),
         ));
     }
-    if req.method == Method::Cfg && !req.guidance_scale.is_finite() {
+    if matches!(req.method, Method::Cfg | Method::Cg) && !req.guidance_scale.is_finite() {
         return Err(Error::invalid("--guidance-scale must be finite"));
     }
+    if req.method == Method::Cg {
+        if req.guidance_iters == 0 {
+            return Err(Error::invalid("--guidance-iters must be at least 1"));
+        }
+        let t = spec.schedule.train_steps();
+        let (lo, hi) = guidance_window(spec, req);
+        if lo > hi || lo == 0 || hi > t {
+            return Err(Error::invalid(format!(
+                "--guidance-window {lo}:{hi}: need 1 <= A <= B <= T = {t} (diffusion steps)"
+            )));
+        }
+        let plan = plan_of(spec, req)?;
+        if !plan.iter().any(|c| lo <= c.t && c.t <= hi && c.noise > 0.0) {
+            return Err(Error::invalid(
+                "--method cg scales the gradient by each move's variance, and no guided move here has any \
+                 (deterministic DDIM or a window without noisy moves): use --sampler ddpm or --eta-ddim > 0",
+            ));
+        }
+    } else if req.guidance_window.is_some() || req.guidance_iters != 1 {
+        return Err(Error::invalid("--guidance-window and --guidance-iters apply to --method cg only"));
+    }
     Ok(())
+}
+
+/// The `cg` step window of a request (default: every step 1..=T).
+pub fn guidance_window(spec: &ModelSpec, req: &Request) -> (usize, usize) {
+    req.guidance_window.unwrap_or((1, spec.schedule.train_steps()))
 }
 
 /// Check a whole request against a model before any work (layout, plan and method) and return
@@ -375,12 +411,19 @@ pub struct Summary {
 pub struct Sampler<'a> {
     spec: &'a ModelSpec,
     backend: &'a mut dyn Backend,
+    classifier: Option<&'a dyn Classifier>,
 }
 
 impl<'a> Sampler<'a> {
     /// A sampler for `spec` on `backend`.
     pub fn new(spec: &'a ModelSpec, backend: &'a mut dyn Backend) -> Self {
-        Self { spec, backend }
+        Self { spec, backend, classifier: None }
+    }
+
+    /// The differentiable classifier `--method cg` follows.
+    pub fn with_classifier(mut self, classifier: &'a dyn Classifier) -> Self {
+        self.classifier = Some(classifier);
+        self
     }
 
     /// Run `req`, handing each finished chunk to `sink` in index order; `progress` is told how
@@ -398,13 +441,37 @@ impl<'a> Sampler<'a> {
         check_method(self.spec, req)?;
         let prior = match req.method {
             Method::Coupled => &self.spec.prior,
-            Method::Unimodal | Method::Conditional | Method::Cfg => {
+            Method::Unimodal | Method::Conditional | Method::Cfg | Method::Cg => {
                 standard = table_of(&Prior::standard(self.spec.prior.k, self.spec.dim));
                 &standard
             }
         };
         let cfg_scale = (req.method == Method::Cfg).then_some(req.guidance_scale as f32);
-        let job = Job { plan: &plan, prior, seed: req.seed, clip_x0: req.clip_x0, cfg_scale };
+        let guidance = match (req.method, self.classifier) {
+            (Method::Cg, Some(classifier)) => Some(Guidance {
+                scale: req.guidance_scale,
+                window: guidance_window(self.spec, req),
+                iters: req.guidance_iters,
+                classifier,
+                normalizer: &self.spec.normalizer,
+                per_scene: lay.per_scene,
+                has_scenes: req.scenes.is_some(),
+            }),
+            (Method::Cg, None) => {
+                return Err(Error::invalid(
+                    "--method cg needs a classifier (a task's surrogate: --task NAME)",
+                ))
+            }
+            _ => None,
+        };
+        let job = Job {
+            plan: &plan,
+            prior,
+            seed: req.seed,
+            clip_x0: req.clip_x0,
+            cfg_scale,
+            guidance: guidance.as_ref(),
+        };
         let labelled = matches!(req.method, Method::Conditional | Method::Cfg);
         let d = self.spec.dim;
         let step = req.batch_size.min(self.backend.max_rows()).max(1) as u64;

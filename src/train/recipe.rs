@@ -1,7 +1,7 @@
 //! The documented default recipes of the built-in tasks (`dmc train --task NAME` with no other
 //! flags uses these).
 
-use crate::nn::{ArchConfig, MlpConfig};
+use crate::nn::{ArchConfig, MlpConfig, TransformerConfig};
 use crate::schedule::ScheduleKind;
 
 use super::optim::OptimConfig;
@@ -45,6 +45,53 @@ pub fn recipe(task: &str) -> Option<Recipe> {
             steps: 3000,
             batch: 512,
             optim: OptimConfig { lr: 4e-3, warmup: 200, ..Default::default() },
+        }),
+        // 9 modes in D = 160 (80 x [acceleration, yaw rate]): pad embedding, one axis per mode, so
+        // every pair of means is delta * sqrt(2) apart; sigma 0.5 keeps the pairwise Bayes error
+        // below 1e-7. Tokens of 8 numbers (4 time steps), scene context of 48 x 28 through one
+        // encoder layer and cross-attention. Sized for 2 CPU cores: about 10 minutes.
+        "drive" => Some(Recipe {
+            arch: ArchConfig::Transformer(TransformerConfig {
+                dim: 160,
+                tokens: 20,
+                width: 64,
+                heads: 4,
+                layers: 2,
+                ratio: 4,
+                time_dim: 64,
+                ctx_dim: Some(28),
+                ctx_layers: 1,
+                labels: None,
+            }),
+            delta: 3.0,
+            sigma: 0.5,
+            schedule: ScheduleKind::Linear,
+            train_steps: 1000,
+            data: 20_000,
+            steps: 4000,
+            batch: 128,
+            optim: OptimConfig { lr: 1e-3, warmup: 200, ..Default::default() },
+        }),
+        // 3 modes (mazes) in D = 6 H (H = 128 steps of [x, y, vx, vy, ux, uy]); the start and goal
+        // enter as a global condition of 4 numbers (cond_proj).
+        "maze" => Some(Recipe {
+            arch: ArchConfig::Mlp(MlpConfig {
+                dim: 6 * 128,
+                hidden: 256,
+                blocks: 3,
+                ratio: 2,
+                time_dim: 64,
+                cond_dim: Some(4),
+                labels: None,
+            }),
+            delta: 3.0,
+            sigma: 0.5,
+            schedule: ScheduleKind::Linear,
+            train_steps: 1000,
+            data: 20_000,
+            steps: 3000,
+            batch: 256,
+            optim: OptimConfig { lr: 2e-3, warmup: 200, ..Default::default() },
         }),
         _ => None,
     }

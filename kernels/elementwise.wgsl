@@ -1,0 +1,81 @@
+// Elementwise helpers over flat f32 ranges, one invocation per element. Used by classifier-free
+// guidance (`mix`, `copy_within`: SPEC §1.7, the conditional and null-label passes batched as 2N
+// rows) and by the recorded forward of the vector-Jacobian product (`act_fwd` keeps the GEMM's
+// pre-activation on the tape; `fill` zeroes gradient rows). Twin: EwParams (Rust).
+
+struct EwParams {
+    n: u32,
+    x_off: u32,
+    y_off: u32,
+    // 0 none, 1 silu, 2 gelu (tanh approximation), as gemm.wgsl
+    act: u32,
+    // fill value, or lambda of `mix`
+    value: f32,
+    grid_x: u32,
+    _pad0: u32,
+    _pad1: u32,
+}
+
+@group(0) @binding(0) var<storage, read> x: array<f32>;
+@group(0) @binding(1) var<storage, read_write> y: array<f32>;
+@group(0) @binding(2) var<uniform> p: EwParams;
+
+// the same expressions as gemm.wgsl's `activate`, so a split GEMM + act_fwd gives the fused bits
+fn activate(v: f32, act: u32) -> f32 {
+    if (act == 1u) {
+        return v / (1.0 + exp(-v));
+    }
+    if (act == 2u) {
+        let z2 = 1.5957691216057308 * (v + 0.044715 * v * v * v);
+        return v / (1.0 + exp(-z2));
+    }
+    return v;
+}
+
+fn index(gid: vec3<u32>) -> u32 {
+    return gid.y * p.grid_x * 64u + gid.x;
+}
+
+// y[y_off + i] = act(x[x_off + i])
+@compute @workgroup_size(64)
+fn act_fwd(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let i = index(gid);
+    if (i >= p.n) {
+        return;
+    }
+    y[p.y_off + i] = activate(x[p.x_off + i], p.act);
+}
+
+// y[y_off + i] = value
+@compute @workgroup_size(64)
+fn fill(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let i = index(gid);
+    if (i >= p.n) {
+        return;
+    }
+    y[p.y_off + i] = p.value;
+}
+
+// In place on y: y[y_off + i] = (1 - lambda) y[x_off + i] + lambda y[y_off + i]
+// (y_off: the conditional pass, x_off: the null-label pass; lambda 0 and 1 give either exactly)
+@compute @workgroup_size(64)
+fn mix(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let i = index(gid);
+    if (i >= p.n) {
+        return;
+    }
+    let lambda = p.value;
+    let u = y[p.x_off + i];
+    let c = y[p.y_off + i];
+    y[p.y_off + i] = (1.0 - lambda) * u + lambda * c;
+}
+
+// In place on y: y[y_off + i] = y[x_off + i] (ranges must not overlap)
+@compute @workgroup_size(64)
+fn copy_within(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let i = index(gid);
+    if (i >= p.n) {
+        return;
+    }
+    y[p.y_off + i] = y[p.x_off + i];
+}

@@ -1,0 +1,116 @@
+//! Classifier guidance (SPEC §1.7 `cg`): the differentiable classifier a guided run follows and
+//! the per-request settings the engines read.
+//!
+//! At every guided reverse move from step t, with `xhat_0 = f(x_t)` the denoiser's clean
+//! prediction, the reverse mean is shifted by `eta Var_t grad_{x_t} log p(L | xhat_0)`, where
+//! `Var_t = (noise_t sigma_L)^2` is the move's own variance and the gradient flows through the
+//! whole denoiser by a vector-Jacobian product. With `iters = N > 1` the shift is refined N times,
+//! each gradient taken at the shifted point `x_t + delta` (N forward and N backward passes per
+//! move); the mean itself always uses `f(x_t)`.
+
+use crate::data::{Dataset, RowContext};
+use crate::model::Normalizer;
+use crate::nn::Scalar;
+use crate::task::Task;
+
+/// A differentiable classifier of clean samples: `log p(target | x)` and its gradient with respect
+/// to `x`, one sample in data units. Implement it to guide with your own classifier.
+pub trait Classifier: Send + Sync {
+    /// `(log p(target | x), d log p / d x)` for one sample `x [D]` (data units) of scene `scene`
+    /// (the request's scene index, `None` without scenes).
+    fn log_prob_grad(&self, x: &[f64], target: u32, scene: Option<usize>) -> (f64, Vec<f64>);
+}
+
+/// A built-in task's differentiable surrogate (`Task::soft_log_posterior`) as a [`Classifier`].
+/// `scenes` holds the request's scenes as data set rows (scene s of the request is row
+/// `first_scene + s`) when the surrogate reads per-scene values.
+#[derive(Clone, Copy)]
+pub struct TaskSurrogate<'a> {
+    pub task: &'a dyn Task,
+    pub scenes: Option<&'a Dataset>,
+    pub first_scene: usize,
+}
+
+impl<'a> TaskSurrogate<'a> {
+    /// The surrogate of `task` without per-scene data.
+    pub fn new(task: &'a dyn Task) -> Self {
+        Self { task, scenes: None, first_scene: 0 }
+    }
+}
+
+impl Classifier for TaskSurrogate<'_> {
+    fn log_prob_grad(&self, x: &[f64], target: u32, scene: Option<usize>) -> (f64, Vec<f64>) {
+        let ctx = match (self.scenes, scene) {
+            (Some(d), Some(s)) if self.first_scene + s < d.len() => d.row_context(self.first_scene + s),
+            _ => RowContext::none(),
+        };
+        self.task.soft_log_posterior(x, target, ctx)
+    }
+}
+
+/// What a guided run shares across chunks (SPEC §1.7 `cg`). The target label of a row is its
+/// chunk mode.
+#[derive(Clone, Copy)]
+pub struct Guidance<'a> {
+    /// The scale eta.
+    pub scale: f64,
+    /// Guide the moves from steps t with `lo <= t <= hi` only (diffusion steps, 1..=T).
+    pub window: (usize, usize),
+    /// Inner iterations N >= 1 per guided move.
+    pub iters: usize,
+    pub classifier: &'a dyn Classifier,
+    /// Maps the engine's normalised space to the classifier's data units.
+    pub normalizer: &'a Normalizer,
+    /// Trajectories per scene: the scene of a chunk is `first_index / per_scene`.
+    pub per_scene: u64,
+    /// Whether the request has scenes.
+    pub has_scenes: bool,
+}
+
+impl std::fmt::Debug for Guidance<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Guidance")
+            .field("scale", &self.scale)
+            .field("window", &self.window)
+            .field("iters", &self.iters)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Guidance<'_> {
+    /// True when the move from step t is guided.
+    pub fn guides(&self, t: usize) -> bool {
+        self.window.0 <= t && t <= self.window.1
+    }
+
+    /// The scene index of a chunk starting at global index `first_index`.
+    pub fn scene_of(&self, first_index: u64) -> Option<usize> {
+        self.has_scenes.then(|| (first_index / self.per_scene.max(1)) as usize)
+    }
+
+    /// The cotangent `d log p(target | xhat_0) / d xhat_0` in normalised space for one row
+    /// (`xhat0` normalised), written to `g`; returns the log-probability. Non-finite gradient
+    /// entries become 0 (a saturated surrogate never poisons a trajectory).
+    pub fn cotangent<F: Scalar>(&self, xhat0: &[F], target: u32, scene: Option<usize>, g: &mut [F]) -> f64 {
+        surrogate_cotangent(self.classifier, self.normalizer, xhat0, target, scene, g)
+    }
+}
+
+/// [`Guidance::cotangent`] without a request: `d log p(target | denorm(xhat0)) / d xhat0`.
+pub fn surrogate_cotangent<F: Scalar>(
+    classifier: &dyn Classifier,
+    normalizer: &Normalizer,
+    xhat0: &[F],
+    target: u32,
+    scene: Option<usize>,
+    g: &mut [F],
+) -> f64 {
+    let mut x: Vec<f64> = xhat0.iter().map(|&v| v.to_f64()).collect();
+    normalizer.denormalize_row_f64(&mut x);
+    let (lp, grad) = classifier.log_prob_grad(&x, target, scene);
+    for j in 0..g.len() {
+        let v = grad[j] * normalizer.scale[j] as f64;
+        g[j] = if v.is_finite() { F::from_f64(v) } else { F::zero() };
+    }
+    lp
+}
