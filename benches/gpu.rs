@@ -129,7 +129,15 @@ fn main() {
         let ts = sched.timesteps(steps, Spacing::Trailing).unwrap();
         let plan = reverse_plan(&sched, SamplerKind::Ddpm, &ts, 0.0).unwrap();
         let prior = PriorTable { k: 1, dim: d, means: vec![0.0; d], sigmas: vec![1.0] };
-        let job = Job { plan: &plan, prior: &prior, seed: 7, clip_x0: None, cfg_scale: None, guidance: None };
+        let job = Job {
+            plan: &plan,
+            prior: &prior,
+            seed: 7,
+            clip_x0: None,
+            cfg_scale: None,
+            guidance: None,
+            inpaint: None,
+        };
         let modes = vec![0u32; rows];
         let c_dim = cfg.arch.ctx_dim().unwrap_or(0);
         let feats = vec![0.1f32; cfg.ctx_tokens * c_dim];

@@ -43,6 +43,31 @@ pub struct Job<'a> {
     /// Classifier guidance (SPEC §1.7 `cg`): each guided move adds
     /// `eta Var grad_{x_t} log p(L | xhat_0)` to the reverse mean, the row's mode as L.
     pub guidance: Option<&'a crate::guidance::Guidance<'a>>,
+    /// Inpainting: coordinates pinned to the chunk's global condition after the prior draw and
+    /// after every move.
+    pub inpaint: Option<&'a Inpaint>,
+}
+
+/// Coordinates pinned to the global condition (SPEC §4 maze: start and goal inpainting):
+/// `x[j] = (cond[c] - shift) / scale` for each pair, in normalised space.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Inpaint {
+    /// `(j, c)`: sample coordinate j takes condition column c.
+    pub pairs: Vec<(usize, usize)>,
+    /// The normaliser's shift and scale of coordinate j, per pair.
+    pub shift: Vec<f32>,
+    pub scale: Vec<f32>,
+}
+
+impl Inpaint {
+    /// Pin the coordinates of `rows` rows of `x [rows, D]` to `cond [rows, C]`.
+    pub fn apply(&self, x: &mut [f32], d: usize, cond: &[f32], c: usize, rows: usize) {
+        for r in 0..rows {
+            for (p, &(j, col)) in self.pairs.iter().enumerate() {
+                x[r * d + j] = (cond[r * c + col] - self.shift[p]) / self.scale[p];
+            }
+        }
+    }
 }
 
 /// A run of consecutive trajectories `first_index .. first_index + rows` of one scene.

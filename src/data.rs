@@ -277,14 +277,23 @@ impl Dataset {
         if self.label_names.len() != self.k {
             return bad(format!("{} label names for k = {} modes", self.label_names.len(), self.k));
         }
+        Ok(())
+    }
+
+    /// Every mode has at least one sample (what training needs; scene files need not).
+    pub fn check_all_modes(&self) -> Result<()> {
         let counts = self.mode_counts();
         if let Some(l) = counts.iter().position(|&c| c == 0) {
-            return bad(format!("mode {l} ({}) has no samples (k = {})", self.label_names[l], self.k));
+            return Err(Error::data(format!(
+                "mode {l} ({}) has no samples (k = {})",
+                self.label_names[l], self.k
+            )));
         }
         Ok(())
     }
 
-    /// [`Dataset::validate`], and D and k equal to what a task or model expects.
+    /// [`Dataset::validate`], D and k equal to what a task or model expects, and every mode
+    /// present (training data).
     pub fn validate_for(&self, dim: usize, k: usize) -> Result<()> {
         if self.dim != dim {
             return Err(Error::data(format!("x has D = {} columns, expected D = {dim}", self.dim)));
@@ -292,7 +301,8 @@ impl Dataset {
         if self.k != k {
             return Err(Error::data(format!("the data has k = {} modes, expected k = {k}", self.k)));
         }
-        self.validate()
+        self.validate()?;
+        self.check_all_modes()
     }
 }
 

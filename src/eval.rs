@@ -29,6 +29,8 @@ pub struct EvalOptions {
     /// `--method cg`: step window and iterations.
     pub guidance_window: Option<(usize, usize)>,
     pub guidance_iters: usize,
+    /// Inpaint the task's conditioned coordinates (maze: start and goal).
+    pub inpaint: bool,
     /// Samples per mode.
     pub per_mode: usize,
     pub seed: u64,
@@ -50,6 +52,7 @@ impl Default for EvalOptions {
             guidance_scale: 1.0,
             guidance_window: None,
             guidance_iters: 1,
+            inpaint: false,
             per_mode: 1000,
             seed: 0,
             held_out: 4000,
@@ -106,6 +109,12 @@ pub fn evaluate(
     o: &EvalOptions,
 ) -> Result<EvalReport> {
     check_fit(model, task)?;
+    if o.inpaint && task.inpaint_pairs().is_none() {
+        return Err(crate::Error::invalid(format!(
+            "--inpaint: task {} has no condition to inpaint",
+            task.name()
+        )));
+    }
     let spec = ModelSpec::from_model(model)?;
     let k = spec.prior.k;
     let base = |modes: Modes| {
@@ -118,6 +127,9 @@ pub fn evaluate(
         req.guidance_scale = o.guidance_scale;
         req.guidance_window = o.guidance_window;
         req.guidance_iters = o.guidance_iters;
+        if o.inpaint {
+            req.inpaint = task.inpaint_pairs();
+        }
         req.seed = o.seed;
         req
     };

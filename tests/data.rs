@@ -198,8 +198,12 @@ fn dimension_or_mode_count_mismatch() {
 fn empty_mode() {
     let mut d = sample();
     d.labels = vec![0, 2, 2, 0, 2, 2];
-    let m = data_err(d.validate());
+    // a scene file may miss modes; training data may not
+    d.validate().unwrap();
+    let m = data_err(d.check_all_modes());
     assert!(m.contains("mode 1") && m.contains("right") && m.contains("no samples"), "{m}");
+    let m = data_err(d.validate_for(d.dim, 3));
+    assert!(m.contains("mode 1"), "{m}");
 }
 
 #[test]

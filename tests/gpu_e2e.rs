@@ -173,6 +173,7 @@ fn whole_chain_matches_cpu_backend() {
             clip_x0: clip,
             cfg_scale: None,
             guidance: None,
+            inpaint: None,
         };
         let inp = inputs(&mut r, &arch, rows, m, 3);
         let ch = chunk(&arch, &inp, 1_000_003);
@@ -236,6 +237,7 @@ fn f16_forward_and_chain_match_cpu_within_f16_tolerance() {
             clip_x0: None,
             cfg_scale: None,
             guidance: None,
+            inpaint: None,
         };
         let mut want = vec![0f32; rows * d];
         let mut got = vec![f32::NAN; rows * d];
@@ -257,7 +259,15 @@ fn chunking_does_not_change_results() {
         let rows = 50;
         let pr = prior(&mut r, 2, d);
         let pl = plan(SamplerKind::Ddpm, 6, 0.0);
-        let job = Job { plan: &pl, prior: &pr, seed: 77, clip_x0: None, cfg_scale: None, guidance: None };
+        let job = Job {
+            plan: &pl,
+            prior: &pr,
+            seed: 77,
+            clip_x0: None,
+            cfg_scale: None,
+            guidance: None,
+            inpaint: None,
+        };
         let inp = inputs(&mut r, &arch, rows, 5, 2);
         let ch = chunk(&arch, &inp, 500);
         let mut whole = vec![0f32; rows * d];
@@ -297,7 +307,15 @@ fn profile_reports_kernels() {
     let inp = inputs(&mut r, &arch, 8, 0, 2);
     let mut out = vec![0f32; 8 * 6];
     gpu.run(
-        &Job { plan: &pl, prior: &pr, seed: 1, clip_x0: None, cfg_scale: None, guidance: None },
+        &Job {
+            plan: &pl,
+            prior: &pr,
+            seed: 1,
+            clip_x0: None,
+            cfg_scale: None,
+            guidance: None,
+            inpaint: None,
+        },
         &chunk(&arch, &inp, 0),
         &mut out,
     )
@@ -345,7 +363,8 @@ fn bad_inputs_are_errors_not_panics() {
     let mut inp = inputs(&mut r, &arch, 4, 0, 2);
     inp.labels[1] = 9;
     let mut out = vec![0f32; 24];
-    let job = Job { plan: &pl, prior: &pr, seed: 1, clip_x0: None, cfg_scale: None, guidance: None };
+    let job =
+        Job { plan: &pl, prior: &pr, seed: 1, clip_x0: None, cfg_scale: None, guidance: None, inpaint: None };
     assert!(gpu.run(&job, &chunk(&arch, &inp, 0), &mut out).unwrap_err().to_string().contains("label 9"));
     inp.labels[1] = 0;
     inp.modes[0] = 5;
@@ -380,6 +399,7 @@ fn cfg_chain_matches_cpu_cfg() {
             clip_x0: None,
             cfg_scale: Some(lambda),
             guidance: None,
+            inpaint: None,
         };
         let mut inp = inputs(&mut r, &arch, rows, m, 3);
         // the conditions are real labels (the null label is the other pass)
@@ -419,8 +439,15 @@ fn cfg_scale_one_and_zero_are_the_plain_passes() {
         // the `conditional` method: label = requested mode
         inp.labels = inp.modes.clone();
         let ch = chunk(&arch, &inp, 3);
-        let job =
-            |cfg| Job { plan: &pl, prior: &pr, seed: 99, clip_x0: Some(3.0), cfg_scale: cfg, guidance: None };
+        let job = |cfg| Job {
+            plan: &pl,
+            prior: &pr,
+            seed: 99,
+            clip_x0: Some(3.0),
+            cfg_scale: cfg,
+            guidance: None,
+            inpaint: None,
+        };
         let mut plain = vec![0f32; rows * d];
         let c1 = gpu.run(&job(None), &ch, &mut plain).unwrap();
         let mut one = vec![f32::NAN; rows * d];
@@ -460,7 +487,15 @@ fn cfg_needs_a_conditional_model() {
     let pl = plan(SamplerKind::Ddpm, 2, 0.0);
     let inp = inputs(&mut r, &arch, 4, 0, 2);
     let mut out = vec![0f32; 12];
-    let job = Job { plan: &pl, prior: &pr, seed: 1, clip_x0: None, cfg_scale: Some(2.0), guidance: None };
+    let job = Job {
+        plan: &pl,
+        prior: &pr,
+        seed: 1,
+        clip_x0: None,
+        cfg_scale: Some(2.0),
+        guidance: None,
+        inpaint: None,
+    };
     let e = gpu.run(&job, &chunk(&arch, &inp, 0), &mut out).unwrap_err().to_string();
     assert!(e.contains("conditional model"), "{e}");
 }

@@ -6,7 +6,8 @@ mod gpu_common;
 use std::sync::Arc;
 
 use dmc::gpu::kernels::{
-    AttentionParams, BindCache, GemmParams, LayerNormParams, Recorder, Resid, ReverseParams, RowsParams,
+    AttentionParams, BindCache, GemmParams, LayerNormParams, LnBwdParams, Recorder, Resid, ReverseParams,
+    RowsParams,
 };
 use dmc::gpu::{Act, GpuContext};
 use dmc::process::{reverse_step, StepCoeffs};
@@ -643,5 +644,256 @@ fn gemm_speed_probe() {
                 );
             }
         }
+    }
+}
+
+// ---- the vector-Jacobian product (backward kernels) against the CPU engine's Denoiser::vjp ----
+
+use dmc::backend::{Chunk, SceneRef};
+use dmc::gpu::{GpuBackend, Precision};
+use dmc::nn::{ArchConfig, Denoiser, Extra, MlpConfig, TransformerConfig};
+
+fn mlp(dim: usize, cond_dim: Option<usize>, labels: Option<usize>) -> ArchConfig {
+    ArchConfig::Mlp(MlpConfig { dim, hidden: 24, blocks: 2, ratio: 2, time_dim: 8, cond_dim, labels })
+}
+
+fn tf(tokens: usize, p: usize, heads: usize, ctx_dim: Option<usize>, labels: Option<usize>) -> ArchConfig {
+    ArchConfig::Transformer(TransformerConfig {
+        dim: tokens * p,
+        tokens,
+        width: 8 * heads.max(2),
+        heads,
+        layers: 2,
+        ratio: 2,
+        time_dim: 8,
+        ctx_dim,
+        ctx_layers: if ctx_dim.is_some() { 1 } else { 0 },
+        labels,
+    })
+}
+
+/// One VJP case: GPU `forward_tape` + `vjp_tape` against `Denoiser::<f32>::vjp` (f64-free: the
+/// CPU reference is f32 too, so the criterion is the forward parity tests' norm-relative one).
+#[allow(clippy::too_many_arguments)]
+fn vjp_case(
+    ctx: &Arc<GpuContext>,
+    r: &mut Rand,
+    arch: &ArchConfig,
+    rows: usize,
+    t: usize,
+    mask: &[bool],
+    cpu: &Denoiser<f32>,
+    gpu: &mut GpuBackend,
+) {
+    let _ = ctx;
+    let d = arch.dim();
+    let c = arch.ctx_dim().unwrap_or(0);
+    let m = mask.len();
+    let mut feats = r.normals(m * c, 1.0);
+    for j in (0..m).filter(|&j| !mask[j]) {
+        feats[j * c..(j + 1) * c].iter_mut().for_each(|v| *v = f32::NAN); // must not matter
+    }
+    let labels: Vec<u32> = (0..rows).map(|_| r.below(arch.labels().unwrap_or(0) as u32 + 1)).collect();
+    let cond = r.normals(rows * arch.cond_dim().unwrap_or(0), 1.0);
+    let modes = vec![0u32; rows];
+    let x = r.normals(rows * d, 1.0);
+    let g = r.normals(rows * d, 1.0);
+    let chunk = Chunk {
+        first_index: 0,
+        modes: &modes,
+        labels: arch.labels().map(|_| &labels[..]),
+        cond: arch.cond_dim().map(|_| &cond[..]),
+        context: arch.ctx_dim().map(|_| SceneRef { tokens: m, features: &feats, mask }),
+    };
+    let scene = arch.ctx_dim().map(|_| cpu.encode_context(&feats, mask, m).unwrap());
+    let extra = Extra { cond: chunk.cond, labels: chunk.labels, ctx: scene.as_ref() };
+    let want = cpu.vjp(&x, rows, &cpu.step_table(t), &extra, &g);
+    let xhat = gpu.forward_tape(&x, t, &chunk).unwrap();
+    assert_eq!(xhat, gpu.denoise(&x, t, &chunk).unwrap(), "the recorded forward differs from denoise");
+    // denoise discarded the record
+    assert!(gpu.vjp_tape(&g).is_err(), "a record survived another evaluation");
+    gpu.forward_tape(&x, t, &chunk).unwrap();
+    let got = gpu.vjp_tape(&g).unwrap();
+    let e = rel_err(&got, &f64s(&want));
+    eprintln!("vjp rows {rows} t {t} m {}: rel err {e:.2e}", mask.len());
+    assert!(e <= F32_REL_TOL, "vjp {arch:?} rows {rows} t {t} mask {mask:?}: rel err {e}");
+    // a second cotangent on the same record
+    let g2: Vec<f32> = g.iter().map(|v| -2.0 * v).collect();
+    let got2 = gpu.vjp_tape(&g2).unwrap();
+    let e2 = rel_err(&got2, &want.iter().map(|&v| -2.0 * v as f64).collect::<Vec<_>>());
+    assert!(e2 <= F32_REL_TOL, "second cotangent: rel err {e2}");
+}
+
+#[test]
+fn vjp_matches_cpu_denoiser_vjp_mlp() {
+    let Some(ctx) = gpu_or_skip() else { return };
+    let mut r = Rand::new(fresh_seed("vjp mlp"));
+    for arch in [mlp(3, None, None), mlp(13, Some(5), Some(4)), mlp(13, None, Some(3)), mlp(1, Some(2), None)]
+    {
+        let w = gpu_common::random_weights(&arch, r.word() as u64);
+        let cpu = Denoiser::<f32>::new(&arch, &w).unwrap();
+        let mut gpu = GpuBackend::new(ctx.clone(), &arch, &w, Precision::F32).unwrap();
+        for (rows, t) in [(1, 1), (7, 500), (130, 1000)] {
+            vjp_case(&ctx, &mut r, &arch, rows, t, &[], &cpu, &mut gpu);
+        }
+    }
+}
+
+#[test]
+fn vjp_matches_cpu_denoiser_vjp_transformer() {
+    let Some(ctx) = gpu_or_skip() else { return };
+    let mut r = Rand::new(fresh_seed("vjp transformer"));
+    let some_masked = [true, false, true, true, false, true, true];
+    let cases: Vec<(ArchConfig, Vec<bool>)> = vec![
+        (tf(3, 2, 1, None, None), vec![]),
+        (tf(5, 3, 3, None, Some(4)), vec![]),
+        (tf(3, 2, 3, Some(4), Some(2)), some_masked.to_vec()),
+        (tf(3, 2, 1, Some(4), None), vec![false; 4]), // a fully masked scene
+        (tf(6, 1, 3, Some(3), None), vec![true]),
+    ];
+    for (arch, mask) in cases {
+        let w = gpu_common::random_weights(&arch, r.word() as u64);
+        let cpu = Denoiser::<f32>::new(&arch, &w).unwrap();
+        let mut gpu = GpuBackend::new(ctx.clone(), &arch, &w, Precision::F32).unwrap();
+        for (rows, t) in [(1, 1000), (7, 1), (130, 321)] {
+            vjp_case(&ctx, &mut r, &arch, rows, t, &mask, &cpu, &mut gpu);
+        }
+    }
+}
+
+#[test]
+fn vjp_splits_rows_and_checks_inputs() {
+    let Some(ctx) = gpu_or_skip() else { return };
+    let mut r = Rand::new(fresh_seed("vjp split"));
+    let arch = tf(3, 2, 3, Some(4), Some(2));
+    let w = gpu_common::random_weights(&arch, 9);
+    let cpu = Denoiser::<f32>::new(&arch, &w).unwrap();
+    let mut gpu = GpuBackend::new(ctx.clone(), &arch, &w, Precision::F32).unwrap();
+    let (rows, d, m) = (20, arch.dim(), 5);
+    let mask = [true, true, false, true, true];
+    let feats = r.normals(m * 4, 1.0);
+    let labels: Vec<u32> = (0..rows as u32).map(|i| i % 3).collect();
+    let modes = vec![0u32; rows];
+    let x = r.normals(rows * d, 1.0);
+    let g = r.normals(rows * d, 1.0);
+    let chunk = Chunk {
+        first_index: 0,
+        modes: &modes,
+        labels: Some(&labels),
+        cond: None,
+        context: Some(SceneRef { tokens: m, features: &feats, mask: &mask }),
+    };
+    let (xhat, whole) = gpu.vjp(&x, 200, &chunk, &g).unwrap();
+    gpu.set_max_rows(6);
+    assert_eq!(gpu.max_vjp_rows(), 6);
+    let (xhat6, parts) = gpu.vjp(&x, 200, &chunk, &g).unwrap();
+    assert_eq!(whole, parts, "rows split in sixes differ");
+    assert_eq!(xhat, xhat6);
+    let scene = cpu.encode_context(&feats, &mask, m).unwrap();
+    let extra = Extra { cond: None, labels: Some(&labels), ctx: Some(&scene) };
+    let e = rel_err(&whole, &f64s(&cpu.vjp(&x, rows, &cpu.step_table(200), &extra, &g)));
+    assert!(e <= F32_REL_TOL, "split vjp: rel err {e}");
+    // wrong sizes are errors, not panics
+    assert!(gpu.vjp(&x[1..], 200, &chunk, &g).is_err());
+    assert!(gpu.forward_tape(&x, 200, &chunk).is_err(), "20 rows > max_vjp_rows 6");
+    let small = Chunk { modes: &modes[..6], labels: Some(&labels[..6]), ..chunk };
+    gpu.forward_tape(&x[..6 * d], 200, &small).unwrap();
+    assert!(gpu.vjp_tape(&g).is_err(), "cotangent of 20 rows for a record of 6");
+}
+
+/// The backward kernels on their own: transposed GEMM with the activation derivative, the
+/// LayerNorm input gradient and attention backward against finite-difference-free references.
+#[test]
+fn backward_kernels_match_references() {
+    let Some(ctx) = gpu_or_skip() else { return };
+    let mut r = Rand::new(fresh_seed("backward kernels"));
+    // dX = (dY W) * act'(z), W [n_out, k_in] read transposed, accumulating or not
+    for &(m, nout, kin) in &[(1usize, 1usize, 1usize), (7, 13, 3), (130, 48, 24), (65, 3, 67)] {
+        for act in [Act::None, Act::Silu, Act::Gelu] {
+            for acc in [false, true] {
+                let dy = r.normals(m * nout, 1.0);
+                let w = r.normals(nout * kin, 0.5);
+                let z = r.normals(m * kin, 2.0);
+                let prev = r.normals(m * kin, 1.0);
+                let mut want = vec![0.0f64; m * kin];
+                for i in 0..m {
+                    for c in 0..kin {
+                        let mut s = 0.0f64;
+                        for j in 0..nout {
+                            s += dy[i * nout + j] as f64 * w[j * kin + c] as f64;
+                        }
+                        let zz = z[i * kin + c] as f64;
+                        let sg = 1.0 / (1.0 + (-zz).exp());
+                        let k0 = (2.0 / std::f64::consts::PI).sqrt();
+                        let u = k0 * (zz + 0.044715 * zz.powi(3));
+                        let der = match act {
+                            Act::None => 1.0,
+                            Act::Silu => sg * (1.0 + zz * (1.0 - sg)),
+                            Act::Gelu => {
+                                0.5 * (1.0 + u.tanh())
+                                    + 0.5
+                                        * zz
+                                        * (1.0 - u.tanh().powi(2))
+                                        * k0
+                                        * (1.0 + 3.0 * 0.044715 * zz * zz)
+                            }
+                        };
+                        want[i * kin + c] = s * der + if acc { prev[i * kin + c] as f64 } else { 0.0 };
+                    }
+                }
+                let mut wpad = vec![9.0f32; 3];
+                wpad.extend_from_slice(&w);
+                let wb = ctx.upload_f32(&wpad).unwrap();
+                let (dyb, zb) = (ctx.upload_f32(&dy).unwrap(), ctx.upload_f32(&z).unwrap());
+                let out = ctx.upload_f32(&prev).unwrap();
+                if !acc {
+                    ctx.poison(&out);
+                }
+                let mut p = GemmParams::linear(m, kin, nout, 3, 0).no_bias().act_grad(act);
+                if acc {
+                    p = p.resid(Resid::Accumulate);
+                }
+                let mut rec = Recorder::new();
+                rec.gemm_t(&dyb, &wb, &zb, &out, p);
+                run(&ctx, &mut rec);
+                let e = rel_err(&ctx.read_f32(&out, m * kin).unwrap(), &want);
+                assert!(e <= F32_REL_TOL, "gemm_t {m}x{kin}x{nout} {act:?} acc {acc}: rel err {e}");
+            }
+        }
+    }
+    // LayerNorm input gradient
+    for (rows, w) in [(1, 1), (3, 7), (130, 24), (5, 200)] {
+        let x: Vec<f32> = r.normals(rows * w, 2.0).iter().map(|v| v + 1.0).collect();
+        let g = r.normals(w, 1.0);
+        let dy = r.normals(rows * w, 1.0);
+        let mut want = vec![0.0f64; rows * w];
+        for i in 0..rows {
+            let row = &x[i * w..(i + 1) * w];
+            let mean = row.iter().map(|&v| v as f64).sum::<f64>() / w as f64;
+            let var = row.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / w as f64;
+            let rstd = 1.0 / (var + 1e-5).sqrt();
+            let xh: Vec<f64> = row.iter().map(|&v| (v as f64 - mean) * rstd).collect();
+            let gg: Vec<f64> = (0..w).map(|c| dy[i * w + c] as f64 * g[c] as f64).collect();
+            let mg = gg.iter().sum::<f64>() / w as f64;
+            let mgx = gg.iter().zip(&xh).map(|(a, b)| a * b).sum::<f64>() / w as f64;
+            for c in 0..w {
+                want[i * w + c] = rstd * (gg[c] - mg - xh[c] * mgx);
+            }
+        }
+        let (xb, gb, dyb) =
+            (ctx.upload_f32(&x).unwrap(), ctx.upload_f32(&g).unwrap(), ctx.upload_f32(&dy).unwrap());
+        let out = ctx.buffer(rows * w).unwrap();
+        ctx.poison(&out);
+        let mut rec = Recorder::new();
+        rec.layer_norm_bwd(&xb, &gb, &dyb, &out, LnBwdParams::new(rows, w, 0, false));
+        run(&ctx, &mut rec);
+        let got = ctx.read_f32(&out, rows * w).unwrap();
+        // a width-1 row has no input gradient (xh = 0): compare absolutely there
+        let e = if w == 1 {
+            got.iter().map(|v| v.abs() as f64).fold(0.0, f64::max)
+        } else {
+            rel_err(&got, &want)
+        };
+        assert!(e <= F32_REL_TOL, "layer norm backward {rows}x{w}: {e}");
     }
 }

@@ -1,7 +1,7 @@
 use std::path::PathBuf;
 
 use clap::Args as ClapArgs;
-use dmc::task::task_by_name;
+use dmc::task::task_with;
 use dmc::Result;
 
 #[derive(ClapArgs, Debug)]
@@ -12,6 +12,9 @@ pub struct Args {
     /// Number of samples.
     #[arg(short = 'n', long, default_value_t = 20000)]
     n: usize,
+    /// maze: plan horizon H (D = 6 H) [default: 128].
+    #[arg(long)]
+    horizon: Option<usize>,
     /// Seed of the generator.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -21,7 +24,7 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let task = task_by_name(&a.task)?;
+    let task = task_with(&a.task, a.horizon)?;
     if a.n == 0 {
         return Err(dmc::Error::invalid("-n must be at least 1"));
     }

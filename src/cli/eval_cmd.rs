@@ -5,7 +5,7 @@ use dmc::eval::{check_fit, evaluate, EvalOptions, HELD_OUT_SEED};
 use dmc::process::SamplerKind;
 use dmc::sampler::Method;
 use dmc::schedule::Spacing;
-use dmc::task::{task_by_name, Samples};
+use dmc::task::{task_with, Samples};
 use dmc::Result;
 use serde_json::json;
 
@@ -19,6 +19,9 @@ pub struct Args {
     /// Built-in task whose labeller and metrics score the samples.
     #[arg(long)]
     task: String,
+    /// maze: plan horizon H [default: the model's D / 6].
+    #[arg(long)]
+    horizon: Option<usize>,
     /// How modes are controlled.
     #[arg(long, value_enum, default_value_t = Method::Coupled)]
     method: Method,
@@ -36,6 +39,9 @@ pub struct Args {
     /// DDIM's eta.
     #[arg(long, default_value_t = 0.0)]
     eta_ddim: f64,
+    /// Inpaint the coordinates the task ties to its condition (maze: start and goal).
+    #[arg(long)]
+    inpaint: bool,
     /// Samples per mode.
     #[arg(long, default_value_t = 1000)]
     per_mode: usize,
@@ -62,8 +68,13 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let task = task_by_name(&a.task)?;
     let (loaded, name) = load_model(a.model.as_ref())?;
+    let d = loaded.model.meta.arch.dim();
+    let horizon = match (a.task.as_str(), a.horizon) {
+        ("maze", None) if d % 6 == 0 => Some(d / 6),
+        (_, h) => h,
+    };
+    let task = task_with(&a.task, horizon)?;
     // before opening an engine, so the error stays one line
     check_fit(&loaded.model, task.as_ref())?;
     if a.guidance.classifier.is_some() {
@@ -83,6 +94,7 @@ pub fn run(a: Args) -> Result<()> {
         guidance_scale: a.guidance.guidance_scale,
         guidance_window: req.guidance_window,
         guidance_iters: req.guidance_iters,
+        inpaint: a.inpaint,
         per_mode: a.per_mode,
         seed: a.seed,
         held_out: a.held_out,

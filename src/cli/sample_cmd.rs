@@ -12,7 +12,7 @@ use dmc::output::{OutputFormat, SampleWriter};
 use dmc::process::SamplerKind;
 use dmc::sampler::{load_scenes, CpuBackend, Method, ModelSpec, Modes, Request, Sampler};
 use dmc::schedule::Spacing;
-use dmc::task::{task_by_name, Task};
+use dmc::task::{task_with, Task};
 use dmc::{Error, Result};
 use serde_json::json;
 
@@ -70,6 +70,10 @@ pub struct Args {
     /// Scenes: safetensors with `ctx [S,M,C]`, `ctx_mask [S,M]` (and/or `cond [S,C]`).
     #[arg(long)]
     context: Option<PathBuf>,
+    /// Pin the coordinates the model's task ties to the global condition (maze: the first and last
+    /// positions to the start and goal of `cond`) after every reverse move.
+    #[arg(long)]
+    inpaint: bool,
     /// Clamp the network's xhat_0 to [-V, V] in normalised space.
     #[arg(long)]
     clip_x0: Option<f32>,
@@ -139,10 +143,12 @@ impl GuidanceFlags {
 
     /// The classifier of `--method cg`: the named task's surrogate, else the model's task's.
     pub fn classifier_task(&self, model: &ModelFile) -> Result<Box<dyn Task>> {
-        let name = self.classifier.clone().or_else(|| model.meta.task.clone()).ok_or_else(|| {
-            Error::invalid("--method cg needs a classifier: the model names no task, give --classifier TASK")
-        })?;
-        let task = task_by_name(&name)?;
+        let task = match &self.classifier {
+            Some(name) => task_with(name, None)?,
+            None => model_task(model, "--method cg needs a classifier:")
+                .map_err(|e| Error::invalid(format!("{e}; give --classifier TASK")))?,
+        };
+        let name = task.name();
         if task.dim() != model.meta.arch.dim() || task.modes() != model.prior.k {
             return Err(Error::invalid(format!(
                 "--classifier {name}: the task has D = {} and {} modes, the model D = {} and {} modes",
@@ -165,6 +171,17 @@ fn parse_window(s: &str) -> Result<(usize, usize)> {
         return Err(bad());
     }
     Ok((a, b))
+}
+
+/// The built-in task a model was trained on (maze at the model's horizon).
+pub fn model_task(model: &ModelFile, flag: &str) -> Result<Box<dyn Task>> {
+    let name = model
+        .meta
+        .task
+        .as_deref()
+        .ok_or_else(|| Error::invalid(format!("{flag}: the model names no built-in task")))?;
+    let d = model.meta.arch.dim();
+    task_with(name, (name == "maze" && d % 6 == 0).then_some(d / 6))
 }
 
 /// Load the model named on the command line or the embedded one.
@@ -293,6 +310,11 @@ pub fn run(a: Args) -> Result<()> {
     req.seed = a.seed;
     req.clip_x0 = a.clip_x0;
     req.batch_size = a.batch_size;
+    if a.inpaint {
+        req.inpaint = Some(model_task(model, "--inpaint")?.inpaint_pairs().ok_or_else(|| {
+            Error::invalid("--inpaint: the model's task has no condition to inpaint (only maze has)")
+        })?);
+    }
     req.shard = a.shard.as_deref().map(parse_shard).transpose()?;
     req.scenes = a.context.as_ref().map(|p| load_scenes(p)).transpose()?;
     let spec = ModelSpec::from_model(model)?;

@@ -7,7 +7,7 @@ use dmc::model::{ModelFile, Normalizer, ScheduleMeta, WeightDtype};
 use dmc::nn::{init_weights, ArchConfig, Denoiser};
 use dmc::prior::{Embedding, Prior, PriorSpec, SigmaChoice, SigmaRule};
 use dmc::schedule::{Schedule, ScheduleKind};
-use dmc::task::task_by_name;
+use dmc::task::task_with;
 use dmc::train::checkpoint::Checkpoint;
 use dmc::train::optim::OptimConfig;
 use dmc::train::recipe::recipe;
@@ -43,6 +43,9 @@ pub struct Args {
     /// User data: safetensors (`x [N,D]`, `labels [N]`, optional `ctx`, `ctx_mask`, `cond`) or a directory of .npy.
     #[arg(long)]
     data: Option<PathBuf>,
+    /// maze: plan horizon H (D = 6 H; the recipe's mlp takes D from it) [default: 128].
+    #[arg(long, requires = "task")]
+    horizon: Option<usize>,
     /// Training data size generated from --task [default: the recipe's].
     #[arg(short = 'n', long)]
     n: Option<usize>,
@@ -135,7 +138,7 @@ pub fn run(a: Args) -> Result<()> {
     let rec = a.task.as_deref().and_then(recipe);
     let (mut data, task_name) = match (&a.task, &a.data) {
         (Some(t), None) => {
-            let task = task_by_name(t)?;
+            let task = task_with(t, a.horizon)?;
             let n = a.n.or(rec.as_ref().map(|r| r.data)).unwrap_or(20_000);
             (task.generate(n, a.data_seed)?, Some(t.clone()))
         }
@@ -149,6 +152,10 @@ pub fn run(a: Args) -> Result<()> {
         let mut arch = rec.as_ref().map(|r| r.arch.clone()).ok_or_else(|| {
             Error::invalid("--arch mlp|transformer is required (only built-in tasks have a default recipe)")
         })?;
+        // the maze recipe follows --horizon
+        if let ArchConfig::Mlp(c) = &mut arch {
+            c.dim = data.dim;
+        }
         if a.objective == Objective::Conditional {
             if let ArchConfig::Mlp(c) = &mut arch {
                 c.labels = Some(data.k);

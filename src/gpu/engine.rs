@@ -13,6 +13,10 @@ use crate::nn::layers::{silu_inplace, Linear, TimeEmbed};
 use crate::tensor::Weights;
 
 use super::context::{AdapterChoice, GpuContext};
+
+// the vector-Jacobian product (backward kernels, device-side tape): src/gpu/vjp.rs
+#[path = "vjp.rs"]
+mod vjp;
 use super::kernels::{
     Act, AttentionParams, BindCache, GBuf, GemmParams, LayerNormParams, Profile, Recorder, Resid,
     ReverseParams, RowsParams, ATTENTION_MAX_HEAD,
@@ -190,6 +194,9 @@ pub struct GpuBackend {
     ws: Workspace,
     max_rows: usize,
     profile: Option<Profile>,
+    /// What the last [`GpuBackend::forward_tape`] left on the device for
+    /// [`GpuBackend::vjp_tape`] (cleared by every other evaluation).
+    tape: Option<vjp::TapeInfo>,
 }
 
 impl std::fmt::Debug for GpuBackend {
@@ -375,6 +382,7 @@ impl GpuBackend {
             precision,
             max_rows,
             profile: None,
+            tape: None,
         })
     }
 
@@ -761,6 +769,7 @@ impl GpuBackend {
         if x.len() != rows * d {
             return Err(Error::data(format!("x has {} numbers, expected {rows} x {d}", x.len())));
         }
+        self.tape = None;
         let mut rec = Recorder::new();
         let inp = self.prepare(&mut rec, chunk, rows)?;
         let (tables, tw) = self.time_tables(&[t])?;
@@ -774,6 +783,7 @@ impl GpuBackend {
     }
 
     fn run_chunk(&mut self, job: &Job, chunk: &Chunk, out: &mut [f32]) -> Result<()> {
+        self.tape = None;
         let rows = chunk.rows();
         let d = self.arch.dim();
         let pr = job.prior;
@@ -909,6 +919,11 @@ impl Backend for GpuBackend {
     }
 
     fn run(&mut self, job: &Job, chunk: &Chunk, out: &mut [f32]) -> Result<Counters> {
+        if job.inpaint.is_some() {
+            return Err(Error::Gpu(
+                "inpainting is not implemented on the GPU engine yet; use --backend cpu".into(),
+            ));
+        }
         if job.guidance.is_some() {
             return Err(Error::Gpu(
                 "classifier guidance is not implemented on the GPU engine yet; use --backend cpu".into(),

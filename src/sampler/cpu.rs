@@ -217,6 +217,16 @@ impl<N: CpuNet> CpuBackend<N> {
                 "classifier-free guidance needs a conditional model (--labels K) and labels",
             ));
         }
+        if let Some(ip) = job.inpaint {
+            let c = chunk.cond.map(|c| c.len() / rows.max(1)).ok_or_else(|| {
+                Error::invalid("inpainting needs a global condition (cond in --context FILE)")
+            })?;
+            if let Some(&(j, col)) = ip.pairs.iter().find(|&&(j, col)| j >= d || col >= c) {
+                return Err(Error::invalid(format!(
+                    "inpainting pins x[{j}] to cond[{col}], but D = {d} and the condition has {c} columns"
+                )));
+            }
+        }
         if job.guidance.is_some() && !self.net.has_vjp() {
             return Err(Error::invalid("classifier guidance needs a network with a vector-Jacobian product"));
         }
@@ -257,6 +267,12 @@ impl<N: CpuNet> CpuBackend<N> {
                         x[r * d + j] = mu[j] + prior.sigmas[l] * z[j];
                     }
                 }
+                let pin = |x: &mut [f32]| {
+                    if let (Some(ip), Some(c)) = (job.inpaint, chunk.cond) {
+                        ip.apply(x, d, &c[r0 * cond_w..(r0 + nr) * cond_w], cond_w, nr);
+                    }
+                };
+                pin(&mut x);
                 let mut next = vec![0f32; d];
                 // classifier-free guidance: [x; x] with [labels; null] through the network at once
                 let (mut x2, mut xh2, labels2) = match job.cfg_scale {
@@ -402,6 +418,7 @@ impl<N: CpuNet> CpuBackend<N> {
                         }
                         x[row].copy_from_slice(&next);
                     }
+                    pin(&mut x);
                 }
                 out_blk.copy_from_slice(&x[..nr * d]);
                 guided_moves

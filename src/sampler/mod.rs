@@ -12,7 +12,7 @@ use std::time::Instant;
 
 use serde::Serialize;
 
-use crate::backend::{Backend, Chunk, Counters, Job, PriorTable, SceneRef};
+use crate::backend::{Backend, Chunk, Counters, Inpaint, Job, PriorTable, SceneRef};
 use crate::error::{Error, Result};
 use crate::guidance::{Classifier, Guidance};
 use crate::model::{ModelFile, Normalizer};
@@ -92,6 +92,9 @@ pub struct Request {
     pub guidance_window: Option<(usize, usize)>,
     /// `cg`: gradient iterations per guided move (>= 1).
     pub guidance_iters: usize,
+    /// Inpainting pairs `(j, c)`: pin `x[j]` to the scene's `cond[c]` (a task's
+    /// `inpaint_pairs`, e.g. maze's start and goal).
+    pub inpaint: Option<Vec<(usize, usize)>>,
     #[serde(skip)]
     pub scenes: Option<Scenes>,
 }
@@ -113,6 +116,7 @@ impl Request {
             guidance_scale: 1.0,
             guidance_window: None,
             guidance_iters: 1,
+            inpaint: None,
             scenes: None,
         }
     }
@@ -437,6 +441,7 @@ impl<'a> Sampler<'a> {
         let t0 = Instant::now();
         let lay = layout(self.spec, req)?;
         let plan = plan_of(self.spec, req)?;
+        let d = self.spec.dim;
         let standard;
         check_method(self.spec, req)?;
         let prior = match req.method {
@@ -459,12 +464,32 @@ impl<'a> Sampler<'a> {
             }),
             (Method::Cg, None) => {
                 return Err(Error::invalid(
-                    "--method cg needs a classifier (a task's surrogate: --task NAME)",
+                    "--method cg needs a classifier (a task's surrogate: --classifier TASK)",
                 ))
             }
             _ => None,
         };
+        let inpaint = match &req.inpaint {
+            Some(pairs) => {
+                let cd = self.spec.cond_dim.ok_or_else(|| {
+                    Error::invalid("--inpaint needs a model with a global condition (cond_dim)")
+                })?;
+                if let Some(&(j, c)) = pairs.iter().find(|&&(j, c)| j >= d || c >= cd) {
+                    return Err(Error::invalid(format!(
+                        "--inpaint pins x[{j}] to cond[{c}], but D = {d} and cond_dim = {cd}"
+                    )));
+                }
+                let n = &self.spec.normalizer;
+                Some(Inpaint {
+                    pairs: pairs.clone(),
+                    shift: pairs.iter().map(|&(j, _)| n.shift[j]).collect(),
+                    scale: pairs.iter().map(|&(j, _)| n.scale[j]).collect(),
+                })
+            }
+            None => None,
+        };
         let job = Job {
+            inpaint: inpaint.as_ref(),
             plan: &plan,
             prior,
             seed: req.seed,
@@ -473,7 +498,6 @@ impl<'a> Sampler<'a> {
             guidance: guidance.as_ref(),
         };
         let labelled = matches!(req.method, Method::Conditional | Method::Cfg);
-        let d = self.spec.dim;
         let step = req.batch_size.min(self.backend.max_rows()).max(1) as u64;
         let mut counts = vec![0u64; self.spec.prior.k];
         let mut total = Counters::default();

@@ -291,6 +291,11 @@ impl Task for Maze {
         m as u32
     }
 
+    fn inpaint_pairs(&self) -> Option<Vec<(usize, usize)>> {
+        let last = STEP * (self.horizon - 1);
+        Some(vec![(0, 0), (1, 1), (last, 2), (last + 1, 3)])
+    }
+
     fn soft_log_posterior(&self, x: &[f64], target: u32, _ctx: RowContext<'_>) -> (f64, Vec<f64>) {
         let mut s = [0.0f64; 3];
         let mut g = vec![vec![0.0f64; x.len()]; 3];

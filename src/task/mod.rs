@@ -117,6 +117,13 @@ pub trait Task: Send + Sync {
 
     fn generate(&self, n: usize, seed: u64) -> Result<Dataset>;
 
+    /// Inpainting for tasks with a global condition (`dmc sample --inpaint`): pairs `(j, c)` that
+    /// pin sample coordinate `x[j]` to condition column `cond[c]` throughout the reverse chain
+    /// (maze: the first and last positions to the start and goal).
+    fn inpaint_pairs(&self) -> Option<Vec<(usize, usize)>> {
+        None
+    }
+
     /// The deterministic labeller g(x) on one sample in data units.
     fn label(&self, x: &[f32], ctx: RowContext<'_>) -> u32;
 
@@ -146,6 +153,26 @@ pub trait Task: Send + Sync {
 
 /// The built-in task called `name`; an unknown name is a usage error listing the known ones.
 pub fn task_by_name(name: &str) -> Result<Box<dyn Task>> {
+    task_with(name, None)
+}
+
+/// [`task_by_name`] with the maze plan horizon H (`--horizon`, default
+/// [`maze::DEFAULT_HORIZON`]); a horizon for another task is a usage error.
+pub fn task_with(name: &str, horizon: Option<usize>) -> Result<Box<dyn Task>> {
+    match (name, horizon) {
+        ("maze", Some(h)) => {
+            if !(2..=4096).contains(&h) {
+                return Err(Error::invalid(format!(
+                    "--horizon {h}: the maze plan needs 2 <= H <= 4096 steps"
+                )));
+            }
+            return Ok(Box::new(maze::Maze::new(h)));
+        }
+        (_, Some(_)) if TASK_NAMES.contains(&name) => {
+            return Err(Error::invalid(format!("--horizon applies to the maze task only, not {name}")))
+        }
+        _ => {}
+    }
     match name {
         "toy2d" => Ok(Box::new(Toy2d::new())),
         "drive" => Ok(Box::new(Drive::new())),
