@@ -79,3 +79,13 @@ fn copy_within(@builtin(global_invocation_id) gid: vec3<u32>) {
     }
     y[p.y_off + i] = y[p.x_off + i];
 }
+
+// y[y_off + i] += value x[x_off + i] (e.g. a guidance shift added after the reverse move)
+@compute @workgroup_size(64)
+fn add_scaled(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let i = index(gid);
+    if (i >= p.n) {
+        return;
+    }
+    y[p.y_off + i] = y[p.y_off + i] + p.value * x[p.x_off + i];
+}

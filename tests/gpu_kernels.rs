@@ -6,8 +6,8 @@ mod gpu_common;
 use std::sync::Arc;
 
 use dmc::gpu::kernels::{
-    AttentionParams, BindCache, GemmParams, LayerNormParams, LnBwdParams, Recorder, Resid, ReverseParams,
-    RowsParams,
+    AttentionParams, AttnBwdParams, BindCache, GemmParams, LayerNormParams, LnBwdParams, Recorder, Resid,
+    ReverseParams, RowsParams,
 };
 use dmc::gpu::{Act, GpuContext};
 use dmc::process::{reverse_step, StepCoeffs};
@@ -895,5 +895,363 @@ fn backward_kernels_match_references() {
             rel_err(&got, &want)
         };
         assert!(e <= F32_REL_TOL, "layer norm backward {rows}x{w}: {e}");
+    }
+}
+
+/// Naive attention backward in f64: `(dq, dk, dv)` for q `[seqs*lq, W]`, k/v `[kv_seqs*lk, W]`
+/// (shared keys when `shared`), output gradient `da [seqs*lq, W]`, key mask.
+#[allow(clippy::too_many_arguments)]
+fn attention_bwd_ref(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    da: &[f32],
+    seqs: usize,
+    lq: usize,
+    lk: usize,
+    heads: usize,
+    w: usize,
+    shared: bool,
+    mask: Option<&[bool]>,
+) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+    let dh = w / heads;
+    let scale = 1.0 / (dh as f64).sqrt();
+    let kseqs = if shared { 1 } else { seqs };
+    let (mut dq, mut dk, mut dv) =
+        (vec![0.0; seqs * lq * w], vec![0.0; kseqs * lk * w], vec![0.0; kseqs * lk * w]);
+    for b in 0..seqs {
+        let kb = if shared { 0 } else { b };
+        for h in 0..heads {
+            for i in 0..lq {
+                let qi = (b * lq + i) * w + h * dh;
+                let real: Vec<usize> = (0..lk).filter(|&j| mask.is_none_or(|m| m[j])).collect();
+                if real.is_empty() {
+                    continue;
+                }
+                let kj = |j: usize| (kb * lk + j) * w + h * dh;
+                let s: Vec<f64> = real
+                    .iter()
+                    .map(|&j| (0..dh).map(|d| q[qi + d] as f64 * k[kj(j) + d] as f64).sum::<f64>() * scale)
+                    .collect();
+                let mx = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                let e: Vec<f64> = s.iter().map(|&x| (x - mx).exp()).collect();
+                let tot: f64 = e.iter().sum();
+                let pr: Vec<f64> = e.iter().map(|x| x / tot).collect();
+                let dp: Vec<f64> = real
+                    .iter()
+                    .map(|&j| (0..dh).map(|d| da[qi + d] as f64 * v[kj(j) + d] as f64).sum::<f64>())
+                    .collect();
+                let dsum: f64 = pr.iter().zip(&dp).map(|(a, b)| a * b).sum();
+                for (jj, &j) in real.iter().enumerate() {
+                    let ds = pr[jj] * (dp[jj] - dsum) * scale;
+                    for d in 0..dh {
+                        dq[qi + d] += ds * k[kj(j) + d] as f64;
+                        dk[kj(j) + d] += ds * q[qi + d] as f64;
+                        dv[kj(j) + d] += pr[jj] * da[qi + d] as f64;
+                    }
+                }
+            }
+        }
+    }
+    (dq, dk, dv)
+}
+
+#[test]
+fn attention_backward_matches_reference_with_masks() {
+    let Some(ctx) = gpu_or_skip() else { return };
+    let mut r = Rand::new(fresh_seed("attention backward"));
+    // self-attention through fused q|k|v (dq, dk, dv into a fused gradient), masked or not
+    for (seqs, l, heads, dh, masked) in [
+        (1, 1, 1, 2, false),
+        (3, 7, 3, 5, false),
+        (2, 13, 1, 16, true),
+        (2, 5, 3, 4, true),
+        (4, 21, 2, 64, true),
+    ] {
+        let w = heads * dh;
+        let n = seqs * l;
+        let qkv = r.normals(n * 3 * w, 1.0);
+        let da = r.normals(n * w, 1.0);
+        let mut mask: Vec<bool> = (0..l).map(|_| r.below(3) != 0).collect();
+        if masked && l == 5 {
+            mask = vec![false; l];
+        }
+        let split = |c: usize| -> Vec<f32> {
+            (0..n).flat_map(|i| qkv[i * 3 * w + c * w..i * 3 * w + (c + 1) * w].to_vec()).collect()
+        };
+        let (q, k, v) = (split(0), split(1), split(2));
+        let (dq, dk, dv) =
+            attention_bwd_ref(&q, &k, &v, &da, seqs, l, l, heads, w, false, masked.then_some(&mask));
+        let mut want = vec![0.0f64; n * 3 * w];
+        for i in 0..n {
+            for c in 0..w {
+                want[i * 3 * w + c] = dq[i * w + c];
+                want[i * 3 * w + w + c] = dk[i * w + c];
+                want[i * 3 * w + 2 * w + c] = dv[i * w + c];
+            }
+        }
+        let mut dev = qkv.clone();
+        if masked {
+            for i in (0..n).filter(|&i| !mask[i % l]) {
+                dev[i * 3 * w + w..i * 3 * w + 3 * w].iter_mut().for_each(|x| *x = f32::NAN);
+            }
+        }
+        let qb = ctx.upload_f32(&dev).unwrap();
+        let dab = ctx.upload_f32(&da).unwrap();
+        let mb = ctx.upload_u32(&mask.iter().map(|&b| b as u32).collect::<Vec<_>>()).unwrap();
+        let grad = ctx.buffer(n * 3 * w).unwrap();
+        let stats = ctx.buffer(2 * n * heads + 3).unwrap();
+        ctx.poison(&grad);
+        let fwd = AttentionParams {
+            seqs: seqs as u32,
+            lq: l as u32,
+            lk: l as u32,
+            heads: heads as u32,
+            dh: dh as u32,
+            scale: 1.0 / (dh as f32).sqrt(),
+            q_ld: 3 * w as u32,
+            k_off: w as u32,
+            v_off: 2 * w as u32,
+            kv_ld: 3 * w as u32,
+            kv_seq_rows: l as u32,
+            mask_mode: masked as u32,
+            out_ld: w as u32,
+            ..Default::default()
+        };
+        let bp = AttnBwdParams {
+            do_ld: w as u32,
+            dq_ld: 3 * w as u32,
+            dk_off: w as u32,
+            dv_off: 2 * w as u32,
+            dkv_ld: 3 * w as u32,
+            stats_off: 3,
+            ..AttnBwdParams::from_forward(&fwd)
+        };
+        let mut rec = Recorder::new();
+        rec.attention_bwd(&qb, &qb, &mb, &dab, &grad, &stats, bp, true);
+        run(&ctx, &mut rec);
+        let got = ctx.read_f32(&grad, n * 3 * w).unwrap();
+        if masked && mask.iter().all(|m| !m) {
+            assert!(got.iter().all(|&x| x == 0.0), "all keys masked: no gradient");
+        } else {
+            let e = rel_err(&got, &want);
+            assert!(e <= F32_REL_TOL, "self-attention backward seqs {seqs} l {l} heads {heads} dh {dh}: {e}");
+        }
+    }
+    // cross-attention against one shared scene: dq only
+    for (nq, m, heads, dh) in [(40, 1, 4, 8), (33, 9, 3, 7), (5, 0, 1, 4), (130, 6, 1, 64)] {
+        let w = heads * dh;
+        let q = r.normals(nq * w, 1.0);
+        let da = r.normals(nq * w, 1.0);
+        let mut kv = r.normals(m.max(1) * 2 * w, 1.0);
+        let mask: Vec<bool> = (0..m).map(|j| j % 3 != 1 || m == 1).collect();
+        let k: Vec<f32> = (0..m).flat_map(|j| kv[j * 2 * w..j * 2 * w + w].to_vec()).collect();
+        let v: Vec<f32> = (0..m).flat_map(|j| kv[j * 2 * w + w..(j + 1) * 2 * w].to_vec()).collect();
+        let (want, _, _) = attention_bwd_ref(&q, &k, &v, &da, 1, nq, m, heads, w, true, Some(&mask));
+        for j in (0..m).filter(|&j| !mask[j]) {
+            kv[j * 2 * w..(j + 1) * 2 * w].iter_mut().for_each(|x| *x = f32::NAN);
+        }
+        let qb = ctx.upload_f32(&q).unwrap();
+        let kb = ctx.upload_f32(&kv).unwrap();
+        let dab = ctx.upload_f32(&da).unwrap();
+        let mb = ctx.upload_u32(&mask.iter().map(|&b| b as u32).chain([0]).collect::<Vec<_>>()).unwrap();
+        let grad = ctx.buffer(nq * w).unwrap();
+        let stats = ctx.buffer(2 * nq * heads).unwrap();
+        ctx.poison(&grad);
+        let fwd = AttentionParams {
+            seqs: 1,
+            lq: nq as u32,
+            lk: m as u32,
+            heads: heads as u32,
+            dh: dh as u32,
+            scale: 1.0 / (dh as f32).sqrt(),
+            q_ld: w as u32,
+            v_off: w as u32,
+            kv_ld: 2 * w as u32,
+            mask_mode: 1,
+            out_ld: w as u32,
+            ..Default::default()
+        };
+        let bp = AttnBwdParams { do_ld: w as u32, dq_ld: w as u32, ..AttnBwdParams::from_forward(&fwd) };
+        let mut rec = Recorder::new();
+        rec.attention_bwd(&qb, &kb, &mb, &dab, &grad, &stats, bp, false);
+        run(&ctx, &mut rec);
+        let got = ctx.read_f32(&grad, nq * w).unwrap();
+        if m == 0 {
+            assert!(got.iter().all(|&x| x == 0.0), "no keys: no gradient");
+        } else {
+            let e = rel_err(&got, &want);
+            assert!(e <= F32_REL_TOL, "cross-attention backward nq {nq} m {m} heads {heads} dh {dh}: {e}");
+        }
+    }
+}
+
+#[test]
+fn elementwise_kernels() {
+    let Some(ctx) = gpu_or_skip() else { return };
+    let mut r = Rand::new(fresh_seed("elementwise"));
+    let n = 1000;
+    let x = r.normals(n + 5, 3.0);
+    let xb = ctx.upload_f32(&x).unwrap();
+    let y = ctx.buffer(3 * n).unwrap();
+    ctx.poison(&y);
+    let mut rec = Recorder::new();
+    rec.act_fwd(&xb, 5, &y, 0, n, Act::Silu);
+    rec.act_fwd(&xb, 5, &y, n, n, Act::Gelu);
+    rec.fill(&xb, &y, 2 * n, n, 0.25);
+    run(&ctx, &mut rec);
+    let got = ctx.read_f32(&y, 3 * n).unwrap();
+    let silu: Vec<f64> = x[5..].iter().map(|&v| v as f64 / (1.0 + (-v as f64).exp())).collect();
+    let gelu: Vec<f64> = x[5..]
+        .iter()
+        .map(|&v| {
+            let s = v as f64;
+            0.5 * s * (1.0 + ((2.0 / std::f64::consts::PI).sqrt() * (s + 0.044715 * s * s * s)).tanh())
+        })
+        .collect();
+    assert!(rel_err(&got[..n], &silu) <= F32_REL_TOL);
+    assert!(rel_err(&got[n..2 * n], &gelu) <= F32_REL_TOL);
+    assert!(got[2 * n..].iter().all(|&v| v == 0.25));
+    // the guidance mix in place, then copy_within and add_scaled
+    for lambda in [0.0f32, 1.0, 2.5, -0.5] {
+        let c = r.normals(n, 1.0);
+        let u = r.normals(n, 1.0);
+        let buf = ctx.upload_f32(&[c.clone(), u.clone()].concat()).unwrap();
+        let mut rec = Recorder::new();
+        rec.mix(&xb, &buf, 0, n, n, lambda);
+        run(&ctx, &mut rec);
+        let got = ctx.read_f32(&buf, n).unwrap();
+        if lambda == 0.0 {
+            assert_eq!(got, u, "lambda 0 is the null-label pass exactly");
+        } else if lambda == 1.0 {
+            assert_eq!(got, c, "lambda 1 is the conditional pass exactly");
+        } else {
+            let want: Vec<f64> = c
+                .iter()
+                .zip(&u)
+                .map(|(&c, &u)| (1.0 - lambda as f64) * u as f64 + lambda as f64 * c as f64)
+                .collect();
+            assert!(rel_err(&got, &want) <= F32_REL_TOL, "mix lambda {lambda}");
+        }
+        let mut rec = Recorder::new();
+        rec.copy_within(&xb, &buf, 0, n, n);
+        rec.add_scaled(&xb, 5, &buf, 0, n, -2.0);
+        run(&ctx, &mut rec);
+        let all = ctx.read_f32(&buf, 2 * n).unwrap();
+        assert_eq!(&all[n..], &got[..], "copy_within");
+        let want: Vec<f64> = got.iter().zip(&x[5..]).map(|(&g, &v)| g as f64 - 2.0 * v as f64).collect();
+        assert!(rel_err(&all[..n], &want) <= F32_REL_TOL, "add_scaled");
+    }
+}
+
+#[test]
+fn vjp_f16_matches_cpu_within_f16_tolerance() {
+    let Some(ctx) = gpu_or_skip() else { return };
+    if !gpu_common::has_f16(&ctx) {
+        return;
+    }
+    let mut r = Rand::new(fresh_seed("vjp f16"));
+    for (arch, m) in [(mlp(13, Some(5), Some(4)), 0usize), (tf(3, 2, 3, Some(4), Some(2)), 5)] {
+        let w = gpu_common::random_weights(&arch, r.word() as u64);
+        let cpu = Denoiser::<f32>::new(&arch, &w).unwrap();
+        let mut gpu = GpuBackend::new(ctx.clone(), &arch, &w, Precision::F16).unwrap();
+        let (rows, d) = (37, arch.dim());
+        let mask: Vec<bool> = (0..m).map(|j| j != 2).collect();
+        let feats = r.normals(m * arch.ctx_dim().unwrap_or(0), 1.0);
+        let labels: Vec<u32> = (0..rows).map(|_| r.below(arch.labels().unwrap() as u32 + 1)).collect();
+        let cond = r.normals(rows * arch.cond_dim().unwrap_or(0), 1.0);
+        let modes = vec![0u32; rows];
+        let x = r.normals(rows * d, 1.0);
+        let g = r.normals(rows * d, 1.0);
+        let chunk = Chunk {
+            first_index: 0,
+            modes: &modes,
+            labels: Some(&labels),
+            cond: arch.cond_dim().map(|_| &cond[..]),
+            context: arch.ctx_dim().map(|_| SceneRef { tokens: m, features: &feats, mask: &mask }),
+        };
+        let scene = arch.ctx_dim().map(|_| cpu.encode_context(&feats, &mask, m).unwrap());
+        let extra = Extra { cond: chunk.cond, labels: chunk.labels, ctx: scene.as_ref() };
+        let want = cpu.vjp(&x, rows, &cpu.step_table(400), &extra, &g);
+        let (_, got) = gpu.vjp(&x, 400, &chunk, &g).unwrap();
+        let e = rel_err(&got, &f64s(&want));
+        eprintln!("f16 vjp {arch:?}: rel err {e:.2e}");
+        assert!(e <= F16_REL_TOL, "f16 vjp {arch:?}: rel err {e}");
+    }
+}
+
+/// Wall time of one forward (`denoise`) against `forward_tape` + `vjp_tape` on the drive-like
+/// transformer and the toy mlp (`cargo test --test gpu_kernels vjp_speed_probe -- --ignored
+/// --nocapture`).
+#[test]
+#[ignore = "timing probe"]
+fn vjp_speed_probe() {
+    let Some(ctx) = gpu_or_skip() else { return };
+    let toy = ArchConfig::Mlp(MlpConfig {
+        dim: 2,
+        hidden: 128,
+        blocks: 3,
+        ratio: 2,
+        time_dim: 64,
+        cond_dim: None,
+        labels: Some(4),
+    });
+    let drive = ArchConfig::Transformer(TransformerConfig {
+        dim: 160,
+        tokens: 20,
+        width: 128,
+        heads: 4,
+        layers: 4,
+        ratio: 4,
+        time_dim: 64,
+        ctx_dim: Some(8),
+        ctx_layers: 2,
+        labels: Some(9),
+    });
+    let mut r = Rand::new(1);
+    for (name, arch, rows, m) in [("toy mlp", &toy, 256usize, 0usize), ("drive transformer", &drive, 64, 32)]
+    {
+        let w = gpu_common::random_weights(arch, 2);
+        let mut gpu = GpuBackend::new(ctx.clone(), arch, &w, Precision::F32).unwrap();
+        let d = arch.dim();
+        let mask: Vec<bool> = (0..m).map(|j| j % 7 != 3).collect();
+        let feats = r.normals(m * arch.ctx_dim().unwrap_or(0), 1.0);
+        let labels = vec![1u32; rows];
+        let modes = vec![0u32; rows];
+        let chunk = Chunk {
+            first_index: 0,
+            modes: &modes,
+            labels: Some(&labels),
+            cond: None,
+            context: arch.ctx_dim().map(|_| SceneRef { tokens: m, features: &feats, mask: &mask }),
+        };
+        let x = r.normals(rows * d, 1.0);
+        let g = r.normals(rows * d, 1.0);
+        let best = |f: &mut dyn FnMut()| {
+            f();
+            (0..3)
+                .map(|_| {
+                    let t = std::time::Instant::now();
+                    f();
+                    t.elapsed().as_secs_f64()
+                })
+                .fold(f64::INFINITY, f64::min)
+        };
+        let fwd = best(&mut || {
+            gpu.denoise(&x, 500, &chunk).unwrap();
+        });
+        let tape = best(&mut || {
+            gpu.forward_tape(&x, 500, &chunk).unwrap();
+        });
+        let bwd = best(&mut || {
+            gpu.vjp_tape(&g).unwrap();
+        });
+        eprintln!(
+            "{name}, {rows} rows on {}: denoise {:.1} ms, forward_tape {:.1} ms, vjp_tape {:.1} ms",
+            ctx.adapter.name,
+            fwd * 1e3,
+            tape * 1e3,
+            bwd * 1e3
+        );
     }
 }

@@ -197,3 +197,47 @@ fn modes_layout_unimodal_and_context_scenes() {
     assert!(Sampler::new(&tspec, &mut tb).run(&req, &mut |_| Ok(()), &mut |_| {}).is_err());
     let _ = SamplerKind::Ddim;
 }
+
+#[test]
+fn transformer_with_context_gives_the_same_bits_for_any_batch_size() {
+    // small chunks run in small padded blocks: a row's bits must not depend on its neighbours
+    let tm = random_model(
+        ArchConfig::Transformer(TransformerConfig {
+            dim: 10,
+            tokens: 5,
+            width: 12,
+            heads: 3,
+            layers: 2,
+            ratio: 2,
+            time_dim: 8,
+            ctx_dim: Some(4),
+            ctx_layers: 1,
+            labels: None,
+        }),
+        3,
+        11,
+    );
+    let spec = ModelSpec::from_model(&tm).unwrap();
+    let mut g = dmc::rng::PhiloxStream::new(2, 1);
+    let scenes = Scenes {
+        count: 2,
+        tokens: 3,
+        features: 4,
+        ctx: (0..24).map(|_| g.normal() as f32).collect(),
+        mask: vec![true, false, true, true, true, true],
+        cond: None,
+    };
+    let run = |batch: usize, threads: usize| {
+        let mut b = CpuBackend::new(Denoiser::<f32>::new(&tm.meta.arch, &tm.weights).unwrap(), Some(threads))
+            .unwrap();
+        let mut req = small_request();
+        req.modes = Modes::Counts(vec![70, 3, 90]);
+        req.scenes = Some(scenes.clone());
+        req.batch_size = batch;
+        collect(&spec, &mut b, &req)
+    };
+    let base = run(4096, 2);
+    for (batch, threads) in [(1usize, 1usize), (5, 2), (37, 1), (130, 2)] {
+        assert!(run(batch, threads) == base, "batch {batch} threads {threads} differ");
+    }
+}

@@ -668,6 +668,13 @@ impl Recorder {
         self.ew("copy_within", other, y, p);
     }
 
+    /// `y[y_off + i] += value x[x_off + i]`, `i < n` (x and y distinct buffers).
+    pub fn add_scaled(&mut self, x: &GBuf, x_off: usize, y: &GBuf, y_off: usize, n: usize, value: f32) {
+        let p =
+            EwParams { n: n as u32, x_off: x_off as u32, y_off: y_off as u32, value, ..Default::default() };
+        self.ew("add_scaled", x, y, p);
+    }
+
     /// LayerNorm input gradient of `p.rows` rows: `dx (+)= LN'(x)^T dy`.
     pub fn layer_norm_bwd(&mut self, x: &GBuf, gamma: &GBuf, dy: &GBuf, dx: &GBuf, mut p: LnBwdParams) {
         if p.rows == 0 {

@@ -38,7 +38,7 @@ pub enum Kernel {
     Reverse,
     /// Philox words and normals for tests (`philox_probe.wgsl`).
     PhiloxProbe,
-    /// Elementwise activation, fill, guidance mix and in-buffer copy (`elementwise.wgsl`).
+    /// Elementwise activation, fill, guidance mix, in-buffer copy and scaled add (`elementwise.wgsl`).
     Elementwise,
     /// LayerNorm input gradient (`layer_norm_backward.wgsl`).
     LayerNormBwd,
@@ -89,7 +89,7 @@ impl Kernel {
             Kernel::Rows => &["rows"],
             Kernel::Reverse => &["prior_draw", "reverse_step"],
             Kernel::PhiloxProbe => &["philox_probe"],
-            Kernel::Elementwise => &["act_fwd", "fill", "mix", "copy_within"],
+            Kernel::Elementwise => &["act_fwd", "fill", "mix", "copy_within", "add_scaled"],
             Kernel::LayerNormBwd => &["layer_norm_bwd"],
             Kernel::AttentionBwd => &["attn_bwd_q", "attn_bwd_kv"],
         }

@@ -17,7 +17,8 @@ use crate::gpu::kernels::{
     RowsParams,
 };
 
-use super::{self_attention, GpuBackend, Net};
+use super::{self_attention, ChunkInputs, GpuBackend, Net};
+use crate::gpu::GBuf;
 
 /// What the last recorded forward left on the device.
 #[derive(Clone, Copy, Debug)]
@@ -65,14 +66,13 @@ impl GpuBackend {
         let mut rec = Recorder::new();
         let inp = self.prepare(&mut rec, chunk, rows)?;
         let (tables, tw) = self.time_tables(&[t])?;
-        let _ = tw; // one step: row 0
         let xb = self.ws.buf("x", rows * d)?;
         self.ctx.write_f32(&xb, 0, x);
         let xhat = self.ws.buf("xhat", rows * d)?;
-        self.record_forward_tape(&mut rec, rows, inp.labels.is_some(), inp.ctx_tokens, &tables)?;
+        let info = self.record_forward_tape(&mut rec, &inp, 0, &tables, tw, &xb, &xhat)?;
         rec.submit(&self.ctx, &mut self.ws.cache, self.profile.as_mut())?;
         let out = self.ctx.read_f32(&xhat, rows * d)?;
-        self.tape = Some(TapeInfo { rows, ctx_tokens: inp.ctx_tokens });
+        self.tape = Some(info);
         Ok(out)
     }
 
@@ -129,20 +129,27 @@ impl GpuBackend {
         Ok((xhat, dx))
     }
 
-    /// The forward of `record_forward` (step row 0 of `tables`) with the tape kept.
-    fn record_forward_tape(
+    /// Record the forward of `record_forward` (step row `step` of `tables`, row width `tw`) from
+    /// `x [inp.rows, D]` into `xhat`, keeping the tape (buffers `tape.*`) for
+    /// [`GpuBackend::record_backward`]. `inp` comes from `prepare` (labels, condition, the scene's
+    /// K/V recorded once per chunk); `x` and `xhat` may be any buffers the tape does not use.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn record_forward_tape(
         &mut self,
         rec: &mut Recorder,
-        rows: usize,
-        has_labels: bool,
-        ctx_tokens: usize,
-        tables: &crate::gpu::GBuf,
-    ) -> Result<()> {
+        inp: &ChunkInputs,
+        step: usize,
+        tables: &GBuf,
+        tw: usize,
+        x: &GBuf,
+        xhat: &GBuf,
+    ) -> Result<TapeInfo> {
         let wb = self.weights.clone();
         let mb = self.mats.clone();
         let d = self.arch.dim();
-        let x = self.ws.buf("x", rows * d)?;
-        let xhat = self.ws.buf("xhat", rows * d)?;
+        let (rows, has_labels, ctx_tokens) = (inp.rows, inp.labels.is_some(), inp.ctx_tokens);
+        let t0 = step * tw;
+        let (x, xhat) = (x.clone(), xhat.clone());
         match &self.net {
             Net::Mlp(m) => {
                 let (h, rh, nb) = (m.cfg.hidden, m.cfg.ratio * m.cfg.hidden, m.blocks.len());
@@ -154,13 +161,13 @@ impl GpuBackend {
                 let ab = self.ws.buf("a", sz)?;
                 let base = if has_base { self.ws.buf("base", sh)? } else { wb.clone() };
                 let ip = m.in_proj;
-                let mut p = GemmParams::linear(rows, h, d, ip.w, 0);
+                let mut p = GemmParams::linear(rows, h, d, ip.w, t0 as u32);
                 if has_base {
                     p = p.resid(Resid::Buffer);
                 }
                 rec.gemm(&x, &mb, tables, &base, &th, p);
                 for (i, b) in m.blocks.iter().enumerate() {
-                    let shift = ((1 + i) * h) as u32;
+                    let shift = (t0 + (1 + i) * h) as u32;
                     let lp = LayerNormParams {
                         x_off: (i * sh) as u32,
                         ..LayerNormParams::new(rows, h, b.ln.g, shift)
@@ -218,7 +225,7 @@ impl GpuBackend {
                     rows: rows as u32,
                     width: w as u32,
                     use_table: 1,
-                    t_off: 0,
+                    t_off: t0 as u32,
                     use_emb: t.label_emb.is_some() as u32,
                     e_off: t.label_emb.unwrap_or(0),
                     out_stride: l as u32,
@@ -233,7 +240,7 @@ impl GpuBackend {
                         LayerNormParams { x_off: (cur * sl) as u32, ..LayerNormParams::new(nt, w, g, b) };
                     rec.layer_norm(&ts, &wb, &wb, &nb, lp);
                 };
-                let resid_gemm = |rec: &mut Recorder, cur: usize, a: &crate::gpu::GBuf, lin: super::Lin| {
+                let resid_gemm = |rec: &mut Recorder, cur: usize, a: &GBuf, lin: super::Lin| {
                     rec.copy_within(&wb, &ts, cur * sl, (cur + 1) * sl, sl);
                     let pp = GemmParams {
                         out_off: ((cur + 1) * sl) as u32,
@@ -309,11 +316,13 @@ impl GpuBackend {
                 );
             }
         }
-        Ok(())
+        Ok(TapeInfo { rows, ctx_tokens })
     }
 
-    /// The backward over the tape of `info`: `bwd.dx = (d xhat / d x)^T bwd.g`.
-    fn record_backward(&mut self, rec: &mut Recorder, info: TapeInfo) -> Result<()> {
+    /// Record the backward over the tape of `info` (the last [`GpuBackend::record_forward_tape`],
+    /// executed or still recorded before this): buffer `bwd.dx [rows, D] = (d xhat / d x)^T
+    /// bwd.g` (write the cotangent into `bwd.g` first).
+    pub(super) fn record_backward(&mut self, rec: &mut Recorder, info: TapeInfo) -> Result<()> {
         let wb = self.weights.clone();
         let mb = self.mats.clone();
         let d = self.arch.dim();

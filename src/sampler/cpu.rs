@@ -1,9 +1,12 @@
 //! The CPU engine as a [`Backend`]: fixed-size blocks of rows through the whole reverse chain,
 //! blocks in parallel with rayon (SPEC §3).
 //!
-//! Every block has exactly [`BLOCK_ROWS`] rows (the last one padded), so every row takes the
-//! same kernel path whatever the batch size, chunking or thread count: this is what makes a
-//! trajectory's bits depend on (seed, n) only (SPEC §1.8).
+//! A chunk runs in blocks of [`BLOCK_ROWS`] rows (a chunk smaller than that in one block padded
+//! to a multiple of 8, the last block padded to the block size). Every kernel computes a row with
+//! the same reduction order whatever the number of rows beside it (row-wise layer norm and
+//! attention, GEMMs whose blocking depends on K and N only), so a trajectory's bits depend on
+//! (seed, n) only, never on the batch size, chunking or thread count (SPEC §1.8; tested over
+//! batch sizes 1 to 4096 for both architectures).
 
 use rayon::prelude::*;
 
@@ -230,6 +233,8 @@ impl<N: CpuNet> CpuBackend<N> {
         if job.guidance.is_some() && !self.net.has_vjp() {
             return Err(Error::invalid("classifier guidance needs a network with a vector-Jacobian product"));
         }
+        // blocks of at most BLOCK_ROWS rows; a small chunk is padded to a multiple of 8 only
+        let block = BLOCK_ROWS.min(rows.div_ceil(8).max(1) * 8);
         let scene = self.net.scene(chunk.context)?;
         let steps: Vec<N::Step> = job.plan.iter().map(|c| self.net.step(c.t)).collect();
         let key = seed_key(job.seed);
@@ -237,22 +242,22 @@ impl<N: CpuNet> CpuBackend<N> {
         let net = &self.net;
         let prior = job.prior;
         let guided = out
-            .par_chunks_mut(BLOCK_ROWS * d)
+            .par_chunks_mut(block * d)
             .enumerate()
             .map(|(b, out_blk)| {
-                let r0 = b * BLOCK_ROWS;
+                let r0 = b * block;
                 let nr = out_blk.len() / d;
-                let mut x = vec![0f32; BLOCK_ROWS * d];
-                let mut xh = vec![0f32; BLOCK_ROWS * d];
+                let mut x = vec![0f32; block * d];
+                let mut xh = vec![0f32; block * d];
                 let mut z = vec![0f32; d];
                 let mut scratch = N::Scratch::default();
                 let cond: Option<Vec<f32>> = chunk.cond.map(|c| {
-                    let mut v = vec![0f32; BLOCK_ROWS * cond_w];
+                    let mut v = vec![0f32; block * cond_w];
                     v[..nr * cond_w].copy_from_slice(&c[r0 * cond_w..(r0 + nr) * cond_w]);
                     v
                 });
                 let labels: Option<Vec<u32>> = chunk.labels.map(|l| {
-                    let mut v = vec![l[r0]; BLOCK_ROWS];
+                    let mut v = vec![l[r0]; block];
                     v[..nr].copy_from_slice(&l[r0..r0 + nr]);
                     v
                 });
@@ -280,8 +285,8 @@ impl<N: CpuNet> CpuBackend<N> {
                         let l = labels.as_ref().expect("cfg needs labels (checked)");
                         let null = self.net_labels().unwrap_or(0) as u32;
                         let mut l2 = l.clone();
-                        l2.extend(std::iter::repeat_n(null, BLOCK_ROWS));
-                        (vec![0f32; 2 * BLOCK_ROWS * d], vec![0f32; 2 * BLOCK_ROWS * d], Some(l2))
+                        l2.extend(std::iter::repeat_n(null, block));
+                        (vec![0f32; 2 * block * d], vec![0f32; 2 * block * d], Some(l2))
                     }
                     None => (Vec::new(), Vec::new(), None),
                 };
@@ -291,12 +296,12 @@ impl<N: CpuNet> CpuBackend<N> {
                 };
                 let guided_scene = job.guidance.and_then(|g| g.scene_of(chunk.first_index));
                 let mut delta: Vec<f32> =
-                    if job.guidance.is_some() { vec![0f32; BLOCK_ROWS * d] } else { Vec::new() };
+                    if job.guidance.is_some() { vec![0f32; block * d] } else { Vec::new() };
                 let (mut x_in, mut dx, mut xh_it) = match job.guidance {
                     Some(g) if g.iters > 1 => {
-                        (vec![0f32; BLOCK_ROWS * d], vec![0f32; BLOCK_ROWS * d], vec![0f32; BLOCK_ROWS * d])
+                        (vec![0f32; block * d], vec![0f32; block * d], vec![0f32; block * d])
                     }
-                    Some(_) => (Vec::new(), vec![0f32; BLOCK_ROWS * d], Vec::new()),
+                    Some(_) => (Vec::new(), vec![0f32; block * d], Vec::new()),
                     None => (Vec::new(), Vec::new(), Vec::new()),
                 };
                 let mut guided_moves = 0u64;
@@ -321,7 +326,7 @@ impl<N: CpuNet> CpuBackend<N> {
                             let res = if it == 0 {
                                 net.denoise_vjp(
                                     &x,
-                                    BLOCK_ROWS,
+                                    block,
                                     &steps[i],
                                     scene.as_ref(),
                                     cond.as_deref(),
@@ -332,12 +337,12 @@ impl<N: CpuNet> CpuBackend<N> {
                                     &mut dx,
                                 )
                             } else {
-                                for j in 0..BLOCK_ROWS * d {
+                                for j in 0..block * d {
                                     x_in[j] = x[j] + delta[j];
                                 }
                                 net.denoise_vjp(
                                     &x_in,
-                                    BLOCK_ROWS,
+                                    block,
                                     &steps[i],
                                     scene.as_ref(),
                                     cond.as_deref(),
@@ -361,7 +366,7 @@ impl<N: CpuNet> CpuBackend<N> {
                         match job.cfg_scale {
                             None => net.denoise(
                                 &x,
-                                BLOCK_ROWS,
+                                block,
                                 &steps[i],
                                 scene.as_ref(),
                                 cond.as_deref(),
@@ -370,12 +375,12 @@ impl<N: CpuNet> CpuBackend<N> {
                                 &mut xh,
                             ),
                             Some(lambda) => {
-                                let half = BLOCK_ROWS * d;
+                                let half = block * d;
                                 x2[..half].copy_from_slice(&x);
                                 x2[half..].copy_from_slice(&x);
                                 net.denoise(
                                     &x2,
-                                    2 * BLOCK_ROWS,
+                                    2 * block,
                                     &steps[i],
                                     scene.as_ref(),
                                     cond2.as_deref(),

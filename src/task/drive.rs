@@ -321,6 +321,15 @@ impl Task for Drive {
         Some((TOKENS, FEATURES))
     }
 
+    /// The modes feasible in the scene (its layout's exits and the ego's speed; [`Scene`]'s
+    /// `feasible`), so an evaluation never asks for a left turn on a straight road.
+    fn scene_modes(&self, held_out: &Dataset, row: usize) -> Vec<u32> {
+        match scene_of(held_out, row) {
+            Ok(s) => (0..MODES as u32).filter(|&m| s.feasible[m as usize]).collect(),
+            Err(_) => (0..MODES as u32).collect(),
+        }
+    }
+
     fn generate(&self, n: usize, seed: u64) -> Result<Dataset> {
         let rows: Vec<(u64, Scene)> = (0..n as u64)
             .into_par_iter()
