@@ -169,3 +169,113 @@ fn without_an_adapter_gpu_fails_in_one_line_and_auto_falls_back() {
     assert!(err.contains("backend: cpu"), "{err}");
     assert!(p.join("a.safetensors").exists());
 }
+
+#[test]
+fn cfg_and_conditional_on_gpu_and_cpu() {
+    if gpu_common::gpu_or_skip().is_none() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path();
+    let init = |args: &[&str]| {
+        let (code, _, err) = dmc(args, p, &[]);
+        assert_eq!(code, 0, "{err}");
+    };
+    init(&[
+        "init",
+        "--arch",
+        "mlp",
+        "--dim",
+        "5",
+        "--hidden",
+        "32",
+        "--blocks",
+        "2",
+        "--modes",
+        "3",
+        "--labels",
+        "3",
+        "--delta",
+        "2",
+        "--train-steps",
+        "100",
+        "-o",
+        "mlp.safetensors",
+    ]);
+    init(&[
+        "init",
+        "--arch",
+        "transformer",
+        "--dim",
+        "9",
+        "--tokens",
+        "3",
+        "--width",
+        "24",
+        "--heads",
+        "3",
+        "--layers",
+        "2",
+        "--ctx-dim",
+        "5",
+        "--ctx-layers",
+        "1",
+        "--modes",
+        "3",
+        "--labels",
+        "3",
+        "--delta",
+        "2",
+        "--train-steps",
+        "100",
+        "-o",
+        "tf.safetensors",
+    ]);
+    write_scenes(&p.join("scenes.safetensors"), 2, 6, 5);
+    for (model, extra) in
+        [("mlp.safetensors", vec![]), ("tf.safetensors", vec!["--context", "scenes.safetensors"])]
+    {
+        for (method, scale) in [("cfg", "2.5"), ("cfg", "1"), ("conditional", "1")] {
+            let run = |backend: &str| {
+                let out = format!("{method}-{scale}-{backend}.safetensors");
+                let mut a = vec![
+                    "sample",
+                    "--model",
+                    model,
+                    "--method",
+                    method,
+                    "--guidance-scale",
+                    scale,
+                    "--mode",
+                    "all",
+                    "-n",
+                    "7",
+                    "--seed",
+                    "5",
+                    "--steps",
+                    "10",
+                    "--backend",
+                    backend,
+                    "-o",
+                    &out,
+                ];
+                a.extend_from_slice(&extra);
+                let (code, _, err) = dmc(&a, p, &[]);
+                assert_eq!(code, 0, "{model} {method} {scale} {backend}: {err}");
+                samples(&p.join(&out))
+            };
+            let (g, c) = (run("gpu"), run("cpu"));
+            assert_eq!(g.len(), c.len());
+            let scale_c = c.iter().fold(0f32, |m, v| m.max(v.abs())) as f64;
+            let err = g.iter().zip(&c).fold(0f64, |m, (a, b)| m.max((a - b).abs() as f64));
+            assert!(
+                err / scale_c <= 1e-4,
+                "{model} {method} {scale}: gpu vs cpu rel error {}",
+                err / scale_c
+            );
+        }
+        // lambda = 1 on the GPU is the conditional method's trajectories
+        let read = |name: &str| samples(&p.join(name));
+        assert_eq!(read("cfg-1-gpu.safetensors"), read("conditional-1-gpu.safetensors"), "{model}");
+    }
+}
