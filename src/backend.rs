@@ -103,7 +103,7 @@ pub struct Counters {
 
 /// An engine that runs the whole reverse chain for a chunk.
 pub trait Backend: Send {
-    /// A short description for stderr and JSON reports ("cpu (2 threads)", "gpu: <adapter>").
+    /// A short description for stderr and JSON reports (`cpu (2 threads)`, `gpu: ADAPTER`).
     fn describe(&self) -> String;
     /// The largest chunk the engine takes at once (the sampler splits by global index).
     fn max_rows(&self) -> usize;

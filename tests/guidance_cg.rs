@@ -100,7 +100,8 @@ fn cg_requests_are_checked_before_any_work() {
     let mut b = CpuBackend::new(Denoiser::<f32>::new(&m.meta.arch, &m.weights).unwrap(), None).unwrap();
     let task = task_by_name("toy2d").unwrap();
     let surrogate = TaskSurrogate::new(task.as_ref());
-    let cases: Vec<(Box<dyn Fn(&mut Request)>, &str)> = vec![
+    type Edit = Box<dyn Fn(&mut Request)>;
+    let cases: Vec<(Edit, &str)> = vec![
         (Box::new(|r| r.guidance_iters = 0), "--guidance-iters"),
         (Box::new(|r| r.guidance_window = Some((0, 10))), "--guidance-window 0:10"),
         (Box::new(|r| r.guidance_window = Some((10, 2000))), "T = 1000"),

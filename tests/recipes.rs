@@ -29,7 +29,20 @@ fn drive_recipe_trains_a_context_transformer_that_samples_dmc_data_scenes() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path();
     let out = ok(
-        &["train", "--task", "drive", "-n", "400", "--steps", "3", "--batch-size", "16", "-o", "d.safetensors", "--json"],
+        &[
+            "train",
+            "--task",
+            "drive",
+            "-n",
+            "400",
+            "--steps",
+            "3",
+            "--batch-size",
+            "16",
+            "-o",
+            "d.safetensors",
+            "--json",
+        ],
         p,
     );
     let v = json(&out);
@@ -38,8 +51,22 @@ fn drive_recipe_trains_a_context_transformer_that_samples_dmc_data_scenes() {
     ok(&["data", "--task", "drive", "-n", "3", "--seed", "5", "-o", "scenes.safetensors"], p);
     let out = ok(
         &[
-            "sample", "--model", "d.safetensors", "--context", "scenes.safetensors", "--mode", "all", "-n", "2",
-            "--steps", "4", "--backend", "cpu", "--json", "-o", "s.safetensors",
+            "sample",
+            "--model",
+            "d.safetensors",
+            "--context",
+            "scenes.safetensors",
+            "--mode",
+            "all",
+            "-n",
+            "2",
+            "--steps",
+            "4",
+            "--backend",
+            "cpu",
+            "--json",
+            "-o",
+            "s.safetensors",
         ],
         p,
     );
@@ -53,8 +80,22 @@ fn drive_recipe_trains_a_context_transformer_that_samples_dmc_data_scenes() {
     // dmc eval: the per-mode table with the drive metrics, coupled and CG
     let out = ok(
         &[
-            "eval", "--task", "drive", "--model", "d.safetensors", "--per-mode", "2", "--scenes", "2", "--held-out",
-            "40", "--steps", "3", "--backend", "cpu", "--json",
+            "eval",
+            "--task",
+            "drive",
+            "--model",
+            "d.safetensors",
+            "--per-mode",
+            "2",
+            "--scenes",
+            "2",
+            "--held-out",
+            "40",
+            "--steps",
+            "3",
+            "--backend",
+            "cpu",
+            "--json",
         ],
         p,
     );
@@ -64,8 +105,26 @@ fn drive_recipe_trains_a_context_transformer_that_samples_dmc_data_scenes() {
     }
     let out = ok(
         &[
-            "eval", "--task", "drive", "--model", "d.safetensors", "--per-mode", "1", "--scenes", "2", "--held-out",
-            "40", "--steps", "3", "--backend", "cpu", "--method", "cg", "--guidance-scale", "5", "--json",
+            "eval",
+            "--task",
+            "drive",
+            "--model",
+            "d.safetensors",
+            "--per-mode",
+            "1",
+            "--scenes",
+            "2",
+            "--held-out",
+            "40",
+            "--steps",
+            "3",
+            "--backend",
+            "cpu",
+            "--method",
+            "cg",
+            "--guidance-scale",
+            "5",
+            "--json",
         ],
         p,
     );
@@ -79,7 +138,18 @@ fn maze_recipe_follows_the_horizon_and_inpaints_start_and_goal() {
     let p = dir.path();
     ok(
         &[
-            "train", "--task", "maze", "--horizon", "16", "-n", "300", "--steps", "3", "--batch-size", "16", "-o",
+            "train",
+            "--task",
+            "maze",
+            "--horizon",
+            "16",
+            "-n",
+            "300",
+            "--steps",
+            "3",
+            "--batch-size",
+            "16",
+            "-o",
             "m.safetensors",
         ],
         p,
@@ -87,8 +157,23 @@ fn maze_recipe_follows_the_horizon_and_inpaints_start_and_goal() {
     ok(&["data", "--task", "maze", "--horizon", "16", "-n", "4", "-o", "starts.safetensors"], p);
     let out = ok(
         &[
-            "sample", "--model", "m.safetensors", "--context", "starts.safetensors", "--mode", "1", "-n", "3",
-            "--steps", "5", "--inpaint", "--backend", "cpu", "--json", "-o", "plans.safetensors",
+            "sample",
+            "--model",
+            "m.safetensors",
+            "--context",
+            "starts.safetensors",
+            "--mode",
+            "1",
+            "-n",
+            "3",
+            "--steps",
+            "5",
+            "--inpaint",
+            "--backend",
+            "cpu",
+            "--json",
+            "-o",
+            "plans.safetensors",
         ],
         p,
     );
@@ -111,8 +196,23 @@ fn maze_recipe_follows_the_horizon_and_inpaints_start_and_goal() {
     // eval infers the horizon from the model and reports the maze metrics
     let out = ok(
         &[
-            "eval", "--task", "maze", "--model", "m.safetensors", "--per-mode", "1", "--scenes", "3", "--held-out",
-            "30", "--steps", "3", "--inpaint", "--backend", "cpu", "--json",
+            "eval",
+            "--task",
+            "maze",
+            "--model",
+            "m.safetensors",
+            "--per-mode",
+            "1",
+            "--scenes",
+            "3",
+            "--held-out",
+            "30",
+            "--steps",
+            "3",
+            "--inpaint",
+            "--backend",
+            "cpu",
+            "--json",
         ],
         p,
     );

@@ -48,8 +48,9 @@ impl GpuBackend {
 
     /// One network evaluation `xhat_0 [rows, D]` at normalised `x [rows, D]`, step `t`, with the
     /// chunk's labels, condition and scene (as [`GpuBackend::denoise`], same numbers), recorded
-    /// on the device for [`GpuBackend::vjp_tape`]. `rows <=` [`GpuBackend::max_vjp_rows`]. Any
-    /// other evaluation on this engine ([`GpuBackend::denoise`], a run) discards the record.
+    /// on the device for [`GpuBackend::vjp_tape`]. `rows = chunk.rows()` (the modes themselves
+    /// are unused) and at most [`GpuBackend::max_vjp_rows`]. Any other evaluation on this engine
+    /// ([`GpuBackend::denoise`], a run) discards the record.
     pub fn forward_tape(&mut self, x: &[f32], t: usize, chunk: &Chunk) -> Result<Vec<f32>> {
         let rows = chunk.rows();
         let d = self.arch.dim();
