@@ -223,3 +223,65 @@ fn maze_recipe_follows_the_horizon_and_inpaints_start_and_goal() {
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("--inpaint"), "{err}");
 }
+
+#[test]
+fn every_recipe_serves_the_conditional_and_unimodal_objectives() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path();
+    ok(&["data", "--task", "drive", "-n", "2", "--seed", "9", "-o", "scenes.safetensors"], p);
+    for task in ["toy2d", "drive"] {
+        for objective in ["conditional", "unimodal"] {
+            let file = format!("{task}-{objective}.safetensors");
+            ok(
+                &[
+                    "train",
+                    "--task",
+                    task,
+                    "--objective",
+                    objective,
+                    "-n",
+                    "300",
+                    "--steps",
+                    "2",
+                    "--batch-size",
+                    "8",
+                    "-o",
+                    &file,
+                ],
+                p,
+            );
+            let method = if objective == "conditional" { "cfg" } else { "cg" };
+            let mut args = vec![
+                "sample",
+                "--model",
+                &file,
+                "--method",
+                method,
+                "--guidance-scale",
+                "2",
+                "--mode",
+                "0",
+                "-n",
+                "3",
+                "--steps",
+                "3",
+                "--backend",
+                "cpu",
+                "--json",
+                "-o",
+                "s.safetensors",
+            ];
+            if task == "drive" {
+                args.extend(["--context", "scenes.safetensors"]);
+            }
+            let v = json(&ok(&args, p));
+            let rows = v["trajectories"].as_u64().unwrap() * 3;
+            let ev = &v["network_evaluations"];
+            if method == "cfg" {
+                assert_eq!(ev["forward_rows"].as_u64().unwrap(), 2 * rows, "{task}: {v}");
+            } else {
+                assert_eq!(ev["backward_rows"].as_u64().unwrap(), rows, "{task}: {v}");
+            }
+        }
+    }
+}
