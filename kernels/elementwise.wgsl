@@ -1,7 +1,8 @@
 // Elementwise helpers over flat f32 ranges, one invocation per element. Used by classifier-free
 // guidance (`mix`, `copy_within`: SPEC §1.7, the conditional and null-label passes batched as 2N
 // rows) and by the recorded forward of the vector-Jacobian product (`act_fwd` keeps the GEMM's
-// pre-activation on the tape; `fill` zeroes gradient rows). Twin: EwParams (Rust).
+// pre-activation on the tape; `fill` zeroes gradient rows), by classifier guidance (`add_scaled`
+// shifts the reverse move) and by inpainting (`pin`). Twin: EwParams (Rust).
 
 struct EwParams {
     n: u32,
@@ -12,8 +13,9 @@ struct EwParams {
     // fill value, or lambda of `mix`
     value: f32,
     grid_x: u32,
-    _pad0: u32,
-    _pad1: u32,
+    // `pin`: pinned coordinates per row, and the row stride of y
+    width: u32,
+    ld: u32,
 }
 
 @group(0) @binding(0) var<storage, read> x: array<f32>;
@@ -88,4 +90,19 @@ fn add_scaled(@builtin(global_invocation_id) gid: vec3<u32>) {
         return;
     }
     y[p.y_off + i] = y[p.y_off + i] + p.value * x[p.x_off + i];
+}
+
+// Inpainting: y[y_off + r ld + j_q] = x[x_off + r width + q] for i = r width + q < n, the
+// coordinate j_q = u32(x[q]) (the table starts with the `width` coordinates as exact f32 integers,
+// then the pinned values [rows, width]; the coordinates are distinct)
+@compute @workgroup_size(64)
+fn pin(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let i = index(gid);
+    if (i >= p.n) {
+        return;
+    }
+    let r = i / p.width;
+    let q = i % p.width;
+    let j = u32(x[q]);
+    y[p.y_off + r * p.ld + j] = x[p.x_off + i];
 }

@@ -155,6 +155,9 @@ pub fn evaluate(
                 counts[m as usize] = o.per_mode;
             }
             let n: usize = counts.iter().sum();
+            if n == 0 {
+                continue; // a scene that admits no mode (drive: nothing feasible) is skipped
+            }
             let mut req = base(Modes::Counts(counts));
             req.scenes = Some(scene_of(&held_out, row));
             let surrogate = TaskSurrogate { task, scenes: Some(&held_out), first_scene: row };

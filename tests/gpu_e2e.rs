@@ -1,15 +1,19 @@
 //! The GPU engine end to end against the CPU engine: one network evaluation against
 //! `nn::Denoiser<f32>`, whole reverse chains against `sampler::CpuBackend` (mlp and transformer
-//! with context, DDPM and DDIM), chunked against unchunked, adapter selection and profiling.
+//! with context, DDPM and DDIM), chunked against unchunked, adapter selection and profiling,
+//! classifier-free guidance, classifier guidance (CG) and inpainting against the CPU engine.
 
 mod gpu_common;
 
-use dmc::backend::{Backend, Chunk, Job, PriorTable, SceneRef};
+use dmc::backend::{Backend, Chunk, Inpaint, Job, PriorTable, SceneRef};
 use dmc::gpu::{AdapterChoice, GpuBackend, GpuContext, Precision};
+use dmc::guidance::{Classifier, Guidance, TaskSurrogate};
+use dmc::model::Normalizer;
 use dmc::nn::{ArchConfig, Denoiser, Extra, MlpConfig, TransformerConfig};
 use dmc::process::{reverse_plan, SamplerKind};
 use dmc::sampler::cpu::CpuBackend;
 use dmc::schedule::{Schedule, ScheduleKind, Spacing};
+use dmc::task::task_by_name;
 use gpu_common::{fresh_seed, gpu_or_skip, rel_err, Rand, F16_CHAIN_REL_TOL, F16_REL_TOL, F32_REL_TOL};
 
 fn mlp_arch() -> ArchConfig {
@@ -498,4 +502,231 @@ fn cfg_needs_a_conditional_model() {
     };
     let e = gpu.run(&job, &chunk(&arch, &inp, 0), &mut out).unwrap_err().to_string();
     assert!(e.contains("conditional model"), "{e}");
+}
+
+/// A scene-dependent test classifier: `log p(L | x) = -|x - c|^2 / 2` with
+/// `c_j = L + 0.1 j + 0.5 scene`.
+struct Pull;
+
+impl Classifier for Pull {
+    fn log_prob_grad(&self, x: &[f64], target: u32, scene: Option<usize>) -> (f64, Vec<f64>) {
+        let s = scene.map_or(0.0, |s| 0.5 * s as f64);
+        let g: Vec<f64> = x.iter().enumerate().map(|(j, &v)| target as f64 + 0.1 * j as f64 + s - v).collect();
+        (-0.5 * g.iter().map(|v| v * v).sum::<f64>(), g)
+    }
+}
+
+fn toy_arch() -> ArchConfig {
+    ArchConfig::Mlp(MlpConfig {
+        dim: 2,
+        hidden: 16,
+        blocks: 2,
+        ratio: 2,
+        time_dim: 8,
+        cond_dim: None,
+        labels: None,
+    })
+}
+
+fn drive_arch() -> ArchConfig {
+    ArchConfig::Transformer(TransformerConfig {
+        dim: 160,
+        tokens: 20,
+        width: 12,
+        heads: 3,
+        layers: 2,
+        ratio: 2,
+        time_dim: 8,
+        ctx_dim: Some(28),
+        ctx_layers: 1,
+        labels: None,
+    })
+}
+
+/// `(out, counters)` of one run.
+fn run_on(b: &mut dyn Backend, job: &Job, ch: &Chunk, d: usize) -> (Vec<f32>, dmc::backend::Counters) {
+    let mut out = vec![f32::NAN; ch.rows() * d];
+    let c = b.run(job, ch, &mut out).unwrap();
+    (out, c)
+}
+
+#[test]
+fn cg_chain_matches_cpu_cg() {
+    let Some(ctx) = gpu_or_skip() else { return };
+    let mut r = Rand::new(fresh_seed("cg chain"));
+    let toy2d = task_by_name("toy2d").unwrap();
+    let drive = task_by_name("drive").unwrap();
+    let (toy_s, drive_s) = (TaskSurrogate::new(toy2d.as_ref()), TaskSurrogate::new(drive.as_ref()));
+    // (name, arch, classifier, k, rows, context tokens, steps, window, cfg, per_scene)
+    type Case<'a> = (&'a str, ArchConfig, &'a dyn Classifier, usize, usize, usize, usize, (usize, usize));
+    let cases: [(Case, Option<f32>, Option<u64>); 3] = [
+        (("toy mlp", toy_arch(), &toy_s, 4, 45, 0, 10, (250, 650)), None, None),
+        (("drive transformer", drive_arch(), &drive_s, drive.modes(), 6, 5, 6, (1, 700)), None, None),
+        // cfg and cg together, and a chunk that straddles scenes (the whole chunk's first
+        // index picks the scene, as on the CPU engine)
+        (("mlp cfg", mlp_arch(), &Pull, 3, 45, 0, 8, (300, 1000)), Some(2.0), Some(20)),
+    ];
+    for ((name, arch, cls, k, rows, m, steps, window), cfg, per_scene) in cases {
+        let w = gpu_common::random_weights(&arch, r.word() as u64);
+        let mut cpu = CpuBackend::new(Denoiser::<f32>::new(&arch, &w).unwrap(), Some(2)).unwrap();
+        let mut gpu = GpuBackend::new(ctx.clone(), &arch, &w, Precision::F32).unwrap();
+        let d = arch.dim();
+        let norm = Normalizer {
+            shift: (0..d).map(|i| 0.3 - 0.1 * (i % 5) as f32).collect(),
+            scale: (0..d).map(|i| 0.6 + 0.4 * (i % 3) as f32).collect(),
+        };
+        let pr = prior(&mut r, k, d);
+        let pl = plan(SamplerKind::Ddpm, steps, 0.0);
+        let guided = pl.iter().filter(|c| window.0 <= c.t && c.t <= window.1).count();
+        assert!(guided > 0 && guided < pl.len(), "{name}: the window must cover some moves only");
+        let mut inp = inputs(&mut r, &arch, rows, m, k);
+        if let Some(kl) = arch.labels() {
+            inp.labels.iter_mut().for_each(|l| *l %= kl as u32);
+        }
+        let ch = chunk(&arch, &inp, 10);
+        let seed = r.word() as u64;
+        let unguided = Job {
+            plan: &pl,
+            prior: &pr,
+            seed,
+            clip_x0: Some(2.5),
+            cfg_scale: cfg,
+            guidance: None,
+            inpaint: None,
+        };
+        let (plain, _) = run_on(&mut gpu, &unguided, &ch, d);
+        let mut first_iter: Option<Vec<f32>> = None;
+        for iters in [1, 2] {
+            for scale in [1.5, 0.0] {
+                let g = Guidance {
+                    scale,
+                    window,
+                    iters,
+                    classifier: cls,
+                    normalizer: &norm,
+                    per_scene: per_scene.unwrap_or(1 << 40),
+                    has_scenes: per_scene.is_some(),
+                };
+                let job = Job { guidance: Some(&g), ..unguided };
+                let (want, cc) = run_on(&mut cpu, &job, &ch, d);
+                let (got, gc) = run_on(&mut gpu, &job, &ch, d);
+                assert_eq!(cc, gc, "{name} iters {iters}: counters");
+                let passes = if cfg.is_some() { 2 } else { 1 };
+                let fwd = rows * (passes * (pl.len() - guided) + iters * guided);
+                assert_eq!((gc.forward_rows, gc.backward_rows), (fwd as u64, (rows * iters * guided) as u64));
+                let e = rel_err(&got, &f64s(&want));
+                eprintln!("cg {name} iters {iters} eta {scale}: rel err {e:.2e}");
+                assert!(e <= F32_REL_TOL, "cg {name} iters {iters} eta {scale}: rel err {e}");
+                if scale == 0.0 && cfg.is_some() {
+                    // a guided move evaluates the conditional pass only (no CFG mix), as on the CPU
+                } else if scale == 0.0 {
+                    let e = rel_err(&got, &f64s(&plain));
+                    assert!(e <= F32_REL_TOL, "{name}: eta = 0 vs unguided GPU: rel err {e}");
+                } else {
+                    assert!(rel_err(&got, &f64s(&plain)) > 1e-3, "{name}: eta {scale} must move the samples");
+                    match &first_iter {
+                        None => first_iter = Some(got.clone()),
+                        Some(one) => assert!(one != &got, "{name}: a second iteration must refine the shift"),
+                    }
+                    // sub-chunks (odd sizes) give the same bits
+                    let mut small = GpuBackend::new(ctx.clone(), &arch, &w, Precision::F32).unwrap();
+                    small.set_max_rows(if cfg.is_some() { 14 } else { 4 });
+                    let (parts, pc) = run_on(&mut small, &job, &ch, d);
+                    assert_eq!(pc, gc, "{name}: chunked counters");
+                    assert_eq!(got, parts, "{name} iters {iters}: cg in chunks differs");
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn inpainting_matches_cpu_and_pins_exactly() {
+    let Some(ctx) = gpu_or_skip() else { return };
+    let mut r = Rand::new(fresh_seed("inpaint"));
+    let arch = mlp_arch();
+    let (d, c, rows) = (arch.dim(), arch.cond_dim().unwrap(), 37);
+    let w = gpu_common::random_weights(&arch, r.word() as u64);
+    let mut cpu = CpuBackend::new(Denoiser::<f32>::new(&arch, &w).unwrap(), Some(2)).unwrap();
+    let mut gpu = GpuBackend::new(ctx.clone(), &arch, &w, Precision::F32).unwrap();
+    let mut small = GpuBackend::new(ctx.clone(), &arch, &w, Precision::F32).unwrap();
+    small.set_max_rows(10);
+    // x[0] is pinned twice: the last pair wins, as on the CPU
+    let ip = Inpaint {
+        pairs: vec![(0, 0), (4, 2), (5, 1), (0, 2)],
+        shift: vec![0.5, -1.25, 0.0, 2.0],
+        scale: vec![1.5, 0.75, 3.0, 0.3],
+    };
+    let pr = prior(&mut r, 3, d);
+    let pl = plan(SamplerKind::Ddpm, 8, 0.0);
+    let mut inp = inputs(&mut r, &arch, rows, 0, 3);
+    inp.labels.iter_mut().for_each(|l| *l %= 4);
+    let ch = chunk(&arch, &inp, 1234);
+    let norm = Normalizer { shift: vec![0.1; d], scale: vec![0.8; d] };
+    let g = Guidance {
+        scale: 1.0,
+        window: (1, 600),
+        iters: 2,
+        classifier: &Pull,
+        normalizer: &norm,
+        per_scene: 1 << 40,
+        has_scenes: false,
+    };
+    for (cfg, guidance) in [(None, None), (Some(1.5), None), (None, Some(&g))] {
+        let job = Job {
+            plan: &pl,
+            prior: &pr,
+            seed: r.word() as u64,
+            clip_x0: None,
+            cfg_scale: cfg,
+            guidance,
+            inpaint: Some(&ip),
+        };
+        let (want, cc) = run_on(&mut cpu, &job, &ch, d);
+        let (got, gc) = run_on(&mut gpu, &job, &ch, d);
+        assert_eq!(cc, gc, "counters");
+        let e = rel_err(&got, &f64s(&want));
+        eprintln!("inpaint cfg {cfg:?} cg {}: rel err {e:.2e}", guidance.is_some());
+        assert!(e <= F32_REL_TOL, "inpaint cfg {cfg:?}: rel err {e}");
+        for row in 0..rows {
+            for (j, p) in [(0, 3), (4, 1), (5, 2)] {
+                let v = (inp.cond[row * c + ip.pairs[p].1] - ip.shift[p]) / ip.scale[p];
+                assert_eq!(got[row * d + j].to_bits(), v.to_bits(), "row {row} x[{j}]");
+                assert_eq!(want[row * d + j].to_bits(), v.to_bits(), "cpu row {row} x[{j}]");
+            }
+        }
+        let (parts, _) = run_on(&mut small, &job, &ch, d);
+        assert_eq!(got, parts, "inpainting in chunks differs");
+    }
+    // the same refusals, word for word, as the CPU engine
+    let job = |ip| Job {
+        plan: &pl,
+        prior: &pr,
+        seed: 1,
+        clip_x0: None,
+        cfg_scale: None,
+        guidance: None,
+        inpaint: Some(ip),
+    };
+    let bad = Inpaint { pairs: vec![(6, 0)], shift: vec![0.0], scale: vec![1.0] };
+    let bad_col = Inpaint { pairs: vec![(1, 3)], shift: vec![0.0], scale: vec![1.0] };
+    for ip in [&bad, &bad_col] {
+        let mut out = vec![0f32; rows * d];
+        let e = gpu.run(&job(ip), &ch, &mut out).unwrap_err().to_string();
+        assert_eq!(e, cpu.run(&job(ip), &ch, &mut out).unwrap_err().to_string());
+        assert!(e.contains(&format!("x[{}]", ip.pairs[0].0)), "{e}");
+    }
+    let plain = toy_arch();
+    let w = gpu_common::random_weights(&plain, 3);
+    let mut gpu = GpuBackend::new(ctx, &plain, &w, Precision::F32).unwrap();
+    let mut cpu = CpuBackend::new(Denoiser::<f32>::new(&plain, &w).unwrap(), Some(2)).unwrap();
+    let pr = prior(&mut r, 3, 2);
+    let modes = vec![0u32; 4];
+    let ch = Chunk { first_index: 0, modes: &modes, labels: None, cond: None, context: None };
+    let ip = Inpaint { pairs: vec![(0, 0)], shift: vec![0.0], scale: vec![1.0] };
+    let job = Job { prior: &pr, ..job(&ip) };
+    let mut out = vec![0f32; 8];
+    let e = gpu.run(&job, &ch, &mut out).unwrap_err().to_string();
+    assert_eq!(e, cpu.run(&job, &ch, &mut out).unwrap_err().to_string());
+    assert!(e.contains("inpainting needs a global condition"), "{e}");
 }

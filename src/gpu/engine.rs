@@ -782,7 +782,18 @@ impl GpuBackend {
         self.ctx.read_f32(&xhat, rows * d)
     }
 
-    fn run_chunk(&mut self, job: &Job, chunk: &Chunk, out: &mut [f32]) -> Result<()> {
+    /// The whole chain of one chunk (`chunk.rows()` within [`Backend::max_rows`], and within
+    /// [`GpuBackend::max_vjp_rows`] under classifier guidance). `scene` is the guidance scene of
+    /// the caller's whole chunk.
+    ///
+    /// Unguided moves are recorded up front and submitted together. Classifier guidance is a
+    /// host round trip per guided move and iteration, because the classifier runs on the host:
+    /// the recorded forward is submitted and `xhat_0` read back, the cotangent computed per row
+    /// on the host ([`crate::guidance::Guidance::cotangent`]) and uploaded, the backward
+    /// submitted and `dx` read back, and the shift accumulated on the host in the CPU engine's
+    /// order (`delta += eta (noise sigma_L)^2 dx` per row, in f32) before the fused reverse move
+    /// adds it.
+    fn run_chunk(&mut self, job: &Job, chunk: &Chunk, out: &mut [f32], scene: Option<usize>) -> Result<()> {
         self.tape = None;
         let rows = chunk.rows();
         let d = self.arch.dim();
@@ -836,28 +847,112 @@ impl GpuBackend {
         self.ctx.write_f32(&coeff_b, 0, &coeffs);
         let x = self.ws.buf("x", net_rows * d)?;
         let xhat = self.ws.buf("xhat", net_rows * d)?;
+        let n = rows * d;
+        // inpainting: the pinned values per row, computed once on the host with the CPU
+        // engine's expression (the table: the coordinates, then [rows, pairs] values)
+        let pins = match (job.inpaint, chunk.cond) {
+            (Some(ip), Some(cv)) => {
+                let cw = cv.len() / rows.max(1);
+                // a coordinate pinned twice takes its last pair, as the CPU engine's loop
+                let mut last: Vec<(usize, usize)> = Vec::new();
+                for (p, &(j, _)) in ip.pairs.iter().enumerate() {
+                    match last.iter_mut().find(|e| e.0 == j) {
+                        Some(e) => e.1 = p,
+                        None => last.push((j, p)),
+                    }
+                }
+                let w = last.len();
+                let mut table: Vec<f32> = last.iter().map(|&(j, _)| j as f32).collect();
+                for r in 0..rows {
+                    table.extend(
+                        last.iter().map(|&(_, p)| (cv[r * cw + ip.pairs[p].1] - ip.shift[p]) / ip.scale[p]),
+                    );
+                }
+                let b = self.ws.buf("inpaint", table.len())?;
+                self.ctx.write_f32(&b, 0, &table);
+                Some((b, w))
+            }
+            _ => None,
+        };
+        let pin = |rec: &mut Recorder| {
+            if let Some((b, w)) = &pins {
+                rec.pin(b, &x, rows, *w, d);
+            }
+        };
         let mut rp = ReverseParams::new(rows, d, job.seed, chunk.first_index, pr.k);
         if let Some(v) = job.clip_x0 {
             (rp.use_clip, rp.clip) = (1, v);
         }
         rp.stream = crate::rng::STREAM_PRIOR;
         rec.prior_draw(&x, &modes, &prior_b, rp);
-        let n = rows * d;
+        pin(&mut rec);
         if job.cfg_scale.is_some() {
             rec.copy_within(&coeff_b, &x, 0, n, n);
         }
-        for i in 0..job.plan.len() {
-            self.record_forward(&mut rec, &inp, i, &tables, tw)?;
-            if let Some(lambda) = job.cfg_scale {
-                rec.mix(&coeff_b, &xhat, 0, n, n, lambda);
+        // classifier guidance: the tape's forward takes the conditional rows [0, N) of the
+        // chunk's inputs (labels, condition, MLP base, scene K/V all lay them out first)
+        let tape_inp = ChunkInputs { rows, labels: inp.labels.clone(), ctx_tokens: inp.ctx_tokens };
+        let mut delta: Vec<f32> = Vec::new();
+        let mut cot: Vec<f32> = Vec::new();
+        for (i, c) in job.plan.iter().enumerate() {
+            let guide = job.guidance.filter(|g| g.guides(c.t));
+            if let Some(g) = guide {
+                delta.clear();
+                delta.resize(n, 0.0);
+                cot.resize(n, 0.0);
+                let delta_b = self.ws.buf("cg.delta", n)?;
+                for it in 0..g.iters {
+                    // it = 0 at x_t (its xhat_0 is the move's), then at x_t + delta
+                    let (src, dst) = if it == 0 {
+                        (x.clone(), xhat.clone())
+                    } else {
+                        let (xin, xh_it) = (self.ws.buf("cg.x", n)?, self.ws.buf("cg.xhat", n)?);
+                        // everything reading cg.delta was submitted by the last iteration
+                        self.ctx.write_f32(&delta_b, 0, &delta);
+                        rec.act_fwd(&x, 0, &xin, 0, n, Act::None);
+                        rec.add_scaled(&delta_b, 0, &xin, 0, n, 1.0);
+                        (xin, xh_it)
+                    };
+                    let info = self.record_forward_tape(&mut rec, &tape_inp, i, &tables, tw, &src, &dst)?;
+                    rec.submit(&self.ctx, &mut self.ws.cache, self.profile.as_mut())?;
+                    let xh0 = self.ctx.read_f32(&dst, n)?;
+                    for r in 0..rows {
+                        let row = r * d..(r + 1) * d;
+                        g.cotangent(&xh0[row.clone()], chunk.modes[r], scene, &mut cot[row]);
+                    }
+                    let (gb, dxb) = self.vjp_io(rows)?;
+                    self.ctx.write_f32(&gb, 0, &cot);
+                    self.record_backward(&mut rec, info)?;
+                    rec.submit(&self.ctx, &mut self.ws.cache, self.profile.as_mut())?;
+                    let dx = self.ctx.read_f32(&dxb, n)?;
+                    for r in 0..rows {
+                        let sd = c.noise * pr.sigmas[chunk.modes[r] as usize] as f64;
+                        let w = (g.scale * sd * sd) as f32;
+                        for j in r * d..(r + 1) * d {
+                            delta[j] += w * dx[j];
+                        }
+                    }
+                }
+                self.ctx.write_f32(&delta_b, 0, &delta);
+            } else {
+                self.record_forward(&mut rec, &inp, i, &tables, tw)?;
+                if let Some(lambda) = job.cfg_scale {
+                    rec.mix(&coeff_b, &xhat, 0, n, n, lambda);
+                }
             }
             rp.stream = (i + 1) as u32;
             rp.step = i as u32;
             rec.reverse_step(&x, &xhat, &modes, &prior_b, &coeff_b, rp);
+            if guide.is_some() {
+                let delta_b = self.ws.buf("cg.delta", n)?;
+                rec.add_scaled(&delta_b, 0, &x, 0, n, 1.0);
+            }
+            pin(&mut rec);
             if job.cfg_scale.is_some() && i + 1 < job.plan.len() {
                 rec.copy_within(&coeff_b, &x, 0, n, n);
             }
         }
+        self.tape = None;
         rec.submit(&self.ctx, &mut self.ws.cache, self.profile.as_mut())?;
         let v = self.ctx.read_f32(&x, rows * d)?;
         out[..rows * d].copy_from_slice(&v);
@@ -918,44 +1013,70 @@ impl Backend for GpuBackend {
         self.max_rows
     }
 
+    /// Runs the chain in sub-chunks of at most [`Backend::max_rows`] rows (half that under
+    /// classifier-free guidance, at most [`GpuBackend::max_vjp_rows`] under classifier
+    /// guidance). Classifier guidance costs a host round trip per guided move and iteration (the
+    /// classifier runs on the host); unguided moves run without one.
     fn run(&mut self, job: &Job, chunk: &Chunk, out: &mut [f32]) -> Result<Counters> {
-        if job.inpaint.is_some() {
-            return Err(Error::Gpu(
-                "inpainting is not implemented on the GPU engine yet; use --backend cpu".into(),
-            ));
-        }
-        if job.guidance.is_some() {
-            return Err(Error::Gpu(
-                "classifier guidance is not implemented on the GPU engine yet; use --backend cpu".into(),
-            ));
-        }
         if job.cfg_scale.is_some() && (chunk.labels.is_none() || self.arch.labels().is_none()) {
             return Err(Error::invalid(
                 "classifier-free guidance needs a conditional model (--labels K) and labels",
             ));
         }
+        let (rows, d) = (chunk.rows(), self.arch.dim());
+        if let Some(ip) = job.inpaint {
+            let c = chunk.cond.map(|c| c.len() / rows.max(1)).ok_or_else(|| {
+                Error::invalid("inpainting needs a global condition (cond in --context FILE)")
+            })?;
+            if let Some(&(j, col)) = ip.pairs.iter().find(|&&(j, col)| j >= d || col >= c) {
+                return Err(Error::invalid(format!(
+                    "inpainting pins x[{j}] to cond[{col}], but D = {d} and the condition has {c} columns"
+                )));
+            }
+            if ip.shift.len() != ip.pairs.len() || ip.scale.len() != ip.pairs.len() {
+                return Err(Error::invalid(format!(
+                    "inpainting has {} pairs but {} shifts and {} scales",
+                    ip.pairs.len(),
+                    ip.shift.len(),
+                    ip.scale.len()
+                )));
+            }
+        }
         // guidance evaluates 2 rows per trajectory
         let passes = if job.cfg_scale.is_some() { 2 } else { 1 };
-        let (rows, d) = (chunk.rows(), self.arch.dim());
         if out.len() < rows * d {
             return Err(Error::invalid(format!("output has {} numbers, expected {rows} x {d}", out.len())));
         }
+        let mut cap = (self.max_rows / passes).max(1);
+        if job.guidance.is_some() {
+            cap = cap.min(self.max_vjp_rows());
+        }
+        // the scene of the whole chunk (chunks never straddle scenes)
+        let scene = job.guidance.and_then(|g| g.scene_of(chunk.first_index));
+        let cw = chunk.cond.map_or(0, |c| c.len() / rows.max(1));
         let mut start = 0;
         while start < rows {
-            let n = (rows - start).min((self.max_rows / passes).max(1));
+            let n = (rows - start).min(cap);
             let sub = Chunk {
                 first_index: chunk.first_index + start as u64,
                 modes: &chunk.modes[start..start + n],
                 labels: chunk.labels.map(|l| &l[start..start + n]),
-                cond: chunk
-                    .cond
-                    .map(|c| &c[start * (c.len() / rows.max(1))..(start + n) * (c.len() / rows.max(1))]),
+                cond: chunk.cond.map(|c| &c[start * cw..(start + n) * cw]),
                 context: chunk.context,
             };
-            self.run_chunk(job, &sub, &mut out[start * d..(start + n) * d])?;
+            self.run_chunk(job, &sub, &mut out[start * d..(start + n) * d], scene)?;
             start += n;
         }
-        Ok(Counters { forward_rows: (passes * rows * job.plan.len()) as u64, backward_rows: 0 })
+        let moves = job.plan.len() as u64;
+        let (guided, iters) = match job.guidance {
+            Some(g) => (job.plan.iter().filter(|c| g.guides(c.t)).count() as u64, g.iters as u64),
+            None => (0, 0),
+        };
+        let rows = rows as u64;
+        Ok(Counters {
+            forward_rows: rows * (passes as u64 * (moves - guided) + iters * guided),
+            backward_rows: rows * iters * guided,
+        })
     }
 }
 

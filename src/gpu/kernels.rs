@@ -195,7 +195,10 @@ pub struct EwParams {
     pub act: u32,
     pub value: f32,
     pub grid_x: u32,
-    pub _pad: [u32; 2],
+    /// `pin`: pinned coordinates per row.
+    pub width: u32,
+    /// `pin`: the row stride of y.
+    pub ld: u32,
 }
 
 /// `layer_norm_backward.wgsl` LnBwdParams.
@@ -673,6 +676,23 @@ impl Recorder {
         let p =
             EwParams { n: n as u32, x_off: x_off as u32, y_off: y_off as u32, value, ..Default::default() };
         self.ew("add_scaled", x, y, p);
+    }
+
+    /// Inpainting: `y[r ld + j_q] = table[width + r width + q]` for rows `r < rows` and `q <
+    /// width`, where `table` starts with the `width` coordinates `j_q` (distinct, as exact f32
+    /// integers) and then holds the pinned values `[rows, width]`.
+    pub fn pin(&mut self, table: &GBuf, y: &GBuf, rows: usize, width: usize, ld: usize) {
+        if width == 0 {
+            return;
+        }
+        let p = EwParams {
+            n: (rows * width) as u32,
+            x_off: width as u32,
+            width: width as u32,
+            ld: ld as u32,
+            ..Default::default()
+        };
+        self.ew("pin", table, y, p);
     }
 
     /// LayerNorm input gradient of `p.rows` rows: `dx (+)= LN'(x)^T dy`.

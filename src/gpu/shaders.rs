@@ -38,7 +38,8 @@ pub enum Kernel {
     Reverse,
     /// Philox words and normals for tests (`philox_probe.wgsl`).
     PhiloxProbe,
-    /// Elementwise activation, fill, guidance mix, in-buffer copy and scaled add (`elementwise.wgsl`).
+    /// Elementwise activation, fill, guidance mix, in-buffer copy, scaled add and
+    /// inpainting pins (`elementwise.wgsl`).
     Elementwise,
     /// LayerNorm input gradient (`layer_norm_backward.wgsl`).
     LayerNormBwd,
@@ -89,7 +90,7 @@ impl Kernel {
             Kernel::Rows => &["rows"],
             Kernel::Reverse => &["prior_draw", "reverse_step"],
             Kernel::PhiloxProbe => &["philox_probe"],
-            Kernel::Elementwise => &["act_fwd", "fill", "mix", "copy_within", "add_scaled"],
+            Kernel::Elementwise => &["act_fwd", "fill", "mix", "copy_within", "add_scaled", "pin"],
             Kernel::LayerNormBwd => &["layer_norm_bwd"],
             Kernel::AttentionBwd => &["attn_bwd_q", "attn_bwd_kv"],
         }

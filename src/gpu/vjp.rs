@@ -323,7 +323,6 @@ impl GpuBackend {
     /// The device buffers [`GpuBackend::record_backward`] reads the cotangent from and writes dx
     /// to: `(bwd.g, bwd.dx)`, each at least `rows x D` (for the engine's own guided moves: write
     /// g, record the backward, submit, read dx).
-    #[allow(dead_code)]
     pub(super) fn vjp_io(&mut self, rows: usize) -> Result<(GBuf, GBuf)> {
         let d = self.arch.dim();
         Ok((self.ws.buf("bwd.g", rows * d)?, self.ws.buf("bwd.dx", rows * d)?))
