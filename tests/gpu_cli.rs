@@ -1,7 +1,7 @@
 //! Issue #5 end to end through the command line: the same `dmc sample` request on
 //! `--backend gpu` and `--backend cpu` gives the same trajectories within f32 tolerance
-//! (mlp and transformer with context; coupled and unimodal; DDPM and DDIM), and the
-//! no-adapter behaviour of `gpu` and `auto`.
+//! (mlp and transformer with context; coupled and unimodal; DDPM and DDIM; cfg and conditional;
+//! classifier guidance and maze inpainting), and the no-adapter behaviour of `gpu` and `auto`.
 
 mod gpu_common;
 
@@ -277,5 +277,137 @@ fn cfg_and_conditional_on_gpu_and_cpu() {
         // lambda = 1 on the GPU is the conditional method's trajectories
         let read = |name: &str| samples(&p.join(name));
         assert_eq!(read("cfg-1-gpu.safetensors"), read("conditional-1-gpu.safetensors"), "{model}");
+    }
+}
+
+fn json(out: &str) -> serde_json::Value {
+    serde_json::from_str(out.trim()).unwrap_or_else(|e| panic!("{e}: {out}"))
+}
+
+fn rel(g: &[f32], c: &[f32]) -> f64 {
+    assert_eq!(g.len(), c.len());
+    let scale = c.iter().fold(0f32, |m, v| m.max(v.abs())) as f64;
+    g.iter().zip(c).fold(0f64, |m, (a, b)| m.max((a - b).abs() as f64)) / scale
+}
+
+#[test]
+fn cg_and_inpainting_on_gpu_and_cpu() {
+    if gpu_common::gpu_or_skip().is_none() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path();
+    // classifier guidance on the embedded toy2d model: same trajectories and counters
+    let cg = |backend: &str| {
+        let out = format!("cg-{backend}.safetensors");
+        let (code, stdout, err) = dmc(
+            &[
+                "sample",
+                "--method",
+                "cg",
+                "--guidance-scale",
+                "2",
+                "--guidance-iters",
+                "2",
+                "--guidance-window",
+                "1:500",
+                "--steps",
+                "20",
+                "--mode",
+                "all",
+                "-n",
+                "13",
+                "--json",
+                "--backend",
+                backend,
+                "-o",
+                &out,
+            ],
+            p,
+            &[],
+        );
+        assert_eq!(code, 0, "cg {backend}: {err}");
+        (samples(&p.join(&out)), json(&stdout))
+    };
+    let ((g, gv), (c, cv)) = (cg("gpu"), cg("cpu"));
+    assert!(gv["backend"].as_str().is_some_and(|b| b.starts_with("gpu")), "{gv}");
+    let trajectories = gv["trajectories"].as_u64().unwrap();
+    // 20 trailing steps of 1000: 10 of them in 1..=500, 2 iterations each
+    assert_eq!(gv["network_evaluations"]["backward_rows"], trajectories * 2 * 10, "{gv}");
+    assert_eq!(gv["network_evaluations"]["forward_rows"], trajectories * (10 + 2 * 10), "{gv}");
+    assert_eq!(gv["network_evaluations"], cv["network_evaluations"]);
+    let e = rel(&g, &c);
+    assert!(e <= 1e-4, "cg: gpu vs cpu rel error {e}");
+
+    // maze start/goal inpainting: same trajectories, pinned to the scene's condition
+    let (code, _, err) = dmc(
+        &[
+            "train",
+            "--task",
+            "maze",
+            "--horizon",
+            "8",
+            "-n",
+            "200",
+            "--steps",
+            "3",
+            "--batch-size",
+            "16",
+            "-o",
+            "m.safetensors",
+        ],
+        p,
+        &[],
+    );
+    assert_eq!(code, 0, "{err}");
+    let (code, _, err) =
+        dmc(&["data", "--task", "maze", "--horizon", "8", "-n", "3", "-o", "starts.safetensors"], p, &[]);
+    assert_eq!(code, 0, "{err}");
+    let inpaint = |backend: &str| {
+        let out = format!("plans-{backend}.safetensors");
+        let (code, _, err) = dmc(
+            &[
+                "sample",
+                "--model",
+                "m.safetensors",
+                "--context",
+                "starts.safetensors",
+                "--mode",
+                "1",
+                "-n",
+                "4",
+                "--steps",
+                "6",
+                "--inpaint",
+                "--backend",
+                backend,
+                "-o",
+                &out,
+            ],
+            p,
+            &[],
+        );
+        assert_eq!(code, 0, "inpaint {backend}: {err}");
+        samples(&p.join(&out))
+    };
+    let (g, c) = (inpaint("gpu"), inpaint("cpu"));
+    let e = rel(&g, &c);
+    assert!(e <= 1e-4, "inpainting: gpu vs cpu rel error {e}");
+    let bytes = std::fs::read(p.join("starts.safetensors")).unwrap();
+    let st = SafeTensors::deserialize(&bytes).unwrap();
+    let cond: Vec<f32> = st
+        .tensor("cond")
+        .unwrap()
+        .data()
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect();
+    let d = 6 * 8;
+    assert_eq!(g.len(), 12 * d);
+    for r in 0..12 {
+        let (x, s) = (&g[r * d..(r + 1) * d], &cond[(r / 4) * 4..(r / 4) * 4 + 4]);
+        for (got, want) in [(x[0], s[0]), (x[1], s[1]), (x[d - 6], s[2]), (x[d - 5], s[3])] {
+            assert!((got - want).abs() < 1e-4 * want.abs().max(1.0), "plan {r}: {got} vs {want}");
+        }
     }
 }

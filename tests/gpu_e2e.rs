@@ -511,7 +511,8 @@ struct Pull;
 impl Classifier for Pull {
     fn log_prob_grad(&self, x: &[f64], target: u32, scene: Option<usize>) -> (f64, Vec<f64>) {
         let s = scene.map_or(0.0, |s| 0.5 * s as f64);
-        let g: Vec<f64> = x.iter().enumerate().map(|(j, &v)| target as f64 + 0.1 * j as f64 + s - v).collect();
+        let g: Vec<f64> =
+            x.iter().enumerate().map(|(j, &v)| target as f64 + 0.1 * j as f64 + s - v).collect();
         (-0.5 * g.iter().map(|v| v * v).sum::<f64>(), g)
     }
 }

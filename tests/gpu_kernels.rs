@@ -1142,6 +1142,27 @@ fn elementwise_kernels() {
         let want: Vec<f64> = got.iter().zip(&x[5..]).map(|(&g, &v)| g as f64 - 2.0 * v as f64).collect();
         assert!(rel_err(&all[..n], &want) <= F32_REL_TOL, "add_scaled");
     }
+    // inpainting pins: coordinates [3, 0, 10] of rows of 11 (the last coordinate of a row, and
+    // rows past 64 invocations), the rest untouched
+    let (rows, d, cols) = (70, 11, [3usize, 0, 10]);
+    let vals = r.normals(rows * cols.len(), 1.0);
+    let table: Vec<f32> = cols.iter().map(|&j| j as f32).chain(vals.iter().copied()).collect();
+    let tb = ctx.upload_f32(&table).unwrap();
+    let before = r.normals(rows * d, 1.0);
+    let xs = ctx.upload_f32(&before).unwrap();
+    let mut rec = Recorder::new();
+    rec.pin(&tb, &xs, rows, cols.len(), d);
+    run(&ctx, &mut rec);
+    let got = ctx.read_f32(&xs, rows * d).unwrap();
+    for row in 0..rows {
+        for j in 0..d {
+            let want = match cols.iter().position(|&c| c == j) {
+                Some(q) => vals[row * cols.len() + q],
+                None => before[row * d + j],
+            };
+            assert_eq!(got[row * d + j].to_bits(), want.to_bits(), "pin row {row} x[{j}]");
+        }
+    }
 }
 
 #[test]

@@ -1042,7 +1042,7 @@ impl Backend for GpuBackend {
                 )));
             }
         }
-        // guidance evaluates 2 rows per trajectory
+        // classifier-free guidance evaluates 2 rows per trajectory
         let passes = if job.cfg_scale.is_some() { 2 } else { 1 };
         if out.len() < rows * d {
             return Err(Error::invalid(format!("output has {} numbers, expected {rows} x {d}", out.len())));
