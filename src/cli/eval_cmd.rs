@@ -84,7 +84,7 @@ pub fn run(a: Args) -> Result<()> {
     }
     let mut req = dmc::sampler::Request::new(dmc::sampler::Modes::Counts(Vec::new()));
     a.guidance.apply(&mut req)?;
-    let mut backend = make_backend(&a.engine, &loaded.model, a.method)?;
+    let mut backend = make_backend(&a.engine, &loaded.model)?;
     let o = EvalOptions {
         method: a.method,
         sampler: a.sampler,

@@ -216,7 +216,7 @@ pub enum PrecisionArg {
 }
 
 /// The engine the flags name; says on stderr which one `auto` took.
-pub fn make_backend(f: &EngineFlags, model: &ModelFile, method: Method) -> Result<Box<dyn Backend>> {
+pub fn make_backend(f: &EngineFlags, model: &ModelFile) -> Result<Box<dyn Backend>> {
     let cpu = || -> Result<Box<dyn Backend>> {
         if f.precision == PrecisionArg::F16 {
             return Err(Error::invalid(
@@ -242,11 +242,6 @@ pub fn make_backend(f: &EngineFlags, model: &ModelFile, method: Method) -> Resul
         BackendArg::Cpu => cpu(),
         BackendArg::Gpu => {
             Ok(Box::new(gpu(AdapterChoice::Any)?.ok_or_else(|| Error::Gpu(NO_ADAPTER.into()))?))
-        }
-        BackendArg::Auto if method == Method::Cg => {
-            let b = cpu()?;
-            eprintln!("backend: {} (auto: classifier guidance runs on the CPU engine)", b.describe());
-            Ok(b)
         }
         BackendArg::Auto => match gpu(AdapterChoice::Auto)? {
             Some(g) => {
@@ -326,7 +321,7 @@ pub fn run(a: Args) -> Result<()> {
         _ => None,
     };
     let classifier = classifier_task.as_deref().map(TaskSurrogate::new);
-    let mut backend = make_backend(&a.engine, model, a.method)?;
+    let mut backend = make_backend(&a.engine, model)?;
     backend.set_profiling(a.profile);
 
     let mut meta = BTreeMap::new();
