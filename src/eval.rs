@@ -100,6 +100,45 @@ pub fn check_fit(model: &ModelFile, task: &dyn Task) -> Result<()> {
     Ok(())
 }
 
+/// The sampling request of an evaluation, for `modes`.
+fn request_of(task: &dyn Task, o: &EvalOptions, modes: Modes) -> Request {
+    let mut req = Request::new(modes);
+    req.method = o.method;
+    req.sampler = o.sampler;
+    req.steps = o.steps;
+    req.spacing = o.spacing;
+    req.eta_ddim = o.eta_ddim;
+    req.guidance_scale = o.guidance_scale;
+    req.guidance_window = o.guidance_window;
+    req.guidance_iters = o.guidance_iters;
+    if o.inpaint {
+        req.inpaint = task.inpaint_pairs();
+    }
+    req.seed = o.seed;
+    req
+}
+
+/// Check an evaluation before any work: the model fits the task, the method fits the model
+/// (labels for `cfg`/`conditional`, a noisy guided move for `cg`), the steps fit the schedule
+/// and `--inpaint` has something to pin. [`evaluate`] calls it; a batch of evaluations (`dmc
+/// bench`) calls it for every line first, so a bad line fails before the first one runs.
+pub fn check_options(model: &ModelFile, task: &dyn Task, o: &EvalOptions) -> Result<()> {
+    check_fit(model, task)?;
+    if o.inpaint && task.inpaint_pairs().is_none() {
+        return Err(crate::Error::invalid(format!(
+            "--inpaint: task {} has no condition to inpaint",
+            task.name()
+        )));
+    }
+    if o.per_mode == 0 {
+        return Err(crate::Error::invalid("--per-mode must be at least 1"));
+    }
+    let spec = ModelSpec::from_model(model)?;
+    let req = request_of(task, o, Modes::Counts(vec![o.per_mode; spec.prior.k]));
+    crate::sampler::plan_of(&spec, &req)?;
+    crate::sampler::check_method(&spec, &req)
+}
+
 /// Sample `per_mode` trajectories of every mode of `model` and score them on `task` (`--method cg`
 /// is guided by the task's own surrogate classifier).
 pub fn evaluate(
@@ -108,31 +147,10 @@ pub fn evaluate(
     backend: &mut dyn Backend,
     o: &EvalOptions,
 ) -> Result<EvalReport> {
-    check_fit(model, task)?;
-    if o.inpaint && task.inpaint_pairs().is_none() {
-        return Err(crate::Error::invalid(format!(
-            "--inpaint: task {} has no condition to inpaint",
-            task.name()
-        )));
-    }
+    check_options(model, task, o)?;
     let spec = ModelSpec::from_model(model)?;
     let k = spec.prior.k;
-    let base = |modes: Modes| {
-        let mut req = Request::new(modes);
-        req.method = o.method;
-        req.sampler = o.sampler;
-        req.steps = o.steps;
-        req.spacing = o.spacing;
-        req.eta_ddim = o.eta_ddim;
-        req.guidance_scale = o.guidance_scale;
-        req.guidance_window = o.guidance_window;
-        req.guidance_iters = o.guidance_iters;
-        if o.inpaint {
-            req.inpaint = task.inpaint_pairs();
-        }
-        req.seed = o.seed;
-        req
-    };
+    let base = |modes: Modes| request_of(task, o, modes);
     let held_out = task.generate(o.held_out, o.held_out_seed)?;
     let (mut x, mut requested) = (Vec::new(), Vec::new());
     let mut collect = |b: crate::sampler::Block| {

@@ -3,6 +3,7 @@
 //! See `SPEC.md` in the shared folder for the contract each module cites.
 pub mod analytic;
 pub mod backend;
+pub mod bench;
 pub mod data;
 pub mod error;
 pub mod eval;

@@ -1,6 +1,7 @@
 //! Subcommands. Each parses into a library request and prints the result; errors become one
 //! line on stderr with exit code 2 (usage) or 1 (runtime).
 
+mod bench_cmd;
 mod data_cmd;
 mod eval_cmd;
 mod init_cmd;
@@ -39,6 +40,8 @@ enum Command {
     Data(data_cmd::Args),
     /// Sample every mode of a model and score it with a task's metrics (and a plot).
     Eval(eval_cmd::Args),
+    /// Compare coupling with classifier and classifier-free guidance on a task: one table (SPEC §5).
+    Bench(bench_cmd::Args),
     /// Write a model with seeded random weights of a given architecture (benchmarks, interop).
     Init(init_cmd::Args),
 }
@@ -61,5 +64,6 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Devices(a) => dmc::gpu::print_devices(a.json),
         Command::Train(a) => train_cmd::run(a),
         Command::Eval(a) => eval_cmd::run(a),
+        Command::Bench(a) => bench_cmd::run(a),
     }
 }

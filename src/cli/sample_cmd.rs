@@ -99,7 +99,7 @@ pub struct Args {
     json: bool,
 }
 
-fn parse_list<T: std::str::FromStr>(flag: &str, s: &str) -> Result<Vec<T>> {
+pub fn parse_list<T: std::str::FromStr>(flag: &str, s: &str) -> Result<Vec<T>> {
     s.split(',')
         .map(|p| p.trim().parse::<T>().map_err(|_| Error::invalid(format!("{flag}: `{p}` is not a number"))))
         .collect()
@@ -162,7 +162,7 @@ impl GuidanceFlags {
     }
 }
 
-fn parse_window(s: &str) -> Result<(usize, usize)> {
+pub fn parse_window(s: &str) -> Result<(usize, usize)> {
     let bad =
         || Error::invalid(format!("--guidance-window `{s}`: expected A:B, diffusion steps with A <= B"));
     let (a, b) = s.split_once(':').ok_or_else(bad)?;

@@ -1,0 +1,145 @@
+//! `dmc bench`: the paper-style comparison table (SPEC §5, issue #7) — modal coupling against
+//! classifier guidance on a unimodal model and classifier-free guidance on a conditional model,
+//! every line one `dmc eval` on the same task, held-out data, seed and engine.
+
+use std::path::PathBuf;
+
+use clap::Args as ClapArgs;
+use dmc::backend::Backend;
+use dmc::bench::{markdown_table, method_name, BenchLine};
+use dmc::eval::{check_options, evaluate, EvalOptions};
+use dmc::model::LoadedModel;
+use dmc::sampler::Method;
+use dmc::task::Task;
+use dmc::{Error, Result};
+
+use super::eval_cmd::{report_json, task_for, EvalFlags};
+use super::sample_cmd::{load_model, make_backend, parse_list, parse_window, EngineFlags};
+
+#[derive(ClapArgs, Debug)]
+pub struct Args {
+    /// Built-in task whose labeller and metrics score every line.
+    #[arg(long)]
+    task: String,
+    /// maze: plan horizon H [default: the models' D / 6].
+    #[arg(long)]
+    horizon: Option<usize>,
+    /// Modal-coupled model: the `coupled` line [default: the embedded model with --task toy2d].
+    #[arg(long)]
+    coupled: Option<PathBuf>,
+    /// Unimodal model (`dmc train --objective unimodal`): the `unimodal` line and one `cg` line
+    /// per --cg-scales.
+    #[arg(long)]
+    unimodal: Option<PathBuf>,
+    /// Conditional model (`dmc train --objective conditional`): the `conditional` line and one
+    /// `cfg` line per --cfg-scales.
+    #[arg(long)]
+    conditional: Option<PathBuf>,
+    /// Classifier guidance scales eta, comma-separated.
+    #[arg(long, default_value = "0.1,1,10", allow_hyphen_values = true)]
+    cg_scales: String,
+    /// Classifier-free guidance scales lambda, comma-separated.
+    #[arg(long, default_value = "0,1,2,4", allow_hyphen_values = true)]
+    cfg_scales: String,
+    /// cg lines: guide only the moves from diffusion steps t in A..=B [default: all].
+    #[arg(long, value_name = "A:B")]
+    guidance_window: Option<String>,
+    /// cg lines: gradient iterations per guided move.
+    #[arg(long, default_value_t = 1)]
+    guidance_iters: usize,
+    #[command(flatten)]
+    sampling: EvalFlags,
+    #[command(flatten)]
+    engine: EngineFlags,
+    /// Print one `dmc eval --json` line per table line instead of the table.
+    #[arg(long)]
+    json: bool,
+}
+
+/// One planned line: which model (an index into the loaded ones), method and scale.
+struct Plan {
+    model: usize,
+    options: EvalOptions,
+    scale: Option<f64>,
+}
+
+pub fn run(a: Args) -> Result<()> {
+    let window = a.guidance_window.as_deref().map(parse_window).transpose()?;
+    let cg: Vec<f64> = parse_list("--cg-scales", &a.cg_scales)?;
+    let cfg: Vec<f64> = parse_list("--cfg-scales", &a.cfg_scales)?;
+    let coupled = match &a.coupled {
+        Some(p) => Some(Some(p)),
+        None if a.task == "toy2d" => Some(None), // the embedded model
+        None => None,
+    };
+    if coupled.is_none() && a.unimodal.is_none() && a.conditional.is_none() {
+        return Err(Error::invalid(
+            "dmc bench needs models to compare: give --coupled, --unimodal and/or --conditional",
+        ));
+    }
+    // (model, its name, the task sized for it)
+    let mut models: Vec<(LoadedModel, String, Box<dyn Task>)> = Vec::new();
+    let mut plans = Vec::new();
+    let o = |m: Method, scale: f64, guided: bool| {
+        let (w, i) = if guided { (window, a.guidance_iters) } else { (None, 1) };
+        a.sampling.options(m, scale, w, i)
+    };
+    let groups: [(Option<Option<&PathBuf>>, Method, Option<(Method, &[f64])>); 3] = [
+        (coupled, Method::Coupled, None),
+        (a.unimodal.as_ref().map(Some), Method::Unimodal, Some((Method::Cg, &cg))),
+        (a.conditional.as_ref().map(Some), Method::Conditional, Some((Method::Cfg, &cfg))),
+    ];
+    for (path, plain, guided) in groups {
+        let Some(path) = path else { continue };
+        let (loaded, name) = load_model(path)?;
+        let task = task_for(&a.task, a.horizon, &loaded.model)?;
+        let model = models.len();
+        models.push((loaded, name, task));
+        plans.push(Plan { model, options: o(plain, 1.0, false), scale: None });
+        if let Some((method, scales)) = guided {
+            for &s in scales {
+                plans.push(Plan { model, options: o(method, s, method == Method::Cg), scale: Some(s) });
+            }
+        }
+    }
+    // every line is checked before the first one runs, so a bad one costs nothing
+    for p in &plans {
+        let (loaded, name, task) = &models[p.model];
+        check_options(&loaded.model, task.as_ref(), &p.options)
+            .map_err(|e| Error::invalid(format!("{} line ({name}): {e}", method_name(p.options.method))))?;
+    }
+    let mut lines = Vec::new();
+    let mut engine: Option<(usize, Box<dyn Backend>)> = None;
+    for (i, p) in plans.iter().enumerate() {
+        let (loaded, name, task) = &models[p.model];
+        if engine.as_ref().is_none_or(|(m, _)| *m != p.model) {
+            engine = Some((p.model, make_backend(&a.engine, &loaded.model)?));
+        }
+        let backend = &mut engine.as_mut().expect("opened above").1;
+        let scale = p.scale.map_or(String::new(), |s| format!(" {s}"));
+        eprintln!("bench {}/{}: {}{scale} ({name})", i + 1, plans.len(), method_name(p.options.method));
+        let r = evaluate(&loaded.model, task.as_ref(), backend.as_mut(), &p.options)?;
+        if a.json {
+            super::out::line(report_json(name, &loaded.hash, &p.options, &r));
+        }
+        lines.push(BenchLine {
+            method: p.options.method,
+            scale: p.scale,
+            metrics: r.metrics,
+            summary: r.summary,
+        });
+    }
+    if !a.json {
+        let backend = lines.last().map_or(String::new(), |l| l.summary.backend.clone());
+        super::out::line(format_args!(
+            "{}: {} per mode, seed {}, {} ({})",
+            a.task,
+            a.sampling.per_mode,
+            a.sampling.seed,
+            a.sampling.steps.map_or("all steps".to_string(), |s| format!("{s} steps")),
+            backend
+        ));
+        super::out::line(markdown_table(&lines).trim_end());
+    }
+    Ok(())
+}

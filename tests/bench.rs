@@ -1,0 +1,224 @@
+//! `dmc bench` (SPEC §5, issue #7): one table comparing coupling, classifier guidance and
+//! classifier-free guidance — its lines equal the `dmc eval` runs they stand for (cfg at 1 is the
+//! conditional model, cg at 0 the unimodal one), its cost columns follow the accounting (cfg 2x
+//! the forward rows, cg one backward row per move), and a bad line fails before any line runs.
+
+use std::path::Path;
+use std::process::Command;
+
+fn dmc(args: &[&str], dir: &Path) -> (i32, String, String) {
+    let o = Command::new(env!("CARGO_BIN_EXE_dmc")).args(args).current_dir(dir).output().unwrap();
+    (
+        o.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&o.stdout).into_owned(),
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+    )
+}
+
+fn ok(args: &[&str], dir: &Path) -> String {
+    let (code, out, err) = dmc(args, dir);
+    assert_eq!(code, 0, "dmc {args:?}: {err}");
+    out
+}
+
+fn train(objective: &str, out: &str, dir: &Path) {
+    ok(
+        &[
+            "train",
+            "--task",
+            "toy2d",
+            "--objective",
+            objective,
+            "-n",
+            "400",
+            "--steps",
+            "20",
+            "--batch-size",
+            "32",
+            "-o",
+            out,
+        ],
+        dir,
+    );
+}
+
+const SAMPLING: [&str; 6] = ["--per-mode", "12", "--steps", "10", "--backend", "cpu"];
+
+#[test]
+fn bench_lines_are_the_evaluations_they_stand_for_with_honest_costs() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path();
+    train("unimodal", "u.safetensors", p);
+    train("conditional", "c.safetensors", p);
+    let mut args = vec![
+        "bench",
+        "--task",
+        "toy2d",
+        "--unimodal",
+        "u.safetensors",
+        "--conditional",
+        "c.safetensors",
+        "--cg-scales",
+        "0,3",
+        "--cfg-scales",
+        "1,2",
+        "--json",
+    ];
+    args.extend(SAMPLING);
+    let out = ok(&args, p);
+    let lines: Vec<serde_json::Value> = out.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let methods: Vec<(&str, f64)> = lines
+        .iter()
+        .map(|l| (l["options"]["method"].as_str().unwrap(), l["options"]["guidance_scale"].as_f64().unwrap()))
+        .collect();
+    assert_eq!(
+        methods,
+        [
+            ("coupled", 1.0),
+            ("unimodal", 1.0),
+            ("cg", 0.0),
+            ("cg", 3.0),
+            ("conditional", 1.0),
+            ("cfg", 1.0),
+            ("cfg", 2.0)
+        ]
+    );
+    // each line is the dmc eval it stands for
+    let mut eval = vec![
+        "eval",
+        "--task",
+        "toy2d",
+        "--model",
+        "u.safetensors",
+        "--method",
+        "cg",
+        "--guidance-scale",
+        "3",
+        "--json",
+    ];
+    eval.extend(SAMPLING);
+    let e: serde_json::Value = serde_json::from_str(ok(&eval, p).trim()).unwrap();
+    assert_eq!(e["metrics"], lines[3]["metrics"]);
+    assert_eq!(e["network_evaluations"], lines[3]["network_evaluations"]);
+    // cg at eta 0 samples like the unimodal model, cfg at lambda 1 like the conditional one
+    assert_eq!(lines[2]["metrics"], lines[1]["metrics"]);
+    assert_eq!(lines[5]["metrics"], lines[4]["metrics"]);
+    assert_ne!(lines[6]["metrics"], lines[4]["metrics"]);
+    // the cost accounting: 48 trajectories of 10 moves
+    let rows = |l: &serde_json::Value| {
+        let n = &l["network_evaluations"];
+        (n["forward_rows"].as_u64().unwrap(), n["backward_rows"].as_u64().unwrap())
+    };
+    let plain = 48 * 10;
+    for (l, want) in lines.iter().zip([
+        (plain, 0),
+        (plain, 0),
+        (plain, plain),
+        (plain, plain),
+        (plain, 0),
+        (2 * plain, 0),
+        (2 * plain, 0),
+    ]) {
+        assert_eq!(rows(l), want, "{}", l["options"]);
+    }
+
+    // the table: a header, a rule and one row per line, with the cost columns
+    let mut args = vec!["bench", "--task", "toy2d", "--conditional", "c.safetensors", "--cfg-scales", "0,4"];
+    args.extend(SAMPLING);
+    let out = ok(&args, p);
+    let table: Vec<&str> = out.lines().filter(|l| l.starts_with('|')).collect();
+    assert_eq!(table.len(), 2 + 4, "{out}");
+    assert!(
+        table[0].contains("| accuracy | spurious | energy |") && table[0].ends_with("| ms / traj |"),
+        "{out}"
+    );
+    assert!(table[2].starts_with("| coupled | - |") && table[5].starts_with("| cfg | 4 |"), "{out}");
+    assert!(table[5].contains("| 20 | 0 |"), "cfg: 2 x 10 forward rows per trajectory: {out}");
+}
+
+#[test]
+fn a_bad_line_fails_before_any_line_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path();
+    train("unimodal", "u.safetensors", p);
+    // a unimodal model given as the conditional one: its conditional and cfg lines cannot run
+    let mut args =
+        vec!["bench", "--task", "toy2d", "--unimodal", "u.safetensors", "--conditional", "u.safetensors"];
+    args.extend(SAMPLING);
+    let (code, out, err) = dmc(&args, p);
+    assert_eq!(code, 2, "{err}");
+    assert!(out.is_empty() && !err.contains("bench 1/"), "no line may run: {out} {err}");
+    assert!(err.contains("conditional line") && err.contains("needs a conditional model"), "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+
+    let cases: [(&[&str], &str); 4] = [
+        (&["bench", "--task", "drive"], "needs models to compare"),
+        (&["bench", "--task", "toy2d", "--cg-scales", "1,x", "--unimodal", "u.safetensors"], "--cg-scales"),
+        (
+            &["bench", "--task", "toy2d", "--unimodal", "u.safetensors", "--guidance-iters", "0"],
+            "--guidance-iters",
+        ),
+        (&["bench", "--task", "maze", "--unimodal", "u.safetensors"], "D = 2"),
+    ];
+    for (args, want) in cases {
+        let (code, out, err) = dmc(args, p);
+        assert_ne!(code, 0, "{args:?}");
+        assert!(out.is_empty() && !err.contains("bench 1/"), "{args:?}: {out} {err}");
+        assert!(err.contains(want), "{args:?}: {err}");
+    }
+}
+
+#[test]
+fn the_markdown_table_keeps_the_columns_some_line_has() {
+    use dmc::bench::{markdown_table, BenchLine};
+    use dmc::sampler::{Method, Summary};
+    use dmc::task::Metrics;
+    let metrics = |acc: f64, extra: &[(&str, f64)]| Metrics {
+        task: "t".into(),
+        samples: 10,
+        label_names: vec!["a".into()],
+        per_mode: Vec::new(),
+        confusion: Vec::new(),
+        accuracy: acc,
+        pooled_accuracy: acc,
+        spurious_rate: None,
+        energy_distance: None,
+        energy_distance_all: None,
+        extra: extra.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
+    };
+    let summary = |f: u64, b: u64| Summary {
+        trajectories: 10,
+        counts_per_mode: vec![10],
+        steps: 5,
+        forward_rows: f,
+        backward_rows: b,
+        seconds: 0.02,
+        trajectory_steps_per_second: 0.0,
+        backend: "cpu".into(),
+    };
+    let lines = [
+        BenchLine {
+            method: Method::Coupled,
+            scale: None,
+            metrics: metrics(0.9, &[("min_ade", 8.6784), ("collision_rate", 0.2588)]),
+            summary: summary(50, 0),
+        },
+        BenchLine {
+            method: Method::Cg,
+            scale: Some(0.5),
+            metrics: metrics(1.0, &[("score", 84.73)]),
+            summary: summary(50, 50),
+        },
+    ];
+    let t = markdown_table(&lines);
+    let rows: Vec<&str> = t.lines().collect();
+    assert_eq!(
+        rows,
+        [
+            "| method | scale | accuracy | collision_rate | min_ade | score | forward rows / traj | backward rows / traj | ms / traj |",
+            "|---|---|---|---|---|---|---|---|---|",
+            "| coupled | - | 0.900 | 25.9% | 8.678 | - | 5 | 0 | 2.00 |",
+            "| cg | 0.5 | 1.000 | - | - | 84.73 | 5 | 5 | 2.00 |",
+        ]
+    );
+}
