@@ -1,15 +1,12 @@
 #!/usr/bin/env bash
-# The toy2d guidance sweep of README ("Guidance baselines"): coupled sampling against classifier
-# guidance (eta) on a unimodal model and classifier-free guidance (lambda) on a conditional one,
-# all DDPM over T = 1000 steps, 1000 samples per mode, seed 0, on the CPU engine.
+# The toy2d guidance sweep of README ("Guidance baselines"): coupled sampling (the embedded model)
+# against classifier guidance (eta) on a unimodal model and classifier-free guidance (lambda) on a
+# conditional one, all DDPM over T = 1000 steps, 1000 samples per mode, seed 0, CPU engine.
 # Usage: scripts/sweep-toy2d.sh UNIMODAL.safetensors CONDITIONAL.safetensors > sweep.jsonl
-# (the coupled model is the embedded default). Models: dmc train --task toy2d --objective X.
+# Models: dmc train --task toy2d --objective unimodal|conditional -o X.safetensors.
+# The lines are `dmc eval --json` lines; scripts/table.py makes README's table of them (without
+# --json, dmc bench prints its own table).
 set -euo pipefail
-uni=$1 cond=$2
 dmc=${DMC:-target/release/dmc}
-ev() { "$dmc" eval --task toy2d --backend cpu --json "$@"; }
-ev --method coupled
-ev --model "$uni" --method unimodal
-for eta in 0.01 0.03 0.1 1 10 100; do ev --model "$uni" --method cg --guidance-scale "$eta"; done
-ev --model "$cond" --method conditional
-for lambda in 0 1 2 4; do ev --model "$cond" --method cfg --guidance-scale "$lambda"; done
+"$dmc" bench --task toy2d --unimodal "$1" --conditional "$2" --backend cpu --per-mode 1000 \
+  --cg-scales 0.01,0.03,0.1,1,10,100 --cfg-scales 0,1,2,4 --json
