@@ -1,7 +1,8 @@
 //! Classifier guidance (SPEC §1.7 `cg`): the differentiable classifier a guided run follows and
 //! the per-request settings the engines read.
 //!
-//! At every guided reverse move from step t, with `xhat_0 = f(x_t)` the denoiser's clean
+//! At every guided reverse move from step t (inside the step window, with a variance: a noise-free
+//! move would add exactly zero and runs plain), with `xhat_0 = f(x_t)` the denoiser's clean
 //! prediction, the reverse mean is shifted by `eta Var_t grad_{x_t} log p(L | xhat_0)`, where
 //! `Var_t = (noise_t sigma_L)^2` is the move's own variance and the gradient flows through the
 //! whole denoiser by a vector-Jacobian product. With `iters = N > 1` the shift is refined N times,
@@ -11,6 +12,7 @@
 use crate::data::{Dataset, RowContext};
 use crate::model::Normalizer;
 use crate::nn::Scalar;
+use crate::process::StepCoeffs;
 use crate::task::Task;
 
 /// A differentiable classifier of clean samples: `log p(target | x)` and its gradient with respect
@@ -78,9 +80,11 @@ impl std::fmt::Debug for Guidance<'_> {
 }
 
 impl Guidance<'_> {
-    /// True when the move from step t is guided.
-    pub fn guides(&self, t: usize) -> bool {
-        self.window.0 <= t && t <= self.window.1
+    /// True when move `c` is guided: it starts inside the window and has a variance to scale
+    /// the gradient by. A noise-free move (DDPM's last one, to t = 0) would add exactly zero, so
+    /// it runs as a plain move and costs no backward pass.
+    pub fn guides(&self, c: &StepCoeffs) -> bool {
+        self.window.0 <= c.t && c.t <= self.window.1 && c.noise > 0.0
     }
 
     /// The scene index of a chunk starting at global index `first_index`.

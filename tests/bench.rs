@@ -104,7 +104,7 @@ fn bench_lines_are_the_evaluations_they_stand_for_with_honest_costs() {
     assert_eq!(lines[2]["metrics"], lines[1]["metrics"]);
     assert_eq!(lines[5]["metrics"], lines[4]["metrics"]);
     assert_ne!(lines[6]["metrics"], lines[4]["metrics"]);
-    // the cost accounting: 48 trajectories of 10 moves
+    // the cost accounting: 48 trajectories of 10 moves (cg: the last, noise-free, runs plain)
     let rows = |l: &serde_json::Value| {
         let n = &l["network_evaluations"];
         (n["forward_rows"].as_u64().unwrap(), n["backward_rows"].as_u64().unwrap())
@@ -113,8 +113,8 @@ fn bench_lines_are_the_evaluations_they_stand_for_with_honest_costs() {
     for (l, want) in lines.iter().zip([
         (plain, 0),
         (plain, 0),
-        (plain, plain),
-        (plain, plain),
+        (plain, 48 * 9),
+        (plain, 48 * 9),
         (plain, 0),
         (2 * plain, 0),
         (2 * plain, 0),

@@ -332,9 +332,9 @@ fn cg_and_inpainting_on_gpu_and_cpu() {
     let ((g, gv), (c, cv)) = (cg("gpu"), cg("cpu"));
     assert!(gv["backend"].as_str().is_some_and(|b| b.starts_with("gpu")), "{gv}");
     let trajectories = gv["trajectories"].as_u64().unwrap();
-    // 20 trailing steps of 1000: 10 of them in 1..=500, 2 iterations each
-    assert_eq!(gv["network_evaluations"]["backward_rows"], trajectories * 2 * 10, "{gv}");
-    assert_eq!(gv["network_evaluations"]["forward_rows"], trajectories * (10 + 2 * 10), "{gv}");
+    // 20 trailing steps of 1000: 10 of them in 1..=500, 9 with a variance, 2 iterations each
+    assert_eq!(gv["network_evaluations"]["backward_rows"], trajectories * 2 * 9, "{gv}");
+    assert_eq!(gv["network_evaluations"]["forward_rows"], trajectories * (11 + 2 * 9), "{gv}");
     assert_eq!(gv["network_evaluations"], cv["network_evaluations"]);
     let e = rel(&g, &c);
     assert!(e <= 1e-4, "cg: gpu vs cpu rel error {e}");

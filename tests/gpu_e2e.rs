@@ -578,7 +578,7 @@ fn cg_chain_matches_cpu_cg() {
         };
         let pr = prior(&mut r, k, d);
         let pl = plan(SamplerKind::Ddpm, steps, 0.0);
-        let guided = pl.iter().filter(|c| window.0 <= c.t && c.t <= window.1).count();
+        let guided = pl.iter().filter(|c| window.0 <= c.t && c.t <= window.1 && c.noise > 0.0).count();
         assert!(guided > 0 && guided < pl.len(), "{name}: the window must cover some moves only");
         let mut inp = inputs(&mut r, &arch, rows, m, k);
         if let Some(kl) = arch.labels() {

@@ -65,11 +65,12 @@ fn cg_with_eta_zero_is_unimodal_sampling_bitwise() {
             r.guidance_iters = iters;
         });
         assert!(cg == uni, "eta = 0 with {iters} iterations differs from unimodal sampling");
-        // cost accounting: one forward and one backward pass per guided move and iteration
+        // cost accounting: one forward and one backward pass per guided move and iteration; of
+        // the 10 moves the last one (to t = 0) has no variance, so it runs plain
         assert_eq!(su.forward_rows, 200 * 10);
         assert_eq!(su.backward_rows, 0);
-        assert_eq!(sc.forward_rows, iters as u64 * su.forward_rows);
-        assert_eq!(sc.backward_rows, iters as u64 * su.forward_rows);
+        assert_eq!(sc.forward_rows, 200 * (1 + iters as u64 * 9));
+        assert_eq!(sc.backward_rows, 200 * iters as u64 * 9);
     }
     let (cg, _) = run(&m, task.as_ref(), Method::Cg, |r| r.guidance_scale = 2.0);
     assert!(cg != uni && cg.iter().all(|v| v.is_finite()), "eta = 2 must move the samples");
@@ -322,9 +323,10 @@ fn cli_cg_reports_forward_and_backward_passes_and_checks_its_flags() {
     ]);
     assert_eq!(code, 0, "{err}");
     let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
-    // 20 trailing steps of 1000: t = 1000, 950, ..., 50; 10 of them in 1..=500, 2 iterations each
-    assert_eq!(v["network_evaluations"]["backward_rows"], 50 * 2 * 10);
-    assert_eq!(v["network_evaluations"]["forward_rows"], 50 * (10 + 2 * 10));
+    // 20 trailing steps of 1000: t = 1000, 950, ..., 50; 10 of them in 1..=500, of which the
+    // last (to t = 0) has no variance: 9 guided moves of 2 iterations each
+    assert_eq!(v["network_evaluations"]["backward_rows"], 50 * 2 * 9);
+    assert_eq!(v["network_evaluations"]["forward_rows"], 50 * (11 + 2 * 9));
     assert!(v["seconds_per_trajectory"].as_f64().unwrap() > 0.0);
     for (args, want) in [
         (vec!["--guidance-window", "9:3"], "--guidance-window `9:3`"),

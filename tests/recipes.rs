@@ -275,12 +275,13 @@ fn every_recipe_serves_the_conditional_and_unimodal_objectives() {
                 args.extend(["--context", "scenes.safetensors"]);
             }
             let v = json(&ok(&args, p));
-            let rows = v["trajectories"].as_u64().unwrap() * 3;
+            let n = v["trajectories"].as_u64().unwrap();
             let ev = &v["network_evaluations"];
             if method == "cfg" {
-                assert_eq!(ev["forward_rows"].as_u64().unwrap(), 2 * rows, "{task}: {v}");
+                assert_eq!(ev["forward_rows"].as_u64().unwrap(), 2 * 3 * n, "{task}: {v}");
             } else {
-                assert_eq!(ev["backward_rows"].as_u64().unwrap(), rows, "{task}: {v}");
+                // 3 moves, the last one (to t = 0) noise-free and so unguided
+                assert_eq!(ev["backward_rows"].as_u64().unwrap(), 2 * n, "{task}: {v}");
             }
         }
     }

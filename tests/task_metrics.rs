@@ -115,3 +115,18 @@ fn bounded_energy_distance_subsamples_deterministically() {
     let full = energy_distance(&a, &b, 1);
     assert!((e1 - full).abs() < 0.15, "{e1} vs {full}");
 }
+
+#[test]
+fn energy_distance_does_not_depend_on_the_thread_count() {
+    let mut g = PhiloxStream::new(5, 1);
+    let a: Vec<f32> = (0..3 * 1500).map(|_| g.normal() as f32).collect();
+    let b: Vec<f32> = (0..3 * 700).map(|_| 0.3 + g.normal() as f32).collect();
+    let on = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        pool.install(|| energy_distance(&a, &b, 3))
+    };
+    let one = on(1);
+    for threads in [2, 3, 8] {
+        assert_eq!(on(threads).to_bits(), one.to_bits(), "{threads} threads");
+    }
+}

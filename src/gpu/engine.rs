@@ -895,7 +895,7 @@ impl GpuBackend {
         let mut delta: Vec<f32> = Vec::new();
         let mut cot: Vec<f32> = Vec::new();
         for (i, c) in job.plan.iter().enumerate() {
-            let guide = job.guidance.filter(|g| g.guides(c.t));
+            let guide = job.guidance.filter(|g| g.guides(c));
             if let Some(g) = guide {
                 delta.clear();
                 delta.resize(n, 0.0);
@@ -1069,7 +1069,7 @@ impl Backend for GpuBackend {
         }
         let moves = job.plan.len() as u64;
         let (guided, iters) = match job.guidance {
-            Some(g) => (job.plan.iter().filter(|c| g.guides(c.t)).count() as u64, g.iters as u64),
+            Some(g) => (job.plan.iter().filter(|c| g.guides(c)).count() as u64, g.iters as u64),
             None => (0, 0),
         };
         let rows = rows as u64;

@@ -306,7 +306,7 @@ impl<N: CpuNet> CpuBackend<N> {
                 };
                 let mut guided_moves = 0u64;
                 for (i, c) in job.plan.iter().enumerate() {
-                    let guide = job.guidance.filter(|g| g.guides(c.t));
+                    let guide = job.guidance.filter(|g| g.guides(c));
                     if let Some(g) = guide {
                         // delta = sum over iterations of eta Var grad log p(L | f(x_t + delta))
                         guided_moves += 1;

@@ -194,21 +194,22 @@ impl Metrics {
     }
 }
 
-/// Mean Euclidean distance over all pairs (rows of `a`, rows of `b`), in f64.
+/// Mean Euclidean distance over all pairs (rows of `a`, rows of `b`), in f64. Rows of `a` run in
+/// parallel but their sums are added in row order, so the result never depends on the threads.
 fn mean_pair_distance(a: &[f32], b: &[f32], d: usize) -> f64 {
     let (na, nb) = (a.len() / d, b.len() / d);
     if na == 0 || nb == 0 {
         return 0.0;
     }
-    let total: f64 = a
+    let per_row: Vec<f64> = a
         .par_chunks_exact(d)
         .map(|ra| {
             b.chunks_exact(d)
                 .map(|rb| ra.iter().zip(rb).map(|(&x, &y)| ((x - y) as f64).powi(2)).sum::<f64>().sqrt())
                 .sum::<f64>()
         })
-        .sum();
-    total / (na as f64 * nb as f64)
+        .collect();
+    per_row.iter().sum::<f64>() / (na as f64 * nb as f64)
 }
 
 /// The energy distance `2 E|X-Y| - E|X-X'| - E|Y-Y'|` between the empirical distributions of
