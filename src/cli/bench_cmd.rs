@@ -84,22 +84,22 @@ pub fn run(a: Args) -> Result<()> {
         let (w, i) = if guided { (window, a.guidance_iters) } else { (None, 1) };
         a.sampling.options(m, scale, w, i)
     };
-    let groups: [(Option<Option<&PathBuf>>, Method, Option<(Method, &[f64])>); 3] = [
-        (coupled, Method::Coupled, None),
-        (a.unimodal.as_ref().map(Some), Method::Unimodal, Some((Method::Cg, &cg))),
-        (a.conditional.as_ref().map(Some), Method::Conditional, Some((Method::Cfg, &cfg))),
+    // (the model file, None: the embedded one; its plain method; its guided method and scales)
+    let no_scales: &[f64] = &[];
+    let groups = [
+        (coupled, Method::Coupled, (Method::Coupled, no_scales)),
+        (a.unimodal.as_ref().map(Some), Method::Unimodal, (Method::Cg, &cg[..])),
+        (a.conditional.as_ref().map(Some), Method::Conditional, (Method::Cfg, &cfg[..])),
     ];
-    for (path, plain, guided) in groups {
+    for (path, plain, (method, scales)) in groups {
         let Some(path) = path else { continue };
         let (loaded, name) = load_model(path)?;
         let task = task_for(&a.task, a.horizon, &loaded.model)?;
         let model = models.len();
         models.push((loaded, name, task));
         plans.push(Plan { model, options: o(plain, 1.0, false), scale: None });
-        if let Some((method, scales)) = guided {
-            for &s in scales {
-                plans.push(Plan { model, options: o(method, s, method == Method::Cg), scale: Some(s) });
-            }
+        for &s in scales {
+            plans.push(Plan { model, options: o(method, s, method == Method::Cg), scale: Some(s) });
         }
     }
     // every line is checked before the first one runs, so a bad one costs nothing
