@@ -114,7 +114,13 @@ pub fn surrogate_cotangent<F: Scalar>(
     let (lp, grad) = classifier.log_prob_grad(&x, target, scene);
     for j in 0..g.len() {
         let v = grad[j] * normalizer.scale[j] as f64;
-        g[j] = if v.is_finite() { F::from_f64(v) } else { F::zero() };
+        g[j] = if v.is_finite() && v.abs() >= NEGLIGIBLE_COTANGENT { F::from_f64(v) } else { F::zero() };
     }
     lp
 }
+
+/// Cotangent entries below this magnitude are flushed to zero. A confident classifier's gradient
+/// underflows towards f32's subnormal range (`p(L | x) = 1 - 1e-40` has a gradient ~1e-40), and
+/// subnormal arithmetic through the whole backward pass is one to two orders of magnitude slower
+/// on x86 CPUs; a shift of `eta Var 1e-30` cannot move an f32 sample anyway.
+pub const NEGLIGIBLE_COTANGENT: f64 = 1e-30;

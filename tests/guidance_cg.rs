@@ -345,3 +345,31 @@ fn cli_cg_reports_forward_and_backward_passes_and_checks_its_flags() {
         assert!(!dir.path().join("bad.safetensors").exists());
     }
 }
+
+/// A classifier with a fixed gradient, to probe the cotangent's handling of its magnitude.
+struct Fixed(f64);
+
+impl Classifier for Fixed {
+    fn log_prob_grad(&self, x: &[f64], _target: u32, _scene: Option<usize>) -> (f64, Vec<f64>) {
+        (0.0, vec![self.0; x.len()])
+    }
+}
+
+#[test]
+fn negligible_and_non_finite_cotangents_are_flushed_to_zero() {
+    // a confident classifier's gradient underflows towards f32 subnormals, which would make the
+    // whole backward pass crawl: such entries (and non-finite ones) become exact zeros
+    let norm = Normalizer { shift: vec![0.0, 1.0], scale: vec![2.0, 0.5] };
+    let mut g = [1f32; 2];
+    for (grad, want) in [
+        (1e-40, [0.0, 0.0]),
+        (1.5e-30, [3e-30, 0.0]),
+        (f64::NAN, [0.0, 0.0]),
+        (f64::INFINITY, [0.0, 0.0]),
+        (1e-3, [2e-3, 5e-4]),
+    ] {
+        surrogate_cotangent(&Fixed(grad), &norm, &[0.5f32, -0.5], 0, None, &mut g);
+        assert_eq!(g, want.map(|v: f64| v as f32), "gradient {grad:e}");
+        assert!(g.iter().all(|v| *v == 0.0 || v.is_normal()), "{g:?}");
+    }
+}
