@@ -169,7 +169,18 @@ fn gemm_suite(ctx: &Arc<GpuContext>, r: &mut Rand, f16: bool, tol: f64) {
                 let w = r.normals(n * k, 1.0 / (k as f32).sqrt());
                 let b = r.normals(n, 0.5);
                 let res = r.normals(m * n, 1.0);
-                let mut want = gemm_ref(&a, &w, &b, m, n, k, act);
+                // the reference multiplies what the kernel multiplies: with f16 the weights are
+                // stored as f16 and A is rounded to f16 on its way in (products exact in f32,
+                // f32 accumulation), so the f16 path is held to the f32 tolerance; comparing with
+                // unrounded inputs made a 1x1x1 GELU near its zero fail now and then
+                let round = |v: &[f32]| -> Vec<f32> {
+                    if f16 {
+                        v.iter().map(|&x| half::f16::from_f32(x).to_f32()).collect()
+                    } else {
+                        v.to_vec()
+                    }
+                };
+                let mut want = gemm_ref(&round(&a), &round(&w), &b, m, n, k, act);
                 if resid != Resid::None {
                     want.iter_mut().zip(&res).for_each(|(o, &v)| *o += v as f64);
                 }
@@ -224,7 +235,7 @@ fn gemm_f16_matches_naive_reference_on_awkward_shapes() {
         return;
     }
     let mut r = Rand::new(fresh_seed("gemm f16"));
-    gemm_suite(&ctx, &mut r, true, F16_REL_TOL);
+    gemm_suite(&ctx, &mut r, true, F32_REL_TOL);
 }
 
 #[test]
