@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use criterion::{criterion_group, criterion_main, Criterion};
 use dmc::guidance::Classifier;
 use dmc::model::random_model;
-use dmc::nn::{ArchConfig, Denoiser, MlpConfig, TransformerConfig};
+use dmc::nn::{ArchConfig, Denoiser};
 use dmc::sampler::{CpuBackend, Method, ModelSpec, Modes, Request, Sampler, Scenes};
 
 /// A Gaussian log-likelihood around a per-mode target: its own cost is negligible next to the
@@ -26,49 +26,32 @@ impl Classifier for Pull {
 
 struct Shape {
     name: &'static str,
-    arch: fn(Option<usize>) -> ArchConfig,
+    /// The built-in task whose default recipe gives the network's shape.
+    recipe: &'static str,
     batch: usize,
     ctx: Option<(usize, usize)>,
 }
 
 fn shapes() -> Vec<Shape> {
     vec![
-        Shape {
-            name: "toy2d_recipe_mlp_D2_H128_B3",
-            arch: |labels| {
-                ArchConfig::Mlp(MlpConfig {
-                    dim: 2,
-                    hidden: 128,
-                    blocks: 3,
-                    ratio: 2,
-                    time_dim: 64,
-                    cond_dim: None,
-                    labels,
-                })
-            },
-            batch: 2048,
-            ctx: None,
-        },
+        Shape { name: "toy2d_recipe_mlp_D2_H128_B3", recipe: "toy2d", batch: 2048, ctx: None },
         Shape {
             name: "drive_recipe_transformer_D160_P20_W64_L2_ctx32",
-            arch: |labels| {
-                ArchConfig::Transformer(TransformerConfig {
-                    dim: 160,
-                    tokens: 20,
-                    width: 64,
-                    heads: 4,
-                    layers: 2,
-                    ratio: 4,
-                    time_dim: 64,
-                    ctx_dim: Some(28),
-                    ctx_layers: 1,
-                    labels,
-                })
-            },
+            recipe: "drive",
             batch: 256,
             ctx: Some((32, 28)),
         },
     ]
+}
+
+/// The recipe's architecture, with a label embedding for `labels` (CFG's conditional model).
+fn arch_of(recipe: &str, labels: Option<usize>) -> ArchConfig {
+    let mut arch = dmc::train::recipe::recipe(recipe).expect("a built-in recipe").arch;
+    match &mut arch {
+        ArchConfig::Mlp(c) => c.labels = labels,
+        ArchConfig::Transformer(c) => c.labels = labels,
+    }
+    arch
 }
 
 fn bench(c: &mut Criterion) {
@@ -89,7 +72,7 @@ fn bench(c: &mut Criterion) {
         for &(label, method, scale, iters) in &methods {
             // CFG needs a label embedding; the others run the same shape without one
             let labels = (method == Method::Cfg).then_some(4);
-            let model = random_model((shape.arch)(labels), 4, 1);
+            let model = random_model(arch_of(shape.recipe, labels), 4, 1);
             let spec = ModelSpec::from_model(&model).unwrap();
             let net = Denoiser::<f32>::new(&model.meta.arch, &model.weights).unwrap();
             let mut backend = CpuBackend::new(net, None).unwrap();
