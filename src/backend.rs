@@ -92,6 +92,41 @@ impl Chunk<'_> {
     }
 }
 
+impl Job<'_> {
+    /// Check what the job's options ask of `chunk` and of a network with data dimension `d` and
+    /// `labels` labels, before any work: classifier-free guidance needs a conditional model and
+    /// labels; inpainting needs a global condition wide enough for its pairs and one shift and
+    /// scale per pair. Both engines call it.
+    pub fn check(&self, chunk: &Chunk, d: usize, labels: Option<usize>) -> Result<()> {
+        use crate::error::Error;
+        if self.cfg_scale.is_some() && (chunk.labels.is_none() || labels.is_none()) {
+            return Err(Error::invalid(
+                "classifier-free guidance needs a conditional model (--labels K) and labels",
+            ));
+        }
+        if let Some(ip) = self.inpaint {
+            let rows = chunk.rows();
+            let c = chunk.cond.map(|c| c.len() / rows.max(1)).ok_or_else(|| {
+                Error::invalid("inpainting needs a global condition (cond in --context FILE)")
+            })?;
+            if let Some(&(j, col)) = ip.pairs.iter().find(|&&(j, col)| j >= d || col >= c) {
+                return Err(Error::invalid(format!(
+                    "inpainting pins x[{j}] to cond[{col}], but D = {d} and the condition has {c} columns"
+                )));
+            }
+            if ip.shift.len() != ip.pairs.len() || ip.scale.len() != ip.pairs.len() {
+                return Err(Error::invalid(format!(
+                    "inpainting has {} pairs but {} shifts and {} scales",
+                    ip.pairs.len(),
+                    ip.shift.len(),
+                    ip.scale.len()
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Work counters a backend reports (SPEC §1.7: every run counts network passes).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct Counters {

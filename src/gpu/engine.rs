@@ -700,24 +700,7 @@ impl GpuBackend {
                         let m = inp.ctx_tokens;
                         rec.layer_norm(&sb, &wb, &wb, &nb, LayerNormParams::new(nt, w, c.ln2.g, c.ln2.b));
                         rec.gemm(&nb, &mb, &wb, &wb, &qkv, GemmParams::linear(nt, w, w, c.q.w, c.q.b));
-                        let base = (i * m * 2 * w) as u32;
-                        let dh = w / heads;
-                        let ap = AttentionParams {
-                            seqs: 1,
-                            lq: nt as u32,
-                            lk: m as u32,
-                            heads: heads as u32,
-                            dh: dh as u32,
-                            scale: 1.0 / (dh as f32).sqrt(),
-                            q_ld: w as u32,
-                            k_off: base,
-                            v_off: base + w as u32,
-                            kv_ld: 2 * w as u32,
-                            mask_mode: 1,
-                            out_ld: w as u32,
-                            ..Default::default()
-                        };
-                        rec.attention(&qkv, &kv, &mask, &att, ap);
+                        rec.attention(&qkv, &kv, &mask, &att, cross_attention(i, nt, m, w, heads));
                         let o = c.o;
                         rec.gemm(
                             &att,
@@ -970,6 +953,28 @@ fn check_precision(adapter: &str, features: wgpu::Features, precision: Precision
     Ok(())
 }
 
+/// Cross-attention of layer `i`: `nt` query rows against the scene's `m` keys in the per-layer
+/// K|V table `[layers, m, 2W]` (forward and VJP).
+fn cross_attention(i: usize, nt: usize, m: usize, w: usize, heads: usize) -> AttentionParams {
+    let base = (i * m * 2 * w) as u32;
+    let dh = w / heads;
+    AttentionParams {
+        seqs: 1,
+        lq: nt as u32,
+        lk: m as u32,
+        heads: heads as u32,
+        dh: dh as u32,
+        scale: 1.0 / (dh as f32).sqrt(),
+        q_ld: w as u32,
+        k_off: base,
+        v_off: base + w as u32,
+        kv_ld: 2 * w as u32,
+        mask_mode: 1,
+        out_ld: w as u32,
+        ..Default::default()
+    }
+}
+
 /// Self-attention over `seqs` sequences of `l` tokens from a fused q|k|v buffer `[seqs*l, 3W]`.
 fn self_attention(seqs: usize, l: usize, w: usize, heads: usize, masked: bool) -> AttentionParams {
     let dh = w / heads;
@@ -1018,30 +1023,8 @@ impl Backend for GpuBackend {
     /// guidance). Classifier guidance costs a host round trip per guided move and iteration (the
     /// classifier runs on the host); unguided moves run without one.
     fn run(&mut self, job: &Job, chunk: &Chunk, out: &mut [f32]) -> Result<Counters> {
-        if job.cfg_scale.is_some() && (chunk.labels.is_none() || self.arch.labels().is_none()) {
-            return Err(Error::invalid(
-                "classifier-free guidance needs a conditional model (--labels K) and labels",
-            ));
-        }
         let (rows, d) = (chunk.rows(), self.arch.dim());
-        if let Some(ip) = job.inpaint {
-            let c = chunk.cond.map(|c| c.len() / rows.max(1)).ok_or_else(|| {
-                Error::invalid("inpainting needs a global condition (cond in --context FILE)")
-            })?;
-            if let Some(&(j, col)) = ip.pairs.iter().find(|&&(j, col)| j >= d || col >= c) {
-                return Err(Error::invalid(format!(
-                    "inpainting pins x[{j}] to cond[{col}], but D = {d} and the condition has {c} columns"
-                )));
-            }
-            if ip.shift.len() != ip.pairs.len() || ip.scale.len() != ip.pairs.len() {
-                return Err(Error::invalid(format!(
-                    "inpainting has {} pairs but {} shifts and {} scales",
-                    ip.pairs.len(),
-                    ip.shift.len(),
-                    ip.scale.len()
-                )));
-            }
-        }
+        job.check(chunk, d, self.arch.labels())?;
         // classifier-free guidance evaluates 2 rows per trajectory
         let passes = if job.cfg_scale.is_some() { 2 } else { 1 };
         if out.len() < rows * d {

@@ -17,7 +17,7 @@ use crate::gpu::kernels::{
     RowsParams,
 };
 
-use super::{self_attention, ChunkInputs, GpuBackend, Net};
+use super::{cross_attention, self_attention, ChunkInputs, GpuBackend, Net};
 use crate::gpu::GBuf;
 
 /// What the last recorded forward left on the device.
@@ -473,27 +473,5 @@ impl GpuBackend {
             }
         }
         Ok(())
-    }
-}
-
-/// Cross-attention of layer `i`: `nt` query rows against the scene's `m` keys in the per-layer
-/// K|V table `[layers, m, 2W]` (as the engine's forward).
-fn cross_attention(i: usize, nt: usize, m: usize, w: usize, heads: usize) -> AttentionParams {
-    let base = (i * m * 2 * w) as u32;
-    let dh = w / heads;
-    AttentionParams {
-        seqs: 1,
-        lq: nt as u32,
-        lk: m as u32,
-        heads: heads as u32,
-        dh: dh as u32,
-        scale: 1.0 / (dh as f32).sqrt(),
-        q_ld: w as u32,
-        k_off: base,
-        v_off: base + w as u32,
-        kv_ld: 2 * w as u32,
-        mask_mode: 1,
-        out_ld: w as u32,
-        ..Default::default()
     }
 }

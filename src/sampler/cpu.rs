@@ -215,21 +215,7 @@ impl<N: CpuNet> CpuBackend<N> {
             return Err(Error::invalid(format!("mode {bad} out of range 0..{}", job.prior.k)));
         }
         self.net.check(chunk)?;
-        if job.cfg_scale.is_some() && (chunk.labels.is_none() || self.net.labels().is_none()) {
-            return Err(Error::invalid(
-                "classifier-free guidance needs a conditional model (--labels K) and labels",
-            ));
-        }
-        if let Some(ip) = job.inpaint {
-            let c = chunk.cond.map(|c| c.len() / rows.max(1)).ok_or_else(|| {
-                Error::invalid("inpainting needs a global condition (cond in --context FILE)")
-            })?;
-            if let Some(&(j, col)) = ip.pairs.iter().find(|&&(j, col)| j >= d || col >= c) {
-                return Err(Error::invalid(format!(
-                    "inpainting pins x[{j}] to cond[{col}], but D = {d} and the condition has {c} columns"
-                )));
-            }
-        }
+        job.check(chunk, d, self.net.labels())?;
         if job.guidance.is_some() && !self.net.has_vjp() {
             return Err(Error::invalid("classifier guidance needs a network with a vector-Jacobian product"));
         }
