@@ -19,7 +19,7 @@ struct LnBwdParams {
     _pad0: u32,
 }
 
-const LN_WG: u32 = 64u;
+#include "layer_norm_stats.wgsl"
 
 @group(0) @binding(0) var<storage, read> x: array<f32>;
 @group(0) @binding(1) var<storage, read> gamma: array<f32>;
@@ -27,22 +27,7 @@ const LN_WG: u32 = 64u;
 @group(0) @binding(3) var<storage, read_write> dx: array<f32>;
 @group(0) @binding(4) var<uniform> p: LnBwdParams;
 
-var<workgroup> red: array<f32, LN_WG>;
 var<workgroup> red2: array<f32, LN_WG>;
-
-fn reduce_sum(v: f32, lid: u32) -> f32 {
-    red[lid] = v;
-    workgroupBarrier();
-    for (var s = LN_WG / 2u; s > 0u; s = s >> 1u) {
-        if (lid < s) {
-            red[lid] = red[lid] + red[lid + s];
-        }
-        workgroupBarrier();
-    }
-    let total = red[0];
-    workgroupBarrier();
-    return total;
-}
 
 // two sums at once
 fn reduce_sum2(a: f32, b: f32, lid: u32) -> vec2<f32> {
@@ -71,17 +56,9 @@ fn layer_norm_bwd(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocatio
     let xo = p.x_off + row * p.ldx;
     let yo = p.dy_off + row * p.ldy;
     let n = f32(p.width);
-    var s = 0.0;
-    for (var c = lid; c < p.width; c = c + LN_WG) {
-        s = s + x[xo + c];
-    }
-    let mean = reduce_sum(s, lid) / n;
-    var ss = 0.0;
-    for (var c = lid; c < p.width; c = c + LN_WG) {
-        let d = x[xo + c] - mean;
-        ss = ss + d * d;
-    }
-    let rstd = 1.0 / sqrt(reduce_sum(ss, lid) / n + 1e-5);
+    let st = row_stats(xo, p.width, lid);
+    let mean = st.x;
+    let rstd = st.y;
     var sg = 0.0;
     var sgx = 0.0;
     for (var c = lid; c < p.width; c = c + LN_WG) {

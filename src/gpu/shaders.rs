@@ -10,6 +10,7 @@ const FILES: &[(&str, &str)] = &[
     ("philox_probe.wgsl", include_str!("../../kernels/philox_probe.wgsl")),
     ("gemm.wgsl", include_str!("../../kernels/gemm.wgsl")),
     ("layer_norm.wgsl", include_str!("../../kernels/layer_norm.wgsl")),
+    ("layer_norm_stats.wgsl", include_str!("../../kernels/layer_norm_stats.wgsl")),
     ("attention.wgsl", include_str!("../../kernels/attention.wgsl")),
     ("rows.wgsl", include_str!("../../kernels/rows.wgsl")),
     ("reverse.wgsl", include_str!("../../kernels/reverse.wgsl")),
