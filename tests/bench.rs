@@ -3,23 +3,10 @@
 //! conditional model, cg at 0 the unimodal one), its cost columns follow the accounting (cfg 2x
 //! the forward rows, cg one backward row per move), and a bad line fails before any line runs.
 
+mod cli_common;
+use cli_common::{dmc, ok};
+
 use std::path::Path;
-use std::process::Command;
-
-fn dmc(args: &[&str], dir: &Path) -> (i32, String, String) {
-    let o = Command::new(env!("CARGO_BIN_EXE_dmc")).args(args).current_dir(dir).output().unwrap();
-    (
-        o.status.code().unwrap_or(-1),
-        String::from_utf8_lossy(&o.stdout).into_owned(),
-        String::from_utf8_lossy(&o.stderr).into_owned(),
-    )
-}
-
-fn ok(args: &[&str], dir: &Path) -> String {
-    let (code, out, err) = dmc(args, dir);
-    assert_eq!(code, 0, "dmc {args:?}: {err}");
-    out
-}
 
 fn train(objective: &str, out: &str, dir: &Path) {
     ok(

@@ -1,19 +1,12 @@
 //! Issue #3: `dmc init` / `dmc sample` end to end — outputs, determinism across shards, errors,
 //! streaming memory and killed runs.
 
-use std::path::Path;
+mod cli_common;
+use cli_common::dmc;
+
 use std::process::{Command, Stdio};
 
 use safetensors::SafeTensors;
-
-fn dmc(args: &[&str], dir: &Path) -> (i32, String, String) {
-    let o = Command::new(env!("CARGO_BIN_EXE_dmc")).args(args).current_dir(dir).output().unwrap();
-    (
-        o.status.code().unwrap_or(-1),
-        String::from_utf8_lossy(&o.stdout).into(),
-        String::from_utf8_lossy(&o.stderr).into(),
-    )
-}
 
 fn read_f32(bytes: &[u8], name: &str) -> (Vec<usize>, Vec<f32>) {
     let st = SafeTensors::deserialize(bytes).unwrap();

@@ -5,24 +5,12 @@
 
 mod gpu_common;
 
+mod cli_common;
+use cli_common::dmc_env as dmc;
+
 use std::path::Path;
-use std::process::Command;
 
 use safetensors::SafeTensors;
-
-fn dmc(args: &[&str], dir: &Path, env: &[(&str, &str)]) -> (i32, String, String) {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_dmc"));
-    c.args(args).current_dir(dir);
-    for (k, v) in env {
-        c.env(k, v);
-    }
-    let o = c.output().unwrap();
-    (
-        o.status.code().unwrap_or(-1),
-        String::from_utf8_lossy(&o.stdout).into(),
-        String::from_utf8_lossy(&o.stderr).into(),
-    )
-}
 
 fn samples(path: &Path) -> Vec<f32> {
     let bytes = std::fs::read(path).unwrap();

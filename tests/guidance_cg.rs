@@ -3,7 +3,7 @@
 //! denoiser (f64), the engine adds exactly `eta Var grad` to the reverse mean, and the run's own
 //! counters report one forward and one backward pass per guided move and iteration.
 
-use std::process::Command;
+mod cli_common;
 
 use dmc::backend::{Backend, Chunk, Job};
 use dmc::guidance::{surrogate_cotangent, Classifier, Guidance, TaskSurrogate};
@@ -291,14 +291,7 @@ fn the_engine_adds_eta_times_the_move_variance_times_the_gradient() {
 #[test]
 fn cli_cg_reports_forward_and_backward_passes_and_checks_its_flags() {
     let dir = tempfile::tempdir().unwrap();
-    let dmc = |args: &[&str]| {
-        let o = Command::new(env!("CARGO_BIN_EXE_dmc")).args(args).current_dir(dir.path()).output().unwrap();
-        (
-            o.status.code().unwrap_or(-1),
-            String::from_utf8_lossy(&o.stdout).to_string(),
-            String::from_utf8_lossy(&o.stderr).to_string(),
-        )
-    };
+    let dmc = |args: &[&str]| cli_common::dmc(args, dir.path());
     let (code, out, err) = dmc(&[
         "sample",
         "--method",

@@ -2,23 +2,8 @@
 //! with the recipe's architecture, `dmc data` scene files fed to `dmc sample --context`, and
 //! `dmc eval` with its per-mode tables. The recipes at full budget are recorded in README.
 
-use std::path::Path;
-use std::process::Command;
-
-fn dmc(args: &[&str], dir: &Path) -> (i32, String, String) {
-    let o = Command::new(env!("CARGO_BIN_EXE_dmc")).args(args).current_dir(dir).output().unwrap();
-    (
-        o.status.code().unwrap_or(-1),
-        String::from_utf8_lossy(&o.stdout).into_owned(),
-        String::from_utf8_lossy(&o.stderr).into_owned(),
-    )
-}
-
-fn ok(args: &[&str], dir: &Path) -> String {
-    let (code, out, err) = dmc(args, dir);
-    assert_eq!(code, 0, "dmc {args:?}: {err}");
-    out
-}
+mod cli_common;
+use cli_common::{dmc, ok};
 
 fn json(s: &str) -> serde_json::Value {
     serde_json::from_str(s.trim().lines().last().unwrap()).unwrap()

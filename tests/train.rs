@@ -1,8 +1,10 @@
 //! Issue #4: training — resume is bit-identical, the toy2d recipe learns controllable modes,
 //! bad data gets clear errors.
 
+mod cli_common;
+use cli_common::dmc;
+
 use std::path::Path;
-use std::process::Command;
 
 use dmc::data::Dataset;
 use dmc::model::Normalizer;
@@ -13,15 +15,6 @@ use dmc::task::task_by_name;
 use dmc::train::checkpoint::Checkpoint;
 use dmc::train::optim::OptimConfig;
 use dmc::train::{train, Checkpointing, Objective, TrainConfig};
-
-fn dmc(args: &[&str], dir: &Path) -> (i32, String, String) {
-    let o = Command::new(env!("CARGO_BIN_EXE_dmc")).args(args).current_dir(dir).output().unwrap();
-    (
-        o.status.code().unwrap_or(-1),
-        String::from_utf8_lossy(&o.stdout).into(),
-        String::from_utf8_lossy(&o.stderr).into(),
-    )
-}
 
 fn setup() -> (ArchConfig, Schedule, Prior, Dataset) {
     let arch = ArchConfig::Mlp(MlpConfig {
