@@ -5,7 +5,7 @@
 # T = 1000, 32 held-out scenes, 6 samples per feasible mode, seed 0, CPU engine.
 # Usage: scripts/sweep-drive.sh COUPLED UNIMODAL CONDITIONAL > sweep.jsonl
 # Models: dmc train --task drive [--objective unimodal|conditional] -o X.safetensors
-# The lines are `dmc eval --json` lines; scripts/table.py makes README's table of them.
+# The lines are `dmc eval --json` lines; `dmc bench --from sweep.jsonl` prints their table.
 set -euo pipefail
 dmc=${DMC:-target/release/dmc}
 "$dmc" bench --task drive --coupled "$1" --unimodal "$2" --conditional "$3" --backend cpu \

@@ -4,8 +4,7 @@
 # conditional one, all DDPM over T = 1000 steps, 1000 samples per mode, seed 0, CPU engine.
 # Usage: scripts/sweep-toy2d.sh UNIMODAL.safetensors CONDITIONAL.safetensors > sweep.jsonl
 # Models: dmc train --task toy2d --objective unimodal|conditional -o X.safetensors.
-# The lines are `dmc eval --json` lines; scripts/table.py makes README's table of them (without
-# --json, dmc bench prints its own table).
+# The lines are `dmc eval --json` lines; `dmc bench --from sweep.jsonl` prints their table.
 set -euo pipefail
 dmc=${DMC:-target/release/dmc}
 "$dmc" bench --task toy2d --unimodal "$1" --conditional "$2" --backend cpu --per-mode 1000 \

@@ -5,6 +5,8 @@
 
 use std::fmt::Write;
 
+use serde::Deserialize;
+
 use crate::sampler::{Method, Summary};
 use crate::task::Metrics;
 
@@ -32,6 +34,50 @@ impl BenchLine {
     /// Wall-clock milliseconds per trajectory.
     pub fn ms_per_trajectory(&self) -> f64 {
         1e3 * self.summary.seconds / self.summary.trajectories.max(1) as f64
+    }
+}
+
+impl BenchLine {
+    /// A line from one stored `dmc eval --json` (or `dmc bench --json`) object: its method,
+    /// scale (for `cg` and `cfg`), metrics and counters (the backend is not stored).
+    pub fn from_eval_json(line: &str) -> serde_json::Result<Self> {
+        #[derive(Deserialize)]
+        struct Options {
+            method: Method,
+            guidance_scale: f64,
+            steps: Option<usize>,
+        }
+        #[derive(Deserialize)]
+        struct Rows {
+            forward_rows: u64,
+            backward_rows: u64,
+        }
+        #[derive(Deserialize)]
+        struct Line {
+            options: Options,
+            metrics: Metrics,
+            network_evaluations: Rows,
+            seconds: f64,
+        }
+        let l: Line = serde_json::from_str(line)?;
+        let guided = matches!(l.options.method, Method::Cg | Method::Cfg);
+        let n = l.metrics.samples as u64;
+        let summary = Summary {
+            trajectories: n,
+            counts_per_mode: l.metrics.per_mode.iter().map(|m| m.count as u64).collect(),
+            steps: l.options.steps.unwrap_or(0),
+            forward_rows: l.network_evaluations.forward_rows,
+            backward_rows: l.network_evaluations.backward_rows,
+            seconds: l.seconds,
+            trajectory_steps_per_second: 0.0,
+            backend: String::new(),
+        };
+        Ok(Self {
+            method: l.options.method,
+            scale: guided.then_some(l.options.guidance_scale),
+            metrics: l.metrics,
+            summary,
+        })
     }
 }
 

@@ -109,6 +109,19 @@ fn bench_lines_are_the_evaluations_they_stand_for_with_honest_costs() {
         assert_eq!(rows(l), want, "{}", l["options"]);
     }
 
+    // stored lines tabulate without running anything; a bad line is named
+    std::fs::write(p.join("lines.jsonl"), &out).unwrap();
+    let stored = ok(&["bench", "--from", "lines.jsonl"], p);
+    let rows: Vec<&str> = stored.lines().collect();
+    assert_eq!(rows.len(), 2 + 7, "{stored}");
+    assert!(rows[0].starts_with("| method | scale | accuracy | spurious | energy |"), "{stored}");
+    assert!(rows[5].starts_with("| cg | 3 |") && rows[8].starts_with("| cfg | 2 |"), "{stored}");
+    assert!(rows[5].contains("| 10 | 9 |") && rows[8].contains("| 20 | 0 |"), "row costs: {stored}");
+    std::fs::write(p.join("bad.jsonl"), format!("{}\nnot json\n", out.lines().next().unwrap())).unwrap();
+    let (code, _, err) = dmc(&["bench", "--from", "bad.jsonl"], p);
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("bad.jsonl line 2"), "{err}");
+
     // the table: a header, a rule and one row per line, with the cost columns
     let mut args = vec!["bench", "--task", "toy2d", "--conditional", "c.safetensors", "--cfg-scales", "0,4"];
     args.extend(SAMPLING);

@@ -2,7 +2,7 @@
 //! classifier guidance on a unimodal model and classifier-free guidance on a conditional model,
 //! every line one `dmc eval` on the same task, held-out data, seed and engine.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use clap::Args as ClapArgs;
 use dmc::backend::Backend;
@@ -19,8 +19,8 @@ use super::sample_cmd::{load_model, make_backend, parse_list, parse_window, Engi
 #[derive(ClapArgs, Debug)]
 pub struct Args {
     /// Built-in task whose labeller and metrics score every line.
-    #[arg(long)]
-    task: String,
+    #[arg(long, required_unless_present = "from")]
+    task: Option<String>,
     /// maze: plan horizon H [default: the models' D / 6].
     #[arg(long)]
     horizon: Option<usize>,
@@ -54,6 +54,10 @@ pub struct Args {
     /// Print one `dmc eval --json` line per table line instead of the table.
     #[arg(long)]
     json: bool,
+    /// Run nothing: print the table of the `dmc eval --json` / `dmc bench --json` lines stored
+    /// in this file (every other flag is ignored).
+    #[arg(long, value_name = "FILE.jsonl", conflicts_with = "json")]
+    from: Option<PathBuf>,
 }
 
 /// One planned line: which model (an index into the loaded ones), method and scale.
@@ -63,13 +67,36 @@ struct Plan {
     scale: Option<f64>,
 }
 
+/// The table of stored evaluation lines (`--from`).
+fn table_from(path: &Path) -> Result<()> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::data(format!("{}: {e}", path.display())))?;
+    let lines = text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| {
+            BenchLine::from_eval_json(l)
+                .map_err(|e| Error::data(format!("{} line {}: {e}", path.display(), i + 1)))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    if lines.is_empty() {
+        return Err(Error::data(format!("{}: no evaluation lines", path.display())));
+    }
+    super::out::line(markdown_table(&lines).trim_end());
+    Ok(())
+}
+
 pub fn run(a: Args) -> Result<()> {
+    if let Some(p) = &a.from {
+        return table_from(p);
+    }
+    let task = a.task.as_deref().ok_or_else(|| Error::invalid("dmc bench needs --task (or --from FILE)"))?;
     let window = a.guidance_window.as_deref().map(parse_window).transpose()?;
     let cg: Vec<f64> = parse_list("--cg-scales", &a.cg_scales)?;
     let cfg: Vec<f64> = parse_list("--cfg-scales", &a.cfg_scales)?;
     let coupled = match &a.coupled {
         Some(p) => Some(Some(p)),
-        None if a.task == "toy2d" => Some(None), // the embedded model
+        None if task == "toy2d" => Some(None), // the embedded model
         None => None,
     };
     if coupled.is_none() && a.unimodal.is_none() && a.conditional.is_none() {
@@ -94,7 +121,7 @@ pub fn run(a: Args) -> Result<()> {
     for (path, plain, (method, scales)) in groups {
         let Some(path) = path else { continue };
         let (loaded, name) = load_model(path)?;
-        let task = task_for(&a.task, a.horizon, &loaded.model)?;
+        let task = task_for(task, a.horizon, &loaded.model)?;
         let model = models.len();
         models.push((loaded, name, task));
         plans.push(Plan { model, options: o(plain, 1.0, false), scale: None });
@@ -133,7 +160,7 @@ pub fn run(a: Args) -> Result<()> {
         let backend = lines.last().map_or(String::new(), |l| l.summary.backend.clone());
         super::out::line(format_args!(
             "{}: {} per mode, seed {}, {} ({})",
-            a.task,
+            task,
             a.sampling.per_mode,
             a.sampling.seed,
             a.sampling.steps.map_or("all steps".to_string(), |s| format!("{s} steps")),
