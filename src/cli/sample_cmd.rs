@@ -180,8 +180,7 @@ pub fn model_task(model: &ModelFile, flag: &str) -> Result<Box<dyn Task>> {
         .task
         .as_deref()
         .ok_or_else(|| Error::invalid(format!("{flag}: the model names no built-in task")))?;
-    let d = model.meta.arch.dim();
-    task_with(name, (name == "maze" && d % 6 == 0).then_some(d / 6))
+    super::eval_cmd::task_for(name, None, model)
 }
 
 /// Load the model named on the command line or the embedded one.
