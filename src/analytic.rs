@@ -69,9 +69,6 @@ impl crate::sampler::CpuNet for AnalyticNet {
     fn scene(&self, _: Option<crate::backend::SceneRef>) -> crate::Result<Option<()>> {
         Ok(None)
     }
-    fn check(&self, _: &crate::backend::Chunk) -> crate::Result<()> {
-        Ok(())
-    }
     fn denoise(
         &self,
         x: &[f32],

@@ -17,10 +17,14 @@ use super::context::{AdapterChoice, GpuContext};
 // the vector-Jacobian product (backward kernels, device-side tape): src/gpu/vjp.rs
 #[path = "vjp.rs"]
 mod vjp;
+// one chunk as the reverse chain's engine: src/gpu/engine/chunk.rs
+mod chunk;
 use super::kernels::{
-    Act, AttentionParams, BindCache, GBuf, GemmParams, LayerNormParams, Profile, Recorder, Resid,
-    ReverseParams, RowsParams, ATTENTION_MAX_HEAD,
+    Act, AttentionParams, BindCache, GBuf, GemmParams, LayerNormParams, Profile, Recorder, Resid, RowsParams,
+    ATTENTION_MAX_HEAD,
 };
+use crate::sampler::chain::{self, NetShape};
+use chunk::GpuChunk;
 
 /// Compute precision of the GPU engine.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -440,59 +444,25 @@ impl GpuBackend {
     /// Check and upload a chunk's per-row inputs and context; records the once-per-chunk work
     /// (mlp condition/label base, context encoder and cross-attention K/V).
     fn prepare(&mut self, rec: &mut Recorder, chunk: &Chunk, rows: usize) -> Result<ChunkInputs> {
-        let k_labels = self.arch.labels();
-        let labels = match (k_labels, chunk.labels) {
-            (Some(k), Some(l)) => {
-                if l.len() != rows {
-                    return Err(Error::data(format!("{} labels for {rows} rows", l.len())));
-                }
-                if let Some(&bad) = l.iter().find(|&&v| v as usize > k) {
-                    return Err(Error::data(format!("label {bad} out of range 0..={k} ({k} = null label)")));
-                }
-                Some(l.to_vec())
-            }
+        chain::check_inputs(chunk, rows, &NetShape::of(&self.arch))?;
+        let labels = match (self.arch.labels(), chunk.labels) {
+            (Some(_), Some(l)) => Some(l.to_vec()),
             (Some(k), None) => Some(vec![k as u32; rows]),
-            (None, Some(_)) => return Err(Error::data("this model takes no labels")),
-            (None, None) => None,
+            (None, _) => None,
         };
         if let Some(l) = &labels {
             let b = self.ws.buf("labels", rows)?;
             self.ctx.write_u32(&b, 0, l);
         }
-        match (self.arch.cond_dim(), chunk.cond) {
-            (Some(c), Some(v)) if v.len() != rows * c => {
-                return Err(Error::data(format!("cond has {} numbers, expected {rows} x {c}", v.len())))
-            }
-            (Some(_), None) => return Err(Error::data("this model needs a global condition (cond)")),
-            (None, Some(_)) => return Err(Error::data("this model takes no global condition")),
-            _ => {}
-        }
         let mut ctx_tokens = 0;
-        match (self.arch.ctx_dim(), chunk.context) {
-            (Some(c), Some(s)) => {
-                let m = s.tokens;
-                if s.features.len() != m * c || s.mask.len() != m {
-                    return Err(Error::data(format!(
-                        "scene context has {} features and {} mask entries, expected {m} x {c} and {m}",
-                        s.features.len(),
-                        s.mask.len()
-                    )));
-                }
-                if let Some(i) = (0..m)
-                    .find(|&i| s.mask[i] && s.features[i * c..(i + 1) * c].iter().any(|v| !v.is_finite()))
-                {
-                    return Err(Error::data(format!("scene context token {i} has a non-finite feature")));
-                }
-                ctx_tokens = m;
-                let f = self.ws.buf("ctx.features", m * c)?;
-                self.ctx.write_f32(&f, 0, s.features);
-                let mk: Vec<u32> = s.mask.iter().map(|&b| b as u32).collect();
-                let mb = self.ws.buf("ctx.mask", m)?;
-                self.ctx.write_u32(&mb, 0, &mk);
-            }
-            (Some(_), None) => return Err(Error::data("this model needs a scene context")),
-            (None, Some(_)) => return Err(Error::data("this model takes no scene context")),
-            (None, None) => {}
+        if let (Some(c), Some(s)) = (self.arch.ctx_dim(), chunk.context) {
+            let m = s.tokens;
+            ctx_tokens = m;
+            let f = self.ws.buf("ctx.features", m * c)?;
+            self.ctx.write_f32(&f, 0, s.features);
+            let mk: Vec<u32> = s.mask.iter().map(|&b| b as u32).collect();
+            let mb = self.ws.buf("ctx.mask", m)?;
+            self.ctx.write_u32(&mb, 0, &mk);
         }
         let inputs = ChunkInputs { rows, labels, ctx_tokens };
         if let Some(cv) = chunk.cond {
@@ -764,183 +734,6 @@ impl GpuBackend {
         rec.submit(&self.ctx, &mut self.ws.cache, self.profile.as_mut())?;
         self.ctx.read_f32(&xhat, rows * d)
     }
-
-    /// The whole chain of one chunk (`chunk.rows()` within [`Backend::max_rows`], and within
-    /// [`GpuBackend::max_vjp_rows`] under classifier guidance). `scene` is the guidance scene of
-    /// the caller's whole chunk.
-    ///
-    /// Unguided moves are recorded up front and submitted together. Classifier guidance is a
-    /// host round trip per guided move and iteration, because the classifier runs on the host:
-    /// the recorded forward is submitted and `xhat_0` read back, the cotangent computed per row
-    /// on the host ([`crate::guidance::Guidance::cotangent`]) and uploaded, the backward
-    /// submitted and `dx` read back, and the shift accumulated on the host in the CPU engine's
-    /// order (`delta += eta (noise sigma_L)^2 dx` per row, in f32) before the fused reverse move
-    /// adds it.
-    fn run_chunk(&mut self, job: &Job, chunk: &Chunk, out: &mut [f32], scene: Option<usize>) -> Result<()> {
-        self.tape = None;
-        let rows = chunk.rows();
-        let d = self.arch.dim();
-        let pr = job.prior;
-        if pr.dim != d || pr.means.len() != pr.k * d || pr.sigmas.len() != pr.k {
-            return Err(Error::invalid(format!(
-                "prior table is [{}, {}], the model has D = {d}",
-                pr.k, pr.dim
-            )));
-        }
-        if let Some(&bad) = chunk.modes.iter().find(|&&m| m as usize >= pr.k) {
-            return Err(Error::data(format!("mode {bad} out of range 0..{}", pr.k)));
-        }
-        // classifier-free guidance (SPEC §1.7): rows [0, N) the conditional pass, [N, 2N) the
-        // null-label pass, one network evaluation of 2N rows per step
-        let null_labels: Vec<u32>;
-        let cond2: Vec<f32>;
-        let doubled;
-        let net_chunk = match job.cfg_scale {
-            None => chunk,
-            Some(_) => {
-                let (Some(k), Some(l)) = (self.arch.labels(), chunk.labels) else {
-                    return Err(Error::invalid(
-                        "classifier-free guidance needs a conditional model (--labels K) and labels",
-                    ));
-                };
-                null_labels = l.iter().copied().chain(std::iter::repeat_n(k as u32, rows)).collect();
-                cond2 = chunk.cond.map(|c| [c, c].concat()).unwrap_or_default();
-                doubled =
-                    Chunk { labels: Some(&null_labels), cond: chunk.cond.map(|_| &cond2[..]), ..*chunk };
-                &doubled
-            }
-        };
-        let net_rows = if job.cfg_scale.is_some() { 2 * rows } else { rows };
-        let mut rec = Recorder::new();
-        let inp = self.prepare(&mut rec, net_chunk, net_rows)?;
-        let ts: Vec<usize> = job.plan.iter().map(|s| s.t).collect();
-        let (tables, tw) = self.time_tables(&ts)?;
-        let modes = self.ws.buf("modes", rows)?;
-        self.ctx.write_u32(&modes, 0, chunk.modes);
-        let mut prior: Vec<f32> = pr.means.clone();
-        prior.extend_from_slice(&pr.sigmas);
-        let prior_b = self.ws.buf("prior", prior.len())?;
-        self.ctx.write_f32(&prior_b, 0, &prior);
-        let coeffs: Vec<f32> = job
-            .plan
-            .iter()
-            .flat_map(|c| [c.a_x0 as f32, c.a_xt as f32, c.a_mu as f32, c.noise as f32])
-            .collect();
-        let coeff_b = self.ws.buf("coeffs", coeffs.len())?;
-        self.ctx.write_f32(&coeff_b, 0, &coeffs);
-        let x = self.ws.buf("x", net_rows * d)?;
-        let xhat = self.ws.buf("xhat", net_rows * d)?;
-        let n = rows * d;
-        // inpainting: the pinned values per row, computed once on the host with the CPU
-        // engine's expression (the table: the coordinates, then [rows, pairs] values)
-        let pins = match (job.inpaint, chunk.cond) {
-            (Some(ip), Some(cv)) => {
-                let cw = cv.len() / rows.max(1);
-                // a coordinate pinned twice takes its last pair, as the CPU engine's loop
-                let mut last: Vec<(usize, usize)> = Vec::new();
-                for (p, &(j, _)) in ip.pairs.iter().enumerate() {
-                    match last.iter_mut().find(|e| e.0 == j) {
-                        Some(e) => e.1 = p,
-                        None => last.push((j, p)),
-                    }
-                }
-                let w = last.len();
-                let mut table: Vec<f32> = last.iter().map(|&(j, _)| j as f32).collect();
-                for r in 0..rows {
-                    table.extend(
-                        last.iter().map(|&(_, p)| (cv[r * cw + ip.pairs[p].1] - ip.shift[p]) / ip.scale[p]),
-                    );
-                }
-                let b = self.ws.buf("inpaint", table.len())?;
-                self.ctx.write_f32(&b, 0, &table);
-                Some((b, w))
-            }
-            _ => None,
-        };
-        let pin = |rec: &mut Recorder| {
-            if let Some((b, w)) = &pins {
-                rec.pin(b, &x, rows, *w, d);
-            }
-        };
-        let mut rp = ReverseParams::new(rows, d, job.seed, chunk.first_index, pr.k);
-        if let Some(v) = job.clip_x0 {
-            (rp.use_clip, rp.clip) = (1, v);
-        }
-        rp.stream = crate::rng::STREAM_PRIOR;
-        rec.prior_draw(&x, &modes, &prior_b, rp);
-        pin(&mut rec);
-        if job.cfg_scale.is_some() {
-            rec.copy_within(&coeff_b, &x, 0, n, n);
-        }
-        // classifier guidance: the tape's forward takes the conditional rows [0, N) of the
-        // chunk's inputs (labels, condition, MLP base, scene K/V all lay them out first)
-        let tape_inp = ChunkInputs { rows, labels: inp.labels.clone(), ctx_tokens: inp.ctx_tokens };
-        let mut delta: Vec<f32> = Vec::new();
-        let mut cot: Vec<f32> = Vec::new();
-        for (i, c) in job.plan.iter().enumerate() {
-            let guide = job.guidance.filter(|g| g.guides(c));
-            if let Some(g) = guide {
-                delta.clear();
-                delta.resize(n, 0.0);
-                cot.resize(n, 0.0);
-                let delta_b = self.ws.buf("cg.delta", n)?;
-                for it in 0..g.iters {
-                    // it = 0 at x_t (its xhat_0 is the move's), then at x_t + delta
-                    let (src, dst) = if it == 0 {
-                        (x.clone(), xhat.clone())
-                    } else {
-                        let (xin, xh_it) = (self.ws.buf("cg.x", n)?, self.ws.buf("cg.xhat", n)?);
-                        // everything reading cg.delta was submitted by the last iteration
-                        self.ctx.write_f32(&delta_b, 0, &delta);
-                        rec.act_fwd(&x, 0, &xin, 0, n, Act::None);
-                        rec.add_scaled(&delta_b, 0, &xin, 0, n, 1.0);
-                        (xin, xh_it)
-                    };
-                    let info = self.record_forward_tape(&mut rec, &tape_inp, i, &tables, tw, &src, &dst)?;
-                    rec.submit(&self.ctx, &mut self.ws.cache, self.profile.as_mut())?;
-                    let xh0 = self.ctx.read_f32(&dst, n)?;
-                    for r in 0..rows {
-                        let row = r * d..(r + 1) * d;
-                        g.cotangent(&xh0[row.clone()], chunk.modes[r], scene, &mut cot[row]);
-                    }
-                    let (gb, dxb) = self.vjp_io(rows)?;
-                    self.ctx.write_f32(&gb, 0, &cot);
-                    self.record_backward(&mut rec, info)?;
-                    rec.submit(&self.ctx, &mut self.ws.cache, self.profile.as_mut())?;
-                    let dx = self.ctx.read_f32(&dxb, n)?;
-                    for r in 0..rows {
-                        let sd = c.noise * pr.sigmas[chunk.modes[r] as usize] as f64;
-                        let w = (g.scale * sd * sd) as f32;
-                        for j in r * d..(r + 1) * d {
-                            delta[j] += w * dx[j];
-                        }
-                    }
-                }
-                self.ctx.write_f32(&delta_b, 0, &delta);
-            } else {
-                self.record_forward(&mut rec, &inp, i, &tables, tw)?;
-                if let Some(lambda) = job.cfg_scale {
-                    rec.mix(&coeff_b, &xhat, 0, n, n, lambda);
-                }
-            }
-            rp.stream = (i + 1) as u32;
-            rp.step = i as u32;
-            rec.reverse_step(&x, &xhat, &modes, &prior_b, &coeff_b, rp);
-            if guide.is_some() {
-                let delta_b = self.ws.buf("cg.delta", n)?;
-                rec.add_scaled(&delta_b, 0, &x, 0, n, 1.0);
-            }
-            pin(&mut rec);
-            if job.cfg_scale.is_some() && i + 1 < job.plan.len() {
-                rec.copy_within(&coeff_b, &x, 0, n, n);
-            }
-        }
-        self.tape = None;
-        rec.submit(&self.ctx, &mut self.ws.cache, self.profile.as_mut())?;
-        let v = self.ctx.read_f32(&x, rows * d)?;
-        out[..rows * d].copy_from_slice(&v);
-        Ok(())
-    }
 }
 
 /// `--precision f16` needs the adapter's `SHADER_F16`; say so by name when it is missing.
@@ -1018,18 +811,15 @@ impl Backend for GpuBackend {
         self.max_rows
     }
 
-    /// Runs the chain in sub-chunks of at most [`Backend::max_rows`] rows (half that under
-    /// classifier-free guidance, at most [`GpuBackend::max_vjp_rows`] under classifier
+    /// Runs the chain ([`chain::run`]) in sub-chunks of at most [`Backend::max_rows`] rows (half
+    /// that under classifier-free guidance, at most [`GpuBackend::max_vjp_rows`] under classifier
     /// guidance). Classifier guidance costs a host round trip per guided move and iteration (the
-    /// classifier runs on the host); unguided moves run without one.
+    /// classifier runs on the host); unguided moves are recorded and submitted together.
     fn run(&mut self, job: &Job, chunk: &Chunk, out: &mut [f32]) -> Result<Counters> {
         let (rows, d) = (chunk.rows(), self.arch.dim());
-        job.check(chunk, d, self.arch.labels())?;
+        chain::check(job, chunk, &NetShape::of(&self.arch), out.len())?;
         // classifier-free guidance evaluates 2 rows per trajectory
         let passes = if job.cfg_scale.is_some() { 2 } else { 1 };
-        if out.len() < rows * d {
-            return Err(Error::invalid(format!("output has {} numbers, expected {rows} x {d}", out.len())));
-        }
         let mut cap = (self.max_rows / passes).max(1);
         if job.guidance.is_some() {
             cap = cap.min(self.max_vjp_rows());
@@ -1047,19 +837,12 @@ impl Backend for GpuBackend {
                 cond: chunk.cond.map(|c| &c[start * cw..(start + n) * cw]),
                 context: chunk.context,
             };
-            self.run_chunk(job, &sub, &mut out[start * d..(start + n) * d], scene)?;
+            let mut gc = GpuChunk::new(self, job, &sub)?;
+            chain::run(&mut gc, job, sub.modes, scene, d)?;
+            gc.finish(&mut out[start * d..(start + n) * d])?;
             start += n;
         }
-        let moves = job.plan.len() as u64;
-        let (guided, iters) = match job.guidance {
-            Some(g) => (job.plan.iter().filter(|c| g.guides(c)).count() as u64, g.iters as u64),
-            None => (0, 0),
-        };
-        let rows = rows as u64;
-        Ok(Counters {
-            forward_rows: rows * (passes as u64 * (moves - guided) + iters * guided),
-            backward_rows: rows * iters * guided,
-        })
+        Ok(chain::counters(job, rows))
     }
 }
 

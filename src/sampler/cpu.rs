@@ -10,6 +10,7 @@
 
 use rayon::prelude::*;
 
+use super::chain::{self, ChainEngine, NetShape};
 use crate::backend::{Backend, Chunk, Counters, Job, SceneRef};
 use crate::error::{Error, Result};
 use crate::nn::{Denoiser, Extra, SceneContext, StepTable, Tape, Workspace};
@@ -33,12 +34,14 @@ pub trait CpuNet: Sync {
     fn labels(&self) -> Option<usize> {
         None
     }
+    /// The sizes and optional inputs the request check ([`chain::check`]) holds a chunk to.
+    fn shape(&self) -> NetShape {
+        NetShape { dim: self.dim(), labels: self.labels(), cond_dim: None, ctx_dim: None }
+    }
     /// The per-step table of step t.
     fn step(&self, t: usize) -> Self::Step;
-    /// Encode one scene's context (None when the chunk has none).
+    /// Encode one scene's context (`None` when the chunk has none; presence is checked before).
     fn scene(&self, ctx: Option<SceneRef>) -> Result<Option<Self::Scene>>;
-    /// Check the per-row inputs of a chunk before any work.
-    fn check(&self, chunk: &Chunk) -> Result<()>;
     /// `out [rows, D] = xhat_0` for `x [rows, D]`.
     #[allow(clippy::too_many_arguments)]
     fn denoise(
@@ -101,30 +104,13 @@ impl CpuNet for Denoiser<f32> {
     fn step(&self, t: usize) -> Self::Step {
         self.step_table(t)
     }
-    fn scene(&self, ctx: Option<SceneRef>) -> Result<Option<Self::Scene>> {
-        match (ctx, self.arch().ctx_dim()) {
-            (Some(s), Some(_)) => Ok(Some(self.encode_context(s.features, s.mask, s.tokens)?)),
-            (None, Some(_)) => Err(Error::invalid("this model needs scene context (--context FILE)")),
-            (Some(_), None) => Err(Error::invalid("this model takes no scene context")),
-            (None, None) => Ok(None),
-        }
+    fn shape(&self) -> NetShape {
+        NetShape::of(self.arch())
     }
-    fn check(&self, chunk: &Chunk) -> Result<()> {
-        let rows = chunk.rows();
-        // context presence is checked by `scene`
-        match (self.arch().cond_dim(), chunk.cond) {
-            (Some(_), None) => {
-                return Err(Error::invalid("this model needs a global condition (cond in --context FILE)"))
-            }
-            (None, Some(_)) => return Err(Error::invalid("this model takes no global condition")),
-            _ => {}
-        }
-        if let (Some(k), Some(l)) = (self.arch().labels(), chunk.labels) {
-            if l.len() != rows || l.iter().any(|&v| v as usize > k) {
-                return Err(Error::invalid(format!("labels must be {rows} values in 0..={k}")));
-            }
-        }
-        Ok(())
+    fn scene(&self, ctx: Option<SceneRef>) -> Result<Option<Self::Scene>> {
+        ctx.filter(|_| self.arch().ctx_dim().is_some())
+            .map(|s| self.encode_context(s.features, s.mask, s.tokens))
+            .transpose()
     }
     fn denoise(
         &self,
@@ -194,235 +180,262 @@ impl<N: CpuNet> CpuBackend<N> {
         &self.net
     }
 
-    fn net_labels(&self) -> Option<usize> {
-        self.net.labels()
-    }
-
     fn threads(&self) -> usize {
         self.pool.as_ref().map_or_else(rayon::current_num_threads, |p| p.current_num_threads())
     }
 
     fn run_inner(&self, job: &Job, chunk: &Chunk, out: &mut [f32]) -> Result<Counters> {
-        let d = self.net.dim();
-        let rows = chunk.rows();
-        if out.len() != rows * d {
-            return Err(Error::invalid(format!("output holds {} numbers, expected {rows} x {d}", out.len())));
-        }
-        if job.prior.dim != d {
-            return Err(Error::invalid(format!("prior has D = {}, the network {d}", job.prior.dim)));
-        }
-        if let Some(&bad) = chunk.modes.iter().find(|&&m| m as usize >= job.prior.k) {
-            return Err(Error::invalid(format!("mode {bad} out of range 0..{}", job.prior.k)));
-        }
-        self.net.check(chunk)?;
-        job.check(chunk, d, self.net.labels())?;
+        let shape = self.net.shape();
+        chain::check(job, chunk, &shape, out.len())?;
         if job.guidance.is_some() && !self.net.has_vjp() {
             return Err(Error::invalid("classifier guidance needs a network with a vector-Jacobian product"));
         }
+        let (d, rows) = (shape.dim, chunk.rows());
         // blocks of at most BLOCK_ROWS rows; a small chunk is padded to a multiple of 8 only
         let block = BLOCK_ROWS.min(rows.div_ceil(8).max(1) * 8);
         let scene = self.net.scene(chunk.context)?;
         let steps: Vec<N::Step> = job.plan.iter().map(|c| self.net.step(c.t)).collect();
-        let key = seed_key(job.seed);
-        let cond_w = chunk.cond.map(|c| c.len() / rows.max(1)).unwrap_or(0);
-        let net = &self.net;
-        let prior = job.prior;
-        let guided = out
-            .par_chunks_mut(block * d)
-            .enumerate()
-            .map(|(b, out_blk)| {
-                let r0 = b * block;
-                let nr = out_blk.len() / d;
-                let mut x = vec![0f32; block * d];
-                let mut xh = vec![0f32; block * d];
-                let mut z = vec![0f32; d];
-                let mut scratch = N::Scratch::default();
-                let cond: Option<Vec<f32>> = chunk.cond.map(|c| {
-                    let mut v = vec![0f32; block * cond_w];
-                    v[..nr * cond_w].copy_from_slice(&c[r0 * cond_w..(r0 + nr) * cond_w]);
-                    v
-                });
-                let labels: Option<Vec<u32>> = chunk.labels.map(|l| {
-                    let mut v = vec![l[r0]; block];
-                    v[..nr].copy_from_slice(&l[r0..r0 + nr]);
-                    v
-                });
-                let mode = |r: usize| chunk.modes[r0 + r] as usize;
-                let index = |r: usize| chunk.first_index + (r0 + r) as u64;
-                // x_T = mu_L + sigma_L z, stream 0
-                for r in 0..nr {
-                    let l = mode(r);
-                    fill_normals(key, STREAM_PRIOR, index(r), &mut z);
-                    let mu = &prior.means[l * d..(l + 1) * d];
-                    for j in 0..d {
-                        x[r * d + j] = mu[j] + prior.sigmas[l] * z[j];
+        let shared = Shared {
+            net: &self.net,
+            job,
+            chunk,
+            steps: &steps,
+            scene: scene.as_ref(),
+            key: seed_key(job.seed),
+            cond_w: chunk.cond.map(|c| c.len() / rows.max(1)).unwrap_or(0),
+            null: self.net.labels().unwrap_or(0) as u32,
+            block,
+            d,
+        };
+        let guided_scene = job.guidance.and_then(|g| g.scene_of(chunk.first_index));
+        out.par_chunks_mut(block * d).enumerate().try_for_each(|(b, out_blk)| {
+            let mut blk = CpuBlock::new(&shared, b * block, out_blk.len() / d);
+            let modes = blk.modes;
+            chain::run(&mut blk, job, modes, guided_scene, d)?;
+            out_blk.copy_from_slice(&blk.x[..blk.nr * d]);
+            Ok::<(), Error>(())
+        })?;
+        Ok(chain::counters(job, rows))
+    }
+}
+
+/// What every block of one chunk shares.
+struct Shared<'a, N: CpuNet> {
+    net: &'a N,
+    job: &'a Job<'a>,
+    chunk: &'a Chunk<'a>,
+    steps: &'a [N::Step],
+    scene: Option<&'a N::Scene>,
+    key: [u32; 2],
+    cond_w: usize,
+    /// The null label K of a conditional network.
+    null: u32,
+    block: usize,
+    d: usize,
+}
+
+/// One block of `nr` rows (padded to `block`) of a chunk, starting at chunk row `r0`: the state
+/// and scratch buffers the chain's primitives work on.
+struct CpuBlock<'a, N: CpuNet> {
+    s: &'a Shared<'a, N>,
+    r0: usize,
+    nr: usize,
+    modes: &'a [u32],
+    x: Vec<f32>,
+    xh: Vec<f32>,
+    z: Vec<f32>,
+    next: Vec<f32>,
+    scratch: N::Scratch,
+    cond: Option<Vec<f32>>,
+    labels: Option<Vec<u32>>,
+    /// Classifier-free guidance: `[x; x]`, its `xhat`s, `[labels; null]` and `[cond; cond]`.
+    x2: Vec<f32>,
+    xh2: Vec<f32>,
+    labels2: Option<Vec<u32>>,
+    cond2: Option<Vec<f32>>,
+    /// Classifier guidance: `x + delta`, its `xhat_0` and the VJP's `d_x`.
+    x_in: Vec<f32>,
+    xh_it: Vec<f32>,
+    dx: Vec<f32>,
+}
+
+impl<'a, N: CpuNet> CpuBlock<'a, N> {
+    fn new(s: &'a Shared<'a, N>, r0: usize, nr: usize) -> Self {
+        let (block, d, cw, job, chunk) = (s.block, s.d, s.cond_w, s.job, s.chunk);
+        let cond: Option<Vec<f32>> = chunk.cond.map(|c| {
+            let mut v = vec![0f32; block * cw];
+            v[..nr * cw].copy_from_slice(&c[r0 * cw..(r0 + nr) * cw]);
+            v
+        });
+        let labels: Option<Vec<u32>> = chunk.labels.map(|l| {
+            let mut v = vec![l[r0]; block];
+            v[..nr].copy_from_slice(&l[r0..r0 + nr]);
+            v
+        });
+        let cfg = job.cfg_scale.is_some();
+        let labels2 = labels.as_ref().filter(|_| cfg).map(|l| {
+            let mut l2 = l.clone();
+            l2.extend(std::iter::repeat_n(s.null, block));
+            l2
+        });
+        let cond2 = cond.as_ref().filter(|_| cfg).map(|c| [c.as_slice(), c.as_slice()].concat());
+        let buf = |on: bool, n: usize| if on { vec![0f32; n] } else { Vec::new() };
+        let (cg, iters) = (job.guidance.is_some(), job.guidance.map_or(0, |g| g.iters));
+        Self {
+            s,
+            r0,
+            nr,
+            modes: &chunk.modes[r0..r0 + nr],
+            x: vec![0f32; block * d],
+            xh: vec![0f32; block * d],
+            z: vec![0f32; d],
+            next: vec![0f32; d],
+            scratch: N::Scratch::default(),
+            cond,
+            labels,
+            x2: buf(cfg, 2 * block * d),
+            xh2: buf(cfg, 2 * block * d),
+            labels2,
+            cond2,
+            x_in: buf(iters > 1, block * d),
+            xh_it: buf(iters > 1, block * d),
+            dx: buf(cg, block * d),
+        }
+    }
+
+    /// Global index n of block row r.
+    fn index(&self, r: usize) -> u64 {
+        self.s.chunk.first_index + (self.r0 + r) as u64
+    }
+}
+
+impl<N: CpuNet> ChainEngine for CpuBlock<'_, N> {
+    fn prior_draw(&mut self) -> Result<()> {
+        let (d, prior) = (self.s.d, self.s.job.prior);
+        for r in 0..self.nr {
+            let l = self.modes[r] as usize;
+            fill_normals(self.s.key, STREAM_PRIOR, self.index(r), &mut self.z);
+            let mu = &prior.means[l * d..(l + 1) * d];
+            for j in 0..d {
+                self.x[r * d + j] = mu[j] + prior.sigmas[l] * self.z[j];
+            }
+        }
+        Ok(())
+    }
+
+    fn pin(&mut self) -> Result<()> {
+        if let (Some(ip), Some(c)) = (self.s.job.inpaint, self.s.chunk.cond) {
+            let (cw, r0, nr) = (self.s.cond_w, self.r0, self.nr);
+            ip.apply(&mut self.x, self.s.d, &c[r0 * cw..(r0 + nr) * cw], cw, nr);
+        }
+        Ok(())
+    }
+
+    fn denoise(&mut self, i: usize) -> Result<()> {
+        let s = self.s;
+        s.net.denoise(
+            &self.x,
+            s.block,
+            &s.steps[i],
+            s.scene,
+            self.cond.as_deref(),
+            self.labels.as_deref(),
+            &mut self.scratch,
+            &mut self.xh,
+        );
+        Ok(())
+    }
+
+    fn denoise_pair(&mut self, i: usize) -> Result<()> {
+        let s = self.s;
+        let half = s.block * s.d;
+        self.x2[..half].copy_from_slice(&self.x);
+        self.x2[half..].copy_from_slice(&self.x);
+        s.net.denoise(
+            &self.x2,
+            2 * s.block,
+            &s.steps[i],
+            s.scene,
+            self.cond2.as_deref(),
+            self.labels2.as_deref(),
+            &mut self.scratch,
+            &mut self.xh2,
+        );
+        Ok(())
+    }
+
+    fn mix(&mut self, lambda: f32) -> Result<()> {
+        let (xc, xu) = self.xh2.split_at(self.s.block * self.s.d);
+        for (j, v) in self.xh.iter_mut().enumerate() {
+            *v = (1.0 - lambda) * xu[j] + lambda * xc[j];
+        }
+        Ok(())
+    }
+
+    fn denoise_vjp(
+        &mut self,
+        i: usize,
+        shift: Option<&[f32]>,
+        cotangent: &mut dyn FnMut(&[f32], &mut [f32]),
+    ) -> Result<&[f32]> {
+        let s = self.s;
+        let (src, dst) = match shift {
+            None => (&self.x, &mut self.xh),
+            Some(delta) => {
+                // padded rows carry no shift
+                for (j, v) in self.x_in.iter_mut().enumerate() {
+                    *v = self.x[j] + delta.get(j).copied().unwrap_or(0.0);
+                }
+                (&self.x_in, &mut self.xh_it)
+            }
+        };
+        s.net.denoise_vjp(
+            src,
+            s.block,
+            &s.steps[i],
+            s.scene,
+            self.cond.as_deref(),
+            self.labels.as_deref(),
+            &mut self.scratch,
+            dst,
+            cotangent,
+            &mut self.dx,
+        )?;
+        Ok(&self.dx)
+    }
+
+    fn reverse_move(&mut self, i: usize, delta: Option<&[f32]>) -> Result<()> {
+        let (d, job) = (self.s.d, self.s.job);
+        let (c, prior) = (&job.plan[i], job.prior);
+        if let Some(v) = job.clip_x0 {
+            self.xh[..self.nr * d].iter_mut().for_each(|e| *e = e.clamp(-v, v));
+        }
+        for r in 0..self.nr {
+            let l = self.modes[r] as usize;
+            if c.noise > 0.0 {
+                fill_normals(self.s.key, i as u32 + 1, self.index(r), &mut self.z);
+            }
+            let mu = &prior.means[l * d..(l + 1) * d];
+            let row = r * d..(r + 1) * d;
+            reverse_step(
+                c,
+                &self.x[row.clone()],
+                &self.xh[row.clone()],
+                mu,
+                prior.sigmas[l],
+                &self.z,
+                &mut self.next,
+            );
+            if let Some(delta) = delta {
+                for (v, &dv) in self.next.iter_mut().zip(&delta[row.clone()]) {
+                    if dv != 0.0 {
+                        *v += dv;
                     }
                 }
-                let pin = |x: &mut [f32]| {
-                    if let (Some(ip), Some(c)) = (job.inpaint, chunk.cond) {
-                        ip.apply(x, d, &c[r0 * cond_w..(r0 + nr) * cond_w], cond_w, nr);
-                    }
-                };
-                pin(&mut x);
-                let mut next = vec![0f32; d];
-                // classifier-free guidance: [x; x] with [labels; null] through the network at once
-                let (mut x2, mut xh2, labels2) = match job.cfg_scale {
-                    Some(_) => {
-                        let l = labels.as_ref().expect("cfg needs labels (checked)");
-                        let null = self.net_labels().unwrap_or(0) as u32;
-                        let mut l2 = l.clone();
-                        l2.extend(std::iter::repeat_n(null, block));
-                        (vec![0f32; 2 * block * d], vec![0f32; 2 * block * d], Some(l2))
-                    }
-                    None => (Vec::new(), Vec::new(), None),
-                };
-                let cond2: Option<Vec<f32>> = match (job.cfg_scale, &cond) {
-                    (Some(_), Some(c)) => Some([c.as_slice(), c.as_slice()].concat()),
-                    _ => None,
-                };
-                let guided_scene = job.guidance.and_then(|g| g.scene_of(chunk.first_index));
-                let mut delta: Vec<f32> =
-                    if job.guidance.is_some() { vec![0f32; block * d] } else { Vec::new() };
-                let (mut x_in, mut dx, mut xh_it) = match job.guidance {
-                    Some(g) if g.iters > 1 => {
-                        (vec![0f32; block * d], vec![0f32; block * d], vec![0f32; block * d])
-                    }
-                    Some(_) => (Vec::new(), vec![0f32; block * d], Vec::new()),
-                    None => (Vec::new(), Vec::new(), Vec::new()),
-                };
-                let mut guided_moves = 0u64;
-                for (i, c) in job.plan.iter().enumerate() {
-                    let guide = job.guidance.filter(|g| g.guides(c));
-                    if let Some(g) = guide {
-                        // delta = sum over iterations of eta Var grad log p(L | f(x_t + delta))
-                        guided_moves += 1;
-                        delta.iter_mut().for_each(|v| *v = 0.0);
-                        for it in 0..g.iters {
-                            let mut cot = |xh0: &[f32], gr: &mut [f32]| {
-                                for r in 0..nr {
-                                    let row = r * d..(r + 1) * d;
-                                    g.cotangent(
-                                        &xh0[row.clone()],
-                                        chunk.modes[r0 + r],
-                                        guided_scene,
-                                        &mut gr[row],
-                                    );
-                                }
-                            };
-                            let res = if it == 0 {
-                                net.denoise_vjp(
-                                    &x,
-                                    block,
-                                    &steps[i],
-                                    scene.as_ref(),
-                                    cond.as_deref(),
-                                    labels.as_deref(),
-                                    &mut scratch,
-                                    &mut xh,
-                                    &mut cot,
-                                    &mut dx,
-                                )
-                            } else {
-                                for j in 0..block * d {
-                                    x_in[j] = x[j] + delta[j];
-                                }
-                                net.denoise_vjp(
-                                    &x_in,
-                                    block,
-                                    &steps[i],
-                                    scene.as_ref(),
-                                    cond.as_deref(),
-                                    labels.as_deref(),
-                                    &mut scratch,
-                                    &mut xh_it,
-                                    &mut cot,
-                                    &mut dx,
-                                )
-                            };
-                            res.expect("checked: the network has a VJP");
-                            for r in 0..nr {
-                                let sd = c.noise * prior.sigmas[mode(r)] as f64;
-                                let w = (g.scale * sd * sd) as f32;
-                                for j in r * d..(r + 1) * d {
-                                    delta[j] += w * dx[j];
-                                }
-                            }
-                        }
-                    } else {
-                        match job.cfg_scale {
-                            None => net.denoise(
-                                &x,
-                                block,
-                                &steps[i],
-                                scene.as_ref(),
-                                cond.as_deref(),
-                                labels.as_deref(),
-                                &mut scratch,
-                                &mut xh,
-                            ),
-                            Some(lambda) => {
-                                let half = block * d;
-                                x2[..half].copy_from_slice(&x);
-                                x2[half..].copy_from_slice(&x);
-                                net.denoise(
-                                    &x2,
-                                    2 * block,
-                                    &steps[i],
-                                    scene.as_ref(),
-                                    cond2.as_deref(),
-                                    labels2.as_deref(),
-                                    &mut scratch,
-                                    &mut xh2,
-                                );
-                                let (xc, xu) = xh2.split_at(half);
-                                for j in 0..half {
-                                    xh[j] = (1.0 - lambda) * xu[j] + lambda * xc[j];
-                                }
-                            }
-                        }
-                    }
-                    if let Some(v) = job.clip_x0 {
-                        xh[..nr * d].iter_mut().for_each(|e| *e = e.clamp(-v, v));
-                    }
-                    for r in 0..nr {
-                        let l = mode(r);
-                        if c.noise > 0.0 {
-                            fill_normals(key, i as u32 + 1, index(r), &mut z);
-                        }
-                        let mu = &prior.means[l * d..(l + 1) * d];
-                        let row = r * d..(r + 1) * d;
-                        reverse_step(
-                            c,
-                            &x[row.clone()],
-                            &xh[row.clone()],
-                            mu,
-                            prior.sigmas[l],
-                            &z,
-                            &mut next,
-                        );
-                        if guide.is_some() {
-                            for (v, &dv) in next.iter_mut().zip(&delta[row.clone()]) {
-                                if dv != 0.0 {
-                                    *v += dv;
-                                }
-                            }
-                        }
-                        x[row].copy_from_slice(&next);
-                    }
-                    pin(&mut x);
-                }
-                out_blk.copy_from_slice(&x[..nr * d]);
-                guided_moves
-            })
-            .collect::<Vec<u64>>();
-        let passes = if job.cfg_scale.is_some() { 2 } else { 1 };
-        let moves = job.plan.len() as u64;
-        let guided = guided.first().copied().unwrap_or(0);
-        let iters = job.guidance.map_or(0, |g| g.iters as u64);
-        Ok(Counters {
-            forward_rows: rows as u64 * (passes * (moves - guided) + iters * guided),
-            backward_rows: rows as u64 * iters * guided,
-        })
+            }
+            self.x[row].copy_from_slice(&self.next);
+        }
+        Ok(())
     }
 }
 

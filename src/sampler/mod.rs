@@ -5,6 +5,7 @@
 //! mixtures each n draws its own mode); `--shard I/N` takes a contiguous slice of it. A
 //! trajectory's output depends only on (model, request, seed, n) (SPEC §1.8).
 
+pub mod chain;
 pub mod cpu;
 mod scenes_io;
 

@@ -1,0 +1,242 @@
+//! One chunk of trajectories on the device as the reverse chain's engine
+//! ([`crate::sampler::chain::ChainEngine`]): the chain's primitives are recorded into one command
+//! stream; only classifier guidance goes to the host (its classifier runs there), once per guided
+//! move and iteration.
+
+use super::{ChunkInputs, GpuBackend};
+use crate::backend::{Chunk, Job};
+use crate::error::Result;
+use crate::gpu::kernels::{Act, GBuf, Recorder, ReverseParams};
+use crate::sampler::chain::ChainEngine;
+
+/// The device state of one chunk: its inputs, tables and the recorder the moves go into.
+pub(super) struct GpuChunk<'a> {
+    eng: &'a mut GpuBackend,
+    rec: Recorder,
+    /// The network's inputs (2N rows under classifier-free guidance).
+    inp: ChunkInputs,
+    /// Classifier guidance's tape forward takes the conditional rows `[0, N)` of `inp`.
+    tape_inp: ChunkInputs,
+    tables: GBuf,
+    tw: usize,
+    modes: GBuf,
+    prior: GBuf,
+    coeffs: GBuf,
+    x: GBuf,
+    xhat: GBuf,
+    /// Inpainting: the table of pinned values and its width.
+    pins: Option<(GBuf, usize)>,
+    rp: ReverseParams,
+    rows: usize,
+    d: usize,
+    /// Host copies for classifier guidance: the cotangent and the VJP's `d_x`.
+    cot: Vec<f32>,
+    dx: Vec<f32>,
+}
+
+impl<'a> GpuChunk<'a> {
+    /// Upload the chunk's inputs and tables and record its once-per-chunk work. `chunk` has
+    /// passed [`crate::sampler::chain::check`] and fits the engine's limits.
+    pub(super) fn new(eng: &'a mut GpuBackend, job: &Job, chunk: &Chunk) -> Result<Self> {
+        eng.tape = None;
+        let rows = chunk.rows();
+        let d = eng.arch.dim();
+        let pr = job.prior;
+        // classifier-free guidance (SPEC §1.7): rows [0, N) the conditional pass, [N, 2N) the
+        // null-label pass, one network evaluation of 2N rows per step
+        let null_labels: Vec<u32>;
+        let cond2: Vec<f32>;
+        let doubled;
+        let net_chunk = match (job.cfg_scale, eng.arch.labels(), chunk.labels) {
+            (Some(_), Some(k), Some(l)) => {
+                null_labels = l.iter().copied().chain(std::iter::repeat_n(k as u32, rows)).collect();
+                cond2 = chunk.cond.map(|c| [c, c].concat()).unwrap_or_default();
+                doubled =
+                    Chunk { labels: Some(&null_labels), cond: chunk.cond.map(|_| &cond2[..]), ..*chunk };
+                &doubled
+            }
+            _ => chunk,
+        };
+        let net_rows = if job.cfg_scale.is_some() { 2 * rows } else { rows };
+        let mut rec = Recorder::new();
+        let inp = eng.prepare(&mut rec, net_chunk, net_rows)?;
+        let ts: Vec<usize> = job.plan.iter().map(|s| s.t).collect();
+        let (tables, tw) = eng.time_tables(&ts)?;
+        let modes = eng.ws.buf("modes", rows)?;
+        eng.ctx.write_u32(&modes, 0, chunk.modes);
+        let mut prior_t: Vec<f32> = pr.means.clone();
+        prior_t.extend_from_slice(&pr.sigmas);
+        let prior = eng.ws.buf("prior", prior_t.len())?;
+        eng.ctx.write_f32(&prior, 0, &prior_t);
+        let coeff_t: Vec<f32> = job
+            .plan
+            .iter()
+            .flat_map(|c| [c.a_x0 as f32, c.a_xt as f32, c.a_mu as f32, c.noise as f32])
+            .collect();
+        let coeffs = eng.ws.buf("coeffs", coeff_t.len())?;
+        eng.ctx.write_f32(&coeffs, 0, &coeff_t);
+        let x = eng.ws.buf("x", net_rows * d)?;
+        let xhat = eng.ws.buf("xhat", net_rows * d)?;
+        // inpainting: the pinned values per row, computed once on the host with the CPU
+        // engine's expression (the table: the coordinates, then [rows, pairs] values)
+        let pins = match (job.inpaint, chunk.cond) {
+            (Some(ip), Some(cv)) => {
+                let cw = cv.len() / rows.max(1);
+                // a coordinate pinned twice takes its last pair, as the CPU engine's loop
+                let mut last: Vec<(usize, usize)> = Vec::new();
+                for (p, &(j, _)) in ip.pairs.iter().enumerate() {
+                    match last.iter_mut().find(|e| e.0 == j) {
+                        Some(e) => e.1 = p,
+                        None => last.push((j, p)),
+                    }
+                }
+                let w = last.len();
+                let mut table: Vec<f32> = last.iter().map(|&(j, _)| j as f32).collect();
+                for r in 0..rows {
+                    table.extend(
+                        last.iter().map(|&(_, p)| (cv[r * cw + ip.pairs[p].1] - ip.shift[p]) / ip.scale[p]),
+                    );
+                }
+                let b = eng.ws.buf("inpaint", table.len())?;
+                eng.ctx.write_f32(&b, 0, &table);
+                Some((b, w))
+            }
+            _ => None,
+        };
+        let mut rp = ReverseParams::new(rows, d, job.seed, chunk.first_index, pr.k);
+        if let Some(v) = job.clip_x0 {
+            (rp.use_clip, rp.clip) = (1, v);
+        }
+        let tape_inp = ChunkInputs { rows, labels: inp.labels.clone(), ctx_tokens: inp.ctx_tokens };
+        Ok(Self {
+            eng,
+            rec,
+            inp,
+            tape_inp,
+            tables,
+            tw,
+            modes,
+            prior,
+            coeffs,
+            x,
+            xhat,
+            pins,
+            rp,
+            rows,
+            d,
+            cot: Vec::new(),
+            dx: Vec::new(),
+        })
+    }
+
+    /// Submit what is recorded and read the chunk's `x [rows, D]` back into `out`.
+    pub(super) fn finish(mut self, out: &mut [f32]) -> Result<()> {
+        self.eng.tape = None;
+        self.submit()?;
+        let n = self.rows * self.d;
+        let v = self.eng.ctx.read_f32(&self.x, n)?;
+        out[..n].copy_from_slice(&v);
+        Ok(())
+    }
+
+    fn submit(&mut self) -> Result<()> {
+        let e = &mut *self.eng;
+        self.rec.submit(&e.ctx, &mut e.ws.cache, e.profile.as_mut())?;
+        Ok(())
+    }
+}
+
+impl ChainEngine for GpuChunk<'_> {
+    fn prior_draw(&mut self) -> Result<()> {
+        self.rp.stream = crate::rng::STREAM_PRIOR;
+        self.rec.prior_draw(&self.x, &self.modes, &self.prior, self.rp);
+        Ok(())
+    }
+
+    fn pin(&mut self) -> Result<()> {
+        if let Some((b, w)) = &self.pins {
+            self.rec.pin(b, &self.x, self.rows, *w, self.d);
+        }
+        Ok(())
+    }
+
+    fn denoise(&mut self, i: usize) -> Result<()> {
+        self.eng.record_forward(&mut self.rec, &self.inp, i, &self.tables, self.tw)
+    }
+
+    fn denoise_pair(&mut self, i: usize) -> Result<()> {
+        // the null-label rows [N, 2N) read a copy of x
+        let n = self.rows * self.d;
+        self.rec.copy_within(&self.coeffs, &self.x, 0, n, n);
+        self.eng.record_forward(&mut self.rec, &self.inp, i, &self.tables, self.tw)
+    }
+
+    fn mix(&mut self, lambda: f32) -> Result<()> {
+        let n = self.rows * self.d;
+        self.rec.mix(&self.coeffs, &self.xhat, 0, n, n, lambda);
+        Ok(())
+    }
+
+    /// The recorded forward is submitted and `xhat_0` read back, the cotangent computed on the
+    /// host and uploaded, the backward submitted and `d_x` read back.
+    fn denoise_vjp(
+        &mut self,
+        i: usize,
+        shift: Option<&[f32]>,
+        cotangent: &mut dyn FnMut(&[f32], &mut [f32]),
+    ) -> Result<&[f32]> {
+        let n = self.rows * self.d;
+        let (src, dst) = match shift {
+            None => (self.x.clone(), self.xhat.clone()),
+            Some(delta) => {
+                let e = &mut *self.eng;
+                let (xin, xh_it, delta_b) =
+                    (e.ws.buf("cg.x", n)?, e.ws.buf("cg.xhat", n)?, e.ws.buf("cg.delta", n)?);
+                // everything reading cg.delta was submitted by the last iteration
+                e.ctx.write_f32(&delta_b, 0, delta);
+                self.rec.act_fwd(&self.x, 0, &xin, 0, n, Act::None);
+                self.rec.add_scaled(&delta_b, 0, &xin, 0, n, 1.0);
+                (xin, xh_it)
+            }
+        };
+        let info = self.eng.record_forward_tape(
+            &mut self.rec,
+            &self.tape_inp,
+            i,
+            &self.tables,
+            self.tw,
+            &src,
+            &dst,
+        )?;
+        self.submit()?;
+        let xh0 = self.eng.ctx.read_f32(&dst, n)?;
+        self.cot.clear();
+        self.cot.resize(n, 0.0);
+        cotangent(&xh0, &mut self.cot);
+        let (gb, dxb) = self.eng.vjp_io(self.rows)?;
+        self.eng.ctx.write_f32(&gb, 0, &self.cot);
+        self.eng.record_backward(&mut self.rec, info)?;
+        self.submit()?;
+        self.dx = self.eng.ctx.read_f32(&dxb, n)?;
+        Ok(&self.dx)
+    }
+
+    fn reverse_move(&mut self, i: usize, delta: Option<&[f32]>) -> Result<()> {
+        let n = self.rows * self.d;
+        let delta_b = match delta {
+            Some(v) => {
+                let b = self.eng.ws.buf("cg.delta", n)?;
+                self.eng.ctx.write_f32(&b, 0, v);
+                Some(b)
+            }
+            None => None,
+        };
+        self.rp.stream = (i + 1) as u32;
+        self.rp.step = i as u32;
+        self.rec.reverse_step(&self.x, &self.xhat, &self.modes, &self.prior, &self.coeffs, self.rp);
+        if let Some(b) = delta_b {
+            self.rec.add_scaled(&b, 0, &self.x, 0, n, 1.0);
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,206 @@
+//! The reverse chain (SPEC §1.3, §1.7), written once for every engine.
+//!
+//! A chain runs a block of trajectories from the prior draw to `x_0`: per move, the network's
+//! `xhat_0` (plain, the classifier-free pair and its mix, or classifier guidance's forward and
+//! vector-Jacobian product iterations), the reverse move, and the inpainting pins. Engines supply
+//! the per-step primitives ([`ChainEngine`]); the CPU engine executes them eagerly on a block of
+//! rows, the GPU engine records them into a command stream and goes to the host only where the
+//! method needs it (classifier guidance: the classifier runs on the host). The request check
+//! ([`check`]) and the work counters ([`counters`]) are also defined here once, so every engine
+//! refuses the same inputs with the same error and counts the same work.
+//!
+//! Adding a method or a sampler touches [`run`] (and, for a new kind of move, the engines'
+//! [`ChainEngine::reverse_move`]), nothing else.
+
+use crate::backend::{Chunk, Counters, Job};
+use crate::error::{Error, Result};
+
+/// What a request check needs to know of a network (SPEC §2: sizes and optional inputs).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct NetShape {
+    /// Data dimension D.
+    pub dim: usize,
+    /// Labels K of a conditional network (K is the null label).
+    pub labels: Option<usize>,
+    /// Width of the global condition.
+    pub cond_dim: Option<usize>,
+    /// Features per context token.
+    pub ctx_dim: Option<usize>,
+}
+
+impl NetShape {
+    /// The shape of an architecture.
+    pub fn of(arch: &crate::nn::ArchConfig) -> Self {
+        Self { dim: arch.dim(), labels: arch.labels(), cond_dim: arch.cond_dim(), ctx_dim: arch.ctx_dim() }
+    }
+}
+
+/// Check `job` and `chunk` against a network of shape `net` and an output of `out_len` numbers,
+/// before any work (one check, one error kind per failure, for every engine): the prior's table,
+/// mode indices, labels, global condition, scene context, guidance and inpainting.
+pub fn check(job: &Job, chunk: &Chunk, net: &NetShape, out_len: usize) -> Result<()> {
+    let (rows, d) = (chunk.rows(), net.dim);
+    if out_len != rows * d {
+        return Err(Error::invalid(format!("output holds {out_len} numbers, expected {rows} x {d}")));
+    }
+    let pr = job.prior;
+    if pr.dim != d || pr.means.len() != pr.k * d || pr.sigmas.len() != pr.k {
+        return Err(Error::invalid(format!("prior table is [{}, {}], the model has D = {d}", pr.k, pr.dim)));
+    }
+    if let Some(&bad) = chunk.modes.iter().find(|&&m| m as usize >= pr.k) {
+        return Err(Error::invalid(format!("mode {bad} out of range 0..{}", pr.k)));
+    }
+    check_inputs(chunk, rows, net)?;
+    job.check(chunk, d, net.labels)
+}
+
+/// The per-row inputs of `chunk` for a network evaluation of `rows` rows (labels, global
+/// condition, scene context) against a network of shape `net`, checked once for every engine.
+pub fn check_inputs(chunk: &Chunk, rows: usize, net: &NetShape) -> Result<()> {
+    match (net.labels, chunk.labels) {
+        (Some(k), Some(l)) => {
+            if l.len() != rows {
+                return Err(Error::data(format!("{} labels for {rows} rows", l.len())));
+            }
+            if let Some(&bad) = l.iter().find(|&&v| v as usize > k) {
+                return Err(Error::data(format!("label {bad} out of range 0..={k} ({k} = null label)")));
+            }
+        }
+        (None, Some(_)) => return Err(Error::data("this model takes no labels")),
+        _ => {}
+    }
+    match (net.cond_dim, chunk.cond) {
+        (Some(c), Some(v)) if v.len() != rows * c => {
+            return Err(Error::data(format!("cond has {} numbers, expected {rows} x {c}", v.len())))
+        }
+        (Some(_), None) => {
+            return Err(Error::invalid("this model needs a global condition (cond in --context FILE)"))
+        }
+        (None, Some(_)) => return Err(Error::invalid("this model takes no global condition")),
+        _ => {}
+    }
+    match (net.ctx_dim, chunk.context) {
+        (Some(c), Some(s)) => {
+            let m = s.tokens;
+            if s.features.len() != m * c || s.mask.len() != m {
+                return Err(Error::data(format!(
+                    "scene context has {} features and {} mask entries, expected {m} x {c} and {m}",
+                    s.features.len(),
+                    s.mask.len()
+                )));
+            }
+            if let Some(i) =
+                (0..m).find(|&i| s.mask[i] && s.features[i * c..(i + 1) * c].iter().any(|v| !v.is_finite()))
+            {
+                return Err(Error::data(format!("scene context token {i} has a non-finite feature")));
+            }
+        }
+        (Some(_), None) => return Err(Error::invalid("this model needs scene context (--context FILE)")),
+        (None, Some(_)) => return Err(Error::invalid("this model takes no scene context")),
+        (None, None) => {}
+    }
+    Ok(())
+}
+
+/// The work one chain of `rows` trajectories does (SPEC §1.7): a plain move is one forward row
+/// per trajectory (two under classifier-free guidance); a guided move is one forward and one
+/// backward row per trajectory and iteration.
+pub fn counters(job: &Job, rows: usize) -> Counters {
+    let passes = if job.cfg_scale.is_some() { 2 } else { 1 };
+    let moves = job.plan.len() as u64;
+    let (guided, iters) = match job.guidance {
+        Some(g) => (job.plan.iter().filter(|c| g.guides(c)).count() as u64, g.iters as u64),
+        None => (0, 0),
+    };
+    let rows = rows as u64;
+    Counters {
+        forward_rows: rows * (passes * (moves - guided) + iters * guided),
+        backward_rows: rows * iters * guided,
+    }
+}
+
+/// The per-step primitives of one engine on one block of trajectories (its rows, modes, labels,
+/// condition and scene fixed when the block was set up). Buffers live in the engine: `x` (the
+/// state), `xhat` (the network's clean prediction of the current move).
+pub trait ChainEngine {
+    /// `x = mu_L + sigma_L z`, z from Philox stream 0 (SPEC §1.8).
+    fn prior_draw(&mut self) -> Result<()>;
+    /// Pin the inpainted coordinates of `x` to the condition (no-op without inpainting).
+    fn pin(&mut self) -> Result<()>;
+    /// `xhat = f(x)` at move `i` (one pass).
+    fn denoise(&mut self, i: usize) -> Result<()>;
+    /// The classifier-free pair at move `i`: `[x; x]` with `[labels; null]` through the network
+    /// as one batch of twice the rows (SPEC §1.7).
+    fn denoise_pair(&mut self, i: usize) -> Result<()>;
+    /// `xhat = (1 - lambda) xhat_u + lambda xhat_c` from the pair of [`ChainEngine::denoise_pair`].
+    fn mix(&mut self, lambda: f32) -> Result<()>;
+    /// Classifier guidance at move `i`: the network on a tape at `x + shift` (`None`: at `x`,
+    /// whose `xhat_0` becomes the move's `xhat`), the cotangent `g = cotangent(xhat_0)` for the
+    /// block's rows `[rows, D]`, and back through the network: returns `d_x = J^T g` `[rows, D]`.
+    fn denoise_vjp(
+        &mut self,
+        i: usize,
+        shift: Option<&[f32]>,
+        cotangent: &mut dyn FnMut(&[f32], &mut [f32]),
+    ) -> Result<&[f32]>;
+    /// The reverse move `i` from `x` and `xhat` (clamped by the job's `clip_x0`), Philox stream
+    /// `i + 1`, then `x += delta` where a guided move passes its shift.
+    fn reverse_move(&mut self, i: usize, delta: Option<&[f32]>) -> Result<()>;
+}
+
+/// Run the whole chain of one block of trajectories with modes `modes` (one per row, `[rows]`)
+/// and data dimension `d` on `engine`; `scene` is the classifier's scene of the block. The
+/// result stays in the engine's `x`.
+pub fn run<E: ChainEngine + ?Sized>(
+    engine: &mut E,
+    job: &Job,
+    modes: &[u32],
+    scene: Option<usize>,
+    d: usize,
+) -> Result<()> {
+    let rows = modes.len();
+    engine.prior_draw()?;
+    engine.pin()?;
+    let mut delta = Vec::new();
+    for (i, c) in job.plan.iter().enumerate() {
+        match job.guidance.filter(|g| g.guides(c)) {
+            Some(g) => {
+                // delta = sum over iterations of eta Var grad log p(L | f(x_t + delta)), where Var
+                // is the move's own variance (noise sigma_L)^2 (SPEC §1.7); summed in f32 in row
+                // order, the same on every engine
+                delta.clear();
+                delta.resize(rows * d, 0f32);
+                for it in 0..g.iters {
+                    let mut cot = |xh0: &[f32], gr: &mut [f32]| {
+                        for (r, &m) in modes.iter().enumerate() {
+                            let row = r * d..(r + 1) * d;
+                            g.cotangent(&xh0[row.clone()], m, scene, &mut gr[row]);
+                        }
+                    };
+                    let shift = (it > 0).then_some(&delta[..]);
+                    let dx = engine.denoise_vjp(i, shift, &mut cot)?;
+                    for (r, &m) in modes.iter().enumerate() {
+                        let sd = c.noise * job.prior.sigmas[m as usize] as f64;
+                        let w = (g.scale * sd * sd) as f32;
+                        for j in r * d..(r + 1) * d {
+                            delta[j] += w * dx[j];
+                        }
+                    }
+                }
+                engine.reverse_move(i, Some(&delta))?;
+            }
+            None => {
+                match job.cfg_scale {
+                    None => engine.denoise(i)?,
+                    Some(lambda) => {
+                        engine.denoise_pair(i)?;
+                        engine.mix(lambda)?;
+                    }
+                }
+                engine.reverse_move(i, None)?;
+            }
+        }
+        engine.pin()?;
+    }
+    Ok(())
+}
