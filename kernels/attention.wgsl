@@ -6,22 +6,7 @@
 // scene's precomputed k, v shared by every sequence (kv_seq_rows = 0). Twin: AttentionParams.
 
 struct AttentionParams {
-    seqs: u32,
-    lq: u32,
-    lk: u32,
-    heads: u32,
-    dh: u32,
-    scale: f32,
-    q_off: u32,
-    q_ld: u32,
-    k_off: u32,
-    v_off: u32,
-    kv_ld: u32,
-    // rows of the k/v buffer per sequence (0: every sequence shares the same keys)
-    kv_seq_rows: u32,
-    // 0: no mask; 1: mask[b * mask_seq_stride + j] != 0 means key j is real
-    mask_mode: u32,
-    mask_seq_stride: u32,
+#include "attention_layout.wgsl"
     out_off: u32,
     out_ld: u32,
     grid_x: u32,
@@ -35,6 +20,8 @@ const KT: u32 = 16u;
 const DH_MAX: u32 = 64u;
 const ATT_WG: u32 = 64u;
 const NEG_BIG: f32 = -1e30;
+
+#include "grid.wgsl"
 
 @group(0) @binding(0) var<storage, read> qbuf: array<f32>;
 @group(0) @binding(1) var<storage, read> kvbuf: array<f32>;
@@ -55,7 +42,7 @@ var<workgroup> alpha_s: array<f32, QB>;
 @compute @workgroup_size(ATT_WG)
 fn attention(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>) {
     let qblocks = (p.lq + QB - 1u) / QB;
-    let gid = wg.y * p.grid_x + wg.x;
+    let gid = workgroup_index(wg, p.grid_x);
     if (gid >= p.seqs * p.heads * qblocks) {
         return; // uniform over the workgroup
     }

@@ -9,21 +9,7 @@
 // their own offsets and row strides. Twin: AttnBwdParams (Rust).
 
 struct AttnBwdParams {
-    seqs: u32,
-    lq: u32,
-    lk: u32,
-    heads: u32,
-    dh: u32,
-    scale: f32,
-    q_off: u32,
-    q_ld: u32,
-    k_off: u32,
-    v_off: u32,
-    kv_ld: u32,
-    // rows of the k/v buffer per sequence (0: every sequence shares the same keys)
-    kv_seq_rows: u32,
-    mask_mode: u32,
-    mask_seq_stride: u32,
+#include "attention_layout.wgsl"
     do_off: u32,
     do_ld: u32,
     dq_off: u32,
@@ -37,6 +23,8 @@ struct AttnBwdParams {
 }
 
 const NEG_BIG: f32 = -1e30;
+
+#include "grid.wgsl"
 
 @group(0) @binding(0) var<storage, read> qbuf: array<f32>;
 @group(0) @binding(1) var<storage, read> kvbuf: array<f32>;
@@ -69,13 +57,9 @@ fn do_dot_v(go: u32, vo: u32) -> f32 {
     return s;
 }
 
-fn linear_id(gid: vec3<u32>) -> u32 {
-    return gid.y * p.grid_x * 64u + gid.x;
-}
-
 @compute @workgroup_size(64)
 fn attn_bwd_q(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let e = linear_id(gid);
+    let e = invocation_index(gid, p.grid_x);
     if (e >= p.seqs * p.heads * p.lq) {
         return;
     }
@@ -130,7 +114,7 @@ fn attn_bwd_q(@builtin(global_invocation_id) gid: vec3<u32>) {
 
 @compute @workgroup_size(64)
 fn attn_bwd_kv(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let e = linear_id(gid);
+    let e = invocation_index(gid, p.grid_x);
     if (e >= p.seqs * p.heads * p.lk) {
         return;
     }

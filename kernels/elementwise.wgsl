@@ -8,7 +8,7 @@ struct EwParams {
     n: u32,
     x_off: u32,
     y_off: u32,
-    // 0 none, 1 silu, 2 gelu (tanh approximation), as gemm.wgsl
+    // an activation code of activation.wgsl
     act: u32,
     // fill value, or lambda of `mix`
     value: f32,
@@ -22,20 +22,11 @@ struct EwParams {
 @group(0) @binding(1) var<storage, read_write> y: array<f32>;
 @group(0) @binding(2) var<uniform> p: EwParams;
 
-// the same expressions as gemm.wgsl's `activate`, so a split GEMM + act_fwd gives the fused bits
-fn activate(v: f32, act: u32) -> f32 {
-    if (act == 1u) {
-        return v / (1.0 + exp(-v));
-    }
-    if (act == 2u) {
-        let z2 = 1.5957691216057308 * (v + 0.044715 * v * v * v);
-        return v / (1.0 + exp(-z2));
-    }
-    return v;
-}
+#include "activation.wgsl"
+#include "grid.wgsl"
 
 fn index(gid: vec3<u32>) -> u32 {
-    return gid.y * p.grid_x * 64u + gid.x;
+    return invocation_index(gid, p.grid_x);
 }
 
 // y[y_off + i] = act(x[x_off + i])

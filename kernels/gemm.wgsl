@@ -29,11 +29,11 @@ struct GemmParams {
     // 0: no bias; else bias row (i % bias_rows) of a [bias_rows, N] table
     bias_rows: u32,
     resid_off: u32,
-    // 0 none, 1 silu, 2 gelu (tanh approximation); backward: 3 times silu'(z), 4 times gelu'(z)
-    // with z = resid[resid_off + i * ldr + j] (the pre-activation kept by the forward)
+    // an activation code of activation.wgsl; backward: ACT_SILU_GRAD or ACT_GELU_GRAD, times the
+    // derivative at z = resid[resid_off + i * ldr + j] (the pre-activation kept by the forward)
     act: u32,
     // 0 none, 1 out += (accumulate into the existing output), 2 + resid[i * ldr + j] (not with
-    // act 3 or 4)
+    // a backward act)
     resid_mode: u32,
     a_group: u32,
     a_gstride: u32,
@@ -44,6 +44,8 @@ struct GemmParams {
     ldr: u32,
     out_off: u32,
 }
+
+#include "activation.wgsl"
 
 override TM: u32 = 16u;
 override TN: u32 = 16u;
@@ -76,31 +78,6 @@ var<workgroup> w_tile: array<vec4<Elem>, TILE_Q>;
 
 fn map_row(i: u32, group: u32, gstride: u32, goff: u32) -> u32 {
     return (i / group) * gstride + goff + i % group;
-}
-
-fn activate(x: f32, act: u32) -> f32 {
-    if (act == 1u) {
-        return x / (1.0 + exp(-x));
-    }
-    if (act == 2u) {
-        // 0.5 x (1 + tanh(z)) = x / (1 + e^(-2z)), z = sqrt(2/pi) (x + 0.044715 x^3)
-        let z2 = 1.5957691216057308 * (x + 0.044715 * x * x * x);
-        return x / (1.0 + exp(-z2));
-    }
-    return x;
-}
-
-// d act / dz at the pre-activation z (act 3: silu', 4: gelu' of the tanh approximation); the
-// backward GEMMs multiply dY W by it, z read from the `resid` binding
-fn activate_grad(z: f32, act: u32) -> f32 {
-    if (act == 3u) {
-        let s = 1.0 / (1.0 + exp(-z));
-        return s * (1.0 + z * (1.0 - s));
-    }
-    let c = 0.7978845608028654;
-    let u = c * (z + 0.044715 * z * z * z);
-    let th = 1.0 - 2.0 / (1.0 + exp(2.0 * u)); // tanh(u), saturating without inf / inf
-    return 0.5 * (1.0 + th) + 0.5 * z * (1.0 - th * th) * c * (1.0 + 3.0 * 0.044715 * z * z);
 }
 
 #ifdef VEC4
@@ -178,7 +155,7 @@ fn store4(gi: u32, c: u32, v4: vec4<f32>) {
         if (p.bias_rows > 0u) {
             v = v + bias[p.bias_off + (gi % p.bias_rows) * p.n + gj];
         }
-        if (p.act >= 3u) {
+        if (p.act >= ACT_SILU_GRAD) {
             v = v * activate_grad(resid[p.resid_off + gi * p.ldr + gj], p.act);
         } else {
             v = activate(v, p.act);

@@ -19,6 +19,7 @@ struct LayerNormParams {
 }
 
 #include "layer_norm_stats.wgsl"
+#include "grid.wgsl"
 
 @group(0) @binding(0) var<storage, read> x: array<f32>;
 @group(0) @binding(1) var<storage, read> gamma: array<f32>;
@@ -28,7 +29,7 @@ struct LayerNormParams {
 
 @compute @workgroup_size(LN_WG)
 fn layer_norm(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>) {
-    let row = wg.y * p.grid_x + wg.x;
+    let row = workgroup_index(wg, p.grid_x);
     if (row >= p.rows) {
         return; // uniform over the workgroup
     }

@@ -20,6 +20,7 @@ struct LnBwdParams {
 }
 
 #include "layer_norm_stats.wgsl"
+#include "grid.wgsl"
 
 @group(0) @binding(0) var<storage, read> x: array<f32>;
 @group(0) @binding(1) var<storage, read> gamma: array<f32>;
@@ -48,7 +49,7 @@ fn reduce_sum2(a: f32, b: f32, lid: u32) -> vec2<f32> {
 
 @compute @workgroup_size(LN_WG)
 fn layer_norm_bwd(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>) {
-    let row = wg.y * p.grid_x + wg.x;
+    let row = workgroup_index(wg, p.grid_x);
     if (row >= p.rows) {
         return; // uniform over the workgroup
     }

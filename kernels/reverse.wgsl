@@ -3,6 +3,7 @@
 // (noise skipped when 0), with the optional xhat0 clamp (SPEC §1.3). One invocation per 4
 // consecutive elements of a row (one Philox block, q = element / 4). Twin: ReverseParams (Rust).
 #include "philox.wgsl"
+#include "grid.wgsl"
 
 struct ReverseParams {
     rows: u32,
@@ -32,7 +33,7 @@ struct ReverseParams {
 
 @compute @workgroup_size(64)
 fn prior_draw(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let e = gid.y * p.grid_x * 64u + gid.x;
+    let e = invocation_index(gid, p.grid_x);
     if (e >= p.rows * p.quads) {
         return;
     }
@@ -51,7 +52,7 @@ fn prior_draw(@builtin(global_invocation_id) gid: vec3<u32>) {
 
 @compute @workgroup_size(64)
 fn reverse_step(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let e = gid.y * p.grid_x * 64u + gid.x;
+    let e = invocation_index(gid, p.grid_x);
     if (e >= p.rows * p.quads) {
         return;
     }

@@ -9,6 +9,7 @@ use serde::Serialize;
 
 use crate::error::{Error, Result};
 
+use super::ops::{interface, Access};
 use super::shaders::Kernel;
 
 /// How to pick an adapter (`--backend auto|gpu`, `--adapter NAME`).
@@ -174,22 +175,6 @@ impl std::fmt::Debug for GpuContext {
     }
 }
 
-/// The storage bindings of each kernel in binding order: `true` = read-write. A uniform with a
-/// dynamic offset follows them.
-pub(crate) fn bindings(k: Kernel) -> &'static [bool] {
-    match k {
-        Kernel::Gemm { .. } | Kernel::GemmT { .. } => &[false, false, false, false, true],
-        Kernel::LayerNorm => &[false, false, false, true],
-        Kernel::Attention => &[false, false, false, true],
-        Kernel::Rows => &[false, false, false, true],
-        Kernel::Reverse => &[true, false, false, false, false],
-        Kernel::PhiloxProbe => &[false, true, true],
-        Kernel::Elementwise => &[false, true],
-        Kernel::LayerNormBwd => &[false, false, false, true],
-        Kernel::AttentionBwd => &[false, false, false, false, true, true],
-    }
-}
-
 impl GpuContext {
     /// Open the adapter `choice` picks. `Ok(None)` only for [`AdapterChoice::Auto`] when there is no
     /// real GPU (the caller falls back to the CPU engine).
@@ -271,14 +256,15 @@ impl GpuContext {
         c.layouts
             .entry(k)
             .or_insert_with(|| {
-                let mut entries: Vec<wgpu::BindGroupLayoutEntry> = bindings(k)
+                let mut entries: Vec<wgpu::BindGroupLayoutEntry> = interface(k)
+                    .storage
                     .iter()
                     .enumerate()
-                    .map(|(i, &rw)| wgpu::BindGroupLayoutEntry {
+                    .map(|(i, b)| wgpu::BindGroupLayoutEntry {
                         binding: i as u32,
                         visibility: wgpu::ShaderStages::COMPUTE,
                         ty: wgpu::BindingType::Buffer {
-                            ty: wgpu::BufferBindingType::Storage { read_only: !rw },
+                            ty: wgpu::BufferBindingType::Storage { read_only: b.access == Access::Read },
                             has_dynamic_offset: false,
                             min_binding_size: None,
                         },

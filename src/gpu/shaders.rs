@@ -1,6 +1,9 @@
 //! The WGSL sources in `kernels/`, embedded at compile time, and a tiny preprocessor: lines
 //! `#include "file.wgsl"` splice shared helpers in (each file once), and `#ifdef NAME` /
-//! `#else` / `#endif` select variants of one source (they nest).
+//! `#else` / `#endif` select variants of one source (they nest). Shared helpers: `philox.wgsl`
+//! (Philox, Box–Muller), `activation.wgsl` (the activation codes and functions), `grid.wgsl`
+//! (flat dispatch indices), `layer_norm_stats.wgsl` (row statistics) and `attention_layout.wgsl`
+//! (the members both attention parameter structs start with).
 
 use serde::Serialize;
 
@@ -8,6 +11,9 @@ use serde::Serialize;
 const FILES: &[(&str, &str)] = &[
     ("philox.wgsl", include_str!("../../kernels/philox.wgsl")),
     ("philox_probe.wgsl", include_str!("../../kernels/philox_probe.wgsl")),
+    ("grid.wgsl", include_str!("../../kernels/grid.wgsl")),
+    ("activation.wgsl", include_str!("../../kernels/activation.wgsl")),
+    ("attention_layout.wgsl", include_str!("../../kernels/attention_layout.wgsl")),
     ("gemm.wgsl", include_str!("../../kernels/gemm.wgsl")),
     ("layer_norm.wgsl", include_str!("../../kernels/layer_norm.wgsl")),
     ("layer_norm_stats.wgsl", include_str!("../../kernels/layer_norm_stats.wgsl")),

@@ -1,0 +1,203 @@
+//! `attention.wgsl` and `attention_backward.wgsl`: multi-head attention with online softmax and
+//! key padding masks (SPEC §2), and its backward. The two WGSL parameter structs share their
+//! leading members through `attention_layout.wgsl`.
+
+use super::super::buffer::GBuf;
+use super::super::recorder::{grid, Recorder};
+use super::super::shaders::Kernel;
+use super::{read, write, Interface};
+
+/// The storage bindings of `attention.wgsl`.
+pub(crate) const INTERFACE: Interface = Interface {
+    storage: &[read("qbuf"), read("kvbuf"), read("mask"), write("out")],
+    params: AttentionParams::LAYOUT,
+};
+
+/// The storage bindings of `attention_backward.wgsl`.
+pub(crate) const BWD_INTERFACE: Interface = Interface {
+    storage: &[read("qbuf"), read("kvbuf"), read("mask"), read("dout"), write("grad"), write("stats")],
+    params: AttnBwdParams::LAYOUT,
+};
+
+params! {
+"AttentionParams"
+/// `attention.wgsl` AttentionParams.
+pub struct AttentionParams {
+    pub seqs: u32,
+    pub lq: u32,
+    pub lk: u32,
+    pub heads: u32,
+    pub dh: u32,
+    pub scale: f32,
+    pub q_off: u32,
+    pub q_ld: u32,
+    pub k_off: u32,
+    pub v_off: u32,
+    pub kv_ld: u32,
+    pub kv_seq_rows: u32,
+    pub mask_mode: u32,
+    pub mask_seq_stride: u32,
+    pub out_off: u32,
+    pub out_ld: u32,
+    pub grid_x: u32,
+    pub _pad: [u32; 3],
+}
+}
+
+/// The widest head `attention.wgsl` holds in workgroup memory.
+pub const ATTENTION_MAX_HEAD: usize = 64;
+
+params! {
+"AttnBwdParams"
+/// `attention_backward.wgsl` AttnBwdParams: the forward's [`AttentionParams`] layout plus the
+/// output gradient `dout` (`do_off`, `do_ld`), the gradients' places in `grad` and the per-query
+/// statistics `[seqs, heads, lq, 2]` at `stats_off`.
+pub struct AttnBwdParams {
+    pub seqs: u32,
+    pub lq: u32,
+    pub lk: u32,
+    pub heads: u32,
+    pub dh: u32,
+    pub scale: f32,
+    pub q_off: u32,
+    pub q_ld: u32,
+    pub k_off: u32,
+    pub v_off: u32,
+    pub kv_ld: u32,
+    pub kv_seq_rows: u32,
+    pub mask_mode: u32,
+    pub mask_seq_stride: u32,
+    pub do_off: u32,
+    pub do_ld: u32,
+    pub dq_off: u32,
+    pub dq_ld: u32,
+    pub dk_off: u32,
+    pub dv_off: u32,
+    pub dkv_ld: u32,
+    pub stats_off: u32,
+    pub grid_x: u32,
+    pub _pad: u32,
+}
+}
+
+impl AttnBwdParams {
+    /// The forward's layout `f`; gradients still to be placed.
+    pub fn from_forward(f: &AttentionParams) -> Self {
+        Self {
+            seqs: f.seqs,
+            lq: f.lq,
+            lk: f.lk,
+            heads: f.heads,
+            dh: f.dh,
+            scale: f.scale,
+            q_off: f.q_off,
+            q_ld: f.q_ld,
+            k_off: f.k_off,
+            v_off: f.v_off,
+            kv_ld: f.kv_ld,
+            kv_seq_rows: f.kv_seq_rows,
+            mask_mode: f.mask_mode,
+            mask_seq_stride: f.mask_seq_stride,
+            ..Default::default()
+        }
+    }
+}
+
+/// Cross-attention of layer `i`: `nt` query rows against the scene's `m` keys in the per-layer
+/// K|V table `[layers, m, 2W]` (forward and VJP).
+pub(crate) fn cross_attention(i: usize, nt: usize, m: usize, w: usize, heads: usize) -> AttentionParams {
+    let base = (i * m * 2 * w) as u32;
+    let dh = w / heads;
+    AttentionParams {
+        seqs: 1,
+        lq: nt as u32,
+        lk: m as u32,
+        heads: heads as u32,
+        dh: dh as u32,
+        scale: 1.0 / (dh as f32).sqrt(),
+        q_ld: w as u32,
+        k_off: base,
+        v_off: base + w as u32,
+        kv_ld: 2 * w as u32,
+        mask_mode: 1,
+        out_ld: w as u32,
+        ..Default::default()
+    }
+}
+
+/// Self-attention over `seqs` sequences of `l` tokens from a fused q|k|v buffer `[seqs*l, 3W]`.
+pub(crate) fn self_attention(seqs: usize, l: usize, w: usize, heads: usize, masked: bool) -> AttentionParams {
+    let dh = w / heads;
+    AttentionParams {
+        seqs: seqs as u32,
+        lq: l as u32,
+        lk: l as u32,
+        heads: heads as u32,
+        dh: dh as u32,
+        scale: 1.0 / (dh as f32).sqrt(),
+        q_ld: 3 * w as u32,
+        k_off: w as u32,
+        v_off: 2 * w as u32,
+        kv_ld: 3 * w as u32,
+        kv_seq_rows: l as u32,
+        mask_mode: masked as u32,
+        mask_seq_stride: 0,
+        out_ld: w as u32,
+        ..Default::default()
+    }
+}
+
+impl Recorder {
+    /// Multi-head attention (`p.dh <=` [`ATTENTION_MAX_HEAD`]).
+    pub fn attention(&mut self, q: &GBuf, kv: &GBuf, mask: &GBuf, out: &GBuf, mut p: AttentionParams) {
+        assert!(p.dh as usize <= ATTENTION_MAX_HEAD && p.dh > 0, "attention head width {} unsupported", p.dh);
+        let n = (p.seqs * p.heads) as usize * (p.lq as usize).div_ceil(16);
+        if n == 0 {
+            return;
+        }
+        let g = grid(n);
+        p.grid_x = g[0];
+        self.push(Kernel::Attention, "attention", (0, 0, 0), &[q, kv, mask, out], &p, g);
+    }
+
+    /// Attention backward: dq into `grad` (and the row statistics into `stats`), then, with
+    /// `kv_grad`, dk and dv (self-attention: `p.kv_seq_rows = p.lk` and `p.seqs` sequences of
+    /// keys). `stats` holds at least `stats_off + 2 seqs heads lq` numbers.
+    #[allow(clippy::too_many_arguments)]
+    pub fn attention_bwd(
+        &mut self,
+        q: &GBuf,
+        kv: &GBuf,
+        mask: &GBuf,
+        dout: &GBuf,
+        grad: &GBuf,
+        stats: &GBuf,
+        mut p: AttnBwdParams,
+        kv_grad: bool,
+    ) {
+        let nq = (p.seqs * p.heads * p.lq) as usize;
+        if nq == 0 {
+            return;
+        }
+        let g = grid(nq.div_ceil(64));
+        p.grid_x = g[0];
+        self.push(Kernel::AttentionBwd, "attn_bwd_q", (0, 0, 0), &[q, kv, mask, dout, grad, stats], &p, g);
+        if kv_grad {
+            assert!(p.kv_seq_rows > 0, "dk and dv need per-sequence keys");
+            let nk = (p.seqs * p.heads * p.lk) as usize;
+            if nk == 0 {
+                return;
+            }
+            let g = grid(nk.div_ceil(64));
+            p.grid_x = g[0];
+            self.push(
+                Kernel::AttentionBwd,
+                "attn_bwd_kv",
+                (0, 0, 0),
+                &[q, kv, mask, dout, grad, stats],
+                &p,
+                g,
+            );
+        }
+    }
+}

@@ -1,0 +1,78 @@
+//! `reverse.wgsl`: the prior draw and the fused reverse step (SPEC §3).
+
+use super::super::buffer::GBuf;
+use super::super::recorder::{grid, Recorder};
+use super::super::shaders::Kernel;
+use super::{read, write, Interface};
+
+/// The storage bindings of `reverse.wgsl` (both entry points).
+pub(crate) const INTERFACE: Interface = Interface {
+    storage: &[write("x"), read("xhat"), read("modes"), read("prior"), read("coeffs")],
+    params: ReverseParams::LAYOUT,
+};
+
+params! {
+"ReverseParams"
+/// `reverse.wgsl` ReverseParams (prior draw and reverse step).
+pub struct ReverseParams {
+    pub rows: u32,
+    pub dim: u32,
+    pub quads: u32,
+    pub stream: u32,
+    pub key: [u32; 2],
+    pub n0: [u32; 2],
+    pub step: u32,
+    pub use_clip: u32,
+    pub clip: f32,
+    pub k: u32,
+    pub grid_x: u32,
+    pub _pad: [u32; 3],
+}
+}
+
+impl ReverseParams {
+    /// `rows` trajectories of `dim` numbers from global index `n0`, seed `seed`, `k` components.
+    pub fn new(rows: usize, dim: usize, seed: u64, n0: u64, k: usize) -> Self {
+        Self {
+            rows: rows as u32,
+            dim: dim as u32,
+            quads: dim.div_ceil(4) as u32,
+            key: crate::rng::seed_key(seed),
+            n0: [n0 as u32, (n0 >> 32) as u32],
+            k: k as u32,
+            ..Default::default()
+        }
+    }
+}
+
+impl Recorder {
+    /// `x = mu_L + sigma_L z` (stream `p.stream`, normally 0).
+    pub fn prior_draw(&mut self, x: &GBuf, modes: &GBuf, prior: &GBuf, mut p: ReverseParams) {
+        let n = (p.rows * p.quads) as usize;
+        if n == 0 {
+            return;
+        }
+        let g = grid(n.div_ceil(64));
+        p.grid_x = g[0];
+        self.push(Kernel::Reverse, "prior_draw", (0, 0, 0), &[x, prior, modes, prior, prior], &p, g);
+    }
+
+    /// One fused reverse move in place on `x`, coefficients row `p.step` of `coeffs [steps, 4]`.
+    pub fn reverse_step(
+        &mut self,
+        x: &GBuf,
+        xhat: &GBuf,
+        modes: &GBuf,
+        prior: &GBuf,
+        coeffs: &GBuf,
+        mut p: ReverseParams,
+    ) {
+        let n = (p.rows * p.quads) as usize;
+        if n == 0 {
+            return;
+        }
+        let g = grid(n.div_ceil(64));
+        p.grid_x = g[0];
+        self.push(Kernel::Reverse, "reverse_step", (0, 0, 0), &[x, xhat, modes, prior, coeffs], &p, g);
+    }
+}

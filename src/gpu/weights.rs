@@ -1,0 +1,269 @@
+//! The model's weights packed for the device (SPEC §2 names and shapes): GEMM weight matrices in
+//! one buffer (f32 or f16), biases, LayerNorm parameters, embeddings and tables in another, and
+//! per architecture the offsets of every layer ([`Net`]).
+
+use crate::error::{Error, Result};
+use crate::nn::config::{ArchConfig, MlpConfig, TransformerConfig};
+use crate::nn::layers::{Linear, TimeEmbed};
+use crate::tensor::Weights;
+
+use super::ops::ATTENTION_MAX_HEAD;
+
+/// A Linear layer: `w` an element offset into the GEMM weight buffer (f32 or f16 by precision),
+/// `b` into the f32 parameter buffer.
+#[derive(Clone, Copy, Debug)]
+pub(super) struct Lin {
+    pub(super) w: u32,
+    pub(super) b: u32,
+    pub(super) out: usize,
+    pub(super) inp: usize,
+}
+
+/// A LayerNorm in the packed weight buffer.
+#[derive(Clone, Copy, Debug)]
+pub(super) struct Ln {
+    pub(super) g: u32,
+    pub(super) b: u32,
+}
+
+struct Packer<'a> {
+    w: &'a Weights,
+    /// Biases, LayerNorm parameters, embeddings and tables (always f32).
+    data: Vec<f32>,
+    /// GEMM weight matrices (uploaded as f32 or f16).
+    mats: Vec<f32>,
+}
+
+/// Append `v` to `buf` at a 4-element boundary (so the GEMM can read weight rows as vec4).
+fn put_aligned(buf: &mut Vec<f32>, v: &[f32]) -> u32 {
+    buf.resize(buf.len().next_multiple_of(4), 0.0);
+    let off = buf.len() as u32;
+    buf.extend_from_slice(v);
+    off
+}
+
+impl Packer<'_> {
+    fn put(&mut self, v: &[f32]) -> u32 {
+        put_aligned(&mut self.data, v)
+    }
+    fn put_mat(&mut self, v: &[f32]) -> u32 {
+        put_aligned(&mut self.mats, v)
+    }
+    fn get(&self, name: &str, shape: &[usize]) -> Result<&[f32]> {
+        let t = self
+            .w
+            .get(name)
+            .ok_or_else(|| Error::model(format!("tensor `{name}` is missing (expected shape {shape:?})")))?;
+        if t.shape != shape {
+            return Err(Error::model(format!("tensor `{name}` has shape {:?}, expected {shape:?}", t.shape)));
+        }
+        Ok(&t.data)
+    }
+    fn tensor(&mut self, name: &str, shape: &[usize]) -> Result<u32> {
+        let v = self.get(name, shape)?.to_vec();
+        Ok(self.put(&v))
+    }
+    fn lin(&mut self, name: &str, out: usize, inp: usize) -> Result<Lin> {
+        let v = self.get(&format!("{name}.weight"), &[out, inp])?.to_vec();
+        let w = self.put_mat(&v);
+        let b = self.tensor(&format!("{name}.bias"), &[out])?;
+        Ok(Lin { w, b, out, inp })
+    }
+    /// Several Linear layers of the same input stacked into one (fused q|k|v, k|v).
+    fn stacked(&mut self, names: &[String], out: usize, inp: usize) -> Result<Lin> {
+        let mut w = Vec::new();
+        let mut b = Vec::new();
+        for n in names {
+            w.extend_from_slice(self.get(&format!("{n}.weight"), &[out, inp])?);
+        }
+        for n in names {
+            b.extend_from_slice(self.get(&format!("{n}.bias"), &[out])?);
+        }
+        Ok(Lin { w: self.put_mat(&w), b: self.put(&b), out: out * names.len(), inp })
+    }
+    fn ln(&mut self, name: &str, dim: usize) -> Result<Ln> {
+        Ok(Ln {
+            g: self.tensor(&format!("{name}.weight"), &[dim])?,
+            b: self.tensor(&format!("{name}.bias"), &[dim])?,
+        })
+    }
+}
+
+pub(super) struct MlpBlockW {
+    pub(super) ln: Ln,
+    pub(super) l1: Lin,
+    pub(super) l2: Lin,
+}
+
+pub(super) struct MlpNet {
+    pub(super) cfg: MlpConfig,
+    pub(super) in_proj: Lin,
+    pub(super) cond: Option<Lin>,
+    pub(super) label_emb: Option<u32>,
+    pub(super) blocks: Vec<MlpBlockW>,
+    pub(super) out_ln: Ln,
+    pub(super) out_proj: Lin,
+    /// CPU time path: `blocks.i.t` and the biases folded into the per-step tables.
+    pub(super) block_t: Vec<Linear<f32>>,
+    pub(super) in_bias: Vec<f32>,
+    pub(super) ln_bias: Vec<Vec<f32>>,
+}
+
+pub(super) struct AttnW {
+    pub(super) qkv: Lin,
+    pub(super) o: Lin,
+}
+
+pub(super) struct CrossW {
+    pub(super) ln2: Ln,
+    pub(super) q: Lin,
+    pub(super) kv: Lin,
+    pub(super) o: Lin,
+}
+
+pub(super) struct EncLayerW {
+    pub(super) ln1: Ln,
+    pub(super) attn: AttnW,
+    pub(super) ln2: Ln,
+    pub(super) l1: Lin,
+    pub(super) l2: Lin,
+}
+
+pub(super) struct DecLayerW {
+    pub(super) ln1: Ln,
+    pub(super) attn: AttnW,
+    pub(super) cross: Option<CrossW>,
+    pub(super) ln3: Ln,
+    pub(super) l1: Lin,
+    pub(super) l2: Lin,
+}
+
+pub(super) struct TfNet {
+    pub(super) cfg: TransformerConfig,
+    /// `tok_in`, its bias replaced by the `[P, W]` table `tok_in.bias + pos_emb[j]`.
+    pub(super) tok_in: Lin,
+    pub(super) label_emb: Option<u32>,
+    pub(super) ctx_in: Option<Lin>,
+    pub(super) enc: Vec<EncLayerW>,
+    pub(super) layers: Vec<DecLayerW>,
+    pub(super) out_ln: Ln,
+    pub(super) tok_out: Lin,
+}
+
+pub(super) enum Net {
+    Mlp(MlpNet),
+    Tf(TfNet),
+}
+
+/// The packed weights of `arch` (validated: names, shapes).
+pub(super) struct Packed {
+    pub(super) net: Net,
+    pub(super) time: TimeEmbed<f32>,
+    /// Biases, LayerNorm parameters, embeddings and tables (f32).
+    pub(super) data: Vec<f32>,
+    /// GEMM weight matrices (uploaded as f32 or f16).
+    pub(super) mats: Vec<f32>,
+}
+
+/// Pack `weights` of `arch` for the device.
+pub(super) fn pack(arch: &ArchConfig, weights: &Weights) -> Result<Packed> {
+    let mut pk = Packer { w: weights, data: Vec::new(), mats: Vec::new() };
+    let (net, time) = match arch {
+        ArchConfig::Mlp(c) => {
+            let h = c.hidden;
+            let rh = c.ratio * h;
+            let mut blocks = Vec::new();
+            let mut block_t = Vec::new();
+            let mut ln_bias = Vec::new();
+            for i in 0..c.blocks {
+                let n = |s: &str| format!("blocks.{i}.{s}");
+                blocks.push(MlpBlockW {
+                    ln: pk.ln(&n("ln"), h)?,
+                    l1: pk.lin(&n("l1"), rh, h)?,
+                    l2: pk.lin(&n("l2"), h, rh)?,
+                });
+                block_t.push(Linear::load(weights, &n("t"), h, h)?);
+                ln_bias.push(pk.get(&format!("{}.bias", n("ln")), &[h])?.to_vec());
+            }
+            let net = MlpNet {
+                cfg: c.clone(),
+                in_proj: pk.lin("in_proj", h, c.dim)?,
+                cond: c.cond_dim.map(|cd| pk.lin("cond_proj", h, cd)).transpose()?,
+                label_emb: c.labels.map(|k| pk.tensor("label_emb.weight", &[k + 1, h])).transpose()?,
+                blocks,
+                out_ln: pk.ln("out_ln", h)?,
+                out_proj: pk.lin("out_proj", c.dim, h)?,
+                block_t,
+                in_bias: pk.get("in_proj.bias", &[h])?.to_vec(),
+                ln_bias,
+            };
+            (Net::Mlp(net), TimeEmbed::load(weights, c.time_dim, h)?)
+        }
+        ArchConfig::Transformer(c) => {
+            let (w, r, p) = (c.width, c.ratio, c.dim / c.tokens);
+            if w / c.heads > ATTENTION_MAX_HEAD {
+                return Err(Error::Gpu(format!(
+                    "attention heads of width {} exceed the GPU kernel's {ATTENTION_MAX_HEAD}",
+                    w / c.heads
+                )));
+            }
+            let attn = |pk: &mut Packer, pre: &str| -> Result<AttnW> {
+                let names: Vec<String> = ["q", "k", "v"].iter().map(|n| format!("{pre}.{n}")).collect();
+                Ok(AttnW { qkv: pk.stacked(&names, w, w)?, o: pk.lin(&format!("{pre}.o"), w, w)? })
+            };
+            let mut tok_in = pk.lin("tok_in", w, p)?;
+            let tb = pk.get("tok_in.bias", &[w])?.to_vec();
+            let pe = pk.get("pos_emb", &[c.tokens, w])?.to_vec();
+            let table: Vec<f32> = (0..c.tokens * w).map(|i| tb[i % w] + pe[i]).collect();
+            tok_in.b = pk.put(&table);
+            let label_emb = c.labels.map(|k| pk.tensor("label_emb.weight", &[k + 1, w])).transpose()?;
+            let ctx_in = c.ctx_dim.map(|cd| pk.lin("ctx_in", w, cd)).transpose()?;
+            let mut enc = Vec::new();
+            if c.ctx_dim.is_some() {
+                for i in 0..c.ctx_layers {
+                    let n = |s: &str| format!("ctx_layers.{i}.{s}");
+                    enc.push(EncLayerW {
+                        ln1: pk.ln(&n("ln1"), w)?,
+                        attn: attn(&mut pk, &n("attn"))?,
+                        ln2: pk.ln(&n("ln2"), w)?,
+                        l1: pk.lin(&n("mlp.l1"), r * w, w)?,
+                        l2: pk.lin(&n("mlp.l2"), w, r * w)?,
+                    });
+                }
+            }
+            let mut layers = Vec::new();
+            for i in 0..c.layers {
+                let n = |s: &str| format!("layers.{i}.{s}");
+                let cross = match c.ctx_dim {
+                    Some(_) => Some(CrossW {
+                        ln2: pk.ln(&n("ln2"), w)?,
+                        q: pk.lin(&n("cross_attn.q"), w, w)?,
+                        kv: pk.stacked(&[n("cross_attn.k"), n("cross_attn.v")], w, w)?,
+                        o: pk.lin(&n("cross_attn.o"), w, w)?,
+                    }),
+                    None => None,
+                };
+                layers.push(DecLayerW {
+                    ln1: pk.ln(&n("ln1"), w)?,
+                    attn: attn(&mut pk, &n("self_attn"))?,
+                    cross,
+                    ln3: pk.ln(&n("ln3"), w)?,
+                    l1: pk.lin(&n("mlp.l1"), r * w, w)?,
+                    l2: pk.lin(&n("mlp.l2"), w, r * w)?,
+                });
+            }
+            let net = TfNet {
+                cfg: c.clone(),
+                tok_in,
+                label_emb,
+                ctx_in,
+                enc,
+                layers,
+                out_ln: pk.ln("out_ln", w)?,
+                tok_out: pk.lin("tok_out", p, w)?,
+            };
+            (Net::Tf(net), TimeEmbed::load(weights, c.time_dim, w)?)
+        }
+    };
+    Ok(Packed { net, time, data: pk.data, mats: pk.mats })
+}
