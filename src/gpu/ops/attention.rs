@@ -19,24 +19,40 @@ pub(crate) const BWD_INTERFACE: Interface = Interface {
     params: AttnBwdParams::LAYOUT,
 };
 
-params! {
+/// A parameter struct that starts with the members of `attention_layout.wgsl` (one attention's
+/// shape and layout), then `rest`: `attention_params! { "Wgsl" pub struct Name { rest } }`.
+macro_rules! attention_params {
+    ($wgsl:literal $(#[$m:meta])* pub struct $name:ident { $($rest:tt)* }) => {
+        params! {
+            $wgsl
+            $(#[$m])*
+            pub struct $name {
+                pub seqs: u32,
+                pub lq: u32,
+                pub lk: u32,
+                pub heads: u32,
+                pub dh: u32,
+                pub scale: f32,
+                pub q_off: u32,
+                pub q_ld: u32,
+                pub k_off: u32,
+                pub v_off: u32,
+                pub kv_ld: u32,
+                /// Rows of the k/v buffer per sequence (0: every sequence shares the same keys).
+                pub kv_seq_rows: u32,
+                /// 0: no mask; 1: `mask[b * mask_seq_stride + j] != 0` means key j is real.
+                pub mask_mode: u32,
+                pub mask_seq_stride: u32,
+                $($rest)*
+            }
+        }
+    };
+}
+
+attention_params! {
 "AttentionParams"
 /// `attention.wgsl` AttentionParams.
 pub struct AttentionParams {
-    pub seqs: u32,
-    pub lq: u32,
-    pub lk: u32,
-    pub heads: u32,
-    pub dh: u32,
-    pub scale: f32,
-    pub q_off: u32,
-    pub q_ld: u32,
-    pub k_off: u32,
-    pub v_off: u32,
-    pub kv_ld: u32,
-    pub kv_seq_rows: u32,
-    pub mask_mode: u32,
-    pub mask_seq_stride: u32,
     pub out_off: u32,
     pub out_ld: u32,
     pub grid_x: u32,
@@ -47,26 +63,12 @@ pub struct AttentionParams {
 /// The widest head `attention.wgsl` holds in workgroup memory.
 pub const ATTENTION_MAX_HEAD: usize = 64;
 
-params! {
+attention_params! {
 "AttnBwdParams"
 /// `attention_backward.wgsl` AttnBwdParams: the forward's [`AttentionParams`] layout plus the
 /// output gradient `dout` (`do_off`, `do_ld`), the gradients' places in `grad` and the per-query
 /// statistics `[seqs, heads, lq, 2]` at `stats_off`.
 pub struct AttnBwdParams {
-    pub seqs: u32,
-    pub lq: u32,
-    pub lk: u32,
-    pub heads: u32,
-    pub dh: u32,
-    pub scale: f32,
-    pub q_off: u32,
-    pub q_ld: u32,
-    pub k_off: u32,
-    pub v_off: u32,
-    pub kv_ld: u32,
-    pub kv_seq_rows: u32,
-    pub mask_mode: u32,
-    pub mask_seq_stride: u32,
     pub do_off: u32,
     pub do_ld: u32,
     pub dq_off: u32,
@@ -81,25 +83,13 @@ pub struct AttnBwdParams {
 }
 
 impl AttnBwdParams {
-    /// The forward's layout `f`; gradients still to be placed.
+    /// The forward's layout `f` (the leading members both structs share); gradients still to be
+    /// placed.
     pub fn from_forward(f: &AttentionParams) -> Self {
-        Self {
-            seqs: f.seqs,
-            lq: f.lq,
-            lk: f.lk,
-            heads: f.heads,
-            dh: f.dh,
-            scale: f.scale,
-            q_off: f.q_off,
-            q_ld: f.q_ld,
-            k_off: f.k_off,
-            v_off: f.v_off,
-            kv_ld: f.kv_ld,
-            kv_seq_rows: f.kv_seq_rows,
-            mask_mode: f.mask_mode,
-            mask_seq_stride: f.mask_seq_stride,
-            ..Default::default()
-        }
+        let shared = std::mem::offset_of!(AttentionParams, out_off);
+        let mut b = Self::default();
+        bytemuck::bytes_of_mut(&mut b)[..shared].copy_from_slice(&bytemuck::bytes_of(f)[..shared]);
+        b
     }
 }
 
