@@ -158,7 +158,8 @@ impl Stream {
         (self.slot * self.len) as u32
     }
 
-    /// LayerNorm of the current state into `out` (gamma, shift at `g`, `b` of `shift`).
+    /// LayerNorm of the current state into `out`: gamma at `p.gamma_off` of the parameters,
+    /// the shift at `p.shift_off` of `shift` (the parameters, or the mlp's per-step tables).
     fn layer_norm(&self, w: &mut Walk, shift: &GBuf, out: &GBuf, p: LayerNormParams) {
         w.rec.layer_norm(&self.buf, &w.wb, shift, out, LayerNormParams { x_off: self.off(), ..p });
     }
