@@ -13,11 +13,11 @@ fn parse(k: Kernel) -> Module {
     naga::front::wgsl::parse_str(&src).unwrap_or_else(|e| panic!("{}: {}", k.file(), e.emit_to_string(&src)))
 }
 
-/// The WGSL struct's members flattened to `(name, offset, size, scalar kind)`.
-fn members(
-    module: &Module,
-    ty: naga::Handle<naga::Type>,
-) -> (String, u32, Vec<(String, u32, u32, ScalarKind)>) {
+/// A WGSL struct member: `(name, offset, size, scalar kind)`.
+type Member = (String, u32, u32, ScalarKind);
+
+/// The WGSL struct's name, size and members.
+fn members(module: &Module, ty: naga::Handle<naga::Type>) -> (String, u32, Vec<Member>) {
     let t = &module.types[ty];
     let TypeInner::Struct { members, span } = &t.inner else {
         panic!("{:?} is not a struct", t.name);
@@ -49,7 +49,7 @@ fn check_uniform(k: Kernel, u: &Uniform, module: &Module, ty: naga::Handle<naga:
     let real = |n: &str| !n.starts_with('_');
     let rust: Vec<_> = u.fields.iter().filter(|f| real(f.0)).collect();
     let shader: Vec<_> = wgsl.iter().filter(|f| real(&f.0)).collect();
-    let names = |v: &[&(String, u32, u32, ScalarKind)]| v.iter().map(|f| f.0.clone()).collect::<Vec<_>>();
+    let names = |v: &[&Member]| v.iter().map(|f| f.0.clone()).collect::<Vec<_>>();
     assert_eq!(
         rust.iter().map(|f| f.0.to_string()).collect::<Vec<_>>(),
         names(&shader),
