@@ -20,6 +20,8 @@ pub mod schedule;
 pub mod stats;
 pub mod task;
 pub mod tensor;
+#[doc(hidden)]
+pub mod testing;
 pub mod train;
 
 pub use error::{Error, Result};

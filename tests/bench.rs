@@ -222,3 +222,17 @@ fn the_markdown_table_keeps_the_columns_some_line_has() {
         ]
     );
 }
+
+/// README's sweep tables are `dmc bench --from docs/sweep-*.jsonl`, verbatim.
+#[test]
+fn readme_tables_are_the_stored_sweep_lines() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let readme = std::fs::read_to_string(root.join("README.md")).unwrap();
+    for task in ["toy2d", "drive"] {
+        let file = format!("docs/sweep-{task}.jsonl");
+        let table = ok(&["bench", "--from", &file], root);
+        let table = table.trim_end();
+        assert!(table.lines().count() > 2, "{file}: {table}");
+        assert!(readme.contains(table), "README's {task} table is not `dmc bench --from {file}`:\n{table}");
+    }
+}

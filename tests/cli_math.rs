@@ -25,7 +25,7 @@ fn schedule_json_has_every_table() {
         "linspace",
         "--json",
     ]);
-    assert_eq!(code, 0);
+    assert_eq!(code, 0, "{out}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     for k in ["betas", "alphas_cumprod", "eta", "c0", "c1", "cmu", "posterior_variance"] {
         assert_eq!(v[k].as_array().unwrap().len(), 100, "{k}");
@@ -33,7 +33,8 @@ fn schedule_json_has_every_table() {
     let ts: Vec<u64> = v["timesteps"].as_array().unwrap().iter().map(|x| x.as_u64().unwrap()).collect();
     assert_eq!(ts, vec![100, 89, 78, 67, 56, 45, 34, 23, 12, 1]);
     assert_eq!(v["eta"][0].as_f64().unwrap(), 1.0);
-    let (_, out, _) = dmc(&["schedule", "--train-steps", "7", "--json"]);
+    let (code, out, err) = dmc(&["schedule", "--train-steps", "7", "--json"]);
+    assert_eq!(code, 0, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert_eq!(v["timesteps"].as_array().unwrap().len(), 7);
 }

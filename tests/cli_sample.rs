@@ -232,17 +232,22 @@ fn streaming_keeps_memory_flat_and_a_killed_run_leaves_no_file() {
         .spawn()
         .unwrap();
     let t0 = std::time::Instant::now();
-    loop {
+    let partial = loop {
         let partial = std::fs::read_dir(p)
             .unwrap()
             .any(|e| e.unwrap().file_name().to_string_lossy().contains(".partial-"));
         if partial || t0.elapsed().as_secs() > 60 {
-            break;
+            break partial;
         }
         std::thread::sleep(std::time::Duration::from_millis(20));
-    }
+    };
     std::thread::sleep(std::time::Duration::from_millis(300));
+    // the kill has to land mid-write: a partial file existed and the run has not finished
+    assert!(partial, "no partial file appeared within 60 s");
+    assert!(child.try_wait().unwrap().is_none(), "the run finished before it could be killed");
+    assert!(!p.join("killed.safetensors").exists(), "the output name appeared before the run finished");
     child.kill().unwrap();
-    child.wait().unwrap();
+    let status = child.wait().unwrap();
+    assert!(!status.success(), "the killed run exited successfully");
     assert!(!p.join("killed.safetensors").exists(), "a killed run left a file under the output name");
 }

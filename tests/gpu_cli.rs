@@ -10,6 +10,7 @@ use cli_common::dmc_env as dmc;
 
 use std::path::Path;
 
+use dmc::testing::{assert_close, tol};
 use safetensors::SafeTensors;
 
 fn samples(path: &Path) -> Vec<f32> {
@@ -128,14 +129,7 @@ fn same_request_on_gpu_and_cpu() {
                     samples(&p.join(&out))
                 };
                 let (g, c) = (run("gpu"), run("cpu"));
-                assert_eq!(g.len(), c.len());
-                let scale = c.iter().fold(0f32, |m, v| m.max(v.abs())) as f64;
-                let err = g.iter().zip(&c).fold(0f64, |m, (a, b)| m.max((a - b).abs() as f64));
-                assert!(
-                    err / scale <= 1e-4,
-                    "{model} {method} {sampler:?}: gpu vs cpu rel error {}",
-                    err / scale
-                );
+                assert_close(&g, &c, tol::GPU_F32, &format!("{model} {method} {sampler:?}: gpu vs cpu"));
             }
         }
     }
@@ -253,14 +247,7 @@ fn cfg_and_conditional_on_gpu_and_cpu() {
                 samples(&p.join(&out))
             };
             let (g, c) = (run("gpu"), run("cpu"));
-            assert_eq!(g.len(), c.len());
-            let scale_c = c.iter().fold(0f32, |m, v| m.max(v.abs())) as f64;
-            let err = g.iter().zip(&c).fold(0f64, |m, (a, b)| m.max((a - b).abs() as f64));
-            assert!(
-                err / scale_c <= 1e-4,
-                "{model} {method} {scale}: gpu vs cpu rel error {}",
-                err / scale_c
-            );
+            assert_close(&g, &c, tol::GPU_F32, &format!("{model} {method} {scale}: gpu vs cpu"));
         }
         // lambda = 1 on the GPU is the conditional method's trajectories
         let read = |name: &str| samples(&p.join(name));
@@ -270,12 +257,6 @@ fn cfg_and_conditional_on_gpu_and_cpu() {
 
 fn json(out: &str) -> serde_json::Value {
     serde_json::from_str(out.trim()).unwrap_or_else(|e| panic!("{e}: {out}"))
-}
-
-fn rel(g: &[f32], c: &[f32]) -> f64 {
-    assert_eq!(g.len(), c.len());
-    let scale = c.iter().fold(0f32, |m, v| m.max(v.abs())) as f64;
-    g.iter().zip(c).fold(0f64, |m, (a, b)| m.max((a - b).abs() as f64)) / scale
 }
 
 #[test]
@@ -324,8 +305,7 @@ fn cg_and_inpainting_on_gpu_and_cpu() {
     assert_eq!(gv["network_evaluations"]["backward_rows"], trajectories * 2 * 9, "{gv}");
     assert_eq!(gv["network_evaluations"]["forward_rows"], trajectories * (11 + 2 * 9), "{gv}");
     assert_eq!(gv["network_evaluations"], cv["network_evaluations"]);
-    let e = rel(&g, &c);
-    assert!(e <= 1e-4, "cg: gpu vs cpu rel error {e}");
+    assert_close(&g, &c, tol::GPU_F32, "cg: gpu vs cpu");
 
     // maze start/goal inpainting: same trajectories, pinned to the scene's condition
     let (code, _, err) = dmc(
@@ -379,8 +359,7 @@ fn cg_and_inpainting_on_gpu_and_cpu() {
         samples(&p.join(&out))
     };
     let (g, c) = (inpaint("gpu"), inpaint("cpu"));
-    let e = rel(&g, &c);
-    assert!(e <= 1e-4, "inpainting: gpu vs cpu rel error {e}");
+    assert_close(&g, &c, tol::GPU_F32, "inpainting: gpu vs cpu");
     let bytes = std::fs::read(p.join("starts.safetensors")).unwrap();
     let st = SafeTensors::deserialize(&bytes).unwrap();
     let cond: Vec<f32> = st
@@ -398,4 +377,72 @@ fn cg_and_inpainting_on_gpu_and_cpu() {
             assert!((got - want).abs() < 1e-4 * want.abs().max(1.0), "plan {r}: {got} vs {want}");
         }
     }
+}
+
+#[test]
+fn devices_adapter_and_profile_from_the_command_line() {
+    let Some(ctx) = gpu_common::gpu_or_skip() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path();
+    // `dmc devices --json` lists the adapters with their features; the test's adapter is one
+    let (code, out, err) = dmc(&["devices", "--json"], p, &[]);
+    assert_eq!(code, 0, "{err}");
+    let list: serde_json::Value = serde_json::from_str(&out).unwrap_or_else(|e| panic!("{e}: {out}"));
+    let list = list.as_array().unwrap_or_else(|| panic!("not a list: {out}"));
+    let me = list
+        .iter()
+        .find(|a| a["name"] == ctx.adapter.name.as_str())
+        .unwrap_or_else(|| panic!("{} is not listed: {out}", ctx.adapter.name));
+    for key in ["shader_f16", "subgroups", "timestamps", "is_real_gpu"] {
+        assert!(me[key].is_boolean(), "{key}: {me}");
+    }
+    assert_eq!(me["shader_f16"], ctx.features.contains(wgpu::Features::SHADER_F16), "{me}");
+    assert!(me["max_buffer_size"].as_u64().is_some_and(|b| b > 0), "{me}");
+    // the plain listing names the same adapters with their f16 / timestamps flags
+    let (code, text, err) = dmc(&["devices"], p, &[]);
+    assert_eq!(code, 0, "{err}");
+    for a in list {
+        assert!(text.contains(a["name"].as_str().unwrap()), "{text}");
+    }
+    assert!(text.contains("f16 ") && text.contains("timestamps "), "{text}");
+
+    // --adapter picks the adapter by name (and implies a GPU backend); a name matching none
+    // fails in one line and writes nothing
+    let name = ctx.adapter.name.as_str();
+    let sample = |extra: &[&str], out: &str| {
+        let mut a = vec!["sample", "-n", "5", "--steps", "4", "--json", "-o", out];
+        a.extend_from_slice(extra);
+        dmc(&a, p, &[])
+    };
+    let (code, out, err) = sample(&["--adapter", name, "--profile"], "a.safetensors");
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap_or_else(|e| panic!("{e}: {out}"));
+    assert!(v["backend"].as_str().is_some_and(|b| b.starts_with("gpu") && b.contains(name)), "{v}");
+    // --profile: per-kernel (name, calls, device ms) where the adapter has timestamp queries
+    if me["timestamps"] == true {
+        let prof = v["profile"].as_array().unwrap_or_else(|| panic!("no profile: {v}"));
+        assert!(!prof.is_empty(), "{v}");
+        for k in prof {
+            assert!(k[0].as_str().is_some_and(|s| !s.is_empty()), "{k}");
+            assert!(k[1].as_u64().is_some_and(|c| c > 0), "{k}");
+            assert!(k[2].as_f64().is_some_and(|ms| ms.is_finite() && ms >= 0.0), "{k}");
+        }
+        // without --json the table goes to stderr
+        let (code, _, err) = dmc(
+            &["sample", "-n", "5", "--steps", "4", "--adapter", name, "--profile", "-o", "t.safetensors"],
+            p,
+            &[],
+        );
+        assert_eq!(code, 0, "{err}");
+        assert!(err.contains("kernel") && err.contains("device ms"), "{err}");
+    } else {
+        assert!(v["profile"].is_null(), "{v}");
+    }
+    let (code, out, err) = sample(&["--adapter", "no-such-adapter-xyz"], "none.safetensors");
+    assert_eq!(code, 1, "{err}");
+    assert!(out.is_empty() && err.trim().lines().count() == 1 && err.contains("no-such-adapter-xyz"), "{err}");
+    assert!(!p.join("none.safetensors").exists());
+    let (code, _, err) = sample(&["--adapter", name, "--backend", "cpu"], "cpu.safetensors");
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("--adapter"), "{err}");
 }

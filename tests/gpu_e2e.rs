@@ -14,7 +14,7 @@ use dmc::process::{reverse_plan, SamplerKind};
 use dmc::sampler::cpu::CpuBackend;
 use dmc::schedule::{Schedule, ScheduleKind, Spacing};
 use dmc::task::task_by_name;
-use gpu_common::{fresh_seed, gpu_or_skip, rel_err, Rand, F16_CHAIN_REL_TOL, F16_REL_TOL, F32_REL_TOL};
+use gpu_common::{fresh_seed, gpu_or_skip, rel_err, Rand, GPU_F16_CHAIN, GPU_F16, GPU_F32};
 
 fn mlp_arch() -> ArchConfig {
     ArchConfig::Mlp(MlpConfig {
@@ -112,7 +112,7 @@ fn network_forward_matches_cpu_denoiser() {
                 let want = cpu.forward_batch(&x, rows, t, &extra);
                 let got = gpu.denoise(&x, t, &ch).unwrap();
                 let e = rel_err(&got, &f64s(&want));
-                assert!(e <= F32_REL_TOL, "{arch:?} rows {rows} m {m} t {t}: rel err {e}");
+                assert!(e <= GPU_F32, "{arch:?} rows {rows} m {m} t {t}: rel err {e}");
             }
         }
     }
@@ -187,7 +187,7 @@ fn whole_chain_matches_cpu_backend() {
         let gc = gpu.run(&job, &ch, &mut got).unwrap();
         assert_eq!(cc, gc, "counters");
         let e = rel_err(&got, &f64s(&want));
-        assert!(e <= F32_REL_TOL, "{arch:?} {kind:?}: rel err {e}");
+        assert!(e <= GPU_F32, "{arch:?} {kind:?}: rel err {e}");
     }
 }
 
@@ -226,7 +226,7 @@ fn f16_forward_and_chain_match_cpu_within_f16_tolerance() {
             let got = g16.denoise(&x, t, &ch).unwrap();
             let e = rel_err(&got, &want);
             eprintln!("f16 forward {} t {t}: rel err {e:.2e}", name);
-            assert!(e <= F16_REL_TOL, "f16 forward {arch:?} t {t}: rel err {e}");
+            assert!(e <= GPU_F16, "f16 forward {arch:?} t {t}: rel err {e}");
             // and it really is the f16 path: not bit-equal to f32
             assert_ne!(got, g32.denoise(&x, t, &ch).unwrap(), "f16 forward equals f32");
         }
@@ -249,7 +249,7 @@ fn f16_forward_and_chain_match_cpu_within_f16_tolerance() {
         g16.run(&job, &ch, &mut got).unwrap();
         let e = rel_err(&got, &f64s(&want));
         eprintln!("f16 chain {} {kind:?}: rel err {e:.2e}", name);
-        assert!(e <= F16_CHAIN_REL_TOL, "f16 chain {arch:?} {kind:?}: rel err {e}");
+        assert!(e <= GPU_F16_CHAIN, "f16 chain {arch:?} {kind:?}: rel err {e}");
     }
 }
 
@@ -418,7 +418,7 @@ fn cfg_chain_matches_cpu_cfg() {
         assert_eq!(gc.forward_rows, 2 * (rows * pl.len()) as u64, "CFG counts 2N rows per step");
         let e = rel_err(&got, &f64s(&want));
         eprintln!("cfg {arch:?} lambda {lambda}: rel err {e:.2e}");
-        assert!(e <= F32_REL_TOL, "cfg {arch:?} {kind:?} lambda {lambda}: rel err {e}");
+        assert!(e <= GPU_F32, "cfg {arch:?} {kind:?} lambda {lambda}: rel err {e}");
         // chunked (odd chunk sizes) gives the same bits
         let mut small = GpuBackend::new(ctx.clone(), &arch, &w, Precision::F32).unwrap();
         small.set_max_rows(13);
@@ -617,12 +617,12 @@ fn cg_chain_matches_cpu_cg() {
                 assert_eq!((gc.forward_rows, gc.backward_rows), (fwd as u64, (rows * iters * guided) as u64));
                 let e = rel_err(&got, &f64s(&want));
                 eprintln!("cg {name} iters {iters} eta {scale}: rel err {e:.2e}");
-                assert!(e <= F32_REL_TOL, "cg {name} iters {iters} eta {scale}: rel err {e}");
+                assert!(e <= GPU_F32, "cg {name} iters {iters} eta {scale}: rel err {e}");
                 if scale == 0.0 && cfg.is_some() {
                     // a guided move evaluates the conditional pass only (no CFG mix), as on the CPU
                 } else if scale == 0.0 {
                     let e = rel_err(&got, &f64s(&plain));
-                    assert!(e <= F32_REL_TOL, "{name}: eta = 0 vs unguided GPU: rel err {e}");
+                    assert!(e <= GPU_F32, "{name}: eta = 0 vs unguided GPU: rel err {e}");
                 } else {
                     assert!(rel_err(&got, &f64s(&plain)) > 1e-3, "{name}: eta {scale} must move the samples");
                     match &first_iter {
@@ -688,7 +688,7 @@ fn inpainting_matches_cpu_and_pins_exactly() {
         assert_eq!(cc, gc, "counters");
         let e = rel_err(&got, &f64s(&want));
         eprintln!("inpaint cfg {cfg:?} cg {}: rel err {e:.2e}", guidance.is_some());
-        assert!(e <= F32_REL_TOL, "inpaint cfg {cfg:?}: rel err {e}");
+        assert!(e <= GPU_F32, "inpaint cfg {cfg:?}: rel err {e}");
         for row in 0..rows {
             for (j, p) in [(0, 3), (4, 1), (5, 2)] {
                 let v = (inp.cond[row * c + ip.pairs[p].1] - ip.shift[p]) / ip.scale[p];

@@ -12,7 +12,7 @@ use dmc::gpu::kernels::{
 use dmc::gpu::{Act, GpuContext};
 use dmc::process::{reverse_step, StepCoeffs};
 use dmc::rng;
-use gpu_common::{fresh_seed, gpu_or_skip, rel_err, Rand, F16_REL_TOL, F32_REL_TOL};
+use gpu_common::{fresh_seed, gpu_or_skip, rel_err, Rand, GPU_F16, GPU_F32};
 
 fn run(ctx: &Arc<GpuContext>, rec: &mut Recorder) {
     let mut cache = BindCache::default();
@@ -51,15 +51,17 @@ fn philox_known_answers_and_normals_on_the_device() {
     assert_eq!(&w[0..4], &[0x6627e8d5, 0xe169c58d, 0xbc57ac4c, 0x9b00dbd8]);
     assert_eq!(&w[4..8], &[0x408f276d, 0x41c83b0e, 0xa20bc7c6, 0x6d5451fd]);
     assert_eq!(&w[8..12], &[0xd16cfe09, 0x94fdcceb, 0x5001e420, 0x24126ea1]);
-    let mut worst = 0.0f64;
+    let mut errs = Vec::with_capacity(4 * n);
     for (i, (k, c)) in probes.iter().enumerate() {
         assert_eq!(&w[4 * i..4 * i + 4], &rng::philox4x32_10(*k, *c), "probe {i}");
         let n64 = c[2] as u64 | (c[3] as u64) << 32;
         let want = rng::normals4(*k, c[0], c[1], n64);
         for j in 0..4 {
-            worst = worst.max((z[4 * i + j] as f64 - want[j]).abs());
+            errs.push((z[4 * i + j] as f64 - want[j]).abs());
         }
     }
+    // NaN-aware (an unwritten, still-poisoned normal makes this infinite)
+    let worst = dmc::testing::worst(errs);
     eprintln!("philox normals: max |gpu - cpu| = {worst:.3e}");
     assert!(worst <= 1e-6, "normals differ from rng::normals4 by {worst}");
 }
@@ -225,7 +227,7 @@ fn gemm_suite(ctx: &Arc<GpuContext>, r: &mut Rand, f16: bool, tol: f64) {
 fn gemm_matches_naive_reference_on_awkward_shapes() {
     let Some(ctx) = gpu_or_skip() else { return };
     let mut r = Rand::new(fresh_seed("gemm"));
-    gemm_suite(&ctx, &mut r, false, F32_REL_TOL);
+    gemm_suite(&ctx, &mut r, false, GPU_F32);
 }
 
 #[test]
@@ -235,7 +237,7 @@ fn gemm_f16_matches_naive_reference_on_awkward_shapes() {
         return;
     }
     let mut r = Rand::new(fresh_seed("gemm f16"));
-    gemm_suite(&ctx, &mut r, true, F32_REL_TOL);
+    gemm_suite(&ctx, &mut r, true, GPU_F32);
 }
 
 #[test]
@@ -266,7 +268,7 @@ fn gemm_row_maps_and_bias_tables() {
             let i = rr * pn + j;
             let want = gemm_ref(&x[i * p..(i + 1) * p], &wt, &table[j * w..(j + 1) * w], 1, w, p, Act::None);
             let e = rel_err(&got[(rr * l + 1 + j) * w..(rr * l + 2 + j) * w], &want);
-            assert!(e <= F32_REL_TOL, "row {rr} token {j}: {e}");
+            assert!(e <= GPU_F32, "row {rr} token {j}: {e}");
         }
     }
     // and reading them back: A rows mapped the same way, no bias
@@ -283,7 +285,7 @@ fn gemm_row_maps_and_bias_tables() {
         src.extend_from_slice(&got[(rr * l + 1) * w..(rr * l + l) * w]);
     }
     let e = rel_err(&got2, &gemm_ref(&src, &w2, &[0.0, 0.0], rows * pn, 2, w, Act::None));
-    assert!(e <= F32_REL_TOL, "mapped A rows: {e}");
+    assert!(e <= GPU_F32, "mapped A rows: {e}");
 }
 
 fn layer_norm_ref(x: &[f32], g: &[f32], s: &[f32], rows: usize, w: usize) -> Vec<f64> {
@@ -320,7 +322,7 @@ fn layer_norm_matches_reference() {
         run(&ctx, &mut rec);
         let got = ctx.read_f32(&y, rows * w).unwrap();
         let e = rel_err(&got, &layer_norm_ref(&x, &g, &s, rows, w));
-        assert!(e <= F32_REL_TOL, "layer norm {rows}x{w}: rel err {e}");
+        assert!(e <= GPU_F32, "layer norm {rows}x{w}: rel err {e}");
     }
 }
 
@@ -433,7 +435,7 @@ fn attention_matches_reference_with_masks() {
             assert!(got.iter().all(|&x| x == 0.0), "all keys masked must give zeros");
         } else {
             let e = rel_err(&got, &want);
-            assert!(e <= F32_REL_TOL, "self-attention seqs {seqs} l {l} heads {heads} dh {dh}: {e}");
+            assert!(e <= GPU_F32, "self-attention seqs {seqs} l {l} heads {heads} dh {dh}: {e}");
         }
     }
     // cross-attention: every query row against one shared scene of m keys (0, 1, 100 tokens)
@@ -474,7 +476,7 @@ fn attention_matches_reference_with_masks() {
             assert!(got.iter().all(|&x| x == 0.0), "no keys must give zeros");
         } else {
             let e = rel_err(&got, &want);
-            assert!(e <= F32_REL_TOL, "cross-attention nq {nq} m {m}: {e}");
+            assert!(e <= GPU_F32, "cross-attention nq {nq} m {m}: {e}");
         }
     }
 }
@@ -727,12 +729,12 @@ fn vjp_case(
     let got = gpu.vjp_tape(&g).unwrap();
     let e = rel_err(&got, &f64s(&want));
     eprintln!("vjp rows {rows} t {t} m {}: rel err {e:.2e}", mask.len());
-    assert!(e <= F32_REL_TOL, "vjp {arch:?} rows {rows} t {t} mask {mask:?}: rel err {e}");
+    assert!(e <= GPU_F32, "vjp {arch:?} rows {rows} t {t} mask {mask:?}: rel err {e}");
     // a second cotangent on the same record
     let g2: Vec<f32> = g.iter().map(|v| -2.0 * v).collect();
     let got2 = gpu.vjp_tape(&g2).unwrap();
     let e2 = rel_err(&got2, &want.iter().map(|&v| -2.0 * v as f64).collect::<Vec<_>>());
-    assert!(e2 <= F32_REL_TOL, "second cotangent: rel err {e2}");
+    assert!(e2 <= GPU_F32, "second cotangent: rel err {e2}");
 }
 
 #[test]
@@ -803,7 +805,7 @@ fn vjp_splits_rows_and_checks_inputs() {
     let scene = cpu.encode_context(&feats, &mask, m).unwrap();
     let extra = Extra { cond: None, labels: Some(&labels), ctx: Some(&scene) };
     let e = rel_err(&whole, &f64s(&cpu.vjp(&x, rows, &cpu.step_table(200), &extra, &g)));
-    assert!(e <= F32_REL_TOL, "split vjp: rel err {e}");
+    assert!(e <= GPU_F32, "split vjp: rel err {e}");
     // wrong sizes are errors, not panics
     assert!(gpu.vjp(&x[1..], 200, &chunk, &g).is_err());
     assert!(gpu.forward_tape(&x, 200, &chunk).is_err(), "20 rows > max_vjp_rows 6");
@@ -868,7 +870,7 @@ fn backward_kernels_match_references() {
                 rec.gemm_t(&dyb, &wb, &zb, &out, p);
                 run(&ctx, &mut rec);
                 let e = rel_err(&ctx.read_f32(&out, m * kin).unwrap(), &want);
-                assert!(e <= F32_REL_TOL, "gemm_t {m}x{kin}x{nout} {act:?} acc {acc}: rel err {e}");
+                assert!(e <= GPU_F32, "gemm_t {m}x{kin}x{nout} {act:?} acc {acc}: rel err {e}");
             }
         }
     }
@@ -905,7 +907,7 @@ fn backward_kernels_match_references() {
         } else {
             rel_err(&got, &want)
         };
-        assert!(e <= F32_REL_TOL, "layer norm backward {rows}x{w}: {e}");
+        assert!(e <= GPU_F32, "layer norm backward {rows}x{w}: {e}");
     }
 }
 
@@ -1046,7 +1048,7 @@ fn attention_backward_matches_reference_with_masks() {
             assert!(got.iter().all(|&x| x == 0.0), "all keys masked: no gradient");
         } else {
             let e = rel_err(&got, &want);
-            assert!(e <= F32_REL_TOL, "self-attention backward seqs {seqs} l {l} heads {heads} dh {dh}: {e}");
+            assert!(e <= GPU_F32, "self-attention backward seqs {seqs} l {l} heads {heads} dh {dh}: {e}");
         }
     }
     // cross-attention against one shared scene: dq only
@@ -1092,7 +1094,7 @@ fn attention_backward_matches_reference_with_masks() {
             assert!(got.iter().all(|&x| x == 0.0), "no keys: no gradient");
         } else {
             let e = rel_err(&got, &want);
-            assert!(e <= F32_REL_TOL, "cross-attention backward nq {nq} m {m} heads {heads} dh {dh}: {e}");
+            assert!(e <= GPU_F32, "cross-attention backward nq {nq} m {m} heads {heads} dh {dh}: {e}");
         }
     }
 }
@@ -1120,8 +1122,8 @@ fn elementwise_kernels() {
             0.5 * s * (1.0 + ((2.0 / std::f64::consts::PI).sqrt() * (s + 0.044715 * s * s * s)).tanh())
         })
         .collect();
-    assert!(rel_err(&got[..n], &silu) <= F32_REL_TOL);
-    assert!(rel_err(&got[n..2 * n], &gelu) <= F32_REL_TOL);
+    assert!(rel_err(&got[..n], &silu) <= GPU_F32);
+    assert!(rel_err(&got[n..2 * n], &gelu) <= GPU_F32);
     assert!(got[2 * n..].iter().all(|&v| v == 0.25));
     // the guidance mix in place, then copy_within and add_scaled
     for lambda in [0.0f32, 1.0, 2.5, -0.5] {
@@ -1142,7 +1144,7 @@ fn elementwise_kernels() {
                 .zip(&u)
                 .map(|(&c, &u)| (1.0 - lambda as f64) * u as f64 + lambda as f64 * c as f64)
                 .collect();
-            assert!(rel_err(&got, &want) <= F32_REL_TOL, "mix lambda {lambda}");
+            assert!(rel_err(&got, &want) <= GPU_F32, "mix lambda {lambda}");
         }
         let mut rec = Recorder::new();
         rec.copy_within(&xb, &buf, 0, n, n);
@@ -1151,7 +1153,7 @@ fn elementwise_kernels() {
         let all = ctx.read_f32(&buf, 2 * n).unwrap();
         assert_eq!(&all[n..], &got[..], "copy_within");
         let want: Vec<f64> = got.iter().zip(&x[5..]).map(|(&g, &v)| g as f64 - 2.0 * v as f64).collect();
-        assert!(rel_err(&all[..n], &want) <= F32_REL_TOL, "add_scaled");
+        assert!(rel_err(&all[..n], &want) <= GPU_F32, "add_scaled");
     }
     // inpainting pins: coordinates [3, 0, 10] of rows of 11 (the last coordinate of a row, and
     // rows past 64 invocations), the rest untouched
@@ -1208,7 +1210,7 @@ fn vjp_f16_matches_cpu_within_f16_tolerance() {
         let (_, got) = gpu.vjp(&x, 400, &chunk, &g).unwrap();
         let e = rel_err(&got, &f64s(&want));
         eprintln!("f16 vjp {arch:?}: rel err {e:.2e}");
-        assert!(e <= F16_REL_TOL, "f16 vjp {arch:?}: rel err {e}");
+        assert!(e <= GPU_F16, "f16 vjp {arch:?}: rel err {e}");
     }
 }
 

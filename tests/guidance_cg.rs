@@ -267,24 +267,34 @@ fn the_engine_adds_eta_times_the_move_variance_times_the_gradient() {
     let (plain, _) = run(&mut b, &[step], false);
     let (guided, c) = run(&mut b, &[step], true);
     assert_eq!((c.forward_rows, c.backward_rows), (37, 37));
-    // the expected shift, computed outside the engine
-    let table = net.step_table(420);
-    let xh = net.forward_batch(&x_t, 37, 420, &Extra::default());
-    let mut cot = vec![0f32; 37 * 2];
-    for r in 0..37 {
-        g.cotangent(&xh[2 * r..2 * r + 2], modes[r], None, &mut cot[2 * r..2 * r + 2]);
-    }
-    let grad = net.vjp(&x_t, 37, &table, &Extra::default(), &cot);
+    // the expected shift, computed outside the engine: the gradient of
+    // log p(L | denorm(f(x_t))) by central finite differences of the f64 denoiser's forward (no
+    // VJP, no cotangent code of the engine's)
+    let net64 = Denoiser::<f64>::new(&m.meta.arch, &m.weights).unwrap();
     let var = 0.25f64 * 0.25;
-    for i in 0..37 * 2 {
-        let want = plain[i] as f64 + eta * var * grad[i] as f64;
-        assert!(
-            (guided[i] as f64 - want).abs() < 1e-5 * (1.0 + want.abs()),
-            "row {}: {} vs {want}",
-            i / 2,
-            guided[i]
-        );
+    let h = 1e-5;
+    let mut moved = 0f64;
+    for r in 0..37 {
+        let x: Vec<f64> = x_t[2 * r..2 * r + 2].iter().map(|&v| v as f64).collect();
+        for j in 0..2 {
+            let (mut xp, mut xm) = (x.clone(), x.clone());
+            xp[j] += h;
+            xm[j] -= h;
+            let lp = |x: &[f64]| log_p(&net64, x, 420, &Extra::default(), &surrogate, &m.normalizer, modes[r]);
+            let grad = (lp(&xp) - lp(&xm)) / (2.0 * h);
+            let i = 2 * r + j;
+            let want = plain[i] as f64 + eta * var * grad;
+            moved = moved.max((want - plain[i] as f64).abs());
+            // f32 engine against an f64 reference: f32 rounding of O(1) values plus the
+            // finite differences' own error (~1e-9 here)
+            assert!(
+                (guided[i] as f64 - want).abs() < 1e-5 * (1.0 + want.abs()),
+                "row {r}: {} vs {want}",
+                guided[i]
+            );
+        }
     }
+    assert!(moved > 1e-3, "the guidance shift is too small to test ({moved})");
     assert!(guided != plain);
 }
 

@@ -505,7 +505,8 @@ fn python_written_model_loads() {
     let probe =
         std::process::Command::new("python3").args(["-c", "import numpy, safetensors.numpy"]).output();
     if !probe.map(|o| o.status.success()).unwrap_or(false) {
-        eprintln!("skipped: python3 with numpy and safetensors not available");
+        // under CI (CI=true) this is a failure: .ci/run installs both
+        dmc::testing::skip("python3 with numpy and safetensors not available");
         return;
     }
     let m = random_model(transformer(), 3, 9);

@@ -259,7 +259,8 @@ fn python_reads_both_formats() {
     let probe =
         std::process::Command::new("python3").args(["-c", "import numpy, safetensors.numpy"]).output();
     if !probe.map(|o| o.status.success()).unwrap_or(false) {
-        eprintln!("skipped: python3 with numpy and safetensors not available");
+        // under CI (CI=true) this is a failure: .ci/run installs both
+        dmc::testing::skip("python3 with numpy and safetensors not available");
         return;
     }
     let (n, d) = (13, 3);

@@ -161,5 +161,13 @@ fn mode_draws_and_quotas() {
         let f = c[l] as f64 / n as f64;
         assert!((f - w[l]).abs() < 5.0 * (w[l] * (1.0 - w[l]) / n as f64).sqrt(), "mode {l}: {f}");
     }
-    assert_eq!(Prior::draw_mode(&w, key, 17), Prior::draw_mode(&w, key, 17));
+    // each draw is SPEC §1.8's: word 0 of Philox at counter [0, 0xffffffff, n_lo, n_hi], mapped
+    // to ((x >> 8) + 0.5) / 2^24, then the first mode whose cumulative weight exceeds it (written
+    // out here instead of through rng::mode_uniform / rng::counter)
+    for i in (0..2000u64).chain([1 << 32, (1 << 32) + 17, u64::MAX]) {
+        let x = dmc::rng::philox4x32_10(key, [0, 0xffff_ffff, i as u32, (i >> 32) as u32])[0];
+        let u = ((x >> 8) as f64 + 0.5) / 16_777_216.0;
+        let want = (0..4).find(|&l| u < w[..=l].iter().sum::<f64>()).unwrap();
+        assert_eq!(Prior::draw_mode(&w, key, i), want, "trajectory {i}: u = {u}");
+    }
 }

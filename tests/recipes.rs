@@ -9,6 +9,18 @@ fn json(s: &str) -> serde_json::Value {
     serde_json::from_str(s.trim().lines().last().unwrap()).unwrap()
 }
 
+/// `eval --plot` wrote a decodable PNG of a plausible size with more than one colour.
+fn assert_png(path: &std::path::Path) {
+    let file = std::fs::File::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut r = png::Decoder::new(std::io::BufReader::new(file)).read_info().unwrap();
+    let mut buf = vec![0; r.output_buffer_size().unwrap()];
+    let info = r.next_frame(&mut buf).unwrap();
+    assert!(info.width >= 100 && info.height >= 100, "{}x{}", info.width, info.height);
+    let px = &buf[..info.buffer_size()];
+    let first = &px[..info.line_size / info.width as usize];
+    assert!(px.chunks(first.len()).any(|c| c != first), "{}: a blank image", path.display());
+}
+
 #[test]
 fn drive_recipe_trains_a_context_transformer_that_samples_dmc_data_scenes() {
     let dir = tempfile::tempdir().unwrap();
@@ -81,9 +93,12 @@ fn drive_recipe_trains_a_context_transformer_that_samples_dmc_data_scenes() {
             "--backend",
             "cpu",
             "--json",
+            "--plot",
+            "drive.png",
         ],
         p,
     );
+    assert_png(&p.join("drive.png"));
     let v = json(&out);
     for key in ["acc_st", "acc_sp", "min_ade", "min_fde", "collision_rate", "offroad_rate"] {
         assert!(v["metrics"]["extra"][key].is_number(), "{key}: {v}");
@@ -198,11 +213,43 @@ fn maze_recipe_follows_the_horizon_and_inpaints_start_and_goal() {
             "--backend",
             "cpu",
             "--json",
+            "--plot",
+            "maze.png",
         ],
         p,
     );
+    assert_png(&p.join("maze.png"));
     let v = json(&out);
-    assert!(v["metrics"]["extra"].is_object(), "{v}");
+    let m = &v["metrics"];
+    assert_eq!(m["task"], "maze", "{v}");
+    let per_mode = m["per_mode"].as_array().unwrap_or_else(|| panic!("no per_mode: {v}"));
+    assert_eq!(per_mode.len(), 3, "{v}");
+    let count: u64 = per_mode.iter().map(|pm| pm["count"].as_u64().unwrap()).sum();
+    assert!(count > 0 && m["samples"].as_u64() == Some(count), "{v}");
+    let num = |x: &serde_json::Value, what: &str| -> f64 {
+        x.as_f64().filter(|f| f.is_finite()).unwrap_or_else(|| panic!("{what} is not a finite number: {v}"))
+    };
+    for key in ["success", "reward", "score", "wall_cross"] {
+        let overall = num(&m["extra"][key], key);
+        // the overall figure is the mean over the modes that were sampled
+        let sampled: Vec<f64> = per_mode
+            .iter()
+            .filter(|pm| pm["count"].as_u64().unwrap() > 0)
+            .map(|pm| num(&pm["extra"][key], key))
+            .collect();
+        let mean = sampled.iter().sum::<f64>() / sampled.len() as f64;
+        assert!((overall - mean).abs() <= 1e-9 * mean.abs().max(1.0), "{key}: {overall} vs {mean}");
+        if key == "success" || key == "wall_cross" {
+            assert!((0.0..=1.0).contains(&overall), "{key} = {overall}");
+        }
+    }
+    // each mode's score is its mean reward on the D4RL scale of that mode's references
+    for pm in per_mode.iter().filter(|pm| pm["count"].as_u64().unwrap() > 0) {
+        let (lo, hi) = (num(&pm["extra"]["r_min"], "r_min"), num(&pm["extra"]["r_max"], "r_max"));
+        let want = 100.0 * (num(&pm["extra"]["reward"], "reward") - lo) / (hi - lo);
+        let got = num(&pm["extra"]["score"], "score");
+        assert!((got - want).abs() <= 1e-9 * want.abs().max(1.0), "score {got} vs {want}");
+    }
     // inpainting a task without a condition is one clear line
     let (code, _, err) = dmc(&["sample", "--inpaint", "-n", "2", "-o", "x.safetensors"], p);
     assert_eq!(code, 2, "{err}");
@@ -268,6 +315,71 @@ fn every_recipe_serves_the_conditional_and_unimodal_objectives() {
                 // 3 moves, the last one (to t = 0) noise-free and so unguided
                 assert_eq!(ev["backward_rows"].as_u64().unwrap(), 2 * n, "{task}: {v}");
             }
+        }
+    }
+}
+
+/// README's recipe paragraphs state the values `dmc train --task T` uses (train/recipe.rs).
+#[test]
+fn readme_recipes_are_the_code_recipes() {
+    use dmc::nn::ArchConfig;
+    use dmc::train::recipe::recipe;
+    let readme = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/README.md")).unwrap();
+    // one line, single spaces: the paragraphs wrap anywhere
+    let readme = readme.split_whitespace().collect::<Vec<_>>().join(" ");
+    let thousands = |n: usize| if n >= 1000 { format!("{} {:03}", n / 1000, n % 1000) } else { n.to_string() };
+    let has = |task: &str, phrase: String| {
+        assert!(readme.contains(&phrase), "README's {task} recipe does not say `{phrase}`");
+    };
+    let default = dmc::train::optim::OptimConfig::default();
+    for task in ["toy2d", "drive", "maze"] {
+        let r = recipe(task).unwrap();
+        assert_eq!(r.schedule, dmc::schedule::ScheduleKind::Linear, "{task}");
+        assert_eq!(r.train_steps, 1000, "{task}");
+        // what README leaves unsaid is the optimiser default
+        let o = &r.optim;
+        assert_eq!((o.ema, o.clip, o.weight_decay), (default.ema, default.clip, default.weight_decay), "{task}");
+        match (task, &r.arch) {
+            ("toy2d", ArchConfig::Mlp(c)) => {
+                has(task, format!("mlp D={}, H={}, {} blocks", c.dim, c.hidden, c.blocks));
+                has(task, format!("radius delta = {}", r.delta));
+                has(task, format!("sigma = {}", r.sigma));
+                has(task, format!("linear schedule, T = {}", r.train_steps));
+                has(task, format!("{} samples (seed 0)", thousands(r.data)));
+                has(task, format!("{} steps of {} rows, AdamW lr {:e}, {} warm-up steps", r.steps, r.batch, o.lr, o.warmup));
+                has(task, format!("EMA {}", o.ema));
+                assert!(c.cond_dim.is_none() && c.labels.is_none());
+            }
+            ("drive", ArchConfig::Transformer(c)) => {
+                has(task, format!("{} scenes of `dmc data --task drive`", thousands(r.data)));
+                has(
+                    task,
+                    format!(
+                        "transformer over {} tokens of {} numbers, width {}, {} heads, {} layers, MLP ratio {}",
+                        c.tokens,
+                        c.dim / c.tokens,
+                        c.width,
+                        c.heads,
+                        c.layers,
+                        c.ratio
+                    ),
+                );
+                has(task, format!("D = {}", c.dim));
+                has(task, format!("x {} features", c.ctx_dim.unwrap()));
+                assert_eq!(c.ctx_layers, 1, "README: through one encoder layer");
+                has(task, format!("delta = {}, sigma = {}", r.delta, r.sigma));
+                has(task, format!("{} steps of {} rows, AdamW lr {:e}, {} warm-up steps", r.steps, r.batch, o.lr, o.warmup));
+            }
+            ("maze", ArchConfig::Mlp(c)) => {
+                has(task, format!("{} windows of H = {} steps", thousands(r.data), c.dim / 6));
+                has(task, format!("(D = {})", c.dim));
+                has(task, format!("mlp, hidden {}, {} blocks, cond_proj", c.hidden, c.blocks));
+                assert_eq!(c.cond_dim, Some(4), "README: a global condition of 4 numbers");
+                has(task, format!("delta {}, sigma {}", r.delta, r.sigma));
+                has(task, format!("{} steps of {} rows, lr {:e}", r.steps, r.batch, o.lr));
+                assert_eq!(o.warmup, default.warmup, "{task}");
+            }
+            (t, a) => panic!("{t}: unexpected architecture {a:?}"),
         }
     }
 }

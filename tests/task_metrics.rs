@@ -78,19 +78,26 @@ fn energy_distance_of_one_distribution_is_near_zero() {
     let a = gaussian(2000, 0.0, 1);
     let b = gaussian(2000, 0.0, 2);
     let e = energy_distance(&a, &b, 1);
-    // The V-statistic's bias is about E|X-X'| / n per side: 2 * 1.128 / 2000 ~ 0.0011.
-    assert!(e > 0.0 && e < 0.01, "{e}");
+    // The V-statistic's bias is about E|X-X'| / n per side: 2 * 1.128 / 2000 ~ 0.0011; its sd
+    // over 300 simulated replicates is 0.0009, so 0.0012 + 4 sd ~ 0.005 bounds it.
+    assert!(e > 0.0 && e < 0.005, "{e}");
 }
 
 #[test]
 fn energy_distance_of_shifted_gaussians_matches_the_analytic_value() {
     // X ~ N(0,1), Y ~ N(m,1): 2 E|N(m,2)| - 2 E|N(0,2)|.
-    for m in [0.5, 1.0, 2.0] {
+    // The estimator's sd at n = 2000 per side, over 300 simulated replicates: 0.0184 (m = 0.5),
+    // 0.0340 (m = 1), 0.0573 (m = 2), bias under 0.002; it falls as 1/sqrt(n). With n = 20000
+    // that is 0.0058 / 0.0107 / 0.0181, and the band is 4 sd: 17%, 8% and 3.7% of the value
+    // (it was 0.05 + 10%, i.e. 46% at m = 0.5).
+    for (m, sd_2000) in [(0.5, 0.0184), (1.0, 0.0340), (2.0, 0.0573)] {
         let want = 2.0 * mean_abs_normal(m, 2f64.sqrt()) - 2.0 * mean_abs_normal(0.0, 2f64.sqrt());
-        let a = gaussian(2000, 0.0, 10);
-        let b = gaussian(2000, m, 20);
+        let n = 20_000;
+        let a = gaussian(n, 0.0, 10);
+        let b = gaussian(n, m, 20);
         let got = energy_distance(&a, &b, 1);
-        assert!((got - want).abs() < 0.05 + 0.1 * want, "shift {m}: {got} vs analytic {want}");
+        let tol = 4.0 * sd_2000 * (2000.0 / n as f64).sqrt();
+        assert!((got - want).abs() < tol, "shift {m}: {got} vs analytic {want} (tolerance {tol})");
     }
 }
 

@@ -278,3 +278,98 @@ fn embedded_default_model_is_trained() {
     assert_eq!(meta.task.as_deref(), Some("toy2d"));
     assert!(meta.training.is_some());
 }
+
+/// The conditional objective's label dropout: the null label's embedding row (row K) only
+/// learns from rows whose label was dropped, so it moves with dropout and stays put without.
+#[test]
+fn conditional_objective_drops_labels_to_the_null_label() {
+    let (arch, sched, _, data) = setup();
+    let ArchConfig::Mlp(mut c) = arch else { unreachable!() };
+    c.labels = Some(4);
+    let arch = ArchConfig::Mlp(c);
+    let prior = Prior::standard(4, 2);
+    let init = init_weights(&arch, 5);
+    let h = 16;
+    let rows = |w: &dmc::tensor::Weights| w["label_emb.weight"].data.chunks(h).map(|r| r.to_vec()).collect::<Vec<_>>();
+    let before = rows(&init);
+    assert_eq!(before.len(), 5, "K + 1 rows");
+    let run = |p: f64| {
+        let cfg = TrainConfig {
+            objective: Objective::Conditional,
+            steps: 3,
+            batch: 64,
+            optim: OptimConfig { warmup: 1, ..Default::default() },
+            label_dropout: p,
+            seed: 11,
+        };
+        let mut net = Denoiser::<f32>::new(&arch, &init).unwrap();
+        rows(&train(&mut net, &sched, &prior, &data, &cfg, None, None, &mut |_, _| {}).unwrap().params)
+    };
+    let kept = run(0.0);
+    assert_eq!(kept[4], before[4], "without dropout the null label must never be used");
+    assert!((0..4).all(|l| kept[l] != before[l]), "every real label trains");
+    let dropped = run(0.5);
+    assert_ne!(dropped[4], before[4], "with dropout 0.5 some label must be dropped to the null label");
+    assert!((0..4).all(|l| dropped[l] != before[l]));
+}
+
+/// README: the normaliser is fitted on the training data, and the prior (`--prior geometric`
+/// or `--prior empirical`) is built in normalised space with the label frequencies as weights.
+#[test]
+fn normaliser_and_prior_are_fitted_on_the_training_data_with_label_frequencies() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path();
+    // three modes in 60 / 30 / 10 proportion around distinct centres
+    let centres = [[4.0f64, -1.0], [-2.0, 3.0], [0.5, 8.0]];
+    let (mut x, mut labels) = (Vec::new(), Vec::new());
+    for i in 0..200usize {
+        let l = if i % 10 < 6 { 0 } else if i % 10 < 9 { 1 } else { 2 };
+        let (a, b) = ((i as f64 * 0.37).sin(), (i as f64 * 0.91).cos());
+        x.extend([(centres[l][0] + 0.3 * a) as f32, (centres[l][1] + 0.7 * b) as f32]);
+        labels.push(l as u32);
+    }
+    write_data(p, "u.safetensors", x.clone(), labels.clone(), 3);
+    // the standard normaliser of these rows, in f64
+    let n = labels.len() as f64;
+    let mean: Vec<f64> = (0..2).map(|j| x.iter().skip(j).step_by(2).map(|&v| v as f64).sum::<f64>() / n).collect();
+    let sd: Vec<f64> = (0..2)
+        .map(|j| (x.iter().skip(j).step_by(2).map(|&v| (v as f64 - mean[j]).powi(2)).sum::<f64>() / n).sqrt())
+        .collect();
+    for prior in ["geometric", "empirical"] {
+        let out = format!("{prior}.safetensors");
+        let a = [
+            "train", "--data", "u.safetensors", "--dim", "2", "--arch", "mlp", "--hidden", "8", "--blocks", "1",
+            "--steps", "2", "--batch-size", "16", "--prior", prior, "-o", &out,
+        ];
+        let (code, _, err) = dmc(&a, p);
+        assert_eq!(code, 0, "{prior}: {err}");
+        let m = dmc::model::ModelFile::load(p.join(&out)).unwrap().model;
+        for j in 0..2 {
+            assert!((m.normalizer.shift[j] as f64 - mean[j]).abs() < 1e-5, "{prior}: shift {:?}", m.normalizer.shift);
+            assert!((m.normalizer.scale[j] as f64 - sd[j]).abs() < 1e-5, "{prior}: scale {:?}", m.normalizer.scale);
+        }
+        let w = &m.prior.weights;
+        assert!(w.iter().zip([0.6, 0.3, 0.1]).all(|(a, b)| (*a as f64 - b).abs() < 1e-6), "{prior}: weights {w:?}");
+        if prior == "empirical" {
+            // per-mode means and scales of the normalised training rows
+            for l in 0..3 {
+                let mine: Vec<[f64; 2]> = x
+                    .chunks(2)
+                    .zip(&labels)
+                    .filter(|(_, &ll)| ll == l as u32)
+                    .map(|(r, _)| [(r[0] as f64 - mean[0]) / sd[0], (r[1] as f64 - mean[1]) / sd[1]])
+                    .collect();
+                let k = mine.len() as f64;
+                let mu: Vec<f64> = (0..2).map(|j| mine.iter().map(|r| r[j]).sum::<f64>() / k).collect();
+                let var = (0..2).map(|j| mine.iter().map(|r| (r[j] - mu[j]).powi(2)).sum::<f64>() / k).sum::<f64>() / 2.0;
+                for j in 0..2 {
+                    let got = m.prior.means[l * 2 + j] as f64;
+                    assert!((got - mu[j]).abs() < 1e-4, "mode {l} mean {got} vs {}", mu[j]);
+                }
+                let got = m.prior.sigmas[l] as f64;
+                assert!((got - var.sqrt()).abs() < 1e-4, "mode {l} sigma {got} vs {}", var.sqrt());
+            }
+            assert_eq!(m.meta.prior["kind"], "empirical", "{}", m.meta.prior);
+        }
+    }
+}

@@ -226,7 +226,8 @@ impl<F: Scalar> Denoiser<F> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::nn::reference::{mlp_arch, randn, random_weights, rel_err, tf_arch, F32_REL_TOL};
+    use crate::nn::reference::{mlp_arch, randn, random_weights, rel_err, tf_arch};
+    use crate::testing::tol::F32_ENGINE;
 
     fn f32s(v: &[f64]) -> Vec<f32> {
         v.iter().map(|&x| x as f32).collect()
@@ -259,7 +260,7 @@ mod tests {
                     &Extra { cond: Some(&cond), labels: Some(&labels), ctx: None },
                 );
                 let e = rel_err(&f64s(&lo), &hi);
-                assert!(e <= F32_REL_TOL, "rows {rows} t {t}: rel err {e}");
+                assert!(e <= F32_ENGINE, "rows {rows} t {t}: rel err {e}");
             }
         }
     }
@@ -291,7 +292,7 @@ mod tests {
                     &Extra { cond: None, labels: Some(&labels), ctx: Some(&s64) },
                 );
                 let e = rel_err(&f64s(&lo), &hi);
-                assert!(e <= F32_REL_TOL, "rows {rows} t {t}: rel err {e}");
+                assert!(e <= F32_ENGINE, "rows {rows} t {t}: rel err {e}");
             }
         }
     }

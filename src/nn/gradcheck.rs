@@ -10,10 +10,11 @@ use crate::nn::reference::{mlp_arch, randn, random_weights, rel_err, tf_arch};
 use crate::nn::tape::{denoising_loss, RowScenes, Tape, TrainExtra};
 use crate::process::noise_to;
 use crate::schedule::{Schedule, ScheduleKind};
+use crate::testing::{assert_close, assert_close_floor, worst};
 
 /// f32 backward against f64 backward, per tensor (`max|a-b| / max|b|`, denominators floored at
 /// 1e-3 of the largest gradient so an all-but-zero tensor measures absolute error).
-const F32_GRAD_TOL: f64 = 1e-4;
+const F32_GRAD_TOL: f64 = crate::testing::tol::F32_GRAD;
 
 /// Elements checked per tensor beyond which a spread-out subset is used.
 const FD_SUBSET: usize = 40;
@@ -270,19 +271,17 @@ fn f32_backward_matches_f64() {
         lo.backward(&mut tape32, &w32, &mut g32, Some(&mut dx32));
 
         let up = |v: &[f32]| v.iter().map(|&x| x as f64).collect::<Vec<_>>();
-        assert!(rel_err(&up(&dx32), &dx64) < F32_GRAD_TOL, "d_x");
+        assert_close(&up(&dx32), &dx64, F32_GRAD_TOL, "d_x");
         let (p32, p64) = (g32.params(), g64.params());
-        let top = p64.iter().flat_map(|(_, v)| v.iter()).fold(0.0f64, |m, v| m.max(v.abs()));
-        let mut worst = 0.0f64;
+        assert_eq!(p32.len(), p64.len(), "gradient tensor counts");
+        let top = worst(p64.iter().flat_map(|(_, v)| v.iter().map(|v| v.abs())));
+        let mut worst_e = 0.0f64;
         for ((name, a), (_, b)) in p32.iter().zip(&p64) {
-            let num = a.iter().zip(b.iter()).fold(0.0f64, |m, (&x, &y)| m.max((x as f64 - y).abs()));
-            let den = b.iter().fold(0.0f64, |m, y| m.max(y.abs())).max(1e-3 * top);
-            let e = num / den;
-            worst = worst.max(e);
-            assert!(e < F32_GRAD_TOL, "{name}: f32 vs f64 rel err {e}");
+            let e = assert_close_floor(a, b, F32_GRAD_TOL, 1e-3 * top, &format!("{name}: f32 vs f64"));
+            worst_e = worst_e.max(e);
         }
         eprintln!(
-            "{}: worst f32/f64 gradient rel err {worst:.2e}",
+            "{}: worst f32/f64 gradient rel err {worst_e:.2e}",
             if d == 2 { "mlp" } else { "transformer" }
         );
     }
@@ -391,11 +390,9 @@ fn sharded_training_step_matches_one_shard() {
             let l = net.loss_grad_sharded(&b.x, &x0, b.rows, &b.ts, &b.extra(), &mut shards, &mut g);
             assert!((l - l1).abs() < 1e-12 * l1, "{n} shards: loss {l} vs {l1}");
             // tensors whose gradient is zero in exact arithmetic (k biases) hold rounding noise
-            let top = g1.params().iter().flat_map(|(_, v)| v.iter()).fold(0.0f64, |m, v| m.max(v.abs()));
+            let top = worst(g1.params().iter().flat_map(|(_, v)| v.iter().map(|v| v.abs())));
             for ((name, a), (_, w)) in g.params().iter().zip(g1.params().iter()) {
-                let num = a.iter().zip(w.iter()).fold(0.0f64, |m, (x, y)| m.max((x - y).abs()));
-                let den = w.iter().fold(0.0f64, |m, y| m.max(y.abs())).max(1e-3 * top);
-                assert!(num / den < 1e-12, "{n} shards: {name} rel err {}", num / den);
+                assert_close_floor(a, w, 1e-12, 1e-3 * top, &format!("{n} shards: {name}"));
             }
             // shard gradients are reset each step; the target accumulates
             net.loss_grad_sharded(&b.x, &x0, b.rows, &b.ts, &b.extra(), &mut shards, &mut g);

@@ -10,17 +10,10 @@ use super::init::init_weights;
 
 type V = Vec<f64>;
 
-/// f32/f64 engine parity tolerance, `max|a-b| / max|b|`.
-pub const F32_REL_TOL: f64 = 1e-5;
-/// Engine vs naive f64 tolerance.
-pub const F64_REL_TOL: f64 = 1e-12;
-
-/// `max|a-b| / max|b|` over the whole output.
+/// `max|a-b| / max|b|` over the whole output; infinity on any non-finite value, a panic on a
+/// length mismatch ([`crate::testing::rel_err`]).
 pub fn rel_err(a: &[f64], b: &[f64]) -> f64 {
-    assert_eq!(a.len(), b.len());
-    let num = a.iter().zip(b).fold(0.0f64, |m, (x, y)| m.max((x - y).abs()));
-    let den = b.iter().fold(0.0f64, |m, y| m.max(y.abs()));
-    num / den
+    crate::testing::rel_err(a, b)
 }
 
 /// `n` standard normals from `(seed, tag)`.
@@ -264,6 +257,7 @@ impl Naive<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::testing::tol::F64_NAIVE;
     use crate::nn::denoiser::{Denoiser, Extra};
 
     #[test]
@@ -292,14 +286,14 @@ mod tests {
                 })
                 .collect();
             let e = rel_err(&got, &want);
-            assert!(e <= F64_REL_TOL, "t={t}: rel err {e}");
+            assert!(e <= F64_NAIVE, "t={t}: rel err {e}");
             // labels None = the null label for every row
             let ex = Extra { cond: Some(&cond), labels: None, ctx: None };
             let got = net.forward_batch(&x, rows, t, &ex);
             let want: Vec<f64> = (0..rows)
                 .flat_map(|r| naive.mlp(c, &x[r * 2..r * 2 + 2], t, Some(&cond[r * 3..r * 3 + 3]), None))
                 .collect();
-            assert!(rel_err(&got, &want) <= F64_REL_TOL);
+            assert!(rel_err(&got, &want) <= F64_NAIVE);
         }
     }
 
@@ -332,12 +326,12 @@ mod tests {
                 })
                 .collect();
             let e = rel_err(&got, &want);
-            assert!(e <= F64_REL_TOL, "t={t}: rel err {e}");
+            assert!(e <= F64_NAIVE, "t={t}: rel err {e}");
         }
         // the encoder output of real tokens matches too
         let enc = naive.encode(c, &ctx_rows, &mask);
         for (i, row) in enc.iter().enumerate().filter(|(i, _)| mask[*i]) {
-            assert!(rel_err(&scene.encoded[i * 8..(i + 1) * 8], row) <= F64_REL_TOL, "encoded token {i}");
+            assert!(rel_err(&scene.encoded[i * 8..(i + 1) * 8], row) <= F64_NAIVE, "encoded token {i}");
         }
         // a transformer without context or labels
         let ArchConfig::Transformer(mut c2) = arch.clone() else { unreachable!() };
@@ -349,6 +343,6 @@ mod tests {
         let want: Vec<f64> = (0..rows)
             .flat_map(|r| Naive { w: &w2 }.transformer(&c2, &x[r * 12..(r + 1) * 12], 17, None, None))
             .collect();
-        assert!(rel_err(&got, &want) <= F64_REL_TOL);
+        assert!(rel_err(&got, &want) <= F64_NAIVE);
     }
 }

@@ -197,13 +197,15 @@ mod tests {
 
     #[test]
     fn exp_f32_is_accurate_and_saturates() {
-        let mut worst = 0.0f64;
+        let mut errs = Vec::new();
         let mut x = -87.0f32;
         while x < 88.0 {
             let want = (x as f64).exp();
-            worst = worst.max(((exp_f32(x) as f64) - want).abs() / want);
+            errs.push(((exp_f32(x) as f64) - want).abs() / want);
             x += 0.0137;
         }
+        // NaN-aware: a NaN from exp_f32 makes `worst` infinite instead of vanishing in a max
+        let worst = crate::testing::worst(errs);
         assert!(worst < 2.5e-7, "worst relative error {worst}");
         assert_eq!(exp_f32(0.0), 1.0);
         assert!(exp_f32(-1e4) > 0.0 && exp_f32(-1e4) < 1e-37);

@@ -161,6 +161,67 @@ mod tests {
         assert!((q["b.weight"].data[0] + 0.01).abs() < 1e-6 && (q["b.weight"].data[1] - 0.01).abs() < 1e-6);
     }
 
+    /// Two tensors, so clipping has to use the global norm.
+    fn two(a: f32, b: f32) -> BTreeMap<String, Vec<f32>> {
+        [("a.weight".to_string(), vec![a]), ("b.bias".to_string(), vec![b])].into()
+    }
+
+    fn zero_params() -> Weights {
+        [("a.weight".to_string(), Tensor::new(vec![1], vec![0.0])), ("b.bias".to_string(), Tensor::new(vec![1], vec![0.0]))]
+            .into()
+    }
+
+    #[test]
+    fn clipping_scales_the_global_gradient_norm() {
+        // Adam's first step is +-lr whatever the gradient, so clipping only shows from the second
+        // step on, through the moments: a clipped (300, -400) (global norm 500 over two tensors)
+        // must act as the unclipped (0.6, -0.8) it scales to, and unlike the raw (300, -400)
+        let steps = [two(300.0, -400.0), two(0.6, 0.8)];
+        let run = |clip: f64, grads: &[BTreeMap<String, Vec<f32>>]| {
+            let mut p = zero_params();
+            let c = OptimConfig { weight_decay: 0.0, clip, ..Default::default() };
+            let mut opt = AdamW::new(c, &p);
+            let norms: Vec<f64> = grads.iter().map(|g| opt.update(&mut p, g, 0.01)).collect();
+            (vec![p["a.weight"].data[0], p["b.bias"].data[0]], norms)
+        };
+        let (clipped, norms) = run(1.0, &steps);
+        // the reported norm is the one before clipping
+        assert!((norms[0] - 500.0).abs() < 1e-9 && (norms[1] - 1.0).abs() < 1e-6, "{norms:?}");
+        let (prescaled, _) = run(0.0, &[two(0.6, -0.8), two(0.6, 0.8)]);
+        let (raw, _) = run(0.0, &steps);
+        for i in 0..2 {
+            assert!((clipped[i] - prescaled[i]).abs() < 1e-7, "{clipped:?} vs {prescaled:?}");
+        }
+        // the raw first gradient dominates the second step's moments; the clipped one does not:
+        // tensor b moves +0.01, then back by about 0.0005 clipped but on by about 0.007 raw
+        assert!((raw[1] - clipped[1]).abs() > 5e-3, "clipping changed nothing: {raw:?} vs {clipped:?}");
+    }
+
+    #[test]
+    fn weight_decay_shrinks_matrices_only() {
+        // with a zero gradient the Adam term is 0 / (0 + eps) = 0, leaving the decoupled decay:
+        // w <- w (1 - lr wd) for Linear weights; biases, norms and embeddings keep their values
+        let (lr, wd) = (0.05, 0.1);
+        let mut p: Weights = [
+            ("blocks.0.l1.weight".to_string(), Tensor::new(vec![2], vec![2.0, -4.0])),
+            ("blocks.0.l1.bias".to_string(), Tensor::new(vec![1], vec![3.0])),
+            ("blocks.0.ln.weight".to_string(), Tensor::new(vec![1], vec![1.5])),
+            ("label_emb.weight".to_string(), Tensor::new(vec![1], vec![-1.0])),
+        ]
+        .into();
+        let zero: BTreeMap<String, Vec<f32>> = p.iter().map(|(k, t)| (k.clone(), vec![0.0; t.len()])).collect();
+        let mut opt = AdamW::new(OptimConfig { weight_decay: wd, clip: 1.0, ..Default::default() }, &p);
+        for _ in 0..3 {
+            opt.update(&mut p, &zero, lr);
+        }
+        let f = (1.0 - lr * wd).powi(3);
+        let w = &p["blocks.0.l1.weight"].data;
+        assert!((w[0] as f64 - 2.0 * f).abs() < 1e-6 && (w[1] as f64 + 4.0 * f).abs() < 1e-6, "{w:?}");
+        assert_eq!(p["blocks.0.l1.bias"].data, [3.0]);
+        assert_eq!(p["blocks.0.ln.weight"].data, [1.5]);
+        assert_eq!(p["label_emb.weight"].data, [-1.0]);
+    }
+
     #[test]
     fn ema_moves_toward_params() {
         let mut e: Weights = BTreeMap::new();

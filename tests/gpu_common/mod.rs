@@ -9,26 +9,30 @@ use dmc::nn::ArchConfig;
 use dmc::rng::PhiloxStream;
 use dmc::tensor::{Tensor, Weights};
 
-/// f32 parity: `max|out - ref| / max|ref|`.
-pub const F32_REL_TOL: f64 = 1e-4;
+/// The named tolerances: one table for the whole suite, in `dmc::testing::tol`.
+pub use dmc::testing::tol::{GPU_F16, GPU_F16_CHAIN, GPU_F32};
 
-/// f16 parity of one kernel or one network evaluation (f16 operands, f32 accumulation).
-pub const F16_REL_TOL: f64 = 1e-2;
-
-/// f16 parity of whole reverse chains (12 steps): each step's f16 network error feeds the next.
-pub const F16_CHAIN_REL_TOL: f64 = 2e-2;
-
-/// Whether the device runs f16 kernels; prints why a test is skipped when not.
+/// Whether the device runs f16 kernels; prints why a test is skipped when not. Under CI
+/// (`CI=true`) or with `DMC_REQUIRE_GPU=1` a missing SHADER_F16 is a failure instead.
 pub fn has_f16(ctx: &GpuContext) -> bool {
     let yes = ctx.features.contains(wgpu::Features::SHADER_F16);
     if !yes {
-        eprintln!("skipping the f16 checks: {} lacks SHADER_F16", ctx.adapter.name);
+        let why = format!("the f16 checks: {} lacks SHADER_F16", ctx.adapter.name);
+        if require_gpu() {
+            panic!("DMC_REQUIRE_GPU=1 but {why}");
+        }
+        dmc::testing::skip(&why);
     }
     yes
 }
 
+/// `DMC_REQUIRE_GPU=1`: a missing adapter or feature fails instead of skipping.
+fn require_gpu() -> bool {
+    std::env::var("DMC_REQUIRE_GPU").is_ok_and(|v| v == "1")
+}
+
 /// The shared device, or `None` after printing why the test is skipped. With
-/// `DMC_REQUIRE_GPU=1` a missing adapter is a failure instead.
+/// `DMC_REQUIRE_GPU=1` or under CI (`CI=true`) a missing adapter is a failure instead.
 pub fn gpu_or_skip() -> Option<Arc<GpuContext>> {
     static CTX: OnceLock<Result<Arc<GpuContext>, String>> = OnceLock::new();
     let got = CTX.get_or_init(|| match GpuContext::new(&AdapterChoice::Any) {
@@ -39,10 +43,11 @@ pub fn gpu_or_skip() -> Option<Arc<GpuContext>> {
     match got {
         Ok(c) => Some(c.clone()),
         Err(e) => {
-            if std::env::var("DMC_REQUIRE_GPU").is_ok_and(|v| v == "1") {
+            if require_gpu() {
                 panic!("DMC_REQUIRE_GPU=1 but there is no usable GPU adapter: {e}");
             }
-            eprintln!("skipping: no GPU adapter ({e})");
+            // under CI (CI=true) a skip is a failure
+            dmc::testing::skip(&format!("no GPU adapter ({e})"));
             None
         }
     }
@@ -78,23 +83,10 @@ impl Rand {
     }
 }
 
-/// `max|out - ref| / max|ref|` over the whole tensor; any non-finite output gives infinity.
+/// `max|out - ref| / max|ref|` over the whole tensor; any non-finite value on either side gives
+/// infinity and a length mismatch panics (`dmc::testing::rel_err`, the suite's one comparison).
 pub fn rel_err(out: &[f32], reference: &[f64]) -> f64 {
-    assert_eq!(out.len(), reference.len(), "lengths differ");
-    let mut num = 0.0f64;
-    let mut den = 0.0f64;
-    for (&o, &r) in out.iter().zip(reference) {
-        if !o.is_finite() {
-            return f64::INFINITY;
-        }
-        num = num.max((o as f64 - r).abs());
-        den = den.max(r.abs());
-    }
-    if den == 0.0 {
-        num
-    } else {
-        num / den
-    }
+    dmc::testing::rel_err(out, reference)
 }
 
 /// Random weights for every tensor of `arch`: Linear as U-like normals / sqrt(fan_in), LayerNorm
