@@ -122,6 +122,40 @@ pub fn assert_finite<A: Num>(v: &[A], what: &str) {
     }
 }
 
+/// The variance, per dimension, a reverse chain over `timesteps` (descending, ending at t = 0)
+/// must end with when the data mode is `N(m, s^2)` and the denoiser is its exact (affine)
+/// posterior mean, starting from `N(mu, sigma^2)`: `Var_T = sigma^2`, `Var_s = k^2 Var_t + v`.
+/// The coefficients are written from the papers with `abar` alone, independent of
+/// `process::StepCoeffs`: `ddpm` is Ho et al.'s posterior `q(x_s | x_t, x_0)` of the strided chain
+/// (eq. 6-7 with `alpha = abar_t / abar_s`), otherwise DDIM with eta 0 (Song et al. eq. 12:
+/// `x_s = sqrt(abar_s) xhat_0 + sqrt(1 - abar_s) epshat`). The mode shift `mu` only moves means.
+pub fn exact_chain_variance(
+    abar: impl Fn(usize) -> f64,
+    timesteps: &[usize],
+    ddpm: bool,
+    s: f64,
+    sigma: f64,
+) -> f64 {
+    let mut v = sigma * sigma;
+    for (i, &t) in timesteps.iter().enumerate() {
+        let to = timesteps.get(i + 1).copied().unwrap_or(0);
+        let (at, ats) = (abar(t), abar(to));
+        // slope of E[x_0 | x_t] in x_t for x_t = sqrt(abar) x_0 + ... + sqrt(1 - abar) sigma eps
+        let g = at.sqrt() * s * s / (at * s * s + (1.0 - at) * sigma * sigma);
+        let (k, added) = if ddpm {
+            let beta = 1.0 - at / ats;
+            let c_x0 = ats.sqrt() * beta / (1.0 - at);
+            let c_xt = (at / ats).sqrt() * (1.0 - ats) / (1.0 - at);
+            (c_x0 * g + c_xt, (1.0 - ats) / (1.0 - at) * beta * sigma * sigma)
+        } else {
+            let e = ((1.0 - ats) / (1.0 - at)).sqrt();
+            (ats.sqrt() * g + e * (1.0 - at.sqrt() * g), 0.0)
+        };
+        v = k * k * v + added;
+    }
+    v
+}
+
 /// Whether this is a CI run: `CI` set to anything but empty, `0` or `false` (CI services set
 /// `CI=true`).
 pub fn under_ci() -> bool {

@@ -440,7 +440,10 @@ fn devices_adapter_and_profile_from_the_command_line() {
     }
     let (code, out, err) = sample(&["--adapter", "no-such-adapter-xyz"], "none.safetensors");
     assert_eq!(code, 1, "{err}");
-    assert!(out.is_empty() && err.trim().lines().count() == 1 && err.contains("no-such-adapter-xyz"), "{err}");
+    assert!(
+        out.is_empty() && err.trim().lines().count() == 1 && err.contains("no-such-adapter-xyz"),
+        "{err}"
+    );
     assert!(!p.join("none.safetensors").exists());
     let (code, _, err) = sample(&["--adapter", name, "--backend", "cpu"], "cpu.safetensors");
     assert_eq!(code, 2, "{err}");

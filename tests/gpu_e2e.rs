@@ -14,7 +14,7 @@ use dmc::process::{reverse_plan, SamplerKind};
 use dmc::sampler::cpu::CpuBackend;
 use dmc::schedule::{Schedule, ScheduleKind, Spacing};
 use dmc::task::task_by_name;
-use gpu_common::{fresh_seed, gpu_or_skip, rel_err, Rand, GPU_F16_CHAIN, GPU_F16, GPU_F32};
+use gpu_common::{fresh_seed, gpu_or_skip, rel_err, Rand, GPU_F16, GPU_F16_CHAIN, GPU_F32};
 
 fn mlp_arch() -> ArchConfig {
     ArchConfig::Mlp(MlpConfig {

@@ -1,5 +1,7 @@
-//! Every GPU kernel against a naive CPU reference on fresh random inputs and awkward shapes, with
-//! outputs poisoned (NaN) before each run so that unwritten elements fail.
+//! Every GPU kernel against a CPU reference on fresh random inputs and awkward shapes, with
+//! outputs poisoned (NaN) before each run so that unwritten elements fail. Where the CPU engine
+//! has the op (GEMM + bias + activation, LayerNorm) the reference is that op in f64; tolerances
+//! come from `dmc::testing::tol`.
 
 mod gpu_common;
 
@@ -10,6 +12,7 @@ use dmc::gpu::kernels::{
     ReverseParams, RowsParams,
 };
 use dmc::gpu::{Act, GpuContext};
+use dmc::nn::layers::{gelu_inplace, silu_inplace, LayerNorm, Linear};
 use dmc::process::{reverse_step, StepCoeffs};
 use dmc::rng;
 use gpu_common::{fresh_seed, gpu_or_skip, rel_err, Rand, GPU_F16, GPU_F32};
@@ -126,24 +129,16 @@ fn normal_map_matches_cpu_on_extreme_words() {
     assert!(worst.0 <= 1e-6, "normal map off by {} on words {:08x?}", worst.0, blocks[worst.1]);
 }
 
-/// Naive `act(A W^T + b) + resid` in f64.
+/// `act(A W^T + b)` by the CPU engine's own ops in f64 (`nn::layers::Linear` and its
+/// activations), the reference every GPU GEMM is held to.
 fn gemm_ref(a: &[f32], w: &[f32], b: &[f32], m: usize, n: usize, k: usize, act: Act) -> Vec<f64> {
+    let lin = Linear::<f64> { weight: f64s(w), bias: f64s(b), inp: k, out: n };
     let mut out = vec![0.0; m * n];
-    for i in 0..m {
-        for j in 0..n {
-            let mut s = b[j] as f64;
-            for l in 0..k {
-                s += a[i * k + l] as f64 * w[j * k + l] as f64;
-            }
-            out[i * n + j] = match act {
-                Act::None => s,
-                Act::Silu => s / (1.0 + (-s).exp()),
-                Act::Gelu => {
-                    0.5 * s
-                        * (1.0 + ((2.0 / std::f64::consts::PI).sqrt() * (s + 0.044715 * s * s * s)).tanh())
-                }
-            };
-        }
+    lin.forward(&f64s(&a[..m * k]), m, &mut out);
+    match act {
+        Act::None => {}
+        Act::Silu => silu_inplace(&mut out),
+        Act::Gelu => gelu_inplace(&mut out),
     }
     out
 }
@@ -288,17 +283,11 @@ fn gemm_row_maps_and_bias_tables() {
     assert!(e <= GPU_F32, "mapped A rows: {e}");
 }
 
+/// LayerNorm by the CPU engine's own op in f64 (`nn::layers::LayerNorm`, eps 1e-5).
 fn layer_norm_ref(x: &[f32], g: &[f32], s: &[f32], rows: usize, w: usize) -> Vec<f64> {
+    let ln = LayerNorm::<f64> { weight: f64s(g), bias: f64s(s) };
     let mut out = vec![0.0; rows * w];
-    for r in 0..rows {
-        let row = &x[r * w..(r + 1) * w];
-        let mean = row.iter().map(|&v| v as f64).sum::<f64>() / w as f64;
-        let var = row.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / w as f64;
-        let rstd = 1.0 / (var + 1e-5).sqrt();
-        for c in 0..w {
-            out[r * w + c] = (row[c] as f64 - mean) * rstd * g[c] as f64 + s[c] as f64;
-        }
-    }
+    ln.forward(&f64s(&x[..rows * w]), rows, &mut out);
     out
 }
 

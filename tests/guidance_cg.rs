@@ -280,7 +280,8 @@ fn the_engine_adds_eta_times_the_move_variance_times_the_gradient() {
             let (mut xp, mut xm) = (x.clone(), x.clone());
             xp[j] += h;
             xm[j] -= h;
-            let lp = |x: &[f64]| log_p(&net64, x, 420, &Extra::default(), &surrogate, &m.normalizer, modes[r]);
+            let lp =
+                |x: &[f64]| log_p(&net64, x, 420, &Extra::default(), &surrogate, &m.normalizer, modes[r]);
             let grad = (lp(&xp) - lp(&xm)) / (2.0 * h);
             let i = 2 * r + j;
             let want = plain[i] as f64 + eta * var * grad;

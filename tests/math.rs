@@ -197,17 +197,12 @@ fn run_chain(
     (m, v)
 }
 
-/// The variance the chain must end with when the denoiser is the single-mode (affine) predictor:
-/// `Var_s = (a_x0 g_t + a_xt)^2 Var_t + (noise sigma)^2`, `Var_T = sigma^2`. It differs from the
-/// data variance only by the sampler's time discretisation (ancestral steps drop `Var(x_0 | x_t)`).
-fn chain_variance(sched: &Schedule, plan: &[StepCoeffs], s: f64, sigma: f64) -> f64 {
-    let mut v = sigma * sigma;
-    for c in plan {
-        let ab = sched.abar(c.t);
-        let g = ab.sqrt() * s * s / (ab * s * s + (1.0 - ab) * sigma * sigma);
-        v = (c.a_x0 * g + c.a_xt).powi(2) * v + c.variance(sigma);
-    }
-    v
+/// The variance the chain must end with when the denoiser is the single-mode (affine) predictor,
+/// from the papers' closed forms (`dmc::testing::exact_chain_variance`, which never reads the
+/// `StepCoeffs` the chain runs on). It differs from the data variance only by the sampler's time
+/// discretisation (ancestral steps drop `Var(x_0 | x_t)`; DDIM's chords shrink it).
+fn chain_variance(sched: &Schedule, sampler: SamplerKind, ts: &[usize], s: f64, sigma: f64) -> f64 {
+    dmc::testing::exact_chain_variance(|t| sched.abar(t), ts, sampler == SamplerKind::Ddpm, s, sigma)
 }
 
 #[test]
@@ -226,7 +221,7 @@ fn exact_denoiser_chain_reproduces_each_mode() {
         spec.sigma = SigmaChoice::Given(0.5);
         let prior = Prior::build(&spec).unwrap();
         for (sampler, steps, n) in [
-            (SamplerKind::Ddpm, 1000usize, 1500u64),
+            (SamplerKind::Ddpm, 1000usize, 4000u64),
             (SamplerKind::Ddpm, 50, 8000),
             (SamplerKind::Ddim, 20, 8000),
         ] {
@@ -235,7 +230,7 @@ fn exact_denoiser_chain_reproduces_each_mode() {
             for mode in 0..3 {
                 let (m, v) = run_chain(&sched, &prior, &data, &plan, mode, n);
                 let s2 = data.stds[mode].powi(2);
-                let vc = chain_variance(&sched, &plan, data.stds[mode], 0.5);
+                let vc = chain_variance(&sched, sampler, &ts, data.stds[mode], 0.5);
                 let what = format!("delta {delta} {sampler:?}/{steps} mode {mode}");
                 // Over all 1000 steps the sampler's own discretisation bias is small. Strided DDPM
                 // and few-step DDIM are biased for any correct implementation (ancestral steps drop
@@ -244,15 +239,18 @@ fn exact_denoiser_chain_reproduces_each_mode() {
                 if steps == 1000 {
                     assert!((vc - s2).abs() < 0.03 * s2, "{what}: chain variance {vc} vs data {s2}");
                 }
+                // 4 standard errors: the sample variance's SE is var sqrt(2 / n), so the band is
+                // 8.9% of the variance at n = 4000 and 6.3% at n = 8000 (it was 5 SE at n = 1500,
+                // 18%); the mean's SE is sqrt(var / n)
                 for j in 0..2 {
                     let se = (s2 / n as f64).sqrt();
                     assert!(
-                        (m[j] - data.means[mode][j]).abs() < 5.0 * se,
+                        (m[j] - data.means[mode][j]).abs() < 4.0 * se,
                         "{what} dim {j}: mean {} vs {}",
                         m[j],
                         data.means[mode][j]
                     );
-                    let tol = 5.0 * vc * (2.0 / n as f64).sqrt();
+                    let tol = 4.0 * vc * (2.0 / n as f64).sqrt();
                     assert!(
                         (v[j] - vc).abs() < tol,
                         "{what} dim {j}: var {} vs exact chain {vc} (data {s2})",

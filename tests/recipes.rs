@@ -327,7 +327,8 @@ fn readme_recipes_are_the_code_recipes() {
     let readme = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/README.md")).unwrap();
     // one line, single spaces: the paragraphs wrap anywhere
     let readme = readme.split_whitespace().collect::<Vec<_>>().join(" ");
-    let thousands = |n: usize| if n >= 1000 { format!("{} {:03}", n / 1000, n % 1000) } else { n.to_string() };
+    let thousands =
+        |n: usize| if n >= 1000 { format!("{} {:03}", n / 1000, n % 1000) } else { n.to_string() };
     let has = |task: &str, phrase: String| {
         assert!(readme.contains(&phrase), "README's {task} recipe does not say `{phrase}`");
     };
@@ -338,7 +339,11 @@ fn readme_recipes_are_the_code_recipes() {
         assert_eq!(r.train_steps, 1000, "{task}");
         // what README leaves unsaid is the optimiser default
         let o = &r.optim;
-        assert_eq!((o.ema, o.clip, o.weight_decay), (default.ema, default.clip, default.weight_decay), "{task}");
+        assert_eq!(
+            (o.ema, o.clip, o.weight_decay),
+            (default.ema, default.clip, default.weight_decay),
+            "{task}"
+        );
         match (task, &r.arch) {
             ("toy2d", ArchConfig::Mlp(c)) => {
                 has(task, format!("mlp D={}, H={}, {} blocks", c.dim, c.hidden, c.blocks));
@@ -346,7 +351,13 @@ fn readme_recipes_are_the_code_recipes() {
                 has(task, format!("sigma = {}", r.sigma));
                 has(task, format!("linear schedule, T = {}", r.train_steps));
                 has(task, format!("{} samples (seed 0)", thousands(r.data)));
-                has(task, format!("{} steps of {} rows, AdamW lr {:e}, {} warm-up steps", r.steps, r.batch, o.lr, o.warmup));
+                has(
+                    task,
+                    format!(
+                        "{} steps of {} rows, AdamW lr {:e}, {} warm-up steps",
+                        r.steps, r.batch, o.lr, o.warmup
+                    ),
+                );
                 has(task, format!("EMA {}", o.ema));
                 assert!(c.cond_dim.is_none() && c.labels.is_none());
             }
@@ -368,7 +379,13 @@ fn readme_recipes_are_the_code_recipes() {
                 has(task, format!("x {} features", c.ctx_dim.unwrap()));
                 assert_eq!(c.ctx_layers, 1, "README: through one encoder layer");
                 has(task, format!("delta = {}, sigma = {}", r.delta, r.sigma));
-                has(task, format!("{} steps of {} rows, AdamW lr {:e}, {} warm-up steps", r.steps, r.batch, o.lr, o.warmup));
+                has(
+                    task,
+                    format!(
+                        "{} steps of {} rows, AdamW lr {:e}, {} warm-up steps",
+                        r.steps, r.batch, o.lr, o.warmup
+                    ),
+                );
             }
             ("maze", ArchConfig::Mlp(c)) => {
                 has(task, format!("{} windows of H = {} steps", thousands(r.data), c.dim / 6));

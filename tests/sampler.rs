@@ -7,7 +7,7 @@ use dmc::nn::{ArchConfig, Denoiser, MlpConfig, TransformerConfig};
 use dmc::prior::{Prior, PriorSpec, SigmaChoice};
 use dmc::process::SamplerKind;
 use dmc::sampler::{CpuBackend, Method, ModelSpec, Modes, Request, Sampler, Scenes};
-use dmc::schedule::{Schedule, ScheduleKind};
+use dmc::schedule::{Schedule, ScheduleKind, Spacing};
 
 fn collect(
     spec: &ModelSpec,
@@ -45,8 +45,9 @@ fn analytic_gaussian_through_the_batched_sampler() {
     ps.sigma = SigmaChoice::Given(0.5);
     let prior = Prior::build(&ps).unwrap();
     let spec = ModelSpec::new(schedule.clone(), &prior);
+    let (sched, ts) = (schedule.clone(), schedule.timesteps(1000, Spacing::Trailing).unwrap());
     let mut backend = CpuBackend::new(AnalyticNet { data: data.clone(), schedule, prior }, None).unwrap();
-    let n = 2000usize;
+    let n = 6000usize;
     let mut req = Request::new(Modes::Counts(vec![n, n, n]));
     req.batch_size = 1500; // chunks straddle modes
     req.seed = 99;
@@ -59,11 +60,15 @@ fn analytic_gaussian_through_the_batched_sampler() {
             let mean = rows.iter().map(|r| r[j] as f64).sum::<f64>() / n as f64;
             let var = rows.iter().map(|r| (r[j] as f64 - mean).powi(2)).sum::<f64>() / n as f64;
             let s2 = data.stds[l].powi(2);
-            assert!((mean - data.means[l][j]).abs() < 5.0 * (s2 / n as f64).sqrt(), "mode {l}: mean {mean}");
-            // 1000 DDPM steps: within sampling error plus the sampler's 2% discretisation bias
+            assert!((mean - data.means[l][j]).abs() < 4.0 * (s2 / n as f64).sqrt(), "mode {l}: mean {mean}");
+            // 1000 DDPM steps: the exact variance of this chain (the papers' closed form, so the
+            // sampler's own discretisation bias is in the reference, not in the band), within 4
+            // standard errors of a sample variance, 4 sqrt(2 / 6000) = 7.3% (was 5 SE at n = 2000
+            // plus 2%, i.e. 17.8%)
+            let vc = dmc::testing::exact_chain_variance(|t| sched.abar(t), &ts, true, data.stds[l], 0.5);
             assert!(
-                (var - s2).abs() < 5.0 * s2 * (2.0 / n as f64).sqrt() + 0.02 * s2,
-                "mode {l}: var {var} vs {s2}"
+                (var - vc).abs() < 4.0 * vc * (2.0 / n as f64).sqrt(),
+                "mode {l}: var {var} vs exact chain {vc} (data {s2})"
             );
         }
     }

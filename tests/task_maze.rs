@@ -357,10 +357,22 @@ fn diverged_plans_are_scored_without_panicking() {
     }
     let m = t.evaluate(&Samples { x: &x, requested: &[0, 1, 2], scenes: Some(&[0, 1, 2]) }, &held).unwrap();
     assert_eq!(m.extra["wall_cross"], 1.0);
+    assert_eq!(m.extra["success"], 0.0, "a diverged plan cannot reach its goal");
+    // a NaN plan's log posterior is NaN (guidance flushes such cotangents; it must not panic)
     let xf: Vec<f64> = x[..t.dim()].iter().map(|&v| v as f64).collect();
     let (lp, g) = t.soft_log_posterior(&xf, 0, RowContext::none());
-    assert!(lp.is_finite() || lp.is_nan());
+    assert!(lp.is_nan(), "NaN plan: log posterior {lp}");
     assert_eq!(g.len(), t.dim());
+    // a plan diverged to huge finite values lies outside every maze: no soft wall anywhere, so
+    // the three mazes are equally likely (log 1/3) and the gradient is exactly zero
+    for far in [1e30, -3e12, 2e4] {
+        let xf = vec![far; t.dim()];
+        for target in 0..3 {
+            let (lp, g) = t.soft_log_posterior(&xf, target, RowContext::none());
+            assert!((lp + 3f64.ln()).abs() < 1e-12, "far {far} target {target}: {lp}");
+            assert!(g.iter().all(|&v| v == 0.0), "far {far}: gradient {g:?}");
+        }
+    }
 }
 
 #[test]

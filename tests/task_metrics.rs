@@ -87,12 +87,12 @@ fn energy_distance_of_one_distribution_is_near_zero() {
 fn energy_distance_of_shifted_gaussians_matches_the_analytic_value() {
     // X ~ N(0,1), Y ~ N(m,1): 2 E|N(m,2)| - 2 E|N(0,2)|.
     // The estimator's sd at n = 2000 per side, over 300 simulated replicates: 0.0184 (m = 0.5),
-    // 0.0340 (m = 1), 0.0573 (m = 2), bias under 0.002; it falls as 1/sqrt(n). With n = 20000
-    // that is 0.0058 / 0.0107 / 0.0181, and the band is 4 sd: 17%, 8% and 3.7% of the value
-    // (it was 0.05 + 10%, i.e. 46% at m = 0.5).
+    // 0.0340 (m = 1), 0.0573 (m = 2), bias under 0.002; it falls as 1/sqrt(n). With n = 10000
+    // that is 0.0082 / 0.0152 / 0.0256, and the band is 4 sd: 24%, 11% and 5.3% of the value
+    // (it was 0.05 + 10%, i.e. 46% at m = 0.5; n = 20000 would halve it again at 4x the time).
     for (m, sd_2000) in [(0.5, 0.0184), (1.0, 0.0340), (2.0, 0.0573)] {
         let want = 2.0 * mean_abs_normal(m, 2f64.sqrt()) - 2.0 * mean_abs_normal(0.0, 2f64.sqrt());
-        let n = 20_000;
+        let n = 10_000;
         let a = gaussian(n, 0.0, 10);
         let b = gaussian(n, m, 20);
         let got = energy_distance(&a, &b, 1);

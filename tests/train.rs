@@ -290,7 +290,9 @@ fn conditional_objective_drops_labels_to_the_null_label() {
     let prior = Prior::standard(4, 2);
     let init = init_weights(&arch, 5);
     let h = 16;
-    let rows = |w: &dmc::tensor::Weights| w["label_emb.weight"].data.chunks(h).map(|r| r.to_vec()).collect::<Vec<_>>();
+    let rows = |w: &dmc::tensor::Weights| {
+        w["label_emb.weight"].data.chunks(h).map(|r| r.to_vec()).collect::<Vec<_>>()
+    };
     let before = rows(&init);
     assert_eq!(before.len(), 5, "K + 1 rows");
     let run = |p: f64| {
@@ -323,7 +325,13 @@ fn normaliser_and_prior_are_fitted_on_the_training_data_with_label_frequencies()
     let centres = [[4.0f64, -1.0], [-2.0, 3.0], [0.5, 8.0]];
     let (mut x, mut labels) = (Vec::new(), Vec::new());
     for i in 0..200usize {
-        let l = if i % 10 < 6 { 0 } else if i % 10 < 9 { 1 } else { 2 };
+        let l = if i % 10 < 6 {
+            0
+        } else if i % 10 < 9 {
+            1
+        } else {
+            2
+        };
         let (a, b) = ((i as f64 * 0.37).sin(), (i as f64 * 0.91).cos());
         x.extend([(centres[l][0] + 0.3 * a) as f32, (centres[l][1] + 0.7 * b) as f32]);
         labels.push(l as u32);
@@ -331,25 +339,54 @@ fn normaliser_and_prior_are_fitted_on_the_training_data_with_label_frequencies()
     write_data(p, "u.safetensors", x.clone(), labels.clone(), 3);
     // the standard normaliser of these rows, in f64
     let n = labels.len() as f64;
-    let mean: Vec<f64> = (0..2).map(|j| x.iter().skip(j).step_by(2).map(|&v| v as f64).sum::<f64>() / n).collect();
+    let mean: Vec<f64> =
+        (0..2).map(|j| x.iter().skip(j).step_by(2).map(|&v| v as f64).sum::<f64>() / n).collect();
     let sd: Vec<f64> = (0..2)
         .map(|j| (x.iter().skip(j).step_by(2).map(|&v| (v as f64 - mean[j]).powi(2)).sum::<f64>() / n).sqrt())
         .collect();
     for prior in ["geometric", "empirical"] {
         let out = format!("{prior}.safetensors");
         let a = [
-            "train", "--data", "u.safetensors", "--dim", "2", "--arch", "mlp", "--hidden", "8", "--blocks", "1",
-            "--steps", "2", "--batch-size", "16", "--prior", prior, "-o", &out,
+            "train",
+            "--data",
+            "u.safetensors",
+            "--dim",
+            "2",
+            "--arch",
+            "mlp",
+            "--hidden",
+            "8",
+            "--blocks",
+            "1",
+            "--steps",
+            "2",
+            "--batch-size",
+            "16",
+            "--prior",
+            prior,
+            "-o",
+            &out,
         ];
         let (code, _, err) = dmc(&a, p);
         assert_eq!(code, 0, "{prior}: {err}");
         let m = dmc::model::ModelFile::load(p.join(&out)).unwrap().model;
         for j in 0..2 {
-            assert!((m.normalizer.shift[j] as f64 - mean[j]).abs() < 1e-5, "{prior}: shift {:?}", m.normalizer.shift);
-            assert!((m.normalizer.scale[j] as f64 - sd[j]).abs() < 1e-5, "{prior}: scale {:?}", m.normalizer.scale);
+            assert!(
+                (m.normalizer.shift[j] as f64 - mean[j]).abs() < 1e-5,
+                "{prior}: shift {:?}",
+                m.normalizer.shift
+            );
+            assert!(
+                (m.normalizer.scale[j] as f64 - sd[j]).abs() < 1e-5,
+                "{prior}: scale {:?}",
+                m.normalizer.scale
+            );
         }
         let w = &m.prior.weights;
-        assert!(w.iter().zip([0.6, 0.3, 0.1]).all(|(a, b)| (*a as f64 - b).abs() < 1e-6), "{prior}: weights {w:?}");
+        assert!(
+            w.iter().zip([0.6, 0.3, 0.1]).all(|(a, b)| (*a as f64 - b).abs() < 1e-6),
+            "{prior}: weights {w:?}"
+        );
         if prior == "empirical" {
             // per-mode means and scales of the normalised training rows
             for l in 0..3 {
@@ -361,7 +398,9 @@ fn normaliser_and_prior_are_fitted_on_the_training_data_with_label_frequencies()
                     .collect();
                 let k = mine.len() as f64;
                 let mu: Vec<f64> = (0..2).map(|j| mine.iter().map(|r| r[j]).sum::<f64>() / k).collect();
-                let var = (0..2).map(|j| mine.iter().map(|r| (r[j] - mu[j]).powi(2)).sum::<f64>() / k).sum::<f64>() / 2.0;
+                let var =
+                    (0..2).map(|j| mine.iter().map(|r| (r[j] - mu[j]).powi(2)).sum::<f64>() / k).sum::<f64>()
+                        / 2.0;
                 for j in 0..2 {
                     let got = m.prior.means[l * 2 + j] as f64;
                     assert!((got - mu[j]).abs() < 1e-4, "mode {l} mean {got} vs {}", mu[j]);

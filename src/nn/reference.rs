@@ -257,8 +257,8 @@ impl Naive<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::testing::tol::F64_NAIVE;
     use crate::nn::denoiser::{Denoiser, Extra};
+    use crate::testing::tol::F64_NAIVE;
 
     #[test]
     fn engine_f64_matches_naive_mlp() {

@@ -167,8 +167,11 @@ mod tests {
     }
 
     fn zero_params() -> Weights {
-        [("a.weight".to_string(), Tensor::new(vec![1], vec![0.0])), ("b.bias".to_string(), Tensor::new(vec![1], vec![0.0]))]
-            .into()
+        [
+            ("a.weight".to_string(), Tensor::new(vec![1], vec![0.0])),
+            ("b.bias".to_string(), Tensor::new(vec![1], vec![0.0])),
+        ]
+        .into()
     }
 
     #[test]
@@ -209,7 +212,8 @@ mod tests {
             ("label_emb.weight".to_string(), Tensor::new(vec![1], vec![-1.0])),
         ]
         .into();
-        let zero: BTreeMap<String, Vec<f32>> = p.iter().map(|(k, t)| (k.clone(), vec![0.0; t.len()])).collect();
+        let zero: BTreeMap<String, Vec<f32>> =
+            p.iter().map(|(k, t)| (k.clone(), vec![0.0; t.len()])).collect();
         let mut opt = AdamW::new(OptimConfig { weight_decay: wd, clip: 1.0, ..Default::default() }, &p);
         for _ in 0..3 {
             opt.update(&mut p, &zero, lr);

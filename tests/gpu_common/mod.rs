@@ -10,6 +10,7 @@ use dmc::rng::PhiloxStream;
 use dmc::tensor::{Tensor, Weights};
 
 /// The named tolerances: one table for the whole suite, in `dmc::testing::tol`.
+#[allow(unused_imports)] // each test binary uses its own part
 pub use dmc::testing::tol::{GPU_F16, GPU_F16_CHAIN, GPU_F32};
 
 /// Whether the device runs f16 kernels; prints why a test is skipped when not. Under CI
