@@ -401,9 +401,9 @@ fn normaliser_and_prior_are_fitted_on_the_training_data_with_label_frequencies()
                 let var =
                     (0..2).map(|j| mine.iter().map(|r| (r[j] - mu[j]).powi(2)).sum::<f64>() / k).sum::<f64>()
                         / 2.0;
-                for j in 0..2 {
+                for (j, want) in mu.iter().enumerate() {
                     let got = m.prior.means[l * 2 + j] as f64;
-                    assert!((got - mu[j]).abs() < 1e-4, "mode {l} mean {got} vs {}", mu[j]);
+                    assert!((got - want).abs() < 1e-4, "mode {l} mean {got} vs {want}");
                 }
                 let got = m.prior.sigmas[l] as f64;
                 assert!((got - var.sqrt()).abs() < 1e-4, "mode {l} sigma {got} vs {}", var.sqrt());
