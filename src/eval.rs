@@ -11,10 +11,12 @@ use crate::model::ModelFile;
 use crate::process::SamplerKind;
 use crate::sampler::{Method, ModelSpec, Modes, Request, Sampler, Summary};
 use crate::schedule::Spacing;
-use crate::task::{Metrics, Samples, Task};
+use crate::task::{compare, Metrics, Samples, Task};
 
 /// Seed of the held-out data `dmc eval` generates (training defaults to data seed 0).
 pub const HELD_OUT_SEED: u64 = 0x00e7_a15e_ed00;
+/// The second held-out draw (the data reference) uses seed `held_out_seed ^ REFERENCE_SEED_XOR`.
+pub const REFERENCE_SEED_XOR: u64 = 0x5eed_0f_da7a;
 
 /// What to sample for an evaluation.
 #[derive(Clone, Debug, Serialize)]
@@ -39,6 +41,8 @@ pub struct EvalOptions {
     pub held_out_seed: u64,
     /// Held-out scenes sampled for tasks with context or a global condition.
     pub scenes: usize,
+    /// Also score a second held-out draw as if it were the samples ([`reference_metrics`]).
+    pub reference: bool,
 }
 
 impl Default for EvalOptions {
@@ -58,6 +62,7 @@ impl Default for EvalOptions {
             held_out: 4000,
             held_out_seed: HELD_OUT_SEED,
             scenes: 32,
+            reference: true,
         }
     }
 }
@@ -203,6 +208,30 @@ pub fn evaluate(
         (t, Some(rows))
     };
     let samples = Samples { x: &x, requested: &requested, scenes: scene_rows.as_deref() };
-    let metrics = task.evaluate(&samples, &held_out)?;
+    let mut metrics = task.evaluate(&samples, &held_out)?;
+    if o.reference {
+        let rows: Vec<usize> = metrics.per_mode.iter().map(|m| m.fidelity_rows).collect();
+        let seed = o.held_out_seed ^ REFERENCE_SEED_XOR;
+        metrics.reference = Some(Box::new(reference_metrics(task, &held_out, seed, &rows)?));
+    }
     Ok(EvalReport { metrics, held_out, samples: x, requested, scene_rows, summary })
+}
+
+/// The data's own metrics, the target a model should reach: a second draw of the task's data
+/// (`held_out.len()` rows, `seed`) scored as if it were the samples, each row requested as its
+/// label and conditioned on its own scene ([`Task::score`]: the data's collision, off-road or
+/// wall-crossing rates), then compared with `held_out` ([`compare`]: energy distance, and
+/// precision and recall on at most `max_rows[L]` rows a side, the model's n, so the two are
+/// comparable; 0 leaves a mode uncapped).
+pub fn reference_metrics(
+    task: &dyn Task,
+    held_out: &Dataset,
+    seed: u64,
+    max_rows: &[usize],
+) -> Result<Metrics> {
+    let data = task.generate(held_out.len(), seed)?;
+    let rows: Vec<usize> = (0..data.len()).collect();
+    let s = Samples { x: &data.x, requested: &data.labels, scenes: Some(&rows) };
+    let m = task.score(&s, &data)?;
+    Ok(compare(task, m, &s, &data, held_out, Some(max_rows)))
 }

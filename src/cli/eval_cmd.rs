@@ -64,7 +64,7 @@ pub struct EvalFlags {
     /// Sampling seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Size of the held-out data set generated for the energy distance.
+    /// Size of the held-out data set generated for the energy distance and precision/recall.
     #[arg(long, default_value_t = 4000)]
     pub held_out: usize,
     /// Seed of the held-out data (differs from training's default data seed 0).
@@ -73,6 +73,10 @@ pub struct EvalFlags {
     /// Held-out scenes to sample (tasks with scene context or a start/goal condition).
     #[arg(long, default_value_t = 32)]
     pub scenes: usize,
+    /// Skip the data reference (a second held-out draw scored like the samples: the data's own
+    /// rates and the precision/recall ceiling, the `data` row).
+    #[arg(long)]
+    pub no_reference: bool,
 }
 
 impl EvalFlags {
@@ -99,6 +103,7 @@ impl EvalFlags {
             held_out: self.held_out,
             held_out_seed: self.held_out_seed,
             scenes: self.scenes,
+            reference: !self.no_reference,
         }
     }
 }

@@ -268,6 +268,15 @@ fn v0_of(ctx: &RowContext<'_>) -> Option<f64> {
     (c.len() >= FEATURES && c[F_TYPE + 2] == 1.0).then(|| c[F_SPEED] as f64 * SPEED_SCALE)
 }
 
+/// The smaller of two numbers, NaN if either is (`f64::min` would drop a NaN sample).
+fn nan_min(a: f64, b: f64) -> f64 {
+    if a.is_nan() || b.is_nan() {
+        f64::NAN
+    } else {
+        a.min(b)
+    }
+}
+
 fn mean(v: impl Iterator<Item = f64>) -> Option<f64> {
     let (s, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
     (n > 0).then(|| s / n as f64)
@@ -371,7 +380,18 @@ impl Task for Drive {
         dynamics::soft_log_posterior(x, target, self.tau_heading, self.tau_accel)
     }
 
-    fn evaluate(&self, samples: &Samples<'_>, held_out: &Dataset) -> Result<Metrics> {
+    /// No energy distance: on controls it mostly measures the speed profile, not the path.
+    fn has_energy(&self) -> bool {
+        false
+    }
+
+    /// The rolled-out positions at steps 1..=80 from the scene's v0 (0 when the context has
+    /// none), `[x_1, y_1, ..., x_80, y_80]` in metres (SPEC §1.4b).
+    fn fidelity_points(&self, x: &[f32], ctx: RowContext<'_>) -> Vec<f32> {
+        reference_xy(x, v0_of(&ctx).unwrap_or(0.0))
+    }
+
+    fn score(&self, samples: &Samples<'_>, held_out: &Dataset) -> Result<Metrics> {
         samples.check(DIM, MODES, held_out.len())?;
         Self::check_data(held_out)?;
         let rows = samples.scenes.ok_or_else(|| {
@@ -398,7 +418,7 @@ impl Task for Drive {
         let mut groups: BTreeMap<(u32, usize), (f64, f64)> = BTreeMap::new();
         for ((o, &req), &r) in out.iter().zip(samples.requested).zip(rows) {
             let g = groups.entry((req, r)).or_insert((f64::INFINITY, f64::INFINITY));
-            *g = (g.0.min(o.ade), g.1.min(o.fde));
+            *g = (nan_min(g.0, o.ade), nan_min(g.1, o.fde));
         }
         for pm in m.per_mode.iter_mut().filter(|pm| pm.count > 0) {
             let idx: Vec<usize> = (0..out.len()).filter(|&i| samples.requested[i] == pm.mode).collect();

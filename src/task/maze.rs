@@ -318,7 +318,16 @@ impl Task for Maze {
         (s[tgt] - lse, grad)
     }
 
-    fn evaluate(&self, samples: &Samples<'_>, held_out: &Dataset) -> Result<Metrics> {
+    /// The plan positions `[x_0, y_0, x_1, y_1, ...]` (SPEC §1.4b).
+    fn fidelity_points(&self, x: &[f32], _ctx: RowContext<'_>) -> Vec<f32> {
+        x.chunks_exact(STEP).flat_map(|s| [s[0], s[1]]).collect()
+    }
+
+    fn fidelity_dim(&self) -> usize {
+        2 * self.horizon
+    }
+
+    fn score(&self, samples: &Samples<'_>, held_out: &Dataset) -> Result<Metrics> {
         let d = self.dim();
         samples.check(d, 3, held_out.len())?;
         if held_out.dim != d || held_out.k != 3 {
@@ -367,9 +376,8 @@ impl Task for Maze {
             .collect();
         let labels: Vec<u32> = per.iter().map(|o| o.label).collect();
         let spurious: Vec<bool> = per.iter().map(|o| o.spurious).collect();
-        let m =
+        let mut m =
             Metrics::classify(self.name(), &self.label_names(), samples.requested, &labels, Some(&spurious))?;
-        let mut m = m.with_energy(samples.x, samples.requested, &held_out.x, &held_out.labels, d);
         let keys = ["success", "reward", "score", "wall_cross"];
         for pm in m.per_mode.iter_mut() {
             let mine: Vec<&One> =

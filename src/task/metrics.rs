@@ -1,12 +1,19 @@
-//! Task metrics (SPEC §4): per requested mode the control accuracy and confusion row, the
-//! spurious-sample rate, and the energy distance to held-out data of that mode; averages
-//! over the requested modes; JSON and a readable table.
+//! Task metrics (SPEC §4, §1.4b): per requested mode the control accuracy and confusion row,
+//! the spurious-sample rate, the energy distance and the fidelity (precision, recall, toy2d's
+//! covariance ratios; [`super::fidelity`]) against held-out data of that mode; averages over
+//! the requested modes; the same numbers for a second held-out draw scored as if it were the
+//! samples ([`Metrics::reference`], the target a model should reach); JSON and a readable table.
+//!
+//! NaN is never hidden: a non-finite sample makes the distances it enters NaN, printed `NaN` in
+//! the table and written as `null` in JSON (which is also read back).
 
 use std::collections::BTreeMap;
 use std::fmt;
 
 use rayon::prelude::*;
-use serde::{Deserialize, Serialize};
+use serde::{Deserialize, Deserializer, Serialize};
+
+use super::fidelity::{covariance_ratios_2d, precision_recall, PR_K};
 
 use crate::error::{Error, Result};
 use crate::rng::PhiloxStream;
@@ -17,8 +24,20 @@ pub const ENERGY_MAX_ROWS: usize = 2000;
 /// Philox tag of the energy-distance subsamples.
 const TAG_ENERGY: u32 = 0x454e_5247;
 
+/// A list of numbers whose NaN entries JSON wrote as `null`.
+fn nan_vec<'de, D: Deserializer<'de>>(d: D) -> std::result::Result<Option<Vec<f64>>, D::Error> {
+    let v: Option<Vec<Option<f64>>> = Option::deserialize(d)?;
+    Ok(v.map(|v| v.into_iter().map(|x| x.unwrap_or(f64::NAN)).collect()))
+}
+
+/// A map of numbers whose NaN values JSON wrote as `null`.
+fn nan_map<'de, D: Deserializer<'de>>(d: D) -> std::result::Result<BTreeMap<String, f64>, D::Error> {
+    let m: BTreeMap<String, Option<f64>> = BTreeMap::deserialize(d)?;
+    Ok(m.into_iter().map(|(k, v)| (k, v.unwrap_or(f64::NAN))).collect())
+}
+
 /// Metrics of the samples requested as one mode.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct ModeMetrics {
     /// The requested mode L.
     pub mode: u32,
@@ -34,13 +53,27 @@ pub struct ModeMetrics {
     pub energy_distance: Option<f64>,
     /// Held-out rows of mode L.
     pub held_out: usize,
-    /// Task-specific per-mode numbers (drive's minADE, ...).
+    /// Improved precision (SPEC §1.4b): fraction of the samples inside some held-out point's
+    /// k-NN ball, in the task's fidelity space (`None` with too few rows on either side).
     #[serde(default)]
+    pub precision: Option<f64>,
+    /// Improved recall: fraction of the held-out points inside some sample's k-NN ball.
+    #[serde(default)]
+    pub recall: Option<f64>,
+    /// Rows of each side precision and recall used, `min(samples, held-out)` (0: not measured).
+    #[serde(default)]
+    pub fidelity_rows: usize,
+    /// toy2d: both eigenvalues of the samples' covariance over the held-out data's, largest
+    /// first (ideal 1).
+    #[serde(default, deserialize_with = "nan_vec")]
+    pub cov_ratio: Option<Vec<f64>>,
+    /// Task-specific per-mode numbers (drive's minADE, ...).
+    #[serde(default, deserialize_with = "nan_map")]
     pub extra: BTreeMap<String, f64>,
 }
 
 /// Metrics of one evaluation. Averages are over the requested modes that have samples.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Metrics {
     /// Task name.
     pub task: String,
@@ -63,9 +96,23 @@ pub struct Metrics {
     /// Energy distance between all samples and all held-out rows, modes ignored (for
     /// uncontrolled baselines).
     pub energy_distance_all: Option<f64>,
-    /// Task-specific overall numbers.
+    /// Mean over requested modes of the precision.
     #[serde(default)]
+    pub precision: Option<f64>,
+    /// Mean over requested modes of the recall.
+    #[serde(default)]
+    pub recall: Option<f64>,
+    /// toy2d: mean over requested modes of each covariance eigenvalue ratio.
+    #[serde(default, deserialize_with = "nan_vec")]
+    pub cov_ratio: Option<Vec<f64>>,
+    /// Task-specific overall numbers.
+    #[serde(default, deserialize_with = "nan_map")]
     pub extra: BTreeMap<String, f64>,
+    /// The same metrics of a second held-out draw (another seed, same size) scored as if it were
+    /// the samples, each row requested as its own label and conditioned on its own scene: the
+    /// data's own rates and the precision/recall ceiling (`dmc eval`; absent in older output).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reference: Option<Box<Metrics>>,
 }
 
 fn mean_of(v: impl Iterator<Item = f64>) -> Option<f64> {
@@ -130,9 +177,8 @@ impl Metrics {
                     count: count as usize,
                     accuracy: frac(confusion[l][l] as f64),
                     spurious_rate: spurious.and_then(|_| frac(spur[l] as f64)),
-                    energy_distance: None,
                     held_out: 0,
-                    extra: BTreeMap::new(),
+                    ..ModeMetrics::default()
                 }
             })
             .collect();
@@ -147,9 +193,7 @@ impl Metrics {
             spurious_rate: mean_of(per_mode.iter().filter_map(|m| m.spurious_rate)),
             per_mode,
             confusion,
-            energy_distance: None,
-            energy_distance_all: None,
-            extra: BTreeMap::new(),
+            ..Metrics::default()
         })
     }
 
@@ -164,18 +208,11 @@ impl Metrics {
         held_out_labels: &[u32],
         dim: usize,
     ) -> Self {
-        let rows_of = |x: &[f32], labels: &[u32], l: u32| -> Vec<f32> {
-            x.chunks_exact(dim)
-                .zip(labels)
-                .filter(|(_, &m)| m == l)
-                .flat_map(|(r, _)| r.iter().copied())
-                .collect()
-        };
         for m in self.per_mode.iter_mut() {
-            let h = rows_of(held_out_x, held_out_labels, m.mode);
+            let h = rows_of(held_out_x, held_out_labels, m.mode, dim);
             m.held_out = h.len() / dim.max(1);
             if m.count > 0 && m.held_out > 0 {
-                let s = rows_of(samples, requested, m.mode);
+                let s = rows_of(samples, requested, m.mode, dim);
                 m.energy_distance =
                     Some(energy_distance_bounded(&s, &h, dim, ENERGY_MAX_ROWS, m.mode as u64));
             }
@@ -188,10 +225,67 @@ impl Metrics {
         self
     }
 
+    /// Fill in precision and recall (SPEC §1.4b, k = [`PR_K`]): per requested mode L between the
+    /// points (the task's fidelity space, `dim` values a row) of the samples requested as L and
+    /// of the held-out rows labelled L, on the first `min` rows of each side, or at most
+    /// `max_rows[L]` where that is given and non-zero (so a reference can use the model's n);
+    /// and their means.
+    pub fn with_fidelity(
+        mut self,
+        samples: &[f32],
+        requested: &[u32],
+        held_out_x: &[f32],
+        held_out_labels: &[u32],
+        dim: usize,
+        max_rows: Option<&[usize]>,
+    ) -> Self {
+        for m in self.per_mode.iter_mut() {
+            let (mut s, mut h) =
+                (rows_of(samples, requested, m.mode, dim), rows_of(held_out_x, held_out_labels, m.mode, dim));
+            if let Some(&cap) = max_rows.and_then(|c| c.get(m.mode as usize)).filter(|&&c| c > 0) {
+                s.truncate(cap * dim);
+                h.truncate(cap * dim);
+            }
+            let pr = precision_recall(&s, &h, dim, PR_K);
+            m.precision = pr.map(|p| p.precision);
+            m.recall = pr.map(|p| p.recall);
+            m.fidelity_rows = pr.map_or(0, |p| p.n);
+        }
+        self.precision = mean_of(self.per_mode.iter().filter_map(|m| m.precision));
+        self.recall = mean_of(self.per_mode.iter().filter_map(|m| m.recall));
+        self
+    }
+
+    /// Fill in the covariance eigenvalue ratios of 2-D points (toy2d): per requested mode L,
+    /// every sample requested as L against every held-out row labelled L
+    /// ([`covariance_ratios_2d`]), and their means per eigenvalue.
+    pub fn with_covariance_2d(
+        mut self,
+        samples: &[f32],
+        requested: &[u32],
+        held_out_x: &[f32],
+        held_out_labels: &[u32],
+    ) -> Self {
+        for m in self.per_mode.iter_mut().filter(|m| m.count > 0) {
+            let (s, h) =
+                (rows_of(samples, requested, m.mode, 2), rows_of(held_out_x, held_out_labels, m.mode, 2));
+            m.cov_ratio = Some(covariance_ratios_2d(&s, &h).to_vec());
+        }
+        let ratios: Vec<&Vec<f64>> = self.per_mode.iter().filter_map(|m| m.cov_ratio.as_ref()).collect();
+        self.cov_ratio = (!ratios.is_empty())
+            .then(|| (0..2).map(|i| mean_of(ratios.iter().map(|r| r[i])).unwrap_or(f64::NAN)).collect());
+        self
+    }
+
     /// Pretty JSON.
     pub fn to_json(&self) -> String {
         serde_json::to_string_pretty(self).expect("metrics are plain JSON")
     }
+}
+
+/// The rows (`dim` values each) of `x` whose label is `l`, in order.
+fn rows_of(x: &[f32], labels: &[u32], l: u32, dim: usize) -> Vec<f32> {
+    x.chunks_exact(dim).zip(labels).filter(|(_, &m)| m == l).flat_map(|(r, _)| r.iter().copied()).collect()
 }
 
 /// Mean Euclidean distance over all pairs (rows of `a`, rows of `b`), in f64. Rows of `a` run in
@@ -214,14 +308,20 @@ fn mean_pair_distance(a: &[f32], b: &[f32], d: usize) -> f64 {
 
 /// The energy distance `2 E|X-Y| - E|X-X'| - E|Y-Y'|` between the empirical distributions of
 /// the rows of `a` and `b` (`[n, d]`, `[m, d]`), computed exactly over all pairs (the
-/// V-statistic: it is >= 0 and 0 for identical sets). O(n m d).
+/// V-statistic: it is >= 0 and 0 for identical sets; rounding below 0 is clamped). O(n m d).
+/// NaN when either side is empty or holds a NaN (never 0: a broken sample must show).
 pub fn energy_distance(a: &[f32], b: &[f32], d: usize) -> f64 {
     assert!(d > 0 && a.len() % d == 0 && b.len() % d == 0, "rows of {d} values");
     if a.is_empty() || b.is_empty() {
         return f64::NAN;
     }
     let e = 2.0 * mean_pair_distance(a, b, d) - mean_pair_distance(a, a, d) - mean_pair_distance(b, b, d);
-    e.max(0.0)
+    // f64::max would turn NaN into 0
+    if e < 0.0 {
+        0.0
+    } else {
+        e
+    }
 }
 
 /// [`energy_distance`] on seeded random subsets of at most `max_rows` rows of each side (the
@@ -247,48 +347,93 @@ fn opt(v: Option<f64>, prec: usize) -> String {
     v.map_or("-".to_string(), |x| format!("{x:.prec$}"))
 }
 
+/// Which optional columns a table has: precision and recall, the covariance ratios.
+struct Columns {
+    fidelity: bool,
+    cov: bool,
+}
+
+impl Columns {
+    /// n, acc, spur, energy, then the optional columns from `fid` = (precision, recall, ratios).
+    fn row(&self, first: [String; 4], fid: (Option<f64>, Option<f64>, Option<&[f64]>)) -> String {
+        let [n, acc, spur, energy] = first;
+        let mut s = format!("{n:>7}  {acc:>6}  {spur:>6}  {energy:>8}");
+        if self.fidelity {
+            s += &format!("  {:>6}  {:>6}", opt(fid.0, 3), opt(fid.1, 3));
+        }
+        if self.cov {
+            let c = |i: usize| opt(fid.2.and_then(|v| v.get(i).copied()), 3);
+            s += &format!("  {:>6}  {:>6}", c(0), c(1));
+        }
+        s
+    }
+
+    fn head(&self) -> String {
+        let mut s = format!("{:>7}  {:>6}  {:>6}  {:>8}", "n", "acc", "spur", "energy");
+        if self.fidelity {
+            s += &format!("  {:>6}  {:>6}", "prec", "recall");
+        }
+        if self.cov {
+            s += &format!("  {:>6}  {:>6}", "cov1", "cov2");
+        }
+        s
+    }
+}
+
 impl fmt::Display for Metrics {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         let k = self.label_names.len();
         let w = self.label_names.iter().map(|s| s.len()).max().unwrap_or(4).clamp(4, 24);
+        let r = self.reference.as_deref();
+        let any = |m: &Metrics, p: &dyn Fn(&ModeMetrics) -> bool| m.per_mode.iter().any(p);
+        let cells = Columns {
+            fidelity: any(self, &|m| m.precision.is_some()) || r.is_some_and(|r| r.precision.is_some()),
+            cov: any(self, &|m| m.cov_ratio.is_some()) || r.is_some_and(|r| r.cov_ratio.is_some()),
+        };
         writeln!(f, "{}: {} samples, {k} modes", self.task, self.samples)?;
-        write!(
-            f,
-            "{:<w$}  {:>7}  {:>6}  {:>6}  {:>8}  | labelled as:",
-            "mode", "n", "acc", "spur", "energy"
-        )?;
+        write!(f, "{:<w$}  {}  | labelled as:", "mode", cells.head())?;
         for name in &self.label_names {
             write!(f, " {:>w2$}", name, w2 = w.min(10))?;
         }
         writeln!(f)?;
         for (m, row) in self.per_mode.iter().zip(&self.confusion) {
-            write!(
-                f,
-                "{:<w$}  {:>7}  {:>6}  {:>6}  {:>8}  |             ",
-                m.name,
-                m.count,
-                opt(m.accuracy, 3),
-                opt(m.spurious_rate, 3),
-                opt(m.energy_distance, 4)
-            )?;
+            let left = cells.row(
+                [m.count.to_string(), opt(m.accuracy, 3), opt(m.spurious_rate, 3), opt(m.energy_distance, 4)],
+                (m.precision, m.recall, m.cov_ratio.as_deref()),
+            );
+            write!(f, "{:<w$}  {left}  |             ", m.name)?;
             for c in row {
                 write!(f, " {:>w2$}", c, w2 = w.min(10))?;
             }
             writeln!(f)?;
         }
+        let mean_row = |m: &Metrics| {
+            cells.row(
+                [
+                    m.samples.to_string(),
+                    format!("{:.3}", m.accuracy),
+                    opt(m.spurious_rate, 3),
+                    opt(m.energy_distance, 4),
+                ],
+                (m.precision, m.recall, m.cov_ratio.as_deref()),
+            )
+        };
         writeln!(
             f,
-            "{:<w$}  {:>7}  {:>6}  {:>6}  {:>8}  | pooled acc {:.3}, energy (all) {}",
+            "{:<w$}  {}  | pooled acc {:.3}, energy (all) {}",
             "mean",
-            self.samples,
-            format!("{:.3}", self.accuracy),
-            opt(self.spurious_rate, 3),
-            opt(self.energy_distance, 4),
+            mean_row(self),
             self.pooled_accuracy,
             opt(self.energy_distance_all, 4)
         )?;
+        if let Some(r) = r {
+            writeln!(f, "{:<w$}  {}  | a second held-out draw scored as samples", "data", mean_row(r))?;
+        }
         for (key, v) in &self.extra {
-            writeln!(f, "{key}: {v:.4}")?;
+            match r.and_then(|r| r.extra.get(key)) {
+                Some(d) => writeln!(f, "{key}: {v:.4} (data {d:.4})")?,
+                None => writeln!(f, "{key}: {v:.4}")?,
+            }
         }
         Ok(())
     }

@@ -7,6 +7,7 @@
 //! the sample was generated for ([`Samples::scenes`]).
 
 pub mod drive;
+pub mod fidelity;
 pub mod maze;
 pub mod metrics;
 pub mod plot;
@@ -14,10 +15,13 @@ pub mod toy2d;
 
 use std::path::Path;
 
+use rayon::prelude::*;
+
 use crate::data::{Dataset, RowContext};
 use crate::error::{Error, Result};
 
 pub use drive::Drive;
+pub use fidelity::{precision_recall, PrecisionRecall, PR_K};
 pub use metrics::{energy_distance, energy_distance_bounded, Metrics, ModeMetrics};
 pub use toy2d::Toy2d;
 
@@ -131,10 +135,40 @@ pub trait Task: Send + Sync {
     /// gradient with respect to x (data units).
     fn soft_log_posterior(&self, x: &[f64], target: u32, ctx: RowContext<'_>) -> (f64, Vec<f64>);
 
+    /// The task's own metrics of `samples` whose scenes (when `samples.scenes` is set) are rows
+    /// of `scenes`: classification, spurious rate and the task-specific rates, nothing compared
+    /// with held-out data ([`compare`] adds that).
+    fn score(&self, samples: &Samples<'_>, scenes: &Dataset) -> Result<Metrics>;
+
+    /// Whether evaluations report the energy distance on the raw samples (default yes).
+    fn has_energy(&self) -> bool {
+        true
+    }
+
+    /// Values per row of the space fidelity is measured in (SPEC §1.4b; default D).
+    fn fidelity_dim(&self) -> usize {
+        self.dim()
+    }
+
+    /// One sample in the space fidelity is measured in, `fidelity_dim()` values (default: the
+    /// sample itself; drive: the rolled-out path positions; maze: the plan positions).
+    fn fidelity_points(&self, x: &[f32], ctx: RowContext<'_>) -> Vec<f32> {
+        let _ = ctx;
+        x.to_vec()
+    }
+
+    /// Whether evaluations report the covariance eigenvalue ratios (2-D fidelity spaces; toy2d).
+    fn has_covariance_ratios(&self) -> bool {
+        false
+    }
+
     /// The task's metrics of `samples` against `held_out` (which also holds the scenes when
-    /// `samples.scenes` is set). For an uncontrolled baseline pass the labeller's own labels
-    /// as `requested`.
-    fn evaluate(&self, samples: &Samples<'_>, held_out: &Dataset) -> Result<Metrics>;
+    /// `samples.scenes` is set): [`Task::score`], then [`compare`] with `held_out`. For an
+    /// uncontrolled baseline pass the labeller's own labels as `requested`.
+    fn evaluate(&self, samples: &Samples<'_>, held_out: &Dataset) -> Result<Metrics> {
+        let m = self.score(samples, held_out)?;
+        Ok(compare(self, m, samples, held_out, held_out, None))
+    }
 
     /// A PNG figure of `data` and `samples` at `path`.
     fn plot(&self, path: &Path, data: &Dataset, samples: &Samples<'_>) -> Result<()>;
@@ -149,6 +183,51 @@ pub trait Task: Send + Sync {
             .map(|(i, x)| self.label(x, samples.context(i, scenes_data)))
             .collect()
     }
+}
+
+/// Every sample of `samples` in `task`'s fidelity space, `[N, fidelity_dim]`, each with its
+/// scene's context from `scenes`.
+pub fn fidelity_points_of<T: Task + ?Sized>(task: &T, samples: &Samples<'_>, scenes: &Dataset) -> Vec<f32> {
+    let d = task.dim();
+    let rows: Vec<Vec<f32>> = samples
+        .x
+        .par_chunks_exact(d)
+        .enumerate()
+        .map(|(i, x)| task.fidelity_points(x, samples.context(i, scenes)))
+        .collect();
+    rows.concat()
+}
+
+/// Fill in what compares `samples` (scenes from `scenes`) with the held-out rows of
+/// `reference`, per requested mode against the rows labelled that mode: the energy distance on
+/// raw samples (tasks that report it), precision and recall in the fidelity space (at most
+/// `max_rows[L]` rows a side where given; [`Metrics::with_fidelity`]) and the covariance
+/// ratios (toy2d).
+pub fn compare<T: Task + ?Sized>(
+    task: &T,
+    m: Metrics,
+    samples: &Samples<'_>,
+    scenes: &Dataset,
+    reference: &Dataset,
+    max_rows: Option<&[usize]>,
+) -> Metrics {
+    let mut m = m;
+    if task.has_energy() {
+        m = m.with_energy(samples.x, samples.requested, &reference.x, &reference.labels, task.dim());
+    }
+    let fd = task.fidelity_dim();
+    let points = fidelity_points_of(task, samples, scenes);
+    let rows: Vec<usize> = (0..reference.len()).collect();
+    let data = fidelity_points_of(
+        task,
+        &Samples { x: &reference.x, requested: &reference.labels, scenes: Some(&rows) },
+        reference,
+    );
+    m = m.with_fidelity(&points, samples.requested, &data, &reference.labels, fd, max_rows);
+    if task.has_covariance_ratios() && fd == 2 {
+        m = m.with_covariance_2d(&points, samples.requested, &data, &reference.labels);
+    }
+    m
 }
 
 /// The built-in task called `name`; an unknown name is a usage error listing the known ones.

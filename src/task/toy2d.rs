@@ -186,7 +186,11 @@ impl Task for Toy2d {
         (s[tgt] - lse, grad)
     }
 
-    fn evaluate(&self, samples: &Samples<'_>, held_out: &Dataset) -> Result<Metrics> {
+    fn has_covariance_ratios(&self) -> bool {
+        true
+    }
+
+    fn score(&self, samples: &Samples<'_>, held_out: &Dataset) -> Result<Metrics> {
         samples.check(2, 4, held_out.len())?;
         if held_out.dim != 2 || held_out.k != 4 {
             return Err(Error::data(format!(
@@ -196,9 +200,7 @@ impl Task for Toy2d {
         }
         let labels = self.label_all(samples, held_out);
         let spurious: Vec<bool> = samples.x.chunks_exact(2).map(Self::is_spurious).collect();
-        let m =
-            Metrics::classify(self.name(), &self.label_names(), samples.requested, &labels, Some(&spurious))?;
-        Ok(m.with_energy(samples.x, samples.requested, &held_out.x, &held_out.labels, 2))
+        Metrics::classify(self.name(), &self.label_names(), samples.requested, &labels, Some(&spurious))
     }
 
     fn plot(&self, path: &Path, data: &Dataset, samples: &Samples<'_>) -> Result<()> {

@@ -97,7 +97,8 @@ pub fn rollout<F: Copy + Into<f64>>(x: &[F], v0: f64) -> Vec<State> {
 
 /// One unicycle step.
 pub fn step(s: State, a: f64, w: f64) -> State {
-    let v = (s.v + a * DT).max(0.0);
+    let v = s.v + a * DT;
+    let v = if v < 0.0 { 0.0 } else { v }; // not max(0): a NaN control must stay NaN
     let theta = s.theta + w * DT;
     State { p: [s.p[0] + v * theta.cos() * DT, s.p[1] + v * theta.sin() * DT], theta, v }
 }
