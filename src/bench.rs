@@ -86,8 +86,12 @@ pub fn method_name(m: Method) -> String {
     format!("{m:?}").to_lowercase()
 }
 
-/// A number in about four significant digits, without exponent for table-sized values.
+/// A number in about four significant digits, without exponent for table-sized values
+/// (`NaN` as itself: a broken sample must show).
 fn num(v: f64) -> String {
+    if v.is_nan() {
+        return "NaN".into();
+    }
     if !v.is_finite() {
         return "-".into();
     }
@@ -113,13 +117,20 @@ fn is_rate(key: &str) -> bool {
 }
 
 /// A GitHub-flavoured Markdown table of `lines`: method, scale, accuracy, the spurious rate and
-/// energy distance where the task has them, every task-specific metric (`Metrics::extra`, in key
-/// order), and the cost columns (forward and backward rows and milliseconds per trajectory).
-/// Columns no line has are left out.
+/// energy distance where the task has them, precision and recall (SPEC §1.4b), toy2d's two
+/// covariance eigenvalue ratios, every task-specific metric (`Metrics::extra`, in key order),
+/// and the cost columns (forward and backward rows and milliseconds per trajectory). Columns no
+/// line has are left out. When a line carries the data reference ([`Metrics::reference`]; the
+/// lines of one bench share the held-out data, so the first one's stands for all), a last
+/// `data (held-out)` row shows the data's own numbers in the same columns: the target.
 pub fn markdown_table(lines: &[BenchLine]) -> String {
-    let spurious = lines.iter().any(|l| l.metrics.spurious_rate.is_some());
-    let energy = lines.iter().any(|l| l.metrics.energy_distance.is_some());
-    let mut extra: Vec<&String> = lines.iter().flat_map(|l| l.metrics.extra.keys()).collect();
+    let reference = lines.iter().find_map(|l| l.metrics.reference.as_deref());
+    let all: Vec<&Metrics> = lines.iter().map(|l| &l.metrics).chain(reference).collect();
+    let spurious = all.iter().any(|m| m.spurious_rate.is_some());
+    let energy = all.iter().any(|m| m.energy_distance.is_some());
+    let fidelity = all.iter().any(|m| m.precision.is_some() || m.recall.is_some());
+    let cov = all.iter().any(|m| m.cov_ratio.is_some());
+    let mut extra: Vec<&String> = all.iter().flat_map(|m| m.extra.keys()).collect();
     extra.sort();
     extra.dedup();
     let mut head = vec!["method".to_string(), "scale".into(), "accuracy".into()];
@@ -129,29 +140,59 @@ pub fn markdown_table(lines: &[BenchLine]) -> String {
     if energy {
         head.push("energy".into());
     }
+    if fidelity {
+        head.extend(["precision".into(), "recall".into()]);
+    }
+    if cov {
+        head.extend(["cov ratio 1".into(), "cov ratio 2".into()]);
+    }
     head.extend(extra.iter().map(|k| k.to_string()));
     head.extend(["forward rows / traj".into(), "backward rows / traj".into(), "ms / traj".into()]);
     let mut s = String::new();
     let _ = writeln!(s, "| {} |", head.join(" | "));
     let _ = writeln!(s, "|{}", "---|".repeat(head.len()));
-    for l in lines {
-        let m = &l.metrics;
-        let pct = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{:.1}%", 100.0 * v));
-        let scale = l.scale.map_or("-".into(), |v| format!("{v}"));
-        let mut cells = vec![method_name(l.method), scale, format!("{:.3}", m.accuracy)];
+    let metric_cells = |m: &Metrics| {
+        let pct = |v: Option<f64>| match v {
+            Some(v) if v.is_nan() => "NaN".to_string(),
+            Some(v) => format!("{:.1}%", 100.0 * v),
+            None => "-".to_string(),
+        };
+        let fixed = |v: Option<f64>| {
+            v.map_or("-".to_string(), |v| if v.is_nan() { "NaN".into() } else { format!("{v:.3}") })
+        };
+        let mut cells = vec![format!("{:.3}", m.accuracy)];
         if spurious {
             cells.push(pct(m.spurious_rate));
         }
         if energy {
             cells.push(m.energy_distance.map_or("-".into(), num));
         }
+        if fidelity {
+            cells.extend([fixed(m.precision), fixed(m.recall)]);
+        }
+        if cov {
+            let c = |i: usize| fixed(m.cov_ratio.as_ref().and_then(|v| v.get(i).copied()));
+            cells.extend([c(0), c(1)]);
+        }
         for k in &extra {
             let v = m.extra.get(*k).copied();
             cells.push(if is_rate(k) { pct(v) } else { v.map_or("-".into(), num) });
         }
+        cells
+    };
+    for l in lines {
+        let scale = l.scale.map_or("-".into(), |v| format!("{v}"));
+        let mut cells = vec![method_name(l.method), scale];
+        cells.extend(metric_cells(&l.metrics));
         cells.push(num(l.forward_per_trajectory()));
         cells.push(num(l.backward_per_trajectory()));
         cells.push(format!("{:.2}", l.ms_per_trajectory()));
+        let _ = writeln!(s, "| {} |", cells.join(" | "));
+    }
+    if let Some(r) = reference {
+        let mut cells = vec!["data (held-out)".to_string(), "-".into()];
+        cells.extend(metric_cells(r));
+        cells.extend(["-".into(), "-".into(), "-".into()]);
         let _ = writeln!(s, "| {} |", cells.join(" | "));
     }
     s

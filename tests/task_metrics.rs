@@ -1,7 +1,10 @@
-//! Task metrics on hand-made cases (SPEC §4): accuracy, confusion, spurious rate, energy
-//! distance (exactness, invariance and the analytic value for 1-D Gaussians).
+//! Task metrics on hand-made cases (SPEC §4, §1.4b): accuracy, confusion, spurious rate, energy
+//! distance (exactness, invariance and the analytic value for 1-D Gaussians), improved
+//! precision and recall (cases with known answers), covariance eigenvalue ratios (known
+//! covariances), and NaN samples reported as NaN.
 
 use dmc::rng::PhiloxStream;
+use dmc::task::fidelity::{covariance_eigenvalues_2d, covariance_ratios_2d, precision_recall, PR_K};
 use dmc::task::metrics::{confusion_matrix, energy_distance, energy_distance_bounded, Metrics};
 
 fn names(k: usize) -> Vec<String> {
@@ -129,4 +132,218 @@ fn energy_distance_does_not_depend_on_the_thread_count() {
     for threads in [2, 3, 8] {
         assert_eq!(on(threads).to_bits(), one.to_bits(), "{threads} threads");
     }
+}
+
+fn normals(n: usize, seed: u64, scale: f64, shift: f64) -> Vec<f32> {
+    let mut g = PhiloxStream::new(seed, 2);
+    (0..n).map(|_| (shift + scale * g.normal()) as f32).collect()
+}
+
+#[test]
+fn precision_and_recall_of_identical_sets_are_one() {
+    for d in [1, 2, 160] {
+        let x = normals(300 * d, 11, 1.0, 0.0);
+        let pr = precision_recall(&x, &x, d, PR_K).unwrap();
+        assert_eq!((pr.precision, pr.recall, pr.n), (1.0, 1.0, 300), "D = {d}");
+    }
+}
+
+#[test]
+fn precision_and_recall_of_far_apart_sets_are_zero() {
+    for d in [2, 160] {
+        let a = normals(200 * d, 12, 1.0, 0.0);
+        let b = normals(200 * d, 13, 1.0, 100.0);
+        let pr = precision_recall(&a, &b, d, PR_K).unwrap();
+        assert_eq!((pr.precision, pr.recall), (0.0, 0.0), "D = {d}");
+    }
+}
+
+#[test]
+fn a_collapsed_copy_has_full_precision_and_low_recall() {
+    // 500 data points; the samples are 10 of them, each repeated 50 times: every sample is a
+    // data point (precision 1), but the samples' balls have radius 0 (their 5 nearest
+    // neighbours are copies), so they cover exactly the 10 points they sit on.
+    let d = 2;
+    let data = normals(500 * d, 14, 1.0, 0.0);
+    let samples: Vec<f32> = (0..500).flat_map(|i| data[(i % 10) * d..(i % 10 + 1) * d].to_vec()).collect();
+    let pr = precision_recall(&samples, &data, d, PR_K).unwrap();
+    assert_eq!(pr.precision, 1.0);
+    assert_eq!(pr.recall, 10.0 / 500.0);
+    // A narrow copy (the data shrunk 10x around its mean) is mostly precise, and recalls little.
+    let narrow: Vec<f32> = data.iter().map(|v| 0.1 * v).collect();
+    let pr = precision_recall(&narrow, &data, d, PR_K).unwrap();
+    assert!(pr.precision > 0.95 && pr.recall < 0.2, "{pr:?}");
+}
+
+#[test]
+fn precision_and_recall_match_a_hand_count() {
+    // 1-D, k = 1: every data ball has radius 1. Samples 0.5, 2.2, 3, 4.1 lie in one, 10 and 100
+    // do not: precision 4/6. Sample radii (nearest other sample): 1.7, 0.8, 0.8, 1.1, 5.9, 90;
+    // every data point 0..5 is within one of them: recall 1.
+    let data = [0.0f32, 1.0, 2.0, 3.0, 4.0, 5.0];
+    let samples = [0.5f32, 10.0, 2.2, 3.0, 100.0, 4.1];
+    let pr = precision_recall(&samples, &data, 1, 1).unwrap();
+    assert_eq!((pr.precision, pr.recall, pr.n), (4.0 / 6.0, 1.0, 6));
+    // k = 2 on the same points: data radii 1 (0 and 5: 2), so 10 and 100 still miss.
+    let pr = precision_recall(&samples, &data, 1, 2).unwrap();
+    assert_eq!(pr.precision, 4.0 / 6.0);
+}
+
+#[test]
+fn precision_and_recall_use_the_first_min_rows_and_need_more_than_k() {
+    let d = 3;
+    let a = normals(40 * d, 15, 1.0, 0.0);
+    let b = normals(1000 * d, 16, 1.0, 0.5);
+    let pr = precision_recall(&a, &b, d, PR_K).unwrap();
+    assert_eq!(pr.n, 40);
+    assert_eq!(Some(pr), precision_recall(&a, &b[..40 * d], d, PR_K));
+    assert_eq!(
+        Some(pr),
+        precision_recall(&a, &b[..41 * d], d, PR_K).map(|mut p| {
+            p.n = 40;
+            p
+        })
+    );
+    assert!(precision_recall(&a[..PR_K * d], &b, d, PR_K).is_none(), "n = k has no k-th neighbour");
+    assert!(precision_recall(&a[..(PR_K + 1) * d], &b, d, PR_K).is_some());
+}
+
+#[test]
+fn precision_and_recall_do_not_depend_on_the_thread_count() {
+    let d = 160;
+    let a = normals(400 * d, 17, 1.0, 0.0);
+    let b = normals(300 * d, 18, 1.0, 0.0); // same distribution: neither 0 nor 1 in D = 160
+    let on = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        pool.install(|| precision_recall(&a, &b, d, PR_K).unwrap())
+    };
+    let one = on(1);
+    assert!(one.precision > 0.0 && one.precision < 1.0 && one.recall > 0.0 && one.recall < 1.0, "{one:?}");
+    for threads in [2, 3, 8] {
+        assert_eq!(on(threads), one, "{threads} threads");
+    }
+}
+
+#[test]
+fn covariance_eigenvalues_of_known_sets() {
+    // Points +-a u1, +-b u2 (u1, u2 orthonormal, rotated 30 deg): mean 0, covariance
+    // (2 a^2 u1 u1' + 2 b^2 u2 u2') / 3, eigenvalues 2 a^2 / 3 and 2 b^2 / 3.
+    let (c, s) = (30f64.to_radians().cos(), 30f64.to_radians().sin());
+    let set = |a: f64, b: f64| -> Vec<f32> {
+        [[a * c, a * s], [-a * c, -a * s], [-b * s, b * c], [b * s, -b * c]]
+            .iter()
+            .flat_map(|p| [p[0] as f32, p[1] as f32])
+            .collect()
+    };
+    let e = covariance_eigenvalues_2d(&set(3.0, 1.0));
+    assert!((e[0] - 6.0).abs() < 1e-5 && (e[1] - 2.0 / 3.0).abs() < 1e-5, "{e:?}");
+    // samples twice as wide along the major axis, half along the minor: ratios 4 and 1/4
+    let r = covariance_ratios_2d(&set(6.0, 0.5), &set(3.0, 1.0));
+    assert!((r[0] - 4.0).abs() < 1e-5 && (r[1] - 0.25).abs() < 1e-5, "{r:?}");
+    // a shifted copy has ratios 1
+    let shifted: Vec<f32> = set(3.0, 1.0).iter().map(|v| v + 7.0).collect();
+    let r = covariance_ratios_2d(&shifted, &set(3.0, 1.0));
+    assert!((r[0] - 1.0).abs() < 1e-5 && (r[1] - 1.0).abs() < 1e-5, "{r:?}");
+    // a Gaussian of covariance [[4, 1], [1, 2]]: eigenvalues 3 +- sqrt 2
+    let z = normals(2 * 20000, 19, 1.0, 0.0);
+    let x: Vec<f32> = z
+        .chunks_exact(2)
+        .flat_map(|p| {
+            // Cholesky factor of [[4, 1], [1, 2]]: [[2, 0], [0.5, sqrt(1.75)]]
+            let (u, v) = (p[0] as f64, p[1] as f64);
+            [(2.0 * u) as f32, (0.5 * u + 1.75f64.sqrt() * v) as f32]
+        })
+        .collect();
+    let e = covariance_eigenvalues_2d(&x);
+    let want = [3.0 + 2f64.sqrt(), 3.0 - 2f64.sqrt()];
+    assert!((e[0] - want[0]).abs() < 0.1 && (e[1] - want[1]).abs() < 0.05, "{e:?} vs {want:?}");
+    assert!(covariance_eigenvalues_2d(&[1.0, 2.0])[0].is_nan(), "one point has no covariance");
+}
+
+#[test]
+fn nan_samples_give_nan_metrics_not_zero() {
+    let mut a = gaussian(200, 0.0, 30);
+    let b = gaussian(200, 0.0, 31);
+    a[7] = f32::NAN;
+    assert!(energy_distance(&a, &b, 1).is_nan());
+    assert!(energy_distance(&a, &a, 1).is_nan(), "identical NaN sets are not at distance 0");
+    let pr = precision_recall(&a, &b, 1, PR_K).unwrap();
+    assert!(pr.precision.is_nan() && pr.recall.is_nan(), "{pr:?}");
+    let mut c = normals(2 * 100, 32, 1.0, 0.0);
+    c[3] = f32::NAN;
+    assert!(covariance_ratios_2d(&c, &normals(2 * 100, 33, 1.0, 0.0)).iter().all(|r| r.is_nan()));
+
+    // through Metrics: the per-mode numbers and their means are NaN, the table says so, and
+    // JSON (which writes NaN as null) reads back
+    let labels = vec![0u32; 200];
+    let m = Metrics::classify("t", &names(1), &labels, &labels, None).unwrap();
+    let mut m = m.with_energy(&a, &labels, &b, &labels, 1).with_fidelity(&a, &labels, &b, &labels, 1, None);
+    assert!(m.per_mode[0].energy_distance.unwrap().is_nan() && m.energy_distance.unwrap().is_nan());
+    assert!(m.per_mode[0].precision.unwrap().is_nan() && m.recall.unwrap().is_nan());
+    m.extra.insert("min_ade".into(), f64::NAN);
+    let table = m.to_string();
+    assert!(table.contains("NaN") && !table.contains("0.0000"), "{table}");
+    let back: Metrics = serde_json::from_str(&m.to_json()).unwrap();
+    assert!(back.extra["min_ade"].is_nan());
+    assert_eq!(back.energy_distance, None, "JSON null, never 0");
+}
+
+#[test]
+fn fidelity_is_per_mode_and_capped_rows_are_the_first_ones() {
+    // mode 0: samples equal to the held-out rows; mode 1: samples far away
+    let d = 2;
+    let h = normals(2 * 60, 40, 1.0, 0.0);
+    let far: Vec<f32> = h.iter().map(|v| v + 50.0).collect();
+    let mut x = h.clone();
+    x.extend(&far);
+    let labels: Vec<u32> = (0..120).map(|i| (i >= 60) as u32).collect();
+    let mut held = h.clone();
+    held.extend(&h);
+    let m = Metrics::classify("t", &names(2), &labels, &labels, None).unwrap();
+    let m = m.with_fidelity(&x, &labels, &held, &labels, d, None);
+    assert_eq!((m.per_mode[0].precision, m.per_mode[0].recall), (Some(1.0), Some(1.0)));
+    assert_eq!((m.per_mode[1].precision, m.per_mode[1].recall), (Some(0.0), Some(0.0)));
+    assert_eq!((m.precision, m.recall, m.per_mode[0].fidelity_rows), (Some(0.5), Some(0.5), 60));
+    let json: Metrics = serde_json::from_str(&m.to_json()).unwrap();
+    assert_eq!(json, m);
+    let capped = Metrics::classify("t", &names(2), &labels, &labels, None).unwrap().with_fidelity(
+        &x,
+        &labels,
+        &held,
+        &labels,
+        d,
+        Some(&[20, 0]),
+    );
+    assert_eq!((capped.per_mode[0].fidelity_rows, capped.per_mode[1].fidelity_rows), (20, 60));
+    let table = m.to_string();
+    assert!(table.contains("prec") && table.contains("recall"), "{table}");
+}
+
+#[test]
+fn metrics_stored_before_the_fidelity_columns_still_read() {
+    // a per-mode entry and a line as older dmc versions wrote them (no precision, recall,
+    // covariance ratios or reference)
+    let old = r#"{"task":"toy2d","samples":4,"label_names":["a"],"per_mode":[{"mode":0,"name":"a","count":4,
+        "accuracy":1.0,"spurious_rate":0.0,"energy_distance":0.5,"held_out":10,"extra":{}}],
+        "confusion":[[4]],"accuracy":1.0,"pooled_accuracy":1.0,"spurious_rate":0.0,
+        "energy_distance":0.5,"energy_distance_all":0.5,"extra":{}}"#;
+    let m: Metrics = serde_json::from_str(old).unwrap();
+    assert_eq!((m.precision, m.recall, m.reference.is_none()), (None, None, true));
+    assert_eq!((m.per_mode[0].precision, m.per_mode[0].fidelity_rows), (None, 0));
+    assert!(!m.to_string().contains("prec"));
+}
+
+/// The size issue #12 asks to stay practical: 2000 x 2000 rows of D = 160 (drive's paths).
+/// `cargo test --release --test task_metrics -- --ignored --nocapture` prints the time.
+#[test]
+#[ignore = "timing; run in release"]
+fn precision_recall_of_2000_by_2000_rows_of_160_values() {
+    let d = 160;
+    let a = normals(2000 * d, 50, 1.0, 0.0);
+    let b = normals(2000 * d, 51, 1.0, 0.0);
+    let t = std::time::Instant::now();
+    let pr = precision_recall(&a, &b, d, PR_K).unwrap();
+    let s = t.elapsed().as_secs_f64();
+    println!("2000 x 2000, D = 160, {} threads: {s:.2} s, {pr:?}", rayon::current_num_threads());
+    assert_eq!(pr.n, 2000);
 }
