@@ -113,8 +113,16 @@ fn bench_lines_are_the_evaluations_they_stand_for_with_honest_costs() {
     std::fs::write(p.join("lines.jsonl"), &out).unwrap();
     let stored = ok(&["bench", "--from", "lines.jsonl"], p);
     let rows: Vec<&str> = stored.lines().collect();
-    assert_eq!(rows.len(), 2 + 7, "{stored}");
-    assert!(rows[0].starts_with("| method | scale | accuracy | spurious | energy |"), "{stored}");
+    assert_eq!(rows.len(), 2 + 7 + 1, "{stored}");
+    assert!(
+        rows[0].starts_with(
+            "| method | scale | accuracy | spurious | energy | precision | recall | cov ratio 1 |"
+        ),
+        "{stored}"
+    );
+    assert!(
+        rows[9].starts_with("| data (held-out) | - | 1.000 | 0.0% |") && rows[9].ends_with("| - | - | - |")
+    );
     assert!(rows[5].starts_with("| cg | 3 |") && rows[8].starts_with("| cfg | 2 |"), "{stored}");
     assert!(rows[5].contains("| 10 | 9 |") && rows[8].contains("| 20 | 0 |"), "row costs: {stored}");
     std::fs::write(p.join("bad.jsonl"), format!("{}\nnot json\n", out.lines().next().unwrap())).unwrap();
@@ -127,7 +135,7 @@ fn bench_lines_are_the_evaluations_they_stand_for_with_honest_costs() {
     args.extend(SAMPLING);
     let out = ok(&args, p);
     let table: Vec<&str> = out.lines().filter(|l| l.starts_with('|')).collect();
-    assert_eq!(table.len(), 2 + 4, "{out}");
+    assert_eq!(table.len(), 2 + 4 + 1, "{out}");
     assert!(
         table[0].contains("| accuracy | spurious | energy |") && table[0].ends_with("| ms / traj |"),
         "{out}"
@@ -181,10 +189,8 @@ fn the_markdown_table_keeps_the_columns_some_line_has() {
         confusion: Vec::new(),
         accuracy: acc,
         pooled_accuracy: acc,
-        spurious_rate: None,
-        energy_distance: None,
-        energy_distance_all: None,
         extra: extra.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
+        ..Metrics::default()
     };
     let summary = |f: u64, b: u64| Summary {
         trajectories: 10,
@@ -219,6 +225,27 @@ fn the_markdown_table_keeps_the_columns_some_line_has() {
             "|---|---|---|---|---|---|---|---|---|",
             "| coupled | - | 0.900 | 25.9% | 8.678 | - | 5 | 0 | 2.00 |",
             "| cg | 0.5 | 1.000 | - | - | 84.73 | 5 | 5 | 2.00 |",
+        ]
+    );
+    // precision and recall columns, and the data reference as a last row in the same columns
+    let mut with_ref = lines.clone();
+    with_ref[0].metrics.precision = Some(0.9);
+    with_ref[0].metrics.recall = Some(f64::NAN);
+    with_ref[1].metrics.reference = Some(Box::new(Metrics {
+        precision: Some(0.99),
+        recall: Some(0.98),
+        ..metrics(1.0, &[("collision_rate", 0.0)])
+    }));
+    let t = markdown_table(&with_ref);
+    let rows: Vec<&str> = t.lines().collect();
+    assert_eq!(
+        rows,
+        [
+            "| method | scale | accuracy | precision | recall | collision_rate | min_ade | score | forward rows / traj | backward rows / traj | ms / traj |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
+            "| coupled | - | 0.900 | 0.900 | NaN | 25.9% | 8.678 | - | 5 | 0 | 2.00 |",
+            "| cg | 0.5 | 1.000 | - | - | - | - | 84.73 | 5 | 5 | 2.00 |",
+            "| data (held-out) | - | 1.000 | 0.990 | 0.980 | 0.0% | - | - | - | - | - |",
         ]
     );
 }

@@ -251,6 +251,9 @@ fn references_have_zero_error_and_are_on_road_and_collision_free() {
     assert_eq!(m.extra["acc_st"], 1.0);
     assert_eq!(m.extra["acc_sp"], 1.0);
     assert_eq!(m.accuracy, 1.0);
+    // fidelity on the rolled-out paths: the data against itself is the ceiling, 1 / 1
+    assert_eq!((m.precision, m.recall), (Some(1.0), Some(1.0)), "{m}");
+    assert_eq!(m.energy_distance, None, "drive reports no energy distance on controls");
     for pm in m.per_mode.iter().filter(|p| p.count > 0) {
         assert_eq!(pm.extra["offroad_rate"], 0.0, "{}", pm.name);
         assert_eq!(pm.extra["collision_rate"], 0.0, "{}", pm.name);
@@ -279,6 +282,12 @@ fn min_ade_takes_the_best_of_k_and_averages_per_mode() {
     let v0 = d.row_context(0).extra("v0").unwrap()[0] as f64;
     let o = outcome(&worse, v0, &scene_of(&d, 0).unwrap(), d.row_context(0).extra("ref_xy").unwrap());
     assert!(o.ade > 0.3 && o.ade < 0.5 && (o.fde - 0.8).abs() < 0.05, "{o:?}");
+    // A NaN control keeps the path NaN (not a stopped car), so minADE and fidelity say NaN.
+    let mut broken = d.row(0).to_vec();
+    broken[10] = f32::NAN;
+    let m = t.evaluate(&Samples { x: &broken, requested: &req[..1], scenes: Some(&rows[..1]) }, &d).unwrap();
+    assert!(m.per_mode[d.labels[0] as usize].extra["min_ade"].is_nan(), "{m}");
+    assert!(m.extra["min_fde"].is_nan());
     // Without scenes the drive metrics refuse.
     assert!(t.evaluate(&Samples::new(&x, &req), &d).is_err());
 }

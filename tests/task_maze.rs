@@ -298,6 +298,8 @@ fn normalised_score_expert_100_random_0_straight_line_between() {
     assert_eq!(m.extra["wall_cross"], 0.0);
     assert!(m.extra["success"] > 0.95, "{m}");
     assert_eq!(m.accuracy, 1.0);
+    // fidelity on the plan positions: the windows against themselves, 1 / 1
+    assert_eq!((m.precision, m.recall), (Some(1.0), Some(1.0)), "{m}");
 }
 
 #[test]

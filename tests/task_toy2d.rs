@@ -155,10 +155,37 @@ fn evaluating_held_out_data_as_samples_is_perfect() {
     assert_eq!(m.accuracy, 1.0);
     assert_eq!(m.spurious_rate, Some(0.0));
     assert!(m.energy_distance.unwrap() < 1e-9);
+    assert_eq!((m.precision, m.recall), (Some(1.0), Some(1.0)));
+    for pm in &m.per_mode {
+        let r = pm.cov_ratio.as_ref().unwrap();
+        assert!((r[0] - 1.0).abs() < 1e-9 && (r[1] - 1.0).abs() < 1e-9, "{}: {r:?}", pm.name);
+        assert_eq!(pm.fidelity_rows, pm.held_out);
+    }
     // An independent draw of the same distribution is close but not identical.
     let m2 = t.evaluate(&Samples::new(&train.x, &train.labels), &held).unwrap();
     assert!(m2.energy_distance.unwrap() < 0.05, "{m2}");
     assert!(m2.energy_distance.unwrap() > 0.0);
+    assert!(m2.precision.unwrap() > 0.9 && m2.recall.unwrap() > 0.9, "{m2}");
+    assert!(m2.precision.unwrap() < 1.0, "{m2}");
+    for pm in &m2.per_mode {
+        let r = pm.cov_ratio.as_ref().unwrap();
+        assert!((r[0] - 1.0).abs() < 0.2 && (r[1] - 1.0).abs() < 0.2, "{}: {r:?}", pm.name);
+    }
+    // Samples squeezed to 1/10 of their spread around each mode's centre: precise, but they
+    // recall little of the data and their covariance ratios are 1/100.
+    let squeezed: Vec<f32> = train
+        .x
+        .chunks_exact(2)
+        .zip(&train.labels)
+        .flat_map(|(p, &l)| {
+            let c = dmc::task::toy2d::CENTRES[l as usize];
+            [(c[0] + 0.1 * (p[0] as f64 - c[0])) as f32, (c[1] + 0.1 * (p[1] as f64 - c[1])) as f32]
+        })
+        .collect();
+    let m4 = t.evaluate(&Samples::new(&squeezed, &train.labels), &held).unwrap();
+    assert!(m4.precision.unwrap() > 0.95 && m4.recall.unwrap() < 0.3, "{m4}");
+    let r = m4.cov_ratio.as_ref().unwrap();
+    assert!(r.iter().all(|r| (r - 0.01).abs() < 0.003), "{r:?}");
     // Requesting every sample as NE while they come from their own modes: accuracy = NE's share.
     let all_ne = vec![0u32; held.len()];
     let m3 = t.evaluate(&Samples::new(&held.x, &all_ne), &held).unwrap();
@@ -167,6 +194,40 @@ fn evaluating_held_out_data_as_samples_is_perfect() {
     assert_eq!(m3.confusion[0].iter().sum::<u64>(), held.len() as u64);
     assert!(m3.per_mode[0].energy_distance.unwrap() > 1.0);
     assert!(m3.to_string().contains("NE"));
+}
+
+#[test]
+fn the_data_reference_is_a_second_draw_scored_like_samples() {
+    let t = Toy2d::new();
+    let held = t.generate(2000, 1).unwrap();
+    let r = dmc::eval::reference_metrics(&t, &held, 2, &[100, 0, 0, 0]).unwrap();
+    assert_eq!((r.samples, r.accuracy, r.spurious_rate), (2000, 1.0, Some(0.0)));
+    assert_eq!(r.per_mode[0].fidelity_rows, 100, "capped at the model's n");
+    assert_eq!(r.per_mode[1].fidelity_rows, r.per_mode[1].count.min(r.per_mode[1].held_out));
+    assert!(r.precision.unwrap() > 0.85 && r.recall.unwrap() > 0.85, "{r}");
+    assert!(r.precision.unwrap() < 1.0 && r.energy_distance.unwrap() > 0.0, "another draw, not a copy: {r}");
+    assert_eq!(r, dmc::eval::reference_metrics(&t, &held, 2, &[100, 0, 0, 0]).unwrap());
+}
+
+#[test]
+fn a_nan_sample_makes_its_modes_distances_nan_not_zero() {
+    let t = Toy2d::new();
+    let held = t.generate(800, 1).unwrap();
+    let mut x = held.x.clone();
+    x[0] = f32::NAN; // row 0, of mode held.labels[0]
+    let m = t.evaluate(&Samples::new(&x, &held.labels), &held).unwrap();
+    let l = held.labels[0] as usize;
+    let pm = &m.per_mode[l];
+    assert!(pm.energy_distance.unwrap().is_nan(), "{m}");
+    assert!(pm.precision.unwrap().is_nan() && pm.recall.unwrap().is_nan(), "{m}");
+    assert!(pm.cov_ratio.as_ref().unwrap().iter().all(|r| r.is_nan()), "{m}");
+    assert!(m.energy_distance.unwrap().is_nan() && m.precision.unwrap().is_nan(), "means carry it");
+    assert!(m.energy_distance_all.unwrap().is_nan());
+    assert!(pm.spurious_rate.unwrap() > 0.0, "a NaN point is in no mode's region");
+    // the other modes are untouched
+    let other = &m.per_mode[(l + 1) % 4];
+    assert_eq!((other.precision, other.recall), (Some(1.0), Some(1.0)));
+    assert!(m.to_string().contains("NaN"));
 }
 
 #[test]
