@@ -210,7 +210,7 @@ pub fn evaluate(
     let samples = Samples { x: &x, requested: &requested, scenes: scene_rows.as_deref() };
     let mut metrics = task.evaluate(&samples, &held_out)?;
     if o.reference {
-        let rows: Vec<usize> = metrics.per_mode.iter().map(|m| m.fidelity_rows).collect();
+        let rows: Vec<usize> = metrics.per_mode.iter().map(|m| m.count).collect();
         let seed = o.held_out_seed ^ REFERENCE_SEED_XOR;
         metrics.reference = Some(Box::new(reference_metrics(task, &held_out, seed, &rows)?));
     }
@@ -219,10 +219,10 @@ pub fn evaluate(
 
 /// The data's own metrics, the target a model should reach: a second draw of the task's data
 /// (`held_out.len()` rows, `seed`) scored as if it were the samples, each row requested as its
-/// label and conditioned on its own scene ([`Task::score`]: the data's collision, off-road or
-/// wall-crossing rates), then compared with `held_out` ([`compare`]: energy distance, and
-/// precision and recall on at most `max_rows[L]` rows a side, the model's n, so the two are
-/// comparable; 0 leaves a mode uncapped).
+/// label and conditioned on its own scene ([`Task::score`] on every row: the data's collision,
+/// off-road or wall-crossing rates), then compared with `held_out` ([`compare`]) on its first
+/// `max_rows[L]` rows of each mode L, a model's per-mode sample counts, so the energy distance
+/// and precision/recall face the same sample size as the model's (0: the mode is not compared).
 pub fn reference_metrics(
     task: &dyn Task,
     held_out: &Dataset,

@@ -5,7 +5,9 @@
 
 use dmc::rng::PhiloxStream;
 use dmc::task::fidelity::{covariance_eigenvalues_2d, covariance_ratios_2d, precision_recall, PR_K};
-use dmc::task::metrics::{confusion_matrix, energy_distance, energy_distance_bounded, Metrics};
+use dmc::task::metrics::{
+    confusion_matrix, energy_distance, energy_distance_bounded, Metrics, FIDELITY_MIN_ROWS,
+};
 
 fn names(k: usize) -> Vec<String> {
     (0..k).map(|i| format!("m{i}")).collect()
@@ -277,7 +279,7 @@ fn nan_samples_give_nan_metrics_not_zero() {
     // JSON (which writes NaN as null) reads back
     let labels = vec![0u32; 200];
     let m = Metrics::classify("t", &names(1), &labels, &labels, None).unwrap();
-    let mut m = m.with_energy(&a, &labels, &b, &labels, 1).with_fidelity(&a, &labels, &b, &labels, 1, None);
+    let mut m = m.with_energy(&a, &labels, &b, &labels, 1).with_fidelity(&a, &labels, &b, &labels, 1);
     assert!(m.per_mode[0].energy_distance.unwrap().is_nan() && m.energy_distance.unwrap().is_nan());
     assert!(m.per_mode[0].precision.unwrap().is_nan() && m.recall.unwrap().is_nan());
     m.extra.insert("min_ade".into(), f64::NAN);
@@ -300,21 +302,20 @@ fn fidelity_is_per_mode_and_capped_rows_are_the_first_ones() {
     let mut held = h.clone();
     held.extend(&h);
     let m = Metrics::classify("t", &names(2), &labels, &labels, None).unwrap();
-    let m = m.with_fidelity(&x, &labels, &held, &labels, d, None);
+    let m = m.with_fidelity(&x, &labels, &held, &labels, d);
     assert_eq!((m.per_mode[0].precision, m.per_mode[0].recall), (Some(1.0), Some(1.0)));
     assert_eq!((m.per_mode[1].precision, m.per_mode[1].recall), (Some(0.0), Some(0.0)));
     assert_eq!((m.precision, m.recall, m.per_mode[0].fidelity_rows), (Some(0.5), Some(0.5), 60));
     let json: Metrics = serde_json::from_str(&m.to_json()).unwrap();
     assert_eq!(json, m);
-    let capped = Metrics::classify("t", &names(2), &labels, &labels, None).unwrap().with_fidelity(
-        &x,
-        &labels,
-        &held,
-        &labels,
-        d,
-        Some(&[20, 0]),
-    );
-    assert_eq!((capped.per_mode[0].fidelity_rows, capped.per_mode[1].fidelity_rows), (20, 60));
+    // fewer than FIDELITY_MIN_ROWS rows a side: no numbers (the 5-NN balls would span the set)
+    let n = FIDELITY_MIN_ROWS;
+    let (x2, l2): (Vec<f32>, Vec<u32>) =
+        ([&x[..2 * (n - 1)], &x[2 * 60..2 * (60 + n)]].concat(), [vec![0; n - 1], vec![1; n]].concat());
+    let few =
+        Metrics::classify("t", &names(2), &l2, &l2, None).unwrap().with_fidelity(&x2, &l2, &held, &labels, d);
+    assert_eq!((few.per_mode[0].precision, few.per_mode[1].precision), (None, Some(0.0)));
+    assert_eq!((few.per_mode[0].fidelity_rows, few.per_mode[1].fidelity_rows), (0, n));
     let table = m.to_string();
     assert!(table.contains("prec") && table.contains("recall"), "{table}");
 }

@@ -200,13 +200,17 @@ fn evaluating_held_out_data_as_samples_is_perfect() {
 fn the_data_reference_is_a_second_draw_scored_like_samples() {
     let t = Toy2d::new();
     let held = t.generate(2000, 1).unwrap();
-    let r = dmc::eval::reference_metrics(&t, &held, 2, &[100, 0, 0, 0]).unwrap();
+    let r = dmc::eval::reference_metrics(&t, &held, 2, &[100, 50, 0, 0]).unwrap();
+    // rates on the whole draw; distances on the first rows of each mode, the model's counts
     assert_eq!((r.samples, r.accuracy, r.spurious_rate), (2000, 1.0, Some(0.0)));
-    assert_eq!(r.per_mode[0].fidelity_rows, 100, "capped at the model's n");
-    assert_eq!(r.per_mode[1].fidelity_rows, r.per_mode[1].count.min(r.per_mode[1].held_out));
+    assert_eq!(r.per_mode[0].held_out, held.mode_counts()[0]);
+    assert_eq!((r.per_mode[0].fidelity_rows, r.per_mode[1].fidelity_rows), (100, 50));
+    assert_eq!((r.per_mode[2].fidelity_rows, r.per_mode[2].precision), (0, None), "not compared");
+    assert_eq!(r.per_mode[2].energy_distance, None);
+    assert!(r.per_mode[2].accuracy == Some(1.0) && r.per_mode[2].count > 0);
     assert!(r.precision.unwrap() > 0.85 && r.recall.unwrap() > 0.85, "{r}");
-    assert!(r.precision.unwrap() < 1.0 && r.energy_distance.unwrap() > 0.0, "another draw, not a copy: {r}");
-    assert_eq!(r, dmc::eval::reference_metrics(&t, &held, 2, &[100, 0, 0, 0]).unwrap());
+    assert!(r.energy_distance.unwrap() > 0.0, "another draw, not a copy: {r}");
+    assert_eq!(r, dmc::eval::reference_metrics(&t, &held, 2, &[100, 50, 0, 0]).unwrap());
 }
 
 #[test]

@@ -34,7 +34,7 @@ pub struct PrecisionRecall {
 
 /// Squared Euclidean distance, accumulated in eight f32 lanes (vectorises) and then summed in
 /// a fixed order. Exactly symmetric: `(x - y)^2 == (y - x)^2` in floating point.
-fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
+pub(crate) fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
     let mut acc = [0f32; 8];
     let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
     let (ra, rb) = (ca.remainder(), cb.remainder());

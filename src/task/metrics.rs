@@ -13,7 +13,7 @@ use std::fmt;
 use rayon::prelude::*;
 use serde::{Deserialize, Deserializer, Serialize};
 
-use super::fidelity::{covariance_ratios_2d, precision_recall, PR_K};
+use super::fidelity::{covariance_ratios_2d, precision_recall, sq_dist, PR_K};
 
 use crate::error::{Error, Result};
 use crate::rng::PhiloxStream;
@@ -21,6 +21,9 @@ use crate::rng::PhiloxStream;
 /// Largest number of rows of each side used by [`energy_distance_bounded`] (keeps the exact
 /// O(n m) statistic within about 12 M pair distances per mode).
 pub const ENERGY_MAX_ROWS: usize = 2000;
+/// Fewest rows a side [`Metrics::with_fidelity`] reports precision and recall from: with only a
+/// few more rows than k, every k-NN ball spans most of its set and both numbers say nothing.
+pub const FIDELITY_MIN_ROWS: usize = 4 * PR_K;
 /// Philox tag of the energy-distance subsamples.
 const TAG_ENERGY: u32 = 0x454e_5247;
 
@@ -211,8 +214,8 @@ impl Metrics {
         for m in self.per_mode.iter_mut() {
             let h = rows_of(held_out_x, held_out_labels, m.mode, dim);
             m.held_out = h.len() / dim.max(1);
-            if m.count > 0 && m.held_out > 0 {
-                let s = rows_of(samples, requested, m.mode, dim);
+            let s = rows_of(samples, requested, m.mode, dim);
+            if !s.is_empty() && m.held_out > 0 {
                 m.energy_distance =
                     Some(energy_distance_bounded(&s, &h, dim, ENERGY_MAX_ROWS, m.mode as u64));
             }
@@ -227,9 +230,8 @@ impl Metrics {
 
     /// Fill in precision and recall (SPEC §1.4b, k = [`PR_K`]): per requested mode L between the
     /// points (the task's fidelity space, `dim` values a row) of the samples requested as L and
-    /// of the held-out rows labelled L, on the first `min` rows of each side, or at most
-    /// `max_rows[L]` where that is given and non-zero (so a reference can use the model's n);
-    /// and their means.
+    /// of the held-out rows labelled L, on the first `n = min` rows of each side, reported when
+    /// `n >= FIDELITY_MIN_ROWS`; and their means.
     pub fn with_fidelity(
         mut self,
         samples: &[f32],
@@ -237,16 +239,12 @@ impl Metrics {
         held_out_x: &[f32],
         held_out_labels: &[u32],
         dim: usize,
-        max_rows: Option<&[usize]>,
     ) -> Self {
         for m in self.per_mode.iter_mut() {
-            let (mut s, mut h) =
+            let (s, h) =
                 (rows_of(samples, requested, m.mode, dim), rows_of(held_out_x, held_out_labels, m.mode, dim));
-            if let Some(&cap) = max_rows.and_then(|c| c.get(m.mode as usize)).filter(|&&c| c > 0) {
-                s.truncate(cap * dim);
-                h.truncate(cap * dim);
-            }
-            let pr = precision_recall(&s, &h, dim, PR_K);
+            m.held_out = h.len() / dim.max(1);
+            let pr = precision_recall(&s, &h, dim, PR_K).filter(|p| p.n >= FIDELITY_MIN_ROWS);
             m.precision = pr.map(|p| p.precision);
             m.recall = pr.map(|p| p.recall);
             m.fidelity_rows = pr.map_or(0, |p| p.n);
@@ -266,10 +264,12 @@ impl Metrics {
         held_out_x: &[f32],
         held_out_labels: &[u32],
     ) -> Self {
-        for m in self.per_mode.iter_mut().filter(|m| m.count > 0) {
+        for m in self.per_mode.iter_mut() {
             let (s, h) =
                 (rows_of(samples, requested, m.mode, 2), rows_of(held_out_x, held_out_labels, m.mode, 2));
-            m.cov_ratio = Some(covariance_ratios_2d(&s, &h).to_vec());
+            if !s.is_empty() {
+                m.cov_ratio = Some(covariance_ratios_2d(&s, &h).to_vec());
+            }
         }
         let ratios: Vec<&Vec<f64>> = self.per_mode.iter().filter_map(|m| m.cov_ratio.as_ref()).collect();
         self.cov_ratio = (!ratios.is_empty())
@@ -288,8 +288,9 @@ fn rows_of(x: &[f32], labels: &[u32], l: u32, dim: usize) -> Vec<f32> {
     x.chunks_exact(dim).zip(labels).filter(|(_, &m)| m == l).flat_map(|(r, _)| r.iter().copied()).collect()
 }
 
-/// Mean Euclidean distance over all pairs (rows of `a`, rows of `b`), in f64. Rows of `a` run in
-/// parallel but their sums are added in row order, so the result never depends on the threads.
+/// Mean Euclidean distance over all pairs (rows of `a`, rows of `b`): squared distances in f32
+/// lanes (the vectorised kernel precision/recall use), their roots summed in f64. Rows of `a` run
+/// in parallel but their sums are added in row order, so the result never depends on the threads.
 fn mean_pair_distance(a: &[f32], b: &[f32], d: usize) -> f64 {
     let (na, nb) = (a.len() / d, b.len() / d);
     if na == 0 || nb == 0 {
@@ -297,11 +298,7 @@ fn mean_pair_distance(a: &[f32], b: &[f32], d: usize) -> f64 {
     }
     let per_row: Vec<f64> = a
         .par_chunks_exact(d)
-        .map(|ra| {
-            b.chunks_exact(d)
-                .map(|rb| ra.iter().zip(rb).map(|(&x, &y)| ((x - y) as f64).powi(2)).sum::<f64>().sqrt())
-                .sum::<f64>()
-        })
+        .map(|ra| b.chunks_exact(d).map(|rb| (sq_dist(ra, rb) as f64).sqrt()).sum::<f64>())
         .collect();
     per_row.iter().sum::<f64>() / (na as f64 * nb as f64)
 }

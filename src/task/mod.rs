@@ -200,9 +200,10 @@ pub fn fidelity_points_of<T: Task + ?Sized>(task: &T, samples: &Samples<'_>, sce
 
 /// Fill in what compares `samples` (scenes from `scenes`) with the held-out rows of
 /// `reference`, per requested mode against the rows labelled that mode: the energy distance on
-/// raw samples (tasks that report it), precision and recall in the fidelity space (at most
-/// `max_rows[L]` rows a side where given; [`Metrics::with_fidelity`]) and the covariance
-/// ratios (toy2d).
+/// raw samples (tasks that report it), precision and recall in the fidelity space
+/// ([`Metrics::with_fidelity`]) and the covariance ratios (toy2d). With `max_rows`, only the
+/// first `max_rows[L]` samples requested as L enter these (a data reference sized like a model's
+/// evaluation, so both face the same sample-size bias); the task's own rates in `m` are untouched.
 pub fn compare<T: Task + ?Sized>(
     task: &T,
     m: Metrics,
@@ -211,19 +212,42 @@ pub fn compare<T: Task + ?Sized>(
     reference: &Dataset,
     max_rows: Option<&[usize]>,
 ) -> Metrics {
+    let d = task.dim();
+    let kept: Option<Vec<usize>> = max_rows.map(|cap| {
+        let mut seen = vec![0usize; task.modes()];
+        (0..samples.len())
+            .filter(|&i| {
+                let l = samples.requested[i] as usize;
+                seen[l] += 1;
+                seen[l] <= cap.get(l).copied().unwrap_or(0)
+            })
+            .collect()
+    });
+    let (x, requested, rows): (Vec<f32>, Vec<u32>, Option<Vec<usize>>) = match &kept {
+        Some(k) => (
+            k.iter().flat_map(|&i| samples.x[i * d..(i + 1) * d].iter().copied()).collect(),
+            k.iter().map(|&i| samples.requested[i]).collect(),
+            samples.scenes.map(|s| k.iter().map(|&i| s[i]).collect()),
+        ),
+        None => (Vec::new(), Vec::new(), None),
+    };
+    let samples = match &kept {
+        Some(_) => Samples { x: &x, requested: &requested, scenes: rows.as_deref() },
+        None => *samples,
+    };
     let mut m = m;
     if task.has_energy() {
-        m = m.with_energy(samples.x, samples.requested, &reference.x, &reference.labels, task.dim());
+        m = m.with_energy(samples.x, samples.requested, &reference.x, &reference.labels, d);
     }
     let fd = task.fidelity_dim();
-    let points = fidelity_points_of(task, samples, scenes);
-    let rows: Vec<usize> = (0..reference.len()).collect();
+    let points = fidelity_points_of(task, &samples, scenes);
+    let all: Vec<usize> = (0..reference.len()).collect();
     let data = fidelity_points_of(
         task,
-        &Samples { x: &reference.x, requested: &reference.labels, scenes: Some(&rows) },
+        &Samples { x: &reference.x, requested: &reference.labels, scenes: Some(&all) },
         reference,
     );
-    m = m.with_fidelity(&points, samples.requested, &data, &reference.labels, fd, max_rows);
+    m = m.with_fidelity(&points, samples.requested, &data, &reference.labels, fd);
     if task.has_covariance_ratios() && fd == 2 {
         m = m.with_covariance_2d(&points, samples.requested, &data, &reference.labels);
     }
