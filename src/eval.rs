@@ -16,7 +16,7 @@ use crate::task::{compare, Metrics, Samples, Task};
 /// Seed of the held-out data `dmc eval` generates (training defaults to data seed 0).
 pub const HELD_OUT_SEED: u64 = 0x00e7_a15e_ed00;
 /// The second held-out draw (the data reference) uses seed `held_out_seed ^ REFERENCE_SEED_XOR`.
-pub const REFERENCE_SEED_XOR: u64 = 0x5eed_0f_da7a;
+pub const REFERENCE_SEED_XOR: u64 = 0x005e_ed0f_da7a;
 
 /// What to sample for an evaluation.
 #[derive(Clone, Debug, Serialize)]
