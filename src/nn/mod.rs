@@ -13,6 +13,8 @@ pub mod layers;
 pub mod mlp;
 mod mlp_backward;
 #[cfg(test)]
+mod pins;
+#[cfg(test)]
 mod reference;
 pub mod scalar;
 pub mod tape;
