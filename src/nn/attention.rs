@@ -17,6 +17,27 @@ pub struct AttnScratch<F> {
     pub p: Vec<F>,
 }
 
+/// What one attention layer's recorded forward keeps for its backward: its own `q, k, v, att`
+/// (the forward works in them instead of the shared scratch) and the attention weights `probs`
+/// (`[seqs, heads, lq, lk]`, or `[heads, nq, m]` for cached keys; 0 for masked keys and fully
+/// masked queries).
+#[derive(Clone, Debug, Default)]
+pub(crate) struct AttnTape<F> {
+    pub s: AttnScratch<F>,
+    pub probs: Vec<F>,
+}
+
+/// Where a forward works: in its record `tape` (kept for the backward), or in the shared `ws`.
+fn site<'a, F>(
+    tape: Option<&'a mut AttnTape<F>>,
+    ws: &'a mut AttnScratch<F>,
+) -> (&'a mut AttnScratch<F>, Option<&'a mut Vec<F>>) {
+    match tape {
+        Some(t) => (&mut t.s, Some(&mut t.probs)),
+        None => (ws, None),
+    }
+}
+
 /// Keys and values of a fixed key sequence, projected once (cross-attention to a scene).
 #[derive(Clone, Debug)]
 pub struct CachedKv<F> {
@@ -76,7 +97,7 @@ impl<F: Scalar> Attention<F> {
         s: &mut AttnScratch<F>,
         out: &mut [F],
     ) {
-        self.run(xq, lq, xkv, lk, seqs, mask, s, out, false, None)
+        self.run(xq, lq, xkv, lk, seqs, mask, s, None, out, false)
     }
 
     /// As [`Attention::forward`], adding the layer output to `out` (a residual connection).
@@ -92,12 +113,11 @@ impl<F: Scalar> Attention<F> {
         s: &mut AttnScratch<F>,
         out: &mut [F],
     ) {
-        self.run(xq, lq, xkv, lk, seqs, mask, s, out, true, None)
+        self.run(xq, lq, xkv, lk, seqs, mask, s, None, out, true)
     }
 
-    /// The forward of [`Attention::forward`] (or its residual form); with `probs`, also record the
-    /// attention weights `[seqs, heads, lq, lk]` (0 for masked keys and fully masked queries) for
-    /// the backward, which then also reads `q, k, v, att` left in `s`.
+    /// The one attention walk, [`Attention::forward`] (or its residual form) working in `ws`, or
+    /// with a tape in the tape, which then holds what the backward reads.
     #[allow(clippy::too_many_arguments)]
     pub(crate) fn run(
         &self,
@@ -107,11 +127,12 @@ impl<F: Scalar> Attention<F> {
         lk: usize,
         seqs: usize,
         mask: Option<&[bool]>,
-        s: &mut AttnScratch<F>,
+        ws: &mut AttnScratch<F>,
+        tape: Option<&mut AttnTape<F>>,
         out: &mut [F],
         residual: bool,
-        probs: Option<&mut Vec<F>>,
     ) {
+        let (s, probs) = site(tape, ws);
         let w = self.width();
         let (nq, nk) = (seqs * lq, seqs * lk);
         if let Some(m) = mask {
@@ -175,20 +196,21 @@ impl<F: Scalar> Attention<F> {
         s: &mut AttnScratch<F>,
         out: &mut [F],
     ) {
-        self.run_cached(xq, nq, kv, s, out, None)
+        self.run_cached(xq, nq, kv, s, None, out)
     }
 
-    /// [`Attention::forward_cached_residual`]; with `probs`, also record the attention weights
-    /// `[heads, nq, kv.len]` for the backward (which also reads `q` and `att` left in `s`).
+    /// The one cached-keys walk, [`Attention::forward_cached_residual`] working in `ws`, or with a
+    /// tape in the tape (the backward reads `q`, `att` and the weights).
     pub(crate) fn run_cached(
         &self,
         xq: &[F],
         nq: usize,
         kv: &CachedKv<F>,
-        s: &mut AttnScratch<F>,
+        ws: &mut AttnScratch<F>,
+        tape: Option<&mut AttnTape<F>>,
         out: &mut [F],
-        probs: Option<&mut Vec<F>>,
     ) {
+        let (s, probs) = site(tape, ws);
         let w = self.width();
         let (heads, dh, m) = (self.heads, w / self.heads, kv.len);
         let q = scratch(&mut s.q, nq * w);

@@ -4,17 +4,9 @@
 //! `dS = P (dP - rowsum(P dP))`, `dq = scale dS k`, `dk = scale dS^T q`, `dv = P^T dA`.
 //! Masked keys and fully masked queries have `P = 0`, so no gradient reaches or leaves them.
 
-use super::attention::{Attention, AttnScratch, CachedKv};
+use super::attention::{Attention, AttnTape, CachedKv};
 use super::layers::{dot, scratch};
 use super::scalar::Scalar;
-
-/// What one attention layer's recorded forward keeps: `q, k, v, att` in `s` and the attention
-/// weights in `probs` (`[seqs, heads, lq, lk]`, or `[heads, nq, m]` for cached keys).
-#[derive(Clone, Debug, Default)]
-pub(crate) struct AttnTape<F> {
-    pub s: AttnScratch<F>,
-    pub probs: Vec<F>,
-}
 
 /// Backward scratch shared by every attention layer of a network.
 #[derive(Clone, Debug, Default)]
@@ -34,35 +26,7 @@ fn axpy<F: Scalar>(a: F, x: &[F], y: &mut [F]) {
 }
 
 impl<F: Scalar> Attention<F> {
-    /// `out += attention(xq, xkv)` as [`Attention::forward_residual`], recorded into `tape`.
-    #[allow(clippy::too_many_arguments)]
-    pub(crate) fn forward_record(
-        &self,
-        xq: &[F],
-        lq: usize,
-        xkv: &[F],
-        lk: usize,
-        seqs: usize,
-        mask: Option<&[bool]>,
-        tape: &mut AttnTape<F>,
-        out: &mut [F],
-    ) {
-        self.run(xq, lq, xkv, lk, seqs, mask, &mut tape.s, out, true, Some(&mut tape.probs));
-    }
-
-    /// `out += attention(xq, cached keys)` as [`Attention::forward_cached_residual`], recorded.
-    pub(crate) fn forward_cached_record(
-        &self,
-        xq: &[F],
-        nq: usize,
-        kv: &CachedKv<F>,
-        tape: &mut AttnTape<F>,
-        out: &mut [F],
-    ) {
-        self.run_cached(xq, nq, kv, &mut tape.s, out, Some(&mut tape.probs));
-    }
-
-    /// Backward of [`Attention::forward_record`] for `d_out [seqs*lq, W]`: adds the query-side
+    /// Backward of a recorded [`Attention::run`] for `d_out [seqs*lq, W]`: adds the query-side
     /// input gradient into `d_xq`, and the key/value-side one into `kv.1` (`kv = (xkv, d_xkv)`;
     /// `None` for self-attention, where `xkv` is `xq` and both go into `d_xq`). With `grad`, adds
     /// the weight gradients of `q, k, v, o`.
@@ -139,7 +103,7 @@ impl<F: Scalar> Attention<F> {
         self.v.backward_input(dv, nk, d_xkv, true);
     }
 
-    /// Backward of [`Attention::forward_cached_record`] with the keys and values frozen (a
+    /// Backward of a recorded [`Attention::run_cached`] with the keys and values frozen (a
     /// scene encoded once, guidance): adds `d(out)/d(xq)^T d_out` into `d_xq [nq, W]`.
     pub(crate) fn backward_cached(
         &self,
@@ -181,6 +145,7 @@ impl<F: Scalar> Attention<F> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::nn::attention::AttnScratch;
     use crate::nn::backward::fd::*;
     use crate::nn::layers::Linear;
     use crate::nn::reference::randn;
@@ -226,7 +191,18 @@ mod tests {
         let mut tape = AttnTape::default();
         let mut out = vec![0.0; seqs * lq * w];
         let kv_in = xkv.unwrap_or(xq);
-        a.forward_record(xq, lq, kv_in, lk, seqs, Some(mask), &mut tape, &mut out);
+        a.run(
+            xq,
+            lq,
+            kv_in,
+            lk,
+            seqs,
+            Some(mask),
+            &mut AttnScratch::default(),
+            Some(&mut tape),
+            &mut out,
+            true,
+        );
         // recording does not change the forward, bit for bit
         let mut plain = vec![0.0; seqs * lq * w];
         a.forward(xq, lq, kv_in, lk, seqs, Some(mask), &mut AttnScratch::default(), &mut plain);
@@ -303,7 +279,18 @@ mod tests {
         // masked keys' features cannot matter to the gradient either
         let mut tape = AttnTape::default();
         let mut out = vec![0.0; seqs * lq * w];
-        a.forward_record(&xq, lq, &xkv, lk, seqs, Some(&mask), &mut tape, &mut out);
+        a.run(
+            &xq,
+            lq,
+            &xkv,
+            lk,
+            seqs,
+            Some(&mask),
+            &mut AttnScratch::default(),
+            Some(&mut tape),
+            &mut out,
+            true,
+        );
         let mut gs = AttnGradScratch::default();
         let d_out = randn(2, 7, seqs * lq * w);
         let grad = |tape: &AttnTape<f64>, xkv: &[f64], gs: &mut AttnGradScratch<f64>| {
@@ -328,7 +315,18 @@ mod tests {
             assert!(dkv1[j * w..(j + 1) * w].iter().all(|&v| v == 0.0), "masked key {j} got a gradient");
             xkv[j * w..(j + 1) * w].fill(1e3);
         }
-        a.forward_record(&xq, lq, &xkv, lk, seqs, Some(&mask), &mut tape, &mut out);
+        a.run(
+            &xq,
+            lq,
+            &xkv,
+            lk,
+            seqs,
+            Some(&mask),
+            &mut AttnScratch::default(),
+            Some(&mut tape),
+            &mut out,
+            true,
+        );
         let (dq2, _) = grad(&tape, &xkv, &mut gs);
         assert_eq!(dq1, dq2);
     }
@@ -344,13 +342,13 @@ mod tests {
         let mut gs = AttnGradScratch::default();
         let mut t1 = AttnTape::default();
         let mut o1 = vec![0.0; nq * w];
-        a.forward_record(&xq, nq, &xkv, lk, 1, Some(&mask), &mut t1, &mut o1);
+        a.run(&xq, nq, &xkv, lk, 1, Some(&mask), &mut AttnScratch::default(), Some(&mut t1), &mut o1, true);
         let (mut d1, mut dkv) = (vec![0.0; nq * w], vec![0.0; lk * w]);
         a.backward(&t1, &xq, nq, Some((&xkv, &mut dkv)), lk, 1, Some(&mask), &d_out, &mut gs, None, &mut d1);
         let kv = a.cache_kv(&xkv, lk, &mask);
         let mut t2 = AttnTape::default();
         let mut o2 = vec![0.0; nq * w];
-        a.forward_cached_record(&xq, nq, &kv, &mut t2, &mut o2);
+        a.run_cached(&xq, nq, &kv, &mut AttnScratch::default(), Some(&mut t2), &mut o2);
         let mut o3 = vec![0.0; nq * w];
         a.forward_cached_residual(&xq, nq, &kv, &mut AttnScratch::default(), &mut o3);
         assert_eq!(o2, o3, "recording changes nothing");
@@ -359,7 +357,7 @@ mod tests {
         assert!(rel(&d2, &d1) < 1e-13);
         // no real key: no gradient
         let kv0 = a.cache_kv(&xkv, lk, &[false; 5]);
-        a.forward_cached_record(&xq, nq, &kv0, &mut t2, &mut o2);
+        a.run_cached(&xq, nq, &kv0, &mut AttnScratch::default(), Some(&mut t2), &mut o2);
         let mut d3 = vec![0.0; nq * w];
         a.backward_cached(&t2, &kv0, nq, &d_out, &mut gs, &mut d3);
         assert!(d3.iter().all(|&v| v == 0.0));

@@ -14,6 +14,7 @@ pub mod mlp;
 mod mlp_backward;
 #[cfg(test)]
 mod pins;
+mod record;
 #[cfg(test)]
 mod reference;
 pub mod scalar;

@@ -5,11 +5,12 @@
 
 use crate::error::{Error, Result};
 
-use super::denoiser::{Denoiser, Extra, Net, StepTable};
+use super::denoiser::{Denoiser, Extra, Net, StepTable, Workspace};
 use super::grad::Grads;
-use super::mlp_backward::{MlpTape, TimeIn};
+use super::mlp::MlpTape;
+use super::record::TimeIn;
 use super::scalar::Scalar;
-use super::transformer_backward::{CtxIn, TfTape};
+use super::transformer::{CtxIn, TfTape};
 
 /// One scene per row for a training batch (SPEC §4 user data `ctx [N,M,C]`, `ctx_mask [N,M]`).
 #[derive(Clone, Copy, Debug)]
@@ -55,6 +56,8 @@ enum Recorded {
 /// packing aside). Each forward overwrites the previous record.
 #[derive(Clone, Debug, Default)]
 pub struct Tape<F> {
+    /// The forward walk's working buffers (what it keeps is copied into `mlp` or `tf`).
+    ws: Workspace<F>,
     mlp: MlpTape<F>,
     tf: TfTape<F>,
     recorded: Recorded,
@@ -187,14 +190,14 @@ impl<F: Scalar> Denoiser<F> {
         tape.recorded = Recorded::Nothing; // until the record is complete
         match &self.net {
             Net::Mlp(m) => {
-                m.forward_record(x, rows, TimeIn::Rows(ts), extra.cond, extra.labels, &mut tape.mlp, out)
+                m.run(x, rows, TimeIn::Rows(ts), extra.cond, extra.labels, &mut tape.ws, &mut tape.mlp, out)
             }
             Net::Transformer(t) => {
                 let ctx = match extra.scenes {
                     Some(s) => CtxIn::Rows { ctx: s.ctx, mask: s.mask, tokens: s.tokens },
                     None => CtxIn::None,
                 };
-                t.forward_record(x, rows, TimeIn::Rows(ts), extra.labels, ctx, &mut tape.tf, out)
+                t.run(x, rows, TimeIn::Rows(ts), extra.labels, ctx, &mut tape.ws, &mut tape.tf, out)
             }
         }
         tape.mark(Recorded::Train, rows, matches!(self.net, Net::Mlp(_)));
@@ -235,12 +238,19 @@ impl<F: Scalar> Denoiser<F> {
         let out = &mut out[..rows * d];
         tape.recorded = Recorded::Nothing;
         match &self.net {
-            Net::Mlp(m) => {
-                m.forward_record(x, rows, TimeIn::Table(table), extra.cond, extra.labels, &mut tape.mlp, out)
-            }
+            Net::Mlp(m) => m.run(
+                x,
+                rows,
+                TimeIn::Table(table),
+                extra.cond,
+                extra.labels,
+                &mut tape.ws,
+                &mut tape.mlp,
+                out,
+            ),
             Net::Transformer(t) => {
                 let ctx = extra.ctx.map_or(CtxIn::None, CtxIn::Scene);
-                t.forward_record(x, rows, TimeIn::Table(table), extra.labels, ctx, &mut tape.tf, out)
+                t.run(x, rows, TimeIn::Table(table), extra.labels, ctx, &mut tape.ws, &mut tape.tf, out)
             }
         }
         tape.mark(Recorded::Frozen, rows, matches!(self.net, Net::Mlp(_)));

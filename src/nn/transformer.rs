@@ -7,11 +7,14 @@
 use crate::error::{Error, Result};
 use crate::tensor::Weights;
 
-use super::attention::{Attention, AttnScratch, CachedKv};
+use super::attention::{Attention, AttnScratch, AttnTape, CachedKv};
+use super::backward::TimeTape;
 use super::config::TransformerConfig;
 use super::denoiser::{Extra, StepTable, Workspace};
 use super::layers::{gelu_inplace, load_tensor, scratch, LayerNorm, Linear, TimeEmbed};
+use super::record::{keep, Recorder, TimeIn};
 use super::scalar::Scalar;
+use super::transformer_backward::TfScratch;
 
 /// A position-wise MLP `l2(gelu(l1(x)))` (`mlp.{l1,l2}`).
 #[derive(Clone, Debug)]
@@ -28,10 +31,13 @@ impl<F: Scalar> FeedForward<F> {
         })
     }
 
-    /// `y += l2(gelu(l1(x)))` over `n` tokens, `hid` scratch of `n * rW`.
-    fn forward_residual(&self, x: &[F], n: usize, hid: &mut [F], y: &mut [F]) {
-        let hid = &mut hid[..n * self.l1.out];
+    /// `y += l2(gelu(l1(x)))` over `n` tokens working in `hid`; with `z`, keeps `l1(x)` there.
+    fn run(&self, x: &[F], n: usize, hid: &mut Vec<F>, z: Option<&mut Vec<F>>, y: &mut [F]) {
+        let hid = scratch(hid, n * self.l1.out);
         self.l1.forward(x, n, hid);
+        if let Some(z) = z {
+            keep(z, hid);
+        }
         gelu_inplace(hid);
         self.l2.forward_residual(hid, n, y);
     }
@@ -68,6 +74,135 @@ pub struct DecoderLayer<F> {
 pub struct ContextEncoder<F> {
     pub ctx_in: Linear<F>,
     pub layers: Vec<EncoderLayer<F>>,
+}
+
+impl<F: Scalar> ContextEncoder<F> {
+    /// The encoder's one walk: `e [seqs*m, W] = ctx_layers(ctx_in(ctx))` for `seqs` scenes of
+    /// `m` tokens (`ctx [seqs*m, C]`, key padding `mask [seqs*m]`), working in `n`, `hid` and
+    /// `attn`; with `tape`, also keeps each layer's record.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn run(
+        &self,
+        ctx: &[F],
+        m: usize,
+        seqs: usize,
+        mask: &[bool],
+        (n, hid, attn): (&mut Vec<F>, &mut Vec<F>, &mut AttnScratch<F>),
+        mut tape: Option<&mut Vec<EncTape<F>>>,
+        e: &mut Vec<F>,
+    ) {
+        let (nm, wd) = (seqs * m, self.ctx_in.out);
+        let e = scratch(e, nm * wd);
+        let n = scratch(n, nm * wd);
+        self.ctx_in.forward(ctx, nm, e);
+        if let Some(t) = tape.as_deref_mut() {
+            t.resize_with(self.layers.len(), Default::default);
+        }
+        for (i, layer) in self.layers.iter().enumerate() {
+            let mut lt = tape.as_deref_mut().map(|t| &mut t[i]);
+            layer.ln1.forward(e, nm, n);
+            if let Some(lt) = lt.as_deref_mut() {
+                keep(&mut lt.ea, e);
+                keep(&mut lt.n1, n);
+            }
+            layer.attn.run(
+                n,
+                m,
+                n,
+                m,
+                seqs,
+                Some(mask),
+                attn,
+                lt.as_deref_mut().map(|t| &mut t.attn),
+                e,
+                true,
+            );
+            layer.ln2.forward(e, nm, n);
+            if let Some(lt) = lt.as_deref_mut() {
+                keep(&mut lt.eb, e);
+                keep(&mut lt.n2, n);
+            }
+            layer.mlp.run(n, nm, hid, lt.map(|t| &mut t.z), e);
+        }
+    }
+}
+
+/// The context of a forward.
+#[derive(Clone, Copy, Debug)]
+pub(crate) enum CtxIn<'a, F> {
+    None,
+    /// One encoded scene for every row (frozen).
+    Scene(&'a SceneContext<F>),
+    /// One scene per row (training, recorded only): features `[rows, tokens, C]`, key padding
+    /// mask `[rows, tokens]`.
+    Rows {
+        ctx: &'a [F],
+        mask: &'a [bool],
+        tokens: usize,
+    },
+}
+
+/// Which context a tape was recorded with.
+#[derive(Clone, Debug, PartialEq, Eq, Default)]
+pub(crate) enum CtxMode {
+    #[default]
+    None,
+    Scene,
+    Rows,
+}
+
+/// One context encoder block's record: the stream entering each sub-block, its normalised
+/// input, the attention record and the MLP's pre-activation.
+#[derive(Clone, Debug, Default)]
+pub(crate) struct EncTape<F> {
+    pub(super) ea: Vec<F>,
+    pub(super) n1: Vec<F>,
+    pub(super) attn: AttnTape<F>,
+    pub(super) eb: Vec<F>,
+    pub(super) n2: Vec<F>,
+    pub(super) z: Vec<F>,
+}
+
+/// One denoiser layer's record, as [`EncTape`] with the cross-attention sub-block.
+#[derive(Clone, Debug, Default)]
+pub(crate) struct DecTape<F> {
+    pub(super) sa: Vec<F>,
+    pub(super) n1: Vec<F>,
+    pub(super) self_attn: AttnTape<F>,
+    pub(super) sb: Vec<F>,
+    pub(super) n2: Vec<F>,
+    pub(super) cross: AttnTape<F>,
+    pub(super) sc: Vec<F>,
+    pub(super) n3: Vec<F>,
+    pub(super) z: Vec<F>,
+}
+
+/// What the transformer's forward records for its backward, plus the backward's scratch.
+#[derive(Clone, Debug, Default)]
+pub(crate) struct TfTape<F> {
+    pub(super) rows: usize,
+    pub(super) per_row: bool,
+    pub(super) x: Vec<F>,
+    pub(super) labels: Vec<usize>,
+    pub(super) time: TimeTape<F>,
+    pub(super) mode: CtxMode,
+    /// Context tokens per row (per-row scenes).
+    pub(super) m: usize,
+    /// Per-row scene features with masked tokens zeroed (they cannot matter, and must not turn
+    /// a zero gradient into NaN in `dW = dY^T X`), and the mask.
+    pub(super) ctx: Vec<F>,
+    pub(super) mask: Vec<bool>,
+    /// A shared scene's cross-attention keys and values (copied, so the tape owns its inputs).
+    pub(super) kv: Vec<CachedKv<F>>,
+    pub(super) enc: Vec<EncTape<F>>,
+    /// Encoder output `[rows*m, W]` (per-row scenes).
+    pub(super) e: Vec<F>,
+    pub(super) dec: Vec<DecTape<F>>,
+    /// The input of `out_ln`, `S [rows*(P+1), W]`.
+    pub(super) s: Vec<F>,
+    /// `out_ln` of the data tokens `[rows*P, W]`.
+    pub(super) nout: Vec<F>,
+    pub(super) scratch: TfScratch<F>,
 }
 
 /// One encoded scene: the encoder output and every layer's cross-attention keys and values of
@@ -176,7 +311,7 @@ impl<F: Scalar> Transformer<F> {
     /// Encode one scene `ctx [m, C]`, `mask [m]`, and cache each layer's cross-attention K and V.
     pub fn encode_context(&self, ctx: &[F], mask: &[bool], m: usize) -> Result<SceneContext<F>> {
         let enc = self.ctx.as_ref().ok_or_else(|| Error::invalid("this model takes no scene context"))?;
-        let (c, wd) = (enc.ctx_in.inp, self.cfg.width);
+        let c = enc.ctx_in.inp;
         if ctx.len() != m * c || mask.len() != m {
             return Err(Error::data(format!(
                 "scene context has {} features and {} mask entries, expected {m} x {c} and {m}",
@@ -187,23 +322,14 @@ impl<F: Scalar> Transformer<F> {
         if let Some(i) = (0..m).find(|&i| mask[i] && ctx[i * c..(i + 1) * c].iter().any(|v| !v.is_finite())) {
             return Err(Error::data(format!("scene context token {i} has a non-finite feature")));
         }
-        let mut e = vec![F::zero(); m * wd];
-        enc.ctx_in.forward(ctx, m, &mut e);
-        let mut n = vec![F::zero(); m * wd];
-        let mut hid = vec![F::zero(); m * self.cfg.ratio * wd];
-        let mut s = AttnScratch::default();
-        for l in &enc.layers {
-            l.ln1.forward(&e, m, &mut n);
-            l.attn.forward_residual(&n, m, &n, m, 1, Some(mask), &mut s, &mut e);
-            l.ln2.forward(&e, m, &mut n);
-            l.mlp.forward_residual(&n, m, &mut hid, &mut e);
-        }
+        let (mut e, mut n, mut hid) = (Vec::new(), Vec::new(), Vec::new());
+        enc.run(ctx, m, 1, mask, (&mut n, &mut hid, &mut AttnScratch::default()), None, &mut e);
         let kv =
             self.layers.iter().map(|l| l.cross.as_ref().expect("context model").attn.cache_kv(&e, m, mask));
         Ok(SceneContext { tokens: m, mask: mask.to_vec(), kv: kv.collect(), encoded: e })
     }
 
-    /// `out [rows, D] = xhat_0`.
+    /// `out [rows, D] = xhat_0` at the step of `table`: [`Transformer::run`] recording nothing.
     pub fn forward(
         &self,
         x: &[F],
@@ -213,13 +339,79 @@ impl<F: Scalar> Transformer<F> {
         ws: &mut Workspace<F>,
         out: &mut [F],
     ) {
+        let ctx = extra.ctx.map_or(CtxIn::None, CtxIn::Scene);
+        self.run(x, rows, TimeIn::Table(table), extra.labels, ctx, ws, (), out)
+    }
+
+    /// The transformer's one forward walk, `out [rows, D] = xhat_0` with the working buffers in
+    /// `ws`. With a tape, also keeps what [`Transformer::backward`] reads (copies, and each
+    /// attention layer works in its own record; the arithmetic is the same either way). Per-row
+    /// steps and per-row scenes (training) need a tape.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn run<R: Recorder<TfTape<F>>>(
+        &self,
+        x: &[F],
+        rows: usize,
+        time: TimeIn<F>,
+        labels: Option<&[u32]>,
+        ctx: CtxIn<F>,
+        ws: &mut Workspace<F>,
+        mut rec: R,
+        out: &mut [F],
+    ) {
         let (pn, wd) = (self.cfg.tokens, self.cfg.width);
         let l = pn + 1;
         let nt = rows * l;
+        let null = self.cfg.labels.unwrap_or(0);
+        let label = |r: usize| labels.map_or(null, |lb| lb[r] as usize);
         let Workspace { a, b, hid, tok, attn } = ws;
+        if let Some(tp) = rec.tape() {
+            (tp.rows, tp.per_row) = (rows, time.per_row());
+            keep(&mut tp.x, &x[..rows * self.cfg.dim]);
+            tp.labels.clear();
+            if self.label_emb.is_some() {
+                tp.labels.extend((0..rows).map(label));
+            }
+            tp.dec.resize_with(self.layers.len(), Default::default);
+            tp.mode = match ctx {
+                CtxIn::None => CtxMode::None,
+                CtxIn::Scene(_) => CtxMode::Scene,
+                CtxIn::Rows { .. } => CtxMode::Rows,
+            };
+        }
+        match ctx {
+            CtxIn::None => {}
+            CtxIn::Scene(scene) => {
+                if let Some(tp) = rec.tape() {
+                    tp.kv.resize_with(scene.kv.len(), || CachedKv { len: 0, k: Vec::new(), v: Vec::new() });
+                    for (d, s) in tp.kv.iter_mut().zip(&scene.kv) {
+                        d.len = s.len;
+                        keep(&mut d.k, &s.k);
+                        keep(&mut d.v, &s.v);
+                    }
+                }
+            }
+            CtxIn::Rows { ctx, mask, tokens } => {
+                // each row's own scene, encoded inside the pass so that the encoder gets gradients
+                let tp = rec.tape().expect("per-row scenes are recorded");
+                let enc = self.ctx.as_ref().expect("context model");
+                let (c, nm) = (enc.ctx_in.inp, rows * tokens);
+                tp.m = tokens;
+                keep(&mut tp.mask, &mask[..nm]);
+                let cx = scratch(&mut tp.ctx, nm * c);
+                for ((d, sr), &real) in cx.chunks_exact_mut(c).zip(ctx.chunks_exact(c)).zip(mask) {
+                    if real {
+                        d.copy_from_slice(sr);
+                    } else {
+                        d.fill(F::zero());
+                    }
+                }
+                let TfTape { ctx: cx, mask, enc: et, e, .. } = tp;
+                enc.run(&cx[..nm * c], tokens, rows, mask, (&mut *b, &mut *hid, &mut *attn), Some(et), e);
+            }
+        }
         let s = scratch(a, nt * wd);
         let n = scratch(b, nt * wd);
-        let hid = scratch(hid, nt * self.cfg.ratio * wd);
         let tok = scratch(tok, rows * pn * wd);
 
         // data tokens: x viewed as [rows*P, p], tok_in with bias and pos_emb pre-filled
@@ -230,12 +422,22 @@ impl<F: Scalar> Transformer<F> {
             }
         }
         self.tok_in.accumulate(x, rows * pn, tok);
+        if let TimeIn::Rows(ts) = time {
+            self.time.forward_rows(ts, &mut rec.tape().expect("per-row steps are recorded").time);
+        }
+        // the sequence: [temb (+ label)] ++ [tok_in(chunk_j) + pos_emb[j]]
         for r in 0..rows {
             let seq = &mut s[r * l * wd..(r + 1) * l * wd];
             let (t0, rest) = seq.split_at_mut(wd);
-            t0.copy_from_slice(&table.temb);
+            match time {
+                TimeIn::Table(tb) => t0.copy_from_slice(&tb.temb),
+                TimeIn::Rows(_) => {
+                    let tt = &rec.tape().expect("per-row steps are recorded").time;
+                    t0.copy_from_slice(&tt.temb[r * wd..(r + 1) * wd])
+                }
+            }
             if let Some(emb) = &self.label_emb {
-                let lab = extra.labels.map_or(self.cfg.labels.unwrap_or(0), |lb| lb[r] as usize);
+                let lab = label(r);
                 for (v, &e) in t0.iter_mut().zip(&emb[lab * wd..(lab + 1) * wd]) {
                     *v = *v + e;
                 }
@@ -245,14 +447,37 @@ impl<F: Scalar> Transformer<F> {
 
         for (i, layer) in self.layers.iter().enumerate() {
             layer.ln1.forward(s, nt, n);
-            layer.self_attn.forward_residual(n, l, n, l, rows, None, attn, s);
+            if let Some(tp) = rec.tape() {
+                keep(&mut tp.dec[i].sa, s);
+                keep(&mut tp.dec[i].n1, n);
+            }
+            let at = rec.tape().map(|tp| &mut tp.dec[i].self_attn);
+            layer.self_attn.run(n, l, n, l, rows, None, attn, at, s, true);
             if let Some(cross) = &layer.cross {
-                let scene = extra.ctx.expect("context model needs a scene");
                 cross.ln2.forward(s, nt, n);
-                cross.attn.forward_cached_residual(n, nt, &scene.kv[i], attn, s);
+                if let Some(tp) = rec.tape() {
+                    keep(&mut tp.dec[i].sb, s);
+                    keep(&mut tp.dec[i].n2, n);
+                }
+                match ctx {
+                    CtxIn::Scene(scene) => {
+                        let at = rec.tape().map(|tp| &mut tp.dec[i].cross);
+                        cross.attn.run_cached(n, nt, &scene.kv[i], attn, at, s)
+                    }
+                    CtxIn::Rows { tokens, .. } => {
+                        let TfTape { e, mask, dec, .. } = rec.tape().expect("per-row scenes are recorded");
+                        let at = Some(&mut dec[i].cross);
+                        cross.attn.run(n, l, e, tokens, rows, Some(&mask[..]), attn, at, s, true)
+                    }
+                    CtxIn::None => panic!("context model needs a scene"),
+                }
             }
             layer.ln3.forward(s, nt, n);
-            layer.mlp.forward_residual(n, nt, hid, s);
+            if let Some(tp) = rec.tape() {
+                keep(&mut tp.dec[i].sc, s);
+                keep(&mut tp.dec[i].n3, n);
+            }
+            layer.mlp.run(n, nt, hid, rec.tape().map(|tp| &mut tp.dec[i].z), s);
         }
 
         // output tokens 1..=P of each row, out_ln then tok_out straight into out [rows*P, p]
@@ -262,6 +487,10 @@ impl<F: Scalar> Transformer<F> {
                 let dst = &mut tok[(r * pn + j) * wd..(r * pn + j + 1) * wd];
                 self.out_ln.normalize_row(src, &self.out_ln.bias, dst);
             }
+        }
+        if let Some(tp) = rec.tape() {
+            keep(&mut tp.s, s);
+            keep(&mut tp.nout, tok);
         }
         self.tok_out.forward(tok, rows * pn, out);
     }
