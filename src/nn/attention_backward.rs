@@ -169,6 +169,22 @@ mod tests {
         g
     }
 
+    /// `out += attention(xq, xkv)`, recorded into `tape`.
+    #[allow(clippy::too_many_arguments)]
+    fn record(
+        a: &Attention<f64>,
+        xq: &[f64],
+        lq: usize,
+        xkv: &[f64],
+        lk: usize,
+        seqs: usize,
+        mask: &[bool],
+        tape: &mut AttnTape<f64>,
+        out: &mut [f64],
+    ) {
+        a.run(xq, lq, xkv, lk, seqs, Some(mask), &mut AttnScratch::default(), Some(tape), out, true);
+    }
+
     /// `L = sum(wt * (out0 + attention))` for self (`xkv = None`) or cross attention.
     #[allow(clippy::too_many_arguments)]
     fn check(
@@ -191,18 +207,7 @@ mod tests {
         let mut tape = AttnTape::default();
         let mut out = vec![0.0; seqs * lq * w];
         let kv_in = xkv.unwrap_or(xq);
-        a.run(
-            xq,
-            lq,
-            kv_in,
-            lk,
-            seqs,
-            Some(mask),
-            &mut AttnScratch::default(),
-            Some(&mut tape),
-            &mut out,
-            true,
-        );
+        record(a, xq, lq, kv_in, lk, seqs, mask, &mut tape, &mut out);
         // recording does not change the forward, bit for bit
         let mut plain = vec![0.0; seqs * lq * w];
         a.forward(xq, lq, kv_in, lk, seqs, Some(mask), &mut AttnScratch::default(), &mut plain);
@@ -279,18 +284,7 @@ mod tests {
         // masked keys' features cannot matter to the gradient either
         let mut tape = AttnTape::default();
         let mut out = vec![0.0; seqs * lq * w];
-        a.run(
-            &xq,
-            lq,
-            &xkv,
-            lk,
-            seqs,
-            Some(&mask),
-            &mut AttnScratch::default(),
-            Some(&mut tape),
-            &mut out,
-            true,
-        );
+        record(&a, &xq, lq, &xkv, lk, seqs, &mask, &mut tape, &mut out);
         let mut gs = AttnGradScratch::default();
         let d_out = randn(2, 7, seqs * lq * w);
         let grad = |tape: &AttnTape<f64>, xkv: &[f64], gs: &mut AttnGradScratch<f64>| {
@@ -315,18 +309,7 @@ mod tests {
             assert!(dkv1[j * w..(j + 1) * w].iter().all(|&v| v == 0.0), "masked key {j} got a gradient");
             xkv[j * w..(j + 1) * w].fill(1e3);
         }
-        a.run(
-            &xq,
-            lq,
-            &xkv,
-            lk,
-            seqs,
-            Some(&mask),
-            &mut AttnScratch::default(),
-            Some(&mut tape),
-            &mut out,
-            true,
-        );
+        record(&a, &xq, lq, &xkv, lk, seqs, &mask, &mut tape, &mut out);
         let (dq2, _) = grad(&tape, &xkv, &mut gs);
         assert_eq!(dq1, dq2);
     }
@@ -342,7 +325,7 @@ mod tests {
         let mut gs = AttnGradScratch::default();
         let mut t1 = AttnTape::default();
         let mut o1 = vec![0.0; nq * w];
-        a.run(&xq, nq, &xkv, lk, 1, Some(&mask), &mut AttnScratch::default(), Some(&mut t1), &mut o1, true);
+        record(&a, &xq, nq, &xkv, lk, 1, &mask, &mut t1, &mut o1);
         let (mut d1, mut dkv) = (vec![0.0; nq * w], vec![0.0; lk * w]);
         a.backward(&t1, &xq, nq, Some((&xkv, &mut dkv)), lk, 1, Some(&mask), &d_out, &mut gs, None, &mut d1);
         let kv = a.cache_kv(&xkv, lk, &mask);
