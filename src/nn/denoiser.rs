@@ -55,7 +55,7 @@ pub struct Workspace<F> {
     pub(crate) b: Vec<F>,
     /// The hidden layer of each MLP (`[rows, rH]` or `[rows*(P+1), rW]`).
     pub(crate) hid: Vec<F>,
-    /// transformer data tokens `[rows*P, W]`.
+    /// transformer data tokens `[rows*P, W]`; mlp per-row block shifts `[rows, H]` (training).
     pub(crate) tok: Vec<F>,
     pub(crate) attn: super::attention::AttnScratch<F>,
 }
