@@ -13,6 +13,9 @@ pub mod layers;
 pub mod mlp;
 mod mlp_backward;
 #[cfg(test)]
+mod pins;
+mod record;
+#[cfg(test)]
 mod reference;
 pub mod scalar;
 pub mod tape;
