@@ -19,7 +19,7 @@ use dmc::process::{reverse_plan, SamplerKind, StepCoeffs};
 use dmc::sampler::cpu::CpuBackend;
 use dmc::schedule::{Schedule, ScheduleKind, Spacing};
 use dmc::task::task_by_name;
-use gpu_common::{gpu_or_skip, rel_err, Rand, F32_REL_TOL};
+use gpu_common::{gpu_or_skip, rel_err, Rand, GPU_F32};
 use sha2::{Digest, Sha256};
 
 /// The adapter the GPU hashes were recorded on.
@@ -298,7 +298,7 @@ fn gpu_engine_outputs_are_unchanged() {
     let exact = ctx.adapter.name.contains(GPU_ADAPTER);
     if !exact {
         eprintln!(
-            "adapter {} is not {GPU_ADAPTER}: GPU outputs checked against the CPU's within {F32_REL_TOL}",
+            "adapter {} is not {GPU_ADAPTER}: GPU outputs checked against the CPU's within {GPU_F32}",
             ctx.adapter.name
         );
     }
@@ -311,7 +311,7 @@ fn gpu_engine_outputs_are_unchanged() {
         let want: Vec<f64> = want.iter().map(|&v| v as f64).collect();
         let e = rel_err(out, &want);
         eprintln!("gpu {name}: {h} (rel err to cpu {e:.1e})");
-        assert!(e <= F32_REL_TOL, "{name}: GPU vs CPU rel err {e}");
+        assert!(e <= GPU_F32, "{name}: GPU vs CPU rel err {e}");
         if exact && h != c.gpu {
             bad.push(format!("{name}: {h} (recorded {})", c.gpu));
         }

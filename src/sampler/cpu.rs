@@ -316,8 +316,8 @@ impl<N: CpuNet> ChainEngine for CpuBlock<'_, N> {
             let l = self.modes[r] as usize;
             fill_normals(self.s.key, STREAM_PRIOR, self.index(r), &mut self.z);
             let mu = &prior.means[l * d..(l + 1) * d];
-            for j in 0..d {
-                self.x[r * d + j] = mu[j] + prior.sigmas[l] * self.z[j];
+            for ((v, &m), &z) in self.x[r * d..(r + 1) * d].iter_mut().zip(mu).zip(&self.z) {
+                *v = m + prior.sigmas[l] * z;
             }
         }
         Ok(())
