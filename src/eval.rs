@@ -133,6 +133,9 @@ pub fn check_options(model: &ModelFile, task: &dyn Task, o: &EvalOptions) -> Res
     if o.per_mode == 0 {
         return Err(crate::Error::invalid("--per-mode must be at least 1"));
     }
+    crate::task::check_data_size(task, o.held_out, "--held-out")?;
+    let samples = crate::limits::bytes_of(&[o.per_mode, model.prior.k, task.dim() + 2], 4);
+    crate::limits::check_memory(&format!("--per-mode {}: the samples", o.per_mode), samples)?;
     let spec = ModelSpec::from_model(model)?;
     let req = request_of(task, o, Modes::Counts(vec![o.per_mode; spec.prior.k]));
     crate::sampler::plan_of(&spec, &req)?;

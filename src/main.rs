@@ -6,6 +6,8 @@ use clap::Parser;
 
 fn main() {
     let args = cli::Cli::parse();
+    // Ctrl-C, Slurm's SIGTERM and SIGHUP remove partial outputs and exit 130 / 143 / 129.
+    dmc::signals::install();
     if let Err(e) = cli::run(args) {
         eprintln!("error: {e}");
         std::process::exit(e.exit_code());

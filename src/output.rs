@@ -72,14 +72,19 @@ pub fn partial_path(path: &Path) -> Result<PathBuf> {
 /// a partial file.
 pub fn write_file_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let tmp = partial_path(path)?;
+    crate::signals::track(&tmp);
     let result = (|| -> io::Result<()> {
         let mut f = File::create(&tmp)?;
         f.write_all(bytes)?;
         f.sync_all()?;
-        std::fs::rename(&tmp, path)
+        let mut held = crate::signals::hold();
+        std::fs::rename(&tmp, path)?;
+        held.remove(&tmp);
+        Ok(())
     })();
     if let Err(e) = result {
         let _ = std::fs::remove_file(&tmp);
+        crate::signals::forget(&tmp);
         return Err(Error::io(path, e));
     }
     sync_dir(path);
@@ -148,6 +153,13 @@ impl SampleWriter {
         let Some(nd) = nd else {
             return Err(Error::invalid(format!("output {}: {n} x {d} values overflow", path.display())));
         };
+        let paths = output_paths(&path, format, !metadata.is_empty());
+        if let Some(dir) = paths.iter().find(|p| p.is_dir()) {
+            return Err(Error::io(dir, io::Error::other("is a directory; the output cannot replace it")));
+        }
+        // headers and metadata add at most a few MB beyond the arrays
+        let data_bytes = (nd as u128) * 4 + (n as u128) * 16;
+        crate::limits::check_disk(&path, data_bytes.checked_add(1 << 20))?;
         let mut w = Self {
             path: path.clone(),
             n,
@@ -280,11 +292,25 @@ impl SampleWriter {
         for p in &self.parts {
             p.file.sync_all().map_err(|e| Error::io(&p.tmp, e))?;
         }
+        // A target that became a directory since `create` would fail its rename half-way.
+        if let Some(p) = self.parts.iter().find(|p| p.target.is_dir()) {
+            let e = io::Error::other("is a directory; the output cannot replace it");
+            return Err(Error::io(&p.target, e));
+        }
+        let mut held = crate::signals::hold();
         for i in (1..self.parts.len()).chain([0]) {
             let p = &mut self.parts[i];
-            std::fs::rename(&p.tmp, &p.target).map_err(|e| Error::io(&p.target, e))?;
+            if let Err(e) = std::fs::rename(&p.tmp, &p.target) {
+                // Take back the sidecars already in place: no output is ever half there.
+                for q in self.parts.iter().filter(|q| q.renamed) {
+                    let _ = std::fs::remove_file(&q.target);
+                }
+                return Err(Error::io(&self.parts[i].target, e));
+            }
             p.renamed = true;
+            held.remove(&p.tmp);
         }
+        drop(held);
         sync_dir(&self.path);
         Ok(())
     }
@@ -292,7 +318,14 @@ impl SampleWriter {
     /// Create the temporary file for `target`, sized to `len` bytes; returns its part index.
     fn open_part(&mut self, target: &Path, len: u64) -> Result<usize> {
         let tmp = partial_path(target)?;
-        let file = File::create(&tmp).map_err(|e| Error::io(target, e))?;
+        crate::signals::track(&tmp);
+        let file = match File::create(&tmp) {
+            Ok(f) => f,
+            Err(e) => {
+                crate::signals::forget(&tmp);
+                return Err(Error::io(target, e));
+            }
+        };
         // Registered before anything else can fail, so Drop removes it.
         self.parts.push(Part { tmp, target: target.to_path_buf(), file, renamed: false });
         let p = self.parts.len() - 1;
@@ -327,6 +360,7 @@ impl Drop for SampleWriter {
     fn drop(&mut self) {
         for p in self.parts.iter().filter(|p| !p.renamed) {
             let _ = std::fs::remove_file(&p.tmp);
+            crate::signals::forget(&p.tmp);
         }
     }
 }

@@ -107,11 +107,18 @@ fn check_weights(w: &[f64], k: usize) -> Result<Vec<f64>> {
     if w.iter().any(|&x| !(x >= 0.0 && x.is_finite())) {
         return Err(Error::invalid("weights must be finite and non-negative"));
     }
-    let s: f64 = w.iter().sum();
-    if s <= 0.0 {
-        return Err(Error::invalid("weights must not all be zero"));
+    normalized(w).ok_or_else(|| Error::invalid("weights must not all be zero"))
+}
+
+/// `w / sum(w)` for finite non-negative weights, scaled by the largest first so the sum cannot
+/// overflow (`1e308` x 4 is four equal weights); `None` when all are zero.
+pub fn normalized(w: &[f64]) -> Option<Vec<f64>> {
+    let m = w.iter().copied().fold(0.0, f64::max);
+    if !(m > 0.0) {
+        return None;
     }
-    Ok(w.iter().map(|x| x / s).collect())
+    let s: f64 = w.iter().map(|x| x / m).sum();
+    Some(w.iter().map(|x| x / m / s).collect())
 }
 
 /// Unit simplex vertices `v_i = sqrt(k/(k-1)) (e_i - 1/k)` in R^k.
@@ -239,6 +246,13 @@ impl Prior {
         if d == 0 {
             return Err(Error::invalid("dim must be at least 1"));
         }
+        if k > crate::limits::MAX_MODES {
+            return Err(Error::invalid(format!(
+                "modes k = {k} is more than {} (the separation report compares every pair)",
+                crate::limits::MAX_MODES
+            )));
+        }
+        crate::limits::check_memory("the prior's means", crate::limits::bytes_of(&[k, k.max(d), 2], 8))?;
         if !(delta > 0.0 && delta.is_finite()) {
             return Err(Error::invalid(format!("delta must be positive, got {delta}")));
         }
@@ -458,18 +472,33 @@ impl Prior {
 pub fn stratified_quotas(n: usize, weights: &[f64]) -> Result<Vec<usize>> {
     let w = check_weights(weights, weights.len())?;
     let exact: Vec<f64> = w.iter().map(|x| x * n as f64).collect();
-    let mut q: Vec<usize> = exact.iter().map(|x| x.floor() as usize).collect();
-    let mut left = n - q.iter().sum::<usize>();
+    let mut q: Vec<usize> = exact.iter().map(|x| (x.floor() as usize).min(n)).collect();
     let mut order: Vec<usize> = (0..w.len()).collect();
     order.sort_by(|&a, &b| {
         (exact[b] - exact[b].floor()).total_cmp(&(exact[a] - exact[a].floor())).then(a.cmp(&b))
     });
-    for &i in order.iter().cycle() {
-        if left == 0 {
-            break;
+    // For n beyond 2^53 the floors are rounded and may sum past n: take the excess back from
+    // the smallest remainders first (u128: the sum of k values <= n cannot wrap).
+    let mut sum: u128 = q.iter().map(|&v| v as u128).sum();
+    while sum > n as u128 {
+        for &i in order.iter().rev() {
+            let take = (q[i] as u128).min(sum - n as u128);
+            q[i] -= take as usize;
+            sum -= take;
         }
+    }
+    // The rest by largest remainders, spread evenly: no loop runs longer than k x (left / k + 1).
+    let mut left = n - sum as usize;
+    let k = q.len();
+    let per = left / k;
+    if per > 0 {
+        for v in q.iter_mut() {
+            *v += per;
+        }
+        left -= per * k;
+    }
+    for &i in order.iter().take(left) {
         q[i] += 1;
-        left -= 1;
     }
     Ok(q)
 }

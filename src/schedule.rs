@@ -46,6 +46,13 @@ impl Schedule {
         if t_max == 0 {
             return Err(Error::invalid("train steps T must be at least 1"));
         }
+        if t_max > crate::limits::MAX_TRAIN_STEPS {
+            return Err(Error::invalid(format!(
+                "train steps T = {t_max} is more than {} (the schedule tables would need {} bytes)",
+                crate::limits::MAX_TRAIN_STEPS,
+                (t_max as u128 + 1) * 24
+            )));
+        }
         let tf = t_max as f64;
         let mut betas = vec![0.0; t_max + 1];
         match kind {

@@ -28,6 +28,7 @@ pub fn run(a: Args) -> Result<()> {
     if a.n == 0 {
         return Err(dmc::Error::invalid("-n must be at least 1"));
     }
+    dmc::task::check_data_size(task.as_ref(), a.n, "-n")?;
     let data = task.generate(a.n, a.seed)?;
     if a.output.extension().is_some() {
         data.save(&a.output)?;

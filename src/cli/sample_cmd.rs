@@ -59,10 +59,10 @@ pub struct Args {
     #[arg(short = 'n', long, default_value_t = 1000)]
     n: usize,
     /// Per-mode counts: one number for every mode, or a list `c0,c1,..` (one per mode).
-    #[arg(long, conflicts_with_all = ["mode", "weights", "stratified"])]
+    #[arg(long, conflicts_with_all = ["mode", "weights", "stratified"], allow_hyphen_values = true)]
     per_mode: Option<String>,
     /// Mixture weights `w1,w2,..` (normalised) [default: the model's label frequencies].
-    #[arg(long, conflicts_with = "mode")]
+    #[arg(long, conflicts_with = "mode", allow_hyphen_values = true)]
     weights: Option<String>,
     /// Exact stratified quotas of the mixture instead of a random draw per trajectory.
     #[arg(long, conflicts_with = "mode")]
@@ -75,7 +75,7 @@ pub struct Args {
     #[arg(long)]
     inpaint: bool,
     /// Clamp the network's xhat_0 to [-V, V] in normalised space.
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     clip_x0: Option<f32>,
     /// Seed of all noise (Philox key).
     #[arg(long, default_value_t = 0)]
@@ -216,6 +216,7 @@ pub enum PrecisionArg {
 
 /// The engine the flags name; says on stderr which one `auto` took.
 pub fn make_backend(f: &EngineFlags, model: &ModelFile) -> Result<Box<dyn Backend>> {
+    dmc::limits::check_threads(f.threads)?;
     let cpu = || -> Result<Box<dyn Backend>> {
         if f.precision == PrecisionArg::F16 {
             return Err(Error::invalid(

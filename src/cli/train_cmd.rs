@@ -91,19 +91,19 @@ pub struct Args {
     #[arg(long)]
     batch_size: Option<usize>,
     /// Peak learning rate.
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     lr: Option<f64>,
     /// Linear warm-up steps.
     #[arg(long)]
     warmup: Option<usize>,
     /// AdamW weight decay (matrices only).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     weight_decay: Option<f64>,
     /// Clip the global gradient norm (0: off).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     clip: Option<f64>,
     /// EMA decay of the stored weights.
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     ema: Option<f64>,
     /// Label dropout of the conditional objective.
     #[arg(long, default_value_t = 0.1)]
@@ -140,6 +140,7 @@ pub fn run(a: Args) -> Result<()> {
         (Some(t), None) => {
             let task = task_with(t, a.horizon)?;
             let n = a.n.or(rec.as_ref().map(|r| r.data)).unwrap_or(20_000);
+            dmc::task::check_data_size(task.as_ref(), n, "-n")?;
             (task.generate(n, a.data_seed)?, Some(t.clone()))
         }
         (None, Some(p)) => (Dataset::load(p)?, None),
@@ -233,6 +234,8 @@ pub fn run(a: Args) -> Result<()> {
     let mut net = Denoiser::<f32>::new(&arch, &init_weights(&arch, a.seed))?;
     let resume = a.resume.as_ref().map(|p| Checkpoint::load(p)).transpose()?;
     let ckpt_path = a.checkpoint.clone().unwrap_or_else(|| a.output.with_extension("ckpt"));
+    dmc::limits::check_threads(a.threads)?;
+    cfg.optim.validate()?;
     let pool = match a.threads {
         Some(t) => Some(
             rayon::ThreadPoolBuilder::new()

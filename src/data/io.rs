@@ -24,7 +24,7 @@ impl Dataset {
         } else if is_npy {
             load_npy_file(path)?
         } else {
-            let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+            let bytes = crate::limits::read_safetensors(path)?;
             Self::from_safetensors(&bytes).map_err(|e| in_file(path, e))?
         };
         ds.validate().map_err(|e| in_file(path, e))?;
@@ -242,6 +242,13 @@ fn assemble(
     }
     let labels: Vec<u32> = raw.iter().map(|&l| l as u32).collect();
     let k = meta.k.unwrap_or_else(|| labels.iter().max().map_or(0, |&m| m as usize + 1));
+    if k > crate::limits::MAX_MODES {
+        let why = match labels.iter().position(|&l| l as usize >= crate::limits::MAX_MODES) {
+            Some(i) => format!("label {} at row {i} implies", labels[i]),
+            None => "the metadata says".to_string(),
+        };
+        return Err(Error::data(format!("{why} k = {k} modes, more than {}", crate::limits::MAX_MODES)));
+    }
     let ctx = match ctx {
         Some(t) => {
             t.expect_rank(3, "[N, M, C]")?;
@@ -331,7 +338,7 @@ fn load_npy_dir(dir: &Path) -> Result<Dataset> {
     }
     let meta_path = dir.join("meta.json");
     let meta = if meta_path.exists() {
-        let s = std::fs::read(&meta_path).map_err(|e| Error::io(&meta_path, e))?;
+        let s = crate::limits::read_file(&meta_path)?;
         serde_json::from_slice(&s)
             .map_err(|e| in_file(&meta_path, Error::data(format!("bad meta.json: {e}"))))?
     } else {

@@ -144,7 +144,7 @@ pub fn parse(bytes: &[u8], what: &str) -> Result<NpyArray> {
 
 /// Read and parse the `.npy` file at `path`.
 pub fn read(path: &Path) -> Result<NpyArray> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bytes = crate::limits::read_file(path)?;
     parse(&bytes, &path.display().to_string())
 }
 

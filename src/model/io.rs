@@ -88,8 +88,9 @@ impl ModelFile {
             check_prefix(&prefix, len).map_err(|e| with_path(path, e))?;
             file.seek(SeekFrom::Start(0)).map_err(io_err)?;
         }
-        let mut bytes = Vec::with_capacity(len as usize);
-        file.read_to_end(&mut bytes).map_err(io_err)?;
+        drop(file);
+        // capped at the memory budget; devices and pipes (no length) are checked by their prefix
+        let bytes = crate::limits::read_safetensors(path)?;
         Self::from_bytes(&bytes).map_err(|e| with_path(path, e))
     }
 }

@@ -23,6 +23,13 @@ impl ModelMeta {
         if self.schedule.train_steps == 0 {
             return Err(Error::model("metadata schedule.train_steps must be at least 1"));
         }
+        if self.schedule.train_steps > crate::limits::MAX_TRAIN_STEPS {
+            return Err(Error::model(format!(
+                "metadata schedule.train_steps = {} is more than {}",
+                self.schedule.train_steps,
+                crate::limits::MAX_TRAIN_STEPS
+            )));
+        }
         if !NORMALIZER_KINDS.contains(&self.normalizer.as_str()) {
             return Err(Error::model(format!(
                 "metadata normalizer = {:?} is not one of identity, standard, minmax",

@@ -4,6 +4,11 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 
+/// Largest width, dimension, ratio or label count an architecture may name.
+pub const MAX_SIZE: usize = 1 << 24;
+/// Largest number of blocks or layers.
+pub const MAX_DEPTH: usize = 1 << 16;
+
 fn default_time_dim() -> usize {
     64
 }
@@ -152,7 +157,90 @@ impl ArchConfig {
                 }
             }
         }
-        Ok(())
+        self.check_sizes()
+    }
+
+    /// Every size at most [`MAX_SIZE`], blocks / layers at most [`MAX_DEPTH`], and the weights
+    /// within the memory budget, so no product of sizes wraps and no weight buffer is larger
+    /// than the machine (issue #14).
+    fn check_sizes(&self) -> Result<()> {
+        let (sizes, depths): (Vec<(&str, usize)>, Vec<(&str, usize)>) = match self {
+            ArchConfig::Mlp(c) => (
+                vec![
+                    ("dim", c.dim),
+                    ("hidden", c.hidden),
+                    ("ratio", c.ratio),
+                    ("time_dim", c.time_dim),
+                    ("cond_dim", c.cond_dim.unwrap_or(0)),
+                    ("labels", c.labels.unwrap_or(0)),
+                ],
+                vec![("blocks", c.blocks)],
+            ),
+            ArchConfig::Transformer(c) => (
+                vec![
+                    ("dim", c.dim),
+                    ("tokens", c.tokens),
+                    ("width", c.width),
+                    ("heads", c.heads),
+                    ("ratio", c.ratio),
+                    ("time_dim", c.time_dim),
+                    ("ctx_dim", c.ctx_dim.unwrap_or(0)),
+                    ("labels", c.labels.unwrap_or(0)),
+                ],
+                vec![("layers", c.layers), ("ctx_layers", c.ctx_layers)],
+            ),
+        };
+        for (name, v) in sizes {
+            if v > MAX_SIZE {
+                return Err(Error::invalid(format!("arch.{name} = {v} is more than {MAX_SIZE}")));
+            }
+        }
+        for (name, v) in depths {
+            if v > MAX_DEPTH {
+                return Err(Error::invalid(format!("arch.{name} = {v} is more than {MAX_DEPTH}")));
+            }
+        }
+        let n = self.parameter_count();
+        crate::limits::check_memory(&format!("the architecture's {n} weights"), n.checked_mul(4))
+    }
+
+    /// The number of weights (all of [`ArchConfig::expected_tensors`]), computed without listing
+    /// them; exact in u128 for sizes within [`MAX_SIZE`] and [`MAX_DEPTH`].
+    pub fn parameter_count(&self) -> u128 {
+        let lin = |o: usize, i: usize| o as u128 * i as u128 + o as u128;
+        match self {
+            ArchConfig::Mlp(c) => {
+                let (h, r) = (c.hidden, c.ratio as u128 * c.hidden as u128);
+                let block = 2 * h as u128 + lin(h, h) + r * h as u128 + r + h as u128 * r + h as u128;
+                lin(h, c.time_dim)
+                    + lin(h, h)
+                    + lin(h, c.dim)
+                    + c.cond_dim.map_or(0, |cd| lin(h, cd))
+                    + c.labels.map_or(0, |k| (k as u128 + 1) * h as u128)
+                    + c.blocks as u128 * block
+                    + 2 * h as u128
+                    + lin(c.dim, h)
+            }
+            ArchConfig::Transformer(c) => {
+                let w = c.width;
+                let wu = w as u128;
+                let p = c.dim / c.tokens.max(1);
+                let r = c.ratio as u128 * wu;
+                let attn = 4 * lin(w, w);
+                let mlp = r * wu + r + wu * r + wu;
+                let ctx = c.ctx_dim.map_or(0, |cd| lin(w, cd) + c.ctx_layers as u128 * (attn + 4 * wu + mlp));
+                let cross = if c.ctx_dim.is_some() { attn + 2 * wu } else { 0 };
+                lin(w, c.time_dim)
+                    + lin(w, w)
+                    + c.labels.map_or(0, |k| (k as u128 + 1) * wu)
+                    + lin(w, p)
+                    + c.tokens as u128 * wu
+                    + ctx
+                    + c.layers as u128 * (attn + 2 * wu + cross + 2 * wu + mlp)
+                    + 2 * wu
+                    + lin(p, w)
+            }
+        }
     }
 
     /// Every weight tensor the architecture has, with its shape, in SPEC §2 naming
@@ -265,6 +353,41 @@ mod tests {
             MlpConfig { dim: 2, hidden: 8, blocks: 1, ratio: 2, time_dim: 63, cond_dim: None, labels: None };
         assert!(ArchConfig::Mlp(c.clone()).validate().unwrap_err().to_string().contains("time_dim"));
         c.time_dim = 64;
-        assert!(ArchConfig::Mlp(c).validate().is_ok());
+        assert!(ArchConfig::Mlp(c.clone()).validate().is_ok());
+        let mut big = c.clone();
+        big.ratio = 1152921504606846978;
+        assert!(ArchConfig::Mlp(big).validate().unwrap_err().to_string().contains("arch.ratio"));
+        let mut deep = c;
+        deep.blocks = 1 << 40;
+        assert!(ArchConfig::Mlp(deep).validate().unwrap_err().to_string().contains("arch.blocks"));
+    }
+
+    #[test]
+    fn parameter_count_matches_the_tensor_list() {
+        let mlp = ArchConfig::Mlp(MlpConfig {
+            dim: 6,
+            hidden: 8,
+            blocks: 2,
+            ratio: 3,
+            time_dim: 16,
+            cond_dim: Some(4),
+            labels: Some(3),
+        });
+        let tf = ArchConfig::Transformer(TransformerConfig {
+            dim: 12,
+            tokens: 3,
+            width: 8,
+            heads: 2,
+            layers: 2,
+            ratio: 2,
+            time_dim: 16,
+            ctx_dim: Some(5),
+            ctx_layers: 1,
+            labels: Some(2),
+        });
+        for a in [mlp, tf] {
+            let listed: usize = a.expected_tensors().iter().map(|(_, s)| s.iter().product::<usize>()).sum();
+            assert_eq!(a.parameter_count(), listed as u128, "{a:?}");
+        }
     }
 }

@@ -245,7 +245,9 @@ pub fn layout(spec: &ModelSpec, req: &Request) -> Result<Layout> {
             let mut cum = Vec::with_capacity(k);
             let mut acc = 0u64;
             for &v in c {
-                acc += v as u64;
+                acc = acc.checked_add(v as u64).ok_or_else(|| {
+                    Error::invalid(format!("per-mode counts {c:?} sum past {} trajectories", u64::MAX))
+                })?;
                 cum.push(acc);
             }
             (acc, Assign::Blocks(cum))
@@ -263,11 +265,15 @@ pub fn layout(spec: &ModelSpec, req: &Request) -> Result<Layout> {
                 });
                 (*n as u64, Assign::Blocks(cum.collect()))
             } else {
-                let s: f64 = w.iter().sum();
-                if w.iter().any(|&x| !(x >= 0.0 && x.is_finite())) || s <= 0.0 {
-                    return Err(Error::invalid("--weights must be non-negative with a positive sum"));
-                }
-                (*n as u64, Assign::Drawn(w.iter().map(|x| x / s).collect()))
+                let normal = w
+                    .iter()
+                    .all(|&x| x >= 0.0 && x.is_finite())
+                    .then(|| crate::prior::normalized(&w))
+                    .flatten();
+                let Some(normal) = normal else {
+                    return Err(Error::invalid("--weights must be finite, non-negative with a positive sum"));
+                };
+                (*n as u64, Assign::Drawn(normal))
             }
         }
     };
@@ -295,6 +301,12 @@ pub fn layout(spec: &ModelSpec, req: &Request) -> Result<Layout> {
                 s.features
             )))
         }
+        (Some(s), Some(_)) if s.tokens == 0 => {
+            return Err(Error::invalid(
+                "the context file has no context tokens (no `ctx`, or M = 0 tokens per scene); \
+                 this model needs at least one",
+            ))
+        }
         (None, Some(_)) => return Err(Error::invalid("this model needs scene context (--context FILE)")),
         _ => {}
     }
@@ -314,7 +326,9 @@ pub fn layout(spec: &ModelSpec, req: &Request) -> Result<Layout> {
             }
         }
     }
-    let total = per_scene * scenes;
+    let total = per_scene.checked_mul(scenes).ok_or_else(|| {
+        Error::invalid(format!("{per_scene} trajectories x {scenes} scenes is more than {}", u64::MAX))
+    })?;
     let (start, end) = match req.shard {
         None => (0, total),
         Some((i, n)) => {
@@ -349,6 +363,11 @@ pub fn check_method(spec: &ModelSpec, req: &Request) -> Result<()> {
     }
     if matches!(req.method, Method::Cfg | Method::Cg) && !req.guidance_scale.is_finite() {
         return Err(Error::invalid("--guidance-scale must be finite"));
+    }
+    if let Some(v) = req.clip_x0 {
+        if !(v > 0.0 && v.is_finite()) {
+            return Err(Error::invalid(format!("--clip-x0 must be a positive finite number, got {v}")));
+        }
     }
     if req.method == Method::Cg {
         if req.guidance_iters == 0 {
@@ -386,6 +405,22 @@ pub fn validate(spec: &ModelSpec, req: &Request) -> Result<Layout> {
     plan_of(spec, req)?;
     check_method(spec, req)?;
     Ok(lay)
+}
+
+/// Refuse a chunk (trajectories `first..`, `[rows, d]`) holding a value that is not finite:
+/// such a sample is never written (issue #14); the error counts them and names the first.
+fn check_finite(out: &[f32], d: usize, first: u64) -> Result<()> {
+    let Some(i) = out.iter().position(|v| !v.is_finite()) else { return Ok(()) };
+    let bad = out.iter().filter(|v| !v.is_finite()).count();
+    let rows = out.len() / d;
+    Err(Error::data(format!(
+        "sampling produced {bad} non-finite values in trajectories {first}..{} (first: {} in trajectory {}, \
+         coordinate {}); nothing was written. Check the model, its prior, --weights and --guidance-scale",
+        first + rows as u64,
+        out[i],
+        first + (i / d) as u64,
+        i % d
+    )))
 }
 
 /// One finished chunk, in data units: rows `start .. start + modes.len()` of this shard.
@@ -537,6 +572,7 @@ impl<'a> Sampler<'a> {
             total.forward_rows += c.forward_rows;
             total.backward_rows += c.backward_rows;
             self.spec.normalizer.denormalize_rows(&mut out);
+            check_finite(&out, d, n)?;
             let modes_i: Vec<i64> = modes.iter().map(|&m| m as i64).collect();
             for &m in &modes {
                 counts[m as usize] += 1;

@@ -36,7 +36,7 @@ fn as_bool(name: &str, t: &safetensors::tensor::TensorView) -> Result<Vec<bool>>
 
 /// Load scenes from a safetensors file; every problem names the file and tensor.
 pub fn load_scenes(path: &Path) -> Result<Scenes> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bytes = crate::limits::read_safetensors(path)?;
     let bad = |m: String| Error::data(format!("{}: {m}", path.display()));
     let st = SafeTensors::deserialize(&bytes).map_err(|e| bad(format!("not a safetensors file ({e})")))?;
     let (ctx, mask, s, m, c) = match st.tensor("ctx") {

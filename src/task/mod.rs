@@ -21,6 +21,16 @@ pub use drive::Drive;
 pub use metrics::{energy_distance, energy_distance_bounded, Metrics, ModeMetrics};
 pub use toy2d::Toy2d;
 
+/// Refuse `n` generated rows of `task` whose arrays (x, labels, context, condition, counted
+/// twice: the generator's and the caller's copy) exceed the memory budget (issue #14).
+pub fn check_data_size(task: &dyn Task, n: usize, flag: &str) -> Result<()> {
+    let (m, c) = task.context_shape().unwrap_or((0, 0));
+    let per_row =
+        task.dim() as u128 + 1 + m as u128 * c as u128 + m as u128 + task.cond_dim().unwrap_or(0) as u128;
+    let what = format!("{flag} {n}: {n} rows of task {}", task.name());
+    crate::limits::check_memory(&what, (n as u128).checked_mul(per_row * 8))
+}
+
 /// Names accepted by [`task_by_name`].
 pub const TASK_NAMES: &[&str] = &["toy2d", "drive", "maze"];
 

@@ -77,7 +77,7 @@ impl Checkpoint {
     /// Read a checkpoint written by [`Checkpoint::save`].
     pub fn load(path: &Path) -> Result<Self> {
         let bad = |m: String| Error::data(format!("checkpoint {}: {m}", path.display()));
-        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        let bytes = crate::limits::read_safetensors(path)?;
         let st = SafeTensors::deserialize(&bytes).map_err(|e| bad(format!("not a checkpoint ({e})")))?;
         let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
         let raw = header

@@ -44,6 +44,33 @@ impl Default for OptimConfig {
     }
 }
 
+impl OptimConfig {
+    /// Check every hyperparameter is finite and in range (issue #14); errors name the flag.
+    pub fn validate(&self) -> crate::error::Result<()> {
+        let bad = |m: String| Err(crate::error::Error::invalid(m));
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            return bad(format!("--lr must be a positive finite number, got {}", self.lr));
+        }
+        if !(0.0..1.0).contains(&self.ema) {
+            return bad(format!("--ema must be in [0, 1), got {}", self.ema));
+        }
+        if !(self.clip >= 0.0 && self.clip.is_finite()) {
+            return bad(format!("--clip must be finite and >= 0 (0: off), got {}", self.clip));
+        }
+        if !(self.weight_decay >= 0.0 && self.weight_decay.is_finite()) {
+            return bad(format!("--weight-decay must be finite and >= 0, got {}", self.weight_decay));
+        }
+        if !(0.0..=1.0).contains(&self.min_lr_ratio)
+            || !(0.0..1.0).contains(&self.beta1)
+            || !(0.0..1.0).contains(&self.beta2)
+            || !(self.eps > 0.0 && self.eps.is_finite())
+        {
+            return bad("optimiser settings: need min_lr_ratio in [0, 1], betas in [0, 1), eps > 0".into());
+        }
+        Ok(())
+    }
+}
+
 /// The learning rate at step `s` (0-based) of `total`: linear warm-up, then cosine to `min_lr_ratio lr`.
 pub fn learning_rate(c: &OptimConfig, s: usize, total: usize) -> f64 {
     if s < c.warmup {

@@ -67,6 +67,58 @@ pub struct Checkpointing<'a> {
     pub every: usize,
 }
 
+/// Check a checkpoint fits this run (issue #14): its step within `1..=steps`, one loss per step
+/// done, the Adam step equal to it, and exactly the network's tensors with their shapes in each
+/// of the four groups (weights, EMA, both Adam moments).
+fn check_checkpoint(c: &Checkpoint, net: &Denoiser<f32>, cfg: &TrainConfig) -> Result<()> {
+    let bad = |m: String| Err(Error::data(format!("--resume: {m}")));
+    let step = c.meta.step;
+    if step == 0 || step > cfg.steps {
+        return bad(format!("the checkpoint is at step {step}, outside 1..={} (--steps)", cfg.steps));
+    }
+    if c.meta.losses.len() != step {
+        return bad(format!("the checkpoint has {} losses for {step} steps", c.meta.losses.len()));
+    }
+    if let Some(i) = c.meta.losses.iter().position(|l| !l.is_finite()) {
+        return bad(format!("the checkpoint's loss at step {} is not finite", i + 1));
+    }
+    if c.adam.step != step {
+        return bad(format!("the checkpoint's optimiser is at step {}, its weights at {step}", c.adam.step));
+    }
+    let expected = net.arch().expected_tensors();
+    let groups: [(&str, Vec<(&String, usize)>); 4] = [
+        ("param", c.params.iter().map(|(k, t)| (k, t.data.len())).collect()),
+        ("ema", c.ema.iter().map(|(k, t)| (k, t.data.len())).collect()),
+        ("adam_m", c.adam.m.iter().map(|(k, v)| (k, v.len())).collect()),
+        ("adam_v", c.adam.v.iter().map(|(k, v)| (k, v.len())).collect()),
+    ];
+    for (group, have) in groups {
+        if have.len() != expected.len() {
+            return bad(format!("{} `{group}/` tensors, the model has {}", have.len(), expected.len()));
+        }
+        for (name, len) in have {
+            match expected.iter().find(|(n, _)| n == name) {
+                None => return bad(format!("unexpected tensor `{group}/{name}`")),
+                Some((_, shape)) if shape.iter().product::<usize>() != len => {
+                    return bad(format!("tensor `{group}/{name}` has {len} values, expected shape {shape:?}"))
+                }
+                _ => {}
+            }
+        }
+    }
+    for (name, shape) in &expected {
+        for (group, w) in [("param", &c.params), ("ema", &c.ema)] {
+            if w.get(name).is_some_and(|t| &t.shape != shape) {
+                return bad(format!(
+                    "tensor `{group}/{name}` has shape {:?}, expected {shape:?}",
+                    w[name].shape
+                ));
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Train `net` in place on normalised `data` (x already normalised, labels < k) with `prior`
 /// (normalised space), optionally resuming from a checkpoint. `progress(step, loss)` is called
 /// after each step.
@@ -86,6 +138,15 @@ pub fn train(
     if cfg.steps == 0 || cfg.batch == 0 {
         return Err(Error::invalid("training needs --steps >= 1 and --batch-size >= 1"));
     }
+    cfg.optim.validate()?;
+    let (m_c, m) = data.ctx.as_ref().map_or((0, 0), |c| (c.0 * c.1, c.0));
+    let cd = data.cond.as_ref().map_or(0, |c| c.0);
+    let row = (3 * d).saturating_add(cd).saturating_add(m_c).saturating_add(m);
+    crate::limits::check_memory("--batch-size: one batch", crate::limits::bytes_of(&[cfg.batch, row], 4))?;
+    crate::limits::check_memory(
+        "--steps: the loss and learning-rate lists",
+        crate::limits::bytes_of(&[cfg.steps, 2], 8),
+    )?;
     if !(0.0..1.0).contains(&cfg.label_dropout) {
         return Err(Error::invalid(format!("--label-dropout must be in [0, 1), got {}", cfg.label_dropout)));
     }
@@ -118,6 +179,7 @@ pub fn train(
                     "--resume: the checkpoint was made with a different training configuration",
                 ));
             }
+            check_checkpoint(&c, net, cfg)?;
             net.load_from(&c.params)?;
             let s = c.meta.step;
             (c.params, c.ema, c.adam, c.meta.losses, s)
