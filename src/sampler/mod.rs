@@ -22,7 +22,7 @@ use crate::rng::seed_key;
 use crate::schedule::{Schedule, Spacing};
 
 pub use cpu::{CpuBackend, CpuNet, BLOCK_ROWS};
-pub use scenes_io::load_scenes;
+pub use scenes_io::{load_scenes, parse_scenes};
 
 /// How trajectories are steered to modes (SPEC §1.7).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize, clap::ValueEnum)]

@@ -37,8 +37,13 @@ fn as_bool(name: &str, t: &safetensors::tensor::TensorView) -> Result<Vec<bool>>
 /// Load scenes from a safetensors file; every problem names the file and tensor.
 pub fn load_scenes(path: &Path) -> Result<Scenes> {
     let bytes = crate::limits::read_safetensors(path)?;
-    let bad = |m: String| Error::data(format!("{}: {m}", path.display()));
-    let st = SafeTensors::deserialize(&bytes).map_err(|e| bad(format!("not a safetensors file ({e})")))?;
+    parse_scenes(&bytes, &path.display().to_string())
+}
+
+/// Parse the bytes of a scene file; errors name it as `name`.
+pub fn parse_scenes(bytes: &[u8], name: &str) -> Result<Scenes> {
+    let bad = |m: String| Error::data(format!("{name}: {m}"));
+    let st = SafeTensors::deserialize(bytes).map_err(|e| bad(format!("not a safetensors file ({e})")))?;
     let (ctx, mask, s, m, c) = match st.tensor("ctx") {
         Ok(t) => {
             let sh = t.shape().to_vec();

@@ -76,10 +76,15 @@ impl Checkpoint {
 
     /// Read a checkpoint written by [`Checkpoint::save`].
     pub fn load(path: &Path) -> Result<Self> {
-        let bad = |m: String| Error::data(format!("checkpoint {}: {m}", path.display()));
         let bytes = crate::limits::read_safetensors(path)?;
-        let st = SafeTensors::deserialize(&bytes).map_err(|e| bad(format!("not a checkpoint ({e})")))?;
-        let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
+        Self::from_bytes(&bytes, &path.display().to_string())
+    }
+
+    /// Parse the bytes of a checkpoint file; errors name it as `name`.
+    pub fn from_bytes(bytes: &[u8], name: &str) -> Result<Self> {
+        let bad = |m: String| Error::data(format!("checkpoint {name}: {m}"));
+        let st = SafeTensors::deserialize(bytes).map_err(|e| bad(format!("not a checkpoint ({e})")))?;
+        let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| bad(e.to_string()))?;
         let raw = header
             .metadata()
             .as_ref()
