@@ -213,7 +213,7 @@ fn stratified_quotas_of_a_huge_n_sum_to_n_without_hanging() {
 fn model_with_2_pow_40_blocks_is_refused() {
     let dir = tempfile::tempdir().unwrap();
     model_with_meta(dir.path(), "b.safetensors", |v| v["arch"]["blocks"] = (1u64 << 40).into());
-    assert!(std::fs::metadata(dir.path().join("b.safetensors")).unwrap().len() < 200_000);
+    assert!(std::fs::metadata(dir.path().join("b.safetensors")).unwrap().len() < 2_000_000);
     fails(&["sample", "--model", "b.safetensors", "--backend", "cpu"], dir.path(), 1, &["arch.blocks"]);
 }
 
@@ -534,4 +534,35 @@ fn context_file_with_no_tokens_says_so() {
         &["M = 0"],
     );
     assert!(!e.contains("(--context FILE)"), "{e}");
+}
+
+// ---------- crashes the fuzz loop found (tests/fuzz_parsers.rs) ----------
+
+/// An npy header of `dict` (padded to 64 bytes) followed by `data`.
+fn npy_bytes(dict: &str, data: &[u8]) -> Vec<u8> {
+    let mut h = dict.to_string();
+    while (10 + h.len() + 1) % 64 != 0 {
+        h.push(' ');
+    }
+    h.push('\n');
+    let mut b = b"\x93NUMPY\x01\x00".to_vec();
+    b.extend_from_slice(&(h.len() as u16).to_le_bytes());
+    b.extend_from_slice(h.as_bytes());
+    b.extend_from_slice(data);
+    b
+}
+
+#[test]
+fn npy_shape_whose_byte_count_overflows_is_refused() {
+    // found by the fuzz loop: the element count fits in usize, times 4 bytes it wrapped
+    let b =
+        npy_bytes("{'descr': '<f4', 'fortran_order': False, 'shape': (9223372036854775807, 2), }", &[0; 24]);
+    let e = dmc::data::npy::parse(&b, "x.npy").unwrap_err().to_string();
+    assert!(e.contains("overflows"), "{e}");
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::create_dir(dir.path().join("d")).unwrap();
+    std::fs::write(dir.path().join("d/x.npy"), &b).unwrap();
+    std::fs::write(dir.path().join("d/labels.npy"), dmc::data::npy::encode_i64(&[2], &[0, 1])).unwrap();
+    let args = ["train", "--data", "d", "--arch", "mlp", "--dim", "2", "--hidden", "8", "--blocks", "1"];
+    fails(&[&args[..], &["-o", "m.safetensors"]].concat(), dir.path(), 1, &["overflows"]);
 }

@@ -141,7 +141,7 @@ fn mutate(seed: &[u8], framing: Framing, rng: &mut Rng) -> Vec<u8> {
             _ => match framing {
                 Framing::Safetensors if b.len() >= 8 => {
                     let n = u64::from_le_bytes(b[..8].try_into().unwrap()) as usize;
-                    if 8 + n <= b.len() {
+                    if n.checked_add(8).is_some_and(|e| e <= b.len()) {
                         let d = replace_number(&mut b, 8, 8 + n, rng);
                         let n = (n as isize + d) as u64;
                         b[..8].copy_from_slice(&n.to_le_bytes());
@@ -175,7 +175,23 @@ fn model_seeds() -> Vec<Vec<u8>> {
         ctx_layers: 1,
         labels: Some(3),
     });
-    vec![DEFAULT_MODEL.to_vec(), random_model(tf, 3, 1).to_bytes(WeightDtype::F16).unwrap()]
+    let mlp = ArchConfig::Mlp(MlpConfig {
+        dim: 2,
+        hidden: 8,
+        blocks: 1,
+        ratio: 2,
+        time_dim: 8,
+        cond_dim: Some(2),
+        labels: None,
+    });
+    // The embedded model's metadata (task, training record) on a small network: the parser sees
+    // every field while an execution stays fast.
+    let mut small = random_model(mlp, 4, 2);
+    small.meta.training = ModelFile::from_bytes(DEFAULT_MODEL).unwrap().model.meta.training;
+    vec![
+        small.to_bytes(WeightDtype::F32).unwrap(),
+        random_model(tf, 3, 1).to_bytes(WeightDtype::F16).unwrap(),
+    ]
 }
 
 fn data_seeds() -> Vec<Vec<u8>> {

@@ -134,7 +134,7 @@ pub fn parse(bytes: &[u8], what: &str) -> Result<NpyArray> {
         .iter()
         .try_fold(1usize, |a, &s| a.checked_mul(s))
         .ok_or_else(|| bad("shape overflows".into()))?;
-    let nbytes = n * dtype.size();
+    let nbytes = n.checked_mul(dtype.size()).ok_or_else(|| bad(format!("shape {shape:?} overflows")))?;
     let data = &bytes[end..];
     if data.len() != nbytes {
         return Err(bad(format!("shape {shape:?} needs {nbytes} data bytes, the file has {}", data.len())));
