@@ -113,6 +113,11 @@ fn check_weights(w: &[f64], k: usize) -> Result<Vec<f64>> {
 /// `w / sum(w)` for finite non-negative weights, scaled by the largest first so the sum cannot
 /// overflow (`1e308` x 4 is four equal weights); `None` when all are zero.
 pub fn normalized(w: &[f64]) -> Option<Vec<f64>> {
+    let s: f64 = w.iter().sum();
+    if s.is_finite() {
+        // the plain quotient when the sum is representable (the same bits as always)
+        return (s > 0.0).then(|| w.iter().map(|x| x / s).collect());
+    }
     let m = w.iter().copied().fold(0.0, f64::max);
     if !(m > 0.0) {
         return None;
