@@ -130,7 +130,7 @@ pub fn read_safetensors(path: &Path) -> Result<Vec<u8>> {
     }
     if got == 8 {
         let n = u64::from_le_bytes(prefix);
-        if n < 2 || n > MAX_SAFETENSORS_HEADER {
+        if !(2..=MAX_SAFETENSORS_HEADER).contains(&n) {
             return Err(Error::data(format!(
                 "{}: not a safetensors file (header length {n} is outside 2..={MAX_SAFETENSORS_HEADER})",
                 path.display()

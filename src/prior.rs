@@ -119,7 +119,7 @@ pub fn normalized(w: &[f64]) -> Option<Vec<f64>> {
         return (s > 0.0).then(|| w.iter().map(|x| x / s).collect());
     }
     let m = w.iter().copied().fold(0.0, f64::max);
-    if !(m > 0.0) {
+    if m.is_nan() || m <= 0.0 {
         return None;
     }
     let s: f64 = w.iter().map(|x| x / m).sum();

@@ -164,7 +164,8 @@ impl ArchConfig {
     /// within the memory budget, so no product of sizes wraps and no weight buffer is larger
     /// than the machine (issue #14).
     fn check_sizes(&self) -> Result<()> {
-        let (sizes, depths): (Vec<(&str, usize)>, Vec<(&str, usize)>) = match self {
+        type Named<'a> = Vec<(&'a str, usize)>;
+        let (sizes, depths): (Named, Named) = match self {
             ArchConfig::Mlp(c) => (
                 vec![
                     ("dim", c.dim),

@@ -60,11 +60,12 @@ impl OptimConfig {
         if !(self.weight_decay >= 0.0 && self.weight_decay.is_finite()) {
             return bad(format!("--weight-decay must be finite and >= 0, got {}", self.weight_decay));
         }
-        if !(0.0..=1.0).contains(&self.min_lr_ratio)
-            || !(0.0..1.0).contains(&self.beta1)
-            || !(0.0..1.0).contains(&self.beta2)
-            || !(self.eps > 0.0 && self.eps.is_finite())
-        {
+        let rest_ok = (0.0..=1.0).contains(&self.min_lr_ratio)
+            && (0.0..1.0).contains(&self.beta1)
+            && (0.0..1.0).contains(&self.beta2)
+            && self.eps > 0.0
+            && self.eps.is_finite();
+        if !rest_ok {
             return bad("optimiser settings: need min_lr_ratio in [0, 1], betas in [0, 1), eps > 0".into());
         }
         Ok(())
