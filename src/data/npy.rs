@@ -134,7 +134,7 @@ pub fn parse(bytes: &[u8], what: &str) -> Result<NpyArray> {
         .iter()
         .try_fold(1usize, |a, &s| a.checked_mul(s))
         .ok_or_else(|| bad("shape overflows".into()))?;
-    let nbytes = n * dtype.size();
+    let nbytes = n.checked_mul(dtype.size()).ok_or_else(|| bad(format!("shape {shape:?} overflows")))?;
     let data = &bytes[end..];
     if data.len() != nbytes {
         return Err(bad(format!("shape {shape:?} needs {nbytes} data bytes, the file has {}", data.len())));
@@ -144,7 +144,7 @@ pub fn parse(bytes: &[u8], what: &str) -> Result<NpyArray> {
 
 /// Read and parse the `.npy` file at `path`.
 pub fn read(path: &Path) -> Result<NpyArray> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bytes = crate::limits::read_file(path)?;
     parse(&bytes, &path.display().to_string())
 }
 
