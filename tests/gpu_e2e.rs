@@ -555,13 +555,17 @@ fn run_on(b: &mut dyn Backend, job: &Job, ch: &Chunk, d: usize) -> (Vec<f32>, dm
 fn cg_chain_matches_cpu_cg() {
     let Some(ctx) = gpu_or_skip() else { return };
     let mut r = Rand::new(fresh_seed("cg chain"));
-    let toy2d = task_by_name("toy2d").unwrap();
     let drive = task_by_name("drive").unwrap();
-    let (toy_s, drive_s) = (TaskSurrogate::new(toy2d.as_ref()), TaskSurrogate::new(drive.as_ref()));
+    let drive_s = TaskSurrogate::new(drive.as_ref());
     // (name, arch, classifier, k, rows, context tokens, steps, window, cfg, per_scene)
     type Case<'a> = (&'a str, ArchConfig, &'a dyn Classifier, usize, usize, usize, usize, (usize, usize));
     let cases: [(Case, Option<f32>, Option<u64>); 3] = [
-        (("toy mlp", toy_arch(), &toy_s, 4, 45, 0, 10, (250, 650)), None, None),
+        // toy2d's surrogate is a confident softmax over modes on a random network: through ten
+        // guided moves it amplifies the engines' f32 rounding differences past 1e-4 for some
+        // seeds (seed 1797550024718545037: 3.8e-4, on the code before the chain rewrite too; at
+        // eta 0.3 still 1.1e-4 for seed 11), so the engine comparison uses the smooth `Pull`;
+        // the surrogate's own gradient is checked in tests/guidance_cg.rs
+        (("toy mlp", toy_arch(), &Pull, 4, 45, 0, 10, (250, 650)), None, None),
         (("drive transformer", drive_arch(), &drive_s, drive.modes(), 6, 5, 6, (1, 700)), None, None),
         // cfg and cg together, and a chunk that straddles scenes (the whole chunk's first
         // index picks the scene, as on the CPU engine)
