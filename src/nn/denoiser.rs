@@ -145,27 +145,7 @@ impl<F: Scalar> Denoiser<F> {
         cond: Option<&[F]>,
         labels: Option<&[u32]>,
     ) -> Result<()> {
-        match (self.arch.cond_dim(), cond) {
-            (Some(c), Some(v)) if v.len() != rows * c => {
-                return Err(Error::data(format!("cond has {} numbers, expected {rows} x {c}", v.len())))
-            }
-            (Some(_), None) => return Err(Error::data("this model needs a global condition (cond)")),
-            (None, Some(_)) => return Err(Error::data("this model takes no global condition")),
-            _ => {}
-        }
-        match (self.arch.labels(), labels) {
-            (Some(k), Some(l)) => {
-                if l.len() != rows {
-                    return Err(Error::data(format!("{} labels for {rows} rows", l.len())));
-                }
-                if let Some(&bad) = l.iter().find(|&&v| v as usize > k) {
-                    return Err(Error::data(format!("label {bad} out of range 0..={k} ({k} = null label)")));
-                }
-            }
-            (None, Some(_)) => return Err(Error::data("this model takes no labels")),
-            _ => {}
-        }
-        Ok(())
+        check_cond_labels(self.arch.labels(), self.arch.cond_dim(), rows, cond.map(|c| c.len()), labels)
     }
 
     /// `out [rows, D] = xhat_0` for normalised `x [rows, D]` at the step of `table`. Single-threaded;
@@ -512,4 +492,37 @@ mod perf {
             );
         }
     }
+}
+
+/// The global condition (`cond_len` numbers) and the labels of a network evaluation of `rows`
+/// rows, against a network with `k` labels (K is the null label) and a condition of `cond_dim`:
+/// the one check every engine and [`Denoiser::check`] use.
+pub fn check_cond_labels(
+    k: Option<usize>,
+    cond_dim: Option<usize>,
+    rows: usize,
+    cond_len: Option<usize>,
+    labels: Option<&[u32]>,
+) -> Result<()> {
+    match (cond_dim, cond_len) {
+        (Some(c), Some(n)) if n != rows * c => {
+            return Err(Error::data(format!("cond has {n} numbers, expected {rows} x {c}")))
+        }
+        (Some(_), None) => return Err(Error::data("this model needs a global condition (cond)")),
+        (None, Some(_)) => return Err(Error::data("this model takes no global condition")),
+        _ => {}
+    }
+    match (k, labels) {
+        (Some(k), Some(l)) => {
+            if l.len() != rows {
+                return Err(Error::data(format!("{} labels for {rows} rows", l.len())));
+            }
+            if let Some(&bad) = l.iter().find(|&&v| v as usize > k) {
+                return Err(Error::data(format!("label {bad} out of range 0..={k} ({k} = null label)")));
+            }
+        }
+        (None, Some(_)) => return Err(Error::data("this model takes no labels")),
+        _ => {}
+    }
+    Ok(())
 }

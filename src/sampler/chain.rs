@@ -57,28 +57,13 @@ pub fn check(job: &Job, chunk: &Chunk, net: &NetShape, out_len: usize) -> Result
 /// The per-row inputs of `chunk` for a network evaluation of `rows` rows (labels, global
 /// condition, scene context) against a network of shape `net`, checked once for every engine.
 pub fn check_inputs(chunk: &Chunk, rows: usize, net: &NetShape) -> Result<()> {
-    match (net.labels, chunk.labels) {
-        (Some(k), Some(l)) => {
-            if l.len() != rows {
-                return Err(Error::data(format!("{} labels for {rows} rows", l.len())));
-            }
-            if let Some(&bad) = l.iter().find(|&&v| v as usize > k) {
-                return Err(Error::data(format!("label {bad} out of range 0..={k} ({k} = null label)")));
-            }
-        }
-        (None, Some(_)) => return Err(Error::data("this model takes no labels")),
-        _ => {}
-    }
-    match (net.cond_dim, chunk.cond) {
-        (Some(c), Some(v)) if v.len() != rows * c => {
-            return Err(Error::data(format!("cond has {} numbers, expected {rows} x {c}", v.len())))
-        }
-        (Some(_), None) => {
-            return Err(Error::invalid("this model needs a global condition (cond in --context FILE)"))
-        }
-        (None, Some(_)) => return Err(Error::invalid("this model takes no global condition")),
-        _ => {}
-    }
+    crate::nn::denoiser::check_cond_labels(
+        net.labels,
+        net.cond_dim,
+        rows,
+        chunk.cond.map(|c| c.len()),
+        chunk.labels,
+    )?;
     match (net.ctx_dim, chunk.context) {
         (Some(c), Some(s)) => {
             let m = s.tokens;
