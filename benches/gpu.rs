@@ -137,6 +137,7 @@ fn main() {
             cfg_scale: None,
             guidance: None,
             inpaint: None,
+            to_x0: None,
         };
         let modes = vec![0u32; rows];
         let c_dim = cfg.arch.ctx_dim().unwrap_or(0);

@@ -1,6 +1,8 @@
 // The prior draw x_T = mu_L + sigma_L z (Philox stream 0) and the fused reverse move of
 // src/process.rs `reverse_step`: x_s = a_x0 xhat0 + a_xt x_t + a_mu mu_L + noise sigma_L z
-// (noise skipped when 0), with the optional xhat0 clamp (SPEC §1.3). One invocation per 4
+// (noise skipped when 0), with the optional xhat0 clamp (SPEC §1.3), after the optional
+// conversion of a noise or velocity output to xhat0 = c_x x_t + c_mu mu_L + c_f sigma_L f
+// (SPEC §1.4a, src/process.rs `ToX0::apply`). One invocation per 4
 // consecutive elements of a row (one Philox block, q = element / 4). Twin: ReverseParams (Rust).
 #include "philox.wgsl"
 #include "grid.wgsl"
@@ -12,17 +14,21 @@ struct ReverseParams {
     stream: u32,
     key: vec2<u32>,
     n0: vec2<u32>,
-    // index of this move in the coefficient table [steps, 4] = (a_x0, a_xt, a_mu, noise)
+    // index of this move in the coefficient table [steps, 8] =
+    // (a_x0, a_xt, a_mu, noise, c_x, c_mu, c_f, 0)
     step: u32,
     use_clip: u32,
     clip: f32,
     // number of prior components; sigmas follow the means [k, D] in the prior buffer
     k: u32,
     grid_x: u32,
+    // 1: xhat is a network output to convert with (c_x, c_mu, c_f); 0: it is xhat0
+    convert: u32,
     _pad0: u32,
     _pad1: u32,
-    _pad2: u32,
 }
+
+const COEFFS: u32 = 8u;
 
 @group(0) @binding(0) var<storage, read_write> x: array<f32>;
 @group(0) @binding(1) var<storage, read> xhat: array<f32>;
@@ -59,11 +65,15 @@ fn reverse_step(@builtin(global_invocation_id) gid: vec3<u32>) {
     let r = e / p.quads;
     let q = e % p.quads;
     let mode = modes[r];
-    let a_x0 = coeffs[p.step * 4u];
-    let a_xt = coeffs[p.step * 4u + 1u];
-    let a_mu = coeffs[p.step * 4u + 2u];
-    let noise = coeffs[p.step * 4u + 3u];
-    let an = noise * prior[p.k * p.dim + mode];
+    let a_x0 = coeffs[p.step * COEFFS];
+    let a_xt = coeffs[p.step * COEFFS + 1u];
+    let a_mu = coeffs[p.step * COEFFS + 2u];
+    let noise = coeffs[p.step * COEFFS + 3u];
+    let c_x = coeffs[p.step * COEFFS + 4u];
+    let c_mu = coeffs[p.step * COEFFS + 5u];
+    let sigma = prior[p.k * p.dim + mode];
+    let c_f = coeffs[p.step * COEFFS + 6u] * sigma;
+    let an = noise * sigma;
     var z = vec4<f32>(0.0);
     if (noise > 0.0) {
         z = philox_normals4(p.key, q, p.stream, philox_index(p.n0, r));
@@ -73,6 +83,9 @@ fn reverse_step(@builtin(global_invocation_id) gid: vec3<u32>) {
         if (c < p.dim) {
             let i = r * p.dim + c;
             var xh = xhat[i];
+            if (p.convert != 0u) {
+                xh = c_x * x[i] + c_mu * prior[mode * p.dim + c] + c_f * xh;
+            }
             if (p.use_clip != 0u) {
                 xh = clamp(xh, -p.clip, p.clip);
             }

@@ -46,6 +46,9 @@ pub struct Job<'a> {
     /// Inpainting: coordinates pinned to the chunk's global condition after the prior draw and
     /// after every move.
     pub inpaint: Option<&'a Inpaint>,
+    /// How each move's network output becomes `xhat_0` (SPEC §1.4a), one per move of `plan`;
+    /// `None`: the network predicts `x_0` and its output is used as it is.
+    pub to_x0: Option<&'a [crate::process::ToX0]>,
 }
 
 /// Coordinates pinned to the global condition (SPEC §4 maze: start and goal inpainting):

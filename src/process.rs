@@ -100,6 +100,94 @@ pub fn reverse_plan(
         .collect())
 }
 
+/// What the network's output means (SPEC §1.4a); every method works on the `xhat_0` it converts to.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+pub enum Prediction {
+    /// The clean sample `xhat_0` itself (the paper's; files without the `prediction` key).
+    #[default]
+    #[serde(rename = "x0")]
+    #[value(name = "x0")]
+    X0,
+    /// The noise `epshat` of y-space: `yhat_0 = (y_t - s_t epshat) / a_t`.
+    #[serde(rename = "eps")]
+    #[value(name = "eps")]
+    Eps,
+    /// The velocity `vhat = a_t eps - s_t y_0` (Salimans & Ho): `yhat_0 = a_t y_t - s_t vhat`.
+    #[serde(rename = "v")]
+    #[value(name = "v")]
+    V,
+}
+
+impl Prediction {
+    /// Whether this is [`Prediction::X0`] (the key is then left out of model files).
+    pub fn is_x0(&self) -> bool {
+        *self == Prediction::X0
+    }
+
+    /// The name used in model metadata and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Prediction::X0 => "x0",
+            Prediction::Eps => "eps",
+            Prediction::V => "v",
+        }
+    }
+
+    /// How the network's output at step `t` becomes `xhat_0` in x-space (`None` for `x0`, whose
+    /// output is used as it is, with no arithmetic).
+    pub fn to_x0(self, sched: &Schedule, t: usize) -> Option<ToX0> {
+        let (a, s, m) = (sched.abar(t).sqrt(), (1.0 - sched.abar(t)).sqrt(), sched.shift_fraction(t));
+        match self {
+            Prediction::X0 => None,
+            // xhat_0 = sigma (y_t - s epshat) / a with y_t = (x_t - m mu) / sigma
+            Prediction::Eps => Some(ToX0 { c_x: 1.0 / a, c_mu: -m / a, c_f: -s / a }),
+            // xhat_0 = sigma (a y_t - s vhat)
+            Prediction::V => Some(ToX0 { c_x: a, c_mu: -a * m, c_f: -s }),
+        }
+    }
+
+    /// The conversions of every move of `plan` (`None` for `x0`).
+    pub fn plan_to_x0(self, sched: &Schedule, plan: &[StepCoeffs]) -> Option<Vec<ToX0>> {
+        plan.iter().map(|c| self.to_x0(sched, c.t)).collect()
+    }
+
+    /// The training target of one row (SPEC §1.4a): `x_0` itself, the noise `eps`, or
+    /// `v = a_t eps - s_t x_0 / sigma` (y-space), for a row noised at step `t` with scale `sigma`.
+    pub fn target<F: Float>(self, sched: &Schedule, t: usize, x0: &[F], eps: &[F], sigma: F, out: &mut [F]) {
+        match self {
+            Prediction::X0 => out.copy_from_slice(x0),
+            Prediction::Eps => out.copy_from_slice(eps),
+            Prediction::V => {
+                let (a, s) = (cast::<F>(sched.abar(t).sqrt()), cast::<F>((1.0 - sched.abar(t)).sqrt()));
+                for i in 0..out.len() {
+                    out[i] = a * eps[i] - s * x0[i] / sigma;
+                }
+            }
+        }
+    }
+}
+
+/// The affine map from a network output `f` at one step to the clean prediction in x-space
+/// (SPEC §1.4a): `xhat_0 = c_x x_t + c_mu mu_L + c_f sigma_L f`. Its Jacobian in `x_t` is
+/// `c_x I + c_f sigma_L (df/dx_t)`, which classifier guidance goes back through.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct ToX0 {
+    pub c_x: f64,
+    pub c_mu: f64,
+    pub c_f: f64,
+}
+
+impl ToX0 {
+    /// `f` (one row's network output) becomes `xhat_0` in place, for a row at `x_t` of mode
+    /// `(mu, sigma)`.
+    pub fn apply<F: Float>(&self, x_t: &[F], mu: &[F], sigma: F, f: &mut [F]) {
+        let (cx, cm, cf) = (cast::<F>(self.c_x), cast::<F>(self.c_mu), cast::<F>(self.c_f) * sigma);
+        for i in 0..f.len() {
+            f[i] = cx * x_t[i] + cm * mu[i] + cf * f[i];
+        }
+    }
+}
+
 #[inline]
 fn cast<F: Float>(v: f64) -> F {
     F::from(v).expect("f64 fits the float type")

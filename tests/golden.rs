@@ -263,6 +263,7 @@ fn run_all(
             cfg_scale: c.cfg,
             guidance: guidance.as_ref(),
             inpaint: c.inpaint.then_some(&ip),
+            to_x0: None,
         };
         let mut b = backend(&c.arch, &w);
         let mut out = vec![f32::NAN; c.rows * d];

@@ -178,6 +178,7 @@ fn whole_chain_matches_cpu_backend() {
             cfg_scale: None,
             guidance: None,
             inpaint: None,
+            to_x0: None,
         };
         let inp = inputs(&mut r, &arch, rows, m, 3);
         let ch = chunk(&arch, &inp, 1_000_003);
@@ -242,6 +243,7 @@ fn f16_forward_and_chain_match_cpu_within_f16_tolerance() {
             cfg_scale: None,
             guidance: None,
             inpaint: None,
+            to_x0: None,
         };
         let mut want = vec![0f32; rows * d];
         let mut got = vec![f32::NAN; rows * d];
@@ -271,6 +273,7 @@ fn chunking_does_not_change_results() {
             cfg_scale: None,
             guidance: None,
             inpaint: None,
+            to_x0: None,
         };
         let inp = inputs(&mut r, &arch, rows, 5, 2);
         let ch = chunk(&arch, &inp, 500);
@@ -319,6 +322,7 @@ fn profile_reports_kernels() {
             cfg_scale: None,
             guidance: None,
             inpaint: None,
+            to_x0: None,
         },
         &chunk(&arch, &inp, 0),
         &mut out,
@@ -368,7 +372,7 @@ fn bad_inputs_are_errors_not_panics() {
     inp.labels[1] = 9;
     let mut out = vec![0f32; 24];
     let job =
-        Job { plan: &pl, prior: &pr, seed: 1, clip_x0: None, cfg_scale: None, guidance: None, inpaint: None };
+        Job { plan: &pl, prior: &pr, seed: 1, clip_x0: None, cfg_scale: None, guidance: None, inpaint: None, to_x0: None };
     assert!(gpu.run(&job, &chunk(&arch, &inp, 0), &mut out).unwrap_err().to_string().contains("label 9"));
     inp.labels[1] = 0;
     inp.modes[0] = 5;
@@ -404,6 +408,7 @@ fn cfg_chain_matches_cpu_cfg() {
             cfg_scale: Some(lambda),
             guidance: None,
             inpaint: None,
+            to_x0: None,
         };
         let mut inp = inputs(&mut r, &arch, rows, m, 3);
         // the conditions are real labels (the null label is the other pass)
@@ -451,6 +456,7 @@ fn cfg_scale_one_and_zero_are_the_plain_passes() {
             cfg_scale: cfg,
             guidance: None,
             inpaint: None,
+            to_x0: None,
         };
         let mut plain = vec![0f32; rows * d];
         let c1 = gpu.run(&job(None), &ch, &mut plain).unwrap();
@@ -499,6 +505,7 @@ fn cfg_needs_a_conditional_model() {
         cfg_scale: Some(2.0),
         guidance: None,
         inpaint: None,
+        to_x0: None,
     };
     let e = gpu.run(&job, &chunk(&arch, &inp, 0), &mut out).unwrap_err().to_string();
     assert!(e.contains("conditional model"), "{e}");
@@ -598,6 +605,7 @@ fn cg_chain_matches_cpu_cg() {
             cfg_scale: cfg,
             guidance: None,
             inpaint: None,
+            to_x0: None,
         };
         let (plain, _) = run_on(&mut gpu, &unguided, &ch, d);
         let mut first_iter: Option<Vec<f32>> = None;
@@ -686,6 +694,7 @@ fn inpainting_matches_cpu_and_pins_exactly() {
             cfg_scale: cfg,
             guidance,
             inpaint: Some(&ip),
+            to_x0: None,
         };
         let (want, cc) = run_on(&mut cpu, &job, &ch, d);
         let (got, gc) = run_on(&mut gpu, &job, &ch, d);
@@ -712,6 +721,7 @@ fn inpainting_matches_cpu_and_pins_exactly() {
         cfg_scale: None,
         guidance: None,
         inpaint: Some(ip),
+        to_x0: None,
     };
     let bad = Inpaint { pairs: vec![(6, 0)], shift: vec![0.0], scale: vec![1.0] };
     let bad_col = Inpaint { pairs: vec![(1, 3)], shift: vec![0.0], scale: vec![1.0] };

@@ -258,6 +258,7 @@ fn the_engine_adds_eta_times_the_move_variance_times_the_gradient() {
             cfg_scale: None,
             guidance: guided.then_some(&g),
             inpaint: None,
+            to_x0: None,
         };
         let mut out = vec![0f32; 37 * 2];
         let c = b.run(&job, &chunk, &mut out).unwrap();

@@ -4,6 +4,7 @@ use clap::{Args as ClapArgs, ValueEnum};
 use dmc::model::{ModelFile, ModelMeta, Normalizer, PriorTensors, ScheduleMeta, WeightDtype, FORMAT_VERSION};
 use dmc::nn::{init_weights, ArchConfig, MlpConfig, TransformerConfig};
 use dmc::prior::{Embedding, Prior};
+use dmc::process::Prediction;
 use dmc::schedule::ScheduleKind;
 use dmc::{Error, Result};
 use serde_json::json;
@@ -129,6 +130,10 @@ pub struct Args {
     /// Weight dtype in the file.
     #[arg(long, value_enum, default_value_t = DtypeArg::F32)]
     dtype: DtypeArg,
+    /// What the network's output means: the clean sample (x0, the paper's), the noise (eps) or
+    /// the velocity (v); samplers convert it to x0 (stored as the metadata key `prediction`).
+    #[arg(long, value_enum, default_value_t = Prediction::X0)]
+    prediction: Prediction,
     /// Output model file (.safetensors).
     #[arg(short, long)]
     output: PathBuf,
@@ -168,6 +173,7 @@ pub fn assemble(
             task: None,
             training: None,
             normalizer: if normalizer.is_identity() { "identity".into() } else { "standard".into() },
+            prediction: Default::default(),
         },
         weights,
         prior: PriorTensors {
@@ -192,7 +198,7 @@ pub fn run(a: Args) -> Result<()> {
     let prior = Prior::build(&a.prior.spec(dim, a.seed))?;
     let weights = init_weights(&arch, a.seed);
     let pj = prior_meta(&a.prior, dim, a.seed, &prior);
-    let model = assemble(
+    let mut model = assemble(
         arch,
         &prior,
         pj,
@@ -200,6 +206,7 @@ pub fn run(a: Args) -> Result<()> {
         weights,
         Normalizer::identity(dim),
     );
+    model.meta.prediction = a.prediction;
     let dtype = match a.dtype {
         DtypeArg::F32 => WeightDtype::F32,
         DtypeArg::F16 => WeightDtype::F16,

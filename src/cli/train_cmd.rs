@@ -6,6 +6,7 @@ use dmc::data::Dataset;
 use dmc::model::{ModelFile, Normalizer, ScheduleMeta, WeightDtype};
 use dmc::nn::{init_weights, ArchConfig, Denoiser};
 use dmc::prior::{Embedding, Prior, PriorSpec, SigmaChoice, SigmaRule};
+use dmc::process::Prediction;
 use dmc::schedule::{Schedule, ScheduleKind};
 use dmc::task::task_with;
 use dmc::train::checkpoint::Checkpoint;
@@ -55,6 +56,10 @@ pub struct Args {
     /// Training objective (SPEC §1.4).
     #[arg(long, value_enum, default_value_t = Objective::Coupled)]
     objective: Objective,
+    /// What the network learns to output: the clean sample (x0), the noise (eps) or the
+    /// velocity (v); stored in the model, samplers convert it to x0 [default: the recipe's, else x0].
+    #[arg(long, value_enum)]
+    prediction: Option<Prediction>,
     #[command(flatten)]
     arch: ArchFlags,
     /// Prior kind.
@@ -221,6 +226,7 @@ pub fn run(a: Args) -> Result<()> {
         optim,
         label_dropout: a.label_dropout,
         seed: a.seed,
+        prediction: a.prediction.or(rec.as_ref().map(|r| r.prediction)).unwrap_or_default(),
     };
     // the unimodal and conditional objectives train against N(0, I); the stored prior says so
     let (stored_prior, stored_json) = match a.objective {
@@ -292,6 +298,7 @@ pub fn run(a: Args) -> Result<()> {
         norm,
     );
     model.meta.task = task_name.clone();
+    model.meta.prediction = cfg.prediction;
     model.meta.label_names = data.label_names.clone();
     let tail = out.losses.len().min(100);
     let final_loss = out.losses[out.losses.len() - tail..].iter().sum::<f64>() / tail.max(1) as f64;

@@ -57,6 +57,7 @@ pub fn random_model(arch: ArchConfig, k: usize, seed: u64) -> ModelFile {
         task: None,
         training: None,
         normalizer: "standard".into(),
+        prediction: Default::default(),
     };
     ModelFile { meta, weights, prior: PriorTensors { means, k, sigmas, weights: prior_weights }, normalizer }
 }

@@ -13,6 +13,7 @@ mod validate;
 use serde::{Deserialize, Serialize};
 
 use crate::nn::ArchConfig;
+use crate::process::Prediction;
 use crate::schedule::ScheduleKind;
 use crate::tensor::Weights;
 
@@ -61,6 +62,10 @@ pub struct ModelMeta {
     pub training: Option<serde_json::Value>,
     /// `identity`, `standard` or `minmax` (SPEC §1.4).
     pub normalizer: String,
+    /// What the network's output means (SPEC §1.4a): `x0`, `eps` or `v`. Absent in a file
+    /// means `x0`, and an `x0` model is written without the key (files stay as they were).
+    #[serde(default, skip_serializing_if = "Prediction::is_x0")]
+    pub prediction: Prediction,
 }
 
 /// The prior's tables in normalised space (SPEC §1.5): `k` modes of dimension `D`.

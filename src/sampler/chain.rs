@@ -12,8 +12,9 @@
 //! Adding a method or a sampler touches [`run`] (and, for a new kind of move, the engines'
 //! [`ChainEngine::reverse_move`]), nothing else.
 
-use crate::backend::{Chunk, Counters, Job};
+use crate::backend::{Chunk, Counters, Job, PriorTable};
 use crate::error::{Error, Result};
+use crate::process::ToX0;
 
 /// What a request check needs to know of a network (SPEC §2: sizes and optional inputs).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -104,6 +105,62 @@ pub fn counters(job: &Job, rows: usize) -> Counters {
     }
 }
 
+/// Rows `0..modes.len()` of a network output `f [.., D]` at states `x [.., D]` become `xhat_0` in
+/// place (SPEC §1.4a), each with its own mode's mean and scale.
+pub fn convert_rows(conv: &ToX0, x: &[f32], modes: &[u32], prior: &PriorTable, d: usize, f: &mut [f32]) {
+    for (r, &m) in modes.iter().enumerate() {
+        let (l, row) = (m as usize, r * d..(r + 1) * d);
+        conv.apply(&x[row.clone()], &prior.means[l * d..(l + 1) * d], prior.sigmas[l], &mut f[row]);
+    }
+}
+
+/// Classifier guidance through a prediction's conversion (SPEC §1.4a), on the host, the same for
+/// every engine. `xhat_0 = c_x x + c_mu mu + c_f sigma f(x)`, so for a cotangent `g` of `xhat_0`
+/// the input's gradient is `c_x g + J_f^T (c_f sigma g)`: [`Through::cotangent`] hands the
+/// classifier the converted `xhat_0` and the network `c_f sigma g`; [`Through::finish`] adds
+/// `c_x g` to the network's `J_f^T (c_f sigma g)`.
+pub struct Through<'a> {
+    pub conv: ToX0,
+    /// The states the network was evaluated at (`x` or `x + delta`).
+    pub x: &'a [f32],
+    pub modes: &'a [u32],
+    pub prior: &'a PriorTable,
+    pub d: usize,
+}
+
+impl Through<'_> {
+    /// `f` (the network's output) to `xhat_0` in `xh0`, the classifier's `g = cotangent(xhat_0)`
+    /// kept in `g_keep`, and `g_f = c_f sigma g` (the cotangent of `f`) written to `g`.
+    pub fn cotangent(
+        &self,
+        f: &[f32],
+        g: &mut [f32],
+        xh0: &mut Vec<f32>,
+        g_keep: &mut Vec<f32>,
+        cotangent: &mut dyn FnMut(&[f32], &mut [f32]),
+    ) {
+        xh0.clear();
+        xh0.extend_from_slice(f);
+        convert_rows(&self.conv, self.x, self.modes, self.prior, self.d, xh0);
+        cotangent(xh0, g);
+        g_keep.clear();
+        g_keep.extend_from_slice(g);
+        let d = self.d;
+        for (r, &m) in self.modes.iter().enumerate() {
+            let w = self.conv.c_f as f32 * self.prior.sigmas[m as usize];
+            g[r * d..(r + 1) * d].iter_mut().for_each(|v| *v *= w);
+        }
+    }
+
+    /// `d_x += c_x g` for the rows of the block.
+    pub fn finish(&self, g_keep: &[f32], dx: &mut [f32]) {
+        let (cx, n) = (self.conv.c_x as f32, self.modes.len() * self.d);
+        for (v, &g) in dx[..n].iter_mut().zip(&g_keep[..n]) {
+            *v += cx * g;
+        }
+    }
+}
+
 /// The per-step primitives of one engine on one block of trajectories (its rows, modes, labels,
 /// condition and scene fixed when the block was set up). Buffers live in the engine: `x` (the
 /// state), `xhat` (the network's clean prediction of the current move).
@@ -120,16 +177,19 @@ pub trait ChainEngine {
     /// `xhat = (1 - lambda) xhat_u + lambda xhat_c` from the pair of [`ChainEngine::denoise_pair`].
     fn mix(&mut self, lambda: f32) -> Result<()>;
     /// Classifier guidance at move `i`: the network on a tape at `x + shift` (`None`: at `x`,
-    /// whose `xhat_0` becomes the move's `xhat`), the cotangent `g = cotangent(xhat_0)` for the
-    /// block's rows `[rows, D]`, and back through the network: returns `d_x = J^T g` `[rows, D]`.
+    /// whose output becomes the move's `xhat`), the cotangent `g = cotangent(xhat_0)` for the
+    /// block's rows `[rows, D]` (`xhat_0` converted by the job's `to_x0[i]` through [`Through`]),
+    /// and back: returns `d_x = (d xhat_0 / d x)^T g` `[rows, D]`.
     fn denoise_vjp(
         &mut self,
         i: usize,
         shift: Option<&[f32]>,
         cotangent: &mut dyn FnMut(&[f32], &mut [f32]),
     ) -> Result<&[f32]>;
-    /// The reverse move `i` from `x` and `xhat` (clamped by the job's `clip_x0`), Philox stream
-    /// `i + 1`, then `x += delta` where a guided move passes its shift.
+    /// The reverse move `i` from `x` and `xhat`, Philox stream `i + 1`, then `x += delta` where
+    /// a guided move passes its shift. `xhat` holds the network's output: it is first converted
+    /// to `xhat_0` by the job's `to_x0[i]` (SPEC §1.4a; none for an `x0` network), then clamped
+    /// by the job's `clip_x0`.
     fn reverse_move(&mut self, i: usize, delta: Option<&[f32]>) -> Result<()>;
 }
 

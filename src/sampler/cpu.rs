@@ -10,7 +10,7 @@
 
 use rayon::prelude::*;
 
-use super::chain::{self, ChainEngine, NetShape};
+use super::chain::{self, ChainEngine, NetShape, Through};
 use crate::backend::{Backend, Chunk, Counters, Job, SceneRef};
 use crate::error::{Error, Result};
 use crate::nn::{Denoiser, Extra, SceneContext, StepTable, Tape, Workspace};
@@ -257,6 +257,9 @@ struct CpuBlock<'a, N: CpuNet> {
     x_in: Vec<f32>,
     xh_it: Vec<f32>,
     dx: Vec<f32>,
+    /// Classifier guidance through a prediction's conversion: `xhat_0` and the classifier's `g`.
+    cg_xh0: Vec<f32>,
+    cg_g: Vec<f32>,
 }
 
 impl<'a, N: CpuNet> CpuBlock<'a, N> {
@@ -300,6 +303,8 @@ impl<'a, N: CpuNet> CpuBlock<'a, N> {
             x_in: buf(iters > 1, block * d),
             xh_it: buf(iters > 1, block * d),
             dx: buf(cg, block * d),
+            cg_xh0: Vec::new(),
+            cg_g: Vec::new(),
         }
     }
 
@@ -379,34 +384,46 @@ impl<N: CpuNet> ChainEngine for CpuBlock<'_, N> {
         cotangent: &mut dyn FnMut(&[f32], &mut [f32]),
     ) -> Result<&[f32]> {
         let s = self.s;
+        let CpuBlock { x, x_in, xh, xh_it, dx, scratch, cond, labels, cg_xh0, cg_g, modes, .. } = self;
         let (src, dst) = match shift {
-            None => (&self.x, &mut self.xh),
+            None => (&*x, xh),
             Some(delta) => {
                 // padded rows carry no shift
-                for (j, v) in self.x_in.iter_mut().enumerate() {
-                    *v = self.x[j] + delta.get(j).copied().unwrap_or(0.0);
+                for (j, v) in x_in.iter_mut().enumerate() {
+                    *v = x[j] + delta.get(j).copied().unwrap_or(0.0);
                 }
-                (&self.x_in, &mut self.xh_it)
+                (&*x_in, xh_it)
             }
+        };
+        let through = s.job.to_x0.map(|c| Through { conv: c[i], x: src, modes, prior: s.job.prior, d: s.d });
+        let mut via = |f: &[f32], g: &mut [f32]| match &through {
+            Some(t) => t.cotangent(f, g, cg_xh0, cg_g, cotangent),
+            None => cotangent(f, g),
         };
         s.net.denoise_vjp(
             src,
             s.block,
             &s.steps[i],
             s.scene,
-            self.cond.as_deref(),
-            self.labels.as_deref(),
-            &mut self.scratch,
+            cond.as_deref(),
+            labels.as_deref(),
+            scratch,
             dst,
-            cotangent,
-            &mut self.dx,
+            &mut via,
+            dx,
         )?;
+        if let Some(t) = &through {
+            t.finish(cg_g, dx);
+        }
         Ok(&self.dx)
     }
 
     fn reverse_move(&mut self, i: usize, delta: Option<&[f32]>) -> Result<()> {
         let (d, job) = (self.s.d, self.s.job);
         let (c, prior) = (&job.plan[i], job.prior);
+        if let Some(conv) = job.to_x0 {
+            chain::convert_rows(&conv[i], &self.x, self.modes, prior, d, &mut self.xh);
+        }
         if let Some(v) = job.clip_x0 {
             self.xh[..self.nr * d].iter_mut().for_each(|e| *e = e.clamp(-v, v));
         }

@@ -18,7 +18,7 @@ use crate::error::{Error, Result};
 use crate::guidance::{Classifier, Guidance};
 use crate::model::{ModelFile, Normalizer};
 use crate::prior::{stratified_quotas, Prior};
-use crate::process::{reverse_plan, SamplerKind, StepCoeffs};
+use crate::process::{reverse_plan, Prediction, SamplerKind, StepCoeffs};
 use crate::rng::seed_key;
 use crate::schedule::{Schedule, Spacing};
 
@@ -135,6 +135,8 @@ pub struct ModelSpec {
     pub ctx_dim: Option<usize>,
     /// Labels K of a conditional model.
     pub labels: Option<usize>,
+    /// What the network's output means (SPEC §1.4a).
+    pub prediction: Prediction,
 }
 
 impl ModelSpec {
@@ -155,6 +157,7 @@ impl ModelSpec {
             cond_dim: m.meta.arch.cond_dim(),
             ctx_dim: m.meta.arch.ctx_dim(),
             labels: m.meta.arch.labels(),
+            prediction: m.meta.prediction,
         })
     }
 
@@ -170,6 +173,7 @@ impl ModelSpec {
             cond_dim: None,
             ctx_dim: None,
             labels: None,
+            prediction: Prediction::X0,
         }
     }
 }
@@ -524,7 +528,9 @@ impl<'a> Sampler<'a> {
             }
             None => None,
         };
+        let to_x0 = self.spec.prediction.plan_to_x0(&self.spec.schedule, &plan);
         let job = Job {
+            to_x0: to_x0.as_deref(),
             inpaint: inpaint.as_ref(),
             plan: &plan,
             prior,

@@ -2,6 +2,7 @@
 //! flags uses these).
 
 use crate::nn::{ArchConfig, MlpConfig, TransformerConfig};
+use crate::process::Prediction;
 use crate::schedule::ScheduleKind;
 
 use super::optim::OptimConfig;
@@ -20,6 +21,8 @@ pub struct Recipe {
     pub steps: usize,
     pub batch: usize,
     pub optim: OptimConfig,
+    /// What the network predicts (SPEC §1.4a).
+    pub prediction: Prediction,
 }
 
 /// The recipe of a built-in task, if it has one.
@@ -45,6 +48,7 @@ pub fn recipe(task: &str) -> Option<Recipe> {
             steps: 3000,
             batch: 512,
             optim: OptimConfig { lr: 4e-3, warmup: 200, ..Default::default() },
+            prediction: Prediction::X0,
         }),
         // 9 modes in D = 160 (80 x [acceleration, yaw rate]): pad embedding, one axis per mode, so
         // every pair of means is delta * sqrt(2) apart; sigma 0.5 keeps the pairwise Bayes error
@@ -71,6 +75,7 @@ pub fn recipe(task: &str) -> Option<Recipe> {
             steps: 4000,
             batch: 128,
             optim: OptimConfig { lr: 1e-3, warmup: 200, ..Default::default() },
+            prediction: Prediction::X0,
         }),
         // 3 modes (mazes) in D = 6 H (H = 128 steps of [x, y, vx, vy, ux, uy]); the start and goal
         // enter as a global condition of 4 numbers (cond_proj).
@@ -92,6 +97,7 @@ pub fn recipe(task: &str) -> Option<Recipe> {
             steps: 3000,
             batch: 256,
             optim: OptimConfig { lr: 2e-3, warmup: 200, ..Default::default() },
+            prediction: Prediction::X0,
         }),
         _ => None,
     }

@@ -1,5 +1,6 @@
 //! The training loop (SPEC §1.4): sample a batch, noise it with the modal-coupled forward process,
-//! regress the network's `xhat_0` onto `x_0`, AdamW, EMA. Every step is a pure function of
+//! regress the network's output onto its target (`x_0`, the noise or the velocity, SPEC §1.4a),
+//! AdamW, EMA. Every step is a pure function of
 //! (seed, step, state), so runs are reproducible and a resumed run ends bit-identical.
 
 use std::collections::BTreeMap;
@@ -13,7 +14,7 @@ use crate::data::Dataset;
 use crate::error::{Error, Result};
 use crate::nn::{Denoiser, Grads, Shards, TrainExtra};
 use crate::prior::Prior;
-use crate::process::noise_to;
+use crate::process::{noise_to, Prediction};
 use crate::rng::PhiloxStream;
 use crate::schedule::Schedule;
 use crate::tensor::Weights;
@@ -42,6 +43,10 @@ pub struct TrainConfig {
     /// Label dropout of the conditional objective.
     pub label_dropout: f64,
     pub seed: u64,
+    /// What the network learns to output (SPEC §1.4a); left out of the stored configuration
+    /// when `x0`, so checkpoints written before it existed still resume.
+    #[serde(default, skip_serializing_if = "Prediction::is_x0")]
+    pub prediction: Prediction,
 }
 
 /// Gradient shards per step: fixed, so results never depend on the thread count.
@@ -197,6 +202,7 @@ pub fn train(
     let mut shards = Shards::new(net, SHARDS);
     let mut grads = Grads::new(net);
     let (mut x0, mut xt, mut eps) = (vec![0f32; b * d], vec![0f32; b * d], vec![0f32; d]);
+    let mut target = vec![0f32; if cfg.prediction.is_x0() { 0 } else { b * d }];
     let mut ts = vec![0usize; b];
     let mut labels = vec![0u32; b];
     let mut cond = vec![0f32; b * cd];
@@ -223,6 +229,9 @@ pub fn train(
                 _ => (&zero_mu[..], 1.0f32),
             };
             noise_to(schedule, t, row, mu, sigma, &eps, &mut xt[r * d..(r + 1) * d]);
+            if !cfg.prediction.is_x0() {
+                cfg.prediction.target(schedule, t, row, &eps, sigma, &mut target[r * d..(r + 1) * d]);
+            }
             ts[r] = t;
             labels[r] = if drop { k as u32 } else { l as u32 };
             if let Some((_, cv)) = &data.cond {
@@ -239,7 +248,8 @@ pub fn train(
             scenes: ctx_shape.map(|(m, _)| crate::nn::RowScenes { ctx: &ctx, mask: &mask, tokens: m }),
         };
         grads.zero();
-        let loss = net.loss_grad_sharded(&xt, &x0, b, &ts, &extra, &mut shards, &mut grads);
+        let tgt = if cfg.prediction.is_x0() { &x0 } else { &target };
+        let loss = net.loss_grad_sharded(&xt, tgt, b, &ts, &extra, &mut shards, &mut grads);
         if !loss.is_finite() {
             return Err(Error::data(format!("training diverged at step {s} (loss {loss}); lower --lr")));
         }

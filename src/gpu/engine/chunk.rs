@@ -4,10 +4,12 @@
 //! move and iteration.
 
 use super::{ChunkInputs, GpuBackend};
-use crate::backend::{Chunk, Job};
+use crate::backend::{Chunk, Job, PriorTable};
 use crate::error::Result;
 use crate::gpu::kernels::{Act, GBuf, Recorder, ReverseParams};
-use crate::sampler::chain::ChainEngine;
+use crate::gpu::ops::reverse::coeff_table;
+use crate::process::ToX0;
+use crate::sampler::chain::{ChainEngine, Through};
 
 /// The device state of one chunk: its inputs, tables and the recorder the moves go into.
 pub(super) struct GpuChunk<'a> {
@@ -32,6 +34,26 @@ pub(super) struct GpuChunk<'a> {
     /// Host copies for classifier guidance: the cotangent and the VJP's `d_x`.
     cot: Vec<f32>,
     dx: Vec<f32>,
+    /// Classifier guidance through a prediction's conversion (SPEC §1.4a), on the host, and
+    /// scratch for `xhat_0` and the classifier's `g`.
+    host: Option<HostConversion>,
+    cg_xh0: Vec<f32>,
+    cg_g: Vec<f32>,
+}
+
+/// What the host needs to convert a guided move's network output (SPEC §1.4a).
+struct HostConversion {
+    to_x0: Vec<ToX0>,
+    modes: Vec<u32>,
+    prior: PriorTable,
+    d: usize,
+}
+
+impl HostConversion {
+    /// Classifier guidance through move `i`'s conversion for the states `x` (host copies).
+    fn at<'s>(&'s self, i: usize, x: &'s [f32]) -> Through<'s> {
+        Through { conv: self.to_x0[i], x, modes: &self.modes, prior: &self.prior, d: self.d }
+    }
 }
 
 impl<'a> GpuChunk<'a> {
@@ -68,11 +90,7 @@ impl<'a> GpuChunk<'a> {
         prior_t.extend_from_slice(&pr.sigmas);
         let prior = eng.ws.buf("prior", prior_t.len())?;
         eng.ctx.write_f32(&prior, 0, &prior_t);
-        let coeff_t: Vec<f32> = job
-            .plan
-            .iter()
-            .flat_map(|c| [c.a_x0 as f32, c.a_xt as f32, c.a_mu as f32, c.noise as f32])
-            .collect();
+        let coeff_t = coeff_table(job.plan, job.to_x0);
         let coeffs = eng.ws.buf("coeffs", coeff_t.len())?;
         eng.ctx.write_f32(&coeffs, 0, &coeff_t);
         let x = eng.ws.buf("x", net_rows * d)?;
@@ -107,6 +125,7 @@ impl<'a> GpuChunk<'a> {
         if let Some(v) = job.clip_x0 {
             (rp.use_clip, rp.clip) = (1, v);
         }
+        rp.convert = job.to_x0.is_some() as u32;
         let tape_inp = ChunkInputs { rows, labels: inp.labels.clone(), ctx_tokens: inp.ctx_tokens };
         Ok(Self {
             eng,
@@ -126,6 +145,14 @@ impl<'a> GpuChunk<'a> {
             d,
             cot: Vec::new(),
             dx: Vec::new(),
+            host: job.to_x0.filter(|_| job.guidance.is_some()).map(|t| HostConversion {
+                to_x0: t.to_vec(),
+                modes: chunk.modes.to_vec(),
+                prior: pr.clone(),
+                d,
+            }),
+            cg_xh0: Vec::new(),
+            cg_g: Vec::new(),
         })
     }
 
@@ -209,15 +236,27 @@ impl ChainEngine for GpuChunk<'_> {
             &dst,
         )?;
         self.submit()?;
-        let xh0 = self.eng.ctx.read_f32(&dst, n)?;
+        let f = self.eng.ctx.read_f32(&dst, n)?;
         self.cot.clear();
         self.cot.resize(n, 0.0);
-        cotangent(&xh0, &mut self.cot);
+        // a noise or velocity network: the classifier sees the converted xhat_0 at the input
+        // the network was evaluated at, and the network the cotangent of its own output
+        let x_in = match self.host {
+            Some(_) => self.eng.ctx.read_f32(&src, n)?,
+            None => Vec::new(),
+        };
+        match self.host.as_ref().map(|h| h.at(i, &x_in)) {
+            Some(t) => t.cotangent(&f, &mut self.cot, &mut self.cg_xh0, &mut self.cg_g, cotangent),
+            None => cotangent(&f, &mut self.cot),
+        }
         let (gb, dxb) = self.eng.vjp_io(self.rows)?;
         self.eng.ctx.write_f32(&gb, 0, &self.cot);
         self.eng.record_backward(&mut self.rec, info)?;
         self.submit()?;
         self.dx = self.eng.ctx.read_f32(&dxb, n)?;
+        if let Some(t) = self.host.as_ref().map(|h| h.at(i, &[])) {
+            t.finish(&self.cg_g, &mut self.dx);
+        }
         Ok(&self.dx)
     }
 

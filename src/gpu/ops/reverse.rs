@@ -26,8 +26,27 @@ pub struct ReverseParams {
     pub clip: f32,
     pub k: u32,
     pub grid_x: u32,
-    pub _pad: [u32; 3],
+    /// 1: `xhat` holds a network output that becomes `xhat_0` by the move's conversion
+    /// coefficients (SPEC §1.4a); 0: it is `xhat_0` already (an `x0` network).
+    pub convert: u32,
+    pub _pad: [u32; 2],
 }
+}
+
+/// Numbers per move in the coefficient table: `(a_x0, a_xt, a_mu, noise, c_x, c_mu, c_f, 0)`,
+/// the reverse move (`process::StepCoeffs`) and the conversion to `xhat_0` (`process::ToX0`;
+/// zeros without one).
+pub const COEFFS_PER_MOVE: usize = 8;
+
+/// The coefficient table `[moves, COEFFS_PER_MOVE]` of a plan and its conversions.
+pub fn coeff_table(plan: &[crate::process::StepCoeffs], to_x0: Option<&[crate::process::ToX0]>) -> Vec<f32> {
+    plan.iter()
+        .enumerate()
+        .flat_map(|(i, c)| {
+            let v = to_x0.map_or([0.0; 3], |t| [t[i].c_x as f32, t[i].c_mu as f32, t[i].c_f as f32]);
+            [c.a_x0 as f32, c.a_xt as f32, c.a_mu as f32, c.noise as f32, v[0], v[1], v[2], 0.0]
+        })
+        .collect()
 }
 
 impl ReverseParams {
@@ -57,7 +76,8 @@ impl Recorder {
         self.push(Kernel::Reverse, "prior_draw", (0, 0, 0), &[x, prior, modes, prior, prior], &p, g);
     }
 
-    /// One fused reverse move in place on `x`, coefficients row `p.step` of `coeffs [steps, 4]`.
+    /// One fused reverse move in place on `x`, coefficients row `p.step` of
+    /// `coeffs [steps, COEFFS_PER_MOVE]` ([`coeff_table`]).
     pub fn reverse_step(
         &mut self,
         x: &GBuf,
