@@ -745,3 +745,75 @@ fn inpainting_matches_cpu_and_pins_exactly() {
     assert_eq!(e, cpu.run(&job, &ch, &mut out).unwrap_err().to_string());
     assert!(e.contains("inpainting needs a global condition"), "{e}");
 }
+
+/// SPEC §1.4a on both engines: a noise or velocity network's output converted to `xhat_0` in the
+/// reverse kernel (and on the host for classifier guidance) matches the CPU engine, for every
+/// method: coupled DDPM, DDIM with clipping, classifier-free guidance, classifier guidance
+/// through the conversion, inpainting, and a transformer with context.
+#[test]
+fn every_prediction_type_matches_cpu_for_every_method() {
+    use dmc::process::Prediction;
+    let Some(ctx) = gpu_or_skip() else { return };
+    let mut r = Rand::new(fresh_seed("prediction types"));
+    let sched = Schedule::new(ScheduleKind::Linear, 1000).unwrap();
+    let ip = Inpaint { pairs: vec![(1, 0), (3, 2)], shift: vec![0.5, -1.0], scale: vec![1.5, 0.75] };
+    for pred in [Prediction::Eps, Prediction::V] {
+        for (name, arch, m) in [("mlp", mlp_arch(), 0), ("transformer+context", tf_arch(true), 5)] {
+            let w = gpu_common::random_weights(&arch, r.word() as u64);
+            let mut cpu = CpuBackend::new(Denoiser::<f32>::new(&arch, &w).unwrap(), Some(2)).unwrap();
+            let mut gpu = GpuBackend::new(ctx.clone(), &arch, &w, Precision::F32).unwrap();
+            let (rows, d) = (29, arch.dim());
+            let pr = prior(&mut r, 3, d);
+            let norm = Normalizer { shift: vec![0.1; d], scale: vec![0.8; d] };
+            let mut inp = inputs(&mut r, &arch, rows, m, 3);
+            if let Some(kl) = arch.labels() {
+                inp.labels.iter_mut().for_each(|l| *l %= kl as u32);
+            }
+            let ch = chunk(&arch, &inp, 77);
+            let g = Guidance {
+                scale: 1.5,
+                window: (200, 700),
+                iters: 2,
+                classifier: &Pull,
+                normalizer: &norm,
+                per_scene: 1 << 40,
+                has_scenes: false,
+            };
+            let mlp = matches!(arch, ArchConfig::Mlp(_));
+            // (method, sampler, clip, cfg, cg, inpaint)
+            let cases = [
+                ("coupled ddpm", SamplerKind::Ddpm, None, None, false, false),
+                ("ddim clip", SamplerKind::Ddim, Some(3.0f32), None, false, false),
+                ("cfg", SamplerKind::Ddpm, Some(4.0), Some(2.0f32), false, false),
+                ("cg", SamplerKind::Ddpm, Some(4.0), None, true, false),
+                ("inpaint", SamplerKind::Ddpm, Some(4.0), None, false, mlp),
+            ];
+            for (method, kind, clip, cfg, cg, inpaint) in cases {
+                if method == "inpaint" && !inpaint {
+                    continue; // the transformer has no global condition to pin to
+                }
+                let pl = plan(kind, 10, 0.0);
+                let conv = pred.plan_to_x0(&sched, &pl).unwrap();
+                let job = Job {
+                    plan: &pl,
+                    prior: &pr,
+                    seed: r.word() as u64,
+                    clip_x0: clip,
+                    cfg_scale: cfg,
+                    guidance: cg.then_some(&g),
+                    inpaint: inpaint.then_some(&ip),
+                    to_x0: Some(&conv),
+                };
+                let (want, cc) = run_on(&mut cpu, &job, &ch, d);
+                let (got, gc) = run_on(&mut gpu, &job, &ch, d);
+                assert_eq!(cc, gc, "{pred:?} {name} {method}: counters");
+                let e = rel_err(&got, &f64s(&want));
+                eprintln!("{pred:?} {name} {method}: rel err {e:.2e}");
+                assert!(e <= GPU_F32, "{pred:?} {name} {method}: rel err {e}");
+                // the conversion is really applied: the same network read as x0 differs
+                let (as_x0, _) = run_on(&mut cpu, &Job { to_x0: None, ..job }, &ch, d);
+                assert!(rel_err(&as_x0, &f64s(&want)) > 1e-2, "{pred:?} {name} {method}: no conversion");
+            }
+        }
+    }
+}

@@ -1,0 +1,311 @@
+//! Prediction types (SPEC §1.4a): the conversions to `xhat_0` and their training targets in f64
+//! against closed forms, model files that carry the type (and `x0` files that do not), a
+//! hand-built network whose noise or velocity output gives a known `xhat_0` through the whole
+//! sampler, and classifier guidance through the conversion against finite differences.
+
+use dmc::backend::{Backend, Chunk, Job, PriorTable};
+use dmc::guidance::{Classifier, Guidance};
+use dmc::model::{random_model, ModelFile, Normalizer, WeightDtype};
+use dmc::nn::{ArchConfig, Denoiser, Extra, MlpConfig};
+use dmc::process::{noise_to, Prediction, StepCoeffs};
+use dmc::rng::{fill_normals, seed_key, STREAM_PRIOR};
+use dmc::sampler::{CpuBackend, ModelSpec, Modes, Request, Sampler};
+use dmc::schedule::{Schedule, ScheduleKind};
+
+fn schedules() -> Vec<Schedule> {
+    vec![
+        Schedule::new(ScheduleKind::Linear, 1000).unwrap(),
+        Schedule::new(ScheduleKind::Cosine, 200).unwrap(),
+    ]
+}
+
+/// A small deterministic generator of test numbers (no dependence on the crate's RNG).
+struct Lcg(u64);
+impl Lcg {
+    fn next(&mut self) -> f64 {
+        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        ((self.0 >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+    }
+    fn vec(&mut self, n: usize, s: f64) -> Vec<f64> {
+        (0..n).map(|_| s * self.next()).collect()
+    }
+}
+
+#[test]
+fn each_conversion_inverts_its_training_target_in_f64() {
+    let mut g = Lcg(7);
+    for sched in schedules() {
+        let tmax = sched.train_steps();
+        for t in [1, 2, tmax / 3, tmax / 2, tmax - 1, tmax] {
+            let (a, s, m) = (sched.abar(t).sqrt(), (1.0 - sched.abar(t)).sqrt(), sched.shift_fraction(t));
+            let d = 5;
+            let (x0, eps, mu) = (g.vec(d, 2.0), g.vec(d, 1.5), g.vec(d, 3.0));
+            let sigma = 0.3 + g.next().abs();
+            let mut xt = vec![0.0; d];
+            noise_to(&sched, t, &x0, &mu, sigma, &eps, &mut xt);
+            // y-space is plain DDPM: y_t = a y_0 + s eps
+            for j in 0..d {
+                let (yt, y0) = ((xt[j] - m * mu[j]) / sigma, x0[j] / sigma);
+                assert!((yt - (a * y0 + s * eps[j])).abs() < 1e-12);
+            }
+            assert!(Prediction::X0.to_x0(&sched, t).is_none(), "x0 needs no conversion");
+            for pred in [Prediction::X0, Prediction::Eps, Prediction::V] {
+                let mut f = vec![0.0; d];
+                pred.target(&sched, t, &x0, &eps, sigma, &mut f);
+                let want: Vec<f64> = match pred {
+                    Prediction::X0 => x0.clone(),
+                    Prediction::Eps => eps.clone(),
+                    Prediction::V => (0..d).map(|j| a * eps[j] - s * x0[j] / sigma).collect(),
+                };
+                for j in 0..d {
+                    assert!((f[j] - want[j]).abs() < 1e-14, "{pred:?} target at t {t}");
+                }
+                // the network that outputs its target exactly gives back x_0
+                if let Some(c) = pred.to_x0(&sched, t) {
+                    c.apply(&xt, &mu, sigma, &mut f);
+                }
+                for j in 0..d {
+                    // eps at t = T divides by a_T (~6e-3): the round-off of x_t is amplified
+                    let tol = 1e-12 * (1.0 + xt[j].abs() / a);
+                    assert!((f[j] - x0[j]).abs() < tol, "{pred:?} t {t}: {} vs {}", f[j], x0[j]);
+                }
+            }
+            // the closed forms of SPEC §1.4a, written out
+            let c = Prediction::Eps.to_x0(&sched, t).unwrap();
+            assert_eq!((c.c_x, c.c_mu, c.c_f), (1.0 / a, -m / a, -s / a));
+            let c = Prediction::V.to_x0(&sched, t).unwrap();
+            assert_eq!((c.c_x, c.c_mu, c.c_f), (a, -a * m, -s));
+        }
+    }
+}
+
+fn tiny_arch() -> ArchConfig {
+    ArchConfig::Mlp(MlpConfig { dim: 3, hidden: 16, blocks: 2, ratio: 2, time_dim: 8, cond_dim: None, labels: None })
+}
+
+/// A model whose network outputs the constant `b` whatever its input (out_proj's weight zero).
+fn constant_model(b: &[f32], pred: Prediction) -> ModelFile {
+    let mut m = random_model(tiny_arch(), 3, 11);
+    m.weights.get_mut("out_proj.weight").unwrap().data.iter_mut().for_each(|v| *v = 0.0);
+    m.weights.get_mut("out_proj.bias").unwrap().data.copy_from_slice(b);
+    m.normalizer = Normalizer { shift: vec![0.5, -1.0, 2.0], scale: vec![2.0, 0.5, 1.5] };
+    m.meta.prediction = pred;
+    m
+}
+
+fn sample(m: &ModelFile, steps: usize, counts: Vec<usize>, seed: u64) -> Vec<f32> {
+    let spec = ModelSpec::from_model(m).unwrap();
+    let mut b = CpuBackend::new(Denoiser::<f32>::new(&m.meta.arch, &m.weights).unwrap(), Some(2)).unwrap();
+    let mut req = Request::new(Modes::Counts(counts));
+    req.steps = Some(steps);
+    req.seed = seed;
+    let mut out = Vec::new();
+    Sampler::new(&spec, &mut b)
+        .run(
+            &req,
+            &mut |blk| {
+                out.extend_from_slice(blk.samples);
+                Ok(())
+            },
+            &mut |_| {},
+        )
+        .unwrap();
+    out
+}
+
+#[test]
+fn eps_and_v_files_reproduce_the_known_xhat0_of_a_hand_built_network() {
+    let b = [0.7f32, -1.2, 0.25];
+    let counts = vec![2, 3, 1];
+    let seed = 41;
+    for pred in [Prediction::Eps, Prediction::V] {
+        // through the file: the key is written, read and used
+        let bytes = constant_model(&b, pred).to_bytes(WeightDtype::F32).unwrap();
+        let m = ModelFile::from_bytes(&bytes).unwrap().model;
+        assert_eq!(m.meta.prediction, pred);
+        let out = sample(&m, 1, counts.clone(), seed);
+        // one move from t = T straight to 0: the sample is xhat_0 itself, here
+        // c_x x_T + c_mu mu + c_f sigma b with x_T = mu + sigma z (Philox stream 0), denormalised
+        let sched = Schedule::new(ScheduleKind::Linear, 1000).unwrap();
+        let c = pred.to_x0(&sched, 1000).unwrap();
+        let (d, mut n) = (3, 0u64);
+        let mut z = vec![0f64; d];
+        for (l, &cnt) in counts.iter().enumerate() {
+            let mu: Vec<f64> = m.prior.mean(l).iter().map(|&v| v as f64).collect();
+            let sigma = m.prior.sigmas[l] as f64;
+            for _ in 0..cnt {
+                fill_normals(seed_key(seed), STREAM_PRIOR, n, &mut z);
+                let mut want: Vec<f64> = (0..d)
+                    .map(|j| c.c_x * (mu[j] + sigma * z[j]) + c.c_mu * mu[j] + c.c_f * sigma * b[j] as f64)
+                    .collect();
+                m.normalizer.denormalize_row_f64(&mut want);
+                for j in 0..d {
+                    let got = out[n as usize * d + j] as f64;
+                    // f32 engine; eps at t = T scales x_T by 1 / a_T ~ 156
+                    let tol = 1e-5 * (1.0 + (c.c_x * (mu[j] + sigma * z[j])).abs());
+                    assert!((got - want[j]).abs() < tol, "{pred:?} n {n} j {j}: {got} vs {}", want[j]);
+                }
+                n += 1;
+            }
+        }
+        // and the same network read as an x0 model outputs b itself (denormalised)
+        let mut x0m = m.clone();
+        x0m.meta.prediction = Prediction::X0;
+        let out = sample(&x0m, 1, vec![1, 0, 0], seed);
+        let mut want: Vec<f64> = b.iter().map(|&v| v as f64).collect();
+        m.normalizer.denormalize_row_f64(&mut want);
+        for j in 0..d {
+            assert!((out[j] as f64 - want[j]).abs() < 1e-5, "x0 reading: {} vs {}", out[j], want[j]);
+        }
+    }
+}
+
+#[test]
+fn x0_files_carry_no_prediction_key_and_bad_values_are_named() {
+    let m = random_model(tiny_arch(), 3, 2);
+    assert_eq!(m.meta.prediction, Prediction::X0);
+    let json = serde_json::to_string(&m.meta).unwrap();
+    assert!(!json.contains("prediction"), "an x0 model's metadata is as before: {json}");
+    // a file that says x0 explicitly is the same model
+    let mut v: serde_json::Value = serde_json::from_str(&json).unwrap();
+    v["prediction"] = "x0".into();
+    let meta: dmc::model::ModelMeta = serde_json::from_value(v.clone()).unwrap();
+    assert_eq!(meta, m.meta);
+    v["prediction"] = "eps".into();
+    let meta: dmc::model::ModelMeta = serde_json::from_value(v.clone()).unwrap();
+    assert_eq!(meta.prediction, Prediction::Eps);
+    let eps = ModelFile { meta, ..m.clone() };
+    let back = ModelFile::from_bytes(&eps.to_bytes(WeightDtype::F32).unwrap()).unwrap().model;
+    assert_eq!(back.meta.prediction, Prediction::Eps);
+    // an unknown value is refused with a message that names the key
+    let mut bad = m.clone();
+    bad.meta.training = None;
+    let bytes = bad.to_bytes(WeightDtype::F32).unwrap();
+    // rewrite the safetensors header: its `__metadata__.dmc` string gets `"prediction": "score"`
+    let hlen = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let mut header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + hlen]).unwrap();
+    let mut meta: serde_json::Value =
+        serde_json::from_str(header["__metadata__"]["dmc"].as_str().unwrap()).unwrap();
+    meta["prediction"] = "score".into();
+    header["__metadata__"]["dmc"] = meta.to_string().into();
+    let mut h = serde_json::to_vec(&header).unwrap();
+    while (8 + h.len()) % 8 != 0 {
+        h.push(b' ');
+    }
+    let mut out = (h.len() as u64).to_le_bytes().to_vec();
+    out.extend_from_slice(&h);
+    out.extend_from_slice(&bytes[8 + hlen..]);
+    let e = ModelFile::from_bytes(&out).unwrap_err().to_string();
+    assert!(e.contains("score") && e.contains("x0"), "the error names the value and the choices: {e}");
+}
+
+/// `log p(target | denorm(xhat_0(x)))` for one row, `xhat_0` converted from the network.
+#[allow(clippy::too_many_arguments)]
+fn log_p(
+    net: &Denoiser<f64>,
+    conv: &dmc::process::ToX0,
+    x: &[f64],
+    mu: &[f64],
+    sigma: f64,
+    t: usize,
+    c: &dyn Classifier,
+    norm: &Normalizer,
+    target: u32,
+) -> f64 {
+    let mut xh = net.forward_batch(x, 1, t, &Extra::default());
+    conv.apply(x, mu, sigma, &mut xh);
+    norm.denormalize_row_f64(&mut xh);
+    c.log_prob_grad(&xh, target, None).0
+}
+
+/// A smooth classifier: log p = -|x - c_L|^2 / 2.
+struct Pull;
+impl Classifier for Pull {
+    fn log_prob_grad(&self, x: &[f64], target: u32, _scene: Option<usize>) -> (f64, Vec<f64>) {
+        let g: Vec<f64> = x.iter().enumerate().map(|(j, &v)| target as f64 - 0.5 * j as f64 - v).collect();
+        (-0.5 * g.iter().map(|v| v * v).sum::<f64>(), g)
+    }
+}
+
+#[test]
+fn classifier_guidance_goes_through_the_conversion_as_finite_differences_say() {
+    let m = {
+        let mut m = random_model(tiny_arch(), 3, 5);
+        m.normalizer = Normalizer { shift: vec![0.3, -0.2, 0.1], scale: vec![1.7, 0.6, 1.1] };
+        m
+    };
+    let net = Denoiser::<f32>::new(&m.meta.arch, &m.weights).unwrap();
+    let net64 = Denoiser::<f64>::new(&m.meta.arch, &m.weights).unwrap();
+    let mut b = CpuBackend::new(net, Some(2)).unwrap();
+    let d = 3;
+    let prior = PriorTable {
+        k: 3,
+        dim: d,
+        means: vec![1.0, -0.5, 0.0, 0.0, 2.0, 0.5, -1.5, 0.0, 1.0],
+        sigmas: vec![0.7, 1.0, 0.4],
+    };
+    let rows = 21;
+    let modes: Vec<u32> = (0..rows).map(|i| (i % 3) as u32).collect();
+    let chunk = Chunk { first_index: 5, modes: &modes, labels: None, cond: None, context: None };
+    let sched = Schedule::new(ScheduleKind::Linear, 1000).unwrap();
+    let t = 420;
+    let step = StepCoeffs::ddpm(&sched, t, 400);
+    let eta = 0.8;
+    let spec = ModelSpec::from_model(&m).unwrap();
+    let g = Guidance {
+        scale: eta,
+        window: (1, 1000),
+        iters: 1,
+        classifier: &Pull,
+        normalizer: &spec.normalizer,
+        per_scene: 1 << 40,
+        has_scenes: false,
+    };
+    for pred in [Prediction::Eps, Prediction::V] {
+        let conv = pred.to_x0(&sched, t).unwrap();
+        let mut run = |plan: &[StepCoeffs], guided: bool| {
+            let convs = vec![conv; plan.len()];
+            let job = Job {
+                plan,
+                prior: &prior,
+                seed: 99,
+                clip_x0: None,
+                cfg_scale: None,
+                guidance: guided.then_some(&g),
+                inpaint: None,
+                to_x0: Some(&convs),
+            };
+            let mut out = vec![0f32; rows * d];
+            b.run(&job, &chunk, &mut out).unwrap();
+            out
+        };
+        let x_t = run(&[], false);
+        let plain = run(&[step], false);
+        let guided = run(&[step], true);
+        let h = 1e-5;
+        let mut moved = 0f64;
+        for r in 0..rows {
+            let l = modes[r] as usize;
+            let mu: Vec<f64> = prior.means[l * d..(l + 1) * d].iter().map(|&v| v as f64).collect();
+            let sigma = prior.sigmas[l] as f64;
+            let var = (step.noise * sigma).powi(2);
+            let x: Vec<f64> = x_t[r * d..(r + 1) * d].iter().map(|&v| v as f64).collect();
+            for j in 0..d {
+                let (mut xp, mut xm) = (x.clone(), x.clone());
+                xp[j] += h;
+                xm[j] -= h;
+                let lp = |x: &[f64]| log_p(&net64, &conv, x, &mu, sigma, t, &Pull, &m.normalizer, modes[r]);
+                let grad = (lp(&xp) - lp(&xm)) / (2.0 * h);
+                let i = r * d + j;
+                let want = plain[i] as f64 + eta * var * grad;
+                moved = moved.max((want - plain[i] as f64).abs());
+                assert!(
+                    (guided[i] as f64 - want).abs() < 2e-5 * (1.0 + want.abs()),
+                    "{pred:?} row {r} j {j}: {} vs {want}",
+                    guided[i]
+                );
+            }
+        }
+        assert!(moved > 1e-3, "{pred:?}: the guidance shift is too small to test ({moved})");
+    }
+}
