@@ -325,6 +325,34 @@ fn fidelity_is_per_mode_and_capped_rows_are_the_first_ones() {
     assert_eq!((few.per_mode[0].fidelity_rows, few.per_mode[1].fidelity_rows), (0, n));
     let table = m.to_string();
     assert!(table.contains("prec") && table.contains("recall"), "{table}");
+    // pooled, modes ignored: held-out is mode 0's rows twice, the samples half on them, half far
+    assert_eq!((m.precision_all, m.recall_all), (Some(0.5), Some(1.0)));
+    assert!(table.contains("prec/recall (all) 0.500/1.000"), "{table}");
+}
+
+#[test]
+fn pooled_fidelity_sees_every_mode_of_samples_ordered_by_mode() {
+    // an uncontrolled model's samples requested as modes 0, 1 in order, each half of the data
+    // mixture: the pooled comparison must not just take the first rows (mode 0's requests)
+    let d = 2;
+    let a = normals(2 * 100, 7, 1.0, 0.0);
+    let b = normals(2 * 100, 8, 1.0, 30.0);
+    // held-out rows of both clusters, the samples a then b (ordered by requested mode)
+    let held = [a.clone(), b.clone()].concat();
+    let x = [a.clone(), b.clone()].concat();
+    let labels: Vec<u32> = (0..200).map(|i| (i >= 100) as u32).collect();
+    let held_labels = labels.clone();
+    let m = Metrics::classify("t", &names(2), &labels, &labels, None).unwrap();
+    let m = m.with_fidelity(&x[..2 * 150], &labels[..150], &held, &held_labels, d);
+    // 150 samples (100 of a, 50 of b) against 150 held-out rows spread over both: both sides
+    // cover both clusters
+    let (p, r) = (m.precision_all.unwrap(), m.recall_all.unwrap());
+    assert!(p > 0.9 && r > 0.6, "precision {p}, recall {r}");
+    // a collapsed copy (one cluster only) keeps precision and loses recall
+    let m = Metrics::classify("t", &names(2), &labels[..100], &labels[..100], None).unwrap();
+    let m = m.with_fidelity(&x[..2 * 100], &labels[..100], &held, &held_labels, d);
+    let (p, r) = (m.precision_all.unwrap(), m.recall_all.unwrap());
+    assert!(p > 0.9 && r < 0.6, "collapsed: precision {p}, recall {r}");
 }
 
 #[test]

@@ -105,6 +105,13 @@ pub struct Metrics {
     /// Mean over requested modes of the recall.
     #[serde(default)]
     pub recall: Option<f64>,
+    /// Precision and recall of all samples against all held-out rows, modes ignored (the
+    /// uncontrolled baselines' fidelity; the held-out rows keep the data's mode weights), on
+    /// `n = min` rows of each side spread evenly over it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub precision_all: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub recall_all: Option<f64>,
     /// toy2d: mean over requested modes of each covariance eigenvalue ratio.
     #[serde(default, deserialize_with = "nan_vec")]
     pub cov_ratio: Option<Vec<f64>>,
@@ -251,6 +258,11 @@ impl Metrics {
         }
         self.precision = mean_of(self.per_mode.iter().filter_map(|m| m.precision));
         self.recall = mean_of(self.per_mode.iter().filter_map(|m| m.recall));
+        let n = (samples.len() / dim.max(1)).min(held_out_x.len() / dim.max(1));
+        let (s, h) = (spread_rows(samples, dim, n), spread_rows(held_out_x, dim, n));
+        let pr = precision_recall(&s, &h, dim, PR_K).filter(|p| p.n >= FIDELITY_MIN_ROWS);
+        self.precision_all = pr.map(|p| p.precision);
+        self.recall_all = pr.map(|p| p.recall);
         self
     }
 
@@ -281,6 +293,13 @@ impl Metrics {
     pub fn to_json(&self) -> String {
         serde_json::to_string_pretty(self).expect("metrics are plain JSON")
     }
+}
+
+/// `n` of the rows of `x` spread evenly over it (row `i len / n` for i in 0..n), so a pooled
+/// comparison of samples ordered by mode sees every mode.
+fn spread_rows(x: &[f32], dim: usize, n: usize) -> Vec<f32> {
+    let len = x.len() / dim.max(1);
+    (0..n).flat_map(|i| x[(i * len / n) * dim..(i * len / n + 1) * dim].iter().copied()).collect()
 }
 
 /// The rows (`dim` values each) of `x` whose label is `l`, in order.
@@ -417,11 +436,15 @@ impl fmt::Display for Metrics {
         };
         writeln!(
             f,
-            "{:<w$}  {}  | pooled acc {:.3}, energy (all) {}",
+            "{:<w$}  {}  | pooled acc {:.3}, energy (all) {}{}",
             "mean",
             mean_row(self),
             self.pooled_accuracy,
-            opt(self.energy_distance_all, 4)
+            opt(self.energy_distance_all, 4),
+            match (self.precision_all, self.recall_all) {
+                (Some(p), Some(r)) => format!(", prec/recall (all) {}/{}", opt(Some(p), 3), opt(Some(r), 3)),
+                _ => String::new(),
+            }
         )?;
         if let Some(r) = r {
             writeln!(f, "{:<w$}  {}  | a second held-out draw scored as samples", "data", mean_row(r))?;
