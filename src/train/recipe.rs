@@ -48,7 +48,7 @@ pub fn recipe(task: &str) -> Option<Recipe> {
             steps: 3000,
             batch: 512,
             optim: OptimConfig { lr: 4e-3, warmup: 200, ..Default::default() },
-            prediction: Prediction::X0,
+            prediction: Prediction::V,
         }),
         // 9 modes in D = 160 (80 x [acceleration, yaw rate]): pad embedding, one axis per mode, so
         // every pair of means is delta * sqrt(2) apart; sigma 0.5 keeps the pairwise Bayes error
