@@ -371,8 +371,16 @@ fn bad_inputs_are_errors_not_panics() {
     let mut inp = inputs(&mut r, &arch, 4, 0, 2);
     inp.labels[1] = 9;
     let mut out = vec![0f32; 24];
-    let job =
-        Job { plan: &pl, prior: &pr, seed: 1, clip_x0: None, cfg_scale: None, guidance: None, inpaint: None, to_x0: None };
+    let job = Job {
+        plan: &pl,
+        prior: &pr,
+        seed: 1,
+        clip_x0: None,
+        cfg_scale: None,
+        guidance: None,
+        inpaint: None,
+        to_x0: None,
+    };
     assert!(gpu.run(&job, &chunk(&arch, &inp, 0), &mut out).unwrap_err().to_string().contains("label 9"));
     inp.labels[1] = 0;
     inp.modes[0] = 5;

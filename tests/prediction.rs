@@ -80,7 +80,15 @@ fn each_conversion_inverts_its_training_target_in_f64() {
 }
 
 fn tiny_arch() -> ArchConfig {
-    ArchConfig::Mlp(MlpConfig { dim: 3, hidden: 16, blocks: 2, ratio: 2, time_dim: 8, cond_dim: None, labels: None })
+    ArchConfig::Mlp(MlpConfig {
+        dim: 3,
+        hidden: 16,
+        blocks: 2,
+        ratio: 2,
+        time_dim: 8,
+        cond_dim: None,
+        labels: None,
+    })
 }
 
 /// A model whose network outputs the constant `b` whatever its input (out_proj's weight zero).

@@ -44,6 +44,7 @@ fn resume_from_a_checkpoint_is_bit_identical() {
         optim: OptimConfig { warmup: 5, ..Default::default() },
         label_dropout: 0.1,
         seed: 11,
+        prediction: Default::default(),
     };
     let dir = tempfile::tempdir().unwrap();
     let ck = dir.path().join("run.ckpt");
@@ -90,6 +91,67 @@ fn resume_from_a_checkpoint_is_bit_identical() {
     .err()
     .unwrap();
     assert!(err.to_string().contains("different training configuration"), "{err}");
+}
+
+/// Issue #12: each prediction type trains against its own target (SPEC §1.4a). The first step's
+/// loss is the mean squared error of the initial network against that target, so with the same
+/// draws the three first losses differ; every type learns (its loss falls), resumes bit for bit,
+/// and a checkpoint of one type refuses to resume another.
+#[test]
+fn each_prediction_type_trains_against_its_target_and_resumes() {
+    use dmc::process::Prediction;
+    let (arch, sched, prior, data) = setup();
+    let dir = tempfile::tempdir().unwrap();
+    let fresh = || Denoiser::<f32>::new(&arch, &init_weights(&arch, 5)).unwrap();
+    let mut first = Vec::new();
+    for pred in [Prediction::X0, Prediction::Eps, Prediction::V] {
+        let cfg = TrainConfig {
+            objective: Objective::Coupled,
+            steps: 60,
+            batch: 64,
+            optim: OptimConfig { warmup: 5, lr: 3e-3, ..Default::default() },
+            label_dropout: 0.1,
+            seed: 11,
+            prediction: pred,
+        };
+        let ck = dir.path().join(format!("{pred:?}.ckpt"));
+        let full = train(
+            &mut fresh(),
+            &sched,
+            &prior,
+            &data,
+            &cfg,
+            None,
+            Some(Checkpointing { path: &ck, every: 40 }),
+            &mut |_, _| {},
+        )
+        .unwrap();
+        let (head, tail) = (full.losses[..10].iter().sum::<f64>(), full.losses[50..].iter().sum::<f64>());
+        assert!(tail < head, "{pred:?}: loss must fall ({head} -> {tail})");
+        first.push(full.losses[0]);
+        let c = Checkpoint::load(&ck).unwrap();
+        let resumed =
+            train(&mut fresh(), &sched, &prior, &data, &cfg, Some(c), None, &mut |_, _| {}).unwrap();
+        assert!(resumed.ema == full.ema, "{pred:?}: resumed weights differ");
+        let other = TrainConfig {
+            prediction: if pred == Prediction::V { Prediction::Eps } else { Prediction::V },
+            ..cfg
+        };
+        let err = train(
+            &mut fresh(),
+            &sched,
+            &prior,
+            &data,
+            &other,
+            Some(Checkpoint::load(&ck).unwrap()),
+            None,
+            &mut |_, _| {},
+        )
+        .err()
+        .unwrap();
+        assert!(err.to_string().contains("different training configuration"), "{err}");
+    }
+    assert!(first[0] != first[1] && first[1] != first[2] && first[0] != first[2], "targets: {first:?}");
 }
 
 #[test]
@@ -256,7 +318,8 @@ fn toy2d_coupled_controls_every_mode_and_beats_unimodal_on_spurious_samples() {
     assert!(u["accuracy"].as_f64().unwrap() < 0.5);
 }
 
-/// The model embedded in the binary is the trained toy2d recipe: every mode is controllable.
+/// The model embedded in the binary is the trained toy2d recipe: every mode is controllable and
+/// reproduces its mode's shape (issue #12: the `x0` model it replaced had recall 0.03 to 0.54).
 #[test]
 fn embedded_default_model_is_trained() {
     let dir = tempfile::tempdir().unwrap();
@@ -268,6 +331,11 @@ fn embedded_default_model_is_trained() {
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     for m in v["metrics"]["per_mode"].as_array().unwrap() {
         assert!(m["accuracy"].as_f64().unwrap() >= 0.98, "{m}");
+        // 200 samples a mode: the data's own ceiling here is about 0.99 / 0.99
+        assert!(m["precision"].as_f64().unwrap() >= 0.9, "{m}");
+        assert!(m["recall"].as_f64().unwrap() >= 0.9, "{m}");
+        let cov = m["cov_ratio"].as_array().unwrap();
+        assert!(cov.iter().all(|c| (0.6..1.6).contains(&c.as_f64().unwrap())), "{m}");
     }
     let meta = dmc::model::ModelFile::from_bytes(
         &std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/assets/default-toy2d.safetensors")).unwrap(),
@@ -277,6 +345,7 @@ fn embedded_default_model_is_trained() {
     .meta;
     assert_eq!(meta.task.as_deref(), Some("toy2d"));
     assert!(meta.training.is_some());
+    assert_eq!(meta.prediction, dmc::train::recipe::recipe("toy2d").unwrap().prediction);
 }
 
 /// The conditional objective's label dropout: the null label's embedding row (row K) only
@@ -303,6 +372,7 @@ fn conditional_objective_drops_labels_to_the_null_label() {
             optim: OptimConfig { warmup: 1, ..Default::default() },
             label_dropout: p,
             seed: 11,
+            prediction: Default::default(),
         };
         let mut net = Denoiser::<f32>::new(&arch, &init).unwrap();
         rows(&train(&mut net, &sched, &prior, &data, &cfg, None, None, &mut |_, _| {}).unwrap().params)
