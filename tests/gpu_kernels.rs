@@ -526,12 +526,19 @@ fn prior_draw_and_reverse_step_match_process_reverse_step() {
         StepCoeffs::ddim(&sched, 500, 400, 0.0),
         StepCoeffs::ddim(&sched, 500, 400, 0.7),
     ];
-    for (dim, rows, n0, clip) in [
+    // each case also runs with the network output read as eps and as v (SPEC §1.4a): the
+    // kernel converts it to xhat_0 before the clamp, as `chain::convert_rows` does on the CPU
+    let preds = [None, Some(dmc::process::Prediction::Eps), Some(dmc::process::Prediction::V)];
+    for ((dim, rows, n0, clip), pred) in [
         (1usize, 5usize, 0u64, None),
         (5, 33, (1u64 << 32) - 7, Some(1.5f32)),
         (160, 70, 123_456_789_012, None),
         (2, 1, 42, Some(0.3)),
-    ] {
+    ]
+    .into_iter()
+    .flat_map(|c| preds.map(|p| (c, p)))
+    {
+        let conv: Option<Vec<dmc::process::ToX0>> = pred.and_then(|p| p.plan_to_x0(&sched, &steps));
         let k = 3;
         let seed = r.word() as u64 | (r.word() as u64) << 32;
         let means = r.normals(k * dim, 2.0);
@@ -540,10 +547,7 @@ fn prior_draw_and_reverse_step_match_process_reverse_step() {
         let xhat = r.normals(rows * dim, 1.5);
         let mut prior = means.clone();
         prior.extend_from_slice(&sigmas);
-        let coeffs: Vec<f32> = steps
-            .iter()
-            .flat_map(|c| [c.a_x0 as f32, c.a_xt as f32, c.a_mu as f32, c.noise as f32])
-            .collect();
+        let coeffs = dmc::gpu::ops::reverse::coeff_table(&steps, conv.as_deref());
         let key = rng::seed_key(seed);
         // prior draw on CPU: x_T = mu + sigma z (stream 0)
         let mut x_cpu = vec![0f32; rows * dim];
@@ -565,6 +569,7 @@ fn prior_draw_and_reverse_step_match_process_reverse_step() {
         if let Some(v) = clip {
             (rp.use_clip, rp.clip) = (1, v);
         }
+        rp.convert = conv.is_some() as u32;
         let mut rec = Recorder::new();
         rec.prior_draw(&xb, &mb, &pb, rp);
         run(&ctx, &mut rec);
@@ -583,6 +588,9 @@ fn prior_draw_and_reverse_step_match_process_reverse_step() {
                 }
                 let row = rr * dim..(rr + 1) * dim;
                 let mut xh: Vec<f32> = xhat[row.clone()].to_vec();
+                if let Some(cv) = &conv {
+                    cv[i].apply(&x_gpu[row.clone()], &means[l * dim..(l + 1) * dim], sigmas[l], &mut xh);
+                }
                 if let Some(v) = clip {
                     xh.iter_mut().for_each(|e| *e = e.clamp(-v, v));
                 }
@@ -604,7 +612,7 @@ fn prior_draw_and_reverse_step_match_process_reverse_step() {
             run(&ctx, &mut rec);
             x_gpu = ctx.read_f32(&xb, rows * dim).unwrap();
             let e = rel_err(&x_gpu, &f64s(&next_cpu));
-            assert!(e <= 1e-5, "reverse step {i} (t {} -> {}) D {dim}: rel err {e}", c.t, c.s);
+            assert!(e <= 1e-5, "reverse step {i} (t {} -> {}) D {dim} {pred:?}: rel err {e}", c.t, c.s);
         }
     }
 }
