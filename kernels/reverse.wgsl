@@ -15,7 +15,7 @@ struct ReverseParams {
     key: vec2<u32>,
     n0: vec2<u32>,
     // index of this move in the coefficient table [steps, 8] =
-    // (a_x0, a_xt, a_mu, noise, c_x, c_mu, c_f, 0)
+    // (a_x0, a_xt, a_mu, noise, c_x, c_mu, c_f, a_prev)
     step: u32,
     use_clip: u32,
     clip: f32,
@@ -24,8 +24,9 @@ struct ReverseParams {
     grid_x: u32,
     // 1: xhat is a network output to convert with (c_x, c_mu, c_f); 0: it is xhat0
     convert: u32,
+    // 1: a multistep solver's move also reads the previous xhat0 (prev) and stores its own there
+    multistep: u32,
     _pad0: u32,
-    _pad1: u32,
 }
 
 const COEFFS: u32 = 8u;
@@ -35,7 +36,8 @@ const COEFFS: u32 = 8u;
 @group(0) @binding(2) var<storage, read> modes: array<u32>;
 @group(0) @binding(3) var<storage, read> prior: array<f32>;
 @group(0) @binding(4) var<storage, read> coeffs: array<f32>;
-@group(0) @binding(5) var<uniform> p: ReverseParams;
+@group(0) @binding(5) var<storage, read_write> prev: array<f32>;
+@group(0) @binding(6) var<uniform> p: ReverseParams;
 
 @compute @workgroup_size(64)
 fn prior_draw(@builtin(global_invocation_id) gid: vec3<u32>) {
@@ -69,6 +71,7 @@ fn reverse_step(@builtin(global_invocation_id) gid: vec3<u32>) {
     let a_xt = coeffs[p.step * COEFFS + 1u];
     let a_mu = coeffs[p.step * COEFFS + 2u];
     let noise = coeffs[p.step * COEFFS + 3u];
+    let a_prev = coeffs[p.step * COEFFS + 7u];
     let c_x = coeffs[p.step * COEFFS + 4u];
     let c_mu = coeffs[p.step * COEFFS + 5u];
     let sigma = prior[p.k * p.dim + mode];
@@ -89,7 +92,13 @@ fn reverse_step(@builtin(global_invocation_id) gid: vec3<u32>) {
             if (p.use_clip != 0u) {
                 xh = clamp(xh, -p.clip, p.clip);
             }
-            let mean = a_x0 * xh + a_xt * x[i] + a_mu * prior[mode * p.dim + c];
+            var mean = a_x0 * xh + a_xt * x[i] + a_mu * prior[mode * p.dim + c];
+            if (p.multistep != 0u) {
+                if (a_prev != 0.0) {
+                    mean = mean + a_prev * prev[i];
+                }
+                prev[i] = xh;
+            }
             var v = mean;
             if (noise > 0.0) {
                 v = mean + an * z[j];

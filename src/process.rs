@@ -19,11 +19,27 @@ pub enum SamplerKind {
     Ddpm,
     /// DDIM with `eta_ddim` in [0, 1] (0: deterministic).
     Ddim,
+    /// DPM-Solver++ (Lu et al. 2022), data prediction, second order multistep (SPEC §1.3a).
+    #[serde(rename = "dpm++2m")]
+    #[value(name = "dpm++2m")]
+    DpmPp2m,
+    /// Its stochastic variant (SDE-DPM-Solver++ 2M), noise from Philox stream i (SPEC §1.3a).
+    #[serde(rename = "dpm++2m-sde")]
+    #[value(name = "dpm++2m-sde")]
+    DpmPp2mSde,
+}
+
+impl SamplerKind {
+    /// Whether moves use the previous move's `xhat_0` as well (multistep solvers).
+    pub fn is_multistep(self) -> bool {
+        matches!(self, SamplerKind::DpmPp2m | SamplerKind::DpmPp2mSde)
+    }
 }
 
 /// One reverse move from step `t` to step `s < t` in x-space:
-/// `x_s = a_x0 xhat_0 + a_xt x_t + a_mu mu_L + noise sigma_L z`.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+/// `x_s = a_x0 xhat_0 + a_xt x_t + a_mu mu_L + a_prev xhat_0' + noise sigma_L z`, where `xhat_0'`
+/// is the previous move's clean prediction (multistep solvers only; `a_prev = 0` otherwise).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
 pub struct StepCoeffs {
     /// The step moved from.
     pub t: usize,
@@ -37,12 +53,56 @@ pub struct StepCoeffs {
     pub a_mu: f64,
     /// Noise standard deviation in y-space; the x-space variance is `(noise sigma_L)^2`.
     pub noise: f64,
+    /// Coefficient of the previous move's `xhat_0` (DPM-Solver++'s second order term).
+    #[serde(default)]
+    pub a_prev: f64,
 }
 
 impl StepCoeffs {
     fn from_y(sched: &Schedule, t: usize, s: usize, a: f64, b: f64, c: f64) -> Self {
         let a_mu = sched.shift_fraction(s) - b * sched.shift_fraction(t);
-        Self { t, s, a_x0: a, a_xt: b, a_mu, noise: c }
+        Self { t, s, a_x0: a, a_xt: b, a_mu, noise: c, a_prev: 0.0 }
+    }
+
+    /// A DPM-Solver++ move from t to s < t (SPEC §1.3a, in y-space with `a = sqrt(abar)`,
+    /// `s = sqrt(1 - abar)`, `lambda = ln(a / s)`, `h = lambda_s - lambda_t`): first order when
+    /// `h_prev` is `None`, else second order (midpoint) with `r = h_prev / h`; `sde` adds the
+    /// stochastic variant's noise. The move to s = 0 is first order and returns `xhat_0` itself.
+    pub fn dpm(sched: &Schedule, t: usize, s: usize, h_prev: Option<f64>, sde: bool) -> Self {
+        assert!(s < t && t <= sched.train_steps());
+        if s == 0 {
+            return Self::from_y(sched, t, s, 1.0, 0.0, 0.0);
+        }
+        let (a_t, s_t) = (sched.abar(t).sqrt(), (1.0 - sched.abar(t)).sqrt());
+        let (a_s, s_s) = (sched.abar(s).sqrt(), (1.0 - sched.abar(s)).sqrt());
+        let h = (a_s / s_s).ln() - (a_t / s_t).ln();
+        // y_s = A y_t + B (D + (D - D') / (2 r)) [+ noise z]
+        let (a, b, noise) = if sde {
+            (
+                s_s / s_t * (-h).exp(),
+                a_s * (1.0 - (-2.0 * h).exp()),
+                s_s * (1.0 - (-2.0 * h).exp()).max(0.0).sqrt(),
+            )
+        } else {
+            (s_s / s_t, -a_s * ((-h).exp() - 1.0), 0.0)
+        };
+        let mut c = Self::from_y(sched, t, s, b, a, noise);
+        if let Some(hp) = h_prev {
+            let half_over_r = 0.5 * h / hp;
+            c.a_x0 = b * (1.0 + half_over_r);
+            c.a_prev = -b * half_over_r;
+        }
+        c
+    }
+
+    /// `lambda_t - lambda_s` of this move (`h` of SPEC §1.3a; infinite for the move to 0).
+    pub fn log_snr_step(sched: &Schedule, t: usize, s: usize) -> f64 {
+        let l = |u: usize| (sched.abar(u).sqrt() / (1.0 - sched.abar(u)).sqrt()).ln();
+        if s == 0 {
+            f64::INFINITY
+        } else {
+            l(s) - l(t)
+        }
     }
 
     /// Ancestral DDPM from t to s: the Gaussian posterior `q(y_s | y_t, y_0)` of the strided chain,
@@ -87,14 +147,22 @@ pub fn reverse_plan(
     if timesteps.is_empty() || timesteps.windows(2).any(|w| w[0] <= w[1]) {
         return Err(Error::invalid("timesteps must be non-empty and strictly descending"));
     }
+    let to = |i: usize| timesteps.get(i + 1).copied().unwrap_or(0);
     Ok(timesteps
         .iter()
         .enumerate()
         .map(|(i, &t)| {
-            let s = timesteps.get(i + 1).copied().unwrap_or(0);
+            let s = to(i);
             match sampler {
                 SamplerKind::Ddpm => StepCoeffs::ddpm(sched, t, s),
                 SamplerKind::Ddim => StepCoeffs::ddim(sched, t, s, eta_ddim),
+                SamplerKind::DpmPp2m | SamplerKind::DpmPp2mSde => {
+                    // first order on the first move (no earlier xhat_0) and on the move to 0
+                    // (diffusers' final_sigmas_type "zero"; with order 2 its lower_order_second
+                    // changes nothing), second order in between
+                    let h_prev = (i > 0).then(|| StepCoeffs::log_snr_step(sched, timesteps[i - 1], t));
+                    StepCoeffs::dpm(sched, t, s, h_prev, sampler == SamplerKind::DpmPp2mSde)
+                }
             }
         })
         .collect())
@@ -226,11 +294,14 @@ pub fn forward_step<F: Float>(sched: &Schedule, t: usize, x_prev: &mut [F], mu: 
 }
 
 /// One reverse move for one trajectory of mode (mu, sigma): `x_s` into `out` from `x_t`, the
-/// network's `xhat0` and standard normals `z` (ignored when the move is noiseless).
+/// network's `xhat0` and standard normals `z` (ignored when the move is noiseless); `prev` is the
+/// previous move's `xhat0`, read only when the move has a second order term (`a_prev != 0`).
+#[allow(clippy::too_many_arguments)]
 pub fn reverse_step<F: Float>(
     c: &StepCoeffs,
     x_t: &[F],
     xhat0: &[F],
+    prev: &[F],
     mu: &[F],
     sigma: F,
     z: &[F],
@@ -238,8 +309,12 @@ pub fn reverse_step<F: Float>(
 ) {
     let (a0, at, am, an) =
         (cast::<F>(c.a_x0), cast::<F>(c.a_xt), cast::<F>(c.a_mu), cast::<F>(c.noise) * sigma);
+    let ap = cast::<F>(c.a_prev);
     for i in 0..out.len() {
-        let mean = a0 * xhat0[i] + at * x_t[i] + am * mu[i];
+        let mut mean = a0 * xhat0[i] + at * x_t[i] + am * mu[i];
+        if c.a_prev != 0.0 {
+            mean = mean + ap * prev[i];
+        }
         out[i] = if c.noise > 0.0 { mean + an * z[i] } else { mean };
     }
 }

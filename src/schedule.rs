@@ -164,6 +164,36 @@ impl Schedule {
     }
 }
 
+impl Schedule {
+    /// The timesteps of a multistep solver (SPEC §1.3a): diffusers'
+    /// `DPMSolverMultistepScheduler` places them differently from DDIM for `linspace` (S + 1
+    /// points over [0, T - 1], the last dropped) and `leading` (stride `T // (S + 1)`); `trailing`
+    /// is the same. 1-based (diffusers' timesteps plus one), descending.
+    pub fn solver_timesteps(&self, steps: usize, spacing: Spacing) -> Result<Vec<usize>> {
+        let t_max = self.train_steps();
+        if steps == 0 || steps > t_max {
+            return Err(Error::invalid(format!("sampling steps must be in 1..={t_max} (T), got {steps}")));
+        }
+        let (tf, sf) = (t_max as f64, steps as f64);
+        let mut taus: Vec<usize> = match spacing {
+            Spacing::Trailing => return self.timesteps(steps, spacing),
+            Spacing::Linspace => (0..=steps)
+                .map(|j| round_half_even((tf - 1.0) * j as f64 / sf) as usize + 1)
+                .skip(1)
+                .collect(),
+            Spacing::Leading => (1..=steps).map(|j| j * (t_max / (steps + 1)) + 1).collect(),
+        };
+        taus.sort_unstable_by(|a, b| b.cmp(a));
+        taus.dedup();
+        if taus.len() != steps || taus.iter().any(|&t| t == 0 || t > t_max) {
+            return Err(Error::invalid(format!(
+                "spacing {spacing:?} cannot place {steps} distinct solver steps in 1..={t_max}"
+            )));
+        }
+        Ok(taus)
+    }
+}
+
 /// Round half to even, as numpy's `round` (SPEC §1.3).
 pub fn round_half_even(v: f64) -> f64 {
     v.round_ties_even()

@@ -161,6 +161,9 @@ fn whole_chain_matches_cpu_backend() {
         (tf_arch(true), SamplerKind::Ddpm, 0.0, 9, None),
         (tf_arch(true), SamplerKind::Ddim, 0.5, 3, None),
         (tf_arch(false), SamplerKind::Ddpm, 0.0, 0, None),
+        // DPM-Solver++ (SPEC §1.3a): the previous xhat_0 kept on the device
+        (mlp_arch(), SamplerKind::DpmPp2m, 0.0, 0, None),
+        (tf_arch(true), SamplerKind::DpmPp2mSde, 0.0, 9, Some(2.5)),
     ];
     for (arch, kind, eta, m, clip) in cases {
         let w = gpu_common::random_weights(&arch, r.word() as u64);
@@ -400,6 +403,8 @@ fn cfg_chain_matches_cpu_cfg() {
         (mlp_arch(), SamplerKind::Ddim, 0.0, 0, -0.5),
         (tf_arch(true), SamplerKind::Ddpm, 0.0, 7, 3.0),
         (tf_arch(false), SamplerKind::Ddim, 0.5, 0, 1.5),
+        (mlp_arch(), SamplerKind::DpmPp2m, 0.0, 0, 2.0),
+        (tf_arch(true), SamplerKind::DpmPp2mSde, 0.0, 4, 1.5),
     ];
     for (arch, kind, eta, m, lambda) in cases {
         let w = gpu_common::random_weights(&arch, r.word() as u64);
@@ -792,12 +797,14 @@ fn every_prediction_type_matches_cpu_for_every_method() {
             let cases = [
                 ("coupled ddpm", SamplerKind::Ddpm, None, None, false, false),
                 ("ddim clip", SamplerKind::Ddim, Some(3.0f32), None, false, false),
+                ("dpm++2m", SamplerKind::DpmPp2m, Some(4.0), None, false, false),
+                ("dpm++2m-sde inpaint", SamplerKind::DpmPp2mSde, Some(4.0), None, false, mlp),
                 ("cfg", SamplerKind::Ddpm, Some(4.0), Some(2.0f32), false, false),
                 ("cg", SamplerKind::Ddpm, Some(4.0), None, true, false),
                 ("inpaint", SamplerKind::Ddpm, Some(4.0), None, false, mlp),
             ];
             for (method, kind, clip, cfg, cg, inpaint) in cases {
-                if method == "inpaint" && !inpaint {
+                if method.contains("inpaint") && !inpaint {
                     continue; // the transformer has no global condition to pin to
                 }
                 let pl = plan(kind, 10, 0.0);

@@ -598,6 +598,7 @@ fn prior_draw_and_reverse_step_match_process_reverse_step() {
                     c,
                     &x_gpu[row.clone()],
                     &xh,
+                    &[],
                     &means[l * dim..(l + 1) * dim],
                     sigmas[l],
                     &z,
@@ -608,7 +609,7 @@ fn prior_draw_and_reverse_step_match_process_reverse_step() {
             rp_i.stream = i as u32 + 1;
             rp_i.step = i as u32;
             let mut rec = Recorder::new();
-            rec.reverse_step(&xb, &xhb, &mb, &pb, &cb, rp_i);
+            rec.reverse_step(&xb, &xhb, &mb, &pb, &cb, &xb, rp_i);
             run(&ctx, &mut rec);
             x_gpu = ctx.read_f32(&xb, rows * dim).unwrap();
             let e = rel_err(&x_gpu, &f64s(&next_cpu));

@@ -238,7 +238,7 @@ fn the_engine_adds_eta_times_the_move_variance_times_the_gradient() {
     let prior = table_of(&dmc::prior::Prior::standard(4, 2));
     let modes: Vec<u32> = (0..37).map(|i| i % 4).collect();
     let chunk = Chunk { first_index: 3, modes: &modes, labels: None, cond: None, context: None };
-    let step = StepCoeffs { t: 420, s: 419, a_x0: 0.3, a_xt: 0.9, a_mu: 0.0, noise: 0.25 };
+    let step = StepCoeffs { t: 420, s: 419, a_x0: 0.3, a_xt: 0.9, a_mu: 0.0, noise: 0.25, a_prev: 0.0 };
     let eta = 1.5;
     let g = Guidance {
         scale: eta,

@@ -184,7 +184,7 @@ fn run_chain(
         for (step, c) in plan.iter().enumerate() {
             data.posterior_mean(sched, prior, c.t, &x, &mut xh);
             fill_normals(key, step as u32 + 1, i, &mut z);
-            process::reverse_step(c, &x, &xh, &prior.means[mode], prior.sigmas[mode], &z, &mut nx);
+            process::reverse_step(c, &x, &xh, &[], &prior.means[mode], prior.sigmas[mode], &z, &mut nx);
             std::mem::swap(&mut x, &mut nx);
         }
         for j in 0..d {

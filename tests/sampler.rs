@@ -99,12 +99,19 @@ fn small_request() -> Request {
 
 #[test]
 fn same_seed_same_bits_for_any_batch_size_threads_and_shards() {
+    for sampler in [SamplerKind::Ddpm, SamplerKind::DpmPp2m, SamplerKind::DpmPp2mSde] {
+        same_bits_for(sampler);
+    }
+}
+
+fn same_bits_for(sampler: SamplerKind) {
     let m = mlp_model();
     let spec = ModelSpec::from_model(&m).unwrap();
     let run = |batch: usize, threads: usize, shard: Option<(usize, usize)>| {
         let mut b =
             CpuBackend::new(Denoiser::<f32>::new(&m.meta.arch, &m.weights).unwrap(), Some(threads)).unwrap();
         let mut req = small_request();
+        req.sampler = sampler;
         req.batch_size = batch;
         req.shard = shard;
         collect(&spec, &mut b, &req)
@@ -126,6 +133,7 @@ fn same_seed_same_bits_for_any_batch_size_threads_and_shards() {
     // a different seed changes the samples
     let mut b = CpuBackend::new(Denoiser::<f32>::new(&m.meta.arch, &m.weights).unwrap(), None).unwrap();
     let mut req = small_request();
+    req.sampler = sampler;
     req.seed += 1;
     assert!(collect(&spec, &mut b, &req).0 != base.0);
 }

@@ -282,7 +282,7 @@ fn eval_json(p: &Path, model: &str, method: &str) -> serde_json::Value {
 /// The toy2d recipe at a CI budget (about a quarter of the documented one; thresholds loosened
 /// honestly: the full recipe's numbers are in the README).
 #[test]
-fn toy2d_coupled_controls_every_mode_and_beats_unimodal_on_spurious_samples() {
+fn toy2d_coupled_controls_every_mode_and_reproduces_it_as_unimodal_does_the_mixture() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path();
     for (obj, out) in [("coupled", "c.safetensors"), ("unimodal", "u.safetensors")] {
@@ -310,10 +310,18 @@ fn toy2d_coupled_controls_every_mode_and_beats_unimodal_on_spurious_samples() {
         let acc = m["accuracy"].as_f64().unwrap();
         assert!(acc >= 0.97, "mode {}: accuracy {acc}", m["name"]);
         assert!(m["energy_distance"].as_f64().unwrap().is_finite());
+        // the v recipe at half its budget still covers every mode (the x0 one reached 0.03-0.54
+        // at full budget)
+        let recall = m["recall"].as_f64().unwrap();
+        assert!(recall >= 0.85, "mode {}: recall {recall}", m["name"]);
     }
+    let recall_all = u["recall_all"].as_f64().unwrap();
+    assert!(recall_all >= 0.85, "unimodal pooled recall {recall_all}");
+    // both put only a few percent outside the data's truncated support (README: coupling's rate
+    // is above the unimodal model's with v prediction, 1.5% against 0.9% at full budget)
     let (sc, su) = (c["spurious_rate"].as_f64().unwrap(), u["spurious_rate"].as_f64().unwrap());
     eprintln!("spurious: coupled {sc}, unimodal {su}");
-    assert!(sc < su, "coupled spurious {sc} vs unimodal {su}");
+    assert!(sc < 0.05 && su < 0.05, "coupled spurious {sc}, unimodal {su}");
     // unimodal has no control: its accuracy is about the mode frequencies
     assert!(u["accuracy"].as_f64().unwrap() < 0.5);
 }

@@ -260,6 +260,8 @@ struct CpuBlock<'a, N: CpuNet> {
     /// Classifier guidance through a prediction's conversion: `xhat_0` and the classifier's `g`.
     cg_xh0: Vec<f32>,
     cg_g: Vec<f32>,
+    /// Multistep solvers: the previous move's `xhat_0` (converted and clamped).
+    prev: Vec<f32>,
 }
 
 impl<'a, N: CpuNet> CpuBlock<'a, N> {
@@ -305,6 +307,7 @@ impl<'a, N: CpuNet> CpuBlock<'a, N> {
             dx: buf(cg, block * d),
             cg_xh0: Vec::new(),
             cg_g: Vec::new(),
+            prev: buf(job.plan.iter().any(|c| c.a_prev != 0.0), block * d),
         }
     }
 
@@ -438,6 +441,7 @@ impl<N: CpuNet> ChainEngine for CpuBlock<'_, N> {
                 c,
                 &self.x[row.clone()],
                 &self.xh[row.clone()],
+                self.prev.get(row.clone()).unwrap_or(&[]),
                 mu,
                 prior.sigmas[l],
                 &self.z,
@@ -451,6 +455,10 @@ impl<N: CpuNet> ChainEngine for CpuBlock<'_, N> {
                 }
             }
             self.x[row].copy_from_slice(&self.next);
+        }
+        // a multistep solver's next move reads this move's xhat_0
+        if !self.prev.is_empty() {
+            self.prev.copy_from_slice(&self.xh);
         }
         Ok(())
     }

@@ -351,7 +351,12 @@ pub fn layout(spec: &ModelSpec, req: &Request) -> Result<Layout> {
 /// The reverse moves of a request.
 pub fn plan_of(spec: &ModelSpec, req: &Request) -> Result<Vec<StepCoeffs>> {
     let t = spec.schedule.train_steps();
-    let ts = spec.schedule.timesteps(req.steps.unwrap_or(t), req.spacing)?;
+    let steps = req.steps.unwrap_or(t);
+    let ts = if req.sampler.is_multistep() {
+        spec.schedule.solver_timesteps(steps, req.spacing)?
+    } else {
+        spec.schedule.timesteps(steps, req.spacing)?
+    };
     reverse_plan(&spec.schedule, req.sampler, &ts, req.eta_ddim)
 }
 
@@ -375,6 +380,16 @@ pub fn check_method(spec: &ModelSpec, req: &Request) -> Result<()> {
         }
     }
     if req.method == Method::Cg {
+        if req.sampler.is_multistep() {
+            return Err(Error::invalid(format!(
+                "--method cg with --sampler {}: classifier guidance is implemented as DDPM's mean shift \
+                 only (the clean-prediction correction for other samplers is not built yet); use --sampler ddpm",
+                match req.sampler {
+                    SamplerKind::DpmPp2mSde => "dpm++2m-sde",
+                    _ => "dpm++2m",
+                }
+            )));
+        }
         if req.guidance_iters == 0 {
             return Err(Error::invalid("--guidance-iters must be at least 1"));
         }

@@ -26,6 +26,8 @@ pub(super) struct GpuChunk<'a> {
     coeffs: GBuf,
     x: GBuf,
     xhat: GBuf,
+    /// Multistep solvers: the previous move's `xhat_0` (a one-element stand-in otherwise).
+    prev: GBuf,
     /// Inpainting: the table of pinned values and its width.
     pins: Option<(GBuf, usize)>,
     rp: ReverseParams,
@@ -95,6 +97,8 @@ impl<'a> GpuChunk<'a> {
         eng.ctx.write_f32(&coeffs, 0, &coeff_t);
         let x = eng.ws.buf("x", net_rows * d)?;
         let xhat = eng.ws.buf("xhat", net_rows * d)?;
+        let multistep = job.plan.iter().any(|c| c.a_prev != 0.0);
+        let prev = eng.ws.buf("prev", if multistep { rows * d } else { 1 })?;
         // inpainting: the pinned values per row, computed once on the host with the CPU
         // engine's expression (the table: the coordinates, then [rows, pairs] values)
         let pins = match (job.inpaint, chunk.cond) {
@@ -126,6 +130,7 @@ impl<'a> GpuChunk<'a> {
             (rp.use_clip, rp.clip) = (1, v);
         }
         rp.convert = job.to_x0.is_some() as u32;
+        rp.multistep = multistep as u32;
         let tape_inp = ChunkInputs { rows, labels: inp.labels.clone(), ctx_tokens: inp.ctx_tokens };
         Ok(Self {
             eng,
@@ -139,6 +144,7 @@ impl<'a> GpuChunk<'a> {
             coeffs,
             x,
             xhat,
+            prev,
             pins,
             rp,
             rows,
@@ -272,7 +278,15 @@ impl ChainEngine for GpuChunk<'_> {
         };
         self.rp.stream = (i + 1) as u32;
         self.rp.step = i as u32;
-        self.rec.reverse_step(&self.x, &self.xhat, &self.modes, &self.prior, &self.coeffs, self.rp);
+        self.rec.reverse_step(
+            &self.x,
+            &self.xhat,
+            &self.modes,
+            &self.prior,
+            &self.coeffs,
+            &self.prev,
+            self.rp,
+        );
         if let Some(b) = delta_b {
             self.rec.add_scaled(&b, 0, &self.x, 0, n, 1.0);
         }

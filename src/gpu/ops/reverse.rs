@@ -7,7 +7,7 @@ use super::{read, write, Interface};
 
 /// The storage bindings of `reverse.wgsl` (both entry points).
 pub(crate) const INTERFACE: Interface = Interface {
-    storage: &[write("x"), read("xhat"), read("modes"), read("prior"), read("coeffs")],
+    storage: &[write("x"), read("xhat"), read("modes"), read("prior"), read("coeffs"), write("prev")],
     params: ReverseParams::LAYOUT,
 };
 
@@ -29,13 +29,16 @@ pub struct ReverseParams {
     /// 1: `xhat` holds a network output that becomes `xhat_0` by the move's conversion
     /// coefficients (SPEC §1.4a); 0: it is `xhat_0` already (an `x0` network).
     pub convert: u32,
-    pub _pad: [u32; 2],
+    /// 1: the moves may read the previous move's `xhat_0` from `prev` (and write this move's
+    /// there): multistep solvers (SPEC §1.3a).
+    pub multistep: u32,
+    pub _pad: u32,
 }
 }
 
-/// Numbers per move in the coefficient table: `(a_x0, a_xt, a_mu, noise, c_x, c_mu, c_f, 0)`,
-/// the reverse move (`process::StepCoeffs`) and the conversion to `xhat_0` (`process::ToX0`;
-/// zeros without one).
+/// Numbers per move in the coefficient table: `(a_x0, a_xt, a_mu, noise, c_x, c_mu, c_f,
+/// a_prev)`, the reverse move (`process::StepCoeffs`) and the conversion to `xhat_0`
+/// (`process::ToX0`; zeros without one).
 pub const COEFFS_PER_MOVE: usize = 8;
 
 /// The coefficient table `[moves, COEFFS_PER_MOVE]` of a plan and its conversions.
@@ -44,7 +47,7 @@ pub fn coeff_table(plan: &[crate::process::StepCoeffs], to_x0: Option<&[crate::p
         .enumerate()
         .flat_map(|(i, c)| {
             let v = to_x0.map_or([0.0; 3], |t| [t[i].c_x as f32, t[i].c_mu as f32, t[i].c_f as f32]);
-            [c.a_x0 as f32, c.a_xt as f32, c.a_mu as f32, c.noise as f32, v[0], v[1], v[2], 0.0]
+            [c.a_x0 as f32, c.a_xt as f32, c.a_mu as f32, c.noise as f32, v[0], v[1], v[2], c.a_prev as f32]
         })
         .collect()
 }
@@ -73,11 +76,13 @@ impl Recorder {
         }
         let g = grid(n.div_ceil(64));
         p.grid_x = g[0];
-        self.push(Kernel::Reverse, "prior_draw", (0, 0, 0), &[x, prior, modes, prior, prior], &p, g);
+        self.push(Kernel::Reverse, "prior_draw", (0, 0, 0), &[x, prior, modes, prior, prior, x], &p, g);
     }
 
     /// One fused reverse move in place on `x`, coefficients row `p.step` of
-    /// `coeffs [steps, COEFFS_PER_MOVE]` ([`coeff_table`]).
+    /// `coeffs [steps, COEFFS_PER_MOVE]` ([`coeff_table`]); with `p.multistep`, `prev` holds the
+    /// previous move's `xhat_0` on entry and this move's on exit (any buffer otherwise).
+    #[allow(clippy::too_many_arguments)]
     pub fn reverse_step(
         &mut self,
         x: &GBuf,
@@ -85,6 +90,7 @@ impl Recorder {
         modes: &GBuf,
         prior: &GBuf,
         coeffs: &GBuf,
+        prev: &GBuf,
         mut p: ReverseParams,
     ) {
         let n = (p.rows * p.quads) as usize;
@@ -93,6 +99,6 @@ impl Recorder {
         }
         let g = grid(n.div_ceil(64));
         p.grid_x = g[0];
-        self.push(Kernel::Reverse, "reverse_step", (0, 0, 0), &[x, xhat, modes, prior, coeffs], &p, g);
+        self.push(Kernel::Reverse, "reverse_step", (0, 0, 0), &[x, xhat, modes, prior, coeffs, prev], &p, g);
     }
 }
