@@ -7,6 +7,7 @@ use std::fmt::Write;
 
 use serde::Deserialize;
 
+use crate::process::SamplerKind;
 use crate::sampler::{Method, Summary};
 use crate::task::Metrics;
 
@@ -16,6 +17,9 @@ pub struct BenchLine {
     pub method: Method,
     /// lambda of `cfg`, eta of `cg`; `None` for the methods without a scale.
     pub scale: Option<f64>,
+    /// The sampler and its steps (`None`: every step T); shown as columns when lines differ.
+    pub sampler: Option<SamplerKind>,
+    pub steps: Option<usize>,
     pub metrics: Metrics,
     pub summary: Summary,
 }
@@ -46,6 +50,8 @@ impl BenchLine {
             method: Method,
             guidance_scale: f64,
             steps: Option<usize>,
+            #[serde(default)]
+            sampler: Option<SamplerKind>,
         }
         #[derive(Deserialize)]
         struct Rows {
@@ -75,10 +81,17 @@ impl BenchLine {
         Ok(Self {
             method: l.options.method,
             scale: guided.then_some(l.options.guidance_scale),
+            sampler: l.options.sampler,
+            steps: l.options.steps,
             metrics: l.metrics,
             summary,
         })
     }
+}
+
+/// The CLI name of a sampler (`ddpm`, `dpm++2m`, ...).
+pub fn sampler_name(s: SamplerKind) -> String {
+    clap::ValueEnum::to_possible_value(&s).map_or(format!("{s:?}"), |v| v.get_name().to_string())
 }
 
 /// The lowercase CLI name of a method (`coupled`, `cg`, ...).
@@ -133,7 +146,13 @@ pub fn markdown_table(lines: &[BenchLine]) -> String {
     let mut extra: Vec<&String> = all.iter().flat_map(|m| m.extra.keys()).collect();
     extra.sort();
     extra.dedup();
-    let mut head = vec!["method".to_string(), "scale".into(), "accuracy".into()];
+    // sampler and steps columns when the lines do not all share them (a `--samplers` sweep)
+    let solver = lines.windows(2).any(|w| (w[0].sampler, w[0].steps) != (w[1].sampler, w[1].steps));
+    let mut head = vec!["method".to_string(), "scale".into()];
+    if solver {
+        head.extend(["sampler".into(), "steps".into()]);
+    }
+    head.push("accuracy".into());
     if spurious {
         head.push("spurious".into());
     }
@@ -183,6 +202,10 @@ pub fn markdown_table(lines: &[BenchLine]) -> String {
     for l in lines {
         let scale = l.scale.map_or("-".into(), |v| format!("{v}"));
         let mut cells = vec![method_name(l.method), scale];
+        if solver {
+            cells.push(l.sampler.map_or("-".into(), sampler_name));
+            cells.push(l.steps.map_or("all".into(), |s| s.to_string()));
+        }
         cells.extend(metric_cells(&l.metrics));
         cells.push(num(l.forward_per_trajectory()));
         cells.push(num(l.backward_per_trajectory()));
@@ -191,6 +214,9 @@ pub fn markdown_table(lines: &[BenchLine]) -> String {
     }
     if let Some(r) = reference {
         let mut cells = vec!["data (held-out)".to_string(), "-".into()];
+        if solver {
+            cells.extend(["-".into(), "-".into()]);
+        }
         cells.extend(metric_cells(r));
         cells.extend(["-".into(), "-".into(), "-".into()]);
         let _ = writeln!(s, "| {} |", cells.join(" | "));

@@ -205,12 +205,16 @@ fn the_markdown_table_keeps_the_columns_some_line_has() {
         BenchLine {
             method: Method::Coupled,
             scale: None,
+            sampler: None,
+            steps: None,
             metrics: metrics(0.9, &[("min_ade", 8.6784), ("collision_rate", 0.2588)]),
             summary: summary(50, 0),
         },
         BenchLine {
             method: Method::Cg,
             scale: Some(0.5),
+            sampler: None,
+            steps: None,
             metrics: metrics(1.0, &[("score", 84.73)]),
             summary: summary(50, 50),
         },
@@ -261,4 +265,56 @@ fn readme_tables_are_the_stored_sweep_lines() {
         assert!(table.lines().count() > 2, "{file}: {table}");
         assert!(readme.contains(table), "README's {task} table is not `dmc bench --from {file}`:\n{table}");
     }
+}
+
+/// `--samplers` / `--sampler-steps` (issue #13): one plain line per sampler and step count,
+/// each costing exactly its steps in forward rows, with sampler and steps columns in the table;
+/// an unknown sampler is a usage error before anything runs.
+#[test]
+fn a_sampler_sweep_runs_every_sampler_at_every_step_count() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path();
+    let args = [
+        "bench",
+        "--task",
+        "toy2d",
+        "--samplers",
+        "ddpm,dpm++2m,dpm++2m-sde",
+        "--sampler-steps",
+        "5,12",
+        "--per-mode",
+        "30",
+        "--held-out",
+        "200",
+        "--backend",
+        "cpu",
+        "--json",
+    ];
+    let out = ok(&args, p);
+    let lines: Vec<serde_json::Value> = out.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(lines.len(), 6, "{out}");
+    let mut seen = Vec::new();
+    for l in &lines {
+        let (sampler, steps) =
+            (l["options"]["sampler"].as_str().unwrap(), l["options"]["steps"].as_u64().unwrap());
+        let n = l["metrics"]["samples"].as_u64().unwrap();
+        assert_eq!(
+            l["network_evaluations"]["forward_rows"].as_u64().unwrap(),
+            n * steps,
+            "{sampler} {steps}"
+        );
+        assert!(l["metrics"]["accuracy"].as_f64().unwrap() > 0.9, "{sampler} {steps}: {}", l["metrics"]);
+        seen.push(format!("{sampler} {steps}"));
+    }
+    assert_eq!(seen, ["ddpm 5", "ddpm 12", "dpm++2m 5", "dpm++2m 12", "dpm++2m-sde 5", "dpm++2m-sde 12"]);
+    let file = p.join("sweep.jsonl");
+    std::fs::write(&file, &out).unwrap();
+    let table = ok(&["bench", "--from", file.to_str().unwrap()], p);
+    assert!(
+        table.contains("| sampler | steps |") && table.contains("| coupled | - | dpm++2m | 12 |"),
+        "{table}"
+    );
+    let (code, _, err) = dmc(&["bench", "--task", "toy2d", "--samplers", "ddpm,heun", "--per-mode", "5"], p);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("heun"), "{err}");
 }

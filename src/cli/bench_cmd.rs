@@ -9,6 +9,7 @@ use dmc::backend::Backend;
 use dmc::bench::{markdown_table, method_name, BenchLine};
 use dmc::eval::{check_options, evaluate, EvalOptions};
 use dmc::model::LoadedModel;
+use dmc::process::SamplerKind;
 use dmc::sampler::Method;
 use dmc::task::Task;
 use dmc::{Error, Result};
@@ -47,6 +48,14 @@ pub struct Args {
     /// cg lines: gradient iterations per guided move.
     #[arg(long, default_value_t = 1)]
     guidance_iters: usize,
+    /// Sweep samplers: every plain line (coupled, unimodal, conditional) runs once per sampler
+    /// of this comma-separated list (ddpm, ddim, dpm++2m, dpm++2m-sde) and per --sampler-steps;
+    /// the guided lines keep --sampler and --steps.
+    #[arg(long, value_name = "LIST")]
+    samplers: Option<String>,
+    /// The steps S of a --samplers sweep, comma-separated [default: --steps].
+    #[arg(long, value_name = "LIST", requires = "samplers")]
+    sampler_steps: Option<String>,
     #[command(flatten)]
     sampling: EvalFlags,
     #[command(flatten)]
@@ -94,6 +103,27 @@ pub fn run(a: Args) -> Result<()> {
     let window = a.guidance_window.as_deref().map(parse_window).transpose()?;
     let cg: Vec<f64> = parse_list("--cg-scales", &a.cg_scales)?;
     let cfg: Vec<f64> = parse_list("--cfg-scales", &a.cfg_scales)?;
+    let sweep = match &a.samplers {
+        None => None,
+        Some(list) => {
+            let samplers = list
+                .split(',')
+                .map(|s| {
+                    <SamplerKind as clap::ValueEnum>::from_str(s.trim(), false).map_err(|_| {
+                        Error::invalid(format!(
+                            "--samplers: unknown sampler `{}` (ddpm, ddim, dpm++2m, dpm++2m-sde)",
+                            s.trim()
+                        ))
+                    })
+                })
+                .collect::<Result<Vec<_>>>()?;
+            let steps: Vec<Option<usize>> = match &a.sampler_steps {
+                None => vec![a.sampling.steps],
+                Some(s) => parse_list::<usize>("--sampler-steps", s)?.into_iter().map(Some).collect(),
+            };
+            Some((samplers, steps))
+        }
+    };
     let coupled = match &a.coupled {
         Some(p) => Some(Some(p)),
         None if task == "toy2d" => Some(None), // the embedded model
@@ -124,7 +154,18 @@ pub fn run(a: Args) -> Result<()> {
         let task = task_for(task, a.horizon, &loaded.model)?;
         let model = models.len();
         models.push((loaded, name, task));
-        plans.push(Plan { model, options: o(plain, 1.0, false), scale: None });
+        match &sweep {
+            None => plans.push(Plan { model, options: o(plain, 1.0, false), scale: None }),
+            Some((samplers, steps)) => {
+                for &sampler in samplers {
+                    for &st in steps {
+                        let mut options = o(plain, 1.0, false);
+                        (options.sampler, options.steps) = (sampler, st);
+                        plans.push(Plan { model, options, scale: None });
+                    }
+                }
+            }
+        }
         for &s in scales {
             plans.push(Plan { model, options: o(method, s, method == Method::Cg), scale: Some(s) });
         }
@@ -143,7 +184,15 @@ pub fn run(a: Args) -> Result<()> {
             engine = Some((p.model, make_backend(&a.engine, &loaded.model)?));
         }
         let backend = &mut engine.as_mut().expect("opened above").1;
-        let scale = p.scale.map_or(String::new(), |s| format!(" {s}"));
+        let scale = match (p.scale, &sweep) {
+            (Some(s), _) => format!(" {s}"),
+            (None, Some(_)) => format!(
+                " {} {}",
+                dmc::bench::sampler_name(p.options.sampler),
+                p.options.steps.map_or("all".into(), |s| s.to_string())
+            ),
+            (None, None) => String::new(),
+        };
         eprintln!("bench {}/{}: {}{scale} ({name})", i + 1, plans.len(), method_name(p.options.method));
         let r = evaluate(&loaded.model, task.as_ref(), backend.as_mut(), &p.options)?;
         if a.json {
@@ -152,6 +201,8 @@ pub fn run(a: Args) -> Result<()> {
         lines.push(BenchLine {
             method: p.options.method,
             scale: p.scale,
+            sampler: Some(p.options.sampler),
+            steps: p.options.steps,
             metrics: r.metrics,
             summary: r.summary,
         });
