@@ -8,6 +8,10 @@
 //! whole denoiser by a vector-Jacobian product. With `iters = N > 1` the shift is refined N times,
 //! each gradient taken at the shifted point `x_t + delta` (N forward and N backward passes per
 //! move); the mean itself always uses `f(x_t)`.
+//!
+//! Samplers other than DDPM (DDIM, DPM-Solver++) correct the clean prediction instead (SPEC
+//! §1.3a, Dhariwal & Nichol's DDIM form): `xhat_0 += eta sigma_L^2 (s_t^2 / a_t) grad_{x_t}
+//! log p(L | xhat_0)` at every move inside the window (one iteration), the same gradient.
 
 use crate::data::{Dataset, RowContext};
 use crate::model::Normalizer;
@@ -67,6 +71,9 @@ pub struct Guidance<'a> {
     pub per_scene: u64,
     /// Whether the request has scenes.
     pub has_scenes: bool,
+    /// Samplers other than DDPM: per move of the plan, `s_t^2 / a_t` of the step the network is
+    /// evaluated at, and the guidance corrects `xhat_0` (SPEC §1.3a); `None`: DDPM's mean shift.
+    pub correct_x0: Option<&'a [f64]>,
 }
 
 impl std::fmt::Debug for Guidance<'_> {
@@ -80,11 +87,12 @@ impl std::fmt::Debug for Guidance<'_> {
 }
 
 impl Guidance<'_> {
-    /// True when move `c` is guided: it starts inside the window and has a variance to scale
-    /// the gradient by. A noise-free move (DDPM's last one, to t = 0) would add exactly zero, so
-    /// it runs as a plain move and costs no backward pass.
+    /// True when move `c` is guided: it starts inside the window and, under DDPM's mean shift,
+    /// has a variance to scale the gradient by (a noise-free move, DDPM's last one, would add
+    /// exactly zero, so it runs as a plain move and costs no backward pass). Under the
+    /// clean-prediction correction every move inside the window is guided.
     pub fn guides(&self, c: &StepCoeffs) -> bool {
-        self.window.0 <= c.t && c.t <= self.window.1 && c.noise > 0.0
+        self.window.0 <= c.t && c.t <= self.window.1 && (self.correct_x0.is_some() || c.noise > 0.0)
     }
 
     /// The scene index of a chunk starting at global index `first_index`.

@@ -249,6 +249,7 @@ fn run_all(
             normalizer: &norm,
             per_scene: 1 << 40,
             has_scenes: false,
+            correct_x0: None,
         });
         let ip = Inpaint {
             pairs: vec![(0, 0), (4, 2), (5, 1)],

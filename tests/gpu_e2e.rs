@@ -632,6 +632,7 @@ fn cg_chain_matches_cpu_cg() {
                     normalizer: &norm,
                     per_scene: per_scene.unwrap_or(1 << 40),
                     has_scenes: per_scene.is_some(),
+                    correct_x0: None,
                 };
                 let job = Job { guidance: Some(&g), ..unguided };
                 let (want, cc) = run_on(&mut cpu, &job, &ch, d);
@@ -697,6 +698,7 @@ fn inpainting_matches_cpu_and_pins_exactly() {
         normalizer: &norm,
         per_scene: 1 << 40,
         has_scenes: false,
+        correct_x0: None,
     };
     for (cfg, guidance) in [(None, None), (Some(1.5), None), (None, Some(&g))] {
         let job = Job {
@@ -791,6 +793,7 @@ fn every_prediction_type_matches_cpu_for_every_method() {
                 normalizer: &norm,
                 per_scene: 1 << 40,
                 has_scenes: false,
+                correct_x0: None,
             };
             let mlp = matches!(arch, ArchConfig::Mlp(_));
             // (method, sampler, clip, cfg, cg, inpaint)
@@ -799,6 +802,9 @@ fn every_prediction_type_matches_cpu_for_every_method() {
                 ("ddim clip", SamplerKind::Ddim, Some(3.0f32), None, false, false),
                 ("dpm++2m", SamplerKind::DpmPp2m, Some(4.0), None, false, false),
                 ("dpm++2m-sde inpaint", SamplerKind::DpmPp2mSde, Some(4.0), None, false, mlp),
+                // classifier guidance by the clean-prediction correction (SPEC §1.3a)
+                ("ddim cg", SamplerKind::Ddim, Some(4.0), None, true, false),
+                ("dpm++2m cg", SamplerKind::DpmPp2m, None, None, true, false),
                 ("cfg", SamplerKind::Ddpm, Some(4.0), Some(2.0f32), false, false),
                 ("cg", SamplerKind::Ddpm, Some(4.0), None, true, false),
                 ("inpaint", SamplerKind::Ddpm, Some(4.0), None, false, mlp),
@@ -809,13 +815,17 @@ fn every_prediction_type_matches_cpu_for_every_method() {
                 }
                 let pl = plan(kind, 10, 0.0);
                 let conv = pred.plan_to_x0(&sched, &pl).unwrap();
+                let weights: Vec<f64> =
+                    pl.iter().map(|c| (1.0 - sched.abar(c.t)) / sched.abar(c.t).sqrt()).collect();
+                let g_correct = Guidance { iters: 1, correct_x0: Some(&weights), ..g };
+                let g = if kind == SamplerKind::Ddpm { &g } else { &g_correct };
                 let job = Job {
                     plan: &pl,
                     prior: &pr,
                     seed: r.word() as u64,
                     clip_x0: clip,
                     cfg_scale: cfg,
-                    guidance: cg.then_some(&g),
+                    guidance: cg.then_some(g),
                     inpaint: inpaint.then_some(&ip),
                     to_x0: Some(&conv),
                 };
@@ -824,7 +834,15 @@ fn every_prediction_type_matches_cpu_for_every_method() {
                 assert_eq!(cc, gc, "{pred:?} {name} {method}: counters");
                 let e = rel_err(&got, &f64s(&want));
                 eprintln!("{pred:?} {name} {method}: rel err {e:.2e}");
-                assert!(e <= GPU_F32, "{pred:?} {name} {method}: rel err {e}");
+                // DDPM's guided moves feed the VJP's rounding back into x twice per move (two
+                // iterations), and eps's conversion multiplies x_t's by 1 / a_t (up to 12 in this
+                // window): measured up to 1.3e-4 on some seeds, every other case below 1e-5
+                let tol = if pred == Prediction::Eps && cg && kind == SamplerKind::Ddpm {
+                    10.0 * GPU_F32
+                } else {
+                    GPU_F32
+                };
+                assert!(e <= tol, "{pred:?} {name} {method}: rel err {e}");
                 // the conversion is really applied: the same network read as x0 differs
                 let (as_x0, _) = run_on(&mut cpu, &Job { to_x0: None, ..job }, &ch, d);
                 assert!(rel_err(&as_x0, &f64s(&want)) > 1e-2, "{pred:?} {name} {method}: no conversion");

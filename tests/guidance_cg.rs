@@ -107,12 +107,22 @@ fn cg_requests_are_checked_before_any_work() {
         (Box::new(|r| r.guidance_window = Some((0, 10))), "--guidance-window 0:10"),
         (Box::new(|r| r.guidance_window = Some((10, 2000))), "T = 1000"),
         (Box::new(|r| r.guidance_scale = f64::NAN), "finite"),
+        // DDPM scales by the move's variance: a window holding only noise-free moves guides none
+        (Box::new(|r| r.guidance_window = Some((1, 50))), "variance"),
+        // the clean-prediction correction of other samplers takes one gradient per move
         (
             Box::new(|r| {
                 r.sampler = dmc::process::SamplerKind::Ddim;
-                r.eta_ddim = 0.0
+                r.guidance_iters = 2
             }),
-            "variance",
+            "--guidance-iters > 1",
+        ),
+        (
+            Box::new(|r| {
+                r.sampler = dmc::process::SamplerKind::DpmPp2m;
+                r.guidance_window = Some((1, 50))
+            }),
+            "holds none",
         ),
     ];
     for (f, want) in cases {
@@ -248,6 +258,7 @@ fn the_engine_adds_eta_times_the_move_variance_times_the_gradient() {
         normalizer: &spec.normalizer,
         per_scene: 37,
         has_scenes: false,
+        correct_x0: None,
     };
     let run = |b: &mut CpuBackend<Denoiser<f32>>, plan: &[StepCoeffs], guided: bool| {
         let job = Job {
@@ -337,7 +348,7 @@ fn cli_cg_reports_forward_and_backward_passes_and_checks_its_flags() {
         (vec!["--guidance-window", "9:3"], "--guidance-window `9:3`"),
         (vec!["--guidance-window", "x"], "expected A:B"),
         (vec!["--guidance-iters", "0"], "--guidance-iters"),
-        (vec!["--sampler", "ddim"], "variance"),
+        (vec!["--sampler", "ddim", "--guidance-iters", "2"], "--guidance-iters > 1"),
         (vec!["--classifier", "drive"], "--classifier drive"),
         (vec!["--classifier", "nope"], "nope"),
     ] {

@@ -211,7 +211,7 @@ fn x0_files_carry_no_prediction_key_and_bad_values_are_named() {
 #[allow(clippy::too_many_arguments)]
 fn log_p(
     net: &Denoiser<f64>,
-    conv: &dmc::process::ToX0,
+    conv: Option<&dmc::process::ToX0>,
     x: &[f64],
     mu: &[f64],
     sigma: f64,
@@ -221,7 +221,9 @@ fn log_p(
     target: u32,
 ) -> f64 {
     let mut xh = net.forward_batch(x, 1, t, &Extra::default());
-    conv.apply(x, mu, sigma, &mut xh);
+    if let Some(c) = conv {
+        c.apply(x, mu, sigma, &mut xh);
+    }
     norm.denormalize_row_f64(&mut xh);
     c.log_prob_grad(&xh, target, None).0
 }
@@ -237,6 +239,18 @@ impl Classifier for Pull {
 
 #[test]
 fn classifier_guidance_goes_through_the_conversion_as_finite_differences_say() {
+    for pred in [Prediction::Eps, Prediction::V, Prediction::X0] {
+        for correct in [false, true] {
+            guidance_against_finite_differences(pred, correct);
+        }
+    }
+}
+
+/// One guided move on the CPU engine against finite differences of the f64 network: DDPM's mean
+/// shift `eta Var grad` (`correct = false`) or, on a DDIM move, the clean-prediction correction
+/// of SPEC §1.3a, `xhat_0 += eta sigma^2 (s_t^2 / a_t) grad`, which moves the sample by `a_x0`
+/// times that.
+fn guidance_against_finite_differences(pred: Prediction, correct: bool) {
     let m = {
         let mut m = random_model(tiny_arch(), 3, 5);
         m.normalizer = Normalizer { shift: vec![0.3, -0.2, 0.1], scale: vec![1.7, 0.6, 1.1] };
@@ -257,9 +271,11 @@ fn classifier_guidance_goes_through_the_conversion_as_finite_differences_say() {
     let chunk = Chunk { first_index: 5, modes: &modes, labels: None, cond: None, context: None };
     let sched = Schedule::new(ScheduleKind::Linear, 1000).unwrap();
     let t = 420;
-    let step = StepCoeffs::ddpm(&sched, t, 400);
+    let step = if correct { StepCoeffs::ddim(&sched, t, 400, 0.0) } else { StepCoeffs::ddpm(&sched, t, 400) };
     let eta = 0.8;
     let spec = ModelSpec::from_model(&m).unwrap();
+    let ab = sched.abar(t);
+    let weights = [(1.0 - ab) / ab.sqrt()];
     let g = Guidance {
         scale: eta,
         window: (1, 1000),
@@ -268,52 +284,54 @@ fn classifier_guidance_goes_through_the_conversion_as_finite_differences_say() {
         normalizer: &spec.normalizer,
         per_scene: 1 << 40,
         has_scenes: false,
+        correct_x0: correct.then_some(&weights[..]),
     };
-    for pred in [Prediction::Eps, Prediction::V] {
-        let conv = pred.to_x0(&sched, t).unwrap();
-        let mut run = |plan: &[StepCoeffs], guided: bool| {
-            let convs = vec![conv; plan.len()];
-            let job = Job {
-                plan,
-                prior: &prior,
-                seed: 99,
-                clip_x0: None,
-                cfg_scale: None,
-                guidance: guided.then_some(&g),
-                inpaint: None,
-                to_x0: Some(&convs),
-            };
-            let mut out = vec![0f32; rows * d];
-            b.run(&job, &chunk, &mut out).unwrap();
-            out
+    let conv = pred.to_x0(&sched, t);
+    let mut run = |plan: &[StepCoeffs], guided: bool| {
+        let convs: Option<Vec<_>> = conv.map(|c| vec![c; plan.len()]);
+        let job = Job {
+            plan,
+            prior: &prior,
+            seed: 99,
+            clip_x0: None,
+            cfg_scale: None,
+            guidance: guided.then_some(&g),
+            inpaint: None,
+            to_x0: convs.as_deref(),
         };
-        let x_t = run(&[], false);
-        let plain = run(&[step], false);
-        let guided = run(&[step], true);
-        let h = 1e-5;
-        let mut moved = 0f64;
-        for r in 0..rows {
-            let l = modes[r] as usize;
-            let mu: Vec<f64> = prior.means[l * d..(l + 1) * d].iter().map(|&v| v as f64).collect();
-            let sigma = prior.sigmas[l] as f64;
-            let var = (step.noise * sigma).powi(2);
-            let x: Vec<f64> = x_t[r * d..(r + 1) * d].iter().map(|&v| v as f64).collect();
-            for j in 0..d {
-                let (mut xp, mut xm) = (x.clone(), x.clone());
-                xp[j] += h;
-                xm[j] -= h;
-                let lp = |x: &[f64]| log_p(&net64, &conv, x, &mu, sigma, t, &Pull, &m.normalizer, modes[r]);
-                let grad = (lp(&xp) - lp(&xm)) / (2.0 * h);
-                let i = r * d + j;
-                let want = plain[i] as f64 + eta * var * grad;
-                moved = moved.max((want - plain[i] as f64).abs());
-                assert!(
-                    (guided[i] as f64 - want).abs() < 2e-5 * (1.0 + want.abs()),
-                    "{pred:?} row {r} j {j}: {} vs {want}",
-                    guided[i]
-                );
-            }
+        let mut out = vec![0f32; rows * d];
+        let c = b.run(&job, &chunk, &mut out).unwrap();
+        (out, c)
+    };
+    let (x_t, _) = run(&[], false);
+    let (plain, _) = run(&[step], false);
+    let (guided, c) = run(&[step], true);
+    assert_eq!((c.forward_rows, c.backward_rows), (rows as u64, rows as u64));
+    let h = 1e-5;
+    let mut moved = 0f64;
+    for r in 0..rows {
+        let l = modes[r] as usize;
+        let mu: Vec<f64> = prior.means[l * d..(l + 1) * d].iter().map(|&v| v as f64).collect();
+        let sigma = prior.sigmas[l] as f64;
+        // DDPM: the move's own variance; the correction: a_x0 sigma^2 s^2 / a
+        let w = if correct { step.a_x0 * sigma * sigma * weights[0] } else { (step.noise * sigma).powi(2) };
+        let x: Vec<f64> = x_t[r * d..(r + 1) * d].iter().map(|&v| v as f64).collect();
+        for j in 0..d {
+            let (mut xp, mut xm) = (x.clone(), x.clone());
+            xp[j] += h;
+            xm[j] -= h;
+            let lp =
+                |x: &[f64]| log_p(&net64, conv.as_ref(), x, &mu, sigma, t, &Pull, &m.normalizer, modes[r]);
+            let grad = (lp(&xp) - lp(&xm)) / (2.0 * h);
+            let i = r * d + j;
+            let want = plain[i] as f64 + eta * w * grad;
+            moved = moved.max((want - plain[i] as f64).abs());
+            assert!(
+                (guided[i] as f64 - want).abs() < 2e-5 * (1.0 + want.abs()),
+                "{pred:?} correct {correct} row {r} j {j}: {} vs {want}",
+                guided[i]
+            );
         }
-        assert!(moved > 1e-3, "{pred:?}: the guidance shift is too small to test ({moved})");
     }
+    assert!(moved > 1e-3, "{pred:?} correct {correct}: the guidance shift is too small to test ({moved})");
 }

@@ -95,7 +95,11 @@ pub fn counters(job: &Job, rows: usize) -> Counters {
     let passes = if job.cfg_scale.is_some() { 2 } else { 1 };
     let moves = job.plan.len() as u64;
     let (guided, iters) = match job.guidance {
-        Some(g) => (job.plan.iter().filter(|c| g.guides(c)).count() as u64, g.iters as u64),
+        // the clean-prediction correction takes one gradient per move (SPEC §1.3a)
+        Some(g) => (
+            job.plan.iter().filter(|c| g.guides(c)).count() as u64,
+            if g.correct_x0.is_some() { 1 } else { g.iters as u64 },
+        ),
         None => (0, 0),
     };
     let rows = rows as u64;
@@ -111,6 +115,18 @@ pub fn convert_rows(conv: &ToX0, x: &[f32], modes: &[u32], prior: &PriorTable, d
     for (r, &m) in modes.iter().enumerate() {
         let (l, row) = (m as usize, r * d..(r + 1) * d);
         conv.apply(&x[row.clone()], &prior.means[l * d..(l + 1) * d], prior.sigmas[l], &mut f[row]);
+    }
+}
+
+/// The change of a network's raw output that changes its `xhat_0` by `delta` (rows
+/// `0..modes.len()`, in place): `delta` itself for an `x0` network, `delta / (c_f sigma_L)` for
+/// a noise or velocity network (SPEC §1.4a), so both engines correct the same buffer the same way.
+pub fn raw_correction(conv: Option<&ToX0>, modes: &[u32], prior: &PriorTable, d: usize, delta: &mut [f32]) {
+    if let Some(c) = conv {
+        for (r, &m) in modes.iter().enumerate() {
+            let w = c.c_f as f32 * prior.sigmas[m as usize];
+            delta[r * d..(r + 1) * d].iter_mut().for_each(|v| *v /= w);
+        }
     }
 }
 
@@ -186,6 +202,11 @@ pub trait ChainEngine {
         shift: Option<&[f32]>,
         cotangent: &mut dyn FnMut(&[f32], &mut [f32]),
     ) -> Result<&[f32]>;
+    /// Classifier guidance by the clean-prediction correction (SPEC §1.3a): `xhat_0 += delta`
+    /// for the block's rows `[rows, D]` at move `i`, before the reverse move. The engine holds
+    /// the network's raw output, so for a noise or velocity network it adds
+    /// `delta / (c_f sigma_L)`, which the move's conversion turns into exactly `delta`.
+    fn correct(&mut self, i: usize, delta: &[f32]) -> Result<()>;
     /// The reverse move `i` from `x` and `xhat`, Philox stream `i + 1`, then `x += delta` where
     /// a guided move passes its shift. `xhat` holds the network's output: it is first converted
     /// to `xhat_0` by the job's `to_x0[i]` (SPEC §1.4a; none for an `x0` network), then clamped
@@ -209,6 +230,29 @@ pub fn run<E: ChainEngine + ?Sized>(
     let mut delta = Vec::new();
     for (i, c) in job.plan.iter().enumerate() {
         match job.guidance.filter(|g| g.guides(c)) {
+            Some(g) if g.correct_x0.is_some() => {
+                // xhat_0 += eta sigma_L^2 (s_t^2 / a_t) grad_{x_t} log p(L | xhat_0(x_t)): the
+                // gradient in y-space scaled by s^2 / a, mapped to x-space (SPEC §1.3a)
+                let w_t = g.correct_x0.map_or(0.0, |w| w[i]);
+                let mut cot = |xh0: &[f32], gr: &mut [f32]| {
+                    for (r, &m) in modes.iter().enumerate() {
+                        let row = r * d..(r + 1) * d;
+                        g.cotangent(&xh0[row.clone()], m, scene, &mut gr[row]);
+                    }
+                };
+                let dx = engine.denoise_vjp(i, None, &mut cot)?;
+                delta.clear();
+                delta.resize(rows * d, 0f32);
+                for (r, &m) in modes.iter().enumerate() {
+                    let sg = job.prior.sigmas[m as usize] as f64;
+                    let w = (g.scale * sg * sg * w_t) as f32;
+                    for j in r * d..(r + 1) * d {
+                        delta[j] = w * dx[j];
+                    }
+                }
+                engine.correct(i, &delta)?;
+                engine.reverse_move(i, None)?;
+            }
             Some(g) => {
                 // delta = sum over iterations of eta Var grad log p(L | f(x_t + delta)), where Var
                 // is the move's own variance (noise sigma_L)^2 (SPEC §1.7); summed in f32 in row

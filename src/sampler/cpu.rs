@@ -421,6 +421,16 @@ impl<N: CpuNet> ChainEngine for CpuBlock<'_, N> {
         Ok(&self.dx)
     }
 
+    fn correct(&mut self, i: usize, delta: &[f32]) -> Result<()> {
+        let (d, job) = (self.s.d, self.s.job);
+        let mut raw = delta[..self.nr * d].to_vec();
+        chain::raw_correction(job.to_x0.map(|c| &c[i]), self.modes, job.prior, d, &mut raw);
+        for (v, &dv) in self.xh.iter_mut().zip(&raw) {
+            *v += dv;
+        }
+        Ok(())
+    }
+
     fn reverse_move(&mut self, i: usize, delta: Option<&[f32]>) -> Result<()> {
         let (d, job) = (self.s.d, self.s.job);
         let (c, prior) = (&job.plan[i], job.prior);

@@ -380,16 +380,6 @@ pub fn check_method(spec: &ModelSpec, req: &Request) -> Result<()> {
         }
     }
     if req.method == Method::Cg {
-        if req.sampler.is_multistep() {
-            return Err(Error::invalid(format!(
-                "--method cg with --sampler {}: classifier guidance is implemented as DDPM's mean shift \
-                 only (the clean-prediction correction for other samplers is not built yet); use --sampler ddpm",
-                match req.sampler {
-                    SamplerKind::DpmPp2mSde => "dpm++2m-sde",
-                    _ => "dpm++2m",
-                }
-            )));
-        }
         if req.guidance_iters == 0 {
             return Err(Error::invalid("--guidance-iters must be at least 1"));
         }
@@ -401,10 +391,23 @@ pub fn check_method(spec: &ModelSpec, req: &Request) -> Result<()> {
             )));
         }
         let plan = plan_of(spec, req)?;
-        if !plan.iter().any(|c| lo <= c.t && c.t <= hi && c.noise > 0.0) {
+        if req.sampler != SamplerKind::Ddpm {
+            // the clean-prediction correction (SPEC §1.3a) guides every move in the window, once
+            if req.guidance_iters != 1 {
+                return Err(Error::invalid(
+                    "--guidance-iters > 1 refines DDPM's mean shift; other samplers correct xhat_0 once \
+                     per move: use --sampler ddpm or --guidance-iters 1",
+                ));
+            }
+            if !plan.iter().any(|c| lo <= c.t && c.t <= hi) {
+                return Err(Error::invalid(format!(
+                    "--guidance-window {lo}:{hi} holds none of this sampler's steps"
+                )));
+            }
+        } else if !plan.iter().any(|c| lo <= c.t && c.t <= hi && c.noise > 0.0) {
             return Err(Error::invalid(
-                "--method cg scales the gradient by each move's variance, and no guided move here has any \
-                 (deterministic DDIM or a window without noisy moves): use --sampler ddpm or --eta-ddim > 0",
+                "--method cg with DDPM scales the gradient by each move's variance, and no move in \
+                 --guidance-window has any",
             ));
         }
     } else if req.guidance_window.is_some() || req.guidance_iters != 1 {
@@ -507,8 +510,18 @@ impl<'a> Sampler<'a> {
             }
         };
         let cfg_scale = (req.method == Method::Cfg).then_some(req.guidance_scale as f32);
+        // samplers other than DDPM correct xhat_0 (SPEC §1.3a): s_t^2 / a_t of each move's step
+        let x0_weights: Option<Vec<f64>> = (req.sampler != SamplerKind::Ddpm).then(|| {
+            plan.iter()
+                .map(|c| {
+                    let ab = self.spec.schedule.abar(c.t);
+                    (1.0 - ab) / ab.sqrt()
+                })
+                .collect()
+        });
         let guidance = match (req.method, self.classifier) {
             (Method::Cg, Some(classifier)) => Some(Guidance {
+                correct_x0: x0_weights.as_deref(),
                 scale: req.guidance_scale,
                 window: guidance_window(self.spec, req),
                 iters: req.guidance_iters,

@@ -266,6 +266,20 @@ impl ChainEngine for GpuChunk<'_> {
         Ok(&self.dx)
     }
 
+    /// Computed on the host (the chunk's modes and conversion), uploaded and added to `xhat`.
+    fn correct(&mut self, i: usize, delta: &[f32]) -> Result<()> {
+        let n = self.rows * self.d;
+        let mut raw = delta[..n].to_vec();
+        if let Some(h) = &self.host {
+            crate::sampler::chain::raw_correction(Some(&h.to_x0[i]), &h.modes, &h.prior, self.d, &mut raw);
+        }
+        // everything reading cg.x0 was submitted by this move's denoise_vjp
+        let b = self.eng.ws.buf("cg.x0", n)?;
+        self.eng.ctx.write_f32(&b, 0, &raw);
+        self.rec.add_scaled(&b, 0, &self.xhat, 0, n, 1.0);
+        Ok(())
+    }
+
     fn reverse_move(&mut self, i: usize, delta: Option<&[f32]>) -> Result<()> {
         let n = self.rows * self.d;
         let delta_b = match delta {
