@@ -14,6 +14,10 @@ pub enum Error {
     /// Bad user data (NaN, label out of range, mismatched lengths, ...).
     #[error("data: {0}")]
     Data(String),
+    /// Sampling diverged: the chain produced values that are not finite (a guidance scale too
+    /// large for the model, a broken model); nothing of it is written.
+    #[error("data: {0}")]
+    Diverged(String),
     /// A GPU / adapter problem.
     #[error("gpu: {0}")]
     Gpu(String),

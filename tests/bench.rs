@@ -318,3 +318,38 @@ fn a_sampler_sweep_runs_every_sampler_at_every_step_count() {
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("heun"), "{err}");
 }
+
+/// A line whose samples diverge (here classifier guidance at an absurd scale) is reported and
+/// left out; the other lines of the sweep still run and print.
+#[test]
+fn a_diverging_line_is_left_out_and_the_sweep_goes_on() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let model = root.join("assets/default-toy2d.safetensors");
+    let dir = tempfile::tempdir().unwrap();
+    let args = [
+        "bench",
+        "--task",
+        "toy2d",
+        "--unimodal",
+        model.to_str().unwrap(),
+        "--cg-scales",
+        "0.1,1e30",
+        "--per-mode",
+        "20",
+        "--held-out",
+        "200",
+        "--steps",
+        "20",
+        "--backend",
+        "cpu",
+    ];
+    let (code, out, err) = dmc(&args, dir.path());
+    assert_eq!(code, 0, "{err}");
+    assert!(out.contains("| cg | 0.1 |"), "{out}");
+    assert!(!out.contains("| cg | 1000000000000000000000000000000 |"), "{out}");
+    assert!(
+        out.contains("diverged (non-finite samples, left out): cg 1000000000000000000000000000000"),
+        "{out}"
+    );
+    assert!(err.contains("diverged"), "{err}");
+}

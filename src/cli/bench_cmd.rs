@@ -177,6 +177,7 @@ pub fn run(a: Args) -> Result<()> {
             .map_err(|e| Error::invalid(format!("{} line ({name}): {e}", method_name(p.options.method))))?;
     }
     let mut lines = Vec::new();
+    let mut diverged: Vec<String> = Vec::new();
     let mut engine: Option<(usize, Box<dyn Backend>)> = None;
     for (i, p) in plans.iter().enumerate() {
         let (loaded, name, task) = &models[p.model];
@@ -194,7 +195,18 @@ pub fn run(a: Args) -> Result<()> {
             (None, None) => String::new(),
         };
         eprintln!("bench {}/{}: {}{scale} ({name})", i + 1, plans.len(), method_name(p.options.method));
-        let r = evaluate(&loaded.model, task.as_ref(), backend.as_mut(), &p.options)?;
+        // a line that diverges (a guidance scale too large for the model) is reported and left
+        // out; the sweep goes on
+        let r = match evaluate(&loaded.model, task.as_ref(), backend.as_mut(), &p.options) {
+            Ok(r) => r,
+            Err(Error::Diverged(e)) => {
+                let what = format!("{}{scale}", method_name(p.options.method));
+                eprintln!("bench {}/{}: {what} diverged, left out of the table: {e}", i + 1, plans.len());
+                diverged.push(what);
+                continue;
+            }
+            Err(e) => return Err(e),
+        };
         if a.json {
             super::out::line(report_json(name, &loaded.hash, &p.options, &r));
         }
@@ -218,6 +230,15 @@ pub fn run(a: Args) -> Result<()> {
             backend
         ));
         super::out::line(markdown_table(&lines).trim_end());
+        if !diverged.is_empty() {
+            super::out::line(format_args!(
+                "diverged (non-finite samples, left out): {}",
+                diverged.join(", ")
+            ));
+        }
+    }
+    if lines.is_empty() {
+        return Err(Error::data("every line of the comparison diverged"));
     }
     Ok(())
 }

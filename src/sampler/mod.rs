@@ -436,7 +436,7 @@ fn check_finite(out: &[f32], d: usize, first: u64) -> Result<()> {
     let Some(i) = out.iter().position(|v| !v.is_finite()) else { return Ok(()) };
     let bad = out.iter().filter(|v| !v.is_finite()).count();
     let rows = out.len() / d;
-    Err(Error::data(format!(
+    Err(Error::Diverged(format!(
         "sampling produced {bad} non-finite values in trajectories {first}..{} (first: {} in trajectory {}, \
          coordinate {}); nothing was written. Check the model, its prior, --weights and --guidance-scale",
         first + rows as u64,
