@@ -223,3 +223,71 @@ pub fn markdown_table(lines: &[BenchLine]) -> String {
     }
     s
 }
+
+/// The value of metric `name` of a line: `accuracy`, `precision`, `recall`, `energy`,
+/// `spurious` or a task-specific key (`offroad_rate`, `min_ade`, ...).
+pub fn metric_of(m: &Metrics, name: &str) -> Option<f64> {
+    match name {
+        "accuracy" => Some(m.accuracy),
+        "precision" => m.precision,
+        "recall" => m.recall,
+        "energy" => m.energy_distance,
+        "spurious" => m.spurious_rate,
+        k => m.extra.get(k).copied(),
+    }
+}
+
+/// A quality-per-cost figure of a sampler sweep (`dmc bench --from FILE --plot OUT.png`): metric
+/// `metric` of every line against log10 of its forward rows per trajectory, one curve per
+/// (method, sampler), the data's own value as a grey line when the lines carry it.
+pub fn nfe_plot(lines: &[BenchLine], metric: &str, path: &std::path::Path) -> crate::Result<()> {
+    use crate::task::plot::{mode_color, Figure, Mark, LIGHT_GREY};
+    let mut curves: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
+    let one_method = lines.windows(2).all(|w| w[0].method == w[1].method);
+    for l in lines {
+        let (Some(y), nfe) = (metric_of(&l.metrics, metric), l.forward_per_trajectory()) else { continue };
+        if !y.is_finite() || nfe <= 0.0 {
+            continue;
+        }
+        let sampler = l.sampler.map_or(String::new(), sampler_name);
+        let name = if one_method { sampler } else { format!("{} {sampler}", method_name(l.method)) };
+        match curves.iter_mut().find(|(n, _)| *n == name) {
+            Some((_, pts)) => pts.push((nfe.log10(), y)),
+            None => curves.push((name, vec![(nfe.log10(), y)])),
+        }
+    }
+    if curves.is_empty() {
+        return Err(crate::Error::invalid(format!("--plot: no line has the metric `{metric}`")));
+    }
+    let reference =
+        lines.iter().find_map(|l| l.metrics.reference.as_deref()).and_then(|r| metric_of(r, metric));
+    let pts = curves.iter().flat_map(|(_, p)| p.iter());
+    let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+    for &(x, y) in pts {
+        (x0, x1, y0, y1) = (x0.min(x), x1.max(x), y0.min(y), y1.max(y));
+    }
+    if let Some(r) = reference {
+        (y0, y1) = (y0.min(r), y1.max(r));
+    }
+    let pad = 0.05 * (y1 - y0).max(1e-9);
+    let mut f = Figure::new(1000, 600, (x0 - 0.05, x1 + 0.05), (y0 - pad, y1 + pad));
+    f.reserve_legend(300);
+    f.axes("log10 forward rows per trajectory", metric);
+    let what =
+        if one_method { format!("{} sampling: ", method_name(lines[0].method)) } else { String::new() };
+    f.title(&format!("{what}{metric} per network evaluation"));
+    let mut legend = Vec::new();
+    if let Some(r) = reference {
+        f.polyline(&[(x0 - 0.05, r), (x1 + 0.05, r)], LIGHT_GREY, 2.0);
+        legend.push(("data (held-out)".to_string(), LIGHT_GREY, Mark::Line));
+    }
+    for (i, (name, pts)) in curves.iter_mut().enumerate() {
+        pts.sort_by(|a, b| a.0.total_cmp(&b.0));
+        f.polyline(pts, mode_color(i), 2.5);
+        let xy: Vec<f32> = pts.iter().flat_map(|&(x, y)| [x as f32, y as f32]).collect();
+        f.scatter(&xy, mode_color(i), 4.0, 1.0);
+        legend.push((name.trim().to_string(), mode_color(i), Mark::Line));
+    }
+    f.legend(&legend);
+    f.save(path)
+}

@@ -314,6 +314,35 @@ fn a_sampler_sweep_runs_every_sampler_at_every_step_count() {
         table.contains("| sampler | steps |") && table.contains("| coupled | - | dpm++2m | 12 |"),
         "{table}"
     );
+    // the quality-per-evaluation figure of the stored lines
+    let png = p.join("nfe.png");
+    ok(
+        &[
+            "bench",
+            "--from",
+            file.to_str().unwrap(),
+            "--plot",
+            png.to_str().unwrap(),
+            "--plot-metric",
+            "energy",
+        ],
+        p,
+    );
+    assert_eq!(&std::fs::read(&png).unwrap()[..4], b"\x89PNG");
+    let (code, _, err) = dmc(
+        &[
+            "bench",
+            "--from",
+            file.to_str().unwrap(),
+            "--plot",
+            png.to_str().unwrap(),
+            "--plot-metric",
+            "nope",
+        ],
+        p,
+    );
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("nope"), "{err}");
     let (code, _, err) = dmc(&["bench", "--task", "toy2d", "--samplers", "ddpm,heun", "--per-mode", "5"], p);
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("heun"), "{err}");

@@ -67,6 +67,14 @@ pub struct Args {
     /// in this file (every other flag is ignored).
     #[arg(long, value_name = "FILE.jsonl", conflicts_with = "json")]
     from: Option<PathBuf>,
+    /// With --from: also draw --plot-metric of every line against its network evaluations per
+    /// trajectory (log scale), one curve per method and sampler, to this PNG.
+    #[arg(long, value_name = "OUT.png", requires = "from")]
+    plot: Option<PathBuf>,
+    /// The metric --plot draws: accuracy, precision, recall, energy, spurious or a task metric
+    /// (offroad_rate, min_ade, ...).
+    #[arg(long, default_value = "recall", requires = "plot")]
+    plot_metric: String,
 }
 
 /// One planned line: which model (an index into the loaded ones), method and scale.
@@ -77,7 +85,7 @@ struct Plan {
 }
 
 /// The table of stored evaluation lines (`--from`).
-fn table_from(path: &Path) -> Result<()> {
+fn table_from(path: &Path, plot: Option<(&Path, &str)>) -> Result<()> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::data(format!("{}: {e}", path.display())))?;
     let lines = text
         .lines()
@@ -92,12 +100,16 @@ fn table_from(path: &Path) -> Result<()> {
         return Err(Error::data(format!("{}: no evaluation lines", path.display())));
     }
     super::out::line(markdown_table(&lines).trim_end());
+    if let Some((out, metric)) = plot {
+        dmc::bench::nfe_plot(&lines, metric, out)?;
+        eprintln!("plot written to {}", out.display());
+    }
     Ok(())
 }
 
 pub fn run(a: Args) -> Result<()> {
     if let Some(p) = &a.from {
-        return table_from(p);
+        return table_from(p, a.plot.as_deref().map(|o| (o, a.plot_metric.as_str())));
     }
     let task = a.task.as_deref().ok_or_else(|| Error::invalid("dmc bench needs --task (or --from FILE)"))?;
     let window = a.guidance_window.as_deref().map(parse_window).transpose()?;
