@@ -3,6 +3,8 @@
 //! hand-built network whose noise or velocity output gives a known `xhat_0` through the whole
 //! sampler, and classifier guidance through the conversion against finite differences.
 
+mod cli_common;
+
 use dmc::backend::{Backend, Chunk, Job, PriorTable};
 use dmc::guidance::{Classifier, Guidance};
 use dmc::model::{random_model, ModelFile, Normalizer, WeightDtype};
@@ -334,4 +336,137 @@ fn guidance_against_finite_differences(pred: Prediction, correct: bool) {
         }
     }
     assert!(moved > 1e-3, "{pred:?} correct {correct}: the guidance shift is too small to test ({moved})");
+}
+
+/// The command line: `dmc init --prediction` and `dmc train --prediction` write the key, the
+/// sampler reads it, and a bad value is a usage error naming the choices.
+#[test]
+fn cli_init_and_train_write_the_prediction_type() {
+    use cli_common::{dmc, ok};
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path();
+    let read = |f: &str| ModelFile::load(p.join(f)).unwrap().model.meta.prediction;
+    ok(
+        &[
+            "init",
+            "--arch",
+            "mlp",
+            "--dim",
+            "2",
+            "--hidden",
+            "8",
+            "--blocks",
+            "1",
+            "--modes",
+            "2",
+            "--prediction",
+            "eps",
+            "-o",
+            "i.safetensors",
+        ],
+        p,
+    );
+    assert_eq!(read("i.safetensors"), Prediction::Eps);
+    ok(
+        &[
+            "init",
+            "--arch",
+            "mlp",
+            "--dim",
+            "2",
+            "--hidden",
+            "8",
+            "--blocks",
+            "1",
+            "--modes",
+            "2",
+            "-o",
+            "x.safetensors",
+        ],
+        p,
+    );
+    assert_eq!(read("x.safetensors"), Prediction::X0);
+    let train = |pred: &str, out: &str| {
+        ok(
+            &[
+                "train",
+                "--task",
+                "toy2d",
+                "-n",
+                "500",
+                "--hidden",
+                "16",
+                "--blocks",
+                "1",
+                "--steps",
+                "5",
+                "--batch-size",
+                "32",
+                "--prediction",
+                pred,
+                "-o",
+                out,
+            ],
+            p,
+        )
+    };
+    train("v", "v.safetensors");
+    assert_eq!(read("v.safetensors"), Prediction::V);
+    // the recipe's own type when the flag is left out (toy2d: v), and sampling reads it
+    ok(
+        &[
+            "train",
+            "--task",
+            "toy2d",
+            "-n",
+            "500",
+            "--hidden",
+            "16",
+            "--blocks",
+            "1",
+            "--steps",
+            "5",
+            "--batch-size",
+            "32",
+            "-o",
+            "r.safetensors",
+        ],
+        p,
+    );
+    assert_eq!(read("r.safetensors"), dmc::train::recipe::recipe("toy2d").unwrap().prediction);
+    ok(
+        &[
+            "sample",
+            "--model",
+            "v.safetensors",
+            "--mode",
+            "all",
+            "-n",
+            "4",
+            "--steps",
+            "5",
+            "-o",
+            "s.safetensors",
+        ],
+        p,
+    );
+    let (code, _, err) = dmc(
+        &[
+            "init",
+            "--arch",
+            "mlp",
+            "--dim",
+            "2",
+            "--modes",
+            "2",
+            "--prediction",
+            "score",
+            "-o",
+            "b.safetensors",
+        ],
+        p,
+    );
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("score") && err.contains("eps"), "{err}");
+    assert!(!p.join("b.safetensors").exists());
 }
