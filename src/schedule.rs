@@ -141,7 +141,7 @@ impl Schedule {
             return Err(Error::invalid(format!("sampling steps must be in 1..={t_max} (T), got {steps}")));
         }
         let (tf, sf) = (t_max as f64, steps as f64);
-        let mut taus: Vec<usize> = match spacing {
+        let taus: Vec<usize> = match spacing {
             Spacing::Leading => (0..steps).map(|j| j * (t_max / steps) + 1).collect(),
             Spacing::Trailing => {
                 (0..steps).map(|j| round_half_even(tf - j as f64 * tf / sf) as usize).collect()
@@ -153,14 +153,7 @@ impl Schedule {
                 })
                 .collect(),
         };
-        taus.sort_unstable_by(|a, b| b.cmp(a));
-        taus.dedup();
-        if taus.len() != steps || taus.iter().any(|&t| t == 0 || t > t_max) {
-            return Err(Error::invalid(format!(
-                "spacing {spacing:?} cannot place {steps} distinct steps in 1..={t_max}"
-            )));
-        }
-        Ok(taus)
+        distinct_descending(taus, steps, t_max, spacing)
     }
 }
 
@@ -175,7 +168,7 @@ impl Schedule {
             return Err(Error::invalid(format!("sampling steps must be in 1..={t_max} (T), got {steps}")));
         }
         let (tf, sf) = (t_max as f64, steps as f64);
-        let mut taus: Vec<usize> = match spacing {
+        let taus: Vec<usize> = match spacing {
             Spacing::Trailing => return self.timesteps(steps, spacing),
             Spacing::Linspace => (0..=steps)
                 .map(|j| round_half_even((tf - 1.0) * j as f64 / sf) as usize + 1)
@@ -183,15 +176,26 @@ impl Schedule {
                 .collect(),
             Spacing::Leading => (1..=steps).map(|j| j * (t_max / (steps + 1)) + 1).collect(),
         };
-        taus.sort_unstable_by(|a, b| b.cmp(a));
-        taus.dedup();
-        if taus.len() != steps || taus.iter().any(|&t| t == 0 || t > t_max) {
-            return Err(Error::invalid(format!(
-                "spacing {spacing:?} cannot place {steps} distinct solver steps in 1..={t_max}"
-            )));
-        }
-        Ok(taus)
+        distinct_descending(taus, steps, t_max, spacing)
     }
+}
+
+/// `taus` sorted descending without repeats, refused unless it holds `steps` distinct steps in
+/// `1..=t_max`.
+fn distinct_descending(
+    mut taus: Vec<usize>,
+    steps: usize,
+    t_max: usize,
+    spacing: Spacing,
+) -> Result<Vec<usize>> {
+    taus.sort_unstable_by(|a, b| b.cmp(a));
+    taus.dedup();
+    if taus.len() != steps || taus.iter().any(|&t| t == 0 || t > t_max) {
+        return Err(Error::invalid(format!(
+            "spacing {spacing:?} cannot place {steps} distinct steps in 1..={t_max}"
+        )));
+    }
+    Ok(taus)
 }
 
 /// Round half to even, as numpy's `round` (SPEC §1.3).
