@@ -258,7 +258,7 @@ fn the_markdown_table_keeps_the_columns_some_line_has() {
 fn readme_tables_are_the_stored_sweep_lines() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let readme = std::fs::read_to_string(root.join("README.md")).unwrap();
-    for task in ["toy2d", "drive", "solvers-toy2d"] {
+    for task in ["toy2d", "drive", "solvers-toy2d", "solvers-drive"] {
         let file = format!("docs/sweep-{task}.jsonl");
         let table = ok(&["bench", "--from", &file], root);
         let table = table.trim_end();
