@@ -131,7 +131,8 @@ fn is_rate(key: &str) -> bool {
 
 /// A GitHub-flavoured Markdown table of `lines`: method, scale, accuracy, the spurious rate and
 /// energy distance where the task has them, precision and recall (SPEC §1.4b), toy2d's two
-/// covariance eigenvalue ratios, every task-specific metric (`Metrics::extra`, in key order),
+/// covariance eigenvalue ratios, precision and recall of all samples against all held-out rows
+/// (the uncontrolled lines' fidelity), every task-specific metric (`Metrics::extra`, in key order),
 /// and the cost columns (forward and backward rows and milliseconds per trajectory). Columns no
 /// line has are left out. When a line carries the data reference ([`Metrics::reference`]; the
 /// lines of one bench share the held-out data, so the first one's stands for all), a last
@@ -143,6 +144,7 @@ pub fn markdown_table(lines: &[BenchLine]) -> String {
     let energy = all.iter().any(|m| m.energy_distance.is_some());
     let fidelity = all.iter().any(|m| m.precision.is_some() || m.recall.is_some());
     let cov = all.iter().any(|m| m.cov_ratio.is_some());
+    let pooled = all.iter().any(|m| m.recall_all.is_some());
     let mut extra: Vec<&String> = all.iter().flat_map(|m| m.extra.keys()).collect();
     extra.sort();
     extra.dedup();
@@ -164,6 +166,9 @@ pub fn markdown_table(lines: &[BenchLine]) -> String {
     }
     if cov {
         head.extend(["cov ratio 1".into(), "cov ratio 2".into()]);
+    }
+    if pooled {
+        head.extend(["precision (all)".into(), "recall (all)".into()]);
     }
     head.extend(extra.iter().map(|k| k.to_string()));
     head.extend(["forward rows / traj".into(), "backward rows / traj".into(), "ms / traj".into()]);
@@ -192,6 +197,9 @@ pub fn markdown_table(lines: &[BenchLine]) -> String {
         if cov {
             let c = |i: usize| fixed(m.cov_ratio.as_ref().and_then(|v| v.get(i).copied()));
             cells.extend([c(0), c(1)]);
+        }
+        if pooled {
+            cells.extend([fixed(m.precision_all), fixed(m.recall_all)]);
         }
         for k in &extra {
             let v = m.extra.get(*k).copied();
