@@ -28,11 +28,8 @@ pub struct Recipe {
 /// The recipe of a built-in task, if it has one.
 pub fn recipe(task: &str) -> Option<Recipe> {
     match task {
-        // 4 modes in 2-D: the prior is the square on the circle of radius 2 (sphere embedding),
-        // one corner per data quadrant, with sigma 1: y-space then has the data's own scale, and
-        // of the (sigma, delta) grid measured for issue #12 (README) only this point meets every
-        // fidelity goal; the components overlap (worst-pair Bayes error 8%), the data's modes do
-        // not, and every mode is still generated with accuracy 1.000.
+        // 4 modes in 2-D: the prior is the square on the circle of radius 3 (sphere embedding),
+        // one corner per data quadrant; sigma 0.5 keeps the worst-pair Bayes error at 1e-5.
         "toy2d" => Some(Recipe {
             arch: ArchConfig::Mlp(MlpConfig {
                 dim: 2,
@@ -43,8 +40,8 @@ pub fn recipe(task: &str) -> Option<Recipe> {
                 cond_dim: None,
                 labels: None,
             }),
-            delta: 2.0,
-            sigma: 1.0,
+            delta: 3.0,
+            sigma: 0.5,
             schedule: ScheduleKind::Linear,
             train_steps: 1000,
             data: 20_000,
