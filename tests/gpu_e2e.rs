@@ -817,7 +817,11 @@ fn every_prediction_type_matches_cpu_for_every_method() {
                 let conv = pred.plan_to_x0(&sched, &pl).unwrap();
                 let weights: Vec<f64> =
                     pl.iter().map(|c| (1.0 - sched.abar(c.t)) / sched.abar(c.t).sqrt()).collect();
-                let g_correct = Guidance { iters: 1, correct_x0: Some(&weights), ..g };
+                // the correction multiplies the gradient by eta sigma^2 s_t^2 / a_t (up to 40 here
+                // at eta 1.5): past 1 a pull towards a point overshoots and every guided move
+                // multiplies the engines' rounding differences (3e-4 seen on one seed), so the
+                // engines are compared at a stable scale
+                let g_correct = Guidance { iters: 1, correct_x0: Some(&weights), scale: 0.02, ..g };
                 let g = if kind == SamplerKind::Ddpm { &g } else { &g_correct };
                 let job = Job {
                     plan: &pl,
@@ -843,6 +847,11 @@ fn every_prediction_type_matches_cpu_for_every_method() {
                     GPU_F32
                 };
                 assert!(e <= tol, "{pred:?} {name} {method}: rel err {e}");
+                if cg {
+                    let (plain, _) = run_on(&mut cpu, &Job { guidance: None, ..job }, &ch, d);
+                    let moved = rel_err(&plain, &f64s(&want));
+                    assert!(moved > 1e-4, "{pred:?} {name} {method}: guidance moved the samples by {moved}");
+                }
                 // the conversion is really applied: the same network read as x0 differs
                 let (as_x0, _) = run_on(&mut cpu, &Job { to_x0: None, ..job }, &ch, d);
                 assert!(rel_err(&as_x0, &f64s(&want)) > 1e-2, "{pred:?} {name} {method}: no conversion");
