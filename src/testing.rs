@@ -171,6 +171,25 @@ pub fn skip(why: &str) {
     eprintln!("skipped: {why}");
 }
 
+/// Every sample of `req` through a [`crate::sampler::Sampler`] on `backend`, in global index
+/// order (data units): the run-and-collect loop tests share.
+pub fn collect_samples(
+    spec: &crate::sampler::ModelSpec,
+    backend: &mut dyn crate::backend::Backend,
+    req: &crate::sampler::Request,
+) -> crate::Result<Vec<f32>> {
+    let mut out = Vec::new();
+    crate::sampler::Sampler::new(spec, backend).run(
+        req,
+        &mut |blk| {
+            out.extend_from_slice(blk.samples);
+            Ok(())
+        },
+        &mut |_| {},
+    )?;
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -235,7 +235,7 @@ fn coupled_with_a_standard_prior_is_the_unimodal_path_bitwise() {
     use dmc::model::random_model;
     use dmc::nn::{ArchConfig, Denoiser, MlpConfig};
     use dmc::process::Prediction;
-    use dmc::sampler::{CpuBackend, Method, ModelSpec, Modes, Request, Sampler};
+    use dmc::sampler::{CpuBackend, Method, ModelSpec, Modes, Request};
     let arch = ArchConfig::Mlp(MlpConfig {
         dim: 3,
         hidden: 16,
@@ -260,18 +260,7 @@ fn coupled_with_a_standard_prior_is_the_unimodal_path_bitwise() {
                 req.sampler = sampler;
                 req.steps = Some(8);
                 req.seed = 5;
-                let mut out = Vec::new();
-                Sampler::new(&spec, &mut b)
-                    .run(
-                        &req,
-                        &mut |blk| {
-                            out.extend_from_slice(blk.samples);
-                            Ok(())
-                        },
-                        &mut |_| {},
-                    )
-                    .unwrap();
-                out
+                dmc::testing::collect_samples(&spec, &mut b, &req).unwrap()
             };
             let (c, u) = (run(Method::Coupled), run(Method::Unimodal));
             assert!(c.iter().all(|v| v.is_finite()));

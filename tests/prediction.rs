@@ -11,7 +11,7 @@ use dmc::model::{random_model, ModelFile, Normalizer, WeightDtype};
 use dmc::nn::{ArchConfig, Denoiser, Extra, MlpConfig};
 use dmc::process::{noise_to, Prediction, StepCoeffs};
 use dmc::rng::{fill_normals, seed_key, STREAM_PRIOR};
-use dmc::sampler::{CpuBackend, ModelSpec, Modes, Request, Sampler};
+use dmc::sampler::{CpuBackend, ModelSpec, Modes, Request};
 use dmc::schedule::{Schedule, ScheduleKind};
 
 fn schedules() -> Vec<Schedule> {
@@ -109,18 +109,7 @@ fn sample(m: &ModelFile, steps: usize, counts: Vec<usize>, seed: u64) -> Vec<f32
     let mut req = Request::new(Modes::Counts(counts));
     req.steps = Some(steps);
     req.seed = seed;
-    let mut out = Vec::new();
-    Sampler::new(&spec, &mut b)
-        .run(
-            &req,
-            &mut |blk| {
-                out.extend_from_slice(blk.samples);
-                Ok(())
-            },
-            &mut |_| {},
-        )
-        .unwrap();
-    out
+    dmc::testing::collect_samples(&spec, &mut b, &req).unwrap()
 }
 
 #[test]
@@ -386,53 +375,17 @@ fn cli_init_and_train_write_the_prediction_type() {
         p,
     );
     assert_eq!(read("x.safetensors"), Prediction::X0);
-    let train = |pred: &str, out: &str| {
-        ok(
-            &[
-                "train",
-                "--task",
-                "toy2d",
-                "-n",
-                "500",
-                "--hidden",
-                "16",
-                "--blocks",
-                "1",
-                "--steps",
-                "5",
-                "--batch-size",
-                "32",
-                "--prediction",
-                pred,
-                "-o",
-                out,
-            ],
-            p,
-        )
+    // a tiny run of the toy2d recipe, with the extra flags `more`
+    let train = |more: &[&str], out: &str| {
+        let mut args = vec!["train", "--task", "toy2d", "-n", "500", "--hidden", "16", "--blocks", "1"];
+        args.extend(["--steps", "5", "--batch-size", "32", "-o", out]);
+        args.extend(more);
+        ok(&args, p)
     };
-    train("v", "v.safetensors");
+    train(&["--prediction", "v"], "v.safetensors");
     assert_eq!(read("v.safetensors"), Prediction::V);
     // the recipe's own type when the flag is left out (toy2d: v), and sampling reads it
-    ok(
-        &[
-            "train",
-            "--task",
-            "toy2d",
-            "-n",
-            "500",
-            "--hidden",
-            "16",
-            "--blocks",
-            "1",
-            "--steps",
-            "5",
-            "--batch-size",
-            "32",
-            "-o",
-            "r.safetensors",
-        ],
-        p,
-    );
+    train(&[], "r.safetensors");
     assert_eq!(read("r.safetensors"), dmc::train::recipe::recipe("toy2d").unwrap().prediction);
     ok(
         &[
