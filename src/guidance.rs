@@ -95,6 +95,16 @@ impl Guidance<'_> {
         self.window.0 <= c.t && c.t <= self.window.1 && (self.correct_x0.is_some() || c.noise > 0.0)
     }
 
+    /// Gradient evaluations per guided move: `iters` for DDPM's mean shift, one for the
+    /// clean-prediction correction (SPEC §1.3a).
+    pub fn iters_per_move(&self) -> usize {
+        if self.correct_x0.is_some() {
+            1
+        } else {
+            self.iters
+        }
+    }
+
     /// The scene index of a chunk starting at global index `first_index`.
     pub fn scene_of(&self, first_index: u64) -> Option<usize> {
         self.has_scenes.then(|| (first_index / self.per_scene.max(1)) as usize)

@@ -73,9 +73,9 @@ impl StepCoeffs {
         if s == 0 {
             return Self::from_y(sched, t, s, 1.0, 0.0, 0.0);
         }
-        let (a_t, s_t) = (sched.abar(t).sqrt(), (1.0 - sched.abar(t)).sqrt());
+        let s_t = (1.0 - sched.abar(t)).sqrt();
         let (a_s, s_s) = (sched.abar(s).sqrt(), (1.0 - sched.abar(s)).sqrt());
-        let h = (a_s / s_s).ln() - (a_t / s_t).ln();
+        let h = Self::log_snr_step(sched, t, s);
         // y_s = A y_t + B (D + (D - D') / (2 r)) [+ noise z]
         let (a, b, noise) = if sde {
             (
@@ -147,12 +147,11 @@ pub fn reverse_plan(
     if timesteps.is_empty() || timesteps.windows(2).any(|w| w[0] <= w[1]) {
         return Err(Error::invalid("timesteps must be non-empty and strictly descending"));
     }
-    let to = |i: usize| timesteps.get(i + 1).copied().unwrap_or(0);
     Ok(timesteps
         .iter()
         .enumerate()
         .map(|(i, &t)| {
-            let s = to(i);
+            let s = timesteps.get(i + 1).copied().unwrap_or(0);
             match sampler {
                 SamplerKind::Ddpm => StepCoeffs::ddpm(sched, t, s),
                 SamplerKind::Ddim => StepCoeffs::ddim(sched, t, s, eta_ddim),

@@ -95,11 +95,7 @@ pub fn counters(job: &Job, rows: usize) -> Counters {
     let passes = if job.cfg_scale.is_some() { 2 } else { 1 };
     let moves = job.plan.len() as u64;
     let (guided, iters) = match job.guidance {
-        // the clean-prediction correction takes one gradient per move (SPEC §1.3a)
-        Some(g) => (
-            job.plan.iter().filter(|c| g.guides(c)).count() as u64,
-            if g.correct_x0.is_some() { 1 } else { g.iters as u64 },
-        ),
+        Some(g) => (job.plan.iter().filter(|c| g.guides(c)).count() as u64, g.iters_per_move() as u64),
         None => (0, 0),
     };
     let rows = rows as u64;
@@ -230,36 +226,21 @@ pub fn run<E: ChainEngine + ?Sized>(
     let mut delta = Vec::new();
     for (i, c) in job.plan.iter().enumerate() {
         match job.guidance.filter(|g| g.guides(c)) {
-            Some(g) if g.correct_x0.is_some() => {
-                // xhat_0 += eta sigma_L^2 (s_t^2 / a_t) grad_{x_t} log p(L | xhat_0(x_t)): the
-                // gradient in y-space scaled by s^2 / a, mapped to x-space (SPEC §1.3a)
-                let w_t = g.correct_x0.map_or(0.0, |w| w[i]);
-                let mut cot = |xh0: &[f32], gr: &mut [f32]| {
-                    for (r, &m) in modes.iter().enumerate() {
-                        let row = r * d..(r + 1) * d;
-                        g.cotangent(&xh0[row.clone()], m, scene, &mut gr[row]);
+            Some(g) => {
+                // DDPM: delta = sum over iterations of eta Var grad log p(L | f(x_t + delta)),
+                // Var the move's own variance (noise sigma_L)^2, added to the move's mean (SPEC
+                // §1.7). Other samplers: one iteration, eta sigma_L^2 (s_t^2 / a_t) grad, added to
+                // xhat_0 (SPEC §1.3a). Summed in f32 in row order, the same on every engine.
+                let weight = |sigma: f64| match g.correct_x0 {
+                    Some(w) => g.scale * sigma * sigma * w[i],
+                    None => {
+                        let sd = c.noise * sigma;
+                        g.scale * sd * sd
                     }
                 };
-                let dx = engine.denoise_vjp(i, None, &mut cot)?;
                 delta.clear();
                 delta.resize(rows * d, 0f32);
-                for (r, &m) in modes.iter().enumerate() {
-                    let sg = job.prior.sigmas[m as usize] as f64;
-                    let w = (g.scale * sg * sg * w_t) as f32;
-                    for j in r * d..(r + 1) * d {
-                        delta[j] = w * dx[j];
-                    }
-                }
-                engine.correct(i, &delta)?;
-                engine.reverse_move(i, None)?;
-            }
-            Some(g) => {
-                // delta = sum over iterations of eta Var grad log p(L | f(x_t + delta)), where Var
-                // is the move's own variance (noise sigma_L)^2 (SPEC §1.7); summed in f32 in row
-                // order, the same on every engine
-                delta.clear();
-                delta.resize(rows * d, 0f32);
-                for it in 0..g.iters {
+                for it in 0..g.iters_per_move() {
                     let mut cot = |xh0: &[f32], gr: &mut [f32]| {
                         for (r, &m) in modes.iter().enumerate() {
                             let row = r * d..(r + 1) * d;
@@ -269,14 +250,18 @@ pub fn run<E: ChainEngine + ?Sized>(
                     let shift = (it > 0).then_some(&delta[..]);
                     let dx = engine.denoise_vjp(i, shift, &mut cot)?;
                     for (r, &m) in modes.iter().enumerate() {
-                        let sd = c.noise * job.prior.sigmas[m as usize] as f64;
-                        let w = (g.scale * sd * sd) as f32;
+                        let w = weight(job.prior.sigmas[m as usize] as f64) as f32;
                         for j in r * d..(r + 1) * d {
                             delta[j] += w * dx[j];
                         }
                     }
                 }
-                engine.reverse_move(i, Some(&delta))?;
+                if g.correct_x0.is_some() {
+                    engine.correct(i, &delta)?;
+                    engine.reverse_move(i, None)?;
+                } else {
+                    engine.reverse_move(i, Some(&delta))?;
+                }
             }
             None => {
                 match job.cfg_scale {
