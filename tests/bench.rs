@@ -316,31 +316,22 @@ fn a_sampler_sweep_runs_every_sampler_at_every_step_count() {
     );
     // the quality-per-evaluation figure of the stored lines
     let png = p.join("nfe.png");
-    ok(
-        &[
+    let plot = |metric: &str| {
+        let args = [
             "bench",
             "--from",
             file.to_str().unwrap(),
             "--plot",
             png.to_str().unwrap(),
             "--plot-metric",
-            "energy",
-        ],
-        p,
-    );
+            metric,
+        ];
+        dmc(&args, p)
+    };
+    let (code, _, err) = plot("energy");
+    assert_eq!(code, 0, "{err}");
     assert_eq!(&std::fs::read(&png).unwrap()[..4], b"\x89PNG");
-    let (code, _, err) = dmc(
-        &[
-            "bench",
-            "--from",
-            file.to_str().unwrap(),
-            "--plot",
-            png.to_str().unwrap(),
-            "--plot-metric",
-            "nope",
-        ],
-        p,
-    );
+    let (code, _, err) = plot("nope");
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("nope"), "{err}");
     let (code, _, err) = dmc(&["bench", "--task", "toy2d", "--samplers", "ddpm,heun", "--per-mode", "5"], p);

@@ -335,45 +335,16 @@ fn cli_init_and_train_write_the_prediction_type() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path();
     let read = |f: &str| ModelFile::load(p.join(f)).unwrap().model.meta.prediction;
-    ok(
-        &[
-            "init",
-            "--arch",
-            "mlp",
-            "--dim",
-            "2",
-            "--hidden",
-            "8",
-            "--blocks",
-            "1",
-            "--modes",
-            "2",
-            "--prediction",
-            "eps",
-            "-o",
-            "i.safetensors",
-        ],
-        p,
-    );
+    // a small random mlp of 2 modes, with the extra flags `more`
+    let init = |more: &[&str], out: &str| {
+        let mut args = vec!["init", "--arch", "mlp", "--dim", "2", "--hidden", "8", "--blocks", "1"];
+        args.extend(["--modes", "2", "-o", out]);
+        args.extend(more);
+        ok(&args, p)
+    };
+    init(&["--prediction", "eps"], "i.safetensors");
     assert_eq!(read("i.safetensors"), Prediction::Eps);
-    ok(
-        &[
-            "init",
-            "--arch",
-            "mlp",
-            "--dim",
-            "2",
-            "--hidden",
-            "8",
-            "--blocks",
-            "1",
-            "--modes",
-            "2",
-            "-o",
-            "x.safetensors",
-        ],
-        p,
-    );
+    init(&[], "x.safetensors");
     assert_eq!(read("x.safetensors"), Prediction::X0);
     // a tiny run of the toy2d recipe, with the extra flags `more`
     let train = |more: &[&str], out: &str| {
