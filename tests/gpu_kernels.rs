@@ -827,12 +827,18 @@ fn backward_kernels_match_references() {
                 let z = r.normals(m * kin, 2.0);
                 let prev = r.normals(m * kin, 1.0);
                 let mut want = vec![0.0f64; m * kin];
+                // the scale of dY W: near a root of the activation's derivative (GELU's at
+                // z = -0.75) the product cancels, and a tensor of one element would be held to
+                // a relative error of its own rounding residue (0.066 at seed
+                // 1797590493172228209), so errors are measured against this scale at least
+                let mut scale = 0.0f64;
                 for i in 0..m {
                     for c in 0..kin {
                         let mut s = 0.0f64;
                         for j in 0..nout {
                             s += dy[i * nout + j] as f64 * w[j * kin + c] as f64;
                         }
+                        scale = scale.max(s.abs());
                         let zz = z[i * kin + c] as f64;
                         let sg = 1.0 / (1.0 + (-zz).exp());
                         let k0 = (2.0 / std::f64::consts::PI).sqrt();
@@ -867,7 +873,7 @@ fn backward_kernels_match_references() {
                 let mut rec = Recorder::new();
                 rec.gemm_t(&dyb, &wb, &zb, &out, p);
                 run(&ctx, &mut rec);
-                let e = rel_err(&ctx.read_f32(&out, m * kin).unwrap(), &want);
+                let e = dmc::testing::rel_err_floor(&ctx.read_f32(&out, m * kin).unwrap(), &want, scale);
                 assert!(e <= GPU_F32, "gemm_t {m}x{kin}x{nout} {act:?} acc {acc}: rel err {e}");
             }
         }
