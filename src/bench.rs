@@ -22,6 +22,10 @@ pub struct BenchLine {
     pub steps: Option<usize>,
     pub metrics: Metrics,
     pub summary: Summary,
+    /// The model's name (its file stem); the table shows it when lines of one method differ in it.
+    pub model: String,
+    /// The one mode sampled (`--only-mode`), by name.
+    pub only_mode: Option<String>,
 }
 
 impl BenchLine {
@@ -52,6 +56,8 @@ impl BenchLine {
             steps: Option<usize>,
             #[serde(default)]
             sampler: Option<SamplerKind>,
+            #[serde(default)]
+            only_mode: Option<usize>,
         }
         #[derive(Deserialize)]
         struct Rows {
@@ -60,6 +66,10 @@ impl BenchLine {
         }
         #[derive(Deserialize)]
         struct Line {
+            #[serde(default)]
+            model: String,
+            #[serde(default)]
+            labels: Vec<String>,
             options: Options,
             metrics: Metrics,
             network_evaluations: Rows,
@@ -78,6 +88,8 @@ impl BenchLine {
             trajectory_steps_per_second: 0.0,
             backend: String::new(),
         };
+        let only_mode =
+            l.options.only_mode.map(|m| l.labels.get(m).cloned().unwrap_or_else(|| format!("mode {m}")));
         Ok(Self {
             method: l.options.method,
             scale: guided.then_some(l.options.guidance_scale),
@@ -85,8 +97,26 @@ impl BenchLine {
             steps: l.options.steps,
             metrics: l.metrics,
             summary,
+            model: model_stem(&l.model),
+            only_mode,
         })
     }
+}
+
+/// A model's short name: the file stem of its path (`runs/drive-d1.safetensors`: `drive-d1`).
+pub fn model_stem(name: &str) -> String {
+    std::path::Path::new(name).file_stem().map_or(name.to_string(), |s| s.to_string_lossy().into_owned())
+}
+
+/// `coupled : cfg : cg` inference time, each the mean milliseconds per trajectory of its lines,
+/// relative to coupled (the paper's ratio, 0.89 : 1.54 : 2.71 s); `None` unless all three exist.
+pub fn time_ratio(lines: &[BenchLine]) -> Option<(f64, f64, f64)> {
+    let mean = |m: Method| {
+        let v: Vec<f64> = lines.iter().filter(|l| l.method == m).map(|l| l.ms_per_trajectory()).collect();
+        (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+    };
+    let (a, b, c) = (mean(Method::Coupled)?, mean(Method::Cfg)?, mean(Method::Cg)?);
+    Some((a, b, c))
 }
 
 /// The CLI name of a sampler (`ddpm`, `dpm++2m`, ...).
@@ -150,7 +180,17 @@ pub fn markdown_table(lines: &[BenchLine]) -> String {
     extra.dedup();
     // sampler and steps columns when the lines do not all share them (a `--samplers` sweep)
     let solver = lines.windows(2).any(|w| (w[0].sampler, w[0].steps) != (w[1].sampler, w[1].steps));
-    let mut head = vec!["method".to_string(), "scale".into()];
+    // a model column when two lines of one method come from different models (a prior ablation)
+    let by_model = lines.iter().any(|a| lines.iter().any(|b| a.method == b.method && a.model != b.model));
+    let by_mode = lines.iter().any(|l| l.only_mode.is_some());
+    let mut head = vec!["method".to_string()];
+    if by_model {
+        head.push("model".into());
+    }
+    if by_mode {
+        head.push("mode".into());
+    }
+    head.push("scale".into());
     if solver {
         head.extend(["sampler".into(), "steps".into()]);
     }
@@ -208,8 +248,14 @@ pub fn markdown_table(lines: &[BenchLine]) -> String {
         cells
     };
     for l in lines {
-        let scale = l.scale.map_or("-".into(), |v| format!("{v}"));
-        let mut cells = vec![method_name(l.method), scale];
+        let mut cells = vec![method_name(l.method)];
+        if by_model {
+            cells.push(l.model.clone());
+        }
+        if by_mode {
+            cells.push(l.only_mode.clone().unwrap_or_else(|| "all".into()));
+        }
+        cells.push(l.scale.map_or("-".into(), |v| format!("{v}")));
         if solver {
             cells.push(l.sampler.map_or("-".into(), sampler_name));
             cells.push(l.steps.map_or("all".into(), |s| s.to_string()));
@@ -222,12 +268,22 @@ pub fn markdown_table(lines: &[BenchLine]) -> String {
     }
     if let Some(r) = reference {
         let mut cells = vec!["data (held-out)".to_string(), "-".into()];
+        cells.extend(std::iter::repeat_n("-".to_string(), by_model as usize + by_mode as usize));
         if solver {
             cells.extend(["-".into(), "-".into()]);
         }
         cells.extend(metric_cells(r));
         cells.extend(["-".into(), "-".into(), "-".into()]);
         let _ = writeln!(s, "| {} |", cells.join(" | "));
+    }
+    if let Some((a, b, c)) = time_ratio(lines) {
+        let _ = writeln!(
+            s,
+            "\ninference time, mean ms / traj of each method's lines: coupled : cfg : cg = {a:.2} : {b:.2} : {c:.2} \
+             = 1 : {:.2} : {:.2} (the paper: 0.89 : 1.54 : 2.71 s = 1 : 1.73 : 3.04)",
+            b / a,
+            c / a
+        );
     }
     s
 }

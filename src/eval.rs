@@ -18,6 +18,19 @@ pub const HELD_OUT_SEED: u64 = 0x00e7_a15e_ed00;
 /// The second held-out draw (the data reference) uses seed `held_out_seed ^ REFERENCE_SEED_XOR`.
 pub const REFERENCE_SEED_XOR: u64 = 0x005e_ed0f_da7a;
 
+/// Which scenes an evaluation samples (tasks with scene context or a global condition).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum EvalSet {
+    /// The first `scenes` held-out rows, every mode each admits.
+    #[default]
+    HeldOut,
+    /// The task's controllability set (drive, the paper's Table II): held-out scenes at a junction
+    /// whose reference future is one mode while others are feasible; only those off-reference
+    /// modes are requested, `per_mode` samples each.
+    Controllability,
+}
+
 /// What to sample for an evaluation.
 #[derive(Clone, Debug, Serialize)]
 pub struct EvalOptions {
@@ -43,6 +56,17 @@ pub struct EvalOptions {
     pub scenes: usize,
     /// Also score a second held-out draw as if it were the samples ([`reference_metrics`]).
     pub reference: bool,
+    /// The scenes sampled ([`EvalSet`]).
+    #[serde(skip_serializing_if = "is_held_out")]
+    pub set: EvalSet,
+    /// Sample and score this mode only (with scenes: only the held-out scenes that admit it; a
+    /// per-maze baseline against one maze of a coupled model).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub only_mode: Option<u32>,
+}
+
+fn is_held_out(s: &EvalSet) -> bool {
+    *s == EvalSet::HeldOut
 }
 
 impl Default for EvalOptions {
@@ -63,6 +87,8 @@ impl Default for EvalOptions {
             held_out_seed: HELD_OUT_SEED,
             scenes: 32,
             reference: true,
+            set: EvalSet::HeldOut,
+            only_mode: None,
         }
     }
 }
@@ -138,6 +164,22 @@ pub fn check_options(model: &ModelFile, task: &dyn Task, o: &EvalOptions) -> Res
     if o.per_mode == 0 {
         return Err(crate::Error::invalid("--per-mode must be at least 1"));
     }
+    if let Some(m) = o.only_mode {
+        if m as usize >= task.modes() {
+            return Err(crate::Error::invalid(format!(
+                "--only-mode {m}: task {} has modes 0..{} ({})",
+                task.name(),
+                task.modes(),
+                task.label_names().join(", ")
+            )));
+        }
+    }
+    if o.set == EvalSet::Controllability && !task.has_controllability_set() {
+        return Err(crate::Error::invalid(format!(
+            "--set controllability: task {} has no controllability set (drive has)",
+            task.name()
+        )));
+    }
     crate::task::check_data_size(task, o.held_out, "--held-out")?;
     let samples = crate::limits::bytes_of(&[o.per_mode, model.prior.k, task.dim() + 2], 4);
     crate::limits::check_memory(&format!("--per-mode {}: the samples", o.per_mode), samples)?;
@@ -167,17 +209,19 @@ pub fn evaluate(
         Ok(())
     };
     let with_scenes = task.context_shape().is_some() || task.cond_dim().is_some();
+    let wanted = |m: u32| o.only_mode.is_none_or(|only| only == m);
     let (summary, scene_rows) = if !with_scenes {
-        let req = base(Modes::Counts(vec![o.per_mode; k]));
+        let counts = (0..k as u32).map(|m| if wanted(m) { o.per_mode } else { 0 }).collect();
+        let req = base(Modes::Counts(counts));
         let surrogate = TaskSurrogate::new(task);
         (Sampler::new(&spec, backend).with_classifier(&surrogate).run(&req, &mut collect, &mut |_| {})?, None)
     } else {
         // one request per held-out scene, for the modes that scene admits
         let mut rows = Vec::new();
         let mut total: Option<Summary> = None;
-        for row in 0..o.scenes.min(held_out.len()) {
+        for (row, modes) in scene_plan(task, &held_out, o)? {
             let mut counts = vec![0usize; k];
-            for m in task.scene_modes(&held_out, row) {
+            for m in modes {
                 counts[m as usize] = o.per_mode;
             }
             let n: usize = counts.iter().sum();
@@ -218,6 +262,32 @@ pub fn evaluate(
         metrics.reference = Some(Box::new(reference_metrics(task, &held_out, seed, &rows)?));
     }
     Ok(EvalReport { metrics, held_out, samples: x, requested, scene_rows, summary })
+}
+
+/// The held-out scenes of an evaluation and the modes requested in each: the first `o.scenes`
+/// rows (with `only_mode`, the first `o.scenes` rows that admit it) or the first `o.scenes`
+/// entries of the task's controllability set, its off-reference modes in each.
+fn scene_plan(task: &dyn Task, held_out: &Dataset, o: &EvalOptions) -> Result<Vec<(usize, Vec<u32>)>> {
+    let keep = |modes: Vec<u32>| -> Vec<u32> {
+        modes.into_iter().filter(|&m| o.only_mode.is_none_or(|only| only == m)).collect()
+    };
+    Ok(match o.set {
+        EvalSet::HeldOut if o.only_mode.is_none() => {
+            (0..o.scenes.min(held_out.len())).map(|r| (r, task.scene_modes(held_out, r))).collect()
+        }
+        EvalSet::HeldOut => (0..held_out.len())
+            .map(|r| (r, keep(task.scene_modes(held_out, r))))
+            .filter(|(_, m)| !m.is_empty())
+            .take(o.scenes)
+            .collect(),
+        EvalSet::Controllability => task
+            .controllability_set(held_out)?
+            .into_iter()
+            .map(|(r, m)| (r, keep(m)))
+            .filter(|(_, m)| !m.is_empty())
+            .take(o.scenes)
+            .collect(),
+    })
 }
 
 /// The data's own metrics, the target a model should reach: a second draw of the task's data

@@ -209,6 +209,8 @@ fn the_markdown_table_keeps_the_columns_some_line_has() {
             steps: None,
             metrics: metrics(0.9, &[("min_ade", 8.6784), ("collision_rate", 0.2588)]),
             summary: summary(50, 0),
+            model: "coupled".into(),
+            only_mode: None,
         },
         BenchLine {
             method: Method::Cg,
@@ -217,6 +219,8 @@ fn the_markdown_table_keeps_the_columns_some_line_has() {
             steps: None,
             metrics: metrics(1.0, &[("score", 84.73)]),
             summary: summary(50, 50),
+            model: "unimodal".into(),
+            only_mode: None,
         },
     ];
     let t = markdown_table(&lines);

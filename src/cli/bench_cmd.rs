@@ -25,9 +25,10 @@ pub struct Args {
     /// maze: plan horizon H [default: the models' D / 6].
     #[arg(long)]
     horizon: Option<usize>,
-    /// Modal-coupled model: the `coupled` line [default: the embedded model with --task toy2d].
-    #[arg(long)]
-    coupled: Option<PathBuf>,
+    /// Modal-coupled models: one `coupled` line each (several for a prior ablation; the table
+    /// names each line's model when they differ) [default: the embedded model with --task toy2d].
+    #[arg(long, num_args = 1.., value_name = "MODEL")]
+    coupled: Vec<PathBuf>,
     /// Unimodal model (`dmc train --objective unimodal`): the `unimodal` line and one `cg` line
     /// per --cg-scales.
     #[arg(long)]
@@ -136,12 +137,11 @@ pub fn run(a: Args) -> Result<()> {
             Some((samplers, steps))
         }
     };
-    let coupled = match &a.coupled {
-        Some(p) => Some(Some(p)),
-        None if task == "toy2d" => Some(None), // the embedded model
-        None => None,
+    let coupled: Vec<Option<&PathBuf>> = match &a.coupled[..] {
+        [] if task == "toy2d" => vec![None], // the embedded model
+        paths => paths.iter().map(Some).collect(),
     };
-    if coupled.is_none() && a.unimodal.is_none() && a.conditional.is_none() {
+    if coupled.is_empty() && a.unimodal.is_none() && a.conditional.is_none() {
         return Err(Error::invalid(
             "dmc bench needs models to compare: give --coupled, --unimodal and/or --conditional",
         ));
@@ -149,29 +149,31 @@ pub fn run(a: Args) -> Result<()> {
     // (model, its name, the task sized for it)
     let mut models: Vec<(LoadedModel, String, Box<dyn Task>)> = Vec::new();
     let mut plans = Vec::new();
-    let o = |m: Method, scale: f64, guided: bool| {
+    let o = |task: &dyn Task, m: Method, scale: f64, guided: bool| {
         let (w, i) = if guided { (window, a.guidance_iters) } else { (None, 1) };
-        a.sampling.options(m, scale, w, i)
+        a.sampling.options(task, m, scale, w, i)
     };
     // (the model file, None: the embedded one; its plain method; its guided method and scales)
     let no_scales: &[f64] = &[];
-    let groups = [
-        (coupled, Method::Coupled, (Method::Coupled, no_scales)),
-        (a.unimodal.as_ref().map(Some), Method::Unimodal, (Method::Cg, &cg[..])),
-        (a.conditional.as_ref().map(Some), Method::Conditional, (Method::Cfg, &cfg[..])),
-    ];
+    let mut groups: Vec<_> =
+        coupled.into_iter().map(|p| (p, Method::Coupled, (Method::Coupled, no_scales))).collect();
+    if let Some(p) = &a.unimodal {
+        groups.push((Some(p), Method::Unimodal, (Method::Cg, &cg[..])));
+    }
+    if let Some(p) = &a.conditional {
+        groups.push((Some(p), Method::Conditional, (Method::Cfg, &cfg[..])));
+    }
     for (path, plain, (method, scales)) in groups {
-        let Some(path) = path else { continue };
         let (loaded, name) = load_model(path)?;
         let task = task_for(task, a.horizon, &loaded.model)?;
+        let o = |m: Method, scale: f64, guided: bool| o(task.as_ref(), m, scale, guided);
         let model = models.len();
-        models.push((loaded, name, task));
         match &sweep {
-            None => plans.push(Plan { model, options: o(plain, 1.0, false), scale: None }),
+            None => plans.push(Plan { model, options: o(plain, 1.0, false)?, scale: None }),
             Some((samplers, steps)) => {
                 for &sampler in samplers {
                     for &st in steps {
-                        let mut options = o(plain, 1.0, false);
+                        let mut options = o(plain, 1.0, false)?;
                         (options.sampler, options.steps) = (sampler, st);
                         plans.push(Plan { model, options, scale: None });
                     }
@@ -179,8 +181,9 @@ pub fn run(a: Args) -> Result<()> {
             }
         }
         for &s in scales {
-            plans.push(Plan { model, options: o(method, s, method == Method::Cg), scale: Some(s) });
+            plans.push(Plan { model, options: o(method, s, method == Method::Cg)?, scale: Some(s) });
         }
+        models.push((loaded, name, task));
     }
     // every line is checked before the first one runs, so a bad one costs nothing
     for p in &plans {
@@ -220,7 +223,7 @@ pub fn run(a: Args) -> Result<()> {
             Err(e) => return Err(e),
         };
         if a.json {
-            super::out::line(report_json(name, &loaded.hash, &p.options, &r));
+            super::out::line(report_json(name, &loaded.hash, &task.label_names(), &p.options, &r));
         }
         lines.push(BenchLine {
             method: p.options.method,
@@ -229,6 +232,8 @@ pub fn run(a: Args) -> Result<()> {
             steps: p.options.steps,
             metrics: r.metrics,
             summary: r.summary,
+            model: dmc::bench::model_stem(name),
+            only_mode: p.options.only_mode.map(|m| task.label_names()[m as usize].clone()),
         });
     }
     if !a.json {

@@ -1,7 +1,7 @@
 use std::path::PathBuf;
 
 use clap::Args as ClapArgs;
-use dmc::eval::{check_options, evaluate, EvalOptions, EvalReport, HELD_OUT_SEED};
+use dmc::eval::{check_options, evaluate, EvalOptions, EvalReport, EvalSet, HELD_OUT_SEED};
 use dmc::model::ModelFile;
 use dmc::process::SamplerKind;
 use dmc::sampler::Method;
@@ -77,18 +77,29 @@ pub struct EvalFlags {
     /// rates and the precision/recall ceiling, the `data` row).
     #[arg(long)]
     pub no_reference: bool,
+    /// Which scenes to sample: the first --scenes held-out rows, or the task's controllability
+    /// set (drive: junction scenes whose reference future is one mode while others are feasible;
+    /// only those off-reference modes are requested, --per-mode samples each).
+    #[arg(long, value_enum, default_value_t = EvalSet::HeldOut)]
+    pub set: EvalSet,
+    /// Sample and score one mode only, by index or name (e.g. `umaze`); with scenes, the first
+    /// --scenes held-out scenes that admit it (a per-maze baseline against one maze).
+    #[arg(long, value_name = "MODE")]
+    pub only_mode: Option<String>,
 }
 
 impl EvalFlags {
-    /// The evaluation these flags ask for, with a method and its guidance settings.
+    /// The evaluation these flags ask for on `task`, with a method and its guidance settings.
     pub fn options(
         &self,
+        task: &dyn Task,
         method: Method,
         scale: f64,
         window: Option<(usize, usize)>,
         iters: usize,
-    ) -> EvalOptions {
-        EvalOptions {
+    ) -> Result<EvalOptions> {
+        let only_mode = self.only_mode.as_deref().map(|m| mode_index(task, m)).transpose()?;
+        Ok(EvalOptions {
             method,
             sampler: self.sampler,
             steps: self.steps,
@@ -104,8 +115,23 @@ impl EvalFlags {
             held_out_seed: self.held_out_seed,
             scenes: self.scenes,
             reference: !self.no_reference,
-        }
+            set: self.set,
+            only_mode,
+        })
     }
+}
+
+/// Mode `m` of `task`, by index or label name.
+fn mode_index(task: &dyn Task, m: &str) -> Result<u32> {
+    let names = task.label_names();
+    names.iter().position(|n| n == m).map(|i| i as u32).or_else(|| m.parse::<u32>().ok()).ok_or_else(|| {
+        dmc::Error::invalid(format!(
+            "--only-mode `{m}`: task {} has modes {} (or their indices 0..{})",
+            task.name(),
+            names.join(", "),
+            names.len()
+        ))
+    })
 }
 
 /// The task `name` sized for `model` (maze: the horizon is D / 6 unless given).
@@ -119,10 +145,17 @@ pub fn task_for(name: &str, horizon: Option<usize>, model: &ModelFile) -> Result
 }
 
 /// The `--json` line of one evaluation.
-pub fn report_json(name: &str, hash: &str, o: &EvalOptions, r: &EvalReport) -> serde_json::Value {
+pub fn report_json(
+    name: &str,
+    hash: &str,
+    labels: &[String],
+    o: &EvalOptions,
+    r: &EvalReport,
+) -> serde_json::Value {
     json!({
         "model": name,
         "model_hash": hash,
+        "labels": labels,
         "options": o,
         "metrics": serde_json::from_str::<serde_json::Value>(&r.metrics.to_json()).unwrap_or_default(),
         "network_evaluations": { "forward_rows": r.summary.forward_rows, "backward_rows": r.summary.backward_rows },
@@ -141,7 +174,13 @@ pub fn run(a: Args) -> Result<()> {
     }
     let mut req = dmc::sampler::Request::new(dmc::sampler::Modes::Counts(Vec::new()));
     a.guidance.apply(&mut req)?;
-    let o = a.sampling.options(a.method, a.guidance.guidance_scale, req.guidance_window, req.guidance_iters);
+    let o = a.sampling.options(
+        task.as_ref(),
+        a.method,
+        a.guidance.guidance_scale,
+        req.guidance_window,
+        req.guidance_iters,
+    )?;
     // before opening an engine, so the error stays one line
     check_options(&loaded.model, task.as_ref(), &o)?;
     let mut backend = make_backend(&a.engine, &loaded.model)?;
@@ -154,7 +193,7 @@ pub fn run(a: Args) -> Result<()> {
         )?;
     }
     if a.json {
-        let v = report_json(&name, &loaded.hash, &o, &r);
+        let v = report_json(&name, &loaded.hash, &task.label_names(), &o, &r);
         super::out::line(v);
     } else {
         super::out::line(format_args!(

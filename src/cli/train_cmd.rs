@@ -113,6 +113,11 @@ pub struct Args {
     /// Label dropout of the conditional objective.
     #[arg(long, default_value_t = 0.1)]
     label_dropout: f64,
+    /// Train on the rows of one mode only, by index or name (e.g. `umaze`); the model keeps the
+    /// data's k modes. With `--objective unimodal` this is a per-mode baseline (maze: one
+    /// Diffuser-style model per maze, conditioned on start and goal).
+    #[arg(long, value_name = "MODE")]
+    only_mode: Option<String>,
     /// Seed of the weights and of every training draw.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -139,6 +144,23 @@ pub struct Args {
     json: bool,
 }
 
+/// The rows of `data` labelled `m` (an index or a label name); the data set keeps its k modes.
+fn only_mode(data: &Dataset, m: &str) -> Result<Dataset> {
+    let l = data.label_names.iter().position(|n| n == m).or_else(|| m.parse().ok()).filter(|&l| l < data.k);
+    let l = l.ok_or_else(|| {
+        Error::invalid(format!(
+            "--only-mode `{m}`: the data has modes {} (or their indices 0..{})",
+            data.label_names.join(", "),
+            data.k
+        ))
+    })?;
+    let rows = data.indices_of(l as u32);
+    if rows.is_empty() {
+        return Err(Error::data(format!("--only-mode {m}: the data has no rows of that mode")));
+    }
+    Ok(data.subset(&rows))
+}
+
 pub fn run(a: Args) -> Result<()> {
     let rec = a.task.as_deref().and_then(recipe);
     let (mut data, task_name) = match (&a.task, &a.data) {
@@ -152,6 +174,9 @@ pub fn run(a: Args) -> Result<()> {
         _ => return Err(Error::invalid("give --task NAME or --data FILE")),
     };
     data.validate()?;
+    if let Some(m) = &a.only_mode {
+        data = only_mode(&data, m)?;
+    }
     let arch: ArchConfig = if a.arch.arch.is_some() {
         a.arch.config()?
     } else {

@@ -339,6 +339,14 @@ impl Task for Drive {
         }
     }
 
+    fn has_controllability_set(&self) -> bool {
+        true
+    }
+
+    fn controllability_set(&self, held_out: &Dataset) -> Result<Vec<(usize, Vec<u32>)>> {
+        controllability_set(held_out)
+    }
+
     fn generate(&self, n: usize, seed: u64) -> Result<Dataset> {
         let rows: Vec<(u64, Scene)> = (0..n as u64)
             .into_par_iter()

@@ -131,6 +131,19 @@ pub trait Task: Send + Sync {
 
     fn generate(&self, n: usize, seed: u64) -> Result<Dataset>;
 
+    /// Whether the task has a controllability set ([`Task::controllability_set`]).
+    fn has_controllability_set(&self) -> bool {
+        false
+    }
+
+    /// The controllability set of `held_out` (the paper's Table II): scenes whose reference
+    /// future is one mode while others are feasible, each with those off-reference modes, as
+    /// (row, modes). Empty for tasks without one.
+    fn controllability_set(&self, held_out: &Dataset) -> Result<Vec<(usize, Vec<u32>)>> {
+        let _ = held_out;
+        Ok(Vec::new())
+    }
+
     /// Inpainting for tasks with a global condition (`dmc sample --inpaint`): pairs `(j, c)` that
     /// pin sample coordinate `x[j]` to condition column `cond[c]` throughout the reverse chain
     /// (maze: the first and last positions to the start and goal).
