@@ -292,17 +292,22 @@ impl Dataset {
         Ok(())
     }
 
-    /// [`Dataset::validate`], D and k equal to what a task or model expects, and every mode
-    /// present (training data).
+    /// [`Dataset::validate_shape`] and every mode present (training data).
     pub fn validate_for(&self, dim: usize, k: usize) -> Result<()> {
+        self.validate_shape(dim, k)?;
+        self.check_all_modes()
+    }
+
+    /// [`Dataset::validate`], with D and k equal to what a task or model expects (modes may be
+    /// absent: the unimodal objective ignores labels).
+    pub fn validate_shape(&self, dim: usize, k: usize) -> Result<()> {
         if self.dim != dim {
             return Err(Error::data(format!("x has D = {} columns, expected D = {dim}", self.dim)));
         }
         if self.k != k {
             return Err(Error::data(format!("the data has k = {} modes, expected k = {k}", self.k)));
         }
-        self.validate()?;
-        self.check_all_modes()
+        self.validate()
     }
 }
 

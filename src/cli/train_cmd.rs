@@ -113,9 +113,9 @@ pub struct Args {
     /// Label dropout of the conditional objective.
     #[arg(long, default_value_t = 0.1)]
     label_dropout: f64,
-    /// Train on the rows of one mode only, by index or name (e.g. `umaze`); the model keeps the
-    /// data's k modes. With `--objective unimodal` this is a per-mode baseline (maze: one
-    /// Diffuser-style model per maze, conditioned on start and goal).
+    /// Train on the rows of one mode only, by index or name (e.g. `umaze`), with `--objective
+    /// unimodal`: a per-mode baseline (maze: one Diffuser-style model per maze, conditioned on
+    /// start and goal); the model keeps the data's k modes.
     #[arg(long, value_name = "MODE")]
     only_mode: Option<String>,
     /// Seed of the weights and of every training draw.
@@ -175,6 +175,12 @@ pub fn run(a: Args) -> Result<()> {
     };
     data.validate()?;
     if let Some(m) = &a.only_mode {
+        if a.objective != Objective::Unimodal {
+            return Err(Error::invalid(
+                "--only-mode trains a per-mode baseline and needs --objective unimodal (the coupled \
+                 and conditional objectives need every mode)",
+            ));
+        }
         data = only_mode(&data, m)?;
     }
     let arch: ArchConfig = if a.arch.arch.is_some() {
@@ -197,7 +203,10 @@ pub fn run(a: Args) -> Result<()> {
         arch
     };
     let d = arch.dim();
-    data.validate_for(d, data.k)?;
+    match a.objective {
+        Objective::Unimodal => data.validate_shape(d, data.k)?,
+        _ => data.validate_for(d, data.k)?,
+    }
     // normalise
     let norm = match a.normalizer {
         NormKind::Standard => Normalizer::fit_standard(&data.x, d)?,
@@ -332,6 +341,9 @@ pub fn run(a: Args) -> Result<()> {
         "task": task_name, "data_size": data.len(), "data_seed": a.data_seed, "mode_counts": counts,
         "final_loss": final_loss, "seconds": seconds,
     }));
+    if let (Some(m), Some(t)) = (&a.only_mode, model.meta.training.as_mut()) {
+        t["only_mode"] = json!(m);
+    }
     let dtype = match a.dtype {
         DtypeArg::F32 => WeightDtype::F32,
         DtypeArg::F16 => WeightDtype::F16,

@@ -155,7 +155,10 @@ pub fn train(
     if !(0.0..1.0).contains(&cfg.label_dropout) {
         return Err(Error::invalid(format!("--label-dropout must be in [0, 1), got {}", cfg.label_dropout)));
     }
-    data.validate_for(d, k)?;
+    match cfg.objective {
+        Objective::Unimodal => data.validate_shape(d, k)?,
+        _ => data.validate_for(d, k)?,
+    }
     match (cfg.objective, net.arch().labels()) {
         (Objective::Conditional, None) => {
             return Err(Error::invalid("the conditional objective needs a model with --labels K"))

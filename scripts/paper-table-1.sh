@@ -1,0 +1,37 @@
+#!/usr/bin/env bash
+# The paper's Table I on the drive stand-in: the prior ablation (coupled models at delta 0.5, 1,
+# 2, 4 and the empirical-means prior "EM") against classifier guidance (eta 1, 10, 100) on a
+# unimodal model and classifier-free guidance (lambda 0.9, 1, 1.05, 1.1) on a conditional one.
+# Every model trains on one data set (drive, data seed 0) with one seed and one budget; models
+# that already exist in MODELS are reused. Sampling: DDPM over 100 trailing steps of T = 1000,
+# 32 held-out scenes, 6 samples of every mode a scene admits, seed 0, CPU engine.
+#
+# Usage: scripts/paper-table-1.sh [MODELS] > docs/paper-table-1.jsonl
+#        dmc bench --from docs/paper-table-1.jsonl
+# MODELS defaults to docs/paper/drive. Budget knobs (environment): TRAIN_STEPS (2000), TRAIN_N
+# (20000), SCENES (32), K (6), STEPS (100), HELD_OUT (4000), TRAIN_ARGS (more `dmc train` flags); DMC picks the binary.
+set -euo pipefail
+dmc=${DMC:-target/release/dmc}
+models=${1:-docs/paper/drive}
+mkdir -p "$models"
+train() {
+  local out=$models/$1.safetensors
+  shift
+  [ -f "$out" ] && return
+  echo "training $out" >&2
+  "$dmc" train --task drive -n "${TRAIN_N:-20000}" --steps "${TRAIN_STEPS:-2000}" "$@" ${TRAIN_ARGS:-} -o "$out" >&2
+}
+train drive-d0.5 --delta 0.5
+train drive-d1 --delta 1
+train drive-d2 --delta 2
+train drive-d4 --delta 4
+train drive-em --prior empirical
+train drive-uni --objective unimodal
+train drive-cond --objective conditional
+"$dmc" bench --task drive --backend cpu --json \
+  --coupled "$models"/drive-d0.5.safetensors "$models"/drive-d1.safetensors \
+  "$models"/drive-d2.safetensors "$models"/drive-d4.safetensors "$models"/drive-em.safetensors \
+  --unimodal "$models"/drive-uni.safetensors --conditional "$models"/drive-cond.safetensors \
+  --cg-scales 1,10,100 --cfg-scales 0.9,1,1.05,1.1 \
+  --scenes "${SCENES:-32}" --per-mode "${K:-6}" --steps "${STEPS:-100}" --held-out "${HELD_OUT:-4000}" \
+  ${EXTRA:-}

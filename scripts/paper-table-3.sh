@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# The paper's Table III on the maze stand-in: one coupled model for the three layouts (k = 3,
+# mode = maze) against one baseline per layout, each a unimodal model conditioned on start and
+# goal (Diffuser's setting) trained on that layout's rows of the same data set with the same
+# budget, all scored by the same executor and normalisation, per layout. Then the paper's own
+# configuration (384-step plans, delta 30, sigma 1), coupled only. Models that already exist in
+# MODELS are reused. Sampling: DDPM over 100 trailing steps, 32 held-out scenes of each layout,
+# 4 samples each, seed 0, CPU engine.
+#
+# Usage: scripts/paper-table-3.sh [MODELS] > docs/paper-table-3.jsonl
+#        dmc bench --from docs/paper-table-3.jsonl
+# MODELS defaults to docs/paper/maze. Knobs (environment): TRAIN_STEPS (3000), TRAIN_N (20000),
+# HORIZON_PAPER (384; 0 skips the paper configuration), SCENES (32), K (4), STEPS (100),
+# HELD_OUT (4000), TRAIN_ARGS (more `dmc train` flags); DMC picks the binary.
+set -euo pipefail
+dmc=${DMC:-target/release/dmc}
+models=${1:-docs/paper/maze}
+mkdir -p "$models"
+h=${HORIZON_PAPER:-384}
+train() {
+  local out=$models/$1.safetensors
+  shift
+  [ -f "$out" ] && return
+  echo "training $out" >&2
+  "$dmc" train --task maze -n "${TRAIN_N:-20000}" --steps "${TRAIN_STEPS:-3000}" "$@" ${TRAIN_ARGS:-} -o "$out" >&2
+}
+train maze-coupled
+for m in umaze medium large; do train "maze-$m" --objective unimodal --only-mode "$m"; done
+[ "$h" = 0 ] || train "maze$h-coupled" --horizon "$h" --delta 30 --sigma 1
+ev() {
+  "$dmc" eval --task maze --backend cpu --json --scenes "${SCENES:-32}" --per-mode "${K:-4}" \
+    --steps "${STEPS:-100}" --held-out "${HELD_OUT:-4000}" "$@"
+}
+for m in umaze medium large; do
+  ev --model "$models/maze-coupled.safetensors" --only-mode "$m"
+  ev --model "$models/maze-$m.safetensors" --method unimodal --only-mode "$m"
+done
+if [ "$h" != 0 ]; then
+  for m in umaze medium large; do ev --model "$models/maze$h-coupled.safetensors" --only-mode "$m"; done
+fi
