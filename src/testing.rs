@@ -1,9 +1,12 @@
 //! Test support shared by the in-crate unit tests and the integration tests in `tests/`: the one
-//! comparison of numeric outputs ([`assert_close`]) and the named tolerances ([`tol`]).
+//! comparison of numeric outputs ([`assert_close`]), the named tolerances ([`tol`]) and the CPU
+//! engine's ops shaped as the GPU kernels see them ([`ops`], the kernels' references).
 //!
 //! The comparison fails on any non-finite value (on either side) and on a length mismatch, so an
 //! all-NaN output can never pass as "error 0" (folding with `f64::max` drops NaN). It is not part
 //! of the library's API.
+
+pub mod ops;
 
 /// A number the comparison reads as f64.
 pub trait Num: Copy {
@@ -39,6 +42,16 @@ pub mod tol {
     pub const GPU_F16: f64 = 1e-2;
     /// GPU f16 whole reverse chains (12 steps): each step's f16 network error feeds the next.
     pub const GPU_F16_CHAIN: f64 = 2e-2;
+    /// GPU f32 chains against the CPU engine where classifier guidance amplifies rounding: a noise
+    /// network's DDPM guided moves feed the VJP's rounding back into x twice per move (two
+    /// iterations) and its conversion multiplies `x_t` by `1 / a_t` (up to 12 in the tested
+    /// window); measured up to 1.3e-4.
+    pub const GPU_F32_GUIDED_EPS: f64 = 10.0 * GPU_F32;
+    /// One GPU prior draw or reverse move against `process::reverse_step` in f32 from the same
+    /// state: a few f32 roundings and the device's own `log`, `sqrt` and `cos`.
+    pub const GPU_MOVE: f64 = 1e-5;
+    /// The device's Philox normals (Box–Muller in f32) against `rng`'s f64 ones, absolute.
+    pub const GPU_NORMALS_ABS: f64 = 1e-6;
 }
 
 /// The largest of `values`, with NaN winning (reported as infinity): unlike folding with
