@@ -10,7 +10,7 @@ use std::sync::Arc;
 
 use dmc::backend::{Backend, Chunk, Counters, Job, PriorTable, SceneRef};
 use dmc::gpu::{GpuBackend, GpuContext, Precision};
-use dmc::guidance::Classifier;
+use dmc::guidance::{Classifier, Guidance};
 use dmc::nn::{ArchConfig, Denoiser, MlpConfig, TransformerConfig};
 use dmc::process::{reverse_plan, SamplerKind, StepCoeffs};
 use dmc::sampler::cpu::CpuBackend;
@@ -320,6 +320,26 @@ pub fn plain_job<'a>(pl: &'a [StepCoeffs], pr: &'a PriorTable, seed: u64) -> Job
         guidance: None,
         inpaint: None,
         to_x0: None,
+    }
+}
+
+/// Classifier guidance by [`Pull`] at `scale` over the moves in `window`, `iters` iterations of
+/// DDPM's mean shift, one scene.
+pub fn pull<'a>(
+    norm: &'a dmc::model::Normalizer,
+    scale: f64,
+    window: (usize, usize),
+    iters: usize,
+) -> Guidance<'a> {
+    Guidance {
+        scale,
+        window,
+        iters,
+        classifier: &Pull,
+        normalizer: norm,
+        per_scene: 1 << 40,
+        has_scenes: false,
+        correct_x0: None,
     }
 }
 

@@ -54,14 +54,10 @@ fn cg(e: &Engine) {
         for iters in [1, 2] {
             for scale in [1.5, 0.0] {
                 let g = Guidance {
-                    scale,
-                    window,
-                    iters,
                     classifier: cls,
-                    normalizer: &norm,
                     per_scene: per_scene.unwrap_or(1 << 40),
                     has_scenes: per_scene.is_some(),
-                    correct_x0: None,
+                    ..pull(&norm, scale, window, iters)
                 };
                 let job = Job { guidance: Some(&g), ..unguided };
                 let what = format!("cg {name} iters {iters} eta {scale}");
@@ -122,16 +118,7 @@ fn inpaint(e: &Engine) {
     let inp = real_label_inputs(&mut r, &arch, rows, 0, 3);
     let ch = chunk(&arch, &inp, 1234);
     let norm = Normalizer { shift: vec![0.1; d], scale: vec![0.8; d] };
-    let g = Guidance {
-        scale: 1.0,
-        window: (1, 600),
-        iters: 2,
-        classifier: &Pull,
-        normalizer: &norm,
-        per_scene: 1 << 40,
-        has_scenes: false,
-        correct_x0: None,
-    };
+    let g = pull(&norm, 1.0, (1, 600), 2);
     for (cfg, guidance) in [(None, None), (Some(1.5), None), (None, Some(&g))] {
         let job =
             Job { cfg_scale: cfg, guidance, inpaint: Some(&ip), ..plain_job(&pl, &pr, r.word() as u64) };

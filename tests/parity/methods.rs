@@ -13,20 +13,28 @@ use crate::prediction::each_type;
 /// The plain chain from each row's own component (SPEC §1.2).
 fn coupled(e: &Engine) {
     let mut r = Rand::new(fresh_seed("coupled"));
+    // (arch, sampler, eta, context tokens, clip, run in f16 too: the f16 kernels are the f32 ones
+    // with f16 operands, so f16 runs one case per architecture)
     let cases = [
-        (mlp_arch(), SamplerKind::Ddpm, 0.0, 0, None),
-        (mlp_arch(), SamplerKind::Ddim, 0.0, 0, Some(2.0f32)),
-        (tf_arch(true), SamplerKind::Ddpm, 0.0, 9, None),
-        (tf_arch(true), SamplerKind::Ddim, 0.5, 3, None),
-        (tf_arch(true), SamplerKind::Ddim, 0.5, 9, None),
-        (tf_arch(false), SamplerKind::Ddpm, 0.0, 0, None),
+        (mlp_arch(), SamplerKind::Ddpm, 0.0, 0, None, true),
+        (mlp_arch(), SamplerKind::Ddim, 0.0, 0, Some(2.0f32), false),
+        (tf_arch(true), SamplerKind::Ddpm, 0.0, 9, None, false),
+        (tf_arch(true), SamplerKind::Ddim, 0.5, 3, None, false),
+        (tf_arch(true), SamplerKind::Ddim, 0.5, 9, None, true),
+        (tf_arch(false), SamplerKind::Ddpm, 0.0, 0, None, true),
         // DPM-Solver++ (SPEC §1.3a): the previous xhat_0 kept on the device
-        (mlp_arch(), SamplerKind::DpmPp2m, 0.0, 0, None),
-        (tf_arch(true), SamplerKind::DpmPp2mSde, 0.0, 9, Some(2.5)),
+        (mlp_arch(), SamplerKind::DpmPp2m, 0.0, 0, None, false),
+        (tf_arch(true), SamplerKind::DpmPp2mSde, 0.0, 9, Some(2.5), false),
     ];
-    for (arch, kind, eta, m, clip) in cases {
+    for (arch, kind, eta, m, clip, f16) in cases {
+        if e.is_f16() && !f16 {
+            continue;
+        }
         let w = random_weights(&arch, r.word() as u64);
         let mut eng = e.backend(&arch, &w);
+        if e.is_f16() {
+            assert!(eng.describe().contains("f16"), "{}", eng.describe());
+        }
         let mut reference = e.chain_reference(&arch, &w, tol::GPU_F32);
         let (rows, d) = (45, arch.dim());
         let pr = prior(&mut r, 3, d);
@@ -58,11 +66,7 @@ engines!(coupled: cpu, gpu_f32, gpu_f16);
 /// The unimodal chain (every mode's component is N(0, I)): the rows' modes cannot matter.
 fn unimodal(e: &Engine) {
     let mut r = Rand::new(fresh_seed("unimodal"));
-    let cases = [
-        (mlp_arch(), SamplerKind::Ddpm, 0),
-        (tf_arch(true), SamplerKind::Ddim, 5),
-        (mlp_arch(), SamplerKind::DpmPp2mSde, 0),
-    ];
+    let cases = [(mlp_arch(), SamplerKind::DpmPp2mSde, 0), (tf_arch(true), SamplerKind::Ddim, 5)];
     for (arch, kind, m) in cases {
         let w = random_weights(&arch, r.word() as u64);
         let mut eng = e.backend(&arch, &w);

@@ -14,8 +14,8 @@ use crate::engine::*;
 
 /// A network on an engine.
 enum Net {
-    Cpu(Denoiser<f32>),
-    Gpu(GpuBackend),
+    Cpu(Box<Denoiser<f32>>),
+    Gpu(Box<GpuBackend>),
 }
 
 /// The CPU network in `F`: `xhat_0` for `x` at step `t` with the chunk's inputs (and, with a
@@ -44,12 +44,12 @@ fn nets(e: &Engine, arch: &ArchConfig, w: &Weights) -> (Net, Reference, f64, f64
     match e {
         Engine::Cpu => {
             let r = Denoiser::<f64>::new(arch, w).unwrap();
-            let net = Net::Cpu(Denoiser::<f32>::new(arch, w).unwrap());
+            let net = Net::Cpu(Box::new(Denoiser::<f32>::new(arch, w).unwrap()));
             (net, Box::new(move |x, t, ch, g| cpu_eval(&r, x, t, ch, g)), tol::F32_ENGINE, tol::F32_GRAD)
         }
         Engine::Gpu(c, p) => {
             let r = Denoiser::<f32>::new(arch, w).unwrap();
-            let net = Net::Gpu(GpuBackend::new(c.clone(), arch, w, *p).unwrap());
+            let net = Net::Gpu(Box::new(GpuBackend::new(c.clone(), arch, w, *p).unwrap()));
             let t = if *p == Precision::F16 { tol::GPU_F16 } else { tol::GPU_F32 };
             (net, Box::new(move |x, s, ch, g| cpu_eval(&r, x, s, ch, g)), t, t)
         }
@@ -90,20 +90,24 @@ impl Net {
 
 fn forward(e: &Engine) {
     let mut r = Rand::new(fresh_seed("forward"));
-    for (arch, m) in [
-        (mlp_arch(), 0),
-        (tf_arch(false), 0),
-        (tf_arch(true), 7),
-        (tf_arch(true), 1),
-        (tf_arch(true), 0),
-        (tf_arch(true), 100),
+    // (arch, context tokens, run in f16 too: one batch per architecture, the f16 kernels being
+    // the f32 ones with f16 operands)
+    for (arch, m, f16) in [
+        (mlp_arch(), 0, true),
+        (tf_arch(false), 0, true),
+        (tf_arch(true), 7, true),
+        (tf_arch(true), 1, false),
+        (tf_arch(true), 0, false),
+        (tf_arch(true), 100, false),
     ] {
+        if e.is_f16() && !f16 {
+            continue;
+        }
         let w = random_weights(&arch, r.word() as u64);
         let (mut net, reference, tol, _) = nets(e, &arch, &w);
         // the f16 path really is f16: not bit-equal to f32
         let mut f32_net =
             e.is_f16().then(|| GpuBackend::new(e.ctx().clone(), &arch, &w, Precision::F32).unwrap());
-        // f16: one batch size (the f16 kernels are the f32 ones with f16 operands)
         let batches: &[usize] = if e.is_f16() { &[37] } else { &[1, 37, 130] };
         for &rows in batches {
             let inp = inputs(&mut r, &arch, rows, m, 2);
@@ -167,6 +171,10 @@ fn vjp_mlp(e: &Engine) {
     let mut r = Rand::new(fresh_seed("vjp mlp"));
     for arch in [mlp(3, None, None), mlp(13, Some(5), Some(4)), mlp(13, None, Some(3)), mlp(1, Some(2), None)]
     {
+        // f16: one case of each architecture (the f16 kernels are the f32 ones with f16 operands)
+        if e.is_f16() && arch != mlp(13, Some(5), Some(4)) {
+            continue;
+        }
         let w = random_weights(&arch, r.word() as u64);
         vjp_case(&mut r, e, &arch, &w, &[(1, 1), (7, 500), (130, 1000)], &[]);
     }
@@ -184,6 +192,9 @@ fn vjp_transformer(e: &Engine) {
         (tf(6, 1, 3, Some(3), None), vec![true]),
     ];
     for (arch, mask) in cases {
+        if e.is_f16() && arch != tf(3, 2, 3, Some(4), Some(2)) {
+            continue;
+        }
         let w = random_weights(&arch, r.word() as u64);
         vjp_case(&mut r, e, &arch, &w, &[(1, 1000), (7, 1), (130, 321)], &mask);
     }

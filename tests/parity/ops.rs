@@ -282,6 +282,47 @@ fn layer_norm_matches_reference(e: &Engine) {
 }
 engines!(layer_norm_matches_reference: gpu_f32);
 
+/// The attention kernel's parameters for self-attention over `seqs` sequences of `l` fused
+/// `q|k|v` rows (the key mask shared by the sequences).
+pub fn fused_attention(seqs: usize, l: usize, heads: usize, dh: usize, masked: bool) -> AttentionParams {
+    let w = heads * dh;
+    AttentionParams {
+        seqs: seqs as u32,
+        lq: l as u32,
+        lk: l as u32,
+        heads: heads as u32,
+        dh: dh as u32,
+        scale: 1.0 / (dh as f32).sqrt(),
+        q_ld: 3 * w as u32,
+        k_off: w as u32,
+        v_off: 2 * w as u32,
+        kv_ld: 3 * w as u32,
+        kv_seq_rows: l as u32,
+        mask_mode: masked as u32,
+        out_ld: w as u32,
+        ..Default::default()
+    }
+}
+
+/// The attention kernel's parameters for `nq` query rows against one scene of `m` `k|v` rows.
+pub fn cross_attention(nq: usize, m: usize, heads: usize, dh: usize) -> AttentionParams {
+    let w = heads * dh;
+    AttentionParams {
+        seqs: 1,
+        lq: nq as u32,
+        lk: m as u32,
+        heads: heads as u32,
+        dh: dh as u32,
+        scale: 1.0 / (dh as f32).sqrt(),
+        q_ld: w as u32,
+        v_off: w as u32,
+        kv_ld: 2 * w as u32,
+        mask_mode: 1,
+        out_ld: w as u32,
+        ..Default::default()
+    }
+}
+
 fn attention_matches_reference_with_masks(e: &Engine) {
     let ctx = e.ctx();
     let mut r = Rand::new(fresh_seed("attention"));
@@ -313,22 +354,7 @@ fn attention_matches_reference_with_masks(e: &Engine) {
         let mb = ctx.upload_u32(&mask.iter().map(|&b| b as u32).collect::<Vec<_>>()).unwrap();
         let out = ctx.buffer(n * w).unwrap();
         ctx.poison(&out);
-        let p = AttentionParams {
-            seqs: seqs as u32,
-            lq: l as u32,
-            lk: l as u32,
-            heads: heads as u32,
-            dh: dh as u32,
-            scale: 1.0 / (dh as f32).sqrt(),
-            q_ld: 3 * w as u32,
-            k_off: w as u32,
-            v_off: 2 * w as u32,
-            kv_ld: 3 * w as u32,
-            kv_seq_rows: l as u32,
-            mask_mode: masked as u32,
-            out_ld: w as u32,
-            ..Default::default()
-        };
+        let p = fused_attention(seqs, l, heads, dh, masked);
         let mut rec = Recorder::new();
         rec.attention(&qb, &qb, &mb, &out, p);
         run(ctx, &mut rec);
@@ -355,22 +381,7 @@ fn attention_matches_reference_with_masks(e: &Engine) {
         let mb = ctx.upload_u32(&mask.iter().map(|&b| b as u32).chain([0]).collect::<Vec<_>>()).unwrap();
         let out = ctx.buffer(nq * w).unwrap();
         ctx.poison(&out);
-        let p = AttentionParams {
-            seqs: 1,
-            lq: nq as u32,
-            lk: m as u32,
-            heads: heads as u32,
-            dh: dh as u32,
-            scale: 1.0 / (dh as f32).sqrt(),
-            q_ld: w as u32,
-            k_off: 0,
-            v_off: w as u32,
-            kv_ld: 2 * w as u32,
-            kv_seq_rows: 0,
-            mask_mode: 1,
-            out_ld: w as u32,
-            ..Default::default()
-        };
+        let p = cross_attention(nq, m, heads, dh);
         let mut rec = Recorder::new();
         rec.attention(&qb, &kb, &mb, &out, p);
         run(ctx, &mut rec);

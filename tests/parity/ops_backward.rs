@@ -3,13 +3,13 @@
 //! (`Linear::backward_input` and the activations' backward), the LayerNorm input gradient
 //! (`LayerNorm::backward`) and attention backward (`Attention::backward`), masked or not.
 
-use dmc::gpu::kernels::{AttentionParams, AttnBwdParams, GemmParams, LnBwdParams, Recorder, Resid};
+use dmc::gpu::kernels::{AttnBwdParams, GemmParams, LnBwdParams, Recorder, Resid};
 use dmc::gpu::Act;
 use dmc::testing::ops::{self, AttnLayout};
 use dmc::testing::tol;
 
 use crate::engine::*;
-use crate::ops::run;
+use crate::ops::{cross_attention, fused_attention, run};
 
 /// `dX = (dY W) * act'(z)`, W `[n_out, k_in]` read transposed, accumulating or not.
 fn transposed_gemm_backward(e: &Engine) {
@@ -116,22 +116,7 @@ fn attention_backward(e: &Engine) {
         let grad = ctx.buffer(n * 3 * w).unwrap();
         let stats = ctx.buffer(2 * n * heads + 3).unwrap();
         ctx.poison(&grad);
-        let fwd = AttentionParams {
-            seqs: seqs as u32,
-            lq: l as u32,
-            lk: l as u32,
-            heads: heads as u32,
-            dh: dh as u32,
-            scale: 1.0 / (dh as f32).sqrt(),
-            q_ld: 3 * w as u32,
-            k_off: w as u32,
-            v_off: 2 * w as u32,
-            kv_ld: 3 * w as u32,
-            kv_seq_rows: l as u32,
-            mask_mode: masked as u32,
-            out_ld: w as u32,
-            ..Default::default()
-        };
+        let fwd = fused_attention(seqs, l, heads, dh, masked);
         let bp = AttnBwdParams {
             do_ld: w as u32,
             dq_ld: 3 * w as u32,
@@ -175,20 +160,7 @@ fn attention_backward(e: &Engine) {
         let grad = ctx.buffer(nq * w).unwrap();
         let stats = ctx.buffer(2 * nq * heads).unwrap();
         ctx.poison(&grad);
-        let fwd = AttentionParams {
-            seqs: 1,
-            lq: nq as u32,
-            lk: m as u32,
-            heads: heads as u32,
-            dh: dh as u32,
-            scale: 1.0 / (dh as f32).sqrt(),
-            q_ld: w as u32,
-            v_off: w as u32,
-            kv_ld: 2 * w as u32,
-            mask_mode: 1,
-            out_ld: w as u32,
-            ..Default::default()
-        };
+        let fwd = cross_attention(nq, m, heads, dh);
         let bp = AttnBwdParams { do_ld: w as u32, dq_ld: w as u32, ..AttnBwdParams::from_forward(&fwd) };
         let mut rec = Recorder::new();
         rec.attention_bwd(&qb, &kb, &mb, &dab, &grad, &stats, bp, false);

@@ -31,16 +31,7 @@ pub fn each_type(e: &Engine, method: &str, cases: &[Case]) {
             let norm = Normalizer { shift: vec![0.1; d], scale: vec![0.8; d] };
             let inp = real_label_inputs(&mut r, &arch, rows, m, 3);
             let ch = chunk(&arch, &inp, 77);
-            let g = Guidance {
-                scale: 1.5,
-                window: (200, 700),
-                iters: 2,
-                classifier: &Pull,
-                normalizer: &norm,
-                per_scene: 1 << 40,
-                has_scenes: false,
-                correct_x0: None,
-            };
+            let g = pull(&norm, 1.5, (200, 700), 2);
             let mlp = matches!(arch, ArchConfig::Mlp(_));
             for &(case, kind, clip, cfg, cg, inpaint) in cases {
                 if inpaint && !mlp {
