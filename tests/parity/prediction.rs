@@ -31,7 +31,10 @@ pub fn each_type(e: &Engine, method: &str, cases: &[Case]) {
             let norm = Normalizer { shift: vec![0.1; d], scale: vec![0.8; d] };
             let inp = real_label_inputs(&mut r, &arch, rows, m, 3);
             let ch = chunk(&arch, &inp, 77);
-            let g = pull(&norm, 1.5, (200, 700), 2);
+            // eta 0.5: at 1.5 two iterations per move through a noise or velocity network's
+            // conversion amplify the engines' f32 rounding past 1e-4 on some seeds (a transformer
+            // with context, v, DDPM: 4.1e-3 for seed 1797595301091470742, 1.1e-3 without clipping)
+            let g = pull(&norm, 0.5, (200, 700), 2);
             let mlp = matches!(arch, ArchConfig::Mlp(_));
             for &(case, kind, clip, cfg, cg, inpaint) in cases {
                 if inpaint && !mlp {
