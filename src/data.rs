@@ -10,7 +10,7 @@
 mod io;
 pub mod npy;
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 
 use serde::{Deserialize, Serialize};
 
@@ -45,6 +45,9 @@ pub struct Dataset {
     pub label_names: Vec<String>,
     /// Task-specific tensors with a leading N axis: name -> (shape `[N, ...]`, values).
     pub extra: BTreeMap<String, (Vec<usize>, Vec<f32>)>,
+    /// The names of the `extra` tensors that hold integers (ids, seeds, categories): files store
+    /// them as I64 (`<i8` in .npy); a file's integer tensors come back in this set.
+    pub integer_extra: BTreeSet<String>,
 }
 
 /// The JSON kept under [`META_KEY`].
@@ -185,6 +188,7 @@ impl Dataset {
                     (name.clone(), (s, take(v, per)))
                 })
                 .collect(),
+            integer_extra: self.integer_extra.clone(),
         }
     }
 

@@ -1,6 +1,10 @@
 //! dmc — controllable trajectory generation with diffusion modal coupling.
 //!
-//! See `SPEC.md` in the shared folder for the contract each module cites.
+//!
+//! The method, the samplers and the determinism contract are explained in `docs/method.md`,
+//! the files dmc reads and writes in `docs/formats.md`, the modules in `docs/architecture.md`.
+//! [`options`] holds the sampling and evaluation options the command line and the Python
+//! package share; [`sampler::Sampler`] runs a [`sampler::Request`] on a [`backend::Backend`].
 pub mod analytic;
 pub mod backend;
 pub mod bench;
@@ -12,6 +16,7 @@ pub mod guidance;
 pub mod limits;
 pub mod model;
 pub mod nn;
+pub mod options;
 pub mod output;
 pub mod prior;
 pub mod process;

@@ -212,7 +212,12 @@ fn checkpoint_seeds() -> Vec<Vec<u8>> {
     });
     let params = init_weights(&arch, 3);
     let adam = AdamW::new(OptimConfig::default(), &params);
-    let meta = CheckpointMeta { step: 2, config: serde_json::json!({"steps": 4}), losses: vec![1.0, 0.5] };
+    let meta = CheckpointMeta {
+        step: 2,
+        config: serde_json::json!({"steps": 4}),
+        losses: vec![1.0, 0.5],
+        lrs: vec![0.1, 0.2],
+    };
     let c = Checkpoint { meta, params: params.clone(), ema: params, adam };
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("c.ckpt");

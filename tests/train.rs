@@ -91,6 +91,7 @@ fn resume_from_a_checkpoint_is_bit_identical() {
     .err()
     .unwrap();
     assert!(err.to_string().contains("different training configuration"), "{err}");
+    assert!(err.to_string().contains("`batch` is 64 in the checkpoint, 32 in this run"), "{err}");
 }
 
 /// Issue #12: each prediction type trains against its own target (SPEC §1.4a). The first step's
@@ -196,6 +197,45 @@ fn cli_resume_matches_an_uninterrupted_run() {
     let wb = dmc::model::ModelFile::load(p.join("resumed.safetensors")).unwrap().model.weights;
     assert!(wa == wb, "resumed model differs");
     assert_eq!(std::fs::read_to_string(p.join("resumed.loss.csv")).unwrap(), csv);
+}
+
+/// Issue #16: a larger --steps extends a run from its checkpoint. With the checkpoint inside the
+/// warm-up (whose rates do not depend on the run's length) the extended run is bit for bit the
+/// run planned at the longer length from the start; a refused resume names the field.
+#[test]
+fn cli_resume_with_more_steps_extends_the_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path();
+    let common = [
+        "train", "--task", "toy2d", "-n", "1000", "--arch", "mlp", "--hidden", "8", "--blocks", "1",
+        "--batch-size", "16", "--train-steps", "50", "--warmup", "20", "--seed", "2",
+    ];
+    let run = |extra: &[&str]| {
+        let mut a: Vec<&str> = common.to_vec();
+        a.extend(extra);
+        dmc(&a, p)
+    };
+    let (code, _, err) = run(&["--steps", "24", "--checkpoint-every", "10", "-o", "short.safetensors"]);
+    assert_eq!(code, 0, "{err}");
+    assert_eq!(Checkpoint::load(&p.join("short.ckpt")).unwrap().meta.step, 20);
+    let (code, _, err) = run(&["--steps", "40", "-o", "long.safetensors"]);
+    assert_eq!(code, 0, "{err}");
+    let (code, _, err) = run(&["--steps", "40", "--resume", "short.ckpt", "-o", "extended.safetensors"]);
+    assert_eq!(code, 0, "{err}");
+    let w = |f: &str| dmc::model::ModelFile::load(p.join(f)).unwrap().model.weights;
+    assert!(w("long.safetensors") == w("extended.safetensors"), "the extended run differs");
+    let csv = |f: &str| std::fs::read_to_string(p.join(f)).unwrap();
+    assert_eq!(csv("extended.loss.csv"), csv("long.loss.csv"));
+    assert_eq!(csv("long.loss.csv").lines().count(), 41);
+    // fewer steps than the checkpoint has done, or another field, is refused by name
+    let (code, _, err) = run(&["--steps", "12", "--resume", "short.ckpt", "-o", "x.safetensors"]);
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("at step 20, outside 1..=12"), "{err}");
+    let (code, _, err) =
+        run(&["--steps", "40", "--lr", "0.01", "--resume", "short.ckpt", "-o", "x.safetensors"]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("`optim.lr` is"), "{err}");
+    assert!(!p.join("x.safetensors").exists());
 }
 
 fn write_data(p: &Path, name: &str, x: Vec<f32>, labels: Vec<u32>, k: usize) {

@@ -14,8 +14,10 @@ use dmc::sampler::Method;
 use dmc::task::Task;
 use dmc::{Error, Result};
 
-use super::eval_cmd::{report_json, task_for, EvalFlags};
-use super::sample_cmd::{load_model, make_backend, parse_list, parse_window, EngineFlags};
+use dmc::options::eval::{report_json, task_for, EvalFlags};
+use dmc::options::{load_model, parse_list, parse_window, EngineFlags};
+
+use super::sample_cmd::make_backend;
 
 #[derive(ClapArgs, Debug)]
 pub struct Args {
@@ -162,7 +164,7 @@ pub fn run(a: Args) -> Result<()> {
     ];
     for (path, plain, (method, scales)) in groups {
         let Some(path) = path else { continue };
-        let (loaded, name) = load_model(path)?;
+        let (loaded, name) = load_model(path.map(PathBuf::as_path))?;
         let task = task_for(task, a.horizon, &loaded.model)?;
         let model = models.len();
         models.push((loaded, name, task));

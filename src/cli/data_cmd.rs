@@ -18,9 +18,13 @@ pub struct Args {
     /// Seed of the generator.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Output: a .safetensors file, or a directory (of .npy files) when the name has no extension.
+    /// Output: a .safetensors file, or a directory (of .npy files) when the name has no extension
+    /// (tensors and dtypes: docs/formats.md).
     #[arg(short, long)]
     output: PathBuf,
+    /// Print a JSON summary on stdout.
+    #[arg(long)]
+    json: bool,
 }
 
 pub fn run(a: Args) -> Result<()> {
@@ -36,6 +40,20 @@ pub fn run(a: Args) -> Result<()> {
         data.save_npy_dir(&a.output)?;
     }
     let counts = data.mode_counts();
+    if a.json {
+        let tensors: Vec<&str> = ["x", "labels"]
+            .into_iter()
+            .chain(data.ctx.as_ref().map(|_| "ctx"))
+            .chain(data.ctx_mask.as_ref().map(|_| "ctx_mask"))
+            .chain(data.cond.as_ref().map(|_| "cond"))
+            .chain(data.extra.keys().map(String::as_str))
+            .collect();
+        super::out::line(serde_json::json!({
+            "output": a.output, "task": a.task, "samples": data.len(), "dim": data.dim, "modes": data.k,
+            "label_names": data.label_names, "counts_per_mode": counts, "seed": a.seed, "tensors": tensors,
+        }));
+        return Ok(());
+    }
     eprintln!(
         "wrote {} samples of {} (D = {}) to {}; per mode {counts:?}",
         data.len(),

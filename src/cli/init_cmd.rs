@@ -29,7 +29,7 @@ pub struct ArchFlags {
     /// Denoiser architecture.
     #[arg(long, value_enum)]
     pub arch: Option<ArchKind>,
-    /// Data dimension D.
+    /// Data dimension D (`dmc train`: the data's by default).
     #[arg(long)]
     pub dim: Option<usize>,
     /// mlp: hidden width H.
@@ -134,9 +134,12 @@ pub struct Args {
     /// the velocity (v); samplers convert it to x0 (stored as the metadata key `prediction`).
     #[arg(long, value_enum, default_value_t = Prediction::X0)]
     prediction: Prediction,
-    /// Output model file (.safetensors).
+    /// Output model file (.safetensors; tensors and metadata: docs/formats.md).
     #[arg(short, long)]
     output: PathBuf,
+    /// Print a JSON summary on stdout.
+    #[arg(long)]
+    json: bool,
 }
 
 /// The `prior` metadata object for a geometric prior.
@@ -214,6 +217,13 @@ pub fn run(a: Args) -> Result<()> {
     model.save(&a.output, dtype)?;
     let params: usize = model.weights.values().map(|t| t.len()).sum();
     let loaded = ModelFile::load(&a.output)?;
-    eprintln!("wrote {} ({params} parameters, {})", a.output.display(), loaded.hash);
+    if a.json {
+        super::out::line(json!({
+            "output": a.output, "model_hash": loaded.hash, "parameters": params, "dim": dim,
+            "modes": model.prior.k, "arch": model.meta.arch, "prediction": model.meta.prediction,
+        }));
+    } else {
+        eprintln!("wrote {} ({params} parameters, {})", a.output.display(), loaded.hash);
+    }
     Ok(())
 }

@@ -11,12 +11,19 @@ mod sample_cmd;
 mod schedule_cmd;
 mod train_cmd;
 
-use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+
+use clap::{CommandFactory, Parser, Subcommand};
 use dmc::Result;
+
+/// Where `--help` sends a reader for what the flags mean.
+const DOCS: &str = "The method (the coupled process, samplers, guidance, prediction types, determinism) is \
+explained in docs/method.md and every file dmc reads or writes in docs/formats.md, in the dmc \
+repository; README.md has worked examples.";
 
 /// Controllable trajectory generation with diffusion modal coupling.
 #[derive(Parser, Debug)]
-#[command(name = "dmc", version, about, long_about = None, propagate_version = true)]
+#[command(name = "dmc", version, about, long_about = None, propagate_version = true, after_help = DOCS)]
 pub struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -26,13 +33,15 @@ pub struct Cli {
 #[allow(clippy::large_enum_variant)]
 #[derive(Subcommand, Debug)]
 enum Command {
-    /// Generate trajectories for chosen modes (SPEC §1.7, §5).
+    /// Generate trajectories for chosen modes (docs/method.md, "Sampling"; outputs: docs/formats.md).
+    #[command(after_help = DOCS)]
     Sample(sample_cmd::Args),
-    /// Print a noise schedule's tables and a sampling subsequence (SPEC §1.1, §1.3).
+    /// Print a noise schedule's tables and a sampling subsequence (docs/method.md, "The schedule").
     Schedule(schedule_cmd::Args),
-    /// Build a mixture prior and print its geometry and separation report (SPEC §1.5).
+    /// Build a mixture prior and print its geometry and separation report (docs/method.md, "The prior").
     Prior(prior_cmd::Args),
-    /// Train a denoiser with the modal-coupled (or a baseline) objective (SPEC §1.4).
+    /// Train a denoiser with the modal-coupled (or a baseline) objective (docs/method.md, "Training").
+    #[command(after_help = DOCS)]
     Train(train_cmd::Args),
     /// List the GPU adapters wgpu sees, with features and limits.
     Devices(DevicesArgs),
@@ -40,10 +49,61 @@ enum Command {
     Data(data_cmd::Args),
     /// Sample every mode of a model and score it with a task's metrics (and a plot).
     Eval(eval_cmd::Args),
-    /// Compare coupling with classifier and classifier-free guidance on a task: one table (SPEC §5).
+    /// Compare coupling with classifier and classifier-free guidance on a task: one table.
     Bench(bench_cmd::Args),
     /// Write a model with seeded random weights of a given architecture (benchmarks, interop).
     Init(init_cmd::Args),
+    /// Print a shell completion script (e.g. `dmc completions bash > /etc/bash_completion.d/dmc`).
+    Completions(CompletionsArgs),
+    /// Print the manual page (roff), or write one page per command to --dir.
+    Man(ManArgs),
+}
+
+#[derive(clap::Args, Debug)]
+struct CompletionsArgs {
+    /// The shell to complete for.
+    #[arg(value_enum)]
+    shell: clap_complete::Shell,
+}
+
+#[derive(clap::Args, Debug)]
+struct ManArgs {
+    /// Write `dmc.1` and `dmc-COMMAND.1` for every command into this directory instead.
+    #[arg(long)]
+    dir: Option<PathBuf>,
+}
+
+fn completions(a: CompletionsArgs) -> Result<()> {
+    let mut out = Vec::new();
+    clap_complete::generate(a.shell, &mut Cli::command(), "dmc", &mut out);
+    out::bytes(&out);
+    Ok(())
+}
+
+/// The roff page of `cmd` and its file name (`dmc.1`, `dmc-sample.1`).
+fn man_page(cmd: clap::Command) -> Result<(String, Vec<u8>)> {
+    let man = clap_mangen::Man::new(cmd);
+    let mut page = Vec::new();
+    man.render(&mut page).map_err(|e| dmc::Error::invalid(format!("man: {e}")))?;
+    Ok((man.get_filename(), page))
+}
+
+fn man(a: ManArgs) -> Result<()> {
+    // built, so every command knows its display name (`dmc-sample`)
+    let mut cmd = Cli::command().disable_help_subcommand(true);
+    cmd.build();
+    let Some(dir) = a.dir else {
+        out::bytes(&man_page(cmd)?.1);
+        return Ok(());
+    };
+    std::fs::create_dir_all(&dir).map_err(|e| dmc::Error::io(&dir, e))?;
+    let pages: Vec<clap::Command> = cmd.get_subcommands().cloned().chain([cmd.clone()]).collect();
+    for page in pages {
+        let (name, bytes) = man_page(page)?;
+        dmc::output::write_file_atomic(&dir.join(name), &bytes)?;
+    }
+    eprintln!("wrote dmc.1 and {} command pages to {}", cmd.get_subcommands().count(), dir.display());
+    Ok(())
 }
 
 #[derive(clap::Args, Debug)]
@@ -65,5 +125,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Train(a) => train_cmd::run(a),
         Command::Eval(a) => eval_cmd::run(a),
         Command::Bench(a) => bench_cmd::run(a),
+        Command::Completions(a) => completions(a),
+        Command::Man(a) => man(a),
     }
 }

@@ -9,3 +9,11 @@ pub fn line(s: impl std::fmt::Display) {
         std::process::exit(0);
     }
 }
+
+/// Write raw bytes to stdout (a completion script, a man page); a closed pipe ends quietly.
+pub fn bytes(b: &[u8]) {
+    let mut o = std::io::stdout().lock();
+    if o.write_all(b).and_then(|_| o.flush()).is_err() {
+        std::process::exit(0);
+    }
+}

@@ -41,7 +41,8 @@ pub struct Args {
     /// A built-in task to generate training data from (its recipe gives every default).
     #[arg(long, conflicts_with = "data")]
     task: Option<String>,
-    /// User data: safetensors (`x [N,D]`, `labels [N]`, optional `ctx`, `ctx_mask`, `cond`) or a directory of .npy.
+    /// User data: safetensors (`x [N,D]`, `labels [N]`, optional `ctx`, `ctx_mask`, `cond`) or a
+    /// directory of .npy (docs/formats.md); --dim defaults to the data's D.
     #[arg(long)]
     data: Option<PathBuf>,
     /// maze: plan horizon H (D = 6 H; the recipe's mlp takes D from it) [default: 128].
@@ -119,10 +120,12 @@ pub struct Args {
     /// Write a checkpoint every N steps (to --checkpoint).
     #[arg(long)]
     checkpoint_every: Option<usize>,
-    /// Checkpoint file [default: OUTPUT.ckpt].
+    /// Checkpoint file [default: the output with its extension replaced: `-o a.safetensors`
+    /// checkpoints to `a.ckpt`].
     #[arg(long)]
     checkpoint: Option<PathBuf>,
-    /// Continue from a checkpoint written with the same configuration.
+    /// Continue from a checkpoint written with the same configuration; a larger --steps extends
+    /// the run (the learning-rate schedule then follows the new length from the checkpoint on).
     #[arg(long)]
     resume: Option<PathBuf>,
     /// CPU threads [default: one per core].
@@ -131,7 +134,8 @@ pub struct Args {
     /// Weight dtype of the model file.
     #[arg(long, value_enum, default_value_t = DtypeArg::F32)]
     dtype: DtypeArg,
-    /// Output model file; the loss curve goes beside it as OUTPUT.loss.csv.
+    /// Output model file; the loss curve goes beside it with the extension `.loss.csv`
+    /// (`-o a.safetensors` writes `a.loss.csv`).
     #[arg(short, long)]
     output: PathBuf,
     /// Print a JSON summary.
@@ -153,7 +157,9 @@ pub fn run(a: Args) -> Result<()> {
     };
     data.validate()?;
     let arch: ArchConfig = if a.arch.arch.is_some() {
-        a.arch.config()?
+        let mut flags = a.arch.clone();
+        flags.dim = flags.dim.or(Some(data.dim));
+        flags.config()?
     } else {
         let mut arch = rec.as_ref().map(|r| r.arch.clone()).ok_or_else(|| {
             Error::invalid("--arch mlp|transformer is required (only built-in tasks have a default recipe)")

@@ -62,7 +62,8 @@ impl Dataset {
     }
 
     /// The safetensors bytes of this data set: `x` F32, `labels` I64, `ctx` F32,
-    /// `ctx_mask` BOOL, `cond` F32, extras F32, and `k` / label names as metadata.
+    /// `ctx_mask` BOOL, `cond` F32, extras F32 (I64 for [`Dataset::integer_extra`]), and `k` /
+    /// label names as metadata.
     pub fn to_safetensors(&self) -> Result<Vec<u8>> {
         let n = self.len();
         let mut t: Vec<(String, Raw)> = vec![
@@ -80,7 +81,11 @@ impl Dataset {
             t.push(("cond".into(), Raw::f32(vec![n, *c], v)));
         }
         for (name, (shape, v)) in &self.extra {
-            t.push((name.clone(), Raw::f32(shape.clone(), v)));
+            let raw = match self.integer_extra.contains(name) {
+                true => Raw::i64(shape.clone(), &as_integers(v)),
+                false => Raw::f32(shape.clone(), v),
+            };
+            t.push((name.clone(), raw));
         }
         let meta = DataMeta { k: Some(self.k), label_names: self.label_names.clone() };
         let info = HashMap::from([(META_KEY.to_string(), serde_json::to_string(&meta).expect("plain JSON"))]);
@@ -96,7 +101,8 @@ impl Dataset {
     }
 
     /// Validate and write the data set as a directory of `.npy` files (`x.npy` `<f4`,
-    /// `labels.npy` `<i8`, `ctx_mask.npy` `|b1`, the rest `<f4`) and `meta.json`; each
+    /// `labels.npy` and integer extras `<i8`, `ctx_mask.npy` `|b1`, the rest `<f4`) and
+    /// `meta.json`; each
     /// file is written atomically. The directory is created if needed.
     pub fn save_npy_dir(&self, dir: impl AsRef<Path>) -> Result<()> {
         let dir = dir.as_ref();
@@ -116,11 +122,20 @@ impl Dataset {
             put("cond.npy", npy::encode_f32(&[n, *c], v))?;
         }
         for (name, (shape, v)) in &self.extra {
-            put(&format!("{name}.npy"), npy::encode_f32(shape, v))?;
+            let bytes = match self.integer_extra.contains(name) {
+                true => npy::encode_i64(shape, &as_integers(v)),
+                false => npy::encode_f32(shape, v),
+            };
+            put(&format!("{name}.npy"), bytes)?;
         }
         let meta = DataMeta { k: Some(self.k), label_names: self.label_names.clone() };
         put("meta.json", serde_json::to_vec_pretty(&meta).expect("plain JSON"))
     }
+}
+
+/// The values of an integer tensor (held as f32, so exact up to 2^24) as integers.
+fn as_integers(v: &[f32]) -> Vec<i64> {
+    v.iter().map(|&x| x as i64).collect()
 }
 
 /// Prefix a data error's message with the file it concerns.
@@ -282,9 +297,11 @@ fn assemble(
         }
         None => None,
     };
+    let integer_extra =
+        extra.iter().filter(|(_, t)| matches!(t.values, Values::Int(_))).map(|(n, _)| n.clone()).collect();
     let extra = extra.into_iter().map(|(name, t)| (name, (t.shape.clone(), t.floats()))).collect();
     let label_names = if meta.label_names.is_empty() { default_label_names(k) } else { meta.label_names };
-    Ok(Dataset { dim, x: x.floats(), labels, k, ctx, ctx_mask, cond, label_names, extra })
+    Ok(Dataset { dim, x: x.floats(), labels, k, ctx, ctx_mask, cond, label_names, extra, integer_extra })
 }
 
 /// Read `x` from `stem.npy` and the other tensors from the sidecars `stem.labels.npy` (or

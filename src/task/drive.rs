@@ -369,6 +369,7 @@ impl Task for Drive {
             ("scene_seed".to_string(), (vec![n, 4], seeds)),
             ("layout".to_string(), (vec![n], layout)),
         ]);
+        d.integer_extra = ["scene_seed".to_string(), "layout".to_string()].into();
         Ok(d)
     }
 

@@ -274,6 +274,7 @@ impl Task for Maze {
         data.cond = Some((4, cond));
         data.extra.insert("maze".into(), (vec![n, 1], maze));
         data.extra.insert("episode_goal".into(), (vec![n, 2], goal));
+        data.integer_extra.insert("maze".into());
         Ok(data)
     }
 

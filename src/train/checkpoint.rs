@@ -42,6 +42,9 @@ pub struct CheckpointMeta {
     pub config: serde_json::Value,
     /// Mean loss of every step done so far.
     pub losses: Vec<f64>,
+    /// The learning rate of every step done so far (absent in older checkpoints).
+    #[serde(default)]
+    pub lrs: Vec<f64>,
 }
 
 /// Everything needed to continue a run.

@@ -124,6 +124,30 @@ fn check_checkpoint(c: &Checkpoint, net: &Denoiser<f32>, cfg: &TrainConfig) -> R
     Ok(())
 }
 
+/// The first field (dotted path) where a checkpoint's configuration differs from this run's,
+/// with both values; `steps` may differ (a larger `--steps` extends the run).
+fn config_difference(ckpt: &serde_json::Value, run: &serde_json::Value) -> Option<String> {
+    fn walk(path: &str, a: &serde_json::Value, b: &serde_json::Value) -> Option<String> {
+        use serde_json::Value::Object;
+        if let (Object(x), Object(y)) = (a, b) {
+            let keys: std::collections::BTreeSet<&String> = x.keys().chain(y.keys()).collect();
+            return keys.into_iter().find_map(|k| {
+                let p = if path.is_empty() { k.clone() } else { format!("{path}.{k}") };
+                match (x.get(k), y.get(k)) {
+                    _ if p == "steps" => None,
+                    (Some(u), Some(v)) => walk(&p, u, v),
+                    (u, v) => {
+                        let show = |w: Option<&serde_json::Value>| w.map_or("absent".into(), |w| w.to_string());
+                        Some(format!("`{p}` is {} in the checkpoint, {} in this run", show(u), show(v)))
+                    }
+                }
+            });
+        }
+        (a != b).then(|| format!("`{path}` is {a} in the checkpoint, {b} in this run"))
+    }
+    walk("", ckpt, run)
+}
+
 /// Train `net` in place on normalised `data` (x already normalised, labels < k) with `prior`
 /// (normalised space), optionally resuming from a checkpoint. `progress(step, loss)` is called
 /// after each step.
@@ -177,25 +201,31 @@ pub fn train(
         return Err(Error::data("the model's context (ctx_dim) and the data's `ctx` must come together"));
     }
     let config_json = serde_json::to_value(cfg).map_err(|e| Error::invalid(e.to_string()))?;
-    let (mut params, mut ema, mut adam, mut losses, start) = match resume {
+    let (mut params, mut ema, mut adam, mut losses, mut lrs, start) = match resume {
         Some(c) => {
-            if c.meta.config != config_json {
-                return Err(Error::invalid(
-                    "--resume: the checkpoint was made with a different training configuration",
-                ));
+            if let Some(field) = config_difference(&c.meta.config, &config_json) {
+                return Err(Error::invalid(format!(
+                    "--resume: the checkpoint was made with a different training configuration: {field}"
+                )));
             }
             check_checkpoint(&c, net, cfg)?;
             net.load_from(&c.params)?;
             let s = c.meta.step;
-            (c.params, c.ema, c.adam, c.meta.losses, s)
+            // the rates the checkpointed steps ran with (a checkpoint without them: its own length's)
+            let lrs = if c.meta.lrs.len() == s {
+                c.meta.lrs
+            } else {
+                let total = c.meta.config["steps"].as_u64().map_or(cfg.steps, |t| t as usize);
+                (0..s).map(|i| learning_rate(&cfg.optim, i, total)).collect()
+            };
+            (c.params, c.ema, c.adam, c.meta.losses, lrs, s)
         }
         None => {
             let p = net.to_weights();
             let adam = AdamW::new(cfg.optim.clone(), &p);
-            (p.clone(), p, adam, Vec::new(), 0)
+            (p.clone(), p, adam, Vec::new(), Vec::new(), 0)
         }
     };
-    let mut lrs: Vec<f64> = (0..start).map(|s| learning_rate(&cfg.optim, s, cfg.steps)).collect();
     let (b, n) = (cfg.batch, data.len());
     let t_max = schedule.train_steps();
     let (cd, ctx_shape) = (data.cond.as_ref().map_or(0, |c| c.0), data.ctx.as_ref().map(|c| (c.0, c.1)));
@@ -264,8 +294,12 @@ pub fn train(
         progress(s + 1, loss);
         if let Some(c) = &checkpoint {
             if c.every > 0 && (s + 1) % c.every == 0 && s + 1 < cfg.steps {
-                let meta =
-                    CheckpointMeta { step: s + 1, config: config_json.clone(), losses: losses.clone() };
+                let meta = CheckpointMeta {
+                    step: s + 1,
+                    config: config_json.clone(),
+                    losses: losses.clone(),
+                    lrs: lrs.clone(),
+                };
                 Checkpoint { meta, params: params.clone(), ema: ema.clone(), adam: adam.clone() }
                     .save(c.path)?;
             }

@@ -1,0 +1,188 @@
+//! `dmc eval`'s options ([`EvalCommand`]) and the evaluation flags `dmc bench` shares
+//! ([`EvalFlags`]); the Python package's `dmc.eval` parses the same flags.
+
+use std::path::PathBuf;
+
+use clap::{Args, Parser, ValueEnum};
+use serde_json::json;
+
+use super::{load_model, EngineFlags, GuidanceFlags};
+use crate::error::{Error, Result};
+use crate::eval::{check_options, evaluate, EvalOptions, EvalReport, HELD_OUT_SEED};
+use crate::model::{LoadedModel, ModelFile};
+use crate::process::SamplerKind;
+use crate::sampler::{Method, Modes, Request};
+use crate::schedule::Spacing;
+use crate::task::{task_with, Task};
+
+/// What an evaluation samples and scores against (shared by `dmc eval` and `dmc bench`).
+#[derive(Args, Debug, Clone)]
+pub struct EvalFlags {
+    /// Reverse update rule.
+    #[arg(long, value_enum, default_value_t = SamplerKind::Ddpm)]
+    pub sampler: SamplerKind,
+    /// Sampling steps [default: all T].
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// Placement of the sampling steps.
+    #[arg(long, value_enum, default_value_t = Spacing::Trailing)]
+    pub spacing: Spacing,
+    /// DDIM's eta.
+    #[arg(long, default_value_t = 0.0)]
+    pub eta_ddim: f64,
+    /// Inpaint the coordinates the task ties to its condition (maze: start and goal).
+    #[arg(long)]
+    pub inpaint: bool,
+    /// Samples per mode.
+    #[arg(long, default_value_t = 1000)]
+    pub per_mode: usize,
+    /// Sampling seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Size of the held-out data set generated for the energy distance and precision/recall.
+    #[arg(long, default_value_t = 4000)]
+    pub held_out: usize,
+    /// Seed of the held-out data (differs from training's default data seed 0).
+    #[arg(long, default_value_t = HELD_OUT_SEED)]
+    pub held_out_seed: u64,
+    /// Held-out scenes to sample (tasks with scene context or a start/goal condition).
+    #[arg(long, default_value_t = 32)]
+    pub scenes: usize,
+    /// Skip the data reference (a second held-out draw scored like the samples: the data's own
+    /// rates and the precision/recall ceiling, the `data` row).
+    #[arg(long)]
+    pub no_reference: bool,
+}
+
+impl EvalFlags {
+    /// The evaluation these flags ask for, with a method and its guidance settings.
+    pub fn options(
+        &self,
+        method: Method,
+        scale: f64,
+        window: Option<(usize, usize)>,
+        iters: usize,
+    ) -> EvalOptions {
+        EvalOptions {
+            method,
+            sampler: self.sampler,
+            steps: self.steps,
+            spacing: self.spacing,
+            eta_ddim: self.eta_ddim,
+            guidance_scale: scale,
+            guidance_window: window,
+            guidance_iters: iters,
+            inpaint: self.inpaint,
+            per_mode: self.per_mode,
+            seed: self.seed,
+            held_out: self.held_out,
+            held_out_seed: self.held_out_seed,
+            scenes: self.scenes,
+            reference: !self.no_reference,
+        }
+    }
+}
+
+/// The task `name` sized for `model` (maze: the horizon is D / 6 unless given).
+pub fn task_for(name: &str, horizon: Option<usize>, model: &ModelFile) -> Result<Box<dyn Task>> {
+    let d = model.meta.arch.dim();
+    let horizon = match (name, horizon) {
+        ("maze", None) if d % 6 == 0 => Some(d / 6),
+        (_, h) => h,
+    };
+    task_with(name, horizon)
+}
+
+/// The `--json` line of one evaluation (what `dmc.eval` returns as a dict).
+pub fn report_json(name: &str, hash: &str, o: &EvalOptions, r: &EvalReport) -> serde_json::Value {
+    json!({
+        "model": name,
+        "model_hash": hash,
+        "options": o,
+        "metrics": serde_json::from_str::<serde_json::Value>(&r.metrics.to_json()).unwrap_or_default(),
+        "network_evaluations": { "forward_rows": r.summary.forward_rows, "backward_rows": r.summary.backward_rows },
+        "seconds": r.summary.seconds,
+        "seconds_per_trajectory": r.summary.seconds / r.summary.trajectories.max(1) as f64,
+    })
+}
+
+/// The name a value of a clap enum goes by on the command line (`coupled`, `dpm++2m`).
+pub fn flag_name<T: ValueEnum>(v: &T) -> String {
+    v.to_possible_value().map_or_else(String::new, |p| p.get_name().to_string())
+}
+
+/// `dmc eval`'s flags: a model, a task, a method and what to sample.
+#[derive(Args, Debug, Clone)]
+pub struct EvalCommand {
+    /// Model file [default: the embedded toy2d model].
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Built-in task whose labeller and metrics score the samples.
+    #[arg(long)]
+    pub task: String,
+    /// maze: plan horizon H [default: the model's D / 6].
+    #[arg(long)]
+    pub horizon: Option<usize>,
+    /// How modes are controlled.
+    #[arg(long, value_enum, default_value_t = Method::Coupled)]
+    pub method: Method,
+    #[command(flatten)]
+    pub guidance: GuidanceFlags,
+    #[command(flatten)]
+    pub sampling: EvalFlags,
+    #[command(flatten)]
+    pub engine: EngineFlags,
+}
+
+/// [`EvalCommand`] as a command line of its own (the Python package's `dmc.eval`).
+#[derive(Parser, Debug)]
+#[command(name = "dmc eval", no_binary_name = true, disable_help_flag = true)]
+pub struct EvalCommandLine {
+    #[command(flatten)]
+    pub flags: EvalCommand,
+}
+
+/// One finished evaluation.
+pub struct EvalRun {
+    pub loaded: LoadedModel,
+    /// The model's name (its path, or the embedded model's name).
+    pub name: String,
+    pub task: Box<dyn Task>,
+    pub options: EvalOptions,
+    pub report: EvalReport,
+    /// Which engine `--backend auto` took, when it chose.
+    pub backend_note: Option<String>,
+}
+
+impl EvalRun {
+    /// The `--json` line of this evaluation.
+    pub fn json(&self) -> serde_json::Value {
+        report_json(&self.name, &self.loaded.hash, &self.options, &self.report)
+    }
+}
+
+impl EvalCommand {
+    /// Check everything, open the engine, sample and score.
+    pub fn run(&self) -> Result<EvalRun> {
+        let (loaded, name) = load_model(self.model.as_deref())?;
+        let task = task_for(&self.task, self.horizon, &loaded.model)?;
+        if self.guidance.classifier.is_some() {
+            return Err(Error::invalid(
+                "dmc eval guides --method cg with --task's own classifier; drop --classifier",
+            ));
+        }
+        let mut req = Request::new(Modes::Counts(Vec::new()));
+        self.guidance.apply(&mut req)?;
+        let o = self.sampling.options(
+            self.method,
+            self.guidance.guidance_scale,
+            req.guidance_window,
+            req.guidance_iters,
+        );
+        // before opening an engine, so the error stays one line
+        check_options(&loaded.model, task.as_ref(), &o)?;
+        let (mut backend, backend_note) = self.engine.open(&loaded.model)?;
+        let report = evaluate(&loaded.model, task.as_ref(), backend.as_mut(), &o)?;
+        Ok(EvalRun { loaded, name, task, options: o, report, backend_note })
+    }
+}
