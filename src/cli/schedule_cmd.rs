@@ -1,49 +1,24 @@
 use clap::Args as ClapArgs;
-use dmc::schedule::{Schedule, ScheduleKind, Spacing};
+use dmc::options::tables::ScheduleCommand;
 use dmc::Result;
-use serde_json::json;
 
 #[derive(ClapArgs, Debug)]
 pub struct Args {
-    /// Number of training steps T (>= 1).
-    #[arg(long, default_value_t = 1000)]
-    train_steps: usize,
-    /// Beta schedule.
-    #[arg(long, value_enum, default_value_t = ScheduleKind::Linear)]
-    schedule: ScheduleKind,
-    /// Sampling steps S (1..=T); all T when absent.
-    #[arg(long)]
-    steps: Option<usize>,
-    /// Placement of the S sampling steps in 1..=T.
-    #[arg(long, value_enum, default_value_t = Spacing::Trailing)]
-    spacing: Spacing,
+    #[command(flatten)]
+    schedule: ScheduleCommand,
     /// Print one JSON object with arrays indexed by t = 1..T.
     #[arg(long)]
     json: bool,
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let s = Schedule::new(a.schedule, a.train_steps)?;
-    let t_max = s.train_steps();
-    let ts = s.timesteps(a.steps.unwrap_or(t_max), a.spacing)?;
-    let col = |f: &dyn Fn(usize) -> f64| (1..=t_max).map(f).collect::<Vec<f64>>();
     if a.json {
-        let v = json!({
-            "schedule": a.schedule,
-            "train_steps": t_max,
-            "spacing": a.spacing,
-            "betas": col(&|t| s.beta(t)),
-            "alphas_cumprod": col(&|t| s.abar(t)),
-            "eta": col(&|t| s.eta(t)),
-            "c0": col(&|t| s.c0(t)),
-            "c1": col(&|t| s.c1(t)),
-            "cmu": col(&|t| s.cmu(t)),
-            "posterior_variance": col(&|t| s.posterior_variance(t)),
-            "timesteps": ts,
-        });
-        super::out::line(format_args!("{v}"));
+        super::out::line(format_args!("{}", a.schedule.json()?));
         return Ok(());
     }
+    let (s, ts) = a.schedule.build()?;
+    let t_max = s.train_steps();
+    let a = a.schedule;
     super::out::line(format_args!("schedule {:?}, T = {t_max}", a.schedule));
     super::out::line(format_args!("  beta_1 = {:.6e}, beta_T = {:.6e}", s.beta(1), s.beta(t_max)));
     super::out::line(format_args!(

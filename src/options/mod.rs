@@ -8,6 +8,7 @@
 //! memory (the Python package's `dmc.sample`); [`eval::EvalCommand`] is `dmc eval`'s.
 
 pub mod eval;
+pub mod tables;
 
 use std::path::{Path, PathBuf};
 
