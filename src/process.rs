@@ -19,11 +19,11 @@ pub enum SamplerKind {
     Ddpm,
     /// DDIM with `eta_ddim` in [0, 1] (0: deterministic).
     Ddim,
-    /// DPM-Solver++ (Lu et al. 2022), data prediction, second order multistep (SPEC §1.3a).
+    /// DPM-Solver++ (Lu et al. 2022), data prediction, second order multistep (docs/method.md, "Sampling").
     #[serde(rename = "dpm++2m")]
     #[value(name = "dpm++2m")]
     DpmPp2m,
-    /// Its stochastic variant (SDE-DPM-Solver++ 2M), noise from Philox stream i (SPEC §1.3a).
+    /// Its stochastic variant (SDE-DPM-Solver++ 2M), noise from Philox stream i.
     #[serde(rename = "dpm++2m-sde")]
     #[value(name = "dpm++2m-sde")]
     DpmPp2mSde,

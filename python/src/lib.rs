@@ -64,12 +64,15 @@ fn func_of(cmd: &clap::Command) -> String {
     cmd.get_name().strip_prefix("dmc ").unwrap_or(cmd.get_name()).to_string()
 }
 
-/// Parse `argv` as the command `C`; clap's error becomes one line, as the CLI prints it first.
+/// Parse `argv` as the command `C`; clap's error (its first paragraph, before the usage line)
+/// becomes one line.
 fn parse<C: Parser>(argv: Vec<String>) -> PyResult<C> {
     C::try_parse_from(argv).map_err(|e| {
         let text = e.to_string();
-        let line = text.lines().next().unwrap_or_default();
-        DmcError::new_err(line.strip_prefix("error: ").unwrap_or(line).to_string())
+        let first = text.split("\n\n").next().unwrap_or_default();
+        let line: Vec<&str> = first.lines().map(str::trim).filter(|l| !l.is_empty()).collect();
+        let line = line.join(" ");
+        DmcError::new_err(line.strip_prefix("error: ").unwrap_or(&line).to_string())
     })
 }
 

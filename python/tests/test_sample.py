@@ -86,7 +86,8 @@ def test_errors_raise_with_the_cli_message(cli, tmp_path, kwargs, flags):
     assert code in (1, 2)
     with pytest.raises(dmc.DmcError) as e:
         dmc.sample(**kwargs)
-    assert str(e.value) == err.splitlines()[0].removeprefix("error: ")
+    first = " ".join(line.strip() for line in err.split("\n\n")[0].splitlines() if line.strip())
+    assert str(e.value) == first.removeprefix("error: ")
     assert not (tmp_path / "x.safetensors").exists()
 
 

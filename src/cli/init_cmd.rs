@@ -23,7 +23,7 @@ pub enum DtypeArg {
     F16,
 }
 
-/// Architecture flags shared by `dmc init` and `dmc train` (SPEC §2).
+/// Architecture flags shared by `dmc init` and `dmc train` (docs/formats.md, "Model files").
 #[derive(ClapArgs, Debug, Clone)]
 pub struct ArchFlags {
     /// Denoiser architecture.

@@ -20,7 +20,7 @@ use super::init_cmd::{assemble, ArchFlags, DtypeArg};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum PriorKind {
-    /// Simplex or sphere means of radius --delta (SPEC §1.5).
+    /// Simplex or sphere means of radius --delta (docs/method.md, "The prior").
     Geometric,
     /// Per-mode means and scales of the normalised training data ("EM").
     Empirical,
@@ -54,7 +54,7 @@ pub struct Args {
     /// Seed of the generated training data.
     #[arg(long, default_value_t = 0)]
     data_seed: u64,
-    /// Training objective (SPEC §1.4).
+    /// Training objective (docs/method.md, "Training").
     #[arg(long, value_enum, default_value_t = Objective::Coupled)]
     objective: Objective,
     /// What the network learns to output: the clean sample (x0), the noise (eps) or the

@@ -35,10 +35,10 @@ pub enum Method {
     Unimodal,
     /// A conditional model given the requested mode as its label, from N(0, I), one pass.
     Conditional,
-    /// Classifier-free guidance on a conditional model with scale `--guidance-scale` (SPEC §1.7).
+    /// Classifier-free guidance on a conditional model with scale `--guidance-scale`.
     Cfg,
     /// Classifier guidance: plain DDPM from N(0, I) steered by the task's differentiable
-    /// classifier with scale `--guidance-scale` (eta) (SPEC §1.7).
+    /// classifier with scale `--guidance-scale` (eta).
     Cg,
 }
 
