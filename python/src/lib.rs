@@ -45,8 +45,10 @@ fn command_line<C: CommandFactory>(kwargs: Option<&Bound<'_, PyDict>>) -> PyResu
             continue;
         }
         let text = if value.is_instance_of::<PyList>() || value.is_instance_of::<PyTuple>() {
-            let parts: Vec<String> =
-                value.try_iter()?.map(|v| v.and_then(|v| v.str().map(|s| s.to_string()))).collect::<PyResult<_>>()?;
+            let parts: Vec<String> = value
+                .try_iter()?
+                .map(|v| v.and_then(|v| v.str().map(|s| s.to_string())))
+                .collect::<PyResult<_>>()?;
             parts.join(",")
         } else if value.is_instance_of::<pyo3::types::PyBool>() {
             return Err(PyTypeError::new_err(format!("{name} takes a value, not a bool")));

@@ -137,7 +137,8 @@ fn config_difference(ckpt: &serde_json::Value, run: &serde_json::Value) -> Optio
                     _ if p == "steps" => None,
                     (Some(u), Some(v)) => walk(&p, u, v),
                     (u, v) => {
-                        let show = |w: Option<&serde_json::Value>| w.map_or("absent".into(), |w| w.to_string());
+                        let show =
+                            |w: Option<&serde_json::Value>| w.map_or("absent".into(), |w| w.to_string());
                         Some(format!("`{p}` is {} in the checkpoint, {} in this run", show(u), show(v)))
                     }
                 }
