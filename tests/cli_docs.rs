@@ -183,13 +183,17 @@ fn completions_and_man_pages() {
     assert_eq!(std::fs::read_dir(dir.path().join("pages")).unwrap().count(), COMMANDS.len() + 1);
 }
 
+/// A command line written as one string.
+fn words(s: &str) -> Vec<&str> {
+    s.split_whitespace().collect()
+}
+
 #[test]
 fn data_init_and_train_polish() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path();
     // `dmc data --json` and integer fields stored as integers
-    let line =
-        ok(&["data", "--task", "maze", "--horizon", "8", "-n", "30", "-o", "maze.safetensors", "--json"], p);
+    let line = ok(&words("data --task maze --horizon 8 -n 30 -o maze.safetensors --json"), p);
     let v: serde_json::Value = serde_json::from_str(line.trim()).unwrap();
     assert_eq!(
         (v["samples"].as_u64(), v["dim"].as_u64(), v["modes"].as_u64()),
@@ -205,73 +209,23 @@ fn data_init_and_train_polish() {
     let maze = &back.extra["maze"].1;
     assert!(maze.iter().zip(&back.labels).all(|(&m, &l)| m == l as f32), "the maze ids came back changed");
     // `dmc init --json`
-    let line = ok(
-        &[
-            "init",
-            "--arch",
-            "mlp",
-            "--dim",
-            "2",
-            "--hidden",
-            "8",
-            "--blocks",
-            "1",
-            "--modes",
-            "4",
-            "-o",
-            "m.safetensors",
-            "--json",
-        ],
-        p,
-    );
+    let line =
+        ok(&words("init --arch mlp --dim 2 --hidden 8 --blocks 1 --modes 4 -o m.safetensors --json"), p);
     let v: serde_json::Value = serde_json::from_str(line.trim()).unwrap();
     assert_eq!(v["arch"]["kind"], "mlp");
     assert!(
         v["model_hash"].as_str().unwrap().starts_with("sha256:") && v["parameters"].as_u64().unwrap() > 0
     );
-    // `train --data` takes D from the data
-    ok(&["data", "--task", "toy2d", "-n", "400", "-o", "toy.safetensors"], p);
-    let common = [
-        "train",
-        "--data",
-        "toy.safetensors",
-        "--arch",
-        "mlp",
-        "--hidden",
-        "8",
-        "--blocks",
-        "1",
-        "--steps",
-        "3",
-        "--batch-size",
-        "16",
-        "--train-steps",
-        "20",
-    ];
-    ok(&[&common[..], &["-o", "t.safetensors"]].concat(), p);
+    // `train --data` takes D from the data; a --dim that disagrees is refused
+    ok(&words("data --task toy2d -n 400 -o toy.safetensors"), p);
+    let train = "train --data toy.safetensors --arch mlp --hidden 8 --blocks 1 --steps 3 --batch-size 16 --train-steps 20";
+    ok(&words(&format!("{train} -o t.safetensors")), p);
     assert_eq!(dmc::model::ModelFile::load(p.join("t.safetensors")).unwrap().model.meta.arch.dim(), 2);
-    let (code, _, err) = dmc(&[&common[..], &["--dim", "3", "-o", "u.safetensors"]].concat(), p);
+    let (code, _, err) = dmc(&words(&format!("{train} --dim 3 -o u.safetensors")), p);
     assert_eq!(code, 1, "{err}");
     assert!(err.contains("D = 2 columns, expected D = 3"), "{err}");
     // eval names its method and sampler as the flags do
-    let out = ok(
-        &[
-            "eval",
-            "--task",
-            "toy2d",
-            "--per-mode",
-            "20",
-            "--steps",
-            "3",
-            "--held-out",
-            "100",
-            "--no-reference",
-            "--sampler",
-            "dpm++2m",
-            "--backend",
-            "cpu",
-        ],
-        p,
-    );
+    let eval = "eval --task toy2d --per-mode 20 --steps 3 --held-out 100 --no-reference --sampler dpm++2m --backend cpu";
+    let out = ok(&words(eval), p);
     assert!(out.lines().next().unwrap().contains(", coupled dpm++2m, 20 per mode"), "{out}");
 }

@@ -206,27 +206,9 @@ fn cli_resume_matches_an_uninterrupted_run() {
 fn cli_resume_with_more_steps_extends_the_run() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path();
-    let common = [
-        "train",
-        "--task",
-        "toy2d",
-        "-n",
-        "1000",
-        "--arch",
-        "mlp",
-        "--hidden",
-        "8",
-        "--blocks",
-        "1",
-        "--batch-size",
-        "16",
-        "--train-steps",
-        "50",
-        "--warmup",
-        "20",
-        "--seed",
-        "2",
-    ];
+    let common = "train --task toy2d -n 1000 --arch mlp --hidden 8 --blocks 1 --batch-size 16 \
+                  --train-steps 50 --warmup 20 --seed 2";
+    let common: Vec<&str> = common.split_whitespace().collect();
     let run = |extra: &[&str]| {
         let mut a: Vec<&str> = common.to_vec();
         a.extend(extra);

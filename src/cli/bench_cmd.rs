@@ -132,7 +132,7 @@ pub fn run(a: Args) -> Result<()> {
                 })
                 .collect::<Result<Vec<_>>>()?;
             let steps: Vec<Option<usize>> = match &a.sampler_steps {
-                None => vec![a.sampling.steps],
+                None => vec![a.sampling.chain.steps],
                 Some(s) => parse_list::<usize>("--sampler-steps", s)?.into_iter().map(Some).collect(),
             };
             Some((samplers, steps))
@@ -240,7 +240,7 @@ pub fn run(a: Args) -> Result<()> {
             task,
             a.sampling.per_mode,
             a.sampling.seed,
-            a.sampling.steps.map_or("all steps".to_string(), |s| format!("{s} steps")),
+            a.sampling.chain.steps.map_or("all steps".to_string(), |s| format!("{s} steps")),
             backend
         ));
         super::out::line(markdown_table(&lines).trim_end());

@@ -6,30 +6,18 @@ use std::path::PathBuf;
 use clap::{Args, Parser, ValueEnum};
 use serde_json::json;
 
-use super::{load_model, EngineFlags, GuidanceFlags};
+use super::{load_model, ChainFlags, EngineFlags, GuidanceFlags};
 use crate::error::{Error, Result};
 use crate::eval::{check_options, evaluate, EvalOptions, EvalReport, HELD_OUT_SEED};
 use crate::model::{LoadedModel, ModelFile};
-use crate::process::SamplerKind;
 use crate::sampler::{Method, Modes, Request};
-use crate::schedule::Spacing;
 use crate::task::{task_with, Task};
 
 /// What an evaluation samples and scores against (shared by `dmc eval` and `dmc bench`).
 #[derive(Args, Debug, Clone)]
 pub struct EvalFlags {
-    /// Reverse update rule.
-    #[arg(long, value_enum, default_value_t = SamplerKind::Ddpm)]
-    pub sampler: SamplerKind,
-    /// Sampling steps [default: all T].
-    #[arg(long)]
-    pub steps: Option<usize>,
-    /// Placement of the sampling steps.
-    #[arg(long, value_enum, default_value_t = Spacing::Trailing)]
-    pub spacing: Spacing,
-    /// DDIM's eta.
-    #[arg(long, default_value_t = 0.0)]
-    pub eta_ddim: f64,
+    #[command(flatten)]
+    pub chain: ChainFlags,
     /// Inpaint the coordinates the task ties to its condition (maze: start and goal).
     #[arg(long)]
     pub inpaint: bool,
@@ -65,10 +53,10 @@ impl EvalFlags {
     ) -> EvalOptions {
         EvalOptions {
             method,
-            sampler: self.sampler,
-            steps: self.steps,
-            spacing: self.spacing,
-            eta_ddim: self.eta_ddim,
+            sampler: self.chain.sampler,
+            steps: self.chain.steps,
+            spacing: self.chain.spacing,
+            eta_ddim: self.chain.eta_ddim,
             guidance_scale: scale,
             guidance_window: window,
             guidance_iters: iters,

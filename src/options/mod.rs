@@ -200,17 +200,9 @@ pub fn model_task(model: &ModelFile, flag: &str) -> Result<Box<dyn Task>> {
     eval::task_for(name, None, model)
 }
 
-/// Every flag that shapes a sampling request, `dmc sample`'s and `dmc.sample`'s.
+/// The reverse chain's flags, shared by `dmc sample` and `dmc eval` / `dmc bench`.
 #[derive(Args, Debug, Clone)]
-pub struct SampleFlags {
-    /// Model file (.safetensors) [default: the embedded toy2d model].
-    #[arg(long)]
-    pub model: Option<PathBuf>,
-    /// How modes are controlled.
-    #[arg(long, value_enum, default_value_t = Method::Coupled)]
-    pub method: Method,
-    #[command(flatten)]
-    pub guidance: GuidanceFlags,
+pub struct ChainFlags {
     /// Reverse update rule.
     #[arg(long, value_enum, default_value_t = SamplerKind::Ddpm)]
     pub sampler: SamplerKind,
@@ -223,6 +215,21 @@ pub struct SampleFlags {
     /// DDIM's eta in [0, 1] (0: deterministic).
     #[arg(long, default_value_t = 0.0)]
     pub eta_ddim: f64,
+}
+
+/// Every flag that shapes a sampling request, `dmc sample`'s and `dmc.sample`'s.
+#[derive(Args, Debug, Clone)]
+pub struct SampleFlags {
+    /// Model file (.safetensors) [default: the embedded toy2d model].
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// How modes are controlled.
+    #[arg(long, value_enum, default_value_t = Method::Coupled)]
+    pub method: Method,
+    #[command(flatten)]
+    pub guidance: GuidanceFlags,
+    #[command(flatten)]
+    pub chain: ChainFlags,
     /// One mode index I, or `all` for every mode [default: a mixture by the model's weights].
     #[arg(long)]
     pub mode: Option<String>,
@@ -327,10 +334,10 @@ impl SampleFlags {
         let mut req = Request::new(self.modes(model.prior.k)?);
         req.method = self.method;
         self.guidance.apply(&mut req)?;
-        req.sampler = self.sampler;
-        req.steps = self.steps;
-        req.spacing = self.spacing;
-        req.eta_ddim = self.eta_ddim;
+        req.sampler = self.chain.sampler;
+        req.steps = self.chain.steps;
+        req.spacing = self.chain.spacing;
+        req.eta_ddim = self.chain.eta_ddim;
         req.seed = self.seed;
         req.clip_x0 = self.clip_x0;
         req.batch_size = self.batch_size;
