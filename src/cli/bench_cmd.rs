@@ -14,8 +14,10 @@ use dmc::sampler::Method;
 use dmc::task::Task;
 use dmc::{Error, Result};
 
-use super::eval_cmd::{report_json, task_for, EvalFlags};
-use super::sample_cmd::{load_model, make_backend, parse_list, parse_window, EngineFlags};
+use dmc::options::eval::{report_json, task_for, EvalFlags};
+use dmc::options::{load_model, parse_list, parse_window, EngineFlags};
+
+use super::sample_cmd::make_backend;
 
 #[derive(ClapArgs, Debug)]
 pub struct Args {
@@ -131,7 +133,7 @@ pub fn run(a: Args) -> Result<()> {
                 })
                 .collect::<Result<Vec<_>>>()?;
             let steps: Vec<Option<usize>> = match &a.sampler_steps {
-                None => vec![a.sampling.steps],
+                None => vec![a.sampling.chain.steps],
                 Some(s) => parse_list::<usize>("--sampler-steps", s)?.into_iter().map(Some).collect(),
             };
             Some((samplers, steps))
@@ -164,7 +166,7 @@ pub fn run(a: Args) -> Result<()> {
         groups.push((Some(p), Method::Conditional, (Method::Cfg, &cfg[..])));
     }
     for (path, plain, (method, scales)) in groups {
-        let (loaded, name) = load_model(path)?;
+        let (loaded, name) = load_model(path.map(PathBuf::as_path))?;
         let task = task_for(task, a.horizon, &loaded.model)?;
         let o = |m: Method, scale: f64, guided: bool| o(task.as_ref(), m, scale, guided);
         let model = models.len();
@@ -243,7 +245,7 @@ pub fn run(a: Args) -> Result<()> {
             task,
             a.sampling.per_mode,
             a.sampling.seed,
-            a.sampling.steps.map_or("all steps".to_string(), |s| format!("{s} steps")),
+            a.sampling.chain.steps.map_or("all steps".to_string(), |s| format!("{s} steps")),
             backend
         ));
         super::out::line(markdown_table(&lines).trim_end());

@@ -20,7 +20,7 @@ use super::init_cmd::{assemble, ArchFlags, DtypeArg};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum PriorKind {
-    /// Simplex or sphere means of radius --delta (SPEC §1.5).
+    /// Simplex or sphere means of radius --delta (docs/method.md, "The prior").
     Geometric,
     /// Per-mode means and scales of the normalised training data ("EM").
     Empirical,
@@ -41,7 +41,8 @@ pub struct Args {
     /// A built-in task to generate training data from (its recipe gives every default).
     #[arg(long, conflicts_with = "data")]
     task: Option<String>,
-    /// User data: safetensors (`x [N,D]`, `labels [N]`, optional `ctx`, `ctx_mask`, `cond`) or a directory of .npy.
+    /// User data: safetensors (`x [N,D]`, `labels [N]`, optional `ctx`, `ctx_mask`, `cond`) or a
+    /// directory of .npy (docs/formats.md); --dim defaults to the data's D.
     #[arg(long)]
     data: Option<PathBuf>,
     /// maze: plan horizon H (D = 6 H; the recipe's mlp takes D from it) [default: 128].
@@ -53,7 +54,7 @@ pub struct Args {
     /// Seed of the generated training data.
     #[arg(long, default_value_t = 0)]
     data_seed: u64,
-    /// Training objective (SPEC §1.4).
+    /// Training objective (docs/method.md, "Training").
     #[arg(long, value_enum, default_value_t = Objective::Coupled)]
     objective: Objective,
     /// What the network learns to output: the clean sample (x0), the noise (eps) or the
@@ -124,10 +125,12 @@ pub struct Args {
     /// Write a checkpoint every N steps (to --checkpoint).
     #[arg(long)]
     checkpoint_every: Option<usize>,
-    /// Checkpoint file [default: OUTPUT.ckpt].
+    /// Checkpoint file [default: the output with its extension replaced: `-o a.safetensors`
+    /// checkpoints to `a.ckpt`].
     #[arg(long)]
     checkpoint: Option<PathBuf>,
-    /// Continue from a checkpoint written with the same configuration.
+    /// Continue from a checkpoint written with the same configuration; a larger --steps extends
+    /// the run (the learning-rate schedule then follows the new length from the checkpoint on).
     #[arg(long)]
     resume: Option<PathBuf>,
     /// CPU threads [default: one per core].
@@ -136,7 +139,8 @@ pub struct Args {
     /// Weight dtype of the model file.
     #[arg(long, value_enum, default_value_t = DtypeArg::F32)]
     dtype: DtypeArg,
-    /// Output model file; the loss curve goes beside it as OUTPUT.loss.csv.
+    /// Output model file; the loss curve goes beside it with the extension `.loss.csv`
+    /// (`-o a.safetensors` writes `a.loss.csv`).
     #[arg(short, long)]
     output: PathBuf,
     /// Print a JSON summary.
@@ -184,7 +188,9 @@ pub fn run(a: Args) -> Result<()> {
         data = only_mode(&data, m)?;
     }
     let arch: ArchConfig = if a.arch.arch.is_some() {
-        a.arch.config()?
+        let mut flags = a.arch.clone();
+        flags.dim = flags.dim.or(Some(data.dim));
+        flags.config()?
     } else {
         let mut arch = rec.as_ref().map(|r| r.arch.clone()).ok_or_else(|| {
             Error::invalid("--arch mlp|transformer is required (only built-in tasks have a default recipe)")
