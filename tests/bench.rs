@@ -113,7 +113,9 @@ fn bench_lines_are_the_evaluations_they_stand_for_with_honest_costs() {
     std::fs::write(p.join("lines.jsonl"), &out).unwrap();
     let stored = ok(&["bench", "--from", "lines.jsonl"], p);
     let rows: Vec<&str> = stored.lines().collect();
-    assert_eq!(rows.len(), 2 + 7 + 1, "{stored}");
+    // header, 7 lines, the data row, then a blank line and the coupled : cfg : cg time ratio
+    assert_eq!(rows.len(), 2 + 7 + 1 + 2, "{stored}");
+    assert!(rows[11].contains("coupled : cfg : cg = ") && rows[11].contains(" = 1 : "), "{stored}");
     // 12 samples a mode are too few for precision and recall (20 a side), enough for covariances
     assert!(
         rows[0].starts_with("| method | scale | accuracy | spurious | energy | cov ratio 1 | cov ratio 2 |"),
