@@ -1,6 +1,10 @@
-//! SIGINT / SIGTERM / SIGHUP (Ctrl-C, Slurm preemption, a closed terminal): every temporary
-//! output file registered here is removed and the process exits with 128 + the signal number
-//! (130, 143, 129), so an interrupted run leaves nothing behind (issue #14).
+//! SIGINT / SIGTERM / SIGHUP (Ctrl-C, Slurm preemption or requeue, a closed terminal): every
+//! temporary file registered here is removed and the process exits with 128 + the signal number
+//! (130, 143, 129), so an interrupted run leaves no half-written output (issue #14).
+//!
+//! A resumable output's state (its fixed `.partial` files and journal, `output` module) is not
+//! registered for removal: it is consistent at every instant, so it stays for the rerun, and the
+//! handler says on stderr where it is kept.
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -10,10 +14,15 @@ use signal_hook::consts::{SIGHUP, SIGINT, SIGTERM};
 use signal_hook::iterator::Signals;
 
 static PARTIALS: Mutex<BTreeSet<PathBuf>> = Mutex::new(BTreeSet::new());
+static RESUMABLE: Mutex<BTreeSet<PathBuf>> = Mutex::new(BTreeSet::new());
 static INSTALL: Once = Once::new();
 
 fn partials() -> MutexGuard<'static, BTreeSet<PathBuf>> {
     PARTIALS.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn resumable() -> MutexGuard<'static, BTreeSet<PathBuf>> {
+    RESUMABLE.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 /// Handle SIGINT, SIGTERM and SIGHUP on a watcher thread from now on (idempotent). Returns
@@ -28,6 +37,13 @@ pub fn install() -> bool {
                     let files = partials();
                     for p in files.iter() {
                         let _ = std::fs::remove_file(p);
+                    }
+                    for j in resumable().iter() {
+                        eprintln!(
+                            "interrupted by signal {sig}: the finished chunks are kept ({}); run the same \
+                             command again to continue",
+                            j.display()
+                        );
                     }
                     std::process::exit(128 + sig);
                 }
@@ -46,6 +62,16 @@ pub fn track(path: &Path) {
 /// `path` is renamed or removed: a signal no longer concerns it.
 pub fn forget(path: &Path) {
     partials().remove(path);
+}
+
+/// A resumable output's journal at `journal`: kept on a signal, and named in the message.
+pub fn note_resumable(journal: &Path) {
+    resumable().insert(journal.to_path_buf());
+}
+
+/// The resumable output of `journal` is finished or given up.
+pub fn forget_resumable(journal: &Path) {
+    resumable().remove(journal);
 }
 
 /// Hold off signal handling (the removal of temporary files) while the guard lives: renames

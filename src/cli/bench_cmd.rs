@@ -194,7 +194,7 @@ pub fn run(a: Args) -> Result<()> {
     for (i, p) in plans.iter().enumerate() {
         let (loaded, name, task) = &models[p.model];
         if engine.as_ref().is_none_or(|(m, _)| *m != p.model) {
-            engine = Some((p.model, make_backend(&a.engine, &loaded.model)?));
+            engine = Some((p.model, make_backend(&a.engine, &loaded.model, false)?));
         }
         let backend = &mut engine.as_mut().expect("opened above").1;
         let scale = match (p.scale, &sweep) {

@@ -144,7 +144,7 @@ pub fn run(a: Args) -> Result<()> {
     let o = a.sampling.options(a.method, a.guidance.guidance_scale, req.guidance_window, req.guidance_iters);
     // before opening an engine, so the error stays one line
     check_options(&loaded.model, task.as_ref(), &o)?;
-    let mut backend = make_backend(&a.engine, &loaded.model)?;
+    let mut backend = make_backend(&a.engine, &loaded.model, false)?;
     let r = evaluate(&loaded.model, task.as_ref(), backend.as_mut(), &o)?;
     if let Some(p) = &a.plot {
         task.plot(

@@ -5,9 +5,12 @@ mod bench_cmd;
 mod data_cmd;
 mod eval_cmd;
 mod init_cmd;
+mod merge_cmd;
 mod out;
 mod prior_cmd;
+mod progress;
 mod sample_cmd;
+mod sample_out;
 mod schedule_cmd;
 mod train_cmd;
 
@@ -44,6 +47,8 @@ enum Command {
     Bench(bench_cmd::Args),
     /// Write a model with seeded random weights of a given architecture (benchmarks, interop).
     Init(init_cmd::Args),
+    /// Assemble the shards of one `dmc sample` request into one output, in global index order.
+    Merge(merge_cmd::Args),
 }
 
 #[derive(clap::Args, Debug)]
@@ -65,5 +70,6 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Train(a) => train_cmd::run(a),
         Command::Eval(a) => eval_cmd::run(a),
         Command::Bench(a) => bench_cmd::run(a),
+        Command::Merge(a) => merge_cmd::run(a),
     }
 }

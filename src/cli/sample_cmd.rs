@@ -1,5 +1,3 @@
-use std::collections::BTreeMap;
-use std::io::IsTerminal;
 use std::path::PathBuf;
 
 use clap::{Args as ClapArgs, ValueEnum};
@@ -8,13 +6,17 @@ use dmc::gpu::{AdapterChoice, GpuBackend, Precision, NO_ADAPTER};
 use dmc::guidance::TaskSurrogate;
 use dmc::model::{LoadedModel, ModelFile};
 use dmc::nn::Denoiser;
-use dmc::output::{OutputFormat, SampleWriter};
+use dmc::output::OutputFormat;
 use dmc::process::SamplerKind;
-use dmc::sampler::{load_scenes, CpuBackend, Method, ModelSpec, Modes, Request, Sampler};
+use dmc::sampler::{parse_scenes, CpuBackend, Method, ModelSpec, Modes, Request, Sampler};
 use dmc::schedule::Spacing;
 use dmc::task::{task_with, Task};
 use dmc::{Error, Result};
 use serde_json::json;
+use sha2::{Digest, Sha256};
+
+use super::progress::{LogFlags, Progress};
+use super::sample_out;
 
 /// The embedded default model (a small toy2d mlp), so `dmc sample` runs with no arguments.
 pub const DEFAULT_MODEL: &[u8] =
@@ -88,15 +90,27 @@ pub struct Args {
     /// Print per-kernel device times (GPU adapters with timestamp queries).
     #[arg(long)]
     profile: bool,
-    /// This run's shard `I/N` of the global trajectory index space (concatenated shards equal one run).
-    #[arg(long)]
+    /// This run's shard `I/N` of the global trajectory index space (concatenated shards equal one
+    /// run), or `auto`: from the scheduler (SLURM_ARRAY_TASK_ID with SLURM_ARRAY_TASK_COUNT or
+    /// MIN/MAX, JOB_COMPLETION_INDEX with --shard-count, or DMC_SHARD=I/N; docs/cluster.md).
+    #[arg(long, value_name = "I/N|auto")]
     shard: Option<String>,
+    /// --shard auto: the number of shards (Kubernetes Indexed Jobs; a resubmitted Slurm task)
+    /// [env: DMC_SHARD_COUNT].
+    #[arg(long, value_name = "N")]
+    shard_count: Option<usize>,
     /// Output file: .safetensors (samples, modes, scene, metadata) or .npy (+ sidecars).
     #[arg(short, long, default_value = "samples.safetensors")]
     output: PathBuf,
+    /// Do not keep resumable state: no journal beside the output, no "already complete" check;
+    /// an interrupted run leaves nothing and starts from zero.
+    #[arg(long)]
+    no_resume: bool,
     /// Print a JSON summary on stdout.
     #[arg(long)]
     json: bool,
+    #[command(flatten)]
+    log: LogFlags,
 }
 
 pub fn parse_list<T: std::str::FromStr>(flag: &str, s: &str) -> Result<Vec<T>> {
@@ -105,14 +119,14 @@ pub fn parse_list<T: std::str::FromStr>(flag: &str, s: &str) -> Result<Vec<T>> {
         .collect()
 }
 
-fn parse_shard(s: &str) -> Result<(usize, usize)> {
-    let bad = || Error::invalid(format!("--shard `{s}`: expected I/N with 0 <= I < N"));
-    let (i, n) = s.split_once('/').ok_or_else(bad)?;
-    let (i, n) = (i.trim().parse().map_err(|_| bad())?, n.trim().parse().map_err(|_| bad())?);
-    if n == 0 || i >= n {
-        return Err(bad());
+/// The shard of `--shard` (by hand or `auto`) and where it came from.
+fn resolve_shard(a: &Args) -> Result<Option<((usize, usize), String)>> {
+    match a.shard.as_deref() {
+        Some("auto") => dmc::shard::from_env(&|k| std::env::var(k).ok(), a.shard_count).map(Some),
+        _ if a.shard_count.is_some() => Err(Error::invalid("--shard-count goes with --shard auto")),
+        Some(s) => Ok(Some((dmc::shard::parse("--shard", s)?, format!("--shard {s}")))),
+        None => Ok(None),
     }
-    Ok((i, n))
 }
 
 /// Guidance flags shared by `dmc sample` and `dmc eval` (SPEC §1.7).
@@ -214,8 +228,8 @@ pub enum PrecisionArg {
     F16,
 }
 
-/// The engine the flags name; says on stderr which one `auto` took.
-pub fn make_backend(f: &EngineFlags, model: &ModelFile) -> Result<Box<dyn Backend>> {
+/// The engine the flags name; says on stderr which one `auto` took (unless `quiet`).
+pub fn make_backend(f: &EngineFlags, model: &ModelFile, quiet: bool) -> Result<Box<dyn Backend>> {
     dmc::limits::check_threads(f.threads)?;
     let cpu = || -> Result<Box<dyn Backend>> {
         if f.precision == PrecisionArg::F16 {
@@ -245,12 +259,16 @@ pub fn make_backend(f: &EngineFlags, model: &ModelFile) -> Result<Box<dyn Backen
         }
         BackendArg::Auto => match gpu(AdapterChoice::Auto)? {
             Some(g) => {
-                eprintln!("backend: {} (auto)", g.describe());
+                if !quiet {
+                    eprintln!("backend: {} (auto)", g.describe());
+                }
                 Ok(Box::new(g))
             }
             None => {
                 let b = cpu()?;
-                eprintln!("backend: {} (auto: no real GPU adapter)", b.describe());
+                if !quiet {
+                    eprintln!("backend: {} (auto: no real GPU adapter)", b.describe());
+                }
                 Ok(b)
             }
         },
@@ -310,8 +328,15 @@ pub fn run(a: Args) -> Result<()> {
             Error::invalid("--inpaint: the model's task has no condition to inpaint (only maze has)")
         })?);
     }
-    req.shard = a.shard.as_deref().map(parse_shard).transpose()?;
-    req.scenes = a.context.as_ref().map(|p| load_scenes(p)).transpose()?;
+    a.log.check()?;
+    let shard = resolve_shard(&a)?;
+    req.shard = shard.as_ref().map(|(s, _)| *s);
+    let mut context_hash = None;
+    if let Some(p) = &a.context {
+        let bytes = dmc::limits::read_safetensors(p)?;
+        context_hash = Some(format!("sha256:{:x}", Sha256::digest(&bytes)));
+        req.scenes = Some(parse_scenes(&bytes, &p.display().to_string())?);
+    }
     let spec = ModelSpec::from_model(model)?;
     // check the whole request before creating anything
     let lay = dmc::sampler::validate(&spec, &req)?;
@@ -321,45 +346,65 @@ pub fn run(a: Args) -> Result<()> {
         _ => None,
     };
     let classifier = classifier_task.as_deref().map(TaskSurrogate::new);
-    let mut backend = make_backend(&a.engine, model)?;
+    let mut backend = make_backend(&a.engine, model, a.log.quiet)?;
     backend.set_profiling(a.profile);
-
-    let mut meta = BTreeMap::new();
-    meta.insert("dmc_version".to_string(), env!("CARGO_PKG_VERSION").to_string());
-    meta.insert("model_hash".to_string(), loaded.hash.clone());
-    meta.insert("model".to_string(), model_name.clone());
-    meta.insert("seed".to_string(), a.seed.to_string());
-    meta.insert("request".to_string(), serde_json::to_string(&req).unwrap_or_default());
-    if let Some(c) = &a.context {
-        meta.insert("context".to_string(), c.display().to_string());
-    }
-    let mut writer = SampleWriter::create(&a.output, format, lay.len() as usize, spec.dim, meta)?;
-    let bar = if std::io::stderr().is_terminal() && !a.json {
-        let b = indicatif::ProgressBar::new(lay.len());
-        b.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{bar:40} {pos}/{len} trajectories [{elapsed_precise} < {eta_precise}]",
-            )
-            .unwrap(),
-        );
-        Some(b)
-    } else {
-        None
+    let engine = match (backend.describe().starts_with("cpu"), a.engine.precision) {
+        (true, _) => "cpu",
+        (false, PrecisionArg::F32) => "gpu f32",
+        (false, PrecisionArg::F16) => "gpu f16",
     };
+    let meta = sample_out::metadata(&sample_out::Described {
+        model_name: &model_name,
+        model_hash: &loaded.hash,
+        label_names: &model.meta.label_names,
+        req: &req,
+        lay: &lay,
+        engine,
+        context: a.context.as_deref().zip(context_hash.as_deref()),
+    });
+    let out = sample_out::Output { path: &a.output, format, rows: lay.len() as usize, dim: spec.dim, resumable: !a.no_resume };
+    if let Some((s, source)) = &shard {
+        a.log.detail(format!(
+            "shard {}/{} (from {source}): trajectories {}..{} of {}",
+            s.0,
+            s.1,
+            lay.start,
+            lay.end,
+            lay.total()
+        ));
+    }
+    if out.resumable && out.complete(&meta)? {
+        a.log.info(format!(
+            "{}: already complete for this request ({} trajectories); nothing to do",
+            a.output.display(),
+            lay.len()
+        ));
+        if a.json {
+            let v = json!({ "output": a.output, "already_complete": true, "trajectories": lay.len(),
+                "shard": req.shard.map(|(i, n)| format!("{i}/{n}")), "model_hash": loaded.hash });
+            super::out::line(format_args!("{v}"));
+        }
+        return Ok(());
+    }
+    let (mut writer, resumed) = out.open(meta, &a.log)?;
+    let progress = Progress::new(&a.log, a.json, "trajectories", lay.len(), resumed.rows as u64);
     let mut sampler = Sampler::new(&spec, backend.as_mut());
     if let Some(c) = &classifier {
         sampler = sampler.with_classifier(c);
     }
-    let summary =
-        sampler.run(&req, &mut |b| writer.write_rows(b.start, b.samples, b.modes, b.scene), &mut |done| {
-            if let Some(b) = &bar {
-                b.set_position(done)
-            }
-        })?;
+    let result = sampler.run_from(
+        &req,
+        resumed.rows as u64,
+        &mut |b| writer.write_rows(b.start, b.samples, b.modes, b.scene),
+        &mut |done| progress.set(done),
+    );
+    progress.finish();
+    let summary = match result {
+        Ok(s) => s,
+        Err(e) => return Err(sample_out::failed(writer, e, &a.log)),
+    };
+    let bookkeeping = writer.bookkeeping_seconds();
     writer.finish()?;
-    if let Some(b) = bar {
-        b.finish_and_clear();
-    }
     let profile = backend.take_profile();
     if a.profile && !a.json {
         match &profile {
@@ -372,27 +417,35 @@ pub fn run(a: Args) -> Result<()> {
             None => eprintln!("--profile: {} has no device timers", backend.describe()),
         }
     }
+    let per_traj = |x: u64| x as f64 / summary.trajectories.max(1) as f64;
     if a.json {
         let v = json!({
             "output": a.output,
             "model": model_name,
             "model_hash": loaded.hash,
             "trajectories": summary.trajectories,
+            "resumed_trajectories": resumed.rows,
+            "already_complete": false,
             "counts_per_mode": summary.counts_per_mode,
             "steps": summary.steps,
             "network_evaluations": { "forward_rows": summary.forward_rows, "backward_rows": summary.backward_rows },
             "seconds": summary.seconds,
             "seconds_per_trajectory": summary.seconds / summary.trajectories.max(1) as f64,
             "trajectory_steps_per_second": summary.trajectory_steps_per_second,
+            "resume_bookkeeping_seconds": bookkeeping,
             "backend": summary.backend,
-            "shard": a.shard,
+            "shard": req.shard.map(|(i, n)| format!("{i}/{n}")),
             "peak_rss_bytes": peak_rss_bytes(),
             "profile": profile,
         });
         super::out::line(format_args!("{v}"));
     } else {
-        eprintln!(
-            "wrote {} trajectories x {} steps to {} in {:.2} s ({:.3e} trajectory-steps/s; model {} {})",
+        let resumed_note = match resumed.rows {
+            0 => String::new(),
+            r => format!(" (after {r} kept from an earlier run)"),
+        };
+        a.log.info(format!(
+            "wrote {} trajectories{resumed_note} x {} steps to {} in {:.2} s ({:.3e} trajectory-steps/s; model {} {})",
             summary.trajectories,
             summary.steps,
             a.output.display(),
@@ -400,15 +453,22 @@ pub fn run(a: Args) -> Result<()> {
             summary.trajectory_steps_per_second,
             model_name,
             loaded.hash
-        );
-        eprintln!(
+        ));
+        a.log.info(format!(
             "network evaluations: {} forward rows, {} backward rows ({:.2} + {:.2} per trajectory); {:.3} ms per trajectory",
             summary.forward_rows,
             summary.backward_rows,
-            summary.forward_rows as f64 / summary.trajectories.max(1) as f64,
-            summary.backward_rows as f64 / summary.trajectories.max(1) as f64,
+            per_traj(summary.forward_rows),
+            per_traj(summary.backward_rows),
             1e3 * summary.seconds / summary.trajectories.max(1) as f64
-        );
+        ));
+    }
+    if out.resumable {
+        a.log.detail(format!(
+            "resume bookkeeping: {bookkeeping:.3} s of {:.2} s ({:.2}%)",
+            summary.seconds,
+            100.0 * bookkeeping / summary.seconds.max(1e-9)
+        ));
     }
     Ok(())
 }

@@ -100,8 +100,20 @@ impl NpyArray {
     }
 }
 
-/// Parse `.npy` bytes; `what` names the array in errors.
-pub fn parse(bytes: &[u8], what: &str) -> Result<NpyArray> {
+/// The header of an `.npy` file: shape, element type, and where the data starts.
+#[derive(Clone, Debug, PartialEq)]
+pub struct NpyHeader {
+    pub shape: Vec<usize>,
+    pub dtype: NpyDtype,
+    /// Byte offset of the data.
+    pub data_start: usize,
+    /// Bytes of data the shape and type need.
+    pub data_len: usize,
+}
+
+/// Parse the header at the start of `bytes` (the data need not follow); `what` names the array
+/// in errors.
+pub fn parse_header(bytes: &[u8], what: &str) -> Result<NpyHeader> {
     let bad = |m: String| Error::data(format!("{what}: {m}"));
     if bytes.len() < 10 || &bytes[..6] != MAGIC {
         return Err(bad("not a .npy file (bad magic)".into()));
@@ -134,12 +146,23 @@ pub fn parse(bytes: &[u8], what: &str) -> Result<NpyArray> {
         .iter()
         .try_fold(1usize, |a, &s| a.checked_mul(s))
         .ok_or_else(|| bad("shape overflows".into()))?;
-    let nbytes = n.checked_mul(dtype.size()).ok_or_else(|| bad(format!("shape {shape:?} overflows")))?;
-    let data = &bytes[end..];
-    if data.len() != nbytes {
-        return Err(bad(format!("shape {shape:?} needs {nbytes} data bytes, the file has {}", data.len())));
+    let data_len = n.checked_mul(dtype.size()).ok_or_else(|| bad(format!("shape {shape:?} overflows")))?;
+    Ok(NpyHeader { shape, dtype, data_start: end, data_len })
+}
+
+/// Parse `.npy` bytes; `what` names the array in errors.
+pub fn parse(bytes: &[u8], what: &str) -> Result<NpyArray> {
+    let h = parse_header(bytes, what)?;
+    let data = &bytes[h.data_start..];
+    if data.len() != h.data_len {
+        return Err(Error::data(format!(
+            "{what}: shape {:?} needs {} data bytes, the file has {}",
+            h.shape,
+            h.data_len,
+            data.len()
+        )));
     }
-    Ok(NpyArray { shape, dtype, data: data.to_vec() })
+    Ok(NpyArray { shape: h.shape, dtype: h.dtype, data: data.to_vec() })
 }
 
 /// Read and parse the `.npy` file at `path`.

@@ -496,8 +496,24 @@ impl<'a> Sampler<'a> {
         sink: &mut dyn FnMut(Block) -> Result<()>,
         progress: &mut dyn FnMut(u64),
     ) -> Result<Summary> {
+        self.run_from(req, 0, sink, progress)
+    }
+
+    /// [`Sampler::run`] from row `first` of the shard on (a resumed output holds the rows before
+    /// it): the chunks, and the [`Summary`]'s counts, cover rows `first..` only, and each row is
+    /// the same as in a whole run.
+    pub fn run_from(
+        &mut self,
+        req: &Request,
+        first: u64,
+        sink: &mut dyn FnMut(Block) -> Result<()>,
+        progress: &mut dyn FnMut(u64),
+    ) -> Result<Summary> {
         let t0 = Instant::now();
         let lay = layout(self.spec, req)?;
+        let rows = lay.len().checked_sub(first).ok_or_else(|| {
+            Error::invalid(format!("resume from row {first}: the shard has only {} rows", lay.len()))
+        })?;
         let plan = plan_of(self.spec, req)?;
         let d = self.spec.dim;
         let standard;
@@ -571,7 +587,7 @@ impl<'a> Sampler<'a> {
         let step = req.batch_size.min(self.backend.max_rows()).max(1) as u64;
         let mut counts = vec![0u64; self.spec.prior.k];
         let mut total = Counters::default();
-        let mut n = lay.start;
+        let mut n = lay.start + first;
         while n < lay.end {
             let scene = lay.scene_of(n);
             let scene_end = (scene + 1) * lay.per_scene;
@@ -624,13 +640,13 @@ impl<'a> Sampler<'a> {
         }
         let seconds = t0.elapsed().as_secs_f64();
         Ok(Summary {
-            trajectories: lay.len(),
+            trajectories: rows,
             counts_per_mode: counts,
             steps: plan.len(),
             forward_rows: total.forward_rows,
             backward_rows: total.backward_rows,
             seconds,
-            trajectory_steps_per_second: (lay.len() as f64 * plan.len() as f64) / seconds.max(1e-9),
+            trajectory_steps_per_second: (rows as f64 * plan.len() as f64) / seconds.max(1e-9),
             backend: self.backend.describe(),
         })
     }
