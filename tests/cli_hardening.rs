@@ -317,22 +317,13 @@ fn non_finite_samples_are_never_written() {
 
 // ---------- 4. signals ----------
 
-fn interrupted(signal: &str, output: &str, expect: i32) {
+/// Signal a long `dmc sample -o output` once its temporary files exist; it must exit `expect`
+/// and leave only `left` (the resumable state; nothing with `--no-resume`).
+fn interrupted(signal: &str, output: &str, extra: &[&str], expect: i32, left: &[&str]) {
     let dir = tempfile::tempdir().unwrap();
     let mut child = Command::new(env!("CARGO_BIN_EXE_dmc"))
-        .args([
-            "sample",
-            "-n",
-            "2000000",
-            "--batch-size",
-            "256",
-            "--backend",
-            "cpu",
-            "--threads",
-            "1",
-            "-o",
-            output,
-        ])
+        .args(["sample", "-n", "2000000", "--batch-size", "256", "--backend", "cpu", "--threads", "1", "-o", output])
+        .args(extra)
         .current_dir(dir.path())
         .stdout(Stdio::null())
         .stderr(Stdio::null())
@@ -343,7 +334,7 @@ fn interrupted(signal: &str, output: &str, expect: i32) {
     loop {
         let partial = std::fs::read_dir(dir.path()).unwrap().any(|e| {
             let n = e.unwrap().file_name();
-            n.to_string_lossy().contains(".partial-")
+            n.to_string_lossy().contains(".partial")
         });
         if partial || t0.elapsed() > Duration::from_secs(30) {
             break;
@@ -355,22 +346,27 @@ fn interrupted(signal: &str, output: &str, expect: i32) {
     assert!(Command::new("kill").args([signal, &pid]).status().unwrap().success());
     let status = child.wait().unwrap();
     assert_eq!(status.code(), Some(expect), "{signal}: {status:?}");
-    only(dir.path(), &[]);
+    let mut names: Vec<String> =
+        std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    names.sort();
+    assert_eq!(names, left, "{signal}");
 }
 
 #[test]
-fn sigterm_removes_the_partial_safetensors() {
-    interrupted("-TERM", "out.safetensors", 143);
+fn sigterm_keeps_only_the_resumable_state() {
+    let left = [".out.safetensors.journal", ".out.safetensors.partial"];
+    interrupted("-TERM", "out.safetensors", &[], 143, &left);
 }
 
 #[test]
-fn sigint_removes_all_four_npy_partials() {
-    interrupted("-INT", "out.npy", 130);
+fn sigint_keeps_the_four_npy_partials_and_the_journal() {
+    let left = [".out.meta.json.partial", ".out.modes.npy.partial", ".out.npy.journal", ".out.npy.partial", ".out.scene.npy.partial"];
+    interrupted("-INT", "out.npy", &[], 130, &left);
 }
 
 #[test]
-fn sighup_removes_the_partial_and_exits_129() {
-    interrupted("-HUP", "out.safetensors", 129);
+fn sighup_with_no_resume_removes_the_partial_and_exits_129() {
+    interrupted("-HUP", "out.safetensors", &["--no-resume"], 129, &[]);
 }
 
 // ---------- 5. training values and checkpoints ----------

@@ -235,7 +235,7 @@ fn streaming_keeps_memory_flat_and_a_killed_run_leaves_no_file() {
     let partial = loop {
         let partial = std::fs::read_dir(p)
             .unwrap()
-            .any(|e| e.unwrap().file_name().to_string_lossy().contains(".partial-"));
+            .any(|e| e.unwrap().file_name().to_string_lossy().contains(".partial"));
         if partial || t0.elapsed().as_secs() > 60 {
             break partial;
         }

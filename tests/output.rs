@@ -4,7 +4,8 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use dmc::output::{output_paths, OutputFormat, SampleWriter};
+use dmc::output::{output_paths, Metadata, OutputFormat, SampleWriter};
+use serde_json::json;
 use safetensors::tensor::Dtype;
 use safetensors::SafeTensors;
 
@@ -16,10 +17,20 @@ fn rows(n: usize, d: usize) -> (Vec<f32>, Vec<i64>, Vec<i64>) {
     (samples, modes, scene)
 }
 
-fn meta() -> BTreeMap<String, String> {
+fn meta() -> Metadata {
+    Metadata::from([
+        ("model_hash".to_string(), json!("sha256:00ff")),
+        ("seed".to_string(), json!(42)),
+        ("request".to_string(), json!({"steps": 50, "shard": [1, 3]})),
+    ])
+}
+
+/// The same metadata as safetensors stores it: every value a string, JSON for the others.
+fn meta_strings() -> BTreeMap<String, String> {
     BTreeMap::from([
         ("model_hash".to_string(), "sha256:00ff".to_string()),
         ("seed".to_string(), "42".to_string()),
+        ("request".to_string(), r#"{"shard":[1,3],"steps":50}"#.to_string()),
     ])
 }
 
@@ -75,9 +86,7 @@ fn safetensors_round_trip() {
     assert_eq!(i64s(scene.data()), c);
     let (_, header) = SafeTensors::read_metadata(&bytes).unwrap();
     let got = header.metadata().clone().unwrap();
-    assert_eq!(got.len(), 2);
-    assert_eq!(got["model_hash"], "sha256:00ff");
-    assert_eq!(got["seed"], "42");
+    assert_eq!(got.into_iter().collect::<BTreeMap<_, _>>(), meta_strings());
 }
 
 #[test]
@@ -204,9 +213,11 @@ fn npy_header_and_content() {
     let (h, data) = parse_npy(&bytes);
     assert_eq!(h, "{'descr': '<i8', 'fortran_order': False, 'shape': (21,), }");
     assert_eq!(i64s(data), c);
-    let json: BTreeMap<String, String> =
+    // .meta.json keeps each value's JSON type: the request an object, the seed a number
+    let json: Metadata =
         serde_json::from_slice(&std::fs::read(dir.path().join("run.meta.json")).unwrap()).unwrap();
     assert_eq!(json, meta());
+    assert!(json["request"].is_object() && json["seed"].is_u64());
 }
 
 #[test]
@@ -303,5 +314,5 @@ print(json.dumps(out))
         assert_eq!(r[4], serde_json::json!(m), "{key}");
         assert_eq!(r[5], serde_json::json!(c), "{key}");
     }
-    assert_eq!(v["st"][6], serde_json::json!(meta()));
+    assert_eq!(v["st"][6], serde_json::json!(meta_strings()));
 }

@@ -219,7 +219,10 @@ impl SampleWriter {
             None => {}
         }
         if w.parts.is_empty() {
+            // half-made new state is removed if this fails
+            w.discard = true;
             w.fresh(&lay, &identity)?;
+            w.discard = false;
         }
         crate::signals::note_resumable(w.journal_mut().path());
         w.bookkeeping = t0.elapsed();
