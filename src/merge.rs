@@ -44,6 +44,9 @@ pub fn expand_inputs(args: &[PathBuf], out: &Path) -> Result<Vec<PathBuf>> {
             found.sort();
             inputs.extend(found);
         } else if a.exists() || !a.to_string_lossy().contains(['*', '?', '[']) {
+            if is_out(a) {
+                return Err(Error::invalid(format!("the output {} is one of the shards", a.display())));
+            }
             inputs.push(a.clone());
         } else {
             let pattern = a.to_string_lossy();

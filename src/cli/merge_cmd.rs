@@ -49,6 +49,7 @@ pub fn run(a: Args) -> Result<()> {
             "model_hash": meta.get("model_hash"),
             "seed": meta.get("seed"),
             "seconds": seconds,
+            "peak_rss_bytes": super::sample_cmd::peak_rss_bytes(),
         });
         super::out::line(format_args!("{v}"));
     } else {

@@ -275,7 +275,8 @@ pub fn make_backend(f: &EngineFlags, model: &ModelFile, quiet: bool) -> Result<B
     }
 }
 
-fn peak_rss_bytes() -> Option<u64> {
+/// The process's peak resident memory (Linux `VmHWM`).
+pub fn peak_rss_bytes() -> Option<u64> {
     let s = std::fs::read_to_string("/proc/self/status").ok()?;
     let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
     let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
