@@ -138,7 +138,11 @@ impl Merge {
         let mut shards = Vec::with_capacity(inputs.len());
         for (i, p) in inputs.iter().enumerate() {
             if let Some(q) = inputs[..i].iter().find(|q| same_file(p, q)) {
-                return Err(Error::invalid(format!("{} is given twice (also as {})", p.display(), q.display())));
+                return Err(Error::invalid(format!(
+                    "{} is given twice (also as {})",
+                    p.display(),
+                    q.display()
+                )));
             }
             let f = OutputFile::open(p)?;
             let r = f.index()?;

@@ -64,7 +64,9 @@ pub fn from_env(
         found.push((format!("JOB_COMPLETION_INDEX={i} of {n}"), in_range("JOB_COMPLETION_INDEX", i, n)?));
     }
     let Some((first, shard)) = found.first().cloned() else {
-        return Err(Error::invalid(format!("--shard auto: no scheduler task index is set; set {AUTO_VARIABLES}")));
+        return Err(Error::invalid(format!(
+            "--shard auto: no scheduler task index is set; set {AUTO_VARIABLES}"
+        )));
     };
     if let Some((other, s)) = found.iter().find(|(_, s)| *s != shard) {
         return Err(Error::invalid(format!(
@@ -85,7 +87,9 @@ pub fn from_env(
 fn explicit_count(flag: Option<usize>, var: Option<u64>) -> Result<Option<usize>> {
     let var = var.map(|v| usize::try_from(v).unwrap_or(usize::MAX));
     match (flag, var) {
-        (Some(0), _) | (None, Some(0)) => Err(Error::invalid("--shard auto: the shard count must be at least 1")),
+        (Some(0), _) | (None, Some(0)) => {
+            Err(Error::invalid("--shard auto: the shard count must be at least 1"))
+        }
         (Some(f), Some(v)) if f != v => {
             Err(Error::invalid(format!("--shard auto: --shard-count {f} and DMC_SHARD_COUNT={v} disagree")))
         }
@@ -163,7 +167,8 @@ mod tests {
     use std::collections::BTreeMap;
 
     fn auto(vars: &[(&str, &str)], count: Option<usize>) -> Result<(usize, usize)> {
-        let map: BTreeMap<String, String> = vars.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect();
+        let map: BTreeMap<String, String> =
+            vars.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect();
         from_env(&|k| map.get(k).cloned(), count).map(|(shard, _)| shard)
     }
 
@@ -250,7 +255,11 @@ mod tests {
     fn kubernetes_indexed_jobs() {
         assert_eq!(auto(&[("JOB_COMPLETION_INDEX", "7")], Some(8)).unwrap(), (7, 8));
         assert_eq!(auto(&[("JOB_COMPLETION_INDEX", "0"), ("DMC_SHARD_COUNT", "3")], None).unwrap(), (0, 3));
-        err(&[("JOB_COMPLETION_INDEX", "7")], None, &["JOB_COMPLETION_INDEX=7", "--shard-count", "DMC_SHARD_COUNT"]);
+        err(
+            &[("JOB_COMPLETION_INDEX", "7")],
+            None,
+            &["JOB_COMPLETION_INDEX=7", "--shard-count", "DMC_SHARD_COUNT"],
+        );
         err(&[("JOB_COMPLETION_INDEX", "8")], Some(8), &["JOB_COMPLETION_INDEX", "= 8", "shard count 8"]);
         err(&[("JOB_COMPLETION_INDEX", "1")], Some(0), &["at least 1"]);
     }
@@ -268,7 +277,11 @@ mod tests {
         both.push(("JOB_COMPLETION_INDEX", "1"));
         err(&both, Some(4), &["disagree", "DMC_SHARD=2/4", "JOB_COMPLETION_INDEX=1"]);
         // nothing (empty values count as unset)
-        err(&[], None, &["no scheduler task index", "SLURM_ARRAY_TASK_ID", "JOB_COMPLETION_INDEX", "DMC_SHARD"]);
+        err(
+            &[],
+            None,
+            &["no scheduler task index", "SLURM_ARRAY_TASK_ID", "JOB_COMPLETION_INDEX", "DMC_SHARD"],
+        );
         err(&[("SLURM_ARRAY_TASK_ID", ""), ("DMC_SHARD", "")], Some(2), &["no scheduler task index"]);
     }
 

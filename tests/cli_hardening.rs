@@ -322,7 +322,19 @@ fn non_finite_samples_are_never_written() {
 fn interrupted(signal: &str, output: &str, extra: &[&str], expect: i32, left: &[&str]) {
     let dir = tempfile::tempdir().unwrap();
     let mut child = Command::new(env!("CARGO_BIN_EXE_dmc"))
-        .args(["sample", "-n", "2000000", "--batch-size", "256", "--backend", "cpu", "--threads", "1", "-o", output])
+        .args([
+            "sample",
+            "-n",
+            "2000000",
+            "--batch-size",
+            "256",
+            "--backend",
+            "cpu",
+            "--threads",
+            "1",
+            "-o",
+            output,
+        ])
         .args(extra)
         .current_dir(dir.path())
         .stdout(Stdio::null())
@@ -346,8 +358,10 @@ fn interrupted(signal: &str, output: &str, extra: &[&str], expect: i32, left: &[
     assert!(Command::new("kill").args([signal, &pid]).status().unwrap().success());
     let status = child.wait().unwrap();
     assert_eq!(status.code(), Some(expect), "{signal}: {status:?}");
-    let mut names: Vec<String> =
-        std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    let mut names: Vec<String> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
     names.sort();
     assert_eq!(names, left, "{signal}");
 }
@@ -360,7 +374,13 @@ fn sigterm_keeps_only_the_resumable_state() {
 
 #[test]
 fn sigint_keeps_the_four_npy_partials_and_the_journal() {
-    let left = [".out.meta.json.partial", ".out.modes.npy.partial", ".out.npy.journal", ".out.npy.partial", ".out.scene.npy.partial"];
+    let left = [
+        ".out.meta.json.partial",
+        ".out.modes.npy.partial",
+        ".out.npy.journal",
+        ".out.npy.partial",
+        ".out.scene.npy.partial",
+    ];
     interrupted("-INT", "out.npy", &[], 130, &left);
 }
 

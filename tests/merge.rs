@@ -15,7 +15,12 @@ const REQ: [&str; 8] = ["sample", "--mode", "all", "-n", "30", "--steps", "10", 
 
 /// `dmc sample` of the test request (120 trajectories) with `extra`, quietly.
 fn sample(dir: &Path, out: &str, extra: &[&str]) {
-    let args: Vec<&str> = REQ.iter().copied().chain(["16", "--backend", "cpu", "-q", "-o", out]).chain(extra.iter().copied()).collect();
+    let args: Vec<&str> = REQ
+        .iter()
+        .copied()
+        .chain(["16", "--backend", "cpu", "-q", "-o", out])
+        .chain(extra.iter().copied())
+        .collect();
     ok(&args, dir);
 }
 
@@ -53,19 +58,26 @@ fn shards_merge_into_the_unsharded_run_and_mistakes_are_refused() {
     assert_eq!((r.start, r.end, r.total), (30, 60, 120));
     assert_eq!(s1.metadata["label_names"], json!(["NE", "NW", "SW", "SE"]));
     assert_eq!(s1.metadata["request"]["shard"], json!([1, 4]));
-    let meta: serde_json::Value = serde_json::from_slice(&std::fs::read(p.join("shards/s2.meta.json")).unwrap()).unwrap();
+    let meta: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(p.join("shards/s2.meta.json")).unwrap()).unwrap();
     assert_eq!(meta["index"], json!({"start": 60, "end": 90, "total": 120}));
     assert!(meta["seed"].is_u64() && meta["request"].is_object(), "{meta}");
     assert_eq!(meta["engine"], "cpu");
 
     // a directory (in any order), into safetensors: the unsharded run's file, byte for byte
     ok(&["merge", "-o", "merged.safetensors", "shards"], p);
-    assert!(std::fs::read(p.join("merged.safetensors")).unwrap() == std::fs::read(p.join("full.safetensors")).unwrap());
+    assert!(
+        std::fs::read(p.join("merged.safetensors")).unwrap()
+            == std::fs::read(p.join("full.safetensors")).unwrap()
+    );
     // a quoted glob and files in reverse order, into npy: the same arrays
     let out = ok(&["merge", "-o", "merged.npy", "--json", "shards/s3.safetensors", "shards/s[0-2]*"], p);
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert_eq!((v["shards"].as_u64(), v["trajectories"].as_u64()), (Some(4), Some(120)));
-    let (a, b) = (OutputFile::open(&p.join("merged.npy")).unwrap(), OutputFile::open(&p.join("full.safetensors")).unwrap());
+    let (a, b) = (
+        OutputFile::open(&p.join("merged.npy")).unwrap(),
+        OutputFile::open(&p.join("full.safetensors")).unwrap(),
+    );
     let read = |f: &OutputFile| {
         let (mut s, mut m, mut c) = (Vec::new(), Vec::new(), Vec::new());
         f.read_rows(0, f.rows, &mut s, &mut m, &mut c).unwrap();
@@ -75,14 +87,29 @@ fn shards_merge_into_the_unsharded_run_and_mistakes_are_refused() {
 
     // refusals: a gap, an overlap, two requests, one file twice, the output among the shards
     let s = |i: usize| if i == 2 { "shards/s2.npy".to_string() } else { format!("shards/s{i}.safetensors") };
-    refused(p, &[&s(0), &s(1), &s(3)], 1, &["gap: trajectories 60..90 of 120 are in no shard", "s1.safetensors", "s3"]);
+    refused(
+        p,
+        &[&s(0), &s(1), &s(3)],
+        1,
+        &["gap: trajectories 60..90 of 120 are in no shard", "s1.safetensors", "s3"],
+    );
     refused(p, &[&s(0), &s(1), &s(2)], 1, &["gap: trajectories 90..120 of 120", "the last shard"]);
     sample(p, "half.safetensors", &["--shard", "1/2"]);
     refused(p, &["shards", "half.safetensors"], 1, &["overlap:", "half.safetensors (60..120)", "60..90"]);
     sample(p, "seed1.safetensors", &["--shard", "1/4", "--seed", "1"]);
-    refused(p, &[&s(0), "seed1.safetensors", &s(2), &s(3)], 1, &["different requests", "request.seed: 0 vs 1"]);
+    refused(
+        p,
+        &[&s(0), "seed1.safetensors", &s(2), &s(3)],
+        1,
+        &["different requests", "request.seed: 0 vs 1"],
+    );
     sample(p, "leading.safetensors", &["--shard", "1/4", "--spacing", "leading"]);
-    refused(p, &[&s(0), "leading.safetensors", &s(2), &s(3)], 1, &[r#"request.spacing: "trailing" vs "leading""#]);
+    refused(
+        p,
+        &[&s(0), "leading.safetensors", &s(2), &s(3)],
+        1,
+        &[r#"request.spacing: "trailing" vs "leading""#],
+    );
     refused(p, &[&s(0), &s(0)], 2, &["given twice"]);
     refused(p, &["empty-dir-does-not-exist/*.safetensors"], 2, &["matches no dmc output"]);
     let (c, _, err) = dmc(&["merge", "-o", "shards/s0.safetensors", "shards/s0.safetensors", &s(1)], p);

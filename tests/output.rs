@@ -5,9 +5,9 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use dmc::output::{output_paths, Metadata, OutputFormat, SampleWriter};
-use serde_json::json;
 use safetensors::tensor::Dtype;
 use safetensors::SafeTensors;
+use serde_json::json;
 
 /// Deterministic test rows: sample values, modes and scenes for `n` rows of `d`.
 fn rows(n: usize, d: usize) -> (Vec<f32>, Vec<i64>, Vec<i64>) {

@@ -33,8 +33,10 @@ fn write_chunks(w: &mut SampleWriter, chunks: std::ops::Range<usize>, chunk: usi
 }
 
 fn names(dir: &Path) -> Vec<String> {
-    let mut v: Vec<String> =
-        std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    let mut v: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
     v.sort();
     v
 }
@@ -121,7 +123,8 @@ fn another_requests_state_is_replaced_and_a_second_writer_refused() {
 /// The embedded model (16 chunks of 32 trajectories in the tests), 100 DDPM steps, one thread; a progress
 /// line every `every` seconds.
 fn job(n: &str, batch: &str, every: &str) -> Vec<String> {
-    let a = ["sample", "-n", n, "--steps", "100", "--batch-size", batch, "--threads", "1", "--backend", "cpu"];
+    let a =
+        ["sample", "-n", n, "--steps", "100", "--batch-size", batch, "--threads", "1", "--backend", "cpu"];
     let b = ["-o", "out.safetensors", "--progress-every", every];
     a.iter().chain(&b).map(|s| s.to_string()).collect()
 }
@@ -191,11 +194,16 @@ fn killed_runs_resume_to_the_same_bytes() {
 
     // SIGKILL after 1, 7 and 15 chunks (the last rerun with another batch size: resuming goes
     // by rows, not chunks); SIGTERM after 4, through the signal handler
-    for (chunks, signal, rerun) in [(1, "-KILL", "32"), (7, "-KILL", "32"), (15, "-KILL", "50"), (4, "-TERM", "32")] {
+    for (chunks, signal, rerun) in
+        [(1, "-KILL", "32"), (7, "-KILL", "32"), (15, "-KILL", "50"), (4, "-TERM", "32")]
+    {
         let (code, err) = interrupt(spawn(p, "0.05"), p, chunks, signal);
         if signal == "-TERM" {
             assert_eq!(code, Some(143), "{err}");
-            assert!(err.contains("interrupted by signal 15") && err.contains(".out.safetensors.journal"), "{err}");
+            assert!(
+                err.contains("interrupted by signal 15") && err.contains(".out.safetensors.journal"),
+                "{err}"
+            );
             assert!(progress_lines(&err).len() >= 2, "timed progress lines: {err}");
         } else {
             assert_eq!(code, None, "killed by the signal");

@@ -33,7 +33,8 @@ struct Cluster {
 
 impl Cluster {
     fn start(dir: &Path) -> Cluster {
-        let mut c = Cluster { dir: dir.to_path_buf(), conf: dir.join("slurm.conf"), daemons: Vec::new(), job: None };
+        let mut c =
+            Cluster { dir: dir.to_path_buf(), conf: dir.join("slurm.conf"), daemons: Vec::new(), job: None };
         for sub in ["munge", "sock", "state", "spool", "log"] {
             std::fs::create_dir_all(dir.join(sub)).unwrap();
         }
@@ -101,7 +102,12 @@ impl Cluster {
 
     /// Run a Slurm client command against this cluster; its stdout.
     fn slurm(&self, cmd: &str, args: &[&str]) -> String {
-        let o = Command::new(cmd).args(args).env("SLURM_CONF", &self.conf).current_dir(&self.dir).output().unwrap();
+        let o = Command::new(cmd)
+            .args(args)
+            .env("SLURM_CONF", &self.conf)
+            .current_dir(&self.dir)
+            .output()
+            .unwrap();
         String::from_utf8_lossy(&o.stdout).into_owned()
     }
 
@@ -126,9 +132,12 @@ impl Cluster {
             .iter()
             .map(|f| self.dir.join(f))
             .collect();
-        files.extend(std::fs::read_dir(&self.dir).unwrap().filter_map(|e| e.ok().map(|e| e.path())).filter(|p| {
-            p.extension().is_some_and(|e| e == "log")
-        }));
+        files.extend(
+            std::fs::read_dir(&self.dir)
+                .unwrap()
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.extension().is_some_and(|e| e == "log")),
+        );
         for f in files {
             let text = std::fs::read_to_string(&f).unwrap_or_default();
             let tail: Vec<&str> = text.lines().rev().take(15).collect();
@@ -168,8 +177,9 @@ fn writer_pid(shard: &Path) -> Option<u32> {
     std::fs::read_dir("/proc").ok()?.filter_map(|e| e.ok()).find_map(|e| {
         let pid: u32 = e.file_name().to_str()?.parse().ok()?;
         let cmd = std::fs::read(e.path().join("cmdline")).ok()?;
-        let args: Vec<String> = cmd.split(|&b| b == 0).map(|a| String::from_utf8_lossy(a).into_owned()).collect();
-        (args.first()?.ends_with("dmc") && args.iter().any(|a| *a == want)).then_some(pid)
+        let args: Vec<String> =
+            cmd.split(|&b| b == 0).map(|a| String::from_utf8_lossy(a).into_owned()).collect();
+        (args.first()?.ends_with("dmc") && args.contains(&want)).then_some(pid)
     })
 }
 
@@ -178,7 +188,10 @@ fn a_slurm_array_with_a_preempted_and_a_killed_task_merges_to_the_unsharded_run(
     let missing: Vec<&str> =
         ["munged", "slurmctld", "slurmd", "sbatch", "scontrol"].into_iter().filter(|c| !have(c)).collect();
     if !missing.is_empty() {
-        dmc::testing::skip(&format!("Slurm is not installed ({} missing: apt-get install slurm-wlm munge)", missing.join(", ")));
+        dmc::testing::skip(&format!(
+            "Slurm is not installed ({} missing: apt-get install slurm-wlm munge)",
+            missing.join(", ")
+        ));
         return;
     }
     if !is_root() {
@@ -247,9 +260,17 @@ fn a_slurm_array_with_a_preempted_and_a_killed_task_merges_to_the_unsharded_run(
         assert!(log.contains("progress: "), "task {i} logged no progress:\n{log}");
     }
 
-    let o = Command::new(dmc).args(["merge", "-o", "merged.safetensors"]).arg(&shards).current_dir(p).output().unwrap();
+    let o = Command::new(dmc)
+        .args(["merge", "-o", "merged.safetensors"])
+        .arg(&shards)
+        .current_dir(p)
+        .output()
+        .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let (merged, full) = (std::fs::read(p.join("merged.safetensors")).unwrap(), std::fs::read(p.join("full.safetensors")).unwrap());
+    let (merged, full) = (
+        std::fs::read(p.join("merged.safetensors")).unwrap(),
+        std::fs::read(p.join("full.safetensors")).unwrap(),
+    );
     assert!(merged == full, "the merged shards differ from the unsharded run");
     drop(cluster);
 }
@@ -258,6 +279,8 @@ fn a_slurm_array_with_a_preempted_and_a_killed_task_merges_to_the_unsharded_run(
 fn is_root() -> bool {
     std::fs::read_to_string("/proc/self/status")
         .ok()
-        .and_then(|s| s.lines().find(|l| l.starts_with("Uid:")).map(|l| l.split_whitespace().nth(2) == Some("0")))
+        .and_then(|s| {
+            s.lines().find(|l| l.starts_with("Uid:")).map(|l| l.split_whitespace().nth(2) == Some("0"))
+        })
         .unwrap_or(false)
 }

@@ -143,7 +143,10 @@ impl Progress {
         match &self.mode {
             Mode::Bar(b) => b.set_position(done),
             Mode::EveryUpdate => {
-                eprintln!("{}", line(self.what, done, self.total, self.already, self.t0.elapsed().as_secs_f64()))
+                eprintln!(
+                    "{}",
+                    line(self.what, done, self.total, self.already, self.t0.elapsed().as_secs_f64())
+                )
             }
             Mode::Off | Mode::Timed(..) => {}
         }

@@ -363,7 +363,13 @@ pub fn run(a: Args) -> Result<()> {
         engine,
         context: a.context.as_deref().zip(context_hash.as_deref()),
     });
-    let out = sample_out::Output { path: &a.output, format, rows: lay.len() as usize, dim: spec.dim, resumable: !a.no_resume };
+    let out = sample_out::Output {
+        path: &a.output,
+        format,
+        rows: lay.len() as usize,
+        dim: spec.dim,
+        resumable: !a.no_resume,
+    };
     if let Some((s, source)) = &shard {
         a.log.detail(format!(
             "shard {}/{} (from {source}): trajectories {}..{} of {}",

@@ -76,7 +76,9 @@ impl Output<'_> {
         let (w, resumed) = SampleWriter::resume_or_create(self.path, self.format, self.rows, self.dim, meta)?;
         let name = self.path.display();
         if let Some(why) = &resumed.discarded {
-            log.info(format!("{name}: starting over: the resumable state beside it is not this run's ({why})"));
+            log.info(format!(
+                "{name}: starting over: the resumable state beside it is not this run's ({why})"
+            ));
         }
         if resumed.rows > 0 {
             log.info(format!(

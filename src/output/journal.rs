@@ -58,8 +58,13 @@ impl Journal {
     /// Open (or create) the journal at `path` and lock it; returns it with its content.
     pub fn open(path: &Path) -> Result<(Self, Vec<u8>)> {
         let io_err = |e| Error::io(path, e);
-        let mut file =
-            OpenOptions::new().read(true).write(true).create(true).truncate(false).open(path).map_err(io_err)?;
+        let mut file = OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(path)
+            .map_err(io_err)?;
         match rustix::fs::flock(&file, rustix::fs::FlockOperation::NonBlockingLockExclusive) {
             Ok(()) => {}
             Err(rustix::io::Errno::WOULDBLOCK) => {

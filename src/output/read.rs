@@ -82,7 +82,9 @@ impl OutputFile {
         let d = self.dim as u64;
         let (s, n) = (start as u64, rows as u64);
         let spans = [(s * d * 4, n * d * 4), (s * 8, n * 8), (s * 8, n * 8)];
-        for ((buf, (file, offset)), (from, len)) in [samples, modes, scene].into_iter().zip(self.regions).zip(spans) {
+        for ((buf, (file, offset)), (from, len)) in
+            [samples, modes, scene].into_iter().zip(self.regions).zip(spans)
+        {
             buf.resize(len as usize, 0);
             let (name, f) = &self.files[file];
             f.read_exact_at(buf, offset + from).map_err(|e| Error::io(name, e))?;
@@ -128,7 +130,8 @@ fn open_safetensors(path: &Path) -> Result<OutputFile> {
         }
     }
     let entry = |name: &str| -> Result<(String, Vec<usize>, u64, u64)> {
-        let e = header.get(name).ok_or_else(|| bad(format!("no tensor `{name}`: not a dmc sample output")))?;
+        let e =
+            header.get(name).ok_or_else(|| bad(format!("no tensor `{name}`: not a dmc sample output")))?;
         let dtype = e["dtype"].as_str().unwrap_or_default().to_string();
         let shape: Vec<usize> = serde_json::from_value(e["shape"].clone()).unwrap_or_default();
         let off: Vec<u64> = serde_json::from_value(e["data_offsets"].clone()).unwrap_or_default();
@@ -152,7 +155,9 @@ fn open_safetensors(path: &Path) -> Result<OutputFile> {
     let (nd4, n8) = ((n as u64) * (d as u64) * 4, 8 * n as u64);
     let data_len = file_len - 8 - hlen;
     if s1 - s0 != nd4 || m1 - m0 != n8 || c1 - c0 != n8 || [s1, m1, c1].into_iter().max() != Some(data_len) {
-        return Err(bad(format!("data offsets do not match the shapes and the file's {data_len} data bytes")));
+        return Err(bad(format!(
+            "data offsets do not match the shapes and the file's {data_len} data bytes"
+        )));
     }
     let base = 8 + hlen;
     Ok(OutputFile {
@@ -203,7 +208,10 @@ fn open_npy(path: &Path) -> Result<OutputFile> {
     let (n, d) = match (headers[0].dtype, &headers[0].shape[..]) {
         (NpyDtype::F4, &[n, d]) if d > 0 => (n, d),
         (t, s) => {
-            return Err(Error::data(format!("{}: samples are {t:?} {s:?}, expected <f4 [N, D]", path.display())))
+            return Err(Error::data(format!(
+                "{}: samples are {t:?} {s:?}, expected <f4 [N, D]",
+                path.display()
+            )))
         }
     };
     for (name, h) in names.iter().zip(&headers).skip(1) {

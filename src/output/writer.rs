@@ -12,8 +12,8 @@ use sha2::{Digest, Sha256};
 
 use super::journal::{hex, Journal};
 use super::{
-    journal_path, npy_header, output_paths, partial_path, resumable_partial_path, safetensors_header, sidecar,
-    sync_dir, Metadata, OutputFormat,
+    journal_path, npy_header, output_paths, partial_path, resumable_partial_path, safetensors_header,
+    sidecar, sync_dir, Metadata, OutputFormat,
 };
 use crate::error::{Error, Result};
 
@@ -81,9 +81,18 @@ fn layout(path: &Path, format: OutputFormat, n: usize, d: usize, metadata: &Meta
             if !metadata.is_empty() {
                 let json = serde_json::to_vec_pretty(metadata)
                     .map_err(|e| Error::invalid(format!("output metadata: {e}")))?;
-                planned.push(Planned { target: sidecar(path, "meta.json"), len: json.len() as u64, header: json });
+                planned.push(Planned {
+                    target: sidecar(path, "meta.json"),
+                    len: json.len() as u64,
+                    header: json,
+                });
             }
-            Layout { planned, samples: region(0, starts[0]), modes: region(1, starts[1]), scene: region(2, starts[2]) }
+            Layout {
+                planned,
+                samples: region(0, starts[0]),
+                modes: region(1, starts[1]),
+                scene: region(2, starts[2]),
+            }
         }
     })
 }
@@ -202,7 +211,10 @@ impl SampleWriter {
                 Ok(()) => {
                     let mut kept = Journal::header_len(&identity);
                     for e in entries {
-                        if e.start != resumed.rows || e.end > n || w.digest_rows(e.start, e.end).ok() != Some(e.digest) {
+                        if e.start != resumed.rows
+                            || e.end > n
+                            || w.digest_rows(e.start, e.end).ok() != Some(e.digest)
+                        {
                             break;
                         }
                         (resumed.rows, kept) = (e.end, e.end_offset);
@@ -232,7 +244,13 @@ impl SampleWriter {
     /// True when the complete output at `path` is already there with exactly this layout and
     /// metadata (every file present, at its full length, its header byte for byte). Stale
     /// resumable state beside it (a run killed after its final rename) is removed.
-    pub fn complete(path: impl AsRef<Path>, format: OutputFormat, n: usize, d: usize, metadata: &Metadata) -> Result<bool> {
+    pub fn complete(
+        path: impl AsRef<Path>,
+        format: OutputFormat,
+        n: usize,
+        d: usize,
+        metadata: &Metadata,
+    ) -> Result<bool> {
         let path = path.as_ref();
         let lay = layout(path, format, n, d, metadata)?;
         for p in &lay.planned {
@@ -360,7 +378,13 @@ impl SampleWriter {
     /// Write rows `start_row .. start_row + modes.len()`: `samples` holds those rows `[rows, D]`,
     /// `modes` and `scene` one value per row. Chunks may come in any order; each row once. A
     /// resumable writer fsyncs the rows and then journals them before it returns.
-    pub fn write_rows(&mut self, start_row: usize, samples: &[f32], modes: &[i64], scene: &[i64]) -> Result<()> {
+    pub fn write_rows(
+        &mut self,
+        start_row: usize,
+        samples: &[f32],
+        modes: &[i64],
+        scene: &[i64],
+    ) -> Result<()> {
         let rows = modes.len();
         if scene.len() != rows || samples.len() != rows * self.d {
             return Err(Error::invalid(format!(
@@ -379,7 +403,13 @@ impl SampleWriter {
 
     /// [`SampleWriter::write_rows`] with the rows already as little-endian bytes: `samples`
     /// `rows * D * 4` bytes of f32, `modes` and `scene` `rows * 8` bytes of i64 each.
-    pub fn write_raw_rows(&mut self, start_row: usize, samples: &[u8], modes: &[u8], scene: &[u8]) -> Result<()> {
+    pub fn write_raw_rows(
+        &mut self,
+        start_row: usize,
+        samples: &[u8],
+        modes: &[u8],
+        scene: &[u8],
+    ) -> Result<()> {
         let bad = |msg: String| Err(Error::invalid(format!("output {}: {msg}", self.path.display())));
         if modes.len() % 8 != 0 || scene.len() != modes.len() || samples.len() != modes.len() / 2 * self.d {
             return bad(format!(
@@ -392,7 +422,11 @@ impl SampleWriter {
         }
         let rows = modes.len() / 8;
         let Some(end) = start_row.checked_add(rows).filter(|&e| e <= self.n) else {
-            return bad(format!("rows {start_row}..{} are past the {} rows of the output", start_row + rows, self.n));
+            return bad(format!(
+                "rows {start_row}..{} are past the {} rows of the output",
+                start_row + rows,
+                self.n
+            ));
         };
         if rows == 0 {
             return Ok(());
@@ -408,7 +442,8 @@ impl SampleWriter {
         self.write_at(cr.part, scene, cr.offset + (start_row * 8) as u64)?;
         if self.journal.is_some() {
             let t0 = Instant::now();
-            let digest: [u8; 32] = Sha256::new().chain_update(samples).chain_update(modes).chain_update(scene).finalize().into();
+            let digest: [u8; 32] =
+                Sha256::new().chain_update(samples).chain_update(modes).chain_update(scene).finalize().into();
             for i in [sr.part, mr.part, cr.part].into_iter().collect::<std::collections::BTreeSet<_>>() {
                 self.parts[i].file.sync_data().map_err(|e| Error::io(&self.parts[i].tmp, e))?;
             }
@@ -424,7 +459,9 @@ impl SampleWriter {
         let mut h = Sha256::new();
         let d = self.d as u64;
         let (s, e) = (start as u64, end as u64);
-        for (r, from, to) in [(self.samples, s * d * 4, e * d * 4), (self.modes, s * 8, e * 8), (self.scene, s * 8, e * 8)] {
+        for (r, from, to) in
+            [(self.samples, s * d * 4, e * d * 4), (self.modes, s * 8, e * 8), (self.scene, s * 8, e * 8)]
+        {
             let p = &self.parts[r.part];
             let mut buf = vec![0u8; (to - from).min(1 << 22) as usize];
             let mut at = from;
