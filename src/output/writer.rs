@@ -39,18 +39,28 @@ struct Layout {
     scene: Region,
 }
 
-fn layout(path: &Path, format: OutputFormat, n: usize, d: usize, metadata: &Metadata) -> Result<Layout> {
+/// Refuse rows of no values, sizes that overflow, and a target that is a directory.
+fn check_shape(path: &Path, format: OutputFormat, n: usize, d: usize, with_metadata: bool) -> Result<()> {
     if d == 0 {
         return Err(Error::invalid(format!("output {}: rows must have at least 1 value", path.display())));
     }
-    let nd = n.checked_mul(d).filter(|nd| nd.checked_mul(4).is_some());
-    let Some(nd) = nd else {
+    if n.checked_mul(d).and_then(|nd| nd.checked_mul(4)).is_none() {
         return Err(Error::invalid(format!("output {}: {n} x {d} values overflow", path.display())));
-    };
-    let paths = output_paths(path, format, !metadata.is_empty());
+    }
+    let paths = output_paths(path, format, with_metadata);
     if let Some(dir) = paths.iter().find(|p| p.is_dir()) {
         return Err(Error::io(dir, io::Error::other("is a directory; the output cannot replace it")));
     }
+    Ok(())
+}
+
+/// The layout; after [`check_shape`] (and the disk check, for a new output).
+fn layout(path: &Path, format: OutputFormat, n: usize, d: usize, metadata: &Metadata) -> Result<Layout> {
+    check_shape(path, format, n, d, !metadata.is_empty())?;
+    if (n as u128) * (d as u128 * 4 + 16) > u64::MAX as u128 / 2 {
+        return Err(Error::invalid(format!("output {}: {n} rows of {d} values overflow", path.display())));
+    }
+    let nd = n * d;
     let region = |part, offset| Region { part, offset };
     Ok(match format {
         OutputFormat::Safetensors => {
@@ -164,8 +174,9 @@ impl SampleWriter {
         metadata: Metadata,
     ) -> Result<Self> {
         let path = path.as_ref();
-        let lay = layout(path, format, n, d, &metadata)?;
+        check_shape(path, format, n, d, !metadata.is_empty())?;
         check_disk(path, n, d)?;
+        let lay = layout(path, format, n, d, &metadata)?;
         let mut w = Self::empty(path, n, d, &lay, None);
         for p in &lay.planned {
             let tmp = partial_path(&p.target)?;
@@ -200,8 +211,9 @@ impl SampleWriter {
     ) -> Result<(Self, Resumed)> {
         let t0 = Instant::now();
         let path = path.as_ref();
-        let lay = layout(path, format, n, d, &metadata)?;
+        check_shape(path, format, n, d, !metadata.is_empty())?;
         check_disk(path, n, d)?;
+        let lay = layout(path, format, n, d, &metadata)?;
         let (journal, content) = Journal::open(&journal_path(path)?)?;
         let identity = lay.identity(n, d);
         let mut w = Self::empty(path, n, d, &lay, Some(journal));
@@ -252,7 +264,11 @@ impl SampleWriter {
         metadata: &Metadata,
     ) -> Result<bool> {
         let path = path.as_ref();
-        let lay = layout(path, format, n, d, metadata)?;
+        // no output, or one that cannot be this one's (a size that overflows): not complete
+        let lay = match path.is_file().then(|| layout(path, format, n, d, metadata)) {
+            Some(Ok(lay)) => lay,
+            _ => return Ok(false),
+        };
         for p in &lay.planned {
             let Ok(f) = File::open(&p.target) else { return Ok(false) };
             let mut head = vec![0u8; p.header.len()];
