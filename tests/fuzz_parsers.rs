@@ -1,5 +1,5 @@
 //! Issue #14: a seeded mutational fuzz loop over every parser of outside bytes (model file, data
-//! file, checkpoint, scene file, npy). Each execution mutates a valid seed file (bit flips,
+//! file, checkpoint, scene file, npy, a sample output as `dmc merge` reads it). Each execution mutates a valid seed file (bit flips,
 //! interesting bytes and u64s, truncation, insertion, deletion, and numbers in the JSON / npy
 //! header replaced by extreme values) and parses it; a panic fails the run, a parse slower than
 //! 10 s aborts it with the input saved. `fuzz_smoke` runs 2 000 executions per parser in the
@@ -259,6 +259,22 @@ fn npy_seeds() -> Vec<Vec<u8>> {
     ]
 }
 
+/// A `dmc sample` output with metadata (what `dmc merge` reads), written by the library.
+fn output_seeds() -> Vec<Vec<u8>> {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("s.safetensors");
+    let meta = dmc::output::Metadata::from([
+        ("seed".to_string(), serde_json::json!(7)),
+        ("request".to_string(), serde_json::json!({"steps": 10, "shard": [1, 3]})),
+        ("index".to_string(), serde_json::json!({"start": 4, "end": 9, "total": 15})),
+    ]);
+    let mut w =
+        dmc::output::SampleWriter::create(&path, dmc::output::OutputFormat::Safetensors, 5, 2, meta).unwrap();
+    w.write_rows(0, &[0.5; 10], &[1; 5], &[0; 5]).unwrap();
+    w.finish().unwrap();
+    vec![std::fs::read(&path).unwrap()]
+}
+
 type Parser = fn(&[u8]) -> bool;
 
 fn parse_model(b: &[u8]) -> bool {
@@ -282,6 +298,21 @@ fn parse_scene(b: &[u8]) -> bool {
 
 fn parse_npy(b: &[u8]) -> bool {
     npy::parse(b, "fuzz").is_ok()
+}
+
+/// `OutputFile::open` reads a path: the input goes to a file first (one per process, in
+/// memory where the machine has /dev/shm).
+fn parse_output(b: &[u8]) -> bool {
+    let dir =
+        if std::path::Path::new("/dev/shm").is_dir() { "/dev/shm" } else { env!("CARGO_TARGET_TMPDIR") };
+    let path = std::path::PathBuf::from(format!("{dir}/dmc-fuzz-output-{}.safetensors", std::process::id()));
+    std::fs::write(&path, b).unwrap();
+    let ok = dmc::output::read::OutputFile::open(&path).is_ok_and(|f| {
+        let (mut s, mut m, mut c) = (Vec::new(), Vec::new(), Vec::new());
+        f.index().is_ok() && f.read_rows(0, f.rows.min(4), &mut s, &mut m, &mut c).is_ok()
+    });
+    let _ = std::fs::remove_file(&path);
+    ok
 }
 
 struct Outcome {
@@ -364,12 +395,13 @@ fn run_all(iters: u64) {
     // Keep every planned allocation small: a parser that asks for more is refused, not run.
     std::env::set_var("DMC_MEMORY_BUDGET", "2000000000");
     let seed = std::env::var("FUZZ_SEED").ok().and_then(|s| s.parse().ok()).unwrap_or(14);
-    let targets: [(&'static str, Vec<Vec<u8>>, Framing, Parser); 5] = [
+    let targets: [(&'static str, Vec<Vec<u8>>, Framing, Parser); 6] = [
         ("model", model_seeds(), Framing::Safetensors, parse_model),
         ("data", data_seeds(), Framing::Safetensors, parse_data),
         ("checkpoint", checkpoint_seeds(), Framing::Safetensors, parse_checkpoint),
         ("scene", scene_seeds(), Framing::Safetensors, parse_scene),
         ("npy", npy_seeds(), Framing::Npy, parse_npy),
+        ("output", output_seeds(), Framing::Safetensors, parse_output),
     ];
     let mut failed = Vec::new();
     for (name, seeds, framing, parse) in targets {

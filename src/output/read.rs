@@ -152,9 +152,14 @@ fn open_safetensors(path: &Path) -> Result<OutputFile> {
             return Err(bad(format!("tensor `{name}` is {dt} {sh:?}, expected I64 [{n}]")));
         }
     }
-    let (nd4, n8) = ((n as u64) * (d as u64) * 4, 8 * n as u64);
+    let (nd4, n8) = ((n as u128) * (d as u128) * 4, 8 * n as u128);
     let data_len = file_len - 8 - hlen;
-    if s1 - s0 != nd4 || m1 - m0 != n8 || c1 - c0 != n8 || [s1, m1, c1].into_iter().max() != Some(data_len) {
+    let span = |a: u64, b: u64| (b - a) as u128;
+    if span(s0, s1) != nd4
+        || span(m0, m1) != n8
+        || span(c0, c1) != n8
+        || [s1, m1, c1].into_iter().max() != Some(data_len)
+    {
         return Err(bad(format!(
             "data offsets do not match the shapes and the file's {data_len} data bytes"
         )));
