@@ -61,8 +61,8 @@ impl Cluster {
         c.daemons.push(("munged", munged));
         c.wait_for("the munge socket", || socket.exists());
 
-        let host = String::from_utf8(Command::new("hostname").arg("-s").output().unwrap().stdout).unwrap();
-        let host = host.trim();
+        let host = std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap();
+        let host = host.trim().split('.').next().unwrap();
         let (ctld_port, d_port) = (free_port(), free_port());
         let cpus = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
         let conf = format!(
