@@ -214,7 +214,11 @@ impl SampleWriter {
         check_shape(path, format, n, d, !metadata.is_empty())?;
         check_disk(path, n, d)?;
         let lay = layout(path, format, n, d, &metadata)?;
-        let (journal, content) = Journal::open(&journal_path(path)?)?;
+        // a missing directory is the output's problem, not the journal's: name the output
+        let (journal, content) = Journal::open(&journal_path(path)?).map_err(|e| match e {
+            Error::Io { source, .. } if source.kind() == io::ErrorKind::NotFound => Error::io(path, source),
+            e => e,
+        })?;
         let identity = lay.identity(n, d);
         let mut w = Self::empty(path, n, d, &lay, Some(journal));
         let mut resumed = Resumed::default();
