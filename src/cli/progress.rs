@@ -18,8 +18,8 @@ pub struct LogFlags {
     /// Print errors only: no progress, no summary lines on stderr.
     #[arg(short, long, conflicts_with = "verbose")]
     pub quiet: bool,
-    /// Print more: the shard and where it came from, resume details, the time spent on resume
-    /// bookkeeping.
+    /// Print more (sample: the shard and where it came from, resume details, the time resume
+    /// bookkeeping took; merge: each shard's index range).
     #[arg(short, long)]
     pub verbose: bool,
     /// When stderr is not a terminal (a scheduler's log): seconds between progress lines (0: a

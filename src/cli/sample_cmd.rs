@@ -95,8 +95,8 @@ pub struct Args {
     /// MIN/MAX, JOB_COMPLETION_INDEX with --shard-count, or DMC_SHARD=I/N; docs/cluster.md).
     #[arg(long, value_name = "I/N|auto")]
     shard: Option<String>,
-    /// --shard auto: the number of shards (Kubernetes Indexed Jobs; a resubmitted Slurm task)
-    /// [env: DMC_SHARD_COUNT].
+    /// --shard auto: the number of shards (Kubernetes Indexed Jobs; a resubmitted Slurm task);
+    /// the variable DMC_SHARD_COUNT says the same.
     #[arg(long, value_name = "N")]
     shard_count: Option<usize>,
     /// Output file: .safetensors (samples, modes, scene, metadata) or .npy (+ sidecars).
