@@ -5,9 +5,12 @@ mod bench_cmd;
 mod data_cmd;
 mod eval_cmd;
 mod init_cmd;
+mod merge_cmd;
 mod out;
 mod prior_cmd;
+mod progress;
 mod sample_cmd;
+mod sample_out;
 mod schedule_cmd;
 mod train_cmd;
 
@@ -53,6 +56,8 @@ enum Command {
     Bench(bench_cmd::Args),
     /// Write a model with seeded random weights of a given architecture (benchmarks, interop).
     Init(init_cmd::Args),
+    /// Assemble the shards of one `dmc sample` request into one output, in global index order.
+    Merge(merge_cmd::Args),
     /// Print a shell completion script (e.g. `dmc completions bash > /etc/bash_completion.d/dmc`).
     Completions(CompletionsArgs),
     /// Print the manual page (roff), or write one page per command to --dir.
@@ -127,5 +132,6 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Bench(a) => bench_cmd::run(a),
         Command::Completions(a) => completions(a),
         Command::Man(a) => man(a),
+        Command::Merge(a) => merge_cmd::run(a),
     }
 }
