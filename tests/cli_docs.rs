@@ -7,7 +7,7 @@ use cli_common::{dmc, ok};
 
 use std::collections::BTreeMap;
 
-const COMMANDS: [&str; 11] = [
+const COMMANDS: [&str; 12] = [
     "sample",
     "schedule",
     "prior",
@@ -17,6 +17,7 @@ const COMMANDS: [&str; 11] = [
     "eval",
     "bench",
     "init",
+    "merge",
     "completions",
     "man",
 ];
@@ -94,9 +95,11 @@ fn every_flag_named_in_readme_exists_in_the_matching_help() {
                 owner = Some(COMMANDS.iter().copied().find(|&c| c == word).unwrap_or("?"));
                 continue;
             }
-            match word {
+            // `job=$(sbatch ...`: the command is what follows `$(`
+            match word.rsplit("$(").next().unwrap_or(word) {
                 "dmc" => owner = Some("dmc"),
-                "cargo" | "pip" | "maturin" | "python3" | "pytest" => owner = Some("other"),
+                "cargo" | "pip" | "maturin" | "python3" | "pytest" | "sbatch" | "scontrol" | "squeue"
+                | "kubectl" => owner = Some("other"),
                 _ => {}
             }
             for f in flags(word) {
@@ -122,8 +125,11 @@ fn every_flag_named_in_readme_exists_in_the_matching_help() {
     }
     // in prose: every flag exists in some command
     for f in flags(&readme) {
-        // cargo's own flags, named where README says how CI runs
+        // cargo's own flags, named where README says how CI runs, and sbatch's in the job array
         let foreign = [
+            "--parsable",
+            "--dependency",
+            "--wrap",
             "--test",
             "--ignored",
             "--nocapture",

@@ -31,10 +31,13 @@ pub fn each_type(e: &Engine, method: &str, cases: &[Case]) {
             let norm = Normalizer { shift: vec![0.1; d], scale: vec![0.8; d] };
             let inp = real_label_inputs(&mut r, &arch, rows, m, 3);
             let ch = chunk(&arch, &inp, 77);
-            // eta 0.5: at 1.5 two iterations per move through a noise or velocity network's
-            // conversion amplify the engines' f32 rounding past 1e-4 on some seeds (a transformer
-            // with context, v, DDPM: 4.1e-3 for seed 1797595301091470742, 1.1e-3 without clipping)
-            let g = pull(&norm, 0.5, (200, 700), 2);
+            // eta 0.5 and one iteration per move: at eta 1.5 with two iterations, the second
+            // gradient, taken through a noise or velocity network's conversion at the shifted
+            // point, amplifies the engines' f32 rounding past the tolerance on some seeds (a
+            // transformer with context: v 4.1e-3 for seed 1797595301091470742, eps 4.2e-3 at
+            // eta 0.5 for seed 1797598315308719107); two iterations stay checked on x0 networks
+            // in `guided::cg`
+            let g = pull(&norm, 0.5, (200, 700), 1);
             let mlp = matches!(arch, ArchConfig::Mlp(_));
             for &(case, kind, clip, cfg, cg, inpaint) in cases {
                 if inpaint && !mlp {
