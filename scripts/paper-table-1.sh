@@ -14,13 +14,9 @@ set -euo pipefail
 dmc=${DMC:-target/release/dmc}
 models=${1:-docs/paper/drive}
 mkdir -p "$models"
-train() {
-  local out=$models/$1.safetensors
-  shift
-  [ -f "$out" ] && return
-  echo "training $out" >&2
-  "$dmc" train --task drive -n "${TRAIN_N:-20000}" --steps "${TRAIN_STEPS:-2000}" "$@" ${TRAIN_ARGS:-} -o "$out" >&2
-}
+DEFAULT_STEPS=2000
+. "$(dirname "$0")/paper-common.sh"
+train() { paper_train drive "$models" "$@"; }
 train drive-d0.5 --delta 0.5
 train drive-d1 --delta 1
 train drive-d2 --delta 2

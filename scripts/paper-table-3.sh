@@ -17,13 +17,9 @@ dmc=${DMC:-target/release/dmc}
 models=${1:-docs/paper/maze}
 mkdir -p "$models"
 h=${HORIZON_PAPER:-384}
-train() {
-  local out=$models/$1.safetensors
-  shift
-  [ -f "$out" ] && return
-  echo "training $out" >&2
-  "$dmc" train --task maze -n "${TRAIN_N:-20000}" --steps "${TRAIN_STEPS:-3000}" "$@" ${TRAIN_ARGS:-} -o "$out" >&2
-}
+DEFAULT_STEPS=3000
+. "$(dirname "$0")/paper-common.sh"
+train() { paper_train maze "$models" "$@"; }
 train maze-coupled
 for m in umaze medium large; do train "maze-$m" --objective unimodal --only-mode "$m"; done
 [ "$h" = 0 ] || train "maze$h-coupled" --horizon "$h" --delta 30 --sigma 1
