@@ -355,3 +355,83 @@ pub fn nfe_plot(lines: &[BenchLine], metric: &str, path: &std::path::Path) -> cr
     f.legend(&legend);
     f.save(path)
 }
+
+/// A trade-off figure of stored lines (`dmc bench --from FILE --plot OUT.png --plot-x X`): metric
+/// `y` against metric `x`, one colour per method, each point labelled by its scale (cg, cfg) or
+/// its model (lines of one method from several models, as in a prior ablation), points of a
+/// scaled method joined in the order of their scale; the data's own point (the `data` row) in
+/// grey when the lines carry both metrics for it. This is the figure behind "at matched
+/// accuracy, which method leaves the road less".
+pub fn tradeoff_plot(lines: &[BenchLine], x: &str, y: &str, path: &std::path::Path) -> crate::Result<()> {
+    use crate::task::plot::{mode_color, Figure, Mark};
+    const DATA_GREY: [u8; 3] = [110, 110, 110];
+    let by_model = |m: Method| {
+        let mut names = lines.iter().filter(|l| l.method == m).map(|l| l.model.as_str());
+        let first = names.next();
+        names.any(|n| Some(n) != first)
+    };
+    // (method, [(x, y, label, scale)])
+    let mut groups: Vec<(Method, Vec<(f64, f64, String, f64)>)> = Vec::new();
+    for l in lines {
+        let (Some(vx), Some(vy)) = (metric_of(&l.metrics, x), metric_of(&l.metrics, y)) else { continue };
+        if !vx.is_finite() || !vy.is_finite() {
+            continue;
+        }
+        let label = match l.scale {
+            Some(s) => format!("{s}"),
+            None if by_model(l.method) => l.model.clone(),
+            None => String::new(),
+        };
+        let label = match &l.only_mode {
+            Some(m) => format!("{label} {m}").trim().to_string(),
+            None => label,
+        };
+        let p = (vx, vy, label, l.scale.unwrap_or(f64::NAN));
+        match groups.iter_mut().find(|(m, _)| *m == l.method) {
+            Some((_, pts)) => pts.push(p),
+            None => groups.push((l.method, vec![p])),
+        }
+    }
+    if groups.is_empty() {
+        return Err(crate::Error::invalid(format!("--plot: no line has both `{x}` and `{y}`")));
+    }
+    let reference = lines.iter().find_map(|l| l.metrics.reference.as_deref()).and_then(|r| {
+        let (vx, vy) = (metric_of(r, x)?, metric_of(r, y)?);
+        (vx.is_finite() && vy.is_finite()).then_some((vx, vy))
+    });
+    let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+    let all = groups.iter().flat_map(|(_, p)| p.iter().map(|q| (q.0, q.1))).chain(reference);
+    for (px, py) in all {
+        (x0, x1, y0, y1) = (x0.min(px), x1.max(px), y0.min(py), y1.max(py));
+    }
+    let (xpad, ypad) = (0.08 * (x1 - x0).max(1e-6), 0.08 * (y1 - y0).max(1e-6));
+    let mut f = Figure::new(1000, 650, (x0 - xpad, x1 + xpad), (y0 - ypad, y1 + ypad));
+    f.reserve_legend(260);
+    f.axes(x, y);
+    f.title(&format!("{y} against {x}"));
+    let mut legend = Vec::new();
+    let label_at = |f: &mut Figure, vx: f64, vy: f64, s: &str, c| {
+        let (px, py) = f.to_px(vx, vy);
+        f.text(px.round() as i64 + 7, py.round() as i64 - 12, s, c, 1);
+    };
+    if let Some((rx, ry)) = reference {
+        f.scatter(&[rx as f32, ry as f32], DATA_GREY, 6.0, 1.0);
+        label_at(&mut f, rx, ry, "data", DATA_GREY);
+        legend.push(("data (held-out)".to_string(), DATA_GREY, Mark::Dot));
+    }
+    for (i, (method, pts)) in groups.iter_mut().enumerate() {
+        let c = mode_color(i);
+        if pts.iter().all(|p| p.3.is_finite()) && pts.len() > 1 {
+            pts.sort_by(|a, b| a.3.total_cmp(&b.3));
+            let line: Vec<(f64, f64)> = pts.iter().map(|p| (p.0, p.1)).collect();
+            f.polyline(&line, c, 2.0);
+        }
+        for (vx, vy, label, _) in pts.iter() {
+            f.scatter(&[*vx as f32, *vy as f32], c, 5.0, 1.0);
+            label_at(&mut f, *vx, *vy, label, c);
+        }
+        legend.push((method_name(*method), c, Mark::Dot));
+    }
+    f.legend(&legend);
+    f.save(path)
+}

@@ -407,9 +407,14 @@ fn training_hyperparameters_are_checked() {
         (&["--clip=-1"], &["--clip", "-1"]),
         (&["--weight-decay=-1"], &["--weight-decay"]),
         (&["--threads", "0"], &["--threads"]),
+        (&["--state-loss=-1"], &["--state-loss", "-1"]),
+        (&["--state-loss", "inf"], &["--state-loss", "inf"]),
+        (&["--state-loss", "1"], &["--state-loss", "toy2d", "no state loss"]),
     ] {
         fails(&[&base[..], flag].concat(), p, 2, words);
     }
+    let drive = ["train", "--task", "drive", "--steps", "2", "-n", "50", "-o", "m.safetensors"];
+    fails(&[&drive[..], &["--prediction", "v", "--state-loss", "1"]].concat(), p, 2, &["--prediction x0", "v"]);
     only(p, &[]);
 }
 

@@ -14,7 +14,7 @@ use dmc::schedule::{Schedule, ScheduleKind};
 use dmc::task::task_by_name;
 use dmc::train::checkpoint::Checkpoint;
 use dmc::train::optim::OptimConfig;
-use dmc::train::{train, Checkpointing, Objective, TrainConfig};
+use dmc::train::{train, train_with, Checkpointing, Objective, StateLoss, TrainConfig};
 
 fn setup() -> (ArchConfig, Schedule, Prior, Dataset) {
     let arch = ArchConfig::Mlp(MlpConfig {
@@ -45,6 +45,7 @@ fn resume_from_a_checkpoint_is_bit_identical() {
         label_dropout: 0.1,
         seed: 11,
         prediction: Default::default(),
+        state_loss: 0.0,
     };
     let dir = tempfile::tempdir().unwrap();
     let ck = dir.path().join("run.ckpt");
@@ -114,6 +115,7 @@ fn each_prediction_type_trains_against_its_target_and_resumes() {
             label_dropout: 0.1,
             seed: 11,
             prediction: pred,
+            state_loss: 0.0,
         };
         let ck = dir.path().join(format!("{pred:?}.ckpt"));
         let full = train(
@@ -420,6 +422,7 @@ fn conditional_objective_drops_labels_to_the_null_label() {
             label_dropout: p,
             seed: 11,
             prediction: Default::default(),
+            state_loss: 0.0,
         };
         let mut net = Denoiser::<f32>::new(&arch, &init).unwrap();
         rows(&train(&mut net, &sched, &prior, &data, &cfg, None, None, &mut |_, _| {}).unwrap().params)
@@ -528,4 +531,55 @@ fn normaliser_and_prior_are_fitted_on_the_training_data_with_label_frequencies()
             assert_eq!(m.meta.prior["kind"], "empirical", "{}", m.meta.prior);
         }
     }
+}
+
+/// `--state-loss W` (issue #12): the drive path loss joins every row's loss with weight W, so
+/// the first step's loss (before any update) is affine in W with a positive slope; and a run with
+/// it stays deterministic.
+#[test]
+fn the_state_loss_joins_the_loss_with_its_weight() {
+    use dmc::nn::TransformerConfig;
+    let task = task_by_name("drive").unwrap();
+    let mut data = task.generate(300, 7).unwrap();
+    let norm = Normalizer::fit_standard(&data.x, 160).unwrap();
+    norm.normalize_rows(&mut data.x);
+    let arch = ArchConfig::Transformer(TransformerConfig {
+        dim: 160,
+        tokens: 20,
+        width: 16,
+        heads: 2,
+        layers: 1,
+        ratio: 2,
+        time_dim: 16,
+        ctx_dim: Some(28),
+        ctx_layers: 1,
+        labels: None,
+    });
+    let sched = Schedule::new(ScheduleKind::Linear, 100).unwrap();
+    let mut ps = PriorSpec::new(9, 160, 2.0);
+    ps.sigma = SigmaChoice::Given(0.5);
+    let prior = Prior::build(&ps).unwrap();
+    let run = |w: f64| {
+        let cfg = TrainConfig {
+            objective: Objective::Coupled,
+            steps: 2,
+            batch: 8,
+            optim: OptimConfig::default(),
+            label_dropout: 0.0,
+            seed: 3,
+            prediction: Default::default(),
+            state_loss: w,
+        };
+        let mut net = Denoiser::<f32>::new(&arch, &init_weights(&arch, 1)).unwrap();
+        let st = StateLoss { task: task.as_ref(), normalizer: &norm };
+        train_with(&mut net, &sched, &prior, &data, &cfg, Some(st), None, None, &mut |_, _| {}).unwrap()
+    };
+    let (l0, l1, l2) = (run(0.0).losses[0], run(1.0).losses[0], run(2.0).losses[0]);
+    assert!(l1 > l0 + 1.0, "the path loss of an untrained network is metres: {l0} -> {l1}");
+    let (a, b) = (l1 - l0, l2 - l0);
+    assert!((b - 2.0 * a).abs() <= 1e-6 * b.abs(), "W = 1 adds {a}, W = 2 adds {b}");
+    let (r1, r2) = (run(1.0), run(1.0));
+    assert_eq!(r1.losses, r2.losses);
+    assert_eq!(r1.ema, r2.ema);
+    assert_ne!(run(0.0).params, r1.params, "the state loss's gradient changes the update");
 }

@@ -78,6 +78,11 @@ pub struct Args {
     /// (offroad_rate, min_ade, ...).
     #[arg(long, default_value = "recall", requires = "plot")]
     plot_metric: String,
+    /// With --plot: draw --plot-metric against this metric instead of network evaluations
+    /// (a trade-off figure: one colour per method, each point labelled by its scale or model,
+    /// the data's own point in grey), e.g. `--plot-x accuracy --plot-metric offroad_rate`.
+    #[arg(long, value_name = "METRIC", requires = "plot")]
+    plot_x: Option<String>,
 }
 
 /// One planned line: which model (an index into the loaded ones), method and scale.
@@ -88,7 +93,7 @@ struct Plan {
 }
 
 /// The table of stored evaluation lines (`--from`).
-fn table_from(path: &Path, plot: Option<(&Path, &str)>) -> Result<()> {
+fn table_from(path: &Path, plot: Option<(&Path, &str, Option<&str>)>) -> Result<()> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::data(format!("{}: {e}", path.display())))?;
     let lines = text
         .lines()
@@ -103,8 +108,11 @@ fn table_from(path: &Path, plot: Option<(&Path, &str)>) -> Result<()> {
         return Err(Error::data(format!("{}: no evaluation lines", path.display())));
     }
     super::out::line(markdown_table(&lines).trim_end());
-    if let Some((out, metric)) = plot {
-        dmc::bench::nfe_plot(&lines, metric, out)?;
+    if let Some((out, metric, x)) = plot {
+        match x {
+            Some(x) => dmc::bench::tradeoff_plot(&lines, x, metric, out)?,
+            None => dmc::bench::nfe_plot(&lines, metric, out)?,
+        }
         eprintln!("plot written to {}", out.display());
     }
     Ok(())
@@ -112,7 +120,8 @@ fn table_from(path: &Path, plot: Option<(&Path, &str)>) -> Result<()> {
 
 pub fn run(a: Args) -> Result<()> {
     if let Some(p) = &a.from {
-        return table_from(p, a.plot.as_deref().map(|o| (o, a.plot_metric.as_str())));
+        let plot = a.plot.as_deref().map(|o| (o, a.plot_metric.as_str(), a.plot_x.as_deref()));
+        return table_from(p, plot);
     }
     let task = a.task.as_deref().ok_or_else(|| Error::invalid("dmc bench needs --task (or --from FILE)"))?;
     let window = a.guidance_window.as_deref().map(parse_window).transpose()?;

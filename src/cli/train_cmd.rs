@@ -12,7 +12,7 @@ use dmc::task::task_with;
 use dmc::train::checkpoint::Checkpoint;
 use dmc::train::optim::OptimConfig;
 use dmc::train::recipe::recipe;
-use dmc::train::{train, Checkpointing, Objective, TrainConfig};
+use dmc::train::{train_with, Checkpointing, Objective, StateLoss, TrainConfig};
 use dmc::{Error, Result};
 use serde_json::json;
 
@@ -61,6 +61,12 @@ pub struct Args {
     /// velocity (v); stored in the model, samplers convert it to x0 [default: the recipe's, else x0].
     #[arg(long, value_enum)]
     prediction: Option<Prediction>,
+    /// Weight W of the task's state loss added to the denoising loss (needs --task and
+    /// --prediction x0): drive, W times the mean squared distance (m^2) between the path
+    /// rolled out from the network's xhat_0 and the data's path; 0 trains without it
+    /// [default: 0].
+    #[arg(long, value_name = "W")]
+    state_loss: Option<f64>,
     #[command(flatten)]
     arch: ArchFlags,
     /// Prior kind.
@@ -167,12 +173,15 @@ fn only_mode(data: &Dataset, m: &str) -> Result<Dataset> {
 
 pub fn run(a: Args) -> Result<()> {
     let rec = a.task.as_deref().and_then(recipe);
+    let mut task = None;
     let (mut data, task_name) = match (&a.task, &a.data) {
         (Some(t), None) => {
-            let task = task_with(t, a.horizon)?;
+            let tk = task_with(t, a.horizon)?;
             let n = a.n.or(rec.as_ref().map(|r| r.data)).unwrap_or(20_000);
-            dmc::task::check_data_size(task.as_ref(), n, "-n")?;
-            (task.generate(n, a.data_seed)?, Some(t.clone()))
+            dmc::task::check_data_size(tk.as_ref(), n, "-n")?;
+            let data = tk.generate(n, a.data_seed)?;
+            task = Some(tk);
+            (data, Some(t.clone()))
         }
         (None, Some(p)) => (Dataset::load(p)?, None),
         _ => return Err(Error::invalid("give --task NAME or --data FILE")),
@@ -267,6 +276,7 @@ pub fn run(a: Args) -> Result<()> {
         label_dropout: a.label_dropout,
         seed: a.seed,
         prediction: a.prediction.or(rec.as_ref().map(|r| r.prediction)).unwrap_or_default(),
+        state_loss: a.state_loss.unwrap_or(0.0),
     };
     // the unimodal and conditional objectives train against N(0, I); the stored prior says so
     let (stored_prior, stored_json) = match a.objective {
@@ -305,12 +315,13 @@ pub fn run(a: Args) -> Result<()> {
     };
     let t0 = std::time::Instant::now();
     let mut job = || {
-        train(
+        train_with(
             &mut net,
             &schedule,
             &prior,
             &data,
             &cfg,
+            task.as_deref().map(|t| StateLoss { task: t, normalizer: &norm }),
             resume.clone(),
             a.checkpoint_every.map(|every| Checkpointing { path: &ckpt_path, every }),
             &mut |s, loss| {

@@ -23,6 +23,10 @@ pub struct RowScenes<'a, F> {
     pub tokens: usize,
 }
 
+/// A per-row loss on a training batch's output ([`Denoiser::loss_grad_sharded_with`]):
+/// `f(row, out_row, grad_row) -> loss`, the gradient written into `grad_row`.
+pub type RowLoss<'a> = dyn Fn(usize, &[f64], &mut [f64]) -> f64 + Sync + 'a;
+
 /// Per-row inputs of a training batch besides `x_t` and the steps.
 #[derive(Clone, Copy, Debug)]
 pub struct TrainExtra<'a, F> {
@@ -296,6 +300,24 @@ impl<F: Scalar> Denoiser<F> {
         shards: &mut Shards<F>,
         grads: &mut Grads<F>,
     ) -> f64 {
+        self.loss_grad_sharded_with(x_t, x0, rows, ts, extra, None, shards, grads)
+    }
+
+    /// [`Self::loss_grad_sharded`] plus a per-row loss on the output: `row_loss(r, out_r, g)`
+    /// returns row `r`'s extra loss and writes its gradient with respect to `out_r` into `g`
+    /// (length D, zeroed before each call); both join the squared error in the batch mean.
+    #[allow(clippy::too_many_arguments)]
+    pub fn loss_grad_sharded_with(
+        &self,
+        x_t: &[F],
+        x0: &[F],
+        rows: usize,
+        ts: &[usize],
+        extra: &TrainExtra<F>,
+        row_loss: Option<&RowLoss>,
+        shards: &mut Shards<F>,
+        grads: &mut Grads<F>,
+    ) -> f64 {
         use rayon::prelude::*;
         assert!(rows > 0, "an empty batch has no mean loss");
         let d = self.dim();
@@ -320,6 +342,7 @@ impl<F: Scalar> Denoiser<F> {
                         tokens: s.tokens,
                     }),
                 };
+                let shifted = row_loss.map(|f| move |r: usize, o: &[f64], gr: &mut [f64]| f(lo + r, o, gr));
                 self.loss_grad_part(
                     &x_t[lo * d..hi * d],
                     &x0[lo * d..hi * d],
@@ -327,6 +350,7 @@ impl<F: Scalar> Denoiser<F> {
                     rows,
                     &ts[lo..hi],
                     &sub,
+                    shifted.as_ref().map(|f| f as &RowLoss),
                     tape,
                     g,
                 )
@@ -348,6 +372,7 @@ impl<F: Scalar> Denoiser<F> {
         batch_rows: usize,
         ts: &[usize],
         extra: &TrainExtra<F>,
+        row_loss: Option<&RowLoss>,
         tape: &mut Tape<F>,
         grads: &mut Grads<F>,
     ) -> f64 {
@@ -358,7 +383,19 @@ impl<F: Scalar> Denoiser<F> {
         out.resize(n, F::zero());
         d_out.resize(n, F::zero());
         self.forward_train(x_t, rows, ts, extra, tape, &mut out);
-        let total = squared_error(&out, x0, batch_rows, &mut d_out);
+        let mut total = squared_error(&out, x0, batch_rows, &mut d_out);
+        if let Some(f) = row_loss {
+            let d = self.dim();
+            let (mut o, mut g) = (vec![0.0f64; d], vec![0.0f64; d]);
+            for r in 0..rows {
+                o.iter_mut().zip(&out[r * d..(r + 1) * d]).for_each(|(a, &b)| *a = <F as Scalar>::to_f64(b));
+                g.iter_mut().for_each(|v| *v = 0.0);
+                total += f(r, &o, &mut g);
+                for (dv, gv) in d_out[r * d..(r + 1) * d].iter_mut().zip(&g) {
+                    *dv = *dv + F::from_f64(gv / batch_rows as f64);
+                }
+            }
+        }
         self.backward(tape, &d_out, grads, None);
         tape.out = out;
         tape.d_out = d_out;
@@ -379,7 +416,7 @@ impl<F: Scalar> Denoiser<F> {
         grads: &mut Grads<F>,
     ) -> f64 {
         assert!(rows > 0, "an empty batch has no mean loss");
-        self.loss_grad_part(x_t, x0, rows, rows, ts, extra, tape, grads) / rows as f64
+        self.loss_grad_part(x_t, x0, rows, rows, ts, extra, None, tape, grads) / rows as f64
     }
 }
 

@@ -389,6 +389,11 @@ impl Task for Drive {
         dynamics::soft_log_posterior(x, target, self.tau_heading, self.tau_accel)
     }
 
+    /// The rolled-out paths' mean squared distance from the scene's v0 ([`dynamics::path_loss`]).
+    fn state_loss(&self, x: &[f64], x_ref: &[f64], ctx: RowContext<'_>, grad: &mut [f64]) -> Option<f64> {
+        Some(dynamics::path_loss(x, x_ref, v0_of(&ctx).unwrap_or(0.0), grad))
+    }
+
     /// No energy distance: on controls it mostly measures the speed profile, not the path.
     fn has_energy(&self) -> bool {
         false

@@ -158,6 +158,15 @@ pub trait Task: Send + Sync {
     /// gradient with respect to x (data units).
     fn soft_log_posterior(&self, x: &[f64], target: u32, ctx: RowContext<'_>) -> (f64, Vec<f64>);
 
+    /// A loss on what sample `x` does in the task's world, against the data row `x_ref` (both in
+    /// data units, `ctx` the row's context), for `dmc train --state-loss`: its value, with its
+    /// gradient with respect to `x` written into `grad`. `None` (the default): the task has
+    /// none. drive: the mean squared distance of the rolled-out paths (m^2).
+    fn state_loss(&self, x: &[f64], x_ref: &[f64], ctx: RowContext<'_>, grad: &mut [f64]) -> Option<f64> {
+        let _ = (x, x_ref, ctx, grad);
+        None
+    }
+
     /// The task's own metrics of `samples` whose scenes (when `samples.scenes` is set) are rows
     /// of `scenes`: classification, spurious rate and the task-specific rates, nothing compared
     /// with held-out data ([`compare`] adds that).

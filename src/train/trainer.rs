@@ -17,6 +17,8 @@ use crate::prior::Prior;
 use crate::process::{noise_to, Prediction};
 use crate::rng::PhiloxStream;
 use crate::schedule::Schedule;
+use crate::model::Normalizer;
+use crate::task::Task;
 use crate::tensor::Weights;
 
 /// The training objective (SPEC §1.4).
@@ -47,6 +49,25 @@ pub struct TrainConfig {
     /// when `x0`, so checkpoints written before it existed still resume.
     #[serde(default, skip_serializing_if = "Prediction::is_x0")]
     pub prediction: Prediction,
+    /// Weight W of the task's state loss ([`Task::state_loss`], `dmc train --state-loss`)
+    /// added to the denoising loss of every row: W times the loss of the network's `xhat_0`
+    /// against the row's clean sample, both in data units. 0 (the default, left out of the
+    /// stored configuration) trains on the denoising loss alone.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub state_loss: f64,
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
+}
+
+/// What a run with a state loss needs besides its configuration: the task whose
+/// [`Task::state_loss`] it is, and the normaliser that maps the network's output (normalised)
+/// back to data units.
+#[derive(Clone, Copy)]
+pub struct StateLoss<'a> {
+    pub task: &'a dyn Task,
+    pub normalizer: &'a Normalizer,
 }
 
 /// Gradient shards per step: fixed, so results never depend on the thread count.
@@ -70,6 +91,41 @@ pub struct TrainOutcome {
 pub struct Checkpointing<'a> {
     pub path: &'a Path,
     pub every: usize,
+}
+
+/// The state loss a run uses: `None` at weight 0; an error for a negative or non-finite
+/// weight, a weight without a task, a task without a state loss, or a prediction other than
+/// `x0` (the loss is on the network's output as `xhat_0`).
+fn check_state_loss<'a>(
+    cfg: &TrainConfig,
+    state: Option<StateLoss<'a>>,
+    d: usize,
+    data: &Dataset,
+) -> Result<Option<StateLoss<'a>>> {
+    let w = cfg.state_loss;
+    if !(w.is_finite() && w >= 0.0) {
+        return Err(Error::invalid(format!("--state-loss must be a finite weight >= 0, got {w}")));
+    }
+    if w == 0.0 {
+        return Ok(None);
+    }
+    let Some(s) = state else {
+        return Err(Error::invalid("--state-loss needs a built-in task (--task) whose samples have a state"));
+    };
+    if s.normalizer.dim() != d {
+        return Err(Error::invalid(format!("the normaliser has D = {}, the model {d}", s.normalizer.dim())));
+    }
+    let (zero, mut g) = (vec![0.0f64; d], vec![0.0f64; d]);
+    if data.is_empty() || s.task.state_loss(&zero, &zero, data.row_context(0), &mut g).is_none() {
+        return Err(Error::invalid(format!("--state-loss: task {} has no state loss", s.task.name())));
+    }
+    if !cfg.prediction.is_x0() {
+        return Err(Error::invalid(format!(
+            "--state-loss needs --prediction x0 (the loss is on the network's output as xhat_0), got {}",
+            cfg.prediction.name()
+        )));
+    }
+    Ok(Some(s))
 }
 
 /// Check a checkpoint fits this run (issue #14): its step within `1..=steps`, one loss per step
@@ -163,7 +219,24 @@ pub fn train(
     checkpoint: Option<Checkpointing>,
     progress: &mut dyn FnMut(usize, f64),
 ) -> Result<TrainOutcome> {
+    train_with(net, schedule, prior, data, cfg, None, resume, checkpoint, progress)
+}
+
+/// [`train`] with the task's state loss (`cfg.state_loss > 0` needs `state`).
+#[allow(clippy::too_many_arguments)]
+pub fn train_with(
+    net: &mut Denoiser<f32>,
+    schedule: &Schedule,
+    prior: &Prior,
+    data: &Dataset,
+    cfg: &TrainConfig,
+    state: Option<StateLoss<'_>>,
+    resume: Option<Checkpoint>,
+    checkpoint: Option<Checkpointing>,
+    progress: &mut dyn FnMut(usize, f64),
+) -> Result<TrainOutcome> {
     let d = net.dim();
+    let state = check_state_loss(cfg, state, d, data)?;
     let k = prior.modes();
     if cfg.steps == 0 || cfg.batch == 0 {
         return Err(Error::invalid("training needs --steps >= 1 and --batch-size >= 1"));
@@ -238,6 +311,7 @@ pub fn train(
     let (mut x0, mut xt, mut eps) = (vec![0f32; b * d], vec![0f32; b * d], vec![0f32; d]);
     let mut target = vec![0f32; if cfg.prediction.is_x0() { 0 } else { b * d }];
     let mut ts = vec![0usize; b];
+    let mut rows_of = vec![0usize; b];
     let mut labels = vec![0u32; b];
     let mut cond = vec![0f32; b * cd];
     let (mut ctx, mut mask) = match ctx_shape {
@@ -257,6 +331,7 @@ pub fn train(
                 *e = g.normal() as f32;
             }
             let row = data.row(i);
+            rows_of[r] = i;
             x0[r * d..(r + 1) * d].copy_from_slice(row);
             let (mu, sigma) = match cfg.objective {
                 Objective::Coupled => (&means[l][..], prior.sigmas[l] as f32),
@@ -283,7 +358,24 @@ pub fn train(
         };
         grads.zero();
         let tgt = if cfg.prediction.is_x0() { &x0 } else { &target };
-        let loss = net.loss_grad_sharded(&xt, tgt, b, &ts, &extra, &mut shards, &mut grads);
+        let row_loss = state.map(|st| {
+            let rows_of = &rows_of;
+            move |r: usize, out: &[f64], g: &mut [f64]| -> f64 {
+                let i = rows_of[r];
+                let mut x = out.to_vec();
+                st.normalizer.denormalize_row_f64(&mut x);
+                let mut x_ref: Vec<f64> = data.row(i).iter().map(|&v| v as f64).collect();
+                st.normalizer.denormalize_row_f64(&mut x_ref);
+                let v = st.task.state_loss(&x, &x_ref, data.row_context(i), g).unwrap_or(0.0);
+                // d(data units)/d(normalised) = the normaliser's scale
+                for (gj, &c) in g.iter_mut().zip(&st.normalizer.scale) {
+                    *gj *= cfg.state_loss * c as f64;
+                }
+                cfg.state_loss * v
+            }
+        });
+        let row_loss = row_loss.as_ref().map(|f| f as &crate::nn::tape::RowLoss);
+        let loss = net.loss_grad_sharded_with(&xt, tgt, b, &ts, &extra, row_loss, &mut shards, &mut grads);
         if !loss.is_finite() {
             return Err(Error::data(format!("training diverged at step {s} (loss {loss}); lower --lr")));
         }

@@ -196,3 +196,95 @@ pub fn soft_log_posterior(x: &[f64], target: u32, tau_heading: f64, tau_accel: f
     }
     (lh + la, g)
 }
+
+/// The path loss of `dmc train --state-loss` (issue #12): the mean squared distance (m^2)
+/// between the positions of controls `x` and of the reference controls `x_ref`, both rolled out
+/// from speed `v0`, over the steps `1..=80`:
+/// `L = (1/80) sum_t ||p_t(x) - p_t(x_ref)||^2`. Its gradient with respect to `x` goes into
+/// `grad` (overwritten) by the rollout's adjoint, the same semi-implicit unicycle as
+/// [`rollout`] (a step whose speed clamps at 0 passes no gradient to its acceleration).
+///
+/// Why: the sample is controls, the path their double integral, so a squared error on the
+/// controls weighs a yaw-rate error early in the horizon like one at its end, though the early
+/// one moves the path by metres more. This loss weighs errors by what they do to the path.
+pub fn path_loss(x: &[f64], x_ref: &[f64], v0: f64, grad: &mut [f64]) -> f64 {
+    assert!(x.len() >= DIM && x_ref.len() >= DIM && grad.len() >= DIM, "path_loss needs 160 controls");
+    let states = rollout(&x[..DIM], v0);
+    let refs = rollout(&x_ref[..DIM], v0);
+    let w = 1.0 / STEPS as f64;
+    let mut loss = 0.0;
+    // adjoints of the state after the current step: position, heading, speed
+    let (mut gp, mut gth, mut gv) = ([0.0f64; 2], 0.0f64, 0.0f64);
+    grad[..DIM].iter_mut().for_each(|g| *g = 0.0);
+    for t in (0..STEPS).rev() {
+        let (s, r) = (&states[t + 1], &refs[t + 1]);
+        let e = [s.p[0] - r.p[0], s.p[1] - r.p[1]];
+        loss += w * (e[0] * e[0] + e[1] * e[1]);
+        gp[0] += 2.0 * w * e[0];
+        gp[1] += 2.0 * w * e[1];
+        // p' = p + v' (cos th', sin th') dt
+        let (c, sn) = (s.theta.cos(), s.theta.sin());
+        gv += DT * (c * gp[0] + sn * gp[1]);
+        gth += s.v * DT * (-sn * gp[0] + c * gp[1]);
+        // th' = th + w dt
+        grad[2 * t + 1] = DT * gth;
+        // v' = max(v + a dt, 0)
+        let prev_v = states[t].v;
+        if prev_v + x[2 * t] * DT > 0.0 {
+            grad[2 * t] = DT * gv;
+        } else {
+            grad[2 * t] = 0.0;
+            gv = 0.0;
+        }
+    }
+    loss
+}
+
+#[cfg(test)]
+mod path_loss_tests {
+    use super::*;
+
+    fn controls(seed: u64) -> Vec<f64> {
+        let mut g = crate::rng::PhiloxStream::new(seed, 0);
+        (0..DIM).map(|i| if i % 2 == 0 { 0.8 * g.normal() } else { 0.3 * g.normal() }).collect()
+    }
+
+    #[test]
+    fn path_loss_is_zero_on_the_reference_and_positive_off_it() {
+        let x = controls(1);
+        let mut g = vec![0.0; DIM];
+        assert_eq!(path_loss(&x, &x, 6.0, &mut g), 0.0);
+        assert!(g.iter().all(|&v| v == 0.0));
+        let mut y = x.clone();
+        y[1] += 0.5; // an early yaw-rate error moves every later position
+        let early = path_loss(&y, &x, 6.0, &mut g);
+        let mut z = x.clone();
+        z[2 * (STEPS - 1) + 1] += 0.5; // the same error at the last step moves one position
+        let late = path_loss(&z, &x, 6.0, &mut g);
+        assert!(early > 100.0 * late, "early {early}, late {late}");
+    }
+
+    #[test]
+    fn path_loss_gradient_matches_central_differences() {
+        for (seed, v0) in [(2, 5.0), (3, 0.3), (4, 12.0)] {
+            let (x, r) = (controls(seed), controls(seed + 100));
+            let mut g = vec![0.0; DIM];
+            path_loss(&x, &r, v0, &mut g);
+            let mut scratch = vec![0.0; DIM];
+            for i in 0..DIM {
+                let h = 1e-6;
+                let (mut a, mut b) = (x.clone(), x.clone());
+                a[i] += h;
+                b[i] -= h;
+                // a step whose speed clamps is not differentiable there; skip those controls
+                let clamps = |u: &[f64]| rollout(u, v0).windows(2).zip(u.chunks(2)).any(|(s, c)| s[0].v + c[0] * DT <= 0.0);
+                if clamps(&a) != clamps(&b) {
+                    continue;
+                }
+                let fd = (path_loss(&a, &r, v0, &mut scratch) - path_loss(&b, &r, v0, &mut scratch)) / (2.0 * h);
+                let tol = 1e-5 * (1.0 + fd.abs());
+                assert!((g[i] - fd).abs() <= tol, "seed {seed} v0 {v0} control {i}: adjoint {} fd {fd}", g[i]);
+            }
+        }
+    }
+}
