@@ -15,9 +15,18 @@ struct AttentionParams {
     _pad2: u32,
 }
 
-const QB: u32 = 16u;
-const KT: u32 = 16u;
-const DH_MAX: u32 = 64u;
+// Tile shape from override constants (chosen per adapter, src/gpu/tune.rs): QB queries per
+// workgroup, KT keys per tile, DHS the row stride of the workgroup arrays (a head width class:
+// 32, 64, 128 or 256, at least dh). The arrays have fixed sizes, so QB * DHS, KT * DHS <= TILE
+// and QB * KT <= SC. QB never changes a result (each query's arithmetic is its own); KT groups
+// the online softmax, so it is fixed per head width class, never tuned.
+override QB: u32 = 16u;
+override KT: u32 = 16u;
+override DHS: u32 = 64u;
+const TILE: u32 = 1024u;
+const SC: u32 = 512u;
+const QB_MAX: u32 = 32u;
+const KT_MAX: u32 = 16u;
 const ATT_WG: u32 = 64u;
 const NEG_BIG: f32 = -1e30;
 
@@ -29,15 +38,15 @@ const NEG_BIG: f32 = -1e30;
 @group(0) @binding(3) var<storage, read_write> out: array<f32>;
 @group(0) @binding(4) var<uniform> p: AttentionParams;
 
-var<workgroup> q_s: array<f32, QB * DH_MAX>;
-var<workgroup> k_s: array<f32, KT * DH_MAX>;
-var<workgroup> v_s: array<f32, KT * DH_MAX>;
-var<workgroup> acc_s: array<f32, QB * DH_MAX>;
-var<workgroup> sc_s: array<f32, QB * KT>;
-var<workgroup> valid_s: array<u32, KT>;
-var<workgroup> m_s: array<f32, QB>;
-var<workgroup> l_s: array<f32, QB>;
-var<workgroup> alpha_s: array<f32, QB>;
+var<workgroup> q_s: array<f32, TILE>;
+var<workgroup> k_s: array<f32, TILE>;
+var<workgroup> v_s: array<f32, TILE>;
+var<workgroup> acc_s: array<f32, TILE>;
+var<workgroup> sc_s: array<f32, SC>;
+var<workgroup> valid_s: array<u32, KT_MAX>;
+var<workgroup> m_s: array<f32, QB_MAX>;
+var<workgroup> l_s: array<f32, QB_MAX>;
+var<workgroup> alpha_s: array<f32, QB_MAX>;
 
 @compute @workgroup_size(ATT_WG)
 fn attention(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>) {
@@ -62,8 +71,8 @@ fn attention(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id)
         if (i < p.lq) {
             v = qbuf[p.q_off + (b * p.lq + i) * p.q_ld + hc + d] * p.scale;
         }
-        q_s[qi * DH_MAX + d] = v;
-        acc_s[qi * DH_MAX + d] = 0.0;
+        q_s[qi * DHS + d] = v;
+        acc_s[qi * DHS + d] = 0.0;
     }
     if (lid < QB) {
         m_s[lid] = NEG_BIG;
@@ -90,8 +99,8 @@ fn attention(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id)
                 kv = kvbuf[row + p.k_off + hc + d];
                 vv = kvbuf[row + p.v_off + hc + d];
             }
-            k_s[kj * DH_MAX + d] = kv;
-            v_s[kj * DH_MAX + d] = vv;
+            k_s[kj * DHS + d] = kv;
+            v_s[kj * DHS + d] = vv;
         }
         workgroupBarrier();
         for (var e = lid; e < QB * KT; e = e + ATT_WG) {
@@ -101,7 +110,7 @@ fn attention(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id)
             if (valid_s[kj] != 0u) {
                 s = 0.0;
                 for (var d = 0u; d < dh; d = d + 1u) {
-                    s = fma(q_s[qi * DH_MAX + d], k_s[kj * DH_MAX + d], s);
+                    s = fma(q_s[qi * DHS + d], k_s[kj * DHS + d], s);
                 }
             }
             sc_s[e] = s;
@@ -134,11 +143,11 @@ fn attention(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id)
         for (var e = lid; e < QB * dh; e = e + ATT_WG) {
             let qi = e / dh;
             let d = e % dh;
-            var a = acc_s[qi * DH_MAX + d] * alpha_s[qi];
+            var a = acc_s[qi * DHS + d] * alpha_s[qi];
             for (var kj = 0u; kj < KT; kj = kj + 1u) {
-                a = fma(sc_s[qi * KT + kj], v_s[kj * DH_MAX + d], a);
+                a = fma(sc_s[qi * KT + kj], v_s[kj * DHS + d], a);
             }
-            acc_s[qi * DH_MAX + d] = a;
+            acc_s[qi * DHS + d] = a;
         }
     }
     workgroupBarrier();
@@ -150,7 +159,7 @@ fn attention(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id)
             let l = l_s[qi];
             var v = 0.0;
             if (l > 0.0) {
-                v = acc_s[qi * DH_MAX + d] / l;
+                v = acc_s[qi * DHS + d] / l;
             }
             out[p.out_off + (b * p.lq + i) * p.out_ld + hc + d] = v;
         }

@@ -116,6 +116,11 @@ struct DevicesArgs {
     /// Print JSON.
     #[arg(long)]
     json: bool,
+    /// Measure every adapter's GEMM and attention tile shapes again (a few seconds each), store
+    /// them in the cache (`$XDG_CACHE_HOME/dmc/gpu-tiles.json`, else `~/.cache/dmc/`) and print
+    /// the choice. Without it the cached choice is shown (or the default where none is cached).
+    #[arg(long)]
+    tune: bool,
 }
 
 /// Run one parsed command line.
@@ -126,7 +131,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Prior(a) => prior_cmd::run(a),
         Command::Init(a) => init_cmd::run(a),
         Command::Data(a) => data_cmd::run(a),
-        Command::Devices(a) => dmc::gpu::print_devices(a.json),
+        Command::Devices(a) => dmc::gpu::print_devices(a.json, a.tune),
         Command::Train(a) => train_cmd::run(a),
         Command::Eval(a) => eval_cmd::run(a),
         Command::Bench(a) => bench_cmd::run(a),

@@ -11,6 +11,7 @@ use crate::error::{Error, Result};
 
 use super::ops::{interface, Access};
 use super::shaders::Kernel;
+use super::tune::{self, TileReport, TunePolicy};
 
 /// How to pick an adapter (`--backend auto|gpu`, `--adapter NAME`).
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -97,9 +98,40 @@ pub fn list_adapters() -> Vec<AdapterSummary> {
     adapters(&instance()).iter().map(summarize).collect()
 }
 
-/// Print [`list_adapters`] as a table or as JSON (`dmc devices [--json]`).
-pub fn print_devices(json: bool) -> Result<()> {
-    let list = list_adapters();
+/// One adapter as `dmc devices` reports it: its summary and its tile shapes.
+#[derive(Clone, Debug, Serialize)]
+pub struct DeviceReport {
+    #[serde(flatten)]
+    pub adapter: AdapterSummary,
+    /// The GEMM and attention tiles the GPU engine takes on it (cached, measured or default).
+    pub tiles: Vec<TileReport>,
+}
+
+/// Every adapter with its tiles: the cached choice (or the default) without `tune`; with `tune`
+/// each adapter is opened and every class measured again and cached ([`TunePolicy::Measure`]).
+/// Cache warnings go to stderr.
+pub fn device_reports(tune: bool) -> Result<Vec<DeviceReport>> {
+    let inst = instance();
+    let mut out = Vec::new();
+    for a in adapters(&inst) {
+        let summary = summarize(&a);
+        let tuned = if tune {
+            let ctx = Arc::new(GpuContext::open(&a)?);
+            tune::choose(&ctx, TunePolicy::Measure)?
+        } else {
+            tune::cached(&summary)
+        };
+        for w in &tuned.warnings {
+            eprintln!("{w}");
+        }
+        out.push(DeviceReport { adapter: summary, tiles: tuned.reports });
+    }
+    Ok(out)
+}
+
+/// Print [`device_reports`] as a table or as JSON (`dmc devices [--json] [--tune]`).
+pub fn print_devices(json: bool, tune: bool) -> Result<()> {
+    let list = device_reports(tune)?;
     if json {
         println!("{}", serde_json::to_string_pretty(&list).map_err(|e| Error::Gpu(e.to_string()))?);
         return Ok(());
@@ -108,7 +140,8 @@ pub fn print_devices(json: bool) -> Result<()> {
         println!("{NO_ADAPTER}");
         return Ok(());
     }
-    for (i, a) in list.iter().enumerate() {
+    for (i, r) in list.iter().enumerate() {
+        let a = &r.adapter;
         println!(
             "[{i}] {} ({}, {}; driver {} {})",
             a.name, a.device_type, a.backend, a.driver, a.driver_info
@@ -125,6 +158,10 @@ pub fn print_devices(json: bool) -> Result<()> {
             a.max_invocations,
             if a.is_real_gpu { "" } else { "  (software; --backend auto skips it)" }
         );
+        println!("    tiles (GEMM TMxTNxBK, attention QBxKTxDHS):");
+        for line in tune::describe(&r.tiles) {
+            println!("      {line}");
+        }
     }
     Ok(())
 }
@@ -145,7 +182,8 @@ pub const NO_ADAPTER: &str = "no GPU adapter found (install mesa-vulkan-drivers 
 pub struct PipelineKey {
     pub kernel: Kernel,
     pub entry: &'static str,
-    /// `gemm.wgsl` overrides `(TM, TN, BK)`; zeros for the other kernels.
+    /// `gemm.wgsl` overrides `(TM, TN, BK)`, `attention.wgsl` overrides `(QB, KT, DHS)`; zeros
+    /// for the other kernels.
     pub tile: (u32, u32, u32),
 }
 
@@ -319,11 +357,15 @@ impl GpuContext {
             })
             .clone();
         let (_, layout) = self.layout_of(&mut c, key.kernel);
-        let consts: Vec<(&str, f64)> = if matches!(key.kernel, Kernel::Gemm { .. } | Kernel::GemmT { .. }) {
-            vec![("TM", key.tile.0 as f64), ("TN", key.tile.1 as f64), ("BK", key.tile.2 as f64)]
-        } else {
-            Vec::new()
+        let names = match key.kernel {
+            Kernel::Gemm { .. } | Kernel::GemmT { .. } => Some(["TM", "TN", "BK"]),
+            Kernel::Attention => Some(["QB", "KT", "DHS"]),
+            _ => None,
         };
+        let t = key.tile;
+        let consts: Vec<(&str, f64)> = names
+            .map(|n| n.into_iter().zip([t.0, t.1, t.2]).map(|(n, v)| (n, v as f64)).collect())
+            .unwrap_or_default();
         let p = Arc::new(self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
             label: Some(key.entry),
             layout: Some(&layout),

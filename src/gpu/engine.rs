@@ -16,6 +16,7 @@ use super::buffer::GBuf;
 use super::context::{AdapterChoice, GpuContext};
 use super::forward::Tape;
 use super::recorder::{BindCache, Profile, Recorder};
+use super::tune::{self, Tiles, TunePolicy, Tuned};
 use super::weights::{self, Net, Packed};
 use crate::sampler::chain::{self, NetShape};
 
@@ -52,6 +53,8 @@ pub struct GpuBackend {
     /// What the last [`GpuBackend::forward_tape`] left on the device for
     /// [`GpuBackend::vjp_tape`] (cleared by every other evaluation).
     pub(super) tape: Option<Tape>,
+    /// The GEMM and attention tile shapes every recording takes ([`GpuBackend::tune`]).
+    pub(super) tiles: Tiles,
 }
 
 impl std::fmt::Debug for GpuBackend {
@@ -141,12 +144,37 @@ impl GpuBackend {
             max_rows,
             profile: None,
             tape: None,
+            tiles: Tiles::default(),
         })
     }
 
     /// The device context.
     pub fn context(&self) -> &Arc<GpuContext> {
         &self.ctx
+    }
+
+    /// Choose the tile shapes by `policy` ([`tune::choose`]: the adapter's cached choice,
+    /// measured where missing, or the fixed default) and use them from now on. Results do not
+    /// depend on the choice; only speed does.
+    pub fn tune(&mut self, policy: TunePolicy) -> Result<Tuned> {
+        let t = tune::choose(&self.ctx, policy)?;
+        self.tiles = t.tiles;
+        Ok(t)
+    }
+
+    /// Use `tiles` from now on (tests run every tile of the set through the whole network).
+    pub fn set_tiles(&mut self, tiles: Tiles) {
+        self.tiles = tiles;
+    }
+
+    /// The tile shapes the engine records with.
+    pub fn tiles(&self) -> Tiles {
+        self.tiles
+    }
+
+    /// An empty recorder with the engine's tiles.
+    pub(super) fn recorder(&self) -> Recorder {
+        Recorder::with_tiles(self.tiles)
     }
 
     /// Cap the chunk size (tests use it to check that chunking does not change results).
@@ -236,7 +264,7 @@ impl GpuBackend {
             return Err(Error::data(format!("x has {} numbers, expected {rows} x {d}", x.len())));
         }
         self.tape = None;
-        let mut rec = Recorder::new();
+        let mut rec = self.recorder();
         let inp = self.prepare(&mut rec, chunk, rows)?;
         let (tables, tw) = self.time_tables(&[t])?;
         let xb = self.ws.buf("x", rows * d)?;

@@ -2,7 +2,7 @@
 //!
 //! [`context`] opens an adapter and caches pipelines, [`shaders`] embeds and preprocesses the
 //! WGSL, [`buffer`] holds device buffers and read-backs, [`recorder`] records dispatches and
-//! submits them, [`ops`] holds one launcher per kernel with its parameter struct and binding
+//! submits them, [`tune`] chooses the tile shapes per adapter, [`ops`] holds one launcher per kernel with its parameter struct and binding
 //! table, and [`engine`] runs the whole reverse chain of a chunk on the device as a
 //! [`crate::backend::Backend`] over one forward per architecture ([`forward`]) and its
 //! vector-Jacobian product ([`vjp`]).
@@ -14,6 +14,7 @@ pub mod kernels;
 pub mod ops;
 pub mod recorder;
 pub mod shaders;
+pub mod tune;
 pub mod vjp;
 mod weights;
 

@@ -14,6 +14,7 @@ use super::buffer::GBuf;
 use super::context::{GpuContext, PipelineKey};
 use super::ops::{Act, GemmParams};
 use super::shaders::Kernel;
+use super::tune::Tiles;
 
 /// One recorded dispatch.
 #[derive(Clone, Debug)]
@@ -85,12 +86,24 @@ pub fn grid(n: usize) -> [u32; 3] {
 #[derive(Default, Debug)]
 pub struct Recorder {
     ops: Vec<Op>,
+    tiles: Tiles,
 }
 
 impl Recorder {
-    /// An empty recorder.
+    /// An empty recorder with the fixed default tiles.
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// An empty recorder whose GEMM and attention dispatches take `tiles` (an adapter's tuned
+    /// choice, [`super::tune::choose`]); every choice gives the same numbers.
+    pub fn with_tiles(tiles: Tiles) -> Self {
+        Self { ops: Vec::new(), tiles }
+    }
+
+    /// The tiles this recorder's dispatches take.
+    pub fn tiles(&self) -> &Tiles {
+        &self.tiles
     }
 
     /// Number of recorded dispatches.

@@ -52,7 +52,7 @@ impl GpuBackend {
             )));
         }
         self.tape = None;
-        let mut rec = Recorder::new();
+        let mut rec = self.recorder();
         let inp = self.prepare(&mut rec, chunk, rows)?;
         let (tables, tw) = self.time_tables(&[t])?;
         let xb = self.ws.buf("x", rows * d)?;
@@ -79,7 +79,7 @@ impl GpuBackend {
         }
         let (gb, dx) = self.vjp_io(rows)?;
         self.ctx.write_f32(&gb, 0, g);
-        let mut rec = Recorder::new();
+        let mut rec = self.recorder();
         self.record_backward(&mut rec, tape)?;
         rec.submit(&self.ctx, &mut self.ws.cache, self.profile.as_mut())?;
         self.ctx.read_f32(&dx, rows * d)

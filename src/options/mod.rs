@@ -16,6 +16,7 @@ use clap::{Args, Parser, ValueEnum};
 
 use crate::backend::Backend;
 use crate::error::{Error, Result};
+use crate::gpu::tune::TunePolicy;
 use crate::gpu::{AdapterChoice, GpuBackend, Precision, NO_ADAPTER};
 use crate::guidance::TaskSurrogate;
 use crate::model::{LoadedModel, ModelFile};
@@ -92,6 +93,11 @@ pub struct EngineFlags {
     /// CPU threads [default: one per core].
     #[arg(long)]
     pub threads: Option<usize>,
+    /// GPU engine: take the fixed default tile shapes instead of the adapter's tuned ones (chosen
+    /// at first use on a real GPU from a small measured set and cached; `dmc devices --tune`
+    /// measures again). Results are the same either way; this makes timings reproducible.
+    #[arg(long)]
+    pub no_tune: bool,
 }
 
 impl EngineFlags {
@@ -111,26 +117,37 @@ impl EngineFlags {
             PrecisionArg::F32 => Precision::F32,
             PrecisionArg::F16 => Precision::F16,
         };
-        let gpu =
-            |choice: AdapterChoice| GpuBackend::open(&choice, &model.meta.arch, &model.weights, precision);
+        let policy = if self.no_tune { TunePolicy::Fixed } else { TunePolicy::Auto };
+        let gpu = |choice: AdapterChoice| -> Result<Option<(GpuBackend, Vec<String>)>> {
+            let Some(mut b) = GpuBackend::open(&choice, &model.meta.arch, &model.weights, precision)? else {
+                return Ok(None);
+            };
+            let warnings = b.tune(policy)?.warnings;
+            Ok(Some((b, warnings)))
+        };
+        // the tile cache's warnings, one line each, ahead of the auto note
+        let with = |warnings: Vec<String>, note: Option<String>| -> Option<String> {
+            let lines: Vec<String> = warnings.into_iter().chain(note).collect();
+            (!lines.is_empty()).then(|| lines.join("\n"))
+        };
         if let Some(name) = &self.adapter {
             if self.backend == BackendArg::Cpu {
                 return Err(Error::invalid("--adapter names a GPU; it cannot go with --backend cpu"));
             }
-            let b = gpu(AdapterChoice::Named(name.clone()))?
+            let (b, w) = gpu(AdapterChoice::Named(name.clone()))?
                 .ok_or_else(|| Error::Gpu(format!("no adapter matches `{name}`")))?;
-            return Ok((Box::new(b), None));
+            return Ok((Box::new(b), with(w, None)));
         }
         match self.backend {
             BackendArg::Cpu => Ok((cpu()?, None)),
             BackendArg::Gpu => {
-                let g = gpu(AdapterChoice::Any)?.ok_or_else(|| Error::Gpu(NO_ADAPTER.into()))?;
-                Ok((Box::new(g), None))
+                let (g, w) = gpu(AdapterChoice::Any)?.ok_or_else(|| Error::Gpu(NO_ADAPTER.into()))?;
+                Ok((Box::new(g), with(w, None)))
             }
             BackendArg::Auto => match gpu(AdapterChoice::Auto)? {
-                Some(g) => {
+                Some((g, w)) => {
                     let note = format!("backend: {} (auto)", g.describe());
-                    Ok((Box::new(g), Some(note)))
+                    Ok((Box::new(g), with(w, Some(note))))
                 }
                 None => {
                     let b = cpu()?;

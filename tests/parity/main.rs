@@ -18,3 +18,4 @@ mod ops_backward;
 mod ops_elementwise;
 mod prediction;
 mod probes;
+mod tiles;

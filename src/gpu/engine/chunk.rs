@@ -82,7 +82,7 @@ impl<'a> GpuChunk<'a> {
             _ => chunk,
         };
         let net_rows = if job.cfg_scale.is_some() { 2 * rows } else { rows };
-        let mut rec = Recorder::new();
+        let mut rec = eng.recorder();
         let inp = eng.prepare(&mut rec, net_chunk, net_rows)?;
         let ts: Vec<usize> = job.plan.iter().map(|s| s.t).collect();
         let (tables, tw) = eng.time_tables(&ts)?;

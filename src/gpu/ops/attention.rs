@@ -61,7 +61,7 @@ pub struct AttentionParams {
 }
 
 /// The widest head `attention.wgsl` holds in workgroup memory.
-pub const ATTENTION_MAX_HEAD: usize = 64;
+pub const ATTENTION_MAX_HEAD: usize = super::super::tune::MAX_HEAD;
 
 attention_params! {
 "AttnBwdParams"
@@ -95,7 +95,7 @@ impl AttnBwdParams {
 
 /// Cross-attention of layer `i`: `nt` query rows against the scene's `m` keys in the per-layer
 /// K|V table `[layers, m, 2W]` (forward and VJP).
-pub(crate) fn cross_attention(i: usize, nt: usize, m: usize, w: usize, heads: usize) -> AttentionParams {
+pub fn cross_attention(i: usize, nt: usize, m: usize, w: usize, heads: usize) -> AttentionParams {
     let base = (i * m * 2 * w) as u32;
     let dh = w / heads;
     AttentionParams {
@@ -116,7 +116,7 @@ pub(crate) fn cross_attention(i: usize, nt: usize, m: usize, w: usize, heads: us
 }
 
 /// Self-attention over `seqs` sequences of `l` tokens from a fused q|k|v buffer `[seqs*l, 3W]`.
-pub(crate) fn self_attention(seqs: usize, l: usize, w: usize, heads: usize, masked: bool) -> AttentionParams {
+pub fn self_attention(seqs: usize, l: usize, w: usize, heads: usize, masked: bool) -> AttentionParams {
     let dh = w / heads;
     AttentionParams {
         seqs: seqs as u32,
@@ -138,16 +138,39 @@ pub(crate) fn self_attention(seqs: usize, l: usize, w: usize, heads: usize, mask
 }
 
 impl Recorder {
-    /// Multi-head attention (`p.dh <=` [`ATTENTION_MAX_HEAD`]).
-    pub fn attention(&mut self, q: &GBuf, kv: &GBuf, mask: &GBuf, out: &GBuf, mut p: AttentionParams) {
+    /// Multi-head attention (`p.dh <=` [`ATTENTION_MAX_HEAD`]), with the recorder's tile for
+    /// the head width ([`Recorder::with_tiles`]).
+    pub fn attention(&mut self, q: &GBuf, kv: &GBuf, mask: &GBuf, out: &GBuf, p: AttentionParams) {
+        let tile = self.tiles().attention_tile(p.dh as usize);
+        self.attention_tiled(q, kv, mask, out, p, tile)
+    }
+
+    /// [`Recorder::attention`] with an explicit tile `(QB, KT, DHS)`: `QB` queries per
+    /// workgroup, `KT` keys per stage, head stride `DHS >= dh` (`QB * DHS`, `KT * DHS` at most
+    /// 1024, `QB * KT` at most 512, `QB <= 32`, `KT <= 16`).
+    pub fn attention_tiled(
+        &mut self,
+        q: &GBuf,
+        kv: &GBuf,
+        mask: &GBuf,
+        out: &GBuf,
+        mut p: AttentionParams,
+        tile: (u32, u32, u32),
+    ) {
+        let (qb, kt, dhs) = tile;
         assert!(p.dh as usize <= ATTENTION_MAX_HEAD && p.dh > 0, "attention head width {} unsupported", p.dh);
-        let n = (p.seqs * p.heads) as usize * (p.lq as usize).div_ceil(16);
+        assert!(
+            p.dh <= dhs && qb * dhs <= 1024 && kt * dhs <= 1024 && qb * kt <= 512 && qb <= 32 && kt <= 16 && qb * kt > 0,
+            "attention tile {tile:?} unsupported for heads {} wide",
+            p.dh
+        );
+        let n = (p.seqs * p.heads) as usize * (p.lq as usize).div_ceil(qb as usize);
         if n == 0 {
             return;
         }
         let g = grid(n);
         p.grid_x = g[0];
-        self.push(Kernel::Attention, "attention", (0, 0, 0), &[q, kv, mask, out], &p, g);
+        self.push(Kernel::Attention, "attention", tile, &[q, kv, mask, out], &p, g);
     }
 
     /// Attention backward: dq into `grad` (and the row statistics into `stats`), then, with

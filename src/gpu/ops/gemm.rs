@@ -147,26 +147,21 @@ impl GemmParams {
     }
 }
 
-/// GEMM tile `(TM, TN, BK)` for an `m x n` output: 8 x 8 invocations (64 x 64 tiles) unless the
-/// output is short or narrow, so few rows or columns of a tile are wasted. Measured on lavapipe
-/// (256^3, f32, same process): 1.1-1.2 GFLOP/s for (8, 8, 16) with the 8 x 8 register block
-/// against 0.37 for the earlier (16, 16, 16) with 4 x 4 private-array blocks.
+/// The fixed default GEMM tile `(TM, TN, BK)` for an `m x n` output (`--no-tune`): 8 x 8
+/// invocations (64 x 64 tiles) unless the output is short or narrow, so few rows or columns of a
+/// tile are wasted. Measured on lavapipe (256^3, f32, same process): 1.1-1.2 GFLOP/s for
+/// (8, 8, 16) with the 8 x 8 register block against 0.37 for the earlier (16, 16, 16) with 4 x 4
+/// private-array blocks. The per-adapter choice is [`super::super::tune::Tiles::gemm_tile`].
 pub fn gemm_tile(m: usize, n: usize) -> (u32, u32, u32) {
-    let side = |len: usize| -> u32 {
-        match len {
-            0..=8 => 1,
-            9..=16 => 2,
-            17..=32 => 4,
-            _ => 8,
-        }
-    };
-    (side(m), side(n), 16)
+    super::super::tune::Tiles::default().gemm_tile(m, n, 0)
 }
 
 impl Recorder {
     /// `out = act(A W^T + bias) (+ residual)`; unused `bias`/`resid` may be any buffer but `out`.
+    /// The tile is the recorder's choice for the shape ([`Recorder::with_tiles`]).
     pub fn gemm(&mut self, a: &GBuf, w: &GBuf, bias: &GBuf, resid: &GBuf, out: &GBuf, p: GemmParams) {
-        self.gemm_tiled(a, w, bias, resid, out, p, gemm_tile(p.m as usize, p.n as usize))
+        let tile = self.tiles().gemm_tile(p.m as usize, p.n as usize, p.k as usize);
+        self.gemm_tiled(a, w, bias, resid, out, p, tile)
     }
 
     /// [`Recorder::gemm`] with an explicit tile `(TM, TN, BK)` (BM = 8 TM, BN = 8 TN; BM*BK and
