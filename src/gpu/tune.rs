@@ -444,8 +444,8 @@ fn time_ms(ctx: &GpuContext, cache: &mut BindCache, reps: usize, record: &dyn Fn
 
 /// The test shape of a GEMM class: (m, n, k). Software adapters measure a smaller one.
 fn gemm_shape(class: usize, real: bool) -> (usize, usize, usize) {
-    let rep = |i: usize| if real { [64, 256, 1024][i] } else { [64, 128, 256][i] };
-    (if real { 16384 } else { 64 }, rep(class / 3), rep(class % 3))
+    let rep = |i: usize| if real { [64, 256, 1024][i] } else { [32, 64, 128][i] };
+    (if real { 16384 } else { 32 }, rep(class / 3), rep(class % 3))
 }
 
 fn measure_gemm(ctx: &Arc<GpuContext>, class: usize, cands: &[GemmTile], real: bool) -> Result<Vec<f64>> {
@@ -467,7 +467,7 @@ fn measure_gemm(ctx: &Arc<GpuContext>, class: usize, cands: &[GemmTile], real: b
 
 fn measure_attention(ctx: &Arc<GpuContext>, dhs: u32, cands: &[u32], real: bool) -> Result<Vec<f64>> {
     // self-attention of the drive transformer's shape: 21 tokens, 4 heads of the class's width
-    let (seqs, l, heads, dh) = (if real { 4096 } else { 8 }, 21, 4, dhs as usize);
+    let (seqs, l, heads, dh) = (if real { 4096 } else { 1 }, 21, if real { 4 } else { 1 }, dhs as usize);
     let w = heads * dh;
     let qkv = filled(ctx, seqs * l * 3 * w)?;
     let mask = ctx.upload_u32(&[1])?;

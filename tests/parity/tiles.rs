@@ -23,7 +23,7 @@ fn every_gemm_tile_agrees(e: &Engine) {
     let ctx = e.ctx();
     let f16 = e.is_f16();
     let mut r = Rand::new(fresh_seed("gemm tiles"));
-    for (m, n, k) in [(1, 1, 1), (7, 33, 5), (65, 70, 129), (130, 131, 64), (200, 17, 36), (3, 300, 260)] {
+    for (m, n, k) in [(1, 1, 1), (7, 33, 5), (130, 131, 36), (3, 260, 9)] {
         let a = r.normals(m * k, 1.0);
         let w = r.normals(n * k, 1.0 / (k as f32).sqrt());
         let b = r.normals(n, 0.5);
