@@ -139,7 +139,7 @@ def _philox_self_check():
         ((0x243F6A88, 0x85A308D3, 0x13198A2E, 0x03707344), (0xA4093822, 0x299F31D0), (0xD16CFE09, 0x94FDCCEB, 0x5001E420, 0x24126EA1)),
     ]
     for ctr, key, want in known:
-        got = tuple(int(w) for w in philox(*[np.array([c], dtype=np.uint64) for c in ctr], *key))
+        got = tuple(int(w[0]) for w in philox(*[np.array([c], dtype=np.uint64) for c in ctr], *key))
         assert got == want, f"philox known answer: {got} != {want}"
 
 

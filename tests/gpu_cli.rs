@@ -449,3 +449,52 @@ fn devices_adapter_and_profile_from_the_command_line() {
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("--adapter"), "{err}");
 }
+
+#[test]
+fn tiles_are_tuned_cached_printed_and_never_change_results() {
+    let Some(ctx) = gpu_common::gpu_or_skip() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path();
+    let cache = p.join("cache");
+    let env = [("XDG_CACHE_HOME", cache.to_str().unwrap())];
+    let file = cache.join("dmc/gpu-tiles.json");
+    let name = ctx.adapter.name.as_str();
+    let mine = |out: &str| -> serde_json::Value {
+        let list: serde_json::Value = serde_json::from_str(out).unwrap_or_else(|e| panic!("{e}: {out}"));
+        list.as_array().unwrap().iter().find(|a| a["name"] == name).cloned().unwrap_or_else(|| panic!("{out}"))
+    };
+    // before tuning: every class at its default, nothing written
+    let (code, out, err) = dmc(&["devices", "--json"], p, &env);
+    assert_eq!(code, 0, "{err}");
+    let tiles = mine(&out)["tiles"].as_array().unwrap().clone();
+    assert_eq!(tiles.len(), 13, "{tiles:?}");
+    assert!(tiles.iter().all(|t| t["source"] == "default"), "{tiles:?}");
+    assert!(!file.exists());
+    // --tune measures every class and caches it; the plain listing then shows the cached choice
+    let (code, out, err) = dmc(&["devices", "--tune", "--json"], p, &env);
+    assert_eq!(code, 0, "{err}");
+    let tuned = mine(&out)["tiles"].as_array().unwrap().clone();
+    assert!(tuned.iter().all(|t| t["source"] == "measured" && t["candidates"].as_array().is_some_and(|c| !c.is_empty())), "{tuned:?}");
+    assert!(file.exists());
+    let (code, text, err) = dmc(&["devices"], p, &env);
+    assert_eq!(code, 0, "{err}");
+    assert!(text.contains("gemm n<=64 k<=64: ") && text.contains("(cached"), "{text}");
+    // a sample with the tuned tiles equals one with the fixed default, bit for bit
+    let run = |extra: &[&str], out: &str| {
+        let mut a = vec!["sample", "--backend", "gpu", "-n", "9", "--steps", "3", "-q", "-o", out];
+        a.extend_from_slice(extra);
+        let (code, _, err) = dmc(&a, p, &env);
+        assert_eq!(code, 0, "{err}");
+        assert!(err.is_empty(), "{err}");
+        samples(&p.join(out))
+    };
+    assert_eq!(run(&[], "tuned.safetensors"), run(&["--no-tune"], "fixed.safetensors"));
+    // a corrupt cache is one warning line and the default, never a failure
+    std::fs::write(&file, b"{ not json").unwrap();
+    let (code, _, err) = dmc(&["sample", "--backend", "gpu", "-n", "3", "--steps", "2", "-o", "c.safetensors"], p, &env);
+    assert_eq!(code, 0, "{err}");
+    assert!(err.lines().any(|l| l.starts_with("warning: the GPU tile cache") && l.contains("not valid")), "{err}");
+    let (code, _, err) = dmc(&["devices"], p, &env);
+    assert_eq!(code, 0, "{err}");
+    assert!(err.contains("warning: the GPU tile cache"), "{err}");
+}
