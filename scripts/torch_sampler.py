@@ -454,6 +454,7 @@ def main():
     ap.add_argument("--model", required=True)
     ap.add_argument("-n", type=int, default=1024, help="trajectories")
     ap.add_argument("--steps", type=int, default=20)
+    ap.add_argument("--sampler", default="ddpm", choices=["ddpm"], help="the reverse update (DDPM only)")
     ap.add_argument("--spacing", default="trailing", choices=["trailing", "leading", "linspace"])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--mode", type=int, default=0, help="the prior component every trajectory starts from")
@@ -501,7 +502,7 @@ def main():
         warm = None
     ops.sync()
     t1 = time.perf_counter()
-    x = sample(net, ops, meta, tensors, a.n, a.steps, a.seed, a.mode, noise)
+    x = sample(net, ops, meta, tensors, a.n, a.steps, a.seed, a.mode, noise, a.spacing)
     ops.sync()
     secs = time.perf_counter() - t1
     out = ops.host(x)
