@@ -56,6 +56,7 @@ def sample(
     adapter: Optional[str] = None,
     precision: Optional[Literal["f32", "f16"]] = None,
     threads: Optional[int] = None,
+    no_tune: bool = False,
 ) -> Dict[str, npt.NDArray[Any]]:
     """Sample trajectories in memory, as ``dmc sample`` does.
 
@@ -112,6 +113,7 @@ def eval(
     adapter: Optional[str] = None,
     precision: Optional[Literal["f32", "f16"]] = None,
     threads: Optional[int] = None,
+    no_tune: bool = False,
 ) -> Dict[str, Any]:
     """Sample every mode of a model and score it with a task: the object ``dmc eval --json``
     prints (``options``, ``metrics``, ``network_evaluations``, ...). The GIL is released while

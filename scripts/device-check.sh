@@ -144,10 +144,10 @@ EOF
 
 # ------------------------------------------------------------------------------------------
 run_half() {
+  [ -x "$kit/bin/dmc" ] || die "no kit at $kit (run: scripts/device-check.sh prepare)"
   [ -n "$out" ] || out="$root/target/device-check-out"
   mkdir -p "$out" || die "cannot create $out"
   out="$(cd "$out" && pwd)"
-  [ -x "$kit/bin/dmc" ] || die "no kit at $kit (run: scripts/device-check.sh prepare)"
   kit="$(cd "$kit" && pwd)"
   local t0 budget work status
   t0=$(date +%s)
