@@ -111,7 +111,10 @@ fn gemm_peak(ctx: &Arc<GpuContext>, n: usize, tiles: Tiles, f16: bool) -> f64 {
 }
 
 fn env_list(name: &str) -> Option<Vec<String>> {
-    std::env::var(name).ok().filter(|v| !v.trim().is_empty()).map(|v| v.split(',').map(|s| s.trim().to_string()).collect())
+    std::env::var(name)
+        .ok()
+        .filter(|v| !v.trim().is_empty())
+        .map(|v| v.split(',').map(|s| s.trim().to_string()).collect())
 }
 
 fn main() {
@@ -129,8 +132,8 @@ fn main() {
         eprintln!("{w}");
     }
     let tiles = tuned.tiles;
-    let batches: Option<Vec<usize>> =
-        env_list("DMC_BENCH_BATCHES").map(|v| v.iter().map(|s| s.parse().expect("DMC_BENCH_BATCHES: integers")).collect());
+    let batches: Option<Vec<usize>> = env_list("DMC_BENCH_BATCHES")
+        .map(|v| v.iter().map(|s| s.parse().expect("DMC_BENCH_BATCHES: integers")).collect());
     let steps_env: Option<usize> =
         std::env::var("DMC_BENCH_STEPS").ok().map(|s| s.parse().expect("DMC_BENCH_STEPS: an integer"));
     let keep = env_list("DMC_BENCH_CONFIGS");
@@ -173,77 +176,77 @@ fn main() {
         let (rows0, steps) = if reduced { cfg.software } else { (cfg.batch, cfg.steps) };
         let steps = steps_env.unwrap_or(steps);
         for rows in batches.clone().unwrap_or(vec![rows0]) {
-        let d = cfg.arch.dim();
-        let w = init_weights(&cfg.arch, 1);
-        let flops_row = Denoiser::<f32>::new(&cfg.arch, &w).unwrap().flops_per_row(cfg.ctx_tokens);
-        let ts = sched.timesteps(steps, Spacing::Trailing).unwrap();
-        let plan = reverse_plan(&sched, SamplerKind::Ddpm, &ts, 0.0).unwrap();
-        let warm_ts = sched.timesteps(2, Spacing::Trailing).unwrap();
-        let warm_plan = reverse_plan(&sched, SamplerKind::Ddpm, &warm_ts, 0.0).unwrap();
-        let prior = PriorTable { k: 1, dim: d, means: vec![0.0; d], sigmas: vec![1.0] };
-        let job = Job {
-            plan: &plan,
-            prior: &prior,
-            seed: 7,
-            clip_x0: None,
-            cfg_scale: None,
-            guidance: None,
-            inpaint: None,
-            to_x0: None,
-        };
-        let modes = vec![0u32; rows];
-        let c_dim = cfg.arch.ctx_dim().unwrap_or(0);
-        let feats = vec![0.1f32; cfg.ctx_tokens * c_dim];
-        let mask = vec![true; cfg.ctx_tokens];
-        let chunk = Chunk {
-            first_index: 0,
-            modes: &modes,
-            labels: None,
-            cond: None,
-            context: cfg.arch.ctx_dim().map(|_| SceneRef {
-                tokens: cfg.ctx_tokens,
-                features: &feats,
-                mask: &mask,
-            }),
-        };
-        let warm = Job { plan: &warm_plan, ..job };
-        let mut out = vec![0f32; rows * d];
-        let mut g = c.benchmark_group(cfg.name);
-        g.sampling_mode(SamplingMode::Flat);
-        g.throughput(Throughput::Elements((rows * steps) as u64));
-        let mut lines = Vec::new();
-        for (precision, pname) in [(Precision::F32, "f32"), (Precision::F16, "f16")] {
-            if precision == Precision::F16 && !has_f16 {
-                continue;
-            }
-            let mut gpu = GpuBackend::new(ctx.clone(), &cfg.arch, &w, precision).unwrap();
-            gpu.set_tiles(tiles);
-            g.bench_function(format!("gpu_{pname}_batch{rows}_steps{steps}"), |b| {
-                b.iter(|| gpu.run(&job, &chunk, &mut out).unwrap())
-            });
-            gpu.run(&warm, &chunk, &mut out).unwrap();
-            let t = Instant::now();
-            gpu.run(&job, &chunk, &mut out).unwrap();
-            let s = t.elapsed().as_secs_f64();
-            let work = (rows * steps) as f64;
-            let gflops = work * flops_row / s / 1e9;
-            if let Some(f) = json_out.as_mut() {
-                let v = serde_json::json!({"kind": "model", "config": cfg.name, "precision": pname, "batch": rows,
+            let d = cfg.arch.dim();
+            let w = init_weights(&cfg.arch, 1);
+            let flops_row = Denoiser::<f32>::new(&cfg.arch, &w).unwrap().flops_per_row(cfg.ctx_tokens);
+            let ts = sched.timesteps(steps, Spacing::Trailing).unwrap();
+            let plan = reverse_plan(&sched, SamplerKind::Ddpm, &ts, 0.0).unwrap();
+            let warm_ts = sched.timesteps(2, Spacing::Trailing).unwrap();
+            let warm_plan = reverse_plan(&sched, SamplerKind::Ddpm, &warm_ts, 0.0).unwrap();
+            let prior = PriorTable { k: 1, dim: d, means: vec![0.0; d], sigmas: vec![1.0] };
+            let job = Job {
+                plan: &plan,
+                prior: &prior,
+                seed: 7,
+                clip_x0: None,
+                cfg_scale: None,
+                guidance: None,
+                inpaint: None,
+                to_x0: None,
+            };
+            let modes = vec![0u32; rows];
+            let c_dim = cfg.arch.ctx_dim().unwrap_or(0);
+            let feats = vec![0.1f32; cfg.ctx_tokens * c_dim];
+            let mask = vec![true; cfg.ctx_tokens];
+            let chunk = Chunk {
+                first_index: 0,
+                modes: &modes,
+                labels: None,
+                cond: None,
+                context: cfg.arch.ctx_dim().map(|_| SceneRef {
+                    tokens: cfg.ctx_tokens,
+                    features: &feats,
+                    mask: &mask,
+                }),
+            };
+            let warm = Job { plan: &warm_plan, ..job };
+            let mut out = vec![0f32; rows * d];
+            let mut g = c.benchmark_group(cfg.name);
+            g.sampling_mode(SamplingMode::Flat);
+            g.throughput(Throughput::Elements((rows * steps) as u64));
+            let mut lines = Vec::new();
+            for (precision, pname) in [(Precision::F32, "f32"), (Precision::F16, "f16")] {
+                if precision == Precision::F16 && !has_f16 {
+                    continue;
+                }
+                let mut gpu = GpuBackend::new(ctx.clone(), &cfg.arch, &w, precision).unwrap();
+                gpu.set_tiles(tiles);
+                g.bench_function(format!("gpu_{pname}_batch{rows}_steps{steps}"), |b| {
+                    b.iter(|| gpu.run(&job, &chunk, &mut out).unwrap())
+                });
+                gpu.run(&warm, &chunk, &mut out).unwrap();
+                let t = Instant::now();
+                gpu.run(&job, &chunk, &mut out).unwrap();
+                let s = t.elapsed().as_secs_f64();
+                let work = (rows * steps) as f64;
+                let gflops = work * flops_row / s / 1e9;
+                if let Some(f) = json_out.as_mut() {
+                    let v = serde_json::json!({"kind": "model", "config": cfg.name, "precision": pname, "batch": rows,
                     "steps": steps, "seconds": s, "trajectory_steps_per_second": work / s, "gflops": gflops,
                     "of_f32_gemm_peak": gflops / peak, "of_f16_gemm_peak": peak16.map(|p| gflops / p),
                     "flops_per_row_step": flops_row, "tuned": !no_tune});
-                writeln!(f, "{v}").unwrap();
-            }
-            lines.push(format!(
+                    writeln!(f, "{v}").unwrap();
+                }
+                lines.push(format!(
                 "{:<28} {pname} batch {rows:>6} x {steps:>3} steps: {:>12.0} trajectory-steps/s, {:>8.2} GFLOP/s ({:.0}% of GEMM peak)",
                 cfg.name,
                 work / s,
                 work * flops_row / s / 1e9,
                 100.0 * work * flops_row / s / 1e9 / peak
             ));
-        }
-        g.finish();
-        summary.extend(lines);
+            }
+            g.finish();
+            summary.extend(lines);
         }
     }
     for line in summary {

@@ -461,7 +461,12 @@ fn tiles_are_tuned_cached_printed_and_never_change_results() {
     let name = ctx.adapter.name.as_str();
     let mine = |out: &str| -> serde_json::Value {
         let list: serde_json::Value = serde_json::from_str(out).unwrap_or_else(|e| panic!("{e}: {out}"));
-        list.as_array().unwrap().iter().find(|a| a["name"] == name).cloned().unwrap_or_else(|| panic!("{out}"))
+        list.as_array()
+            .unwrap()
+            .iter()
+            .find(|a| a["name"] == name)
+            .cloned()
+            .unwrap_or_else(|| panic!("{out}"))
     };
     // before tuning: every class at its default, nothing written
     let (code, out, err) = dmc(&["devices", "--json"], p, &env);
@@ -474,7 +479,12 @@ fn tiles_are_tuned_cached_printed_and_never_change_results() {
     let (code, out, err) = dmc(&["devices", "--tune", "--json"], p, &env);
     assert_eq!(code, 0, "{err}");
     let tuned = mine(&out)["tiles"].as_array().unwrap().clone();
-    assert!(tuned.iter().all(|t| t["source"] == "measured" && t["candidates"].as_array().is_some_and(|c| !c.is_empty())), "{tuned:?}");
+    assert!(
+        tuned
+            .iter()
+            .all(|t| t["source"] == "measured" && t["candidates"].as_array().is_some_and(|c| !c.is_empty())),
+        "{tuned:?}"
+    );
     assert!(file.exists());
     let (code, text, err) = dmc(&["devices"], p, &env);
     assert_eq!(code, 0, "{err}");
@@ -491,9 +501,13 @@ fn tiles_are_tuned_cached_printed_and_never_change_results() {
     assert_eq!(run(&[], "tuned.safetensors"), run(&["--no-tune"], "fixed.safetensors"));
     // a corrupt cache is one warning line and the default, never a failure
     std::fs::write(&file, b"{ not json").unwrap();
-    let (code, _, err) = dmc(&["sample", "--backend", "gpu", "-n", "3", "--steps", "2", "-o", "c.safetensors"], p, &env);
+    let (code, _, err) =
+        dmc(&["sample", "--backend", "gpu", "-n", "3", "--steps", "2", "-o", "c.safetensors"], p, &env);
     assert_eq!(code, 0, "{err}");
-    assert!(err.lines().any(|l| l.starts_with("warning: the GPU tile cache") && l.contains("not valid")), "{err}");
+    assert!(
+        err.lines().any(|l| l.starts_with("warning: the GPU tile cache") && l.contains("not valid")),
+        "{err}"
+    );
     let (code, _, err) = dmc(&["devices"], p, &env);
     assert_eq!(code, 0, "{err}");
     assert!(err.contains("warning: the GPU tile cache"), "{err}");

@@ -215,10 +215,10 @@ pub struct Tuned {
 /// The cache file: `$XDG_CACHE_HOME/dmc/gpu-tiles.json`, else `~/.cache/dmc/gpu-tiles.json`
 /// (`None` when neither variable is set).
 pub fn cache_path() -> Option<PathBuf> {
-    let dir = std::env::var_os("XDG_CACHE_HOME")
-        .map(PathBuf::from)
-        .filter(|p| p.is_absolute())
-        .or_else(|| std::env::var_os("HOME").filter(|h| !h.is_empty()).map(|h| PathBuf::from(h).join(".cache")))?;
+    let dir =
+        std::env::var_os("XDG_CACHE_HOME").map(PathBuf::from).filter(|p| p.is_absolute()).or_else(|| {
+            std::env::var_os("HOME").filter(|h| !h.is_empty()).map(|h| PathBuf::from(h).join(".cache"))
+        })?;
     Some(dir.join("dmc").join("gpu-tiles.json"))
 }
 
@@ -257,7 +257,10 @@ fn load_cache(path: &std::path::Path, warnings: &mut Vec<String>) -> CacheFile {
         Ok(b) => b,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return CacheFile::default(),
         Err(e) => {
-            warnings.push(format!("warning: cannot read the GPU tile cache {}: {e}; tuning again", path.display()));
+            warnings.push(format!(
+                "warning: cannot read the GPU tile cache {}: {e}; tuning again",
+                path.display()
+            ));
             return CacheFile::default();
         }
     };
@@ -319,7 +322,10 @@ fn from_cache(cache: &CacheFile, key: &str, warnings: &mut Vec<String>) -> Tuned
                     tiles.gemm[c] = (tm, tn, bk);
                     (r.tile, r.source, r.ms) = (e.tile.clone(), TileSource::Cached, Some(e.ms));
                 }
-                _ => warnings.push(format!("warning: the GPU tile cache holds an unknown tile {:?} for {name}; ignored", e.tile)),
+                _ => warnings.push(format!(
+                    "warning: the GPU tile cache holds an unknown tile {:?} for {name}; ignored",
+                    e.tile
+                )),
             }
         }
         reports.push(r);
@@ -340,7 +346,10 @@ fn from_cache(cache: &CacheFile, key: &str, warnings: &mut Vec<String>) -> Tuned
                     tiles.attention_qb[i] = qb;
                     (r.tile, r.source, r.ms) = (e.tile.clone(), TileSource::Cached, Some(e.ms));
                 }
-                _ => warnings.push(format!("warning: the GPU tile cache holds an unknown tile {:?} for {name}; ignored", e.tile)),
+                _ => warnings.push(format!(
+                    "warning: the GPU tile cache holds an unknown tile {:?} for {name}; ignored",
+                    e.tile
+                )),
             }
         }
         reports.push(r);
@@ -350,7 +359,8 @@ fn from_cache(cache: &CacheFile, key: &str, warnings: &mut Vec<String>) -> Tuned
 
 /// The tiles of `ctx`'s adapter under `policy`: the cache read, missing (or, with
 /// [`TunePolicy::Measure`], all) classes measured, the cache rewritten when anything was
-/// measured. A cache that cannot be read or written is a warning, never an error.
+/// measured. A cache that cannot be read or written, or a class whose measurement fails, is a
+/// warning, never an error.
 pub fn choose(ctx: &Arc<GpuContext>, policy: TunePolicy) -> Result<Tuned> {
     if policy == TunePolicy::Fixed {
         let mut t = from_cache(&CacheFile::default(), "", &mut Vec::new());
@@ -370,8 +380,15 @@ pub fn choose(ctx: &Arc<GpuContext>, policy: TunePolicy) -> Result<Tuned> {
         if !(policy == TunePolicy::Measure || (measure_missing && r.source == TileSource::Default)) {
             continue;
         }
-        let cands: Vec<GemmTile> = GEMM_CANDIDATES.into_iter().filter(|&t| gemm_fits(&ctx.limits, t)).collect();
-        let times = measure_gemm(ctx, c, &cands, real)?;
+        let cands: Vec<GemmTile> =
+            GEMM_CANDIDATES.into_iter().filter(|&t| gemm_fits(&ctx.limits, t)).collect();
+        let times = match measure_gemm(ctx, c, &cands, real) {
+            Ok(t) => t,
+            Err(e) => {
+                warnings.push(format!("warning: measuring {} failed ({e}); it keeps its tile", r.class));
+                continue;
+            }
+        };
         let (best, ms) = best_of(&times);
         tuned.tiles.gemm[c] = cands[best];
         let t = cands[best];
@@ -385,7 +402,13 @@ pub fn choose(ctx: &Arc<GpuContext>, policy: TunePolicy) -> Result<Tuned> {
             continue;
         }
         let cands = attention_candidates(dhs);
-        let times = measure_attention(ctx, dhs, &cands, real)?;
+        let times = match measure_attention(ctx, dhs, &cands, real) {
+            Ok(t) => t,
+            Err(e) => {
+                warnings.push(format!("warning: measuring {} failed ({e}); it keeps its tile", r.class));
+                continue;
+            }
+        };
         let (best, ms) = best_of(&times);
         tuned.tiles.attention_qb[i] = cands[best];
         let kt = attention_kt(dhs);
@@ -398,7 +421,12 @@ pub fn choose(ctx: &Arc<GpuContext>, policy: TunePolicy) -> Result<Tuned> {
             cache.entries.retain(|e| e.adapter != key);
             for r in &tuned.reports {
                 if let (TileSource::Measured | TileSource::Cached, Some(ms)) = (r.source, r.ms) {
-                    cache.entries.push(CacheEntry { adapter: key.clone(), class: r.class.clone(), tile: r.tile.clone(), ms });
+                    cache.entries.push(CacheEntry {
+                        adapter: key.clone(),
+                        class: r.class.clone(),
+                        tile: r.tile.clone(),
+                        ms,
+                    });
                 }
             }
             cache.format = CACHE_FORMAT;
@@ -423,7 +451,12 @@ fn best_of(times: &[f64]) -> (usize, f64) {
 
 /// Milliseconds per call of `record` (the best of a few timed submissions after one untimed one,
 /// which also compiles the pipeline).
-fn time_ms(ctx: &GpuContext, cache: &mut BindCache, reps: usize, record: &dyn Fn(&mut Recorder)) -> Result<f64> {
+fn time_ms(
+    ctx: &GpuContext,
+    cache: &mut BindCache,
+    reps: usize,
+    record: &dyn Fn(&mut Recorder),
+) -> Result<f64> {
     let mut once = |n: usize| -> Result<f64> {
         let mut rec = Recorder::new();
         for _ in 0..n {
@@ -524,7 +557,10 @@ mod tests {
         for dhs in HEAD_CLASSES {
             let kt = attention_kt(dhs);
             for qb in attention_candidates(dhs) {
-                assert!(qb * dhs <= ATT_TILE && kt * dhs <= ATT_TILE && qb * kt <= ATT_SC && qb <= 32, "{qb} {kt} {dhs}");
+                assert!(
+                    qb * dhs <= ATT_TILE && kt * dhs <= ATT_TILE && qb * kt <= ATT_SC && qb <= 32,
+                    "{qb} {kt} {dhs}"
+                );
             }
         }
         let d = Tiles::default();
@@ -553,8 +589,7 @@ mod tests {
             }
         }
         // a narrow tuned tile whose grid would be too tall falls back to the default
-        let mut narrow = Tiles::default();
-        narrow.gemm = [(4, 8, 32); GEMM_CLASSES];
+        let narrow = Tiles { gemm: [(4, 8, 32); GEMM_CLASSES], ..Tiles::default() };
         assert_eq!(narrow.gemm_tile(65535 * 64, 128, 128), (8, 8, 16));
         assert_eq!(narrow.gemm_tile(1000, 128, 128), (4, 8, 32));
     }

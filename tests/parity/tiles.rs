@@ -65,7 +65,8 @@ engines!(every_gemm_tile_agrees: gpu_f32, gpu_f16);
 fn every_attention_tile_agrees(e: &Engine) {
     let ctx = e.ctx();
     let mut r = Rand::new(fresh_seed("attention tiles"));
-    for (seqs, l, heads, dh) in [(3, 21, 2, 24), (2, 9, 1, 64), (2, 40, 2, 96), (1, 7, 1, 128), (2, 5, 1, 200), (1, 3, 2, 256)]
+    for (seqs, l, heads, dh) in
+        [(3, 21, 2, 24), (2, 9, 1, 64), (2, 40, 2, 96), (1, 7, 1, 128), (2, 5, 1, 200), (1, 3, 2, 256)]
     {
         let w = heads * dh;
         let nrow = seqs * l;

@@ -160,7 +160,13 @@ impl Recorder {
         let (qb, kt, dhs) = tile;
         assert!(p.dh as usize <= ATTENTION_MAX_HEAD && p.dh > 0, "attention head width {} unsupported", p.dh);
         assert!(
-            p.dh <= dhs && qb * dhs <= 1024 && kt * dhs <= 1024 && qb * kt <= 512 && qb <= 32 && kt <= 16 && qb * kt > 0,
+            p.dh <= dhs
+                && qb * dhs <= 1024
+                && kt * dhs <= 1024
+                && qb * kt <= 512
+                && qb <= 32
+                && kt <= 16
+                && qb * kt > 0,
             "attention tile {tile:?} unsupported for heads {} wide",
             p.dh
         );
