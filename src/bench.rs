@@ -370,8 +370,9 @@ pub fn tradeoff_plot(lines: &[BenchLine], x: &str, y: &str, path: &std::path::Pa
         let first = names.next();
         names.any(|n| Some(n) != first)
     };
-    // (method, [(x, y, label, scale)])
-    let mut groups: Vec<(Method, Vec<(f64, f64, String, f64)>)> = Vec::new();
+    /// One point: x, y, its label, its scale (NaN without one).
+    type Point = (f64, f64, String, f64);
+    let mut groups: Vec<(Method, Vec<Point>)> = Vec::new();
     for l in lines {
         let (Some(vx), Some(vy)) = (metric_of(&l.metrics, x), metric_of(&l.metrics, y)) else { continue };
         if !vx.is_finite() || !vy.is_finite() {

@@ -383,3 +383,48 @@ fn a_diverging_line_is_left_out_and_the_sweep_goes_on() {
     );
     assert!(err.contains("diverged"), "{err}");
 }
+
+/// `--plot-x` (issue #20's figures): the trade-off figure of Table I's stored lines draws every
+/// method in its own colour and the data's point; a metric no line has is named in the error,
+/// and `--plot-x` without `--plot` is a usage error.
+#[test]
+fn the_tradeoff_figure_draws_every_method() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let lines = root.join("docs/paper-table-1.jsonl");
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path();
+    let png = p.join("t.png");
+    let args = |x: &str| {
+        vec![
+            "bench".to_string(),
+            "--from".into(),
+            lines.display().to_string(),
+            "--plot".into(),
+            png.display().to_string(),
+            "--plot-x".into(),
+            x.into(),
+            "--plot-metric".into(),
+            "offroad_rate".into(),
+        ]
+    };
+    let run = |a: Vec<String>| dmc(&a.iter().map(String::as_str).collect::<Vec<_>>(), p);
+    let (code, _, err) = run(args("accuracy"));
+    assert_eq!(code, 0, "{err}");
+    let decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&png).unwrap()));
+    let mut reader = decoder.read_info().unwrap();
+    let mut buf = vec![0; reader.output_buffer_size().unwrap()];
+    let info = reader.next_frame(&mut buf).unwrap();
+    assert_eq!((info.width, info.height), (1000, 650));
+    let has = |c: [u8; 3]| buf.chunks_exact(3).any(|px| px == c);
+    // coupled, unimodal, cg, conditional, cfg: the first five palette colours; the data in grey
+    for i in 0..5 {
+        assert!(has(dmc::task::plot::mode_color(i)), "colour {i} missing");
+    }
+    assert!(has([110, 110, 110]), "the data's point is missing");
+    let (code, _, err) = run(args("nope"));
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("nope") && err.contains("offroad_rate"), "{err}");
+    let (code, _, err) = dmc(&["bench", "--from", lines.to_str().unwrap(), "--plot-x", "accuracy"], p);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("--plot"), "{err}");
+}
