@@ -454,3 +454,55 @@ fn polylines_interpolate_extrapolate_and_project() {
     assert!(l.project([10.5, 4.0], 0.0, 3.0) <= 10.0 + 1e-12);
     assert_eq!(l.resample(0.0, 15.0, 4)[1], [5.0, 0.0]);
 }
+
+/// `drive-xy` (issue #12): the same scenes as `drive` with the path as the sample; its data are
+/// the rolled-out references, every control read back from them labels and scores as the
+/// original controls do, and the guidance surrogate on positions agrees with the one on
+/// controls in value.
+#[test]
+fn drive_xy_is_drive_with_the_path_as_the_sample() {
+    let (c, p) = (Drive::new(), Drive::positions());
+    assert_eq!(p.name(), "drive-xy");
+    assert_eq!(task_by_name("drive-xy").unwrap().name(), "drive-xy");
+    let (dc, dp) = (c.generate(400, 9).unwrap(), p.generate(400, 9).unwrap());
+    assert_eq!(dc.labels, dp.labels);
+    assert_eq!(dc.ctx, dp.ctx);
+    assert_eq!(dp.x, dp.extra["ref_xy"].1, "the sample is the reference path");
+    let rows: Vec<usize> = (0..dp.len()).collect();
+    let m = p.evaluate(&Samples { x: &dp.x, requested: &dp.labels, scenes: Some(&rows) }, &dp).unwrap();
+    assert_eq!(m.accuracy, 1.0, "{m}");
+    for key in ["offroad_rate", "collision_rate"] {
+        assert_eq!(m.extra[key], 0.0, "{key}: {m}");
+    }
+    // the controls read back from f32 positions roll out to them within f32 rounding
+    for key in ["min_ade", "min_fde"] {
+        assert!(m.extra[key] < 1e-3, "{key}: {m}");
+    }
+    for r in 0..50 {
+        let (xc, xp) = (dc.row(r), dp.row(r));
+        assert_eq!(p.label(xp, dp.row_context(r)), c.label(xc, dc.row_context(r)), "row {r}");
+        let x64: Vec<f64> = xp.iter().map(|&v| v as f64).collect();
+        let c64: Vec<f64> = xc.iter().map(|&v| v as f64).collect();
+        // the control surrogate sums the accelerations without the speed's clamp at 0, the
+        // path's reads the true speed: they agree where the speed never clamps
+        let v0 = dc.row_context(r).extra("v0").unwrap()[0] as f64;
+        if (summary(&c64, Some(v0)).1 - summary(&c64, None).1).abs() > 1e-9 {
+            continue;
+        }
+        for target in [0, 4, 8] {
+            let (lp, g) = p.soft_log_posterior(&x64, target, dp.row_context(r));
+            let (lc, _) = c.soft_log_posterior(&c64, target, dc.row_context(r));
+            assert!((lp - lc).abs() <= 1e-3 * (1.0 + lc.abs()), "row {r} target {target}: {lp} vs {lc}");
+            assert!(g.iter().all(|v| v.is_finite()));
+        }
+    }
+    // a path is scored where it is: moved 8 m to the ego's right, it leaves the road
+    let mut off = dp.x.clone();
+    for r in off.chunks_exact_mut(DIM) {
+        for q in r.chunks_exact_mut(2) {
+            q[1] -= 8.0;
+        }
+    }
+    let m = p.evaluate(&Samples { x: &off, requested: &dp.labels, scenes: Some(&rows) }, &dp).unwrap();
+    assert!(m.extra["offroad_rate"] > 0.9, "{m}");
+}

@@ -96,11 +96,16 @@ pub struct Drive {
     pub tau_heading: f64,
     /// Surrogate temperature of the mean-acceleration threshold (m/s^2).
     pub tau_accel: f64,
+    /// The sample is the path, not the controls (task `drive-xy`): `[x_1, y_1, ..., x_80,
+    /// y_80]` in metres, the positions the controls roll out to; labels, metrics and plots read
+    /// the controls back with [`dynamics::controls_of_positions`] (exact: their rollout is the
+    /// path). A model's error then stays where it is made instead of growing by integration.
+    pub positions: bool,
 }
 
 impl Default for Drive {
     fn default() -> Self {
-        Self { tau_heading: dynamics::TAU_HEADING, tau_accel: dynamics::TAU_ACCEL }
+        Self { tau_heading: dynamics::TAU_HEADING, tau_accel: dynamics::TAU_ACCEL, positions: false }
     }
 }
 
@@ -134,7 +139,11 @@ pub fn scene_of(data: &Dataset, row: usize) -> Result<Scene> {
     let scene = Scene::generate(seed);
     // The stored reference must be the regenerated one (it would not be on a platform whose
     // libm rounds differently enough to flip one of the generator's decisions).
-    if data.dim == DIM && scene.controls != data.row(row) {
+    // (The row holds the controls, or for drive-xy their rolled-out positions.)
+    if data.dim == DIM
+        && scene.controls != data.row(row)
+        && reference_xy(&scene.controls, scene.v0) != data.row(row)
+    {
         return Err(Error::data(format!("row {row}: scene_seed does not regenerate this row's reference")));
     }
     Ok(scene)
@@ -288,6 +297,37 @@ impl Drive {
         Self::default()
     }
 
+    /// `drive-xy`: the same scenes, labels and metrics, the sample the path's positions.
+    pub fn positions() -> Self {
+        Self { positions: true, ..Self::default() }
+    }
+
+    /// The controls of sample `x` (itself, or read back from its positions).
+    fn controls(&self, x: &[f32], v0: f64) -> Vec<f32> {
+        if self.positions {
+            dynamics::controls_of_positions(x, v0).into_iter().map(|v| v as f32).collect()
+        } else {
+            x.to_vec()
+        }
+    }
+
+    /// The controls of every sample of `samples` (`samples.x` itself without positions).
+    fn controls_of(&self, samples: &Samples<'_>, data: &Dataset) -> Vec<f32> {
+        if !self.positions {
+            return samples.x.to_vec();
+        }
+        samples
+            .x
+            .par_chunks_exact(DIM)
+            .enumerate()
+            .flat_map_iter(|(i, x)| {
+                let r = samples.scenes.map_or(0, |s| s[i]);
+                let v0 = if data.is_empty() { 0.0 } else { v0_of(&data.row_context(r)).unwrap_or(0.0) };
+                self.controls(x, v0)
+            })
+            .collect()
+    }
+
     fn check_data(data: &Dataset) -> Result<()> {
         if data.dim != DIM || data.k != MODES {
             return Err(Error::data(format!(
@@ -311,7 +351,11 @@ impl Drive {
 
 impl Task for Drive {
     fn name(&self) -> &'static str {
-        "drive"
+        if self.positions {
+            "drive-xy"
+        } else {
+            "drive"
+        }
     }
 
     fn dim(&self) -> usize {
@@ -358,12 +402,13 @@ impl Task for Drive {
         let (mut v0, mut refs, mut seeds, mut layout) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for (s, scene) in &rows {
             labels.push(dynamics::label(&scene.controls, Some(scene.v0)));
-            x.extend_from_slice(&scene.controls);
+            let xy = reference_xy(&scene.controls, scene.v0);
+            x.extend_from_slice(if self.positions { &xy } else { &scene.controls });
             let (c, m) = tokens(scene);
             ctx.extend(c);
             mask.extend(m);
             v0.push(scene.v0 as f32);
-            refs.extend(reference_xy(&scene.controls, scene.v0));
+            refs.extend(xy);
             seeds.extend(seed_to_f32(*s));
             layout.push(scene.layout as u32 as f32);
         }
@@ -382,15 +427,27 @@ impl Task for Drive {
     }
 
     fn label(&self, x: &[f32], ctx: RowContext<'_>) -> u32 {
+        if self.positions {
+            let v0 = v0_of(&ctx).unwrap_or(0.0);
+            return dynamics::label(&dynamics::controls_of_positions(x, v0), Some(v0));
+        }
         dynamics::label(x, v0_of(&ctx))
     }
 
-    fn soft_log_posterior(&self, x: &[f64], target: u32, _ctx: RowContext<'_>) -> (f64, Vec<f64>) {
+    fn soft_log_posterior(&self, x: &[f64], target: u32, ctx: RowContext<'_>) -> (f64, Vec<f64>) {
+        if self.positions {
+            let v0 = v0_of(&ctx).unwrap_or(0.0);
+            return dynamics::soft_log_posterior_positions(x, v0, target, self.tau_heading, self.tau_accel);
+        }
         dynamics::soft_log_posterior(x, target, self.tau_heading, self.tau_accel)
     }
 
-    /// The rolled-out paths' mean squared distance from the scene's v0 ([`dynamics::path_loss`]).
+    /// The rolled-out paths' mean squared distance from the scene's v0 ([`dynamics::path_loss`]);
+    /// `drive-xy` has none (its denoising loss is already on the path).
     fn state_loss(&self, x: &[f64], x_ref: &[f64], ctx: RowContext<'_>, grad: &mut [f64]) -> Option<f64> {
+        if self.positions {
+            return None;
+        }
         Some(dynamics::path_loss(x, x_ref, v0_of(&ctx).unwrap_or(0.0), grad))
     }
 
@@ -402,6 +459,9 @@ impl Task for Drive {
     /// The rolled-out positions at steps 1..=80 from the scene's v0 (0 when the context has
     /// none), `[x_1, y_1, ..., x_80, y_80]` in metres (SPEC §1.4b).
     fn fidelity_points(&self, x: &[f32], ctx: RowContext<'_>) -> Vec<f32> {
+        if self.positions {
+            return x[..DIM].to_vec();
+        }
         reference_xy(x, v0_of(&ctx).unwrap_or(0.0))
     }
 
@@ -411,13 +471,13 @@ impl Task for Drive {
         let rows = samples.scenes.ok_or_else(|| {
             Error::invalid("drive metrics need the scene row of every sample (Samples::scenes)")
         })?;
+        let controls = self.controls_of(samples, held_out);
         let mut distinct: Vec<usize> = rows.to_vec();
         distinct.sort_unstable();
         distinct.dedup();
         let scenes: HashMap<usize, Scene> =
             distinct.par_iter().map(|&r| scene_of(held_out, r).map(|s| (r, s))).collect::<Result<_>>()?;
-        let out: Vec<Outcome> = samples
-            .x
+        let out: Vec<Outcome> = controls
             .par_chunks_exact(DIM)
             .zip(rows.par_iter())
             .map(|(x, &r)| {
@@ -474,7 +534,9 @@ impl Task for Drive {
         let mut paths: Vec<(u32, Vec<(f64, f64)>)> = Vec::new();
         for (i, x) in samples.x.chunks_exact(DIM).enumerate() {
             if samples.scenes.is_none_or(|s| s[i] == row) {
-                paths.push((samples.requested[i], rollout(x, v0).iter().map(|s| (s.p[0], s.p[1])).collect()));
+                let x = self.controls(x, v0);
+                paths
+                    .push((samples.requested[i], rollout(&x, v0).iter().map(|s| (s.p[0], s.p[1])).collect()));
             }
         }
         let mut pts: Vec<(f64, f64)> =

@@ -295,3 +295,134 @@ mod path_loss_tests {
         }
     }
 }
+
+/// The controls whose rollout from speed `v0` passes exactly through the positions
+/// `xy = [x_1, y_1, ..., x_80, y_80]` (the inverse of [`rollout`], the sample of `drive-xy`):
+/// step t moves by `d = p_{t+1} - p_t` (`p_0` the origin), so `v_{t+1} = |d| / dt`,
+/// `theta_{t+1}` the direction of `d` (unwrapped to within pi of `theta_t`; kept when `d = 0`),
+/// `a_t = (v_{t+1} - v_t) / dt`, `w_t = (theta_{t+1} - theta_t) / dt`, from `v_0 = v0` and
+/// heading 0. Every speed is `|d| / dt >= 0`, so the rollout's clamp never acts and the rollout
+/// of the result is `xy` up to rounding.
+pub fn controls_of_positions<F: Copy + Into<f64>>(xy: &[F], v0: f64) -> Vec<f64> {
+    let mut out = vec![0.0; DIM];
+    let (mut p, mut v, mut th) = ([0.0f64; 2], v0, 0.0f64);
+    for t in 0..STEPS.min(xy.len() / 2) {
+        let q = [xy[2 * t].into(), xy[2 * t + 1].into()];
+        let d = [q[0] - p[0], q[1] - p[1]];
+        let len = d[0].hypot(d[1]);
+        let v1 = len / DT;
+        let th1 = if len > 0.0 { th + wrap_angle(d[1].atan2(d[0]) - th) } else { th };
+        out[2 * t] = (v1 - v) / DT;
+        out[2 * t + 1] = (th1 - th) / DT;
+        (p, v, th) = (q, v1, th1);
+    }
+    out
+}
+
+/// An angle in `(-pi, pi]` (NaN stays NaN).
+fn wrap_angle(a: f64) -> f64 {
+    use std::f64::consts::{PI, TAU};
+    let r = a.rem_euclid(TAU);
+    if r > PI {
+        r - TAU
+    } else {
+        r
+    }
+}
+
+/// [`soft_log_posterior`] for a sample of positions (`drive-xy`): the surrogate reads only the
+/// total heading change, which is the unwrapped heading of the last move, and the mean
+/// acceleration `(|p_80 - p_79| / dt - v0) / 8 s`, so its gradient lies on `p_79` and `p_80`.
+pub fn soft_log_posterior_positions(
+    xy: &[f64],
+    v0: f64,
+    target: u32,
+    tau_heading: f64,
+    tau_accel: f64,
+) -> (f64, Vec<f64>) {
+    let c = controls_of_positions(xy, v0);
+    let (lp, gc) = soft_log_posterior(&c, target, tau_heading, tau_accel);
+    // the surrogate's derivatives with respect to the heading change and the mean acceleration
+    let (dh, da) = (gc[1] / DT, gc[0] * HORIZON / DT);
+    let mut g = vec![0.0; xy.len()];
+    let t = STEPS - 1;
+    let prev = if t == 0 { [0.0, 0.0] } else { [xy[2 * t - 2], xy[2 * t - 1]] };
+    let d = [xy[2 * t] - prev[0], xy[2 * t + 1] - prev[1]];
+    let r2 = d[0] * d[0] + d[1] * d[1];
+    if r2 > 0.0 {
+        let len = r2.sqrt();
+        // d theta / d d = (-d_y, d_x) / |d|^2; d A / d d = d / (|d| dt 8 s)
+        let gd = [
+            dh * (-d[1] / r2) + da * d[0] / (len * DT * HORIZON),
+            dh * (d[0] / r2) + da * d[1] / (len * DT * HORIZON),
+        ];
+        g[2 * t] += gd[0];
+        g[2 * t + 1] += gd[1];
+        if t > 0 {
+            g[2 * t - 2] -= gd[0];
+            g[2 * t - 1] -= gd[1];
+        }
+    }
+    (lp, g)
+}
+
+#[cfg(test)]
+mod positions_tests {
+    use super::*;
+
+    fn controls(seed: u64) -> Vec<f64> {
+        let mut g = crate::rng::PhiloxStream::new(seed, 0);
+        (0..DIM).map(|i| if i % 2 == 0 { 0.5 * g.normal() } else { 0.4 * g.normal() }).collect()
+    }
+
+    #[test]
+    fn controls_of_positions_inverts_the_rollout() {
+        for (seed, v0) in [(1, 8.0), (2, 3.0), (3, 15.0)] {
+            let c = controls(seed);
+            let s = rollout(&c, v0);
+            if s.iter().any(|s| s.v <= 0.0) {
+                continue; // a clamped speed loses its acceleration
+            }
+            let xy: Vec<f64> = s[1..].iter().flat_map(|s| s.p).collect();
+            let back = controls_of_positions(&xy, v0);
+            for (i, (a, b)) in back.iter().zip(&c).enumerate() {
+                assert!((a - b).abs() < 1e-6, "seed {seed} control {i}: {a} vs {b}");
+            }
+            assert_eq!(label(&back, Some(v0)), label(&c, Some(v0)));
+        }
+        // a full turn and back: the heading is unwrapped, not folded into (-pi, pi]
+        let mut c = vec![0.0; DIM];
+        for t in 0..STEPS {
+            c[2 * t + 1] = if t < 40 { 1.2 } else { -1.2 };
+        }
+        let xy: Vec<f64> = rollout(&c, 6.0)[1..].iter().flat_map(|s| s.p).collect();
+        let back = controls_of_positions(&xy, 6.0);
+        assert!(back.iter().zip(&c).all(|(a, b)| (a - b).abs() < 1e-6));
+    }
+
+    #[test]
+    fn the_positions_surrogate_gradient_matches_central_differences() {
+        let c = controls(5);
+        let v0 = 7.0;
+        let xy: Vec<f64> = rollout(&c, v0)[1..].iter().flat_map(|s| s.p).collect();
+        for target in [0, 4, 8] {
+            // temperatures wide enough that the surrogate is not flat at this sample
+            let (lp, g) = soft_log_posterior_positions(&xy, v0, target, 0.5, 0.5);
+            assert!(lp.is_finite());
+            for i in [0, 50, 2 * STEPS - 4, 2 * STEPS - 3, 2 * STEPS - 2, 2 * STEPS - 1] {
+                let h = 1e-6;
+                let (mut a, mut b) = (xy.clone(), xy.clone());
+                a[i] += h;
+                b[i] -= h;
+                let fd = (soft_log_posterior_positions(&a, v0, target, 0.5, 0.5).0
+                    - soft_log_posterior_positions(&b, v0, target, 0.5, 0.5).0)
+                    / (2.0 * h);
+                assert!(
+                    (g[i] - fd).abs() <= 1e-5 * (1.0 + fd.abs()),
+                    "target {target} x[{i}]: {} vs {fd}",
+                    g[i]
+                );
+            }
+        }
+    }
+}
