@@ -66,6 +66,13 @@ pub struct Attention<F> {
 }
 
 impl<F: Scalar> Attention<F> {
+    /// The four projections, `q, k, v, o`.
+    pub(crate) fn gemm_layers_mut(&mut self, f: &mut dyn FnMut(&mut Linear<F>)) {
+        for l in [&mut self.q, &mut self.k, &mut self.v, &mut self.o] {
+            f(l);
+        }
+    }
+
     /// `prefix.{q,k,v,o}` from `w`, each `[width, width]`.
     pub fn load(w: &Weights, prefix: &str, width: usize, heads: usize) -> Result<Self> {
         let lin = |n: &str| Linear::load(w, &format!("{prefix}.{n}"), width, width);

@@ -156,6 +156,7 @@ mod tests {
             bias: randn(seed, t + 10, w),
             inp: w,
             out: w,
+            reduced: None,
         };
         Attention { q: lin(1), k: lin(2), v: lin(3), o: lin(4), heads }
     }

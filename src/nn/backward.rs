@@ -265,7 +265,7 @@ mod tests {
     use crate::nn::reference::randn;
 
     fn lin(inp: usize, out: usize, seed: u64) -> Linear<f64> {
-        Linear { weight: randn(seed, 1, out * inp), bias: randn(seed, 2, out), inp, out }
+        Linear { weight: randn(seed, 1, out * inp), bias: randn(seed, 2, out), inp, out, reduced: None }
     }
 
     #[test]
@@ -281,7 +281,7 @@ mod tests {
         };
         let mut dx = vec![0.0; rows * inp];
         l.backward_input(&w, rows, &mut dx, false);
-        let mut g = Linear { weight: vec![0.0; out * inp], bias: vec![0.0; out], inp, out };
+        let mut g = Linear { weight: vec![0.0; out * inp], bias: vec![0.0; out], inp, out, reduced: None };
         g.accumulate_grad(&x, &w, rows);
         let all = |n| (0..n).collect::<Vec<_>>();
         let l0 = l.clone();
@@ -289,12 +289,12 @@ mod tests {
         let xs = x.clone();
         let mut wt = l0.weight.clone();
         let num = central(&mut wt, &all(out * inp), |wt| {
-            loss(&Linear { weight: wt.to_vec(), bias: l0.bias.clone(), inp, out }, &xs)
+            loss(&Linear { weight: wt.to_vec(), bias: l0.bias.clone(), inp, out, reduced: None }, &xs)
         });
         assert!(rel(&g.weight, &num) < FD_REL_TOL);
         let mut b = l0.bias.clone();
         let num = central(&mut b, &all(out), |b| {
-            loss(&Linear { weight: l0.weight.clone(), bias: b.to_vec(), inp, out }, &xs)
+            loss(&Linear { weight: l0.weight.clone(), bias: b.to_vec(), inp, out, reduced: None }, &xs)
         });
         assert!(rel(&g.bias, &num) < FD_REL_TOL);
         // accumulate adds: dx twice is 2 dx

@@ -5,7 +5,9 @@ use crate::error::{Error, Result};
 use crate::tensor::Weights;
 
 use super::config::ArchConfig;
+use super::layers::Linear;
 use super::mlp::Mlp;
+use super::reduced::ReducedGemm;
 use super::scalar::Scalar;
 use super::transformer::{SceneContext, Transformer};
 
@@ -78,6 +80,8 @@ pub(crate) enum Net<F> {
 pub struct Denoiser<F> {
     pub(crate) arch: ArchConfig,
     pub(crate) net: Net<F>,
+    /// The reduced-precision GEMM every GEMM layer runs, if any ([`Denoiser::with_reduced`]).
+    pub(crate) reduced: Option<ReducedGemm>,
 }
 
 impl<F: Scalar> Denoiser<F> {
@@ -89,7 +93,28 @@ impl<F: Scalar> Denoiser<F> {
             ArchConfig::Mlp(c) => Net::Mlp(Mlp::load(c, w)?),
             ArchConfig::Transformer(c) => Net::Transformer(Transformer::load(c, w)?),
         };
-        Ok(Self { arch: arch.clone(), net })
+        Ok(Self { arch: arch.clone(), net, reduced: None })
+    }
+
+    /// The same network with reduced-precision GEMMs (`--precision bf16 | f16`, docs/method.md,
+    /// "Reduced precision"): every GEMM weight but the time path's rounded once to `g`'s type,
+    /// each GEMM's input rounded to it, products summed in `F` by `g`'s kernel; everything else
+    /// unchanged. With `F = f64` this is the oracle of the f32 kernels (the same rounded operands,
+    /// exact products, f64 sums). The VJP ([`Denoiser::vjp_tape`]) runs in `F` on the rounded
+    /// weights, its cotangents unrounded.
+    pub fn with_reduced(mut self, g: ReducedGemm) -> Self {
+        let mut round = |l: &mut Linear<F>| l.reduce(g);
+        match &mut self.net {
+            Net::Mlp(m) => m.gemm_layers_mut(&mut round),
+            Net::Transformer(t) => t.gemm_layers_mut(&mut round),
+        }
+        self.reduced = Some(g);
+        self
+    }
+
+    /// The reduced-precision GEMM the network runs, `None` for plain `F`.
+    pub fn reduced(&self) -> Option<ReducedGemm> {
+        self.reduced
     }
 
     /// The architecture.

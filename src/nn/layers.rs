@@ -8,6 +8,7 @@
 use crate::error::{Error, Result};
 use crate::tensor::Weights;
 
+use super::reduced::ReducedGemm;
 use super::scalar::Scalar;
 
 /// LayerNorm epsilon (PyTorch's default, SPEC §2).
@@ -147,6 +148,9 @@ pub struct Linear<F> {
     pub bias: Vec<F>,
     pub inp: usize,
     pub out: usize,
+    /// A reduced-precision GEMM ([`Linear::reduce`]): `weight` then holds the rounded weights and
+    /// each call rounds its input; `None`: the plain GEMM in `F`.
+    pub reduced: Option<ReducedGemm>,
 }
 
 impl<F: Scalar> Linear<F> {
@@ -157,7 +161,19 @@ impl<F: Scalar> Linear<F> {
             bias: load_tensor(w, &format!("{name}.bias"), &[out])?,
             inp,
             out,
+            reduced: None,
         })
+    }
+
+    /// Make the layer's GEMM reduced-precision (docs/method.md, "Reduced precision"): round the
+    /// weights once to `g`'s type (nearest even; the bias stays) and, from now on, round each
+    /// call's input to it too, accumulating in `F`. The backward ([`Linear::backward_input`] and
+    /// the weight gradient) then runs in `F` on the rounded weights with unrounded cotangents.
+    pub fn reduce(&mut self, g: ReducedGemm) {
+        for v in &mut self.weight {
+            *v = F::round_weight(g.ty, *v);
+        }
+        self.reduced = Some(g);
     }
 
     /// `y [rows, out] = x [rows, inp] W^T + b`: the bias is pre-filled, then one GEMM with
@@ -181,8 +197,20 @@ impl<F: Scalar> Linear<F> {
         self.accumulate(x, rows, y);
     }
 
-    /// `y += x W^T` (no bias).
+    /// `y += x W^T` (no bias); a reduced layer multiplies `x` rounded to its type.
     pub fn accumulate(&self, x: &[F], rows: usize, y: &mut [F]) {
+        let i = self.inp;
+        let Some(g) = self.reduced else {
+            return self.gemm(&x[..rows * i], rows, y);
+        };
+        F::with_scratch(rows * i, |xr| {
+            F::round_activations(&g, &x[..rows * i], xr);
+            self.gemm(xr, rows, y)
+        })
+    }
+
+    /// `y += x W^T` in `F`, `x` as it is.
+    fn gemm(&self, x: &[F], rows: usize, y: &mut [F]) {
         let (i, o) = (self.inp, self.out);
         F::gemm(
             rows,

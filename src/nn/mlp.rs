@@ -89,6 +89,20 @@ impl<F: Scalar> Mlp<F> {
         })
     }
 
+    /// Every GEMM layer of the network (docs/method.md, "Reduced precision"): the time path
+    /// (`time.l1`, `time.l2`, `blocks.i.t`), a per-step table, is not one.
+    pub(crate) fn gemm_layers_mut(&mut self, f: &mut dyn FnMut(&mut Linear<F>)) {
+        f(&mut self.in_proj);
+        if let Some(cp) = &mut self.cond_proj {
+            f(cp);
+        }
+        for b in &mut self.blocks {
+            f(&mut b.l1);
+            f(&mut b.l2);
+        }
+        f(&mut self.out_proj);
+    }
+
     /// `temb`, every `blocks.i.t(silu(temb))`, and the biases they fold into.
     pub fn step_table(&self, t: usize) -> StepTable<F> {
         let temb = self.time.temb(t);

@@ -15,6 +15,7 @@ mod mlp_backward;
 #[cfg(test)]
 mod pins;
 mod record;
+pub mod reduced;
 #[cfg(test)]
 mod reference;
 pub mod scalar;
@@ -26,6 +27,7 @@ pub use config::{ArchConfig, MlpConfig, TransformerConfig};
 pub use denoiser::{Denoiser, Extra, StepTable, Workspace};
 pub use grad::Grads;
 pub use init::init_weights;
+pub use reduced::{CpuFeatures, CpuKernel, Reduced, ReducedGemm};
 pub use scalar::Scalar;
 pub use tape::{denoising_loss, RowScenes, Shards, Tape, TrainExtra};
 pub use transformer::SceneContext;

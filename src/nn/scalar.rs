@@ -5,6 +5,8 @@ use std::fmt::Debug;
 
 use num_traits::Float;
 
+use super::reduced::{Reduced, ReducedGemm};
+
 /// A float the engine computes in: f32 (production) or f64 (the oracle in tests).
 pub trait Scalar: Float + Send + Sync + Default + Debug + 'static {
     /// `C <- alpha A B + beta C` with `A [m,k]`, `B [k,n]`, `C [m,n]` read through element strides
@@ -40,6 +42,18 @@ pub trait Scalar: Float + Send + Sync + Default + Debug + 'static {
     /// of the true value for the range that matters, saturating to the ends of f32's normal
     /// range beyond), the standard `exp` for f64.
     fn act_exp(self) -> Self;
+
+    /// `dst = src` rounded as the reduced-precision GEMM `g` rounds its input activations
+    /// (docs/method.md, "Reduced precision"): f32 by `g`'s kernel, f64 (the oracle) in one
+    /// rounding from f64.
+    fn round_activations(g: &ReducedGemm, src: &[Self], dst: &mut [Self]);
+
+    /// A weight rounded to `ty` (nearest, ties to even, one rounding).
+    fn round_weight(ty: Reduced, v: Self) -> Self;
+
+    /// Run `f` on this thread's scratch of `n` numbers (contents unspecified), so that per-call
+    /// buffers of the reduced GEMM allocate nothing once warm.
+    fn with_scratch<R>(n: usize, f: impl FnOnce(&mut [Self]) -> R) -> R;
 }
 
 /// Branch-free `e^x` in f32 (Cephes `expf` polynomial with the round-by-magic-number range
@@ -88,7 +102,7 @@ fn check_bounds(
 }
 
 macro_rules! impl_scalar {
-    ($t:ty, $gemm:path, $exp:path) => {
+    ($t:ty, $gemm:path, $exp:path, $round_act:expr, $round_w:expr) => {
         impl Scalar for $t {
             #[inline]
             fn gemm(
@@ -145,12 +159,45 @@ macro_rules! impl_scalar {
             fn act_exp(self) -> Self {
                 $exp(self)
             }
+            #[inline]
+            fn round_activations(g: &ReducedGemm, src: &[Self], dst: &mut [Self]) {
+                $round_act(g, src, dst)
+            }
+            #[inline]
+            fn round_weight(ty: Reduced, v: Self) -> Self {
+                $round_w(ty, v)
+            }
+            fn with_scratch<R>(n: usize, f: impl FnOnce(&mut [Self]) -> R) -> R {
+                thread_local! {
+                    static SCRATCH: std::cell::RefCell<Vec<$t>> = const { std::cell::RefCell::new(Vec::new()) };
+                }
+                SCRATCH.with_borrow_mut(|v| {
+                    if v.len() < n {
+                        v.resize(n, 0.0);
+                    }
+                    f(&mut v[..n])
+                })
+            }
         }
     };
 }
 
-impl_scalar!(f32, matrixmultiply::sgemm, exp_f32);
-impl_scalar!(f64, matrixmultiply::dgemm, f64::exp);
+impl_scalar!(
+    f32,
+    matrixmultiply::sgemm,
+    exp_f32,
+    |g: &ReducedGemm, src: &[f32], dst: &mut [f32]| g.round_activations(src, dst),
+    |ty: Reduced, v: f32| ty.round(v)
+);
+impl_scalar!(
+    f64,
+    matrixmultiply::dgemm,
+    f64::exp,
+    |g: &ReducedGemm, src: &[f64], dst: &mut [f64]| {
+        dst.iter_mut().zip(src).for_each(|(d, &s)| *d = g.ty.round_f64(s))
+    },
+    |ty: Reduced, v: f64| ty.round_f64(v)
+);
 
 #[cfg(test)]
 mod tests {

@@ -297,6 +297,30 @@ impl<F: Scalar> Transformer<F> {
         })
     }
 
+    /// Every GEMM layer of the network (docs/method.md, "Reduced precision"): the time path
+    /// (`time.l1`, `time.l2`), a per-step table, is not one; attention's score and weighted-sum
+    /// products (activations by activations) are not Linear layers and stay f32.
+    pub(crate) fn gemm_layers_mut(&mut self, f: &mut dyn FnMut(&mut Linear<F>)) {
+        f(&mut self.tok_in);
+        if let Some(c) = &mut self.ctx {
+            f(&mut c.ctx_in);
+            for l in &mut c.layers {
+                l.attn.gemm_layers_mut(f);
+                f(&mut l.mlp.l1);
+                f(&mut l.mlp.l2);
+            }
+        }
+        for l in &mut self.layers {
+            l.self_attn.gemm_layers_mut(f);
+            if let Some(c) = &mut l.cross {
+                c.attn.gemm_layers_mut(f);
+            }
+            f(&mut l.mlp.l1);
+            f(&mut l.mlp.l2);
+        }
+        f(&mut self.tok_out);
+    }
+
     /// The time token's `temb` for step `t`.
     pub fn step_table(&self, t: usize) -> StepTable<F> {
         let temb = self.time.temb(t);

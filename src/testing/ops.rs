@@ -36,7 +36,7 @@ pub fn activation(x: &[f32], act: Act) -> Vec<f64> {
 /// `act(a W^T + b)` for `a [m, k]`, `w [n, k]`, `b [n]` (`nn::layers::Linear` and its
 /// activation).
 pub fn linear(a: &[f32], w: &[f32], b: &[f32], m: usize, n: usize, k: usize, act: Act) -> Vec<f64> {
-    let lin = Linear::<f64> { weight: f64s(w), bias: f64s(b), inp: k, out: n };
+    let lin = Linear::<f64> { weight: f64s(w), bias: f64s(b), inp: k, out: n, reduced: None };
     let mut out = vec![0.0; m * n];
     lin.forward(&f64s(&a[..m * k]), m, &mut out);
     activate(act, &mut out);
@@ -55,7 +55,7 @@ pub fn linear_backward_input(
     act: Act,
     prev: Option<&[f32]>,
 ) -> (Vec<f64>, f64) {
-    let lin = Linear::<f64> { weight: f64s(w), bias: vec![0.0; n], inp: k, out: n };
+    let lin = Linear::<f64> { weight: f64s(w), bias: vec![0.0; n], inp: k, out: n, reduced: None };
     let mut dx = vec![0.0; m * k];
     lin.backward_input(&f64s(dy), m, &mut dx, false);
     let scale = crate::testing::worst(dx.iter().map(|v| v.abs()));
@@ -93,7 +93,7 @@ fn select(w: usize, inp: usize, off: usize) -> Linear<f64> {
     for c in 0..w {
         weight[c * inp + off + c] = 1.0;
     }
-    Linear { weight, bias: vec![0.0; w], inp, out: w }
+    Linear { weight, bias: vec![0.0; w], inp, out: w, reduced: None }
 }
 
 /// Where attention reads its operands: the width W, the heads, and the row widths and offsets of
