@@ -148,6 +148,11 @@ pub trait Backend: Send {
     /// Start from `x_T = mu_L + sigma_L z` (Philox stream 0) and run every move of the plan;
     /// write the final `x_0` in normalised space to `out [rows, D]`.
     fn run(&mut self, job: &Job, chunk: &Chunk, out: &mut [f32]) -> Result<Counters>;
+    /// The CPU engine's reduced-precision GEMM (`bf16 portable`, ...), `None` for f32 and the GPU;
+    /// part of a sample file's `engine` metadata, so shards of different kernels never merge.
+    fn cpu_kernel(&self) -> Option<String> {
+        None
+    }
     /// Start collecting per-kernel device times (`--profile`); engines without timers ignore it.
     fn set_profiling(&mut self, _on: bool) {}
     /// The collected `(kernel, calls, total ms)` since profiling started, if the engine has timers.

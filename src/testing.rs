@@ -50,6 +50,14 @@ pub mod tol {
     /// One GPU prior draw or reverse move against `process::reverse_step` in f32 from the same
     /// state: a few f32 roundings and the device's own `log`, `sqrt` and `cos`.
     pub const GPU_MOVE: f64 = 1e-5;
+    /// CPU reduced precision (bf16 / f16 GEMM operands, f32 sums) against f32, one network
+    /// evaluation: bf16's unit roundoff 2^-9 = 2e-3 on every GEMM input of the network.
+    pub const CPU_REDUCED: f64 = 1e-2;
+    /// One CPU reduced-precision GEMM against the f64 sum of the same rounded operands' exact
+    /// products: only the f32 additions differ (K up to 1024).
+    pub const CPU_REDUCED_GEMM: f64 = 1e-5;
+    /// CPU reduced-precision whole chains (8 steps, small random networks) against f32.
+    pub const CPU_REDUCED_CHAIN: f64 = 5e-2;
     /// The device's Philox normals (Box–Muller in f32) against `rng`'s f64 ones, absolute.
     pub const GPU_NORMALS_ABS: f64 = 1e-6;
 }

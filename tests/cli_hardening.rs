@@ -414,7 +414,12 @@ fn training_hyperparameters_are_checked() {
         fails(&[&base[..], flag].concat(), p, 2, words);
     }
     let drive = ["train", "--task", "drive", "--steps", "2", "-n", "50", "-o", "m.safetensors"];
-    fails(&[&drive[..], &["--prediction", "v", "--state-loss", "1"]].concat(), p, 2, &["--prediction x0", "v"]);
+    fails(
+        &[&drive[..], &["--prediction", "v", "--state-loss", "1"]].concat(),
+        p,
+        2,
+        &["--prediction x0", "v"],
+    );
     only(p, &[]);
 }
 

@@ -130,7 +130,7 @@ fn bad_requests_fail_cleanly() {
         (vec!["sample", "--model", "junk.safetensors"], 1, "junk.safetensors"),
         (vec!["sample", "--model", "missing.safetensors"], 1, "missing.safetensors"),
         (vec!["sample", "--method", "cfg", "--steps", "2"], 2, "needs a conditional model"),
-        (vec!["sample", "--precision", "f16", "--backend", "cpu", "--steps", "2"], 2, "f16"),
+        (vec!["sample", "--precision", "bf16", "--backend", "gpu", "--steps", "2"], 2, "bf16"),
         (vec!["eval", "--task", "drive", "--per-mode", "1"], 2, "does not fit task drive"),
         (vec!["init", "--arch", "mlp", "--dim", "2", "--modes", "3", "-o", "m.safetensors"], 2, "--hidden"),
         (

@@ -46,7 +46,8 @@ enum Command {
     /// Train a denoiser with the modal-coupled (or a baseline) objective (docs/method.md, "Training").
     #[command(after_help = DOCS)]
     Train(train_cmd::Args),
-    /// List the GPU adapters wgpu sees, with features and limits.
+    /// List the CPU engine's GEMM kernels (which run on this CPU, which `--precision bf16 | f16`
+    /// takes) and the GPU adapters wgpu sees, with features and limits.
     Devices(DevicesArgs),
     /// Export a built-in task's data set (x, labels, ctx, ...) for other tools.
     Data(data_cmd::Args),
@@ -131,7 +132,13 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Prior(a) => prior_cmd::run(a),
         Command::Init(a) => init_cmd::run(a),
         Command::Data(a) => data_cmd::run(a),
-        Command::Devices(a) => dmc::gpu::print_devices(a.json, a.tune),
+        Command::Devices(a) => {
+            // the CPU engine's kernels first (text only: the JSON stays the adapters' list)
+            if !a.json {
+                dmc::nn::reduced::report().iter().for_each(|l| println!("{l}"));
+            }
+            dmc::gpu::print_devices(a.json, a.tune)
+        }
         Command::Train(a) => train_cmd::run(a),
         Command::Eval(a) => eval_cmd::run(a),
         Command::Bench(a) => bench_cmd::run(a),

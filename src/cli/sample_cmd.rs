@@ -92,10 +92,11 @@ pub fn run(a: Args) -> Result<()> {
     let classifier = classifier_task.as_deref().map(TaskSurrogate::new);
     let mut backend = make_backend(&a.request.engine, model, a.log.quiet)?;
     backend.set_profiling(a.profile);
+    // the reduced-precision CPU kernel is part of the engine: its bits differ from f32's
     let engine = match (backend.describe().starts_with("cpu"), a.request.engine.precision) {
-        (true, _) => "cpu",
-        (false, PrecisionArg::F32) => "gpu f32",
-        (false, PrecisionArg::F16) => "gpu f16",
+        (true, _) => backend.cpu_kernel().map_or_else(|| "cpu".to_string(), |k| format!("cpu {k}")),
+        (false, PrecisionArg::F16) => "gpu f16".into(),
+        (false, _) => "gpu f32".into(),
     };
     let meta = sample_out::metadata(&sample_out::Described {
         model_name: &model_name,
@@ -103,7 +104,7 @@ pub fn run(a: Args) -> Result<()> {
         label_names: &model.meta.label_names,
         req: &req,
         lay: &lay,
-        engine,
+        engine: &engine,
         context: a.request.context.as_deref().zip(context_hash.as_deref()),
     });
     let out = sample_out::Output {
@@ -184,6 +185,7 @@ pub fn run(a: Args) -> Result<()> {
             "trajectory_steps_per_second": summary.trajectory_steps_per_second,
             "resume_bookkeeping_seconds": bookkeeping,
             "backend": summary.backend,
+            "cpu_kernel": backend.cpu_kernel(),
             "shard": req.shard.map(|(i, n)| format!("{i}/{n}")),
             "peak_rss_bytes": peak_rss_bytes(),
             "profile": profile,

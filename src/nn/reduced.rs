@@ -53,11 +53,24 @@ impl Reduced {
     }
 
     /// The nearest value of the type to the f64 `v` (ties to even, one rounding), as an f64
-    /// (the f64 oracle's operands).
+    /// (the f64 oracle's operands). Written out rather than taken from `half`, whose
+    /// `bf16::from_f64` (2.7.1) rounds values just above a tie down (e.g. `0x3c8a8004` as f32).
     pub fn round_f64(self, v: f64) -> f64 {
-        match self {
-            Reduced::Bf16 => half::bf16::from_f64(v).to_f64(),
-            Reduced::F16 => half::f16::from_f64(v).to_f64(),
+        // significant bits, smallest normal exponent, largest finite value
+        let (p, emin, max) = match self {
+            Reduced::Bf16 => (8, -126, f32::from_bits(0x7f7f_0000) as f64),
+            Reduced::F16 => (11, -14, 65504.0),
+        };
+        if !v.is_finite() || v == 0.0 {
+            return v;
+        }
+        let e = (((v.to_bits() >> 52) & 0x7ff) as i32 - 1023).max(emin); // f64 subnormals are far below
+        let ulp = 2f64.powi(e - p + 1);
+        let r = (v / ulp).round_ties_even() * ulp;
+        if r.abs() > max {
+            f64::INFINITY.copysign(v)
+        } else {
+            r
         }
     }
 }
@@ -123,8 +136,13 @@ pub const KERNEL_ENV: &str = "DMC_CPU_KERNEL";
 
 impl CpuKernel {
     /// Every kernel, in the order `dmc devices` lists them.
-    pub const ALL: [CpuKernel; 5] =
-        [CpuKernel::AmxBf16, CpuKernel::Avx512Bf16, CpuKernel::Avx512Fp16, CpuKernel::F16c, CpuKernel::Portable];
+    pub const ALL: [CpuKernel; 5] = [
+        CpuKernel::AmxBf16,
+        CpuKernel::Avx512Bf16,
+        CpuKernel::Avx512Fp16,
+        CpuKernel::F16c,
+        CpuKernel::Portable,
+    ];
 
     /// The kernel's name (`--cpu-kernel`, `DMC_CPU_KERNEL`, reports).
     pub fn name(self) -> &'static str {
@@ -318,7 +336,11 @@ impl ReducedGemm {
 
     /// [`ReducedGemm::select`] on this CPU, the kernel forced by `flag`, else by
     /// [`KERNEL_ENV`] (read through `env`, so tests inject it), else chosen.
-    pub fn choose(ty: Reduced, flag: Option<CpuKernel>, env: &dyn Fn(&str) -> Option<String>) -> Result<Self> {
+    pub fn choose(
+        ty: Reduced,
+        flag: Option<CpuKernel>,
+        env: &dyn Fn(&str) -> Option<String>,
+    ) -> Result<Self> {
         let forced = match flag {
             Some(k) => Some(k),
             None => match env(KERNEL_ENV).filter(|v| !v.trim().is_empty()) {
@@ -356,7 +378,9 @@ impl ReducedGemm {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx,f16c")]
 unsafe fn round_f16_f16c(src: &[f32], dst: &mut [f32]) {
-    use std::arch::x86_64::{_mm256_cvtph_ps, _mm256_cvtps_ph, _mm256_loadu_ps, _mm256_storeu_ps, _MM_FROUND_TO_NEAREST_INT};
+    use std::arch::x86_64::{
+        _mm256_cvtph_ps, _mm256_cvtps_ph, _mm256_loadu_ps, _mm256_storeu_ps, _MM_FROUND_TO_NEAREST_INT,
+    };
     let n8 = src.len() / 8 * 8;
     for i in (0..n8).step_by(8) {
         // SAFETY: i + 8 <= n8 <= both lengths (equal, asserted by the caller).
@@ -382,7 +406,8 @@ pub fn report() -> Vec<String> {
     )];
     lines.push("    f32: matrixmultiply sgemm".into());
     for k in CpuKernel::ALL {
-        let tys: Vec<&str> = [Reduced::Bf16, Reduced::F16].iter().filter(|t| k.computes(**t)).map(|t| t.name()).collect();
+        let tys: Vec<&str> =
+            [Reduced::Bf16, Reduced::F16].iter().filter(|t| k.computes(**t)).map(|t| t.name()).collect();
         lines.push(format!("    {} ({}): {}", k, tys.join(", "), k.status(&f)));
     }
     for ty in [Reduced::Bf16, Reduced::F16] {
@@ -400,10 +425,31 @@ mod tests {
     /// Bit patterns across every exponent, plus the edges of each type's range and ties.
     fn samples() -> Vec<f32> {
         let mut v: Vec<f32> = vec![
-            0.0, -0.0, 1.0, -1.0, 65504.0, 65519.99, 65520.0, 65536.0, -65520.0, 6.1035156e-5, 6.0e-8,
-            5.9604645e-8, 2.9802322e-8, 2.9802326e-8, 1e-45, f32::MAX, f32::MIN_POSITIVE, f32::INFINITY,
-            f32::NEG_INFINITY, 1.0 + 1.0 / 512.0, 1.0 + 3.0 / 512.0, 1.0 + 1.0 / 2048.0, 1.0 + 3.0 / 2048.0,
-            3.3895314e38, 3.3961776e38,
+            0.0,
+            -0.0,
+            1.0,
+            -1.0,
+            65504.0,
+            65519.99,
+            65520.0,
+            65536.0,
+            -65520.0,
+            6.1035156e-5,
+            6.0e-8,
+            5.9604645e-8,
+            2.9802322e-8,
+            2.9802326e-8,
+            1e-45,
+            f32::MAX,
+            f32::MIN_POSITIVE,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            1.0 + 1.0 / 512.0,
+            1.0 + 3.0 / 512.0,
+            1.0 + 1.0 / 2048.0,
+            1.0 + 3.0 / 2048.0,
+            3.3895314e38,
+            3.3961776e38,
         ];
         let mut r = PhiloxStream::new(18, 1);
         for _ in 0..200_000 {
@@ -422,6 +468,11 @@ mod tests {
             assert!(b.to_bits() == h.to_bits() || (b.is_nan() && h.is_nan()), "bf16 {x:e}: {b:e} vs {h:e}");
             let (s, h) = (round_f16(x), half::f16::from_f32(x).to_f32());
             assert!(s.to_bits() == h.to_bits() || (s.is_nan() && h.is_nan()), "f16 {x:e}: {s:e} vs {h:e}");
+            // the oracle's f64 rounding agrees on every f32 (NaN aside)
+            for ty in [Reduced::Bf16, Reduced::F16] {
+                let (a, o) = (ty.round(x) as f64, ty.round_f64(x as f64));
+                assert!(a == o || (a.is_nan() && x.is_nan()), "{ty} {x:e}: {a:e} vs f64 {o:e}");
+            }
         }
     }
 
@@ -431,14 +482,19 @@ mod tests {
         let x = samples();
         for ty in [Reduced::Bf16, Reduced::F16] {
             let want: Vec<u32> = x.iter().map(|&v| ty.round(v).to_bits()).collect();
-            for k in CpuKernel::ALL.into_iter().filter(|k| k.computes(ty) && k.status(&f) == KernelStatus::Ready) {
+            for k in
+                CpuKernel::ALL.into_iter().filter(|k| k.computes(ty) && k.status(&f) == KernelStatus::Ready)
+            {
                 let g = ReducedGemm { ty, kernel: k };
                 // odd lengths exercise the vector tail
                 for len in [x.len(), 13, 7, 0] {
                     let mut got = vec![0f32; len];
                     g.round_activations(&x[..len], &mut got);
                     for (i, (a, w)) in got.iter().zip(&want).enumerate() {
-                        assert!(a.to_bits() == *w || (a.is_nan() && f32::from_bits(*w).is_nan()), "{ty} {k} at {i}");
+                        assert!(
+                            a.to_bits() == *w || (a.is_nan() && f32::from_bits(*w).is_nan()),
+                            "{ty} {k} at {i}"
+                        );
                     }
                 }
             }
@@ -459,7 +515,8 @@ mod tests {
         assert_eq!(CpuKernel::AmxBf16.status(&big), KernelStatus::NotImplemented);
         let e = ReducedGemm::select(Reduced::Bf16, &big, Some(CpuKernel::AmxBf16)).unwrap_err().to_string();
         assert!(e.contains("amx-bf16") && e.contains("no such kernel"), "{e}");
-        let e = ReducedGemm::select(Reduced::Bf16, &none, Some(CpuKernel::Avx512Bf16)).unwrap_err().to_string();
+        let e =
+            ReducedGemm::select(Reduced::Bf16, &none, Some(CpuKernel::Avx512Bf16)).unwrap_err().to_string();
         assert!(e.contains("not available on this CPU") && e.contains("avx512bf16"), "{e}");
         let e = ReducedGemm::select(Reduced::F16, &none, Some(CpuKernel::F16c)).unwrap_err().to_string();
         assert!(e.contains("no avx, f16c"), "{e}");

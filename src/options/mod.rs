@@ -20,7 +20,7 @@ use crate::gpu::tune::TunePolicy;
 use crate::gpu::{AdapterChoice, GpuBackend, Precision, NO_ADAPTER};
 use crate::guidance::TaskSurrogate;
 use crate::model::{LoadedModel, ModelFile};
-use crate::nn::Denoiser;
+use crate::nn::{CpuKernel, Denoiser, Reduced, ReducedGemm};
 use crate::process::SamplerKind;
 use crate::sampler::{load_scenes, CpuBackend, Method, ModelSpec, Modes, Request, Sampler, Summary};
 use crate::schedule::Spacing;
@@ -71,12 +71,36 @@ pub enum BackendArg {
     Gpu,
 }
 
-/// The GPU engine's arithmetic.
+/// The engine's arithmetic (docs/method.md, "Reduced precision").
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum PrecisionArg {
+    /// f32 weights and arithmetic.
     F32,
+    /// GEMM weights and inputs rounded to bfloat16, products summed in f32 (CPU engine only).
+    Bf16,
+    /// GEMM weights and inputs rounded to f16, products summed in f32 (CPU; GPU with SHADER_F16).
     F16,
 }
+
+impl PrecisionArg {
+    /// The reduced type, `None` for f32.
+    pub fn reduced(self) -> Option<Reduced> {
+        match self {
+            PrecisionArg::F32 => None,
+            PrecisionArg::Bf16 => Some(Reduced::Bf16),
+            PrecisionArg::F16 => Some(Reduced::F16),
+        }
+    }
+}
+
+/// `--cpu-kernel NAME` (an unknown name lists the allowed ones).
+fn parse_cpu_kernel(s: &str) -> std::result::Result<CpuKernel, String> {
+    CpuKernel::parse(s).map_err(|e| e.to_string())
+}
+
+/// The error of `--precision bf16` on a GPU.
+const BF16_GPU: &str =
+    "--precision bf16 runs on the CPU engine only (WGSL has no bf16 type): use --precision f16 on a GPU, or --backend cpu";
 
 /// Engine flags shared by `dmc sample`, `dmc eval` and `dmc bench`.
 #[derive(Args, Debug, Clone)]
@@ -87,9 +111,15 @@ pub struct EngineFlags {
     /// GPU adapter whose name contains this text (see `dmc devices`); implies a GPU backend.
     #[arg(long)]
     pub adapter: Option<String>,
-    /// GPU arithmetic precision.
+    /// Arithmetic: f32, or GEMM weights and inputs rounded to bf16 / f16 with f32 sums (bf16 on the
+    /// CPU engine only; `--backend auto` then takes the CPU).
     #[arg(long, value_enum, default_value_t = PrecisionArg::F32)]
     pub precision: PrecisionArg,
+    /// CPU engine, --precision bf16 or f16: force this GEMM kernel instead of the CPU's best
+    /// (portable, f16c, avx512-bf16, avx512-fp16, amx-bf16; `dmc devices` lists which run here;
+    /// env DMC_CPU_KERNEL does the same). Implies the CPU engine.
+    #[arg(long, value_name = "KERNEL", value_parser = parse_cpu_kernel)]
+    pub cpu_kernel: Option<CpuKernel>,
     /// CPU threads [default: one per core].
     #[arg(long)]
     pub threads: Option<usize>,
@@ -104,19 +134,43 @@ impl EngineFlags {
     /// The engine these flags name, and for `auto` a line saying which one it took.
     pub fn open(&self, model: &ModelFile) -> Result<(Box<dyn Backend>, Option<String>)> {
         crate::limits::check_threads(self.threads)?;
-        let cpu = || -> Result<Box<dyn Backend>> {
-            if self.precision == PrecisionArg::F16 {
+        let reduced = self.precision.reduced();
+        if let Some(k) = self.cpu_kernel {
+            if reduced.is_none() {
+                return Err(Error::invalid(format!(
+                    "--cpu-kernel {k} chooses the CPU engine's bf16 / f16 GEMM: it needs --precision bf16 or f16"
+                )));
+            }
+            if self.adapter.is_some() || self.backend == BackendArg::Gpu {
                 return Err(Error::invalid(
-                    "--precision f16 needs a GPU adapter; the CPU engine computes in f32",
+                    "--cpu-kernel applies to the CPU engine; it cannot go with a GPU",
                 ));
             }
-            let net = Denoiser::<f32>::new(&model.meta.arch, &model.weights)?;
+        }
+        let cpu = || -> Result<Box<dyn Backend>> {
+            let mut net = Denoiser::<f32>::new(&model.meta.arch, &model.weights)?;
+            if let Some(ty) = reduced {
+                net = net.with_reduced(ReducedGemm::choose(ty, self.cpu_kernel, &|k| std::env::var(k).ok())?);
+            }
             Ok(Box::new(CpuBackend::new(net, self.threads)?))
         };
         let precision = match self.precision {
             PrecisionArg::F32 => Precision::F32,
             PrecisionArg::F16 => Precision::F16,
+            PrecisionArg::Bf16 if self.adapter.is_some() || self.backend == BackendArg::Gpu => {
+                return Err(Error::invalid(BF16_GPU))
+            }
+            // only the CPU engine has bf16: --backend auto takes it
+            PrecisionArg::Bf16 => {
+                let b = cpu()?;
+                let note = (self.backend == BackendArg::Auto)
+                    .then(|| format!("backend: {} (auto: bf16 runs on the CPU engine only)", b.describe()));
+                return Ok((b, note));
+            }
         };
+        if self.cpu_kernel.is_some() {
+            return Ok((cpu()?, None));
+        }
         let policy = if self.no_tune { TunePolicy::Fixed } else { TunePolicy::Auto };
         let gpu = |choice: AdapterChoice| -> Result<Option<(GpuBackend, Vec<String>)>> {
             let Some(mut b) = GpuBackend::open(&choice, &model.meta.arch, &model.weights, precision)? else {

@@ -38,6 +38,10 @@ pub trait CpuNet: Sync {
     fn shape(&self) -> NetShape {
         NetShape { dim: self.dim(), labels: self.labels(), cond_dim: None, ctx_dim: None }
     }
+    /// The reduced-precision GEMM the network runs (`bf16 portable`), `None` in f32.
+    fn kernel(&self) -> Option<String> {
+        None
+    }
     /// The per-step table of step t.
     fn step(&self, t: usize) -> Self::Step;
     /// Encode one scene's context (`None` when the chunk has none; presence is checked before).
@@ -100,6 +104,9 @@ impl CpuNet for Denoiser<f32> {
     }
     fn labels(&self) -> Option<usize> {
         self.arch().labels()
+    }
+    fn kernel(&self) -> Option<String> {
+        self.reduced().map(|g| g.describe())
     }
     fn step(&self, t: usize) -> Self::Step {
         self.step_table(t)
@@ -476,7 +483,13 @@ impl<N: CpuNet> ChainEngine for CpuBlock<'_, N> {
 
 impl<N: CpuNet + Send> Backend for CpuBackend<N> {
     fn describe(&self) -> String {
-        format!("cpu ({} threads)", self.threads())
+        match self.net.kernel() {
+            Some(k) => format!("cpu ({} threads, {k})", self.threads()),
+            None => format!("cpu ({} threads)", self.threads()),
+        }
+    }
+    fn cpu_kernel(&self) -> Option<String> {
+        self.net.kernel()
     }
     fn max_rows(&self) -> usize {
         usize::MAX

@@ -12,12 +12,12 @@ use super::checkpoint::{Checkpoint, CheckpointMeta};
 use super::optim::{ema_update, learning_rate, AdamW, OptimConfig};
 use crate::data::Dataset;
 use crate::error::{Error, Result};
+use crate::model::Normalizer;
 use crate::nn::{Denoiser, Grads, Shards, TrainExtra};
 use crate::prior::Prior;
 use crate::process::{noise_to, Prediction};
 use crate::rng::PhiloxStream;
 use crate::schedule::Schedule;
-use crate::model::Normalizer;
 use crate::task::Task;
 use crate::tensor::Weights;
 

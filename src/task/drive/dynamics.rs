@@ -277,13 +277,20 @@ mod path_loss_tests {
                 a[i] += h;
                 b[i] -= h;
                 // a step whose speed clamps is not differentiable there; skip those controls
-                let clamps = |u: &[f64]| rollout(u, v0).windows(2).zip(u.chunks(2)).any(|(s, c)| s[0].v + c[0] * DT <= 0.0);
+                let clamps = |u: &[f64]| {
+                    rollout(u, v0).windows(2).zip(u.chunks(2)).any(|(s, c)| s[0].v + c[0] * DT <= 0.0)
+                };
                 if clamps(&a) != clamps(&b) {
                     continue;
                 }
-                let fd = (path_loss(&a, &r, v0, &mut scratch) - path_loss(&b, &r, v0, &mut scratch)) / (2.0 * h);
+                let fd =
+                    (path_loss(&a, &r, v0, &mut scratch) - path_loss(&b, &r, v0, &mut scratch)) / (2.0 * h);
                 let tol = 1e-5 * (1.0 + fd.abs());
-                assert!((g[i] - fd).abs() <= tol, "seed {seed} v0 {v0} control {i}: adjoint {} fd {fd}", g[i]);
+                assert!(
+                    (g[i] - fd).abs() <= tol,
+                    "seed {seed} v0 {v0} control {i}: adjoint {} fd {fd}",
+                    g[i]
+                );
             }
         }
     }
