@@ -1,13 +1,16 @@
 //! CPU engine throughput (issue #3): trajectories x steps per second and achieved GFLOP/s
-//! against this machine's own f32 GEMM peak, measured in the same run.
+//! against this machine's own f32 GEMM peak, measured in the same run; each configuration in f32
+//! and with reduced-precision GEMMs (issue #18: bf16, f16 on the kernel the CPU selects), with
+//! the speed-up over f32 of the same run.
 //!
-//! `cargo bench --bench cpu` — results and machine in docs/perf.md.
+//! `cargo bench --bench cpu` — results and machine in docs/perf.md. `DMC_BENCH_PRECISIONS=f32,bf16`
+//! picks precisions (default `f32,bf16,f16`); `DMC_CPU_KERNEL` forces a kernel.
 
 use std::time::{Duration, Instant};
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use dmc::model::random_model;
-use dmc::nn::{ArchConfig, Denoiser, MlpConfig, Scalar, TransformerConfig};
+use dmc::nn::{ArchConfig, Denoiser, MlpConfig, Reduced, ReducedGemm, Scalar, TransformerConfig};
 use dmc::sampler::{CpuBackend, ModelSpec, Modes, Request, Sampler, Scenes};
 use rayon::prelude::*;
 
@@ -99,6 +102,16 @@ fn bench(c: &mut Criterion) {
     let peak = gemm_peak_gflops();
     println!("f32 GEMM peak ({} threads): {peak:.1} GFLOP/s", rayon::current_num_threads());
     let mut report = Vec::new();
+    let precisions = std::env::var("DMC_BENCH_PRECISIONS").unwrap_or_else(|_| "f32,bf16,f16".into());
+    let precisions: Vec<Option<Reduced>> = precisions
+        .split(',')
+        .map(|p| match p.trim() {
+            "f32" => None,
+            "bf16" => Some(Reduced::Bf16),
+            "f16" => Some(Reduced::F16),
+            other => panic!("DMC_BENCH_PRECISIONS: `{other}` is not f32, bf16 or f16"),
+        })
+        .collect();
     let mut group = c.benchmark_group("cpu_engine");
     group.sample_size(10).warm_up_time(Duration::from_millis(1)).measurement_time(Duration::from_secs(1));
     for mut cfg in configs() {
@@ -107,8 +120,6 @@ fn bench(c: &mut Criterion) {
         }
         let model = random_model(cfg.arch.clone(), 9, 1);
         let spec = ModelSpec::from_model(&model).unwrap();
-        let net = Denoiser::<f32>::new(&model.meta.arch, &model.weights).unwrap();
-        let mut backend = CpuBackend::new(net, None).unwrap();
         let mut req = Request::new(Modes::Mixture { n: cfg.batch, weights: None, stratified: true });
         req.steps = Some(cfg.steps);
         req.batch_size = cfg.batch;
@@ -126,30 +137,48 @@ fn bench(c: &mut Criterion) {
         let real_tokens = (0..cfg.ctx_tokens).filter(|i| i % 5 != 4).count();
         let flops_row =
             Denoiser::<f32>::new(&model.meta.arch, &model.weights).unwrap().flops_per_row(real_tokens);
-        let (mut total, mut runs) = (Duration::ZERO, 0u32);
-        group.bench_function(cfg.name, |b| {
-            b.iter_custom(|iters| {
-                let t0 = Instant::now();
-                for _ in 0..iters {
-                    Sampler::new(&spec, &mut backend).run(&req, &mut |_| Ok(()), &mut |_| {}).unwrap();
+        let mut f32_rate = None;
+        for &prec in &precisions {
+            let mut net = Denoiser::<f32>::new(&model.meta.arch, &model.weights).unwrap();
+            let label = match prec {
+                None => "f32".to_string(),
+                Some(ty) => {
+                    let g = ReducedGemm::choose(ty, None, &|k| std::env::var(k).ok()).unwrap();
+                    net = net.with_reduced(g);
+                    g.describe().replace(' ', "-")
                 }
-                let e = t0.elapsed();
-                total += e;
-                runs += iters as u32;
-                e
-            })
-        });
-        let s = total.as_secs_f64() / runs as f64;
-        let ts = (cfg.batch * cfg.steps) as f64 / s;
-        let gf = flops_row * ts / 1e9;
-        report.push(format!(
-            "{:<64} {:>8.3} s/run {:>12.4e} traj-steps/s {:>7.1} GFLOP/s {:>5.1}% of peak",
-            cfg.name,
-            s,
-            ts,
-            gf,
-            100.0 * gf / peak
-        ));
+            };
+            let mut backend = CpuBackend::new(net, None).unwrap();
+            let (mut total, mut runs) = (Duration::ZERO, 0u32);
+            group.bench_function(format!("{}/{label}", cfg.name), |b| {
+                b.iter_custom(|iters| {
+                    let t0 = Instant::now();
+                    for _ in 0..iters {
+                        Sampler::new(&spec, &mut backend).run(&req, &mut |_| Ok(()), &mut |_| {}).unwrap();
+                    }
+                    let e = t0.elapsed();
+                    total += e;
+                    runs += iters as u32;
+                    e
+                })
+            });
+            let s = total.as_secs_f64() / runs as f64;
+            let ts = (cfg.batch * cfg.steps) as f64 / s;
+            let gf = flops_row * ts / 1e9;
+            if prec.is_none() {
+                f32_rate = Some(ts);
+            }
+            let vs = f32_rate.map_or_else(String::new, |r| format!(" {:>5.2}x f32", ts / r));
+            report.push(format!(
+                "{:<64} {:<18} {:>8.3} s/run {:>12.4e} traj-steps/s {:>7.1} GFLOP/s {:>5.1}% of peak{vs}",
+                cfg.name,
+                label,
+                s,
+                ts,
+                gf,
+                100.0 * gf / peak
+            ));
+        }
     }
     group.finish();
     println!("\nf32 GEMM peak: {peak:.1} GFLOP/s");
