@@ -142,11 +142,17 @@ fn bench(c: &mut Criterion) {
             let mut net = Denoiser::<f32>::new(&model.meta.arch, &model.weights).unwrap();
             let label = match prec {
                 None => "f32".to_string(),
-                Some(ty) => {
-                    let g = ReducedGemm::choose(ty, None, &|k| std::env::var(k).ok()).unwrap();
-                    net = net.with_reduced(g);
-                    g.describe().replace(' ', "-")
-                }
+                Some(ty) => match ReducedGemm::choose(ty, None, &|k| std::env::var(k).ok()) {
+                    Ok(g) => {
+                        net = net.with_reduced(g);
+                        g.describe().replace(' ', "-")
+                    }
+                    // e.g. DMC_CPU_KERNEL=f16c with bf16
+                    Err(e) => {
+                        println!("{ty}: skipped ({e})");
+                        continue;
+                    }
+                },
             };
             let mut backend = CpuBackend::new(net, None).unwrap();
             let (mut total, mut runs) = (Duration::ZERO, 0u32);
@@ -162,6 +168,9 @@ fn bench(c: &mut Criterion) {
                     e
                 })
             });
+            if runs == 0 {
+                continue; // filtered out on the command line
+            }
             let s = total.as_secs_f64() / runs as f64;
             let ts = (cfg.batch * cfg.steps) as f64 / s;
             let gf = flops_row * ts / 1e9;

@@ -54,7 +54,8 @@ def sample(
     batch_size: Optional[int] = None,
     backend: Optional[Literal["auto", "cpu", "gpu"]] = None,
     adapter: Optional[str] = None,
-    precision: Optional[Literal["f32", "f16"]] = None,
+    precision: Optional[Literal["f32", "bf16", "f16"]] = None,
+    cpu_kernel: Optional[Literal["portable", "f16c", "avx512-bf16", "avx512-fp16", "amx-bf16"]] = None,
     threads: Optional[int] = None,
     no_tune: bool = False,
 ) -> Dict[str, npt.NDArray[Any]]:
@@ -111,7 +112,8 @@ def eval(
     no_reference: bool = False,
     backend: Optional[Literal["auto", "cpu", "gpu"]] = None,
     adapter: Optional[str] = None,
-    precision: Optional[Literal["f32", "f16"]] = None,
+    precision: Optional[Literal["f32", "bf16", "f16"]] = None,
+    cpu_kernel: Optional[Literal["portable", "f16c", "avx512-bf16", "avx512-fp16", "amx-bf16"]] = None,
     threads: Optional[int] = None,
     no_tune: bool = False,
 ) -> Dict[str, Any]:

@@ -17,9 +17,16 @@ Supported: mlp and transformer models with `x0`, `eps` or `v` prediction, withou
 global condition (what `dmc init` writes for benchmarks), with a scene file for context.
 
   python3 scripts/torch_sampler.py --model m.safetensors -n 16384 --steps 20 --device cuda --json
+
+Reduced precision as a performance-minded PyTorch user writes it (issue #18): `--autocast bf16`
+keeps the weights f32 and runs the sampling loop under `torch.autocast(device, dtype=bfloat16)`
+(on a CPU with AMX, oneDNN's bf16 kernels), the yardstick of `dmc sample --precision bf16`;
+`--threads N` sets `torch.set_num_threads`. scripts/cpu-precision-vs-torch.sh runs both on the
+same weights.
 """
 
 import argparse
+import contextlib
 import json
 import math
 import struct
@@ -463,6 +470,12 @@ def main():
     ap.add_argument("--device", default="cuda")
     ap.add_argument("--dtype", default="f32", choices=["f32", "f16", "bf16"])
     ap.add_argument("--noise", default="torch", choices=["torch", "philox"])
+    ap.add_argument(
+        "--autocast",
+        choices=["bf16", "f16"],
+        help="torch: sample under torch.autocast(device, dtype) with f32 weights (with --dtype f32)",
+    )
+    ap.add_argument("--threads", type=int, help="torch: torch.set_num_threads(N)")
     ap.add_argument("--no-warmup", action="store_true", help="time the first run (no untimed run first)")
     ap.add_argument("-o", "--output", help="write the samples (data units) as a safetensors file")
     ap.add_argument("--compare", help="a dmc output file of the same request: print the relative error")
@@ -483,6 +496,17 @@ def main():
     else:
         ops = TorchOps(a.dtype, a.device)
         device = str(ops.device)
+        if a.threads:
+            ops.torch.set_num_threads(a.threads)
+    if a.autocast and (a.backend != "torch" or a.dtype != "f32"):
+        raise SystemExit("error: --autocast needs --backend torch and --dtype f32 (autocast rounds f32 weights itself)")
+
+    def cast():
+        if not a.autocast:
+            return contextlib.nullcontext()
+        dt = {"bf16": ops.torch.bfloat16, "f16": ops.torch.float16}[a.autocast]
+        return ops.torch.autocast(ops.device.type, dtype=dt)
+
     scene = None
     if a.context:
         st, _ = read_safetensors(a.context)
@@ -495,14 +519,16 @@ def main():
     if not a.no_warmup:
         ops.sync()
         tw = time.perf_counter()
-        sample(net, ops, meta, tensors, a.n, 2, a.seed, a.mode, noise)
+        with cast():
+            sample(net, ops, meta, tensors, a.n, 2, a.seed, a.mode, noise)
         ops.sync()
         warm = time.perf_counter() - tw
     else:
         warm = None
     ops.sync()
     t1 = time.perf_counter()
-    x = sample(net, ops, meta, tensors, a.n, a.steps, a.seed, a.mode, noise, a.spacing)
+    with cast():
+        x = sample(net, ops, meta, tensors, a.n, a.steps, a.seed, a.mode, noise, a.spacing)
     ops.sync()
     secs = time.perf_counter() - t1
     out = ops.host(x)
@@ -514,6 +540,8 @@ def main():
         "backend": ops.name,
         "device": device,
         "dtype": a.dtype,
+        "autocast": a.autocast,
+        "threads": ops.torch.get_num_threads() if ops.name == "torch" else None,
         "noise": a.noise,
         "arch": arch["kind"],
         "trajectories": a.n,

@@ -111,7 +111,7 @@ fn load(py: Python<'_>, path: Option<std::path::PathBuf>) -> PyResult<Bound<'_, 
 /// toy2d model), `mode` (an index or "all"), `n`, `per_mode` (an int or a list), `weights`,
 /// `stratified`, `method`, `sampler`, `steps`, `spacing`, `eta_ddim`, `seed`, `guidance_scale`,
 /// `guidance_window` ("A:B"), `guidance_iters`, `classifier`, `context` (path of a scenes file),
-/// `inpaint`, `clip_x0`, `batch_size`, `backend`, `adapter`, `precision`, `threads`, `no_tune`.
+/// `inpaint`, `clip_x0`, `batch_size`, `backend`, `adapter`, `precision`, `cpu_kernel`, `threads`, `no_tune`.
 ///
 /// Returns `{"samples": float32 [N, D] (data units), "modes": int64 [N], "scene": int64 [N]}`,
 /// bit for bit the arrays `dmc sample` writes for the same flags. The GIL is released while the

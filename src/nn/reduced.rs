@@ -555,4 +555,27 @@ mod tests {
         }
         assert!(r.contains("--precision bf16 takes: "), "{r}");
     }
+
+    /// The cost of rounding activations, per kernel (`cargo test --lib
+    /// nn::reduced::tests::rounding_speed_probe -- --ignored --nocapture`): prints, asserts nothing.
+    #[test]
+    #[ignore]
+    fn rounding_speed_probe() {
+        let x: Vec<f32> = samples().into_iter().filter(|v| v.is_finite()).take(128 * 1024).collect();
+        let mut y = vec![0f32; x.len()];
+        let f = CpuFeatures::detect();
+        for ty in [Reduced::Bf16, Reduced::F16] {
+            for k in
+                CpuKernel::ALL.into_iter().filter(|k| k.computes(ty) && k.status(&f) == KernelStatus::Ready)
+            {
+                let g = ReducedGemm { ty, kernel: k };
+                let t = std::time::Instant::now();
+                for _ in 0..200 {
+                    g.round_activations(std::hint::black_box(&x), &mut y);
+                }
+                let ns = t.elapsed().as_secs_f64() * 1e9 / (200 * x.len()) as f64;
+                eprintln!("{}: {ns:.3} ns per element", g.describe());
+            }
+        }
+    }
 }
