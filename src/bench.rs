@@ -371,7 +371,8 @@ pub fn tradeoff_plot(lines: &[BenchLine], x: &str, y: &str, path: &std::path::Pa
         names.any(|n| Some(n) != first)
     };
     // (method, [(x, y, label, scale)])
-    let mut groups: Vec<(Method, Vec<(f64, f64, String, f64)>)> = Vec::new();
+    type Points = Vec<(f64, f64, String, f64)>;
+    let mut groups: Vec<(Method, Points)> = Vec::new();
     for l in lines {
         let (Some(vx), Some(vy)) = (metric_of(&l.metrics, x), metric_of(&l.metrics, y)) else { continue };
         if !vx.is_finite() || !vy.is_finite() {
