@@ -8,7 +8,7 @@ use dmc::gpu::{AdapterChoice, GpuBackend, GpuContext, Precision};
 use dmc::nn::{ArchConfig, Denoiser, Extra, Scalar};
 use dmc::process::SamplerKind;
 use dmc::tensor::Weights;
-use dmc::testing::tol;
+use dmc::testing::{rel_err_floor, tol};
 
 use crate::engine::*;
 
@@ -157,12 +157,16 @@ fn vjp_case(
         };
         let want = reference(&x, t, &ch, Some(&g));
         let got = net.vjp(&x, t, &ch, &g);
-        let err = rel_err(&got, &want);
+        // Relative to the larger of the result and 1% of the cotangent: a VJP that cancels to
+        // near zero (one row of D = 1, say) would otherwise turn f32 rounding of its terms into
+        // a large relative error (seed 1797605520675120653: 3.8e-4 on a result far below |g|).
+        let floor = 1e-2 * g.iter().fold(0.0f64, |a, &v| a.max((v as f64).abs()));
+        let err = rel_err_floor(&got, &want, floor);
         eprintln!("vjp rows {rows} t {t} m {m}: rel err {err:.2e}");
         assert!(err <= tol, "vjp {arch:?} rows {rows} t {t} mask {mask:?}: rel err {err}");
         let g2: Vec<f32> = g.iter().map(|v| -2.0 * v).collect();
         let got2 = net.vjp_again(&x, t, &ch, &g2);
-        let e2 = rel_err(&got2, &want.iter().map(|&v| -2.0 * v).collect::<Vec<_>>());
+        let e2 = rel_err_floor(&got2, &want.iter().map(|&v| -2.0 * v).collect::<Vec<_>>(), 2.0 * floor);
         assert!(e2 <= tol, "second cotangent: rel err {e2}");
     }
 }
