@@ -363,7 +363,7 @@ pub fn nfe_plot(lines: &[BenchLine], metric: &str, path: &std::path::Path) -> cr
 /// grey when the lines carry both metrics for it. This is the figure behind "at matched
 /// accuracy, which method leaves the road less".
 pub fn tradeoff_plot(lines: &[BenchLine], x: &str, y: &str, path: &std::path::Path) -> crate::Result<()> {
-    use crate::task::plot::{mode_color, Figure, Mark};
+    use crate::task::plot::{bounds_2d, mode_color, Figure, Mark};
     const DATA_GREY: [u8; 3] = [110, 110, 110];
     let by_model = |m: Method| {
         let mut names = lines.iter().filter(|l| l.method == m).map(|l| l.model.as_str());
@@ -400,13 +400,14 @@ pub fn tradeoff_plot(lines: &[BenchLine], x: &str, y: &str, path: &std::path::Pa
         let (vx, vy) = (metric_of(r, x)?, metric_of(r, y)?);
         (vx.is_finite() && vy.is_finite()).then_some((vx, vy))
     });
-    let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
-    let all = groups.iter().flat_map(|(_, p)| p.iter().map(|q| (q.0, q.1))).chain(reference);
-    for (px, py) in all {
-        (x0, x1, y0, y1) = (x0.min(px), x1.max(px), y0.min(py), y1.max(py));
-    }
-    let (xpad, ypad) = (0.08 * (x1 - x0).max(1e-6), 0.08 * (y1 - y0).max(1e-6));
-    let mut f = Figure::new(1000, 650, (x0 - xpad, x1 + xpad), (y0 - ypad, y1 + ypad));
+    let pts: Vec<f32> = groups
+        .iter()
+        .flat_map(|(_, p)| p.iter().map(|q| (q.0, q.1)))
+        .chain(reference)
+        .flat_map(|(px, py)| [px as f32, py as f32])
+        .collect();
+    let (xr, yr) = bounds_2d(&[&pts], 0.08);
+    let mut f = Figure::new(1000, 650, xr, yr);
     f.reserve_legend(260);
     f.axes(x, y);
     f.title(&format!("{y} against {x}"));

@@ -47,6 +47,7 @@ pub mod geom;
 mod layout;
 pub mod scene;
 
+use std::borrow::Cow;
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
@@ -303,29 +304,12 @@ impl Drive {
     }
 
     /// The controls of sample `x` (itself, or read back from its positions).
-    fn controls(&self, x: &[f32], v0: f64) -> Vec<f32> {
+    fn controls<'x>(&self, x: &'x [f32], v0: f64) -> Cow<'x, [f32]> {
         if self.positions {
-            dynamics::controls_of_positions(x, v0).into_iter().map(|v| v as f32).collect()
+            Cow::Owned(dynamics::controls_of_positions(x, v0).into_iter().map(|v| v as f32).collect())
         } else {
-            x.to_vec()
+            Cow::Borrowed(x)
         }
-    }
-
-    /// The controls of every sample of `samples` (`samples.x` itself without positions).
-    fn controls_of(&self, samples: &Samples<'_>, data: &Dataset) -> Vec<f32> {
-        if !self.positions {
-            return samples.x.to_vec();
-        }
-        samples
-            .x
-            .par_chunks_exact(DIM)
-            .enumerate()
-            .flat_map_iter(|(i, x)| {
-                let r = samples.scenes.map_or(0, |s| s[i]);
-                let v0 = if data.is_empty() { 0.0 } else { v0_of(&data.row_context(r)).unwrap_or(0.0) };
-                self.controls(x, v0)
-            })
-            .collect()
     }
 
     fn check_data(data: &Dataset) -> Result<()> {
@@ -429,7 +413,7 @@ impl Task for Drive {
     fn label(&self, x: &[f32], ctx: RowContext<'_>) -> u32 {
         if self.positions {
             let v0 = v0_of(&ctx).unwrap_or(0.0);
-            return dynamics::label(&dynamics::controls_of_positions(x, v0), Some(v0));
+            return dynamics::label(&self.controls(x, v0), Some(v0));
         }
         dynamics::label(x, v0_of(&ctx))
     }
@@ -471,19 +455,19 @@ impl Task for Drive {
         let rows = samples.scenes.ok_or_else(|| {
             Error::invalid("drive metrics need the scene row of every sample (Samples::scenes)")
         })?;
-        let controls = self.controls_of(samples, held_out);
         let mut distinct: Vec<usize> = rows.to_vec();
         distinct.sort_unstable();
         distinct.dedup();
         let scenes: HashMap<usize, Scene> =
             distinct.par_iter().map(|&r| scene_of(held_out, r).map(|s| (r, s))).collect::<Result<_>>()?;
-        let out: Vec<Outcome> = controls
+        let out: Vec<Outcome> = samples
+            .x
             .par_chunks_exact(DIM)
             .zip(rows.par_iter())
             .map(|(x, &r)| {
                 let ctx = held_out.row_context(r);
                 let v0 = ctx.extra("v0").expect("checked")[0] as f64;
-                outcome(x, v0, &scenes[&r], ctx.extra("ref_xy").expect("checked"))
+                outcome(&self.controls(x, v0), v0, &scenes[&r], ctx.extra("ref_xy").expect("checked"))
             })
             .collect();
         let labels: Vec<u32> = out.iter().map(|o| o.label).collect();

@@ -285,23 +285,7 @@ engines!(layer_norm_matches_reference: gpu_f32);
 /// The attention kernel's parameters for self-attention over `seqs` sequences of `l` fused
 /// `q|k|v` rows (the key mask shared by the sequences).
 pub fn fused_attention(seqs: usize, l: usize, heads: usize, dh: usize, masked: bool) -> AttentionParams {
-    let w = heads * dh;
-    AttentionParams {
-        seqs: seqs as u32,
-        lq: l as u32,
-        lk: l as u32,
-        heads: heads as u32,
-        dh: dh as u32,
-        scale: 1.0 / (dh as f32).sqrt(),
-        q_ld: 3 * w as u32,
-        k_off: w as u32,
-        v_off: 2 * w as u32,
-        kv_ld: 3 * w as u32,
-        kv_seq_rows: l as u32,
-        mask_mode: masked as u32,
-        out_ld: w as u32,
-        ..Default::default()
-    }
+    dmc::gpu::ops::attention::self_attention(seqs, l, heads * dh, heads, masked)
 }
 
 /// The attention kernel's parameters for `nq` query rows against one scene of `m` `k|v` rows.

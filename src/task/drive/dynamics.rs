@@ -244,9 +244,14 @@ pub fn path_loss(x: &[f64], x_ref: &[f64], v0: f64, grad: &mut [f64]) -> f64 {
 mod path_loss_tests {
     use super::*;
 
-    fn controls(seed: u64) -> Vec<f64> {
+    /// Seeded controls: accelerations of standard deviation `sa`, yaw rates of `sw`.
+    pub(super) fn random_controls(seed: u64, sa: f64, sw: f64) -> Vec<f64> {
         let mut g = crate::rng::PhiloxStream::new(seed, 0);
-        (0..DIM).map(|i| if i % 2 == 0 { 0.8 * g.normal() } else { 0.3 * g.normal() }).collect()
+        (0..DIM).map(|i| if i % 2 == 0 { sa * g.normal() } else { sw * g.normal() }).collect()
+    }
+
+    fn controls(seed: u64) -> Vec<f64> {
+        random_controls(seed, 0.8, 0.3)
     }
 
     #[test]
@@ -371,8 +376,7 @@ mod positions_tests {
     use super::*;
 
     fn controls(seed: u64) -> Vec<f64> {
-        let mut g = crate::rng::PhiloxStream::new(seed, 0);
-        (0..DIM).map(|i| if i % 2 == 0 { 0.5 * g.normal() } else { 0.4 * g.normal() }).collect()
+        super::path_loss_tests::random_controls(seed, 0.5, 0.4)
     }
 
     #[test]
