@@ -400,3 +400,26 @@ fn readme_recipes_are_the_code_recipes() {
         }
     }
 }
+
+/// Architecture flags without `--arch` change the recipe's network (they were once ignored
+/// silently); a flag of the other kind is a usage error naming it, and nothing is written.
+#[test]
+fn architecture_flags_override_the_recipe_and_wrong_kind_flags_are_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path();
+    let base = ["train", "--task", "toy2d", "-n", "200", "--steps", "2", "--batch-size", "16"];
+    let with = |extra: &[&str]| -> Vec<String> { base.iter().chain(extra).map(|s| s.to_string()).collect() };
+    let args = with(&["--hidden", "24", "--blocks", "2", "--time-dim", "16", "-o", "m.safetensors"]);
+    ok(&args.iter().map(String::as_str).collect::<Vec<_>>(), p);
+    let bytes = std::fs::read(p.join("m.safetensors")).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    assert_eq!(st.tensor("in_proj.weight").unwrap().shape(), &[24, 2]);
+    assert!(st.tensor("blocks.1.ln.weight").is_ok() && st.tensor("blocks.2.ln.weight").is_err());
+    assert_eq!(st.tensor("time.l1.weight").unwrap().shape(), &[24, 16]);
+
+    let args = with(&["--width", "32", "-o", "bad.safetensors"]);
+    let (code, _, err) = dmc(&args.iter().map(String::as_str).collect::<Vec<_>>(), p);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("--width") && err.contains("toy2d") && err.contains("mlp"), "{err}");
+    assert!(!p.join("bad.safetensors").exists());
+}

@@ -41,9 +41,9 @@ pub struct ArchFlags {
     /// Hidden-layer ratio r of each MLP [default: 2 for mlp, 4 for transformer].
     #[arg(long)]
     pub ratio: Option<usize>,
-    /// Width E of the sinusoidal time embedding (even).
-    #[arg(long, default_value_t = 64)]
-    pub time_dim: usize,
+    /// Width E of the sinusoidal time embedding (even) [default: 64, or the recipe's].
+    #[arg(long)]
+    pub time_dim: Option<usize>,
     /// mlp: width C of a global condition (cond_proj).
     #[arg(long)]
     pub cond_dim: Option<usize>,
@@ -65,9 +65,9 @@ pub struct ArchFlags {
     /// transformer: features C of a context token (enables cross-attention).
     #[arg(long)]
     pub ctx_dim: Option<usize>,
-    /// transformer: context encoder layers Ne.
-    #[arg(long, default_value_t = 0)]
-    pub ctx_layers: usize,
+    /// transformer: context encoder layers Ne [default: 0, or the recipe's].
+    #[arg(long)]
+    pub ctx_layers: Option<usize>,
 }
 
 fn need(v: Option<usize>, flag: &str, arch: &str) -> Result<usize> {
@@ -83,7 +83,7 @@ impl ArchFlags {
                 hidden: need(self.hidden, "--hidden", "mlp")?,
                 blocks: need(self.blocks, "--blocks", "mlp")?,
                 ratio: self.ratio.unwrap_or(2),
-                time_dim: self.time_dim,
+                time_dim: self.time_dim.unwrap_or(64),
                 cond_dim: self.cond_dim,
                 labels: self.labels,
             }),
@@ -100,11 +100,69 @@ impl ArchFlags {
                     heads: need(self.heads, "--heads", "transformer")?,
                     layers: need(self.layers, "--layers", "transformer")?,
                     ratio: self.ratio.unwrap_or(4),
-                    time_dim: self.time_dim,
+                    time_dim: self.time_dim.unwrap_or(64),
                     ctx_dim: self.ctx_dim,
-                    ctx_layers: self.ctx_layers,
+                    ctx_layers: self.ctx_layers.unwrap_or(0),
                     labels: self.labels,
                 })
+            }
+        };
+        arch.validate()?;
+        Ok(arch)
+    }
+
+    /// A recipe's architecture with every flag given here put in its place (`dmc train --task
+    /// NAME --width 128`). A flag of the other kind is an error naming it: changing the kind
+    /// means describing the whole network with `--arch`.
+    pub fn override_recipe(&self, base: ArchConfig, recipe: &str) -> Result<ArchConfig> {
+        let wrong = |flag: &str, kind: &str| {
+            Error::invalid(format!(
+                "{flag} is not an option of the {recipe} recipe's {kind} (give --arch and the \
+                 whole architecture to change its kind)"
+            ))
+        };
+        let arch = match base {
+            ArchConfig::Mlp(mut c) => {
+                for (v, flag) in [
+                    (self.tokens, "--tokens"),
+                    (self.width, "--width"),
+                    (self.heads, "--heads"),
+                    (self.layers, "--layers"),
+                    (self.ctx_dim, "--ctx-dim"),
+                    (self.ctx_layers, "--ctx-layers"),
+                ] {
+                    if v.is_some() {
+                        return Err(wrong(flag, "mlp"));
+                    }
+                }
+                c.dim = self.dim.unwrap_or(c.dim);
+                c.hidden = self.hidden.unwrap_or(c.hidden);
+                c.blocks = self.blocks.unwrap_or(c.blocks);
+                c.ratio = self.ratio.unwrap_or(c.ratio);
+                c.time_dim = self.time_dim.unwrap_or(c.time_dim);
+                c.cond_dim = self.cond_dim.or(c.cond_dim);
+                c.labels = self.labels.or(c.labels);
+                ArchConfig::Mlp(c)
+            }
+            ArchConfig::Transformer(mut c) => {
+                for (v, flag) in
+                    [(self.hidden, "--hidden"), (self.blocks, "--blocks"), (self.cond_dim, "--cond-dim")]
+                {
+                    if v.is_some() {
+                        return Err(wrong(flag, "transformer"));
+                    }
+                }
+                c.dim = self.dim.unwrap_or(c.dim);
+                c.tokens = self.tokens.unwrap_or(c.tokens);
+                c.width = self.width.unwrap_or(c.width);
+                c.heads = self.heads.unwrap_or(c.heads);
+                c.layers = self.layers.unwrap_or(c.layers);
+                c.ratio = self.ratio.unwrap_or(c.ratio);
+                c.time_dim = self.time_dim.unwrap_or(c.time_dim);
+                c.ctx_dim = self.ctx_dim.or(c.ctx_dim);
+                c.ctx_layers = self.ctx_layers.unwrap_or(c.ctx_layers);
+                c.labels = self.labels.or(c.labels);
+                ArchConfig::Transformer(c)
             }
         };
         arch.validate()?;

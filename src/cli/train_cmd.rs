@@ -208,6 +208,8 @@ pub fn run(a: Args) -> Result<()> {
         if let ArchConfig::Mlp(c) = &mut arch {
             c.dim = data.dim;
         }
+        // architecture flags given without --arch change the recipe's network
+        let mut arch = a.arch.override_recipe(arch, a.task.as_deref().unwrap_or("task"))?;
         if a.objective == Objective::Conditional {
             if let ArchConfig::Mlp(c) = &mut arch {
                 c.labels = Some(data.k);
