@@ -506,3 +506,55 @@ fn drive_xy_is_drive_with_the_path_as_the_sample() {
     let m = p.evaluate(&Samples { x: &off, requested: &dp.labels, scenes: Some(&rows) }, &dp).unwrap();
     assert!(m.extra["offroad_rate"] > 0.9, "{m}");
 }
+
+/// `drive-smooth` (issue #12): the path in an orthonormal smooth basis. Its data read back to
+/// the reference paths (labels, zero off-road and collisions, displacement within f32
+/// rounding), and the guidance surrogate's gradient in coefficients matches central
+/// differences.
+#[test]
+fn drive_smooth_is_drive_with_the_path_in_a_smooth_basis() {
+    let (c, s) = (Drive::new(), Drive::smooth());
+    assert_eq!(s.name(), "drive-smooth");
+    assert_eq!(task_by_name("drive-smooth").unwrap().name(), "drive-smooth");
+    let (dc, ds) = (c.generate(300, 4).unwrap(), s.generate(300, 4).unwrap());
+    assert_eq!(dc.labels, ds.labels);
+    assert_eq!(dc.ctx, ds.ctx);
+    assert_eq!(dc.extra["ref_xy"], ds.extra["ref_xy"]);
+    let rows: Vec<usize> = (0..ds.len()).collect();
+    let m = s.evaluate(&Samples { x: &ds.x, requested: &ds.labels, scenes: Some(&rows) }, &ds).unwrap();
+    assert_eq!(m.accuracy, 1.0, "{m}");
+    for key in ["offroad_rate", "collision_rate"] {
+        assert_eq!(m.extra[key], 0.0, "{key}: {m}");
+    }
+    for key in ["min_ade", "min_fde"] {
+        assert!(m.extra[key] < 1e-2, "{key}: {m}");
+    }
+    // the coefficients fall with frequency: the last ten hold a tiny part of the path
+    let (mut low, mut high) = (0.0f64, 0.0f64);
+    for r in ds.x.chunks_exact(DIM) {
+        low += r[..20].iter().map(|&v| (v as f64).powi(2)).sum::<f64>();
+        high += r[DIM - 20..].iter().map(|&v| (v as f64).powi(2)).sum::<f64>();
+    }
+    assert!(high < 1e-6 * low, "low {low}, high {high}");
+    for r in [0, 7, 31] {
+        let x: Vec<f64> = ds.row(r).iter().map(|&v| v as f64).collect();
+        for target in [1, 5, 8] {
+            let (lp, g) = s.soft_log_posterior(&x, target, ds.row_context(r));
+            assert!(lp.is_finite());
+            for i in [0, 1, 2, 9, 40, 159] {
+                let h = 1e-4;
+                let (mut a, mut b) = (x.clone(), x.clone());
+                a[i] += h;
+                b[i] -= h;
+                let fd = (s.soft_log_posterior(&a, target, ds.row_context(r)).0
+                    - s.soft_log_posterior(&b, target, ds.row_context(r)).0)
+                    / (2.0 * h);
+                assert!(
+                    (fd - g[i]).abs() <= 1e-4 * (1.0 + fd.abs()),
+                    "row {r} target {target} i {i}: {fd} vs {}",
+                    g[i]
+                );
+            }
+        }
+    }
+}

@@ -42,6 +42,7 @@
 //! at least two feasible steering classes and their feasible off-reference modes;
 //! [`controllability_requests`] expands it to K samples per (scene, mode).
 
+pub mod basis;
 pub mod dynamics;
 pub mod geom;
 mod layout;
@@ -97,16 +98,32 @@ pub struct Drive {
     pub tau_heading: f64,
     /// Surrogate temperature of the mean-acceleration threshold (m/s^2).
     pub tau_accel: f64,
-    /// The sample is the path, not the controls (task `drive-xy`): `[x_1, y_1, ..., x_80,
-    /// y_80]` in metres, the positions the controls roll out to; labels, metrics and plots read
-    /// the controls back with [`dynamics::controls_of_positions`] (exact: their rollout is the
-    /// path). A model's error then stays where it is made instead of growing by integration.
-    pub positions: bool,
+    /// What the 160 numbers of a sample are.
+    pub repr: Representation,
+}
+
+/// What a `drive` sample holds; labels, metrics and plots read every one back to controls.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Representation {
+    /// Task `drive`: the controls `[a_0, w_0, ...]` themselves.
+    Controls,
+    /// Task `drive-xy`: the path `[x_1, y_1, ..., x_80, y_80]` in metres, the positions the
+    /// controls roll out to, read back with [`dynamics::controls_of_positions`] (exact: their
+    /// rollout is the path). A model's error then stays where it is made instead of growing
+    /// by integration.
+    Positions,
+    /// Task `drive-smooth`: the path in the smooth orthonormal basis of [`basis`], so that a
+    /// model's error is smooth along the path as well.
+    Smooth,
 }
 
 impl Default for Drive {
     fn default() -> Self {
-        Self { tau_heading: dynamics::TAU_HEADING, tau_accel: dynamics::TAU_ACCEL, positions: false }
+        Self {
+            tau_heading: dynamics::TAU_HEADING,
+            tau_accel: dynamics::TAU_ACCEL,
+            repr: Representation::Controls,
+        }
     }
 }
 
@@ -140,11 +157,15 @@ pub fn scene_of(data: &Dataset, row: usize) -> Result<Scene> {
     let scene = Scene::generate(seed);
     // The stored reference must be the regenerated one (it would not be on a platform whose
     // libm rounds differently enough to flip one of the generator's decisions).
-    // (The row holds the controls, or for drive-xy their rolled-out positions.)
-    if data.dim == DIM
-        && scene.controls != data.row(row)
-        && reference_xy(&scene.controls, scene.v0) != data.row(row)
-    {
+    // (The row holds the controls, or for drive-xy their rolled-out positions, or for
+    // drive-smooth those positions' coefficients.)
+    let matches = |x: &[f32]| {
+        let xy = reference_xy(&scene.controls, scene.v0);
+        scene.controls == x
+            || xy == x
+            || basis::coefficients_of_positions(&xy).iter().zip(x).all(|(&c, &v)| c as f32 == v)
+    };
+    if data.dim == DIM && !matches(data.row(row)) {
         return Err(Error::data(format!("row {row}: scene_seed does not regenerate this row's reference")));
     }
     Ok(scene)
@@ -300,15 +321,34 @@ impl Drive {
 
     /// `drive-xy`: the same scenes, labels and metrics, the sample the path's positions.
     pub fn positions() -> Self {
-        Self { positions: true, ..Self::default() }
+        Self { repr: Representation::Positions, ..Self::default() }
     }
 
-    /// The controls of sample `x` (itself, or read back from its positions).
+    /// `drive-smooth`: the same scenes, labels and metrics, the sample the path in a smooth
+    /// basis ([`basis`]).
+    pub fn smooth() -> Self {
+        Self { repr: Representation::Smooth, ..Self::default() }
+    }
+
+    /// The path's positions `[x_1, y_1, ...]` of sample `x`, for the representations that
+    /// hold a path (None for controls).
+    fn path<'x>(&self, x: &'x [f32]) -> Option<Cow<'x, [f32]>> {
+        match self.repr {
+            Representation::Controls => None,
+            Representation::Positions => Some(Cow::Borrowed(&x[..DIM])),
+            Representation::Smooth => Some(Cow::Owned(
+                basis::positions_of_coefficients(&x[..DIM]).into_iter().map(|v| v as f32).collect(),
+            )),
+        }
+    }
+
+    /// The controls of sample `x` (itself, or read back from its path).
     fn controls<'x>(&self, x: &'x [f32], v0: f64) -> Cow<'x, [f32]> {
-        if self.positions {
-            Cow::Owned(dynamics::controls_of_positions(x, v0).into_iter().map(|v| v as f32).collect())
-        } else {
-            Cow::Borrowed(x)
+        match self.path(x) {
+            Some(xy) => {
+                Cow::Owned(dynamics::controls_of_positions(&xy, v0).into_iter().map(|v| v as f32).collect())
+            }
+            None => Cow::Borrowed(x),
         }
     }
 
@@ -335,10 +375,10 @@ impl Drive {
 
 impl Task for Drive {
     fn name(&self) -> &'static str {
-        if self.positions {
-            "drive-xy"
-        } else {
-            "drive"
+        match self.repr {
+            Representation::Controls => "drive",
+            Representation::Positions => "drive-xy",
+            Representation::Smooth => "drive-smooth",
         }
     }
 
@@ -387,7 +427,13 @@ impl Task for Drive {
         for (s, scene) in &rows {
             labels.push(dynamics::label(&scene.controls, Some(scene.v0)));
             let xy = reference_xy(&scene.controls, scene.v0);
-            x.extend_from_slice(if self.positions { &xy } else { &scene.controls });
+            match self.repr {
+                Representation::Controls => x.extend_from_slice(&scene.controls),
+                Representation::Positions => x.extend_from_slice(&xy),
+                Representation::Smooth => {
+                    x.extend(basis::coefficients_of_positions(&xy).into_iter().map(|v| v as f32))
+                }
+            }
             let (c, m) = tokens(scene);
             ctx.extend(c);
             mask.extend(m);
@@ -411,7 +457,7 @@ impl Task for Drive {
     }
 
     fn label(&self, x: &[f32], ctx: RowContext<'_>) -> u32 {
-        if self.positions {
+        if self.repr != Representation::Controls {
             let v0 = v0_of(&ctx).unwrap_or(0.0);
             return dynamics::label(&self.controls(x, v0), Some(v0));
         }
@@ -419,17 +465,33 @@ impl Task for Drive {
     }
 
     fn soft_log_posterior(&self, x: &[f64], target: u32, ctx: RowContext<'_>) -> (f64, Vec<f64>) {
-        if self.positions {
-            let v0 = v0_of(&ctx).unwrap_or(0.0);
-            return dynamics::soft_log_posterior_positions(x, v0, target, self.tau_heading, self.tau_accel);
+        let v0 = v0_of(&ctx).unwrap_or(0.0);
+        match self.repr {
+            Representation::Controls => {}
+            Representation::Positions => {
+                return dynamics::soft_log_posterior_positions(
+                    x,
+                    v0,
+                    target,
+                    self.tau_heading,
+                    self.tau_accel,
+                )
+            }
+            Representation::Smooth => {
+                // orthogonal: the coefficients' gradient is the transform of the positions'
+                let xy = basis::positions_of_coefficients(x);
+                let (lp, g) =
+                    dynamics::soft_log_posterior_positions(&xy, v0, target, self.tau_heading, self.tau_accel);
+                return (lp, basis::coefficients_of_positions(&g));
+            }
         }
         dynamics::soft_log_posterior(x, target, self.tau_heading, self.tau_accel)
     }
 
     /// The rolled-out paths' mean squared distance from the scene's v0 ([`dynamics::path_loss`]);
-    /// `drive-xy` has none (its denoising loss is already on the path).
+    /// `drive-xy` and `drive-smooth` have none (their denoising loss is already on the path).
     fn state_loss(&self, x: &[f64], x_ref: &[f64], ctx: RowContext<'_>, grad: &mut [f64]) -> Option<f64> {
-        if self.positions {
+        if self.repr != Representation::Controls {
             return None;
         }
         Some(dynamics::path_loss(x, x_ref, v0_of(&ctx).unwrap_or(0.0), grad))
@@ -443,10 +505,10 @@ impl Task for Drive {
     /// The rolled-out positions at steps 1..=80 from the scene's v0 (0 when the context has
     /// none), `[x_1, y_1, ..., x_80, y_80]` in metres (SPEC §1.4b).
     fn fidelity_points(&self, x: &[f32], ctx: RowContext<'_>) -> Vec<f32> {
-        if self.positions {
-            return x[..DIM].to_vec();
+        match self.path(x) {
+            Some(xy) => xy.into_owned(),
+            None => reference_xy(x, v0_of(&ctx).unwrap_or(0.0)),
         }
-        reference_xy(x, v0_of(&ctx).unwrap_or(0.0))
     }
 
     fn score(&self, samples: &Samples<'_>, held_out: &Dataset) -> Result<Metrics> {

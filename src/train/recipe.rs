@@ -54,8 +54,9 @@ pub fn recipe(task: &str) -> Option<Recipe> {
         // every pair of means is delta * sqrt(2) apart; sigma 0.5 keeps the pairwise Bayes error
         // below 1e-7. Tokens of 8 numbers (4 time steps), scene context of 48 x 28 through one
         // encoder layer and cross-attention. Sized for 2 CPU cores: about 10 minutes.
-        // drive-xy: the same network and budget on the path's positions
-        "drive" | "drive-xy" => Some(Recipe {
+        // drive-xy and drive-smooth: the same network and budget on the path (positions, or
+        // their smooth basis)
+        "drive" | "drive-xy" | "drive-smooth" => Some(Recipe {
             arch: ArchConfig::Transformer(TransformerConfig {
                 dim: 160,
                 tokens: 20,

@@ -307,7 +307,9 @@ mod path_loss_tests {
 /// `theta_{t+1}` the direction of `d` (unwrapped to within pi of `theta_t`; kept when `d = 0`),
 /// `a_t = (v_{t+1} - v_t) / dt`, `w_t = (theta_{t+1} - theta_t) / dt`, from `v_0 = v0` and
 /// heading 0. Every speed is `|d| / dt >= 0`, so the rollout's clamp never acts and the rollout
-/// of the result is `xy` up to rounding.
+/// of the result is `xy` up to rounding. A move shorter than [`MIN_MOVE`] also keeps the
+/// heading: a stopped car does not turn on rounding noise (the rollout then ends within that
+/// move's length of `xy`).
 pub fn controls_of_positions<F: Copy + Into<f64>>(xy: &[F], v0: f64) -> Vec<f64> {
     let mut out = vec![0.0; DIM];
     let (mut p, mut v, mut th) = ([0.0f64; 2], v0, 0.0f64);
@@ -316,13 +318,17 @@ pub fn controls_of_positions<F: Copy + Into<f64>>(xy: &[F], v0: f64) -> Vec<f64>
         let d = [q[0] - p[0], q[1] - p[1]];
         let len = d[0].hypot(d[1]);
         let v1 = len / DT;
-        let th1 = if len > 0.0 { th + wrap_angle(d[1].atan2(d[0]) - th) } else { th };
+        let th1 = if len >= MIN_MOVE { th + wrap_angle(d[1].atan2(d[0]) - th) } else { th };
         out[2 * t] = (v1 - v) / DT;
         out[2 * t + 1] = (th1 - th) / DT;
         (p, v, th) = (q, v1, th1);
     }
     out
 }
+
+/// The shortest move (m, 1 cm/s at 10 Hz) whose direction [`controls_of_positions`] reads as
+/// the heading; a shorter one keeps the heading it had.
+pub const MIN_MOVE: f64 = 1e-3;
 
 /// An angle in `(-pi, pi]` (NaN stays NaN).
 fn wrap_angle(a: f64) -> f64 {
@@ -356,7 +362,9 @@ pub fn soft_log_posterior_positions(
     let r2 = d[0] * d[0] + d[1] * d[1];
     if r2 > 0.0 {
         let len = r2.sqrt();
-        // d theta / d d = (-d_y, d_x) / |d|^2; d A / d d = d / (|d| dt 8 s)
+        // d theta / d d = (-d_y, d_x) / |d|^2 (0 below MIN_MOVE, where the heading is kept: its
+        // gradient from that earlier move is dropped); d A / d d = d / (|d| dt 8 s)
+        let dh = if len >= MIN_MOVE { dh } else { 0.0 };
         let gd = [
             dh * (-d[1] / r2) + da * d[0] / (len * DT * HORIZON),
             dh * (d[0] / r2) + da * d[1] / (len * DT * HORIZON),
