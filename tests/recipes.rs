@@ -423,3 +423,60 @@ fn architecture_flags_override_the_recipe_and_wrong_kind_flags_are_named() {
     assert!(err.contains("--width") && err.contains("toy2d") && err.contains("mlp"), "{err}");
     assert!(!p.join("bad.safetensors").exists());
 }
+
+/// `drive-xy` and `drive-smooth` end to end at a tiny budget: the drive recipe's network trains
+/// on the path representations and `dmc eval` scores and plots them with drive's metrics.
+#[test]
+fn the_path_representations_of_drive_train_and_evaluate() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path();
+    for task in ["drive-xy", "drive-smooth"] {
+        let model = format!("{task}.safetensors");
+        let plot = format!("{task}.png");
+        let out = ok(
+            &[
+                "train",
+                "--task",
+                task,
+                "-n",
+                "300",
+                "--steps",
+                "2",
+                "--batch-size",
+                "16",
+                "-o",
+                &model,
+                "--json",
+            ],
+            p,
+        );
+        assert_eq!(json(&out)["steps"], 2, "{task}: {out}");
+        let args = [
+            "eval",
+            "--task",
+            task,
+            "--model",
+            &model,
+            "--per-mode",
+            "1",
+            "--scenes",
+            "2",
+            "--held-out",
+            "40",
+            "--steps",
+            "3",
+            "--backend",
+            "cpu",
+            "--json",
+            "--plot",
+            &plot,
+        ];
+        let v = json(&ok(&args, p));
+        assert_png(&p.join(&plot));
+        for key in ["acc_st", "acc_sp", "min_ade", "min_fde", "collision_rate", "offroad_rate"] {
+            assert!(v["metrics"]["extra"][key].is_number(), "{task} {key}: {v}");
+        }
+        // the data's own row reads back to zero off-road through each representation
+        assert_eq!(v["metrics"]["reference"]["extra"]["offroad_rate"], 0.0, "{task}: {v}");
+    }
+}
