@@ -455,6 +455,35 @@ fn polylines_interpolate_extrapolate_and_project() {
     assert_eq!(l.resample(0.0, 15.0, 4)[1], [5.0, 0.0]);
 }
 
+/// A path representation of drive (`task`, named `name`) on `n` rows of seed `seed`: the same
+/// labels, context and reference paths as drive's, and its own data score as the references do
+/// (every label right, no off-road path, no collision, displacement below `ade_tol` m). Returns
+/// drive's data, the task's and the scene rows.
+fn reads_back_as_drive(
+    task: &Drive,
+    name: &str,
+    n: usize,
+    seed: u64,
+    ade_tol: f64,
+) -> (Dataset, Dataset, Vec<usize>) {
+    assert_eq!(task.name(), name);
+    assert_eq!(task_by_name(name).unwrap().name(), name);
+    let (dc, dt) = (Drive::new().generate(n, seed).unwrap(), task.generate(n, seed).unwrap());
+    assert_eq!(dc.labels, dt.labels);
+    assert_eq!(dc.ctx, dt.ctx);
+    assert_eq!(dc.extra["ref_xy"], dt.extra["ref_xy"]);
+    let rows: Vec<usize> = (0..dt.len()).collect();
+    let m = task.evaluate(&Samples { x: &dt.x, requested: &dt.labels, scenes: Some(&rows) }, &dt).unwrap();
+    assert_eq!(m.accuracy, 1.0, "{m}");
+    for key in ["offroad_rate", "collision_rate"] {
+        assert_eq!(m.extra[key], 0.0, "{key}: {m}");
+    }
+    for key in ["min_ade", "min_fde"] {
+        assert!(m.extra[key] < ade_tol, "{key}: {m}");
+    }
+    (dc, dt, rows)
+}
+
 /// `drive-xy` (issue #12): the same scenes as `drive` with the path as the sample; its data are
 /// the rolled-out references, every control read back from them labels and scores as the
 /// original controls do, and the guidance surrogate on positions agrees with the one on
@@ -462,22 +491,9 @@ fn polylines_interpolate_extrapolate_and_project() {
 #[test]
 fn drive_xy_is_drive_with_the_path_as_the_sample() {
     let (c, p) = (Drive::new(), Drive::positions());
-    assert_eq!(p.name(), "drive-xy");
-    assert_eq!(task_by_name("drive-xy").unwrap().name(), "drive-xy");
-    let (dc, dp) = (c.generate(400, 9).unwrap(), p.generate(400, 9).unwrap());
-    assert_eq!(dc.labels, dp.labels);
-    assert_eq!(dc.ctx, dp.ctx);
-    assert_eq!(dp.x, dp.extra["ref_xy"].1, "the sample is the reference path");
-    let rows: Vec<usize> = (0..dp.len()).collect();
-    let m = p.evaluate(&Samples { x: &dp.x, requested: &dp.labels, scenes: Some(&rows) }, &dp).unwrap();
-    assert_eq!(m.accuracy, 1.0, "{m}");
-    for key in ["offroad_rate", "collision_rate"] {
-        assert_eq!(m.extra[key], 0.0, "{key}: {m}");
-    }
     // the controls read back from f32 positions roll out to them within f32 rounding
-    for key in ["min_ade", "min_fde"] {
-        assert!(m.extra[key] < 1e-3, "{key}: {m}");
-    }
+    let (dc, dp, rows) = reads_back_as_drive(&p, "drive-xy", 400, 9, 1e-3);
+    assert_eq!(dp.x, dp.extra["ref_xy"].1, "the sample is the reference path");
     for r in 0..50 {
         let (xc, xp) = (dc.row(r), dp.row(r));
         assert_eq!(p.label(xp, dp.row_context(r)), c.label(xc, dc.row_context(r)), "row {r}");
@@ -513,22 +529,8 @@ fn drive_xy_is_drive_with_the_path_as_the_sample() {
 /// differences.
 #[test]
 fn drive_smooth_is_drive_with_the_path_in_a_smooth_basis() {
-    let (c, s) = (Drive::new(), Drive::smooth());
-    assert_eq!(s.name(), "drive-smooth");
-    assert_eq!(task_by_name("drive-smooth").unwrap().name(), "drive-smooth");
-    let (dc, ds) = (c.generate(300, 4).unwrap(), s.generate(300, 4).unwrap());
-    assert_eq!(dc.labels, ds.labels);
-    assert_eq!(dc.ctx, ds.ctx);
-    assert_eq!(dc.extra["ref_xy"], ds.extra["ref_xy"]);
-    let rows: Vec<usize> = (0..ds.len()).collect();
-    let m = s.evaluate(&Samples { x: &ds.x, requested: &ds.labels, scenes: Some(&rows) }, &ds).unwrap();
-    assert_eq!(m.accuracy, 1.0, "{m}");
-    for key in ["offroad_rate", "collision_rate"] {
-        assert_eq!(m.extra[key], 0.0, "{key}: {m}");
-    }
-    for key in ["min_ade", "min_fde"] {
-        assert!(m.extra[key] < 1e-2, "{key}: {m}");
-    }
+    let s = Drive::smooth();
+    let (_, ds, _) = reads_back_as_drive(&s, "drive-smooth", 300, 4, 1e-2);
     // the coefficients fall with frequency: the last ten hold a tiny part of the path
     let (mut low, mut high) = (0.0f64, 0.0f64);
     for r in ds.x.chunks_exact(DIM) {

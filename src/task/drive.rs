@@ -160,10 +160,10 @@ pub fn scene_of(data: &Dataset, row: usize) -> Result<Scene> {
     // (The row holds the controls, or for drive-xy their rolled-out positions, or for
     // drive-smooth those positions' coefficients.)
     let matches = |x: &[f32]| {
-        let xy = reference_xy(&scene.controls, scene.v0);
-        scene.controls == x
-            || xy == x
-            || basis::coefficients_of_positions(&xy).iter().zip(x).all(|(&c, &v)| c as f32 == v)
+        scene.controls == x || {
+            let xy = reference_xy(&scene.controls, scene.v0);
+            xy == x || basis::coefficients_of_positions(&xy).iter().zip(x).all(|(&c, &v)| c as f32 == v)
+        }
     };
     if data.dim == DIM && !matches(data.row(row)) {
         return Err(Error::data(format!("row {row}: scene_seed does not regenerate this row's reference")));
