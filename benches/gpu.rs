@@ -77,6 +77,7 @@ fn configs() -> Vec<Config> {
                 time_dim: 64,
                 ctx_dim: Some(8),
                 ctx_layers: 2,
+                cond_dim: None,
                 labels: None,
             }),
             batch: 1024,

@@ -173,6 +173,7 @@ fn model_seeds() -> Vec<Vec<u8>> {
         time_dim: 8,
         ctx_dim: Some(5),
         ctx_layers: 1,
+        cond_dim: None,
         labels: Some(3),
     });
     let mlp = ArchConfig::Mlp(MlpConfig {

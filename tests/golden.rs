@@ -60,6 +60,7 @@ fn drive_tf() -> ArchConfig {
         time_dim: 16,
         ctx_dim: Some(28),
         ctx_layers: 1,
+        cond_dim: None,
         labels: None,
     })
 }

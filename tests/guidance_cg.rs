@@ -220,6 +220,7 @@ fn cg_gradient_equals_finite_differences_through_the_whole_denoiser_f64() {
         time_dim: 8,
         ctx_dim: Some(28),
         ctx_layers: 1,
+        cond_dim: None,
         labels: None,
     });
     let mut m = random_model(arch, 9, 3);

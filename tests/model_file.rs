@@ -36,6 +36,7 @@ fn transformer() -> ArchConfig {
         time_dim: 8,
         ctx_dim: Some(5),
         ctx_layers: 1,
+        cond_dim: None,
         labels: None,
     })
 }

@@ -553,6 +553,7 @@ fn the_state_loss_joins_the_loss_with_its_weight() {
         time_dim: 16,
         ctx_dim: Some(28),
         ctx_layers: 1,
+        cond_dim: None,
         labels: None,
     });
     let sched = Schedule::new(ScheduleKind::Linear, 100).unwrap();

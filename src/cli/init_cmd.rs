@@ -44,7 +44,8 @@ pub struct ArchFlags {
     /// Width E of the sinusoidal time embedding (even) [default: 64, or the recipe's].
     #[arg(long)]
     pub time_dim: Option<usize>,
-    /// mlp: width C of a global condition (cond_proj).
+    /// Width C of a global condition per row (`cond_proj`: added to the mlp's hidden state, or to
+    /// the transformer's time token).
     #[arg(long)]
     pub cond_dim: Option<usize>,
     /// A label embedding for K labels (conditional models, the CFG baseline); K must equal --modes.
@@ -88,11 +89,6 @@ impl ArchFlags {
                 labels: self.labels,
             }),
             ArchKind::Transformer => {
-                if self.cond_dim.is_some() {
-                    return Err(Error::invalid(
-                        "--cond-dim is an mlp option; the transformer takes --ctx-dim",
-                    ));
-                }
                 ArchConfig::Transformer(TransformerConfig {
                     dim: need(self.dim, "--dim", "transformer")?,
                     tokens: need(self.tokens, "--tokens", "transformer")?,
@@ -103,6 +99,7 @@ impl ArchFlags {
                     time_dim: self.time_dim.unwrap_or(64),
                     ctx_dim: self.ctx_dim,
                     ctx_layers: self.ctx_layers.unwrap_or(0),
+                    cond_dim: self.cond_dim,
                     labels: self.labels,
                 })
             }
@@ -145,9 +142,7 @@ impl ArchFlags {
                 ArchConfig::Mlp(c)
             }
             ArchConfig::Transformer(mut c) => {
-                for (v, flag) in
-                    [(self.hidden, "--hidden"), (self.blocks, "--blocks"), (self.cond_dim, "--cond-dim")]
-                {
+                for (v, flag) in [(self.hidden, "--hidden"), (self.blocks, "--blocks")] {
                     if v.is_some() {
                         return Err(wrong(flag, "transformer"));
                     }
@@ -161,6 +156,7 @@ impl ArchFlags {
                 c.time_dim = self.time_dim.unwrap_or(c.time_dim);
                 c.ctx_dim = self.ctx_dim.or(c.ctx_dim);
                 c.ctx_layers = self.ctx_layers.unwrap_or(c.ctx_layers);
+                c.cond_dim = self.cond_dim.or(c.cond_dim);
                 c.labels = self.labels.or(c.labels);
                 ArchConfig::Transformer(c)
             }

@@ -378,7 +378,7 @@ fn mlp(
 }
 
 /// The transformer denoiser (SPEC §2): data tokens `tok_in(x_j) + pos_j` in sequence rows
-/// `1..=P` and the time token (`temb (+ label_emb)`) in row 0, pre-LN layers of self-attention,
+/// `1..=P` and the time token (`temb (+ label_emb) (+ cond_proj(c))`) in row 0, pre-LN layers of self-attention,
 /// cross-attention to the scene (context models) and a GELU MLP, then `tok_out(out_ln(.))` of the
 /// data tokens.
 #[allow(clippy::too_many_arguments)]
@@ -434,6 +434,11 @@ fn tf(
         ..Default::default()
     };
     w.rec.rows(tables, &w.wb, &labels, &sb, tp);
+    if let Some(cp) = t.cond {
+        let c = w.ws.buf("cond", rows * cp.inp)?;
+        let pc = GemmParams::linear(rows, wd, cp.inp, cp.w, cp.b).map_out(1, l, 0).resid(Resid::Accumulate);
+        w.gemm(&c, &sb, pc);
+    }
     let wb = w.wb.clone();
     let mut s = Stream { buf: sb, len: sl, slot: 0, keep: w.keep };
     let ln = |w: &mut Walk, s: &Stream, g, b| s.layer_norm(w, &wb, &nb, LayerNormParams::new(nt, wd, g, b));

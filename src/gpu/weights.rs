@@ -143,6 +143,8 @@ pub(super) struct TfNet {
     /// `tok_in`, its bias replaced by the `[P, W]` table `tok_in.bias + pos_emb[j]`.
     pub(super) tok_in: Lin,
     pub(super) label_emb: Option<u32>,
+    /// `cond_proj`: the global condition, added to the time token.
+    pub(super) cond: Option<Lin>,
     pub(super) ctx_in: Option<Lin>,
     pub(super) enc: Vec<EncLayerW>,
     pub(super) layers: Vec<DecLayerW>,
@@ -217,6 +219,7 @@ pub(super) fn pack(arch: &ArchConfig, weights: &Weights) -> Result<Packed> {
             let table: Vec<f32> = (0..c.tokens * w).map(|i| tb[i % w] + pe[i]).collect();
             tok_in.b = pk.put(&table);
             let label_emb = c.labels.map(|k| pk.tensor("label_emb.weight", &[k + 1, w])).transpose()?;
+            let cond = c.cond_dim.map(|cd| pk.lin("cond_proj", w, cd)).transpose()?;
             let ctx_in = c.ctx_dim.map(|cd| pk.lin("ctx_in", w, cd)).transpose()?;
             let mut enc = Vec::new();
             if c.ctx_dim.is_some() {
@@ -256,6 +259,7 @@ pub(super) fn pack(arch: &ArchConfig, weights: &Weights) -> Result<Packed> {
                 cfg: c.clone(),
                 tok_in,
                 label_emb,
+                cond,
                 ctx_in,
                 enc,
                 layers,

@@ -64,6 +64,10 @@ pub struct TransformerConfig {
     pub ctx_dim: Option<usize>,
     #[serde(default)]
     pub ctx_layers: usize,
+    /// Width of a global condition per row, added to the time token through `cond_proj`;
+    /// `None` means none (and the key is left out of the file, so older files read the same).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cond_dim: Option<usize>,
     #[serde(default)]
     pub labels: Option<usize>,
 }
@@ -83,11 +87,12 @@ impl ArchConfig {
             ArchConfig::Transformer(c) => c.labels,
         }
     }
-    /// Width of the global condition (mlp `cond_proj`), if any.
+    /// Width of the global condition (`cond_proj`: added to the mlp's hidden state or the
+    /// transformer's time token), if any.
     pub fn cond_dim(&self) -> Option<usize> {
         match self {
             ArchConfig::Mlp(c) => c.cond_dim,
-            ArchConfig::Transformer(_) => None,
+            ArchConfig::Transformer(c) => c.cond_dim,
         }
     }
     /// Feature width of context tokens (transformer cross-attention), if any.
@@ -152,6 +157,9 @@ impl ArchConfig {
                 } else if c.ctx_layers > 0 {
                     return Err(Error::invalid("arch.ctx_layers > 0 needs arch.ctx_dim"));
                 }
+                if let Some(v) = c.cond_dim {
+                    pos("cond_dim", v)?;
+                }
                 if let Some(v) = c.labels {
                     pos("labels", v)?;
                 }
@@ -186,6 +194,7 @@ impl ArchConfig {
                     ("ratio", c.ratio),
                     ("time_dim", c.time_dim),
                     ("ctx_dim", c.ctx_dim.unwrap_or(0)),
+                    ("cond_dim", c.cond_dim.unwrap_or(0)),
                     ("labels", c.labels.unwrap_or(0)),
                 ],
                 vec![("layers", c.layers), ("ctx_layers", c.ctx_layers)],
@@ -285,6 +294,9 @@ impl ArchConfig {
                 if let Some(k) = c.labels {
                     v.push(("label_emb.weight".into(), vec![k + 1, w]));
                 }
+                if let Some(cd) = c.cond_dim {
+                    lin(&mut v, "cond_proj", w, cd);
+                }
                 lin(&mut v, "tok_in", w, p);
                 v.push(("pos_emb".into(), vec![c.tokens, w]));
                 let attn = |v: &mut Vec<(String, Vec<usize>)>, pre: &str| {
@@ -338,6 +350,7 @@ mod tests {
             time_dim: 64,
             ctx_dim: Some(8),
             ctx_layers: 1,
+            cond_dim: None,
             labels: None,
         });
         let s = serde_json::to_string(&a).unwrap();
@@ -384,6 +397,7 @@ mod tests {
             time_dim: 16,
             ctx_dim: Some(5),
             ctx_layers: 1,
+            cond_dim: None,
             labels: Some(2),
         });
         for a in [mlp, tf] {

@@ -497,6 +497,7 @@ mod perf {
             time_dim: 64,
             ctx_dim: Some(8),
             ctx_layers: 2,
+            cond_dim: None,
             labels: None,
         });
         let net = Denoiser::<f32>::new(&arch, &init_weights(&arch, 1)).unwrap();

@@ -77,6 +77,9 @@ macro_rules! walkers {
                 if let Some(e) = &$($m)? self.label_emb {
                     out.push(("label_emb.weight".into(), e));
                 }
+                if let Some(c) = &$($m)? self.cond_proj {
+                    c.$walk("cond_proj", out);
+                }
                 self.tok_in.$walk("tok_in", out);
                 out.push(("pos_emb".into(), &$($m)? self.pos_emb));
                 if let Some(ContextEncoder { ctx_in, layers }) = &$($m)? self.ctx {

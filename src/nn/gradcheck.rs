@@ -6,7 +6,7 @@ use crate::nn::backward::fd::{central, pick, rel, wsum, FD_REL_TOL};
 use crate::nn::config::ArchConfig;
 use crate::nn::denoiser::{Denoiser, Extra};
 use crate::nn::grad::Grads;
-use crate::nn::reference::{mlp_arch, randn, random_weights, rel_err, tf_arch};
+use crate::nn::reference::{mlp_arch, randn, random_weights, rel_err, tf_arch, tf_cond_arch};
 use crate::nn::tape::{denoising_loss, RowScenes, Tape, TrainExtra};
 use crate::process::noise_to;
 use crate::schedule::{Schedule, ScheduleKind};
@@ -81,6 +81,13 @@ fn tf_batch() -> Batch {
     }
 }
 
+/// [`tf_batch`] for [`tf_cond_arch`]: a global condition instead of scenes and labels.
+fn tf_cond_batch() -> Batch {
+    let mut b = tf_batch();
+    (b.labels, b.scenes, b.cond) = (None, None, Some(randn(13, 2, b.rows * 3)));
+    b
+}
+
 fn train_out(net: &Denoiser<f64>, b: &Batch, x: &[f64]) -> Vec<f64> {
     let mut tape = Tape::new();
     let mut out = vec![0.0; b.rows * net.dim()];
@@ -152,6 +159,12 @@ fn plain_transformer_gradients_match_finite_differences() {
 }
 
 #[test]
+fn conditioned_transformer_gradients_match_finite_differences() {
+    // a global condition through cond_proj on the time token (maze's start and goal)
+    check_network(&tf_cond_arch(), &tf_cond_batch(), 45);
+}
+
+#[test]
 fn masked_scene_tokens_get_no_gradient_and_change_nothing() {
     let arch = tf_arch();
     let net = Denoiser::<f64>::new(&arch, &random_weights(&arch, 34)).unwrap();
@@ -180,7 +193,7 @@ fn masked_scene_tokens_get_no_gradient_and_change_nothing() {
 #[test]
 fn training_forward_matches_inference_forward() {
     // one step for every row and the same scene in every row: forward_train = forward
-    for (arch, mut b) in [(mlp_arch(), mlp_batch()), (tf_arch(), tf_batch())] {
+    for (arch, mut b) in [(mlp_arch(), mlp_batch()), (tf_arch(), tf_batch()), (tf_cond_arch(), tf_cond_batch())] {
         let net = Denoiser::<f64>::new(&arch, &random_weights(&arch, 35)).unwrap();
         b.ts = vec![123; b.rows];
         let scene = b.scenes.as_mut().map(|(ctx, mask, m)| {
@@ -242,7 +255,9 @@ fn guidance_vjp_matches_finite_differences() {
 
 #[test]
 fn f32_backward_matches_f64() {
-    for (arch, b, seed) in [(mlp_arch(), mlp_batch(), 38u64), (tf_arch(), tf_batch(), 39)] {
+    for (arch, b, seed) in
+        [(mlp_arch(), mlp_batch(), 38u64), (tf_arch(), tf_batch(), 39), (tf_cond_arch(), tf_cond_batch(), 46)]
+    {
         let wts = random_weights(&arch, seed);
         let (lo, hi) =
             (Denoiser::<f32>::new(&arch, &wts).unwrap(), Denoiser::<f64>::new(&arch, &wts).unwrap());

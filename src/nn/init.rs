@@ -69,6 +69,7 @@ mod tests {
             time_dim: 6,
             ctx_dim: Some(5),
             ctx_layers: 1,
+            cond_dim: None,
             labels: Some(3),
         })
     }

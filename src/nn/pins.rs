@@ -24,6 +24,7 @@ fn plain_tf_arch() -> ArchConfig {
         time_dim: 4,
         ctx_dim: None,
         ctx_layers: 0,
+        cond_dim: None,
         labels: None,
     })
 }

@@ -47,8 +47,16 @@ pub fn tf_arch() -> ArchConfig {
         time_dim: 6,
         ctx_dim: Some(5),
         ctx_layers: 2,
+        cond_dim: None,
         labels: Some(3),
     })
+}
+
+/// [`tf_arch`] without context, with a global condition of 3 numbers and no labels (maze-like).
+pub fn tf_cond_arch() -> ArchConfig {
+    let ArchConfig::Transformer(mut c) = tf_arch() else { unreachable!() };
+    (c.ctx_dim, c.ctx_layers, c.cond_dim, c.labels) = (None, 0, Some(3), None);
+    ArchConfig::Transformer(c)
 }
 
 /// `init_weights` with every LayerNorm perturbed off its trivial (1, 0) init.
@@ -218,6 +226,7 @@ impl Naive<'_> {
         x: &[f64],
         t: usize,
         label: Option<usize>,
+        cond: Option<&[f64]>,
         ctx: Option<(&[V], &[bool])>,
     ) -> V {
         let p = c.dim / c.tokens;
@@ -225,6 +234,9 @@ impl Naive<'_> {
         let mut t0 = self.temb(t);
         if let Some(k) = c.labels {
             t0 = Self::add(&t0, &self.label_row(label.unwrap_or(k)));
+        }
+        if let Some(cv) = cond {
+            t0 = Self::add(&t0, &self.linear("cond_proj", cv));
         }
         let mut s = vec![t0];
         for j in 0..c.tokens {
@@ -321,6 +333,7 @@ mod tests {
                         &x[r * 12..(r + 1) * 12],
                         t,
                         Some(labels[r] as usize),
+                        None,
                         Some((&ctx_rows, &mask)),
                     )
                 })
@@ -341,8 +354,35 @@ mod tests {
         let net2 = Denoiser::<f64>::new(&arch2, &w2).unwrap();
         let got = net2.forward_batch(&x, rows, 17, &Extra::default());
         let want: Vec<f64> = (0..rows)
-            .flat_map(|r| Naive { w: &w2 }.transformer(&c2, &x[r * 12..(r + 1) * 12], 17, None, None))
+            .flat_map(|r| Naive { w: &w2 }.transformer(&c2, &x[r * 12..(r + 1) * 12], 17, None, None, None))
             .collect();
         assert!(rel_err(&got, &want) <= F64_NAIVE);
+    }
+
+    #[test]
+    fn engine_f64_matches_naive_conditioned_transformer() {
+        let arch = tf_cond_arch();
+        let ArchConfig::Transformer(c) = &arch else { unreachable!() };
+        let w = random_weights(&arch, 23);
+        let net = Denoiser::<f64>::new(&arch, &w).unwrap();
+        let naive = Naive { w: &w };
+        let rows = 4;
+        let x = randn(3, 1, rows * c.dim);
+        let cond = randn(3, 2, rows * 3);
+        for t in [1, 500] {
+            let ex = Extra { cond: Some(&cond), labels: None, ctx: None };
+            let got = net.forward_batch(&x, rows, t, &ex);
+            let want: Vec<f64> = (0..rows)
+                .flat_map(|r| {
+                    naive.transformer(c, &x[r * 12..(r + 1) * 12], t, None, Some(&cond[r * 3..(r + 1) * 3]), None)
+                })
+                .collect();
+            let e = rel_err(&got, &want);
+            assert!(e <= F64_NAIVE, "t={t}: rel err {e}");
+            // the condition matters: another condition, another output
+            let other: Vec<f64> = cond.iter().map(|v| v + 1.0).collect();
+            let moved = net.forward_batch(&x, rows, t, &Extra { cond: Some(&other), labels: None, ctx: None });
+            assert!(rel_err(&moved, &got) > 1e-3, "t={t}: the condition changed nothing");
+        }
     }
 }

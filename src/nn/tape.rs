@@ -30,7 +30,7 @@ pub type RowLoss<'a> = dyn Fn(usize, &[f64], &mut [f64]) -> f64 + Sync + 'a;
 /// Per-row inputs of a training batch besides `x_t` and the steps.
 #[derive(Clone, Copy, Debug)]
 pub struct TrainExtra<'a, F> {
-    /// Global condition `[rows, C]` (mlp with `cond_dim`).
+    /// Global condition `[rows, C]` (models with `cond_dim`).
     pub cond: Option<&'a [F]>,
     /// Label per row, `0..=K` (K = the null label, e.g. after label dropout); `None` on a
     /// conditional model means the null label for every row.
@@ -201,7 +201,7 @@ impl<F: Scalar> Denoiser<F> {
                     Some(s) => CtxIn::Rows { ctx: s.ctx, mask: s.mask, tokens: s.tokens },
                     None => CtxIn::None,
                 };
-                t.run(x, rows, TimeIn::Rows(ts), extra.labels, ctx, &mut tape.ws, &mut tape.tf, out)
+                t.run(x, rows, TimeIn::Rows(ts), extra.labels, extra.cond, ctx, &mut tape.ws, &mut tape.tf, out)
             }
         }
         tape.mark(Recorded::Train, rows, matches!(self.net, Net::Mlp(_)));
@@ -254,7 +254,7 @@ impl<F: Scalar> Denoiser<F> {
             ),
             Net::Transformer(t) => {
                 let ctx = extra.ctx.map_or(CtxIn::None, CtxIn::Scene);
-                t.run(x, rows, TimeIn::Table(table), extra.labels, ctx, &mut tape.ws, &mut tape.tf, out)
+                t.run(x, rows, TimeIn::Table(table), extra.labels, extra.cond, ctx, &mut tape.ws, &mut tape.tf, out)
             }
         }
         tape.mark(Recorded::Frozen, rows, matches!(self.net, Net::Mlp(_)));
@@ -460,6 +460,7 @@ mod perf {
             time_dim: 64,
             ctx_dim: Some(8),
             ctx_layers: 2,
+            cond_dim: None,
             labels: Some(9),
         });
         for (name, arch, rows) in [("toy2d mlp H=128 B=3", &toy, 256usize), ("drive transformer", &tf, 64)] {

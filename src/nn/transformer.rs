@@ -1,4 +1,5 @@
-//! SPEC §2 `transformer`: sequence `[temb (+ label_emb[L])] ++ [tok_in(chunk_j) + pos_emb[j]]`;
+//! SPEC §2 `transformer`: sequence `[temb (+ label_emb[L]) (+ cond_proj(c))] ++
+//! [tok_in(chunk_j) + pos_emb[j]]`;
 //! per layer `S += self_attn(ln1(S))`, `S += cross_attn(ln2(S), e)` (with context),
 //! `S += mlp.l2(gelu(mlp.l1(ln3(S))))`; output `tok_out(out_ln(S[1+j]))` concatenated.
 //! The context `e = ctx_layers(ctx_in(ctx))` is encoded once per scene by pre-LN blocks with a
@@ -184,6 +185,8 @@ pub(crate) struct TfTape<F> {
     pub(super) per_row: bool,
     pub(super) x: Vec<F>,
     pub(super) labels: Vec<usize>,
+    /// The global condition `[rows, C]` (models with `cond_proj`).
+    pub(super) cond: Vec<F>,
     pub(super) time: TimeTape<F>,
     pub(super) mode: CtxMode,
     /// Context tokens per row (per-row scenes).
@@ -234,6 +237,8 @@ pub struct Transformer<F> {
     pub time: TimeEmbed<F>,
     /// `label_emb.weight [K+1, W]`, row K the null label.
     pub label_emb: Option<Vec<F>>,
+    /// `cond_proj [W, C]`: a global condition added to the time token.
+    pub cond_proj: Option<Linear<F>>,
     pub tok_in: Linear<F>,
     /// `pos_emb [P, W]`.
     pub pos_emb: Vec<F>,
@@ -288,6 +293,7 @@ impl<F: Scalar> Transformer<F> {
             cfg: cfg.clone(),
             time: TimeEmbed::load(w, cfg.time_dim, wd)?,
             label_emb: cfg.labels.map(|k| load_tensor(w, "label_emb.weight", &[k + 1, wd])).transpose()?,
+            cond_proj: cfg.cond_dim.map(|c| Linear::load(w, "cond_proj", wd, c)).transpose()?,
             tok_in: Linear::load(w, "tok_in", wd, p)?,
             pos_emb: load_tensor(w, "pos_emb", &[cfg.tokens, wd])?,
             ctx,
@@ -302,6 +308,9 @@ impl<F: Scalar> Transformer<F> {
     /// products (activations by activations) are not Linear layers and stay f32.
     pub(crate) fn gemm_layers_mut(&mut self, f: &mut dyn FnMut(&mut Linear<F>)) {
         f(&mut self.tok_in);
+        if let Some(c) = &mut self.cond_proj {
+            f(c);
+        }
         if let Some(c) = &mut self.ctx {
             f(&mut c.ctx_in);
             for l in &mut c.layers {
@@ -364,13 +373,14 @@ impl<F: Scalar> Transformer<F> {
         out: &mut [F],
     ) {
         let ctx = extra.ctx.map_or(CtxIn::None, CtxIn::Scene);
-        self.run(x, rows, TimeIn::Table(table), extra.labels, ctx, ws, (), out)
+        self.run(x, rows, TimeIn::Table(table), extra.labels, extra.cond, ctx, ws, (), out)
     }
 
     /// The transformer's one forward walk, `out [rows, D] = xhat_0` with the working buffers in
     /// `ws`. With a tape, also keeps what [`Transformer::backward`] reads (copies, and each
     /// attention layer works in its own record; the arithmetic is the same either way). Per-row
-    /// steps and per-row scenes (training) need a tape.
+    /// steps and per-row scenes (training) need a tape. `cond [rows, C]` is required exactly when
+    /// the model has `cond_proj` (checked by the callers).
     #[allow(clippy::too_many_arguments)]
     pub(crate) fn run<R: Recorder<TfTape<F>>>(
         &self,
@@ -378,6 +388,7 @@ impl<F: Scalar> Transformer<F> {
         rows: usize,
         time: TimeIn<F>,
         labels: Option<&[u32]>,
+        cond: Option<&[F]>,
         ctx: CtxIn<F>,
         ws: &mut Workspace<F>,
         mut rec: R,
@@ -395,6 +406,10 @@ impl<F: Scalar> Transformer<F> {
             tp.labels.clear();
             if self.label_emb.is_some() {
                 tp.labels.extend((0..rows).map(label));
+            }
+            tp.cond.clear();
+            if let (Some(cp), Some(c)) = (&self.cond_proj, cond) {
+                tp.cond.extend_from_slice(&c[..rows * cp.inp]);
             }
             tp.dec.resize_with(self.layers.len(), Default::default);
             tp.mode = match ctx {
@@ -465,6 +480,13 @@ impl<F: Scalar> Transformer<F> {
                 for (v, &e) in t0.iter_mut().zip(&emb[lab * wd..(lab + 1) * wd]) {
                     *v = *v + e;
                 }
+            }
+            if let Some(cp) = &self.cond_proj {
+                let c = cond.expect("a conditioned transformer needs its condition");
+                for (v, &b) in t0.iter_mut().zip(&cp.bias) {
+                    *v = *v + b;
+                }
+                cp.accumulate(&c[r * cp.inp..(r + 1) * cp.inp], 1, t0);
             }
             rest.copy_from_slice(&tok[r * pn * wd..(r + 1) * pn * wd]);
         }

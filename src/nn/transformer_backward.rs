@@ -71,6 +71,7 @@ impl<F: Scalar> Transformer<F> {
         let TfTape {
             x,
             labels,
+            cond,
             time: tt,
             mode,
             m,
@@ -177,6 +178,13 @@ impl<F: Scalar> Transformer<F> {
                     *v = *v + d;
                 }
             }
+        }
+        if let Some(gc) = &mut g.cond_proj {
+            let dt0 = scratch(dz, rows * wd);
+            for r in 0..rows {
+                dt0[r * wd..(r + 1) * wd].copy_from_slice(&ds[r * l * wd..(r * l + 1) * wd]);
+            }
+            gc.accumulate_grad(cond, dt0, rows);
         }
         if per_row {
             let dtemb = scratch(dz, rows * wd);

@@ -67,6 +67,7 @@ pub fn recipe(task: &str) -> Option<Recipe> {
                 time_dim: 64,
                 ctx_dim: Some(28),
                 ctx_layers: 1,
+                cond_dim: None,
                 labels: None,
             }),
             delta: 3.0,

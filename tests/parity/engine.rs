@@ -178,8 +178,17 @@ pub fn tf_arch(ctx: bool) -> ArchConfig {
         time_dim: 16,
         ctx_dim: ctx.then_some(5),
         ctx_layers: if ctx { 2 } else { 0 },
+        cond_dim: None,
         labels: Some(3),
     })
+}
+
+/// [`tf_arch`] without context and with a global condition of 3 numbers on the time token
+/// (`cond_proj`, the maze transformer's start and goal), labels kept.
+pub fn tf_cond_arch() -> ArchConfig {
+    let ArchConfig::Transformer(mut c) = tf_arch(false) else { unreachable!() };
+    c.cond_dim = Some(3);
+    ArchConfig::Transformer(c)
 }
 
 pub fn toy_arch() -> ArchConfig {
@@ -205,6 +214,7 @@ pub fn drive_arch() -> ArchConfig {
         time_dim: 8,
         ctx_dim: Some(28),
         ctx_layers: 1,
+        cond_dim: None,
         labels: None,
     })
 }
@@ -232,6 +242,7 @@ pub fn tf(
         time_dim: 8,
         ctx_dim,
         ctx_layers: if ctx_dim.is_some() { 1 } else { 0 },
+        cond_dim: None,
         labels,
     })
 }

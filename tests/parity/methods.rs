@@ -22,6 +22,7 @@ fn coupled(e: &Engine) {
         (tf_arch(true), SamplerKind::Ddim, 0.5, 3, None, false),
         (tf_arch(true), SamplerKind::Ddim, 0.5, 9, None, true),
         (tf_arch(false), SamplerKind::Ddpm, 0.0, 0, None, true),
+        (tf_cond_arch(), SamplerKind::Ddim, 0.0, 0, None, false),
         // DPM-Solver++ (SPEC §1.3a): the previous xhat_0 kept on the device
         (mlp_arch(), SamplerKind::DpmPp2m, 0.0, 0, None, false),
         (tf_arch(true), SamplerKind::DpmPp2mSde, 0.0, 9, Some(2.5), false),
@@ -127,6 +128,7 @@ fn cfg(e: &Engine) {
         (mlp_arch(), SamplerKind::Ddim, 0.0, 0, -0.5),
         (tf_arch(true), SamplerKind::Ddpm, 0.0, 7, 3.0),
         (tf_arch(false), SamplerKind::Ddim, 0.5, 0, 1.5),
+        (tf_cond_arch(), SamplerKind::Ddpm, 0.0, 0, 2.0),
         (mlp_arch(), SamplerKind::DpmPp2m, 0.0, 0, 2.0),
         (tf_arch(true), SamplerKind::DpmPp2mSde, 0.0, 4, 1.5),
     ];

@@ -95,6 +95,7 @@ fn forward(e: &Engine) {
     for (arch, m, f16) in [
         (mlp_arch(), 0, true),
         (tf_arch(false), 0, true),
+        (tf_cond_arch(), 0, true),
         (tf_arch(true), 7, true),
         (tf_arch(true), 1, false),
         (tf_arch(true), 0, false),
@@ -194,6 +195,7 @@ fn vjp_transformer(e: &Engine) {
         (tf(3, 2, 3, Some(4), Some(2)), some_masked.to_vec()),
         (tf(3, 2, 1, Some(4), None), vec![false; 4]), // a fully masked scene
         (tf(6, 1, 3, Some(3), None), vec![true]),
+        (tf_cond_arch(), vec![]),
     ];
     for (arch, mask) in cases {
         if e.is_f16() && arch != tf(3, 2, 3, Some(4), Some(2)) {

@@ -23,7 +23,11 @@ pub fn each_type(e: &Engine, method: &str, cases: &[Case]) {
     let sched = sched();
     let ip = Inpaint { pairs: vec![(1, 0), (3, 2)], shift: vec![0.5, -1.0], scale: vec![1.5, 0.75] };
     for pred in [Prediction::Eps, Prediction::V] {
-        for (name, arch, m) in [("mlp", mlp_arch(), 0), ("transformer+context", tf_arch(true), 5)] {
+        for (name, arch, m) in [
+            ("mlp", mlp_arch(), 0),
+            ("transformer+context", tf_arch(true), 5),
+            ("transformer+cond", tf_cond_arch(), 0),
+        ] {
             let w = random_weights(&arch, r.word() as u64);
             let mut eng = e.backend(&arch, &w);
             let (rows, d) = (29, arch.dim());

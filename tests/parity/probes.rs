@@ -74,6 +74,7 @@ fn vjp_speed_probe() {
         time_dim: 64,
         ctx_dim: Some(8),
         ctx_layers: 2,
+        cond_dim: None,
         labels: Some(9),
     });
     let mut r = Rand::new(1);

@@ -131,6 +131,7 @@ fn every_tile_choice_through_the_network(e: &Engine) {
         time_dim: 16,
         ctx_dim: Some(5),
         ctx_layers: 1,
+        cond_dim: None,
         labels: None,
     });
     for arch in [mlp, wide] {
