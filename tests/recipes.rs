@@ -422,6 +422,57 @@ fn architecture_flags_override_the_recipe_and_wrong_kind_flags_are_named() {
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("--width") && err.contains("toy2d") && err.contains("mlp"), "{err}");
     assert!(!p.join("bad.safetensors").exists());
+
+    // with --arch too, a flag of the other kind is named, not dropped
+    let (code, _, err) = dmc(
+        &[
+            "init",
+            "--modes",
+            "2",
+            "--arch",
+            "mlp",
+            "--dim",
+            "2",
+            "--hidden",
+            "8",
+            "--blocks",
+            "1",
+            "--ctx-dim",
+            "5",
+            "-o",
+            "bad.safetensors",
+        ],
+        p,
+    );
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("--ctx-dim is not an option of --arch mlp"), "{err}");
+    assert!(!p.join("bad.safetensors").exists());
+}
+
+/// A transformer on maze: `--arch transformer` takes the global condition's width (start and goal)
+/// from the data, the model stores `cond_proj`, and `dmc eval` conditions its plans on it.
+#[test]
+fn a_transformer_trains_on_maze_with_the_condition_on_its_time_token() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path();
+    #[rustfmt::skip]
+    let train = [
+        "train", "--task", "maze", "--horizon", "16", "-n", "200", "--steps", "2", "--batch-size", "8",
+        "--arch", "transformer", "--tokens", "8", "--width", "16", "--heads", "2", "--layers", "1",
+        "-o", "tf.safetensors",
+    ];
+    ok(&train, p);
+    let bytes = std::fs::read(p.join("tf.safetensors")).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    assert_eq!(st.tensor("cond_proj.weight").unwrap().shape(), &[16, 4]);
+    assert!(st.tensor("ctx_in.weight").is_err(), "no scene context: the condition is global");
+    #[rustfmt::skip]
+    let eval = [
+        "eval", "--task", "maze", "--horizon", "16", "--model", "tf.safetensors", "--scenes", "2",
+        "--per-mode", "1", "--held-out", "30", "--steps", "3", "--no-reference", "--json",
+    ];
+    let out = ok(&eval, p);
+    assert!(json(&out)["metrics"]["extra"]["wall_cross"].is_number(), "{out}");
 }
 
 /// `drive-xy` and `drive-smooth` end to end at a tiny budget: the drive recipe's network trains

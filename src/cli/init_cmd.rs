@@ -78,7 +78,15 @@ fn need(v: Option<usize>, flag: &str, arch: &str) -> Result<usize> {
 impl ArchFlags {
     /// The architecture these flags describe.
     pub fn config(&self) -> Result<ArchConfig> {
-        let arch = match self.arch.ok_or_else(|| Error::invalid("--arch mlp|transformer is required"))? {
+        let kind = self.arch.ok_or_else(|| Error::invalid("--arch mlp|transformer is required"))?;
+        let (name, others) = match kind {
+            ArchKind::Mlp => ("mlp", self.transformer_flags().to_vec()),
+            ArchKind::Transformer => ("transformer", self.mlp_flags().to_vec()),
+        };
+        if let Some((_, flag)) = others.iter().find(|(v, _)| v.is_some()) {
+            return Err(Error::invalid(format!("{flag} is not an option of --arch {name}")));
+        }
+        let arch = match kind {
             ArchKind::Mlp => ArchConfig::Mlp(MlpConfig {
                 dim: need(self.dim, "--dim", "mlp")?,
                 hidden: need(self.hidden, "--hidden", "mlp")?,
@@ -88,24 +96,39 @@ impl ArchFlags {
                 cond_dim: self.cond_dim,
                 labels: self.labels,
             }),
-            ArchKind::Transformer => {
-                ArchConfig::Transformer(TransformerConfig {
-                    dim: need(self.dim, "--dim", "transformer")?,
-                    tokens: need(self.tokens, "--tokens", "transformer")?,
-                    width: need(self.width, "--width", "transformer")?,
-                    heads: need(self.heads, "--heads", "transformer")?,
-                    layers: need(self.layers, "--layers", "transformer")?,
-                    ratio: self.ratio.unwrap_or(4),
-                    time_dim: self.time_dim.unwrap_or(64),
-                    ctx_dim: self.ctx_dim,
-                    ctx_layers: self.ctx_layers.unwrap_or(0),
-                    cond_dim: self.cond_dim,
-                    labels: self.labels,
-                })
-            }
+            ArchKind::Transformer => ArchConfig::Transformer(TransformerConfig {
+                dim: need(self.dim, "--dim", "transformer")?,
+                tokens: need(self.tokens, "--tokens", "transformer")?,
+                width: need(self.width, "--width", "transformer")?,
+                heads: need(self.heads, "--heads", "transformer")?,
+                layers: need(self.layers, "--layers", "transformer")?,
+                ratio: self.ratio.unwrap_or(4),
+                time_dim: self.time_dim.unwrap_or(64),
+                ctx_dim: self.ctx_dim,
+                ctx_layers: self.ctx_layers.unwrap_or(0),
+                cond_dim: self.cond_dim,
+                labels: self.labels,
+            }),
         };
         arch.validate()?;
         Ok(arch)
+    }
+
+    /// The flags only the mlp has, each with its value.
+    fn mlp_flags(&self) -> [(Option<usize>, &'static str); 2] {
+        [(self.hidden, "--hidden"), (self.blocks, "--blocks")]
+    }
+
+    /// The flags only the transformer has, each with its value.
+    fn transformer_flags(&self) -> [(Option<usize>, &'static str); 6] {
+        [
+            (self.tokens, "--tokens"),
+            (self.width, "--width"),
+            (self.heads, "--heads"),
+            (self.layers, "--layers"),
+            (self.ctx_dim, "--ctx-dim"),
+            (self.ctx_layers, "--ctx-layers"),
+        ]
     }
 
     /// A recipe's architecture with every flag given here put in its place (`dmc train --task
@@ -120,14 +143,7 @@ impl ArchFlags {
         };
         let arch = match base {
             ArchConfig::Mlp(mut c) => {
-                for (v, flag) in [
-                    (self.tokens, "--tokens"),
-                    (self.width, "--width"),
-                    (self.heads, "--heads"),
-                    (self.layers, "--layers"),
-                    (self.ctx_dim, "--ctx-dim"),
-                    (self.ctx_layers, "--ctx-layers"),
-                ] {
+                for (v, flag) in self.transformer_flags() {
                     if v.is_some() {
                         return Err(wrong(flag, "mlp"));
                     }
@@ -142,7 +158,7 @@ impl ArchFlags {
                 ArchConfig::Mlp(c)
             }
             ArchConfig::Transformer(mut c) => {
-                for (v, flag) in [(self.hidden, "--hidden"), (self.blocks, "--blocks")] {
+                for (v, flag) in self.mlp_flags() {
                     if v.is_some() {
                         return Err(wrong(flag, "transformer"));
                     }

@@ -16,7 +16,7 @@ use dmc::train::{train_with, Checkpointing, Objective, StateLoss, TrainConfig};
 use dmc::{Error, Result};
 use serde_json::json;
 
-use super::init_cmd::{assemble, ArchFlags, DtypeArg};
+use super::init_cmd::{assemble, ArchFlags, ArchKind, DtypeArg};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum PriorKind {
@@ -197,8 +197,13 @@ pub fn run(a: Args) -> Result<()> {
         data = only_mode(&data, m)?;
     }
     let arch: ArchConfig = if a.arch.arch.is_some() {
+        // D, the global condition's width and a transformer's context features follow the data
         let mut flags = a.arch.clone();
         flags.dim = flags.dim.or(Some(data.dim));
+        flags.cond_dim = flags.cond_dim.or(data.cond.as_ref().map(|c| c.0));
+        if matches!(flags.arch, Some(ArchKind::Transformer)) {
+            flags.ctx_dim = flags.ctx_dim.or(data.ctx.as_ref().map(|c| c.1));
+        }
         flags.config()?
     } else {
         let mut arch = rec.as_ref().map(|r| r.arch.clone()).ok_or_else(|| {

@@ -193,7 +193,9 @@ fn masked_scene_tokens_get_no_gradient_and_change_nothing() {
 #[test]
 fn training_forward_matches_inference_forward() {
     // one step for every row and the same scene in every row: forward_train = forward
-    for (arch, mut b) in [(mlp_arch(), mlp_batch()), (tf_arch(), tf_batch()), (tf_cond_arch(), tf_cond_batch())] {
+    for (arch, mut b) in
+        [(mlp_arch(), mlp_batch()), (tf_arch(), tf_batch()), (tf_cond_arch(), tf_cond_batch())]
+    {
         let net = Denoiser::<f64>::new(&arch, &random_weights(&arch, 35)).unwrap();
         b.ts = vec![123; b.rows];
         let scene = b.scenes.as_mut().map(|(ctx, mask, m)| {

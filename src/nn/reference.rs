@@ -374,14 +374,22 @@ mod tests {
             let got = net.forward_batch(&x, rows, t, &ex);
             let want: Vec<f64> = (0..rows)
                 .flat_map(|r| {
-                    naive.transformer(c, &x[r * 12..(r + 1) * 12], t, None, Some(&cond[r * 3..(r + 1) * 3]), None)
+                    naive.transformer(
+                        c,
+                        &x[r * 12..(r + 1) * 12],
+                        t,
+                        None,
+                        Some(&cond[r * 3..(r + 1) * 3]),
+                        None,
+                    )
                 })
                 .collect();
             let e = rel_err(&got, &want);
             assert!(e <= F64_NAIVE, "t={t}: rel err {e}");
             // the condition matters: another condition, another output
             let other: Vec<f64> = cond.iter().map(|v| v + 1.0).collect();
-            let moved = net.forward_batch(&x, rows, t, &Extra { cond: Some(&other), labels: None, ctx: None });
+            let moved =
+                net.forward_batch(&x, rows, t, &Extra { cond: Some(&other), labels: None, ctx: None });
             assert!(rel_err(&moved, &got) > 1e-3, "t={t}: the condition changed nothing");
         }
     }

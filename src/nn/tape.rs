@@ -201,7 +201,17 @@ impl<F: Scalar> Denoiser<F> {
                     Some(s) => CtxIn::Rows { ctx: s.ctx, mask: s.mask, tokens: s.tokens },
                     None => CtxIn::None,
                 };
-                t.run(x, rows, TimeIn::Rows(ts), extra.labels, extra.cond, ctx, &mut tape.ws, &mut tape.tf, out)
+                t.run(
+                    x,
+                    rows,
+                    TimeIn::Rows(ts),
+                    extra.labels,
+                    extra.cond,
+                    ctx,
+                    &mut tape.ws,
+                    &mut tape.tf,
+                    out,
+                )
             }
         }
         tape.mark(Recorded::Train, rows, matches!(self.net, Net::Mlp(_)));
@@ -254,7 +264,17 @@ impl<F: Scalar> Denoiser<F> {
             ),
             Net::Transformer(t) => {
                 let ctx = extra.ctx.map_or(CtxIn::None, CtxIn::Scene);
-                t.run(x, rows, TimeIn::Table(table), extra.labels, extra.cond, ctx, &mut tape.ws, &mut tape.tf, out)
+                t.run(
+                    x,
+                    rows,
+                    TimeIn::Table(table),
+                    extra.labels,
+                    extra.cond,
+                    ctx,
+                    &mut tape.ws,
+                    &mut tape.tf,
+                    out,
+                )
             }
         }
         tape.mark(Recorded::Frozen, rows, matches!(self.net, Net::Mlp(_)));
