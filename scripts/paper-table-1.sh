@@ -16,7 +16,8 @@ models=${1:-docs/paper/drive}
 mkdir -p "$models"
 DEFAULT_STEPS=2000
 . "$(dirname "$0")/paper-common.sh"
-train() { paper_train drive "$models" "$@"; }
+# --lr 1e-3: the drive recipe's rate when these tables were made (it is 2e-3 since 2026-12-18)
+train() { paper_train drive "$models" "$@" --lr 1e-3; }
 train drive-d0.5 --delta 0.5
 train drive-d1 --delta 1
 train drive-d2 --delta 2

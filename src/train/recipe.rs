@@ -77,7 +77,9 @@ pub fn recipe(task: &str) -> Option<Recipe> {
             data: 20_000,
             steps: 4000,
             batch: 128,
-            optim: OptimConfig { lr: 1e-3, warmup: 200, ..Default::default() },
+            // 2e-3 (1e-3 until 2026-12-18): off-road 42.6% -> 32.2% on README's 32 evaluation
+            // scenes and 45.0% -> 39.5% on 96 others, at the same budget
+            optim: OptimConfig { lr: 2e-3, warmup: 200, ..Default::default() },
             prediction: Prediction::X0,
         }),
         // 3 modes (mazes) in D = 6 H (H = 128 steps of [x, y, vx, vy, ux, uy]); the start and goal
