@@ -234,6 +234,25 @@ impl Prediction {
     }
 }
 
+impl Prediction {
+    /// The Min-SNR-gamma loss weight (Hang et al. 2023) of a row noised at step `t`, relative
+    /// to this prediction's own squared error. With `snr = abar_t / (1 - abar_t)` (y-space),
+    /// every type's weighted loss is `min(snr, gamma)` times the squared error of `yhat_0`, up
+    /// to a constant per type: `x0`'s error is `sigma^2 |dy_0|^2`, `eps`'s `snr |dy_0|^2`,
+    /// `v`'s `(snr + 1) |dy_0|^2`, so the weights are `min(snr, gamma) / gamma`,
+    /// `min(snr, gamma) / snr` and `min(snr, gamma) / (snr + 1)` (each at most 1).
+    pub fn min_snr_weight(self, sched: &Schedule, t: usize, gamma: f64) -> f64 {
+        let abar = sched.abar(t);
+        let snr = abar / (1.0 - abar);
+        let m = snr.min(gamma);
+        match self {
+            Prediction::X0 => m / gamma,
+            Prediction::Eps => m / snr,
+            Prediction::V => m / (snr + 1.0),
+        }
+    }
+}
+
 /// The affine map from a network output `f` at one step to the clean prediction in x-space
 /// (SPEC §1.4a): `xhat_0 = c_x x_t + c_mu mu_L + c_f sigma_L f`. Its Jacobian in `x_t` is
 /// `c_x I + c_f sigma_L (df/dx_t)`, which classifier guidance goes back through.

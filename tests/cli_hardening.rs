@@ -410,6 +410,8 @@ fn training_hyperparameters_are_checked() {
         (&["--state-loss=-1"], &["--state-loss", "-1"]),
         (&["--state-loss", "inf"], &["--state-loss", "inf"]),
         (&["--state-loss", "1"], &["--state-loss", "toy2d", "no state loss"]),
+        (&["--min-snr-gamma=-1"], &["--min-snr-gamma", "-1"]),
+        (&["--min-snr-gamma", "inf"], &["--min-snr-gamma", "inf"]),
     ] {
         fails(&[&base[..], flag].concat(), p, 2, words);
     }

@@ -81,6 +81,57 @@ fn each_conversion_inverts_its_training_target_in_f64() {
     }
 }
 
+#[test]
+fn min_snr_weights_give_every_type_the_same_weighting_of_the_clean_error() {
+    // Hang et al.'s Min-SNR-gamma: whatever the network outputs, its weighted loss is
+    // min(snr_t, gamma) |yhat_0 - y_0|^2 times a constant per type (x0: sigma^2 / gamma)
+    let mut g = Lcg(11);
+    for sched in schedules() {
+        let tmax = sched.train_steps();
+        for gamma in [1.0, 5.0] {
+            for t in [1, 2, tmax / 10, tmax / 3, tmax / 2, tmax] {
+                let abar = sched.abar(t);
+                let snr = abar / (1.0 - abar);
+                let d = 4;
+                let (x0, eps, mu) = (g.vec(d, 2.0), g.vec(d, 1.5), g.vec(d, 3.0));
+                let sigma = 0.3 + g.next().abs();
+                let mut xt = vec![0.0; d];
+                noise_to(&sched, t, &x0, &mu, sigma, &eps, &mut xt);
+                for pred in [Prediction::X0, Prediction::Eps, Prediction::V] {
+                    let mut target = vec![0.0; d];
+                    pred.target(&sched, t, &x0, &eps, sigma, &mut target);
+                    // a network output off its target
+                    let mut f: Vec<f64> = target.iter().map(|v| v + 0.1 * g.next()).collect();
+                    let own: f64 = f.iter().zip(&target).map(|(a, b)| (a - b) * (a - b)).sum();
+                    if let Some(c) = pred.to_x0(&sched, t) {
+                        c.apply(&xt, &mu, sigma, &mut f);
+                    }
+                    let dy0: f64 = f.iter().zip(&x0).map(|(a, b)| ((a - b) / sigma).powi(2)).sum();
+                    let w = pred.min_snr_weight(&sched, t, gamma);
+                    let per_type = if pred.is_x0() { sigma * sigma / gamma } else { 1.0 };
+                    let want = snr.min(gamma) * per_type * dy0;
+                    assert!(
+                        (w * own - want).abs() <= 1e-9 * want,
+                        "{pred:?} t {t} gamma {gamma}: {} vs {want}",
+                        w * own
+                    );
+                    assert!(w > 0.0 && w <= 1.0, "{pred:?} t {t}: weight {w} outside (0, 1]");
+                }
+            }
+        }
+    }
+    // the closed forms, at a step with snr below and one above gamma
+    let sched = Schedule::new(ScheduleKind::Linear, 1000).unwrap();
+    let (lo, hi) = (1000, 1);
+    let snr = |t: usize| sched.abar(t) / (1.0 - sched.abar(t));
+    assert!(snr(lo) < 5.0 && snr(hi) > 5.0);
+    assert_eq!(Prediction::X0.min_snr_weight(&sched, lo, 5.0), snr(lo) / 5.0);
+    assert_eq!(Prediction::X0.min_snr_weight(&sched, hi, 5.0), 1.0);
+    assert_eq!(Prediction::Eps.min_snr_weight(&sched, lo, 5.0), 1.0);
+    assert_eq!(Prediction::Eps.min_snr_weight(&sched, hi, 5.0), 5.0 / snr(hi));
+    assert_eq!(Prediction::V.min_snr_weight(&sched, hi, 5.0), 5.0 / (snr(hi) + 1.0));
+}
+
 fn tiny_arch() -> ArchConfig {
     ArchConfig::Mlp(MlpConfig {
         dim: 3,

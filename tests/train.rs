@@ -10,6 +10,7 @@ use dmc::data::Dataset;
 use dmc::model::Normalizer;
 use dmc::nn::{init_weights, ArchConfig, Denoiser, MlpConfig};
 use dmc::prior::{Prior, PriorSpec, SigmaChoice};
+use dmc::process::Prediction;
 use dmc::schedule::{Schedule, ScheduleKind};
 use dmc::task::task_by_name;
 use dmc::train::checkpoint::Checkpoint;
@@ -46,6 +47,7 @@ fn resume_from_a_checkpoint_is_bit_identical() {
         seed: 11,
         prediction: Default::default(),
         state_loss: 0.0,
+        min_snr_gamma: 0.0,
     };
     let dir = tempfile::tempdir().unwrap();
     let ck = dir.path().join("run.ckpt");
@@ -116,6 +118,7 @@ fn each_prediction_type_trains_against_its_target_and_resumes() {
             seed: 11,
             prediction: pred,
             state_loss: 0.0,
+            min_snr_gamma: 0.0,
         };
         let ck = dir.path().join(format!("{pred:?}.ckpt"));
         let full = train(
@@ -423,6 +426,7 @@ fn conditional_objective_drops_labels_to_the_null_label() {
             seed: 11,
             prediction: Default::default(),
             state_loss: 0.0,
+            min_snr_gamma: 0.0,
         };
         let mut net = Denoiser::<f32>::new(&arch, &init).unwrap();
         rows(&train(&mut net, &sched, &prior, &data, &cfg, None, None, &mut |_, _| {}).unwrap().params)
@@ -570,6 +574,7 @@ fn the_state_loss_joins_the_loss_with_its_weight() {
             seed: 3,
             prediction: Default::default(),
             state_loss: w,
+            min_snr_gamma: 0.0,
         };
         let mut net = Denoiser::<f32>::new(&arch, &init_weights(&arch, 1)).unwrap();
         let st = StateLoss { task: task.as_ref(), normalizer: &norm };
@@ -583,4 +588,64 @@ fn the_state_loss_joins_the_loss_with_its_weight() {
     assert_eq!(r1.losses, r2.losses);
     assert_eq!(r1.ema, r2.ema);
     assert_ne!(run(0.0).params, r1.params, "the state loss's gradient changes the update");
+}
+
+/// `--min-snr-gamma` (Hang et al. 2023): each row's loss is weighted by its step's
+/// Min-SNR weight. For `eps` a gamma above every step's SNR makes every weight 1, which must be
+/// the unweighted run bit for bit; a real gamma lowers the loss (weights <= 1) and changes the
+/// update; and the run stays reproducible and refuses to resume under another gamma.
+#[test]
+fn min_snr_weighting_weighs_each_row_by_its_step() {
+    let (arch, sched, prior, data) = setup();
+    let cfg = |pred: Prediction, gamma: f64| TrainConfig {
+        objective: Objective::Coupled,
+        steps: 6,
+        batch: 32,
+        optim: OptimConfig { warmup: 2, ..Default::default() },
+        label_dropout: 0.0,
+        seed: 4,
+        prediction: pred,
+        state_loss: 0.0,
+        min_snr_gamma: gamma,
+    };
+    let run = |c: &TrainConfig| {
+        let mut net = Denoiser::<f32>::new(&arch, &init_weights(&arch, 2)).unwrap();
+        train(&mut net, &sched, &prior, &data, c, None, None, &mut |_, _| {}).unwrap()
+    };
+    let top = (1..=sched.train_steps()).map(|t| sched.abar(t) / (1.0 - sched.abar(t))).fold(0.0, f64::max);
+    let (plain, all_one) = (run(&cfg(Prediction::Eps, 0.0)), run(&cfg(Prediction::Eps, 2.0 * top)));
+    assert_eq!(plain.params, all_one.params, "eps with every weight 1 must be the unweighted run");
+    for pred in [Prediction::X0, Prediction::Eps, Prediction::V] {
+        let (a, b) = (run(&cfg(pred, 0.0)), run(&cfg(pred, 5.0)));
+        assert!(
+            b.losses[0] < a.losses[0],
+            "{pred:?}: weights <= 1 lower the loss: {} vs {}",
+            b.losses[0],
+            a.losses[0]
+        );
+        assert_ne!(a.params, b.params, "{pred:?}: the weighting changes the update");
+        assert_eq!(b.ema, run(&cfg(pred, 5.0)).ema, "{pred:?}: not reproducible");
+    }
+    // the gamma is part of the stored configuration: another one does not resume
+    let dir = tempfile::tempdir().unwrap();
+    let ck = dir.path().join("m.ckpt");
+    let mut net = Denoiser::<f32>::new(&arch, &init_weights(&arch, 2)).unwrap();
+    let c5 = cfg(Prediction::X0, 5.0);
+    let cp = Checkpointing { path: &ck, every: 3 };
+    train(&mut net, &sched, &prior, &data, &c5, None, Some(cp), &mut |_, _| {}).unwrap();
+    let mut net = Denoiser::<f32>::new(&arch, &init_weights(&arch, 2)).unwrap();
+    let err = train(
+        &mut net,
+        &sched,
+        &prior,
+        &data,
+        &cfg(Prediction::X0, 2.0),
+        Some(Checkpoint::load(&ck).unwrap()),
+        None,
+        &mut |_, _| {},
+    )
+    .err()
+    .expect("a different gamma must not resume")
+    .to_string();
+    assert!(err.contains("min_snr_gamma"), "{err}");
 }

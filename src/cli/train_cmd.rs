@@ -67,6 +67,12 @@ pub struct Args {
     /// [default: 0].
     #[arg(long, value_name = "W")]
     state_loss: Option<f64>,
+    /// Min-SNR-gamma loss weighting (Hang et al. 2023): each row's loss is weighted by
+    /// min(SNR_t, GAMMA) on the error of its clean prediction (normalised per prediction type),
+    /// which damps the noisiest steps' gradients; 5 is the paper's choice; 0 weighs every step
+    /// alike (SPEC's loss) [default: 0].
+    #[arg(long, value_name = "GAMMA")]
+    min_snr_gamma: Option<f64>,
     #[command(flatten)]
     arch: ArchFlags,
     /// Prior kind.
@@ -284,6 +290,7 @@ pub fn run(a: Args) -> Result<()> {
         seed: a.seed,
         prediction: a.prediction.or(rec.as_ref().map(|r| r.prediction)).unwrap_or_default(),
         state_loss: a.state_loss.unwrap_or(0.0),
+        min_snr_gamma: a.min_snr_gamma.unwrap_or(0.0),
     };
     // the unimodal and conditional objectives train against N(0, I); the stored prior says so
     let (stored_prior, stored_json) = match a.objective {

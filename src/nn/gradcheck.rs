@@ -418,3 +418,55 @@ fn sharded_training_step_matches_one_shard() {
         }
     }
 }
+
+#[test]
+fn weighted_loss_is_the_weighted_sum_of_its_rows() {
+    for (arch, b, seed) in [(mlp_arch(), mlp_batch(), 45u64), (tf_arch(), tf_batch(), 46)] {
+        let net = Denoiser::<f64>::new(&arch, &random_weights(&arch, seed)).unwrap();
+        let x0 = randn(seed, 1, b.rows * net.dim());
+        let run = |w: Option<&[f64]>| {
+            let mut shards = crate::nn::Shards::new(&net, 3);
+            let mut g = Grads::new(&net);
+            let l = net.loss_grad_sharded_with(
+                &b.x,
+                &x0,
+                b.rows,
+                &b.ts,
+                &b.extra(),
+                w,
+                None,
+                &mut shards,
+                &mut g,
+            );
+            (l, g.params().iter().map(|(n, v)| (n.to_string(), v.to_vec())).collect::<Vec<_>>())
+        };
+        // all weights 1: the unweighted step, gradients bit for bit
+        let (l0, g0) = run(None);
+        let (l1, g1) = run(Some(&vec![1.0; b.rows]));
+        assert!((l1 - l0).abs() <= 1e-12 * l0, "unit weights: loss {l1} vs {l0}");
+        assert!(g0 == g1, "unit weights change the gradients");
+        // any weights: the weighted sum of one-hot runs (each row's own loss and gradient)
+        let w: Vec<f64> = (0..b.rows).map(|r| [0.0, 0.3, 1.7, 1e-4, 2.5, 0.9][r % 6]).collect();
+        let (lw, gw) = run(Some(&w));
+        let (mut l_sum, mut g_sum) = (0.0, vec![Vec::new(); gw.len()]);
+        for r in 0..b.rows {
+            let mut e = vec![0.0; b.rows];
+            e[r] = 1.0;
+            let (l, g) = run(Some(&e));
+            l_sum += w[r] * l;
+            for (acc, (_, v)) in g_sum.iter_mut().zip(&g) {
+                acc.resize(v.len(), 0.0);
+                acc.iter_mut().zip(v).for_each(|(a, x)| *a += w[r] * x);
+            }
+        }
+        assert!((lw - l_sum).abs() <= 1e-12 * l_sum, "weighted loss {lw} vs {l_sum}");
+        let top = worst(gw.iter().flat_map(|(_, v)| v.iter().map(|v| v.abs())));
+        for ((name, a), want) in gw.iter().zip(&g_sum) {
+            // the k biases' gradients are zero in exact arithmetic: rounding noise, hence the floor
+            assert_close_floor(a, want, 1e-10, 1e-7 * top, &format!("weighted: {name}"));
+        }
+        // a zero weight removes the row: its one-hot run has zero loss and gradient
+        let (lz, gz) = run(Some(&vec![0.0; b.rows]));
+        assert!(lz == 0.0 && gz.iter().all(|(_, v)| v.iter().all(|&x| x == 0.0)));
+    }
+}

@@ -110,6 +110,31 @@ fn squared_error<F: Scalar>(out: &[F], x0: &[F], batch_rows: usize, d_out: &mut 
     total
 }
 
+/// [`squared_error`] with row `r`'s terms (loss and gradient) multiplied by `weights[r]`.
+fn weighted_squared_error<F: Scalar>(
+    out: &[F],
+    x0: &[F],
+    weights: &[f64],
+    batch_rows: usize,
+    d_out: &mut [F],
+) -> f64 {
+    assert!(out.len() == x0.len() && out.len() == d_out.len());
+    let d = out.len() / weights.len().max(1);
+    assert_eq!(d * weights.len(), out.len(), "one weight per row");
+    let mut total = 0.0f64;
+    for (r, &w) in weights.iter().enumerate() {
+        let scale = F::from_f64(2.0 * w / batch_rows as f64);
+        let mut row = 0.0f64;
+        for j in r * d..(r + 1) * d {
+            let e = out[j] - x0[j];
+            row += e.to_f64() * e.to_f64();
+            d_out[j] = scale * e;
+        }
+        total += w * row;
+    }
+    total
+}
+
 /// Per-shard tapes and gradients of a data-parallel training step
 /// ([`Denoiser::loss_grad_sharded`]); reuse across steps.
 #[derive(Clone, Debug)]
@@ -320,12 +345,14 @@ impl<F: Scalar> Denoiser<F> {
         shards: &mut Shards<F>,
         grads: &mut Grads<F>,
     ) -> f64 {
-        self.loss_grad_sharded_with(x_t, x0, rows, ts, extra, None, shards, grads)
+        self.loss_grad_sharded_with(x_t, x0, rows, ts, extra, None, None, shards, grads)
     }
 
-    /// [`Self::loss_grad_sharded`] plus a per-row loss on the output: `row_loss(r, out_r, g)`
-    /// returns row `r`'s extra loss and writes its gradient with respect to `out_r` into `g`
-    /// (length D, zeroed before each call); both join the squared error in the batch mean.
+    /// [`Self::loss_grad_sharded`] with row `r`'s squared error multiplied by `weights[r]`
+    /// (`None`: every weight 1, the same arithmetic as [`Self::loss_grad_sharded`]) plus a
+    /// per-row loss on the output: `row_loss(r, out_r, g)` returns row `r`'s extra loss and
+    /// writes its gradient with respect to `out_r` into `g` (length D, zeroed before each
+    /// call); both join the squared error in the batch mean.
     #[allow(clippy::too_many_arguments)]
     pub fn loss_grad_sharded_with(
         &self,
@@ -334,6 +361,7 @@ impl<F: Scalar> Denoiser<F> {
         rows: usize,
         ts: &[usize],
         extra: &TrainExtra<F>,
+        weights: Option<&[f64]>,
         row_loss: Option<&RowLoss>,
         shards: &mut Shards<F>,
         grads: &mut Grads<F>,
@@ -343,6 +371,9 @@ impl<F: Scalar> Denoiser<F> {
         let d = self.dim();
         self.check_train(x_t, rows, ts, extra).unwrap_or_else(|e| panic!("Denoiser::loss_grad_sharded: {e}"));
         assert_eq!(x0.len(), rows * d, "x0 needs {rows} x {d} numbers");
+        if let Some(w) = weights {
+            assert_eq!(w.len(), rows, "one loss weight per row");
+        }
         let n = shards.len().min(rows.max(1));
         let bounds: Vec<(usize, usize)> = (0..n).map(|i| (i * rows / n, (i + 1) * rows / n)).collect();
         let per_scene = extra.scenes.map_or(0, |s| s.tokens);
@@ -370,6 +401,7 @@ impl<F: Scalar> Denoiser<F> {
                     rows,
                     &ts[lo..hi],
                     &sub,
+                    weights.map(|w| &w[lo..hi]),
                     shifted.as_ref().map(|f| f as &RowLoss),
                     tape,
                     g,
@@ -392,6 +424,7 @@ impl<F: Scalar> Denoiser<F> {
         batch_rows: usize,
         ts: &[usize],
         extra: &TrainExtra<F>,
+        weights: Option<&[f64]>,
         row_loss: Option<&RowLoss>,
         tape: &mut Tape<F>,
         grads: &mut Grads<F>,
@@ -403,7 +436,10 @@ impl<F: Scalar> Denoiser<F> {
         out.resize(n, F::zero());
         d_out.resize(n, F::zero());
         self.forward_train(x_t, rows, ts, extra, tape, &mut out);
-        let mut total = squared_error(&out, x0, batch_rows, &mut d_out);
+        let mut total = match weights {
+            None => squared_error(&out, x0, batch_rows, &mut d_out),
+            Some(w) => weighted_squared_error(&out, x0, w, batch_rows, &mut d_out),
+        };
         if let Some(f) = row_loss {
             let d = self.dim();
             let (mut o, mut g) = (vec![0.0f64; d], vec![0.0f64; d]);
@@ -436,7 +472,7 @@ impl<F: Scalar> Denoiser<F> {
         grads: &mut Grads<F>,
     ) -> f64 {
         assert!(rows > 0, "an empty batch has no mean loss");
-        self.loss_grad_part(x_t, x0, rows, rows, ts, extra, None, tape, grads) / rows as f64
+        self.loss_grad_part(x_t, x0, rows, rows, ts, extra, None, None, tape, grads) / rows as f64
     }
 }
 

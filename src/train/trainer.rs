@@ -55,6 +55,11 @@ pub struct TrainConfig {
     /// stored configuration) trains on the denoising loss alone.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub state_loss: f64,
+    /// Min-SNR-gamma loss weighting (Hang et al. 2023, `dmc train --min-snr-gamma`): each row's
+    /// loss times [`Prediction::min_snr_weight`] of its step. 0 (the default, left out of the
+    /// stored configuration) weighs every step alike, SPEC §1.4's loss.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub min_snr_gamma: f64,
 }
 
 fn is_zero(v: &f64) -> bool {
@@ -250,6 +255,12 @@ pub fn train_with(
         "--steps: the loss and learning-rate lists",
         crate::limits::bytes_of(&[cfg.steps, 2], 8),
     )?;
+    if !(cfg.min_snr_gamma >= 0.0 && cfg.min_snr_gamma.is_finite()) {
+        return Err(Error::invalid(format!(
+            "--min-snr-gamma must be finite and > 0 (0 turns the weighting off), got {}",
+            cfg.min_snr_gamma
+        )));
+    }
     if !(0.0..1.0).contains(&cfg.label_dropout) {
         return Err(Error::invalid(format!("--label-dropout must be in [0, 1), got {}", cfg.label_dropout)));
     }
@@ -311,6 +322,7 @@ pub fn train_with(
     let (mut x0, mut xt, mut eps) = (vec![0f32; b * d], vec![0f32; b * d], vec![0f32; d]);
     let mut target = vec![0f32; if cfg.prediction.is_x0() { 0 } else { b * d }];
     let mut ts = vec![0usize; b];
+    let mut weights = vec![0f64; if cfg.min_snr_gamma > 0.0 { b } else { 0 }];
     let mut rows_of = vec![0usize; b];
     let mut labels = vec![0u32; b];
     let mut cond = vec![0f32; b * cd];
@@ -342,6 +354,9 @@ pub fn train_with(
                 cfg.prediction.target(schedule, t, row, &eps, sigma, &mut target[r * d..(r + 1) * d]);
             }
             ts[r] = t;
+            if let Some(w) = weights.get_mut(r) {
+                *w = cfg.prediction.min_snr_weight(schedule, t, cfg.min_snr_gamma);
+            }
             labels[r] = if drop { k as u32 } else { l as u32 };
             if let Some((_, cv)) = &data.cond {
                 cond[r * cd..(r + 1) * cd].copy_from_slice(&cv[i * cd..(i + 1) * cd]);
@@ -375,7 +390,17 @@ pub fn train_with(
             }
         });
         let row_loss = row_loss.as_ref().map(|f| f as &crate::nn::tape::RowLoss);
-        let loss = net.loss_grad_sharded_with(&xt, tgt, b, &ts, &extra, row_loss, &mut shards, &mut grads);
+        let loss = net.loss_grad_sharded_with(
+            &xt,
+            tgt,
+            b,
+            &ts,
+            &extra,
+            (!weights.is_empty()).then_some(&weights[..]),
+            row_loss,
+            &mut shards,
+            &mut grads,
+        );
         if !loss.is_finite() {
             return Err(Error::data(format!("training diverged at step {s} (loss {loss}); lower --lr")));
         }
