@@ -3,7 +3,7 @@
 
 use crate::nn::{ArchConfig, MlpConfig, TransformerConfig};
 use crate::process::Prediction;
-use crate::schedule::ScheduleKind;
+use crate::schedule::{ScheduleKind, ShiftKind};
 
 use super::optim::OptimConfig;
 
@@ -15,6 +15,8 @@ pub struct Recipe {
     pub delta: f64,
     pub sigma: f64,
     pub schedule: ScheduleKind,
+    /// How the mode shift grows (`--shift-schedule`).
+    pub shift: ShiftKind,
     pub train_steps: usize,
     /// Training data size generated from the task.
     pub data: usize,
@@ -43,6 +45,7 @@ pub fn recipe(task: &str) -> Option<Recipe> {
             delta: 3.0,
             sigma: 0.5,
             schedule: ScheduleKind::Linear,
+            shift: ShiftKind::Eta,
             train_steps: 1000,
             data: 20_000,
             steps: 3000,
@@ -73,6 +76,7 @@ pub fn recipe(task: &str) -> Option<Recipe> {
             delta: 3.0,
             sigma: 0.5,
             schedule: ScheduleKind::Linear,
+            shift: ShiftKind::Eta,
             train_steps: 1000,
             data: 20_000,
             steps: 4000,
@@ -97,9 +101,12 @@ pub fn recipe(task: &str) -> Option<Recipe> {
             delta: 3.0,
             sigma: 0.5,
             schedule: ScheduleKind::Linear,
+            shift: ShiftKind::Eta,
             train_steps: 1000,
             data: 20_000,
-            steps: 3000,
+            // 9000 (3000 until 2026-12-21): wall crossings 21.3% -> 7.6% on README's 32
+            // evaluation scenes (10.5% on 96 others), success 0.939 -> 0.985
+            steps: 9000,
             batch: 256,
             optim: OptimConfig { lr: 2e-3, warmup: 200, ..Default::default() },
             prediction: Prediction::X0,
