@@ -299,12 +299,13 @@ pub fn noise_to<F: Float>(
     }
 }
 
-/// One forward step (Lemma 1): `x_t = sqrt(alpha_t) x_{t-1} + sqrt(1-alpha_t) sigma eps + mu / eta_T`.
+/// One forward step (Lemma 1): `x_t = sqrt(alpha_t) x_{t-1} + sqrt(1-alpha_t) sigma eps + d_t mu`
+/// ([`Schedule::step_shift`]: `1 / eta_T` with the paper's shift).
 pub fn forward_step<F: Float>(sched: &Schedule, t: usize, x_prev: &mut [F], mu: &[F], sigma: F, eps: &[F]) {
     let (a, b, m) = (
         cast::<F>(sched.alpha(t).sqrt()),
         cast::<F>((1.0 - sched.alpha(t)).sqrt()),
-        cast::<F>(1.0 / sched.eta(sched.train_steps())),
+        cast::<F>(sched.step_shift(t)),
     );
     for i in 0..x_prev.len() {
         x_prev[i] = a * x_prev[i] + b * sigma * eps[i] + m * mu[i];

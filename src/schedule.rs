@@ -14,6 +14,28 @@ pub enum ScheduleKind {
 
 use crate::error::{Error, Result};
 
+/// How the mode shift `m_t(L) = f_t mu_L` grows with t (`f_0 = 0`, `f_T = 1`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum ShiftKind {
+    /// The paper's Lemma 1 (SPEC §1.1): every forward step adds `mu_L / eta_T`, so
+    /// `f_t = eta_t / eta_T`. On the linear schedule this overshoots: `f_t` peaks near 2 in
+    /// the middle of the chain and comes back to 1 at t = T.
+    #[default]
+    Eta,
+    /// Mean-reverting: every forward step pulls towards `mu_L / (1 - a_T)` by `1 - sqrt(alpha_t)`,
+    /// so `f_t = (1 - a_t) / (1 - a_T)` with `a_t = sqrt(abar_t)`: monotone, and small at the
+    /// low-noise steps where a sample's fine shape is decided.
+    Revert,
+}
+
+impl ShiftKind {
+    /// Whether this is the paper's [`ShiftKind::Eta`] (the key is then left out of model files).
+    pub fn is_eta(&self) -> bool {
+        *self == ShiftKind::Eta
+    }
+}
+
 /// How a sampling subsequence of S steps is placed in 1..=T (SPEC §1.3, 1-based).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
@@ -36,6 +58,8 @@ pub struct Schedule {
     abar: Vec<f64>,
     /// `eta_t` for t = 0..=T (SPEC §1.1).
     eta: Vec<f64>,
+    /// How the mode shift grows.
+    shift: ShiftKind,
 }
 
 impl Schedule {
@@ -85,7 +109,18 @@ impl Schedule {
             abar[t] = abar[t - 1] * alpha;
             eta[t] = 1.0 + alpha.sqrt() * eta[t - 1];
         }
-        Ok(Self { kind, betas, abar, eta })
+        Ok(Self { kind, betas, abar, eta, shift: ShiftKind::Eta })
+    }
+
+    /// The same schedule with the mode shift growing as `shift` says.
+    pub fn with_shift(mut self, shift: ShiftKind) -> Self {
+        self.shift = shift;
+        self
+    }
+
+    /// How the mode shift grows.
+    pub fn shift(&self) -> ShiftKind {
+        self.shift
     }
 
     /// The schedule kind.
@@ -112,9 +147,23 @@ impl Schedule {
     pub fn eta(&self, t: usize) -> f64 {
         self.eta[t]
     }
-    /// The fraction `eta_t / eta_T` of the mode mean in the shift `m_t(L)` (SPEC §1.1).
+    /// The fraction `f_t` of the mode mean in the shift `m_t(L) = f_t mu_L`: `eta_t / eta_T`
+    /// (SPEC §1.1), or `(1 - a_t) / (1 - a_T)` for [`ShiftKind::Revert`].
     pub fn shift_fraction(&self, t: usize) -> f64 {
-        self.eta[t] / self.eta[self.train_steps()]
+        let t_max = self.train_steps();
+        match self.shift {
+            ShiftKind::Eta => self.eta[t] / self.eta[t_max],
+            ShiftKind::Revert => (1.0 - self.abar[t].sqrt()) / (1.0 - self.abar[t_max].sqrt()),
+        }
+    }
+    /// The mode mean's coefficient in one forward step (`x_t = sqrt(alpha_t) x_{t-1} + ... +
+    /// d_t mu_L`): `d_t = f_t - sqrt(alpha_t) f_{t-1}`, which is `1 / eta_T` for every t with
+    /// the paper's shift.
+    pub fn step_shift(&self, t: usize) -> f64 {
+        match self.shift {
+            ShiftKind::Eta => 1.0 / self.eta[self.train_steps()],
+            ShiftKind::Revert => self.shift_fraction(t) - self.alpha(t).sqrt() * self.shift_fraction(t - 1),
+        }
     }
     /// Lemma 2's x_0 coefficient `c0_t = sqrt(abar_{t-1}) beta_t / (1 - abar_t)`.
     pub fn c0(&self, t: usize) -> f64 {
@@ -124,9 +173,13 @@ impl Schedule {
     pub fn c1(&self, t: usize) -> f64 {
         self.alpha(t).sqrt() * (1.0 - self.abar[t - 1]) / (1.0 - self.abar[t])
     }
-    /// Lemma 2's mode-mean coefficient `cmu_t = (eta_{t-1} - c1_t eta_t) / eta_T` (SPEC §1.3).
+    /// Lemma 2's mode-mean coefficient `cmu_t = (eta_{t-1} - c1_t eta_t) / eta_T` (SPEC §1.3);
+    /// `f_{t-1} - c1_t f_t` in general.
     pub fn cmu(&self, t: usize) -> f64 {
-        (self.eta[t - 1] - self.c1(t) * self.eta[t]) / self.eta[self.train_steps()]
+        match self.shift {
+            ShiftKind::Eta => (self.eta[t - 1] - self.c1(t) * self.eta[t]) / self.eta[self.train_steps()],
+            ShiftKind::Revert => self.shift_fraction(t - 1) - self.c1(t) * self.shift_fraction(t),
+        }
     }
     /// The posterior variance factor `btilde_t = (1 - abar_{t-1}) beta_t / (1 - abar_t)` (times sigma_L^2).
     pub fn posterior_variance(&self, t: usize) -> f64 {

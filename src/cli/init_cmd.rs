@@ -5,7 +5,7 @@ use dmc::model::{ModelFile, ModelMeta, Normalizer, PriorTensors, ScheduleMeta, W
 use dmc::nn::{init_weights, ArchConfig, MlpConfig, TransformerConfig};
 use dmc::prior::{Embedding, Prior};
 use dmc::process::Prediction;
-use dmc::schedule::ScheduleKind;
+use dmc::schedule::{ScheduleKind, ShiftKind};
 use dmc::{Error, Result};
 use serde_json::json;
 
@@ -191,6 +191,10 @@ pub struct Args {
     /// Beta schedule.
     #[arg(long, value_enum, default_value_t = ScheduleKind::Linear)]
     schedule: ScheduleKind,
+    /// How the mode shift m_t grows with t: eta (the paper's) or revert (mean-reverting,
+    /// monotone); see `dmc train --help`.
+    #[arg(long, value_enum, default_value_t = ShiftKind::Eta)]
+    shift_schedule: ShiftKind,
     /// Training steps T of the schedule.
     #[arg(long, default_value_t = 1000)]
     train_steps: usize,
@@ -275,7 +279,7 @@ pub fn run(a: Args) -> Result<()> {
         arch,
         &prior,
         pj,
-        ScheduleMeta { kind: a.schedule, train_steps: a.train_steps },
+        ScheduleMeta { kind: a.schedule, train_steps: a.train_steps, shift: a.shift_schedule },
         weights,
         Normalizer::identity(dim),
     );

@@ -7,7 +7,7 @@ use dmc::model::{ModelFile, Normalizer, ScheduleMeta, WeightDtype};
 use dmc::nn::{init_weights, ArchConfig, Denoiser};
 use dmc::prior::{Embedding, Prior, PriorSpec, SigmaChoice, SigmaRule};
 use dmc::process::Prediction;
-use dmc::schedule::{Schedule, ScheduleKind};
+use dmc::schedule::{Schedule, ScheduleKind, ShiftKind};
 use dmc::task::task_with;
 use dmc::train::checkpoint::Checkpoint;
 use dmc::train::optim::OptimConfig;
@@ -96,6 +96,12 @@ pub struct Args {
     /// Beta schedule.
     #[arg(long, value_enum)]
     schedule: Option<ScheduleKind>,
+    /// How the mode shift m_t grows with t: eta, the paper's (each forward step adds
+    /// mu / eta_T; on the linear schedule the shift peaks near 2 mu mid-chain), or revert
+    /// (mean-reverting: (1 - sqrt(abar_t)) / (1 - sqrt(abar_T)) mu, monotone) [default: the
+    /// recipe's, else eta].
+    #[arg(long, value_enum)]
+    shift_schedule: Option<ShiftKind>,
     /// Diffusion steps T [default: the recipe's, else 1000].
     #[arg(long)]
     train_steps: Option<usize>,
@@ -271,7 +277,8 @@ pub fn run(a: Args) -> Result<()> {
     };
     let sched_kind = a.schedule.or(rec.as_ref().map(|r| r.schedule)).unwrap_or(ScheduleKind::Linear);
     let t_max = a.train_steps.or(rec.as_ref().map(|r| r.train_steps)).unwrap_or(1000);
-    let schedule = Schedule::new(sched_kind, t_max)?;
+    let shift = a.shift_schedule.or(rec.as_ref().map(|r| r.shift)).unwrap_or_default();
+    let schedule = Schedule::new(sched_kind, t_max)?.with_shift(shift);
     let base = rec.as_ref().map(|r| r.optim.clone()).unwrap_or_default();
     let optim = OptimConfig {
         lr: a.lr.unwrap_or(base.lr),
@@ -358,7 +365,7 @@ pub fn run(a: Args) -> Result<()> {
         arch,
         &stored_prior,
         stored_json,
-        ScheduleMeta { kind: sched_kind, train_steps: t_max },
+        ScheduleMeta { kind: sched_kind, train_steps: t_max, shift },
         out.ema,
         norm,
     );

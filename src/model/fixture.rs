@@ -51,7 +51,7 @@ pub fn random_model(arch: ArchConfig, k: usize, seed: u64) -> ModelFile {
     let meta = ModelMeta {
         format_version: FORMAT_VERSION,
         arch,
-        schedule: ScheduleMeta { kind: ScheduleKind::Linear, train_steps: 1000 },
+        schedule: ScheduleMeta { kind: ScheduleKind::Linear, train_steps: 1000, shift: Default::default() },
         prior: serde_json::json!({ "kind": "simplex", "embedding": "pad", "delta": 2.0, "sigma": 1.0 }),
         label_names: (0..k).map(|i| format!("mode{i}")).collect(),
         task: None,

@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::nn::ArchConfig;
 use crate::process::Prediction;
-use crate::schedule::ScheduleKind;
+use crate::schedule::{ScheduleKind, ShiftKind};
 use crate::tensor::Weights;
 
 pub use fixture::random_model;
@@ -41,6 +41,17 @@ pub const NORMALIZER_KINDS: [&str; 3] = ["identity", "standard", "minmax"];
 pub struct ScheduleMeta {
     pub kind: ScheduleKind,
     pub train_steps: usize,
+    /// How the mode shift grows (`dmc train --shift-schedule`); left out of the file for the
+    /// paper's `eta`, so files written before it existed read as before.
+    #[serde(default, skip_serializing_if = "ShiftKind::is_eta")]
+    pub shift: ShiftKind,
+}
+
+impl ScheduleMeta {
+    /// The schedule these fields describe.
+    pub fn build(&self) -> crate::error::Result<crate::schedule::Schedule> {
+        Ok(crate::schedule::Schedule::new(self.kind, self.train_steps)?.with_shift(self.shift))
+    }
 }
 
 /// The JSON stored under the safetensors metadata key `dmc` (SPEC §2).

@@ -145,7 +145,7 @@ impl ModelSpec {
         let dim = m.meta.arch.dim();
         Ok(Self {
             dim,
-            schedule: Schedule::new(m.meta.schedule.kind, m.meta.schedule.train_steps)?,
+            schedule: m.meta.schedule.build()?,
             prior: PriorTable {
                 k: m.prior.k,
                 dim,
