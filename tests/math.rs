@@ -5,7 +5,7 @@ use dmc::analytic::GaussianModes;
 use dmc::prior::{Prior, PriorSpec, SigmaChoice};
 use dmc::process::{self, reverse_plan, SamplerKind, StepCoeffs};
 use dmc::rng::{fill_normals, seed_key};
-use dmc::schedule::{Schedule, ScheduleKind, Spacing};
+use dmc::schedule::{Schedule, ScheduleKind, ShiftKind, Spacing};
 
 fn close(a: f64, b: f64, tol: f64) -> bool {
     (a - b).abs() <= tol * (1.0 + b.abs())
@@ -13,7 +13,13 @@ fn close(a: f64, b: f64, tol: f64) -> bool {
 
 #[test]
 fn lemma1_forward_iteration_matches_marginal() {
-    let sched = Schedule::new(ScheduleKind::Linear, 200).unwrap();
+    for shift in [ShiftKind::Eta, ShiftKind::Revert] {
+        lemma1_forward_iteration_matches_marginal_with(shift);
+    }
+}
+
+fn lemma1_forward_iteration_matches_marginal_with(shift: ShiftKind) {
+    let sched = Schedule::new(ScheduleKind::Linear, 200).unwrap().with_shift(shift);
     let (d, n) = (3usize, 40_000u64);
     let x0 = [0.8f64, -1.2, 0.3];
     let mu = [1.5f64, -2.0, 0.5];
@@ -42,12 +48,38 @@ fn lemma1_forward_iteration_matches_marginal() {
             let m = sums[c * d + j][0] / n as f64;
             let v = sums[c * d + j][1] / n as f64 - m * m;
             let se = (var / n as f64).sqrt();
-            assert!((m - mean).abs() < 5.0 * se, "t={t} dim {j}: mean {m} vs {mean}");
+            assert!((m - mean).abs() < 5.0 * se, "{shift:?} t={t} dim {j}: mean {m} vs {mean}");
             assert!((v - var).abs() < 5.0 * var * (2.0 / n as f64).sqrt(), "t={t} dim {j}: var {v} vs {var}");
         }
     }
     // at t = T the marginal mean is mu up to sqrt(abar_T) x_0
     assert!((sched.shift_fraction(200) - 1.0).abs() < 1e-15);
+    assert_eq!(sched.shift_fraction(0), 0.0);
+    match shift {
+        // the paper's shift: every step adds mu / eta_T
+        ShiftKind::Eta => (1..=200).for_each(|t| assert_eq!(sched.step_shift(t), 1.0 / sched.eta(200))),
+        // mean-reverting: a pull of 1 - sqrt(alpha_t) towards mu / (1 - a_T), and f_t monotone
+        ShiftKind::Revert => {
+            let a_max = sched.abar(200).sqrt();
+            for t in 1..=200 {
+                assert!(close(sched.step_shift(t), (1.0 - sched.alpha(t).sqrt()) / (1.0 - a_max), 1e-12));
+                assert!(sched.shift_fraction(t) > sched.shift_fraction(t - 1));
+                assert!(close(sched.shift_fraction(t), (1.0 - sched.abar(t).sqrt()) / (1.0 - a_max), 1e-15));
+            }
+        }
+    }
+}
+
+#[test]
+fn the_papers_shift_overshoots_the_mode_mean_and_revert_does_not() {
+    // eta_t / eta_T on the linear schedule peaks near 2 mid-chain (SPEC §1.1 as written)
+    let eta = Schedule::new(ScheduleKind::Linear, 1000).unwrap();
+    let peak = (0..=1000).map(|t| eta.shift_fraction(t)).fold(0.0, f64::max);
+    assert!(peak > 1.9 && peak < 2.1, "peak {peak}");
+    let revert = eta.clone().with_shift(ShiftKind::Revert);
+    assert!((0..=1000).all(|t| revert.shift_fraction(t) <= 1.0 + 1e-15));
+    // at the low-noise steps where a sample's shape is decided the shift is a few percent
+    assert!(revert.shift_fraction(70) < 0.04 && eta.shift_fraction(70) > 0.55);
 }
 
 /// The exact posterior q(x_s | x_t, x_0) by Gaussian conjugacy for the shifted process, 1-D.
@@ -61,12 +93,15 @@ fn bayes_posterior(
     sigma: f64,
 ) -> (f64, f64) {
     let (ab_t, ab_s) = (sched.abar(t), sched.abar(s));
-    let eta_t_max = sched.eta(sched.train_steps());
+    let f = |t: usize| match sched.shift() {
+        ShiftKind::Eta => sched.eta(t) / sched.eta(sched.train_steps()),
+        ShiftKind::Revert => (1.0 - sched.abar(t).sqrt()) / (1.0 - sched.abar(sched.train_steps()).sqrt()),
+    };
     // prior x_s | x_0
-    let (pm, pv) = (ab_s.sqrt() * x0 + sched.eta(s) / eta_t_max * mu, (1.0 - ab_s) * sigma * sigma);
+    let (pm, pv) = (ab_s.sqrt() * x0 + f(s) * mu, (1.0 - ab_s) * sigma * sigma);
     // likelihood x_t | x_s: composition of the one-step forward process from s+1 to t
     let a = (ab_t / ab_s).sqrt();
-    let shift = (sched.eta(t) - a * sched.eta(s)) / eta_t_max * mu;
+    let shift = (f(t) - a * f(s)) * mu;
     let lv = (1.0 - ab_t / ab_s) * sigma * sigma;
     let prec = 1.0 / pv + a * a / lv;
     ((pm / pv + a * (xt - shift) / lv) / prec, 1.0 / prec)
@@ -74,16 +109,21 @@ fn bayes_posterior(
 
 #[test]
 fn lemma2_reverse_equals_bayes_posterior() {
-    for kind in [ScheduleKind::Linear, ScheduleKind::Cosine] {
-        let sched = Schedule::new(kind, 1000).unwrap();
+    for (kind, shift) in [
+        (ScheduleKind::Linear, ShiftKind::Eta),
+        (ScheduleKind::Cosine, ShiftKind::Eta),
+        (ScheduleKind::Linear, ShiftKind::Revert),
+        (ScheduleKind::Cosine, ShiftKind::Revert),
+    ] {
+        let sched = Schedule::new(kind, 1000).unwrap().with_shift(shift);
         let (x0, xt, mu, sigma) = (0.37, -1.9, 2.3, 0.6);
         for (t, s) in [(2usize, 1usize), (10, 9), (500, 499), (1000, 999), (1000, 980), (731, 3)] {
             let c = StepCoeffs::ddpm(&sched, t, s);
             let mean = c.a_x0 * x0 + c.a_xt * xt + c.a_mu * mu;
             let (bm, bv) = bayes_posterior(&sched, t, s, x0, xt, mu, sigma);
-            assert!(close(mean, bm, 1e-10), "{kind:?} t={t} s={s}: mean {mean} vs {bm}");
+            assert!(close(mean, bm, 1e-10), "{kind:?} {shift:?} t={t} s={s}: mean {mean} vs {bm}");
             assert!(close(c.variance(sigma), bv, 1e-10), "{kind:?} t={t}: var {} vs {bv}", c.variance(sigma));
-            if s == t - 1 {
+            if s == t - 1 && shift == ShiftKind::Eta {
                 assert!(close(c.a_x0, sched.c0(t), 1e-12) && close(c.a_xt, sched.c1(t), 1e-12));
                 assert!(close(c.a_mu, sched.cmu(t), 1e-12));
                 // the paper's closed form of cmu (SPEC §1.3)
@@ -216,7 +256,8 @@ fn exact_denoiser_chain_reproduces_each_mode() {
         stds: vec![0.35, 0.45, 0.4],
         weights: vec![0.5, 0.3, 0.2],
     };
-    for delta in [4.0, 8.0] {
+    for (shift, delta) in [(ShiftKind::Eta, 4.0), (ShiftKind::Eta, 8.0), (ShiftKind::Revert, 8.0)] {
+        let sched = sched.clone().with_shift(shift);
         let mut spec = PriorSpec::new(3, 2, delta);
         spec.sigma = SigmaChoice::Given(0.5);
         let prior = Prior::build(&spec).unwrap();
@@ -231,7 +272,7 @@ fn exact_denoiser_chain_reproduces_each_mode() {
                 let (m, v) = run_chain(&sched, &prior, &data, &plan, mode, n);
                 let s2 = data.stds[mode].powi(2);
                 let vc = chain_variance(&sched, sampler, &ts, data.stds[mode], 0.5);
-                let what = format!("delta {delta} {sampler:?}/{steps} mode {mode}");
+                let what = format!("{shift:?} delta {delta} {sampler:?}/{steps} mode {mode}");
                 // Over all 1000 steps the sampler's own discretisation bias is small. Strided DDPM
                 // and few-step DDIM are biased for any correct implementation (ancestral steps drop
                 // Var(x_0 | x_t); DDIM's chords shrink the variance): there the exact per-sampler

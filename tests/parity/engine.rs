@@ -14,7 +14,7 @@ use dmc::guidance::{Classifier, Guidance};
 use dmc::nn::{ArchConfig, Denoiser, MlpConfig, TransformerConfig};
 use dmc::process::{reverse_plan, SamplerKind, StepCoeffs};
 use dmc::sampler::cpu::CpuBackend;
-use dmc::schedule::{Schedule, ScheduleKind, Spacing};
+use dmc::schedule::{Schedule, ScheduleKind, ShiftKind, Spacing};
 use dmc::tensor::Weights;
 use dmc::testing::tol;
 
@@ -305,7 +305,12 @@ pub fn sched() -> Schedule {
 }
 
 pub fn plan(kind: SamplerKind, steps: usize, eta: f64) -> Vec<StepCoeffs> {
-    let s = sched();
+    plan_with(kind, steps, eta, ShiftKind::Eta)
+}
+
+/// [`plan`] on the schedule whose mode shift grows as `shift` says.
+pub fn plan_with(kind: SamplerKind, steps: usize, eta: f64, shift: ShiftKind) -> Vec<StepCoeffs> {
+    let s = sched().with_shift(shift);
     let ts = s.timesteps(steps, Spacing::Trailing).unwrap();
     reverse_plan(&s, kind, &ts, eta).unwrap()
 }

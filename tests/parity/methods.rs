@@ -5,6 +5,7 @@
 
 use dmc::backend::{Chunk, PriorTable};
 use dmc::process::SamplerKind;
+use dmc::schedule::ShiftKind;
 use dmc::testing::tol;
 
 use crate::engine::*;
@@ -14,20 +15,23 @@ use crate::prediction::each_type;
 fn coupled(e: &Engine) {
     let mut r = Rand::new(fresh_seed("coupled"));
     // (arch, sampler, eta, context tokens, clip, run in f16 too: the f16 kernels are the f32 ones
-    // with f16 operands, so f16 runs one case per architecture)
+    // with f16 operands, so f16 runs one case per architecture; the mode shift's schedule)
     let cases = [
-        (mlp_arch(), SamplerKind::Ddpm, 0.0, 0, None, true),
-        (mlp_arch(), SamplerKind::Ddim, 0.0, 0, Some(2.0f32), false),
-        (tf_arch(true), SamplerKind::Ddpm, 0.0, 9, None, false),
-        (tf_arch(true), SamplerKind::Ddim, 0.5, 3, None, false),
-        (tf_arch(true), SamplerKind::Ddim, 0.5, 9, None, true),
-        (tf_arch(false), SamplerKind::Ddpm, 0.0, 0, None, true),
-        (tf_cond_arch(), SamplerKind::Ddim, 0.0, 0, None, false),
+        (mlp_arch(), SamplerKind::Ddpm, 0.0, 0, None, true, ShiftKind::Eta),
+        (mlp_arch(), SamplerKind::Ddim, 0.0, 0, Some(2.0f32), false, ShiftKind::Eta),
+        (tf_arch(true), SamplerKind::Ddpm, 0.0, 9, None, false, ShiftKind::Eta),
+        (tf_arch(true), SamplerKind::Ddim, 0.5, 3, None, false, ShiftKind::Eta),
+        (tf_arch(true), SamplerKind::Ddim, 0.5, 9, None, true, ShiftKind::Eta),
+        (tf_arch(false), SamplerKind::Ddpm, 0.0, 0, None, true, ShiftKind::Eta),
+        (tf_cond_arch(), SamplerKind::Ddim, 0.0, 0, None, false, ShiftKind::Eta),
         // DPM-Solver++ (SPEC §1.3a): the previous xhat_0 kept on the device
-        (mlp_arch(), SamplerKind::DpmPp2m, 0.0, 0, None, false),
-        (tf_arch(true), SamplerKind::DpmPp2mSde, 0.0, 9, Some(2.5), false),
+        (mlp_arch(), SamplerKind::DpmPp2m, 0.0, 0, None, false, ShiftKind::Eta),
+        (tf_arch(true), SamplerKind::DpmPp2mSde, 0.0, 9, Some(2.5), false, ShiftKind::Eta),
+        // the mean-reverting mode shift (`--shift-schedule revert`): other a_mu coefficients
+        (mlp_arch(), SamplerKind::Ddpm, 0.0, 0, None, true, ShiftKind::Revert),
+        (tf_arch(true), SamplerKind::DpmPp2m, 0.0, 9, None, false, ShiftKind::Revert),
     ];
-    for (arch, kind, eta, m, clip, f16) in cases {
+    for (arch, kind, eta, m, clip, f16, shift) in cases {
         if e.is_f16() && !f16 {
             continue;
         }
@@ -39,11 +43,11 @@ fn coupled(e: &Engine) {
         let mut reference = e.chain_reference(&arch, &w, tol::GPU_F32);
         let (rows, d) = (45, arch.dim());
         let pr = prior(&mut r, 3, d);
-        let pl = plan(kind, 12, eta);
+        let pl = plan_with(kind, 12, eta, shift);
         let job = dmc::backend::Job { clip_x0: clip, ..plain_job(&pl, &pr, r.word() as u64 | 1 << 40) };
         let inp = inputs(&mut r, &arch, rows, m, 3);
         let ch = chunk(&arch, &inp, 1_000_003);
-        let what = format!("coupled {arch:?} {kind:?} eta {eta} clip {clip:?}");
+        let what = format!("coupled {arch:?} {kind:?} eta {eta} clip {clip:?} {shift:?}");
         let (_, c) = run_and_compare(eng.as_mut(), reference.as_mut(), &job, &ch, d, &what);
         assert_eq!((c.forward_rows, c.backward_rows), ((rows * pl.len()) as u64, 0), "{what}: counters");
     }
