@@ -37,6 +37,25 @@ fn schedule_json_has_every_table() {
     assert_eq!(code, 0, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert_eq!(v["timesteps"].as_array().unwrap().len(), 7);
+    // the shift's fraction: eta_t / eta_T by default, (1 - a_t) / (1 - a_T) with revert
+    let f = |v: &serde_json::Value| -> Vec<f64> {
+        v["shift_fraction"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect()
+    };
+    let (eta_t, f_eta) = (v["eta"].as_array().unwrap().clone(), f(&v));
+    for (e, fe) in eta_t.iter().zip(&f_eta) {
+        assert!((fe - e.as_f64().unwrap() / eta_t[6].as_f64().unwrap()).abs() < 1e-15);
+    }
+    let (code, out, err) = dmc(&["schedule", "--train-steps", "7", "--shift-schedule", "revert", "--json"]);
+    assert_eq!(code, 0, "{err}");
+    let r: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(r["shift"], "revert");
+    let ab: Vec<f64> = r["alphas_cumprod"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+    for (t, fr) in f(&r).iter().enumerate() {
+        let want = (1.0 - ab[t].sqrt()) / (1.0 - ab[6].sqrt());
+        assert!((fr - want).abs() < 1e-12, "t {}: {fr} vs {want}", t + 1);
+    }
+    assert_ne!(r["cmu"], v["cmu"], "the shift changes cmu");
+    assert_eq!(r["c0"], v["c0"], "and nothing else");
 }
 
 #[test]

@@ -8,7 +8,7 @@ use serde_json::{json, Value};
 use crate::error::Result;
 use crate::model::LoadedModel;
 use crate::prior::{Embedding, Prior, PriorSpec, SigmaChoice, SigmaRule};
-use crate::schedule::{Schedule, ScheduleKind, Spacing};
+use crate::schedule::{Schedule, ScheduleKind, ShiftKind, Spacing};
 
 /// Prior flags shared by `dmc prior`, `dmc init` and `dmc train`.
 #[derive(Args, Debug, Clone)]
@@ -116,6 +116,10 @@ pub struct ScheduleCommand {
     /// Placement of the S sampling steps in 1..=T.
     #[arg(long, value_enum, default_value_t = Spacing::Trailing)]
     pub spacing: Spacing,
+    /// How the mode shift m_t = f_t mu grows: eta (the paper's, f_t = eta_t / eta_T) or revert
+    /// (mean-reverting, f_t = (1 - sqrt(abar_t)) / (1 - sqrt(abar_T))).
+    #[arg(long, value_enum, default_value_t = ShiftKind::Eta)]
+    pub shift_schedule: ShiftKind,
 }
 
 /// [`ScheduleCommand`] as a command line of its own (the Python package's `dmc.schedule`).
@@ -129,7 +133,7 @@ pub struct ScheduleCommandLine {
 impl ScheduleCommand {
     /// The schedule and its sampling timesteps (1-based).
     pub fn build(&self) -> Result<(Schedule, Vec<usize>)> {
-        let s = Schedule::new(self.schedule, self.train_steps)?;
+        let s = Schedule::new(self.schedule, self.train_steps)?.with_shift(self.shift_schedule);
         let ts = s.timesteps(self.steps.unwrap_or(s.train_steps()), self.spacing)?;
         Ok((s, ts))
     }
@@ -145,6 +149,8 @@ impl ScheduleCommand {
             "betas": col(&|t| s.beta(t)),
             "alphas_cumprod": col(&|t| s.abar(t)),
             "eta": col(&|t| s.eta(t)),
+            "shift": self.shift_schedule,
+            "shift_fraction": col(&|t| s.shift_fraction(t)),
             "c0": col(&|t| s.c0(t)),
             "c1": col(&|t| s.c1(t)),
             "cmu": col(&|t| s.cmu(t)),
