@@ -86,6 +86,7 @@ def schedule(
     schedule: Optional[Literal["linear", "cosine"]] = None,
     steps: Optional[int] = None,
     spacing: Optional[Literal["trailing", "leading", "linspace"]] = None,
+    shift_schedule: Optional[Literal["eta", "revert"]] = None,
 ) -> Dict[str, Any]:
     """A noise schedule's tables (lists indexed by t = 1..T) and its 1-based sampling
     ``timesteps``: the object ``dmc schedule --json`` prints."""

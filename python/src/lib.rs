@@ -140,8 +140,9 @@ fn prior<'py>(py: Python<'py>, kwargs: Option<&Bound<'py, PyDict>>) -> PyResult<
 }
 
 /// A noise schedule's tables, as `dmc schedule --json`: keyword arguments `train_steps`,
-/// `schedule`, `steps`, `spacing`. Returns a dict of lists indexed by t = 1..T (`betas`,
-/// `alphas_cumprod`, `eta`, `c0`, `c1`, `cmu`, `posterior_variance`) and the 1-based `timesteps`.
+/// `schedule`, `steps`, `spacing`, `shift_schedule`. Returns a dict of lists indexed by t = 1..T
+/// (`betas`, `alphas_cumprod`, `eta`, `shift_fraction`, `c0`, `c1`, `cmu`, `posterior_variance`),
+/// the shift's schedule (`shift`) and the 1-based `timesteps`.
 #[pyfunction]
 #[pyo3(signature = (**kwargs))]
 fn schedule<'py>(py: Python<'py>, kwargs: Option<&Bound<'py, PyDict>>) -> PyResult<Bound<'py, PyAny>> {

@@ -23,6 +23,9 @@ def test_prior_and_schedule_equal_the_cli_json(cli):
     assert got == cli_json(cli, "schedule", "--train-steps", "100", "--steps", "10", "--spacing", "leading",
                            "--schedule", "cosine")
     assert got["timesteps"] == sorted(got["timesteps"], reverse=True) and len(got["betas"]) == 100
+    revert = dmc.schedule(train_steps=100, shift_schedule="revert")
+    assert revert == cli_json(cli, "schedule", "--train-steps", "100", "--shift-schedule", "revert")
+    assert revert["shift"] == "revert" and max(revert["shift_fraction"]) <= 1.0 + 1e-15
 
 
 def test_prior_errors_raise():
