@@ -20,8 +20,13 @@ mkdir -p "$models"
 h=${HORIZON_PAPER:-384}
 DEFAULT_STEPS=3000
 . "$(dirname "$0")/paper-common.sh"
-train() { paper_train maze "$models" "$@"; }
-train maze-coupled
+# the maze recipe as it was when README's table was made: the paper's shift, at delta 3
+train() {
+  local name=$1
+  shift
+  paper_train maze "$models" "$name" --shift-schedule eta "$@"
+}
+train maze-coupled --delta 3
 for m in umaze medium large; do train "maze-$m" --objective unimodal --only-mode "$m"; done
 [ "$h" = 0 ] || train "maze$h-coupled" --horizon "$h" --delta 30 --sigma 1
 ev() {

@@ -30,8 +30,10 @@ pub struct Recipe {
 /// The recipe of a built-in task, if it has one.
 pub fn recipe(task: &str) -> Option<Recipe> {
     match task {
-        // 4 modes in 2-D: the prior is the square on the circle of radius 3 (sphere embedding),
-        // one corner per data quadrant; sigma 0.5 keeps the worst-pair Bayes error at 1e-5.
+        // 4 modes in 2-D: the prior is the square on the circle of radius 6 (sphere embedding),
+        // one corner per data quadrant, sigma 0.5. The mean-reverting shift (since 2026-12-21;
+        // before: the paper's shift at radius 3) takes the spurious rate from 1.30-1.49% to
+        // 0.94-1.07% (frequency-weighted, seeds 0-2), the unimodal model's level.
         "toy2d" => Some(Recipe {
             arch: ArchConfig::Mlp(MlpConfig {
                 dim: 2,
@@ -42,10 +44,10 @@ pub fn recipe(task: &str) -> Option<Recipe> {
                 cond_dim: None,
                 labels: None,
             }),
-            delta: 3.0,
+            delta: 6.0,
             sigma: 0.5,
             schedule: ScheduleKind::Linear,
-            shift: ShiftKind::Eta,
+            shift: ShiftKind::Revert,
             train_steps: 1000,
             data: 20_000,
             steps: 3000,
@@ -87,7 +89,9 @@ pub fn recipe(task: &str) -> Option<Recipe> {
             prediction: Prediction::X0,
         }),
         // 3 modes (mazes) in D = 6 H (H = 128 steps of [x, y, vx, vy, ux, uy]); the start and goal
-        // enter as a global condition of 4 numbers (cond_proj).
+        // enter as a global condition of 4 numbers (cond_proj). The mean-reverting shift at
+        // delta 6 (since 2026-12-21; before: the paper's at delta 3): wall crossings 7.6% ->
+        // 6.8% on README's 32 scenes and 10.5% -> 7.8% on 96 others.
         "maze" => Some(Recipe {
             arch: ArchConfig::Mlp(MlpConfig {
                 dim: 6 * 128,
@@ -98,10 +102,10 @@ pub fn recipe(task: &str) -> Option<Recipe> {
                 cond_dim: Some(4),
                 labels: None,
             }),
-            delta: 3.0,
+            delta: 6.0,
             sigma: 0.5,
             schedule: ScheduleKind::Linear,
-            shift: ShiftKind::Eta,
+            shift: ShiftKind::Revert,
             train_steps: 1000,
             data: 20_000,
             // 9000 (3000 until 2026-12-21): wall crossings 21.3% -> 7.6% on README's 32
