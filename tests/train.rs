@@ -361,8 +361,8 @@ fn toy2d_coupled_controls_every_mode_and_reproduces_it_as_unimodal_does_the_mixt
     }
     let recall_all = u["recall_all"].as_f64().unwrap();
     assert!(recall_all >= 0.85, "unimodal pooled recall {recall_all}");
-    // both put only a few percent outside the data's truncated support (README: coupling's rate
-    // is above the unimodal model's with v prediction, 1.5% against 0.9% at full budget)
+    // both put only a few percent outside the data's truncated support (README, at full budget:
+    // about 1% for both, coupling with its mean-reverting shift)
     let (sc, su) = (c["spurious_rate"].as_f64().unwrap(), u["spurious_rate"].as_f64().unwrap());
     eprintln!("spurious: coupled {sc}, unimodal {su}");
     assert!(sc < 0.05 && su < 0.05, "coupled spurious {sc}, unimodal {su}");
