@@ -18,7 +18,7 @@ use crate::error::{Error, Result};
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum ShiftKind {
-    /// The paper's Lemma 1 (SPEC §1.1): every forward step adds `mu_L / eta_T`, so
+    /// The paper's Lemma 1: every forward step adds `mu_L / eta_T`, so
     /// `f_t = eta_t / eta_T`. On the linear schedule this overshoots: `f_t` peaks at 2.09 (t = 412) in
     /// the middle of the chain and comes back to 1 at t = T.
     #[default]

@@ -70,7 +70,7 @@ pub struct Args {
     /// Min-SNR-gamma loss weighting (Hang et al. 2023): each row's loss is weighted by
     /// min(SNR_t, GAMMA) on the error of its clean prediction (normalised per prediction type),
     /// which damps the noisiest steps' gradients; 5 is the paper's choice; 0 weighs every step
-    /// alike (SPEC's loss) [default: 0].
+    /// alike (the paper's loss) [default: 0].
     #[arg(long, value_name = "GAMMA")]
     min_snr_gamma: Option<f64>,
     #[command(flatten)]
