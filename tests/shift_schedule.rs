@@ -63,16 +63,17 @@ fn cli_init_train_and_sample_use_the_shift_schedule() {
     assert_eq!(a.len(), b.len());
     assert_ne!(a, b, "a revert model must not sample as the eta model does");
     assert_eq!(b, sample("r.safetensors", "r2.npy"), "sampling is deterministic");
-    // training stores it, and the recipe's own (eta) when the flag is left out
+    // training stores it, and the recipe's own when the flag is left out (toy2d: revert)
     let train = |more: &[&str], out: &str| {
         let mut args = vec!["train", "--task", "toy2d", "-n", "400", "--hidden", "16", "--blocks", "1"];
         args.extend(["--steps", "4", "--batch-size", "32", "-o", out]);
         args.extend(more);
         ok(&args, p)
     };
-    train(&["--shift-schedule", "revert"], "tr.safetensors");
-    train(&[], "te.safetensors");
-    assert_eq!((read("tr.safetensors"), read("te.safetensors")), (ShiftKind::Revert, ShiftKind::Eta));
+    train(&["--shift-schedule", "eta"], "te.safetensors");
+    train(&[], "tr.safetensors");
+    assert_eq!((read("te.safetensors"), read("tr.safetensors")), (ShiftKind::Eta, ShiftKind::Revert));
+    assert_eq!(dmc::train::recipe::recipe("toy2d").unwrap().shift, ShiftKind::Revert);
     // a bad value is a usage error that names the choices, and writes nothing
     let (code, _, err) = dmc(
         &[
