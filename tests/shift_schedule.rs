@@ -75,22 +75,9 @@ fn cli_init_train_and_sample_use_the_shift_schedule() {
     assert_eq!((read("te.safetensors"), read("tr.safetensors")), (ShiftKind::Eta, ShiftKind::Revert));
     assert_eq!(dmc::train::recipe::recipe("toy2d").unwrap().shift, ShiftKind::Revert);
     // a bad value is a usage error that names the choices, and writes nothing
-    let (code, _, err) = dmc(
-        &[
-            "init",
-            "--arch",
-            "mlp",
-            "--dim",
-            "2",
-            "--modes",
-            "2",
-            "--shift-schedule",
-            "cosine",
-            "-o",
-            "b.safetensors",
-        ],
-        p,
-    );
+    let mut bad = vec!["init", "--arch", "mlp", "--dim", "2", "--modes", "2"];
+    bad.extend(["--shift-schedule", "cosine", "-o", "b.safetensors"]);
+    let (code, _, err) = dmc(&bad, p);
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("cosine") && err.contains("revert"), "{err}");
     assert!(!p.join("b.safetensors").exists());
