@@ -29,20 +29,49 @@ fn main() {
     let mut rng = PhiloxStream::new(11, 0);
     println!("{rows} held-out futures (seed 7), noise in normalised units");
     println!("{:<11} {:>6} {:>9} {:>9} {:>9}", "kind", "s", "off-road", "collision", "accuracy");
-    for kind in ["white", "yaw-bias", "accel-bias"] {
+    // The same errors on the states (speed, heading after each step), the controls' running sums.
+    let v0s: Vec<f64> = held.extra["v0"].1.iter().map(|&v| v as f64).collect();
+    let train_v0: Vec<f64> = train.extra["v0"].1.iter().map(|&v| v as f64).collect();
+    let states_of = |x: &[f32], v0: f64| -> Vec<f32> {
+        let (mut v, mut th) = (v0, 0.0);
+        x.chunks_exact(2).flat_map(|c| {
+            v += c[0] as f64 * 0.1;
+            th += c[1] as f64 * 0.1;
+            [v as f32, th as f32]
+        }).collect()
+    };
+    let controls_of = |s: &[f32], v0: f64| -> Vec<f32> {
+        let (mut v, mut th) = (v0, 0.0);
+        s.chunks_exact(2).flat_map(|c| {
+            let out = [((c[0] as f64 - v) / 0.1) as f32, ((c[1] as f64 - th) / 0.1) as f32];
+            (v, th) = (c[0] as f64, c[1] as f64);
+            out
+        }).collect()
+    };
+    let train_states: Vec<f32> =
+        train.x.chunks_exact(d).zip(&train_v0).flat_map(|(x, &v0)| states_of(x, v0)).collect();
+    let snorm = Normalizer::fit_standard(&train_states, d).unwrap();
+    for kind in ["white", "yaw-bias", "accel-bias", "state-white", "heading-bias", "speed-bias"] {
         for s in [0.0f32, 0.01, 0.02, 0.05, 0.1, 0.2] {
             let mut x = held.x.clone();
-            for row in x.chunks_exact_mut(d) {
+            for (row, &v0) in x.chunks_exact_mut(d).zip(&v0s) {
                 let (ba, bw) = (rng.normal() as f32, rng.normal() as f32);
-                for (j, v) in row.iter_mut().enumerate() {
+                let on_states = kind.starts_with("state") || kind.starts_with("heading") || kind.starts_with("speed");
+                let mut y = if on_states { states_of(row, v0) } else { row.to_vec() };
+                let scale = if on_states { &snorm.scale } else { &norm.scale };
+                for (j, v) in y.iter_mut().enumerate() {
                     let z = match kind {
-                        "white" => rng.normal() as f32,
-                        "yaw-bias" if j % 2 == 1 => bw,
-                        "accel-bias" if j % 2 == 0 => ba,
+                        "white" | "state-white" => rng.normal() as f32,
+                        "yaw-bias" | "heading-bias" if j % 2 == 1 => bw,
+                        "accel-bias" | "speed-bias" if j % 2 == 0 => ba,
                         _ => 0.0,
                     };
-                    *v += s * norm.scale[j] * z;
+                    *v += s * scale[j] * z;
                 }
+                if on_states {
+                    y = controls_of(&y, v0);
+                }
+                row.copy_from_slice(&y);
             }
             let m = task.score(&Samples { x: &x, requested: &held.labels, scenes: Some(&scenes) }, &held).unwrap();
             println!(
