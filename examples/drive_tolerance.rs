@@ -86,9 +86,12 @@ fn main() {
     let m = ModelFile::load(&path).unwrap().model;
     let net = Denoiser::<f32>::new(&m.meta.arch, &m.weights).unwrap();
     let sched = m.meta.schedule.build().unwrap();
+    // The model's own task (drive, drive-xy or drive-smooth): the same scenes, its sample.
+    let task = dmc::task::task_by_name(m.meta.task.as_deref().unwrap_or("drive")).unwrap();
+    let held = task.generate(rows, 7).unwrap();
     let (mm, c, ctx) = held.ctx.as_ref().expect("drive has context");
     let mask = held.ctx_mask.as_ref().expect("drive has a context mask");
-    println!("\none-step denoising by {path} ({} prediction)", m.meta.prediction.name());
+    println!("\none-step denoising by {path} ({}, {} prediction)", task.name(), m.meta.prediction.name());
     println!("{:>5} {:>9} {:>9} {:>9} {:>12}", "t", "off-road", "collision", "accuracy", "rms err (n)");
     for t in [1usize, 5, 10, 20, 50, 100, 200, 400, 700] {
         let mut out = vec![0f32; held.x.len()];
