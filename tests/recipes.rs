@@ -355,7 +355,10 @@ fn readme_recipes_are_the_code_recipes() {
                     task,
                     format!(
                         "{} steps of {} rows, AdamW lr {:e}, {} warm-up steps",
-                        r.steps, r.batch, o.lr, o.warmup
+                        thousands(r.steps),
+                        r.batch,
+                        o.lr,
+                        o.warmup
                     ),
                 );
                 has(task, format!("EMA {}", o.ema));

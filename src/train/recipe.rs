@@ -33,7 +33,9 @@ pub fn recipe(task: &str) -> Option<Recipe> {
         // 4 modes in 2-D: the prior is the square on the circle of radius 6 (sphere embedding),
         // one corner per data quadrant, sigma 0.5. The mean-reverting shift (since 2026-12-21;
         // before: the paper's shift at radius 3) takes the spurious rate from 1.30-1.49% to
-        // 0.94-1.07% (frequency-weighted, seeds 0-2), the unimodal model's level.
+        // 0.94-1.07% (frequency-weighted, seeds 0-2), the unimodal model's level. 10 000 steps
+        // (since 2026-12-22; before: 3000) bring the rare mode's minor axis from 1.20-1.35 to
+        // 1.13-1.17 times the data's on those seeds.
         "toy2d" => Some(Recipe {
             arch: ArchConfig::Mlp(MlpConfig {
                 dim: 2,
@@ -50,7 +52,7 @@ pub fn recipe(task: &str) -> Option<Recipe> {
             shift: ShiftKind::Revert,
             train_steps: 1000,
             data: 20_000,
-            steps: 3000,
+            steps: 10_000,
             batch: 512,
             optim: OptimConfig { lr: 4e-3, warmup: 200, ..Default::default() },
             prediction: Prediction::V,
