@@ -34,19 +34,23 @@ fn main() {
     let train_v0: Vec<f64> = train.extra["v0"].1.iter().map(|&v| v as f64).collect();
     let states_of = |x: &[f32], v0: f64| -> Vec<f32> {
         let (mut v, mut th) = (v0, 0.0);
-        x.chunks_exact(2).flat_map(|c| {
-            v += c[0] as f64 * 0.1;
-            th += c[1] as f64 * 0.1;
-            [v as f32, th as f32]
-        }).collect()
+        x.chunks_exact(2)
+            .flat_map(|c| {
+                v += c[0] as f64 * 0.1;
+                th += c[1] as f64 * 0.1;
+                [v as f32, th as f32]
+            })
+            .collect()
     };
     let controls_of = |s: &[f32], v0: f64| -> Vec<f32> {
         let (mut v, mut th) = (v0, 0.0);
-        s.chunks_exact(2).flat_map(|c| {
-            let out = [((c[0] as f64 - v) / 0.1) as f32, ((c[1] as f64 - th) / 0.1) as f32];
-            (v, th) = (c[0] as f64, c[1] as f64);
-            out
-        }).collect()
+        s.chunks_exact(2)
+            .flat_map(|c| {
+                let out = [((c[0] as f64 - v) / 0.1) as f32, ((c[1] as f64 - th) / 0.1) as f32];
+                (v, th) = (c[0] as f64, c[1] as f64);
+                out
+            })
+            .collect()
     };
     let train_states: Vec<f32> =
         train.x.chunks_exact(d).zip(&train_v0).flat_map(|(x, &v0)| states_of(x, v0)).collect();
@@ -56,7 +60,8 @@ fn main() {
             let mut x = held.x.clone();
             for (row, &v0) in x.chunks_exact_mut(d).zip(&v0s) {
                 let (ba, bw) = (rng.normal() as f32, rng.normal() as f32);
-                let on_states = kind.starts_with("state") || kind.starts_with("heading") || kind.starts_with("speed");
+                let on_states =
+                    kind.starts_with("state") || kind.starts_with("heading") || kind.starts_with("speed");
                 let mut y = if on_states { states_of(row, v0) } else { row.to_vec() };
                 let scale = if on_states { &snorm.scale } else { &norm.scale };
                 for (j, v) in y.iter_mut().enumerate() {
@@ -73,7 +78,9 @@ fn main() {
                 }
                 row.copy_from_slice(&y);
             }
-            let m = task.score(&Samples { x: &x, requested: &held.labels, scenes: Some(&scenes) }, &held).unwrap();
+            let m = task
+                .score(&Samples { x: &x, requested: &held.labels, scenes: Some(&scenes) }, &held)
+                .unwrap();
             println!(
                 "{kind:<11} {s:>6} {:>8.1}% {:>8.1}% {:>9.3}",
                 100.0 * m.extra["offroad_rate"],
@@ -103,7 +110,9 @@ fn main() {
             let eps: Vec<f32> = (0..d).map(|_| rng.normal() as f32).collect();
             let mut xt = vec![0f32; d];
             noise_to(&sched, t, &x0, m.prior.mean(l), sigma, &eps, &mut xt);
-            let scene = net.encode_context(&ctx[r * mm * c..(r + 1) * mm * c], &mask[r * mm..(r + 1) * mm], *mm).unwrap();
+            let scene = net
+                .encode_context(&ctx[r * mm * c..(r + 1) * mm * c], &mask[r * mm..(r + 1) * mm], *mm)
+                .unwrap();
             let extra = Extra { ctx: Some(&scene), ..Extra::default() };
             let mut f = net.forward_batch(&xt, 1, t, &extra);
             if let Some(conv) = m.meta.prediction.to_x0(&sched, t) {
@@ -113,7 +122,8 @@ fn main() {
             m.normalizer.denormalize_row(&mut f);
             out[r * d..(r + 1) * d].copy_from_slice(&f);
         }
-        let s = task.score(&Samples { x: &out, requested: &held.labels, scenes: Some(&scenes) }, &held).unwrap();
+        let s =
+            task.score(&Samples { x: &out, requested: &held.labels, scenes: Some(&scenes) }, &held).unwrap();
         println!(
             "{t:>5} {:>8.1}% {:>8.1}% {:>9.3} {:>12.4}",
             100.0 * s.extra["offroad_rate"],
