@@ -5,7 +5,10 @@
 //!
 //! Two kinds of error: `white` adds independent noise of scale s to every coordinate (a
 //! residual the network leaves in each control), `yaw-bias` adds one draw of scale s to all 80
-//! yaw rates of a path (a heading drift), `accel-bias` the same to the 80 accelerations.
+//! yaw rates of a path (a heading drift), `accel-bias` the same to the 80 accelerations. The
+//! `state-white`, `heading-bias` and `speed-bias` rows do the same to the path's states (speed
+//! and heading after each step, as the rollout gives them), normalised over the training data's
+//! states, and read the controls back by differencing.
 //!
 //! With a model (`... drive_tolerance ROWS MODEL`) it then measures where the model's own error
 //! lies: each held-out future is noised to step t of its mode's coupled process and denoised in
@@ -15,6 +18,7 @@ use dmc::model::{ModelFile, Normalizer};
 use dmc::nn::{Denoiser, Extra};
 use dmc::process::noise_to;
 use dmc::rng::PhiloxStream;
+use dmc::task::drive::dynamics::{rollout, DT};
 use dmc::task::{Drive, Samples, Task};
 
 fn main() {
@@ -33,20 +37,13 @@ fn main() {
     let v0s: Vec<f64> = held.extra["v0"].1.iter().map(|&v| v as f64).collect();
     let train_v0: Vec<f64> = train.extra["v0"].1.iter().map(|&v| v as f64).collect();
     let states_of = |x: &[f32], v0: f64| -> Vec<f32> {
-        let (mut v, mut th) = (v0, 0.0);
-        x.chunks_exact(2)
-            .flat_map(|c| {
-                v += c[0] as f64 * 0.1;
-                th += c[1] as f64 * 0.1;
-                [v as f32, th as f32]
-            })
-            .collect()
+        rollout(x, v0).iter().skip(1).flat_map(|s| [s.v as f32, s.theta as f32]).collect()
     };
     let controls_of = |s: &[f32], v0: f64| -> Vec<f32> {
         let (mut v, mut th) = (v0, 0.0);
         s.chunks_exact(2)
             .flat_map(|c| {
-                let out = [((c[0] as f64 - v) / 0.1) as f32, ((c[1] as f64 - th) / 0.1) as f32];
+                let out = [((c[0] as f64 - v) / DT) as f32, ((c[1] as f64 - th) / DT) as f32];
                 (v, th) = (c[0] as f64, c[1] as f64);
                 out
             })
@@ -56,14 +53,13 @@ fn main() {
         train.x.chunks_exact(d).zip(&train_v0).flat_map(|(x, &v0)| states_of(x, v0)).collect();
     let snorm = Normalizer::fit_standard(&train_states, d).unwrap();
     for kind in ["white", "yaw-bias", "accel-bias", "state-white", "heading-bias", "speed-bias"] {
+        let on_states = matches!(kind, "state-white" | "heading-bias" | "speed-bias");
+        let scale = if on_states { &snorm.scale } else { &norm.scale };
         for s in [0.0f32, 0.01, 0.02, 0.05, 0.1, 0.2] {
             let mut x = held.x.clone();
             for (row, &v0) in x.chunks_exact_mut(d).zip(&v0s) {
                 let (ba, bw) = (rng.normal() as f32, rng.normal() as f32);
-                let on_states =
-                    kind.starts_with("state") || kind.starts_with("heading") || kind.starts_with("speed");
                 let mut y = if on_states { states_of(row, v0) } else { row.to_vec() };
-                let scale = if on_states { &snorm.scale } else { &norm.scale };
                 for (j, v) in y.iter_mut().enumerate() {
                     let z = match kind {
                         "white" | "state-white" => rng.normal() as f32,
@@ -100,20 +96,24 @@ fn main() {
     let mask = held.ctx_mask.as_ref().expect("drive has a context mask");
     println!("\none-step denoising by {path} ({}, {} prediction)", task.name(), m.meta.prediction.name());
     println!("{:>5} {:>9} {:>9} {:>9} {:>12}", "t", "off-road", "collision", "accuracy", "rms err (n)");
+    // each scene's context is encoded once and reused at every t
+    let encoded: Vec<_> = (0..rows)
+        .map(|r| {
+            net.encode_context(&ctx[r * mm * c..(r + 1) * mm * c], &mask[r * mm..(r + 1) * mm], *mm).unwrap()
+        })
+        .collect();
     for t in [1usize, 5, 10, 20, 50, 100, 200, 400, 700] {
         let mut out = vec![0f32; held.x.len()];
         let mut err2 = 0f64;
         for r in 0..rows {
-            let (l, sigma) = (held.labels[r] as usize, m.prior.sigmas[held.labels[r] as usize]);
+            let l = held.labels[r] as usize;
+            let sigma = m.prior.sigmas[l];
             let mut x0 = held.x[r * d..(r + 1) * d].to_vec();
             m.normalizer.normalize_row(&mut x0);
             let eps: Vec<f32> = (0..d).map(|_| rng.normal() as f32).collect();
             let mut xt = vec![0f32; d];
             noise_to(&sched, t, &x0, m.prior.mean(l), sigma, &eps, &mut xt);
-            let scene = net
-                .encode_context(&ctx[r * mm * c..(r + 1) * mm * c], &mask[r * mm..(r + 1) * mm], *mm)
-                .unwrap();
-            let extra = Extra { ctx: Some(&scene), ..Extra::default() };
+            let extra = Extra { ctx: Some(&encoded[r]), ..Extra::default() };
             let mut f = net.forward_batch(&xt, 1, t, &extra);
             if let Some(conv) = m.meta.prediction.to_x0(&sched, t) {
                 conv.apply(&xt, m.prior.mean(l), sigma, &mut f);
