@@ -44,6 +44,18 @@ fn drive_recipe_trains_a_context_transformer_that_samples_dmc_data_scenes() {
     );
     let v = json(&out);
     assert_eq!(v["steps"], 3, "{v}");
+    // the recipe's state loss is on, and stays an x0 network's: `--prediction v` trains without it
+    let state_loss = |file: &str| {
+        let m = dmc::model::ModelFile::load(&p.join(file)).unwrap();
+        m.model.meta.training.unwrap()["config"]["state_loss"].as_f64().unwrap_or(0.0)
+    };
+    assert_eq!(state_loss("d.safetensors"), dmc::train::recipe::recipe("drive").unwrap().state_loss);
+    assert!(state_loss("d.safetensors") > 0.0);
+    let tiny = ["train", "--task", "drive", "-n", "400", "--steps", "1", "--batch-size", "4"];
+    ok(&[&tiny[..], &["--prediction", "v", "-o", "v.safetensors"]].concat(), p);
+    assert_eq!(state_loss("v.safetensors"), 0.0);
+    ok(&[&tiny[..], &["--state-loss", "0", "-o", "z.safetensors"]].concat(), p);
+    assert_eq!(state_loss("z.safetensors"), 0.0);
     // scene files of any size (modes may be missing from a handful of scenes)
     ok(&["data", "--task", "drive", "-n", "3", "--seed", "5", "-o", "scenes.safetensors"], p);
     let out = ok(
@@ -346,6 +358,7 @@ fn readme_recipes_are_the_code_recipes() {
         );
         match (task, &r.arch) {
             ("toy2d", ArchConfig::Mlp(c)) => {
+                assert_eq!(r.state_loss, 0.0, "README: toy2d has no state loss");
                 has(task, format!("mlp D={}, H={}, {} blocks", c.dim, c.hidden, c.blocks));
                 has(task, format!("radius delta = {}", r.delta));
                 has(task, format!("sigma = {}", r.sigma));
@@ -389,8 +402,10 @@ fn readme_recipes_are_the_code_recipes() {
                         r.steps, r.batch, o.lr, o.warmup
                     ),
                 );
+                has(task, format!("with the state loss (`--state-loss {}`", r.state_loss));
             }
             ("maze", ArchConfig::Mlp(c)) => {
+                assert_eq!(r.state_loss, 0.0, "README: maze has no state loss");
                 has(task, format!("{} windows of H = {} steps", thousands(r.data), c.dim / 6));
                 has(task, format!("(D = {})", c.dim));
                 has(task, format!("mlp, hidden {}, {} blocks, cond_proj", c.hidden, c.blocks));

@@ -64,7 +64,7 @@ pub struct Args {
     /// Weight W of the task's state loss added to the denoising loss (needs --task and
     /// --prediction x0): drive, W times the mean squared distance (m^2) between the path
     /// rolled out from the network's xhat_0 and the data's path; 0 trains without it
-    /// [default: 0].
+    /// [default: the recipe's for an x0 network (drive: 1), else 0].
     #[arg(long, value_name = "W")]
     state_loss: Option<f64>,
     /// Min-SNR-gamma loss weighting (Hang et al. 2023): each row's loss is weighted by
@@ -288,6 +288,10 @@ pub fn run(a: Args) -> Result<()> {
         ema: a.ema.unwrap_or(base.ema),
         ..base
     };
+    let prediction = a.prediction.or(rec.as_ref().map(|r| r.prediction)).unwrap_or_default();
+    // the recipe's state loss is an x0 network's: `--prediction v` on drive trains without it
+    let recipe_state_loss = rec.as_ref().filter(|_| prediction == Prediction::X0).map(|r| r.state_loss);
+    let state_loss = a.state_loss.or(recipe_state_loss).unwrap_or(0.0);
     let cfg = TrainConfig {
         objective: a.objective,
         steps: a.steps.or(rec.as_ref().map(|r| r.steps)).unwrap_or(3000),
@@ -295,8 +299,8 @@ pub fn run(a: Args) -> Result<()> {
         optim,
         label_dropout: a.label_dropout,
         seed: a.seed,
-        prediction: a.prediction.or(rec.as_ref().map(|r| r.prediction)).unwrap_or_default(),
-        state_loss: a.state_loss.unwrap_or(0.0),
+        prediction,
+        state_loss,
         min_snr_gamma: a.min_snr_gamma.unwrap_or(0.0),
     };
     // the unimodal and conditional objectives train against N(0, I); the stored prior says so

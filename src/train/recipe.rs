@@ -25,6 +25,8 @@ pub struct Recipe {
     pub optim: OptimConfig,
     /// What the network predicts (SPEC §1.4a).
     pub prediction: Prediction,
+    /// Weight of the task's state loss (`--state-loss`), used when the network predicts `x0`.
+    pub state_loss: f64,
 }
 
 /// The recipe of a built-in task, if it has one.
@@ -56,6 +58,7 @@ pub fn recipe(task: &str) -> Option<Recipe> {
             batch: 512,
             optim: OptimConfig { lr: 4e-3, warmup: 200, ..Default::default() },
             prediction: Prediction::V,
+            state_loss: 0.0,
         }),
         // 9 modes in D = 160 (80 x [acceleration, yaw rate]): pad embedding, one axis per mode, so
         // every pair of means is delta * sqrt(2) apart; sigma 0.5 keeps the pairwise Bayes error
@@ -89,6 +92,9 @@ pub fn recipe(task: &str) -> Option<Recipe> {
             // scenes and 45.0% -> 39.5% on 96 others, at the same budget
             optim: OptimConfig { lr: 2e-3, warmup: 200, ..Default::default() },
             prediction: Prediction::X0,
+            // 1 (0 until 2026-12-22): collisions 25.5% -> 19.9% on README's 32 evaluation
+            // scenes, off-road 39.5% -> 30.6% on 96 others (32.2% -> 32.4% on the 32)
+            state_loss: if task == "drive" { 1.0 } else { 0.0 },
         }),
         // 3 modes (mazes) in D = 6 H (H = 128 steps of [x, y, vx, vy, ux, uy]); the start and goal
         // enter as a global condition of 4 numbers (cond_proj). The mean-reverting shift at
@@ -116,6 +122,7 @@ pub fn recipe(task: &str) -> Option<Recipe> {
             batch: 256,
             optim: OptimConfig { lr: 2e-3, warmup: 200, ..Default::default() },
             prediction: Prediction::X0,
+            state_loss: 0.0,
         }),
         _ => None,
     }
