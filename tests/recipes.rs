@@ -46,7 +46,7 @@ fn drive_recipe_trains_a_context_transformer_that_samples_dmc_data_scenes() {
     assert_eq!(v["steps"], 3, "{v}");
     // the recipe's state loss is on, and stays an x0 network's: `--prediction v` trains without it
     let state_loss = |file: &str| {
-        let m = dmc::model::ModelFile::load(&p.join(file)).unwrap();
+        let m = dmc::model::ModelFile::load(p.join(file)).unwrap();
         m.model.meta.training.unwrap()["config"]["state_loss"].as_f64().unwrap_or(0.0)
     };
     assert_eq!(state_loss("d.safetensors"), dmc::train::recipe::recipe("drive").unwrap().state_loss);
