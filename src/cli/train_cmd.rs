@@ -289,9 +289,7 @@ pub fn run(a: Args) -> Result<()> {
         ..base
     };
     let prediction = a.prediction.or(rec.as_ref().map(|r| r.prediction)).unwrap_or_default();
-    // the recipe's state loss is an x0 network's: `--prediction v` on drive trains without it
-    let recipe_state_loss = rec.as_ref().filter(|_| prediction == Prediction::X0).map(|r| r.state_loss);
-    let state_loss = a.state_loss.or(recipe_state_loss).unwrap_or(0.0);
+    let state_loss = a.state_loss.or(rec.as_ref().map(|r| r.state_loss_for(prediction))).unwrap_or(0.0);
     let cfg = TrainConfig {
         objective: a.objective,
         steps: a.steps.or(rec.as_ref().map(|r| r.steps)).unwrap_or(3000),

@@ -25,8 +25,22 @@ pub struct Recipe {
     pub optim: OptimConfig,
     /// What the network predicts (SPEC §1.4a).
     pub prediction: Prediction,
-    /// Weight of the task's state loss (`--state-loss`), used when the network predicts `x0`.
+    /// Weight of the task's state loss (`--state-loss`) for an `x0` network; see
+    /// [`Recipe::state_loss_for`].
     pub state_loss: f64,
+}
+
+impl Recipe {
+    /// The state loss a network predicting `p` trains with by default: the recipe's for `x0`,
+    /// else 0 (the loss reads the network's output as `xhat_0`, so `--prediction v` on drive
+    /// trains without it).
+    pub fn state_loss_for(&self, p: Prediction) -> f64 {
+        if p == Prediction::X0 {
+            self.state_loss
+        } else {
+            0.0
+        }
+    }
 }
 
 /// The recipe of a built-in task, if it has one.
