@@ -42,11 +42,21 @@ pub mod tol {
     pub const GPU_F16: f64 = 1e-2;
     /// GPU f16 whole reverse chains (12 steps): each step's f16 network error feeds the next.
     pub const GPU_F16_CHAIN: f64 = 2e-2;
-    /// GPU f32 chains against the CPU engine where classifier guidance amplifies rounding: a noise
-    /// network's DDPM guided moves feed the VJP's rounding back into x twice per move (two
-    /// iterations) and its conversion multiplies `x_t` by `1 / a_t` (up to 12 in the tested
-    /// window); measured up to 1.3e-4.
-    pub const GPU_F32_GUIDED_EPS: f64 = 10.0 * GPU_F32;
+    /// The relative perturbation of every weight that measures a chain's own conditioning (about
+    /// f32's unit roundoff, 6e-8): how far the CPU engine moves under it is how far any two
+    /// correct f32 engines may be apart.
+    pub const PERTURB: f64 = 1e-7;
+    /// GPU f32 chains against the CPU engine where the chain amplifies rounding (classifier
+    /// guidance: the VJP fed back into x, a confident surrogate's gradient, a noise or velocity
+    /// network's conversion by `1 / a_t`, up to 12 in the tested window): held to this many times what [`PERTURB`] moves the
+    /// CPU engine, and never less than [`GPU_F32`]. Measured over 426 guided chains (10 seeds):
+    /// the GPU's error was at most 4.6 times the conditioning, and at most 3.1 times where the
+    /// conditioning passed 1e-5 (eps DDPM CG, 1.8e-3 against a conditioning of 2.9e-3 on the seed
+    /// that failed a fixed 1e-3).
+    pub const GPU_F32_CONDITIONED: f64 = 10.0;
+    /// A chain that [`PERTURB`] moves further than this is too ill-conditioned to tell engines
+    /// apart on: the test's job is wrong, not the engine.
+    pub const ILL_CONDITIONED: f64 = 1e-2;
     /// One GPU prior draw or reverse move against `process::reverse_step` in f32 from the same
     /// state: a few f32 roundings and the device's own `log`, `sqrt` and `cos`.
     pub const GPU_MOVE: f64 = 1e-5;

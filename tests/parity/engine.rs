@@ -153,6 +153,53 @@ pub fn run_and_compare(
     (got, gc)
 }
 
+/// How far the CPU engine's run of `job` moves when every weight is scaled by
+/// `1 + tol::PERTURB * n` (`n` standard normal; the larger of two such draws): the job's own
+/// conditioning, the distance two correct f32 engines may be apart on it. Fails when the job is
+/// too ill-conditioned to compare engines on (`tol::ILL_CONDITIONED`).
+pub fn conditioning(arch: &ArchConfig, w: &Weights, job: &Job, ch: &Chunk, d: usize, what: &str) -> f64 {
+    let mut r = Rand::new(0xc0d1);
+    let (a, _) = run_on(&mut cpu_backend(arch, w), job, ch, d);
+    let a = f64s(&a);
+    let mut c = 0.0f64;
+    for _ in 0..2 {
+        let mut moved = w.clone();
+        for t in moved.values_mut() {
+            for x in t.data.iter_mut() {
+                *x *= 1.0 + (tol::PERTURB as f32) * r.normal();
+            }
+        }
+        let (b, _) = run_on(&mut cpu_backend(arch, &moved), job, ch, d);
+        c = c.max(rel_err(&b, &a));
+    }
+    eprintln!("{what}: conditioning {c:.2e}");
+    assert!(
+        c <= tol::ILL_CONDITIONED,
+        "{what}: a {:.0e} perturbation of the weights moves the chain {c}",
+        tol::PERTURB
+    );
+    c
+}
+
+/// The reference for a guided chain (classifier guidance amplifies rounding): the CPU engine,
+/// held to `tol::GPU_F32_CONDITIONED` times the job's [`conditioning`] and never less than
+/// `tol::GPU_F32`; `None` on the CPU engine.
+pub fn conditioned_reference(
+    e: &Engine,
+    arch: &ArchConfig,
+    w: &Weights,
+    job: &Job,
+    ch: &Chunk,
+    d: usize,
+    what: &str,
+) -> Option<(Box<dyn Backend>, f64)> {
+    if !e.is_gpu() {
+        return None;
+    }
+    let c = conditioning(arch, w, job, ch, d, what);
+    e.chain_reference(arch, w, (tol::GPU_F32_CONDITIONED * c).max(tol::GPU_F32))
+}
+
 // ---- networks ----
 
 pub fn mlp_arch() -> ArchConfig {

@@ -36,7 +36,6 @@ fn cg(e: &Engine) {
     for ((name, arch, cls, k, rows, m, steps, window), cfg, per_scene) in cases {
         let w = random_weights(&arch, r.word() as u64);
         let mut eng = e.backend(&arch, &w);
-        let mut reference = e.chain_reference(&arch, &w, tol::GPU_F32);
         let d = arch.dim();
         let norm = Normalizer {
             shift: (0..d).map(|i| 0.3 - 0.1 * (i % 5) as f32).collect(),
@@ -61,6 +60,10 @@ fn cg(e: &Engine) {
                 };
                 let job = Job { guidance: Some(&g), ..unguided };
                 let what = format!("cg {name} iters {iters} eta {scale}");
+                // drive's surrogate is a confident classifier: through two iterations per move
+                // some random networks amplify f32 rounding past 1e-4 (3.4e-4 for seed 32), so
+                // the engines are held to the chain's own conditioning
+                let mut reference = conditioned_reference(e, &arch, &w, &job, &ch, d, &what);
                 let (got, gc) = run_and_compare(eng.as_mut(), reference.as_mut(), &job, &ch, d, &what);
                 let passes = if cfg.is_some() { 2 } else { 1 };
                 let fwd = rows * (passes * (pl.len() - guided) + iters * guided);

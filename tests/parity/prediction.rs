@@ -67,13 +67,13 @@ pub fn each_type(e: &Engine, method: &str, cases: &[Case]) {
                     inpaint: inpaint.then_some(&ip),
                     to_x0: Some(&conv),
                 };
-                let f32_tol = if pred == Prediction::Eps && cg && kind == SamplerKind::Ddpm {
-                    tol::GPU_F32_GUIDED_EPS
-                } else {
-                    tol::GPU_F32
-                };
-                let mut reference = e.chain_reference(&arch, &w, f32_tol);
                 let what = format!("{pred:?} {name} {case}");
+                // guided chains amplify rounding as far as their own conditioning says
+                let mut reference = if cg {
+                    conditioned_reference(e, &arch, &w, &job, &ch, d, &what)
+                } else {
+                    e.chain_reference(&arch, &w, tol::GPU_F32)
+                };
                 let (got, _) = run_and_compare(eng.as_mut(), reference.as_mut(), &job, &ch, d, &what);
                 // the effects, on the CPU engine (a GPU engine's reference: its guided runs cost
                 // a host round trip per move, and parity above ties it to the CPU's)
