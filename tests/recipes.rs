@@ -493,13 +493,14 @@ fn a_transformer_trains_on_maze_with_the_condition_on_its_time_token() {
     assert!(json(&out)["metrics"]["extra"]["wall_cross"].is_number(), "{out}");
 }
 
-/// `drive-xy` and `drive-smooth` end to end at a tiny budget: the drive recipe's network trains
-/// on the path representations and `dmc eval` scores and plots them with drive's metrics.
+/// `drive-xy`, `drive-smooth` and `drive-states` end to end at a tiny budget: the drive recipe's
+/// network trains on the other representations and `dmc eval` scores and plots them with
+/// drive's metrics.
 #[test]
 fn the_path_representations_of_drive_train_and_evaluate() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path();
-    for task in ["drive-xy", "drive-smooth"] {
+    for task in ["drive-xy", "drive-smooth", "drive-states"] {
         let model = format!("{task}.safetensors");
         let plot = format!("{task}.png");
         let out = ok(

@@ -560,3 +560,78 @@ fn drive_smooth_is_drive_with_the_path_in_a_smooth_basis() {
         }
     }
 }
+
+/// `drive-states` (issue #12): the sample is the rolled-out speed changes and headings. Its data
+/// read back to the reference paths; the states of any controls read back to controls with the
+/// same rollout (a stop included); the surrogate and the state loss read the states through the
+/// linear differencing, so on the data they equal the controls' values, and their gradients match
+/// central differences.
+#[test]
+fn drive_states_is_drive_with_the_rolled_out_states_as_the_sample() {
+    let (c, s) = (Drive::new(), Drive::states());
+    let (dc, ds, _) = reads_back_as_drive(&s, "drive-states", 300, 6, 1e-3);
+    // hand-made controls that brake to a stop and then turn and accelerate
+    let mut stop = constant(-3.0, 0.1);
+    for t in 40..STEPS {
+        stop[2 * t] = 1.0;
+        stop[2 * t + 1] = -0.2;
+    }
+    for (x, v0) in [(&stop, 6.0), (&constant(0.5, yaw_for(1.0)), 4.0)] {
+        let st = dynamics::states_of_controls(x, v0);
+        let want = rollout(x, v0);
+        let back = rollout(&dynamics::controls_of_states(&st, v0), v0);
+        for (t, (a, b)) in want.iter().zip(&back).enumerate() {
+            assert!((a.v - b.v).abs() < 1e-9 && (a.theta - b.theta).abs() < 1e-9, "step {t}: {a:?} vs {b:?}");
+            assert!((a.p[0] - b.p[0]).abs() < 1e-9 && (a.p[1] - b.p[1]).abs() < 1e-9, "step {t}");
+        }
+        assert_eq!(label(&dynamics::controls_of_states(&st, v0), Some(v0)), label(x, Some(v0)));
+    }
+    for r in [0, 3, 17, 40] {
+        let (xc, xs) = (dc.row(r), ds.row(r));
+        let ctx = ds.row_context(r);
+        assert_eq!(s.label(xs, ctx), c.label(xc, dc.row_context(r)), "row {r}");
+        let x: Vec<f64> = xs.iter().map(|&v| v as f64).collect();
+        let c64: Vec<f64> = xc.iter().map(|&v| v as f64).collect();
+        let v0 = dc.row_context(r).extra("v0").unwrap()[0] as f64;
+        let clamps = (summary(&c64, Some(v0)).1 - summary(&c64, None).1).abs() > 1e-9;
+        for target in [0, 4, 8] {
+            let (lp, g) = s.soft_log_posterior(&x, target, ctx);
+            if !clamps {
+                let (lc, _) = c.soft_log_posterior(&c64, target, dc.row_context(r));
+                assert!((lp - lc).abs() <= 1e-3 * (1.0 + lc.abs()), "row {r} target {target}: {lp} vs {lc}");
+            }
+            for i in [0, 1, 2, 77, 158, 159] {
+                let h = 1e-5;
+                let (mut a, mut b) = (x.clone(), x.clone());
+                a[i] += h;
+                b[i] -= h;
+                let fd = (s.soft_log_posterior(&a, target, ctx).0 - s.soft_log_posterior(&b, target, ctx).0)
+                    / (2.0 * h);
+                assert!(
+                    (fd - g[i]).abs() <= 1e-4 * (1.0 + fd.abs()),
+                    "row {r} target {target} i {i}: {fd} vs {}",
+                    g[i]
+                );
+            }
+        }
+        // the state loss: 0 on the row itself, and a moved row's gradient by central differences
+        let mut g = vec![0.0; DIM];
+        assert!(s.state_loss(&x, &x, ctx, &mut g).unwrap().abs() < 1e-12, "row {r}");
+        let moved: Vec<f64> = x.iter().enumerate().map(|(i, &v)| v + 0.02 * ((i % 7) as f64 - 3.0)).collect();
+        let loss = |y: &[f64]| s.state_loss(y, &x, ctx, &mut vec![0.0; DIM]).unwrap();
+        s.state_loss(&moved, &x, ctx, &mut g).unwrap();
+        assert!(loss(&moved) > 0.0);
+        for i in [0, 1, 40, 81, 159] {
+            let h = 1e-6;
+            let (mut a, mut b) = (moved.clone(), moved.clone());
+            a[i] += h;
+            b[i] -= h;
+            let fd = (loss(&a) - loss(&b)) / (2.0 * h);
+            assert!(
+                (fd - g[i]).abs() <= 1e-4 * (1.0 + fd.abs()),
+                "state loss row {r} i {i}: {fd} vs {}",
+                g[i]
+            );
+        }
+    }
+}

@@ -6,7 +6,8 @@ use dmc::Result;
 
 #[derive(ClapArgs, Debug)]
 pub struct Args {
-    /// Built-in task (toy2d, maze, drive).
+    /// Built-in task (toy2d, maze, drive, or drive's other representations drive-xy,
+    /// drive-smooth, drive-states).
     #[arg(long)]
     task: String,
     /// Number of samples.

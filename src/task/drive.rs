@@ -115,6 +115,11 @@ pub enum Representation {
     /// Task `drive-smooth`: the path in the smooth orthonormal basis of [`basis`], so that a
     /// model's error is smooth along the path as well.
     Smooth,
+    /// Task `drive-states`: the states `[dv_1, theta_1, ..., dv_80, theta_80]` the controls roll
+    /// out to (speed change from `v0` and heading after each step,
+    /// [`dynamics::states_of_controls`]), read back by differencing. The heading a path must get
+    /// right to about a degree is then a coordinate of the sample, not a sum of 80.
+    States,
 }
 
 impl Default for Drive {
@@ -158,11 +163,14 @@ pub fn scene_of(data: &Dataset, row: usize) -> Result<Scene> {
     // The stored reference must be the regenerated one (it would not be on a platform whose
     // libm rounds differently enough to flip one of the generator's decisions).
     // (The row holds the controls, or for drive-xy their rolled-out positions, or for
-    // drive-smooth those positions' coefficients.)
+    // drive-smooth those positions' coefficients, or for drive-states their states.)
     let matches = |x: &[f32]| {
         scene.controls == x || {
             let xy = reference_xy(&scene.controls, scene.v0);
-            xy == x || basis::coefficients_of_positions(&xy).iter().zip(x).all(|(&c, &v)| c as f32 == v)
+            let same = |v: Vec<f64>| v.iter().zip(x).all(|(&c, &v)| c as f32 == v);
+            xy == x
+                || same(basis::coefficients_of_positions(&xy))
+                || same(dynamics::states_of_controls(&scene.controls, scene.v0))
         }
     };
     if data.dim == DIM && !matches(data.row(row)) {
@@ -330,11 +338,17 @@ impl Drive {
         Self { repr: Representation::Smooth, ..Self::default() }
     }
 
+    /// `drive-states`: the same scenes, labels and metrics, the sample the rolled-out speed
+    /// changes and headings.
+    pub fn states() -> Self {
+        Self { repr: Representation::States, ..Self::default() }
+    }
+
     /// The path's positions `[x_1, y_1, ...]` of sample `x`, for the representations that
     /// hold a path (None for controls).
     fn path<'x>(&self, x: &'x [f32]) -> Option<Cow<'x, [f32]>> {
         match self.repr {
-            Representation::Controls => None,
+            Representation::Controls | Representation::States => None,
             Representation::Positions => Some(Cow::Borrowed(&x[..DIM])),
             Representation::Smooth => Some(Cow::Owned(
                 basis::positions_of_coefficients(&x[..DIM]).into_iter().map(|v| v as f32).collect(),
@@ -342,8 +356,11 @@ impl Drive {
         }
     }
 
-    /// The controls of sample `x` (itself, or read back from its path).
+    /// The controls of sample `x` (itself, or read back from its path or states).
     fn controls<'x>(&self, x: &'x [f32], v0: f64) -> Cow<'x, [f32]> {
+        if self.repr == Representation::States {
+            return Cow::Owned(dynamics::controls_of_states(x, v0).into_iter().map(|v| v as f32).collect());
+        }
         match self.path(x) {
             Some(xy) => {
                 Cow::Owned(dynamics::controls_of_positions(&xy, v0).into_iter().map(|v| v as f32).collect())
@@ -379,6 +396,7 @@ impl Task for Drive {
             Representation::Controls => "drive",
             Representation::Positions => "drive-xy",
             Representation::Smooth => "drive-smooth",
+            Representation::States => "drive-states",
         }
     }
 
@@ -433,6 +451,9 @@ impl Task for Drive {
                 Representation::Smooth => {
                     x.extend(basis::coefficients_of_positions(&xy).into_iter().map(|v| v as f32))
                 }
+                Representation::States => x.extend(
+                    dynamics::states_of_controls(&scene.controls, scene.v0).into_iter().map(|v| v as f32),
+                ),
             }
             let (c, m) = tokens(scene);
             ctx.extend(c);
@@ -484,17 +505,34 @@ impl Task for Drive {
                     dynamics::soft_log_posterior_positions(&xy, v0, target, self.tau_heading, self.tau_accel);
                 return (lp, basis::coefficients_of_positions(&g));
             }
+            Representation::States => {
+                // the control surrogate through the linear differencing, its gradient back
+                let c = dynamics::controls_of_states_linear(x);
+                let (lp, g) = dynamics::soft_log_posterior(&c, target, self.tau_heading, self.tau_accel);
+                return (lp, dynamics::states_grad_of_controls_grad(&g));
+            }
         }
         dynamics::soft_log_posterior(x, target, self.tau_heading, self.tau_accel)
     }
 
-    /// The rolled-out paths' mean squared distance from the scene's v0 ([`dynamics::path_loss`]);
-    /// `drive-xy` and `drive-smooth` have none (their denoising loss is already on the path).
+    /// The rolled-out paths' mean squared distance from the scene's v0 ([`dynamics::path_loss`];
+    /// `drive-states` reads its controls by the linear differencing and takes the gradient back
+    /// through it); `drive-xy` and `drive-smooth` have none (their denoising loss is already on
+    /// the path).
     fn state_loss(&self, x: &[f64], x_ref: &[f64], ctx: RowContext<'_>, grad: &mut [f64]) -> Option<f64> {
-        if self.repr != Representation::Controls {
-            return None;
+        let v0 = v0_of(&ctx).unwrap_or(0.0);
+        match self.repr {
+            Representation::Controls => Some(dynamics::path_loss(x, x_ref, v0, grad)),
+            Representation::States => {
+                let (c, c_ref) =
+                    (dynamics::controls_of_states_linear(x), dynamics::controls_of_states_linear(x_ref));
+                let mut gc = vec![0.0; DIM];
+                let loss = dynamics::path_loss(&c, &c_ref, v0, &mut gc);
+                grad[..DIM].copy_from_slice(&dynamics::states_grad_of_controls_grad(&gc));
+                Some(loss)
+            }
+            Representation::Positions | Representation::Smooth => None,
         }
-        Some(dynamics::path_loss(x, x_ref, v0_of(&ctx).unwrap_or(0.0), grad))
     }
 
     /// No energy distance: on controls it mostly measures the speed profile, not the path.
@@ -505,9 +543,10 @@ impl Task for Drive {
     /// The rolled-out positions at steps 1..=80 from the scene's v0 (0 when the context has
     /// none), `[x_1, y_1, ..., x_80, y_80]` in metres (SPEC §1.4b).
     fn fidelity_points(&self, x: &[f32], ctx: RowContext<'_>) -> Vec<f32> {
+        let v0 = v0_of(&ctx).unwrap_or(0.0);
         match self.path(x) {
             Some(xy) => xy.into_owned(),
-            None => reference_xy(x, v0_of(&ctx).unwrap_or(0.0)),
+            None => reference_xy(&self.controls(x, v0), v0),
         }
     }
 

@@ -36,7 +36,7 @@ pub fn check_data_size(task: &dyn Task, n: usize, flag: &str) -> Result<()> {
 }
 
 /// Names accepted by [`task_by_name`].
-pub const TASK_NAMES: &[&str] = &["toy2d", "drive", "drive-xy", "drive-smooth", "maze"];
+pub const TASK_NAMES: &[&str] = &["toy2d", "drive", "drive-xy", "drive-smooth", "drive-states", "maze"];
 
 /// Generated samples to evaluate or plot, in data units.
 #[derive(Clone, Copy, Debug)]
@@ -313,6 +313,7 @@ pub fn task_with(name: &str, horizon: Option<usize>) -> Result<Box<dyn Task>> {
         "drive" => Ok(Box::new(Drive::new())),
         "drive-xy" => Ok(Box::new(Drive::positions())),
         "drive-smooth" => Ok(Box::new(Drive::smooth())),
+        "drive-states" => Ok(Box::new(Drive::states())),
         "maze" => Ok(Box::new(maze::Maze::new(maze::DEFAULT_HORIZON))),
         _ => Err(Error::invalid(format!("unknown task `{name}`; known tasks: {}", TASK_NAMES.join(", ")))),
     }

@@ -78,9 +78,10 @@ pub fn recipe(task: &str) -> Option<Recipe> {
         // every pair of means is delta * sqrt(2) apart; sigma 0.5 keeps the pairwise Bayes error
         // below 1e-7. Tokens of 8 numbers (4 time steps), scene context of 48 x 28 through one
         // encoder layer and cross-attention. Sized for 2 CPU cores: about 10 minutes.
-        // drive-xy and drive-smooth: the same network and budget on the path (positions, or
-        // their smooth basis)
-        "drive" | "drive-xy" | "drive-smooth" => Some(Recipe {
+        // drive-xy, drive-smooth and drive-states: the same network and budget on the path
+        // (positions, or their smooth basis) or the rolled-out states; drive-states keeps the
+        // state loss, which reads its controls back by differencing
+        "drive" | "drive-xy" | "drive-smooth" | "drive-states" => Some(Recipe {
             arch: ArchConfig::Transformer(TransformerConfig {
                 dim: 160,
                 tokens: 20,
@@ -108,7 +109,7 @@ pub fn recipe(task: &str) -> Option<Recipe> {
             prediction: Prediction::X0,
             // 1 (0 until 2026-12-22): collisions 25.5% -> 19.9% on README's 32 evaluation
             // scenes, off-road 39.5% -> 30.6% on 96 others (32.2% -> 32.4% on the 32)
-            state_loss: if task == "drive" { 1.0 } else { 0.0 },
+            state_loss: if task == "drive" || task == "drive-states" { 1.0 } else { 0.0 },
         }),
         // 3 modes (mazes) in D = 6 H (H = 128 steps of [x, y, vx, vy, ux, uy]); the start and goal
         // enter as a global condition of 4 numbers (cond_proj). The mean-reverting shift at

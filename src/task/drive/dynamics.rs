@@ -326,6 +326,60 @@ pub fn controls_of_positions<F: Copy + Into<f64>>(xy: &[F], v0: f64) -> Vec<f64>
     out
 }
 
+/// The states of controls `x` rolled out from speed `v0` (the sample of `drive-states`):
+/// `[dv_1, theta_1, ..., dv_80, theta_80]`, after each step the speed's change from `v0` (m/s)
+/// and the heading (rad), as [`rollout`] computes them (its clamp at speed 0 included).
+pub fn states_of_controls<F: Copy + Into<f64>>(x: &[F], v0: f64) -> Vec<f64> {
+    rollout(x, v0)[1..].iter().flat_map(|s| [s.v - v0, s.theta]).collect()
+}
+
+/// The controls whose rollout from speed `v0` has the states `s` (the inverse of
+/// [`states_of_controls`]): `a_t = (v_{t+1} - v_t) / dt` with `v_t = max(v0 + dv_t, 0)` and
+/// `w_t = (theta_{t+1} - theta_t) / dt`, from `v_0 = v0` and heading 0. A speed change below
+/// `-v0` is a stopped car (the rollout's clamp), so the rollout of the result is `s` up to
+/// rounding wherever `v0 + dv_t >= 0`.
+pub fn controls_of_states<F: Copy + Into<f64>>(s: &[F], v0: f64) -> Vec<f64> {
+    let mut out = vec![0.0; DIM];
+    let (mut v, mut th) = (v0, 0.0f64);
+    for t in 0..STEPS.min(s.len() / 2) {
+        let v1 = v0 + s[2 * t].into();
+        let v1 = if v1 < 0.0 { 0.0 } else { v1 }; // not max(0): NaN stays NaN
+        let th1 = s[2 * t + 1].into();
+        out[2 * t] = (v1 - v) / DT;
+        out[2 * t + 1] = (th1 - th) / DT;
+        (v, th) = (v1, th1);
+    }
+    out
+}
+
+/// [`controls_of_states`] without the clamp: the linear differencing
+/// `a_t = (dv_{t+1} - dv_t) / dt`, `w_t = (theta_{t+1} - theta_t) / dt` (`dv_0 = theta_0 = 0`),
+/// through which the guidance surrogate and the state loss read a `drive-states` sample (the
+/// rollout clamps the speed itself).
+pub fn controls_of_states_linear(s: &[f64]) -> Vec<f64> {
+    let mut out = vec![0.0; DIM];
+    for t in 0..STEPS.min(s.len() / 2) {
+        for j in 0..2 {
+            let prev = if t == 0 { 0.0 } else { s[2 * (t - 1) + j] };
+            out[2 * t + j] = (s[2 * t + j] - prev) / DT;
+        }
+    }
+    out
+}
+
+/// The transpose of [`controls_of_states_linear`]: a gradient with respect to the controls
+/// as one with respect to the states.
+pub fn states_grad_of_controls_grad(g: &[f64]) -> Vec<f64> {
+    let mut out = vec![0.0; DIM];
+    for t in 0..STEPS.min(g.len() / 2) {
+        for j in 0..2 {
+            let next = if t + 1 < STEPS { g[2 * (t + 1) + j] } else { 0.0 };
+            out[2 * t + j] = (g[2 * t + j] - next) / DT;
+        }
+    }
+    out
+}
+
 /// The shortest move (m, 1 cm/s at 10 Hz) whose direction [`controls_of_positions`] reads as
 /// the heading; a shorter one keeps the heading it had.
 pub const MIN_MOVE: f64 = 1e-3;
