@@ -89,7 +89,8 @@ fn main() {
     let m = ModelFile::load(&path).unwrap().model;
     let net = Denoiser::<f32>::new(&m.meta.arch, &m.weights).unwrap();
     let sched = m.meta.schedule.build().unwrap();
-    // The model's own task (drive, drive-xy, drive-smooth or drive-states): the same scenes, its sample.
+    // The model's own task (drive, drive-xy, drive-smooth or drive-states): the same scenes,
+    // its sample.
     let task = dmc::task::task_by_name(m.meta.task.as_deref().unwrap_or("drive")).unwrap();
     let held = task.generate(rows, 7).unwrap();
     let (mm, c, ctx) = held.ctx.as_ref().expect("drive has context");

@@ -48,11 +48,11 @@ pub mod tol {
     pub const PERTURB: f64 = 1e-7;
     /// GPU f32 chains against the CPU engine where the chain amplifies rounding (classifier
     /// guidance: the VJP fed back into x, a confident surrogate's gradient, a noise or velocity
-    /// network's conversion by `1 / a_t`, up to 12 in the tested window): held to this many times what [`PERTURB`] moves the
-    /// CPU engine, and never less than [`GPU_F32`]. Measured over 426 guided chains (10 seeds):
-    /// the GPU's error was at most 4.6 times the conditioning, and at most 3.1 times where the
-    /// conditioning passed 1e-5 (eps DDPM CG, 1.8e-3 against a conditioning of 2.9e-3 on the seed
-    /// that failed a fixed 1e-3).
+    /// network's conversion by `1 / a_t`, up to 12 in the tested window): held to this many
+    /// times what [`PERTURB`] moves the CPU engine, and never less than [`GPU_F32`]. Measured
+    /// over 426 guided chains (10 seeds): the GPU's error was at most 4.6 times the
+    /// conditioning, and at most 3.1 times where the conditioning passed 1e-5 (eps DDPM CG,
+    /// 1.8e-3 against a conditioning of 2.9e-3 on the seed that failed a fixed 1e-3).
     pub const GPU_F32_CONDITIONED: f64 = 10.0;
     /// A chain that [`PERTURB`] moves further than this is too ill-conditioned to tell engines
     /// apart on: the test's job is wrong, not the engine.

@@ -345,7 +345,7 @@ impl Drive {
     }
 
     /// The path's positions `[x_1, y_1, ...]` of sample `x`, for the representations that
-    /// hold a path (None for controls).
+    /// hold a path (None for controls and states).
     fn path<'x>(&self, x: &'x [f32]) -> Option<Cow<'x, [f32]>> {
         match self.repr {
             Representation::Controls | Representation::States => None,
