@@ -415,13 +415,6 @@ fn training_hyperparameters_are_checked() {
     ] {
         fails(&[&base[..], flag].concat(), p, 2, words);
     }
-    let drive = ["train", "--task", "drive", "--steps", "2", "-n", "50", "-o", "m.safetensors"];
-    fails(
-        &[&drive[..], &["--prediction", "v", "--state-loss", "1"]].concat(),
-        p,
-        2,
-        &["--prediction x0", "v"],
-    );
     only(p, &[]);
 }
 

@@ -44,7 +44,7 @@ fn drive_recipe_trains_a_context_transformer_that_samples_dmc_data_scenes() {
     );
     let v = json(&out);
     assert_eq!(v["steps"], 3, "{v}");
-    // the recipe's state loss is on, and stays an x0 network's: `--prediction v` trains without it
+    // the recipe's state loss is on, and stays an x0 network's: `--prediction v` trains without it by default
     let state_loss = |file: &str| {
         let m = dmc::model::ModelFile::load(p.join(file)).unwrap();
         m.model.meta.training.unwrap()["config"]["state_loss"].as_f64().unwrap_or(0.0)
@@ -54,6 +54,9 @@ fn drive_recipe_trains_a_context_transformer_that_samples_dmc_data_scenes() {
     let tiny = ["train", "--task", "drive", "-n", "400", "--steps", "1", "--batch-size", "4"];
     ok(&[&tiny[..], &["--prediction", "v", "-o", "v.safetensors"]].concat(), p);
     assert_eq!(state_loss("v.safetensors"), 0.0);
+    // ... and takes one when asked, on the xhat_0 its output converts to
+    ok(&[&tiny[..], &["--prediction", "v", "--state-loss", "0.5", "-o", "vs.safetensors"]].concat(), p);
+    assert_eq!(state_loss("vs.safetensors"), 0.5);
     ok(&[&tiny[..], &["--state-loss", "0", "-o", "z.safetensors"]].concat(), p);
     assert_eq!(state_loss("z.safetensors"), 0.0);
     // scene files of any size (modes may be missing from a handful of scenes)

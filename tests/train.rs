@@ -537,9 +537,9 @@ fn normaliser_and_prior_are_fitted_on_the_training_data_with_label_frequencies()
     }
 }
 
-/// `--state-loss W` (issue #12): the drive path loss joins every row's loss with weight W, so
-/// the first step's loss (before any update) is affine in W with a positive slope; and a run with
-/// it stays deterministic.
+/// `--state-loss W` (issue #12): the drive path loss joins every row's loss with weight W, for
+/// every prediction type, so the first step's loss (before any update) is affine in W with a
+/// positive slope; and a run with it stays deterministic.
 #[test]
 fn the_state_loss_joins_the_loss_with_its_weight() {
     use dmc::nn::TransformerConfig;
@@ -564,30 +564,109 @@ fn the_state_loss_joins_the_loss_with_its_weight() {
     let mut ps = PriorSpec::new(9, 160, 2.0);
     ps.sigma = SigmaChoice::Given(0.5);
     let prior = Prior::build(&ps).unwrap();
-    let run = |w: f64| {
-        let cfg = TrainConfig {
-            objective: Objective::Coupled,
-            steps: 2,
-            batch: 8,
-            optim: OptimConfig::default(),
-            label_dropout: 0.0,
-            seed: 3,
-            prediction: Default::default(),
-            state_loss: w,
-            min_snr_gamma: 0.0,
+    for prediction in [Prediction::X0, Prediction::Eps, Prediction::V] {
+        let run = |w: f64| {
+            let cfg = TrainConfig {
+                objective: Objective::Coupled,
+                steps: 2,
+                batch: 8,
+                optim: OptimConfig::default(),
+                label_dropout: 0.0,
+                seed: 3,
+                prediction,
+                state_loss: w,
+                min_snr_gamma: 0.0,
+            };
+            let mut net = Denoiser::<f32>::new(&arch, &init_weights(&arch, 1)).unwrap();
+            let st = StateLoss { task: task.as_ref(), normalizer: &norm };
+            train_with(&mut net, &sched, &prior, &data, &cfg, Some(st), None, None, &mut |_, _| {}).unwrap()
         };
-        let mut net = Denoiser::<f32>::new(&arch, &init_weights(&arch, 1)).unwrap();
+        let (l0, l1, l2) = (run(0.0).losses[0], run(1.0).losses[0], run(2.0).losses[0]);
+        assert!(
+            l1 > l0 + 1.0,
+            "{prediction:?}: the path loss of an untrained network is metres: {l0} -> {l1}"
+        );
+        let (a, b) = (l1 - l0, l2 - l0);
+        assert!((b - 2.0 * a).abs() <= 1e-6 * b.abs(), "{prediction:?}: W = 1 adds {a}, W = 2 adds {b}");
+        let (r1, r2) = (run(1.0), run(1.0));
+        assert_eq!(r1.losses, r2.losses);
+        assert_eq!(r1.ema, r2.ema);
+        assert_ne!(
+            run(0.0).params,
+            r1.params,
+            "{prediction:?}: the state loss's gradient changes the update"
+        );
+    }
+}
+
+/// `--state-loss` on an `eps` / `v` network (issue #12): the loss is the task's state loss of
+/// the `xhat_0` the output converts to, written here from the closed forms (`eps`: `(x_t - m mu
+/// - s sigma f) / a`; `v`: `a (x_t - m mu) - s sigma f`), zero at the exact training target,
+/// and its gradient with respect to the output matches central differences.
+#[test]
+fn the_state_loss_reads_eps_and_v_outputs_through_their_conversion() {
+    use dmc::process::noise_to;
+    use dmc::rng::PhiloxStream;
+    use dmc::train::Conversion;
+    for name in ["drive", "drive-states"] {
+        let task = task_by_name(name).unwrap();
+        let mut data = task.generate(12, 5).unwrap();
+        let d = data.dim;
+        let norm = Normalizer::fit_standard(&data.x, d).unwrap();
+        norm.normalize_rows(&mut data.x);
         let st = StateLoss { task: task.as_ref(), normalizer: &norm };
-        train_with(&mut net, &sched, &prior, &data, &cfg, Some(st), None, None, &mut |_, _| {}).unwrap()
-    };
-    let (l0, l1, l2) = (run(0.0).losses[0], run(1.0).losses[0], run(2.0).losses[0]);
-    assert!(l1 > l0 + 1.0, "the path loss of an untrained network is metres: {l0} -> {l1}");
-    let (a, b) = (l1 - l0, l2 - l0);
-    assert!((b - 2.0 * a).abs() <= 1e-6 * b.abs(), "W = 1 adds {a}, W = 2 adds {b}");
-    let (r1, r2) = (run(1.0), run(1.0));
-    assert_eq!(r1.losses, r2.losses);
-    assert_eq!(r1.ema, r2.ema);
-    assert_ne!(run(0.0).params, r1.params, "the state loss's gradient changes the update");
+        let sched = Schedule::new(ScheduleKind::Linear, 100).unwrap();
+        let mut g = PhiloxStream::new(11, 0);
+        let (w, sigma) = (1.5, 0.7);
+        for (case, &(pred, t)) in
+            [(Prediction::Eps, 4), (Prediction::Eps, 60), (Prediction::V, 4), (Prediction::V, 97)]
+                .iter()
+                .enumerate()
+        {
+            let i = case * 3;
+            let x0: Vec<f64> = data.row(i).iter().map(|&v| v as f64).collect();
+            let mu: Vec<f64> = (0..d).map(|_| g.normal()).collect();
+            let eps: Vec<f64> = (0..d).map(|_| g.normal()).collect();
+            let mut x_t = vec![0.0; d];
+            noise_to(&sched, t, &x0, &mu, sigma, &eps, &mut x_t);
+            let conv =
+                Conversion { to_x0: pred.to_x0(&sched, t).unwrap(), x_t: x_t.clone(), mu: mu.clone(), sigma };
+            let ctx = data.row_context(i);
+            let loss = |f: &[f64], grad: &mut [f64]| st.row_loss(w, Some(&conv), f, &x0, ctx, grad);
+            // at the exact target the output converts back to the row itself
+            let mut target = vec![0.0; d];
+            pred.target(&sched, t, &x0, &eps, sigma, &mut target);
+            let mut grad = vec![0.0; d];
+            let at_target = loss(&target, &mut grad);
+            assert!(at_target.abs() < 1e-9, "{name} {pred:?} t {t}: {at_target}");
+            // elsewhere it is the task's loss of the closed-form xhat_0
+            let f: Vec<f64> = target.iter().map(|&v| v + 0.3 * g.normal()).collect();
+            let (a, s, m) = (sched.abar(t).sqrt(), (1.0 - sched.abar(t)).sqrt(), sched.shift_fraction(t));
+            let mut xhat: Vec<f64> = (0..d)
+                .map(|j| match pred {
+                    Prediction::Eps => (x_t[j] - m * mu[j] - s * sigma * f[j]) / a,
+                    _ => a * (x_t[j] - m * mu[j]) - s * sigma * f[j],
+                })
+                .collect();
+            norm.denormalize_row_f64(&mut xhat);
+            let mut x_ref = x0.clone();
+            norm.denormalize_row_f64(&mut x_ref);
+            let want = w * task.state_loss(&xhat, &x_ref, ctx, &mut vec![0.0; d]).unwrap();
+            grad.iter_mut().for_each(|v| *v = 0.0);
+            let got = loss(&f, &mut grad);
+            assert!(want > 1e-3, "{name} {pred:?} t {t}: the perturbed output must move the path");
+            assert!((got - want).abs() <= 1e-9 * want, "{name} {pred:?} t {t}: {got} vs {want}");
+            let h = 1e-5;
+            for j in [0, 1, d / 2, d - 1] {
+                let (mut up, mut dn) = (f.clone(), f.clone());
+                up[j] += h;
+                dn[j] -= h;
+                let fd = (loss(&up, &mut vec![0.0; d]) - loss(&dn, &mut vec![0.0; d])) / (2.0 * h);
+                let tol = 1e-5 * (1.0 + fd.abs());
+                assert!((grad[j] - fd).abs() <= tol, "{name} {pred:?} t {t} coord {j}: {} vs {fd}", grad[j]);
+            }
+        }
+    }
 }
 
 /// `--min-snr-gamma` (Hang et al. 2023): each row's loss is weighted by its step's

@@ -61,10 +61,10 @@ pub struct Args {
     /// velocity (v); stored in the model, samplers convert it to x0 [default: the recipe's, else x0].
     #[arg(long, value_enum)]
     prediction: Option<Prediction>,
-    /// Weight W of the task's state loss added to the denoising loss (needs --task and
-    /// --prediction x0): drive, W times the mean squared distance (m^2) between the path
-    /// rolled out from the network's xhat_0 and the data's path; 0 trains without it
-    /// [default: the recipe's for an x0 network (drive: 1), else 0].
+    /// Weight W of the task's state loss added to the denoising loss (needs --task): drive,
+    /// W times the mean squared distance (m^2) between the path rolled out from the network's
+    /// xhat_0 (for eps / v, what its output converts to) and the data's path; 0 trains
+    /// without it [default: the recipe's for an x0 network (drive: 1), else 0].
     #[arg(long, value_name = "W")]
     state_loss: Option<f64>,
     /// Min-SNR-gamma loss weighting (Hang et al. 2023): each row's loss is weighted by

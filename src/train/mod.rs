@@ -4,4 +4,6 @@ pub mod optim;
 pub mod recipe;
 pub mod trainer;
 
-pub use trainer::{train, train_with, Checkpointing, Objective, StateLoss, TrainConfig, TrainOutcome};
+pub use trainer::{
+    train, train_with, Checkpointing, Conversion, Objective, StateLoss, TrainConfig, TrainOutcome,
+};

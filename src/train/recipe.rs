@@ -32,8 +32,8 @@ pub struct Recipe {
 
 impl Recipe {
     /// The state loss a network predicting `p` trains with by default: the recipe's for `x0`,
-    /// else 0 (the loss reads the network's output as `xhat_0`, so `--prediction v` on drive
-    /// trains without it).
+    /// else 0. The recipe's weight was measured on `x0` networks only; an `eps` or `v` network
+    /// takes one when asked (`--state-loss W`), on the `xhat_0` its output converts to.
     pub fn state_loss_for(&self, p: Prediction) -> f64 {
         if p == Prediction::X0 {
             self.state_loss

@@ -10,12 +10,12 @@ use serde::{Deserialize, Serialize};
 
 use super::checkpoint::{Checkpoint, CheckpointMeta};
 use super::optim::{ema_update, learning_rate, AdamW, OptimConfig};
-use crate::data::Dataset;
+use crate::data::{Dataset, RowContext};
 use crate::error::{Error, Result};
 use crate::model::Normalizer;
 use crate::nn::{Denoiser, Grads, Shards, TrainExtra};
 use crate::prior::Prior;
-use crate::process::{noise_to, Prediction};
+use crate::process::{noise_to, Prediction, ToX0};
 use crate::rng::PhiloxStream;
 use crate::schedule::Schedule;
 use crate::task::Task;
@@ -51,7 +51,8 @@ pub struct TrainConfig {
     pub prediction: Prediction,
     /// Weight W of the task's state loss ([`Task::state_loss`], `dmc train --state-loss`)
     /// added to the denoising loss of every row: W times the loss of the network's `xhat_0`
-    /// against the row's clean sample, both in data units. 0 (the default, left out of the
+    /// (its output, or for `eps` / `v` what the output converts to) against the row's clean
+    /// sample, both in data units. 0 (the default, left out of the
     /// stored configuration) trains on the denoising loss alone.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub state_loss: f64,
@@ -73,6 +74,48 @@ fn is_zero(v: &f64) -> bool {
 pub struct StateLoss<'a> {
     pub task: &'a dyn Task,
     pub normalizer: &'a Normalizer,
+}
+
+/// How an `eps` / `v` output of one row becomes `xhat_0` (normalised x-space): the step's
+/// affine map and the row's `x_t` and prior component `(mu, sigma)`.
+pub struct Conversion {
+    pub to_x0: ToX0,
+    pub x_t: Vec<f64>,
+    pub mu: Vec<f64>,
+    pub sigma: f64,
+}
+
+impl StateLoss<'_> {
+    /// One row's weighted state loss `w * task.state_loss(xhat_0, x_ref)` for the network
+    /// output `out` (normalised): `xhat_0` is `out` itself for `x0` (`conv = None`), else what
+    /// `conv` maps it to. `x_ref` is the row's clean sample (normalised). Writes the gradient
+    /// with respect to `out` into `g`: the task's gradient (data units) times the normaliser's
+    /// scale and, through a conversion, its slope `c_f sigma`. A task without a state loss
+    /// gives 0.
+    pub fn row_loss(
+        &self,
+        w: f64,
+        conv: Option<&Conversion>,
+        out: &[f64],
+        x_ref: &[f64],
+        ctx: RowContext<'_>,
+        g: &mut [f64],
+    ) -> f64 {
+        let mut x = out.to_vec();
+        let slope = conv.map_or(1.0, |c| {
+            c.to_x0.apply(&c.x_t, &c.mu, c.sigma, &mut x);
+            c.to_x0.c_f * c.sigma
+        });
+        self.normalizer.denormalize_row_f64(&mut x);
+        let mut x_ref = x_ref.to_vec();
+        self.normalizer.denormalize_row_f64(&mut x_ref);
+        let v = self.task.state_loss(&x, &x_ref, ctx, g).unwrap_or(0.0);
+        // d(data units)/d(normalised) = the normaliser's scale; d(xhat_0)/d(out) = slope
+        for (gj, &c) in g.iter_mut().zip(&self.normalizer.scale) {
+            *gj *= w * c as f64 * slope;
+        }
+        w * v
+    }
 }
 
 /// Gradient shards per step: fixed, so results never depend on the thread count.
@@ -99,8 +142,7 @@ pub struct Checkpointing<'a> {
 }
 
 /// The state loss a run uses: `None` at weight 0; an error for a negative or non-finite
-/// weight, a weight without a task, a task without a state loss, or a prediction other than
-/// `x0` (the loss is on the network's output as `xhat_0`).
+/// weight, a weight without a task, or a task without a state loss.
 fn check_state_loss<'a>(
     cfg: &TrainConfig,
     state: Option<StateLoss<'a>>,
@@ -123,12 +165,6 @@ fn check_state_loss<'a>(
     let (zero, mut g) = (vec![0.0f64; d], vec![0.0f64; d]);
     if data.is_empty() || s.task.state_loss(&zero, &zero, data.row_context(0), &mut g).is_none() {
         return Err(Error::invalid(format!("--state-loss: task {} has no state loss", s.task.name())));
-    }
-    if !cfg.prediction.is_x0() {
-        return Err(Error::invalid(format!(
-            "--state-loss needs --prediction x0 (the loss is on the network's output as xhat_0), got {}",
-            cfg.prediction.name()
-        )));
     }
     Ok(Some(s))
 }
@@ -374,19 +410,20 @@ pub fn train_with(
         grads.zero();
         let tgt = if cfg.prediction.is_x0() { &x0 } else { &target };
         let row_loss = state.map(|st| {
-            let rows_of = &rows_of;
+            let (rows_of, ts, xt) = (&rows_of, &ts, &xt);
             move |r: usize, out: &[f64], g: &mut [f64]| -> f64 {
                 let i = rows_of[r];
-                let mut x = out.to_vec();
-                st.normalizer.denormalize_row_f64(&mut x);
-                let mut x_ref: Vec<f64> = data.row(i).iter().map(|&v| v as f64).collect();
-                st.normalizer.denormalize_row_f64(&mut x_ref);
-                let v = st.task.state_loss(&x, &x_ref, data.row_context(i), g).unwrap_or(0.0);
-                // d(data units)/d(normalised) = the normaliser's scale
-                for (gj, &c) in g.iter_mut().zip(&st.normalizer.scale) {
-                    *gj *= cfg.state_loss * c as f64;
-                }
-                cfg.state_loss * v
+                let x_ref: Vec<f64> = data.row(i).iter().map(|&v| v as f64).collect();
+                let conv = cfg.prediction.to_x0(schedule, ts[r]).map(|c| {
+                    let l = data.labels[i] as usize;
+                    let (mu, sigma) = match cfg.objective {
+                        Objective::Coupled => (prior.means[l].clone(), prior.sigmas[l]),
+                        _ => (vec![0.0; d], 1.0),
+                    };
+                    let x_t = xt[r * d..(r + 1) * d].iter().map(|&v| v as f64).collect();
+                    Conversion { to_x0: c, x_t, mu, sigma }
+                });
+                st.row_loss(cfg.state_loss, conv.as_ref(), out, &x_ref, data.row_context(i), g)
             }
         });
         let row_loss = row_loss.as_ref().map(|f| f as &crate::nn::tape::RowLoss);
