@@ -253,6 +253,21 @@ impl Prediction {
     }
 }
 
+impl Prediction {
+    /// The loss weight that makes a row's squared error that of its clean prediction, `|xhat_0
+    /// - x_0|^2` (x-space, `x0`'s own loss), for a row noised at step `t` with scale `sigma`:
+    /// 1 for `x0`, `sigma^2 (1 - abar_t)` for `v` (`xhat_0 = ... - sigma s_t vhat`),
+    /// `sigma^2 / snr_t` for `eps` (`xhat_0 = ... - sigma (s_t / a_t) epshat`).
+    pub fn x0_weight(self, sched: &Schedule, t: usize, sigma: f64) -> f64 {
+        let abar = sched.abar(t);
+        match self {
+            Prediction::X0 => 1.0,
+            Prediction::Eps => sigma * sigma * (1.0 - abar) / abar,
+            Prediction::V => sigma * sigma * (1.0 - abar),
+        }
+    }
+}
+
 /// The affine map from a network output `f` at one step to the clean prediction in x-space
 /// (SPEC §1.4a): `xhat_0 = c_x x_t + c_mu mu_L + c_f sigma_L f`. Its Jacobian in `x_t` is
 /// `c_x I + c_f sigma_L (df/dx_t)`, which classifier guidance goes back through.

@@ -132,6 +132,38 @@ fn min_snr_weights_give_every_type_the_same_weighting_of_the_clean_error() {
     assert_eq!(Prediction::V.min_snr_weight(&sched, hi, 5.0), 5.0 / (snr(hi) + 1.0));
 }
 
+#[test]
+fn x0_weights_make_every_type_s_loss_the_clean_error() {
+    // `--x0-weighting`: whatever the network outputs, its weighted loss is x0's own loss,
+    // |xhat_0 - x_0|^2 in x-space
+    let mut g = Lcg(12);
+    for sched in schedules() {
+        let tmax = sched.train_steps();
+        for t in [1, 2, tmax / 10, tmax / 3, tmax / 2, tmax] {
+            let d = 4;
+            let (x0, eps, mu) = (g.vec(d, 2.0), g.vec(d, 1.5), g.vec(d, 3.0));
+            let sigma = 0.3 + g.next().abs();
+            let mut xt = vec![0.0; d];
+            noise_to(&sched, t, &x0, &mu, sigma, &eps, &mut xt);
+            for pred in [Prediction::X0, Prediction::Eps, Prediction::V] {
+                let mut target = vec![0.0; d];
+                pred.target(&sched, t, &x0, &eps, sigma, &mut target);
+                let mut f: Vec<f64> = target.iter().map(|v| v + 0.1 * g.next()).collect();
+                let own: f64 = f.iter().zip(&target).map(|(a, b)| (a - b) * (a - b)).sum();
+                if let Some(c) = pred.to_x0(&sched, t) {
+                    c.apply(&xt, &mu, sigma, &mut f);
+                }
+                let want: f64 = f.iter().zip(&x0).map(|(a, b)| (a - b) * (a - b)).sum();
+                let w = pred.x0_weight(&sched, t, sigma);
+                assert!((w * own - want).abs() <= 1e-9 * want, "{pred:?} t {t}: {} vs {want}", w * own);
+            }
+        }
+    }
+    let sched = Schedule::new(ScheduleKind::Linear, 1000).unwrap();
+    assert_eq!(Prediction::X0.x0_weight(&sched, 500, 0.5), 1.0);
+    assert_eq!(Prediction::V.x0_weight(&sched, 500, 0.5), 0.25 * (1.0 - sched.abar(500)));
+}
+
 fn tiny_arch() -> ArchConfig {
     ArchConfig::Mlp(MlpConfig {
         dim: 3,

@@ -48,6 +48,7 @@ fn resume_from_a_checkpoint_is_bit_identical() {
         prediction: Default::default(),
         state_loss: 0.0,
         min_snr_gamma: 0.0,
+        x0_weighting: false,
     };
     let dir = tempfile::tempdir().unwrap();
     let ck = dir.path().join("run.ckpt");
@@ -119,6 +120,7 @@ fn each_prediction_type_trains_against_its_target_and_resumes() {
             prediction: pred,
             state_loss: 0.0,
             min_snr_gamma: 0.0,
+            x0_weighting: false,
         };
         let ck = dir.path().join(format!("{pred:?}.ckpt"));
         let full = train(
@@ -427,6 +429,7 @@ fn conditional_objective_drops_labels_to_the_null_label() {
             prediction: Default::default(),
             state_loss: 0.0,
             min_snr_gamma: 0.0,
+            x0_weighting: false,
         };
         let mut net = Denoiser::<f32>::new(&arch, &init).unwrap();
         rows(&train(&mut net, &sched, &prior, &data, &cfg, None, None, &mut |_, _| {}).unwrap().params)
@@ -576,6 +579,7 @@ fn the_state_loss_joins_the_loss_with_its_weight() {
                 prediction,
                 state_loss: w,
                 min_snr_gamma: 0.0,
+                x0_weighting: false,
             };
             let mut net = Denoiser::<f32>::new(&arch, &init_weights(&arch, 1)).unwrap();
             let st = StateLoss { task: task.as_ref(), normalizer: &norm };
@@ -669,6 +673,46 @@ fn the_state_loss_reads_eps_and_v_outputs_through_their_conversion() {
     }
 }
 
+/// `--x0-weighting`: an x0 run is unchanged bit for bit, a v run trains on other weights (and
+/// stays reproducible), and eps or a second weighting alongside it are refused by name.
+#[test]
+fn x0_weighting_changes_v_and_leaves_x0_alone() {
+    let (arch, sched, prior, data) = setup();
+    let cfg = |pred: Prediction, x0w: bool, gamma: f64| TrainConfig {
+        objective: Objective::Coupled,
+        steps: 4,
+        batch: 32,
+        optim: OptimConfig { warmup: 2, ..Default::default() },
+        label_dropout: 0.0,
+        seed: 4,
+        prediction: pred,
+        state_loss: 0.0,
+        min_snr_gamma: gamma,
+        x0_weighting: x0w,
+    };
+    let run = |c: &TrainConfig| {
+        let mut net = Denoiser::<f32>::new(&arch, &init_weights(&arch, 2)).unwrap();
+        train(&mut net, &sched, &prior, &data, c, None, None, &mut |_, _| {})
+    };
+    let x0 = run(&cfg(Prediction::X0, false, 0.0)).unwrap();
+    let x0w = run(&cfg(Prediction::X0, true, 0.0)).unwrap();
+    assert_eq!(x0.losses, x0w.losses);
+    assert_eq!(x0.params, x0w.params, "x0 with --x0-weighting must be x0 bit for bit");
+    let (v, vw) =
+        (run(&cfg(Prediction::V, false, 0.0)).unwrap(), run(&cfg(Prediction::V, true, 0.0)).unwrap());
+    // every v weight is sigma^2 (1 - abar_t) < 1 here (sigma <= 1)
+    assert!(vw.losses[0] < v.losses[0], "{} vs {}", vw.losses[0], v.losses[0]);
+    assert_ne!(v.params, vw.params);
+    assert_eq!(vw.ema, run(&cfg(Prediction::V, true, 0.0)).unwrap().ema, "not reproducible");
+    for (c, words) in [
+        (cfg(Prediction::Eps, true, 0.0), &["--x0-weighting", "eps"][..]),
+        (cfg(Prediction::V, true, 5.0), &["--x0-weighting", "--min-snr-gamma"][..]),
+    ] {
+        let e = run(&c).err().expect("refused").to_string();
+        assert!(words.iter().all(|w| e.contains(w)), "{e}");
+    }
+}
+
 /// `--min-snr-gamma` (Hang et al. 2023): each row's loss is weighted by its step's
 /// Min-SNR weight. For `eps` a gamma above every step's SNR makes every weight 1, which must be
 /// the unweighted run bit for bit; a real gamma lowers the loss (weights <= 1) and changes the
@@ -686,6 +730,7 @@ fn min_snr_weighting_weighs_each_row_by_its_step() {
         prediction: pred,
         state_loss: 0.0,
         min_snr_gamma: gamma,
+        x0_weighting: false,
     };
     let run = |c: &TrainConfig| {
         let mut net = Denoiser::<f32>::new(&arch, &init_weights(&arch, 2)).unwrap();

@@ -73,6 +73,11 @@ pub struct Args {
     /// alike (the paper's loss) [default: 0].
     #[arg(long, value_name = "GAMMA")]
     min_snr_gamma: Option<f64>,
+    /// Weigh each row's loss as the squared error of its clean prediction xhat_0 (v: times
+    /// sigma^2 (1 - abar_t)), so that a v network trains on x0's loss with v's output; x0 is
+    /// unchanged and eps is refused (its weight sigma^2 / snr_t explodes at the noisiest steps).
+    #[arg(long)]
+    x0_weighting: bool,
     #[command(flatten)]
     arch: ArchFlags,
     /// Prior kind.
@@ -300,6 +305,7 @@ pub fn run(a: Args) -> Result<()> {
         prediction,
         state_loss,
         min_snr_gamma: a.min_snr_gamma.unwrap_or(0.0),
+        x0_weighting: a.x0_weighting,
     };
     // the unimodal and conditional objectives train against N(0, I); the stored prior says so
     let (stored_prior, stored_json) = match a.objective {

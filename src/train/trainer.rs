@@ -61,6 +61,16 @@ pub struct TrainConfig {
     /// stored configuration) weighs every step alike, SPEC §1.4's loss.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub min_snr_gamma: f64,
+    /// Weigh each row's loss as the squared error of its clean prediction `xhat_0` (`dmc train
+    /// --x0-weighting`, [`Prediction::x0_weight`]): a `v` network then trains on `x0`'s loss
+    /// with `v`'s output. false (the default, left out of the stored configuration) weighs each
+    /// type's own error.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub x0_weighting: bool,
+}
+
+fn is_false(v: &bool) -> bool {
+    !*v
 }
 
 fn is_zero(v: &f64) -> bool {
@@ -297,6 +307,15 @@ pub fn train_with(
             cfg.min_snr_gamma
         )));
     }
+    if cfg.x0_weighting && cfg.min_snr_gamma > 0.0 {
+        return Err(Error::invalid("--x0-weighting and --min-snr-gamma are two loss weightings; choose one"));
+    }
+    if cfg.x0_weighting && cfg.prediction == Prediction::Eps {
+        let top = Prediction::Eps.x0_weight(schedule, schedule.train_steps(), 1.0);
+        return Err(Error::invalid(format!(
+            "--x0-weighting with --prediction eps weighs a row by sigma^2 / snr_t, {top:.3e} sigma^2 at t = T; use it with v"
+        )));
+    }
     if !(0.0..1.0).contains(&cfg.label_dropout) {
         return Err(Error::invalid(format!("--label-dropout must be in [0, 1), got {}", cfg.label_dropout)));
     }
@@ -358,7 +377,8 @@ pub fn train_with(
     let (mut x0, mut xt, mut eps) = (vec![0f32; b * d], vec![0f32; b * d], vec![0f32; d]);
     let mut target = vec![0f32; if cfg.prediction.is_x0() { 0 } else { b * d }];
     let mut ts = vec![0usize; b];
-    let mut weights = vec![0f64; if cfg.min_snr_gamma > 0.0 { b } else { 0 }];
+    let weighted = cfg.min_snr_gamma > 0.0 || (cfg.x0_weighting && !cfg.prediction.is_x0());
+    let mut weights = vec![0f64; if weighted { b } else { 0 }];
     let mut rows_of = vec![0usize; b];
     let mut labels = vec![0u32; b];
     let mut cond = vec![0f32; b * cd];
@@ -391,7 +411,11 @@ pub fn train_with(
             }
             ts[r] = t;
             if let Some(w) = weights.get_mut(r) {
-                *w = cfg.prediction.min_snr_weight(schedule, t, cfg.min_snr_gamma);
+                *w = if cfg.x0_weighting {
+                    cfg.prediction.x0_weight(schedule, t, sigma as f64)
+                } else {
+                    cfg.prediction.min_snr_weight(schedule, t, cfg.min_snr_gamma)
+                };
             }
             labels[r] = if drop { k as u32 } else { l as u32 };
             if let Some((_, cv)) = &data.cond {
