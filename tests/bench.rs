@@ -265,9 +265,16 @@ fn the_markdown_table_keeps_the_columns_some_line_has() {
 fn readme_tables_are_the_stored_sweep_lines() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let readme = std::fs::read_to_string(root.join("README.md")).unwrap();
-    let sweeps =
-        ["toy2d", "drive", "solvers-toy2d", "solvers-drive", "drive-cg-recipe", "drive-cg-state-loss"]
-            .map(|t| format!("docs/sweep-{t}.jsonl"));
+    let sweeps = [
+        "toy2d",
+        "drive",
+        "solvers-toy2d",
+        "solvers-drive",
+        "drive-cg-recipe",
+        "drive-cg-state-loss",
+        "drive-states-cg",
+    ]
+    .map(|t| format!("docs/sweep-{t}.jsonl"));
     let papers = [1, 2, 3].map(|n| format!("docs/paper-table-{n}.jsonl"));
     for file in sweeps.iter().chain(&papers) {
         let task = file.as_str();
