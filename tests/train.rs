@@ -604,9 +604,9 @@ fn the_state_loss_joins_the_loss_with_its_weight() {
 }
 
 /// `--state-loss` on an `eps` / `v` network (issue #12): the loss is the task's state loss of
-/// the `xhat_0` the output converts to, written here from the closed forms (`eps`: `(x_t - m mu
-/// - s sigma f) / a`; `v`: `a (x_t - m mu) - s sigma f`), zero at the exact training target,
-/// and its gradient with respect to the output matches central differences.
+/// the `xhat_0` the output converts to, written here from the closed forms (`eps`:
+/// `(x_t - m mu - s sigma f) / a`; `v`: `a (x_t - m mu) - s sigma f`), zero at the exact
+/// training target, and its gradient with respect to the output matches central differences.
 #[test]
 fn the_state_loss_reads_eps_and_v_outputs_through_their_conversion() {
     use dmc::process::noise_to;
