@@ -255,8 +255,8 @@ impl Prediction {
 
 impl Prediction {
     /// The loss weight that makes a row's squared error that of its clean prediction,
-    /// `|xhat_0 - x_0|^2` (x-space, `x0`'s own loss), for a row noised at step `t` with scale `sigma`:
-    /// 1 for `x0`, `sigma^2 (1 - abar_t)` for `v` (`xhat_0 = ... - sigma s_t vhat`),
+    /// `|xhat_0 - x_0|^2` (x-space, `x0`'s own loss), for a row noised at step `t` with scale
+    /// `sigma`: 1 for `x0`, `sigma^2 (1 - abar_t)` for `v` (`xhat_0 = ... - sigma s_t vhat`),
     /// `sigma^2 / snr_t` for `eps` (`xhat_0 = ... - sigma (s_t / a_t) epshat`).
     pub fn x0_weight(self, sched: &Schedule, t: usize, sigma: f64) -> f64 {
         let abar = sched.abar(t);
