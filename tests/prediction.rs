@@ -81,6 +81,34 @@ fn each_conversion_inverts_its_training_target_in_f64() {
     }
 }
 
+/// Every prediction type's output 0.1 off its training target, for a random row noised to step
+/// `t`: the output's own squared error, the `xhat_0` it converts to (x-space), the row's `x_0`
+/// and its `sigma`.
+fn off_target_outputs(
+    g: &mut Lcg,
+    sched: &Schedule,
+    t: usize,
+) -> Vec<(Prediction, f64, Vec<f64>, Vec<f64>, f64)> {
+    let d = 4;
+    let (x0, eps, mu) = (g.vec(d, 2.0), g.vec(d, 1.5), g.vec(d, 3.0));
+    let sigma = 0.3 + g.next().abs();
+    let mut xt = vec![0.0; d];
+    noise_to(sched, t, &x0, &mu, sigma, &eps, &mut xt);
+    [Prediction::X0, Prediction::Eps, Prediction::V]
+        .into_iter()
+        .map(|pred| {
+            let mut target = vec![0.0; d];
+            pred.target(sched, t, &x0, &eps, sigma, &mut target);
+            let mut f: Vec<f64> = target.iter().map(|v| v + 0.1 * g.next()).collect();
+            let own: f64 = f.iter().zip(&target).map(|(a, b)| (a - b) * (a - b)).sum();
+            if let Some(c) = pred.to_x0(sched, t) {
+                c.apply(&xt, &mu, sigma, &mut f);
+            }
+            (pred, own, f, x0.clone(), sigma)
+        })
+        .collect()
+}
+
 #[test]
 fn min_snr_weights_give_every_type_the_same_weighting_of_the_clean_error() {
     // Hang et al.'s Min-SNR-gamma: whatever the network outputs, its weighted loss is
@@ -92,21 +120,8 @@ fn min_snr_weights_give_every_type_the_same_weighting_of_the_clean_error() {
             for t in [1, 2, tmax / 10, tmax / 3, tmax / 2, tmax] {
                 let abar = sched.abar(t);
                 let snr = abar / (1.0 - abar);
-                let d = 4;
-                let (x0, eps, mu) = (g.vec(d, 2.0), g.vec(d, 1.5), g.vec(d, 3.0));
-                let sigma = 0.3 + g.next().abs();
-                let mut xt = vec![0.0; d];
-                noise_to(&sched, t, &x0, &mu, sigma, &eps, &mut xt);
-                for pred in [Prediction::X0, Prediction::Eps, Prediction::V] {
-                    let mut target = vec![0.0; d];
-                    pred.target(&sched, t, &x0, &eps, sigma, &mut target);
-                    // a network output off its target
-                    let mut f: Vec<f64> = target.iter().map(|v| v + 0.1 * g.next()).collect();
-                    let own: f64 = f.iter().zip(&target).map(|(a, b)| (a - b) * (a - b)).sum();
-                    if let Some(c) = pred.to_x0(&sched, t) {
-                        c.apply(&xt, &mu, sigma, &mut f);
-                    }
-                    let dy0: f64 = f.iter().zip(&x0).map(|(a, b)| ((a - b) / sigma).powi(2)).sum();
+                for (pred, own, xhat0, x0, sigma) in off_target_outputs(&mut g, &sched, t) {
+                    let dy0: f64 = xhat0.iter().zip(&x0).map(|(a, b)| ((a - b) / sigma).powi(2)).sum();
                     let w = pred.min_snr_weight(&sched, t, gamma);
                     let per_type = if pred.is_x0() { sigma * sigma / gamma } else { 1.0 };
                     let want = snr.min(gamma) * per_type * dy0;
@@ -140,20 +155,8 @@ fn x0_weights_make_every_type_s_loss_the_clean_error() {
     for sched in schedules() {
         let tmax = sched.train_steps();
         for t in [1, 2, tmax / 10, tmax / 3, tmax / 2, tmax] {
-            let d = 4;
-            let (x0, eps, mu) = (g.vec(d, 2.0), g.vec(d, 1.5), g.vec(d, 3.0));
-            let sigma = 0.3 + g.next().abs();
-            let mut xt = vec![0.0; d];
-            noise_to(&sched, t, &x0, &mu, sigma, &eps, &mut xt);
-            for pred in [Prediction::X0, Prediction::Eps, Prediction::V] {
-                let mut target = vec![0.0; d];
-                pred.target(&sched, t, &x0, &eps, sigma, &mut target);
-                let mut f: Vec<f64> = target.iter().map(|v| v + 0.1 * g.next()).collect();
-                let own: f64 = f.iter().zip(&target).map(|(a, b)| (a - b) * (a - b)).sum();
-                if let Some(c) = pred.to_x0(&sched, t) {
-                    c.apply(&xt, &mu, sigma, &mut f);
-                }
-                let want: f64 = f.iter().zip(&x0).map(|(a, b)| (a - b) * (a - b)).sum();
+            for (pred, own, xhat0, x0, sigma) in off_target_outputs(&mut g, &sched, t) {
+                let want: f64 = xhat0.iter().zip(&x0).map(|(a, b)| (a - b) * (a - b)).sum();
                 let w = pred.x0_weight(&sched, t, sigma);
                 assert!((w * own - want).abs() <= 1e-9 * want, "{pred:?} t {t}: {} vs {want}", w * own);
             }

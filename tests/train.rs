@@ -673,23 +673,33 @@ fn the_state_loss_reads_eps_and_v_outputs_through_their_conversion() {
     }
 }
 
+/// The loss-weighting tests' run: `steps` steps of 32 rows, coupled, seed 4.
+fn weighted_config(
+    steps: usize,
+    prediction: Prediction,
+    min_snr_gamma: f64,
+    x0_weighting: bool,
+) -> TrainConfig {
+    TrainConfig {
+        objective: Objective::Coupled,
+        steps,
+        batch: 32,
+        optim: OptimConfig { warmup: 2, ..Default::default() },
+        label_dropout: 0.0,
+        seed: 4,
+        prediction,
+        state_loss: 0.0,
+        min_snr_gamma,
+        x0_weighting,
+    }
+}
+
 /// `--x0-weighting`: an x0 run is unchanged bit for bit, a v run trains on other weights (and
 /// stays reproducible), and eps or a second weighting alongside it are refused by name.
 #[test]
 fn x0_weighting_changes_v_and_leaves_x0_alone() {
     let (arch, sched, prior, data) = setup();
-    let cfg = |pred: Prediction, x0w: bool, gamma: f64| TrainConfig {
-        objective: Objective::Coupled,
-        steps: 4,
-        batch: 32,
-        optim: OptimConfig { warmup: 2, ..Default::default() },
-        label_dropout: 0.0,
-        seed: 4,
-        prediction: pred,
-        state_loss: 0.0,
-        min_snr_gamma: gamma,
-        x0_weighting: x0w,
-    };
+    let cfg = |pred: Prediction, x0w: bool, gamma: f64| weighted_config(4, pred, gamma, x0w);
     let run = |c: &TrainConfig| {
         let mut net = Denoiser::<f32>::new(&arch, &init_weights(&arch, 2)).unwrap();
         train(&mut net, &sched, &prior, &data, c, None, None, &mut |_, _| {})
@@ -720,18 +730,7 @@ fn x0_weighting_changes_v_and_leaves_x0_alone() {
 #[test]
 fn min_snr_weighting_weighs_each_row_by_its_step() {
     let (arch, sched, prior, data) = setup();
-    let cfg = |pred: Prediction, gamma: f64| TrainConfig {
-        objective: Objective::Coupled,
-        steps: 6,
-        batch: 32,
-        optim: OptimConfig { warmup: 2, ..Default::default() },
-        label_dropout: 0.0,
-        seed: 4,
-        prediction: pred,
-        state_loss: 0.0,
-        min_snr_gamma: gamma,
-        x0_weighting: false,
-    };
+    let cfg = |pred: Prediction, gamma: f64| weighted_config(6, pred, gamma, false);
     let run = |c: &TrainConfig| {
         let mut net = Denoiser::<f32>::new(&arch, &init_weights(&arch, 2)).unwrap();
         train(&mut net, &sched, &prior, &data, c, None, None, &mut |_, _| {}).unwrap()
