@@ -81,14 +81,18 @@ fn each_conversion_inverts_its_training_target_in_f64() {
     }
 }
 
-/// Every prediction type's output 0.1 off its training target, for a random row noised to step
-/// `t`: the output's own squared error, the `xhat_0` it converts to (x-space), the row's `x_0`
-/// and its `sigma`.
-fn off_target_outputs(
-    g: &mut Lcg,
-    sched: &Schedule,
-    t: usize,
-) -> Vec<(Prediction, f64, Vec<f64>, Vec<f64>, f64)> {
+/// One prediction type's output 0.1 off its training target: the output's own squared error,
+/// the `xhat_0` it converts to (x-space), the row's `x_0` and its `sigma`.
+struct OffTarget {
+    pred: Prediction,
+    own: f64,
+    xhat0: Vec<f64>,
+    x0: Vec<f64>,
+    sigma: f64,
+}
+
+/// Every prediction type's [`OffTarget`] output for a random row noised to step `t`.
+fn off_target_outputs(g: &mut Lcg, sched: &Schedule, t: usize) -> Vec<OffTarget> {
     let d = 4;
     let (x0, eps, mu) = (g.vec(d, 2.0), g.vec(d, 1.5), g.vec(d, 3.0));
     let sigma = 0.3 + g.next().abs();
@@ -104,7 +108,7 @@ fn off_target_outputs(
             if let Some(c) = pred.to_x0(sched, t) {
                 c.apply(&xt, &mu, sigma, &mut f);
             }
-            (pred, own, f, x0.clone(), sigma)
+            OffTarget { pred, own, xhat0: f, x0: x0.clone(), sigma }
         })
         .collect()
 }
@@ -120,7 +124,7 @@ fn min_snr_weights_give_every_type_the_same_weighting_of_the_clean_error() {
             for t in [1, 2, tmax / 10, tmax / 3, tmax / 2, tmax] {
                 let abar = sched.abar(t);
                 let snr = abar / (1.0 - abar);
-                for (pred, own, xhat0, x0, sigma) in off_target_outputs(&mut g, &sched, t) {
+                for OffTarget { pred, own, xhat0, x0, sigma } in off_target_outputs(&mut g, &sched, t) {
                     let dy0: f64 = xhat0.iter().zip(&x0).map(|(a, b)| ((a - b) / sigma).powi(2)).sum();
                     let w = pred.min_snr_weight(&sched, t, gamma);
                     let per_type = if pred.is_x0() { sigma * sigma / gamma } else { 1.0 };
@@ -155,7 +159,7 @@ fn x0_weights_make_every_type_s_loss_the_clean_error() {
     for sched in schedules() {
         let tmax = sched.train_steps();
         for t in [1, 2, tmax / 10, tmax / 3, tmax / 2, tmax] {
-            for (pred, own, xhat0, x0, sigma) in off_target_outputs(&mut g, &sched, t) {
+            for OffTarget { pred, own, xhat0, x0, sigma } in off_target_outputs(&mut g, &sched, t) {
                 let want: f64 = xhat0.iter().zip(&x0).map(|(a, b)| (a - b) * (a - b)).sum();
                 let w = pred.x0_weight(&sched, t, sigma);
                 assert!((w * own - want).abs() <= 1e-9 * want, "{pred:?} t {t}: {} vs {want}", w * own);
