@@ -523,6 +523,40 @@ fn drive_xy_is_drive_with_the_path_as_the_sample() {
     assert!(m.extra["offroad_rate"] > 0.9, "{m}");
 }
 
+/// `onroad_collision_rate`: collisions among the paths that stay on the road. The data's own
+/// futures score 0. An ego that stands still at its start stays on the road and is hit by what
+/// drives through it, so there both rates agree; the same samples joined by copies moved a
+/// kilometre off the road keep their on-road rate, while the plain collision rate counts the
+/// moved copies (which hit nothing) and halves.
+#[test]
+fn the_on_road_collision_rate_counts_only_the_paths_on_the_road() {
+    let p = Drive::positions();
+    let d = p.generate(300, 9).unwrap();
+    let rows: Vec<usize> = (0..d.len()).collect();
+    let eval = |x: &[f32], req: &[u32], rows: &[usize]| {
+        p.evaluate(&Samples { x, requested: req, scenes: Some(rows) }, &d).unwrap()
+    };
+    assert_eq!(eval(&d.x, &d.labels, &rows).extra["onroad_collision_rate"], 0.0);
+    let still = vec![0f32; d.x.len()];
+    let s = eval(&still, &d.labels, &rows);
+    assert_eq!(s.extra["offroad_rate"], 0.0, "{s}");
+    assert!(s.extra["collision_rate"] > 0.0, "something drives through a standing ego: {s}");
+    assert_eq!(s.extra["onroad_collision_rate"], s.extra["collision_rate"]);
+    let far: Vec<f32> = d.x.iter().map(|v| v + 1000.0).collect();
+    let both = [still.clone(), far].concat();
+    let (req, rows2) = ([d.labels.clone(), d.labels.clone()].concat(), [rows.clone(), rows.clone()].concat());
+    let m = eval(&both, &req, &rows2);
+    for (pm, ps) in m.per_mode.iter().zip(&s.per_mode).filter(|(pm, _)| pm.count > 0) {
+        assert_eq!(pm.extra["offroad_rate"], 0.5, "{}", pm.name);
+        assert_eq!(pm.extra["onroad_collision_rate"], ps.extra["onroad_collision_rate"], "{}", pm.name);
+        assert!((pm.extra["collision_rate"] - ps.extra["collision_rate"] / 2.0).abs() < 1e-12, "{}", pm.name);
+    }
+    // every path off the road: no on-road rate at all
+    let gone = eval(&both[still.len()..], &d.labels, &rows);
+    assert!(gone.per_mode.iter().all(|pm| !pm.extra.contains_key("onroad_collision_rate")), "{gone}");
+    assert!(!gone.extra.contains_key("onroad_collision_rate"), "{gone}");
+}
+
 /// `drive-smooth` (issue #12): the path in an orthonormal smooth basis. Its data read back to
 /// the reference paths (labels, zero off-road and collisions, displacement within f32
 /// rounding), and the guidance surrogate's gradient in coefficients matches central

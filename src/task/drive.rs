@@ -34,8 +34,10 @@
 //! on f32 positions; collision rate (the ego box overlaps an agent's box at the same step,
 //! steps 1..=80); off-road rate (a corner of the ego box outside the drivable area at a step
 //! 1..=80); ACC\[ST\], ACC\[SP\] and ACC. Keys of `ModeMetrics::extra` and `Metrics::extra`:
-//! `min_ade`, `min_fde`, `collision_rate`, `offroad_rate`, `acc_st`, `acc_sp` (per mode also
-//! `groups`, the number of (scene, mode) groups); ACC is `accuracy`. The ego's box is
+//! `min_ade`, `min_fde`, `collision_rate`, `offroad_rate`, `onroad_collision_rate` (the
+//! collision rate among the paths that never leave the road; absent for a mode none of whose
+//! paths stays on it), `acc_st`, `acc_sp` (per mode also `groups`, the number of (scene, mode)
+//! groups); ACC is `accuracy`. The ego's box is
 //! 4.5 x 2.0 m centred on the rolled-out position.
 //!
 //! **Controllability set** (Table II): [`controllability_set`] lists the junction scenes with
@@ -592,9 +594,24 @@ impl Task for Drive {
             e.insert("min_fde".into(), mean(g.iter().map(|v| v.1)).unwrap_or(f64::NAN));
             e.insert("collision_rate".into(), frac(&|o| o.collision));
             e.insert("offroad_rate".into(), frac(&|o| o.offroad));
+            // collisions among the paths that stay on the road: a path off the road has left
+            // the agents behind, so the plain rate rewards leaving it
+            let on_road = idx.iter().filter(|&&i| !out[i].offroad).count();
+            if on_road > 0 {
+                let hits = idx.iter().filter(|&&i| !out[i].offroad && out[i].collision).count();
+                e.insert("onroad_collision_rate".into(), hits as f64 / on_road as f64);
+            }
             e.insert("groups".into(), g.len() as f64);
         }
-        for key in ["acc_st", "acc_sp", "min_ade", "min_fde", "collision_rate", "offroad_rate"] {
+        for key in [
+            "acc_st",
+            "acc_sp",
+            "min_ade",
+            "min_fde",
+            "collision_rate",
+            "offroad_rate",
+            "onroad_collision_rate",
+        ] {
             if let Some(v) = mean(m.per_mode.iter().filter_map(|pm| pm.extra.get(key).copied())) {
                 m.extra.insert(key.to_string(), v);
             }
