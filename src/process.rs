@@ -251,9 +251,7 @@ impl Prediction {
             Prediction::V => m / (snr + 1.0),
         }
     }
-}
 
-impl Prediction {
     /// The loss weight that makes a row's squared error that of its clean prediction,
     /// `|xhat_0 - x_0|^2` (x-space, `x0`'s own loss), for a row noised at step `t` with scale
     /// `sigma`: 1 for `x0`, `sigma^2 (1 - abar_t)` for `v` (`xhat_0 = ... - sigma s_t vhat`),

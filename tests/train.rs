@@ -633,8 +633,7 @@ fn the_state_loss_reads_eps_and_v_outputs_through_their_conversion() {
             let eps: Vec<f64> = (0..d).map(|_| g.normal()).collect();
             let mut x_t = vec![0.0; d];
             noise_to(&sched, t, &x0, &mu, sigma, &eps, &mut x_t);
-            let conv =
-                Conversion { to_x0: pred.to_x0(&sched, t).unwrap(), x_t: x_t.clone(), mu: mu.clone(), sigma };
+            let conv = Conversion { to_x0: pred.to_x0(&sched, t).unwrap(), x_t: x_t.clone(), mu: &mu, sigma };
             let ctx = data.row_context(i);
             let loss = |f: &[f64], grad: &mut [f64]| st.row_loss(w, Some(&conv), f, &x0, ctx, grad);
             // at the exact target the output converts back to the row itself

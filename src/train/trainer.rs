@@ -88,10 +88,10 @@ pub struct StateLoss<'a> {
 
 /// How an `eps` / `v` output of one row becomes `xhat_0` (normalised x-space): the step's
 /// affine map and the row's `x_t` and prior component `(mu, sigma)`.
-pub struct Conversion {
+pub struct Conversion<'a> {
     pub to_x0: ToX0,
     pub x_t: Vec<f64>,
-    pub mu: Vec<f64>,
+    pub mu: &'a [f64],
     pub sigma: f64,
 }
 
@@ -105,7 +105,7 @@ impl StateLoss<'_> {
     pub fn row_loss(
         &self,
         w: f64,
-        conv: Option<&Conversion>,
+        conv: Option<&Conversion<'_>>,
         out: &[f64],
         x_ref: &[f64],
         ctx: RowContext<'_>,
@@ -113,7 +113,7 @@ impl StateLoss<'_> {
     ) -> f64 {
         let mut x = out.to_vec();
         let slope = conv.map_or(1.0, |c| {
-            c.to_x0.apply(&c.x_t, &c.mu, c.sigma, &mut x);
+            c.to_x0.apply(&c.x_t, c.mu, c.sigma, &mut x);
             c.to_x0.c_f * c.sigma
         });
         self.normalizer.denormalize_row_f64(&mut x);
@@ -386,7 +386,7 @@ pub fn train_with(
         Some((m, c)) => (vec![0f32; b * m * c], vec![false; b * m]),
         None => (Vec::new(), Vec::new()),
     };
-    let zero_mu = vec![0f32; d];
+    let (zero_mu, zero_mu64) = (vec![0f32; d], vec![0f64; d]);
     let means: Vec<Vec<f32>> = prior.means.iter().map(|m| m.iter().map(|&v| v as f32).collect()).collect();
     for s in start..cfg.steps {
         let mut g = PhiloxStream::new(cfg.seed ^ TRAIN_KEY, s as u32);
@@ -434,15 +434,15 @@ pub fn train_with(
         grads.zero();
         let tgt = if cfg.prediction.is_x0() { &x0 } else { &target };
         let row_loss = state.map(|st| {
-            let (rows_of, ts, xt) = (&rows_of, &ts, &xt);
+            let (rows_of, ts, xt, zero_mu64) = (&rows_of, &ts, &xt, &zero_mu64);
             move |r: usize, out: &[f64], g: &mut [f64]| -> f64 {
                 let i = rows_of[r];
                 let x_ref: Vec<f64> = data.row(i).iter().map(|&v| v as f64).collect();
                 let conv = cfg.prediction.to_x0(schedule, ts[r]).map(|c| {
                     let l = data.labels[i] as usize;
                     let (mu, sigma) = match cfg.objective {
-                        Objective::Coupled => (prior.means[l].clone(), prior.sigmas[l]),
-                        _ => (vec![0.0; d], 1.0),
+                        Objective::Coupled => (&prior.means[l][..], prior.sigmas[l]),
+                        _ => (&zero_mu64[..], 1.0),
                     };
                     let x_t = xt[r * d..(r + 1) * d].iter().map(|&v| v as f64).collect();
                     Conversion { to_x0: c, x_t, mu, sigma }
