@@ -12,8 +12,8 @@ use dmc::task::drive::dynamics::{
 use dmc::task::drive::geom::{box_corners, boxes_overlap, Area, Polyline};
 use dmc::task::drive::scene::{on_road, Layout, Scene};
 use dmc::task::drive::{
-    controllability_requests, controllability_set, outcome, scene_of, tokens, Drive, FEATURES, F_SPEED,
-    F_TYPE, TOKENS,
+    controllability_requests, controllability_set, outcome, scene_of, tokens, Drive, BLIND_FUTURES,
+    BLIND_TRIES, FEATURES, F_SPEED, F_TYPE, TOKENS,
 };
 use dmc::task::{task_by_name, Samples, Task};
 
@@ -668,4 +668,112 @@ fn drive_states_is_drive_with_the_rolled_out_states_as_the_sample() {
             );
         }
     }
+}
+
+/// The collision-free test of the test below: the ego's box under `x` from `v0` against the
+/// scene's agents, written out here.
+fn hits_an_agent(x: &[f32], v0: f64, scene: &Scene) -> bool {
+    let states = rollout(x, v0);
+    (1..=STEPS).any(|t| {
+        let s = states[t];
+        let ego = box_corners(s.p, s.theta, 4.5, 2.0);
+        scene.agents.iter().any(|a| boxes_overlap(&ego, &a.corners(t)))
+    })
+}
+
+/// The agent-blind driver (issue 12's collision target): every future it returns is labelled as
+/// asked and stays on the road; it is the same with or without the scene's agents (it never
+/// looks at them), deterministic in its seed and different across seeds; it reaches the
+/// reference's own mode in nearly every scene, most feasible modes, and no turn on a straight
+/// road.
+#[test]
+fn the_blind_driver_drives_the_asked_mode_on_the_road_and_ignores_the_agents() {
+    let (mut reached, mut asked, mut own) = (0usize, 0usize, 0usize);
+    let mut hit_some = false;
+    for seed in 0..60u64 {
+        let scene = Scene::generate(9000 + seed);
+        let reference = label(&scene.controls, Some(scene.v0));
+        let mut bare = scene.clone();
+        bare.agents.clear();
+        own += usize::from(!scene.blind_futures(reference, 4, 48, seed).is_empty());
+        for mode in 0..9u32 {
+            let f = scene.blind_futures(mode, 4, 48, seed);
+            if !scene.feasible[mode as usize] {
+                let (st, _) = dynamics::split_mode(mode);
+                if st != Steer::Straight && scene.layout == Layout::Straight {
+                    assert!(
+                        f.is_empty(),
+                        "scene {seed}: no {} route on a straight road",
+                        MODE_NAMES[mode as usize]
+                    );
+                }
+                continue;
+            }
+            asked += 1;
+            reached += usize::from(!f.is_empty());
+            assert!(f.len() <= 4);
+            for x in &f {
+                assert_eq!(label(x, Some(scene.v0)), mode, "scene {seed}");
+                assert!(on_road(&rollout(x, scene.v0), &scene.area), "scene {seed} mode {mode}");
+                hit_some |= hits_an_agent(x, scene.v0, &scene);
+            }
+            assert_eq!(bare.blind_futures(mode, 4, 48, seed), f, "the agents changed the blind driver");
+            assert_eq!(scene.blind_futures(mode, 4, 48, seed), f);
+            if !f.is_empty() {
+                assert_ne!(scene.blind_futures(mode, 4, 48, seed + 1000), f, "scene {seed} mode {mode}");
+            }
+        }
+    }
+    assert!(own >= 57, "the reference's own mode reached in {own} of 60 scenes");
+    assert!(reached * 10 >= asked * 8, "{reached} of {asked} feasible (scene, mode) pairs reached");
+    assert!(hit_some, "the agents were cleared from the reference only: some blind future must hit one");
+}
+
+/// `blind_collision_rate` is the mean over a mode's (scene, mode) groups of the fraction of
+/// [`Scene::blind_futures`] (`BLIND_FUTURES`, seeded by the scene's seed and the mode) that hit an agent; it
+/// depends on what was asked, not on the samples.
+#[test]
+fn the_blind_collision_rate_is_the_blind_driver_s_hits_per_asked_mode() {
+    let p = Drive::new();
+    let d = p.generate(120, 3).unwrap();
+    let (mut x, mut req, mut rows) = (Vec::new(), Vec::new(), Vec::new());
+    for r in 0..d.len() {
+        for m in p.scene_modes(&d, r) {
+            x.extend_from_slice(d.row(r));
+            req.push(m);
+            rows.push(r);
+        }
+    }
+    let m = p.evaluate(&Samples { x: &x, requested: &req, scenes: Some(&rows) }, &d).unwrap();
+    let still = vec![0f32; x.len()];
+    let s = p.evaluate(&Samples { x: &still, requested: &req, scenes: Some(&rows) }, &d).unwrap();
+    assert_ne!(m.extra["collision_rate"], s.extra["collision_rate"]);
+    assert_eq!(
+        m.extra["blind_collision_rate"], s.extra["blind_collision_rate"],
+        "it must not read the samples"
+    );
+    let mut some = false;
+    for pm in m.per_mode.iter().filter(|pm| pm.count > 0) {
+        let mut groups: Vec<usize> = (0..req.len()).filter(|&i| req[i] == pm.mode).map(|i| rows[i]).collect();
+        groups.dedup();
+        let rates: Vec<f64> = groups
+            .iter()
+            .filter_map(|&r| {
+                let scene = scene_of(&d, r).unwrap();
+                let seed = dmc::task::drive::row_seed(3, r as u64);
+                let f = scene.blind_futures(
+                    pm.mode,
+                    BLIND_FUTURES,
+                    BLIND_TRIES,
+                    seed ^ (u64::from(pm.mode) << 56),
+                );
+                let hits = f.iter().filter(|x| hits_an_agent(x, scene.v0, &scene)).count();
+                (!f.is_empty()).then(|| hits as f64 / f.len() as f64)
+            })
+            .collect();
+        let want = rates.iter().sum::<f64>() / rates.len() as f64;
+        assert!((pm.extra["blind_collision_rate"] - want).abs() < 1e-12, "{}: {want}", pm.name);
+        some |= want > 0.0;
+    }
+    assert!(some, "no mode's blind driver hit anything: {m}");
 }

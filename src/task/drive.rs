@@ -36,8 +36,12 @@
 //! 1..=80); ACC\[ST\], ACC\[SP\] and ACC. Keys of `ModeMetrics::extra` and `Metrics::extra`:
 //! `min_ade`, `min_fde`, `collision_rate`, `offroad_rate`, `onroad_collision_rate` (the
 //! collision rate among the paths that never leave the road; absent for a mode none of whose
-//! paths stays on it), `acc_st`, `acc_sp` (per mode also `groups`, the number of (scene, mode)
-//! groups); ACC is `accuracy`. The ego's box is
+//! paths stays on it), `blind_collision_rate` (the target beside it: the collision rate of the
+//! generator's own driver, blind to the agents, asked for the same mode in the same scene,
+//! [`BLIND_FUTURES`] futures per (scene, mode) from [`Scene::blind_futures`]; the scene's agents
+//! were cleared from its reference only, so a mode other than the reference's may have no
+//! collision-free future at all), `acc_st`, `acc_sp` (per mode also `groups`, the number of
+//! (scene, mode) groups); ACC is `accuracy`. The ego's box is
 //! 4.5 x 2.0 m centred on the rolled-out position.
 //!
 //! **Controllability set** (Table II): [`controllability_set`] lists the junction scenes with
@@ -249,10 +253,7 @@ pub fn outcome(x: &[f32], v0: f64, scene: &Scene, ref_xy: &[f32]) -> Outcome {
         ade += d / STEPS as f64;
         fde = d;
     }
-    let collision = states.iter().enumerate().skip(1).any(|(t, s)| {
-        let ego = box_corners(s.p, s.theta, VEHICLE_LENGTH, VEHICLE_WIDTH);
-        scene.agents.iter().any(|a| boxes_overlap(&ego, &a.corners(t)))
-    });
+    let collision = collides(x, v0, scene);
     Outcome {
         label: dynamics::label(x, Some(v0)),
         ade,
@@ -260,6 +261,28 @@ pub fn outcome(x: &[f32], v0: f64, scene: &Scene, ref_xy: &[f32]) -> Outcome {
         collision,
         offroad: !on_road(&states, &scene.area),
     }
+}
+
+/// Futures per (scene, requested mode) behind `blind_collision_rate`.
+pub const BLIND_FUTURES: usize = 8;
+/// Tries of [`Scene::blind_futures`] behind `blind_collision_rate`.
+pub const BLIND_TRIES: usize = 128;
+
+/// The fraction of [`Scene::blind_futures`] of `mode` in the scene of held-out row `row` that
+/// hit an agent (`None` when the generator's driver reaches no future of that mode there).
+fn blind_collision_rate(scene: &Scene, data: &Dataset, row: usize, mode: u32) -> Option<f64> {
+    let seed = data.row_context(row).extra("scene_seed").and_then(seed_from_f32)?;
+    let futures = scene.blind_futures(mode, BLIND_FUTURES, BLIND_TRIES, seed ^ (u64::from(mode) << 56));
+    let hits = futures.iter().filter(|x| collides(x, scene.v0, scene)).count();
+    (!futures.is_empty()).then(|| hits as f64 / futures.len() as f64)
+}
+
+/// True when the ego's box under controls `x` from `v0` overlaps an agent at some step.
+fn collides(x: &[f32], v0: f64, scene: &Scene) -> bool {
+    rollout(x, v0).iter().enumerate().skip(1).any(|(t, s)| {
+        let ego = box_corners(s.p, s.theta, VEHICLE_LENGTH, VEHICLE_WIDTH);
+        scene.agents.iter().any(|a| boxes_overlap(&ego, &a.corners(t)))
+    })
 }
 
 /// The reference positions `[160]` (steps 1..=80, f32) of controls from `v0`.
@@ -575,6 +598,15 @@ impl Task for Drive {
             .collect();
         let labels: Vec<u32> = out.iter().map(|o| o.label).collect();
         let mut m = Metrics::classify(self.name(), &self.label_names(), samples.requested, &labels, None)?;
+        // the agent-blind driver's collision rate per (requested mode, scene)
+        let mut asked: Vec<(u32, usize)> =
+            samples.requested.iter().copied().zip(rows.iter().copied()).collect();
+        asked.sort_unstable();
+        asked.dedup();
+        let blind: BTreeMap<(u32, usize), Option<f64>> = asked
+            .par_iter()
+            .map(|&(mode, r)| ((mode, r), blind_collision_rate(&scenes[&r], held_out, r, mode)))
+            .collect();
         // minADE / minFDE per (scene, requested mode).
         let mut groups: BTreeMap<(u32, usize), (f64, f64)> = BTreeMap::new();
         for ((o, &req), &r) in out.iter().zip(samples.requested).zip(rows) {
@@ -601,6 +633,10 @@ impl Task for Drive {
                 let hits = idx.iter().filter(|&&i| !out[i].offroad && out[i].collision).count();
                 e.insert("onroad_collision_rate".into(), hits as f64 / on_road as f64);
             }
+            let b: Vec<f64> = blind.range((pm.mode, 0)..(pm.mode + 1, 0)).filter_map(|(_, v)| *v).collect();
+            if let Some(v) = mean(b.iter().copied()) {
+                e.insert("blind_collision_rate".into(), v);
+            }
             e.insert("groups".into(), g.len() as f64);
         }
         for key in [
@@ -611,6 +647,7 @@ impl Task for Drive {
             "collision_rate",
             "offroad_rate",
             "onroad_collision_rate",
+            "blind_collision_rate",
         ] {
             if let Some(v) = mean(m.per_mode.iter().filter_map(|pm| pm.extra.get(key).copied())) {
                 m.extra.insert(key.to_string(), v);

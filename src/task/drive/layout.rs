@@ -9,7 +9,7 @@ use super::scene::{AHEAD, ARM, BEHIND, HALF, JBOX, KERB_RADIUS, LANE_WIDTH};
 use crate::rng::PhiloxStream;
 
 /// A route the ego may take: its centre line, steering class and turn geometry.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq)]
 pub(super) struct RouteOption {
     pub(super) line: Polyline,
     pub(super) steer: Steer,

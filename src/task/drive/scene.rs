@@ -22,9 +22,9 @@
 //! step, so the reference is collision-free by construction. A reference that leaves the
 //! drivable area is redrawn.
 
-use super::dynamics::{rollout, step, Speed, State, Steer, DT, STEPS, TURN_THRESHOLD};
+use super::dynamics::{label, rollout, step, Speed, State, Steer, DT, SPEEDS, STEPS, TURN_THRESHOLD};
 use super::geom::{box_corners, boxes_overlap, norm, sub, Area, Polyline, P2};
-use super::layout::{junction, pick, road, uni, Geometry};
+use super::layout::{junction, pick, road, uni, Geometry, RouteOption};
 use crate::rng::PhiloxStream;
 
 /// Lane width (m).
@@ -43,6 +43,8 @@ pub const V_MAX: f64 = 20.0;
 pub const A_LAT_MAX: f64 = 4.0;
 /// Philox tag of the scene stream.
 const TAG_SCENE: u32 = 0x4452_5643;
+/// Philox tag of [`Scene::blind_futures`]' stream.
+const TAG_BLIND: u32 = 0x424c_4e44;
 pub(super) const HALF: f64 = LANE_WIDTH / 2.0;
 /// Half the junction box (one lane each way).
 pub(super) const JBOX: f64 = LANE_WIDTH;
@@ -115,6 +117,8 @@ pub struct Scene {
     /// straight-decelerate only) times the speed classes v0 allows (accelerate:
     /// `v0 + 4 <= V_MAX`; decelerate: `v0 >= 4.5`).
     pub feasible: [bool; 9],
+    /// Every route of the layout (the reference tracked one of them), for [`Scene::blind_futures`].
+    pub(super) routes: Vec<RouteOption>,
 }
 
 /// Speed cap along a route.
@@ -197,6 +201,28 @@ fn track(route: &Polyline, profile: Profile, caps: &[Cap], rng: &mut PhiloxStrea
     out
 }
 
+/// The generator's driver on `route` from `v0`: a speed goal of class `speed` (accelerate:
+/// `v0 + U(3, 10)`, at most [`V_MAX`]; decelerate: `v0 - U(3, 12)`, at least 0; maintain:
+/// `v0 U(0.95, 1.05)`), reached at `U(0.8, 2.5)` m/s^2 from `U(0, 2)` s, under the route's turn
+/// and stop caps, tracked by [`track`]. It never looks at the other agents.
+fn drive(route: &RouteOption, v0: f64, speed: Speed, rng: &mut PhiloxStream) -> Vec<f32> {
+    let goal = match speed {
+        Speed::Accelerate => (v0 + uni(rng, 3.0, 10.0)).min(V_MAX),
+        Speed::Decelerate => (v0 - uni(rng, 3.0, 12.0)).max(0.0),
+        Speed::Maintain => v0 * uni(rng, 0.95, 1.05),
+    };
+    let profile = Profile { v0, goal, rate: uni(rng, 0.8, 2.5), start: uni(rng, 0.0, 2.0) };
+    let mut caps = Vec::new();
+    if let Some((s0, s1, r)) = route.arc {
+        let v = (uni(rng, 1.5, 3.0) * r).sqrt();
+        caps.push(Cap::Arc { s0: s0 + BEHIND, s1: s1 + BEHIND, v });
+    }
+    if let Some(stop) = route.stop {
+        caps.push(Cap::Stop { s: stop });
+    }
+    track(&route.line, profile, &caps, rng)
+}
+
 /// True when every corner of the ego's box lies in `area` at steps `1..=80` of `states`.
 pub fn on_road(states: &[State], area: &Area) -> bool {
     states
@@ -248,6 +274,41 @@ impl Scene {
         Self::fallback(&mut rng)
     }
 
+    /// Up to `n` futures of mode `mode` in this scene by the generator's own driver, which is
+    /// blind to the other agents: each try draws a route and a speed goal as the generator does
+    /// (the layout's routes by their weights, the three speed classes alike), tracks it from
+    /// `v0` and keeps the future when it stays on the road and is labelled `mode`. So the
+    /// futures are the generator's own futures of that mode in this layout from this start (the
+    /// label comes from the rolled-out path: a slow drive along a bend may be straight, a capped
+    /// acceleration in a turn may be maintain). At most `tries` tries;
+    /// fewer than `n` futures come back when the mode is hard to reach from this start, none
+    /// when it is out of reach. Deterministic in `seed`.
+    ///
+    /// The agents were cleared from the reference future only, so these futures may hit them:
+    /// how often they do is the collision rate of a driver that asks for `mode` and ignores the
+    /// traffic, the rate a model should beat.
+    pub fn blind_futures(&self, mode: u32, n: usize, tries: usize, seed: u64) -> Vec<Vec<f32>> {
+        let total: f64 = self.routes.iter().map(|r| r.weight).sum();
+        let mut out = Vec::new();
+        let mut rng = PhiloxStream::new(seed, TAG_BLIND);
+        for _ in 0..tries {
+            if out.len() >= n || self.routes.is_empty() {
+                break;
+            }
+            let mut u = rng.uniform() * total;
+            let route = self.routes.iter().find(|r| {
+                u -= r.weight;
+                u < 0.0
+            });
+            let route = route.unwrap_or(&self.routes[0]);
+            let x = drive(route, self.v0, SPEEDS[pick(&mut rng, 3)], &mut rng);
+            if label(&x, Some(self.v0)) == mode && on_road(&rollout(&x, self.v0), &self.area) {
+                out.push(x);
+            }
+        }
+        out
+    }
+
     fn layout_geometry(rng: &mut PhiloxStream) -> (Layout, Geometry) {
         let u = rng.uniform();
         if u < 0.3 {
@@ -285,21 +346,8 @@ impl Scene {
             u < 0.0
         });
         let route = route.unwrap_or(&g.routes[0]).clone();
-        let goal = match pick(rng, 3) {
-            0 => (v0 + uni(rng, 3.0, 10.0)).min(V_MAX),
-            1 => (v0 - uni(rng, 3.0, 12.0)).max(0.0),
-            _ => v0 * uni(rng, 0.95, 1.05),
-        };
-        let profile = Profile { v0, goal, rate: uni(rng, 0.8, 2.5), start: uni(rng, 0.0, 2.0) };
-        let mut caps = Vec::new();
-        if let Some((s0, s1, r)) = route.arc {
-            let v = (uni(rng, 1.5, 3.0) * r).sqrt();
-            caps.push(Cap::Arc { s0: s0 + BEHIND, s1: s1 + BEHIND, v });
-        }
-        if let Some(stop) = route.stop {
-            caps.push(Cap::Stop { s: stop });
-        }
-        let controls = track(&route.line, profile, &caps, rng);
+        let speed = SPEEDS[pick(rng, 3)];
+        let controls = drive(&route, v0, speed, rng);
         let states = rollout(&controls, v0);
         if !on_road(&states, &g.area) {
             return None;
@@ -315,6 +363,7 @@ impl Scene {
             route: route.line,
             controls,
             feasible,
+            routes: g.routes,
         })
     }
 
@@ -333,6 +382,7 @@ impl Scene {
             route,
             controls,
             feasible,
+            routes: g.routes,
         }
     }
 
