@@ -1,7 +1,8 @@
 //! Where do drive samples collide? `cargo run --release --example drive_collisions -- COUPLED
-//! UNIMODAL [SCENES] [ETA]` evaluates a coupled `drive-states` model and classifier guidance
-//! (eta, default 100) on a unimodal one over the same held-out scenes (100 DDPM steps, 6 per
-//! mode), then splits every sample's collision by what was asked and what came out:
+//! UNIMODAL [SCENES] [ETA] [HELD_OUT_SEED]` evaluates a coupled `drive-states` model and
+//! classifier guidance (eta, default 100) on a unimodal one over the same held-out scenes (100
+//! DDPM steps, 6 per mode; the held-out set of `dmc eval`, or that of `--held-out-seed`), then
+//! splits every sample's collision by what was asked and what came out:
 //!
 //! * pooled over samples, not averaged over modes (a mode with few on-road paths then weighs
 //!   as little as it has paths);
@@ -14,7 +15,7 @@ use dmc::eval::{evaluate, EvalOptions};
 use dmc::model::ModelFile;
 use dmc::nn::Denoiser;
 use dmc::sampler::{CpuBackend, Method};
-use dmc::task::drive::dynamics::{controls_of_states, rollout, split_mode};
+use dmc::task::drive::dynamics::{controls_of_states, rollout};
 use dmc::task::drive::geom::{box_corners, boxes_overlap};
 use dmc::task::drive::scene::{VEHICLE_LENGTH, VEHICLE_WIDTH};
 use dmc::task::drive::{outcome, scene_of};
@@ -31,7 +32,14 @@ struct Row {
     speeds: [f64; 4],
 }
 
-fn rows(model: &str, method: Method, eta: f64, scenes: usize, task: &dyn Task) -> Vec<Row> {
+fn rows(
+    model: &str,
+    method: Method,
+    eta: f64,
+    scenes: usize,
+    held_out_seed: Option<u64>,
+    task: &dyn Task,
+) -> Vec<Row> {
     let m = ModelFile::load(model).unwrap().model;
     let net = Denoiser::<f32>::new(&m.meta.arch, &m.weights).unwrap();
     let mut backend = CpuBackend::new(net, None).unwrap();
@@ -44,6 +52,7 @@ fn rows(model: &str, method: Method, eta: f64, scenes: usize, task: &dyn Task) -
         reference: false,
         ..EvalOptions::default()
     };
+    let o = EvalOptions { held_out_seed: held_out_seed.unwrap_or(o.held_out_seed), ..o };
     let r = evaluate(&m, task, &mut backend, &o).unwrap();
     let (held, d) = (&r.held_out, r.held_out.dim);
     let scene_rows = r.scene_rows.as_ref().unwrap();
@@ -143,7 +152,6 @@ fn report(name: &str, all: &[Row], names: &[String]) {
             mean(&|r| r.collision),
             mean(&|r| !r.collision)
         );
-        let _ = split_mode(m);
     }
 }
 
@@ -152,8 +160,9 @@ fn main() {
     let (coupled, unimodal) = (&a[1], &a[2]);
     let scenes: usize = a.get(3).map_or(32, |s| s.parse().unwrap());
     let eta: f64 = a.get(4).map_or(100.0, |s| s.parse().unwrap());
+    let seed: Option<u64> = a.get(5).map(|s| s.parse().unwrap());
     let task = task_by_name("drive-states").unwrap();
     let names = task.label_names();
-    report("coupled", &rows(coupled, Method::Coupled, 1.0, scenes, task.as_ref()), &names);
-    report(&format!("cg eta {eta}"), &rows(unimodal, Method::Cg, eta, scenes, task.as_ref()), &names);
+    report("coupled", &rows(coupled, Method::Coupled, 1.0, scenes, seed, task.as_ref()), &names);
+    report(&format!("cg eta {eta}"), &rows(unimodal, Method::Cg, eta, scenes, seed, task.as_ref()), &names);
 }

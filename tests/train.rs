@@ -15,7 +15,7 @@ use dmc::schedule::{Schedule, ScheduleKind};
 use dmc::task::task_by_name;
 use dmc::train::checkpoint::Checkpoint;
 use dmc::train::optim::OptimConfig;
-use dmc::train::{train, train_with, Checkpointing, Objective, StateLoss, TrainConfig};
+use dmc::train::{train, train_with, Checkpointing, Objective, RowSampler, StateLoss, TrainConfig};
 
 fn setup() -> (ArchConfig, Schedule, Prior, Dataset) {
     let arch = ArchConfig::Mlp(MlpConfig {
@@ -49,6 +49,7 @@ fn resume_from_a_checkpoint_is_bit_identical() {
         state_loss: 0.0,
         min_snr_gamma: 0.0,
         x0_weighting: false,
+        balance_modes: false,
     };
     let dir = tempfile::tempdir().unwrap();
     let ck = dir.path().join("run.ckpt");
@@ -121,6 +122,7 @@ fn each_prediction_type_trains_against_its_target_and_resumes() {
             state_loss: 0.0,
             min_snr_gamma: 0.0,
             x0_weighting: false,
+            balance_modes: false,
         };
         let ck = dir.path().join(format!("{pred:?}.ckpt"));
         let full = train(
@@ -430,6 +432,7 @@ fn conditional_objective_drops_labels_to_the_null_label() {
             state_loss: 0.0,
             min_snr_gamma: 0.0,
             x0_weighting: false,
+            balance_modes: false,
         };
         let mut net = Denoiser::<f32>::new(&arch, &init).unwrap();
         rows(&train(&mut net, &sched, &prior, &data, &cfg, None, None, &mut |_, _| {}).unwrap().params)
@@ -580,6 +583,7 @@ fn the_state_loss_joins_the_loss_with_its_weight() {
                 state_loss: w,
                 min_snr_gamma: 0.0,
                 x0_weighting: false,
+                balance_modes: false,
             };
             let mut net = Denoiser::<f32>::new(&arch, &init_weights(&arch, 1)).unwrap();
             let st = StateLoss { task: task.as_ref(), normalizer: &norm };
@@ -690,6 +694,7 @@ fn weighted_config(
         state_loss: 0.0,
         min_snr_gamma,
         x0_weighting,
+        balance_modes: false,
     }
 }
 
@@ -770,4 +775,55 @@ fn min_snr_weighting_weighs_each_row_by_its_step() {
     .expect("a different gamma must not resume")
     .to_string();
     assert!(err.contains("min_snr_gamma"), "{err}");
+}
+
+/// `--balance-modes`: the row sampler draws each mode alike and every row of a mode alike; off,
+/// it is the plain uniform draw `floor(u n)` (so runs without it are unchanged); a balanced run
+/// trains on other rows, stays reproducible, stores the flag (and leaves it out when off), and
+/// is refused for the unimodal and conditional objectives, with an error naming the flag.
+#[test]
+fn balanced_mode_sampling_draws_every_mode_alike() {
+    use dmc::rng::PhiloxStream;
+    // 950 rows of mode 0, 50 of mode 2, none of mode 1
+    let labels: Vec<u32> = (0..1000).map(|i| if i % 20 == 7 { 2 } else { 0 }).collect();
+    let draws = 40_000;
+    for balanced in [false, true] {
+        let s = RowSampler::new(&labels, balanced);
+        let (mut g, mut h) = (PhiloxStream::new(3, 9), PhiloxStream::new(3, 9));
+        let mut per_row = vec![0usize; labels.len()];
+        for _ in 0..draws {
+            let i = s.draw(&mut g);
+            per_row[i] += 1;
+            if !balanced {
+                assert_eq!(i, ((h.uniform() * 1000.0) as usize).min(999), "the plain draw changed");
+            }
+        }
+        let rare: usize = (0..1000).filter(|i| labels[*i] == 2).map(|i| per_row[i]).sum();
+        let (want, sd) = if balanced { (0.5, 0.0025) } else { (0.05, 0.0011) };
+        let f = rare as f64 / draws as f64;
+        assert!((f - want).abs() < 5.0 * sd, "balanced {balanced}: rare mode drawn {f}, want {want}");
+        if balanced {
+            // each of the 50 rare rows: 400 draws expected, sd 20
+            let lo = (0..1000).filter(|i| labels[*i] == 2).map(|i| per_row[i]).min().unwrap();
+            assert!(lo > 300, "a rare row drawn {lo} times");
+        }
+    }
+    let (arch, sched, prior, data) = setup();
+    let mut cfg = weighted_config(4, Prediction::X0, 0.0, false);
+    let run = |c: &TrainConfig| {
+        let mut net = Denoiser::<f32>::new(&arch, &init_weights(&arch, 2)).unwrap();
+        train(&mut net, &sched, &prior, &data, c, None, None, &mut |_, _| {})
+    };
+    let plain = run(&cfg).unwrap();
+    cfg.balance_modes = true;
+    let bal = run(&cfg).unwrap();
+    assert_ne!(plain.params, bal.params);
+    assert_eq!(bal.params, run(&cfg).unwrap().params, "not reproducible");
+    let stored = |c: &TrainConfig| serde_json::to_value(c).unwrap().get("balance_modes").cloned();
+    assert_eq!(stored(&cfg), Some(serde_json::json!(true)));
+    assert_eq!(stored(&TrainConfig { balance_modes: false, ..cfg.clone() }), None);
+    for objective in [Objective::Unimodal, Objective::Conditional] {
+        let e = run(&TrainConfig { objective, ..cfg.clone() }).err().expect("refused").to_string();
+        assert!(e.contains("--balance-modes") && e.contains("coupled"), "{e}");
+    }
 }

@@ -78,6 +78,10 @@ pub struct Args {
     /// unchanged and eps is refused (its weight sigma^2 / snr_t explodes at the noisiest steps).
     #[arg(long)]
     x0_weighting: bool,
+    /// Draw each batch row's mode uniformly, then a row of that mode, so that rare modes train
+    /// as often as frequent ones (coupled objective only; the default draws rows uniformly).
+    #[arg(long)]
+    balance_modes: bool,
     #[command(flatten)]
     arch: ArchFlags,
     /// Prior kind.
@@ -306,6 +310,7 @@ pub fn run(a: Args) -> Result<()> {
         state_loss,
         min_snr_gamma: a.min_snr_gamma.unwrap_or(0.0),
         x0_weighting: a.x0_weighting,
+        balance_modes: a.balance_modes,
     };
     // the unimodal and conditional objectives train against N(0, I); the stored prior says so
     let (stored_prior, stored_json) = match a.objective {

@@ -5,5 +5,5 @@ pub mod recipe;
 pub mod trainer;
 
 pub use trainer::{
-    train, train_with, Checkpointing, Conversion, Objective, StateLoss, TrainConfig, TrainOutcome,
+    train, train_with, Checkpointing, Conversion, Objective, RowSampler, StateLoss, TrainConfig, TrainOutcome,
 };

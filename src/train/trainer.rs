@@ -67,6 +67,14 @@ pub struct TrainConfig {
     /// type's own error.
     #[serde(default, skip_serializing_if = "is_false")]
     pub x0_weighting: bool,
+    /// Draw each batch row's mode uniformly among the data's modes, then a row of that mode
+    /// (`dmc train --balance-modes`), instead of a row uniformly: a rare mode is then trained
+    /// as often as a frequent one. Coupled objective only (the network's estimate where prior
+    /// components overlap then weighs the modes alike instead of by frequency; a unimodal or
+    /// conditional model would learn the wrong mode frequencies). false (the default, left out
+    /// of the stored configuration) draws rows uniformly.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub balance_modes: bool,
 }
 
 fn is_false(v: &bool) -> bool {
@@ -75,6 +83,43 @@ fn is_false(v: &bool) -> bool {
 
 fn is_zero(v: &f64) -> bool {
     *v == 0.0
+}
+
+/// How the trainer draws a batch row: uniformly over the rows, or (`balance_modes`) a mode
+/// uniformly over the modes present, then a row of that mode uniformly.
+pub struct RowSampler {
+    rows: usize,
+    /// The rows of each mode present, when balanced.
+    by_mode: Vec<Vec<usize>>,
+}
+
+impl RowSampler {
+    /// A sampler over data with these labels.
+    pub fn new(labels: &[u32], balance_modes: bool) -> Self {
+        let mut by_mode: Vec<Vec<usize>> = Vec::new();
+        if balance_modes {
+            for (i, &l) in labels.iter().enumerate() {
+                let l = l as usize;
+                if by_mode.len() <= l {
+                    by_mode.resize(l + 1, Vec::new());
+                }
+                by_mode[l].push(i);
+            }
+            by_mode.retain(|r| !r.is_empty());
+        }
+        Self { rows: labels.len(), by_mode }
+    }
+
+    /// The next row index (one uniform draw of `g`, two when balanced).
+    pub fn draw(&self, g: &mut PhiloxStream) -> usize {
+        let pick = |u: f64, n: usize| ((u * n as f64) as usize).min(n - 1);
+        if self.by_mode.is_empty() {
+            pick(g.uniform(), self.rows)
+        } else {
+            let rows = &self.by_mode[pick(g.uniform(), self.by_mode.len())];
+            rows[pick(g.uniform(), rows.len())]
+        }
+    }
 }
 
 /// What a run with a state loss needs besides its configuration: the task whose
@@ -316,6 +361,12 @@ pub fn train_with(
             "--x0-weighting with --prediction eps weighs a row by sigma^2 / snr_t, {top:.3e} sigma^2 at t = T; use it with v"
         )));
     }
+    if cfg.balance_modes && cfg.objective != Objective::Coupled {
+        return Err(Error::invalid(
+            "--balance-modes applies to --objective coupled: a unimodal or conditional model would learn \
+             uniform mode frequencies instead of the data's",
+        ));
+    }
     if !(0.0..1.0).contains(&cfg.label_dropout) {
         return Err(Error::invalid(format!("--label-dropout must be in [0, 1), got {}", cfg.label_dropout)));
     }
@@ -369,7 +420,7 @@ pub fn train_with(
             (p.clone(), p, adam, Vec::new(), Vec::new(), 0)
         }
     };
-    let (b, n) = (cfg.batch, data.len());
+    let b = cfg.batch;
     let t_max = schedule.train_steps();
     let (cd, ctx_shape) = (data.cond.as_ref().map_or(0, |c| c.0), data.ctx.as_ref().map(|c| (c.0, c.1)));
     let mut shards = Shards::new(net, SHARDS);
@@ -388,10 +439,11 @@ pub fn train_with(
     };
     let (zero_mu, zero_mu64) = (vec![0f32; d], vec![0f64; d]);
     let means: Vec<Vec<f32>> = prior.means.iter().map(|m| m.iter().map(|&v| v as f32).collect()).collect();
+    let row_sampler = RowSampler::new(&data.labels, cfg.balance_modes);
     for s in start..cfg.steps {
         let mut g = PhiloxStream::new(cfg.seed ^ TRAIN_KEY, s as u32);
         for r in 0..b {
-            let i = ((g.uniform() * n as f64) as usize).min(n - 1);
+            let i = row_sampler.draw(&mut g);
             let t = 1 + ((g.uniform() * t_max as f64) as usize).min(t_max - 1);
             let l = data.labels[i] as usize;
             let drop = g.uniform() < cfg.label_dropout;
