@@ -20,7 +20,9 @@
 //! their lane (straight through junctions; stopping at a lane's end); an agent is dropped when
 //! its box, inflated by 1.0 x 0.6 m, would touch the ego's reference or another agent at any
 //! step, so the reference is collision-free by construction. A reference that leaves the
-//! drivable area is redrawn.
+//! drivable area is redrawn. [`Scene::blind_futures`] draws other futures of a requested mode
+//! in the same scene by the same driver, who never looks at the agents (the collision target of
+//! the drive metrics).
 
 use super::dynamics::{label, rollout, step, Speed, State, Steer, DT, SPEEDS, STEPS, TURN_THRESHOLD};
 use super::geom::{box_corners, boxes_overlap, norm, sub, Area, Polyline, P2};
