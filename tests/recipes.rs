@@ -59,6 +59,27 @@ fn drive_recipe_trains_a_context_transformer_that_samples_dmc_data_scenes() {
     assert_eq!(state_loss("vs.safetensors"), 0.5);
     ok(&[&tiny[..], &["--state-loss", "0", "-o", "z.safetensors"]].concat(), p);
     assert_eq!(state_loss("z.safetensors"), 0.0);
+    // --balance-modes: the recipe's for the coupled objective, `--balance-modes [true|false]`
+    // overrides it, and the baselines never take it by default and refuse it when asked
+    let balanced = |file: &str| {
+        let m = dmc::model::ModelFile::load(p.join(file)).unwrap();
+        m.model.meta.training.unwrap()["config"]["balance_modes"].as_bool().unwrap_or(false)
+    };
+    let drive = dmc::train::recipe::recipe("drive").unwrap();
+    assert_eq!(balanced("d.safetensors"), drive.balance_modes);
+    ok(&[&tiny[..], &["--balance-modes", "-o", "b.safetensors"]].concat(), p);
+    assert!(balanced("b.safetensors"));
+    ok(&[&tiny[..], &["--balance-modes", "false", "-o", "nb.safetensors"]].concat(), p);
+    assert!(!balanced("nb.safetensors"));
+    ok(&[&tiny[..], &["--objective", "unimodal", "-o", "u.safetensors"]].concat(), p);
+    assert!(!balanced("u.safetensors"));
+    let (code, _, err) = dmc(
+        &[&tiny[..], &["--objective", "unimodal", "--balance-modes", "-o", "ub.safetensors"]].concat(),
+        p,
+    );
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("--balance-modes") && err.contains("coupled"), "{err}");
+    assert!(!p.join("ub.safetensors").exists(), "a refused run wrote its output");
     // scene files of any size (modes may be missing from a handful of scenes)
     ok(&["data", "--task", "drive", "-n", "3", "--seed", "5", "-o", "scenes.safetensors"], p);
     let out = ok(

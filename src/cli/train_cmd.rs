@@ -79,9 +79,10 @@ pub struct Args {
     #[arg(long)]
     x0_weighting: bool,
     /// Draw each batch row's mode uniformly, then a row of that mode, so that rare modes train
-    /// as often as frequent ones (coupled objective only; the default draws rows uniformly).
-    #[arg(long)]
-    balance_modes: bool,
+    /// as often as frequent ones (coupled objective only); `--balance-modes false` draws rows
+    /// uniformly [default: the recipe's for the coupled objective, else off].
+    #[arg(long, value_name = "BOOL", num_args = 0..=1, default_missing_value = "true")]
+    balance_modes: Option<bool>,
     #[command(flatten)]
     arch: ArchFlags,
     /// Prior kind.
@@ -310,7 +311,10 @@ pub fn run(a: Args) -> Result<()> {
         state_loss,
         min_snr_gamma: a.min_snr_gamma.unwrap_or(0.0),
         x0_weighting: a.x0_weighting,
-        balance_modes: a.balance_modes,
+        balance_modes: a
+            .balance_modes
+            .or(rec.as_ref().map(|r| r.balance_modes_for(a.objective)))
+            .unwrap_or(false),
     };
     // the unimodal and conditional objectives train against N(0, I); the stored prior says so
     let (stored_prior, stored_json) = match a.objective {

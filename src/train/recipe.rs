@@ -28,9 +28,19 @@ pub struct Recipe {
     /// Weight of the task's state loss (`--state-loss`) for an `x0` network; see
     /// [`Recipe::state_loss_for`].
     pub state_loss: f64,
+    /// Draw every mode alike in a batch (`--balance-modes`); coupled objective only, see
+    /// [`Recipe::balance_modes_for`].
+    pub balance_modes: bool,
 }
 
 impl Recipe {
+    /// Whether a run of `objective` balances the modes by default: the recipe's choice for the
+    /// coupled objective, never for the others (which refuse it: they learn the data's mode
+    /// frequencies).
+    pub fn balance_modes_for(&self, objective: super::Objective) -> bool {
+        self.balance_modes && objective == super::Objective::Coupled
+    }
+
     /// The state loss a network predicting `p` trains with by default: the recipe's for `x0`,
     /// else 0. The recipe's weight was measured on `x0` networks only; an `eps` or `v` network
     /// takes one when asked (`--state-loss W`), on the `xhat_0` its output converts to.
@@ -73,6 +83,7 @@ pub fn recipe(task: &str) -> Option<Recipe> {
             optim: OptimConfig { lr: 4e-3, warmup: 200, ..Default::default() },
             prediction: Prediction::V,
             state_loss: 0.0,
+            balance_modes: false,
         }),
         // 9 modes in D = 160 (80 x [acceleration, yaw rate]): pad embedding, one axis per mode, so
         // every pair of means is delta * sqrt(2) apart; sigma 0.5 keeps the pairwise Bayes error
@@ -110,6 +121,7 @@ pub fn recipe(task: &str) -> Option<Recipe> {
             // 1 (0 until 2026-12-22): collisions 25.5% -> 19.9% on README's 32 evaluation
             // scenes, off-road 39.5% -> 30.6% on 96 others (32.2% -> 32.4% on the 32)
             state_loss: if task == "drive" || task == "drive-states" { 1.0 } else { 0.0 },
+            balance_modes: false,
         }),
         // 3 modes (mazes) in D = 6 H (H = 128 steps of [x, y, vx, vy, ux, uy]); the start and goal
         // enter as a global condition of 4 numbers (cond_proj). The mean-reverting shift at
@@ -138,6 +150,7 @@ pub fn recipe(task: &str) -> Option<Recipe> {
             optim: OptimConfig { lr: 2e-3, warmup: 200, ..Default::default() },
             prediction: Prediction::X0,
             state_loss: 0.0,
+            balance_modes: false,
         }),
         _ => None,
     }
