@@ -4,7 +4,7 @@
 # classifier-free guidance (lambda) on a conditional one. All DDPM over 100 trailing steps of
 # T = 1000, 32 held-out scenes, 6 samples per feasible mode, seed 0, CPU engine.
 # Usage: scripts/sweep-drive.sh COUPLED UNIMODAL CONDITIONAL > sweep.jsonl
-# Models: dmc train --task drive --lr 1e-3 --state-loss 0 [--objective unimodal|conditional] -o X.safetensors
+# Models: dmc train --task drive --lr 1e-3 --state-loss 0 --balance-modes false [--objective unimodal|conditional] -o X.safetensors
 # (README's sweep was made at lr 1e-3 without the state loss, the drive recipe before 2026-12-18)
 # The lines are `dmc eval --json` lines; `dmc bench --from sweep.jsonl` prints their table.
 set -euo pipefail

@@ -427,6 +427,8 @@ fn readme_recipes_are_the_code_recipes() {
                     ),
                 );
                 has(task, format!("with the state loss (`--state-loss {}`", r.state_loss));
+                assert!(r.balance_modes, "README: the drive recipe balances the modes");
+                has(task, "every mode drawn alike in a batch (`--balance-modes`".to_string());
             }
             ("maze", ArchConfig::Mlp(c)) => {
                 assert_eq!(r.state_loss, 0.0, "README: maze has no state loss");

@@ -121,7 +121,9 @@ pub fn recipe(task: &str) -> Option<Recipe> {
             // 1 (0 until 2026-12-22): collisions 25.5% -> 19.9% on README's 32 evaluation
             // scenes, off-road 39.5% -> 30.6% on 96 others (32.2% -> 32.4% on the 32)
             state_loss: if task == "drive" || task == "drive-states" { 1.0 } else { 0.0 },
-            balance_modes: false,
+            // drive: on (off until 2026-12-22): off-road 32.4% -> 17.7% / 24.3% (two seeds) on
+            // README's 32 evaluation scenes and 30.6% -> 24.2% / 28.4% on 96 others
+            balance_modes: task == "drive",
         }),
         // 3 modes (mazes) in D = 6 H (H = 128 steps of [x, y, vx, vy, ux, uy]); the start and goal
         // enter as a global condition of 4 numbers (cond_proj). The mean-reverting shift at
