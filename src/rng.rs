@@ -124,6 +124,11 @@ impl PhiloxStream {
         uniform(self.next_u32())
     }
 
+    /// An index in `0..n` (`n >= 1`) from one uniform: `floor(u n)`, clamped to `n - 1`.
+    pub fn index(&mut self, n: usize) -> usize {
+        ((self.uniform() * n as f64) as usize).min(n - 1)
+    }
+
     /// A standard normal (Box–Muller on two fresh uniforms; the sine half is discarded).
     pub fn normal(&mut self) -> f64 {
         let u0 = self.uniform();

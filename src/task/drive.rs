@@ -60,7 +60,7 @@ use std::path::Path;
 
 use rayon::prelude::*;
 
-use self::dynamics::{rollout, split_mode, DIM, MODE_NAMES, STEPS};
+use self::dynamics::{rollout, split_mode, State, DIM, MODE_NAMES, STEPS};
 use self::geom::{box_corners, boxes_overlap, P2};
 use self::scene::{on_road, Layout, Scene, VEHICLE_LENGTH, VEHICLE_WIDTH};
 use super::metrics::Metrics;
@@ -253,7 +253,7 @@ pub fn outcome(x: &[f32], v0: f64, scene: &Scene, ref_xy: &[f32]) -> Outcome {
         ade += d / STEPS as f64;
         fde = d;
     }
-    let collision = collides(x, v0, scene);
+    let collision = collides(&states, scene);
     Outcome {
         label: dynamics::label(x, Some(v0)),
         ade,
@@ -273,13 +273,14 @@ pub const BLIND_TRIES: usize = 128;
 fn blind_collision_rate(scene: &Scene, data: &Dataset, row: usize, mode: u32) -> Option<f64> {
     let seed = data.row_context(row).extra("scene_seed").and_then(seed_from_f32)?;
     let futures = scene.blind_futures(mode, BLIND_FUTURES, BLIND_TRIES, seed ^ (u64::from(mode) << 56));
-    let hits = futures.iter().filter(|x| collides(x, scene.v0, scene)).count();
+    let hits = futures.iter().filter(|x| collides(&rollout(x, scene.v0), scene)).count();
     (!futures.is_empty()).then(|| hits as f64 / futures.len() as f64)
 }
 
-/// True when the ego's box under controls `x` from `v0` overlaps an agent at some step.
-fn collides(x: &[f32], v0: f64, scene: &Scene) -> bool {
-    rollout(x, v0).iter().enumerate().skip(1).any(|(t, s)| {
+/// True when the ego's box on the rolled-out `states` (steps `0..=80`) overlaps an agent at
+/// some step `1..=80`.
+fn collides(states: &[State], scene: &Scene) -> bool {
+    states.iter().enumerate().skip(1).any(|(t, s)| {
         let ego = box_corners(s.p, s.theta, VEHICLE_LENGTH, VEHICLE_WIDTH);
         scene.agents.iter().any(|a| boxes_overlap(&ego, &a.corners(t)))
     })

@@ -112,12 +112,11 @@ impl RowSampler {
 
     /// The next row index (one uniform draw of `g`, two when balanced).
     pub fn draw(&self, g: &mut PhiloxStream) -> usize {
-        let pick = |u: f64, n: usize| ((u * n as f64) as usize).min(n - 1);
         if self.by_mode.is_empty() {
-            pick(g.uniform(), self.rows)
+            g.index(self.rows)
         } else {
-            let rows = &self.by_mode[pick(g.uniform(), self.by_mode.len())];
-            rows[pick(g.uniform(), rows.len())]
+            let rows = &self.by_mode[g.index(self.by_mode.len())];
+            rows[g.index(rows.len())]
         }
     }
 }
@@ -444,7 +443,7 @@ pub fn train_with(
         let mut g = PhiloxStream::new(cfg.seed ^ TRAIN_KEY, s as u32);
         for r in 0..b {
             let i = row_sampler.draw(&mut g);
-            let t = 1 + ((g.uniform() * t_max as f64) as usize).min(t_max - 1);
+            let t = 1 + g.index(t_max);
             let l = data.labels[i] as usize;
             let drop = g.uniform() < cfg.label_dropout;
             for e in eps.iter_mut() {

@@ -33,7 +33,7 @@ pub(super) fn uni(rng: &mut PhiloxStream, lo: f64, hi: f64) -> f64 {
 }
 
 pub(super) fn pick(rng: &mut PhiloxStream, n: usize) -> usize {
-    ((rng.uniform() * n as f64) as usize).min(n - 1)
+    rng.index(n)
 }
 
 fn arc_points(centre: P2, r: f64, from: f64, to: f64) -> Vec<P2> {

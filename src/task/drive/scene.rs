@@ -225,6 +225,20 @@ fn drive(route: &RouteOption, v0: f64, speed: Speed, rng: &mut PhiloxStream) -> 
     track(&route.line, profile, &caps, rng)
 }
 
+/// One of `routes` (non-empty) drawn by their weights from one uniform (the first when the
+/// weights sum to nothing).
+fn pick_route<'r>(routes: &'r [RouteOption], rng: &mut PhiloxStream) -> &'r RouteOption {
+    let total: f64 = routes.iter().map(|r| r.weight).sum();
+    let mut u = rng.uniform() * total;
+    routes
+        .iter()
+        .find(|r| {
+            u -= r.weight;
+            u < 0.0
+        })
+        .unwrap_or(&routes[0])
+}
+
 /// True when every corner of the ego's box lies in `area` at steps `1..=80` of `states`.
 pub fn on_road(states: &[State], area: &Area) -> bool {
     states
@@ -290,19 +304,13 @@ impl Scene {
     /// how often they do is the collision rate of a driver that asks for `mode` and ignores the
     /// traffic, the rate a model should beat.
     pub fn blind_futures(&self, mode: u32, n: usize, tries: usize, seed: u64) -> Vec<Vec<f32>> {
-        let total: f64 = self.routes.iter().map(|r| r.weight).sum();
         let mut out = Vec::new();
         let mut rng = PhiloxStream::new(seed, TAG_BLIND);
         for _ in 0..tries {
             if out.len() >= n || self.routes.is_empty() {
                 break;
             }
-            let mut u = rng.uniform() * total;
-            let route = self.routes.iter().find(|r| {
-                u -= r.weight;
-                u < 0.0
-            });
-            let route = route.unwrap_or(&self.routes[0]);
+            let route = pick_route(&self.routes, &mut rng);
             let x = drive(route, self.v0, SPEEDS[pick(&mut rng, 3)], &mut rng);
             if label(&x, Some(self.v0)) == mode && on_road(&rollout(&x, self.v0), &self.area) {
                 out.push(x);
@@ -341,13 +349,7 @@ impl Scene {
         let (layout, g) = Self::layout_geometry(rng);
         // Rounded to f32 as stored, so the stored reference is exactly this rollout.
         let v0 = uni(rng, 1.0, 15.0) as f32 as f64;
-        let total: f64 = g.routes.iter().map(|r| r.weight).sum();
-        let mut u = rng.uniform() * total;
-        let route = g.routes.iter().find(|r| {
-            u -= r.weight;
-            u < 0.0
-        });
-        let route = route.unwrap_or(&g.routes[0]).clone();
+        let route = pick_route(&g.routes, rng).clone();
         let speed = SPEEDS[pick(rng, 3)];
         let controls = drive(&route, v0, speed, rng);
         let states = rollout(&controls, v0);
