@@ -4,8 +4,8 @@
 # classifier-free guidance (lambda) on a conditional one. All DDPM over 100 trailing steps of
 # T = 1000, 32 held-out scenes, 6 samples per feasible mode, seed 0, CPU engine.
 # Usage: scripts/sweep-drive.sh COUPLED UNIMODAL CONDITIONAL > sweep.jsonl
-# Models: dmc train --task drive --lr 1e-3 --state-loss 0 --balance-modes false [--objective unimodal|conditional] -o X.safetensors
-# (README's sweep was made at lr 1e-3 without the state loss, the drive recipe before 2026-12-18)
+# Models: dmc train --task drive [--objective unimodal|conditional] -o X.safetensors (the recipe:
+# the state loss for all three, balanced modes for the coupled objective only)
 # The lines are `dmc eval --json` lines; `dmc bench --from sweep.jsonl` prints their table.
 set -euo pipefail
 dmc=${DMC:-target/release/dmc}

@@ -519,14 +519,14 @@ fn a_transformer_trains_on_maze_with_the_condition_on_its_time_token() {
     assert!(json(&out)["metrics"]["extra"]["wall_cross"].is_number(), "{out}");
 }
 
-/// `drive-xy`, `drive-smooth` and `drive-states` end to end at a tiny budget: the drive recipe's
-/// network trains on the other representations and `dmc eval` scores and plots them with
-/// drive's metrics.
+/// `drive-xy`, `drive-smooth`, `drive-states` and `drive-states-routes` end to end at a tiny
+/// budget: the drive recipe's network trains on the other representations (and on the context
+/// with routes) and `dmc eval` scores and plots them with drive's metrics.
 #[test]
 fn the_path_representations_of_drive_train_and_evaluate() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path();
-    for task in ["drive-xy", "drive-smooth", "drive-states"] {
+    for task in ["drive-xy", "drive-smooth", "drive-states", "drive-states-routes"] {
         let model = format!("{task}.safetensors");
         let plot = format!("{task}.png");
         let out = ok(
@@ -574,5 +574,30 @@ fn the_path_representations_of_drive_train_and_evaluate() {
         }
         // the data's own row reads back to zero off-road through each representation
         assert_eq!(v["metrics"]["reference"]["extra"]["offroad_rate"], 0.0, "{task}: {v}");
+    }
+}
+
+/// The `-routes` tasks train by their base task's recipe, with the context width of the route
+/// tokens (29 features against 28).
+#[test]
+fn the_routes_tasks_use_their_base_recipe_with_one_more_context_feature() {
+    use dmc::nn::ArchConfig;
+    use dmc::task::drive::{FEATURES, ROUTE_FEATURES};
+    let ctx_dim = |r: &dmc::train::recipe::Recipe| match &r.arch {
+        ArchConfig::Transformer(t) => t.ctx_dim,
+        other => panic!("not a transformer: {other:?}"),
+    };
+    for base in ["drive", "drive-xy", "drive-smooth", "drive-states"] {
+        let plain = dmc::train::recipe::recipe(base).unwrap();
+        let routes = dmc::train::recipe::recipe(&format!("{base}-routes")).unwrap();
+        assert_eq!(ctx_dim(&plain), Some(FEATURES), "{base}");
+        assert_eq!(ctx_dim(&routes), Some(ROUTE_FEATURES), "{base}-routes");
+        assert_eq!(
+            (routes.steps, routes.state_loss, routes.balance_modes, routes.prediction),
+            (plain.steps, plain.state_loss, plain.balance_modes, plain.prediction),
+            "{base}-routes"
+        );
+        let task = dmc::task::task_by_name(&format!("{base}-routes")).unwrap();
+        assert_eq!(task.context_shape().unwrap().1, ROUTE_FEATURES);
     }
 }

@@ -10,7 +10,7 @@ use dmc::task::drive::dynamics::{
     ACCEL_THRESHOLD, DIM, MODE_NAMES, STEPS, TAU_ACCEL, TAU_HEADING, TURN_THRESHOLD,
 };
 use dmc::task::drive::geom::{box_corners, boxes_overlap, Area, Polyline};
-use dmc::task::drive::scene::{on_road, Layout, Scene};
+use dmc::task::drive::scene::{on_road, Layout, Scene, LANE_WIDTH};
 use dmc::task::drive::{
     controllability_requests, controllability_set, outcome, scene_of, tokens, Drive, BLIND_FUTURES,
     BLIND_TRIES, FEATURES, F_SPEED, F_TYPE, TOKENS,
@@ -776,4 +776,86 @@ fn the_blind_collision_rate_is_the_blind_driver_s_hits_per_asked_mode() {
         some |= want > 0.0;
     }
     assert!(some, "no mode's blind driver hit anything: {m}");
+}
+
+/// Distance from `p` to the polyline `line`.
+fn distance_to(line: &Polyline, p: [f64; 2]) -> f64 {
+    let (q, _) = line.at(line.project(p, 0.0, f64::INFINITY));
+    (q[0] - p[0]).hypot(q[1] - p[1])
+}
+
+#[test]
+fn route_tokens_are_the_lanes_the_reference_can_follow() {
+    use dmc::task::drive::{tokens_with, Context, F_ROUTE, ROUTE_AHEAD, ROUTE_FEATURES};
+    let plain = Drive::new().generate(300, 21).unwrap();
+    let t = task_by_name("drive-routes").unwrap();
+    assert_eq!(t.name(), "drive-routes");
+    assert_eq!(t.context_shape(), Some((TOKENS, ROUTE_FEATURES)));
+    assert_eq!(task_by_name("drive-states-routes").unwrap().context_shape(), Some((TOKENS, ROUTE_FEATURES)));
+    let d = t.generate(300, 21).unwrap();
+    // The same rows, labels and extras; only the context differs.
+    assert_eq!((&d.x, &d.labels, &d.extra), (&plain.x, &plain.labels, &plain.extra));
+    let (m, c, ctx) = d.ctx.as_ref().unwrap();
+    assert_eq!((*m, *c), (TOKENS, ROUTE_FEATURES));
+    let mask = d.ctx_mask.as_ref().unwrap();
+    let (mut junction_refs, mut worst) = (0, 0.0f64);
+    for r in 0..d.len() {
+        let scene = scene_of(&d, r).unwrap();
+        let row = &ctx[r * m * c..(r + 1) * m * c];
+        assert_eq!(tokens_with(&scene, Context::Routes).0, row);
+        let tok = |i: usize| &row[i * c..(i + 1) * c];
+        let kinds = |i: usize| tok(i)[F_TYPE..F_TYPE + 4].to_vec();
+        assert_eq!(kinds(0), [0.0, 0.0, 1.0, 0.0]);
+        let routes = scene.candidate_routes(ROUTE_AHEAD);
+        let want = match scene.layout {
+            Layout::Straight | Layout::Curve => 1..=1,
+            Layout::TJunction => 2..=3,
+            Layout::Intersection => 3..=3,
+        };
+        assert!(want.contains(&routes.len()), "row {r}: {:?} with {} routes", scene.layout, routes.len());
+        // Each route starts at the ego, heads forward (its first metre may lie on a curve's arc,
+        // of radius 25 m or more) and reaches at most ROUTE_AHEAD on.
+        for route in &routes {
+            let (p, h) = route.at(0.0);
+            assert!(p[0].hypot(p[1]) < 1e-9 && h.abs() < 0.05, "row {r}: a route starts at {p:?}, {h}");
+            assert!(route.length() <= ROUTE_AHEAD + 1e-6);
+        }
+        // The route pieces follow the agents, flagged as routes, and chain into the routes.
+        let first = 1 + scene.agents.len();
+        let pieces: Vec<usize> = (first..*m).take_while(|&i| tok(i)[F_ROUTE] == 1.0).collect();
+        let starts = pieces.iter().filter(|&&i| tok(i)[0].abs() < 1e-6 && tok(i)[1].abs() < 1e-6).count();
+        assert_eq!(starts, routes.len(), "row {r}");
+        for &i in &pieces {
+            assert_eq!(kinds(i), [0.0, 0.0, 0.0, 1.0]);
+            let on = |j: usize| {
+                let p = [tok(i)[2 * j] as f64 * 50.0, tok(i)[2 * j + 1] as f64 * 50.0];
+                routes.iter().any(|l| distance_to(l, p) < 1e-3)
+            };
+            assert!((0..10).all(on), "row {r}: piece {i} is off every route");
+        }
+        for i in first + pieces.len()..*m {
+            assert!(!mask[r * m + i] || kinds(i) == [1.0, 0.0, 0.0, 0.0], "row {r}: token {i}");
+        }
+        // At a junction (no lane changes there) the reference keeps within the lane of one of the
+        // routes (half a lane width), as far as they reach: the tracker cuts a turn by up to
+        // about 1.6 m.
+        if matches!(scene.layout, Layout::Intersection | Layout::TJunction) {
+            junction_refs += 1;
+            let xy = d.row_context(r).extra("ref_xy").unwrap();
+            let off = routes
+                .iter()
+                .map(|l| {
+                    xy.chunks(2)
+                        .map(|p| [p[0] as f64, p[1] as f64])
+                        .filter(|p| p[0].hypot(p[1]) < ROUTE_AHEAD - 10.0)
+                        .map(|p| distance_to(l, p))
+                        .fold(0.0, f64::max)
+                })
+                .fold(f64::INFINITY, f64::min);
+            worst = worst.max(off);
+        }
+    }
+    println!("{junction_refs} junction references, farthest from their route {worst:.3} m");
+    assert!(junction_refs > 100);
+    assert!(worst < LANE_WIDTH / 2.0, "a reference leaves every route's lane: {worst} m from it");
 }

@@ -7,7 +7,8 @@ use dmc::Result;
 #[derive(ClapArgs, Debug)]
 pub struct Args {
     /// Built-in task (toy2d, maze, drive, or drive's other representations drive-xy,
-    /// drive-smooth, drive-states).
+    /// drive-smooth, drive-states; each drive task with the suffix -routes has the ego's
+    /// candidate routes among its context tokens, e.g. drive-routes).
     #[arg(long)]
     task: String,
     /// Number of samples.

@@ -23,6 +23,11 @@
 //! - `23, 24`: length, width / 5 m (lanes: the segment's length and the lane width);
 //! - `25, 26, 27`: type one-hot lane, vehicle, ego.
 //!
+//! The `-routes` tasks ([`Context::Routes`], `C = 29`) put the ego's candidate routes
+//! ([`Scene::candidate_routes`], up to [`ROUTE_AHEAD`] from the ego) between the agents and the
+//! lane segments, cut and written like lane segments, with feature `28` ([`F_ROUTE`], a fourth
+//! type: route) set.
+//!
 //! **Extra tensors**: `v0 [N]`; `ref_xy [N, 160]` the reference positions at steps 1..=80
 //! (the rollout of `x`, rounded to f32); `scene_seed [N, 4]` the row's 64-bit scene seed in
 //! 16-bit pieces (low first): metrics and plots regenerate lanes, drivable area and agents'
@@ -61,7 +66,7 @@ use std::path::Path;
 use rayon::prelude::*;
 
 use self::dynamics::{rollout, split_mode, State, DIM, MODE_NAMES, STEPS};
-use self::geom::{box_corners, boxes_overlap, P2};
+use self::geom::{box_corners, boxes_overlap, Polyline, P2};
 use self::scene::{on_road, Layout, Scene, VEHICLE_LENGTH, VEHICLE_WIDTH};
 use super::metrics::Metrics;
 use super::plot::{mode_color, Figure, Mark, LIGHT_GREY};
@@ -92,6 +97,13 @@ pub const F_SPEED: usize = F_HEADING + 2;
 pub const F_SIZE: usize = F_SPEED + 1;
 /// Feature index of the type one-hot (lane, vehicle, ego).
 pub const F_TYPE: usize = F_SIZE + 2;
+/// Feature index of the route flag of the `-routes` tasks (the type one-hot's fourth entry).
+pub const F_ROUTE: usize = F_TYPE + 3;
+/// Features per token of the `-routes` tasks, C: [`FEATURES`] and the route flag.
+pub const ROUTE_FEATURES: usize = F_ROUTE + 1;
+/// How far ahead of the ego the route tokens of the `-routes` tasks reach (m): the longest
+/// 8-s path (from 15 m/s, accelerating to 20) is 160 m.
+pub const ROUTE_AHEAD: f64 = 150.0;
 /// Number of modes.
 pub const MODES: usize = 9;
 /// Philox tag of the per-row scene seeds.
@@ -106,6 +118,32 @@ pub struct Drive {
     pub tau_accel: f64,
     /// What the 160 numbers of a sample are.
     pub repr: Representation,
+    /// What the context tokens hold.
+    pub context: Context,
+}
+
+/// What a `drive` row's context tokens hold besides the ego and the agents.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Context {
+    /// The lane segments nearest the ego, `C = 28` ([`FEATURES`]): the tasks `drive`,
+    /// `drive-xy`, `drive-smooth` and `drive-states`.
+    Lanes,
+    /// The ego's candidate routes ([`Scene::candidate_routes`], cut into segments like the
+    /// lanes and flagged by [`F_ROUTE`]) before the nearest lane segments, `C = 29`
+    /// ([`ROUTE_FEATURES`]): the tasks `drive-routes` and `drive-states-routes`. The network
+    /// then reads where each exit goes from the map's lane graph instead of finding it among
+    /// unconnected lane pieces.
+    Routes,
+}
+
+impl Context {
+    /// Features per token, C.
+    pub fn features(self) -> usize {
+        match self {
+            Context::Lanes => FEATURES,
+            Context::Routes => ROUTE_FEATURES,
+        }
+    }
 }
 
 /// What a `drive` sample holds; labels, metrics and plots read every one back to controls.
@@ -134,6 +172,7 @@ impl Default for Drive {
             tau_heading: dynamics::TAU_HEADING,
             tau_accel: dynamics::TAU_ACCEL,
             repr: Representation::Controls,
+            context: Context::Lanes,
         }
     }
 }
@@ -185,12 +224,36 @@ pub fn scene_of(data: &Dataset, row: usize) -> Result<Scene> {
     Ok(scene)
 }
 
-/// The context tokens `[M * C]` and mask `[M]` of a scene (module docs give the layout).
+/// The context tokens `[M * C]` and mask `[M]` of a scene for the tasks without routes (module
+/// docs give the layout).
 pub fn tokens(scene: &Scene) -> (Vec<f32>, Vec<bool>) {
-    let mut ctx = vec![0.0f32; TOKENS * FEATURES];
+    tokens_with(scene, Context::Lanes)
+}
+
+/// Lane (or route) pieces of at most [`SEGMENT_LENGTH`], each as its distance to the ego, its
+/// [`LANE_POINTS`] points and its length.
+fn segments<'l>(lines: impl Iterator<Item = &'l Polyline>) -> Vec<(f64, Vec<P2>, f64)> {
+    let mut segs = Vec::new();
+    for lane in lines {
+        let l = lane.length();
+        let n = (l / SEGMENT_LENGTH).ceil().max(1.0) as usize;
+        for k in 0..n {
+            let pts = lane.resample(l * k as f64 / n as f64, l * (k + 1) as f64 / n as f64, LANE_POINTS);
+            let d = pts.iter().map(|p| p[0].hypot(p[1])).fold(f64::INFINITY, f64::min);
+            segs.push((d, pts, l / n as f64));
+        }
+    }
+    segs
+}
+
+/// The context tokens `[M * C]` (C = `context.features()`) and mask `[M]` of a scene (module
+/// docs give the layout).
+pub fn tokens_with(scene: &Scene, context: Context) -> (Vec<f32>, Vec<bool>) {
+    let c = context.features();
+    let mut ctx = vec![0.0f32; TOKENS * c];
     let mut mask = vec![false; TOKENS];
     let mut put = |i: usize, pts: &[P2], heading: (f64, f64), speed: f64, size: (f64, f64), kind: usize| {
-        let t = &mut ctx[i * FEATURES..(i + 1) * FEATURES];
+        let t = &mut ctx[i * c..(i + 1) * c];
         for (j, p) in pts.iter().enumerate().take(LANE_POINTS) {
             t[2 * j] = (p[0] / POS_SCALE) as f32;
             t[2 * j + 1] = (p[1] / POS_SCALE) as f32;
@@ -208,22 +271,24 @@ pub fn tokens(scene: &Scene) -> (Vec<f32>, Vec<bool>) {
         let (c, h) = a.states[0];
         put(1 + i, &[c], (h.cos(), h.sin()), a.speed, (a.length, a.width), 1);
     }
-    let mut segs: Vec<(f64, Vec<P2>, f64)> = Vec::new();
-    for lane in &scene.lanes {
-        let l = lane.length();
-        let n = (l / SEGMENT_LENGTH).ceil().max(1.0) as usize;
-        for k in 0..n {
-            let pts = lane.resample(l * k as f64 / n as f64, l * (k + 1) as f64 / n as f64, LANE_POINTS);
-            let d = pts.iter().map(|p| p[0].hypot(p[1])).fold(f64::INFINITY, f64::min);
-            segs.push((d, pts, l / n as f64));
-        }
-    }
-    segs.sort_by(|a, b| a.0.total_cmp(&b.0));
-    let first = 1 + scene.agents.len();
-    for (i, (_, pts, len)) in segs.iter().take(TOKENS - first).enumerate() {
+    let mut piece = |i: usize, pts: &[P2], len: f64, kind: usize| {
         let d = geom::sub(pts[LANE_POINTS - 1], pts[0]);
         let n = geom::norm(d).max(1e-9);
-        put(first + i, pts, (d[0] / n, d[1] / n), 0.0, (*len, scene::LANE_WIDTH), 0);
+        put(i, pts, (d[0] / n, d[1] / n), 0.0, (len, scene::LANE_WIDTH), kind);
+    };
+    let mut first = 1 + scene.agents.len();
+    if context == Context::Routes {
+        // In route order, each from the ego on: at most 3 routes of 5 pieces.
+        let segs = segments(scene.candidate_routes(ROUTE_AHEAD).iter());
+        for (i, (_, pts, len)) in segs.iter().take(TOKENS - first).enumerate() {
+            piece(first + i, pts, *len, 3);
+        }
+        first = (first + segs.len()).min(TOKENS);
+    }
+    let mut segs = segments(scene.lanes.iter());
+    segs.sort_by(|a, b| a.0.total_cmp(&b.0));
+    for (i, (_, pts, len)) in segs.iter().take(TOKENS - first).enumerate() {
+        piece(first + i, pts, *len, 0);
     }
     (ctx, mask)
 }
@@ -370,6 +435,13 @@ impl Drive {
         Self { repr: Representation::States, ..Self::default() }
     }
 
+    /// The same task with the ego's candidate routes in its context ([`Context::Routes`]): the
+    /// task name gains `-routes` (`drive-routes`, `drive-xy-routes`, `drive-smooth-routes`,
+    /// `drive-states-routes`).
+    pub fn with_routes(self) -> Self {
+        Self { context: Context::Routes, ..self }
+    }
+
     /// The path's positions `[x_1, y_1, ...]` of sample `x`, for the representations that
     /// hold a path (None for controls and states).
     fn path<'x>(&self, x: &'x [f32]) -> Option<Cow<'x, [f32]>> {
@@ -418,11 +490,15 @@ impl Drive {
 
 impl Task for Drive {
     fn name(&self) -> &'static str {
-        match self.repr {
-            Representation::Controls => "drive",
-            Representation::Positions => "drive-xy",
-            Representation::Smooth => "drive-smooth",
-            Representation::States => "drive-states",
+        match (self.repr, self.context) {
+            (Representation::Controls, Context::Lanes) => "drive",
+            (Representation::Positions, Context::Lanes) => "drive-xy",
+            (Representation::Smooth, Context::Lanes) => "drive-smooth",
+            (Representation::States, Context::Lanes) => "drive-states",
+            (Representation::Controls, Context::Routes) => "drive-routes",
+            (Representation::States, Context::Routes) => "drive-states-routes",
+            (Representation::Positions, Context::Routes) => "drive-xy-routes",
+            (Representation::Smooth, Context::Routes) => "drive-smooth-routes",
         }
     }
 
@@ -439,7 +515,7 @@ impl Task for Drive {
     }
 
     fn context_shape(&self) -> Option<(usize, usize)> {
-        Some((TOKENS, FEATURES))
+        Some((TOKENS, self.context.features()))
     }
 
     /// The modes feasible in the scene (its layout's exits and the ego's speed; [`Scene`]'s
@@ -481,7 +557,7 @@ impl Task for Drive {
                     dynamics::states_of_controls(&scene.controls, scene.v0).into_iter().map(|v| v as f32),
                 ),
             }
-            let (c, m) = tokens(scene);
+            let (c, m) = tokens_with(scene, self.context);
             ctx.extend(c);
             mask.extend(m);
             v0.push(scene.v0 as f32);
@@ -491,7 +567,7 @@ impl Task for Drive {
         }
         let mut d = Dataset::new(DIM, x, labels, MODES);
         d.label_names = self.label_names();
-        d.ctx = Some((TOKENS, FEATURES, ctx));
+        d.ctx = Some((TOKENS, self.context.features(), ctx));
         d.ctx_mask = Some(mask);
         d.extra = BTreeMap::from([
             ("v0".to_string(), (vec![n], v0)),

@@ -36,7 +36,18 @@ pub fn check_data_size(task: &dyn Task, n: usize, flag: &str) -> Result<()> {
 }
 
 /// Names accepted by [`task_by_name`].
-pub const TASK_NAMES: &[&str] = &["toy2d", "drive", "drive-xy", "drive-smooth", "drive-states", "maze"];
+pub const TASK_NAMES: &[&str] = &[
+    "toy2d",
+    "drive",
+    "drive-xy",
+    "drive-smooth",
+    "drive-states",
+    "drive-routes",
+    "drive-xy-routes",
+    "drive-smooth-routes",
+    "drive-states-routes",
+    "maze",
+];
 
 /// Generated samples to evaluate or plot, in data units.
 #[derive(Clone, Copy, Debug)]
@@ -314,6 +325,10 @@ pub fn task_with(name: &str, horizon: Option<usize>) -> Result<Box<dyn Task>> {
         "drive-xy" => Ok(Box::new(Drive::positions())),
         "drive-smooth" => Ok(Box::new(Drive::smooth())),
         "drive-states" => Ok(Box::new(Drive::states())),
+        "drive-routes" => Ok(Box::new(Drive::new().with_routes())),
+        "drive-xy-routes" => Ok(Box::new(Drive::positions().with_routes())),
+        "drive-smooth-routes" => Ok(Box::new(Drive::smooth().with_routes())),
+        "drive-states-routes" => Ok(Box::new(Drive::states().with_routes())),
         "maze" => Ok(Box::new(maze::Maze::new(maze::DEFAULT_HORIZON))),
         _ => Err(Error::invalid(format!("unknown task `{name}`; known tasks: {}", TASK_NAMES.join(", ")))),
     }

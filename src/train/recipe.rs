@@ -4,6 +4,7 @@
 use crate::nn::{ArchConfig, MlpConfig, TransformerConfig};
 use crate::process::Prediction;
 use crate::schedule::{ScheduleKind, ShiftKind};
+use crate::task::drive;
 
 use super::optim::OptimConfig;
 
@@ -91,8 +92,16 @@ pub fn recipe(task: &str) -> Option<Recipe> {
         // encoder layer and cross-attention. Sized for 2 CPU cores: about 10 minutes.
         // drive-xy, drive-smooth and drive-states: the same network and budget on the path
         // (positions, or their smooth basis) or the rolled-out states; drive-states keeps the
-        // state loss, which reads its controls back by differencing
-        "drive" | "drive-xy" | "drive-smooth" | "drive-states" => Some(Recipe {
+        // state loss, which reads its controls back by differencing. The -routes tasks: the same
+        // with the ego's candidate routes among the context tokens (48 x 29)
+        "drive"
+        | "drive-xy"
+        | "drive-smooth"
+        | "drive-states"
+        | "drive-routes"
+        | "drive-xy-routes"
+        | "drive-smooth-routes"
+        | "drive-states-routes" => Some(Recipe {
             arch: ArchConfig::Transformer(TransformerConfig {
                 dim: 160,
                 tokens: 20,
@@ -101,7 +110,11 @@ pub fn recipe(task: &str) -> Option<Recipe> {
                 layers: 2,
                 ratio: 4,
                 time_dim: 64,
-                ctx_dim: Some(28),
+                ctx_dim: Some(if task.ends_with("-routes") {
+                    drive::ROUTE_FEATURES
+                } else {
+                    drive::FEATURES
+                }),
                 ctx_layers: 1,
                 cond_dim: None,
                 labels: None,
@@ -120,10 +133,13 @@ pub fn recipe(task: &str) -> Option<Recipe> {
             prediction: Prediction::X0,
             // 1 (0 until 2026-12-22): collisions 25.5% -> 19.9% on README's 32 evaluation
             // scenes, off-road 39.5% -> 30.6% on 96 others (32.2% -> 32.4% on the 32)
-            state_loss: if task == "drive" || task == "drive-states" { 1.0 } else { 0.0 },
+            state_loss: match task.trim_end_matches("-routes") {
+                "drive" | "drive-states" => 1.0,
+                _ => 0.0,
+            },
             // drive: on (off until 2026-12-22): off-road 32.4% -> 17.7% / 24.3% (two seeds) on
             // README's 32 evaluation scenes and 30.6% -> 24.2% / 28.4% on 96 others
-            balance_modes: task == "drive",
+            balance_modes: task == "drive" || task == "drive-routes",
         }),
         // 3 modes (mazes) in D = 6 H (H = 128 steps of [x, y, vx, vy, ux, uy]); the start and goal
         // enter as a global condition of 4 numbers (cond_proj). The mean-reverting shift at

@@ -18,6 +18,8 @@ pub(super) struct RouteOption {
     /// Stop line (arc length along `line`), for stop routes.
     pub(super) stop: Option<f64>,
     pub(super) weight: f64,
+    /// A lane change (a path across lanes, not along one).
+    pub(super) lane_change: bool,
 }
 
 /// Lanes, agent paths, drivable area and ego routes of a layout.
@@ -103,6 +105,7 @@ pub(super) fn junction(arms: [bool; 4], c: f64) -> Geometry {
             arc: None,
             stop: None,
             weight: 1.0,
+            lane_change: false,
         });
     }
     for (k, steer, arc, end, radius) in [
@@ -120,6 +123,7 @@ pub(super) fn junction(arms: [bool; 4], c: f64) -> Geometry {
                 arc: Some((turn_s0 - BEHIND, s1 - BEHIND, radius)),
                 stop: None,
                 weight: 1.0,
+                lane_change: false,
             });
         }
     }
@@ -129,6 +133,7 @@ pub(super) fn junction(arms: [bool; 4], c: f64) -> Geometry {
         arc: None,
         stop: Some(len(0) - 1.0),
         weight: if arms[2] { 0.25 } else { 0.5 },
+        lane_change: false,
     });
     g
 }
@@ -202,7 +207,7 @@ pub(super) fn road(
     } else {
         Steer::Straight
     };
-    g.routes.push(RouteOption { line: ego_lane, steer, arc, stop: None, weight: 1.0 });
+    g.routes.push(RouteOption { line: ego_lane, steer, arc, stop: None, weight: 1.0, lane_change: false });
     if curve.is_none() {
         // Lane changes to a neighbour: a smoothstep in the lateral offset.
         let spine_line = Polyline::new(sp.iter().map(|&(p, _)| p).collect());
@@ -223,6 +228,7 @@ pub(super) fn road(
                 arc: None,
                 stop: None,
                 weight: 0.5,
+                lane_change: true,
             });
         }
     }

@@ -319,6 +319,27 @@ impl Scene {
         out
     }
 
+    /// The ego's candidate routes, as a map's lane graph gives them: the centre lines that
+    /// follow the lanes from the ego's lane (on a road its own lane; at a junction each exit's
+    /// lane through its connector), each from the ego's position to at most `ahead` metres on.
+    /// A lane that ends at the junction (no exit straight on) is cut at its stop line. The
+    /// generator's lane changes are not among them: they are paths it draws, not lanes.
+    pub fn candidate_routes(&self, ahead: f64) -> Vec<Polyline> {
+        let through = |r: &RouteOption| r.stop.is_none() && !r.lane_change;
+        self.routes
+            .iter()
+            .filter(|r| !r.lane_change)
+            .filter(|r| r.stop.is_none() || !self.routes.iter().any(|o| through(o) && o.line == r.line))
+            .filter_map(|r| {
+                let end = r.line.length().min(BEHIND + ahead).min(r.stop.unwrap_or(f64::INFINITY));
+                // Resampled every metre or less: exact on the straights, within millimetres on
+                // the arcs (radius 10 m or more).
+                let n = (end - BEHIND).ceil() as usize + 1;
+                (end > BEHIND + 1.0).then(|| Polyline::new(r.line.resample(BEHIND, end, n)))
+            })
+            .collect()
+    }
+
     fn layout_geometry(rng: &mut PhiloxStream) -> (Layout, Geometry) {
         let u = rng.uniform();
         if u < 0.3 {
