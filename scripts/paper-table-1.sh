@@ -16,10 +16,10 @@ models=${1:-docs/paper/drive}
 mkdir -p "$models"
 DEFAULT_STEPS=2000
 . "$(dirname "$0")/paper-common.sh"
-# --lr 1e-3 --state-loss 0 --balance-modes false: the drive recipe when these tables were made
-# (its rate is 2e-3 since 2026-12-18, and it adds the state loss and balanced modes since
-# 2026-12-22; the unimodal and conditional objectives never balance them)
-train() { paper_train drive "$models" "$@" --lr 1e-3 --state-loss 0 --balance-modes false; }
+# The drive recipe at the table's budget: lr 2e-3, the state loss, and balanced modes for the
+# coupled models (the unimodal and conditional objectives never balance them). Until
+# 2026-12-22 the tables were made at --lr 1e-3 --state-loss 0 --balance-modes false.
+train() { paper_train drive "$models" "$@"; }
 train drive-d0.5 --delta 0.5
 train drive-d1 --delta 1
 train drive-d2 --delta 2
