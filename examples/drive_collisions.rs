@@ -11,15 +11,14 @@
 //! * the sample labelled as requested or not;
 //! * the colliding agent standing, driving the ego's way, oncoming or crossing;
 //! * the mean speed of the colliding and clean on-label samples of a mode at 2, 4, 6, 8 s.
-use dmc::eval::{evaluate, EvalOptions};
-use dmc::model::ModelFile;
-use dmc::nn::Denoiser;
-use dmc::sampler::{CpuBackend, Method};
-use dmc::task::drive::dynamics::{controls_of_states, rollout};
+mod common;
+
+use common::{drive_samples, eval_model, rate};
+use dmc::sampler::Method;
+use dmc::task::drive::dynamics::rollout;
 use dmc::task::drive::geom::{box_corners, boxes_overlap};
 use dmc::task::drive::scene::{VEHICLE_LENGTH, VEHICLE_WIDTH};
-use dmc::task::drive::{outcome, scene_of};
-use dmc::task::{task_by_name, Task};
+use dmc::task::task_by_name;
 
 struct Row {
     requested: u32,
@@ -32,43 +31,14 @@ struct Row {
     speeds: [f64; 4],
 }
 
-fn rows(
-    model: &str,
-    method: Method,
-    eta: f64,
-    scenes: usize,
-    held_out_seed: Option<u64>,
-    task: &dyn Task,
-) -> Vec<Row> {
-    let m = ModelFile::load(model).unwrap().model;
-    let net = Denoiser::<f32>::new(&m.meta.arch, &m.weights).unwrap();
-    let mut backend = CpuBackend::new(net, None).unwrap();
-    let o = EvalOptions {
-        method,
-        guidance_scale: eta,
-        steps: Some(100),
-        per_mode: 6,
-        scenes,
-        reference: false,
-        ..EvalOptions::default()
-    };
-    let o = EvalOptions { held_out_seed: held_out_seed.unwrap_or(o.held_out_seed), ..o };
-    let r = evaluate(&m, task, &mut backend, &o).unwrap();
-    let (held, d) = (&r.held_out, r.held_out.dim);
-    let scene_rows = r.scene_rows.as_ref().unwrap();
-    r.samples
-        .chunks_exact(d)
-        .zip(&r.requested)
-        .zip(scene_rows)
-        .map(|((x, &requested), &row)| {
-            let ctx = held.row_context(row);
-            let v0 = ctx.extra("v0").unwrap()[0] as f64;
-            let scene = scene_of(held, row).unwrap();
-            let u: Vec<f32> = controls_of_states(x, v0).iter().map(|&v| v as f32).collect();
-            let o = outcome(&u, v0, &scene, ctx.extra("ref_xy").unwrap());
-            let states = rollout(&u, v0);
-            let hit = states.iter().enumerate().skip(1).find_map(|(t, s)| {
-                let ego = box_corners(s.p, s.theta, VEHICLE_LENGTH, VEHICLE_WIDTH);
+fn rows(r: &dmc::eval::EvalReport) -> Vec<Row> {
+    drive_samples(r, true)
+        .into_iter()
+        .map(|s| {
+            let (scene, o) = (&s.scene, &s.outcome);
+            let states = rollout(&s.controls, scene.v0);
+            let hit = states.iter().enumerate().skip(1).find_map(|(t, st)| {
+                let ego = box_corners(st.p, st.theta, VEHICLE_LENGTH, VEHICLE_WIDTH);
                 scene.agents.iter().find(|a| boxes_overlap(&ego, &a.corners(t))).map(|a| {
                     let h = a.states[0].1;
                     if a.speed == 0.0 {
@@ -83,8 +53,8 @@ fn rows(
                 })
             });
             Row {
-                requested,
-                reference: held.labels[row],
+                requested: s.requested,
+                reference: s.reference,
                 label: o.label,
                 collision: o.collision,
                 offroad: o.offroad,
@@ -93,15 +63,6 @@ fn rows(
             }
         })
         .collect()
-}
-
-fn rate(rows: &[&Row], f: impl Fn(&Row) -> bool) -> String {
-    let n = rows.len();
-    if n == 0 {
-        return format!("{:>14}", "-");
-    }
-    let k = rows.iter().filter(|r| f(r)).count();
-    format!("{:>6.1}% ({:>4})", 100.0 * k as f64 / n as f64, n)
 }
 
 fn report(name: &str, all: &[Row], names: &[String]) {
@@ -163,6 +124,8 @@ fn main() {
     let seed: Option<u64> = a.get(5).map(|s| s.parse().unwrap());
     let task = task_by_name("drive-states").unwrap();
     let names = task.label_names();
-    report("coupled", &rows(coupled, Method::Coupled, 1.0, scenes, seed, task.as_ref()), &names);
-    report(&format!("cg eta {eta}"), &rows(unimodal, Method::Cg, eta, scenes, seed, task.as_ref()), &names);
+    let coupled = eval_model(coupled, Method::Coupled, 1.0, scenes, seed, task.as_ref());
+    report("coupled", &rows(&coupled), &names);
+    let cg = eval_model(unimodal, Method::Cg, eta, scenes, seed, task.as_ref());
+    report(&format!("cg eta {eta}"), &rows(&cg), &names);
 }

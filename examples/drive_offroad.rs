@@ -12,14 +12,12 @@
 //! layout and the start speed, and a request it admits may still be one the road does not.
 //!
 //! [`Scene::blind_futures`]: dmc::task::drive::scene::Scene::blind_futures
+mod common;
+
 use std::collections::HashMap;
 
-use dmc::eval::{evaluate, EvalOptions};
-use dmc::model::ModelFile;
-use dmc::nn::Denoiser;
-use dmc::sampler::{CpuBackend, Method};
-use dmc::task::drive::dynamics::controls_of_states;
-use dmc::task::drive::{outcome, scene_of};
+use common::{drive_samples, eval_model, rate};
+use dmc::sampler::Method;
 use dmc::task::task_by_name;
 
 struct Row {
@@ -29,15 +27,6 @@ struct Row {
     on_label: bool,
 }
 
-fn rate(rows: &[&Row], f: impl Fn(&Row) -> bool) -> String {
-    let n = rows.len();
-    if n == 0 {
-        return format!("{:>14}", "-");
-    }
-    let k = rows.iter().filter(|r| f(r)).count();
-    format!("{:>6.1}% ({:>4})", 100.0 * k as f64 / n as f64, n)
-}
-
 fn main() {
     let a: Vec<String> = std::env::args().collect();
     let (model, task_name) = (&a[1], &a[2]);
@@ -45,42 +34,21 @@ fn main() {
     let held_out_seed: Option<u64> = a.get(4).map(|s| s.parse().unwrap());
     let tries: usize = a.get(5).map_or(512, |s| s.parse().unwrap());
     let task = task_by_name(task_name).unwrap();
-    let states = task_name.starts_with("drive-states");
-    let m = ModelFile::load(model).unwrap().model;
-    let net = Denoiser::<f32>::new(&m.meta.arch, &m.weights).unwrap();
-    let mut backend = CpuBackend::new(net, None).unwrap();
-    let o = EvalOptions {
-        method: Method::Coupled,
-        steps: Some(100),
-        per_mode: 6,
-        scenes,
-        reference: false,
-        ..EvalOptions::default()
-    };
-    let o = EvalOptions { held_out_seed: held_out_seed.unwrap_or(o.held_out_seed), ..o };
-    let r = evaluate(&m, task.as_ref(), &mut backend, &o).unwrap();
-    let (held, d) = (&r.held_out, r.held_out.dim);
-    let scene_rows = r.scene_rows.as_ref().unwrap();
+    let r = eval_model(model, Method::Coupled, 1.0, scenes, held_out_seed, task.as_ref());
     let mut reach: HashMap<(usize, u32), bool> = HashMap::new();
-    let rows: Vec<Row> = r
-        .samples
-        .chunks_exact(d)
-        .zip(&r.requested)
-        .zip(scene_rows)
-        .map(|((x, &requested), &row)| {
-            let ctx = held.row_context(row);
-            let v0 = ctx.extra("v0").unwrap()[0] as f64;
-            let scene = scene_of(held, row).unwrap();
-            let reachable = *reach.entry((row, requested)).or_insert_with(|| {
-                !scene.blind_futures(requested, 1, tries, (row as u64) << 8 | u64::from(requested)).is_empty()
+    let rows: Vec<Row> = drive_samples(&r, task_name.starts_with("drive-states"))
+        .into_iter()
+        .map(|s| {
+            let reachable = *reach.entry((s.row, s.requested)).or_insert_with(|| {
+                let seed = (s.row as u64) << 8 | u64::from(s.requested);
+                !s.scene.blind_futures(s.requested, 1, tries, seed).is_empty()
             });
-            let u: Vec<f32> = if states {
-                controls_of_states(x, v0).iter().map(|&v| v as f32).collect()
-            } else {
-                x.to_vec()
-            };
-            let o = outcome(&u, v0, &scene, ctx.extra("ref_xy").unwrap());
-            Row { requested, reachable, offroad: o.offroad, on_label: o.label == requested }
+            Row {
+                requested: s.requested,
+                reachable,
+                offroad: s.outcome.offroad,
+                on_label: s.outcome.label == s.requested,
+            }
         })
         .collect();
     let pick = |f: &dyn Fn(&Row) -> bool| rows.iter().filter(|r| f(r)).collect::<Vec<&Row>>();
