@@ -130,7 +130,8 @@ pub enum Context {
     Lanes,
     /// The ego's candidate routes ([`Scene::candidate_routes`], cut into segments like the
     /// lanes and flagged by [`F_ROUTE`]) before the nearest lane segments, `C = 29`
-    /// ([`ROUTE_FEATURES`]): the tasks `drive-routes` and `drive-states-routes`. The network
+    /// ([`ROUTE_FEATURES`]): the tasks `drive-routes`, `drive-xy-routes`,
+    /// `drive-smooth-routes` and `drive-states-routes`. The network
     /// then reads where each exit goes from the map's lane graph instead of finding it among
     /// unconnected lane pieces.
     Routes,
