@@ -787,6 +787,10 @@ fn distance_to(line: &Polyline, p: [f64; 2]) -> f64 {
 #[test]
 fn route_tokens_are_the_lanes_the_reference_can_follow() {
     use dmc::task::drive::{tokens_with, Context, F_ROUTE, ROUTE_AHEAD, ROUTE_FEATURES};
+    // Every built-in name resolves to the task that gives itself that name.
+    for name in dmc::task::TASK_NAMES {
+        assert_eq!(task_by_name(name).unwrap().name(), *name);
+    }
     let plain = Drive::new().generate(300, 21).unwrap();
     let t = task_by_name("drive-routes").unwrap();
     assert_eq!(t.name(), "drive-routes");

@@ -321,15 +321,15 @@ pub fn task_with(name: &str, horizon: Option<usize>) -> Result<Box<dyn Task>> {
     }
     match name {
         "toy2d" => Ok(Box::new(Toy2d::new())),
-        "drive" => Ok(Box::new(Drive::new())),
-        "drive-xy" => Ok(Box::new(Drive::positions())),
-        "drive-smooth" => Ok(Box::new(Drive::smooth())),
-        "drive-states" => Ok(Box::new(Drive::states())),
-        "drive-routes" => Ok(Box::new(Drive::new().with_routes())),
-        "drive-xy-routes" => Ok(Box::new(Drive::positions().with_routes())),
-        "drive-smooth-routes" => Ok(Box::new(Drive::smooth().with_routes())),
-        "drive-states-routes" => Ok(Box::new(Drive::states().with_routes())),
         "maze" => Ok(Box::new(maze::Maze::new(maze::DEFAULT_HORIZON))),
-        _ => Err(Error::invalid(format!("unknown task `{name}`; known tasks: {}", TASK_NAMES.join(", ")))),
+        // Every representation of drive, with and without routes, by the name it gives itself.
+        _ => [Drive::new(), Drive::positions(), Drive::smooth(), Drive::states()]
+            .into_iter()
+            .flat_map(|d| [d, d.with_routes()])
+            .find(|d| d.name() == name)
+            .map(|d| Box::new(d) as Box<dyn Task>)
+            .ok_or_else(|| {
+                Error::invalid(format!("unknown task `{name}`; known tasks: {}", TASK_NAMES.join(", ")))
+            }),
     }
 }

@@ -54,6 +54,11 @@ impl Recipe {
     }
 }
 
+/// A drive task's name without its `-routes` suffix (the task whose recipe it shares).
+fn drive_base(task: &str) -> &str {
+    task.strip_suffix("-routes").unwrap_or(task)
+}
+
 /// The recipe of a built-in task, if it has one.
 pub fn recipe(task: &str) -> Option<Recipe> {
     match task {
@@ -110,11 +115,7 @@ pub fn recipe(task: &str) -> Option<Recipe> {
                 layers: 2,
                 ratio: 4,
                 time_dim: 64,
-                ctx_dim: Some(if task.ends_with("-routes") {
-                    drive::ROUTE_FEATURES
-                } else {
-                    drive::FEATURES
-                }),
+                ctx_dim: Some(if drive_base(task) == task { drive::FEATURES } else { drive::ROUTE_FEATURES }),
                 ctx_layers: 1,
                 cond_dim: None,
                 labels: None,
@@ -133,13 +134,13 @@ pub fn recipe(task: &str) -> Option<Recipe> {
             prediction: Prediction::X0,
             // 1 (0 until 2026-12-22): collisions 25.5% -> 19.9% on README's 32 evaluation
             // scenes, off-road 39.5% -> 30.6% on 96 others (32.2% -> 32.4% on the 32)
-            state_loss: match task.trim_end_matches("-routes") {
+            state_loss: match drive_base(task) {
                 "drive" | "drive-states" => 1.0,
                 _ => 0.0,
             },
             // drive: on (off until 2026-12-22): off-road 32.4% -> 17.7% / 24.3% (two seeds) on
             // README's 32 evaluation scenes and 30.6% -> 24.2% / 28.4% on 96 others
-            balance_modes: task == "drive" || task == "drive-routes",
+            balance_modes: drive_base(task) == "drive",
         }),
         // 3 modes (mazes) in D = 6 H (H = 128 steps of [x, y, vx, vy, ux, uy]); the start and goal
         // enter as a global condition of 4 numbers (cond_proj). The mean-reverting shift at

@@ -34,10 +34,6 @@ pub(super) fn uni(rng: &mut PhiloxStream, lo: f64, hi: f64) -> f64 {
     lo + (hi - lo) * rng.uniform()
 }
 
-pub(super) fn pick(rng: &mut PhiloxStream, n: usize) -> usize {
-    rng.index(n)
-}
-
 fn arc_points(centre: P2, r: f64, from: f64, to: f64) -> Vec<P2> {
     let n = ((r * (to - from).abs()).ceil() as usize).max(4);
     (0..=n).map(|i| add(centre, scale(dir(from + (to - from) * i as f64 / n as f64), r))).collect()

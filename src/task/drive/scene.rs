@@ -26,7 +26,7 @@
 
 use super::dynamics::{label, rollout, step, Speed, State, Steer, DT, SPEEDS, STEPS, TURN_THRESHOLD};
 use super::geom::{box_corners, boxes_overlap, norm, sub, Area, Polyline, P2};
-use super::layout::{junction, pick, road, uni, Geometry, RouteOption};
+use super::layout::{junction, road, uni, Geometry, RouteOption};
 use crate::rng::PhiloxStream;
 
 /// Lane width (m).
@@ -311,7 +311,7 @@ impl Scene {
                 break;
             }
             let route = pick_route(&self.routes, &mut rng);
-            let x = drive(route, self.v0, SPEEDS[pick(&mut rng, 3)], &mut rng);
+            let x = drive(route, self.v0, SPEEDS[rng.index(3)], &mut rng);
             if label(&x, Some(self.v0)) == mode && on_road(&rollout(&x, self.v0), &self.area) {
                 out.push(x);
             }
@@ -343,22 +343,22 @@ impl Scene {
     fn layout_geometry(rng: &mut PhiloxStream) -> (Layout, Geometry) {
         let u = rng.uniform();
         if u < 0.3 {
-            let same = 1 + pick(rng, 3);
-            let opposite = pick(rng, 3);
-            let ego = pick(rng, same);
+            let same = 1 + rng.index(3);
+            let opposite = rng.index(3);
+            let ego = rng.index(same);
             (Layout::Straight, road(same, opposite, ego, None, rng))
         } else if u < 0.6 {
             (Layout::Intersection, junction([true; 4], uni(rng, 16.0, 45.0)))
         } else if u < 0.8 {
-            let arms = match pick(rng, 3) {
+            let arms = match rng.index(3) {
                 0 => [true, true, false, true],
                 1 => [true, true, true, false],
                 _ => [true, false, true, true],
             };
             (Layout::TJunction, junction(arms, uni(rng, 16.0, 45.0)))
         } else {
-            let same = 1 + pick(rng, 2);
-            let ego = pick(rng, same);
+            let same = 1 + rng.index(2);
+            let ego = rng.index(same);
             let sign = if rng.uniform() < 0.5 { 1.0 } else { -1.0 };
             let curve =
                 (uni(rng, 0.0, 30.0), uni(rng, 25.0, 90.0), sign * uni(rng, 45.0, 120.0).to_radians());
@@ -371,7 +371,7 @@ impl Scene {
         // Rounded to f32 as stored, so the stored reference is exactly this rollout.
         let v0 = uni(rng, 1.0, 15.0) as f32 as f64;
         let route = pick_route(&g.routes, rng).clone();
-        let speed = SPEEDS[pick(rng, 3)];
+        let speed = SPEEDS[rng.index(3)];
         let controls = drive(&route, v0, speed, rng);
         let states = rollout(&controls, v0);
         if !on_road(&states, &g.area) {
@@ -412,7 +412,7 @@ impl Scene {
     }
 
     fn spawn(g: &Geometry, ego: &[State], rng: &mut PhiloxStream) -> Vec<Agent> {
-        let n = pick(rng, MAX_AGENTS + 1);
+        let n = rng.index(MAX_AGENTS + 1);
         let ego_boxes: Vec<[P2; 4]> =
             ego.iter().map(|s| box_corners(s.p, s.theta, VEHICLE_LENGTH, VEHICLE_WIDTH)).collect();
         let mut agents: Vec<Agent> = Vec::new();
@@ -421,7 +421,7 @@ impl Scene {
             if agents.len() >= n {
                 break;
             }
-            let path = &g.agent_paths[pick(rng, g.agent_paths.len())];
+            let path = &g.agent_paths[rng.index(g.agent_paths.len())];
             let s0 = uni(rng, 0.0, (path.length() - 3.0).max(0.0));
             if norm(path.at(s0).0) > NEAR {
                 continue;
