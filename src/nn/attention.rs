@@ -15,6 +15,8 @@ pub struct AttnScratch<F> {
     pub v: Vec<F>,
     pub att: Vec<F>,
     pub p: Vec<F>,
+    /// The real keys of the current sequence.
+    pub idx: Vec<usize>,
 }
 
 /// What one attention layer's recorded forward keeps for its backward: its own `q, k, v, att`
@@ -156,6 +158,7 @@ impl<F: Scalar> Attention<F> {
         let heads = self.heads;
         let mut probs = probs.map(|pr| scratch(pr, seqs * heads * lq * lk));
         for b in 0..seqs {
+            let real = real_keys(mask.map(|m| &m[b * lk..(b + 1) * lk]), lk, &mut s.idx);
             attend(
                 &q[b * lq * w..(b + 1) * lq * w],
                 &k[b * lk * w..(b + 1) * lk * w],
@@ -165,7 +168,7 @@ impl<F: Scalar> Attention<F> {
                 w,
                 self.heads,
                 self.scale(),
-                mask.map(|m| &m[b * lk..(b + 1) * lk]),
+                real,
                 p,
                 &mut att[b * lq * w..(b + 1) * lq * w],
                 probs.as_deref_mut().map(|pr| &mut pr[b * heads * lq * lk..(b + 1) * heads * lq * lk]),
@@ -274,23 +277,46 @@ impl<F: Scalar> Attention<F> {
     }
 }
 
-/// Numerically stable softmax of one row in place (`exp(s - max) / sum`).
+/// Numerically stable softmax of one row in place (`exp(s - max) / sum`). The exponentials are
+/// one pass of their own, so that they vectorise; the sum then runs in index order, as before.
 #[inline]
 pub(crate) fn softmax_inplace<F: Scalar>(row: &mut [F]) {
     let mx = row.iter().copied().fold(F::neg_infinity(), F::max);
-    let mut total = F::zero();
-    for v in row.iter_mut() {
-        *v = (*v - mx).act_exp();
-        total = total + *v;
-    }
+    exp_shifted(row, mx);
+    let total = row.iter().fold(F::zero(), |t, &v| t + v);
     for v in row.iter_mut() {
         *v = *v / total;
     }
 }
 
-/// Attention of one sequence, all heads: `q [lq, W]`, `k, v [lk, W]`, `out [lq, W]`; masked keys
-/// are skipped, and a query with no real key gets zeros. `p` is scratch of `lk` elements; `probs`
-/// (`[heads, lq, lk]`) records the attention weights.
+/// `v = e^(v - mx)` for every `v` of `row`, eight at a time so that the compiler vectorises it.
+#[inline(always)]
+fn exp_shifted<F: Scalar>(row: &mut [F], mx: F) {
+    let mut chunks = row.chunks_exact_mut(8);
+    for c in &mut chunks {
+        let c: &mut [F; 8] = c.try_into().expect("a chunk of 8");
+        for v in c.iter_mut() {
+            *v = (*v - mx).act_exp();
+        }
+    }
+    for v in chunks.into_remainder() {
+        *v = (*v - mx).act_exp();
+    }
+}
+
+/// The real keys of one sequence in ascending order (all of `0..lk` without a mask), in `idx`.
+pub(crate) fn real_keys<'a>(mask: Option<&[bool]>, lk: usize, idx: &'a mut Vec<usize>) -> &'a [usize] {
+    idx.clear();
+    match mask {
+        Some(m) => idx.extend((0..lk).filter(|&j| m[j])),
+        None => idx.extend(0..lk),
+    }
+    idx
+}
+
+/// Attention of one sequence, all heads: `q [lq, W]`, `k, v [lk, W]`, `out [lq, W]`; only the
+/// keys in `real` (ascending) are read, and a query with no real key gets zeros. `p` is scratch
+/// of `lk` elements; `probs` (`[heads, lq, lk]`) records the attention weights.
 #[allow(clippy::too_many_arguments)]
 fn attend<F: Scalar>(
     q: &[F],
@@ -301,7 +327,7 @@ fn attend<F: Scalar>(
     w: usize,
     heads: usize,
     scale: F,
-    mask: Option<&[bool]>,
+    real: &[usize],
     p: &mut [F],
     out: &mut [F],
     mut probs: Option<&mut [F]>,
@@ -310,41 +336,30 @@ fn attend<F: Scalar>(
     if let Some(pr) = probs.as_deref_mut() {
         pr.fill(F::zero());
     }
-    let real = |j: usize| mask.is_none_or(|m| m[j]);
-    let any = (0..lk).any(real);
+    let p = &mut p[..real.len()];
     for h in 0..heads {
         let off = h * dh;
         for i in 0..lq {
             let oi = &mut out[i * w + off..i * w + off + dh];
             oi.fill(F::zero());
-            if !any {
+            if real.is_empty() {
                 continue;
             }
             let qi = &q[i * w + off..i * w + off + dh];
-            let mut mx = F::neg_infinity();
-            for (j, pj) in p[..lk].iter_mut().enumerate() {
-                if real(j) {
-                    *pj = dot(qi, &k[j * w + off..j * w + off + dh]) * scale;
-                    mx = mx.max(*pj);
-                }
+            for (pj, &j) in p.iter_mut().zip(real) {
+                *pj = dot(qi, &k[j * w + off..j * w + off + dh]) * scale;
             }
-            let mut total = F::zero();
-            for (j, pj) in p[..lk].iter_mut().enumerate() {
-                if real(j) {
-                    *pj = (*pj - mx).act_exp();
-                    total = total + *pj;
-                }
-            }
+            let mx = p.iter().copied().fold(F::neg_infinity(), F::max);
+            exp_shifted(p, mx);
+            let total = p.iter().fold(F::zero(), |t, &v| t + v);
             let mut rec = probs.as_deref_mut().map(|pr| &mut pr[(h * lq + i) * lk..(h * lq + i + 1) * lk]);
-            for (j, &pj) in p[..lk].iter().enumerate() {
-                if real(j) {
-                    let a = pj / total;
-                    if let Some(r) = rec.as_deref_mut() {
-                        r[j] = a;
-                    }
-                    for (o, &vv) in oi.iter_mut().zip(&v[j * w + off..j * w + off + dh]) {
-                        *o = *o + a * vv;
-                    }
+            for (&pj, &j) in p.iter().zip(real) {
+                let a = pj / total;
+                if let Some(r) = rec.as_deref_mut() {
+                    r[j] = a;
+                }
+                for (o, &vv) in oi.iter_mut().zip(&v[j * w + off..j * w + off + dh]) {
+                    *o = *o + a * vv;
                 }
             }
         }

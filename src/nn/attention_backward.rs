@@ -4,7 +4,7 @@
 //! `dS = P (dP - rowsum(P dP))`, `dq = scale dS k`, `dk = scale dS^T q`, `dv = P^T dA`.
 //! Masked keys and fully masked queries have `P = 0`, so no gradient reaches or leaves them.
 
-use super::attention::{Attention, AttnTape, CachedKv};
+use super::attention::{real_keys, Attention, AttnTape, CachedKv};
 use super::layers::{dot, scratch};
 use super::scalar::Scalar;
 
@@ -16,6 +16,7 @@ pub(crate) struct AttnGradScratch<F> {
     dk: Vec<F>,
     dv: Vec<F>,
     dp: Vec<F>,
+    idx: Vec<usize>,
 }
 
 #[inline]
@@ -48,7 +49,7 @@ impl<F: Scalar> Attention<F> {
         let w = self.width();
         let (heads, dh, scale) = (self.heads, w / self.heads, self.scale());
         let (nq, nk) = (seqs * lq, seqs * lk);
-        let AttnGradScratch { datt, dq, dk, dv, dp } = gs;
+        let AttnGradScratch { datt, dq, dk, dv, dp, idx } = gs;
         let datt = scratch(datt, nq * w);
         self.o.backward_input(d_out, nq, datt, false);
         let s = &tape.s;
@@ -61,8 +62,8 @@ impl<F: Scalar> Attention<F> {
         dv.fill(F::zero());
         let dp = scratch(dp, lk);
         for b in 0..seqs {
-            let real = |j: usize| mask.is_none_or(|m| m[b * lk + j]);
-            if !(0..lk).any(real) {
+            let real = real_keys(mask.map(|m| &m[b * lk..(b + 1) * lk]), lk, idx);
+            if real.is_empty() {
                 continue; // every query of this sequence output zeros before `o`
             }
             for h in 0..heads {
@@ -72,12 +73,12 @@ impl<F: Scalar> Attention<F> {
                     let qi = (b * lq + i) * w + off;
                     let dai = &datt[qi..qi + dh];
                     let mut c = F::zero();
-                    for j in (0..lk).filter(|&j| real(j)) {
+                    for &j in real {
                         let kj = (b * lk + j) * w + off;
                         dp[j] = dot(dai, &v[kj..kj + dh]);
                         c = c + pr[j] * dp[j];
                     }
-                    for j in (0..lk).filter(|&j| real(j)) {
+                    for &j in real {
                         let kj = (b * lk + j) * w + off;
                         let ds = pr[j] * (dp[j] - c) * scale;
                         axpy(ds, &k[kj..kj + dh], &mut dq[qi..qi + dh]);
