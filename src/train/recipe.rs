@@ -139,8 +139,11 @@ pub fn recipe(task: &str) -> Option<Recipe> {
                 _ => 0.0,
             },
             // drive: on (off until 2026-12-22): off-road 32.4% -> 17.7% / 24.3% (two seeds) on
-            // README's 32 evaluation scenes and 30.6% -> 24.2% / 28.4% on 96 others
-            balance_modes: drive_base(task) == "drive",
+            // README's 32 evaluation scenes and 30.6% -> 24.2% / 28.4% on 96 others.
+            // drive-states: on (off until 2026-12-23): at 4000 steps 28.6% -> 24.8% on the 32 and
+            // 29.5% -> 23.4% on the 96, ACC 0.756 -> 0.859; at 12 000 steps (two seeds, mean)
+            // 16.0% -> 14.1%, 19.7% -> 14.6% and 18.8% -> 14.9% on 256 more
+            balance_modes: matches!(drive_base(task), "drive" | "drive-states"),
         }),
         // 3 modes (mazes) in D = 6 H (H = 128 steps of [x, y, vx, vy, ux, uy]); the start and goal
         // enter as a global condition of 4 numbers (cond_proj). The mean-reverting shift at
