@@ -116,7 +116,7 @@ fn main() {
             noise_to(&sched, t, &x0, m.prior.mean(l), sigma, &eps, &mut xt);
             let extra = Extra { ctx: Some(&encoded[r]), ..Extra::default() };
             let mut f = net.forward_batch(&xt, 1, t, &extra);
-            if let Some(conv) = m.meta.prediction.to_x0(&sched, t) {
+            if let Some(conv) = m.meta.prediction.to_x0(&sched, t, m.meta.sigma_data()) {
                 conv.apply(&xt, m.prior.mean(l), sigma, &mut f);
             }
             err2 += f.iter().zip(&x0).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>();

@@ -16,7 +16,7 @@ fn main() {
     for t in [1usize, 10, 50, 200] {
         let xs: Vec<f32> = vec![0.9, 0.9, 1.1, 0.9, 0.9, 1.1, 1.1, 1.1, 0.5, 0.5, 1.5, 1.5];
         let mut out = net.forward_batch(&xs, 6, t, &Extra::default());
-        if let Some(c) = m.meta.prediction.to_x0(&sched, t) {
+        if let Some(c) = m.meta.prediction.to_x0(&sched, t, m.meta.sigma_data()) {
             for (x, f) in xs.chunks(d).zip(out.chunks_mut(d)) {
                 c.apply(x, m.prior.mean(0), sigma, f);
             }

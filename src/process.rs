@@ -183,6 +183,21 @@ pub enum Prediction {
     #[serde(rename = "v")]
     #[value(name = "v")]
     V,
+    /// Karras et al. (2022)'s preconditioning in y-space for data of spread `sigma_data`:
+    /// `yhat_0 = c_skip y_t + c_out f` with `c_skip = sd^2 a_t / (s_t^2 + a_t^2 sd^2)` and
+    /// `c_out = s_t sd / sqrt(s_t^2 + a_t^2 sd^2)` (`sd` = `sigma_data`, the model's key), the
+    /// linear estimate of `y_0` from `y_t` plus a residual of unit variance. At `sd` = 1 it is
+    /// `v` with the output's sign flipped.
+    #[serde(rename = "edm")]
+    #[value(name = "edm")]
+    Edm,
+}
+
+/// `c_skip` and `c_out` of [`Prediction::Edm`] at `(a, s) = (sqrt(abar_t), sqrt(1 - abar_t))`
+/// for a y-space spread `sd`.
+fn edm_coeffs(a: f64, s: f64, sd: f64) -> (f64, f64) {
+    let q = s * s + a * a * sd * sd;
+    (sd * sd * a / q, s * sd / q.sqrt())
 }
 
 impl Prediction {
@@ -197,12 +212,19 @@ impl Prediction {
             Prediction::X0 => "x0",
             Prediction::Eps => "eps",
             Prediction::V => "v",
+            Prediction::Edm => "edm",
         }
     }
 
+    /// Whether the conversion reads the data's spread `sigma_data` ([`Prediction::Edm`]).
+    pub fn uses_sigma_data(self) -> bool {
+        self == Prediction::Edm
+    }
+
     /// How the network's output at step `t` becomes `xhat_0` in x-space (`None` for `x0`, whose
-    /// output is used as it is, with no arithmetic).
-    pub fn to_x0(self, sched: &Schedule, t: usize) -> Option<ToX0> {
+    /// output is used as it is, with no arithmetic). `sigma_data` is the y-space spread `edm`
+    /// is preconditioned for; the other types ignore it.
+    pub fn to_x0(self, sched: &Schedule, t: usize, sigma_data: f64) -> Option<ToX0> {
         let (a, s, m) = (sched.abar(t).sqrt(), (1.0 - sched.abar(t)).sqrt(), sched.shift_fraction(t));
         match self {
             Prediction::X0 => None,
@@ -210,24 +232,50 @@ impl Prediction {
             Prediction::Eps => Some(ToX0 { c_x: 1.0 / a, c_mu: -m / a, c_f: -s / a }),
             // xhat_0 = sigma (a y_t - s vhat)
             Prediction::V => Some(ToX0 { c_x: a, c_mu: -a * m, c_f: -s }),
+            // xhat_0 = sigma (c_skip y_t + c_out f)
+            Prediction::Edm => {
+                let (skip, out) = edm_coeffs(a, s, sigma_data);
+                Some(ToX0 { c_x: skip, c_mu: -skip * m, c_f: out })
+            }
         }
     }
 
     /// The conversions of every move of `plan` (`None` for `x0`).
-    pub fn plan_to_x0(self, sched: &Schedule, plan: &[StepCoeffs]) -> Option<Vec<ToX0>> {
-        plan.iter().map(|c| self.to_x0(sched, c.t)).collect()
+    pub fn plan_to_x0(self, sched: &Schedule, plan: &[StepCoeffs], sigma_data: f64) -> Option<Vec<ToX0>> {
+        plan.iter().map(|c| self.to_x0(sched, c.t, sigma_data)).collect()
     }
 
-    /// The training target of one row (SPEC §1.4a): `x_0` itself, the noise `eps`, or
-    /// `v = a_t eps - s_t x_0 / sigma` (y-space), for a row noised at step `t` with scale `sigma`.
-    pub fn target<F: Float>(self, sched: &Schedule, t: usize, x0: &[F], eps: &[F], sigma: F, out: &mut [F]) {
+    /// The training target of one row (SPEC §1.4a): `x_0` itself, the noise `eps`,
+    /// `v = a_t eps - s_t x_0 / sigma` (y-space), or `edm`'s residual
+    /// `(y_0 - c_skip y_t) / c_out = (s_t y_0 - sd^2 a_t eps) / (sd sqrt(s_t^2 + a_t^2 sd^2))`
+    /// with `y_0 = x_0 / sigma`, for a row noised at step `t` with scale `sigma`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn target<F: Float>(
+        self,
+        sched: &Schedule,
+        t: usize,
+        x0: &[F],
+        eps: &[F],
+        sigma: F,
+        sigma_data: f64,
+        out: &mut [F],
+    ) {
+        let (a64, s64) = (sched.abar(t).sqrt(), (1.0 - sched.abar(t)).sqrt());
+        let (a, s) = (cast::<F>(a64), cast::<F>(s64));
         match self {
             Prediction::X0 => out.copy_from_slice(x0),
             Prediction::Eps => out.copy_from_slice(eps),
             Prediction::V => {
-                let (a, s) = (cast::<F>(sched.abar(t).sqrt()), cast::<F>((1.0 - sched.abar(t)).sqrt()));
                 for i in 0..out.len() {
                     out[i] = a * eps[i] - s * x0[i] / sigma;
+                }
+            }
+            Prediction::Edm => {
+                let sd = sigma_data;
+                let r = sd * (s64 * s64 + a64 * a64 * sd * sd).sqrt();
+                let (cy, ce) = (cast::<F>(s64 / r), cast::<F>(sd * sd * a64 / r));
+                for i in 0..out.len() {
+                    out[i] = cy * x0[i] / sigma - ce * eps[i];
                 }
             }
         }
@@ -239,9 +287,10 @@ impl Prediction {
     /// to this prediction's own squared error. With `snr = abar_t / (1 - abar_t)` (y-space),
     /// every type's weighted loss is `min(snr, gamma)` times the squared error of `yhat_0`, up
     /// to a constant per type: `x0`'s error is `sigma^2 |dy_0|^2`, `eps`'s `snr |dy_0|^2`,
-    /// `v`'s `(snr + 1) |dy_0|^2`, so the weights are `min(snr, gamma) / gamma`,
-    /// `min(snr, gamma) / snr` and `min(snr, gamma) / (snr + 1)` (each at most 1).
-    pub fn min_snr_weight(self, sched: &Schedule, t: usize, gamma: f64) -> f64 {
+    /// `v`'s `(snr + 1) |dy_0|^2` and `edm`'s `|dy_0|^2 / c_out^2 = (snr + 1 / sd^2) |dy_0|^2`,
+    /// so the weights are `min(snr, gamma) / gamma`, `min(snr, gamma) / snr`,
+    /// `min(snr, gamma) / (snr + 1)` and `min(snr, gamma) / (snr + 1 / sd^2)` (each at most 1).
+    pub fn min_snr_weight(self, sched: &Schedule, t: usize, gamma: f64, sigma_data: f64) -> f64 {
         let abar = sched.abar(t);
         let snr = abar / (1.0 - abar);
         let m = snr.min(gamma);
@@ -249,19 +298,25 @@ impl Prediction {
             Prediction::X0 => m / gamma,
             Prediction::Eps => m / snr,
             Prediction::V => m / (snr + 1.0),
+            Prediction::Edm => m / (snr + 1.0 / (sigma_data * sigma_data)),
         }
     }
 
     /// The loss weight that makes a row's squared error that of its clean prediction,
     /// `|xhat_0 - x_0|^2` (x-space, `x0`'s own loss), for a row noised at step `t` with scale
     /// `sigma`: 1 for `x0`, `sigma^2 (1 - abar_t)` for `v` (`xhat_0 = ... - sigma s_t vhat`),
-    /// `sigma^2 / snr_t` for `eps` (`xhat_0 = ... - sigma (s_t / a_t) epshat`).
-    pub fn x0_weight(self, sched: &Schedule, t: usize, sigma: f64) -> f64 {
+    /// `sigma^2 / snr_t` for `eps` (`xhat_0 = ... - sigma (s_t / a_t) epshat`) and
+    /// `sigma^2 c_out^2` for `edm`.
+    pub fn x0_weight(self, sched: &Schedule, t: usize, sigma: f64, sigma_data: f64) -> f64 {
         let abar = sched.abar(t);
         match self {
             Prediction::X0 => 1.0,
             Prediction::Eps => sigma * sigma * (1.0 - abar) / abar,
             Prediction::V => sigma * sigma * (1.0 - abar),
+            Prediction::Edm => {
+                let (_, out) = edm_coeffs(abar.sqrt(), (1.0 - abar).sqrt(), sigma_data);
+                sigma * sigma * out * out
+            }
         }
     }
 }

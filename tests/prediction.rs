@@ -14,6 +14,18 @@ use dmc::rng::{fill_normals, seed_key, STREAM_PRIOR};
 use dmc::sampler::{CpuBackend, ModelSpec, Modes, Request};
 use dmc::schedule::{Schedule, ScheduleKind};
 
+/// The y-space spread of the `edm` cases (the other types ignore it).
+const SD: f64 = 1.7;
+
+/// Every prediction type.
+const TYPES: [Prediction; 4] = [Prediction::X0, Prediction::Eps, Prediction::V, Prediction::Edm];
+
+/// `edm`'s `c_skip` and `c_out` at step `t` for spread `sd`, written out.
+fn edm_closed_form(sched: &Schedule, t: usize, sd: f64) -> (f64, f64) {
+    let (a, s) = (sched.abar(t).sqrt(), (1.0 - sched.abar(t)).sqrt());
+    (sd * sd * a / (s * s + a * a * sd * sd), s * sd / (s * s + a * a * sd * sd).sqrt())
+}
+
 fn schedules() -> Vec<Schedule> {
     vec![
         Schedule::new(ScheduleKind::Linear, 1000).unwrap(),
@@ -50,20 +62,32 @@ fn each_conversion_inverts_its_training_target_in_f64() {
                 let (yt, y0) = ((xt[j] - m * mu[j]) / sigma, x0[j] / sigma);
                 assert!((yt - (a * y0 + s * eps[j])).abs() < 1e-12);
             }
-            assert!(Prediction::X0.to_x0(&sched, t).is_none(), "x0 needs no conversion");
-            for pred in [Prediction::X0, Prediction::Eps, Prediction::V] {
+            assert!(Prediction::X0.to_x0(&sched, t, SD).is_none(), "x0 needs no conversion");
+            for pred in TYPES {
                 let mut f = vec![0.0; d];
-                pred.target(&sched, t, &x0, &eps, sigma, &mut f);
+                pred.target(&sched, t, &x0, &eps, sigma, SD, &mut f);
                 let want: Vec<f64> = match pred {
                     Prediction::X0 => x0.clone(),
                     Prediction::Eps => eps.clone(),
                     Prediction::V => (0..d).map(|j| a * eps[j] - s * x0[j] / sigma).collect(),
+                    // (y_0 - c_skip y_t) / c_out
+                    Prediction::Edm => {
+                        let (skip, out) = edm_closed_form(&sched, t, SD);
+                        (0..d).map(|j| (x0[j] / sigma - skip * (xt[j] - m * mu[j]) / sigma) / out).collect()
+                    }
                 };
                 for j in 0..d {
-                    assert!((f[j] - want[j]).abs() < 1e-14, "{pred:?} target at t {t}");
+                    // edm's closed form goes through x_t: its round-off, divided by c_out
+                    let tol = if pred == Prediction::Edm { 1e-12 * (1.0 + xt[j].abs() / s) } else { 1e-14 };
+                    assert!(
+                        (f[j] - want[j]).abs() < tol,
+                        "{pred:?} target at t {t}: {} vs {}",
+                        f[j],
+                        want[j]
+                    );
                 }
                 // the network that outputs its target exactly gives back x_0
-                if let Some(c) = pred.to_x0(&sched, t) {
+                if let Some(c) = pred.to_x0(&sched, t, SD) {
                     c.apply(&xt, &mu, sigma, &mut f);
                 }
                 for j in 0..d {
@@ -73,10 +97,28 @@ fn each_conversion_inverts_its_training_target_in_f64() {
                 }
             }
             // the closed forms of SPEC §1.4a, written out
-            let c = Prediction::Eps.to_x0(&sched, t).unwrap();
+            let c = Prediction::Eps.to_x0(&sched, t, SD).unwrap();
             assert_eq!((c.c_x, c.c_mu, c.c_f), (1.0 / a, -m / a, -s / a));
-            let c = Prediction::V.to_x0(&sched, t).unwrap();
+            let c = Prediction::V.to_x0(&sched, t, SD).unwrap();
             assert_eq!((c.c_x, c.c_mu, c.c_f), (a, -a * m, -s));
+            let c = Prediction::Edm.to_x0(&sched, t, SD).unwrap();
+            let (skip, out) = edm_closed_form(&sched, t, SD);
+            let close = |u: f64, v: f64| (u - v).abs() <= 1e-15 * (1.0 + v.abs());
+            assert!(close(c.c_x, skip) && close(c.c_mu, -skip * m) && close(c.c_f, out), "edm t {t}: {c:?}");
+            // at unit spread edm is v with the output's sign flipped
+            let (e1, v) =
+                (Prediction::Edm.to_x0(&sched, t, 1.0).unwrap(), Prediction::V.to_x0(&sched, t, SD).unwrap());
+            assert!(
+                close(e1.c_x, v.c_x) && close(e1.c_mu, v.c_mu) && close(e1.c_f, -v.c_f),
+                "edm at sd 1 vs v"
+            );
+            // c_skip is the linear least-squares estimate of y_0 from y_t when E y_0^2 = SD^2, and
+            // the residual target (s y_0 - SD^2 a eps) / (SD sqrt(s^2 + a^2 SD^2)) then has unit
+            // variance: (s^2 SD^2 + SD^4 a^2) / (SD^2 (s^2 + a^2 SD^2)) = 1
+            assert!(close(skip, a * SD * SD / (a * a * SD * SD + s * s)));
+            let q = SD * (s * s + a * a * SD * SD).sqrt();
+            let (cy, ce) = (s / q, SD * SD * a / q);
+            assert!(close(cy * cy * SD * SD + ce * ce, 1.0), "edm t {t}: the target's variance");
         }
     }
 }
@@ -98,14 +140,14 @@ fn off_target_outputs(g: &mut Lcg, sched: &Schedule, t: usize) -> Vec<OffTarget>
     let sigma = 0.3 + g.next().abs();
     let mut xt = vec![0.0; d];
     noise_to(sched, t, &x0, &mu, sigma, &eps, &mut xt);
-    [Prediction::X0, Prediction::Eps, Prediction::V]
+    TYPES
         .into_iter()
         .map(|pred| {
             let mut target = vec![0.0; d];
-            pred.target(sched, t, &x0, &eps, sigma, &mut target);
+            pred.target(sched, t, &x0, &eps, sigma, SD, &mut target);
             let mut f: Vec<f64> = target.iter().map(|v| v + 0.1 * g.next()).collect();
             let own: f64 = f.iter().zip(&target).map(|(a, b)| (a - b) * (a - b)).sum();
-            if let Some(c) = pred.to_x0(sched, t) {
+            if let Some(c) = pred.to_x0(sched, t, SD) {
                 c.apply(&xt, &mu, sigma, &mut f);
             }
             OffTarget { pred, own, xhat0: f, x0: x0.clone(), sigma }
@@ -126,7 +168,7 @@ fn min_snr_weights_give_every_type_the_same_weighting_of_the_clean_error() {
                 let snr = abar / (1.0 - abar);
                 for OffTarget { pred, own, xhat0, x0, sigma } in off_target_outputs(&mut g, &sched, t) {
                     let dy0: f64 = xhat0.iter().zip(&x0).map(|(a, b)| ((a - b) / sigma).powi(2)).sum();
-                    let w = pred.min_snr_weight(&sched, t, gamma);
+                    let w = pred.min_snr_weight(&sched, t, gamma, SD);
                     let per_type = if pred.is_x0() { sigma * sigma / gamma } else { 1.0 };
                     let want = snr.min(gamma) * per_type * dy0;
                     assert!(
@@ -144,11 +186,12 @@ fn min_snr_weights_give_every_type_the_same_weighting_of_the_clean_error() {
     let (lo, hi) = (1000, 1);
     let snr = |t: usize| sched.abar(t) / (1.0 - sched.abar(t));
     assert!(snr(lo) < 5.0 && snr(hi) > 5.0);
-    assert_eq!(Prediction::X0.min_snr_weight(&sched, lo, 5.0), snr(lo) / 5.0);
-    assert_eq!(Prediction::X0.min_snr_weight(&sched, hi, 5.0), 1.0);
-    assert_eq!(Prediction::Eps.min_snr_weight(&sched, lo, 5.0), 1.0);
-    assert_eq!(Prediction::Eps.min_snr_weight(&sched, hi, 5.0), 5.0 / snr(hi));
-    assert_eq!(Prediction::V.min_snr_weight(&sched, hi, 5.0), 5.0 / (snr(hi) + 1.0));
+    assert_eq!(Prediction::X0.min_snr_weight(&sched, lo, 5.0, SD), snr(lo) / 5.0);
+    assert_eq!(Prediction::X0.min_snr_weight(&sched, hi, 5.0, SD), 1.0);
+    assert_eq!(Prediction::Eps.min_snr_weight(&sched, lo, 5.0, SD), 1.0);
+    assert_eq!(Prediction::Eps.min_snr_weight(&sched, hi, 5.0, SD), 5.0 / snr(hi));
+    assert_eq!(Prediction::V.min_snr_weight(&sched, hi, 5.0, SD), 5.0 / (snr(hi) + 1.0));
+    assert_eq!(Prediction::Edm.min_snr_weight(&sched, hi, 5.0, 2.0), 5.0 / (snr(hi) + 0.25));
 }
 
 #[test]
@@ -161,14 +204,14 @@ fn x0_weights_make_every_type_s_loss_the_clean_error() {
         for t in [1, 2, tmax / 10, tmax / 3, tmax / 2, tmax] {
             for OffTarget { pred, own, xhat0, x0, sigma } in off_target_outputs(&mut g, &sched, t) {
                 let want: f64 = xhat0.iter().zip(&x0).map(|(a, b)| (a - b) * (a - b)).sum();
-                let w = pred.x0_weight(&sched, t, sigma);
+                let w = pred.x0_weight(&sched, t, sigma, SD);
                 assert!((w * own - want).abs() <= 1e-9 * want, "{pred:?} t {t}: {} vs {want}", w * own);
             }
         }
     }
     let sched = Schedule::new(ScheduleKind::Linear, 1000).unwrap();
-    assert_eq!(Prediction::X0.x0_weight(&sched, 500, 0.5), 1.0);
-    assert_eq!(Prediction::V.x0_weight(&sched, 500, 0.5), 0.25 * (1.0 - sched.abar(500)));
+    assert_eq!(Prediction::X0.x0_weight(&sched, 500, 0.5, SD), 1.0);
+    assert_eq!(Prediction::V.x0_weight(&sched, 500, 0.5, SD), 0.25 * (1.0 - sched.abar(500)));
 }
 
 fn tiny_arch() -> ArchConfig {
@@ -190,6 +233,7 @@ fn constant_model(b: &[f32], pred: Prediction) -> ModelFile {
     m.weights.get_mut("out_proj.bias").unwrap().data.copy_from_slice(b);
     m.normalizer = Normalizer { shift: vec![0.5, -1.0, 2.0], scale: vec![2.0, 0.5, 1.5] };
     m.meta.prediction = pred;
+    m.meta.sigma_data = pred.uses_sigma_data().then_some(SD);
     m
 }
 
@@ -203,20 +247,25 @@ fn sample(m: &ModelFile, steps: usize, counts: Vec<usize>, seed: u64) -> Vec<f32
 }
 
 #[test]
-fn eps_and_v_files_reproduce_the_known_xhat0_of_a_hand_built_network() {
+fn eps_v_and_edm_files_reproduce_the_known_xhat0_of_a_hand_built_network() {
     let b = [0.7f32, -1.2, 0.25];
     let counts = vec![2, 3, 1];
     let seed = 41;
-    for pred in [Prediction::Eps, Prediction::V] {
+    for pred in [Prediction::Eps, Prediction::V, Prediction::Edm] {
         // through the file: the key is written, read and used
         let bytes = constant_model(&b, pred).to_bytes(WeightDtype::F32).unwrap();
         let m = ModelFile::from_bytes(&bytes).unwrap().model;
         assert_eq!(m.meta.prediction, pred);
+        assert_eq!(
+            m.meta.sigma_data,
+            pred.uses_sigma_data().then_some(SD),
+            "{pred:?}: sigma_data round trip"
+        );
         let out = sample(&m, 1, counts.clone(), seed);
         // one move from t = T straight to 0: the sample is xhat_0 itself, here
         // c_x x_T + c_mu mu + c_f sigma b with x_T = mu + sigma z (Philox stream 0), denormalised
         let sched = Schedule::new(ScheduleKind::Linear, 1000).unwrap();
-        let c = pred.to_x0(&sched, 1000).unwrap();
+        let c = pred.to_x0(&sched, 1000, SD).unwrap();
         let (d, mut n) = (3, 0u64);
         let mut z = vec![0f64; d];
         for (l, &cnt) in counts.iter().enumerate() {
@@ -240,6 +289,7 @@ fn eps_and_v_files_reproduce_the_known_xhat0_of_a_hand_built_network() {
         // and the same network read as an x0 model outputs b itself (denormalised)
         let mut x0m = m.clone();
         x0m.meta.prediction = Prediction::X0;
+        x0m.meta.sigma_data = None;
         let out = sample(&x0m, 1, vec![1, 0, 0], seed);
         let mut want: Vec<f64> = b.iter().map(|&v| v as f64).collect();
         m.normalizer.denormalize_row_f64(&mut want);
@@ -320,7 +370,7 @@ impl Classifier for Pull {
 
 #[test]
 fn classifier_guidance_goes_through_the_conversion_as_finite_differences_say() {
-    for pred in [Prediction::Eps, Prediction::V, Prediction::X0] {
+    for pred in [Prediction::Eps, Prediction::V, Prediction::Edm, Prediction::X0] {
         for correct in [false, true] {
             guidance_against_finite_differences(pred, correct);
         }
@@ -367,7 +417,7 @@ fn guidance_against_finite_differences(pred: Prediction, correct: bool) {
         has_scenes: false,
         correct_x0: correct.then_some(&weights[..]),
     };
-    let conv = pred.to_x0(&sched, t);
+    let conv = pred.to_x0(&sched, t, SD);
     let mut run = |plan: &[StepCoeffs], guided: bool| {
         let convs: Option<Vec<_>> = conv.map(|c| vec![c; plan.len()]);
         let job = Job {
@@ -483,4 +533,83 @@ fn cli_init_and_train_write_the_prediction_type() {
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("score") && err.contains("eps"), "{err}");
     assert!(!p.join("b.safetensors").exists());
+    // edm: `init` stores the spread of unit-variance data (1 / sigma) unless told, `train`
+    // measures it on the normalised data (toy2d: the recipe's sigma 0.5, so near 2), and
+    // --sigma-data without edm is a usage error that writes nothing
+    let meta = |f: &str| ModelFile::load(p.join(f)).unwrap().model.meta;
+    init(&["--prediction", "edm", "--sigma", "0.5"], "e.safetensors");
+    assert_eq!(
+        (meta("e.safetensors").prediction, meta("e.safetensors").sigma_data),
+        (Prediction::Edm, Some(2.0))
+    );
+    init(&["--prediction", "edm", "--sigma-data", "1.5"], "e2.safetensors");
+    assert_eq!(meta("e2.safetensors").sigma_data, Some(1.5));
+    train(&["--prediction", "edm"], "te.safetensors");
+    let sd = meta("te.safetensors").sigma_data.unwrap();
+    assert!((1.6..2.4).contains(&sd), "toy2d's y-space spread at sigma 0.5: {sd}");
+    ok(
+        &["sample", "--model", "te.safetensors", "--mode", "all", "-n", "4", "--steps", "5", "-o", "te.npy"],
+        p,
+    );
+    train(&["--prediction", "edm", "--sigma-data", "3"], "te3.safetensors");
+    assert_eq!(meta("te3.safetensors").sigma_data, Some(3.0));
+    for (cmd, out) in [("init", "bi.safetensors"), ("train", "bt.safetensors")] {
+        let mut args: Vec<&str> = if cmd == "init" {
+            vec!["init", "--arch", "mlp", "--dim", "2", "--hidden", "8", "--blocks", "1", "--modes", "2"]
+        } else {
+            vec!["train", "--task", "toy2d", "-n", "100", "--steps", "1"]
+        };
+        args.extend(["--prediction", "v", "--sigma-data", "2", "-o", out]);
+        let (code, _, err) = dmc(&args, p);
+        assert_eq!(code, 2, "{cmd}: {err}");
+        assert!(err.contains("--sigma-data") && err.contains("edm"), "{cmd}: {err}");
+        assert!(!p.join(out).exists(), "{cmd} wrote {out}");
+    }
+    let (code, _, err) = dmc(
+        &[
+            "init",
+            "--arch",
+            "mlp",
+            "--dim",
+            "2",
+            "--hidden",
+            "8",
+            "--blocks",
+            "1",
+            "--modes",
+            "2",
+            "--prediction",
+            "edm",
+            "--sigma-data",
+            "0",
+            "-o",
+            "z.safetensors",
+        ],
+        p,
+    );
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("--sigma-data") && err.contains("0"), "{err}");
+}
+
+#[test]
+fn edm_files_need_their_spread_and_other_types_refuse_one() {
+    let mut m = random_model(tiny_arch(), 3, 2);
+    m.meta.prediction = Prediction::Edm;
+    m.meta.sigma_data = Some(2.5);
+    let json = serde_json::to_string(&m.meta).unwrap();
+    assert!(json.contains("\"prediction\":\"edm\"") && json.contains("\"sigma_data\":2.5"), "{json}");
+    let back = ModelFile::from_bytes(&m.to_bytes(WeightDtype::F32).unwrap()).unwrap().model;
+    assert_eq!((back.meta.prediction, back.meta.sigma_data), (Prediction::Edm, Some(2.5)));
+    for (pred, sd, words) in [
+        (Prediction::Edm, None, &["edm", "sigma_data"][..]),
+        (Prediction::Edm, Some(-1.0), &["sigma_data", "-1"][..]),
+        (Prediction::Edm, Some(f64::INFINITY), &["sigma_data", "inf"][..]),
+        (Prediction::V, Some(2.0), &["sigma_data", "\"v\""][..]),
+    ] {
+        let mut bad = m.clone();
+        bad.meta.prediction = pred;
+        bad.meta.sigma_data = sd;
+        let e = bad.meta.validate().unwrap_err().to_string();
+        assert!(words.iter().all(|w| e.contains(w)), "{pred:?} {sd:?}: {e}");
+    }
 }

@@ -46,6 +46,7 @@ fn resume_from_a_checkpoint_is_bit_identical() {
         label_dropout: 0.1,
         seed: 11,
         prediction: Default::default(),
+        sigma_data: None,
         state_loss: 0.0,
         min_snr_gamma: 0.0,
         x0_weighting: false,
@@ -110,7 +111,7 @@ fn each_prediction_type_trains_against_its_target_and_resumes() {
     let dir = tempfile::tempdir().unwrap();
     let fresh = || Denoiser::<f32>::new(&arch, &init_weights(&arch, 5)).unwrap();
     let mut first = Vec::new();
-    for pred in [Prediction::X0, Prediction::Eps, Prediction::V] {
+    for pred in [Prediction::X0, Prediction::Eps, Prediction::V, Prediction::Edm] {
         let cfg = TrainConfig {
             objective: Objective::Coupled,
             steps: 60,
@@ -119,6 +120,7 @@ fn each_prediction_type_trains_against_its_target_and_resumes() {
             label_dropout: 0.1,
             seed: 11,
             prediction: pred,
+            sigma_data: pred.uses_sigma_data().then_some(SD),
             state_loss: 0.0,
             min_snr_gamma: 0.0,
             x0_weighting: false,
@@ -145,6 +147,7 @@ fn each_prediction_type_trains_against_its_target_and_resumes() {
         assert!(resumed.ema == full.ema, "{pred:?}: resumed weights differ");
         let other = TrainConfig {
             prediction: if pred == Prediction::V { Prediction::Eps } else { Prediction::V },
+            sigma_data: None,
             ..cfg
         };
         let err = train(
@@ -429,6 +432,7 @@ fn conditional_objective_drops_labels_to_the_null_label() {
             label_dropout: p,
             seed: 11,
             prediction: Default::default(),
+            sigma_data: None,
             state_loss: 0.0,
             min_snr_gamma: 0.0,
             x0_weighting: false,
@@ -570,7 +574,7 @@ fn the_state_loss_joins_the_loss_with_its_weight() {
     let mut ps = PriorSpec::new(9, 160, 2.0);
     ps.sigma = SigmaChoice::Given(0.5);
     let prior = Prior::build(&ps).unwrap();
-    for prediction in [Prediction::X0, Prediction::Eps, Prediction::V] {
+    for prediction in [Prediction::X0, Prediction::Eps, Prediction::V, Prediction::Edm] {
         let run = |w: f64| {
             let cfg = TrainConfig {
                 objective: Objective::Coupled,
@@ -580,6 +584,7 @@ fn the_state_loss_joins_the_loss_with_its_weight() {
                 label_dropout: 0.0,
                 seed: 3,
                 prediction,
+                sigma_data: prediction.uses_sigma_data().then_some(SD),
                 state_loss: w,
                 min_snr_gamma: 0.0,
                 x0_weighting: false,
@@ -607,9 +612,13 @@ fn the_state_loss_joins_the_loss_with_its_weight() {
     }
 }
 
-/// `--state-loss` on an `eps` / `v` network (issue #12): the loss is the task's state loss of
-/// the `xhat_0` the output converts to, written here from the closed forms (`eps`:
-/// `(x_t - m mu - s sigma f) / a`; `v`: `a (x_t - m mu) - s sigma f`), zero at the exact
+/// The y-space spread the `edm` cases of these tests are preconditioned for.
+const SD: f64 = 1.7;
+
+/// `--state-loss` on an `eps` / `v` / `edm` network (issue #12): the loss is the task's state
+/// loss of the `xhat_0` the output converts to, written here from the closed forms (`eps`:
+/// `(x_t - m mu - s sigma f) / a`; `v`: `a (x_t - m mu) - s sigma f`; `edm`: `c_skip (x_t - m
+/// mu) + c_out sigma f`), zero at the exact
 /// training target, and its gradient with respect to the output matches central differences.
 #[test]
 fn the_state_loss_reads_eps_and_v_outputs_through_their_conversion() {
@@ -626,23 +635,29 @@ fn the_state_loss_reads_eps_and_v_outputs_through_their_conversion() {
         let sched = Schedule::new(ScheduleKind::Linear, 100).unwrap();
         let mut g = PhiloxStream::new(11, 0);
         let (w, sigma) = (1.5, 0.7);
-        for (case, &(pred, t)) in
-            [(Prediction::Eps, 4), (Prediction::Eps, 60), (Prediction::V, 4), (Prediction::V, 97)]
-                .iter()
-                .enumerate()
+        for (case, &(pred, t)) in [
+            (Prediction::Eps, 4),
+            (Prediction::Eps, 60),
+            (Prediction::V, 4),
+            (Prediction::V, 97),
+            (Prediction::Edm, 50),
+        ]
+        .iter()
+        .enumerate()
         {
-            let i = case * 3;
+            let i = case * 2;
             let x0: Vec<f64> = data.row(i).iter().map(|&v| v as f64).collect();
             let mu: Vec<f64> = (0..d).map(|_| g.normal()).collect();
             let eps: Vec<f64> = (0..d).map(|_| g.normal()).collect();
             let mut x_t = vec![0.0; d];
             noise_to(&sched, t, &x0, &mu, sigma, &eps, &mut x_t);
-            let conv = Conversion { to_x0: pred.to_x0(&sched, t).unwrap(), x_t: x_t.clone(), mu: &mu, sigma };
+            let conv =
+                Conversion { to_x0: pred.to_x0(&sched, t, SD).unwrap(), x_t: x_t.clone(), mu: &mu, sigma };
             let ctx = data.row_context(i);
             let loss = |f: &[f64], grad: &mut [f64]| st.row_loss(w, Some(&conv), f, &x0, ctx, grad);
             // at the exact target the output converts back to the row itself
             let mut target = vec![0.0; d];
-            pred.target(&sched, t, &x0, &eps, sigma, &mut target);
+            pred.target(&sched, t, &x0, &eps, sigma, SD, &mut target);
             let mut grad = vec![0.0; d];
             let at_target = loss(&target, &mut grad);
             assert!(at_target.abs() < 1e-9, "{name} {pred:?} t {t}: {at_target}");
@@ -652,7 +667,12 @@ fn the_state_loss_reads_eps_and_v_outputs_through_their_conversion() {
             let mut xhat: Vec<f64> = (0..d)
                 .map(|j| match pred {
                     Prediction::Eps => (x_t[j] - m * mu[j] - s * sigma * f[j]) / a,
-                    _ => a * (x_t[j] - m * mu[j]) - s * sigma * f[j],
+                    Prediction::V => a * (x_t[j] - m * mu[j]) - s * sigma * f[j],
+                    // c_skip = SD^2 a / (s^2 + a^2 SD^2), c_out = s SD / sqrt(s^2 + a^2 SD^2)
+                    _ => {
+                        let q = s * s + a * a * SD * SD;
+                        SD * SD * a / q * (x_t[j] - m * mu[j]) + s * SD / q.sqrt() * sigma * f[j]
+                    }
                 })
                 .collect();
             norm.denormalize_row_f64(&mut xhat);
@@ -691,6 +711,7 @@ fn weighted_config(
         label_dropout: 0.0,
         seed: 4,
         prediction,
+        sigma_data: prediction.uses_sigma_data().then_some(SD),
         state_loss: 0.0,
         min_snr_gamma,
         x0_weighting,

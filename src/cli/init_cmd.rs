@@ -204,10 +204,15 @@ pub struct Args {
     /// Weight dtype in the file.
     #[arg(long, value_enum, default_value_t = DtypeArg::F32)]
     dtype: DtypeArg,
-    /// What the network's output means: the clean sample (x0, the paper's), the noise (eps) or
-    /// the velocity (v); samplers convert it to x0 (stored as the metadata key `prediction`).
+    /// What the network's output means: the clean sample (x0, the paper's), the noise (eps),
+    /// the velocity (v) or edm (a skip and output scaling for data of spread --sigma-data);
+    /// samplers convert it to x0 (stored as the metadata key `prediction`).
     #[arg(long, value_enum, default_value_t = Prediction::X0)]
     prediction: Prediction,
+    /// The y-space spread an edm network is preconditioned for (needs --prediction edm)
+    /// [default: 1 / sigma, the spread of unit-variance data].
+    #[arg(long, value_name = "S")]
+    sigma_data: Option<f64>,
     /// Output model file (.safetensors; tensors and metadata: docs/formats.md).
     #[arg(short, long)]
     output: PathBuf,
@@ -251,6 +256,7 @@ pub fn assemble(
             training: None,
             normalizer: if normalizer.is_identity() { "identity".into() } else { "standard".into() },
             prediction: Default::default(),
+            sigma_data: None,
         },
         weights,
         prior: PriorTensors {
@@ -284,6 +290,15 @@ pub fn run(a: Args) -> Result<()> {
         Normalizer::identity(dim),
     );
     model.meta.prediction = a.prediction;
+    model.meta.sigma_data = match (a.prediction.uses_sigma_data(), a.sigma_data) {
+        (true, Some(sd)) if !(sd > 0.0 && sd.is_finite()) => {
+            return Err(Error::invalid(format!("--sigma-data must be finite and > 0, got {sd}")))
+        }
+        (true, given) => Some(given.unwrap_or(1.0 / prior.sigmas[0])),
+        (false, None) => None,
+        (false, Some(_)) => return Err(Error::invalid("--sigma-data needs --prediction edm")),
+    };
+    model.meta.validate()?;
     let dtype = match a.dtype {
         DtypeArg::F32 => WeightDtype::F32,
         DtypeArg::F16 => WeightDtype::F16,

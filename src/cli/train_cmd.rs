@@ -57,10 +57,15 @@ pub struct Args {
     /// Training objective (docs/method.md, "Training").
     #[arg(long, value_enum, default_value_t = Objective::Coupled)]
     objective: Objective,
-    /// What the network learns to output: the clean sample (x0), the noise (eps) or the
-    /// velocity (v); stored in the model, samplers convert it to x0 [default: the recipe's, else x0].
+    /// What the network learns to output: the clean sample (x0), the noise (eps), the
+    /// velocity (v), or edm (Karras et al. 2022's skip and output scaling for data of spread
+    /// --sigma-data); stored in the model, samplers convert it to x0 [default: the recipe's, else x0].
     #[arg(long, value_enum)]
     prediction: Option<Prediction>,
+    /// The y-space spread an edm network is preconditioned for (needs --prediction edm)
+    /// [default: measured, the root mean square of x_0 / sigma_L over the normalised training data].
+    #[arg(long, value_name = "S")]
+    sigma_data: Option<f64>,
     /// Weight W of the task's state loss added to the denoising loss (needs --task): drive,
     /// W times the mean squared distance (m^2) between the path rolled out from the network's
     /// xhat_0 (for eps / v, what its output converts to) and the data's path; 0 trains
@@ -300,6 +305,13 @@ pub fn run(a: Args) -> Result<()> {
     };
     let prediction = a.prediction.or(rec.as_ref().map(|r| r.prediction)).unwrap_or_default();
     let state_loss = a.state_loss.or(rec.as_ref().map(|r| r.state_loss_for(prediction))).unwrap_or(0.0);
+    let sigma_data = match (prediction.uses_sigma_data(), a.sigma_data) {
+        (true, None) => Some(y_spread(&data, d, |l| match a.objective {
+            Objective::Coupled => prior.sigmas[l],
+            _ => 1.0,
+        })),
+        (_, given) => given,
+    };
     let cfg = TrainConfig {
         objective: a.objective,
         steps: a.steps.or(rec.as_ref().map(|r| r.steps)).unwrap_or(3000),
@@ -308,6 +320,7 @@ pub fn run(a: Args) -> Result<()> {
         label_dropout: a.label_dropout,
         seed: a.seed,
         prediction,
+        sigma_data,
         state_loss,
         min_snr_gamma: a.min_snr_gamma.unwrap_or(0.0),
         x0_weighting: a.x0_weighting,
@@ -388,6 +401,7 @@ pub fn run(a: Args) -> Result<()> {
     );
     model.meta.task = task_name.clone();
     model.meta.prediction = cfg.prediction;
+    model.meta.sigma_data = cfg.sigma_data;
     model.meta.label_names = data.label_names.clone();
     let tail = out.losses.len().min(100);
     let final_loss = out.losses[out.losses.len() - tail..].iter().sum::<f64>() / tail.max(1) as f64;
@@ -425,4 +439,15 @@ pub fn run(a: Args) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// The root mean square of `x_0 / sigma` over every coordinate of the (normalised) rows, with
+/// `sigma_of(label)` the scale of a row's component: the y-space spread `edm` preconditions for.
+fn y_spread(data: &Dataset, d: usize, sigma_of: impl Fn(usize) -> f64) -> f64 {
+    let mut sum = 0.0;
+    for (i, &l) in data.labels.iter().enumerate() {
+        let s = sigma_of(l as usize);
+        sum += data.x[i * d..(i + 1) * d].iter().map(|&v| (v as f64 / s).powi(2)).sum::<f64>();
+    }
+    (sum / (data.labels.len() * d).max(1) as f64).sqrt()
 }

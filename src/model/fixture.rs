@@ -58,6 +58,7 @@ pub fn random_model(arch: ArchConfig, k: usize, seed: u64) -> ModelFile {
         training: None,
         normalizer: "standard".into(),
         prediction: Default::default(),
+        sigma_data: None,
     };
     ModelFile { meta, weights, prior: PriorTensors { means, k, sigmas, weights: prior_weights }, normalizer }
 }

@@ -77,6 +77,17 @@ pub struct ModelMeta {
     /// means `x0`, and an `x0` model is written without the key (files stay as they were).
     #[serde(default, skip_serializing_if = "Prediction::is_x0")]
     pub prediction: Prediction,
+    /// The y-space spread an `edm` network is preconditioned for (its conversion's
+    /// `sigma_data`); present exactly when `prediction` is `edm`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sigma_data: Option<f64>,
+}
+
+impl ModelMeta {
+    /// The `sigma_data` the conversion reads (1 where the prediction type reads none).
+    pub fn sigma_data(&self) -> f64 {
+        self.sigma_data.unwrap_or(1.0)
+    }
 }
 
 /// The prior's tables in normalised space (SPEC §1.5): `k` modes of dimension `D`.

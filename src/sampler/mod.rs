@@ -138,6 +138,8 @@ pub struct ModelSpec {
     pub labels: Option<usize>,
     /// What the network's output means (SPEC §1.4a).
     pub prediction: Prediction,
+    /// The y-space spread an `edm` network's conversion reads (1 for the other types).
+    pub sigma_data: f64,
 }
 
 impl ModelSpec {
@@ -159,6 +161,7 @@ impl ModelSpec {
             ctx_dim: m.meta.arch.ctx_dim(),
             labels: m.meta.arch.labels(),
             prediction: m.meta.prediction,
+            sigma_data: m.meta.sigma_data(),
         })
     }
 
@@ -175,6 +178,7 @@ impl ModelSpec {
             ctx_dim: None,
             labels: None,
             prediction: Prediction::X0,
+            sigma_data: 1.0,
         }
     }
 }
@@ -413,7 +417,7 @@ impl<'a> Sampler<'a> {
             }
             None => None,
         };
-        let to_x0 = self.spec.prediction.plan_to_x0(&self.spec.schedule, &plan);
+        let to_x0 = self.spec.prediction.plan_to_x0(&self.spec.schedule, &plan, self.spec.sigma_data);
         let job = Job {
             to_x0: to_x0.as_deref(),
             inpaint: inpaint.as_ref(),

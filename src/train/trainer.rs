@@ -49,6 +49,10 @@ pub struct TrainConfig {
     /// when `x0`, so checkpoints written before it existed still resume.
     #[serde(default, skip_serializing_if = "Prediction::is_x0")]
     pub prediction: Prediction,
+    /// The y-space spread of an `edm` network ([`Prediction::Edm`]; `dmc train --sigma-data`,
+    /// by default measured on the data): present exactly when `prediction` is `edm`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sigma_data: Option<f64>,
     /// Weight W of the task's state loss ([`Task::state_loss`], `dmc train --state-loss`)
     /// added to the denoising loss of every row: W times the loss of the network's `xhat_0`
     /// (its output, or for `eps` / `v` what the output converts to) against the row's clean
@@ -354,8 +358,24 @@ pub fn train_with(
     if cfg.x0_weighting && cfg.min_snr_gamma > 0.0 {
         return Err(Error::invalid("--x0-weighting and --min-snr-gamma are two loss weightings; choose one"));
     }
+    match (cfg.prediction.uses_sigma_data(), cfg.sigma_data) {
+        (true, None) => {
+            return Err(Error::invalid("--prediction edm needs --sigma-data (the data's y-space spread)"))
+        }
+        (true, Some(sd)) if !(sd > 0.0 && sd.is_finite()) => {
+            return Err(Error::invalid(format!("--sigma-data must be finite and > 0, got {sd}")))
+        }
+        (false, Some(_)) => {
+            return Err(Error::invalid(format!(
+                "--sigma-data is read only by --prediction edm, not {}",
+                cfg.prediction.name()
+            )))
+        }
+        _ => {}
+    }
+    let sd = cfg.sigma_data.unwrap_or(1.0);
     if cfg.x0_weighting && cfg.prediction == Prediction::Eps {
-        let top = Prediction::Eps.x0_weight(schedule, schedule.train_steps(), 1.0);
+        let top = Prediction::Eps.x0_weight(schedule, schedule.train_steps(), 1.0, sd);
         return Err(Error::invalid(format!(
             "--x0-weighting with --prediction eps weighs a row by sigma^2 / snr_t, {top:.3e} sigma^2 at t = T; use it with v"
         )));
@@ -458,14 +478,14 @@ pub fn train_with(
             };
             noise_to(schedule, t, row, mu, sigma, &eps, &mut xt[r * d..(r + 1) * d]);
             if !cfg.prediction.is_x0() {
-                cfg.prediction.target(schedule, t, row, &eps, sigma, &mut target[r * d..(r + 1) * d]);
+                cfg.prediction.target(schedule, t, row, &eps, sigma, sd, &mut target[r * d..(r + 1) * d]);
             }
             ts[r] = t;
             if let Some(w) = weights.get_mut(r) {
                 *w = if cfg.x0_weighting {
-                    cfg.prediction.x0_weight(schedule, t, sigma as f64)
+                    cfg.prediction.x0_weight(schedule, t, sigma as f64, sd)
                 } else {
-                    cfg.prediction.min_snr_weight(schedule, t, cfg.min_snr_gamma)
+                    cfg.prediction.min_snr_weight(schedule, t, cfg.min_snr_gamma, sd)
                 };
             }
             labels[r] = if drop { k as u32 } else { l as u32 };
@@ -489,7 +509,7 @@ pub fn train_with(
             move |r: usize, out: &[f64], g: &mut [f64]| -> f64 {
                 let i = rows_of[r];
                 let x_ref: Vec<f64> = data.row(i).iter().map(|&v| v as f64).collect();
-                let conv = cfg.prediction.to_x0(schedule, ts[r]).map(|c| {
+                let conv = cfg.prediction.to_x0(schedule, ts[r], sd).map(|c| {
                     let l = data.labels[i] as usize;
                     let (mu, sigma) = match cfg.objective {
                         Objective::Coupled => (&prior.means[l][..], prior.sigmas[l]),

@@ -70,7 +70,12 @@ fn prior_draw_and_reverse_step_match_the_cpu_engine(e: &Engine) {
     ];
     // each case also runs with the network output read as eps and as v (SPEC §1.4a): the
     // kernel converts it to xhat_0 before the clamp, as `chain::convert_rows` does on the CPU
-    let preds = [None, Some(dmc::process::Prediction::Eps), Some(dmc::process::Prediction::V)];
+    let preds = [
+        None,
+        Some(dmc::process::Prediction::Eps),
+        Some(dmc::process::Prediction::V),
+        Some(dmc::process::Prediction::Edm),
+    ];
     for ((dim, rows, n0, clip), pred) in [
         (1usize, 5usize, 0u64, None),
         (5, 33, (1u64 << 32) - 7, Some(1.5f32)),
@@ -80,7 +85,7 @@ fn prior_draw_and_reverse_step_match_the_cpu_engine(e: &Engine) {
     .into_iter()
     .flat_map(|c| preds.map(|p| (c, p)))
     {
-        let conv: Option<Vec<dmc::process::ToX0>> = pred.and_then(|p| p.plan_to_x0(&sched, &steps));
+        let conv: Option<Vec<dmc::process::ToX0>> = pred.and_then(|p| p.plan_to_x0(&sched, &steps, 1.7));
         let k = 3;
         let seed = r.word() as u64 | (r.word() as u64) << 32;
         let means = r.normals(k * dim, 2.0);

@@ -22,12 +22,17 @@ pub fn each_type(e: &Engine, method: &str, cases: &[Case]) {
     let mut r = Rand::new(fresh_seed(&format!("{method} prediction types")));
     let sched = sched();
     let ip = Inpaint { pairs: vec![(1, 0), (3, 2)], shift: vec![0.5, -1.0], scale: vec![1.5, 0.75] };
-    for pred in [Prediction::Eps, Prediction::V] {
+    for pred in [Prediction::Eps, Prediction::V, Prediction::Edm] {
         for (name, arch, m) in [
             ("mlp", mlp_arch(), 0),
             ("transformer+context", tf_arch(true), 5),
             ("transformer+cond", tf_cond_arch(), 0),
         ] {
+            // edm's conversion is v's affine map with other coefficients: one network kind
+            // checks that its coefficients reach the kernels
+            if pred == Prediction::Edm && name != "mlp" {
+                continue;
+            }
             let w = random_weights(&arch, r.word() as u64);
             let mut eng = e.backend(&arch, &w);
             let (rows, d) = (29, arch.dim());
@@ -48,7 +53,7 @@ pub fn each_type(e: &Engine, method: &str, cases: &[Case]) {
                     continue;
                 }
                 let pl = plan(kind, 10, 0.0);
-                let conv = pred.plan_to_x0(&sched, &pl).unwrap();
+                let conv = pred.plan_to_x0(&sched, &pl, 1.7).unwrap();
                 let weights: Vec<f64> =
                     pl.iter().map(|c| (1.0 - sched.abar(c.t)) / sched.abar(c.t).sqrt()).collect();
                 // the correction multiplies the gradient by eta sigma^2 s_t^2 / a_t (up to 40 here
