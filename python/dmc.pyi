@@ -25,7 +25,7 @@ def load(path: Optional[_Path] = None) -> Dict[str, Any]:
 
     Keys: ``config`` (architecture), ``prior`` (``means`` [k][D], ``sigmas``, ``weights``,
     ``spec``; normalised space), ``normalizer`` (``kind``, ``shift``, ``scale``:
-    ``x_norm = (x - shift) / scale``), ``schedule``, ``prediction`` (``x0`` | ``eps`` | ``v``),
+    ``x_norm = (x - shift) / scale``), ``schedule``, ``prediction`` (``x0`` | ``eps`` | ``v`` | ``edm``),
     ``task``, ``label_names``, ``dim``, ``modes``, ``hash``, ``name`` and ``metadata`` (the file's
     whole ``dmc`` JSON).
     """
