@@ -94,7 +94,7 @@ pub fn recipe(task: &str) -> Option<Recipe> {
         // 9 modes in D = 160 (80 x [acceleration, yaw rate]): pad embedding, one axis per mode, so
         // every pair of means is delta * sqrt(2) apart; sigma 0.5 keeps the pairwise Bayes error
         // below 1e-7. Tokens of 8 numbers (4 time steps), scene context of 48 x 28 through one
-        // encoder layer and cross-attention. Sized for 2 CPU cores: about 10 minutes.
+        // encoder layer and cross-attention. Sized for 2 CPU cores: about 10 minutes (drive-states: 21 to 24).
         // drive-xy, drive-smooth and drive-states: the same network and budget on the path
         // (positions, or their smooth basis) or the rolled-out states; drive-states keeps the
         // state loss, which reads its controls back by differencing. The -routes tasks: the same
@@ -126,7 +126,12 @@ pub fn recipe(task: &str) -> Option<Recipe> {
             shift: ShiftKind::Eta,
             train_steps: 1000,
             data: 20_000,
-            steps: 4000,
+            // drive-states: 12 000 (4000 until 2026-12-24), the budget at which it meets the
+            // off-road goal of 15% on the mean of two seeds on README's 32 evaluation scenes, the
+            // 96 others and 256 more (14.1% / 14.6% / 14.9%; 4000 steps: 24.8% / 23.4%), in
+            // 21 to 24 minutes on 2 threads (drive-states-routes shares it, as every -routes task
+            // shares its base's recipe); the rest keep the 10-minute budget
+            steps: if drive_base(task) == "drive-states" { 12_000 } else { 4000 },
             batch: 128,
             // 2e-3 (1e-3 until 2026-12-18): off-road 42.6% -> 32.2% on README's 32 evaluation
             // scenes and 45.0% -> 39.5% on 96 others, at the same budget
