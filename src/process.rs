@@ -221,6 +221,24 @@ impl Prediction {
         self == Prediction::Edm
     }
 
+    /// What is wrong with a `sigma_data` of `sd` for this type, as a sentence that names it by
+    /// `key` (`"metadata sigma_data"`, `"--sigma-data"`): `edm` needs a finite, positive one,
+    /// the other types none.
+    pub fn sigma_data_problem(self, sd: Option<f64>, key: &str) -> Option<String> {
+        match (self.uses_sigma_data(), sd) {
+            (true, None) => {
+                Some(format!("prediction edm needs {key} (the y-space spread its conversion reads)"))
+            }
+            (true, Some(v)) if !(v > 0.0 && v.is_finite()) => {
+                Some(format!("{key} must be finite and > 0, got {v}"))
+            }
+            (false, Some(_)) => {
+                Some(format!("{key} is read only by prediction edm, not by {:?}", self.name()))
+            }
+            _ => None,
+        }
+    }
+
     /// How the network's output at step `t` becomes `xhat_0` in x-space (`None` for `x0`, whose
     /// output is used as it is, with no arithmetic). `sigma_data` is the y-space spread `edm`
     /// is preconditioned for; the other types ignore it.

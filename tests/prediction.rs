@@ -476,12 +476,13 @@ fn cli_init_and_train_write_the_prediction_type() {
     let p = dir.path();
     let read = |f: &str| ModelFile::load(p.join(f)).unwrap().model.meta.prediction;
     // a small random mlp of 2 modes, with the extra flags `more`
-    let init = |more: &[&str], out: &str| {
+    let init_args = |more: &[&'static str], out: &'static str| {
         let mut args = vec!["init", "--arch", "mlp", "--dim", "2", "--hidden", "8", "--blocks", "1"];
         args.extend(["--modes", "2", "-o", out]);
         args.extend(more);
-        ok(&args, p)
+        args
     };
+    let init = |more: &[&'static str], out: &'static str| ok(&init_args(more, out), p);
     init(&["--prediction", "eps"], "i.safetensors");
     assert_eq!(read("i.safetensors"), Prediction::Eps);
     init(&[], "x.safetensors");
@@ -514,22 +515,7 @@ fn cli_init_and_train_write_the_prediction_type() {
         ],
         p,
     );
-    let (code, _, err) = dmc(
-        &[
-            "init",
-            "--arch",
-            "mlp",
-            "--dim",
-            "2",
-            "--modes",
-            "2",
-            "--prediction",
-            "score",
-            "-o",
-            "b.safetensors",
-        ],
-        p,
-    );
+    let (code, _, err) = dmc(&init_args(&["--prediction", "score"], "b.safetensors"), p);
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("score") && err.contains("eps"), "{err}");
     assert!(!p.join("b.safetensors").exists());
@@ -554,39 +540,18 @@ fn cli_init_and_train_write_the_prediction_type() {
     train(&["--prediction", "edm", "--sigma-data", "3"], "te3.safetensors");
     assert_eq!(meta("te3.safetensors").sigma_data, Some(3.0));
     for (cmd, out) in [("init", "bi.safetensors"), ("train", "bt.safetensors")] {
-        let mut args: Vec<&str> = if cmd == "init" {
-            vec!["init", "--arch", "mlp", "--dim", "2", "--hidden", "8", "--blocks", "1", "--modes", "2"]
+        let bad = ["--prediction", "v", "--sigma-data", "2"];
+        let args = if cmd == "init" {
+            init_args(&bad, out)
         } else {
-            vec!["train", "--task", "toy2d", "-n", "100", "--steps", "1"]
+            [&["train", "--task", "toy2d", "-n", "100", "--steps", "1", "-o", out][..], &bad].concat()
         };
-        args.extend(["--prediction", "v", "--sigma-data", "2", "-o", out]);
         let (code, _, err) = dmc(&args, p);
         assert_eq!(code, 2, "{cmd}: {err}");
         assert!(err.contains("--sigma-data") && err.contains("edm"), "{cmd}: {err}");
         assert!(!p.join(out).exists(), "{cmd} wrote {out}");
     }
-    let (code, _, err) = dmc(
-        &[
-            "init",
-            "--arch",
-            "mlp",
-            "--dim",
-            "2",
-            "--hidden",
-            "8",
-            "--blocks",
-            "1",
-            "--modes",
-            "2",
-            "--prediction",
-            "edm",
-            "--sigma-data",
-            "0",
-            "-o",
-            "z.safetensors",
-        ],
-        p,
-    );
+    let (code, _, err) = dmc(&init_args(&["--prediction", "edm", "--sigma-data", "0"], "z.safetensors"), p);
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("--sigma-data") && err.contains("0"), "{err}");
 }

@@ -290,14 +290,11 @@ pub fn run(a: Args) -> Result<()> {
         Normalizer::identity(dim),
     );
     model.meta.prediction = a.prediction;
-    model.meta.sigma_data = match (a.prediction.uses_sigma_data(), a.sigma_data) {
-        (true, Some(sd)) if !(sd > 0.0 && sd.is_finite()) => {
-            return Err(Error::invalid(format!("--sigma-data must be finite and > 0, got {sd}")))
-        }
-        (true, given) => Some(given.unwrap_or(1.0 / prior.sigmas[0])),
-        (false, None) => None,
-        (false, Some(_)) => return Err(Error::invalid("--sigma-data needs --prediction edm")),
-    };
+    let default = a.prediction.uses_sigma_data().then(|| 1.0 / prior.sigmas[0]);
+    model.meta.sigma_data = a.sigma_data.or(default);
+    if let Some(msg) = a.prediction.sigma_data_problem(a.sigma_data.or(default), "--sigma-data") {
+        return Err(Error::invalid(msg));
+    }
     model.meta.validate()?;
     let dtype = match a.dtype {
         DtypeArg::F32 => WeightDtype::F32,

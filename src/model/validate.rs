@@ -36,23 +36,8 @@ impl ModelMeta {
                 self.normalizer
             )));
         }
-        match (self.prediction.uses_sigma_data(), self.sigma_data) {
-            (true, None) => {
-                return Err(Error::model(format!(
-                    "metadata prediction = {:?} needs sigma_data (the y-space spread its conversion reads)",
-                    self.prediction.name()
-                )))
-            }
-            (true, Some(sd)) if !(sd > 0.0 && sd.is_finite()) => {
-                return Err(Error::model(format!("metadata sigma_data must be finite and > 0, got {sd}")))
-            }
-            (false, Some(_)) => {
-                return Err(Error::model(format!(
-                    "metadata sigma_data is read only by prediction \"edm\", not by {:?}",
-                    self.prediction.name()
-                )))
-            }
-            _ => {}
+        if let Some(msg) = self.prediction.sigma_data_problem(self.sigma_data, "metadata sigma_data") {
+            return Err(Error::model(msg));
         }
         if !self.prior.is_object() {
             return Err(Error::model("metadata prior must be a JSON object (prior kind and parameters)"));

@@ -358,20 +358,8 @@ pub fn train_with(
     if cfg.x0_weighting && cfg.min_snr_gamma > 0.0 {
         return Err(Error::invalid("--x0-weighting and --min-snr-gamma are two loss weightings; choose one"));
     }
-    match (cfg.prediction.uses_sigma_data(), cfg.sigma_data) {
-        (true, None) => {
-            return Err(Error::invalid("--prediction edm needs --sigma-data (the data's y-space spread)"))
-        }
-        (true, Some(sd)) if !(sd > 0.0 && sd.is_finite()) => {
-            return Err(Error::invalid(format!("--sigma-data must be finite and > 0, got {sd}")))
-        }
-        (false, Some(_)) => {
-            return Err(Error::invalid(format!(
-                "--sigma-data is read only by --prediction edm, not {}",
-                cfg.prediction.name()
-            )))
-        }
-        _ => {}
+    if let Some(msg) = cfg.prediction.sigma_data_problem(cfg.sigma_data, "--sigma-data") {
+        return Err(Error::invalid(msg));
     }
     let sd = cfg.sigma_data.unwrap_or(1.0);
     if cfg.x0_weighting && cfg.prediction == Prediction::Eps {
