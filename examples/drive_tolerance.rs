@@ -13,7 +13,10 @@
 //! With a model (`... drive_tolerance ROWS MODEL`) it then measures where the model's own error
 //! lies: each held-out future is noised to step t of its mode's coupled process and denoised in
 //! one network call; the clean estimates `xhat_0` are scored as samples (at small t an exact
-//! denoiser returns the future itself, 0% off-road).
+//! denoiser returns the future itself, 0% off-road). Its last column is the part of the error
+//! that moves a path most: the mean error over the 80 yaw rates (drive) or headings
+//! (drive-states) of a path, in normalised units, rms over the futures (the `yaw-bias` and
+//! `heading-bias` rows above are that error alone).
 use dmc::model::{ModelFile, Normalizer};
 use dmc::nn::{Denoiser, Extra};
 use dmc::process::noise_to;
@@ -96,7 +99,12 @@ fn main() {
     let (mm, c, ctx) = held.ctx.as_ref().expect("drive has context");
     let mask = held.ctx_mask.as_ref().expect("drive has a context mask");
     println!("\none-step denoising by {path} ({}, {} prediction)", task.name(), m.meta.prediction.name());
-    println!("{:>5} {:>9} {:>9} {:>9} {:>12}", "t", "off-road", "collision", "accuracy", "rms err (n)");
+    println!(
+        "{:>5} {:>9} {:>9} {:>9} {:>12} {:>12}",
+        "t", "off-road", "collision", "accuracy", "rms err (n)", "heading bias"
+    );
+    // drive and drive-states interleave (acceleration or speed change, yaw rate or heading)
+    let pairs = matches!(task.name(), "drive" | "drive-states");
     // each scene's context is encoded once and reused at every t
     let encoded: Vec<_> = (0..rows)
         .map(|r| {
@@ -105,7 +113,7 @@ fn main() {
         .collect();
     for t in [1usize, 5, 10, 20, 50, 100, 200, 400, 700] {
         let mut out = vec![0f32; held.x.len()];
-        let mut err2 = 0f64;
+        let (mut err2, mut bias2) = (0f64, 0f64);
         for r in 0..rows {
             let l = held.labels[r] as usize;
             let sigma = m.prior.sigmas[l];
@@ -120,13 +128,18 @@ fn main() {
                 conv.apply(&xt, m.prior.mean(l), sigma, &mut f);
             }
             err2 += f.iter().zip(&x0).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>();
+            if pairs {
+                let bias = (1..d).step_by(2).map(|j| (f[j] - x0[j]) as f64).sum::<f64>() / (d / 2) as f64;
+                bias2 += bias * bias;
+            }
             m.normalizer.denormalize_row(&mut f);
             out[r * d..(r + 1) * d].copy_from_slice(&f);
         }
         let s =
             task.score(&Samples { x: &out, requested: &held.labels, scenes: Some(&scenes) }, &held).unwrap();
+        let bias = if pairs { format!("{:.4}", (bias2 / rows as f64).sqrt()) } else { "-".into() };
         println!(
-            "{t:>5} {:>8.1}% {:>8.1}% {:>9.3} {:>12.4}",
+            "{t:>5} {:>8.1}% {:>8.1}% {:>9.3} {:>12.4} {bias:>12}",
             100.0 * s.extra["offroad_rate"],
             100.0 * s.extra["collision_rate"],
             s.accuracy,
