@@ -193,9 +193,10 @@ pub enum Prediction {
     Edm,
 }
 
-/// `c_skip` and `c_out` of [`Prediction::Edm`] at `(a, s) = (sqrt(abar_t), sqrt(1 - abar_t))`
-/// for a y-space spread `sd`.
-fn edm_coeffs(a: f64, s: f64, sd: f64) -> (f64, f64) {
+/// `c_skip` and `c_out` of [`Prediction::Edm`] at a step of `abar_t = abar` for a y-space
+/// spread `sd`, with `(a, s) = (sqrt(abar), sqrt(1 - abar))`.
+fn edm_coeffs(abar: f64, sd: f64) -> (f64, f64) {
+    let (a, s) = (abar.sqrt(), (1.0 - abar).sqrt());
     let q = s * s + a * a * sd * sd;
     (sd * sd * a / q, s * sd / q.sqrt())
 }
@@ -252,7 +253,7 @@ impl Prediction {
             Prediction::V => Some(ToX0 { c_x: a, c_mu: -a * m, c_f: -s }),
             // xhat_0 = sigma (c_skip y_t + c_out f)
             Prediction::Edm => {
-                let (skip, out) = edm_coeffs(a, s, sigma_data);
+                let (skip, out) = edm_coeffs(sched.abar(t), sigma_data);
                 Some(ToX0 { c_x: skip, c_mu: -skip * m, c_f: out })
             }
         }
@@ -278,20 +279,21 @@ impl Prediction {
         sigma_data: f64,
         out: &mut [F],
     ) {
-        let (a64, s64) = (sched.abar(t).sqrt(), (1.0 - sched.abar(t)).sqrt());
-        let (a, s) = (cast::<F>(a64), cast::<F>(s64));
         match self {
             Prediction::X0 => out.copy_from_slice(x0),
             Prediction::Eps => out.copy_from_slice(eps),
             Prediction::V => {
+                let (a, s) = (cast::<F>(sched.abar(t).sqrt()), cast::<F>((1.0 - sched.abar(t)).sqrt()));
                 for i in 0..out.len() {
                     out[i] = a * eps[i] - s * x0[i] / sigma;
                 }
             }
+            // with y_t = a y_0 + s eps: (1 - c_skip a) / c_out = c_out / sd^2 on y_0 and
+            // c_skip s / c_out on eps, both free of cancellation
             Prediction::Edm => {
-                let sd = sigma_data;
-                let r = sd * (s64 * s64 + a64 * a64 * sd * sd).sqrt();
-                let (cy, ce) = (cast::<F>(s64 / r), cast::<F>(sd * sd * a64 / r));
+                let (skip, c_out) = edm_coeffs(sched.abar(t), sigma_data);
+                let s = (1.0 - sched.abar(t)).sqrt();
+                let (cy, ce) = (cast::<F>(c_out / (sigma_data * sigma_data)), cast::<F>(skip * s / c_out));
                 for i in 0..out.len() {
                     out[i] = cy * x0[i] / sigma - ce * eps[i];
                 }
@@ -332,7 +334,7 @@ impl Prediction {
             Prediction::Eps => sigma * sigma * (1.0 - abar) / abar,
             Prediction::V => sigma * sigma * (1.0 - abar),
             Prediction::Edm => {
-                let (_, out) = edm_coeffs(abar.sqrt(), (1.0 - abar).sqrt(), sigma_data);
+                let (_, out) = edm_coeffs(abar, sigma_data);
                 sigma * sigma * out * out
             }
         }

@@ -290,12 +290,12 @@ pub fn run(a: Args) -> Result<()> {
         Normalizer::identity(dim),
     );
     model.meta.prediction = a.prediction;
+    // the unit-variance default for edm; checked here so that a bad value is a usage error
     let default = a.prediction.uses_sigma_data().then(|| 1.0 / prior.sigmas[0]);
     model.meta.sigma_data = a.sigma_data.or(default);
-    if let Some(msg) = a.prediction.sigma_data_problem(a.sigma_data.or(default), "--sigma-data") {
+    if let Some(msg) = a.prediction.sigma_data_problem(model.meta.sigma_data, "--sigma-data") {
         return Err(Error::invalid(msg));
     }
-    model.meta.validate()?;
     let dtype = match a.dtype {
         DtypeArg::F32 => WeightDtype::F32,
         DtypeArg::F16 => WeightDtype::F16,

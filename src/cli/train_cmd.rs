@@ -447,7 +447,7 @@ fn y_spread(data: &Dataset, d: usize, sigma_of: impl Fn(usize) -> f64) -> f64 {
     let mut sum = 0.0;
     for (i, &l) in data.labels.iter().enumerate() {
         let s = sigma_of(l as usize);
-        sum += data.x[i * d..(i + 1) * d].iter().map(|&v| (v as f64 / s).powi(2)).sum::<f64>();
+        sum += data.row(i).iter().map(|&v| (v as f64 / s).powi(2)).sum::<f64>();
     }
     (sum / (data.labels.len() * d).max(1) as f64).sqrt()
 }
