@@ -15,7 +15,7 @@ use dmc::model::ModelFile;
 use dmc::nn::{Denoiser, Extra};
 use dmc::process::{reverse_step, ToX0};
 use dmc::rng::{fill_normals, seed_key};
-use dmc::sampler::{plan_of, CpuBackend, Modes, ModelSpec, Request};
+use dmc::sampler::{plan_of, CpuBackend, ModelSpec, Modes, Request};
 use dmc::task::{task_by_name, Samples};
 use rayon::prelude::*;
 
@@ -51,7 +51,8 @@ fn main() {
     let reference = {
         let net = Denoiser::<f32>::new(&ma.meta.arch, &ma.weights).unwrap();
         let mut backend = CpuBackend::new(net, None).unwrap();
-        let o = EvalOptions { steps: Some(100), per_mode: 6, scenes, reference: false, ..EvalOptions::default() };
+        let o =
+            EvalOptions { steps: Some(100), per_mode: 6, scenes, reference: false, ..EvalOptions::default() };
         evaluate(&ma, task.as_ref(), &mut backend, &o).unwrap()
     };
     let held = &reference.held_out;
@@ -79,7 +80,9 @@ fn main() {
     let key = seed_key(0);
     let chain = |upper: &Net, lower: &Net, t_switch: usize| -> Vec<f32> {
         let enc = |n: &Net, r: usize| {
-            n.net.encode_context(&ctx[r * mm * c..(r + 1) * mm * c], &mask[r * mm..(r + 1) * mm], *mm).unwrap()
+            n.net
+                .encode_context(&ctx[r * mm * c..(r + 1) * mm * c], &mask[r * mm..(r + 1) * mm], *mm)
+                .unwrap()
         };
         let blocks: Vec<Vec<f32>> = groups
             .par_iter()

@@ -51,6 +51,7 @@ fn resume_from_a_checkpoint_is_bit_identical() {
         min_snr_gamma: 0.0,
         x0_weighting: false,
         balance_modes: false,
+        input_perturbation: 0.0,
     };
     let dir = tempfile::tempdir().unwrap();
     let ck = dir.path().join("run.ckpt");
@@ -125,6 +126,7 @@ fn each_prediction_type_trains_against_its_target_and_resumes() {
             min_snr_gamma: 0.0,
             x0_weighting: false,
             balance_modes: false,
+            input_perturbation: 0.0,
         };
         let ck = dir.path().join(format!("{pred:?}.ckpt"));
         let full = train(
@@ -437,6 +439,7 @@ fn conditional_objective_drops_labels_to_the_null_label() {
             min_snr_gamma: 0.0,
             x0_weighting: false,
             balance_modes: false,
+            input_perturbation: 0.0,
         };
         let mut net = Denoiser::<f32>::new(&arch, &init).unwrap();
         rows(&train(&mut net, &sched, &prior, &data, &cfg, None, None, &mut |_, _| {}).unwrap().params)
@@ -589,6 +592,7 @@ fn the_state_loss_joins_the_loss_with_its_weight() {
                 min_snr_gamma: 0.0,
                 x0_weighting: false,
                 balance_modes: false,
+                input_perturbation: 0.0,
             };
             let mut net = Denoiser::<f32>::new(&arch, &init_weights(&arch, 1)).unwrap();
             let st = StateLoss { task: task.as_ref(), normalizer: &norm };
@@ -716,6 +720,7 @@ fn weighted_config(
         min_snr_gamma,
         x0_weighting,
         balance_modes: false,
+        input_perturbation: 0.0,
     }
 }
 
@@ -846,5 +851,65 @@ fn balanced_mode_sampling_draws_every_mode_alike() {
     for objective in [Objective::Unimodal, Objective::Conditional] {
         let e = run(&TrainConfig { objective, ..cfg.clone() }).err().expect("refused").to_string();
         assert!(e.contains("--balance-modes") && e.contains("coupled"), "{e}");
+    }
+}
+
+/// `--input-perturbation` (Ning et al. 2023): the network's input carries `eps + gamma xi`, its
+/// target keeps `eps` (x0: the clean sample). A network whose output is zero has the loss of
+/// its target alone, so its first loss must be the unperturbed run's bit for bit for every
+/// prediction type (the target, and the rows, steps and noise drawn, are unchanged); a network
+/// that reads its input must see other inputs (another loss, another update). The run stays
+/// reproducible, stores gamma (and leaves it out at 0), refuses to resume under another one and
+/// refuses a negative or non-finite gamma by its flag.
+#[test]
+fn input_perturbation_noises_the_input_and_keeps_the_target() {
+    let (arch, sched, prior, data) = setup();
+    let run = |c: &TrainConfig, weights: &dmc::tensor::Weights| {
+        let mut net = Denoiser::<f32>::new(&arch, weights).unwrap();
+        train(&mut net, &sched, &prior, &data, c, None, None, &mut |_, _| {})
+    };
+    let live = init_weights(&arch, 2);
+    let mut silent = live.clone();
+    for (name, t) in silent.iter_mut() {
+        if name.starts_with("out_proj.") {
+            t.data.iter_mut().for_each(|v| *v = 0.0);
+        }
+    }
+    for pred in [Prediction::X0, Prediction::Eps, Prediction::V, Prediction::Edm] {
+        let plain = weighted_config(3, pred, 0.0, false);
+        let perturbed = TrainConfig { input_perturbation: 0.5, ..plain.clone() };
+        let (a, b) = (run(&plain, &silent).unwrap(), run(&perturbed, &silent).unwrap());
+        assert_eq!(a.losses[0], b.losses[0], "{pred:?}: the target must not carry the perturbation");
+        let (a, b) = (run(&plain, &live).unwrap(), run(&perturbed, &live).unwrap());
+        assert_ne!(a.losses[0], b.losses[0], "{pred:?}: the input must carry the perturbation");
+        assert_ne!(a.params, b.params, "{pred:?}");
+        assert_eq!(b.ema, run(&perturbed, &live).unwrap().ema, "{pred:?}: not reproducible");
+    }
+    let cfg = TrainConfig { input_perturbation: 0.1, ..weighted_config(6, Prediction::X0, 0.0, false) };
+    let stored = |c: &TrainConfig| serde_json::to_value(c).unwrap().get("input_perturbation").cloned();
+    assert_eq!(stored(&cfg), Some(serde_json::json!(0.1)));
+    assert_eq!(stored(&TrainConfig { input_perturbation: 0.0, ..cfg.clone() }), None);
+    let dir = tempfile::tempdir().unwrap();
+    let ck = dir.path().join("m.ckpt");
+    let mut net = Denoiser::<f32>::new(&arch, &live).unwrap();
+    let cp = Checkpointing { path: &ck, every: 3 };
+    train(&mut net, &sched, &prior, &data, &cfg, None, Some(cp), &mut |_, _| {}).unwrap();
+    let other = TrainConfig { input_perturbation: 0.2, ..cfg.clone() };
+    let mut net = Denoiser::<f32>::new(&arch, &live).unwrap();
+    let resumed = train(
+        &mut net,
+        &sched,
+        &prior,
+        &data,
+        &other,
+        Some(Checkpoint::load(&ck).unwrap()),
+        None,
+        &mut |_, _| {},
+    );
+    let err = resumed.err().expect("another gamma must not resume").to_string();
+    assert!(err.contains("input_perturbation"), "{err}");
+    for bad in [-0.1, f64::NAN, f64::INFINITY] {
+        let e = run(&TrainConfig { input_perturbation: bad, ..cfg.clone() }, &live).err().expect("refused");
+        assert!(e.to_string().contains("--input-perturbation"), "{bad}: {e}");
     }
 }

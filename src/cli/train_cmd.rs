@@ -88,6 +88,13 @@ pub struct Args {
     /// uniformly [default: the recipe's for the coupled objective, else off].
     #[arg(long, value_name = "BOOL", num_args = 0..=1, default_missing_value = "true")]
     balance_modes: Option<bool>,
+    /// Input perturbation (Ning et al. 2023): each row's network input carries the noise
+    /// eps + GAMMA xi (xi a second normal draw) while its target keeps eps (x0: the clean
+    /// sample), so that the network learns to denoise states somewhat noisier than its step's,
+    /// as a sampled chain's are; 0.1 is the paper's choice; 0 trains on the process's own states
+    /// [default: 0].
+    #[arg(long, value_name = "GAMMA")]
+    input_perturbation: Option<f64>,
     #[command(flatten)]
     arch: ArchFlags,
     /// Prior kind.
@@ -328,6 +335,7 @@ pub fn run(a: Args) -> Result<()> {
             .balance_modes
             .or(rec.as_ref().map(|r| r.balance_modes_for(a.objective)))
             .unwrap_or(false),
+        input_perturbation: a.input_perturbation.unwrap_or(0.0),
     };
     // the unimodal and conditional objectives train against N(0, I); the stored prior says so
     let (stored_prior, stored_json) = match a.objective {

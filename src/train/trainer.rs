@@ -79,6 +79,14 @@ pub struct TrainConfig {
     /// of the stored configuration) draws rows uniformly.
     #[serde(default, skip_serializing_if = "is_false")]
     pub balance_modes: bool,
+    /// Input perturbation GAMMA (Ning et al. 2023, `dmc train --input-perturbation`): each row's
+    /// network input is noised with `eps + GAMMA xi` (xi a second standard normal draw) while
+    /// its target keeps `eps`, so the network learns to denoise states a little noisier than
+    /// its step's, as the states of a sampled chain are (exposure bias). For `x0` the target is
+    /// the clean sample either way. 0 (the default, left out of the stored configuration)
+    /// trains on the process's own states, and draws no xi.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub input_perturbation: f64,
 }
 
 fn is_false(v: &bool) -> bool {
@@ -180,6 +188,9 @@ impl StateLoss<'_> {
 const SHARDS: usize = 8;
 /// Mixed into the seed so training draws never coincide with weight-init or prior draws.
 const TRAIN_KEY: u64 = 0x7472_6169_6e00_0000;
+/// The key of input perturbation's draws (a stream of their own, so that a perturbed run draws
+/// the same rows, steps and noise as the run without it).
+const PERTURB_KEY: u64 = 0x7065_7274_7572_6200;
 
 /// A finished (or checkpointed) run.
 pub struct TrainOutcome {
@@ -355,6 +366,12 @@ pub fn train_with(
             cfg.min_snr_gamma
         )));
     }
+    if !(cfg.input_perturbation >= 0.0 && cfg.input_perturbation.is_finite()) {
+        return Err(Error::invalid(format!(
+            "--input-perturbation must be finite and >= 0 (0 turns it off), got {}",
+            cfg.input_perturbation
+        )));
+    }
     if cfg.x0_weighting && cfg.min_snr_gamma > 0.0 {
         return Err(Error::invalid("--x0-weighting and --min-snr-gamma are two loss weightings; choose one"));
     }
@@ -433,6 +450,7 @@ pub fn train_with(
     let mut shards = Shards::new(net, SHARDS);
     let mut grads = Grads::new(net);
     let (mut x0, mut xt, mut eps) = (vec![0f32; b * d], vec![0f32; b * d], vec![0f32; d]);
+    let mut eps_in = vec![0f32; if cfg.input_perturbation > 0.0 { d } else { 0 }];
     let mut target = vec![0f32; if cfg.prediction.is_x0() { 0 } else { b * d }];
     let mut ts = vec![0usize; b];
     let weighted = cfg.min_snr_gamma > 0.0 || (cfg.x0_weighting && !cfg.prediction.is_x0());
@@ -449,6 +467,7 @@ pub fn train_with(
     let row_sampler = RowSampler::new(&data.labels, cfg.balance_modes);
     for s in start..cfg.steps {
         let mut g = PhiloxStream::new(cfg.seed ^ TRAIN_KEY, s as u32);
+        let mut g_in = PhiloxStream::new(cfg.seed ^ PERTURB_KEY, s as u32);
         for r in 0..b {
             let i = row_sampler.draw(&mut g);
             let t = 1 + g.index(t_max);
@@ -464,7 +483,16 @@ pub fn train_with(
                 Objective::Coupled => (&means[l][..], prior.sigmas[l] as f32),
                 _ => (&zero_mu[..], 1.0f32),
             };
-            noise_to(schedule, t, row, mu, sigma, &eps, &mut xt[r * d..(r + 1) * d]);
+            if cfg.input_perturbation > 0.0 {
+                // the input's noise is eps + gamma xi; the target below keeps eps
+                let gamma = cfg.input_perturbation as f32;
+                for (p, &e) in eps_in.iter_mut().zip(&eps) {
+                    *p = e + gamma * g_in.normal() as f32;
+                }
+                noise_to(schedule, t, row, mu, sigma, &eps_in, &mut xt[r * d..(r + 1) * d]);
+            } else {
+                noise_to(schedule, t, row, mu, sigma, &eps, &mut xt[r * d..(r + 1) * d]);
+            }
             if !cfg.prediction.is_x0() {
                 cfg.prediction.target(schedule, t, row, &eps, sigma, sd, &mut target[r * d..(r + 1) * d]);
             }
