@@ -724,6 +724,20 @@ fn weighted_config(
     }
 }
 
+/// The error of resuming under `other` a run of `first` (the test setup, init seed 2)
+/// checkpointed at step 3.
+fn resume_refusal(first: &TrainConfig, other: &TrainConfig) -> String {
+    let (arch, sched, prior, data) = setup();
+    let dir = tempfile::tempdir().unwrap();
+    let ck = dir.path().join("m.ckpt");
+    let fresh = || Denoiser::<f32>::new(&arch, &init_weights(&arch, 2)).unwrap();
+    let cp = Checkpointing { path: &ck, every: 3 };
+    train(&mut fresh(), &sched, &prior, &data, first, None, Some(cp), &mut |_, _| {}).unwrap();
+    let resumed = Some(Checkpoint::load(&ck).unwrap());
+    let outcome = train(&mut fresh(), &sched, &prior, &data, other, resumed, None, &mut |_, _| {});
+    outcome.err().expect("another configuration must not resume").to_string()
+}
+
 /// `--x0-weighting`: an x0 run is unchanged bit for bit, a v run trains on other weights (and
 /// stays reproducible), and eps or a second weighting alongside it are refused by name.
 #[test]
@@ -780,26 +794,7 @@ fn min_snr_weighting_weighs_each_row_by_its_step() {
         assert_eq!(b.ema, run(&cfg(pred, 5.0)).ema, "{pred:?}: not reproducible");
     }
     // the gamma is part of the stored configuration: another one does not resume
-    let dir = tempfile::tempdir().unwrap();
-    let ck = dir.path().join("m.ckpt");
-    let mut net = Denoiser::<f32>::new(&arch, &init_weights(&arch, 2)).unwrap();
-    let c5 = cfg(Prediction::X0, 5.0);
-    let cp = Checkpointing { path: &ck, every: 3 };
-    train(&mut net, &sched, &prior, &data, &c5, None, Some(cp), &mut |_, _| {}).unwrap();
-    let mut net = Denoiser::<f32>::new(&arch, &init_weights(&arch, 2)).unwrap();
-    let err = train(
-        &mut net,
-        &sched,
-        &prior,
-        &data,
-        &cfg(Prediction::X0, 2.0),
-        Some(Checkpoint::load(&ck).unwrap()),
-        None,
-        &mut |_, _| {},
-    )
-    .err()
-    .expect("a different gamma must not resume")
-    .to_string();
+    let err = resume_refusal(&cfg(Prediction::X0, 5.0), &cfg(Prediction::X0, 2.0));
     assert!(err.contains("min_snr_gamma"), "{err}");
 }
 
@@ -889,24 +884,7 @@ fn input_perturbation_noises_the_input_and_keeps_the_target() {
     let stored = |c: &TrainConfig| serde_json::to_value(c).unwrap().get("input_perturbation").cloned();
     assert_eq!(stored(&cfg), Some(serde_json::json!(0.1)));
     assert_eq!(stored(&TrainConfig { input_perturbation: 0.0, ..cfg.clone() }), None);
-    let dir = tempfile::tempdir().unwrap();
-    let ck = dir.path().join("m.ckpt");
-    let mut net = Denoiser::<f32>::new(&arch, &live).unwrap();
-    let cp = Checkpointing { path: &ck, every: 3 };
-    train(&mut net, &sched, &prior, &data, &cfg, None, Some(cp), &mut |_, _| {}).unwrap();
-    let other = TrainConfig { input_perturbation: 0.2, ..cfg.clone() };
-    let mut net = Denoiser::<f32>::new(&arch, &live).unwrap();
-    let resumed = train(
-        &mut net,
-        &sched,
-        &prior,
-        &data,
-        &other,
-        Some(Checkpoint::load(&ck).unwrap()),
-        None,
-        &mut |_, _| {},
-    );
-    let err = resumed.err().expect("another gamma must not resume").to_string();
+    let err = resume_refusal(&cfg, &TrainConfig { input_perturbation: 0.2, ..cfg.clone() });
     assert!(err.contains("input_perturbation"), "{err}");
     for bad in [-0.1, f64::NAN, f64::INFINITY] {
         let e = run(&TrainConfig { input_perturbation: bad, ..cfg.clone() }, &live).err().expect("refused");
