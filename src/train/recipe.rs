@@ -127,8 +127,8 @@ pub fn recipe(task: &str) -> Option<Recipe> {
             train_steps: 1000,
             data: 20_000,
             // drive-states: 12 000 (4000 until 2026-12-24), the budget at which it meets the
-            // off-road goal of 15% on the mean of two seeds on README's 32 evaluation scenes, the
-            // 96 others and 256 more (14.1% / 14.6% / 14.9%; 4000 steps: 24.8% / 23.4%), in
+            // off-road goal of 15% on the mean of three seeds on README's 32 evaluation scenes,
+            // the 96 others and 256 more (12.5% / 14.3% / 14.4%; 4000 steps: 24.8% / 23.4%), in
             // 21 to 24 minutes on 2 threads (drive-states-routes shares it, as every -routes task
             // shares its base's recipe); the rest keep the 10-minute budget
             steps: if drive_base(task) == "drive-states" { 12_000 } else { 4000 },
