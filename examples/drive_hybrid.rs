@@ -43,7 +43,7 @@ fn main() {
             && sa.prior.sigmas == sb.prior.sigmas
             && sa.normalizer.scale == sb.normalizer.scale
             && sa.normalizer.shift == sb.normalizer.shift
-            && sa.schedule.train_steps() == sb.schedule.train_steps(),
+            && ma.meta.schedule == mb.meta.schedule,
         "the two models must share the prior, the normaliser and the schedule"
     );
     let task = task_by_name(ma.meta.task.as_deref().unwrap_or("drive")).unwrap();
@@ -71,11 +71,9 @@ fn main() {
     let mask = held.ctx_mask.as_ref().expect("drive has a context mask");
     // the samples of one scene are contiguous: (first sample, end, held-out row)
     let mut groups = Vec::new();
-    let mut i = 0;
-    while i < rows.len() {
-        let j = (i..rows.len()).find(|&j| rows[j] != rows[i]).unwrap_or(rows.len());
-        groups.push((i, j, rows[i]));
-        i = j;
+    for run in rows.chunk_by(|a, b| a == b) {
+        let lo = groups.last().map_or(0, |&(_, hi, _)| hi);
+        groups.push((lo, lo + run.len(), run[0]));
     }
     let key = seed_key(0);
     let chain = |upper: &Net, lower: &Net, t_switch: usize| -> Vec<f32> {

@@ -360,17 +360,12 @@ pub fn train_with(
         "--steps: the loss and learning-rate lists",
         crate::limits::bytes_of(&[cfg.steps, 2], 8),
     )?;
-    if !(cfg.min_snr_gamma >= 0.0 && cfg.min_snr_gamma.is_finite()) {
-        return Err(Error::invalid(format!(
-            "--min-snr-gamma must be finite and > 0 (0 turns the weighting off), got {}",
-            cfg.min_snr_gamma
-        )));
-    }
-    if !(cfg.input_perturbation >= 0.0 && cfg.input_perturbation.is_finite()) {
-        return Err(Error::invalid(format!(
-            "--input-perturbation must be finite and >= 0 (0 turns it off), got {}",
-            cfg.input_perturbation
-        )));
+    for (flag, v) in
+        [("--min-snr-gamma", cfg.min_snr_gamma), ("--input-perturbation", cfg.input_perturbation)]
+    {
+        if !(v >= 0.0 && v.is_finite()) {
+            return Err(Error::invalid(format!("{flag} must be finite and >= 0 (0 turns it off), got {v}")));
+        }
     }
     if cfg.x0_weighting && cfg.min_snr_gamma > 0.0 {
         return Err(Error::invalid("--x0-weighting and --min-snr-gamma are two loss weightings; choose one"));
@@ -483,16 +478,17 @@ pub fn train_with(
                 Objective::Coupled => (&means[l][..], prior.sigmas[l] as f32),
                 _ => (&zero_mu[..], 1.0f32),
             };
-            if cfg.input_perturbation > 0.0 {
-                // the input's noise is eps + gamma xi; the target below keeps eps
+            // under input perturbation the input's noise is eps + gamma xi; the target keeps eps
+            let noise = if cfg.input_perturbation > 0.0 {
                 let gamma = cfg.input_perturbation as f32;
                 for (p, &e) in eps_in.iter_mut().zip(&eps) {
                     *p = e + gamma * g_in.normal() as f32;
                 }
-                noise_to(schedule, t, row, mu, sigma, &eps_in, &mut xt[r * d..(r + 1) * d]);
+                &eps_in
             } else {
-                noise_to(schedule, t, row, mu, sigma, &eps, &mut xt[r * d..(r + 1) * d]);
-            }
+                &eps
+            };
+            noise_to(schedule, t, row, mu, sigma, noise, &mut xt[r * d..(r + 1) * d]);
             if !cfg.prediction.is_x0() {
                 cfg.prediction.target(schedule, t, row, &eps, sigma, sd, &mut target[r * d..(r + 1) * d]);
             }
