@@ -863,3 +863,64 @@ fn route_tokens_are_the_lanes_the_reference_can_follow() {
     assert!(junction_refs > 100);
     assert!(worst < LANE_WIDTH / 2.0, "a reference leaves every route's lane: {worst} m from it");
 }
+
+/// The `-yield` tasks: the same layouts, labels and metrics on scenes whose agents are placed
+/// first and yielded to. Generation is deterministic and marks its rows (`traffic` = 1, from
+/// which the scenes regenerate; without it they are not the rows' scenes, with a bad value they
+/// are refused by name); every reference is exact, on the road and collision-free; and the
+/// traffic is in the reference's way: the agent-blind driver, asked for the reference's own
+/// mode, runs into it far more often than in cleared scenes, where the agents were dropped
+/// from the reference's path.
+#[test]
+fn yield_scenes_keep_the_traffic_in_the_way_and_the_reference_clear_of_it() {
+    use dmc::task::drive::scene::Traffic;
+    for name in ["drive-yield", "drive-states-yield", "drive-states-routes-yield"] {
+        assert_eq!(task_by_name(name).unwrap().name(), name);
+    }
+    let t = task_by_name("drive-yield").unwrap();
+    let n = 400;
+    let d = t.generate(n, 21).unwrap();
+    assert_eq!(d, t.generate(n, 21).unwrap());
+    assert_eq!(d.extra["traffic"], (vec![n], vec![1.0; n]));
+    let cleared = Drive::new().generate(n, 21).unwrap();
+    assert!(!cleared.extra.contains_key("traffic"), "cleared data keep their tensors");
+    let states = task_by_name("drive-states-yield").unwrap().generate(50, 21).unwrap();
+    assert_eq!(states.labels, d.labels[..50], "one scene per row whatever the sample is");
+
+    let rows: Vec<usize> = (0..n).collect();
+    let m = t.evaluate(&Samples { x: &d.x, requested: &d.labels, scenes: Some(&rows) }, &d).unwrap();
+    for key in ["collision_rate", "offroad_rate", "min_ade"] {
+        assert_eq!(m.extra[key], 0.0, "{key}: {m}");
+    }
+    assert_eq!(m.accuracy, 1.0);
+
+    let mut regenerated = 0;
+    let blind_hits = |d: &Dataset, traffic: Traffic, regenerated: &mut usize| {
+        let (mut hits, mut futures) = (0, 0);
+        for r in 0..d.len() {
+            let scene = scene_of(d, r).unwrap();
+            assert_eq!((scene.traffic, scene.controls.as_slice()), (traffic, d.row(r)), "row {r}");
+            *regenerated += 1;
+            let f = scene.blind_futures(d.labels[r], 8, 128, r as u64);
+            hits += f.iter().filter(|x| hits_an_agent(x, scene.v0, &scene)).count();
+            futures += f.len();
+        }
+        hits as f64 / futures as f64
+    };
+    let (yielding, clear) = (
+        blind_hits(&d, Traffic::Yield, &mut regenerated),
+        blind_hits(&cleared, Traffic::Cleared, &mut regenerated),
+    );
+    println!("the blind driver on the reference's mode hits an agent in {yielding:.3} (yield) / {clear:.3} (cleared)");
+    assert_eq!(regenerated, 2 * n);
+    assert!(yielding > 1.5 * clear && yielding > 0.05, "{yielding} against {clear}");
+
+    let mut unmarked = d.clone();
+    unmarked.extra.remove("traffic");
+    let refused = (0..50).filter(|&r| scene_of(&unmarked, r).is_err()).count();
+    assert!(refused > 25, "only {refused} of 50 rows refused as cleared scenes");
+    let mut bad = d.clone();
+    bad.extra.get_mut("traffic").unwrap().1[0] = 2.0;
+    let e = scene_of(&bad, 0).unwrap_err().to_string();
+    assert!(e.contains("row 0") && e.contains("traffic"), "{e}");
+}

@@ -8,7 +8,8 @@ use dmc::Result;
 pub struct Args {
     /// Built-in task (toy2d, maze, drive, or drive's other representations drive-xy,
     /// drive-smooth, drive-states; each drive task with the suffix -routes has the ego's
-    /// candidate routes among its context tokens, e.g. drive-routes).
+    /// candidate routes among its context tokens, e.g. drive-routes, and with the suffix -yield,
+    /// after any -routes, scenes whose ego yields to the traffic, e.g. drive-states-yield).
     #[arg(long)]
     task: String,
     /// Number of samples.

@@ -32,7 +32,9 @@
 //! (the rollout of `x`, rounded to f32); `scene_seed [N, 4]` the row's 64-bit scene seed in
 //! 16-bit pieces (low first): metrics and plots regenerate lanes, drivable area and agents'
 //! futures from it with [`scene::Scene::generate`] instead of storing them; `layout [N]`
-//! (0 straight, 1 intersection, 2 T-junction, 3 curve).
+//! (0 straight, 1 intersection, 2 T-junction, 3 curve); the `-yield` tasks ([`Drive::yielding`],
+//! [`scene::Traffic::Yield`]) also `traffic [N]` = 1, under which [`scene_of`] regenerates
+//! their scenes.
 //!
 //! **Metrics** (per requested mode, then averaged across the requested modes): minADE /
 //! minFDE (m) over the samples of each (scene, requested mode) against the scene's reference,
@@ -67,7 +69,7 @@ use rayon::prelude::*;
 
 use self::dynamics::{rollout, split_mode, State, DIM, MODE_NAMES, STEPS};
 use self::geom::{box_corners, boxes_overlap, Polyline, P2};
-use self::scene::{on_road, Layout, Scene, VEHICLE_LENGTH, VEHICLE_WIDTH};
+use self::scene::{on_road, Layout, Scene, Traffic, VEHICLE_LENGTH, VEHICLE_WIDTH};
 use super::metrics::Metrics;
 use super::plot::{mode_color, Figure, Mark, LIGHT_GREY};
 use super::{Samples, Task};
@@ -120,6 +122,9 @@ pub struct Drive {
     pub repr: Representation,
     /// What the context tokens hold.
     pub context: Context,
+    /// How the agents and the reference share the road: cleared away from the reference, or
+    /// yielded to by it (the `-yield` tasks, [`Traffic::Yield`]).
+    pub traffic: Traffic,
 }
 
 /// What a `drive` row's context tokens hold besides the ego and the agents.
@@ -174,6 +179,7 @@ impl Default for Drive {
             tau_accel: dynamics::TAU_ACCEL,
             repr: Representation::Controls,
             context: Context::Lanes,
+            traffic: Traffic::Cleared,
         }
     }
 }
@@ -205,7 +211,16 @@ pub fn scene_of(data: &Dataset, row: usize) -> Result<Scene> {
         Error::data("drive data needs the tensor `scene_seed` [N, 4] (from `dmc data drive`)")
     })?;
     let seed = seed_from_f32(v).ok_or_else(|| Error::data(format!("row {row}: bad scene_seed {v:?}")))?;
-    let scene = Scene::generate(seed);
+    let traffic = match data.row_context(row).extra("traffic") {
+        None | Some([0.0]) => Traffic::Cleared,
+        Some([1.0]) => Traffic::Yield,
+        Some(v) => {
+            return Err(Error::data(format!(
+                "row {row}: bad traffic {v:?} (0: cleared, 1: the ego yields, the -yield tasks)"
+            )))
+        }
+    };
+    let scene = Scene::generate_with(seed, traffic);
     // The stored reference must be the regenerated one (it would not be on a platform whose
     // libm rounds differently enough to flip one of the generator's decisions).
     // (The row holds the controls, or for drive-xy their rolled-out positions, or for
@@ -443,6 +458,14 @@ impl Drive {
         Self { context: Context::Routes, ..self }
     }
 
+    /// The same task on scenes whose ego yields to the traffic ([`Traffic::Yield`]): the task
+    /// name gains `-yield` (`drive-yield`, `drive-states-yield`, `drive-states-routes-yield`,
+    /// ...). The data then carries the extra tensor `traffic [N]` (1), from which
+    /// [`scene_of`] regenerates the scenes.
+    pub fn yielding(self) -> Self {
+        Self { traffic: Traffic::Yield, ..self }
+    }
+
     /// The path's positions `[x_1, y_1, ...]` of sample `x`, for the representations that
     /// hold a path (None for controls and states).
     fn path<'x>(&self, x: &'x [f32]) -> Option<Cow<'x, [f32]>> {
@@ -491,16 +514,20 @@ impl Drive {
 
 impl Task for Drive {
     fn name(&self) -> &'static str {
-        match (self.repr, self.context) {
-            (Representation::Controls, Context::Lanes) => "drive",
-            (Representation::Positions, Context::Lanes) => "drive-xy",
-            (Representation::Smooth, Context::Lanes) => "drive-smooth",
-            (Representation::States, Context::Lanes) => "drive-states",
-            (Representation::Controls, Context::Routes) => "drive-routes",
-            (Representation::States, Context::Routes) => "drive-states-routes",
-            (Representation::Positions, Context::Routes) => "drive-xy-routes",
-            (Representation::Smooth, Context::Routes) => "drive-smooth-routes",
-        }
+        // [representation][context][traffic]
+        const NAMES: [[[&str; 2]; 2]; 4] = [
+            [["drive", "drive-yield"], ["drive-routes", "drive-routes-yield"]],
+            [["drive-xy", "drive-xy-yield"], ["drive-xy-routes", "drive-xy-routes-yield"]],
+            [["drive-smooth", "drive-smooth-yield"], ["drive-smooth-routes", "drive-smooth-routes-yield"]],
+            [["drive-states", "drive-states-yield"], ["drive-states-routes", "drive-states-routes-yield"]],
+        ];
+        let repr = match self.repr {
+            Representation::Controls => 0,
+            Representation::Positions => 1,
+            Representation::Smooth => 2,
+            Representation::States => 3,
+        };
+        NAMES[repr][(self.context == Context::Routes) as usize][(self.traffic == Traffic::Yield) as usize]
     }
 
     fn dim(&self) -> usize {
@@ -540,7 +567,7 @@ impl Task for Drive {
         let rows: Vec<(u64, Scene)> = (0..n as u64)
             .into_par_iter()
             .map(|r| row_seed(seed, r))
-            .map(|s| (s, Scene::generate(s)))
+            .map(|s| (s, Scene::generate_with(s, self.traffic)))
             .collect();
         let mut x = Vec::with_capacity(n * DIM);
         let (mut labels, mut ctx, mut mask) = (Vec::with_capacity(n), Vec::new(), Vec::new());
@@ -577,6 +604,10 @@ impl Task for Drive {
             ("layout".to_string(), (vec![n], layout)),
         ]);
         d.integer_extra = ["scene_seed".to_string(), "layout".to_string()].into();
+        if self.traffic == Traffic::Yield {
+            d.extra.insert("traffic".to_string(), (vec![n], vec![1.0; n]));
+            d.integer_extra.insert("traffic".to_string());
+        }
         Ok(d)
     }
 

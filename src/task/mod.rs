@@ -46,6 +46,14 @@ pub const TASK_NAMES: &[&str] = &[
     "drive-xy-routes",
     "drive-smooth-routes",
     "drive-states-routes",
+    "drive-yield",
+    "drive-xy-yield",
+    "drive-smooth-yield",
+    "drive-states-yield",
+    "drive-routes-yield",
+    "drive-xy-routes-yield",
+    "drive-smooth-routes-yield",
+    "drive-states-routes-yield",
     "maze",
 ];
 
@@ -132,7 +140,6 @@ pub trait Task: Send + Sync {
         None
     }
 
-    /// `n` labelled rows, a pure function of `(n, seed)`; labels are `label(x)`.
     /// The modes worth requesting for held-out scene `row` in an evaluation (default: all); a task
     /// whose conditioning fixes the mode (maze: the start and goal belong to one maze) narrows it.
     fn scene_modes(&self, held_out: &Dataset, row: usize) -> Vec<u32> {
@@ -140,6 +147,7 @@ pub trait Task: Send + Sync {
         (0..self.modes() as u32).collect()
     }
 
+    /// `n` labelled rows, a pure function of `(n, seed)`; labels are `label(x)`.
     fn generate(&self, n: usize, seed: u64) -> Result<Dataset>;
 
     /// Whether the task has a controllability set ([`Task::controllability_set`]).
@@ -322,10 +330,11 @@ pub fn task_with(name: &str, horizon: Option<usize>) -> Result<Box<dyn Task>> {
     match name {
         "toy2d" => Ok(Box::new(Toy2d::new())),
         "maze" => Ok(Box::new(maze::Maze::new(maze::DEFAULT_HORIZON))),
-        // Every representation of drive, with and without routes, by the name it gives itself.
+        // Every representation of drive, with and without routes and yielding ego, by the name it gives itself.
         _ => [Drive::new(), Drive::positions(), Drive::smooth(), Drive::states()]
             .into_iter()
             .flat_map(|d| [d, d.with_routes()])
+            .flat_map(|d| [d, d.yielding()])
             .find(|d| d.name() == name)
             .map(|d| Box::new(d) as Box<dyn Task>)
             .ok_or_else(|| {

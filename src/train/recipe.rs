@@ -54,8 +54,10 @@ impl Recipe {
     }
 }
 
-/// A drive task's name without its `-routes` suffix (the task whose recipe it shares).
+/// A drive task's name without its `-yield` and `-routes` suffixes (the task whose recipe it
+/// shares).
 fn drive_base(task: &str) -> &str {
+    let task = task.strip_suffix("-yield").unwrap_or(task);
     task.strip_suffix("-routes").unwrap_or(task)
 }
 
@@ -98,7 +100,8 @@ pub fn recipe(task: &str) -> Option<Recipe> {
         // drive-xy, drive-smooth and drive-states: the same network and budget on the path
         // (positions, or their smooth basis) or the rolled-out states; drive-states keeps the
         // state loss, which reads its controls back by differencing. The -routes tasks: the same
-        // with the ego's candidate routes among the context tokens (48 x 29)
+        // with the ego's candidate routes among the context tokens (48 x 29). The -yield tasks
+        // (scenes whose ego yields to the traffic) share their base's recipe too
         "drive"
         | "drive-xy"
         | "drive-smooth"
@@ -106,7 +109,15 @@ pub fn recipe(task: &str) -> Option<Recipe> {
         | "drive-routes"
         | "drive-xy-routes"
         | "drive-smooth-routes"
-        | "drive-states-routes" => Some(Recipe {
+        | "drive-states-routes"
+        | "drive-yield"
+        | "drive-xy-yield"
+        | "drive-smooth-yield"
+        | "drive-states-yield"
+        | "drive-routes-yield"
+        | "drive-xy-routes-yield"
+        | "drive-smooth-routes-yield"
+        | "drive-states-routes-yield" => Some(Recipe {
             arch: ArchConfig::Transformer(TransformerConfig {
                 dim: 160,
                 tokens: 20,
@@ -115,7 +126,7 @@ pub fn recipe(task: &str) -> Option<Recipe> {
                 layers: 2,
                 ratio: 4,
                 time_dim: 64,
-                ctx_dim: Some(if drive_base(task) == task { drive::FEATURES } else { drive::ROUTE_FEATURES }),
+                ctx_dim: Some(if task.contains("-routes") { drive::ROUTE_FEATURES } else { drive::FEATURES }),
                 ctx_layers: 1,
                 cond_dim: None,
                 labels: None,

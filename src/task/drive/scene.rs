@@ -23,9 +23,18 @@
 //! drivable area is redrawn. [`Scene::blind_futures`] draws other futures of a requested mode
 //! in the same scene by the same driver, who never looks at the agents (the collision target of
 //! the drive metrics).
+//!
+//! Under [`Traffic::Yield`] (the `-yield` tasks) the agents are placed first, clear only of
+//! each other and of the ego's starting box, and the ego's driver looks at them: it follows
+//! whatever is on its route ahead (a slower car, a standing one, a car crossing or oncoming in
+//! a turn) at the speed from which it could brake to [`MIN_GAP`] behind it at 2 m/s^2 (plus
+//! that vehicle's own speed along the route). An agent that still comes near the reference
+//! (one that would run into the ego from behind or from the side) is dropped and the reference
+//! redrawn without it, so the reference is collision-free here too, but by yielding to the
+//! traffic that stays rather than by clearing it away.
 
 use super::dynamics::{label, rollout, step, Speed, State, Steer, DT, SPEEDS, STEPS, TURN_THRESHOLD};
-use super::geom::{box_corners, boxes_overlap, norm, sub, Area, Polyline, P2};
+use super::geom::{box_corners, boxes_overlap, dir, dot, norm, sub, Area, Polyline, P2};
 use super::layout::{junction, road, uni, Geometry, RouteOption};
 use crate::rng::PhiloxStream;
 
@@ -61,6 +70,29 @@ const BRAKE: f64 = 2.0;
 const ATTEMPTS: usize = 40;
 /// Agents start within this distance of the ego (m).
 pub const NEAR: f64 = 80.0;
+/// [`Traffic::Yield`]: the gap (m, bumper to bumper) the ego's driver keeps to a vehicle on its
+/// route ahead.
+pub const MIN_GAP: f64 = 2.0;
+/// [`Traffic::Yield`]: how far ahead along its route (m) the ego's driver looks for vehicles.
+const FOLLOW_RANGE: f64 = 100.0;
+/// [`Traffic::Yield`]: a vehicle whose centre is within this distance (m) of the ego's route is
+/// on it (half a lane plus half a car).
+const ON_ROUTE: f64 = HALF + VEHICLE_WIDTH / 2.0;
+/// [`Traffic::Yield`]: how often the reference is redrawn without the agents that still come
+/// near it.
+const YIELD_PASSES: usize = 4;
+
+/// How a scene's agents and the ego's reference future share the road.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Traffic {
+    /// The reference is drawn first by a driver who never looks at the agents, then every agent
+    /// that would come near it is dropped (the tasks without `-yield`).
+    #[default]
+    Cleared,
+    /// The agents are placed first and the ego's driver yields to those on its route ahead
+    /// (module docs; the `-yield` tasks).
+    Yield,
+}
 
 /// Road layout of a scene.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -107,6 +139,8 @@ pub struct Scene {
     pub area: Area,
     /// Other agents.
     pub agents: Vec<Agent>,
+    /// How the agents and the reference share the road.
+    pub traffic: Traffic,
     /// Ego initial speed (m/s).
     pub v0: f64,
     /// The route the reference tracked.
@@ -169,9 +203,15 @@ impl Profile {
     }
 }
 
-/// Pure pursuit on `route` with a proportional speed controller toward `min(profile, caps)`,
-/// with AR(1) noise on both controls.
-fn track(route: &Polyline, profile: Profile, caps: &[Cap], rng: &mut PhiloxStream) -> Vec<f32> {
+/// Pure pursuit on `route` with a proportional speed controller toward `min(profile, caps)`
+/// and, for a driver that yields, [`follow`] of `traffic`; AR(1) noise on both controls.
+fn track(
+    route: &Polyline,
+    profile: Profile,
+    caps: &[Cap],
+    traffic: &[Agent],
+    rng: &mut PhiloxStream,
+) -> Vec<f32> {
     let (k_look, k_v) = (uni(rng, 0.4, 0.7), uni(rng, 0.8, 1.5));
     let (rho, sa, sw) = (0.95f64, uni(rng, 0.05, 0.2), uni(rng, 0.002, 0.015));
     let q = (1.0 - rho * rho).sqrt();
@@ -193,9 +233,12 @@ fn track(route: &Polyline, profile: Profile, caps: &[Cap], rng: &mut PhiloxStrea
         nw = rho * nw + q * sw * rng.normal();
         let w = (kappa * s.v).clamp(-1.0, 1.0) + nw;
         let ahead = sc + 0.5 * s.v;
-        let cap = caps.iter().map(|c| c.at(ahead)).fold(f64::INFINITY, f64::min);
+        let (follow_cap, follow_brake) = follow(route, sc, s.v, traffic, t);
+        let cap = caps.iter().map(|c| c.at(ahead)).fold(follow_cap, f64::min);
         let v_des = profile.at((t + 1) as f64 * DT).min(cap);
-        let a = (k_v * (v_des - s.v)).clamp(-4.0, 3.0) + na;
+        let a = (k_v * (v_des - s.v)).min(follow_brake).clamp(-4.0, 3.0) + na;
+        // Stopped behind a vehicle, the driver holds the brake (the noise does not creep it on).
+        let a = if follow_cap < 0.5 { a.min(0.0) } else { a };
         s = step(s, a, w);
         out.push(a as f32);
         out.push(w as f32);
@@ -203,11 +246,39 @@ fn track(route: &Polyline, profile: Profile, caps: &[Cap], rng: &mut PhiloxStrea
     out
 }
 
+/// What the agents on the ego's route ahead allow the ego at arc length `sc` of `route`, speed
+/// `v`, step `t`: a speed cap (m/s), the speed from which it could still brake at [`BRAKE`] to
+/// [`MIN_GAP`] behind the nearest such agent, plus that agent's speed along the route (a car
+/// driving away needs less room), and an acceleration bound (m/s^2), the constant deceleration
+/// that brings it to that agent's speed at [`MIN_GAP`] behind it (when it is faster), which
+/// the speed controller's lag alone would not. Both infinite when no agent is within
+/// [`FOLLOW_RANGE`] ahead. An agent is on the route when its centre is within [`ON_ROUTE`] of
+/// the centre line, ahead of the ego's own position.
+fn follow(route: &Polyline, sc: f64, v: f64, traffic: &[Agent], t: usize) -> (f64, f64) {
+    traffic
+        .iter()
+        .filter_map(|a| {
+            let (c, _) = a.states[t];
+            let sa = route.project(c, sc, FOLLOW_RANGE);
+            let (q, heading) = route.at(sa);
+            if sa <= sc + 0.5 || norm(sub(c, q)) > ON_ROUTE {
+                return None;
+            }
+            let lead = (dot(sub(a.states[t + 1].0, c), dir(heading)) / DT).max(0.0);
+            let gap = sa - sc - VEHICLE_LENGTH - MIN_GAP;
+            let cap = (lead * lead + 2.0 * BRAKE * gap).max(0.0).sqrt();
+            let brake = if v > lead { -(v * v - lead * lead) / (2.0 * gap.max(0.5)) } else { f64::INFINITY };
+            Some((cap, brake))
+        })
+        .fold((f64::INFINITY, f64::INFINITY), |(c, b), (c2, b2)| (c.min(c2), b.min(b2)))
+}
+
 /// The generator's driver on `route` from `v0`: a speed goal of class `speed` (accelerate:
 /// `v0 + U(3, 10)`, at most [`V_MAX`]; decelerate: `v0 - U(3, 12)`, at least 0; maintain:
 /// `v0 U(0.95, 1.05)`), reached at `U(0.8, 2.5)` m/s^2 from `U(0, 2)` s, under the route's turn
-/// and stop caps, tracked by [`track`]. It never looks at the other agents.
-fn drive(route: &RouteOption, v0: f64, speed: Speed, rng: &mut PhiloxStream) -> Vec<f32> {
+/// and stop caps, tracked by [`track`]; it yields to `traffic` ([`follow`]), and with none it
+/// never looks at the other agents.
+fn drive(route: &RouteOption, v0: f64, speed: Speed, traffic: &[Agent], rng: &mut PhiloxStream) -> Vec<f32> {
     let goal = match speed {
         Speed::Accelerate => (v0 + uni(rng, 3.0, 10.0)).min(V_MAX),
         Speed::Decelerate => (v0 - uni(rng, 3.0, 12.0)).max(0.0),
@@ -222,7 +293,7 @@ fn drive(route: &RouteOption, v0: f64, speed: Speed, rng: &mut PhiloxStream) -> 
     if let Some(stop) = route.stop {
         caps.push(Cap::Stop { s: stop });
     }
-    track(&route.line, profile, &caps, rng)
+    track(&route.line, profile, &caps, traffic, rng)
 }
 
 /// One of `routes` (non-empty) drawn by their weights from one uniform (the first when the
@@ -278,16 +349,41 @@ fn speed_ok(speed: Speed, v0: f64) -> bool {
     }
 }
 
+/// The ego's boxes along `states`.
+fn ego_boxes(states: &[State]) -> Vec<[P2; 4]> {
+    states.iter().map(|s| box_corners(s.p, s.theta, VEHICLE_LENGTH, VEHICLE_WIDTH)).collect()
+}
+
+/// The agent's boxes inflated by 1.0 x 0.6 m, so that the reference keeps a margin.
+fn inflated(a: &Agent) -> Vec<[P2; 4]> {
+    a.states.iter().map(|&(c, h)| box_corners(c, h, a.length + 1.0, a.width + 0.6)).collect()
+}
+
+/// True when the agent's inflated box touches `ego[t]` at a step `t` that `ego` covers.
+fn near(a: &Agent, ego: &[[P2; 4]]) -> bool {
+    inflated(a).iter().zip(ego).any(|(b, e)| boxes_overlap(b, e))
+}
+
 impl Scene {
-    /// The scene of `seed` (deterministic).
+    /// The scene of `seed` with cleared traffic ([`Traffic::Cleared`], deterministic).
     pub fn generate(seed: u64) -> Scene {
+        Self::generate_with(seed, Traffic::Cleared)
+    }
+
+    /// The scene of `seed` under `traffic` (deterministic). Both kinds draw a layout, starting
+    /// speed, route and speed goal alike; the agents and the reference differ.
+    pub fn generate_with(seed: u64, traffic: Traffic) -> Scene {
         let mut rng = PhiloxStream::new(seed, TAG_SCENE);
         for _ in 0..ATTEMPTS {
-            if let Some(s) = Self::attempt(&mut rng) {
+            let scene = match traffic {
+                Traffic::Cleared => Self::attempt(&mut rng),
+                Traffic::Yield => Self::attempt_yield(&mut rng),
+            };
+            if let Some(s) = scene {
                 return s;
             }
         }
-        Self::fallback(&mut rng)
+        Scene { traffic, ..Self::fallback(&mut rng) }
     }
 
     /// Up to `n` futures of mode `mode` in this scene by the generator's own driver, which is
@@ -311,7 +407,7 @@ impl Scene {
                 break;
             }
             let route = pick_route(&self.routes, &mut rng);
-            let x = drive(route, self.v0, SPEEDS[rng.index(3)], &mut rng);
+            let x = drive(route, self.v0, SPEEDS[rng.index(3)], &[], &mut rng);
             if label(&x, Some(self.v0)) == mode && on_road(&rollout(&x, self.v0), &self.area) {
                 out.push(x);
             }
@@ -372,18 +468,61 @@ impl Scene {
         let v0 = uni(rng, 1.0, 15.0) as f32 as f64;
         let route = pick_route(&g.routes, rng).clone();
         let speed = SPEEDS[rng.index(3)];
-        let controls = drive(&route, v0, speed, rng);
+        let controls = drive(&route, v0, speed, &[], rng);
         let states = rollout(&controls, v0);
         if !on_road(&states, &g.area) {
             return None;
         }
-        let agents = Self::spawn(&g, &states, rng);
+        let agents = Self::spawn(&g, &ego_boxes(&states), rng);
         let feasible = Self::feasibility(&g, v0);
         Some(Scene {
             layout,
             lanes: g.lanes,
             area: g.area,
             agents,
+            traffic: Traffic::Cleared,
+            v0,
+            route: route.line,
+            controls,
+            feasible,
+            routes: g.routes,
+        })
+    }
+
+    /// [`Traffic::Yield`]: the agents first (clear of each other and of the ego's starting box),
+    /// then the reference by a driver who yields to them; an agent that still comes near the
+    /// reference is dropped and the reference redrawn (the same draws) without it.
+    fn attempt_yield(rng: &mut PhiloxStream) -> Option<Scene> {
+        let (layout, g) = Self::layout_geometry(rng);
+        let v0 = uni(rng, 1.0, 15.0) as f32 as f64;
+        let route = pick_route(&g.routes, rng).clone();
+        let speed = SPEEDS[rng.index(3)];
+        let start = [box_corners([0.0, 0.0], 0.0, VEHICLE_LENGTH, VEHICLE_WIDTH)];
+        let mut agents = Self::spawn(&g, &start, rng);
+        let mut pass = 0;
+        let (controls, states) = loop {
+            let mut driver = rng.clone();
+            let controls = drive(&route, v0, speed, &agents, &mut driver);
+            let states = rollout(&controls, v0);
+            let boxes = ego_boxes(&states);
+            let before = agents.len();
+            agents.retain(|a| !near(a, &boxes));
+            pass += 1;
+            if agents.len() == before || pass == YIELD_PASSES {
+                *rng = driver;
+                break (controls, states);
+            }
+        };
+        if !on_road(&states, &g.area) {
+            return None;
+        }
+        let feasible = Self::feasibility(&g, v0);
+        Some(Scene {
+            layout,
+            lanes: g.lanes,
+            area: g.area,
+            agents,
+            traffic: Traffic::Yield,
             v0,
             route: route.line,
             controls,
@@ -403,6 +542,7 @@ impl Scene {
             lanes: g.lanes,
             area: g.area,
             agents: vec![],
+            traffic: Traffic::Cleared,
             v0,
             route,
             controls,
@@ -411,10 +551,11 @@ impl Scene {
         }
     }
 
-    fn spawn(g: &Geometry, ego: &[State], rng: &mut PhiloxStream) -> Vec<Agent> {
+    /// Up to 0–8 agents on the layout's agent paths, none of them near the ego's boxes
+    /// `ego[t]` at the steps `ego` covers (all 81 for a reference; the first alone for
+    /// [`Traffic::Yield`]) or touching another agent.
+    fn spawn(g: &Geometry, ego: &[[P2; 4]], rng: &mut PhiloxStream) -> Vec<Agent> {
         let n = rng.index(MAX_AGENTS + 1);
-        let ego_boxes: Vec<[P2; 4]> =
-            ego.iter().map(|s| box_corners(s.p, s.theta, VEHICLE_LENGTH, VEHICLE_WIDTH)).collect();
         let mut agents: Vec<Agent> = Vec::new();
         let mut taken: Vec<Vec<[P2; 4]>> = Vec::new();
         for _ in 0..12 * n {
@@ -428,12 +569,9 @@ impl Scene {
             }
             let speed = if rng.uniform() < 0.2 { 0.0 } else { uni(rng, 2.0, 13.0) };
             let a = drive_agent(path, s0, speed);
-            // Inflated by 1.0 x 0.6 m, so the reference keeps a margin.
-            let big: Vec<[P2; 4]> =
-                a.states.iter().map(|&(c, h)| box_corners(c, h, a.length + 1.0, a.width + 0.6)).collect();
-            let clash = (0..=STEPS).any(|t| {
-                boxes_overlap(&big[t], &ego_boxes[t]) || taken.iter().any(|o| boxes_overlap(&big[t], &o[t]))
-            });
+            let big = inflated(&a);
+            let clash =
+                near(&a, ego) || (0..=STEPS).any(|t| taken.iter().any(|o| boxes_overlap(&big[t], &o[t])));
             if !clash {
                 taken.push((0..=STEPS).map(|t| a.corners(t)).collect());
                 agents.push(a);
@@ -462,5 +600,63 @@ impl Scene {
             }
         }
         f
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::layout::road;
+    use super::*;
+
+    /// Whether the ego, driving `controls` from `v0`, overlaps `car` at some step.
+    fn hits(controls: &[f32], v0: f64, car: &Agent) -> bool {
+        ego_boxes(&rollout(controls, v0))
+            .iter()
+            .enumerate()
+            .skip(1)
+            .any(|(t, b)| boxes_overlap(b, &car.corners(t)))
+    }
+
+    /// On a one-lane road with a car in the ego's lane ahead, the yielding driver ends behind
+    /// it, at most [`MIN_GAP`] plus a little from it and never touching it (stopped behind a
+    /// standing car, at the car's speed behind a moving one), where the same draws without
+    /// the car (the blind driver) run into it; with no car in the way both drive alike.
+    #[test]
+    fn the_yielding_driver_stops_or_follows_behind_a_car_the_blind_one_hits() {
+        let g = road(1, 1, 0, None, &mut PhiloxStream::new(3, 1));
+        let route = g.routes.iter().find(|r| !r.lane_change && r.stop.is_none()).unwrap();
+        let line = &route.line;
+        let s_ego = line.project([0.0, 0.0], 0.0, 100.0);
+        for (ahead, speed) in [(40.0, 0.0), (25.0, 0.0), (30.0, 4.0)] {
+            let car = drive_agent(line, s_ego + ahead, speed);
+            for seed in 0..16 {
+                let v0 = 12.0;
+                let draws = || PhiloxStream::new(seed, 9);
+                let blind = drive(route, v0, Speed::Maintain, &[], &mut draws());
+                let yielding = drive(route, v0, Speed::Maintain, std::slice::from_ref(&car), &mut draws());
+                assert!(
+                    hits(&blind, v0, &car),
+                    "car {ahead} m ahead at {speed} m/s, seed {seed}: the blind driver"
+                );
+                assert!(!hits(&yielding, v0, &car), "car {ahead} m ahead at {speed} m/s, seed {seed}");
+                let end = *rollout(&yielding, v0).last().unwrap();
+                let gap = line.project(car.states[STEPS].0, 0.0, 400.0)
+                    - line.project(end.p, 0.0, 400.0)
+                    - VEHICLE_LENGTH;
+                // about two seconds' headway at most behind a moving car
+                let most = MIN_GAP + 3.0 + 2.0 * speed;
+                assert!((0.0..=most).contains(&gap), "gap {gap} m behind a car at {speed} m/s, seed {seed}");
+                assert!(
+                    (end.v - speed).abs() < 1.0,
+                    "speed {} behind a car at {speed} m/s, seed {seed}",
+                    end.v
+                );
+                // A car behind the ego, or in no lane of its route, changes nothing.
+                let behind = drive_agent(line, (s_ego - 15.0).max(0.0), 0.0);
+                let unbothered =
+                    drive(route, v0, Speed::Maintain, std::slice::from_ref(&behind), &mut draws());
+                assert_eq!(unbothered, blind);
+            }
+        }
     }
 }
