@@ -28,7 +28,8 @@
 //! each other and of the ego's starting box, and the ego's driver looks at them: it follows
 //! whatever is on its route ahead (a slower car, a standing one, a car crossing or oncoming in
 //! a turn) at the speed from which it could brake to [`MIN_GAP`] behind it at 2 m/s^2 (plus
-//! that vehicle's own speed along the route). An agent that still comes near the reference
+//! that vehicle's own speed along the route), braking harder where its speed controller would
+//! be too slow, and holding the brake once stopped behind it. An agent that still comes near the reference
 //! (one that would run into the ego from behind or from the side) is dropped and the reference
 //! redrawn without it, so the reference is collision-free here too, but by yielding to the
 //! traffic that stays rather than by clearing it away.
@@ -370,8 +371,9 @@ impl Scene {
         Self::generate_with(seed, Traffic::Cleared)
     }
 
-    /// The scene of `seed` under `traffic` (deterministic). Both kinds draw a layout, starting
-    /// speed, route and speed goal alike; the agents and the reference differ.
+    /// The scene of `seed` under `traffic` (deterministic). Both kinds draw the layout, starting
+    /// speed, route and speed goal from the same distributions (not the same values: the
+    /// agents come first under [`Traffic::Yield`]).
     pub fn generate_with(seed: u64, traffic: Traffic) -> Scene {
         let mut rng = PhiloxStream::new(seed, TAG_SCENE);
         for _ in 0..ATTEMPTS {
