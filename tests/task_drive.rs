@@ -915,6 +915,15 @@ fn yield_scenes_keep_the_traffic_in_the_way_and_the_reference_clear_of_it() {
     assert_eq!(regenerated, 2 * n);
     assert!(yielding > 1.5 * clear && yielding > 0.05, "{yielding} against {clear}");
 
+    // The mark survives a file (stored as an integer tensor) and still regenerates the scenes.
+    let file = std::env::temp_dir().join(format!("dmc-yield-{}.safetensors", std::process::id()));
+    d.subset(&(0..20).collect::<Vec<_>>()).save(&file).unwrap();
+    let back = Dataset::load(&file).unwrap();
+    std::fs::remove_file(&file).unwrap();
+    for r in 0..back.len() {
+        assert_eq!(scene_of(&back, r).unwrap(), scene_of(&d, r).unwrap(), "row {r} after a file");
+    }
+
     let mut unmarked = d.clone();
     unmarked.extra.remove("traffic");
     let refused = (0..50).filter(|&r| scene_of(&unmarked, r).is_err()).count();
