@@ -377,11 +377,7 @@ impl Scene {
     pub fn generate_with(seed: u64, traffic: Traffic) -> Scene {
         let mut rng = PhiloxStream::new(seed, TAG_SCENE);
         for _ in 0..ATTEMPTS {
-            let scene = match traffic {
-                Traffic::Cleared => Self::attempt(&mut rng),
-                Traffic::Yield => Self::attempt_yield(&mut rng),
-            };
-            if let Some(s) = scene {
+            if let Some(s) = Self::attempt(&mut rng, traffic) {
                 return s;
             }
         }
@@ -464,25 +460,23 @@ impl Scene {
         }
     }
 
-    fn attempt(rng: &mut PhiloxStream) -> Option<Scene> {
+    /// One try at a scene under `traffic`: a layout, starting speed, route and speed goal, then
+    /// the reference and the agents as `traffic` places them; none when the reference leaves
+    /// the road.
+    fn attempt(rng: &mut PhiloxStream, traffic: Traffic) -> Option<Scene> {
         let (layout, g) = Self::layout_geometry(rng);
         // Rounded to f32 as stored, so the stored reference is exactly this rollout.
         let v0 = uni(rng, 1.0, 15.0) as f32 as f64;
         let route = pick_route(&g.routes, rng).clone();
         let speed = SPEEDS[rng.index(3)];
-        let controls = drive(&route, v0, speed, &[], rng);
-        let states = rollout(&controls, v0);
-        if !on_road(&states, &g.area) {
-            return None;
-        }
-        let agents = Self::spawn(&g, &ego_boxes(&states), rng);
+        let (controls, agents) = Self::place(&g, (&route, v0, speed), traffic, rng)?;
         let feasible = Self::feasibility(&g, v0);
         Some(Scene {
             layout,
             lanes: g.lanes,
             area: g.area,
             agents,
-            traffic: Traffic::Cleared,
+            traffic,
             v0,
             route: route.line,
             controls,
@@ -491,46 +485,48 @@ impl Scene {
         })
     }
 
-    /// [`Traffic::Yield`]: the agents first (clear of each other and of the ego's starting box),
-    /// then the reference by a driver who yields to them; an agent that still comes near the
-    /// reference is dropped and the reference redrawn (the same draws) without it.
-    fn attempt_yield(rng: &mut PhiloxStream) -> Option<Scene> {
-        let (layout, g) = Self::layout_geometry(rng);
-        let v0 = uni(rng, 1.0, 15.0) as f32 as f64;
-        let route = pick_route(&g.routes, rng).clone();
-        let speed = SPEEDS[rng.index(3)];
-        let start = [box_corners([0.0, 0.0], 0.0, VEHICLE_LENGTH, VEHICLE_WIDTH)];
-        let mut agents = Self::spawn(&g, &start, rng);
-        let mut pass = 0;
-        let (controls, states) = loop {
-            let mut driver = rng.clone();
-            let controls = drive(&route, v0, speed, &agents, &mut driver);
-            let states = rollout(&controls, v0);
-            let boxes = ego_boxes(&states);
-            let before = agents.len();
-            agents.retain(|a| !near(a, &boxes));
-            pass += 1;
-            if agents.len() == before || pass == YIELD_PASSES {
-                *rng = driver;
-                break (controls, states);
+    /// The reference and the agents as `traffic` places them; none when the reference leaves the
+    /// road. [`Traffic::Cleared`]: the reference by the agent-blind driver, then the agents that
+    /// keep clear of it. [`Traffic::Yield`]: the agents first (clear of each other and of the
+    /// ego's starting box), then the reference by a driver who yields to them; an agent that
+    /// still comes near the reference is dropped and the reference redrawn (the same draws)
+    /// without it.
+    fn place(
+        g: &Geometry,
+        (route, v0, speed): (&RouteOption, f64, Speed),
+        traffic: Traffic,
+        rng: &mut PhiloxStream,
+    ) -> Option<(Vec<f32>, Vec<Agent>)> {
+        match traffic {
+            Traffic::Cleared => {
+                let controls = drive(route, v0, speed, &[], rng);
+                let states = rollout(&controls, v0);
+                if !on_road(&states, &g.area) {
+                    return None;
+                }
+                let agents = Self::spawn(g, &ego_boxes(&states), rng);
+                Some((controls, agents))
             }
-        };
-        if !on_road(&states, &g.area) {
-            return None;
+            Traffic::Yield => {
+                let start = [box_corners([0.0, 0.0], 0.0, VEHICLE_LENGTH, VEHICLE_WIDTH)];
+                let mut agents = Self::spawn(g, &start, rng);
+                let mut pass = 0;
+                let (controls, states) = loop {
+                    let mut driver = rng.clone();
+                    let controls = drive(route, v0, speed, &agents, &mut driver);
+                    let states = rollout(&controls, v0);
+                    let boxes = ego_boxes(&states);
+                    let before = agents.len();
+                    agents.retain(|a| !near(a, &boxes));
+                    pass += 1;
+                    if agents.len() == before || pass == YIELD_PASSES {
+                        *rng = driver;
+                        break (controls, states);
+                    }
+                };
+                on_road(&states, &g.area).then_some((controls, agents))
+            }
         }
-        let feasible = Self::feasibility(&g, v0);
-        Some(Scene {
-            layout,
-            lanes: g.lanes,
-            area: g.area,
-            agents,
-            traffic: Traffic::Yield,
-            v0,
-            route: route.line,
-            controls,
-            feasible,
-            routes: g.routes,
-        })
     }
 
     fn fallback(rng: &mut PhiloxStream) -> Scene {
