@@ -7,8 +7,9 @@
 //! when it cannot see them and moves its paths when they appear; one that ignores them gives
 //! the same samples both times. Printed: the collision rate pooled over samples (on requests of
 //! the scene's reference mode, whose path the scene was made to leave free, and of the other
-//! modes), off-road, ACC, the blind driver's collision rate, and how far the paths move (mean
-//! and largest end-point distance between the two runs' paths, m).
+//! modes), off-road and the share labelled as asked (pooled), `dmc eval`'s per-mode collision
+//! rate and the blind driver's beside it, and how far the paths move (mean and largest
+//! end-point distance between the two runs' paths, m).
 mod common;
 
 use std::path::Path;

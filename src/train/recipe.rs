@@ -102,65 +102,56 @@ pub fn recipe(task: &str) -> Option<Recipe> {
         // state loss, which reads its controls back by differencing. The -routes tasks: the same
         // with the ego's candidate routes among the context tokens (48 x 29). The -yield tasks
         // (scenes whose ego yields to the traffic) share their base's recipe too
-        "drive"
-        | "drive-xy"
-        | "drive-smooth"
-        | "drive-states"
-        | "drive-routes"
-        | "drive-xy-routes"
-        | "drive-smooth-routes"
-        | "drive-states-routes"
-        | "drive-yield"
-        | "drive-xy-yield"
-        | "drive-smooth-yield"
-        | "drive-states-yield"
-        | "drive-routes-yield"
-        | "drive-xy-routes-yield"
-        | "drive-smooth-routes-yield"
-        | "drive-states-routes-yield" => Some(Recipe {
-            arch: ArchConfig::Transformer(TransformerConfig {
-                dim: 160,
-                tokens: 20,
-                width: 64,
-                heads: 4,
-                layers: 2,
-                ratio: 4,
-                time_dim: 64,
-                ctx_dim: Some(if task.contains("-routes") { drive::ROUTE_FEATURES } else { drive::FEATURES }),
-                ctx_layers: 1,
-                cond_dim: None,
-                labels: None,
-            }),
-            delta: 3.0,
-            sigma: 0.5,
-            schedule: ScheduleKind::Linear,
-            shift: ShiftKind::Eta,
-            train_steps: 1000,
-            data: 20_000,
-            // drive-states: 12 000 (4000 until 2026-12-24), the budget at which it meets the
-            // off-road goal of 15% on the mean of three seeds on README's 32 evaluation scenes,
-            // the 96 others and 256 more (12.5% / 14.3% / 14.4%; 4000 steps: 24.8% / 23.4%), in
-            // 21 to 24 minutes on 2 threads (drive-states-routes shares it, as every -routes task
-            // shares its base's recipe); the rest keep the 10-minute budget
-            steps: if drive_base(task) == "drive-states" { 12_000 } else { 4000 },
-            batch: 128,
-            // 2e-3 (1e-3 until 2026-12-18): off-road 42.6% -> 32.2% on README's 32 evaluation
-            // scenes and 45.0% -> 39.5% on 96 others, at the same budget
-            optim: OptimConfig { lr: 2e-3, warmup: 200, ..Default::default() },
-            prediction: Prediction::X0,
-            // 1 (0 until 2026-12-22): collisions 25.5% -> 19.9% on README's 32 evaluation
-            // scenes, off-road 39.5% -> 30.6% on 96 others (32.2% -> 32.4% on the 32)
-            state_loss: match drive_base(task) {
-                "drive" | "drive-states" => 1.0,
-                _ => 0.0,
-            },
-            // drive: on (off until 2026-12-22): off-road 32.4% -> 17.7% / 24.3% (two seeds) on
-            // README's 32 evaluation scenes and 30.6% -> 24.2% / 28.4% on 96 others.
-            // drive-states: on (off until 2026-12-23): at 4000 steps 28.6% -> 24.8% on the 32 and
-            // 29.5% -> 23.4% on the 96, ACC 0.756 -> 0.859; at 12 000 steps (two seeds, mean)
-            // 16.0% -> 14.1%, 19.7% -> 14.6% and 18.8% -> 14.9% on 256 more
-            balance_modes: matches!(drive_base(task), "drive" | "drive-states"),
-        }),
+        _ if matches!(drive_base(task), "drive" | "drive-xy" | "drive-smooth" | "drive-states") => {
+            Some(Recipe {
+                arch: ArchConfig::Transformer(TransformerConfig {
+                    dim: 160,
+                    tokens: 20,
+                    width: 64,
+                    heads: 4,
+                    layers: 2,
+                    ratio: 4,
+                    time_dim: 64,
+                    ctx_dim: Some(if task.contains("-routes") {
+                        drive::ROUTE_FEATURES
+                    } else {
+                        drive::FEATURES
+                    }),
+                    ctx_layers: 1,
+                    cond_dim: None,
+                    labels: None,
+                }),
+                delta: 3.0,
+                sigma: 0.5,
+                schedule: ScheduleKind::Linear,
+                shift: ShiftKind::Eta,
+                train_steps: 1000,
+                data: 20_000,
+                // drive-states: 12 000 (4000 until 2026-12-24), the budget at which it meets the
+                // off-road goal of 15% on the mean of three seeds on README's 32 evaluation scenes,
+                // the 96 others and 256 more (12.5% / 14.3% / 14.4%; 4000 steps: 24.8% / 23.4%), in
+                // 21 to 24 minutes on 2 threads (drive-states-routes shares it, as every -routes task
+                // shares its base's recipe); the rest keep the 10-minute budget
+                steps: if drive_base(task) == "drive-states" { 12_000 } else { 4000 },
+                batch: 128,
+                // 2e-3 (1e-3 until 2026-12-18): off-road 42.6% -> 32.2% on README's 32 evaluation
+                // scenes and 45.0% -> 39.5% on 96 others, at the same budget
+                optim: OptimConfig { lr: 2e-3, warmup: 200, ..Default::default() },
+                prediction: Prediction::X0,
+                // 1 (0 until 2026-12-22): collisions 25.5% -> 19.9% on README's 32 evaluation
+                // scenes, off-road 39.5% -> 30.6% on 96 others (32.2% -> 32.4% on the 32)
+                state_loss: match drive_base(task) {
+                    "drive" | "drive-states" => 1.0,
+                    _ => 0.0,
+                },
+                // drive: on (off until 2026-12-22): off-road 32.4% -> 17.7% / 24.3% (two seeds) on
+                // README's 32 evaluation scenes and 30.6% -> 24.2% / 28.4% on 96 others.
+                // drive-states: on (off until 2026-12-23): at 4000 steps 28.6% -> 24.8% on the 32 and
+                // 29.5% -> 23.4% on the 96, ACC 0.756 -> 0.859; at 12 000 steps (two seeds, mean)
+                // 16.0% -> 14.1%, 19.7% -> 14.6% and 18.8% -> 14.9% on 256 more
+                balance_modes: matches!(drive_base(task), "drive" | "drive-states"),
+            })
+        }
         // 3 modes (mazes) in D = 6 H (H = 128 steps of [x, y, vx, vy, ux, uy]); the start and goal
         // enter as a global condition of 4 numbers (cond_proj). The mean-reverting shift at
         // delta 6 (since 2026-12-21; before: the paper's at delta 3): wall crossings 7.6% ->

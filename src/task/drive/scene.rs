@@ -29,10 +29,10 @@
 //! whatever is on its route ahead (a slower car, a standing one, a car crossing or oncoming in
 //! a turn) at the speed from which it could brake to [`MIN_GAP`] behind it at 2 m/s^2 (plus
 //! that vehicle's own speed along the route), braking harder where its speed controller would
-//! be too slow, and holding the brake once stopped behind it. An agent that still comes near the reference
-//! (one that would run into the ego from behind or from the side) is dropped and the reference
-//! redrawn without it, so the reference is collision-free here too, but by yielding to the
-//! traffic that stays rather than by clearing it away.
+//! be too slow, and holding the brake once stopped behind it. An agent that still comes near
+//! the reference (one that would run into the ego from behind or from the side) is dropped and
+//! the reference redrawn without it, so the reference is collision-free here too, but by
+//! yielding to the traffic that stays rather than by clearing it away.
 
 use super::dynamics::{label, rollout, step, Speed, State, Steer, DT, SPEEDS, STEPS, TURN_THRESHOLD};
 use super::geom::{box_corners, boxes_overlap, dir, dot, norm, sub, Area, Polyline, P2};
@@ -360,9 +360,10 @@ fn inflated(a: &Agent) -> Vec<[P2; 4]> {
     a.states.iter().map(|&(c, h)| box_corners(c, h, a.length + 1.0, a.width + 0.6)).collect()
 }
 
-/// True when the agent's inflated box touches `ego[t]` at a step `t` that `ego` covers.
-fn near(a: &Agent, ego: &[[P2; 4]]) -> bool {
-    inflated(a).iter().zip(ego).any(|(b, e)| boxes_overlap(b, e))
+/// True when an agent's inflated boxes ([`inflated`]) touch `ego[t]` at a step `t` that `ego`
+/// covers.
+fn near(inflated: &[[P2; 4]], ego: &[[P2; 4]]) -> bool {
+    inflated.iter().zip(ego).any(|(b, e)| boxes_overlap(b, e))
 }
 
 impl Scene {
@@ -517,7 +518,7 @@ impl Scene {
                     let states = rollout(&controls, v0);
                     let boxes = ego_boxes(&states);
                     let before = agents.len();
-                    agents.retain(|a| !near(a, &boxes));
+                    agents.retain(|a| !near(&inflated(a), &boxes));
                     pass += 1;
                     if agents.len() == before || pass == YIELD_PASSES {
                         *rng = driver;
@@ -569,7 +570,7 @@ impl Scene {
             let a = drive_agent(path, s0, speed);
             let big = inflated(&a);
             let clash =
-                near(&a, ego) || (0..=STEPS).any(|t| taken.iter().any(|o| boxes_overlap(&big[t], &o[t])));
+                near(&big, ego) || (0..=STEPS).any(|t| taken.iter().any(|o| boxes_overlap(&big[t], &o[t])));
             if !clash {
                 taken.push((0..=STEPS).map(|t| a.corners(t)).collect());
                 agents.push(a);
