@@ -15,8 +15,8 @@ use super::ops::{Act, AttentionParams, GemmParams, LayerNormParams, Resid, RowsP
 use super::recorder::Recorder;
 use super::weights::{Lin, MlpNet, Net, TfNet};
 
-/// What a recorded forward keeps on the device for [`GpuBackend::record_backward`]: one buffer
-/// per saved activation, allocated by the forward from [`Net::tape_lens`] (the one place their
+/// What a recorded forward keeps on the device for `GpuBackend::record_backward`: one buffer
+/// per saved activation, allocated by the forward from `Net::tape_lens` (the one place their
 /// sizes are derived), read by the backward through these fields.
 #[derive(Clone, Debug)]
 pub struct Tape {

@@ -124,7 +124,7 @@ impl<F: Scalar> Mlp<F> {
         StepTable { t, temb, block_t, h_bias, block_shift }
     }
 
-    /// `out [rows, D] = xhat_0` at the step of `table`: [`Mlp::run`] recording nothing.
+    /// `out [rows, D] = xhat_0` at the step of `table`: `Mlp::run` recording nothing.
     pub fn forward(
         &self,
         x: &[F],

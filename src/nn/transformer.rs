@@ -362,7 +362,7 @@ impl<F: Scalar> Transformer<F> {
         Ok(SceneContext { tokens: m, mask: mask.to_vec(), kv: kv.collect(), encoded: e })
     }
 
-    /// `out [rows, D] = xhat_0` at the step of `table`: [`Transformer::run`] recording nothing.
+    /// `out [rows, D] = xhat_0` at the step of `table`: `Transformer::run` recording nothing.
     pub fn forward(
         &self,
         x: &[F],
