@@ -274,6 +274,7 @@ fn readme_tables_are_the_stored_sweep_lines() {
         "drive-cg-state-loss",
         "drive-states-cg",
         "drive-yield-cg",
+        "drive-states-yield-cg",
     ]
     .map(|t| format!("docs/sweep-{t}.jsonl"));
     let papers = [1, 2, 3].map(|n| format!("docs/paper-table-{n}.jsonl"));
