@@ -933,3 +933,62 @@ fn yield_scenes_keep_the_traffic_in_the_way_and_the_reference_clear_of_it() {
     let e = scene_of(&bad, 0).unwrap_err().to_string();
     assert!(e.contains("row 0") && e.contains("traffic"), "{e}");
 }
+
+/// `traffic_allowed_rate` is the fraction of a mode's (scene, mode) groups where the yielding
+/// driver reaches the mode ([`Scene::yielding_futures`]: labelled, on the road, clear of every
+/// agent), and `acc_traffic` ACC over the samples of those groups alone. On yield scenes the
+/// data's own futures are allowed by construction; some requests the layout allows are not.
+#[test]
+fn acc_traffic_counts_only_the_requests_a_yielding_driver_can_realise() {
+    let t = task_by_name("drive-yield").unwrap();
+    let d = t.generate(60, 5).unwrap();
+    let rows: Vec<usize> = (0..d.len()).collect();
+    let own = t.evaluate(&Samples { x: &d.x, requested: &d.labels, scenes: Some(&rows) }, &d).unwrap();
+    assert_eq!((own.extra["traffic_allowed_rate"], own.extra["acc_traffic"]), (1.0, 1.0), "{own}");
+
+    // every mode the layout admits, answered by the row's own future: right only where asked
+    let (mut x, mut req, mut at) = (Vec::new(), Vec::new(), Vec::new());
+    for r in 0..d.len() {
+        for m in t.scene_modes(&d, r) {
+            x.extend_from_slice(d.row(r));
+            req.push(m);
+            at.push(r);
+        }
+    }
+    let m = t.evaluate(&Samples { x: &x, requested: &req, scenes: Some(&at) }, &d).unwrap();
+    let mut forbidden = 0;
+    for pm in m.per_mode.iter().filter(|pm| pm.count > 0) {
+        let (mut open, mut groups, mut hit, mut within) = (0, 0, 0, 0);
+        for r in 0..d.len() {
+            let idx: Vec<usize> = (0..req.len()).filter(|&i| req[i] == pm.mode && at[i] == r).collect();
+            if idx.is_empty() {
+                continue;
+            }
+            groups += 1;
+            let scene = scene_of(&d, r).unwrap();
+            let seed = dmc::task::drive::row_seed(5, r as u64) ^ (u64::from(pm.mode) << 56);
+            let f = scene.yielding_futures(pm.mode, 4, BLIND_TRIES, seed);
+            for x in &f {
+                let states = rollout(x, scene.v0);
+                assert_eq!(label(x, Some(scene.v0)), pm.mode);
+                assert!(on_road(&states, &scene.area) && !hits_an_agent(x, scene.v0, &scene), "row {r}");
+            }
+            // the search behind the metric stops at the first future: the same verdict
+            let allowed = !scene.yielding_futures(pm.mode, 1, BLIND_TRIES, seed).is_empty();
+            assert_eq!(allowed, !f.is_empty());
+            if allowed {
+                open += 1;
+                within += idx.len();
+                hit += idx.iter().filter(|&&i| d.labels[at[i]] == pm.mode).count();
+            }
+        }
+        forbidden += groups - open;
+        assert_eq!(pm.extra["traffic_allowed_rate"], open as f64 / groups as f64, "{}", pm.name);
+        match pm.extra.get("acc_traffic") {
+            Some(&a) => assert_eq!(a, hit as f64 / within as f64, "{}", pm.name),
+            None => assert_eq!(open, 0, "{}", pm.name),
+        }
+    }
+    assert!(forbidden > 0, "the traffic forbade none of the layout's modes: {m}");
+    assert!(m.extra["acc_traffic"] > m.accuracy, "{m}");
+}

@@ -47,8 +47,14 @@
 //! generator's own driver, blind to the agents, asked for the same mode in the same scene,
 //! [`BLIND_FUTURES`] futures per (scene, mode) from [`Scene::blind_futures`]; the scene's agents
 //! were cleared from its reference only, so a mode other than the reference's may have no
-//! collision-free future at all), `acc_st`, `acc_sp` (per mode also `groups`, the number of
-//! (scene, mode) groups); ACC is `accuracy`. The ego's box is
+//! collision-free future at all), `traffic_allowed_rate` (the fraction of a mode's (scene,
+//! mode) groups the traffic allows: the generator's driver yielding to the agents reaches the
+//! mode there on the road and clear of them in one of [`BLIND_TRIES`] draws,
+//! [`Scene::yielding_futures`]; the layout and v0 alone decide which modes are asked),
+//! `acc_traffic` (ACC over the samples of the groups the traffic allows: a model that
+//! declines a request the traffic forbids, as a yielding driver does, is not counted against
+//! it there), `acc_st`, `acc_sp` (per mode also `groups`, the number of (scene, mode)
+//! groups); ACC is `accuracy`. The ego's box is
 //! 4.5 x 2.0 m centred on the rolled-out position.
 //!
 //! **Controllability set** (Table II): [`controllability_set`] lists the junction scenes with
@@ -67,8 +73,8 @@ use std::path::Path;
 
 use rayon::prelude::*;
 
-use self::dynamics::{rollout, split_mode, State, DIM, MODE_NAMES, STEPS};
-use self::geom::{box_corners, boxes_overlap, Polyline, P2};
+use self::dynamics::{rollout, split_mode, DIM, MODE_NAMES, STEPS};
+use self::geom::{box_corners, Polyline, P2};
 use self::scene::{on_road, Layout, Scene, Traffic, VEHICLE_LENGTH, VEHICLE_WIDTH};
 use super::metrics::Metrics;
 use super::plot::{mode_color, Figure, Mark, LIGHT_GREY};
@@ -334,7 +340,7 @@ pub fn outcome(x: &[f32], v0: f64, scene: &Scene, ref_xy: &[f32]) -> Outcome {
         ade += d / STEPS as f64;
         fde = d;
     }
-    let collision = collides(&states, scene);
+    let collision = scene.collides(&states);
     Outcome {
         label: dynamics::label(x, Some(v0)),
         ade,
@@ -354,17 +360,17 @@ pub const BLIND_TRIES: usize = 128;
 fn blind_collision_rate(scene: &Scene, data: &Dataset, row: usize, mode: u32) -> Option<f64> {
     let seed = data.row_context(row).extra("scene_seed").and_then(seed_from_f32)?;
     let futures = scene.blind_futures(mode, BLIND_FUTURES, BLIND_TRIES, seed ^ (u64::from(mode) << 56));
-    let hits = futures.iter().filter(|x| collides(&rollout(x, scene.v0), scene)).count();
+    let hits = futures.iter().filter(|x| scene.collides(&rollout(x, scene.v0))).count();
     (!futures.is_empty()).then(|| hits as f64 / futures.len() as f64)
 }
 
-/// True when the ego's box on the rolled-out `states` (steps `0..=80`) overlaps an agent at
-/// some step `1..=80`.
-fn collides(states: &[State], scene: &Scene) -> bool {
-    states.iter().enumerate().skip(1).any(|(t, s)| {
-        let ego = box_corners(s.p, s.theta, VEHICLE_LENGTH, VEHICLE_WIDTH);
-        scene.agents.iter().any(|a| boxes_overlap(&ego, &a.corners(t)))
-    })
+/// Whether the traffic of the scene of held-out row `row` allows `mode`: some of
+/// [`Scene::yielding_futures`] (the generator's driver yielding to the agents, [`BLIND_TRIES`]
+/// draws) carries its label, stays on the road and clear of every agent (`None` without the
+/// row's scene seed).
+fn traffic_allows(scene: &Scene, data: &Dataset, row: usize, mode: u32) -> Option<bool> {
+    let seed = data.row_context(row).extra("scene_seed").and_then(seed_from_f32)?;
+    Some(!scene.yielding_futures(mode, 1, BLIND_TRIES, seed ^ (u64::from(mode) << 56)).is_empty())
 }
 
 /// The reference positions `[160]` (steps 1..=80, f32) of controls from `v0`.
@@ -716,6 +722,11 @@ impl Task for Drive {
             .par_iter()
             .map(|&(mode, r)| ((mode, r), blind_collision_rate(&scenes[&r], held_out, r, mode)))
             .collect();
+        // whether a driver who yields to the agents can realise the request at all
+        let allowed: BTreeMap<(u32, usize), bool> = asked
+            .par_iter()
+            .filter_map(|&(mode, r)| traffic_allows(&scenes[&r], held_out, r, mode).map(|a| ((mode, r), a)))
+            .collect();
         // minADE / minFDE per (scene, requested mode).
         let mut groups: BTreeMap<(u32, usize), (f64, f64)> = BTreeMap::new();
         for ((o, &req), &r) in out.iter().zip(samples.requested).zip(rows) {
@@ -746,11 +757,23 @@ impl Task for Drive {
             if let Some(v) = mean(b.iter().copied()) {
                 e.insert("blind_collision_rate".into(), v);
             }
+            let open: Vec<bool> = allowed.range((pm.mode, 0)..(pm.mode + 1, 0)).map(|(_, &a)| a).collect();
+            if !open.is_empty() {
+                e.insert("traffic_allowed_rate".into(), open.iter().filter(|&&a| a).count() as f64 / open.len() as f64);
+            }
+            let within: Vec<usize> =
+                idx.iter().copied().filter(|&i| allowed.get(&(pm.mode, rows[i])) == Some(&true)).collect();
+            if !within.is_empty() {
+                let hit = within.iter().filter(|&&i| out[i].label == pm.mode).count();
+                e.insert("acc_traffic".into(), hit as f64 / within.len() as f64);
+            }
             e.insert("groups".into(), g.len() as f64);
         }
         for key in [
             "acc_st",
             "acc_sp",
+            "acc_traffic",
+            "traffic_allowed_rate",
             "min_ade",
             "min_fde",
             "collision_rate",

@@ -57,6 +57,8 @@ pub const A_LAT_MAX: f64 = 4.0;
 const TAG_SCENE: u32 = 0x4452_5643;
 /// Philox tag of [`Scene::blind_futures`]' stream.
 const TAG_BLIND: u32 = 0x424c_4e44;
+/// Philox tag of [`Scene::yielding_futures`]' stream.
+const TAG_YIELDING: u32 = 0x5949_4c44;
 pub(super) const HALF: f64 = LANE_WIDTH / 2.0;
 /// Half the junction box (one lane each way).
 pub(super) const JBOX: f64 = LANE_WIDTH;
@@ -399,19 +401,49 @@ impl Scene {
     /// how often they do is the collision rate of a driver that asks for `mode` and ignores the
     /// traffic, the rate a model should beat.
     pub fn blind_futures(&self, mode: u32, n: usize, tries: usize, seed: u64) -> Vec<Vec<f32>> {
+        self.futures(mode, n, tries, PhiloxStream::new(seed, TAG_BLIND), &[])
+    }
+
+    /// Up to `n` futures of `mode` (its label, on the road, clear of every agent) by the
+    /// generator's driver yielding to this scene's agents, as a [`Traffic::Yield`] scene's
+    /// reference is drawn, from `tries` draws; none when the layout, v0 or the traffic rule the
+    /// mode out. Deterministic in `seed`.
+    ///
+    /// Whether one exists says whether the traffic allows the mode: a driver that yields asked
+    /// for a left turn behind a standing car may only be able to stop.
+    pub fn yielding_futures(&self, mode: u32, n: usize, tries: usize, seed: u64) -> Vec<Vec<f32>> {
+        self.futures(mode, n, tries, PhiloxStream::new(seed, TAG_YIELDING), &self.agents)
+    }
+
+    /// The generator's driver asked for `mode`, yielding to `traffic`: the futures of `tries`
+    /// draws from `rng` that carry the label and stay on the road (and, yielding, clear of the
+    /// agents), at most `n`.
+    fn futures(&self, mode: u32, n: usize, tries: usize, mut rng: PhiloxStream, traffic: &[Agent]) -> Vec<Vec<f32>> {
         let mut out = Vec::new();
-        let mut rng = PhiloxStream::new(seed, TAG_BLIND);
         for _ in 0..tries {
             if out.len() >= n || self.routes.is_empty() {
                 break;
             }
             let route = pick_route(&self.routes, &mut rng);
-            let x = drive(route, self.v0, SPEEDS[rng.index(3)], &[], &mut rng);
-            if label(&x, Some(self.v0)) == mode && on_road(&rollout(&x, self.v0), &self.area) {
+            let x = drive(route, self.v0, SPEEDS[rng.index(3)], traffic, &mut rng);
+            let states = rollout(&x, self.v0);
+            if label(&x, Some(self.v0)) == mode
+                && on_road(&states, &self.area)
+                && (traffic.is_empty() || !self.collides(&states))
+            {
                 out.push(x);
             }
         }
         out
+    }
+
+    /// True when the ego's box on the rolled-out `states` (steps `0..=80`) overlaps an agent's
+    /// box at the same step, some step `1..=80`.
+    pub fn collides(&self, states: &[State]) -> bool {
+        states.iter().enumerate().skip(1).any(|(t, s)| {
+            let ego = box_corners(s.p, s.theta, VEHICLE_LENGTH, VEHICLE_WIDTH);
+            self.agents.iter().any(|a| boxes_overlap(&ego, &a.corners(t)))
+        })
     }
 
     /// The ego's candidate routes, as a map's lane graph gives them: the centre lines that
