@@ -759,7 +759,10 @@ impl Task for Drive {
             }
             let open: Vec<bool> = allowed.range((pm.mode, 0)..(pm.mode + 1, 0)).map(|(_, &a)| a).collect();
             if !open.is_empty() {
-                e.insert("traffic_allowed_rate".into(), open.iter().filter(|&&a| a).count() as f64 / open.len() as f64);
+                e.insert(
+                    "traffic_allowed_rate".into(),
+                    open.iter().filter(|&&a| a).count() as f64 / open.len() as f64,
+                );
             }
             let within: Vec<usize> =
                 idx.iter().copied().filter(|&i| allowed.get(&(pm.mode, rows[i])) == Some(&true)).collect();

@@ -418,7 +418,14 @@ impl Scene {
     /// The generator's driver asked for `mode`, yielding to `traffic`: the futures of `tries`
     /// draws from `rng` that carry the label and stay on the road (and, yielding, clear of the
     /// agents), at most `n`.
-    fn futures(&self, mode: u32, n: usize, tries: usize, mut rng: PhiloxStream, traffic: &[Agent]) -> Vec<Vec<f32>> {
+    fn futures(
+        &self,
+        mode: u32,
+        n: usize,
+        tries: usize,
+        mut rng: PhiloxStream,
+        traffic: &[Agent],
+    ) -> Vec<Vec<f32>> {
         let mut out = Vec::new();
         for _ in 0..tries {
             if out.len() >= n || self.routes.is_empty() {
