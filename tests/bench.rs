@@ -275,6 +275,7 @@ fn readme_tables_are_the_stored_sweep_lines() {
         "drive-states-cg",
         "drive-yield-cg",
         "drive-states-yield-cg",
+        "drive-states-yield-cg-seed1",
     ]
     .map(|t| format!("docs/sweep-{t}.jsonl"));
     let papers = [1, 2, 3].map(|n| format!("docs/paper-table-{n}.jsonl"));
