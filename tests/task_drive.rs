@@ -736,14 +736,7 @@ fn the_blind_driver_drives_the_asked_mode_on_the_road_and_ignores_the_agents() {
 fn the_blind_collision_rate_is_the_blind_driver_s_hits_per_asked_mode() {
     let p = Drive::new();
     let d = p.generate(120, 3).unwrap();
-    let (mut x, mut req, mut rows) = (Vec::new(), Vec::new(), Vec::new());
-    for r in 0..d.len() {
-        for m in p.scene_modes(&d, r) {
-            x.extend_from_slice(d.row(r));
-            req.push(m);
-            rows.push(r);
-        }
-    }
+    let (x, req, rows) = every_scene_mode(&p, &d);
     let m = p.evaluate(&Samples { x: &x, requested: &req, scenes: Some(&rows) }, &d).unwrap();
     let still = vec![0f32; x.len()];
     let s = p.evaluate(&Samples { x: &still, requested: &req, scenes: Some(&rows) }, &d).unwrap();
@@ -776,6 +769,20 @@ fn the_blind_collision_rate_is_the_blind_driver_s_hits_per_asked_mode() {
         some |= want > 0.0;
     }
     assert!(some, "no mode's blind driver hit anything: {m}");
+}
+
+/// Every mode each row's scene admits, each answered by the row's own future: the samples,
+/// their requested modes and their scene rows.
+fn every_scene_mode(t: &dyn Task, d: &Dataset) -> (Vec<f32>, Vec<u32>, Vec<usize>) {
+    let (mut x, mut req, mut rows) = (Vec::new(), Vec::new(), Vec::new());
+    for r in 0..d.len() {
+        for m in t.scene_modes(d, r) {
+            x.extend_from_slice(d.row(r));
+            req.push(m);
+            rows.push(r);
+        }
+    }
+    (x, req, rows)
 }
 
 /// Distance from `p` to the polyline `line`.
@@ -947,14 +954,7 @@ fn acc_traffic_counts_only_the_requests_a_yielding_driver_can_realise() {
     assert_eq!((own.extra["traffic_allowed_rate"], own.extra["acc_traffic"]), (1.0, 1.0), "{own}");
 
     // every mode the layout admits, answered by the row's own future: right only where asked
-    let (mut x, mut req, mut at) = (Vec::new(), Vec::new(), Vec::new());
-    for r in 0..d.len() {
-        for m in t.scene_modes(&d, r) {
-            x.extend_from_slice(d.row(r));
-            req.push(m);
-            at.push(r);
-        }
-    }
+    let (x, req, at) = every_scene_mode(t.as_ref(), &d);
     let m = t.evaluate(&Samples { x: &x, requested: &req, scenes: Some(&at) }, &d).unwrap();
     let mut forbidden = 0;
     for pm in m.per_mode.iter().filter(|pm| pm.count > 0) {
