@@ -358,8 +358,7 @@ pub const BLIND_TRIES: usize = 128;
 /// The fraction of [`Scene::blind_futures`] of `mode` in the scene of held-out row `row` that
 /// hit an agent (`None` when the generator's driver reaches no future of that mode there).
 fn blind_collision_rate(scene: &Scene, data: &Dataset, row: usize, mode: u32) -> Option<f64> {
-    let seed = data.row_context(row).extra("scene_seed").and_then(seed_from_f32)?;
-    let futures = scene.blind_futures(mode, BLIND_FUTURES, BLIND_TRIES, seed ^ (u64::from(mode) << 56));
+    let futures = scene.blind_futures(mode, BLIND_FUTURES, BLIND_TRIES, request_seed(data, row, mode)?);
     let hits = futures.iter().filter(|x| scene.collides(&rollout(x, scene.v0))).count();
     (!futures.is_empty()).then(|| hits as f64 / futures.len() as f64)
 }
@@ -369,8 +368,14 @@ fn blind_collision_rate(scene: &Scene, data: &Dataset, row: usize, mode: u32) ->
 /// draws) carries its label, stays on the road and clear of every agent (`None` without the
 /// row's scene seed).
 fn traffic_allows(scene: &Scene, data: &Dataset, row: usize, mode: u32) -> Option<bool> {
+    Some(!scene.yielding_futures(mode, 1, BLIND_TRIES, request_seed(data, row, mode)?).is_empty())
+}
+
+/// The seed of the driver's futures asked for `mode` in the scene of held-out row `row`: the
+/// row's scene seed with the mode in its top byte (`None` without the scene seed).
+fn request_seed(data: &Dataset, row: usize, mode: u32) -> Option<u64> {
     let seed = data.row_context(row).extra("scene_seed").and_then(seed_from_f32)?;
-    Some(!scene.yielding_futures(mode, 1, BLIND_TRIES, seed ^ (u64::from(mode) << 56)).is_empty())
+    Some(seed ^ (u64::from(mode) << 56))
 }
 
 /// The reference positions `[160]` (steps 1..=80, f32) of controls from `v0`.
