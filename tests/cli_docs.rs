@@ -136,6 +136,7 @@ fn every_flag_named_in_readme_exists_in_the_matching_help() {
             "--release",
             "--check",
             "--all-targets",
+            "--workspace",
             "--example",
             "--bench",
         ]
