@@ -188,6 +188,7 @@ fn main() {
             let job = Job {
                 plan: &plan,
                 prior: &prior,
+                start_shift: 1.0,
                 seed: 7,
                 clip_x0: None,
                 cfg_scale: None,

@@ -1,4 +1,4 @@
-// The prior draw x_T = mu_L + sigma_L z (Philox stream 0) and the fused reverse move of
+// The chain's first state x = start_shift mu_L + sigma_L z (Philox stream 0; start_shift = 1 at T) and the fused reverse move of
 // src/process.rs `reverse_step`: x_s = a_x0 xhat0 + a_xt x_t + a_mu mu_L + noise sigma_L z
 // (noise skipped when 0), with the optional xhat0 clamp (SPEC §1.3), after the optional
 // conversion of a noise or velocity output to xhat0 = c_x x_t + c_mu mu_L + c_f sigma_L f
@@ -26,7 +26,8 @@ struct ReverseParams {
     convert: u32,
     // 1: a multistep solver's move also reads the previous xhat0 (prev) and stores its own there
     multistep: u32,
-    _pad0: u32,
+    // the prior draw's fraction of mu_L (the chain's first step's m_t / mu_L; 1 at t = T)
+    start_shift: f32,
 }
 
 const COEFFS: u32 = 8u;
@@ -53,7 +54,9 @@ fn prior_draw(@builtin(global_invocation_id) gid: vec3<u32>) {
     for (var j = 0u; j < 4u; j = j + 1u) {
         let c = q * 4u + j;
         if (c < p.dim) {
-            x[r * p.dim + c] = prior[mode * p.dim + c] + sigma * z[j];
+            // exactly the mean when the chain starts at T, whatever the compiler contracts
+            let mu = select(p.start_shift * prior[mode * p.dim + c], prior[mode * p.dim + c], p.start_shift == 1.0);
+            x[r * p.dim + c] = mu + sigma * z[j];
         }
     }
 }

@@ -437,7 +437,10 @@ def sample(net, ops, meta, tensors, n, steps, seed, mode, noise, spacing="traili
     else:
         ops.seed(seed)
         z = ops.randn((n, D))
-    x = mu + sigma * z
+    # the chain's first state is the coupled marginal at its first step: m_t mu + sigma z
+    # (exactly mu + sigma z when that step is T)
+    start = moves[0][7] if moves else 1.0
+    x = (mu if start == 1.0 else start * mu) + sigma * z
     for i, (t, a_x0, a_xt, a_mu, nz, a_t, s_t, m_frac) in enumerate(moves):
         f = net.forward(x, net.step_tables(t))
         if pred == "x0":

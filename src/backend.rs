@@ -32,6 +32,10 @@ pub struct Job<'a> {
     pub plan: &'a [StepCoeffs],
     /// The components trajectories start from and are shifted by (the unimodal method passes N(0, I)).
     pub prior: &'a PriorTable,
+    /// The chain's first state is `x = start_shift mu_L + sigma_L z` (docs/method.md, "The
+    /// chain's first state"): the shift fraction `m_t / mu_L = eta_t / eta_T` at the plan's first
+    /// step, 1 when that step is T (trailing and linspace spacing), below 1 under `leading`.
+    pub start_shift: f32,
     /// The request's seed: Philox key `[seed_lo, seed_hi]` (SPEC §1.8).
     pub seed: u64,
     /// Clamp `xhat_0` to `[-v, v]` in normalised space (SPEC §1.3, off by default).

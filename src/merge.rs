@@ -14,13 +14,10 @@ use serde_json::Value;
 
 use crate::error::{Error, Result};
 use crate::output::read::{IndexRange, OutputFile};
-use crate::output::{sidecar, Metadata, OutputFormat, SampleWriter};
+use crate::output::{request_identity, sidecar, Metadata, OutputFormat, SampleWriter};
 
 /// Bytes of rows copied per step.
 const STEP_BYTES: usize = 4 << 20;
-
-/// The metadata keys that only name local paths; shards may differ in them.
-const PATH_KEYS: [&str; 2] = ["model", "context"];
 
 /// The shard list of the command line: files as given, every output in a directory (its
 /// `.safetensors`, and each `.npy` with a `.meta.json` beside it; hidden files and `out`
@@ -87,19 +84,6 @@ fn same_file(a: &Path, b: &Path) -> bool {
     }
 }
 
-/// What must agree between shards of one request: the metadata without its paths and index
-/// range, and the request without its `shard`.
-pub fn identity(meta: &Metadata) -> Value {
-    let mut m = meta.clone();
-    for k in PATH_KEYS.iter().chain(&["index"]) {
-        m.remove(*k);
-    }
-    if let Some(Value::Object(r)) = m.get_mut("request") {
-        r.remove("shard");
-    }
-    serde_json::to_value(m).unwrap_or(Value::Null)
-}
-
 /// The first place `a` and `b` differ, as `key.subkey: A vs B`.
 fn difference(a: &Value, b: &Value, at: &str) -> Option<String> {
     match (a, b) {
@@ -149,9 +133,9 @@ impl Merge {
             shards.push((f, r));
         }
         let (first, r0) = &shards[0];
-        let id0 = identity(&first.metadata);
+        let id0 = request_identity(&first.metadata);
         for (f, r) in &shards[1..] {
-            if let Some(diff) = difference(&id0, &identity(&f.metadata), "") {
+            if let Some(diff) = difference(&id0, &request_identity(&f.metadata), "") {
                 return Err(Error::data(format!(
                     "{} and {} come from different requests ({diff}); a merge takes the shards of one request",
                     first.path.display(),
@@ -279,12 +263,12 @@ mod tests {
                 ("request".into(), json!({"seed": seed, "shard": shard, "steps": 50})),
             ])
         };
-        let a = identity(&m(1, json!([0, 2]), "a.safetensors"));
-        assert_eq!(a, identity(&m(1, json!([1, 2]), "/elsewhere/b.safetensors")));
-        let b = identity(&m(2, json!([1, 2]), "a.safetensors"));
+        let a = request_identity(&m(1, json!([0, 2]), "a.safetensors"));
+        assert_eq!(a, request_identity(&m(1, json!([1, 2]), "/elsewhere/b.safetensors")));
+        let b = request_identity(&m(2, json!([1, 2]), "a.safetensors"));
         assert_eq!(difference(&a, &b, "").unwrap(), "request.seed: 1 vs 2");
         let mut c = m(1, json!([1, 2]), "a");
         c.insert("engine".into(), json!("gpu f16"));
-        assert_eq!(difference(&a, &identity(&c), "").unwrap(), "engine: null vs \"gpu f16\"");
+        assert_eq!(difference(&a, &request_identity(&c), "").unwrap(), "engine: null vs \"gpu f16\"");
     }
 }

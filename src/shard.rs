@@ -97,6 +97,35 @@ fn explicit_count(flag: Option<usize>, var: Option<u64>) -> Result<Option<usize>
     }
 }
 
+/// A lone Slurm array task whose id is past the first (`sbatch --array=3 job.sh`, the usual way
+/// to resubmit one failed task) with no explicit count and no `DMC_SHARD`: Slurm tells it that
+/// its array has one task, so [`from_env`] makes it shard 0/1, which is almost never what the
+/// user meant. Returns the task id; the caller adopts the shard of the resumable state beside
+/// the output, or refuses ([`lone_task_error`]).
+pub fn lone_slurm_task(env: &dyn Fn(&str) -> Option<String>, count: Option<usize>) -> Option<u64> {
+    let number = |name: &str| env(name).and_then(|v| v.trim().parse::<u64>().ok());
+    let set = |name: &str| env(name).is_some_and(|v| !v.trim().is_empty());
+    if count.is_some() || set("DMC_SHARD_COUNT") || set("DMC_SHARD") {
+        return None;
+    }
+    let id = number("SLURM_ARRAY_TASK_ID").filter(|&id| id > 0)?;
+    let lone = match number("SLURM_ARRAY_TASK_COUNT") {
+        Some(n) => n == 1,
+        None => number("SLURM_ARRAY_TASK_MIN") == Some(id) && number("SLURM_ARRAY_TASK_MAX") == Some(id),
+    };
+    lone.then_some(id)
+}
+
+/// The refusal for a [`lone_slurm_task`] with no resumable state to say which shard it is.
+pub fn lone_task_error(id: u64) -> Error {
+    Error::invalid(format!(
+        "--shard auto: SLURM_ARRAY_TASK_ID={id} is the only task of its array (a resubmitted task?), \
+         so its shard is ambiguous and no resumable state beside the output says which it is: give \
+         the original array's task count with --shard-count N or DMC_SHARD_COUNT (tasks numbered \
+         from 0), or --shard I/N"
+    ))
+}
+
 /// A Slurm array task's shard: its id relative to the array's first id and step, out of the
 /// array's task count; with an explicit count, the id itself.
 fn slurm(
@@ -249,6 +278,37 @@ mod tests {
         let mut past = ARRAY_0_3;
         past[0].1 = "3";
         err(&past[..1], Some(3), &["= 3", "shard count 3"]);
+    }
+
+    #[test]
+    fn a_lone_task_past_the_first_is_told_apart() {
+        let lone = |vars: &[(&str, &str)], count: Option<usize>| {
+            let map: BTreeMap<String, String> =
+                vars.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect();
+            lone_slurm_task(&|k| map.get(k).cloned(), count)
+        };
+        let resubmitted = [
+            ("SLURM_ARRAY_TASK_ID", "2"),
+            ("SLURM_ARRAY_TASK_COUNT", "1"),
+            ("SLURM_ARRAY_TASK_MIN", "2"),
+            ("SLURM_ARRAY_TASK_MAX", "2"),
+        ];
+        assert_eq!(lone(&resubmitted, None), Some(2));
+        assert_eq!(lone(&[resubmitted[0], resubmitted[2], resubmitted[3]], None), Some(2), "MIN = MAX = id");
+        // an explicit count or shard decides; task 0 of one task and a real array are plain
+        assert_eq!(lone(&resubmitted, Some(4)), None);
+        let mut env = resubmitted.to_vec();
+        env.push(("DMC_SHARD_COUNT", "4"));
+        assert_eq!(lone(&env, None), None);
+        env[4] = ("DMC_SHARD", "2/4");
+        assert_eq!(lone(&env, None), None);
+        assert_eq!(lone(&[("SLURM_ARRAY_TASK_ID", "0"), ("SLURM_ARRAY_TASK_COUNT", "1")], None), None);
+        assert_eq!(lone(&ARRAY_0_3, None), None);
+        let msg = lone_task_error(2).to_string();
+        assert!(
+            msg.contains("SLURM_ARRAY_TASK_ID=2") && msg.contains("--shard-count") && !msg.contains('\n'),
+            "{msg}"
+        );
     }
 
     #[test]

@@ -268,3 +268,87 @@ fn coupled_with_a_standard_prior_is_the_unimodal_path_bitwise() {
         }
     }
 }
+
+/// Whole coupled runs (mode means of norm ~2, sigma 0.7) through dmc's batched sampler against
+/// diffusers' DDPM, DDIM and DPM-Solver++ schedulers run in y-space on the same exact denoiser
+/// and the same Philox normals (`tests/fixtures/coupled_runs_reference.json`, written by
+/// `scripts/diffusers_coupled_reference.py`): every spacing, S in {5, 10, 20}, so `leading`
+/// runs start below T and test the chain's first state (docs/method.md).
+#[test]
+fn coupled_runs_equal_diffusers_at_every_spacing() {
+    use dmc::analytic::{AnalyticNet, GaussianModes};
+    use dmc::prior::Prior;
+    use dmc::sampler::{CpuBackend, ModelSpec, Modes, Request};
+    let text = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/coupled_runs_reference.json"
+    ))
+    .expect("the diffusers coupled fixture");
+    let f: Value = serde_json::from_str(&text).unwrap();
+    let rows = |v: &Value| -> Vec<Vec<f64>> { v.as_array().unwrap().iter().map(floats).collect() };
+    let schedule = sched();
+    let data = GaussianModes {
+        means: rows(&f["data_means"]),
+        stds: floats(&f["data_stds"]),
+        weights: floats(&f["weights"]),
+    };
+    let prior = Prior {
+        means: rows(&f["prior_means"]),
+        sigmas: floats(&f["prior_sigmas"]),
+        weights: vec![1.0 / 3.0; 3],
+    };
+    let spec = ModelSpec::new(schedule.clone(), &prior);
+    let want_modes: Vec<i64> = f["modes"].as_array().unwrap().iter().map(|v| v.as_i64().unwrap()).collect();
+    let mut checked = 0;
+    let mut below_t = 0;
+    for run in f["runs"].as_array().unwrap() {
+        let sampler = match run["sampler"].as_str().unwrap() {
+            "ddpm" => SamplerKind::Ddpm,
+            "ddim" => SamplerKind::Ddim,
+            "dpm++2m" => SamplerKind::DpmPp2m,
+            "dpm++2m-sde" => SamplerKind::DpmPp2mSde,
+            s => panic!("sampler {s}"),
+        };
+        let (sp, n) = (spacing(run["spacing"].as_str().unwrap()), run["steps"].as_u64().unwrap() as usize);
+        let what = format!("{sampler:?} eta {} {sp:?} S {n}", run["eta_ddim"]);
+        let ts: Vec<usize> = run["timesteps_1based"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_u64().unwrap() as usize)
+            .collect();
+        let ours = match sampler {
+            SamplerKind::DpmPp2m | SamplerKind::DpmPp2mSde => schedule.solver_timesteps(n, sp),
+            _ => schedule.timesteps(n, sp),
+        };
+        assert_eq!(ours.unwrap(), ts, "{what}: timesteps");
+        below_t += (ts[0] < 1000) as usize;
+        let net = AnalyticNet { data: data.clone(), schedule: schedule.clone(), prior: prior.clone() };
+        let mut backend = CpuBackend::new(net, Some(2)).unwrap();
+        let mut req = Request::new(Modes::Counts(vec![0, 3, 3]));
+        req.sampler = sampler;
+        req.steps = Some(n);
+        req.spacing = sp;
+        req.eta_ddim = run["eta_ddim"].as_f64().unwrap();
+        req.seed = f["seed"].as_u64().unwrap();
+        let (mut got, mut modes) = (Vec::new(), Vec::new());
+        dmc::sampler::Sampler::new(&spec, &mut backend)
+            .run(
+                &req,
+                &mut |b| {
+                    got.extend_from_slice(b.samples);
+                    modes.extend_from_slice(b.modes);
+                    Ok(())
+                },
+                &mut |_| {},
+            )
+            .unwrap();
+        assert_eq!(modes, want_modes, "{what}: the trajectories' modes");
+        let want: Vec<f64> = rows(&run["x_0"]).concat();
+        let e = dmc::testing::rel_err(&got, &want);
+        // f32 chains on both sides (1.1e-6 seen); a first state off by (1 - m_tau) mu_L is 6e-3
+        assert!(e <= 1e-5, "{what}: relative error {e} against diffusers");
+        checked += 1;
+    }
+    assert!(checked >= 39 && below_t >= 12, "{checked} runs, {below_t} starting below T");
+}

@@ -260,6 +260,7 @@ fn run_all(
         let job = Job {
             plan: &pl,
             prior: &pr,
+            start_shift: 1.0,
             seed: 0x5eed + ci as u64,
             clip_x0: c.clip,
             cfg_scale: c.cfg,

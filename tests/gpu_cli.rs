@@ -102,7 +102,12 @@ fn same_request_on_gpu_and_cpu() {
         [("mlp.safetensors", vec![]), ("tf.safetensors", vec!["--context", "scenes.safetensors"])]
     {
         for method in ["coupled", "unimodal"] {
-            for sampler in [["--sampler", "ddpm", "--steps", "12"], ["--sampler", "ddim", "--steps", "8"]] {
+            // leading spacing: the chain starts below T, at m_tau mu_L + sigma_L z (docs/method.md)
+            for sampler in [
+                &["--sampler", "ddpm", "--steps", "12"][..],
+                &["--sampler", "ddim", "--steps", "8"],
+                &["--sampler", "dpm++2m", "--steps", "5", "--spacing", "leading"],
+            ] {
                 let run = |backend: &str| {
                     let out = format!("{backend}.safetensors");
                     let mut a = vec![
@@ -122,7 +127,7 @@ fn same_request_on_gpu_and_cpu() {
                         "-o",
                         &out,
                     ];
-                    a.extend_from_slice(&sampler);
+                    a.extend_from_slice(sampler);
                     a.extend_from_slice(&extra);
                     let (code, _, err) = dmc(&a, p, &[]);
                     assert_eq!(code, 0, "{model} {method} {sampler:?} {backend}: {err}");

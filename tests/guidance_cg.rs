@@ -265,6 +265,7 @@ fn the_engine_adds_eta_times_the_move_variance_times_the_gradient() {
         let job = Job {
             plan,
             prior: &prior,
+            start_shift: 1.0,
             seed: 99,
             clip_x0: None,
             cfg_scale: None,

@@ -423,6 +423,7 @@ fn guidance_against_finite_differences(pred: Prediction, correct: bool) {
         let job = Job {
             plan,
             prior: &prior,
+            start_shift: 1.0,
             seed: 99,
             clip_x0: None,
             cfg_scale: None,

@@ -231,3 +231,124 @@ fn killed_runs_resume_to_the_same_bytes() {
     let (code, _, err) = run(&job("32", "32", "0"), &["-q"], p);
     assert_eq!((code, err.as_str()), (0, ""));
 }
+
+// ---------- another shard's state ----------
+
+fn shard_meta(shard: Option<(usize, usize)>, start: usize, end: usize) -> Metadata {
+    Metadata::from([
+        ("seed".to_string(), json!(1)),
+        ("request".to_string(), json!({"steps": 5, "shard": shard})),
+        ("index".to_string(), json!({"start": start, "end": end, "total": 40})),
+    ])
+}
+
+#[test]
+fn another_shards_state_of_the_same_request_is_refused_not_discarded() {
+    let d = 2;
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("x.safetensors");
+    let fmt = OutputFormat::Safetensors;
+    let (mut w, _) =
+        SampleWriter::resume_or_create(&path, fmt, 10, d, shard_meta(Some((1, 4)), 10, 20)).unwrap();
+    write_chunks(&mut w, 0..1, 5, d);
+    drop(w);
+    // the same request as shard 0/1: refused, naming both shards and the fix; nothing lost
+    let whole = shard_meta(None, 0, 40);
+    assert_eq!(SampleWriter::resumable_shard(&path, &whole), Some((1, 4)));
+    let e = SampleWriter::resume_or_create(&path, fmt, 40, d, whole).err().unwrap();
+    let msg = e.to_string();
+    assert_eq!(e.exit_code(), 2, "{msg}");
+    assert!(!msg.contains('\n'), "{msg}");
+    for needle in ["shard 1/4 of this request", "this run is shard 0/1", "--shard 1/4", "--shard-count 4"] {
+        assert!(msg.contains(needle), "{msg:?} does not say {needle:?}");
+    }
+    let (_, r) = SampleWriter::resume_or_create(&path, fmt, 10, d, shard_meta(Some((1, 4)), 10, 20)).unwrap();
+    assert_eq!((r.rows, r.discarded), (5, None), "shard 1/4 resumes where it stopped");
+    // another request is not this one's business: its state is replaced, as before
+    let mut other = shard_meta(Some((1, 4)), 10, 20);
+    other.insert("seed".into(), json!(2));
+    assert_eq!(SampleWriter::resumable_shard(&path, &other), None);
+}
+
+/// A 1-task Slurm array with a task id past 0 (`sbatch --array=1 job.sh`, a resubmitted task).
+const LONE_TASK: [(&str, &str); 4] = [
+    ("SLURM_ARRAY_TASK_ID", "1"),
+    ("SLURM_ARRAY_TASK_COUNT", "1"),
+    ("SLURM_ARRAY_TASK_MIN", "1"),
+    ("SLURM_ARRAY_TASK_MAX", "1"),
+];
+
+#[test]
+fn a_resubmitted_slurm_task_resumes_its_shard_or_refuses() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path();
+    let args = |out: &str, shard: &str| -> Vec<String> {
+        [
+            "sample",
+            "-n",
+            "16384",
+            "--steps",
+            "100",
+            "--batch-size",
+            "32",
+            "--threads",
+            "1",
+            "--backend",
+            "cpu",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .chain([
+            "--shard".into(),
+            shard.into(),
+            "-o".into(),
+            out.into(),
+            "--progress-every".into(),
+            "0.2".into(),
+        ])
+        .collect()
+    };
+    let (code, _, err) = run(&args("ref.safetensors", "1/4"), &[], p);
+    assert_eq!(code, 0, "{err}");
+    // shard 1/4 killed mid-run leaves its state beside out.safetensors
+    let child = Command::new(env!("CARGO_BIN_EXE_dmc"))
+        .args(args("out.safetensors", "1/4"))
+        .current_dir(p)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let (code, _) = interrupt(child, p, 2, "-KILL");
+    assert_eq!(code, None);
+    let before = journaled(p);
+    // another shard of the same request onto that output: refused, one line, the state kept
+    let (code, _, err) = run(&args("out.safetensors", "0/1"), &[], p);
+    assert_eq!(code, 2, "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(err.contains("shard 1/4 of this request") && err.contains("this run is shard 0/1"), "{err}");
+    assert!(journaled(p) >= before && !p.join("out.safetensors").exists());
+    // the lone task with no state beside its output: ambiguous, refused before anything is made
+    let all = args("fresh.safetensors", "auto");
+    let all: Vec<&str> = all.iter().map(String::as_str).collect();
+    let (code, _, err) = cli_common::dmc_env(&all, p, &LONE_TASK);
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("SLURM_ARRAY_TASK_ID=1")
+            && err.contains("--shard-count")
+            && err.contains("DMC_SHARD_COUNT"),
+        "{err}"
+    );
+    assert!(!names(p).iter().any(|n| n.contains("fresh")), "{:?}", names(p));
+    // the lone task beside shard 1/4's state: takes shard 1/4, says so, resumes, equals the reference
+    let all = args("out.safetensors", "auto");
+    let all: Vec<&str> = all.iter().map(String::as_str).collect();
+    let (code, _, err) = cli_common::dmc_env(&all, p, &LONE_TASK);
+    assert_eq!(code, 0, "{err}");
+    assert!(err.contains("is the only task of its array; resuming shard 1/4"), "{err}");
+    assert!(err.contains("resuming after trajectory"), "{err}");
+    assert!(
+        std::fs::read(p.join("out.safetensors")).unwrap()
+            == std::fs::read(p.join("ref.safetensors")).unwrap(),
+        "the resumed shard differs from an uninterrupted run of shard 1/4"
+    );
+}

@@ -2,8 +2,9 @@
 //! `munged`, `slurmctld` and `slurmd` itself with a generated `slurm.conf` in a temporary
 //! directory, submits `scripts/slurm-array.sbatch` (the file docs/cluster.md documents) as a
 //! 4-task array with `--shard auto`, preempts one task mid-run (`scontrol requeue`: Slurm's
-//! SIGTERM), kills another one's process outright (SIGKILL, as when a node is lost) and requeues
-//! it, lets both run again, merges the shards with `dmc merge` and compares the result with one
+//! SIGTERM), kills another one's process outright (SIGKILL, as when a node is lost) and
+//! resubmits it the usual way (`sbatch --array=2`, which Slurm reports as a 1-task array: dmc
+//! takes shard 2/4 from the state the killed run left), lets both run again, merges the shards with `dmc merge` and compares the result with one
 //! unsharded run: the same file, byte for byte. The daemons are stopped at the end, also when the
 //! test fails. Without Slurm installed it skips, saying why (under CI that is a failure).
 
@@ -28,13 +29,17 @@ struct Cluster {
     dir: PathBuf,
     conf: PathBuf,
     daemons: Vec<(&'static str, Child)>,
-    job: Option<String>,
+    jobs: Vec<String>,
 }
 
 impl Cluster {
     fn start(dir: &Path) -> Cluster {
-        let mut c =
-            Cluster { dir: dir.to_path_buf(), conf: dir.join("slurm.conf"), daemons: Vec::new(), job: None };
+        let mut c = Cluster {
+            dir: dir.to_path_buf(),
+            conf: dir.join("slurm.conf"),
+            daemons: Vec::new(),
+            jobs: Vec::new(),
+        };
         for sub in ["munge", "sock", "state", "spool", "log"] {
             std::fs::create_dir_all(dir.join(sub)).unwrap();
         }
@@ -149,7 +154,7 @@ impl Cluster {
 
 impl Drop for Cluster {
     fn drop(&mut self) {
-        if let Some(job) = &self.job {
+        for job in &self.jobs {
             self.slurm("scancel", &[job]);
         }
         for (_, child) in self.daemons.iter_mut().rev() {
@@ -218,19 +223,25 @@ fn a_slurm_array_with_a_preempted_and_a_killed_task_merges_to_the_unsharded_run(
 
     eprintln!("[{:?}] reference", t0.elapsed());
     let shards = p.join("shards");
-    let out = Command::new("sbatch")
-        .args(["--parsable", "--cpus-per-task=1"])
-        .arg(&script)
-        .env("SLURM_CONF", &cluster.conf)
-        .env("DMC", dmc)
-        .env("DMC_OUT", &shards)
-        .env("DMC_ARGS", REQUEST)
-        .current_dir(p)
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "sbatch: {}\n{}", String::from_utf8_lossy(&out.stderr), cluster.logs());
-    let job = String::from_utf8(out.stdout).unwrap().trim().to_string();
-    cluster.job = Some(job.clone());
+    let submit = |cluster: &mut Cluster, extra: &[&str]| {
+        let out = Command::new("sbatch")
+            .args(["--parsable", "--cpus-per-task=1"])
+            .args(extra)
+            .arg(&script)
+            .env("SLURM_CONF", &cluster.conf)
+            .env("DMC", dmc)
+            .env("DMC_OUT", &shards)
+            .env("DMC_ARGS", REQUEST)
+            .current_dir(p)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "sbatch: {}\n{}", String::from_utf8_lossy(&out.stderr), cluster.logs());
+        let job = String::from_utf8(out.stdout).unwrap().trim().to_string();
+        cluster.jobs.push(job.clone());
+        job
+    };
+    let job = submit(&mut cluster, &[]);
+    let mut resubmitted = None;
     let shard = |i: usize| shards.join(format!("shard-{i}.safetensors"));
     let task = |i: usize| format!("{job}_{i}");
 
@@ -244,21 +255,34 @@ fn a_slurm_array_with_a_preempted_and_a_killed_task_merges_to_the_unsharded_run(
             let pid = writer_pid(&shard(i)).expect("the dmc process of task 2");
             assert!(Command::new("kill").args(["-KILL", &pid.to_string()]).status().unwrap().success());
             cluster.wait_for(&format!("task {i} to fail"), || cluster.state(&task(i)) == "FAILED");
-            cluster.slurm("scontrol", &["requeue", &task(i)]);
+            // resubmitted the way Slurm users do it: a new 1-task array of the dead task, which
+            // Slurm describes as task 2 of a 1-task array; it must resume shard 2/4 from the
+            // state the killed run left, not compute another shard
+            let again = submit(&mut cluster, &[&format!("--array={i}")]);
+            resubmitted = Some(format!("{again}_{i}"));
         }
         eprintln!("[{:?}] {i} {how}", t0.elapsed());
-        // a requeued job waits (BeginTime); let it start again now
-        cluster.wait_for(&format!("task {i} to be requeued"), || cluster.state(&task(i)) == "PENDING");
-        cluster.slurm("scontrol", &["update", &format!("JobId={}", task(i)), "StartTime=now"]);
+        if how == "requeue" {
+            // a requeued job waits (BeginTime); let it start again now
+            cluster.wait_for(&format!("task {i} to be requeued"), || cluster.state(&task(i)) == "PENDING");
+            cluster.slurm("scontrol", &["update", &format!("JobId={}", task(i)), "StartTime=now"]);
+        }
     }
-    cluster.wait_for("every task to complete", || (0..4).all(|i| cluster.state(&task(i)) == "COMPLETED"));
+    let again = resubmitted.unwrap();
+    let done = [task(0), task(1), again.clone(), task(3)];
+    cluster.wait_for("every task to complete", || done.iter().all(|t| cluster.state(t) == "COMPLETED"));
     eprintln!("[{:?}] all done", t0.elapsed());
-    for (i, signal_line) in [(1, true), (2, false)] {
-        let log = std::fs::read_to_string(p.join(format!("dmc-{job}_{i}.log"))).unwrap();
+    for (i, run, signal_line) in [(1, &done[1], true), (2, &done[2], false)] {
+        let log = std::fs::read_to_string(p.join(format!("dmc-{run}.log"))).unwrap();
         assert!(log.contains("resuming after trajectory"), "task {i} did not resume:\n{log}");
         assert_eq!(log.contains("interrupted by signal 15"), signal_line, "task {i}:\n{log}");
         assert!(log.contains("progress: "), "task {i} logged no progress:\n{log}");
     }
+    let log = std::fs::read_to_string(p.join(format!("dmc-{}.log", done[2]))).unwrap();
+    assert!(
+        log.contains("SLURM_ARRAY_TASK_ID=2 is the only task of its array; resuming shard 2/4"),
+        "the resubmitted task did not take its shard from the resumable state:\n{log}"
+    );
 
     let o = Command::new(dmc)
         .args(["merge", "-o", "merged.safetensors"])

@@ -5,7 +5,7 @@ use dmc::backend::Backend;
 use dmc::guidance::TaskSurrogate;
 use dmc::model::ModelFile;
 use dmc::options::{load_model, EngineFlags, PrecisionArg, SampleFlags};
-use dmc::output::OutputFormat;
+use dmc::output::{OutputFormat, SampleWriter};
 use dmc::sampler::{ModelSpec, Sampler};
 use dmc::{Error, Result};
 use serde_json::json;
@@ -77,8 +77,14 @@ pub fn run(a: Args) -> Result<()> {
     let model = &loaded.model;
     let mut req = a.request.request(model)?;
     a.log.check()?;
-    let shard = resolve_shard(&a)?;
+    let mut shard = resolve_shard(&a)?;
     req.shard = shard.as_ref().map(|(s, _)| *s);
+    let env = |k: &str| std::env::var(k).ok();
+    let lone_task = a
+        .shard
+        .as_deref()
+        .filter(|s| *s == "auto")
+        .and_then(|_| dmc::shard::lone_slurm_task(&env, a.shard_count));
     // the scene file's hash goes in the metadata, so shards of different scenes never merge
     let context_hash = match &a.request.context {
         Some(p) => Some(format!("sha256:{:x}", Sha256::digest(dmc::limits::read_safetensors(p)?))),
@@ -86,7 +92,7 @@ pub fn run(a: Args) -> Result<()> {
     };
     let spec = ModelSpec::from_model(model)?;
     // check the whole request before creating anything
-    let lay = dmc::sampler::validate(&spec, &req)?;
+    let mut lay = dmc::sampler::validate(&spec, &req)?;
     let format = OutputFormat::from_path(&a.output)?;
     let classifier_task = a.request.classifier_task(model)?;
     let classifier = classifier_task.as_deref().map(TaskSurrogate::new);
@@ -98,15 +104,40 @@ pub fn run(a: Args) -> Result<()> {
         (false, PrecisionArg::F16) => "gpu f16".into(),
         (false, _) => "gpu f32".into(),
     };
-    let meta = sample_out::metadata(&sample_out::Described {
-        model_name: &model_name,
-        model_hash: &loaded.hash,
-        label_names: &model.meta.label_names,
-        req: &req,
-        lay: &lay,
-        engine: &engine,
-        context: a.request.context.as_deref().zip(context_hash.as_deref()),
-    });
+    let describe = |req: &dmc::sampler::Request, lay: &dmc::sampler::Layout| {
+        sample_out::metadata(&sample_out::Described {
+            model_name: &model_name,
+            model_hash: &loaded.hash,
+            label_names: &model.meta.label_names,
+            req,
+            lay,
+            engine: &engine,
+            context: a.request.context.as_deref().zip(context_hash.as_deref()),
+        })
+    };
+    let mut meta = describe(&req, &lay);
+    // a lone task of a Slurm array (a resubmitted one) takes the shard of the resumable state
+    // its killed run left beside the output, or says that its shard is ambiguous
+    if let Some(id) = lone_task {
+        let found = (!a.no_resume).then(|| SampleWriter::resumable_shard(&a.output, &meta)).flatten();
+        let s = found.ok_or_else(|| dmc::shard::lone_task_error(id))?;
+        if req.shard != Some(s) {
+            a.log.info(format!(
+                "--shard auto: SLURM_ARRAY_TASK_ID={id} is the only task of its array; resuming shard {}/{} \
+                 from the resumable state beside {}",
+                s.0,
+                s.1,
+                a.output.display()
+            ));
+            req.shard = Some(s);
+            lay = dmc::sampler::validate(&spec, &req)?;
+            meta = describe(&req, &lay);
+            shard = Some((
+                s,
+                format!("the resumable state beside {} (SLURM_ARRAY_TASK_ID={id})", a.output.display()),
+            ));
+        }
+    }
     let out = sample_out::Output {
         path: &a.output,
         format,

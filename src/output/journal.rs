@@ -1,13 +1,15 @@
 //! The journal of a resumable output: `.{name}.journal` beside it, a text file of
 //!
 //! ```text
-//! dmc-journal 1 IDENTITY
+//! dmc-journal 2 IDENTITY REQUEST I/N
 //! START END SHA256
 //! ...
 //! ```
 //!
 //! IDENTITY is a sha256 over the output's layout and every header byte (so metadata, request,
-//! seed and sizes), and each further line says that rows `START..END` were written with those
+//! seed and sizes); REQUEST is a sha256 of the same request whatever its shard, and I/N the shard
+//! the rows belong to, so a run of another shard of the same request can tell that this state is
+//! not its own (and refuse rather than discard it). Each further line says that rows `START..END` were written with those
 //! bytes' sha256 (samples, then modes, then scene). A line is appended only after its rows are
 //! fsynced, and the journal is fsynced after it, so a line that survives a crash describes data
 //! that did too; a torn last line, or one whose checksum does not match the data, ends what a
@@ -21,7 +23,34 @@ use std::path::{Path, PathBuf};
 
 use crate::error::{Error, Result};
 
-const MAGIC: &str = "dmc-journal 1";
+const MAGIC: &str = "dmc-journal 2";
+
+/// What a journal's first line says: the output it belongs to, its request and its shard.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub(super) struct Header {
+    /// The layout's digest, the request's digest and the shard, `"IDENTITY REQUEST I/N"`.
+    pub line: String,
+    /// The request's digest, the same for every shard.
+    pub request: String,
+    /// The shard `(I, N)` the state belongs to.
+    pub shard: (usize, usize),
+}
+
+impl Header {
+    pub fn new(identity: &str, request: &str, shard: (usize, usize)) -> Self {
+        Self { line: format!("{identity} {request} {}/{}", shard.0, shard.1), request: request.into(), shard }
+    }
+
+    /// The header of a journal's `content`, if its first line is one.
+    pub fn read(content: &[u8]) -> Option<Self> {
+        let first = content.split_inclusive(|&b| b == b'\n').next()?.strip_suffix(b"\n")?;
+        let text = std::str::from_utf8(first).ok()?.strip_prefix(MAGIC)?.strip_prefix(' ')?;
+        let mut f = text.split(' ');
+        let (identity, request, shard) = (f.next()?, f.next()?, f.next()?);
+        let shard = crate::shard::parse("journal", shard).ok()?;
+        (f.next().is_none() && !identity.is_empty()).then(|| Self::new(identity, request, shard))
+    }
+}
 
 /// The open, locked journal and the length of the content it vouches for.
 pub(super) struct Journal {
@@ -171,6 +200,19 @@ mod tests {
         }
         let after_bad = format!("{MAGIC} id1\n0 8 zz\n8 16 {d}\n");
         assert!(Journal::entries(after_bad.as_bytes(), "id1").unwrap().is_empty());
+    }
+
+    #[test]
+    fn the_header_names_the_request_and_the_shard() {
+        let h = Header::new("abc", "def", (1, 4));
+        let content = format!("{MAGIC} {}\n0 5 {}\n", h.line, hex(&[1; 32]));
+        assert_eq!(Header::read(content.as_bytes()), Some(h.clone()));
+        assert_eq!(Journal::entries(content.as_bytes(), &h.line).map(|e| e.len()), Some(1));
+        // a torn first line, an older journal, a bad shard: no header
+        let torn = format!("{MAGIC} {}", h.line);
+        for bad in [&torn[..torn.len() - 1], "dmc-journal 1 abc\n", &format!("{MAGIC} abc def 4/4\n")] {
+            assert_eq!(Header::read(bad.as_bytes()), None, "{bad:?}");
+        }
     }
 
     #[test]

@@ -23,7 +23,7 @@ use std::path::{Path, PathBuf};
 
 use crate::error::{Error, Result};
 
-pub use writer::{Resumed, SampleWriter};
+pub use writer::{run_of, Resumed, SampleWriter};
 
 /// Largest safetensors header we write (the format's own limit).
 const MAX_HEADER_BYTES: usize = 100_000_000;
@@ -31,6 +31,24 @@ const MAX_HEADER_BYTES: usize = 100_000_000;
 /// An output's metadata: safetensors stores each value as a string (a JSON value other than a
 /// string as its compact JSON text); npy's `{stem}.meta.json` stores the values as they are.
 pub type Metadata = BTreeMap<String, serde_json::Value>;
+
+/// The metadata keys that name files (the model, the scene file): shards of one request may be
+/// made with them at other paths.
+pub const PATH_KEYS: [&str; 2] = ["model", "context"];
+
+/// What must agree between shards of one request (`dmc merge`, and a resumable writer telling
+/// another shard's state from another request's): the metadata without its paths and index
+/// range, and the request without its `shard`.
+pub fn request_identity(meta: &Metadata) -> serde_json::Value {
+    let mut m = meta.clone();
+    for k in PATH_KEYS.iter().chain(&["index"]) {
+        m.remove(*k);
+    }
+    if let Some(serde_json::Value::Object(r)) = m.get_mut("request") {
+        r.remove("shard");
+    }
+    serde_json::to_value(m).unwrap_or(serde_json::Value::Null)
+}
 
 /// The metadata keys whose safetensors strings hold JSON (objects, arrays, numbers), decoded
 /// back by [`read`]: `request`, `index` (`{"start", "end", "total"}`), `label_names`, `seed`.

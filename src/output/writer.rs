@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use sha2::{Digest, Sha256};
 
-use super::journal::{hex, Journal};
+use super::journal::{hex, Header, Journal};
 use super::{
     journal_path, npy_header, output_paths, partial_path, resumable_partial_path, safetensors_header,
     sidecar, sync_dir, Metadata, OutputFormat,
@@ -122,6 +122,20 @@ impl Layout {
     }
 }
 
+/// The request an output's `metadata` describes, whatever its shard, and the shard: a sha256 of
+/// its [`super::request_identity`], and `request.shard` as `[I, N]` (0/1 when absent). A
+/// resumable writer records both in its journal, so that another shard's run of the same
+/// request can recognise the state.
+pub fn run_of(metadata: &Metadata) -> (String, (usize, usize)) {
+    let shard = metadata
+        .get("request")
+        .and_then(|r| r.get("shard"))
+        .and_then(|s| serde_json::from_value::<(usize, usize)>(s.clone()).ok())
+        .unwrap_or((0, 1));
+    let bytes = serde_json::to_vec(&super::request_identity(metadata)).unwrap_or_default();
+    (hex(&Sha256::digest(&bytes)), shard)
+}
+
 /// One file of an output being written: its temporary name, its target, and the open file.
 struct Part {
     tmp: PathBuf,
@@ -215,11 +229,28 @@ impl SampleWriter {
         check_disk(path, n, d)?;
         let lay = layout(path, format, n, d, &metadata)?;
         // a missing directory is the output's problem, not the journal's: name the output
-        let (journal, content) = Journal::open(&journal_path(path)?).map_err(|e| match e {
+        let jpath = journal_path(path)?;
+        let (journal, content) = Journal::open(&jpath).map_err(|e| match e {
             Error::Io { source, .. } if source.kind() == io::ErrorKind::NotFound => Error::io(path, source),
             e => e,
         })?;
-        let identity = lay.identity(n, d);
+        let (request, shard) = run_of(&metadata);
+        let header = Header::new(&lay.identity(n, d), &request, shard);
+        // another shard's state of the same request is never discarded: that run is not this one
+        if let Some(found) = Header::read(&content).filter(|h| h.request == request && h.shard != shard) {
+            let (i, k) = found.shard;
+            return Err(Error::invalid(format!(
+                "{}: the resumable state beside it ({}) is shard {i}/{k} of this request, but this run is \
+                 shard {}/{}: run shard {i}/{k} to resume it (--shard {i}/{k}, or --shard auto with \
+                 --shard-count {k}), or remove {} and the .partial files beside it to start over",
+                path.display(),
+                jpath.display(),
+                shard.0,
+                shard.1,
+                jpath.display()
+            )));
+        }
+        let identity = header.line;
         let mut w = Self::empty(path, n, d, &lay, Some(journal));
         let mut resumed = Resumed::default();
         match Journal::entries(&content, &identity) {
@@ -255,6 +286,14 @@ impl SampleWriter {
         crate::signals::note_resumable(w.journal_mut().path());
         w.bookkeeping = t0.elapsed();
         Ok((w, resumed))
+    }
+
+    /// The shard whose resumable state lies beside `path` when it is of the same request as
+    /// `metadata` (any shard; see [`run_of`]), else `None`. Reads the journal without taking it.
+    pub fn resumable_shard(path: impl AsRef<Path>, metadata: &Metadata) -> Option<(usize, usize)> {
+        let content = std::fs::read(journal_path(path.as_ref()).ok()?).ok()?;
+        let found = Header::read(&content)?;
+        (found.request == run_of(metadata).0).then_some(found.shard)
     }
 
     /// True when the complete output at `path` is already there with exactly this layout and

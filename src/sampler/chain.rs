@@ -177,7 +177,8 @@ impl Through<'_> {
 /// condition and scene fixed when the block was set up). Buffers live in the engine: `x` (the
 /// state), `xhat` (the network's clean prediction of the current move).
 pub trait ChainEngine {
-    /// `x = mu_L + sigma_L z`, z from Philox stream 0 (SPEC §1.8).
+    /// The chain's first state `x = start_shift mu_L + sigma_L z` ([`Job::start_shift`]), z from
+    /// Philox stream 0 (SPEC §1.8).
     fn prior_draw(&mut self) -> Result<()>;
     /// Pin the inpainted coordinates of `x` to the condition (no-op without inpainting).
     fn pin(&mut self) -> Result<()>;

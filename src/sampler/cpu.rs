@@ -330,9 +330,9 @@ impl<N: CpuNet> ChainEngine for CpuBlock<'_, N> {
         for r in 0..self.nr {
             let l = self.modes[r] as usize;
             fill_normals(self.s.key, STREAM_PRIOR, self.index(r), &mut self.z);
-            let mu = &prior.means[l * d..(l + 1) * d];
+            let (mu, f) = (&prior.means[l * d..(l + 1) * d], self.s.job.start_shift);
             for ((v, &m), &z) in self.x[r * d..(r + 1) * d].iter_mut().zip(mu).zip(&self.z) {
-                *v = m + prior.sigmas[l] * z;
+                *v = f * m + prior.sigmas[l] * z;
             }
         }
         Ok(())

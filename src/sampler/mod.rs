@@ -423,6 +423,7 @@ impl<'a> Sampler<'a> {
             inpaint: inpaint.as_ref(),
             plan: &plan,
             prior,
+            start_shift: plan.first().map_or(1.0, |c| self.spec.schedule.shift_fraction(c.t)) as f32,
             seed: req.seed,
             clip_x0: req.clip_x0,
             cfg_scale,

@@ -377,6 +377,7 @@ pub fn plain_job<'a>(pl: &'a [StepCoeffs], pr: &'a PriorTable, seed: u64) -> Job
     Job {
         plan: pl,
         prior: pr,
+        start_shift: 1.0,
         seed,
         clip_x0: None,
         cfg_scale: None,

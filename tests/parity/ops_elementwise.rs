@@ -2,7 +2,7 @@
 //! label-embedding gathers, the activations, the guidance mix, the inpainting pins, and the prior
 //! draw and reverse move (the CPU engine's own prior draw, `process::reverse_step`).
 
-use dmc::backend::{Chunk, Inpaint, PriorTable};
+use dmc::backend::{Chunk, Inpaint, Job, PriorTable};
 use dmc::gpu::kernels::{Recorder, ReverseParams, RowsParams};
 use dmc::gpu::Act;
 use dmc::process::{reverse_step, StepCoeffs};
@@ -120,6 +120,25 @@ fn prior_draw_and_reverse_step_match_the_cpu_engine(e: &Engine) {
         let x0 = ctx.read_f32(&xb, rows * dim).unwrap();
         let e = rel_err(&x0, &f64s(&x_cpu));
         assert!(e <= tol::GPU_MOVE, "prior draw D {dim}: {e}");
+        // a chain whose first step is below T starts at that step's marginal,
+        // start_shift mu + sigma z (docs/method.md): both engines, and the formula by hand
+        let start = 0.05 + 0.9 * r.below(1000) as f32 / 1000.0;
+        let job = Job { start_shift: start, ..plain_job(&[], &table, seed) };
+        let (x_cpu_s, _) = run_on(&mut cpu, &job, &ch, dim);
+        let mut by_hand = vec![0f64; rows * dim];
+        for (rr, &mode) in modes.iter().enumerate() {
+            let l = mode as usize;
+            rng::fill_normals(key, rng::STREAM_PRIOR, n0 + rr as u64, &mut z);
+            for c in 0..dim {
+                by_hand[rr * dim + c] = (start * means[l * dim + c] + sigmas[l] * z[c]) as f64;
+            }
+        }
+        assert!(rel_err(&x_cpu_s, &by_hand) <= 1e-6, "CPU first state at start_shift {start}");
+        let mut rec = Recorder::new();
+        rec.prior_draw(&xb, &mb, &pb, ReverseParams { start_shift: start, ..rp });
+        run(ctx, &mut rec);
+        let e = rel_err(&ctx.read_f32(&xb, rows * dim).unwrap(), &by_hand);
+        assert!(e <= tol::GPU_MOVE, "GPU first state at start_shift {start}, D {dim}: {e}");
         let mut x_gpu = x0;
         for (i, c) in steps.iter().enumerate() {
             // both sides start from the same x so each move is compared on its own

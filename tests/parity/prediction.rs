@@ -65,6 +65,7 @@ pub fn each_type(e: &Engine, method: &str, cases: &[Case]) {
                 let job = Job {
                     plan: &pl,
                     prior: &pr,
+                    start_shift: 1.0,
                     seed: r.word() as u64,
                     clip_x0: clip,
                     cfg_scale: cfg,

@@ -131,6 +131,7 @@ impl<'a> GpuChunk<'a> {
         }
         rp.convert = job.to_x0.is_some() as u32;
         rp.multistep = multistep as u32;
+        rp.start_shift = job.start_shift;
         let tape_inp = ChunkInputs { rows, labels: inp.labels.clone(), ctx_tokens: inp.ctx_tokens };
         Ok(Self {
             eng,

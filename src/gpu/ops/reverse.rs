@@ -32,7 +32,9 @@ pub struct ReverseParams {
     /// 1: the moves may read the previous move's `xhat_0` from `prev` (and write this move's
     /// there): multistep solvers (SPEC §1.3a).
     pub multistep: u32,
-    pub _pad: u32,
+    /// The prior draw's fraction of the mode mean, [`crate::backend::Job::start_shift`] (the
+    /// reverse step ignores it).
+    pub start_shift: f32,
 }
 }
 
@@ -62,13 +64,14 @@ impl ReverseParams {
             key: crate::rng::seed_key(seed),
             n0: [n0 as u32, (n0 >> 32) as u32],
             k: k as u32,
+            start_shift: 1.0,
             ..Default::default()
         }
     }
 }
 
 impl Recorder {
-    /// `x = mu_L + sigma_L z` (stream `p.stream`, normally 0).
+    /// `x = p.start_shift mu_L + sigma_L z` (stream `p.stream`, normally 0).
     pub fn prior_draw(&mut self, x: &GBuf, modes: &GBuf, prior: &GBuf, mut p: ReverseParams) {
         let n = (p.rows * p.quads) as usize;
         if n == 0 {
