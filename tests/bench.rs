@@ -259,32 +259,37 @@ fn the_markdown_table_keeps_the_columns_some_line_has() {
     );
 }
 
-/// README's sweep tables and paper tables are `dmc bench --from docs/{sweep-*,paper-table-*}.jsonl`,
-/// verbatim.
+/// The results pages' sweep tables and paper tables are `dmc bench --from
+/// docs/{sweep-*,paper-table-*}.jsonl`, verbatim, each on the page it belongs to.
 #[test]
-fn readme_tables_are_the_stored_sweep_lines() {
+fn results_tables_are_the_stored_sweep_lines() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let readme = std::fs::read_to_string(root.join("README.md")).unwrap();
+    let page = |name: &str| std::fs::read_to_string(root.join("docs/results").join(name)).unwrap();
     let sweeps = [
-        "toy2d",
-        "drive",
-        "solvers-toy2d",
-        "solvers-drive",
-        "drive-cg-recipe",
-        "drive-cg-state-loss",
-        "drive-states-cg",
-        "drive-yield-cg",
-        "drive-states-yield-cg",
-        "drive-states-yield-cg-seed1",
+        ("toy2d", "guidance.md"),
+        ("drive", "guidance.md"),
+        ("solvers-toy2d", "samplers.md"),
+        ("solvers-drive", "samplers.md"),
+        ("drive-cg-recipe", "guidance.md"),
+        ("drive-cg-state-loss", "guidance.md"),
+        ("drive-states-cg", "guidance.md"),
+        ("drive-yield-cg", "guidance.md"),
+        ("drive-states-yield-cg", "guidance.md"),
+        ("drive-states-yield-cg-seed1", "guidance.md"),
     ]
-    .map(|t| format!("docs/sweep-{t}.jsonl"));
-    let papers = [1, 2, 3].map(|n| format!("docs/paper-table-{n}.jsonl"));
-    for file in sweeps.iter().chain(&papers) {
-        let task = file.as_str();
+    .map(|(t, p)| (format!("docs/sweep-{t}.jsonl"), p));
+    let papers = [1, 2, 3].map(|n| (format!("docs/paper-table-{n}.jsonl"), "paper-tables.md"));
+    for (file, name) in sweeps.iter().chain(&papers) {
         let table = ok(&["bench", "--from", file], root);
         let table = table.trim_end();
         assert!(table.lines().count() > 2, "{file}: {table}");
-        assert!(readme.contains(table), "README's {task} table is not `dmc bench --from {file}`:\n{table}");
+        let text = page(name);
+        assert!(
+            text.contains(table),
+            "docs/results/{name}'s table is not `dmc bench --from {file}`:\n{table}"
+        );
+        // and the page names the command that regenerates it
+        assert!(text.contains(file.as_str()), "docs/results/{name} does not name {file}");
     }
 }
 

@@ -82,9 +82,23 @@ fn code_segments(readme: &str) -> Vec<String> {
     out
 }
 
+/// The pages a user reads commands from: README, the guide, the recipes and the results pages.
+fn user_pages() -> String {
+    let mut files =
+        vec![root().join("README.md"), root().join("docs/guide.md"), root().join("docs/recipes.md")];
+    let mut results: Vec<_> = std::fs::read_dir(root().join("docs/results"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "md"))
+        .collect();
+    results.sort();
+    files.extend(results);
+    files.iter().map(|p| std::fs::read_to_string(p).unwrap()).collect::<Vec<_>>().join("\n")
+}
+
 #[test]
 fn every_flag_named_in_readme_exists_in_the_matching_help() {
-    let readme = std::fs::read_to_string(root().join("README.md")).unwrap();
+    let readme = user_pages();
     let helps = helps();
     let mut checked = 0;
     // inside code: the flags after `dmc SUB` (up to the next command) belong to SUB
@@ -235,4 +249,116 @@ fn data_init_and_train_polish() {
     let eval = "eval --task toy2d --per-mode 20 --steps 3 --held-out 100 --no-reference --sampler dpm++2m --backend cpu";
     let out = ok(&words(eval), p);
     assert!(out.lines().next().unwrap().contains(", coupled dpm++2m, 20 per mode"), "{out}");
+}
+
+/// The anchor GitHub gives a heading: lowercase, punctuation dropped (letters, digits, spaces,
+/// `-` and `_` kept), spaces to `-`; repeated headings get `-1`, `-2`, ...
+fn anchors(markdown: &str) -> std::collections::BTreeSet<String> {
+    let mut seen: BTreeMap<String, usize> = BTreeMap::new();
+    let mut out = std::collections::BTreeSet::new();
+    let mut fenced = false;
+    for line in markdown.lines() {
+        if line.trim_start().starts_with("```") {
+            fenced = !fenced;
+            continue;
+        }
+        let Some(title) = line.strip_prefix('#').map(|t| t.trim_start_matches('#')) else { continue };
+        if fenced || !title.starts_with(' ') {
+            continue;
+        }
+        let slug: String = title
+            .trim()
+            .to_lowercase()
+            .chars()
+            .filter(|c| c.is_alphanumeric() || *c == ' ' || *c == '-' || *c == '_')
+            .map(|c| if c == ' ' { '-' } else { c })
+            .collect();
+        let n = seen.entry(slug.clone()).or_insert(0);
+        out.insert(if *n == 0 { slug.clone() } else { format!("{slug}-{n}") });
+        *n += 1;
+    }
+    out
+}
+
+/// The `(target)` of every markdown link and image outside code: `[text](target)`.
+fn links(markdown: &str) -> Vec<String> {
+    let mut out = Vec::new();
+    let mut fenced = false;
+    for line in markdown.lines() {
+        if line.trim_start().starts_with("```") {
+            fenced = !fenced;
+            continue;
+        }
+        if fenced {
+            continue;
+        }
+        // inline code spans hold no links
+        let prose: String = line.split('`').step_by(2).collect::<Vec<_>>().join(" ");
+        let mut rest = prose.as_str();
+        while let Some(i) = rest.find("](") {
+            let after = &rest[i + 2..];
+            let Some(end) = after.find(')') else { break };
+            out.push(after[..end].to_string());
+            rest = &after[end..];
+        }
+    }
+    out
+}
+
+#[test]
+fn every_link_in_readme_and_docs_resolves_to_a_file_and_heading() {
+    fn pages(dir: &std::path::Path, out: &mut Vec<std::path::PathBuf>) {
+        for e in std::fs::read_dir(dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                pages(&p, out);
+            } else if p.extension().is_some_and(|x| x == "md") {
+                out.push(p);
+            }
+        }
+    }
+    let mut files =
+        vec![root().join("README.md"), root().join("CHANGELOG.md"), root().join("python/README.md")];
+    pages(&root().join("docs"), &mut files);
+    let mut checked = 0;
+    for page in &files {
+        let text = std::fs::read_to_string(page).unwrap();
+        for target in links(&text) {
+            if target.starts_with("http://")
+                || target.starts_with("https://")
+                || target.starts_with("mailto:")
+            {
+                continue;
+            }
+            let (path, anchor) =
+                target.split_once('#').map_or((target.as_str(), None), |(p, a)| (p, Some(a)));
+            let file = if path.is_empty() { page.clone() } else { page.parent().unwrap().join(path) };
+            assert!(
+                file.exists(),
+                "{}: the link `{target}` names a file that does not exist",
+                page.display()
+            );
+            if let Some(a) = anchor {
+                let md = std::fs::read_to_string(&file).unwrap_or_default();
+                assert!(
+                    anchors(&md).contains(a),
+                    "{}: the link `{target}` names a heading that {} does not have",
+                    page.display(),
+                    file.display()
+                );
+            }
+            checked += 1;
+        }
+    }
+    assert!(checked > 60, "only {checked} links checked");
+}
+
+#[test]
+fn github_anchors_are_computed_as_github_does() {
+    let md = "# A title\n## The shift's schedule, measured (`--shift-schedule revert`)\n```\n# not a heading\n```\n## A title\n";
+    let a = anchors(md);
+    assert!(a.contains("a-title") && a.contains("a-title-1"), "{a:?}");
+    assert!(a.contains("the-shifts-schedule-measured---shift-schedule-revert"), "{a:?}");
+    assert!(!a.contains("not-a-heading"));
+    assert_eq!(links("see [x](a.md#b) and `[y](c.md)`\n```\n[z](d.md)\n```\n"), ["a.md#b"]);
 }

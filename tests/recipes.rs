@@ -355,18 +355,18 @@ fn every_recipe_serves_the_conditional_and_unimodal_objectives() {
     }
 }
 
-/// README's recipe paragraphs state the values `dmc train --task T` uses (train/recipe.rs).
+/// docs/recipes.md states the values `dmc train --task T` uses (train/recipe.rs).
 #[test]
-fn readme_recipes_are_the_code_recipes() {
+fn documented_recipes_are_the_code_recipes() {
     use dmc::nn::ArchConfig;
     use dmc::train::recipe::recipe;
-    let readme = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/README.md")).unwrap();
+    let readme = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/docs/recipes.md")).unwrap();
     // one line, single spaces: the paragraphs wrap anywhere
     let readme = readme.split_whitespace().collect::<Vec<_>>().join(" ");
     let thousands =
         |n: usize| if n >= 1000 { format!("{} {:03}", n / 1000, n % 1000) } else { n.to_string() };
     let has = |task: &str, phrase: String| {
-        assert!(readme.contains(&phrase), "README's {task} recipe does not say `{phrase}`");
+        assert!(readme.contains(&phrase), "docs/recipes.md's {task} recipe does not say `{phrase}`");
     };
     let default = dmc::train::optim::OptimConfig::default();
     for task in ["toy2d", "drive", "maze"] {
@@ -382,7 +382,7 @@ fn readme_recipes_are_the_code_recipes() {
         );
         match (task, &r.arch) {
             ("toy2d", ArchConfig::Mlp(c)) => {
-                assert_eq!(r.state_loss, 0.0, "README: toy2d has no state loss");
+                assert_eq!(r.state_loss, 0.0, "docs/recipes.md: toy2d has no state loss");
                 has(task, format!("mlp D={}, H={}, {} blocks", c.dim, c.hidden, c.blocks));
                 has(task, format!("radius delta = {}", r.delta));
                 has(task, format!("sigma = {}", r.sigma));
@@ -417,7 +417,7 @@ fn readme_recipes_are_the_code_recipes() {
                 );
                 has(task, format!("D = {}", c.dim));
                 has(task, format!("x {} features", c.ctx_dim.unwrap()));
-                assert_eq!(c.ctx_layers, 1, "README: through one encoder layer");
+                assert_eq!(c.ctx_layers, 1, "docs/recipes.md: through one encoder layer");
                 has(task, format!("delta = {}, sigma = {}", r.delta, r.sigma));
                 has(
                     task,
@@ -427,15 +427,15 @@ fn readme_recipes_are_the_code_recipes() {
                     ),
                 );
                 has(task, format!("with the state loss (`--state-loss {}`", r.state_loss));
-                assert!(r.balance_modes, "README: the drive recipe balances the modes");
+                assert!(r.balance_modes, "docs/recipes.md: the drive recipe balances the modes");
                 has(task, "every mode drawn alike in a batch (`--balance-modes`".to_string());
             }
             ("maze", ArchConfig::Mlp(c)) => {
-                assert_eq!(r.state_loss, 0.0, "README: maze has no state loss");
+                assert_eq!(r.state_loss, 0.0, "docs/recipes.md: maze has no state loss");
                 has(task, format!("{} windows of H = {} steps", thousands(r.data), c.dim / 6));
                 has(task, format!("(D = {})", c.dim));
                 has(task, format!("mlp, hidden {}, {} blocks, cond_proj", c.hidden, c.blocks));
-                assert_eq!(c.cond_dim, Some(4), "README: a global condition of 4 numbers");
+                assert_eq!(c.cond_dim, Some(4), "docs/recipes.md: a global condition of 4 numbers");
                 has(task, format!("delta {}, sigma {}", r.delta, r.sigma));
                 has(task, format!("{} steps of {} rows, lr {:e}", r.steps, r.batch, o.lr));
                 assert_eq!(o.warmup, default.warmup, "{task}");

@@ -139,8 +139,13 @@ pub struct EvalCommand {
     #[arg(long)]
     pub model: Option<PathBuf>,
     /// Built-in task whose labeller and metrics score the samples.
-    #[arg(long)]
-    pub task: String,
+    #[arg(long, required_unless_present = "data", conflicts_with = "data")]
+    pub task: Option<String>,
+    /// Your own held-out data instead of a task (the layout `dmc train --data` reads): samples
+    /// are compared with its even rows, its odd rows are the `data` row, and a sample's label is
+    /// that of its nearest row (docs/guide.md, "Evaluate").
+    #[arg(long, value_name = "FILE")]
+    pub data: Option<PathBuf>,
     /// maze: plan horizon H [default: the model's D / 6].
     #[arg(long)]
     pub horizon: Option<usize>,
@@ -186,7 +191,23 @@ impl EvalCommand {
     /// Check everything, open the engine, sample and score.
     pub fn run(&self) -> Result<EvalRun> {
         let (loaded, name) = load_model(self.model.as_deref())?;
-        let task = task_for(&self.task, self.horizon, &loaded.model)?;
+        let task: Box<dyn Task> = match (&self.task, &self.data) {
+            (_, Some(path)) => {
+                if self.method == Method::Cg {
+                    return Err(Error::invalid(
+                        "--method cg needs a built-in task's differentiable classifier; --data has none",
+                    ));
+                }
+                if self.horizon.is_some() {
+                    return Err(Error::invalid("--horizon applies to --task maze, not to --data"));
+                }
+                let data = crate::data::Dataset::load(path)?;
+                let reference = self.sampling.held_out_seed ^ crate::eval::REFERENCE_SEED_XOR;
+                Box::new(crate::task::user::UserData::new(data, reference)?)
+            }
+            (Some(t), None) => task_for(t, self.horizon, &loaded.model)?,
+            (None, None) => return Err(Error::invalid("dmc eval needs --task NAME or --data FILE")),
+        };
         if self.guidance.classifier.is_some() {
             return Err(Error::invalid(
                 "dmc eval guides --method cg with --task's own classifier; drop --classifier",

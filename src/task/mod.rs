@@ -12,6 +12,7 @@ pub mod maze;
 pub mod metrics;
 pub mod plot;
 pub mod toy2d;
+pub mod user;
 
 use std::path::Path;
 
