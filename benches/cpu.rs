@@ -1,7 +1,7 @@
-//! CPU engine throughput (issue #3): trajectories x steps per second and achieved GFLOP/s
+//! CPU engine throughput (docs/perf.md, "CPU engine"): trajectories x steps per second and achieved GFLOP/s
 //! against this machine's own f32 GEMM peak, measured in the same run; each configuration in f32
-//! and with reduced-precision GEMMs (issue #18: bf16, f16 on the kernel the CPU selects), with
-//! the speed-up over f32 of the same run.
+//! and with reduced-precision GEMMs (docs/method.md, "Reduced precision": bf16, f16 on the kernel the CPU
+//! selects), with the speed-up over f32 of the same run.
 //!
 //! `cargo bench --bench cpu` — results and machine in docs/perf.md. `DMC_BENCH_PRECISIONS=f32,bf16`
 //! picks precisions (default `f32,bf16,f16`); `DMC_CPU_KERNEL` forces a kernel.

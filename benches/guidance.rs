@@ -1,4 +1,5 @@
-//! Cost of control on the CPU engine (issue #7): milliseconds per trajectory of modal coupling
+//! Cost of control on the CPU engine (docs/perf.md, "Cost of control: coupling vs CFG vs CG on
+//! the CPU engine"): milliseconds per trajectory of modal coupling
 //! against classifier-free guidance (2N rows per step) and classifier guidance (a forward and a
 //! backward pass per guided move and iteration), same model shape, engine, steps and seeds.
 //!

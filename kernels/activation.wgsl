@@ -1,5 +1,5 @@
-// The activations of SPEC §2 and their derivatives, one definition for the fused GEMM epilogue
-// (gemm.wgsl) and the tape's separate activation (elementwise.wgsl `act_fwd`), so a split GEMM +
+// The activations (docs/formats.md, "Model files") and their derivatives, one definition for the fused GEMM
+// epilogue (gemm.wgsl) and the tape's separate activation (elementwise.wgsl `act_fwd`), so a split GEMM +
 // act_fwd gives the fused bits. The codes are the Rust `Act` (`code`, `grad_code`); a test checks
 // them against these constants.
 

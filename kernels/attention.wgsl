@@ -1,5 +1,5 @@
-// Multi-head attention for short sequences (SPEC §2): softmax(q k^T / sqrt(dh) + mask) v per head,
-// online softmax over key tiles held in workgroup memory. One workgroup per (sequence, head,
+// Multi-head attention for short sequences (docs/formats.md, "Model files"): softmax(q k^T / sqrt(dh) + mask)
+// v per head, online softmax over key tiles held in workgroup memory. One workgroup per (sequence, head,
 // block of QB queries). Masked keys are never multiplied (their K and V are replaced by zeros
 // before use, so even non-finite values cannot leak); a query with no real key gets zeros.
 // Self-attention reads q, k, v as column blocks of one fused projection; cross-attention reads a

@@ -1,5 +1,5 @@
-// Backward of multi-head attention (SPEC §2) for the vector-Jacobian product of guidance. With
-// P = softmax(S + mask), S = scale q k^T, A = P v and the output gradient dA:
+// Backward of multi-head attention (docs/formats.md, "Model files") for the vector-Jacobian product of
+// guidance. With P = softmax(S + mask), S = scale q k^T, A = P v and the output gradient dA:
 // dS = P (dA v^T - D), D_i = sum_j P_ij (dA_i . v_j) = dA_i . A_i, dq = scale dS k,
 // dk = scale dS^T q, dv = P^T dA. Masked keys and queries with no real key have P = 0 and get no
 // gradient (masked keys are never read, so garbage there cannot leak).

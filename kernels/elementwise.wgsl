@@ -1,7 +1,7 @@
 // Elementwise helpers over flat f32 ranges, one invocation per element. Used by classifier-free
-// guidance (`mix`, `copy_within`: SPEC §1.7, the conditional and null-label passes batched as 2N
-// rows) and by the recorded forward of the vector-Jacobian product (`act_fwd` keeps the GEMM's
-// pre-activation on the tape; `fill` zeroes gradient rows), by classifier guidance (`add_scaled`
+// guidance (`mix`, `copy_within`: docs/method.md, "Methods and guidance", the conditional and null-label
+// passes batched as 2N rows) and by the recorded forward of the vector-Jacobian product (`act_fwd` keeps the
+// GEMM's pre-activation on the tape; `fill` zeroes gradient rows), by classifier guidance (`add_scaled`
 // shifts the reverse move) and by inpainting (`pin`). Twin: EwParams (Rust).
 
 struct EwParams {

@@ -1,8 +1,8 @@
 #ifdef F16
 enable f16;
 #endif
-// out = act(A W^T + bias) (+ residual): PyTorch Linear (SPEC §2) fused with its bias, activation
-// and residual add. A [M, K] (row stride lda), W [N, K] row-major, out [M, N] (row stride ldo).
+// out = act(A W^T + bias) (+ residual): PyTorch Linear (docs/formats.md, "Model files") fused with its bias,
+// activation and residual add. A [M, K] (row stride lda), W [N, K] row-major, out [M, N] (row stride ldo).
 // Tiled through workgroup memory; each invocation of the TN x TM workgroup computes an 8 x 8 block
 // (8 consecutive rows, 8 consecutive columns) in sixteen vec4 accumulators, so BM = 8 TM and
 // BN = 8 TN (tile shape from override constants, workgroup arrays sized for the largest tile).
@@ -11,8 +11,8 @@ enable f16;
 // which lavapipe keeps in memory.
 // Rows may be remapped in groups, `row' = (i / group) * gstride + goff + i % group`, so that the
 // transformer's token GEMMs read and write the sequence buffer in place. Twin: GemmParams (Rust).
-// With F16 (SPEC §3, needs SHADER_F16): W is stored as f16, A is rounded to f16 on its way into
-// workgroup memory, and the products (exact in f32) are accumulated in f32; bias, residual and
+// With F16 (docs/architecture.md, "Engines", needs SHADER_F16): W is stored as f16, A is rounded to f16 on
+// its way into workgroup memory, and the products (exact in f32) are accumulated in f32; bias, residual and
 // the output stay f32.
 // With WT (backward, scalar loads only) W is read transposed: out = A W with W [K, N], so a
 // Linear weight [out, in] gives dX = dY W for its input gradient.

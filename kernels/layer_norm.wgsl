@@ -1,6 +1,6 @@
-// y = (x - mean) / sqrt(var + 1e-5) * gamma + shift, one workgroup per row (SPEC §2 LayerNorm,
-// biased variance, two passes). `shift` is the LayerNorm bias, or for the mlp blocks the bias with
-// the step's `t(silu(temb))` folded in (a per-step table). Twin: LayerNormParams (Rust).
+// y = (x - mean) / sqrt(var + 1e-5) * gamma + shift, one workgroup per row (LayerNorm of docs/formats.md,
+// "Model files", biased variance, two passes). `shift` is the LayerNorm bias, or for the mlp blocks the bias
+// with the step's `t(silu(temb))` folded in (a per-step table). Twin: LayerNormParams (Rust).
 
 struct LayerNormParams {
     rows: u32,

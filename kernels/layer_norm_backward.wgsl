@@ -1,5 +1,5 @@
-// Input gradient of LayerNorm (SPEC §2, eps 1e-5, biased variance), one workgroup per row:
-// with xh = (x - mean) rstd and g = dy gamma, dx = rstd (g - mean(g) - xh mean(g xh)), written or
+// Input gradient of LayerNorm (docs/formats.md, "Model files", eps 1e-5, biased variance), one workgroup per
+// row: with xh = (x - mean) rstd and g = dy gamma, dx = rstd (g - mean(g) - xh mean(g xh)), written or
 // added to dx (the residual stream's gradient). The statistics are recomputed from the recorded
 // input x exactly as layer_norm.wgsl computes them. Twin: LnBwdParams (Rust).
 

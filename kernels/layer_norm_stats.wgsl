@@ -1,6 +1,6 @@
 // Row statistics shared by layer_norm.wgsl and layer_norm_backward.wgsl, so that the backward
-// pass recomputes exactly the forward's mean and 1 / std (SPEC §2 LayerNorm: biased variance,
-// eps 1e-5, two passes): one workgroup of LN_WG invocations per row. `row_stats` reads `x`, the
+// pass recomputes exactly the forward's mean and 1 / std (LayerNorm of docs/formats.md, "Model files": biased
+// variance, eps 1e-5, two passes): one workgroup of LN_WG invocations per row. `row_stats` reads `x`, the
 // including module's input binding.
 
 const LN_WG: u32 = 64u;

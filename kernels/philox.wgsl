@@ -1,5 +1,5 @@
-// Philox4x32-10, the word -> uniform map and Box–Muller of SPEC §1.8, in f32 with care so the
-// normals agree with the f64 CPU twin (src/rng.rs) to about 1e-6 everywhere, tails included.
+// Philox4x32-10, the word -> uniform map and Box–Muller of docs/method.md, "Determinism", in f32 with care so
+// the normals agree with the f64 CPU twin (src/rng.rs) to about 1e-6 everywhere, tails included.
 // Included by the kernels that draw noise (see src/gpu/shaders.rs).
 
 const PHILOX_M0: u32 = 0xD2511F53u;
@@ -119,7 +119,7 @@ fn philox_radius(x: u32) -> f32 {
     return r + fma(-r, r, y) / (2.0 * r);
 }
 
-// Normals 4q..4q+3 of trajectory n (as [lo, hi]) in `stream` (SPEC §1.8).
+// Normals 4q..4q+3 of trajectory n (as [lo, hi]) in `stream` (docs/method.md, "Determinism").
 fn philox_normals4(key: vec2<u32>, q: u32, stream: u32, n: vec2<u32>) -> vec4<f32> {
     return philox_normals_of_words(philox4x32_10(key, vec4<u32>(q, stream, n.x, n.y)));
 }

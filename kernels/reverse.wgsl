@@ -1,8 +1,8 @@
-// The chain's first state x = start_shift mu_L + sigma_L z (Philox stream 0; start_shift = 1 at T) and the fused reverse move of
-// src/process.rs `reverse_step`: x_s = a_x0 xhat0 + a_xt x_t + a_mu mu_L + noise sigma_L z
-// (noise skipped when 0), with the optional xhat0 clamp (SPEC §1.3), after the optional
-// conversion of a noise or velocity output to xhat0 = c_x x_t + c_mu mu_L + c_f sigma_L f
-// (SPEC §1.4a, src/process.rs `ToX0::apply`). One invocation per 4
+// The chain's first state x = start_shift mu_L + sigma_L z (Philox stream 0; start_shift = 1 at T) and the
+// fused reverse move of src/process.rs `reverse_step`: x_s = a_x0 xhat0 + a_xt x_t + a_mu mu_L + noise
+// sigma_L z (noise skipped when 0), with the optional xhat0 clamp (docs/method.md, "The reverse move"), after
+// the optional conversion of a noise or velocity output to xhat0 = c_x x_t + c_mu mu_L + c_f sigma_L f
+// (docs/method.md, "Prediction types"; src/process.rs `ToX0::apply`). One invocation per 4
 // consecutive elements of a row (one Philox block, q = element / 4). Twin: ReverseParams (Rust).
 #include "philox.wgsl"
 #include "grid.wgsl"

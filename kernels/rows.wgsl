@@ -1,6 +1,6 @@
 // Row assembly: out[row(r)] (=|+=) table[t_off ..] + emb[e_off + idx[r] * width ..], with
-// row(r) = r * out_stride + out_row_off. Gathers label embeddings (mlp base, SPEC §2) and writes
-// the transformer's in-context time token `temb (+ label_emb[L])`. Twin: RowsParams (Rust).
+// row(r) = r * out_stride + out_row_off. Gathers label embeddings (mlp base, docs/formats.md, "Model files")
+// and writes the transformer's in-context time token `temb (+ label_emb[L])`. Twin: RowsParams (Rust).
 
 struct RowsParams {
     rows: u32,

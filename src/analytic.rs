@@ -1,7 +1,7 @@
 //! An exact denoiser for Gaussian data per mode, used to test samplers without a network.
 //!
 //! For data `x_0 ~ N(a_L, s_L^2 I)` of mode L with weight r_L, the coupled forward process
-//! (SPEC §1.2) makes `x_t | L ~ N(sqrt(abar_t) a_L + m_t(L), v_L I)` with
+//! (docs/method.md, "The coupled forward process") makes `x_t | L ~ N(sqrt(abar_t) a_L + m_t(L), v_L I)` with
 //! `v_L = abar_t s_L^2 + (1 - abar_t) sigma_L^2`, so `E[x_0 | x_t]` is a posterior-weighted sum of
 //! per-mode linear predictors. A sampler that is correct reproduces the data from each component.
 

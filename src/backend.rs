@@ -1,5 +1,6 @@
 //! The engine abstraction the [`crate::sampler`] drives: one chunk of trajectories through the
-//! whole reverse chain (SPEC §3). The CPU engine and the GPU engine both implement [`Backend`].
+//! whole reverse chain (docs/architecture.md, "Engines"). The CPU engine and the GPU engine both implement
+//! [`Backend`].
 
 use crate::error::Result;
 use crate::process::StepCoeffs;
@@ -36,26 +37,26 @@ pub struct Job<'a> {
     /// chain's first state"): the shift fraction `m_t / mu_L = eta_t / eta_T` at the plan's first
     /// step, 1 when that step is T (trailing and linspace spacing), below 1 under `leading`.
     pub start_shift: f32,
-    /// The request's seed: Philox key `[seed_lo, seed_hi]` (SPEC §1.8).
+    /// The request's seed: Philox key `[seed_lo, seed_hi]` (docs/method.md, "Determinism").
     pub seed: u64,
-    /// Clamp `xhat_0` to `[-v, v]` in normalised space (SPEC §1.3, off by default).
+    /// Clamp `xhat_0` to `[-v, v]` in normalised space (docs/method.md, "The reverse move", off by default).
     pub clip_x0: Option<f32>,
-    /// Classifier-free guidance scale lambda (SPEC §1.7): each step evaluates the conditional and
-    /// the null-label pass as one batch of 2N rows and uses `(1 - lambda) xhat_u + lambda xhat_c`
-    /// (the chunk's labels are the conditions). `None`: a single pass.
+    /// Classifier-free guidance scale lambda (docs/method.md, "Methods and guidance"): each step evaluates
+    /// the conditional and the null-label pass as one batch of 2N rows and uses `(1 - lambda) xhat_u + lambda
+    /// xhat_c` (the chunk's labels are the conditions). `None`: a single pass.
     pub cfg_scale: Option<f32>,
-    /// Classifier guidance (SPEC §1.7 `cg`): each guided move adds
+    /// Classifier guidance (docs/method.md, "Methods and guidance", `cg`): each guided move adds
     /// `eta Var grad_{x_t} log p(L | xhat_0)` to the reverse mean, the row's mode as L.
     pub guidance: Option<&'a crate::guidance::Guidance<'a>>,
     /// Inpainting: coordinates pinned to the chunk's global condition after the prior draw and
     /// after every move.
     pub inpaint: Option<&'a Inpaint>,
-    /// How each move's network output becomes `xhat_0` (SPEC §1.4a), one per move of `plan`;
-    /// `None`: the network predicts `x_0` and its output is used as it is.
+    /// How each move's network output becomes `xhat_0` (docs/method.md, "Prediction types"), one per move of
+    /// `plan`; `None`: the network predicts `x_0` and its output is used as it is.
     pub to_x0: Option<&'a [crate::process::ToX0]>,
 }
 
-/// Coordinates pinned to the global condition (SPEC §4 maze: start and goal inpainting):
+/// Coordinates pinned to the global condition (docs/tasks.md, "maze": start and goal inpainting):
 /// `x[j] = (cond[c] - shift) / scale` for each pair, in normalised space.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Inpaint {
@@ -134,7 +135,7 @@ impl Job<'_> {
     }
 }
 
-/// Work counters a backend reports (SPEC §1.7: every run counts network passes).
+/// Work counters a backend reports (docs/method.md, "Methods and guidance": every run counts network passes).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct Counters {
     /// Network forward evaluations, in rows (one row through the whole network once).

@@ -1,7 +1,7 @@
-//! The paper-style comparison tables of `dmc bench` (SPEC §5, issue #7): one line per sampling
-//! method and guidance scale, each scored by the task's metrics (SPEC §4) and costed by the run's
-//! own network counters, so modal coupling, classifier guidance and classifier-free guidance
-//! compare on one engine and one seed stream.
+//! The paper-style comparison tables of `dmc bench` (docs/architecture.md, "How `dmc eval` and `dmc bench`
+//! flow"): one line per sampling method and guidance scale, each scored by the task's metrics (docs/tasks.md)
+//! and costed by the run's own network counters, so modal coupling, classifier guidance and classifier-free
+//! guidance compare on one engine and one seed stream.
 
 use std::fmt::Write;
 
@@ -160,10 +160,10 @@ fn is_rate(key: &str) -> bool {
 }
 
 /// A GitHub-flavoured Markdown table of `lines`: method, scale, accuracy, the spurious rate and
-/// energy distance where the task has them, precision and recall (SPEC §1.4b), toy2d's two
-/// covariance eigenvalue ratios, precision and recall of all samples against all held-out rows
-/// (the uncontrolled lines' fidelity), every task-specific metric (`Metrics::extra`, in key order),
-/// and the cost columns (forward and backward rows and milliseconds per trajectory). Columns no
+/// energy distance where the task has them, precision and recall (docs/tasks.md, "Fidelity: precision and
+/// recall"), toy2d's two covariance eigenvalue ratios, precision and recall of all samples against all
+/// held-out rows (the uncontrolled lines' fidelity), every task-specific metric (`Metrics::extra`, in key
+/// order), and the cost columns (forward and backward rows and milliseconds per trajectory). Columns no
 /// line has are left out. When a line carries the data reference ([`Metrics::reference`]; the
 /// lines of one bench share the held-out data, so the first one's stands for all), a last
 /// `data (held-out)` row shows the data's own numbers in the same columns: the target.

@@ -1,5 +1,5 @@
-//! Labelled training and evaluation data (SPEC §4 "User data"): `x [N,D]`, integer
-//! `labels [N]`, optional context tokens `ctx [N,M,C]` with `ctx_mask [N,M]`, an optional
+//! Labelled training and evaluation data (docs/formats.md, "Data files (`dmc data`, `dmc train --data`)"): `x
+//! [N,D]`, integer `labels [N]`, optional context tokens `ctx [N,M,C]` with `ctx_mask [N,M]`, an optional
 //! global condition `cond [N,C]`, and task-specific per-row tensors (`extra`).
 //!
 //! Files: one `.safetensors` file, or a directory of `.npy` files named after the tensors

@@ -1,5 +1,6 @@
 //! Evaluating a model on a task: sample every mode, score the samples with the task's labeller
-//! and metrics against held-out data (issue #4, `dmc eval`).
+//! and metrics against held-out data (`dmc eval`; docs/architecture.md, "How `dmc eval` and `dmc bench`
+//! flow").
 
 use serde::Serialize;
 

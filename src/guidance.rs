@@ -1,5 +1,5 @@
-//! Classifier guidance (SPEC §1.7 `cg`): the differentiable classifier a guided run follows and
-//! the per-request settings the engines read.
+//! Classifier guidance (docs/method.md, "Methods and guidance", `cg`): the differentiable classifier a guided
+//! run follows and the per-request settings the engines read.
 //!
 //! At every guided reverse move from step t (inside the step window, with a variance: a noise-free
 //! move would add exactly zero and runs plain), with `xhat_0 = f(x_t)` the denoiser's clean
@@ -9,9 +9,9 @@
 //! each gradient taken at the shifted point `x_t + delta` (N forward and N backward passes per
 //! move); the mean itself always uses `f(x_t)`.
 //!
-//! Samplers other than DDPM (DDIM, DPM-Solver++) correct the clean prediction instead (SPEC
-//! §1.3a, Dhariwal & Nichol's DDIM form): `xhat_0 += eta sigma_L^2 (s_t^2 / a_t) grad_{x_t}
-//! log p(L | xhat_0)` at every move inside the window (one iteration), the same gradient.
+//! Samplers other than DDPM (DDIM, DPM-Solver++) correct the clean prediction instead
+//! (docs/method.md, "Methods and guidance"; Dhariwal & Nichol's DDIM form): `xhat_0 += eta sigma_L^2 (s_t^2 /
+//! a_t) grad_{x_t} log p(L | xhat_0)` at every move inside the window (one iteration), the same gradient.
 
 use crate::data::{Dataset, RowContext};
 use crate::model::Normalizer;
@@ -54,8 +54,8 @@ impl Classifier for TaskSurrogate<'_> {
     }
 }
 
-/// What a guided run shares across chunks (SPEC §1.7 `cg`). The target label of a row is its
-/// chunk mode.
+/// What a guided run shares across chunks (docs/method.md, "Methods and guidance", `cg`). The target label of
+/// a row is its chunk mode.
 #[derive(Clone, Copy)]
 pub struct Guidance<'a> {
     /// The scale eta.
@@ -72,7 +72,8 @@ pub struct Guidance<'a> {
     /// Whether the request has scenes.
     pub has_scenes: bool,
     /// Samplers other than DDPM: per move of the plan, `s_t^2 / a_t` of the step the network is
-    /// evaluated at, and the guidance corrects `xhat_0` (SPEC §1.3a); `None`: DDPM's mean shift.
+    /// evaluated at, and the guidance corrects `xhat_0` (docs/method.md, "Methods and guidance"); `None`:
+    /// DDPM's mean shift.
     pub correct_x0: Option<&'a [f64]>,
 }
 
@@ -96,7 +97,7 @@ impl Guidance<'_> {
     }
 
     /// Gradient evaluations per guided move: `iters` for DDPM's mean shift, one for the
-    /// clean-prediction correction (SPEC §1.3a).
+    /// clean-prediction correction (docs/method.md, "Methods and guidance").
     pub fn iters_per_move(&self) -> usize {
         if self.correct_x0.is_some() {
             1

@@ -1,6 +1,6 @@
-//! Limits on what outside input (flags, metadata, file headers) may ask for (issue #14): one
-//! memory budget for planned allocations, the free space of an output's file system, a thread
-//! cap and a cap on every file read. Each refusal names the number it would need.
+//! Limits on what outside input (flags, metadata, file headers) may ask for (docs/reliability.md, "Counts
+//! from outside"): one memory budget for planned allocations, the free space of an output's file system, a
+//! thread cap and a cap on every file read. Each refusal names the number it would need.
 
 use std::fs::File;
 use std::io::Read;

@@ -1,4 +1,5 @@
-//! The `dmc` command line: parses arguments and calls the library (SPEC §5).
+//! The `dmc` command line: parses arguments and calls the library; each command's `--help`
+//! is its manual, and docs/architecture.md, "How `dmc sample` flows" follows one through.
 
 mod cli;
 

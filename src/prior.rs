@@ -1,5 +1,6 @@
-//! The Gaussian-mixture prior, one component per mode (SPEC §1.5), its separation report, and
-//! mode assignment for requests (mixture draws and exact stratified quotas, SPEC §1.7, §1.8).
+//! The Gaussian-mixture prior, one component per mode (docs/method.md, "The prior"), its separation report,
+//! and mode assignment for requests (mixture draws and exact stratified quotas, docs/method.md, "Sampling"
+//! and "Determinism").
 
 use serde::{Deserialize, Serialize};
 
@@ -7,7 +8,8 @@ use crate::error::{Error, Result};
 use crate::rng::{self, PhiloxStream};
 use crate::stats;
 
-/// How the k simplex vertices are placed in R^D, or the sphere arrangement for k > D+1 (SPEC §1.5).
+/// How the k simplex vertices are placed in R^D, or the sphere arrangement for k > D+1 (docs/method.md, "The
+/// prior").
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Embedding {
@@ -21,7 +23,7 @@ pub enum Embedding {
     Sphere,
 }
 
-/// The rule that picks sigma from a confidence level c (SPEC §1.5).
+/// The rule that picks sigma from a confidence level c (docs/method.md, "The prior").
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum SigmaRule {
@@ -229,7 +231,7 @@ fn dist(a: &[f64], b: &[f64]) -> f64 {
 }
 
 impl Embedding {
-    /// The default: pad when k <= D, helmert when k = D+1, else sphere (issue #2).
+    /// The default: pad when k <= D, helmert when k = D+1, else sphere (docs/method.md, "The prior").
     pub fn default_for(k: usize, d: usize) -> Self {
         if k <= d {
             Embedding::Pad
@@ -242,7 +244,7 @@ impl Embedding {
 }
 
 impl Prior {
-    /// Build a geometric prior from a spec (SPEC §1.5).
+    /// Build a geometric prior from a spec (docs/method.md, "The prior").
     pub fn build(spec: &PriorSpec) -> Result<Self> {
         let (k, d, delta) = (spec.modes, spec.dim, spec.delta);
         if k < 2 {
@@ -326,13 +328,14 @@ impl Prior {
         Ok(prior)
     }
 
-    /// The unimodal baseline's prior: k copies of N(0, I) (plain DDPM, SPEC §1.2).
+    /// The unimodal baseline's prior: k copies of N(0, I) (plain DDPM, docs/method.md, "The coupled forward
+    /// process").
     pub fn standard(k: usize, d: usize) -> Self {
         Prior { means: vec![vec![0.0; d]; k], sigmas: vec![1.0; k], weights: vec![1.0 / k as f64; k] }
     }
 
     /// The empirical prior ("EM"): per mode, the mean of its normalised data and the root mean
-    /// per-dimension variance; weights are the label frequencies (SPEC §1.5).
+    /// per-dimension variance; weights are the label frequencies (docs/method.md, "The prior").
     pub fn empirical(x: &[f64], d: usize, labels: &[usize], k: usize) -> Result<Self> {
         if k < 2 {
             return Err(Error::invalid(format!("modes must be at least 2, got {k}")));
@@ -410,7 +413,7 @@ impl Prior {
             .fold((f64::INFINITY, 0, 0), |acc, (i, j, d)| if d < acc.0 { (d, i, j) } else { acc })
     }
 
-    /// The separation report at confidence c (SPEC §1.5).
+    /// The separation report at confidence c (docs/method.md, "The prior").
     pub fn separation(&self, confidence: f64) -> Result<Separation> {
         check_confidence(confidence)?;
         let d = self.dim();
@@ -458,7 +461,7 @@ impl Prior {
     }
 
     /// The mode of trajectory n in a mixture draw: the first L with `u < r_0 + .. + r_L`,
-    /// u from Philox stream `0xffffffff` (SPEC §1.8).
+    /// u from Philox stream `0xffffffff` (docs/method.md, "Determinism").
     pub fn draw_mode(weights: &[f64], key: [u32; 2], n: u64) -> usize {
         let u = rng::mode_uniform(key, n);
         let mut acc = 0.0;
@@ -531,7 +534,7 @@ pub struct RuleVerdict {
     pub max_sigma: f64,
 }
 
-/// The separation report (SPEC §1.5).
+/// The separation report (docs/method.md, "The prior").
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct Separation {
     pub confidence: f64,

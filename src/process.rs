@@ -1,4 +1,5 @@
-//! The modal-coupled forward and reverse processes, written once (SPEC §1.2, §1.3).
+//! The modal-coupled forward and reverse processes, written once (docs/method.md, "The coupled forward
+//! process" and "The reverse move").
 //!
 //! Everything is derived in y-space, `y_t = (x_t - m_t(L)) / sigma_L`, where the process is plain
 //! DDPM; a reverse move from step t to an earlier subsequence point s is then affine,
@@ -11,7 +12,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::{Error, Result};
 use crate::schedule::Schedule;
 
-/// The reverse update rule (SPEC §1.3).
+/// The reverse update rule (docs/method.md, "The reverse move").
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum SamplerKind {
@@ -64,7 +65,7 @@ impl StepCoeffs {
         Self { t, s, a_x0: a, a_xt: b, a_mu, noise: c, a_prev: 0.0 }
     }
 
-    /// A DPM-Solver++ move from t to s < t (SPEC §1.3a, in y-space with `a = sqrt(abar)`,
+    /// A DPM-Solver++ move from t to s < t (docs/method.md, "Sampling", in y-space with `a = sqrt(abar)`,
     /// `s = sqrt(1 - abar)`, `lambda = ln(a / s)`, `h = lambda_s - lambda_t`): first order when
     /// `h_prev` is `None`, else second order (midpoint) with `r = h_prev / h`; `sde` adds the
     /// stochastic variant's noise. The move to s = 0 is first order and returns `xhat_0` itself.
@@ -95,7 +96,7 @@ impl StepCoeffs {
         c
     }
 
-    /// `lambda_t - lambda_s` of this move (`h` of SPEC §1.3a; infinite for the move to 0).
+    /// `lambda_t - lambda_s` of this move (`h` of docs/method.md, "Sampling"; infinite for the move to 0).
     pub fn log_snr_step(sched: &Schedule, t: usize, s: usize) -> f64 {
         let l = |u: usize| (sched.abar(u).sqrt() / (1.0 - sched.abar(u)).sqrt()).ln();
         if s == 0 {
@@ -106,7 +107,7 @@ impl StepCoeffs {
     }
 
     /// Ancestral DDPM from t to s: the Gaussian posterior `q(y_s | y_t, y_0)` of the strided chain,
-    /// with `abar_s` at the previous subsequence point (SPEC §1.3; Lemma 2 when s = t - 1).
+    /// with `abar_s` at the previous subsequence point (docs/method.md, "Sampling"; Lemma 2 when s = t - 1).
     pub fn ddpm(sched: &Schedule, t: usize, s: usize) -> Self {
         assert!(s < t && t <= sched.train_steps());
         let (ab_t, ab_s) = (sched.abar(t), sched.abar(s));
@@ -167,7 +168,8 @@ pub fn reverse_plan(
         .collect())
 }
 
-/// What the network's output means (SPEC §1.4a); every method works on the `xhat_0` it converts to.
+/// What the network's output means (docs/method.md, "Prediction types"); every method works on the `xhat_0`
+/// it converts to.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 pub enum Prediction {
     /// The clean sample `xhat_0` itself (the paper's; files without the `prediction` key).
@@ -264,7 +266,7 @@ impl Prediction {
         plan.iter().map(|c| self.to_x0(sched, c.t, sigma_data)).collect()
     }
 
-    /// The training target of one row (SPEC §1.4a): `x_0` itself, the noise `eps`,
+    /// The training target of one row (docs/method.md, "Prediction types"): `x_0` itself, the noise `eps`,
     /// `v = a_t eps - s_t x_0 / sigma` (y-space), or `edm`'s residual
     /// `(y_0 - c_skip y_t) / c_out = (s_t y_0 - sd^2 a_t eps) / (sd sqrt(s_t^2 + a_t^2 sd^2))`
     /// with `y_0 = x_0 / sigma`, for a row noised at step `t` with scale `sigma`.
@@ -342,8 +344,8 @@ impl Prediction {
 }
 
 /// The affine map from a network output `f` at one step to the clean prediction in x-space
-/// (SPEC §1.4a): `xhat_0 = c_x x_t + c_mu mu_L + c_f sigma_L f`. Its Jacobian in `x_t` is
-/// `c_x I + c_f sigma_L (df/dx_t)`, which classifier guidance goes back through.
+/// (docs/method.md, "Prediction types"): `xhat_0 = c_x x_t + c_mu mu_L + c_f sigma_L f`. Its Jacobian in
+/// `x_t` is `c_x I + c_f sigma_L (df/dx_t)`, which classifier guidance goes back through.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct ToX0 {
     pub c_x: f64,

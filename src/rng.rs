@@ -1,4 +1,4 @@
-//! Counter-based Philox4x32-10 noise, the uniform map and Box–Muller (SPEC §1.8).
+//! Counter-based Philox4x32-10 noise, the uniform map and Box–Muller (docs/method.md, "Determinism").
 //!
 //! Every random number dmc uses is a pure function of `(seed, counter)`, so a trajectory's
 //! output depends only on the seed and its global index n, never on batching, threads,
@@ -9,9 +9,9 @@ const M1: u32 = 0xCD9E_8D57;
 const W0: u32 = 0x9E37_79B9;
 const W1: u32 = 0xBB67_AE85;
 
-/// Stream id of the prior draw x_T (SPEC §1.8).
+/// Stream id of the prior draw x_T (docs/method.md, "Determinism").
 pub const STREAM_PRIOR: u32 = 0;
-/// Stream id of mixture mode draws (SPEC §1.8).
+/// Stream id of mixture mode draws (docs/method.md, "Determinism").
 pub const STREAM_MODE: u32 = 0xffff_ffff;
 
 #[inline(always)]

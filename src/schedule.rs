@@ -1,8 +1,9 @@
-//! Noise schedules and the reverse-process coefficient tables (SPEC §1.1, §1.3).
+//! Noise schedules and the reverse-process coefficient tables (docs/method.md, "The schedule" and "The
+//! reverse move").
 
 use serde::{Deserialize, Serialize};
 
-/// The beta schedule (SPEC §1.1).
+/// The beta schedule (docs/method.md, "The schedule").
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum ScheduleKind {
@@ -36,7 +37,7 @@ impl ShiftKind {
     }
 }
 
-/// How a sampling subsequence of S steps is placed in 1..=T (SPEC §1.3, 1-based).
+/// How a sampling subsequence of S steps is placed in 1..=T (docs/method.md, "Sampling", 1-based).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Spacing {
@@ -56,15 +57,15 @@ pub struct Schedule {
     betas: Vec<f64>,
     /// `abar_t` for t = 0..=T.
     abar: Vec<f64>,
-    /// `eta_t` for t = 0..=T (SPEC §1.1).
+    /// `eta_t` for t = 0..=T (docs/method.md, "The schedule").
     eta: Vec<f64>,
     /// How the mode shift grows.
     shift: ShiftKind,
 }
 
 impl Schedule {
-    /// The schedule of `kind` with `t_max = T >= 1` training steps (SPEC §1.1). Betas are capped
-    /// at 0.999 (cosine by definition; linear only matters for T <= 20, where the scaled
+    /// The schedule of `kind` with `t_max = T >= 1` training steps (docs/method.md, "The schedule"). Betas
+    /// are capped at 0.999 (cosine by definition; linear only matters for T <= 20, where the scaled
     /// `0.02 * 1000 / T` would reach 1).
     pub fn new(kind: ScheduleKind, t_max: usize) -> Result<Self> {
         if t_max == 0 {
@@ -143,12 +144,12 @@ impl Schedule {
     pub fn abar(&self, t: usize) -> f64 {
         self.abar[t]
     }
-    /// `eta_t = 1 + sqrt(alpha_t) eta_{t-1}`, `eta_0 = 0` (SPEC §1.1).
+    /// `eta_t = 1 + sqrt(alpha_t) eta_{t-1}`, `eta_0 = 0` (docs/method.md, "The schedule").
     pub fn eta(&self, t: usize) -> f64 {
         self.eta[t]
     }
     /// The fraction `f_t` of the mode mean in the shift `m_t(L) = f_t mu_L`: `eta_t / eta_T`
-    /// (SPEC §1.1), or `(1 - a_t) / (1 - a_T)` for [`ShiftKind::Revert`].
+    /// (docs/method.md, "The schedule"), or `(1 - a_t) / (1 - a_T)` for [`ShiftKind::Revert`].
     pub fn shift_fraction(&self, t: usize) -> f64 {
         let t_max = self.train_steps();
         match self.shift {
@@ -173,8 +174,8 @@ impl Schedule {
     pub fn c1(&self, t: usize) -> f64 {
         self.alpha(t).sqrt() * (1.0 - self.abar[t - 1]) / (1.0 - self.abar[t])
     }
-    /// Lemma 2's mode-mean coefficient `cmu_t = (eta_{t-1} - c1_t eta_t) / eta_T` (SPEC §1.3);
-    /// `f_{t-1} - c1_t f_t` in general.
+    /// Lemma 2's mode-mean coefficient `cmu_t = (eta_{t-1} - c1_t eta_t) / eta_T` (docs/method.md, "The
+    /// reverse move"); `f_{t-1} - c1_t f_t` in general.
     pub fn cmu(&self, t: usize) -> f64 {
         match self.shift {
             ShiftKind::Eta => (self.eta[t - 1] - self.c1(t) * self.eta[t]) / self.eta[self.train_steps()],
@@ -186,7 +187,7 @@ impl Schedule {
         (1.0 - self.abar[t - 1]) * self.betas[t] / (1.0 - self.abar[t])
     }
 
-    /// The sampling subsequence of `steps` points, descending and 1-based (SPEC §1.3).
+    /// The sampling subsequence of `steps` points, descending and 1-based (docs/method.md, "Sampling").
     /// `steps = T` gives every step for every spacing.
     pub fn timesteps(&self, steps: usize, spacing: Spacing) -> Result<Vec<usize>> {
         let t_max = self.train_steps();
@@ -211,7 +212,7 @@ impl Schedule {
 }
 
 impl Schedule {
-    /// The timesteps of a multistep solver (SPEC §1.3a): diffusers'
+    /// The timesteps of a multistep solver (docs/method.md, "Sampling"): diffusers'
     /// `DPMSolverMultistepScheduler` places them differently from DDIM for `linspace` (S + 1
     /// points over [0, T - 1], the last dropped) and `leading` (stride `T // (S + 1)`); `trailing`
     /// is the same. 1-based (diffusers' timesteps plus one), descending.
@@ -251,7 +252,7 @@ fn distinct_descending(
     Ok(taus)
 }
 
-/// Round half to even, as numpy's `round` (SPEC §1.3).
+/// Round half to even, as numpy's `round` (docs/method.md, "Sampling").
 pub fn round_half_even(v: f64) -> f64 {
     v.round_ties_even()
 }

@@ -1,6 +1,6 @@
 //! SIGINT / SIGTERM / SIGHUP (Ctrl-C, Slurm preemption or requeue, a closed terminal): every
 //! temporary file registered here is removed and the process exits with 128 + the signal number
-//! (130, 143, 129), so an interrupted run leaves no half-written output (issue #14).
+//! (130, 143, 129), so an interrupted run leaves no half-written output (docs/reliability.md, "Signals").
 //!
 //! A resumable output's state (its fixed `.partial` files and journal, `output` module) is not
 //! registered for removal: it is consistent at every instant, so it stays for the rerun, and the

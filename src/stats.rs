@@ -1,5 +1,6 @@
-//! Special functions for the prior's rules and report (SPEC §1.5): the normal CDF and quantile,
-//! the regularised incomplete gamma function and the chi-square quantile (exact and Wilson–Hilferty).
+//! Special functions for the prior's rules and report (docs/method.md, "The prior"): the normal CDF and
+//! quantile, the regularised incomplete gamma function and the chi-square quantile (exact and
+//! Wilson–Hilferty).
 
 /// Standard normal CDF `Phi(x)`.
 pub fn normal_cdf(x: f64) -> f64 {

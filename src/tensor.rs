@@ -30,5 +30,5 @@ impl Tensor {
     }
 }
 
-/// Weights by PyTorch-style name (`blocks.0.l1.weight`, ...), SPEC §2.
+/// Weights by PyTorch-style name (`blocks.0.l1.weight`, ...), docs/formats.md, "Model files".
 pub type Weights = BTreeMap<String, Tensor>;

@@ -28,8 +28,8 @@ impl Num for f64 {
 
 /// The suite's tolerances, one place (`docs/architecture.md`, "Testing", says why each number).
 pub mod tol {
-    /// CPU engine in f64 against the naive f64 reading of SPEC §2 (`nn::reference`): only
-    /// summation order differs.
+    /// CPU engine in f64 against the naive f64 reading of docs/formats.md, "Model files" (`nn::reference`):
+    /// only summation order differs.
     pub const F64_NAIVE: f64 = 1e-12;
     /// CPU engine in f32 against the same engine in f64 (forward, `max|a-b| / max|b|`).
     pub const F32_ENGINE: f64 = 1e-5;

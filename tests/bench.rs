@@ -1,6 +1,6 @@
-//! `dmc bench` (SPEC §5, issue #7): one table comparing coupling, classifier guidance and
-//! classifier-free guidance — its lines equal the `dmc eval` runs they stand for (cfg at 1 is the
-//! conditional model, cg at 0 the unimodal one), its cost columns follow the accounting (cfg 2x
+//! `dmc bench` (docs/architecture.md, "How `dmc eval` and `dmc bench` flow"): one table comparing coupling,
+//! classifier guidance and classifier-free guidance — its lines equal the `dmc eval` runs they stand for (cfg
+//! at 1 is the conditional model, cg at 0 the unimodal one), its cost columns follow the accounting (cfg 2x
 //! the forward rows, cg one backward row per move), and a bad line fails before any line runs.
 
 mod cli_common;
@@ -288,9 +288,9 @@ fn readme_tables_are_the_stored_sweep_lines() {
     }
 }
 
-/// `--samplers` / `--sampler-steps` (issue #13): one plain line per sampler and step count,
-/// each costing exactly its steps in forward rows, with sampler and steps columns in the table;
-/// an unknown sampler is a usage error before anything runs.
+/// `--samplers` / `--sampler-steps` (docs/perf.md, "Samplers: quality per network evaluation"): one plain
+/// line per sampler and step count, each costing exactly its steps in forward rows, with sampler and steps
+/// columns in the table; an unknown sampler is a usage error before anything runs.
 #[test]
 fn a_sampler_sweep_runs_every_sampler_at_every_step_count() {
     let dir = tempfile::tempdir().unwrap();
@@ -395,7 +395,7 @@ fn a_diverging_line_is_left_out_and_the_sweep_goes_on() {
     assert!(err.contains("diverged"), "{err}");
 }
 
-/// `--plot-x` (issue #20's figures): the trade-off figure of Table I's stored lines draws every
+/// `--plot-x` (the paper tables' figures): the trade-off figure of Table I's stored lines draws every
 /// method in its own colour and the data's point; a metric no line has is named in the error,
 /// and `--plot-x` without `--plot` is a usage error.
 #[test]

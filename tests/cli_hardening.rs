@@ -1,5 +1,5 @@
-//! Issue #14: every example of the hardening issue as the exact command or file, each ending in
-//! one clear line with exit 2 (usage) or 1 (data), or in the correct result; never a panic, an
+//! Bad outside input (docs/reliability.md): every hardening example as the exact command or file, each ending
+//! in one clear line with exit 2 (usage) or 1 (data), or in the correct result; never a panic, an
 //! abort, a hang or a half-written output.
 
 mod cli_common;

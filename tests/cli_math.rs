@@ -1,4 +1,4 @@
-//! Issue #2: `dmc schedule` and `dmc prior` outputs and their errors.
+//! The math commands: `dmc schedule` and `dmc prior` outputs and their errors.
 
 use std::process::Command;
 

@@ -1,5 +1,5 @@
-//! Issue #3: `dmc init` / `dmc sample` end to end — outputs, determinism across shards, errors,
-//! streaming memory and killed runs.
+//! Sampling from the command line: `dmc init` / `dmc sample` end to end — outputs, determinism across shards,
+//! errors, streaming memory and killed runs.
 
 mod cli_common;
 use cli_common::dmc;

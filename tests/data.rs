@@ -1,5 +1,5 @@
-//! User data sets (SPEC §4): safetensors and `.npy` directory round trips, other dtypes,
-//! and one test per bad-data case.
+//! User data sets (docs/formats.md, "Data files (`dmc data`, `dmc train --data`)"): safetensors and `.npy`
+//! directory round trips, other dtypes, and one test per bad-data case.
 
 use std::collections::HashMap;
 use std::path::Path;

@@ -1,6 +1,6 @@
-//! Issue #17: the run half of `scripts/device-check.sh` on the software adapter (lavapipe) at
-//! tiny sizes: the same script a GPU machine runs, stage by stage, into its output folder. It
-//! needs the prepared kit (`scripts/device-check.sh prepare`, which `.ci/run` does with
+//! The device check (docs/perf.md, "The device check"): the run half of `scripts/device-check.sh` on the
+//! software adapter (lavapipe) at tiny sizes: the same script a GPU machine runs, stage by stage, into its
+//! output folder. It needs the prepared kit (`scripts/device-check.sh prepare`, which `.ci/run` does with
 //! `--profile test` before `cargo test`); without bash, the kit, python3 with numpy or an
 //! adapter it skips with the reason printed, which under CI (`CI=true`) is a failure.
 

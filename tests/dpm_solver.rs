@@ -1,5 +1,5 @@
-//! DPM-Solver++ (SPEC §1.3a): the per-move coefficients against a hand transcription of the SPEC
-//! formulas in f64 (first move, multistep moves with unequal h, the final move to t = 0, with a
+//! DPM-Solver++ (docs/method.md, "Sampling"): the per-move coefficients against a hand transcription of
+//! its formulas in f64 (first move, multistep moves with unequal h, the final move to t = 0, with a
 //! mode's mean and scale), and whole runs against diffusers' `DPMSolverMultistepScheduler`
 //! (`tests/fixtures/dpm_solver_reference.json`, written by `scripts/diffusers_dpm_reference.py`):
 //! timesteps for every spacing and S, the schedule's alpha/sigma/lambda at them, and the samples
@@ -132,7 +132,8 @@ fn whole_runs_equal_diffusers_dpm_solver_multistep() {
     assert!(checked > 100, "{checked} moves compared");
 }
 
-/// SPEC §1.3a written out by hand in y-space for one row of mode (mu, sigma), mapped to x-space.
+/// The DPM-Solver++ moves of docs/method.md, "Sampling", written out by hand in y-space for one row of mode
+/// (mu, sigma), mapped to x-space.
 #[allow(clippy::too_many_arguments)]
 fn by_hand(
     s: &Schedule,
@@ -228,8 +229,9 @@ fn moves_equal_a_hand_transcription_of_the_spec_in_f64() {
     let _ = StepCoeffs::default();
 }
 
-/// The y-space identity (SPEC §1.2) on the engine: a coupled model whose prior is N(0, I) for
-/// every mode samples the same bits as the unimodal path, for both solvers and prediction types.
+/// The y-space identity (docs/method.md, "The coupled forward process") on the engine: a coupled model whose
+/// prior is N(0, I) for every mode samples the same bits as the unimodal path, for both solvers and
+/// prediction types.
 #[test]
 fn coupled_with_a_standard_prior_is_the_unimodal_path_bitwise() {
     use dmc::model::random_model;

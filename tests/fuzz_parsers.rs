@@ -1,9 +1,9 @@
-//! Issue #14: a seeded mutational fuzz loop over every parser of outside bytes (model file, data
-//! file, checkpoint, scene file, npy, a sample output as `dmc merge` reads it). Each execution mutates a valid seed file (bit flips,
-//! interesting bytes and u64s, truncation, insertion, deletion, and numbers in the JSON / npy
-//! header replaced by extreme values) and parses it; a panic fails the run, a parse slower than
-//! 10 s aborts it with the input saved. `fuzz_smoke` runs 2 000 executions per parser in the
-//! normal suite; the long run (docs/reliability.md):
+//! Fuzzing (docs/reliability.md, "Fuzzing"): a seeded mutational fuzz loop over every parser of outside bytes
+//! (model file, data file, checkpoint, scene file, npy, a sample output as `dmc merge` reads it). Each
+//! execution mutates a valid seed file (bit flips, interesting bytes and u64s, truncation, insertion,
+//! deletion, and numbers in the JSON / npy header replaced by extreme values) and parses it; a panic fails
+//! the run, a parse slower than 10 s aborts it with the input saved. `fuzz_smoke` runs 2 000 executions per
+//! parser in the normal suite; the long run (docs/reliability.md):
 //!
 //! ```text
 //! FUZZ_ITERS=1000000 cargo test --test fuzz_parsers -- --ignored --nocapture

@@ -1,7 +1,7 @@
 //! Golden outputs: the sha256 of the `samples` of a fixed set of requests on the CPU engine and
 //! on the GPU engine (lavapipe), recorded before the reverse chain was rewritten once for both
-//! engines (issue "one reverse chain"). A refactor of the chain, the networks' forwards or the
-//! kernels that changes any bit of any of these outputs fails here.
+//! engines (`sampler::chain`, docs/architecture.md, "How `dmc sample` flows"). A refactor of the chain, the
+//! networks' forwards or the kernels that changes any bit of any of these outputs fails here.
 //!
 //! The CPU hashes are exact on every x86-64 machine with AVX2 and FMA (matrixmultiply's kernel
 //! and the engine's reduction order fix every bit). The GPU hashes are exact for the adapter they

@@ -1,4 +1,4 @@
-//! Issue #5 end to end through the command line: the same `dmc sample` request on
+//! The GPU engine end to end through the command line: the same `dmc sample` request on
 //! `--backend gpu` and `--backend cpu` gives the same trajectories within f32 tolerance
 //! (mlp and transformer with context; coupled and unimodal; DDPM and DDIM; cfg and conditional;
 //! classifier guidance and maze inpainting), and the no-adapter behaviour of `gpu` and `auto`.

@@ -1,4 +1,4 @@
-//! Issue #7 (CPU part): classifier-free guidance on the CPU engine.
+//! Classifier-free guidance on the CPU engine.
 
 use dmc::model::random_model;
 use dmc::nn::{ArchConfig, Denoiser, MlpConfig};

@@ -1,4 +1,4 @@
-//! Issue #7: classifier guidance (CG) on the CPU engine — eta = 0 is unimodal sampling bitwise,
+//! Classifier guidance (CG) on the CPU engine — eta = 0 is unimodal sampling bitwise,
 //! the guidance gradient equals finite differences of `log p(L | f(x_t))` through the whole
 //! denoiser (f64), the engine adds exactly `eta Var grad` to the reverse mean, and the run's own
 //! counters report one forward and one backward pass per guided move and iteration.

@@ -1,4 +1,4 @@
-//! Issue #6: start/goal inpainting in the sampler (maze): the pinned coordinates equal the scene's
+//! Start/goal inpainting in the sampler (maze): the pinned coordinates equal the scene's
 //! condition exactly in data units, every other coordinate still comes from the chain, and a
 //! request that cannot be inpainted fails before any work.
 

@@ -1,4 +1,4 @@
-//! Issue #2's "must show" for the math of SPEC §1: Lemma 1 and 2, reduction to DDPM, DDIM,
+//! The math of docs/method.md, shown: Lemma 1 and 2, reduction to DDPM, DDIM,
 //! sampler correctness with an exact denoiser, schedules and spacings.
 
 use dmc::analytic::GaussianModes;
@@ -72,7 +72,8 @@ fn lemma1_forward_iteration_matches_marginal_with(shift: ShiftKind) {
 
 #[test]
 fn the_papers_shift_overshoots_the_mode_mean_and_revert_does_not() {
-    // eta_t / eta_T on the linear schedule peaks near 2 mid-chain (SPEC §1.1 as written)
+    // eta_t / eta_T on the linear schedule peaks near 2 mid-chain (docs/method.md, "The shift's schedule
+    // (`--shift-schedule eta|revert`)")
     let eta = Schedule::new(ScheduleKind::Linear, 1000).unwrap();
     let peak = (0..=1000).map(|t| eta.shift_fraction(t)).fold(0.0, f64::max);
     assert!(peak > 1.9 && peak < 2.1, "peak {peak}");
@@ -126,7 +127,7 @@ fn lemma2_reverse_equals_bayes_posterior() {
             if s == t - 1 && shift == ShiftKind::Eta {
                 assert!(close(c.a_x0, sched.c0(t), 1e-12) && close(c.a_xt, sched.c1(t), 1e-12));
                 assert!(close(c.a_mu, sched.cmu(t), 1e-12));
-                // the paper's closed form of cmu (SPEC §1.3)
+                // the paper's closed form of cmu (docs/method.md, "The reverse move")
                 let (a, ab_prev, ab) = (sched.alpha(t), sched.abar(t - 1), sched.abar(t));
                 let closed = (sched.eta(t - 1) * (1.0 - a) - a.sqrt() * (1.0 - ab_prev))
                     / ((1.0 - ab) * sched.eta(1000));
@@ -203,7 +204,8 @@ fn schedules_and_spacings() {
     assert!(s.timesteps(0, Spacing::Trailing).is_err() && s.timesteps(1001, Spacing::Trailing).is_err());
 }
 
-/// Run the reverse chain from prior component `mode` with the exact denoiser; return per-dim mean and variance.
+/// Run the reverse chain from prior component `mode` with the exact denoiser; return per-dim mean and
+/// variance.
 fn run_chain(
     sched: &Schedule,
     prior: &Prior,

@@ -1,5 +1,5 @@
-//! Model file (SPEC §2): round trips in every dtype, and one test per validation failure, each
-//! checking that the message names what is wrong.
+//! Model file (docs/formats.md, "Model files"): round trips in every dtype, and one test per validation
+//! failure, each checking that the message names what is wrong.
 
 use std::borrow::Cow;
 use std::collections::{BTreeMap, HashMap};
@@ -499,8 +499,8 @@ fn in_memory_validation_checks_tensor_data_length() {
     assert_mentions(&m.validate().unwrap_err().to_string(), &["out_ln.bias", "7 values"]);
 }
 
-/// Interop: a model file written by Python's safetensors from SPEC §2 names loads in dmc, and
-/// a dmc file loads in Python with the `dmc` metadata intact (skipped without numpy/safetensors).
+/// Interop: a model file written by Python's safetensors from docs/formats.md, "Model files" names loads in
+/// dmc, and a dmc file loads in Python with the `dmc` metadata intact (skipped without numpy/safetensors).
 #[test]
 fn python_written_model_loads() {
     let probe =

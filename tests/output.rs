@@ -1,5 +1,5 @@
-//! Streaming sample output (SPEC §5): readable by the safetensors crate and as npy, independent
-//! of chunk order, and never a partial file under the target name.
+//! Streaming sample output (docs/formats.md, "Sample outputs"): readable by the safetensors crate and as npy,
+//! independent of chunk order, and never a partial file under the target name.
 
 use std::collections::BTreeMap;
 use std::path::Path;

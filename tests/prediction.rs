@@ -1,5 +1,5 @@
-//! Prediction types (SPEC §1.4a): the conversions to `xhat_0` and their training targets in f64
-//! against closed forms, model files that carry the type (and `x0` files that do not), a
+//! Prediction types (docs/method.md, "Prediction types"): the conversions to `xhat_0` and their training
+//! targets in f64 against closed forms, model files that carry the type (and `x0` files that do not), a
 //! hand-built network whose noise or velocity output gives a known `xhat_0` through the whole
 //! sampler, and classifier guidance through the conversion against finite differences.
 
@@ -96,7 +96,7 @@ fn each_conversion_inverts_its_training_target_in_f64() {
                     assert!((f[j] - x0[j]).abs() < tol, "{pred:?} t {t}: {} vs {}", f[j], x0[j]);
                 }
             }
-            // the closed forms of SPEC §1.4a, written out
+            // the closed forms of docs/method.md, "Prediction types", written out
             let c = Prediction::Eps.to_x0(&sched, t, SD).unwrap();
             assert_eq!((c.c_x, c.c_mu, c.c_f), (1.0 / a, -m / a, -s / a));
             let c = Prediction::V.to_x0(&sched, t, SD).unwrap();
@@ -379,8 +379,8 @@ fn classifier_guidance_goes_through_the_conversion_as_finite_differences_say() {
 
 /// One guided move on the CPU engine against finite differences of the f64 network: DDPM's mean
 /// shift `eta Var grad` (`correct = false`) or, on a DDIM move, the clean-prediction correction
-/// of SPEC §1.3a, `xhat_0 += eta sigma^2 (s_t^2 / a_t) grad`, which moves the sample by `a_x0`
-/// times that.
+/// of docs/method.md, "Methods and guidance", `xhat_0 += eta sigma^2 (s_t^2 / a_t) grad`, which moves the
+/// sample by `a_x0` times that.
 fn guidance_against_finite_differences(pred: Prediction, correct: bool) {
     let m = {
         let mut m = random_model(tiny_arch(), 3, 5);

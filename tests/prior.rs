@@ -1,4 +1,4 @@
-//! Issue #2: prior geometry, sigma rules, separation report, mode draws and quotas (SPEC §1.5).
+//! Prior geometry, sigma rules, separation report, mode draws and quotas (docs/method.md, "The prior").
 
 use dmc::prior::{stratified_quotas, Embedding, Prior, PriorSpec, SigmaChoice, SigmaRule};
 use dmc::rng::seed_key;
@@ -161,9 +161,9 @@ fn mode_draws_and_quotas() {
         let f = c[l] as f64 / n as f64;
         assert!((f - w[l]).abs() < 5.0 * (w[l] * (1.0 - w[l]) / n as f64).sqrt(), "mode {l}: {f}");
     }
-    // each draw is SPEC §1.8's: word 0 of Philox at counter [0, 0xffffffff, n_lo, n_hi], mapped
-    // to ((x >> 8) + 0.5) / 2^24, then the first mode whose cumulative weight exceeds it (written
-    // out here instead of through rng::mode_uniform / rng::counter)
+    // each draw is the one of docs/method.md, "Determinism": word 0 of Philox at counter [0, 0xffffffff,
+    // n_lo, n_hi], mapped to ((x >> 8) + 0.5) / 2^24, then the first mode whose cumulative weight exceeds it
+    // (written out here instead of through rng::mode_uniform / rng::counter)
     for i in (0..2000u64).chain([1 << 32, (1 << 32) + 17, u64::MAX]) {
         let x = dmc::rng::philox4x32_10(key, [0, 0xffff_ffff, i as u32, (i >> 32) as u32])[0];
         let u = ((x >> 8) as f64 + 0.5) / 16_777_216.0;

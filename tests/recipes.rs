@@ -1,4 +1,4 @@
-//! Issue #6: the drive and maze recipes end to end at tiny budgets (CI): `dmc train --task T`
+//! The drive and maze recipes end to end at tiny budgets (CI): `dmc train --task T`
 //! with the recipe's architecture, `dmc data` scene files fed to `dmc sample --context`, and
 //! `dmc eval` with its per-mode tables. The recipes at full budget are recorded in README.
 

@@ -1,4 +1,4 @@
-//! Issue #18: `--precision bf16 | f16` on the CPU engine (docs/method.md, "Reduced precision").
+//! `--precision bf16 | f16` on the CPU engine (docs/method.md, "Reduced precision").
 //! One network evaluation of every recipe shape against f32 and against the f64 oracle with the
 //! same rounded operands, every kernel this CPU runs against the others, whole chains of every
 //! method, sampler and prediction type (bitwise independent of batch size, threads and shards,

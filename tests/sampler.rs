@@ -1,5 +1,5 @@
-//! Issue #3: the batched Sampler on the CPU engine — the analytic-Gaussian backbone test and the
-//! determinism contract of SPEC §1.8.
+//! The batched Sampler on the CPU engine — the analytic-Gaussian backbone test and the
+//! determinism contract of docs/method.md, "Determinism".
 
 use dmc::analytic::{AnalyticNet, GaussianModes};
 use dmc::model::random_model;

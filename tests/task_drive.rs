@@ -1,4 +1,4 @@
-//! drive (SPEC §4, TASKS.md): the labeller at its thresholds, the guidance surrogate,
+//! drive (docs/tasks.md, "drive"): the labeller at its thresholds, the guidance surrogate,
 //! generation (determinism, mode coverage, speed), the references' own metrics, hand-made
 //! metric cases, tokens, the controllability set and the plot.
 
@@ -484,7 +484,7 @@ fn reads_back_as_drive(
     (dc, dt, rows)
 }
 
-/// `drive-xy` (issue #12): the same scenes as `drive` with the path as the sample; its data are
+/// `drive-xy`: the same scenes as `drive` with the path as the sample; its data are
 /// the rolled-out references, every control read back from them labels and scores as the
 /// original controls do, and the guidance surrogate on positions agrees with the one on
 /// controls in value.
@@ -557,7 +557,7 @@ fn the_on_road_collision_rate_counts_only_the_paths_on_the_road() {
     assert!(!gone.extra.contains_key("onroad_collision_rate"), "{gone}");
 }
 
-/// `drive-smooth` (issue #12): the path in an orthonormal smooth basis. Its data read back to
+/// `drive-smooth`: the path in an orthonormal smooth basis. Its data read back to
 /// the reference paths (labels, zero off-road and collisions, displacement within f32
 /// rounding), and the guidance surrogate's gradient in coefficients matches central
 /// differences.
@@ -595,7 +595,7 @@ fn drive_smooth_is_drive_with_the_path_in_a_smooth_basis() {
     }
 }
 
-/// `drive-states` (issue #12): the sample is the rolled-out speed changes and headings. Its data
+/// `drive-states`: the sample is the rolled-out speed changes and headings. Its data
 /// read back to the reference paths; the states of any controls read back to controls with the
 /// same rollout (a stop included); the surrogate and the state loss read the states through the
 /// linear differencing, so on the data they equal the controls' values, and their gradients match
@@ -681,7 +681,7 @@ fn hits_an_agent(x: &[f32], v0: f64, scene: &Scene) -> bool {
     })
 }
 
-/// The agent-blind driver (issue 12's collision target): every future it returns is labelled as
+/// The agent-blind driver (the drive metrics' collision target): every future it returns is labelled as
 /// asked and stays on the road; it is the same with or without the scene's agents (it never
 /// looks at them), deterministic in its seed and different across seeds; it reaches the
 /// reference's own mode in nearly every scene, most feasible modes, and no turn on a straight

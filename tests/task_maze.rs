@@ -1,4 +1,4 @@
-//! maze (SPEC §4, TASKS.md "maze"): layouts, the point-mass simulator, expert data, the
+//! maze (docs/tasks.md, "maze"): layouts, the point-mass simulator, expert data, the
 //! labeller and its surrogate, the executor's metrics (wall crossings, normalised score) and
 //! the plot.
 

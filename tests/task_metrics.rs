@@ -1,4 +1,5 @@
-//! Task metrics on hand-made cases (SPEC §4, §1.4b): accuracy, confusion, spurious rate, energy
+//! Task metrics on hand-made cases (docs/tasks.md, "Metrics every task reports" and "Fidelity: precision
+//! and recall"): accuracy, confusion, spurious rate, energy
 //! distance (exactness, invariance and the analytic value for 1-D Gaussians), improved
 //! precision and recall (cases with known answers), covariance eigenvalue ratios (known
 //! covariances), and NaN samples reported as NaN.
@@ -369,7 +370,7 @@ fn metrics_stored_before_the_fidelity_columns_still_read() {
     assert!(!m.to_string().contains("prec"));
 }
 
-/// The size issue #12 asks to stay practical: 2000 x 2000 rows of D = 160 (drive's paths).
+/// A size that must stay practical: 2000 x 2000 rows of D = 160 (drive's paths).
 /// `cargo test --release --test task_metrics -- --ignored --nocapture` prints the time.
 #[test]
 #[ignore = "timing; run in release"]

@@ -1,4 +1,4 @@
-//! toy2d (SPEC §4, TASKS.md): deterministic generation, weights, labeller, spurious region,
+//! toy2d (docs/tasks.md, "toy2d"): deterministic generation, weights, labeller, spurious region,
 //! the guidance surrogate, evaluation and the plot.
 
 use dmc::data::RowContext;

@@ -1,4 +1,4 @@
-//! Issue #4: training — resume is bit-identical, the toy2d recipe learns controllable modes,
+//! Training — resume is bit-identical, the toy2d recipe learns controllable modes,
 //! bad data gets clear errors.
 
 mod cli_common;
@@ -101,7 +101,7 @@ fn resume_from_a_checkpoint_is_bit_identical() {
     assert!(err.to_string().contains("`batch` is 64 in the checkpoint, 32 in this run"), "{err}");
 }
 
-/// Issue #12: each prediction type trains against its own target (SPEC §1.4a). The first step's
+/// Each prediction type trains against its own target (docs/method.md, "Prediction types"). The first step's
 /// loss is the mean squared error of the initial network against that target, so with the same
 /// draws the three first losses differ; every type learns (its loss falls), resumes bit for bit,
 /// and a checkpoint of one type refuses to resume another.
@@ -213,7 +213,7 @@ fn cli_resume_matches_an_uninterrupted_run() {
     assert_eq!(std::fs::read_to_string(p.join("resumed.loss.csv")).unwrap(), csv);
 }
 
-/// Issue #16: a larger --steps extends a run from its checkpoint. With the checkpoint inside the
+/// A larger --steps extends a run from its checkpoint. With the checkpoint inside the
 /// warm-up (whose rates do not depend on the run's length) the extended run is bit for bit the
 /// run planned at the longer length from the start; a refused resume names the field.
 #[test]
@@ -380,7 +380,7 @@ fn toy2d_coupled_controls_every_mode_and_reproduces_it_as_unimodal_does_the_mixt
 }
 
 /// The model embedded in the binary is the trained toy2d recipe: every mode is controllable and
-/// reproduces its mode's shape (issue #12: the `x0` model it replaced had recall 0.03 to 0.54).
+/// reproduces its mode's shape (the `x0` model it replaced had recall 0.03 to 0.54).
 #[test]
 fn embedded_default_model_is_trained() {
     let dir = tempfile::tempdir().unwrap();
@@ -550,7 +550,7 @@ fn normaliser_and_prior_are_fitted_on_the_training_data_with_label_frequencies()
     }
 }
 
-/// `--state-loss W` (issue #12): the drive path loss joins every row's loss with weight W, for
+/// `--state-loss W`: the drive path loss joins every row's loss with weight W, for
 /// every prediction type, so the first step's loss (before any update) is affine in W with a
 /// positive slope; and a run with it stays deterministic.
 #[test]
@@ -619,7 +619,7 @@ fn the_state_loss_joins_the_loss_with_its_weight() {
 /// The y-space spread the `edm` cases of these tests are preconditioned for.
 const SD: f64 = 1.7;
 
-/// `--state-loss` on an `eps` / `v` / `edm` network (issue #12): the loss is the task's state
+/// `--state-loss` on an `eps` / `v` / `edm` network: the loss is the task's state
 /// loss of the `xhat_0` the output converts to, written here from the closed forms (`eps`:
 /// `(x_t - m mu - s sigma f) / a`; `v`: `a (x_t - m mu) - s sigma f`; `edm`: `c_skip (x_t - m
 /// mu) + c_out sigma f`), zero at the exact

@@ -1,6 +1,6 @@
-//! `dmc bench`: the paper-style comparison table (SPEC §5, issue #7) — modal coupling against
-//! classifier guidance on a unimodal model and classifier-free guidance on a conditional model,
-//! every line one `dmc eval` on the same task, held-out data, seed and engine.
+//! `dmc bench`: the paper-style comparison table (docs/architecture.md, "How `dmc eval` and `dmc bench`
+//! flow") — modal coupling against classifier guidance on a unimodal model and classifier-free guidance on a
+//! conditional model, every line one `dmc eval` on the same task, held-out data, seed and engine.
 
 use std::path::{Path, PathBuf};
 

@@ -1,5 +1,5 @@
 //! Reading and writing data sets: one `.safetensors` file, or a directory of `.npy` files
-//! named after the tensors (SPEC §4 "User data").
+//! named after the tensors (docs/formats.md, "Data files (`dmc data`, `dmc train --data`)").
 
 use std::borrow::Cow;
 use std::collections::{BTreeMap, HashMap};

@@ -1,6 +1,6 @@
 //! A small reader and writer for NumPy `.npy` arrays (format versions 1–3, C order), enough
-//! for user data sets (SPEC §4): `<f4`, `<f8`, `<i8`, `<i4`, `<i2`, `|i1`, `|u1`, `|b1`
-//! (and their `=` native-order spellings on this little-endian platform).
+//! for user data sets (docs/formats.md, "Data files (`dmc data`, `dmc train --data`)"): `<f4`, `<f8`, `<i8`,
+//! `<i4`, `<i2`, `|i1`, `|u1`, `|b1` (and their `=` native-order spellings on this little-endian platform).
 
 use std::path::Path;
 

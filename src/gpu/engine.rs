@@ -1,5 +1,5 @@
-//! [`GpuBackend`]: the whole reverse chain of a chunk on the device (SPEC §3). Weights are
-//! uploaded once; per chunk the scene context is encoded once and each layer's cross-attention
+//! [`GpuBackend`]: the whole reverse chain of a chunk on the device (docs/architecture.md, "Engines").
+//! Weights are uploaded once; per chunk the scene context is encoded once and each layer's cross-attention
 //! K/V projected once; every step (network, fused reverse move) is recorded up front and
 //! submitted together, with one read-back at the end.
 
@@ -193,8 +193,8 @@ impl GpuBackend {
         self.profile.as_mut().map(std::mem::take)
     }
 
-    /// The per-step tables of steps `ts` (SPEC §2: the time path is per step, not per row),
-    /// computed on the CPU with the CPU engine's layers and uploaded. Returns (buffer, row width).
+    /// The per-step tables of steps `ts` (docs/formats.md, "Model files": the time path is per step, not per
+    /// row), computed on the CPU with the CPU engine's layers and uploaded. Returns (buffer, row width).
     pub(super) fn time_tables(&mut self, ts: &[usize]) -> Result<(GBuf, usize)> {
         let mut data = Vec::new();
         let width = match &self.net {

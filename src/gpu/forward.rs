@@ -1,5 +1,5 @@
-//! One forward per architecture on the device (SPEC §2), recorded either plain or keeping a
-//! [`Tape`] for the vector-Jacobian product ([`super::vjp`]): the same walker emits both, so the
+//! One forward per architecture on the device (docs/formats.md, "Model files"), recorded either plain or
+//! keeping a [`Tape`] for the vector-Jacobian product ([`super::vjp`]): the same walker emits both, so the
 //! two cannot drift. Keeping a tape changes only where activations live: the residual stream
 //! gets one slot per state (a copy, then the forward's accumulating GEMM: the same bits), a GEMM
 //! with a fused activation writes its pre-activation to the tape and applies the activation
@@ -332,8 +332,8 @@ impl GpuBackend {
     }
 }
 
-/// The mlp denoiser (SPEC §2): `in_proj(x) + temb (+ base)`, residual blocks `h += l2(silu(l1(
-/// ln(h))))` with the step folded into each LayerNorm's shift, then `out_proj(out_ln(h))`.
+/// The mlp denoiser (docs/formats.md, "Model files"): `in_proj(x) + temb (+ base)`, residual blocks `h +=
+/// l2(silu(l1( ln(h))))` with the step folded into each LayerNorm's shift, then `out_proj(out_ln(h))`.
 #[allow(clippy::too_many_arguments)]
 fn mlp(
     w: &mut Walk,
@@ -377,10 +377,10 @@ fn mlp(
     Ok(z.map(|z| MlpTape { h: s.buf, z }))
 }
 
-/// The transformer denoiser (SPEC §2): data tokens `tok_in(x_j) + pos_j` in sequence rows
-/// `1..=P` and the time token (`temb (+ label_emb) (+ cond_proj(c))`) in row 0, pre-LN layers of self-attention,
-/// cross-attention to the scene (context models) and a GELU MLP, then `tok_out(out_ln(.))` of the
-/// data tokens.
+/// The transformer denoiser (docs/formats.md, "Model files"): data tokens `tok_in(x_j) + pos_j` in sequence
+/// rows `1..=P` and the time token (`temb (+ label_emb) (+ cond_proj(c))`) in row 0, pre-LN layers of
+/// self-attention, cross-attention to the scene (context models) and a GELU MLP, then `tok_out(out_ln(.))` of
+/// the data tokens.
 #[allow(clippy::too_many_arguments)]
 fn tf(
     w: &mut Walk,

@@ -1,10 +1,10 @@
-//! The GPU engine (SPEC §3): wgpu 30 with hand-written WGSL kernels from `kernels/`.
+//! The GPU engine (docs/architecture.md, "Engines"): wgpu 30 with hand-written WGSL kernels from `kernels/`.
 //!
 //! [`context`] opens an adapter and caches pipelines, [`shaders`] embeds and preprocesses the
 //! WGSL, [`buffer`] holds device buffers and read-backs, [`recorder`] records dispatches and
-//! submits them, [`tune`] chooses the tile shapes per adapter, [`ops`] holds one launcher per kernel with its parameter struct and binding
-//! table, and [`engine`] runs the whole reverse chain of a chunk on the device as a
-//! [`crate::backend::Backend`] over one forward per architecture ([`forward`]) and its
+//! submits them, [`tune`] chooses the tile shapes per adapter, [`ops`] holds one launcher per kernel with its
+//! parameter struct and binding table, and [`engine`] runs the whole reverse chain of a chunk on the device
+//! as a [`crate::backend::Backend`] over one forward per architecture ([`forward`]) and its
 //! vector-Jacobian product ([`vjp`]).
 pub mod buffer;
 pub mod context;

@@ -1,6 +1,7 @@
-//! The vector-Jacobian product of the denoiser with respect to its input on the device (SPEC §3,
-//! for classifier guidance, SPEC §1.7 `cg`): `dx = (d xhat_0 / d x_t)^T g`, the quantity of the
-//! CPU engine's `Denoiser::vjp` (weights, step, labels, condition and scene frozen).
+//! The vector-Jacobian product of the denoiser with respect to its input on the device (docs/architecture.md,
+//! "Engines", for classifier guidance, docs/method.md, "Methods and guidance", `cg`): `dx = (d xhat_0 / d
+//! x_t)^T g`, the quantity of the CPU engine's `Denoiser::vjp` (weights, step, labels, condition and scene
+//! frozen).
 //!
 //! [`GpuBackend::forward_tape`] runs the forward with every activation the backward needs kept
 //! in device buffers (the tape: each residual-stream state before a LayerNorm, each pre-activation

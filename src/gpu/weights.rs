@@ -1,5 +1,5 @@
-//! The model's weights packed for the device (SPEC §2 names and shapes): GEMM weight matrices in
-//! one buffer (f32 or f16), biases, LayerNorm parameters, embeddings and tables in another, and
+//! The model's weights packed for the device (names and shapes: docs/formats.md, "Model files"): GEMM weight
+//! matrices in one buffer (f32 or f16), biases, LayerNorm parameters, embeddings and tables in another, and
 //! per architecture the offsets of every layer ([`Net`]).
 
 use crate::error::{Error, Result};

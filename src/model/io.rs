@@ -1,4 +1,5 @@
-//! Reading and writing the model file (SPEC §2): safetensors with the `dmc` JSON metadata.
+//! Reading and writing the model file (docs/formats.md, "Model files"): safetensors with the `dmc` JSON
+//! metadata.
 //!
 //! The header is parsed and checked here before the safetensors crate sees the bytes, so every
 //! failure names its tensor or field in our words rather than the crate's.

@@ -1,4 +1,4 @@
-//! Model files (SPEC §2): weights, prior and normaliser tensors, `dmc` metadata.
+//! Model files (docs/formats.md, "Model files"): weights, prior and normaliser tensors, `dmc` metadata.
 //!
 //! A model is one `.safetensors` file: the denoiser's tensors (f32, f16 or bf16), the prior
 //! (`prior.means [k,D]`, `prior.sigmas [k]`, `prior.weights [k]`) and the normaliser
@@ -25,7 +25,7 @@ pub use normalizer::Normalizer;
 pub const FORMAT_VERSION: u32 = 1;
 /// The safetensors metadata key that holds the [`ModelMeta`] JSON.
 pub const META_KEY: &str = "dmc";
-/// Tensor names of the prior and normaliser (SPEC §2), stored beside the weights.
+/// Tensor names of the prior and normaliser (docs/formats.md, "Model files"), stored beside the weights.
 pub const PRIOR_MEANS: &str = "prior.means";
 pub const PRIOR_SIGMAS: &str = "prior.sigmas";
 pub const PRIOR_WEIGHTS: &str = "prior.weights";
@@ -33,10 +33,10 @@ pub const NORMALIZER_SHIFT: &str = "normalizer.shift";
 pub const NORMALIZER_SCALE: &str = "normalizer.scale";
 /// Tolerance on `sum(prior.weights) == 1`.
 pub const WEIGHT_SUM_TOL: f64 = 1e-4;
-/// The normaliser kinds `ModelMeta::normalizer` may name (SPEC §1.4).
+/// The normaliser kinds `ModelMeta::normalizer` may name (docs/method.md, "Training").
 pub const NORMALIZER_KINDS: [&str; 3] = ["identity", "standard", "minmax"];
 
-/// The schedule the model was trained with (SPEC §1.1).
+/// The schedule the model was trained with (docs/method.md, "The schedule").
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ScheduleMeta {
     pub kind: ScheduleKind,
@@ -54,7 +54,7 @@ impl ScheduleMeta {
     }
 }
 
-/// The JSON stored under the safetensors metadata key `dmc` (SPEC §2).
+/// The JSON stored under the safetensors metadata key `dmc` (docs/formats.md, "Model files").
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ModelMeta {
     /// Always [`FORMAT_VERSION`] for files this crate writes.
@@ -71,10 +71,10 @@ pub struct ModelMeta {
     /// Free-form training summary (data, steps, loss, ...).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub training: Option<serde_json::Value>,
-    /// `identity`, `standard` or `minmax` (SPEC §1.4).
+    /// `identity`, `standard` or `minmax` (docs/method.md, "Training").
     pub normalizer: String,
-    /// What the network's output means (SPEC §1.4a): `x0`, `eps` or `v`. Absent in a file
-    /// means `x0`, and an `x0` model is written without the key (files stay as they were).
+    /// What the network's output means (docs/method.md, "Prediction types"): `x0`, `eps` or `v`. Absent in a
+    /// file means `x0`, and an `x0` model is written without the key (files stay as they were).
     #[serde(default, skip_serializing_if = "Prediction::is_x0")]
     pub prediction: Prediction,
     /// The y-space spread an `edm` network is preconditioned for (its conversion's
@@ -90,7 +90,7 @@ impl ModelMeta {
     }
 }
 
-/// The prior's tables in normalised space (SPEC §1.5): `k` modes of dimension `D`.
+/// The prior's tables in normalised space (docs/method.md, "The prior"): `k` modes of dimension `D`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct PriorTensors {
     /// `[k, D]` row-major.

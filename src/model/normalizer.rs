@@ -1,4 +1,4 @@
-//! Per-dimension data normaliser (SPEC §1.4): `x_norm = (x - shift) / scale`.
+//! Per-dimension data normaliser (docs/method.md, "Training"): `x_norm = (x - shift) / scale`.
 
 use crate::error::{Error, Result};
 

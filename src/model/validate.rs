@@ -1,4 +1,4 @@
-//! Consistency checks of a model (SPEC §2 "Loading validates everything"): each failure is its
+//! Consistency checks of a model (docs/formats.md, "Model files"): each failure is its
 //! own message naming the tensor or field at fault.
 
 use std::collections::BTreeSet;

@@ -1,5 +1,5 @@
-//! Multi-head attention for short sequences (SPEC §2): self-attention of a token sequence, the
-//! masked self-attention of the context encoder, and cross-attention to a scene's cached keys.
+//! Multi-head attention for short sequences (docs/formats.md, "Model files"): self-attention of a token
+//! sequence, the masked self-attention of the context encoder, and cross-attention to a scene's cached keys.
 
 use crate::error::Result;
 use crate::tensor::Weights;
@@ -51,8 +51,8 @@ pub struct CachedKv<F> {
     pub v: Vec<F>,
 }
 
-/// Multi-head attention, `q, k, v, o` Linear layers with bias, heads split evenly (SPEC §2):
-/// `o(softmax(q k^T / sqrt(W/h) + mask) v)` per head, concatenated over heads before `o`.
+/// Multi-head attention, `q, k, v, o` Linear layers with bias, heads split evenly (docs/formats.md, "Model
+/// files"): `o(softmax(q k^T / sqrt(W/h) + mask) v)` per head, concatenated over heads before `o`.
 ///
 /// **Fully masked queries (normative choice):** a query whose keys are all masked (or that has
 /// no keys at all) gets a zero attention result, and the `o` projection is still applied, so the

@@ -1,6 +1,6 @@
-//! Backward of multi-head attention (SPEC §2) for the CPU engine: the general masked form (self-
-//! and cross-attention of independent sequences, training) and the cached-keys form (frozen scene,
-//! guidance). With `P = softmax(S)`, `S = scale q k^T`: `dP = dA v^T`,
+//! Backward of multi-head attention (docs/formats.md, "Model files") for the CPU engine: the general masked
+//! form (self- and cross-attention of independent sequences, training) and the cached-keys form (frozen
+//! scene, guidance). With `P = softmax(S)`, `S = scale q k^T`: `dP = dA v^T`,
 //! `dS = P (dP - rowsum(P dP))`, `dq = scale dS k`, `dk = scale dS^T q`, `dv = P^T dA`.
 //! Masked keys and fully masked queries have `P = 0`, so no gradient reaches or leaves them.
 

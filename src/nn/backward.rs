@@ -1,7 +1,7 @@
-//! Vector-Jacobian products of the layers of SPEC §2 for the CPU reference engine (SPEC §3):
-//! Linear, LayerNorm, silu, gelu and the per-row time path. Input gradients are written or added
-//! (`accumulate`), weight gradients are always added into a same-shaped layer (`Grads` mirror).
-//! `dW = dY^T X` and `dX = dY W` are single strided GEMMs.
+//! Vector-Jacobian products of the layers (docs/formats.md, "Model files") for the CPU reference engine
+//! (docs/architecture.md, "Engines"): Linear, LayerNorm, silu, gelu and the per-row time path. Input
+//! gradients are written or added (`accumulate`), weight gradients are always added into a same-shaped layer
+//! (`Grads` mirror). `dW = dY^T X` and `dX = dY W` are single strided GEMMs.
 
 use super::layers::{scratch, silu_inplace, time_embedding, LayerNorm, Linear, TimeEmbed};
 use super::scalar::Scalar;

@@ -1,4 +1,4 @@
-//! Architecture configurations and the tensor names and shapes they imply (SPEC §2).
+//! Architecture configurations and the tensor names and shapes they imply (docs/formats.md, "Model files").
 
 use serde::{Deserialize, Serialize};
 
@@ -23,13 +23,14 @@ fn default_tf_ratio() -> usize {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "lowercase")]
 pub enum ArchConfig {
-    /// SPEC §2 `mlp`.
+    /// The `mlp` of docs/formats.md, "Model files".
     Mlp(MlpConfig),
-    /// SPEC §2 `transformer`.
+    /// The `transformer` of docs/formats.md, "Model files".
     Transformer(TransformerConfig),
 }
 
-/// SPEC §2 mlp: D, hidden H, blocks B, ratio r, optional global condition C, optional K labels.
+/// The mlp (docs/formats.md, "Model files"): D, hidden H, blocks B, ratio r, optional global condition C,
+/// optional K labels.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MlpConfig {
@@ -46,7 +47,8 @@ pub struct MlpConfig {
     pub labels: Option<usize>,
 }
 
-/// SPEC §2 transformer: D in P tokens, width W, heads h, layers N, ratio r, context C x Ne layers.
+/// The transformer (docs/formats.md, "Model files"): D in P tokens, width W, heads h, layers N, ratio r,
+/// context C x Ne layers.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TransformerConfig {
@@ -170,7 +172,7 @@ impl ArchConfig {
 
     /// Every size at most [`MAX_SIZE`], blocks / layers at most [`MAX_DEPTH`], and the weights
     /// within the memory budget, so no product of sizes wraps and no weight buffer is larger
-    /// than the machine (issue #14).
+    /// than the machine (docs/reliability.md, "Counts from outside").
     fn check_sizes(&self) -> Result<()> {
         type Named<'a> = Vec<(&'a str, usize)>;
         let (sizes, depths): (Named, Named) = match self {
@@ -253,7 +255,7 @@ impl ArchConfig {
         }
     }
 
-    /// Every weight tensor the architecture has, with its shape, in SPEC §2 naming
+    /// Every weight tensor the architecture has, with its shape, named as in docs/formats.md, "Model files"
     /// (`Linear` as `name.weight [out,in]` + `name.bias [out]`, `LayerNorm` as `.weight`/`.bias`).
     pub fn expected_tensors(&self) -> Vec<(String, Vec<usize>)> {
         let mut v: Vec<(String, Vec<usize>)> = Vec::new();

@@ -1,5 +1,6 @@
-//! The CPU reference engine's denoiser `xhat_0 = f(x_t, t, extra)` (SPEC §2, §3): one type over
-//! both architectures, a per-step time table, per-scene context and reusable scratch.
+//! The CPU reference engine's denoiser `xhat_0 = f(x_t, t, extra)` (docs/formats.md, "Model files";
+//! docs/architecture.md, "Engines"): one type over both architectures, a per-step time table, per-scene
+//! context and reusable scratch.
 
 use crate::error::{Error, Result};
 use crate::tensor::Weights;
@@ -11,7 +12,7 @@ use super::reduced::ReducedGemm;
 use super::scalar::Scalar;
 use super::transformer::{SceneContext, Transformer};
 
-/// The time path of one step `t`, shared by every row (SPEC §2: a per-step table, not
+/// The time path of one step `t`, shared by every row (docs/formats.md, "Model files": a per-step table, not
 /// per-trajectory work). Built by [`Denoiser::step_table`].
 #[derive(Clone, Debug)]
 pub struct StepTable<F> {
@@ -75,7 +76,7 @@ pub(crate) enum Net<F> {
     Transformer(Transformer<F>),
 }
 
-/// The denoiser network of SPEC §2 with weights converted to `F`.
+/// The denoiser network (docs/formats.md, "Model files") with weights converted to `F`.
 #[derive(Clone, Debug)]
 pub struct Denoiser<F> {
     pub(crate) arch: ArchConfig,

@@ -1,6 +1,6 @@
-//! Named parameters of the CPU engine (SPEC §2 names, in `ArchConfig::expected_tensors()` order)
-//! and the gradient store [`Grads`], a zeroed mirror of the network's layer structs, so that every
-//! backward routine writes the gradient of a layer into the same-shaped layer.
+//! Named parameters of the CPU engine (names of docs/formats.md, "Model files", in
+//! `ArchConfig::expected_tensors()` order) and the gradient store [`Grads`], a zeroed mirror of the network's
+//! layer structs, so that every backward routine writes the gradient of a layer into the same-shaped layer.
 
 use crate::error::{Error, Result};
 use crate::tensor::{Tensor, Weights};
@@ -149,7 +149,8 @@ impl<F: Scalar> Denoiser<F> {
         self.net.walk_mut().into_iter().map(|(n, v)| (n, v.as_mut_slice())).collect()
     }
 
-    /// The parameters as f32 `Weights` with SPEC §2 names and shapes (what [`Denoiser::new`] reads).
+    /// The parameters as f32 `Weights` with the names and shapes of docs/formats.md, "Model files" (what
+    /// [`Denoiser::new`] reads).
     pub fn to_weights(&self) -> Weights {
         to_weights(self)
     }

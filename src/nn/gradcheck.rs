@@ -1,6 +1,7 @@
-//! Test-only: whole-network gradient checks of the backward (SPEC §3) against central finite
-//! differences in f64, for both architectures with conditions, labels, masks and per-row steps
-//! and scenes; f32 against f64; the frozen VJP of guidance; and SPEC §1.4's training loss.
+//! Test-only: whole-network gradient checks of the backward (docs/architecture.md, "Engines") against central
+//! finite differences in f64, for both architectures with conditions, labels, masks and per-row steps
+//! and scenes; f32 against f64; the frozen VJP of guidance; and the training loss of docs/method.md,
+//! "Training".
 
 use crate::nn::backward::fd::{central, pick, rel, wsum, FD_REL_TOL};
 use crate::nn::config::ArchConfig;

@@ -1,5 +1,5 @@
-//! The layers of SPEC §2 for the CPU reference engine: Linear, LayerNorm, silu, gelu and the
-//! sinusoidal time embedding (attention is in `attention.rs`).
+//! The layers (docs/formats.md, "Model files") for the CPU reference engine: Linear, LayerNorm, silu, gelu
+//! and the sinusoidal time embedding (attention is in `attention.rs`).
 //!
 //! Layers are plain structs over row-major `[rows, features]` slices, so that a backward pass can
 //! mirror each one. Heavy work goes through [`Scalar::gemm`]; nothing here allocates per call
@@ -11,7 +11,7 @@ use crate::tensor::Weights;
 use super::reduced::ReducedGemm;
 use super::scalar::Scalar;
 
-/// LayerNorm epsilon (PyTorch's default, SPEC §2).
+/// LayerNorm epsilon (PyTorch's default, docs/formats.md, "Model files").
 pub const LN_EPS: f64 = 1e-5;
 
 /// Grow `v` to at least `n` elements and return its first `n` (no allocation once warm).
@@ -70,13 +70,13 @@ pub(crate) fn dot<F: Scalar>(a: &[F], b: &[F]) -> F {
     ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7])) + rest
 }
 
-/// `silu(x) = x / (1 + e^-x)` (SPEC §2).
+/// `silu(x) = x / (1 + e^-x)` (docs/formats.md, "Model files").
 #[inline]
 pub fn silu<F: Scalar>(x: F) -> F {
     x / (F::one() + (-x).act_exp())
 }
 
-/// `gelu`, tanh approximation as PyTorch's `approximate="tanh"` (SPEC §2):
+/// `gelu`, tanh approximation as PyTorch's `approximate="tanh"` (docs/formats.md, "Model files"):
 /// `0.5 x (1 + tanh(z))`, `z = sqrt(2/pi) (x + 0.044715 x^3)`, evaluated as the identical
 /// `x / (1 + e^(-2z))` (an exp is several times cheaper than a tanh; saturates correctly).
 #[inline]
@@ -100,8 +100,8 @@ pub fn gelu_inplace<F: Scalar>(x: &mut [F]) {
     }
 }
 
-/// The sinusoidal embedding of integer step `t` into `out` (`E = out.len()`, even), SPEC §2:
-/// `f_j = exp(-ln(10000) j / (E/2))`, `out = [sin(t f_j)]_j ++ [cos(t f_j)]_j`.
+/// The sinusoidal embedding of integer step `t` into `out` (`E = out.len()`, even), docs/formats.md, "Model
+/// files": `f_j = exp(-ln(10000) j / (E/2))`, `out = [sin(t f_j)]_j ++ [cos(t f_j)]_j`.
 /// Computed in f64 and rounded once to `F`, so the f32 and f64 engines see the nearest values.
 pub fn time_embedding<F: Scalar>(t: usize, out: &mut [F]) {
     assert!(out.len() % 2 == 0, "time embedding width must be even");
@@ -115,7 +115,7 @@ pub fn time_embedding<F: Scalar>(t: usize, out: &mut [F]) {
     }
 }
 
-/// The time path `temb = time.l2(silu(time.l1(emb(t))))` (SPEC §2).
+/// The time path `temb = time.l2(silu(time.l1(emb(t))))` (docs/formats.md, "Model files").
 #[derive(Clone, Debug)]
 pub struct TimeEmbed<F> {
     pub l1: Linear<F>,

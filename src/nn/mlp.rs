@@ -1,5 +1,5 @@
-//! SPEC §2 `mlp`: `h = in_proj(x) + temb [+ cond_proj(c)] [+ label_emb[L]]`; per block
-//! `u = ln(h) + t(silu(temb))`, `h = h + l2(silu(l1(u)))`; `xhat_0 = out_proj(out_ln(h))`.
+//! The `mlp` of docs/formats.md, "Model files": `h = in_proj(x) + temb [+ cond_proj(c)] [+ label_emb[L]]`;
+//! per block `u = ln(h) + t(silu(temb))`, `h = h + l2(silu(l1(u)))`; `xhat_0 = out_proj(out_ln(h))`.
 
 use crate::error::Result;
 use crate::tensor::Weights;

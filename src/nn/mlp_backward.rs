@@ -1,7 +1,7 @@
-//! The mlp denoiser's backward (SPEC §2 `mlp`, SPEC §3 VJP and weight gradients) of a forward
-//! recorded by [`Mlp::run`]. The time path was either a shared step table (guidance: constant, no
-//! gradient) or one step per row (training: `time.l1`, `time.l2` and every `blocks.i.t` get
-//! gradients).
+//! The mlp denoiser's backward (`mlp` of docs/formats.md, "Model files"; the VJP and weight gradients of
+//! docs/architecture.md, "Engines") of a forward recorded by [`Mlp::run`]. The time path was either a shared
+//! step table (guidance: constant, no gradient) or one step per row (training: `time.l1`, `time.l2` and every
+//! `blocks.i.t` get gradients).
 
 use super::backward::{silu_backward, silu_grad};
 use super::layers::{scratch, silu_inplace};

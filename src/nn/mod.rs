@@ -1,5 +1,6 @@
-//! Denoiser architectures (SPEC §2) and the CPU reference engine (SPEC §3): the forward pass,
-//! its backward (weight gradients for training, the input VJP for guidance) and named parameters.
+//! Denoiser architectures (docs/formats.md, "Model files") and the CPU reference engine
+//! (docs/architecture.md, "Engines"): the forward pass, its backward (weight gradients for training, the
+//! input VJP for guidance) and named parameters.
 pub mod attention;
 mod attention_backward;
 pub mod backward;

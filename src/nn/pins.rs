@@ -1,7 +1,7 @@
 //! Test-only: sha256 pins of every CPU forward and backward path (inference forward, recorded
 //! forward and its VJP, the training forward and backward, sharded loss and gradients) on fixed
 //! random networks, in f32 and f64, so that a change to how a walk is written that moves any bit
-//! fails (SPEC §1.8: results are reproducible bit for bit).
+//! fails (docs/method.md, "Determinism": results are reproducible bit for bit).
 
 use sha2::{Digest, Sha256};
 

@@ -1,6 +1,6 @@
-//! One forward walk per network (SPEC §3: the engine's forward, and the recorded forward its VJP
-//! and weight gradients read): each walk takes a [`Recorder`] that is either nothing (`()`, the
-//! inference forward) or a tape, so the plain and the recorded forward cannot drift apart.
+//! One forward walk per network (docs/architecture.md, "Engines": the engine's forward, and the recorded
+//! forward its VJP and weight gradients read): each walk takes a [`Recorder`] that is either nothing (`()`,
+//! the inference forward) or a tape, so the plain and the recorded forward cannot drift apart.
 
 use super::denoiser::StepTable;
 

@@ -1,5 +1,5 @@
-//! Test-only: an independent, naive f64 reading of SPEC §2 (plain loops over vectors, no GEMM, no
-//! fused passes, no cached keys, masks as `-inf` scores), and fixtures shared by the nn tests.
+//! Test-only: an independent, naive f64 reading of docs/formats.md, "Model files" (plain loops over vectors,
+//! no GEMM, no fused passes, no cached keys, masks as `-inf` scores), and fixtures shared by the nn tests.
 //! Agreement of [`Denoiser<f64>`] with it is what ties the engine to the spec.
 
 use crate::rng::PhiloxStream;

@@ -1,5 +1,5 @@
-//! The float types the CPU reference engine computes in (SPEC §3: f32, and f64 for tests), with
-//! their GEMM entry through `matrixmultiply`.
+//! The float types the CPU reference engine computes in (docs/architecture.md, "Engines": f32, and f64 for
+//! tests), with their GEMM entry through `matrixmultiply`.
 
 use std::fmt::Debug;
 

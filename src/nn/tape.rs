@@ -1,7 +1,7 @@
-//! Backward passes of the CPU reference engine (SPEC §3): training (a forward with one step and
-//! one scene per row, recorded on a [`Tape`], then weight gradients into [`Grads`]) and the
-//! vector-Jacobian product with respect to `x_t` for classifier guidance (SPEC §1.7 `cg`: weights,
-//! step and scene frozen).
+//! Backward passes of the CPU reference engine (docs/architecture.md, "Engines"): training (a forward with
+//! one step and one scene per row, recorded on a [`Tape`], then weight gradients into [`Grads`]) and the
+//! vector-Jacobian product with respect to `x_t` for classifier guidance (docs/method.md, "Methods and
+//! guidance", `cg`: weights, step and scene frozen).
 
 use crate::error::{Error, Result};
 
@@ -12,7 +12,8 @@ use super::record::TimeIn;
 use super::scalar::Scalar;
 use super::transformer::{CtxIn, TfTape};
 
-/// One scene per row for a training batch (SPEC §4 user data `ctx [N,M,C]`, `ctx_mask [N,M]`).
+/// One scene per row for a training batch (`ctx [N,M,C]`, `ctx_mask [N,M]` of
+/// docs/formats.md, "Data files (`dmc data`, `dmc train --data`)").
 #[derive(Clone, Copy, Debug)]
 pub struct RowScenes<'a, F> {
     /// Context features `[rows, tokens, C]`; masked tokens' values are ignored (may be anything).
@@ -88,8 +89,8 @@ impl<F: Scalar> Tape<F> {
     }
 }
 
-/// SPEC §1.4's objective on a batch: `L = (1/rows) sum_r ||out_r - x0_r||^2` (squared error
-/// summed over the D numbers of a row, averaged over rows). Writes `d_out = dL/d(out)` and
+/// The objective of docs/method.md, "Training" on a batch: `L = (1/rows) sum_r ||out_r - x0_r||^2` (squared
+/// error summed over the D numbers of a row, averaged over rows). Writes `d_out = dL/d(out)` and
 /// returns L (accumulated in f64).
 pub fn denoising_loss<F: Scalar>(out: &[F], x0: &[F], rows: usize, d_out: &mut [F]) -> f64 {
     assert!(rows > 0 && out.len() % rows == 0);
@@ -318,8 +319,8 @@ impl<F: Scalar> Denoiser<F> {
         }
     }
 
-    /// Convenience: `(d xhat_0 / d x)^T d_out` at `x [rows, D]` for the step of `table` (SPEC §1.7
-    /// `cg`). For repeated calls, reuse a tape with [`Denoiser::forward_tape`] and
+    /// Convenience: `(d xhat_0 / d x)^T d_out` at `x [rows, D]` for the step of `table` (docs/method.md,
+    /// "Methods and guidance", `cg`). For repeated calls, reuse a tape with [`Denoiser::forward_tape`] and
     /// [`Denoiser::vjp_tape`], which also yields `xhat_0` from the same pass.
     pub fn vjp(&self, x: &[F], rows: usize, table: &StepTable<F>, extra: &Extra<F>, d_out: &[F]) -> Vec<F> {
         let mut tape = Tape::new();
@@ -458,8 +459,8 @@ impl<F: Scalar> Denoiser<F> {
         total
     }
 
-    /// One training step's loss and gradient (SPEC §1.4): `L = (1/rows) sum_r ||f(x_t, t_r) -
-    /// x0_r||^2` on the batch, its weight gradients added into `grads`. Returns L.
+    /// One training step's loss and gradient (docs/method.md, "Training"): `L = (1/rows) sum_r ||f(x_t, t_r)
+    /// - x0_r||^2` on the batch, its weight gradients added into `grads`. Returns L.
     #[allow(clippy::too_many_arguments)]
     pub fn loss_grad(
         &self,

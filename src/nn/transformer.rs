@@ -1,4 +1,4 @@
-//! SPEC §2 `transformer`: sequence `[temb (+ label_emb[L]) (+ cond_proj(c))] ++
+//! The `transformer` of docs/formats.md, "Model files": sequence `[temb (+ label_emb[L]) (+ cond_proj(c))] ++
 //! [tok_in(chunk_j) + pos_emb[j]]`;
 //! per layer `S += self_attn(ln1(S))`, `S += cross_attn(ln2(S), e)` (with context),
 //! `S += mlp.l2(gelu(mlp.l1(ln3(S))))`; output `tok_out(out_ln(S[1+j]))` concatenated.

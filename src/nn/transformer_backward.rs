@@ -1,8 +1,8 @@
-//! The transformer denoiser's backward (SPEC §2 `transformer`, SPEC §3 VJP and weight gradients)
-//! of a forward recorded by [`Transformer::run`]. Context came either as one encoded scene shared
-//! by every row (guidance: its keys and values are constants) or as one scene per row (training:
-//! the scene was encoded inside the recorded pass, and `ctx_in`, `ctx_layers.*` and every
-//! `cross_attn.{k,v}` get gradients).
+//! The transformer denoiser's backward (`transformer` of docs/formats.md, "Model files"; the VJP and weight
+//! gradients of docs/architecture.md, "Engines") of a forward recorded by [`Transformer::run`]. Context came
+//! either as one encoded scene shared by every row (guidance: its keys and values are constants) or as one
+//! scene per row (training: the scene was encoded inside the recorded pass, and `ctx_in`, `ctx_layers.*` and
+//! every `cross_attn.{k,v}` get gradients).
 
 use super::attention_backward::AttnGradScratch;
 use super::backward::gelu_backward;

@@ -1,4 +1,5 @@
-//! Streaming sample output (SPEC §5): safetensors or npy, written to a temporary name and renamed.
+//! Streaming sample output (docs/formats.md, "Sample outputs"): safetensors or npy, written to a temporary
+//! name and renamed.
 //!
 //! N and D are known up front, so the file layout is fixed when the writer is created: the
 //! header is written first and every chunk of rows goes straight to its offset with positioned

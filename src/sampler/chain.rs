@@ -1,4 +1,5 @@
-//! The reverse chain (SPEC §1.3, §1.7), written once for every engine.
+//! The reverse chain (docs/method.md, "The reverse move" and "Methods and guidance"), written once for every
+//! engine.
 //!
 //! A chain runs a block of trajectories from the prior draw to `x_0`: per move, the network's
 //! `xhat_0` (plain, the classifier-free pair and its mix, or classifier guidance's forward and
@@ -16,7 +17,8 @@ use crate::backend::{Chunk, Counters, Job, PriorTable};
 use crate::error::{Error, Result};
 use crate::process::ToX0;
 
-/// What a request check needs to know of a network (SPEC §2: sizes and optional inputs).
+/// What a request check needs to know of a network (docs/formats.md, "Model files": sizes and optional
+/// inputs).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct NetShape {
     /// Data dimension D.
@@ -88,8 +90,8 @@ pub fn check_inputs(chunk: &Chunk, rows: usize, net: &NetShape) -> Result<()> {
     Ok(())
 }
 
-/// The work one chain of `rows` trajectories does (SPEC §1.7): a plain move is one forward row
-/// per trajectory (two under classifier-free guidance); a guided move is one forward and one
+/// The work one chain of `rows` trajectories does (docs/method.md, "Methods and guidance"): a plain move is
+/// one forward row per trajectory (two under classifier-free guidance); a guided move is one forward and one
 /// backward row per trajectory and iteration.
 pub fn counters(job: &Job, rows: usize) -> Counters {
     let passes = if job.cfg_scale.is_some() { 2 } else { 1 };
@@ -106,7 +108,7 @@ pub fn counters(job: &Job, rows: usize) -> Counters {
 }
 
 /// Rows `0..modes.len()` of a network output `f [.., D]` at states `x [.., D]` become `xhat_0` in
-/// place (SPEC §1.4a), each with its own mode's mean and scale.
+/// place (docs/method.md, "Prediction types"), each with its own mode's mean and scale.
 pub fn convert_rows(conv: &ToX0, x: &[f32], modes: &[u32], prior: &PriorTable, d: usize, f: &mut [f32]) {
     for (r, &m) in modes.iter().enumerate() {
         let (l, row) = (m as usize, r * d..(r + 1) * d);
@@ -116,7 +118,8 @@ pub fn convert_rows(conv: &ToX0, x: &[f32], modes: &[u32], prior: &PriorTable, d
 
 /// The change of a network's raw output that changes its `xhat_0` by `delta` (rows
 /// `0..modes.len()`, in place): `delta` itself for an `x0` network, `delta / (c_f sigma_L)` for
-/// a noise or velocity network (SPEC §1.4a), so both engines correct the same buffer the same way.
+/// a noise or velocity network (docs/method.md, "Prediction types"), so both engines correct the same buffer
+/// the same way.
 pub fn raw_correction(conv: Option<&ToX0>, modes: &[u32], prior: &PriorTable, d: usize, delta: &mut [f32]) {
     if let Some(c) = conv {
         for (r, &m) in modes.iter().enumerate() {
@@ -126,8 +129,8 @@ pub fn raw_correction(conv: Option<&ToX0>, modes: &[u32], prior: &PriorTable, d:
     }
 }
 
-/// Classifier guidance through a prediction's conversion (SPEC §1.4a), on the host, the same for
-/// every engine. `xhat_0 = c_x x + c_mu mu + c_f sigma f(x)`, so for a cotangent `g` of `xhat_0`
+/// Classifier guidance through a prediction's conversion (docs/method.md, "Prediction types"), on the host,
+/// the same for every engine. `xhat_0 = c_x x + c_mu mu + c_f sigma f(x)`, so for a cotangent `g` of `xhat_0`
 /// the input's gradient is `c_x g + J_f^T (c_f sigma g)`: [`Through::cotangent`] hands the
 /// classifier the converted `xhat_0` and the network `c_f sigma g`; [`Through::finish`] adds
 /// `c_x g` to the network's `J_f^T (c_f sigma g)`.
@@ -178,14 +181,14 @@ impl Through<'_> {
 /// state), `xhat` (the network's clean prediction of the current move).
 pub trait ChainEngine {
     /// The chain's first state `x = start_shift mu_L + sigma_L z` ([`Job::start_shift`]), z from
-    /// Philox stream 0 (SPEC §1.8).
+    /// Philox stream 0 (docs/method.md, "Determinism").
     fn prior_draw(&mut self) -> Result<()>;
     /// Pin the inpainted coordinates of `x` to the condition (no-op without inpainting).
     fn pin(&mut self) -> Result<()>;
     /// `xhat = f(x)` at move `i` (one pass).
     fn denoise(&mut self, i: usize) -> Result<()>;
     /// The classifier-free pair at move `i`: `[x; x]` with `[labels; null]` through the network
-    /// as one batch of twice the rows (SPEC §1.7).
+    /// as one batch of twice the rows (docs/method.md, "Methods and guidance").
     fn denoise_pair(&mut self, i: usize) -> Result<()>;
     /// `xhat = (1 - lambda) xhat_u + lambda xhat_c` from the pair of [`ChainEngine::denoise_pair`].
     fn mix(&mut self, lambda: f32) -> Result<()>;
@@ -199,15 +202,15 @@ pub trait ChainEngine {
         shift: Option<&[f32]>,
         cotangent: &mut dyn FnMut(&[f32], &mut [f32]),
     ) -> Result<&[f32]>;
-    /// Classifier guidance by the clean-prediction correction (SPEC §1.3a): `xhat_0 += delta`
-    /// for the block's rows `[rows, D]` at move `i`, before the reverse move. The engine holds
-    /// the network's raw output, so for a noise or velocity network it adds
+    /// Classifier guidance by the clean-prediction correction (docs/method.md, "Methods and guidance"):
+    /// `xhat_0 += delta` for the block's rows `[rows, D]` at move `i`, before the reverse move. The engine
+    /// holds the network's raw output, so for a noise or velocity network it adds
     /// `delta / (c_f sigma_L)`, which the move's conversion turns into exactly `delta`.
     fn correct(&mut self, i: usize, delta: &[f32]) -> Result<()>;
     /// The reverse move `i` from `x` and `xhat`, Philox stream `i + 1`, then `x += delta` where
     /// a guided move passes its shift. `xhat` holds the network's output: it is first converted
-    /// to `xhat_0` by the job's `to_x0[i]` (SPEC §1.4a; none for an `x0` network), then clamped
-    /// by the job's `clip_x0`.
+    /// to `xhat_0` by the job's `to_x0[i]` (docs/method.md, "Prediction types"; none for an `x0` network),
+    /// then clamped by the job's `clip_x0`.
     fn reverse_move(&mut self, i: usize, delta: Option<&[f32]>) -> Result<()>;
 }
 
@@ -229,9 +232,10 @@ pub fn run<E: ChainEngine + ?Sized>(
         match job.guidance.filter(|g| g.guides(c)) {
             Some(g) => {
                 // DDPM: delta = sum over iterations of eta Var grad log p(L | f(x_t + delta)),
-                // Var the move's own variance (noise sigma_L)^2, added to the move's mean (SPEC
-                // §1.7). Other samplers: one iteration, eta sigma_L^2 (s_t^2 / a_t) grad, added to
-                // xhat_0 (SPEC §1.3a). Summed in f32 in row order, the same on every engine.
+                // Var the move's own variance (noise sigma_L)^2, added to the move's mean. Other
+                // samplers: one iteration, eta sigma_L^2 (s_t^2 / a_t) grad, added to xhat_0 (both:
+                // docs/method.md, "Methods and guidance"). Summed in f32 in row order, the same on every
+                // engine.
                 let weight = |sigma: f64| match g.correct_x0 {
                     Some(w) => g.scale * sigma * sigma * w[i],
                     None => {

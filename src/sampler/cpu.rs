@@ -1,12 +1,12 @@
 //! The CPU engine as a [`Backend`]: fixed-size blocks of rows through the whole reverse chain,
-//! blocks in parallel with rayon (SPEC §3).
+//! blocks in parallel with rayon (docs/architecture.md, "Engines").
 //!
 //! A chunk runs in blocks of [`BLOCK_ROWS`] rows (a chunk smaller than that in one block padded
 //! to a multiple of 8, the last block padded to the block size). Every kernel computes a row with
 //! the same reduction order whatever the number of rows beside it (row-wise layer norm and
 //! attention, GEMMs whose blocking depends on K and N only), so a trajectory's bits depend on
-//! (seed, n) only, never on the batch size, chunking or thread count (SPEC §1.8; tested over
-//! batch sizes 1 to 4096 for both architectures).
+//! (seed, n) only, never on the batch size, chunking or thread count (docs/method.md, "Determinism"; tested
+//! over batch sizes 1 to 4096 for both architectures).
 
 use rayon::prelude::*;
 
@@ -64,8 +64,8 @@ pub trait CpuNet: Sync {
         false
     }
     /// `out = xhat_0(x)` with the same bits as [`CpuNet::denoise`], then
-    /// `d_x = (d xhat_0 / d x)^T g` for the cotangent `g = cotangent(out)` (SPEC §3: the CPU
-    /// engine's vector-Jacobian product with respect to the input).
+    /// `d_x = (d xhat_0 / d x)^T g` for the cotangent `g = cotangent(out)` (docs/architecture.md, "Engines":
+    /// the CPU engine's vector-Jacobian product with respect to the input).
     #[allow(clippy::too_many_arguments)]
     fn denoise_vjp(
         &self,

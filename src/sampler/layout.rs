@@ -1,5 +1,5 @@
-//! The index space of a request (SPEC §1.8): how many trajectories each scene gets, which mode
-//! each global index n samples, and the contiguous slice of n that a `--shard I/N` runs.
+//! The index space of a request (docs/method.md, "Determinism"): how many trajectories each scene gets, which
+//! mode each global index n samples, and the contiguous slice of n that a `--shard I/N` runs.
 
 use super::{ModelSpec, Modes, Request};
 use crate::error::{Error, Result};

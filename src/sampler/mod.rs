@@ -1,9 +1,9 @@
-//! Sampling requests (SPEC §1.7) and the [`Sampler`] that runs them on a [`Backend`] chunk by
-//! chunk, streaming results to a sink so memory stays flat in N.
+//! Sampling requests (docs/method.md, "Sampling") and the [`Sampler`] that runs them on a [`Backend`] chunk
+//! by chunk, streaming results to a sink so memory stays flat in N.
 //!
 //! The global trajectory index n enumerates (scene, mode, sample) in that order (for drawn
 //! mixtures each n draws its own mode); `--shard I/N` takes a contiguous slice of it. A
-//! trajectory's output depends only on (model, request, seed, n) (SPEC §1.8).
+//! trajectory's output depends only on (model, request, seed, n) (docs/method.md, "Determinism").
 
 pub mod chain;
 pub mod cpu;
@@ -26,7 +26,7 @@ pub use cpu::{CpuBackend, CpuNet, BLOCK_ROWS};
 pub use layout::{layout, Layout};
 pub use scenes_io::{load_scenes, parse_scenes};
 
-/// How trajectories are steered to modes (SPEC §1.7).
+/// How trajectories are steered to modes (docs/method.md, "Methods and guidance").
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Method {
@@ -71,7 +71,7 @@ pub struct Scenes {
     pub cond: Option<Vec<f32>>,
 }
 
-/// A sampling request (SPEC §1.7).
+/// A sampling request (docs/method.md, "Sampling").
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct Request {
     pub method: Method,
@@ -136,7 +136,7 @@ pub struct ModelSpec {
     pub ctx_dim: Option<usize>,
     /// Labels K of a conditional model.
     pub labels: Option<usize>,
-    /// What the network's output means (SPEC §1.4a).
+    /// What the network's output means (docs/method.md, "Prediction types").
     pub prediction: Prediction,
     /// The y-space spread an `edm` network's conversion reads (1 for the other types).
     pub sigma_data: f64,
@@ -237,7 +237,8 @@ pub fn check_method(spec: &ModelSpec, req: &Request) -> Result<()> {
         }
         let plan = plan_of(spec, req)?;
         if req.sampler != SamplerKind::Ddpm {
-            // the clean-prediction correction (SPEC §1.3a) guides every move in the window, once
+            // the clean-prediction correction (docs/method.md, "Methods and guidance") guides every move in
+            // the window, once
             if req.guidance_iters != 1 {
                 return Err(Error::invalid(
                     "--guidance-iters > 1 refines DDPM's mean shift; other samplers correct xhat_0 once \
@@ -276,7 +277,8 @@ pub fn validate(spec: &ModelSpec, req: &Request) -> Result<Layout> {
 }
 
 /// Refuse a chunk (trajectories `first..`, `[rows, d]`) holding a value that is not finite:
-/// such a sample is never written (issue #14); the error counts them and names the first.
+/// such a sample is never written (docs/reliability.md, "Non-finite values"); the error counts them and names
+/// the first.
 fn check_finite(out: &[f32], d: usize, first: u64) -> Result<()> {
     let Some(i) = out.iter().position(|v| !v.is_finite()) else { return Ok(()) };
     let bad = out.iter().filter(|v| !v.is_finite()).count();
@@ -301,7 +303,7 @@ pub struct Block<'a> {
     pub scene: &'a [i64],
 }
 
-/// What a run did (SPEC §1.7: every run counts network passes).
+/// What a run did (docs/method.md, "Methods and guidance": every run counts network passes).
 #[derive(Clone, Debug, Serialize)]
 pub struct Summary {
     pub trajectories: u64,
@@ -371,7 +373,8 @@ impl<'a> Sampler<'a> {
             }
         };
         let cfg_scale = (req.method == Method::Cfg).then_some(req.guidance_scale as f32);
-        // samplers other than DDPM correct xhat_0 (SPEC §1.3a): s_t^2 / a_t of each move's step
+        // samplers other than DDPM correct xhat_0 (docs/method.md, "Methods and guidance"): s_t^2 / a_t of
+        // each move's step
         let x0_weights: Option<Vec<f64>> = (req.sampler != SamplerKind::Ddpm).then(|| {
             plan.iter()
                 .map(|c| {

@@ -1,4 +1,4 @@
-//! `drive` (stand-in for the Waymo experiment, paper Tables I–II; SPEC §4, TASKS.md).
+//! `drive` (stand-in for the Waymo experiment, paper Tables I–II; docs/tasks.md, "drive").
 //!
 //! **Sample** (D = 160): the ego's controls for 8 s at 10 Hz, interleaved per step as
 //! `[a_0, w_0, a_1, w_1, ...]` (acceleration m/s^2, yaw rate rad/s), rolled out by the
@@ -686,7 +686,7 @@ impl Task for Drive {
     }
 
     /// The rolled-out positions at steps 1..=80 from the scene's v0 (0 when the context has
-    /// none), `[x_1, y_1, ..., x_80, y_80]` in metres (SPEC §1.4b).
+    /// none), `[x_1, y_1, ..., x_80, y_80]` in metres (docs/tasks.md, "Fidelity: precision and recall").
     fn fidelity_points(&self, x: &[f32], ctx: RowContext<'_>) -> Vec<f32> {
         let v0 = v0_of(&ctx).unwrap_or(0.0);
         match self.path(x) {

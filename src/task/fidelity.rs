@@ -1,5 +1,5 @@
-//! Fidelity (SPEC §1.4b): how well the samples of one mode reproduce that mode's held-out data,
-//! beyond carrying its label.
+//! Fidelity (docs/tasks.md, "Fidelity: precision and recall"): how well the samples of one mode reproduce
+//! that mode's held-out data, beyond carrying its label.
 //!
 //! - **Improved precision and recall** (Kynkäänniemi et al. 2019, k = [`PR_K`]): for a point z
 //!   of a set, `radius(z)` is the Euclidean distance to its k-th nearest neighbour in the same
@@ -18,7 +18,8 @@
 
 use rayon::prelude::*;
 
-/// Neighbour rank k of the precision/recall balls (Kynkäänniemi et al. use k = 3..5; SPEC: 5).
+/// Neighbour rank k of the precision/recall balls (Kynkäänniemi et al. use k = 3..5; dmc: 5,
+/// docs/tasks.md, "Fidelity: precision and recall").
 pub const PR_K: usize = 5;
 
 /// Precision and recall of one set of samples against one set of data.

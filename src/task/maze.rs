@@ -1,4 +1,4 @@
-//! `maze` (paper Table III, SPEC §4, TASKS.md "maze"): the stand-in for D4RL's Maze2D — one
+//! `maze` (paper Table III, docs/tasks.md, "maze"): the stand-in for D4RL's Maze2D — one
 //! model for the three D4RL mazes, a point-mass ball, expert windows as samples, start and goal
 //! as the global condition.
 //!
@@ -72,7 +72,7 @@ use crate::rng::PhiloxStream;
 use expert::{expert_episode, expert_window, random_episode, run_episode, Tracker, EPISODE_STEPS};
 use layout::{layouts, Layout};
 
-/// Default plan horizon H (TASKS.md; the paper uses 384).
+/// Default plan horizon H (docs/tasks.md, "maze"; the paper uses 384).
 pub const DEFAULT_HORIZON: usize = 128;
 /// Numbers per step: `[x, y, vx, vy, ux, uy]`.
 pub const STEP: usize = 6;
@@ -319,7 +319,7 @@ impl Task for Maze {
         (s[tgt] - lse, grad)
     }
 
-    /// The plan positions `[x_0, y_0, x_1, y_1, ...]` (SPEC §1.4b).
+    /// The plan positions `[x_0, y_0, x_1, y_1, ...]` (docs/tasks.md, "Fidelity: precision and recall").
     fn fidelity_points(&self, x: &[f32], _ctx: RowContext<'_>) -> Vec<f32> {
         x.chunks_exact(STEP).flat_map(|s| [s[0], s[1]]).collect()
     }

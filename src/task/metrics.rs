@@ -1,4 +1,5 @@
-//! Task metrics (SPEC §4, §1.4b): per requested mode the control accuracy and confusion row,
+//! Task metrics (docs/tasks.md, "Metrics every task reports" and "Fidelity: precision and
+//! recall"): per requested mode the control accuracy and confusion row,
 //! the spurious-sample rate, the energy distance and the fidelity (precision, recall, toy2d's
 //! covariance ratios; [`super::fidelity`]) against held-out data of that mode; averages over
 //! the requested modes; the same numbers for a second held-out draw scored as if it were the
@@ -56,8 +57,9 @@ pub struct ModeMetrics {
     pub energy_distance: Option<f64>,
     /// Held-out rows of mode L.
     pub held_out: usize,
-    /// Improved precision (SPEC §1.4b): fraction of the samples inside some held-out point's
-    /// k-NN ball, in the task's fidelity space (`None` with too few rows on either side).
+    /// Improved precision (docs/tasks.md, "Fidelity: precision and recall"): fraction of the samples inside
+    /// some held-out point's k-NN ball, in the task's fidelity space (`None` with too few rows on either
+    /// side).
     #[serde(default)]
     pub precision: Option<f64>,
     /// Improved recall: fraction of the held-out points inside some sample's k-NN ball.
@@ -235,10 +237,10 @@ impl Metrics {
         self
     }
 
-    /// Fill in precision and recall (SPEC §1.4b, k = [`PR_K`]): per requested mode L between the
-    /// points (the task's fidelity space, `dim` values a row) of the samples requested as L and
-    /// of the held-out rows labelled L, on the first `n = min` rows of each side, reported when
-    /// `n >= FIDELITY_MIN_ROWS`; and their means.
+    /// Fill in precision and recall (docs/tasks.md, "Fidelity: precision and recall", k = [`PR_K`]): per
+    /// requested mode L between the points (the task's fidelity space, `dim` values a row) of the samples
+    /// requested as L and of the held-out rows labelled L, on the first `n = min` rows of each side, reported
+    /// when `n >= FIDELITY_MIN_ROWS`; and their means.
     pub fn with_fidelity(
         mut self,
         samples: &[f32],

@@ -1,4 +1,4 @@
-//! Built-in tasks (SPEC §4, TASKS.md): each generates a labelled data set deterministically
+//! Built-in tasks (docs/tasks.md): each generates a labelled data set deterministically
 //! from a seed and provides the labeller g(x), a differentiable surrogate of it for
 //! classifier guidance, metrics and a plot.
 //!
@@ -26,7 +26,8 @@ pub use metrics::{energy_distance, energy_distance_bounded, Metrics, ModeMetrics
 pub use toy2d::Toy2d;
 
 /// Refuse `n` generated rows of `task` whose arrays (x, labels, context, condition, counted
-/// twice: the generator's and the caller's copy) exceed the memory budget (issue #14).
+/// twice: the generator's and the caller's copy) exceed the memory budget (docs/reliability.md, "One memory
+/// budget, free space, threads, file reads (`src/limits.rs`)").
 pub fn check_data_size(task: &dyn Task, n: usize, flag: &str) -> Result<()> {
     let (m, c) = task.context_shape().unwrap_or((0, 0));
     let per_row =
@@ -116,7 +117,7 @@ impl<'a> Samples<'a> {
     }
 }
 
-/// A built-in task (SPEC §4).
+/// A built-in task (docs/tasks.md).
 pub trait Task: Send + Sync {
     /// The name used on the command line (`toy2d`, `drive`, `maze`).
     fn name(&self) -> &'static str;
@@ -196,7 +197,8 @@ pub trait Task: Send + Sync {
         true
     }
 
-    /// Values per row of the space fidelity is measured in (SPEC §1.4b; default D).
+    /// Values per row of the space fidelity is measured in (docs/tasks.md, "Fidelity: precision and recall";
+    /// default D).
     fn fidelity_dim(&self) -> usize {
         self.dim()
     }
@@ -330,7 +332,8 @@ pub fn task_with(name: &str, horizon: Option<usize>) -> Result<Box<dyn Task>> {
     match name {
         "toy2d" => Ok(Box::new(Toy2d::new())),
         "maze" => Ok(Box::new(maze::Maze::new(maze::DEFAULT_HORIZON))),
-        // Every representation of drive, with and without routes and yielding ego, by the name it gives itself.
+        // Every representation of drive, with and without routes and yielding ego, by the name it gives
+        // itself.
         _ => [Drive::new(), Drive::positions(), Drive::smooth(), Drive::states()]
             .into_iter()
             .flat_map(|d| [d, d.with_routes()])

@@ -1,4 +1,4 @@
-//! A small raster plotter for task figures (SPEC §4): scatter points and polylines in data
+//! A small raster plotter for task figures (docs/tasks.md): scatter points and polylines in data
 //! coordinates, a frame with ticks and tick labels, axis labels, a title and a legend, written
 //! as a PNG. Text uses the public-domain 8x8 bitmap font of `font8x8`, so no system font is
 //! needed.

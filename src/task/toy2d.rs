@@ -1,4 +1,4 @@
-//! `toy2d` (paper Fig. 3, SPEC §4): four 2-D modes of unequal weight, one rare.
+//! `toy2d` (paper Fig. 3, docs/tasks.md): four 2-D modes of unequal weight, one rare.
 //!
 //! Definition (fixed; every number below is normative for this task):
 //! - Mode L is a Gaussian centred at a corner `c_L` of the square `[-2, 2]^2`, elongated
@@ -16,8 +16,8 @@
 //! - Surrogate for guidance: the exact posterior of the (untruncated) mixture,
 //!   `log p(L | x) = s_L - logsumexp_j s_j`, `s_j = log w_j - m_j(x)^2 / 2` (equal
 //!   determinants cancel). Its argmax equals g(x) inside every mode's region.
-//! - Generation: one Philox stream (`PhiloxStream::new(seed, 0x746f7932)`), consumed row by row: a uniform picks
-//!   the mode by the cumulative weights, then pairs of normals until one lies inside the
+//! - Generation: one Philox stream (`PhiloxStream::new(seed, 0x746f7932)`), consumed row by row: a uniform
+//!   picks the mode by the cumulative weights, then pairs of normals until one lies inside the
 //!   ellipse. So `generate(n, s)` is a prefix of `generate(n + m, s)`.
 
 use std::path::Path;

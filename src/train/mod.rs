@@ -1,4 +1,4 @@
-//! Training with the modal-coupled objective (SPEC §1.4, issue #4).
+//! Training with the modal-coupled objective (docs/method.md, "Training").
 pub mod checkpoint;
 pub mod optim;
 pub mod recipe;

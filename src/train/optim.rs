@@ -1,6 +1,6 @@
 //! AdamW with global-norm gradient clipping, a warm-up + cosine learning rate, and EMA weights
-//! (issue #4). Parameters are named tensors, walked in name order so results never depend on
-//! map iteration or thread count.
+//! (docs/method.md, "Training"). Parameters are named tensors, walked in name order so results never depend
+//! on map iteration or thread count.
 
 use std::collections::BTreeMap;
 
@@ -45,7 +45,8 @@ impl Default for OptimConfig {
 }
 
 impl OptimConfig {
-    /// Check every hyperparameter is finite and in range (issue #14); errors name the flag.
+    /// Check every hyperparameter is finite and in range (docs/reliability.md, "Training values and
+    /// checkpoints"); errors name the flag.
     pub fn validate(&self) -> crate::error::Result<()> {
         let bad = |m: String| Err(crate::error::Error::invalid(m));
         if !(self.lr > 0.0 && self.lr.is_finite()) {

@@ -24,7 +24,7 @@ pub struct Recipe {
     pub steps: usize,
     pub batch: usize,
     pub optim: OptimConfig,
-    /// What the network predicts (SPEC §1.4a).
+    /// What the network predicts (docs/method.md, "Prediction types").
     pub prediction: Prediction,
     /// Weight of the task's state loss (`--state-loss`) for an `x0` network; see
     /// [`Recipe::state_loss_for`].
@@ -96,8 +96,8 @@ pub fn recipe(task: &str) -> Option<Recipe> {
         // 9 modes in D = 160 (80 x [acceleration, yaw rate]): pad embedding, one axis per mode, so
         // every pair of means is delta * sqrt(2) apart; sigma 0.5 keeps the pairwise Bayes error
         // below 1e-7. Tokens of 8 numbers (4 time steps), scene context of 48 x 28 through one
-        // encoder layer and cross-attention. Sized for 2 CPU cores: about 10 minutes (drive-states: 21 to 24).
-        // drive-xy, drive-smooth and drive-states: the same network and budget on the path
+        // encoder layer and cross-attention. Sized for 2 CPU cores: about 10 minutes (drive-states: 21 to
+        // 24). drive-xy, drive-smooth and drive-states: the same network and budget on the path
         // (positions, or their smooth basis) or the rolled-out states; drive-states keeps the
         // state loss, which reads its controls back by differencing. The -routes tasks: the same
         // with the ego's candidate routes among the context tokens (48 x 29). The -yield tasks

@@ -1,6 +1,6 @@
-//! The training loop (SPEC §1.4): sample a batch, noise it with the modal-coupled forward process,
-//! regress the network's output onto its target (`x_0`, the noise or the velocity, SPEC §1.4a),
-//! AdamW, EMA. Every step is a pure function of
+//! The training loop (docs/method.md, "Training"): sample a batch, noise it with the modal-coupled forward
+//! process, regress the network's output onto its target (`x_0`, the noise or the velocity, docs/method.md,
+//! "Prediction types"), AdamW, EMA. Every step is a pure function of
 //! (seed, step, state), so runs are reproducible and a resumed run ends bit-identical.
 
 use std::collections::BTreeMap;
@@ -21,7 +21,7 @@ use crate::schedule::Schedule;
 use crate::task::Task;
 use crate::tensor::Weights;
 
-/// The training objective (SPEC §1.4).
+/// The training objective (docs/method.md, "Training").
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Objective {
@@ -45,8 +45,8 @@ pub struct TrainConfig {
     /// Label dropout of the conditional objective.
     pub label_dropout: f64,
     pub seed: u64,
-    /// What the network learns to output (SPEC §1.4a); left out of the stored configuration
-    /// when `x0`, so checkpoints written before it existed still resume.
+    /// What the network learns to output (docs/method.md, "Prediction types"); left out of the stored
+    /// configuration when `x0`, so checkpoints written before it existed still resume.
     #[serde(default, skip_serializing_if = "Prediction::is_x0")]
     pub prediction: Prediction,
     /// The y-space spread of an `edm` network ([`Prediction::Edm`]; `dmc train --sigma-data`,
@@ -62,7 +62,7 @@ pub struct TrainConfig {
     pub state_loss: f64,
     /// Min-SNR-gamma loss weighting (Hang et al. 2023, `dmc train --min-snr-gamma`): each row's
     /// loss times [`Prediction::min_snr_weight`] of its step. 0 (the default, left out of the
-    /// stored configuration) weighs every step alike, SPEC §1.4's loss.
+    /// stored configuration) weighs every step alike: the loss of docs/method.md, "Training".
     #[serde(default, skip_serializing_if = "is_zero")]
     pub min_snr_gamma: f64,
     /// Weigh each row's loss as the squared error of its clean prediction `xhat_0` (`dmc train
@@ -238,9 +238,9 @@ fn check_state_loss<'a>(
     Ok(Some(s))
 }
 
-/// Check a checkpoint fits this run (issue #14): its step within `1..=steps`, one loss per step
-/// done, the Adam step equal to it, and exactly the network's tensors with their shapes in each
-/// of the four groups (weights, EMA, both Adam moments).
+/// Check a checkpoint fits this run (docs/reliability.md, "Training values and checkpoints"): its step within
+/// `1..=steps`, one loss per step done, the Adam step equal to it, and exactly the network's tensors with
+/// their shapes in each of the four groups (weights, EMA, both Adam moments).
 fn check_checkpoint(c: &Checkpoint, net: &Denoiser<f32>, cfg: &TrainConfig) -> Result<()> {
     let bad = |m: String| Err(Error::data(format!("--resume: {m}")));
     let step = c.meta.step;

@@ -93,7 +93,7 @@ fn cg(e: &Engine) {
         e,
         "cg",
         &[
-            // classifier guidance by the clean-prediction correction (SPEC §1.3a)
+            // classifier guidance by the clean-prediction correction (docs/method.md, "Methods and guidance")
             ("ddim cg", SamplerKind::Ddim, Some(4.0), None, true, false),
             ("dpm++2m cg", SamplerKind::DpmPp2m, None, None, true, false),
             ("cg", SamplerKind::Ddpm, Some(4.0), None, true, false),

@@ -11,7 +11,7 @@ use dmc::testing::tol;
 use crate::engine::*;
 use crate::prediction::each_type;
 
-/// The plain chain from each row's own component (SPEC §1.2).
+/// The plain chain from each row's own component (docs/method.md, "The coupled forward process").
 fn coupled(e: &Engine) {
     let mut r = Rand::new(fresh_seed("coupled"));
     // (arch, sampler, eta, context tokens, clip, run in f16 too: the f16 kernels are the f32 ones
@@ -24,7 +24,7 @@ fn coupled(e: &Engine) {
         (tf_arch(true), SamplerKind::Ddim, 0.5, 9, None, true, ShiftKind::Eta),
         (tf_arch(false), SamplerKind::Ddpm, 0.0, 0, None, true, ShiftKind::Eta),
         (tf_cond_arch(), SamplerKind::Ddim, 0.0, 0, None, false, ShiftKind::Eta),
-        // DPM-Solver++ (SPEC §1.3a): the previous xhat_0 kept on the device
+        // DPM-Solver++ (docs/method.md, "Sampling"): the previous xhat_0 kept on the device
         (mlp_arch(), SamplerKind::DpmPp2m, 0.0, 0, None, false, ShiftKind::Eta),
         (tf_arch(true), SamplerKind::DpmPp2mSde, 0.0, 9, Some(2.5), false, ShiftKind::Eta),
         // the mean-reverting mode shift (`--shift-schedule revert`): other a_mu coefficients
@@ -123,8 +123,8 @@ fn chunking_does_not_change_results(e: &Engine) {
 }
 engines!(chunking_does_not_change_results: cpu, gpu_f32);
 
-/// Classifier-free guidance (SPEC §1.7): `(1 - lambda) xhat_u + lambda xhat_c` from one batch of
-/// 2N rows per move.
+/// Classifier-free guidance (docs/method.md, "Methods and guidance"): `(1 - lambda) xhat_u + lambda xhat_c`
+/// from one batch of 2N rows per move.
 fn cfg(e: &Engine) {
     let mut r = Rand::new(fresh_seed("cfg chain"));
     let cases = [

@@ -23,7 +23,7 @@ pub fn run(ctx: &Arc<GpuContext>, rec: &mut Recorder) {
 fn philox_known_answers_and_normals_on_the_device(e: &Engine) {
     let ctx = e.ctx();
     let mut r = Rand::new(fresh_seed("philox"));
-    // the three known answers of SPEC §1.8
+    // the three known answers of docs/method.md, "Determinism"
     let mut probes: Vec<([u32; 2], [u32; 4])> = vec![
         ([0, 0], [0; 4]),
         ([!0, !0], [!0; 4]),

@@ -68,8 +68,8 @@ fn prior_draw_and_reverse_step_match_the_cpu_engine(e: &Engine) {
         StepCoeffs::ddim(&sched, 500, 400, 0.0),
         StepCoeffs::ddim(&sched, 500, 400, 0.7),
     ];
-    // each case also runs with the network output read as eps and as v (SPEC §1.4a): the
-    // kernel converts it to xhat_0 before the clamp, as `chain::convert_rows` does on the CPU
+    // each case also runs with the network output read as eps and as v (docs/method.md, "Prediction types"):
+    // the kernel converts it to xhat_0 before the clamp, as `chain::convert_rows` does on the CPU
     let preds = [
         None,
         Some(dmc::process::Prediction::Eps),

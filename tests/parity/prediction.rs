@@ -1,6 +1,6 @@
-//! A method's chains for noise and velocity networks (SPEC §1.4a): the network's output converted
-//! to `xhat_0` in the reverse move (and on the host for classifier guidance), each method body
-//! passing its own cases.
+//! A method's chains for noise and velocity networks (docs/method.md, "Prediction types"): the network's
+//! output converted to `xhat_0` in the reverse move (and on the host for classifier guidance), each method
+//! body passing its own cases.
 
 use dmc::backend::{Inpaint, Job};
 use dmc::guidance::Guidance;

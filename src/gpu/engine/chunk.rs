@@ -36,14 +36,14 @@ pub(super) struct GpuChunk<'a> {
     /// Host copies for classifier guidance: the cotangent and the VJP's `d_x`.
     cot: Vec<f32>,
     dx: Vec<f32>,
-    /// Classifier guidance through a prediction's conversion (SPEC §1.4a), on the host, and
-    /// scratch for `xhat_0` and the classifier's `g`.
+    /// Classifier guidance through a prediction's conversion (docs/method.md, "Prediction types"), on the
+    /// host, and scratch for `xhat_0` and the classifier's `g`.
     host: Option<HostConversion>,
     cg_xh0: Vec<f32>,
     cg_g: Vec<f32>,
 }
 
-/// What the host needs to convert a guided move's network output (SPEC §1.4a).
+/// What the host needs to convert a guided move's network output (docs/method.md, "Prediction types").
 struct HostConversion {
     to_x0: Vec<ToX0>,
     modes: Vec<u32>,
@@ -66,8 +66,8 @@ impl<'a> GpuChunk<'a> {
         let rows = chunk.rows();
         let d = eng.arch.dim();
         let pr = job.prior;
-        // classifier-free guidance (SPEC §1.7): rows [0, N) the conditional pass, [N, 2N) the
-        // null-label pass, one network evaluation of 2N rows per step
+        // classifier-free guidance (docs/method.md, "Methods and guidance"): rows [0, N) the conditional
+        // pass, [N, 2N) the null-label pass, one network evaluation of 2N rows per step
         let null_labels: Vec<u32>;
         let cond2: Vec<f32>;
         let doubled;

@@ -1,6 +1,6 @@
 //! `attention.wgsl` and `attention_backward.wgsl`: multi-head attention with online softmax and
-//! key padding masks (SPEC §2), and its backward. The two WGSL parameter structs share their
-//! leading members through `attention_layout.wgsl`.
+//! key padding masks (docs/formats.md, "Model files"), and its backward. The two WGSL parameter structs share
+//! their leading members through `attention_layout.wgsl`.
 
 use super::super::buffer::GBuf;
 use super::super::recorder::{grid, Recorder};

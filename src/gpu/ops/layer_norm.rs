@@ -1,4 +1,5 @@
-//! `layer_norm.wgsl` and `layer_norm_backward.wgsl`: LayerNorm (SPEC §2) and its input gradient.
+//! `layer_norm.wgsl` and `layer_norm_backward.wgsl`: LayerNorm (docs/formats.md, "Model files") and its input
+//! gradient.
 
 use super::super::buffer::GBuf;
 use super::super::recorder::{grid, Recorder};

@@ -1,4 +1,4 @@
-//! `reverse.wgsl`: the prior draw and the fused reverse step (SPEC §3).
+//! `reverse.wgsl`: the prior draw and the fused reverse step (docs/architecture.md, "Engines").
 
 use super::super::buffer::GBuf;
 use super::super::recorder::{grid, Recorder};
@@ -27,10 +27,10 @@ pub struct ReverseParams {
     pub k: u32,
     pub grid_x: u32,
     /// 1: `xhat` holds a network output that becomes `xhat_0` by the move's conversion
-    /// coefficients (SPEC §1.4a); 0: it is `xhat_0` already (an `x0` network).
+    /// coefficients (docs/method.md, "Prediction types"); 0: it is `xhat_0` already (an `x0` network).
     pub convert: u32,
     /// 1: the moves may read the previous move's `xhat_0` from `prev` (and write this move's
-    /// there): multistep solvers (SPEC §1.3a).
+    /// there): multistep solvers (docs/method.md, "Sampling").
     pub multistep: u32,
     /// The prior draw's fraction of the mode mean, [`crate::backend::Job::start_shift`] (the
     /// reverse step ignores it).

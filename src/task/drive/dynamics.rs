@@ -1,4 +1,4 @@
-//! The ego's controls, their unicycle rollout (TASKS.md drive, VBD's model), the labeller
+//! The ego's controls, their unicycle rollout (docs/tasks.md, "drive"; VBD's model), the labeller
 //! g(x) and its differentiable surrogate for classifier guidance.
 //!
 //! A sample is `x = [a_0, w_0, a_1, w_1, ..., a_79, w_79]` (acceleration m/s^2, yaw rate
@@ -197,9 +197,9 @@ pub fn soft_log_posterior(x: &[f64], target: u32, tau_heading: f64, tau_accel: f
     (lh + la, g)
 }
 
-/// The path loss of `dmc train --state-loss` (issue #12): the mean squared distance (m^2)
-/// between the positions of controls `x` and of the reference controls `x_ref`, both rolled out
-/// from speed `v0`, over the steps `1..=80`:
+/// The path loss of `dmc train --state-loss` (docs/method.md, "State loss (`--state-loss W`)"): the mean
+/// squared distance (m^2) between the positions of controls `x` and of the reference controls `x_ref`, both
+/// rolled out from speed `v0`, over the steps `1..=80`:
 /// `L = (1/80) sum_t ||p_t(x) - p_t(x_ref)||^2`. Its gradient with respect to `x` goes into
 /// `grad` (overwritten) by the rollout's adjoint, the same semi-implicit unicycle as
 /// [`rollout`] (a step whose speed clamps at 0 passes no gradient to its acceleration).

@@ -1,4 +1,4 @@
-//! The three D4RL maze layouts (TASKS.md "maze"; D4RL `maze_model.py`) and grid geometry:
+//! The three D4RL maze layouts (docs/tasks.md, "maze"; D4RL `maze_model.py`) and grid geometry:
 //! cells, wall tests, breadth-first shortest paths, and how much of a path lies in walls.
 //!
 //! Cell (i, j) (row i, column j) spans `[i-0.5, i+0.5] x [j-0.5, j+0.5]`, so free-cell

@@ -1,4 +1,4 @@
-//! The D4RL point-mass simulator (TASKS.md "maze", D4RL `point_maze` / `maze_model.py`):
+//! The D4RL point-mass simulator (docs/tasks.md, "maze"; D4RL `point_maze` / `maze_model.py`):
 //! a ball of mass 4.18879 kg (sphere r = 0.1, density 1000), actuator gear 100 with the
 //! control clipped to [-1, 1], viscous damping 1, time step 0.01 s, semi-implicit Euler
 //! `v += dt (100 u - v) / m`, velocity clipped to [-5, 5] per axis, then `x += dt v`.
