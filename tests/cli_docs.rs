@@ -1,5 +1,5 @@
-//! Issue #16: README's flags exist in the matching `--help`, nothing a user reads points outside
-//! the repository, and the command-line polish (completions, man pages, `--json` of `data` and
+//! The documentation checks: README's flags exist in the matching `--help`, nothing a user reads points
+//! outside the repository, and the command-line polish (completions, man pages, `--json` of `data` and
 //! `init`, integer data fields, `train --data` taking D from the data, `eval`'s flag names).
 
 mod cli_common;
@@ -146,6 +146,57 @@ fn every_flag_named_in_readme_exists_in_the_matching_help() {
     assert!(checked > 150, "only {checked} flags found in README's commands");
 }
 
+/// Names of documents a user of this repository does not have (the team's private contract and
+/// task notes, a style guide, the checkout beside this one), spelt in pieces so that this file
+/// does not name them itself.
+const OUTSIDE: [&str; 3] = [concat!("TASKS", ".md"), concat!("STYLE", ".md"), concat!("..", "/shared")];
+/// The private contract's name, matched in capitals at the start of a word or after `_` only
+/// (`ModelSpec` and `PriorSpec` are types of ours, not pointers).
+const CONTRACT: &str = concat!("SP", "EC");
+
+/// The outside names in `line`.
+fn outside_names(line: &str) -> Vec<&'static str> {
+    let mut found: Vec<&'static str> = OUTSIDE.iter().copied().filter(|w| line.contains(w)).collect();
+    let word_start = |at: usize| line[..at].chars().next_back().is_none_or(|c| !c.is_alphanumeric());
+    if line.match_indices(CONTRACT).any(|(at, _)| word_start(at)) {
+        found.push(CONTRACT);
+    }
+    found
+}
+
+#[test]
+fn nothing_in_the_repository_points_outside_it() {
+    let out = std::process::Command::new("git").args(["ls-files", "-z"]).current_dir(root()).output();
+    let files = match out {
+        Ok(o) if o.status.success() => o.stdout,
+        _ => return dmc::testing::skip("git ls-files failed: not a git checkout"),
+    };
+    let mut hits = Vec::new();
+    let mut read = 0;
+    for name in files.split(|&b| b == 0).filter(|n| !n.is_empty()) {
+        let name = String::from_utf8_lossy(name);
+        // a file deleted in the work tree but still in the index has nothing left to point anywhere
+        let Ok(bytes) = std::fs::read(root().join(name.as_ref())) else { continue };
+        read += 1;
+        for (i, line) in String::from_utf8_lossy(&bytes).lines().enumerate() {
+            for word in outside_names(line) {
+                hits.push(format!("{name}:{}: {word}", i + 1));
+            }
+        }
+    }
+    assert!(read > 100, "only {read} tracked files read");
+    assert!(hits.is_empty(), "tracked files point outside the repository:\n{}", hits.join("\n"));
+}
+
+#[test]
+fn outside_names_are_found_as_words() {
+    assert_eq!(outside_names(&format!("see {CONTRACT} §2")), [CONTRACT]);
+    assert_eq!(outside_names(&format!("({CONTRACT}S)")), [CONTRACT]);
+    assert_eq!(outside_names(&format!("DMC_{CONTRACT}_FILE")), [CONTRACT]);
+    assert!(outside_names(&format!("ModelSpec, PriorSpec, spec, IN{CONTRACT}T")).is_empty());
+    assert_eq!(outside_names(&format!("in {}", OUTSIDE[2])), [OUTSIDE[2]]);
+}
+
 #[test]
 fn nothing_a_user_reads_points_outside_the_repository() {
     let mut texts: Vec<(String, String)> =
@@ -157,8 +208,10 @@ fn nothing_a_user_reads_points_outside_the_repository() {
     for p in files {
         texts.push((p.display().to_string(), std::fs::read_to_string(&p).unwrap()));
     }
+    // the tracked files are checked line by line above; the help texts are checked here, with the
+    // checkout's shared folder besides
     for (what, text) in &texts {
-        for outside in ["SPEC", "TASKS.md", "../shared", "shared/"] {
+        for outside in [CONTRACT, OUTSIDE[0], OUTSIDE[1], OUTSIDE[2], concat!("shared", "/")] {
             assert!(!text.contains(outside), "{what} mentions {outside}");
         }
     }
