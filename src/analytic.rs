@@ -11,8 +11,11 @@ use crate::schedule::Schedule;
 /// Gaussian data per mode: `x_0 ~ N(means[L], stds[L]^2 I)` with mixture weights.
 #[derive(Clone, Debug)]
 pub struct GaussianModes {
+    /// Mean of each mode, `[k][D]`.
     pub means: Vec<Vec<f64>>,
+    /// Standard deviation of each mode (the same in every dimension).
     pub stds: Vec<f64>,
+    /// Mixture weight of each mode (sums to 1).
     pub weights: Vec<f64>,
 }
 
@@ -50,8 +53,11 @@ impl GaussianModes {
 /// [`crate::sampler::Sampler`] can be tested without a network.
 #[derive(Clone, Debug)]
 pub struct AnalyticNet {
+    /// The Gaussian data the denoiser is exact for.
     pub data: GaussianModes,
+    /// The noise schedule the chain runs on.
     pub schedule: Schedule,
+    /// The prior the data are coupled to.
     pub prior: Prior,
 }
 

@@ -21,8 +21,11 @@ pub struct PriorTable {
 /// One scene's context tokens: `ctx [M, C]` and the key padding mask `[M]` (true = real token).
 #[derive(Clone, Copy, Debug)]
 pub struct SceneRef<'a> {
+    /// Number of tokens M.
     pub tokens: usize,
+    /// The token features `ctx [M, C]`, row-major.
     pub features: &'a [f32],
+    /// Key padding mask `[M]`: true is a real token.
     pub mask: &'a [bool],
 }
 
@@ -62,8 +65,9 @@ pub struct Job<'a> {
 pub struct Inpaint {
     /// `(j, c)`: sample coordinate j takes condition column c.
     pub pairs: Vec<(usize, usize)>,
-    /// The normaliser's shift and scale of coordinate j, per pair.
+    /// The normaliser's shift of coordinate j, per pair.
     pub shift: Vec<f32>,
+    /// The normaliser's scale of coordinate j, per pair.
     pub scale: Vec<f32>,
 }
 

@@ -14,13 +14,17 @@ use crate::task::Metrics;
 /// One evaluated line of a comparison table.
 #[derive(Clone, Debug)]
 pub struct BenchLine {
+    /// The sampling method of the line.
     pub method: Method,
     /// lambda of `cfg`, eta of `cg`; `None` for the methods without a scale.
     pub scale: Option<f64>,
     /// The sampler and its steps (`None`: every step T); shown as columns when lines differ.
     pub sampler: Option<SamplerKind>,
+    /// Sampling steps (`None`: every step T).
     pub steps: Option<usize>,
+    /// The task's metrics of the line's samples.
     pub metrics: Metrics,
+    /// The run's own costs: network passes and time.
     pub summary: Summary,
     /// The model's name (its file stem); the table shows it when lines of one method differ in it.
     pub model: String,

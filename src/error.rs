@@ -24,8 +24,10 @@ pub enum Error {
     /// File system problems, with the path.
     #[error("{}: {source}", path.display())]
     Io {
+        /// The file or directory the operation was on.
         path: PathBuf,
         #[source]
+        /// The operating system's error.
         source: std::io::Error,
     },
 }

@@ -35,23 +35,31 @@ pub enum EvalSet {
 /// What to sample for an evaluation.
 #[derive(Clone, Debug, Serialize)]
 pub struct EvalOptions {
+    /// The sampling method (coupled, unimodal, conditional, cfg, cg).
     pub method: Method,
+    /// The sampler (ddpm, ddim, dpm++2m, dpm++2m-sde).
     pub sampler: SamplerKind,
+    /// Sampling steps (`None`: every training step).
     pub steps: Option<usize>,
+    /// How the steps are placed in 1..=T.
     pub spacing: Spacing,
+    /// DDIM's eta (0: deterministic).
     pub eta_ddim: f64,
     /// lambda of `--method cfg`, eta of `--method cg`.
     pub guidance_scale: f64,
-    /// `--method cg`: step window and iterations.
+    /// `--method cg`: the step window guidance acts in (`None`: every move).
     pub guidance_window: Option<(usize, usize)>,
+    /// Guidance iterations per guided move.
     pub guidance_iters: usize,
     /// Inpaint the task's conditioned coordinates (maze: start and goal).
     pub inpaint: bool,
     /// Samples per mode.
     pub per_mode: usize,
+    /// Seed of the sampling noise.
     pub seed: u64,
     /// Held-out data set size and seed.
     pub held_out: usize,
+    /// Seed of the held-out data.
     pub held_out_seed: u64,
     /// Held-out scenes sampled for tasks with context or a global condition.
     pub scenes: usize,
@@ -96,13 +104,17 @@ impl Default for EvalOptions {
 
 /// The result of an evaluation.
 pub struct EvalReport {
+    /// The scores of the samples against the held-out data.
     pub metrics: Metrics,
+    /// The held-out data the samples were scored against.
     pub held_out: Dataset,
     /// `[N, D]` samples in data units and the mode each was requested as.
     pub samples: Vec<f32>,
+    /// The mode each sample was requested as, `[N]`.
     pub requested: Vec<u32>,
     /// The held-out row each sample was conditioned on (tasks with scenes).
     pub scene_rows: Option<Vec<usize>>,
+    /// What the sampling run did (passes, time).
     pub summary: Summary,
 }
 

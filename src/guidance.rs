@@ -32,8 +32,11 @@ pub trait Classifier: Send + Sync {
 /// `first_scene + s`) when the surrogate reads per-scene values.
 #[derive(Clone, Copy)]
 pub struct TaskSurrogate<'a> {
+    /// The task whose surrogate guides.
     pub task: &'a dyn Task,
+    /// The request's scenes as data set rows (`None`: a task without scenes).
     pub scenes: Option<&'a Dataset>,
+    /// The row of scene 0 of the request in `scenes`.
     pub first_scene: usize,
 }
 
@@ -64,6 +67,7 @@ pub struct Guidance<'a> {
     pub window: (usize, usize),
     /// Inner iterations N >= 1 per guided move.
     pub iters: usize,
+    /// The classifier whose log-likelihood of the target label is followed.
     pub classifier: &'a dyn Classifier,
     /// Maps the engine's normalised space to the classifier's data units.
     pub normalizer: &'a Normalizer,

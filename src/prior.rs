@@ -56,13 +56,19 @@ pub enum SigmaChoice {
 /// Everything that defines a geometric (non-empirical) prior.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PriorSpec {
+    /// Number of modes k.
     pub modes: usize,
+    /// Data dimension D.
     pub dim: usize,
+    /// Radius delta: every mean has this norm.
     pub delta: f64,
     /// `None`: pad when k <= D, helmert when k = D+1, else sphere.
     pub embedding: Option<Embedding>,
+    /// How sigma is chosen.
     pub sigma: SigmaChoice,
+    /// Confidence level c of the sigma rules and the report.
     pub confidence: f64,
+    /// Seed of the `spread` map and the `sphere` repulsion start.
     pub seed: u64,
     /// Mixture weights; `None` means uniform.
     pub weights: Option<Vec<f64>>,
@@ -514,8 +520,11 @@ pub fn stratified_quotas(n: usize, weights: &[f64]) -> Result<Vec<usize>> {
 /// One pair's separation.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct PairSeparation {
+    /// The first component.
     pub i: usize,
+    /// The second component.
     pub j: usize,
+    /// Distance between their means.
     pub distance: f64,
     /// Bayes error of telling the two components apart with equal priors.
     pub bayes_error: f64,
@@ -524,11 +533,13 @@ pub struct PairSeparation {
 /// A chi-square ball rule's verdict for the prior's sigma.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct RuleVerdict {
+    /// The rule.
     pub rule: SigmaRule,
     /// `sigma sqrt(chi2_{D,c})` (largest sigma).
     pub radius: f64,
     /// The rule's limit on the radius.
     pub limit: f64,
+    /// Whether the prior satisfies it.
     pub holds: bool,
     /// The largest sigma the rule allows.
     pub max_sigma: f64,
@@ -537,11 +548,18 @@ pub struct RuleVerdict {
 /// The separation report (docs/method.md, "The prior").
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct Separation {
+    /// Confidence level c.
     pub confidence: f64,
+    /// `chi2_{D,c}`, exact.
     pub chi2_exact: f64,
+    /// `chi2_{D,c}` by Wilson–Hilferty.
     pub chi2_wilson_hilferty: f64,
+    /// Smallest distance between two means.
     pub min_distance: f64,
+    /// Every pair of components.
     pub pairs: Vec<PairSeparation>,
+    /// The pair with the largest Bayes error.
     pub worst_pair: Option<PairSeparation>,
+    /// Each rule's verdict.
     pub rules: Vec<RuleVerdict>,
 }

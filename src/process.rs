@@ -348,8 +348,11 @@ impl Prediction {
 /// `x_t` is `c_x I + c_f sigma_L (df/dx_t)`, which classifier guidance goes back through.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct ToX0 {
+    /// Coefficient of `x_t`.
     pub c_x: f64,
+    /// Coefficient of `mu_L`.
     pub c_mu: f64,
+    /// Coefficient of `sigma_L f`.
     pub c_f: f64,
 }
 

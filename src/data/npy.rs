@@ -11,13 +11,21 @@ const MAGIC: &[u8; 6] = b"\x93NUMPY";
 /// The element types dmc reads.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum NpyDtype {
+    /// `<f4`: little-endian f32.
     F4,
+    /// `<f8`: little-endian f64.
     F8,
+    /// `<i8`: little-endian i64.
     I8,
+    /// `<i4`: little-endian i32.
     I4,
+    /// `<i2`: little-endian i16.
     I2,
+    /// `|i1`: i8.
     I1,
+    /// `|u1`: u8.
     U1,
+    /// `|b1`: bool, one byte each.
     Bool,
 }
 
@@ -56,8 +64,11 @@ impl NpyDtype {
 /// A parsed array: its shape, element type and raw little-endian bytes.
 #[derive(Clone, Debug, PartialEq)]
 pub struct NpyArray {
+    /// The array shape (C order).
     pub shape: Vec<usize>,
+    /// The element type.
     pub dtype: NpyDtype,
+    /// The elements as little-endian bytes, in C order.
     pub data: Vec<u8>,
 }
 
@@ -103,7 +114,9 @@ impl NpyArray {
 /// The header of an `.npy` file: shape, element type, and where the data starts.
 #[derive(Clone, Debug, PartialEq)]
 pub struct NpyHeader {
+    /// The array shape (C order).
     pub shape: Vec<usize>,
+    /// The element type.
     pub dtype: NpyDtype,
     /// Byte offset of the data.
     pub data_start: usize,

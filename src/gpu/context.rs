@@ -28,19 +28,29 @@ pub enum AdapterChoice {
 /// What `dmc devices` reports about one adapter.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct AdapterSummary {
+    /// The adapter's name as its driver reports it.
     pub name: String,
     /// `DiscreteGpu`, `IntegratedGpu`, `VirtualGpu`, `Cpu` or `Other`.
     pub device_type: String,
     /// `vulkan`, `metal`, `dx12`, ...
     pub backend: String,
+    /// The driver's name.
     pub driver: String,
+    /// The driver's version and details.
     pub driver_info: String,
+    /// Whether the adapter has `SHADER_F16` (the f16 kernels).
     pub shader_f16: bool,
+    /// Whether the adapter has subgroup operations.
     pub subgroups: bool,
+    /// Whether the adapter has timestamp queries (kernel profiling).
     pub timestamps: bool,
+    /// Largest buffer, in bytes.
     pub max_buffer_size: u64,
+    /// Largest storage-buffer binding, in bytes.
     pub max_storage_binding: u64,
+    /// Workgroup memory per workgroup, in bytes.
     pub max_workgroup_storage: u32,
+    /// Most invocations per workgroup.
     pub max_invocations: u32,
     /// Whether `--backend auto` would take it (a real GPU).
     pub is_real_gpu: bool,
@@ -102,6 +112,7 @@ pub fn list_adapters() -> Vec<AdapterSummary> {
 #[derive(Clone, Debug, Serialize)]
 pub struct DeviceReport {
     #[serde(flatten)]
+    /// The adapter's summary.
     pub adapter: AdapterSummary,
     /// The GEMM and attention tiles the GPU engine takes on it (cached, measured or default).
     pub tiles: Vec<TileReport>,
@@ -180,7 +191,9 @@ pub const NO_ADAPTER: &str = "no GPU adapter found (install mesa-vulkan-drivers 
 /// Kernel + entry point + tile overrides: the key of the pipeline cache.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub struct PipelineKey {
+    /// The shader module.
     pub kernel: Kernel,
+    /// The entry point in it.
     pub entry: &'static str,
     /// `gemm.wgsl` overrides `(TM, TN, BK)`, `attention.wgsl` overrides `(QB, KT, DHS)`; zeros
     /// for the other kernels.
@@ -196,11 +209,15 @@ struct Caches {
 
 /// One adapter's device and queue, with the kernel caches.
 pub struct GpuContext {
+    /// The wgpu device.
     pub device: wgpu::Device,
+    /// The device's queue.
     pub queue: wgpu::Queue,
+    /// What the adapter is and can do.
     pub adapter: AdapterSummary,
     /// Limits granted (the adapter's own).
     pub limits: wgpu::Limits,
+    /// Features granted (`SHADER_F16`, timestamps where the adapter has them).
     pub features: wgpu::Features,
     /// The longest a read-back waits for the device.
     pub timeout: Duration,

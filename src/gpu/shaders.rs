@@ -30,11 +30,19 @@ const FILES: &[(&str, &str)] = &[
 pub enum Kernel {
     /// Fused GEMM + bias + activation + residual (`gemm.wgsl`); `vec4` reads A and W four k at a
     /// time (`VEC4`, when 4-aligned), `f16` takes f16 weights (`F16`, needs `SHADER_F16`).
-    Gemm { vec4: bool, f16: bool },
+    Gemm {
+        /// Four-wide loads (`VEC4`).
+        vec4: bool,
+        /// f16 weights (`F16`).
+        f16: bool,
+    },
     /// The same GEMM with W read transposed (`WT`: `out = A W`, so `dX = dY W` of a Linear
     /// weight; scalar loads), `f16` as for [`Kernel::Gemm`]. Its epilogue also multiplies by an
     /// activation's derivative (the backward of a fused activation).
-    GemmT { f16: bool },
+    GemmT {
+        /// f16 weights (`F16`).
+        f16: bool,
+    },
     /// LayerNorm (`layer_norm.wgsl`).
     LayerNorm,
     /// Multi-head attention with online softmax and key padding masks (`attention.wgsl`).

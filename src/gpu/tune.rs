@@ -194,6 +194,7 @@ pub struct TileReport {
     pub class: String,
     /// GEMM `[TM, TN, BK]`; attention `[QB, KT, DHS]`.
     pub tile: Vec<u32>,
+    /// Where the tile came from.
     pub source: TileSource,
     /// The chosen tile's measured time per call at the class's test shape (ms), when measured
     /// (now or when cached).
@@ -206,7 +207,9 @@ pub struct TileReport {
 /// The tiles of one adapter and how they were chosen.
 #[derive(Clone, Debug, Default)]
 pub struct Tuned {
+    /// The chosen tiles of every class.
     pub tiles: Tiles,
+    /// One report per class, for `dmc devices` and `-v`.
     pub reports: Vec<TileReport>,
     /// Problems with the cache (unreadable, unwritable): one line each, for stderr.
     pub warnings: Vec<String>,

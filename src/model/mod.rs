@@ -25,11 +25,16 @@ pub use normalizer::Normalizer;
 pub const FORMAT_VERSION: u32 = 1;
 /// The safetensors metadata key that holds the [`ModelMeta`] JSON.
 pub const META_KEY: &str = "dmc";
-/// Tensor names of the prior and normaliser (docs/formats.md, "Model files"), stored beside the weights.
+/// Name of the prior means `[k, D]`; the prior and normaliser tensors (docs/formats.md, "Model
+/// files") are stored beside the weights.
 pub const PRIOR_MEANS: &str = "prior.means";
+/// Name of the prior sigmas `[k]`.
 pub const PRIOR_SIGMAS: &str = "prior.sigmas";
+/// Name of the prior weights `[k]`.
 pub const PRIOR_WEIGHTS: &str = "prior.weights";
+/// Name of the normaliser's shift `[D]`.
 pub const NORMALIZER_SHIFT: &str = "normalizer.shift";
+/// Name of the normaliser's scale `[D]`.
 pub const NORMALIZER_SCALE: &str = "normalizer.scale";
 /// Tolerance on `sum(prior.weights) == 1`.
 pub const WEIGHT_SUM_TOL: f64 = 1e-4;
@@ -39,7 +44,9 @@ pub const NORMALIZER_KINDS: [&str; 3] = ["identity", "standard", "minmax"];
 /// The schedule the model was trained with (docs/method.md, "The schedule").
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ScheduleMeta {
+    /// The beta schedule (`linear` or `cosine`).
     pub kind: ScheduleKind,
+    /// Number of training steps T.
     pub train_steps: usize,
     /// How the mode shift grows (`dmc train --shift-schedule`); left out of the file for the
     /// paper's `eta`, so files written before it existed read as before.
@@ -59,7 +66,9 @@ impl ScheduleMeta {
 pub struct ModelMeta {
     /// Always [`FORMAT_VERSION`] for files this crate writes.
     pub format_version: u32,
+    /// The denoiser architecture and its sizes.
     pub arch: ArchConfig,
+    /// The noise schedule.
     pub schedule: ScheduleMeta,
     /// Prior kind and parameters (`{"kind": "simplex", "delta": ..., ...}`), a JSON object.
     pub prior: serde_json::Value,
@@ -67,6 +76,7 @@ pub struct ModelMeta {
     #[serde(default)]
     pub label_names: Vec<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    /// The built-in task the model was trained on, if any.
     pub task: Option<String>,
     /// Free-form training summary (data, steps, loss, ...).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -95,6 +105,7 @@ impl ModelMeta {
 pub struct PriorTensors {
     /// `[k, D]` row-major.
     pub means: Vec<f32>,
+    /// Number of modes k.
     pub k: usize,
     /// `[k]`, each > 0.
     pub sigmas: Vec<f32>,
@@ -117,23 +128,29 @@ impl PriorTensors {
 /// Storage dtype of the denoiser weights when saving (prior and normaliser are always f32).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum WeightDtype {
+    /// IEEE single precision.
     F32,
+    /// IEEE half precision.
     F16,
 }
 
 /// A complete model: metadata, denoiser weights, prior and normaliser.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ModelFile {
+    /// The `dmc` metadata.
     pub meta: ModelMeta,
     /// The denoiser's tensors only (no `prior.*` / `normalizer.*`), as f32.
     pub weights: Weights,
+    /// The prior's tables.
     pub prior: PriorTensors,
+    /// The data normaliser.
     pub normalizer: Normalizer,
 }
 
 /// A model read from a file, with the hash of the exact bytes (reported with every output).
 #[derive(Clone, Debug, PartialEq)]
 pub struct LoadedModel {
+    /// The model.
     pub model: ModelFile,
     /// `"sha256:"` followed by the lowercase hex digest of the file's bytes.
     pub hash: String,

@@ -5,7 +5,9 @@ use crate::error::{Error, Result};
 /// Per-dimension affine normaliser stored as `normalizer.shift [D]`, `normalizer.scale [D]`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Normalizer {
+    /// Per-dimension shift, `[D]`.
     pub shift: Vec<f32>,
+    /// Per-dimension scale, `[D]`, each positive.
     pub scale: Vec<f32>,
 }
 

@@ -10,10 +10,15 @@ use super::scalar::Scalar;
 /// Scratch buffers of [`Attention`], reused across calls.
 #[derive(Clone, Debug, Default)]
 pub struct AttnScratch<F> {
+    /// Query projections of the current call.
     pub q: Vec<F>,
+    /// Key projections of the current call.
     pub k: Vec<F>,
+    /// Value projections of the current call.
     pub v: Vec<F>,
+    /// Attention results, before the output projection.
     pub att: Vec<F>,
+    /// Scores and softmax weights over the keys (one query's, or a block of queries').
     pub p: Vec<F>,
     /// The real keys of the current sequence.
     pub idx: Vec<usize>,
@@ -60,10 +65,15 @@ pub struct CachedKv<F> {
 /// values, even non-finite ones, cannot reach the output.
 #[derive(Clone, Debug)]
 pub struct Attention<F> {
+    /// Query projection `q`.
     pub q: Linear<F>,
+    /// Key projection `k`.
     pub k: Linear<F>,
+    /// Value projection `v`.
     pub v: Linear<F>,
+    /// Output projection `o`.
     pub o: Linear<F>,
+    /// Number of heads (the width splits evenly among them).
     pub heads: usize,
 }
 

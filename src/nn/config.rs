@@ -34,15 +34,22 @@ pub enum ArchConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MlpConfig {
+    /// Data dimension D.
     pub dim: usize,
+    /// Hidden width H.
     pub hidden: usize,
+    /// Number of residual blocks B.
     pub blocks: usize,
+    /// The blocks' expansion ratio r (inner width rH).
     #[serde(default = "default_mlp_ratio")]
     pub ratio: usize,
+    /// Width E of the sinusoidal time embedding (even).
     #[serde(default = "default_time_dim")]
     pub time_dim: usize,
+    /// Width C of a global condition per row (`cond_proj`); `None`: none.
     #[serde(default)]
     pub cond_dim: Option<usize>,
+    /// Number K of labels of a conditional model (`label_emb`, K + 1 rows); `None`: no labels.
     #[serde(default)]
     pub labels: Option<usize>,
 }
@@ -52,24 +59,33 @@ pub struct MlpConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TransformerConfig {
+    /// Data dimension D.
     pub dim: usize,
+    /// Number of data tokens P (D splits into P chunks of D / P numbers).
     pub tokens: usize,
+    /// Token width W.
     pub width: usize,
+    /// Attention heads h (W splits evenly among them).
     pub heads: usize,
+    /// Number of denoiser layers N.
     pub layers: usize,
+    /// The feed-forward expansion ratio r (inner width rW).
     #[serde(default = "default_tf_ratio")]
     pub ratio: usize,
+    /// Width E of the sinusoidal time embedding (even).
     #[serde(default = "default_time_dim")]
     pub time_dim: usize,
     /// Feature width of a context token; `None` means no context (no cross-attention).
     #[serde(default)]
     pub ctx_dim: Option<usize>,
+    /// Number of context encoder layers Ne.
     #[serde(default)]
     pub ctx_layers: usize,
     /// Width of a global condition per row, added to the time token through `cond_proj`;
     /// `None` means none (and the key is left out of the file, so older files read the same).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub cond_dim: Option<usize>,
+    /// Number K of labels of a conditional model (`label_emb`, K + 1 rows); `None`: no labels.
     #[serde(default)]
     pub labels: Option<usize>,
 }

@@ -118,7 +118,9 @@ pub fn time_embedding<F: Scalar>(t: usize, out: &mut [F]) {
 /// The time path `temb = time.l2(silu(time.l1(emb(t))))` (docs/formats.md, "Model files").
 #[derive(Clone, Debug)]
 pub struct TimeEmbed<F> {
+    /// `time.l1 [W, E]`.
     pub l1: Linear<F>,
+    /// `time.l2 [W, W]`.
     pub l2: Linear<F>,
 }
 
@@ -144,9 +146,13 @@ impl<F: Scalar> TimeEmbed<F> {
 /// PyTorch `Linear(inp, out)`: `y = x W^T + b`, `weight [out, inp]` row-major, `bias [out]`.
 #[derive(Clone, Debug)]
 pub struct Linear<F> {
+    /// `weight [out, inp]`, row-major.
     pub weight: Vec<F>,
+    /// `bias [out]`.
     pub bias: Vec<F>,
+    /// Input width.
     pub inp: usize,
+    /// Output width.
     pub out: usize,
     /// A reduced-precision GEMM ([`Linear::reduce`]): `weight` then holds the rounded weights and
     /// each call rounds its input; `None`: the plain GEMM in `F`.
@@ -241,7 +247,9 @@ impl<F: Scalar> Linear<F> {
 /// PyTorch `LayerNorm(dim)`, eps 1e-5, biased variance.
 #[derive(Clone, Debug)]
 pub struct LayerNorm<F> {
+    /// Scale `[dim]`.
     pub weight: Vec<F>,
+    /// Shift `[dim]`.
     pub bias: Vec<F>,
 }
 

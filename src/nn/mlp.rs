@@ -15,24 +15,34 @@ use super::scalar::Scalar;
 /// One residual block `blocks.i`.
 #[derive(Clone, Debug)]
 pub struct MlpBlock<F> {
+    /// `blocks.i.ln`.
     pub ln: LayerNorm<F>,
     /// Projection of `silu(temb)`, a per-step table entry.
     pub t: Linear<F>,
+    /// `blocks.i.l1 [rH, H]`.
     pub l1: Linear<F>,
+    /// `blocks.i.l2 [H, rH]`.
     pub l2: Linear<F>,
 }
 
 /// The mlp denoiser's layers.
 #[derive(Clone, Debug)]
 pub struct Mlp<F> {
+    /// The sizes.
     pub cfg: MlpConfig,
+    /// The time path.
     pub time: TimeEmbed<F>,
+    /// `in_proj [H, D]`.
     pub in_proj: Linear<F>,
+    /// `cond_proj [H, C]`: a global condition added to `h`.
     pub cond_proj: Option<Linear<F>>,
     /// `label_emb.weight [K+1, H]`, row K the null label.
     pub label_emb: Option<Vec<F>>,
+    /// The residual blocks.
     pub blocks: Vec<MlpBlock<F>>,
+    /// `out_ln`.
     pub out_ln: LayerNorm<F>,
+    /// `out_proj [D, H]`.
     pub out_proj: Linear<F>,
 }
 

@@ -242,15 +242,23 @@ impl fmt::Display for KernelStatus {
 /// The CPU features the kernels depend on, detected at run time.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct CpuFeatures {
+    /// AVX.
     pub avx: bool,
+    /// AVX2.
     pub avx2: bool,
+    /// FMA3.
     pub fma: bool,
+    /// F16C (f32 <-> f16 conversion).
     pub f16c: bool,
+    /// AVX-512 Foundation.
     pub avx512f: bool,
+    /// AVX-512 BF16.
     pub avx512bf16: bool,
+    /// AVX-512 FP16.
     pub avx512fp16: bool,
     /// CPUID's AMX-TILE and AMX-BF16 bits (the OS permission for tile state is a separate step).
     pub amx_tile: bool,
+    /// CPUID's AMX-BF16 bit.
     pub amx_bf16: bool,
 }
 
@@ -308,7 +316,9 @@ impl CpuFeatures {
 /// A reduced-precision GEMM: the type and the kernel that computes it.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub struct ReducedGemm {
+    /// The reduced type: bf16 or f16.
     pub ty: Reduced,
+    /// The kernel that computes it.
     pub kernel: CpuKernel,
 }
 

@@ -20,7 +20,9 @@ use super::transformer_backward::TfScratch;
 /// A position-wise MLP `l2(gelu(l1(x)))` (`mlp.{l1,l2}`).
 #[derive(Clone, Debug)]
 pub struct FeedForward<F> {
+    /// `mlp.l1 [rW, W]`.
     pub l1: Linear<F>,
+    /// `mlp.l2 [W, rW]`.
     pub l2: Linear<F>,
 }
 
@@ -47,33 +49,46 @@ impl<F: Scalar> FeedForward<F> {
 /// A context encoder block `ctx_layers.i` (pre-LN).
 #[derive(Clone, Debug)]
 pub struct EncoderLayer<F> {
+    /// `ctx_layers.i.attn`: self-attention over the scene's tokens.
     pub attn: Attention<F>,
+    /// `ctx_layers.i.ln1`, before the attention.
     pub ln1: LayerNorm<F>,
+    /// `ctx_layers.i.ln2`, before the feed-forward.
     pub ln2: LayerNorm<F>,
+    /// `ctx_layers.i.mlp`.
     pub mlp: FeedForward<F>,
 }
 
 /// Cross-attention of a denoiser layer to the scene.
 #[derive(Clone, Debug)]
 pub struct CrossAttention<F> {
+    /// `layers.i.cross_attn`.
     pub attn: Attention<F>,
+    /// `layers.i.ln2`, before the cross-attention.
     pub ln2: LayerNorm<F>,
 }
 
 /// A denoiser layer `layers.i`.
 #[derive(Clone, Debug)]
 pub struct DecoderLayer<F> {
+    /// `layers.i.self_attn`.
     pub self_attn: Attention<F>,
+    /// `layers.i.ln1`, before the self-attention.
     pub ln1: LayerNorm<F>,
+    /// Cross-attention to the scene, when the model has context.
     pub cross: Option<CrossAttention<F>>,
+    /// `layers.i.ln3`, before the feed-forward.
     pub ln3: LayerNorm<F>,
+    /// `layers.i.mlp`.
     pub mlp: FeedForward<F>,
 }
 
 /// The context path: `ctx_in` and the encoder blocks.
 #[derive(Clone, Debug)]
 pub struct ContextEncoder<F> {
+    /// `ctx_in [W, C]`.
     pub ctx_in: Linear<F>,
+    /// The encoder blocks `ctx_layers.i`.
     pub layers: Vec<EncoderLayer<F>>,
 }
 
@@ -233,18 +248,25 @@ impl<F> SceneContext<F> {
 /// The transformer denoiser's layers.
 #[derive(Clone, Debug)]
 pub struct Transformer<F> {
+    /// The sizes.
     pub cfg: TransformerConfig,
+    /// The time path.
     pub time: TimeEmbed<F>,
     /// `label_emb.weight [K+1, W]`, row K the null label.
     pub label_emb: Option<Vec<F>>,
     /// `cond_proj [W, C]`: a global condition added to the time token.
     pub cond_proj: Option<Linear<F>>,
+    /// `tok_in [W, p]`.
     pub tok_in: Linear<F>,
     /// `pos_emb [P, W]`.
     pub pos_emb: Vec<F>,
+    /// The context encoder, when the model has context.
     pub ctx: Option<ContextEncoder<F>>,
+    /// The denoiser layers `layers.i`.
     pub layers: Vec<DecoderLayer<F>>,
+    /// `out_ln`.
     pub out_ln: LayerNorm<F>,
+    /// `tok_out [p, W]`.
     pub tok_out: Linear<F>,
 }
 

@@ -16,6 +16,7 @@ use crate::task::{task_with, Task};
 /// What an evaluation samples and scores against (shared by `dmc eval` and `dmc bench`).
 #[derive(Args, Debug, Clone)]
 pub struct EvalFlags {
+    /// The sampler, steps, spacing and DDIM eta of the chain.
     #[command(flatten)]
     pub chain: ChainFlags,
     /// Inpaint the coordinates the task ties to its condition (maze: start and goal).
@@ -147,10 +148,13 @@ pub struct EvalCommand {
     /// How modes are controlled.
     #[arg(long, value_enum, default_value_t = Method::Coupled)]
     pub method: Method,
+    /// Guidance scale, window and iterations.
     #[command(flatten)]
     pub guidance: GuidanceFlags,
+    /// What is sampled and scored.
     #[command(flatten)]
     pub sampling: EvalFlags,
+    /// Which engine runs it.
     #[command(flatten)]
     pub engine: EngineFlags,
 }
@@ -159,17 +163,22 @@ pub struct EvalCommand {
 #[derive(Parser, Debug)]
 #[command(name = "dmc eval", no_binary_name = true, disable_help_flag = true)]
 pub struct EvalCommandLine {
+    /// The flags.
     #[command(flatten)]
     pub flags: EvalCommand,
 }
 
 /// One finished evaluation.
 pub struct EvalRun {
+    /// The model evaluated, with its hash.
     pub loaded: LoadedModel,
     /// The model's name (its path, or the embedded model's name).
     pub name: String,
+    /// The task that scored the samples.
     pub task: Box<dyn Task>,
+    /// What was sampled.
     pub options: EvalOptions,
+    /// The scores and the samples.
     pub report: EvalReport,
     /// Which engine `--backend auto` took, when it chose.
     pub backend_note: Option<String>,

@@ -297,8 +297,10 @@ pub struct SampleFlags {
     /// How modes are controlled.
     #[arg(long, value_enum, default_value_t = Method::Coupled)]
     pub method: Method,
+    /// Guidance scale, window and iterations.
     #[command(flatten)]
     pub guidance: GuidanceFlags,
+    /// The sampler, steps, spacing and DDIM eta of the chain.
     #[command(flatten)]
     pub chain: ChainFlags,
     /// One mode index I, or `all` for every mode [default: a mixture by the model's weights].
@@ -333,6 +335,7 @@ pub struct SampleFlags {
     /// Largest number of trajectories per engine call (memory use; never changes results).
     #[arg(long, default_value_t = 8192)]
     pub batch_size: usize,
+    /// Which engine runs the request.
     #[command(flatten)]
     pub engine: EngineFlags,
 }
@@ -342,6 +345,7 @@ pub struct SampleFlags {
 #[derive(Parser, Debug)]
 #[command(name = "dmc sample", no_binary_name = true, disable_help_flag = true)]
 pub struct SampleCommandLine {
+    /// The flags.
     #[command(flatten)]
     pub flags: SampleFlags,
 }
@@ -359,6 +363,7 @@ pub struct SampleArrays {
     pub dim: usize,
     /// The model's name (its path, or the embedded model's name) and hash.
     pub model: String,
+    /// The model file's hash.
     pub model_hash: String,
     /// The request as run.
     pub request: Request,

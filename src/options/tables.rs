@@ -51,6 +51,7 @@ impl PriorFlags {
 /// `dmc prior`'s flags: a prior in a data dimension.
 #[derive(Args, Debug, Clone)]
 pub struct PriorCommand {
+    /// The prior.
     #[command(flatten)]
     pub prior: PriorFlags,
     /// Data dimension D.
@@ -65,6 +66,7 @@ pub struct PriorCommand {
 #[derive(Parser, Debug)]
 #[command(name = "dmc prior", no_binary_name = true, disable_help_flag = true)]
 pub struct PriorCommandLine {
+    /// The flags.
     #[command(flatten)]
     pub flags: PriorCommand,
 }
@@ -126,6 +128,7 @@ pub struct ScheduleCommand {
 #[derive(Parser, Debug)]
 #[command(name = "dmc schedule", no_binary_name = true, disable_help_flag = true)]
 pub struct ScheduleCommandLine {
+    /// The flags.
     #[command(flatten)]
     pub flags: ScheduleCommand,
 }

@@ -14,8 +14,11 @@ use crate::error::{Error, Result};
 /// trajectories `start..end` of `total`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct IndexRange {
+    /// First global index held.
     pub start: u64,
+    /// One past the last global index held.
     pub end: u64,
+    /// Size of the whole index space.
     pub total: u64,
 }
 
@@ -23,6 +26,7 @@ pub struct IndexRange {
 pub struct OutputFile {
     /// The output's name (its samples file).
     pub path: PathBuf,
+    /// safetensors or npy.
     pub format: OutputFormat,
     /// Rows N.
     pub rows: usize,

@@ -135,11 +135,15 @@ pub fn raw_correction(conv: Option<&ToX0>, modes: &[u32], prior: &PriorTable, d:
 /// classifier the converted `xhat_0` and the network `c_f sigma g`; [`Through::finish`] adds
 /// `c_x g` to the network's `J_f^T (c_f sigma g)`.
 pub struct Through<'a> {
+    /// The move's conversion.
     pub conv: ToX0,
     /// The states the network was evaluated at (`x` or `x + delta`).
     pub x: &'a [f32],
+    /// Each row's mode.
     pub modes: &'a [u32],
+    /// The prior's tables.
     pub prior: &'a PriorTable,
+    /// Data dimension D.
     pub d: usize,
 }
 

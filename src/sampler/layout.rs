@@ -13,8 +13,9 @@ pub struct Layout {
     pub per_scene: u64,
     /// Scenes (1 without context).
     pub scenes: u64,
-    /// This shard's global index range.
+    /// First global index of this shard.
     pub start: u64,
+    /// One past the end of this shard's global index range.
     pub end: u64,
     assign: Assign,
     key: [u32; 2],

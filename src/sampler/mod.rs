@@ -51,7 +51,14 @@ pub enum Modes {
     Counts(Vec<usize>),
     /// `n` trajectories from the mixture `weights` (default: the model's stored weights);
     /// `stratified` gives exact quotas in mode order, else every trajectory draws its mode.
-    Mixture { n: usize, weights: Option<Vec<f64>>, stratified: bool },
+    Mixture {
+        /// Number of trajectories.
+        n: usize,
+        /// Mixture weights (`None`: the model's).
+        weights: Option<Vec<f64>>,
+        /// Exact quotas instead of a draw per trajectory.
+        stratified: bool,
+    },
 }
 
 /// Context (and global condition) for each scene; a request is repeated for every scene.
@@ -74,13 +81,19 @@ pub struct Scenes {
 /// A sampling request (docs/method.md, "Sampling").
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct Request {
+    /// How modes are controlled.
     pub method: Method,
+    /// The update rule of each move.
     pub sampler: SamplerKind,
     /// Sampling steps S (`None`: all T).
     pub steps: Option<usize>,
+    /// How the steps are placed in 1..=T.
     pub spacing: Spacing,
+    /// DDIM's eta (0: deterministic).
     pub eta_ddim: f64,
+    /// Seed of every random draw (the Philox key).
     pub seed: u64,
+    /// Which modes, and how many of each.
     pub modes: Modes,
     /// Clamp of `xhat_0` in normalised space.
     pub clip_x0: Option<f32>,
@@ -97,6 +110,7 @@ pub struct Request {
     /// Inpainting pairs `(j, c)`: pin `x[j]` to the scene's `cond[c]` (a task's
     /// `inpaint_pairs`, e.g. maze's start and goal).
     pub inpaint: Option<Vec<(usize, usize)>>,
+    /// Context per scene (`None`: one scene without context).
     #[serde(skip)]
     pub scenes: Option<Scenes>,
 }
@@ -127,12 +141,19 @@ impl Request {
 /// What the sampler needs to know of a model besides its network.
 #[derive(Clone, Debug)]
 pub struct ModelSpec {
+    /// Data dimension D.
     pub dim: usize,
+    /// The noise schedule.
     pub schedule: Schedule,
+    /// The prior's tables, normalised space.
     pub prior: PriorTable,
+    /// Mixture weights of the modes.
     pub prior_weights: Vec<f64>,
+    /// The data normaliser.
     pub normalizer: Normalizer,
+    /// Width of a global condition, for models that take one.
     pub cond_dim: Option<usize>,
+    /// Features per context token, for models that take context.
     pub ctx_dim: Option<usize>,
     /// Labels K of a conditional model.
     pub labels: Option<usize>,
@@ -299,20 +320,30 @@ pub struct Block<'a> {
     pub start: usize,
     /// `[rows, D]` in data units.
     pub samples: &'a [f32],
+    /// Each row's mode, `[rows]`.
     pub modes: &'a [i64],
+    /// Each row's scene, `[rows]`.
     pub scene: &'a [i64],
 }
 
 /// What a run did (docs/method.md, "Methods and guidance": every run counts network passes).
 #[derive(Clone, Debug, Serialize)]
 pub struct Summary {
+    /// Trajectories produced.
     pub trajectories: u64,
+    /// Trajectories of each mode.
     pub counts_per_mode: Vec<u64>,
+    /// Reverse moves per trajectory.
     pub steps: usize,
+    /// Network rows evaluated forward.
     pub forward_rows: u64,
+    /// Network rows taken backward (classifier guidance).
     pub backward_rows: u64,
+    /// Wall time.
     pub seconds: f64,
+    /// Trajectories times moves per second.
     pub trajectory_steps_per_second: f64,
+    /// The engine that ran it.
     pub backend: String,
 }
 

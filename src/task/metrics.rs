@@ -112,6 +112,7 @@ pub struct Metrics {
     /// `n = min` rows of each side spread evenly over it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub precision_all: Option<f64>,
+    /// Recall of all samples against all held-out rows, as `precision_all`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub recall_all: Option<f64>,
     /// toy2d: mean over requested modes of each covariance eigenvalue ratio.

@@ -50,9 +50,13 @@ pub struct CheckpointMeta {
 /// Everything needed to continue a run.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Checkpoint {
+    /// The run it belongs to and where it stopped.
     pub meta: CheckpointMeta,
+    /// The parameters.
     pub params: Weights,
+    /// Their moving average.
     pub ema: Weights,
+    /// The optimiser's state.
     pub adam: AdamW,
 }
 

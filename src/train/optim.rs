@@ -17,8 +17,11 @@ pub struct OptimConfig {
     pub min_lr_ratio: f64,
     /// Linear warm-up steps.
     pub warmup: usize,
+    /// Decay of the first moment.
     pub beta1: f64,
+    /// Decay of the second moment.
     pub beta2: f64,
+    /// Added to the root of the second moment.
     pub eps: f64,
     /// Decoupled weight decay (AdamW), applied to matrices only (not biases, norms, embeddings).
     pub weight_decay: f64,
@@ -92,9 +95,13 @@ fn decays(name: &str) -> bool {
 /// AdamW state: first and second moments per parameter, and the step count.
 #[derive(Clone, Debug, PartialEq)]
 pub struct AdamW {
+    /// The hyperparameters.
     pub config: OptimConfig,
+    /// Steps taken.
     pub step: usize,
+    /// First moment per parameter.
     pub m: BTreeMap<String, Vec<f32>>,
+    /// Second moment per parameter.
     pub v: BTreeMap<String, Vec<f32>>,
 }
 

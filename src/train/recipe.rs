@@ -11,18 +11,25 @@ use super::optim::OptimConfig;
 /// A task's default training recipe.
 #[derive(Clone, Debug)]
 pub struct Recipe {
+    /// The architecture.
     pub arch: ArchConfig,
     /// Prior radius and scale in normalised space.
     pub delta: f64,
+    /// The prior scale sigma.
     pub sigma: f64,
+    /// The beta schedule.
     pub schedule: ScheduleKind,
     /// How the mode shift grows (`--shift-schedule`).
     pub shift: ShiftKind,
+    /// Diffusion steps T.
     pub train_steps: usize,
     /// Training data size generated from the task.
     pub data: usize,
+    /// Optimisation steps.
     pub steps: usize,
+    /// Rows per step.
     pub batch: usize,
+    /// Learning rate, warm-up and AdamW settings.
     pub optim: OptimConfig,
     /// What the network predicts (docs/method.md, "Prediction types").
     pub prediction: Prediction,

@@ -36,14 +36,17 @@ pub enum Objective {
 /// Everything that determines a training run besides data, prior and architecture.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TrainConfig {
+    /// Coupled, unimodal or conditional.
     pub objective: Objective,
     /// Optimisation steps.
     pub steps: usize,
     /// Rows per step.
     pub batch: usize,
+    /// Learning rate, warm-up and AdamW settings.
     pub optim: OptimConfig,
     /// Label dropout of the conditional objective.
     pub label_dropout: f64,
+    /// Seed of the run's random draws.
     pub seed: u64,
     /// What the network learns to output (docs/method.md, "Prediction types"); left out of the stored
     /// configuration when `x0`, so checkpoints written before it existed still resume.
@@ -138,16 +141,22 @@ impl RowSampler {
 /// back to data units.
 #[derive(Clone, Copy)]
 pub struct StateLoss<'a> {
+    /// The task whose state loss it is.
     pub task: &'a dyn Task,
+    /// The normaliser of the network's output.
     pub normalizer: &'a Normalizer,
 }
 
 /// How an `eps` / `v` output of one row becomes `xhat_0` (normalised x-space): the step's
 /// affine map and the row's `x_t` and prior component `(mu, sigma)`.
 pub struct Conversion<'a> {
+    /// The step's affine map.
     pub to_x0: ToX0,
+    /// The row's `x_t`.
     pub x_t: Vec<f64>,
+    /// The row's prior mean `mu`.
     pub mu: &'a [f64],
+    /// The row's prior scale `sigma`.
     pub sigma: f64,
 }
 
@@ -206,7 +215,9 @@ pub struct TrainOutcome {
 
 /// Where and how often to checkpoint.
 pub struct Checkpointing<'a> {
+    /// The checkpoint file.
     pub path: &'a Path,
+    /// Checkpoint every this many steps.
     pub every: usize,
 }
 

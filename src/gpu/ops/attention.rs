@@ -27,21 +27,33 @@ macro_rules! attention_params {
             $wgsl
             $(#[$m])*
             pub struct $name {
+                /// Number of sequences.
                 pub seqs: u32,
+                /// Queries per sequence.
                 pub lq: u32,
+                /// Keys per sequence.
                 pub lk: u32,
+                /// Heads.
                 pub heads: u32,
+                /// Head width.
                 pub dh: u32,
+                /// Score scale, `1 / sqrt(dh)`.
                 pub scale: f32,
+                /// Offset of the queries.
                 pub q_off: u32,
+                /// Row stride of the queries.
                 pub q_ld: u32,
+                /// Offset of the keys.
                 pub k_off: u32,
+                /// Offset of the values.
                 pub v_off: u32,
+                /// Row stride of the keys and values.
                 pub kv_ld: u32,
                 /// Rows of the k/v buffer per sequence (0: every sequence shares the same keys).
                 pub kv_seq_rows: u32,
                 /// 0: no mask; 1: `mask[b * mask_seq_stride + j] != 0` means key j is real.
                 pub mask_mode: u32,
+                /// Mask entries per sequence.
                 pub mask_seq_stride: u32,
                 $($rest)*
             }
@@ -53,9 +65,13 @@ attention_params! {
 "AttentionParams"
 /// `attention.wgsl` AttentionParams.
 pub struct AttentionParams {
+    /// Offset of the output.
     pub out_off: u32,
+    /// Row stride of the output.
     pub out_ld: u32,
+    /// Workgroups in x of the dispatch grid (`grid.wgsl`).
     pub grid_x: u32,
+    /// Padding to the WGSL struct's size.
     pub _pad: [u32; 3],
 }
 }
@@ -69,15 +85,25 @@ attention_params! {
 /// output gradient `dout` (`do_off`, `do_ld`), the gradients' places in `grad` and the per-query
 /// statistics `[seqs, heads, lq, 2]` at `stats_off`.
 pub struct AttnBwdParams {
+    /// Offset of the output gradient.
     pub do_off: u32,
+    /// Row stride of the output gradient.
     pub do_ld: u32,
+    /// Offset of the query gradient.
     pub dq_off: u32,
+    /// Row stride of the query gradient.
     pub dq_ld: u32,
+    /// Offset of the key gradient.
     pub dk_off: u32,
+    /// Offset of the value gradient.
     pub dv_off: u32,
+    /// Row stride of the key and value gradients.
     pub dkv_ld: u32,
+    /// Offset of the per-query statistics.
     pub stats_off: u32,
+    /// Workgroups in x of the dispatch grid (`grid.wgsl`).
     pub grid_x: u32,
+    /// Padding to the WGSL struct's size.
     pub _pad: u32,
 }
 }

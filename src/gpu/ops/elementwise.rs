@@ -15,11 +15,17 @@ params! {
 "EwParams"
 /// `elementwise.wgsl` EwParams.
 pub struct EwParams {
+    /// Number of elements.
     pub n: u32,
+    /// Offset of the input x.
     pub x_off: u32,
+    /// Offset of the output y.
     pub y_off: u32,
+    /// `act_fwd`: the activation, [`Act`] as u32.
     pub act: u32,
+    /// The scalar of `fill`, `mix` (lambda) and `add_scaled`.
     pub value: f32,
+    /// Workgroups in x of the dispatch grid (`grid.wgsl`).
     pub grid_x: u32,
     /// `pin`: pinned coordinates per row.
     pub width: u32,

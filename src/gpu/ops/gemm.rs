@@ -17,28 +17,45 @@ params! {
 "GemmParams"
 /// `gemm.wgsl` GemmParams: `out = act(A W^T + bias) (+ residual)`.
 pub struct GemmParams {
+    /// Rows M of A and out.
     pub m: u32,
+    /// Columns N of out (rows of W).
     pub n: u32,
+    /// Depth K.
     pub k: u32,
+    /// Row stride of A.
     pub lda: u32,
+    /// Row stride of out.
     pub ldo: u32,
+    /// Offset of A.
     pub a_off: u32,
+    /// Offset of W.
     pub w_off: u32,
+    /// Offset of the bias.
     pub bias_off: u32,
     /// 0: no bias; else row `i % bias_rows` of a `[bias_rows, N]` table.
     pub bias_rows: u32,
+    /// Offset of the residual.
     pub resid_off: u32,
     /// [`Act`] as u32.
     pub act: u32,
     /// [`Resid`] as u32.
     pub resid_mode: u32,
+    /// A's row groups: rows per group.
     pub a_group: u32,
+    /// A's row groups: stride between groups.
     pub a_gstride: u32,
+    /// A's row groups: offset of the first.
     pub a_goff: u32,
+    /// out's row groups: rows per group.
     pub o_group: u32,
+    /// out's row groups: stride between groups.
     pub o_gstride: u32,
+    /// out's row groups: offset of the first.
     pub o_goff: u32,
+    /// Row stride of the residual.
     pub ldr: u32,
+    /// Offset of out.
     pub out_off: u32,
 }
 }

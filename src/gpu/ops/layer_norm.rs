@@ -20,15 +20,25 @@ params! {
 "LayerNormParams"
 /// `layer_norm.wgsl` LayerNormParams.
 pub struct LayerNormParams {
+    /// Number of rows.
     pub rows: u32,
+    /// Row width.
     pub width: u32,
+    /// Offset of x.
     pub x_off: u32,
+    /// Row stride of x.
     pub ldx: u32,
+    /// Offset of y.
     pub y_off: u32,
+    /// Row stride of y.
     pub ldy: u32,
+    /// Offset of the scale gamma.
     pub gamma_off: u32,
+    /// Offset of the shift (the bias, or the per-step table).
     pub shift_off: u32,
+    /// Workgroups in x of the dispatch grid (`grid.wgsl`).
     pub grid_x: u32,
+    /// Padding to the WGSL struct's size.
     pub _pad: [u32; 3],
 }
 }
@@ -45,18 +55,29 @@ params! {
 "LnBwdParams"
 /// `layer_norm_backward.wgsl` LnBwdParams.
 pub struct LnBwdParams {
+    /// Number of rows.
     pub rows: u32,
+    /// Row width.
     pub width: u32,
+    /// Offset of the recorded input x.
     pub x_off: u32,
+    /// Row stride of x.
     pub ldx: u32,
+    /// Offset of the output gradient dy.
     pub dy_off: u32,
+    /// Row stride of dy.
     pub ldy: u32,
+    /// Offset of the input gradient dx.
     pub dx_off: u32,
+    /// Row stride of dx.
     pub lddx: u32,
+    /// Offset of the scale gamma.
     pub gamma_off: u32,
     /// Nonzero: `dx += ...`.
     pub accumulate: u32,
+    /// Workgroups in x of the dispatch grid (`grid.wgsl`).
     pub grid_x: u32,
+    /// Padding to the WGSL struct's size.
     pub _pad: u32,
 }
 }

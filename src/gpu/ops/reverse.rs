@@ -15,16 +15,27 @@ params! {
 "ReverseParams"
 /// `reverse.wgsl` ReverseParams (prior draw and reverse step).
 pub struct ReverseParams {
+    /// Number of rows.
     pub rows: u32,
+    /// Data dimension D.
     pub dim: u32,
+    /// Philox blocks per row, `ceil(D / 4)`.
     pub quads: u32,
+    /// Philox stream of the noise (0: the prior draw; i + 1: move i).
     pub stream: u32,
+    /// Philox key, the seed as `[lo, hi]`.
     pub key: [u32; 2],
+    /// Global index of row 0, as `[lo, hi]`.
     pub n0: [u32; 2],
+    /// Index of the move (its row of the coefficient table).
     pub step: u32,
+    /// Nonzero: clamp `xhat_0` to `[-clip, clip]`.
     pub use_clip: u32,
+    /// The clamp bound.
     pub clip: f32,
+    /// Number of modes k (the sigmas follow the `[k, D]` means in the prior table).
     pub k: u32,
+    /// Workgroups in x of the dispatch grid (`grid.wgsl`).
     pub grid_x: u32,
     /// 1: `xhat` holds a network output that becomes `xhat_0` by the move's conversion
     /// coefficients (docs/method.md, "Prediction types"); 0: it is `xhat_0` already (an `x0` network).

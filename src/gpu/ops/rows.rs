@@ -15,17 +15,29 @@ params! {
 "RowsParams"
 /// `rows.wgsl` RowsParams.
 pub struct RowsParams {
+    /// Number of rows.
     pub rows: u32,
+    /// Row width.
     pub width: u32,
+    /// Nonzero: add the table row at `t_off`.
     pub use_table: u32,
+    /// Offset of the table row.
     pub t_off: u32,
+    /// Nonzero: add embedding row `idx[r]`.
     pub use_emb: u32,
+    /// Offset of the embedding table.
     pub e_off: u32,
+    /// Nonzero: add to out instead of overwriting it.
     pub accumulate: u32,
+    /// Offset of out.
     pub out_off: u32,
+    /// Output row r goes to row `r * out_stride + out_row_off`.
     pub out_stride: u32,
+    /// See `out_stride`.
     pub out_row_off: u32,
+    /// Row stride of out.
     pub ldo: u32,
+    /// Padding to the WGSL struct's size.
     pub _pad: u32,
 }
 }
