@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
-# Reduced precision (docs/method.md, "Reduced precision"): dmc's CPU engine in f32, bf16 and f16 against eager PyTorch on the CPU in f32 and
-# under torch.autocast("cpu", dtype=torch.bfloat16), on the same weights, in one run, on this
-# machine. Prints a markdown table (trajectory-steps per second and the ratios of the goals in docs/perf.md, "Reduced precision on the CPU engine")
-# and leaves every run's JSON line in OUT/runs.jsonl. The torch columns need `import torch`;
+# Reduced precision (docs/method.md, "Reduced precision"): dmc's CPU engine in f32, bf16 and f16
+# against eager PyTorch on the CPU in f32 and under torch.autocast("cpu", dtype=torch.bfloat16),
+# on the same weights, in one run, on this machine. Prints a markdown table (trajectory-steps per
+# second and the ratios of the goals in docs/perf.md, "Reduced precision on the CPU engine") and
+# leaves every run's JSON line in OUT/runs.jsonl. The torch columns need `import torch`;
 # without it they read "no torch".
 #
 #   scripts/cpu-precision-vs-torch.sh [--dmc target/release/dmc] [-n 4096] [--steps 20]

@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """The device check's summary: reads what `scripts/device-check.sh run` wrote to its output
 folder and prints summary.md (card, driver, GEMM rate against the card's nominal peak, dmc
-against eager PyTorch on the same request, f16 against f32, the goals of docs/perf.md, "The device check", met or not, the
-agreement check, the profile, the tests and every stage's exit status). Standard library only.
+against eager PyTorch on the same request, f16 against f32, the goals of docs/perf.md, "The device
+check", met or not, the agreement check, the profile, the tests and every stage's exit status). Standard library only.
 """
 
 import glob

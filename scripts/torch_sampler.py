@@ -18,8 +18,8 @@ global condition (what `dmc init` writes for benchmarks), with a scene file for 
 
   python3 scripts/torch_sampler.py --model m.safetensors -n 16384 --steps 20 --device cuda --json
 
-Reduced precision as a performance-minded PyTorch user writes it (dmc's side: docs/method.md, "Reduced precision"): `--autocast bf16`
-keeps the weights f32 and runs the sampling loop under `torch.autocast(device, dtype=bfloat16)`
+Reduced precision as a performance-minded PyTorch user writes it (dmc's side: docs/method.md,
+"Reduced precision"): `--autocast bf16` keeps the weights f32 and runs the sampling loop under `torch.autocast(device, dtype=bfloat16)`
 (on a CPU with AMX, oneDNN's bf16 kernels), the yardstick of `dmc sample --precision bf16`;
 `--threads N` sets `torch.set_num_threads`. scripts/cpu-precision-vs-torch.sh runs both on the
 same weights.
