@@ -1,7 +1,7 @@
 //! An exact denoiser for Gaussian data per mode, used to test samplers without a network.
 //!
 //! For data `x_0 ~ N(a_L, s_L^2 I)` of mode L with weight r_L, the coupled forward process
-//! (SPEC §1.2) makes `x_t | L ~ N(sqrt(abar_t) a_L + m_t(L), v_L I)` with
+//! (docs/method.md, "The coupled forward process") makes `x_t | L ~ N(sqrt(abar_t) a_L + m_t(L), v_L I)` with
 //! `v_L = abar_t s_L^2 + (1 - abar_t) sigma_L^2`, so `E[x_0 | x_t]` is a posterior-weighted sum of
 //! per-mode linear predictors. A sampler that is correct reproduces the data from each component.
 
@@ -11,8 +11,11 @@ use crate::schedule::Schedule;
 /// Gaussian data per mode: `x_0 ~ N(means[L], stds[L]^2 I)` with mixture weights.
 #[derive(Clone, Debug)]
 pub struct GaussianModes {
+    /// Mean of each mode, `[k][D]`.
     pub means: Vec<Vec<f64>>,
+    /// Standard deviation of each mode (the same in every dimension).
     pub stds: Vec<f64>,
+    /// Mixture weight of each mode (sums to 1).
     pub weights: Vec<f64>,
 }
 
@@ -50,8 +53,11 @@ impl GaussianModes {
 /// [`crate::sampler::Sampler`] can be tested without a network.
 #[derive(Clone, Debug)]
 pub struct AnalyticNet {
+    /// The Gaussian data the denoiser is exact for.
     pub data: GaussianModes,
+    /// The noise schedule the chain runs on.
     pub schedule: Schedule,
+    /// The prior the data are coupled to.
     pub prior: Prior,
 }
 

@@ -5,7 +5,9 @@ use std::collections::BTreeMap;
 /// A dense row-major f32 tensor.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Tensor {
+    /// The shape.
     pub shape: Vec<usize>,
+    /// The elements, row-major.
     pub data: Vec<f32>,
 }
 
@@ -30,5 +32,5 @@ impl Tensor {
     }
 }
 
-/// Weights by PyTorch-style name (`blocks.0.l1.weight`, ...), SPEC §2.
+/// Weights by PyTorch-style name (`blocks.0.l1.weight`, ...), docs/formats.md, "Model files".
 pub type Weights = BTreeMap<String, Tensor>;

@@ -1,4 +1,4 @@
-//! Model files (SPEC §2): weights, prior and normaliser tensors, `dmc` metadata.
+//! Model files (docs/formats.md, "Model files"): weights, prior and normaliser tensors, `dmc` metadata.
 //!
 //! A model is one `.safetensors` file: the denoiser's tensors (f32, f16 or bf16), the prior
 //! (`prior.means [k,D]`, `prior.sigmas [k]`, `prior.weights [k]`) and the normaliser
@@ -25,21 +25,28 @@ pub use normalizer::Normalizer;
 pub const FORMAT_VERSION: u32 = 1;
 /// The safetensors metadata key that holds the [`ModelMeta`] JSON.
 pub const META_KEY: &str = "dmc";
-/// Tensor names of the prior and normaliser (SPEC §2), stored beside the weights.
+/// Name of the prior means `[k, D]`; the prior and normaliser tensors (docs/formats.md, "Model
+/// files") are stored beside the weights.
 pub const PRIOR_MEANS: &str = "prior.means";
+/// Name of the prior sigmas `[k]`.
 pub const PRIOR_SIGMAS: &str = "prior.sigmas";
+/// Name of the prior weights `[k]`.
 pub const PRIOR_WEIGHTS: &str = "prior.weights";
+/// Name of the normaliser's shift `[D]`.
 pub const NORMALIZER_SHIFT: &str = "normalizer.shift";
+/// Name of the normaliser's scale `[D]`.
 pub const NORMALIZER_SCALE: &str = "normalizer.scale";
 /// Tolerance on `sum(prior.weights) == 1`.
 pub const WEIGHT_SUM_TOL: f64 = 1e-4;
-/// The normaliser kinds `ModelMeta::normalizer` may name (SPEC §1.4).
+/// The normaliser kinds `ModelMeta::normalizer` may name (docs/method.md, "Training").
 pub const NORMALIZER_KINDS: [&str; 3] = ["identity", "standard", "minmax"];
 
-/// The schedule the model was trained with (SPEC §1.1).
+/// The schedule the model was trained with (docs/method.md, "The schedule").
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ScheduleMeta {
+    /// The beta schedule (`linear` or `cosine`).
     pub kind: ScheduleKind,
+    /// Number of training steps T.
     pub train_steps: usize,
     /// How the mode shift grows (`dmc train --shift-schedule`); left out of the file for the
     /// paper's `eta`, so files written before it existed read as before.
@@ -54,12 +61,14 @@ impl ScheduleMeta {
     }
 }
 
-/// The JSON stored under the safetensors metadata key `dmc` (SPEC §2).
+/// The JSON stored under the safetensors metadata key `dmc` (docs/formats.md, "Model files").
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ModelMeta {
     /// Always [`FORMAT_VERSION`] for files this crate writes.
     pub format_version: u32,
+    /// The denoiser architecture and its sizes.
     pub arch: ArchConfig,
+    /// The noise schedule.
     pub schedule: ScheduleMeta,
     /// Prior kind and parameters (`{"kind": "simplex", "delta": ..., ...}`), a JSON object.
     pub prior: serde_json::Value,
@@ -67,14 +76,15 @@ pub struct ModelMeta {
     #[serde(default)]
     pub label_names: Vec<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    /// The built-in task the model was trained on, if any.
     pub task: Option<String>,
     /// Free-form training summary (data, steps, loss, ...).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub training: Option<serde_json::Value>,
-    /// `identity`, `standard` or `minmax` (SPEC §1.4).
+    /// `identity`, `standard` or `minmax` (docs/method.md, "Training").
     pub normalizer: String,
-    /// What the network's output means (SPEC §1.4a): `x0`, `eps` or `v`. Absent in a file
-    /// means `x0`, and an `x0` model is written without the key (files stay as they were).
+    /// What the network's output means (docs/method.md, "Prediction types"): `x0`, `eps` or `v`. Absent in a
+    /// file means `x0`, and an `x0` model is written without the key (files stay as they were).
     #[serde(default, skip_serializing_if = "Prediction::is_x0")]
     pub prediction: Prediction,
     /// The y-space spread an `edm` network is preconditioned for (its conversion's
@@ -90,11 +100,12 @@ impl ModelMeta {
     }
 }
 
-/// The prior's tables in normalised space (SPEC §1.5): `k` modes of dimension `D`.
+/// The prior's tables in normalised space (docs/method.md, "The prior"): `k` modes of dimension `D`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct PriorTensors {
     /// `[k, D]` row-major.
     pub means: Vec<f32>,
+    /// Number of modes k.
     pub k: usize,
     /// `[k]`, each > 0.
     pub sigmas: Vec<f32>,
@@ -117,23 +128,29 @@ impl PriorTensors {
 /// Storage dtype of the denoiser weights when saving (prior and normaliser are always f32).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum WeightDtype {
+    /// IEEE single precision.
     F32,
+    /// IEEE half precision.
     F16,
 }
 
 /// A complete model: metadata, denoiser weights, prior and normaliser.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ModelFile {
+    /// The `dmc` metadata.
     pub meta: ModelMeta,
     /// The denoiser's tensors only (no `prior.*` / `normalizer.*`), as f32.
     pub weights: Weights,
+    /// The prior's tables.
     pub prior: PriorTensors,
+    /// The data normaliser.
     pub normalizer: Normalizer,
 }
 
 /// A model read from a file, with the hash of the exact bytes (reported with every output).
 #[derive(Clone, Debug, PartialEq)]
 pub struct LoadedModel {
+    /// The model.
     pub model: ModelFile,
     /// `"sha256:"` followed by the lowercase hex digest of the file's bytes.
     pub hash: String,

@@ -1,11 +1,13 @@
-//! Per-dimension data normaliser (SPEC §1.4): `x_norm = (x - shift) / scale`.
+//! Per-dimension data normaliser (docs/method.md, "Training"): `x_norm = (x - shift) / scale`.
 
 use crate::error::{Error, Result};
 
 /// Per-dimension affine normaliser stored as `normalizer.shift [D]`, `normalizer.scale [D]`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Normalizer {
+    /// Per-dimension shift, `[D]`.
     pub shift: Vec<f32>,
+    /// Per-dimension scale, `[D]`, each positive.
     pub scale: Vec<f32>,
 }
 

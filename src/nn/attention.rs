@@ -1,5 +1,5 @@
-//! Multi-head attention for short sequences (SPEC §2): self-attention of a token sequence, the
-//! masked self-attention of the context encoder, and cross-attention to a scene's cached keys.
+//! Multi-head attention for short sequences (docs/formats.md, "Model files"): self-attention of a token
+//! sequence, the masked self-attention of the context encoder, and cross-attention to a scene's cached keys.
 
 use crate::error::Result;
 use crate::tensor::Weights;
@@ -10,10 +10,15 @@ use super::scalar::Scalar;
 /// Scratch buffers of [`Attention`], reused across calls.
 #[derive(Clone, Debug, Default)]
 pub struct AttnScratch<F> {
+    /// Query projections of the current call.
     pub q: Vec<F>,
+    /// Key projections of the current call.
     pub k: Vec<F>,
+    /// Value projections of the current call.
     pub v: Vec<F>,
+    /// Attention results, before the output projection.
     pub att: Vec<F>,
+    /// Scores and softmax weights over the keys (one query's, or a block of queries').
     pub p: Vec<F>,
     /// The real keys of the current sequence.
     pub idx: Vec<usize>,
@@ -51,8 +56,8 @@ pub struct CachedKv<F> {
     pub v: Vec<F>,
 }
 
-/// Multi-head attention, `q, k, v, o` Linear layers with bias, heads split evenly (SPEC §2):
-/// `o(softmax(q k^T / sqrt(W/h) + mask) v)` per head, concatenated over heads before `o`.
+/// Multi-head attention, `q, k, v, o` Linear layers with bias, heads split evenly (docs/formats.md, "Model
+/// files"): `o(softmax(q k^T / sqrt(W/h) + mask) v)` per head, concatenated over heads before `o`.
 ///
 /// **Fully masked queries (normative choice):** a query whose keys are all masked (or that has
 /// no keys at all) gets a zero attention result, and the `o` projection is still applied, so the
@@ -60,10 +65,15 @@ pub struct CachedKv<F> {
 /// values, even non-finite ones, cannot reach the output.
 #[derive(Clone, Debug)]
 pub struct Attention<F> {
+    /// Query projection `q`.
     pub q: Linear<F>,
+    /// Key projection `k`.
     pub k: Linear<F>,
+    /// Value projection `v`.
     pub v: Linear<F>,
+    /// Output projection `o`.
     pub o: Linear<F>,
+    /// Number of heads (the width splits evenly among them).
     pub heads: usize,
 }
 

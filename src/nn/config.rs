@@ -1,4 +1,4 @@
-//! Architecture configurations and the tensor names and shapes they imply (SPEC §2).
+//! Architecture configurations and the tensor names and shapes they imply (docs/formats.md, "Model files").
 
 use serde::{Deserialize, Serialize};
 
@@ -23,51 +23,69 @@ fn default_tf_ratio() -> usize {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "lowercase")]
 pub enum ArchConfig {
-    /// SPEC §2 `mlp`.
+    /// The `mlp` of docs/formats.md, "Model files".
     Mlp(MlpConfig),
-    /// SPEC §2 `transformer`.
+    /// The `transformer` of docs/formats.md, "Model files".
     Transformer(TransformerConfig),
 }
 
-/// SPEC §2 mlp: D, hidden H, blocks B, ratio r, optional global condition C, optional K labels.
+/// The mlp (docs/formats.md, "Model files"): D, hidden H, blocks B, ratio r, optional global condition C,
+/// optional K labels.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MlpConfig {
+    /// Data dimension D.
     pub dim: usize,
+    /// Hidden width H.
     pub hidden: usize,
+    /// Number of residual blocks B.
     pub blocks: usize,
+    /// The blocks' expansion ratio r (inner width rH).
     #[serde(default = "default_mlp_ratio")]
     pub ratio: usize,
+    /// Width E of the sinusoidal time embedding (even).
     #[serde(default = "default_time_dim")]
     pub time_dim: usize,
+    /// Width C of a global condition per row (`cond_proj`); `None`: none.
     #[serde(default)]
     pub cond_dim: Option<usize>,
+    /// Number K of labels of a conditional model (`label_emb`, K + 1 rows); `None`: no labels.
     #[serde(default)]
     pub labels: Option<usize>,
 }
 
-/// SPEC §2 transformer: D in P tokens, width W, heads h, layers N, ratio r, context C x Ne layers.
+/// The transformer (docs/formats.md, "Model files"): D in P tokens, width W, heads h, layers N, ratio r,
+/// context C x Ne layers.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TransformerConfig {
+    /// Data dimension D.
     pub dim: usize,
+    /// Number of data tokens P (D splits into P chunks of D / P numbers).
     pub tokens: usize,
+    /// Token width W.
     pub width: usize,
+    /// Attention heads h (W splits evenly among them).
     pub heads: usize,
+    /// Number of denoiser layers N.
     pub layers: usize,
+    /// The feed-forward expansion ratio r (inner width rW).
     #[serde(default = "default_tf_ratio")]
     pub ratio: usize,
+    /// Width E of the sinusoidal time embedding (even).
     #[serde(default = "default_time_dim")]
     pub time_dim: usize,
     /// Feature width of a context token; `None` means no context (no cross-attention).
     #[serde(default)]
     pub ctx_dim: Option<usize>,
+    /// Number of context encoder layers Ne.
     #[serde(default)]
     pub ctx_layers: usize,
     /// Width of a global condition per row, added to the time token through `cond_proj`;
     /// `None` means none (and the key is left out of the file, so older files read the same).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub cond_dim: Option<usize>,
+    /// Number K of labels of a conditional model (`label_emb`, K + 1 rows); `None`: no labels.
     #[serde(default)]
     pub labels: Option<usize>,
 }
@@ -170,7 +188,7 @@ impl ArchConfig {
 
     /// Every size at most [`MAX_SIZE`], blocks / layers at most [`MAX_DEPTH`], and the weights
     /// within the memory budget, so no product of sizes wraps and no weight buffer is larger
-    /// than the machine (issue #14).
+    /// than the machine (docs/reliability.md, "Counts from outside").
     fn check_sizes(&self) -> Result<()> {
         type Named<'a> = Vec<(&'a str, usize)>;
         let (sizes, depths): (Named, Named) = match self {
@@ -253,7 +271,7 @@ impl ArchConfig {
         }
     }
 
-    /// Every weight tensor the architecture has, with its shape, in SPEC §2 naming
+    /// Every weight tensor the architecture has, with its shape, named as in docs/formats.md, "Model files"
     /// (`Linear` as `name.weight [out,in]` + `name.bias [out]`, `LayerNorm` as `.weight`/`.bias`).
     pub fn expected_tensors(&self) -> Vec<(String, Vec<usize>)> {
         let mut v: Vec<(String, Vec<usize>)> = Vec::new();

@@ -1,5 +1,5 @@
-//! The index space of a request (SPEC §1.8): how many trajectories each scene gets, which mode
-//! each global index n samples, and the contiguous slice of n that a `--shard I/N` runs.
+//! The index space of a request (docs/method.md, "Determinism"): how many trajectories each scene gets, which
+//! mode each global index n samples, and the contiguous slice of n that a `--shard I/N` runs.
 
 use super::{ModelSpec, Modes, Request};
 use crate::error::{Error, Result};
@@ -13,8 +13,9 @@ pub struct Layout {
     pub per_scene: u64,
     /// Scenes (1 without context).
     pub scenes: u64,
-    /// This shard's global index range.
+    /// First global index of this shard.
     pub start: u64,
+    /// One past the end of this shard's global index range.
     pub end: u64,
     assign: Assign,
     key: [u32; 2],

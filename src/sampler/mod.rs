@@ -1,9 +1,9 @@
-//! Sampling requests (SPEC §1.7) and the [`Sampler`] that runs them on a [`Backend`] chunk by
-//! chunk, streaming results to a sink so memory stays flat in N.
+//! Sampling requests (docs/method.md, "Sampling") and the [`Sampler`] that runs them on a [`Backend`] chunk
+//! by chunk, streaming results to a sink so memory stays flat in N.
 //!
 //! The global trajectory index n enumerates (scene, mode, sample) in that order (for drawn
 //! mixtures each n draws its own mode); `--shard I/N` takes a contiguous slice of it. A
-//! trajectory's output depends only on (model, request, seed, n) (SPEC §1.8).
+//! trajectory's output depends only on (model, request, seed, n) (docs/method.md, "Determinism").
 
 pub mod chain;
 pub mod cpu;
@@ -26,7 +26,7 @@ pub use cpu::{CpuBackend, CpuNet, BLOCK_ROWS};
 pub use layout::{layout, Layout};
 pub use scenes_io::{load_scenes, parse_scenes};
 
-/// How trajectories are steered to modes (SPEC §1.7).
+/// How trajectories are steered to modes (docs/method.md, "Methods and guidance").
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Method {
@@ -51,7 +51,14 @@ pub enum Modes {
     Counts(Vec<usize>),
     /// `n` trajectories from the mixture `weights` (default: the model's stored weights);
     /// `stratified` gives exact quotas in mode order, else every trajectory draws its mode.
-    Mixture { n: usize, weights: Option<Vec<f64>>, stratified: bool },
+    Mixture {
+        /// Number of trajectories.
+        n: usize,
+        /// Mixture weights (`None`: the model's).
+        weights: Option<Vec<f64>>,
+        /// Exact quotas instead of a draw per trajectory.
+        stratified: bool,
+    },
 }
 
 /// Context (and global condition) for each scene; a request is repeated for every scene.
@@ -71,16 +78,22 @@ pub struct Scenes {
     pub cond: Option<Vec<f32>>,
 }
 
-/// A sampling request (SPEC §1.7).
+/// A sampling request (docs/method.md, "Sampling").
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct Request {
+    /// How modes are controlled.
     pub method: Method,
+    /// The update rule of each move.
     pub sampler: SamplerKind,
     /// Sampling steps S (`None`: all T).
     pub steps: Option<usize>,
+    /// How the steps are placed in 1..=T.
     pub spacing: Spacing,
+    /// DDIM's eta (0: deterministic).
     pub eta_ddim: f64,
+    /// Seed of every random draw (the Philox key).
     pub seed: u64,
+    /// Which modes, and how many of each.
     pub modes: Modes,
     /// Clamp of `xhat_0` in normalised space.
     pub clip_x0: Option<f32>,
@@ -97,6 +110,7 @@ pub struct Request {
     /// Inpainting pairs `(j, c)`: pin `x[j]` to the scene's `cond[c]` (a task's
     /// `inpaint_pairs`, e.g. maze's start and goal).
     pub inpaint: Option<Vec<(usize, usize)>>,
+    /// Context per scene (`None`: one scene without context).
     #[serde(skip)]
     pub scenes: Option<Scenes>,
 }
@@ -127,16 +141,23 @@ impl Request {
 /// What the sampler needs to know of a model besides its network.
 #[derive(Clone, Debug)]
 pub struct ModelSpec {
+    /// Data dimension D.
     pub dim: usize,
+    /// The noise schedule.
     pub schedule: Schedule,
+    /// The prior's tables, normalised space.
     pub prior: PriorTable,
+    /// Mixture weights of the modes.
     pub prior_weights: Vec<f64>,
+    /// The data normaliser.
     pub normalizer: Normalizer,
+    /// Width of a global condition, for models that take one.
     pub cond_dim: Option<usize>,
+    /// Features per context token, for models that take context.
     pub ctx_dim: Option<usize>,
     /// Labels K of a conditional model.
     pub labels: Option<usize>,
-    /// What the network's output means (SPEC §1.4a).
+    /// What the network's output means (docs/method.md, "Prediction types").
     pub prediction: Prediction,
     /// The y-space spread an `edm` network's conversion reads (1 for the other types).
     pub sigma_data: f64,
@@ -237,7 +258,8 @@ pub fn check_method(spec: &ModelSpec, req: &Request) -> Result<()> {
         }
         let plan = plan_of(spec, req)?;
         if req.sampler != SamplerKind::Ddpm {
-            // the clean-prediction correction (SPEC §1.3a) guides every move in the window, once
+            // the clean-prediction correction (docs/method.md, "Methods and guidance") guides every move in
+            // the window, once
             if req.guidance_iters != 1 {
                 return Err(Error::invalid(
                     "--guidance-iters > 1 refines DDPM's mean shift; other samplers correct xhat_0 once \
@@ -276,7 +298,8 @@ pub fn validate(spec: &ModelSpec, req: &Request) -> Result<Layout> {
 }
 
 /// Refuse a chunk (trajectories `first..`, `[rows, d]`) holding a value that is not finite:
-/// such a sample is never written (issue #14); the error counts them and names the first.
+/// such a sample is never written (docs/reliability.md, "Non-finite values"); the error counts them and names
+/// the first.
 fn check_finite(out: &[f32], d: usize, first: u64) -> Result<()> {
     let Some(i) = out.iter().position(|v| !v.is_finite()) else { return Ok(()) };
     let bad = out.iter().filter(|v| !v.is_finite()).count();
@@ -297,20 +320,30 @@ pub struct Block<'a> {
     pub start: usize,
     /// `[rows, D]` in data units.
     pub samples: &'a [f32],
+    /// Each row's mode, `[rows]`.
     pub modes: &'a [i64],
+    /// Each row's scene, `[rows]`.
     pub scene: &'a [i64],
 }
 
-/// What a run did (SPEC §1.7: every run counts network passes).
+/// What a run did (docs/method.md, "Methods and guidance": every run counts network passes).
 #[derive(Clone, Debug, Serialize)]
 pub struct Summary {
+    /// Trajectories produced.
     pub trajectories: u64,
+    /// Trajectories of each mode.
     pub counts_per_mode: Vec<u64>,
+    /// Reverse moves per trajectory.
     pub steps: usize,
+    /// Network rows evaluated forward.
     pub forward_rows: u64,
+    /// Network rows taken backward (classifier guidance).
     pub backward_rows: u64,
+    /// Wall time.
     pub seconds: f64,
+    /// Trajectories times moves per second.
     pub trajectory_steps_per_second: f64,
+    /// The engine that ran it.
     pub backend: String,
 }
 
@@ -371,7 +404,8 @@ impl<'a> Sampler<'a> {
             }
         };
         let cfg_scale = (req.method == Method::Cfg).then_some(req.guidance_scale as f32);
-        // samplers other than DDPM correct xhat_0 (SPEC §1.3a): s_t^2 / a_t of each move's step
+        // samplers other than DDPM correct xhat_0 (docs/method.md, "Methods and guidance"): s_t^2 / a_t of
+        // each move's step
         let x0_weights: Option<Vec<f64>> = (req.sampler != SamplerKind::Ddpm).then(|| {
             plan.iter()
                 .map(|c| {

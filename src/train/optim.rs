@@ -1,6 +1,6 @@
 //! AdamW with global-norm gradient clipping, a warm-up + cosine learning rate, and EMA weights
-//! (issue #4). Parameters are named tensors, walked in name order so results never depend on
-//! map iteration or thread count.
+//! (docs/method.md, "Training"). Parameters are named tensors, walked in name order so results never depend
+//! on map iteration or thread count.
 
 use std::collections::BTreeMap;
 
@@ -17,8 +17,11 @@ pub struct OptimConfig {
     pub min_lr_ratio: f64,
     /// Linear warm-up steps.
     pub warmup: usize,
+    /// Decay of the first moment.
     pub beta1: f64,
+    /// Decay of the second moment.
     pub beta2: f64,
+    /// Added to the root of the second moment.
     pub eps: f64,
     /// Decoupled weight decay (AdamW), applied to matrices only (not biases, norms, embeddings).
     pub weight_decay: f64,
@@ -45,7 +48,8 @@ impl Default for OptimConfig {
 }
 
 impl OptimConfig {
-    /// Check every hyperparameter is finite and in range (issue #14); errors name the flag.
+    /// Check every hyperparameter is finite and in range (docs/reliability.md, "Training values and
+    /// checkpoints"); errors name the flag.
     pub fn validate(&self) -> crate::error::Result<()> {
         let bad = |m: String| Err(crate::error::Error::invalid(m));
         if !(self.lr > 0.0 && self.lr.is_finite()) {
@@ -91,9 +95,13 @@ fn decays(name: &str) -> bool {
 /// AdamW state: first and second moments per parameter, and the step count.
 #[derive(Clone, Debug, PartialEq)]
 pub struct AdamW {
+    /// The hyperparameters.
     pub config: OptimConfig,
+    /// Steps taken.
     pub step: usize,
+    /// First moment per parameter.
     pub m: BTreeMap<String, Vec<f32>>,
+    /// Second moment per parameter.
     pub v: BTreeMap<String, Vec<f32>>,
 }
 

@@ -1,6 +1,6 @@
-//! The training loop (SPEC §1.4): sample a batch, noise it with the modal-coupled forward process,
-//! regress the network's output onto its target (`x_0`, the noise or the velocity, SPEC §1.4a),
-//! AdamW, EMA. Every step is a pure function of
+//! The training loop (docs/method.md, "Training"): sample a batch, noise it with the modal-coupled forward
+//! process, regress the network's output onto its target (`x_0`, the noise or the velocity, docs/method.md,
+//! "Prediction types"), AdamW, EMA. Every step is a pure function of
 //! (seed, step, state), so runs are reproducible and a resumed run ends bit-identical.
 
 use std::collections::BTreeMap;
@@ -21,7 +21,7 @@ use crate::schedule::Schedule;
 use crate::task::Task;
 use crate::tensor::Weights;
 
-/// The training objective (SPEC §1.4).
+/// The training objective (docs/method.md, "Training").
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Objective {
@@ -36,17 +36,20 @@ pub enum Objective {
 /// Everything that determines a training run besides data, prior and architecture.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TrainConfig {
+    /// Coupled, unimodal or conditional.
     pub objective: Objective,
     /// Optimisation steps.
     pub steps: usize,
     /// Rows per step.
     pub batch: usize,
+    /// Learning rate, warm-up and AdamW settings.
     pub optim: OptimConfig,
     /// Label dropout of the conditional objective.
     pub label_dropout: f64,
+    /// Seed of the run's random draws.
     pub seed: u64,
-    /// What the network learns to output (SPEC §1.4a); left out of the stored configuration
-    /// when `x0`, so checkpoints written before it existed still resume.
+    /// What the network learns to output (docs/method.md, "Prediction types"); left out of the stored
+    /// configuration when `x0`, so checkpoints written before it existed still resume.
     #[serde(default, skip_serializing_if = "Prediction::is_x0")]
     pub prediction: Prediction,
     /// The y-space spread of an `edm` network ([`Prediction::Edm`]; `dmc train --sigma-data`,
@@ -62,7 +65,7 @@ pub struct TrainConfig {
     pub state_loss: f64,
     /// Min-SNR-gamma loss weighting (Hang et al. 2023, `dmc train --min-snr-gamma`): each row's
     /// loss times [`Prediction::min_snr_weight`] of its step. 0 (the default, left out of the
-    /// stored configuration) weighs every step alike, SPEC §1.4's loss.
+    /// stored configuration) weighs every step alike: the loss of docs/method.md, "Training".
     #[serde(default, skip_serializing_if = "is_zero")]
     pub min_snr_gamma: f64,
     /// Weigh each row's loss as the squared error of its clean prediction `xhat_0` (`dmc train
@@ -138,16 +141,22 @@ impl RowSampler {
 /// back to data units.
 #[derive(Clone, Copy)]
 pub struct StateLoss<'a> {
+    /// The task whose state loss it is.
     pub task: &'a dyn Task,
+    /// The normaliser of the network's output.
     pub normalizer: &'a Normalizer,
 }
 
 /// How an `eps` / `v` output of one row becomes `xhat_0` (normalised x-space): the step's
 /// affine map and the row's `x_t` and prior component `(mu, sigma)`.
 pub struct Conversion<'a> {
+    /// The step's affine map.
     pub to_x0: ToX0,
+    /// The row's `x_t`.
     pub x_t: Vec<f64>,
+    /// The row's prior mean `mu`.
     pub mu: &'a [f64],
+    /// The row's prior scale `sigma`.
     pub sigma: f64,
 }
 
@@ -206,7 +215,9 @@ pub struct TrainOutcome {
 
 /// Where and how often to checkpoint.
 pub struct Checkpointing<'a> {
+    /// The checkpoint file.
     pub path: &'a Path,
+    /// Checkpoint every this many steps.
     pub every: usize,
 }
 
@@ -238,9 +249,9 @@ fn check_state_loss<'a>(
     Ok(Some(s))
 }
 
-/// Check a checkpoint fits this run (issue #14): its step within `1..=steps`, one loss per step
-/// done, the Adam step equal to it, and exactly the network's tensors with their shapes in each
-/// of the four groups (weights, EMA, both Adam moments).
+/// Check a checkpoint fits this run (docs/reliability.md, "Training values and checkpoints"): its step within
+/// `1..=steps`, one loss per step done, the Adam step equal to it, and exactly the network's tensors with
+/// their shapes in each of the four groups (weights, EMA, both Adam moments).
 fn check_checkpoint(c: &Checkpoint, net: &Denoiser<f32>, cfg: &TrainConfig) -> Result<()> {
     let bad = |m: String| Err(Error::data(format!("--resume: {m}")));
     let step = c.meta.step;

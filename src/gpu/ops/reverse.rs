@@ -1,4 +1,4 @@
-//! `reverse.wgsl`: the prior draw and the fused reverse step (SPEC §3).
+//! `reverse.wgsl`: the prior draw and the fused reverse step (docs/architecture.md, "Engines").
 
 use super::super::buffer::GBuf;
 use super::super::recorder::{grid, Recorder};
@@ -15,22 +15,33 @@ params! {
 "ReverseParams"
 /// `reverse.wgsl` ReverseParams (prior draw and reverse step).
 pub struct ReverseParams {
+    /// Number of rows.
     pub rows: u32,
+    /// Data dimension D.
     pub dim: u32,
+    /// Philox blocks per row, `ceil(D / 4)`.
     pub quads: u32,
+    /// Philox stream of the noise (0: the prior draw; i + 1: move i).
     pub stream: u32,
+    /// Philox key, the seed as `[lo, hi]`.
     pub key: [u32; 2],
+    /// Global index of row 0, as `[lo, hi]`.
     pub n0: [u32; 2],
+    /// Index of the move (its row of the coefficient table).
     pub step: u32,
+    /// Nonzero: clamp `xhat_0` to `[-clip, clip]`.
     pub use_clip: u32,
+    /// The clamp bound.
     pub clip: f32,
+    /// Number of modes k (the sigmas follow the `[k, D]` means in the prior table).
     pub k: u32,
+    /// Workgroups in x of the dispatch grid (`grid.wgsl`).
     pub grid_x: u32,
     /// 1: `xhat` holds a network output that becomes `xhat_0` by the move's conversion
-    /// coefficients (SPEC §1.4a); 0: it is `xhat_0` already (an `x0` network).
+    /// coefficients (docs/method.md, "Prediction types"); 0: it is `xhat_0` already (an `x0` network).
     pub convert: u32,
     /// 1: the moves may read the previous move's `xhat_0` from `prev` (and write this move's
-    /// there): multistep solvers (SPEC §1.3a).
+    /// there): multistep solvers (docs/method.md, "Sampling").
     pub multistep: u32,
     /// The prior draw's fraction of the mode mean, [`crate::backend::Job::start_shift`] (the
     /// reverse step ignores it).
