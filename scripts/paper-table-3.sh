@@ -10,7 +10,7 @@
 # Usage: scripts/paper-table-3.sh [MODELS] > docs/paper-table-3.jsonl
 #        dmc bench --from docs/paper-table-3.jsonl
 # MODELS defaults to docs/paper/maze. Knobs (environment): TRAIN_STEPS (3000: the maze recipe's
-# budget until 2026-12-21, which README's Table III was measured at), TRAIN_N (20000),
+# budget until 2026-12-21, which docs/results/paper-tables.md's Table III was measured at), TRAIN_N (20000),
 # HORIZON_PAPER (384; 0 skips the paper configuration), SCENES (32), K (4), STEPS (100),
 # HELD_OUT (4000), TRAIN_ARGS (more `dmc train` flags); DMC picks the binary.
 set -euo pipefail
@@ -20,7 +20,7 @@ mkdir -p "$models"
 h=${HORIZON_PAPER:-384}
 DEFAULT_STEPS=3000
 . "$(dirname "$0")/paper-common.sh"
-# the maze recipe as it was when README's table was made: the paper's shift, at delta 3
+# the maze recipe as it was when the stored table was made: the paper's shift, at delta 3
 train() {
   local name=$1
   shift

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The drive guidance sweep of README ("Table I"): coupled sampling of the coupled recipe model
+# The drive guidance sweep of docs/results/guidance.md: coupled sampling of the coupled recipe model
 # against classifier guidance (eta, the soft steering/speed surrogate) on a unimodal model and
 # classifier-free guidance (lambda) on a conditional one. All DDPM over 100 trailing steps of
 # T = 1000, 32 held-out scenes, 6 samples per feasible mode, seed 0, CPU engine.

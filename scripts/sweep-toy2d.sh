@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The toy2d guidance sweep of README ("Guidance baselines"): coupled sampling (the embedded model)
+# The toy2d guidance sweep of docs/results/guidance.md: coupled sampling (the embedded model)
 # against classifier guidance (eta) on a unimodal model and classifier-free guidance (lambda) on a
 # conditional one, all DDPM over T = 1000 steps, 1000 samples per mode, seed 0, CPU engine.
 # Usage: scripts/sweep-toy2d.sh UNIMODAL.safetensors CONDITIONAL.safetensors > sweep.jsonl

@@ -153,6 +153,8 @@ fn every_flag_named_in_readme_exists_in_the_matching_help() {
             "--workspace",
             "--example",
             "--bench",
+            "--no-deps",
+            "--doc",
         ]
         .contains(&f.as_str());
         assert!(foreign || helps.values().any(|h| documents(h, &f)), "README names {f}, which no --help has");

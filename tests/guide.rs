@@ -144,6 +144,8 @@ fn evaluating_on_ones_own_data_scores_against_its_rows() {
         "mlp",
         "--hidden",
         "32",
+        "--blocks",
+        "2",
         "--steps",
         "100",
         "-o",

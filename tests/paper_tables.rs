@@ -1,6 +1,6 @@
 //! The paper's three tables: each `scripts/paper-table-N.sh` runs end to end at a
 //! tiny budget (two training steps, one scene, two sampling steps), so the pipeline cannot rot,
-//! and `dmc bench --from` of its lines is the table README shows: every model and method of the
+//! and `dmc bench --from` of its lines is the table docs/results/paper-tables.md shows: every model and method of the
 //! paper's rows, the controllability set for Table II, one line per (model, maze) for Table III.
 //! The numbers at this budget mean nothing; the structure is the point.
 

@@ -1,6 +1,6 @@
 //! The drive and maze recipes end to end at tiny budgets (CI): `dmc train --task T`
 //! with the recipe's architecture, `dmc data` scene files fed to `dmc sample --context`, and
-//! `dmc eval` with its per-mode tables. The recipes at full budget are recorded in README.
+//! `dmc eval` with its per-mode tables. The recipes at full budget are recorded in docs/recipes.md and docs/results/.
 
 mod cli_common;
 use cli_common::{dmc, ok};
@@ -373,7 +373,7 @@ fn documented_recipes_are_the_code_recipes() {
         let r = recipe(task).unwrap();
         assert_eq!(r.schedule, dmc::schedule::ScheduleKind::Linear, "{task}");
         assert_eq!(r.train_steps, 1000, "{task}");
-        // what README leaves unsaid is the optimiser default
+        // what docs/recipes.md leaves unsaid is the optimiser default
         let o = &r.optim;
         assert_eq!(
             (o.ema, o.clip, o.weight_decay),

@@ -333,7 +333,7 @@ fn eval_json(p: &Path, model: &str, method: &str) -> serde_json::Value {
 }
 
 /// The toy2d recipe at a CI budget (about a quarter of the documented one; thresholds loosened
-/// honestly: the full recipe's numbers are in the README).
+/// honestly: the full recipe's numbers are in docs/results/toy2d.md).
 #[test]
 fn toy2d_coupled_controls_every_mode_and_reproduces_it_as_unimodal_does_the_mixture() {
     let dir = tempfile::tempdir().unwrap();
@@ -370,7 +370,7 @@ fn toy2d_coupled_controls_every_mode_and_reproduces_it_as_unimodal_does_the_mixt
     }
     let recall_all = u["recall_all"].as_f64().unwrap();
     assert!(recall_all >= 0.85, "unimodal pooled recall {recall_all}");
-    // both put only a few percent outside the data's truncated support (README, at full budget:
+    // both put only a few percent outside the data's truncated support (docs/results/toy2d.md, at full budget:
     // about 1% for both, coupling with its mean-reverting shift)
     let (sc, su) = (c["spurious_rate"].as_f64().unwrap(), u["spurious_rate"].as_f64().unwrap());
     eprintln!("spurious: coupled {sc}, unimodal {su}");
@@ -452,7 +452,7 @@ fn conditional_objective_drops_labels_to_the_null_label() {
     assert!((0..4).all(|l| dropped[l] != before[l]));
 }
 
-/// README: the normaliser is fitted on the training data, and the prior (`--prior geometric`
+/// docs/recipes.md: the normaliser is fitted on the training data, and the prior (`--prior geometric`
 /// or `--prior empirical`) is built in normalised space with the label frequencies as weights.
 #[test]
 fn normaliser_and_prior_are_fitted_on_the_training_data_with_label_frequencies() {

@@ -135,7 +135,7 @@ pub fn recipe(task: &str) -> Option<Recipe> {
                 train_steps: 1000,
                 data: 20_000,
                 // drive-states: 12 000 (4000 until 2026-12-24), the budget at which it meets the
-                // off-road goal of 15% on the mean of three seeds on README's 32 evaluation scenes,
+                // off-road goal of 15% on the mean of three seeds on the drive results page's 32 evaluation scenes,
                 // the 96 others and 256 more (12.5% / 14.3% / 14.4%; 4000 steps: 24.8% / 23.4%), in
                 // 21 to 24 minutes on 2 threads (drive-states-routes shares it, as every -routes task
                 // shares its base's recipe); the rest keep the 10-minute budget
@@ -152,7 +152,7 @@ pub fn recipe(task: &str) -> Option<Recipe> {
                     _ => 0.0,
                 },
                 // drive: on (off until 2026-12-22): off-road 32.4% -> 17.7% / 24.3% (two seeds) on
-                // README's 32 evaluation scenes and 30.6% -> 24.2% / 28.4% on 96 others.
+                // the drive results page's 32 evaluation scenes and 30.6% -> 24.2% / 28.4% on 96 others.
                 // drive-states: on (off until 2026-12-23): at 4000 steps 28.6% -> 24.8% on the 32 and
                 // 29.5% -> 23.4% on the 96, ACC 0.756 -> 0.859; at 12 000 steps (two seeds, mean)
                 // 16.0% -> 14.1%, 19.7% -> 14.6% and 18.8% -> 14.9% on 256 more
@@ -162,7 +162,7 @@ pub fn recipe(task: &str) -> Option<Recipe> {
         // 3 modes (mazes) in D = 6 H (H = 128 steps of [x, y, vx, vy, ux, uy]); the start and goal
         // enter as a global condition of 4 numbers (cond_proj). The mean-reverting shift at
         // delta 6 (since 2026-12-21; before: the paper's at delta 3): wall crossings 7.6% ->
-        // 6.8% on README's 32 scenes and 10.5% -> 7.8% on 96 others.
+        // 6.8% on the maze results page's 32 scenes and 10.5% -> 7.8% on 96 others.
         "maze" => Some(Recipe {
             arch: ArchConfig::Mlp(MlpConfig {
                 dim: 6 * 128,
@@ -179,7 +179,7 @@ pub fn recipe(task: &str) -> Option<Recipe> {
             shift: ShiftKind::Revert,
             train_steps: 1000,
             data: 20_000,
-            // 9000 (3000 until 2026-12-21): wall crossings 21.3% -> 7.6% on README's 32
+            // 9000 (3000 until 2026-12-21): wall crossings 21.3% -> 7.6% on the maze results page's 32
             // evaluation scenes (10.5% on 96 others), success 0.939 -> 0.985
             steps: 9000,
             batch: 256,
