@@ -31,6 +31,29 @@ impl Dataset {
         Ok(ds)
     }
 
+    /// A data set from arrays held in memory, by the names a directory of `.npy` files gives
+    /// them (`x`, `labels`, optional `ctx`, `ctx_mask`, `cond`; any other name is an extra
+    /// tensor): shapes, label values and every other check are the file readers', so arrays
+    /// and files give the same data set. `label_names` plays `meta.json`'s part (k is their
+    /// number); without it k is `max(label) + 1`. Validated.
+    pub fn from_arrays(
+        arrays: Vec<(String, npy::NpyArray)>,
+        label_names: Option<Vec<String>>,
+    ) -> Result<Dataset> {
+        let mut tensors: BTreeMap<String, Tensor> =
+            arrays.iter().map(|(name, a)| (name.clone(), Tensor::from_npy(name, a))).collect();
+        let x = tensors.remove("x").ok_or_else(|| Error::data("x [N, D] is missing"))?;
+        let labels = tensors.remove("labels").ok_or_else(|| Error::data("labels [N] is missing"))?;
+        let (ctx, mask, cond) = (tensors.remove("ctx"), tensors.remove("ctx_mask"), tensors.remove("cond"));
+        let meta = match label_names {
+            Some(names) => DataMeta { k: Some(names.len()), label_names: names },
+            None => DataMeta::default(),
+        };
+        let ds = assemble(x, labels, ctx, mask, cond, tensors, meta)?;
+        ds.validate()?;
+        Ok(ds)
+    }
+
     /// Parse a data set from safetensors bytes (not validated).
     pub fn from_safetensors(bytes: &[u8]) -> Result<Dataset> {
         let st = SafeTensors::deserialize(bytes)

@@ -72,6 +72,20 @@ impl NpyArray {
         self.len() == 0
     }
 
+    /// An array held in memory (the Python package's numpy arrays): `descr` is the element
+    /// type as numpy spells it (`<f4`, `|b1`, ...), `data` its little-endian C-order bytes.
+    /// An unsupported type or a length that does not fit the shape is an error naming `what`.
+    pub fn new(what: &str, descr: &str, shape: Vec<usize>, data: Vec<u8>) -> Result<NpyArray> {
+        let bad = |m: String| Error::data(format!("{what}: {m}"));
+        let dtype = NpyDtype::parse(descr).ok_or_else(|| bad(unsupported(descr)))?;
+        let n = shape.iter().try_fold(1usize, |a, &s| a.checked_mul(s));
+        let want = n.and_then(|n| n.checked_mul(dtype.size()));
+        if want != Some(data.len()) {
+            return Err(bad(format!("shape {shape:?} does not fit {} bytes of {descr}", data.len())));
+        }
+        Ok(NpyArray { shape, dtype, data })
+    }
+
     /// The elements as f64 (integers and booleans converted exactly).
     pub fn to_f64(&self) -> Vec<f64> {
         let b = &self.data;
@@ -132,9 +146,7 @@ pub fn parse_header(bytes: &[u8], what: &str) -> Result<NpyHeader> {
     let header = std::str::from_utf8(&bytes[start..end]).map_err(|_| bad("header is not text".into()))?;
     let descr = dict_value(header, "descr").ok_or_else(|| bad(format!("no 'descr' in header {header:?}")))?;
     let descr = descr.trim_matches(|c| c == '\'' || c == '"');
-    let dtype = NpyDtype::parse(descr).ok_or_else(|| {
-        bad(format!("dtype {descr:?} not supported (use <f4, <f8, <i8, <i4, <i2, |i1, |u1 or |b1)"))
-    })?;
+    let dtype = NpyDtype::parse(descr).ok_or_else(|| bad(unsupported(descr)))?;
     let fortran =
         dict_value(header, "fortran_order").ok_or_else(|| bad("no 'fortran_order' in header".into()))?;
     if fortran.trim() != "False" {
@@ -148,6 +160,11 @@ pub fn parse_header(bytes: &[u8], what: &str) -> Result<NpyHeader> {
         .ok_or_else(|| bad("shape overflows".into()))?;
     let data_len = n.checked_mul(dtype.size()).ok_or_else(|| bad(format!("shape {shape:?} overflows")))?;
     Ok(NpyHeader { shape, dtype, data_start: end, data_len })
+}
+
+/// The error of an element type dmc does not read.
+fn unsupported(descr: &str) -> String {
+    format!("dtype {descr:?} not supported (use <f4, <f8, <i8, <i4, <i2, |i1, |u1 or |b1)")
 }
 
 /// Parse `.npy` bytes; `what` names the array in errors.

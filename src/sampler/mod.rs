@@ -24,7 +24,7 @@ use crate::schedule::{Schedule, Spacing};
 
 pub use cpu::{CpuBackend, CpuNet, BLOCK_ROWS};
 pub use layout::{layout, Layout};
-pub use scenes_io::{load_scenes, parse_scenes};
+pub use scenes_io::{load_scenes, parse_scenes, scenes_from_arrays};
 
 /// How trajectories are steered to modes (SPEC §1.7).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize, clap::ValueEnum)]
