@@ -5,10 +5,13 @@
 //! [`SampleFlags`] holds every flag that shapes a sampling request (the model, the modes, the
 //! method and its guidance, the sampler, the scenes, the seed and the engine); the CLI adds its
 //! output, shard and progress flags around it. [`SampleFlags::sample`] runs a request into
-//! memory (the Python package's `dmc.sample`); [`eval::EvalCommand`] is `dmc eval`'s.
+//! memory (the Python package's `dmc.sample`); [`eval::EvalCommand`] is `dmc eval`'s and
+//! [`train::TrainFlags`] `dmc train`'s.
 
+pub mod arch;
 pub mod eval;
 pub mod tables;
+pub mod train;
 
 use std::path::{Path, PathBuf};
 
@@ -22,7 +25,7 @@ use crate::guidance::TaskSurrogate;
 use crate::model::{LoadedModel, ModelFile};
 use crate::nn::{CpuKernel, Denoiser, Reduced, ReducedGemm};
 use crate::process::SamplerKind;
-use crate::sampler::{load_scenes, CpuBackend, Method, ModelSpec, Modes, Request, Sampler, Summary};
+use crate::sampler::{load_scenes, CpuBackend, Method, ModelSpec, Modes, Request, Sampler, Scenes, Summary};
 use crate::schedule::Spacing;
 use crate::task::{task_with, Task};
 
@@ -320,6 +323,10 @@ pub struct SampleFlags {
     /// network as they are (not normalised); see docs/formats.md.
     #[arg(long)]
     pub context: Option<PathBuf>,
+    /// Scenes held in memory instead of a `--context` file (the Python package's arrays,
+    /// [`crate::sampler::scenes_from_arrays`]); no flag sets them.
+    #[arg(skip)]
+    pub scenes: Option<Scenes>,
     /// Pin the coordinates the model's task ties to the global condition (maze: the first and last
     /// positions to the start and goal of `cond`) after every reverse move.
     #[arg(long)]
@@ -417,7 +424,13 @@ impl SampleFlags {
                 Error::invalid("--inpaint: the model's task has no condition to inpaint (only maze has)")
             })?);
         }
-        req.scenes = self.context.as_ref().map(|p| load_scenes(p)).transpose()?;
+        req.scenes = match (&self.context, &self.scenes) {
+            (Some(_), Some(_)) => {
+                return Err(Error::invalid("give scenes as a --context file or as arrays, not both"))
+            }
+            (Some(p), None) => Some(load_scenes(p)?),
+            (None, scenes) => scenes.clone(),
+        };
         Ok(req)
     }
 
