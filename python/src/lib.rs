@@ -1,15 +1,20 @@
 //! The `dmc` Python module: dmc's library called in-process (no subprocess). Every function takes
 //! the command line's flags as keyword arguments (`per_mode=[10, 0, 5]` is `--per-mode 10,0,5`)
 //! and parses them with the same definitions (`dmc::options`), so defaults, checks, error
-//! messages and results are the CLI's. Sampling runs with the GIL released.
+//! messages and results are the CLI's. Training, sampling and evaluation run with the GIL
+//! released; data and scenes may be numpy arrays, read by the same code as the CLI's files.
 
 use clap::{ArgAction, CommandFactory, Parser};
+use dmc::data::npy::NpyArray;
+use dmc::data::Dataset;
 use dmc::options::eval::EvalCommandLine;
 use dmc::options::tables::{model_json, PriorCommandLine, ScheduleCommandLine};
+use dmc::options::train::TrainCommandLine;
 use dmc::options::{load_model, SampleArrays, SampleCommandLine};
+use dmc::sampler::scenes_from_arrays;
 use pyo3::exceptions::{PyException, PyTypeError};
 use pyo3::prelude::*;
-use pyo3::types::{PyByteArray, PyDict, PyList, PyTuple};
+use pyo3::types::{PyByteArray, PyBytes, PyDict, PyList, PyMapping, PyTuple};
 
 pyo3::create_exception!(
     dmc,
@@ -51,7 +56,11 @@ fn command_line<C: CommandFactory>(kwargs: Option<&Bound<'_, PyDict>>) -> PyResu
                 .collect::<PyResult<_>>()?;
             parts.join(",")
         } else if value.is_instance_of::<pyo3::types::PyBool>() {
-            return Err(PyTypeError::new_err(format!("{name} takes a value, not a bool")));
+            // a flag of a bool value (`--balance-modes BOOL`) takes it as `true` / `false`
+            if arg.get_value_parser().type_id() != std::any::TypeId::of::<bool>() {
+                return Err(PyTypeError::new_err(format!("{name} takes a value, not a bool")));
+            }
+            if value.is_truthy()? { "true" } else { "false" }.to_string()
         } else {
             value.str()?.to_string()
         };
@@ -95,6 +104,60 @@ fn array<'py, T: bytemuck::Pod>(
     flat.call_method1("reshape", (PyTuple::new(py, shape)?,))
 }
 
+/// `value` (a numpy array, or anything `numpy.asarray` takes) as the array `name` for dmc's data
+/// readers: C order, little-endian, in a type they read (float16 widened to float32, uint16 /
+/// uint32 / uint64 to int64, exactly). A type they do not read is a `DmcError` naming `name`.
+fn npy_array(py: Python<'_>, name: &str, value: &Bound<'_, PyAny>) -> PyResult<NpyArray> {
+    let np = py.import("numpy")?;
+    let a = np
+        .call_method1("asarray", (value,))
+        .map_err(|e| DmcError::new_err(format!("{name}: not an array ({e})")))?;
+    let dtype = a.getattr("dtype")?;
+    let kind: String = dtype.getattr("kind")?.extract()?;
+    let size: usize = dtype.getattr("itemsize")?.extract()?;
+    let target: String = match (kind.as_str(), size) {
+        ("f", 4 | 8) | ("i", 1 | 2 | 4 | 8) | ("u" | "b", 1) => {
+            dtype.call_method1("newbyteorder", ("<",))?.getattr("str")?.extract()?
+        }
+        ("f", 2) => "<f4".into(),
+        ("u", 2 | 4) => "<i8".into(),
+        ("u", 8) => {
+            let big = a.getattr("size")?.extract::<usize>()? > 0
+                && a.call_method0("max")?.extract::<u64>()? > i64::MAX as u64;
+            if big {
+                return Err(DmcError::new_err(format!("{name}: a uint64 value exceeds the int64 range")));
+            }
+            "<i8".into()
+        }
+        _ => {
+            let shown = dtype.str()?.to_string();
+            return Err(DmcError::new_err(format!(
+                "{name}: dtype {shown} is not a number type dmc reads (floats, integers or bool)"
+            )));
+        }
+    };
+    let kw = PyDict::new(py);
+    kw.set_item("dtype", &target)?;
+    let a = np.call_method("ascontiguousarray", (a,), Some(&kw))?;
+    let shape: Vec<usize> = a.getattr("shape")?.extract()?;
+    let data = a.call_method0("tobytes")?.cast_into::<PyBytes>()?.as_bytes().to_vec();
+    NpyArray::new(name, &target, shape, data).map_err(raise)
+}
+
+/// The arrays among `named` that are given (not `None`), converted with [`npy_array`].
+fn given_arrays(
+    py: Python<'_>,
+    named: &[(&str, Option<&Bound<'_, PyAny>>)],
+) -> PyResult<Vec<(String, NpyArray)>> {
+    let mut out = Vec::new();
+    for (name, value) in named {
+        if let Some(v) = value.filter(|v| !v.is_none()) {
+            out.push((name.to_string(), npy_array(py, name, v)?));
+        }
+    }
+    Ok(out)
+}
+
 /// Describe a model file: `config` (the architecture), `prior` (`means [k][D]`, `sigmas`,
 /// `weights`, `spec`), `normalizer` (`kind`, `shift`, `scale`: `x_norm = (x - shift) / scale`),
 /// `metadata` (the file's whole `dmc` JSON), `schedule`, `prediction`, `task`, `label_names`,
@@ -110,22 +173,143 @@ fn load(py: Python<'_>, path: Option<std::path::PathBuf>) -> PyResult<Bound<'_, 
 /// flags (see `dmc sample --help` and the stub's signature): `model` (path; default the embedded
 /// toy2d model), `mode` (an index or "all"), `n`, `per_mode` (an int or a list), `weights`,
 /// `stratified`, `method`, `sampler`, `steps`, `spacing`, `eta_ddim`, `seed`, `guidance_scale`,
-/// `guidance_window` ("A:B"), `guidance_iters`, `classifier`, `context` (path of a scenes file),
-/// `inpaint`, `clip_x0`, `batch_size`, `backend`, `adapter`, `precision`, `cpu_kernel`, `threads`, `no_tune`.
+/// `guidance_window` ("A:B"), `guidance_iters`, `classifier`, `context`, `inpaint`, `clip_x0`,
+/// `batch_size`, `backend`, `adapter`, `precision`, `cpu_kernel`, `threads`, `no_tune`.
+///
+/// The scenes are a `context` file (`ctx [S, M, C]`, `ctx_mask [S, M]` and / or `cond [S, C]`),
+/// or the same arrays in memory: `ctx`, `ctx_mask`, `cond`, or a dict of them as `context`
+/// (what `safetensors.numpy.load_file` returns), checked as a file's are; a file and arrays
+/// give the same samples.
 ///
 /// Returns `{"samples": float32 [N, D] (data units), "modes": int64 [N], "scene": int64 [N]}`,
 /// bit for bit the arrays `dmc sample` writes for the same flags. The GIL is released while the
 /// chain runs. Raises `dmc.DmcError` with the CLI's message for a bad request.
 #[pyfunction]
-#[pyo3(signature = (**kwargs))]
-fn sample<'py>(py: Python<'py>, kwargs: Option<&Bound<'py, PyDict>>) -> PyResult<Bound<'py, PyDict>> {
-    let flags = parse::<SampleCommandLine>(command_line::<SampleCommandLine>(kwargs)?)?.flags;
+#[pyo3(signature = (*, ctx=None, ctx_mask=None, cond=None, **kwargs))]
+fn sample<'py>(
+    py: Python<'py>,
+    ctx: Option<&Bound<'py, PyAny>>,
+    ctx_mask: Option<&Bound<'py, PyAny>>,
+    cond: Option<&Bound<'py, PyAny>>,
+    kwargs: Option<&Bound<'py, PyDict>>,
+) -> PyResult<Bound<'py, PyDict>> {
+    let kwargs = kwargs.map(|k| k.copy()).transpose()?;
+    let mut named = vec![("ctx", ctx.cloned()), ("ctx_mask", ctx_mask.cloned()), ("cond", cond.cloned())];
+    // `context` as a dict of arrays rather than a path
+    if let Some(mapping) = kwargs.as_ref().and_then(|k| k.get_item("context").ok().flatten()) {
+        if let Ok(mapping) = mapping.cast::<PyMapping>() {
+            if named.iter().any(|(_, v)| v.as_ref().is_some_and(|v| !v.is_none())) {
+                return Err(DmcError::new_err(
+                    "give the scenes once: a context dict, or ctx / ctx_mask / cond",
+                ));
+            }
+            for item in mapping.items()?.try_iter()? {
+                let (key, value): (String, Bound<'py, PyAny>) = item?.extract()?;
+                let slot = named.iter_mut().find(|(n, _)| *n == key).ok_or_else(|| {
+                    DmcError::new_err(format!(
+                        "context: unknown array `{key}` (scenes hold ctx, ctx_mask and cond)"
+                    ))
+                })?;
+                slot.1 = Some(value);
+            }
+            kwargs.as_ref().map(|k| k.del_item("context")).transpose()?;
+        }
+    }
+    let mut flags = parse::<SampleCommandLine>(command_line::<SampleCommandLine>(kwargs.as_ref())?)?.flags;
+    let named: Vec<(&str, Option<&Bound<'py, PyAny>>)> =
+        named.iter().map(|(n, v)| (*n, v.as_ref())).collect();
+    let arrays = given_arrays(py, &named)?;
+    if !arrays.is_empty() {
+        if flags.context.is_some() {
+            return Err(DmcError::new_err(
+                "give the scenes once: a context file, or ctx / ctx_mask / cond arrays",
+            ));
+        }
+        let get = |name: &str| arrays.iter().find(|(n, _)| n == name).map(|(_, a)| a);
+        let scenes = scenes_from_arrays(get("ctx"), get("ctx_mask"), get("cond"), "context");
+        flags.scenes = Some(scenes.map_err(raise)?);
+    }
     let run: SampleArrays = py.detach(|| flags.sample()).map_err(raise)?;
     let n = run.modes.len();
     let out = PyDict::new(py);
     out.set_item("samples", array(py, &run.samples, "float32", &[n, run.dim])?)?;
     out.set_item("modes", array(py, &run.modes, "int64", &[n])?)?;
     out.set_item("scene", array(py, &run.scene, "int64", &[n])?)?;
+    Ok(out)
+}
+
+/// Train a denoiser, as `dmc train` does, and write it to `output` (with its loss curve beside
+/// it, `.loss.csv`). The data are arrays, `x` (float `[N, D]`) and `labels` (integer `[N]`),
+/// with optional `ctx [N, M, C]`, `ctx_mask [N, M]`, `cond [N, C]` and `label_names` (one per
+/// mode; k is their number, else `max(labels) + 1`), checked and read exactly as a data file's
+/// tensors are; or a data file (`data`) or a built-in task (`task`). Every other keyword
+/// argument is one of `dmc train`'s flags (see `dmc train --help` and the stub's signature),
+/// but for `--labels K` (a label embedding for K labels), which goes by `label_embedding`.
+///
+/// Arrays and a file holding them give the same model, bit for bit, for the same flags and seed.
+/// Progress goes to stderr as the command line prints it. Returns the object `dmc train --json`
+/// prints (`output`, `model_hash`, `steps`, `final_loss`, `seconds`, `loss_csv`) and `losses`,
+/// float64 `[steps]`. The GIL is released while it trains. Raises `dmc.DmcError` for bad data
+/// or flags, naming the array or flag.
+#[pyfunction]
+#[pyo3(signature = (x=None, labels=None, *, ctx=None, ctx_mask=None, cond=None, label_names=None, **kwargs))]
+#[allow(clippy::too_many_arguments)]
+fn train<'py>(
+    py: Python<'py>,
+    x: Option<&Bound<'py, PyAny>>,
+    labels: Option<&Bound<'py, PyAny>>,
+    ctx: Option<&Bound<'py, PyAny>>,
+    ctx_mask: Option<&Bound<'py, PyAny>>,
+    cond: Option<&Bound<'py, PyAny>>,
+    label_names: Option<Vec<String>>,
+    kwargs: Option<&Bound<'py, PyDict>>,
+) -> PyResult<Bound<'py, PyDict>> {
+    // `labels` is the data: the flag `--labels K` (a label embedding) goes by `label_embedding`
+    let kwargs = kwargs.map(|k| k.copy()).transpose()?;
+    let embedding = match &kwargs {
+        Some(k) => k.get_item("label_embedding")?.filter(|v| !v.is_none()),
+        None => None,
+    };
+    if let Some(k) = kwargs.as_ref().filter(|k| k.contains("label_embedding").unwrap_or(false)) {
+        k.del_item("label_embedding")?;
+    }
+    let mut argv = command_line::<TrainCommandLine>(kwargs.as_ref())?;
+    if let Some(v) = embedding {
+        argv.extend(["--labels".to_string(), v.str()?.to_string()]);
+    }
+    let flags = parse::<TrainCommandLine>(argv)?.flags;
+    let arrays = given_arrays(
+        py,
+        &[("x", x), ("labels", labels), ("ctx", ctx), ("ctx_mask", ctx_mask), ("cond", cond)],
+    )?;
+    let elsewhere = flags.task.is_some() || flags.data.is_some();
+    match (arrays.is_empty(), elsewhere) {
+        (true, false) => {
+            return Err(DmcError::new_err(
+                "give the training data: x and labels arrays, data=FILE or task=NAME",
+            ))
+        }
+        (false, true) => {
+            return Err(DmcError::new_err(
+                "give the training data once: x and labels arrays, or data=FILE, or task=NAME",
+            ))
+        }
+        (true, true) if label_names.is_some() => {
+            return Err(DmcError::new_err(
+                "label_names names the modes of x and labels arrays (a data file or a task carries its own)",
+            ))
+        }
+        _ => {}
+    }
+    let run = py
+        .detach(|| {
+            let data = (!arrays.is_empty()).then(|| Dataset::from_arrays(arrays, label_names)).transpose()?;
+            flags.train(data, true)
+        })
+        .map_err(raise)?;
+    eprintln!("{}", run.summary());
+    let out = to_python(py, &run.json())?.cast_into::<PyDict>()?;
+    out.set_item("losses", array(py, &run.losses, "float64", &[run.losses.len()])?)?;
     Ok(out)
 }
 
@@ -163,7 +347,7 @@ fn eval<'py>(py: Python<'py>, kwargs: Option<&Bound<'py, PyDict>>) -> PyResult<B
     to_python(py, &report)
 }
 
-/// Diffusion modal coupling: sample, evaluate and inspect dmc models from Python.
+/// Diffusion modal coupling: train, sample, evaluate and inspect dmc models from Python.
 #[pymodule]
 #[pyo3(name = "dmc")]
 fn dmc_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -174,5 +358,6 @@ fn dmc_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(prior, m)?)?;
     m.add_function(wrap_pyfunction!(schedule, m)?)?;
     m.add_function(wrap_pyfunction!(eval, m)?)?;
+    m.add_function(wrap_pyfunction!(train, m)?)?;
     Ok(())
 }

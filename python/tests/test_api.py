@@ -61,6 +61,6 @@ def test_eval_equals_the_cli_json(cli):
 
 
 def test_the_module_documents_itself():
-    for f in (dmc.load, dmc.sample, dmc.prior, dmc.schedule, dmc.eval):
+    for f in (dmc.load, dmc.sample, dmc.prior, dmc.schedule, dmc.eval, dmc.train):
         assert f.__doc__ and len(f.__doc__) > 80, f
     assert re.fullmatch(r"\d+\.\d+\.\d+", dmc.__version__)

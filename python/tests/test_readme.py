@@ -14,3 +14,17 @@ def test_readme_from_python_runs(capsys):
     exec(compile(code, "README.md", "exec"), {})
     printed = capsys.readouterr().out
     assert printed.strip(), "the README's lines print what they show"
+
+
+def test_the_package_readme_trains_from_arrays(tmp_path, monkeypatch):
+    """python/README.md's training example runs as written (in a scratch directory) and does
+    what it says: the model has the arrays' three modes and samples 100 rows of each."""
+    text = (README.parent / "python" / "README.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", text, re.S)
+    code = next(b for b in blocks if "dmc.train(" in b)
+    monkeypatch.chdir(tmp_path)
+    scope = {}
+    exec(compile(code, "python/README.md", "exec"), scope)
+    assert scope["run"]["output"] == "three.safetensors" and (tmp_path / "three.loss.csv").exists()
+    assert scope["out"]["samples"].shape == (300, 2)
+    assert scope["out"]["modes"].tolist() == [0] * 100 + [1] * 100 + [2] * 100
