@@ -225,3 +225,70 @@ fn split_keeps_every_mode_in_both_parts() {
     assert_eq!(held.mode_counts(), vec![4, 1]);
     assert!(d.split(1.0, 0).is_err());
 }
+
+/// `sample()`'s tensors as arrays in memory, by name, with numpy's dtype spellings.
+fn sample_arrays(d: &Dataset) -> Vec<(String, npy::NpyArray)> {
+    let f32s = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+    let n = d.len();
+    let (m, c, ctx) = d.ctx.clone().unwrap();
+    let (cc, cond) = d.cond.clone().unwrap();
+    let a = |name: &str, descr: &str, shape: Vec<usize>, data: Vec<u8>| {
+        (name.to_string(), npy::NpyArray::new(name, descr, shape, data).unwrap())
+    };
+    let mut arrays = vec![
+        a("x", "<f4", vec![n, d.dim], f32s(&d.x)),
+        // labels as int32, the mask as bool: the file holds int64 and bool
+        a("labels", "<i4", vec![n], d.labels.iter().flat_map(|&l| (l as i32).to_le_bytes()).collect()),
+        a("ctx", "<f4", vec![n, m, c], f32s(&ctx)),
+        a("ctx_mask", "|b1", vec![n, m], d.ctx_mask.as_ref().unwrap().iter().map(|&b| b as u8).collect()),
+        a("cond", "<f4", vec![n, cc], f32s(&cond)),
+    ];
+    for (name, (shape, v)) in &d.extra {
+        arrays.push(a(name, "<f4", shape.clone(), f32s(v)));
+    }
+    arrays
+}
+
+#[test]
+fn arrays_read_as_the_file_holding_them() {
+    let d = sample();
+    let from_file = Dataset::from_safetensors(&d.to_safetensors().unwrap()).unwrap();
+    let from_arrays = Dataset::from_arrays(sample_arrays(&d), Some(d.label_names.clone())).unwrap();
+    assert_eq!(from_arrays, from_file);
+    assert_eq!(from_arrays, d);
+    // without label names, k and the names are inferred as for a file without metadata
+    let plain = Dataset::from_arrays(sample_arrays(&d), None).unwrap();
+    assert_eq!((plain.k, plain.label_names[2].as_str()), (3, "mode 2"));
+    // the file readers' checks, naming the array
+    let mut bad = sample_arrays(&d);
+    bad[1] = ("labels".into(), npy::NpyArray::new("labels", "<f8", vec![6], vec![0; 48]).unwrap());
+    assert!(data_err(Dataset::from_arrays(bad, None).map(|_| ())).contains("`labels` has a float dtype"));
+    let short: Vec<_> = sample_arrays(&d).into_iter().filter(|(n, _)| n != "x").collect();
+    assert!(data_err(Dataset::from_arrays(short, None).map(|_| ())).contains("x [N, D] is missing"));
+    let err = npy::NpyArray::new("x", "<f4", vec![2, 3], vec![0; 20]).unwrap_err().to_string();
+    assert!(err.contains("x: shape [2, 3] does not fit 20 bytes"), "{err}");
+    let err = npy::NpyArray::new("x", "<c8", vec![1], vec![0; 8]).unwrap_err().to_string();
+    assert!(err.contains("x: dtype \"<c8\" not supported"), "{err}");
+}
+
+#[test]
+fn scene_arrays_read_as_the_scene_file() {
+    let d = sample();
+    let arrays = sample_arrays(&d);
+    let get = |name: &str| arrays.iter().find(|(n, _)| n == name).map(|(_, a)| a);
+    let (ctx, mask, cond) = (get("ctx").unwrap(), get("ctx_mask").unwrap(), get("cond").unwrap());
+    let file = safetensors::serialize(
+        [("ctx", ctx, Dtype::F32), ("ctx_mask", mask, Dtype::BOOL), ("cond", cond, Dtype::F32)]
+            .map(|(n, a, dt)| (n, TensorView::new(dt, a.shape.clone(), &a.data).unwrap())),
+        None::<HashMap<String, String>>,
+    )
+    .unwrap();
+    let want = dmc::sampler::parse_scenes(&file, "scenes.safetensors").unwrap();
+    let got = dmc::sampler::scenes_from_arrays(Some(ctx), Some(mask), Some(cond), "context").unwrap();
+    assert_eq!(got, want);
+    assert_eq!((got.count, got.tokens, got.features), (6, 2, 4));
+    let m = dmc::sampler::scenes_from_arrays(Some(ctx), None, None, "context").unwrap_err().to_string();
+    assert!(m.contains("context: tensor `ctx_mask` [S, M] is missing"), "{m}");
+    let m = dmc::sampler::scenes_from_arrays(None, Some(mask), None, "context").unwrap_err().to_string();
+    assert!(m.contains("context: ctx_mask is given without ctx"), "{m}");
+}
