@@ -202,6 +202,8 @@ def eval(
     held_out_seed: Optional[int] = None,
     scenes: Optional[int] = None,
     no_reference: bool = False,
+    set: Optional[Literal["held-out", "controllability"]] = None,
+    only_mode: Union[int, str, None] = None,
     backend: Optional[Literal["auto", "cpu", "gpu"]] = None,
     adapter: Optional[str] = None,
     precision: Optional[Literal["f32", "bf16", "f16"]] = None,

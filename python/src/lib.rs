@@ -194,7 +194,7 @@ fn sample<'py>(
     kwargs: Option<&Bound<'py, PyDict>>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let kwargs = kwargs.map(|k| k.copy()).transpose()?;
-    let mut named = vec![("ctx", ctx.cloned()), ("ctx_mask", ctx_mask.cloned()), ("cond", cond.cloned())];
+    let mut named = [("ctx", ctx.cloned()), ("ctx_mask", ctx_mask.cloned()), ("cond", cond.cloned())];
     // `context` as a dict of arrays rather than a path
     if let Some(mapping) = kwargs.as_ref().and_then(|k| k.get_item("context").ok().flatten()) {
         if let Ok(mapping) = mapping.cast::<PyMapping>() {

@@ -64,3 +64,20 @@ def test_the_module_documents_itself():
     for f in (dmc.load, dmc.sample, dmc.prior, dmc.schedule, dmc.eval, dmc.train):
         assert f.__doc__ and len(f.__doc__) > 80, f
     assert re.fullmatch(r"\d+\.\d+\.\d+", dmc.__version__)
+
+
+def test_the_train_stub_names_every_flag_of_dmc_train(cli):
+    """dmc.pyi's train() takes every flag `dmc train --help` lists (`--labels` as label_embedding;
+    --json has no meaning in Python) and the data arrays, nothing else."""
+    import ast
+    import pathlib
+
+    code, out, err = cli("train", "--help")
+    assert code == 0, err
+    flags = {f.replace("-", "_") for f in re.findall(r"^\s+(?:-\w, )?--([a-z0-9-]+)", out, re.M)}
+    flags -= {"help", "version", "json", "labels"}
+    stub = ast.parse((pathlib.Path(__file__).resolve().parents[1] / "dmc.pyi").read_text())
+    train = next(f for f in stub.body if isinstance(f, ast.FunctionDef) and f.name == "train")
+    names = {a.arg for a in train.args.args + train.args.kwonlyargs}
+    assert names - flags == {"x", "labels", "ctx", "ctx_mask", "cond", "label_names", "label_embedding"}
+    assert flags - names == set()

@@ -29,9 +29,10 @@ def three_modes(n=300, seed=0):
 
 
 def model_parts(path):
-    """A model file's tensors and its `dmc` metadata (JSON)."""
+    """A model file's tensors and its `dmc` metadata (JSON), the header's only metadata."""
     with safe_open(str(path), "np") as f:
         meta = f.metadata()
+    assert set(meta) == {"dmc"}
     return load_file(str(path)), json.loads(meta["dmc"])
 
 
