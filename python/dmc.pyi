@@ -184,7 +184,8 @@ def schedule(
 
 def eval(
     *,
-    task: str,
+    task: Optional[str] = None,
+    data: Optional[_Path] = None,
     model: Optional[_Path] = None,
     horizon: Optional[int] = None,
     method: Optional[Literal["coupled", "unimodal", "conditional", "cfg", "cg"]] = None,
@@ -211,7 +212,8 @@ def eval(
     threads: Optional[int] = None,
     no_tune: bool = False,
 ) -> Dict[str, Any]:
-    """Sample every mode of a model and score it with a task: the object ``dmc eval --json``
-    prints (``options``, ``metrics``, ``network_evaluations``, ...). Its scenes are the task's
-    held-out draws (``scenes`` is how many), which the task's metrics score against, so it takes
-    no scenes file or arrays. The GIL is released while it runs."""
+    """Sample every mode of a model and score it with a task (``task=``) or against your own
+    held-out rows (``data=`` a file in ``dmc train --data``'s layout): the object ``dmc eval
+    --json`` prints (``options``, ``metrics``, ``network_evaluations``, ...). A task's scenes
+    are its held-out draws (``scenes`` is how many); with ``data=`` each row with context is a
+    scene. The GIL is released while it runs."""

@@ -13,7 +13,8 @@ def test_readme_from_python_runs(capsys):
     assert len(code.strip().splitlines()) == 5, code
     exec(compile(code, "README.md", "exec"), {})
     printed = capsys.readouterr().out
-    assert printed.strip(), "the README's lines print what they show"
+    shown = re.search(r"prints\n\n```text\n(.*?)```", section, re.S).group(1)
+    assert printed == shown, f"README shows\n{shown}but the code prints\n{printed}"
 
 
 def test_the_package_readme_trains_from_arrays(tmp_path, monkeypatch):
