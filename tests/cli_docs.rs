@@ -7,7 +7,7 @@ use cli_common::{dmc, ok};
 
 use std::collections::BTreeMap;
 
-const COMMANDS: [&str; 12] = [
+const COMMANDS: [&str; 13] = [
     "sample",
     "schedule",
     "prior",
@@ -18,6 +18,7 @@ const COMMANDS: [&str; 12] = [
     "bench",
     "init",
     "merge",
+    "record-sampler",
     "completions",
     "man",
 ];

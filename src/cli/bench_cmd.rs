@@ -160,9 +160,9 @@ pub fn run(a: Args) -> Result<()> {
     // (model, its name, the task sized for it)
     let mut models: Vec<(LoadedModel, String, Box<dyn Task>)> = Vec::new();
     let mut plans = Vec::new();
-    let o = |task: &dyn Task, m: Method, scale: f64, guided: bool| {
+    let o = |model: &dmc::model::ModelFile, task: &dyn Task, m: Method, scale: f64, guided: bool| {
         let (w, i) = if guided { (window, a.guidance_iters) } else { (None, 1) };
-        a.sampling.options(task, m, scale, w, i)
+        a.sampling.options(model, task, m, scale, w, i)
     };
     // (the model file, None: the embedded one; its plain method; its guided method and scales)
     let no_scales: &[f64] = &[];
@@ -177,7 +177,10 @@ pub fn run(a: Args) -> Result<()> {
     for (path, plain, (method, scales)) in groups {
         let (loaded, name) = load_model(path.map(PathBuf::as_path))?;
         let task = task_for(task, a.horizon, &loaded.model)?;
-        let o = |m: Method, scale: f64, guided: bool| o(task.as_ref(), m, scale, guided);
+        if let Some(note) = a.sampling.chain.resolve(&loaded.model).note() {
+            eprintln!("{name}: {note}");
+        }
+        let o = |m: Method, scale: f64, guided: bool| o(&loaded.model, task.as_ref(), m, scale, guided);
         let model = models.len();
         match &sweep {
             None => plans.push(Plan { model, options: o(plain, 1.0, false)?, scale: None }),

@@ -22,6 +22,9 @@ pub fn run(a: Args) -> Result<()> {
     if let Some(note) = &run.backend_note {
         eprintln!("{note}");
     }
+    if let Some(note) = &run.chain_note {
+        eprintln!("{note}");
+    }
     let r = &run.report;
     if let Some(p) = &a.plot {
         run.task.plot(

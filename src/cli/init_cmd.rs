@@ -257,6 +257,8 @@ pub fn assemble(
             normalizer: if normalizer.is_identity() { "identity".into() } else { "standard".into() },
             prediction: Default::default(),
             sigma_data: None,
+            sampling: None,
+            distilled_steps: None,
         },
         weights,
         prior: PriorTensors {

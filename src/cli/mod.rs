@@ -9,6 +9,7 @@ mod merge_cmd;
 mod out;
 mod prior_cmd;
 mod progress;
+mod record_cmd;
 mod sample_cmd;
 mod sample_out;
 mod schedule_cmd;
@@ -59,6 +60,9 @@ enum Command {
     Init(init_cmd::Args),
     /// Assemble the shards of one `dmc sample` request into one output, in global index order.
     Merge(merge_cmd::Args),
+    /// Record the sampler a model recommends (`SAMPLER:STEPS[:SPACING]`) in its metadata, or
+    /// clear it; the tensors are kept byte for byte (docs/formats.md, "Recorded sampler").
+    RecordSampler(record_cmd::Args),
     /// Print a shell completion script (e.g. `dmc completions bash > /etc/bash_completion.d/dmc`).
     Completions(CompletionsArgs),
     /// Print the manual page (roff), or write one page per command to --dir.
@@ -145,5 +149,6 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Completions(a) => completions(a),
         Command::Man(a) => man(a),
         Command::Merge(a) => merge_cmd::run(a),
+        Command::RecordSampler(a) => record_cmd::run(a),
     }
 }

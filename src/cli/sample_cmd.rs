@@ -77,6 +77,9 @@ pub fn run(a: Args) -> Result<()> {
     let model = &loaded.model;
     let mut req = a.request.request(model)?;
     a.log.check()?;
+    if let Some(note) = a.request.chain.resolve(model).note() {
+        a.log.info(note);
+    }
     let mut shard = resolve_shard(&a)?;
     req.shard = shard.as_ref().map(|(s, _)| *s);
     let env = |k: &str| std::env::var(k).ok();

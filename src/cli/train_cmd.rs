@@ -3,7 +3,7 @@ use std::path::PathBuf;
 
 use clap::{Args as ClapArgs, ValueEnum};
 use dmc::data::Dataset;
-use dmc::model::{ModelFile, Normalizer, ScheduleMeta, WeightDtype};
+use dmc::model::{ModelFile, Normalizer, SamplingMeta, ScheduleMeta, WeightDtype};
 use dmc::nn::{init_weights, ArchConfig, Denoiser};
 use dmc::prior::{Embedding, Prior, PriorSpec, SigmaChoice, SigmaRule};
 use dmc::process::Prediction;
@@ -183,6 +183,11 @@ pub struct Args {
     /// (`-o a.safetensors` writes `a.loss.csv`).
     #[arg(short, long)]
     output: PathBuf,
+    /// Record a recommended sampler in the model, `SAMPLER:STEPS[:SPACING]` (e.g.
+    /// `dpm++2m:20:trailing`): `dmc sample`, `dmc eval` and `dmc bench` take each part where its
+    /// flag is not given (docs/formats.md, "Recorded sampler") [default: none recorded].
+    #[arg(long, value_name = "SAMPLER:STEPS[:SPACING]")]
+    record_sampler: Option<String>,
     /// Print a JSON summary.
     #[arg(long)]
     json: bool,
@@ -301,6 +306,19 @@ pub fn run(a: Args) -> Result<()> {
     let t_max = a.train_steps.or(rec.as_ref().map(|r| r.train_steps)).unwrap_or(1000);
     let shift = a.shift_schedule.or(rec.as_ref().map(|r| r.shift)).unwrap_or_default();
     let schedule = Schedule::new(sched_kind, t_max)?.with_shift(shift);
+    // checked before training, so a bad record costs nothing
+    let record = a
+        .record_sampler
+        .as_deref()
+        .map(|s| -> Result<SamplingMeta> {
+            let r = SamplingMeta::parse_spec("--record-sampler", s)?;
+            r.validate(t_max).map_err(|e| match e {
+                Error::Model(m) => Error::invalid(format!("--record-sampler `{s}`: {m}")),
+                other => other,
+            })?;
+            Ok(r)
+        })
+        .transpose()?;
     let base = rec.as_ref().map(|r| r.optim.clone()).unwrap_or_default();
     let optim = OptimConfig {
         lr: a.lr.unwrap_or(base.lr),
@@ -411,6 +429,7 @@ pub fn run(a: Args) -> Result<()> {
     model.meta.prediction = cfg.prediction;
     model.meta.sigma_data = cfg.sigma_data;
     model.meta.label_names = data.label_names.clone();
+    model.meta.sampling = record;
     let tail = out.losses.len().min(100);
     let final_loss = out.losses[out.losses.len() - tail..].iter().sum::<f64>() / tail.max(1) as f64;
     model.meta.training = Some(json!({

@@ -59,6 +59,8 @@ pub fn random_model(arch: ArchConfig, k: usize, seed: u64) -> ModelFile {
         normalizer: "standard".into(),
         prediction: Default::default(),
         sigma_data: None,
+        sampling: None,
+        distilled_steps: None,
     };
     ModelFile { meta, weights, prior: PriorTensors { means, k, sigmas, weights: prior_weights }, normalizer }
 }

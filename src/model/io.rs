@@ -285,6 +285,10 @@ fn parse_meta(metadata: &HashMap<String, String>) -> Result<ModelMeta> {
             )));
         }
     }
+    // key by key first, so that a bad sampler or step count is named by its key
+    if let Some(s) = value.get("sampling").filter(|s| !s.is_null()) {
+        super::SamplingMeta::from_json(s)?;
+    }
     let meta: ModelMeta = serde_json::from_value(value)
         .map_err(|e| Error::model(format!("`{META_KEY}` metadata is invalid: {e}")))?;
     meta.validate()?;

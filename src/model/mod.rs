@@ -8,6 +8,7 @@
 mod fixture;
 mod io;
 mod normalizer;
+mod sampling;
 mod validate;
 
 use serde::{Deserialize, Serialize};
@@ -20,6 +21,7 @@ use crate::tensor::Weights;
 pub use fixture::random_model;
 pub use io::file_hash;
 pub use normalizer::Normalizer;
+pub use sampling::{with_sampling, ResolvedChain, SamplingMeta, SAMPLING_KEYS};
 
 /// The model file format version this crate writes and reads.
 pub const FORMAT_VERSION: u32 = 1;
@@ -81,6 +83,13 @@ pub struct ModelMeta {
     /// `sigma_data`); present exactly when `prediction` is `edm`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub sigma_data: Option<f64>,
+    /// The sampler the model recommends (docs/formats.md, "Recorded sampler"): taken by
+    /// `dmc sample`, `dmc eval` and `dmc bench` where no flag is given. Absent: none recorded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sampling: Option<SamplingMeta>,
+    /// The step count a distilled student was trained for (`dmc distill`); absent otherwise.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub distilled_steps: Option<usize>,
 }
 
 impl ModelMeta {

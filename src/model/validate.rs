@@ -39,6 +39,17 @@ impl ModelMeta {
         if let Some(msg) = self.prediction.sigma_data_problem(self.sigma_data, "metadata sigma_data") {
             return Err(Error::model(msg));
         }
+        if let Some(s) = &self.sampling {
+            s.validate(self.schedule.train_steps)?;
+        }
+        if let Some(n) = self.distilled_steps {
+            if n == 0 || n > self.schedule.train_steps {
+                return Err(Error::model(format!(
+                    "metadata distilled_steps = {n} is outside 1..={} (schedule.train_steps)",
+                    self.schedule.train_steps
+                )));
+            }
+        }
         if !self.prior.is_object() {
             return Err(Error::model("metadata prior must be a JSON object (prior kind and parameters)"));
         }

@@ -53,8 +53,11 @@ pub struct EvalFlags {
 
 impl EvalFlags {
     /// The evaluation these flags ask for on `task`, with a method and its guidance settings.
+    /// The chain's fields not given by a flag come from `model`'s recorded sampler.
+    #[allow(clippy::too_many_arguments)]
     pub fn options(
         &self,
+        model: &ModelFile,
         task: &dyn Task,
         method: Method,
         scale: f64,
@@ -62,12 +65,13 @@ impl EvalFlags {
         iters: usize,
     ) -> Result<EvalOptions> {
         let only_mode = self.only_mode.as_deref().map(|m| mode_index(task, m)).transpose()?;
+        let chain = self.chain.resolve(model);
         Ok(EvalOptions {
             method,
-            sampler: self.chain.sampler,
-            steps: self.chain.steps,
-            spacing: self.chain.spacing,
-            eta_ddim: self.chain.eta_ddim,
+            sampler: chain.sampler,
+            steps: chain.steps,
+            spacing: chain.spacing,
+            eta_ddim: chain.eta_ddim,
             guidance_scale: scale,
             guidance_window: window,
             guidance_iters: iters,
@@ -173,6 +177,8 @@ pub struct EvalRun {
     pub report: EvalReport,
     /// Which engine `--backend auto` took, when it chose.
     pub backend_note: Option<String>,
+    /// The chain's settings, when some came from the model's recorded sampler.
+    pub chain_note: Option<String>,
 }
 
 impl EvalRun {
@@ -195,6 +201,7 @@ impl EvalCommand {
         let mut req = Request::new(Modes::Counts(Vec::new()));
         self.guidance.apply(&mut req)?;
         let o = self.sampling.options(
+            &loaded.model,
             task.as_ref(),
             self.method,
             self.guidance.guidance_scale,
@@ -205,6 +212,7 @@ impl EvalCommand {
         check_options(&loaded.model, task.as_ref(), &o)?;
         let (mut backend, backend_note) = self.engine.open(&loaded.model)?;
         let report = evaluate(&loaded.model, task.as_ref(), backend.as_mut(), &o)?;
-        Ok(EvalRun { loaded, name, task, options: o, report, backend_note })
+        let chain_note = self.sampling.chain.resolve(&loaded.model).note();
+        Ok(EvalRun { loaded, name, task, options: o, report, backend_note, chain_note })
     }
 }

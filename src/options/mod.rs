@@ -19,7 +19,7 @@ use crate::error::{Error, Result};
 use crate::gpu::tune::TunePolicy;
 use crate::gpu::{AdapterChoice, GpuBackend, Precision, NO_ADAPTER};
 use crate::guidance::TaskSurrogate;
-use crate::model::{LoadedModel, ModelFile};
+use crate::model::{LoadedModel, ModelFile, ResolvedChain};
 use crate::nn::{CpuKernel, Denoiser, Reduced, ReducedGemm};
 use crate::process::SamplerKind;
 use crate::sampler::{load_scenes, CpuBackend, Method, ModelSpec, Modes, Request, Sampler, Summary};
@@ -274,18 +274,32 @@ pub fn model_task(model: &ModelFile, flag: &str) -> Result<Box<dyn Task>> {
 /// The reverse chain's flags, shared by `dmc sample` and `dmc eval` / `dmc bench`.
 #[derive(Args, Debug, Clone)]
 pub struct ChainFlags {
-    /// Reverse update rule.
-    #[arg(long, value_enum, default_value_t = SamplerKind::Ddpm)]
-    pub sampler: SamplerKind,
-    /// Sampling steps S (1..=T) [default: all T].
+    /// Reverse update rule [default: the model's recorded sampler, else ddpm].
+    #[arg(long, value_enum)]
+    pub sampler: Option<SamplerKind>,
+    /// Sampling steps S (1..=T) [default: the model's recorded steps, else all T].
     #[arg(long)]
     pub steps: Option<usize>,
-    /// Placement of the S steps in 1..=T.
-    #[arg(long, value_enum, default_value_t = Spacing::Trailing)]
-    pub spacing: Spacing,
-    /// DDIM's eta in [0, 1] (0: deterministic).
-    #[arg(long, default_value_t = 0.0)]
-    pub eta_ddim: f64,
+    /// Placement of the S steps in 1..=T [default: the model's recorded spacing, else trailing].
+    #[arg(long, value_enum)]
+    pub spacing: Option<Spacing>,
+    /// DDIM's eta in [0, 1] (0: deterministic) [default: the model's recorded one, else 0].
+    #[arg(long)]
+    pub eta_ddim: Option<f64>,
+}
+
+impl ChainFlags {
+    /// The chain these flags ask for on `model`: each field the flag's, else the model's
+    /// recorded sampler's (docs/formats.md, "Recorded sampler"), else the built-in default.
+    pub fn resolve(&self, model: &ModelFile) -> ResolvedChain {
+        ResolvedChain::resolve(
+            self.sampler,
+            self.steps,
+            self.spacing,
+            self.eta_ddim,
+            model.meta.sampling.as_ref(),
+        )
+    }
 }
 
 /// Every flag that shapes a sampling request, `dmc sample`'s and `dmc.sample`'s.
@@ -366,6 +380,8 @@ pub struct SampleArrays {
     pub summary: Summary,
     /// Which engine `--backend auto` took, when it chose.
     pub backend_note: Option<String>,
+    /// The chain's settings, when some came from the model's recorded sampler.
+    pub chain_note: Option<String>,
 }
 
 impl SampleFlags {
@@ -405,10 +421,11 @@ impl SampleFlags {
         let mut req = Request::new(self.modes(model.prior.k)?);
         req.method = self.method;
         self.guidance.apply(&mut req)?;
-        req.sampler = self.chain.sampler;
-        req.steps = self.chain.steps;
-        req.spacing = self.chain.spacing;
-        req.eta_ddim = self.chain.eta_ddim;
+        let chain = self.chain.resolve(model);
+        req.sampler = chain.sampler;
+        req.steps = chain.steps;
+        req.spacing = chain.spacing;
+        req.eta_ddim = chain.eta_ddim;
         req.seed = self.seed;
         req.clip_x0 = self.clip_x0;
         req.batch_size = self.batch_size;
@@ -473,6 +490,7 @@ impl SampleFlags {
             request: req,
             summary,
             backend_note,
+            chain_note: self.chain.resolve(model).note(),
         })
     }
 }
