@@ -7,11 +7,12 @@ use cli_common::{dmc, ok};
 
 use std::collections::BTreeMap;
 
-const COMMANDS: [&str; 13] = [
+const COMMANDS: [&str; 14] = [
     "sample",
     "schedule",
     "prior",
     "train",
+    "distill",
     "devices",
     "data",
     "eval",

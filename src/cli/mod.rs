@@ -3,6 +3,7 @@
 
 mod bench_cmd;
 mod data_cmd;
+mod distill_cmd;
 mod eval_cmd;
 mod init_cmd;
 mod merge_cmd;
@@ -52,6 +53,9 @@ enum Command {
     Devices(DevicesArgs),
     /// Export a built-in task's data set (x, labels, ctx, ...) for other tools.
     Data(data_cmd::Args),
+    /// Progressive distillation: halve a model's deterministic DDIM steps round by round down to
+    /// --to, into a student that records its sampler (docs/method.md, "Progressive distillation").
+    Distill(distill_cmd::Args),
     /// Sample every mode of a model and score it with a task's metrics (and a plot).
     Eval(eval_cmd::Args),
     /// Compare coupling with classifier and classifier-free guidance on a task: one table.
@@ -144,6 +148,7 @@ pub fn run(cli: Cli) -> Result<()> {
             dmc::gpu::print_devices(a.json, a.tune)
         }
         Command::Train(a) => train_cmd::run(a),
+        Command::Distill(a) => distill_cmd::run(a),
         Command::Eval(a) => eval_cmd::run(a),
         Command::Bench(a) => bench_cmd::run(a),
         Command::Completions(a) => completions(a),

@@ -1,5 +1,6 @@
 //! Training with the modal-coupled objective (SPEC §1.4, issue #4).
 pub mod checkpoint;
+pub mod distill;
 pub mod optim;
 pub mod recipe;
 pub mod trainer;

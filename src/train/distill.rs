@@ -1,0 +1,567 @@
+//! Progressive distillation (Salimans & Ho 2022) in y-space (docs/method.md, "Progressive
+//! distillation"): a round trains a student whose single deterministic DDIM move (eta 0) on an
+//! N/2-step grid lands where two of the teacher's moves on the N-step grid land.
+//!
+//! For a row `(x_0, L)`, a student move `t -> t''` and the teacher's grid point `t'` between
+//! them, `y_t = a_t y_0 + s_t eps` with `y_0 = x_0 / sigma_L`; two teacher DDIM moves give
+//! `y_{t''}`, and the student's clean-prediction target is the one whose DDIM move from t lands
+//! there, `ytilde_0 = (y_{t''} - (s_{t''} / s_t) y_t) / (a_{t''} - (s_{t''} / s_t) a_t)` (at
+//! `t'' = 0`: the teacher's last `yhat_0`). The loss is the squared error of the student's
+//! `yhat_0` weighted by `max(snr_t, 1)` (truncated SNR), written in the student's prediction
+//! type (`v` or `x0`). The optimiser, EMA, gradient shards and checkpoints are `dmc train`'s,
+//! and every step is a pure function of (seed, round, step, state): the thread count never
+//! changes the weights, and a resumed round ends with the same bits.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use super::checkpoint::{Checkpoint, CheckpointMeta};
+use super::optim::{ema_update, learning_rate, AdamW, OptimConfig};
+use super::trainer::{Checkpointing, RowSampler, TrainOutcome};
+use crate::data::Dataset;
+use crate::error::{Error, Result};
+use crate::model::{ModelFile, SamplingMeta};
+use crate::nn::{Denoiser, Extra, Grads, Shards, TrainExtra, Workspace};
+use crate::process::{noise_to, Prediction, SamplerKind, StepCoeffs};
+use crate::rng::PhiloxStream;
+use crate::schedule::{Schedule, Spacing};
+
+/// Gradient shards per step (as `dmc train`'s: fixed, so the thread count changes nothing).
+const SHARDS: usize = 8;
+/// Mixed into the seed so distillation draws never coincide with training's.
+const DISTILL_KEY: u64 = 0x6469_7374_696c_6c00;
+/// Rows per teacher evaluation job (the split never changes a row's bits).
+const TEACHER_ROWS: usize = 64;
+
+/// Everything that determines a distillation run besides the teacher and the data.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DistillConfig {
+    /// The teacher's step count at the first round.
+    pub from: usize,
+    /// The student's step count after the last round.
+    pub to: usize,
+    /// The grids' spacing (the student's DDIM grid is `timesteps(N / 2, spacing)`).
+    pub spacing: Spacing,
+    /// What the student outputs: `v` or `x0`.
+    pub prediction: Prediction,
+    /// Optimisation steps per round.
+    pub steps: usize,
+    /// Rows per optimisation step.
+    pub batch: usize,
+    pub optim: OptimConfig,
+    /// Label dropout of a conditional teacher's rows (the null label, for both networks).
+    pub label_dropout: f64,
+    pub seed: u64,
+}
+
+impl DistillConfig {
+    /// The rounds' teacher step counts: `from, from / 2, ..., 2 to`; an error unless `from` is
+    /// `to` times a power of two, `from > to >= 1`.
+    pub fn rounds(&self) -> Result<Vec<usize>> {
+        let (from, to) = (self.from, self.to);
+        if to == 0 || from <= to {
+            return Err(Error::invalid(format!(
+                "--to {to} must be at least 1 and below the teacher's {from} steps (--from)"
+            )));
+        }
+        let mut n = from;
+        let mut rounds = Vec::new();
+        while n > to {
+            if n % 2 != 0 {
+                return Err(Error::invalid(format!(
+                    "--from {from} is not --to {to} times a power of two: each round halves the steps"
+                )));
+            }
+            rounds.push(n);
+            n /= 2;
+        }
+        if n != to {
+            return Err(Error::invalid(format!(
+                "--from {from} is not --to {to} times a power of two: each round halves the steps"
+            )));
+        }
+        Ok(rounds)
+    }
+
+    fn check(&self) -> Result<()> {
+        if !matches!(self.prediction, Prediction::V | Prediction::X0) {
+            return Err(Error::invalid(format!(
+                "--prediction {}: the student predicts v or x0",
+                self.prediction.name()
+            )));
+        }
+        if self.steps == 0 || self.batch == 0 {
+            return Err(Error::invalid("distillation needs --steps >= 1 and --batch-size >= 1"));
+        }
+        if !(0.0..1.0).contains(&self.label_dropout) {
+            return Err(Error::invalid(format!(
+                "--label-dropout must be in [0, 1), got {}",
+                self.label_dropout
+            )));
+        }
+        self.optim.validate()?;
+        self.rounds().map(|_| ())
+    }
+}
+
+/// The two grids of one round: the teacher's N steps and the student's N / 2, each descending
+/// and ending at 0, the student's every other point of the teacher's.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Grid {
+    /// `tau_N > ... > tau_1 > 0`.
+    pub teacher: Vec<usize>,
+    /// `teacher[0], teacher[2], ..., 0`.
+    pub student: Vec<usize>,
+}
+
+impl Grid {
+    /// The grids of a round from `n` teacher steps (even) under `spacing`: an error when the
+    /// student's `timesteps(n / 2)` is not every other point of the teacher's `timesteps(n)`
+    /// (`trailing` always nests; `leading` and `linspace` mostly do not), since the student
+    /// must be sampled on the grid it was trained on.
+    pub fn new(sched: &Schedule, n: usize, spacing: Spacing) -> Result<Self> {
+        if n < 2 || n % 2 != 0 {
+            return Err(Error::invalid(format!("a round halves an even step count, got {n}")));
+        }
+        let mut teacher = sched.timesteps(n, spacing)?;
+        let mut student = sched.timesteps(n / 2, spacing)?;
+        teacher.push(0);
+        student.push(0);
+        if (0..student.len()).any(|i| teacher[2 * i] != student[i]) {
+            let name = crate::options::eval::flag_name(&spacing);
+            return Err(Error::invalid(format!(
+                "--spacing {name}: the {}-step grid {:?} is not every other point of the {n}-step grid {:?}; \
+                 use --spacing trailing",
+                n / 2,
+                &student[..student.len() - 1],
+                &teacher[..teacher.len() - 1]
+            )));
+        }
+        Ok(Self { teacher, student })
+    }
+
+    /// The student's moves: `(t, t', t'')` for move j, with `t'` the teacher's point between.
+    pub fn moves(&self) -> Vec<(usize, usize, usize)> {
+        (0..self.student.len() - 1)
+            .map(|j| (self.student[j], self.teacher[2 * j + 1], self.student[j + 1]))
+            .collect()
+    }
+}
+
+/// One deterministic DDIM move (eta 0) of a row of mode `(mu, sigma)` from `t` to `s` in
+/// x-space, from `x_t` and the clean prediction `xhat_0`: the sampler's own coefficients.
+pub fn ddim_move(
+    sched: &Schedule,
+    t: usize,
+    s: usize,
+    x_t: &[f64],
+    xhat0: &[f64],
+    mu: &[f64],
+    out: &mut [f64],
+) {
+    let c = StepCoeffs::ddim(sched, t, s, 0.0);
+    for i in 0..out.len() {
+        out[i] = c.a_x0 * xhat0[i] + c.a_xt * x_t[i] + c.a_mu * mu[i];
+    }
+}
+
+/// The student's clean-prediction target in y-space for a move `t -> t''`: the `ytilde_0`
+/// whose single DDIM move from `y_t` lands on the teacher's `y_{t''}`,
+/// `(y_{t''} - (s_{t''} / s_t) y_t) / (a_{t''} - (s_{t''} / s_t) a_t)`; `t'' = 0` gives
+/// `y_{t''}` itself (the teacher's last `yhat_0`).
+pub fn clean_target(sched: &Schedule, t: usize, t2: usize, y_t: &[f64], y_t2: &[f64], out: &mut [f64]) {
+    if t2 == 0 {
+        out.copy_from_slice(y_t2);
+        return;
+    }
+    let (a_t, s_t) = (sched.abar(t).sqrt(), (1.0 - sched.abar(t)).sqrt());
+    let (a_2, s_2) = (sched.abar(t2).sqrt(), (1.0 - sched.abar(t2)).sqrt());
+    let r = s_2 / s_t;
+    let den = a_2 - r * a_t;
+    for i in 0..out.len() {
+        out[i] = (y_t2[i] - r * y_t[i]) / den;
+    }
+}
+
+/// The teacher of a round: its network, how its output becomes `xhat_0`, and the prior
+/// components rows are noised towards.
+pub struct Teacher<'a> {
+    pub net: Denoiser<f32>,
+    pub prediction: Prediction,
+    pub sigma_data: f64,
+    pub schedule: &'a Schedule,
+    /// `mu_L` of each mode (normalised space; zero for unimodal and conditional models).
+    pub means: Vec<Vec<f64>>,
+    /// `sigma_L` of each mode.
+    pub sigmas: Vec<f64>,
+}
+
+impl<'a> Teacher<'a> {
+    /// The teacher a model file describes (its network, prediction type and prior).
+    pub fn of(model: &ModelFile, schedule: &'a Schedule) -> Result<Self> {
+        let p = &model.prior;
+        Ok(Self {
+            net: Denoiser::new(&model.meta.arch, &model.weights)?,
+            prediction: model.meta.prediction,
+            sigma_data: model.meta.sigma_data(),
+            schedule,
+            means: (0..p.k).map(|l| p.mean(l).iter().map(|&v| v as f64).collect()).collect(),
+            sigmas: p.sigmas.iter().map(|&s| s as f64).collect(),
+        })
+    }
+}
+
+/// Per-row inputs of one batch besides `x_t` and t.
+struct BatchRows<'b> {
+    data: &'b Dataset,
+    rows_of: &'b [usize],
+    /// The network's label per row (conditional models).
+    labels: Option<&'b [u32]>,
+}
+
+impl<'a> Teacher<'a> {
+    /// `xhat_0` (normalised x-space, f64) of every row of `x` (f32 network inputs) at its step
+    /// `ts[r]`, mode `modes[r]`. Rows are evaluated in jobs of equal steps; each row's output
+    /// depends on its own inputs only, so the split (and the thread count) changes no bit.
+    fn x0(
+        &self,
+        x: &[f32],
+        ts: &[usize],
+        modes: &[usize],
+        rows: &BatchRows<'_>,
+        out: &mut [f64],
+    ) -> Result<()> {
+        use rayon::prelude::*;
+        let d = self.net.dim();
+        let data = rows.data;
+        let mut by_t: BTreeMap<usize, Vec<usize>> = BTreeMap::new();
+        for (r, &t) in ts.iter().enumerate() {
+            by_t.entry(t).or_default().push(r);
+        }
+        let per_job = if data.ctx.is_some() { 1 } else { TEACHER_ROWS };
+        let jobs: Vec<(usize, &[usize])> =
+            by_t.iter().flat_map(|(&t, rs)| rs.chunks(per_job).map(move |c| (t, c))).collect();
+        let cd = data.cond.as_ref().map_or(0, |c| c.0);
+        let results: Vec<Result<Vec<f32>>> = jobs
+            .par_iter()
+            .map(|&(t, rs)| {
+                let n = rs.len();
+                let xs: Vec<f32> = rs.iter().flat_map(|&r| x[r * d..(r + 1) * d].iter().copied()).collect();
+                let cond: Option<Vec<f32>> = data.cond.as_ref().map(|(_, cv)| {
+                    rs.iter()
+                        .flat_map(|&r| cv[rows.rows_of[r] * cd..(rows.rows_of[r] + 1) * cd].iter().copied())
+                        .collect()
+                });
+                let labels: Option<Vec<u32>> = rows.labels.map(|l| rs.iter().map(|&r| l[r]).collect());
+                let scene = match (&data.ctx, &data.ctx_mask) {
+                    (Some((m, c, cv)), Some(mv)) => {
+                        let i = rows.rows_of[rs[0]];
+                        Some(self.net.encode_context(
+                            &cv[i * m * c..(i + 1) * m * c],
+                            &mv[i * m..(i + 1) * m],
+                            *m,
+                        )?)
+                    }
+                    _ => None,
+                };
+                let extra = Extra { cond: cond.as_deref(), labels: labels.as_deref(), ctx: scene.as_ref() };
+                self.net.check(n, &extra)?;
+                let table = self.net.step_table(t);
+                let mut ws = Workspace::new();
+                let mut f = vec![0f32; n * d];
+                self.net.forward(&xs, n, &table, &extra, &mut ws, &mut f);
+                Ok(f)
+            })
+            .collect();
+        for ((t, rs), f) in jobs.iter().zip(results) {
+            let f = f?;
+            let conv = self.prediction.to_x0(self.schedule, *t, self.sigma_data);
+            for (j, &r) in rs.iter().enumerate() {
+                let o = &mut out[r * d..(r + 1) * d];
+                for (oi, &v) in o.iter_mut().zip(&f[j * d..(j + 1) * d]) {
+                    *oi = v as f64;
+                }
+                if let Some(c) = conv {
+                    let x_t: Vec<f64> = x[r * d..(r + 1) * d].iter().map(|&v| v as f64).collect();
+                    c.apply(&x_t, &self.means[modes[r]], self.sigmas[modes[r]], o);
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The truncated-SNR weight `max(snr_t, 1)` on the squared error of `yhat_0`, written for the
+/// student's own squared error: `x0`'s is `sigma^2 |dy_0|^2`, `v`'s `(snr_t + 1) |dy_0|^2`.
+pub fn distill_weight(prediction: Prediction, sched: &Schedule, t: usize, sigma: f64) -> f64 {
+    let abar = sched.abar(t);
+    let snr = abar / (1.0 - abar);
+    match prediction {
+        Prediction::V => snr.max(1.0) / (snr + 1.0),
+        _ => snr.max(1.0) / (sigma * sigma),
+    }
+}
+
+/// Check a checkpoint fits this round: its configuration, step, loss count, optimiser step and
+/// the network's tensors.
+fn check_checkpoint(
+    c: &Checkpoint,
+    net: &Denoiser<f32>,
+    config: &serde_json::Value,
+    steps: usize,
+) -> Result<()> {
+    let bad = |m: String| Err(Error::data(format!("--resume: {m}")));
+    if &c.meta.config != config {
+        let keys: Vec<String> = config
+            .as_object()
+            .map(|o| {
+                o.keys().filter(|k| c.meta.config.get(k.as_str()) != o.get(k.as_str())).cloned().collect()
+            })
+            .unwrap_or_default();
+        return bad(format!(
+            "the checkpoint was made for another distillation round or configuration (differs in {})",
+            if keys.is_empty() { "its keys".into() } else { keys.join(", ") }
+        ));
+    }
+    let step = c.meta.step;
+    if step == 0 || step >= steps {
+        return bad(format!("the checkpoint is at step {step}, outside 1..{steps} (--steps)"));
+    }
+    if c.meta.losses.len() != step || c.meta.lrs.len() != step || c.adam.step != step {
+        return bad(format!("the checkpoint's losses, rates and optimiser disagree on its step {step}"));
+    }
+    let expected = net.arch().expected_tensors();
+    for (group, names) in [
+        ("param", c.params.iter().map(|(k, t)| (k.clone(), t.data.len())).collect::<Vec<_>>()),
+        ("ema", c.ema.iter().map(|(k, t)| (k.clone(), t.data.len())).collect()),
+        ("adam_m", c.adam.m.iter().map(|(k, v)| (k.clone(), v.len())).collect()),
+        ("adam_v", c.adam.v.iter().map(|(k, v)| (k.clone(), v.len())).collect()),
+    ] {
+        if names.len() != expected.len()
+            || names.iter().any(|(n, len)| {
+                expected.iter().find(|(e, _)| e == n).is_none_or(|(_, s)| s.iter().product::<usize>() != *len)
+            })
+        {
+            return bad(format!("the checkpoint's `{group}/` tensors are not the teacher network's"));
+        }
+    }
+    Ok(())
+}
+
+/// One round: distil `teacher` on its N = `n`-step grid into a student of N / 2 steps,
+/// initialised from the teacher's weights (or resumed from `resume`). `data` is normalised
+/// with the teacher's normaliser; `config` is the JSON a checkpoint of this round must match.
+/// Returns the student's EMA and raw weights and each step's loss and rate.
+#[allow(clippy::too_many_arguments)]
+pub fn distill_round(
+    teacher: &Teacher<'_>,
+    data: &Dataset,
+    n: usize,
+    cfg: &DistillConfig,
+    config: &serde_json::Value,
+    resume: Option<Checkpoint>,
+    checkpoint: Option<Checkpointing>,
+    progress: &mut dyn FnMut(usize, f64),
+) -> Result<TrainOutcome> {
+    cfg.check()?;
+    let sched = teacher.schedule;
+    let grid = Grid::new(sched, n, cfg.spacing)?;
+    let moves = grid.moves();
+    let d = teacher.net.dim();
+    let k = teacher.means.len();
+    let conditional = teacher.net.arch().labels().is_some();
+    // a mode without rows is not distilled, which a unimodal teacher's data may well have
+    data.validate_shape(d, k)?;
+    if data.is_empty() {
+        return Err(Error::data("the distillation data has no rows"));
+    }
+    if teacher.net.arch().cond_dim().is_some() != data.cond.is_some() {
+        return Err(Error::data(
+            "the teacher's global condition (cond_dim) and the data's `cond` must come together",
+        ));
+    }
+    if teacher.net.arch().ctx_dim().is_some() != data.ctx.is_some() {
+        return Err(Error::data("the teacher's context (ctx_dim) and the data's `ctx` must come together"));
+    }
+    let b = cfg.batch;
+    crate::limits::check_memory("--batch-size: one batch", crate::limits::bytes_of(&[b, 8 * d], 8))?;
+    let mut student = Denoiser::<f32>::new(teacher.net.arch(), &teacher.net.to_weights())?;
+    let (mut params, mut ema, mut adam, mut losses, mut lrs, start) = match resume {
+        Some(c) => {
+            check_checkpoint(&c, &student, config, cfg.steps)?;
+            student.load_from(&c.params)?;
+            let s = c.meta.step;
+            (c.params, c.ema, c.adam, c.meta.losses, c.meta.lrs, s)
+        }
+        None => {
+            let p = student.to_weights();
+            let adam = AdamW::new(cfg.optim.clone(), &p);
+            (p.clone(), p, adam, Vec::new(), Vec::new(), 0)
+        }
+    };
+    let mut shards = Shards::new(&student, SHARDS);
+    let mut grads = Grads::new(&student);
+    let row_sampler = RowSampler::new(&data.labels, false);
+    let (m_tok, c_feat) = data.ctx.as_ref().map_or((0, 0), |c| (c.0, c.1));
+    let cd = data.cond.as_ref().map_or(0, |c| c.0);
+    let (mut xt, mut x1, mut target) = (vec![0f32; b * d], vec![0f32; b * d], vec![0f32; b * d]);
+    let (mut xt64, mut hat, mut x1_64) = (vec![0f64; b * d], vec![0f64; b * d], vec![0f64; b * d]);
+    let mut eps = vec![0f32; d];
+    let (mut ts, mut t1s, mut t2s, mut modes, mut rows_of) =
+        (vec![0usize; b], vec![0usize; b], vec![0usize; b], vec![0usize; b], vec![0usize; b]);
+    let mut labels = vec![0u32; b];
+    let mut weights = vec![0f64; b];
+    let mut cond = vec![0f32; b * cd];
+    let (mut ctx, mut mask) = (vec![0f32; b * m_tok * c_feat], vec![false; b * m_tok]);
+    let round_key = cfg.seed ^ DISTILL_KEY ^ ((n as u64) << 32);
+    let means32: Vec<Vec<f32>> =
+        teacher.means.iter().map(|m| m.iter().map(|&v| v as f32).collect()).collect();
+    let (mut y, mut y2, mut yt) = (vec![0f64; d], vec![0f64; d], vec![0f64; d]);
+    for s in start..cfg.steps {
+        let mut g = PhiloxStream::new(round_key, s as u32);
+        for r in 0..b {
+            let i = row_sampler.draw(&mut g);
+            let (t, t1, t2) = moves[g.index(moves.len())];
+            let drop = g.uniform() < cfg.label_dropout;
+            for e in eps.iter_mut() {
+                *e = g.normal() as f32;
+            }
+            let l = data.labels[i] as usize;
+            rows_of[r] = i;
+            (ts[r], t1s[r], t2s[r], modes[r]) = (t, t1, t2, l);
+            noise_to(
+                sched,
+                t,
+                data.row(i),
+                &means32[l],
+                teacher.sigmas[l] as f32,
+                &eps,
+                &mut xt[r * d..(r + 1) * d],
+            );
+            labels[r] = if drop { k as u32 } else { l as u32 };
+            if let Some((_, cv)) = &data.cond {
+                cond[r * cd..(r + 1) * cd].copy_from_slice(&cv[i * cd..(i + 1) * cd]);
+            }
+            if let (Some((m, c, cv)), Some(mv)) = (&data.ctx, &data.ctx_mask) {
+                ctx[r * m * c..(r + 1) * m * c].copy_from_slice(&cv[i * m * c..(i + 1) * m * c]);
+                mask[r * m..(r + 1) * m].copy_from_slice(&mv[i * m..(i + 1) * m]);
+            }
+        }
+        let rows = BatchRows { data, rows_of: &rows_of, labels: conditional.then_some(&labels[..]) };
+        // the teacher's two DDIM moves t -> t' -> t''
+        teacher.x0(&xt, &ts, &modes, &rows, &mut hat)?;
+        for r in 0..b {
+            let o = r * d..(r + 1) * d;
+            for (a, &v) in xt64[o.clone()].iter_mut().zip(&xt[o.clone()]) {
+                *a = v as f64;
+            }
+            ddim_move(
+                sched,
+                ts[r],
+                t1s[r],
+                &xt64[o.clone()],
+                &hat[o.clone()],
+                &teacher.means[modes[r]],
+                &mut x1_64[o.clone()],
+            );
+            for (a, &v) in x1[o.clone()].iter_mut().zip(&x1_64[o.clone()]) {
+                *a = v as f32;
+            }
+        }
+        // the network sees the f32 state, as a sampler's chain would hold it
+        teacher.x0(&x1, &t1s, &modes, &rows, &mut hat)?;
+        for r in 0..b {
+            let o = r * d..(r + 1) * d;
+            let (t, t1, t2, l) = (ts[r], t1s[r], t2s[r], modes[r]);
+            let (mu, sigma) = (&teacher.means[l], teacher.sigmas[l]);
+            let x1r: Vec<f64> = x1[o.clone()].iter().map(|&v| v as f64).collect();
+            let mut x2 = vec![0f64; d];
+            ddim_move(sched, t1, t2, &x1r, &hat[o.clone()], mu, &mut x2);
+            let (f_t, f_2) = (sched.shift_fraction(t), sched.shift_fraction(t2));
+            for j in 0..d {
+                y[j] = (xt64[r * d + j] - f_t * mu[j]) / sigma;
+                y2[j] = (x2[j] - f_2 * mu[j]) / sigma;
+            }
+            clean_target(sched, t, t2, &y, &y2, &mut yt);
+            let (a_t, s_t) = (sched.abar(t).sqrt(), (1.0 - sched.abar(t)).sqrt());
+            for j in 0..d {
+                target[r * d + j] = match cfg.prediction {
+                    Prediction::V => ((a_t * y[j] - yt[j]) / s_t) as f32,
+                    _ => (sigma * yt[j]) as f32,
+                };
+            }
+            weights[r] = distill_weight(cfg.prediction, sched, t, sigma);
+        }
+        let extra = TrainExtra {
+            cond: data.cond.as_ref().map(|_| &cond[..]),
+            labels: conditional.then_some(&labels[..]),
+            scenes: data.ctx.as_ref().map(|(m, _, _)| crate::nn::RowScenes {
+                ctx: &ctx,
+                mask: &mask,
+                tokens: *m,
+            }),
+        };
+        grads.zero();
+        let loss = student.loss_grad_sharded_with(
+            &xt,
+            &target,
+            b,
+            &ts,
+            &extra,
+            Some(&weights),
+            None,
+            &mut shards,
+            &mut grads,
+        );
+        if !loss.is_finite() {
+            return Err(Error::data(format!("distillation diverged at step {s} (loss {loss}); lower --lr")));
+        }
+        let gmap: BTreeMap<String, Vec<f32>> =
+            grads.to_weights().into_iter().map(|(k, t)| (k, t.data)).collect();
+        let lr = learning_rate(&cfg.optim, s, cfg.steps);
+        adam.update(&mut params, &gmap, lr);
+        student.load_from(&params)?;
+        ema_update(&mut ema, &params, cfg.optim.ema, s);
+        losses.push(loss);
+        lrs.push(lr);
+        progress(s + 1, loss);
+        if let Some(c) = &checkpoint {
+            if c.every > 0 && (s + 1) % c.every == 0 && s + 1 < cfg.steps {
+                let meta = CheckpointMeta {
+                    step: s + 1,
+                    config: config.clone(),
+                    losses: losses.clone(),
+                    lrs: lrs.clone(),
+                };
+                Checkpoint { meta, params: params.clone(), ema: ema.clone(), adam: adam.clone() }
+                    .save(c.path)?;
+            }
+        }
+    }
+    Ok(TrainOutcome { ema, params, losses, lrs })
+}
+
+/// The student model of a round: the teacher's file with the student's weights, prediction
+/// type, `distilled_steps` and recorded sampler (ddim, eta 0, on the grid it was trained on).
+pub fn student_model(
+    teacher: &ModelFile,
+    weights: crate::tensor::Weights,
+    steps: usize,
+    cfg: &DistillConfig,
+    training: serde_json::Value,
+) -> ModelFile {
+    let mut m = teacher.clone();
+    m.weights = weights;
+    m.meta.prediction = cfg.prediction;
+    m.meta.sigma_data = None;
+    m.meta.distilled_steps = Some(steps);
+    m.meta.sampling = Some(SamplingMeta {
+        sampler: Some(SamplerKind::Ddim),
+        steps: Some(steps),
+        spacing: Some(cfg.spacing),
+        eta_ddim: Some(0.0),
+    });
+    m.meta.training = Some(training);
+    m
+}
