@@ -304,7 +304,6 @@ pub fn run(a: Args) -> Result<()> {
             "data_size": data.len(),
             "final_loss": final_loss,
             "losses": out.losses,
-            "seconds": seconds,
         });
         let student = student_model(&teacher, out.ema, m, &cfg, training);
         student.save(&model_path, dtype)?;
