@@ -174,6 +174,19 @@ fn a_distilled_student_records_its_sampler_and_is_deterministic() {
     assert!(err.contains("round 2/2: 4 -> 2 steps: 6 steps (resumed at step 4)"), "{err}");
     assert_eq!(read(c, "s.safetensors"), read(a.path(), "s.safetensors"), "resumed in round 2");
 
+    // a run to 4 steps, continued to 2: the first round is reused, the end is the same
+    let e = tempfile::tempdir().unwrap();
+    let e = e.path();
+    teacher(e, &[]);
+    let mut to4 = DISTILL.to_vec();
+    to4[10] = "4";
+    to4.extend(["-o", "s.safetensors"]);
+    ok(&to4, e);
+    assert_eq!(read(e, "s.safetensors"), read(a.path(), "s.steps4.safetensors"));
+    let err = distill(e, &["--resume"]);
+    assert!(err.contains("round 1/2: 8 -> 4 steps: done before"), "{err}");
+    assert_eq!(read(e, "s.safetensors"), read(a.path(), "s.safetensors"));
+
     // another configuration does not take this run's files
     let mut other = DISTILL.to_vec();
     other.extend(["-o", "s.safetensors", "--resume", "--seed", "9"]);

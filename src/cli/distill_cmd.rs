@@ -223,7 +223,14 @@ pub fn run(a: Args) -> Result<()> {
     for (ri, &n) in rounds.iter().enumerate() {
         let m = n / 2;
         let (model_path, ckpt_path) = (beside(&a.output, m, "safetensors"), beside(&a.output, m, "ckpt"));
-        let config = json!({"distill": cfg, "round_from": n, "teacher_hash": teacher_hash});
+        // what determines this round's student: not --from or --to, so that a run to fewer
+        // steps resumes from a shorter run's rounds
+        let mut round_cfg = serde_json::to_value(&cfg).map_err(|e| Error::invalid(e.to_string()))?;
+        if let Some(o) = round_cfg.as_object_mut() {
+            o.remove("from");
+            o.remove("to");
+        }
+        let config = json!({"distill": round_cfg, "round_from": n, "teacher_hash": teacher_hash});
         // a round this configuration already finished
         if a.resume && model_path.exists() {
             let done = ModelFile::load(&model_path)?;

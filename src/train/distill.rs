@@ -55,6 +55,15 @@ pub struct DistillConfig {
     pub seed: u64,
 }
 
+/// The largest `to * 2^k` not above `from` (at least `2 to`).
+fn hint(from: usize, to: usize) -> usize {
+    let mut n = 2 * to.max(1);
+    while n.saturating_mul(2) <= from {
+        n *= 2;
+    }
+    n
+}
+
 impl DistillConfig {
     /// The rounds' teacher step counts: `from, from / 2, ..., 2 to`; an error unless `from` is
     /// `to` times a power of two, `from > to >= 1`.
@@ -69,16 +78,15 @@ impl DistillConfig {
         let mut rounds = Vec::new();
         while n > to {
             if n % 2 != 0 {
-                return Err(Error::invalid(format!(
-                    "--from {from} is not --to {to} times a power of two: each round halves the steps"
-                )));
+                break;
             }
             rounds.push(n);
             n /= 2;
         }
         if n != to {
             return Err(Error::invalid(format!(
-                "--from {from} is not --to {to} times a power of two: each round halves the steps"
+                "--from {from} is not --to {to} times a power of two: each round halves the steps (e.g. --from {})",
+                hint(from, to)
             )));
         }
         Ok(rounds)
