@@ -208,7 +208,7 @@ fn the_cli_records_takes_and_says_so() {
             "--blocks",
             "1",
             "--modes",
-            "2",
+            "4",
             "--train-steps",
             "100",
             "-o",
@@ -271,6 +271,27 @@ fn the_cli_records_takes_and_says_so() {
     );
     assert_eq!(code, 0, "{err}");
     assert!(err.contains("sampler: ddim, 5 steps, trailing (sampler, spacing recorded in the model; --sampler/--spacing override)"), "{err}");
+
+    // dmc bench takes it per model and says so, naming the model
+    let (code, out, err) = dmc(
+        &[
+            "bench",
+            "--task",
+            "toy2d",
+            "--coupled",
+            "r.safetensors",
+            "--per-mode",
+            "4",
+            "--held-out",
+            "16",
+            "--backend",
+            "cpu",
+        ],
+        p,
+    );
+    assert_eq!(code, 0, "{err}");
+    assert!(err.contains(&format!("r.safetensors: {line}")), "{err}");
+    assert!(out.contains("seed 0, 10 steps"), "{out}");
 
     // dmc train records it; a record that cannot fit the schedule is refused before training
     let train =

@@ -257,7 +257,17 @@ pub fn run(a: Args) -> Result<()> {
             task,
             a.sampling.per_mode,
             a.sampling.seed,
-            a.sampling.chain.steps.map_or("all steps".to_string(), |s| format!("{s} steps")),
+            // the lines' own steps: a flag's, or each model's recorded ones
+            match lines
+                .iter()
+                .map(|l| l.steps)
+                .collect::<std::collections::BTreeSet<_>>()
+                .into_iter()
+                .collect::<Vec<_>>()[..]
+            {
+                [one] => one.map_or("all steps".to_string(), |s| format!("{s} steps")),
+                _ => "steps per line".to_string(),
+            },
             backend
         ));
         super::out::line(markdown_table(&lines).trim_end());
