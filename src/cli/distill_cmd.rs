@@ -286,7 +286,7 @@ pub fn run(a: Args) -> Result<()> {
                 &mut |s, loss| {
                     if let Some(b) = &bar {
                         b.set_position(s as u64);
-                        b.set_message(format!("{loss:.4}"));
+                        b.set_message(format!("{loss:.3e}"));
                     }
                 },
             )
@@ -323,7 +323,7 @@ pub fn run(a: Args) -> Result<()> {
         }
         if !quiet {
             eprintln!(
-                "round {}/{}: {n} -> {m} steps: {} steps{} in {seconds:.1} s (final loss {final_loss:.4}); wrote {} ({hash})",
+                "round {}/{}: {n} -> {m} steps: {} steps{} in {seconds:.1} s (final loss {final_loss:.3e}); wrote {} ({hash})",
                 ri + 1,
                 rounds.len(),
                 cfg.steps,
@@ -346,7 +346,7 @@ pub fn run(a: Args) -> Result<()> {
             "rounds": written, "seconds": seconds, "loss_csv": csv_path}));
     } else {
         eprintln!(
-            "distilled {from} -> {} steps in {seconds:.1} s; wrote {} ({hash}) and {}; it records sampler ddim, {} steps, {} \
+            "distilled {from} -> {} steps in {seconds:.1} s; wrote {} ({hash}) and {}; it records sampler ddim, {} step(s), {} \
              (`dmc sample --model {}` takes them)",
             a.to,
             a.output.display(),

@@ -199,7 +199,11 @@ impl ResolvedChain {
             return None;
         }
         use crate::options::eval::flag_name;
-        let steps = self.steps.map_or("all steps".to_string(), |s| format!("{s} steps"));
+        let steps = match self.steps {
+            None => "all steps".to_string(),
+            Some(1) => "1 step".to_string(),
+            Some(s) => format!("{s} steps"),
+        };
         let eta = if self.sampler == SamplerKind::Ddim
             && (self.eta_ddim != 0.0 || self.from_model.contains(&"--eta-ddim"))
         {
