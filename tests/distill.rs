@@ -297,6 +297,66 @@ fn conditional_and_unimodal_teachers_distil_too() {
 }
 
 #[test]
+fn a_context_teacher_distils_the_same_on_any_thread_count() {
+    let d = tempfile::tempdir().unwrap();
+    let p = d.path();
+    let init = [
+        "init",
+        "--arch",
+        "transformer",
+        "--dim",
+        "160",
+        "--tokens",
+        "8",
+        "--width",
+        "16",
+        "--heads",
+        "2",
+        "--layers",
+        "1",
+        "--ctx-dim",
+        "28",
+        "--modes",
+        "9",
+        "--train-steps",
+        "64",
+        "-o",
+        "tf.safetensors",
+    ];
+    ok(&init, p);
+    let run = |out: &str, threads: &str| {
+        ok(
+            &[
+                "distill",
+                "--teacher",
+                "tf.safetensors",
+                "--task",
+                "drive",
+                "-n",
+                "40",
+                "--from",
+                "4",
+                "--to",
+                "2",
+                "--steps",
+                "3",
+                "--batch-size",
+                "6",
+                "--threads",
+                threads,
+                "-o",
+                out,
+            ],
+            p,
+        );
+        read(p, out)
+    };
+    assert_eq!(run("a.safetensors", "1"), run("b.safetensors", "2"));
+    let s = ModelFile::load(p.join("a.safetensors")).unwrap().model;
+    assert_eq!((s.meta.distilled_steps, s.meta.arch.ctx_dim()), (Some(2), Some(28)));
+}
+
+#[test]
 fn bad_requests_are_one_line_usage_errors_and_write_nothing() {
     let d = tempfile::tempdir().unwrap();
     let p = d.path();

@@ -307,7 +307,7 @@ pub fn run(a: Args) -> Result<()> {
             "round": config,
             "first_teacher": {"model": a.teacher.display().to_string(), "hash": loaded.hash, "training": first.meta.training},
             "data": a.data.as_ref().map(|p| p.display().to_string()),
-            "task": a.task.clone().or(first.meta.task.clone()),
+            "task": if a.data.is_some() { None } else { a.task.clone().or(first.meta.task.clone()) },
             "data_size": data.len(),
             "final_loss": final_loss,
             "losses": out.losses,
