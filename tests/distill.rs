@@ -378,7 +378,6 @@ fn bad_requests_are_one_line_usage_errors_and_write_nothing() {
         (&["--from", "8", "--to", "3"][..], "power of two"),
         (&["--from", "12", "--to", "2"][..], "power of two"),
         (&["--from", "8", "--to", "2", "--spacing", "linspace"][..], "every other point"),
-        (&["--from", "8", "--to", "2", "--prediction", "eps"][..], "v or x0"),
         (&["--from", "128", "--to", "2"][..], "T = 64"),
         (&["--from", "8", "--to", "8"][..], "below"),
         (&["--from", "8", "--to", "2", "--checkpoint-every", "0"][..], "--checkpoint-every"),
@@ -390,6 +389,12 @@ fn bad_requests_are_one_line_usage_errors_and_write_nothing() {
         assert!(err.contains(what) && err.trim().lines().count() == 1, "{extra:?}: {err}");
         assert!(!p.join("s.safetensors").exists() && !p.join("s.steps4.safetensors").exists());
     }
+    // clap's own refusal of a prediction type a student cannot have
+    let mut a = base.to_vec();
+    a.extend(["--from", "8", "--to", "2", "--prediction", "eps"]);
+    let (code, _, err) = dmc(&a, p);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("'eps'") && err.contains("v, x0"), "{err}");
     let (code, _, err) =
         dmc(&["distill", "--teacher", "none.safetensors", "--to", "2", "-o", "s.safetensors"], p);
     assert_eq!(code, 1, "{err}");

@@ -19,6 +19,15 @@ use serde_json::json;
 
 use super::init_cmd::DtypeArg;
 
+/// The prediction types a student may have.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum StudentPrediction {
+    /// The velocity `a_t eps - s_t y_0` (Salimans & Ho's choice).
+    V,
+    /// The clean sample.
+    X0,
+}
+
 #[derive(ClapArgs, Debug)]
 pub struct Args {
     /// The teacher model (any prediction type; coupled, unimodal or conditional).
@@ -35,9 +44,9 @@ pub struct Args {
     /// grid, which trailing always is [default: a distilled teacher's recorded spacing, else trailing].
     #[arg(long, value_enum)]
     spacing: Option<Spacing>,
-    /// What the student outputs: v (velocity) or x0 [default: v].
-    #[arg(long, value_enum, default_value_t = Prediction::V)]
-    prediction: Prediction,
+    /// What the student outputs.
+    #[arg(long, value_enum, default_value_t = StudentPrediction::V)]
+    prediction: StudentPrediction,
     /// A built-in task to draw the rows (x_0, L) from [default: the teacher's task].
     #[arg(long, conflicts_with = "data")]
     task: Option<String>,
@@ -150,7 +159,10 @@ pub fn run(a: Args) -> Result<()> {
         from,
         to: a.to,
         spacing,
-        prediction: a.prediction,
+        prediction: match a.prediction {
+            StudentPrediction::V => Prediction::V,
+            StudentPrediction::X0 => Prediction::X0,
+        },
         steps: a.steps,
         batch: a.batch_size,
         optim: OptimConfig {

@@ -139,11 +139,11 @@ impl Grid {
         if (0..student.len()).any(|i| teacher[2 * i] != student[i]) {
             let name = crate::options::eval::flag_name(&spacing);
             return Err(Error::invalid(format!(
-                "--spacing {name}: the {}-step grid {:?} is not every other point of the {n}-step grid {:?}; \
+                "--spacing {name}: the {}-step grid {} is not every other point of the {n}-step grid {}; \
                  use --spacing trailing",
                 n / 2,
-                &student[..student.len() - 1],
-                &teacher[..teacher.len() - 1]
+                shown(&student[..student.len() - 1]),
+                shown(&teacher[..teacher.len() - 1])
             )));
         }
         Ok(Self { teacher, student })
@@ -155,6 +155,16 @@ impl Grid {
             .map(|j| (self.student[j], self.teacher[2 * j + 1], self.student[j + 1]))
             .collect()
     }
+}
+
+/// A grid in an error message: every point up to 8, else the first 6, `...` and the last.
+fn shown(g: &[usize]) -> String {
+    let parts: Vec<String> = if g.len() <= 8 {
+        g.iter().map(|t| t.to_string()).collect()
+    } else {
+        g[..6].iter().map(|t| t.to_string()).chain(["...".to_string(), g[g.len() - 1].to_string()]).collect()
+    };
+    format!("[{}]", parts.join(", "))
 }
 
 /// One deterministic DDIM move (eta 0) of a row of mode `(mu, sigma)` from `t` to `s` in
