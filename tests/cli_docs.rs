@@ -7,17 +7,19 @@ use cli_common::{dmc, ok};
 
 use std::collections::BTreeMap;
 
-const COMMANDS: [&str; 12] = [
+const COMMANDS: [&str; 14] = [
     "sample",
     "schedule",
     "prior",
     "train",
+    "distill",
     "devices",
     "data",
     "eval",
     "bench",
     "init",
     "merge",
+    "record-sampler",
     "completions",
     "man",
 ];

@@ -3,12 +3,14 @@
 
 mod bench_cmd;
 mod data_cmd;
+mod distill_cmd;
 mod eval_cmd;
 mod init_cmd;
 mod merge_cmd;
 mod out;
 mod prior_cmd;
 mod progress;
+mod record_cmd;
 mod sample_cmd;
 mod sample_out;
 mod schedule_cmd;
@@ -51,6 +53,9 @@ enum Command {
     Devices(DevicesArgs),
     /// Export a built-in task's data set (x, labels, ctx, ...) for other tools.
     Data(data_cmd::Args),
+    /// Progressive distillation: halve a model's deterministic DDIM steps round by round down to
+    /// --to, into a student that records its sampler (docs/method.md, "Progressive distillation").
+    Distill(distill_cmd::Args),
     /// Sample every mode of a model and score it with a task's metrics (and a plot).
     Eval(eval_cmd::Args),
     /// Compare coupling with classifier and classifier-free guidance on a task: one table.
@@ -59,6 +64,9 @@ enum Command {
     Init(init_cmd::Args),
     /// Assemble the shards of one `dmc sample` request into one output, in global index order.
     Merge(merge_cmd::Args),
+    /// Record the sampler a model recommends (`SAMPLER:STEPS[:SPACING]`) in its metadata, or
+    /// clear it; the tensors are kept byte for byte (docs/formats.md, "Recorded sampler").
+    RecordSampler(record_cmd::Args),
     /// Print a shell completion script (e.g. `dmc completions bash > /etc/bash_completion.d/dmc`).
     Completions(CompletionsArgs),
     /// Print the manual page (roff), or write one page per command to --dir.
@@ -140,10 +148,12 @@ pub fn run(cli: Cli) -> Result<()> {
             dmc::gpu::print_devices(a.json, a.tune)
         }
         Command::Train(a) => train_cmd::run(a),
+        Command::Distill(a) => distill_cmd::run(a),
         Command::Eval(a) => eval_cmd::run(a),
         Command::Bench(a) => bench_cmd::run(a),
         Command::Completions(a) => completions(a),
         Command::Man(a) => man(a),
         Command::Merge(a) => merge_cmd::run(a),
+        Command::RecordSampler(a) => record_cmd::run(a),
     }
 }

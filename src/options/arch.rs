@@ -11,13 +11,17 @@ use crate::model::{
 use crate::nn::{ArchConfig, MlpConfig, TransformerConfig};
 use crate::prior::Prior;
 
+/// The denoiser architectures (`--arch`; docs/formats.md, "Model files").
 #[derive(Clone, Copy, Debug, ValueEnum)]
+#[allow(missing_docs)] // the variants' names are their documentation; a doc comment would become --help text
 pub enum ArchKind {
     Mlp,
     Transformer,
 }
 
+/// The weight dtype of a written model file (`--dtype`).
 #[derive(Clone, Copy, Debug, ValueEnum)]
+#[allow(missing_docs)] // as above
 pub enum DtypeArg {
     F32,
     F16,
@@ -214,6 +218,8 @@ pub fn assemble(
             normalizer: if normalizer.is_identity() { "identity".into() } else { "standard".into() },
             prediction: Default::default(),
             sigma_data: None,
+            sampling: None,
+            distilled_steps: None,
         },
         weights,
         prior: PriorTensors {

@@ -12,7 +12,7 @@ use serde_json::json;
 
 use super::arch::{assemble, ArchFlags, ArchKind, DtypeArg};
 use crate::data::Dataset;
-use crate::model::{ModelFile, Normalizer, ScheduleMeta};
+use crate::model::{ModelFile, Normalizer, SamplingMeta, ScheduleMeta};
 use crate::nn::{init_weights, ArchConfig, Denoiser};
 use crate::prior::{Embedding, Prior, PriorSpec, SigmaChoice, SigmaRule};
 use crate::process::Prediction;
@@ -24,6 +24,7 @@ use crate::train::recipe::recipe;
 use crate::train::{train_with, Checkpointing, Objective, StateLoss, TrainConfig};
 use crate::{Error, Result};
 
+/// Where the prior's components come from (`--prior`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum PriorKind {
     /// Simplex or sphere means of radius --delta (docs/method.md, "The prior").
@@ -32,6 +33,7 @@ pub enum PriorKind {
     Empirical,
 }
 
+/// The data normaliser fitted on the training data (`--normalizer`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum NormKind {
     /// Per-dimension mean 0, std 1.
@@ -102,6 +104,7 @@ pub struct TrainFlags {
     /// [default: 0].
     #[arg(long, value_name = "GAMMA")]
     pub input_perturbation: Option<f64>,
+    /// The network's architecture flags.
     #[command(flatten)]
     pub arch: ArchFlags,
     /// Prior kind.
@@ -190,12 +193,18 @@ pub struct TrainFlags {
     /// (`-o a.safetensors` writes `a.loss.csv`).
     #[arg(short, long)]
     pub output: PathBuf,
+    /// Record a recommended sampler in the model, `SAMPLER:STEPS[:SPACING]` (e.g.
+    /// `dpm++2m:20:trailing`): `dmc sample`, `dmc eval` and `dmc bench` take each part where its
+    /// flag is not given (docs/formats.md, "Recorded sampler") [default: none recorded].
+    #[arg(long, value_name = "SAMPLER:STEPS[:SPACING]")]
+    pub record_sampler: Option<String>,
 }
 
 /// [`TrainFlags`] as a command line of their own (the Python package's `dmc.train`).
 #[derive(Parser, Debug)]
 #[command(name = "dmc train", no_binary_name = true, disable_help_flag = true)]
 pub struct TrainCommandLine {
+    /// The flags.
     #[command(flatten)]
     pub flags: TrainFlags,
 }
@@ -205,6 +214,7 @@ pub struct TrainCommandLine {
 pub struct TrainRun {
     /// The model file written, and the hash of its bytes.
     pub output: PathBuf,
+    /// The sha256 of the model file's bytes.
     pub model_hash: String,
     /// Optimisation steps.
     pub steps: usize,
@@ -369,6 +379,19 @@ impl TrainFlags {
         let t_max = a.train_steps.or(rec.as_ref().map(|r| r.train_steps)).unwrap_or(1000);
         let shift = a.shift_schedule.or(rec.as_ref().map(|r| r.shift)).unwrap_or_default();
         let schedule = Schedule::new(sched_kind, t_max)?.with_shift(shift);
+        // checked before training, so a bad record costs nothing
+        let record = a
+            .record_sampler
+            .as_deref()
+            .map(|s| -> Result<SamplingMeta> {
+                let r = SamplingMeta::parse_spec("--record-sampler", s)?;
+                r.validate(t_max).map_err(|e| match e {
+                    Error::Model(m) => Error::invalid(format!("--record-sampler `{s}`: {m}")),
+                    other => other,
+                })?;
+                Ok(r)
+            })
+            .transpose()?;
         let base = rec.as_ref().map(|r| r.optim.clone()).unwrap_or_default();
         let optim = OptimConfig {
             lr: a.lr.unwrap_or(base.lr),
@@ -479,6 +502,7 @@ impl TrainFlags {
         model.meta.prediction = cfg.prediction;
         model.meta.sigma_data = cfg.sigma_data;
         model.meta.label_names = data.label_names.clone();
+        model.meta.sampling = record;
         let tail = out.losses.len().min(100);
         let final_loss = out.losses[out.losses.len() - tail..].iter().sum::<f64>() / tail.max(1) as f64;
         model.meta.training = Some(json!({

@@ -1,5 +1,6 @@
 //! Training with the modal-coupled objective (docs/method.md, "Training").
 pub mod checkpoint;
+pub mod distill;
 pub mod optim;
 pub mod recipe;
 pub mod trainer;
