@@ -73,6 +73,11 @@ fn drive_recipe_trains_a_context_transformer_that_samples_dmc_data_scenes() {
     assert!(!balanced("nb.safetensors"));
     ok(&[&tiny[..], &["--objective", "unimodal", "-o", "u.safetensors"]].concat(), p);
     assert!(!balanced("u.safetensors"));
+    // the conditional objective takes it when asked (its label-kept rows), never by default
+    ok(&[&tiny[..], &["--objective", "conditional", "-o", "c.safetensors"]].concat(), p);
+    assert!(!balanced("c.safetensors"));
+    ok(&[&tiny[..], &["--objective", "conditional", "--balance-modes", "-o", "cb.safetensors"]].concat(), p);
+    assert!(balanced("cb.safetensors"));
     let (code, _, err) = dmc(
         &[&tiny[..], &["--objective", "unimodal", "--balance-modes", "-o", "ub.safetensors"]].concat(),
         p,

@@ -843,10 +843,86 @@ fn balanced_mode_sampling_draws_every_mode_alike() {
     let stored = |c: &TrainConfig| serde_json::to_value(c).unwrap().get("balance_modes").cloned();
     assert_eq!(stored(&cfg), Some(serde_json::json!(true)));
     assert_eq!(stored(&TrainConfig { balance_modes: false, ..cfg.clone() }), None);
-    for objective in [Objective::Unimodal, Objective::Conditional] {
-        let e = run(&TrainConfig { objective, ..cfg.clone() }).err().expect("refused").to_string();
-        assert!(e.contains("--balance-modes") && e.contains("coupled"), "{e}");
+    let e = run(&TrainConfig { objective: Objective::Unimodal, ..cfg.clone() }).err().expect("refused");
+    let e = e.to_string();
+    assert!(e.contains("--balance-modes") && e.contains("coupled"), "{e}");
+    // the coupled (and unbalanced) training draw is the row, the step, then the drop's uniform,
+    // exactly as before balancing existed for the conditional objective
+    for (objective, balanced) in
+        [(Objective::Coupled, true), (Objective::Coupled, false), (Objective::Conditional, false)]
+    {
+        let s = RowSampler::new(&labels, balanced);
+        let c = TrainConfig { objective, label_dropout: 0.3, balance_modes: balanced, ..cfg.clone() };
+        let (mut g, mut h) = (PhiloxStream::new(5, 1), PhiloxStream::new(5, 1));
+        for _ in 0..500 {
+            let want_i = s.draw(&mut h);
+            let want_t = 1 + h.index(100);
+            let want_drop = h.uniform() < 0.3;
+            assert_eq!(s.draw_training_row(&mut g, 100, &c), (want_i, want_t, want_drop), "{objective:?}");
+        }
     }
+}
+
+/// `--balance-modes` with the conditional objective: the rows that keep their label are drawn
+/// mode-balanced (every label trains alike), the rows whose label is dropped are drawn from the
+/// data as it is (the unconditional branch keeps the data's mixture), the drop rate is the
+/// label dropout; the run is reproducible, trains other weights than the unbalanced one and
+/// stores the flag.
+#[test]
+fn balanced_conditional_training_keeps_the_data_mixture_for_the_null_label() {
+    use dmc::rng::PhiloxStream;
+    // a skewed data set: modes 0, 1, 3 in 70 / 25 / 5 %, mode 2 absent
+    let labels: Vec<u32> =
+        (0..1000).map(|i| [0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 3][i % 20]).collect();
+    let data_freq = [0.70, 0.25, 0.0, 0.05];
+    let (arch, sched, _, data) = setup();
+    let p = 0.2;
+    let mut cfg = weighted_config(4, Prediction::X0, 0.0, false);
+    (cfg.objective, cfg.label_dropout, cfg.balance_modes) = (Objective::Conditional, p, true);
+    let s = RowSampler::new(&labels, true);
+    let draws = 60_000usize;
+    let (mut kept, mut dropped) = ([0usize; 4], [0usize; 4]);
+    for step in 0..(draws / 100) as u32 {
+        let mut g = PhiloxStream::new(17, step);
+        for _ in 0..100 {
+            let (i, t, drop) = s.draw_training_row(&mut g, 100, &cfg);
+            assert!((1..=100).contains(&t));
+            let l = labels[i] as usize;
+            if drop {
+                dropped[l] += 1;
+            } else {
+                kept[l] += 1;
+            }
+        }
+    }
+    let n_drop: usize = dropped.iter().sum();
+    let n_kept = draws - n_drop;
+    // binomial standard errors; 5 of them as the tolerance
+    let within = |count: usize, n: usize, want: f64, what: &str| {
+        let f = count as f64 / n as f64;
+        let se = (want * (1.0 - want) / n as f64).sqrt();
+        assert!((f - want).abs() <= 5.0 * se + 1e-12, "{what}: {f} against {want} (se {se})");
+    };
+    within(n_drop, draws, p, "the drop rate");
+    for l in 0..4 {
+        // label-kept rows: uniform over the three modes present
+        within(kept[l], n_kept, if l == 2 { 0.0 } else { 1.0 / 3.0 }, &format!("kept rows of mode {l}"));
+        // label-dropped rows: the data's frequencies
+        within(dropped[l], n_drop, data_freq[l], &format!("dropped rows of mode {l}"));
+    }
+    // a training run: reproducible, other weights than unbalanced, the flag stored
+    let ArchConfig::Mlp(mut c) = arch else { unreachable!() };
+    c.labels = Some(4);
+    let arch = ArchConfig::Mlp(c);
+    let prior = Prior::standard(4, 2);
+    let run = |c: &TrainConfig| {
+        let mut net = Denoiser::<f32>::new(&arch, &init_weights(&arch, 2)).unwrap();
+        train(&mut net, &sched, &prior, &data, c, None, None, &mut |_, _| {}).unwrap().params
+    };
+    let bal = run(&cfg);
+    assert_eq!(bal, run(&cfg), "not reproducible");
+    assert_ne!(bal, run(&TrainConfig { balance_modes: false, ..cfg.clone() }));
+    assert_eq!(serde_json::to_value(&cfg).unwrap()["balance_modes"], serde_json::json!(true));
 }
 
 /// `--input-perturbation` (Ning et al. 2023): the network's input carries `eps + gamma xi`, its

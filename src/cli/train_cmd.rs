@@ -84,8 +84,9 @@ pub struct Args {
     #[arg(long)]
     x0_weighting: bool,
     /// Draw each batch row's mode uniformly, then a row of that mode, so that rare modes train
-    /// as often as frequent ones (coupled objective only); `--balance-modes false` draws rows
-    /// uniformly [default: the recipe's for the coupled objective, else off].
+    /// as often as frequent ones (coupled objective; conditional: the label-kept rows only, the
+    /// label-dropped ones keep the data's mixture; refused for unimodal); `--balance-modes
+    /// false` draws rows uniformly [default: the recipe's for the coupled objective, else off].
     #[arg(long, value_name = "BOOL", num_args = 0..=1, default_missing_value = "true")]
     balance_modes: Option<bool>,
     /// Input perturbation (Ning et al. 2023): each row's network input carries the noise

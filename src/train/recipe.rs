@@ -29,15 +29,16 @@ pub struct Recipe {
     /// Weight of the task's state loss (`--state-loss`) for an `x0` network; see
     /// [`Recipe::state_loss_for`].
     pub state_loss: f64,
-    /// Draw every mode alike in a batch (`--balance-modes`); coupled objective only, see
-    /// [`Recipe::balance_modes_for`].
+    /// Draw every mode alike in a batch (`--balance-modes`); by default for the coupled
+    /// objective only, see [`Recipe::balance_modes_for`].
     pub balance_modes: bool,
 }
 
 impl Recipe {
     /// Whether a run of `objective` balances the modes by default: the recipe's choice for the
-    /// coupled objective, never for the others (which refuse it: they learn the data's mode
-    /// frequencies).
+    /// coupled objective, never for the others (unimodal refuses it; a conditional model takes
+    /// it when asked, `--balance-modes`, so the stored baselines keep the draw they were
+    /// trained with).
     pub fn balance_modes_for(&self, objective: super::Objective) -> bool {
         self.balance_modes && objective == super::Objective::Coupled
     }

@@ -73,10 +73,13 @@ pub struct TrainConfig {
     pub x0_weighting: bool,
     /// Draw each batch row's mode uniformly among the data's modes, then a row of that mode
     /// (`dmc train --balance-modes`), instead of a row uniformly: a rare mode is then trained
-    /// as often as a frequent one. Coupled objective only (the network's estimate where prior
-    /// components overlap then weighs the modes alike instead of by frequency; a unimodal or
-    /// conditional model would learn the wrong mode frequencies). false (the default, left out
-    /// of the stored configuration) draws rows uniformly.
+    /// as often as a frequent one (the coupled network's estimate where prior components
+    /// overlap then weighs the modes alike instead of by frequency). For the conditional
+    /// objective only the rows that keep their label are drawn so; the rows whose label is
+    /// dropped are drawn uniformly, so the null label's branch keeps the data's mixture
+    /// ([`RowSampler::draw_training_row`]). Refused for the unimodal objective (its samples
+    /// would follow uniform mode frequencies instead of the data's). false (the default, left
+    /// out of the stored configuration) draws rows uniformly.
     #[serde(default, skip_serializing_if = "is_false")]
     pub balance_modes: bool,
     /// Input perturbation GAMMA (Ning et al. 2023, `dmc train --input-perturbation`): each row's
@@ -129,6 +132,30 @@ impl RowSampler {
         } else {
             let rows = &self.by_mode[g.index(self.by_mode.len())];
             rows[g.index(rows.len())]
+        }
+    }
+
+    /// What the trainer draws for one batch row of a run of `cfg` from `g`: the row, its
+    /// diffusion step in `1..=t_max` and whether its label is dropped (the conditional
+    /// objective's null label, probability `cfg.label_dropout`). Without `balance_modes`, and
+    /// for the coupled objective, that is the row ([`RowSampler::draw`]), the step, then one
+    /// uniform for the drop, as it always was. A balanced conditional run decides the drop
+    /// first: a dropped row is then drawn uniformly over all rows (the unconditional branch
+    /// learns the data's mixture), a kept row by mode (every label trains alike).
+    pub fn draw_training_row(
+        &self,
+        g: &mut PhiloxStream,
+        t_max: usize,
+        cfg: &TrainConfig,
+    ) -> (usize, usize, bool) {
+        if cfg.objective == Objective::Conditional && !self.by_mode.is_empty() {
+            let drop = g.uniform() < cfg.label_dropout;
+            let i = if drop { g.index(self.rows) } else { self.draw(g) };
+            (i, 1 + g.index(t_max), drop)
+        } else {
+            let i = self.draw(g);
+            let t = 1 + g.index(t_max);
+            (i, t, g.uniform() < cfg.label_dropout)
         }
     }
 }
@@ -380,9 +407,9 @@ pub fn train_with(
             "--x0-weighting with --prediction eps weighs a row by sigma^2 / snr_t, {top:.3e} sigma^2 at t = T; use it with v"
         )));
     }
-    if cfg.balance_modes && cfg.objective != Objective::Coupled {
+    if cfg.balance_modes && cfg.objective == Objective::Unimodal {
         return Err(Error::invalid(
-            "--balance-modes applies to --objective coupled: a unimodal or conditional model would learn \
+            "--balance-modes applies to --objective coupled or conditional: a unimodal model would learn \
              uniform mode frequencies instead of the data's",
         ));
     }
@@ -464,10 +491,8 @@ pub fn train_with(
         let mut g = PhiloxStream::new(cfg.seed ^ TRAIN_KEY, s as u32);
         let mut g_in = PhiloxStream::new(cfg.seed ^ PERTURB_KEY, s as u32);
         for r in 0..b {
-            let i = row_sampler.draw(&mut g);
-            let t = 1 + g.index(t_max);
+            let (i, t, drop) = row_sampler.draw_training_row(&mut g, t_max, cfg);
             let l = data.labels[i] as usize;
-            let drop = g.uniform() < cfg.label_dropout;
             for e in eps.iter_mut() {
                 *e = g.normal() as f32;
             }
