@@ -1,5 +1,7 @@
 //! Special functions for the prior's rules and report (SPEC §1.5): the normal CDF and quantile,
-//! the regularised incomplete gamma function and the chi-square quantile (exact and Wilson–Hilferty).
+//! the regularised incomplete gamma function and the chi-square quantile (exact and Wilson–Hilferty);
+//! and for `dmc bench`'s seed intervals: the regularised incomplete beta function, Student's t
+//! CDF and quantile, and the t interval of a sample's mean.
 
 /// Standard normal CDF `Phi(x)`.
 pub fn normal_cdf(x: f64) -> f64 {
@@ -155,6 +157,128 @@ pub fn chi2_quantile_wh(k: usize, c: f64) -> f64 {
     (kf * (1.0 - h + z * h.sqrt()).powi(3)).max(0.0)
 }
 
+/// The regularised incomplete beta function `I_x(a, b)`, a, b > 0, x in [0, 1]: the continued
+/// fraction of Numerical Recipes (modified Lentz), on the side of `x` where it converges fast.
+pub fn beta_inc(a: f64, b: f64, x: f64) -> f64 {
+    if x <= 0.0 {
+        return 0.0;
+    }
+    if x >= 1.0 {
+        return 1.0;
+    }
+    let ln_front = libm::lgamma(a + b) - libm::lgamma(a) - libm::lgamma(b) + a * x.ln() + b * (1.0 - x).ln();
+    if x < (a + 1.0) / (a + b + 2.0) {
+        ln_front.exp() * beta_fraction(a, b, x) / a
+    } else {
+        1.0 - ln_front.exp() * beta_fraction(b, a, 1.0 - x) / b
+    }
+}
+
+/// The continued fraction of [`beta_inc`].
+fn beta_fraction(a: f64, b: f64, x: f64) -> f64 {
+    let tiny = 1e-300;
+    let (qab, qap, qam) = (a + b, a + 1.0, a - 1.0);
+    let mut c = 1.0;
+    let mut d = 1.0 - qab * x / qap;
+    if d.abs() < tiny {
+        d = tiny;
+    }
+    d = 1.0 / d;
+    let mut h = d;
+    for m in 1..10_000 {
+        let m = m as f64;
+        let m2 = 2.0 * m;
+        let even = m * (b - m) * x / ((qam + m2) * (a + m2));
+        let odd = -(a + m) * (qab + m) * x / ((a + m2) * (qap + m2));
+        for (j, aa) in [even, odd].into_iter().enumerate() {
+            d = 1.0 + aa * d;
+            if d.abs() < tiny {
+                d = tiny;
+            }
+            c = 1.0 + aa / c;
+            if c.abs() < tiny {
+                c = tiny;
+            }
+            d = 1.0 / d;
+            h *= d * c;
+            if j == 1 && (d * c - 1.0).abs() < 1e-16 {
+                return h;
+            }
+        }
+    }
+    h
+}
+
+/// Student's t CDF with `nu` > 0 degrees of freedom:
+/// `1 - I_{nu / (nu + t^2)}(nu / 2, 1 / 2) / 2` for t >= 0, by symmetry below.
+pub fn student_t_cdf(nu: f64, t: f64) -> f64 {
+    if t.is_nan() {
+        return f64::NAN;
+    }
+    let tail = 0.5 * beta_inc(nu / 2.0, 0.5, nu / (nu + t * t));
+    if t >= 0.0 {
+        1.0 - tail
+    } else {
+        tail
+    }
+}
+
+/// Student's t quantile `t_{p, nu}`, p in (0, 1), nu > 0: the CDF inverted by bisection on a
+/// doubling bracket (to the last bits; the CDF is monotone, so this cannot miss).
+pub fn student_t_quantile(nu: f64, p: f64) -> f64 {
+    assert!(p > 0.0 && p < 1.0 && nu > 0.0, "the t quantile needs p in (0,1) and nu > 0");
+    if p < 0.5 {
+        return -student_t_quantile(nu, 1.0 - p);
+    }
+    if p == 0.5 {
+        return 0.0;
+    }
+    let mut hi = 1.0;
+    while student_t_cdf(nu, hi) < p {
+        hi *= 2.0;
+        if !hi.is_finite() {
+            return f64::INFINITY;
+        }
+    }
+    let mut lo = 0.0;
+    for _ in 0..200 {
+        let mid = 0.5 * (lo + hi);
+        if mid <= lo || mid >= hi {
+            break;
+        }
+        if student_t_cdf(nu, mid) < p {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    0.5 * (lo + hi)
+}
+
+/// A sample's mean with its two-sided 95% t interval: `half_width` is
+/// `t_{0.975, n-1} s / sqrt(n)` (s the sample standard deviation), `None` for one value.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MeanInterval {
+    pub mean: f64,
+    pub half_width: Option<f64>,
+    pub n: usize,
+}
+
+/// The mean and 95% t interval of `values` (empty: `None`).
+pub fn t_interval(values: &[f64]) -> Option<MeanInterval> {
+    let n = values.len();
+    if n == 0 {
+        return None;
+    }
+    let mean = values.iter().sum::<f64>() / n as f64;
+    if n == 1 {
+        return Some(MeanInterval { mean, half_width: None, n });
+    }
+    let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
+    let t = student_t_quantile((n - 1) as f64, 0.975);
+    Some(MeanInterval { mean, half_width: Some(t * (var / n as f64).sqrt()), n })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -186,5 +310,51 @@ mod tests {
         for p in [1e-10, 0.01, 0.3, 0.5, 0.975, 1.0 - 1e-9] {
             assert!((normal_cdf(normal_quantile(p)) - p).abs() < 1e-11 * p.clamp(1e-3, 1.0) + 1e-15);
         }
+    }
+
+    #[test]
+    fn incomplete_beta_and_t_known_values() {
+        // I_0.4(2, 3) = P(Binomial(4, 0.4) >= 2) = 0.5248
+        assert!((beta_inc(2.0, 3.0, 0.4) - 0.5248).abs() < 1e-13);
+        assert!((beta_inc(1.0, 1.0, 0.3) - 0.3).abs() < 1e-14);
+        assert!((beta_inc(0.5, 0.5, 0.5) - 0.5).abs() < 1e-13);
+        // Cauchy (nu = 1): F(t) = 1/2 + atan(t) / pi
+        for t in [-3.0f64, -0.2, 0.7, 12.0] {
+            assert!((student_t_cdf(1.0, t) - (0.5 + t.atan() / std::f64::consts::PI)).abs() < 1e-13, "{t}");
+        }
+        for (nu, want) in [
+            (1.0, 12.706204736174707),
+            (2.0, 4.302652729749464),
+            (3.0, 3.182446305284263),
+            (9.0, 2.262157162798205),
+            (30.0, 2.042272456301238),
+        ] {
+            let q = student_t_quantile(nu, 0.975);
+            assert!((q - want).abs() < 1e-9, "t_(0.975, {nu}) = {q}, want {want}");
+        }
+        // nu = 2 in closed form: t = (2p - 1) sqrt(2 / (4 p (1 - p)))
+        for p in [0.6f64, 0.9, 0.995] {
+            let want = (2.0 * p - 1.0) * (2.0 / (4.0 * p * (1.0 - p))).sqrt();
+            assert!((student_t_quantile(2.0, p) - want).abs() < 1e-10, "{p}");
+        }
+        assert!((student_t_quantile(5.0, 0.025) + student_t_quantile(5.0, 0.975)).abs() < 1e-14);
+        // large nu tends to the normal quantile
+        assert!((student_t_quantile(1e7, 0.975) - 1.959963984540054).abs() < 1e-6);
+    }
+
+    #[test]
+    fn t_interval_known_answers() {
+        assert_eq!(t_interval(&[]), None);
+        assert_eq!(t_interval(&[0.3]), Some(MeanInterval { mean: 0.3, half_width: None, n: 1 }));
+        let c = t_interval(&[0.25; 4]).unwrap();
+        assert_eq!((c.mean, c.half_width), (0.25, Some(0.0)));
+        // two values 1 and 3: mean 2, s = sqrt(2), half width 12.7062 * sqrt(2) / sqrt(2)
+        let two = t_interval(&[1.0, 3.0]).unwrap();
+        assert_eq!(two.mean, 2.0);
+        assert!((two.half_width.unwrap() - 12.706204736174707).abs() < 1e-9);
+        // 1, 2, 6: mean 3, s^2 = (4 + 1 + 9) / 2 = 7, half width 4.302653 sqrt(7 / 3)
+        let three = t_interval(&[1.0, 2.0, 6.0]).unwrap();
+        assert_eq!((three.mean, three.n), (3.0, 3));
+        assert!((three.half_width.unwrap() - 4.302652729749464 * (7.0f64 / 3.0).sqrt()).abs() < 1e-9);
     }
 }
