@@ -3,9 +3,12 @@
 //! own network counters, so modal coupling, classifier guidance and classifier-free guidance
 //! compare on one engine and one seed stream.
 
+pub mod seeds;
+
 use std::fmt::Write;
 
 use serde::Deserialize;
+use serde_json::{json, Value};
 
 use crate::process::SamplerKind;
 use crate::sampler::{Method, Summary};
@@ -26,6 +29,9 @@ pub struct BenchLine {
     pub model: String,
     /// The one mode sampled (`--only-mode`), by name.
     pub only_mode: Option<String>,
+    /// Its training and sampling seeds and its other sampling options ([`seeds::RunId`]):
+    /// lines that differ only in the seeds are one configuration, one row of the table.
+    pub run: seeds::RunId,
 }
 
 impl BenchLine {
@@ -75,7 +81,9 @@ impl BenchLine {
             network_evaluations: Rows,
             seconds: f64,
         }
-        let l: Line = serde_json::from_str(line)?;
+        let raw: Value = serde_json::from_str(line)?;
+        let run = seeds::RunId::new(&raw["options"], raw.get("training_seed").and_then(Value::as_u64));
+        let l: Line = serde_json::from_value(raw)?;
         let guided = matches!(l.options.method, Method::Cg | Method::Cfg);
         let n = l.metrics.samples as u64;
         let summary = Summary {
@@ -99,6 +107,7 @@ impl BenchLine {
             summary,
             model: model_stem(&l.model),
             only_mode,
+            run,
         })
     }
 }
@@ -138,11 +147,17 @@ fn num(v: f64) -> String {
     if !v.is_finite() {
         return "-".into();
     }
-    let a = v.abs();
-    if v.fract() == 0.0 && a < 1e9 {
+    if v.fract() == 0.0 && v.abs() < 1e9 {
         return format!("{v:.0}");
     }
-    let digits = if a >= 1000.0 {
+    let digits = num_digits(v);
+    format!("{v:.digits$}")
+}
+
+/// The decimals [`num`] gives a non-integral value of this size.
+fn num_digits(v: f64) -> usize {
+    let a = v.abs();
+    if a >= 1000.0 {
         0
     } else if a >= 100.0 {
         1
@@ -150,13 +165,131 @@ fn num(v: f64) -> String {
         2
     } else {
         3
-    };
-    format!("{v:.digits$}")
+    }
 }
 
 /// Rates (in [0, 1]) print as percentages.
 fn is_rate(key: &str) -> bool {
     key.ends_with("_rate") || key == "wall_cross" || key == "success"
+}
+
+/// How a metric column prints.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Fmt {
+    /// Three decimals (`0.412`).
+    Fixed,
+    /// A rate in [0, 1] as a percentage (`39.2%`).
+    Pct,
+    /// About four significant digits ([`num`]).
+    Num,
+}
+
+impl Fmt {
+    /// One value; `None` prints as `-`, NaN as itself.
+    fn value(self, v: Option<f64>) -> String {
+        match (self, v) {
+            (_, None) => "-".into(),
+            (_, Some(v)) if v.is_nan() => "NaN".into(),
+            (Fmt::Fixed, Some(v)) => format!("{v:.3}"),
+            (Fmt::Pct, Some(v)) => format!("{:.1}%", 100.0 * v),
+            (Fmt::Num, Some(v)) => num(v),
+        }
+    }
+
+    /// A half-width, in the value's unit (a rate's in percentage points) and to the decimals
+    /// of its mean.
+    fn half(self, h: f64, mean: f64) -> String {
+        match self {
+            Fmt::Fixed => format!("{h:.3}"),
+            Fmt::Pct => format!("{:.1}", 100.0 * h),
+            Fmt::Num => {
+                let digits = num_digits(mean);
+                format!("{h:.digits$}")
+            }
+        }
+    }
+
+    /// A mean with its interval (`0.412 ± 0.031`, `39.2% ± 1.3`), or the value alone.
+    fn with_interval(self, mean: f64, half: Option<f64>) -> String {
+        match half {
+            Some(h) if mean.is_finite() => format!("{} ± {}", self.value(Some(mean)), self.half(h, mean)),
+            _ => self.value(Some(mean)),
+        }
+    }
+}
+
+/// A metric column: its header, its name in `--json` and [`metric_of`], how it prints, and the
+/// value of a line's metrics.
+struct Column {
+    head: String,
+    name: String,
+    fmt: Fmt,
+    get: Box<dyn Fn(&Metrics) -> Option<f64>>,
+}
+
+/// The metric columns of a table of `all` (the lines' metrics and the data reference's):
+/// accuracy, then the spurious rate, energy distance, precision and recall, toy2d's covariance
+/// ratios, the pooled precision and recall, and every task metric in key order, each where some
+/// line has it.
+fn metric_columns(all: &[&Metrics]) -> Vec<Column> {
+    let col = |head: &str, name: &str, fmt, get: Box<dyn Fn(&Metrics) -> Option<f64>>| Column {
+        head: head.into(),
+        name: name.into(),
+        fmt,
+        get,
+    };
+    let mut cols = vec![col("accuracy", "accuracy", Fmt::Fixed, Box::new(|m| Some(m.accuracy)))];
+    if all.iter().any(|m| m.spurious_rate.is_some()) {
+        cols.push(col("spurious", "spurious", Fmt::Pct, Box::new(|m| m.spurious_rate)));
+    }
+    if all.iter().any(|m| m.energy_distance.is_some()) {
+        cols.push(col("energy", "energy", Fmt::Num, Box::new(|m| m.energy_distance)));
+    }
+    if all.iter().any(|m| m.precision.is_some() || m.recall.is_some()) {
+        cols.push(col("precision", "precision", Fmt::Fixed, Box::new(|m| m.precision)));
+        cols.push(col("recall", "recall", Fmt::Fixed, Box::new(|m| m.recall)));
+    }
+    if all.iter().any(|m| m.cov_ratio.is_some()) {
+        for i in 0..2 {
+            let get = move |m: &Metrics| m.cov_ratio.as_ref().and_then(|v| v.get(i).copied());
+            cols.push(col(
+                &format!("cov ratio {}", i + 1),
+                &format!("cov_ratio_{}", i + 1),
+                Fmt::Fixed,
+                Box::new(get),
+            ));
+        }
+    }
+    if all.iter().any(|m| m.recall_all.is_some()) {
+        cols.push(col("precision (all)", "precision_all", Fmt::Fixed, Box::new(|m| m.precision_all)));
+        cols.push(col("recall (all)", "recall_all", Fmt::Fixed, Box::new(|m| m.recall_all)));
+    }
+    let mut extra: Vec<&String> = all.iter().flat_map(|m| m.extra.keys()).collect();
+    extra.sort();
+    extra.dedup();
+    for k in extra {
+        let key = k.clone();
+        let fmt = if is_rate(k) { Fmt::Pct } else { Fmt::Num };
+        cols.push(col(k, k, fmt, Box::new(move |m| m.extra.get(&key).copied())));
+    }
+    cols
+}
+
+/// A configuration's cell of column `c`: its one line's value, or the mean ± the interval of
+/// [`seeds::seed_stat`] over its lines.
+fn group_cell(c: &Column, group: &[&BenchLine]) -> String {
+    if let [l] = group {
+        return c.fmt.value((c.get)(&l.metrics));
+    }
+    match seeds::seed_stat(group, |l| (c.get)(&l.metrics)) {
+        None => "-".into(),
+        Some(st) => c.fmt.with_interval(st.mean, st.half_width),
+    }
+}
+
+/// The mean of `f` over a configuration's lines.
+fn group_mean(group: &[&BenchLine], f: impl Fn(&BenchLine) -> f64) -> f64 {
+    group.iter().map(|l| f(l)).sum::<f64>() / group.len().max(1) as f64
 }
 
 /// A GitHub-flavoured Markdown table of `lines`: method, scale, accuracy, the spurious rate and
@@ -167,17 +300,18 @@ fn is_rate(key: &str) -> bool {
 /// line has are left out. When a line carries the data reference ([`Metrics::reference`]; the
 /// lines of one bench share the held-out data, so the first one's stands for all), a last
 /// `data (held-out)` row shows the data's own numbers in the same columns: the target.
+///
+/// Lines of one configuration ([`seeds::configurations`]: they differ only in their training
+/// and sampling seeds) are one row: each metric the mean ± its 95% t interval
+/// ([`seeds::seed_stat`]), the costs their means, a `seeds` column (training × sampling seeds)
+/// and a note under the table saying what the interval is over. A table whose configurations
+/// are one line each is as it always was.
 pub fn markdown_table(lines: &[BenchLine]) -> String {
+    let groups = seeds::configurations(lines);
+    let replicated = groups.iter().any(|g| g.len() > 1);
     let reference = lines.iter().find_map(|l| l.metrics.reference.as_deref());
     let all: Vec<&Metrics> = lines.iter().map(|l| &l.metrics).chain(reference).collect();
-    let spurious = all.iter().any(|m| m.spurious_rate.is_some());
-    let energy = all.iter().any(|m| m.energy_distance.is_some());
-    let fidelity = all.iter().any(|m| m.precision.is_some() || m.recall.is_some());
-    let cov = all.iter().any(|m| m.cov_ratio.is_some());
-    let pooled = all.iter().any(|m| m.recall_all.is_some());
-    let mut extra: Vec<&String> = all.iter().flat_map(|m| m.extra.keys()).collect();
-    extra.sort();
-    extra.dedup();
+    let cols = metric_columns(&all);
     // sampler and steps columns when the lines do not all share them (a `--samplers` sweep)
     let solver = lines.windows(2).any(|w| (w[0].sampler, w[0].steps) != (w[1].sampler, w[1].steps));
     // a model column when two lines of one method come from different models (a prior ablation)
@@ -194,60 +328,16 @@ pub fn markdown_table(lines: &[BenchLine]) -> String {
     if solver {
         head.extend(["sampler".into(), "steps".into()]);
     }
-    head.push("accuracy".into());
-    if spurious {
-        head.push("spurious".into());
+    if replicated {
+        head.push("seeds".into());
     }
-    if energy {
-        head.push("energy".into());
-    }
-    if fidelity {
-        head.extend(["precision".into(), "recall".into()]);
-    }
-    if cov {
-        head.extend(["cov ratio 1".into(), "cov ratio 2".into()]);
-    }
-    if pooled {
-        head.extend(["precision (all)".into(), "recall (all)".into()]);
-    }
-    head.extend(extra.iter().map(|k| k.to_string()));
+    head.extend(cols.iter().map(|c| c.head.clone()));
     head.extend(["forward rows / traj".into(), "backward rows / traj".into(), "ms / traj".into()]);
     let mut s = String::new();
     let _ = writeln!(s, "| {} |", head.join(" | "));
     let _ = writeln!(s, "|{}", "---|".repeat(head.len()));
-    let metric_cells = |m: &Metrics| {
-        let pct = |v: Option<f64>| match v {
-            Some(v) if v.is_nan() => "NaN".to_string(),
-            Some(v) => format!("{:.1}%", 100.0 * v),
-            None => "-".to_string(),
-        };
-        let fixed = |v: Option<f64>| {
-            v.map_or("-".to_string(), |v| if v.is_nan() { "NaN".into() } else { format!("{v:.3}") })
-        };
-        let mut cells = vec![format!("{:.3}", m.accuracy)];
-        if spurious {
-            cells.push(pct(m.spurious_rate));
-        }
-        if energy {
-            cells.push(m.energy_distance.map_or("-".into(), num));
-        }
-        if fidelity {
-            cells.extend([fixed(m.precision), fixed(m.recall)]);
-        }
-        if cov {
-            let c = |i: usize| fixed(m.cov_ratio.as_ref().and_then(|v| v.get(i).copied()));
-            cells.extend([c(0), c(1)]);
-        }
-        if pooled {
-            cells.extend([fixed(m.precision_all), fixed(m.recall_all)]);
-        }
-        for k in &extra {
-            let v = m.extra.get(*k).copied();
-            cells.push(if is_rate(k) { pct(v) } else { v.map_or("-".into(), num) });
-        }
-        cells
-    };
-    for l in lines {
+    for g in &groups {
+        let l = g[0];
         let mut cells = vec![method_name(l.method)];
         if by_model {
             cells.push(l.model.clone());
@@ -260,21 +350,26 @@ pub fn markdown_table(lines: &[BenchLine]) -> String {
             cells.push(l.sampler.map_or("-".into(), sampler_name));
             cells.push(l.steps.map_or("all".into(), |s| s.to_string()));
         }
-        cells.extend(metric_cells(&l.metrics));
-        cells.push(num(l.forward_per_trajectory()));
-        cells.push(num(l.backward_per_trajectory()));
-        cells.push(format!("{:.2}", l.ms_per_trajectory()));
+        if replicated {
+            let (r, k) = (seeds::training_seeds(g).len(), seeds::sampling_seeds(g).len());
+            cells.push(format!("{r} × {k}"));
+        }
+        cells.extend(cols.iter().map(|c| group_cell(c, g)));
+        cells.push(num(group_mean(g, BenchLine::forward_per_trajectory)));
+        cells.push(num(group_mean(g, BenchLine::backward_per_trajectory)));
+        cells.push(format!("{:.2}", group_mean(g, BenchLine::ms_per_trajectory)));
         let _ = writeln!(s, "| {} |", cells.join(" | "));
     }
     if let Some(r) = reference {
         let mut cells = vec!["data (held-out)".to_string(), "-".into()];
-        cells.extend(std::iter::repeat_n("-".to_string(), by_model as usize + by_mode as usize));
-        if solver {
-            cells.extend(["-".into(), "-".into()]);
-        }
-        cells.extend(metric_cells(r));
+        let blanks = by_model as usize + by_mode as usize + 2 * solver as usize + replicated as usize;
+        cells.extend(std::iter::repeat_n("-".to_string(), blanks));
+        cells.extend(cols.iter().map(|c| c.fmt.value((c.get)(r))));
         cells.extend(["-".into(), "-".into(), "-".into()]);
         let _ = writeln!(s, "| {} |", cells.join(" | "));
+    }
+    if replicated {
+        let _ = writeln!(s, "\n{}", seeds_note(&groups));
     }
     if let Some((a, b, c)) = time_ratio(lines) {
         let _ = writeln!(
@@ -288,8 +383,171 @@ pub fn markdown_table(lines: &[BenchLine]) -> String {
     s
 }
 
+/// The note under a table with replicated configurations: what `±` is over.
+fn seeds_note(groups: &[Vec<&BenchLine>]) -> String {
+    let counts = |f: fn(&[&BenchLine]) -> usize| {
+        let mut v: Vec<usize> = groups.iter().map(|g| f(g)).collect();
+        v.sort();
+        v.dedup();
+        v.iter().map(|n| n.to_string()).collect::<Vec<_>>().join(" or ")
+    };
+    let r = counts(|g| seeds::training_seeds(g).len());
+    let k = counts(|g| seeds::sampling_seeds(g).len());
+    format!(
+        "mean ± the 95% Student t interval (t_0.975 with n - 1 degrees of freedom, s / sqrt(n)) over each row's \
+         {r} training seed(s) (seeds: training × sampling seeds; {k} sampling seed(s)), each training seed's \
+         lines averaged first; a row of one training seed: over its sampling seeds. The lines carry no \
+         per-scene values, so the sampling part is a t interval over sampling seeds, not a bootstrap over \
+         scenes (`--json`: sampling_half_width)."
+    )
+}
+
+/// `dmc bench --from FILE --json`: one JSON object per configuration (table row): its
+/// identity, its lines' seeds, and per metric `mean`, `half_width` (`null` without an interval),
+/// `n` (the values the interval is over), `interval` (`training seeds`, `sampling seeds` or
+/// `null`), `sampling_half_width` and `sampling_dof`; the mean costs per trajectory.
+pub fn configuration_json(lines: &[BenchLine]) -> Vec<Value> {
+    let reference = lines.iter().find_map(|l| l.metrics.reference.as_deref());
+    let all: Vec<&Metrics> = lines.iter().map(|l| &l.metrics).chain(reference).collect();
+    let cols = metric_columns(&all);
+    seeds::configurations(lines)
+        .iter()
+        .map(|g| {
+            let l = g[0];
+            let mut metrics = serde_json::Map::new();
+            for c in &cols {
+                if let Some(st) = seeds::seed_stat(g, |l| (c.get)(&l.metrics)) {
+                    let f = |v: f64| if v.is_finite() { json!(v) } else { Value::Null };
+                    metrics.insert(
+                        c.name.clone(),
+                        json!({
+                            "mean": f(st.mean),
+                            "half_width": st.half_width.map(f),
+                            "n": st.n,
+                            "interval": st.over.map(seeds::Over::name),
+                            "sampling_half_width": st.sampling_half_width.map(f),
+                            "sampling_dof": st.sampling_dof,
+                        }),
+                    );
+                }
+            }
+            json!({
+                "configuration": {
+                    "method": method_name(l.method),
+                    "model": l.model,
+                    "scale": l.scale,
+                    "sampler": l.sampler.map(sampler_name),
+                    "steps": l.steps,
+                    "only_mode": l.only_mode,
+                },
+                "lines": g.len(),
+                "training_seeds": seeds::training_seeds(g),
+                "sampling_seeds": seeds::sampling_seeds(g),
+                "metrics": metrics,
+                "cost": {
+                    "forward_rows_per_trajectory": group_mean(g, BenchLine::forward_per_trajectory),
+                    "backward_rows_per_trajectory": group_mean(g, BenchLine::backward_per_trajectory),
+                    "ms_per_trajectory": group_mean(g, BenchLine::ms_per_trajectory),
+                },
+            })
+        })
+        .collect()
+}
+
+/// How a matched metric prints: as its table column does.
+fn metric_fmt(name: &str) -> Fmt {
+    match name {
+        "spurious" => Fmt::Pct,
+        "energy" => Fmt::Num,
+        "accuracy" | "precision" | "recall" | "precision_all" | "recall_all" | "cov_ratio_1"
+        | "cov_ratio_2" => Fmt::Fixed,
+        k if is_rate(k) => Fmt::Pct,
+        _ => Fmt::Num,
+    }
+}
+
+/// The matched-control table ([`seeds::matched_control`]): one row per (coupled model,
+/// baseline, metric) with the coupled accuracy matched, the bracketing scales, the baseline's
+/// interpolated value, the coupled value and coupled - baseline (± its t interval over the paired
+/// training seeds; none with one seed), or why the row could not be matched.
+pub fn matched_table(rows: &[seeds::Matched]) -> String {
+    let mut s = String::from(
+        "matched control: each baseline sweep's metric linearly interpolated in its scale at the coupled \
+         model's accuracy, per training seed both have (± the 95% t interval of coupled - baseline over them)\n\n",
+    );
+    let _ = writeln!(
+        s,
+        "| coupled | baseline | metric | matched accuracy | between scales | baseline | coupled | coupled - baseline | seeds |"
+    );
+    let _ = writeln!(s, "|{}", "---|".repeat(9));
+    for (i, m) in rows.iter().enumerate() {
+        let same_failure = |a: &seeds::Matched, b: &seeds::Matched| {
+            (&a.coupled, a.baseline, &a.baseline_model) == (&b.coupled, b.baseline, &b.baseline_model)
+                && matches!((&a.outcome, &b.outcome), (Err(x), Err(y)) if x == y)
+        };
+        // a failure of the match itself (the accuracy, not the metric) is one row for all metrics
+        if i > 0 && same_failure(&rows[i - 1], m) {
+            continue;
+        }
+        let all = rows.get(i + 1).is_some_and(|n| same_failure(m, n));
+        let metric = if all { "(all)".to_string() } else { m.metric.clone() };
+        let base = format!("{} {}", method_name(m.baseline), m.baseline_model);
+        let fmt = metric_fmt(&m.metric);
+        let cells = match &m.outcome {
+            Ok(v) => {
+                let brackets = v
+                    .brackets
+                    .iter()
+                    .map(|(a, b)| if a == b { format!("{a}") } else { format!("{a}..{b}") })
+                    .collect::<Vec<_>>()
+                    .join(", ");
+                vec![
+                    format!("{:.3}", v.accuracy),
+                    brackets,
+                    fmt.value(Some(v.baseline)),
+                    fmt.value(Some(v.coupled)),
+                    fmt.with_interval(v.difference.mean, v.difference.half_width),
+                    v.seeds.len().to_string(),
+                ]
+            }
+            Err(e) => {
+                vec!["-".into(), "-".into(), "-".into(), "-".into(), format!("not matched: {e}"), "-".into()]
+            }
+        };
+        let _ = writeln!(s, "| {} | {base} | {metric} | {} |", m.coupled, cells.join(" | "));
+    }
+    s
+}
+
+/// The `--json` object of a matched-control row: `{"matched_control": {...}}` with the
+/// difference's `mean`, `half_width` (`null` with one seed) and `n`, or its `error`.
+pub fn matched_json(m: &seeds::Matched) -> Value {
+    let body = match &m.outcome {
+        Ok(v) => json!({
+            "accuracy": v.accuracy,
+            "brackets": v.brackets,
+            "baseline_value": v.baseline,
+            "coupled_value": v.coupled,
+            "difference": { "mean": v.difference.mean, "half_width": v.difference.half_width, "n": v.difference.n },
+            "training_seeds": v.seeds,
+        }),
+        Err(e) => json!({ "error": e }),
+    };
+    let mut o = json!({
+        "coupled": m.coupled,
+        "baseline": method_name(m.baseline),
+        "baseline_model": m.baseline_model,
+        "metric": m.metric,
+    });
+    if let (Some(o), Value::Object(b)) = (o.as_object_mut(), body) {
+        o.extend(b);
+    }
+    json!({ "matched_control": o })
+}
+
 /// The value of metric `name` of a line: `accuracy`, `precision`, `recall`, `energy`,
-/// `spurious` or a task-specific key (`offroad_rate`, `min_ade`, ...).
+/// `spurious`, `precision_all`, `recall_all`, `cov_ratio_1`, `cov_ratio_2` or a task-specific
+/// key (`offroad_rate`, `min_ade`, ...).
 pub fn metric_of(m: &Metrics, name: &str) -> Option<f64> {
     match name {
         "accuracy" => Some(m.accuracy),
@@ -297,6 +555,12 @@ pub fn metric_of(m: &Metrics, name: &str) -> Option<f64> {
         "recall" => m.recall,
         "energy" => m.energy_distance,
         "spurious" => m.spurious_rate,
+        "precision_all" => m.precision_all,
+        "recall_all" => m.recall_all,
+        "cov_ratio_1" | "cov_ratio_2" => {
+            let i = if name.ends_with('1') { 0 } else { 1 };
+            m.cov_ratio.as_ref().and_then(|v| v.get(i).copied())
+        }
         k => m.extra.get(k).copied(),
     }
 }

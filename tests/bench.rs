@@ -213,6 +213,7 @@ fn the_markdown_table_keeps_the_columns_some_line_has() {
             summary: summary(50, 0),
             model: "coupled".into(),
             only_mode: None,
+            run: Default::default(),
         },
         BenchLine {
             method: Method::Cg,
@@ -223,6 +224,7 @@ fn the_markdown_table_keeps_the_columns_some_line_has() {
             summary: summary(50, 50),
             model: "unimodal".into(),
             only_mode: None,
+            run: Default::default(),
         },
     ];
     let t = markdown_table(&lines);
@@ -438,4 +440,114 @@ fn the_tradeoff_figure_draws_every_method() {
     let (code, _, err) = dmc(&["bench", "--from", lines.to_str().unwrap(), "--plot-x", "accuracy"], p);
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("--plot"), "{err}");
+}
+
+/// Seeds and intervals: Table I's stored lines replicated over 3 training seeds (the lines'
+/// `training_seed`) and 2 sampling seeds (`options.seed`), the accuracy shifted by a known
+/// amount per seed, tabulate as one row per configuration with a `seeds` column, mean ± the t
+/// interval over the training seeds (t_0.975,2 = 4.302653) and a note saying so; `--json`
+/// carries mean, half-width and n; the matched control interpolates each sweep at the coupled
+/// accuracy and names the scales where it cannot; a bad --matched-metrics is a usage error.
+#[test]
+fn replicate_lines_aggregate_over_training_and_sampling_seeds() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let text = std::fs::read_to_string(root.join("docs/paper-table-1.jsonl")).unwrap();
+    let base: Vec<serde_json::Value> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let (train_shift, sample_shift) = ([0.0, 0.01, -0.02], [0.0, 0.004]);
+    let mut out = Vec::new();
+    for (r, a) in train_shift.iter().enumerate() {
+        for (s, b) in sample_shift.iter().enumerate() {
+            for l in &base {
+                let mut l = l.clone();
+                l["training_seed"] = serde_json::json!(r as u64 + 7);
+                l["options"]["seed"] = serde_json::json!(s as u64);
+                let acc = l["metrics"]["accuracy"].as_f64().unwrap() + a + b;
+                l["metrics"]["accuracy"] = serde_json::json!(acc);
+                out.push(l.to_string());
+            }
+        }
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path();
+    std::fs::write(p.join("seeds.jsonl"), out.join("\n")).unwrap();
+    let table = ok(&["bench", "--from", "seeds.jsonl"], p);
+    let rows: Vec<&str> = table.lines().filter(|l| l.starts_with("| ")).collect();
+    assert_eq!(rows.len(), 1 + 14 + 1, "one row per configuration:\n{table}");
+    assert!(rows[0].starts_with("| method | model | scale | seeds | accuracy |"), "{table}");
+    // the expected interval: per training seed the mean of its two sampling seeds, then t over 3
+    let acc0 = base[1]["metrics"]["accuracy"].as_f64().unwrap();
+    let per_seed: Vec<f64> = train_shift.iter().map(|a| acc0 + a + 0.002).collect();
+    let mean = per_seed.iter().sum::<f64>() / 3.0;
+    let sd = (per_seed.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / 2.0).sqrt();
+    let half = 4.302652729749464 * sd / 3f64.sqrt();
+    let d1 = rows.iter().find(|r| r.starts_with("| coupled | drive-d1 |")).unwrap();
+    assert!(d1.starts_with(&format!("| coupled | drive-d1 | - | 3 × 2 | {mean:.3} ± {half:.3} |")), "{d1}");
+    // a metric the seeds share exactly: zero width
+    assert!(d1.contains(" ± 0.0 |"), "{d1}");
+    assert!(
+        table.contains("over each row's 3 training seed(s)") && table.contains("not a bootstrap"),
+        "{table}"
+    );
+    assert!(rows[15].starts_with("| data (held-out) | - | - | - | 1.000 |"), "{table}");
+
+    let json = ok(&["bench", "--from", "seeds.jsonl", "--json"], p);
+    let conf: Vec<serde_json::Value> = json.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(conf.len(), 14);
+    let c = &conf[1];
+    assert_eq!(c["configuration"]["model"], "drive-d1");
+    assert_eq!((c["lines"].as_u64(), c["training_seeds"].as_array().unwrap().len()), (Some(6), 3));
+    let a = &c["metrics"]["accuracy"];
+    assert!((a["mean"].as_f64().unwrap() - mean).abs() < 1e-12, "{a}");
+    assert!((a["half_width"].as_f64().unwrap() - half).abs() < 1e-9, "{a}");
+    assert_eq!((a["n"].as_u64(), a["interval"].as_str()), (Some(3), Some("training seeds")));
+    // the sampling part: +-0.002 around each seed's mean, so s_p^2 = 6 * 0.002^2 / 3 over 3
+    // dof, for the mean of 6 lines
+    let sampling = 3.182446305284263 * 0.002f64 * 2f64.sqrt() / 6f64.sqrt();
+    assert!((a["sampling_half_width"].as_f64().unwrap() - sampling).abs() < 1e-9, "{a}");
+    assert_eq!(a["sampling_dof"], 3);
+
+    // the matched control: drive-d1 (accuracy ~0.787) lies between cg at 10 and 100
+    let m =
+        ok(&["bench", "--from", "seeds.jsonl", "--matched-control", "--matched-metrics", "offroad_rate"], p);
+    let matched: Vec<&str> = m.lines().skip_while(|l| !l.starts_with("matched control")).collect();
+    let d1 = matched.iter().find(|r| r.starts_with("| drive-d1 | cg drive-uni | offroad_rate |")).unwrap();
+    assert!(d1.contains("| 10..100 |") && d1.ends_with(" | 3 |"), "{d1}");
+    // the offroad rates are the seeds' alike, so the difference has no spread, and it is the
+    // interpolation of the stored sweep at each seed's accuracy
+    assert!(d1.contains(" ± 0.0 | 3 |"), "{d1}");
+    let em = matched.iter().find(|r| r.starts_with("| drive-em | cg drive-uni |")).unwrap();
+    assert!(
+        em.contains("not matched:") && em.contains("outside") && em.contains("scales 0, 1, 10, 100"),
+        "{em}"
+    );
+    let mj = ok(
+        &[
+            "bench",
+            "--from",
+            "seeds.jsonl",
+            "--json",
+            "--matched-control",
+            "--matched-metrics",
+            "offroad_rate",
+        ],
+        p,
+    );
+    let mj: Vec<serde_json::Value> = mj
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|v| v.get("matched_control").is_some())
+        .collect();
+    assert_eq!(mj.len(), 5 * 2, "one per (coupled model, baseline) for one metric");
+    let d1 = &mj[2]["matched_control"];
+    assert_eq!((d1["coupled"].as_str(), d1["baseline"].as_str()), (Some("drive-d1"), Some("cg")));
+    assert_eq!(d1["difference"]["n"], 3);
+    assert!(d1["difference"]["half_width"].as_f64().unwrap().abs() < 1e-12, "{d1}");
+    // and the file with matched-control lines still tabulates (they are skipped)
+    std::fs::write(p.join("with-matched.jsonl"), format!("{}\n{}\n", out.join("\n"), mj[0])).unwrap();
+    assert_eq!(ok(&["bench", "--from", "with-matched.jsonl"], p), table);
+    let (code, _, err) =
+        dmc(&["bench", "--from", "seeds.jsonl", "--matched-control", "--matched-metrics", "nope"], p);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("--matched-metrics") && err.contains("nope"), "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
 }

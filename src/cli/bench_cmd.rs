@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 
 use clap::Args as ClapArgs;
 use dmc::backend::Backend;
+use dmc::bench::seeds::RunId;
 use dmc::bench::{markdown_table, method_name, BenchLine};
 use dmc::eval::{check_options, evaluate, EvalOptions};
 use dmc::model::LoadedModel;
@@ -14,7 +15,7 @@ use dmc::sampler::Method;
 use dmc::task::Task;
 use dmc::{Error, Result};
 
-use dmc::options::eval::{report_json, task_for, EvalFlags};
+use dmc::options::eval::{report_json, task_for, training_seed, EvalFlags};
 use dmc::options::{load_model, parse_list, parse_window, EngineFlags};
 
 use super::sample_cmd::make_backend;
@@ -63,13 +64,27 @@ pub struct Args {
     sampling: EvalFlags,
     #[command(flatten)]
     engine: EngineFlags,
-    /// Print one `dmc eval --json` line per table line instead of the table.
+    /// Print one `dmc eval --json` line per table line instead of the table (with
+    /// --matched-control, one `{"matched_control": ...}` line per matched row after them). With
+    /// --from: one summary line per configuration instead (each metric's mean, half_width and n
+    /// over the seeds), then the matched rows.
     #[arg(long)]
     json: bool,
     /// Run nothing: print the table of the `dmc eval --json` / `dmc bench --json` lines stored
-    /// in this file (every other flag is ignored).
-    #[arg(long, value_name = "FILE.jsonl", conflicts_with = "json")]
+    /// in this file; lines that differ only in the training seed (their model's) and the
+    /// sampling seed are one row, mean ± the 95% t interval (every flag but --json, --plot* and
+    /// --matched-* is ignored).
+    #[arg(long, value_name = "FILE.jsonl")]
     from: Option<PathBuf>,
+    /// Also print the matched control: each guidance sweep's (cg, cfg) metrics linearly
+    /// interpolated in its scale at each coupled model's accuracy, and coupled - baseline with
+    /// its interval over the training seeds.
+    #[arg(long)]
+    matched_control: bool,
+    /// The metrics the matched control compares, comma-separated [default: every metric of the
+    /// coupled lines but accuracy and the acc_* rates].
+    #[arg(long, value_name = "LIST", requires = "matched_control")]
+    matched_metrics: Option<String>,
     /// With --from: also draw --plot-metric of every line against its network evaluations per
     /// trajectory (log scale), one curve per method and sampler, to this PNG.
     #[arg(long, value_name = "OUT.png", requires = "from")]
@@ -92,13 +107,46 @@ struct Plan {
     scale: Option<f64>,
 }
 
-/// The table of stored evaluation lines (`--from`).
-fn table_from(path: &Path, plot: Option<(&Path, &str, Option<&str>)>) -> Result<()> {
+/// The metrics `--matched-metrics` names (`None`: the default set), each checked against the
+/// metrics some line has.
+fn matched_metrics(a: &Args, lines: &[BenchLine]) -> Result<Vec<String>> {
+    let Some(list) = &a.matched_metrics else { return Ok(dmc::bench::seeds::default_matched_metrics(lines)) };
+    let names: Vec<String> =
+        list.split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect();
+    if names.is_empty() {
+        return Err(Error::invalid("--matched-metrics: give at least one metric"));
+    }
+    for n in &names {
+        if !lines.iter().any(|l| dmc::bench::metric_of(&l.metrics, n).is_some()) {
+            return Err(Error::invalid(format!("--matched-metrics: no line has the metric `{n}`")));
+        }
+    }
+    Ok(names)
+}
+
+/// The matched-control rows of `lines` when asked for (`--matched-control`).
+fn matched_rows(a: &Args, lines: &[BenchLine]) -> Result<Option<Vec<dmc::bench::seeds::Matched>>> {
+    if !a.matched_control {
+        return Ok(None);
+    }
+    let metrics = matched_metrics(a, lines)?;
+    let rows = dmc::bench::seeds::matched_control(lines, &metrics);
+    if rows.is_empty() {
+        return Err(Error::invalid(
+            "--matched-control needs coupled lines and a cg or cfg sweep with the same sampler, steps and mode",
+        ));
+    }
+    Ok(Some(rows))
+}
+
+/// The table of stored evaluation lines (`--from`); lines that are matched-control rows
+/// (`{"matched_control": ...}`, what `--json --matched-control` adds) are skipped.
+fn table_from(a: &Args, path: &Path, plot: Option<(&Path, &str, Option<&str>)>) -> Result<()> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::data(format!("{}: {e}", path.display())))?;
     let lines = text
         .lines()
         .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty())
+        .filter(|(_, l)| !l.trim().is_empty() && !l.trim_start().starts_with("{\"matched_control\""))
         .map(|(i, l)| {
             BenchLine::from_eval_json(l)
                 .map_err(|e| Error::data(format!("{} line {}: {e}", path.display(), i + 1)))
@@ -107,7 +155,20 @@ fn table_from(path: &Path, plot: Option<(&Path, &str, Option<&str>)>) -> Result<
     if lines.is_empty() {
         return Err(Error::data(format!("{}: no evaluation lines", path.display())));
     }
-    super::out::line(markdown_table(&lines).trim_end());
+    let matched = matched_rows(a, &lines)?;
+    if a.json {
+        for v in dmc::bench::configuration_json(&lines) {
+            super::out::line(v);
+        }
+        for m in matched.iter().flatten() {
+            super::out::line(dmc::bench::matched_json(m));
+        }
+    } else {
+        super::out::line(markdown_table(&lines).trim_end());
+        if let Some(m) = &matched {
+            super::out::line(format_args!("\n{}", dmc::bench::matched_table(m).trim_end()));
+        }
+    }
     if let Some((out, metric, x)) = plot {
         match x {
             Some(x) => dmc::bench::tradeoff_plot(&lines, x, metric, out)?,
@@ -121,7 +182,7 @@ fn table_from(path: &Path, plot: Option<(&Path, &str, Option<&str>)>) -> Result<
 pub fn run(a: Args) -> Result<()> {
     if let Some(p) = &a.from {
         let plot = a.plot.as_deref().map(|o| (o, a.plot_metric.as_str(), a.plot_x.as_deref()));
-        return table_from(p, plot);
+        return table_from(&a, p, plot);
     }
     let task = a.task.as_deref().ok_or_else(|| Error::invalid("dmc bench needs --task (or --from FILE)"))?;
     let window = a.guidance_window.as_deref().map(parse_window).transpose()?;
@@ -196,6 +257,12 @@ pub fn run(a: Args) -> Result<()> {
         }
         models.push((loaded, name, task));
     }
+    let has = |m: &[Method]| plans.iter().any(|p| m.contains(&p.options.method));
+    if a.matched_control && !(has(&[Method::Coupled]) && has(&[Method::Cg, Method::Cfg])) {
+        return Err(Error::invalid(
+            "--matched-control needs coupled lines and a cg or cfg sweep (--coupled with --unimodal or --conditional)",
+        ));
+    }
     // every line is checked before the first one runs, so a bad one costs nothing
     for p in &plans {
         let (loaded, name, task) = &models[p.model];
@@ -234,8 +301,9 @@ pub fn run(a: Args) -> Result<()> {
             Err(e) => return Err(e),
         };
         if a.json {
-            super::out::line(report_json(name, &loaded.hash, &task.label_names(), &p.options, &r));
+            super::out::line(report_json(name, loaded, &task.label_names(), &p.options, &r));
         }
+        let options = serde_json::to_value(&p.options).map_err(|e| Error::invalid(e.to_string()))?;
         lines.push(BenchLine {
             method: p.options.method,
             scale: p.scale,
@@ -245,8 +313,10 @@ pub fn run(a: Args) -> Result<()> {
             summary: r.summary,
             model: dmc::bench::model_stem(name),
             only_mode: p.options.only_mode.map(|m| task.label_names()[m as usize].clone()),
+            run: RunId::new(&options, training_seed(&loaded.model)),
         });
     }
+    let matched = matched_rows(&a, &lines)?;
     if !a.json {
         let backend = lines.last().map_or(String::new(), |l| l.summary.backend.clone());
         super::out::line(format_args!(
@@ -258,11 +328,19 @@ pub fn run(a: Args) -> Result<()> {
             backend
         ));
         super::out::line(markdown_table(&lines).trim_end());
+        if let Some(m) = &matched {
+            super::out::line(format_args!("\n{}", dmc::bench::matched_table(m).trim_end()));
+        }
         if !diverged.is_empty() {
             super::out::line(format_args!(
                 "diverged (non-finite samples, left out): {}",
                 diverged.join(", ")
             ));
+        }
+    }
+    if a.json {
+        for m in matched.iter().flatten() {
+            super::out::line(dmc::bench::matched_json(m));
         }
     }
     if lines.is_empty() {

@@ -107,17 +107,19 @@ pub fn task_for(name: &str, horizon: Option<usize>, model: &ModelFile) -> Result
     task_with(name, horizon)
 }
 
-/// The `--json` line of one evaluation (what `dmc.eval` returns as a dict).
+/// The `--json` line of one evaluation (what `dmc.eval` returns as a dict), with the model's
+/// training seed ([`training_seed`], `null` when unknown).
 pub fn report_json(
     name: &str,
-    hash: &str,
+    loaded: &LoadedModel,
     labels: &[String],
     o: &EvalOptions,
     r: &EvalReport,
 ) -> serde_json::Value {
     json!({
         "model": name,
-        "model_hash": hash,
+        "model_hash": loaded.hash,
+        "training_seed": training_seed(&loaded.model),
         "labels": labels,
         "options": o,
         "metrics": serde_json::from_str::<serde_json::Value>(&r.metrics.to_json()).unwrap_or_default(),
@@ -125,6 +127,13 @@ pub fn report_json(
         "seconds": r.summary.seconds,
         "seconds_per_trajectory": r.summary.seconds / r.summary.trajectories.max(1) as f64,
     })
+}
+
+/// The seed a model was trained with (`training.config.seed` of its metadata, what `dmc train
+/// --seed` set); `None` for a model without training metadata. `dmc eval --json` writes it as
+/// `training_seed`, which `dmc bench` groups replicate lines by.
+pub fn training_seed(m: &ModelFile) -> Option<u64> {
+    m.meta.training.as_ref()?.get("config")?.get("seed")?.as_u64()
 }
 
 /// The name a value of a clap enum goes by on the command line (`coupled`, `dpm++2m`).
@@ -178,7 +187,7 @@ pub struct EvalRun {
 impl EvalRun {
     /// The `--json` line of this evaluation.
     pub fn json(&self) -> serde_json::Value {
-        report_json(&self.name, &self.loaded.hash, &self.task.label_names(), &self.options, &self.report)
+        report_json(&self.name, &self.loaded, &self.task.label_names(), &self.options, &self.report)
     }
 }
 
