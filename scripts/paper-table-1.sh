@@ -9,7 +9,9 @@
 # Usage: scripts/paper-table-1.sh [MODELS] > docs/paper-table-1.jsonl
 #        dmc bench --from docs/paper-table-1.jsonl
 # MODELS defaults to docs/paper/drive. Budget knobs (environment): TRAIN_STEPS (2000), TRAIN_N
-# (20000), SCENES (32), K (6), STEPS (100), HELD_OUT (4000), TRAIN_ARGS (more `dmc train` flags); DMC picks the binary.
+# (20000), SCENES (32), K (6), STEPS (100), HELD_OUT (4000), TRAIN_ARGS (more `dmc train` flags),
+# COND_ARGS (more flags for the conditional model only), EVAL_ARGS (more `dmc bench` flags, e.g.
+# `--seed 1`); DMC picks the binary. scripts/paper-seeds.sh runs it once per seed.
 set -euo pipefail
 dmc=${DMC:-target/release/dmc}
 models=${1:-docs/paper/drive}
@@ -26,11 +28,11 @@ train drive-d2 --delta 2
 train drive-d4 --delta 4
 train drive-em --prior empirical
 train drive-uni --objective unimodal
-train drive-cond --objective conditional
+train drive-cond --objective conditional ${COND_ARGS:-}
 "$dmc" bench --task drive --backend cpu --json \
   --coupled "$models"/drive-d0.5.safetensors "$models"/drive-d1.safetensors \
   "$models"/drive-d2.safetensors "$models"/drive-d4.safetensors "$models"/drive-em.safetensors \
   --unimodal "$models"/drive-uni.safetensors --conditional "$models"/drive-cond.safetensors \
   --cg-scales 1,10,100 --cfg-scales 0.9,1,1.05,1.1 \
   --scenes "${SCENES:-32}" --per-mode "${K:-6}" --steps "${STEPS:-100}" --held-out "${HELD_OUT:-4000}" \
-  ${EXTRA:-}
+  ${EXTRA:-} ${EVAL_ARGS:-}

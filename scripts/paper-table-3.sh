@@ -12,7 +12,8 @@
 # MODELS defaults to docs/paper/maze. Knobs (environment): TRAIN_STEPS (3000: the maze recipe's
 # budget until 2026-12-21, which README's Table III was measured at), TRAIN_N (20000),
 # HORIZON_PAPER (384; 0 skips the paper configuration), SCENES (32), K (4), STEPS (100),
-# HELD_OUT (4000), TRAIN_ARGS (more `dmc train` flags); DMC picks the binary.
+# HELD_OUT (4000), TRAIN_ARGS (more `dmc train` flags), EVAL_ARGS (more `dmc eval` flags, e.g.
+# `--seed 1`); DMC picks the binary. scripts/paper-seeds.sh runs it once per seed.
 set -euo pipefail
 dmc=${DMC:-target/release/dmc}
 models=${1:-docs/paper/maze}
@@ -31,7 +32,7 @@ for m in umaze medium large; do train "maze-$m" --objective unimodal --only-mode
 [ "$h" = 0 ] || train "maze$h-coupled" --horizon "$h" --delta 30 --sigma 1
 ev() {
   "$dmc" eval --task maze --backend cpu --json --scenes "${SCENES:-32}" --per-mode "${K:-4}" \
-    --steps "${STEPS:-100}" --held-out "${HELD_OUT:-4000}" "$@"
+    --steps "${STEPS:-100}" --held-out "${HELD_OUT:-4000}" ${EVAL_ARGS:-} "$@"
 }
 for m in umaze medium large; do
   ev --model "$models/maze-coupled.safetensors" --only-mode "$m"
