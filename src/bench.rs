@@ -218,13 +218,16 @@ impl Fmt {
     }
 }
 
+/// How a column reads its value from a line's metrics.
+type Getter = Box<dyn Fn(&Metrics) -> Option<f64>>;
+
 /// A metric column: its header, its name in `--json` and [`metric_of`], how it prints, and the
 /// value of a line's metrics.
 struct Column {
     head: String,
     name: String,
     fmt: Fmt,
-    get: Box<dyn Fn(&Metrics) -> Option<f64>>,
+    get: Getter,
 }
 
 /// The metric columns of a table of `all` (the lines' metrics and the data reference's):
@@ -232,12 +235,8 @@ struct Column {
 /// ratios, the pooled precision and recall, and every task metric in key order, each where some
 /// line has it.
 fn metric_columns(all: &[&Metrics]) -> Vec<Column> {
-    let col = |head: &str, name: &str, fmt, get: Box<dyn Fn(&Metrics) -> Option<f64>>| Column {
-        head: head.into(),
-        name: name.into(),
-        fmt,
-        get,
-    };
+    let col =
+        |head: &str, name: &str, fmt, get: Getter| Column { head: head.into(), name: name.into(), fmt, get };
     let mut cols = vec![col("accuracy", "accuracy", Fmt::Fixed, Box::new(|m| Some(m.accuracy)))];
     if all.iter().any(|m| m.spurious_rate.is_some()) {
         cols.push(col("spurious", "spurious", Fmt::Pct, Box::new(|m| m.spurious_rate)));

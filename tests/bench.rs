@@ -143,6 +143,24 @@ fn bench_lines_are_the_evaluations_they_stand_for_with_honest_costs() {
     );
     assert!(table[2].starts_with("| coupled | - |") && table[5].starts_with("| cfg | 4 |"), "{out}");
     assert!(table[5].contains("| 20 | 0 |"), "cfg: 2 x 10 forward rows per trajectory: {out}");
+
+    // the matched control of a live run: the cfg sweep at the coupled model's accuracy, one
+    // row (or one `not matched` row naming the scales) after the table; with --json, one
+    // matched_control object after the lines
+    args.extend(["--matched-control", "--matched-metrics", "energy"]);
+    let out = ok(&args, p);
+    let after: Vec<&str> = out.lines().skip_while(|l| !l.starts_with("matched control")).collect();
+    let rows: Vec<&&str> = after.iter().filter(|l| l.contains("| cfg c |")).collect();
+    assert_eq!(rows.len(), 1, "{out}");
+    assert!(
+        rows[0].contains("| energy |") && (rows[0].ends_with(" | 1 |") || rows[0].contains("scales 0, 1, 4")),
+        "one seed, or a refusal naming the sweep's scales: {out}"
+    );
+    args.push("--json");
+    let out = ok(&args, p);
+    let last: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    assert_eq!(last["matched_control"]["metric"], "energy", "{out}");
+    assert_eq!(out.lines().count(), 4 + 1, "{out}");
 }
 
 #[test]
@@ -160,8 +178,10 @@ fn a_bad_line_fails_before_any_line_runs() {
     assert!(err.contains("conditional line") && err.contains("needs a conditional model"), "{err}");
     assert_eq!(err.trim().lines().count(), 1, "{err}");
 
-    let cases: [(&[&str], &str); 4] = [
+    let cases: [(&[&str], &str); 5] = [
         (&["bench", "--task", "drive"], "needs models to compare"),
+        // the embedded coupled model alone has no sweep to match
+        (&["bench", "--task", "toy2d", "--matched-control"], "--matched-control needs"),
         (&["bench", "--task", "toy2d", "--cg-scales", "1,x", "--unimodal", "u.safetensors"], "--cg-scales"),
         (
             &["bench", "--task", "toy2d", "--unimodal", "u.safetensors", "--guidance-iters", "0"],

@@ -249,7 +249,7 @@ pub struct MatchedValue {
     pub difference: MeanInterval,
     /// The bracketing scales each seed interpolated between.
     pub brackets: Vec<(f64, f64)>,
-    /// The paired training seeds.
+    /// The paired training seeds (the coupled side's).
     pub seeds: Vec<Option<u64>>,
 }
 
@@ -295,13 +295,15 @@ fn seed_mean(
 /// and mode; the plain `unimodal` line counts as `cg` at 0 and `conditional` as `cfg` at 1 when
 /// the sweep lacks that scale), each metric of `metrics` of the baseline linearly interpolated
 /// at the coupled configuration's accuracy ([`interpolate_at`]), per training seed both have
-/// (each side's sampling seeds averaged), and coupled - baseline over those seeds.
+/// (each side's sampling seeds averaged; with one training seed a side, those two), and
+/// coupled - baseline over those seeds.
 pub fn matched_control(lines: &[BenchLine], metrics: &[String]) -> Vec<Matched> {
     let groups = configurations(lines);
     let side = |l: &BenchLine| (l.sampler, l.steps, l.only_mode.clone());
     // sweeps: (guided method, model, side, options) -> lines
-    let mut sweeps: BTreeMap<(String, String, String, String), (Method, Vec<&BenchLine>)> = BTreeMap::new();
-    let mut order: Vec<(String, String, String, String)> = Vec::new();
+    type SweepKey = (String, String, String, String);
+    let mut sweeps: BTreeMap<SweepKey, (Method, Vec<&BenchLine>)> = BTreeMap::new();
+    let mut order: Vec<SweepKey> = Vec::new();
     for l in lines.iter().filter(|l| matches!(l.method, Method::Cg | Method::Cfg)) {
         let k =
             (super::method_name(l.method), l.model.clone(), format!("{:?}", side(l)), l.run.options.clone());
@@ -335,9 +337,13 @@ pub fn matched_control(lines: &[BenchLine], metrics: &[String]) -> Vec<Matched> 
             for metric in metrics {
                 let get = |l: &BenchLine| metric_of(&l.metrics, metric);
                 let acc = |l: &BenchLine| Some(l.metrics.accuracy);
-                let c_seeds = training_seeds(c);
-                let seeds: Vec<Option<u64>> =
-                    c_seeds.into_iter().filter(|s| sweep.iter().any(|l| l.run.training_seed == *s)).collect();
+                // (coupled seed, baseline seed): the seeds both have; one seed a side pairs
+                // those two whatever they are (two single models, as in a one-seed table)
+                let (c_seeds, b_seeds) = (training_seeds(c), training_seeds(&sweep));
+                let seeds: Vec<(Option<u64>, Option<u64>)> = match (&c_seeds[..], &b_seeds[..]) {
+                    ([a], [b]) => vec![(*a, *b)],
+                    _ => c_seeds.iter().filter(|s| b_seeds.contains(s)).map(|&s| (s, s)).collect(),
+                };
                 let outcome = (|| {
                     if c.iter().all(|l| get(l).is_none()) {
                         return Err(format!("the coupled lines have no `{metric}`"));
@@ -347,7 +353,7 @@ pub fn matched_control(lines: &[BenchLine], metrics: &[String]) -> Vec<Matched> 
                     }
                     let (mut a, mut cv, mut bv, mut brackets) =
                         (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-                    for &s in &seeds {
+                    for &(s, bs) in &seeds {
                         let target = seed_mean(c, s, &acc).unwrap_or(f64::NAN);
                         let coupled = seed_mean(c, s, &get)
                             .ok_or_else(|| format!("a coupled line lacks `{metric}`"))?;
@@ -355,7 +361,7 @@ pub fn matched_control(lines: &[BenchLine], metrics: &[String]) -> Vec<Matched> 
                         for &bits in &scales {
                             let here: Vec<&BenchLine> =
                                 sweep.iter().copied().filter(|l| scale_of(l).to_bits() == bits).collect();
-                            let (Some(x), Some(y)) = (seed_mean(&here, s, &acc), seed_mean(&here, s, &get))
+                            let (Some(x), Some(y)) = (seed_mean(&here, bs, &acc), seed_mean(&here, bs, &get))
                             else {
                                 continue;
                             };
@@ -380,7 +386,7 @@ pub fn matched_control(lines: &[BenchLine], metrics: &[String]) -> Vec<Matched> 
                         coupled: mean(&cv),
                         difference: t_interval(&diffs).ok_or("no paired training seed")?,
                         brackets,
-                        seeds: seeds.clone(),
+                        seeds: seeds.iter().map(|p| p.0).collect(),
                     })
                 })();
                 out.push(Matched {
@@ -569,6 +575,19 @@ mod tests {
         assert_eq!(v.brackets, [(0.0, 1.0)]);
         // between (0.2, 0.4) and (0.4, 0.3): 0.35; coupled 0.1
         assert!((v.baseline - 0.35).abs() < 1e-12, "{v:?}");
+        // one training seed a side pairs them whatever their values; several with none in
+        // common are refused
+        let mut other = low.clone();
+        other[0].run.training_seed = Some(5);
+        let rows = matched_control(&other, &["offroad_rate".to_string()]);
+        let v = rows[0].outcome.as_ref().unwrap();
+        assert!((v.baseline - 0.35).abs() < 1e-12 && v.seeds == [Some(5)], "{v:?}");
+        let mut apart = lines.clone();
+        for l in apart.iter_mut().filter(|l| l.method == Method::Coupled) {
+            l.run.training_seed = l.run.training_seed.map(|s| s + 2);
+        }
+        let rows = matched_control(&apart, &["offroad_rate".to_string()]);
+        assert!(rows[0].outcome.as_ref().unwrap_err().contains("no training seed in common"));
         // outside the sweep: refused, naming the scales
         let mut high = one;
         high[0].metrics.accuracy = 0.95;
