@@ -275,13 +275,17 @@ fn metric_columns(all: &[&Metrics]) -> Vec<Column> {
 }
 
 /// A configuration's cell of column `c`: its one line's value, or the mean ± the interval of
-/// [`seeds::seed_stat`] over its lines.
+/// [`seeds::seed_stat`] over its lines (`(k/N lines)` after it when only k of them have the
+/// metric).
 fn group_cell(c: &Column, group: &[&BenchLine]) -> String {
     if let [l] = group {
         return c.fmt.value((c.get)(&l.metrics));
     }
     match seeds::seed_stat(group, |l| (c.get)(&l.metrics)) {
         None => "-".into(),
+        Some(st) if st.lines < group.len() => {
+            format!("{} ({}/{} lines)", c.fmt.with_interval(st.mean, st.half_width), st.lines, group.len())
+        }
         Some(st) => c.fmt.with_interval(st.mean, st.half_width),
     }
 }

@@ -483,6 +483,10 @@ fn replicate_lines_aggregate_over_training_and_sampling_seeds() {
                 l["options"]["seed"] = serde_json::json!(s as u64);
                 let acc = l["metrics"]["accuracy"].as_f64().unwrap() + a + b;
                 l["metrics"]["accuracy"] = serde_json::json!(acc);
+                // one of drive-d2's six lines lacks the on-road collision rate
+                if (r, s) == (2, 1) && l["model"].as_str().unwrap().ends_with("drive-d2.safetensors") {
+                    l["metrics"]["extra"].as_object_mut().unwrap().remove("onroad_collision_rate");
+                }
                 out.push(l.to_string());
             }
         }
@@ -508,6 +512,8 @@ fn replicate_lines_aggregate_over_training_and_sampling_seeds() {
         table.contains("over each row's 3 training seed(s)") && table.contains("not a bootstrap"),
         "{table}"
     );
+    let d2 = rows.iter().find(|r| r.starts_with("| coupled | drive-d2 |")).unwrap();
+    assert!(d2.contains(" (5/6 lines) |") && !d1.contains("lines)"), "{d2}");
     assert!(rows[15].starts_with("| data (held-out) | - | - | - | 1.000 |"), "{table}");
 
     let json = ok(&["bench", "--from", "seeds.jsonl", "--json"], p);
