@@ -40,19 +40,22 @@ for s in "${seed_list[@]}" $sample_seeds; do
       ;;
   esac
 done
-cond=
-[ "${ALIKE:-1}" = 1 ] && cond=--balance-modes
-mkdir -p "$out"
 IFS=, read -r -a table_list <<<"$tables"
 for t in "${table_list[@]}"; do
   case $t in
-    1 | 2) task=drive ;;
-    3) task=maze ;;
+    1 | 2 | 3) ;;
     *)
       echo "paper-seeds.sh: TABLES is a comma-separated subset of 1,2,3, got '$tables'" >&2
       exit 2
       ;;
   esac
+done
+cond=
+[ "${ALIKE:-1}" = 1 ] && cond=--balance-modes
+mkdir -p "$out"
+for t in "${table_list[@]}"; do
+  task=drive
+  [ "$t" = 3 ] && task=maze
   file=$out/paper-table-$t-seeds.jsonl
   : >"$file"
   for r in "${seed_list[@]}"; do

@@ -150,3 +150,58 @@ fn metadata(path: &Path) -> String {
     let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
     String::from_utf8_lossy(&bytes[8..8 + n]).into_owned()
 }
+
+/// `scripts/paper-seeds.sh` (Table III at the tiny budget, two training seeds): one model
+/// directory per training seed under the same names, every line tagged with its model's
+/// training seed, and `dmc bench --from` of the file one row per configuration over both seeds.
+#[test]
+fn paper_seeds_trains_every_model_once_per_seed_and_the_table_aggregates_them() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let dir = tempfile::tempdir().unwrap();
+    let (models, out) = (dir.path().join("models"), dir.path().join("out"));
+    let o = Command::new("bash")
+        .arg(root.join("scripts/paper-seeds.sh"))
+        .args(["3", models.to_str().unwrap()])
+        .current_dir(root)
+        .envs([
+            ("DMC", env!("CARGO_BIN_EXE_dmc")),
+            ("TRAIN_STEPS", "2"),
+            ("TRAIN_N", "400"),
+            ("TRAIN_ARGS", "--batch-size 4"),
+            ("SCENES", "1"),
+            ("K", "1"),
+            ("STEPS", "2"),
+            ("HELD_OUT", "300"),
+            ("HORIZON_PAPER", "0"),
+            ("SEEDS", "3 4"),
+            ("OUT", out.to_str().unwrap()),
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for r in ["3", "4"] {
+        let meta = metadata(&models.join(format!("maze/seed{r}/maze-coupled.safetensors")));
+        assert!(meta.contains(&format!(r#"\"seed\":{r}"#)), "seed {r}: {meta}");
+    }
+    let file = out.join("paper-table-3-seeds.jsonl");
+    let text = std::fs::read_to_string(&file).unwrap();
+    let seeds: Vec<u64> = text
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["training_seed"].as_u64().unwrap())
+        .collect();
+    assert_eq!(seeds, [[3; 6], [4; 6]].concat());
+    let table = ok(&["bench", "--from", file.to_str().unwrap()], dir.path());
+    let rows: Vec<&str> =
+        table.lines().filter(|l| l.starts_with("| ") && !l.starts_with("| data")).skip(1).collect();
+    assert_eq!(rows.len(), 6, "{table}");
+    assert!(rows.iter().all(|r| r.contains("| 2 × 1 |")), "{table}");
+    // a bad knob is a usage error before anything trains
+    let o = Command::new("bash")
+        .arg(root.join("scripts/paper-seeds.sh"))
+        .args(["3", models.to_str().unwrap()])
+        .env("SEEDS", "3")
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("at least two training seeds"));
+}
