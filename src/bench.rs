@@ -82,7 +82,8 @@ impl BenchLine {
             seconds: f64,
         }
         let raw: Value = serde_json::from_str(line)?;
-        let run = seeds::RunId::new(&raw["options"], raw.get("training_seed").and_then(Value::as_u64));
+        let hash = raw.get("model_hash").and_then(Value::as_str).unwrap_or_default().to_string();
+        let run = seeds::RunId::new(&raw["options"], raw.get("training_seed").and_then(Value::as_u64), &hash);
         let l: Line = serde_json::from_value(raw)?;
         let guided = matches!(l.options.method, Method::Cg | Method::Cfg);
         let n = l.metrics.samples as u64;
@@ -354,7 +355,7 @@ pub fn markdown_table(lines: &[BenchLine]) -> String {
             cells.push(l.steps.map_or("all".into(), |s| s.to_string()));
         }
         if replicated {
-            let (r, k) = (seeds::training_seeds(g).len(), seeds::sampling_seeds(g).len());
+            let (r, k) = (seeds::replicates(g).len(), seeds::sampling_seeds(g).len());
             cells.push(format!("{r} × {k}"));
         }
         cells.extend(cols.iter().map(|c| group_cell(c, g)));
@@ -394,7 +395,7 @@ fn seeds_note(groups: &[Vec<&BenchLine>]) -> String {
         v.dedup();
         v.iter().map(|n| n.to_string()).collect::<Vec<_>>().join(" or ")
     };
-    let r = counts(|g| seeds::training_seeds(g).len());
+    let r = counts(|g| seeds::replicates(g).len());
     let k = counts(|g| seeds::sampling_seeds(g).len());
     format!(
         "mean ± the 95% Student t interval (t_0.975 with n - 1 degrees of freedom, s / sqrt(n)) over each row's \

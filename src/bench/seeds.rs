@@ -4,8 +4,8 @@
 //! guidance sweep's metrics interpolated at the coupled model's accuracy.
 //!
 //! A line's training seed is its model's (`training.config.seed` of the model file, which `dmc
-//! eval --json` and `dmc bench --json` write as `training_seed`); its sampling seed is
-//! `options.seed`. Models of one configuration trained with other seeds share their file name
+//! eval --json` and `dmc bench --json` write as `training_seed`; a line without one is told
+//! apart by its `model_hash`, [`RunId::replicate`]); its sampling seed is `options.seed`. Models of one configuration trained with other seeds share their file name
 //! (`seed1/drive-d1.safetensors`, `seed2/drive-d1.safetensors`), so the name identifies the
 //! configuration and the seed the replicate.
 //!
@@ -29,6 +29,8 @@ pub struct RunId {
     /// The model's training seed (`training_seed` of the line; `None` for lines written before it
     /// was recorded, or a model without training metadata: one unknown seed).
     pub training_seed: Option<u64>,
+    /// The model's hash (`model_hash`): tells the models of lines without a training seed apart.
+    pub model_hash: String,
     /// The sampling seed (`options.seed`).
     pub sampling_seed: Option<u64>,
     /// The line's sampling options without the seed and the guidance scale, as JSON text: lines
@@ -37,18 +39,31 @@ pub struct RunId {
 }
 
 impl RunId {
-    /// The identity of a line with `options` (an `EvalOptions` as JSON) from a model trained
-    /// with `training_seed`.
-    pub fn new(options: &serde_json::Value, training_seed: Option<u64>) -> Self {
+    /// The identity of a line with `options` (an `EvalOptions` as JSON) from the model with
+    /// hash `model_hash` trained with `training_seed`.
+    pub fn new(options: &serde_json::Value, training_seed: Option<u64>, model_hash: &str) -> Self {
         let sampling_seed = options.get("seed").and_then(|s| s.as_u64());
         let mut rest = options.clone();
         if let Some(o) = rest.as_object_mut() {
             o.remove("seed");
             o.remove("guidance_scale");
         }
-        Self { training_seed, sampling_seed, options: rest.to_string() }
+        Self { training_seed, model_hash: model_hash.to_string(), sampling_seed, options: rest.to_string() }
+    }
+
+    /// Which training replicate the line is: its training seed, or for a line without one its
+    /// model's hash (lines written before `training_seed` was recorded: two models of one
+    /// name are two replicates, not one).
+    pub fn replicate(&self) -> Replicate {
+        match self.training_seed {
+            Some(s) => (Some(s), String::new()),
+            None => (None, self.model_hash.clone()),
+        }
     }
 }
+
+/// A training replicate: `(Some(seed), "")`, or `(None, model hash)` when the seed is unknown.
+pub type Replicate = (Option<u64>, String);
 
 /// The configuration key of a line: everything but its seeds.
 fn key(l: &BenchLine) -> (Method, Option<u64>, String, Option<usize>, &str, Option<&str>, &str) {
@@ -80,9 +95,22 @@ fn distinct<T: PartialEq + Copy>(lines: &[&BenchLine], f: impl Fn(&BenchLine) ->
     v
 }
 
-/// The training seeds of a configuration's lines (`None`: unrecorded), in order of appearance.
+/// The training replicates of a configuration's lines, in order of appearance.
+pub fn replicates(lines: &[&BenchLine]) -> Vec<Replicate> {
+    let mut v: Vec<Replicate> = Vec::new();
+    for l in lines {
+        let r = l.run.replicate();
+        if !v.contains(&r) {
+            v.push(r);
+        }
+    }
+    v
+}
+
+/// The training seeds of a configuration's replicates (`None`: unrecorded), in order of
+/// appearance.
 pub fn training_seeds(lines: &[&BenchLine]) -> Vec<Option<u64>> {
-    distinct(lines, |l| l.run.training_seed)
+    replicates(lines).into_iter().map(|r| r.0).collect()
 }
 
 /// The sampling seeds of a configuration's lines, in order of appearance.
@@ -131,12 +159,13 @@ pub struct SeedStat {
 /// Metric `get` of a configuration's `lines` over their seeds; `None` when no line has it.
 /// A NaN value (a broken sample) makes the mean NaN.
 pub fn seed_stat(lines: &[&BenchLine], get: impl Fn(&BenchLine) -> Option<f64>) -> Option<SeedStat> {
-    let mut by_seed: Vec<(Option<u64>, Vec<f64>)> = Vec::new();
+    let mut by_seed: Vec<(Replicate, Vec<f64>)> = Vec::new();
     for l in lines {
         let Some(v) = get(l) else { continue };
-        match by_seed.iter_mut().find(|(s, _)| *s == l.run.training_seed) {
+        let r = l.run.replicate();
+        match by_seed.iter_mut().find(|(s, _)| *s == r) {
             Some((_, vs)) => vs.push(v),
-            None => by_seed.push((l.run.training_seed, vec![v])),
+            None => by_seed.push((r, vec![v])),
         }
     }
     if by_seed.is_empty() {
@@ -279,13 +308,9 @@ pub fn default_matched_metrics(lines: &[BenchLine]) -> Vec<String> {
     names
 }
 
-/// The mean of `get` over a training seed's lines, `None` when one lacks it.
-fn seed_mean(
-    lines: &[&BenchLine],
-    seed: Option<u64>,
-    get: &dyn Fn(&BenchLine) -> Option<f64>,
-) -> Option<f64> {
-    let v: Option<Vec<f64>> = lines.iter().filter(|l| l.run.training_seed == seed).map(|l| get(l)).collect();
+/// The mean of `get` over a training replicate's lines, `None` when one lacks it.
+fn seed_mean(lines: &[&BenchLine], rep: &Replicate, get: &dyn Fn(&BenchLine) -> Option<f64>) -> Option<f64> {
+    let v: Option<Vec<f64>> = lines.iter().filter(|l| l.run.replicate() == *rep).map(|l| get(l)).collect();
     let v = v?;
     (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
 }
@@ -339,10 +364,14 @@ pub fn matched_control(lines: &[BenchLine], metrics: &[String]) -> Vec<Matched> 
                 let acc = |l: &BenchLine| Some(l.metrics.accuracy);
                 // (coupled seed, baseline seed): the seeds both have; one seed a side pairs
                 // those two whatever they are (two single models, as in a one-seed table)
-                let (c_seeds, b_seeds) = (training_seeds(c), training_seeds(&sweep));
-                let seeds: Vec<(Option<u64>, Option<u64>)> = match (&c_seeds[..], &b_seeds[..]) {
-                    ([a], [b]) => vec![(*a, *b)],
-                    _ => c_seeds.iter().filter(|s| b_seeds.contains(s)).map(|&s| (s, s)).collect(),
+                let (c_reps, b_reps) = (replicates(c), replicates(&sweep));
+                let seeds: Vec<(Replicate, Replicate)> = match (&c_reps[..], &b_reps[..]) {
+                    ([a], [b]) => vec![(a.clone(), b.clone())],
+                    _ => c_reps
+                        .iter()
+                        .filter(|r| r.0.is_some() && b_reps.contains(r))
+                        .map(|r| (r.clone(), r.clone()))
+                        .collect(),
                 };
                 let outcome = (|| {
                     if c.iter().all(|l| get(l).is_none()) {
@@ -353,7 +382,7 @@ pub fn matched_control(lines: &[BenchLine], metrics: &[String]) -> Vec<Matched> 
                     }
                     let (mut a, mut cv, mut bv, mut brackets) =
                         (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-                    for &(s, bs) in &seeds {
+                    for (s, bs) in &seeds {
                         let target = seed_mean(c, s, &acc).unwrap_or(f64::NAN);
                         let coupled = seed_mean(c, s, &get)
                             .ok_or_else(|| format!("a coupled line lacks `{metric}`"))?;
@@ -369,7 +398,7 @@ pub fn matched_control(lines: &[BenchLine], metrics: &[String]) -> Vec<Matched> 
                         }
                         let (b, br) = interpolate_at(&pts, target).map_err(|e| match seeds.len() {
                             1 => e,
-                            _ => format!("training seed {}: {e}", s.map_or("-".into(), |s| s.to_string())),
+                            _ => format!("training seed {}: {e}", s.0.map_or("-".into(), |s| s.to_string())),
                         })?;
                         a.push(target);
                         cv.push(coupled);
@@ -386,7 +415,7 @@ pub fn matched_control(lines: &[BenchLine], metrics: &[String]) -> Vec<Matched> 
                         coupled: mean(&cv),
                         difference: t_interval(&diffs).ok_or("no paired training seed")?,
                         brackets,
-                        seeds: seeds.iter().map(|p| p.0).collect(),
+                        seeds: seeds.iter().map(|p| p.0 .0).collect(),
                     })
                 })();
                 out.push(Matched {
@@ -442,7 +471,12 @@ mod tests {
             },
             model: model.into(),
             only_mode: None,
-            run: RunId { training_seed: Some(r), sampling_seed: Some(s), options: "{}".into() },
+            run: RunId {
+                training_seed: Some(r),
+                model_hash: format!("sha256:{model}{r}"),
+                sampling_seed: Some(s),
+                options: "{}".into(),
+            },
         }
     }
 
@@ -515,6 +549,28 @@ mod tests {
         assert_eq!((st.n, st.over), (9, Some(Over::SamplingSeeds)));
         // values 0..8: mean 4, s^2 = 60 / 8 = 7.5
         assert!((st.half_width.unwrap() - 2.306004135204166 * (7.5f64 / 9.0).sqrt()).abs() < 1e-9, "{st:?}");
+    }
+
+    #[test]
+    fn lines_without_a_training_seed_are_told_apart_by_their_model() {
+        // two models of one name, seeds unrecorded, one sampling seed: two training replicates
+        let mut two = [
+            line(Method::Coupled, None, "m", 0, 0, 0.4, 0.0),
+            line(Method::Coupled, None, "m", 1, 0, 0.6, 0.0),
+        ];
+        for l in &mut two {
+            l.run.training_seed = None;
+        }
+        let st = stat(&two);
+        assert_eq!((st.n, st.over, st.sampling_dof), (2, Some(Over::TrainingSeeds), 0));
+        assert!((st.half_width.unwrap() - 1.2706204736174707).abs() < 1e-9, "{st:?}");
+        let refs: Vec<&BenchLine> = two.iter().collect();
+        assert_eq!(training_seeds(&refs), [None, None]);
+        // the same model file twice (another sampling seed): one replicate
+        two[1].run.model_hash = two[0].run.model_hash.clone();
+        two[1].run.sampling_seed = Some(1);
+        let st = stat(&two);
+        assert_eq!((st.n, st.over, st.sampling_dof), (2, Some(Over::SamplingSeeds), 1));
     }
 
     #[test]

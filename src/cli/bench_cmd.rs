@@ -313,7 +313,7 @@ pub fn run(a: Args) -> Result<()> {
             summary: r.summary,
             model: dmc::bench::model_stem(name),
             only_mode: p.options.only_mode.map(|m| task.label_names()[m as usize].clone()),
-            run: RunId::new(&options, training_seed(&loaded.model)),
+            run: RunId::new(&options, training_seed(&loaded.model), &loaded.hash),
         });
     }
     let matched = matched_rows(&a, &lines)?;
