@@ -517,3 +517,80 @@ fn tiles_are_tuned_cached_printed_and_never_change_results() {
     assert_eq!(code, 0, "{err}");
     assert!(err.contains("warning: the GPU tile cache"), "{err}");
 }
+
+/// A distilled student (`dmc distill`, 8 -> 2 DDIM steps) is an ordinary model: with no sampler
+/// flags it samples its recorded chain alike on both engines, and classifier guidance at its two
+/// steps (the clean-prediction correction DDIM takes) runs on both engines and agrees.
+#[test]
+fn a_distilled_student_samples_and_takes_guidance_alike_on_gpu_and_cpu() {
+    if gpu_common::gpu_or_skip().is_none() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path();
+    let ok = |args: &[&str]| {
+        let (code, _, err) = dmc(args, p, &[]);
+        assert_eq!(code, 0, "dmc {args:?}: {err}");
+        err
+    };
+    ok(&[
+        "init",
+        "--arch",
+        "mlp",
+        "--dim",
+        "2",
+        "--hidden",
+        "16",
+        "--blocks",
+        "1",
+        "--modes",
+        "4",
+        "--train-steps",
+        "64",
+        "--prediction",
+        "v",
+        "--seed",
+        "3",
+        "-o",
+        "t.safetensors",
+    ]);
+    ok(&[
+        "distill",
+        "--teacher",
+        "t.safetensors",
+        "--task",
+        "toy2d",
+        "-n",
+        "200",
+        "--from",
+        "8",
+        "--to",
+        "2",
+        "--steps",
+        "4",
+        "--batch-size",
+        "16",
+        "-o",
+        "s.safetensors",
+    ]);
+    for method in [
+        &["--method", "coupled"][..],
+        &["--method", "cg", "--guidance-scale", "0.5", "--classifier", "toy2d"],
+    ] {
+        let run = |backend: &str| {
+            let out = format!("{backend}.safetensors");
+            let mut a = vec!["sample", "--model", "s.safetensors", "--mode", "all", "-n", "7", "--seed", "9"];
+            a.extend_from_slice(method);
+            a.extend(["--backend", backend, "--json", "-o", &out]);
+            let (code, json, err) = dmc(&a, p, &[]);
+            assert_eq!(code, 0, "{method:?} {backend}: {err}");
+            assert!(err.contains("sampler: ddim, 2 steps"), "the recorded chain, said on stderr: {err}");
+            let v: serde_json::Value = serde_json::from_str(json.trim()).unwrap();
+            (samples(&p.join(&out)), v["network_evaluations"]["backward_rows"].as_u64().unwrap())
+        };
+        let ((g, gb), (c, cb)) = (run("gpu"), run("cpu"));
+        assert_eq!(gb, cb, "{method:?}: the same backward rows on both engines");
+        assert_eq!(cb > 0, method[1] == "cg", "{method:?}: guidance takes backward rows, coupling none");
+        assert_close(&g, &c, tol::GPU_F32, &format!("student {method:?}: gpu vs cpu"));
+    }
+}
