@@ -299,10 +299,12 @@ fn results_tables_are_the_stored_sweep_lines() {
         ("drive-states-yield-cg", "guidance.md"),
         ("drive-states-yield-cg-seed1", "guidance.md"),
     ]
-    .map(|(t, p)| (format!("docs/sweep-{t}.jsonl"), p));
+    .map(|(t, p)| (format!("docs/sweep-{t}.jsonl"), p))
+    .into_iter()
+    .chain([("docs/few-step-toy2d.jsonl".to_string(), "few-step.md")]);
     let papers = [1, 2, 3].map(|n| (format!("docs/paper-table-{n}.jsonl"), "paper-tables.md"));
-    for (file, name) in sweeps.iter().chain(&papers) {
-        let table = ok(&["bench", "--from", file], root);
+    for (file, name) in sweeps.chain(papers) {
+        let table = ok(&["bench", "--from", &file], root);
         let table = table.trim_end();
         assert!(table.lines().count() > 2, "{file}: {table}");
         let text = page(name);
