@@ -69,6 +69,21 @@ def test_the_guide_in_python(tmp_path, monkeypatch, capsys):
     assert 0.0 <= m["accuracy"] <= 1.0 and m["reference"]["accuracy"] > 0.95
     assert out["samples"].shape == (90, 40) and out["samples"].dtype == np.float32
     assert scope["left"].shape == (30, 20, 2)
+    # "Sample: a large job": the merged output read from numpy (and PyTorch, where installed),
+    # on the arrays dmc.sample returned, written as the CLI writes them
+    from safetensors.numpy import save_file
+
+    save_file({"samples": out["samples"], "modes": out["modes"], "scene": out["scene"]}, "merged.safetensors")
+    numpy_block, torch_block = blocks("## Sample: a large job")
+    exec(compile(numpy_block, "docs/guide.md", "exec"), scope)
+    assert scope["left"].shape == (30, 20, 2) and scope["samples"].dtype == np.float32
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        torch = None
+    if torch is not None:
+        exec(compile(torch_block, "docs/guide.md", "exec"), scope)
+        assert tuple(scope["t"].shape) == (90, 40)
     # the model took the arrays' D and modes
     from safetensors.numpy import load_file
 
