@@ -94,6 +94,7 @@ def train(
     resume: Optional[_Path] = None,
     threads: Optional[int] = None,
     dtype: Optional[Literal["f32", "f16"]] = None,
+    record_sampler: Optional[str] = None,
 ) -> Dict[str, Any]:
     """Train a denoiser, as ``dmc train`` does, and write it to ``output`` (the loss curve
     beside it, ``.loss.csv``).
