@@ -301,7 +301,10 @@ fn results_tables_are_the_stored_sweep_lines() {
     ]
     .map(|(t, p)| (format!("docs/sweep-{t}.jsonl"), p))
     .into_iter()
-    .chain([("docs/few-step-toy2d.jsonl".to_string(), "few-step.md")]);
+    .chain([
+        ("docs/few-step-toy2d.jsonl".to_string(), "few-step.md"),
+        ("docs/paper-table-1-cfg-balanced.jsonl".to_string(), "paper-tables.md"),
+    ]);
     let papers = [1, 2, 3].map(|n| (format!("docs/paper-table-{n}.jsonl"), "paper-tables.md"));
     for (file, name) in sweeps.chain(papers) {
         let table = ok(&["bench", "--from", &file], root);
