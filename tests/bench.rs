@@ -303,6 +303,7 @@ fn results_tables_are_the_stored_sweep_lines() {
     .into_iter()
     .chain([
         ("docs/few-step-toy2d.jsonl".to_string(), "few-step.md"),
+        ("docs/few-step-drive.jsonl".to_string(), "few-step.md"),
         ("docs/paper-table-1-cfg-balanced.jsonl".to_string(), "paper-tables.md"),
     ]);
     let papers = [1, 2, 3].map(|n| (format!("docs/paper-table-{n}.jsonl"), "paper-tables.md"));
