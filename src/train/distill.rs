@@ -16,9 +16,9 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
-use super::checkpoint::{Checkpoint, CheckpointMeta};
-use super::optim::{ema_update, learning_rate, AdamW, OptimConfig};
-use super::trainer::{Checkpointing, RowSampler, TrainOutcome};
+use super::checkpoint::Checkpoint;
+use super::optim::{AdamW, OptimConfig};
+use super::trainer::{Checkpointing, OptimState, RowSampler, StepPlan, TrainOutcome};
 use crate::data::Dataset;
 use crate::error::{Error, Result};
 use crate::model::{ModelFile, SamplingMeta};
@@ -446,7 +446,7 @@ pub fn distill_round(
     let b = cfg.batch;
     crate::limits::check_memory("--batch-size: one batch", crate::limits::bytes_of(&[b, 8 * d], 8))?;
     let mut student = Denoiser::<f32>::new(teacher.net.arch(), &teacher.net.to_weights())?;
-    let (mut params, mut ema, mut adam, mut losses, mut lrs, start) = match resume {
+    let (params, ema, adam, losses, lrs, start) = match resume {
         Some(c) => {
             check_checkpoint(&c, &student, config, cfg.steps)?;
             student.load_from(&c.params)?;
@@ -458,6 +458,14 @@ pub fn distill_round(
             let adam = AdamW::new(cfg.optim.clone(), &p);
             (p.clone(), p, adam, Vec::new(), Vec::new(), 0)
         }
+    };
+    let mut opt = OptimState { params, ema, adam, losses, lrs };
+    let plan = StepPlan {
+        what: "distillation",
+        optim: &cfg.optim,
+        steps: cfg.steps,
+        checkpoint: checkpoint.as_ref(),
+        config,
     };
     let mut shards = Shards::new(&student, SHARDS);
     let mut grads = Grads::new(&student);
@@ -567,32 +575,9 @@ pub fn distill_round(
             &mut shards,
             &mut grads,
         );
-        if !loss.is_finite() {
-            return Err(Error::data(format!("distillation diverged at step {s} (loss {loss}); lower --lr")));
-        }
-        let gmap: BTreeMap<String, Vec<f32>> =
-            grads.to_weights().into_iter().map(|(k, t)| (k, t.data)).collect();
-        let lr = learning_rate(&cfg.optim, s, cfg.steps);
-        adam.update(&mut params, &gmap, lr);
-        student.load_from(&params)?;
-        ema_update(&mut ema, &params, cfg.optim.ema, s);
-        losses.push(loss);
-        lrs.push(lr);
-        progress(s + 1, loss);
-        if let Some(c) = &checkpoint {
-            if c.every > 0 && (s + 1) % c.every == 0 && s + 1 < cfg.steps {
-                let meta = CheckpointMeta {
-                    step: s + 1,
-                    config: config.clone(),
-                    losses: losses.clone(),
-                    lrs: lrs.clone(),
-                };
-                Checkpoint { meta, params: params.clone(), ema: ema.clone(), adam: adam.clone() }
-                    .save(c.path)?;
-            }
-        }
+        opt.step(&plan, s, loss, &grads, &mut student, progress)?;
     }
-    Ok(TrainOutcome { ema, params, losses, lrs })
+    Ok(opt.outcome())
 }
 
 /// The student model of a round: the teacher's file with the student's weights, prediction

@@ -248,6 +248,74 @@ pub struct Checkpointing<'a> {
     pub every: usize,
 }
 
+/// What every optimiser step of a run shares (`dmc train` and `dmc distill` alike).
+pub(crate) struct StepPlan<'a> {
+    /// Names the run in a divergence error: "training", "distillation".
+    pub what: &'a str,
+    pub optim: &'a OptimConfig,
+    /// The run's length in steps (the learning-rate schedule's and the last checkpoint's).
+    pub steps: usize,
+    pub checkpoint: Option<&'a Checkpointing<'a>>,
+    /// The run's configuration, as its checkpoints record it.
+    pub config: &'a serde_json::Value,
+}
+
+/// The optimiser's side of a run: the parameters, their EMA, AdamW's moments and the loss and
+/// learning-rate curves.
+pub(crate) struct OptimState {
+    pub params: Weights,
+    pub ema: Weights,
+    pub adam: AdamW,
+    pub losses: Vec<f64>,
+    pub lrs: Vec<f64>,
+}
+
+impl OptimState {
+    /// Step `s` after its `loss` and summed `grads`: a non-finite loss is refused; AdamW at the
+    /// schedule's rate, the parameters loaded into `net`, the EMA, the curves, `progress`, and a
+    /// checkpoint when one is due.
+    pub(crate) fn step(
+        &mut self,
+        plan: &StepPlan,
+        s: usize,
+        loss: f64,
+        grads: &Grads<f32>,
+        net: &mut Denoiser<f32>,
+        progress: &mut dyn FnMut(usize, f64),
+    ) -> Result<()> {
+        if !loss.is_finite() {
+            return Err(Error::data(format!("{} diverged at step {s} (loss {loss}); lower --lr", plan.what)));
+        }
+        let gmap: BTreeMap<String, Vec<f32>> =
+            grads.to_weights().into_iter().map(|(k, t)| (k, t.data)).collect();
+        let lr = learning_rate(plan.optim, s, plan.steps);
+        self.adam.update(&mut self.params, &gmap, lr);
+        net.load_from(&self.params)?;
+        ema_update(&mut self.ema, &self.params, plan.optim.ema, s);
+        self.losses.push(loss);
+        self.lrs.push(lr);
+        progress(s + 1, loss);
+        if let Some(c) = plan.checkpoint {
+            if c.every > 0 && (s + 1) % c.every == 0 && s + 1 < plan.steps {
+                let meta = CheckpointMeta {
+                    step: s + 1,
+                    config: plan.config.clone(),
+                    losses: self.losses.clone(),
+                    lrs: self.lrs.clone(),
+                };
+                let (params, ema, adam) = (self.params.clone(), self.ema.clone(), self.adam.clone());
+                Checkpoint { meta, params, ema, adam }.save(c.path)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// The finished run.
+    pub(crate) fn outcome(self) -> TrainOutcome {
+        TrainOutcome { ema: self.ema, params: self.params, losses: self.losses, lrs: self.lrs }
+    }
+}
+
 /// The state loss a run uses: `None` at weight 0; an error for a negative or non-finite
 /// weight, a weight without a task, or a task without a state loss.
 fn check_state_loss<'a>(
@@ -452,7 +520,7 @@ pub fn train_with(
         return Err(Error::data("the model's context (ctx_dim) and the data's `ctx` must come together"));
     }
     let config_json = serde_json::to_value(cfg).map_err(|e| Error::invalid(e.to_string()))?;
-    let (mut params, mut ema, mut adam, mut losses, mut lrs, start) = match resume {
+    let (params, ema, adam, losses, lrs, start) = match resume {
         Some(c) => {
             if let Some(field) = config_difference(&c.meta.config, &config_json) {
                 return Err(Error::invalid(format!(
@@ -476,6 +544,14 @@ pub fn train_with(
             let adam = AdamW::new(cfg.optim.clone(), &p);
             (p.clone(), p, adam, Vec::new(), Vec::new(), 0)
         }
+    };
+    let mut opt = OptimState { params, ema, adam, losses, lrs };
+    let plan = StepPlan {
+        what: "training",
+        optim: &cfg.optim,
+        steps: cfg.steps,
+        checkpoint: checkpoint.as_ref(),
+        config: &config_json,
     };
     let b = cfg.batch;
     let t_max = schedule.train_steps();
@@ -581,30 +657,7 @@ pub fn train_with(
             &mut shards,
             &mut grads,
         );
-        if !loss.is_finite() {
-            return Err(Error::data(format!("training diverged at step {s} (loss {loss}); lower --lr")));
-        }
-        let gmap: BTreeMap<String, Vec<f32>> =
-            grads.to_weights().into_iter().map(|(k, t)| (k, t.data)).collect();
-        let lr = learning_rate(&cfg.optim, s, cfg.steps);
-        adam.update(&mut params, &gmap, lr);
-        net.load_from(&params)?;
-        ema_update(&mut ema, &params, cfg.optim.ema, s);
-        losses.push(loss);
-        lrs.push(lr);
-        progress(s + 1, loss);
-        if let Some(c) = &checkpoint {
-            if c.every > 0 && (s + 1) % c.every == 0 && s + 1 < cfg.steps {
-                let meta = CheckpointMeta {
-                    step: s + 1,
-                    config: config_json.clone(),
-                    losses: losses.clone(),
-                    lrs: lrs.clone(),
-                };
-                Checkpoint { meta, params: params.clone(), ema: ema.clone(), adam: adam.clone() }
-                    .save(c.path)?;
-            }
-        }
+        opt.step(&plan, s, loss, &grads, net, progress)?;
     }
-    Ok(TrainOutcome { ema, params, losses, lrs })
+    Ok(opt.outcome())
 }
