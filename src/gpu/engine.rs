@@ -10,6 +10,7 @@ use crate::backend::{Backend, Chunk, Counters, Job};
 use crate::error::{Error, Result};
 use crate::nn::config::ArchConfig;
 use crate::nn::layers::{silu_inplace, TimeEmbed};
+use crate::nn::ops::Slot;
 use crate::tensor::Weights;
 
 use super::buffer::GBuf;
@@ -63,14 +64,29 @@ impl std::fmt::Debug for GpuBackend {
     }
 }
 
-/// Named device buffers of the engine and the bind groups over them.
+/// Named device buffers of the engine, the networks' slots and the bind groups over them.
 pub(super) struct Workspace {
     ctx: Arc<GpuContext>,
     bufs: HashMap<&'static str, GBuf>,
+    /// The scratch and tape buffers of the walks over the op interface, one per [`Slot`].
+    slots: [Option<GBuf>; Slot::COUNT],
     pub(super) cache: BindCache,
 }
 
 impl Workspace {
+    /// The buffer of `slot`, at least `len` elements (growing drops the bind groups).
+    pub(super) fn slot(&mut self, slot: Slot, len: usize) -> Result<GBuf> {
+        if let Some(b) = &self.slots[slot.index()] {
+            if b.len >= len.max(1) {
+                return Ok(b.clone());
+            }
+        }
+        let b = self.ctx.buffer(len.max(1))?;
+        self.slots[slot.index()] = Some(b.clone());
+        self.cache.clear();
+        Ok(b)
+    }
+
     /// A named buffer of at least `len` elements (growing drops the bind groups).
     pub(super) fn buf(&mut self, name: &'static str, len: usize) -> Result<GBuf> {
         if let Some(b) = self.bufs.get(name) {
@@ -124,7 +140,10 @@ impl GpuBackend {
         };
         let limit = ctx.limits.max_storage_buffer_binding_size.min(ctx.limits.max_buffer_size);
         let (per_row, seq) = match &net {
-            Net::Mlp(m) => (4 * (m.cfg.ratio * m.cfg.hidden).max(m.cfg.hidden).max(m.cfg.dim), 1),
+            Net::Mlp(m) => {
+                let c = &m.net.cfg;
+                (4 * (c.ratio * c.hidden).max(c.hidden).max(c.dim), 1)
+            }
             Net::Tf(t) => {
                 let l = t.cfg.tokens + 1;
                 (4 * l * (3 * t.cfg.width).max(t.cfg.ratio * t.cfg.width), l)
@@ -133,7 +152,12 @@ impl GpuBackend {
         // the GEMM grid has at most 65535 row tiles of 64
         let max_rows = ((limit / per_row as u64) as usize).min(65535 * 64 / seq).max(1);
         Ok(Self {
-            ws: Workspace { ctx: ctx.clone(), bufs: HashMap::new(), cache: BindCache::default() },
+            ws: Workspace {
+                ctx: ctx.clone(),
+                bufs: HashMap::new(),
+                slots: std::array::from_fn(|_| None),
+                cache: BindCache::default(),
+            },
             ctx,
             arch: arch.clone(),
             net,
@@ -209,7 +233,7 @@ impl GpuBackend {
                         data.extend(lb.iter().zip(bt.apply(&st)).map(|(&b, v)| b + v));
                     }
                 }
-                m.cfg.hidden * (1 + m.cfg.blocks)
+                m.net.cfg.hidden * (1 + m.net.cfg.blocks)
             }
             Net::Tf(t) => {
                 for &s in ts {

@@ -10,10 +10,13 @@ use crate::error::Result;
 
 use super::buffer::GBuf;
 use super::engine::{ChunkInputs, GpuBackend, Workspace};
+use super::net_ops::{GpuOps, StepRow};
 use super::ops::attention::{cross_attention, self_attention};
 use super::ops::{Act, AttentionParams, GemmParams, LayerNormParams, Resid, RowsParams};
 use super::recorder::Recorder;
-use super::weights::{Lin, MlpNet, Net, TfNet};
+use super::weights::{Lin, Net, TfNet};
+use crate::nn::mlp::{Keep, MlpIn};
+use crate::nn::ops::{Ops, Slot, Steps, Tensor};
 
 /// What a recorded forward keeps on the device for `GpuBackend::record_backward`: one buffer
 /// per saved activation, allocated by the forward from `Net::tape_lens` (the one place their
@@ -28,18 +31,9 @@ pub struct Tape {
 /// The saved activations per architecture.
 #[derive(Clone, Debug)]
 pub(super) enum NetTape {
-    Mlp(MlpTape),
+    /// The mlp's tape is in the workspace's slots ([`Slot::Stream`], [`Slot::PreAct`]).
+    Mlp,
     Tf(TfTape),
-}
-
-/// The mlp's tape.
-#[derive(Clone, Debug)]
-pub(super) struct MlpTape {
-    /// The residual stream entering each LayerNorm, `[blocks + 1, rows, H]` (block `i`'s, then
-    /// `out_ln`'s).
-    pub(super) h: GBuf,
-    /// Each block's pre-activation `l1(ln(h_i))`, `[blocks, rows, R H]`.
-    pub(super) z: GBuf,
 }
 
 /// The transformer's tape (`rows L` sequence rows, `L = P + 1`).
@@ -85,8 +79,8 @@ impl Net {
     pub(super) fn tape_lens(&self, rows: usize) -> TapeLens {
         match self {
             Net::Mlp(m) => {
-                let (h, nb) = (m.cfg.hidden, m.blocks.len());
-                TapeLens::Mlp { h: (nb + 1) * rows * h, z: nb * rows * m.cfg.ratio * h }
+                let (c, nb) = (&m.net.cfg, m.net.blocks.len());
+                TapeLens::Mlp { h: (nb + 1) * rows * c.hidden, z: nb * rows * c.ratio * c.hidden }
             }
             Net::Tf(t) => {
                 let nl = t.layers.len();
@@ -228,30 +222,16 @@ impl GpuBackend {
         let rows = inp.rows;
         match &self.net {
             Net::Mlp(m) => {
-                let h = m.cfg.hidden;
-                let (cond, label_emb) = (m.cond, m.label_emb);
-                if cond.is_none() && label_emb.is_none() {
-                    return Ok(());
-                }
-                let base = self.ws.buf("base", rows * h)?;
-                if let (Some(cp), true) = (cond, has_cond) {
-                    let c = self.ws.buf("cond", rows * cp.inp)?;
-                    rec.gemm(&c, &mb, &wb, &wb, &base, GemmParams::linear(rows, h, cp.inp, cp.w, cp.b));
-                }
-                if let Some(e_off) = label_emb {
-                    let lb = self.ws.buf("labels", rows)?;
-                    let p = RowsParams {
-                        rows: rows as u32,
-                        width: h as u32,
-                        use_emb: 1,
-                        e_off,
-                        accumulate: cond.is_some() as u32,
-                        out_stride: 1,
-                        ldo: h as u32,
-                        ..Default::default()
-                    };
-                    rec.rows(&wb, &wb, &lb, &base, p);
-                }
+                let cond = match (m.net.cond_proj, has_cond) {
+                    (Some(cp), true) => Some(Tensor::new(self.ws.buf("cond", rows * cp.inp)?, rows, cp.inp)),
+                    _ => None,
+                };
+                let labels = match inp.labels {
+                    Some(_) => Some(self.ws.buf("labels", rows)?),
+                    None => None,
+                };
+                let mut o = GpuOps { rec, ws: &mut self.ws, wb, mb, step: None, labels };
+                m.net.base(&mut o, rows, cond.as_ref())?;
             }
             Net::Tf(t) => {
                 let Some(ci) = t.ctx_in else { return Ok(()) };
@@ -323,58 +303,41 @@ impl GpuBackend {
         keep: bool,
     ) -> Result<Option<Tape>> {
         let lens = self.net.tape_lens(inp.rows);
-        let mut w = Walk { rec, ws: &mut self.ws, wb: self.weights.clone(), mb: self.mats.clone(), keep };
         let net = match &self.net {
-            Net::Mlp(m) => mlp(&mut w, m, inp, t0, tables, x, xhat, lens)?.map(NetTape::Mlp),
-            Net::Tf(t) => tf(&mut w, t, inp, t0, tables, x, xhat, lens)?.map(NetTape::Tf),
+            Net::Mlp(m) => {
+                let (c, rows) = (&m.net.cfg, inp.rows);
+                let step = Some(StepRow { tables: tables.clone(), t0, width: c.hidden });
+                let mut o = GpuOps {
+                    rec,
+                    ws: &mut self.ws,
+                    wb: self.weights.clone(),
+                    mb: self.mats.clone(),
+                    step,
+                    labels: None,
+                };
+                let base = match m.net.cond_proj.is_some() || m.net.label_emb.is_some() {
+                    true => Some(o.scratch(Slot::Base, rows, c.hidden, 1)?),
+                    false => None,
+                };
+                let (xt, out) = (Tensor::new(x.clone(), rows, c.dim), Tensor::new(xhat.clone(), rows, c.dim));
+                let what = if keep { Keep::InputGrad } else { Keep::Nothing };
+                m.net.forward(
+                    &mut o,
+                    Steps::Table,
+                    &MlpIn { x: &xt, cond: None, base: base.as_ref() },
+                    &out,
+                    what,
+                )?;
+                keep.then_some(NetTape::Mlp)
+            }
+            Net::Tf(t) => {
+                let mut w =
+                    Walk { rec, ws: &mut self.ws, wb: self.weights.clone(), mb: self.mats.clone(), keep };
+                tf(&mut w, t, inp, t0, tables, x, xhat, lens)?.map(NetTape::Tf)
+            }
         };
         Ok(net.map(|net| Tape { rows: inp.rows, net }))
     }
-}
-
-/// The mlp denoiser (docs/formats.md, "Model files"): `in_proj(x) + temb (+ base)`, residual blocks `h +=
-/// l2(silu(l1( ln(h))))` with the step folded into each LayerNorm's shift, then `out_proj(out_ln(h))`.
-#[allow(clippy::too_many_arguments)]
-fn mlp(
-    w: &mut Walk,
-    m: &MlpNet,
-    inp: &ChunkInputs,
-    t0: usize,
-    tables: &GBuf,
-    x: &GBuf,
-    xhat: &GBuf,
-    lens: TapeLens,
-) -> Result<Option<MlpTape>> {
-    let (h, rh, d, rows) = (m.cfg.hidden, m.cfg.ratio * m.cfg.hidden, m.cfg.dim, inp.rows);
-    let has_base = m.cond.is_some() || m.label_emb.is_some();
-    let (sh, sz) = (rows * h, rows * rh);
-    let (hb, z) = match (w.keep, lens) {
-        (true, TapeLens::Mlp { h, z }) => (w.ws.buf("tape.h", h)?, Some(w.ws.buf("tape.z", z)?)),
-        _ => (w.ws.buf("h", sh)?, None),
-    };
-    let ub = w.ws.buf("u", sh)?;
-    let ab = w.ws.buf("a", sz)?;
-    let base = if has_base { w.ws.buf("base", sh)? } else { w.wb.clone() };
-    let ip = m.in_proj;
-    let mut p = GemmParams::linear(rows, h, d, ip.w, t0 as u32);
-    if has_base {
-        p = p.resid(Resid::Buffer);
-    }
-    w.rec.gemm(x, &w.mb, tables, &base, &hb, p);
-    let mut s = Stream { buf: hb, len: sh, slot: 0, keep: w.keep };
-    for (i, b) in m.blocks.iter().enumerate() {
-        let shift = (t0 + (1 + i) * h) as u32;
-        s.layer_norm(w, tables, &ub, LayerNormParams::new(rows, h, b.ln.g, shift));
-        let p1 = GemmParams::linear(rows, rh, h, b.l1.w, b.l1.b);
-        w.act_linear(&ub, p1, Act::Silu, &ab, z.as_ref().map(|z| (z, i * sz)));
-        s.add(w, &ab, rows, b.l2);
-    }
-    let wb = w.wb.clone();
-    s.layer_norm(w, &wb, &ub, LayerNormParams::new(rows, h, m.out_ln.g, m.out_ln.b));
-    let op = m.out_proj;
-    w.gemm(&ub, xhat, GemmParams::linear(rows, d, h, op.w, op.b));
-    debug_assert!(!w.keep || matches!(lens, TapeLens::Mlp { h, .. } if h == (s.slot + 1) * sh));
-    Ok(z.map(|z| MlpTape { h: s.buf, z }))
 }
 
 /// The transformer denoiser (docs/formats.md, "Model files"): data tokens `tok_in(x_j) + pos_j` in sequence

@@ -11,6 +11,7 @@ pub mod context;
 pub mod engine;
 pub mod forward;
 pub mod kernels;
+mod net_ops;
 pub mod ops;
 pub mod recorder;
 pub mod shaders;

@@ -16,11 +16,14 @@ use crate::error::{Error, Result};
 
 use super::buffer::GBuf;
 use super::engine::GpuBackend;
-use super::forward::{MlpTape, NetTape, Tape, TfTape};
+use super::forward::{NetTape, Tape, TfTape};
+use super::net_ops::GpuOps;
 use super::ops::attention::{cross_attention, self_attention};
 use super::ops::{Act, AttentionParams, AttnBwdParams, GemmParams, LnBwdParams};
 use super::recorder::Recorder;
-use super::weights::{MlpNet, Net, TfNet};
+use super::weights::{Net, TfNet};
+use crate::nn::mlp::MlpIn;
+use crate::nn::ops::{Steps, Tensor};
 
 impl GpuBackend {
     /// The most rows one [`GpuBackend::forward_tape`] takes (the tape's largest buffer within
@@ -29,7 +32,7 @@ impl GpuBackend {
         let limit = self.ctx.limits.max_storage_buffer_binding_size.min(self.ctx.limits.max_buffer_size);
         // the tape's buffers of one row, and the mlp's widest scratch row (`a`, `x`)
         let words = match (&self.net, self.net.tape_lens(1)) {
-            (Net::Mlp(m), lens) => lens.largest().max(m.cfg.ratio * m.cfg.hidden).max(m.cfg.dim),
+            (Net::Mlp(m), lens) => lens.largest().max(m.net.cfg.ratio * m.net.cfg.hidden).max(m.net.cfg.dim),
             (Net::Tf(_), lens) => lens.largest(),
         };
         ((limit / (4 * words.max(1)) as u64) as usize).min(self.max_rows).max(1)
@@ -131,10 +134,20 @@ impl GpuBackend {
     /// cotangent into `bwd.g` first, see [`GpuBackend::vjp_io`]).
     pub(super) fn record_backward(&mut self, rec: &mut Recorder, tape: Tape) -> Result<()> {
         let (g, dx) = self.vjp_io(tape.rows)?;
-        let mut b = Back { rec, ws: &mut self.ws, wb: self.weights.clone(), mb: self.mats.clone() };
+        let (wb, mb) = (self.weights.clone(), self.mats.clone());
         match (&self.net, &tape.net) {
-            (Net::Mlp(m), NetTape::Mlp(t)) => mlp_backward(&mut b, m, t, tape.rows, &g, &dx),
-            (Net::Tf(n), NetTape::Tf(t)) => tf_backward(&mut b, n, t, tape.rows, &g, &dx),
+            (Net::Mlp(m), NetTape::Mlp) => {
+                let (rows, d) = (tape.rows, m.net.cfg.dim);
+                let mut o = GpuOps { rec, ws: &mut self.ws, wb, mb, step: None, labels: None };
+                let (gt, dxt) = (Tensor::new(g, rows, d), Tensor::new(dx, rows, d));
+                // the inputs are read only by weight gradients, which this engine does not take
+                let inp = MlpIn { x: &dxt, cond: None, base: None };
+                m.net.backward(&mut o, Steps::Table, &inp, &gt, Some(&dxt), None)
+            }
+            (Net::Tf(n), NetTape::Tf(t)) => {
+                let mut b = Back { rec, ws: &mut self.ws, wb, mb };
+                tf_backward(&mut b, n, t, tape.rows, &g, &dx)
+            }
             _ => unreachable!("a tape of another architecture"),
         }
     }
@@ -155,33 +168,6 @@ impl Back<'_> {
     fn gemm_t(&mut self, a: &GBuf, z: &GBuf, out: &GBuf, p: GemmParams) {
         self.rec.gemm_t(a, &self.mb, z, out, p);
     }
-}
-
-/// The mlp's backward: `out_proj`, `out_ln`, then per block (last first) `l2` with silu' at the
-/// saved pre-activation, `l1` and the block's LayerNorm accumulated into the stream's gradient.
-fn mlp_backward(b: &mut Back, m: &MlpNet, t: &MlpTape, rows: usize, g: &GBuf, dx: &GBuf) -> Result<()> {
-    let (h, rh, nb, d) = (m.cfg.hidden, m.cfg.ratio * m.cfg.hidden, m.blocks.len(), m.cfg.dim);
-    let (sh, sz) = (rows * h, rows * rh);
-    let du = b.ws.buf("bwd.du", sh)?;
-    let dh = b.ws.buf("bwd.dh", sh)?;
-    let da = b.ws.buf("bwd.da", sz)?;
-    let wb = b.wb.clone();
-    let op = m.out_proj;
-    b.gemm_t(g, g, &du, GemmParams::linear(rows, h, d, op.w, 0).no_bias());
-    let lp = LnBwdParams { x_off: (nb * sh) as u32, ..LnBwdParams::new(rows, h, m.out_ln.g, false) };
-    b.rec.layer_norm_bwd(&t.h, &wb, &du, &dh, lp);
-    for (i, blk) in m.blocks.iter().enumerate().rev() {
-        let p2 = GemmParams { resid_off: (i * sz) as u32, ..GemmParams::linear(rows, rh, h, blk.l2.w, 0) }
-            .no_bias()
-            .act_grad(Act::Silu);
-        b.gemm_t(&dh, &t.z, &da, p2);
-        b.gemm_t(&da, &da, &du, GemmParams::linear(rows, h, rh, blk.l1.w, 0).no_bias());
-        let lp = LnBwdParams { x_off: (i * sh) as u32, ..LnBwdParams::new(rows, h, blk.ln.g, true) };
-        b.rec.layer_norm_bwd(&t.h, &wb, &du, &dh, lp);
-    }
-    let ip = m.in_proj;
-    b.gemm_t(&dh, &dh, dx, GemmParams::linear(rows, d, h, ip.w, 0).no_bias());
-    Ok(())
 }
 
 /// The transformer's backward: `tok_out` into the data tokens' rows, then per layer (last first)

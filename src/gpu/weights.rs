@@ -3,8 +3,11 @@
 //! per architecture the offsets of every layer ([`Net`]).
 
 use crate::error::{Error, Result};
-use crate::nn::config::{ArchConfig, MlpConfig, TransformerConfig};
-use crate::nn::layers::{Linear, TimeEmbed};
+use crate::nn::config::{ArchConfig, TransformerConfig};
+use crate::nn::layers::{Linear, Time, TimeEmbed};
+use crate::nn::mlp::{Mlp, MlpBlock};
+
+use super::net_ops::Gpu;
 use crate::tensor::Weights;
 
 use super::ops::ATTENTION_MAX_HEAD;
@@ -89,20 +92,10 @@ impl Packer<'_> {
     }
 }
 
-pub(super) struct MlpBlockW {
-    pub(super) ln: Ln,
-    pub(super) l1: Lin,
-    pub(super) l2: Lin,
-}
-
+/// The mlp on the device: its layers (the network itself is `nn::mlp`, written once) and the
+/// host copies its per-step tables are computed from.
 pub(super) struct MlpNet {
-    pub(super) cfg: MlpConfig,
-    pub(super) in_proj: Lin,
-    pub(super) cond: Option<Lin>,
-    pub(super) label_emb: Option<u32>,
-    pub(super) blocks: Vec<MlpBlockW>,
-    pub(super) out_ln: Ln,
-    pub(super) out_proj: Lin,
+    pub(super) net: Mlp<Gpu>,
     /// CPU time path: `blocks.i.t` and the biases folded into the per-step tables.
     pub(super) block_t: Vec<Linear<f32>>,
     pub(super) in_bias: Vec<f32>,
@@ -174,31 +167,28 @@ pub(super) fn pack(arch: &ArchConfig, weights: &Weights) -> Result<Packed> {
         ArchConfig::Mlp(c) => {
             let h = c.hidden;
             let rh = c.ratio * h;
-            let mut blocks = Vec::new();
+            let mut layers = Vec::new();
             let mut block_t = Vec::new();
             let mut ln_bias = Vec::new();
             for i in 0..c.blocks {
                 let n = |s: &str| format!("blocks.{i}.{s}");
-                blocks.push(MlpBlockW {
-                    ln: pk.ln(&n("ln"), h)?,
-                    l1: pk.lin(&n("l1"), rh, h)?,
-                    l2: pk.lin(&n("l2"), h, rh)?,
-                });
+                layers.push((pk.ln(&n("ln"), h)?, pk.lin(&n("l1"), rh, h)?, pk.lin(&n("l2"), h, rh)?));
                 block_t.push(Linear::load(weights, &n("t"), h, h)?);
                 ln_bias.push(pk.get(&format!("{}.bias", n("ln")), &[h])?.to_vec());
             }
-            let net = MlpNet {
-                cfg: c.clone(),
-                in_proj: pk.lin("in_proj", h, c.dim)?,
-                cond: c.cond_dim.map(|cd| pk.lin("cond_proj", h, cd)).transpose()?,
-                label_emb: c.labels.map(|k| pk.tensor("label_emb.weight", &[k + 1, h])).transpose()?,
-                blocks,
-                out_ln: pk.ln("out_ln", h)?,
-                out_proj: pk.lin("out_proj", c.dim, h)?,
-                block_t,
-                in_bias: pk.get("in_proj.bias", &[h])?.to_vec(),
-                ln_bias,
-            };
+            let in_proj = pk.lin("in_proj", h, c.dim)?;
+            let cond_proj = c.cond_dim.map(|cd| pk.lin("cond_proj", h, cd)).transpose()?;
+            let label_emb = c.labels.map(|k| pk.tensor("label_emb.weight", &[k + 1, h])).transpose()?;
+            let out_ln = pk.ln("out_ln", h)?;
+            let out_proj = pk.lin("out_proj", c.dim, h)?;
+            // the time path last: the device reads it only through the per-step tables
+            let time = Time { l1: pk.lin("time.l1", h, c.time_dim)?, l2: pk.lin("time.l2", h, h)? };
+            let mut blocks = Vec::new();
+            for (i, (ln, l1, l2)) in layers.into_iter().enumerate() {
+                blocks.push(MlpBlock { ln, t: pk.lin(&format!("blocks.{i}.t"), h, h)?, l1, l2 });
+            }
+            let net = Mlp { cfg: c.clone(), time, in_proj, cond_proj, label_emb, blocks, out_ln, out_proj };
+            let net = MlpNet { net, block_t, in_bias: pk.get("in_proj.bias", &[h])?.to_vec(), ln_bias };
             (Net::Mlp(net), TimeEmbed::load(weights, c.time_dim, h)?)
         }
         ArchConfig::Transformer(c) => {

@@ -6,8 +6,10 @@ use crate::error::{Error, Result};
 use crate::tensor::Weights;
 
 use super::config::ArchConfig;
+use super::cpu_ops::{Cpu, Slots};
 use super::layers::Linear;
 use super::mlp::Mlp;
+use super::record::TimeIn;
 use super::reduced::ReducedGemm;
 use super::scalar::Scalar;
 use super::transformer::{SceneContext, Transformer};
@@ -22,7 +24,7 @@ pub struct StepTable<F> {
     pub temb: Vec<F>,
     /// mlp: `blocks.i.t(silu(temb))` for each block i; empty for the transformer.
     pub block_t: Vec<Vec<F>>,
-    /// mlp: `in_proj.bias + temb (+ cond_proj.bias)`, pre-filled into `h`.
+    /// mlp: `in_proj.bias + temb`, the input layer's bias at this step.
     pub(crate) h_bias: Vec<F>,
     /// mlp: `blocks.i.ln.bias + block_t[i]`, folded into the LayerNorm pass.
     pub(crate) block_shift: Vec<Vec<F>>,
@@ -61,6 +63,8 @@ pub struct Workspace<F> {
     /// transformer data tokens `[rows*P, W]`; mlp per-row block shifts `[rows, H]` (training).
     pub(crate) tok: Vec<F>,
     pub(crate) attn: super::attention::AttnScratch<F>,
+    /// The slots of walks over the op interface.
+    pub(crate) slots: Slots<F>,
 }
 
 impl<F: Scalar> Workspace<F> {
@@ -72,7 +76,7 @@ impl<F: Scalar> Workspace<F> {
 
 #[derive(Clone, Debug)]
 pub(crate) enum Net<F> {
-    Mlp(Mlp<F>),
+    Mlp(Mlp<Cpu<F>>),
     Transformer(Transformer<F>),
 }
 
@@ -192,7 +196,7 @@ impl<F: Scalar> Denoiser<F> {
         let d = self.dim();
         assert!(x.len() >= rows * d && out.len() >= rows * d, "x and out need {rows} x {d} numbers");
         match &self.net {
-            Net::Mlp(m) => m.forward(x, rows, table, extra, ws, out),
+            Net::Mlp(m) => m.run(x, rows, TimeIn::Table(table), extra.cond, extra.labels, ws, None, out),
             Net::Transformer(m) => m.forward(x, rows, table, extra, ws, out),
         }
     }

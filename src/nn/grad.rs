@@ -6,6 +6,7 @@ use crate::error::{Error, Result};
 use crate::tensor::{Tensor, Weights};
 
 use super::attention::Attention;
+use super::cpu_ops::Cpu;
 use super::denoiser::{Denoiser, Net};
 use super::layers::{LayerNorm, Linear, TimeEmbed};
 use super::mlp::{Mlp, MlpBlock};
@@ -50,7 +51,7 @@ macro_rules! walkers {
                 self.l2.$walk(&format!("{pre}.l2"), out);
             }
         }
-        impl<F: Scalar> Mlp<F> {
+        impl<F: Scalar> Mlp<Cpu<F>> {
             fn $walk<'a>(&'a $($m)? self, out: &mut Vec<(String, &'a $($m)? Vec<F>)>) {
                 self.time.$walk(out);
                 self.in_proj.$walk("in_proj", out);

@@ -8,6 +8,8 @@
 use crate::error::{Error, Result};
 use crate::tensor::Weights;
 
+use super::cpu_ops::Cpu;
+use super::ops::Params;
 use super::reduced::ReducedGemm;
 use super::scalar::Scalar;
 
@@ -115,14 +117,19 @@ pub fn time_embedding<F: Scalar>(t: usize, out: &mut [F]) {
     }
 }
 
-/// The time path `temb = time.l2(silu(time.l1(emb(t))))` (docs/formats.md, "Model files").
-#[derive(Clone, Debug)]
-pub struct TimeEmbed<F> {
+/// The time path `temb = time.l2(silu(time.l1(emb(t))))` (docs/formats.md, "Model files") on
+/// the engine whose parameters are `P`.
+pub struct Time<P: Params> {
     /// `time.l1 [W, E]`.
-    pub l1: Linear<F>,
+    pub l1: P::Lin,
     /// `time.l2 [W, W]`.
-    pub l2: Linear<F>,
+    pub l2: P::Lin,
 }
+
+super::ops::params_struct_impls!(Time { l1, l2 });
+
+/// The time path with the CPU's weights (the step tables of both engines are computed with it).
+pub type TimeEmbed<F> = Time<Cpu<F>>;
 
 impl<F: Scalar> TimeEmbed<F> {
     /// `time.l1 [width, dim]` and `time.l2 [width, width]` from `w`.
@@ -157,6 +164,15 @@ pub struct Linear<F> {
     /// A reduced-precision GEMM ([`Linear::reduce`]): `weight` then holds the rounded weights and
     /// each call rounds its input; `None`: the plain GEMM in `F`.
     pub reduced: Option<ReducedGemm>,
+}
+
+impl<F> super::ops::Linear for Linear<F> {
+    fn inp(&self) -> usize {
+        self.inp
+    }
+    fn out(&self) -> usize {
+        self.out
+    }
 }
 
 impl<F: Scalar> Linear<F> {

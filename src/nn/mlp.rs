@@ -1,77 +1,303 @@
-//! The `mlp` of docs/formats.md, "Model files": `h = in_proj(x) + temb [+ cond_proj(c)] [+ label_emb[L]]`;
-//! per block `u = ln(h) + t(silu(temb))`, `h = h + l2(silu(l1(u)))`; `xhat_0 = out_proj(out_ln(h))`.
+//! The `mlp` of docs/formats.md, "Model files", written once over the op interface
+//! ([`super::ops::Ops`]) for every engine: `h = in_proj(x) + temb [+ base]` with
+//! `base = cond_proj(c) + label_emb[L]`; per block `u = ln(h) + t(silu(temb))`,
+//! `h = h + l2(silu(l1(u)))`; `xhat_0 = out_proj(out_ln(h))`. Its backward (the input VJP of
+//! guidance, and the weight gradients of training on engines that train) is the same walk in
+//! reverse.
 
 use crate::error::Result;
 use crate::tensor::Weights;
 
-use super::backward::TimeTape;
 use super::config::MlpConfig;
-use super::denoiser::{Extra, StepTable, Workspace};
-use super::layers::{load_tensor, scratch, silu_inplace, LayerNorm, Linear, TimeEmbed};
-use super::mlp_backward::MlpScratch;
-use super::record::{keep, Recorder, TimeIn};
+use super::cpu_ops::{Cpu, CpuBuf, CpuIo, CpuOps};
+use super::denoiser::{StepTable, Workspace};
+use super::layers::{load_tensor, silu_inplace, LayerNorm, Linear, Time};
+use super::ops::{Act, Bias, Linear as _, Ops, Params, Resid, Shift, Slot, StepVec, Steps, Tensor};
+use super::record::{keep as keep_copy, TimeIn};
 use super::scalar::Scalar;
 
 /// One residual block `blocks.i`.
-#[derive(Clone, Debug)]
-pub struct MlpBlock<F> {
+pub struct MlpBlock<P: Params> {
     /// `blocks.i.ln`.
-    pub ln: LayerNorm<F>,
+    pub ln: P::Norm,
     /// Projection of `silu(temb)`, a per-step table entry.
-    pub t: Linear<F>,
+    pub t: P::Lin,
     /// `blocks.i.l1 [rH, H]`.
-    pub l1: Linear<F>,
+    pub l1: P::Lin,
     /// `blocks.i.l2 [H, rH]`.
-    pub l2: Linear<F>,
+    pub l2: P::Lin,
 }
 
-/// The mlp denoiser's layers.
-#[derive(Clone, Debug)]
-pub struct Mlp<F> {
+super::ops::params_struct_impls!(MlpBlock { ln, t, l1, l2 });
+
+/// The mlp denoiser's layers on one engine (`P`: its parameter types).
+pub struct Mlp<P: Params> {
     /// The sizes.
     pub cfg: MlpConfig,
     /// The time path.
-    pub time: TimeEmbed<F>,
+    pub time: Time<P>,
     /// `in_proj [H, D]`.
-    pub in_proj: Linear<F>,
+    pub in_proj: P::Lin,
     /// `cond_proj [H, C]`: a global condition added to `h`.
-    pub cond_proj: Option<Linear<F>>,
+    pub cond_proj: Option<P::Lin>,
     /// `label_emb.weight [K+1, H]`, row K the null label.
-    pub label_emb: Option<Vec<F>>,
+    pub label_emb: Option<P::Emb>,
     /// The residual blocks.
-    pub blocks: Vec<MlpBlock<F>>,
+    pub blocks: Vec<MlpBlock<P>>,
     /// `out_ln`.
-    pub out_ln: LayerNorm<F>,
+    pub out_ln: P::Norm,
     /// `out_proj [D, H]`.
-    pub out_proj: Linear<F>,
+    pub out_proj: P::Lin,
 }
 
-/// What the mlp's forward records for its backward, plus the backward's scratch; grows to the
-/// largest call.
-#[derive(Clone, Debug, Default)]
-pub(crate) struct MlpTape<F> {
-    pub(super) rows: usize,
-    /// One step per row (the time path was recorded and gets gradients).
-    pub(super) per_row: bool,
-    pub(super) x: Vec<F>,
-    pub(super) cond: Vec<F>,
-    /// Label row of each row (the null label K where none was given), empty without labels.
-    pub(super) labels: Vec<usize>,
-    pub(super) time: TimeTape<F>,
-    /// `silu(temb) [rows, H]` (per-row steps).
-    pub(super) st: Vec<F>,
-    /// `h` entering block i, and entering `out_ln` last: `[B+1, rows, H]`.
-    pub(super) hs: Vec<F>,
-    /// `u = ln(h) + t(silu(temb))` of block i: `[B, rows, H]`.
-    pub(super) us: Vec<F>,
-    /// `l1(u)` of block i before silu: `[B, rows, rH]`.
-    pub(super) zs: Vec<F>,
-    /// `out_ln(h) [rows, H]`.
-    pub(super) nout: Vec<F>,
-    pub(super) scratch: MlpScratch<F>,
+super::ops::params_struct_impls!(Mlp { cfg, time, in_proj, cond_proj, label_emb, blocks, out_ln, out_proj });
+
+/// What a forward keeps for its backward.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Keep {
+    /// Nothing (sampling).
+    Nothing,
+    /// What the input VJP reads: the residual stream before each LayerNorm and each
+    /// pre-activation.
+    InputGrad,
+    /// Also each LayerNorm's output, which the weight gradients read (training).
+    Weights,
 }
 
-impl<F: Scalar> Mlp<F> {
+/// The inputs of one walk: `x [rows, D]`, the global condition `[rows, C]` when the model has
+/// one, and the base ([`Mlp::base`]) when the model has a condition or labels.
+#[derive(Clone, Debug)]
+pub struct MlpIn<'a, B> {
+    /// The noisy sample.
+    pub x: &'a Tensor<B>,
+    /// The global condition.
+    pub cond: Option<&'a Tensor<B>>,
+    /// `cond_proj(c) + label_emb[L]`.
+    pub base: Option<&'a Tensor<B>>,
+}
+
+impl<P: Params> Mlp<P> {
+    fn sizes(&self) -> (usize, usize, usize) {
+        (self.cfg.hidden, self.cfg.ratio * self.cfg.hidden, self.blocks.len())
+    }
+
+    /// The once-per-chunk part of the input, `base [rows, H] = cond_proj(c) + label_emb[L]`
+    /// (the call's labels), in [`Slot::Base`]; `None` for a model with neither.
+    pub fn base<O: Ops<P = P>>(
+        &self,
+        o: &mut O,
+        rows: usize,
+        cond: Option<&Tensor<O::Buf>>,
+    ) -> Result<Option<Tensor<O::Buf>>> {
+        if self.cond_proj.is_none() && self.label_emb.is_none() {
+            return Ok(None);
+        }
+        let base = o.scratch(Slot::Base, rows, self.cfg.hidden, 1)?;
+        let mut written = false;
+        if let (Some(cp), Some(c)) = (&self.cond_proj, cond) {
+            o.linear(c, cp, &base, Bias::Layer, Resid::None, Act::None);
+            written = true;
+        }
+        if let Some(e) = &self.label_emb {
+            o.label_rows(e, &base, written);
+        }
+        Ok(Some(base))
+    }
+
+    /// `temb [rows, H]` of each row's own step (in [`Slot::Temb`]), the time path recorded for
+    /// the backward.
+    fn time_rows<O: Ops<P = P>>(&self, o: &mut O, ts: &O::RowSteps, rows: usize) -> Result<Tensor<O::Buf>> {
+        let (l1, l2) = (&self.time.l1, &self.time.l2);
+        let e = o.scratch(Slot::TimeSin, rows, l1.inp(), 1)?;
+        o.sinusoid(ts, &e);
+        let z1 = o.scratch(Slot::TimeZ, rows, l1.out(), 1)?;
+        o.linear(&e, l1, &z1, Bias::Layer, Resid::None, Act::None);
+        let s1 = o.scratch(Slot::TimeS, rows, l1.out(), 1)?;
+        o.act(&z1, &s1, Act::Silu);
+        let temb = o.scratch(Slot::Temb, rows, l2.out(), 1)?;
+        o.linear(&s1, l2, &temb, Bias::Layer, Resid::None, Act::None);
+        Ok(temb)
+    }
+
+    /// The forward, `out [rows, D] = xhat_0`, at the engine's step table or with one step per
+    /// row (which must keep [`Keep::Weights`]: the time path then gets gradients), keeping what
+    /// `keep` says in the engine's tape slots.
+    pub fn forward<O: Ops<P = P>>(
+        &self,
+        o: &mut O,
+        time: Steps<O::RowSteps>,
+        inp: &MlpIn<O::Buf>,
+        out: &Tensor<O::Buf>,
+        keep: Keep,
+    ) -> Result<()> {
+        let (hd, rh, nb) = self.sizes();
+        let rows = inp.x.rows;
+        let tape = keep != Keep::Nothing;
+        let h = o.scratch(Slot::Stream, rows, hd, if tape { nb + 1 } else { 1 })?;
+        let u = o.scratch(Slot::Normed, rows, hd, 1)?;
+        let a = o.scratch(Slot::Hidden, rows, rh, 1)?;
+        let z = if tape { Some(o.scratch(Slot::PreAct, rows, rh, nb)?) } else { None };
+        let kept =
+            if keep == Keep::Weights { Some(o.scratch(Slot::NormedKept, rows, hd, nb + 1)?) } else { None };
+
+        // h = in_proj(x) + the step's bias (+ base); with per-row steps the bias is the row's temb
+        let st = match time {
+            Steps::Table => {
+                let resid = inp.base.map_or(Resid::None, |b| Resid::Add(b.clone()));
+                o.linear(inp.x, &self.in_proj, &h, Bias::Step(StepVec::Input), resid, Act::None);
+                None
+            }
+            Steps::Rows(ts) => {
+                let temb = self.time_rows(o, ts, rows)?;
+                let st = o.scratch(Slot::TembSilu, rows, hd, 1)?;
+                o.act(&temb, &st, Act::Silu);
+                let with_base = match inp.base {
+                    Some(b) => {
+                        let tb = o.scratch(Slot::TembBase, rows, hd, 1)?;
+                        o.add(&temb, b, &tb);
+                        tb
+                    }
+                    None => temb,
+                };
+                o.linear(inp.x, &self.in_proj, &h, Bias::Layer, Resid::Add(with_base), Act::None);
+                Some(st)
+            }
+        };
+
+        for (i, blk) in self.blocks.iter().enumerate() {
+            let hi = if tape { h.nth(i) } else { h.clone() };
+            // u = ln(h) + t(silu(temb)): a table folds the step into the norm's shift once
+            let shift = match &st {
+                None => Shift::Step(StepVec::Shift(i)),
+                Some(st) => {
+                    let sh = o.scratch(Slot::Shift, rows, hd, 1)?;
+                    o.linear(st, &blk.t, &sh, Bias::Layer, Resid::None, Act::None);
+                    Shift::Rows(sh)
+                }
+            };
+            o.layer_norm(&hi, &blk.ln, shift, &u);
+            if let Some(k) = &kept {
+                o.copy(&u, &k.nth(i));
+            }
+            match &z {
+                None => o.linear(&u, &blk.l1, &a, Bias::Layer, Resid::None, Act::Silu),
+                Some(z) => {
+                    o.linear(&u, &blk.l1, &z.nth(i), Bias::Layer, Resid::None, Act::None);
+                    o.act(&z.nth(i), &a, Act::Silu);
+                }
+            }
+            // h += l2(a); a tape keeps the state before it
+            let next = if tape {
+                o.copy(&hi, &h.nth(i + 1));
+                h.nth(i + 1)
+            } else {
+                hi
+            };
+            o.linear(&a, &blk.l2, &next, Bias::Layer, Resid::Accumulate, Act::None);
+        }
+        let hl = if tape { h.nth(nb) } else { h };
+        o.layer_norm(&hl, &self.out_ln, Shift::Bias, &u);
+        if let Some(k) = &kept {
+            o.copy(&u, &k.nth(nb));
+        }
+        o.linear(&u, &self.out_proj, out, Bias::Layer, Resid::None, Act::None);
+        Ok(())
+    }
+
+    /// The backward of the last [`Mlp::forward`] that kept a tape (the same `time` and inputs),
+    /// for `d_out [rows, D]`: writes `dx` when given, and with `grad` (a forward that kept
+    /// [`Keep::Weights`]) adds every weight gradient — the time path's only for per-row steps (a
+    /// table is a constant).
+    pub fn backward<O: Ops<P = P>>(
+        &self,
+        o: &mut O,
+        time: Steps<O::RowSteps>,
+        inp: &MlpIn<O::Buf>,
+        d_out: &Tensor<O::Buf>,
+        dx: Option<&Tensor<O::Buf>>,
+        mut grad: Option<&mut Mlp<O::G>>,
+    ) -> Result<()> {
+        let (hd, rh, nb) = self.sizes();
+        let rows = d_out.rows;
+        let h = o.scratch(Slot::Stream, rows, hd, nb + 1)?;
+        let z = o.scratch(Slot::PreAct, rows, rh, nb)?;
+        let du = o.scratch(Slot::GradNormed, rows, hd, 1)?;
+        let dh = o.scratch(Slot::GradStream, rows, hd, 1)?;
+        let dz = o.scratch(Slot::GradPreAct, rows, rh, 1)?;
+        let kept = match grad {
+            Some(_) => Some(o.scratch(Slot::NormedKept, rows, hd, nb + 1)?),
+            None => None,
+        };
+        let time_grads = matches!(time, Steps::Rows(_)) && grad.is_some();
+        let (st, dst) = if time_grads {
+            let dst = o.scratch(Slot::GradTembSilu, rows, hd, 1)?;
+            o.fill(&dst, 0.0);
+            (Some(o.scratch(Slot::TembSilu, rows, hd, 1)?), Some(dst))
+        } else {
+            (None, None)
+        };
+
+        if let (Some(g), Some(k)) = (grad.as_deref_mut(), &kept) {
+            o.linear_dw(&mut g.out_proj, &k.nth(nb), d_out);
+        }
+        o.linear_dx(d_out, &self.out_proj, &du, None, false);
+        o.layer_norm_dx(
+            &h.nth(nb),
+            &self.out_ln,
+            &du,
+            &dh,
+            false,
+            grad.as_deref_mut().map(|g| &mut g.out_ln),
+        );
+        for (i, blk) in self.blocks.iter().enumerate().rev() {
+            let zi = z.nth(i);
+            let mut gb = grad.as_deref_mut().map(|g| &mut g.blocks[i]);
+            if let Some(g) = gb.as_deref_mut() {
+                let a = o.scratch(Slot::Recomputed, rows, rh, 1)?;
+                o.act(&zi, &a, Act::Silu);
+                o.linear_dw(&mut g.l2, &a, &dh);
+            }
+            o.linear_dx(&dh, &blk.l2, &dz, Some((Act::Silu, &zi)), false);
+            if let (Some(g), Some(k)) = (gb.as_deref_mut(), &kept) {
+                o.linear_dw(&mut g.l1, &k.nth(i), &dz);
+            }
+            o.linear_dx(&dz, &blk.l1, &du, None, false);
+            o.layer_norm_dx(&h.nth(i), &blk.ln, &du, &dh, true, gb.as_deref_mut().map(|g| &mut g.ln));
+            if let (Some(g), Some(st), Some(dst)) = (gb, &st, &dst) {
+                o.linear_dw(&mut g.t, st, &du);
+                o.linear_dx(&du, &blk.t, dst, None, true);
+            }
+        }
+        if let Some(dx) = dx {
+            o.linear_dx(&dh, &self.in_proj, dx, None, false);
+        }
+        let Some(g) = grad else { return Ok(()) };
+        o.linear_dw(&mut g.in_proj, inp.x, &dh);
+        if let (Some(gc), Some(c)) = (&mut g.cond_proj, inp.cond) {
+            o.linear_dw(gc, c, &dh);
+        }
+        if let Some(ge) = &mut g.label_emb {
+            o.label_rows_dw(ge, &dh);
+        }
+        if let Some(dst) = dst {
+            // temb feeds h directly and every block through silu: dtemb = dh + dst silu'(temb)
+            let l1 = &self.time.l1;
+            let temb = o.scratch(Slot::Temb, rows, hd, 1)?;
+            let dt = o.scratch(Slot::GradTemb, rows, hd, 1)?;
+            o.add_act_grad(&dh, &dst, &temb, Act::Silu, &dt);
+            let e = o.scratch(Slot::TimeSin, rows, l1.inp(), 1)?;
+            let z1 = o.scratch(Slot::TimeZ, rows, l1.out(), 1)?;
+            let s1 = o.scratch(Slot::TimeS, rows, l1.out(), 1)?;
+            let ds1 = o.scratch(Slot::GradTimeS, rows, l1.out(), 1)?;
+            o.linear_dw(&mut g.time.l2, &s1, &dt);
+            o.linear_dx(&dt, &self.time.l2, &ds1, Some((Act::Silu, &z1)), false);
+            o.linear_dw(&mut g.time.l1, &e, &ds1);
+        }
+        Ok(())
+    }
+}
+
+impl<F: Scalar> Mlp<Cpu<F>> {
     /// Every tensor of `cfg` from `w`.
     pub fn load(cfg: &MlpConfig, w: &Weights) -> Result<Self> {
         let h = cfg.hidden;
@@ -89,7 +315,7 @@ impl<F: Scalar> Mlp<F> {
             .collect::<Result<Vec<_>>>()?;
         Ok(Self {
             cfg: cfg.clone(),
-            time: TimeEmbed::load(w, cfg.time_dim, h)?,
+            time: Time::load(w, cfg.time_dim, h)?,
             in_proj: Linear::load(w, "in_proj", h, cfg.dim)?,
             cond_proj: cfg.cond_dim.map(|c| Linear::load(w, "cond_proj", h, c)).transpose()?,
             label_emb: cfg.labels.map(|k| load_tensor(w, "label_emb.weight", &[k + 1, h])).transpose()?,
@@ -113,7 +339,9 @@ impl<F: Scalar> Mlp<F> {
         f(&mut self.out_proj);
     }
 
-    /// `temb`, every `blocks.i.t(silu(temb))`, and the biases they fold into.
+    /// `temb`, every `blocks.i.t(silu(temb))`, and the biases they fold into: the input's
+    /// `in_proj.bias + temb` ([`StepVec::Input`]) and each block's `ln.bias + t(silu(temb))`
+    /// ([`StepVec::Shift`]).
     pub fn step_table(&self, t: usize) -> StepTable<F> {
         let temb = self.time.temb(t);
         let mut st = temb.clone();
@@ -125,34 +353,30 @@ impl<F: Scalar> Mlp<F> {
             .zip(&block_t)
             .map(|(b, tv)| b.ln.bias.iter().zip(tv).map(|(&x, &y)| x + y).collect())
             .collect();
-        let mut h_bias: Vec<F> = self.in_proj.bias.iter().zip(&temb).map(|(&b, &e)| b + e).collect();
-        if let Some(cp) = &self.cond_proj {
-            for (v, &b) in h_bias.iter_mut().zip(&cp.bias) {
-                *v = *v + b;
-            }
-        }
+        let h_bias: Vec<F> = self.in_proj.bias.iter().zip(&temb).map(|(&b, &e)| b + e).collect();
         StepTable { t, temb, block_t, h_bias, block_shift }
     }
+}
 
-    /// `out [rows, D] = xhat_0` at the step of `table`: `Mlp::run` recording nothing.
-    pub fn forward(
-        &self,
-        x: &[F],
-        rows: usize,
-        table: &StepTable<F>,
-        extra: &Extra<F>,
-        ws: &mut Workspace<F>,
-        out: &mut [F],
-    ) {
-        self.run(x, rows, TimeIn::Table(table), extra.cond, extra.labels, ws, (), out)
-    }
+/// What the CPU engine keeps of a recorded call besides its slots (which hold the tape): the
+/// inputs the backward reads again.
+#[derive(Clone, Debug, Default)]
+pub(crate) struct MlpTape<F> {
+    rows: usize,
+    /// One step per row (the time path was recorded and gets gradients).
+    per_row: bool,
+    ts: Vec<usize>,
+    x: Vec<F>,
+    cond: Vec<F>,
+    labels: Option<Vec<u32>>,
+}
 
-    /// The mlp's one forward walk, `out [rows, D] = xhat_0` with the working buffers in `ws`:
-    /// row-wise passes for the elementwise work, GEMMs for the rest. With a tape, also keeps what
-    /// [`Mlp::backward`] reads (copies; the arithmetic is the same either way). Per-row steps
-    /// (training) need a tape, which then holds the time path.
+impl<F: Scalar> Mlp<Cpu<F>> {
+    /// The CPU engine's walk: `out [rows, D] = xhat_0` with the working buffers in `ws`. With a
+    /// tape, also keeps what [`Mlp::run_backward`] reads (the arithmetic is the same either way).
+    /// Per-row steps (training) need a tape, which then holds the time path.
     #[allow(clippy::too_many_arguments)]
-    pub(crate) fn run<R: Recorder<MlpTape<F>>>(
+    pub(crate) fn run(
         &self,
         x: &[F],
         rows: usize,
@@ -160,108 +384,78 @@ impl<F: Scalar> Mlp<F> {
         cond: Option<&[F]>,
         labels: Option<&[u32]>,
         ws: &mut Workspace<F>,
-        mut rec: R,
+        tape: Option<&mut MlpTape<F>>,
         out: &mut [F],
     ) {
-        let (hd, rh, nb) = (self.cfg.hidden, self.cfg.ratio * self.cfg.hidden, self.blocks.len());
-        let n = rows * hd;
-        let null = self.cfg.labels.unwrap_or(0);
-        let label = |r: usize| labels.map_or(null, |l| l[r] as usize);
-        if let Some(tp) = rec.tape() {
+        let d = self.cfg.dim;
+        let keep = match (&tape, time) {
+            (None, TimeIn::Table(_)) => Keep::Nothing,
+            (None, TimeIn::Rows(_)) => panic!("per-row steps are recorded"),
+            (Some(_), TimeIn::Table(_)) => Keep::InputGrad,
+            (Some(_), TimeIn::Rows(_)) => Keep::Weights,
+        };
+        if let Some(tp) = tape {
             (tp.rows, tp.per_row) = (rows, time.per_row());
-            keep(&mut tp.x, &x[..rows * self.cfg.dim]);
-            keep(&mut tp.cond, cond.unwrap_or(&[]));
-            tp.labels.clear();
-            if self.label_emb.is_some() {
-                tp.labels.extend((0..rows).map(label));
+            keep_copy(&mut tp.x, &x[..rows * d]);
+            keep_copy(&mut tp.cond, cond.unwrap_or(&[]));
+            tp.ts.clear();
+            if let TimeIn::Rows(ts) = time {
+                tp.ts.extend_from_slice(ts);
             }
-            scratch(&mut tp.hs, (nb + 1) * n);
-            scratch(&mut tp.us, nb * n);
-            scratch(&mut tp.zs, nb * rows * rh);
+            tp.labels = labels.map(|l| l.to_vec());
         }
-        let Workspace { a: h, b: u, hid: a, tok: shift, .. } = ws;
-        let h = scratch(h, n);
-        let u = scratch(u, n);
-        let a = scratch(a, rows * rh);
+        let (table, steps) = match time {
+            TimeIn::Table(t) => (Some(t), Steps::Table),
+            TimeIn::Rows(ts) => (None, Steps::Rows(ts)),
+        };
+        let io = CpuIo {
+            x: &x[..rows * d],
+            cond: cond.unwrap_or(&[]),
+            out: Some(&mut out[..rows * d]),
+            ..Default::default()
+        };
+        let mut o = CpuOps::new(&mut ws.slots, io, table, labels, self.cfg.labels.unwrap_or(0));
+        let xt = Tensor::new(CpuBuf::X, rows, d);
+        let ct = match (cond, self.cfg.cond_dim) {
+            (Some(_), Some(c)) => Some(Tensor::new(CpuBuf::Cond, rows, c)),
+            _ => None,
+        };
+        let base = self.base(&mut o, rows, ct.as_ref()).expect("the CPU's scratch does not fail");
+        let inp = MlpIn { x: &xt, cond: ct.as_ref(), base: base.as_ref() };
+        self.forward(&mut o, steps, &inp, &Tensor::new(CpuBuf::Out, rows, d), keep)
+            .expect("the CPU's scratch does not fail");
+    }
 
-        // h = bias + temb (+ cond bias) (+ label row), then the input GEMMs accumulate onto it
-        match time {
-            TimeIn::Table(tb) => {
-                for hr in h.chunks_exact_mut(hd) {
-                    hr.copy_from_slice(&tb.h_bias);
-                }
-            }
-            TimeIn::Rows(ts) => {
-                let tp = rec.tape().expect("per-row steps are recorded");
-                self.time.forward_rows(ts, &mut tp.time);
-                for (hr, te) in h.chunks_exact_mut(hd).zip(tp.time.temb.chunks_exact(hd)) {
-                    for ((v, &b), &e) in hr.iter_mut().zip(&self.in_proj.bias).zip(te) {
-                        *v = b + e;
-                    }
-                    if let Some(cp) = &self.cond_proj {
-                        for (v, &b) in hr.iter_mut().zip(&cp.bias) {
-                            *v = *v + b;
-                        }
-                    }
-                }
-                let st = scratch(&mut tp.st, n);
-                st.copy_from_slice(&tp.time.temb[..n]);
-                silu_inplace(st);
-            }
-        }
-        if let Some(emb) = &self.label_emb {
-            for (r, hr) in h.chunks_exact_mut(hd).enumerate() {
-                let l = label(r);
-                for (v, &e) in hr.iter_mut().zip(&emb[l * hd..(l + 1) * hd]) {
-                    *v = *v + e;
-                }
-            }
-        }
-        self.in_proj.accumulate(x, rows, h);
-        if let (Some(cp), Some(c)) = (&self.cond_proj, cond) {
-            cp.accumulate(c, rows, h);
-        }
-
-        for (i, blk) in self.blocks.iter().enumerate() {
-            if let Some(tp) = rec.tape() {
-                tp.hs[i * n..(i + 1) * n].copy_from_slice(h);
-            }
-            // a shared table folds t(silu(temb)) into ln's bias once; per-row steps project each row
-            let shifts: &[F] = match time {
-                TimeIn::Table(tb) => &tb.block_shift[i],
-                TimeIn::Rows(_) => {
-                    let tp = rec.tape().expect("per-row steps are recorded");
-                    let sh = scratch(shift, n);
-                    blk.t.forward(&tp.st[..n], rows, sh);
-                    for sr in sh.chunks_exact_mut(hd) {
-                        for (v, &b) in sr.iter_mut().zip(&blk.ln.bias) {
-                            *v = b + *v;
-                        }
-                    }
-                    sh
-                }
-            };
-            // u = ln(h) + t(silu(temb)); the same pass adds l2's bias to the residual stream
-            for (r, (hr, ur)) in h.chunks_exact_mut(hd).zip(u.chunks_exact_mut(hd)).enumerate() {
-                let sr = if time.per_row() { &shifts[r * hd..(r + 1) * hd] } else { shifts };
-                blk.ln.normalize_row(hr, sr, ur);
-                for (v, &b) in hr.iter_mut().zip(&blk.l2.bias) {
-                    *v = *v + b;
-                }
-            }
-            blk.l1.forward(u, rows, a);
-            if let Some(tp) = rec.tape() {
-                tp.us[i * n..(i + 1) * n].copy_from_slice(u);
-                tp.zs[i * rows * rh..(i + 1) * rows * rh].copy_from_slice(a);
-            }
-            silu_inplace(a);
-            blk.l2.accumulate(a, rows, h);
-        }
-        self.out_ln.forward(h, rows, u);
-        if let Some(tp) = rec.tape() {
-            tp.hs[nb * n..(nb + 1) * n].copy_from_slice(h);
-            keep(&mut tp.nout, u);
-        }
-        self.out_proj.forward(u, rows, out);
+    /// Backward of the last recorded [`Mlp::run`] for `d_out [rows, D]`: writes `d_x [rows, D]`
+    /// when given, and with `grad` adds every weight gradient (the time path's only for per-row
+    /// steps; a shared table is a constant).
+    pub(crate) fn run_backward(
+        &self,
+        tp: &MlpTape<F>,
+        ws: &mut Workspace<F>,
+        d_out: &[F],
+        grad: Option<&mut Mlp<Cpu<F>>>,
+        d_x: Option<&mut [F]>,
+    ) {
+        let (rows, d) = (tp.rows, self.cfg.dim);
+        let io = CpuIo {
+            x: &tp.x,
+            cond: &tp.cond,
+            d_out: &d_out[..rows * d],
+            dx: d_x.map(|v| &mut v[..rows * d]),
+            out: None,
+        };
+        let has_dx = io.dx.is_some();
+        let mut o = CpuOps::new(&mut ws.slots, io, None, tp.labels.as_deref(), self.cfg.labels.unwrap_or(0));
+        let xt = Tensor::new(CpuBuf::X, rows, d);
+        let ct = match (tp.cond.is_empty(), self.cfg.cond_dim) {
+            (false, Some(c)) => Some(Tensor::new(CpuBuf::Cond, rows, c)),
+            _ => None,
+        };
+        let steps = if tp.per_row { Steps::Rows(&tp.ts[..]) } else { Steps::Table };
+        let inp = MlpIn { x: &xt, cond: ct.as_ref(), base: None };
+        let dx = has_dx.then(|| Tensor::new(CpuBuf::DX, rows, d));
+        self.backward(&mut o, steps, &inp, &Tensor::new(CpuBuf::DOut, rows, d), dx.as_ref(), grad)
+            .expect("the CPU's scratch does not fail");
     }
 }

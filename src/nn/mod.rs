@@ -5,6 +5,7 @@ pub mod attention;
 mod attention_backward;
 pub mod backward;
 pub mod config;
+pub mod cpu_ops;
 pub mod denoiser;
 pub mod grad;
 #[cfg(test)]
@@ -12,7 +13,7 @@ mod gradcheck;
 pub mod init;
 pub mod layers;
 pub mod mlp;
-mod mlp_backward;
+pub mod ops;
 #[cfg(test)]
 mod pins;
 mod record;

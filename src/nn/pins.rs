@@ -29,6 +29,19 @@ fn plain_tf_arch() -> ArchConfig {
     })
 }
 
+/// An mlp with neither a condition nor labels (the paths those options skip).
+fn plain_mlp_arch() -> ArchConfig {
+    ArchConfig::Mlp(crate::nn::MlpConfig {
+        dim: 4,
+        hidden: 16,
+        blocks: 3,
+        ratio: 2,
+        time_dim: 8,
+        cond_dim: None,
+        labels: None,
+    })
+}
+
 fn feed<F: Scalar>(h: &mut Sha256, v: &[F]) {
     for &x in v {
         h.update(x.to_f64().to_bits().to_le_bytes());
@@ -109,15 +122,20 @@ fn pins(arch: &ArchConfig, seed: u64) -> [String; 4] {
 
 #[test]
 fn cpu_paths_keep_their_bits() {
-    let want: [(&str, ArchConfig, [&str; 4]); 3] = [
+    // The conditional mlp's pins moved once, when the mlp was written over the op interface: its
+    // input is now `in_proj(x) + (in_proj.bias + temb) + base` with `base = cond_proj(c) +
+    // label_emb[L]` formed first (once per chunk on the GPU), where the CPU used to add the
+    // condition's product last. The plain mlp's pins (added before that change, on the code
+    // before it) did not move.
+    let want: [(&str, ArchConfig, [&str; 4]); 4] = [
         (
             "mlp",
             mlp_arch(),
             [
-                "f64a963f60d835e2e4bdbfb5eb2b8b6445fabe6662758edcd4e525b817b732dc",
-                "e2d48edb77a44ed902dcd5b37ec9d6482d2869f5ea224ebd100e4df5457a22c8",
-                "70c42173e667df94638af978a63aae7389f2678e3700aa0c9485a240c9abce27",
-                "1772ec2796e0a1547f06e7fb770bfa368a6e4dc9b00057488e4e60a6fd60d18a",
+                "1f350c2b98a70f85af0128ce082cd767002c5fb399f500112795f8f3f86718ce",
+                "664311d5354b3d649578bd47507c3f99e5c4f02bde435800f2957da329e94b49",
+                "a9f61bdb387fd1ad7c74a8949c37fc6674bb78810c8c86503178732e9f7a0a9d",
+                "bbbde7e453a2aa32ed6d4f1bdad8b27baa148f976ecb3d92f95473eccb1942cf",
             ],
         ),
         (
@@ -138,6 +156,16 @@ fn cpu_paths_keep_their_bits() {
                 "4a086667274046ff4f485f81e169f123e4db95903ee4d232b411c86600f20c96",
                 "a27d0cb69a5e8b8204ae14c17067a61291ffabe2cbe8813473495fc7573db18d",
                 "022a9380790bc6eea6570ab8d1abe84c148f88a9a3e800ee27e20033ce576b12",
+            ],
+        ),
+        (
+            "mlp without condition or labels",
+            plain_mlp_arch(),
+            [
+                "2e0e35072e2ecb5af6634bb5fa84a3710f1647a6da45d997efce64e0f75d2cbf",
+                "4953e1c8b063568e82edd06bf73eeaa81a02ce303214b03f2c46d6a8add527dc",
+                "feb247cf86e6f02358d6c9ff7a627fbf498ecd5447d5825167013fb94fa231cd",
+                "4fff3bb76bbd6c2012bd88391a458bb51e1304fbec3e0671ab953bd957fed9d4",
             ],
         ),
     ];

@@ -219,9 +219,16 @@ impl<F: Scalar> Denoiser<F> {
         let out = &mut out[..rows * self.dim()];
         tape.recorded = Recorded::Nothing; // until the record is complete
         match &self.net {
-            Net::Mlp(m) => {
-                m.run(x, rows, TimeIn::Rows(ts), extra.cond, extra.labels, &mut tape.ws, &mut tape.mlp, out)
-            }
+            Net::Mlp(m) => m.run(
+                x,
+                rows,
+                TimeIn::Rows(ts),
+                extra.cond,
+                extra.labels,
+                &mut tape.ws,
+                Some(&mut tape.mlp),
+                out,
+            ),
             Net::Transformer(t) => {
                 let ctx = match extra.scenes {
                     Some(s) => CtxIn::Rows { ctx: s.ctx, mask: s.mask, tokens: s.tokens },
@@ -253,7 +260,7 @@ impl<F: Scalar> Denoiser<F> {
         let d = self.dim();
         assert!(d_out.len() >= rows * d, "d_out needs {rows} x {d} numbers");
         match (&self.net, grads.net_mut()) {
-            (Net::Mlp(m), Net::Mlp(g)) => m.backward(&mut tape.mlp, d_out, Some(g), d_x),
+            (Net::Mlp(m), Net::Mlp(g)) => m.run_backward(&tape.mlp, &mut tape.ws, d_out, Some(g), d_x),
             (Net::Transformer(t), Net::Transformer(g)) => t.backward(&mut tape.tf, d_out, Some(g), d_x),
             _ => panic!("Denoiser::backward: gradients of a different architecture"),
         }
@@ -285,7 +292,7 @@ impl<F: Scalar> Denoiser<F> {
                 extra.cond,
                 extra.labels,
                 &mut tape.ws,
-                &mut tape.mlp,
+                Some(&mut tape.mlp),
                 out,
             ),
             Net::Transformer(t) => {
@@ -314,7 +321,7 @@ impl<F: Scalar> Denoiser<F> {
         let (rows, d) = (tape.rows(), self.dim());
         assert!(d_out.len() >= rows * d && d_x.len() >= rows * d, "d_out and d_x need {rows} x {d} numbers");
         match &self.net {
-            Net::Mlp(m) => m.backward(&mut tape.mlp, d_out, None, Some(d_x)),
+            Net::Mlp(m) => m.run_backward(&tape.mlp, &mut tape.ws, d_out, None, Some(d_x)),
             Net::Transformer(t) => t.backward(&mut tape.tf, d_out, None, Some(d_x)),
         }
     }

@@ -421,7 +421,7 @@ impl<F: Scalar> Transformer<F> {
         let nt = rows * l;
         let null = self.cfg.labels.unwrap_or(0);
         let label = |r: usize| labels.map_or(null, |lb| lb[r] as usize);
-        let Workspace { a, b, hid, tok, attn } = ws;
+        let Workspace { a, b, hid, tok, attn, .. } = ws;
         if let Some(tp) = rec.tape() {
             (tp.rows, tp.per_row) = (rows, time.per_row());
             keep(&mut tp.x, &x[..rows * self.cfg.dim]);

@@ -1,0 +1,385 @@
+//! The CPU engine's implementation of the op interface ([`Ops`]): each op runs at once on
+//! slices with the layers' own kernels (`Linear`'s GEMMs through matrixmultiply, LayerNorm's
+//! eight-lane reductions, the activations), generic over f32 and f64, so a walk over
+//! [`CpuOps`] computes exactly what those kernels compute.
+
+use std::marker::PhantomData;
+
+use crate::error::Result;
+
+use super::backward::{gelu_grad, silu_grad};
+use super::denoiser::StepTable;
+use super::layers::{gelu, silu, time_embedding, LayerNorm, Linear};
+use super::ops::{Act, Bias, Ops, Params, Resid, Shift, Slot, StepVec, Tensor};
+use super::scalar::Scalar;
+
+/// The CPU's parameter types: the weights themselves, in `F`.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Cpu<F>(PhantomData<F>);
+
+impl<F> Params for Cpu<F> {
+    type Lin = Linear<F>;
+    type Norm = LayerNorm<F>;
+    type Emb = Vec<F>;
+}
+
+/// Where a CPU tensor lives: a slot of the walk's [`Slots`], or one of the call's own slices.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CpuBuf {
+    /// A scratch or tape slot.
+    Slot(Slot),
+    /// The call's input `x`.
+    X,
+    /// The call's global condition.
+    Cond,
+    /// The call's output.
+    Out,
+    /// The cotangent of the output (backward).
+    DOut,
+    /// The input gradient (backward).
+    DX,
+}
+
+/// One growable buffer per [`Slot`]: a walk's scratch and tape. Grows to the largest call and
+/// then allocates nothing.
+#[derive(Clone, Debug)]
+pub struct Slots<F> {
+    bufs: [Vec<F>; Slot::COUNT],
+    /// One row of a per-row LayerNorm shift.
+    row: Vec<F>,
+}
+
+impl<F> Default for Slots<F> {
+    fn default() -> Self {
+        Self { bufs: std::array::from_fn(|_| Vec::new()), row: Vec::new() }
+    }
+}
+
+/// The slices of one call: `x`, the condition and the output (forward), the cotangent and the
+/// input gradient (backward). Absent ones are empty.
+#[derive(Debug, Default)]
+pub struct CpuIo<'a, F> {
+    /// The input `x`.
+    pub x: &'a [F],
+    /// The global condition.
+    pub cond: &'a [F],
+    /// The output.
+    pub out: Option<&'a mut [F]>,
+    /// The output's cotangent.
+    pub d_out: &'a [F],
+    /// The input gradient.
+    pub dx: Option<&'a mut [F]>,
+}
+
+/// The CPU engine's ops over one call's slices, its step table and labels, and the walk's
+/// [`Slots`].
+pub struct CpuOps<'a, F> {
+    slots: &'a mut Slots<F>,
+    io: CpuIo<'a, F>,
+    table: Option<&'a StepTable<F>>,
+    /// The call's labels; `None`: the null label `null` for every row.
+    labels: Option<&'a [u32]>,
+    null: usize,
+}
+
+impl<'a, F: Scalar> CpuOps<'a, F> {
+    /// Ops over `io` with the step table `table` (sampling, guidance) and the labels of the rows
+    /// (`None`: the null label `null`, K, for every row).
+    pub fn new(
+        slots: &'a mut Slots<F>,
+        io: CpuIo<'a, F>,
+        table: Option<&'a StepTable<F>>,
+        labels: Option<&'a [u32]>,
+        null: usize,
+    ) -> Self {
+        Self { slots, io, table, labels, null }
+    }
+
+    fn label(&self, r: usize) -> usize {
+        self.labels.map_or(self.null, |l| l[r] as usize)
+    }
+
+    fn step(&self, v: StepVec) -> &'a [F] {
+        let t = self.table.expect("a walk at the step table was given one");
+        match v {
+            StepVec::Input => &t.h_bias,
+            StepVec::Shift(i) => &t.block_shift[i],
+        }
+    }
+
+    /// The elements of `t`.
+    fn read(&self, t: &Tensor<CpuBuf>) -> &[F] {
+        let all: &[F] = match t.buf {
+            CpuBuf::Slot(s) => &self.slots.bufs[s.index()],
+            CpuBuf::X => self.io.x,
+            CpuBuf::Cond => self.io.cond,
+            CpuBuf::DOut => self.io.d_out,
+            CpuBuf::Out | CpuBuf::DX => panic!("{:?} is written, not read, by a walk", t.buf),
+        };
+        &all[t.off..t.off + t.len()]
+    }
+
+    /// Run `f` with `out`'s elements taken out of `self` (so `f` may read every other tensor).
+    fn with_out<R>(&mut self, out: &Tensor<CpuBuf>, f: impl FnOnce(&Self, &mut [F]) -> R) -> R {
+        let range = out.off..out.off + out.len();
+        match out.buf {
+            CpuBuf::Slot(s) => {
+                let mut v = std::mem::take(&mut self.slots.bufs[s.index()]);
+                let r = f(self, &mut v[range]);
+                self.slots.bufs[s.index()] = v;
+                r
+            }
+            CpuBuf::Out | CpuBuf::DX => {
+                let field =
+                    |s: &mut Self| if out.buf == CpuBuf::Out { s.io.out.take() } else { s.io.dx.take() };
+                let o = field(self).expect("the call has this output");
+                let r = f(self, &mut o[range]);
+                match out.buf {
+                    CpuBuf::Out => self.io.out = Some(o),
+                    _ => self.io.dx = Some(o),
+                }
+                r
+            }
+            b => panic!("{b:?} is an input of the call"),
+        }
+    }
+}
+
+fn act_inplace<F: Scalar>(x: &mut [F], act: Act) {
+    match act {
+        Act::None => {}
+        Act::Silu => x.iter_mut().for_each(|v| *v = silu(*v)),
+        Act::Gelu => x.iter_mut().for_each(|v| *v = gelu(*v)),
+    }
+}
+
+fn act_grad<F: Scalar>(z: F, act: Act) -> F {
+    match act {
+        Act::None => F::one(),
+        Act::Silu => silu_grad(z),
+        Act::Gelu => gelu_grad(z),
+    }
+}
+
+impl<'a, F: Scalar> Ops for CpuOps<'a, F> {
+    type Buf = CpuBuf;
+    type P = Cpu<F>;
+    type G = Cpu<F>;
+    type RowSteps = [usize];
+
+    fn scratch(&mut self, slot: Slot, rows: usize, cols: usize, len: usize) -> Result<Tensor<CpuBuf>> {
+        let v = &mut self.slots.bufs[slot.index()];
+        let n = rows * cols * len;
+        if v.len() < n {
+            v.resize(n, F::zero());
+        }
+        Ok(Tensor::new(CpuBuf::Slot(slot), rows, cols))
+    }
+
+    fn linear(
+        &mut self,
+        x: &Tensor<CpuBuf>,
+        l: &Linear<F>,
+        out: &Tensor<CpuBuf>,
+        bias: Bias,
+        resid: Resid<CpuBuf>,
+        act: Act,
+    ) {
+        assert!(x.cols == l.inp && out.cols == l.out && x.rows == out.rows, "linear: shapes");
+        let b: Option<&[F]> = match bias {
+            Bias::None => None,
+            Bias::Layer => Some(&l.bias),
+            Bias::Step(v) => Some(self.step(v)),
+        };
+        self.with_out(out, |s, o| {
+            match (&resid, b) {
+                (Resid::None, Some(b)) => o.chunks_exact_mut(l.out).for_each(|r| r.copy_from_slice(b)),
+                (Resid::None, None) => o.fill(F::zero()),
+                (Resid::Accumulate, Some(b)) => {
+                    for r in o.chunks_exact_mut(l.out) {
+                        r.iter_mut().zip(b).for_each(|(v, &b)| *v = *v + b);
+                    }
+                }
+                (Resid::Accumulate, None) => {}
+                (Resid::Add(t), b) => {
+                    assert!(t.rows == out.rows && t.cols == out.cols, "linear: residual shape");
+                    for (orow, rrow) in o.chunks_exact_mut(l.out).zip(s.read(t).chunks_exact(l.out)) {
+                        match b {
+                            Some(b) => {
+                                for ((v, &b), &r) in orow.iter_mut().zip(b).zip(rrow) {
+                                    *v = b + r;
+                                }
+                            }
+                            None => orow.copy_from_slice(rrow),
+                        }
+                    }
+                }
+            }
+            l.accumulate(s.read(x), x.rows, o);
+            act_inplace(o, act);
+        })
+    }
+
+    fn layer_norm(
+        &mut self,
+        x: &Tensor<CpuBuf>,
+        n: &LayerNorm<F>,
+        shift: Shift<CpuBuf>,
+        out: &Tensor<CpuBuf>,
+    ) {
+        let d = n.weight.len();
+        assert!(x.cols == d && out.cols == d && x.rows == out.rows, "layer_norm: shapes");
+        let mut row = std::mem::take(&mut self.slots.row);
+        let fixed: Option<&[F]> = match &shift {
+            Shift::Bias => Some(&n.bias),
+            Shift::Step(v) => Some(self.step(*v)),
+            Shift::Rows(_) => None,
+        };
+        self.with_out(out, |s, o| {
+            let rows = match &shift {
+                Shift::Rows(t) => Some(s.read(t)),
+                _ => None,
+            };
+            for (r, (xr, yr)) in s.read(x).chunks_exact(d).zip(o.chunks_exact_mut(d)).enumerate() {
+                match (fixed, rows) {
+                    (Some(sh), _) => n.normalize_row(xr, sh, yr),
+                    (None, Some(t)) => {
+                        row.clear();
+                        row.extend(n.bias.iter().zip(&t[r * d..(r + 1) * d]).map(|(&b, &v)| b + v));
+                        n.normalize_row(xr, &row, yr)
+                    }
+                    (None, None) => unreachable!(),
+                }
+            }
+        });
+        self.slots.row = row;
+    }
+
+    fn act(&mut self, z: &Tensor<CpuBuf>, out: &Tensor<CpuBuf>, act: Act) {
+        assert_eq!(z.len(), out.len(), "act: shapes");
+        if z == out {
+            return self.with_out(out, |_, o| act_inplace(o, act));
+        }
+        self.with_out(out, |s, o| {
+            o.copy_from_slice(s.read(z));
+            act_inplace(o, act);
+        })
+    }
+
+    fn fill(&mut self, t: &Tensor<CpuBuf>, value: f32) {
+        let v = F::from_f64(value as f64);
+        self.with_out(t, |_, o| o.fill(v))
+    }
+
+    fn copy(&mut self, src: &Tensor<CpuBuf>, dst: &Tensor<CpuBuf>) {
+        assert_eq!(src.len(), dst.len(), "copy: shapes");
+        if let (CpuBuf::Slot(s), true) = (src.buf, src.buf == dst.buf) {
+            let v = &mut self.slots.bufs[s.index()];
+            return v.copy_within(src.off..src.off + src.len(), dst.off);
+        }
+        self.with_out(dst, |s, o| o.copy_from_slice(s.read(src)))
+    }
+
+    fn add(&mut self, a: &Tensor<CpuBuf>, b: &Tensor<CpuBuf>, out: &Tensor<CpuBuf>) {
+        assert!(a.len() == out.len() && b.len() == out.len(), "add: shapes");
+        self.with_out(out, |s, o| {
+            for ((v, &x), &y) in o.iter_mut().zip(s.read(a)).zip(s.read(b)) {
+                *v = x + y;
+            }
+        })
+    }
+
+    fn label_rows(&mut self, emb: &Vec<F>, out: &Tensor<CpuBuf>, accumulate: bool) {
+        let h = out.cols;
+        self.with_out(out, |s, o| {
+            for (r, orow) in o.chunks_exact_mut(h).enumerate() {
+                let l = s.label(r);
+                let e = &emb[l * h..(l + 1) * h];
+                if accumulate {
+                    orow.iter_mut().zip(e).for_each(|(v, &e)| *v = *v + e);
+                } else {
+                    orow.copy_from_slice(e);
+                }
+            }
+        })
+    }
+
+    fn sinusoid(&mut self, steps: &[usize], out: &Tensor<CpuBuf>) {
+        assert_eq!(steps.len(), out.rows, "sinusoid: one step per row");
+        self.with_out(out, |_, o| {
+            for (row, &t) in o.chunks_exact_mut(out.cols).zip(steps) {
+                time_embedding(t, row);
+            }
+        })
+    }
+
+    fn linear_dx(
+        &mut self,
+        dy: &Tensor<CpuBuf>,
+        l: &Linear<F>,
+        dx: &Tensor<CpuBuf>,
+        act_grad_at: Option<(Act, &Tensor<CpuBuf>)>,
+        accumulate: bool,
+    ) {
+        assert!(dy.cols == l.out && dx.cols == l.inp && dy.rows == dx.rows, "linear_dx: shapes");
+        assert!(!(accumulate && act_grad_at.is_some()), "linear_dx: an activation's derivative writes");
+        self.with_out(dx, |s, o| {
+            l.backward_input(s.read(dy), dy.rows, o, accumulate);
+            if let Some((act, z)) = act_grad_at {
+                for (v, &zv) in o.iter_mut().zip(s.read(z)) {
+                    *v = *v * act_grad(zv, act);
+                }
+            }
+        })
+    }
+
+    fn linear_dw(&mut self, g: &mut Linear<F>, x: &Tensor<CpuBuf>, dy: &Tensor<CpuBuf>) {
+        assert!(x.cols == g.inp && dy.cols == g.out && x.rows == dy.rows, "linear_dw: shapes");
+        g.accumulate_grad(self.read(x), self.read(dy), x.rows);
+    }
+
+    fn layer_norm_dx(
+        &mut self,
+        x: &Tensor<CpuBuf>,
+        n: &LayerNorm<F>,
+        dy: &Tensor<CpuBuf>,
+        dx: &Tensor<CpuBuf>,
+        accumulate: bool,
+        grad: Option<&mut LayerNorm<F>>,
+    ) {
+        let d = n.weight.len();
+        assert!(x.cols == d && dy.cols == d && dx.cols == d, "layer_norm_dx: shapes");
+        self.with_out(dx, |s, o| {
+            if !accumulate {
+                o.fill(F::zero());
+            }
+            n.backward(s.read(x), x.rows, s.read(dy), o, grad);
+        })
+    }
+
+    fn label_rows_dw(&mut self, g: &mut Vec<F>, dy: &Tensor<CpuBuf>) {
+        let h = dy.cols;
+        for (r, dr) in self.read(dy).chunks_exact(h).enumerate() {
+            let l = self.label(r);
+            for (v, &d) in g[l * h..(l + 1) * h].iter_mut().zip(dr) {
+                *v = *v + d;
+            }
+        }
+    }
+
+    fn add_act_grad(
+        &mut self,
+        a: &Tensor<CpuBuf>,
+        b: &Tensor<CpuBuf>,
+        z: &Tensor<CpuBuf>,
+        act: Act,
+        out: &Tensor<CpuBuf>,
+    ) {
+        assert!(a.len() == out.len() && b.len() == out.len() && z.len() == out.len(), "add_act_grad: shapes");
+        self.with_out(out, |s, o| {
+            for (((v, &x), &y), &zv) in o.iter_mut().zip(s.read(a)).zip(s.read(b)).zip(s.read(z)) {
+                *v = x + y * act_grad(zv, act);
+            }
+        })
+    }
+}

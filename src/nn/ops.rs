@@ -1,0 +1,337 @@
+//! The op interface a network is written over once (docs/architecture.md, "Networks over one op
+//! interface"): each architecture's forward and backward is one generic walk over [`Ops`], and
+//! each engine implements the ops once — the CPU eagerly with its own kernels
+//! ([`super::cpu_ops::CpuOps`]), the GPU by recording its WGSL kernels into the command stream
+//! (`gpu::net_ops::GpuOps`). What an engine does not do (the GPU does not train) is absent from
+//! its types ([`NoGrads`]), not a run-time failure.
+//!
+//! Tensors are [`Tensor`] handles: an engine's buffer, an element offset and a row-major
+//! `[rows, cols]` shape, checked by every op when it is called (recorded, on the GPU). Scratch
+//! and tape buffers are named by [`Slot`], an enum, so the walks and the engines agree on them
+//! by type.
+
+use crate::error::Result;
+
+/// An activation applied by an op.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Act {
+    /// The identity.
+    None,
+    /// `x sigmoid(x)` ([`super::layers::silu`]).
+    Silu,
+    /// GELU, tanh approximation ([`super::layers::gelu`]).
+    Gelu,
+}
+
+/// A row-major `[rows, cols]` matrix at element `off` of an engine's buffer `buf`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Tensor<B> {
+    /// The engine's buffer.
+    pub buf: B,
+    /// Element offset of row 0.
+    pub off: usize,
+    /// Rows.
+    pub rows: usize,
+    /// Columns (the row stride: tensors are contiguous).
+    pub cols: usize,
+}
+
+impl<B: Clone> Tensor<B> {
+    /// A `[rows, cols]` tensor at the start of `buf`.
+    pub fn new(buf: B, rows: usize, cols: usize) -> Self {
+        Self { buf, off: 0, rows, cols }
+    }
+
+    /// Elements.
+    pub fn len(&self) -> usize {
+        self.rows * self.cols
+    }
+
+    /// Whether it has no element.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The `i`-th tensor of this shape stored after this one in the same buffer (a tape's slot
+    /// per layer).
+    pub fn nth(&self, i: usize) -> Self {
+        Self { off: self.off + i * self.len(), ..self.clone() }
+    }
+}
+
+/// The scratch and tape buffers of a walk, by role. An engine keeps one buffer per slot, grown to
+/// the largest request; a walk asks [`Ops::scratch`] for the shape it needs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Slot {
+    /// The residual stream `[rows, H]`; on a tape, one state per LayerNorm input.
+    Stream,
+    /// A LayerNorm's output.
+    Normed,
+    /// The hidden layer of an MLP block (after its activation).
+    Hidden,
+    /// Tape: each block's pre-activation.
+    PreAct,
+    /// Tape (weight gradients): each block's LayerNorm output.
+    NormedKept,
+    /// The once-per-chunk part of the mlp's input: `cond_proj(c) + label_emb[l]`.
+    Base,
+    /// Per-row steps: the sinusoidal embedding `[rows, E]`.
+    TimeSin,
+    /// Per-row steps: `time.l1(emb)` before its activation.
+    TimeZ,
+    /// Per-row steps: `silu(time.l1(emb))`.
+    TimeS,
+    /// Per-row steps: `temb`.
+    Temb,
+    /// Per-row steps: `temb + base`, the input's residual.
+    TembBase,
+    /// Per-row steps: `silu(temb)`.
+    TembSilu,
+    /// Per-row steps: a block's LayerNorm shift `ln.bias + t(silu(temb))`.
+    Shift,
+    /// Backward: the gradient of the residual stream.
+    GradStream,
+    /// Backward: the gradient of a LayerNorm's output.
+    GradNormed,
+    /// Backward: the gradient of a block's pre-activation.
+    GradPreAct,
+    /// Backward: the recomputed activation of a block (weight gradients).
+    Recomputed,
+    /// Backward: the gradient of `silu(temb)` summed over blocks.
+    GradTembSilu,
+    /// Backward: the gradient of `temb`.
+    GradTemb,
+    /// Backward: the gradient of `silu(time.l1(emb))`.
+    GradTimeS,
+}
+
+impl Slot {
+    /// How many slots there are (engines keep an array of this length).
+    pub const COUNT: usize = Slot::GradTimeS as usize + 1;
+
+    /// Its index in such an array.
+    pub fn index(self) -> usize {
+        self as usize
+    }
+}
+
+/// A vector of the current step's table (shared by every row; [`super::StepTable`] on the CPU,
+/// the uploaded time tables on the GPU).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StepVec {
+    /// The mlp's input bias `in_proj.bias + temb`.
+    Input,
+    /// Block `i`'s LayerNorm shift `ln.bias + t(silu(temb))`.
+    Shift(usize),
+}
+
+/// The bias of a [`Ops::linear`].
+#[derive(Clone, Debug, PartialEq)]
+pub enum Bias {
+    /// None.
+    None,
+    /// The layer's own bias.
+    Layer,
+    /// A vector of the step table, in place of the layer's bias.
+    Step(StepVec),
+}
+
+/// What a [`Ops::linear`] does with what its output held.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Resid<B> {
+    /// `out = f(x)`.
+    None,
+    /// `out += f(x)` (a residual stream updated in place).
+    Accumulate,
+    /// `out = f(x) + r` for a separate tensor `r` of the output's shape.
+    Add(Tensor<B>),
+}
+
+/// The shift of a [`Ops::layer_norm`]: `y = (x - mean) rstd gamma + shift`.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Shift<B> {
+    /// The norm's own bias.
+    Bias,
+    /// A vector of the step table (the bias with a per-step term folded in).
+    Step(StepVec),
+    /// One shift per row, a tensor of the input's shape.
+    Rows(Tensor<B>),
+}
+
+/// The parameter types of a network on one engine: what a Linear layer, a LayerNorm and an
+/// embedding table are there (the CPU's weights, the GPU's offsets into its packed buffers).
+pub trait Params {
+    /// A Linear layer `y = x W^T + b`.
+    type Lin: Linear;
+    /// A LayerNorm.
+    type Norm;
+    /// An embedding table `[K + 1, H]`.
+    type Emb;
+}
+
+/// What every engine's Linear layer tells a walk: its sizes.
+pub trait Linear {
+    /// Input width.
+    fn inp(&self) -> usize;
+    /// Output width.
+    fn out(&self) -> usize;
+}
+
+/// An uninhabited type: the parameters of an engine that takes no weight gradients, so that a
+/// walk's gradient arguments are `None` there by type.
+#[derive(Clone, Copy, Debug)]
+pub enum Never {}
+
+impl Linear for Never {
+    fn inp(&self) -> usize {
+        match *self {}
+    }
+    fn out(&self) -> usize {
+        match *self {}
+    }
+}
+
+/// The gradients of an engine that does not train.
+#[derive(Clone, Copy, Debug)]
+pub struct NoGrads;
+
+impl Params for NoGrads {
+    type Lin = Never;
+    type Norm = Never;
+    type Emb = Never;
+}
+
+/// The step of a walk: the engine's step table shared by every row (sampling, guidance), or one
+/// step per row (training; only engines whose `RowSteps` type is inhabited).
+#[derive(Clone, Copy, Debug)]
+pub enum Steps<'a, S: ?Sized> {
+    /// The table the engine was given for this call.
+    Table,
+    /// One step per row.
+    Rows(&'a S),
+}
+
+/// The operations networks are written over. Every op checks the shapes it is given (a
+/// mismatch is a bug in a walk and panics); all tensors are f32 on the GPU and `F` on the CPU.
+pub trait Ops {
+    /// An engine buffer.
+    type Buf: Clone;
+    /// The network's parameters on this engine.
+    type P: Params;
+    /// Weight gradients ([`NoGrads`] where the engine does not train).
+    type G: Params;
+    /// Per-row steps (training): `[usize]` on the CPU, [`Never`] where there are none.
+    type RowSteps: ?Sized;
+
+    /// The buffer of `slot` holding at least `len * rows * cols` elements, as a `[rows, cols]`
+    /// tensor (the first of `len`, see [`Tensor::nth`]).
+    fn scratch(&mut self, slot: Slot, rows: usize, cols: usize, len: usize) -> Result<Tensor<Self::Buf>>;
+
+    /// `out = act(x W^T + bias) (+ resid)`.
+    fn linear(
+        &mut self,
+        x: &Tensor<Self::Buf>,
+        l: &<Self::P as Params>::Lin,
+        out: &Tensor<Self::Buf>,
+        bias: Bias,
+        resid: Resid<Self::Buf>,
+        act: Act,
+    );
+
+    /// `out = (x - mean) rstd gamma + shift` per row (biased variance, eps 1e-5).
+    fn layer_norm(
+        &mut self,
+        x: &Tensor<Self::Buf>,
+        n: &<Self::P as Params>::Norm,
+        shift: Shift<Self::Buf>,
+        out: &Tensor<Self::Buf>,
+    );
+
+    /// `out = act(z)` elementwise (`out` may be `z`).
+    fn act(&mut self, z: &Tensor<Self::Buf>, out: &Tensor<Self::Buf>, act: Act);
+
+    /// Every element of `t` set to `value`.
+    fn fill(&mut self, t: &Tensor<Self::Buf>, value: f32);
+
+    /// `dst = src`.
+    fn copy(&mut self, src: &Tensor<Self::Buf>, dst: &Tensor<Self::Buf>);
+
+    /// `out = a + b` elementwise.
+    fn add(&mut self, a: &Tensor<Self::Buf>, b: &Tensor<Self::Buf>, out: &Tensor<Self::Buf>);
+
+    /// `out (=, or += with accumulate) emb[label_r]` for the call's labels (the null label K
+    /// where it has none).
+    fn label_rows(&mut self, emb: &<Self::P as Params>::Emb, out: &Tensor<Self::Buf>, accumulate: bool);
+
+    /// The sinusoidal embedding of each row's step into `out [rows, E]`.
+    fn sinusoid(&mut self, steps: &Self::RowSteps, out: &Tensor<Self::Buf>);
+
+    /// `dx (=, or += with accumulate) dy W`, the input gradient of `y = x W^T + b`; with
+    /// `act_grad = (act, z)` the product is multiplied by `act'(z)` first (then `accumulate` is
+    /// false).
+    fn linear_dx(
+        &mut self,
+        dy: &Tensor<Self::Buf>,
+        l: &<Self::P as Params>::Lin,
+        dx: &Tensor<Self::Buf>,
+        act_grad: Option<(Act, &Tensor<Self::Buf>)>,
+        accumulate: bool,
+    );
+
+    /// On a gradient: `W += dy^T x`, `b += sum_rows dy`.
+    fn linear_dw(&mut self, g: &mut <Self::G as Params>::Lin, x: &Tensor<Self::Buf>, dy: &Tensor<Self::Buf>);
+
+    /// The input gradient of [`Ops::layer_norm`] at its input `x` for `dy`, written or added
+    /// into `dx`, and with `grad` the norm's weight gradients added (any shift's gradient is
+    /// `dy` itself).
+    fn layer_norm_dx(
+        &mut self,
+        x: &Tensor<Self::Buf>,
+        n: &<Self::P as Params>::Norm,
+        dy: &Tensor<Self::Buf>,
+        dx: &Tensor<Self::Buf>,
+        accumulate: bool,
+        grad: Option<&mut <Self::G as Params>::Norm>,
+    );
+
+    /// On a gradient: `emb[label_r] += dy_r` for the call's labels.
+    fn label_rows_dw(&mut self, g: &mut <Self::G as Params>::Emb, dy: &Tensor<Self::Buf>);
+
+    /// `out = a + b act'(z)` elementwise.
+    fn add_act_grad(
+        &mut self,
+        a: &Tensor<Self::Buf>,
+        b: &Tensor<Self::Buf>,
+        z: &Tensor<Self::Buf>,
+        act: Act,
+        out: &Tensor<Self::Buf>,
+    );
+}
+
+/// `Clone` and `Debug` for a struct generic over [`Params`], where its parameter types have them
+/// (derive would ask them of the marker type instead).
+macro_rules! params_struct_impls {
+    ($name:ident { $($f:ident),* $(,)? }) => {
+        impl<P: $crate::nn::ops::Params> Clone for $name<P>
+        where
+            P::Lin: Clone,
+            P::Norm: Clone,
+            P::Emb: Clone,
+        {
+            fn clone(&self) -> Self {
+                Self { $($f: self.$f.clone()),* }
+            }
+        }
+        impl<P: $crate::nn::ops::Params> std::fmt::Debug for $name<P>
+        where
+            P::Lin: std::fmt::Debug,
+            P::Norm: std::fmt::Debug,
+            P::Emb: std::fmt::Debug,
+        {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.debug_struct(stringify!($name))$(.field(stringify!($f), &self.$f))*.finish()
+            }
+        }
+    };
+}
+pub(crate) use params_struct_impls;
