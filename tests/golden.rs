@@ -7,6 +7,10 @@
 //! and the engine's reduction order fix every bit). The GPU hashes are exact for the adapter they
 //! were recorded on (`GPU_ADAPTER`); on another adapter the GPU outputs are held to the CPU's
 //! within the f32 tolerance instead, and the test says so.
+//!
+//! The three conditional-mlp CPU hashes were re-recorded once, when the mlp was written over the
+//! op interface: its input's base `cond_proj(c) + label_emb[L]` is now formed before `in_proj(x)`
+//! is added (as the GPU always did). No other hash moved.
 
 mod gpu_common;
 
@@ -146,7 +150,7 @@ fn cases() -> Vec<Case> {
             cfg: Some(1.5),
             steps: 12,
             k: 3,
-            cpu: "e2de1b25f875ec8e4068c846ee1095b01953fa2697fc8e66d2bed6b1ef610668",
+            cpu: "5479c6a31f7e0c0aa61d75b4fa3bf29487b7a6768d2f8e817071c818c09d7ae3",
             gpu: "558acfeeef8c1821da5cdb0d03228388102df185126d90ec04b82656ef7a65f4",
             ..base("mlp cond cfg", cond_mlp())
         },
@@ -161,7 +165,7 @@ fn cases() -> Vec<Case> {
             inpaint: true,
             steps: 8,
             k: 3,
-            cpu: "24541d323ab4318e9ec20ab701022faf2a6e961214e4ed5ae95e147e25c6b1e3",
+            cpu: "bb3521136d36436f3c990308df224bc56c93478f8611b7d68c5388708a3552f8",
             gpu: "aaf3e3121e0427b71314456427a3cbdef06436203e4326bc534b254a57db5215",
             ..base("mlp inpaint", cond_mlp())
         },
@@ -170,7 +174,7 @@ fn cases() -> Vec<Case> {
             cfg: Some(2.0),
             steps: 8,
             k: 3,
-            cpu: "5b61849144a5b188957b0a2d9d09dcab6d6d1e78902abf543d859ed13e6580cb",
+            cpu: "5ca96157afc797479205b250a2af80ca288aa5939ad41e97c62572cd50d3e29b",
             gpu: "8ce481f95338db9737f97b7a221b400833e502f8eb045981b0db75e1dd44ac61",
             ..base("mlp inpaint cfg", cond_mlp())
         },
