@@ -29,7 +29,7 @@ fn train(objective: &str, out: &str, dir: &Path) {
     );
 }
 
-const SAMPLING: [&str; 6] = ["--per-mode", "12", "--steps", "10", "--backend", "cpu"];
+const SAMPLING: [&str; 8] = ["--per-mode", "12", "--sampler", "ddpm", "--steps", "10", "--backend", "cpu"];
 
 #[test]
 fn bench_lines_are_the_evaluations_they_stand_for_with_honest_costs() {
@@ -161,6 +161,34 @@ fn bench_lines_are_the_evaluations_they_stand_for_with_honest_costs() {
     let last: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
     assert_eq!(last["matched_control"]["metric"], "energy", "{out}");
     assert_eq!(out.lines().count(), 4 + 1, "{out}");
+}
+
+#[test]
+fn models_that_record_different_samplers_are_not_compared() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path();
+    train("unimodal", "u.safetensors", p);
+    // the embedded model records dpm++2m over 50 trailing steps, the trained one nothing
+    let base =
+        ["bench", "--task", "toy2d", "--unimodal", "u.safetensors", "--per-mode", "12", "--backend", "cpu"];
+    let (code, out, err) = dmc(&base, p);
+    assert_eq!(code, 2, "{err}");
+    assert!(out.is_empty() && !err.contains("bench 1/"), "no line may run: {out} {err}");
+    assert!(
+        err.contains("<embedded toy2d>: dpm++2m, 50 steps, trailing as recorded")
+            && err.contains("u.safetensors: ddpm, all steps, trailing")
+            && err.contains("give --sampler, --steps and --spacing"),
+        "{err}"
+    );
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    // one flag is not enough where the other fields still differ; all three are
+    let mut one = base.to_vec();
+    one.extend(["--sampler", "ddpm"]);
+    assert_eq!(dmc(&one, p).0, 2);
+    let mut all = base.to_vec();
+    all.extend(["--sampler", "ddpm", "--steps", "10", "--spacing", "trailing"]);
+    let (code, _, err) = dmc(&all, p);
+    assert_eq!(code, 0, "{err}");
 }
 
 #[test]

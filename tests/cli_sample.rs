@@ -33,10 +33,15 @@ fn sample_with_no_arguments_works() {
     let (_, meta) = SafeTensors::read_metadata(&bytes).unwrap();
     let meta = meta.metadata().clone().unwrap();
     assert_eq!(meta["model_hash"], v["model_hash"].as_str().unwrap());
-    assert!(meta["request"].contains("\"sampler\":\"ddpm\""));
-    // the full default (all 1000 steps) also runs with no flags at all
-    let (code, _, err) = dmc(&["sample", "-n", "4", "-o", "d.safetensors"], dir.path());
+    // the embedded model records its sampler (dpm++2m over 50 trailing steps): a flag replaces
+    // only its own field
+    assert!(meta["request"].contains("\"sampler\":\"dpm++2m\""), "{}", meta["request"]);
+    // with no flags at all, the recorded sampler, said on stderr
+    let (code, out, err) = dmc(&["sample", "-n", "4", "--json", "-o", "d.safetensors"], dir.path());
     assert_eq!(code, 0, "{err}");
+    assert!(err.contains("dpm++2m, 50 steps, trailing (recorded in the model"), "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["network_evaluations"]["forward_rows"], 4 * 50);
 }
 
 #[test]

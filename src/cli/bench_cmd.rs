@@ -235,12 +235,23 @@ pub fn run(a: Args) -> Result<()> {
     if let Some(p) = &a.conditional {
         groups.push((Some(p), Method::Conditional, (Method::Cfg, &cfg[..])));
     }
+    // every line samples alike: the models' recorded samplers (where no flag is given) must agree
+    let mut chains: Vec<(String, dmc::model::ResolvedChain)> = Vec::new();
     for (path, plain, (method, scales)) in groups {
         let (loaded, name) = load_model(path.map(PathBuf::as_path))?;
         let task = task_for(task, a.horizon, &loaded.model)?;
-        if let Some(note) = a.sampling.chain.resolve(&loaded.model).note() {
-            eprintln!("{name}: {note}");
+        let chain = a.sampling.chain.resolve(&loaded.model);
+        if let Some((first, c)) = chains.first() {
+            if !same_chain(c, &chain) {
+                return Err(Error::invalid(format!(
+                    "the models sample differently where no flag is given ({first}: {}; {name}: {}): a \
+                     comparison samples every line alike, so give --sampler, --steps and --spacing",
+                    describe_chain(c),
+                    describe_chain(&chain)
+                )));
+            }
         }
+        chains.push((name.clone(), chain));
         let o = |m: Method, scale: f64, guided: bool| o(&loaded.model, task.as_ref(), m, scale, guided);
         let model = models.len();
         match &sweep {
@@ -271,6 +282,12 @@ pub fn run(a: Args) -> Result<()> {
         let (loaded, name, task) = &models[p.model];
         check_options(&loaded.model, task.as_ref(), &p.options)
             .map_err(|e| Error::invalid(format!("{} line ({name}): {e}", method_name(p.options.method))))?;
+    }
+    // said once every line has passed its checks, so that a refused bench prints one line
+    for (name, chain) in &chains {
+        if let Some(note) = chain.note() {
+            eprintln!("{name}: {note}");
+        }
     }
     let mut lines = Vec::new();
     let mut diverged: Vec<String> = Vec::new();
@@ -360,4 +377,17 @@ pub fn run(a: Args) -> Result<()> {
         return Err(Error::data("every line of the comparison diverged"));
     }
     Ok(())
+}
+
+/// Whether two resolved chains sample alike (the sampler, its steps, spacing and DDIM eta).
+fn same_chain(a: &dmc::model::ResolvedChain, b: &dmc::model::ResolvedChain) -> bool {
+    (a.sampler, a.steps, a.spacing, a.eta_ddim) == (b.sampler, b.steps, b.spacing, b.eta_ddim)
+}
+
+/// `dpm++2m, 50 steps, trailing` (with `recorded` or `default` said for the sampler).
+fn describe_chain(c: &dmc::model::ResolvedChain) -> String {
+    use dmc::options::eval::flag_name;
+    let steps = c.steps.map_or("all steps".to_string(), |s| format!("{s} steps"));
+    let from = if c.from_model.is_empty() { "" } else { " as recorded" };
+    format!("{}, {steps}, {}{from}", flag_name(&c.sampler), flag_name(&c.spacing))
 }

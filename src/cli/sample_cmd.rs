@@ -77,9 +77,6 @@ pub fn run(a: Args) -> Result<()> {
     let model = &loaded.model;
     let mut req = a.request.request(model)?;
     a.log.check()?;
-    if let Some(note) = a.request.chain.resolve(model).note() {
-        a.log.info(note);
-    }
     let mut shard = resolve_shard(&a)?;
     req.shard = shard.as_ref().map(|(s, _)| *s);
     let env = |k: &str| std::env::var(k).ok();
@@ -100,6 +97,10 @@ pub fn run(a: Args) -> Result<()> {
     let classifier_task = a.request.classifier_task(model)?;
     let classifier = classifier_task.as_deref().map(TaskSurrogate::new);
     let mut backend = make_backend(&a.request.engine, model, a.log.quiet)?;
+    // said once the request has passed every check, so that a refused one prints one line
+    if let Some(note) = a.request.chain.resolve(model).note() {
+        a.log.info(note);
+    }
     backend.set_profiling(a.profile);
     // the reduced-precision CPU kernel is part of the engine: its bits differ from f32's
     let engine = match (backend.describe().starts_with("cpu"), a.request.engine.precision) {
