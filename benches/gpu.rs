@@ -19,7 +19,8 @@ use std::time::{Duration, Instant};
 
 use criterion::{Criterion, SamplingMode, Throughput};
 use dmc::backend::{Backend, Chunk, Job, PriorTable, SceneRef};
-use dmc::gpu::kernels::{BindCache, GemmParams, Recorder};
+use dmc::gpu::ops::GemmParams;
+use dmc::gpu::recorder::{BindCache, Recorder};
 use dmc::gpu::tune::{self, Tiles, TunePolicy};
 use dmc::gpu::{AdapterChoice, GpuBackend, GpuContext, Precision};
 use dmc::nn::{init_weights, ArchConfig, Denoiser, MlpConfig, TransformerConfig};

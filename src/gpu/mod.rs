@@ -10,7 +10,6 @@ pub mod buffer;
 pub mod context;
 pub mod engine;
 pub mod forward;
-pub mod kernels;
 pub mod ops;
 pub mod recorder;
 pub mod shaders;

@@ -6,7 +6,8 @@
 
 use std::sync::Arc;
 
-use dmc::gpu::kernels::{AttentionParams, BindCache, GemmParams, LayerNormParams, Recorder, Resid};
+use dmc::gpu::ops::{AttentionParams, GemmParams, LayerNormParams, Resid};
+use dmc::gpu::recorder::{BindCache, Recorder};
 use dmc::gpu::{Act, GpuContext};
 use dmc::rng;
 use dmc::testing::ops::{self, AttnLayout};

@@ -3,7 +3,8 @@
 //! (`Linear::backward_input` and the activations' backward), the LayerNorm input gradient
 //! (`LayerNorm::backward`) and attention backward (`Attention::backward`), masked or not.
 
-use dmc::gpu::kernels::{AttnBwdParams, GemmParams, LnBwdParams, Recorder, Resid};
+use dmc::gpu::ops::{AttnBwdParams, GemmParams, LnBwdParams, Resid};
+use dmc::gpu::recorder::Recorder;
 use dmc::gpu::Act;
 use dmc::testing::ops::{self, AttnLayout};
 use dmc::testing::tol;

@@ -3,7 +3,8 @@
 //! draw and reverse move (the CPU engine's own prior draw, `process::reverse_step`).
 
 use dmc::backend::{Chunk, Inpaint, Job, PriorTable};
-use dmc::gpu::kernels::{Recorder, ReverseParams, RowsParams};
+use dmc::gpu::ops::{ReverseParams, RowsParams};
+use dmc::gpu::recorder::Recorder;
 use dmc::gpu::Act;
 use dmc::process::{reverse_step, StepCoeffs};
 use dmc::rng;

@@ -2,7 +2,8 @@
 //! against one forward.
 
 use dmc::backend::{Chunk, SceneRef};
-use dmc::gpu::kernels::{BindCache, GemmParams, Recorder};
+use dmc::gpu::ops::GemmParams;
+use dmc::gpu::recorder::{BindCache, Recorder};
 use dmc::gpu::{GpuBackend, Precision};
 use dmc::nn::{ArchConfig, MlpConfig, TransformerConfig};
 

@@ -4,7 +4,8 @@
 //! evaluations (heads wider than 64 among them) under every tile choice.
 
 use dmc::backend::{Chunk, SceneRef};
-use dmc::gpu::kernels::{GemmParams, Recorder};
+use dmc::gpu::ops::GemmParams;
+use dmc::gpu::recorder::Recorder;
 use dmc::gpu::tune::{self, Tiles, GEMM_CANDIDATES, GEMM_CLASSES, HEAD_CLASSES};
 use dmc::gpu::{Act, GpuBackend, Precision};
 use dmc::nn::{ArchConfig, Denoiser, Extra, MlpConfig, TransformerConfig};

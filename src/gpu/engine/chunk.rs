@@ -6,8 +6,10 @@
 use super::{ChunkInputs, GpuBackend};
 use crate::backend::{Chunk, Job, PriorTable};
 use crate::error::Result;
-use crate::gpu::kernels::{Act, GBuf, Recorder, ReverseParams};
+use crate::gpu::buffer::GBuf;
 use crate::gpu::ops::reverse::coeff_table;
+use crate::gpu::ops::{Act, ReverseParams};
+use crate::gpu::recorder::Recorder;
 use crate::process::ToX0;
 use crate::sampler::chain::{ChainEngine, Through};
 
