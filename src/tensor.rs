@@ -1,6 +1,11 @@
-//! A plain named-tensor store: the weights of a model as f32 arrays with shapes.
+//! A plain named-tensor store: the weights of a model as f32 arrays with shapes; and the one
+//! encoding of a tensor for a safetensors file (`Raw`), which model files, data sets and
+//! training checkpoints write through.
 
+use std::borrow::Cow;
 use std::collections::BTreeMap;
+
+use safetensors::tensor::{Dtype, View};
 
 /// A dense row-major f32 tensor.
 #[derive(Clone, Debug, PartialEq)]
@@ -34,3 +39,60 @@ impl Tensor {
 
 /// Weights by PyTorch-style name (`blocks.0.l1.weight`, ...), docs/formats.md, "Model files".
 pub type Weights = BTreeMap<String, Tensor>;
+
+/// One tensor encoded for writing to a safetensors file: dtype, shape and its little-endian bytes
+/// (borrowed from the values where they already are those bytes).
+pub(crate) struct Raw<'a> {
+    dtype: Dtype,
+    shape: Vec<usize>,
+    data: Cow<'a, [u8]>,
+}
+
+impl<'a> Raw<'a> {
+    /// F32 values.
+    pub(crate) fn f32(shape: Vec<usize>, v: &'a [f32]) -> Self {
+        #[cfg(target_endian = "little")]
+        let data = Cow::Borrowed(bytemuck::cast_slice(v));
+        #[cfg(not(target_endian = "little"))]
+        let data = Cow::Owned(v.iter().flat_map(|x| x.to_le_bytes()).collect());
+        Self { dtype: Dtype::F32, shape, data }
+    }
+
+    /// I64 values.
+    pub(crate) fn i64(shape: Vec<usize>, v: &[i64]) -> Self {
+        Self { dtype: Dtype::I64, shape, data: Cow::Owned(v.iter().flat_map(|x| x.to_le_bytes()).collect()) }
+    }
+
+    /// BOOL values (one byte each, 0 or 1).
+    pub(crate) fn bool(shape: Vec<usize>, v: &[bool]) -> Self {
+        Self { dtype: Dtype::BOOL, shape, data: Cow::Owned(v.iter().map(|&b| b as u8).collect()) }
+    }
+
+    /// F16 values rounded from f32; `Err(i)`: value `i` is outside the f16 range (the first such).
+    pub(crate) fn f16(shape: Vec<usize>, v: &[f32]) -> std::result::Result<Self, usize> {
+        let mut data = Vec::with_capacity(v.len() * 2);
+        for (i, &x) in v.iter().enumerate() {
+            let h = half::f16::from_f32(x);
+            if !h.is_finite() {
+                return Err(i);
+            }
+            data.extend(h.to_le_bytes());
+        }
+        Ok(Self { dtype: Dtype::F16, shape, data: Cow::Owned(data) })
+    }
+}
+
+impl View for Raw<'_> {
+    fn dtype(&self) -> Dtype {
+        self.dtype
+    }
+    fn shape(&self) -> &[usize] {
+        &self.shape
+    }
+    fn data(&self) -> Cow<'_, [u8]> {
+        Cow::Borrowed(&self.data)
+    }
+    fn data_len(&self) -> usize {
+        self.data.len()
+    }
+}

@@ -1,15 +1,15 @@
 //! Reading and writing data sets: one `.safetensors` file, or a directory of `.npy` files
 //! named after the tensors (docs/formats.md, "Data files (`dmc data`, `dmc train --data`)").
 
-use std::borrow::Cow;
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
-use safetensors::tensor::{Dtype, TensorView, View};
+use safetensors::tensor::{Dtype, TensorView};
 use safetensors::SafeTensors;
 
 use super::{default_label_names, npy, DataMeta, Dataset, META_KEY, RESERVED};
 use crate::error::{Error, Result};
+use crate::tensor::Raw;
 
 impl Dataset {
     /// Load a data set and validate it, from a `.safetensors` file, a directory of `.npy`
@@ -97,8 +97,7 @@ impl Dataset {
             t.push(("ctx".into(), Raw::f32(vec![n, *m, *c], v)));
         }
         if let (Some(mask), Some((m, _, _))) = (&self.ctx_mask, &self.ctx) {
-            let data = mask.iter().map(|&b| b as u8).collect();
-            t.push(("ctx_mask".into(), Raw { dtype: Dtype::BOOL, shape: vec![n, *m], data }));
+            t.push(("ctx_mask".into(), Raw::bool(vec![n, *m], mask)));
         }
         if let Some((c, v)) = &self.cond {
             t.push(("cond".into(), Raw::f32(vec![n, *c], v)));
@@ -385,35 +384,4 @@ fn load_npy_dir(dir: &Path) -> Result<Dataset> {
         DataMeta::default()
     };
     assemble(x, labels, ctx, mask, cond, extra, meta).map_err(ctx_err)
-}
-
-/// One tensor encoded for writing.
-struct Raw {
-    dtype: Dtype,
-    shape: Vec<usize>,
-    data: Vec<u8>,
-}
-
-impl Raw {
-    fn f32(shape: Vec<usize>, v: &[f32]) -> Self {
-        Self { dtype: Dtype::F32, shape, data: v.iter().flat_map(|x| x.to_le_bytes()).collect() }
-    }
-    fn i64(shape: Vec<usize>, v: &[i64]) -> Self {
-        Self { dtype: Dtype::I64, shape, data: v.iter().flat_map(|x| x.to_le_bytes()).collect() }
-    }
-}
-
-impl View for Raw {
-    fn dtype(&self) -> Dtype {
-        self.dtype
-    }
-    fn shape(&self) -> &[usize] {
-        &self.shape
-    }
-    fn data(&self) -> Cow<'_, [u8]> {
-        Cow::Borrowed(&self.data)
-    }
-    fn data_len(&self) -> usize {
-        self.data.len()
-    }
 }

@@ -4,13 +4,12 @@
 //! The header is parsed and checked here before the safetensors crate sees the bytes, so every
 //! failure names its tensor or field in our words rather than the crate's.
 
-use std::borrow::Cow;
 use std::collections::HashMap;
 use std::fs::File;
 use std::io::{Read, Seek, SeekFrom};
 use std::path::Path;
 
-use safetensors::tensor::{Dtype, View};
+use safetensors::tensor::Dtype;
 use safetensors::{SafeTensorError, SafeTensors};
 use serde::Deserialize;
 use sha2::{Digest, Sha256};
@@ -20,7 +19,7 @@ use super::{
     NORMALIZER_SCALE, NORMALIZER_SHIFT, PRIOR_MEANS, PRIOR_SIGMAS, PRIOR_WEIGHTS,
 };
 use crate::error::{Error, Result};
-use crate::tensor::{Tensor, Weights};
+use crate::tensor::{Raw, Tensor, Weights};
 
 /// Largest header accepted, as in the safetensors format (100 MB).
 pub(crate) const MAX_HEADER_BYTES: u64 = 100_000_000;
@@ -43,7 +42,7 @@ impl ModelFile {
         self.validate()?;
         let mut tensors: Vec<(String, Raw)> = Vec::with_capacity(self.weights.len() + 5);
         for (name, t) in &self.weights {
-            tensors.push((name.clone(), Raw::encode(name, t.shape.clone(), &t.data, dtype)?));
+            tensors.push((name.clone(), encode(name, t.shape.clone(), &t.data, dtype)?));
         }
         let (k, d) = (self.prior.k, self.meta.arch.dim());
         let f32s: [(&str, Vec<usize>, &[f32]); 5] = [
@@ -54,7 +53,7 @@ impl ModelFile {
             (NORMALIZER_SCALE, vec![d], &self.normalizer.scale),
         ];
         for (name, shape, data) in f32s {
-            tensors.push((name.to_string(), Raw::encode(name, shape, data, WeightDtype::F32)?));
+            tensors.push((name.to_string(), encode(name, shape, data, WeightDtype::F32)?));
         }
         let meta = serde_json::to_string(&self.meta)
             .map_err(|e| Error::model(format!("cannot encode the `dmc` metadata: {e}")))?;
@@ -104,51 +103,16 @@ fn with_path(path: &Path, e: Error) -> Error {
     }
 }
 
-/// One tensor encoded for writing.
-struct Raw {
-    dtype: Dtype,
-    shape: Vec<usize>,
-    data: Vec<u8>,
-}
-
-impl Raw {
-    fn encode(name: &str, shape: Vec<usize>, values: &[f32], dtype: WeightDtype) -> Result<Self> {
-        let data = match dtype {
-            WeightDtype::F32 => values.iter().flat_map(|v| v.to_le_bytes()).collect(),
-            WeightDtype::F16 => {
-                let mut out = Vec::with_capacity(values.len() * 2);
-                for (i, &v) in values.iter().enumerate() {
-                    let h = half::f16::from_f32(v);
-                    if !h.is_finite() {
-                        return Err(Error::model(format!(
-                            "tensor `{name}` has {v} at index {i}, outside the f16 range; save as f32"
-                        )));
-                    }
-                    out.extend(h.to_le_bytes());
-                }
-                out
-            }
-        };
-        let dtype = match dtype {
-            WeightDtype::F32 => Dtype::F32,
-            WeightDtype::F16 => Dtype::F16,
-        };
-        Ok(Self { dtype, shape, data })
-    }
-}
-
-impl View for Raw {
-    fn dtype(&self) -> Dtype {
-        self.dtype
-    }
-    fn shape(&self) -> &[usize] {
-        &self.shape
-    }
-    fn data(&self) -> Cow<'_, [u8]> {
-        Cow::Borrowed(&self.data)
-    }
-    fn data_len(&self) -> usize {
-        self.data.len()
+/// `values` encoded in `dtype` for writing; a value outside the f16 range is refused by name.
+fn encode<'a>(name: &str, shape: Vec<usize>, values: &'a [f32], dtype: WeightDtype) -> Result<Raw<'a>> {
+    match dtype {
+        WeightDtype::F32 => Ok(Raw::f32(shape, values)),
+        WeightDtype::F16 => Raw::f16(shape, values).map_err(|i| {
+            Error::model(format!(
+                "tensor `{name}` has {} at index {i}, outside the f16 range; save as f32",
+                values[i]
+            ))
+        }),
     }
 }
 

@@ -3,35 +3,17 @@
 //! batches of step s are a pure function of (seed, s), so a resumed run ends with the same bits
 //! as an uninterrupted one.
 
-use std::borrow::Cow;
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
-use safetensors::{Dtype, SafeTensors, View};
+use safetensors::{Dtype, SafeTensors};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::output::write_file_atomic;
-use crate::tensor::{Tensor, Weights};
+use crate::tensor::{Raw, Tensor, Weights};
 
 use super::optim::AdamW;
-
-struct F32View<'a>(&'a [f32], Vec<usize>);
-
-impl View for F32View<'_> {
-    fn dtype(&self) -> Dtype {
-        Dtype::F32
-    }
-    fn shape(&self) -> &[usize] {
-        &self.1
-    }
-    fn data(&self) -> Cow<'_, [u8]> {
-        Cow::Owned(self.0.iter().flat_map(|v| v.to_le_bytes()).collect())
-    }
-    fn data_len(&self) -> usize {
-        self.0.len() * 4
-    }
-}
 
 /// What a checkpoint records besides tensors.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -65,12 +47,12 @@ const KEY: &str = "dmc_checkpoint";
 impl Checkpoint {
     /// Write atomically to `path`.
     pub fn save(&self, path: &Path) -> Result<()> {
-        let mut views: Vec<(String, F32View)> = Vec::new();
+        let mut views: Vec<(String, Raw)> = Vec::new();
         for (name, t) in &self.params {
-            views.push((format!("param/{name}"), F32View(&t.data, t.shape.clone())));
-            views.push((format!("ema/{name}"), F32View(&self.ema[name].data, t.shape.clone())));
-            views.push((format!("adam_m/{name}"), F32View(&self.adam.m[name], t.shape.clone())));
-            views.push((format!("adam_v/{name}"), F32View(&self.adam.v[name], t.shape.clone())));
+            views.push((format!("param/{name}"), Raw::f32(t.shape.clone(), &t.data)));
+            views.push((format!("ema/{name}"), Raw::f32(t.shape.clone(), &self.ema[name].data)));
+            views.push((format!("adam_m/{name}"), Raw::f32(t.shape.clone(), &self.adam.m[name])));
+            views.push((format!("adam_v/{name}"), Raw::f32(t.shape.clone(), &self.adam.v[name])));
         }
         let mut meta = serde_json::to_value(&self.meta).map_err(|e| Error::invalid(e.to_string()))?;
         meta["adam_step"] = self.adam.step.into();
