@@ -8,10 +8,11 @@ use crate::nn::config::ArchConfig;
 use crate::nn::denoiser::{Denoiser, Extra};
 use crate::nn::grad::Grads;
 use crate::nn::reference::{mlp_arch, randn, random_weights, rel_err, tf_arch, tf_cond_arch};
-use crate::nn::tape::{denoising_loss, RowScenes, Tape, TrainExtra};
+use crate::nn::tape::{RowScenes, Tape, TrainExtra};
 use crate::process::noise_to;
 use crate::schedule::{Schedule, ScheduleKind};
 use crate::testing::{assert_close, assert_close_floor, worst};
+use crate::train::loss::{denoising_loss, loss_grad, loss_grad_sharded, loss_grad_sharded_with, Shards};
 
 /// f32 backward against f64 backward, per tensor (`max|a-b| / max|b|`, denominators floored at
 /// 1e-3 of the largest gradient so an all-but-zero tensor measures absolute error).
@@ -334,7 +335,7 @@ fn training_loss_gradient_matches_finite_differences() {
         b.x = x_t;
         let mut tape = Tape::new();
         let mut g = Grads::new(&net);
-        let loss = net.loss_grad(&b.x, &x0, rows, &b.ts, &b.extra(), &mut tape, &mut g);
+        let loss = loss_grad(&net, &b.x, &x0, rows, &b.ts, &b.extra(), &mut tape, &mut g);
         let mean_loss = |n: &Denoiser<f64>| {
             let out = train_out(n, &b, &b.x);
             let mut dd = vec![0.0; out.len()];
@@ -360,7 +361,7 @@ fn training_loss_gradient_matches_finite_differences() {
         }
         // a second step accumulates: gradients double, zero() resets
         let before = g.to_weights();
-        net.loss_grad(&b.x, &x0, rows, &b.ts, &b.extra(), &mut tape, &mut g);
+        loss_grad(&net, &b.x, &x0, rows, &b.ts, &b.extra(), &mut tape, &mut g);
         for (name, t) in g.to_weights() {
             for (a, &bv) in t.data.iter().zip(&before[&name].data) {
                 assert!((a - 2.0 * bv).abs() <= 1e-6 * bv.abs().max(1e-6), "{name}");
@@ -401,11 +402,11 @@ fn sharded_training_step_matches_one_shard() {
         let net = Denoiser::<f64>::new(&arch, &random_weights(&arch, seed)).unwrap();
         let x0 = randn(seed, 1, b.rows * net.dim());
         let mut g1 = Grads::new(&net);
-        let l1 = net.loss_grad(&b.x, &x0, b.rows, &b.ts, &b.extra(), &mut Tape::new(), &mut g1);
+        let l1 = loss_grad(&net, &b.x, &x0, b.rows, &b.ts, &b.extra(), &mut Tape::new(), &mut g1);
         for n in [1, 3, 16] {
-            let mut shards = crate::nn::Shards::new(&net, n);
+            let mut shards = Shards::new(&net, n);
             let mut g = Grads::new(&net);
-            let l = net.loss_grad_sharded(&b.x, &x0, b.rows, &b.ts, &b.extra(), &mut shards, &mut g);
+            let l = loss_grad_sharded(&net, &b.x, &x0, b.rows, &b.ts, &b.extra(), &mut shards, &mut g);
             assert!((l - l1).abs() < 1e-12 * l1, "{n} shards: loss {l} vs {l1}");
             // tensors whose gradient is zero in exact arithmetic (k biases) hold rounding noise
             let top = worst(g1.params().iter().flat_map(|(_, v)| v.iter().map(|v| v.abs())));
@@ -413,7 +414,7 @@ fn sharded_training_step_matches_one_shard() {
                 assert_close_floor(a, w, 1e-12, 1e-3 * top, &format!("{n} shards: {name}"));
             }
             // shard gradients are reset each step; the target accumulates
-            net.loss_grad_sharded(&b.x, &x0, b.rows, &b.ts, &b.extra(), &mut shards, &mut g);
+            loss_grad_sharded(&net, &b.x, &x0, b.rows, &b.ts, &b.extra(), &mut shards, &mut g);
             let (a, w) = (&g.params()[0].1.to_vec(), g1.params()[0].1);
             assert!(a.iter().zip(w).all(|(x, y)| (x - 2.0 * y).abs() <= 1e-12 * y.abs().max(1.0)));
         }
@@ -426,9 +427,10 @@ fn weighted_loss_is_the_weighted_sum_of_its_rows() {
         let net = Denoiser::<f64>::new(&arch, &random_weights(&arch, seed)).unwrap();
         let x0 = randn(seed, 1, b.rows * net.dim());
         let run = |w: Option<&[f64]>| {
-            let mut shards = crate::nn::Shards::new(&net, 3);
+            let mut shards = Shards::new(&net, 3);
             let mut g = Grads::new(&net);
-            let l = net.loss_grad_sharded_with(
+            let l = loss_grad_sharded_with(
+                &net,
                 &b.x,
                 &x0,
                 b.rows,

@@ -30,5 +30,5 @@ pub use grad::Grads;
 pub use init::init_weights;
 pub use reduced::{CpuFeatures, CpuKernel, Reduced, ReducedGemm};
 pub use scalar::Scalar;
-pub use tape::{denoising_loss, RowScenes, Shards, Tape, TrainExtra};
+pub use tape::{RowScenes, Tape, TrainExtra};
 pub use transformer::SceneContext;

@@ -10,7 +10,8 @@ use super::denoiser::{Denoiser, Extra, Workspace};
 use super::grad::Grads;
 use super::reference::{mlp_arch, randn, random_weights, tf_arch};
 use super::scalar::Scalar;
-use super::tape::{RowScenes, Shards, Tape, TrainExtra};
+use super::tape::{RowScenes, Tape, TrainExtra};
+use crate::train::loss::{loss_grad_sharded, Shards};
 
 /// A transformer with neither labels nor context (the paths those options skip).
 fn plain_tf_arch() -> ArchConfig {
@@ -92,7 +93,7 @@ fn paths<F: Scalar>(arch: &ArchConfig, seed: u64, hs: &mut [Sha256; 4]) {
     let x0: Vec<F> = conv(&randn(seed, 5, rows * d));
     let mut shards = Shards::new(&net, 3);
     grads.zero();
-    let loss = net.loss_grad_sharded(&x, &x0, rows, &ts, &tex, &mut shards, &mut grads);
+    let loss = loss_grad_sharded(&net, &x, &x0, rows, &ts, &tex, &mut shards, &mut grads);
     hs[3].update(loss.to_bits().to_le_bytes());
     for (_, g) in grads.params() {
         feed(&mut hs[3], g);

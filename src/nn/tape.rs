@@ -24,10 +24,6 @@ pub struct RowScenes<'a, F> {
     pub tokens: usize,
 }
 
-/// A per-row loss on a training batch's output ([`Denoiser::loss_grad_sharded_with`]):
-/// `f(row, out_row, grad_row) -> loss`, the gradient written into `grad_row`.
-pub type RowLoss<'a> = dyn Fn(usize, &[f64], &mut [f64]) -> f64 + Sync + 'a;
-
 /// Per-row inputs of a training batch besides `x_t` and the steps.
 #[derive(Clone, Copy, Debug)]
 pub struct TrainExtra<'a, F> {
@@ -69,8 +65,6 @@ pub struct Tape<F> {
     /// Rows of the last record, and whether an mlp made it.
     rows: usize,
     by_mlp: bool,
-    out: Vec<F>,
-    d_out: Vec<F>,
 }
 
 impl<F: Scalar> Tape<F> {
@@ -86,78 +80,6 @@ impl<F: Scalar> Tape<F> {
 
     fn mark(&mut self, recorded: Recorded, rows: usize, by_mlp: bool) {
         (self.recorded, self.rows, self.by_mlp) = (recorded, rows, by_mlp);
-    }
-}
-
-/// The objective of docs/method.md, "Training" on a batch: `L = (1/rows) sum_r ||out_r - x0_r||^2` (squared
-/// error summed over the D numbers of a row, averaged over rows). Writes `d_out = dL/d(out)` and
-/// returns L (accumulated in f64).
-pub fn denoising_loss<F: Scalar>(out: &[F], x0: &[F], rows: usize, d_out: &mut [F]) -> f64 {
-    assert!(rows > 0 && out.len() % rows == 0);
-    squared_error(out, x0, rows, d_out) / rows as f64
-}
-
-/// `sum ||out - x0||^2` with `d_out = 2 (out - x0) / batch_rows` (a shard of a batch of
-/// `batch_rows` rows).
-fn squared_error<F: Scalar>(out: &[F], x0: &[F], batch_rows: usize, d_out: &mut [F]) -> f64 {
-    assert!(out.len() == x0.len() && out.len() == d_out.len());
-    let scale = F::from_f64(2.0 / batch_rows as f64);
-    let mut total = 0.0f64;
-    for ((d, &o), &t) in d_out.iter_mut().zip(out).zip(x0) {
-        let r = o - t;
-        total += r.to_f64() * r.to_f64();
-        *d = scale * r;
-    }
-    total
-}
-
-/// [`squared_error`] with row `r`'s terms (loss and gradient) multiplied by `weights[r]`.
-fn weighted_squared_error<F: Scalar>(
-    out: &[F],
-    x0: &[F],
-    weights: &[f64],
-    batch_rows: usize,
-    d_out: &mut [F],
-) -> f64 {
-    assert!(out.len() == x0.len() && out.len() == d_out.len());
-    let d = out.len() / weights.len().max(1);
-    assert_eq!(d * weights.len(), out.len(), "one weight per row");
-    let mut total = 0.0f64;
-    for (r, &w) in weights.iter().enumerate() {
-        let scale = F::from_f64(2.0 * w / batch_rows as f64);
-        let mut row = 0.0f64;
-        for j in r * d..(r + 1) * d {
-            let e = out[j] - x0[j];
-            row += e.to_f64() * e.to_f64();
-            d_out[j] = scale * e;
-        }
-        total += w * row;
-    }
-    total
-}
-
-/// Per-shard tapes and gradients of a data-parallel training step
-/// ([`Denoiser::loss_grad_sharded`]); reuse across steps.
-#[derive(Clone, Debug)]
-pub struct Shards<F> {
-    shards: Vec<(Tape<F>, Grads<F>)>,
-}
-
-impl<F: Scalar> Shards<F> {
-    /// `n >= 1` shards for `model` (typically one per core).
-    pub fn new(model: &Denoiser<F>, n: usize) -> Self {
-        assert!(n >= 1, "at least one shard");
-        Self { shards: (0..n).map(|_| (Tape::new(), Grads::new(model))).collect() }
-    }
-
-    /// The number of shards.
-    pub fn len(&self) -> usize {
-        self.shards.len()
-    }
-
-    /// Never true (kept for the `len` convention).
-    pub fn is_empty(&self) -> bool {
-        self.shards.is_empty()
     }
 }
 
@@ -331,150 +253,6 @@ impl<F: Scalar> Denoiser<F> {
         self.vjp_tape(&mut tape, d_out, &mut d_x);
         d_x
     }
-
-    /// [`Denoiser::loss_grad`] with the batch split into contiguous row shards run in parallel
-    /// on rayon's current pool, each with its own tape and gradients, summed into `grads` in shard
-    /// order (so the result depends on the shard count, never on scheduling). Returns L.
-    #[allow(clippy::too_many_arguments)]
-    pub fn loss_grad_sharded(
-        &self,
-        x_t: &[F],
-        x0: &[F],
-        rows: usize,
-        ts: &[usize],
-        extra: &TrainExtra<F>,
-        shards: &mut Shards<F>,
-        grads: &mut Grads<F>,
-    ) -> f64 {
-        self.loss_grad_sharded_with(x_t, x0, rows, ts, extra, None, None, shards, grads)
-    }
-
-    /// [`Self::loss_grad_sharded`] with row `r`'s squared error multiplied by `weights[r]`
-    /// (`None`: every weight 1, the same arithmetic as [`Self::loss_grad_sharded`]) plus a
-    /// per-row loss on the output: `row_loss(r, out_r, g)` returns row `r`'s extra loss and
-    /// writes its gradient with respect to `out_r` into `g` (length D, zeroed before each
-    /// call); both join the squared error in the batch mean.
-    #[allow(clippy::too_many_arguments)]
-    pub fn loss_grad_sharded_with(
-        &self,
-        x_t: &[F],
-        x0: &[F],
-        rows: usize,
-        ts: &[usize],
-        extra: &TrainExtra<F>,
-        weights: Option<&[f64]>,
-        row_loss: Option<&RowLoss>,
-        shards: &mut Shards<F>,
-        grads: &mut Grads<F>,
-    ) -> f64 {
-        use rayon::prelude::*;
-        assert!(rows > 0, "an empty batch has no mean loss");
-        let d = self.dim();
-        self.check_train(x_t, rows, ts, extra).unwrap_or_else(|e| panic!("Denoiser::loss_grad_sharded: {e}"));
-        assert_eq!(x0.len(), rows * d, "x0 needs {rows} x {d} numbers");
-        if let Some(w) = weights {
-            assert_eq!(w.len(), rows, "one loss weight per row");
-        }
-        let n = shards.len().min(rows.max(1));
-        let bounds: Vec<(usize, usize)> = (0..n).map(|i| (i * rows / n, (i + 1) * rows / n)).collect();
-        let per_scene = extra.scenes.map_or(0, |s| s.tokens);
-        let c = self.arch.ctx_dim().unwrap_or(0);
-        let cd = self.arch.cond_dim().unwrap_or(0);
-        let losses: Vec<f64> = shards.shards[..n]
-            .par_iter_mut()
-            .zip(bounds.par_iter())
-            .map(|((tape, g), &(lo, hi))| {
-                g.zero();
-                let sub = TrainExtra {
-                    cond: extra.cond.map(|v| &v[lo * cd..hi * cd]),
-                    labels: extra.labels.map(|v| &v[lo..hi]),
-                    scenes: extra.scenes.map(|s| RowScenes {
-                        ctx: &s.ctx[lo * per_scene * c..hi * per_scene * c],
-                        mask: &s.mask[lo * per_scene..hi * per_scene],
-                        tokens: s.tokens,
-                    }),
-                };
-                let shifted = row_loss.map(|f| move |r: usize, o: &[f64], gr: &mut [f64]| f(lo + r, o, gr));
-                self.loss_grad_part(
-                    &x_t[lo * d..hi * d],
-                    &x0[lo * d..hi * d],
-                    hi - lo,
-                    rows,
-                    &ts[lo..hi],
-                    &sub,
-                    weights.map(|w| &w[lo..hi]),
-                    shifted.as_ref().map(|f| f as &RowLoss),
-                    tape,
-                    g,
-                )
-            })
-            .collect();
-        for (_, g) in &shards.shards[..n] {
-            grads.add(g);
-        }
-        losses.iter().sum::<f64>() / rows as f64
-    }
-
-    /// The squared-error sum of `rows` rows of a batch of `batch_rows`, gradients of the batch mean.
-    #[allow(clippy::too_many_arguments)]
-    fn loss_grad_part(
-        &self,
-        x_t: &[F],
-        x0: &[F],
-        rows: usize,
-        batch_rows: usize,
-        ts: &[usize],
-        extra: &TrainExtra<F>,
-        weights: Option<&[f64]>,
-        row_loss: Option<&RowLoss>,
-        tape: &mut Tape<F>,
-        grads: &mut Grads<F>,
-    ) -> f64 {
-        let n = rows * self.dim();
-        assert_eq!(x0.len(), n, "x0 needs {rows} x {} numbers", self.dim());
-        let mut out = std::mem::take(&mut tape.out);
-        let mut d_out = std::mem::take(&mut tape.d_out);
-        out.resize(n, F::zero());
-        d_out.resize(n, F::zero());
-        self.forward_train(x_t, rows, ts, extra, tape, &mut out);
-        let mut total = match weights {
-            None => squared_error(&out, x0, batch_rows, &mut d_out),
-            Some(w) => weighted_squared_error(&out, x0, w, batch_rows, &mut d_out),
-        };
-        if let Some(f) = row_loss {
-            let d = self.dim();
-            let (mut o, mut g) = (vec![0.0f64; d], vec![0.0f64; d]);
-            for r in 0..rows {
-                o.iter_mut().zip(&out[r * d..(r + 1) * d]).for_each(|(a, &b)| *a = <F as Scalar>::to_f64(b));
-                g.iter_mut().for_each(|v| *v = 0.0);
-                total += f(r, &o, &mut g);
-                for (dv, gv) in d_out[r * d..(r + 1) * d].iter_mut().zip(&g) {
-                    *dv = *dv + F::from_f64(gv / batch_rows as f64);
-                }
-            }
-        }
-        self.backward(tape, &d_out, grads, None);
-        tape.out = out;
-        tape.d_out = d_out;
-        total
-    }
-
-    /// One training step's loss and gradient (docs/method.md, "Training"): `L = (1/rows) sum_r ||f(x_t, t_r)
-    /// - x0_r||^2` on the batch, its weight gradients added into `grads`. Returns L.
-    #[allow(clippy::too_many_arguments)]
-    pub fn loss_grad(
-        &self,
-        x_t: &[F],
-        x0: &[F],
-        rows: usize,
-        ts: &[usize],
-        extra: &TrainExtra<F>,
-        tape: &mut Tape<F>,
-        grads: &mut Grads<F>,
-    ) -> f64 {
-        assert!(rows > 0, "an empty batch has no mean loss");
-        self.loss_grad_part(x_t, x0, rows, rows, ts, extra, None, None, tape, grads) / rows as f64
-    }
 }
 
 #[cfg(test)]
@@ -541,12 +319,12 @@ mod perf {
             let reps = if d == 2 { 50 } else { 5 };
             let fwd = best_of(reps, || net.forward_train(&x, rows, &ts, &ex, &mut tape, &mut out));
             let step = best_of(reps, || {
-                net.loss_grad(&x, &x0, rows, &ts, &ex, &mut tape, &mut grads);
+                crate::train::loss::loss_grad(&net, &x, &x0, rows, &ts, &ex, &mut tape, &mut grads);
             });
             let threads = rayon::current_num_threads();
-            let mut shards = Shards::new(&net, threads);
+            let mut shards = crate::train::loss::Shards::new(&net, threads);
             let par = best_of(reps, || {
-                net.loss_grad_sharded(&x, &x0, rows, &ts, &ex, &mut shards, &mut grads);
+                crate::train::loss::loss_grad_sharded(&net, &x, &x0, rows, &ts, &ex, &mut shards, &mut grads);
             });
             let scene = arch.ctx_dim().map(|_| net.encode_context(&ctx[..m * 8], &mask[..m], m).unwrap());
             let fex = Extra { cond: None, labels: Some(&labels), ctx: scene.as_ref() };

@@ -17,12 +17,13 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 
 use super::checkpoint::Checkpoint;
+use super::loss::{loss_grad_sharded_with, Shards};
 use super::optim::{AdamW, OptimConfig};
 use super::trainer::{Checkpointing, OptimState, RowSampler, StepPlan, TrainOutcome};
 use crate::data::Dataset;
 use crate::error::{Error, Result};
 use crate::model::{ModelFile, SamplingMeta};
-use crate::nn::{Denoiser, Extra, Grads, Shards, TrainExtra, Workspace};
+use crate::nn::{Denoiser, Extra, Grads, TrainExtra, Workspace};
 use crate::process::{noise_to, Prediction, SamplerKind, StepCoeffs};
 use crate::rng::PhiloxStream;
 use crate::schedule::{Schedule, Spacing};
@@ -564,7 +565,8 @@ pub fn distill_round(
             }),
         };
         grads.zero();
-        let loss = student.loss_grad_sharded_with(
+        let loss = loss_grad_sharded_with(
+            &student,
             &xt,
             &target,
             b,

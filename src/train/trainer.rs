@@ -9,11 +9,12 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use super::checkpoint::{Checkpoint, CheckpointMeta};
+use super::loss::{loss_grad_sharded_with, RowLoss, Shards};
 use super::optim::{ema_update, learning_rate, AdamW, OptimConfig};
 use crate::data::{Dataset, RowContext};
 use crate::error::{Error, Result};
 use crate::model::Normalizer;
-use crate::nn::{Denoiser, Grads, Shards, TrainExtra};
+use crate::nn::{Denoiser, Grads, TrainExtra};
 use crate::prior::Prior;
 use crate::process::{noise_to, Prediction, ToX0};
 use crate::rng::PhiloxStream;
@@ -645,8 +646,9 @@ pub fn train_with(
                 st.row_loss(cfg.state_loss, conv.as_ref(), out, &x_ref, data.row_context(i), g)
             }
         });
-        let row_loss = row_loss.as_ref().map(|f| f as &crate::nn::tape::RowLoss);
-        let loss = net.loss_grad_sharded_with(
+        let row_loss = row_loss.as_ref().map(|f| f as &RowLoss);
+        let loss = loss_grad_sharded_with(
+            net,
             &xt,
             tgt,
             b,
