@@ -198,8 +198,8 @@ pub fn check_options(model: &ModelFile, task: &dyn Task, o: &EvalOptions) -> Res
     crate::limits::check_memory(&format!("--per-mode {}: the samples", o.per_mode), samples)?;
     let spec = ModelSpec::from_model(model)?;
     let req = request_of(task, o, Modes::Counts(vec![o.per_mode; spec.prior.k]));
-    crate::sampler::plan_of(&spec, &req)?;
-    crate::sampler::check_method(&spec, &req)
+    let moves = crate::sampler::plan_of(&spec, &req)?;
+    crate::sampler::check_method(&spec, &req, &moves)
 }
 
 /// Sample `per_mode` trajectories of every mode of `model` and score them on `task` (`--method cg`

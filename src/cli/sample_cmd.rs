@@ -95,7 +95,7 @@ pub fn run(a: Args) -> Result<()> {
     };
     let spec = ModelSpec::from_model(model)?;
     // check the whole request before creating anything
-    let mut lay = dmc::sampler::validate(&spec, &req)?;
+    let mut planned = dmc::sampler::validate(&spec, &req)?;
     let format = OutputFormat::from_path(&a.output)?;
     let classifier_task = a.request.classifier_task(model)?;
     let classifier = classifier_task.as_deref().map(TaskSurrogate::new);
@@ -118,7 +118,7 @@ pub fn run(a: Args) -> Result<()> {
             context: a.request.context.as_deref().zip(context_hash.as_deref()),
         })
     };
-    let mut meta = describe(&req, &lay);
+    let mut meta = describe(&req, planned.layout());
     // a lone task of a Slurm array (a resubmitted one) takes the shard of the resumable state
     // its killed run left beside the output, or says that its shard is ambiguous
     if let Some(id) = lone_task {
@@ -133,14 +133,15 @@ pub fn run(a: Args) -> Result<()> {
                 a.output.display()
             ));
             req.shard = Some(s);
-            lay = dmc::sampler::validate(&spec, &req)?;
-            meta = describe(&req, &lay);
+            planned = dmc::sampler::validate(&spec, &req)?;
+            meta = describe(&req, planned.layout());
             shard = Some((
                 s,
                 format!("the resumable state beside {} (SLURM_ARRAY_TASK_ID={id})", a.output.display()),
             ));
         }
     }
+    let lay = planned.layout();
     let out = sample_out::Output {
         path: &a.output,
         format,
@@ -178,7 +179,7 @@ pub fn run(a: Args) -> Result<()> {
         sampler = sampler.with_classifier(c);
     }
     let result = sampler.run_from(
-        &req,
+        &planned,
         resumed.rows as u64,
         &mut |b| writer.write_rows(b.start, b.samples, b.modes, b.scene),
         &mut |done| progress.set(done),

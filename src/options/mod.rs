@@ -471,7 +471,8 @@ impl SampleFlags {
         let model = &loaded.model;
         let req = self.request(model)?;
         let spec = ModelSpec::from_model(model)?;
-        let lay = crate::sampler::validate(&spec, &req)?;
+        let planned = crate::sampler::validate(&spec, &req)?;
+        let lay = planned.layout();
         let n = usize::try_from(lay.len())
             .map_err(|_| Error::invalid(format!("{} trajectories do not fit in memory", lay.len())))?;
         crate::limits::check_memory(
@@ -487,8 +488,9 @@ impl SampleFlags {
             sampler = sampler.with_classifier(c);
         }
         let d = spec.dim;
-        let summary = sampler.run(
-            &req,
+        let summary = sampler.run_from(
+            &planned,
+            0,
             &mut |b| {
                 let rows = b.modes.len();
                 samples[b.start * d..(b.start + rows) * d].copy_from_slice(b.samples);

@@ -226,8 +226,9 @@ pub fn plan_of(spec: &ModelSpec, req: &Request) -> Result<Vec<StepCoeffs>> {
     reverse_plan(&spec.schedule, req.sampler, &ts, req.eta_ddim)
 }
 
-/// Check that the method fits the model (conditional methods need labels, a finite scale).
-pub fn check_method(spec: &ModelSpec, req: &Request) -> Result<()> {
+/// Check that the method fits the model (conditional methods need labels, a finite scale) and,
+/// for `cg`, its window the request's reverse moves `moves` (its [`plan_of`]).
+pub fn check_method(spec: &ModelSpec, req: &Request, moves: &[StepCoeffs]) -> Result<()> {
     if matches!(req.method, Method::Conditional | Method::Cfg) && spec.labels.is_none() {
         return Err(Error::invalid(
             format!(
@@ -256,7 +257,6 @@ pub fn check_method(spec: &ModelSpec, req: &Request) -> Result<()> {
                 "--guidance-window {lo}:{hi}: need 1 <= A <= B <= T = {t} (diffusion steps)"
             )));
         }
-        let plan = plan_of(spec, req)?;
         if req.sampler != SamplerKind::Ddpm {
             // the clean-prediction correction (docs/method.md, "Methods and guidance") guides every move in
             // the window, once
@@ -266,12 +266,12 @@ pub fn check_method(spec: &ModelSpec, req: &Request) -> Result<()> {
                      per move: use --sampler ddpm or --guidance-iters 1",
                 ));
             }
-            if !plan.iter().any(|c| lo <= c.t && c.t <= hi) {
+            if !moves.iter().any(|c| lo <= c.t && c.t <= hi) {
                 return Err(Error::invalid(format!(
                     "--guidance-window {lo}:{hi} holds none of this sampler's steps"
                 )));
             }
-        } else if !plan.iter().any(|c| lo <= c.t && c.t <= hi && c.noise > 0.0) {
+        } else if !moves.iter().any(|c| lo <= c.t && c.t <= hi && c.noise > 0.0) {
             return Err(Error::invalid(
                 "--method cg with DDPM scales the gradient by each move's variance, and no move in \
                  --guidance-window has any",
@@ -288,13 +288,37 @@ pub fn guidance_window(spec: &ModelSpec, req: &Request) -> (usize, usize) {
     req.guidance_window.unwrap_or((1, spec.schedule.train_steps()))
 }
 
-/// Check a whole request against a model before any work (layout, plan and method) and return
-/// its layout.
-pub fn validate(spec: &ModelSpec, req: &Request) -> Result<Layout> {
-    let lay = layout(spec, req)?;
-    plan_of(spec, req)?;
-    check_method(spec, req)?;
-    Ok(lay)
+/// A request checked against a model and planned, once, by [`validate`]: its index space, its
+/// reverse moves, and its method checked against both. [`Sampler::run_from`] runs it as it is.
+#[derive(Clone, Debug)]
+pub struct Plan<'r> {
+    req: &'r Request,
+    layout: Layout,
+    moves: Vec<StepCoeffs>,
+}
+
+impl<'r> Plan<'r> {
+    /// The request planned.
+    pub fn request(&self) -> &'r Request {
+        self.req
+    }
+    /// Its index space ([`layout`]).
+    pub fn layout(&self) -> &Layout {
+        &self.layout
+    }
+    /// Its reverse moves ([`plan_of`]).
+    pub fn moves(&self) -> &[StepCoeffs] {
+        &self.moves
+    }
+}
+
+/// Check a whole request against a model before any work (layout, plan and method, in that
+/// order: the first failure is the error) and return its [`Plan`].
+pub fn validate<'r>(spec: &ModelSpec, req: &'r Request) -> Result<Plan<'r>> {
+    let layout = layout(spec, req)?;
+    let moves = plan_of(spec, req)?;
+    check_method(spec, req, &moves)?;
+    Ok(Plan { req, layout, moves })
 }
 
 /// Refuse a chunk (trajectories `first..`, `[rows, d]`) holding a value that is not finite:
@@ -366,36 +390,37 @@ impl<'a> Sampler<'a> {
         self
     }
 
-    /// Run `req`, handing each finished chunk to `sink` in index order; `progress` is told how
-    /// many trajectories are done after each chunk.
+    /// Run `req` ([`validate`], then [`Sampler::run_from`] its plan from row 0), handing each
+    /// finished chunk to `sink` in index order; `progress` is told how many trajectories are done
+    /// after each chunk.
     pub fn run(
         &mut self,
         req: &Request,
         sink: &mut dyn FnMut(Block) -> Result<()>,
         progress: &mut dyn FnMut(u64),
     ) -> Result<Summary> {
-        self.run_from(req, 0, sink, progress)
+        let planned = validate(self.spec, req)?;
+        self.run_from(&planned, 0, sink, progress)
     }
 
-    /// [`Sampler::run`] from row `first` of the shard on (a resumed output holds the rows before
-    /// it): the chunks, and the [`Summary`]'s counts, cover rows `first..` only, and each row is
-    /// the same as in a whole run.
+    /// Run the plan [`validate`] made of a request for this sampler's model spec, from row
+    /// `first` of the shard on (a resumed output holds the rows before it): the chunks, and the
+    /// [`Summary`]'s counts, cover rows `first..` only, and each row is the same as in a whole
+    /// run.
     pub fn run_from(
         &mut self,
-        req: &Request,
+        planned: &Plan,
         first: u64,
         sink: &mut dyn FnMut(Block) -> Result<()>,
         progress: &mut dyn FnMut(u64),
     ) -> Result<Summary> {
         let t0 = Instant::now();
-        let lay = layout(self.spec, req)?;
+        let (req, lay, plan) = (planned.request(), planned.layout(), planned.moves());
         let rows = lay.len().checked_sub(first).ok_or_else(|| {
             Error::invalid(format!("resume from row {first}: the shard has only {} rows", lay.len()))
         })?;
-        let plan = plan_of(self.spec, req)?;
         let d = self.spec.dim;
         let standard;
-        check_method(self.spec, req)?;
         let prior = match req.method {
             Method::Coupled => &self.spec.prior,
             Method::Unimodal | Method::Conditional | Method::Cfg | Method::Cg => {
@@ -451,11 +476,11 @@ impl<'a> Sampler<'a> {
             }
             None => None,
         };
-        let to_x0 = self.spec.prediction.plan_to_x0(&self.spec.schedule, &plan, self.spec.sigma_data);
+        let to_x0 = self.spec.prediction.plan_to_x0(&self.spec.schedule, plan, self.spec.sigma_data);
         let job = Job {
             to_x0: to_x0.as_deref(),
             inpaint: inpaint.as_ref(),
-            plan: &plan,
+            plan,
             prior,
             start_shift: plan.first().map_or(1.0, |c| self.spec.schedule.shift_fraction(c.t)) as f32,
             seed: req.seed,
