@@ -128,7 +128,7 @@ pub fn loss_grad_sharded_with<F: Scalar>(
     use rayon::prelude::*;
     assert!(rows > 0, "an empty batch has no mean loss");
     let d = net.dim();
-    net.check_train(x_t, rows, ts, extra).unwrap_or_else(|e| panic!("Denoiser::loss_grad_sharded: {e}"));
+    net.check_train(x_t, rows, ts, extra).unwrap_or_else(|e| panic!("train::loss::loss_grad_sharded: {e}"));
     assert_eq!(x0.len(), rows * d, "x0 needs {rows} x {d} numbers");
     if let Some(w) = weights {
         assert_eq!(w.len(), rows, "one loss weight per row");
