@@ -96,3 +96,26 @@ impl View for Raw<'_> {
         self.data.len()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn raw_holds_the_little_endian_bytes_of_each_dtype() {
+        let v = [1.5f32, -0.0, f32::NAN, 3e38];
+        let r = Raw::f32(vec![2, 2], &v);
+        assert_eq!((r.dtype(), r.shape(), r.data_len()), (Dtype::F32, &[2usize, 2][..], 16));
+        assert_eq!(r.data().as_ref(), v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<_>>());
+        let r = Raw::i64(vec![2], &[-1, 7]);
+        assert_eq!((r.dtype(), r.data_len()), (Dtype::I64, 16));
+        assert_eq!(r.data().as_ref(), [(-1i64).to_le_bytes(), 7i64.to_le_bytes()].concat());
+        let r = Raw::bool(vec![3], &[true, false, true]);
+        assert_eq!((r.dtype(), r.data().as_ref()), (Dtype::BOOL, &[1u8, 0, 1][..]));
+        let r = Raw::f16(vec![2], &[1.0, -2.5]).unwrap();
+        let want = [half::f16::from_f32(1.0).to_le_bytes(), half::f16::from_f32(-2.5).to_le_bytes()].concat();
+        assert_eq!((r.dtype(), r.data().as_ref()), (Dtype::F16, &want[..]));
+        // the first value outside the f16 range is named
+        assert_eq!(Raw::f16(vec![3], &[1.0, 7e4, f32::INFINITY]).err(), Some(1));
+    }
+}
