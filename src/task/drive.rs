@@ -62,10 +62,12 @@
 //! [`controllability_requests`] expands it to K samples per (scene, mode).
 
 pub mod basis;
+mod driver;
 pub mod dynamics;
 pub mod geom;
 mod layout;
 pub mod scene;
+mod vehicles;
 
 use std::borrow::Cow;
 use std::collections::{BTreeMap, HashMap};

@@ -2,11 +2,29 @@
 //! lines, agent paths, the drivable area as a union of polygons, and the ego's route options.
 //! Junctions are built in a frame centred on the junction with the ego's arm pointing -x
 //! (the other arms are it turned by quarter turns, exactly) and shifted into the ego frame.
+//!
+//! The dependency goes one way, `scene` -> `layout`: this module owns the road's dimensions
+//! ([`LANE_WIDTH`], [`KERB_RADIUS`] and the lengths of the arms and roads) and its types
+//! ([`Geometry`], [`RouteOption`]), and imports nothing from the scene generator, which builds
+//! its scenes on them (and re-exports the public dimensions).
 
 use super::dynamics::Steer;
 use super::geom::{add, dir, rot90, scale, Area, Polyline, P2};
-use super::scene::{AHEAD, ARM, BEHIND, HALF, JBOX, KERB_RADIUS, LANE_WIDTH};
 use crate::rng::PhiloxStream;
+
+/// Lane width (m).
+pub const LANE_WIDTH: f64 = 3.7;
+/// Kerb radius at junction corners (m).
+pub const KERB_RADIUS: f64 = 10.0;
+pub(super) const HALF: f64 = LANE_WIDTH / 2.0;
+/// Half the junction box (one lane each way).
+pub(super) const JBOX: f64 = LANE_WIDTH;
+/// Length of the junction arms beyond the box (m).
+pub(super) const ARM: f64 = 170.0;
+/// Road behind the ego (m).
+pub(super) const BEHIND: f64 = 30.0;
+/// Road ahead of a curve's end or of a straight road's start (m).
+pub(super) const AHEAD: f64 = 200.0;
 
 /// A route the ego may take: its centre line, steering class and turn geometry.
 #[derive(Clone, Debug, PartialEq)]
