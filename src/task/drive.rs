@@ -64,26 +64,32 @@
 pub mod basis;
 mod driver;
 pub mod dynamics;
+mod figure;
 pub mod geom;
 mod layout;
+mod metrics;
 pub mod scene;
+mod tokens;
 mod vehicles;
 
 use std::borrow::Cow;
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 use std::path::Path;
 
 use rayon::prelude::*;
 
-use self::dynamics::{rollout, split_mode, DIM, MODE_NAMES, STEPS};
-use self::geom::{box_corners, Polyline, P2};
-use self::scene::{on_road, Layout, Scene, Traffic, VEHICLE_LENGTH, VEHICLE_WIDTH};
+use self::dynamics::{rollout, DIM, MODE_NAMES};
+use self::scene::{Scene, Traffic};
 use super::metrics::Metrics;
-use super::plot::{mode_color, Figure, Mark, LIGHT_GREY};
 use super::{Samples, Task};
 use crate::data::{Dataset, RowContext};
 use crate::error::{Error, Result};
 use crate::rng::{philox4x32_10, seed_key};
+
+pub use self::metrics::{
+    controllability_requests, controllability_set, outcome, Outcome, BLIND_FUTURES, BLIND_TRIES,
+};
+pub use self::tokens::{tokens, tokens_with};
 
 /// Context tokens per row, M.
 pub const TOKENS: usize = 48;
@@ -248,175 +254,9 @@ pub fn scene_of(data: &Dataset, row: usize) -> Result<Scene> {
     Ok(scene)
 }
 
-/// The context tokens `[M * C]` and mask `[M]` of a scene for the tasks without routes (module
-/// docs give the layout).
-pub fn tokens(scene: &Scene) -> (Vec<f32>, Vec<bool>) {
-    tokens_with(scene, Context::Lanes)
-}
-
-/// Lane (or route) pieces of at most [`SEGMENT_LENGTH`], each as its distance to the ego, its
-/// [`LANE_POINTS`] points and its length.
-fn segments<'l>(lines: impl Iterator<Item = &'l Polyline>) -> Vec<(f64, Vec<P2>, f64)> {
-    let mut segs = Vec::new();
-    for lane in lines {
-        let l = lane.length();
-        let n = (l / SEGMENT_LENGTH).ceil().max(1.0) as usize;
-        for k in 0..n {
-            let pts = lane.resample(l * k as f64 / n as f64, l * (k + 1) as f64 / n as f64, LANE_POINTS);
-            let d = pts.iter().map(|p| p[0].hypot(p[1])).fold(f64::INFINITY, f64::min);
-            segs.push((d, pts, l / n as f64));
-        }
-    }
-    segs
-}
-
-/// The context tokens `[M * C]` (C = `context.features()`) and mask `[M]` of a scene (module
-/// docs give the layout).
-pub fn tokens_with(scene: &Scene, context: Context) -> (Vec<f32>, Vec<bool>) {
-    let c = context.features();
-    let mut ctx = vec![0.0f32; TOKENS * c];
-    let mut mask = vec![false; TOKENS];
-    let mut put = |i: usize, pts: &[P2], heading: (f64, f64), speed: f64, size: (f64, f64), kind: usize| {
-        let t = &mut ctx[i * c..(i + 1) * c];
-        for (j, p) in pts.iter().enumerate().take(LANE_POINTS) {
-            t[2 * j] = (p[0] / POS_SCALE) as f32;
-            t[2 * j + 1] = (p[1] / POS_SCALE) as f32;
-        }
-        t[F_HEADING] = heading.0 as f32;
-        t[F_HEADING + 1] = heading.1 as f32;
-        t[F_SPEED] = (speed / SPEED_SCALE) as f32;
-        t[F_SIZE] = (size.0 / SIZE_SCALE) as f32;
-        t[F_SIZE + 1] = (size.1 / SIZE_SCALE) as f32;
-        t[F_TYPE + kind] = 1.0;
-        mask[i] = true;
-    };
-    put(0, &[[0.0, 0.0]], (1.0, 0.0), scene.v0, (VEHICLE_LENGTH, VEHICLE_WIDTH), 2);
-    for (i, a) in scene.agents.iter().enumerate() {
-        let (c, h) = a.states[0];
-        put(1 + i, &[c], (h.cos(), h.sin()), a.speed, (a.length, a.width), 1);
-    }
-    let mut piece = |i: usize, pts: &[P2], len: f64, kind: usize| {
-        let d = geom::sub(pts[LANE_POINTS - 1], pts[0]);
-        let n = geom::norm(d).max(1e-9);
-        put(i, pts, (d[0] / n, d[1] / n), 0.0, (len, scene::LANE_WIDTH), kind);
-    };
-    let mut first = 1 + scene.agents.len();
-    if context == Context::Routes {
-        // In route order, each from the ego on: at most 3 routes of 5 pieces.
-        let segs = segments(scene.candidate_routes(ROUTE_AHEAD).iter());
-        for (i, (_, pts, len)) in segs.iter().take(TOKENS - first).enumerate() {
-            piece(first + i, pts, *len, 3);
-        }
-        first = (first + segs.len()).min(TOKENS);
-    }
-    let mut segs = segments(scene.lanes.iter());
-    segs.sort_by(|a, b| a.0.total_cmp(&b.0));
-    for (i, (_, pts, len)) in segs.iter().take(TOKENS - first).enumerate() {
-        piece(first + i, pts, *len, 0);
-    }
-    (ctx, mask)
-}
-
-/// Per-sample outcome for the metrics.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct Outcome {
-    /// The labeller's mode.
-    pub label: u32,
-    /// Average displacement to the reference (m).
-    pub ade: f64,
-    /// Final displacement to the reference (m).
-    pub fde: f64,
-    /// The ego box overlaps an agent at some step.
-    pub collision: bool,
-    /// A corner of the ego box leaves the drivable area at some step.
-    pub offroad: bool,
-}
-
-/// The outcome of controls `x` in `scene` from `v0` against reference positions `ref_xy`
-/// (`[80 * 2]`, steps 1..=80).
-pub fn outcome(x: &[f32], v0: f64, scene: &Scene, ref_xy: &[f32]) -> Outcome {
-    let states = rollout(x, v0);
-    let (mut ade, mut fde) = (0.0, 0.0);
-    for (t, s) in states.iter().skip(1).enumerate() {
-        let d = ((s.p[0] as f32 - ref_xy[2 * t]) as f64).hypot((s.p[1] as f32 - ref_xy[2 * t + 1]) as f64);
-        ade += d / STEPS as f64;
-        fde = d;
-    }
-    let collision = scene.collides(&states);
-    Outcome {
-        label: dynamics::label(x, Some(v0)),
-        ade,
-        fde,
-        collision,
-        offroad: !on_road(&states, &scene.area),
-    }
-}
-
-/// Futures per (scene, requested mode) behind `blind_collision_rate`.
-pub const BLIND_FUTURES: usize = 8;
-/// Tries of [`Scene::blind_futures`] behind `blind_collision_rate`.
-pub const BLIND_TRIES: usize = 128;
-
-/// The fraction of [`Scene::blind_futures`] of `mode` in the scene of held-out row `row` that
-/// hit an agent (`None` when the generator's driver reaches no future of that mode there).
-fn blind_collision_rate(scene: &Scene, data: &Dataset, row: usize, mode: u32) -> Option<f64> {
-    let futures = scene.blind_futures(mode, BLIND_FUTURES, BLIND_TRIES, request_seed(data, row, mode)?);
-    let hits = futures.iter().filter(|x| scene.collides(&rollout(x, scene.v0))).count();
-    (!futures.is_empty()).then(|| hits as f64 / futures.len() as f64)
-}
-
-/// Whether the traffic of the scene of held-out row `row` allows `mode`: some of
-/// [`Scene::yielding_futures`] (the generator's driver yielding to the agents, [`BLIND_TRIES`]
-/// draws) carries its label, stays on the road and clear of every agent (`None` without the
-/// row's scene seed).
-fn traffic_allows(scene: &Scene, data: &Dataset, row: usize, mode: u32) -> Option<bool> {
-    Some(!scene.yielding_futures(mode, 1, BLIND_TRIES, request_seed(data, row, mode)?).is_empty())
-}
-
-/// The seed of the driver's futures asked for `mode` in the scene of held-out row `row`: the
-/// row's scene seed with the mode in its top byte (`None` without the scene seed).
-fn request_seed(data: &Dataset, row: usize, mode: u32) -> Option<u64> {
-    let seed = data.row_context(row).extra("scene_seed").and_then(seed_from_f32)?;
-    Some(seed ^ (u64::from(mode) << 56))
-}
-
 /// The reference positions `[160]` (steps 1..=80, f32) of controls from `v0`.
 pub fn reference_xy(x: &[f32], v0: f64) -> Vec<f32> {
     rollout(x, v0).iter().skip(1).flat_map(|s| [s.p[0] as f32, s.p[1] as f32]).collect()
-}
-
-/// The controllability set (paper Table II): the rows at a junction with at least two
-/// feasible steering classes, each with its feasible modes other than its reference label
-/// (feasibility: [`Scene`]'s `feasible`, a documented heuristic on the layout and v0).
-pub fn controllability_set(data: &Dataset) -> Result<Vec<(usize, Vec<u32>)>> {
-    let rows: Vec<Option<(usize, Vec<u32>)>> = (0..data.len())
-        .into_par_iter()
-        .map(|r| -> Result<Option<(usize, Vec<u32>)>> {
-            let s = scene_of(data, r)?;
-            if !matches!(s.layout, Layout::Intersection | Layout::TJunction) {
-                return Ok(None);
-            }
-            let steers = (0..3).filter(|st| (0..3).any(|sp| s.feasible[3 * st + sp])).count();
-            let off: Vec<u32> =
-                (0..MODES as u32).filter(|&m| s.feasible[m as usize] && m != data.labels[r]).collect();
-            Ok((steers >= 2 && !off.is_empty()).then_some((r, off)))
-        })
-        .collect::<Result<_>>()?;
-    Ok(rows.into_iter().flatten().collect())
-}
-
-/// The request of a controllability evaluation: `k` samples of every off-reference mode
-/// of every listed scene, as (scene rows, requested modes).
-pub fn controllability_requests(set: &[(usize, Vec<u32>)], k: usize) -> (Vec<usize>, Vec<u32>) {
-    let mut rows = Vec::new();
-    let mut modes = Vec::new();
-    for (r, off) in set {
-        for &m in off {
-            rows.extend(std::iter::repeat_n(*r, k));
-            modes.extend(std::iter::repeat_n(m, k));
-        }
-    }
-    (rows, modes)
 }
 
 fn v0_of(ctx: &RowContext<'_>) -> Option<f64> {
@@ -425,20 +265,6 @@ fn v0_of(ctx: &RowContext<'_>) -> Option<f64> {
     }
     let c = ctx.ctx()?;
     (c.len() >= FEATURES && c[F_TYPE + 2] == 1.0).then(|| c[F_SPEED] as f64 * SPEED_SCALE)
-}
-
-/// The smaller of two numbers, NaN if either is (`f64::min` would drop a NaN sample).
-fn nan_min(a: f64, b: f64) -> f64 {
-    if a.is_nan() || b.is_nan() {
-        f64::NAN
-    } else {
-        a.min(b)
-    }
-}
-
-fn mean(v: impl Iterator<Item = f64>) -> Option<f64> {
-    let (s, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
-    (n > 0).then(|| s / n as f64)
 }
 
 impl Drive {
@@ -698,199 +524,13 @@ impl Task for Drive {
     }
 
     fn score(&self, samples: &Samples<'_>, held_out: &Dataset) -> Result<Metrics> {
-        samples.check(DIM, MODES, held_out.len())?;
-        Self::check_data(held_out)?;
-        let rows = samples.scenes.ok_or_else(|| {
-            Error::invalid("drive metrics need the scene row of every sample (Samples::scenes)")
-        })?;
-        let mut distinct: Vec<usize> = rows.to_vec();
-        distinct.sort_unstable();
-        distinct.dedup();
-        let scenes: HashMap<usize, Scene> =
-            distinct.par_iter().map(|&r| scene_of(held_out, r).map(|s| (r, s))).collect::<Result<_>>()?;
-        let out: Vec<Outcome> = samples
-            .x
-            .par_chunks_exact(DIM)
-            .zip(rows.par_iter())
-            .map(|(x, &r)| {
-                let ctx = held_out.row_context(r);
-                let v0 = ctx.extra("v0").expect("checked")[0] as f64;
-                outcome(&self.controls(x, v0), v0, &scenes[&r], ctx.extra("ref_xy").expect("checked"))
-            })
-            .collect();
-        let labels: Vec<u32> = out.iter().map(|o| o.label).collect();
-        let mut m = Metrics::classify(self.name(), &self.label_names(), samples.requested, &labels, None)?;
-        // the agent-blind driver's collision rate per (requested mode, scene)
-        let mut asked: Vec<(u32, usize)> =
-            samples.requested.iter().copied().zip(rows.iter().copied()).collect();
-        asked.sort_unstable();
-        asked.dedup();
-        let blind: BTreeMap<(u32, usize), Option<f64>> = asked
-            .par_iter()
-            .map(|&(mode, r)| ((mode, r), blind_collision_rate(&scenes[&r], held_out, r, mode)))
-            .collect();
-        // whether a driver who yields to the agents can realise the request at all
-        let allowed: BTreeMap<(u32, usize), bool> = asked
-            .par_iter()
-            .filter_map(|&(mode, r)| traffic_allows(&scenes[&r], held_out, r, mode).map(|a| ((mode, r), a)))
-            .collect();
-        // minADE / minFDE per (scene, requested mode).
-        let mut groups: BTreeMap<(u32, usize), (f64, f64)> = BTreeMap::new();
-        for ((o, &req), &r) in out.iter().zip(samples.requested).zip(rows) {
-            let g = groups.entry((req, r)).or_insert((f64::INFINITY, f64::INFINITY));
-            *g = (nan_min(g.0, o.ade), nan_min(g.1, o.fde));
-        }
-        for pm in m.per_mode.iter_mut().filter(|pm| pm.count > 0) {
-            let idx: Vec<usize> = (0..out.len()).filter(|&i| samples.requested[i] == pm.mode).collect();
-            let n = idx.len() as f64;
-            let (st, sp) = split_mode(pm.mode);
-            let frac = |f: &dyn Fn(&Outcome) -> bool| idx.iter().filter(|&&i| f(&out[i])).count() as f64 / n;
-            let g: Vec<(f64, f64)> = groups.range((pm.mode, 0)..(pm.mode + 1, 0)).map(|(_, v)| *v).collect();
-            let e = &mut pm.extra;
-            e.insert("acc_st".into(), frac(&|o| split_mode(o.label).0 == st));
-            e.insert("acc_sp".into(), frac(&|o| split_mode(o.label).1 == sp));
-            e.insert("min_ade".into(), mean(g.iter().map(|v| v.0)).unwrap_or(f64::NAN));
-            e.insert("min_fde".into(), mean(g.iter().map(|v| v.1)).unwrap_or(f64::NAN));
-            e.insert("collision_rate".into(), frac(&|o| o.collision));
-            e.insert("offroad_rate".into(), frac(&|o| o.offroad));
-            // collisions among the paths that stay on the road: a path off the road has left
-            // the agents behind, so the plain rate rewards leaving it
-            let on_road = idx.iter().filter(|&&i| !out[i].offroad).count();
-            if on_road > 0 {
-                let hits = idx.iter().filter(|&&i| !out[i].offroad && out[i].collision).count();
-                e.insert("onroad_collision_rate".into(), hits as f64 / on_road as f64);
-            }
-            let b: Vec<f64> = blind.range((pm.mode, 0)..(pm.mode + 1, 0)).filter_map(|(_, v)| *v).collect();
-            if let Some(v) = mean(b.iter().copied()) {
-                e.insert("blind_collision_rate".into(), v);
-            }
-            let open: Vec<bool> = allowed.range((pm.mode, 0)..(pm.mode + 1, 0)).map(|(_, &a)| a).collect();
-            if !open.is_empty() {
-                e.insert(
-                    "traffic_allowed_rate".into(),
-                    open.iter().filter(|&&a| a).count() as f64 / open.len() as f64,
-                );
-            }
-            let within: Vec<usize> =
-                idx.iter().copied().filter(|&i| allowed.get(&(pm.mode, rows[i])) == Some(&true)).collect();
-            if !within.is_empty() {
-                let hit = within.iter().filter(|&&i| out[i].label == pm.mode).count();
-                e.insert("acc_traffic".into(), hit as f64 / within.len() as f64);
-            }
-            e.insert("groups".into(), g.len() as f64);
-        }
-        for key in [
-            "acc_st",
-            "acc_sp",
-            "acc_traffic",
-            "traffic_allowed_rate",
-            "min_ade",
-            "min_fde",
-            "collision_rate",
-            "offroad_rate",
-            "onroad_collision_rate",
-            "blind_collision_rate",
-        ] {
-            if let Some(v) = mean(m.per_mode.iter().filter_map(|pm| pm.extra.get(key).copied())) {
-                m.extra.insert(key.to_string(), v);
-            }
-        }
-        Ok(m)
+        self.metrics(samples, held_out)
     }
 
     /// One scene: the first sample's (row 0 without scenes) drivable-area outline, lanes,
     /// agents (box at step 0 and future path), reference, and the paths of the samples of
     /// that scene coloured by requested mode.
     fn plot(&self, path: &Path, data: &Dataset, samples: &Samples<'_>) -> Result<()> {
-        samples.check(DIM, MODES, data.len())?;
-        Self::check_data(data)?;
-        if data.is_empty() {
-            return Err(Error::invalid("drive plot needs at least one scene"));
-        }
-        let row = samples.scenes.and_then(|s| s.first().copied()).unwrap_or(0);
-        let scene = scene_of(data, row)?;
-        let ctx = data.row_context(row);
-        let v0 = ctx.extra("v0").expect("checked")[0] as f64;
-        let reference = ctx.extra("ref_xy").expect("checked");
-        let mut paths: Vec<(u32, Vec<(f64, f64)>)> = Vec::new();
-        for (i, x) in samples.x.chunks_exact(DIM).enumerate() {
-            if samples.scenes.is_none_or(|s| s[i] == row) {
-                let x = self.controls(x, v0);
-                paths
-                    .push((samples.requested[i], rollout(&x, v0).iter().map(|s| (s.p[0], s.p[1])).collect()));
-            }
-        }
-        let mut pts: Vec<(f64, f64)> =
-            reference.chunks_exact(2).map(|p| (p[0] as f64, p[1] as f64)).collect();
-        pts.push((0.0, 0.0));
-        pts.extend(
-            paths
-                .iter()
-                .flat_map(|(_, p)| p.iter().copied())
-                .filter(|p| p.0.abs() < 400.0 && p.1.abs() < 400.0),
-        );
-        // Agents near the ego, so that the view shows what the ego might hit.
-        pts.extend(
-            scene
-                .agents
-                .iter()
-                .map(|a| (a.states[0].0[0], a.states[0].0[1]))
-                .filter(|p| p.0.hypot(p.1) < scene::NEAR),
-        );
-        let (lo, hi) = geom::bounds(&pts.iter().map(|p| [p.0, p.1]).collect::<Vec<_>>());
-        let c = [(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0];
-        let half = ((hi[0] - lo[0]).max(hi[1] - lo[1]) / 2.0 + 15.0).max(30.0);
-        let mut f = Figure::new(1300, 900, (c[0] - half, c[0] + half), (c[1] - half, c[1] + half));
-        f.reserve_legend(420);
-        f.axes("x (m)", "y (m)");
-        let road_grey = [150, 150, 150];
-        for poly in &scene.area.polys {
-            let mut p: Vec<(f64, f64)> = poly.iter().map(|q| (q[0], q[1])).collect();
-            p.push(p[0]);
-            f.polyline(&p, road_grey, 1.0);
-        }
-        for lane in &scene.lanes {
-            f.polyline(&lane.pts.iter().map(|q| (q[0], q[1])).collect::<Vec<_>>(), LIGHT_GREY, 1.0);
-        }
-        for a in &scene.agents {
-            let fut: Vec<(f64, f64)> = a.states.iter().map(|(q, _)| (q[0], q[1])).collect();
-            f.polyline(&fut, [90, 90, 90], 1.0);
-            let mut b: Vec<(f64, f64)> = a.corners(0).iter().map(|q| (q[0], q[1])).collect();
-            b.push(b[0]);
-            f.polyline(&b, [0, 0, 0], 2.0);
-        }
-        let mut legend = vec![
-            ("road edge".to_string(), road_grey, Mark::Line),
-            ("lanes".to_string(), LIGHT_GREY, Mark::Line),
-            (format!("agents ({})", scene.agents.len()), [0, 0, 0], Mark::Line),
-        ];
-        for l in 0..MODES as u32 {
-            let mine: Vec<&Vec<(f64, f64)>> = paths.iter().filter(|(m, _)| *m == l).map(|(_, p)| p).collect();
-            for p in &mine {
-                f.polyline(p, mode_color(l as usize), 1.5);
-            }
-            if !mine.is_empty() {
-                legend.push((
-                    format!("{} ({})", MODE_NAMES[l as usize], mine.len()),
-                    mode_color(l as usize),
-                    Mark::Line,
-                ));
-            }
-        }
-        let r: Vec<(f64, f64)> = std::iter::once((0.0, 0.0))
-            .chain(reference.chunks_exact(2).map(|p| (p[0] as f64, p[1] as f64)))
-            .collect();
-        f.polyline(&r, [0, 0, 0], 3.0);
-        legend.push(("reference".to_string(), [0, 0, 0], Mark::Line));
-        let mut ego: Vec<(f64, f64)> = box_corners([0.0, 0.0], 0.0, VEHICLE_LENGTH, VEHICLE_WIDTH)
-            .iter()
-            .map(|q| (q[0], q[1]))
-            .collect();
-        ego.push(ego[0]);
-        f.polyline(&ego, [214, 39, 40], 2.0);
-        f.legend(&legend);
-        let name = MODE_NAMES[data.labels[row] as usize];
-        f.title(&format!("drive scene {row}: {:?}, v0 {v0:.1} m/s, ref. {name}", scene.layout));
-        f.save(path)
+        self.plot_scene(path, data, samples)
     }
 }
