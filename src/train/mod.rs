@@ -3,6 +3,7 @@ pub mod checkpoint;
 pub mod distill;
 pub mod optim;
 pub mod recipe;
+mod step;
 pub mod trainer;
 
 pub use trainer::{
