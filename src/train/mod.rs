@@ -4,6 +4,7 @@ pub mod distill;
 pub mod loss;
 pub mod optim;
 pub mod recipe;
+mod step;
 pub mod trainer;
 
 pub use loss::{denoising_loss, loss_grad, loss_grad_sharded, loss_grad_sharded_with, RowLoss, Shards};
