@@ -10,6 +10,7 @@ pub mod grad;
 #[cfg(test)]
 mod gradcheck;
 pub mod init;
+pub mod kernels;
 pub mod layers;
 pub mod mlp;
 mod mlp_backward;
