@@ -2,8 +2,9 @@
 //! `#include "file.wgsl"` splice shared helpers in (each file once), and `#ifdef NAME` /
 //! `#else` / `#endif` select variants of one source (they nest). Shared helpers: `philox.wgsl`
 //! (Philox, Box–Muller), `activation.wgsl` (the activation codes and functions), `grid.wgsl`
-//! (flat dispatch indices), `layer_norm_stats.wgsl` (row statistics) and `attention_layout.wgsl`
-//! (the members both attention parameter structs start with).
+//! (flat dispatch indices), `layer_norm_stats.wgsl` (row statistics, also GroupNorm's), `attention_layout.wgsl`
+//! (the members both attention parameter structs start with) and `mish.wgsl` (Mish and its
+//! derivative).
 
 use serde::Serialize;
 
@@ -23,6 +24,11 @@ const FILES: &[(&str, &str)] = &[
     ("elementwise.wgsl", include_str!("../../kernels/elementwise.wgsl")),
     ("layer_norm_backward.wgsl", include_str!("../../kernels/layer_norm_backward.wgsl")),
     ("attention_backward.wgsl", include_str!("../../kernels/attention_backward.wgsl")),
+    ("mish.wgsl", include_str!("../../kernels/mish.wgsl")),
+    ("conv1d.wgsl", include_str!("../../kernels/conv1d.wgsl")),
+    ("group_norm.wgsl", include_str!("../../kernels/group_norm.wgsl")),
+    ("group_norm_backward.wgsl", include_str!("../../kernels/group_norm_backward.wgsl")),
+    ("channels.wgsl", include_str!("../../kernels/channels.wgsl")),
 ];
 
 /// A compute shader module of `kernels/` (one per top-level file; helpers are included).
@@ -60,11 +66,20 @@ pub enum Kernel {
     LayerNormBwd,
     /// Attention backward: dq, then dk and dv (`attention_backward.wgsl`).
     AttentionBwd,
+    /// Conv1d and ConvTranspose1d, each the other's input gradient (`conv1d.wgsl`).
+    Conv1d,
+    /// GroupNorm, optionally followed by Mish (`group_norm.wgsl`).
+    GroupNorm,
+    /// GroupNorm input gradient (`group_norm_backward.wgsl`).
+    GroupNormBwd,
+    /// Mish and its input gradient, the per-channel add and the per-row transpose of the
+    /// unet1d (`channels.wgsl`).
+    Channels,
 }
 
 impl Kernel {
     /// Every kernel module, every variant.
-    pub const ALL: [Kernel; 14] = [
+    pub const ALL: [Kernel; 18] = [
         Kernel::Gemm { vec4: false, f16: false },
         Kernel::Gemm { vec4: true, f16: false },
         Kernel::Gemm { vec4: false, f16: true },
@@ -79,6 +94,10 @@ impl Kernel {
         Kernel::Rows,
         Kernel::Reverse,
         Kernel::PhiloxProbe,
+        Kernel::Conv1d,
+        Kernel::GroupNorm,
+        Kernel::GroupNormBwd,
+        Kernel::Channels,
     ];
 
     /// The top-level file of the module.
@@ -93,6 +112,10 @@ impl Kernel {
             Kernel::Elementwise => "elementwise.wgsl",
             Kernel::LayerNormBwd => "layer_norm_backward.wgsl",
             Kernel::AttentionBwd => "attention_backward.wgsl",
+            Kernel::Conv1d => "conv1d.wgsl",
+            Kernel::GroupNorm => "group_norm.wgsl",
+            Kernel::GroupNormBwd => "group_norm_backward.wgsl",
+            Kernel::Channels => "channels.wgsl",
         }
     }
 
@@ -108,6 +131,10 @@ impl Kernel {
             Kernel::Elementwise => &["act_fwd", "fill", "mix", "copy_within", "add_scaled", "pin"],
             Kernel::LayerNormBwd => &["layer_norm_bwd"],
             Kernel::AttentionBwd => &["attn_bwd_q", "attn_bwd_kv"],
+            Kernel::Conv1d => &["conv1d", "conv_transpose1d"],
+            Kernel::GroupNorm => &["group_norm"],
+            Kernel::GroupNormBwd => &["group_norm_bwd"],
+            Kernel::Channels => &["mish_fwd", "mish_bwd", "add_channels", "transpose"],
         }
     }
 

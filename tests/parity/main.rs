@@ -16,6 +16,7 @@ mod network;
 mod ops;
 mod ops_backward;
 mod ops_elementwise;
+mod ops_unet;
 mod prediction;
 mod probes;
 mod tiles;

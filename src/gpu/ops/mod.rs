@@ -37,8 +37,11 @@ macro_rules! params {
 }
 
 pub mod attention;
+pub mod channels;
+pub mod conv1d;
 pub mod elementwise;
 pub mod gemm;
+pub mod group_norm;
 pub mod layer_norm;
 pub mod philox_probe;
 pub mod reverse;
@@ -50,8 +53,11 @@ mod layout_tests;
 use super::shaders::Kernel;
 
 pub use attention::{AttentionParams, AttnBwdParams, ATTENTION_MAX_HEAD};
+pub use channels::ChannelParams;
+pub use conv1d::ConvParams;
 pub use elementwise::EwParams;
 pub use gemm::{gemm_tile, Act, GemmParams, Resid};
+pub use group_norm::{GnBwdParams, GroupNormParams};
 pub use layer_norm::{LayerNormParams, LnBwdParams};
 pub use reverse::ReverseParams;
 pub use rows::RowsParams;
@@ -120,5 +126,9 @@ pub fn interface(k: Kernel) -> Interface {
         Kernel::Reverse => reverse::INTERFACE,
         Kernel::PhiloxProbe => philox_probe::INTERFACE,
         Kernel::Elementwise => elementwise::INTERFACE,
+        Kernel::Conv1d => conv1d::INTERFACE,
+        Kernel::GroupNorm => group_norm::INTERFACE,
+        Kernel::GroupNormBwd => group_norm::BWD_INTERFACE,
+        Kernel::Channels => channels::INTERFACE,
     }
 }
