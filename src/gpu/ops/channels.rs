@@ -110,6 +110,7 @@ impl Recorder {
 
     /// Per row, `x [a, b]` (contiguous rows at `x_off`) to `y [b, a]` (at `y_off`):
     /// `y[r, j, i] = x[r, i, j]`; `(a, b) = (L, C)` turns dmc's time-major sample channel-major.
+    #[allow(clippy::too_many_arguments)]
     pub fn transpose(
         &mut self,
         x: &GBuf,

@@ -172,12 +172,12 @@ impl<F: Scalar> Net<F> {
         prefix: &str,
         x: Vec<F>,
         temb: &[F],
-        rows: usize,
         cin: usize,
         cout: usize,
         len: usize,
     ) -> (Vec<F>, ResTape<F>) {
         let c0 = self.channels[0];
+        let rows = temb.len() / c0;
         let t = self.linear(&format!("{prefix}.time_emb"), &Self::mish(temb), rows, c0, cout);
         let s1 = ConvShape::conv(rows, cin, cout, len, 5, 1, 2);
         let ns = NormShape::new(rows, cout, len, RESNET_GROUPS);
@@ -260,8 +260,8 @@ impl<F: Scalar> Net<F> {
         };
         let mut skips = Vec::new();
         for (i, &ci) in ch.iter().enumerate() {
-            let (a, t0) = self.resnet(&format!("down_blocks.{i}.resnets.0"), h, &temb, rows, c, ci, len);
-            let (b, t1) = self.resnet(&format!("down_blocks.{i}.resnets.1"), a, &temb, rows, ci, ci, len);
+            let (a, t0) = self.resnet(&format!("down_blocks.{i}.resnets.0"), h, &temb, c, ci, len);
+            let (b, t1) = self.resnet(&format!("down_blocks.{i}.resnets.1"), a, &temb, ci, ci, len);
             tape.down.push([t0, t1]);
             tape.lens.push(len);
             skips.push(b.clone());
@@ -275,7 +275,7 @@ impl<F: Scalar> Net<F> {
             }
         }
         for j in 0..2 {
-            let (a, t) = self.resnet(&format!("mid_block.resnets.{j}"), h, &temb, rows, c, c, len);
+            let (a, t) = self.resnet(&format!("mid_block.resnets.{j}"), h, &temb, c, c, len);
             h = a;
             tape.mid.push(t);
         }
@@ -283,8 +283,8 @@ impl<F: Scalar> Net<F> {
             let skip = &skips[n - 1 - j];
             let out = ch[n - 2 - j];
             let cat = Self::cat(&h, skip, rows, c, c, len);
-            let (a, t0) = self.resnet(&format!("up_blocks.{j}.resnets.0"), cat, &temb, rows, 2 * c, out, len);
-            let (b, t1) = self.resnet(&format!("up_blocks.{j}.resnets.1"), a, &temb, rows, out, out, len);
+            let (a, t0) = self.resnet(&format!("up_blocks.{j}.resnets.0"), cat, &temb, 2 * c, out, len);
+            let (b, t1) = self.resnet(&format!("up_blocks.{j}.resnets.1"), a, &temb, out, out, len);
             tape.up.push(([t0, t1], c));
             let s = ConvShape::transposed(rows, out, out, len, 4, 2, 1);
             let w = self.p(&format!("up_blocks.{j}.upsample.conv.weight"), &[out, out, 4]);
