@@ -4,7 +4,8 @@
 //! fused Mish) and its input gradient, Mish and its gradient, the per-channel add and the
 //! transpose. Every tensor sits at an offset in its buffer with rows further apart than they
 //! are long, and outputs are poisoned (NaN) first, so unwritten elements and writes between rows
-//! both fail.
+//! both fail. Then the small unet1d of `tests/fixtures/unet1d_reference.*` recorded from these
+//! ops alone, forward and input gradient, against diffusers' own numbers.
 
 use dmc::gpu::kernels::Recorder;
 use dmc::gpu::ops::{ConvParams, GnBwdParams, GroupNormParams};
@@ -290,3 +291,423 @@ fn channel_ops_match_cpu_kernels(e: &Engine) {
     assert_eq!(&b[X_OFF..], &x[X_OFF..], "transpose back");
 }
 engines!(channel_ops_match_cpu_kernels: gpu_f32);
+
+/// The fixture of `scripts/diffusers_unet1d_reference.py`: its JSON and its weights by name.
+struct UnetFixture {
+    json: serde_json::Value,
+    weights: std::collections::HashMap<String, (Vec<usize>, Vec<f32>)>,
+}
+
+impl UnetFixture {
+    fn load() -> Self {
+        let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/unet1d_reference");
+        let json = serde_json::from_str(&std::fs::read_to_string(format!("{dir}.json")).unwrap()).unwrap();
+        let bytes = std::fs::read(format!("{dir}.safetensors")).unwrap();
+        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        let weights = st
+            .tensors()
+            .into_iter()
+            .map(|(name, t)| {
+                let data =
+                    t.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+                (name, (t.shape().to_vec(), data))
+            })
+            .collect();
+        Self { json, weights }
+    }
+
+    fn numbers(&self, key: &str) -> Vec<f64> {
+        fn flat(v: &serde_json::Value, out: &mut Vec<f64>) {
+            match v {
+                serde_json::Value::Array(a) => a.iter().for_each(|x| flat(x, out)),
+                x => out.push(x.as_f64().unwrap()),
+            }
+        }
+        let mut out = Vec::new();
+        flat(&self.json[key], &mut out);
+        out
+    }
+
+    fn cfg(&self, key: &str) -> usize {
+        self.json["config"][key].as_u64().unwrap() as usize
+    }
+}
+
+/// `[rows, a, b]` to `[rows, b, a]` on the CPU.
+fn transposed(v: &[f64], rows: usize, a: usize, b: usize) -> Vec<f64> {
+    let mut out = vec![0.0; v.len()];
+    k::transpose(rows, a, b, v, &mut out);
+    out
+}
+
+/// One recording of the unet1d's forward and input gradient on the device, from the GPU ops
+/// alone (the time path, a table per residual block, comes from the CPU as the engine's per-step
+/// tables do): the weights packed in one buffer.
+struct GpuUnet<'a> {
+    ctx: &'a std::sync::Arc<dmc::gpu::GpuContext>,
+    fx: &'a UnetFixture,
+    rec: Recorder,
+    w: dmc::gpu::GBuf,
+    off: std::collections::HashMap<String, usize>,
+    /// The residual blocks' time projections `[rows, o]`, in order of use, and their offsets.
+    tables: dmc::gpu::GBuf,
+    table_off: std::collections::HashMap<String, usize>,
+    rows: usize,
+}
+
+/// A residual block's recorded activations.
+struct GpuRes {
+    prefix: String,
+    c1: dmc::gpu::GBuf,
+    g1: dmc::gpu::GBuf,
+    c2: dmc::gpu::GBuf,
+    g2: dmc::gpu::GBuf,
+    cin: usize,
+    cout: usize,
+    len: usize,
+}
+
+impl<'a> GpuUnet<'a> {
+    fn new(ctx: &'a std::sync::Arc<dmc::gpu::GpuContext>, fx: &'a UnetFixture, rows: usize) -> Self {
+        let mut names: Vec<&String> = fx.weights.keys().collect();
+        names.sort();
+        let (mut packed, mut off) = (vec![0.0f32; 1], std::collections::HashMap::new());
+        for n in names {
+            off.insert(n.clone(), packed.len());
+            packed.extend_from_slice(&fx.weights[n].1);
+        }
+        // the time path in f64: temb = linear_2(mish(linear_1(time_proj))), then per block
+        // time_emb(mish(temb))
+        let lin = |name: &str, x: &[f64]| -> Vec<f64> {
+            let (s, w) = &fx.weights[&format!("{name}.weight")];
+            let b = &fx.weights[&format!("{name}.bias")].1;
+            let (o, i) = (s[0], s[1]);
+            (0..rows)
+                .flat_map(|r| {
+                    (0..o).map(move |j| {
+                        b[j] as f64 + (0..i).map(|q| w[j * i + q] as f64 * x[r * i + q]).sum::<f64>()
+                    })
+                })
+                .collect()
+        };
+        let mish = |v: Vec<f64>| v.into_iter().map(k::mish).collect::<Vec<f64>>();
+        let temb = lin("time_mlp.linear_2", &mish(lin("time_mlp.linear_1", &fx.numbers("time_proj"))));
+        let mut blocks: Vec<String> = fx
+            .weights
+            .keys()
+            .filter_map(|n| n.strip_suffix(".time_emb.weight").map(str::to_string))
+            .collect();
+        blocks.sort();
+        let (mut table, mut table_off) = (vec![0.0f32; 1], std::collections::HashMap::new());
+        for b in blocks {
+            table_off.insert(b.clone(), table.len());
+            table.extend(lin(&format!("{b}.time_emb"), &mish(temb.clone())).iter().map(|&v| v as f32));
+        }
+        Self {
+            ctx,
+            fx,
+            rec: Recorder::new(),
+            w: ctx.upload_f32(&packed).unwrap(),
+            off,
+            tables: ctx.upload_f32(&table).unwrap(),
+            table_off,
+            rows,
+        }
+    }
+
+    fn o(&self, name: &str) -> u32 {
+        *self.off.get(name).unwrap_or_else(|| panic!("no tensor {name}")) as u32
+    }
+
+    fn buf(&self, n: usize) -> dmc::gpu::GBuf {
+        let b = self.ctx.buffer(n).unwrap();
+        self.ctx.poison(&b);
+        b
+    }
+
+    fn conv(&mut self, name: &str, x: &dmc::gpu::GBuf, s: &ConvShape) -> dmc::gpu::GBuf {
+        let y = self.buf(s.rows * s.ldy);
+        let p = ConvParams::new(s, self.o(&format!("{name}.weight")), self.o(&format!("{name}.bias")))
+            .with_bias();
+        let w = self.w.clone();
+        if s.transposed {
+            self.rec.conv_transpose1d(x, &w, &w, &y, p);
+        } else {
+            self.rec.conv1d(x, &w, &w, &y, p);
+        }
+        y
+    }
+
+    fn gn(&mut self, name: &str, x: &dmc::gpu::GBuf, s: &NormShape) -> dmc::gpu::GBuf {
+        let y = self.buf(s.rows * s.ldy);
+        let p = GroupNormParams::new(
+            s,
+            self.o(&format!("{name}.weight")),
+            self.o(&format!("{name}.bias")),
+            false,
+        );
+        let w = self.w.clone();
+        self.rec.group_norm(x, &w, &w, &y, p);
+        y
+    }
+
+    fn mish(&mut self, x: &dmc::gpu::GBuf, n: usize) -> dmc::gpu::GBuf {
+        let y = self.buf(n);
+        self.rec.mish(x, 0, &y, 0, n);
+        y
+    }
+
+    /// `y[r ldy + y_off + i] += x[r ldx + x_off + i]`, `i < n`: a row copy into or out of a
+    /// concatenation (the per-channel add with one number per "channel").
+    #[allow(clippy::too_many_arguments)]
+    fn add_rows(
+        &mut self,
+        x: &dmc::gpu::GBuf,
+        x_off: usize,
+        ldx: usize,
+        y: &dmc::gpu::GBuf,
+        y_off: usize,
+        ldy: usize,
+        n: usize,
+    ) {
+        self.rec.add_channels(x, x_off, ldx, y, y_off, ldy, self.rows, n, 1);
+    }
+
+    fn zeros(&mut self, n: usize) -> dmc::gpu::GBuf {
+        let y = self.buf(n);
+        let other = self.tables.clone();
+        self.rec.fill(&other, &y, 0, n, 0.0);
+        y
+    }
+
+    fn res(
+        &mut self,
+        prefix: &str,
+        x: dmc::gpu::GBuf,
+        cin: usize,
+        cout: usize,
+        len: usize,
+    ) -> (dmc::gpu::GBuf, GpuRes) {
+        let rows = self.rows;
+        let n = rows * cout * len;
+        let ns = NormShape::new(rows, cout, len, 8);
+        let c1 = self.conv(
+            &format!("{prefix}.conv_in.conv1d"),
+            &x,
+            &ConvShape::conv(rows, cin, cout, len, 5, 1, 2),
+        );
+        let g1 = self.gn(&format!("{prefix}.conv_in.group_norm"), &c1, &ns);
+        let a = self.mish(&g1, n);
+        let t = self.tables.clone();
+        self.rec.add_channels(&t, self.table_off[prefix], cout, &a, 0, cout * len, rows, cout, len);
+        let c2 = self.conv(
+            &format!("{prefix}.conv_out.conv1d"),
+            &a,
+            &ConvShape::conv(rows, cout, cout, len, 5, 1, 2),
+        );
+        let g2 = self.gn(&format!("{prefix}.conv_out.group_norm"), &c2, &ns);
+        let out = self.mish(&g2, n);
+        if cin != cout {
+            let s = ConvShape::conv(rows, cin, cout, len, 1, 1, 0);
+            let name = format!("{prefix}.residual_conv");
+            let p = ConvParams::new(&s, self.o(&format!("{name}.weight")), self.o(&format!("{name}.bias")));
+            let w = self.w.clone();
+            self.rec.conv1d(&x, &w, &w, &out, p.with_bias().accumulating());
+        } else {
+            self.rec.add_scaled(&x, 0, &out, 0, n, 1.0);
+        }
+        (out, GpuRes { prefix: prefix.to_string(), c1, g1, c2, g2, cin, cout, len })
+    }
+
+    fn res_bwd(&mut self, t: &GpuRes, dout: &dmc::gpu::GBuf) -> dmc::gpu::GBuf {
+        let (rows, cin, cout, len) = (self.rows, t.cin, t.cout, t.len);
+        let n = rows * cout * len;
+        let ns = NormShape::new(rows, cout, len, 8);
+        let w = self.w.clone();
+        let pre = &t.prefix;
+        let d = self.buf(n);
+        self.rec.mish_bwd(&t.g2, 0, dout, 0, &d, 0, n, false);
+        let dc2 = self.buf(n);
+        let p = GnBwdParams::new(&ns, self.o(&format!("{pre}.conv_out.group_norm.weight")), false);
+        self.rec.group_norm_bwd(&t.c2, &w, &d, &dc2, p);
+        let da = self.buf(n);
+        let s2 = ConvShape::conv(rows, cout, cout, len, 5, 1, 2);
+        self.rec.conv1d_bwd(
+            &w,
+            &dc2,
+            &da,
+            ConvParams::new(&s2, self.o(&format!("{pre}.conv_out.conv1d.weight")), 0),
+        );
+        let d1 = self.buf(n);
+        self.rec.mish_bwd(&t.g1, 0, &da, 0, &d1, 0, n, false);
+        let dc1 = self.buf(n);
+        let p = GnBwdParams::new(&ns, self.o(&format!("{pre}.conv_in.group_norm.weight")), false);
+        self.rec.group_norm_bwd(&t.c1, &w, &d1, &dc1, p);
+        let dx = self.buf(rows * cin * len);
+        let s1 = ConvShape::conv(rows, cin, cout, len, 5, 1, 2);
+        self.rec.conv1d_bwd(
+            &w,
+            &dc1,
+            &dx,
+            ConvParams::new(&s1, self.o(&format!("{pre}.conv_in.conv1d.weight")), 0),
+        );
+        if cin != cout {
+            let s = ConvShape::conv(rows, cin, cout, len, 1, 1, 0);
+            let p = ConvParams::new(&s, self.o(&format!("{pre}.residual_conv.weight")), 0).accumulating();
+            self.rec.conv1d_bwd(&w, dout, &dx, p);
+        } else {
+            self.rec.add_scaled(dout, 0, &dx, 0, n, 1.0);
+        }
+        dx
+    }
+
+    /// The output `[rows, H, C]` and the gradient of `sum(out * cot)` by the time-major sample,
+    /// both time-major as dmc's rows are.
+    fn run(mut self, sample_tm: &[f32], cot_tm: &[f32]) -> (Vec<f32>, Vec<f32>) {
+        let ch: Vec<usize> = self.fx.json["config"]["block_out_channels"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_u64().unwrap() as usize)
+            .collect();
+        let (c_in, horizon, rows, n) =
+            (self.fx.cfg("in_channels"), self.fx.cfg("sample_size"), self.rows, ch.len());
+        let groups_out = self.fx.cfg("norm_num_groups");
+        let xt = self.ctx.upload_f32(sample_tm).unwrap();
+        let mut h = self.buf(rows * c_in * horizon);
+        self.rec.transpose(&xt, 0, &h, 0, rows, horizon, c_in);
+        let (mut c, mut len) = (c_in, horizon);
+        let (mut down, mut skips, mut lens) = (Vec::new(), Vec::new(), Vec::new());
+        for (i, &ci) in ch.iter().enumerate() {
+            let (a, t0) = self.res(&format!("down_blocks.{i}.resnets.0"), h, c, ci, len);
+            let (b, t1) = self.res(&format!("down_blocks.{i}.resnets.1"), a, ci, ci, len);
+            down.push((t0, t1));
+            skips.push(b.clone());
+            lens.push(len);
+            (h, c) = (b, ci);
+            if i + 1 < n {
+                let s = ConvShape::conv(rows, ci, ci, len, 3, 2, 1);
+                h = self.conv(&format!("down_blocks.{i}.downsample.conv"), &h, &s);
+                len = s.lout();
+            }
+        }
+        let mut mid = Vec::new();
+        for j in 0..2 {
+            let (a, t) = self.res(&format!("mid_block.resnets.{j}"), h, c, c, len);
+            h = a;
+            mid.push(t);
+        }
+        let mut up = Vec::new();
+        for j in 0..n - 1 {
+            let out = ch[n - 2 - j];
+            let cat = self.zeros(rows * 2 * c * len);
+            self.add_rows(&h, 0, c * len, &cat, 0, 2 * c * len, c * len);
+            self.add_rows(&skips[n - 1 - j], 0, c * len, &cat, c * len, 2 * c * len, c * len);
+            let (a, t0) = self.res(&format!("up_blocks.{j}.resnets.0"), cat, 2 * c, out, len);
+            let (b, t1) = self.res(&format!("up_blocks.{j}.resnets.1"), a, out, out, len);
+            up.push((t0, t1, c));
+            let s = ConvShape::transposed(rows, out, out, len, 4, 2, 1);
+            h = self.conv(&format!("up_blocks.{j}.upsample.conv"), &b, &s);
+            (len, c) = (s.lout(), out);
+        }
+        let c0 = ch[0];
+        let o1 = self.conv("out_block.final_conv1d_1", &h, &ConvShape::conv(rows, c0, c0, len, 5, 1, 2));
+        let gn = self.gn("out_block.final_conv1d_gn", &o1, &NormShape::new(rows, c0, len, groups_out));
+        let m = self.mish(&gn, rows * c0 * len);
+        let s_out = ConvShape::conv(rows, c0, c_in, len, 1, 1, 0);
+        let y = self.conv("out_block.final_conv1d_2", &m, &s_out);
+        let yt = self.buf(rows * c_in * len);
+        self.rec.transpose(&y, 0, &yt, 0, rows, c_in, len);
+
+        // the input gradient, from the time-major cotangent
+        let w = self.w.clone();
+        let dyt = self.ctx.upload_f32(cot_tm).unwrap();
+        let dy = self.buf(rows * c_in * len);
+        self.rec.transpose(&dyt, 0, &dy, 0, rows, len, c_in);
+        let dm = self.buf(rows * c0 * len);
+        self.rec.conv1d_bwd(
+            &w,
+            &dy,
+            &dm,
+            ConvParams::new(&s_out, self.o("out_block.final_conv1d_2.weight"), 0),
+        );
+        let dg = self.buf(rows * c0 * len);
+        self.rec.mish_bwd(&gn, 0, &dm, 0, &dg, 0, rows * c0 * len, false);
+        let do1 = self.buf(rows * c0 * len);
+        let ns = NormShape::new(rows, c0, len, groups_out);
+        self.rec.group_norm_bwd(
+            &o1,
+            &w,
+            &dg,
+            &do1,
+            GnBwdParams::new(&ns, self.o("out_block.final_conv1d_gn.weight"), false),
+        );
+        let mut dh = self.buf(rows * c0 * len);
+        let s = ConvShape::conv(rows, c0, c0, len, 5, 1, 2);
+        self.rec.conv1d_bwd(&w, &do1, &dh, ConvParams::new(&s, self.o("out_block.final_conv1d_1.weight"), 0));
+        let mut dskips: Vec<Option<dmc::gpu::GBuf>> = (0..n).map(|_| None).collect();
+        for j in (0..n - 1).rev() {
+            let (t0, t1, c) = &up[j];
+            let (out, l) = (t1.cout, t1.len);
+            let s = ConvShape::transposed(rows, out, out, l, 4, 2, 1);
+            let db = self.buf(rows * out * l);
+            let p = ConvParams::new(&s, self.o(&format!("up_blocks.{j}.upsample.conv.weight")), 0);
+            self.rec.conv_transpose1d_bwd(&w, &dh, &db, p);
+            let d = self.res_bwd(t1, &db);
+            let dcat = self.res_bwd(t0, &d);
+            let da = self.zeros(rows * c * l);
+            self.add_rows(&dcat, 0, 2 * c * l, &da, 0, c * l, c * l);
+            let ds = self.zeros(rows * c * l);
+            self.add_rows(&dcat, c * l, 2 * c * l, &ds, 0, c * l, c * l);
+            dskips[n - 1 - j] = Some(ds);
+            dh = da;
+        }
+        for t in mid.iter().rev() {
+            dh = self.res_bwd(t, &dh);
+        }
+        for i in (0..n).rev() {
+            let (ci, l) = (ch[i], lens[i]);
+            if i + 1 < n {
+                let s = ConvShape::conv(rows, ci, ci, l, 3, 2, 1);
+                let d = self.buf(rows * ci * l);
+                let p = ConvParams::new(&s, self.o(&format!("down_blocks.{i}.downsample.conv.weight")), 0);
+                self.rec.conv1d_bwd(&w, &dh, &d, p);
+                dh = d;
+            }
+            if let Some(ds) = &dskips[i] {
+                self.rec.add_scaled(ds, 0, &dh, 0, rows * ci * l, 1.0);
+            }
+            let (t0, t1) = &down[i];
+            dh = self.res_bwd(t1, &dh);
+            dh = self.res_bwd(t0, &dh);
+        }
+        let dxt = self.buf(rows * c_in * horizon);
+        self.rec.transpose(&dh, 0, &dxt, 0, rows, c_in, horizon);
+        run(self.ctx, &mut self.rec);
+        (
+            self.ctx.read_f32(&yt, rows * c_in * horizon).unwrap(),
+            self.ctx.read_f32(&dxt, rows * c_in * horizon).unwrap(),
+        )
+    }
+}
+
+/// The unet1d recorded from the GPU ops alone (time-major rows in and out through the
+/// transpose, skips joined by row copies into the concatenation) against diffusers' own output
+/// and input gradient.
+fn unet1d_composed_on_the_device_matches_diffusers(e: &Engine) {
+    let fx = UnetFixture::load();
+    let (c, h) = (fx.cfg("in_channels"), fx.cfg("sample_size"));
+    let sample = fx.numbers("sample");
+    let rows = sample.len() / (c * h);
+    let f32s = |v: Vec<f64>| v.into_iter().map(|x| x as f32).collect::<Vec<f32>>();
+    let sample_tm = f32s(transposed(&sample, rows, c, h));
+    let cot_tm = f32s(transposed(&fx.numbers("cotangent"), rows, c, h));
+    let (y, dx) = GpuUnet::new(e.ctx(), &fx, rows).run(&sample_tm, &cot_tm);
+    let want_y = transposed(&fx.numbers("output"), rows, c, h);
+    let want_dx = transposed(&fx.numbers("grad_sample"), rows, c, h);
+    let (ey, edx) = (rel_err(&y, &want_y), rel_err(&dx, &want_dx));
+    eprintln!("unet1d on the device: output rel err {ey:.2e}, input gradient rel err {edx:.2e}");
+    assert!(ey <= tol::GPU_F32, "unet1d output: rel err {ey}");
+    assert!(edx <= tol::GPU_F32, "unet1d input gradient: rel err {edx}");
+}
+engines!(unet1d_composed_on_the_device_matches_diffusers: gpu_f32);
