@@ -1,6 +1,6 @@
 //! The temporal U-Net's ops for the CPU reference engine (docs/formats.md, "unet1d"): Conv1d,
 //! ConvTranspose1d, GroupNorm, Mish, the per-channel add of the time projection and the
-//! time-major / channel-major transpose, each with its backward (the input gradient, and the
+//! time-major / channel-major transpose, each with its backward, and the time embedding (the input gradient, and the
 //! weight gradients of the ops that have weights).
 //!
 //! Every activation is channel-major per row, `[rows, C, L]` (diffusers' `[batch, channels,
@@ -13,6 +13,7 @@
 pub mod channels;
 pub mod conv;
 pub mod group_norm;
+pub mod time;
 #[cfg(test)]
 mod unet_reference;
 
@@ -24,3 +25,4 @@ pub use conv::{
     conv_transpose1d_backward_weight, ConvShape,
 };
 pub use group_norm::{group_norm, group_norm_backward_input, group_norm_backward_weight, NormShape, GN_EPS};
+pub use time::unet_time_embedding;

@@ -393,14 +393,6 @@ impl<F: Scalar> Net<F> {
     }
 }
 
-/// diffusers' `get_timestep_embedding` with `flip_sin_to_cos = False`, `downscale_freq_shift =
-/// 1`: `f_j = exp(-ln(10000) j / (E/2 - 1))`, `[sin(k f_j)] ++ [cos(k f_j)]` of the 0-based step k.
-fn time_proj(k: f64, e: usize) -> Vec<f64> {
-    let half = e / 2;
-    let f: Vec<f64> = (0..half).map(|j| (-(10000f64.ln()) * j as f64 / (half as f64 - 1.0)).exp()).collect();
-    f.iter().map(|f| (k * f).sin()).chain(f.iter().map(|f| (k * f).cos())).collect()
-}
-
 fn check<F: Scalar>(fx: &Fixture, tol: f64) {
     let net = Net::<F>::new(fx);
     let (cin, horizon) = (fx.usize("in_channels"), fx.usize("sample_size"));
@@ -439,20 +431,24 @@ fn composed_kernels_match_diffusers_unet1d() {
 }
 
 #[test]
-fn time_projection_matches_diffusers() {
+fn time_embedding_matches_diffusers() {
     let fx = Fixture::load();
-    let e = fx.usize_list_first("block_out_channels");
-    let ks = numbers(&fx.json["timesteps"]);
+    let e = fx.cfg["block_out_channels"][0].as_u64().unwrap() as usize;
     let want = numbers(&fx.json["time_proj"]);
-    let got: Vec<f64> = ks.iter().flat_map(|&k| time_proj(k, e)).collect();
+    let mut got = Vec::new();
+    for k in numbers(&fx.json["timesteps"]) {
+        let mut row = vec![0.0f64; e];
+        unet_time_embedding(k as usize, &mut row);
+        got.extend(row);
+    }
+    assert_eq!(got.len(), want.len());
     // diffusers computes the embedding in f32: its argument k f_j is off by up to k ulp(f32)
     let worst = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
-    assert!(worst < 1e-5, "time_proj off by {worst}");
-    assert_eq!(got.len(), want.len());
-}
-
-impl Fixture {
-    fn usize_list_first(&self, key: &str) -> usize {
-        self.cfg[key][0].as_u64().unwrap() as usize
-    }
+    assert!(worst < 1e-5, "time embedding off by {worst}");
+    // and the network fed dmc's own embedding stays within f32 distance of diffusers' output
+    let net = Net::<f64>::new(&fx);
+    let (cin, horizon) = (fx.usize("in_channels"), fx.usize("sample_size"));
+    let sample = numbers(&fx.json["sample"]);
+    let (y, _) = net.forward(&sample, &got, sample.len() / (cin * horizon), cin, horizon);
+    assert_close(&y, &numbers(&fx.json["output"]), 1e-5, "unet1d output from dmc's time embedding");
 }
