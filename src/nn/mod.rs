@@ -11,6 +11,7 @@ pub mod grad;
 #[cfg(test)]
 mod gradcheck;
 pub mod init;
+pub mod kernels;
 pub mod layers;
 pub mod mlp;
 pub mod ops;
