@@ -1,4 +1,4 @@
-// Test probe: Philox words and normals for given keys and counters (tests/parity/ops.rs).
+// Test probe: Philox words and normals for given keys and counters (tests/it/parity/ops.rs).
 #include "philox.wgsl"
 
 struct ProbeParams {

@@ -3,7 +3,7 @@
 # with a real GPU but no Rust toolchain and no Vulkan loader, in two halves.
 #
 #   scripts/device-check.sh prepare [--profile release|test] [--kit DIR]
-#       Here (no GPU needed): build the release `dmc`, the GPU test binaries and the GPU bench,
+#       Here (no GPU needed): build the release `dmc`, the test binary and the GPU bench,
 #       fetch the Vulkan loader's Debian package (libvulkan1) and unpack it, and put it all,
 #       stripped, in one folder (default target/device-kit, ignored by git) under 64 MiB.
 #       `--profile test` packages the test-profile builds `cargo test` makes (CI: no extra
@@ -15,10 +15,10 @@
 #       checks a PyTorch sampler against dmc on the same weights and noise, times dmc against
 #       eager PyTorch on the same request (mlp toy and drive shapes, transformer with context;
 #       f32 and f16), profiles one request per kernel, runs the GPU bench at batch 1k-64k and the
-#       GPU test binaries with DMC_REQUIRE_GPU=1, and writes summary.md. Every stage has its own
+#       GPU tests (parity, gpu_cli) with DMC_REQUIRE_GPU=1, and writes summary.md. Every stage has its own
 #       time limit and the whole run a budget (DMC_CHECK_BUDGET, default 450 s); a stage that
 #       fails or times out is recorded in stages.tsv and the run goes on. `--software` uses the
-#       software adapter (lavapipe) at tiny sizes: the run half's own test (tests/device_check.rs).
+#       software adapter (lavapipe) at tiny sizes: the run half's own test (tests/it/device_check.rs).
 set -uo pipefail
 
 root="$(cd "$(dirname "$0")/.." && pwd)"
@@ -55,11 +55,11 @@ prepare() {
   local tmp
   tmp="$(mktemp -d)"
   trap 'rm -rf "$tmp"' RETURN
-  echo "prepare: building ($profile) the dmc binary, the GPU test binaries and the GPU bench" >&2
-  # the GPU test binaries: the parity suite (every kernel and the engine against the CPU) and
-  # the command-line tests that run --backend gpu; golden.rs holds lavapipe's own bits, so it
-  # stays here
-  cargo test "${cargo_flags[@]}" --no-run --test parity --test gpu_cli --bench gpu \
+  echo "prepare: building ($profile) the dmc binary, the test binary and the GPU bench" >&2
+  # the integration test binary: its GPU modules run there, the parity suite (every kernel and
+  # the engine against the CPU) and the command-line tests that run --backend gpu (golden holds
+  # lavapipe's own bits, so it runs here only)
+  cargo test "${cargo_flags[@]}" --no-run --test it --bench gpu \
     --message-format=json-render-diagnostics >"$tmp/build.json" || die "cargo build failed"
   if [ "$profile" = release ]; then
     cargo build --release --bin dmc --message-format=json-render-diagnostics >>"$tmp/build.json" \
@@ -101,7 +101,7 @@ EOF
     esac
   done <"$tmp/exes.tsv"
   [ -x "$kit/bin/gpu-bench" ] || die "the GPU bench was not built"
-  [ -x "$kit/tests/parity" ] || die "the parity tests were not built"
+  [ -x "$kit/tests/it" ] || die "the integration tests (tests/it) were not built"
   # the Vulkan loader (the GPU machine has the NVIDIA driver but no libvulkan.so.1)
   echo "prepare: fetching the Vulkan loader (apt-get download libvulkan1)" >&2
   if ! (cd "$tmp" && apt-get download libvulkan1 >/dev/null 2>&1); then
@@ -382,13 +382,12 @@ EOF
     fi
   fi
 
-  # ---- the GPU test binaries on this adapter
-  if [ "$gpu_ok" = 1 ]; then
-    local tb
-    for tb in "$bindir"/parity "$bindir"/gpu_cli; do
-      [ -e "$tb" ] || continue
-      # shellcheck disable=SC2086
-      stage "tests-$(basename "$tb")" 150 env DMC_REQUIRE_GPU=1 "$tb" $tests_filter
+  # ---- the GPU tests on this adapter: the modules parity and gpu_cli of the test binary (with
+  # --software only the tests at the path tests_filter within each)
+  if [ "$gpu_ok" = 1 ] && [ -e "$bindir/it" ]; then
+    local mod
+    for mod in parity gpu_cli; do
+      stage "tests-$mod" 150 env DMC_REQUIRE_GPU=1 "$bindir/it" "$mod::$tests_filter"
     done
   fi
 

@@ -6,7 +6,7 @@
 //! Every choice is *bit-neutral*: a GEMM output's products are accumulated in k order whatever
 //! the tile, and an attention query's arithmetic is its own whatever the query block (the key
 //! tile `KT`, which groups the online softmax, is fixed per head-width class and never tuned).
-//! So tuning changes speed only; `tests/parity/tiles.rs` checks every tile of the set against
+//! So tuning changes speed only; `tests/it/parity/tiles.rs` checks every tile of the set against
 //! the CPU engine and against the fixed default.
 
 use std::path::PathBuf;
