@@ -384,7 +384,9 @@ EOF
 
   # ---- the GPU tests on this adapter: the modules parity and gpu_cli of the test binary (with
   # --software only the tests at the path tests_filter within each)
-  if [ "$gpu_ok" = 1 ] && [ -e "$bindir/it" ]; then
+  if [ "$gpu_ok" = 1 ] && [ ! -e "$bindir/it" ]; then
+    note "the kit has no test binary (tests/it): no GPU tests run; prepare the kit again"
+  elif [ "$gpu_ok" = 1 ]; then
     local mod
     for mod in parity gpu_cli; do
       stage "tests-$mod" 150 env DMC_REQUIRE_GPU=1 "$bindir/it" "$mod::$tests_filter"
