@@ -182,7 +182,7 @@ fn models_that_record_different_samplers_are_not_compared() {
     assert_eq!(err.trim().lines().count(), 1, "{err}");
     // one flag is not enough where the other fields still differ; all three are
     let mut one = base.to_vec();
-    one.extend(["--sampler", "ddpm"]);
+    one.extend(["--sampler", "ddim"]);
     assert_eq!(dmc(&one, p).0, 2);
     let mut all = base.to_vec();
     all.extend(["--sampler", "ddpm", "--steps", "10", "--spacing", "trailing"]);

@@ -408,6 +408,29 @@ fn embedded_default_model_is_trained() {
     assert_eq!(meta.prediction, dmc::train::recipe::recipe("toy2d").unwrap().prediction);
 }
 
+/// With no sampler flags the embedded model samples with the sampler it records (DPM-Solver++ 2M
+/// over 50 trailing steps), and that output keeps the toy2d recipe's fidelity goals on every
+/// mode: control, precision and recall, and both covariance ratios within [0.8, 1.25]. (Seed 0's
+/// output is fixed bit for bit; docs/results/few-step.md compares the sampler with the full
+/// chain over seven seeds.)
+#[test]
+fn embedded_models_recorded_sampler_keeps_the_fidelity_goals() {
+    let dir = tempfile::tempdir().unwrap();
+    let (code, out, err) = dmc(&["eval", "--task", "toy2d", "--backend", "cpu", "--json"], dir.path());
+    assert_eq!(code, 0, "{err}");
+    assert!(err.contains("sampler: dpm++2m, 50 steps, trailing (recorded in the model"), "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!((&v["options"]["sampler"], &v["options"]["steps"]), (&"dpm++2m".into(), &50.into()));
+    for m in v["metrics"]["per_mode"].as_array().unwrap() {
+        assert_eq!(m["count"], 1000, "{m}");
+        assert!(m["accuracy"].as_f64().unwrap() >= 0.99, "{m}");
+        assert!(m["precision"].as_f64().unwrap() >= 0.95, "{m}");
+        assert!(m["recall"].as_f64().unwrap() >= 0.95, "{m}");
+        let cov = m["cov_ratio"].as_array().unwrap();
+        assert!(cov.iter().all(|c| (0.8..=1.25).contains(&c.as_f64().unwrap())), "{m}");
+    }
+}
+
 /// The conditional objective's label dropout: the null label's embedding row (row K) only
 /// learns from rows whose label was dropped, so it moves with dropout and stays put without.
 #[test]

@@ -7,8 +7,8 @@
 //! both fail. Then the small unet1d of `tests/fixtures/unet1d_reference.*` recorded from these
 //! ops alone, forward and input gradient, against diffusers' own numbers.
 
-use dmc::gpu::recorder::Recorder;
 use dmc::gpu::ops::{ConvParams, GnBwdParams, GroupNormParams};
+use dmc::gpu::recorder::Recorder;
 use dmc::nn::kernels::{self as k, ConvShape, NormShape};
 use dmc::testing::tol;
 
