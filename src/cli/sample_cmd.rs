@@ -97,10 +97,6 @@ pub fn run(a: Args) -> Result<()> {
     let classifier_task = a.request.classifier_task(model)?;
     let classifier = classifier_task.as_deref().map(TaskSurrogate::new);
     let mut backend = make_backend(&a.request.engine, model, a.log.quiet)?;
-    // said once the request has passed every check, so that a refused one prints one line
-    if let Some(note) = a.request.chain.resolve(model).note() {
-        a.log.info(note);
-    }
     backend.set_profiling(a.profile);
     // the reduced-precision CPU kernel is part of the engine: its bits differ from f32's
     let engine = match (backend.describe().starts_with("cpu"), a.request.engine.precision) {
@@ -203,6 +199,10 @@ pub fn run(a: Args) -> Result<()> {
             }
             None => eprintln!("--profile: {} has no device timers", backend.describe()),
         }
+    }
+    // said with the summary, so that a refused or failed request prints its one error line
+    if let Some(note) = a.request.chain.resolve(model).note() {
+        a.log.info(note);
     }
     let per_traj = |x: u64| x as f64 / summary.trajectories.max(1) as f64;
     if a.json {

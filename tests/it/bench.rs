@@ -211,7 +211,17 @@ fn a_bad_line_fails_before_any_line_runs() {
         (&["bench", "--task", "toy2d", "--matched-control"], "--matched-control needs"),
         (&["bench", "--task", "toy2d", "--cg-scales", "1,x", "--unimodal", "u.safetensors"], "--cg-scales"),
         (
-            &["bench", "--task", "toy2d", "--unimodal", "u.safetensors", "--guidance-iters", "0"],
+            &[
+                "bench",
+                "--task",
+                "toy2d",
+                "--unimodal",
+                "u.safetensors",
+                "--sampler",
+                "ddpm",
+                "--guidance-iters",
+                "0",
+            ],
             "--guidance-iters",
         ),
         (&["bench", "--task", "maze", "--unimodal", "u.safetensors"], "D = 2"),

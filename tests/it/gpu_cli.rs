@@ -284,6 +284,8 @@ fn cg_and_inpainting_on_gpu_and_cpu() {
                 "2",
                 "--guidance-window",
                 "1:500",
+                "--sampler",
+                "ddpm",
                 "--steps",
                 "20",
                 "--mode",

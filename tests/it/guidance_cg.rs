@@ -327,6 +327,8 @@ fn cli_cg_reports_forward_and_backward_passes_and_checks_its_flags() {
         "2",
         "--guidance-window",
         "1:500",
+        "--sampler",
+        "ddpm",
         "--steps",
         "20",
         "--mode",
