@@ -384,10 +384,17 @@ fn same_chain(a: &dmc::model::ResolvedChain, b: &dmc::model::ResolvedChain) -> b
     (a.sampler, a.steps, a.spacing, a.eta_ddim) == (b.sampler, b.steps, b.spacing, b.eta_ddim)
 }
 
-/// `dpm++2m, 50 steps, trailing` (with `recorded` or `default` said for the sampler).
+/// `dpm++2m, 50 steps, trailing (sampler, steps, spacing recorded)`: the chain and which of its
+/// fields the model's record gave.
 fn describe_chain(c: &dmc::model::ResolvedChain) -> String {
     use dmc::options::eval::flag_name;
     let steps = c.steps.map_or("all steps".to_string(), |s| format!("{s} steps"));
-    let from = if c.from_model.is_empty() { "" } else { " as recorded" };
+    let from = match &c.from_model[..] {
+        [] => String::new(),
+        f => format!(
+            " ({} recorded)",
+            f.iter().map(|f| f.trim_start_matches("--")).collect::<Vec<_>>().join(", ")
+        ),
+    };
     format!("{}, {steps}, {}{from}", flag_name(&c.sampler), flag_name(&c.spacing))
 }

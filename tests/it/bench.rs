@@ -174,7 +174,7 @@ fn models_that_record_different_samplers_are_not_compared() {
     assert_eq!(code, 2, "{err}");
     assert!(out.is_empty() && !err.contains("bench 1/"), "no line may run: {out} {err}");
     assert!(
-        err.contains("<embedded toy2d>: dpm++2m, 50 steps, trailing as recorded")
+        err.contains("<embedded toy2d>: dpm++2m, 50 steps, trailing (sampler, steps, spacing recorded)")
             && err.contains("u.safetensors: ddpm, all steps, trailing")
             && err.contains("give --sampler, --steps and --spacing"),
         "{err}"
@@ -219,6 +219,8 @@ fn a_bad_line_fails_before_any_line_runs() {
                 "u.safetensors",
                 "--sampler",
                 "ddpm",
+                "--steps",
+                "10",
                 "--guidance-iters",
                 "0",
             ],
