@@ -33,7 +33,7 @@ pub struct Tape {
 pub(super) enum NetTape {
     /// The mlp's tape is in the workspace's slots ([`Slot::Stream`], [`Slot::PreAct`]).
     Mlp,
-    Tf(TfTape),
+    Tf(Box<TfTape>),
 }
 
 /// The transformer's tape (`rows L` sequence rows, `L = P + 1`).
@@ -333,7 +333,7 @@ impl GpuBackend {
             Net::Tf(t) => {
                 let mut w =
                     Walk { rec, ws: &mut self.ws, wb: self.weights.clone(), mb: self.mats.clone(), keep };
-                tf(&mut w, t, inp, t0, tables, x, xhat, lens)?.map(NetTape::Tf)
+                tf(&mut w, t, inp, t0, tables, x, xhat, lens)?.map(|t| NetTape::Tf(Box::new(t)))
             }
         };
         Ok(net.map(|net| Tape { rows: inp.rows, net }))
