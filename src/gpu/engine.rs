@@ -15,8 +15,8 @@ use crate::tensor::Weights;
 
 use super::buffer::GBuf;
 use super::context::{AdapterChoice, GpuContext};
-use super::forward::Tape;
 use super::recorder::{BindCache, Profile, Recorder};
+use super::tape::Tape;
 use super::tune::{self, Tiles, TunePolicy, Tuned};
 use super::weights::{self, Net, Packed};
 use crate::sampler::chain::{self, NetShape};

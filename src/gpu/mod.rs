@@ -14,6 +14,7 @@ mod net_ops;
 pub mod ops;
 pub mod recorder;
 pub mod shaders;
+mod tape;
 pub mod tune;
 pub mod vjp;
 mod weights;

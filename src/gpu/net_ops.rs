@@ -6,33 +6,13 @@
 //! ([`NoGrads`]) and no per-row steps ([`Never`]).
 
 use crate::error::Result;
-use crate::nn::ops::{self, Bias, Never, NoGrads, Ops, Params, Resid, Shift, Slot, StepVec, Tensor};
+use crate::nn::ops::{self, Bias, Never, NoGrads, Ops, Resid, Shift, Slot, StepVec, Tensor};
 
 use super::buffer::GBuf;
 use super::engine::Workspace;
 use super::ops::{Act, GemmParams, LayerNormParams, LnBwdParams, Resid as GemmResid, RowsParams};
 use super::recorder::Recorder;
-use super::weights::{Lin, Ln};
-
-/// The GPU's parameter types: offsets into the packed weight buffers.
-#[derive(Clone, Copy, Debug)]
-pub(super) struct Gpu;
-
-impl Params for Gpu {
-    type Lin = Lin;
-    type Norm = Ln;
-    /// The table's offset in the f32 parameter buffer.
-    type Emb = u32;
-}
-
-impl ops::Linear for Lin {
-    fn inp(&self) -> usize {
-        self.inp
-    }
-    fn out(&self) -> usize {
-        self.out
-    }
-}
+use super::weights::{Gpu, Lin, Ln};
 
 /// The step tables of a walk: the uploaded buffer, the element offset of this step's row, and
 /// the hidden width its vectors have.

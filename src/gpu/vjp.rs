@@ -16,11 +16,11 @@ use crate::error::{Error, Result};
 
 use super::buffer::GBuf;
 use super::engine::GpuBackend;
-use super::forward::{NetTape, Tape, TfTape};
 use super::net_ops::GpuOps;
 use super::ops::attention::{cross_attention, self_attention};
 use super::ops::{Act, AttentionParams, AttnBwdParams, GemmParams, LnBwdParams};
 use super::recorder::Recorder;
+use super::tape::{NetTape, Tape, TfTape};
 use super::weights::{Net, TfNet};
 use crate::nn::mlp::MlpIn;
 use crate::nn::ops::{Steps, Tensor};

@@ -7,7 +7,7 @@ use crate::nn::config::{ArchConfig, TransformerConfig};
 use crate::nn::layers::{Linear, Time, TimeEmbed};
 use crate::nn::mlp::{Mlp, MlpBlock};
 
-use super::net_ops::Gpu;
+use crate::nn::ops::{self, Params};
 use crate::tensor::Weights;
 
 use super::ops::ATTENTION_MAX_HEAD;
@@ -20,6 +20,26 @@ pub(super) struct Lin {
     pub(super) b: u32,
     pub(super) out: usize,
     pub(super) inp: usize,
+}
+
+impl ops::Linear for Lin {
+    fn inp(&self) -> usize {
+        self.inp
+    }
+    fn out(&self) -> usize {
+        self.out
+    }
+}
+
+/// The GPU's parameter types ([`Params`]): offsets into the packed weight buffers.
+#[derive(Clone, Copy, Debug)]
+pub(super) struct Gpu;
+
+impl Params for Gpu {
+    type Lin = Lin;
+    type Norm = Ln;
+    /// The table's offset in the f32 parameter buffer.
+    type Emb = u32;
 }
 
 /// A LayerNorm in the packed weight buffer.

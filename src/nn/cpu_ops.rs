@@ -3,25 +3,14 @@
 //! eight-lane reductions, the activations), generic over f32 and f64, so a walk over
 //! [`CpuOps`] computes exactly what those kernels compute.
 
-use std::marker::PhantomData;
-
 use crate::error::Result;
 
 use super::backward::{gelu_grad, silu_grad};
-use super::denoiser::StepTable;
+use super::call::{Slots, StepTable};
+pub use super::layers::Cpu;
 use super::layers::{gelu, silu, time_embedding, LayerNorm, Linear};
-use super::ops::{Act, Bias, Ops, Params, Resid, Shift, Slot, StepVec, Tensor};
+use super::ops::{Act, Bias, Ops, Resid, Shift, Slot, StepVec, Tensor};
 use super::scalar::Scalar;
-
-/// The CPU's parameter types: the weights themselves, in `F`.
-#[derive(Clone, Copy, Debug, Default)]
-pub struct Cpu<F>(PhantomData<F>);
-
-impl<F> Params for Cpu<F> {
-    type Lin = Linear<F>;
-    type Norm = LayerNorm<F>;
-    type Emb = Vec<F>;
-}
 
 /// Where a CPU tensor lives: a slot of the walk's [`Slots`], or one of the call's own slices.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -38,21 +27,6 @@ pub enum CpuBuf {
     DOut,
     /// The input gradient (backward).
     DX,
-}
-
-/// One growable buffer per [`Slot`]: a walk's scratch and tape. Grows to the largest call and
-/// then allocates nothing.
-#[derive(Clone, Debug)]
-pub struct Slots<F> {
-    bufs: [Vec<F>; Slot::COUNT],
-    /// One row of a per-row LayerNorm shift.
-    row: Vec<F>,
-}
-
-impl<F> Default for Slots<F> {
-    fn default() -> Self {
-        Self { bufs: std::array::from_fn(|_| Vec::new()), row: Vec::new() }
-    }
 }
 
 /// The slices of one call: `x`, the condition and the output (forward), the cotangent and the

@@ -5,74 +5,15 @@
 use crate::error::{Error, Result};
 use crate::tensor::Weights;
 
+use super::call::{Extra, SceneContext, StepTable, Workspace};
 use super::config::ArchConfig;
-use super::cpu_ops::{Cpu, Slots};
+use super::cpu_ops::Cpu;
 use super::layers::Linear;
 use super::mlp::Mlp;
 use super::record::TimeIn;
 use super::reduced::ReducedGemm;
 use super::scalar::Scalar;
-use super::transformer::{SceneContext, Transformer};
-
-/// The time path of one step `t`, shared by every row (docs/formats.md, "Model files": a per-step table, not
-/// per-trajectory work). Built by [`Denoiser::step_table`].
-#[derive(Clone, Debug)]
-pub struct StepTable<F> {
-    /// The step it was built for.
-    pub t: usize,
-    /// `temb = time.l2(silu(time.l1(emb(t))))`, `[H]` (mlp) or `[W]` (transformer).
-    pub temb: Vec<F>,
-    /// mlp: `blocks.i.t(silu(temb))` for each block i; empty for the transformer.
-    pub block_t: Vec<Vec<F>>,
-    /// mlp: `in_proj.bias + temb`, the input layer's bias at this step.
-    pub(crate) h_bias: Vec<F>,
-    /// mlp: `blocks.i.ln.bias + block_t[i]`, folded into the LayerNorm pass.
-    pub(crate) block_shift: Vec<Vec<F>>,
-}
-
-/// Per-row inputs besides `x` and `t`. Rows are those of the `x` passed to the same call.
-#[derive(Clone, Copy, Debug)]
-pub struct Extra<'a, F> {
-    /// Global condition `[rows, C]` (mlp with `cond_dim`); required exactly when the model has one.
-    pub cond: Option<&'a [F]>,
-    /// Label per row, `0..=K`, where `K` is the null label (classifier-free guidance's
-    /// unconditional pass). `None` on a conditional model means the null label for every row;
-    /// must be `None` on a model without labels.
-    pub labels: Option<&'a [u32]>,
-    /// The scene every row of the call belongs to (transformer with `ctx_dim`); required exactly
-    /// when the model has context. Rows of different scenes go in different calls.
-    pub ctx: Option<&'a SceneContext<F>>,
-}
-
-impl<F> Default for Extra<'_, F> {
-    fn default() -> Self {
-        Self { cond: None, labels: None, ctx: None }
-    }
-}
-
-/// Reusable scratch of [`Denoiser::forward`]: grows to the largest call and then allocates
-/// nothing (matrixmultiply's own packing buffers aside).
-#[derive(Clone, Debug, Default)]
-pub struct Workspace<F> {
-    /// mlp `h [rows, H]`; transformer sequence `S [rows, P+1, W]`.
-    pub(crate) a: Vec<F>,
-    /// mlp `u`; transformer normalised sequence.
-    pub(crate) b: Vec<F>,
-    /// The hidden layer of each MLP (`[rows, rH]` or `[rows*(P+1), rW]`).
-    pub(crate) hid: Vec<F>,
-    /// transformer data tokens `[rows*P, W]`; mlp per-row block shifts `[rows, H]` (training).
-    pub(crate) tok: Vec<F>,
-    pub(crate) attn: super::attention::AttnScratch<F>,
-    /// The slots of walks over the op interface.
-    pub(crate) slots: Slots<F>,
-}
-
-impl<F: Scalar> Workspace<F> {
-    /// An empty workspace.
-    pub fn new() -> Self {
-        Self::default()
-    }
-}
+use super::transformer::Transformer;
 
 #[derive(Clone, Debug)]
 pub(crate) enum Net<F> {

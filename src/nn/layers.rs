@@ -8,7 +8,6 @@
 use crate::error::{Error, Result};
 use crate::tensor::Weights;
 
-use super::cpu_ops::Cpu;
 use super::ops::Params;
 use super::reduced::ReducedGemm;
 use super::scalar::Scalar;
@@ -127,6 +126,16 @@ pub struct Time<P: Params> {
 }
 
 super::ops::params_struct_impls!(Time { l1, l2 });
+
+/// The CPU's parameter types ([`Params`]): the layers themselves, their weights in `F`.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Cpu<F>(std::marker::PhantomData<F>);
+
+impl<F> Params for Cpu<F> {
+    type Lin = Linear<F>;
+    type Norm = LayerNorm<F>;
+    type Emb = Vec<F>;
+}
 
 /// The time path with the CPU's weights (the step tables of both engines are computed with it).
 pub type TimeEmbed<F> = Time<Cpu<F>>;

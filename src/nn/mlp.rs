@@ -8,9 +8,9 @@
 use crate::error::Result;
 use crate::tensor::Weights;
 
+use super::call::{StepTable, Workspace};
 use super::config::MlpConfig;
 use super::cpu_ops::{Cpu, CpuBuf, CpuIo, CpuOps};
-use super::denoiser::{StepTable, Workspace};
 use super::layers::{load_tensor, silu_inplace, LayerNorm, Linear, Time};
 use super::ops::{Act, Bias, Linear as _, Ops, Params, Resid, Shift, Slot, StepVec, Steps, Tensor};
 use super::record::{keep as keep_copy, TimeIn};

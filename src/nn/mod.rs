@@ -4,6 +4,7 @@
 pub mod attention;
 mod attention_backward;
 pub mod backward;
+pub mod call;
 pub mod config;
 pub mod cpu_ops;
 pub mod denoiser;
@@ -26,11 +27,12 @@ pub mod tape;
 pub mod transformer;
 mod transformer_backward;
 
+pub use call::SceneContext;
+pub use call::{Extra, StepTable, Workspace};
 pub use config::{ArchConfig, MlpConfig, TransformerConfig};
-pub use denoiser::{Denoiser, Extra, StepTable, Workspace};
+pub use denoiser::Denoiser;
 pub use grad::Grads;
 pub use init::init_weights;
 pub use reduced::{CpuFeatures, CpuKernel, Reduced, ReducedGemm};
 pub use scalar::Scalar;
 pub use tape::{RowScenes, Tape, TrainExtra};
-pub use transformer::SceneContext;

@@ -2,7 +2,7 @@
 //! forward its VJP and weight gradients read): each walk takes a [`Recorder`] that is either nothing (`()`,
 //! the inference forward) or a tape, so the plain and the recorded forward cannot drift apart.
 
-use super::denoiser::StepTable;
+use super::call::StepTable;
 
 /// What a forward walk keeps for its backward: nothing or a tape `T`.
 pub(crate) trait Recorder<T> {

@@ -5,7 +5,8 @@
 
 use crate::error::{Error, Result};
 
-use super::denoiser::{Denoiser, Extra, Net, StepTable, Workspace};
+use super::call::{Extra, StepTable, Workspace};
+use super::denoiser::{Denoiser, Net};
 use super::grad::Grads;
 use super::mlp::MlpTape;
 use super::record::TimeIn;

@@ -10,8 +10,8 @@ use crate::tensor::Weights;
 
 use super::attention::{Attention, AttnScratch, AttnTape, CachedKv};
 use super::backward::TimeTape;
+use super::call::{Extra, SceneContext, StepTable, Workspace};
 use super::config::TransformerConfig;
-use super::denoiser::{Extra, StepTable, Workspace};
 use super::layers::{gelu_inplace, load_tensor, scratch, LayerNorm, Linear, TimeEmbed};
 use super::record::{keep, Recorder, TimeIn};
 use super::scalar::Scalar;
@@ -221,28 +221,6 @@ pub(crate) struct TfTape<F> {
     /// `out_ln` of the data tokens `[rows*P, W]`.
     pub(super) nout: Vec<F>,
     pub(super) scratch: TfScratch<F>,
-}
-
-/// One encoded scene: the encoder output and every layer's cross-attention keys and values of
-/// its real tokens, computed once by [`super::Denoiser::encode_context`] and shared by every row
-/// and step of that scene.
-#[derive(Clone, Debug)]
-pub struct SceneContext<F> {
-    /// Number of context tokens M, masked ones included.
-    pub tokens: usize,
-    /// Key padding mask `[M]`, true = a real token.
-    pub mask: Vec<bool>,
-    /// Encoder output `e [M, W]` (rows of masked tokens are not meaningful).
-    pub encoded: Vec<F>,
-    /// Per denoiser layer, `cross_attn.{k,v}(e)` of the real tokens only.
-    pub(crate) kv: Vec<CachedKv<F>>,
-}
-
-impl<F> SceneContext<F> {
-    /// Number of real (unmasked) tokens.
-    pub fn real_tokens(&self) -> usize {
-        self.mask.iter().filter(|&&m| m).count()
-    }
 }
 
 /// The transformer denoiser's layers.
