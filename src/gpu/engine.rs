@@ -3,7 +3,6 @@
 //! K/V projected once; every step (network, fused reverse move) is recorded up front and
 //! submitted together, with one read-back at the end.
 
-use std::collections::HashMap;
 use std::sync::Arc;
 
 use crate::backend::{Backend, Chunk, Counters, Job};
@@ -64,10 +63,98 @@ impl std::fmt::Debug for GpuBackend {
     }
 }
 
-/// Named device buffers of the engine, the networks' slots and the bind groups over them.
+/// The engine's own device buffers, by role (a network's scratch and tape are [`Slot`]s).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum Buf {
+    /// The chunk's states `x_t`.
+    X,
+    /// The network's output.
+    Xhat,
+    /// The chunk's global condition.
+    Cond,
+    /// The chunk's labels (the null label where none).
+    Labels,
+    /// Each row's mode.
+    Modes,
+    /// The prior's means and sigmas.
+    Prior,
+    /// The reverse moves' coefficients.
+    Coeffs,
+    /// Multistep solvers: the previous move's `xhat_0`.
+    Prev,
+    /// Inpainting: the pinned values.
+    Inpaint,
+    /// The per-step time tables.
+    Tables,
+    /// The scene's context features.
+    CtxFeatures,
+    /// The scene's key mask.
+    CtxMask,
+    /// The context encoder's stream.
+    CtxE,
+    /// The context encoder's normed stream.
+    CtxN,
+    /// The context encoder's q|k|v.
+    CtxQkv,
+    /// The context encoder's attention output.
+    CtxAtt,
+    /// The context encoder's MLP hidden layer.
+    CtxHid,
+    /// Each layer's cross-attention K|V of the scene.
+    CtxKv,
+    /// The transformer's residual stream.
+    TfStream,
+    /// The transformer's normed stream.
+    TfNormed,
+    /// The transformer's q|k|v (plain forward).
+    TfQkv,
+    /// The transformer's attention output.
+    TfAtt,
+    /// The transformer's MLP hidden layer.
+    TfHid,
+    /// Tape: the transformer's stream before each LayerNorm.
+    TapeS,
+    /// Tape: each layer's q|k|v.
+    TapeQkv,
+    /// Tape: each layer's cross-attention queries.
+    TapeQ,
+    /// Tape: each layer's MLP pre-activation.
+    TapeZ,
+    /// Backward: the cotangent.
+    BwdG,
+    /// Backward: the input gradient.
+    BwdDx,
+    /// Backward: the normed stream's gradient.
+    BwdDn,
+    /// Backward: the stream's gradient.
+    BwdDs,
+    /// Backward: the attention output's gradient.
+    BwdDatt,
+    /// Backward: the q|k|v gradient.
+    BwdDqkv,
+    /// Backward: the hidden layer's gradient.
+    BwdDhid,
+    /// Backward: attention's softmax statistics.
+    BwdStats,
+    /// Classifier guidance: the accumulated shift.
+    CgDelta,
+    /// Classifier guidance: the shifted states.
+    CgX,
+    /// Classifier guidance: the converted clean prediction.
+    CgX0,
+    /// Classifier guidance: the taped forward's output.
+    CgXhat,
+}
+
+impl Buf {
+    /// How many there are.
+    const COUNT: usize = Buf::CgXhat as usize + 1;
+}
+
+/// The engine's device buffers ([`Buf`]), the networks' slots and the bind groups over them.
 pub(super) struct Workspace {
     ctx: Arc<GpuContext>,
-    bufs: HashMap<&'static str, GBuf>,
+    bufs: [Option<GBuf>; Buf::COUNT],
     /// The scratch and tape buffers of the walks over the op interface, one per [`Slot`].
     slots: [Option<GBuf>; Slot::COUNT],
     pub(super) cache: BindCache,
@@ -87,15 +174,15 @@ impl Workspace {
         Ok(b)
     }
 
-    /// A named buffer of at least `len` elements (growing drops the bind groups).
-    pub(super) fn buf(&mut self, name: &'static str, len: usize) -> Result<GBuf> {
-        if let Some(b) = self.bufs.get(name) {
+    /// The buffer `which`, at least `len` elements (growing drops the bind groups).
+    pub(super) fn buf(&mut self, which: Buf, len: usize) -> Result<GBuf> {
+        if let Some(b) = &self.bufs[which as usize] {
             if b.len >= len.max(1) {
                 return Ok(b.clone());
             }
         }
         let b = self.ctx.buffer(len.max(1))?;
-        self.bufs.insert(name, b.clone());
+        self.bufs[which as usize] = Some(b.clone());
         self.cache.clear();
         Ok(b)
     }
@@ -154,7 +241,7 @@ impl GpuBackend {
         Ok(Self {
             ws: Workspace {
                 ctx: ctx.clone(),
-                bufs: HashMap::new(),
+                bufs: std::array::from_fn(|_| None),
                 slots: std::array::from_fn(|_| None),
                 cache: BindCache::default(),
             },
@@ -242,7 +329,7 @@ impl GpuBackend {
                 t.cfg.width
             }
         };
-        let b = self.ws.buf("tables", data.len())?;
+        let b = self.ws.buf(Buf::Tables, data.len())?;
         self.ctx.write_f32(&b, 0, &data);
         Ok((b, width))
     }
@@ -257,22 +344,22 @@ impl GpuBackend {
             (None, _) => None,
         };
         if let Some(l) = &labels {
-            let b = self.ws.buf("labels", rows)?;
+            let b = self.ws.buf(Buf::Labels, rows)?;
             self.ctx.write_u32(&b, 0, l);
         }
         let mut ctx_tokens = 0;
         if let (Some(c), Some(s)) = (self.arch.ctx_dim(), chunk.context) {
             let m = s.tokens;
             ctx_tokens = m;
-            let f = self.ws.buf("ctx.features", m * c)?;
+            let f = self.ws.buf(Buf::CtxFeatures, m * c)?;
             self.ctx.write_f32(&f, 0, s.features);
             let mk: Vec<u32> = s.mask.iter().map(|&b| b as u32).collect();
-            let mb = self.ws.buf("ctx.mask", m)?;
+            let mb = self.ws.buf(Buf::CtxMask, m)?;
             self.ctx.write_u32(&mb, 0, &mk);
         }
         let inputs = ChunkInputs { rows, labels, ctx_tokens };
         if let Some(cv) = chunk.cond {
-            let b = self.ws.buf("cond", cv.len())?;
+            let b = self.ws.buf(Buf::Cond, cv.len())?;
             self.ctx.write_f32(&b, 0, cv);
         }
         self.record_once(rec, &inputs, chunk.cond.is_some())?;
@@ -291,9 +378,9 @@ impl GpuBackend {
         let mut rec = self.recorder();
         let inp = self.prepare(&mut rec, chunk, rows)?;
         let (tables, tw) = self.time_tables(&[t])?;
-        let xb = self.ws.buf("x", rows * d)?;
+        let xb = self.ws.buf(Buf::X, rows * d)?;
         self.ctx.write_f32(&xb, 0, x);
-        let xhat = self.ws.buf("xhat", rows * d)?;
+        let xhat = self.ws.buf(Buf::Xhat, rows * d)?;
         self.ctx.poison(&xhat);
         self.record_forward(&mut rec, &inp, 0, &tables, tw)?;
         rec.submit(&self.ctx, &mut self.ws.cache, self.profile.as_mut())?;

@@ -9,7 +9,7 @@
 use crate::error::Result;
 
 use super::buffer::GBuf;
-use super::engine::{ChunkInputs, GpuBackend, Workspace};
+use super::engine::{Buf, ChunkInputs, GpuBackend, Workspace};
 use super::net_ops::{GpuOps, StepRow};
 use super::ops::attention::{cross_attention, self_attention};
 use super::ops::{Act, AttentionParams, GemmParams, LayerNormParams, Resid, RowsParams};
@@ -107,8 +107,8 @@ impl GpuBackend {
         tw: usize,
     ) -> Result<()> {
         let d = self.arch.dim();
-        let x = self.ws.buf("x", inp.rows * d)?;
-        let xhat = self.ws.buf("xhat", inp.rows * d)?;
+        let x = self.ws.buf(Buf::X, inp.rows * d)?;
+        let xhat = self.ws.buf(Buf::Xhat, inp.rows * d)?;
         self.walk(rec, inp, step * tw, tables, &x, &xhat, false).map(drop)
     }
 
@@ -145,11 +145,13 @@ impl GpuBackend {
         match &self.net {
             Net::Mlp(m) => {
                 let cond = match (m.net.cond_proj, has_cond) {
-                    (Some(cp), true) => Some(Tensor::new(self.ws.buf("cond", rows * cp.inp)?, rows, cp.inp)),
+                    (Some(cp), true) => {
+                        Some(Tensor::new(self.ws.buf(Buf::Cond, rows * cp.inp)?, rows, cp.inp))
+                    }
                     _ => None,
                 };
                 let labels = match inp.labels {
-                    Some(_) => Some(self.ws.buf("labels", rows)?),
+                    Some(_) => Some(self.ws.buf(Buf::Labels, rows)?),
                     None => None,
                 };
                 let mut o = GpuOps { rec, ws: &mut self.ws, wb, mb, step: None, labels };
@@ -160,14 +162,14 @@ impl GpuBackend {
                 let (w, r, m) = (t.cfg.width, t.cfg.ratio, inp.ctx_tokens);
                 let heads = t.cfg.heads;
                 let nl = t.layers.len();
-                let feats = self.ws.buf("ctx.features", m * ci.inp)?;
-                let mask = self.ws.buf("ctx.mask", m)?;
-                let e = self.ws.buf("ctx.e", m * w)?;
-                let en = self.ws.buf("ctx.n", m * w)?;
-                let qkv = self.ws.buf("ctx.qkv", m * 3 * w)?;
-                let att = self.ws.buf("ctx.att", m * w)?;
-                let hid = self.ws.buf("ctx.hid", m * r * w)?;
-                let kv = self.ws.buf("ctx.kv", nl * m * 2 * w)?;
+                let feats = self.ws.buf(Buf::CtxFeatures, m * ci.inp)?;
+                let mask = self.ws.buf(Buf::CtxMask, m)?;
+                let e = self.ws.buf(Buf::CtxE, m * w)?;
+                let en = self.ws.buf(Buf::CtxN, m * w)?;
+                let qkv = self.ws.buf(Buf::CtxQkv, m * 3 * w)?;
+                let att = self.ws.buf(Buf::CtxAtt, m * w)?;
+                let hid = self.ws.buf(Buf::CtxHid, m * r * w)?;
+                let kv = self.ws.buf(Buf::CtxKv, nl * m * 2 * w)?;
                 rec.gemm(&feats, &mb, &wb, &wb, &e, GemmParams::linear(m, w, ci.inp, ci.w, ci.b));
                 for l in &t.enc {
                     rec.layer_norm(&e, &wb, &wb, &en, LayerNormParams::new(m, w, l.ln1.g, l.ln1.b));
@@ -284,21 +286,21 @@ fn tf(
     let sl = nt * wd;
     let (sb, tqkv, tq, tz) = match (w.keep, lens) {
         (true, TapeLens::Tf { s, qkv, q, z }) => (
-            w.ws.buf("tape.s", s)?,
-            Some(w.ws.buf("tape.qkv", qkv)?),
-            if t.ctx_in.is_some() { Some(w.ws.buf("tape.q", q)?) } else { None },
-            Some(w.ws.buf("tape.z", z)?),
+            w.ws.buf(Buf::TapeS, s)?,
+            Some(w.ws.buf(Buf::TapeQkv, qkv)?),
+            if t.ctx_in.is_some() { Some(w.ws.buf(Buf::TapeQ, q)?) } else { None },
+            Some(w.ws.buf(Buf::TapeZ, z)?),
         ),
-        _ => (w.ws.buf("s", sl)?, None, None, None),
+        _ => (w.ws.buf(Buf::TfStream, sl)?, None, None, None),
     };
-    let nb = w.ws.buf("n", sl)?;
+    let nb = w.ws.buf(Buf::TfNormed, sl)?;
     // the plain forward's projections (self-attention q|k|v, then cross-attention q)
-    let qkv = if w.keep { w.wb.clone() } else { w.ws.buf("qkv", 3 * sl)? };
-    let att = w.ws.buf("att", sl)?;
-    let hid = w.ws.buf("hid", r * sl)?;
-    let labels = if inp.labels.is_some() { w.ws.buf("labels", rows)? } else { w.wb.clone() };
+    let qkv = if w.keep { w.wb.clone() } else { w.ws.buf(Buf::TfQkv, 3 * sl)? };
+    let att = w.ws.buf(Buf::TfAtt, sl)?;
+    let hid = w.ws.buf(Buf::TfHid, r * sl)?;
+    let labels = if inp.labels.is_some() { w.ws.buf(Buf::Labels, rows)? } else { w.wb.clone() };
     let scene = match t.ctx_in {
-        Some(_) => Some((w.ws.buf("ctx.kv", t.layers.len() * m * 2 * wd)?, w.ws.buf("ctx.mask", m)?)),
+        Some(_) => Some((w.ws.buf(Buf::CtxKv, t.layers.len() * m * 2 * wd)?, w.ws.buf(Buf::CtxMask, m)?)),
         None => None,
     };
     let (kv, mask) = scene.clone().unwrap_or_else(|| (w.wb.clone(), labels.clone()));
@@ -320,7 +322,7 @@ fn tf(
     };
     w.rec.rows(tables, &w.wb, &labels, &sb, tp);
     if let Some(cp) = t.cond {
-        let c = w.ws.buf("cond", rows * cp.inp)?;
+        let c = w.ws.buf(Buf::Cond, rows * cp.inp)?;
         let pc = GemmParams::linear(rows, wd, cp.inp, cp.w, cp.b).map_out(1, l, 0).resid(Resid::Accumulate);
         w.gemm(&c, &sb, pc);
     }

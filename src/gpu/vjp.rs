@@ -15,7 +15,7 @@ use crate::backend::Chunk;
 use crate::error::{Error, Result};
 
 use super::buffer::GBuf;
-use super::engine::GpuBackend;
+use super::engine::{Buf, GpuBackend};
 use super::net_ops::GpuOps;
 use super::ops::attention::{cross_attention, self_attention};
 use super::ops::{Act, AttentionParams, AttnBwdParams, GemmParams, LnBwdParams};
@@ -59,9 +59,9 @@ impl GpuBackend {
         let mut rec = self.recorder();
         let inp = self.prepare(&mut rec, chunk, rows)?;
         let (tables, tw) = self.time_tables(&[t])?;
-        let xb = self.ws.buf("x", rows * d)?;
+        let xb = self.ws.buf(Buf::X, rows * d)?;
         self.ctx.write_f32(&xb, 0, x);
-        let xhat = self.ws.buf("xhat", rows * d)?;
+        let xhat = self.ws.buf(Buf::Xhat, rows * d)?;
         let tape = self.record_forward_tape(&mut rec, &inp, 0, &tables, tw, &xb, &xhat)?;
         rec.submit(&self.ctx, &mut self.ws.cache, self.profile.as_mut())?;
         let out = self.ctx.read_f32(&xhat, rows * d)?;
@@ -122,16 +122,16 @@ impl GpuBackend {
     }
 
     /// The device buffers [`GpuBackend::record_backward`] reads the cotangent from and writes dx
-    /// to: `(bwd.g, bwd.dx)`, each at least `rows x D` (for the engine's own guided moves: write
+    /// to: `(Buf::BwdG, Buf::BwdDx)`, each at least `rows x D` (for the engine's own guided moves: write
     /// g, record the backward, submit, read dx).
     pub(super) fn vjp_io(&mut self, rows: usize) -> Result<(GBuf, GBuf)> {
         let d = self.arch.dim();
-        Ok((self.ws.buf("bwd.g", rows * d)?, self.ws.buf("bwd.dx", rows * d)?))
+        Ok((self.ws.buf(Buf::BwdG, rows * d)?, self.ws.buf(Buf::BwdDx, rows * d)?))
     }
 
     /// Record the backward over `tape` (the last [`GpuBackend::record_forward_tape`], executed or
-    /// still recorded before this): buffer `bwd.dx [rows, D] = (d xhat / d x)^T bwd.g` (write the
-    /// cotangent into `bwd.g` first, see [`GpuBackend::vjp_io`]).
+    /// still recorded before this): buffer `Buf::BwdDx [rows, D] = (d xhat / d x)^T Buf::BwdG` (write the
+    /// cotangent into `Buf::BwdG` first, see [`GpuBackend::vjp_io`]).
     pub(super) fn record_backward(&mut self, rec: &mut Recorder, tape: Tape) -> Result<()> {
         let (g, dx) = self.vjp_io(tape.rows)?;
         let (wb, mb) = (self.weights.clone(), self.mats.clone());
@@ -179,12 +179,12 @@ fn tf_backward(b: &mut Back, n: &TfNet, t: &TfTape, rows: usize, g: &GBuf, dx: &
     let nt = rows * l;
     let sl = nt * w;
     let wb = b.wb.clone();
-    let dn = b.ws.buf("bwd.dn", sl)?;
-    let ds = b.ws.buf("bwd.ds", sl)?;
-    let datt = b.ws.buf("bwd.datt", sl)?;
-    let dqkv = b.ws.buf("bwd.dqkv", 3 * sl)?;
-    let dhid = b.ws.buf("bwd.dhid", r * sl)?;
-    let stats = b.ws.buf("bwd.stats", 2 * nt * heads)?;
+    let dn = b.ws.buf(Buf::BwdDn, sl)?;
+    let ds = b.ws.buf(Buf::BwdDs, sl)?;
+    let datt = b.ws.buf(Buf::BwdDatt, sl)?;
+    let dqkv = b.ws.buf(Buf::BwdDqkv, 3 * sl)?;
+    let dhid = b.ws.buf(Buf::BwdDhid, r * sl)?;
+    let stats = b.ws.buf(Buf::BwdStats, 2 * nt * heads)?;
     // d(out_ln output): the data tokens' rows from the cotangent, zeros for the time token
     b.rec.fill(&wb, &dn, 0, sl, 0.0);
     let to = n.tok_out;

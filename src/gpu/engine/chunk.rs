@@ -3,7 +3,7 @@
 //! stream; only classifier guidance goes to the host (its classifier runs there), once per guided
 //! move and iteration.
 
-use super::{ChunkInputs, GpuBackend};
+use super::{Buf, ChunkInputs, GpuBackend};
 use crate::backend::{Chunk, Job, PriorTable};
 use crate::error::Result;
 use crate::gpu::buffer::GBuf;
@@ -88,19 +88,19 @@ impl<'a> GpuChunk<'a> {
         let inp = eng.prepare(&mut rec, net_chunk, net_rows)?;
         let ts: Vec<usize> = job.plan.iter().map(|s| s.t).collect();
         let (tables, tw) = eng.time_tables(&ts)?;
-        let modes = eng.ws.buf("modes", rows)?;
+        let modes = eng.ws.buf(Buf::Modes, rows)?;
         eng.ctx.write_u32(&modes, 0, chunk.modes);
         let mut prior_t: Vec<f32> = pr.means.clone();
         prior_t.extend_from_slice(&pr.sigmas);
-        let prior = eng.ws.buf("prior", prior_t.len())?;
+        let prior = eng.ws.buf(Buf::Prior, prior_t.len())?;
         eng.ctx.write_f32(&prior, 0, &prior_t);
         let coeff_t = coeff_table(job.plan, job.to_x0);
-        let coeffs = eng.ws.buf("coeffs", coeff_t.len())?;
+        let coeffs = eng.ws.buf(Buf::Coeffs, coeff_t.len())?;
         eng.ctx.write_f32(&coeffs, 0, &coeff_t);
-        let x = eng.ws.buf("x", net_rows * d)?;
-        let xhat = eng.ws.buf("xhat", net_rows * d)?;
+        let x = eng.ws.buf(Buf::X, net_rows * d)?;
+        let xhat = eng.ws.buf(Buf::Xhat, net_rows * d)?;
         let multistep = job.plan.iter().any(|c| c.a_prev != 0.0);
-        let prev = eng.ws.buf("prev", if multistep { rows * d } else { 1 })?;
+        let prev = eng.ws.buf(Buf::Prev, if multistep { rows * d } else { 1 })?;
         // inpainting: the pinned values per row, computed once on the host with the CPU
         // engine's expression (the table: the coordinates, then [rows, pairs] values)
         let pins = match (job.inpaint, chunk.cond) {
@@ -121,7 +121,7 @@ impl<'a> GpuChunk<'a> {
                         last.iter().map(|&(_, p)| (cv[r * cw + ip.pairs[p].1] - ip.shift[p]) / ip.scale[p]),
                     );
                 }
-                let b = eng.ws.buf("inpaint", table.len())?;
+                let b = eng.ws.buf(Buf::Inpaint, table.len())?;
                 eng.ctx.write_f32(&b, 0, &table);
                 Some((b, w))
             }
@@ -227,8 +227,8 @@ impl ChainEngine for GpuChunk<'_> {
             Some(delta) => {
                 let e = &mut *self.eng;
                 let (xin, xh_it, delta_b) =
-                    (e.ws.buf("cg.x", n)?, e.ws.buf("cg.xhat", n)?, e.ws.buf("cg.delta", n)?);
-                // everything reading cg.delta was submitted by the last iteration
+                    (e.ws.buf(Buf::CgX, n)?, e.ws.buf(Buf::CgXhat, n)?, e.ws.buf(Buf::CgDelta, n)?);
+                // everything reading Buf::CgDelta was submitted by the last iteration
                 e.ctx.write_f32(&delta_b, 0, delta);
                 self.rec.act_fwd(&self.x, 0, &xin, 0, n, Act::None);
                 self.rec.add_scaled(&delta_b, 0, &xin, 0, n, 1.0);
@@ -277,7 +277,7 @@ impl ChainEngine for GpuChunk<'_> {
             crate::sampler::chain::raw_correction(Some(&h.to_x0[i]), &h.modes, &h.prior, self.d, &mut raw);
         }
         // everything reading cg.x0 was submitted by this move's denoise_vjp
-        let b = self.eng.ws.buf("cg.x0", n)?;
+        let b = self.eng.ws.buf(Buf::CgX0, n)?;
         self.eng.ctx.write_f32(&b, 0, &raw);
         self.rec.add_scaled(&b, 0, &self.xhat, 0, n, 1.0);
         Ok(())
@@ -287,7 +287,7 @@ impl ChainEngine for GpuChunk<'_> {
         let n = self.rows * self.d;
         let delta_b = match delta {
             Some(v) => {
-                let b = self.eng.ws.buf("cg.delta", n)?;
+                let b = self.eng.ws.buf(Buf::CgDelta, n)?;
                 self.eng.ctx.write_f32(&b, 0, v);
                 Some(b)
             }
