@@ -4,8 +4,9 @@
 //! "Training".
 
 use crate::nn::backward::fd::{central, pick, rel, wsum, FD_REL_TOL};
+use crate::nn::call::Extra;
 use crate::nn::config::ArchConfig;
-use crate::nn::denoiser::{Denoiser, Extra};
+use crate::nn::denoiser::Denoiser;
 use crate::nn::grad::Grads;
 use crate::nn::reference::{mlp_arch, randn, random_weights, rel_err, tf_arch, tf_cond_arch};
 use crate::nn::tape::{RowScenes, Tape, TrainExtra};

@@ -5,8 +5,9 @@
 
 use sha2::{Digest, Sha256};
 
+use super::call::{Extra, Workspace};
 use super::config::{ArchConfig, TransformerConfig};
-use super::denoiser::{Denoiser, Extra, Workspace};
+use super::denoiser::Denoiser;
 use super::grad::Grads;
 use super::reference::{mlp_arch, randn, random_weights, tf_arch};
 use super::scalar::Scalar;

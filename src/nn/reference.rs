@@ -269,7 +269,8 @@ impl Naive<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::nn::denoiser::{Denoiser, Extra};
+    use crate::nn::call::Extra;
+    use crate::nn::denoiser::Denoiser;
     use crate::testing::tol::F64_NAIVE;
 
     #[test]
