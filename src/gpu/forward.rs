@@ -1,5 +1,5 @@
 //! One forward per architecture on the device (docs/formats.md, "Model files"), recorded either plain or
-//! keeping a [`Tape`] for the vector-Jacobian product ([`super::vjp`]): the same walker emits both, so the
+//! keeping a tape (`gpu::tape`) for the vector-Jacobian product ([`super::vjp`]): the same walker emits both, so the
 //! two cannot drift. Keeping a tape changes only where activations live: the residual stream
 //! gets one slot per state (a copy, then the forward's accumulating GEMM: the same bits), a GEMM
 //! with a fused activation writes its pre-activation to the tape and applies the activation

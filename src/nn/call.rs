@@ -8,7 +8,7 @@ use super::ops::Slot;
 use super::scalar::Scalar;
 
 /// The time path of one step `t`, shared by every row (docs/formats.md, "Model files": a per-step table, not
-/// per-trajectory work). Built by [`Denoiser::step_table`].
+/// per-trajectory work). Built by [`super::Denoiser::step_table`].
 #[derive(Clone, Debug)]
 pub struct StepTable<F> {
     /// The step it was built for.
@@ -43,7 +43,7 @@ impl<F> Default for Extra<'_, F> {
     }
 }
 
-/// Reusable scratch of [`Denoiser::forward`]: grows to the largest call and then allocates
+/// Reusable scratch of [`super::Denoiser::forward`]: grows to the largest call and then allocates
 /// nothing (matrixmultiply's own packing buffers aside).
 #[derive(Clone, Debug, Default)]
 pub struct Workspace<F> {
