@@ -242,12 +242,12 @@ pub fn run(a: Args) -> Result<()> {
         let task = task_for(task, a.horizon, &loaded.model)?;
         let chain = a.sampling.chain.resolve(&loaded.model);
         if let Some((first, c)) = chains.first() {
-            if !same_chain(c, &chain) {
+            if !c.samples_like(&chain) {
                 return Err(Error::invalid(format!(
                     "the models sample differently where no flag is given ({first}: {}; {name}: {}): a \
                      comparison samples every line alike, so give --sampler, --steps and --spacing",
-                    describe_chain(c),
-                    describe_chain(&chain)
+                    described(c),
+                    described(&chain)
                 )));
             }
         }
@@ -379,22 +379,11 @@ pub fn run(a: Args) -> Result<()> {
     Ok(())
 }
 
-/// Whether two resolved chains sample alike (the sampler, its steps, spacing and DDIM eta).
-fn same_chain(a: &dmc::model::ResolvedChain, b: &dmc::model::ResolvedChain) -> bool {
-    (a.sampler, a.steps, a.spacing, a.eta_ddim) == (b.sampler, b.steps, b.spacing, b.eta_ddim)
-}
-
 /// `dpm++2m, 50 steps, trailing (sampler, steps, spacing recorded)`: the chain and which of its
 /// fields the model's record gave.
-fn describe_chain(c: &dmc::model::ResolvedChain) -> String {
-    use dmc::options::eval::flag_name;
-    let steps = c.steps.map_or("all steps".to_string(), |s| format!("{s} steps"));
-    let from = match &c.from_model[..] {
-        [] => String::new(),
-        f => format!(
-            " ({} recorded)",
-            f.iter().map(|f| f.trim_start_matches("--")).collect::<Vec<_>>().join(", ")
-        ),
-    };
-    format!("{}, {steps}, {}{from}", flag_name(&c.sampler), flag_name(&c.spacing))
+fn described(c: &dmc::model::ResolvedChain) -> String {
+    match c.from_model.is_empty() {
+        true => c.describe(),
+        false => format!("{} ({} recorded)", c.describe(), c.recorded_fields()),
+    }
 }

@@ -153,8 +153,7 @@ impl Ops for GpuOps<'_> {
         if src.buf.id == dst.buf.id {
             return self.rec.copy_within(&self.wb, f32_of(dst), src.off, dst.off, src.len());
         }
-        self.rec.fill(&self.wb, f32_of(dst), dst.off, dst.len(), 0.0);
-        self.rec.add_scaled(f32_of(src), src.off, &dst.buf, dst.off, src.len(), 1.0);
+        self.rec.act_fwd(f32_of(src), src.off, f32_of(dst), dst.off, src.len(), Act::None);
     }
 
     fn add(&mut self, a: &Tensor<GBuf>, b: &Tensor<GBuf>, out: &Tensor<GBuf>) {

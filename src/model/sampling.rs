@@ -194,13 +194,16 @@ impl ResolvedChain {
         }
     }
 
-    /// The stderr line when any field came from the model, e.g. `sampler: ddim, 4 steps,
-    /// trailing (recorded in the model; --sampler/--steps/--spacing override)`; `None` when
-    /// every field came from a flag or a default.
-    pub fn note(&self) -> Option<String> {
-        if self.from_model.is_empty() {
-            return None;
-        }
+    /// Whether `other` samples alike: the same sampler, steps, spacing and DDIM eta (wherever
+    /// each came from).
+    pub fn samples_like(&self, other: &Self) -> bool {
+        (self.sampler, self.steps, self.spacing, self.eta_ddim)
+            == (other.sampler, other.steps, other.spacing, other.eta_ddim)
+    }
+
+    /// The chain in words, e.g. `ddim, 4 steps, trailing` (with `, eta_ddim E` for a DDIM whose
+    /// eta is not 0 or came from the model).
+    pub fn describe(&self) -> String {
         use crate::options::eval::flag_name;
         let steps = match self.steps {
             None => "all steps".to_string(),
@@ -214,20 +217,29 @@ impl ResolvedChain {
         } else {
             String::new()
         };
+        format!("{}, {steps}, {}{eta}", flag_name(&self.sampler), flag_name(&self.spacing))
+    }
+
+    /// The fields taken from the model's record, without their dashes (`sampler, spacing`).
+    pub fn recorded_fields(&self) -> String {
+        self.from_model.iter().map(|f| f.trim_start_matches("--")).collect::<Vec<_>>().join(", ")
+    }
+
+    /// The stderr line when any field came from the model, e.g. `sampler: ddim, 4 steps,
+    /// trailing (recorded in the model; --sampler/--steps/--spacing override)`; `None` when
+    /// every field came from a flag or a default.
+    pub fn note(&self) -> Option<String> {
+        if self.from_model.is_empty() {
+            return None;
+        }
         let all = ["--sampler", "--steps", "--spacing"].iter().all(|f| self.from_model.contains(f));
         let what = if all {
             "recorded in the model".to_string()
         } else {
-            let fields: Vec<&str> = self.from_model.iter().map(|f| f.trim_start_matches("--")).collect();
-            format!("{} recorded in the model", fields.join(", "))
+            format!("{} recorded in the model", self.recorded_fields())
         };
         let verb = if self.from_model.len() == 1 { "overrides" } else { "override" };
-        Some(format!(
-            "sampler: {}, {steps}, {}{eta} ({what}; {} {verb})",
-            flag_name(&self.sampler),
-            flag_name(&self.spacing),
-            self.from_model.join("/")
-        ))
+        Some(format!("sampler: {} ({what}; {} {verb})", self.describe(), self.from_model.join("/")))
     }
 }
 

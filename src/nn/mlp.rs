@@ -368,7 +368,9 @@ pub(crate) struct MlpTape<F> {
     ts: Vec<usize>,
     x: Vec<F>,
     cond: Vec<F>,
-    labels: Option<Vec<u32>>,
+    /// The call's labels, when it had any (`labels` reused across calls).
+    has_labels: bool,
+    labels: Vec<u32>,
 }
 
 impl<F: Scalar> Mlp<Cpu<F>> {
@@ -402,7 +404,9 @@ impl<F: Scalar> Mlp<Cpu<F>> {
             if let TimeIn::Rows(ts) = time {
                 tp.ts.extend_from_slice(ts);
             }
-            tp.labels = labels.map(|l| l.to_vec());
+            tp.has_labels = labels.is_some();
+            tp.labels.clear();
+            tp.labels.extend_from_slice(labels.unwrap_or(&[]));
         }
         let (table, steps) = match time {
             TimeIn::Table(t) => (Some(t), Steps::Table),
@@ -446,7 +450,8 @@ impl<F: Scalar> Mlp<Cpu<F>> {
             out: None,
         };
         let has_dx = io.dx.is_some();
-        let mut o = CpuOps::new(&mut ws.slots, io, None, tp.labels.as_deref(), self.cfg.labels.unwrap_or(0));
+        let labels = tp.has_labels.then_some(&tp.labels[..]);
+        let mut o = CpuOps::new(&mut ws.slots, io, None, labels, self.cfg.labels.unwrap_or(0));
         let xt = Tensor::new(CpuBuf::X, rows, d);
         let ct = match (tp.cond.is_empty(), self.cfg.cond_dim) {
             (false, Some(c)) => Some(Tensor::new(CpuBuf::Cond, rows, c)),
