@@ -10,4 +10,4 @@
 # Knobs as paper-table-1.sh; K defaults to 8 and SCENES (controllability scenes) to 32.
 set -euo pipefail
 here=$(dirname "$0")
-EXTRA="--set controllability" K=${K:-8} "$here/paper-table-1.sh" "$@"
+SET=controllability K=${K:-8} "$here/paper-table-1.sh" "$@"

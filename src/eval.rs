@@ -30,6 +30,11 @@ pub enum EvalSet {
     /// whose reference future is one mode while others are feasible; only those off-reference
     /// modes are requested, `per_mode` samples each.
     Controllability,
+    /// The first `scenes` held-out rows, each asked for its reference mode only (the mode of its
+    /// logged future, `per_mode` samples): the protocol under which minADE/minFDE against the
+    /// logged future measure what they say (the paper's Table I), the metrics then averaged
+    /// across modes as always.
+    Reference,
 }
 
 /// What to sample for an evaluation.
@@ -193,6 +198,12 @@ pub fn check_options(model: &ModelFile, task: &dyn Task, o: &EvalOptions) -> Res
             task.name()
         )));
     }
+    if o.set == EvalSet::Reference && task.context_shape().is_none() && task.cond_dim().is_none() {
+        return Err(crate::Error::invalid(format!(
+            "--set reference: task {} has no scenes to take a reference mode from (drive and maze have)",
+            task.name()
+        )));
+    }
     crate::task::check_data_size(task, o.held_out, "--held-out")?;
     let samples = crate::limits::bytes_of(&[o.per_mode, model.prior.k, task.dim() + 2], 4);
     crate::limits::check_memory(&format!("--per-mode {}: the samples", o.per_mode), samples)?;
@@ -278,8 +289,9 @@ pub fn evaluate(
 }
 
 /// The held-out scenes of an evaluation and the modes requested in each: the first `o.scenes`
-/// rows (with `only_mode`, the first `o.scenes` rows that admit it) or the first `o.scenes`
-/// entries of the task's controllability set, its off-reference modes in each.
+/// rows (with `only_mode`, the first `o.scenes` rows that admit it), the first `o.scenes`
+/// entries of the task's controllability set, its off-reference modes in each, or the first
+/// `o.scenes` rows each with its own reference mode.
 fn scene_plan(task: &dyn Task, held_out: &Dataset, o: &EvalOptions) -> Result<Vec<(usize, Vec<u32>)>> {
     let keep = |modes: Vec<u32>| -> Vec<u32> {
         modes.into_iter().filter(|&m| o.only_mode.is_none_or(|only| only == m)).collect()
@@ -297,6 +309,11 @@ fn scene_plan(task: &dyn Task, held_out: &Dataset, o: &EvalOptions) -> Result<Ve
             .controllability_set(held_out)?
             .into_iter()
             .map(|(r, m)| (r, keep(m)))
+            .filter(|(_, m)| !m.is_empty())
+            .take(o.scenes)
+            .collect(),
+        EvalSet::Reference => (0..held_out.len())
+            .map(|r| (r, keep(vec![held_out.labels[r]])))
             .filter(|(_, m)| !m.is_empty())
             .take(o.scenes)
             .collect(),

@@ -41,9 +41,11 @@ pub struct EvalFlags {
     /// rates and the precision/recall ceiling, the `data` row).
     #[arg(long)]
     pub no_reference: bool,
-    /// Which scenes to sample: the first --scenes held-out rows, or the task's controllability
-    /// set (drive: junction scenes whose reference future is one mode while others are feasible;
-    /// only those off-reference modes are requested, --per-mode samples each).
+    /// Which scenes to sample: the first --scenes held-out rows (every mode each admits), the
+    /// task's controllability set (drive: junction scenes whose reference future is one mode
+    /// while others are feasible; only those off-reference modes are requested, --per-mode
+    /// samples each), or the first --scenes rows each asked for its reference mode only (the
+    /// mode of its logged future: minADE/minFDE as the paper's Table I scores them).
     #[arg(long, value_enum, default_value_t = EvalSet::HeldOut)]
     pub set: EvalSet,
     /// Sample and score one mode only, by index or name (e.g. `umaze`); with scenes, the first

@@ -132,6 +132,15 @@ fn train_steps_of_capacity_overflow_are_refused_everywhere() {
 }
 
 #[test]
+fn scene_sets_of_a_task_without_scenes_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    for (set, word) in [("reference", "no scenes"), ("controllability", "no controllability set")] {
+        let args = ["eval", "--task", "toy2d", "--set", set, "--per-mode", "4", "--backend", "cpu"];
+        fails(&args, dir.path(), 2, &[&format!("--set {set}"), "toy2d", word]);
+    }
+}
+
+#[test]
 fn eval_held_out_u64_max_is_refused() {
     let dir = tempfile::tempdir().unwrap();
     fails(

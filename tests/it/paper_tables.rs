@@ -5,6 +5,8 @@
 //! The numbers at this budget mean nothing; the structure is the point.
 
 use crate::common::cli::ok;
+use dmc::eval::HELD_OUT_SEED;
+use dmc::task::task_by_name;
 
 use std::path::Path;
 use std::process::Command;
@@ -64,17 +66,18 @@ fn methods_and_models(rows: &[Vec<String>]) -> Vec<(String, String)> {
 }
 
 fn expect_drive_rows(rows: &[Vec<String>]) {
-    let mut want: Vec<(String, String)> = ["drive-d0.5", "drive-d1", "drive-d2", "drive-d4", "drive-em"]
-        .iter()
-        .map(|m| ("coupled".to_string(), m.to_string()))
-        .collect();
+    let coupled = ["drive-d0.5", "drive-d1", "drive-d2", "drive-d4", "drive-em", "drive-d2-s1", "drive-d4-s1"];
+    let mut want: Vec<(String, String)> =
+        coupled.iter().map(|m| ("coupled".to_string(), m.to_string())).collect();
     want.push(("unimodal".into(), "drive-uni".into()));
-    want.extend((0..3).map(|_| ("cg".to_string(), "drive-uni".to_string())));
+    want.extend((0..5).map(|_| ("cg".to_string(), "drive-uni".to_string())));
     want.push(("conditional".into(), "drive-cond".into()));
-    want.extend((0..4).map(|_| ("cfg".to_string(), "drive-cond".to_string())));
+    want.extend((0..7).map(|_| ("cfg".to_string(), "drive-cond".to_string())));
     assert_eq!(methods_and_models(rows), want);
     let scales: Vec<&str> = rows.iter().map(|r| r[2].as_str()).collect();
-    assert_eq!(scales, ["-", "-", "-", "-", "-", "-", "1", "10", "100", "-", "0.9", "1", "1.05", "1.1"]);
+    let mut expect = vec!["-"; 8];
+    expect.extend(["1", "10", "100", "300", "1000", "-", "0.5", "0.7", "0.8", "0.9", "1", "1.05", "1.1"]);
+    assert_eq!(scales, expect);
 }
 
 #[test]
@@ -99,11 +102,32 @@ fn table_one_and_two_run_every_prior_and_method_of_the_paper() {
     let two = run_script("paper-table-2.sh", &models, &[("K", "")]);
     let after = std::fs::metadata(models.join("drive-d1.safetensors")).unwrap().modified().unwrap();
     assert_eq!(before, after, "Table II retrained a model");
+    // the paper's sigma 1 where the paper sets it
+    assert!(metadata(&models.join("drive-d2-s1.safetensors")).contains(r#"\"sigma\":1.0,"#));
     let (rows, _) = table(&two, dir.path());
     expect_drive_rows(&rows);
     for l in &two {
         assert_eq!(l["options"]["set"], "controllability", "{l}");
         assert_eq!(l["options"]["per_mode"], 8, "the paper's 8 samples per scene: {l}");
+    }
+
+    // Table I under the paper's protocol: each of the first scenes asked for its reference mode
+    // only, K samples of it
+    let (scenes, k) = (5, 2);
+    let one_p =
+        run_script("paper-table-1.sh", &models, &[("SET", "reference"), ("SCENES", "5"), ("K", "2")]);
+    let (rows, _) = table(&one_p, dir.path());
+    expect_drive_rows(&rows);
+    let held_out = task_by_name("drive").unwrap().generate(300, HELD_OUT_SEED).unwrap();
+    let mut want = vec![0u64; 9];
+    for &l in &held_out.labels[..scenes] {
+        want[l as usize] += k;
+    }
+    for l in &one_p {
+        assert_eq!(l["options"]["set"], "reference", "{l}");
+        let got: Vec<u64> =
+            l["metrics"]["per_mode"].as_array().unwrap().iter().map(|m| m["count"].as_u64().unwrap()).collect();
+        assert_eq!(got, want, "each scene's reference mode, {k} samples each: {l}");
     }
 }
 
