@@ -230,6 +230,7 @@ fn sample<'py>(
         flags.scenes = Some(scenes.map_err(raise)?);
     }
     let run: SampleArrays = py.detach(|| flags.sample()).map_err(raise)?;
+    say(py, run.chain_note.as_deref())?;
     let n = run.modes.len();
     let out = PyDict::new(py);
     out.set_item("samples", array(py, &run.samples, "float32", &[n, run.dim])?)?;
@@ -343,8 +344,18 @@ fn schedule<'py>(py: Python<'py>, kwargs: Option<&Bound<'py, PyDict>>) -> PyResu
 #[pyo3(signature = (**kwargs))]
 fn eval<'py>(py: Python<'py>, kwargs: Option<&Bound<'py, PyDict>>) -> PyResult<Bound<'py, PyAny>> {
     let flags = parse::<EvalCommandLine>(command_line::<EvalCommandLine>(kwargs)?)?.flags;
-    let report = py.detach(|| flags.run().map(|r| r.json())).map_err(raise)?;
-    to_python(py, &report)
+    let run = py.detach(|| flags.run()).map_err(raise)?;
+    say(py, run.chain_note.as_deref())?;
+    to_python(py, &run.json())
+}
+
+/// A note the command line prints on stderr (the chain taken from the model's recorded
+/// sampler), written to Python's `sys.stderr` so that notebooks show it too.
+fn say(py: Python<'_>, note: Option<&str>) -> PyResult<()> {
+    if let Some(note) = note {
+        py.import("sys")?.getattr("stderr")?.call_method1("write", (format!("{note}\n"),))?;
+    }
+    Ok(())
 }
 
 /// Diffusion modal coupling: train, sample, evaluate and inspect dmc models from Python.

@@ -120,3 +120,15 @@ def test_a_million_trajectories_release_the_gil(models):
     lo, hi = t0 + 0.25 * (t1 - t0), t0 + 0.75 * (t1 - t0)
     during = sum(lo <= t <= hi for t in ticks)
     assert during > 0, f"no Python ran during the middle of a {t1 - t0:.2f} s call"
+
+
+def test_the_recorded_sampler_is_taken_and_said_on_stderr(cli, tmp_path, capsys):
+    """With no chain flag the embedded model's recorded sampler runs, as on the command line,
+    and the note the command line prints goes to sys.stderr; flags for the whole chain silence it."""
+    got = dmc.sample(n=16, mode="all", seed=2)
+    err = capsys.readouterr().err
+    assert err.startswith("sampler: dpm++2m"), err
+    assert "recorded in the model" in err, err
+    assert_same_bits(got, cli_sample(cli, tmp_path, "-n", "16", "--mode", "all", "--seed", "2"))
+    dmc.sample(n=16, mode="all", seed=2, sampler="ddpm", steps=10, spacing="trailing")
+    assert "sampler:" not in capsys.readouterr().err

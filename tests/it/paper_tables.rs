@@ -66,7 +66,8 @@ fn methods_and_models(rows: &[Vec<String>]) -> Vec<(String, String)> {
 }
 
 fn expect_drive_rows(rows: &[Vec<String>]) {
-    let coupled = ["drive-d0.5", "drive-d1", "drive-d2", "drive-d4", "drive-em", "drive-d2-s1", "drive-d4-s1"];
+    let coupled =
+        ["drive-d0.5", "drive-d1", "drive-d2", "drive-d4", "drive-em", "drive-d2-s1", "drive-d4-s1"];
     let mut want: Vec<(String, String)> =
         coupled.iter().map(|m| ("coupled".to_string(), m.to_string())).collect();
     want.push(("unimodal".into(), "drive-uni".into()));
@@ -114,8 +115,7 @@ fn table_one_and_two_run_every_prior_and_method_of_the_paper() {
     // Table I under the paper's protocol: each of the first scenes asked for its reference mode
     // only, K samples of it
     let (scenes, k) = (5, 2);
-    let one_p =
-        run_script("paper-table-1.sh", &models, &[("SET", "reference"), ("SCENES", "5"), ("K", "2")]);
+    let one_p = run_script("paper-table-1.sh", &models, &[("SET", "reference"), ("SCENES", "5"), ("K", "2")]);
     let (rows, _) = table(&one_p, dir.path());
     expect_drive_rows(&rows);
     let held_out = task_by_name("drive").unwrap().generate(300, HELD_OUT_SEED).unwrap();
@@ -125,8 +125,12 @@ fn table_one_and_two_run_every_prior_and_method_of_the_paper() {
     }
     for l in &one_p {
         assert_eq!(l["options"]["set"], "reference", "{l}");
-        let got: Vec<u64> =
-            l["metrics"]["per_mode"].as_array().unwrap().iter().map(|m| m["count"].as_u64().unwrap()).collect();
+        let got: Vec<u64> = l["metrics"]["per_mode"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|m| m["count"].as_u64().unwrap())
+            .collect();
         assert_eq!(got, want, "each scene's reference mode, {k} samples each: {l}");
     }
 }
