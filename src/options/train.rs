@@ -196,7 +196,8 @@ pub struct TrainFlags {
     pub output: PathBuf,
     /// Record a recommended sampler in the model, `SAMPLER:STEPS[:SPACING]` (e.g.
     /// `dpm++2m:20:trailing`): `dmc sample`, `dmc eval` and `dmc bench` take each part where its
-    /// flag is not given (docs/formats.md, "Recorded sampler") [default: none recorded].
+    /// flag is not given (docs/formats.md, "Recorded sampler"); `none` records none [default:
+    /// the recipe's for its own coupled model (toy2d: `dpm++2m:50:trailing`), else none].
     #[arg(long, value_name = "SAMPLER:STEPS[:SPACING]")]
     pub record_sampler: Option<String>,
 }
@@ -380,10 +381,15 @@ impl TrainFlags {
         let t_max = a.train_steps.or(rec.as_ref().map(|r| r.train_steps)).unwrap_or(1000);
         let shift = a.shift_schedule.or(rec.as_ref().map(|r| r.shift)).unwrap_or_default();
         let schedule = Schedule::new(sched_kind, t_max)?.with_shift(shift);
-        // checked before training, so a bad record costs nothing
-        let record = a
-            .record_sampler
-            .as_deref()
+        // checked before training, so a bad record costs nothing; `none` records none, and
+        // without the flag the recipe's own model records the recipe's sampler
+        let prediction = a.prediction.or(rec.as_ref().map(|r| r.prediction)).unwrap_or_default();
+        let record = match a.record_sampler.as_deref() {
+            Some("none") => None,
+            Some(s) => Some(s),
+            None => rec.as_ref().and_then(|r| r.sampler_for(a.objective, prediction, t_max)),
+        };
+        let record = record
             .map(|s| -> Result<SamplingMeta> {
                 let r = SamplingMeta::parse_spec("--record-sampler", s)?;
                 r.validate(t_max).map_err(|e| match e {
@@ -402,7 +408,6 @@ impl TrainFlags {
             ema: a.ema.unwrap_or(base.ema),
             ..base
         };
-        let prediction = a.prediction.or(rec.as_ref().map(|r| r.prediction)).unwrap_or_default();
         let state_loss = a.state_loss.or(rec.as_ref().map(|r| r.state_loss_for(prediction))).unwrap_or(0.0);
         let sigma_data = match (prediction.uses_sigma_data(), a.sigma_data) {
             (true, None) => Some(y_spread(&data, d, |l| match a.objective {

@@ -39,6 +39,10 @@ pub struct Recipe {
     /// Draw every mode alike in a batch (`--balance-modes`); by default for the coupled
     /// objective only, see [`Recipe::balance_modes_for`].
     pub balance_modes: bool,
+    /// The sampler the coupled model records (`--record-sampler`): the cheapest setting measured
+    /// to keep the full chain's fidelity on this recipe's model, or none where that has not
+    /// been measured; see [`Recipe::sampler_for`].
+    pub sampler: Option<&'static str>,
 }
 
 impl Recipe {
@@ -48,6 +52,20 @@ impl Recipe {
     /// trained with).
     pub fn balance_modes_for(&self, objective: super::Objective) -> bool {
         self.balance_modes && objective == super::Objective::Coupled
+    }
+
+    /// The sampler a run records by default: the recipe's for the recipe's own model (the
+    /// coupled objective, the recipe's prediction type and T), none for any other, whose
+    /// sampler was not measured.
+    pub fn sampler_for(
+        &self,
+        objective: super::Objective,
+        p: Prediction,
+        train_steps: usize,
+    ) -> Option<&'static str> {
+        let own =
+            objective == super::Objective::Coupled && p == self.prediction && train_steps == self.train_steps;
+        self.sampler.filter(|_| own)
     }
 
     /// The state loss a network predicting `p` trains with by default: the recipe's for `x0`,
@@ -100,6 +118,10 @@ pub fn recipe(task: &str) -> Option<Recipe> {
             prediction: Prediction::V,
             state_loss: 0.0,
             balance_modes: false,
+            // DPM-Solver++ 2M over 50 trailing steps keeps every mode's precision, recall and
+            // covariance ratios of the 1000-step DDPM chain over seven sampling seeds
+            // (docs/results/few-step.md, "The embedded model's recorded sampler")
+            sampler: Some("dpm++2m:50:trailing"),
         }),
         // 9 modes in D = 160 (80 x [acceleration, yaw rate]): pad embedding, one axis per mode, so
         // every pair of means is delta * sqrt(2) apart; sigma 0.5 keeps the pairwise Bayes error
@@ -158,6 +180,7 @@ pub fn recipe(task: &str) -> Option<Recipe> {
                 // 29.5% -> 23.4% on the 96, ACC 0.756 -> 0.859; at 12 000 steps (two seeds, mean)
                 // 16.0% -> 14.1%, 19.7% -> 14.6% and 18.8% -> 14.9% on 256 more
                 balance_modes: matches!(drive_base(task), "drive" | "drive-states"),
+                sampler: None,
             })
         }
         // 3 modes (mazes) in D = 6 H (H = 128 steps of [x, y, vx, vy, ux, uy]); the start and goal
@@ -188,6 +211,7 @@ pub fn recipe(task: &str) -> Option<Recipe> {
             prediction: Prediction::X0,
             state_loss: 0.0,
             balance_modes: false,
+            sampler: None,
         }),
         _ => None,
     }

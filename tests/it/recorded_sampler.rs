@@ -328,3 +328,31 @@ fn the_cli_records_takes_and_says_so() {
     assert!(err.contains("sampler: dpm++2m, 20 steps, trailing (sampler, steps recorded in the model; --sampler/--steps override)"), "{err}");
     assert!(out.contains("dpm++2m"), "{out}");
 }
+
+/// Without `--record-sampler` a recipe's own coupled model records the recipe's sampler (toy2d:
+/// `dpm++2m:50:trailing`, the embedded model's); a baseline, another prediction type or another
+/// T records none (not measured), and `--record-sampler none` records none.
+#[test]
+fn the_recipes_own_model_records_the_recipes_sampler() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path();
+    let sampling = |extra: &[&str]| {
+        let mut args = vec!["train", "--task", "toy2d", "--steps", "2", "--batch-size", "8", "-n", "64"];
+        args.extend(extra);
+        args.extend(["-o", "r.safetensors"]);
+        ok(&args, p);
+        ModelFile::load(p.join("r.safetensors")).unwrap().model.meta.sampling
+    };
+    let recipe = SamplingMeta {
+        sampler: Some(SamplerKind::DpmPp2m),
+        steps: Some(50),
+        spacing: Some(Spacing::Trailing),
+        ..Default::default()
+    };
+    assert_eq!(sampling(&[]), Some(recipe));
+    assert_eq!(sampling(&["--record-sampler", "none"]), None);
+    assert_eq!(sampling(&["--objective", "unimodal"]), None);
+    assert_eq!(sampling(&["--prediction", "x0"]), None);
+    assert_eq!(sampling(&["--train-steps", "100"]), None);
+    assert_eq!(sampling(&["--record-sampler", "ddim:8"]).and_then(|s| s.steps), Some(8));
+}
