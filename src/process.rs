@@ -28,6 +28,9 @@ pub enum SamplerKind {
     #[serde(rename = "dpm++2m-sde")]
     #[value(name = "dpm++2m-sde")]
     DpmPp2mSde,
+    /// The multistep consistency sampler (Song et al. 2023) for consistency-distilled students:
+    /// each move re-noises the clean prediction to the next step, `y_s = a_s yhat_0 + s_s z`.
+    Consistency,
 }
 
 impl SamplerKind {
@@ -106,6 +109,15 @@ impl StepCoeffs {
         }
     }
 
+    /// A consistency move from t to s: the clean prediction noised afresh to s, `y_s = a_s
+    /// yhat_0 + s_s z` (y_t itself is not kept: a consistency model maps any point of a
+    /// trajectory to its clean end); the move to 0 returns `yhat_0`.
+    pub fn consistency(sched: &Schedule, t: usize, s: usize) -> Self {
+        assert!(s < t && t <= sched.train_steps());
+        let ab_s = sched.abar(s);
+        Self::from_y(sched, t, s, ab_s.sqrt(), 0.0, (1.0 - ab_s).max(0.0).sqrt())
+    }
+
     /// Ancestral DDPM from t to s: the Gaussian posterior `q(y_s | y_t, y_0)` of the strided chain,
     /// with `abar_s` at the previous subsequence point (docs/method.md, "Sampling"; Lemma 2 when s = t - 1).
     pub fn ddpm(sched: &Schedule, t: usize, s: usize) -> Self {
@@ -156,6 +168,7 @@ pub fn reverse_plan(
             match sampler {
                 SamplerKind::Ddpm => StepCoeffs::ddpm(sched, t, s),
                 SamplerKind::Ddim => StepCoeffs::ddim(sched, t, s, eta_ddim),
+                SamplerKind::Consistency => StepCoeffs::consistency(sched, t, s),
                 SamplerKind::DpmPp2m | SamplerKind::DpmPp2mSde => {
                     // first order on the first move (no earlier xhat_0) and on the move to 0
                     // (diffusers' final_sigmas_type "zero"; with order 2 its lower_order_second

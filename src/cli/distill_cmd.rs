@@ -1,5 +1,7 @@
 //! `dmc distill`: progressive distillation of a model's deterministic DDIM chain, halving its
-//! steps each round down to `--to` (docs/method.md, "Progressive distillation").
+//! steps each round down to `--to` (docs/method.md, "Progressive distillation"), or consistency
+//! distillation of that chain into a student that samples in `--to` steps ("Consistency
+//! distillation").
 
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
@@ -11,7 +13,7 @@ use dmc::process::Prediction;
 use dmc::schedule::Spacing;
 use dmc::task::task_with;
 use dmc::train::checkpoint::Checkpoint;
-use dmc::train::distill::{distill_round, student_model, DistillConfig, Teacher};
+use dmc::train::distill::{distill_round, student_model, DistillConfig, DistillMethod, Teacher};
 use dmc::train::optim::OptimConfig;
 use dmc::train::Checkpointing;
 use dmc::{Error, Result};
@@ -33,11 +35,16 @@ pub struct Args {
     /// The teacher model (any prediction type; coupled, unimodal or conditional).
     #[arg(long)]
     teacher: PathBuf,
-    /// The student's step count after the last round (each round halves the steps).
+    /// How the student learns: progressive rounds that halve the steps, or consistency
+    /// distillation in one round on the `--from`-step grid (for 1 or 2 steps).
+    #[arg(long, value_enum, default_value_t = DistillMethod::Progressive)]
+    method: DistillMethod,
+    /// The student's step count after the last round (each progressive round halves the
+    /// steps; a consistency student samples in this many steps).
     #[arg(long, value_name = "N")]
     to: usize,
-    /// The teacher's step count, `--to` times a power of two [default: the teacher's
-    /// distilled_steps, else its T].
+    /// The teacher's step count, `--to` times a power of two (consistency: a multiple of
+    /// `--to`) [default: the teacher's distilled_steps, else its T].
     #[arg(long, value_name = "N")]
     from: Option<usize>,
     /// The grids' spacing; each round's N/2-step grid must be every other point of its N-step
@@ -155,7 +162,9 @@ pub fn run(a: Args) -> Result<()> {
         .spacing
         .or(first.meta.distilled_steps.and(first.meta.sampling.as_ref().and_then(|s| s.spacing)))
         .unwrap_or(Spacing::Trailing);
+    let consistency = a.method == DistillMethod::Consistency;
     let cfg = DistillConfig {
+        method: a.method,
         from,
         to: a.to,
         spacing,
@@ -190,7 +199,10 @@ pub fn run(a: Args) -> Result<()> {
     let schedule = first.meta.schedule.build()?;
     // every round's grid is checked before the first step
     for &n in &rounds {
-        dmc::train::distill::Grid::new(&schedule, n, spacing)?;
+        match consistency {
+            true => dmc::train::distill::consistency::pairs(&schedule, n, a.to, spacing).map(|_| ())?,
+            false => dmc::train::distill::Grid::new(&schedule, n, spacing).map(|_| ())?,
+        }
     }
     dmc::limits::check_threads(a.threads)?;
     let data = rows(&a, &first)?;
@@ -215,7 +227,18 @@ pub fn run(a: Args) -> Result<()> {
         "coupled"
     };
     let quiet = a.json;
-    if !quiet {
+    if !quiet && consistency {
+        eprintln!(
+            "consistency-distilling {} ({objective}, {}) on its {from}-step DDIM chain ({} spacing) into a student of {} \
+             step(s): one round of {} steps, student {}",
+            a.teacher.display(),
+            first.meta.prediction.name(),
+            dmc::options::eval::flag_name(&spacing),
+            a.to,
+            cfg.steps,
+            cfg.prediction.name()
+        );
+    } else if !quiet {
         eprintln!(
             "distilling {} ({objective}, {}) from {from} to {} DDIM steps ({} spacing): {} round(s) of {} steps, student {}",
             a.teacher.display(),
@@ -233,12 +256,12 @@ pub fn run(a: Args) -> Result<()> {
     let mut written: Vec<serde_json::Value> = Vec::new();
     let t_all = std::time::Instant::now();
     for (ri, &n) in rounds.iter().enumerate() {
-        let m = n / 2;
+        let m = if consistency { a.to } else { n / 2 };
         let (model_path, ckpt_path) = (beside(&a.output, m, "safetensors"), beside(&a.output, m, "ckpt"));
         // what determines this round's student: not --from or --to, so that a run to fewer
-        // steps resumes from a shorter run's rounds
+        // steps resumes from a shorter run's rounds (a consistency student records --to)
         let mut round_cfg = serde_json::to_value(&cfg).map_err(|e| Error::invalid(e.to_string()))?;
-        if let Some(o) = round_cfg.as_object_mut() {
+        if let Some(o) = round_cfg.as_object_mut().filter(|_| !consistency) {
             o.remove("from");
             o.remove("to");
         }
@@ -358,11 +381,12 @@ pub fn run(a: Args) -> Result<()> {
             "rounds": written, "seconds": seconds, "loss_csv": csv_path}));
     } else {
         eprintln!(
-            "distilled {from} -> {} steps in {seconds:.1} s; wrote {} ({hash}) and {}; it records sampler ddim, {} step(s), {} \
+            "distilled {from} -> {} steps in {seconds:.1} s; wrote {} ({hash}) and {}; it records sampler {}, {} step(s), {} \
              (`dmc sample --model {}` takes them)",
             a.to,
             a.output.display(),
             csv_path.display(),
+            if consistency { "consistency" } else { "ddim" },
             a.to,
             dmc::options::eval::flag_name(&spacing),
             a.output.display()

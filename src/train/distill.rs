@@ -10,8 +10,11 @@
 //! `yhat_0` weighted by `max(snr_t, 1)` (truncated SNR), written in the student's prediction
 //! type (`v` or `x0`). The optimiser, EMA, gradient shards and checkpoints are `dmc train`'s,
 //! and every step is a pure function of (seed, round, step, state): the thread count never
-//! changes the weights, and a resumed round ends with the same bits.
+//! changes the weights, and a resumed round ends with the same bits. With
+//! [`DistillMethod::Consistency`] one round trains a consistency student instead
+//! ([`consistency`]).
 
+pub mod consistency;
 mod teacher;
 
 use serde::{Deserialize, Serialize};
@@ -37,9 +40,33 @@ const SHARDS: usize = 8;
 /// Mixed into the seed so distillation draws never coincide with training's.
 const DISTILL_KEY: u64 = 0x6469_7374_696c_6c00;
 
+/// How a student learns from its teacher.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum DistillMethod {
+    /// Progressive distillation: rounds that halve the steps, each student taking two of its
+    /// teacher's DDIM moves in one (Salimans & Ho 2022).
+    #[default]
+    Progressive,
+    /// Consistency distillation: one round on the teacher's `from`-step grid; the student maps
+    /// any point of a teacher trajectory to its end and samples in `to` steps with the
+    /// consistency sampler (Song et al. 2023).
+    Consistency,
+}
+
+impl DistillMethod {
+    fn is_progressive(&self) -> bool {
+        *self == DistillMethod::Progressive
+    }
+}
+
 /// Everything that determines a distillation run besides the teacher and the data.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct DistillConfig {
+    /// Progressive or consistency distillation (absent from a progressive run's JSON, which
+    /// reads as before).
+    #[serde(default, skip_serializing_if = "DistillMethod::is_progressive")]
+    pub method: DistillMethod,
     /// The teacher's step count at the first round.
     pub from: usize,
     /// The student's step count after the last round.
@@ -71,13 +98,22 @@ fn hint(from: usize, to: usize) -> usize {
 
 impl DistillConfig {
     /// The rounds' teacher step counts: `from, from / 2, ..., 2 to`; an error unless `from` is
-    /// `to` times a power of two, `from > to >= 1`.
+    /// `to` times a power of two, `from > to >= 1`. Consistency distillation has one round, on
+    /// the `from`-step grid, and needs `to` to divide `from`.
     pub fn rounds(&self) -> Result<Vec<usize>> {
         let (from, to) = (self.from, self.to);
         if to == 0 || from <= to {
             return Err(Error::invalid(format!(
                 "--to {to} must be at least 1 and below the teacher's {from} steps (--from)"
             )));
+        }
+        if self.method == DistillMethod::Consistency {
+            if from % to != 0 {
+                return Err(Error::invalid(format!(
+                    "--from {from} is not a multiple of --to {to}: the student samples on the teacher's grid"
+                )));
+            }
+            return Ok(vec![from]);
         }
         let mut n = from;
         let mut rounds = Vec::new();
@@ -316,8 +352,14 @@ pub fn distill_round(
 ) -> Result<TrainOutcome> {
     cfg.check()?;
     let sched = teacher.schedule;
-    let grid = Grid::new(sched, n, cfg.spacing)?;
-    let moves = grid.moves();
+    let consistent = cfg.method == DistillMethod::Consistency;
+    // (t, t', t''): the student's move and the teacher's point between; a consistency round's
+    // teacher moves once, t -> t' = t''
+    let moves: Vec<(usize, usize, usize)> = if consistent {
+        consistency::pairs(sched, n, cfg.to, cfg.spacing)?.into_iter().map(|(t, s)| (t, s, s)).collect()
+    } else {
+        Grid::new(sched, n, cfg.spacing)?.moves()
+    };
     let d = teacher.net.dim();
     let k = teacher.means.len();
     let conditional = teacher.net.arch().labels().is_some();
@@ -428,8 +470,29 @@ pub fn distill_round(
             }
         }
         // the network sees the f32 state, as a sampler's chain would hold it
-        teacher.x0(&x1, &t1s, &modes, &rows, &mut hat)?;
-        for r in 0..b {
+        if consistent {
+            // the target: the student's clean prediction at t' (its weights held), or at t' = 0
+            // the teacher's move itself
+            let held = Teacher { net: student.clone(), prediction: cfg.prediction, ..teacher.clone() };
+            let at: Vec<usize> = t1s.iter().map(|&t1| t1.max(1)).collect();
+            held.x0(&x1, &at, &modes, &rows, &mut hat)?;
+            for r in 0..b {
+                let o = r * d..(r + 1) * d;
+                let (t, l) = (ts[r], modes[r]);
+                let (mu, sigma) = (&teacher.means[l], teacher.sigmas[l]);
+                let f_t = sched.shift_fraction(t);
+                for j in 0..d {
+                    let clean = if t1s[r] == 0 { x1_64[r * d + j] } else { hat[r * d + j] };
+                    y[j] = (xt64[r * d + j] - f_t * mu[j]) / sigma;
+                    yt[j] = clean / sigma;
+                }
+                student_target(cfg.prediction, sched, t, sigma, &y, &yt, &mut target[o]);
+                weights[r] = consistency::weight(cfg.prediction, sched, t, sigma);
+            }
+        } else {
+            teacher.x0(&x1, &t1s, &modes, &rows, &mut hat)?;
+        }
+        for r in (0..b).filter(|_| !consistent) {
             let o = r * d..(r + 1) * d;
             let (t, t1, t2, l) = (ts[r], t1s[r], t2s[r], modes[r]);
             let (mu, sigma) = (&teacher.means[l], teacher.sigmas[l]);
@@ -473,7 +536,8 @@ pub fn distill_round(
 }
 
 /// The student model of a round: the teacher's file with the student's weights, prediction
-/// type, `distilled_steps` and recorded sampler (ddim, eta 0, on the grid it was trained on).
+/// type, `distilled_steps` and recorded sampler (ddim, eta 0, on the grid it was trained on; a
+/// consistency student: the consistency sampler).
 pub fn student_model(
     teacher: &ModelFile,
     weights: crate::tensor::Weights,
@@ -486,11 +550,19 @@ pub fn student_model(
     m.meta.prediction = cfg.prediction;
     m.meta.sigma_data = None;
     m.meta.distilled_steps = Some(steps);
-    m.meta.sampling = Some(SamplingMeta {
-        sampler: Some(SamplerKind::Ddim),
-        steps: Some(steps),
-        spacing: Some(cfg.spacing),
-        eta_ddim: Some(0.0),
+    m.meta.sampling = Some(match cfg.method {
+        DistillMethod::Progressive => SamplingMeta {
+            sampler: Some(SamplerKind::Ddim),
+            steps: Some(steps),
+            spacing: Some(cfg.spacing),
+            eta_ddim: Some(0.0),
+        },
+        DistillMethod::Consistency => SamplingMeta {
+            sampler: Some(SamplerKind::Consistency),
+            steps: Some(steps),
+            spacing: Some(cfg.spacing),
+            eta_ddim: None,
+        },
     });
     m.meta.training = Some(training);
     m

@@ -519,9 +519,10 @@ fn tiles_are_tuned_cached_printed_and_never_change_results() {
     assert!(err.contains("warning: the GPU tile cache"), "{err}");
 }
 
-/// A distilled student (`dmc distill`, 8 -> 2 DDIM steps) is an ordinary model: with no sampler
-/// flags it samples its recorded chain alike on both engines, and classifier guidance at its two
-/// steps (the clean-prediction correction DDIM takes) runs on both engines and agrees.
+/// A distilled student (`dmc distill`, 8 -> 2 DDIM steps, or a consistency student of 2 steps)
+/// is an ordinary model: with no sampler flags it samples its recorded chain alike on both
+/// engines, and classifier guidance at its two steps (the clean-prediction correction the
+/// samplers other than DDPM take) runs on both engines and agrees.
 #[test]
 fn a_distilled_student_samples_and_takes_guidance_alike_on_gpu_and_cpu() {
     if gpu::gpu_or_skip().is_none() {
@@ -555,43 +556,50 @@ fn a_distilled_student_samples_and_takes_guidance_alike_on_gpu_and_cpu() {
         "-o",
         "t.safetensors",
     ]);
-    ok(&[
-        "distill",
-        "--teacher",
-        "t.safetensors",
-        "--task",
-        "toy2d",
-        "-n",
-        "200",
-        "--from",
-        "8",
-        "--to",
-        "2",
-        "--steps",
-        "4",
-        "--batch-size",
-        "16",
-        "-o",
-        "s.safetensors",
-    ]);
-    for method in [
-        &["--method", "coupled"][..],
-        &["--method", "cg", "--guidance-scale", "0.5", "--classifier", "toy2d"],
-    ] {
-        let run = |backend: &str| {
-            let out = format!("{backend}.safetensors");
-            let mut a = vec!["sample", "--model", "s.safetensors", "--mode", "all", "-n", "7", "--seed", "9"];
-            a.extend_from_slice(method);
-            a.extend(["--backend", backend, "--json", "-o", &out]);
-            let (code, json, err) = dmc(&a, p, &[]);
-            assert_eq!(code, 0, "{method:?} {backend}: {err}");
-            assert!(err.contains("sampler: ddim, 2 steps"), "the recorded chain, said on stderr: {err}");
-            let v: serde_json::Value = serde_json::from_str(json.trim()).unwrap();
-            (samples(&p.join(&out)), v["network_evaluations"]["backward_rows"].as_u64().unwrap())
-        };
-        let ((g, gb), (c, cb)) = (run("gpu"), run("cpu"));
-        assert_eq!(gb, cb, "{method:?}: the same backward rows on both engines");
-        assert_eq!(cb > 0, method[1] == "cg", "{method:?}: guidance takes backward rows, coupling none");
-        assert_close(&g, &c, tol::GPU_F32, &format!("student {method:?}: gpu vs cpu"));
+    // a progressive student (DDIM) and a consistency one (the consistency sampler's re-noising)
+    for (student, how, sampler) in [("s", "progressive", "ddim"), ("c", "consistency", "consistency")] {
+        let model = format!("{student}.safetensors");
+        ok(&[
+            "distill",
+            "--teacher",
+            "t.safetensors",
+            "--method",
+            how,
+            "--task",
+            "toy2d",
+            "-n",
+            "200",
+            "--from",
+            "8",
+            "--to",
+            "2",
+            "--steps",
+            "4",
+            "--batch-size",
+            "16",
+            "-o",
+            &model,
+        ]);
+        for method in [
+            &["--method", "coupled"][..],
+            &["--method", "cg", "--guidance-scale", "0.5", "--classifier", "toy2d"],
+        ] {
+            let run = |backend: &str| {
+                let out = format!("{backend}.safetensors");
+                let mut a = vec!["sample", "--model", &model, "--mode", "all", "-n", "7", "--seed", "9"];
+                a.extend_from_slice(method);
+                a.extend(["--backend", backend, "--json", "-o", &out]);
+                let (code, json, err) = dmc(&a, p, &[]);
+                assert_eq!(code, 0, "{method:?} {backend}: {err}");
+                let line = format!("sampler: {sampler}, 2 steps");
+                assert!(err.contains(&line), "the recorded chain, said on stderr: {err}");
+                let v: serde_json::Value = serde_json::from_str(json.trim()).unwrap();
+                (samples(&p.join(&out)), v["network_evaluations"]["backward_rows"].as_u64().unwrap())
+            };
+            let ((g, gb), (c, cb)) = (run("gpu"), run("cpu"));
+            assert_eq!(gb, cb, "{method:?}: the same backward rows on both engines");
+            assert_eq!(cb > 0, method[1] == "cg", "{method:?}: guidance takes backward rows, coupling none");
+            assert_close(&g, &c, tol::GPU_F32, &format!("{how} student {method:?}: gpu vs cpu"));
+        }
     }
 }

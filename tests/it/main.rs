@@ -19,6 +19,7 @@ mod cli_sample;
 mod data;
 mod device_check;
 mod distill;
+mod distill_consistency;
 mod dpm_solver;
 mod golden;
 mod gpu_cli;

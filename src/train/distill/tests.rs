@@ -5,6 +5,7 @@ use crate::schedule::{ScheduleKind, ShiftKind};
 
 fn cfg(from: usize, to: usize) -> DistillConfig {
     DistillConfig {
+        method: DistillMethod::Progressive,
         from,
         to,
         spacing: Spacing::Trailing,
@@ -158,5 +159,57 @@ fn the_weight_is_truncated_snr_on_the_clean_error() {
         assert!(
             (distill_weight(Prediction::V, &sched, t, sigma) * v_err - want).abs() < 1e-9 * want.max(1.0)
         );
+    }
+}
+
+/// A consistency move re-noises the clean prediction by the forward process itself: from any
+/// state at t, `x_s` is `noise_to(s, xhat_0, eps)` for the move's noise, and the move to 0 is
+/// `xhat_0`.
+#[test]
+fn a_consistency_move_is_the_forward_process_from_the_clean_prediction() {
+    for shift in [ShiftKind::Eta, ShiftKind::Revert] {
+        let sched = Schedule::new(ScheduleKind::Linear, 1000).unwrap().with_shift(shift);
+        let (mu, sigma, x0, z) = ([2.0, -1.0], 0.6, [0.3, 1.2], [0.7, -0.4]);
+        for (t, s) in [(1000, 500), (500, 1), (64, 63), (250, 0)] {
+            let c = StepCoeffs::consistency(&sched, t, s);
+            let mut want = [0.0; 2];
+            noise_to(&sched, s, &x0, &mu, sigma, &z, &mut want);
+            if s == 0 {
+                assert_eq!(want, x0);
+            }
+            for j in 0..2 {
+                // the state at t is not kept, whatever it is
+                let got = c.a_x0 * x0[j] + c.a_xt * 123.0 + c.a_mu * mu[j] + c.noise * sigma * z[j];
+                assert!((got - want[j]).abs() < 1e-12, "{shift:?} {t}->{s} [{j}]: {got} vs {}", want[j]);
+            }
+        }
+    }
+}
+
+/// A consistency round trains on every adjacent pair of the teacher's grid, and refuses a
+/// student grid that is not on it.
+#[test]
+fn consistency_pairs_cover_the_teachers_grid_and_hold_the_students() {
+    let sched = Schedule::new(ScheduleKind::Linear, 1000).unwrap();
+    let p = consistency::pairs(&sched, 8, 2, Spacing::Trailing).unwrap();
+    assert_eq!(
+        p,
+        [(1000, 875), (875, 750), (750, 625), (625, 500), (500, 375), (375, 250), (250, 125), (125, 0)]
+    );
+    assert_eq!(consistency::pairs(&sched, 8, 1, Spacing::Trailing).unwrap(), p);
+    let e = consistency::pairs(&sched, 8, 3, Spacing::Trailing).unwrap_err().to_string();
+    assert!(e.contains("--to 3") && e.contains("not on the teacher's 8-step grid"), "{e}");
+    let mut c = cfg(8, 3);
+    c.method = DistillMethod::Consistency;
+    assert!(c.rounds().unwrap_err().to_string().contains("not a multiple of --to 3"));
+    c.to = 2;
+    assert_eq!(c.rounds().unwrap(), [8]);
+    // the weight makes every step's loss the squared error of yhat_0
+    for t in [1, 400, 1000] {
+        let (abar, sigma, dy) = (sched.abar(t), 0.5, 0.3);
+        let v_err = (dy / (1.0 - abar).sqrt()).powi(2);
+        assert!((consistency::weight(Prediction::V, &sched, t, sigma) * v_err - dy * dy).abs() < 1e-12);
+        let x0_err = (sigma * dy) * (sigma * dy);
+        assert!((consistency::weight(Prediction::X0, &sched, t, sigma) * x0_err - dy * dy).abs() < 1e-12);
     }
 }
