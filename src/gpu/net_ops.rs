@@ -6,7 +6,9 @@
 //! ([`NoGrads`]) and no per-row steps ([`Never`]).
 
 use crate::error::Result;
-use crate::nn::ops::{self, Bias, Never, NoGrads, Ops, Resid, Shift, Slot, StepVec, Tensor};
+use crate::nn::ops::{
+    self, Attend, Bias, EmbRows, Never, NoGrads, Ops, Resid, RowMap, Shift, Slot, StepVec, Tensor,
+};
 
 use super::buffer::GBuf;
 use super::engine::Workspace;
@@ -64,6 +66,7 @@ impl GpuOps<'_> {
         let off = match v {
             StepVec::Input => s.t0,
             StepVec::Shift(i) => s.t0 + (1 + i) * s.width,
+            StepVec::Temb => s.t0,
         };
         (s.tables.clone(), off as u32)
     }
@@ -162,7 +165,8 @@ impl Ops for GpuOps<'_> {
         self.rec.add_scaled(f32_of(b), b.off, &out.buf, out.off, b.len(), 1.0);
     }
 
-    fn label_rows(&mut self, emb: &u32, out: &Tensor<GBuf>, accumulate: bool) {
+    fn emb_rows(&mut self, emb: &u32, rows: EmbRows, out: &Tensor<GBuf>, accumulate: bool) {
+        assert_eq!(rows, EmbRows::Labels, "the GPU's walks take label rows only");
         let labels = self.labels.clone().expect("a model with labels has the chunk's labels uploaded");
         let p = RowsParams {
             rows: out.rows as u32,
@@ -176,6 +180,33 @@ impl Ops for GpuOps<'_> {
         };
         assert_eq!(out.off, 0, "label rows start a buffer");
         self.rec.rows(&self.wb, &self.wb, &labels, f32_of(out), p);
+    }
+
+    fn step_rows(&mut self, _v: StepVec, _out: &Tensor<GBuf>) {
+        unimplemented!("the GPU's transformer does not walk the op interface yet")
+    }
+
+    fn scatter_rows(&mut self, _src: &Tensor<GBuf>, _map: RowMap, _dst: &Tensor<GBuf>) {
+        unimplemented!("the GPU's transformer does not walk the op interface yet")
+    }
+
+    fn gather_rows(&mut self, _src: &Tensor<GBuf>, _map: RowMap, _dst: &Tensor<GBuf>) {
+        unimplemented!("the GPU's transformer does not walk the op interface yet")
+    }
+
+    fn attention(&mut self, _a: &Attend<GBuf>, _out: &Tensor<GBuf>, _record: Option<usize>) {
+        unimplemented!("the GPU's transformer does not walk the op interface yet")
+    }
+
+    fn attention_dx(
+        &mut self,
+        _a: &Attend<GBuf>,
+        _d_out: &Tensor<GBuf>,
+        _dq: &Tensor<GBuf>,
+        _dkv: Option<(&Tensor<GBuf>, &Tensor<GBuf>)>,
+        _record: usize,
+    ) {
+        unimplemented!("the GPU's transformer does not walk the op interface yet")
     }
 
     fn sinusoid(&mut self, steps: &Never, _out: &Tensor<GBuf>) {
@@ -233,7 +264,7 @@ impl Ops for GpuOps<'_> {
         self.rec.layer_norm_bwd(f32_of(x), &self.wb, f32_of(dy), f32_of(dx), p);
     }
 
-    fn label_rows_dw(&mut self, g: &mut Never, _dy: &Tensor<GBuf>) {
+    fn emb_rows_dw(&mut self, g: &mut Never, _rows: EmbRows, _dy: &Tensor<GBuf>) {
         match *g {}
     }
 

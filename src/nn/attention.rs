@@ -1,49 +1,20 @@
-//! Multi-head attention for short sequences (docs/formats.md, "Model files"): self-attention of a token
-//! sequence, the masked self-attention of the context encoder, and cross-attention to a scene's cached keys.
-
-use crate::error::Result;
-use crate::tensor::Weights;
+//! Multi-head attention's CPU kernels (docs/formats.md, "Model files"): the self-attention of
+//! token sequences (the context encoder's with a key padding mask), the cross-attention to a
+//! scene's cached keys, and their backward. The CPU engine's [`super::cpu_ops::CpuOps`] runs
+//! them as the op interface's `attention` and `attention_dx`; the projections `q, k, v, o` around
+//! them are the walk's own Linear layers.
+//!
+//! **Fully masked queries (normative choice):** a query whose keys are all masked (or that has
+//! no keys at all) gets a zero attention result, and the `o` projection is still applied, so the
+//! layer outputs exactly `o.bias` for it. Masked keys are skipped, never multiplied, so their
+//! values, even non-finite ones, cannot reach the output.
+//!
+//! Backward, with `P = softmax(S)`, `S = scale q k^T`: `dP = dA v^T`,
+//! `dS = P (dP - rowsum(P dP))`, `dq = scale dS k`, `dk = scale dS^T q`, `dv = P^T dA`. Masked
+//! keys and fully masked queries have `P = 0`, so no gradient reaches or leaves them.
 
 use super::layers::{dot, scratch, Linear};
 use super::scalar::Scalar;
-
-/// Scratch buffers of [`Attention`], reused across calls.
-#[derive(Clone, Debug, Default)]
-pub struct AttnScratch<F> {
-    /// Query projections of the current call.
-    pub q: Vec<F>,
-    /// Key projections of the current call.
-    pub k: Vec<F>,
-    /// Value projections of the current call.
-    pub v: Vec<F>,
-    /// Attention results, before the output projection.
-    pub att: Vec<F>,
-    /// Scores and softmax weights over the keys (one query's, or a block of queries').
-    pub p: Vec<F>,
-    /// The real keys of the current sequence.
-    pub idx: Vec<usize>,
-}
-
-/// What one attention layer's recorded forward keeps for its backward: its own `q, k, v, att`
-/// (the forward works in them instead of the shared scratch) and the attention weights `probs`
-/// (`[seqs, heads, lq, lk]`, or `[heads, nq, m]` for cached keys; 0 for masked keys and fully
-/// masked queries).
-#[derive(Clone, Debug, Default)]
-pub(crate) struct AttnTape<F> {
-    pub s: AttnScratch<F>,
-    pub probs: Vec<F>,
-}
-
-/// Where a forward works: in its record `tape` (kept for the backward), or in the shared `ws`.
-fn site<'a, F>(
-    tape: Option<&'a mut AttnTape<F>>,
-    ws: &'a mut AttnScratch<F>,
-) -> (&'a mut AttnScratch<F>, Option<&'a mut Vec<F>>) {
-    match tape {
-        Some(t) => (&mut t.s, Some(&mut t.probs)),
-        None => (ws, None),
-    }
-}
 
 /// Keys and values of a fixed key sequence, projected once (cross-attention to a scene).
 #[derive(Clone, Debug)]
@@ -56,116 +27,69 @@ pub struct CachedKv<F> {
     pub v: Vec<F>,
 }
 
-/// Multi-head attention, `q, k, v, o` Linear layers with bias, heads split evenly (docs/formats.md, "Model
-/// files"): `o(softmax(q k^T / sqrt(W/h) + mask) v)` per head, concatenated over heads before `o`.
-///
-/// **Fully masked queries (normative choice):** a query whose keys are all masked (or that has
-/// no keys at all) gets a zero attention result, and the `o` projection is still applied, so the
-/// layer outputs exactly `o.bias` for it. Masked keys are skipped, never multiplied, so their
-/// values, even non-finite ones, cannot reach the output.
-#[derive(Clone, Debug)]
-pub struct Attention<F> {
-    /// Query projection `q`.
-    pub q: Linear<F>,
-    /// Key projection `k`.
-    pub k: Linear<F>,
-    /// Value projection `v`.
-    pub v: Linear<F>,
-    /// Output projection `o`.
-    pub o: Linear<F>,
-    /// Number of heads (the width splits evenly among them).
-    pub heads: usize,
+/// Project a key sequence `x [n, W]` once with `k` and `v`, keeping only the keys with `mask`
+/// true.
+pub(crate) fn cache_kv<F: Scalar>(
+    k: &Linear<F>,
+    v: &Linear<F>,
+    x: &[F],
+    n: usize,
+    mask: &[bool],
+) -> CachedKv<F> {
+    let w = k.inp;
+    assert_eq!(mask.len(), n, "attention mask length");
+    let real: Vec<F> =
+        (0..n).filter(|&i| mask[i]).flat_map(|i| x[i * w..(i + 1) * w].iter().copied()).collect();
+    let len = real.len() / w;
+    let mut kk = vec![F::zero(); len * k.out];
+    let mut vv = vec![F::zero(); len * v.out];
+    k.forward(&real, len, &mut kk);
+    v.forward(&real, len, &mut vv);
+    CachedKv { len, k: kk, v: vv }
 }
 
-impl<F: Scalar> Attention<F> {
-    /// The four projections, `q, k, v, o`.
-    pub(crate) fn gemm_layers_mut(&mut self, f: &mut dyn FnMut(&mut Linear<F>)) {
-        for l in [&mut self.q, &mut self.k, &mut self.v, &mut self.o] {
-            f(l);
-        }
-    }
+/// `1 / sqrt(W / heads)`.
+pub(crate) fn scale<F: Scalar>(w: usize, heads: usize) -> F {
+    F::one() / F::from_f64((w / heads) as f64).sqrt()
+}
 
-    /// `prefix.{q,k,v,o}` from `w`, each `[width, width]`.
-    pub fn load(w: &Weights, prefix: &str, width: usize, heads: usize) -> Result<Self> {
-        let lin = |n: &str| Linear::load(w, &format!("{prefix}.{n}"), width, width);
-        Ok(Self { q: lin("q")?, k: lin("k")?, v: lin("v")?, o: lin("o")?, heads })
-    }
+/// The kernels' scratch (scores and their gradient, the real keys of a sequence), reused.
+#[derive(Clone, Debug)]
+pub(crate) struct AttnScratch<F> {
+    p: Vec<F>,
+    idx: Vec<usize>,
+}
 
-    /// The model width W.
-    pub fn width(&self) -> usize {
-        self.o.out
+impl<F> Default for AttnScratch<F> {
+    fn default() -> Self {
+        Self { p: Vec::new(), idx: Vec::new() }
     }
+}
 
-    /// `1 / sqrt(W / h)`.
-    pub fn scale(&self) -> F {
-        F::one() / F::from_f64((self.width() / self.heads) as f64).sqrt()
-    }
+/// `seqs` independent sequences: queries `q [seqs*lq, W]`, keys and values `k, v [seqs*lk, W]`,
+/// `mask [seqs*lk]` (true = a real key; `None` = all real).
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Seqs<'a, F> {
+    pub q: &'a [F],
+    pub k: &'a [F],
+    pub v: &'a [F],
+    pub lq: usize,
+    pub lk: usize,
+    pub seqs: usize,
+    pub w: usize,
+    pub heads: usize,
+    pub mask: Option<&'a [bool]>,
+}
 
-    /// `seqs` independent sequences: queries from `xq [seqs*lq, W]`, keys and values from
-    /// `xkv [seqs*lk, W]` (the same slice for self-attention), `mask [seqs*lk]` (true = a real
-    /// key; `None` = all real). Writes `out [seqs*lq, W]`.
-    #[allow(clippy::too_many_arguments)]
-    pub fn forward(
-        &self,
-        xq: &[F],
-        lq: usize,
-        xkv: &[F],
-        lk: usize,
-        seqs: usize,
-        mask: Option<&[bool]>,
-        s: &mut AttnScratch<F>,
-        out: &mut [F],
-    ) {
-        self.run(xq, lq, xkv, lk, seqs, mask, s, None, out, false)
-    }
-
-    /// As [`Attention::forward`], adding the layer output to `out` (a residual connection).
-    #[allow(clippy::too_many_arguments)]
-    pub fn forward_residual(
-        &self,
-        xq: &[F],
-        lq: usize,
-        xkv: &[F],
-        lk: usize,
-        seqs: usize,
-        mask: Option<&[bool]>,
-        s: &mut AttnScratch<F>,
-        out: &mut [F],
-    ) {
-        self.run(xq, lq, xkv, lk, seqs, mask, s, None, out, true)
-    }
-
-    /// The one attention walk, [`Attention::forward`] (or its residual form) working in `ws`, or
-    /// with a tape in the tape, which then holds what the backward reads.
-    #[allow(clippy::too_many_arguments)]
-    pub(crate) fn run(
-        &self,
-        xq: &[F],
-        lq: usize,
-        xkv: &[F],
-        lk: usize,
-        seqs: usize,
-        mask: Option<&[bool]>,
-        ws: &mut AttnScratch<F>,
-        tape: Option<&mut AttnTape<F>>,
-        out: &mut [F],
-        residual: bool,
-    ) {
-        let (s, probs) = site(tape, ws);
-        let w = self.width();
-        let (nq, nk) = (seqs * lq, seqs * lk);
+impl<F: Scalar> Seqs<'_, F> {
+    /// `out [seqs*lq, W]`; with `probs`, records the attention weights `[seqs, heads, lq, lk]`
+    /// there (0 for masked keys and fully masked queries).
+    pub(crate) fn forward(&self, s: &mut AttnScratch<F>, out: &mut [F], probs: Option<&mut Vec<F>>) {
+        let Seqs { q, k, v, lq, lk, seqs, w, heads, mask } = *self;
         if let Some(m) = mask {
-            assert_eq!(m.len(), nk, "attention mask length");
+            assert_eq!(m.len(), seqs * lk, "attention mask length");
         }
-        let q = scratch(&mut s.q, nq * w);
-        let k = scratch(&mut s.k, nk * w);
-        let v = scratch(&mut s.v, nk * w);
-        let att = scratch(&mut s.att, nq * w);
         let p = scratch(&mut s.p, lk);
-        self.q.forward(xq, nq, q);
-        self.k.forward(xkv, nk, k);
-        self.v.forward(xkv, nk, v);
-        let heads = self.heads;
         let mut probs = probs.map(|pr| scratch(pr, seqs * heads * lq * lk));
         for b in 0..seqs {
             let real = real_keys(mask.map(|m| &m[b * lk..(b + 1) * lk]), lk, &mut s.idx);
@@ -176,114 +100,134 @@ impl<F: Scalar> Attention<F> {
                 lq,
                 lk,
                 w,
-                self.heads,
-                self.scale(),
+                heads,
+                scale(w, heads),
                 real,
                 p,
-                &mut att[b * lq * w..(b + 1) * lq * w],
+                &mut out[b * lq * w..(b + 1) * lq * w],
                 probs.as_deref_mut().map(|pr| &mut pr[b * heads * lq * lk..(b + 1) * heads * lq * lk]),
             );
         }
-        if residual {
-            self.o.forward_residual(att, nq, out);
-        } else {
-            self.o.forward(att, nq, out);
-        }
     }
 
-    /// Project a key sequence `x [n, W]` once, keeping only the keys with `mask` true.
-    pub fn cache_kv(&self, x: &[F], n: usize, mask: &[bool]) -> CachedKv<F> {
-        let w = self.width();
-        assert_eq!(mask.len(), n, "attention mask length");
-        let real: Vec<F> =
-            (0..n).filter(|&i| mask[i]).flat_map(|i| x[i * w..(i + 1) * w].iter().copied()).collect();
-        let len = real.len() / w;
-        let mut k = vec![F::zero(); len * w];
-        let mut v = vec![F::zero(); len * w];
-        self.k.forward(&real, len, &mut k);
-        self.v.forward(&real, len, &mut v);
-        CachedKv { len, k, v }
-    }
-
-    /// Every query of `xq [nq, W]` attends to the same cached keys and values; per head two GEMMs
-    /// over all queries (scores, then scores times values). Adds the layer output to `out`
-    /// (`out += o(attention)`, a residual connection).
-    pub fn forward_cached_residual(
+    /// The backward for `datt = dL/d(out)` from the recorded weights `probs`: writes `dq`, `dk`
+    /// and `dv`.
+    pub(crate) fn backward(
         &self,
-        xq: &[F],
-        nq: usize,
-        kv: &CachedKv<F>,
+        probs: &[F],
+        datt: &[F],
         s: &mut AttnScratch<F>,
-        out: &mut [F],
+        dq: &mut [F],
+        dk: &mut [F],
+        dv: &mut [F],
     ) {
-        self.run_cached(xq, nq, kv, s, None, out)
-    }
-
-    /// The one cached-keys walk, [`Attention::forward_cached_residual`] working in `ws`, or with a
-    /// tape in the tape (the backward reads `q`, `att` and the weights).
-    pub(crate) fn run_cached(
-        &self,
-        xq: &[F],
-        nq: usize,
-        kv: &CachedKv<F>,
-        ws: &mut AttnScratch<F>,
-        tape: Option<&mut AttnTape<F>>,
-        out: &mut [F],
-    ) {
-        let (s, probs) = site(tape, ws);
-        let w = self.width();
-        let (heads, dh, m) = (self.heads, w / self.heads, kv.len);
-        let q = scratch(&mut s.q, nq * w);
-        let att = scratch(&mut s.att, nq * w);
-        if m == 0 {
-            att.fill(F::zero());
-        } else {
-            let scores = scratch(&mut s.p, nq * m);
-            let mut probs = probs.map(|pr| scratch(pr, heads * nq * m));
-            self.q.forward(xq, nq, q);
+        let Seqs { q, k, v, lq, lk, seqs, w, heads, mask } = *self;
+        let (dh, scale) = (w / heads, scale::<F>(w, heads));
+        dq.fill(F::zero());
+        dk.fill(F::zero());
+        dv.fill(F::zero());
+        let AttnScratch { p: dp, idx } = s;
+        let dp = scratch(dp, lk);
+        for b in 0..seqs {
+            let real = real_keys(mask.map(|m| &m[b * lk..(b + 1) * lk]), lk, idx);
+            if real.is_empty() {
+                continue; // every query of this sequence output zeros before `o`
+            }
             for h in 0..heads {
                 let off = h * dh;
-                F::gemm(
-                    nq,
-                    dh,
-                    m,
-                    self.scale(),
-                    &q[off..],
-                    w,
-                    1,
-                    &kv.k[off..],
-                    1,
-                    w,
-                    F::zero(),
-                    scores,
-                    m,
-                    1,
-                );
-                for row in scores.chunks_exact_mut(m) {
-                    softmax_inplace(row);
+                for i in 0..lq {
+                    let pr = &probs[((b * heads + h) * lq + i) * lk..][..lk];
+                    let qi = (b * lq + i) * w + off;
+                    let dai = &datt[qi..qi + dh];
+                    let mut c = F::zero();
+                    for &j in real {
+                        let kj = (b * lk + j) * w + off;
+                        dp[j] = dot(dai, &v[kj..kj + dh]);
+                        c = c + pr[j] * dp[j];
+                    }
+                    for &j in real {
+                        let kj = (b * lk + j) * w + off;
+                        let ds = pr[j] * (dp[j] - c) * scale;
+                        axpy(ds, &k[kj..kj + dh], &mut dq[qi..qi + dh]);
+                        axpy(ds, &q[qi..qi + dh], &mut dk[kj..kj + dh]);
+                        axpy(pr[j], dai, &mut dv[kj..kj + dh]);
+                    }
                 }
-                if let Some(pr) = probs.as_deref_mut() {
-                    pr[h * nq * m..(h + 1) * nq * m].copy_from_slice(scores);
-                }
-                F::gemm(
-                    nq,
-                    m,
-                    dh,
-                    F::one(),
-                    scores,
-                    m,
-                    1,
-                    &kv.v[off..],
-                    w,
-                    1,
-                    F::zero(),
-                    &mut att[off..],
-                    w,
-                    1,
-                );
             }
         }
-        self.o.forward_residual(att, nq, out);
+    }
+}
+
+#[inline]
+fn axpy<F: Scalar>(a: F, x: &[F], y: &mut [F]) {
+    for (yv, &xv) in y.iter_mut().zip(x) {
+        *yv = *yv + a * xv;
+    }
+}
+
+/// Every query of `q [nq, W]` attends to the same cached keys and values; per head two GEMMs
+/// over all queries (scores, then scores times values) into `att [nq, W]`; with `probs`, records
+/// the weights `[heads, nq, len]`.
+pub(crate) fn attend_cached<F: Scalar>(
+    q: &[F],
+    nq: usize,
+    kv: &CachedKv<F>,
+    heads: usize,
+    s: &mut AttnScratch<F>,
+    att: &mut [F],
+    probs: Option<&mut Vec<F>>,
+) {
+    let (m, w) = (kv.len, att.len() / nq.max(1));
+    if m == 0 {
+        return att.fill(F::zero());
+    }
+    let (dh, scale) = (w / heads, scale::<F>(w, heads));
+    let scores = scratch(&mut s.p, nq * m);
+    let mut probs = probs.map(|pr| scratch(pr, heads * nq * m));
+    for h in 0..heads {
+        let off = h * dh;
+        F::gemm(nq, dh, m, scale, &q[off..], w, 1, &kv.k[off..], 1, w, F::zero(), scores, m, 1);
+        for row in scores.chunks_exact_mut(m) {
+            softmax_inplace(row);
+        }
+        if let Some(pr) = probs.as_deref_mut() {
+            pr[h * nq * m..(h + 1) * nq * m].copy_from_slice(scores);
+        }
+        F::gemm(nq, m, dh, F::one(), scores, m, 1, &kv.v[off..], w, 1, F::zero(), &mut att[off..], w, 1);
+    }
+}
+
+/// The backward of [`attend_cached`] with the keys and values frozen: writes `dq [nq, W]` for
+/// `datt`, from the recorded weights `probs`.
+pub(crate) fn attend_cached_backward<F: Scalar>(
+    kv: &CachedKv<F>,
+    heads: usize,
+    probs: &[F],
+    datt: &[F],
+    s: &mut AttnScratch<F>,
+    dq: &mut [F],
+) {
+    let m = kv.len;
+    if m == 0 {
+        return dq.fill(F::zero()); // the layer outputs o.bias: constant in the queries
+    }
+    let w = kv.k.len() / m;
+    let nq = dq.len() / w;
+    let (dh, scale) = (w / heads, scale::<F>(w, heads));
+    let dp = scratch(&mut s.p, nq * m);
+    for h in 0..heads {
+        let off = h * dh;
+        let p = &probs[h * nq * m..(h + 1) * nq * m];
+        // dP = dA_h V_h^T
+        F::gemm(nq, dh, m, F::one(), &datt[off..], w, 1, &kv.v[off..], 1, w, F::zero(), dp, m, 1);
+        for (pr, dr) in p.chunks_exact(m).zip(dp.chunks_exact_mut(m)) {
+            let c = dot(pr, dr);
+            for (d, &pv) in dr.iter_mut().zip(pr) {
+                *d = pv * (*d - c);
+            }
+        }
+        // dq_h = scale dS K_h
+        F::gemm(nq, m, dh, scale, dp, m, 1, &kv.k[off..], w, 1, F::zero(), &mut dq[off..], w, 1);
     }
 }
 
@@ -372,82 +316,6 @@ fn attend<F: Scalar>(
                     *o = *o + a * vv;
                 }
             }
-        }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::rng::PhiloxStream;
-    use crate::tensor::Tensor;
-
-    fn randn(r: &mut PhiloxStream, n: usize) -> Vec<f64> {
-        (0..n).map(|_| r.normal()).collect()
-    }
-
-    fn attn_weights(w: usize, seed: u64) -> Weights {
-        let mut r = PhiloxStream::new(seed, 7);
-        let mut ws = Weights::new();
-        for n in ["q", "k", "v", "o"] {
-            let wt: Vec<f32> = (0..w * w).map(|_| (r.normal() * 0.3) as f32).collect();
-            let b: Vec<f32> = (0..w).map(|_| r.normal() as f32).collect();
-            ws.insert(format!("a.{n}.weight"), Tensor::new(vec![w, w], wt));
-            ws.insert(format!("a.{n}.bias"), Tensor::new(vec![w], b));
-        }
-        ws
-    }
-
-    #[test]
-    fn fully_masked_queries_output_o_bias_exactly() {
-        let (w, heads, lq, lk) = (6, 2, 3, 4);
-        let a = Attention::<f32>::load(&attn_weights(w, 1), "a", w, heads).unwrap();
-        let mut r = PhiloxStream::new(9, 2);
-        let xq: Vec<f32> = randn(&mut r, lq * w).iter().map(|&v| v as f32).collect();
-        let xkv: Vec<f32> = randn(&mut r, lk * w).iter().map(|&v| v as f32).collect();
-        let mut s = AttnScratch::default();
-        let mut out = vec![f32::NAN; lq * w];
-        a.forward(&xq, lq, &xkv, lk, 1, Some(&[false; 4]), &mut s, &mut out);
-        for row in out.chunks_exact(w) {
-            assert_eq!(row, &a.o.bias[..]);
-        }
-        // the cached path with no real key: residual adds exactly o.bias
-        let kv = a.cache_kv(&xkv, lk, &[false; 4]);
-        assert_eq!(kv.len, 0);
-        let mut acc = vec![0.0f32; lq * w];
-        a.forward_cached_residual(&xq, lq, &kv, &mut s, &mut acc);
-        for row in acc.chunks_exact(w) {
-            assert_eq!(row, &a.o.bias[..]);
-        }
-    }
-
-    #[test]
-    fn masked_keys_have_no_influence_and_cached_path_agrees() {
-        let (w, heads, lq, lk) = (8, 2, 3, 5);
-        let a = Attention::<f64>::load(&attn_weights(w, 2), "a", w, heads).unwrap();
-        let mut r = PhiloxStream::new(4, 2);
-        let xq = randn(&mut r, lq * w);
-        let mut xkv = randn(&mut r, lk * w);
-        let mask = [true, false, true, true, false];
-        let mut s = AttnScratch::default();
-        let mut o1 = vec![0.0; lq * w];
-        a.forward(&xq, lq, &xkv, lk, 1, Some(&mask), &mut s, &mut o1);
-        for (j, &m) in mask.iter().enumerate() {
-            if !m {
-                for v in &mut xkv[j * w..(j + 1) * w] {
-                    *v = f64::NAN;
-                }
-            }
-        }
-        let mut o2 = vec![0.0; lq * w];
-        a.forward(&xq, lq, &xkv, lk, 1, Some(&mask), &mut s, &mut o2);
-        assert_eq!(o1, o2);
-        let kv = a.cache_kv(&xkv, lk, &mask);
-        assert_eq!(kv.len, 3);
-        let mut o3 = vec![0.0; lq * w];
-        a.forward_cached_residual(&xq, lq, &kv, &mut s, &mut o3);
-        for (x, y) in o1.iter().zip(&o3) {
-            assert!((x - y).abs() < 1e-13, "{x} vs {y}");
         }
     }
 }

@@ -1,9 +1,9 @@
 //! Vector-Jacobian products of the layers (docs/formats.md, "Model files") for the CPU reference engine
-//! (docs/architecture.md, "Engines"): Linear, LayerNorm, silu, gelu and the per-row time path. Input
+//! (docs/architecture.md, "Engines"): Linear, LayerNorm, silu and gelu (the per-row time path is `layers::Time::rows`). Input
 //! gradients are written or added (`accumulate`), weight gradients are always added into a same-shaped layer
 //! (`Grads` mirror). `dW = dY^T X` and `dX = dY W` are single strided GEMMs.
 
-use super::layers::{scratch, silu_inplace, time_embedding, LayerNorm, Linear, TimeEmbed};
+use super::layers::{LayerNorm, Linear};
 use super::scalar::Scalar;
 
 impl<F: Scalar> Linear<F> {
@@ -154,50 +154,6 @@ pub fn gelu_backward<F: Scalar>(z: &[F], d: &mut [F]) {
     }
 }
 
-/// The time path of a batch with one step per row (training), recorded for its backward:
-/// `emb [n, E]`, `z1 = time.l1(emb) [n, H]`, `temb = time.l2(silu(z1)) [n, H]`.
-#[derive(Clone, Debug, Default)]
-pub(crate) struct TimeTape<F> {
-    pub n: usize,
-    pub emb: Vec<F>,
-    pub z1: Vec<F>,
-    pub temb: Vec<F>,
-    /// Backward scratch: `silu(z1)` and its gradient.
-    s1: Vec<F>,
-    ds1: Vec<F>,
-}
-
-impl<F: Scalar> TimeEmbed<F> {
-    /// `temb` of every row's own step `ts[r]`, recorded into `tape` (`tape.temb [n, H]`).
-    pub(crate) fn forward_rows(&self, ts: &[usize], tape: &mut TimeTape<F>) {
-        let (n, e, h) = (ts.len(), self.l1.inp, self.l1.out);
-        tape.n = n;
-        let emb = scratch(&mut tape.emb, n * e);
-        for (row, &t) in emb.chunks_exact_mut(e).zip(ts) {
-            time_embedding(t, row);
-        }
-        let z1 = scratch(&mut tape.z1, n * h);
-        self.l1.forward(emb, n, z1);
-        let s1 = scratch(&mut tape.s1, n * h);
-        s1.copy_from_slice(z1);
-        silu_inplace(s1);
-        self.l2.forward(s1, n, scratch(&mut tape.temb, n * self.l2.out));
-    }
-
-    /// Add the weight gradients of `time.l1`, `time.l2` for `dtemb [n, H]` into `grad`.
-    pub(crate) fn backward_rows(&self, tape: &mut TimeTape<F>, dtemb: &[F], grad: &mut TimeEmbed<F>) {
-        let (n, h) = (tape.n, self.l1.out);
-        let s1 = scratch(&mut tape.s1, n * h);
-        s1.copy_from_slice(&tape.z1[..n * h]);
-        silu_inplace(s1);
-        grad.l2.accumulate_grad(s1, dtemb, n);
-        let ds1 = scratch(&mut tape.ds1, n * h);
-        self.l2.backward_input(dtemb, n, ds1, false);
-        silu_backward(&tape.z1[..n * h], ds1);
-        grad.l1.accumulate_grad(&tape.emb, ds1, n);
-    }
-}
-
 #[cfg(test)]
 pub(crate) mod fd {
     //! Central finite differences in f64 for the gradient checks.
@@ -261,7 +217,10 @@ pub(crate) mod fd {
 mod tests {
     use super::fd::*;
     use super::*;
-    use crate::nn::layers::{gelu, silu};
+    use crate::nn::call::Slots;
+    use crate::nn::cpu_ops::{CpuBuf, CpuIo, CpuOps};
+    use crate::nn::layers::{gelu, silu, TimeEmbed};
+    use crate::nn::ops::{Slot, Tensor};
     use crate::nn::reference::randn;
 
     fn lin(inp: usize, out: usize, seed: u64) -> Linear<f64> {
@@ -374,22 +333,27 @@ mod tests {
         let te = TimeEmbed { l1: lin(e, h, 4), l2: lin(h, h, 5) };
         let ts = [1usize, 17, 500, 999, 17];
         let w = randn(4, 9, ts.len() * h);
-        let mut tape = TimeTape::default();
-        te.forward_rows(&ts, &mut tape);
+        // the time path over the op interface: temb into its slot, then the weight gradients
+        let n = ts.len();
+        let temb_rows = |te: &TimeEmbed<f64>, slots: &mut Slots<f64>| {
+            let mut o = CpuOps::new(slots, CpuIo::default(), None, None, 0);
+            te.rows(&mut o, &ts[..], n).unwrap();
+            slots.bufs[Slot::Temb.index()][..n * h].to_vec()
+        };
+        let mut slots = Slots::default();
+        let temb = temb_rows(&te, &mut slots);
         for (r, &t) in ts.iter().enumerate() {
             let one = te.temb(t);
-            assert!(rel(&tape.temb[r * h..(r + 1) * h], &one) < 1e-14, "row {r}");
+            assert!(rel(&temb[r * h..(r + 1) * h], &one) < 1e-14, "row {r}");
         }
         let mut g = TimeEmbed { l1: lin(e, h, 4), l2: lin(h, h, 5) };
         for v in [&mut g.l1.weight, &mut g.l1.bias, &mut g.l2.weight, &mut g.l2.bias] {
             v.fill(0.0);
         }
-        te.backward_rows(&mut tape, &w, &mut g);
-        let loss = |te: &TimeEmbed<f64>| {
-            let mut tp = TimeTape::default();
-            te.forward_rows(&ts, &mut tp);
-            wsum(&w, &tp.temb)
-        };
+        let io = CpuIo { d_out: &w, ..Default::default() };
+        let mut o = CpuOps::new(&mut slots, io, None, None, 0);
+        te.rows_backward(&mut o, &Tensor::new(CpuBuf::DOut, n, h), &mut g).unwrap();
+        let loss = |te: &TimeEmbed<f64>| wsum(&w, &temb_rows(te, &mut Slots::default()));
         let mut probe = te.clone();
         for (which, got) in [(0, &g.l1.weight), (1, &g.l1.bias), (2, &g.l2.weight), (3, &g.l2.bias)] {
             let mut v = [&te.l1.weight, &te.l1.bias, &te.l2.weight, &te.l2.bias][which].clone();

@@ -3,7 +3,7 @@
 //! these, so they live apart from the architectures and from [`super::Denoiser`] that dispatches
 //! to them.
 
-use super::attention::CachedKv;
+use super::attention::{AttnScratch, CachedKv};
 use super::ops::Slot;
 use super::scalar::Scalar;
 
@@ -47,15 +47,6 @@ impl<F> Default for Extra<'_, F> {
 /// nothing (matrixmultiply's own packing buffers aside).
 #[derive(Clone, Debug, Default)]
 pub struct Workspace<F> {
-    /// mlp `h [rows, H]`; transformer sequence `S [rows, P+1, W]`.
-    pub(crate) a: Vec<F>,
-    /// mlp `u`; transformer normalised sequence.
-    pub(crate) b: Vec<F>,
-    /// The hidden layer of each MLP (`[rows, rH]` or `[rows*(P+1), rW]`).
-    pub(crate) hid: Vec<F>,
-    /// transformer data tokens `[rows*P, W]`; mlp per-row block shifts `[rows, H]` (training).
-    pub(crate) tok: Vec<F>,
-    pub(crate) attn: super::attention::AttnScratch<F>,
     /// The slots of walks over the op interface.
     pub(crate) slots: Slots<F>,
 }
@@ -96,10 +87,19 @@ pub struct Slots<F> {
     pub(super) bufs: [Vec<F>; Slot::COUNT],
     /// One row of a per-row LayerNorm shift.
     pub(super) row: Vec<F>,
+    /// The attention kernels' scratch.
+    pub(super) attn: AttnScratch<F>,
+    /// What each recorded attention keeps for its backward (its weights), by record.
+    pub(super) records: Vec<Vec<F>>,
 }
 
 impl<F> Default for Slots<F> {
     fn default() -> Self {
-        Self { bufs: std::array::from_fn(|_| Vec::new()), row: Vec::new() }
+        Self {
+            bufs: std::array::from_fn(|_| Vec::new()),
+            row: Vec::new(),
+            attn: AttnScratch::default(),
+            records: Vec::new(),
+        }
     }
 }

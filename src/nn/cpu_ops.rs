@@ -5,11 +5,12 @@
 
 use crate::error::Result;
 
+use super::attention::{attend_cached, attend_cached_backward, CachedKv, Seqs};
 use super::backward::{gelu_grad, silu_grad};
 use super::call::{Slots, StepTable};
 pub use super::layers::Cpu;
 use super::layers::{gelu, silu, time_embedding, LayerNorm, Linear};
-use super::ops::{Act, Bias, Ops, Resid, Shift, Slot, StepVec, Tensor};
+use super::ops::{Act, Attend, Bias, EmbRows, Keys, Ops, Resid, RowMap, Shift, Slot, StepVec, Tensor};
 use super::scalar::Scalar;
 
 /// Where a CPU tensor lives: a slot of the walk's [`Slots`], or one of the call's own slices.
@@ -21,6 +22,8 @@ pub enum CpuBuf {
     X,
     /// The call's global condition.
     Cond,
+    /// The call's scene features (one scene per row, training).
+    Ctx,
     /// The call's output.
     Out,
     /// The cotangent of the output (backward).
@@ -29,20 +32,32 @@ pub enum CpuBuf {
     DX,
 }
 
-/// The slices of one call: `x`, the condition and the output (forward), the cotangent and the
-/// input gradient (backward). Absent ones are empty.
-#[derive(Debug, Default)]
+/// The slices of one call: `x`, the condition, the scenes and the output (forward), the
+/// cotangent and the input gradient (backward). Absent ones are empty.
+#[derive(Debug)]
 pub struct CpuIo<'a, F> {
     /// The input `x`.
     pub x: &'a [F],
     /// The global condition.
     pub cond: &'a [F],
+    /// Scene features `[rows * M, C]` (one scene per row).
+    pub ctx: &'a [F],
+    /// The key padding mask of the scenes' tokens (true = a real token).
+    pub mask: &'a [bool],
+    /// The scene's cached cross-attention keys and values, per denoiser layer.
+    pub kv: &'a [CachedKv<F>],
     /// The output.
     pub out: Option<&'a mut [F]>,
     /// The output's cotangent.
     pub d_out: &'a [F],
     /// The input gradient.
     pub dx: Option<&'a mut [F]>,
+}
+
+impl<F> Default for CpuIo<'_, F> {
+    fn default() -> Self {
+        Self { x: &[], cond: &[], ctx: &[], mask: &[], kv: &[], out: None, d_out: &[], dx: None }
+    }
 }
 
 /// The CPU engine's ops over one call's slices, its step table and labels, and the walk's
@@ -78,7 +93,56 @@ impl<'a, F: Scalar> CpuOps<'a, F> {
         match v {
             StepVec::Input => &t.h_bias,
             StepVec::Shift(i) => &t.block_shift[i],
+            StepVec::Temb => &t.temb,
         }
+    }
+
+    fn emb_row(&self, rows: EmbRows, r: usize) -> usize {
+        match rows {
+            EmbRows::Labels => self.label(r),
+            EmbRows::Cycle(n) => r % n,
+        }
+    }
+
+    /// A slot's buffer taken out of `self` (for an op with several outputs).
+    fn take(&mut self, t: &Tensor<CpuBuf>) -> Vec<F> {
+        let CpuBuf::Slot(s) = t.buf else { panic!("{:?} is not a slot", t.buf) };
+        std::mem::take(&mut self.slots.bufs[s.index()])
+    }
+
+    fn put(&mut self, t: &Tensor<CpuBuf>, v: Vec<F>) {
+        let CpuBuf::Slot(s) = t.buf else { unreachable!() };
+        self.slots.bufs[s.index()] = v;
+    }
+
+    /// The sequences of a [`Keys::Seq`] attention, read from `self`.
+    fn seqs<'s>(&'s self, a: &Attend<CpuBuf>) -> Seqs<'s, F> {
+        let Keys::Seq { k, v, lk, masked } = a.keys else { unreachable!() };
+        // no keys at all: one sequence, every query gets zeros
+        let (w, seqs) = (a.q.cols, if *lk == 0 { 1 } else { k.rows / lk });
+        assert!(
+            k.cols == w && v.cols == w && v.rows == k.rows && a.q.rows % seqs.max(1) == 0,
+            "attention: shapes"
+        );
+        Seqs {
+            q: self.read(a.q),
+            k: self.read(k),
+            v: self.read(v),
+            lq: a.q.rows / seqs.max(1),
+            lk: *lk,
+            seqs,
+            w,
+            heads: a.heads,
+            mask: masked.then(|| &self.io.mask[..k.rows]),
+        }
+    }
+
+    /// Record `i`'s buffer, taken out of `self`.
+    fn take_record(&mut self, i: usize) -> Vec<F> {
+        if self.slots.records.len() <= i {
+            self.slots.records.resize_with(i + 1, Vec::new);
+        }
+        std::mem::take(&mut self.slots.records[i])
     }
 
     /// The elements of `t`.
@@ -87,6 +151,7 @@ impl<'a, F: Scalar> CpuOps<'a, F> {
             CpuBuf::Slot(s) => &self.slots.bufs[s.index()],
             CpuBuf::X => self.io.x,
             CpuBuf::Cond => self.io.cond,
+            CpuBuf::Ctx => self.io.ctx,
             CpuBuf::DOut => self.io.d_out,
             CpuBuf::Out | CpuBuf::DX => panic!("{:?} is written, not read, by a walk", t.buf),
         };
@@ -263,11 +328,11 @@ impl<'a, F: Scalar> Ops for CpuOps<'a, F> {
         })
     }
 
-    fn label_rows(&mut self, emb: &Vec<F>, out: &Tensor<CpuBuf>, accumulate: bool) {
+    fn emb_rows(&mut self, emb: &Vec<F>, rows: EmbRows, out: &Tensor<CpuBuf>, accumulate: bool) {
         let h = out.cols;
         self.with_out(out, |s, o| {
             for (r, orow) in o.chunks_exact_mut(h).enumerate() {
-                let l = s.label(r);
+                let l = s.emb_row(rows, r);
                 let e = &emb[l * h..(l + 1) * h];
                 if accumulate {
                     orow.iter_mut().zip(e).for_each(|(v, &e)| *v = *v + e);
@@ -276,6 +341,104 @@ impl<'a, F: Scalar> Ops for CpuOps<'a, F> {
                 }
             }
         })
+    }
+
+    fn step_rows(&mut self, v: StepVec, out: &Tensor<CpuBuf>) {
+        let sv = self.step(v);
+        assert_eq!(sv.len(), out.cols, "step_rows: shapes");
+        self.with_out(out, |_, o| o.chunks_exact_mut(sv.len()).for_each(|r| r.copy_from_slice(sv)))
+    }
+
+    fn scatter_rows(&mut self, src: &Tensor<CpuBuf>, map: RowMap, dst: &Tensor<CpuBuf>) {
+        let w = src.cols;
+        assert!(dst.cols == w && src.buf != dst.buf, "scatter_rows: shapes");
+        assert_eq!(src.rows / map.n * map.stride, dst.rows, "scatter_rows: rows");
+        self.with_out(dst, |s, o| {
+            for (i, r) in s.read(src).chunks_exact(w).enumerate() {
+                let d = (i / map.n) * map.stride + map.off + i % map.n;
+                o[d * w..(d + 1) * w].copy_from_slice(r);
+            }
+        })
+    }
+
+    fn gather_rows(&mut self, src: &Tensor<CpuBuf>, map: RowMap, dst: &Tensor<CpuBuf>) {
+        let w = src.cols;
+        assert!(dst.cols == w && src.buf != dst.buf, "gather_rows: shapes");
+        assert_eq!(dst.rows / map.n * map.stride, src.rows, "gather_rows: rows");
+        self.with_out(dst, |s, o| {
+            let x = s.read(src);
+            for (i, r) in o.chunks_exact_mut(w).enumerate() {
+                let d = (i / map.n) * map.stride + map.off + i % map.n;
+                r.copy_from_slice(&x[d * w..(d + 1) * w]);
+            }
+        })
+    }
+
+    fn attention(&mut self, a: &Attend<CpuBuf>, out: &Tensor<CpuBuf>, record: Option<usize>) {
+        assert!(out.rows == a.q.rows && out.cols == a.q.cols, "attention: output shape");
+        let mut sc = std::mem::take(&mut self.slots.attn);
+        let mut rec = record.map(|i| self.take_record(i));
+        self.with_out(out, |s, o| match a.keys {
+            Keys::Seq { .. } => s.seqs(a).forward(&mut sc, o, rec.as_mut()),
+            Keys::Scene(i) => {
+                attend_cached(s.read(a.q), a.q.rows, &s.io.kv[*i], a.heads, &mut sc, o, rec.as_mut())
+            }
+        });
+        self.slots.attn = sc;
+        if let (Some(i), Some(r)) = (record, rec) {
+            self.slots.records[i] = r;
+        }
+    }
+
+    fn attention_dx(
+        &mut self,
+        a: &Attend<CpuBuf>,
+        d_out: &Tensor<CpuBuf>,
+        dq: &Tensor<CpuBuf>,
+        dkv: Option<(&Tensor<CpuBuf>, &Tensor<CpuBuf>)>,
+        record: usize,
+    ) {
+        assert!(
+            dq.rows == a.q.rows && dq.cols == a.q.cols && d_out.len() == dq.len(),
+            "attention_dx: shapes"
+        );
+        let mut sc = std::mem::take(&mut self.slots.attn);
+        let probs = std::mem::take(&mut self.slots.records[record]);
+        let mut gq = self.take(dq);
+        let rq = dq.off..dq.off + dq.len();
+        match (a.keys, dkv) {
+            (Keys::Seq { k, .. }, Some((dk, dv))) => {
+                assert!(dk.len() == k.len() && dv.len() == k.len(), "attention_dx: key shapes");
+                assert!(
+                    dq.buf != dk.buf && dq.buf != dv.buf && dk.buf != dv.buf,
+                    "attention_dx: distinct outputs"
+                );
+                let (mut gk, mut gv) = (self.take(dk), self.take(dv));
+                let (rk, rv) = (dk.off..dk.off + dk.len(), dv.off..dv.off + dv.len());
+                self.seqs(a).backward(
+                    &probs,
+                    self.read(d_out),
+                    &mut sc,
+                    &mut gq[rq],
+                    &mut gk[rk],
+                    &mut gv[rv],
+                );
+                self.put(dk, gk);
+                self.put(dv, gv);
+            }
+            (Keys::Scene(i), None) => attend_cached_backward(
+                &self.io.kv[*i],
+                a.heads,
+                &probs,
+                self.read(d_out),
+                &mut sc,
+                &mut gq[rq],
+            ),
+            _ => panic!("attention_dx: a sequence's keys get gradients, a scene's do not"),
+        }
+        self.put(dq, gq);
+        self.slots.records[record] = probs;
+        self.slots.attn = sc;
     }
 
     fn sinusoid(&mut self, steps: &[usize], out: &Tensor<CpuBuf>) {
@@ -331,10 +494,10 @@ impl<'a, F: Scalar> Ops for CpuOps<'a, F> {
         })
     }
 
-    fn label_rows_dw(&mut self, g: &mut Vec<F>, dy: &Tensor<CpuBuf>) {
+    fn emb_rows_dw(&mut self, g: &mut Vec<F>, rows: EmbRows, dy: &Tensor<CpuBuf>) {
         let h = dy.cols;
         for (r, dr) in self.read(dy).chunks_exact(h).enumerate() {
-            let l = self.label(r);
+            let l = self.emb_row(rows, r);
             for (v, &d) in g[l * h..(l + 1) * h].iter_mut().zip(dr) {
                 *v = *v + d;
             }

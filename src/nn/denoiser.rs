@@ -14,11 +14,12 @@ use super::record::TimeIn;
 use super::reduced::ReducedGemm;
 use super::scalar::Scalar;
 use super::transformer::Transformer;
+use super::transformer_cpu::CtxIn;
 
 #[derive(Clone, Debug)]
 pub(crate) enum Net<F> {
     Mlp(Mlp<Cpu<F>>),
-    Transformer(Transformer<F>),
+    Transformer(Transformer<Cpu<F>>),
 }
 
 /// The denoiser network (docs/formats.md, "Model files") with weights converted to `F`.
@@ -138,7 +139,10 @@ impl<F: Scalar> Denoiser<F> {
         assert!(x.len() >= rows * d && out.len() >= rows * d, "x and out need {rows} x {d} numbers");
         match &self.net {
             Net::Mlp(m) => m.run(x, rows, TimeIn::Table(table), extra.cond, extra.labels, ws, None, out),
-            Net::Transformer(m) => m.forward(x, rows, table, extra, ws, out),
+            Net::Transformer(m) => {
+                let ctx = extra.ctx.map_or(CtxIn::None, CtxIn::Scene);
+                m.run(x, rows, TimeIn::Table(table), extra.labels, extra.cond, ctx, ws, None, out)
+            }
         }
     }
 

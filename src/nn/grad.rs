@@ -5,14 +5,13 @@
 use crate::error::{Error, Result};
 use crate::tensor::{Tensor, Weights};
 
-use super::attention::Attention;
 use super::cpu_ops::Cpu;
 use super::denoiser::{Denoiser, Net};
 use super::layers::{LayerNorm, Linear, TimeEmbed};
 use super::mlp::{Mlp, MlpBlock};
 use super::scalar::Scalar;
 use super::transformer::{
-    ContextEncoder, CrossAttention, DecoderLayer, EncoderLayer, FeedForward, Transformer,
+    Attention, ContextEncoder, CrossAttention, DecoderLayer, EncoderLayer, FeedForward, Transformer,
 };
 
 /// One walker per borrow kind (`&` and `&mut`), generated from one body so the two cannot drift:
@@ -37,7 +36,7 @@ macro_rules! walkers {
                 self.l2.$walk("time.l2", out);
             }
         }
-        impl<F: Scalar> Attention<F> {
+        impl<F: Scalar> Attention<Cpu<F>> {
             pub(crate) fn $walk<'a>(&'a $($m)? self, pre: &str, out: &mut Vec<(String, &'a $($m)? Vec<F>)>) {
                 self.q.$walk(&format!("{pre}.q"), out);
                 self.k.$walk(&format!("{pre}.k"), out);
@@ -45,7 +44,7 @@ macro_rules! walkers {
                 self.o.$walk(&format!("{pre}.o"), out);
             }
         }
-        impl<F: Scalar> FeedForward<F> {
+        impl<F: Scalar> FeedForward<Cpu<F>> {
             fn $walk<'a>(&'a $($m)? self, pre: &str, out: &mut Vec<(String, &'a $($m)? Vec<F>)>) {
                 self.l1.$walk(&format!("{pre}.l1"), out);
                 self.l2.$walk(&format!("{pre}.l2"), out);
@@ -72,7 +71,7 @@ macro_rules! walkers {
                 self.out_proj.$walk("out_proj", out);
             }
         }
-        impl<F: Scalar> Transformer<F> {
+        impl<F: Scalar> Transformer<Cpu<F>> {
             fn $walk<'a>(&'a $($m)? self, out: &mut Vec<(String, &'a $($m)? Vec<F>)>) {
                 self.time.$walk(out);
                 if let Some(e) = &$($m)? self.label_emb {

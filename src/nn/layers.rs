@@ -8,7 +8,7 @@
 use crate::error::{Error, Result};
 use crate::tensor::Weights;
 
-use super::ops::Params;
+use super::ops::{Act as OpAct, Bias, Linear as _, Ops, Params, Resid, Slot, Tensor};
 use super::reduced::ReducedGemm;
 use super::scalar::Scalar;
 
@@ -126,6 +126,46 @@ pub struct Time<P: Params> {
 }
 
 super::ops::params_struct_impls!(Time { l1, l2 });
+
+impl<P: Params> Time<P> {
+    /// `temb [rows, W]` of each row's own step (in [`Slot::Temb`]), the path kept in its slots
+    /// ([`Slot::TimeSin`], [`Slot::TimeZ`], [`Slot::TimeS`]) for [`Time::rows_backward`].
+    pub(crate) fn rows<O: Ops<P = P>>(
+        &self,
+        o: &mut O,
+        ts: &O::RowSteps,
+        rows: usize,
+    ) -> Result<Tensor<O::Buf>> {
+        let (l1, l2) = (&self.l1, &self.l2);
+        let e = o.scratch(Slot::TimeSin, rows, l1.inp(), 1)?;
+        o.sinusoid(ts, &e);
+        let z1 = o.scratch(Slot::TimeZ, rows, l1.out(), 1)?;
+        o.linear(&e, l1, &z1, Bias::Layer, Resid::None, OpAct::None);
+        let s1 = o.scratch(Slot::TimeS, rows, l1.out(), 1)?;
+        o.act(&z1, &s1, OpAct::Silu);
+        let temb = o.scratch(Slot::Temb, rows, l2.out(), 1)?;
+        o.linear(&s1, l2, &temb, Bias::Layer, Resid::None, OpAct::None);
+        Ok(temb)
+    }
+
+    /// The weight gradients of the last [`Time::rows`] for `dtemb [rows, W]`, added into `g`.
+    pub(crate) fn rows_backward<O: Ops<P = P>>(
+        &self,
+        o: &mut O,
+        dtemb: &Tensor<O::Buf>,
+        g: &mut Time<O::G>,
+    ) -> Result<()> {
+        let (l1, rows) = (&self.l1, dtemb.rows);
+        let e = o.scratch(Slot::TimeSin, rows, l1.inp(), 1)?;
+        let z1 = o.scratch(Slot::TimeZ, rows, l1.out(), 1)?;
+        let s1 = o.scratch(Slot::TimeS, rows, l1.out(), 1)?;
+        let ds1 = o.scratch(Slot::GradTimeS, rows, l1.out(), 1)?;
+        o.linear_dw(&mut g.l2, &s1, dtemb);
+        o.linear_dx(dtemb, &self.l2, &ds1, Some((OpAct::Silu, &z1)), false);
+        o.linear_dw(&mut g.l1, &e, &ds1);
+        Ok(())
+    }
+}
 
 /// The CPU's parameter types ([`Params`]): the layers themselves, their weights in `F`.
 #[derive(Clone, Copy, Debug, Default)]

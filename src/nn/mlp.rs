@@ -12,7 +12,7 @@ use super::call::{StepTable, Workspace};
 use super::config::MlpConfig;
 use super::cpu_ops::{Cpu, CpuBuf, CpuIo, CpuOps};
 use super::layers::{load_tensor, silu_inplace, LayerNorm, Linear, Time};
-use super::ops::{Act, Bias, Linear as _, Ops, Params, Resid, Shift, Slot, StepVec, Steps, Tensor};
+use super::ops::{Act, Bias, EmbRows, Ops, Params, Resid, Shift, Slot, StepVec, Steps, Tensor};
 use super::record::{keep as keep_copy, TimeIn};
 use super::scalar::Scalar;
 
@@ -99,24 +99,9 @@ impl<P: Params> Mlp<P> {
             written = true;
         }
         if let Some(e) = &self.label_emb {
-            o.label_rows(e, &base, written);
+            o.emb_rows(e, EmbRows::Labels, &base, written);
         }
         Ok(Some(base))
-    }
-
-    /// `temb [rows, H]` of each row's own step (in [`Slot::Temb`]), the time path recorded for
-    /// the backward.
-    fn time_rows<O: Ops<P = P>>(&self, o: &mut O, ts: &O::RowSteps, rows: usize) -> Result<Tensor<O::Buf>> {
-        let (l1, l2) = (&self.time.l1, &self.time.l2);
-        let e = o.scratch(Slot::TimeSin, rows, l1.inp(), 1)?;
-        o.sinusoid(ts, &e);
-        let z1 = o.scratch(Slot::TimeZ, rows, l1.out(), 1)?;
-        o.linear(&e, l1, &z1, Bias::Layer, Resid::None, Act::None);
-        let s1 = o.scratch(Slot::TimeS, rows, l1.out(), 1)?;
-        o.act(&z1, &s1, Act::Silu);
-        let temb = o.scratch(Slot::Temb, rows, l2.out(), 1)?;
-        o.linear(&s1, l2, &temb, Bias::Layer, Resid::None, Act::None);
-        Ok(temb)
     }
 
     /// The forward, `out [rows, D] = xhat_0`, at the engine's step table or with one step per
@@ -148,7 +133,7 @@ impl<P: Params> Mlp<P> {
                 None
             }
             Steps::Rows(ts) => {
-                let temb = self.time_rows(o, ts, rows)?;
+                let temb = self.time.rows(o, ts, rows)?;
                 let st = o.scratch(Slot::TembSilu, rows, hd, 1)?;
                 o.act(&temb, &st, Act::Silu);
                 let with_base = match inp.base {
@@ -277,21 +262,14 @@ impl<P: Params> Mlp<P> {
             o.linear_dw(gc, c, &dh);
         }
         if let Some(ge) = &mut g.label_emb {
-            o.label_rows_dw(ge, &dh);
+            o.emb_rows_dw(ge, EmbRows::Labels, &dh);
         }
         if let Some(dst) = dst {
             // temb feeds h directly and every block through silu: dtemb = dh + dst silu'(temb)
-            let l1 = &self.time.l1;
             let temb = o.scratch(Slot::Temb, rows, hd, 1)?;
             let dt = o.scratch(Slot::GradTemb, rows, hd, 1)?;
             o.add_act_grad(&dh, &dst, &temb, Act::Silu, &dt);
-            let e = o.scratch(Slot::TimeSin, rows, l1.inp(), 1)?;
-            let z1 = o.scratch(Slot::TimeZ, rows, l1.out(), 1)?;
-            let s1 = o.scratch(Slot::TimeS, rows, l1.out(), 1)?;
-            let ds1 = o.scratch(Slot::GradTimeS, rows, l1.out(), 1)?;
-            o.linear_dw(&mut g.time.l2, &s1, &dt);
-            o.linear_dx(&dt, &self.time.l2, &ds1, Some((Act::Silu, &z1)), false);
-            o.linear_dw(&mut g.time.l1, &e, &ds1);
+            self.time.rows_backward(o, &dt, &mut g.time)?;
         }
         Ok(())
     }
@@ -447,7 +425,7 @@ impl<F: Scalar> Mlp<Cpu<F>> {
             cond: &tp.cond,
             d_out: &d_out[..rows * d],
             dx: d_x.map(|v| &mut v[..rows * d]),
-            out: None,
+            ..Default::default()
         };
         let has_dx = io.dx.is_some();
         let labels = tp.has_labels.then_some(&tp.labels[..]);

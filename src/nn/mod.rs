@@ -2,7 +2,6 @@
 //! (docs/architecture.md, "Engines"): the forward pass, its backward (weight gradients for training, the
 //! input VJP for guidance) and named parameters.
 pub mod attention;
-mod attention_backward;
 pub mod backward;
 pub mod call;
 pub mod config;
@@ -25,7 +24,7 @@ mod reference;
 pub mod scalar;
 pub mod tape;
 pub mod transformer;
-mod transformer_backward;
+mod transformer_cpu;
 
 pub use call::SceneContext;
 pub use call::{Extra, StepTable, Workspace};

@@ -103,11 +103,59 @@ pub enum Slot {
     GradTemb,
     /// Backward: the gradient of `silu(time.l1(emb))`.
     GradTimeS,
+    /// Attention: the queries; on a tape, one per attention layer.
+    Q,
+    /// Attention: the keys (self-attention; on a tape, one per layer).
+    K,
+    /// Attention: the values (self-attention; on a tape, one per layer).
+    V,
+    /// Tape: a cross-attention's keys of per-row scenes, one per layer.
+    CrossK,
+    /// Tape: a cross-attention's values of per-row scenes, one per layer.
+    CrossV,
+    /// Attention: the result before the output projection; on a tape, one per attention layer.
+    AttnOut,
+    /// The transformer's data tokens `[rows * P, W]` (and the rows `out_ln` reads).
+    Tokens,
+    /// The transformer's data tokens after `out_ln`.
+    TokensNormed,
+    /// `pos_emb` of each data token, `[rows * P, W]`.
+    Positions,
+    /// The transformer's time token of each row `[rows, W]`.
+    TimeToken,
+    /// The context encoder's stream `[rows * M, W]`; on a tape, one state per LayerNorm input.
+    EncStream,
+    /// Tape: each context encoder LayerNorm's output.
+    EncNormedKept,
+    /// Tape: each context encoder MLP's pre-activation.
+    EncPreAct,
+    /// Tape: the context encoder's queries, keys, values and attention results, one per layer.
+    EncQ,
+    /// See [`Slot::EncQ`].
+    EncK,
+    /// See [`Slot::EncQ`].
+    EncV,
+    /// See [`Slot::EncQ`].
+    EncAttnOut,
+    /// Backward: the gradient of an attention result (before its output projection).
+    GradAttn,
+    /// Backward: the gradient of the queries.
+    GradQ,
+    /// Backward: the gradient of the keys.
+    GradK,
+    /// Backward: the gradient of the values.
+    GradV,
+    /// Backward: the gradient of the context encoder's stream.
+    GradEnc,
+    /// Backward: the gradient of the data tokens.
+    GradTokens,
+    /// Backward: the gradient of the time token.
+    GradTimeToken,
 }
 
 impl Slot {
     /// How many slots there are (engines keep an array of this length).
-    pub const COUNT: usize = Slot::GradTimeS as usize + 1;
+    pub const COUNT: usize = Slot::GradTimeToken as usize + 1;
 
     /// Its index in such an array.
     pub fn index(self) -> usize {
@@ -123,6 +171,64 @@ pub enum StepVec {
     Input,
     /// Block `i`'s LayerNorm shift `ln.bias + t(silu(temb))`.
     Shift(usize),
+    /// The transformer's `temb`.
+    Temb,
+}
+
+/// Which row of an embedding table each row of a tensor takes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum EmbRows {
+    /// Row `label_r` for the call's labels (the null label K where it has none).
+    Labels,
+    /// Row `r % n` (a position embedding of `n` positions over sequences of `n` rows).
+    Cycle(usize),
+}
+
+/// Rows in groups: row `g * n + j` (`j < n`) of a dense tensor is row `g * stride + off + j` of
+/// a strided one (the transformer's data tokens in their sequences: `n = P`, `stride = P + 1`,
+/// `off = 1`; its time tokens: `n = 1`, `off = 0`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct RowMap {
+    /// Rows of a group.
+    pub n: usize,
+    /// Rows between groups of the strided tensor.
+    pub stride: usize,
+    /// The group's first row in the strided tensor.
+    pub off: usize,
+}
+
+/// The keys and values an [`Ops::attention`] attends to.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Keys<B> {
+    /// `k, v [seqs * lk, W]`: `seqs` sequences of `lk` keys, the queries `[seqs * lq, W]` split
+    /// alike; with `masked`, only the keys the call's key padding mask marks real.
+    Seq {
+        /// The keys.
+        k: Tensor<B>,
+        /// The values.
+        v: Tensor<B>,
+        /// Keys per sequence.
+        lk: usize,
+        /// Whether the call's key padding mask applies.
+        masked: bool,
+    },
+    /// Denoiser layer `i`'s cross-attention keys and values of the call's scene (projected once
+    /// per scene, its real tokens only), shared by every query.
+    Scene(usize),
+}
+
+/// One multi-head attention: `softmax(q k^T / sqrt(W / heads)) v` per head (the heads split the
+/// width evenly), the heads' results side by side. Masked keys are skipped (never multiplied, so
+/// not even a non-finite value of theirs reaches the output); a query with no real key gets
+/// zeros.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Attend<'a, B> {
+    /// The queries `[nq, W]`.
+    pub q: &'a Tensor<B>,
+    /// What they attend to.
+    pub keys: &'a Keys<B>,
+    /// Heads.
+    pub heads: usize,
 }
 
 /// The bias of a [`Ops::linear`].
@@ -259,9 +365,40 @@ pub trait Ops {
     /// `out = a + b` elementwise.
     fn add(&mut self, a: &Tensor<Self::Buf>, b: &Tensor<Self::Buf>, out: &Tensor<Self::Buf>);
 
-    /// `out (=, or += with accumulate) emb[label_r]` for the call's labels (the null label K
-    /// where it has none).
-    fn label_rows(&mut self, emb: &<Self::P as Params>::Emb, out: &Tensor<Self::Buf>, accumulate: bool);
+    /// `out_r (=, or += with accumulate) emb[i_r]` with the rows `i_r` that `rows` says.
+    fn emb_rows(
+        &mut self,
+        emb: &<Self::P as Params>::Emb,
+        rows: EmbRows,
+        out: &Tensor<Self::Buf>,
+        accumulate: bool,
+    );
+
+    /// Every row of `out` set to the step table's vector `v`.
+    fn step_rows(&mut self, v: StepVec, out: &Tensor<Self::Buf>);
+
+    /// Each row of the dense `src` into its row of the strided `dst` (see [`RowMap`]); the other
+    /// rows of `dst` stay.
+    fn scatter_rows(&mut self, src: &Tensor<Self::Buf>, map: RowMap, dst: &Tensor<Self::Buf>);
+
+    /// The rows of the strided `src` that `map` names into the dense `dst`.
+    fn gather_rows(&mut self, src: &Tensor<Self::Buf>, map: RowMap, dst: &Tensor<Self::Buf>);
+
+    /// Multi-head attention of `a` into `out [q.rows, W]`. With `record = Some(i)` the engine
+    /// keeps what [`Ops::attention_dx`] of the same `i` reads besides its arguments.
+    fn attention(&mut self, a: &Attend<Self::Buf>, out: &Tensor<Self::Buf>, record: Option<usize>);
+
+    /// The backward of the [`Ops::attention`] of `a` recorded as `record`, for `d_out`: writes
+    /// `dq`, and for keys of a [`Keys::Seq`] the keys' and values' gradients into `dkv` (a
+    /// scene's are constants).
+    fn attention_dx(
+        &mut self,
+        a: &Attend<Self::Buf>,
+        d_out: &Tensor<Self::Buf>,
+        dq: &Tensor<Self::Buf>,
+        dkv: Option<(&Tensor<Self::Buf>, &Tensor<Self::Buf>)>,
+        record: usize,
+    );
 
     /// The sinusoidal embedding of each row's step into `out [rows, E]`.
     fn sinusoid(&mut self, steps: &Self::RowSteps, out: &Tensor<Self::Buf>);
@@ -294,8 +431,8 @@ pub trait Ops {
         grad: Option<&mut <Self::G as Params>::Norm>,
     );
 
-    /// On a gradient: `emb[label_r] += dy_r` for the call's labels.
-    fn label_rows_dw(&mut self, g: &mut <Self::G as Params>::Emb, dy: &Tensor<Self::Buf>);
+    /// On a gradient: `emb[i_r] += dy_r` with the rows `i_r` that `rows` says (in row order).
+    fn emb_rows_dw(&mut self, g: &mut <Self::G as Params>::Emb, rows: EmbRows, dy: &Tensor<Self::Buf>);
 
     /// `out = a + b act'(z)` elementwise.
     fn add_act_grad(

@@ -11,7 +11,7 @@ use super::grad::Grads;
 use super::mlp::MlpTape;
 use super::record::TimeIn;
 use super::scalar::Scalar;
-use super::transformer::{CtxIn, TfTape};
+use super::transformer_cpu::{CtxIn, TfTape};
 
 /// One scene per row for a training batch (`ctx [N,M,C]`, `ctx_mask [N,M]` of
 /// docs/formats.md, "Data files (`dmc data`, `dmc train --data`)").
@@ -165,7 +165,7 @@ impl<F: Scalar> Denoiser<F> {
                     extra.cond,
                     ctx,
                     &mut tape.ws,
-                    &mut tape.tf,
+                    Some(&mut tape.tf),
                     out,
                 )
             }
@@ -184,7 +184,9 @@ impl<F: Scalar> Denoiser<F> {
         assert!(d_out.len() >= rows * d, "d_out needs {rows} x {d} numbers");
         match (&self.net, grads.net_mut()) {
             (Net::Mlp(m), Net::Mlp(g)) => m.run_backward(&tape.mlp, &mut tape.ws, d_out, Some(g), d_x),
-            (Net::Transformer(t), Net::Transformer(g)) => t.backward(&mut tape.tf, d_out, Some(g), d_x),
+            (Net::Transformer(t), Net::Transformer(g)) => {
+                t.run_backward(&tape.tf, &mut tape.ws, d_out, Some(g), d_x)
+            }
             _ => panic!("Denoiser::backward: gradients of a different architecture"),
         }
     }
@@ -228,7 +230,7 @@ impl<F: Scalar> Denoiser<F> {
                     extra.cond,
                     ctx,
                     &mut tape.ws,
-                    &mut tape.tf,
+                    Some(&mut tape.tf),
                     out,
                 )
             }
@@ -245,7 +247,7 @@ impl<F: Scalar> Denoiser<F> {
         assert!(d_out.len() >= rows * d && d_x.len() >= rows * d, "d_out and d_x need {rows} x {d} numbers");
         match &self.net {
             Net::Mlp(m) => m.run_backward(&tape.mlp, &mut tape.ws, d_out, None, Some(d_x)),
-            Net::Transformer(t) => t.backward(&mut tape.tf, d_out, None, Some(d_x)),
+            Net::Transformer(t) => t.run_backward(&tape.tf, &mut tape.ws, d_out, None, Some(d_x)),
         }
     }
 

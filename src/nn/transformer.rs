@@ -1,543 +1,776 @@
-//! The `transformer` of docs/formats.md, "Model files": sequence `[temb (+ label_emb[L]) (+ cond_proj(c))] ++
-//! [tok_in(chunk_j) + pos_emb[j]]`;
-//! per layer `S += self_attn(ln1(S))`, `S += cross_attn(ln2(S), e)` (with context),
-//! `S += mlp.l2(gelu(mlp.l1(ln3(S))))`; output `tok_out(out_ln(S[1+j]))` concatenated.
-//! The context `e = ctx_layers(ctx_in(ctx))` is encoded once per scene by pre-LN blocks with a
-//! key padding mask and no final norm.
+//! The `transformer` of docs/formats.md, "Model files", written once over the op interface
+//! ([`super::ops::Ops`]) for every engine: sequence `[temb (+ label_emb[L]) (+ cond_proj(c))] ++
+//! [tok_in(chunk_j) + pos_emb[j]]`; per layer `S += self_attn(ln1(S))`, `S += cross_attn(ln2(S),
+//! e)` (with context), `S += mlp.l2(gelu(mlp.l1(ln3(S))))`; output `tok_out(out_ln(S[1+j]))`
+//! concatenated. The context `e = ctx_layers(ctx_in(ctx))` is encoded by pre-LN blocks with a key
+//! padding mask and no final norm: once per scene (its cross-attention keys and values cached),
+//! or inside the walk for one scene per row (training, where the encoder gets gradients). The
+//! backward (the input VJP of guidance, and the weight gradients of training on engines that
+//! train) is the same walk in reverse. The CPU engine's loading and entry points are in
+//! `transformer_cpu.rs`.
 
-use crate::error::{Error, Result};
-use crate::tensor::Weights;
+use crate::error::Result;
 
-use super::attention::{Attention, AttnScratch, AttnTape, CachedKv};
-use super::backward::TimeTape;
-use super::call::{Extra, SceneContext, StepTable, Workspace};
 use super::config::TransformerConfig;
-use super::layers::{gelu_inplace, load_tensor, scratch, LayerNorm, Linear, TimeEmbed};
-use super::record::{keep, Recorder, TimeIn};
-use super::scalar::Scalar;
-use super::transformer_backward::TfScratch;
+use super::layers::Time;
+use super::mlp::Keep;
+use super::ops::{
+    Act, Attend, Bias, EmbRows, Keys, Linear as _, Ops, Params, Resid, RowMap, Shift, Slot, StepVec, Steps,
+    Tensor,
+};
 
 /// A position-wise MLP `l2(gelu(l1(x)))` (`mlp.{l1,l2}`).
-#[derive(Clone, Debug)]
-pub struct FeedForward<F> {
+pub struct FeedForward<P: Params> {
     /// `mlp.l1 [rW, W]`.
-    pub l1: Linear<F>,
+    pub l1: P::Lin,
     /// `mlp.l2 [W, rW]`.
-    pub l2: Linear<F>,
+    pub l2: P::Lin,
 }
 
-impl<F: Scalar> FeedForward<F> {
-    fn load(w: &Weights, prefix: &str, width: usize, ratio: usize) -> Result<Self> {
-        Ok(Self {
-            l1: Linear::load(w, &format!("{prefix}.l1"), ratio * width, width)?,
-            l2: Linear::load(w, &format!("{prefix}.l2"), width, ratio * width)?,
-        })
-    }
+super::ops::params_struct_impls!(FeedForward { l1, l2 });
 
-    /// `y += l2(gelu(l1(x)))` over `n` tokens working in `hid`; with `z`, keeps `l1(x)` there.
-    fn run(&self, x: &[F], n: usize, hid: &mut Vec<F>, z: Option<&mut Vec<F>>, y: &mut [F]) {
-        let hid = scratch(hid, n * self.l1.out);
-        self.l1.forward(x, n, hid);
-        if let Some(z) = z {
-            keep(z, hid);
-        }
-        gelu_inplace(hid);
-        self.l2.forward_residual(hid, n, y);
-    }
+/// Multi-head attention, `q, k, v, o` Linear layers with bias, heads split evenly
+/// (docs/formats.md, "Model files"): `o(softmax(q k^T / sqrt(W/h) + mask) v)` per head,
+/// concatenated over heads before `o` ([`Ops::attention`]).
+pub struct Attention<P: Params> {
+    /// Query projection `q`.
+    pub q: P::Lin,
+    /// Key projection `k`.
+    pub k: P::Lin,
+    /// Value projection `v`.
+    pub v: P::Lin,
+    /// Output projection `o`.
+    pub o: P::Lin,
+    /// Number of heads (the width splits evenly among them).
+    pub heads: usize,
 }
+
+super::ops::params_struct_impls!(Attention { q, k, v, o, heads });
 
 /// A context encoder block `ctx_layers.i` (pre-LN).
-#[derive(Clone, Debug)]
-pub struct EncoderLayer<F> {
+pub struct EncoderLayer<P: Params> {
     /// `ctx_layers.i.attn`: self-attention over the scene's tokens.
-    pub attn: Attention<F>,
+    pub attn: Attention<P>,
     /// `ctx_layers.i.ln1`, before the attention.
-    pub ln1: LayerNorm<F>,
+    pub ln1: P::Norm,
     /// `ctx_layers.i.ln2`, before the feed-forward.
-    pub ln2: LayerNorm<F>,
+    pub ln2: P::Norm,
     /// `ctx_layers.i.mlp`.
-    pub mlp: FeedForward<F>,
+    pub mlp: FeedForward<P>,
 }
+
+super::ops::params_struct_impls!(EncoderLayer { attn, ln1, ln2, mlp });
 
 /// Cross-attention of a denoiser layer to the scene.
-#[derive(Clone, Debug)]
-pub struct CrossAttention<F> {
+pub struct CrossAttention<P: Params> {
     /// `layers.i.cross_attn`.
-    pub attn: Attention<F>,
+    pub attn: Attention<P>,
     /// `layers.i.ln2`, before the cross-attention.
-    pub ln2: LayerNorm<F>,
+    pub ln2: P::Norm,
 }
+
+super::ops::params_struct_impls!(CrossAttention { attn, ln2 });
 
 /// A denoiser layer `layers.i`.
-#[derive(Clone, Debug)]
-pub struct DecoderLayer<F> {
+pub struct DecoderLayer<P: Params> {
     /// `layers.i.self_attn`.
-    pub self_attn: Attention<F>,
+    pub self_attn: Attention<P>,
     /// `layers.i.ln1`, before the self-attention.
-    pub ln1: LayerNorm<F>,
+    pub ln1: P::Norm,
     /// Cross-attention to the scene, when the model has context.
-    pub cross: Option<CrossAttention<F>>,
+    pub cross: Option<CrossAttention<P>>,
     /// `layers.i.ln3`, before the feed-forward.
-    pub ln3: LayerNorm<F>,
+    pub ln3: P::Norm,
     /// `layers.i.mlp`.
-    pub mlp: FeedForward<F>,
+    pub mlp: FeedForward<P>,
 }
+
+super::ops::params_struct_impls!(DecoderLayer { self_attn, ln1, cross, ln3, mlp });
 
 /// The context path: `ctx_in` and the encoder blocks.
-#[derive(Clone, Debug)]
-pub struct ContextEncoder<F> {
+pub struct ContextEncoder<P: Params> {
     /// `ctx_in [W, C]`.
-    pub ctx_in: Linear<F>,
+    pub ctx_in: P::Lin,
     /// The encoder blocks `ctx_layers.i`.
-    pub layers: Vec<EncoderLayer<F>>,
+    pub layers: Vec<EncoderLayer<P>>,
 }
 
-impl<F: Scalar> ContextEncoder<F> {
-    /// The encoder's one walk: `e [seqs*m, W] = ctx_layers(ctx_in(ctx))` for `seqs` scenes of
-    /// `m` tokens (`ctx [seqs*m, C]`, key padding `mask [seqs*m]`), working in `n`, `hid` and
-    /// `attn`; with `tape`, also keeps each layer's record.
-    #[allow(clippy::too_many_arguments)]
-    pub(crate) fn run(
-        &self,
-        ctx: &[F],
-        m: usize,
-        seqs: usize,
-        mask: &[bool],
-        (n, hid, attn): (&mut Vec<F>, &mut Vec<F>, &mut AttnScratch<F>),
-        mut tape: Option<&mut Vec<EncTape<F>>>,
-        e: &mut Vec<F>,
-    ) {
-        let (nm, wd) = (seqs * m, self.ctx_in.out);
-        let e = scratch(e, nm * wd);
-        let n = scratch(n, nm * wd);
-        self.ctx_in.forward(ctx, nm, e);
-        if let Some(t) = tape.as_deref_mut() {
-            t.resize_with(self.layers.len(), Default::default);
-        }
-        for (i, layer) in self.layers.iter().enumerate() {
-            let mut lt = tape.as_deref_mut().map(|t| &mut t[i]);
-            layer.ln1.forward(e, nm, n);
-            if let Some(lt) = lt.as_deref_mut() {
-                keep(&mut lt.ea, e);
-                keep(&mut lt.n1, n);
-            }
-            layer.attn.run(
-                n,
-                m,
-                n,
-                m,
-                seqs,
-                Some(mask),
-                attn,
-                lt.as_deref_mut().map(|t| &mut t.attn),
-                e,
-                true,
-            );
-            layer.ln2.forward(e, nm, n);
-            if let Some(lt) = lt.as_deref_mut() {
-                keep(&mut lt.eb, e);
-                keep(&mut lt.n2, n);
-            }
-            layer.mlp.run(n, nm, hid, lt.map(|t| &mut t.z), e);
-        }
-    }
-}
+super::ops::params_struct_impls!(ContextEncoder { ctx_in, layers });
 
-/// The context of a forward.
-#[derive(Clone, Copy, Debug)]
-pub(crate) enum CtxIn<'a, F> {
-    None,
-    /// One encoded scene for every row (frozen).
-    Scene(&'a SceneContext<F>),
-    /// One scene per row (training, recorded only): features `[rows, tokens, C]`, key padding
-    /// mask `[rows, tokens]`.
-    Rows {
-        ctx: &'a [F],
-        mask: &'a [bool],
-        tokens: usize,
-    },
-}
-
-/// Which context a tape was recorded with.
-#[derive(Clone, Debug, PartialEq, Eq, Default)]
-pub(crate) enum CtxMode {
-    #[default]
-    None,
-    Scene,
-    Rows,
-}
-
-/// One context encoder block's record: the stream entering each sub-block, its normalised
-/// input, the attention record and the MLP's pre-activation.
-#[derive(Clone, Debug, Default)]
-pub(crate) struct EncTape<F> {
-    pub(super) ea: Vec<F>,
-    pub(super) n1: Vec<F>,
-    pub(super) attn: AttnTape<F>,
-    pub(super) eb: Vec<F>,
-    pub(super) n2: Vec<F>,
-    pub(super) z: Vec<F>,
-}
-
-/// One denoiser layer's record, as [`EncTape`] with the cross-attention sub-block.
-#[derive(Clone, Debug, Default)]
-pub(crate) struct DecTape<F> {
-    pub(super) sa: Vec<F>,
-    pub(super) n1: Vec<F>,
-    pub(super) self_attn: AttnTape<F>,
-    pub(super) sb: Vec<F>,
-    pub(super) n2: Vec<F>,
-    pub(super) cross: AttnTape<F>,
-    pub(super) sc: Vec<F>,
-    pub(super) n3: Vec<F>,
-    pub(super) z: Vec<F>,
-}
-
-/// What the transformer's forward records for its backward, plus the backward's scratch.
-#[derive(Clone, Debug, Default)]
-pub(crate) struct TfTape<F> {
-    pub(super) rows: usize,
-    pub(super) per_row: bool,
-    pub(super) x: Vec<F>,
-    pub(super) labels: Vec<usize>,
-    /// The global condition `[rows, C]` (models with `cond_proj`).
-    pub(super) cond: Vec<F>,
-    pub(super) time: TimeTape<F>,
-    pub(super) mode: CtxMode,
-    /// Context tokens per row (per-row scenes).
-    pub(super) m: usize,
-    /// Per-row scene features with masked tokens zeroed (they cannot matter, and must not turn
-    /// a zero gradient into NaN in `dW = dY^T X`), and the mask.
-    pub(super) ctx: Vec<F>,
-    pub(super) mask: Vec<bool>,
-    /// A shared scene's cross-attention keys and values (copied, so the tape owns its inputs).
-    pub(super) kv: Vec<CachedKv<F>>,
-    pub(super) enc: Vec<EncTape<F>>,
-    /// Encoder output `[rows*m, W]` (per-row scenes).
-    pub(super) e: Vec<F>,
-    pub(super) dec: Vec<DecTape<F>>,
-    /// The input of `out_ln`, `S [rows*(P+1), W]`.
-    pub(super) s: Vec<F>,
-    /// `out_ln` of the data tokens `[rows*P, W]`.
-    pub(super) nout: Vec<F>,
-    pub(super) scratch: TfScratch<F>,
-}
-
-/// The transformer denoiser's layers.
-#[derive(Clone, Debug)]
-pub struct Transformer<F> {
+/// The transformer denoiser's layers on one engine (`P`: its parameter types).
+pub struct Transformer<P: Params> {
     /// The sizes.
     pub cfg: TransformerConfig,
     /// The time path.
-    pub time: TimeEmbed<F>,
+    pub time: Time<P>,
     /// `label_emb.weight [K+1, W]`, row K the null label.
-    pub label_emb: Option<Vec<F>>,
+    pub label_emb: Option<P::Emb>,
     /// `cond_proj [W, C]`: a global condition added to the time token.
-    pub cond_proj: Option<Linear<F>>,
+    pub cond_proj: Option<P::Lin>,
     /// `tok_in [W, p]`.
-    pub tok_in: Linear<F>,
+    pub tok_in: P::Lin,
     /// `pos_emb [P, W]`.
-    pub pos_emb: Vec<F>,
+    pub pos_emb: P::Emb,
     /// The context encoder, when the model has context.
-    pub ctx: Option<ContextEncoder<F>>,
+    pub ctx: Option<ContextEncoder<P>>,
     /// The denoiser layers `layers.i`.
-    pub layers: Vec<DecoderLayer<F>>,
+    pub layers: Vec<DecoderLayer<P>>,
     /// `out_ln`.
-    pub out_ln: LayerNorm<F>,
+    pub out_ln: P::Norm,
     /// `tok_out [p, W]`.
-    pub tok_out: Linear<F>,
+    pub tok_out: P::Lin,
 }
 
-impl<F: Scalar> Transformer<F> {
-    /// Every tensor of `cfg` from `w`.
-    pub fn load(cfg: &TransformerConfig, w: &Weights) -> Result<Self> {
-        let (wd, h, r) = (cfg.width, cfg.heads, cfg.ratio);
-        let p = cfg.dim / cfg.tokens;
-        let ctx = match cfg.ctx_dim {
-            Some(c) => Some(ContextEncoder {
-                ctx_in: Linear::load(w, "ctx_in", wd, c)?,
-                layers: (0..cfg.ctx_layers)
-                    .map(|i| {
-                        let n = |s: &str| format!("ctx_layers.{i}.{s}");
-                        Ok(EncoderLayer {
-                            attn: Attention::load(w, &n("attn"), wd, h)?,
-                            ln1: LayerNorm::load(w, &n("ln1"), wd)?,
-                            ln2: LayerNorm::load(w, &n("ln2"), wd)?,
-                            mlp: FeedForward::load(w, &n("mlp"), wd, r)?,
-                        })
-                    })
-                    .collect::<Result<Vec<_>>>()?,
-            }),
-            None => None,
+super::ops::params_struct_impls!(Transformer {
+    cfg,
+    time,
+    label_emb,
+    cond_proj,
+    tok_in,
+    pos_emb,
+    ctx,
+    layers,
+    out_ln,
+    tok_out
+});
+
+/// The context of a walk.
+#[derive(Clone, Debug)]
+pub enum Ctx<'a, B> {
+    /// None (a model without context).
+    None,
+    /// The call's scene, its cross-attention keys and values projected once ([`Keys::Scene`]).
+    Scene,
+    /// One scene of `m` tokens per row, encoded inside the walk: features `feats [rows * m, C]`
+    /// under the call's key padding mask.
+    Rows {
+        /// The features.
+        feats: &'a Tensor<B>,
+        /// Tokens per scene.
+        m: usize,
+    },
+}
+
+/// The inputs of one walk: `x [rows, D]`, the global condition `[rows, C]` when the model has
+/// one, and the context.
+#[derive(Clone, Debug)]
+pub struct TfIn<'a, B> {
+    /// The noisy sample.
+    pub x: &'a Tensor<B>,
+    /// The global condition.
+    pub cond: Option<&'a Tensor<B>>,
+    /// The context.
+    pub ctx: Ctx<'a, B>,
+}
+
+/// Where an attention's keys and values come from.
+#[derive(Clone, Debug)]
+enum KvFrom<'a, B> {
+    /// Its own input, in sequences of `l` (self-attention).
+    Own { l: usize, masked: bool },
+    /// Another tensor `x`, in sequences of `lk` (cross-attention to per-row scenes), whose
+    /// gradient goes to `dx`.
+    Other { x: &'a Tensor<B>, dx: Option<&'a Tensor<B>>, lk: usize },
+    /// The scene's cached keys and values of denoiser layer `i`.
+    Scene(usize),
+}
+
+/// An attention's working tensors (on a tape, its own): queries, keys, values, result.
+#[derive(Clone, Debug)]
+struct AttnBufs<B> {
+    q: Tensor<B>,
+    k: Tensor<B>,
+    v: Tensor<B>,
+    att: Tensor<B>,
+}
+
+impl<B: Clone> AttnBufs<B> {
+    fn keys(&self, kv: &KvFrom<B>) -> Keys<B> {
+        match *kv {
+            KvFrom::Own { l, masked } => Keys::Seq { k: self.k.clone(), v: self.v.clone(), lk: l, masked },
+            KvFrom::Other { lk, .. } => Keys::Seq { k: self.k.clone(), v: self.v.clone(), lk, masked: true },
+            KvFrom::Scene(i) => Keys::Scene(i),
+        }
+    }
+}
+
+/// The residual stream: one tensor updated in place, or (on a tape) one state per LayerNorm
+/// input, each residual add working on a copy of the state before it.
+struct Stream<B> {
+    t: Tensor<B>,
+    state: usize,
+    tape: bool,
+}
+
+impl<B: Clone> Stream<B> {
+    fn cur(&self) -> Tensor<B> {
+        if self.tape {
+            self.t.nth(self.state)
+        } else {
+            self.t.clone()
+        }
+    }
+
+    /// The state a residual add updates.
+    fn next<O: Ops<Buf = B>>(&mut self, o: &mut O) -> Tensor<B> {
+        if self.tape {
+            o.copy(&self.t.nth(self.state), &self.t.nth(self.state + 1));
+            self.state += 1;
+        }
+        self.cur()
+    }
+}
+
+/// The data tokens in their sequences of `P + 1` rows.
+fn data_rows(pn: usize) -> RowMap {
+    RowMap { n: pn, stride: pn + 1, off: 1 }
+}
+
+/// The time token at the start of each sequence.
+fn time_rows(pn: usize) -> RowMap {
+    RowMap { n: 1, stride: pn + 1, off: 0 }
+}
+
+impl<P: Params> FeedForward<P> {
+    /// `s += l2(gelu(l1(x)))` with the hidden layer in `hid`; with `z`, keeps `l1(x)` there.
+    fn forward<O: Ops<P = P>>(
+        &self,
+        o: &mut O,
+        x: &Tensor<O::Buf>,
+        hid: &Tensor<O::Buf>,
+        z: Option<&Tensor<O::Buf>>,
+        s: &Tensor<O::Buf>,
+    ) {
+        match z {
+            None => o.linear(x, &self.l1, hid, Bias::Layer, Resid::None, Act::Gelu),
+            Some(z) => {
+                o.linear(x, &self.l1, z, Bias::Layer, Resid::None, Act::None);
+                o.act(z, hid, Act::Gelu);
+            }
+        }
+        o.linear(hid, &self.l2, s, Bias::Layer, Resid::Accumulate, Act::None);
+    }
+
+    /// Backward for `ds`: writes the input's gradient `dn`; with `grad`, adds the weight gradients
+    /// (`x` the kept input, `z` the kept pre-activation).
+    fn backward<O: Ops<P = P>>(
+        &self,
+        o: &mut O,
+        (x, z): (&Tensor<O::Buf>, &Tensor<O::Buf>),
+        ds: &Tensor<O::Buf>,
+        dn: &Tensor<O::Buf>,
+        grad: Option<&mut FeedForward<O::G>>,
+    ) -> Result<()> {
+        let dz = o.scratch(Slot::GradPreAct, z.rows, z.cols, 1)?;
+        o.linear_dx(ds, &self.l2, &dz, Some((Act::Gelu, z)), false);
+        o.linear_dx(&dz, &self.l1, dn, None, false);
+        if let Some(g) = grad {
+            let a = o.scratch(Slot::Recomputed, z.rows, z.cols, 1)?;
+            o.act(z, &a, Act::Gelu);
+            o.linear_dw(&mut g.l2, &a, ds);
+            o.linear_dw(&mut g.l1, x, &dz);
+        }
+        Ok(())
+    }
+}
+
+impl<P: Params> Attention<P> {
+    /// `s += o(attention(q(x), keys))`, working in `t`; with `record`, the engine keeps the
+    /// attention's record for [`Attention::backward`].
+    fn forward<O: Ops<P = P>>(
+        &self,
+        o: &mut O,
+        x: &Tensor<O::Buf>,
+        kv: &KvFrom<O::Buf>,
+        t: &AttnBufs<O::Buf>,
+        record: Option<usize>,
+        s: &Tensor<O::Buf>,
+    ) {
+        o.linear(x, &self.q, &t.q, Bias::Layer, Resid::None, Act::None);
+        let xkv = match kv {
+            KvFrom::Own { .. } => Some(x),
+            KvFrom::Other { x, .. } => Some(*x),
+            KvFrom::Scene(_) => None,
         };
-        let layers = (0..cfg.layers)
-            .map(|i| {
-                let n = |s: &str| format!("layers.{i}.{s}");
-                let cross = match cfg.ctx_dim {
-                    Some(_) => Some(CrossAttention {
-                        attn: Attention::load(w, &n("cross_attn"), wd, h)?,
-                        ln2: LayerNorm::load(w, &n("ln2"), wd)?,
-                    }),
-                    None => None,
-                };
-                Ok(DecoderLayer {
-                    self_attn: Attention::load(w, &n("self_attn"), wd, h)?,
-                    ln1: LayerNorm::load(w, &n("ln1"), wd)?,
-                    cross,
-                    ln3: LayerNorm::load(w, &n("ln3"), wd)?,
-                    mlp: FeedForward::load(w, &n("mlp"), wd, r)?,
-                })
-            })
-            .collect::<Result<Vec<_>>>()?;
-        Ok(Self {
-            cfg: cfg.clone(),
-            time: TimeEmbed::load(w, cfg.time_dim, wd)?,
-            label_emb: cfg.labels.map(|k| load_tensor(w, "label_emb.weight", &[k + 1, wd])).transpose()?,
-            cond_proj: cfg.cond_dim.map(|c| Linear::load(w, "cond_proj", wd, c)).transpose()?,
-            tok_in: Linear::load(w, "tok_in", wd, p)?,
-            pos_emb: load_tensor(w, "pos_emb", &[cfg.tokens, wd])?,
-            ctx,
-            layers,
-            out_ln: LayerNorm::load(w, "out_ln", wd)?,
-            tok_out: Linear::load(w, "tok_out", p, wd)?,
+        if let Some(xkv) = xkv {
+            o.linear(xkv, &self.k, &t.k, Bias::Layer, Resid::None, Act::None);
+            o.linear(xkv, &self.v, &t.v, Bias::Layer, Resid::None, Act::None);
+        }
+        let keys = t.keys(kv);
+        o.attention(&Attend { q: &t.q, keys: &keys, heads: self.heads }, &t.att, record);
+        o.linear(&t.att, &self.o, s, Bias::Layer, Resid::Accumulate, Act::None);
+    }
+
+    /// Backward of the [`Attention::forward`] recorded as `record` for `ds`: adds the input's
+    /// gradient into `dn` (with self-attention the keys' and values' too; a sequence of another
+    /// tensor's go to its `dx`), and with `grad` adds the weight gradients.
+    fn backward<O: Ops<P = P>>(
+        &self,
+        o: &mut O,
+        x: &Tensor<O::Buf>,
+        kv: &KvFrom<O::Buf>,
+        (t, record): (&AttnBufs<O::Buf>, usize),
+        (ds, dn): (&Tensor<O::Buf>, &Tensor<O::Buf>),
+        grad: Option<&mut Attention<O::G>>,
+    ) -> Result<()> {
+        let (nq, w) = (t.q.rows, t.q.cols);
+        let datt = o.scratch(Slot::GradAttn, nq, w, 1)?;
+        o.linear_dx(ds, &self.o, &datt, None, false);
+        let dq = o.scratch(Slot::GradQ, nq, w, 1)?;
+        let keys = t.keys(kv);
+        let a = Attend { q: &t.q, keys: &keys, heads: self.heads };
+        let (xkv, dxkv) = match kv {
+            KvFrom::Own { .. } => (x, Some(dn)),
+            KvFrom::Other { x, dx, .. } => (*x, *dx),
+            KvFrom::Scene(_) => {
+                o.attention_dx(&a, &datt, &dq, None, record);
+                o.linear_dx(&dq, &self.q, dn, None, true);
+                return Ok(());
+            }
+        };
+        let nk = t.k.rows;
+        let dk = o.scratch(Slot::GradK, nk, w, 1)?;
+        let dv = o.scratch(Slot::GradV, nk, w, 1)?;
+        o.attention_dx(&a, &datt, &dq, Some((&dk, &dv)), record);
+        if let Some(g) = grad {
+            o.linear_dw(&mut g.o, &t.att, ds);
+            o.linear_dw(&mut g.q, x, &dq);
+            o.linear_dw(&mut g.k, xkv, &dk);
+            o.linear_dw(&mut g.v, xkv, &dv);
+        }
+        o.linear_dx(&dq, &self.q, dn, None, true);
+        if let Some(d) = dxkv {
+            o.linear_dx(&dk, &self.k, d, None, true);
+            o.linear_dx(&dv, &self.v, d, None, true);
+        }
+        Ok(())
+    }
+}
+
+/// The context encoder's tensors: the stream's states, each LayerNorm's output, each MLP's
+/// pre-activation and each attention's working tensors (their own on a tape).
+struct EncTensors<B> {
+    e: Tensor<B>,
+    n: Tensor<B>,
+    hid: Tensor<B>,
+    z: Option<Tensor<B>>,
+    attn: AttnBufs<B>,
+    tape: bool,
+}
+
+impl<B: Clone> EncTensors<B> {
+    fn normed(&self, i: usize) -> Tensor<B> {
+        if self.tape {
+            self.n.nth(i)
+        } else {
+            self.n.clone()
+        }
+    }
+
+    fn attn(&self, j: usize) -> AttnBufs<B> {
+        let a = &self.attn;
+        match self.tape {
+            true => AttnBufs { q: a.q.nth(j), k: a.k.nth(j), v: a.v.nth(j), att: a.att.nth(j) },
+            false => a.clone(),
+        }
+    }
+}
+
+impl<P: Params> ContextEncoder<P> {
+    fn tensors<O: Ops<P = P>>(&self, o: &mut O, nm: usize, tape: bool) -> Result<EncTensors<O::Buf>> {
+        let (w, ne) = (self.ctx_in.out(), self.layers.len());
+        let rw = self.layers.first().map_or(w, |l| l.mlp.l1.out());
+        let (len, slots) = match tape {
+            true => (ne, [Slot::EncNormedKept, Slot::EncQ, Slot::EncK, Slot::EncV, Slot::EncAttnOut]),
+            false => (1, [Slot::Normed, Slot::Q, Slot::K, Slot::V, Slot::AttnOut]),
+        };
+        let [sn, sq, sk, sv, sa] = slots;
+        Ok(EncTensors {
+            e: o.scratch(Slot::EncStream, nm, w, if tape { 2 * ne + 1 } else { 1 })?,
+            n: o.scratch(sn, nm, w, if tape { 2 * ne } else { 1 })?,
+            hid: o.scratch(Slot::Hidden, nm, rw, 1)?,
+            z: if tape { Some(o.scratch(Slot::EncPreAct, nm, rw, ne)?) } else { None },
+            attn: AttnBufs {
+                q: o.scratch(sq, nm, w, len)?,
+                k: o.scratch(sk, nm, w, len)?,
+                v: o.scratch(sv, nm, w, len)?,
+                att: o.scratch(sa, nm, w, len)?,
+            },
+            tape,
         })
     }
 
-    /// Every GEMM layer of the network (docs/method.md, "Reduced precision"): the time path
-    /// (`time.l1`, `time.l2`), a per-step table, is not one; attention's score and weighted-sum
-    /// products (activations by activations) are not Linear layers and stay f32.
-    pub(crate) fn gemm_layers_mut(&mut self, f: &mut dyn FnMut(&mut Linear<F>)) {
-        f(&mut self.tok_in);
-        if let Some(c) = &mut self.cond_proj {
-            f(c);
+    /// `e [rows * m, W] = ctx_layers(ctx_in(feats))` for scenes of `m` tokens under the call's
+    /// key padding mask, in [`Slot::EncStream`] (on a tape, its last state); with `tape`, keeps
+    /// what [`ContextEncoder::backward`] reads (the attentions as records `0..layers`).
+    pub fn forward<O: Ops<P = P>>(
+        &self,
+        o: &mut O,
+        feats: &Tensor<O::Buf>,
+        m: usize,
+        tape: bool,
+    ) -> Result<Tensor<O::Buf>> {
+        let t = self.tensors(o, feats.rows, tape)?;
+        let mut st = Stream { t: t.e.clone(), state: 0, tape };
+        o.linear(feats, &self.ctx_in, &st.cur(), Bias::Layer, Resid::None, Act::None);
+        let own = KvFrom::Own { l: m, masked: true };
+        for (j, layer) in self.layers.iter().enumerate() {
+            let n1 = t.normed(2 * j);
+            o.layer_norm(&st.cur(), &layer.ln1, Shift::Bias, &n1);
+            let s = st.next(o);
+            layer.attn.forward(o, &n1, &own, &t.attn(j), tape.then_some(j), &s);
+            let n2 = t.normed(2 * j + 1);
+            o.layer_norm(&st.cur(), &layer.ln2, Shift::Bias, &n2);
+            let s = st.next(o);
+            layer.mlp.forward(o, &n2, &t.hid, t.z.as_ref().map(|z| z.nth(j)).as_ref(), &s);
         }
-        if let Some(c) = &mut self.ctx {
-            f(&mut c.ctx_in);
-            for l in &mut c.layers {
-                l.attn.gemm_layers_mut(f);
-                f(&mut l.mlp.l1);
-                f(&mut l.mlp.l2);
+        Ok(st.cur())
+    }
+
+    /// The weight gradients of the last taped [`ContextEncoder::forward`] (the same `feats`) for
+    /// `de`, the gradient of its output (which this overwrites).
+    fn backward<O: Ops<P = P>>(
+        &self,
+        o: &mut O,
+        feats: &Tensor<O::Buf>,
+        m: usize,
+        de: &Tensor<O::Buf>,
+        g: &mut ContextEncoder<O::G>,
+    ) -> Result<()> {
+        let t = self.tensors(o, feats.rows, true)?;
+        let dn = o.scratch(Slot::GradNormed, de.rows, de.cols, 1)?;
+        let own = KvFrom::Own { l: m, masked: true };
+        for (j, (layer, gl)) in self.layers.iter().zip(g.layers.iter_mut()).enumerate().rev() {
+            let z = t.z.as_ref().expect("a tape").nth(j);
+            layer.mlp.backward(o, (&t.normed(2 * j + 1), &z), de, &dn, Some(&mut gl.mlp))?;
+            o.layer_norm_dx(&t.e.nth(2 * j + 1), &layer.ln2, &dn, de, true, Some(&mut gl.ln2));
+            o.fill(&dn, 0.0);
+            layer.attn.backward(o, &t.normed(2 * j), &own, (&t.attn(j), j), (de, &dn), Some(&mut gl.attn))?;
+            o.layer_norm_dx(&t.e.nth(2 * j), &layer.ln1, &dn, de, true, Some(&mut gl.ln1));
+        }
+        o.linear_dw(&mut g.ctx_in, feats, de);
+        Ok(())
+    }
+}
+
+/// The decoder's tensors of one walk (see [`Transformer::tensors`]).
+struct DecTensors<B> {
+    s: Tensor<B>,
+    n: Tensor<B>,
+    kept: bool,
+    hid: Tensor<B>,
+    z: Option<Tensor<B>>,
+    q: Tensor<B>,
+    k: Tensor<B>,
+    v: Tensor<B>,
+    ck: Option<Tensor<B>>,
+    cv: Option<Tensor<B>>,
+    att: Tensor<B>,
+    tape: bool,
+}
+
+impl<B: Clone> DecTensors<B> {
+    fn normed(&self, i: usize) -> Tensor<B> {
+        if self.kept {
+            self.n.nth(i)
+        } else {
+            self.n.clone()
+        }
+    }
+
+    fn nth(&self, t: &Tensor<B>, i: usize) -> Tensor<B> {
+        if self.tape {
+            t.nth(i)
+        } else {
+            t.clone()
+        }
+    }
+
+    fn self_attn(&self, i: usize) -> AttnBufs<B> {
+        AttnBufs {
+            q: self.nth(&self.q, 2 * i),
+            k: self.nth(&self.k, i),
+            v: self.nth(&self.v, i),
+            att: self.nth(&self.att, 2 * i),
+        }
+    }
+
+    fn cross(&self, i: usize) -> AttnBufs<B> {
+        let (k, v) = match (&self.ck, &self.cv) {
+            (Some(k), Some(v)) => (k.nth(i), v.nth(i)),
+            _ => (self.k.clone(), self.v.clone()),
+        };
+        AttnBufs { q: self.nth(&self.q, 2 * i + 1), k, v, att: self.nth(&self.att, 2 * i + 1) }
+    }
+}
+
+impl<P: Params> Transformer<P> {
+    /// Residual-stream states per layer (before each LayerNorm).
+    fn per_layer(&self) -> usize {
+        2 + self.ctx.is_some() as usize
+    }
+
+    /// The attention record of layer `i`'s self- (`cross = false`) or cross-attention (after the
+    /// encoder's).
+    fn record(&self, i: usize, cross: bool) -> usize {
+        self.ctx.as_ref().map_or(0, |c| c.layers.len()) + 2 * i + cross as usize
+    }
+
+    fn tensors<O: Ops<P = P>>(
+        &self,
+        o: &mut O,
+        rows: usize,
+        keep: Keep,
+        scene_m: Option<usize>,
+    ) -> Result<DecTensors<O::Buf>> {
+        let (l, wd, nl) = (self.cfg.tokens + 1, self.cfg.width, self.layers.len());
+        let (nt, rw) = (rows * l, self.cfg.ratio * self.cfg.width);
+        let tape = keep != Keep::Nothing;
+        let kept = keep == Keep::Weights;
+        let len = if tape { 2 * nl } else { 1 };
+        let kv_len = if tape { nl } else { 1 };
+        let (ck, cv) = match scene_m {
+            Some(m) => (
+                Some(o.scratch(Slot::CrossK, rows * m, wd, nl)?),
+                Some(o.scratch(Slot::CrossV, rows * m, wd, nl)?),
+            ),
+            None => (None, None),
+        };
+        Ok(DecTensors {
+            s: o.scratch(Slot::Stream, nt, wd, if tape { nl * self.per_layer() + 1 } else { 1 })?,
+            n: match kept {
+                true => o.scratch(Slot::NormedKept, nt, wd, 3 * nl)?,
+                false => o.scratch(Slot::Normed, nt, wd, 1)?,
+            },
+            kept,
+            hid: o.scratch(Slot::Hidden, nt, rw, 1)?,
+            z: if tape { Some(o.scratch(Slot::PreAct, nt, rw, nl)?) } else { None },
+            q: o.scratch(Slot::Q, nt, wd, len)?,
+            k: o.scratch(Slot::K, nt, wd, kv_len)?,
+            v: o.scratch(Slot::V, nt, wd, kv_len)?,
+            ck,
+            cv,
+            att: o.scratch(Slot::AttnOut, nt, wd, len)?,
+            tape,
+        })
+    }
+
+    /// The time token of each row `[rows, W]` in [`Slot::TimeToken`]: `temb (+ label_emb[L])
+    /// (+ cond_proj(c))`.
+    fn time_token<O: Ops<P = P>>(
+        &self,
+        o: &mut O,
+        time: Steps<O::RowSteps>,
+        inp: &TfIn<O::Buf>,
+    ) -> Result<Tensor<O::Buf>> {
+        let rows = inp.x.rows;
+        let t0 = o.scratch(Slot::TimeToken, rows, self.cfg.width, 1)?;
+        match time {
+            Steps::Table => o.step_rows(StepVec::Temb, &t0),
+            Steps::Rows(ts) => {
+                let temb = self.time.rows(o, ts, rows)?;
+                o.copy(&temb, &t0);
             }
         }
-        for l in &mut self.layers {
-            l.self_attn.gemm_layers_mut(f);
-            if let Some(c) = &mut l.cross {
-                c.attn.gemm_layers_mut(f);
-            }
-            f(&mut l.mlp.l1);
-            f(&mut l.mlp.l2);
+        if let Some(e) = &self.label_emb {
+            o.emb_rows(e, EmbRows::Labels, &t0, true);
         }
-        f(&mut self.tok_out);
-    }
-
-    /// The time token's `temb` for step `t`.
-    pub fn step_table(&self, t: usize) -> StepTable<F> {
-        let temb = self.time.temb(t);
-        StepTable { t, temb, block_t: Vec::new(), h_bias: Vec::new(), block_shift: Vec::new() }
-    }
-
-    /// Whether `s` has the shape this model's scenes have.
-    pub(crate) fn owns(&self, s: &SceneContext<F>) -> bool {
-        s.kv.len() == self.layers.len() && s.encoded.len() == s.tokens * self.cfg.width
-    }
-
-    /// Encode one scene `ctx [m, C]`, `mask [m]`, and cache each layer's cross-attention K and V.
-    pub fn encode_context(&self, ctx: &[F], mask: &[bool], m: usize) -> Result<SceneContext<F>> {
-        let enc = self.ctx.as_ref().ok_or_else(|| Error::invalid("this model takes no scene context"))?;
-        let c = enc.ctx_in.inp;
-        if ctx.len() != m * c || mask.len() != m {
-            return Err(Error::data(format!(
-                "scene context has {} features and {} mask entries, expected {m} x {c} and {m}",
-                ctx.len(),
-                mask.len()
-            )));
+        if let Some(cp) = &self.cond_proj {
+            let c = inp.cond.expect("a conditioned transformer needs its condition");
+            o.linear(c, cp, &t0, Bias::Layer, Resid::Accumulate, Act::None);
         }
-        if let Some(i) = (0..m).find(|&i| mask[i] && ctx[i * c..(i + 1) * c].iter().any(|v| !v.is_finite())) {
-            return Err(Error::data(format!("scene context token {i} has a non-finite feature")));
-        }
-        let (mut e, mut n, mut hid) = (Vec::new(), Vec::new(), Vec::new());
-        enc.run(ctx, m, 1, mask, (&mut n, &mut hid, &mut AttnScratch::default()), None, &mut e);
-        let kv =
-            self.layers.iter().map(|l| l.cross.as_ref().expect("context model").attn.cache_kv(&e, m, mask));
-        Ok(SceneContext { tokens: m, mask: mask.to_vec(), kv: kv.collect(), encoded: e })
+        Ok(t0)
     }
 
-    /// `out [rows, D] = xhat_0` at the step of `table`: `Transformer::run` recording nothing.
-    pub fn forward(
+    /// The forward, `out [rows, D] = xhat_0`, at the engine's step table or with one step per
+    /// row (which must keep [`Keep::Weights`], as must per-row scenes: the time path and the
+    /// encoder then get gradients), keeping what `keep` says in the engine's tape slots.
+    pub fn forward<O: Ops<P = P>>(
         &self,
-        x: &[F],
-        rows: usize,
-        table: &StepTable<F>,
-        extra: &Extra<F>,
-        ws: &mut Workspace<F>,
-        out: &mut [F],
-    ) {
-        let ctx = extra.ctx.map_or(CtxIn::None, CtxIn::Scene);
-        self.run(x, rows, TimeIn::Table(table), extra.labels, extra.cond, ctx, ws, (), out)
-    }
-
-    /// The transformer's one forward walk, `out [rows, D] = xhat_0` with the working buffers in
-    /// `ws`. With a tape, also keeps what [`Transformer::backward`] reads (copies, and each
-    /// attention layer works in its own record; the arithmetic is the same either way). Per-row
-    /// steps and per-row scenes (training) need a tape. `cond [rows, C]` is required exactly when
-    /// the model has `cond_proj` (checked by the callers).
-    #[allow(clippy::too_many_arguments)]
-    pub(crate) fn run<R: Recorder<TfTape<F>>>(
-        &self,
-        x: &[F],
-        rows: usize,
-        time: TimeIn<F>,
-        labels: Option<&[u32]>,
-        cond: Option<&[F]>,
-        ctx: CtxIn<F>,
-        ws: &mut Workspace<F>,
-        mut rec: R,
-        out: &mut [F],
-    ) {
+        o: &mut O,
+        time: Steps<O::RowSteps>,
+        inp: &TfIn<O::Buf>,
+        out: &Tensor<O::Buf>,
+        keep: Keep,
+    ) -> Result<()> {
         let (pn, wd) = (self.cfg.tokens, self.cfg.width);
-        let l = pn + 1;
-        let nt = rows * l;
-        let null = self.cfg.labels.unwrap_or(0);
-        let label = |r: usize| labels.map_or(null, |lb| lb[r] as usize);
-        let Workspace { a, b, hid, tok, attn, .. } = ws;
-        if let Some(tp) = rec.tape() {
-            (tp.rows, tp.per_row) = (rows, time.per_row());
-            keep(&mut tp.x, &x[..rows * self.cfg.dim]);
-            tp.labels.clear();
-            if self.label_emb.is_some() {
-                tp.labels.extend((0..rows).map(label));
+        let (rows, p) = (inp.x.rows, self.cfg.dim / pn);
+        let np = rows * pn;
+        let tape = keep != Keep::Nothing;
+        let e = match &inp.ctx {
+            Ctx::Rows { feats, m } => {
+                let enc = self.ctx.as_ref().expect("a context model");
+                Some((enc.forward(o, feats, *m, true)?, *m))
             }
-            tp.cond.clear();
-            if let (Some(cp), Some(c)) = (&self.cond_proj, cond) {
-                tp.cond.extend_from_slice(&c[..rows * cp.inp]);
-            }
-            tp.dec.resize_with(self.layers.len(), Default::default);
-            tp.mode = match ctx {
-                CtxIn::None => CtxMode::None,
-                CtxIn::Scene(_) => CtxMode::Scene,
-                CtxIn::Rows { .. } => CtxMode::Rows,
-            };
-        }
-        match ctx {
-            CtxIn::None => {}
-            CtxIn::Scene(scene) => {
-                if let Some(tp) = rec.tape() {
-                    tp.kv.resize_with(scene.kv.len(), || CachedKv { len: 0, k: Vec::new(), v: Vec::new() });
-                    for (d, s) in tp.kv.iter_mut().zip(&scene.kv) {
-                        d.len = s.len;
-                        keep(&mut d.k, &s.k);
-                        keep(&mut d.v, &s.v);
-                    }
-                }
-            }
-            CtxIn::Rows { ctx, mask, tokens } => {
-                // each row's own scene, encoded inside the pass so that the encoder gets gradients
-                let tp = rec.tape().expect("per-row scenes are recorded");
-                let enc = self.ctx.as_ref().expect("context model");
-                let (c, nm) = (enc.ctx_in.inp, rows * tokens);
-                tp.m = tokens;
-                keep(&mut tp.mask, &mask[..nm]);
-                let cx = scratch(&mut tp.ctx, nm * c);
-                for ((d, sr), &real) in cx.chunks_exact_mut(c).zip(ctx.chunks_exact(c)).zip(mask) {
-                    if real {
-                        d.copy_from_slice(sr);
-                    } else {
-                        d.fill(F::zero());
-                    }
-                }
-                let TfTape { ctx: cx, mask, enc: et, e, .. } = tp;
-                enc.run(&cx[..nm * c], tokens, rows, mask, (&mut *b, &mut *hid, &mut *attn), Some(et), e);
-            }
-        }
-        let s = scratch(a, nt * wd);
-        let n = scratch(b, nt * wd);
-        let tok = scratch(tok, rows * pn * wd);
+            _ => None,
+        };
+        let t = self.tensors(o, rows, keep, e.as_ref().map(|e| e.1))?;
 
-        // data tokens: x viewed as [rows*P, p], tok_in with bias and pos_emb pre-filled
-        for (i, tr) in tok.chunks_exact_mut(wd).enumerate() {
-            let pe = &self.pos_emb[(i % pn) * wd..(i % pn + 1) * wd];
-            for ((v, &bb), &e) in tr.iter_mut().zip(&self.tok_in.bias).zip(pe) {
-                *v = bb + e;
+        // the sequence: [time token] ++ [tok_in(chunk_j) + pos_emb[j]]
+        let pos = o.scratch(Slot::Positions, np, wd, 1)?;
+        o.emb_rows(&self.pos_emb, EmbRows::Cycle(pn), &pos, false);
+        let tok = o.scratch(Slot::Tokens, np, wd, 1)?;
+        let xt = Tensor { rows: np, cols: p, ..inp.x.clone() };
+        o.linear(&xt, &self.tok_in, &tok, Bias::Layer, Resid::Add(pos), Act::None);
+        let t0 = self.time_token(o, time, inp)?;
+        let mut st = Stream { t: t.s.clone(), state: 0, tape };
+        o.scatter_rows(&t0, time_rows(pn), &st.cur());
+        o.scatter_rows(&tok, data_rows(pn), &st.cur());
+
+        let own = KvFrom::Own { l: pn + 1, masked: false };
+        for (i, ly) in self.layers.iter().enumerate() {
+            let k = 3 * i;
+            let n1 = t.normed(k);
+            o.layer_norm(&st.cur(), &ly.ln1, Shift::Bias, &n1);
+            let s = st.next(o);
+            let rec = tape.then(|| self.record(i, false));
+            ly.self_attn.forward(o, &n1, &own, &t.self_attn(i), rec, &s);
+            if let Some(c) = &ly.cross {
+                let n2 = t.normed(k + 1);
+                o.layer_norm(&st.cur(), &c.ln2, Shift::Bias, &n2);
+                let kv = match (&inp.ctx, &e) {
+                    (Ctx::Scene, _) => KvFrom::Scene(i),
+                    (Ctx::Rows { .. }, Some((e, m))) => KvFrom::Other { x: e, dx: None, lk: *m },
+                    _ => panic!("a context model needs its scene"),
+                };
+                let s = st.next(o);
+                c.attn.forward(o, &n2, &kv, &t.cross(i), tape.then(|| self.record(i, true)), &s);
             }
-        }
-        self.tok_in.accumulate(x, rows * pn, tok);
-        if let TimeIn::Rows(ts) = time {
-            self.time.forward_rows(ts, &mut rec.tape().expect("per-row steps are recorded").time);
-        }
-        // the sequence: [temb (+ label)] ++ [tok_in(chunk_j) + pos_emb[j]]
-        for r in 0..rows {
-            let seq = &mut s[r * l * wd..(r + 1) * l * wd];
-            let (t0, rest) = seq.split_at_mut(wd);
-            match time {
-                TimeIn::Table(tb) => t0.copy_from_slice(&tb.temb),
-                TimeIn::Rows(_) => {
-                    let tt = &rec.tape().expect("per-row steps are recorded").time;
-                    t0.copy_from_slice(&tt.temb[r * wd..(r + 1) * wd])
-                }
-            }
-            if let Some(emb) = &self.label_emb {
-                let lab = label(r);
-                for (v, &e) in t0.iter_mut().zip(&emb[lab * wd..(lab + 1) * wd]) {
-                    *v = *v + e;
-                }
-            }
-            if let Some(cp) = &self.cond_proj {
-                let c = cond.expect("a conditioned transformer needs its condition");
-                for (v, &b) in t0.iter_mut().zip(&cp.bias) {
-                    *v = *v + b;
-                }
-                cp.accumulate(&c[r * cp.inp..(r + 1) * cp.inp], 1, t0);
-            }
-            rest.copy_from_slice(&tok[r * pn * wd..(r + 1) * pn * wd]);
+            let n3 = t.normed(k + 2);
+            o.layer_norm(&st.cur(), &ly.ln3, Shift::Bias, &n3);
+            let s = st.next(o);
+            ly.mlp.forward(o, &n3, &t.hid, t.z.as_ref().map(|z| z.nth(i)).as_ref(), &s);
         }
 
-        for (i, layer) in self.layers.iter().enumerate() {
-            layer.ln1.forward(s, nt, n);
-            if let Some(tp) = rec.tape() {
-                keep(&mut tp.dec[i].sa, s);
-                keep(&mut tp.dec[i].n1, n);
+        // output tokens 1..=P of each row, out_ln then tok_out
+        o.gather_rows(&st.cur(), data_rows(pn), &tok);
+        let nout = o.scratch(Slot::TokensNormed, np, wd, 1)?;
+        o.layer_norm(&tok, &self.out_ln, Shift::Bias, &nout);
+        let ot = Tensor { rows: np, cols: p, ..out.clone() };
+        o.linear(&nout, &self.tok_out, &ot, Bias::Layer, Resid::None, Act::None);
+        Ok(())
+    }
+
+    /// The backward of the last [`Transformer::forward`] that kept a tape (the same `time` and
+    /// inputs), for `d_out [rows, D]`: writes `dx` when given, and with `grad` (a forward that
+    /// kept [`Keep::Weights`]) adds every weight gradient — the time path's only for per-row
+    /// steps, the context path's only for per-row scenes (a table and a cached scene are
+    /// constants).
+    pub fn backward<O: Ops<P = P>>(
+        &self,
+        o: &mut O,
+        time: Steps<O::RowSteps>,
+        inp: &TfIn<O::Buf>,
+        d_out: &Tensor<O::Buf>,
+        dx: Option<&Tensor<O::Buf>>,
+        mut grad: Option<&mut Transformer<O::G>>,
+    ) -> Result<()> {
+        let (pn, wd) = (self.cfg.tokens, self.cfg.width);
+        let (rows, p) = (d_out.rows, self.cfg.dim / pn);
+        let (nt, np) = (rows * (pn + 1), rows * pn);
+        let keep = if grad.is_some() { Keep::Weights } else { Keep::InputGrad };
+        let rows_ctx = match &inp.ctx {
+            Ctx::Rows { feats, m } => Some((*feats, *m)),
+            _ => None,
+        };
+        let e = match rows_ctx {
+            Some((feats, m)) => {
+                let ne = self.ctx.as_ref().expect("a context model").layers.len();
+                let e = o.scratch(Slot::EncStream, feats.rows, wd, 2 * ne + 1)?.nth(2 * ne);
+                let de = o.scratch(Slot::GradEnc, feats.rows, wd, 1)?;
+                o.fill(&de, 0.0);
+                Some((e, de, m))
             }
-            let at = rec.tape().map(|tp| &mut tp.dec[i].self_attn);
-            layer.self_attn.run(n, l, n, l, rows, None, attn, at, s, true);
-            if let Some(cross) = &layer.cross {
-                cross.ln2.forward(s, nt, n);
-                if let Some(tp) = rec.tape() {
-                    keep(&mut tp.dec[i].sb, s);
-                    keep(&mut tp.dec[i].n2, n);
-                }
-                match ctx {
-                    CtxIn::Scene(scene) => {
-                        let at = rec.tape().map(|tp| &mut tp.dec[i].cross);
-                        cross.attn.run_cached(n, nt, &scene.kv[i], attn, at, s)
-                    }
-                    CtxIn::Rows { tokens, .. } => {
-                        let TfTape { e, mask, dec, .. } = rec.tape().expect("per-row scenes are recorded");
-                        let at = Some(&mut dec[i].cross);
-                        cross.attn.run(n, l, e, tokens, rows, Some(&mask[..]), attn, at, s, true)
-                    }
-                    CtxIn::None => panic!("context model needs a scene"),
-                }
+            None => None,
+        };
+        let t = self.tensors(o, rows, keep, rows_ctx.map(|c| c.1))?;
+        let ds = o.scratch(Slot::GradStream, nt, wd, 1)?;
+        let dn = o.scratch(Slot::GradNormed, nt, wd, 1)?;
+
+        // tok_out, then out_ln of the data tokens into their rows of the stream's gradient
+        let dot = Tensor { rows: np, cols: p, ..d_out.clone() };
+        if let Some(g) = grad.as_deref_mut() {
+            let nout = o.scratch(Slot::TokensNormed, np, wd, 1)?;
+            o.linear_dw(&mut g.tok_out, &nout, &dot);
+        }
+        let dtok = o.scratch(Slot::GradTokens, np, wd, 1)?;
+        o.linear_dx(&dot, &self.tok_out, &dtok, None, false);
+        let tok = o.scratch(Slot::Tokens, np, wd, 1)?;
+        let dln = Tensor { rows: np, ..dn.clone() };
+        o.layer_norm_dx(&tok, &self.out_ln, &dtok, &dln, false, grad.as_deref_mut().map(|g| &mut g.out_ln));
+        o.fill(&ds, 0.0);
+        o.scatter_rows(&dln, data_rows(pn), &ds);
+
+        let per = self.per_layer();
+        let own = KvFrom::Own { l: pn + 1, masked: false };
+        for (i, ly) in self.layers.iter().enumerate().rev() {
+            let (k, si) = (3 * i, i * per);
+            let mut gl = grad.as_deref_mut().map(|g| &mut g.layers[i]);
+            let z = t.z.as_ref().expect("a tape").nth(i);
+            ly.mlp.backward(o, (&t.normed(k + 2), &z), &ds, &dn, gl.as_deref_mut().map(|g| &mut g.mlp))?;
+            o.layer_norm_dx(
+                &t.s.nth(si + per - 1),
+                &ly.ln3,
+                &dn,
+                &ds,
+                true,
+                gl.as_deref_mut().map(|g| &mut g.ln3),
+            );
+            if let Some(c) = &ly.cross {
+                let mut gc = gl.as_deref_mut().and_then(|g| g.cross.as_mut());
+                o.fill(&dn, 0.0);
+                let kv = match &e {
+                    None => KvFrom::Scene(i),
+                    Some((e, de, m)) => KvFrom::Other { x: e, dx: Some(de), lk: *m },
+                };
+                let at = (&t.cross(i), self.record(i, true));
+                c.attn.backward(
+                    o,
+                    &t.normed(k + 1),
+                    &kv,
+                    at,
+                    (&ds, &dn),
+                    gc.as_deref_mut().map(|g| &mut g.attn),
+                )?;
+                o.layer_norm_dx(&t.s.nth(si + 1), &c.ln2, &dn, &ds, true, gc.map(|g| &mut g.ln2));
             }
-            layer.ln3.forward(s, nt, n);
-            if let Some(tp) = rec.tape() {
-                keep(&mut tp.dec[i].sc, s);
-                keep(&mut tp.dec[i].n3, n);
-            }
-            layer.mlp.run(n, nt, hid, rec.tape().map(|tp| &mut tp.dec[i].z), s);
+            o.fill(&dn, 0.0);
+            let at = (&t.self_attn(i), self.record(i, false));
+            ly.self_attn.backward(
+                o,
+                &t.normed(k),
+                &own,
+                at,
+                (&ds, &dn),
+                gl.as_deref_mut().map(|g| &mut g.self_attn),
+            )?;
+            o.layer_norm_dx(&t.s.nth(si), &ly.ln1, &dn, &ds, true, gl.map(|g| &mut g.ln1));
         }
 
-        // output tokens 1..=P of each row, out_ln then tok_out straight into out [rows*P, p]
-        for r in 0..rows {
-            for j in 0..pn {
-                let src = &s[(r * l + 1 + j) * wd..(r * l + 2 + j) * wd];
-                let dst = &mut tok[(r * pn + j) * wd..(r * pn + j + 1) * wd];
-                self.out_ln.normalize_row(src, &self.out_ln.bias, dst);
-            }
+        // ds is now the gradient of the initial sequence
+        o.gather_rows(&ds, data_rows(pn), &dtok);
+        let xt = Tensor { rows: np, cols: p, ..inp.x.clone() };
+        if let Some(dx) = dx {
+            o.linear_dx(&dtok, &self.tok_in, &Tensor { rows: np, cols: p, ..dx.clone() }, None, false);
         }
-        if let Some(tp) = rec.tape() {
-            keep(&mut tp.s, s);
-            keep(&mut tp.nout, tok);
+        let Some(g) = grad else { return Ok(()) };
+        o.linear_dw(&mut g.tok_in, &xt, &dtok);
+        o.emb_rows_dw(&mut g.pos_emb, EmbRows::Cycle(pn), &dtok);
+        let dt0 = o.scratch(Slot::GradTimeToken, rows, wd, 1)?;
+        o.gather_rows(&ds, time_rows(pn), &dt0);
+        if let Some(ge) = &mut g.label_emb {
+            o.emb_rows_dw(ge, EmbRows::Labels, &dt0);
         }
-        self.tok_out.forward(tok, rows * pn, out);
+        if let (Some(gc), Some(c)) = (&mut g.cond_proj, inp.cond) {
+            o.linear_dw(gc, c, &dt0);
+        }
+        if let Steps::Rows(_) = time {
+            self.time.rows_backward(o, &dt0, &mut g.time)?;
+        }
+        if let (Some((feats, m)), Some((_, de, _))) = (rows_ctx, &e) {
+            let enc = self.ctx.as_ref().expect("a context model");
+            enc.backward(o, feats, m, de, g.ctx.as_mut().expect("a context model"))?;
+        }
+        Ok(())
     }
 }

@@ -9,9 +9,11 @@
 //! output projection, so the softmax, masking and backward are the engine's own.
 
 use crate::gpu::Act;
-use crate::nn::attention::{Attention, AttnScratch, AttnTape};
+use crate::nn::attention::{AttnScratch, Seqs};
 use crate::nn::backward::{gelu_backward, silu_backward};
+use crate::nn::cpu_ops::Cpu;
 use crate::nn::layers::{gelu_inplace, silu_inplace, LayerNorm, Linear};
+use crate::nn::transformer::Attention;
 
 /// The values as f64.
 pub fn f64s(v: &[f32]) -> Vec<f64> {
@@ -121,7 +123,7 @@ impl AttnLayout {
         Self { width, heads, q_row: width, q_off: 0, kv_row: 2 * width, k_off: 0, v_off: width }
     }
 
-    fn layer(&self) -> Attention<f64> {
+    fn layer(&self) -> Attention<Cpu<f64>> {
         let w = self.width;
         Attention {
             q: select(w, self.q_row, self.q_off),
@@ -144,17 +146,36 @@ pub fn attention(
     (seqs, lq, lk): (usize, usize, usize),
     mask: Option<&[bool]>,
 ) -> Vec<f64> {
+    let (a, q, k, v) = project(lay, xq, xkv, (seqs, lq, lk));
+    let mut out = vec![0.0; seqs * lq * lay.width];
+    let at = Seqs { q: &q, k: &k, v: &v, lq, lk, seqs, w: lay.width, heads: a.heads, mask };
+    at.forward(&mut AttnScratch::default(), &mut out, None);
+    out
+}
+
+/// The selection layers of `lay` and the queries, keys and values they pick from the rows.
+fn project(
+    lay: AttnLayout,
+    xq: &[f32],
+    xkv: Option<&[f32]>,
+    (seqs, lq, lk): (usize, usize, usize),
+) -> (Attention<Cpu<f64>>, Vec<f64>, Vec<f64>, Vec<f64>) {
     let a = lay.layer();
     let xq = f64s(xq);
     let xkv = xkv.map(f64s);
-    let mut out = vec![0.0; seqs * lq * lay.width];
-    a.forward(&xq, lq, xkv.as_deref().unwrap_or(&xq), lk, seqs, mask, &mut AttnScratch::default(), &mut out);
-    out
+    let kv_in = xkv.as_deref().unwrap_or(&xq);
+    let w = lay.width;
+    let (mut q, mut k, mut v) =
+        (vec![0.0; seqs * lq * w], vec![0.0; seqs * lk * w], vec![0.0; seqs * lk * w]);
+    a.q.forward(&xq, seqs * lq, &mut q);
+    a.k.forward(kv_in, seqs * lk, &mut k);
+    a.v.forward(kv_in, seqs * lk, &mut v);
+    (a, q, k, v)
 }
 
 /// The backward of [`attention`] for the output gradient `d_out [seqs * lq, W]`: the gradient
 /// of the query rows (with self-attention, of the fused rows: `dq|dk|dv`) and of the key rows
-/// (cross-attention only), by the CPU engine's `Attention::backward`.
+/// (cross-attention only), by the CPU engine's attention backward.
 pub fn attention_backward(
     lay: AttnLayout,
     xq: &[f32],
@@ -163,17 +184,19 @@ pub fn attention_backward(
     mask: Option<&[bool]>,
     d_out: &[f32],
 ) -> (Vec<f64>, Vec<f64>) {
-    let a = lay.layer();
-    let xq = f64s(xq);
-    let xkv = xkv.map(f64s);
-    let mut tape = AttnTape::default();
-    let mut out = vec![0.0; seqs * lq * lay.width];
-    let kv_in = xkv.as_deref().unwrap_or(&xq);
-    a.run(&xq, lq, kv_in, lk, seqs, mask, &mut AttnScratch::default(), Some(&mut tape), &mut out, false);
+    let (a, q, k, v) = project(lay, xq, xkv, (seqs, lq, lk));
+    let w = lay.width;
+    let at = Seqs { q: &q, k: &k, v: &v, lq, lk, seqs, w, heads: a.heads, mask };
+    let mut s = AttnScratch::default();
+    let (mut out, mut probs) = (vec![0.0; seqs * lq * w], Vec::new());
+    at.forward(&mut s, &mut out, Some(&mut probs));
+    let (mut dq, mut dk, mut dv) = (vec![0.0; q.len()], vec![0.0; k.len()], vec![0.0; v.len()]);
+    at.backward(&probs, &f64s(d_out), &mut s, &mut dq, &mut dk, &mut dv);
     let mut d_xq = vec![0.0; xq.len()];
-    let mut d_xkv = vec![0.0; xkv.as_ref().map_or(0, |v| v.len())];
-    let kv = xkv.as_deref().map(|x| (x, &mut d_xkv[..]));
-    let mut gs = Default::default();
-    a.backward(&tape, &xq, lq, kv, lk, seqs, mask, &f64s(d_out), &mut gs, None, &mut d_xq);
+    let mut d_xkv = vec![0.0; xkv.map_or(0, |v| v.len())];
+    a.q.backward_input(&dq, seqs * lq, &mut d_xq, true);
+    let d_kv = if xkv.is_some() { &mut d_xkv } else { &mut d_xq };
+    a.k.backward_input(&dk, seqs * lk, d_kv, true);
+    a.v.backward_input(&dv, seqs * lk, d_kv, true);
     (d_xq, d_xkv)
 }
