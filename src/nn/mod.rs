@@ -23,6 +23,7 @@ pub mod reduced;
 mod reference;
 pub mod scalar;
 pub mod tape;
+mod tf_blocks;
 pub mod transformer;
 mod transformer_cpu;
 

@@ -6,60 +6,17 @@
 //! padding mask and no final norm: once per scene (its cross-attention keys and values cached),
 //! or inside the walk for one scene per row (training, where the encoder gets gradients). The
 //! backward (the input VJP of guidance, and the weight gradients of training on engines that
-//! train) is the same walk in reverse. The CPU engine's loading and entry points are in
-//! `transformer_cpu.rs`.
+//! train) is the same walk in reverse. Its blocks (attention, feed-forward, the context encoder)
+//! are in `tf_blocks.rs`, the CPU engine's loading and entry points in `transformer_cpu.rs`.
 
 use crate::error::Result;
 
 use super::config::TransformerConfig;
 use super::layers::Time;
 use super::mlp::Keep;
-use super::ops::{
-    Act, Attend, Bias, EmbRows, Keys, Linear as _, Ops, Params, Resid, RowMap, Shift, Slot, StepVec, Steps,
-    Tensor,
-};
-
-/// A position-wise MLP `l2(gelu(l1(x)))` (`mlp.{l1,l2}`).
-pub struct FeedForward<P: Params> {
-    /// `mlp.l1 [rW, W]`.
-    pub l1: P::Lin,
-    /// `mlp.l2 [W, rW]`.
-    pub l2: P::Lin,
-}
-
-super::ops::params_struct_impls!(FeedForward { l1, l2 });
-
-/// Multi-head attention, `q, k, v, o` Linear layers with bias, heads split evenly
-/// (docs/formats.md, "Model files"): `o(softmax(q k^T / sqrt(W/h) + mask) v)` per head,
-/// concatenated over heads before `o` ([`Ops::attention`]).
-pub struct Attention<P: Params> {
-    /// Query projection `q`.
-    pub q: P::Lin,
-    /// Key projection `k`.
-    pub k: P::Lin,
-    /// Value projection `v`.
-    pub v: P::Lin,
-    /// Output projection `o`.
-    pub o: P::Lin,
-    /// Number of heads (the width splits evenly among them).
-    pub heads: usize,
-}
-
-super::ops::params_struct_impls!(Attention { q, k, v, o, heads });
-
-/// A context encoder block `ctx_layers.i` (pre-LN).
-pub struct EncoderLayer<P: Params> {
-    /// `ctx_layers.i.attn`: self-attention over the scene's tokens.
-    pub attn: Attention<P>,
-    /// `ctx_layers.i.ln1`, before the attention.
-    pub ln1: P::Norm,
-    /// `ctx_layers.i.ln2`, before the feed-forward.
-    pub ln2: P::Norm,
-    /// `ctx_layers.i.mlp`.
-    pub mlp: FeedForward<P>,
-}
-
-super::ops::params_struct_impls!(EncoderLayer { attn, ln1, ln2, mlp });
+use super::ops::{Act, Bias, EmbRows, Ops, Params, Resid, RowMap, Shift, Slot, StepVec, Steps, Tensor};
+pub use super::tf_blocks::{Attention, ContextEncoder, EncoderLayer, FeedForward};
+use super::tf_blocks::{AttnBufs, KvFrom, Stream};
 
 /// Cross-attention of a denoiser layer to the scene.
 pub struct CrossAttention<P: Params> {
@@ -86,16 +43,6 @@ pub struct DecoderLayer<P: Params> {
 }
 
 super::ops::params_struct_impls!(DecoderLayer { self_attn, ln1, cross, ln3, mlp });
-
-/// The context path: `ctx_in` and the encoder blocks.
-pub struct ContextEncoder<P: Params> {
-    /// `ctx_in [W, C]`.
-    pub ctx_in: P::Lin,
-    /// The encoder blocks `ctx_layers.i`.
-    pub layers: Vec<EncoderLayer<P>>,
-}
-
-super::ops::params_struct_impls!(ContextEncoder { ctx_in, layers });
 
 /// The transformer denoiser's layers on one engine (`P`: its parameter types).
 pub struct Transformer<P: Params> {
@@ -163,64 +110,6 @@ pub struct TfIn<'a, B> {
     pub ctx: Ctx<'a, B>,
 }
 
-/// Where an attention's keys and values come from.
-#[derive(Clone, Debug)]
-enum KvFrom<'a, B> {
-    /// Its own input, in sequences of `l` (self-attention).
-    Own { l: usize, masked: bool },
-    /// Another tensor `x`, in sequences of `lk` (cross-attention to per-row scenes), whose
-    /// gradient goes to `dx`.
-    Other { x: &'a Tensor<B>, dx: Option<&'a Tensor<B>>, lk: usize },
-    /// The scene's cached keys and values of denoiser layer `i`.
-    Scene(usize),
-}
-
-/// An attention's working tensors (on a tape, its own): queries, keys, values, result.
-#[derive(Clone, Debug)]
-struct AttnBufs<B> {
-    q: Tensor<B>,
-    k: Tensor<B>,
-    v: Tensor<B>,
-    att: Tensor<B>,
-}
-
-impl<B: Clone> AttnBufs<B> {
-    fn keys(&self, kv: &KvFrom<B>) -> Keys<B> {
-        match *kv {
-            KvFrom::Own { l, masked } => Keys::Seq { k: self.k.clone(), v: self.v.clone(), lk: l, masked },
-            KvFrom::Other { lk, .. } => Keys::Seq { k: self.k.clone(), v: self.v.clone(), lk, masked: true },
-            KvFrom::Scene(i) => Keys::Scene(i),
-        }
-    }
-}
-
-/// The residual stream: one tensor updated in place, or (on a tape) one state per LayerNorm
-/// input, each residual add working on a copy of the state before it.
-struct Stream<B> {
-    t: Tensor<B>,
-    state: usize,
-    tape: bool,
-}
-
-impl<B: Clone> Stream<B> {
-    fn cur(&self) -> Tensor<B> {
-        if self.tape {
-            self.t.nth(self.state)
-        } else {
-            self.t.clone()
-        }
-    }
-
-    /// The state a residual add updates.
-    fn next<O: Ops<Buf = B>>(&mut self, o: &mut O) -> Tensor<B> {
-        if self.tape {
-            o.copy(&self.t.nth(self.state), &self.t.nth(self.state + 1));
-            self.state += 1;
-        }
-        self.cur()
-    }
-}
-
 /// The data tokens in their sequences of `P + 1` rows.
 fn data_rows(pn: usize) -> RowMap {
     RowMap { n: pn, stride: pn + 1, off: 1 }
@@ -229,228 +118,6 @@ fn data_rows(pn: usize) -> RowMap {
 /// The time token at the start of each sequence.
 fn time_rows(pn: usize) -> RowMap {
     RowMap { n: 1, stride: pn + 1, off: 0 }
-}
-
-impl<P: Params> FeedForward<P> {
-    /// `s += l2(gelu(l1(x)))` with the hidden layer in `hid`; with `z`, keeps `l1(x)` there.
-    fn forward<O: Ops<P = P>>(
-        &self,
-        o: &mut O,
-        x: &Tensor<O::Buf>,
-        hid: &Tensor<O::Buf>,
-        z: Option<&Tensor<O::Buf>>,
-        s: &Tensor<O::Buf>,
-    ) {
-        match z {
-            None => o.linear(x, &self.l1, hid, Bias::Layer, Resid::None, Act::Gelu),
-            Some(z) => {
-                o.linear(x, &self.l1, z, Bias::Layer, Resid::None, Act::None);
-                o.act(z, hid, Act::Gelu);
-            }
-        }
-        o.linear(hid, &self.l2, s, Bias::Layer, Resid::Accumulate, Act::None);
-    }
-
-    /// Backward for `ds`: writes the input's gradient `dn`; with `grad`, adds the weight gradients
-    /// (`x` the kept input, `z` the kept pre-activation).
-    fn backward<O: Ops<P = P>>(
-        &self,
-        o: &mut O,
-        (x, z): (&Tensor<O::Buf>, &Tensor<O::Buf>),
-        ds: &Tensor<O::Buf>,
-        dn: &Tensor<O::Buf>,
-        grad: Option<&mut FeedForward<O::G>>,
-    ) -> Result<()> {
-        let dz = o.scratch(Slot::GradPreAct, z.rows, z.cols, 1)?;
-        o.linear_dx(ds, &self.l2, &dz, Some((Act::Gelu, z)), false);
-        o.linear_dx(&dz, &self.l1, dn, None, false);
-        if let Some(g) = grad {
-            let a = o.scratch(Slot::Recomputed, z.rows, z.cols, 1)?;
-            o.act(z, &a, Act::Gelu);
-            o.linear_dw(&mut g.l2, &a, ds);
-            o.linear_dw(&mut g.l1, x, &dz);
-        }
-        Ok(())
-    }
-}
-
-impl<P: Params> Attention<P> {
-    /// `s += o(attention(q(x), keys))`, working in `t`; with `record`, the engine keeps the
-    /// attention's record for [`Attention::backward`].
-    fn forward<O: Ops<P = P>>(
-        &self,
-        o: &mut O,
-        x: &Tensor<O::Buf>,
-        kv: &KvFrom<O::Buf>,
-        t: &AttnBufs<O::Buf>,
-        record: Option<usize>,
-        s: &Tensor<O::Buf>,
-    ) {
-        o.linear(x, &self.q, &t.q, Bias::Layer, Resid::None, Act::None);
-        let xkv = match kv {
-            KvFrom::Own { .. } => Some(x),
-            KvFrom::Other { x, .. } => Some(*x),
-            KvFrom::Scene(_) => None,
-        };
-        if let Some(xkv) = xkv {
-            o.linear(xkv, &self.k, &t.k, Bias::Layer, Resid::None, Act::None);
-            o.linear(xkv, &self.v, &t.v, Bias::Layer, Resid::None, Act::None);
-        }
-        let keys = t.keys(kv);
-        o.attention(&Attend { q: &t.q, keys: &keys, heads: self.heads }, &t.att, record);
-        o.linear(&t.att, &self.o, s, Bias::Layer, Resid::Accumulate, Act::None);
-    }
-
-    /// Backward of the [`Attention::forward`] recorded as `record` for `ds`: adds the input's
-    /// gradient into `dn` (with self-attention the keys' and values' too; a sequence of another
-    /// tensor's go to its `dx`), and with `grad` adds the weight gradients.
-    fn backward<O: Ops<P = P>>(
-        &self,
-        o: &mut O,
-        x: &Tensor<O::Buf>,
-        kv: &KvFrom<O::Buf>,
-        (t, record): (&AttnBufs<O::Buf>, usize),
-        (ds, dn): (&Tensor<O::Buf>, &Tensor<O::Buf>),
-        grad: Option<&mut Attention<O::G>>,
-    ) -> Result<()> {
-        let (nq, w) = (t.q.rows, t.q.cols);
-        let datt = o.scratch(Slot::GradAttn, nq, w, 1)?;
-        o.linear_dx(ds, &self.o, &datt, None, false);
-        let dq = o.scratch(Slot::GradQ, nq, w, 1)?;
-        let keys = t.keys(kv);
-        let a = Attend { q: &t.q, keys: &keys, heads: self.heads };
-        let (xkv, dxkv) = match kv {
-            KvFrom::Own { .. } => (x, Some(dn)),
-            KvFrom::Other { x, dx, .. } => (*x, *dx),
-            KvFrom::Scene(_) => {
-                o.attention_dx(&a, &datt, &dq, None, record);
-                o.linear_dx(&dq, &self.q, dn, None, true);
-                return Ok(());
-            }
-        };
-        let nk = t.k.rows;
-        let dk = o.scratch(Slot::GradK, nk, w, 1)?;
-        let dv = o.scratch(Slot::GradV, nk, w, 1)?;
-        o.attention_dx(&a, &datt, &dq, Some((&dk, &dv)), record);
-        if let Some(g) = grad {
-            o.linear_dw(&mut g.o, &t.att, ds);
-            o.linear_dw(&mut g.q, x, &dq);
-            o.linear_dw(&mut g.k, xkv, &dk);
-            o.linear_dw(&mut g.v, xkv, &dv);
-        }
-        o.linear_dx(&dq, &self.q, dn, None, true);
-        if let Some(d) = dxkv {
-            o.linear_dx(&dk, &self.k, d, None, true);
-            o.linear_dx(&dv, &self.v, d, None, true);
-        }
-        Ok(())
-    }
-}
-
-/// The context encoder's tensors: the stream's states, each LayerNorm's output, each MLP's
-/// pre-activation and each attention's working tensors (their own on a tape).
-struct EncTensors<B> {
-    e: Tensor<B>,
-    n: Tensor<B>,
-    hid: Tensor<B>,
-    z: Option<Tensor<B>>,
-    attn: AttnBufs<B>,
-    tape: bool,
-}
-
-impl<B: Clone> EncTensors<B> {
-    fn normed(&self, i: usize) -> Tensor<B> {
-        if self.tape {
-            self.n.nth(i)
-        } else {
-            self.n.clone()
-        }
-    }
-
-    fn attn(&self, j: usize) -> AttnBufs<B> {
-        let a = &self.attn;
-        match self.tape {
-            true => AttnBufs { q: a.q.nth(j), k: a.k.nth(j), v: a.v.nth(j), att: a.att.nth(j) },
-            false => a.clone(),
-        }
-    }
-}
-
-impl<P: Params> ContextEncoder<P> {
-    fn tensors<O: Ops<P = P>>(&self, o: &mut O, nm: usize, tape: bool) -> Result<EncTensors<O::Buf>> {
-        let (w, ne) = (self.ctx_in.out(), self.layers.len());
-        let rw = self.layers.first().map_or(w, |l| l.mlp.l1.out());
-        let (len, slots) = match tape {
-            true => (ne, [Slot::EncNormedKept, Slot::EncQ, Slot::EncK, Slot::EncV, Slot::EncAttnOut]),
-            false => (1, [Slot::Normed, Slot::Q, Slot::K, Slot::V, Slot::AttnOut]),
-        };
-        let [sn, sq, sk, sv, sa] = slots;
-        Ok(EncTensors {
-            e: o.scratch(Slot::EncStream, nm, w, if tape { 2 * ne + 1 } else { 1 })?,
-            n: o.scratch(sn, nm, w, if tape { 2 * ne } else { 1 })?,
-            hid: o.scratch(Slot::Hidden, nm, rw, 1)?,
-            z: if tape { Some(o.scratch(Slot::EncPreAct, nm, rw, ne)?) } else { None },
-            attn: AttnBufs {
-                q: o.scratch(sq, nm, w, len)?,
-                k: o.scratch(sk, nm, w, len)?,
-                v: o.scratch(sv, nm, w, len)?,
-                att: o.scratch(sa, nm, w, len)?,
-            },
-            tape,
-        })
-    }
-
-    /// `e [rows * m, W] = ctx_layers(ctx_in(feats))` for scenes of `m` tokens under the call's
-    /// key padding mask, in [`Slot::EncStream`] (on a tape, its last state); with `tape`, keeps
-    /// what [`ContextEncoder::backward`] reads (the attentions as records `0..layers`).
-    pub fn forward<O: Ops<P = P>>(
-        &self,
-        o: &mut O,
-        feats: &Tensor<O::Buf>,
-        m: usize,
-        tape: bool,
-    ) -> Result<Tensor<O::Buf>> {
-        let t = self.tensors(o, feats.rows, tape)?;
-        let mut st = Stream { t: t.e.clone(), state: 0, tape };
-        o.linear(feats, &self.ctx_in, &st.cur(), Bias::Layer, Resid::None, Act::None);
-        let own = KvFrom::Own { l: m, masked: true };
-        for (j, layer) in self.layers.iter().enumerate() {
-            let n1 = t.normed(2 * j);
-            o.layer_norm(&st.cur(), &layer.ln1, Shift::Bias, &n1);
-            let s = st.next(o);
-            layer.attn.forward(o, &n1, &own, &t.attn(j), tape.then_some(j), &s);
-            let n2 = t.normed(2 * j + 1);
-            o.layer_norm(&st.cur(), &layer.ln2, Shift::Bias, &n2);
-            let s = st.next(o);
-            layer.mlp.forward(o, &n2, &t.hid, t.z.as_ref().map(|z| z.nth(j)).as_ref(), &s);
-        }
-        Ok(st.cur())
-    }
-
-    /// The weight gradients of the last taped [`ContextEncoder::forward`] (the same `feats`) for
-    /// `de`, the gradient of its output (which this overwrites).
-    fn backward<O: Ops<P = P>>(
-        &self,
-        o: &mut O,
-        feats: &Tensor<O::Buf>,
-        m: usize,
-        de: &Tensor<O::Buf>,
-        g: &mut ContextEncoder<O::G>,
-    ) -> Result<()> {
-        let t = self.tensors(o, feats.rows, true)?;
-        let dn = o.scratch(Slot::GradNormed, de.rows, de.cols, 1)?;
-        let own = KvFrom::Own { l: m, masked: true };
-        for (j, (layer, gl)) in self.layers.iter().zip(g.layers.iter_mut()).enumerate().rev() {
-            let z = t.z.as_ref().expect("a tape").nth(j);
-            layer.mlp.backward(o, (&t.normed(2 * j + 1), &z), de, &dn, Some(&mut gl.mlp))?;
-            o.layer_norm_dx(&t.e.nth(2 * j + 1), &layer.ln2, &dn, de, true, Some(&mut gl.ln2));
-            o.fill(&dn, 0.0);
-            layer.attn.backward(o, &t.normed(2 * j), &own, (&t.attn(j), j), (de, &dn), Some(&mut gl.attn))?;
-            o.layer_norm_dx(&t.e.nth(2 * j), &layer.ln1, &dn, de, true, Some(&mut gl.ln1));
-        }
-        o.linear_dw(&mut g.ctx_in, feats, de);
-        Ok(())
-    }
 }
 
 /// The decoder's tensors of one walk (see [`Transformer::tensors`]).
