@@ -319,3 +319,98 @@ fn attend<F: Scalar>(
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::backward::fd::*;
+    use crate::nn::reference::randn;
+
+    /// The real rows of `x [n, W]` as a scene's cached keys or values.
+    fn real_rows(x: &[f64], w: usize, mask: &[bool]) -> Vec<f64> {
+        x.chunks_exact(w).zip(mask).filter(|(_, &m)| m).flat_map(|(r, _)| r.iter().copied()).collect()
+    }
+
+    fn run(a: &Seqs<f64>) -> Vec<f64> {
+        let mut out = vec![f64::NAN; a.seqs * a.lq * a.w];
+        a.forward(&mut AttnScratch::default(), &mut out, None);
+        out
+    }
+
+    #[test]
+    fn fully_masked_queries_get_zeros() {
+        let (w, heads, lq, lk) = (6, 2, 3, 4);
+        let (q, k, v) = (randn(1, 1, lq * w), randn(1, 2, lk * w), randn(1, 3, lk * w));
+        let a = Seqs { q: &q, k: &k, v: &v, lq, lk, seqs: 1, w, heads, mask: Some(&[false; 4]) };
+        assert!(run(&a).iter().all(|&x| x == 0.0));
+        let kv = CachedKv { len: 0, k: Vec::new(), v: Vec::new() };
+        let mut att = vec![f64::NAN; lq * w];
+        attend_cached(&q, lq, &kv, heads, &mut AttnScratch::default(), &mut att, None);
+        assert!(att.iter().all(|&x| x == 0.0));
+    }
+
+    #[test]
+    fn masked_keys_have_no_influence_and_cached_path_agrees() {
+        let (w, heads, lq, lk) = (8, 2, 3, 5);
+        let mask = [true, false, true, true, false];
+        let q = randn(2, 1, lq * w);
+        let (mut k, mut v) = (randn(2, 2, lk * w), randn(2, 3, lk * w));
+        let o1 = run(&Seqs { q: &q, k: &k, v: &v, lq, lk, seqs: 1, w, heads, mask: Some(&mask) });
+        for j in (0..lk).filter(|&j| !mask[j]) {
+            k[j * w..(j + 1) * w].fill(f64::NAN);
+            v[j * w..(j + 1) * w].fill(f64::INFINITY);
+        }
+        let o2 = run(&Seqs { q: &q, k: &k, v: &v, lq, lk, seqs: 1, w, heads, mask: Some(&mask) });
+        assert_eq!(o1, o2);
+        let kv = CachedKv { len: 3, k: real_rows(&k, w, &mask), v: real_rows(&v, w, &mask) };
+        let mut o3 = vec![0.0; lq * w];
+        attend_cached(&q, lq, &kv, heads, &mut AttnScratch::default(), &mut o3, None);
+        assert!(rel(&o3, &o1) < 1e-13);
+    }
+
+    #[test]
+    fn backward_matches_finite_differences_and_the_cached_backward() {
+        let (w, heads, lq, lk, seqs) = (8, 4, 3, 5, 3);
+        let (q, k, v) = (randn(3, 1, seqs * lq * w), randn(3, 2, seqs * lk * w), randn(3, 3, seqs * lk * w));
+        // sequence 1 fully masked
+        let mut mask = vec![true; seqs * lk];
+        for j in [1, 3, 5, 6, 7, 8, 9] {
+            mask[j] = false;
+        }
+        let wt = randn(3, 4, seqs * lq * w);
+        let at = |q: &[f64], k: &[f64], v: &[f64]| {
+            wsum(&wt, &run(&Seqs { q, k, v, lq, lk, seqs, w, heads, mask: Some(&mask) }))
+        };
+        let a = Seqs { q: &q, k: &k, v: &v, lq, lk, seqs, w, heads, mask: Some(&mask) };
+        let (mut s, mut probs) = (AttnScratch::default(), Vec::new());
+        let mut out = vec![0.0; q.len()];
+        a.forward(&mut s, &mut out, Some(&mut probs));
+        assert_eq!(out, run(&a), "recording changes nothing");
+        let (mut dq, mut dk, mut dv) = (vec![0.0; q.len()], vec![0.0; k.len()], vec![0.0; v.len()]);
+        a.backward(&probs, &wt, &mut s, &mut dq, &mut dk, &mut dv);
+        let all = |n: usize| (0..n).collect::<Vec<_>>();
+        let nq = central(&mut q.clone(), &all(q.len()), |x| at(x, &k, &v));
+        let nk = central(&mut k.clone(), &all(k.len()), |x| at(&q, x, &v));
+        let nv = central(&mut v.clone(), &all(v.len()), |x| at(&q, &k, x));
+        for (got, num, what) in [(&dq, &nq, "q"), (&dk, &nk, "k"), (&dv, &nv, "v")] {
+            assert!(rel(got, num) < FD_REL_TOL, "d{what}: {}", rel(got, num));
+        }
+        for j in (0..seqs * lk).filter(|&j| !mask[j]) {
+            assert!(dk[j * w..(j + 1) * w].iter().chain(&dv[j * w..(j + 1) * w]).all(|&x| x == 0.0));
+        }
+
+        // every query of sequence 0 against its keys cached: the same query gradient
+        let (q0, k0, v0, m0) = (&q[..lq * w], &k[..lk * w], &v[..lk * w], &mask[..lk]);
+        let a0 = Seqs { q: q0, k: k0, v: v0, lq, lk, seqs: 1, w, heads, mask: Some(m0) };
+        a0.forward(&mut s, &mut out[..lq * w], Some(&mut probs));
+        let (mut d1, mut dk0, mut dv0) = (vec![0.0; lq * w], vec![0.0; lk * w], vec![0.0; lk * w]);
+        a0.backward(&probs, &wt[..lq * w], &mut s, &mut d1, &mut dk0, &mut dv0);
+        let len = m0.iter().filter(|&&m| m).count();
+        let kv = CachedKv { len, k: real_rows(k0, w, m0), v: real_rows(v0, w, m0) };
+        let mut att = vec![0.0; lq * w];
+        attend_cached(q0, lq, &kv, heads, &mut s, &mut att, Some(&mut probs));
+        let mut d2 = vec![0.0; lq * w];
+        attend_cached_backward(&kv, heads, &probs, &wt[..lq * w], &mut s, &mut d2);
+        assert!(rel(&d2, &d1) < 1e-13);
+    }
+}

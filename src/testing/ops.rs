@@ -1,12 +1,12 @@
 //! The CPU engine's own ops in f64, shaped as the GPU kernels see them: the references every GPU
 //! kernel test is held to. Each is the `nn` op itself (`Linear`, `LayerNorm`, the activations and
-//! their derivatives, `Attention` and its backward), not a second transcription of the math; the
+//! their derivatives, the attention kernel and its backward), not a second transcription of the math; the
 //! CPU ops are checked against the naive reading of docs/formats.md, "Model files" in `nn::reference` and
 //! against finite differences in their own unit tests.
 //!
-//! The attention kernels work on projected `q, k, v`; here they are the CPU layer with selection
-//! matrices as its projections (exact in f64: one product by 1 and zeros) and the identity as its
-//! output projection, so the softmax, masking and backward are the engine's own.
+//! The attention kernels work on projected `q, k, v`; here they are picked from the rows by
+//! selection matrices (exact in f64: one product by 1 and zeros) and attended by the CPU
+//! engine's kernel (`nn::attention`), so the softmax, masking and backward are the engine's own.
 
 use crate::gpu::Act;
 use crate::nn::attention::{AttnScratch, Seqs};

@@ -1,7 +1,7 @@
 //! Every backward GPU kernel against the CPU engine's own backward in f64
 //! (`dmc::testing::ops`): the transposed GEMM with the activation derivative
 //! (`Linear::backward_input` and the activations' backward), the LayerNorm input gradient
-//! (`LayerNorm::backward`) and attention backward (`Attention::backward`), masked or not.
+//! (`LayerNorm::backward`) and attention backward (the CPU's attention kernel), masked or not.
 
 use dmc::gpu::ops::{AttnBwdParams, GemmParams, LnBwdParams, Resid};
 use dmc::gpu::recorder::Recorder;
