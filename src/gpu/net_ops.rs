@@ -7,7 +7,7 @@
 
 use crate::error::Result;
 use crate::nn::ops::{
-    self, Attend, Bias, EmbRows, Never, NoGrads, Ops, Resid, RowMap, Shift, Slot, StepVec, Tensor,
+    self, Attend, Bias, EmbRows, KvGrads, Never, NoGrads, Ops, Resid, RowMap, Shift, Slot, StepVec, Tensor,
 };
 
 use super::buffer::GBuf;
@@ -203,7 +203,7 @@ impl Ops for GpuOps<'_> {
         _a: &Attend<GBuf>,
         _d_out: &Tensor<GBuf>,
         _dq: &Tensor<GBuf>,
-        _dkv: Option<(&Tensor<GBuf>, &Tensor<GBuf>)>,
+        _dkv: Option<KvGrads<GBuf>>,
         _record: usize,
     ) {
         unimplemented!("the GPU's transformer does not walk the op interface yet")

@@ -10,7 +10,9 @@ use super::backward::{gelu_grad, silu_grad};
 use super::call::{Slots, StepTable};
 pub use super::layers::Cpu;
 use super::layers::{gelu, silu, time_embedding, LayerNorm, Linear};
-use super::ops::{Act, Attend, Bias, EmbRows, Keys, Ops, Resid, RowMap, Shift, Slot, StepVec, Tensor};
+use super::ops::{
+    Act, Attend, Bias, EmbRows, Keys, KvGrads, Ops, Resid, RowMap, Shift, Slot, StepVec, Tensor,
+};
 use super::scalar::Scalar;
 
 /// Where a CPU tensor lives: a slot of the walk's [`Slots`], or one of the call's own slices.
@@ -395,7 +397,7 @@ impl<'a, F: Scalar> Ops for CpuOps<'a, F> {
         a: &Attend<CpuBuf>,
         d_out: &Tensor<CpuBuf>,
         dq: &Tensor<CpuBuf>,
-        dkv: Option<(&Tensor<CpuBuf>, &Tensor<CpuBuf>)>,
+        dkv: Option<KvGrads<CpuBuf>>,
         record: usize,
     ) {
         assert!(
@@ -407,7 +409,7 @@ impl<'a, F: Scalar> Ops for CpuOps<'a, F> {
         let mut gq = self.take(dq);
         let rq = dq.off..dq.off + dq.len();
         match (a.keys, dkv) {
-            (Keys::Seq { k, .. }, Some((dk, dv))) => {
+            (Keys::Seq { k, .. }, Some(KvGrads { dk, dv })) => {
                 assert!(dk.len() == k.len() && dv.len() == k.len(), "attention_dx: key shapes");
                 assert!(
                     dq.buf != dk.buf && dq.buf != dv.buf && dk.buf != dv.buf,

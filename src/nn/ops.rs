@@ -231,6 +231,15 @@ pub struct Attend<'a, B> {
     pub heads: usize,
 }
 
+/// Where an [`Ops::attention_dx`] writes the gradients of a sequence's keys and values.
+#[derive(Clone, Copy, Debug)]
+pub struct KvGrads<'a, B> {
+    /// Of the keys.
+    pub dk: &'a Tensor<B>,
+    /// Of the values.
+    pub dv: &'a Tensor<B>,
+}
+
 /// The bias of a [`Ops::linear`].
 #[derive(Clone, Debug, PartialEq)]
 pub enum Bias {
@@ -396,7 +405,7 @@ pub trait Ops {
         a: &Attend<Self::Buf>,
         d_out: &Tensor<Self::Buf>,
         dq: &Tensor<Self::Buf>,
-        dkv: Option<(&Tensor<Self::Buf>, &Tensor<Self::Buf>)>,
+        dkv: Option<KvGrads<Self::Buf>>,
         record: usize,
     );
 

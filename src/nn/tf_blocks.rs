@@ -5,7 +5,7 @@
 
 use crate::error::Result;
 
-use super::ops::{Act, Attend, Bias, Keys, Linear as _, Ops, Params, Resid, Shift, Slot, Tensor};
+use super::ops::{Act, Attend, Bias, Keys, KvGrads, Linear as _, Ops, Params, Resid, Shift, Slot, Tensor};
 
 /// A position-wise MLP `l2(gelu(l1(x)))` (`mlp.{l1,l2}`).
 pub struct FeedForward<P: Params> {
@@ -217,7 +217,7 @@ impl<P: Params> Attention<P> {
         let nk = t.k.rows;
         let dk = o.scratch(Slot::GradK, nk, w, 1)?;
         let dv = o.scratch(Slot::GradV, nk, w, 1)?;
-        o.attention_dx(&a, &datt, &dq, Some((&dk, &dv)), record);
+        o.attention_dx(&a, &datt, &dq, Some(KvGrads { dk: &dk, dv: &dv }), record);
         if let Some(g) = grad {
             o.linear_dw(&mut g.o, &t.att, ds);
             o.linear_dw(&mut g.q, x, &dq);

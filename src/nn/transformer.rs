@@ -134,6 +134,9 @@ struct DecTensors<B> {
     cv: Option<Tensor<B>>,
     att: Tensor<B>,
     tape: bool,
+    /// Attentions per layer (the tape's queries and results: self-attention at `a * i`, the
+    /// cross-attention after it).
+    a: usize,
 }
 
 impl<B: Clone> DecTensors<B> {
@@ -155,10 +158,10 @@ impl<B: Clone> DecTensors<B> {
 
     fn self_attn(&self, i: usize) -> AttnBufs<B> {
         AttnBufs {
-            q: self.nth(&self.q, 2 * i),
+            q: self.nth(&self.q, self.a * i),
             k: self.nth(&self.k, i),
             v: self.nth(&self.v, i),
-            att: self.nth(&self.att, 2 * i),
+            att: self.nth(&self.att, self.a * i),
         }
     }
 
@@ -167,7 +170,7 @@ impl<B: Clone> DecTensors<B> {
             (Some(k), Some(v)) => (k.nth(i), v.nth(i)),
             _ => (self.k.clone(), self.v.clone()),
         };
-        AttnBufs { q: self.nth(&self.q, 2 * i + 1), k, v, att: self.nth(&self.att, 2 * i + 1) }
+        AttnBufs { q: self.nth(&self.q, self.a * i + 1), k, v, att: self.nth(&self.att, self.a * i + 1) }
     }
 }
 
@@ -194,7 +197,8 @@ impl<P: Params> Transformer<P> {
         let (nt, rw) = (rows * l, self.cfg.ratio * self.cfg.width);
         let tape = keep != Keep::Nothing;
         let kept = keep == Keep::Weights;
-        let len = if tape { 2 * nl } else { 1 };
+        let a = 1 + self.ctx.is_some() as usize;
+        let len = if tape { a * nl } else { 1 };
         let kv_len = if tape { nl } else { 1 };
         let (ck, cv) = match scene_m {
             Some(m) => (
@@ -206,7 +210,7 @@ impl<P: Params> Transformer<P> {
         Ok(DecTensors {
             s: o.scratch(Slot::Stream, nt, wd, if tape { nl * self.per_layer() + 1 } else { 1 })?,
             n: match kept {
-                true => o.scratch(Slot::NormedKept, nt, wd, 3 * nl)?,
+                true => o.scratch(Slot::NormedKept, nt, wd, self.per_layer() * nl)?,
                 false => o.scratch(Slot::Normed, nt, wd, 1)?,
             },
             kept,
@@ -219,6 +223,7 @@ impl<P: Params> Transformer<P> {
             cv,
             att: o.scratch(Slot::AttnOut, nt, wd, len)?,
             tape,
+            a,
         })
     }
 
@@ -286,7 +291,8 @@ impl<P: Params> Transformer<P> {
 
         let own = KvFrom::Own { l: pn + 1, masked: false };
         for (i, ly) in self.layers.iter().enumerate() {
-            let k = 3 * i;
+            // the LayerNorms' outputs are kept by the index of their input's state
+            let k = self.per_layer() * i;
             let n1 = t.normed(k);
             o.layer_norm(&st.cur(), &ly.ln1, Shift::Bias, &n1);
             let s = st.next(o);
@@ -303,7 +309,7 @@ impl<P: Params> Transformer<P> {
                 let s = st.next(o);
                 c.attn.forward(o, &n2, &kv, &t.cross(i), tape.then(|| self.record(i, true)), &s);
             }
-            let n3 = t.normed(k + 2);
+            let n3 = t.normed(k + self.per_layer() - 1);
             o.layer_norm(&st.cur(), &ly.ln3, Shift::Bias, &n3);
             let s = st.next(o);
             ly.mlp.forward(o, &n3, &t.hid, t.z.as_ref().map(|z| z.nth(i)).as_ref(), &s);
@@ -371,10 +377,17 @@ impl<P: Params> Transformer<P> {
         let per = self.per_layer();
         let own = KvFrom::Own { l: pn + 1, masked: false };
         for (i, ly) in self.layers.iter().enumerate().rev() {
-            let (k, si) = (3 * i, i * per);
+            // LayerNorm j of the layer read state si + j and its output is kept at the same index
+            let si = i * per;
             let mut gl = grad.as_deref_mut().map(|g| &mut g.layers[i]);
             let z = t.z.as_ref().expect("a tape").nth(i);
-            ly.mlp.backward(o, (&t.normed(k + 2), &z), &ds, &dn, gl.as_deref_mut().map(|g| &mut g.mlp))?;
+            ly.mlp.backward(
+                o,
+                (&t.normed(si + per - 1), &z),
+                &ds,
+                &dn,
+                gl.as_deref_mut().map(|g| &mut g.mlp),
+            )?;
             o.layer_norm_dx(
                 &t.s.nth(si + per - 1),
                 &ly.ln3,
@@ -393,7 +406,7 @@ impl<P: Params> Transformer<P> {
                 let at = (&t.cross(i), self.record(i, true));
                 c.attn.backward(
                     o,
-                    &t.normed(k + 1),
+                    &t.normed(si + 1),
                     &kv,
                     at,
                     (&ds, &dn),
@@ -405,7 +418,7 @@ impl<P: Params> Transformer<P> {
             let at = (&t.self_attn(i), self.record(i, false));
             ly.self_attn.backward(
                 o,
-                &t.normed(k),
+                &t.normed(si),
                 &own,
                 at,
                 (&ds, &dn),

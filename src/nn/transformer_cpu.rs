@@ -273,7 +273,7 @@ impl<F: Scalar> Transformer<Cpu<F>> {
                     for (sr, &real) in ctx[..nm * c].chunks_exact(c).zip(mask) {
                         match real {
                             true => tp.ctx.extend_from_slice(sr),
-                            false => tp.ctx.extend(std::iter::repeat(F::zero()).take(c)),
+                            false => tp.ctx.extend(std::iter::repeat_n(F::zero(), c)),
                         }
                     }
                 }
