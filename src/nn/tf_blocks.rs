@@ -288,7 +288,7 @@ impl<P: Params> ContextEncoder<P> {
 
     /// `e [rows * m, W] = ctx_layers(ctx_in(feats))` for scenes of `m` tokens under the call's
     /// key padding mask, in [`Slot::EncStream`] (on a tape, its last state); with `tape`, keeps
-    /// what [`ContextEncoder::backward`] reads (the attentions as records `0..layers`).
+    /// what its backward reads (the attentions as records `0..layers`).
     pub fn forward<O: Ops<P = P>>(
         &self,
         o: &mut O,

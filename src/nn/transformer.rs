@@ -86,7 +86,7 @@ super::ops::params_struct_impls!(Transformer {
 pub enum Ctx<'a, B> {
     /// None (a model without context).
     None,
-    /// The call's scene, its cross-attention keys and values projected once ([`Keys::Scene`]).
+    /// The call's scene, its cross-attention keys and values projected once ([`super::ops::Keys::Scene`]).
     Scene,
     /// One scene of `m` tokens per row, encoded inside the walk: features `feats [rows * m, C]`
     /// under the call's key padding mask.
