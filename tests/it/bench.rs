@@ -497,19 +497,44 @@ fn the_tradeoff_figure_draws_every_method() {
     let mut reader = decoder.read_info().unwrap();
     let mut buf = vec![0; reader.output_buffer_size().unwrap()];
     let info = reader.next_frame(&mut buf).unwrap();
-    assert_eq!((info.width, info.height), (1000, 650));
+    assert_eq!((info.width, info.height), (1100, 700));
     let has = |c: [u8; 3]| buf.chunks_exact(3).any(|px| px == c);
     // coupled, unimodal, cg, conditional, cfg: the first five palette colours; the data in grey
     for i in 0..5 {
         assert!(has(dmc::task::plot::mode_color(i)), "colour {i} missing");
     }
-    assert!(has([110, 110, 110]), "the data's point is missing");
+    assert!(has([120, 120, 120]), "the data's point is missing");
     let (code, _, err) = run(args("nope"));
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("nope") && err.contains("offroad_rate"), "{err}");
     let (code, _, err) = dmc(&["bench", "--from", lines.to_str().unwrap(), "--plot-x", "accuracy"], p);
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("--plot"), "{err}");
+
+    // the same lines over three training seeds, spread about the same means: every point gets
+    // its error bars (the figure changes), and the points stay where they were
+    let one_seed = std::fs::read(&png).unwrap();
+    let (code, _, err) = run(args("accuracy"));
+    assert_eq!(code, 0, "{err}");
+    assert_eq!(std::fs::read(&png).unwrap(), one_seed, "the figure is deterministic");
+    let text = std::fs::read_to_string(&lines).unwrap();
+    let mut out = Vec::new();
+    for (r, d) in [-0.02, 0.0, 0.02].iter().enumerate() {
+        for l in text.lines() {
+            let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+            v["training_seed"] = serde_json::json!(r);
+            let off = v["metrics"]["extra"]["offroad_rate"].as_f64().unwrap() + d;
+            v["metrics"]["extra"]["offroad_rate"] = serde_json::json!(off);
+            out.push(v.to_string());
+        }
+    }
+    let seeds = p.join("seeds.jsonl");
+    std::fs::write(&seeds, out.join("\n")).unwrap();
+    let mut a = args("accuracy");
+    a[2] = seeds.display().to_string();
+    let (code, _, err) = run(a);
+    assert_eq!(code, 0, "{err}");
+    assert_ne!(std::fs::read(&png).unwrap(), one_seed, "no error bars were drawn");
 }
 
 /// Seeds and intervals: Table I's stored lines replicated over 3 training seeds (the lines'
