@@ -6,13 +6,17 @@
 //! ([`NoGrads`]) and no per-row steps ([`Never`]).
 
 use crate::error::Result;
-use crate::nn::ops::{self, Bias, Never, NoGrads, Ops, Resid, Shift, Slot, StepVec, Tensor};
+use crate::nn::kernels::{ConvShape, NormShape};
+use crate::nn::ops::{self, Bias, ConvOp, Never, NoGrads, Ops, Resid, Shift, Slot, StepVec, Tensor};
 
 use super::buffer::GBuf;
 use super::engine::Workspace;
-use super::ops::{Act, GemmParams, LayerNormParams, LnBwdParams, Resid as GemmResid, RowsParams};
+use super::ops::{
+    Act, ConvParams, GemmParams, GnBwdParams, GroupNormParams, LayerNormParams, LnBwdParams, Resid as GemmResid,
+    RowsParams,
+};
 use super::recorder::Recorder;
-use super::weights::{Gpu, Lin, Ln};
+use super::weights::{Cnv, Gpu, Lin, Ln};
 
 /// The step tables of a walk: the uploaded buffer, the element offset of this step's row, and
 /// the hidden width its vectors have.
@@ -41,6 +45,7 @@ fn act(a: ops::Act) -> Act {
         ops::Act::None => Act::None,
         ops::Act::Silu => Act::Silu,
         ops::Act::Gelu => Act::Gelu,
+        ops::Act::Mish => unreachable!("Mish has its own kernel, not a GEMM's or an activation's"),
     }
 }
 
@@ -64,6 +69,7 @@ impl GpuOps<'_> {
         let off = match v {
             StepVec::Input => s.t0,
             StepVec::Shift(i) => s.t0 + (1 + i) * s.width,
+            StepVec::Temb => s.t0,
         };
         (s.tables.clone(), off as u32)
     }
@@ -141,6 +147,9 @@ impl Ops for GpuOps<'_> {
 
     fn act(&mut self, z: &Tensor<GBuf>, out: &Tensor<GBuf>, a: ops::Act) {
         assert_eq!(z.len(), out.len(), "act: shapes");
+        if a == ops::Act::Mish {
+            return self.rec.mish(f32_of(z), z.off, f32_of(out), out.off, z.len());
+        }
         self.rec.act_fwd(f32_of(z), z.off, f32_of(out), out.off, z.len(), act(a));
     }
 
@@ -247,4 +256,147 @@ impl Ops for GpuOps<'_> {
     ) {
         unreachable!("the time path's gradient comes with per-row steps, which this engine has none of")
     }
+
+    // The unet1d's ops, on its WGSL kernels (`conv1d.wgsl`, `group_norm*.wgsl`, `channels.wgsl`).
+
+    fn step_tensor(&mut self, v: StepVec, cols: usize) -> Tensor<GBuf> {
+        let (buf, off) = self.step_vec(v);
+        Tensor { buf, off: off as usize, rows: 1, cols }
+    }
+
+    fn unet_sinusoid(&mut self, steps: &Never, _out: &Tensor<GBuf>) {
+        match *steps {}
+    }
+
+    fn conv(&mut self, x: &Tensor<GBuf>, c: &Cnv, op: ConvOp, out: &Tensor<GBuf>, accumulate: bool) {
+        let mut p = ConvParams {
+            x_off: x.off as u32,
+            y_off: out.off as u32,
+            ..ConvParams::new(&conv_shape(x, c, op, out), c.w, c.b)
+        }
+        .with_bias();
+        if accumulate {
+            p = p.accumulating();
+        }
+        let (xb, ob) = (f32_of(x), f32_of(out));
+        if op.transposed {
+            self.rec.conv_transpose1d(xb, &self.wb, &self.wb, ob, p);
+        } else {
+            self.rec.conv1d(xb, &self.wb, &self.wb, ob, p);
+        }
+    }
+
+    fn conv_dx(&mut self, dy: &Tensor<GBuf>, c: &Cnv, op: ConvOp, dx: &Tensor<GBuf>, accumulate: bool) {
+        let mut p = ConvParams {
+            x_off: dx.off as u32,
+            y_off: dy.off as u32,
+            ..ConvParams::new(&conv_shape(dx, c, op, dy), c.w, c.b)
+        };
+        if accumulate {
+            p = p.accumulating();
+        }
+        let (dyb, dxb) = (f32_of(dy), f32_of(dx));
+        if op.transposed {
+            self.rec.conv_transpose1d_bwd(&self.wb, dyb, dxb, p);
+        } else {
+            self.rec.conv1d_bwd(&self.wb, dyb, dxb, p);
+        }
+    }
+
+    fn conv_dw(&mut self, g: &mut Never, _x: &Tensor<GBuf>, _op: ConvOp, _dy: &Tensor<GBuf>) {
+        match *g {}
+    }
+
+    fn group_norm(&mut self, x: &Tensor<GBuf>, n: &Ln, channels: usize, groups: usize, out: &Tensor<GBuf>) {
+        let s = norm_shape(x, channels, groups, out);
+        let p = GroupNormParams {
+            x_off: x.off as u32,
+            y_off: out.off as u32,
+            ..GroupNormParams::new(&s, n.g, n.b, false)
+        };
+        self.rec.group_norm(f32_of(x), &self.wb, &self.wb, f32_of(out), p);
+    }
+
+    fn group_norm_dx(
+        &mut self,
+        x: &Tensor<GBuf>,
+        n: &Ln,
+        channels: usize,
+        groups: usize,
+        dy: &Tensor<GBuf>,
+        dx: &Tensor<GBuf>,
+        accumulate: bool,
+        _grad: Option<&mut Never>,
+    ) {
+        let s = norm_shape(x, channels, groups, dy);
+        assert_eq!((dx.rows, dx.cols), (x.rows, x.cols), "group_norm_dx: dx shape");
+        let p = GnBwdParams {
+            x_off: x.off as u32,
+            dy_off: dy.off as u32,
+            dx_off: dx.off as u32,
+            ..GnBwdParams::new(&s, n.g, accumulate)
+        };
+        self.rec.group_norm_bwd(f32_of(x), &self.wb, f32_of(dy), f32_of(dx), p);
+    }
+
+    fn act_dx(&mut self, z: &Tensor<GBuf>, dy: &Tensor<GBuf>, dx: &Tensor<GBuf>, a: ops::Act, accumulate: bool) {
+        assert!(z.len() == dx.len() && dy.len() == dx.len(), "act_dx: shapes");
+        match (a, accumulate) {
+            (ops::Act::Mish, _) => {
+                let n = dx.len();
+                self.rec.mish_bwd(f32_of(z), z.off, f32_of(dy), dy.off, f32_of(dx), dx.off, n, accumulate)
+            }
+            (ops::Act::None, true) => self.rec.add_scaled(f32_of(dy), dy.off, f32_of(dx), dx.off, dx.len(), 1.0),
+            (ops::Act::None, false) => self.copy(dy, dx),
+            (a, _) => unreachable!("the derivative of {a:?} is fused into a GEMM on this engine"),
+        }
+    }
+
+    fn add_channels(&mut self, v: &Tensor<GBuf>, y: &Tensor<GBuf>) {
+        assert!(y.cols % v.cols == 0 && (v.rows == y.rows || v.rows == 1), "add_channels: shapes");
+        let ldv = if v.rows == 1 { 0 } else { v.cols };
+        let len = y.cols / v.cols;
+        self.rec.add_channels(f32_of(v), v.off, ldv, f32_of(y), y.off, y.cols, y.rows, v.cols, len);
+    }
+
+    fn add_channels_dv(&mut self, _dy: &Tensor<GBuf>, _dv: &Tensor<GBuf>) {
+        unreachable!("a time projection's gradient comes with weight gradients, which this engine takes none of")
+    }
+
+    fn cat(&mut self, a: &Tensor<GBuf>, b: &Tensor<GBuf>, out: &Tensor<GBuf>) {
+        assert!(a.rows == out.rows && b.rows == out.rows && a.cols + b.cols == out.cols, "cat: shapes");
+        self.fill(out, 0.0);
+        for (part, lo) in [(a, 0), (b, a.cols)] {
+            // out[r, lo + c] += part[r, c]: a per-channel add of length 1
+            let (rows, w) = (part.rows, part.cols);
+            self.rec.add_channels(f32_of(part), part.off, w, f32_of(out), out.off + lo, out.cols, rows, w, 1);
+        }
+    }
+
+    fn cat_dx(&mut self, d: &Tensor<GBuf>, da: &Tensor<GBuf>, db: &Tensor<GBuf>) {
+        assert!(da.rows == d.rows && db.rows == d.rows && da.cols + db.cols == d.cols, "cat_dx: shapes");
+        for (part, lo) in [(da, 0), (db, da.cols)] {
+            let (rows, w) = (part.rows, part.cols);
+            self.rec.add_channels(f32_of(d), d.off + lo, d.cols, f32_of(part), part.off, w, rows, w, 1);
+        }
+    }
+
+    fn transpose(&mut self, x: &Tensor<GBuf>, out: &Tensor<GBuf>, a: usize, b: usize) {
+        assert!(x.rows == out.rows && x.cols == a * b && out.cols == a * b, "transpose: shapes");
+        self.rec.transpose(f32_of(x), x.off, f32_of(out), out.off, x.rows, a, b);
+    }
+}
+
+/// The kernels' shape of `op` on `c` from `x [rows, in L]` to `y [rows, out L']`, checked.
+fn conv_shape(x: &Tensor<GBuf>, c: &Cnv, op: ConvOp, y: &Tensor<GBuf>) -> ConvShape {
+    assert!(x.cols % c.inp == 0 && x.rows == y.rows, "conv: shapes");
+    let s = op.shape(c, x.rows, x.cols / c.inp);
+    assert_eq!(y.cols, c.out * s.lout(), "conv: output shape");
+    s
+}
+
+/// The kernels' shape of a GroupNorm over `x [rows, channels L]` into `y` of its shape.
+fn norm_shape(x: &Tensor<GBuf>, channels: usize, groups: usize, y: &Tensor<GBuf>) -> NormShape {
+    assert!(x.cols % channels == 0 && (x.rows, x.cols) == (y.rows, y.cols), "group_norm: shapes");
+    NormShape::new(x.rows, channels, x.cols / channels, groups)
 }

@@ -40,6 +40,30 @@ impl Params for Gpu {
     type Norm = Ln;
     /// The table's offset in the f32 parameter buffer.
     type Emb = u32;
+    type Conv = Cnv;
+}
+
+/// A Conv1d or ConvTranspose1d in the f32 parameter buffer: the offsets of its weight (in
+/// PyTorch's layout for the kind) and bias.
+#[derive(Clone, Copy, Debug)]
+pub(super) struct Cnv {
+    pub(super) w: u32,
+    pub(super) b: u32,
+    pub(super) inp: usize,
+    pub(super) out: usize,
+    pub(super) kernel: usize,
+}
+
+impl ops::Conv for Cnv {
+    fn inp(&self) -> usize {
+        self.inp
+    }
+    fn out(&self) -> usize {
+        self.out
+    }
+    fn kernel(&self) -> usize {
+        self.kernel
+    }
 }
 
 /// A LayerNorm in the packed weight buffer.
@@ -210,6 +234,9 @@ pub(super) fn pack(arch: &ArchConfig, weights: &Weights) -> Result<Packed> {
             let net = Mlp { cfg: c.clone(), time, in_proj, cond_proj, label_emb, blocks, out_ln, out_proj };
             let net = MlpNet { net, block_t, in_bias: pk.get("in_proj.bias", &[h])?.to_vec(), ln_bias };
             (Net::Mlp(net), TimeEmbed::load(weights, c.time_dim, h)?)
+        }
+        ArchConfig::Unet1d(_) => {
+            return Err(Error::invalid("the GPU engine does not run the unet1d yet (use --device cpu)"))
         }
         ArchConfig::Transformer(c) => {
             let (w, r, p) = (c.width, c.ratio, c.dim / c.tokens);

@@ -190,6 +190,7 @@ fn arch_kind(meta: &ModelMeta) -> &'static str {
     match meta.arch {
         crate::nn::ArchConfig::Mlp(_) => "mlp",
         crate::nn::ArchConfig::Transformer(_) => "transformer",
+        crate::nn::ArchConfig::Unet1d(_) => "unet1d",
     }
 }
 

@@ -4,6 +4,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 
+pub use super::unet1d::config::Unet1dConfig;
+
 /// Largest width, dimension, ratio or label count an architecture may name.
 pub const MAX_SIZE: usize = 1 << 24;
 /// Largest number of blocks or layers.
@@ -27,6 +29,8 @@ pub enum ArchConfig {
     Mlp(MlpConfig),
     /// The `transformer` of docs/formats.md, "Model files".
     Transformer(TransformerConfig),
+    /// The `unet1d` of docs/formats.md, "unet1d".
+    Unet1d(Unet1dConfig),
 }
 
 /// The mlp (docs/formats.md, "Model files"): D, hidden H, blocks B, ratio r, optional global condition C,
@@ -96,6 +100,7 @@ impl ArchConfig {
         match self {
             ArchConfig::Mlp(c) => c.dim,
             ArchConfig::Transformer(c) => c.dim,
+            ArchConfig::Unet1d(c) => c.dim,
         }
     }
     /// The number of labels K of a conditional model (`None`: no label embedding).
@@ -103,6 +108,7 @@ impl ArchConfig {
         match self {
             ArchConfig::Mlp(c) => c.labels,
             ArchConfig::Transformer(c) => c.labels,
+            ArchConfig::Unet1d(c) => c.labels,
         }
     }
     /// Width of the global condition (`cond_proj`: added to the mlp's hidden state or the
@@ -111,12 +117,13 @@ impl ArchConfig {
         match self {
             ArchConfig::Mlp(c) => c.cond_dim,
             ArchConfig::Transformer(c) => c.cond_dim,
+            ArchConfig::Unet1d(c) => c.cond_dim,
         }
     }
     /// Feature width of context tokens (transformer cross-attention), if any.
     pub fn ctx_dim(&self) -> Option<usize> {
         match self {
-            ArchConfig::Mlp(_) => None,
+            ArchConfig::Mlp(_) | ArchConfig::Unet1d(_) => None,
             ArchConfig::Transformer(c) => c.ctx_dim,
         }
     }
@@ -182,6 +189,7 @@ impl ArchConfig {
                     pos("labels", v)?;
                 }
             }
+            ArchConfig::Unet1d(c) => c.validate()?,
         }
         self.check_sizes()
     }
@@ -217,6 +225,7 @@ impl ArchConfig {
                 ],
                 vec![("layers", c.layers), ("ctx_layers", c.ctx_layers)],
             ),
+            ArchConfig::Unet1d(c) => c.sizes(),
         };
         for (name, v) in sizes {
             if v > MAX_SIZE {
@@ -267,6 +276,9 @@ impl ArchConfig {
                     + c.layers as u128 * (attn + 2 * wu + cross + 2 * wu + mlp)
                     + 2 * wu
                     + lin(p, w)
+            }
+            ArchConfig::Unet1d(c) => {
+                c.expected_tensors().iter().map(|(_, s)| s.iter().map(|&d| d as u128).product::<u128>()).sum()
             }
         }
     }
@@ -347,6 +359,7 @@ impl ArchConfig {
                 ln(&mut v, "out_ln", w);
                 lin(&mut v, "tok_out", p, w);
             }
+            ArchConfig::Unet1d(c) => return c.expected_tensors(),
         }
         v
     }

@@ -9,7 +9,9 @@ use super::backward::{gelu_grad, silu_grad};
 use super::call::{Slots, StepTable};
 pub use super::layers::Cpu;
 use super::layers::{gelu, silu, time_embedding, LayerNorm, Linear};
-use super::ops::{Act, Bias, Ops, Resid, Shift, Slot, StepVec, Tensor};
+use super::kernels::{self, ConvShape, NormShape};
+use super::layers::Conv1d;
+use super::ops::{Act, Bias, ConvOp, Ops, Resid, Shift, Slot, StepVec, Tensor};
 use super::scalar::Scalar;
 
 /// Where a CPU tensor lives: a slot of the walk's [`Slots`], or one of the call's own slices.
@@ -27,6 +29,8 @@ pub enum CpuBuf {
     DOut,
     /// The input gradient (backward).
     DX,
+    /// A vector of the call's step table (read only).
+    Step(StepVec),
 }
 
 /// The slices of one call: `x`, the condition and the output (forward), the cotangent and the
@@ -78,6 +82,7 @@ impl<'a, F: Scalar> CpuOps<'a, F> {
         match v {
             StepVec::Input => &t.h_bias,
             StepVec::Shift(i) => &t.block_shift[i],
+            StepVec::Temb => &t.temb,
         }
     }
 
@@ -88,6 +93,7 @@ impl<'a, F: Scalar> CpuOps<'a, F> {
             CpuBuf::X => self.io.x,
             CpuBuf::Cond => self.io.cond,
             CpuBuf::DOut => self.io.d_out,
+            CpuBuf::Step(v) => self.step(v),
             CpuBuf::Out | CpuBuf::DX => panic!("{:?} is written, not read, by a walk", t.buf),
         };
         &all[t.off..t.off + t.len()]
@@ -124,6 +130,7 @@ fn act_inplace<F: Scalar>(x: &mut [F], act: Act) {
         Act::None => {}
         Act::Silu => x.iter_mut().for_each(|v| *v = silu(*v)),
         Act::Gelu => x.iter_mut().for_each(|v| *v = gelu(*v)),
+        Act::Mish => x.iter_mut().for_each(|v| *v = kernels::mish(*v)),
     }
 }
 
@@ -132,6 +139,7 @@ fn act_grad<F: Scalar>(z: F, act: Act) -> F {
         Act::None => F::one(),
         Act::Silu => silu_grad(z),
         Act::Gelu => gelu_grad(z),
+        Act::Mish => kernels::mish_grad(z),
     }
 }
 
@@ -356,4 +364,152 @@ impl<'a, F: Scalar> Ops for CpuOps<'a, F> {
             }
         })
     }
+
+    // The unet1d's ops, on the kernels of `nn::kernels`.
+
+    fn step_tensor(&mut self, v: StepVec, cols: usize) -> Tensor<CpuBuf> {
+        assert_eq!(self.step(v).len(), cols, "step_tensor: width");
+        Tensor::new(CpuBuf::Step(v), 1, cols)
+    }
+
+    fn unet_sinusoid(&mut self, steps: &[usize], out: &Tensor<CpuBuf>) {
+        assert_eq!(steps.len(), out.rows, "unet_sinusoid: one step per row");
+        self.with_out(out, |_, o| {
+            for (row, &t) in o.chunks_exact_mut(out.cols).zip(steps) {
+                kernels::unet_time_embedding(t.saturating_sub(1), row);
+            }
+        })
+    }
+
+    fn conv(&mut self, x: &Tensor<CpuBuf>, c: &Conv1d<F>, op: ConvOp, out: &Tensor<CpuBuf>, accumulate: bool) {
+        let s = conv_shape(x, c, op, out);
+        self.with_out(out, |st, o| {
+            if op.transposed {
+                kernels::conv_transpose1d(&s, st.read(x), &c.weight, Some(&c.bias), o, accumulate)
+            } else {
+                kernels::conv1d(&s, st.read(x), &c.weight, Some(&c.bias), o, accumulate)
+            }
+        })
+    }
+
+    fn conv_dx(&mut self, dy: &Tensor<CpuBuf>, c: &Conv1d<F>, op: ConvOp, dx: &Tensor<CpuBuf>, accumulate: bool) {
+        let s = conv_shape(dx, c, op, dy);
+        self.with_out(dx, |st, o| {
+            if op.transposed {
+                kernels::conv_transpose1d_backward_input(&s, &c.weight, st.read(dy), o, accumulate)
+            } else {
+                kernels::conv1d_backward_input(&s, &c.weight, st.read(dy), o, accumulate)
+            }
+        })
+    }
+
+    fn conv_dw(&mut self, g: &mut Conv1d<F>, x: &Tensor<CpuBuf>, op: ConvOp, dy: &Tensor<CpuBuf>) {
+        let s = conv_shape(x, g, op, dy);
+        let (x, dy) = (self.read(x), self.read(dy));
+        if op.transposed {
+            kernels::conv_transpose1d_backward_weight(&s, x, dy, &mut g.weight, Some(&mut g.bias))
+        } else {
+            kernels::conv1d_backward_weight(&s, x, dy, &mut g.weight, Some(&mut g.bias))
+        }
+    }
+
+    fn group_norm(
+        &mut self,
+        x: &Tensor<CpuBuf>,
+        n: &LayerNorm<F>,
+        channels: usize,
+        groups: usize,
+        out: &Tensor<CpuBuf>,
+    ) {
+        let s = norm_shape(x, channels, groups, out);
+        self.with_out(out, |st, o| kernels::group_norm(&s, st.read(x), &n.weight, &n.bias, o))
+    }
+
+    fn group_norm_dx(
+        &mut self,
+        x: &Tensor<CpuBuf>,
+        n: &LayerNorm<F>,
+        channels: usize,
+        groups: usize,
+        dy: &Tensor<CpuBuf>,
+        dx: &Tensor<CpuBuf>,
+        accumulate: bool,
+        grad: Option<&mut LayerNorm<F>>,
+    ) {
+        let s = norm_shape(x, channels, groups, dy);
+        assert_eq!((dx.rows, dx.cols), (x.rows, x.cols), "group_norm_dx: dx shape");
+        if let Some(g) = grad {
+            kernels::group_norm_backward_weight(&s, self.read(x), self.read(dy), &mut g.weight, &mut g.bias);
+        }
+        self.with_out(dx, |st, o| {
+            kernels::group_norm_backward_input(&s, st.read(x), &n.weight, st.read(dy), o, accumulate)
+        })
+    }
+
+    fn act_dx(&mut self, z: &Tensor<CpuBuf>, dy: &Tensor<CpuBuf>, dx: &Tensor<CpuBuf>, act: Act, accumulate: bool) {
+        assert!(z.len() == dx.len() && dy.len() == dx.len(), "act_dx: shapes");
+        self.with_out(dx, |s, o| {
+            for ((v, &g), &zv) in o.iter_mut().zip(s.read(dy)).zip(s.read(z)) {
+                let u = g * act_grad(zv, act);
+                *v = if accumulate { *v + u } else { u };
+            }
+        })
+    }
+
+    fn add_channels(&mut self, v: &Tensor<CpuBuf>, y: &Tensor<CpuBuf>) {
+        let (ldv, len) = channel_vec(v, y);
+        self.with_out(y, |s, o| kernels::add_channels(y.rows, v.cols, len, s.read(v), ldv, o, y.cols))
+    }
+
+    fn add_channels_dv(&mut self, dy: &Tensor<CpuBuf>, dv: &Tensor<CpuBuf>) {
+        let (ldv, len) = channel_vec(dv, dy);
+        self.with_out(dv, |s, o| kernels::add_channels_backward(dy.rows, dv.cols, len, s.read(dy), dy.cols, o, ldv))
+    }
+
+    fn cat(&mut self, a: &Tensor<CpuBuf>, b: &Tensor<CpuBuf>, out: &Tensor<CpuBuf>) {
+        assert!(a.rows == out.rows && b.rows == out.rows && a.cols + b.cols == out.cols, "cat: shapes");
+        self.with_out(out, |s, o| {
+            let (ra, rb) = (s.read(a).chunks_exact(a.cols), s.read(b).chunks_exact(b.cols));
+            for ((orow, xa), xb) in o.chunks_exact_mut(out.cols).zip(ra).zip(rb) {
+                orow[..a.cols].copy_from_slice(xa);
+                orow[a.cols..].copy_from_slice(xb);
+            }
+        })
+    }
+
+    fn cat_dx(&mut self, d: &Tensor<CpuBuf>, da: &Tensor<CpuBuf>, db: &Tensor<CpuBuf>) {
+        assert!(da.rows == d.rows && db.rows == d.rows && da.cols + db.cols == d.cols, "cat_dx: shapes");
+        for (part, lo) in [(da, 0), (db, da.cols)] {
+            self.with_out(part, |s, o| {
+                for (orow, drow) in o.chunks_exact_mut(part.cols).zip(s.read(d).chunks_exact(d.cols)) {
+                    orow.iter_mut().zip(&drow[lo..lo + part.cols]).for_each(|(v, &g)| *v = *v + g);
+                }
+            })
+        }
+    }
+
+    fn transpose(&mut self, x: &Tensor<CpuBuf>, out: &Tensor<CpuBuf>, a: usize, b: usize) {
+        assert!(x.rows == out.rows && x.cols == a * b && out.cols == a * b, "transpose: shapes");
+        self.with_out(out, |s, o| kernels::transpose(x.rows, a, b, s.read(x), o))
+    }
+}
+
+/// The kernels' shape of `op` on `c` from `x [rows, in L]` to `y [rows, out L']`, checked.
+fn conv_shape<F>(x: &Tensor<CpuBuf>, c: &Conv1d<F>, op: ConvOp, y: &Tensor<CpuBuf>) -> ConvShape {
+    assert!(x.cols % c.inp == 0 && x.rows == y.rows, "conv: shapes");
+    let s = op.shape(c, x.rows, x.cols / c.inp);
+    assert_eq!(y.cols, c.out * s.lout(), "conv: output shape");
+    s
+}
+
+/// The kernels' shape of a GroupNorm over `x [rows, channels L]` into `y` of its shape.
+fn norm_shape(x: &Tensor<CpuBuf>, channels: usize, groups: usize, y: &Tensor<CpuBuf>) -> NormShape {
+    assert!(x.cols % channels == 0 && (x.rows, x.cols) == (y.rows, y.cols), "group_norm: shapes");
+    NormShape::new(x.rows, channels, x.cols / channels, groups)
+}
+
+/// The row stride of a per-channel vector `v [rows or 1, C]` over `y [rows, C L]`, and L.
+fn channel_vec(v: &Tensor<CpuBuf>, y: &Tensor<CpuBuf>) -> (usize, usize) {
+    assert!(y.cols % v.cols == 0 && (v.rows == y.rows || v.rows == 1), "add_channels: shapes");
+    (if v.rows == 1 { 0 } else { v.cols }, y.cols / v.cols)
 }

@@ -14,11 +14,13 @@ use super::record::TimeIn;
 use super::reduced::ReducedGemm;
 use super::scalar::Scalar;
 use super::transformer::Transformer;
+use super::unet1d::Unet1d;
 
 #[derive(Clone, Debug)]
 pub(crate) enum Net<F> {
     Mlp(Mlp<Cpu<F>>),
     Transformer(Transformer<F>),
+    Unet1d(Unet1d<Cpu<F>>),
 }
 
 /// The denoiser network (docs/formats.md, "Model files") with weights converted to `F`.
@@ -32,12 +34,14 @@ pub struct Denoiser<F> {
 
 impl<F: Scalar> Denoiser<F> {
     /// Validate `arch` and take every tensor it needs from `w` (f32, converted to `F`); a missing
-    /// or misshapen tensor is an [`Error::Model`] naming it. Extra tensors are ignored.
+    /// or misshapen tensor is an [`Error::Model`] naming it. Extra tensors are ignored, except by
+    /// the unet1d, whose file is exactly its table (an extra tensor is an error naming it).
     pub fn new(arch: &ArchConfig, w: &Weights) -> Result<Self> {
         arch.validate()?;
         let net = match arch {
             ArchConfig::Mlp(c) => Net::Mlp(Mlp::load(c, w)?),
             ArchConfig::Transformer(c) => Net::Transformer(Transformer::load(c, w)?),
+            ArchConfig::Unet1d(c) => Net::Unet1d(Unet1d::load(c, w)?),
         };
         Ok(Self { arch: arch.clone(), net, reduced: None })
     }
@@ -53,6 +57,7 @@ impl<F: Scalar> Denoiser<F> {
         match &mut self.net {
             Net::Mlp(m) => m.gemm_layers_mut(&mut round),
             Net::Transformer(t) => t.gemm_layers_mut(&mut round),
+            Net::Unet1d(_) => {}
         }
         self.reduced = Some(g);
         self
@@ -78,6 +83,7 @@ impl<F: Scalar> Denoiser<F> {
         match &self.net {
             Net::Mlp(m) => m.step_table(t),
             Net::Transformer(m) => m.step_table(t),
+            Net::Unet1d(m) => m.step_table(t),
         }
     }
 
@@ -139,6 +145,7 @@ impl<F: Scalar> Denoiser<F> {
         match &self.net {
             Net::Mlp(m) => m.run(x, rows, TimeIn::Table(table), extra.cond, extra.labels, ws, None, out),
             Net::Transformer(m) => m.forward(x, rows, table, extra, ws, out),
+            Net::Unet1d(m) => m.run(x, rows, TimeIn::Table(table), extra.cond, extra.labels, ws, None, out),
         }
     }
 
@@ -170,6 +177,7 @@ impl<F: Scalar> Denoiser<F> {
                 }
                 2.0 * (c.tokens as f64 * p * w * 2.0 + c.layers as f64 * per_layer)
             }
+            ArchConfig::Unet1d(c) => super::unet1d::flops_per_row(c),
         }
     }
 }

@@ -114,6 +114,7 @@ macro_rules! walkers {
                 match self {
                     Net::Mlp(m) => m.$walk(&mut out),
                     Net::Transformer(t) => t.$walk(&mut out),
+                    Net::Unet1d(u) => u.$walk(&mut out),
                 }
                 out
             }

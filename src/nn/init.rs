@@ -14,7 +14,8 @@ pub const INIT_TAG_BASE: u32 = 0x494e_0000;
 pub const POS_EMB_STD: f64 = 0.02;
 
 /// Exactly the tensors of `arch.expected_tensors()`, initialised as PyTorch does by default:
-/// Linear weight and bias `U(-1/sqrt(fan_in), 1/sqrt(fan_in))`, LayerNorm weight 1 and bias 0,
+/// Linear and convolution weight and bias `U(-1/sqrt(fan_in), 1/sqrt(fan_in))` (a convolution's
+/// fan-in its weight's dimension 1 times the kernel), LayerNorm and GroupNorm weight 1 and bias 0,
 /// `label_emb.weight ~ N(0, 1)`, `pos_emb ~ N(0, 0.02^2)`. Tensor i draws from
 /// `PhiloxStream::new(seed, INIT_TAG_BASE + i)`, so each tensor is independent of the others.
 pub fn init_weights(arch: &ArchConfig, seed: u64) -> Weights {
@@ -36,6 +37,10 @@ pub fn init_weights(arch: &ArchConfig, seed: u64) -> Weights {
         } else if let Some(stem) = name.strip_suffix(".weight") {
             if shape.len() == 2 {
                 uniform(&mut r, shape[1])
+            } else if shape.len() == 3 {
+                // Conv1d [out, in, k] and ConvTranspose1d [in, out, k]: PyTorch's fan-in is
+                // dimension 1 times the kernel either way
+                uniform(&mut r, shape[1] * shape[2])
             } else {
                 debug_assert!(shapes.contains_key(format!("{stem}.bias").as_str()));
                 vec![1.0; len]
@@ -43,6 +48,7 @@ pub fn init_weights(arch: &ArchConfig, seed: u64) -> Weights {
         } else if let Some(stem) = name.strip_suffix(".bias") {
             match shapes.get(format!("{stem}.weight").as_str()) {
                 Some(ws) if ws.len() == 2 => uniform(&mut r, ws[1]),
+                Some(ws) if ws.len() == 3 => uniform(&mut r, ws[1] * ws[2]),
                 _ => vec![0.0; len],
             }
         } else {

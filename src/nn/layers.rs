@@ -135,6 +135,50 @@ impl<F> Params for Cpu<F> {
     type Lin = Linear<F>;
     type Norm = LayerNorm<F>;
     type Emb = Vec<F>;
+    type Conv = Conv1d<F>;
+}
+
+/// PyTorch's `Conv1d(inp, out, k)` (`weight [out, inp, k]`) or `ConvTranspose1d(inp, out, k)`
+/// (`weight [inp, out, k]`), `bias [out]`.
+#[derive(Clone, Debug)]
+pub struct Conv1d<F> {
+    /// The weights in PyTorch's layout for the kind.
+    pub weight: Vec<F>,
+    /// `bias [out]`.
+    pub bias: Vec<F>,
+    /// Input channels.
+    pub inp: usize,
+    /// Output channels.
+    pub out: usize,
+    /// Kernel size.
+    pub kernel: usize,
+}
+
+impl<F> super::ops::Conv for Conv1d<F> {
+    fn inp(&self) -> usize {
+        self.inp
+    }
+    fn out(&self) -> usize {
+        self.out
+    }
+    fn kernel(&self) -> usize {
+        self.kernel
+    }
+}
+
+impl<F: Scalar> Conv1d<F> {
+    /// `name.weight` (`[out, inp, k]`, or `[inp, out, k]` when `transposed`) and `name.bias
+    /// [out]` from `w`.
+    pub fn load(w: &Weights, name: &str, inp: usize, out: usize, kernel: usize, transposed: bool) -> Result<Self> {
+        let shape = if transposed { [inp, out, kernel] } else { [out, inp, kernel] };
+        Ok(Self {
+            weight: load_tensor(w, &format!("{name}.weight"), &shape)?,
+            bias: load_tensor(w, &format!("{name}.bias"), &[out])?,
+            inp,
+            out,
+            kernel,
+        })
+    }
 }
 
 /// The time path with the CPU's weights (the step tables of both engines are computed with it).

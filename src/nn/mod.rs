@@ -26,10 +26,11 @@ pub mod scalar;
 pub mod tape;
 pub mod transformer;
 mod transformer_backward;
+pub mod unet1d;
 
 pub use call::SceneContext;
 pub use call::{Extra, StepTable, Workspace};
-pub use config::{ArchConfig, MlpConfig, TransformerConfig};
+pub use config::{ArchConfig, MlpConfig, TransformerConfig, Unet1dConfig};
 pub use denoiser::Denoiser;
 pub use grad::Grads;
 pub use init::init_weights;

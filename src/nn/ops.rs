@@ -21,6 +21,8 @@ pub enum Act {
     Silu,
     /// GELU, tanh approximation ([`super::layers::gelu`]).
     Gelu,
+    /// `x tanh(softplus(x))` ([`super::kernels::mish`]), the unet1d's activation.
+    Mish,
 }
 
 /// A row-major `[rows, cols]` matrix at element `off` of an engine's buffer `buf`.
@@ -103,11 +105,63 @@ pub enum Slot {
     GradTemb,
     /// Backward: the gradient of `silu(time.l1(emb))`.
     GradTimeS,
+    // The unet1d's slots (`nn::unet1d`): each holds every activation of its role at its own
+    // offset, laid out once per call, so that no op reads and writes the same buffer.
+    /// unet1d: the stream between layers, even positions.
+    UnetStreamA,
+    /// unet1d: the stream between layers, odd positions.
+    UnetStreamB,
+    /// unet1d: each up block's `cat(h, skip)`.
+    UnetCat,
+    /// unet1d: each first convolution's output.
+    UnetConvIn,
+    /// unet1d: each first GroupNorm's output.
+    UnetNormIn,
+    /// unet1d: `mish(norm) + time projection`, the second convolution's input.
+    UnetMid,
+    /// unet1d: each second convolution's output.
+    UnetConvOut,
+    /// unet1d: each second GroupNorm's output.
+    UnetNormOut,
+    /// unet1d: each residual block's time projection `time_emb(mish(temb))`.
+    UnetTproj,
+    /// unet1d per-row steps: the sinusoidal embedding.
+    UnetEmb,
+    /// unet1d per-row steps: `time_mlp.linear_1(emb)`.
+    UnetTimeZ,
+    /// unet1d per-row steps: `mish(time_mlp.linear_1(emb))`.
+    UnetTimeS,
+    /// unet1d per-row steps: `temb`.
+    UnetTemb,
+    /// unet1d: `temb + cond_proj(c) + label_emb[l]` (models with either).
+    UnetTembBase,
+    /// unet1d: `mish` of the time vector every residual block projects.
+    UnetTembMish,
+    /// unet1d backward: the gradient of [`Slot::UnetStreamA`].
+    UnetGradA,
+    /// unet1d backward: the gradient of [`Slot::UnetStreamB`].
+    UnetGradB,
+    /// unet1d backward: the gradient of [`Slot::UnetCat`].
+    UnetGradCat,
+    /// unet1d backward: a GroupNorm output's gradient.
+    UnetGradNorm,
+    /// unet1d backward: a convolution output's gradient.
+    UnetGradConv,
+    /// unet1d backward: the gradient of a [`Slot::UnetMid`].
+    UnetGradMid,
+    /// unet1d backward: a time projection's gradient.
+    UnetGradTproj,
+    /// unet1d backward: the gradient of [`Slot::UnetTembMish`].
+    UnetGradTembMish,
+    /// unet1d backward: the gradient of the time vector before its Mish.
+    UnetGradTemb,
+    /// unet1d backward: the gradient of [`Slot::UnetTimeS`].
+    UnetGradTimeS,
 }
 
 impl Slot {
     /// How many slots there are (engines keep an array of this length).
-    pub const COUNT: usize = Slot::GradTimeS as usize + 1;
+    pub const COUNT: usize = Slot::UnetGradTimeS as usize + 1;
 
     /// Its index in such an array.
     pub fn index(self) -> usize {
@@ -123,6 +177,8 @@ pub enum StepVec {
     Input,
     /// Block `i`'s LayerNorm shift `ln.bias + t(silu(temb))`.
     Shift(usize),
+    /// The step's `temb` itself (the unet1d).
+    Temb,
 }
 
 /// The bias of a [`Ops::linear`].
@@ -167,6 +223,54 @@ pub trait Params {
     type Norm;
     /// An embedding table `[K + 1, H]`.
     type Emb;
+    /// A Conv1d or ConvTranspose1d (the unet1d).
+    type Conv: Conv;
+}
+
+/// What every engine's convolution tells a walk: its sizes. A Conv1d's weight is `[out, in, k]`,
+/// a ConvTranspose1d's `[in, out, k]` (PyTorch's layouts); `inp` and `out` are the channels the
+/// op reads and writes either way.
+pub trait Conv {
+    /// Input channels.
+    fn inp(&self) -> usize;
+    /// Output channels.
+    fn out(&self) -> usize;
+    /// Kernel size.
+    fn kernel(&self) -> usize;
+}
+
+/// How a convolution op moves along positions: Conv1d or ConvTranspose1d with stride and zero
+/// padding (docs/formats.md, "unet1d", *Layers*).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ConvOp {
+    /// Stride.
+    pub stride: usize,
+    /// Zero padding on each side.
+    pub pad: usize,
+    /// ConvTranspose1d rather than Conv1d.
+    pub transposed: bool,
+}
+
+impl ConvOp {
+    /// A Conv1d of stride 1 with `pad` on each side.
+    pub fn same(pad: usize) -> Self {
+        Self { stride: 1, pad, transposed: false }
+    }
+
+    /// The output length of this op on `c` for an input of `lin` positions.
+    pub fn lout(&self, c: &impl Conv, lin: usize) -> usize {
+        self.shape(c, 1, lin).lout()
+    }
+
+    /// The kernels' shape of this op on `c` over `rows` rows of `lin` positions.
+    pub fn shape(&self, c: &impl Conv, rows: usize, lin: usize) -> super::kernels::ConvShape {
+        let make = if self.transposed {
+            super::kernels::ConvShape::transposed
+        } else {
+            super::kernels::ConvShape::conv
+        };
+        make(rows, c.inp(), c.out(), lin, c.kernel(), self.stride, self.pad)
+    }
 }
 
 /// What every engine's Linear layer tells a walk: its sizes.
@@ -191,6 +295,18 @@ impl Linear for Never {
     }
 }
 
+impl Conv for Never {
+    fn inp(&self) -> usize {
+        match *self {}
+    }
+    fn out(&self) -> usize {
+        match *self {}
+    }
+    fn kernel(&self) -> usize {
+        match *self {}
+    }
+}
+
 /// The gradients of an engine that does not train.
 #[derive(Clone, Copy, Debug)]
 pub struct NoGrads;
@@ -199,6 +315,7 @@ impl Params for NoGrads {
     type Lin = Never;
     type Norm = Never;
     type Emb = Never;
+    type Conv = Never;
 }
 
 /// The step of a walk: the engine's step table shared by every row (sampling, guidance), or one
@@ -306,6 +423,100 @@ pub trait Ops {
         act: Act,
         out: &Tensor<Self::Buf>,
     );
+
+    // The unet1d's ops. Its activations are channel-major per row: a `[rows, c L]` tensor holds
+    // row r's channel c at position l in column `c L + l` (docs/formats.md, "unet1d").
+
+    /// The step table's vector `v` as a `[1, cols]` tensor (read only).
+    fn step_tensor(&mut self, v: StepVec, cols: usize) -> Tensor<Self::Buf>;
+
+    /// The unet1d's sinusoidal embedding of each row's step (diffusers' `k = t - 1`) into
+    /// `out [rows, E]` ([`super::kernels::unet_time_embedding`]).
+    fn unet_sinusoid(&mut self, steps: &Self::RowSteps, out: &Tensor<Self::Buf>);
+
+    /// `out (=, or += with accumulate) conv(x) + bias`: `x [rows, in L]` to `out [rows, out L']`.
+    fn conv(
+        &mut self,
+        x: &Tensor<Self::Buf>,
+        c: &<Self::P as Params>::Conv,
+        op: ConvOp,
+        out: &Tensor<Self::Buf>,
+        accumulate: bool,
+    );
+
+    /// `dx (+)= conv'^T dy`, the input gradient of [`Ops::conv`].
+    fn conv_dx(
+        &mut self,
+        dy: &Tensor<Self::Buf>,
+        c: &<Self::P as Params>::Conv,
+        op: ConvOp,
+        dx: &Tensor<Self::Buf>,
+        accumulate: bool,
+    );
+
+    /// On a gradient: the weight and bias gradients of [`Ops::conv`] at input `x` for `dy`.
+    fn conv_dw(
+        &mut self,
+        g: &mut <Self::G as Params>::Conv,
+        x: &Tensor<Self::Buf>,
+        op: ConvOp,
+        dy: &Tensor<Self::Buf>,
+    );
+
+    /// GroupNorm of `channels` channels in `groups` groups over each row `x [rows, channels L]`
+    /// (eps 1e-5, biased variance), with the norm's weight and bias.
+    fn group_norm(
+        &mut self,
+        x: &Tensor<Self::Buf>,
+        n: &<Self::P as Params>::Norm,
+        channels: usize,
+        groups: usize,
+        out: &Tensor<Self::Buf>,
+    );
+
+    /// The input gradient of [`Ops::group_norm`] at `x` for `dy`, written or added into `dx`,
+    /// and with `grad` the norm's weight gradients added.
+    #[allow(clippy::too_many_arguments)]
+    fn group_norm_dx(
+        &mut self,
+        x: &Tensor<Self::Buf>,
+        n: &<Self::P as Params>::Norm,
+        channels: usize,
+        groups: usize,
+        dy: &Tensor<Self::Buf>,
+        dx: &Tensor<Self::Buf>,
+        accumulate: bool,
+        grad: Option<&mut <Self::G as Params>::Norm>,
+    );
+
+    /// `dx (=, or += with accumulate) dy act'(z)` elementwise.
+    fn act_dx(
+        &mut self,
+        z: &Tensor<Self::Buf>,
+        dy: &Tensor<Self::Buf>,
+        dx: &Tensor<Self::Buf>,
+        act: Act,
+        accumulate: bool,
+    );
+
+    /// `y[r, c, l] += v[r, c]` for `v [rows, C]` (or `[1, C]`: one vector for every row) and
+    /// `y [rows, C L]`: a vector per channel added at every position.
+    fn add_channels(&mut self, v: &Tensor<Self::Buf>, y: &Tensor<Self::Buf>);
+
+    /// On a gradient: `dv[r, c] += sum_l dy[r, c, l]`, the vector's gradient of
+    /// [`Ops::add_channels`] (`dv [rows, C]`).
+    fn add_channels_dv(&mut self, dy: &Tensor<Self::Buf>, dv: &Tensor<Self::Buf>);
+
+    /// Per row, `out = a ++ b` (`[rows, ca] ++ [rows, cb]`: the channel concatenation of
+    /// channel-major rows of equal length).
+    fn cat(&mut self, a: &Tensor<Self::Buf>, b: &Tensor<Self::Buf>, out: &Tensor<Self::Buf>);
+
+    /// The gradient of [`Ops::cat`]: `da += d[:, ..ca]`, `db += d[:, ca..]`.
+    fn cat_dx(&mut self, d: &Tensor<Self::Buf>, da: &Tensor<Self::Buf>, db: &Tensor<Self::Buf>);
+
+    /// Per row, `x [a, b]` to `out [b, a]` (`out[r, j, i] = x[r, i, j]`): `(a, b) = (H, C)` turns
+    /// dmc's time-major sample channel-major, `(C, H)` back; each is the other's gradient.
+    fn transpose(&mut self, x: &Tensor<Self::Buf>, out: &Tensor<Self::Buf>, a: usize, b: usize);
 }
 
 /// `Clone` and `Debug` for a struct generic over [`Params`], where its parameter types have them
@@ -317,6 +528,7 @@ macro_rules! params_struct_impls {
             P::Lin: Clone,
             P::Norm: Clone,
             P::Emb: Clone,
+            P::Conv: Clone,
         {
             fn clone(&self) -> Self {
                 Self { $($f: self.$f.clone()),* }
@@ -327,6 +539,7 @@ macro_rules! params_struct_impls {
             P::Lin: std::fmt::Debug,
             P::Norm: std::fmt::Debug,
             P::Emb: std::fmt::Debug,
+            P::Conv: std::fmt::Debug,
         {
             fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
                 f.debug_struct(stringify!($name))$(.field(stringify!($f), &self.$f))*.finish()

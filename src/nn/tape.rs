@@ -12,6 +12,7 @@ use super::mlp::MlpTape;
 use super::record::TimeIn;
 use super::scalar::Scalar;
 use super::transformer::{CtxIn, TfTape};
+use super::unet1d::UnetTape;
 
 /// One scene per row for a training batch (`ctx [N,M,C]`, `ctx_mask [N,M]` of
 /// docs/formats.md, "Data files (`dmc data`, `dmc train --data`)").
@@ -62,6 +63,7 @@ pub struct Tape<F> {
     ws: Workspace<F>,
     mlp: MlpTape<F>,
     tf: TfTape<F>,
+    unet: UnetTape<F>,
     recorded: Recorded,
     /// Rows of the last record, and whether an mlp made it.
     rows: usize,
@@ -169,6 +171,16 @@ impl<F: Scalar> Denoiser<F> {
                     out,
                 )
             }
+            Net::Unet1d(u) => u.run(
+                x,
+                rows,
+                TimeIn::Rows(ts),
+                extra.cond,
+                extra.labels,
+                &mut tape.ws,
+                Some(&mut tape.unet),
+                out,
+            ),
         }
         tape.mark(Recorded::Train, rows, matches!(self.net, Net::Mlp(_)));
     }
@@ -185,6 +197,7 @@ impl<F: Scalar> Denoiser<F> {
         match (&self.net, grads.net_mut()) {
             (Net::Mlp(m), Net::Mlp(g)) => m.run_backward(&tape.mlp, &mut tape.ws, d_out, Some(g), d_x),
             (Net::Transformer(t), Net::Transformer(g)) => t.backward(&mut tape.tf, d_out, Some(g), d_x),
+            (Net::Unet1d(u), Net::Unet1d(g)) => u.run_backward(&tape.unet, &mut tape.ws, d_out, Some(g), d_x),
             _ => panic!("Denoiser::backward: gradients of a different architecture"),
         }
     }
@@ -232,6 +245,16 @@ impl<F: Scalar> Denoiser<F> {
                     out,
                 )
             }
+            Net::Unet1d(u) => u.run(
+                x,
+                rows,
+                TimeIn::Table(table),
+                extra.cond,
+                extra.labels,
+                &mut tape.ws,
+                Some(&mut tape.unet),
+                out,
+            ),
         }
         tape.mark(Recorded::Frozen, rows, matches!(self.net, Net::Mlp(_)));
     }
@@ -246,6 +269,7 @@ impl<F: Scalar> Denoiser<F> {
         match &self.net {
             Net::Mlp(m) => m.run_backward(&tape.mlp, &mut tape.ws, d_out, None, Some(d_x)),
             Net::Transformer(t) => t.backward(&mut tape.tf, d_out, None, Some(d_x)),
+            Net::Unet1d(u) => u.run_backward(&tape.unet, &mut tape.ws, d_out, None, Some(d_x)),
         }
     }
 

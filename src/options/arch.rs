@@ -8,7 +8,7 @@ use crate::error::{Error, Result};
 use crate::model::{
     ModelFile, ModelMeta, Normalizer, PriorTensors, ScheduleMeta, WeightDtype, FORMAT_VERSION,
 };
-use crate::nn::{ArchConfig, MlpConfig, TransformerConfig};
+use crate::nn::{ArchConfig, MlpConfig, TransformerConfig, Unet1dConfig};
 use crate::prior::Prior;
 
 /// The denoiser architectures (`--arch`; docs/formats.md, "Model files").
@@ -17,7 +17,11 @@ use crate::prior::Prior;
 pub enum ArchKind {
     Mlp,
     Transformer,
+    Unet1d,
 }
+
+/// The unet1d's level widths when `--block-channels` is not given (Diffuser's Maze2D network).
+pub const UNET_BLOCK_CHANNELS: [usize; 3] = [32, 128, 256];
 
 /// The weight dtype of a written model file (`--dtype`).
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -83,6 +87,19 @@ pub struct ArchFlags {
     /// transformer: context encoder layers Ne [default: 0, or the recipe's].
     #[arg(long)]
     pub ctx_layers: Option<usize>,
+    /// unet1d: numbers per step C (the horizon is D / C) [default: 6 with --task maze].
+    #[arg(long)]
+    pub channels: Option<usize>,
+    /// unet1d: the level widths c_0,c_1,... (diffusers' block_out_channels; each a multiple of
+    /// 8; the horizon must be a multiple of 2^(levels-1)) [default: 32,128,256].
+    #[arg(long, value_delimiter = ',')]
+    pub block_channels: Option<Vec<usize>>,
+    /// unet1d: residual blocks per block beyond the first, L_b [default: 1].
+    #[arg(long)]
+    pub layers_per_block: Option<usize>,
+    /// unet1d: GroupNorm groups of the output block (divides c_0) [default: 8].
+    #[arg(long)]
+    pub norm_groups: Option<usize>,
 }
 
 fn need(v: Option<usize>, flag: &str, arch: &str) -> Result<usize> {
@@ -92,10 +109,15 @@ fn need(v: Option<usize>, flag: &str, arch: &str) -> Result<usize> {
 impl ArchFlags {
     /// The architecture these flags describe.
     pub fn config(&self) -> Result<ArchConfig> {
-        let kind = self.arch.ok_or_else(|| Error::invalid("--arch mlp|transformer is required"))?;
+        let kind = self.arch.ok_or_else(|| Error::invalid("--arch mlp|transformer|unet1d is required"))?;
         let (name, others) = match kind {
-            ArchKind::Mlp => ("mlp", self.transformer_flags().to_vec()),
-            ArchKind::Transformer => ("transformer", self.mlp_flags().to_vec()),
+            ArchKind::Mlp => ("mlp", [&self.transformer_flags()[..], &self.unet_flags()].concat()),
+            ArchKind::Transformer => ("transformer", [&self.mlp_flags()[..], &self.unet_flags()].concat()),
+            ArchKind::Unet1d => (
+                "unet1d",
+                [&self.mlp_flags()[..], &self.transformer_flags(), &[(self.ratio, "--ratio"), (self.time_dim, "--time-dim")]]
+                    .concat(),
+            ),
         };
         if let Some((_, flag)) = others.iter().find(|(v, _)| v.is_some()) {
             return Err(Error::invalid(format!("{flag} is not an option of --arch {name}")));
@@ -123,9 +145,38 @@ impl ArchFlags {
                 cond_dim: self.cond_dim,
                 labels: self.labels,
             }),
+            ArchKind::Unet1d => {
+                let dim = need(self.dim, "--dim", "unet1d")?;
+                let channels = need(self.channels, "--channels", "unet1d")?;
+                if channels == 0 || dim % channels != 0 {
+                    return Err(Error::invalid(format!(
+                        "--channels {channels} must divide the dimension D = {dim} (the horizon is D / C)"
+                    )));
+                }
+                ArchConfig::Unet1d(Unet1dConfig {
+                    dim,
+                    horizon: dim / channels,
+                    channels,
+                    block_out_channels: self.block_channels.clone().unwrap_or(UNET_BLOCK_CHANNELS.to_vec()),
+                    layers_per_block: self.layers_per_block.unwrap_or(1),
+                    norm_num_groups: self.norm_groups.unwrap_or(8),
+                    cond_dim: self.cond_dim,
+                    labels: self.labels,
+                })
+            }
         };
         arch.validate()?;
         Ok(arch)
+    }
+
+    /// The flags only the unet1d has, each with a value when given.
+    fn unet_flags(&self) -> [(Option<usize>, &'static str); 4] {
+        [
+            (self.channels, "--channels"),
+            (self.block_channels.as_ref().map(|v| v.len()), "--block-channels"),
+            (self.layers_per_block, "--layers-per-block"),
+            (self.norm_groups, "--norm-groups"),
+        ]
     }
 
     /// The flags only the mlp has, each with its value.
@@ -157,7 +208,7 @@ impl ArchFlags {
         };
         let arch = match base {
             ArchConfig::Mlp(mut c) => {
-                for (v, flag) in self.transformer_flags() {
+                for (v, flag) in self.transformer_flags().into_iter().chain(self.unet_flags()) {
                     if v.is_some() {
                         return Err(wrong(flag, "mlp"));
                     }
@@ -172,7 +223,7 @@ impl ArchFlags {
                 ArchConfig::Mlp(c)
             }
             ArchConfig::Transformer(mut c) => {
-                for (v, flag) in self.mlp_flags() {
+                for (v, flag) in self.mlp_flags().into_iter().chain(self.unet_flags()) {
                     if v.is_some() {
                         return Err(wrong(flag, "transformer"));
                     }
@@ -189,6 +240,29 @@ impl ArchFlags {
                 c.cond_dim = self.cond_dim.or(c.cond_dim);
                 c.labels = self.labels.or(c.labels);
                 ArchConfig::Transformer(c)
+            }
+            ArchConfig::Unet1d(mut c) => {
+                let others = self.mlp_flags().into_iter().chain(self.transformer_flags());
+                for (v, flag) in others.chain([(self.ratio, "--ratio"), (self.time_dim, "--time-dim")]) {
+                    if v.is_some() {
+                        return Err(wrong(flag, "unet1d"));
+                    }
+                }
+                c.channels = self.channels.unwrap_or(c.channels);
+                c.dim = self.dim.unwrap_or(c.dim);
+                if c.channels == 0 || c.dim % c.channels != 0 {
+                    return Err(Error::invalid(format!(
+                        "--channels {} must divide the dimension D = {}",
+                        c.channels, c.dim
+                    )));
+                }
+                c.horizon = c.dim / c.channels;
+                c.block_out_channels = self.block_channels.clone().unwrap_or(c.block_out_channels);
+                c.layers_per_block = self.layers_per_block.unwrap_or(c.layers_per_block);
+                c.norm_num_groups = self.norm_groups.unwrap_or(c.norm_num_groups);
+                c.cond_dim = self.cond_dim.or(c.cond_dim);
+                c.labels = self.labels.or(c.labels);
+                ArchConfig::Unet1d(c)
             }
         };
         arch.validate()?;

@@ -15,7 +15,7 @@ pub mod conv;
 pub mod group_norm;
 pub mod time;
 #[cfg(test)]
-mod unet_reference;
+pub(crate) mod unet_reference;
 
 pub use channels::{
     add_channels, add_channels_backward, mish, mish_backward, mish_grad, mish_slice, transpose,

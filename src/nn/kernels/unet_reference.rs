@@ -28,21 +28,21 @@ fn flat(v: &Value, out: &mut Vec<f64>) {
     }
 }
 
-fn numbers(v: &Value) -> Vec<f64> {
+pub(crate) fn numbers(v: &Value) -> Vec<f64> {
     let mut out = Vec::new();
     flat(v, &mut out);
     out
 }
 
 /// The fixture's config and tensors.
-struct Fixture {
-    cfg: Value,
-    weights: HashMap<String, (Vec<usize>, Vec<f32>)>,
-    json: Value,
+pub(crate) struct Fixture {
+    pub(crate) cfg: Value,
+    pub(crate) weights: HashMap<String, (Vec<usize>, Vec<f32>)>,
+    pub(crate) json: Value,
 }
 
 impl Fixture {
-    fn load() -> Self {
+    pub(crate) fn load() -> Self {
         let json: Value =
             serde_json::from_str(&std::fs::read_to_string(fixture_path("json")).expect("fixture json"))
                 .unwrap();
@@ -61,7 +61,7 @@ impl Fixture {
         Self { cfg: json["config"].clone(), weights, json }
     }
 
-    fn usize(&self, key: &str) -> usize {
+    pub(crate) fn usize(&self, key: &str) -> usize {
         self.cfg[key].as_u64().unwrap_or_else(|| panic!("config {key}")) as usize
     }
 }
