@@ -235,6 +235,7 @@ impl GpuBackend {
                 let l = t.cfg.tokens + 1;
                 (4 * l * (3 * t.cfg.width).max(t.cfg.ratio * t.cfg.width), l)
             }
+            Net::Unet(u) => (4 * u.net.largest_slot_per_row().max(u.net.cfg.dim), 1),
         };
         // the GEMM grid has at most 65535 row tiles of 64
         let max_rows = ((limit / per_row as u64) as usize).min(65535 * 64 / seq).max(1);
@@ -327,6 +328,13 @@ impl GpuBackend {
                     data.extend(self.time.temb(s));
                 }
                 t.cfg.width
+            }
+            Net::Unet(u) => {
+                // per step: the unet's temb (its residual blocks project it per call)
+                for &s in ts {
+                    data.extend(u.host.step_table(s).temb);
+                }
+                u.net.cfg.c0()
             }
         };
         let b = self.ws.buf(Buf::Tables, data.len())?;

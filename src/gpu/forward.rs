@@ -18,6 +18,7 @@ use super::tape::{NetTape, Tape, TapeLens, TfTape};
 use super::weights::{Lin, Net, TfNet};
 use crate::nn::mlp::{Keep, MlpIn};
 use crate::nn::ops::{Ops, Slot, Steps, Tensor};
+use crate::nn::unet1d::UnetIn;
 
 /// One forward being recorded: the recorder, the engine's buffers and weights, and whether it
 /// keeps a tape.
@@ -157,6 +158,8 @@ impl GpuBackend {
                 let mut o = GpuOps { rec, ws: &mut self.ws, wb, mb, step: None, labels };
                 m.net.base(&mut o, rows, cond.as_ref())?;
             }
+            // the unet1d adds its condition and labels to temb inside each forward
+            Net::Unet(_) => {}
             Net::Tf(t) => {
                 let Some(ci) = t.ctx_in else { return Ok(()) };
                 let (w, r, m) = (t.cfg.width, t.cfg.ratio, inp.ctx_tokens);
@@ -253,6 +256,29 @@ impl GpuBackend {
                     what,
                 )?;
                 keep.then_some(NetTape::Mlp)
+            }
+            Net::Unet(u) => {
+                let (c, rows) = (&u.net.cfg, inp.rows);
+                let step = Some(StepRow { tables: tables.clone(), t0, width: c.c0() });
+                let labels = match inp.labels {
+                    Some(_) => Some(self.ws.buf(Buf::Labels, rows)?),
+                    None => None,
+                };
+                let cond = match c.cond_dim {
+                    Some(cd) => Some(Tensor::new(self.ws.buf(Buf::Cond, rows * cd)?, rows, cd)),
+                    None => None,
+                };
+                let mut o = GpuOps {
+                    rec,
+                    ws: &mut self.ws,
+                    wb: self.weights.clone(),
+                    mb: self.mats.clone(),
+                    step,
+                    labels,
+                };
+                let (xt, out) = (Tensor::new(x.clone(), rows, c.dim), Tensor::new(xhat.clone(), rows, c.dim));
+                u.net.forward(&mut o, Steps::Table, &UnetIn { x: &xt, cond: cond.as_ref() }, &out)?;
+                keep.then_some(NetTape::Unet)
             }
             Net::Tf(t) => {
                 let mut w =

@@ -20,6 +20,8 @@ pub(super) enum NetTape {
     /// The mlp's tape is in the workspace's slots ([`Slot::Stream`], [`Slot::PreAct`]).
     Mlp,
     Tf(Box<TfTape>),
+    /// The unet1d's tape is its activations in the workspace's `Slot::Unet*` slots.
+    Unet,
 }
 
 /// The transformer's tape (`rows L` sequence rows, `L = P + 1`).
@@ -48,6 +50,8 @@ pub(super) enum TapeLens {
     Mlp { h: usize, z: usize },
     /// `(s, qkv, q, z)` of [`TfTape`] (`q` 0 without context).
     Tf { s: usize, qkv: usize, q: usize, z: usize },
+    /// The unet1d's largest slot.
+    Unet { largest: usize },
 }
 
 impl TapeLens {
@@ -56,6 +60,7 @@ impl TapeLens {
         match self {
             TapeLens::Mlp { h, z } => h.max(z),
             TapeLens::Tf { s, qkv, q, z } => s.max(qkv).max(q).max(z),
+            TapeLens::Unet { largest } => largest,
         }
     }
 }
@@ -79,6 +84,7 @@ impl Net {
                     z: nl * t.cfg.ratio * sl,
                 }
             }
+            Net::Unet(u) => TapeLens::Unet { largest: rows * u.net.largest_slot_per_row() },
         }
     }
 }

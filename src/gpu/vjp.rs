@@ -24,6 +24,7 @@ use super::tape::{NetTape, Tape, TfTape};
 use super::weights::{Net, TfNet};
 use crate::nn::mlp::MlpIn;
 use crate::nn::ops::{Steps, Tensor};
+use crate::nn::unet1d::UnetIn;
 
 impl GpuBackend {
     /// The most rows one [`GpuBackend::forward_tape`] takes (the tape's largest buffer within
@@ -34,6 +35,7 @@ impl GpuBackend {
         let words = match (&self.net, self.net.tape_lens(1)) {
             (Net::Mlp(m), lens) => lens.largest().max(m.net.cfg.ratio * m.net.cfg.hidden).max(m.net.cfg.dim),
             (Net::Tf(_), lens) => lens.largest(),
+            (Net::Unet(u), lens) => lens.largest().max(u.net.cfg.dim),
         };
         ((limit / (4 * words.max(1)) as u64) as usize).min(self.max_rows).max(1)
     }
@@ -147,6 +149,14 @@ impl GpuBackend {
             (Net::Tf(n), NetTape::Tf(t)) => {
                 let mut b = Back { rec, ws: &mut self.ws, wb, mb };
                 tf_backward(&mut b, n, t, tape.rows, &g, &dx)
+            }
+            (Net::Unet(u), NetTape::Unet) => {
+                let (rows, d) = (tape.rows, u.net.cfg.dim);
+                let mut o = GpuOps { rec, ws: &mut self.ws, wb, mb, step: None, labels: None };
+                let (gt, dxt) = (Tensor::new(g, rows, d), Tensor::new(dx, rows, d));
+                // the inputs are read only by weight gradients, which this engine does not take
+                let inp = UnetIn { x: &dxt, cond: None };
+                u.net.backward(&mut o, Steps::Table, &inp, &gt, Some(&dxt), None)
             }
             _ => unreachable!("a tape of another architecture"),
         }

@@ -12,6 +12,9 @@ use crate::tensor::Weights;
 
 use super::ops::ATTENTION_MAX_HEAD;
 
+mod unet;
+pub(super) use unet::UnetNet;
+
 /// A Linear layer: `w` an element offset into the GEMM weight buffer (f32 or f16 by precision),
 /// `b` into the f32 parameter buffer.
 #[derive(Clone, Copy, Debug)]
@@ -192,6 +195,7 @@ pub(super) struct TfNet {
 pub(super) enum Net {
     Mlp(MlpNet),
     Tf(TfNet),
+    Unet(Box<UnetNet>),
 }
 
 /// The packed weights of `arch` (validated: names, shapes).
@@ -235,8 +239,11 @@ pub(super) fn pack(arch: &ArchConfig, weights: &Weights) -> Result<Packed> {
             let net = MlpNet { net, block_t, in_bias: pk.get("in_proj.bias", &[h])?.to_vec(), ln_bias };
             (Net::Mlp(net), TimeEmbed::load(weights, c.time_dim, h)?)
         }
-        ArchConfig::Unet1d(_) => {
-            return Err(Error::invalid("the GPU engine does not run the unet1d yet (use --device cpu)"))
+        ArchConfig::Unet1d(c) => {
+            let u = unet::pack(&mut pk, c, weights)?;
+            // the engine's time path of the other architectures; the unet's tables come from `host`
+            let time = Time { l1: u.host.time.l1.clone(), l2: u.host.time.l2.clone() };
+            (Net::Unet(Box::new(u)), time)
         }
         ArchConfig::Transformer(c) => {
             let (w, r, p) = (c.width, c.ratio, c.dim / c.tokens);

@@ -327,6 +327,12 @@ const FORWARD_SLOTS: [Slot; 15] = [
 ];
 
 impl<P: Params> Unet1d<P> {
+    /// The elements one row takes in the largest slot of a forward and backward at the step
+    /// table (an engine's bound on the rows of one call).
+    pub fn largest_slot_per_row(&self) -> usize {
+        Layout::new(self, 1, false, self.has_base()).used.iter().copied().max().unwrap_or(0)
+    }
+
     fn has_base(&self) -> bool {
         self.cond_proj.is_some() || self.label_emb.is_some()
     }

@@ -98,6 +98,9 @@ pub fn random_weights(arch: &ArchConfig, seed: u64) -> Weights {
         let data: Vec<f32> = if shape.len() == 2 {
             let s = 1.0 / (shape[1] as f32).sqrt();
             r.normals(n, s)
+        } else if shape.len() == 3 {
+            // a convolution: fan-in dimension 1 times the kernel
+            r.normals(n, 1.0 / ((shape[1] * shape[2]) as f32).sqrt())
         } else if name.ends_with(".weight") {
             (0..n).map(|_| 1.0 + 0.2 * r.normal()).collect()
         } else {

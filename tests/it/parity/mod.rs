@@ -11,6 +11,7 @@ mod engine;
 mod guided;
 mod methods;
 mod network;
+mod network_unet;
 mod ops;
 mod ops_backward;
 mod ops_elementwise;
