@@ -47,3 +47,4 @@ mod task_maze;
 mod task_metrics;
 mod task_toy2d;
 mod train;
+mod unet1d_cli;
