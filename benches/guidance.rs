@@ -51,6 +51,7 @@ fn arch_of(recipe: &str, labels: Option<usize>) -> ArchConfig {
     match &mut arch {
         ArchConfig::Mlp(c) => c.labels = labels,
         ArchConfig::Transformer(c) => c.labels = labels,
+        ArchConfig::Unet1d(c) => c.labels = labels,
     }
     arch
 }

@@ -12,8 +12,8 @@ use crate::nn::ops::{self, Bias, ConvOp, Never, NoGrads, Ops, Resid, Shift, Slot
 use super::buffer::GBuf;
 use super::engine::Workspace;
 use super::ops::{
-    Act, ConvParams, GemmParams, GnBwdParams, GroupNormParams, LayerNormParams, LnBwdParams, Resid as GemmResid,
-    RowsParams,
+    Act, ConvParams, GemmParams, GnBwdParams, GroupNormParams, LayerNormParams, LnBwdParams,
+    Resid as GemmResid, RowsParams,
 };
 use super::recorder::Recorder;
 use super::weights::{Cnv, Gpu, Lin, Ln};
@@ -339,14 +339,23 @@ impl Ops for GpuOps<'_> {
         self.rec.group_norm_bwd(f32_of(x), &self.wb, f32_of(dy), f32_of(dx), p);
     }
 
-    fn act_dx(&mut self, z: &Tensor<GBuf>, dy: &Tensor<GBuf>, dx: &Tensor<GBuf>, a: ops::Act, accumulate: bool) {
+    fn act_dx(
+        &mut self,
+        z: &Tensor<GBuf>,
+        dy: &Tensor<GBuf>,
+        dx: &Tensor<GBuf>,
+        a: ops::Act,
+        accumulate: bool,
+    ) {
         assert!(z.len() == dx.len() && dy.len() == dx.len(), "act_dx: shapes");
         match (a, accumulate) {
             (ops::Act::Mish, _) => {
                 let n = dx.len();
                 self.rec.mish_bwd(f32_of(z), z.off, f32_of(dy), dy.off, f32_of(dx), dx.off, n, accumulate)
             }
-            (ops::Act::None, true) => self.rec.add_scaled(f32_of(dy), dy.off, f32_of(dx), dx.off, dx.len(), 1.0),
+            (ops::Act::None, true) => {
+                self.rec.add_scaled(f32_of(dy), dy.off, f32_of(dx), dx.off, dx.len(), 1.0)
+            }
             (ops::Act::None, false) => self.copy(dy, dx),
             (a, _) => unreachable!("the derivative of {a:?} is fused into a GEMM on this engine"),
         }
@@ -360,7 +369,9 @@ impl Ops for GpuOps<'_> {
     }
 
     fn add_channels_dv(&mut self, _dy: &Tensor<GBuf>, _dv: &Tensor<GBuf>) {
-        unreachable!("a time projection's gradient comes with weight gradients, which this engine takes none of")
+        unreachable!(
+            "a time projection's gradient comes with weight gradients, which this engine takes none of"
+        )
     }
 
     fn cat(&mut self, a: &Tensor<GBuf>, b: &Tensor<GBuf>, out: &Tensor<GBuf>) {

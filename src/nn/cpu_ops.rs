@@ -7,10 +7,10 @@ use crate::error::Result;
 
 use super::backward::{gelu_grad, silu_grad};
 use super::call::{Slots, StepTable};
-pub use super::layers::Cpu;
-use super::layers::{gelu, silu, time_embedding, LayerNorm, Linear};
 use super::kernels::{self, ConvShape, NormShape};
 use super::layers::Conv1d;
+pub use super::layers::Cpu;
+use super::layers::{gelu, silu, time_embedding, LayerNorm, Linear};
 use super::ops::{Act, Bias, ConvOp, Ops, Resid, Shift, Slot, StepVec, Tensor};
 use super::scalar::Scalar;
 
@@ -381,7 +381,14 @@ impl<'a, F: Scalar> Ops for CpuOps<'a, F> {
         })
     }
 
-    fn conv(&mut self, x: &Tensor<CpuBuf>, c: &Conv1d<F>, op: ConvOp, out: &Tensor<CpuBuf>, accumulate: bool) {
+    fn conv(
+        &mut self,
+        x: &Tensor<CpuBuf>,
+        c: &Conv1d<F>,
+        op: ConvOp,
+        out: &Tensor<CpuBuf>,
+        accumulate: bool,
+    ) {
         let s = conv_shape(x, c, op, out);
         self.with_out(out, |st, o| {
             if op.transposed {
@@ -392,7 +399,14 @@ impl<'a, F: Scalar> Ops for CpuOps<'a, F> {
         })
     }
 
-    fn conv_dx(&mut self, dy: &Tensor<CpuBuf>, c: &Conv1d<F>, op: ConvOp, dx: &Tensor<CpuBuf>, accumulate: bool) {
+    fn conv_dx(
+        &mut self,
+        dy: &Tensor<CpuBuf>,
+        c: &Conv1d<F>,
+        op: ConvOp,
+        dx: &Tensor<CpuBuf>,
+        accumulate: bool,
+    ) {
         let s = conv_shape(dx, c, op, dy);
         self.with_out(dx, |st, o| {
             if op.transposed {
@@ -446,7 +460,14 @@ impl<'a, F: Scalar> Ops for CpuOps<'a, F> {
         })
     }
 
-    fn act_dx(&mut self, z: &Tensor<CpuBuf>, dy: &Tensor<CpuBuf>, dx: &Tensor<CpuBuf>, act: Act, accumulate: bool) {
+    fn act_dx(
+        &mut self,
+        z: &Tensor<CpuBuf>,
+        dy: &Tensor<CpuBuf>,
+        dx: &Tensor<CpuBuf>,
+        act: Act,
+        accumulate: bool,
+    ) {
         assert!(z.len() == dx.len() && dy.len() == dx.len(), "act_dx: shapes");
         self.with_out(dx, |s, o| {
             for ((v, &g), &zv) in o.iter_mut().zip(s.read(dy)).zip(s.read(z)) {
@@ -463,7 +484,9 @@ impl<'a, F: Scalar> Ops for CpuOps<'a, F> {
 
     fn add_channels_dv(&mut self, dy: &Tensor<CpuBuf>, dv: &Tensor<CpuBuf>) {
         let (ldv, len) = channel_vec(dv, dy);
-        self.with_out(dv, |s, o| kernels::add_channels_backward(dy.rows, dv.cols, len, s.read(dy), dy.cols, o, ldv))
+        self.with_out(dv, |s, o| {
+            kernels::add_channels_backward(dy.rows, dv.cols, len, s.read(dy), dy.cols, o, ldv)
+        })
     }
 
     fn cat(&mut self, a: &Tensor<CpuBuf>, b: &Tensor<CpuBuf>, out: &Tensor<CpuBuf>) {

@@ -169,7 +169,14 @@ impl<F> super::ops::Conv for Conv1d<F> {
 impl<F: Scalar> Conv1d<F> {
     /// `name.weight` (`[out, inp, k]`, or `[inp, out, k]` when `transposed`) and `name.bias
     /// [out]` from `w`.
-    pub fn load(w: &Weights, name: &str, inp: usize, out: usize, kernel: usize, transposed: bool) -> Result<Self> {
+    pub fn load(
+        w: &Weights,
+        name: &str,
+        inp: usize,
+        out: usize,
+        kernel: usize,
+        transposed: bool,
+    ) -> Result<Self> {
         let shape = if transposed { [inp, out, kernel] } else { [out, inp, kernel] };
         Ok(Self {
             weight: load_tensor(w, &format!("{name}.weight"), &shape)?,

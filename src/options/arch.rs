@@ -115,8 +115,12 @@ impl ArchFlags {
             ArchKind::Transformer => ("transformer", [&self.mlp_flags()[..], &self.unet_flags()].concat()),
             ArchKind::Unet1d => (
                 "unet1d",
-                [&self.mlp_flags()[..], &self.transformer_flags(), &[(self.ratio, "--ratio"), (self.time_dim, "--time-dim")]]
-                    .concat(),
+                [
+                    &self.mlp_flags()[..],
+                    &self.transformer_flags(),
+                    &[(self.ratio, "--ratio"), (self.time_dim, "--time-dim")],
+                ]
+                .concat(),
             ),
         };
         if let Some((_, flag)) = others.iter().find(|(v, _)| v.is_some()) {

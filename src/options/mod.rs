@@ -138,7 +138,8 @@ impl EngineFlags {
     pub fn open(&self, model: &ModelFile) -> Result<(Box<dyn Backend>, Option<String>)> {
         crate::limits::check_threads(self.threads)?;
         let reduced = self.precision.reduced();
-        if self.precision != PrecisionArg::F32 && matches!(model.meta.arch, crate::nn::ArchConfig::Unet1d(_)) {
+        if self.precision != PrecisionArg::F32 && matches!(model.meta.arch, crate::nn::ArchConfig::Unet1d(_))
+        {
             return Err(Error::invalid(
                 "--precision bf16 | f16 rounds the GEMM layers; the unet1d's convolutions have no reduced kernels: use --precision f32",
             ));

@@ -316,7 +316,9 @@ impl TrainFlags {
                 flags.ctx_dim = flags.ctx_dim.or(data.ctx.as_ref().map(|c| c.1));
             }
             // a maze sample is H steps of 6 numbers
-            if matches!(flags.arch, Some(ArchKind::Unet1d)) && a.task.as_deref().is_some_and(|t| t.starts_with("maze")) {
+            if matches!(flags.arch, Some(ArchKind::Unet1d))
+                && a.task.as_deref().is_some_and(|t| t.starts_with("maze"))
+            {
                 flags.channels = flags.channels.or(Some(crate::task::maze::STEP));
             }
             flags.config()?

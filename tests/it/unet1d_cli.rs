@@ -13,8 +13,19 @@ fn init_writes_a_unet1d_and_refuses_bad_sizes() {
     let p = dir.path();
     ok(
         &[
-            "init", "--arch", "unet1d", "--dim", "48", "--channels", "6", "--block-channels", "8,16",
-            "--modes", "2", "-o", "u.safetensors",
+            "init",
+            "--arch",
+            "unet1d",
+            "--dim",
+            "48",
+            "--channels",
+            "6",
+            "--block-channels",
+            "8,16",
+            "--modes",
+            "2",
+            "-o",
+            "u.safetensors",
         ],
         p,
     );
@@ -46,8 +57,23 @@ fn a_tiny_maze_unet1d_trains_and_samples() {
     let p = dir.path();
     ok(
         &[
-            "train", "--task", "maze", "--arch", "unet1d", "--block-channels", "8,16", "--horizon", "8", "-n",
-            "64", "--steps", "4", "--batch-size", "8", "-o", "m.safetensors",
+            "train",
+            "--task",
+            "maze",
+            "--arch",
+            "unet1d",
+            "--block-channels",
+            "8,16",
+            "--horizon",
+            "8",
+            "-n",
+            "64",
+            "--steps",
+            "4",
+            "--batch-size",
+            "8",
+            "-o",
+            "m.safetensors",
         ],
         p,
     );
@@ -58,7 +84,17 @@ fn a_tiny_maze_unet1d_trains_and_samples() {
     ok(&["data", "--task", "maze", "--horizon", "8", "-n", "2", "-o", "starts.safetensors"], p);
     for extra in [&[][..], &["--method", "cg", "--guidance-scale", "0.5"], &["--inpaint"]] {
         let a = [
-            &["sample", "--model", "m.safetensors", "--context", "starts.safetensors", "-n", "3", "--steps", "4"][..],
+            &[
+                "sample",
+                "--model",
+                "m.safetensors",
+                "--context",
+                "starts.safetensors",
+                "-n",
+                "3",
+                "--steps",
+                "4",
+            ][..],
             &["--backend", "cpu", "-o", "s.safetensors"],
             extra,
         ]
@@ -66,7 +102,17 @@ fn a_tiny_maze_unet1d_trains_and_samples() {
         ok(&a, p);
     }
     let (code, _, err) = dmc(
-        &["sample", "--model", "m.safetensors", "--context", "starts.safetensors", "-n", "3", "--precision", "bf16"],
+        &[
+            "sample",
+            "--model",
+            "m.safetensors",
+            "--context",
+            "starts.safetensors",
+            "-n",
+            "3",
+            "--precision",
+            "bf16",
+        ],
         p,
     );
     assert_eq!(code, 2, "{err}");

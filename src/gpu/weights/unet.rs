@@ -47,8 +47,8 @@ pub(super) fn pack(pk: &mut Packer, c: &Unet1dConfig, weights: &Weights) -> Resu
         });
     }
     let mut downsample = Vec::new();
-    for l in 0..n - 1 {
-        downsample.push(pk.conv(&format!("down_blocks.{l}.downsample.conv"), w[l], w[l], 3, false)?);
+    for (l, &cl) in w.iter().enumerate().take(n - 1) {
+        downsample.push(pk.conv(&format!("down_blocks.{l}.downsample.conv"), cl, cl, 3, false)?);
     }
     let mut upsample = Vec::new();
     for j in 0..n - 1 {
@@ -57,7 +57,10 @@ pub(super) fn pack(pk: &mut Packer, c: &Unet1dConfig, weights: &Weights) -> Resu
     }
     let net = Unet1d {
         cfg: c.clone(),
-        time: Time { l1: pk.lin("time_mlp.linear_1", 4 * c0, c0)?, l2: pk.lin("time_mlp.linear_2", c0, 4 * c0)? },
+        time: Time {
+            l1: pk.lin("time_mlp.linear_1", 4 * c0, c0)?,
+            l2: pk.lin("time_mlp.linear_2", c0, 4 * c0)?,
+        },
         cond_proj: c.cond_dim.map(|cd| pk.lin("cond_proj", c0, cd)).transpose()?,
         label_emb: c.labels.map(|k| pk.tensor("label_emb.weight", &[k + 1, c0])).transpose()?,
         resnets,

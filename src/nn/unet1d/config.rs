@@ -44,6 +44,9 @@ pub struct Unet1dConfig {
     pub labels: Option<usize>,
 }
 
+/// Sizes by name.
+pub(crate) type Named = Vec<(&'static str, usize)>;
+
 /// Where a residual block sits: down block `l`, the mid block or up block `j`, and its index
 /// `m` in the block.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -148,7 +151,7 @@ impl Unet1dConfig {
     }
 
     /// The sizes [`super::super::config::ArchConfig::validate`] bounds, by name, and the depths.
-    pub(crate) fn sizes(&self) -> (Vec<(&'static str, usize)>, Vec<(&'static str, usize)>) {
+    pub(crate) fn sizes(&self) -> (Named, Named) {
         let widest = self.block_out_channels.iter().copied().max().unwrap_or(0);
         (
             vec![
@@ -196,12 +199,12 @@ impl Unet1dConfig {
                 pair(v, &format!("{p}.residual_conv"), vec![o, i, 1]);
             }
         };
-        for l in 0..n {
+        for (l, &cl) in c.iter().enumerate() {
             for m in 0..=self.layers_per_block {
                 block(&mut v, At::Down(l, m));
             }
             if l + 1 < n {
-                pair(&mut v, &format!("down_blocks.{l}.downsample.conv"), vec![c[l], c[l], 3]);
+                pair(&mut v, &format!("down_blocks.{l}.downsample.conv"), vec![cl, cl, 3]);
             }
         }
         for m in 0..=self.layers_per_block {

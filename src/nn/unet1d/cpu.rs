@@ -37,7 +37,9 @@ impl<F: Scalar> Unet1d<Cpu<F>> {
                     conv_out: Conv1d::load(w, &q("conv_out.conv1d"), o, o, 5, false)?,
                     norm_out: LayerNorm::load(w, &q("conv_out.group_norm"), o)?,
                     time_emb: Linear::load(w, &q("time_emb"), o, c0)?,
-                    residual: (i != o).then(|| Conv1d::load(w, &q("residual_conv"), i, o, 1, false)).transpose()?,
+                    residual: (i != o)
+                        .then(|| Conv1d::load(w, &q("residual_conv"), i, o, 1, false))
+                        .transpose()?,
                 })
             })
             .collect::<Result<Vec<_>>>()?;

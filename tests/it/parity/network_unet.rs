@@ -10,7 +10,6 @@ use dmc::nn::{ArchConfig, Denoiser, Extra, Scalar, Unet1dConfig};
 use dmc::process::SamplerKind;
 use dmc::testing::{rel_err_floor, tol};
 
-
 use crate::parity::engine::*;
 
 fn unet(levels: &[usize], horizon: usize, cond_dim: Option<usize>, labels: Option<usize>) -> ArchConfig {
@@ -40,12 +39,19 @@ fn cpu_eval<F: Scalar>(den: &Denoiser<F>, x: &[f32], t: usize, ch: &Chunk, g: Op
 
 fn unet_forward_and_vjp(e: &Engine) {
     let mut r = Rand::new(fresh_seed("unet1d network"));
-    for arch in [unet(&[8, 16, 16], 8, None, None), unet(&[16, 16], 8, Some(4), Some(3)), unet(&[8], 5, None, Some(2))] {
+    for arch in [
+        unet(&[8, 16, 16], 8, None, None),
+        unet(&[16, 16], 8, Some(4), Some(3)),
+        unet(&[8], 5, None, Some(2)),
+    ] {
         let w = random_weights(&arch, r.word() as u64);
         let reference = Denoiser::<f64>::new(&arch, &w).unwrap();
         let cpu = Denoiser::<f32>::new(&arch, &w).unwrap();
-        let mut gpu = e.is_gpu().then(|| GpuBackend::new(e.ctx().clone(), &arch, &w, dmc::gpu::Precision::F32).unwrap());
-        let (ftol, gtol) = if e.is_gpu() { (tol::GPU_F32, tol::GPU_F32) } else { (tol::F32_ENGINE, tol::F32_GRAD) };
+        let mut gpu = e
+            .is_gpu()
+            .then(|| GpuBackend::new(e.ctx().clone(), &arch, &w, dmc::gpu::Precision::F32).unwrap());
+        let (ftol, gtol) =
+            if e.is_gpu() { (tol::GPU_F32, tol::GPU_F32) } else { (tol::F32_ENGINE, tol::F32_GRAD) };
         for (rows, t) in [(1, 1), (7, 431), (40, 1000)] {
             let inp = inputs(&mut r, &arch, rows, 0, 2);
             let ch = chunk(&arch, &inp, 0);
@@ -63,11 +69,18 @@ fn unet_forward_and_vjp(e: &Engine) {
                     (f(cpu_eval(&cpu, &x, t, &ch, None)), f(cpu_eval(&cpu, &x, t, &ch, Some(&g))))
                 }
             };
-            let want = if e.is_gpu() { cpu_eval(&cpu, &x, t, &ch, None) } else { cpu_eval(&reference, &x, t, &ch, None) };
+            let want = if e.is_gpu() {
+                cpu_eval(&cpu, &x, t, &ch, None)
+            } else {
+                cpu_eval(&reference, &x, t, &ch, None)
+            };
             let err = rel_err(&got, &want);
             assert!(err <= ftol, "{arch:?} rows {rows} t {t}: forward rel err {err}");
-            let want_dx =
-                if e.is_gpu() { cpu_eval(&cpu, &x, t, &ch, Some(&g)) } else { cpu_eval(&reference, &x, t, &ch, Some(&g)) };
+            let want_dx = if e.is_gpu() {
+                cpu_eval(&cpu, &x, t, &ch, Some(&g))
+            } else {
+                cpu_eval(&reference, &x, t, &ch, Some(&g))
+            };
             let floor = 1e-2 * g.iter().fold(0.0f64, |a, &v| a.max((v as f64).abs()));
             let err = rel_err_floor(&got_dx, &want_dx, floor);
             eprintln!("unet1d rows {rows} t {t}: vjp rel err {err:.2e}");
