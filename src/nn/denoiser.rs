@@ -51,7 +51,8 @@ impl<F: Scalar> Denoiser<F> {
     /// each GEMM's input rounded to it, products summed in `F` by `g`'s kernel; everything else
     /// unchanged. With `F = f64` this is the oracle of the f32 kernels (the same rounded operands,
     /// exact products, f64 sums). The VJP ([`Denoiser::vjp_tape`]) runs in `F` on the rounded
-    /// weights, its cotangents unrounded.
+    /// weights, its cotangents unrounded. The unet1d's convolutions have no reduced kernels: its
+    /// network is unchanged (the command line refuses `--precision` for it).
     pub fn with_reduced(mut self, g: ReducedGemm) -> Self {
         let mut round = |l: &mut Linear<F>| l.reduce(g);
         match &mut self.net {
