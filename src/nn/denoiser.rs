@@ -1,5 +1,5 @@
 //! The CPU reference engine's denoiser `xhat_0 = f(x_t, t, extra)` (docs/formats.md, "Model files";
-//! docs/architecture.md, "Engines"): one type over both architectures, a per-step time table, per-scene
+//! docs/architecture.md, "Engines"): one type over every architecture, a per-step time table, per-scene
 //! context and reusable scratch.
 
 use crate::error::{Error, Result};

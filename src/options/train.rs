@@ -325,7 +325,7 @@ impl TrainFlags {
         } else {
             let mut arch = rec.as_ref().map(|r| r.arch.clone()).ok_or_else(|| {
                 Error::invalid(
-                    "--arch mlp|transformer is required (only built-in tasks have a default recipe)",
+                    "--arch mlp|transformer|unet1d is required (only built-in tasks have a default recipe)",
                 )
             })?;
             // the maze recipe follows --horizon
