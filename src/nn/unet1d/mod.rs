@@ -8,7 +8,7 @@
 //! guidance, and the weight gradients of training on engines that train) is the same walk in
 //! reverse.
 //!
-//! Every activation of a call has its own place, laid out once per call ([`Layout`]) in the
+//! Every activation of a call has its own place, laid out once per call (`Layout`) in the
 //! slots of its role (`Slot::Unet*`), so the forward is its own tape and no op reads and writes
 //! one buffer: the stream between layers alternates between two slots.
 
