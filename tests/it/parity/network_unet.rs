@@ -150,10 +150,12 @@ engines!(diffusers_fixture: cpu, gpu_f32);
 
 fn unet_forward_and_vjp(e: &Engine) {
     let mut r = Rand::new(fresh_seed("unet1d network"));
+    // GroupNorms of at least 16 numbers: a group of a few numbers makes the network amplify f32
+    // rounding past the tolerance whatever the engine (a 4-number group: 7e-4 between CPU and GPU)
     for arch in [
-        unet(&[8, 16, 16], 8, None, None),
-        unet(&[16, 16], 8, Some(4), Some(3)),
-        unet(&[8], 5, None, Some(2)),
+        unet(&[8, 16, 16], 32, None, None),
+        unet(&[16, 16], 16, Some(4), Some(3)),
+        unet(&[8], 16, None, Some(2)),
     ] {
         let w = random_weights(&arch, r.word() as u64);
         let reference = Denoiser::<f64>::new(&arch, &w).unwrap();
