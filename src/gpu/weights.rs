@@ -12,6 +12,9 @@ use crate::tensor::Weights;
 
 use super::ops::ATTENTION_MAX_HEAD;
 
+mod unet;
+pub(super) use unet::UnetNet;
+
 /// A Linear layer: `w` an element offset into the GEMM weight buffer (f32 or f16 by precision),
 /// `b` into the f32 parameter buffer.
 #[derive(Clone, Copy, Debug)]
@@ -40,6 +43,30 @@ impl Params for Gpu {
     type Norm = Ln;
     /// The table's offset in the f32 parameter buffer.
     type Emb = u32;
+    type Conv = Cnv;
+}
+
+/// A Conv1d or ConvTranspose1d in the f32 parameter buffer: the offsets of its weight (in
+/// PyTorch's layout for the kind) and bias.
+#[derive(Clone, Copy, Debug)]
+pub(super) struct Cnv {
+    pub(super) w: u32,
+    pub(super) b: u32,
+    pub(super) inp: usize,
+    pub(super) out: usize,
+    pub(super) kernel: usize,
+}
+
+impl ops::Conv for Cnv {
+    fn inp(&self) -> usize {
+        self.inp
+    }
+    fn out(&self) -> usize {
+        self.out
+    }
+    fn kernel(&self) -> usize {
+        self.kernel
+    }
 }
 
 /// A LayerNorm in the packed weight buffer.
@@ -168,6 +195,7 @@ pub(super) struct TfNet {
 pub(super) enum Net {
     Mlp(MlpNet),
     Tf(TfNet),
+    Unet(Box<UnetNet>),
 }
 
 /// The packed weights of `arch` (validated: names, shapes).
@@ -210,6 +238,12 @@ pub(super) fn pack(arch: &ArchConfig, weights: &Weights) -> Result<Packed> {
             let net = Mlp { cfg: c.clone(), time, in_proj, cond_proj, label_emb, blocks, out_ln, out_proj };
             let net = MlpNet { net, block_t, in_bias: pk.get("in_proj.bias", &[h])?.to_vec(), ln_bias };
             (Net::Mlp(net), TimeEmbed::load(weights, c.time_dim, h)?)
+        }
+        ArchConfig::Unet1d(c) => {
+            let u = unet::pack(&mut pk, c, weights)?;
+            // the engine's time path of the other architectures; the unet's tables come from `host`
+            let time = Time { l1: u.host.time.l1.clone(), l2: u.host.time.l2.clone() };
+            (Net::Unet(Box::new(u)), time)
         }
         ArchConfig::Transformer(c) => {
             let (w, r, p) = (c.width, c.ratio, c.dim / c.tokens);

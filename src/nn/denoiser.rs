@@ -1,5 +1,5 @@
 //! The CPU reference engine's denoiser `xhat_0 = f(x_t, t, extra)` (docs/formats.md, "Model files";
-//! docs/architecture.md, "Engines"): one type over both architectures, a per-step time table, per-scene
+//! docs/architecture.md, "Engines"): one type over every architecture, a per-step time table, per-scene
 //! context and reusable scratch.
 
 use crate::error::{Error, Result};
@@ -15,11 +15,13 @@ use super::reduced::ReducedGemm;
 use super::scalar::Scalar;
 use super::transformer::Transformer;
 use super::transformer_cpu::CtxIn;
+use super::unet1d::Unet1d;
 
 #[derive(Clone, Debug)]
 pub(crate) enum Net<F> {
     Mlp(Mlp<Cpu<F>>),
     Transformer(Transformer<Cpu<F>>),
+    Unet1d(Unet1d<Cpu<F>>),
 }
 
 /// The denoiser network (docs/formats.md, "Model files") with weights converted to `F`.
@@ -33,12 +35,14 @@ pub struct Denoiser<F> {
 
 impl<F: Scalar> Denoiser<F> {
     /// Validate `arch` and take every tensor it needs from `w` (f32, converted to `F`); a missing
-    /// or misshapen tensor is an [`Error::Model`] naming it. Extra tensors are ignored.
+    /// or misshapen tensor is an [`Error::Model`] naming it. Extra tensors are ignored, except by
+    /// the unet1d, whose file is exactly its table (an extra tensor is an error naming it).
     pub fn new(arch: &ArchConfig, w: &Weights) -> Result<Self> {
         arch.validate()?;
         let net = match arch {
             ArchConfig::Mlp(c) => Net::Mlp(Mlp::load(c, w)?),
             ArchConfig::Transformer(c) => Net::Transformer(Transformer::load(c, w)?),
+            ArchConfig::Unet1d(c) => Net::Unet1d(Unet1d::load(c, w)?),
         };
         Ok(Self { arch: arch.clone(), net, reduced: None })
     }
@@ -48,12 +52,14 @@ impl<F: Scalar> Denoiser<F> {
     /// each GEMM's input rounded to it, products summed in `F` by `g`'s kernel; everything else
     /// unchanged. With `F = f64` this is the oracle of the f32 kernels (the same rounded operands,
     /// exact products, f64 sums). The VJP ([`Denoiser::vjp_tape`]) runs in `F` on the rounded
-    /// weights, its cotangents unrounded.
+    /// weights, its cotangents unrounded. The unet1d's convolutions have no reduced kernels: its
+    /// network is unchanged (the command line refuses `--precision` for it).
     pub fn with_reduced(mut self, g: ReducedGemm) -> Self {
         let mut round = |l: &mut Linear<F>| l.reduce(g);
         match &mut self.net {
             Net::Mlp(m) => m.gemm_layers_mut(&mut round),
             Net::Transformer(t) => t.gemm_layers_mut(&mut round),
+            Net::Unet1d(_) => {}
         }
         self.reduced = Some(g);
         self
@@ -79,6 +85,7 @@ impl<F: Scalar> Denoiser<F> {
         match &self.net {
             Net::Mlp(m) => m.step_table(t),
             Net::Transformer(m) => m.step_table(t),
+            Net::Unet1d(m) => m.step_table(t),
         }
     }
 
@@ -143,6 +150,7 @@ impl<F: Scalar> Denoiser<F> {
                 let ctx = extra.ctx.map_or(CtxIn::None, CtxIn::Scene);
                 m.run(x, rows, TimeIn::Table(table), extra.labels, extra.cond, ctx, ws, None, out)
             }
+            Net::Unet1d(m) => m.run(x, rows, TimeIn::Table(table), extra.cond, extra.labels, ws, None, out),
         }
     }
 
@@ -174,6 +182,7 @@ impl<F: Scalar> Denoiser<F> {
                 }
                 2.0 * (c.tokens as f64 * p * w * 2.0 + c.layers as f64 * per_layer)
             }
+            ArchConfig::Unet1d(c) => super::unet1d::flops_per_row(c),
         }
     }
 }
