@@ -19,7 +19,7 @@
 # TABLES: a comma-separated subset of 1,1p,2,3 [default: 1,1p,2,3]; MODELS [default: docs/paper/seeds]
 # holds drive/seedR/ and maze/seedR/. Knobs (environment): SEEDS (training seeds, "0 1 2"; at
 # least two, three or more for the tables), SAMPLE_SEEDS (sampling seeds, "0"), OUT (docs),
-# ALIKE (1), and every knob of the table scripts (TRAIN_STEPS, TRAIN_N, SCENES, K, STEPS,
+# ALIKE (1), UNET (Table III's unet1d model: none unless given, e.g. UNET=16,32,64), and every knob of the table scripts (TRAIN_STEPS, TRAIN_N, SCENES, K, STEPS,
 # HELD_OUT, HORIZON_PAPER, TRAIN_ARGS, DMC).
 set -euo pipefail
 here=$(dirname "$0")
@@ -64,7 +64,7 @@ for t in "${table_list[@]}"; do
     for s in $sample_seeds; do
       echo "paper-seeds.sh: table $t, training seed $r, sampling seed $s" >&2
       TRAIN_ARGS="${TRAIN_ARGS:-} --seed $r" COND_ARGS="$cond" EVAL_ARGS="${EVAL_ARGS:-} --seed $s" \
-        SET=${set:-${SET:-}} "$here/paper-table-$script.sh" "$models/$task/seed$r" >>"$file"
+        SET=${set:-${SET:-}} UNET=${UNET-} "$here/paper-table-$script.sh" "$models/$task/seed$r" >>"$file"
     done
   done
   echo "paper-seeds.sh: $file ($(wc -l <"$file") lines)" >&2

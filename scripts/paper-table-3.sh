@@ -3,7 +3,10 @@
 # mode = maze) against one baseline per layout, each a unimodal model conditioned on start and
 # goal (Diffuser's setting) trained on that layout's rows of the same data set with the same
 # budget, all scored by the same executor and normalisation, per layout. Then the paper's own
-# configuration (384-step plans, delta 30, sigma 1), coupled only. Models that already exist in
+# configuration (384-step plans, delta 30, sigma 1), coupled only; and the coupled model again on
+# Diffuser's temporal U-Net (`--arch unet1d`, levels UNET, default 16,32,64: Diffuser's own
+# 32,128,256 takes about 6 s a step on a 2-core machine, some 5 hours at this budget; UNET= skips
+# it) at the same budget, beside the mlp's lines. Models that already exist in
 # MODELS are reused. Sampling: DDPM over 100 trailing steps, 32 held-out scenes of each layout,
 # 4 samples each, seed 0, CPU engine.
 #
@@ -11,7 +14,7 @@
 #        dmc bench --from docs/paper-table-3.jsonl
 # MODELS defaults to docs/paper/maze. Knobs (environment): TRAIN_STEPS (3000: the maze recipe's
 # budget until 2026-12-21, which docs/results/paper-tables.md's Table III was measured at), TRAIN_N (20000),
-# HORIZON_PAPER (384; 0 skips the paper configuration), SCENES (32), K (4), STEPS (100),
+# HORIZON_PAPER (384; 0 skips the paper configuration), UNET (16,32,64), SCENES (32), K (4), STEPS (100),
 # HELD_OUT (4000), TRAIN_ARGS (more `dmc train` flags), EVAL_ARGS (more `dmc eval` flags, e.g.
 # `--seed 1`); DMC picks the binary. scripts/paper-seeds.sh runs it once per seed.
 set -euo pipefail
@@ -30,6 +33,8 @@ train() {
 train maze-coupled --delta 3
 for m in umaze medium large; do train "maze-$m" --objective unimodal --only-mode "$m"; done
 [ "$h" = 0 ] || train "maze$h-coupled" --horizon "$h" --delta 30 --sigma 1
+unet=${UNET-16,32,64}
+[ -z "$unet" ] || train maze-unet-coupled --delta 3 --arch unet1d --block-channels "$unet"
 ev() {
   "$dmc" eval --task maze --backend cpu --json --scenes "${SCENES:-32}" --per-mode "${K:-4}" \
     --steps "${STEPS:-100}" --held-out "${HELD_OUT:-4000}" ${EVAL_ARGS:-} "$@"
@@ -40,4 +45,7 @@ for m in umaze medium large; do
 done
 if [ "$h" != 0 ]; then
   for m in umaze medium large; do ev --model "$models/maze$h-coupled.safetensors" --only-mode "$m"; done
+fi
+if [ -n "$unet" ]; then
+  for m in umaze medium large; do ev --model "$models/maze-unet-coupled.safetensors" --only-mode "$m"; done
 fi

@@ -139,7 +139,7 @@ fn table_one_and_two_run_every_prior_and_method_of_the_paper() {
 fn table_three_scores_one_coupled_model_against_one_baseline_per_maze() {
     let dir = tempfile::tempdir().unwrap();
     let models = dir.path().join("maze");
-    let lines = run_script("paper-table-3.sh", &models, &[("HORIZON_PAPER", "16")]);
+    let lines = run_script("paper-table-3.sh", &models, &[("HORIZON_PAPER", "16"), ("UNET", "8,16")]);
     let (rows, out) = table(&lines, dir.path());
     let got: Vec<(&str, &str, &str)> =
         rows.iter().map(|r| (r[0].as_str(), r[1].as_str(), r[2].as_str())).collect();
@@ -149,7 +149,11 @@ fn table_three_scores_one_coupled_model_against_one_baseline_per_maze() {
         want.push(("unimodal", &*Box::leak(format!("maze-{m}").into_boxed_str()), m));
     }
     want.extend(["umaze", "medium", "large"].map(|m| ("coupled", "maze16-coupled", m)));
+    want.extend(["umaze", "medium", "large"].map(|m| ("coupled", "maze-unet-coupled", m)));
     assert_eq!(got, want, "{out}");
+    // the unet1d line's model is Diffuser's temporal U-Net at the levels asked for
+    let unet = metadata(&models.join("maze-unet-coupled.safetensors"));
+    assert!(unet.contains(r#"\"kind\":\"unet1d\""#) && unet.contains(r#"[8,16]"#), "{unet}");
     assert!(out.lines().next().unwrap().contains("score"), "{out}");
     for l in &lines {
         let mode = l["options"]["only_mode"].as_u64().unwrap() as usize;
