@@ -136,6 +136,12 @@ pub(super) enum Buf {
     BwdDhid,
     /// Backward: attention's softmax statistics.
     BwdStats,
+    /// An attention's keys and values side by side `[keys, 2W]`, where the walk holds them in
+    /// separate buffers.
+    AttnKv,
+    /// An attention backward's `dq`, `dk` and `dv` one after another, where the walk wants them
+    /// in separate buffers.
+    AttnGrad,
     /// Classifier guidance: the accumulated shift.
     CgDelta,
     /// Classifier guidance: the shifted states.
@@ -161,6 +167,16 @@ pub(super) struct Workspace {
 }
 
 impl Workspace {
+    /// An empty workspace on `ctx`.
+    pub(super) fn new(ctx: &Arc<GpuContext>) -> Self {
+        Self {
+            ctx: ctx.clone(),
+            bufs: std::array::from_fn(|_| None),
+            slots: std::array::from_fn(|_| None),
+            cache: BindCache::default(),
+        }
+    }
+
     /// The buffer of `slot`, at least `len` elements (growing drops the bind groups).
     pub(super) fn slot(&mut self, slot: Slot, len: usize) -> Result<GBuf> {
         if let Some(b) = &self.slots[slot.index()] {
@@ -240,12 +256,7 @@ impl GpuBackend {
         // the GEMM grid has at most 65535 row tiles of 64
         let max_rows = ((limit / per_row as u64) as usize).min(65535 * 64 / seq).max(1);
         Ok(Self {
-            ws: Workspace {
-                ctx: ctx.clone(),
-                bufs: std::array::from_fn(|_| None),
-                slots: std::array::from_fn(|_| None),
-                cache: BindCache::default(),
-            },
+            ws: Workspace::new(&ctx),
             ctx,
             arch: arch.clone(),
             net,

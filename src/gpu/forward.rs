@@ -155,7 +155,8 @@ impl GpuBackend {
                     Some(_) => Some(self.ws.buf(Buf::Labels, rows)?),
                     None => None,
                 };
-                let mut o = GpuOps { rec, ws: &mut self.ws, wb, mb, step: None, labels };
+                let mut o =
+                    GpuOps { rec, ws: &mut self.ws, wb, mb, step: None, labels, mask: None, scene: None };
                 m.net.base(&mut o, rows, cond.as_ref())?;
             }
             // the unet1d adds its condition and labels to temb inside each forward
@@ -241,6 +242,8 @@ impl GpuBackend {
                     mb: self.mats.clone(),
                     step,
                     labels: None,
+                    mask: None,
+                    scene: None,
                 };
                 let base = match m.net.cond_proj.is_some() || m.net.label_emb.is_some() {
                     true => Some(o.scratch(Slot::Base, rows, c.hidden, 1)?),
@@ -275,6 +278,8 @@ impl GpuBackend {
                     mb: self.mats.clone(),
                     step,
                     labels,
+                    mask: None,
+                    scene: None,
                 };
                 let (xt, out) = (Tensor::new(x.clone(), rows, c.dim), Tensor::new(xhat.clone(), rows, c.dim));
                 u.net.forward(&mut o, Steps::Table, &UnetIn { x: &xt, cond: cond.as_ref() }, &out)?;

@@ -16,7 +16,7 @@ use super::buffer::GBuf;
 use super::engine::Workspace;
 use super::ops::{
     Act, ConvParams, GemmParams, GnBwdParams, GroupNormParams, LayerNormParams, LnBwdParams,
-    Resid as GemmResid, RowsParams,
+    Resid as GemmResid, RowCopy, RowsParams,
 };
 use super::recorder::Recorder;
 use super::weights::{Cnv, Gpu, Lin, Ln};
@@ -31,8 +31,8 @@ pub(super) struct StepRow {
 }
 
 /// The GPU engine's ops: one recorder, the engine's workspace, its weights, this walk's step
-/// row and the chunk's labels.
-pub(super) struct GpuOps<'a> {
+/// row, the chunk's labels, key mask and scene.
+pub struct GpuOps<'a> {
     pub(super) rec: &'a mut Recorder,
     pub(super) ws: &'a mut Workspace,
     /// f32 parameters.
@@ -41,6 +41,10 @@ pub(super) struct GpuOps<'a> {
     pub(super) mb: GBuf,
     pub(super) step: Option<StepRow>,
     pub(super) labels: Option<GBuf>,
+    /// The call's key padding mask (u32, nonzero for a real key), where an attention is masked.
+    pub(super) mask: Option<GBuf>,
+    /// The scene's cross-attention keys and values `[layers, M, 2W]` and its `M` tokens.
+    pub(super) scene: Option<(GBuf, usize)>,
 }
 
 fn act(a: ops::Act) -> Act {
@@ -53,7 +57,7 @@ fn act(a: ops::Act) -> Act {
 }
 
 /// A tensor's buffer holds f32 activations (f16 buffers hold GEMM weights only).
-fn f32_of(t: &Tensor<GBuf>) -> &GBuf {
+pub(super) fn f32_of(t: &Tensor<GBuf>) -> &GBuf {
     assert!(!t.buf.f16, "activations are f32 buffers");
     assert!(
         t.off + t.len() <= t.buf.len,
@@ -175,47 +179,75 @@ impl Ops for GpuOps<'_> {
     }
 
     fn emb_rows(&mut self, emb: &u32, rows: EmbRows, out: &Tensor<GBuf>, accumulate: bool) {
-        assert_eq!(rows, EmbRows::Labels, "the GPU's walks take label rows only");
-        let labels = self.labels.clone().expect("a model with labels has the chunk's labels uploaded");
+        let (o, w) = (f32_of(out), out.cols);
+        let n = match rows {
+            EmbRows::Cycle(n) => n,
+            EmbRows::Labels => {
+                let labels =
+                    self.labels.clone().expect("a model with labels has the chunk's labels uploaded");
+                let p = RowsParams {
+                    rows: out.rows as u32,
+                    width: w as u32,
+                    use_emb: 1,
+                    e_off: *emb,
+                    accumulate: accumulate as u32,
+                    out_off: out.off as u32,
+                    out_stride: 1,
+                    ldo: w as u32,
+                    ..Default::default()
+                };
+                return self.rec.rows(&self.wb, &self.wb, &labels, o, p);
+            }
+        };
+        // the table's n rows over each group of n rows of out
+        assert!(n > 0 && out.rows % n == 0, "emb_rows: whole sequences of {n} rows");
+        let (groups, e) = (out.rows / n, *emb as usize);
+        if accumulate {
+            self.rec.add_channels(&self.wb, e, 0, o, out.off, n * w, groups, n * w, 1);
+        } else {
+            let c = RowCopy { rows: groups, width: n * w, x_off: e, ldx: 0, y_off: out.off, ldy: n * w };
+            self.rec.copy_rows(&self.wb, o, c);
+        }
+    }
+
+    fn step_rows(&mut self, v: StepVec, out: &Tensor<GBuf>) {
+        let (table, t_off) = self.step_vec(v);
         let p = RowsParams {
             rows: out.rows as u32,
             width: out.cols as u32,
-            use_emb: 1,
-            e_off: *emb,
-            accumulate: accumulate as u32,
+            use_table: 1,
+            t_off,
+            out_off: out.off as u32,
             out_stride: 1,
             ldo: out.cols as u32,
             ..Default::default()
         };
-        assert_eq!(out.off, 0, "label rows start a buffer");
-        self.rec.rows(&self.wb, &self.wb, &labels, f32_of(out), p);
+        self.rec.rows(&table, &self.wb, &self.wb, f32_of(out), p);
     }
 
-    fn step_rows(&mut self, _v: StepVec, _out: &Tensor<GBuf>) {
-        unimplemented!("the GPU's transformer does not walk the op interface yet")
+    fn scatter_rows(&mut self, src: &Tensor<GBuf>, map: RowMap, dst: &Tensor<GBuf>) {
+        let (c, _) = row_map(src, map, dst);
+        self.rec.copy_rows(f32_of(src), f32_of(dst), c);
     }
 
-    fn scatter_rows(&mut self, _src: &Tensor<GBuf>, _map: RowMap, _dst: &Tensor<GBuf>) {
-        unimplemented!("the GPU's transformer does not walk the op interface yet")
+    fn gather_rows(&mut self, src: &Tensor<GBuf>, map: RowMap, dst: &Tensor<GBuf>) {
+        let (_, c) = row_map(dst, map, src);
+        self.rec.copy_rows(f32_of(src), f32_of(dst), c);
     }
 
-    fn gather_rows(&mut self, _src: &Tensor<GBuf>, _map: RowMap, _dst: &Tensor<GBuf>) {
-        unimplemented!("the GPU's transformer does not walk the op interface yet")
-    }
-
-    fn attention(&mut self, _a: &Attend<GBuf>, _out: &Tensor<GBuf>, _record: Option<usize>) {
-        unimplemented!("the GPU's transformer does not walk the op interface yet")
+    fn attention(&mut self, a: &Attend<GBuf>, out: &Tensor<GBuf>, _record: Option<usize>) {
+        self.attend(a, out).expect("the workspace allocates an attention's buffers")
     }
 
     fn attention_dx(
         &mut self,
-        _a: &Attend<GBuf>,
-        _d_out: &Tensor<GBuf>,
-        _dq: &Tensor<GBuf>,
-        _dkv: Option<KvGrads<GBuf>>,
+        a: &Attend<GBuf>,
+        d_out: &Tensor<GBuf>,
+        dq: &Tensor<GBuf>,
+        dkv: Option<KvGrads<GBuf>>,
         _record: usize,
     ) {
-        unimplemented!("the GPU's transformer does not walk the op interface yet")
+        self.attend_dx(a, d_out, dq, dkv).expect("the workspace allocates an attention's buffers")
     }
 
     fn sinusoid(&mut self, steps: &Never, _out: &Tensor<GBuf>) {
@@ -427,6 +459,25 @@ impl Ops for GpuOps<'_> {
         assert!(x.rows == out.rows && x.cols == a * b && out.cols == a * b, "transpose: shapes");
         self.rec.transpose(f32_of(x), x.off, f32_of(out), out.off, x.rows, a, b);
     }
+}
+
+/// The strided copies between the dense `dense` and the strided `strided` that `map` relates:
+/// (dense to strided, strided to dense), one copy of each group's `n` rows.
+fn row_map(dense: &Tensor<GBuf>, map: RowMap, strided: &Tensor<GBuf>) -> (RowCopy, RowCopy) {
+    let w = dense.cols;
+    assert!(strided.cols == w && map.n > 0 && dense.rows % map.n == 0, "rows: shapes");
+    assert!(dense.buf.id != strided.buf.id, "rows: distinct buffers");
+    let groups = dense.rows / map.n;
+    assert!(
+        groups == 0 || (groups - 1) * map.stride + map.off + map.n <= strided.rows,
+        "rows: the strided tensor holds every group"
+    );
+    let (d, s) = ((dense.off, map.n * w), (strided.off + map.off * w, map.stride * w));
+    let width = map.n * w;
+    (
+        RowCopy { rows: groups, width, x_off: d.0, ldx: d.1, y_off: s.0, ldy: s.1 },
+        RowCopy { rows: groups, width, x_off: s.0, ldx: s.1, y_off: d.0, ldy: d.1 },
+    )
 }
 
 /// The kernels' shape of `op` on `c` from `x [rows, in L]` to `y [rows, out L']`, checked.

@@ -140,7 +140,16 @@ impl GpuBackend {
         match (&self.net, &tape.net) {
             (Net::Mlp(m), NetTape::Mlp) => {
                 let (rows, d) = (tape.rows, m.net.cfg.dim);
-                let mut o = GpuOps { rec, ws: &mut self.ws, wb, mb, step: None, labels: None };
+                let mut o = GpuOps {
+                    rec,
+                    ws: &mut self.ws,
+                    wb,
+                    mb,
+                    step: None,
+                    labels: None,
+                    mask: None,
+                    scene: None,
+                };
                 let (gt, dxt) = (Tensor::new(g, rows, d), Tensor::new(dx, rows, d));
                 // the inputs are read only by weight gradients, which this engine does not take
                 let inp = MlpIn { x: &dxt, cond: None, base: None };
@@ -152,7 +161,16 @@ impl GpuBackend {
             }
             (Net::Unet(u), NetTape::Unet) => {
                 let (rows, d) = (tape.rows, u.net.cfg.dim);
-                let mut o = GpuOps { rec, ws: &mut self.ws, wb, mb, step: None, labels: None };
+                let mut o = GpuOps {
+                    rec,
+                    ws: &mut self.ws,
+                    wb,
+                    mb,
+                    step: None,
+                    labels: None,
+                    mask: None,
+                    scene: None,
+                };
                 let (gt, dxt) = (Tensor::new(g, rows, d), Tensor::new(dx, rows, d));
                 // the inputs are read only by weight gradients, which this engine does not take
                 let inp = UnetIn { x: &dxt, cond: None };

@@ -18,7 +18,7 @@ pub(super) use unet::UnetNet;
 /// A Linear layer: `w` an element offset into the GEMM weight buffer (f32 or f16 by precision),
 /// `b` into the f32 parameter buffer.
 #[derive(Clone, Copy, Debug)]
-pub(super) struct Lin {
+pub struct Lin {
     pub(super) w: u32,
     pub(super) b: u32,
     pub(super) out: usize,
@@ -36,7 +36,7 @@ impl ops::Linear for Lin {
 
 /// The GPU's parameter types ([`Params`]): offsets into the packed weight buffers.
 #[derive(Clone, Copy, Debug)]
-pub(super) struct Gpu;
+pub struct Gpu;
 
 impl Params for Gpu {
     type Lin = Lin;
@@ -49,7 +49,7 @@ impl Params for Gpu {
 /// A Conv1d or ConvTranspose1d in the f32 parameter buffer: the offsets of its weight (in
 /// PyTorch's layout for the kind) and bias.
 #[derive(Clone, Copy, Debug)]
-pub(super) struct Cnv {
+pub struct Cnv {
     pub(super) w: u32,
     pub(super) b: u32,
     pub(super) inp: usize,
@@ -71,7 +71,7 @@ impl ops::Conv for Cnv {
 
 /// A LayerNorm in the packed weight buffer.
 #[derive(Clone, Copy, Debug)]
-pub(super) struct Ln {
+pub struct Ln {
     pub(super) g: u32,
     pub(super) b: u32,
 }

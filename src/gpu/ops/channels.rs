@@ -39,6 +39,24 @@ pub struct ChannelParams {
 }
 }
 
+/// A strided copy of `rows` rows of `width` numbers: row `r` of x at `x_off + r ldx` to row `r`
+/// of y at `y_off + r ldy` (`ldx = 0`: one row copied to every row of y).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct RowCopy {
+    /// Rows.
+    pub rows: usize,
+    /// Numbers per row.
+    pub width: usize,
+    /// Offset of x.
+    pub x_off: usize,
+    /// Row stride of x.
+    pub ldx: usize,
+    /// Offset of y.
+    pub y_off: usize,
+    /// Row stride of y.
+    pub ldy: usize,
+}
+
 impl Recorder {
     fn channels(&mut self, entry: &'static str, x: &GBuf, dy: &GBuf, y: &GBuf, mut p: ChannelParams) {
         if p.n == 0 {
@@ -129,6 +147,22 @@ impl Recorder {
             ldy: (a * b) as u32,
             channels: a as u32,
             len: b as u32,
+            ..Default::default()
+        };
+        self.channels("transpose", x, x, y, p);
+    }
+
+    /// The strided copy `c` from x into y (distinct buffers): `transpose` of one channel, so
+    /// every number is moved as it is.
+    pub fn copy_rows(&mut self, x: &GBuf, y: &GBuf, c: RowCopy) {
+        let p = ChannelParams {
+            n: (c.rows * c.width) as u32,
+            x_off: c.x_off as u32,
+            ldx: c.ldx as u32,
+            y_off: c.y_off as u32,
+            ldy: c.ldy as u32,
+            channels: 1,
+            len: c.width as u32,
             ..Default::default()
         };
         self.channels("transpose", x, x, y, p);

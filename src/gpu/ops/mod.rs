@@ -53,7 +53,7 @@ mod layout_tests;
 use super::shaders::Kernel;
 
 pub use attention::{AttentionParams, AttnBwdParams, ATTENTION_MAX_HEAD};
-pub use channels::ChannelParams;
+pub use channels::{ChannelParams, RowCopy};
 pub use conv1d::ConvParams;
 pub use elementwise::EwParams;
 pub use gemm::{gemm_tile, Act, GemmParams, Resid};

@@ -15,6 +15,7 @@ mod network_unet;
 mod ops;
 mod ops_backward;
 mod ops_elementwise;
+mod ops_net;
 mod ops_unet;
 mod prediction;
 mod probes;
