@@ -1,4 +1,4 @@
-//! [`OpsRig`]: the GPU engine's ops ([`GpuOps`]) over buffers a caller uploads, so that each op
+//! [`OpsRig`]: the GPU engine's ops (`GpuOps`) over buffers a caller uploads, so that each op
 //! can be checked on its own against the CPU engine's (the op parity tests).
 
 use std::sync::Arc;
@@ -12,7 +12,7 @@ use super::engine::Workspace;
 use super::net_ops::{GpuOps, StepRow};
 use super::recorder::{BindCache, Recorder};
 
-/// A workspace, a recorder and the buffers one [`GpuOps`] reads besides its tensors: the f32
+/// A workspace, a recorder and the buffers one `GpuOps` reads besides its tensors: the f32
 /// parameters (GEMM weights too), a step table, the labels, the key mask and a scene's keys and
 /// values.
 pub struct OpsRig {
