@@ -342,6 +342,7 @@ fn results_tables_are_the_stored_sweep_lines() {
     .into_iter()
     .chain([
         ("docs/few-step-toy2d.jsonl".to_string(), "few-step.md"),
+        ("docs/few-step-toy2d-consistency.jsonl".to_string(), "few-step.md"),
         ("docs/few-step-drive.jsonl".to_string(), "few-step.md"),
         ("docs/paper-table-1-cfg-balanced.jsonl".to_string(), "paper-tables.md"),
     ]);
