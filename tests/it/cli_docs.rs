@@ -167,15 +167,23 @@ fn every_flag_named_in_readme_exists_in_the_matching_help() {
 /// task notes, a style guide, the checkout beside this one), spelt in pieces so that this file
 /// does not name them itself.
 const OUTSIDE: [&str; 3] = [concat!("TASKS", ".md"), concat!("STYLE", ".md"), concat!("..", "/shared")];
-/// The private contract's name, matched in capitals at the start of a word or after `_` only
-/// (`ModelSpec` and `PriorSpec` are types of ours, not pointers).
+/// The private contract's name, matched in capitals as a word of its own or after `_` (`ModelSpec`
+/// and `PriorSpec` are types of ours, not pointers; a licence's "SPECIAL" is a word).
 const CONTRACT: &str = concat!("SP", "EC");
 
 /// The outside names in `line`.
 fn outside_names(line: &str) -> Vec<&'static str> {
     let mut found: Vec<&'static str> = OUTSIDE.iter().copied().filter(|w| line.contains(w)).collect();
     let word_start = |at: usize| line[..at].chars().next_back().is_none_or(|c| !c.is_alphanumeric());
-    if line.match_indices(CONTRACT).any(|(at, _)| word_start(at)) {
+    // the word ends there, or after a plural `s`
+    let word_end = |at: usize| {
+        let mut rest = line[at + CONTRACT.len()..].chars();
+        match rest.next() {
+            Some('s' | 'S') => rest.next().is_none_or(|c| !c.is_alphabetic()),
+            c => c.is_none_or(|c| !c.is_alphabetic()),
+        }
+    };
+    if line.match_indices(CONTRACT).any(|(at, _)| word_start(at) && word_end(at)) {
         found.push(CONTRACT);
     }
     found
@@ -195,6 +203,10 @@ fn nothing_in_the_repository_points_outside_it() {
         // a file deleted in the work tree but still in the index has nothing left to point anywhere
         let Ok(bytes) = std::fs::read(root().join(name.as_ref())) else { continue };
         read += 1;
+        // a binary file (the embedded font, model files) holds no text a reader follows
+        if bytes.contains(&0) {
+            continue;
+        }
         for (i, line) in String::from_utf8_lossy(&bytes).lines().enumerate() {
             for word in outside_names(line) {
                 hits.push(format!("{name}:{}: {word}", i + 1));
@@ -211,6 +223,7 @@ fn outside_names_are_found_as_words() {
     assert_eq!(outside_names(&format!("({CONTRACT}S)")), [CONTRACT]);
     assert_eq!(outside_names(&format!("DMC_{CONTRACT}_FILE")), [CONTRACT]);
     assert!(outside_names(&format!("ModelSpec, PriorSpec, spec, IN{CONTRACT}T")).is_empty());
+    assert!(outside_names(&format!("ANY GENERAL, {CONTRACT}IAL, INDIRECT")).is_empty());
     assert_eq!(outside_names(&format!("in {}", OUTSIDE[2])), [OUTSIDE[2]]);
 }
 
