@@ -418,6 +418,16 @@ pub fn distill_round(
     let means32: Vec<Vec<f32>> =
         teacher.means.iter().map(|m| m.iter().map(|&v| v as f32).collect()).collect();
     let (mut y, mut y2, mut yt) = (vec![0f64; d], vec![0f64; d], vec![0f64; d]);
+    // a consistency round's target network: the teacher's prior and schedule, the student's
+    // prediction type, and each step the student's current weights
+    let mut held = consistent.then(|| Teacher {
+        net: student.clone(),
+        prediction: cfg.prediction,
+        sigma_data: teacher.sigma_data,
+        schedule: teacher.schedule,
+        means: teacher.means.clone(),
+        sigmas: teacher.sigmas.clone(),
+    });
     for s in start..cfg.steps {
         let mut g = PhiloxStream::new(round_key, s as u32);
         for r in 0..b {
@@ -473,7 +483,8 @@ pub fn distill_round(
         if consistent {
             // the target: the student's clean prediction at t' (its weights held), or at t' = 0
             // the teacher's move itself
-            let held = Teacher { net: student.clone(), prediction: cfg.prediction, ..teacher.clone() };
+            let held = held.as_mut().expect("a consistency round holds its student");
+            held.net = student.clone();
             let at: Vec<usize> = t1s.iter().map(|&t1| t1.max(1)).collect();
             held.x0(&x1, &at, &modes, &rows, &mut hat)?;
             for r in 0..b {

@@ -15,7 +15,6 @@ const TEACHER_ROWS: usize = 64;
 
 /// The teacher of a round: its network, how its output becomes `xhat_0`, and the prior
 /// components rows are noised towards.
-#[derive(Clone)]
 pub struct Teacher<'a> {
     /// The teacher's network.
     pub net: Denoiser<f32>,
