@@ -242,6 +242,7 @@ fn a_slurm_array_with_a_preempted_and_a_killed_task_merges_to_the_unsharded_run(
     };
     let job = submit(&mut cluster, &[]);
     let mut resubmitted = None;
+    let mut requeued = None;
     let shard = |i: usize| shards.join(format!("shard-{i}.safetensors"));
     let task = |i: usize| format!("{job}_{i}");
 
@@ -263,11 +264,18 @@ fn a_slurm_array_with_a_preempted_and_a_killed_task_merges_to_the_unsharded_run(
         }
         eprintln!("[{:?}] {i} {how}", t0.elapsed());
         if how == "requeue" {
-            // a requeued job waits (BeginTime); let it start again now
             cluster.wait_for(&format!("task {i} to be requeued"), || cluster.state(&task(i)) == "PENDING");
-            cluster.slurm("scontrol", &["update", &format!("JobId={}", task(i)), "StartTime=now"]);
+            requeued = Some((Instant::now(), task(i)));
         }
     }
+    // a requeued job waits (BeginTime); let it start again now, but not within two seconds of
+    // the requeue: slurmd keeps the requeued run's credential revoked and compares times in
+    // whole seconds, so a relaunch allocated within the requeue's second is refused ("Job
+    // credential revoked") and the task ends FAILED instead of running again (Slurm's own
+    // delay before a requeued job starts is what normally keeps clear of that)
+    let (at, requeued) = requeued.unwrap();
+    std::thread::sleep(Duration::from_secs(2).saturating_sub(at.elapsed()));
+    cluster.slurm("scontrol", &["update", &format!("JobId={requeued}"), "StartTime=now"]);
     let again = resubmitted.unwrap();
     let done = [task(0), task(1), again.clone(), task(3)];
     cluster.wait_for("every task to complete", || done.iter().all(|t| cluster.state(t) == "COMPLETED"));
