@@ -90,50 +90,12 @@ pub(super) enum Buf {
     CtxFeatures,
     /// The scene's key mask.
     CtxMask,
-    /// The context encoder's stream.
-    CtxE,
-    /// The context encoder's normed stream.
-    CtxN,
-    /// The context encoder's q|k|v.
-    CtxQkv,
-    /// The context encoder's attention output.
-    CtxAtt,
-    /// The context encoder's MLP hidden layer.
-    CtxHid,
     /// Each layer's cross-attention K|V of the scene.
     CtxKv,
-    /// The transformer's residual stream.
-    TfStream,
-    /// The transformer's normed stream.
-    TfNormed,
-    /// The transformer's q|k|v (plain forward).
-    TfQkv,
-    /// The transformer's attention output.
-    TfAtt,
-    /// The transformer's MLP hidden layer.
-    TfHid,
-    /// Tape: the transformer's stream before each LayerNorm.
-    TapeS,
-    /// Tape: each layer's q|k|v.
-    TapeQkv,
-    /// Tape: each layer's cross-attention queries.
-    TapeQ,
-    /// Tape: each layer's MLP pre-activation.
-    TapeZ,
     /// Backward: the cotangent.
     BwdG,
     /// Backward: the input gradient.
     BwdDx,
-    /// Backward: the normed stream's gradient.
-    BwdDn,
-    /// Backward: the stream's gradient.
-    BwdDs,
-    /// Backward: the attention output's gradient.
-    BwdDatt,
-    /// Backward: the q|k|v gradient.
-    BwdDqkv,
-    /// Backward: the hidden layer's gradient.
-    BwdDhid,
     /// Backward: attention's softmax statistics.
     BwdStats,
     /// An attention's keys and values side by side `[keys, 2W]`, where the walk holds them in

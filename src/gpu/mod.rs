@@ -4,12 +4,12 @@
 //! WGSL, [`buffer`] holds device buffers and read-backs, [`recorder`] records dispatches and
 //! submits them, [`tune`] chooses the tile shapes per adapter, [`ops`] holds one launcher per kernel with its
 //! parameter struct and binding table, and [`engine`] runs the whole reverse chain of a chunk on the device
-//! as a [`crate::backend::Backend`] over one forward per architecture ([`forward`]) and its
-//! vector-Jacobian product ([`vjp`]).
+//! as a [`crate::backend::Backend`], calling the networks (each written once over the op interface, on
+//! the device through `net_ops::GpuOps`) forward and, for classifier guidance, backward through
+//! `walks`.
 pub mod buffer;
 pub mod context;
 pub mod engine;
-pub mod forward;
 mod net_attention;
 mod net_ops;
 pub mod ops;
@@ -18,7 +18,7 @@ pub mod recorder;
 pub mod shaders;
 mod tape;
 pub mod tune;
-pub mod vjp;
+mod walks;
 mod weights;
 
 pub use buffer::GBuf;

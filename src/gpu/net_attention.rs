@@ -1,15 +1,16 @@
 //! The attention ops of [`GpuOps`] on `attention.wgsl` and `attention_backward.wgsl`. The kernels
-//! read a sequence's keys and values from one buffer and write `dq`, `dk` and `dv` into one
-//! buffer; where a walk holds them in separate tensors, the keys and values are first copied
-//! side by side (`Buf::AttnKv`) and the gradients written one after another (`Buf::AttnGrad`)
-//! then copied out, moving every number as it is.
+//! take row strides, so the queries, keys and values may be column views of one fused q|k|v
+//! tensor ([`Tensor::columns`]), and they read a sequence's keys and values from one buffer and
+//! write `dq`, `dk` and `dv` into one buffer. Where a walk holds them in separate buffers, the
+//! keys and values are first copied side by side (`Buf::AttnKv`) and the gradients written one
+//! after another (`Buf::AttnGrad`) then copied out, moving every number as it is.
 
 use crate::error::Result;
 use crate::nn::ops::{Attend, Keys, KvGrads, Tensor};
 
 use super::buffer::GBuf;
 use super::engine::Buf;
-use super::net_ops::{f32_of, GpuOps};
+use super::net_ops::{f32_of, f32_view, GpuOps};
 use super::ops::attention::cross_attention;
 use super::ops::{AttentionParams, AttnBwdParams, RowCopy};
 
@@ -39,14 +40,14 @@ impl GpuOps<'_> {
                 }
                 let seqs = k.rows / lk;
                 assert!(k.rows == seqs * lk && q.rows % seqs == 0, "attention: sequences");
-                let (kv, k_off, v_off, kv_ld) = if k.buf.id == v.buf.id {
-                    (f32_of(k).clone(), k.off, v.off, w)
+                let (kv, k_off, v_off, kv_ld) = if k.buf.id == v.buf.id && k.ld == v.ld {
+                    (f32_view(k).clone(), k.off, v.off, k.ld)
                 } else {
                     let kv = self.ws.buf(Buf::AttnKv, k.rows * 2 * w)?;
                     for (t, at) in [(k, 0), (v, w)] {
                         let c =
-                            RowCopy { rows: t.rows, width: w, x_off: t.off, ldx: w, y_off: at, ldy: 2 * w };
-                        self.rec.copy_rows(f32_of(t), &kv, c);
+                            RowCopy { rows: t.rows, width: w, x_off: t.off, ldx: t.ld, y_off: at, ldy: 2 * w };
+                        self.rec.copy_rows(f32_view(t), &kv, c);
                     }
                     (kv, 0, w, 2 * w)
                 };
@@ -58,7 +59,7 @@ impl GpuOps<'_> {
                     dh: dh as u32,
                     scale: 1.0 / (dh as f32).sqrt(),
                     q_off: q.off as u32,
-                    q_ld: w as u32,
+                    q_ld: q.ld as u32,
                     k_off: k_off as u32,
                     v_off: v_off as u32,
                     kv_ld: kv_ld as u32,
@@ -75,7 +76,11 @@ impl GpuOps<'_> {
                 if m == 0 {
                     return Ok(None);
                 }
-                let p = AttentionParams { q_off: q.off as u32, ..cross_attention(*i, q.rows, m, w, heads) };
+                let p = AttentionParams {
+                    q_off: q.off as u32,
+                    q_ld: q.ld as u32,
+                    ..cross_attention(*i, q.rows, m, w, heads)
+                };
                 Ok(Some(Launch { kv, mask: mask_of(self, true), p }))
             }
         }
@@ -89,7 +94,7 @@ impl GpuOps<'_> {
             return Ok(());
         };
         p.out_off = out.off as u32;
-        self.rec.attention(f32_of(a.q), &kv, &mask, f32_of(out), p);
+        self.rec.attention(f32_view(a.q), &kv, &mask, f32_of(out), p);
         Ok(())
     }
 
@@ -125,18 +130,18 @@ impl GpuOps<'_> {
             do_off: d_out.off as u32,
             do_ld: w as u32,
             dq_off: dq.off as u32,
-            dq_ld: w as u32,
+            dq_ld: dq.ld as u32,
             dkv_ld: w as u32,
             ..AttnBwdParams::from_forward(&p)
         };
-        let (q, dout) = (f32_of(a.q).clone(), f32_of(d_out).clone());
+        let (q, dout) = (f32_view(a.q).clone(), f32_of(d_out).clone());
         let Some(KvGrads { dk, dv }) = dkv else {
-            self.rec.attention_bwd(&q, &kv, &mask, &dout, f32_of(dq), &stats, bp, false);
+            self.rec.attention_bwd(&q, &kv, &mask, &dout, f32_view(dq), &stats, bp, false);
             return Ok(());
         };
-        if dq.buf.id == dk.buf.id && dk.buf.id == dv.buf.id {
-            (bp.dk_off, bp.dv_off) = (dk.off as u32, dv.off as u32);
-            self.rec.attention_bwd(&q, &kv, &mask, &dout, f32_of(dq), &stats, bp, true);
+        if dq.buf.id == dk.buf.id && dk.buf.id == dv.buf.id && dk.ld == dv.ld {
+            (bp.dk_off, bp.dv_off, bp.dkv_ld) = (dk.off as u32, dv.off as u32, dk.ld as u32);
+            self.rec.attention_bwd(&q, &kv, &mask, &dout, f32_view(dq), &stats, bp, true);
             return Ok(());
         }
         let (nq, nk) = (dq.len(), seq_keys * w);

@@ -56,13 +56,19 @@ fn act(a: ops::Act) -> Act {
     }
 }
 
-/// A tensor's buffer holds f32 activations (f16 buffers hold GEMM weights only).
+/// A dense tensor's buffer, which holds f32 activations (f16 buffers hold GEMM weights only).
 pub(super) fn f32_of(t: &Tensor<GBuf>) -> &GBuf {
+    assert!(t.is_dense(), "a column view where an op takes a dense tensor");
+    f32_view(t)
+}
+
+/// [`f32_of`] of a tensor that may be a column view (the attention kernels take row strides).
+pub(super) fn f32_view(t: &Tensor<GBuf>) -> &GBuf {
     assert!(!t.buf.f16, "activations are f32 buffers");
     assert!(
-        t.off + t.len() <= t.buf.len,
+        t.off + t.extent() <= t.buf.len,
         "a tensor of {} at {} overruns its buffer of {}",
-        t.len(),
+        t.extent(),
         t.off,
         t.buf.len
     );
@@ -133,6 +139,18 @@ impl Ops for GpuOps<'_> {
         };
         let p = p.act(act(a));
         self.rec.gemm(xb, &self.mb, &bias_buf, &resid_buf, ob, p);
+    }
+
+    /// One GEMM whose bias is the position table's row `r % n`: the packed table holds
+    /// `tok_in.bias + pos_emb` ([`super::weights::Net::Tf`]), so the layer's own bias is in it.
+    fn linear_pos(&mut self, x: &Tensor<GBuf>, l: &Lin, pos: &u32, n: usize, out: &Tensor<GBuf>) -> Result<()> {
+        assert!(x.cols == l.inp && out.cols == l.out && x.rows == out.rows, "linear_pos: shapes");
+        assert!(n > 0 && out.rows % n == 0, "linear_pos: whole sequences of {n} positions");
+        let mut p = GemmParams { bias_rows: n as u32, ..GemmParams::linear(x.rows, l.out, l.inp, l.w, *pos) };
+        p.a_off = x.off as u32;
+        p.out_off = out.off as u32;
+        self.rec.gemm(f32_of(x), &self.mb, &self.wb, &self.wb, f32_of(out), p);
+        Ok(())
     }
 
     fn layer_norm(&mut self, x: &Tensor<GBuf>, n: &Ln, shift: Shift<GBuf>, out: &Tensor<GBuf>) {
@@ -324,7 +342,7 @@ impl Ops for GpuOps<'_> {
 
     fn step_tensor(&mut self, v: StepVec, cols: usize) -> Tensor<GBuf> {
         let (buf, off) = self.step_vec(v);
-        Tensor { buf, off: off as usize, rows: 1, cols }
+        Tensor::at(buf, off as usize, 1, cols)
     }
 
     fn unet_sinusoid(&mut self, steps: &Never, _out: &Tensor<GBuf>) {

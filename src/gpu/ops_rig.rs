@@ -72,7 +72,7 @@ impl OpsRig {
         assert_eq!(data.len(), rows * cols, "a tensor's data");
         let mut all = vec![f32::NAN; off + data.len() + 3];
         all[off..off + data.len()].copy_from_slice(data);
-        Ok(Tensor { buf: self.ctx.upload_f32(&all)?, off, rows, cols })
+        Ok(Tensor::at(self.ctx.upload_f32(&all)?, off, rows, cols))
     }
 
     /// Record ops with `f`.

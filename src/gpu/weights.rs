@@ -3,9 +3,12 @@
 //! per architecture the offsets of every layer ([`Net`]).
 
 use crate::error::{Error, Result};
-use crate::nn::config::{ArchConfig, TransformerConfig};
+use crate::nn::config::ArchConfig;
 use crate::nn::layers::{Linear, Time, TimeEmbed};
 use crate::nn::mlp::{Mlp, MlpBlock};
+use crate::nn::transformer::{
+    Attention, ContextEncoder, CrossAttention, DecoderLayer, EncoderLayer, FeedForward, Transformer,
+};
 
 use crate::nn::ops::{self, Params};
 use crate::tensor::Weights;
@@ -31,6 +34,31 @@ impl ops::Linear for Lin {
     }
     fn out(&self) -> usize {
         self.out
+    }
+
+    /// Layers whose weight rows and biases lie one after another in the packed buffers (as
+    /// [`Packer`] stacks an attention's q|k|v and k|v) are one layer.
+    fn stacked(parts: &[&Self]) -> Option<Self> {
+        let (first, inp) = (parts.first()?, parts[0].inp);
+        let (mut w, mut b) = (first.w, first.b);
+        for p in parts {
+            if p.inp != inp || p.w != w || p.b != b {
+                return None;
+            }
+            w += (p.out * inp) as u32;
+            b += p.out as u32;
+        }
+        Some(Lin { w: first.w, b: first.b, out: parts.iter().map(|p| p.out).sum(), inp })
+    }
+}
+
+impl Lin {
+    /// The `n` layers of equal width stacked in this one.
+    fn split(self, n: usize) -> Vec<Lin> {
+        let out = self.out / n;
+        (0..n)
+            .map(|i| Lin { w: self.w + (i * out * self.inp) as u32, b: self.b + (i * out) as u32, out, inp: self.inp })
+            .collect()
     }
 }
 
@@ -149,52 +177,11 @@ pub(super) struct MlpNet {
     pub(super) ln_bias: Vec<Vec<f32>>,
 }
 
-pub(super) struct AttnW {
-    pub(super) qkv: Lin,
-    pub(super) o: Lin,
-}
-
-pub(super) struct CrossW {
-    pub(super) ln2: Ln,
-    pub(super) q: Lin,
-    pub(super) kv: Lin,
-    pub(super) o: Lin,
-}
-
-pub(super) struct EncLayerW {
-    pub(super) ln1: Ln,
-    pub(super) attn: AttnW,
-    pub(super) ln2: Ln,
-    pub(super) l1: Lin,
-    pub(super) l2: Lin,
-}
-
-pub(super) struct DecLayerW {
-    pub(super) ln1: Ln,
-    pub(super) attn: AttnW,
-    pub(super) cross: Option<CrossW>,
-    pub(super) ln3: Ln,
-    pub(super) l1: Lin,
-    pub(super) l2: Lin,
-}
-
-pub(super) struct TfNet {
-    pub(super) cfg: TransformerConfig,
-    /// `tok_in`, its bias replaced by the `[P, W]` table `tok_in.bias + pos_emb[j]`.
-    pub(super) tok_in: Lin,
-    pub(super) label_emb: Option<u32>,
-    /// `cond_proj`: the global condition, added to the time token.
-    pub(super) cond: Option<Lin>,
-    pub(super) ctx_in: Option<Lin>,
-    pub(super) enc: Vec<EncLayerW>,
-    pub(super) layers: Vec<DecLayerW>,
-    pub(super) out_ln: Ln,
-    pub(super) tok_out: Lin,
-}
-
 pub(super) enum Net {
-    Mlp(MlpNet),
-    Tf(TfNet),
+    Mlp(Box<MlpNet>),
+    /// The transformer; its `pos_emb` is packed as the `[P, W]` table `tok_in.bias + pos_emb`,
+    /// which [`crate::nn::ops::Ops::linear_pos`] adds as the GEMM's bias.
+    Tf(Box<Transformer<Gpu>>),
     Unet(Box<UnetNet>),
 }
 
@@ -237,7 +224,7 @@ pub(super) fn pack(arch: &ArchConfig, weights: &Weights) -> Result<Packed> {
             }
             let net = Mlp { cfg: c.clone(), time, in_proj, cond_proj, label_emb, blocks, out_ln, out_proj };
             let net = MlpNet { net, block_t, in_bias: pk.get("in_proj.bias", &[h])?.to_vec(), ln_bias };
-            (Net::Mlp(net), TimeEmbed::load(weights, c.time_dim, h)?)
+            (Net::Mlp(Box::new(net)), TimeEmbed::load(weights, c.time_dim, h)?)
         }
         ArchConfig::Unet1d(c) => {
             let u = unet::pack(&mut pk, c, weights)?;
@@ -253,64 +240,80 @@ pub(super) fn pack(arch: &ArchConfig, weights: &Weights) -> Result<Packed> {
                     w / c.heads
                 )));
             }
-            let attn = |pk: &mut Packer, pre: &str| -> Result<AttnW> {
+            let heads = c.heads;
+            // q|k|v stacked, so that a self-attention projects with one GEMM ([`Lin::stacked`])
+            let attn = |pk: &mut Packer, pre: &str| -> Result<Attention<Gpu>> {
                 let names: Vec<String> = ["q", "k", "v"].iter().map(|n| format!("{pre}.{n}")).collect();
-                Ok(AttnW { qkv: pk.stacked(&names, w, w)?, o: pk.lin(&format!("{pre}.o"), w, w)? })
+                let [q, k, v] = pk.stacked(&names, w, w)?.split(3)[..] else { unreachable!() };
+                Ok(Attention { q, k, v, o: pk.lin(&format!("{pre}.o"), w, w)?, heads })
             };
-            let mut tok_in = pk.lin("tok_in", w, p)?;
+            let mlp = |pk: &mut Packer, pre: &str| -> Result<FeedForward<Gpu>> {
+                Ok(FeedForward { l1: pk.lin(&format!("{pre}.l1"), r * w, w)?, l2: pk.lin(&format!("{pre}.l2"), w, r * w)? })
+            };
+            let tok_in = pk.lin("tok_in", w, p)?;
             let tb = pk.get("tok_in.bias", &[w])?.to_vec();
             let pe = pk.get("pos_emb", &[c.tokens, w])?.to_vec();
             let table: Vec<f32> = (0..c.tokens * w).map(|i| tb[i % w] + pe[i]).collect();
-            tok_in.b = pk.put(&table);
+            let pos_emb = pk.put(&table);
             let label_emb = c.labels.map(|k| pk.tensor("label_emb.weight", &[k + 1, w])).transpose()?;
-            let cond = c.cond_dim.map(|cd| pk.lin("cond_proj", w, cd)).transpose()?;
-            let ctx_in = c.ctx_dim.map(|cd| pk.lin("ctx_in", w, cd)).transpose()?;
-            let mut enc = Vec::new();
-            if c.ctx_dim.is_some() {
-                for i in 0..c.ctx_layers {
-                    let n = |s: &str| format!("ctx_layers.{i}.{s}");
-                    enc.push(EncLayerW {
-                        ln1: pk.ln(&n("ln1"), w)?,
-                        attn: attn(&mut pk, &n("attn"))?,
-                        ln2: pk.ln(&n("ln2"), w)?,
-                        l1: pk.lin(&n("mlp.l1"), r * w, w)?,
-                        l2: pk.lin(&n("mlp.l2"), w, r * w)?,
-                    });
+            let cond_proj = c.cond_dim.map(|cd| pk.lin("cond_proj", w, cd)).transpose()?;
+            let ctx = match c.ctx_dim {
+                Some(cd) => {
+                    let ctx_in = pk.lin("ctx_in", w, cd)?;
+                    let mut layers = Vec::new();
+                    for i in 0..c.ctx_layers {
+                        let n = |s: &str| format!("ctx_layers.{i}.{s}");
+                        layers.push(EncoderLayer {
+                            ln1: pk.ln(&n("ln1"), w)?,
+                            attn: attn(&mut pk, &n("attn"))?,
+                            ln2: pk.ln(&n("ln2"), w)?,
+                            mlp: mlp(&mut pk, &n("mlp"))?,
+                        });
+                    }
+                    Some(ContextEncoder { ctx_in, layers })
                 }
-            }
+                None => None,
+            };
             let mut layers = Vec::new();
             for i in 0..c.layers {
                 let n = |s: &str| format!("layers.{i}.{s}");
                 let cross = match c.ctx_dim {
-                    Some(_) => Some(CrossW {
-                        ln2: pk.ln(&n("ln2"), w)?,
-                        q: pk.lin(&n("cross_attn.q"), w, w)?,
-                        kv: pk.stacked(&[n("cross_attn.k"), n("cross_attn.v")], w, w)?,
-                        o: pk.lin(&n("cross_attn.o"), w, w)?,
-                    }),
+                    Some(_) => {
+                        let ln2 = pk.ln(&n("ln2"), w)?;
+                        let q = pk.lin(&n("cross_attn.q"), w, w)?;
+                        // k|v stacked: the engine projects a scene's keys and values with one GEMM
+                        let kv = pk.stacked(&[n("cross_attn.k"), n("cross_attn.v")], w, w)?;
+                        let [k, v] = kv.split(2)[..] else { unreachable!() };
+                        let o = pk.lin(&n("cross_attn.o"), w, w)?;
+                        Some(CrossAttention { attn: Attention { q, k, v, o, heads }, ln2 })
+                    }
                     None => None,
                 };
-                layers.push(DecLayerW {
+                layers.push(DecoderLayer {
                     ln1: pk.ln(&n("ln1"), w)?,
-                    attn: attn(&mut pk, &n("self_attn"))?,
+                    self_attn: attn(&mut pk, &n("self_attn"))?,
                     cross,
                     ln3: pk.ln(&n("ln3"), w)?,
-                    l1: pk.lin(&n("mlp.l1"), r * w, w)?,
-                    l2: pk.lin(&n("mlp.l2"), w, r * w)?,
+                    mlp: mlp(&mut pk, &n("mlp"))?,
                 });
             }
-            let net = TfNet {
+            let out_ln = pk.ln("out_ln", w)?;
+            let tok_out = pk.lin("tok_out", p, w)?;
+            // the time path last: the device reads it only through the per-step tables
+            let time = Time { l1: pk.lin("time.l1", w, c.time_dim)?, l2: pk.lin("time.l2", w, w)? };
+            let net = Transformer {
                 cfg: c.clone(),
-                tok_in,
+                time,
                 label_emb,
-                cond,
-                ctx_in,
-                enc,
+                cond_proj,
+                tok_in,
+                pos_emb,
+                ctx,
                 layers,
-                out_ln: pk.ln("out_ln", w)?,
-                tok_out: pk.lin("tok_out", p, w)?,
+                out_ln,
+                tok_out,
             };
-            (Net::Tf(net), TimeEmbed::load(weights, c.time_dim, w)?)
+            (Net::Tf(Box::new(net)), TimeEmbed::load(weights, c.time_dim, w)?)
         }
     };
     Ok(Packed { net, time, data: pk.data, mats: pk.mats })

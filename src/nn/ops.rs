@@ -25,7 +25,9 @@ pub enum Act {
     Mish,
 }
 
-/// A row-major `[rows, cols]` matrix at element `off` of an engine's buffer `buf`.
+/// A row-major `[rows, cols]` matrix at element `off` of an engine's buffer `buf`, its rows `ld`
+/// elements apart: dense (`ld == cols`) unless it is a column view of a wider tensor
+/// ([`Tensor::columns`]), which only the attention ops take (every other op asserts dense).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Tensor<B> {
     /// The engine's buffer.
@@ -34,14 +36,21 @@ pub struct Tensor<B> {
     pub off: usize,
     /// Rows.
     pub rows: usize,
-    /// Columns (the row stride: tensors are contiguous).
+    /// Columns.
     pub cols: usize,
+    /// The row stride (`cols` for a dense tensor).
+    pub ld: usize,
 }
 
 impl<B: Clone> Tensor<B> {
-    /// A `[rows, cols]` tensor at the start of `buf`.
+    /// A dense `[rows, cols]` tensor at the start of `buf`.
     pub fn new(buf: B, rows: usize, cols: usize) -> Self {
-        Self { buf, off: 0, rows, cols }
+        Self::at(buf, 0, rows, cols)
+    }
+
+    /// A dense `[rows, cols]` tensor at element `off` of `buf`.
+    pub fn at(buf: B, off: usize, rows: usize, cols: usize) -> Self {
+        Self { buf, off, rows, cols, ld: cols }
     }
 
     /// Elements.
@@ -54,9 +63,42 @@ impl<B: Clone> Tensor<B> {
         self.len() == 0
     }
 
-    /// The `i`-th tensor of this shape stored after this one in the same buffer (a tape's slot
-    /// per layer).
+    /// Whether its rows lie one after another.
+    pub fn is_dense(&self) -> bool {
+        self.ld == self.cols || self.rows <= 1
+    }
+
+    /// The elements from its first to its last, gaps included.
+    pub fn extent(&self) -> usize {
+        match self.rows {
+            0 => 0,
+            r => (r - 1) * self.ld + self.cols,
+        }
+    }
+
+    /// The same elements of a dense tensor as `[rows, cols]` (`rows cols` must be its length).
+    pub fn reshaped(&self, rows: usize, cols: usize) -> Self {
+        assert!(self.is_dense() && rows * cols == self.len(), "reshape: a dense tensor of the same length");
+        Self::at(self.buf.clone(), self.off, rows, cols)
+    }
+
+    /// Its first `rows` rows (the leading part of a dense tensor).
+    pub fn first_rows(&self, rows: usize) -> Self {
+        assert!(self.is_dense() && rows <= self.rows, "first_rows: a dense tensor of at least {rows} rows");
+        Self::at(self.buf.clone(), self.off, rows, self.cols)
+    }
+
+    /// Columns `c0..c0 + cols` of every row: a view whose rows keep this tensor's stride (the
+    /// queries, keys and values of a fused q|k|v projection).
+    pub fn columns(&self, c0: usize, cols: usize) -> Self {
+        assert!(c0 + cols <= self.cols, "columns {c0}..{} of a tensor of {}", c0 + cols, self.cols);
+        Self { off: self.off + c0, cols, ..self.clone() }
+    }
+
+    /// The `i`-th tensor of this shape stored after this dense one in the same buffer (a tape's
+    /// slot per layer).
     pub fn nth(&self, i: usize) -> Self {
+        assert!(self.is_dense(), "nth of a column view");
         Self { off: self.off + i * self.len(), ..self.clone() }
     }
 }
@@ -239,6 +281,17 @@ pub trait Linear {
     fn inp(&self) -> usize;
     /// Output width.
     fn out(&self) -> usize;
+
+    /// The layers `parts` (of one input width) as one layer whose outputs are theirs side by
+    /// side, where the engine stores them so (the GPU packs an attention's q|k|v as one matrix
+    /// and runs it as one GEMM); `None` where it does not, and a walk runs them one by one.
+    fn stacked(parts: &[&Self]) -> Option<Self>
+    where
+        Self: Sized,
+    {
+        let _ = parts;
+        None
+    }
 }
 
 /// An uninhabited type: the parameters of an engine that takes no weight gradients, so that a
@@ -314,6 +367,24 @@ pub trait Ops {
         resid: Resid<Self::Buf>,
         act: Act,
     );
+
+    /// `out_r = x_r W^T + b + pos[r % n]`: a Linear layer plus row `r % n` of a position table
+    /// `[n, W]` (the transformer's data tokens). This body adds the bias, then the table's row
+    /// (in [`Slot::Positions`]); an engine may add the two as one vector (the GPU packs its
+    /// position table with the layer's bias folded in, and adds it as the GEMM's bias).
+    fn linear_pos(
+        &mut self,
+        x: &Tensor<Self::Buf>,
+        l: &<Self::P as Params>::Lin,
+        pos: &<Self::P as Params>::Emb,
+        n: usize,
+        out: &Tensor<Self::Buf>,
+    ) -> Result<()> {
+        let p = self.scratch(Slot::Positions, out.rows, out.cols, 1)?;
+        self.emb_rows(pos, EmbRows::Cycle(n), &p, false);
+        self.linear(x, l, out, Bias::Layer, Resid::Add(p), Act::None);
+        Ok(())
+    }
 
     /// `out = (x - mean) rstd gamma + shift` per row (biased variance, eps 1e-5).
     fn layer_norm(

@@ -5,7 +5,7 @@
 
 use crate::error::Result;
 
-use super::ops::{Act, Attend, Bias, Keys, KvGrads, Linear as _, Ops, Params, Resid, Shift, Slot, Tensor};
+use super::ops::{Act, Attend, Bias, Keys, KvGrads, Linear, Ops, Params, Resid, Shift, Slot, Tensor};
 
 /// A position-wise MLP `l2(gelu(l1(x)))` (`mlp.{l1,l2}`).
 pub struct FeedForward<P: Params> {
@@ -71,16 +71,26 @@ pub(super) enum KvFrom<'a, B> {
     Scene(usize),
 }
 
-/// An attention's working tensors (on a tape, its own): queries, keys, values, result.
+/// An attention's working tensors (on a tape, its own): queries, keys, values, result; for a
+/// self-attention whose projections the engine stacks ([`Attention::fused`]), the fused `q|k|v
+/// [rows, 3W]` whose columns the queries, keys and values are.
 #[derive(Clone, Debug)]
 pub(super) struct AttnBufs<B> {
     pub(super) q: Tensor<B>,
     pub(super) k: Tensor<B>,
     pub(super) v: Tensor<B>,
     pub(super) att: Tensor<B>,
+    pub(super) qkv: Option<Tensor<B>>,
 }
 
 impl<B: Clone> AttnBufs<B> {
+    /// The working tensors of a fused projection `qkv [rows, 3W]` and the result `att`.
+    pub(super) fn fused(qkv: Tensor<B>, att: Tensor<B>) -> Self {
+        let w = att.cols;
+        assert_eq!(qkv.cols, 3 * w, "a fused q|k|v is three times the width");
+        Self { q: qkv.columns(0, w), k: qkv.columns(w, w), v: qkv.columns(2 * w, w), att, qkv: Some(qkv) }
+    }
+
     pub(super) fn keys(&self, kv: &KvFrom<B>) -> Keys<B> {
         match *kv {
             KvFrom::Own { l, masked } => Keys::Seq { k: self.k.clone(), v: self.v.clone(), lk: l, masked },
@@ -161,6 +171,13 @@ impl<P: Params> FeedForward<P> {
 }
 
 impl<P: Params> Attention<P> {
+    /// The q, k and v projections as one layer, where the engine stores them stacked
+    /// ([`Linear::stacked`]): a self-attention then projects its input with one GEMM into a fused
+    /// `q|k|v` ([`AttnBufs::fused`]) and takes the input's gradient with one.
+    pub(super) fn fused(&self) -> Option<P::Lin> {
+        P::Lin::stacked(&[&self.q, &self.k, &self.v])
+    }
+
     /// `s += o(attention(q(x), keys))`, working in `t`; with `record`, the engine keeps the
     /// attention's record for [`Attention::backward`].
     pub(super) fn forward<O: Ops<P = P>>(
@@ -172,13 +189,18 @@ impl<P: Params> Attention<P> {
         record: Option<usize>,
         s: &Tensor<O::Buf>,
     ) {
-        o.linear(x, &self.q, &t.q, Bias::Layer, Resid::None, Act::None);
         let xkv = match kv {
             KvFrom::Own { .. } => Some(x),
             KvFrom::Other { x, .. } => Some(*x),
             KvFrom::Scene(_) => None,
         };
-        if let Some(xkv) = xkv {
+        if let (Some(qkv), KvFrom::Own { .. }) = (&t.qkv, kv) {
+            let l = self.fused().expect("a fused q|k|v tensor for stacked projections");
+            o.linear(x, &l, qkv, Bias::Layer, Resid::None, Act::None);
+        } else {
+            o.linear(x, &self.q, &t.q, Bias::Layer, Resid::None, Act::None);
+        }
+        if let (Some(xkv), None) = (xkv, &t.qkv) {
             o.linear(xkv, &self.k, &t.k, Bias::Layer, Resid::None, Act::None);
             o.linear(xkv, &self.v, &t.v, Bias::Layer, Resid::None, Act::None);
         }
@@ -202,19 +224,30 @@ impl<P: Params> Attention<P> {
         let (nq, w) = (t.q.rows, t.q.cols);
         let datt = o.scratch(Slot::GradAttn, nq, w, 1)?;
         o.linear_dx(ds, &self.o, &datt, None, false);
-        let dq = o.scratch(Slot::GradQ, nq, w, 1)?;
         let keys = t.keys(kv);
         let a = Attend { q: &t.q, keys: &keys, heads: self.heads };
         let (xkv, dxkv) = match kv {
             KvFrom::Own { .. } => (x, Some(dn)),
             KvFrom::Other { x, dx, .. } => (*x, *dx),
             KvFrom::Scene(_) => {
+                let dq = o.scratch(Slot::GradQ, nq, w, 1)?;
                 o.attention_dx(&a, &datt, &dq, None, record);
                 o.linear_dx(&dq, &self.q, dn, None, true);
                 return Ok(());
             }
         };
+        if let (Some(_), KvFrom::Own { .. }) = (&t.qkv, kv) {
+            // one GEMM over the fused gradient dq|dk|dv (an engine that stacks the projections
+            // takes no weight gradients: its gradient types have no values)
+            let l = self.fused().expect("a fused q|k|v tensor for stacked projections");
+            let dqkv = o.scratch(Slot::GradQkv, nq, 3 * w, 1)?;
+            let g = AttnBufs::fused(dqkv.clone(), datt.clone());
+            o.attention_dx(&a, &datt, &g.q, Some(KvGrads { dk: &g.k, dv: &g.v }), record);
+            o.linear_dx(&dqkv, &l, dn, None, true);
+            return Ok(());
+        }
         let nk = t.k.rows;
+        let dq = o.scratch(Slot::GradQ, nq, w, 1)?;
         let dk = o.scratch(Slot::GradK, nk, w, 1)?;
         let dv = o.scratch(Slot::GradV, nk, w, 1)?;
         o.attention_dx(&a, &datt, &dq, Some(KvGrads { dk: &dk, dv: &dv }), record);
@@ -240,7 +273,7 @@ struct EncTensors<B> {
     n: Tensor<B>,
     hid: Tensor<B>,
     z: Option<Tensor<B>>,
-    attn: AttnBufs<B>,
+    attn: Projections<B>,
     tape: bool,
 }
 
@@ -254,12 +287,21 @@ impl<B: Clone> EncTensors<B> {
     }
 
     fn attn(&self, j: usize) -> AttnBufs<B> {
-        let a = &self.attn;
-        match self.tape {
-            true => AttnBufs { q: a.q.nth(j), k: a.k.nth(j), v: a.v.nth(j), att: a.att.nth(j) },
-            false => a.clone(),
+        let nth = |t: &Tensor<B>| if self.tape { t.nth(j) } else { t.clone() };
+        match &self.attn {
+            Projections::Fused { qkv, att } => AttnBufs::fused(nth(qkv), nth(att)),
+            Projections::Apart(a) => {
+                AttnBufs { q: nth(&a.q), k: nth(&a.k), v: nth(&a.v), att: nth(&a.att), qkv: None }
+            }
         }
     }
+}
+
+/// Where a self-attention's projections live: a fused `q|k|v` per layer ([`Attention::fused`])
+/// or three tensors.
+pub(super) enum Projections<B> {
+    Fused { qkv: Tensor<B>, att: Tensor<B> },
+    Apart(AttnBufs<B>),
 }
 
 impl<P: Params> ContextEncoder<P> {
@@ -267,21 +309,27 @@ impl<P: Params> ContextEncoder<P> {
         let (w, ne) = (self.ctx_in.out(), self.layers.len());
         let rw = self.layers.first().map_or(w, |l| l.mlp.l1.out());
         let (len, slots) = match tape {
-            true => (ne, [Slot::EncNormedKept, Slot::EncQ, Slot::EncK, Slot::EncV, Slot::EncAttnOut]),
-            false => (1, [Slot::Normed, Slot::Q, Slot::K, Slot::V, Slot::AttnOut]),
+            true => (ne, [Slot::EncNormedKept, Slot::EncQ, Slot::EncK, Slot::EncV, Slot::EncAttnOut, Slot::EncQkv]),
+            false => (1, [Slot::Normed, Slot::Q, Slot::K, Slot::V, Slot::AttnOut, Slot::Qkv]),
         };
-        let [sn, sq, sk, sv, sa] = slots;
+        let [sn, sq, sk, sv, sa, sqkv] = slots;
+        let fused = self.layers.first().is_some_and(|l| l.attn.fused().is_some());
+        let attn = match fused {
+            true => Projections::Fused { qkv: o.scratch(sqkv, nm, 3 * w, len)?, att: o.scratch(sa, nm, w, len)? },
+            false => Projections::Apart(AttnBufs {
+                q: o.scratch(sq, nm, w, len)?,
+                k: o.scratch(sk, nm, w, len)?,
+                v: o.scratch(sv, nm, w, len)?,
+                att: o.scratch(sa, nm, w, len)?,
+                qkv: None,
+            }),
+        };
         Ok(EncTensors {
             e: o.scratch(Slot::EncStream, nm, w, if tape { 2 * ne + 1 } else { 1 })?,
             n: o.scratch(sn, nm, w, if tape { 2 * ne } else { 1 })?,
             hid: o.scratch(Slot::Hidden, nm, rw, 1)?,
             z: if tape { Some(o.scratch(Slot::EncPreAct, nm, rw, ne)?) } else { None },
-            attn: AttnBufs {
-                q: o.scratch(sq, nm, w, len)?,
-                k: o.scratch(sk, nm, w, len)?,
-                v: o.scratch(sv, nm, w, len)?,
-                att: o.scratch(sa, nm, w, len)?,
-            },
+            attn,
             tape,
         })
     }

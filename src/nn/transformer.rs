@@ -127,9 +127,12 @@ struct DecTensors<B> {
     kept: bool,
     hid: Tensor<B>,
     z: Option<Tensor<B>>,
-    q: Tensor<B>,
-    k: Tensor<B>,
-    v: Tensor<B>,
+    /// The queries (of the cross-attention only, where the self-attention's are fused).
+    q: Option<Tensor<B>>,
+    /// The self-attention's keys and values, or its fused projection `qkv`.
+    k: Option<Tensor<B>>,
+    v: Option<Tensor<B>>,
+    qkv: Option<Tensor<B>>,
     ck: Option<Tensor<B>>,
     cv: Option<Tensor<B>>,
     att: Tensor<B>,
@@ -157,24 +160,46 @@ impl<B: Clone> DecTensors<B> {
     }
 
     fn self_attn(&self, i: usize) -> AttnBufs<B> {
+        let att = self.nth(&self.att, self.a * i);
+        if let Some(qkv) = &self.qkv {
+            return AttnBufs::fused(self.nth(qkv, i), att);
+        }
+        let some = |t: &Option<Tensor<B>>| t.clone().expect("the self-attention's own projections");
         AttnBufs {
-            q: self.nth(&self.q, self.a * i),
-            k: self.nth(&self.k, i),
-            v: self.nth(&self.v, i),
-            att: self.nth(&self.att, self.a * i),
+            q: self.nth(&some(&self.q), self.a * i),
+            k: self.nth(&some(&self.k), i),
+            v: self.nth(&some(&self.v), i),
+            att,
+            qkv: None,
         }
     }
 
     fn cross(&self, i: usize) -> AttnBufs<B> {
+        let q = self.nth(self.q.as_ref().expect("a context model's queries"), self.a * i + 1);
         let (k, v) = match (&self.ck, &self.cv) {
             (Some(k), Some(v)) => (k.nth(i), v.nth(i)),
-            _ => (self.k.clone(), self.v.clone()),
+            // a cached scene's keys and values are the engine's own: these are never read
+            _ => (q.clone(), q.clone()),
         };
-        AttnBufs { q: self.nth(&self.q, self.a * i + 1), k, v, att: self.nth(&self.att, self.a * i + 1) }
+        AttnBufs { q, k, v, att: self.nth(&self.att, self.a * i + 1), qkv: None }
     }
 }
 
 impl<P: Params> Transformer<P> {
+    /// The elements one row takes in the largest slot of a forward that keeps the input
+    /// gradient's tape and its backward, at the step table with a cached scene (an engine's
+    /// bound on the rows of one recorded forward): the stream's states, the per-layer
+    /// pre-activations, projections and attention results, the widest scratch.
+    pub fn largest_slot_per_row(&self) -> usize {
+        let (l, wd, nl) = (self.cfg.tokens + 1, self.cfg.width, self.layers.len());
+        let (a, rw) = (1 + self.ctx.is_some() as usize, self.cfg.ratio * wd);
+        [(nl * self.per_layer() + 1) * wd, nl * rw, nl * 3 * wd, a * nl * wd, rw, 3 * wd]
+            .into_iter()
+            .max()
+            .unwrap_or(0)
+            * l
+    }
+
     /// Residual-stream states per layer (before each LayerNorm).
     fn per_layer(&self) -> usize {
         2 + self.ctx.is_some() as usize
@@ -200,6 +225,24 @@ impl<P: Params> Transformer<P> {
         let a = 1 + self.ctx.is_some() as usize;
         let len = if tape { a * nl } else { 1 };
         let kv_len = if tape { nl } else { 1 };
+        let fused = self.layers.first().is_some_and(|l| l.self_attn.fused().is_some());
+        let (q, k, v, qkv) = match fused {
+            true => (
+                match self.ctx.is_some() {
+                    true => Some(o.scratch(Slot::Q, nt, wd, len)?),
+                    false => None,
+                },
+                None,
+                None,
+                Some(o.scratch(Slot::Qkv, nt, 3 * wd, kv_len)?),
+            ),
+            false => (
+                Some(o.scratch(Slot::Q, nt, wd, len)?),
+                Some(o.scratch(Slot::K, nt, wd, kv_len)?),
+                Some(o.scratch(Slot::V, nt, wd, kv_len)?),
+                None,
+            ),
+        };
         let (ck, cv) = match scene_m {
             Some(m) => (
                 Some(o.scratch(Slot::CrossK, rows * m, wd, nl)?),
@@ -216,9 +259,10 @@ impl<P: Params> Transformer<P> {
             kept,
             hid: o.scratch(Slot::Hidden, nt, rw, 1)?,
             z: if tape { Some(o.scratch(Slot::PreAct, nt, rw, nl)?) } else { None },
-            q: o.scratch(Slot::Q, nt, wd, len)?,
-            k: o.scratch(Slot::K, nt, wd, kv_len)?,
-            v: o.scratch(Slot::V, nt, wd, kv_len)?,
+            q,
+            k,
+            v,
+            qkv,
             ck,
             cv,
             att: o.scratch(Slot::AttnOut, nt, wd, len)?,
@@ -279,11 +323,8 @@ impl<P: Params> Transformer<P> {
         let t = self.tensors(o, rows, keep, e.as_ref().map(|e| e.1))?;
 
         // the sequence: [time token] ++ [tok_in(chunk_j) + pos_emb[j]]
-        let pos = o.scratch(Slot::Positions, np, wd, 1)?;
-        o.emb_rows(&self.pos_emb, EmbRows::Cycle(pn), &pos, false);
         let tok = o.scratch(Slot::Tokens, np, wd, 1)?;
-        let xt = Tensor { rows: np, cols: p, ..inp.x.clone() };
-        o.linear(&xt, &self.tok_in, &tok, Bias::Layer, Resid::Add(pos), Act::None);
+        o.linear_pos(&inp.x.reshaped(np, p), &self.tok_in, &self.pos_emb, pn, &tok)?;
         let t0 = self.time_token(o, time, inp)?;
         let mut st = Stream { t: t.s.clone(), state: 0, tape };
         o.scatter_rows(&t0, time_rows(pn), &st.cur());
@@ -319,7 +360,7 @@ impl<P: Params> Transformer<P> {
         o.gather_rows(&st.cur(), data_rows(pn), &tok);
         let nout = o.scratch(Slot::TokensNormed, np, wd, 1)?;
         o.layer_norm(&tok, &self.out_ln, Shift::Bias, &nout);
-        let ot = Tensor { rows: np, cols: p, ..out.clone() };
+        let ot = out.reshaped(np, p);
         o.linear(&nout, &self.tok_out, &ot, Bias::Layer, Resid::None, Act::None);
         Ok(())
     }
@@ -361,7 +402,7 @@ impl<P: Params> Transformer<P> {
         let dn = o.scratch(Slot::GradNormed, nt, wd, 1)?;
 
         // tok_out, then out_ln of the data tokens into their rows of the stream's gradient
-        let dot = Tensor { rows: np, cols: p, ..d_out.clone() };
+        let dot = d_out.reshaped(np, p);
         if let Some(g) = grad.as_deref_mut() {
             let nout = o.scratch(Slot::TokensNormed, np, wd, 1)?;
             o.linear_dw(&mut g.tok_out, &nout, &dot);
@@ -369,7 +410,7 @@ impl<P: Params> Transformer<P> {
         let dtok = o.scratch(Slot::GradTokens, np, wd, 1)?;
         o.linear_dx(&dot, &self.tok_out, &dtok, None, false);
         let tok = o.scratch(Slot::Tokens, np, wd, 1)?;
-        let dln = Tensor { rows: np, ..dn.clone() };
+        let dln = dn.first_rows(np);
         o.layer_norm_dx(&tok, &self.out_ln, &dtok, &dln, false, grad.as_deref_mut().map(|g| &mut g.out_ln));
         o.fill(&ds, 0.0);
         o.scatter_rows(&dln, data_rows(pn), &ds);
@@ -429,9 +470,9 @@ impl<P: Params> Transformer<P> {
 
         // ds is now the gradient of the initial sequence
         o.gather_rows(&ds, data_rows(pn), &dtok);
-        let xt = Tensor { rows: np, cols: p, ..inp.x.clone() };
+        let xt = inp.x.reshaped(np, p);
         if let Some(dx) = dx {
-            o.linear_dx(&dtok, &self.tok_in, &Tensor { rows: np, cols: p, ..dx.clone() }, None, false);
+            o.linear_dx(&dtok, &self.tok_in, &dx.reshaped(np, p), None, false);
         }
         let Some(g) = grad else { return Ok(()) };
         o.linear_dw(&mut g.tok_in, &xt, &dtok);

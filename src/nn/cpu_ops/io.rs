@@ -145,6 +145,7 @@ impl<'a, F: Scalar> CpuOps<'a, F> {
 
     /// The elements of `t`.
     pub(super) fn read(&self, t: &Tensor<CpuBuf>) -> &[F] {
+        assert!(t.is_dense(), "the CPU's ops take dense tensors");
         let all: &[F] = match t.buf {
             CpuBuf::Slot(s) => &self.slots.bufs[s.index()],
             CpuBuf::X => self.io.x,
@@ -159,6 +160,7 @@ impl<'a, F: Scalar> CpuOps<'a, F> {
 
     /// Run `f` with `out`'s elements taken out of `self` (so `f` may read every other tensor).
     pub(super) fn with_out<R>(&mut self, out: &Tensor<CpuBuf>, f: impl FnOnce(&Self, &mut [F]) -> R) -> R {
+        assert!(out.is_dense(), "the CPU's ops take dense tensors");
         let range = out.off..out.off + out.len();
         match out.buf {
             CpuBuf::Slot(s) => {

@@ -50,6 +50,9 @@ pub enum Slot {
     K,
     /// Attention: the values (self-attention; on a tape, one per layer).
     V,
+    /// Attention: a fused q|k|v projection `[rows, 3W]` (engines that stack the three layers);
+    /// on a tape, one per layer.
+    Qkv,
     /// Tape: a cross-attention's keys of per-row scenes, one per layer.
     CrossK,
     /// Tape: a cross-attention's values of per-row scenes, one per layer.
@@ -78,6 +81,8 @@ pub enum Slot {
     EncV,
     /// See [`Slot::EncQ`].
     EncAttnOut,
+    /// Tape: the context encoder's fused q|k|v projections, one per layer ([`Slot::Qkv`]).
+    EncQkv,
     /// Backward: the gradient of an attention result (before its output projection).
     GradAttn,
     /// Backward: the gradient of the queries.
@@ -86,6 +91,8 @@ pub enum Slot {
     GradK,
     /// Backward: the gradient of the values.
     GradV,
+    /// Backward: the gradient of a fused q|k|v projection ([`Slot::Qkv`]).
+    GradQkv,
     /// Backward: the gradient of the context encoder's stream.
     GradEnc,
     /// Backward: the gradient of the data tokens.

@@ -141,7 +141,7 @@ struct ResActs {
 #[derive(Clone, Debug)]
 enum Step {
     /// Residual block `k` of [`Unet1d::resnets`].
-    Res { k: usize, inp: Place, out: Place, acts: ResActs },
+    Res { k: usize, inp: Place, out: Place, acts: Box<ResActs> },
     /// Down block `l`'s downsampling.
     Down { l: usize, inp: Place, out: Place },
     /// An up block's `cat(a, b)`.
@@ -177,7 +177,7 @@ impl Layout {
     fn take(&mut self, slot: Slot, rows: usize, cols: usize) -> Place {
         let off = self.used[slot.index()];
         self.used[slot.index()] += rows * cols;
-        Tensor { buf: slot, off, rows, cols }
+        Tensor::at(slot, off, rows, cols)
     }
 
     /// The next stream tensor, in the other stream slot than the previous one.
@@ -192,7 +192,7 @@ impl Layout {
         let cfg = &net.cfg;
         let (c0, cc, hz, n) = (cfg.c0(), cfg.channels, cfg.horizon, cfg.levels());
         let trows = if per_row || has_base { rows } else { 1 };
-        let none = Tensor { buf: Slot::UnetStreamA, off: 0, rows: 0, cols: 0 };
+        let none = Tensor::new(Slot::UnetStreamA, 0, 0);
         let mut lay = Layout {
             steps: Vec::new(),
             x: none.clone(),
@@ -226,14 +226,14 @@ impl Layout {
         let mut k = 0;
         let mut res = |lay: &mut Layout, parity: &mut bool, inp: Place, len: usize| {
             let o = net.resnets[k].channels();
-            let acts = ResActs {
+            let acts = Box::new(ResActs {
                 c1: lay.take(Slot::UnetConvIn, rows, o * len),
                 g1: lay.take(Slot::UnetNormIn, rows, o * len),
                 u: lay.take(Slot::UnetMid, rows, o * len),
                 c2: lay.take(Slot::UnetConvOut, rows, o * len),
                 g2: lay.take(Slot::UnetNormOut, rows, o * len),
                 tp: lay.take(Slot::UnetTproj, trows, o),
-            };
+            });
             let out = lay.stream(parity, rows, o * len);
             lay.steps.push(Step::Res { k, inp, out: out.clone(), acts });
             k += 1;
@@ -307,7 +307,7 @@ impl<B: Clone> Bufs<B> {
 
     fn at(&self, p: &Place) -> Tensor<B> {
         let buf = self.0[p.buf.index()].clone().unwrap_or_else(|| panic!("{:?} has a buffer", p.buf));
-        Tensor { buf, off: p.off, rows: p.rows, cols: p.cols }
+        Tensor { buf, off: p.off, rows: p.rows, cols: p.cols, ld: p.ld }
     }
 }
 
