@@ -16,7 +16,8 @@ use super::buffer::GBuf;
 use super::context::{AdapterChoice, GpuContext};
 use super::recorder::{BindCache, Profile, Recorder};
 use super::tape::Tape;
-use super::tune::{self, Tiles, TunePolicy, Tuned};
+use super::tiles::Tiles;
+use super::tune::{self, TunePolicy, Tuned};
 use super::weights::{self, Net, Packed};
 use crate::sampler::chain::{self, NetShape};
 

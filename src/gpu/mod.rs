@@ -9,6 +9,7 @@
 //! `walks`.
 pub mod buffer;
 pub mod context;
+pub mod devices;
 pub mod engine;
 mod net_attention;
 mod net_ops;
@@ -17,12 +18,14 @@ pub mod ops_rig;
 pub mod recorder;
 pub mod shaders;
 mod tape;
+pub mod tiles;
 pub mod tune;
 mod walks;
 mod weights;
 
 pub use buffer::GBuf;
-pub use context::{list_adapters, print_devices, AdapterChoice, AdapterSummary, GpuContext, NO_ADAPTER};
+pub use context::{list_adapters, AdapterChoice, AdapterSummary, GpuContext, NO_ADAPTER};
+pub use devices::print_devices;
 pub use engine::{GpuBackend, Precision};
 pub use ops::{Act, GemmParams, Resid};
 pub use recorder::{Profile, Recorder};

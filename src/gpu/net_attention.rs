@@ -45,8 +45,14 @@ impl GpuOps<'_> {
                 } else {
                     let kv = self.ws.buf(Buf::AttnKv, k.rows * 2 * w)?;
                     for (t, at) in [(k, 0), (v, w)] {
-                        let c =
-                            RowCopy { rows: t.rows, width: w, x_off: t.off, ldx: t.ld, y_off: at, ldy: 2 * w };
+                        let c = RowCopy {
+                            rows: t.rows,
+                            width: w,
+                            x_off: t.off,
+                            ldx: t.ld,
+                            y_off: at,
+                            ldy: 2 * w,
+                        };
                         self.rec.copy_rows(f32_view(t), &kv, c);
                     }
                     (kv, 0, w, 2 * w)

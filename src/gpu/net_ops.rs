@@ -143,7 +143,14 @@ impl Ops for GpuOps<'_> {
 
     /// One GEMM whose bias is the position table's row `r % n`: the packed table holds
     /// `tok_in.bias + pos_emb` ([`super::weights::Net::Tf`]), so the layer's own bias is in it.
-    fn linear_pos(&mut self, x: &Tensor<GBuf>, l: &Lin, pos: &u32, n: usize, out: &Tensor<GBuf>) -> Result<()> {
+    fn linear_pos(
+        &mut self,
+        x: &Tensor<GBuf>,
+        l: &Lin,
+        pos: &u32,
+        n: usize,
+        out: &Tensor<GBuf>,
+    ) -> Result<()> {
         assert!(x.cols == l.inp && out.cols == l.out && x.rows == out.rows, "linear_pos: shapes");
         assert!(n > 0 && out.rows % n == 0, "linear_pos: whole sequences of {n} positions");
         let mut p = GemmParams { bias_rows: n as u32, ..GemmParams::linear(x.rows, l.out, l.inp, l.w, *pos) };

@@ -14,7 +14,7 @@ use super::buffer::GBuf;
 use super::context::{GpuContext, PipelineKey};
 use super::ops::{Act, GemmParams};
 use super::shaders::Kernel;
-use super::tune::Tiles;
+use super::tiles::Tiles;
 
 /// One recorded dispatch.
 #[derive(Clone, Debug)]

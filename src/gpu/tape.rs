@@ -1,9 +1,16 @@
-//! What a recorded forward keeps for the backward of guidance's VJP ([`super::walks`]): the
+//! What a recorded forward keeps for the backward of guidance's VJP (`gpu::walks`): the
 //! activations themselves stay in the workspace's slots, where the walk of the network put them
 //! (`nn::ops::Slot`); the engine holds what binds the backward to that forward.
 
-use super::walks::Bind;
 use super::weights::Net;
+
+/// What a walk binds of its chunk: its rows, whether it has labels, its scene's tokens.
+#[derive(Clone, Copy, Debug)]
+pub(super) struct Bind {
+    pub(super) rows: usize,
+    pub(super) labels: bool,
+    pub(super) ctx_tokens: usize,
+}
 
 /// A recorded forward, held by the engine for `GpuBackend::record_backward`.
 #[derive(Clone, Debug)]

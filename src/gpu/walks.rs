@@ -16,21 +16,12 @@ use super::buffer::GBuf;
 use super::engine::{Buf, ChunkInputs, GpuBackend, Workspace};
 use super::net_ops::{GpuOps, StepRow};
 use super::recorder::Recorder;
-use super::tape::{NetTape, Tape};
+use super::tape::{Bind, NetTape, Tape};
 use super::weights::{Lin, Net};
 
-/// What a walk binds of its chunk: its rows, whether it has labels, its scene's tokens.
-#[derive(Clone, Copy, Debug)]
-pub(super) struct Bind {
-    rows: usize,
-    labels: bool,
-    ctx_tokens: usize,
-}
-
-impl Bind {
-    fn of(inp: &ChunkInputs) -> Self {
-        Self { rows: inp.rows, labels: inp.labels.is_some(), ctx_tokens: inp.ctx_tokens }
-    }
+/// What a walk binds of the chunk `inp`.
+fn bind(inp: &ChunkInputs) -> Bind {
+    Bind { rows: inp.rows, labels: inp.labels.is_some(), ctx_tokens: inp.ctx_tokens }
 }
 
 /// The engine's ops for one walk of `net`: the step row (where the walk reads the tables), and
@@ -70,14 +61,19 @@ impl GpuBackend {
     /// encoded (`nn::transformer::ContextEncoder`) and each layer's cross-attention keys and
     /// values projected from it into `Buf::CtxKv [layers, M, 2W]` (one GEMM each, over the
     /// stacked k|v). The unet1d adds its condition and labels inside each forward.
-    pub(super) fn record_once(&mut self, rec: &mut Recorder, inp: &ChunkInputs, has_cond: bool) -> Result<()> {
+    pub(super) fn record_once(
+        &mut self,
+        rec: &mut Recorder,
+        inp: &ChunkInputs,
+        has_cond: bool,
+    ) -> Result<()> {
         let rows = inp.rows;
         let ws = &mut self.ws;
         let w = (&self.weights, &self.mats);
         match &self.net {
             Net::Mlp(m) => {
                 let cond = cond(ws, rows, m.net.cond_proj.as_ref().filter(|_| has_cond))?;
-                let mut o = ops(ws, rec, w, &self.net, None, Bind::of(inp))?;
+                let mut o = ops(ws, rec, w, &self.net, None, bind(inp))?;
                 m.net.base(&mut o, rows, cond.as_ref()).map(drop)
             }
             Net::Unet(_) => Ok(()),
@@ -85,7 +81,7 @@ impl GpuBackend {
                 let Some(enc) = &t.ctx else { return Ok(()) };
                 let (m, wd, cd) = (inp.ctx_tokens, t.cfg.width, enc.ctx_in.inp);
                 let feats = Tensor::new(ws.buf(Buf::CtxFeatures, m * cd)?, m, cd);
-                let mut o = ops(ws, rec, w, &self.net, None, Bind::of(inp))?;
+                let mut o = ops(ws, rec, w, &self.net, None, bind(inp))?;
                 let (kv, _) = o.scene.clone().expect("a context model's scene");
                 let e = enc.forward(&mut o, &feats, m, false)?;
                 for (i, l) in t.layers.iter().enumerate() {
@@ -150,7 +146,7 @@ impl GpuBackend {
         let what = if keep { Keep::InputGrad } else { Keep::Nothing };
         let ws = &mut self.ws;
         let w = (&self.weights, &self.mats);
-        let at = Bind::of(inp);
+        let at = bind(inp);
         let net = match &self.net {
             Net::Mlp(m) => {
                 let hidden = m.net.cfg.hidden;
@@ -159,7 +155,13 @@ impl GpuBackend {
                     true => Some(o.scratch(Slot::Base, rows, hidden, 1)?),
                     false => None,
                 };
-                m.net.forward(&mut o, Steps::Table, &MlpIn { x, cond: None, base: base.as_ref() }, xhat, what)?;
+                m.net.forward(
+                    &mut o,
+                    Steps::Table,
+                    &MlpIn { x, cond: None, base: base.as_ref() },
+                    xhat,
+                    what,
+                )?;
                 NetTape::Mlp
             }
             Net::Unet(u) => {

@@ -57,7 +57,12 @@ impl Lin {
     fn split(self, n: usize) -> Vec<Lin> {
         let out = self.out / n;
         (0..n)
-            .map(|i| Lin { w: self.w + (i * out * self.inp) as u32, b: self.b + (i * out) as u32, out, inp: self.inp })
+            .map(|i| Lin {
+                w: self.w + (i * out * self.inp) as u32,
+                b: self.b + (i * out) as u32,
+                out,
+                inp: self.inp,
+            })
             .collect()
     }
 }
@@ -248,7 +253,10 @@ pub(super) fn pack(arch: &ArchConfig, weights: &Weights) -> Result<Packed> {
                 Ok(Attention { q, k, v, o: pk.lin(&format!("{pre}.o"), w, w)?, heads })
             };
             let mlp = |pk: &mut Packer, pre: &str| -> Result<FeedForward<Gpu>> {
-                Ok(FeedForward { l1: pk.lin(&format!("{pre}.l1"), r * w, w)?, l2: pk.lin(&format!("{pre}.l2"), w, r * w)? })
+                Ok(FeedForward {
+                    l1: pk.lin(&format!("{pre}.l1"), r * w, w)?,
+                    l2: pk.lin(&format!("{pre}.l2"), w, r * w)?,
+                })
             };
             let tok_in = pk.lin("tok_in", w, p)?;
             let tb = pk.get("tok_in.bias", &[w])?.to_vec();
@@ -317,4 +325,27 @@ pub(super) fn pack(arch: &ArchConfig, weights: &Weights) -> Result<Packed> {
         }
     };
     Ok(Packed { net, time, data: pk.data, mats: pk.mats })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Lin;
+    use crate::nn::ops::Linear;
+
+    #[test]
+    fn only_layers_packed_one_after_another_stack() {
+        let q = Lin { w: 16, b: 4, out: 4, inp: 3 };
+        let k = Lin { w: 28, b: 8, out: 4, inp: 3 };
+        let v = Lin { w: 40, b: 12, out: 4, inp: 3 };
+        let qkv = Lin::stacked(&[&q, &k, &v]).expect("adjacent layers stack");
+        assert_eq!((qkv.w, qkv.b, qkv.out, qkv.inp), (16, 4, 12, 3));
+        let parts = qkv.split(3);
+        assert!(parts.iter().zip([q, k, v]).all(|(a, b)| (a.w, a.b, a.out) == (b.w, b.b, b.out)));
+        // a gap in the weights or the biases, another input width, another order: apart
+        assert!(Lin::stacked(&[&q, &Lin { w: 32, ..k }]).is_none());
+        assert!(Lin::stacked(&[&q, &Lin { b: 12, ..k }]).is_none());
+        assert!(Lin::stacked(&[&q, &Lin { inp: 4, ..k }]).is_none());
+        assert!(Lin::stacked(&[&k, &q]).is_none());
+        assert!(Lin::stacked(&[]).is_none());
+    }
 }

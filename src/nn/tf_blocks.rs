@@ -309,13 +309,18 @@ impl<P: Params> ContextEncoder<P> {
         let (w, ne) = (self.ctx_in.out(), self.layers.len());
         let rw = self.layers.first().map_or(w, |l| l.mlp.l1.out());
         let (len, slots) = match tape {
-            true => (ne, [Slot::EncNormedKept, Slot::EncQ, Slot::EncK, Slot::EncV, Slot::EncAttnOut, Slot::EncQkv]),
+            true => (
+                ne,
+                [Slot::EncNormedKept, Slot::EncQ, Slot::EncK, Slot::EncV, Slot::EncAttnOut, Slot::EncQkv],
+            ),
             false => (1, [Slot::Normed, Slot::Q, Slot::K, Slot::V, Slot::AttnOut, Slot::Qkv]),
         };
         let [sn, sq, sk, sv, sa, sqkv] = slots;
         let fused = self.layers.first().is_some_and(|l| l.attn.fused().is_some());
         let attn = match fused {
-            true => Projections::Fused { qkv: o.scratch(sqkv, nm, 3 * w, len)?, att: o.scratch(sa, nm, w, len)? },
+            true => {
+                Projections::Fused { qkv: o.scratch(sqkv, nm, 3 * w, len)?, att: o.scratch(sa, nm, w, len)? }
+            }
             false => Projections::Apart(AttnBufs {
                 q: o.scratch(sq, nm, w, len)?,
                 k: o.scratch(sk, nm, w, len)?,

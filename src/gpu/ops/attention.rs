@@ -77,7 +77,7 @@ pub struct AttentionParams {
 }
 
 /// The widest head `attention.wgsl` holds in workgroup memory.
-pub const ATTENTION_MAX_HEAD: usize = super::super::tune::MAX_HEAD;
+pub const ATTENTION_MAX_HEAD: usize = super::super::tiles::MAX_HEAD;
 
 attention_params! {
 "AttnBwdParams"

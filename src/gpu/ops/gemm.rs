@@ -168,9 +168,9 @@ impl GemmParams {
 /// invocations (64 x 64 tiles) unless the output is short or narrow, so few rows or columns of a
 /// tile are wasted. Measured on lavapipe (256^3, f32, same process): 1.1-1.2 GFLOP/s for
 /// (8, 8, 16) with the 8 x 8 register block against 0.37 for the earlier (16, 16, 16) with 4 x 4
-/// private-array blocks. The per-adapter choice is [`super::super::tune::Tiles::gemm_tile`].
+/// private-array blocks. The per-adapter choice is [`super::super::tiles::Tiles::gemm_tile`].
 pub fn gemm_tile(m: usize, n: usize) -> (u32, u32, u32) {
-    super::super::tune::Tiles::default().gemm_tile(m, n, 0)
+    super::super::tiles::Tiles::default().gemm_tile(m, n, 0)
 }
 
 impl Recorder {

@@ -9,10 +9,11 @@ use sha2::{Digest, Sha256};
 
 use super::super::context::AdapterSummary;
 use super::super::shaders::Kernel;
-use super::{
-    attention_candidates, attention_kt, gemm_class_name, head_class_name, TileReport, TileSource, Tiles,
-    Tuned, GEMM_CANDIDATES, GEMM_CLASSES, HEAD_CLASSES,
+use super::super::tiles::{
+    attention_candidates, attention_kt, gemm_class_name, head_class_name, Tiles, GEMM_CANDIDATES,
+    GEMM_CLASSES, HEAD_CLASSES,
 };
+use super::{TileReport, TileSource, Tuned};
 
 /// The cache file: `$XDG_CACHE_HOME/dmc/gpu-tiles.json`, else `~/.cache/dmc/gpu-tiles.json`
 /// (`None` when neither variable is set).
@@ -161,7 +162,7 @@ pub(super) fn from_cache(cache: &CacheFile, key: &str, warnings: &mut Vec<String
 
 #[cfg(test)]
 mod tests {
-    use super::super::DEFAULT_GEMM;
+    use super::super::super::tiles::DEFAULT_GEMM;
     use super::*;
 
     #[test]

@@ -2,7 +2,8 @@
 //! `dmc::gpu::ops_rig::OpsRig`) against what the CPU engine's ops compute, on fresh random inputs:
 //! `step_rows`, `emb_rows` (labels and position cycles, written and added), `scatter_rows` and
 //! `gather_rows`, and `attention` / `attention_dx` over sequences (keys and values in one buffer
-//! or two, masked or not, gradients into one buffer or three) and over a scene. Every tensor sits
+//! or two, masked or not, gradients into one buffer or three; the three as column views of one
+//! fused q|k|v and of its gradient) and over a scene. Every tensor sits
 //! at an offset of a buffer that is NaN elsewhere, so a write outside it shows; the copies must
 //! be exact, attention within `tol::GPU_F32` of the CPU engine's attention in f64.
 
@@ -179,6 +180,46 @@ fn attention_ops_match_cpu(e: &Engine) {
             let err = rel_err(&side_by_side(&gk, &gv, w), &want_dkv);
             assert!(err <= tol::GPU_F32, "attention_dx dk|dv {what} one buffer {one}: {err}");
         }
+    }
+
+    // a fused q|k|v [n, 3W] of a self-attention: the queries, keys and values are column views
+    // of it (`Tensor::columns`), and the backward writes dq|dk|dv into column views of one
+    // fused gradient, as a walk over stacked projections does
+    for (seqs, l, heads, dh, masked) in [(2, 5, 2, 4, false), (1, 9, 3, 2, true), (3, 4, 1, 8, false)] {
+        let (w, n) = (heads * dh, seqs * l);
+        let (q, k, v) = (r.normals(n * w, 1.0), r.normals(n * w, 1.0), r.normals(n * w, 1.0));
+        let d_out = r.normals(n * w, 1.0);
+        let rows = |x: &[f32], i: usize| x[i * w..(i + 1) * w].to_vec();
+        let fused: Vec<f32> = (0..n).flat_map(|i| [rows(&q, i), rows(&k, i), rows(&v, i)].concat()).collect();
+        let mut mask: Vec<bool> = (0..n).map(|_| r.below(3) != 0).collect();
+        mask[0] = true;
+        let mut rig = OpsRig::new(ctx, &[0.0; 4]).unwrap();
+        rig.mask(&mask).unwrap();
+        let qkv = rig.tensor(&fused, 2, n, 3 * w).unwrap();
+        let (qt, kt, vt) = (qkv.columns(0, w), qkv.columns(w, w), qkv.columns(2 * w, w));
+        assert!(!qt.is_dense() && qt.extent() == (n - 1) * 3 * w + w, "a column view");
+        let keys = Keys::Seq { k: kt, v: vt, lk: l, masked };
+        let a = Attend { q: &qt, keys: &keys, heads };
+        let out = rig.tensor(&vec![f32::NAN; n * w], 5, n, w).unwrap();
+        rig.record(|o| o.attention(&a, &out, Some(0)));
+        let got = part(&rig.read(&out).unwrap(), 5, n * w, "fused attention");
+        let kv = side_by_side(&k, &v, w);
+        let (lay, dims) = (AttnLayout::cross(w, heads), (seqs, l, l));
+        let mask_ref = masked.then_some(&mask[..]);
+        let what = format!("fused q|k|v seqs {seqs} l {l} heads {heads} dh {dh} masked {masked}");
+        let err = rel_err(&got, &refs::attention(lay, &q, Some(&kv), dims, mask_ref));
+        assert!(err <= tol::GPU_F32, "attention {what}: {err}");
+        let (want_dq, want_dkv) = refs::attention_backward(lay, &q, Some(&kv), dims, mask_ref, &d_out);
+        let dot = rig.tensor(&d_out, 1, n, w).unwrap();
+        let g = rig.tensor(&vec![f32::NAN; n * 3 * w], 4, n, 3 * w).unwrap();
+        let (dq, dk, dv) = (g.columns(0, w), g.columns(w, w), g.columns(2 * w, w));
+        rig.record(|o| o.attention_dx(&a, &dot, &dq, Some(KvGrads { dk: &dk, dv: &dv }), 0));
+        let all = part(&rig.read(&g).unwrap(), 4, n * 3 * w, "fused attention_dx");
+        let col = |c: usize| -> Vec<f32> { (0..n).flat_map(|i| rows(&all, 3 * i + c)).collect() };
+        let err = rel_err(&col(0), &want_dq);
+        assert!(err <= tol::GPU_F32, "attention_dx dq {what}: {err}");
+        let err = rel_err(&side_by_side(&col(1), &col(2), w), &want_dkv);
+        assert!(err <= tol::GPU_F32, "attention_dx dk|dv {what}: {err}");
     }
 
     // a scene's keys: layer 1 of a two-layer table of m k|v rows, the scene's mask

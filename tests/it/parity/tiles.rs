@@ -6,7 +6,7 @@
 use dmc::backend::{Chunk, SceneRef};
 use dmc::gpu::ops::GemmParams;
 use dmc::gpu::recorder::Recorder;
-use dmc::gpu::tune::{self, Tiles, GEMM_CANDIDATES, GEMM_CLASSES, HEAD_CLASSES};
+use dmc::gpu::tiles::{self, Tiles, GEMM_CANDIDATES, GEMM_CLASSES, HEAD_CLASSES};
 use dmc::gpu::{Act, GpuBackend, Precision};
 use dmc::nn::{ArchConfig, Denoiser, Extra, MlpConfig, TransformerConfig};
 use dmc::testing::ops::{self, AttnLayout};
@@ -17,7 +17,7 @@ use crate::parity::ops::{fused_attention, run};
 
 /// The candidates the adapter can run.
 fn gemm_tiles(e: &Engine) -> Vec<(u32, u32, u32)> {
-    GEMM_CANDIDATES.into_iter().filter(|&t| tune::gemm_fits(&e.ctx().limits, t)).collect()
+    GEMM_CANDIDATES.into_iter().filter(|&t| tiles::gemm_fits(&e.ctx().limits, t)).collect()
 }
 
 fn every_gemm_tile_agrees(e: &Engine) {
@@ -81,7 +81,7 @@ fn every_attention_tile_agrees(e: &Engine) {
         let p = fused_attention(seqs, l, heads, dh, true);
         let (_, kt, dhs) = Tiles::default().attention_tile(dh);
         let mut first: Option<Vec<f32>> = None;
-        for q in tune::attention_candidates(dhs) {
+        for q in tiles::attention_candidates(dhs) {
             ctx.poison(&out);
             let mut rec = Recorder::new();
             rec.attention_tiled(&qb, &qb, &mb, &out, p, (q, kt, dhs));
@@ -103,7 +103,7 @@ fn choice(e: &Engine, j: usize) -> Tiles {
     let g = gemm_tiles(e);
     let mut t = Tiles { gemm: [g[j % g.len()]; GEMM_CLASSES], ..Tiles::default() };
     for (i, &dhs) in HEAD_CLASSES.iter().enumerate() {
-        let c = tune::attention_candidates(dhs);
+        let c = tiles::attention_candidates(dhs);
         t.attention_qb[i] = c[j % c.len()];
     }
     t
