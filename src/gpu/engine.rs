@@ -348,9 +348,10 @@ impl GpuBackend {
         Ok(inputs)
     }
 
-    /// One network evaluation on the device: `xhat_0 [rows, D]` for normalised `x [rows, D]` at
-    /// integer step `t`, with the chunk's labels, condition and scene (the parity tests' entry).
-    pub fn denoise(&mut self, x: &[f32], t: usize, chunk: &Chunk) -> Result<Vec<f32>> {
+    /// The start of one evaluation at normalised `x [rows, D]`, step `t`, of `chunk`: `x`
+    /// checked, any tape discarded, the chunk prepared (its once-per-chunk work recorded), the
+    /// step's tables and `x` uploaded.
+    pub(super) fn begin(&mut self, x: &[f32], t: usize, chunk: &Chunk) -> Result<Eval> {
         let rows = chunk.rows();
         let d = self.arch.dim();
         if x.len() != rows * d {
@@ -363,11 +364,37 @@ impl GpuBackend {
         let xb = self.ws.buf(Buf::X, rows * d)?;
         self.ctx.write_f32(&xb, 0, x);
         let xhat = self.ws.buf(Buf::Xhat, rows * d)?;
-        self.ctx.poison(&xhat);
-        self.record_forward(&mut rec, &inp, 0, &tables, tw)?;
-        rec.submit(&self.ctx, &mut self.ws.cache, self.profile.as_mut())?;
-        self.ctx.read_f32(&xhat, rows * d)
+        Ok(Eval { rec, inp, tables, tw, x: xb, xhat })
     }
+
+    /// One network evaluation on the device: `xhat_0 [rows, D]` for normalised `x [rows, D]` at
+    /// integer step `t`, with the chunk's labels, condition and scene (the parity tests' entry).
+    pub fn denoise(&mut self, x: &[f32], t: usize, chunk: &Chunk) -> Result<Vec<f32>> {
+        let Eval { mut rec, inp, tables, tw, xhat, .. } = self.begin(x, t, chunk)?;
+        self.ctx.poison(&xhat);
+        self.record_forward(&mut rec, &inp, TableRow { tables: &tables, step: 0, tw })?;
+        rec.submit(&self.ctx, &mut self.ws.cache, self.profile.as_mut())?;
+        self.ctx.read_f32(&xhat, chunk.rows() * self.arch.dim())
+    }
+}
+
+/// Row `step` of the uploaded step tables `tables`, whose rows are `tw` wide.
+#[derive(Clone, Copy, Debug)]
+pub(super) struct TableRow<'a> {
+    pub(super) tables: &'a GBuf,
+    pub(super) step: usize,
+    pub(super) tw: usize,
+}
+
+/// One evaluation begun ([`GpuBackend::begin`]): its recorder, the chunk's inputs, the step's
+/// tables and their row width, the uploaded `x` and the output buffer.
+pub(super) struct Eval {
+    pub(super) rec: Recorder,
+    pub(super) inp: ChunkInputs,
+    pub(super) tables: GBuf,
+    pub(super) tw: usize,
+    pub(super) x: GBuf,
+    pub(super) xhat: GBuf,
 }
 
 /// `--precision f16` needs the adapter's `SHADER_F16`; say so by name when it is missing.

@@ -13,7 +13,7 @@ use crate::nn::transformer::{Ctx, TfIn};
 use crate::nn::unet1d::UnetIn;
 
 use super::buffer::GBuf;
-use super::engine::{Buf, ChunkInputs, GpuBackend, Workspace};
+use super::engine::{Buf, ChunkInputs, Eval, GpuBackend, TableRow, Workspace};
 use super::net_ops::{GpuOps, StepRow};
 use super::recorder::Recorder;
 use super::tape::{Bind, NetTape, Tape};
@@ -95,41 +95,31 @@ impl GpuBackend {
         }
     }
 
-    /// One network evaluation `xhat = f(x, t_i)` for step row `step` of the tables (row width
-    /// `tw`), from buffer `Buf::X` into `Buf::Xhat`, keeping nothing.
+    /// One network evaluation `xhat = f(x, t_i)` at `row` of the step tables, from buffer
+    /// `Buf::X` into `Buf::Xhat`, keeping nothing.
     pub(super) fn record_forward(
         &mut self,
         rec: &mut Recorder,
         inp: &ChunkInputs,
-        step: usize,
-        tables: &GBuf,
-        tw: usize,
+        row: TableRow,
     ) -> Result<()> {
         let d = self.arch.dim();
-        let x = Tensor::new(self.ws.buf(Buf::X, inp.rows * d)?, inp.rows, d);
-        let xhat = Tensor::new(self.ws.buf(Buf::Xhat, inp.rows * d)?, inp.rows, d);
-        self.walk(rec, inp, StepRow { tables: tables.clone(), t0: step * tw, width: tw }, &x, &xhat, false)
-            .map(drop)
+        let x = self.ws.buf(Buf::X, inp.rows * d)?;
+        let xhat = self.ws.buf(Buf::Xhat, inp.rows * d)?;
+        self.walk(rec, inp, row, (&x, &xhat), false).map(drop)
     }
 
     /// The forward of [`GpuBackend::record_forward`] from `x [inp.rows, D]` into `xhat`, keeping
     /// the tape in the workspace's slots for [`GpuBackend::record_backward`]. `inp` comes from
     /// `prepare`; `x` and `xhat` may be any buffers the walk's slots are not.
-    #[allow(clippy::too_many_arguments)]
     pub(super) fn record_forward_tape(
         &mut self,
         rec: &mut Recorder,
         inp: &ChunkInputs,
-        step: usize,
-        tables: &GBuf,
-        tw: usize,
-        x: &GBuf,
-        xhat: &GBuf,
+        row: TableRow,
+        (x, xhat): (&GBuf, &GBuf),
     ) -> Result<Tape> {
-        let d = self.arch.dim();
-        let (x, xhat) = (Tensor::new(x.clone(), inp.rows, d), Tensor::new(xhat.clone(), inp.rows, d));
-        let step = StepRow { tables: tables.clone(), t0: step * tw, width: tw };
-        Ok(self.walk(rec, inp, step, &x, &xhat, true)?.expect("a forward that keeps a tape returns one"))
+        Ok(self.walk(rec, inp, row, (x, xhat), true)?.expect("a forward that keeps a tape returns one"))
     }
 
     /// The forward of either kind; with `keep`, what the backward reads.
@@ -137,12 +127,13 @@ impl GpuBackend {
         &mut self,
         rec: &mut Recorder,
         inp: &ChunkInputs,
-        step: StepRow,
-        x: &Tensor<GBuf>,
-        xhat: &Tensor<GBuf>,
+        row: TableRow,
+        (x, xhat): (&GBuf, &GBuf),
         keep: bool,
     ) -> Result<Option<Tape>> {
-        let rows = inp.rows;
+        let (rows, d) = (inp.rows, self.arch.dim());
+        let (x, xhat) = (&Tensor::new(x.clone(), rows, d), &Tensor::new(xhat.clone(), rows, d));
+        let step = StepRow { tables: row.tables.clone(), t0: row.step * row.tw, width: row.tw };
         let what = if keep { Keep::InputGrad } else { Keep::Nothing };
         let ws = &mut self.ws;
         let w = (&self.weights, &self.mats);
@@ -197,26 +188,17 @@ impl GpuBackend {
     /// ([`GpuBackend::denoise`], a run) discards the record.
     pub fn forward_tape(&mut self, x: &[f32], t: usize, chunk: &Chunk) -> Result<Vec<f32>> {
         let rows = chunk.rows();
-        let d = self.arch.dim();
-        if x.len() != rows * d {
-            return Err(Error::data(format!("x has {} numbers, expected {rows} x {d}", x.len())));
-        }
         if rows > self.max_vjp_rows() {
             return Err(Error::invalid(format!(
                 "{rows} rows exceed the {} of one recorded forward on this adapter",
                 self.max_vjp_rows()
             )));
         }
-        self.tape = None;
-        let mut rec = self.recorder();
-        let inp = self.prepare(&mut rec, chunk, rows)?;
-        let (tables, tw) = self.time_tables(&[t])?;
-        let xb = self.ws.buf(Buf::X, rows * d)?;
-        self.ctx.write_f32(&xb, 0, x);
-        let xhat = self.ws.buf(Buf::Xhat, rows * d)?;
-        let tape = self.record_forward_tape(&mut rec, &inp, 0, &tables, tw, &xb, &xhat)?;
+        let Eval { mut rec, inp, tables, tw, x, xhat } = self.begin(x, t, chunk)?;
+        let tape =
+            self.record_forward_tape(&mut rec, &inp, TableRow { tables: &tables, step: 0, tw }, (&x, &xhat))?;
         rec.submit(&self.ctx, &mut self.ws.cache, self.profile.as_mut())?;
-        let out = self.ctx.read_f32(&xhat, rows * d)?;
+        let out = self.ctx.read_f32(&xhat, rows * self.arch.dim())?;
         self.tape = Some(tape);
         Ok(out)
     }

@@ -3,7 +3,7 @@
 //! stream; only classifier guidance goes to the host (its classifier runs there), once per guided
 //! move and iteration.
 
-use super::{Buf, ChunkInputs, GpuBackend};
+use super::{Buf, ChunkInputs, GpuBackend, TableRow};
 use crate::backend::{Chunk, Job, PriorTable};
 use crate::error::Result;
 use crate::gpu::buffer::GBuf;
@@ -197,14 +197,22 @@ impl ChainEngine for GpuChunk<'_> {
     }
 
     fn denoise(&mut self, i: usize) -> Result<()> {
-        self.eng.record_forward(&mut self.rec, &self.inp, i, &self.tables, self.tw)
+        self.eng.record_forward(
+            &mut self.rec,
+            &self.inp,
+            TableRow { tables: &self.tables, step: i, tw: self.tw },
+        )
     }
 
     fn denoise_pair(&mut self, i: usize) -> Result<()> {
         // the null-label rows [N, 2N) read a copy of x
         let n = self.rows * self.d;
         self.rec.copy_within(&self.coeffs, &self.x, 0, n, n);
-        self.eng.record_forward(&mut self.rec, &self.inp, i, &self.tables, self.tw)
+        self.eng.record_forward(
+            &mut self.rec,
+            &self.inp,
+            TableRow { tables: &self.tables, step: i, tw: self.tw },
+        )
     }
 
     fn mix(&mut self, lambda: f32) -> Result<()> {
@@ -235,15 +243,8 @@ impl ChainEngine for GpuChunk<'_> {
                 (xin, xh_it)
             }
         };
-        let info = self.eng.record_forward_tape(
-            &mut self.rec,
-            &self.tape_inp,
-            i,
-            &self.tables,
-            self.tw,
-            &src,
-            &dst,
-        )?;
+        let row = TableRow { tables: &self.tables, step: i, tw: self.tw };
+        let info = self.eng.record_forward_tape(&mut self.rec, &self.tape_inp, row, (&src, &dst))?;
         self.submit()?;
         let f = self.eng.ctx.read_f32(&dst, n)?;
         self.cot.clear();
