@@ -13,7 +13,7 @@ use super::config::MlpConfig;
 use super::cpu_ops::{Cpu, CpuBuf, CpuIo, CpuOps};
 use super::layers::{load_tensor, silu_inplace, LayerNorm, Linear, Time};
 use super::ops::{Act, Bias, EmbRows, Ops, Params, Resid, Shift, Slot, StepVec, Steps, Tensor};
-use super::record::{keep as keep_copy, TimeIn};
+use super::record::{call_tensors, grad_tensors, CallTape, TimeIn};
 use super::scalar::Scalar;
 
 /// One residual block `blocks.i`.
@@ -336,20 +336,9 @@ impl<F: Scalar> Mlp<Cpu<F>> {
     }
 }
 
-/// What the CPU engine keeps of a recorded call besides its slots (which hold the tape): the
-/// inputs the backward reads again.
-#[derive(Clone, Debug, Default)]
-pub(crate) struct MlpTape<F> {
-    rows: usize,
-    /// One step per row (the time path was recorded and gets gradients).
-    per_row: bool,
-    ts: Vec<usize>,
-    x: Vec<F>,
-    cond: Vec<F>,
-    /// The call's labels, when it had any (`labels` reused across calls).
-    has_labels: bool,
-    labels: Vec<u32>,
-}
+/// What the CPU engine keeps of a recorded mlp call besides its slots (which hold the tape):
+/// the inputs the backward reads again.
+pub(crate) type MlpTape<F> = CallTape<F>;
 
 impl<F: Scalar> Mlp<Cpu<F>> {
     /// The CPU engine's walk: `out [rows, D] = xhat_0` with the working buffers in `ws`. With a
@@ -375,16 +364,7 @@ impl<F: Scalar> Mlp<Cpu<F>> {
             (Some(_), TimeIn::Rows(_)) => Keep::Weights,
         };
         if let Some(tp) = tape {
-            (tp.rows, tp.per_row) = (rows, time.per_row());
-            keep_copy(&mut tp.x, &x[..rows * d]);
-            keep_copy(&mut tp.cond, cond.unwrap_or(&[]));
-            tp.ts.clear();
-            if let TimeIn::Rows(ts) = time {
-                tp.ts.extend_from_slice(ts);
-            }
-            tp.has_labels = labels.is_some();
-            tp.labels.clear();
-            tp.labels.extend_from_slice(labels.unwrap_or(&[]));
+            tp.keep(&x[..rows * d], rows, time, cond.unwrap_or(&[]), labels);
         }
         let (table, steps) = match time {
             TimeIn::Table(t) => (Some(t), Steps::Table),
@@ -397,11 +377,7 @@ impl<F: Scalar> Mlp<Cpu<F>> {
             ..Default::default()
         };
         let mut o = CpuOps::new(&mut ws.slots, io, table, labels, self.cfg.labels.unwrap_or(0));
-        let xt = Tensor::new(CpuBuf::X, rows, d);
-        let ct = match (cond, self.cfg.cond_dim) {
-            (Some(_), Some(c)) => Some(Tensor::new(CpuBuf::Cond, rows, c)),
-            _ => None,
-        };
+        let (xt, ct) = call_tensors(rows, d, self.cfg.cond_dim.filter(|_| cond.is_some()));
         let base = self.base(&mut o, rows, ct.as_ref()).expect("the CPU's scratch does not fail");
         let inp = MlpIn { x: &xt, cond: ct.as_ref(), base: base.as_ref() };
         self.forward(&mut o, steps, &inp, &Tensor::new(CpuBuf::Out, rows, d), keep)
@@ -420,25 +396,13 @@ impl<F: Scalar> Mlp<Cpu<F>> {
         d_x: Option<&mut [F]>,
     ) {
         let (rows, d) = (tp.rows, self.cfg.dim);
-        let io = CpuIo {
-            x: &tp.x,
-            cond: &tp.cond,
-            d_out: &d_out[..rows * d],
-            dx: d_x.map(|v| &mut v[..rows * d]),
-            ..Default::default()
-        };
+        let io = tp.backward_io(d, d_out, d_x);
         let has_dx = io.dx.is_some();
-        let labels = tp.has_labels.then_some(&tp.labels[..]);
-        let mut o = CpuOps::new(&mut ws.slots, io, None, labels, self.cfg.labels.unwrap_or(0));
-        let xt = Tensor::new(CpuBuf::X, rows, d);
-        let ct = match (tp.cond.is_empty(), self.cfg.cond_dim) {
-            (false, Some(c)) => Some(Tensor::new(CpuBuf::Cond, rows, c)),
-            _ => None,
-        };
-        let steps = if tp.per_row { Steps::Rows(&tp.ts[..]) } else { Steps::Table };
+        let mut o = CpuOps::new(&mut ws.slots, io, None, tp.labels(), self.cfg.labels.unwrap_or(0));
+        let (xt, ct) = call_tensors(rows, d, self.cfg.cond_dim.filter(|_| !tp.cond.is_empty()));
         let inp = MlpIn { x: &xt, cond: ct.as_ref(), base: None };
-        let dx = has_dx.then(|| Tensor::new(CpuBuf::DX, rows, d));
-        self.backward(&mut o, steps, &inp, &Tensor::new(CpuBuf::DOut, rows, d), dx.as_ref(), grad)
+        let (dot, dx) = grad_tensors(rows, d, has_dx);
+        self.backward(&mut o, tp.steps(), &inp, &dot, dx.as_ref(), grad)
             .expect("the CPU's scratch does not fail");
     }
 }

@@ -12,7 +12,7 @@ use super::cpu_ops::{Cpu, CpuBuf, CpuIo, CpuOps};
 use super::layers::{load_tensor, LayerNorm, Linear, Time};
 use super::mlp::Keep;
 use super::ops::{Slot, Steps, Tensor};
-use super::record::{keep as keep_copy, TimeIn};
+use super::record::{call_tensors, grad_tensors, keep as keep_copy, CallTape, TimeIn};
 use super::scalar::Scalar;
 use super::transformer::{
     Attention, ContextEncoder, CrossAttention, Ctx, DecoderLayer, EncoderLayer, FeedForward, TfIn,
@@ -71,15 +71,7 @@ pub(crate) enum CtxMode {
 /// inputs the backward reads again.
 #[derive(Clone, Debug, Default)]
 pub(crate) struct TfTape<F> {
-    rows: usize,
-    /// One step per row (the time path was recorded and gets gradients).
-    per_row: bool,
-    ts: Vec<usize>,
-    x: Vec<F>,
-    /// The global condition `[rows, C]` (models with `cond_proj`).
-    cond: Vec<F>,
-    has_labels: bool,
-    labels: Vec<u32>,
+    call: CallTape<F>,
     mode: CtxMode,
     /// Context tokens per row (per-row scenes).
     m: usize,
@@ -239,16 +231,7 @@ impl<F: Scalar> Transformer<Cpu<F>> {
         };
         let cw = self.cond_proj.as_ref().map_or(0, |c| c.inp);
         if let Some(tp) = tape.as_deref_mut() {
-            (tp.rows, tp.per_row) = (rows, time.per_row());
-            keep_copy(&mut tp.x, &x[..rows * d]);
-            keep_copy(&mut tp.cond, cond.map_or(&[][..], |c| &c[..rows * cw]));
-            tp.ts.clear();
-            if let TimeIn::Rows(ts) = time {
-                tp.ts.extend_from_slice(ts);
-            }
-            tp.has_labels = labels.is_some();
-            tp.labels.clear();
-            tp.labels.extend_from_slice(labels.unwrap_or(&[]));
+            tp.call.keep(&x[..rows * d], rows, time, cond.map_or(&[][..], |c| &c[..rows * cw]), labels);
             tp.mode = match ctx {
                 CtxIn::None => CtxMode::None,
                 CtxIn::Scene(_) => CtxMode::Scene,
@@ -303,8 +286,7 @@ impl<F: Scalar> Transformer<Cpu<F>> {
             CtxIn::Scene(_) => Ctx::Scene,
             CtxIn::Rows { .. } => Ctx::Rows { feats: feats.as_ref().expect("context model"), m },
         };
-        let xt = Tensor::new(CpuBuf::X, rows, d);
-        let ct = cond.and(self.cond_proj.as_ref()).map(|_| Tensor::new(CpuBuf::Cond, rows, cw));
+        let (xt, ct) = call_tensors(rows, d, cond.and(self.cond_proj.as_ref()).map(|_| cw));
         let inp = TfIn { x: &xt, cond: ct.as_ref(), ctx: tctx };
         self.forward(&mut o, steps, &inp, &Tensor::new(CpuBuf::Out, rows, d), keep)
             .expect("the CPU's scratch does not fail");
@@ -321,35 +303,22 @@ impl<F: Scalar> Transformer<Cpu<F>> {
         grad: Option<&mut Transformer<Cpu<F>>>,
         d_x: Option<&mut [F]>,
     ) {
-        let (rows, d) = (tp.rows, self.cfg.dim);
-        let io = CpuIo {
-            x: &tp.x,
-            cond: &tp.cond,
-            ctx: &tp.ctx,
-            mask: &tp.mask,
-            kv: &tp.kv,
-            d_out: &d_out[..rows * d],
-            dx: d_x.map(|v| &mut v[..rows * d]),
-            out: None,
-        };
+        let (call, d) = (&tp.call, self.cfg.dim);
+        let rows = call.rows;
+        let io = CpuIo { ctx: &tp.ctx, mask: &tp.mask, kv: &tp.kv, ..call.backward_io(d, d_out, d_x) };
         let has_dx = io.dx.is_some();
-        let labels = tp.has_labels.then_some(&tp.labels[..]);
-        let mut o = CpuOps::new(&mut ws.slots, io, None, labels, self.cfg.labels.unwrap_or(0));
+        let mut o = CpuOps::new(&mut ws.slots, io, None, call.labels(), self.cfg.labels.unwrap_or(0));
         let feats = self.ctx.as_ref().map(|e| Tensor::new(CpuBuf::Ctx, rows * tp.m, e.ctx_in.inp));
         let tctx = match tp.mode {
             CtxMode::None => Ctx::None,
             CtxMode::Scene => Ctx::Scene,
             CtxMode::Rows => Ctx::Rows { feats: feats.as_ref().expect("context model"), m: tp.m },
         };
-        let xt = Tensor::new(CpuBuf::X, rows, d);
-        let ct = match (tp.cond.is_empty(), &self.cond_proj) {
-            (false, Some(c)) => Some(Tensor::new(CpuBuf::Cond, rows, c.inp)),
-            _ => None,
-        };
-        let steps = if tp.per_row { Steps::Rows(&tp.ts[..]) } else { Steps::Table };
+        let cw = self.cond_proj.as_ref().map(|c| c.inp).filter(|_| !call.cond.is_empty());
+        let (xt, ct) = call_tensors(rows, d, cw);
         let inp = TfIn { x: &xt, cond: ct.as_ref(), ctx: tctx };
-        let dx = has_dx.then(|| Tensor::new(CpuBuf::DX, rows, d));
-        self.backward(&mut o, steps, &inp, &Tensor::new(CpuBuf::DOut, rows, d), dx.as_ref(), grad)
+        let (dot, dx) = grad_tensors(rows, d, has_dx);
+        self.backward(&mut o, call.steps(), &inp, &dot, dx.as_ref(), grad)
             .expect("the CPU's scratch does not fail");
     }
 }

@@ -10,7 +10,7 @@ use super::super::cpu_ops::{Cpu, CpuBuf, CpuIo, CpuOps};
 use super::super::kernels::{mish, unet_time_embedding};
 use super::super::layers::{load_tensor, Conv1d, LayerNorm, Linear, Time};
 use super::super::ops::{Steps, Tensor};
-use super::super::record::{keep as keep_copy, TimeIn};
+use super::super::record::{call_tensors, grad_tensors, CallTape, TimeIn};
 use super::super::scalar::Scalar;
 use super::config::{At, Unet1dConfig};
 use super::{ResBlock, Unet1d, UnetIn};
@@ -149,15 +149,9 @@ unet_walkers!(walk_mut, mut);
 /// the inputs the backward reads again.
 #[derive(Clone, Debug, Default)]
 pub(crate) struct UnetTape<F> {
-    rows: usize,
-    per_row: bool,
-    ts: Vec<usize>,
+    call: CallTape<F>,
     /// The step table of a call at one step.
     table: Option<StepTable<F>>,
-    x: Vec<F>,
-    cond: Vec<F>,
-    has_labels: bool,
-    labels: Vec<u32>,
 }
 
 impl<F: Scalar> Unet1d<Cpu<F>> {
@@ -177,18 +171,11 @@ impl<F: Scalar> Unet1d<Cpu<F>> {
     ) {
         let d = self.cfg.dim;
         if let Some(tp) = tape {
-            (tp.rows, tp.per_row) = (rows, time.per_row());
-            keep_copy(&mut tp.x, &x[..rows * d]);
-            keep_copy(&mut tp.cond, cond.unwrap_or(&[]));
-            tp.ts.clear();
-            tp.table = None;
-            match time {
-                TimeIn::Rows(ts) => tp.ts.extend_from_slice(ts),
-                TimeIn::Table(t) => tp.table = Some(t.clone()),
-            }
-            tp.has_labels = labels.is_some();
-            tp.labels.clear();
-            tp.labels.extend_from_slice(labels.unwrap_or(&[]));
+            tp.call.keep(&x[..rows * d], rows, time, cond.unwrap_or(&[]), labels);
+            tp.table = match time {
+                TimeIn::Rows(_) => None,
+                TimeIn::Table(t) => Some(t.clone()),
+            };
         }
         let (table, steps) = match time {
             TimeIn::Table(t) => (Some(t), Steps::Table),
@@ -201,11 +188,7 @@ impl<F: Scalar> Unet1d<Cpu<F>> {
             ..Default::default()
         };
         let mut o = CpuOps::new(&mut ws.slots, io, table, labels, self.cfg.labels.unwrap_or(0));
-        let xt = Tensor::new(CpuBuf::X, rows, d);
-        let ct = match (cond, self.cfg.cond_dim) {
-            (Some(_), Some(c)) => Some(Tensor::new(CpuBuf::Cond, rows, c)),
-            _ => None,
-        };
+        let (xt, ct) = call_tensors(rows, d, self.cfg.cond_dim.filter(|_| cond.is_some()));
         let inp = UnetIn { x: &xt, cond: ct.as_ref() };
         self.forward(&mut o, steps, &inp, &Tensor::new(CpuBuf::Out, rows, d))
             .expect("the CPU's scratch does not fail");
@@ -221,27 +204,15 @@ impl<F: Scalar> Unet1d<Cpu<F>> {
         grad: Option<&mut Unet1d<Cpu<F>>>,
         d_x: Option<&mut [F]>,
     ) {
-        let (rows, d) = (tp.rows, self.cfg.dim);
-        let io = CpuIo {
-            x: &tp.x,
-            cond: &tp.cond,
-            d_out: &d_out[..rows * d],
-            dx: d_x.map(|v| &mut v[..rows * d]),
-            out: None,
-            ..Default::default()
-        };
+        let (call, d) = (&tp.call, self.cfg.dim);
+        let io = call.backward_io(d, d_out, d_x);
         let has_dx = io.dx.is_some();
-        let labels = tp.has_labels.then_some(&tp.labels[..]);
-        let mut o = CpuOps::new(&mut ws.slots, io, tp.table.as_ref(), labels, self.cfg.labels.unwrap_or(0));
-        let xt = Tensor::new(CpuBuf::X, rows, d);
-        let ct = match (tp.cond.is_empty(), self.cfg.cond_dim) {
-            (false, Some(c)) => Some(Tensor::new(CpuBuf::Cond, rows, c)),
-            _ => None,
-        };
-        let steps = if tp.per_row { Steps::Rows(&tp.ts[..]) } else { Steps::Table };
+        let null = self.cfg.labels.unwrap_or(0);
+        let mut o = CpuOps::new(&mut ws.slots, io, tp.table.as_ref(), call.labels(), null);
+        let (xt, ct) = call_tensors(call.rows, d, self.cfg.cond_dim.filter(|_| !call.cond.is_empty()));
         let inp = UnetIn { x: &xt, cond: ct.as_ref() };
-        let dx = has_dx.then(|| Tensor::new(CpuBuf::DX, rows, d));
-        self.backward(&mut o, steps, &inp, &Tensor::new(CpuBuf::DOut, rows, d), dx.as_ref(), grad)
+        let (dot, dx) = grad_tensors(call.rows, d, has_dx);
+        self.backward(&mut o, call.steps(), &inp, &dot, dx.as_ref(), grad)
             .expect("the CPU's scratch does not fail");
     }
 }
