@@ -138,21 +138,17 @@ impl ConvShape {
         (a0, hi - a0 + 1, a0 * s + k - p)
     }
 
-    /// Per tap of a Conv1d: (output start, count, input start).
-    fn direct_taps(&self) -> impl Iterator<Item = (usize, usize, usize, usize)> + '_ {
-        let lout = self.lout();
-        (0..self.kernel).map(move |k| {
-            let (a, n, b) = self.span(k, lout, self.lin);
-            (k, a, n, b)
-        })
-    }
-
-    /// Per tap of a ConvTranspose1d: (input start, count, output start).
-    fn transposed_taps(&self) -> impl Iterator<Item = (usize, usize, usize, usize)> + '_ {
-        let lout = self.lout();
-        (0..self.kernel).map(move |k| {
-            let (a, n, b) = self.span(k, self.lin, lout);
-            (k, a, n, b)
+    /// Per row and per tap with any position in range: `(row, tap, a, n, b)` with, for a
+    /// Conv1d, `n` outputs from `a` reading inputs from `b` on (`stride` apart); for a
+    /// ConvTranspose1d, `n` inputs from `a` writing outputs from `b` on.
+    fn row_taps(&self, transposed: bool) -> impl Iterator<Item = (usize, usize, usize, usize, usize)> + '_ {
+        let (lout, lin) = (self.lout(), self.lin);
+        let (first, second) = if transposed { (lin, lout) } else { (lout, lin) };
+        (0..self.rows).flat_map(move |r| {
+            (0..self.kernel).filter_map(move |k| {
+                let (a, n, b) = self.span(k, first, second);
+                (n > 0).then_some((r, k, a, n, b))
+            })
         })
     }
 }
@@ -204,29 +200,24 @@ pub fn conv1d<F: Scalar>(s: &ConvShape, x: &[F], w: &[F], b: Option<&[F]>, y: &m
     let (cin, cout, lin, kk, st) = (s.cin, s.cout, s.lin, s.kernel, s.stride);
     let lout = s.lout();
     init_rows(y, s.rows, cout, lout, s.ldy, b, accumulate);
-    for r in 0..s.rows {
-        for (k, lo, n, l) in s.direct_taps() {
-            if n == 0 {
-                continue;
-            }
-            // y[co, lo..lo+n] += W_k [Cout, Cin] x[ci, l, l+s, ..]
-            F::gemm(
-                cout,
-                cin,
-                n,
-                F::one(),
-                &w[k..],
-                cin * kk,
-                kk,
-                &x[r * s.ldx + l..],
-                lin,
-                st,
-                F::one(),
-                &mut y[r * s.ldy + lo..],
-                lout,
-                1,
-            );
-        }
+    for (r, k, lo, n, l) in s.row_taps(false) {
+        // y[co, lo..lo+n] += W_k [Cout, Cin] x[ci, l, l+s, ..]
+        F::gemm(
+            cout,
+            cin,
+            n,
+            F::one(),
+            &w[k..],
+            cin * kk,
+            kk,
+            &x[r * s.ldx + l..],
+            lin,
+            st,
+            F::one(),
+            &mut y[r * s.ldy + lo..],
+            lout,
+            1,
+        );
     }
 }
 
@@ -236,29 +227,24 @@ pub fn conv1d_backward_input<F: Scalar>(s: &ConvShape, w: &[F], dy: &[F], dx: &m
     let (cin, cout, lin, kk, st) = (s.cin, s.cout, s.lin, s.kernel, s.stride);
     let lout = s.lout();
     init_rows(dx, s.rows, cin, lin, s.ldx, None, accumulate);
-    for r in 0..s.rows {
-        for (k, lo, n, l) in s.direct_taps() {
-            if n == 0 {
-                continue;
-            }
-            // dx[ci, l, l+s, ..] += W_k^T [Cin, Cout] dy[co, lo..lo+n]
-            F::gemm(
-                cin,
-                cout,
-                n,
-                F::one(),
-                &w[k..],
-                kk,
-                cin * kk,
-                &dy[r * s.ldy + lo..],
-                lout,
-                1,
-                F::one(),
-                &mut dx[r * s.ldx + l..],
-                lin,
-                st,
-            );
-        }
+    for (r, k, lo, n, l) in s.row_taps(false) {
+        // dx[ci, l, l+s, ..] += W_k^T [Cin, Cout] dy[co, lo..lo+n]
+        F::gemm(
+            cin,
+            cout,
+            n,
+            F::one(),
+            &w[k..],
+            kk,
+            cin * kk,
+            &dy[r * s.ldy + lo..],
+            lout,
+            1,
+            F::one(),
+            &mut dx[r * s.ldx + l..],
+            lin,
+            st,
+        );
     }
 }
 
@@ -273,29 +259,24 @@ pub fn conv1d_backward_weight<F: Scalar>(
     s.check(false, x, dy, dw);
     let (cin, cout, lin, kk, st) = (s.cin, s.cout, s.lin, s.kernel, s.stride);
     let lout = s.lout();
-    for r in 0..s.rows {
-        for (k, lo, n, l) in s.direct_taps() {
-            if n == 0 {
-                continue;
-            }
-            // dW_k [Cout, Cin] += dy[co, lo..lo+n] x[ci, l, l+s, ..]^T
-            F::gemm(
-                cout,
-                n,
-                cin,
-                F::one(),
-                &dy[r * s.ldy + lo..],
-                lout,
-                1,
-                &x[r * s.ldx + l..],
-                st,
-                lin,
-                F::one(),
-                &mut dw[k..],
-                cin * kk,
-                kk,
-            );
-        }
+    for (r, k, lo, n, l) in s.row_taps(false) {
+        // dW_k [Cout, Cin] += dy[co, lo..lo+n] x[ci, l, l+s, ..]^T
+        F::gemm(
+            cout,
+            n,
+            cin,
+            F::one(),
+            &dy[r * s.ldy + lo..],
+            lout,
+            1,
+            &x[r * s.ldx + l..],
+            st,
+            lin,
+            F::one(),
+            &mut dw[k..],
+            cin * kk,
+            kk,
+        );
     }
     if let Some(db) = db {
         bias_grad(dy, s.rows, cout, lout, s.ldy, db);
@@ -316,29 +297,24 @@ pub fn conv_transpose1d<F: Scalar>(
     let (cin, cout, lin, kk, st) = (s.cin, s.cout, s.lin, s.kernel, s.stride);
     let lout = s.lout();
     init_rows(y, s.rows, cout, lout, s.ldy, b, accumulate);
-    for r in 0..s.rows {
-        for (k, i, n, j) in s.transposed_taps() {
-            if n == 0 {
-                continue;
-            }
-            // y[co, j, j+s, ..] += W_k^T [Cout, Cin] x[ci, i..i+n]
-            F::gemm(
-                cout,
-                cin,
-                n,
-                F::one(),
-                &w[k..],
-                kk,
-                cout * kk,
-                &x[r * s.ldx + i..],
-                lin,
-                1,
-                F::one(),
-                &mut y[r * s.ldy + j..],
-                lout,
-                st,
-            );
-        }
+    for (r, k, i, n, j) in s.row_taps(true) {
+        // y[co, j, j+s, ..] += W_k^T [Cout, Cin] x[ci, i..i+n]
+        F::gemm(
+            cout,
+            cin,
+            n,
+            F::one(),
+            &w[k..],
+            kk,
+            cout * kk,
+            &x[r * s.ldx + i..],
+            lin,
+            1,
+            F::one(),
+            &mut y[r * s.ldy + j..],
+            lout,
+            st,
+        );
     }
 }
 
@@ -354,29 +330,24 @@ pub fn conv_transpose1d_backward_input<F: Scalar>(
     let (cin, cout, lin, kk, st) = (s.cin, s.cout, s.lin, s.kernel, s.stride);
     let lout = s.lout();
     init_rows(dx, s.rows, cin, lin, s.ldx, None, accumulate);
-    for r in 0..s.rows {
-        for (k, i, n, j) in s.transposed_taps() {
-            if n == 0 {
-                continue;
-            }
-            // dx[ci, i..i+n] += W_k [Cin, Cout] dy[co, j, j+s, ..]
-            F::gemm(
-                cin,
-                cout,
-                n,
-                F::one(),
-                &w[k..],
-                cout * kk,
-                kk,
-                &dy[r * s.ldy + j..],
-                lout,
-                st,
-                F::one(),
-                &mut dx[r * s.ldx + i..],
-                lin,
-                1,
-            );
-        }
+    for (r, k, i, n, j) in s.row_taps(true) {
+        // dx[ci, i..i+n] += W_k [Cin, Cout] dy[co, j, j+s, ..]
+        F::gemm(
+            cin,
+            cout,
+            n,
+            F::one(),
+            &w[k..],
+            cout * kk,
+            kk,
+            &dy[r * s.ldy + j..],
+            lout,
+            st,
+            F::one(),
+            &mut dx[r * s.ldx + i..],
+            lin,
+            1,
+        );
     }
 }
 
@@ -391,29 +362,24 @@ pub fn conv_transpose1d_backward_weight<F: Scalar>(
     s.check(true, x, dy, dw);
     let (cin, cout, lin, kk, st) = (s.cin, s.cout, s.lin, s.kernel, s.stride);
     let lout = s.lout();
-    for r in 0..s.rows {
-        for (k, i, n, j) in s.transposed_taps() {
-            if n == 0 {
-                continue;
-            }
-            // dW_k [Cin, Cout] += x[ci, i..i+n] dy[co, j, j+s, ..]^T
-            F::gemm(
-                cin,
-                n,
-                cout,
-                F::one(),
-                &x[r * s.ldx + i..],
-                lin,
-                1,
-                &dy[r * s.ldy + j..],
-                st,
-                lout,
-                F::one(),
-                &mut dw[k..],
-                cout * kk,
-                kk,
-            );
-        }
+    for (r, k, i, n, j) in s.row_taps(true) {
+        // dW_k [Cin, Cout] += x[ci, i..i+n] dy[co, j, j+s, ..]^T
+        F::gemm(
+            cin,
+            n,
+            cout,
+            F::one(),
+            &x[r * s.ldx + i..],
+            lin,
+            1,
+            &dy[r * s.ldy + j..],
+            st,
+            lout,
+            F::one(),
+            &mut dw[k..],
+            cout * kk,
+            kk,
+        );
     }
     if let Some(db) = db {
         bias_grad(dy, s.rows, cout, lout, s.ldy, db);
