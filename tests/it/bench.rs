@@ -345,6 +345,7 @@ fn results_tables_are_the_stored_sweep_lines() {
         ("docs/few-step-toy2d-consistency.jsonl".to_string(), "few-step.md"),
         ("docs/few-step-drive.jsonl".to_string(), "few-step.md"),
         ("docs/paper-table-1-cfg-balanced.jsonl".to_string(), "paper-tables.md"),
+        ("docs/paper-table-3-unet1d.jsonl".to_string(), "paper-tables.md"),
     ]);
     let papers = [1, 2, 3].map(|n| (format!("docs/paper-table-{n}.jsonl"), "paper-tables.md"));
     for (file, name) in sweeps.chain(papers) {
