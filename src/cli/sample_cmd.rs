@@ -104,7 +104,7 @@ pub fn run(a: Args) -> Result<()> {
         (false, PrecisionArg::F16) => "gpu f16".into(),
         (false, _) => "gpu f32".into(),
     };
-    let describe = |req: &dmc::sampler::Request, lay: &dmc::sampler::Layout| {
+    let describe = |req: &dmc::sampler::Request, lay: &dmc::sampler::RequestLayout| {
         sample_out::metadata(&sample_out::Described {
             model_name: &model_name,
             model_hash: &loaded.hash,

@@ -4,7 +4,7 @@
 use std::path::Path;
 
 use dmc::output::{Metadata, OutputFormat, Resumed, SampleWriter};
-use dmc::sampler::{Layout, Request};
+use dmc::sampler::{Request, RequestLayout};
 use dmc::{Error, Result};
 use serde_json::{json, Value};
 
@@ -16,7 +16,7 @@ pub struct Described<'a> {
     pub model_hash: &'a str,
     pub label_names: &'a [String],
     pub req: &'a Request,
-    pub lay: &'a Layout,
+    pub lay: &'a RequestLayout,
     /// `cpu`, `gpu f32` or `gpu f16`: runs on different engines agree within tolerance, not bitwise.
     pub engine: &'a str,
     /// The scene file and the sha256 of its bytes.

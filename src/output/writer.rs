@@ -36,7 +36,7 @@ struct Region {
 }
 
 /// The whole layout of an output of `n` rows of `d` values, fixed before anything is written.
-struct Layout {
+struct FileLayout {
     planned: Vec<Planned>,
     samples: Region,
     modes: Region,
@@ -59,7 +59,7 @@ fn check_shape(path: &Path, format: OutputFormat, n: usize, d: usize, with_metad
 }
 
 /// The layout; after [`check_shape`] (and the disk check, for a new output).
-fn layout(path: &Path, format: OutputFormat, n: usize, d: usize, metadata: &Metadata) -> Result<Layout> {
+fn layout(path: &Path, format: OutputFormat, n: usize, d: usize, metadata: &Metadata) -> Result<FileLayout> {
     check_shape(path, format, n, d, !metadata.is_empty())?;
     if (n as u128) * (d as u128 * 4 + 16) > u64::MAX as u128 / 2 {
         return Err(Error::invalid(format!("output {}: {n} rows of {d} values overflow", path.display())));
@@ -73,7 +73,7 @@ fn layout(path: &Path, format: OutputFormat, n: usize, d: usize, metadata: &Meta
             let (n8, nd4) = (8 * n as u64, 4 * nd as u64);
             let mut head = (header.len() as u64).to_le_bytes().to_vec();
             head.extend_from_slice(&header);
-            Layout {
+            FileLayout {
                 planned: vec![Planned { target: path.to_path_buf(), len: base + 2 * n8 + nd4, header: head }],
                 modes: region(0, base),
                 scene: region(0, base + n8),
@@ -101,7 +101,7 @@ fn layout(path: &Path, format: OutputFormat, n: usize, d: usize, metadata: &Meta
                     header: json,
                 });
             }
-            Layout {
+            FileLayout {
                 planned,
                 samples: region(0, starts[0]),
                 modes: region(1, starts[1]),
@@ -111,7 +111,7 @@ fn layout(path: &Path, format: OutputFormat, n: usize, d: usize, metadata: &Meta
     })
 }
 
-impl Layout {
+impl FileLayout {
     /// A digest of everything the layout fixes: sizes and every header byte (metadata included).
     fn identity(&self, n: usize, d: usize) -> String {
         let mut h = Sha256::new();
@@ -188,7 +188,7 @@ impl SampleWriter {
         Ok(w)
     }
 
-    fn empty(path: &Path, n: usize, d: usize, lay: &Layout, journal: Option<Journal>) -> Self {
+    fn empty(path: &Path, n: usize, d: usize, lay: &FileLayout, journal: Option<Journal>) -> Self {
         Self {
             path: path.to_path_buf(),
             n,

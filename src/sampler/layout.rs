@@ -8,7 +8,7 @@ use crate::rng::seed_key;
 
 /// The resolved layout of a request: sizes, the index range of this shard and mode assignment.
 #[derive(Clone, Debug)]
-pub struct Layout {
+pub struct RequestLayout {
     /// Trajectories per scene.
     pub per_scene: u64,
     /// Scenes (1 without context).
@@ -29,7 +29,7 @@ enum Assign {
     Drawn(Vec<f64>),
 }
 
-impl Layout {
+impl RequestLayout {
     /// Total trajectories over all shards.
     pub fn total(&self) -> u64 {
         self.per_scene * self.scenes
@@ -59,7 +59,7 @@ impl Layout {
 }
 
 /// Resolve a request against a model: check every parameter and lay out the index space.
-pub fn layout(spec: &ModelSpec, req: &Request) -> Result<Layout> {
+pub fn layout(spec: &ModelSpec, req: &Request) -> Result<RequestLayout> {
     let k = spec.prior.k;
     let (per_scene, assign) = match &req.modes {
         Modes::Counts(c) => {
@@ -164,5 +164,5 @@ pub fn layout(spec: &ModelSpec, req: &Request) -> Result<Layout> {
             (lo, hi)
         }
     };
-    Ok(Layout { per_scene, scenes, start, end, assign, key: seed_key(req.seed) })
+    Ok(RequestLayout { per_scene, scenes, start, end, assign, key: seed_key(req.seed) })
 }

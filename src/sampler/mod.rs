@@ -23,7 +23,7 @@ use crate::process::{reverse_plan, Prediction, SamplerKind, StepCoeffs};
 use crate::schedule::{Schedule, Spacing};
 
 pub use cpu::{CpuBackend, CpuNet, BLOCK_ROWS};
-pub use layout::{layout, Layout};
+pub use layout::{layout, RequestLayout};
 pub use scenes_io::{load_scenes, parse_scenes, scenes_from_arrays};
 
 /// How trajectories are steered to modes (docs/method.md, "Methods and guidance").
@@ -293,7 +293,7 @@ pub fn guidance_window(spec: &ModelSpec, req: &Request) -> (usize, usize) {
 #[derive(Clone, Debug)]
 pub struct Plan<'r> {
     req: &'r Request,
-    layout: Layout,
+    layout: RequestLayout,
     moves: Vec<StepCoeffs>,
 }
 
@@ -303,7 +303,7 @@ impl<'r> Plan<'r> {
         self.req
     }
     /// Its index space ([`layout`]).
-    pub fn layout(&self) -> &Layout {
+    pub fn layout(&self) -> &RequestLayout {
         &self.layout
     }
     /// Its reverse moves ([`plan_of`]).

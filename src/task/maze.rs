@@ -25,12 +25,12 @@
 //!   reachable within H steps). Extra tensors: `maze [N, 1]` (the maze index, the scene) and
 //!   `episode_goal [N, 2]` (the goal the expert was heading for at the window's end).
 //! - **Labeller** g(x): the maze in which the planned path (positions of x, joined by segments)
-//!   has the least length inside wall cells ([`layout::Layout::wall_length`]). Ties (e.g. a
+//!   has the least length inside wall cells ([`layout::MazeLayout::wall_length`]). Ties (e.g. a
 //!   path free in two mazes) go to the conditioning: first to mazes where the condition's start
 //!   and goal are free, then to the conditioning row's maze, then to the lower index. The
 //!   expert never enters walls, so the data's labels are `g(x)` with their own rows' context.
 //! - **Surrogate** for guidance: `log softmax_m(-BETA sum_t w_m(p_t))` with `w_m` a smooth wall
-//!   occupancy (logistic box of temperature [`TAU`], [`layout::Layout::soft_wall`]); it is the
+//!   occupancy (logistic box of temperature [`TAU`], [`layout::MazeLayout::soft_wall`]); it is the
 //!   differentiable version of "least length in walls" and ignores the tie-breaks.
 //! - **Metrics** (samples' `scenes` name the held-out row whose start and goal conditioned each
 //!   plan; the row's maze is the environment): the plan is executed from rest at the start with
@@ -70,7 +70,7 @@ use crate::data::{Dataset, RowContext};
 use crate::error::{Error, Result};
 use crate::rng::PhiloxStream;
 use expert::{expert_episode, expert_window, random_episode, run_episode, Tracker, EPISODE_STEPS};
-use layout::{layouts, Layout};
+use layout::{layouts, MazeLayout};
 
 /// Default plan horizon H (docs/tasks.md, "maze"; the paper uses 384).
 pub const DEFAULT_HORIZON: usize = 128;
@@ -111,7 +111,7 @@ impl Reference {
 #[derive(Debug)]
 pub struct Maze {
     horizon: usize,
-    layouts: [Layout; 3],
+    layouts: [MazeLayout; 3],
     refs: OnceLock<[Reference; 3]>,
 }
 
@@ -135,8 +135,8 @@ impl Maze {
         self.horizon
     }
 
-    /// Layout of maze m.
-    pub fn layout(&self, m: usize) -> &Layout {
+    /// MazeLayout of maze m.
+    pub fn layout(&self, m: usize) -> &MazeLayout {
         &self.layouts[m]
     }
 

@@ -10,7 +10,7 @@ use dmc::task::drive::dynamics::{
     ACCEL_THRESHOLD, DIM, MODE_NAMES, STEPS, TAU_ACCEL, TAU_HEADING, TURN_THRESHOLD,
 };
 use dmc::task::drive::geom::{box_corners, boxes_overlap, Area, Polyline};
-use dmc::task::drive::scene::{on_road, Layout, Scene, LANE_WIDTH};
+use dmc::task::drive::scene::{on_road, RoadLayout, Scene, LANE_WIDTH};
 use dmc::task::drive::{
     controllability_requests, controllability_set, outcome, scene_of, tokens, Drive, BLIND_FUTURES,
     BLIND_TRIES, FEATURES, F_SPEED, F_TYPE, TOKENS,
@@ -386,7 +386,7 @@ fn controllability_set_lists_feasible_off_reference_modes_at_junctions() {
     let mut straight_ref_with_turn = 0;
     for (r, off) in &set {
         let scene = scene_of(&d, *r).unwrap();
-        assert!(matches!(scene.layout, Layout::Intersection | Layout::TJunction));
+        assert!(matches!(scene.layout, RoadLayout::Intersection | RoadLayout::TJunction));
         assert!(!off.is_empty() && !off.contains(&d.labels[*r]));
         assert!(off.iter().all(|&m| scene.feasible[m as usize]));
         let (st, _) = dynamics::split_mode(d.labels[*r]);
@@ -700,7 +700,7 @@ fn the_blind_driver_drives_the_asked_mode_on_the_road_and_ignores_the_agents() {
             let f = scene.blind_futures(mode, 4, 48, seed);
             if !scene.feasible[mode as usize] {
                 let (st, _) = dynamics::split_mode(mode);
-                if st != Steer::Straight && scene.layout == Layout::Straight {
+                if st != Steer::Straight && scene.layout == RoadLayout::Straight {
                     assert!(
                         f.is_empty(),
                         "scene {seed}: no {} route on a straight road",
@@ -819,9 +819,9 @@ fn route_tokens_are_the_lanes_the_reference_can_follow() {
         assert_eq!(kinds(0), [0.0, 0.0, 1.0, 0.0]);
         let routes = scene.candidate_routes(ROUTE_AHEAD);
         let want = match scene.layout {
-            Layout::Straight | Layout::Curve => 1..=1,
-            Layout::TJunction => 2..=3,
-            Layout::Intersection => 3..=3,
+            RoadLayout::Straight | RoadLayout::Curve => 1..=1,
+            RoadLayout::TJunction => 2..=3,
+            RoadLayout::Intersection => 3..=3,
         };
         assert!(want.contains(&routes.len()), "row {r}: {:?} with {} routes", scene.layout, routes.len());
         // Each route starts at the ego, heads forward (its first metre may lie on a curve's arc,
@@ -850,7 +850,7 @@ fn route_tokens_are_the_lanes_the_reference_can_follow() {
         // At a junction (no lane changes there) the reference keeps within the lane of one of the
         // routes (half a lane width), as far as they reach: the tracker cuts a turn by up to
         // about 1.6 m.
-        if matches!(scene.layout, Layout::Intersection | Layout::TJunction) {
+        if matches!(scene.layout, RoadLayout::Intersection | RoadLayout::TJunction) {
             junction_refs += 1;
             let xy = d.row_context(r).extra("ref_xy").unwrap();
             let off = routes

@@ -4,21 +4,21 @@
 
 use dmc::data::{Dataset, RowContext};
 use dmc::task::maze::expert::{dist, expert_episode, random_episode, EPISODE_STEPS, GOAL_RADIUS};
-use dmc::task::maze::layout::{layouts, Layout};
+use dmc::task::maze::layout::{layouts, MazeLayout};
 use dmc::task::maze::sim::{PointMass, DT, MASS, RADIUS, VMAX};
 use dmc::task::maze::{Maze, DEFAULT_HORIZON, NAMES, REF_PAIRS, STEP};
 use dmc::task::{task_by_name, Samples, Task};
 
 /// An open 9 x 9 room (7 x 7 free cells) for simulator tests.
-fn room() -> Layout {
+fn room() -> MazeLayout {
     let mut rows = vec!["#########".to_string()];
     rows.extend((0..7).map(|_| "#OOOOOOO#".to_string()));
     rows.push("#########".to_string());
-    Layout::parse(&rows.join("\\"))
+    MazeLayout::parse(&rows.join("\\"))
 }
 
 /// True when the ball's footprint (the square of half-width r) at p overlaps no wall cell.
-fn footprint_clear(l: &Layout, p: [f64; 2]) -> bool {
+fn footprint_clear(l: &MazeLayout, p: [f64; 2]) -> bool {
     let e = RADIUS - 1e-7;
     [[-e, -e], [-e, e], [e, -e], [e, e]].iter().all(|d| !l.in_wall([p[0] + d[0], p[1] + d[1]]))
 }

@@ -5,7 +5,7 @@
 use crate::error::Result;
 
 use super::super::ops::{Act, EmbRows, Ops, Params, Slot, StepVec, Steps, Tensor};
-use super::{grad_of, Bufs, Layout, Place, ResActs, ResBlock, Step, TimeGrad, Unet1d, UnetIn};
+use super::{grad_of, Bufs, Place, Places, ResActs, ResBlock, Step, TimeGrad, Unet1d, UnetIn};
 use super::{DOWN, FORWARD_SLOTS, K1, K5, RESNET_GROUPS, UP};
 
 impl<P: Params> Unet1d<P> {
@@ -24,7 +24,7 @@ impl<P: Params> Unet1d<P> {
         let cfg = &self.cfg;
         let (rows, c0, hz) = (d_out.rows, cfg.c0(), cfg.horizon);
         let per_row = matches!(time, Steps::Rows(_));
-        let lay = Layout::new(self, rows, per_row, self.has_base());
+        let lay = Places::new(self, rows, per_row, self.has_base());
         let b = Bufs::get(o, &lay.used, &FORWARD_SLOTS)?;
         // the gradients of the stream, zeroed (every op adds into its input's)
         let mut used = [0; Slot::COUNT];

@@ -8,7 +8,7 @@
 //! guidance, and the weight gradients of training on engines that train) is the same walk in
 //! reverse.
 //!
-//! Every activation of a call has its own place, laid out once per call (`Layout`) in the
+//! Every activation of a call has its own place, laid out once per call (`Places`) in the
 //! slots of its role (`Slot::Unet*`), so the forward is its own tape and no op reads and writes
 //! one buffer: the stream between layers alternates between two slots.
 
@@ -152,7 +152,7 @@ enum Step {
 
 /// Every place of one call's activations.
 #[derive(Clone, Debug)]
-struct Layout {
+struct Places {
     steps: Vec<Step>,
     /// The channel-major input.
     x: Place,
@@ -173,7 +173,7 @@ struct Layout {
     used: [usize; Slot::COUNT],
 }
 
-impl Layout {
+impl Places {
     fn take(&mut self, slot: Slot, rows: usize, cols: usize) -> Place {
         let off = self.used[slot.index()];
         self.used[slot.index()] += rows * cols;
@@ -193,7 +193,7 @@ impl Layout {
         let (c0, cc, hz, n) = (cfg.c0(), cfg.channels, cfg.horizon, cfg.levels());
         let trows = if per_row || has_base { rows } else { 1 };
         let none = Tensor::new(Slot::UnetStreamA, 0, 0);
-        let mut lay = Layout {
+        let mut lay = Places {
             steps: Vec::new(),
             x: none.clone(),
             h: none.clone(),
@@ -224,7 +224,7 @@ impl Layout {
         let (mut h, mut len) = (lay.x.clone(), hz);
         let mut skips = Vec::new();
         let mut k = 0;
-        let mut res = |lay: &mut Layout, parity: &mut bool, inp: Place, len: usize| {
+        let mut res = |lay: &mut Places, parity: &mut bool, inp: Place, len: usize| {
             let o = net.resnets[k].channels();
             let acts = Box::new(ResActs {
                 c1: lay.take(Slot::UnetConvIn, rows, o * len),
@@ -334,7 +334,7 @@ impl<P: Params> Unet1d<P> {
     /// The elements one row takes in the largest slot of a forward and backward at the step
     /// table (an engine's bound on the rows of one call).
     pub fn largest_slot_per_row(&self) -> usize {
-        Layout::new(self, 1, false, self.has_base()).used.iter().copied().max().unwrap_or(0)
+        Places::new(self, 1, false, self.has_base()).used.iter().copied().max().unwrap_or(0)
     }
 
     fn has_base(&self) -> bool {
@@ -354,7 +354,7 @@ impl<P: Params> Unet1d<P> {
         let cfg = &self.cfg;
         let (rows, c0) = (inp.x.rows, cfg.c0());
         assert_eq!(inp.x.cols, cfg.dim, "unet1d: x is [rows, D]");
-        let lay = Layout::new(self, rows, matches!(time, Steps::Rows(_)), self.has_base());
+        let lay = Places::new(self, rows, matches!(time, Steps::Rows(_)), self.has_base());
         let b = Bufs::get(o, &lay.used, &FORWARD_SLOTS)?;
 
         // the time vector: temb (the table's, or each row's), plus the base

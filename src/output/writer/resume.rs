@@ -13,7 +13,7 @@ use sha2::{Digest, Sha256};
 
 use super::super::journal::{hex, Header, Journal};
 use super::super::{journal_path, resumable_partial_path, sync_dir, Metadata, OutputFormat};
-use super::{check_disk, check_shape, layout, Layout, Part, SampleWriter};
+use super::{check_disk, check_shape, layout, FileLayout, Part, SampleWriter};
 use crate::error::{Error, Result};
 
 /// The request an output's `metadata` describes, whatever its shard, and the shard: a sha256 of
@@ -166,7 +166,7 @@ impl SampleWriter {
     }
 
     /// Open the fixed temporary files of an earlier run; `Err` says why they cannot be used.
-    fn reopen(&mut self, lay: &Layout) -> std::result::Result<(), String> {
+    fn reopen(&mut self, lay: &FileLayout) -> std::result::Result<(), String> {
         for p in &lay.planned {
             let tmp = resumable_partial_path(&p.target).map_err(|e| e.to_string())?;
             let name = tmp.display();
@@ -188,7 +188,7 @@ impl SampleWriter {
 
     /// Start the resumable state over: new temporary files with their headers, fsynced, then a
     /// journal with only its identity line.
-    fn fresh(&mut self, lay: &Layout, identity: &str) -> Result<()> {
+    fn fresh(&mut self, lay: &FileLayout, identity: &str) -> Result<()> {
         for p in &lay.planned {
             let tmp = resumable_partial_path(&p.target)?;
             let file = OpenOptions::new()

@@ -7,7 +7,7 @@ use std::collections::{BTreeMap, HashMap};
 use rayon::prelude::*;
 
 use super::dynamics::{self, rollout, split_mode, DIM, STEPS};
-use super::scene::{on_road, Layout, Scene};
+use super::scene::{on_road, RoadLayout, Scene};
 use super::{scene_of, seed_from_f32, Drive, MODES};
 use crate::data::Dataset;
 use crate::error::{Error, Result};
@@ -85,7 +85,7 @@ pub fn controllability_set(data: &Dataset) -> Result<Vec<(usize, Vec<u32>)>> {
         .into_par_iter()
         .map(|r| -> Result<Option<(usize, Vec<u32>)>> {
             let s = scene_of(data, r)?;
-            if !matches!(s.layout, Layout::Intersection | Layout::TJunction) {
+            if !matches!(s.layout, RoadLayout::Intersection | RoadLayout::TJunction) {
                 return Ok(None);
             }
             let steers = (0..3).filter(|st| (0..3).any(|sp| s.feasible[3 * st + sp])).count();

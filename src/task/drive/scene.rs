@@ -80,7 +80,7 @@ pub enum Traffic {
 
 /// Road layout of a scene.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Layout {
+pub enum RoadLayout {
     /// Straight multi-lane road.
     Straight = 0,
     /// 4-way intersection.
@@ -95,7 +95,7 @@ pub enum Layout {
 #[derive(Clone, Debug, PartialEq)]
 pub struct Scene {
     /// Its layout.
-    pub layout: Layout,
+    pub layout: RoadLayout,
     /// Lane centre lines (including the junction connectors), in the ego frame.
     pub lanes: Vec<Polyline>,
     /// Drivable area.
@@ -252,29 +252,29 @@ impl Scene {
             .collect()
     }
 
-    fn layout_geometry(rng: &mut PhiloxStream) -> (Layout, Geometry) {
+    fn layout_geometry(rng: &mut PhiloxStream) -> (RoadLayout, Geometry) {
         let u = rng.uniform();
         if u < 0.3 {
             let same = 1 + rng.index(3);
             let opposite = rng.index(3);
             let ego = rng.index(same);
-            (Layout::Straight, road(same, opposite, ego, None, rng))
+            (RoadLayout::Straight, road(same, opposite, ego, None, rng))
         } else if u < 0.6 {
-            (Layout::Intersection, junction([true; 4], uni(rng, 16.0, 45.0)))
+            (RoadLayout::Intersection, junction([true; 4], uni(rng, 16.0, 45.0)))
         } else if u < 0.8 {
             let arms = match rng.index(3) {
                 0 => [true, true, false, true],
                 1 => [true, true, true, false],
                 _ => [true, false, true, true],
             };
-            (Layout::TJunction, junction(arms, uni(rng, 16.0, 45.0)))
+            (RoadLayout::TJunction, junction(arms, uni(rng, 16.0, 45.0)))
         } else {
             let same = 1 + rng.index(2);
             let ego = rng.index(same);
             let sign = if rng.uniform() < 0.5 { 1.0 } else { -1.0 };
             let curve =
                 (uni(rng, 0.0, 30.0), uni(rng, 25.0, 90.0), sign * uni(rng, 45.0, 120.0).to_radians());
-            (Layout::Curve, road(same, 1, ego, Some(curve), rng))
+            (RoadLayout::Curve, road(same, 1, ego, Some(curve), rng))
         }
     }
 
@@ -354,7 +354,7 @@ impl Scene {
         let feasible = Self::feasibility(&g, v0);
         let route = g.routes[0].line.clone();
         Scene {
-            layout: Layout::Straight,
+            layout: RoadLayout::Straight,
             lanes: g.lanes,
             area: g.area,
             agents: vec![],

@@ -2,7 +2,7 @@
 //! `waypoint_controller.py`), Diffuser's plan-tracking executor, the uniform random policy, and
 //! the reference returns `R_min`, `R_max` of the normalised score.
 
-use super::layout::Layout;
+use super::layout::MazeLayout;
 use super::sim::{PointMass, VMAX};
 use crate::rng::PhiloxStream;
 
@@ -37,7 +37,7 @@ fn sym(rng: &mut PhiloxStream, a: f64) -> f64 {
 }
 
 /// A uniformly chosen free cell centre plus uniform +-[`JITTER`] per axis.
-pub fn random_free_point(maze: &Layout, rng: &mut PhiloxStream) -> [f64; 2] {
+pub fn random_free_point(maze: &MazeLayout, rng: &mut PhiloxStream) -> [f64; 2] {
     let cells = maze.free_cells();
     let k = ((rng.uniform() * cells.len() as f64) as usize).min(cells.len() - 1);
     let (i, j) = cells[k];
@@ -47,8 +47,9 @@ pub fn random_free_point(maze: &Layout, rng: &mut PhiloxStream) -> [f64; 2] {
 impl Expert {
     /// Waypoints from `pos` to `goal`: the centres of the BFS path's cells after the current
     /// one, each jittered by `rng` when given, then the goal itself.
-    pub fn new(maze: &Layout, pos: [f64; 2], goal: [f64; 2], rng: Option<&mut PhiloxStream>) -> Self {
-        let path = maze.shortest_path(Layout::cell_of(pos), Layout::cell_of(goal)).unwrap_or_default();
+    pub fn new(maze: &MazeLayout, pos: [f64; 2], goal: [f64; 2], rng: Option<&mut PhiloxStream>) -> Self {
+        let path =
+            maze.shortest_path(MazeLayout::cell_of(pos), MazeLayout::cell_of(goal)).unwrap_or_default();
         let mut waypoints: Vec<[f64; 2]> = Vec::with_capacity(path.len());
         let mut rng = rng;
         for &(i, j) in path.iter().skip(1).take(path.len().saturating_sub(2)) {
@@ -100,7 +101,13 @@ pub struct Window {
 /// Simulate the expert in `maze` from a random free point at rest for `burn_in` steps, then
 /// record `h` steps. On reaching the goal, or after the maze's episode length, a new random
 /// goal is set (D4RL's data stream).
-pub fn expert_window(maze: &Layout, m: usize, h: usize, burn_in: usize, rng: &mut PhiloxStream) -> Window {
+pub fn expert_window(
+    maze: &MazeLayout,
+    m: usize,
+    h: usize,
+    burn_in: usize,
+    rng: &mut PhiloxStream,
+) -> Window {
     let mut ball = PointMass::at(random_free_point(maze, rng));
     let new_goal = |ball: &PointMass, rng: &mut PhiloxStream| {
         let g = random_free_point(maze, rng);
@@ -181,7 +188,7 @@ pub struct Episode {
 
 /// Run `policy` in `maze` from rest at `start` for `steps` steps and score it against `goal`.
 pub fn run_episode(
-    maze: &Layout,
+    maze: &MazeLayout,
     start: [f64; 2],
     goal: [f64; 2],
     steps: usize,
@@ -203,13 +210,13 @@ pub fn run_episode(
 }
 
 /// The expert (no jitter) from rest at `start` to `goal` for the maze's episode length.
-pub fn expert_episode(maze: &Layout, m: usize, start: [f64; 2], goal: [f64; 2]) -> Episode {
+pub fn expert_episode(maze: &MazeLayout, m: usize, start: [f64; 2], goal: [f64; 2]) -> Episode {
     let mut e = Expert::new(maze, start, goal, None);
     run_episode(maze, start, goal, EPISODE_STEPS[m], &mut e)
 }
 
 /// The uniform random policy seeded by `seed` from rest at `start` for the maze's episode length.
-pub fn random_episode(maze: &Layout, m: usize, start: [f64; 2], goal: [f64; 2], seed: u64) -> Episode {
+pub fn random_episode(maze: &MazeLayout, m: usize, start: [f64; 2], goal: [f64; 2], seed: u64) -> Episode {
     let mut p = RandomPolicy(PhiloxStream::new(seed, TAG_RANDOM_POLICY));
     run_episode(maze, start, goal, EPISODE_STEPS[m], &mut p)
 }

@@ -17,7 +17,7 @@ pub const LARGE: &str = "############\\#OOOO#OOOOO#\\#O##O#O#O#O#\\#OOOOOO#OOO#\
 
 /// A maze grid.
 #[derive(Clone, Debug, PartialEq, Eq)]
-pub struct Layout {
+pub struct MazeLayout {
     /// Rows (extent along x).
     pub rows: usize,
     /// Columns (extent along y).
@@ -28,9 +28,9 @@ pub struct Layout {
     pub d4rl_goal: (usize, usize),
 }
 
-impl Layout {
+impl MazeLayout {
     /// Parse a D4RL maze string; panics on a malformed built-in string.
-    pub fn parse(s: &str) -> Layout {
+    pub fn parse(s: &str) -> MazeLayout {
         let lines: Vec<&str> = s.split('\\').collect();
         let (rows, cols) = (lines.len(), lines[0].len());
         let mut wall = Vec::with_capacity(rows * cols);
@@ -44,7 +44,7 @@ impl Layout {
                 wall.push(c == '#');
             }
         }
-        Layout { rows, cols, wall, d4rl_goal }
+        MazeLayout { rows, cols, wall, d4rl_goal }
     }
 
     /// True for a wall cell; cells outside the grid are walls.
@@ -149,7 +149,7 @@ impl Layout {
 
     /// A smooth wall occupancy of point p in [0, ~1]: the sum over the 5 x 5 cells around p
     /// of `s((0.5 - |dx|)/tau) s((0.5 - |dy|)/tau)` for wall cells (logistic s), and its
-    /// gradient. The differentiable stand-in of [`Layout::in_wall`] used by the guidance
+    /// gradient. The differentiable stand-in of [`MazeLayout::in_wall`] used by the guidance
     /// surrogate.
     pub fn soft_wall(&self, p: [f64; 2], tau: f64) -> (f64, [f64; 2]) {
         let sig = |z: f64| 1.0 / (1.0 + (-z).exp());
@@ -172,12 +172,12 @@ impl Layout {
     }
 }
 
-/// Probe spacing of [`Layout::wall_length`] (well under the ball radius).
+/// Probe spacing of [`MazeLayout::wall_length`] (well under the ball radius).
 pub const PATH_PROBE: f64 = 0.02;
 /// Coordinates beyond +-FAR are treated as FAR (far outside every maze).
 const FAR: f64 = 1.0e4;
 
 /// The three layouts in mode order: U-maze, medium, large.
-pub fn layouts() -> [Layout; 3] {
-    [Layout::parse(UMAZE), Layout::parse(MEDIUM), Layout::parse(LARGE)]
+pub fn layouts() -> [MazeLayout; 3] {
+    [MazeLayout::parse(UMAZE), MazeLayout::parse(MEDIUM), MazeLayout::parse(LARGE)]
 }

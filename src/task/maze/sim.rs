@@ -9,7 +9,7 @@
 //! that axis' velocity (the normal velocity; the tangential one slides on). MuJoCo's soft
 //! contacts and the disc's rounding of corners are not modelled.
 
-use super::layout::Layout;
+use super::layout::MazeLayout;
 
 /// Ball mass (kg).
 pub const MASS: f64 = 4.18879;
@@ -42,7 +42,7 @@ impl PointMass {
     }
 
     /// One step under control `u` (clipped to [-1, 1]) inside `maze`.
-    pub fn step(&mut self, maze: &Layout, u: [f64; 2]) {
+    pub fn step(&mut self, maze: &MazeLayout, u: [f64; 2]) {
         for (v, &ua) in self.vel.iter_mut().zip(&u) {
             let ua = if ua.is_nan() { 0.0 } else { ua.clamp(-1.0, 1.0) };
             *v = (*v + DT * (GEAR * ua - DAMPING * *v) / MASS).clamp(-VMAX, VMAX);
@@ -60,7 +60,7 @@ impl PointMass {
 
 /// How far the footprint at `pos` can move along axis `a` towards coordinate `target`: the
 /// target itself, or the contact position before the first wall cell in the way.
-fn contact(maze: &Layout, pos: [f64; 2], a: usize, target: f64) -> f64 {
+fn contact(maze: &MazeLayout, pos: [f64; 2], a: usize, target: f64) -> f64 {
     let o = 1 - a;
     // Cells the footprint spans on the other axis (touching is not overlapping).
     let lo = (pos[o] - RADIUS + 0.5 + CONTACT_EPS).floor() as i64;
